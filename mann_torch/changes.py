@@ -1,0 +1,140 @@
+r"""Abrupt changes of the unknown functions ``f_i``, as data.
+
+The plant uses ``f_eff_i = s_i f_i + b_i`` with ``(s, b)`` piecewise constant between
+change times. Changes are cumulative (DESIGN.md): a multiplicative change by ``a`` maps
+``(s, b) -> (a s, a b)`` (the whole current ``f_eff`` is scaled), an additive change by
+``c`` maps ``b -> b + c``. A change at or before the start time is folded into the initial
+map (scenario 2's ``+0.001`` from ``t = 0``) and is not counted as an abrupt change.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import torch
+from torch import Tensor
+
+from ._util import DEFAULT_DTYPE, as_tensor
+from .errors import ConfigError
+
+__all__ = ["Change", "ChangeSchedule", "Interval", "paper_scenario"]
+
+
+@dataclass(frozen=True)
+class Change:
+    """One abrupt change at time ``t``.
+
+    Parameters
+    ----------
+    t: change time (s).
+    kind: ``"scale"`` (multiply ``f_eff``) or ``"shift"`` (add to ``f_eff``).
+    value: the factor or the offset; a number or a tensor broadcasting against ``(*batch,)``.
+    components: 1-based indices ``i`` of the affected ``f_i`` (``None``: all).
+    """
+
+    t: float
+    kind: str
+    value: object
+    components: tuple[int, ...] | None = None
+
+    def __post_init__(self):
+        if self.kind not in ("scale", "shift"):
+            raise ConfigError(f"change.kind: expected 'scale' or 'shift', got {self.kind!r}", key="kind")
+        if isinstance(self.t, bool) or not isinstance(self.t, (int, float)):
+            raise ConfigError(f"change.t: expected a number, got {self.t!r}", key="t")
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A time interval with constant ``f`` map: ``f_eff = scale * f + offset`` (``(*b, n)``)."""
+
+    t_start: float
+    t_end: float
+    scale: Tensor
+    offset: Tensor
+
+
+@dataclass
+class ChangeSchedule:
+    """A list of :class:`Change`, applied in time order (ties in list order)."""
+
+    changes: Sequence[Change] = field(default_factory=list)
+
+    def __post_init__(self):
+        self.changes = sorted(list(self.changes), key=lambda c: c.t)
+
+    def change_times(self, t_start: float, t_end: float) -> list[float]:
+        """Distinct change times strictly inside ``(t_start, t_end)``: the abrupt changes."""
+        return sorted({float(c.t) for c in self.changes if t_start < c.t < t_end})
+
+    def _mask(self, c: Change, n: int, dtype, device) -> Tensor:
+        mask = torch.zeros(n, dtype=dtype, device=device)
+        comps = range(1, n + 1) if c.components is None else c.components
+        for i in comps:
+            if isinstance(i, bool) or not isinstance(i, int) or not 1 <= i <= n:
+                raise ConfigError(f"change.components: expected 1-based indices in 1..{n}, got {list(c.components)}", key="components")
+            mask[i - 1] = 1.0
+        return mask
+
+    def intervals(self, t_start: float, t_end: float, n: int, *, dtype=DEFAULT_DTYPE, device=None) -> list[Interval]:
+        """Split ``[t_start, t_end]`` at the change times and give each piece its ``(scale, offset)``."""
+        for c in self.changes:
+            if c.t > t_end:
+                raise ConfigError(f"change at t={c.t}: outside the horizon [{t_start}, {t_end}]", key="t")
+        scale = torch.ones(n, dtype=dtype, device=device)
+        offset = torch.zeros(n, dtype=dtype, device=device)
+        pending = list(self.changes)
+        apply = lambda c, s, o: self._apply(c, s, o, n, dtype, device)  # noqa: E731
+
+        while pending and pending[0].t <= t_start:
+            scale, offset = apply(pending.pop(0), scale, offset)
+        out, t0 = [], float(t_start)
+        for tc in self.change_times(t_start, t_end) + [float(t_end)]:
+            out.append(Interval(t0, tc, scale, offset))
+            while pending and pending[0].t <= tc:
+                scale, offset = apply(pending.pop(0), scale, offset)
+            t0 = tc
+        return out
+
+    def affine_at(self, t: float, n: int, *, dtype=DEFAULT_DTYPE, device=None) -> tuple[Tensor, Tensor]:
+        """``(scale, offset)`` in force at time ``t`` (changes with ``c.t <= t`` applied)."""
+        scale = torch.ones(n, dtype=dtype, device=device)
+        offset = torch.zeros(n, dtype=dtype, device=device)
+        for c in self.changes:
+            if c.t > t:
+                break
+            scale, offset = self._apply(c, scale, offset, n, dtype, device)
+        return scale, offset
+
+    def _apply(self, c: Change, scale: Tensor, offset: Tensor, n: int, dtype, device):
+        mask = self._mask(c, n, dtype, device)
+        v = as_tensor(c.value, "change.value", dtype=dtype, device=device).unsqueeze(-1)
+        if c.kind == "scale":
+            factor = 1.0 + mask * (v - 1.0)
+            return scale * factor, offset * factor
+        return scale, offset + mask * v
+
+    def batch_shape(self) -> torch.Size:
+        shapes = [torch.as_tensor(c.value).shape for c in self.changes]
+        return torch.broadcast_shapes(*shapes) if shapes else torch.Size()
+
+
+def paper_scenario(k: int) -> ChangeSchedule:
+    """The paper's abrupt-change scenarios 1--3 (Sec. 5, with DESIGN.md's readings).
+
+    1. all ``f_i``: x20 at t=5, x2 at t=10, x1/40 at t=20 (cumulative: 20, 40, then 1).
+    2. all ``f_i``, additive: offset 0.001 from t=0, 0.05 from t=5, 0.1 from t=10, 0.001 from t=20.
+    3. ``f_1`` only: x200 at t=5, x2 at t=10, x1/400 at t=20.
+    """
+    if k == 1:
+        return ChangeSchedule([Change(5.0, "scale", 20.0), Change(10.0, "scale", 2.0), Change(20.0, "scale", 1.0 / 40.0)])
+    if k == 2:
+        return ChangeSchedule(
+            [Change(0.0, "shift", 0.001), Change(5.0, "shift", 0.049), Change(10.0, "shift", 0.05), Change(20.0, "shift", -0.099)]
+        )
+    if k == 3:
+        return ChangeSchedule(
+            [Change(5.0, "scale", 200.0, (1,)), Change(10.0, "scale", 2.0, (1,)), Change(20.0, "scale", 1.0 / 400.0, (1,))]
+        )
+    raise ConfigError(f"scenario: expected 1, 2 or 3, got {k!r}", key="scenario")

@@ -1,0 +1,161 @@
+r"""``ClosedLoop``: plant + controller + reference as one ODE right-hand side.
+
+The state is one flat tensor ``(*batch, D)`` laid out as
+
+``[x (n) | Z = W_hat_1, vec V_hat_1, ..., W_hat_n, vec V_hat_n (n_Z) | vec mu_1, ..., vec mu_n (n_mu)]``
+
+(``vec`` is row-major; memories only for ``memory="dynamic"``). ``forward(t, state)``
+returns ``d state / dt`` and mutates nothing; it is the only thing torchdiffeq sees.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+from ._util import check_shape
+from .changes import ChangeSchedule
+from .controller import BacksteppingMANN, ControlEval
+from .errors import ConfigError, ShapeError
+from .plants import StrictFeedbackPlant
+from .references import Reference
+
+__all__ = ["ClosedLoop", "LoopEval"]
+
+
+class LoopEval(NamedTuple):
+    """The controller's signals plus the plant derivative and the full state derivative."""
+
+    control: ControlEval
+    x_dot: Tensor
+    state_dot: Tensor
+
+
+class ClosedLoop(nn.Module):
+    """The closed loop of a strict-feedback plant under :class:`BacksteppingMANN`.
+
+    Parameters
+    ----------
+    plant: the :class:`StrictFeedbackPlant` (order n).
+    controller: a :class:`BacksteppingMANN` of the same order.
+    reference: ``y_d(t)`` with derivatives to order n.
+    changes: abrupt changes of ``f`` (default: none).
+    """
+
+    def __init__(self, plant: StrictFeedbackPlant, controller: BacksteppingMANN, reference: Reference,
+                 changes: ChangeSchedule | None = None):
+        super().__init__()
+        if not isinstance(plant, StrictFeedbackPlant):
+            raise ConfigError(f"plant: expected a StrictFeedbackPlant, got {type(plant).__name__}", key="plant")
+        if not isinstance(controller, BacksteppingMANN):
+            raise ConfigError(f"controller: expected a BacksteppingMANN, got {type(controller).__name__}", key="controller")
+        if not isinstance(reference, Reference):
+            raise ConfigError(f"reference: expected a Reference, got {type(reference).__name__}", key="reference")
+        if plant.n != controller.n:
+            raise ConfigError(f"controller: expected order n = {plant.n} (the plant's), got n = {controller.n}", key="controller")
+        changes = ChangeSchedule() if changes is None else changes
+        if not isinstance(changes, ChangeSchedule):
+            raise ConfigError(f"changes: expected a ChangeSchedule, got {type(changes).__name__}", key="changes")
+        self.plant, self.controller, self.reference, self.changes = plant, controller, reference, changes
+        self.n = plant.n
+        self.state_size = self.n + controller.n_Z + controller.n_mu
+
+    # -- state -------------------------------------------------------------------------
+    def batch_shape(self, x0: Tensor | None = None) -> torch.Size:
+        shapes = [self.plant.batch_shape(), self.controller.batch_shape(), self.reference.batch_shape(), self.changes.batch_shape()]
+        if x0 is not None:
+            shapes.append(x0.shape[:-1])
+        try:
+            return torch.broadcast_shapes(*shapes)
+        except RuntimeError as exc:
+            raise ShapeError(f"batch shapes do not broadcast: plant {tuple(shapes[0])}, controller {tuple(shapes[1])}, "
+                             f"reference {tuple(shapes[2])}, changes {tuple(shapes[3])}"
+                             + (f", x0 {tuple(shapes[4])}" if x0 is not None else "")) from exc
+
+    def initial_state(self, x0) -> Tensor:
+        """The flat initial state ``(*batch, D)`` from ``x0`` ``(*batch, n)`` and the modules' buffers."""
+        x0 = torch.as_tensor(x0, dtype=self.controller.K.dtype, device=self.controller.K.device)
+        check_shape(x0, (self.n,), "x0")
+        batch = self.batch_shape(x0)
+        Z, mu = self.controller.flat_weights(batch)
+        return torch.cat([x0.expand(*batch, self.n), Z, mu], dim=-1)
+
+    def split(self, state: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(x, Z, mu)`` views of a flat state."""
+        n, nZ = self.n, self.controller.n_Z
+        return state[..., :n], state[..., n : n + nZ], state[..., n + nZ :]
+
+    def load_state(self, state: Tensor) -> None:
+        """Set the controller's buffers to the weights and memories in ``state`` ``(*batch, D)``."""
+        check_shape(state, (self.state_size,), "state")
+        _, Z, mu = self.split(state)
+        self.controller.load_flat(Z, mu)
+
+    def component_name(self, index: int) -> str:
+        """Human name of flat state entry ``index`` (e.g. ``"x[1]"``, ``"V_hat_2[3, 0]"``), 0-based indices."""
+        n = self.n
+        if index < n:
+            return f"x[{index}]"
+        j = index - n
+        ctrl = self.controller
+        if j < ctrl.n_Z:
+            for k, (a, b, c) in enumerate(ctrl._z_slices, start=1):
+                if a <= j < b:
+                    return f"W_hat_{k}[{j - a}]"
+                if b <= j < c:
+                    r, col = divmod(j - b, ctrl.steps[k - 1].N)
+                    return f"V_hat_{k}[{r}, {col}]"
+        j -= ctrl.n_Z
+        for k, (a, b) in enumerate(ctrl._mu_slices, start=1):
+            if a <= j < b:
+                r, col = divmod(j - a, ctrl.steps[k - 1].n_s)
+                return f"mu_{k}[{r}, {col}]"
+        return f"state[{index}]"
+
+    # -- dynamics ----------------------------------------------------------------------
+    def evaluate(self, t: Tensor, state: Tensor, f_scale: Tensor | None = None, f_offset: Tensor | None = None,
+                 with_derivatives: bool = True) -> LoopEval:
+        """Everything the closed loop computes at ``(t, state)`` for a given ``f`` map.
+
+        ``t`` is 0-dim, or ``(T, 1, .., 1)`` with ``state`` ``(T, *batch, D)`` for output times.
+        """
+        x, Z, mu = self.split(state)
+        batch = state.shape[:-1]
+        y_d = self.reference.derivatives(t, self.n).expand(*batch, self.n + 1)
+        plant = self.plant
+        g_bar = plant.g_bar(x)
+        ctrl = self.controller.evaluate(t, x, y_d, Z, mu, plant, g_bar, with_derivatives)
+        x_dot = plant.xdot(x, ctrl.u, f_scale, f_offset)
+        if not with_derivatives:
+            return LoopEval(ctrl, x_dot, None)
+        parts = [x_dot]
+        mus = []
+        for ev in ctrl.steps:
+            if ev is None:
+                continue
+            parts += [ev.W_hat_dot, ev.V_hat_dot.flatten(-2)]
+            if ev.mu_dot is not None:
+                mus.append(ev.mu_dot.flatten(-2))
+        return LoopEval(ctrl, x_dot, torch.cat(parts + mus, dim=-1))
+
+    def forward(self, t: Tensor, state: Tensor) -> Tensor:
+        """``d state / dt`` at ``(t, state)``, with the ``f`` map in force at ``t`` (right-continuous).
+
+        :func:`~mann_torch.simulate` instead integrates each interval between changes
+        separately, with that interval's map (never stepping across a change).
+        """
+        scale, offset = self.changes.affine_at(float(t), self.n, dtype=state.dtype, device=state.device)
+        return self.evaluate(t, state, scale, offset).state_dot
+
+
+class IntervalField(nn.Module):
+    """The closed loop's right-hand side with one interval's ``f`` map fixed (pure)."""
+
+    def __init__(self, loop: ClosedLoop, scale: Tensor, offset: Tensor):
+        super().__init__()
+        self.loop, self.scale, self.offset = loop, scale, offset
+
+    def forward(self, t: Tensor, state: Tensor) -> Tensor:
+        return self.loop.evaluate(t, state, self.scale, self.offset).state_dot

@@ -1,0 +1,287 @@
+r"""``BacksteppingMANN``: the backstepping (MA)NN adaptive controller for order n (Sec. 4.2).
+
+For k = 1..n, with ``x_{1,d} = y_d`` and ``e_k = x_k - x_{k,d}``:
+
+.. math::
+    x_{k+1,d} = \frac{1}{\bar g_k}\left(-K_k e_k - \bar g_{k-1} e_{k-1} - \hat h_k(\tilde x_k)\right)
+    \quad\text{(eqs. x2d, xk1d; no } \bar g_0 e_0 \text{ term at } k = 1\text{)}
+
+    u = x_{n+1,d} \quad\text{(eq. u)}
+
+    K_k = K\left(1 + \int_0^1 \theta \bar g_k(x_{1..k-1}, \theta e_k + x_{k,d}) d\theta\right)
+        + K\left(\|x_{k,e}\hat W_k^T\hat\sigma_k'\|_F^2 + \|\hat\sigma_k'\hat V_k^T x_{k,e}\|^2\right)
+        + k_z \|\hat W_k\|_F \|\mu_k\|_F
+
+    \tilde x_k = [x_1..x_k,\; y_d, \dot y_d, .., y_d^{(k)},\; \hat Z_1, .., \hat Z_{k-1}],
+    \quad \hat Z_j = [\hat W_j; \mathrm{vec}_\text{row-major}(\hat V_j)]
+
+NN, MANN and MANN with ``c_w = 0`` are configurations of this one module (``memory``
+and ``c_w``), with identical gains.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Mapping, NamedTuple, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from ._util import DEFAULT_DTYPE, as_tensor, check_int
+from .errors import ConfigError
+from .layer import KnownFunction, MemoryAugmentedLayer, StepEval
+
+__all__ = ["BacksteppingMANN", "ControlEval", "input_sizes"]
+
+
+def input_sizes(n: int, N: Sequence[int]) -> list[int]:
+    """Network input sizes ``m_k`` for steps k = 1..n (eq. xk1d).
+
+    ``m_k = k + (k + 1) + sum_{j<k} (N_j + 1 + (m_j + 1) N_j)``, with ``N_j = 0`` for a step
+    whose ``h_j`` is known (no weights). The paper's plant with N = 6: ``[3, 36]``.
+    """
+    m: list[int] = []
+    z = 0
+    for k in range(1, n + 1):
+        m.append(k + (k + 1) + z)
+        Nk = N[k - 1]
+        z += (Nk + 1 + (m[-1] + 1) * Nk) if Nk else 0
+    return m
+
+
+class ControlEval(NamedTuple):
+    """The controller's signals at one time (all batched ``(*b, ...)``).
+
+    e, x_d, K, h_hat, I_theta: ``(*b, n)`` (``x_d[..., 0] = y_d``); u: ``(*b,)``;
+    steps: one :class:`~mann_torch.layer.StepEval` per network step (``None`` for known steps).
+    """
+
+    e: Tensor
+    x_d: Tensor
+    K: Tensor
+    h_hat: Tensor
+    u: Tensor
+    steps: list
+
+
+class BacksteppingMANN(nn.Module):
+    r"""Backstepping NN / MANN adaptive controller for an n-th order strict-feedback plant.
+
+    Parameters
+    ----------
+    n:
+        Plant order.
+    N, n_s:
+        Hidden units and memory slots of every step's network.
+    memory:
+        ``"dynamic"`` (MANN), ``"off"`` (plain NN) or ``"static"`` (ablation ``M_r = c_w q``).
+    K, k_z:
+        Gain constants (scalars or tensors broadcasting against ``(*batch,)``).
+    C_w, C_v, kappa, c_w:
+        Passed to every :class:`~mann_torch.MemoryAugmentedLayer`.
+    init, init_scale, mu_init, seed:
+        Initial weights (see :class:`~mann_torch.MemoryAugmentedLayer`); one
+        ``torch.Generator(seed)`` draws ``W_hat_1, V_hat_1, mu_1, W_hat_2, ...`` in order.
+    weights:
+        Explicit initial arrays by name: ``W_hat_k`` ``(*batch, N+1)``, ``V_hat_k``
+        ``(*batch, m_k+1, N)``, ``mu_k`` ``(*batch, N, n_s)`` (the ``.npz`` interchange
+        format); overrides ``init`` for the steps it names.
+    batch_shape:
+        Batch shape of randomly drawn weights (independent draws).
+    known_h:
+        ``{k: h(t, x_tilde)}``: replace step k's network by a known function (e.g. the ideal
+        ``h_k`` of Lemma 1). Such a step has no weights and contributes no ``Z_k``.
+    quadrature_order:
+        Gauss--Legendre nodes for the theta-integral of the gain, used when the plant has
+        no closed form (exact for ``g_bar`` polynomial of degree ``<= 2 order - 2`` in x_k).
+    """
+
+    def __init__(
+        self,
+        n: int,
+        *,
+        N: int = 6,
+        n_s: int = 1,
+        memory: str = "dynamic",
+        K=20.0,
+        k_z=0.0,
+        C_w=10.0,
+        C_v=10.0,
+        kappa=0.0,
+        c_w=0.75,
+        init: str = "uniform",
+        init_scale: float = 1.0,
+        mu_init: str = "zeros",
+        seed: int = 0,
+        weights: Mapping[str, Tensor] | None = None,
+        batch_shape: tuple[int, ...] = (),
+        known_h: Mapping[int, Callable] | None = None,
+        quadrature_order: int = 8,
+        dtype: torch.dtype = DEFAULT_DTYPE,
+        device=None,
+    ):
+        super().__init__()
+        self.n = check_int(n, "n", minimum=1)
+        check_int(N, "N", minimum=1)
+        check_int(n_s, "n_s", minimum=1)
+        known_h = dict(known_h or {})
+        for k in known_h:
+            if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= n:
+                raise ConfigError(f"known_h: expected step indices in 1..{n}, got {k!r}", key="known_h")
+        weights = dict(weights or {})
+        allowed = {f"{a}_{k}" for k in range(1, n + 1) for a in ("W_hat", "V_hat", "mu")}
+        unknown = set(weights) - allowed
+        if unknown:
+            raise ConfigError(f"weights: unknown array name(s) {sorted(unknown)}; expected names like W_hat_1, V_hat_1, mu_1 for steps 1..{n}", key="weights")
+        self.memory = memory
+        self.quadrature_order = check_int(quadrature_order, "quadrature_order", minimum=1)
+        kw = dict(dtype=dtype, device=device)
+        self.register_buffer("K", as_tensor(K, "K", positive=True, **kw))
+        self.register_buffer("k_z", as_tensor(k_z, "k_z", nonnegative=True, **kw))
+        theta, w = np.polynomial.legendre.leggauss(self.quadrature_order)
+        self.register_buffer("_theta", torch.as_tensor((theta + 1) / 2, **kw), persistent=False)
+        self.register_buffer("_theta_w", torch.as_tensor(w / 2, **kw), persistent=False)
+
+        Ns = [0 if k in known_h else N for k in range(1, n + 1)]
+        self.m = input_sizes(n, Ns)
+        gen = torch.Generator(device=device if device is not None else "cpu").manual_seed(int(seed))
+        steps = []
+        for k in range(1, n + 1):
+            if k in known_h:
+                steps.append(KnownFunction(known_h[k], self.m[k - 1]))
+                continue
+            explicit = {a: weights[f"{a}_{k}"] for a in ("W_hat", "V_hat", "mu") if f"{a}_{k}" in weights}
+            if explicit and ("W_hat" not in explicit or "V_hat" not in explicit):
+                raise ConfigError(f"weights: step {k} needs both W_hat_{k} and V_hat_{k} (mu_{k} is optional)", key=f"weights.W_hat_{k}")
+            steps.append(
+                MemoryAugmentedLayer(
+                    self.m[k - 1], N, n_s, memory=memory, C_w=C_w, C_v=C_v, kappa=kappa, c_w=c_w,
+                    init=explicit or init, init_scale=init_scale, mu_init=mu_init, generator=gen,
+                    batch_shape=batch_shape, **kw,
+                )
+            )
+        self.steps = nn.ModuleList(steps)
+        # Z layout: [W_1, vec V_1, W_2, vec V_2, ...]; mu layout: [vec mu_1, vec mu_2, ...]
+        self._z_slices, self._mu_slices = [], []
+        z = mu = 0
+        for st in self.steps:
+            nW, nV, nmu = st.state_sizes
+            self._z_slices.append((z, z + nW, z + nW + nV))
+            self._mu_slices.append((mu, mu + nmu))
+            z += nW + nV
+            mu += nmu
+        self.n_Z, self.n_mu = z, mu
+
+    # -- state <-> buffers -------------------------------------------------------------
+    def batch_shape(self) -> torch.Size:
+        shapes = [self.K.shape, self.k_z.shape]
+        for st in self.steps:
+            if isinstance(st, MemoryAugmentedLayer):
+                shapes += [st.W_hat.shape[:-1], st.V_hat.shape[:-2], st.mu.shape[:-2]]
+                shapes += [st.C_w.shape, st.C_v.shape, st.kappa.shape, st.c_w.shape]
+        return torch.broadcast_shapes(*shapes)
+
+    def flat_weights(self, batch_shape) -> tuple[Tensor, Tensor]:
+        """The buffers as flat ``Z`` ``(*batch, n_Z)`` and ``mu`` ``(*batch, n_mu)``."""
+        zs, mus = [], []
+        for st in self.steps:
+            if isinstance(st, MemoryAugmentedLayer):
+                zs += [st.W_hat.expand(*batch_shape, -1), st.V_hat.expand(*batch_shape, -1, -1).flatten(-2)]
+                if st.has_memory_state:
+                    mus.append(st.mu.expand(*batch_shape, -1, -1).flatten(-2))
+        ref = self.K
+        empty = ref.new_zeros(tuple(batch_shape) + (0,))
+        return (torch.cat(zs, -1) if zs else empty), (torch.cat(mus, -1) if mus else empty)
+
+    def unflatten(self, Z: Tensor, mu: Tensor, k: int):
+        """``(W_hat_k, V_hat_k, mu_k)`` views of flat ``Z``, ``mu`` for 1-based step k."""
+        st = self.steps[k - 1]
+        a, b, c = self._z_slices[k - 1]
+        W = Z[..., a:b]
+        V = Z[..., b:c].unflatten(-1, (st.m + 1, st.N)) if st.N else Z[..., b:c]
+        m0, m1 = self._mu_slices[k - 1]
+        M = mu[..., m0:m1].unflatten(-1, (st.N, st.n_s)) if m1 > m0 else None
+        return W, V, M
+
+    @torch.no_grad()
+    def load_flat(self, Z: Tensor, mu: Tensor) -> None:
+        """Set the buffers to a (final) state, so that learning continues in a later solve."""
+        for k, st in enumerate(self.steps, start=1):
+            if isinstance(st, MemoryAugmentedLayer):
+                W, V, M = self.unflatten(Z, mu, k)
+                st.W_hat = W.clone()
+                st.V_hat = V.clone()
+                if M is not None:
+                    st.mu = M.clone()
+
+    def weights_dict(self) -> dict[str, Tensor]:
+        """Current buffers by interchange name (``W_hat_k``, ``V_hat_k``, ``mu_k``)."""
+        out = {}
+        for k, st in enumerate(self.steps, start=1):
+            if isinstance(st, MemoryAugmentedLayer):
+                out[f"W_hat_{k}"], out[f"V_hat_{k}"], out[f"mu_{k}"] = st.W_hat, st.V_hat, st.mu
+        return out
+
+    # -- the control law ---------------------------------------------------------------
+    def theta_integral(self, plant, x: Tensor, k: int, e_k: Tensor, x_kd: Tensor) -> Tensor:
+        r""":math:`\int_0^1 \theta \bar g_k(x_{1..k-1}, \theta e_k + x_{k,d}) d\theta`, ``(*b,)``.
+
+        The plant's closed form if it has one, else Gauss--Legendre quadrature on [0, 1].
+        """
+        closed = plant.g_bar_theta_integral(x, k, e_k, x_kd)
+        if closed is not None:
+            return closed
+        shape = (-1,) + (1,) * e_k.dim()
+        theta = self._theta.view(shape)
+        xq = x.unsqueeze(0).expand((self.quadrature_order,) + x.shape).clone()
+        xq[..., k - 1] = theta * e_k + x_kd
+        vals = plant.g_bar_k(xq, k)
+        return (self._theta_w.view(shape) * theta * vals).sum(0)
+
+    def evaluate(self, t: Tensor, x: Tensor, y_d: Tensor, Z: Tensor, mu: Tensor, plant, g_bar: Tensor | None = None,
+                 with_derivatives: bool = True) -> ControlEval:
+        """All control signals (and each network's derivatives) at time ``t``.
+
+        Parameters
+        ----------
+        t: time (0-dim, or broadcastable ``(T, 1, ..)`` for output evaluation);
+        x: ``(*b, n)``;  y_d: ``(*b, n+1)`` -- ``y_d`` and its derivatives;
+        Z: ``(*b, n_Z)``, mu: ``(*b, n_mu)`` -- flat weights and memories;
+        plant: supplies ``g_bar`` (and its theta-integral);
+        g_bar: ``(*b, n)`` precomputed ``plant.g_bar(x)`` (optional).
+        """
+        n = self.n
+        if g_bar is None:
+            g_bar = plant.g_bar(x)
+        x_kd = y_d[..., 0]
+        e_prev = None
+        es, xds, Ks, hs, evals = [], [], [], [], []
+        for k in range(1, n + 1):
+            st = self.steps[k - 1]
+            e_k = x[..., k - 1] - x_kd
+            z_end = self._z_slices[k - 1][0]
+            x_tilde = torch.cat([x[..., :k], y_d[..., : k + 1], Z[..., :z_end]], dim=-1)
+            I_k = self.theta_integral(plant, x, k, e_k, x_kd)
+            if isinstance(st, KnownFunction):
+                h_k = st.h(t, x_tilde)
+                K_k = self.K * (1.0 + I_k)
+                ev = None
+            else:
+                W, V, M = self.unflatten(Z, mu, k)
+                ev = st.evaluate(x_tilde, W, V, M, e_k if with_derivatives else None)
+                h_k = ev.h_hat
+                K_k = self.K * (1.0 + I_k) + self.K * ev.gain_norms
+                if M is not None:
+                    K_k = K_k + self.k_z * torch.linalg.vector_norm(W, dim=-1) * torch.linalg.vector_norm(M, dim=(-2, -1))
+            v = -K_k * e_k - h_k
+            if e_prev is not None:
+                v = v - g_bar[..., k - 2] * e_prev
+            es.append(e_k)
+            xds.append(x_kd)
+            Ks.append(K_k)
+            hs.append(h_k)
+            evals.append(ev)
+            x_kd = v / g_bar[..., k - 1]
+            e_prev = e_k
+        stack = lambda seq: torch.stack(torch.broadcast_tensors(*seq), dim=-1)  # noqa: E731
+        return ControlEval(stack(es), stack(xds), stack(Ks), stack(hs), x_kd, evals)

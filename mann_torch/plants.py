@@ -1,0 +1,191 @@
+r"""Strict-feedback plants (eq. strictfeedsys).
+
+.. math::
+    \dot x_i = f_i(x_1..x_i) + g_i(x_1..x_i)\, x_{i+1}, \quad i < n, \qquad
+    \dot x_n = f_n(x) + g_n(x)\, u, \qquad y = x_1,
+
+with known bounds ``g_bar_i >= |g_i| > g_{i,0} > 0`` (Assumption 1).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from ._util import DEFAULT_DTYPE, as_tensor
+from .errors import ConfigError, ShapeError
+
+__all__ = ["StrictFeedbackPlant", "PaperPlant", "paper_plant"]
+
+PlantFn = Callable[[Tensor], Tensor]
+
+
+class StrictFeedbackPlant(nn.Module):
+    r"""An n-th order strict-feedback plant built from three sequences of n callables.
+
+    Parameters
+    ----------
+    f, g, g_bar:
+        Sequences of n callables. Each takes the batched state ``x`` of shape
+        ``(*batch, n)`` and returns ``(*batch,)``; the i-th (1-based) may use only
+        ``x[..., :i]``. Callables must broadcast over any leading dims (the
+        controller evaluates ``g_bar`` on an extra leading quadrature dim).
+    check:
+        Probe the callables once at construction with random float64 states: output
+        shape, finiteness, strict-feedback structure and ``g_bar_i >= |g_i| > 0``.
+
+    Raises
+    ------
+    ConfigError
+        If the sequences differ in length, an entry is not callable, or a probe fails.
+    """
+
+    def __init__(self, f: Sequence[PlantFn], g: Sequence[PlantFn], g_bar: Sequence[PlantFn], *, check: bool = True):
+        super().__init__()
+        for name, seq in (("f", f), ("g", g), ("g_bar", g_bar)):
+            if isinstance(seq, (str, bytes)) or not hasattr(seq, "__len__"):
+                raise ConfigError(f"{name}: expected a sequence of n callables, got {type(seq).__name__}", key=name)
+            for i, fn in enumerate(seq):
+                if not callable(fn):
+                    raise ConfigError(f"{name}[{i}]: expected a callable x -> (*batch,), got {type(fn).__name__}", key=name)
+        if not (len(f) == len(g) == len(g_bar)) or len(f) == 0:
+            raise ConfigError(
+                f"f, g, g_bar: expected three sequences of the same length n >= 1, got lengths {len(f)}, {len(g)}, {len(g_bar)}",
+                key="f",
+            )
+        self._f, self._g, self._g_bar = list(f), list(g), list(g_bar)
+        self.n = len(f)
+        if check:
+            self.check()
+
+    # -- evaluation --------------------------------------------------------------------
+    def f(self, x: Tensor) -> Tensor:
+        """``[f_1(x), ..., f_n(x)]``: ``(*b, n) -> (*b, n)``."""
+        return torch.stack([fn(x) for fn in self._f], dim=-1)
+
+    def g(self, x: Tensor) -> Tensor:
+        """``[g_1(x), ..., g_n(x)]``: ``(*b, n) -> (*b, n)``."""
+        return torch.stack([fn(x) for fn in self._g], dim=-1)
+
+    def g_bar(self, x: Tensor) -> Tensor:
+        """``[g_bar_1(x), ..., g_bar_n(x)]``: ``(*b, n) -> (*b, n)``."""
+        return torch.stack([fn(x) for fn in self._g_bar], dim=-1)
+
+    def g_bar_k(self, x: Tensor, k: int) -> Tensor:
+        """``g_bar_k(x)`` for one 1-based step ``k``: ``(*b, n) -> (*b,)``."""
+        return self._g_bar[k - 1](x)
+
+    def g_bar_theta_integral(self, x: Tensor, k: int, e_k: Tensor, x_kd: Tensor) -> Tensor | None:
+        r"""Closed form of :math:`\int_0^1 \theta\, \bar g_k(x_{1..k-1}, \theta e_k + x_{k,d})\, d\theta`, if known.
+
+        Returns ``None`` (the controller then uses Gauss--Legendre quadrature).
+        """
+        return None
+
+    def xdot(self, x: Tensor, u: Tensor, f_scale: Tensor | None = None, f_offset: Tensor | None = None) -> Tensor:
+        r"""Plant right-hand side with the abrupt-change affine map ``f -> f_scale * f + f_offset``.
+
+        Parameters
+        ----------
+        x: ``(*b, n)``;  u: ``(*b,)``;  f_scale, f_offset: ``(*b, n)`` or broadcastable.
+        """
+        return self._xdot(x, u, self.f(x), self.g(x), f_scale, f_offset)
+
+    @staticmethod
+    def _xdot(x, u, f, g, f_scale, f_offset):
+        if f_scale is not None:
+            f = f * f_scale
+        if f_offset is not None:
+            f = f + f_offset
+        drive = torch.cat([x[..., 1:], u.unsqueeze(-1)], dim=-1)
+        return f + g * drive
+
+    def batch_shape(self) -> torch.Size:
+        """Batch shape of the plant's own parameters (``()`` for callables)."""
+        return torch.Size()
+
+    # -- validation --------------------------------------------------------------------
+    def check(self, n_probe: int = 5, seed: int = 0) -> None:
+        """Probe the callables (see the class docstring); raises :class:`ConfigError`."""
+        gen = torch.Generator().manual_seed(seed)
+        x = torch.randn(n_probe, self.n, generator=gen, dtype=DEFAULT_DTYPE)
+        values = {}
+        for name, seq in (("f", self._f), ("g", self._g), ("g_bar", self._g_bar)):
+            outs = []
+            for i, fn in enumerate(seq):
+                try:
+                    out = fn(x)
+                except Exception as exc:  # noqa: BLE001 - reported with context
+                    raise ConfigError(f"{name}[{i}] failed on a state of shape {tuple(x.shape)}: {exc}", key=name) from exc
+                if not isinstance(out, Tensor):
+                    out = torch.as_tensor(out, dtype=x.dtype)
+                # a constant function may return a 0-dim tensor: broadcast it
+                out = out.expand(n_probe) if out.dim() == 0 else out
+                if tuple(out.shape) != (n_probe,):
+                    raise ShapeError(
+                        f"{name}[{i}]: expected output shape (*batch,) = ({n_probe},) for x of shape {tuple(x.shape)}, got {tuple(out.shape)}"
+                    )
+                if not torch.isfinite(out).all():
+                    raise ConfigError(f"{name}[{i}]: returned non-finite values on a probe state", key=name)
+                x2 = x.clone()
+                x2[:, i + 1 :] += 1.0 + torch.rand(n_probe, self.n - i - 1, generator=gen, dtype=x.dtype)
+                if i + 1 < self.n and not torch.allclose(torch.as_tensor(fn(x2), dtype=x.dtype).expand(n_probe), out):
+                    raise ConfigError(
+                        f"{name}[{i}] depends on x[..., {i + 1}:]: a strict-feedback plant's i-th function may use only x_1..x_{i + 1} (x[..., :{i + 1}])",
+                        key=name,
+                    )
+                outs.append(out)
+            values[name] = torch.stack(outs, -1)
+        if not (values["g"].abs() > 0).all():
+            raise ConfigError("g: expected |g_i| > 0 (Assumption 1), got a zero on a probe state", key="g")
+        if not (values["g_bar"] >= values["g"].abs() * (1 - 1e-12)).all():
+            raise ConfigError("g_bar: expected g_bar_i >= |g_i| (Assumption 1), violated on a probe state", key="g_bar")
+
+
+class PaperPlant(StrictFeedbackPlant):
+    r"""The paper's example plant (Sec. 5), generalised to order n.
+
+    .. math:: f_i = a(-\tfrac12 x_i + x_i^2), \qquad g_i = \bar g_i = 1 + b\, x_i^2
+
+    with ``a = b = 0.1`` in the paper (n = 2). ``a`` and ``b`` may be tensors that
+    broadcast against ``(*batch,)``. Vectorised, and with the closed-form theta-integral
+    of the gain.
+    """
+
+    def __init__(self, n: int = 2, a=0.1, b=0.1, *, dtype=DEFAULT_DTYPE, device=None):
+        nn.Module.__init__(self)
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ConfigError(f"n: expected an integer >= 1, got {n!r}", key="n")
+        self.n = n
+        self.register_buffer("a", as_tensor(a, "a", dtype=dtype, device=device))
+        self.register_buffer("b", as_tensor(b, "b", nonnegative=True, dtype=dtype, device=device))
+        idx = range(n)
+        self._f = [lambda x, i=i: self.a * (-0.5 * x[..., i] + x[..., i] ** 2) for i in idx]
+        self._g = [lambda x, i=i: 1.0 + self.b * x[..., i] ** 2 for i in idx]
+        self._g_bar = self._g
+
+    def f(self, x: Tensor) -> Tensor:
+        return self.a.unsqueeze(-1) * (x * x - 0.5 * x)
+
+    def g(self, x: Tensor) -> Tensor:
+        return 1.0 + self.b.unsqueeze(-1) * x * x
+
+    def g_bar(self, x: Tensor) -> Tensor:
+        return self.g(x)
+
+    def g_bar_theta_integral(self, x, k, e_k, x_kd):
+        r""":math:`\int_0^1\theta(1 + b(\theta e + x_d)^2)d\theta = \tfrac12 + b(e^2/4 + 2 e x_d/3 + x_d^2/2)`."""
+        return 0.5 + self.b * (0.25 * e_k * e_k + (2.0 / 3.0) * e_k * x_kd + 0.5 * x_kd * x_kd)
+
+    def batch_shape(self) -> torch.Size:
+        return torch.broadcast_shapes(self.a.shape, self.b.shape)
+
+    def extra_repr(self) -> str:
+        return f"n={self.n}"
+
+
+def paper_plant(n: int = 2, **kwargs) -> PaperPlant:
+    """The paper's Sec. 5 example plant (see :class:`PaperPlant`)."""
+    return PaperPlant(n, **kwargs)

@@ -1,0 +1,269 @@
+r"""``simulate``: integrate a :class:`ClosedLoop` with torchdiffeq and record a :class:`Trajectory`.
+
+The horizon is split at every abrupt-change time; each interval is integrated by its own
+``odeint`` call with that interval's ``f`` map, so an adaptive solver never steps across a
+change unaware. Intervals are further cut into segments of at most ``max_segment`` seconds
+at output times (for progress reports and to keep what was solved when a segment fails).
+Recorded signals are recomputed from the solution at the output times; nothing is logged
+inside the right-hand side.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable
+
+import torch
+from torch import Tensor, nn
+from torchdiffeq import odeint
+
+from ._util import reject_unknown
+from .closed_loop import ClosedLoop, IntervalField
+from .errors import ConfigError, SimulationError
+from .layer import MemoryAugmentedLayer
+from .trajectory import RECORD_LEVELS, Trajectory
+
+__all__ = ["simulate", "output_times", "ADAPTIVE_METHODS", "FIXED_METHODS"]
+
+ADAPTIVE_METHODS = ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun")
+FIXED_METHODS = ("euler", "midpoint", "heun3", "rk4", "explicit_adams", "implicit_adams")
+
+
+class _CountingField(nn.Module):
+    """Counts right-hand-side calls for the solver statistics (outside the model's math)."""
+
+    def __init__(self, field: nn.Module):
+        super().__init__()
+        self.field = field
+        self.calls = 0
+
+    def forward(self, t, y):
+        self.calls += 1
+        return self.field(t, y)
+
+
+def output_times(t_start: float, t_end: float, dt_out: float, change_times, *, dtype=torch.float64, device=None) -> Tensor:
+    """A uniform grid of spacing ``dt_out`` on ``[t_start, t_end]`` with every change time and ``t_end`` added."""
+    n = int(math.floor((t_end - t_start) / dt_out + 1e-9))
+    grid = [t_start + i * dt_out for i in range(n + 1)]
+    pts = sorted(set([round(g, 12) for g in grid] + [float(c) for c in change_times] + [float(t_end)]))
+    return torch.tensor(pts, dtype=dtype, device=device)
+
+
+def _record(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str) -> dict:
+    """Signals at output times ``t`` ``(T,)`` from states ``Y`` ``(T, *batch, D)``."""
+    tt = t.view((-1,) + (1,) * (Y.dim() - 2))
+    ev = loop.evaluate(tt, Y, scale, offset, with_derivatives=False)
+    c = ev.control
+    ctrl = loop.controller
+    x, Z, mu = loop.split(Y)
+    out = {"x": x, "x_d": c.x_d, "e": c.e, "u": c.u, "K": c.K, "h_hat": c.h_hat}
+    zeros = torch.zeros_like(c.u)
+    Wn, Vn, Mn = [], [], []
+    lists = {k: [] for k in ("q", "M_r", "z", "W_hat", "V_hat", "mu")}
+    for k, st in enumerate(ctrl.steps, start=1):
+        sev = c.steps[k - 1]
+        if not isinstance(st, MemoryAugmentedLayer):
+            Wn.append(zeros), Vn.append(zeros), Mn.append(zeros)
+            for v in lists.values():
+                v.append(None)
+            continue
+        W, V, M = ctrl.unflatten(Z, mu, k)
+        Wn.append(torch.linalg.vector_norm(W, dim=-1))
+        Vn.append(torch.linalg.vector_norm(V, dim=(-2, -1)))
+        Mn.append(zeros if M is None else torch.linalg.vector_norm(M, dim=(-2, -1)))
+        keep = record != "minimal"
+        lists["q"].append(sev.q if keep else None)
+        lists["M_r"].append(sev.M_r if keep else None)
+        lists["z"].append(sev.z if keep else None)
+        lists["W_hat"].append(W if keep else None)
+        lists["V_hat"].append(V if record == "full" else None)
+        lists["mu"].append(M if record == "full" else None)
+    out.update(W_hat_norm=torch.stack(Wn, -1), V_hat_norm=torch.stack(Vn, -1), mu_norm=torch.stack(Mn, -1))
+    out.update(lists)
+    if record == "full":
+        out["state"] = Y
+    return out
+
+
+def _assemble(chunks: list[dict], times: list[Tensor], **meta) -> Trajectory:
+    t = torch.cat(times)
+    kw = {}
+    first = chunks[0]
+    for name, v in first.items():
+        if isinstance(v, list):
+            kw[name] = [None if v[i] is None else torch.cat([c[name][i] for c in chunks]) for i in range(len(v))]
+        else:
+            kw[name] = torch.cat([c[name] for c in chunks])
+    return Trajectory(t=t, **kw, **meta)
+
+
+def _first_bad(loop: ClosedLoop, t: Tensor, Y: Tensor, max_abs: float):
+    """Index of the first output time with a bad state, the flat component and the batch index, or None."""
+    bad = ~torch.isfinite(Y) | (Y.abs() > max_abs)
+    if not bad.any():
+        return None
+    per_time = bad.flatten(1).any(1)
+    i = int(torch.nonzero(per_time)[0])
+    b = bad[i].reshape(-1, Y.shape[-1])
+    elem = int(torch.nonzero(b.any(-1))[0])
+    comp = int(torch.nonzero(b[elem])[0])
+    batch_index = tuple(int(v) for v in torch.unravel_index(torch.tensor(elem), Y.shape[1:-1])) if Y.dim() > 2 else ()
+    return i, comp, batch_index
+
+
+def simulate(
+    loop: ClosedLoop,
+    x0,
+    t_span: tuple[float, float] = (0.0, 30.0),
+    *,
+    dt_out: float = 0.01,
+    method: str = "dopri5",
+    rtol: float = 1e-8,
+    atol: float = 1e-10,
+    step_size: float | None = None,
+    max_segment: float | None = 1.0,
+    record: str = "default",
+    max_abs_state: float = 1e8,
+    progress: Callable[[float, float], None] | None = None,
+    **kwargs,
+) -> Trajectory:
+    r"""Integrate the closed loop from ``x0`` and the modules' current weights over ``t_span``.
+
+    Parameters
+    ----------
+    loop:
+        The :class:`ClosedLoop`.
+    x0:
+        Initial plant state ``(*batch, n)`` (or ``(n,)``, broadcast to the batch).
+    t_span:
+        ``(t_start, t_end)`` in seconds.
+    dt_out:
+        Spacing of the recorded output times (change times are always added).
+    method, rtol, atol, step_size:
+        torchdiffeq solver and tolerances; ``step_size`` is required for fixed-step methods
+        (``"rk4"``, ``"euler"``, ...) and optional (a first step) for adaptive ones.
+    max_segment:
+        Longest stretch (s) handed to one ``odeint`` call; ``None``: one call per interval
+        between changes. Adaptive solvers restart their step size at each segment.
+    record:
+        ``"minimal"``, ``"default"`` or ``"full"`` (see :class:`Trajectory`).
+    max_abs_state:
+        A state entry above this magnitude counts as diverged.
+    progress:
+        Called as ``progress(t_reached, t_end)`` after each segment.
+
+    Returns
+    -------
+    Trajectory
+
+    Raises
+    ------
+    ConfigError
+        For an unknown keyword or a bad option.
+    SimulationError
+        When the state becomes non-finite or exceeds ``max_abs_state`` (naming the first bad
+        output time and component), or the solver fails; ``.trajectory`` holds what was solved.
+    """
+    reject_unknown(kwargs, "simulate")
+    if not isinstance(loop, ClosedLoop):
+        raise ConfigError(f"loop: expected a ClosedLoop, got {type(loop).__name__}", key="loop")
+    if record not in RECORD_LEVELS:
+        raise ConfigError(f"record: expected one of {RECORD_LEVELS}, got {record!r}", key="record")
+    if method not in ADAPTIVE_METHODS + FIXED_METHODS:
+        raise ConfigError(f"method: expected one of {ADAPTIVE_METHODS + FIXED_METHODS}, got {method!r}", key="method")
+    try:
+        t0, t1 = (float(v) for v in t_span)
+    except (TypeError, ValueError):
+        raise ConfigError(f"t_span: expected (t_start, t_end), got {t_span!r}", key="t_span") from None
+    if not t1 > t0:
+        raise ConfigError(f"t_span: expected t_end > t_start, got {t_span!r}", key="t_span")
+    if not (dt_out > 0):
+        raise ConfigError(f"dt_out: expected a value > 0, got {dt_out!r}", key="dt_out")
+    if max_segment is not None and not max_segment > 0:
+        raise ConfigError(f"max_segment: expected a value > 0 or None, got {max_segment!r}", key="max_segment")
+    options = {}
+    if method in FIXED_METHODS:
+        if step_size is None or not step_size > 0:
+            raise ConfigError(f"step_size: method {method!r} is fixed-step and needs step_size > 0, got {step_size!r}", key="step_size")
+        options["step_size"] = float(step_size)
+    elif step_size is not None:
+        if not step_size > 0:
+            raise ConfigError(f"step_size: expected a value > 0, got {step_size!r}", key="step_size")
+        options["first_step"] = float(step_size)
+    if not (rtol > 0 and atol > 0):
+        raise ConfigError(f"rtol, atol: expected values > 0, got rtol={rtol!r}, atol={atol!r}", key="rtol")
+
+    y = loop.initial_state(x0)
+    dtype, device = y.dtype, y.device
+    intervals = loop.changes.intervals(t0, t1, loop.n, dtype=dtype, device=device)
+    change_times = loop.changes.change_times(t0, t1)
+    t_all = output_times(t0, t1, dt_out, change_times, dtype=dtype, device=device)
+    meta = dict(change_times=change_times, solver=dict(method=method, rtol=rtol, atol=atol, step_size=step_size))
+
+    # one check of the vector field up front (torchcde style), none in the hot path
+    probe = loop.evaluate(t_all[0], y, intervals[0].scale, intervals[0].offset).state_dot
+    if probe.shape != y.shape:
+        raise ConfigError(f"the closed loop's derivative has shape {tuple(probe.shape)}, but the state has shape "
+                          f"{tuple(y.shape)}: a plant, reference or constant returned an unexpected batch shape", key="loop")
+
+    chunks: list[dict] = []
+    times: list[Tensor] = []
+    counter_total = 0
+    start = time.perf_counter()
+
+    def fail(message, **kw):
+        traj = _assemble(chunks, times, **meta, nfe=counter_total, solve_time_s=time.perf_counter() - start,
+                         complete=False, final_state=y) if chunks else None
+        raise SimulationError(message, trajectory=traj, **kw)
+
+    bad = _first_bad(loop, t_all[:1], y.unsqueeze(0), max_abs_state)
+    if bad is not None:
+        fail(f"the initial state is not finite or exceeds max_abs_state={max_abs_state:g} at {loop.component_name(bad[1])}",
+             t_bad=t0, component=loop.component_name(bad[1]))
+
+    first = True
+    for iv in intervals:
+        mask = (t_all >= iv.t_start) & (t_all <= iv.t_end)
+        t_iv = t_all[mask]
+        field = _CountingField(IntervalField(loop, iv.scale, iv.offset))
+        # segment boundaries at output times, at most max_segment apart
+        bounds = [0]
+        if max_segment is not None:
+            for j in range(1, len(t_iv)):
+                if float(t_iv[j] - t_iv[bounds[-1]]) > max_segment + 1e-12:
+                    bounds.append(j - 1 if j - 1 > bounds[-1] else j)
+        if bounds[-1] != len(t_iv) - 1:
+            bounds.append(len(t_iv) - 1)
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            t_seg = t_iv[a : b + 1]
+            try:
+                Y = odeint(field, y, t_seg, method=method, rtol=rtol, atol=atol, options=dict(options))
+            except Exception as exc:  # noqa: BLE001 - reported as a SimulationError with the partial result
+                counter_total += field.calls
+                fail(f"the solver failed in [{float(t_seg[0]):g}, {float(t_seg[-1]):g}] s ({type(exc).__name__}: {exc}); "
+                     f"the state was finite at t = {float(t_seg[0]):g}", t_interval=(float(t_seg[0]), float(t_seg[-1])))
+            bad = _first_bad(loop, t_seg, Y, max_abs_state)
+            if bad is not None:
+                i, comp, bidx = bad
+                keep = slice(0 if first else 1, i)
+                if i > (0 if first else 1):
+                    chunks.append(_record(loop, t_seg[keep], Y[keep], iv.scale, iv.offset, record))
+                    times.append(t_seg[keep])
+                    y = Y[i - 1]
+                counter_total += field.calls
+                name = loop.component_name(comp)
+                where = f" of batch element {bidx}" if bidx else ""
+                fail(f"the state diverged: {name}{where} is {float(Y[i].reshape(-1, Y.shape[-1])[0, comp]) if not bidx else 'bad'} "
+                     f"(non-finite or above max_abs_state={max_abs_state:g}) first at t = {float(t_seg[i]):g} s",
+                     t_bad=float(t_seg[i]), component=name)
+            keep = slice(0 if first else 1, None)
+            chunks.append(_record(loop, t_seg[keep], Y[keep], iv.scale, iv.offset, record))
+            times.append(t_seg[keep])
+            first = False
+            y = Y[-1]
+            if progress is not None:
+                progress(float(t_seg[-1]), t1)
+        counter_total += field.calls
+    return _assemble(chunks, times, **meta, nfe=counter_total, solve_time_s=time.perf_counter() - start, final_state=y)

@@ -78,10 +78,11 @@ class ChangeSchedule:
         return mask
 
     def intervals(self, t_start: float, t_end: float, n: int, *, dtype=DEFAULT_DTYPE, device=None) -> list[Interval]:
-        """Split ``[t_start, t_end]`` at the change times and give each piece its ``(scale, offset)``."""
-        for c in self.changes:
-            if c.t > t_end:
-                raise ConfigError(f"change at t={c.t}: outside the horizon [{t_start}, {t_end}]", key="t")
+        """Split ``[t_start, t_end]`` at the change times and give each piece its ``(scale, offset)``.
+
+        Changes after ``t_end`` are not reached (a shortened horizon); the experiment
+        config rejects change times outside its horizon.
+        """
         scale = torch.ones(n, dtype=dtype, device=device)
         offset = torch.zeros(n, dtype=dtype, device=device)
         pending = list(self.changes)

@@ -325,6 +325,15 @@ class PaperClosedLoop:
     x0 : sequence of 2 floats
         Initial plant state.
 
+    Attributes
+    ----------
+    state_size : int
+        Length ``D`` of the state vector (274 for MANN, 262 for NN at N = 6, n_s = 1).
+    m : tuple of int
+        NN input sizes ``(m_1, m_2)``.
+    slices : dict of str to slice
+        Where ``x``, ``W_hat_k``, ``V_hat_k`` (and ``mu_k``) lie in the state vector.
+
     Notes
     -----
     Per step ``k`` with ``x_e = [x_tilde_k; 1]``: ``s = V_hat^T x_e``, ``q = sigmoid(s)``,
@@ -362,7 +371,7 @@ class PaperClosedLoop:
         self.m = _input_sizes(N)
         m1, m2 = self.m
         # state layout: name -> slice (and shape for reshaping)
-        self._shapes = {"x": (_N_PLANT,), **{k: v for k, v in weight_shapes(N, n_s).items()}}
+        self._shapes = {"x": (_N_PLANT,), **weight_shapes(N, n_s)}
         order = ["x", "W_hat_1", "V_hat_1", "W_hat_2", "V_hat_2"]
         if memory == "dynamic":
             order += ["mu_1", "mu_2"]
@@ -403,20 +412,21 @@ class PaperClosedLoop:
 
     # ------------------------------------------------------------------ one NN step
     def _layer(self, x_e, W, V, mu):
-        """One (MA)NN for a single state: returns s, q, d, z, M_r, h_hat, gain_nn.
+        """One (MA)NN for a single state (eq:memoryread, eq:nnoutput).
 
-        ``gain_nn = K(|x_e W^T sigma'|_F^2 + |sigma' V^T x_e|^2) + k_z |W|_F |mu|_F``.
+        Returns ``q`` (N,), ``W[:N] * d`` (N,), ``d * s`` (N,), ``z`` (n_s,) or None,
+        ``h_hat`` and ``gain_nn = K(|x_e W^T sigma'|_F^2 + |sigma' V^T x_e|^2) + k_z |W|_F |mu|_F``.
         """
         N = self.N
         s = x_e @ V  # (N,)
         q = expit(s)
-        d = q - q * q  # diag of sigma_hat_prime
+        d = q * (1.0 - q)  # diag of sigma_hat_prime
         Wn = W[:N]
         Wd = Wn * d
         ds = d * s
         gain_nn = self.K * ((x_e @ x_e) * (Wd @ Wd) + ds @ ds)
         if mu is None:
-            z = M_r = None
+            z = None
             h = Wn @ q + W[N]
         else:
             if mu.shape[1] == 1:
@@ -429,7 +439,7 @@ class PaperClosedLoop:
             h = Wn @ (q + M_r) + W[N]
             if self.k_z:
                 gain_nn += self.k_z * math.sqrt((W @ W) * np.vdot(mu, mu))
-        return s, q, d, Wd, ds, z, M_r, h, gain_nn
+        return q, Wd, ds, z, h, gain_nn
 
     def _updates(self, out, k, x_e, e, W, V, mu, q, Wd, ds, z):
         """Write W_hat_dot, V_hat_dot (eq:nnupdate) and mu_dot (eq:memorywrite) into ``out``."""
@@ -468,6 +478,7 @@ class PaperClosedLoop:
         numpy.ndarray, shape (state_size,)
             A new array; ``y``, ``s`` and ``b`` are not modified.
         """
+        y = np.asarray(y, dtype=np.float64)
         if y.shape != (self.state_size,):
             raise ValueError(f"y must have shape ({self.state_size},), got {y.shape}")
         N, K, y_d = self.N, self.K, self.y_d
@@ -483,7 +494,7 @@ class PaperClosedLoop:
 
         # step 1 (eq:x2d): x_tilde_1 = [x_1, y_d, y_d']
         xe1 = np.array([x1, y_d, 0.0, 1.0])
-        _, q1, _, Wd1, ds1, z1, _, h1, gnn1 = self._layer(xe1, W1, V1, mu1)
+        q1, Wd1, ds1, z1, h1, gnn1 = self._layer(xe1, W1, V1, mu1)
         e1 = x1 - y_d
         K1 = K * (1.0 + _theta_integral(e1, y_d)) + gnn1
         gb1 = 1.0 + 0.1 * x1 * x1
@@ -495,7 +506,7 @@ class PaperClosedLoop:
         xe2[2:5] = self._ref[1]
         xe2[5:-1] = y[self._sZ1]
         xe2[-1] = 1.0
-        _, q2, _, Wd2, ds2, z2, _, h2, gnn2 = self._layer(xe2, W2, V2, mu2)
+        q2, Wd2, ds2, z2, h2, gnn2 = self._layer(xe2, W2, V2, mu2)
         e2 = x2 - x2d
         K2 = K * (1.0 + _theta_integral(e2, x2d)) + gnn2
         gb2 = 1.0 + 0.1 * x2 * x2
@@ -720,8 +731,8 @@ def simulate_scipy(closed_loop: PaperClosedLoop, scenario=1, t_end: float = 30.0
 def settling_times(t, e1, change_times, band: float = 1e-4, t_end=None) -> list[float | None]:
     """Settling time of ``|e_1|`` into ``band`` after each change.
 
-    For a change at ``t_c`` the window is ``[t_c, t_next]`` with ``t_next`` the next
-    change time (or ``t_end``).  The settling time is the last exit from the band
+    For a change at ``t_c`` the window is ``[t_c, t_next)`` with ``t_next`` the next
+    change time; the last window is ``[t_c, t_end]`` (its end sample included).  The settling time is the last exit from the band
     inside the window, i.e. the last time ``|e_1| > band``, minus ``t_c``; the crossing
     between the last outside sample and the following (inside) sample is found by
     linear interpolation of ``e_1``.
@@ -759,8 +770,9 @@ def settling_times(t, e1, change_times, band: float = 1e-4, t_end=None) -> list[
         raise ValueError(f"change times must lie in [{t[0]}, {t_end}), got {tc}")
     ends = tc[1:] + [t_end]
     result: list[float | None] = []
-    for t_c, t_n in zip(tc, ends):
-        idx = np.flatnonzero((t >= t_c) & (t <= t_n))
+    for i, (t_c, t_n) in enumerate(zip(tc, ends)):
+        last = i == len(tc) - 1
+        idx = np.flatnonzero((t >= t_c) & ((t <= t_n) if last else (t < t_n)))
         if idx.size == 0:
             raise ValueError(f"no samples in the window [{t_c}, {t_n}]")
         outside = np.abs(e1[idx]) > band
@@ -785,7 +797,8 @@ def _fmt(v: float | None) -> str:
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Print NN vs MANN settling times, nfev and solve time for one scenario."""
-    parser = argparse.ArgumentParser(prog="python -m mann_torch.oracle.scipy_loop", description=main.__doc__)
+    parser = argparse.ArgumentParser(prog="python -m mann_torch.oracle.scipy_loop",
+                                     description=main.__doc__)
     parser.add_argument("--scenario", type=int, default=1, choices=(1, 2, 3))
     parser.add_argument("--seed", type=int, default=0, help="seed of the uniform [0, 1) initial weights")
     parser.add_argument("--rtol", type=float, default=1e-8)

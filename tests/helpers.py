@@ -1,0 +1,47 @@
+"""Shared builders for the tests."""
+
+import torch
+
+import mann_torch as mt
+
+PAPER = dict(N=6, n_s=1, K=20.0, C_w=10.0, C_v=10.0, kappa=0.0, k_z=0.0, c_w=0.75)
+CONTROLLERS = {"nn": dict(memory="off"), "mann": dict(memory="dynamic"), "mann_cw0": dict(memory="dynamic", c_w=0.0)}
+
+
+def paper_loop(scenario=1, controller="mann", seed=0, **overrides):
+    consts = {**PAPER, **CONTROLLERS[controller], **overrides}
+    ctrl = mt.BacksteppingMANN(2, seed=seed, **consts)
+    changes = scenario if isinstance(scenario, mt.ChangeSchedule) else mt.paper_scenario(scenario)
+    return mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Constant(0.1), changes)
+
+
+def three_scenarios_batched() -> mt.ChangeSchedule:
+    """Scenarios 1, 2, 3 as one schedule with batch dim 3 (element k-1 is scenario k)."""
+    C = mt.Change
+    T = torch.tensor
+    return mt.ChangeSchedule([
+        C(0.0, "shift", T([0.0, 0.001, 0.0])),
+        C(5.0, "scale", T([20.0, 1.0, 200.0]), (1,)), C(5.0, "scale", T([20.0, 1.0, 1.0]), (2,)),
+        C(5.0, "shift", T([0.0, 0.049, 0.0])),
+        C(10.0, "scale", T([2.0, 1.0, 2.0]), (1,)), C(10.0, "scale", T([2.0, 1.0, 1.0]), (2,)),
+        C(10.0, "shift", T([0.0, 0.05, 0.0])),
+        C(20.0, "scale", T([1 / 40, 1.0, 1 / 400]), (1,)), C(20.0, "scale", T([1 / 40, 1.0, 1.0]), (2,)),
+        C(20.0, "shift", T([0.0, -0.099, 0.0])),
+    ])
+
+
+def third_order_plant() -> mt.StrictFeedbackPlant:
+    """A 3rd-order strict-feedback plant beyond the paper (used in tests and configs/).
+
+    f1 = -0.2 x1 + 0.1 x1^2, f2 = 0.1 x1 x2, f3 = -0.1 x3 + 0.2 sin(x1 x2);
+    g1 = 1 + 0.1 x1^2, g2 = 1 + 0.05 cos(x1) x2^2 ... kept positive: g2 = 1.2 + 0.1 sin(x1) + 0.1 x2^2,
+    g3 = 1 + 0.1 x3^2; g_bar_i = g_i + 0.1 (a strict upper bound).
+    """
+    f = [lambda x: -0.2 * x[..., 0] + 0.1 * x[..., 0] ** 2,
+         lambda x: 0.1 * x[..., 0] * x[..., 1],
+         lambda x: -0.1 * x[..., 2] + 0.2 * torch.sin(x[..., 0] * x[..., 1])]
+    g = [lambda x: 1 + 0.1 * x[..., 0] ** 2,
+         lambda x: 1.2 + 0.1 * torch.sin(x[..., 0]) + 0.1 * x[..., 1] ** 2,
+         lambda x: 1 + 0.1 * x[..., 2] ** 2]
+    g_bar = [lambda x, gi=gi: gi(x) + 0.1 for gi in g]
+    return mt.StrictFeedbackPlant(f, g, g_bar)

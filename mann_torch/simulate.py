@@ -110,7 +110,8 @@ def _first_bad(loop: ClosedLoop, t: Tensor, Y: Tensor, max_abs: float):
     elem = int(torch.nonzero(b.any(-1))[0])
     comp = int(torch.nonzero(b[elem])[0])
     batch_index = tuple(int(v) for v in torch.unravel_index(torch.tensor(elem), Y.shape[1:-1])) if Y.dim() > 2 else ()
-    return i, comp, batch_index
+    value = float(Y[i].reshape(-1, Y.shape[-1])[elem, comp])
+    return i, comp, batch_index, value
 
 
 def simulate(
@@ -246,7 +247,7 @@ def simulate(
                      f"the state was finite at t = {float(t_seg[0]):g}", t_interval=(float(t_seg[0]), float(t_seg[-1])))
             bad = _first_bad(loop, t_seg, Y, max_abs_state)
             if bad is not None:
-                i, comp, bidx = bad
+                i, comp, bidx, value = bad
                 keep = slice(0 if first else 1, i)
                 if i > (0 if first else 1):
                     chunks.append(_record(loop, t_seg[keep], Y[keep], iv.scale, iv.offset, record))
@@ -255,8 +256,8 @@ def simulate(
                 counter_total += field.calls
                 name = loop.component_name(comp)
                 where = f" of batch element {bidx}" if bidx else ""
-                fail(f"the state diverged: {name}{where} is {float(Y[i].reshape(-1, Y.shape[-1])[0, comp]) if not bidx else 'bad'} "
-                     f"(non-finite or above max_abs_state={max_abs_state:g}) first at t = {float(t_seg[i]):g} s",
+                fail(f"the state diverged: {name}{where} is {value:g} (non-finite or above "
+                     f"max_abs_state={max_abs_state:g}) first at t = {float(t_seg[i]):g} s",
                      t_bad=float(t_seg[i]), component=name)
             keep = slice(0 if first else 1, None)
             chunks.append(_record(loop, t_seg[keep], Y[keep], iv.scale, iv.offset, record))

@@ -31,17 +31,7 @@ def three_scenarios_batched() -> mt.ChangeSchedule:
 
 
 def third_order_plant() -> mt.StrictFeedbackPlant:
-    """A 3rd-order strict-feedback plant beyond the paper (used in tests and configs/).
+    """The 3rd-order example plant of experiments/example_plants.py (see its docstring)."""
+    from experiments.example_plants import third_order
 
-    f1 = -0.2 x1 + 0.1 x1^2, f2 = 0.1 x1 x2, f3 = -0.1 x3 + 0.2 sin(x1 x2);
-    g1 = 1 + 0.1 x1^2, g2 = 1 + 0.05 cos(x1) x2^2 ... kept positive: g2 = 1.2 + 0.1 sin(x1) + 0.1 x2^2,
-    g3 = 1 + 0.1 x3^2; g_bar_i = g_i + 0.1 (a strict upper bound).
-    """
-    f = [lambda x: -0.2 * x[..., 0] + 0.1 * x[..., 0] ** 2,
-         lambda x: 0.1 * x[..., 0] * x[..., 1],
-         lambda x: -0.1 * x[..., 2] + 0.2 * torch.sin(x[..., 0] * x[..., 1])]
-    g = [lambda x: 1 + 0.1 * x[..., 0] ** 2,
-         lambda x: 1.2 + 0.1 * torch.sin(x[..., 0]) + 0.1 * x[..., 1] ** 2,
-         lambda x: 1 + 0.1 * x[..., 2] ** 2]
-    g_bar = [lambda x, gi=gi: gi(x) + 0.1 for gi in g]
-    return mt.StrictFeedbackPlant(f, g, g_bar)
+    return third_order()

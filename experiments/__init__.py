@@ -1,0 +1,1 @@
+"""Scripts and example plants that reproduce and extend the paper's simulations."""

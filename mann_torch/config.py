@@ -263,7 +263,8 @@ class ExperimentConfig(_Strict):
 
 # -- loading ----------------------------------------------------------------------------------
 def _format_error(exc: ValidationError) -> ConfigError:
-    err = exc.errors()[0]
+    # the deepest error: inside a union (changes: scenario preset | list) it is the branch the input meant
+    err = max(exc.errors(), key=lambda e: len(e["loc"]))
     loc = [str(p) for p in err["loc"] if not (isinstance(p, str) and p in ("ScenarioSpec", "list[ChangeSpec]",
                                                                           "constant", "sinusoid", "smooth_step"))]
     key = ".".join(loc) or "<root>"

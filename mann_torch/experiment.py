@@ -98,9 +98,8 @@ class _Progress:
             self.bar.close()
 
 
-def solve_controller(cfg: ExperimentConfig, name: str, *, base_dir: Path | None = None, progress: bool = False):
-    """Build and solve one controller; returns ``(trajectory or None, status dict)``."""
-    loop, x0 = build_loop(cfg, name, base_dir=base_dir)
+def solve_controller(cfg: ExperimentConfig, name: str, loop, x0, *, progress: bool = False):
+    """Solve one controller's closed loop; returns ``(trajectory or None, status dict)``."""
     s = cfg.solver
     bar = _Progress(progress, cfg.horizon, name)
     try:
@@ -131,7 +130,12 @@ def controller_metrics(cfg: ExperimentConfig, traj: Trajectory, status: dict) ->
 
 def run_experiment(cfg: ExperimentConfig, *, out_dir: str | Path | None = None, base_dir: Path | None = None,
                    progress: bool | None = None) -> RunResult:
-    """Solve every controller of ``cfg`` and write a new run directory under ``out_dir`` (default ``cfg.output.dir``)."""
+    """Solve every controller of ``cfg`` and write a new run directory under ``out_dir`` (default ``cfg.output.dir``).
+
+    Every controller is built before anything is written, so a bad weights file or plant
+    factory fails with a :class:`ConfigError` and no run directory.
+    """
+    loops = {name: build_loop(cfg, name, base_dir=base_dir) for name in cfg.controllers}
     run_dir = new_run_dir(out_dir if out_dir is not None else cfg.output.dir, cfg.name)
     atomic_write_text(run_dir / "config.yaml", dump_config(cfg))
     progress = cfg.output.progress if progress is None else progress
@@ -140,7 +144,7 @@ def run_experiment(cfg: ExperimentConfig, *, out_dir: str | Path | None = None, 
     change_times: list[float] = []
     band = None
     for name, spec in cfg.controllers.items():
-        traj, status = solve_controller(cfg, name, base_dir=base_dir, progress=progress)
+        traj, status = solve_controller(cfg, name, *loops[name], progress=progress)
         m = controller_metrics(cfg, traj, status)
         if spec.label:
             m["label"] = spec.label

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from tensorboard.compat.proto.summary_pb2 import Summary
 from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams as _hparams_summaries
@@ -66,12 +67,14 @@ def write_tensorboard(
       is logged.
     * **Custom-scalars layout**, written once per writer: category ``tracking`` (``y`` with
       ``y_d``) and one category ``memory: step i`` with a Multiline chart per unit ``j``
-      overlaying ``q_i(j)`` and ``M_{i,r}(j)/c_w`` (the paper's Figs. 3, 7). The layout is
-      the *same* in every run of one call (the union of the tags the runs log; each tag is an
-      anchored regular expression), so TensorBoard, which merges the runs' layouts and keeps
-      duplicates only when they differ, shows one chart per ``(i, j)`` holding ``q`` of every
-      controller and ``M_r/c_w`` of the memory controllers. A chart that holds a raw ``M_r``
-      curve (a ``c_w = 0`` controller) says so in its title.
+      overlaying ``q_i(j)`` and ``M_{i,r}(j)/c_w`` (the paper's Figs. 3, 7; titled ``q_i(j)``
+      alone when no controller has that memory). The raw reads of ``c_w = 0`` controllers
+      get charts of their own (with ``q_i(j)``), titled as raw, in category
+      ``memory (raw M_r, c_w = 0): step i``. The layout is the *same* in every run of one
+      call (the union of the tags the runs log; each tag an anchored regular expression), so
+      TensorBoard, which merges the runs' layouts and drops identical duplicates, shows one
+      chart per ``(i, j)`` holding ``q_i(j)`` of every controller and ``M_{i,r}(j)/c_w`` of
+      the memory controllers.
     * **Histograms** ``hidden/q_i`` of the ``N`` hidden-layer values at about
       ``DEFAULT_HISTOGRAMS`` (50) times, or at every ``histogram_every``-th logged point.
     * **HParams**: the flattened ``hparams[name]`` (nested keys joined with dots, plus
@@ -202,25 +205,33 @@ def _memory_steps(traj: Trajectory):
 
 
 def _layout(trajs: Mapping[str, Trajectory], cw: Mapping[str, float]) -> dict:
-    """The custom-scalars layout shared by all runs: ``{category: {title: ["Multiline", regexes]}}``."""
-    charts: dict[tuple[int, int], dict[str, Any]] = {}
+    """The custom-scalars layout shared by all runs: ``{category: {title: ["Multiline", regexes]}}``.
+
+    Category ``memory: step i`` holds, per unit ``j``, ``q_i(j)`` with ``M_{i,r}(j)/c_w`` (the
+    paper's figure); the raw reads of ``c_w = 0`` controllers get their own charts in category
+    ``memory (raw M_r, c_w = 0): step i``, their scale being unrelated to ``q``.
+    """
+    scaled: dict[tuple[int, int], bool] = {}
+    raw: dict[tuple[int, int], list[str]] = {}
     for name, traj in trajs.items():
         for i, q, M in _memory_steps(traj):
             for j in range(1, q.shape[-1] + 1):
-                c = charts.setdefault((i, j), {"tags": [_q_tag(i, j)], "raw": []})
-                if M is not None:
-                    tag = _m_tag(i, j, cw[name])
-                    if tag not in c["tags"]:
-                        c["tags"].append(tag)
-                    if cw[name] == 0:
-                        c["raw"].append(name)
+                scaled.setdefault((i, j), False)
+                if M is not None and cw[name] > 0:
+                    scaled[(i, j)] = True
+                elif M is not None:
+                    raw.setdefault((i, j), []).append(name)
     layout: dict[str, dict] = {"tracking": {"y and y_d": ["Multiline", [_exact("y"), _exact("y_d")]]}}
-    for (i, j), c in sorted(charts.items()):
-        has_scaled = any(tg.endswith("_over_c_w") for tg in c["tags"])
-        title = f"q_{i}({j})" + (f" and M_{i},r({j})/c_w" if has_scaled else "")
-        if c["raw"]:
-            title += f"; raw M_{i},r({j}) for c_w = 0 ({', '.join(c['raw'])})"
-        layout.setdefault(f"memory: step {i}", {})[title] = ["Multiline", [_exact(tg) for tg in c["tags"]]]
+    for (i, j), has_scaled in sorted(scaled.items()):
+        if has_scaled:
+            chart = {f"q_{i}({j}) and M_{i},r({j})/c_w": ["Multiline", [_exact(_q_tag(i, j)), _exact(_m_tag(i, j, 1.0))]]}
+        else:
+            chart = {f"q_{i}({j})": ["Multiline", [_exact(_q_tag(i, j))]]}
+        layout.setdefault(f"memory: step {i}", {}).update(chart)
+    for (i, j), names in sorted(raw.items()):
+        title = f"raw M_{i},r({j}), not divided by c_w = 0 ({', '.join(names)}), and q_{i}({j})"
+        layout.setdefault(f"memory (raw M_r, c_w = 0): step {i}", {})[title] = [
+            "Multiline", [_exact(_q_tag(i, j)), _exact(_m_tag(i, j, 0.0))]]
     return layout
 
 
@@ -369,13 +380,12 @@ def _check_int(value, arg: str, *, minimum: int) -> int:
 
 def _scalar(v):
     """NumPy scalars and one-element tensors/arrays to Python numbers; anything else unchanged."""
-    if hasattr(v, "item") and getattr(v, "size", None) in (1, None) and not isinstance(v, (str, bytes)):
-        try:
-            n = v.numel() if hasattr(v, "numel") else v.size
-        except TypeError:
-            return v
-        if n == 1:
-            return v.item()
+    if isinstance(v, torch.Tensor):
+        return v.item() if v.numel() == 1 else v
+    if isinstance(v, np.ndarray):
+        return v.item() if v.size == 1 else v
+    if isinstance(v, np.generic):
+        return v.item()
     return v
 
 
@@ -403,8 +413,6 @@ def _hparam_dict(name: str, c_w: float, given: Mapping | None) -> dict[str, Any]
             v = "None"
         elif isinstance(v, (list, tuple)) and len(v) <= 16 and all(_is_plain(_scalar(a)) for a in v):
             v = str([_scalar(a) for a in v])
-        elif isinstance(v, numbers.Real) and not isinstance(v, (bool, int, float)):
-            v = float(v)
         if not _is_plain(v):
             raise ConfigError(f"hparams[{name!r}][{k!r}]: expected bool, int, float, str, None or a short list of "
                               f"them, got {type(v).__name__}", key="hparams")

@@ -281,6 +281,8 @@ def _write_run(writer: SummaryWriter, traj: Trajectory, c_w: float, *, max_point
         for p in picks:
             k = int(idx[p])
             for tag, qn in hist:
+                if not np.isfinite(qn[k]).all():  # a partial (failed) trajectory: no histogram of NaN
+                    continue
                 writer.add_histogram(tag, qn[k], global_step=k, walltime=t0_wall + float(t[k] - t[0]))
 
 

@@ -20,3 +20,12 @@ def third_order(g_margin: float = 0.1) -> mt.StrictFeedbackPlant:
          lambda x: 1 + 0.1 * x[..., 2] ** 2]
     g_bar = [lambda x, gi=gi: gi(x) + g_margin for gi in g]
     return mt.StrictFeedbackPlant(f, g, g_bar)
+
+
+def cubic_first_order(a: float = 1.0, c: float = 1.0) -> mt.StrictFeedbackPlant:
+    """A first-order plant with finite-time escape: f1 = a x1^3 + c, g1 = g_bar_1 = 1.
+
+    Large abrupt changes of ``f`` make the closed loop diverge: used to test failure handling.
+    """
+    one = lambda x: 1.0 + 0.0 * x[..., 0]  # noqa: E731
+    return mt.StrictFeedbackPlant([lambda x: a * x[..., 0] ** 3 + c], [one], [one])

@@ -1,0 +1,77 @@
+"""Sweeps: points of one structure are one batched solve, equal to solo runs; failures are kept apart."""
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from mann_torch.cli import main
+from mann_torch.experiment import controller_metrics, solve_controller
+from mann_torch.builders import build_loop
+from mann_torch.sweep import load_sweep, run_sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _write(tmp_path, data) -> Path:
+    p = tmp_path / "sweep.yaml"
+    p.write_text(yaml.safe_dump(data))
+    return p
+
+
+def test_sweep_batches_by_structure_and_matches_solo_runs(tmp_path):
+    p = _write(tmp_path, {
+        "name": "t", "base": str(ROOT / "configs" / "scenario1.yaml"),
+        "set": {"horizon": 10.0, "controllers": {"nn": {"memory": "off"}, "mann": {"memory": "dynamic"}},
+                "solver": {"rtol": 1e-8, "atol": 1e-10}},
+        "grid": {"constants.c_w": [0.25, 0.75]}, "zip": {"initial_weights.seed": [0, 1]},
+    })
+    sw, points = load_sweep(p)
+    assert len(points) == 4  # 2 x 2 (grid x zip rows)
+    run_dir, rows = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False)
+    meta = json.loads((run_dir / "metrics.json").read_text())
+    assert [g["size"] for g in meta["groups"]] == [4, 4]  # all NN points in one solve, all MANN in another
+    assert all(g["mode"] == "batched" for g in meta["groups"])
+    for row in rows:
+        cfg = points[row["point"]].cfg
+        traj, status = solve_controller(cfg, row["controller"], *build_loop(cfg, row["controller"]))
+        solo = controller_metrics(cfg, traj, status)
+        st_b, st_s = row["changes"][0]["settling_time"], solo["changes"][0]["settling_time"]
+        assert st_b is not None and abs(st_b - st_s) < 1e-3, (row["point"], row["controller"], st_b, st_s)
+    csv = (run_dir / "points.csv").read_text().splitlines()
+    assert len(csv) == 1 + 8 and "constants.c_w" in csv[0]
+    assert (run_dir / "points.md").is_file() and (run_dir / "summary.png").stat().st_size > 1000
+
+
+def test_diverging_point_is_reported_without_losing_the_others(tmp_path):
+    p = _write(tmp_path, {
+        "name": "fail", "set": {
+            "plant": {"factory": "experiments.example_plants:cubic_first_order"},
+            "controllers": {"nn": {"memory": "off", "K": 1.0}}, "initial_state": [0.5], "horizon": 1.0,
+            "changes": [{"t": 0.3, "kind": "scale", "value": 1.0}],
+            "solver": {"rtol": 1e-6, "atol": 1e-8, "max_abs_state": 1e6},
+            "output": {"tensorboard": False, "figures": False}},
+        "grid": {"changes.0.value": [2.0, 1e6, 3.0]},
+    })
+    sw, points = load_sweep(p)
+    run_dir, rows = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False)
+    status = [r["status"] for r in rows]
+    assert status == ["ok", "failed", "ok"]
+    assert "diverged" in rows[1]["message"] or "solver failed" in rows[1]["message"]
+    assert rows[0]["changes"] and rows[2]["changes"]
+    meta = json.loads((run_dir / "metrics.json").read_text())
+    assert meta["groups"][0]["mode"].startswith("one by one")
+
+
+def test_sweep_cli_and_bad_sweep_config(tmp_path, capsys):
+    p = _write(tmp_path, {"name": "x", "grid": {"constants.N": [-1]}})
+    assert main(["sweep", str(p), "--out", str(tmp_path), "--no-progress"]) == 2
+    assert "constants.N" in capsys.readouterr().err
+    p = _write(tmp_path, {"name": "x", "zip": {"constants.K": [1, 2], "constants.c_w": [0.1]}})
+    assert main(["sweep", str(p), "--out", str(tmp_path)]) == 2
+    assert "zip" in capsys.readouterr().err
+    p = _write(tmp_path, {"name": "x", "grod": {}})
+    assert main(["sweep", str(p), "--out", str(tmp_path)]) == 2
+    assert "grod" in capsys.readouterr().err
+    assert not list(tmp_path.glob("x-*"))

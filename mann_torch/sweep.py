@@ -248,7 +248,10 @@ def _summary_figure(path: Path, sw: SweepConfig, flat: list[dict]) -> None:
     ax.set_ylabel(f"settling time after change {sw.summary.change} (s)")
     ax.set_title(f"{sw.name}: mean over the other swept keys")
     ax.grid(alpha=0.3)
-    ax.legend()
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend()
+    else:
+        ax.text(0.5, 0.5, "no settled points to show", transform=ax.transAxes, ha="center")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 

@@ -34,6 +34,14 @@ def as_tensor(value: Any, name: str, *, dtype=None, device=None, positive=False,
     return t
 
 
+def col(c: Tensor) -> Tensor:
+    """A constant of shape ``()`` or ``(*batch,)`` made to broadcast against ``(*batch, k)``.
+
+    0-dim constants (the common case) are returned as they are: no extra kernel in the hot path.
+    """
+    return c if c.dim() == 0 else c.unsqueeze(-1)
+
+
 def check_int(value: Any, name: str, *, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
         raise ConfigError(f"{name}: expected an integer >= {minimum}, got {value!r}", key=name)

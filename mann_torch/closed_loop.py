@@ -122,23 +122,40 @@ class ClosedLoop(nn.Module):
         ``t`` is 0-dim, or ``(T, 1, .., 1)`` with ``state`` ``(T, *batch, D)`` for output times.
         """
         x, Z, mu = self.split(state)
-        batch = state.shape[:-1]
-        y_d = self.reference.derivatives(t, self.n).expand(*batch, self.n + 1)
-        plant = self.plant
-        g_bar = plant.g_bar(x)
-        ctrl = self.controller.evaluate(t, x, y_d, Z, mu, plant, g_bar, with_derivatives)
-        x_dot = plant.xdot(x, ctrl.u, f_scale, f_offset)
+        y_d, g_bar = self._reference_and_bounds(t, x)
+        ctrl = self.controller.evaluate(t, x, y_d, Z, mu, self.plant, g_bar, with_derivatives)
+        x_dot = self.plant.xdot(x, ctrl.u, f_scale, f_offset)
         if not with_derivatives:
             return LoopEval(ctrl, x_dot, None)
-        parts = [x_dot]
-        mus = []
-        for ev in ctrl.steps:
+        return LoopEval(ctrl, x_dot, self._assemble(x_dot, ctrl.steps))
+
+    def state_dot(self, t: Tensor, state: Tensor, f_scale: Tensor | None = None, f_offset: Tensor | None = None) -> Tensor:
+        """``d state / dt`` ``(*batch, D)`` for a given ``f`` map: :meth:`evaluate` without the recorded signals.
+
+        This is the right-hand side the solvers call; it mutates nothing.
+        """
+        x, Z, mu = self.split(state)
+        y_d, g_bar = self._reference_and_bounds(t, x)
+        *_, u, steps = self.controller.signals(t, x, y_d, Z, mu, self.plant, g_bar, True)
+        return self._assemble(self.plant.xdot(x, u, f_scale, f_offset), steps)
+
+    def _reference_and_bounds(self, t, x):
+        y_d = self.reference.derivatives(t, self.n)
+        want = x.shape[:-1] + (self.n + 1,)
+        if y_d.shape != want:
+            y_d = y_d.expand(want)
+        return y_d, self.plant.g_bar(x)
+
+    @staticmethod
+    def _assemble(x_dot: Tensor, steps) -> Tensor:
+        parts, mus = [x_dot], []
+        for ev in steps:
             if ev is None:
                 continue
             parts += [ev.W_hat_dot, ev.V_hat_dot.flatten(-2)]
             if ev.mu_dot is not None:
                 mus.append(ev.mu_dot.flatten(-2))
-        return LoopEval(ctrl, x_dot, torch.cat(parts + mus, dim=-1))
+        return torch.cat(parts + mus, dim=-1)
 
     def forward(self, t: Tensor, state: Tensor) -> Tensor:
         """``d state / dt`` at ``(t, state)``, with the ``f`` map in force at ``t`` (right-continuous).
@@ -147,7 +164,7 @@ class ClosedLoop(nn.Module):
         separately, with that interval's map (never stepping across a change).
         """
         scale, offset = self.changes.affine_at(float(t), self.n, dtype=state.dtype, device=state.device)
-        return self.evaluate(t, state, scale, offset).state_dot
+        return self.state_dot(t, state, scale, offset)
 
 
 class IntervalField(nn.Module):
@@ -158,4 +175,4 @@ class IntervalField(nn.Module):
         self.loop, self.scale, self.offset = loop, scale, offset
 
     def forward(self, t: Tensor, state: Tensor) -> Tensor:
-        return self.loop.evaluate(t, state, self.scale, self.offset).state_dot
+        return self.loop.state_dot(t, state, self.scale, self.offset)

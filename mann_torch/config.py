@@ -171,9 +171,16 @@ class SolverSpec(_Strict):
     dt_out: PositiveFloat = 0.01
     max_segment: PositiveFloat | None = 1.0
     max_abs_state: PositiveFloat = 1e8
+    max_nfe: Annotated[int, Field(ge=1)] | None = 100_000
+    solver: Literal["torchdiffeq", "fast"] = "torchdiffeq"
+    compile: bool = False
 
     @model_validator(mode="after")
     def _fixed_needs_step(self):
+        if self.solver == "fast" and self.method != "dopri5":
+            raise ConfigError(f"solver 'fast' implements dopri5 only, got method {self.method!r}", key="method")
+        if self.compile and self.solver != "fast":
+            raise ConfigError("only solver 'fast' can be compiled; set solver: fast", key="compile")
         if self.method in ("euler", "midpoint", "heun3", "rk4") and self.step_size is None:
             raise ConfigError(f"method {self.method!r} is fixed-step and needs step_size > 0, got None", key="step_size")
         return self

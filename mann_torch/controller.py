@@ -250,38 +250,56 @@ class BacksteppingMANN(nn.Module):
         plant: supplies ``g_bar`` (and its theta-integral);
         g_bar: ``(*b, n)`` precomputed ``plant.g_bar(x)`` (optional).
         """
-        n = self.n
+        es, xds, Ks, hs, u, evals = self.signals(t, x, y_d, Z, mu, plant, g_bar, with_derivatives)
+        stack = lambda seq: torch.stack(torch.broadcast_tensors(*seq), dim=-1)  # noqa: E731
+        return ControlEval(stack(es), stack(xds), stack(Ks), stack(hs), u, evals)
+
+    def signals(self, t: Tensor, x: Tensor, y_d: Tensor, Z: Tensor, mu: Tensor, plant, g_bar: Tensor | None = None,
+                with_derivatives: bool = True):
+        """The backstepping recursion of :meth:`evaluate`, unstacked (the right-hand side's hot path).
+
+        Returns
+        -------
+        ``(e, x_d, K, h_hat, u, steps)``: lists of n tensors ``(*b,)`` each (``x_d[0] = y_d``),
+        the input ``u`` ``(*b,)`` and one :class:`~mann_torch.layer.StepEval` (or ``None``) per step.
+        """
         if g_bar is None:
             g_bar = plant.g_bar(x)
+        xs = x.unbind(-1)
+        gs = g_bar.unbind(-1)
+        K = self.K
         x_kd = y_d[..., 0]
         e_prev = None
         es, xds, Ks, hs, evals = [], [], [], [], []
-        for k in range(1, n + 1):
-            st = self.steps[k - 1]
-            e_k = x[..., k - 1] - x_kd
+        for k, st in enumerate(self.steps, start=1):
+            e_k = xs[k - 1] - x_kd
             z_end = self._z_slices[k - 1][0]
-            x_tilde = torch.cat([x[..., :k], y_d[..., : k + 1], Z[..., :z_end]], dim=-1)
+            parts = [x[..., :k], y_d[..., : k + 1]]
+            if z_end:
+                parts.append(Z[..., :z_end])
+            x_tilde = torch.cat(parts, dim=-1)
             I_k = self.theta_integral(plant, x, k, e_k, x_kd)
             if isinstance(st, KnownFunction):
                 h_k = st.h(t, x_tilde)
-                K_k = self.K * (1.0 + I_k)
+                K_k = (I_k + 1.0) * K
                 ev = None
             else:
                 W, V, M = self.unflatten(Z, mu, k)
                 ev = st.evaluate(x_tilde, W, V, M, e_k if with_derivatives else None)
                 h_k = ev.h_hat
-                K_k = self.K * (1.0 + I_k) + self.K * ev.gain_norms
+                K_k = (I_k + ev.gain_norms + 1.0) * K
                 if M is not None:
-                    K_k = K_k + self.k_z * torch.linalg.vector_norm(W, dim=-1) * torch.linalg.vector_norm(M, dim=(-2, -1))
-            v = -K_k * e_k - h_k
+                    norms = torch.linalg.vector_norm(W, dim=-1) * torch.linalg.vector_norm(M, dim=(-2, -1))
+                    K_k = torch.addcmul(K_k, self.k_z, norms)
+            # x_{k+1,d} = (-K_k e_k - gbar_{k-1} e_{k-1} - h_k) / gbar_k   (eqs. x2d, xk1d, u)
+            v = torch.addcmul(h_k, K_k, e_k)
             if e_prev is not None:
-                v = v - g_bar[..., k - 2] * e_prev
+                v = torch.addcmul(v, gs[k - 2], e_prev)
             es.append(e_k)
             xds.append(x_kd)
             Ks.append(K_k)
             hs.append(h_k)
             evals.append(ev)
-            x_kd = v / g_bar[..., k - 1]
+            x_kd = (v / gs[k - 1]).neg()
             e_prev = e_k
-        stack = lambda seq: torch.stack(torch.broadcast_tensors(*seq), dim=-1)  # noqa: E731
-        return ControlEval(stack(es), stack(xds), stack(Ks), stack(hs), x_kd, evals)
+        return es, xds, Ks, hs, x_kd, evals

@@ -10,6 +10,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ._util import col
+
 __all__ = ["memory_read", "memory_write"]
 
 
@@ -26,6 +28,10 @@ def memory_read(mu: Tensor, q: Tensor) -> tuple[Tensor, Tensor]:
     -------
     z: ``(*b, n_s)``;  M_r: ``(*b, N)``
     """
+    if q.dim() == 1 and mu.dim() == 2 and not torch.compiler.is_compiling():  # solo eager: two matmuls
+        z = torch.softmax(q @ mu, dim=-1)
+        return z, mu @ z
+    # batched: broadcast products beat batched matmuls of (1 x N)(N x n_s) matrices
     z = torch.softmax((mu * q.unsqueeze(-1)).sum(-2), dim=-1)
     M_r = (mu * z.unsqueeze(-2)).sum(-1)
     return z, M_r
@@ -48,5 +54,5 @@ def memory_write(mu: Tensor, z: Tensor, a: Tensor, W_hat: Tensor, e: Tensor, c_w
     -------
     ``(*b, N, n_s)``
     """
-    target = c_w.unsqueeze(-1) * a + W_hat[..., :-1] * e.unsqueeze(-1)
-    return z.unsqueeze(-2) * (target.unsqueeze(-1) - mu)
+    target = a * col(c_w) + W_hat[..., :-1] * col(e)
+    return (target.unsqueeze(-1) - mu) * z.unsqueeze(-2)

@@ -22,7 +22,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ._util import col
+
 __all__ = [
+    "vecmat",
     "augment",
     "pre_activation",
     "sigma_prime_diag",
@@ -35,9 +38,23 @@ __all__ = [
 ]
 
 
+def vecmat(x: Tensor, A: Tensor) -> Tensor:
+    r"""Batched vector--matrix product ``x^T A``: ``(*b, i), (*b, i, j) -> (*b, j)``.
+
+    One ``matmul`` when ``x`` has no batch dims (the solo hot path), else the
+    ``unsqueeze``/``squeeze`` form that broadcasts the batch dims; under ``torch.compile``
+    a broadcast product and sum, which the compiler fuses with its neighbours.
+    """
+    if torch.compiler.is_compiling():  # a reduction the compiler fuses, not a library matmul call
+        return (x.unsqueeze(-1) * A).sum(-2)
+    if x.dim() == 1:
+        return x @ A
+    return (x.unsqueeze(-2) @ A).squeeze(-2)
+
+
 def augment(x_tilde: Tensor) -> Tensor:
     r"""Append the bias input: ``x_e = [x_tilde; 1]``, ``(*b, m) -> (*b, m+1)``."""
-    return torch.cat([x_tilde, torch.ones_like(x_tilde[..., :1])], dim=-1)
+    return torch.nn.functional.pad(x_tilde, (0, 1), value=1.0)
 
 
 def pre_activation(V_hat: Tensor, x_e: Tensor) -> Tensor:
@@ -52,7 +69,7 @@ def pre_activation(V_hat: Tensor, x_e: Tensor) -> Tensor:
     -------
     ``(*b, N)``
     """
-    return (x_e.unsqueeze(-2) @ V_hat).squeeze(-2)
+    return vecmat(x_e, V_hat)
 
 
 def sigma_prime_diag(q: Tensor) -> Tensor:
@@ -70,7 +87,7 @@ def sigma_prime_diag(q: Tensor) -> Tensor:
 
 def sigma_hat(q: Tensor) -> Tensor:
     r"""``sigma_hat = [q; 1]``, ``(*b, N) -> (*b, N+1)`` (paper Sec. 4.1)."""
-    return torch.cat([q, torch.ones_like(q[..., :1])], dim=-1)
+    return torch.nn.functional.pad(q, (0, 1), value=1.0)
 
 
 def sigma_hat_prime(q: Tensor) -> Tensor:
@@ -105,7 +122,7 @@ def nn_output(W_hat: Tensor, q: Tensor, M_r: Tensor | None = None) -> Tensor:
     ``(*b,)``
     """
     hidden = q if M_r is None else q + M_r
-    return (W_hat[..., :-1] * hidden).sum(-1) + W_hat[..., -1]
+    return torch.linalg.vecdot(W_hat[..., :-1], hidden) + W_hat[..., -1]
 
 
 def W_hat_dot(W_hat: Tensor, q: Tensor, d: Tensor, s: Tensor, e: Tensor, C_w: Tensor, kappa: Tensor) -> Tensor:
@@ -125,9 +142,8 @@ def W_hat_dot(W_hat: Tensor, q: Tensor, d: Tensor, s: Tensor, e: Tensor, C_w: Te
     -------
     ``(*b, N+1)``
     """
-    e1 = e.unsqueeze(-1)
-    drive = torch.cat([(q - d * s) * e1, e1], dim=-1)
-    return C_w.unsqueeze(-1) * (drive - kappa.unsqueeze(-1) * W_hat)
+    drive = torch.nn.functional.pad(q - d * s, (0, 1), value=1.0) * col(C_w * e)
+    return torch.addcmul(drive, W_hat, col(C_w * kappa), value=-1.0)
 
 
 def V_hat_dot(V_hat: Tensor, x_e: Tensor, W_hat: Tensor, d: Tensor, e: Tensor, C_v: Tensor, kappa: Tensor) -> Tensor:
@@ -147,9 +163,13 @@ def V_hat_dot(V_hat: Tensor, x_e: Tensor, W_hat: Tensor, d: Tensor, e: Tensor, C
     -------
     ``(*b, m+1, N)``
     """
-    row = W_hat[..., :-1] * d * e.unsqueeze(-1)
-    drive = x_e.unsqueeze(-1) * row.unsqueeze(-2)
-    return C_v[..., None, None] * (drive - kappa[..., None, None] * V_hat)
+    row = W_hat[..., :-1] * d * col(C_v * e)
+    if x_e.dim() == 1 and row.dim() == 1:
+        drive = torch.outer(x_e, row)
+    else:
+        drive = x_e.unsqueeze(-1) * row.unsqueeze(-2)
+    Ck = C_v * kappa
+    return torch.addcmul(drive, V_hat, Ck if Ck.dim() == 0 else Ck[..., None, None], value=-1.0)
 
 
 def gain_norms(x_e: Tensor, W_hat: Tensor, d: Tensor, s: Tensor) -> Tensor:
@@ -164,4 +184,7 @@ def gain_norms(x_e: Tensor, W_hat: Tensor, d: Tensor, s: Tensor) -> Tensor:
     -------
     ``(*b,)``
     """
-    return (x_e * x_e).sum(-1) * ((W_hat[..., :-1] * d) ** 2).sum(-1) + ((d * s) ** 2).sum(-1)
+    Wd = W_hat[..., :-1] * d
+    ds = d * s
+    vd = torch.linalg.vecdot
+    return vd(x_e, x_e) * vd(Wd, Wd) + vd(ds, ds)

@@ -14,7 +14,7 @@ from typing import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
-from ._util import DEFAULT_DTYPE, as_tensor
+from ._util import DEFAULT_DTYPE, as_tensor, col
 from .errors import ConfigError, ShapeError
 
 __all__ = ["StrictFeedbackPlant", "PaperPlant", "paper_plant"]
@@ -100,7 +100,7 @@ class StrictFeedbackPlant(nn.Module):
         if f_offset is not None:
             f = f + f_offset
         drive = torch.cat([x[..., 1:], u.unsqueeze(-1)], dim=-1)
-        return f + g * drive
+        return torch.addcmul(f, g, drive)
 
     def batch_shape(self) -> torch.Size:
         """Batch shape of the plant's own parameters (``()`` for callables)."""
@@ -167,17 +167,26 @@ class PaperPlant(StrictFeedbackPlant):
         self._g_bar = self._g
 
     def f(self, x: Tensor) -> Tensor:
-        return self.a.unsqueeze(-1) * (x * x - 0.5 * x)
+        return torch.addcmul(x * -0.5, x, x) * col(self.a)
 
     def g(self, x: Tensor) -> Tensor:
-        return 1.0 + self.b.unsqueeze(-1) * x * x
+        return torch.addcmul(torch.ones_like(x), x * x, col(self.b))
 
     def g_bar(self, x: Tensor) -> Tensor:
         return self.g(x)
 
+    def xdot(self, x: Tensor, u: Tensor, f_scale: Tensor | None = None, f_offset: Tensor | None = None) -> Tensor:
+        """As :meth:`StrictFeedbackPlant.xdot`, sharing ``x * x`` between ``f`` and ``g``."""
+        xx = x * x
+        f = (xx - x * 0.5) * col(self.a)
+        g = torch.addcmul(torch.ones_like(x), xx, col(self.b))
+        return self._xdot(x, u, f, g, f_scale, f_offset)
+
     def g_bar_theta_integral(self, x, k, e_k, x_kd):
         r""":math:`\int_0^1\theta(1 + b(\theta e + x_d)^2)d\theta = \tfrac12 + b(e^2/4 + 2 e x_d/3 + x_d^2/2)`."""
-        return 0.5 + self.b * (0.25 * e_k * e_k + (2.0 / 3.0) * e_k * x_kd + 0.5 * x_kd * x_kd)
+        inner = torch.add(e_k * 0.25, x_kd, alpha=2.0 / 3.0)
+        quad = torch.addcmul(x_kd * x_kd * 0.5, e_k, inner)
+        return quad * self.b + 0.5
 
     def batch_shape(self) -> torch.Size:
         return torch.broadcast_shapes(self.a.shape, self.b.shape)

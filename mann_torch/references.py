@@ -54,8 +54,12 @@ class Constant(Reference):
         self.register_buffer("value", as_tensor(value, "value", dtype=dtype, device=device))
 
     def derivatives(self, t: Tensor, order: int) -> Tensor:
-        v = self.value + torch.zeros_like(torch.as_tensor(t, dtype=self.value.dtype, device=self.value.device))
-        return torch.cat([v.unsqueeze(-1), torch.zeros(v.shape + (order,), dtype=v.dtype, device=v.device)], dim=-1)
+        v = self.value
+        out = torch.cat([v.unsqueeze(-1), v.new_zeros(v.shape + (order,))], dim=-1)
+        t_shape = t.shape if isinstance(t, Tensor) else torch.Size()
+        if len(t_shape) == 0:
+            return out
+        return out.expand(torch.broadcast_shapes(t_shape, v.shape) + (order + 1,))
 
     def extra_repr(self) -> str:
         return f"value={self.value.tolist()}"

@@ -1,5 +1,8 @@
 r"""``simulate``: integrate a :class:`ClosedLoop` with torchdiffeq and record a :class:`Trajectory`.
 
+torchdiffeq is the integrator of record and the default; ``solver="fast"`` takes the same
+dopri5 steps with :func:`mann_torch.solvers.dopri5` (optionally compiled).
+
 The horizon is split at every abrupt-change time; each interval is integrated by its own
 ``odeint`` call with that interval's ``f`` map, so an adaptive solver never steps across a
 change unaware. Intervals are further cut into segments of at most ``max_segment`` seconds
@@ -22,23 +25,33 @@ from ._util import reject_unknown
 from .closed_loop import ClosedLoop, IntervalField
 from .errors import ConfigError, SimulationError
 from .layer import MemoryAugmentedLayer
+from .solvers import dopri5
 from .trajectory import RECORD_LEVELS, Trajectory
 
-__all__ = ["simulate", "output_times", "ADAPTIVE_METHODS", "FIXED_METHODS"]
+__all__ = ["simulate", "output_times", "ADAPTIVE_METHODS", "FIXED_METHODS", "SOLVERS"]
 
+SOLVERS = ("torchdiffeq", "fast")
 ADAPTIVE_METHODS = ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun")
 FIXED_METHODS = ("euler", "midpoint", "heun3", "rk4", "explicit_adams", "implicit_adams")
 
 
-class _CountingField(nn.Module):
-    """Counts right-hand-side calls for the solver statistics (outside the model's math)."""
+class BudgetExceeded(RuntimeError):
+    """More right-hand-side evaluations than ``max_nfe`` (a stiff or runaway solve)."""
 
-    def __init__(self, field: nn.Module):
+
+class _CountingField(nn.Module):
+    """Counts right-hand-side calls for the solver statistics and enforces the evaluation budget
+    (outside the model's math, which stays pure)."""
+
+    def __init__(self, field: nn.Module, budget: int | None = None):
         super().__init__()
         self.field = field
         self.calls = 0
+        self.budget = budget
 
     def forward(self, t, y):
+        if self.budget is not None and self.calls >= self.budget:
+            raise BudgetExceeded(f"more than max_nfe right-hand-side evaluations (stopped at t = {float(t):g} s)")
         self.calls += 1
         return self.field(t, y)
 
@@ -51,14 +64,34 @@ def output_times(t_start: float, t_end: float, dt_out: float, change_times, *, d
     return torch.tensor(pts, dtype=dtype, device=device)
 
 
+_RECORD_POINTS = 8192  # (time, batch element) pairs evaluated at once when recording
+
+
 def _record(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str) -> dict:
-    """Signals at output times ``t`` ``(T,)`` from states ``Y`` ``(T, *batch, D)``."""
+    """Signals at output times ``t`` ``(T,)`` from states ``Y`` ``(T, *batch, D)``.
+
+    Evaluated in chunks of output times (bounded temporaries for big batches); the result
+    owns its memory except for ``record="full"``, which keeps ``Y`` itself.
+    """
+    per_time = max(1, Y[0].numel() // max(Y.shape[-1], 1))
+    step = max(1, _RECORD_POINTS // per_time)
+    if len(t) > step:
+        parts = [_record_chunk(loop, t[i : i + step], Y[i : i + step], scale, offset, record) for i in range(0, len(t), step)]
+        out = _merge(parts)
+        if record == "full":
+            out["state"] = Y
+        return out
+    return _record_chunk(loop, t, Y, scale, offset, record)
+
+
+def _record_chunk(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str) -> dict:
     tt = t.view((-1,) + (1,) * (Y.dim() - 2))
     ev = loop.evaluate(tt, Y, scale, offset, with_derivatives=False)
     c = ev.control
     ctrl = loop.controller
     x, Z, mu = loop.split(Y)
-    out = {"x": x, "x_d": c.x_d, "e": c.e, "u": c.u, "K": c.K, "h_hat": c.h_hat}
+    own = (lambda v: v) if record == "full" else (lambda v: v.clone())  # noqa: E731 - views of Y would keep it alive
+    out = {"x": own(x), "x_d": c.x_d, "e": c.e, "u": c.u, "K": c.K, "h_hat": c.h_hat}
     zeros = torch.zeros_like(c.u)
     Wn, Vn, Mn = [], [], []
     lists = {k: [] for k in ("q", "M_r", "z", "W_hat", "V_hat", "mu")}
@@ -77,7 +110,7 @@ def _record(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str) 
         lists["q"].append(sev.q if keep else None)
         lists["M_r"].append(sev.M_r if keep else None)
         lists["z"].append(sev.z if keep else None)
-        lists["W_hat"].append(W if keep else None)
+        lists["W_hat"].append(own(W) if keep else None)
         lists["V_hat"].append(V if record == "full" else None)
         lists["mu"].append(M if record == "full" else None)
     out.update(W_hat_norm=torch.stack(Wn, -1), V_hat_norm=torch.stack(Vn, -1), mu_norm=torch.stack(Mn, -1))
@@ -87,26 +120,41 @@ def _record(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str) 
     return out
 
 
-def _assemble(chunks: list[dict], times: list[Tensor], **meta) -> Trajectory:
-    t = torch.cat(times)
-    kw = {}
-    first = chunks[0]
-    for name, v in first.items():
-        if isinstance(v, list):
-            kw[name] = [None if v[i] is None else torch.cat([c[name][i] for c in chunks]) for i in range(len(v))]
+def _merge(chunks: list[dict]) -> dict:
+    """Concatenate recorded signal dicts along time, emptying ``chunks`` signal by signal.
+
+    Each signal's pieces are dropped as soon as it is joined, so the peak memory is the
+    trajectory plus one signal, not twice the trajectory.
+    """
+    out = {}
+    for name in list(chunks[0]):
+        pieces = [c.pop(name) for c in chunks]
+        if isinstance(pieces[0], list):
+            out[name] = [None if pieces[0][i] is None else torch.cat([p[i] for p in pieces]) for i in range(len(pieces[0]))]
         else:
-            kw[name] = torch.cat([c[name] for c in chunks])
-    return Trajectory(t=t, **kw, **meta)
+            out[name] = torch.cat(pieces)
+        del pieces
+    return out
 
 
-def _first_bad(loop: ClosedLoop, t: Tensor, Y: Tensor, max_abs: float):
-    """Index of the first output time with a bad state, the flat component and the batch index, or None."""
-    bad = ~torch.isfinite(Y) | (Y.abs() > max_abs)
-    if not bad.any():
+def _assemble(chunks: list[dict], times: list[Tensor], **meta) -> Trajectory:
+    return Trajectory(t=torch.cat(times), **_merge(chunks), **meta)
+
+
+def _first_bad(loop: ClosedLoop, t: Tensor, Y: Tensor, max_abs: float, peak: Tensor | None = None):
+    """Index of the first output time with a bad state, the flat component and the batch index, or None.
+
+    ``peak`` ``(T,)``: ``max |Y[i]|`` if the solver already has it (NaN where ``Y[i]`` has one).
+    """
+    if peak is None:  # two reductions without temporaries; NaN propagates, so "not <=" catches it
+        flat = Y.reshape(Y.shape[0], -1)
+        peak = torch.maximum(flat.amax(1), flat.amin(1).neg())
+    per_time = ~(peak <= max_abs)
+    if not per_time.any():
         return None
-    per_time = bad.flatten(1).any(1)
     i = int(torch.nonzero(per_time)[0])
-    b = bad[i].reshape(-1, Y.shape[-1])
+    Yi = Y[i]
+    b = (~torch.isfinite(Yi) | (Yi.abs() > max_abs)).reshape(-1, Y.shape[-1])
     elem = int(torch.nonzero(b.any(-1))[0])
     comp = int(torch.nonzero(b[elem])[0])
     batch_index = tuple(int(v) for v in torch.unravel_index(torch.tensor(elem), Y.shape[1:-1])) if Y.dim() > 2 else ()
@@ -128,6 +176,9 @@ def simulate(
     record: str = "default",
     max_abs_state: float = 1e8,
     progress: Callable[[float, float], None] | None = None,
+    solver: str = "torchdiffeq",
+    compile: bool = False,
+    max_nfe: int | None = 100_000,
     **kwargs,
 ) -> Trajectory:
     r"""Integrate the closed loop from ``x0`` and the modules' current weights over ``t_span``.
@@ -154,6 +205,17 @@ def simulate(
         A state entry above this magnitude counts as diverged.
     progress:
         Called as ``progress(t_reached, t_end)`` after each segment.
+    max_nfe:
+        Budget of right-hand-side evaluations for the whole solve (a 30 s paper scenario needs
+        ~5,000); past it the solve stops with a :class:`SimulationError` instead of crawling
+        through a stiff or runaway transient. ``None``: no limit.
+    solver:
+        ``"torchdiffeq"`` (default, the integrator of record) or ``"fast"``: this package's
+        Dormand--Prince solver (:func:`mann_torch.solvers.dopri5`), which takes torchdiffeq's
+        dopri5 steps with less overhead (``method="dopri5"`` only; not differentiable).
+    compile:
+        With ``solver="fast"``: run each step as one ``torch.compile``\ d graph. Compiling
+        costs seconds (cached on disk and per process); it pays for long or batched solves.
 
     Returns
     -------
@@ -174,6 +236,14 @@ def simulate(
         raise ConfigError(f"record: expected one of {RECORD_LEVELS}, got {record!r}", key="record")
     if method not in ADAPTIVE_METHODS + FIXED_METHODS:
         raise ConfigError(f"method: expected one of {ADAPTIVE_METHODS + FIXED_METHODS}, got {method!r}", key="method")
+    if solver not in SOLVERS:
+        raise ConfigError(f"solver: expected one of {SOLVERS}, got {solver!r}", key="solver")
+    if solver == "fast" and method != "dopri5":
+        raise ConfigError(f"method: solver='fast' implements 'dopri5' only, got {method!r}", key="method")
+    if not isinstance(compile, bool):
+        raise ConfigError(f"compile: expected True or False, got {compile!r}", key="compile")
+    if compile and solver != "fast":
+        raise ConfigError("compile: only solver='fast' can be compiled (torchdiffeq runs eagerly)", key="compile")
     try:
         t0, t1 = (float(v) for v in t_span)
     except (TypeError, ValueError):
@@ -193,6 +263,8 @@ def simulate(
         if not step_size > 0:
             raise ConfigError(f"step_size: expected a value > 0, got {step_size!r}", key="step_size")
         options["first_step"] = float(step_size)
+    if max_nfe is not None and (isinstance(max_nfe, bool) or not isinstance(max_nfe, int) or max_nfe < 1):
+        raise ConfigError(f"max_nfe: expected a positive integer or None, got {max_nfe!r}", key="max_nfe")
     if not (rtol > 0 and atol > 0):
         raise ConfigError(f"rtol, atol: expected values > 0, got rtol={rtol!r}, atol={atol!r}", key="rtol")
 
@@ -201,7 +273,8 @@ def simulate(
     intervals = loop.changes.intervals(t0, t1, loop.n, dtype=dtype, device=device)
     change_times = loop.changes.change_times(t0, t1)
     t_all = output_times(t0, t1, dt_out, change_times, dtype=dtype, device=device)
-    meta = dict(change_times=change_times, solver=dict(method=method, rtol=rtol, atol=atol, step_size=step_size))
+    meta = dict(change_times=change_times, solver=dict(method=method, rtol=rtol, atol=atol, step_size=step_size,
+                                                       solver=solver, compile=compile))
 
     # one check of the vector field up front (torchcde style), none in the hot path
     probe = loop.evaluate(t_all[0], y, intervals[0].scale, intervals[0].offset).state_dot
@@ -225,34 +298,53 @@ def simulate(
              t_bad=t0, component=loop.component_name(bad[1]))
 
     first = True
+    buffer = None
     for iv in intervals:
         mask = (t_all >= iv.t_start) & (t_all <= iv.t_end)
         t_iv = t_all[mask]
-        field = _CountingField(IntervalField(loop, iv.scale, iv.offset))
+        if max_nfe is not None and max_nfe - counter_total <= 0:
+            fail(f"the solve needed more than max_nfe={max_nfe} right-hand-side evaluations before t = {iv.t_start:g} s",
+                 t_interval=(iv.t_start, iv.t_end))
+        field = _CountingField(IntervalField(loop, iv.scale, iv.offset),
+                               None if max_nfe is None else max_nfe - counter_total)
         # segment boundaries at output times, at most max_segment apart
         bounds = [0]
         if max_segment is not None:
-            for j in range(1, len(t_iv)):
-                if float(t_iv[j] - t_iv[bounds[-1]]) > max_segment + 1e-12:
+            tv = t_iv.tolist()
+            for j in range(1, len(tv)):
+                if tv[j] - tv[bounds[-1]] > max_segment + 1e-12:
                     bounds.append(j - 1 if j - 1 > bounds[-1] else j)
         if bounds[-1] != len(t_iv) - 1:
             bounds.append(len(t_iv) - 1)
         for a, b in zip(bounds[:-1], bounds[1:]):
             t_seg = t_iv[a : b + 1]
             try:
-                Y = odeint(field, y, t_seg, method=method, rtol=rtol, atol=atol, options=dict(options))
+                if solver == "fast":
+                    buf = None
+                    if record != "full":  # one output buffer for all segments: _record copies what it keeps
+                        if buffer is None or buffer.shape[0] < len(t_seg):
+                            buffer = y.new_empty((len(t_seg),) + y.shape)
+                        buf = buffer[: len(t_seg)]
+                    steps = {} if field.budget is None else {"max_steps": max(1, (field.budget - field.calls) // 6)}
+                    sol = dopri5(field.field, y, t_seg, rtol=rtol, atol=atol, first_step=options.get("first_step"),
+                                 compile=compile, out=buf, **steps)
+                    Y, peak = sol.y, sol.peak
+                    field.calls += sol.nfe
+                else:
+                    Y = odeint(field, y, t_seg, method=method, rtol=rtol, atol=atol, options=dict(options))
+                    peak = None
             except Exception as exc:  # noqa: BLE001 - reported as a SimulationError with the partial result
                 counter_total += field.calls
                 fail(f"the solver failed in [{float(t_seg[0]):g}, {float(t_seg[-1]):g}] s ({type(exc).__name__}: {exc}); "
                      f"the state was finite at t = {float(t_seg[0]):g}", t_interval=(float(t_seg[0]), float(t_seg[-1])))
-            bad = _first_bad(loop, t_seg, Y, max_abs_state)
+            bad = _first_bad(loop, t_seg, Y, max_abs_state, peak)
             if bad is not None:
                 i, comp, bidx, value = bad
                 keep = slice(0 if first else 1, i)
                 if i > (0 if first else 1):
                     chunks.append(_record(loop, t_seg[keep], Y[keep], iv.scale, iv.offset, record))
                     times.append(t_seg[keep])
-                    y = Y[i - 1]
+                    y = Y[i - 1].clone()
                 counter_total += field.calls
                 name = loop.component_name(comp)
                 where = f" of batch element {bidx}" if bidx else ""
@@ -263,7 +355,7 @@ def simulate(
             chunks.append(_record(loop, t_seg[keep], Y[keep], iv.scale, iv.offset, record))
             times.append(t_seg[keep])
             first = False
-            y = Y[-1]
+            y = Y[-1].clone()
             if progress is not None:
                 progress(float(t_seg[-1]), t1)
         counter_total += field.calls

@@ -4,7 +4,9 @@ name: sweep_c_w_seeds
 base: ../scenario1.yaml
 set:
   controllers: {nn: {memory: "off"}, mann: {memory: dynamic}}
-  output: {tensorboard: false, figures: false}
+  output.tensorboard: false
+  output.figures: false
+  solver.solver: fast        # same dopri5 steps as torchdiffeq (tested to 1e-12), less overhead
 grid:
   constants.c_w: [0.0, 0.25, 0.5, 0.75, 1.0]
   initial_weights.seed: [0, 1, 2]

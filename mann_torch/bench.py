@@ -1,0 +1,428 @@
+r"""``mann-torch bench``: the torch solvers against the NumPy/SciPy oracle, in one process.
+
+Four measurements, on the same machine, tolerances and initial weights:
+
+(a) **solo** -- one scenario-1 MANN run (default 30 s) with dopri5 at rtol 1e-8, atol 1e-10:
+    torchdiffeq (the default path of :func:`~mann_torch.simulate`), the fast solver eagerly and
+    compiled, against :func:`mann_torch.oracle.scipy_loop.simulate_scipy` (RK45). Solve
+    seconds, right-hand-side evaluations, microseconds per evaluation and the ratio to SciPy.
+    Torch times are end to end (``simulate``, output recording included); SciPy's are its
+    ``solve_ivp`` calls only, so the ratios are conservative for torch.
+(b) **batch** -- B independent plants (seeded weights) in one solve, B in {1, 16, 256, 1024, 4096}:
+    total and per-run seconds, microseconds per plant per evaluation, and the peak memory.
+(c) **scaling** -- the fast solver's cost per evaluation for orders n in {1, 2, 3, 4} and hidden
+    sizes N in {6, 32, 128}, with the fitted exponent of cost against state size D.
+(d) **compile** -- the first compiled call of each shape (compilation or cache load), apart.
+
+Every time is the median of ``--repeats`` runs. ``--json`` prints one JSON object instead of
+the table. ``--quick`` shortens the horizon, shrinks the batches and does not compile (a
+smoke test); ``--compile``/``--no-compile`` override. ``--retain-freed-memory`` first tunes glibc's
+``malloc`` (:mod:`mann_torch.allocator`), which removes most of the page-fault cost of big
+batches. ``python -m mann_torch.bench`` works too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import statistics
+import sys
+import threading
+import time
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from .allocator import retain_freed_memory
+from .changes import paper_scenario
+from .closed_loop import ClosedLoop, IntervalField
+from .controller import BacksteppingMANN, input_sizes
+from .oracle import scipy_loop
+from .plants import paper_plant
+from .references import Constant
+from .simulate import simulate
+from .solvers import dopri5
+
+__all__ = ["main", "run_benchmark", "format_table"]
+
+RTOL, ATOL = 1e-8, 1e-10
+FULL = dict(horizon=30.0, batches=(1, 16, 256, 1024, 4096), orders=(1, 2, 3, 4), hidden=(6, 32, 128), repeats=3,
+            compile=True, max_state=2_000_000)
+QUICK = dict(horizon=2.0, batches=(1, 16, 64), orders=(1, 2), hidden=(6, 32), repeats=1, compile=False,
+             max_state=20_000)
+
+
+# ------------------------------------------------------------------------ helpers
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _median_time(fn: Callable[[], object], repeats: int, device: torch.device) -> tuple[float, list[float], object]:
+    """Median wall time of ``fn()`` over ``repeats`` calls (and all times, and the last result)."""
+    times, out = [], None
+    for _ in range(max(1, repeats)):
+        _sync(device)
+        t0 = time.perf_counter()
+        out = fn()
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), times, out
+
+
+class _PeakRSS:
+    """Peak resident memory of this process while the block runs (sampled every 2 ms), in bytes."""
+
+    def __init__(self, device: torch.device):
+        self.device = device
+        self.peak = self.base = 0
+
+    @staticmethod
+    def _rss() -> int:
+        try:
+            with open("/proc/self/statm") as f:
+                return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+        except (OSError, ValueError, IndexError):
+            return 0
+
+    def __enter__(self):
+        if self.device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(self.device)
+            self.base = torch.cuda.memory_allocated(self.device)
+            return self
+        self.base = self.peak = self._rss()
+        self._stop = threading.Event()
+
+        def sample():
+            while not self._stop.wait(0.002):
+                self.peak = max(self.peak, self._rss())
+
+        self._thread = threading.Thread(target=sample, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        if self.device.type == "cuda":
+            self.peak = torch.cuda.max_memory_allocated(self.device)
+            return False
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, self._rss())
+        return False
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _paper_loop(device, *, weights=None, batch: tuple[int, ...] = (), seed: int = 0) -> ClosedLoop:
+    """Scenario 1 with the paper's MANN constants (explicit weights, or seeded uniform draws)."""
+    kw = dict(dtype=torch.float64, device=device)
+    if weights is not None:
+        weights = {k: torch.as_tensor(v, **kw) for k, v in weights.items()}
+    ctrl = BacksteppingMANN(2, N=6, n_s=1, memory="dynamic", K=20.0, C_w=10.0, C_v=10.0, kappa=0.0, k_z=0.0,
+                            c_w=0.75, weights=weights, seed=seed, batch_shape=batch, **kw)
+    return ClosedLoop(paper_plant(2, **kw), ctrl, Constant(0.1, **kw), paper_scenario(1))
+
+
+def _run(loop: ClosedLoop, horizon: float, device, **kw):
+    x0 = torch.zeros(2, dtype=torch.float64, device=device)
+    return simulate(loop, x0, (0.0, horizon), rtol=RTOL, atol=ATOL, record="minimal", **kw)
+
+
+# -------------------------------------------------------------------- (a) solo
+def bench_solo(horizon: float, repeats: int, device, compile: bool) -> dict:
+    """Torch paths against the SciPy oracle on one run with identical initial weights."""
+    weights = scipy_loop.uniform_weights(0)
+    oracle = scipy_loop.PaperClosedLoop(weights, memory="dynamic")
+    scipy_runs = [scipy_loop.simulate_scipy(oracle, 1, t_end=horizon, rtol=RTOL, atol=ATOL) for _ in range(max(1, repeats))]
+    scipy_s = statistics.median(r.solve_s for r in scipy_runs)
+    ref = scipy_runs[-1]
+    out = {"horizon_s": horizon, "scipy_s": scipy_s, "scipy_nfe": int(ref.nfev),
+           "scipy_us_per_eval": scipy_s / ref.nfev * 1e6, "variants": {}}
+
+    variants = [("torchdiffeq", {}), ("fast", {"solver": "fast"})]
+    if compile:
+        variants.append(("fast_compiled", {"solver": "fast", "compile": True}))
+    loop = _paper_loop(device, weights=weights)
+    for name, kw in variants:
+        first = None
+        if kw.get("compile"):  # the first call compiles (or loads from inductor's cache): timed apart
+            first, _, _ = _median_time(lambda: _run(loop, horizon, device, **kw), 1, device)
+        else:  # one-time lazy initialisation out of the timing
+            _run(loop, min(horizon, 0.05), device, **kw)
+        med, times, tr = _median_time(lambda: _run(loop, horizon, device, **kw), repeats, device)
+        e1 = tr.e[:, 0].detach().cpu().numpy()
+        de1 = float(np.max(np.abs(e1 - ref.e[:, 0]))) if e1.shape == ref.e[:, 0].shape else None
+        out["variants"][name] = {
+            "solve_s": med, "times_s": times, "nfe": int(tr.nfe), "us_per_eval": med / tr.nfe * 1e6,
+            "ratio_to_scipy": med / scipy_s,
+            "max_abs_e1_minus_scipy": de1,
+            **({"first_call_s": first, "compile_s": max(first - med, 0.0)} if first is not None else {}),
+        }
+    best = "fast_compiled" if compile else "fast"
+    v = out["variants"]
+    out.update(torch_s=v[best]["solve_s"], torch_path=best, ratio=v[best]["solve_s"] / scipy_s,
+               ratio_no_compile=v["fast"]["solve_s"] / scipy_s, torchdiffeq_ratio=v["torchdiffeq"]["solve_s"] / scipy_s,
+               nfe=v[best]["nfe"], us_per_eval=v[best]["us_per_eval"])
+    return out
+
+
+# ------------------------------------------------------------------- (b) batch
+def bench_batch(batches: Sequence[int], horizon: float, repeats: int, device, compile: bool, scipy_s: float,
+                say: Callable[[str], None] = lambda s: None) -> list[dict]:
+    """B plants with independent seeded weights in one solve of the fast path."""
+    rows = []
+    kw = {"solver": "fast", "compile": compile}
+    for B in batches:
+        say(f"  B = {B}")
+        loop = _paper_loop(device, batch=(B,), seed=1)
+        first = None
+        t0 = time.perf_counter()  # compile (or load from inductor's cache) this shape, apart from the timing
+        _run(loop, min(horizon, 0.05), device, **kw)
+        if compile:
+            first = time.perf_counter() - t0
+        reps = repeats if B <= 256 else 1
+        with _PeakRSS(device) as mem:
+            med, times, tr = _median_time(lambda: _run(loop, horizon, device, **kw), reps, device)
+        rows.append({
+            "B": B, "total_s": med, "per_run_s": med / B, "us_per_plant_eval": med / (tr.nfe * B) * 1e6,
+            "nfe": int(tr.nfe), "repeats": reps, "times_s": times,
+            "speedup_vs_scipy_loop": scipy_s / (med / B) if scipy_s else None,
+            "peak_memory_bytes": mem.peak, "memory_increase_bytes": max(mem.peak - mem.base, 0),
+            **({"compile_or_load_s": first} if first is not None else {}),
+        })
+    return rows
+
+
+# ----------------------------------------------------------------- (c) scaling
+def _scaling_loop(n: int, N: int, device) -> ClosedLoop:
+    kw = dict(dtype=torch.float64, device=device)
+    ctrl = BacksteppingMANN(n, N=N, n_s=1, memory="dynamic", init="normal", init_scale=0.1, seed=0, **kw)
+    return ClosedLoop(paper_plant(n, **kw), ctrl, Constant(0.1, **kw))
+
+
+def _time_per_call(fn: Callable[[], object], device, budget_s: float) -> float:
+    """Seconds per call of ``fn``, timed over at least ``budget_s`` (and 5 calls) after one warm-up."""
+    fn()
+    calls, t0 = 0, time.perf_counter()
+    while True:
+        fn()
+        calls += 1
+        _sync(device)
+        spent = time.perf_counter() - t0
+        if spent >= budget_s and calls >= 5:
+            return spent / calls
+
+
+def bench_scaling(orders: Sequence[int], hidden: Sequence[int], device, max_state: int, budget_s: float = 0.3) -> dict:
+    """Cost per evaluation of the fast path for each (n, N), and its log-log slope against D.
+
+    ``rhs``: one right-hand-side evaluation of the closed loop (eager) at its initial state;
+    ``stepper``: the fast solver's own work per evaluation, from a solve of ``y' = -y`` of the
+    same size. (Timing the closed loop's own solve is not possible for every n: with the
+    paper's gains the n >= 3 loops start with derivatives of 1e5 and more.)
+    """
+    points, skipped = [], []
+    for n in orders:
+        for N in hidden:
+            m = input_sizes(n, [N] * n)
+            D = n + sum(N + 1 + (mk + 1) * N + N for mk in m)
+            if D > max_state:
+                skipped.append({"n": n, "N": N, "D": D})
+                continue
+            try:
+                points.append(_scaling_point(n, N, D, device, budget_s))
+            except (RuntimeError, MemoryError) as exc:  # noqa: PERF203 - report and go on
+                skipped.append({"n": n, "N": N, "D": D, "error": f"{type(exc).__name__}: {exc}"})
+    out = {"points": points, "skipped": skipped}
+    if len(points) >= 2:
+        D = np.log([p["D"] for p in points])
+        c = np.log([p["us_per_eval"] for p in points])
+        out["exponent"] = float(np.polyfit(D, c, 1)[0])
+        big = [p for p in points if p["D"] >= 5000]
+        if len(big) >= 2:
+            out["exponent_large_D"] = float(np.polyfit(np.log([p["D"] for p in big]),
+                                                       np.log([p["us_per_eval"] for p in big]), 1)[0])
+    return out
+
+
+def _scaling_point(n: int, N: int, D: int, device, budget_s: float) -> dict:
+    loop = _scaling_loop(n, N, device)
+    iv = loop.changes.intervals(0.0, 1.0, n, dtype=torch.float64, device=device)[0]
+    field = IntervalField(loop, iv.scale, iv.offset)
+    y0 = loop.initial_state(torch.full((n,), 0.05, dtype=torch.float64, device=device))
+    t0 = torch.zeros((), dtype=torch.float64, device=device)
+    with torch.inference_mode():
+        rhs_s = _time_per_call(lambda: field(t0, y0), device, budget_s)
+    t = torch.tensor([0.0, 1.0], dtype=torch.float64, device=device)
+    last = {}
+
+    def solve():
+        last["sol"] = dopri5(lambda tt, yy: -yy, y0, t, rtol=1e-6, atol=1e-8)
+
+    step_s = _time_per_call(solve, device, budget_s) / last["sol"].nfe
+    return {"n": n, "N": N, "D": D, "rhs_us": rhs_s * 1e6, "stepper_us": step_s * 1e6,
+            "us_per_eval": (rhs_s + step_s) * 1e6}
+
+
+# -------------------------------------------------------------------- driver
+def run_benchmark(*, quick: bool = False, device: str = "cpu", compile: bool | None = None, repeats: int | None = None,
+                  threads: int | None = 1, horizon: float | None = None, batches: Sequence[int] | None = None,
+                  progress: Callable[[str], None] | None = None) -> dict:
+    """Run (a)--(d) and return the results as one dict (see the module docstring)."""
+    cfg = dict(QUICK if quick else FULL)
+    for key, val in (("compile", compile), ("repeats", repeats), ("horizon", horizon), ("batches", batches)):
+        if val is not None:
+            cfg[key] = val
+    try:
+        dev = torch.device(device)
+    except RuntimeError as exc:
+        raise ValueError(f"--device {device!r}: not a torch device ({exc})") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {device}: CUDA is not available here")
+    if threads is not None:
+        torch.set_num_threads(int(threads))
+    say = progress or (lambda s: None)
+    result = {
+        "machine": {"platform": platform.platform(), "processor": _cpu_model(),
+                    "cpu_count": os.cpu_count(), "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
+                    "device": str(dev), "glibc_tunables": os.environ.get("GLIBC_TUNABLES")},
+        "settings": {"quick": quick, "rtol": RTOL, "atol": ATOL, "dt_out": 0.01, "record": "minimal", **cfg},
+    }
+    say("solo run: SciPy, torchdiffeq, fast" + (", fast compiled" if cfg["compile"] else ""))
+    result["solo"] = bench_solo(cfg["horizon"], cfg["repeats"], dev, cfg["compile"])
+    say(f"batches {list(cfg['batches'])} (fast solver{', compiled' if cfg['compile'] else ''})")
+    result["batch"] = bench_batch(cfg["batches"], cfg["horizon"], cfg["repeats"], dev, cfg["compile"],
+                                  result["solo"]["scipy_s"], say)
+    say("scaling with n and N")
+    result["scaling"] = bench_scaling(cfg["orders"], cfg["hidden"], dev, cfg["max_state"])
+    comp = {"enabled": cfg["compile"]}
+    if cfg["compile"]:
+        comp["solo_first_call_s"] = result["solo"]["variants"]["fast_compiled"]["first_call_s"]
+        comp["batch_first_call_s"] = {r["B"]: r.get("compile_or_load_s") for r in result["batch"]}
+        comp["cache_dir"] = os.environ.get("TORCHINDUCTOR_CACHE_DIR", "default (torch's temp dir)")
+    result["compile"] = comp
+    result["targets"] = _targets(result)
+    return result
+
+
+def _targets(r: dict) -> dict:
+    solo = r["solo"]
+    out = {"solo_ratio<=1.0": solo["ratio"] <= 1.0 if solo["torch_path"] == "fast_compiled" else None,
+           "solo_ratio_no_compile<=2.5": solo["ratio_no_compile"] <= 2.5}
+    by_B = {row["B"]: row for row in r["batch"]}
+    if 1024 in by_B:
+        out["B1024_per_run<=scipy/30"] = by_B[1024]["per_run_s"] <= solo["scipy_s"] / 30
+    if 4096 in by_B:
+        out["B4096_us_per_plant_eval<=2"] = by_B[4096]["us_per_plant_eval"] <= 2.0
+    if "exponent" in r["scaling"]:
+        out["scaling_exponent<=1"] = r["scaling"]["exponent"] <= 1.0
+    return out
+
+
+def _sci(v) -> str:
+    return "-" if v is None else f"{v:.1e}"
+
+
+def _mb(b) -> str:
+    return f"{b / 2**20:.0f} MiB"
+
+
+def format_table(r: dict) -> str:
+    """The results as a readable plain-text report."""
+    m, s = r["machine"], r["settings"]
+    lines = [f"mann-torch bench  ({m['processor']}, {m['cpu_count']} CPUs, torch {m['torch']}, "
+             f"{m['torch_threads']} torch thread(s), device {m['device']})",
+             f"dopri5 rtol={s['rtol']:g} atol={s['atol']:g}, outputs every {s['dt_out']} s, "
+             f"median of {s['repeats']} repeat(s){', quick' if s['quick'] else ''}; malloc: "
+             + ("tuned (retain_freed_memory)" if m.get("malloc_retains_freed_memory")
+                else f"GLIBC_TUNABLES={m['glibc_tunables']}" if m.get("glibc_tunables") else "glibc defaults"), ""]
+    so = r["solo"]
+    lines += [f"(a) one {so['horizon_s']:g} s scenario-1 MANN run, identical initial weights",
+              f"    {'path':<16}{'solve [s]':>10}{'rhs evals':>11}{'us/eval':>9}{'x SciPy':>9}{'max|de1|':>10}",
+              f"    {'SciPy RK45':<16}{so['scipy_s']:>10.3f}{so['scipy_nfe']:>11d}{so['scipy_us_per_eval']:>9.1f}{1.0:>9.2f}{'':>10}"]
+    for name, v in so["variants"].items():
+        lines.append(f"    {name:<16}{v['solve_s']:>10.3f}{v['nfe']:>11d}{v['us_per_eval']:>9.1f}"
+                     f"{v['ratio_to_scipy']:>9.2f}{_sci(v['max_abs_e1_minus_scipy']):>10}")
+    lines += ["", "(b) batches (fast solver" + (", compiled)" if s["compile"] else ", eager)"),
+              f"    {'B':>6}{'total [s]':>11}{'per run [ms]':>14}{'us/plant/eval':>15}{'x SciPy loop':>14}{'peak mem':>11}"]
+    for row in r["batch"]:
+        sp = row["speedup_vs_scipy_loop"]
+        lines.append(f"    {row['B']:>6}{row['total_s']:>11.2f}{row['per_run_s'] * 1e3:>14.3f}{row['us_per_plant_eval']:>15.3f}"
+                     f"{(f'{sp:.1f}' if sp else '-'):>14}{_mb(row['peak_memory_bytes']):>11}")
+    sc = r["scaling"]
+    lines += ["", "(c) cost per evaluation against state size (fast solver, eager, one plant)",
+              f"    {'n':>3}{'N':>5}{'D':>10}{'rhs [us]':>11}{'stepper [us]':>14}{'us/eval':>10}"]
+    for p in sc["points"]:
+        lines.append(f"    {p['n']:>3}{p['N']:>5}{p['D']:>10d}{p['rhs_us']:>11.1f}{p['stepper_us']:>14.1f}{p['us_per_eval']:>10.1f}")
+    for p in sc["skipped"]:
+        lines.append(f"    {p['n']:>3}{p['N']:>5}{p['D']:>10d}  skipped (state above {s['max_state']:,})")
+    if "exponent" in sc:
+        lines.append(f"    fitted exponent of cost vs D: {sc['exponent']:.2f}"
+                     + (f" (D >= 5000: {sc['exponent_large_D']:.2f})" if "exponent_large_D" in sc else ""))
+    c = r["compile"]
+    lines += ["", "(d) compilation"]
+    if c["enabled"]:
+        v = so["variants"]["fast_compiled"]
+        lines.append(f"    solo: first call {v['first_call_s']:.1f} s (compile or cache load {v['compile_s']:.1f} s)")
+        lines.append("    batches, first call per shape: "
+                     + ", ".join(f"B={b}: {t:.1f} s" for b, t in c["batch_first_call_s"].items() if t is not None))
+    else:
+        lines.append("    not compiled (use --compile)")
+    lines += ["", "targets: " + ", ".join(f"{k}: {'-' if v is None else ('yes' if v else 'NO')}"
+                                          for k, v in r["targets"].items())]
+    return "\n".join(lines)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mann-torch bench", description="Benchmark torch against the SciPy implementation.")
+    p.add_argument("--quick", action="store_true", help="short horizon, small batches, no compilation (smoke test)")
+    p.add_argument("--device", default="cpu", help="torch device for the torch runs (default: cpu)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.add_argument("--compile", dest="compile", action="store_true", default=None, help="also time the compiled fast path")
+    p.add_argument("--no-compile", dest="compile", action="store_false", help="do not compile")
+    p.add_argument("--repeats", type=int, default=None, help="repeats per measurement (median reported)")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1; 0: leave torch's default)")
+    p.add_argument("--horizon", type=float, default=None, help="simulated seconds per run (default 30, quick 2)")
+    p.add_argument("--batches", type=lambda s: [int(v) for v in s.split(",")], default=None,
+                   help="comma-separated batch sizes, e.g. 1,16,256")
+    p.add_argument("--retain-freed-memory", action="store_true",
+                   help="tune glibc malloc first (mann_torch.allocator): no page faults for big temporaries")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``mann-torch bench``; returns the exit status."""
+    args = _parser().parse_args(argv)
+    if args.repeats is not None and args.repeats < 1:
+        _parser().error("--repeats: expected an integer >= 1")
+    if args.horizon is not None and not (args.horizon > 0 and math.isfinite(args.horizon)):
+        _parser().error("--horizon: expected a positive number of seconds")
+    progress = lambda s: print(f"... {s}", file=sys.stderr, flush=True)  # noqa: E731
+    tuned = retain_freed_memory() if args.retain_freed_memory else False
+    try:
+        result = run_benchmark(quick=args.quick, device=args.device, compile=args.compile, repeats=args.repeats,
+                               threads=None if args.threads == 0 else args.threads, horizon=args.horizon,
+                               batches=args.batches, progress=progress)
+        result["machine"]["malloc_retains_freed_memory"] = tuned
+    except ValueError as exc:
+        print(f"mann-torch bench: {exc}", file=sys.stderr, flush=True)
+        return 2
+    print(json.dumps(result, indent=2) if args.json else format_table(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

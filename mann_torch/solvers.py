@@ -1,0 +1,386 @@
+r"""A Dormand--Prince 5(4) solver that takes torchdiffeq's ``dopri5`` steps with less overhead.
+
+torchdiffeq stays the integrator of record (the default of :func:`mann_torch.simulate`);
+this module is the ``solver="fast"`` path. It reproduces ``torchdiffeq.odeint(...,
+method="dopri5")`` step for step:
+
+* the same Butcher tableau (Dormand & Prince 1980) and 4th-order dense output (Shampine's
+  midpoint, torchdiffeq's ``DPS_C_MID``) at the output times -- steps are not cut at output
+  times, the solution is interpolated there;
+* the same error norm: the RMS over *all* entries of the (batched) state of
+  ``err / (atol + rtol max(|y_0|, |y_1|))``, so one step size serves the whole batch;
+* the same controller: accept when the ratio ``r <= 1``; next step
+  ``h min(10, max(0.9 r^{-1/5}, f))`` with ``f = 1`` after an accepted and ``f = 0.2`` after a
+  rejected step; the same initial step (Hairer, Norsett & Wanner, Sec. II.4); the same stage
+  times, the last two evaluated one ulp before the step's end.
+
+Results agree with torchdiffeq's to rounding (the two sum the stages in different orders).
+Two implementations of the step share the tableau: an eager one on a preallocated stage
+buffer (two kernels per stage besides the right-hand side), and a functional one that
+``torch.compile`` turns into one fused graph per step (``compile=True``). Both run under
+``torch.inference_mode``; the fast path is not differentiable (use torchdiffeq for gradients).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = ["Solution", "dopri5", "DOPRI5_TABLEAU"]
+
+# ---------------------------------------------------------------------------- tableau
+_ALPHA = (1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0, 1.0)
+_BETA = (
+    (1 / 5,),
+    (3 / 40, 9 / 40),
+    (44 / 45, -56 / 15, 32 / 9),
+    (19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729),
+    (9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656),
+    (35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84),
+)
+_ERROR = (
+    35 / 384 - 1951 / 21600, 0.0, 500 / 1113 - 22642 / 50085, 125 / 192 - 451 / 720,
+    -2187 / 6784 - -12231 / 42400, 11 / 84 - 649 / 6300, -1.0 / 60.0,
+)
+_MID = (
+    6025192743 / 30085553152 / 2, 0.0, 51252292925 / 65400821598 / 2, -2691868925 / 45128329728 / 2,
+    187940372067 / 1594534317056 / 2, -1776094331 / 19743644256 / 2, 11237099 / 235043384 / 2,
+)
+
+
+def _dense_output_matrix() -> list[list[float]]:
+    r"""``Q`` ``(4, 7)`` with ``y(t_0 + x h) = y_0 + h [x, x^2, x^3, x^4] Q K`` on a step.
+
+    torchdiffeq's quartic through ``y_0, y_1, y_mid`` with end slopes ``k_1, k_7``
+    (``_interp_fit``), written in the stages ``K`` ``(7, D)``: with ``y_1 = y_0 + h b K`` and
+    ``y_mid = y_0 + h m K``, the ``y_0`` terms of the higher coefficients cancel.
+    """
+    b = list(_BETA[5]) + [0.0]
+    m = list(_MID)
+    e0 = [1.0] + [0.0] * 6
+    e6 = [0.0] * 6 + [1.0]
+    comb = lambda *terms: [sum(c * v[j] for c, v in terms) for j in range(7)]  # noqa: E731
+    return [
+        e0,
+        comb((1, e6), (-4, e0), (-5, b), (16, m)),
+        comb((5, e0), (-3, e6), (14, b), (-32, m)),
+        comb((2, e6), (-2, e0), (-8, b), (16, m)),
+    ]
+
+
+_Q = _dense_output_matrix()
+
+#: The Dormand--Prince tableau as plain floats: ``alpha`` (6,), ``beta`` (6 rows), ``error`` (7,), ``mid`` (7,).
+DOPRI5_TABLEAU = {"alpha": _ALPHA, "beta": _BETA, "error": _ERROR, "mid": _MID}
+
+_SAFETY, _IFACTOR, _DFACTOR, _ORDER = 0.9, 10.0, 0.2, 5
+
+
+def _next_step(dt: float, ratio: float) -> float:
+    """torchdiffeq's ``_optimal_step_size`` for dopri5."""
+    if ratio == 0.0:
+        return dt * _IFACTOR
+    dfactor = 1.0 if ratio < 1.0 else _DFACTOR
+    return dt * min(_IFACTOR, max(_SAFETY / ratio ** (1.0 / _ORDER), dfactor))
+
+
+# --------------------------------------------------------------------------- result
+@dataclass
+class Solution:
+    """The solution at the output times and the solver's counts.
+
+    Attributes
+    ----------
+    y: ``(T, *batch, D)`` -- the state at the output times (``y[0] = y0``).
+    nfe: right-hand-side evaluations (each one covers the whole batch).
+    n_accepted, n_rejected: steps taken.
+    peak: ``(T,)`` -- ``max |y[i]|`` over batch and state at each output time (NaN where ``y[i]``
+        has a NaN), taken while the rows are in cache, so callers can check for divergence
+        without another pass over ``y``.
+    """
+
+    y: Tensor
+    nfe: int
+    n_accepted: int
+    n_rejected: int
+    peak: Tensor
+
+
+class _Tables:
+    """The tableau as tensors of one dtype and device (cached)."""
+
+    _cache: dict = {}
+
+    def __init__(self, dtype, device):
+        kw = dict(dtype=dtype, device=device)
+        self.beta = [torch.tensor(row, **kw) for row in _BETA]
+        self.error = torch.tensor(_ERROR, **kw)
+        self.Q = torch.tensor(_Q, **kw)
+
+    @classmethod
+    def get(cls, dtype, device) -> "_Tables":
+        key = (dtype, str(device))
+        if key not in cls._cache:
+            cls._cache[key] = cls(dtype, device)
+        return cls._cache[key]
+
+
+def _rms(v: Tensor) -> float:
+    return float(torch.linalg.vector_norm(v)) / math.sqrt(max(v.numel(), 1))
+
+
+def _initial_step(func, t0: float, y0: Tensor, f0: Tensor, rtol: float, atol: float, time) -> float:
+    """torchdiffeq's ``_select_initial_step`` (order 4 for dopri5); calls ``func`` once."""
+    scale = y0.abs() * rtol + atol
+    d0 = _rms(y0 / scale)
+    d1 = _rms(f0 / scale)
+    h0 = 1e-6 if d0 < 1e-5 or d1 < 1e-5 else 0.01 * d0 / d1
+    f1 = func(time(t0 + h0), y0 + f0 * h0)
+    d2 = _rms((f1 - f0) / scale) / h0
+    if d1 <= 1e-15 and d2 <= 1e-15:
+        h1 = max(1e-6, h0 * 1e-3)
+    else:
+        h1 = (0.01 / max(d1, d2)) ** (1.0 / (_ORDER))
+    return min(100 * h0, h1)
+
+
+# ----------------------------------------------------------------------- the steps
+def _step_eager(func, t0: float, dt: float, y0: Tensor, Kt: list, rows: list, tab: _Tables, time, shape):
+    """One step on the stage buffer ``K`` ``(7, n)``: ``rows[i] = K[i]``, ``Kt[i] = K[:i].t()``.
+
+    ``K[0]`` holds ``f(t0, y0)`` on entry. Stage ``i`` is ``y_i = y0 + dt K[:i]^T beta_i``
+    (one ``addmv``) and ``K[i] = f(t_i, y_i)``. Returns ``y1 = y_6`` ``(n,)``, the 5th-order
+    solution; on return ``K[6] = f(t1, y1)`` (first same as last).
+    """
+    t1 = t0 + dt
+    y_i = y0
+    for i in range(1, 7):
+        a = _ALPHA[i - 1]
+        t_i = time(t1, before=True) if a == 1.0 else time(t0 + a * dt)
+        y_i = torch.addmv(y0, Kt[i], tab.beta[i - 1], alpha=dt)
+        rows[i].copy_(func(t_i, y_i.view(shape)).reshape(-1))
+    return y_i
+
+
+def _error_ratio_eager(y0: Tensor, y1: Tensor, K: Tensor, dt: float, rtol: float, atol: float, tab: _Tables) -> float:
+    tol = torch.maximum(y0.abs(), y1.abs()).mul_(rtol).add_(atol)
+    err = torch.mv(K.t(), tab.error).div_(tol)
+    return abs(dt) * _rms(err)
+
+
+def _step_functional(func, t0: Tensor, dt: Tensor, y0: Tensor, f0: Tensor, rtol: float, atol: float):
+    """The same step without buffers, for ``torch.compile``: ``(y1, K (7, n), ratio (0-dim))``.
+
+    ``t0`` and ``dt`` are 0-dim tensors, so one compiled graph serves every step.
+    """
+    shape = y0.shape
+    t1 = t0 + dt
+    ks = [f0]
+    y_i = y0
+    for i in range(1, 7):
+        a = _ALPHA[i - 1]
+        t_i = torch.nextafter(t1, t1 - 1.0) if a == 1.0 else t0 + dt * a
+        incr = None
+        for c, k in zip(_BETA[i - 1], ks):
+            if c != 0.0:
+                incr = k * c if incr is None else incr + k * c
+        y_i = y0 + incr * dt
+        ks.append(func(t_i, y_i))
+    err = None
+    for c, k in zip(_ERROR, ks):
+        if c != 0.0:
+            err = k * c if err is None else err + k * c
+    tol = torch.maximum(y0.abs(), y_i.abs()) * rtol + atol
+    ratio = (err * dt / tol).pow(2).mean().sqrt()
+    K = torch.stack([k.reshape(-1) for k in ks])
+    return y_i.reshape(shape), K, ratio
+
+
+def _call(func, t: Tensor, y: Tensor) -> Tensor:
+    return func(t, y)
+
+
+_COMPILED: dict = {}
+
+
+def _compiled(name: str):
+    r"""``torch.compile``\ d step or right-hand side, built once per process.
+
+    The C++ wrapper keeps the per-call overhead to a few microseconds; inductor's on-disk
+    cache makes a later process compile in seconds instead of tens of seconds.
+    """
+    if name not in _COMPILED:
+        fn = {"step": _step_functional, "rhs": _call}[name]
+        _COMPILED[name] = torch.compile(fn, dynamic=None, options={"cpp_wrapper": True})
+    return _COMPILED[name]
+
+
+# ------------------------------------------------------------------------- solve
+def dopri5(
+    func: Callable[[Tensor, Tensor], Tensor],
+    y0: Tensor,
+    t: Tensor,
+    *,
+    rtol: float = 1e-7,
+    atol: float = 1e-9,
+    first_step: float | None = None,
+    compile: bool = False,
+    max_steps: int = 2**31 - 1,
+    out: Tensor | None = None,
+) -> Solution:
+    r"""Solve :math:`y' = f(t, y)` with Dormand--Prince 5(4) and return ``y`` at the times ``t``.
+
+    Parameters
+    ----------
+    func:
+        The right-hand side ``func(t, y) -> dy/dt``: ``t`` a 0-dim tensor of ``y``'s dtype,
+        ``y`` and the result ``(*batch, D)``. It must be pure (it is called on rejected steps).
+    y0:
+        Initial state ``(*batch, D)`` at ``t[0]``; dtype and device follow it.
+    t:
+        Output times ``(T,)``, strictly increasing.
+    rtol, atol:
+        Tolerances of the error norm (module docstring).
+    first_step:
+        Initial step; default: torchdiffeq's selection (one extra evaluation).
+    compile:
+        Run each step as one ``torch.compile``\ d graph (compiled on first use per shape;
+        pays off for long or batched solves).
+    max_steps:
+        Steps (accepted and rejected) allowed before giving up.
+    out:
+        Optional buffer ``(T, *batch, D)`` for the result (reused across calls by
+        :func:`~mann_torch.simulate`, so big batches do not page-fault fresh memory).
+
+    Returns
+    -------
+    Solution
+        ``y`` ``(T, *batch, D)`` and the evaluation and step counts.
+
+    Raises
+    ------
+    ValueError
+        If ``t`` is not increasing or ``y0`` requires grad.
+    RuntimeError
+        If the error ratio becomes non-finite, the step size underflows or ``max_steps`` is exceeded.
+    """
+    if torch.is_grad_enabled() and y0.requires_grad:
+        raise ValueError("dopri5: the fast solver is not differentiable; y0 requires grad (use torchdiffeq)")
+    ts = np.asarray(t.detach().reshape(-1).cpu().numpy(), dtype=np.float64)
+    if ts.size < 1 or np.any(np.diff(ts) <= 0):
+        raise ValueError(f"dopri5: expected strictly increasing output times, got {ts[:5]}...")
+    want = (len(ts),) + tuple(y0.shape)
+    if out is None:
+        out = y0.new_empty(want)
+    elif tuple(out.shape) != want or out.dtype != y0.dtype or out.device != y0.device or not out.is_contiguous():
+        raise ValueError(f"dopri5: out must be a contiguous {y0.dtype} tensor of shape {want} on {y0.device}, "
+                         f"got {out.dtype} {tuple(out.shape)} on {out.device}")
+    peak = y0.new_empty(len(ts))
+    with torch.inference_mode():
+        sol = _solve(func, y0, ts, float(rtol), float(atol), first_step, bool(compile), int(max_steps), out, peak)
+    return Solution(out, *sol, peak)
+
+
+_ROWWISE_PEAKS = 4096  # state entries from which the output peaks are taken step by step
+
+
+def _peaks(rows: Tensor, into: Tensor) -> None:
+    """``into[i] = max |rows[i]|`` (NaN-propagating) without an ``abs`` temporary."""
+    torch.maximum(rows.amax(1), rows.amin(1).neg_(), out=into)
+
+
+def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_step, compile: bool, max_steps: int,
+           out_shaped: Tensor, peak: Tensor):
+    """Fill ``out_shaped`` ``(T, *batch, D)`` and ``peak`` ``(T,)``; return ``(nfe, accepted, rejected)``."""
+    dtype, device, shape = y0.dtype, y0.device, y0.shape
+    n, T = y0.numel(), len(ts)
+    tab = _Tables.get(dtype, device)
+    Q = np.asarray(_Q)
+
+    def time(v: float, before: bool = False) -> Tensor:
+        """``v`` as a 0-dim tensor of the state's dtype (``before``: one ulp below, as torchdiffeq's PREV)."""
+        if before and dtype == torch.float64:
+            v = math.nextafter(v, -math.inf)
+        tv = torch.scalar_tensor(v, dtype=dtype, device=device)
+        return torch.nextafter(tv, tv - 1) if before and dtype != torch.float64 else tv
+
+    if compile:
+        step, crhs = _compiled("step"), _compiled("rhs")
+        rhs = lambda tt, yy: crhs(func, tt, yy.view(shape)).reshape(-1)  # noqa: E731
+    else:
+        rhs = lambda tt, yy: func(tt, yy.view(shape)).reshape(-1)  # noqa: E731
+    out = out_shaped.view(T, n)
+    y = y0.reshape(-1).clone()
+    out[0] = y
+    # peaks row by row while the rows are in cache (big states), or in one pass at the end (small ones)
+    rowwise = n >= _ROWWISE_PEAKS
+    _peaks(out[:1], peak[:1])
+    t0 = float(ts[0])
+    f0 = rhs(time(t0), y)
+    nfe = 1
+    if first_step is None:
+        dt = _initial_step(rhs, t0, y, f0, rtol, atol, time)
+        nfe += 1
+    else:
+        dt = float(first_step)
+    if T == 1:
+        return nfe, 0, 0
+    if not compile:
+        K = y0.new_empty((7, n))
+        Kt = [None] + [K[:i].t() for i in range(1, 7)]
+        rows = list(K.unbind(0))
+        rows[0].copy_(f0)
+
+    j, accepted, rejected = 1, 0, 0
+    with contextlib.ExitStack() as stack:
+        while j < T:
+            if accepted + rejected >= max_steps:
+                raise RuntimeError(f"dopri5: max_steps={max_steps} exceeded at t = {t0:g}")
+            if not (t0 + dt > t0):
+                raise RuntimeError(f"dopri5: step size underflow (dt = {dt:g}) at t = {t0:g}")
+            if compile:
+                y1, K, ratio_t = step(func, time(t0), time(dt), y.view(shape), f0.view(shape), rtol, atol)
+                y1 = y1.view(-1)
+                ratio = float(ratio_t)
+                if accepted + rejected == 0:
+                    # The first call ran the compiled graph's full guards; the rest of this loop
+                    # calls it with the same function, shapes, dtypes and tolerances, so only the
+                    # guards that tell cache entries apart are needed.
+                    stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
+            else:
+                y1 = _step_eager(func, t0, dt, y, Kt, rows, tab, time, shape)
+                ratio = _error_ratio_eager(y, y1, K, dt, rtol, atol, tab)
+            nfe += 6
+            if math.isnan(ratio):
+                raise RuntimeError(f"dopri5: non-finite error estimate in the step from t = {t0:g} (dt = {dt:g})")
+            t1 = t0 + dt
+            if ratio <= 1.0:
+                accepted += 1
+                j1 = j
+                while j1 < T and ts[j1] <= t1:
+                    j1 += 1
+                if j1 > j:
+                    x = (ts[j:j1] - t0) / (t1 - t0)  # torchdiffeq's normalisation (t1 - t0 may differ from dt by an ulp)
+                    P = torch.from_numpy(np.stack([x, x * x, x * x * x, x * x * x * x], axis=-1) @ Q)
+                    torch.addmm(y, P.to(dtype=dtype, device=device), K, alpha=dt, out=out[j:j1])
+                    if rowwise:
+                        _peaks(out[j:j1], peak[j:j1])
+                    j = j1
+                y = y1
+                if compile:
+                    f0 = K[6]
+                else:
+                    rows[0].copy_(rows[6])
+                t0 = t1
+            else:
+                rejected += 1
+            dt = _next_step(dt, ratio)
+    if not rowwise:
+        _peaks(out, peak)
+    return nfe, accepted, rejected

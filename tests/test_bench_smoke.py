@@ -1,0 +1,34 @@
+"""Smoke test of ``mann-torch bench --quick``: it runs and reports the documented fields (no timing asserts)."""
+
+import json
+
+import pytest
+
+from mann_torch import bench
+
+
+def test_quick_json_has_the_documented_fields(capsys):
+    status = bench.main(["--quick", "--json", "--horizon", "0.5", "--batches", "1,4"])
+    assert status == 0
+    out = json.loads(capsys.readouterr().out)
+    solo = out["solo"]
+    for key in ("torch_s", "scipy_s", "ratio", "ratio_no_compile", "nfe", "us_per_eval", "scipy_nfe"):
+        assert isinstance(solo[key], (int, float)) and solo[key] > 0, key
+    assert set(solo["variants"]) == {"torchdiffeq", "fast"}  # --quick does not compile
+    assert solo["variants"]["fast"]["max_abs_e1_minus_scipy"] < 1e-6  # same weights, same answer
+    assert [row["B"] for row in out["batch"]] == [1, 4]
+    for row in out["batch"]:
+        for key in ("total_s", "per_run_s", "us_per_plant_eval", "peak_memory_bytes"):
+            assert row[key] >= 0, key
+    assert out["scaling"]["points"] and "exponent" in out["scaling"]
+    assert out["compile"] == {"enabled": False}
+    table = bench.format_table(out)
+    assert "(a) one 0.5 s scenario-1 MANN run" in table and "(c) cost per evaluation" in table
+
+
+def test_bad_arguments_exit_nonzero(capsys):
+    with pytest.raises(SystemExit) as info:
+        bench.main(["--quick", "--no-such-option"])
+    assert info.value.code == 2
+    assert bench.main(["--quick", "--device", "no-such-device"]) == 2
+    assert "no-such-device" in capsys.readouterr().err

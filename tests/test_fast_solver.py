@@ -1,0 +1,174 @@
+"""The fast Dormand--Prince path (mann_torch.solvers, simulate(solver="fast")) against torchdiffeq."""
+
+import math
+
+import pytest
+import torch
+from torchdiffeq import odeint
+
+import mann_torch as mt
+from mann_torch import ConfigError, SimulationError
+from mann_torch import network as net
+from mann_torch.closed_loop import IntervalField
+from mann_torch.solvers import dopri5
+from helpers import paper_loop, three_scenarios_batched
+
+STEP_FOR_STEP_TOL = 1e-12  # same steps, stages summed in another order: rounding only
+SCENARIO_TOL = 1e-7  # long runs with abrupt changes: differences grow to the solver-tolerance scale
+RTOL, ATOL = 1e-8, 1e-10
+
+
+class _Counted(torch.nn.Module):
+    def __init__(self, f):
+        super().__init__()
+        self.f, self.calls = f, 0
+
+    def forward(self, t, y):
+        self.calls += 1
+        return self.f(t, y)
+
+
+def _paper_field(batch=()):
+    loop = paper_loop(1, "mann") if not batch else mt.ClosedLoop(
+        mt.paper_plant(), mt.BacksteppingMANN(2, seed=3, batch_shape=batch), mt.Constant(0.1), mt.paper_scenario(1))
+    iv = loop.changes.intervals(0.0, 30.0, 2)[0]
+    return loop, IntervalField(loop, iv.scale, iv.offset)
+
+
+@pytest.mark.parametrize("batch", [(), (4,)])
+def test_dopri5_takes_torchdiffeqs_steps(batch):
+    loop, field = _paper_field(batch)
+    y0 = loop.initial_state(torch.zeros(2))
+    t = torch.linspace(0.0, 1.0, 41)
+    counted = _Counted(field)
+    ref = odeint(counted, y0, t, rtol=RTOL, atol=ATOL, method="dopri5")
+    sol = dopri5(field, y0, t, rtol=RTOL, atol=ATOL)
+    assert sol.nfe == counted.calls
+    assert sol.y.shape == ref.shape == (41,) + batch + (loop.state_size,)
+    assert (sol.y - ref).abs().max() < STEP_FOR_STEP_TOL
+    assert sol.n_rejected > 0  # the start of the run exercises the rejection branch
+
+
+def test_dopri5_with_a_first_step_and_float32():
+    def f(t, y):
+        return torch.stack([y[..., 1], -y[..., 0] - 0.1 * y[..., 1] + torch.sin(t) + 0 * y[..., 0]], -1)
+
+    for dtype, tol in ((torch.float64, 1e-13), (torch.float32, 1e-5)):
+        y0 = torch.tensor([[1.0, 0.0], [0.5, -0.3]], dtype=dtype)
+        t = torch.linspace(0.0, 3.0, 7, dtype=dtype)
+        ref = odeint(f, y0, t, rtol=1e-6, atol=1e-8, method="dopri5", options={"first_step": 0.05})
+        sol = dopri5(f, y0, t, rtol=1e-6, atol=1e-8, first_step=0.05)
+        assert sol.y.dtype == dtype
+        assert (sol.y - ref).abs().max() < tol
+
+
+def test_dopri5_linear_system_closed_form():
+    """y' = A y for a batch of A: the global error stays at the tolerance scale."""
+    A = torch.tensor([[[0.0, 1.0], [-4.0, -0.2]], [[-1.0, 0.0], [0.0, -3.0]]])
+    y0 = torch.tensor([[1.0, 0.0], [2.0, -1.0]])
+    t = torch.linspace(0.0, 2.0, 21)
+    sol = dopri5(lambda t, y: (A @ y.unsqueeze(-1)).squeeze(-1), y0, t, rtol=1e-10, atol=1e-12)
+    exact = torch.stack([(torch.linalg.matrix_exp(A * tk) @ y0.unsqueeze(-1)).squeeze(-1) for tk in t])
+    assert (sol.y - exact).abs().max() < 1e-8
+
+
+def test_simulate_fast_reproduces_torchdiffeq_scenario1():
+    """The whole 30 s paper scenario 1 (segments, three changes): fast solver vs torchdiffeq."""
+    ref = mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, 30.0), record="minimal")
+    fast = mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, 30.0), record="minimal", solver="fast")
+    assert abs(fast.nfe - ref.nfe) <= 0.02 * ref.nfe
+    assert (fast.e[:, 0] - ref.e[:, 0]).abs().max() < SCENARIO_TOL
+    assert (fast.x - ref.x).abs().max() < SCENARIO_TOL
+    assert fast.solver["solver"] == "fast" and ref.solver["solver"] == "torchdiffeq"
+
+
+@pytest.mark.parametrize("record", ["default", "full"])
+def test_simulate_fast_batched_through_changes(record):
+    """Three scenarios as one batch across the changes at t = 5 and 10, every recorded signal.
+
+    12 segments share one reused output buffer, so a recorded signal that aliased it would
+    hold the last segment's values and fail here.
+    """
+    kw = dict(record=record, dt_out=0.05)
+    ref = mt.simulate(paper_loop(three_scenarios_batched(), "mann"), torch.zeros(2), (0.0, 12.0), **kw)
+    fast = mt.simulate(paper_loop(three_scenarios_batched(), "mann"), torch.zeros(2), (0.0, 12.0), solver="fast", **kw)
+    assert fast.batch_shape == (3,)
+    for name in ("x", "e", "u", "K", "h_hat", "W_hat_norm", "V_hat_norm", "mu_norm", "final_state"):
+        a, b = getattr(fast, name), getattr(ref, name)
+        assert (a - b).abs().max() < SCENARIO_TOL * max(1.0, float(b.abs().max())), name
+    for k in range(2):
+        assert (fast.q[k] - ref.q[k]).abs().max() < SCENARIO_TOL
+    if record == "full":
+        assert (fast.state - ref.state).abs().max() < SCENARIO_TOL
+        assert (fast.V_hat[1] - ref.V_hat[1]).abs().max() < SCENARIO_TOL
+
+
+def test_fast_solver_divergence_keeps_the_partial_trajectory():
+    plant = mt.StrictFeedbackPlant([lambda x: x[..., 0] ** 3 + 1.0], [lambda x: 1 + 0 * x[..., 0]], [lambda x: 1 + 0 * x[..., 0]])
+    loop = mt.ClosedLoop(plant, mt.BacksteppingMANN(1, K=1.0, memory="off"), mt.Constant(0.1),
+                         mt.ChangeSchedule([mt.Change(0.3, "scale", 1e6)]))
+    with pytest.raises(SimulationError) as info:
+        mt.simulate(loop, torch.tensor([0.5]), (0.0, 2.0), max_abs_state=1e6, solver="fast")
+    traj = info.value.trajectory
+    assert traj is not None and not traj.complete
+    assert float(traj.t[-1]) >= 0.3 - 1e-12 and torch.isfinite(traj.x).all()
+
+
+def test_hot_path_uses_the_checked_sigma_prime(monkeypatch):
+    """A wrong sigma' in network.py changes the right-hand side that the solvers integrate."""
+    loop, field = _paper_field()
+    y = loop.initial_state(torch.zeros(2)) + 0.01
+    t = torch.tensor(0.0)
+    ref = field(t, y)
+    monkeypatch.setattr(net, "sigma_prime_diag", lambda q: q + q**2)
+    assert (field(t, y) - ref).abs().max() > 1e-6
+
+
+@pytest.mark.parametrize("kwargs, key", [
+    (dict(solver="scipy"), "solver"), (dict(solver="fast", method="rk4", step_size=0.01), "method"),
+    (dict(compile=True), "compile"), (dict(solver="fast", compile="yes"), "compile"),
+])
+def test_bad_solver_options(kwargs, key):
+    loop = paper_loop(1, "mann")
+    with pytest.raises(ConfigError) as info:
+        mt.simulate(loop, torch.zeros(2), (0.0, 0.1), **kwargs)
+    assert info.value.key == key
+
+
+def test_dopri5_bad_inputs():
+    f = lambda t, y: -y  # noqa: E731
+    with pytest.raises(ValueError, match="increasing"):
+        dopri5(f, torch.ones(2), torch.tensor([0.0, 1.0, 0.5]))
+    with pytest.raises(ValueError, match="differentiable"):
+        dopri5(f, torch.ones(2, requires_grad=True), torch.tensor([0.0, 1.0]))
+    with pytest.raises(ValueError, match="out must be"):
+        dopri5(f, torch.ones(2), torch.tensor([0.0, 1.0]), out=torch.empty(3, 2))
+    with pytest.raises(RuntimeError, match="non-finite"):
+        dopri5(lambda t, y: y * float("nan"), torch.ones(2), torch.tensor([0.0, 1.0]), first_step=0.1)
+    sol = dopri5(f, torch.ones(2), torch.tensor([0.0, 1.0]))
+    assert math.isclose(float(sol.y[-1, 0]), math.exp(-1.0), rel_tol=1e-6)
+
+
+def test_allocator_tuning_runs_in_a_fresh_process():
+    """mann_torch.allocator changes the whole process, so it is exercised in a child process."""
+    import subprocess
+    import sys
+
+    code = ("from mann_torch.allocator import retain_freed_memory as r; import torch; ok = r(); "
+            "x = torch.ones(8_000_000); del x; print(ok, float(torch.ones(3).sum()))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() in (["True", "3.0"], ["False", "3.0"])
+
+
+@pytest.mark.slow
+def test_compiled_step_reproduces_eager_and_torchdiffeq():
+    """compile=True (one torch.compile'd graph per step; compiling takes tens of seconds cold)."""
+    loop = mt.ClosedLoop(mt.paper_plant(1), mt.BacksteppingMANN(1, N=2, batch_shape=(2,)), mt.Constant(0.1),
+                         mt.ChangeSchedule([mt.Change(0.5, "scale", 20.0)]))
+    comp = mt.simulate(loop, torch.zeros(1), (0.0, 1.0), solver="fast", compile=True)
+    eager = mt.simulate(loop, torch.zeros(1), (0.0, 1.0), solver="fast")
+    ref = mt.simulate(loop, torch.zeros(1), (0.0, 1.0))
+    assert comp.nfe == eager.nfe == ref.nfe
+    assert (comp.x - eager.x).abs().max() < STEP_FOR_STEP_TOL
+    assert (comp.x - ref.x).abs().max() < STEP_FOR_STEP_TOL

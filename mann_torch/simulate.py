@@ -335,6 +335,10 @@ def simulate(
                     peak = None
             except Exception as exc:  # noqa: BLE001 - reported as a SimulationError with the partial result
                 counter_total += field.calls
+                if isinstance(exc, BudgetExceeded) or (solver == "fast" and "max_steps" in str(exc)):
+                    fail(f"the solve needed more than max_nfe={max_nfe} right-hand-side evaluations; it stopped in "
+                         f"[{float(t_seg[0]):g}, {float(t_seg[-1]):g}] s (stiff or runaway?)",
+                         t_interval=(float(t_seg[0]), float(t_seg[-1])))
                 fail(f"the solver failed in [{float(t_seg[0]):g}, {float(t_seg[-1]):g}] s ({type(exc).__name__}: {exc}); "
                      f"the state was finite at t = {float(t_seg[0]):g}", t_interval=(float(t_seg[0]), float(t_seg[-1])))
             bad = _first_bad(loop, t_seg, Y, max_abs_state, peak)

@@ -176,3 +176,15 @@ def test_nonfinite_state_names_time_and_component():
     assert info.value.t_bad is not None and 0.5 < info.value.t_bad <= 1.0
     assert info.value.component == "x[0]"
     assert float(info.value.trajectory.t[-1]) < info.value.t_bad
+
+
+@pytest.mark.parametrize("solver", ["torchdiffeq", "fast"])
+def test_evaluation_budget_stops_a_crawling_solve(solver):
+    """max_nfe turns a solve that would crawl on into a SimulationError that keeps what was solved."""
+    loop = mt.ClosedLoop(mt.paper_plant(), mt.BacksteppingMANN(2), mt.Constant(0.1))
+    with pytest.raises(SimulationError, match="max_nfe") as info:
+        mt.simulate(loop, torch.zeros(2), (0.0, 5.0), max_nfe=400, solver=solver, max_segment=0.1)
+    traj = info.value.trajectory
+    assert traj is not None and not traj.complete and float(traj.t[-1]) > 0
+    with pytest.raises(ConfigError, match="max_nfe"):
+        mt.simulate(loop, torch.zeros(2), (0.0, 1.0), max_nfe=0)

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
+from ._util import check_int as _check_int
 from .errors import ConfigError
 from .trajectory import Trajectory
 
@@ -452,8 +453,3 @@ def _check_real(v, arg: str, *, minimum: float | None = None) -> float:
         raise ConfigError(f"{arg}: expected a value >= {minimum:g}, got {v!r}", key=arg)
     return float(v)
 
-
-def _check_int(v, arg: str, *, minimum: int) -> int:
-    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < minimum:
-        raise ConfigError(f"{arg}: expected an integer >= {minimum}, got {v!r}", key=arg)
-    return int(v)

@@ -33,6 +33,7 @@ from tensorboard.compat.proto.summary_pb2 import Summary
 from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams as _hparams_summaries
 
+from ._util import check_int as _check_int
 from .errors import ConfigError
 from .trajectory import Trajectory
 
@@ -373,11 +374,6 @@ def _check_per_controller(value, trajs, arg: str) -> dict[str, Mapping]:
             raise ConfigError(f"{arg}[{name!r}]: expected a mapping, got {type(v).__name__}", key=arg)
     return dict(value)
 
-
-def _check_int(value, arg: str, *, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
-        raise ConfigError(f"{arg}: expected an integer >= {minimum}, got {value!r}", key=arg)
-    return int(value)
 
 
 def _scalar(v):

@@ -35,3 +35,16 @@ def third_order_plant() -> mt.StrictFeedbackPlant:
     from experiments.example_plants import third_order
 
     return third_order()
+
+
+def short_run(memory="dynamic", c_w=0.75, changes=((1.0, 20.0),), T=2.0):
+    """A short scenario-like run (unbatched, float64) for the TensorBoard and figure tests."""
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        ctrl = mt.BacksteppingMANN(2, memory=memory, c_w=c_w, seed=0)
+        sched = mt.ChangeSchedule([mt.Change(t, "scale", v) for t, v in changes])
+        loop = mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Constant(0.1), sched)
+        return mt.simulate(loop, torch.zeros(2), (0.0, T), rtol=1e-6, atol=1e-8)
+    finally:
+        torch.set_default_dtype(old)

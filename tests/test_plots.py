@@ -9,6 +9,7 @@ import torch
 from matplotlib.image import imread
 
 import mann_torch as mt
+from helpers import short_run
 from mann_torch.plots import _default_windows, plot_error_log, plot_memory, plot_response
 
 C_W = 0.75
@@ -18,16 +19,7 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 def _traj(memory="dynamic", c_w=C_W, T=2.0):
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    try:
-        ctrl = mt.BacksteppingMANN(2, memory=memory, c_w=c_w, seed=0)
-        sched = mt.ChangeSchedule([mt.Change(CHANGES[0], "scale", 20.0), mt.Change(CHANGES[1], "scale", 2.0),
-                                   mt.Change(CHANGES[2], "scale", 1 / 40)])
-        loop = mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Constant(0.1), sched)
-        return mt.simulate(loop, torch.zeros(2), (0.0, T), rtol=1e-6, atol=1e-8)
-    finally:
-        torch.set_default_dtype(old)
+    return short_run(memory, c_w, ((CHANGES[0], 20.0), (CHANGES[1], 2.0), (CHANGES[2], 1 / 40)), T)
 
 
 @pytest.fixture(scope="module")

@@ -15,6 +15,7 @@ from tensorboard.plugins.custom_scalar import metadata as cs_metadata
 from tensorboard.plugins.hparams import plugin_data_pb2
 
 import mann_torch as mt
+from helpers import short_run
 from mann_torch.tensorboard import _subsample, write_tensorboard
 
 C_W = 0.75
@@ -25,15 +26,7 @@ N_HIDDEN = 6
 
 
 def _traj(memory="dynamic", c_w=C_W, T=2.0):
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    try:
-        ctrl = mt.BacksteppingMANN(2, memory=memory, c_w=c_w, seed=0)
-        loop = mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Constant(0.1),
-                             mt.ChangeSchedule([mt.Change(T_CHANGE, "scale", 20.0)]))
-        return mt.simulate(loop, torch.zeros(2), (0.0, T), rtol=1e-6, atol=1e-8)
-    finally:
-        torch.set_default_dtype(old)
+    return short_run(memory, c_w, ((T_CHANGE, 20.0),), T)
 
 
 @pytest.fixture(scope="module")

@@ -197,4 +197,7 @@ def _figures(cfg: ExperimentConfig, trajs: dict[str, Trajectory], fig_dir: Path,
             if traj.M_r and traj.M_r[0] is not None and cfg.controllers[name].memory == "dynamic":
                 c_w = cfg.constants_for(name)["c_w"]
                 if c_w > 0:
-                    plot_memory(traj, t_mem, fig_dir / f"memory_{name}.png", c_w=c_w)
+                    # the paper's bottom rows: q of the controllers without a written memory (c_w = 0, NN)
+                    compare = {k: v for k, v in trajs.items() if k != name and (cfg.controllers[k].memory == "off"
+                               or cfg.constants_for(k)["c_w"] == 0) and v.q and v.q[0] is not None}
+                    plot_memory(traj, t_mem, fig_dir / f"memory_{name}.png", c_w=c_w, compare=compare or None, label=name)

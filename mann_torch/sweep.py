@@ -15,8 +15,9 @@ A sweep config names a base experiment and the values to sweep, by dotted key:
 
 Every (point, controller) becomes one closed loop; loops of the same structure (same
 memory mode, N, n_s, plant form, change times, solver) are stacked and solved together
-as one batched solve. A group whose batched solve fails is re-solved point by point, so
-a diverging point is reported as failed without losing the others.
+as one batched solve. Groups larger than ``max_batch`` (default 4096)
+are split. A group whose batched solve fails is re-solved point by point, so a diverging
+point is reported as failed without losing the others.
 """
 
 from __future__ import annotations
@@ -60,6 +61,7 @@ class SweepConfig(_Strict):
     controllers: list[str] | None = None
     summary: SummarySpec = Field(default_factory=SummarySpec)
     out: str = "runs"
+    max_batch: int = Field(default=4096, ge=1)
 
     @model_validator(mode="after")
     def _check(self):
@@ -145,9 +147,12 @@ def run_sweep(sw: SweepConfig, points: list[SweepPoint], *, out_dir: str | Path 
         for name in p.cfg.controllers:
             loop, x0 = build_loop(p.cfg, name, base_dir=base_dir)
             jobs.append((p, name, loop, x0))
-    groups: dict[tuple, list] = {}
+    by_key: dict[tuple, list] = {}
     for job in jobs:
-        groups.setdefault(_structure_key(job[2], job[0].cfg), []).append(job)
+        by_key.setdefault(_structure_key(job[2], job[0].cfg), []).append(job)
+    # batches above max_batch are split: per-plant cost grows past ~8k plants (allocator page faults)
+    groups = {(key, i): members[i : i + sw.max_batch] for key, members in by_key.items()
+              for i in range(0, len(members), sw.max_batch)}
     run_dir = new_run_dir(out_dir if out_dir is not None else sw.out, sw.name)
     if raw_text is not None:
         atomic_write_text(run_dir / "sweep.yaml", raw_text)
@@ -260,8 +265,11 @@ def _summary_figure(path: Path, sw: SweepConfig, flat: list[dict]) -> None:
 def run_sweep_cli(args) -> int:
     import sys
 
+    from .allocator import retain_freed_memory
+
     path = Path(args.config)
     sw, points = load_sweep(path, args.overrides)
+    retain_freed_memory()  # an application entry point: keep freed memory for the big batched steps
     run_dir, rows = run_sweep(sw, points, out_dir=args.out, base_dir=path.resolve().parent,
                               progress=not args.no_progress, raw_text=path.read_text())
     sys.stdout.write((run_dir / "points.md").read_text())

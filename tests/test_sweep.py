@@ -64,6 +64,20 @@ def test_diverging_point_is_reported_without_losing_the_others(tmp_path):
     assert meta["groups"][0]["mode"].startswith("one by one")
 
 
+def test_large_groups_are_split_at_max_batch(tmp_path):
+    p = _write(tmp_path, {
+        "name": "split", "max_batch": 2, "set": {
+            "controllers": {"mann": {"memory": "dynamic"}}, "horizon": 0.2, "changes": [],
+            "solver": {"rtol": 1e-5, "atol": 1e-7}, "output": {"tensorboard": False, "figures": False}},
+        "grid": {"constants.K": [10.0, 20.0, 30.0]},
+    })
+    sw, points = load_sweep(p)
+    run_dir, rows = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False)
+    meta = json.loads((run_dir / "metrics.json").read_text())
+    assert [g["size"] for g in meta["groups"]] == [2, 1]
+    assert [r["status"] for r in rows] == ["ok"] * 3
+
+
 def test_sweep_cli_and_bad_sweep_config(tmp_path, capsys):
     p = _write(tmp_path, {"name": "x", "grid": {"constants.N": [-1]}})
     assert main(["sweep", str(p), "--out", str(tmp_path), "--no-progress"]) == 2

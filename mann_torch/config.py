@@ -26,7 +26,7 @@ __all__ = ["ExperimentConfig", "load_config", "parse_config", "apply_overrides",
 
 # -- YAML: a safe loader that reads 1e-3 as a float (YAML 1.1 needs a dot: "1.0e-3") ------------
 class _Loader(yaml.SafeLoader):
-    pass
+    """SafeLoader with a float resolver that also matches ``1e-3`` (set up below)."""
 
 
 _FLOAT = re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?

@@ -19,12 +19,10 @@ def as_tensor(value: Any, name: str, *, dtype=None, device=None, positive=False,
     A constant may be a Python number (a 0-dim tensor results) or a tensor whose shape
     broadcasts against the batch shape ``(*batch,)`` of the simulation.
     """
-    if isinstance(value, bool) or not isinstance(value, (numbers.Real, Tensor)) and not hasattr(value, "__array__"):
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{name}: expected a real number or a tensor, got {value!r}", key=name)
+    array_like = isinstance(value, (numbers.Real, Tensor, list, tuple)) or hasattr(value, "__array__")
+    if isinstance(value, bool) or not array_like:
+        raise ConfigError(f"{name}: expected a real number or a tensor, got {value!r}", key=name)
     t = torch.as_tensor(value, dtype=dtype or DEFAULT_DTYPE, device=device)
-    if t.is_floating_point() is False:
-        t = t.to(DEFAULT_DTYPE)
     if not torch.isfinite(t).all():
         raise ConfigError(f"{name}: expected finite values, got {value!r}", key=name)
     if positive and not (t > 0).all():

@@ -11,7 +11,6 @@ naming the dotted key, what was expected and what was received.
 from __future__ import annotations
 
 import copy
-import math
 import re
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
@@ -382,7 +381,3 @@ def dump_config(cfg: ExperimentConfig) -> str:
     data = cfg.model_dump(mode="json")
     data["controllers"] = {k: {kk: vv for kk, vv in v.items() if vv is not None} for k, v in data["controllers"].items()}
     return yaml.safe_dump(data, sort_keys=False)
-
-
-def is_finite_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)

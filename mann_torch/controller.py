@@ -29,7 +29,7 @@ from torch import Tensor, nn
 
 from ._util import DEFAULT_DTYPE, as_tensor, check_int
 from .errors import ConfigError
-from .layer import KnownFunction, MemoryAugmentedLayer, StepEval
+from .layer import KnownFunction, MemoryAugmentedLayer
 
 __all__ = ["BacksteppingMANN", "ControlEval", "input_sizes"]
 
@@ -52,7 +52,7 @@ def input_sizes(n: int, N: Sequence[int]) -> list[int]:
 class ControlEval(NamedTuple):
     """The controller's signals at one time (all batched ``(*b, ...)``).
 
-    e, x_d, K, h_hat, I_theta: ``(*b, n)`` (``x_d[..., 0] = y_d``); u: ``(*b,)``;
+    e, x_d, K, h_hat: ``(*b, n)`` (``x_d[..., 0] = y_d``); u: ``(*b,)``;
     steps: one :class:`~mann_torch.layer.StepEval` per network step (``None`` for known steps).
     """
 

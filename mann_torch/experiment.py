@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from .builders import build_loop
 from .config import ExperimentConfig, dump_config

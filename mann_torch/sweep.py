@@ -26,12 +26,12 @@ import csv
 import io
 import itertools
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from pydantic import Field, ValidationError, model_validator
 
 from .batching import stack_loops
@@ -184,7 +184,7 @@ def run_sweep(sw: SweepConfig, points: list[SweepPoint], *, out_dir: str | Path 
         timing.append({"group": gi + 1, "size": len(members), "mode": mode, "seconds": time.perf_counter() - t0})
         for (p, name, _, _), (tr, status) in zip(members, results):
             m = controller_metrics(p.cfg, tr, status)
-            rows.append({"point": p.index, "controller": name, **{f"{k}": v for k, v in p.values.items()},
+            rows.append({"point": p.index, "controller": name, **p.values,
                          "group": gi + 1, **m})
     rows.sort(key=lambda r: (r["point"], list(points[r["point"]].cfg.controllers).index(r["controller"])))
     _write_outputs(run_dir, sw, points, rows, timing)
@@ -263,8 +263,6 @@ def _summary_figure(path: Path, sw: SweepConfig, flat: list[dict]) -> None:
 
 
 def run_sweep_cli(args) -> int:
-    import sys
-
     from .allocator import retain_freed_memory
 
     path = Path(args.config)

@@ -5,7 +5,7 @@ Every time series is time-first, ``(T, *batch, ...)``, as ``odeint`` returns the
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -112,7 +112,3 @@ class Trajectory:
     def __repr__(self) -> str:
         return (f"Trajectory(T={len(self.t)}, batch={tuple(self.batch_shape)}, n={self.x.shape[-1]}, "
                 f"t=[{float(self.t[0]):g}, {float(self.t[-1]):g}], nfe={self.nfe}, complete={self.complete})")
-
-
-def _names():
-    return [f.name for f in fields(Trajectory)]

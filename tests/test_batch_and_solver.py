@@ -1,7 +1,6 @@
 """Batched equals looped; convergence order of a fixed-step solver; continuing a solve; dtype."""
 
 import numpy as np
-import pytest
 import torch
 
 import mann_torch as mt

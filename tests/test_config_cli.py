@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 import yaml
 
-from mann_torch import ConfigError
 from mann_torch.cli import main
 from mann_torch.config import apply_overrides, dump_config, load_config, parse_config, yaml_load
 

@@ -1,6 +1,5 @@
 """Every hand-coded derivative against autograd in float64, plus the mutation check."""
 
-import pytest
 import torch
 from torch.func import jacrev, jvp
 

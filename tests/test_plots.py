@@ -5,10 +5,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from matplotlib.image import imread
 
-import mann_torch as mt
 from helpers import short_run
 from mann_torch.plots import _default_windows, plot_error_log, plot_memory, plot_response
 

@@ -95,9 +95,11 @@ class StrictFeedbackPlant(nn.Module):
 
     @staticmethod
     def _xdot(x, u, f, g, f_scale, f_offset):
-        if f_scale is not None:
+        if f_scale is not None and f_offset is not None:
+            f = torch.addcmul(f_offset, f, f_scale)
+        elif f_scale is not None:
             f = f * f_scale
-        if f_offset is not None:
+        elif f_offset is not None:
             f = f + f_offset
         drive = torch.cat([x[..., 1:], u.unsqueeze(-1)], dim=-1)
         return torch.addcmul(f, g, drive)
@@ -161,16 +163,19 @@ class PaperPlant(StrictFeedbackPlant):
         self.n = n
         self.register_buffer("a", as_tensor(a, "a", dtype=dtype, device=device))
         self.register_buffer("b", as_tensor(b, "b", nonnegative=True, dtype=dtype, device=device))
+        # the constants 1 and 1/2 as 0-dim tensors (addcmul's first operand), so the hot path needs no ones_like
+        self.register_buffer("_one", torch.ones((), dtype=dtype, device=device), persistent=False)
+        self.register_buffer("_half", torch.full((), 0.5, dtype=dtype, device=device), persistent=False)
         idx = range(n)
         self._f = [lambda x, i=i: self.a * (-0.5 * x[..., i] + x[..., i] ** 2) for i in idx]
         self._g = [lambda x, i=i: 1.0 + self.b * x[..., i] ** 2 for i in idx]
         self._g_bar = self._g
 
     def f(self, x: Tensor) -> Tensor:
-        return torch.addcmul(x * -0.5, x, x) * col(self.a)
+        return torch.sub(x * x, x, alpha=0.5) * col(self.a)
 
     def g(self, x: Tensor) -> Tensor:
-        return torch.addcmul(torch.ones_like(x), x * x, col(self.b))
+        return torch.addcmul(self._one, x * x, col(self.b))
 
     def g_bar(self, x: Tensor) -> Tensor:
         return self.g(x)
@@ -178,15 +183,15 @@ class PaperPlant(StrictFeedbackPlant):
     def xdot(self, x: Tensor, u: Tensor, f_scale: Tensor | None = None, f_offset: Tensor | None = None) -> Tensor:
         """As :meth:`StrictFeedbackPlant.xdot`, sharing ``x * x`` between ``f`` and ``g``."""
         xx = x * x
-        f = (xx - x * 0.5) * col(self.a)
-        g = torch.addcmul(torch.ones_like(x), xx, col(self.b))
+        f = torch.sub(xx, x, alpha=0.5) * col(self.a)
+        g = torch.addcmul(self._one, xx, col(self.b))
         return self._xdot(x, u, f, g, f_scale, f_offset)
 
     def g_bar_theta_integral(self, x, k, e_k, x_kd):
         r""":math:`\int_0^1\theta(1 + b(\theta e + x_d)^2)d\theta = \tfrac12 + b(e^2/4 + 2 e x_d/3 + x_d^2/2)`."""
-        inner = torch.add(e_k * 0.25, x_kd, alpha=2.0 / 3.0)
-        quad = torch.addcmul(x_kd * x_kd * 0.5, e_k, inner)
-        return quad * self.b + 0.5
+        inner = torch.add(x_kd * (2.0 / 3.0), e_k, alpha=0.25)
+        quad = torch.addcmul(e_k * inner, x_kd, x_kd, value=0.5)
+        return torch.addcmul(self._half, quad, self.b)
 
     def batch_shape(self) -> torch.Size:
         return torch.broadcast_shapes(self.a.shape, self.b.shape)

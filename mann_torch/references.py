@@ -21,7 +21,13 @@ __all__ = ["Reference", "Constant", "Sinusoid", "SmoothStep"]
 
 
 class Reference(nn.Module, abc.ABC):
-    """Base class: subclasses implement :meth:`derivatives`."""
+    """Base class: subclasses implement :meth:`derivatives`.
+
+    ``time_invariant``: ``True`` if :meth:`derivatives` does not depend on ``t`` (solvers
+    may then evaluate it once per solve); subclasses that are constant may set it.
+    """
+
+    time_invariant: bool = False
 
     @abc.abstractmethod
     def derivatives(self, t: Tensor, order: int) -> Tensor:
@@ -48,6 +54,8 @@ class Reference(nn.Module, abc.ABC):
 
 class Constant(Reference):
     """``y_d(t) = value`` (the paper's ``y_d = 0.1``)."""
+
+    time_invariant = True
 
     def __init__(self, value=0.1, *, dtype=DEFAULT_DTYPE, device=None):
         super().__init__()

@@ -26,11 +26,13 @@ from .closed_loop import ClosedLoop, IntervalField
 from .errors import ConfigError, SimulationError
 from .layer import MemoryAugmentedLayer
 from .solvers import dopri5
+from .stacked import StackedField, stackable
 from .trajectory import RECORD_LEVELS, Trajectory
 
 __all__ = ["simulate", "output_times", "ADAPTIVE_METHODS", "FIXED_METHODS", "SOLVERS"]
 
 SOLVERS = ("torchdiffeq", "fast")
+RHS_CHOICES = ("auto", "reference", "stacked")
 ADAPTIVE_METHODS = ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun")
 FIXED_METHODS = ("euler", "midpoint", "heun3", "rk4", "explicit_adams", "implicit_adams")
 
@@ -179,6 +181,7 @@ def simulate(
     solver: str = "torchdiffeq",
     compile: bool = False,
     max_nfe: int | None = 100_000,
+    rhs: str = "auto",
     **kwargs,
 ) -> Trajectory:
     r"""Integrate the closed loop from ``x0`` and the modules' current weights over ``t_span``.
@@ -216,6 +219,13 @@ def simulate(
     compile:
         With ``solver="fast"``: run each step as one ``torch.compile``\ d graph. Compiling
         costs seconds (cached on disk and per process); it pays for long or batched solves.
+    rhs:
+        Which implementation of the right-hand side the solver calls: ``"reference"``
+        (:meth:`ClosedLoop.state_dot`, step by step as in the paper), ``"stacked"``
+        (:class:`~mann_torch.stacked.StackedField`: the same equations with the steps'
+        networks evaluated together, about half the kernels) or ``"auto"`` (default):
+        stacked for the uncompiled fast solver where the controller allows it (no
+        ``known_h`` step), else the reference. Both agree to rounding (tested).
 
     Returns
     -------
@@ -244,6 +254,11 @@ def simulate(
         raise ConfigError(f"compile: expected True or False, got {compile!r}", key="compile")
     if compile and solver != "fast":
         raise ConfigError("compile: only solver='fast' can be compiled (torchdiffeq runs eagerly)", key="compile")
+    if rhs not in RHS_CHOICES:
+        raise ConfigError(f"rhs: expected one of {RHS_CHOICES}, got {rhs!r}", key="rhs")
+    if rhs == "stacked" and stackable(loop) is not None:
+        raise ConfigError(f"rhs: 'stacked' cannot evaluate this controller: {stackable(loop)}", key="rhs")
+    stacked = rhs == "stacked" or (rhs == "auto" and solver == "fast" and not compile and stackable(loop) is None)
     try:
         t0, t1 = (float(v) for v in t_span)
     except (TypeError, ValueError):
@@ -274,7 +289,7 @@ def simulate(
     change_times = loop.changes.change_times(t0, t1)
     t_all = output_times(t0, t1, dt_out, change_times, dtype=dtype, device=device)
     meta = dict(change_times=change_times, solver=dict(method=method, rtol=rtol, atol=atol, step_size=step_size,
-                                                       solver=solver, compile=compile))
+                                                       solver=solver, compile=compile, rhs="stacked" if stacked else "reference"))
 
     # one check of the vector field up front (torchcde style), none in the hot path
     probe = loop.evaluate(t_all[0], y, intervals[0].scale, intervals[0].offset).state_dot
@@ -305,8 +320,8 @@ def simulate(
         if max_nfe is not None and max_nfe - counter_total <= 0:
             fail(f"the solve needed more than max_nfe={max_nfe} right-hand-side evaluations before t = {iv.t_start:g} s",
                  t_interval=(iv.t_start, iv.t_end))
-        field = _CountingField(IntervalField(loop, iv.scale, iv.offset),
-                               None if max_nfe is None else max_nfe - counter_total)
+        impl = StackedField(loop, iv.scale, iv.offset, y.shape[:-1]) if stacked else IntervalField(loop, iv.scale, iv.offset)
+        field = _CountingField(impl, None if max_nfe is None else max_nfe - counter_total)
         # segment boundaries at output times, at most max_segment apart
         bounds = [0]
         if max_segment is not None:

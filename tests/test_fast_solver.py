@@ -15,6 +15,7 @@ from helpers import paper_loop, three_scenarios_batched
 
 STEP_FOR_STEP_TOL = 1e-12  # same steps, stages summed in another order: rounding only
 SCENARIO_TOL = 1e-7  # long runs with abrupt changes: differences grow to the solver-tolerance scale
+X_TOL = 5e-7  # x over 30 s at rtol 1e-8: each solve is 1e-7 to 2.2e-7 from an rtol 1e-12 one
 RTOL, ATOL = 1e-8, 1e-10
 
 
@@ -73,12 +74,23 @@ def test_dopri5_linear_system_closed_form():
 
 
 def test_simulate_fast_reproduces_torchdiffeq_scenario1():
-    """The whole 30 s paper scenario 1 (segments, three changes): fast solver vs torchdiffeq."""
+    """The whole 30 s paper scenario 1 (segments, three changes): fast solver vs torchdiffeq.
+
+    Over 30 s with three abrupt changes, rounding differences (stages summed in another
+    order, the stacked right-hand side) change the step sequence, and the two solutions
+    differ by about their own global error. So: e_1 agrees to SCENARIO_TOL, and both paths
+    are as close to a tight-tolerance solve (rtol 1e-12) as each other, within X_TOL.
+    """
     ref = mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, 30.0), record="minimal")
     fast = mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, 30.0), record="minimal", solver="fast")
+    tight = mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, 30.0), record="minimal", solver="fast",
+                        rtol=1e-12, atol=1e-14)
+    assert fast.solver["rhs"] == "stacked" and ref.solver["rhs"] == "reference"
     assert abs(fast.nfe - ref.nfe) <= 0.02 * ref.nfe
     assert (fast.e[:, 0] - ref.e[:, 0]).abs().max() < SCENARIO_TOL
-    assert (fast.x - ref.x).abs().max() < SCENARIO_TOL
+    err_ref, err_fast = (ref.x - tight.x).abs().max(), (fast.x - tight.x).abs().max()
+    assert err_ref < X_TOL and err_fast < X_TOL
+    assert (fast.x - ref.x).abs().max() < X_TOL
     assert fast.solver["solver"] == "fast" and ref.solver["solver"] == "torchdiffeq"
 
 

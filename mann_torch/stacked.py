@@ -1,0 +1,261 @@
+r"""``StackedField``: the closed loop's right-hand side with the n steps' networks stacked.
+
+The reference right-hand side (:meth:`ClosedLoop.state_dot`) goes step by step in the
+order of the paper's equations and costs ~170 small kernels for the paper's 2nd-order
+example. At small batches each kernel costs a fixed 1--2 microseconds of dispatch, so the
+count is the cost. This module computes the same derivative with the work that does not
+depend on the recursion done once for all n steps:
+
+1. **gather** -- ``index_select`` copies every step's ``W_hat_k``, ``V_hat_k`` (zero-padded
+   to ``(P, N)``, ``P = m_n + 1``), ``mu_k`` and input ``x_e,k = [x_tilde_k; 1]``
+   (zero-padded to ``P``) out of ``[state | y_d | 1 | 0]``. The inputs ``x_tilde_k``
+   (eq. xk1d) hold only the state and the reference, never an earlier step's output, so
+   the n networks can all be evaluated before the recursion. The L = (batch size) x n
+   (plant, step) pairs are the batch of ``bmm``\ s: ``(L, 1, P) @ (L, P, N)`` and so on;
+2. **networks** -- eqs. nnoutput and memoryread and the gain norms of eqs. x2d/xk1d for all
+   steps at once; the zero padding adds exact zeros to every sum;
+3. **recursion** -- the backstepping recursion (eqs. x2d, xk1d, u), the only sequential
+   part: a few operations on ``(*batch,)`` tensors per step;
+4. **laws** -- eqs. nnupdate and memorywrite for all steps at once;
+5. **scatter** -- one ``index_select`` puts ``[x_dot | W_dot | V_dot | mu_dot]`` back in the
+   state layout of :class:`~mann_torch.ClosedLoop`.
+
+The formulas are those of :mod:`mann_torch.network` and :mod:`mann_torch.memory` (``sigma'``
+is :func:`mann_torch.network.sigma_prime_diag`, the autograd-checked one); only their
+arrangement differs, so results agree with the reference to rounding (tested). The
+constants (``K``, ``k_z``, ``C_w``, ``C_v``, ``kappa``, ``c_w``, a time-invariant
+reference) are read when the field is built, once per solve; a ``kappa`` or ``k_z`` that
+is zero drops its terms. About 90 kernels for the paper's example, against ~170: the
+uncompiled ``solver="fast"`` path of :func:`~mann_torch.simulate` uses it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from . import network as _net
+from .layer import MemoryAugmentedLayer
+
+__all__ = ["StackedField", "stackable"]
+
+
+def stackable(loop) -> str | None:
+    """``None`` if :class:`StackedField` can evaluate ``loop``, else the reason it cannot."""
+    steps = list(loop.controller.steps)
+    if not all(isinstance(st, MemoryAugmentedLayer) for st in steps):
+        return "a step has a known h_k (known_h)"
+    if len({(st.N, st.n_s, st.memory) for st in steps}) != 1:
+        return "the steps differ in N, n_s or memory"
+    return None
+
+
+class StackedField:
+    r"""``d state / dt`` of a :class:`~mann_torch.ClosedLoop` on one interval, steps stacked.
+
+    Computes what :class:`~mann_torch.closed_loop.IntervalField` computes -- same state
+    layout, same equations -- with the steps' networks evaluated together (module docstring).
+    A plain callable ``field(t, state)``, pure like the reference.
+
+    Parameters
+    ----------
+    loop: the closed loop; every step a :class:`~mann_torch.MemoryAugmentedLayer` with the
+        same ``N``, ``n_s`` and memory mode (see :func:`stackable`).
+    scale, offset: the interval's ``f`` map (``(*batch, n)`` or broadcastable).
+    batch_shape: the batch shape of the states it will be called with.
+
+    Raises
+    ------
+    ValueError
+        If the loop's structure cannot be stacked (the reason is named).
+    """
+
+    def __init__(self, loop, scale: Tensor, offset: Tensor, batch_shape=()):
+        why = stackable(loop)
+        if why is not None:
+            raise ValueError(f"StackedField: cannot stack this controller: {why}")
+        ctrl, plant, ref = loop.controller, loop.plant, loop.reference
+        steps = list(ctrl.steps)
+        n, N, n_s = loop.n, steps[0].N, steps[0].n_s
+        b = tuple(batch_shape)
+        B = math.prod(b)
+        self.n, self.N, self.n_s, self.b, self.B, self.L = n, N, n_s, b, B, B * n
+        self.memory = steps[0].memory
+        self.P = P = ctrl.m[-1] + 1
+        self.D = D = loop.state_size
+        self.solo = b == ()
+        self.scale, self.offset = scale, offset
+        self._g_bar, self._xdot, self._derivatives = plant.g_bar, plant.xdot, ref.derivatives
+        # the theta-integral of the gain: the plant's closed form if it has one, else the controller's quadrature
+        probe = torch.zeros((1, n), dtype=ctrl.K.dtype, device=ctrl.K.device)
+        if plant.g_bar_theta_integral(probe, 1, probe[..., 0], probe[..., 0]) is not None:
+            self._theta = plant.g_bar_theta_integral
+        else:
+            self._theta = lambda x, k, e_k, x_kd: ctrl.theta_integral(plant, x, k, e_k, x_kd)
+        dtype, device = ctrl.K.dtype, ctrl.K.device
+        self._build_indices(ctrl, steps, D, device)
+
+        # the reference: once per solve if it does not depend on t
+        self._pad = torch.tensor([1.0, 0.0], dtype=dtype, device=device)
+        self._tail = self._y_d0 = None
+        if ref.time_invariant:
+            self._tail, self._y_d0 = self._reference_tail(ref.derivatives(torch.zeros((), dtype=dtype, device=device), n))
+
+        # constants: a float where every (plant, step) shares one number, else (L, 1, 1) rows
+        self.K = self._plant_constant(ctrl.K)
+        self.K_rows = self._rows([ctrl.K] * n)
+        self.k_z = None if self.memory != "dynamic" or _is_zero(ctrl.k_z) else self._rows([ctrl.k_z] * n)
+        self.C_w = self._rows([st.C_w for st in steps])
+        self.C_v = self._rows([st.C_v for st in steps])
+        self.c_w = self._rows([st.c_w for st in steps])
+        kappa = [st.kappa for st in steps]
+        self.kappa_W = None if all(_is_zero(k) for k in kappa) else self._rows([st.C_w * st.kappa for st in steps], True)
+        self.kappa_V = None if self.kappa_W is None else self._rows([st.C_v * st.kappa for st in steps], True)
+
+    # -- construction helpers ----------------------------------------------------------
+    def _build_indices(self, ctrl, steps, D: int, device) -> None:
+        n, N, n_s, P = self.n, self.N, self.n_s, self.P
+        one, zero = D + n + 1, D + n + 2  # positions in the gather source [state | y_d | 1 | 0]
+        z0, mu0 = n, n + ctrl.n_Z
+        dynamic = self.memory == "dynamic"
+        Wn, Wb, V, M, MT, X = [], [], [], [], [], []
+        for k, st in enumerate(steps, start=1):
+            a, bV, _ = ctrl._z_slices[k - 1]
+            Wn += [z0 + a + i for i in range(N)]
+            Wb.append(z0 + a + N)
+            V += [z0 + bV + r * N + c if r <= st.m else zero for r in range(P) for c in range(N)]
+            if dynamic:
+                m0 = mu0 + ctrl._mu_slices[k - 1][0]
+                M += [m0 + i * n_s + j for i in range(N) for j in range(n_s)]
+                MT += [m0 + i * n_s + j for j in range(n_s) for i in range(N)]
+            # x_tilde_k = [x_1..x_k, y_d..y_d^(k), Z_1..Z_{k-1}] (eq. xk1d), then the bias input
+            xe = list(range(k)) + [D + j for j in range(k + 1)] + [z0 + j for j in range(a)] + [one]
+            if len(xe) != st.m + 1:
+                raise AssertionError(f"StackedField: step {k} input of size {len(xe) - 1}, expected m_{k} = {st.m}")
+            X += xe + [zero] * (P - len(xe))
+        pieces = [Wn, Wb, V, M, MT, X]
+        self.sizes = [len(p) for p in pieces]
+        kw = dict(dtype=torch.long, device=device)
+        self._gather_all = torch.tensor([i for p in pieces for i in p], **kw)
+        self._gather = [torch.tensor(p, **kw) for p in pieces]
+
+        # scatter: where each state entry sits in [x_dot | Wn_dot | Wb_dot | V_dot | muT_dot]
+        base_Wn, base_Wb = n, n + n * N
+        base_V = base_Wb + n
+        base_M = base_V + n * P * N
+        where = list(range(n)) + [0] * (D - n)
+        for k, st in enumerate(steps, start=1):
+            a, bV, _ = ctrl._z_slices[k - 1]
+            for i in range(N):
+                where[z0 + a + i] = base_Wn + (k - 1) * N + i
+            where[z0 + a + N] = base_Wb + k - 1
+            for r in range(st.m + 1):
+                for c in range(N):
+                    where[z0 + bV + r * N + c] = base_V + ((k - 1) * P + r) * N + c
+            if dynamic:
+                m0 = mu0 + ctrl._mu_slices[k - 1][0]
+                for i in range(N):
+                    for j in range(n_s):
+                        where[m0 + i * n_s + j] = base_M + ((k - 1) * n_s + j) * N + i
+        self._scatter = torch.tensor(where, **kw)
+
+    def _reference_tail(self, y_d: Tensor):
+        """``[y_d, .., y_d^(n), 1, 0]`` per plant (``(B, n+3)``, or ``(n+3,)`` solo) and ``y_d`` ``(*b,)``."""
+        y_d = y_d.expand(self.b + (self.n + 1,))
+        if self.solo:
+            return torch.cat([y_d, self._pad]), y_d[..., 0]
+        return torch.cat([y_d.reshape(self.B, -1), self._pad.expand(self.B, 2)], dim=1), y_d[..., 0]
+
+    def _plant_constant(self, c: Tensor):
+        return float(c) if c.dim() == 0 else c
+
+    def _rows(self, values: list[Tensor], tensor: bool = False):
+        """Per-step constants ``(*cb,)`` each as a float (all one number; a 0-dim tensor if
+        ``tensor``) or ``(L, 1, 1)``."""
+        if all(v.dim() == 0 for v in values) and len({float(v) for v in values}) == 1:
+            return values[0].clone() if tensor else float(values[0])
+        stacked = torch.stack(torch.broadcast_tensors(*values), dim=-1)  # (*cb, n)
+        return stacked.expand(self.b + (self.n,)).reshape(self.L, 1, 1).clone()
+
+    # -- the right-hand side -----------------------------------------------------------
+    def __call__(self, t: Tensor, state: Tensor) -> Tensor:
+        n, N, P, L, b = self.n, self.N, self.P, self.L, self.b
+        if self._tail is not None:
+            tail, y_d0 = self._tail, self._y_d0
+        else:
+            tail, y_d0 = self._reference_tail(self._derivatives(t, n))
+        if self.solo:
+            Wn, Wb, V, M, MT, xe = torch.index_select(torch.cat([state, tail]), 0, self._gather_all).split(self.sizes)
+        else:
+            src = torch.cat([state.reshape(self.B, self.D), tail], dim=1)
+            Wn, Wb, V, M, MT, xe = (torch.index_select(src, 1, idx) for idx in self._gather)
+        W_row, W_col, Wb = Wn.view(L, 1, N), Wn.view(L, N, 1), Wb.view(L, 1, 1)
+        V = V.view(L, P, N)
+        x_row, x_col = xe.view(L, 1, P), xe.view(L, P, 1)
+
+        # networks of all steps (eqs. nnoutput, memoryread), rows (L, 1, .)
+        s = torch.bmm(x_row, V)
+        q = torch.sigmoid(s)
+        d = _net.sigma_prime_diag(q)
+        if self.memory == "dynamic":
+            M, MT = M.view(L, N, self.n_s), MT.view(L, self.n_s, N)
+            z = torch.softmax(torch.bmm(q, M), dim=-1)  # (L, 1, n_s)
+            hidden = torch.baddbmm(q, z, MT)  # q + M_r
+        elif self.memory == "static":
+            hidden = q + q * self.c_w  # q + M_r with M_r = c_w q
+        else:
+            hidden = q
+        h = torch.baddbmm(Wb, hidden, W_col)  # W^T (sigma_hat + [M_r; 0]), (L, 1, 1)
+        Wd = W_row * d
+        ds = d * s
+        # ||x_e W^T sigma'||_F^2 + ||sigma' V^T x_e||^2 = |x_e|^2 |W d|^2 + |d s|^2
+        gain = torch.addcmul(torch.bmm(ds, ds.mT), torch.bmm(x_row, x_col), torch.bmm(Wd, Wd.mT))
+        Kg = (gain + 1.0) * self.K_rows  # K (1 + norms)
+        if self.k_z is not None:
+            W_norm = torch.sqrt(torch.baddbmm(Wb * Wb, W_row, W_col))
+            Kg = Kg + self.k_z * W_norm * torch.linalg.vector_norm(M, dim=(-2, -1), keepdim=True)
+
+        # the backstepping recursion (eqs. x2d, xk1d, u), on (*b,) tensors
+        x = state[..., :n]
+        g_bar = self._g_bar(x)
+        gs, neg_gs = g_bar.unbind(-1), g_bar.neg().unbind(-1)
+        xs = x.unbind(-1)
+        hs = h.view(b + (n,)).unbind(-1)
+        Kgs = Kg.view(b + (n,)).unbind(-1)
+        x_kd, es = y_d0, []
+        for k in range(n):
+            e_k = xs[k] - x_kd
+            I_k = self._theta(x, k + 1, e_k, x_kd)
+            K_k = torch.add(Kgs[k], I_k, alpha=self.K) if isinstance(self.K, float) else torch.addcmul(Kgs[k], I_k, self.K)
+            v = torch.addcmul(hs[k], K_k, e_k)
+            if k:
+                v = torch.addcmul(v, gs[k - 1], es[-1])
+            es.append(e_k)
+            x_kd = v / neg_gs[k]  # = -(v / g_bar_k), exactly
+        x_dot = self._xdot(x, x_kd, self.scale, self.offset)
+        e = torch.stack(es, dim=-1).view(L, 1, 1)
+
+        # the laws of all steps (eqs. nnupdate, memorywrite)
+        Ce = e * self.C_w
+        Wn_dot = (q - ds) * Ce
+        Wb_dot = Ce
+        V_dot = torch.bmm(x_col, Wd * (e * self.C_v))
+        if self.kappa_W is not None:
+            Wn_dot = torch.addcmul(Wn_dot, W_row, self.kappa_W, value=-1.0)
+            Wb_dot = torch.addcmul(Wb_dot, Wb, self.kappa_W, value=-1.0)
+            V_dot = torch.addcmul(V_dot, V, self.kappa_V, value=-1.0)
+        parts = [x_dot, Wn_dot, Wb_dot, V_dot]
+        if self.memory == "dynamic":
+            target = torch.addcmul(q * self.c_w, W_row, e)  # c_w a + W_hat_{1:N} e
+            parts.append((target - MT) * z.mT)  # mu_j' = z_j (target - mu_j), (L, n_s, N)
+        if self.solo:
+            return torch.index_select(torch.cat([p.view(-1) for p in parts]), 0, self._scatter)
+        parts[0] = x_dot.expand(b + (n,)).reshape(self.B, n)
+        out = torch.cat([p.view(self.B, -1) for p in parts], dim=1)
+        return torch.index_select(out, 1, self._scatter).view(b + (self.D,))
+
+
+def _is_zero(c) -> bool:
+    return bool((torch.as_tensor(c) == 0).all())

@@ -1,0 +1,107 @@
+"""StackedField (mann_torch.stacked) against the reference right-hand side, IntervalField."""
+
+import pytest
+import torch
+
+import mann_torch as mt
+from mann_torch import ConfigError
+from mann_torch import network as net
+from mann_torch.closed_loop import IntervalField
+from mann_torch.stacked import StackedField, stackable
+from helpers import third_order_plant
+
+ROUNDING = 1e-12  # relative: the same equations summed in another order
+
+
+def _loop(n=2, batch=(), plant=None, reference=None, changes=None, **ctrl):
+    ctrl = {"N": 6, "n_s": 1, "seed": 1, "batch_shape": batch, **ctrl}
+    return mt.ClosedLoop(plant or mt.paper_plant(n), mt.BacksteppingMANN(n, **ctrl), reference or mt.Constant(0.1),
+                         changes or mt.ChangeSchedule([mt.Change(0.0, "scale", 3.0), mt.Change(0.0, "shift", 0.02)]))
+
+
+def _compare(loop, t=0.7, seed=0, x_scale=0.2):
+    """Both fields at a random state of the loop's batch shape (weights perturbed, memories non-zero)."""
+    gen = torch.Generator().manual_seed(seed)
+    y = loop.initial_state(torch.zeros(loop.n))
+    y = y + 0.3 * torch.randn(y.shape, generator=gen, dtype=y.dtype)
+    y[..., : loop.n] = x_scale * torch.randn(y[..., : loop.n].shape, generator=gen, dtype=y.dtype)
+    iv = loop.changes.intervals(0.0, 1.0, loop.n)[0]
+    tt = torch.tensor(t, dtype=y.dtype)
+    ref = IntervalField(loop, iv.scale, iv.offset)(tt, y)
+    got = StackedField(loop, iv.scale, iv.offset, y.shape[:-1])(tt, y)
+    assert got.shape == ref.shape == y.shape
+    scale = ref.abs().max().clamp_min(1.0)
+    err = float((got - ref).abs().max() / scale)
+    assert err < ROUNDING, f"stacked vs reference: relative difference {err:.2e}"
+    return ref, got
+
+
+@pytest.mark.parametrize("memory", ["dynamic", "static", "off"])
+@pytest.mark.parametrize("batch", [(), (3,), (2, 3)])
+def test_stacked_matches_the_reference_paper_plant(memory, batch):
+    _compare(_loop(batch=batch, memory=memory))
+
+
+@pytest.mark.parametrize("n, N, n_s", [(1, 4, 1), (3, 5, 3), (4, 3, 2)])
+def test_stacked_matches_the_reference_orders_and_sizes(n, N, n_s):
+    _compare(_loop(n=n, N=N, n_s=n_s, batch=(2,)), x_scale=0.05)
+
+
+def test_stacked_matches_the_reference_general_plant_sinusoid_and_constants():
+    """Quadrature theta-integral, a time-varying reference, kappa and k_z terms, batched constants."""
+    loop = _loop(n=3, batch=(4,), plant=third_order_plant(), reference=mt.Sinusoid(0.1, 1.3),
+                 kappa=torch.tensor([0.0, 0.1, 0.5, 1.0]), k_z=torch.tensor([0.5, 0.0, 2.0, 1.0]),
+                 C_w=torch.tensor([1.0, 5.0, 10.0, 20.0]), c_w=0.3, K=torch.tensor([5.0, 10.0, 20.0, 40.0]))
+    for t in (0.0, 0.7, 2.9):
+        _compare(loop, t=t, x_scale=0.05)
+
+
+def test_stacked_matches_per_step_constants():
+    """Constants that differ between steps (set on one layer) are honoured."""
+    loop = _loop(batch=(2,), kappa=0.2, k_z=1.0)
+    loop.controller.steps[1].C_w = torch.tensor(3.0, dtype=torch.float64)
+    loop.controller.steps[0].c_w = torch.tensor([0.1, 0.9], dtype=torch.float64)
+    _compare(loop)
+
+
+def test_stacked_zero_terms_are_dropped_not_wrong():
+    """kappa = 0 and k_z = 0 drop their terms; a non-zero value changes the result."""
+    base = _loop()
+    ref0, got0 = _compare(base)
+    ref1, _ = _compare(_loop(kappa=0.5, k_z=2.0))
+    assert (ref1 - ref0).abs().max() > 1e-3
+
+
+def test_stacked_uses_the_checked_sigma_prime(monkeypatch):
+    loop = _loop()
+    iv = loop.changes.intervals(0.0, 1.0, 2)[0]
+    y = loop.initial_state(torch.zeros(2)) + 0.01
+    t = torch.tensor(0.0)
+    field = StackedField(loop, iv.scale, iv.offset)
+    ref = field(t, y)
+    monkeypatch.setattr(net, "sigma_prime_diag", lambda q: q + q**2)
+    assert (field(t, y) - ref).abs().max() > 1e-6
+
+
+def test_known_h_is_not_stackable():
+    ctrl = mt.BacksteppingMANN(2, known_h={2: lambda t, x: x[..., 0] * 0})
+    loop = mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Constant(0.1))
+    assert "known_h" in stackable(loop)
+    with pytest.raises(ValueError, match="known_h"):
+        StackedField(loop, torch.ones(2), torch.zeros(2))
+    with pytest.raises(ConfigError) as info:
+        mt.simulate(loop, torch.zeros(2), (0.0, 0.1), rhs="stacked")
+    assert info.value.key == "rhs"
+    traj = mt.simulate(loop, torch.zeros(2), (0.0, 0.1), solver="fast")  # auto: the reference
+    assert traj.solver["rhs"] == "reference"
+
+
+def test_simulate_rhs_choice_and_torchdiffeq_with_the_stacked_field():
+    loop = _loop(batch=(2,))
+    ref = mt.simulate(loop, torch.zeros(2), (0.0, 1.0))
+    st = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), rhs="stacked")
+    assert ref.solver["rhs"] == "reference" and st.solver["rhs"] == "stacked"
+    assert (st.x - ref.x).abs().max() < 1e-9
+    with pytest.raises(ConfigError) as info:
+        mt.simulate(loop, torch.zeros(2), (0.0, 1.0), rhs="fused")
+    assert info.value.key == "rhs"

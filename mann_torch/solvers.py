@@ -198,8 +198,7 @@ def _step_functional(func, t0: Tensor, dt: Tensor, y0: Tensor, f0: Tensor, rtol:
             err = k * c if err is None else err + k * c
     tol = torch.maximum(y0.abs(), y_i.abs()) * rtol + atol
     ratio = (err * dt / tol).pow(2).mean().sqrt()
-    K = torch.stack([k.reshape(-1) for k in ks])
-    return y_i.reshape(shape), K, ratio
+    return y_i.reshape(shape), torch.stack(ks), ratio
 
 
 def _call(func, t: Tensor, y: Tensor) -> Tensor:
@@ -288,6 +287,7 @@ def dopri5(
 
 
 _ROWWISE_PEAKS = 4096  # state entries from which the output peaks are taken step by step
+_BATCH_LAST_MIN = 16  # batch size from which a field with a batch_last method is solved in that layout
 
 
 def _peaks(rows: Tensor, into: Tensor) -> None:
@@ -310,14 +310,21 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
         tv = torch.scalar_tensor(v, dtype=dtype, device=device)
         return torch.nextafter(tv, tv - 1) if before and dtype != torch.float64 else tv
 
+    out = out_shaped.view(T, n)
+    out[0] = y0.reshape(-1)
+    # big batches: the state as (D, B), plants innermost, if the field can evaluate that layout
+    D = shape[-1] if len(shape) else 1
+    batch_last = len(shape) >= 2 and n // D >= _BATCH_LAST_MIN and callable(getattr(func, "batch_last", None))
+    if batch_last:
+        func, shape = func.batch_last, (D, n // D)
+        y = y0.reshape(-1, D).t().contiguous().view(-1)
+    else:
+        y = y0.reshape(-1).clone()
     if compile:
         step, crhs = _compiled("step"), _compiled("rhs")
         rhs = lambda tt, yy: crhs(func, tt, yy.view(shape)).reshape(-1)  # noqa: E731
     else:
         rhs = lambda tt, yy: func(tt, yy.view(shape)).reshape(-1)  # noqa: E731
-    out = out_shaped.view(T, n)
-    y = y0.reshape(-1).clone()
-    out[0] = y
     # peaks row by row while the rows are in cache (big states), or in one pass at the end (small ones)
     rowwise = n >= _ROWWISE_PEAKS
     _peaks(out[:1], peak[:1])
@@ -338,6 +345,7 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
         rows[0].copy_(f0)
 
     j, accepted, rejected = 1, 0, 0
+    f0_from_step = guarded = False
     with contextlib.ExitStack() as stack:
         while j < T:
             if accepted + rejected >= max_steps:
@@ -346,13 +354,15 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                 raise RuntimeError(f"dopri5: step size underflow (dt = {dt:g}) at t = {t0:g}")
             if compile:
                 y1, K, ratio_t = step(func, time(t0), time(dt), y.view(shape), f0.view(shape), rtol, atol)
-                y1 = y1.view(-1)
+                y1, K = y1.view(-1), K.view(7, -1)
                 ratio = float(ratio_t)
-                if accepted + rejected == 0:
-                    # The first call ran the compiled graph's full guards; the rest of this loop
-                    # calls it with the same function, shapes, dtypes and tolerances, so only the
-                    # guards that tell cache entries apart are needed.
+                if f0_from_step and not guarded:
+                    # The calls so far ran the compiled graph's full guards, with f0 both from the
+                    # right-hand side and from the last step's K (their strides may differ); the
+                    # rest of this loop calls it with the same function, shapes, strides, dtypes and
+                    # tolerances, so only the guards that tell cache entries apart are needed.
                     stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
+                    guarded = True
             else:
                 y1 = _step_eager(func, t0, dt, y, Kt, rows, tab, time, shape)
                 ratio = _error_ratio_eager(y, y1, K, dt, rtol, atol, tab)
@@ -368,13 +378,18 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                 if j1 > j:
                     x = (ts[j:j1] - t0) / (t1 - t0)  # torchdiffeq's normalisation (t1 - t0 may differ from dt by an ulp)
                     P = torch.from_numpy(np.stack([x, x * x, x * x * x, x * x * x * x], axis=-1) @ Q)
-                    torch.addmm(y, P.to(dtype=dtype, device=device), K, alpha=dt, out=out[j:j1])
+                    P = P.to(dtype=dtype, device=device)
+                    if batch_last:  # interpolate in the (D, B) layout, transpose into the output rows
+                        res = torch.addmm(y, P, K, alpha=dt)
+                        out[j:j1].view(j1 - j, -1, D).copy_(res.view(j1 - j, D, -1).transpose(1, 2))
+                    else:
+                        torch.addmm(y, P, K, alpha=dt, out=out[j:j1])
                     if rowwise:
                         _peaks(out[j:j1], peak[j:j1])
                     j = j1
                 y = y1
                 if compile:
-                    f0 = K[6]
+                    f0, f0_from_step = K[6], True
                 else:
                     rows[0].copy_(rows[6])
                 t0 = t1

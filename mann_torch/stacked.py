@@ -32,6 +32,7 @@ uncompiled ``solver="fast"`` path of :func:`~mann_torch.simulate` uses it.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -107,12 +108,29 @@ class StackedField:
         self.K = self._plant_constant(ctrl.K)
         self.K_rows = self._rows([ctrl.K] * n)
         self.k_z = None if self.memory != "dynamic" or _is_zero(ctrl.k_z) else self._rows([ctrl.k_z] * n)
+        self._k_z_plant = self._plant_constant(ctrl.k_z)
         self.C_w = self._rows([st.C_w for st in steps])
         self.C_v = self._rows([st.C_v for st in steps])
         self.c_w = self._rows([st.c_w for st in steps])
         kappa = [st.kappa for st in steps]
         self.kappa_W = None if all(_is_zero(k) for k in kappa) else self._rows([st.C_w * st.kappa for st in steps], True)
         self.kappa_V = None if self.kappa_W is None else self._rows([st.C_v * st.kappa for st in steps], True)
+
+        # the batch-last layout: each step's slices of the state rows, and per-step constants
+        # (floats, or (1, B) rows)
+        z0, mu0 = n, n + ctrl.n_Z
+        self._steps_T = []
+        for k, st in enumerate(steps, start=1):
+            a, bV, c = ctrl._z_slices[k - 1]
+            m0, m1 = ctrl._mu_slices[k - 1]
+            self._steps_T.append(_StepT(
+                W=(z0 + a, z0 + bV), V=(z0 + bV, z0 + c), mu=(mu0 + m0, mu0 + m1), m=st.m, z_end=a,
+                C_w=self._row_T(st.C_w), C_v=self._row_T(st.C_v), c_w=self._row_T(st.c_w),
+                kappa_W=None if _is_zero(st.kappa) else self._row_T(st.C_w * st.kappa, True),
+                kappa_V=None if _is_zero(st.kappa) else self._row_T(st.C_v * st.kappa, True)))
+        self._tail_T = None
+        if ref.time_invariant:
+            self._tail_T = self._reference_tail_T(ref.derivatives(torch.zeros((), dtype=dtype, device=device), n))
 
     # -- construction helpers ----------------------------------------------------------
     def _build_indices(self, ctrl, steps, D: int, device) -> None:
@@ -167,6 +185,22 @@ class StackedField:
         if self.solo:
             return torch.cat([y_d, self._pad]), y_d[..., 0]
         return torch.cat([y_d.reshape(self.B, -1), self._pad.expand(self.B, 2)], dim=1), y_d[..., 0]
+
+    def _reference_tail_T(self, y_d: Tensor) -> Tensor:
+        """``[y_d, .., y_d^(n), 1, 0]`` as rows ``(n+3, B)``."""
+        y_d = y_d.expand(self.b + (self.n + 1,)).reshape(self.B, -1).t()
+        return torch.cat([y_d, self._pad.unsqueeze(-1).expand(2, self.B)], dim=0).contiguous()
+
+    def _reference_tail_T(self, y_d: Tensor) -> Tensor:
+        """``[y_d, .., y_d^(n), 1, 0]`` as rows ``(n+3, B)``."""
+        y_d = y_d.expand(self.b + (self.n + 1,)).reshape(self.B, -1).t()
+        return torch.cat([y_d, self._pad.unsqueeze(-1).expand(2, self.B)], dim=0).contiguous()
+
+    def _row_T(self, c: Tensor, tensor: bool = False):
+        """One step's constant ``(*cb,)`` as a float (0-dim; a tensor if ``tensor``) or a ``(1, B)`` row."""
+        if c.dim() == 0:
+            return c.clone() if tensor else float(c)
+        return c.expand(self.b).reshape(1, self.B).clone()
 
     def _plant_constant(self, c: Tensor):
         return float(c) if c.dim() == 0 else c
@@ -255,6 +289,93 @@ class StackedField:
         parts[0] = x_dot.expand(b + (n,)).reshape(self.B, n)
         out = torch.cat([p.view(self.B, -1) for p in parts], dim=1)
         return torch.index_select(out, 1, self._scatter).view(b + (self.D,))
+
+
+    def batch_last(self, t: Tensor, state_T: Tensor) -> Tensor:
+        r"""The same derivative in the batch-last layout: ``state_T`` ``(D, B)`` -> ``(D, B)``.
+
+        ``state_T[:, i]`` is batch element ``i`` (row-major over the batch shape). The steps
+        go one after another, as in the reference, but every tensor is ``(., B)`` with the
+        plants innermost: each step's weights are row slices (views) of the state, each
+        kernel runs over long contiguous rows (vectorised over plants), there is no padding,
+        and each law writes straight into its rows of the (fresh) result. The plant and the
+        recursion see batch-first *views* ``(*batch, n)``. The layout for big batches.
+        """
+        n, N, n_s, B, b = self.n, self.N, self.n_s, self.B, self.b
+        if self._tail_T is not None:
+            tail, x_kd = self._tail_T, self._y_d0
+        else:
+            y_d = self._derivatives(t, n)
+            tail, x_kd = self._reference_tail_T(y_d), y_d.expand(b + (n + 1,))[..., 0]
+        ones = tail[n + 1 : n + 2]
+        x = state_T[:n].t().view(b + (n,))
+        g_bar = self._g_bar(x)
+        gs, xs = g_bar.unbind(-1), x.unbind(-1)
+        out = torch.empty_like(state_T)
+        e_prev = None
+        for k, st in enumerate(self._steps_T):
+            (w0, w1), (v0, v1), (u0, u1) = st.W, st.V, st.mu
+            Wn, Wb = state_T[w0 : w1 - 1], state_T[w1 - 1]
+            V = state_T[v0:v1].view(st.m + 1, N, B)
+            # x_e = [x_1..x_k, y_d..y_d^(k), Z_1..Z_{k-1}, 1] (eq. xk1d), (m+1, B)
+            x_e = torch.cat([state_T[: k + 1], tail[: k + 2], state_T[n : n + st.z_end], ones])
+            s = (x_e.unsqueeze(1) * V).sum(0)  # V^T x_e, (N, B)
+            q = torch.sigmoid(s)
+            d = _net.sigma_prime_diag(q)
+            if self.memory == "dynamic":
+                M = state_T[u0:u1].view(N, n_s, B)
+                z = torch.softmax((q.unsqueeze(1) * M).sum(0), dim=0)  # (n_s, B)
+                hidden = q + (M * z).sum(1)  # q + M_r
+            elif self.memory == "static":
+                hidden = q + q * st.c_w
+            else:
+                hidden = q
+            h = ((Wn * hidden).sum(0) + Wb).view(b)  # (eq. nnoutput)
+            Wd = Wn * d
+            ds = d * s
+            gain = ((x_e * x_e).sum(0) * (Wd * Wd).sum(0) + (ds * ds).sum(0)).view(b)
+
+            # this step of the recursion (eqs. x2d, xk1d, u), on (*b,) tensors
+            e_k = xs[k] - x_kd
+            K_k = (self._theta(x, k + 1, e_k, x_kd) + gain + 1.0) * self.K
+            if self.memory == "dynamic" and self.k_z is not None:
+                norms = torch.sqrt((Wn * Wn).sum(0) + Wb * Wb) * torch.linalg.vector_norm(M, dim=(0, 1))
+                K_k = K_k + self._k_z_plant * norms.view(b)
+            v = torch.addcmul(h, K_k, e_k)
+            if e_prev is not None:
+                v = torch.addcmul(v, gs[k - 1], e_prev)
+            x_kd = (v / gs[k]).neg()
+            e_prev = e_k
+
+            # this step's laws (eqs. nnupdate, memorywrite), written into their rows
+            e = e_k.reshape(1, B)
+            Ce = e * st.C_w
+            torch.mul(q - ds, Ce, out=out[w0 : w1 - 1])
+            out[w1 - 1] = Ce[0]
+            V_dot = out[v0:v1].view(st.m + 1, N, B)
+            torch.mul(x_e.unsqueeze(1), (Wd * (e * st.C_v)).unsqueeze(0), out=V_dot)
+            if st.kappa_W is not None:
+                out[w0:w1].sub_(state_T[w0:w1] * st.kappa_W)
+                V_dot.sub_(V * st.kappa_V)
+            if self.memory == "dynamic":
+                target = q * st.c_w + Wn * e  # c_w a + W_hat_{1:N} e
+                torch.mul(target.unsqueeze(1) - M, z.unsqueeze(0), out=out[u0:u1].view(N, n_s, B))
+        out[:n] = self._xdot(x, x_kd, self.scale, self.offset).expand(b + (n,)).reshape(B, n).t()
+        return out
+
+class _StepT(NamedTuple):
+    """One step in the batch-last layout: state row ranges and constants."""
+
+    W: tuple
+    V: tuple
+    mu: tuple
+    m: int
+    z_end: int
+    C_w: object
+    C_v: object
+    c_w: object
+    kappa_W: object
+    kappa_V: object
 
 
 def _is_zero(c) -> bool:

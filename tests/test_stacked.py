@@ -28,11 +28,16 @@ def _compare(loop, t=0.7, seed=0, x_scale=0.2):
     iv = loop.changes.intervals(0.0, 1.0, loop.n)[0]
     tt = torch.tensor(t, dtype=y.dtype)
     ref = IntervalField(loop, iv.scale, iv.offset)(tt, y)
-    got = StackedField(loop, iv.scale, iv.offset, y.shape[:-1])(tt, y)
+    field = StackedField(loop, iv.scale, iv.offset, y.shape[:-1])
+    got = field(tt, y)
     assert got.shape == ref.shape == y.shape
     scale = ref.abs().max().clamp_min(1.0)
     err = float((got - ref).abs().max() / scale)
     assert err < ROUNDING, f"stacked vs reference: relative difference {err:.2e}"
+    # the batch-last layout: (D, B) columns are the batch elements
+    got_T = field.batch_last(tt, y.reshape(-1, loop.state_size).t().contiguous())
+    err_T = float((got_T.t().reshape(y.shape) - ref).abs().max() / scale)
+    assert err_T < ROUNDING, f"stacked (batch last) vs reference: relative difference {err_T:.2e}"
     return ref, got
 
 

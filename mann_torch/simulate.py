@@ -25,8 +25,8 @@ from ._util import reject_unknown
 from .closed_loop import ClosedLoop, IntervalField
 from .errors import ConfigError, SimulationError
 from .layer import MemoryAugmentedLayer
-from .solvers import dopri5
-from .stacked import StackedField, stackable
+from .solvers import dopri5, output_buffer, uses_batch_last
+from .stacked import StackedField, record_signals, stackable
 from .trajectory import RECORD_LEVELS, Trajectory
 
 __all__ = ["simulate", "output_times", "ADAPTIVE_METHODS", "FIXED_METHODS", "SOLVERS"]
@@ -67,23 +67,29 @@ def output_times(t_start: float, t_end: float, dt_out: float, change_times, *, d
 
 
 _RECORD_POINTS = 8192  # (time, batch element) pairs evaluated at once when recording
+_RECORD_POINTS_BATCH_LAST = 8192  # the same for the batch-last recorder
 
 
-def _record(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str) -> dict:
+def _record(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str, fields: dict | None = None) -> dict:
     """Signals at output times ``t`` ``(T,)`` from states ``Y`` ``(T, *batch, D)``.
 
     Evaluated in chunks of output times (bounded temporaries for big batches); the result
-    owns its memory except for ``record="full"``, which keeps ``Y`` itself.
+    owns its memory except for ``record="full"``, which keeps ``Y`` itself. With ``fields``
+    (a cache), by :func:`~mann_torch.stacked.record_signals` in the batch-last layout (big
+    batches), else by :meth:`ClosedLoop.evaluate`.
     """
     per_time = max(1, Y[0].numel() // max(Y.shape[-1], 1))
-    step = max(1, _RECORD_POINTS // per_time)
+    step = max(1, (_RECORD_POINTS if fields is None else _RECORD_POINTS_BATCH_LAST) // per_time)
+    if fields is None:
+        chunk = lambda tc, Yc: _record_chunk(loop, tc, Yc, scale, offset, record)  # noqa: E731
+    else:
+        chunk = lambda tc, Yc: record_signals(loop, scale, offset, tc, Yc, record, fields)  # noqa: E731
     if len(t) > step:
-        parts = [_record_chunk(loop, t[i : i + step], Y[i : i + step], scale, offset, record) for i in range(0, len(t), step)]
-        out = _merge(parts)
+        out = _merge([chunk(t[i : i + step], Y[i : i + step]) for i in range(0, len(t), step)])
         if record == "full":
             out["state"] = Y
         return out
-    return _record_chunk(loop, t, Y, scale, offset, record)
+    return chunk(t, Y)
 
 
 def _record_chunk(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str) -> dict:
@@ -321,6 +327,7 @@ def simulate(
             fail(f"the solve needed more than max_nfe={max_nfe} right-hand-side evaluations before t = {iv.t_start:g} s",
                  t_interval=(iv.t_start, iv.t_end))
         impl = StackedField(loop, iv.scale, iv.offset, y.shape[:-1]) if stacked else IntervalField(loop, iv.scale, iv.offset)
+        fields = {} if uses_batch_last(impl, y.shape) else None  # record in the batch-last layout too
         field = _CountingField(impl, None if max_nfe is None else max_nfe - counter_total)
         # segment boundaries at output times, at most max_segment apart
         bounds = [0]
@@ -338,7 +345,7 @@ def simulate(
                     buf = None
                     if record != "full":  # one output buffer for all segments: _record copies what it keeps
                         if buffer is None or buffer.shape[0] < len(t_seg):
-                            buffer = y.new_empty((len(t_seg),) + y.shape)
+                            buffer = output_buffer(len(t_seg), y, uses_batch_last(field.field, y.shape))
                         buf = buffer[: len(t_seg)]
                     steps = {} if field.budget is None else {"max_steps": max(1, (field.budget - field.calls) // 6)}
                     sol = dopri5(field.field, y, t_seg, rtol=rtol, atol=atol, first_step=options.get("first_step"),
@@ -361,9 +368,9 @@ def simulate(
                 i, comp, bidx, value = bad
                 keep = slice(0 if first else 1, i)
                 if i > (0 if first else 1):
-                    chunks.append(_record(loop, t_seg[keep], Y[keep], iv.scale, iv.offset, record))
+                    chunks.append(_record(loop, t_seg[keep], Y[keep], iv.scale, iv.offset, record, fields))
                     times.append(t_seg[keep])
-                    y = Y[i - 1].clone()
+                    y = Y[i - 1].clone(memory_format=torch.contiguous_format)
                 counter_total += field.calls
                 name = loop.component_name(comp)
                 where = f" of batch element {bidx}" if bidx else ""
@@ -371,10 +378,10 @@ def simulate(
                      f"max_abs_state={max_abs_state:g}) first at t = {float(t_seg[i]):g} s",
                      t_bad=float(t_seg[i]), component=name)
             keep = slice(0 if first else 1, None)
-            chunks.append(_record(loop, t_seg[keep], Y[keep], iv.scale, iv.offset, record))
+            chunks.append(_record(loop, t_seg[keep], Y[keep], iv.scale, iv.offset, record, fields))
             times.append(t_seg[keep])
             first = False
-            y = Y[-1].clone()
+            y = Y[-1].clone(memory_format=torch.contiguous_format)
             if progress is not None:
                 progress(float(t_seg[-1]), t1)
         counter_total += field.calls

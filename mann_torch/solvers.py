@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["Solution", "dopri5", "DOPRI5_TABLEAU"]
+__all__ = ["Solution", "dopri5", "DOPRI5_TABLEAU", "uses_batch_last", "output_buffer"]
 
 # ---------------------------------------------------------------------------- tableau
 _ALPHA = (1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0, 1.0)
@@ -151,27 +151,38 @@ def _initial_step(func, t0: float, y0: Tensor, f0: Tensor, rtol: float, atol: fl
 
 
 # ----------------------------------------------------------------------- the steps
-def _step_eager(func, t0: float, dt: float, y0: Tensor, Kt: list, rows: list, tab: _Tables, time, shape):
+def _step_eager(func, t0: float, dt: float, y0: Tensor, Kt: list, rows: list, tab: _Tables, time, shape,
+                into: list | None = None):
     """One step on the stage buffer ``K`` ``(7, n)``: ``rows[i] = K[i]``, ``Kt[i] = K[:i].t()``.
 
     ``K[0]`` holds ``f(t0, y0)`` on entry. Stage ``i`` is ``y_i = y0 + dt K[:i]^T beta_i``
     (one ``addmv``) and ``K[i] = f(t_i, y_i)``. Returns ``y1 = y_6`` ``(n,)``, the 5th-order
-    solution; on return ``K[6] = f(t1, y1)`` (first same as last).
+    solution; on return ``K[6] = f(t1, y1)`` (first same as last). With ``into`` (the rows
+    shaped as the state), ``func`` writes each stage there itself (``func(t, y, out=...)``).
     """
     t1 = t0 + dt
     y_i = y0
+    flat = len(shape) == 1
     for i in range(1, 7):
         a = _ALPHA[i - 1]
         t_i = time(t1, before=True) if a == 1.0 else time(t0 + a * dt)
         y_i = torch.addmv(y0, Kt[i], tab.beta[i - 1], alpha=dt)
-        rows[i].copy_(func(t_i, y_i.view(shape)).reshape(-1))
+        if into is not None:
+            func(t_i, y_i.view(shape), out=into[i])
+        elif flat:
+            rows[i].copy_(func(t_i, y_i))
+        else:
+            rows[i].copy_(func(t_i, y_i.view(shape)).reshape(-1))
     return y_i
 
 
-def _error_ratio_eager(y0: Tensor, y1: Tensor, K: Tensor, dt: float, rtol: float, atol: float, tab: _Tables) -> float:
-    tol = torch.maximum(y0.abs(), y1.abs()).mul_(rtol).add_(atol)
+def _error_ratio_eager(a0: Tensor, y1: Tensor, K: Tensor, dt: float, rtol: float, atol: float,
+                       tab: _Tables) -> tuple[float, Tensor]:
+    """The step's error ratio and ``|y1|`` (the next step's ``a0 = |y0|``)."""
+    a1 = y1.abs()
+    tol = torch.maximum(a0, a1).mul_(rtol).add_(atol)
     err = torch.mv(K.t(), tab.error).div_(tol)
-    return abs(dt) * _rms(err)
+    return abs(dt) * _rms(err), a1
 
 
 def _step_functional(func, t0: Tensor, dt: Tensor, y0: Tensor, f0: Tensor, rtol: float, atol: float):
@@ -275,15 +286,43 @@ def dopri5(
     if ts.size < 1 or np.any(np.diff(ts) <= 0):
         raise ValueError(f"dopri5: expected strictly increasing output times, got {ts[:5]}...")
     want = (len(ts),) + tuple(y0.shape)
+    batch_last = uses_batch_last(func, y0.shape)
+    layout = "batch-last (see output_buffer)" if batch_last else "contiguous"
     if out is None:
-        out = y0.new_empty(want)
-    elif tuple(out.shape) != want or out.dtype != y0.dtype or out.device != y0.device or not out.is_contiguous():
-        raise ValueError(f"dopri5: out must be a contiguous {y0.dtype} tensor of shape {want} on {y0.device}, "
+        out = output_buffer(len(ts), y0, batch_last)
+    elif (tuple(out.shape) != want or out.dtype != y0.dtype or out.device != y0.device
+          or not (out.movedim(-1, 1) if batch_last else out).is_contiguous()):
+        raise ValueError(f"dopri5: out must be a {layout} {y0.dtype} tensor of shape {want} on {y0.device}, "
                          f"got {out.dtype} {tuple(out.shape)} on {out.device}")
+    rows = (out.movedim(-1, 1) if batch_last else out).reshape(len(ts), -1)  # a view: row i is y(t_i) in the solver's layout
     peak = y0.new_empty(len(ts))
     with torch.inference_mode():
-        sol = _solve(func, y0, ts, float(rtol), float(atol), first_step, bool(compile), int(max_steps), out, peak)
+        sol = _solve(func, y0, ts, float(rtol), float(atol), first_step, bool(compile), int(max_steps), rows, peak,
+                     batch_last)
     return Solution(out, *sol, peak)
+
+
+def uses_batch_last(func, shape) -> bool:
+    """Whether :func:`dopri5` solves ``func`` on states of ``shape`` in the batch-last layout.
+
+    It does for batches of at least ``_BATCH_LAST_MIN`` elements when ``func`` has a
+    ``batch_last(t, y_T, out=None)`` method evaluating ``(D, B)`` columns (as
+    :class:`~mann_torch.stacked.StackedField` does): every kernel then runs over long rows
+    of plants.
+    """
+    shape = tuple(shape)
+    return len(shape) >= 2 and math.prod(shape[:-1]) >= _BATCH_LAST_MIN and callable(getattr(func, "batch_last", None))
+
+
+def output_buffer(T: int, y0: Tensor, batch_last: bool) -> Tensor:
+    """An uninitialised ``(T, *batch, D)`` result for :func:`dopri5`'s ``out``.
+
+    In the batch-last layout its memory is ``(T, D, *batch)`` (a permuted view), so the
+    solver writes each output row contiguously; the values are the same either way.
+    """
+    if not batch_last:
+        return y0.new_empty((T,) + tuple(y0.shape))
+    return y0.new_empty((T, y0.shape[-1]) + tuple(y0.shape[:-1])).movedim(1, -1)
 
 
 _ROWWISE_PEAKS = 4096  # state entries from which the output peaks are taken step by step
@@ -296,8 +335,8 @@ def _peaks(rows: Tensor, into: Tensor) -> None:
 
 
 def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_step, compile: bool, max_steps: int,
-           out_shaped: Tensor, peak: Tensor):
-    """Fill ``out_shaped`` ``(T, *batch, D)`` and ``peak`` ``(T,)``; return ``(nfe, accepted, rejected)``."""
+           out: Tensor, peak: Tensor, batch_last: bool):
+    """Fill ``out`` ``(T, n)`` (rows in the solver's layout) and ``peak`` ``(T,)``; return ``(nfe, accepted, rejected)``."""
     dtype, device, shape = y0.dtype, y0.device, y0.shape
     n, T = y0.numel(), len(ts)
     tab = _Tables.get(dtype, device)
@@ -310,16 +349,15 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
         tv = torch.scalar_tensor(v, dtype=dtype, device=device)
         return torch.nextafter(tv, tv - 1) if before and dtype != torch.float64 else tv
 
-    out = out_shaped.view(T, n)
-    out[0] = y0.reshape(-1)
-    # big batches: the state as (D, B), plants innermost, if the field can evaluate that layout
+    # big batches: the state as (D, B) columns, plants innermost (uses_batch_last)
     D = shape[-1] if len(shape) else 1
-    batch_last = len(shape) >= 2 and n // D >= _BATCH_LAST_MIN and callable(getattr(func, "batch_last", None))
+    writes_out = False  # the field writes each stage into the stage buffer itself (batch_last(t, y, out=...))
     if batch_last:
-        func, shape = func.batch_last, (D, n // D)
+        func, shape, writes_out = func.batch_last, (D, n // D), not compile
         y = y0.reshape(-1, D).t().contiguous().view(-1)
     else:
         y = y0.reshape(-1).clone()
+    out[0] = y
     if compile:
         step, crhs = _compiled("step"), _compiled("rhs")
         rhs = lambda tt, yy: crhs(func, tt, yy.view(shape)).reshape(-1)  # noqa: E731
@@ -343,6 +381,8 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
         Kt = [None] + [K[:i].t() for i in range(1, 7)]
         rows = list(K.unbind(0))
         rows[0].copy_(f0)
+        into = [r.view(shape) for r in rows] if writes_out else None
+        a0 = y.abs()
 
     j, accepted, rejected = 1, 0, 0
     f0_from_step = guarded = False
@@ -364,8 +404,8 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                     stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
                     guarded = True
             else:
-                y1 = _step_eager(func, t0, dt, y, Kt, rows, tab, time, shape)
-                ratio = _error_ratio_eager(y, y1, K, dt, rtol, atol, tab)
+                y1 = _step_eager(func, t0, dt, y, Kt, rows, tab, time, shape, into)
+                ratio, a1 = _error_ratio_eager(a0, y1, K, dt, rtol, atol, tab)
             nfe += 6
             if math.isnan(ratio):
                 raise RuntimeError(f"dopri5: non-finite error estimate in the step from t = {t0:g} (dt = {dt:g})")
@@ -379,11 +419,7 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                     x = (ts[j:j1] - t0) / (t1 - t0)  # torchdiffeq's normalisation (t1 - t0 may differ from dt by an ulp)
                     P = torch.from_numpy(np.stack([x, x * x, x * x * x, x * x * x * x], axis=-1) @ Q)
                     P = P.to(dtype=dtype, device=device)
-                    if batch_last:  # interpolate in the (D, B) layout, transpose into the output rows
-                        res = torch.addmm(y, P, K, alpha=dt)
-                        out[j:j1].view(j1 - j, -1, D).copy_(res.view(j1 - j, D, -1).transpose(1, 2))
-                    else:
-                        torch.addmm(y, P, K, alpha=dt, out=out[j:j1])
+                    torch.addmm(y, P, K, alpha=dt, out=out[j:j1])
                     if rowwise:
                         _peaks(out[j:j1], peak[j:j1])
                     j = j1
@@ -392,6 +428,7 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                     f0, f0_from_step = K[6], True
                 else:
                     rows[0].copy_(rows[6])
+                    a0 = a1
                 t0 = t1
             else:
                 rejected += 1

@@ -40,7 +40,7 @@ from torch import Tensor
 from . import network as _net
 from .layer import MemoryAugmentedLayer
 
-__all__ = ["StackedField", "stackable"]
+__all__ = ["StackedField", "stackable", "record_signals"]
 
 
 def stackable(loop) -> str | None:
@@ -291,8 +291,11 @@ class StackedField:
         return torch.index_select(out, 1, self._scatter).view(b + (self.D,))
 
 
-    def batch_last(self, t: Tensor, state_T: Tensor) -> Tensor:
+    def batch_last(self, t: Tensor, state_T: Tensor, out: Tensor | None = None) -> Tensor:
         r"""The same derivative in the batch-last layout: ``state_T`` ``(D, B)`` -> ``(D, B)``.
+
+        ``out``: a ``(D, B)`` tensor to write the result into (not aliasing ``state_T``);
+        default a new one.
 
         ``state_T[:, i]`` is batch element ``i`` (row-major over the batch shape). The steps
         go one after another, as in the reference, but every tensor is ``(., B)`` with the
@@ -301,6 +304,10 @@ class StackedField:
         and each law writes straight into its rows of the (fresh) result. The plant and the
         recursion see batch-first *views* ``(*batch, n)``. The layout for big batches.
         """
+        return self._columns(t, state_T, out, None)
+
+    def _columns(self, t: Tensor, state_T: Tensor, out: Tensor | None, rec: dict | None):
+        """:meth:`batch_last`; with ``rec`` (a dict of lists) the recorded signals instead of the laws."""
         n, N, n_s, B, b = self.n, self.N, self.n_s, self.B, self.b
         if self._tail_T is not None:
             tail, x_kd = self._tail_T, self._y_d0
@@ -311,7 +318,8 @@ class StackedField:
         x = state_T[:n].t().view(b + (n,))
         g_bar = self._g_bar(x)
         gs, xs = g_bar.unbind(-1), x.unbind(-1)
-        out = torch.empty_like(state_T)
+        if rec is None:
+            out = torch.empty_like(state_T) if out is None else out
         e_prev = None
         for k, st in enumerate(self._steps_T):
             (w0, w1), (v0, v1), (u0, u1) = st.W, st.V, st.mu
@@ -325,11 +333,13 @@ class StackedField:
             if self.memory == "dynamic":
                 M = state_T[u0:u1].view(N, n_s, B)
                 z = torch.softmax((q.unsqueeze(1) * M).sum(0), dim=0)  # (n_s, B)
-                hidden = q + (M * z).sum(1)  # q + M_r
+                M_r = (M * z).sum(1)
+                hidden = q + M_r
             elif self.memory == "static":
-                hidden = q + q * st.c_w
+                M_r = q * st.c_w
+                hidden = q + M_r
             else:
-                hidden = q
+                M_r, hidden = None, q
             h = ((Wn * hidden).sum(0) + Wb).view(b)  # (eq. nnoutput)
             Wd = Wn * d
             ds = d * s
@@ -339,13 +349,22 @@ class StackedField:
             e_k = xs[k] - x_kd
             K_k = (self._theta(x, k + 1, e_k, x_kd) + gain + 1.0) * self.K
             if self.memory == "dynamic" and self.k_z is not None:
-                norms = torch.sqrt((Wn * Wn).sum(0) + Wb * Wb) * torch.linalg.vector_norm(M, dim=(0, 1))
+                norms = torch.sqrt((Wn * Wn).sum(0) + Wb * Wb) * _frobenius(M)
                 K_k = K_k + self._k_z_plant * norms.view(b)
             v = torch.addcmul(h, K_k, e_k)
             if e_prev is not None:
                 v = torch.addcmul(v, gs[k - 1], e_prev)
+            if rec is not None:
+                for key, val in (("e", e_k), ("x_d", x_kd), ("K", K_k), ("h_hat", h), ("q", q), ("M_r", M_r),
+                                 ("z", z if self.memory == "dynamic" else None),
+                                 ("W_hat_norm", torch.sqrt((Wn * Wn).sum(0) + Wb * Wb).view(b)),
+                                 ("V_hat_norm", _frobenius(V).view(b)),
+                                 ("mu_norm", _frobenius(M).view(b) if self.memory == "dynamic" else torch.zeros_like(h))):
+                    rec[key].append(val)
             x_kd = (v / gs[k]).neg()
             e_prev = e_k
+            if rec is not None:
+                continue
 
             # this step's laws (eqs. nnupdate, memorywrite), written into their rows
             e = e_k.reshape(1, B)
@@ -360,8 +379,51 @@ class StackedField:
             if self.memory == "dynamic":
                 target = q * st.c_w + Wn * e  # c_w a + W_hat_{1:N} e
                 torch.mul(target.unsqueeze(1) - M, z.unsqueeze(0), out=out[u0:u1].view(N, n_s, B))
+        if rec is not None:
+            rec["u"] = x_kd
+            return rec
         out[:n] = self._xdot(x, x_kd, self.scale, self.offset).expand(b + (n,)).reshape(B, n).t()
         return out
+
+
+_SIGNALS = ("e", "x_d", "K", "h_hat", "q", "M_r", "z", "W_hat_norm", "V_hat_norm", "mu_norm")
+
+
+def record_signals(loop, scale: Tensor, offset: Tensor, t: Tensor, Y: Tensor, record: str, cache: dict) -> dict:
+    """The recorded signals at output times ``t`` ``(T,)`` of states ``Y`` ``(T, *batch, D)``, in the
+    batch-last layout (what :func:`~mann_torch.simulate` records, computed by :class:`StackedField`).
+
+    ``cache`` keeps the fields built for each chunk shape (one solve's worth).
+    """
+    T, b, D = Y.shape[0], tuple(Y.shape[1:-1]), Y.shape[-1]
+    key = (T,) + b
+    if key not in cache:
+        cache[key] = StackedField(loop, scale, offset, key)
+    field = cache[key]
+    S = Y.movedim(-1, 0).reshape(D, -1)  # (D, T B): a streaming copy from the solver's batch-last rows
+    tt = t.view((T,) + (1,) * len(b))
+    rec = field._columns(tt, S, None, {name: [] for name in _SIGNALS})
+    steps = field.n
+    shaped = lambda v: v.t().reshape(key + (-1,))  # (r, T B) -> (T, *b, r)  # noqa: E731
+    stack = lambda vals: torch.stack([v.expand(key) for v in vals], dim=-1)  # noqa: E731
+    own = (lambda v: v) if record == "full" else (lambda v: v.clone(memory_format=torch.contiguous_format))  # noqa: E731
+    x, Z, mu = loop.split(Y)
+    ctrl = loop.controller
+    out = {"x": own(x), "u": rec["u"].expand(key).clone()}
+    for name in ("e", "x_d", "K", "h_hat", "W_hat_norm", "V_hat_norm", "mu_norm"):
+        out[name] = stack(rec[name])
+    keep = record != "minimal"
+    for name in ("q", "M_r", "z"):
+        out[name] = [shaped(v) if keep and v is not None else None for v in rec[name]]
+    out["W_hat"], out["V_hat"], out["mu"] = [], [], []
+    for k in range(1, steps + 1):
+        W, V, M = ctrl.unflatten(Z, mu, k)
+        out["W_hat"].append(own(W) if keep else None)
+        out["V_hat"].append(V if record == "full" else None)
+        out["mu"].append(M if record == "full" else None)
+    if record == "full":
+        out["state"] = Y
+    return out
 
 class _StepT(NamedTuple):
     """One step in the batch-last layout: state row ranges and constants."""
@@ -376,6 +438,11 @@ class _StepT(NamedTuple):
     c_w: object
     kappa_W: object
     kappa_V: object
+
+
+def _frobenius(A: Tensor) -> Tensor:
+    """``||A[..., j]||_F`` over all but the last (batch) dim: ``(r, c, B) -> (B,)``."""
+    return torch.sqrt((A * A).sum((0, 1)))
 
 
 def _is_zero(c) -> bool:

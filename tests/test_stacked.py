@@ -7,7 +7,7 @@ import mann_torch as mt
 from mann_torch import ConfigError
 from mann_torch import network as net
 from mann_torch.closed_loop import IntervalField
-from mann_torch.stacked import StackedField, stackable
+from mann_torch.stacked import StackedField, record_signals, stackable
 from helpers import third_order_plant
 
 ROUNDING = 1e-12  # relative: the same equations summed in another order
@@ -110,3 +110,51 @@ def test_simulate_rhs_choice_and_torchdiffeq_with_the_stacked_field():
     with pytest.raises(ConfigError) as info:
         mt.simulate(loop, torch.zeros(2), (0.0, 1.0), rhs="fused")
     assert info.value.key == "rhs"
+
+
+@pytest.mark.parametrize("memory", ["dynamic", "static", "off"])
+@pytest.mark.parametrize("record", ["minimal", "default", "full"])
+def test_batch_last_recorder_matches_the_reference_recorder(memory, record):
+    """simulate's signals at output times: the batch-last recorder against ClosedLoop.evaluate."""
+    from mann_torch.simulate import _record_chunk
+
+    loop = _loop(batch=(5,), memory=memory, c_w=torch.linspace(0.2, 1.0, 5, dtype=torch.float64), reference=mt.Sinusoid(0.1, 2.0))
+    gen = torch.Generator().manual_seed(3)
+    y = loop.initial_state(torch.zeros(2))
+    Y = y + 0.2 * torch.randn((4,) + tuple(y.shape), generator=gen, dtype=y.dtype)
+    t = torch.tensor([0.0, 0.3, 0.6, 0.9], dtype=y.dtype)
+    iv = loop.changes.intervals(0.0, 1.0, 2)[0]
+    ref = _record_chunk(loop, t, Y, iv.scale, iv.offset, record)
+    got = record_signals(loop, iv.scale, iv.offset, t, Y, record, {})
+    assert set(got) == set(ref)
+    for name, want in ref.items():
+        have = got[name]
+        if isinstance(want, list):
+            assert len(have) == len(want), name
+            for a, w in zip(have, want):
+                assert (a is None) == (w is None), name
+                if w is not None:
+                    assert a.shape == w.shape and (a - w).abs().max() < 1e-12 * max(1.0, float(w.abs().max())), name
+        else:
+            assert have.shape == want.shape, name
+            assert (have - want).abs().max() < 1e-12 * max(1.0, float(want.abs().max())), name
+
+
+def test_simulate_big_batch_in_the_batch_last_layout_matches_torchdiffeq():
+    """24 plants (above the batch-last threshold), constants per plant, through a change."""
+    from mann_torch.solvers import _BATCH_LAST_MIN
+
+    B = 24
+    assert B >= _BATCH_LAST_MIN
+    loop = _loop(batch=(B,), c_w=torch.linspace(0.0, 1.5, B, dtype=torch.float64),
+                 changes=mt.ChangeSchedule([mt.Change(1.0, "scale", 20.0), mt.Change(1.0, "shift", 0.05)]))
+    kw = dict(record="default", dt_out=0.05)
+    ref = mt.simulate(loop, torch.zeros(2), (0.0, 2.5), **kw)
+    fast = mt.simulate(loop, torch.zeros(2), (0.0, 2.5), solver="fast", **kw)
+    assert fast.solver["rhs"] == "stacked" and fast.batch_shape == (B,)
+    for name in ("x", "e", "u", "K", "h_hat", "W_hat_norm", "V_hat_norm", "mu_norm", "final_state"):
+        a, b = getattr(fast, name), getattr(ref, name)
+        assert (a - b).abs().max() < 1e-7 * max(1.0, float(b.abs().max())), name
+    for k in range(2):
+        assert (fast.q[k] - ref.q[k]).abs().max() < 1e-7
+        assert (fast.M_r[k] - ref.M_r[k]).abs().max() < 1e-7

@@ -207,7 +207,9 @@ def simulate(
         (``"rk4"``, ``"euler"``, ...) and optional (a first step) for adaptive ones.
     max_segment:
         Longest stretch (s) handed to one ``odeint`` call; ``None``: one call per interval
-        between changes. Adaptive solvers restart their step size at each segment.
+        between changes. torchdiffeq's adaptive solvers restart their step size at each
+        segment; the fast solver continues with the step size it reached (it restarts at
+        changes only).
     record:
         ``"minimal"``, ``"default"`` or ``"full"`` (see :class:`Trajectory`).
     max_abs_state:
@@ -338,6 +340,7 @@ def simulate(
                     bounds.append(j - 1 if j - 1 > bounds[-1] else j)
         if bounds[-1] != len(t_iv) - 1:
             bounds.append(len(t_iv) - 1)
+        carry = None  # the fast solver continues with its step size from one segment to the next
         for a, b in zip(bounds[:-1], bounds[1:]):
             t_seg = t_iv[a : b + 1]
             try:
@@ -348,10 +351,11 @@ def simulate(
                             buffer = output_buffer(len(t_seg), y, uses_batch_last(field.field, y.shape))
                         buf = buffer[: len(t_seg)]
                     steps = {} if field.budget is None else {"max_steps": max(1, (field.budget - field.calls) // 6)}
-                    sol = dopri5(field.field, y, t_seg, rtol=rtol, atol=atol, first_step=options.get("first_step"),
+                    sol = dopri5(field.field, y, t_seg, rtol=rtol, atol=atol, first_step=carry or options.get("first_step"),
                                  compile=compile, out=buf, **steps)
                     Y, peak = sol.y, sol.peak
                     field.calls += sol.nfe
+                    carry = sol.next_step if math.isfinite(sol.next_step) else None
                 else:
                     Y = odeint(field, y, t_seg, method=method, rtol=rtol, atol=atol, options=dict(options))
                     peak = None

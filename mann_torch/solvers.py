@@ -103,6 +103,8 @@ class Solution:
     peak: ``(T,)`` -- ``max |y[i]|`` over batch and state at each output time (NaN where ``y[i]``
         has a NaN), taken while the rows are in cache, so callers can check for divergence
         without another pass over ``y``.
+    next_step: the step size the controller proposed after the last step (a solve that
+        continues from ``y[-1]`` may start with it as ``first_step``).
     """
 
     y: Tensor
@@ -110,6 +112,7 @@ class Solution:
     n_accepted: int
     n_rejected: int
     peak: Tensor
+    next_step: float = math.nan
 
 
 class _Tables:
@@ -299,7 +302,8 @@ def dopri5(
     with torch.inference_mode():
         sol = _solve(func, y0, ts, float(rtol), float(atol), first_step, bool(compile), int(max_steps), rows, peak,
                      batch_last)
-    return Solution(out, *sol, peak)
+    nfe, n_acc, n_rej, next_step = sol
+    return Solution(out, nfe, n_acc, n_rej, peak, next_step)
 
 
 def uses_batch_last(func, shape) -> bool:
@@ -336,7 +340,8 @@ def _peaks(rows: Tensor, into: Tensor) -> None:
 
 def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_step, compile: bool, max_steps: int,
            out: Tensor, peak: Tensor, batch_last: bool):
-    """Fill ``out`` ``(T, n)`` (rows in the solver's layout) and ``peak`` ``(T,)``; return ``(nfe, accepted, rejected)``."""
+    """Fill ``out`` ``(T, n)`` (rows in the solver's layout) and ``peak`` ``(T,)``; return
+    ``(nfe, accepted, rejected, next_step)``."""
     dtype, device, shape = y0.dtype, y0.device, y0.shape
     n, T = y0.numel(), len(ts)
     tab = _Tables.get(dtype, device)
@@ -375,7 +380,7 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
     else:
         dt = float(first_step)
     if T == 1:
-        return nfe, 0, 0
+        return nfe, 0, 0, dt
     if not compile:
         K = y0.new_empty((7, n))
         Kt = [None] + [K[:i].t() for i in range(1, 7)]
@@ -435,4 +440,4 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
             dt = _next_step(dt, ratio)
     if not rowwise:
         _peaks(out, peak)
-    return nfe, accepted, rejected
+    return nfe, accepted, rejected, dt

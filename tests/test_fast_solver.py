@@ -16,6 +16,7 @@ from helpers import paper_loop, three_scenarios_batched
 STEP_FOR_STEP_TOL = 1e-12  # same steps, stages summed in another order: rounding only
 SCENARIO_TOL = 1e-7  # long runs with abrupt changes: differences grow to the solver-tolerance scale
 X_TOL = 5e-7  # x over 30 s at rtol 1e-8: each solve is 1e-7 to 2.2e-7 from an rtol 1e-12 one
+SIGNAL_TOL = 1e-6  # relative to a signal's peak, 12 s at rtol 1e-8: both paths are 1e-10 to 5.4e-7 from an rtol 1e-12 solve
 RTOL, ATOL = 1e-8, 1e-10
 
 
@@ -104,15 +105,20 @@ def test_simulate_fast_batched_through_changes(record):
     kw = dict(record=record, dt_out=0.05)
     ref = mt.simulate(paper_loop(three_scenarios_batched(), "mann"), torch.zeros(2), (0.0, 12.0), **kw)
     fast = mt.simulate(paper_loop(three_scenarios_batched(), "mann"), torch.zeros(2), (0.0, 12.0), solver="fast", **kw)
+    tight = mt.simulate(paper_loop(three_scenarios_batched(), "mann"), torch.zeros(2), (0.0, 12.0), solver="fast",
+                        rtol=1e-12, atol=1e-14, **kw)
     assert fast.batch_shape == (3,)
+    # the two paths take different steps (the fast one carries its step size across segments):
+    # each is within X_TOL of a tight solve, and so of the other
     for name in ("x", "e", "u", "K", "h_hat", "W_hat_norm", "V_hat_norm", "mu_norm", "final_state"):
-        a, b = getattr(fast, name), getattr(ref, name)
-        assert (a - b).abs().max() < SCENARIO_TOL * max(1.0, float(b.abs().max())), name
+        a, b, c = getattr(fast, name), getattr(ref, name), getattr(tight, name)
+        tol = SIGNAL_TOL * float(c.abs().max())
+        assert (a - c).abs().max() < tol and (b - c).abs().max() < tol and (a - b).abs().max() < tol, name
     for k in range(2):
-        assert (fast.q[k] - ref.q[k]).abs().max() < SCENARIO_TOL
+        assert (fast.q[k] - ref.q[k]).abs().max() < X_TOL
     if record == "full":
-        assert (fast.state - ref.state).abs().max() < SCENARIO_TOL
-        assert (fast.V_hat[1] - ref.V_hat[1]).abs().max() < SCENARIO_TOL
+        assert (fast.state - ref.state).abs().max() < X_TOL
+        assert (fast.V_hat[1] - ref.V_hat[1]).abs().max() < X_TOL
 
 
 def test_fast_solver_divergence_keeps_the_partial_trajectory():

@@ -233,7 +233,12 @@ class StackedField:
         s = torch.bmm(x_row, V)
         q = torch.sigmoid(s)
         d = _net.sigma_prime_diag(q)
-        if self.memory == "dynamic":
+        if self.memory == "dynamic" and self.n_s == 1:
+            # one slot: z = softmax of a single logit = 1 exactly, M_r = mu (eq. memoryread)
+            M = MT = MT.view(L, 1, N)
+            z = None
+            hidden = q + MT
+        elif self.memory == "dynamic":
             M, MT = M.view(L, N, self.n_s), MT.view(L, self.n_s, N)
             z = torch.softmax(torch.bmm(q, M), dim=-1)  # (L, 1, n_s)
             hidden = torch.baddbmm(q, z, MT)  # q + M_r
@@ -283,7 +288,7 @@ class StackedField:
         parts = [x_dot, Wn_dot, Wb_dot, V_dot]
         if self.memory == "dynamic":
             target = torch.addcmul(q * self.c_w, W_row, e)  # c_w a + W_hat_{1:N} e
-            parts.append((target - MT) * z.mT)  # mu_j' = z_j (target - mu_j), (L, n_s, N)
+            parts.append(target - MT if z is None else (target - MT) * z.mT)  # mu_j' = z_j (target - mu_j), (L, n_s, N)
         if self.solo:
             return torch.index_select(torch.cat([p.view(-1) for p in parts]), 0, self._scatter)
         parts[0] = x_dot.expand(b + (n,)).reshape(self.B, n)

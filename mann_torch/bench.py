@@ -3,13 +3,14 @@ r"""``mann-torch bench``: the torch solvers against the NumPy/SciPy oracle, in o
 Four measurements, on the same machine, tolerances and initial weights:
 
 (a) **solo** -- one scenario-1 MANN run (default 30 s) with dopri5 at rtol 1e-8, atol 1e-10:
-    torchdiffeq (the default path of :func:`~mann_torch.simulate`), the fast solver eagerly and
-    compiled, against :func:`mann_torch.oracle.scipy_loop.simulate_scipy` (RK45). Solve
+    torchdiffeq (the default path of :func:`~mann_torch.simulate`, reference right-hand side),
+    the fast solver eagerly (stacked right-hand side) and compiled, against :func:`mann_torch.oracle.scipy_loop.simulate_scipy` (RK45). Solve
     seconds, right-hand-side evaluations, microseconds per evaluation and the ratio to SciPy.
     Torch times are end to end (``simulate``, output recording included); SciPy's are its
     ``solve_ivp`` calls only, so the ratios are conservative for torch.
 (b) **batch** -- B independent plants (seeded weights) in one solve, B in {1, 16, 256, 1024, 4096}:
-    total and per-run seconds, microseconds per plant per evaluation, and the peak memory.
+    total and per-run seconds, microseconds per plant per evaluation, and the peak memory. The
+    eager fast solver (batch-last layout from B = 32) unless ``--batch-compile``.
 (c) **scaling** -- the fast solver's cost per evaluation for orders n in {1, 2, 3, 4} and hidden
     sizes N in {6, 32, 128}, with the fitted exponent of cost against state size D.
 (d) **compile** -- the first compiled call of each shape (compilation or cache load), apart.
@@ -39,13 +40,14 @@ import torch
 
 from .allocator import retain_freed_memory
 from .changes import paper_scenario
-from .closed_loop import ClosedLoop, IntervalField
+from .closed_loop import ClosedLoop
 from .controller import BacksteppingMANN, input_sizes
 from .oracle import scipy_loop
 from .plants import paper_plant
 from .references import Constant
 from .simulate import simulate
-from .solvers import dopri5
+from .solvers import _BATCH_LAST_MIN, dopri5
+from .stacked import StackedField
 
 __all__ = ["main", "run_benchmark", "format_table"]
 
@@ -182,7 +184,11 @@ def bench_solo(horizon: float, repeats: int, device, compile: bool) -> dict:
 # ------------------------------------------------------------------- (b) batch
 def bench_batch(batches: Sequence[int], horizon: float, repeats: int, device, compile: bool, scipy_s: float,
                 say: Callable[[str], None] = lambda s: None) -> list[dict]:
-    """B plants with independent seeded weights in one solve of the fast path."""
+    """B plants with independent seeded weights in one solve of the fast path.
+
+    Eager by default: the stacked right-hand side, in the batch-last layout from B = 32
+    (:func:`~mann_torch.solvers.uses_batch_last`); ``compile``: the compiled step instead.
+    """
     rows = []
     kw = {"solver": "fast", "compile": compile}
     for B in batches:
@@ -197,7 +203,9 @@ def bench_batch(batches: Sequence[int], horizon: float, repeats: int, device, co
         with _PeakRSS(device) as mem:
             med, times, tr = _median_time(lambda: _run(loop, horizon, device, **kw), reps, device)
         rows.append({
-            "B": B, "total_s": med, "per_run_s": med / B, "us_per_plant_eval": med / (tr.nfe * B) * 1e6,
+            "B": B, "path": tr.solver["rhs"] + (", compiled" if compile else "")
+                            + (", batch-last" if B >= _BATCH_LAST_MIN and not compile else ""),
+            "total_s": med, "per_run_s": med / B, "us_per_plant_eval": med / (tr.nfe * B) * 1e6,
             "nfe": int(tr.nfe), "repeats": reps, "times_s": times,
             "speedup_vs_scipy_loop": scipy_s / (med / B) if scipy_s else None,
             "peak_memory_bytes": mem.peak, "memory_increase_bytes": max(mem.peak - mem.base, 0),
@@ -261,7 +269,7 @@ def bench_scaling(orders: Sequence[int], hidden: Sequence[int], device, max_stat
 def _scaling_point(n: int, N: int, D: int, device, budget_s: float) -> dict:
     loop = _scaling_loop(n, N, device)
     iv = loop.changes.intervals(0.0, 1.0, n, dtype=torch.float64, device=device)[0]
-    field = IntervalField(loop, iv.scale, iv.offset)
+    field = StackedField(loop, iv.scale, iv.offset)  # what the eager fast solver evaluates
     y0 = loop.initial_state(torch.full((n,), 0.05, dtype=torch.float64, device=device))
     t0 = torch.zeros((), dtype=torch.float64, device=device)
     with torch.inference_mode():
@@ -280,8 +288,12 @@ def _scaling_point(n: int, N: int, D: int, device, budget_s: float) -> dict:
 # -------------------------------------------------------------------- driver
 def run_benchmark(*, quick: bool = False, device: str = "cpu", compile: bool | None = None, repeats: int | None = None,
                   threads: int | None = 1, horizon: float | None = None, batches: Sequence[int] | None = None,
-                  progress: Callable[[str], None] | None = None) -> dict:
-    """Run (a)--(d) and return the results as one dict (see the module docstring)."""
+                  batch_compile: bool = False, progress: Callable[[str], None] | None = None) -> dict:
+    """Run (a)--(d) and return the results as one dict (see the module docstring).
+
+    ``compile`` times the compiled solo path; ``batch_compile`` solves the batches compiled
+    too (by default they run eagerly, which is faster for them and needs no compilation).
+    """
     cfg = dict(QUICK if quick else FULL)
     for key, val in (("compile", compile), ("repeats", repeats), ("horizon", horizon), ("batches", batches)):
         if val is not None:
@@ -303,15 +315,16 @@ def run_benchmark(*, quick: bool = False, device: str = "cpu", compile: bool | N
     }
     say("solo run: SciPy, torchdiffeq, fast" + (", fast compiled" if cfg["compile"] else ""))
     result["solo"] = bench_solo(cfg["horizon"], cfg["repeats"], dev, cfg["compile"])
-    say(f"batches {list(cfg['batches'])} (fast solver{', compiled' if cfg['compile'] else ''})")
-    result["batch"] = bench_batch(cfg["batches"], cfg["horizon"], cfg["repeats"], dev, cfg["compile"],
+    result["settings"]["batch_compile"] = bool(batch_compile)
+    say(f"batches {list(cfg['batches'])} (fast solver, {'compiled' if batch_compile else 'eager'})")
+    result["batch"] = bench_batch(cfg["batches"], cfg["horizon"], cfg["repeats"], dev, bool(batch_compile),
                                   result["solo"]["scipy_s"], say)
     say("scaling with n and N")
     result["scaling"] = bench_scaling(cfg["orders"], cfg["hidden"], dev, cfg["max_state"])
     comp = {"enabled": cfg["compile"]}
     if cfg["compile"]:
         comp["solo_first_call_s"] = result["solo"]["variants"]["fast_compiled"]["first_call_s"]
-        comp["batch_first_call_s"] = {r["B"]: r.get("compile_or_load_s") for r in result["batch"]}
+        comp["batch_first_call_s"] = {r["B"]: r.get("compile_or_load_s") for r in result["batch"] if "compile_or_load_s" in r}
         comp["cache_dir"] = os.environ.get("TORCHINDUCTOR_CACHE_DIR", "default (torch's temp dir)")
     result["compile"] = comp
     result["targets"] = _targets(result)
@@ -356,12 +369,13 @@ def format_table(r: dict) -> str:
     for name, v in so["variants"].items():
         lines.append(f"    {name:<16}{v['solve_s']:>10.3f}{v['nfe']:>11d}{v['us_per_eval']:>9.1f}"
                      f"{v['ratio_to_scipy']:>9.2f}{_sci(v['max_abs_e1_minus_scipy']):>10}")
-    lines += ["", "(b) batches (fast solver" + (", compiled)" if s["compile"] else ", eager)"),
-              f"    {'B':>6}{'total [s]':>11}{'per run [ms]':>14}{'us/plant/eval':>15}{'x SciPy loop':>14}{'peak mem':>11}"]
+    lines += ["", "(b) batches, one solve each (fast solver, " + ("compiled" if s.get("batch_compile") else "eager")
+              + f"; x SciPy loop: SciPy's solo time / per-run time, one process)",
+              f"    {'B':>6}{'total [s]':>11}{'per run [ms]':>14}{'us/plant/eval':>15}{'x SciPy loop':>14}{'peak mem':>11}  path"]
     for row in r["batch"]:
         sp = row["speedup_vs_scipy_loop"]
         lines.append(f"    {row['B']:>6}{row['total_s']:>11.2f}{row['per_run_s'] * 1e3:>14.3f}{row['us_per_plant_eval']:>15.3f}"
-                     f"{(f'{sp:.1f}' if sp else '-'):>14}{_mb(row['peak_memory_bytes']):>11}")
+                     f"{(f'{sp:.1f}' if sp else '-'):>14}{_mb(row['peak_memory_bytes']):>11}  {row.get('path', '')}")
     sc = r["scaling"]
     lines += ["", "(c) cost per evaluation against state size (fast solver, eager, one plant)",
               f"    {'n':>3}{'N':>5}{'D':>10}{'rhs [us]':>11}{'stepper [us]':>14}{'us/eval':>10}"]
@@ -377,8 +391,9 @@ def format_table(r: dict) -> str:
     if c["enabled"]:
         v = so["variants"]["fast_compiled"]
         lines.append(f"    solo: first call {v['first_call_s']:.1f} s (compile or cache load {v['compile_s']:.1f} s)")
-        lines.append("    batches, first call per shape: "
-                     + ", ".join(f"B={b}: {t:.1f} s" for b, t in c["batch_first_call_s"].items() if t is not None))
+        if c["batch_first_call_s"]:
+            lines.append("    batches, first call per shape: "
+                         + ", ".join(f"B={b}: {t:.1f} s" for b, t in c["batch_first_call_s"].items() if t is not None))
     else:
         lines.append("    not compiled (use --compile)")
     lines += ["", "targets: " + ", ".join(f"{k}: {'-' if v is None else ('yes' if v else 'NO')}"
@@ -393,6 +408,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.add_argument("--compile", dest="compile", action="store_true", default=None, help="also time the compiled fast path")
     p.add_argument("--no-compile", dest="compile", action="store_false", help="do not compile")
+    p.add_argument("--batch-compile", action="store_true", help="solve the batches compiled too (default: eager)")
     p.add_argument("--repeats", type=int, default=None, help="repeats per measurement (median reported)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1; 0: leave torch's default)")
     p.add_argument("--horizon", type=float, default=None, help="simulated seconds per run (default 30, quick 2)")
@@ -415,7 +431,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         result = run_benchmark(quick=args.quick, device=args.device, compile=args.compile, repeats=args.repeats,
                                threads=None if args.threads == 0 else args.threads, horizon=args.horizon,
-                               batches=args.batches, progress=progress)
+                               batches=args.batches, batch_compile=args.batch_compile, progress=progress)
         result["machine"]["malloc_retains_freed_memory"] = tuned
     except ValueError as exc:
         print(f"mann-torch bench: {exc}", file=sys.stderr, flush=True)

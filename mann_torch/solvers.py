@@ -330,7 +330,7 @@ def output_buffer(T: int, y0: Tensor, batch_last: bool) -> Tensor:
 
 
 _ROWWISE_PEAKS = 4096  # state entries from which the output peaks are taken step by step
-_BATCH_LAST_MIN = 16  # batch size from which a field with a batch_last method is solved in that layout
+_BATCH_LAST_MIN = 32  # batch size from which a field with a batch_last method is solved in that layout (the crossover measured on the 2-core benchmark machine)
 
 
 def _peaks(rows: Tensor, into: Tensor) -> None:

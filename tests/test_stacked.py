@@ -141,10 +141,10 @@ def test_batch_last_recorder_matches_the_reference_recorder(memory, record):
 
 
 def test_simulate_big_batch_in_the_batch_last_layout_matches_torchdiffeq():
-    """24 plants (above the batch-last threshold), constants per plant, through a change."""
+    """40 plants (above the batch-last threshold), constants per plant, through a change."""
     from mann_torch.solvers import _BATCH_LAST_MIN
 
-    B = 24
+    B = 40
     assert B >= _BATCH_LAST_MIN
     loop = _loop(batch=(B,), c_w=torch.linspace(0.0, 1.5, B, dtype=torch.float64),
                  changes=mt.ChangeSchedule([mt.Change(1.0, "scale", 20.0), mt.Change(1.0, "shift", 0.05)]))

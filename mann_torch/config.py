@@ -173,6 +173,7 @@ class SolverSpec(_Strict):
     max_nfe: Annotated[int, Field(ge=1)] | None = 100_000
     solver: Literal["torchdiffeq", "fast"] = "torchdiffeq"
     compile: bool = False
+    rhs: Literal["auto", "reference", "stacked"] = "auto"
 
     @model_validator(mode="after")
     def _fixed_needs_step(self):

@@ -104,7 +104,7 @@ def solve_controller(cfg: ExperimentConfig, name: str, loop, x0, *, progress: bo
     try:
         traj = simulate(loop, x0, (0.0, cfg.horizon), dt_out=s.dt_out, method=s.method, rtol=s.rtol, atol=s.atol,
                         step_size=s.step_size, max_segment=s.max_segment, max_abs_state=s.max_abs_state,
-                        max_nfe=s.max_nfe, solver=s.solver, compile=s.compile, progress=bar)
+                        max_nfe=s.max_nfe, solver=s.solver, compile=s.compile, rhs=s.rhs, progress=bar)
         return traj, {"status": "ok"}
     except SimulationError as exc:
         return exc.trajectory, {"status": "failed", "message": str(exc), "t_bad": exc.t_bad, "component": exc.component}

@@ -163,7 +163,7 @@ def run_sweep(sw: SweepConfig, points: list[SweepPoint], *, out_dir: str | Path 
         s = cfg.solver
         kw = dict(dt_out=s.dt_out, method=s.method, rtol=s.rtol, atol=s.atol, step_size=s.step_size,
                   max_segment=s.max_segment, max_abs_state=s.max_abs_state, record="minimal",
-                  max_nfe=s.max_nfe, solver=s.solver, compile=s.compile)
+                  max_nfe=s.max_nfe, solver=s.solver, compile=s.compile, rhs=s.rhs)
         bar = _Progress(progress, cfg.horizon, f"group {gi + 1}/{len(groups)} (B={len(members)})")
         t0 = time.perf_counter()
         try:

@@ -6,7 +6,7 @@ set:
   controllers: {nn: {memory: "off"}, mann: {memory: dynamic}}
   output.tensorboard: false
   output.figures: false
-  solver.solver: fast        # same dopri5 steps as torchdiffeq (tested to 1e-12), less overhead
+  solver.solver: fast        # dopri5 as torchdiffeq takes it (agreement tested), far less overhead
 grid:
   constants.c_w: [0.0, 0.25, 0.5, 0.75, 1.0]
   initial_weights.seed: [0, 1, 2]

@@ -20,13 +20,25 @@ depend on the recursion done once for all n steps:
 5. **scatter** -- one ``index_select`` puts ``[x_dot | W_dot | V_dot | mu_dot]`` back in the
    state layout of :class:`~mann_torch.ClosedLoop`.
 
+With one memory slot (``n_s = 1``, the paper's) the read needs no softmax: the softmax
+of a single logit is exactly 1, so ``z = 1`` and ``M_r = mu``. About 80 kernels for the
+paper's example, against ~170 (113 against ~320 microseconds at B = 1).
+
+Big batches are a different regime: each kernel then works on long vectors and the cost is
+memory traffic, and the stacked form's zero padding (step 1's ``V_hat`` is padded from
+4 x 6 to 37 x 6 for the paper's example) and batch-first rows of length N = 6 waste it.
+:meth:`StackedField.batch_last` evaluates the ``(D, B)`` transpose of the state instead --
+plants innermost, each step's weights as row slices, the steps one after another as in the
+reference -- and :func:`~mann_torch.solvers.dopri5` solves batches of 32 and more in that
+layout (measured crossover on the benchmark machine); :func:`record_signals` records in it.
+
 The formulas are those of :mod:`mann_torch.network` and :mod:`mann_torch.memory` (``sigma'``
 is :func:`mann_torch.network.sigma_prime_diag`, the autograd-checked one); only their
-arrangement differs, so results agree with the reference to rounding (tested). The
-constants (``K``, ``k_z``, ``C_w``, ``C_v``, ``kappa``, ``c_w``, a time-invariant
-reference) are read when the field is built, once per solve; a ``kappa`` or ``k_z`` that
-is zero drops its terms. About 90 kernels for the paper's example, against ~170: the
-uncompiled ``solver="fast"`` path of :func:`~mann_torch.simulate` uses it.
+arrangement differs, so results agree with the reference to rounding (tested for every
+memory mode, orders 1--4, batched and per-step constants). The constants (``K``, ``k_z``,
+``C_w``, ``C_v``, ``kappa``, ``c_w``, a time-invariant reference) are read when the field
+is built, once per solve; a ``kappa`` or ``k_z`` that is zero drops its terms. The
+uncompiled ``solver="fast"`` path of :func:`~mann_torch.simulate` uses this field.
 """
 
 from __future__ import annotations

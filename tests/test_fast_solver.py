@@ -190,3 +190,19 @@ def test_compiled_step_reproduces_eager_and_torchdiffeq():
     assert comp.nfe == eager.nfe == ref.nfe
     assert (comp.x - eager.x).abs().max() < STEP_FOR_STEP_TOL
     assert (comp.x - ref.x).abs().max() < STEP_FOR_STEP_TOL
+
+
+@pytest.mark.slow
+def test_compiled_batch_last_step_reproduces_eager():
+    """compile=True with the stacked field on a batch in the batch-last layout (one compiled graph per step)."""
+    from mann_torch.solvers import _BATCH_LAST_MIN
+
+    B = _BATCH_LAST_MIN
+    loop = mt.ClosedLoop(mt.paper_plant(), mt.BacksteppingMANN(2, seed=1, batch_shape=(B,)), mt.Constant(0.1),
+                         mt.ChangeSchedule([mt.Change(0.5, "scale", 20.0)]))
+    comp = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), solver="fast", compile=True, rhs="stacked", record="minimal")
+    eager = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), solver="fast", rhs="stacked", record="minimal")
+    assert comp.solver["rhs"] == eager.solver["rhs"] == "stacked"
+    assert abs(comp.nfe - eager.nfe) <= 12
+    assert (comp.x - eager.x).abs().max() < 1e-9
+    assert (comp.final_state - eager.final_state).abs().max() < 1e-8

@@ -23,6 +23,7 @@ point is reported as failed without losing the others.
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import itertools
 import json
@@ -32,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from pydantic import Field, ValidationError, model_validator
 
 from .batching import stack_loops
@@ -135,6 +137,53 @@ def _structure_key(loop, cfg: ExperimentConfig) -> tuple:
             cfg.settling.model_dump_json())
 
 
+def _solve_fingerprint(loop, x0) -> bytes:
+    """A digest of everything the solve of ``loop`` from ``x0`` depends on.
+
+    Every buffer of the loop, the changes and ``x0`` -- except the constants that a step's
+    memory mode leaves unused (``c_w`` and ``mu`` without memory, ``mu`` for the static
+    ablation, the controller's ``k_z`` when no step has a memory state): so the NN points of
+    a ``c_w`` sweep, for example, are one solve.
+    """
+    steps = list(loop.controller.steps)
+    skip = set()
+    for i, st in enumerate(steps):
+        mode = getattr(st, "memory", None)
+        if mode == "off":
+            skip |= {f"controller.steps.{i}.c_w", f"controller.steps.{i}.mu"}
+        elif mode == "static":
+            skip.add(f"controller.steps.{i}.mu")
+    if not any(getattr(st, "memory", None) == "dynamic" for st in steps):
+        skip.add("controller.k_z")
+    h = hashlib.sha256()
+
+    def add(tag: str, v) -> None:
+        a = np.ascontiguousarray(torch.as_tensor(v).detach().cpu().numpy())
+        h.update(f"{tag}|{a.dtype}|{a.shape}|".encode())
+        h.update(a.tobytes())
+
+    for name, buf in loop.named_buffers():
+        if name not in skip:
+            add(name, buf)
+    for c in loop.changes.changes:
+        add(f"change|{c.t!r}|{c.kind}|{c.components}", c.value)
+    add("x0", x0)
+    return h.digest()
+
+
+def _unique(members: list) -> tuple[list, list[int]]:
+    """The members with distinct solves, and for each member the index of its solve among them."""
+    first: dict[bytes, int] = {}
+    unique, where = [], []
+    for m in members:
+        fp = _solve_fingerprint(m[2], m[3])
+        if fp not in first:
+            first[fp] = len(unique)
+            unique.append(m)
+        where.append(first[fp])
+    return unique, where
+
+
 def run_sweep(sw: SweepConfig, points: list[SweepPoint], *, out_dir: str | Path | None = None, base_dir: Path | None = None,
               progress: bool = True, raw_text: str | None = None) -> tuple[Path, list[dict]]:
     """Solve all points (batched by structure) and write the sweep's run directory.
@@ -164,16 +213,17 @@ def run_sweep(sw: SweepConfig, points: list[SweepPoint], *, out_dir: str | Path 
         kw = dict(dt_out=s.dt_out, method=s.method, rtol=s.rtol, atol=s.atol, step_size=s.step_size,
                   max_segment=s.max_segment, max_abs_state=s.max_abs_state, record="minimal",
                   max_nfe=s.max_nfe, solver=s.solver, compile=s.compile, rhs=s.rhs)
-        bar = _Progress(progress, cfg.horizon, f"group {gi + 1}/{len(groups)} (B={len(members)})")
+        unique, where = _unique(members)  # points that differ only in unused constants are solved once
+        bar = _Progress(progress, cfg.horizon, f"group {gi + 1}/{len(groups)} (B={len(unique)})")
         t0 = time.perf_counter()
         try:
-            loop, x0 = stack_loops([m[2] for m in members], [m[3] for m in members])
+            loop, x0 = stack_loops([m[2] for m in unique], [m[3] for m in unique])
             traj = simulate(loop, x0, (0.0, cfg.horizon), progress=bar, **kw)
-            results = [(traj.select(b), {"status": "ok"}) for b in range(len(members))]
+            results = [(traj.select(b), {"status": "ok"}) for b in range(len(unique))]
             mode = "batched"
         except SimulationError:
             results = []
-            for m in members:  # re-solve one by one: keep the points that do not diverge
+            for m in unique:  # re-solve one by one: keep the points that do not diverge
                 try:
                     results.append((simulate(m[2], m[3], (0.0, cfg.horizon), **kw), {"status": "ok"}))
                 except SimulationError as exc:
@@ -181,8 +231,9 @@ def run_sweep(sw: SweepConfig, points: list[SweepPoint], *, out_dir: str | Path 
             mode = "one by one (batched solve failed)"
         finally:
             bar.close()
-        timing.append({"group": gi + 1, "size": len(members), "mode": mode, "seconds": time.perf_counter() - t0})
-        for (p, name, _, _), (tr, status) in zip(members, results):
+        timing.append({"group": gi + 1, "size": len(members), "solved": len(unique), "mode": mode,
+                       "seconds": time.perf_counter() - t0})
+        for (p, name, _, _), (tr, status) in zip(members, [results[i] for i in where]):
             m = controller_metrics(p.cfg, tr, status)
             rows.append({"point": p.index, "controller": name, **p.values,
                          "group": gi + 1, **m})

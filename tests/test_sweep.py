@@ -31,6 +31,11 @@ def test_sweep_batches_by_structure_and_matches_solo_runs(tmp_path):
     run_dir, rows = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False)
     meta = json.loads((run_dir / "metrics.json").read_text())
     assert [g["size"] for g in meta["groups"]] == [4, 4]  # all NN points in one solve, all MANN in another
+    # NN ignores c_w: its 4 points are 2 distinct solves (the seeds); MANN's are 4
+    assert sorted(g["solved"] for g in meta["groups"]) == [2, 4]
+    nn = {(r["constants.c_w"], r["initial_weights.seed"]): r for r in rows if r["controller"] == "nn"}
+    assert nn[(0.25, 0)]["changes"] == nn[(0.75, 0)]["changes"] and nn[(0.25, 1)]["changes"] == nn[(0.75, 1)]["changes"]
+    assert nn[(0.25, 0)]["changes"] != nn[(0.25, 1)]["changes"]
     assert all(g["mode"] == "batched" for g in meta["groups"])
     for row in rows:
         cfg = points[row["point"]].cfg

@@ -323,5 +323,7 @@ def run_sweep_cli(args) -> int:
                               progress=not args.no_progress, raw_text=path.read_text())
     sys.stdout.write((run_dir / "points.md").read_text())
     failed = [r for r in rows if r["status"] != "ok"]
-    print(f"sweep directory: {run_dir} ({len(points)} points, {len(rows)} solves, {len(failed)} failed)")
+    solved = sum(g["solved"] for g in json.loads((run_dir / "metrics.json").read_text())["groups"])
+    print(f"sweep directory: {run_dir} ({len(points)} points, {len(rows)} results from {solved} distinct solves, "
+          f"{len(failed)} failed)")
     return 0

@@ -329,7 +329,7 @@ def simulate(
             fail(f"the solve needed more than max_nfe={max_nfe} right-hand-side evaluations before t = {iv.t_start:g} s",
                  t_interval=(iv.t_start, iv.t_end))
         impl = StackedField(loop, iv.scale, iv.offset, y.shape[:-1]) if stacked else IntervalField(loop, iv.scale, iv.offset)
-        fields = {} if uses_batch_last(impl, y.shape) else None  # record in the batch-last layout too
+        fields = {} if stacked else None  # record with the stacked field too (batch-last over (time, batch) columns)
         field = _CountingField(impl, None if max_nfe is None else max_nfe - counter_total)
         # segment boundaries at output times, at most max_segment apart
         bounds = [0]

@@ -76,6 +76,24 @@ def _median_time(fn: Callable[[], object], repeats: int, device: torch.device) -
     return statistics.median(times), times, out
 
 
+def _timed_runs(run: Callable[[], object], repeats: int, device: torch.device):
+    """:func:`_median_time` of a ``simulate`` call, plus the median time without the signal recording.
+
+    SciPy's time is its ``solve_ivp`` calls alone; ``simulate`` also evaluates the recorded
+    signals (``x_d, e, u, K, h_hat``, norms) at every output time, and reports that part as
+    ``record_time_s``: the wall time minus it is the like-for-like integration time.
+    """
+    recs = []
+
+    def timed():
+        tr = run()
+        recs.append(tr.record_time_s)
+        return tr
+
+    med, times, tr = _median_time(timed, repeats, device)
+    return med, times, tr, statistics.median(t - r for t, r in zip(times, recs))
+
+
 class _PeakRSS:
     """Peak resident memory of this process while the block runs (sampled every 2 ms), in bytes."""
 
@@ -164,12 +182,12 @@ def bench_solo(horizon: float, repeats: int, device, compile: bool) -> dict:
             first, _, _ = _median_time(lambda: _run(loop, horizon, device, **kw), 1, device)
         else:  # one-time lazy initialisation out of the timing
             _run(loop, min(horizon, 0.05), device, **kw)
-        med, times, tr = _median_time(lambda: _run(loop, horizon, device, **kw), repeats, device)
+        med, times, tr, integ = _timed_runs(lambda: _run(loop, horizon, device, **kw), repeats, device)
         e1 = tr.e[:, 0].detach().cpu().numpy()
         de1 = float(np.max(np.abs(e1 - ref.e[:, 0]))) if e1.shape == ref.e[:, 0].shape else None
         out["variants"][name] = {
             "solve_s": med, "times_s": times, "nfe": int(tr.nfe), "us_per_eval": med / tr.nfe * 1e6,
-            "ratio_to_scipy": med / scipy_s,
+            "ratio_to_scipy": med / scipy_s, "integrate_s": integ, "integrate_ratio_to_scipy": integ / scipy_s,
             "max_abs_e1_minus_scipy": de1,
             **({"first_call_s": first, "compile_s": max(first - med, 0.0)} if first is not None else {}),
         }
@@ -201,13 +219,15 @@ def bench_batch(batches: Sequence[int], horizon: float, repeats: int, device, co
             first = time.perf_counter() - t0
         reps = repeats if B <= 256 else 1
         with _PeakRSS(device) as mem:
-            med, times, tr = _median_time(lambda: _run(loop, horizon, device, **kw), reps, device)
+            med, times, tr, integ = _timed_runs(lambda: _run(loop, horizon, device, **kw), reps, device)
         rows.append({
             "B": B, "path": tr.solver["rhs"] + (", compiled" if compile else "")
                             + (", batch-last" if B >= _BATCH_LAST_MIN and not compile else ""),
             "total_s": med, "per_run_s": med / B, "us_per_plant_eval": med / (tr.nfe * B) * 1e6,
             "nfe": int(tr.nfe), "repeats": reps, "times_s": times,
             "speedup_vs_scipy_loop": scipy_s / (med / B) if scipy_s else None,
+            "integrate_s": integ, "us_per_plant_eval_integrate": integ / (tr.nfe * B) * 1e6,
+            "speedup_vs_scipy_loop_integrate": scipy_s / (integ / B) if scipy_s else None,
             "peak_memory_bytes": mem.peak, "memory_increase_bytes": max(mem.peak - mem.base, 0),
             **({"compile_or_load_s": first} if first is not None else {}),
         })
@@ -335,11 +355,14 @@ def _targets(r: dict) -> dict:
     solo = r["solo"]
     out = {"solo_ratio<=1.0": solo["ratio"] <= 1.0 if solo["torch_path"] == "fast_compiled" else None,
            "solo_ratio_no_compile<=2.5": solo["ratio_no_compile"] <= 2.5}
+    out["solo_integrate_no_compile<=2.5"] = solo["variants"]["fast"]["integrate_ratio_to_scipy"] <= 2.5
     by_B = {row["B"]: row for row in r["batch"]}
     if 1024 in by_B:
         out["B1024_per_run<=scipy/30"] = by_B[1024]["per_run_s"] <= solo["scipy_s"] / 30
+        out["B1024_integrate_per_run<=scipy/30"] = by_B[1024]["integrate_s"] / 1024 <= solo["scipy_s"] / 30
     if 4096 in by_B:
         out["B4096_us_per_plant_eval<=2"] = by_B[4096]["us_per_plant_eval"] <= 2.0
+        out["B4096_integrate_us<=2"] = by_B[4096]["us_per_plant_eval_integrate"] <= 2.0
     if "exponent" in r["scaling"]:
         out["scaling_exponent<=1"] = r["scaling"]["exponent"] <= 1.0
     return out
@@ -364,18 +387,25 @@ def format_table(r: dict) -> str:
                 else f"GLIBC_TUNABLES={m['glibc_tunables']}" if m.get("glibc_tunables") else "glibc defaults"), ""]
     so = r["solo"]
     lines += [f"(a) one {so['horizon_s']:g} s scenario-1 MANN run, identical initial weights",
-              f"    {'path':<16}{'solve [s]':>10}{'rhs evals':>11}{'us/eval':>9}{'x SciPy':>9}{'max|de1|':>10}",
-              f"    {'SciPy RK45':<16}{so['scipy_s']:>10.3f}{so['scipy_nfe']:>11d}{so['scipy_us_per_eval']:>9.1f}{1.0:>9.2f}{'':>10}"]
+              f"    {'path':<16}{'solve [s]':>10}{'rhs evals':>11}{'us/eval':>9}{'x SciPy':>9}{'max|de1|':>10}"
+              f"{'integrate [s]':>15}{'x SciPy':>9}",
+              f"    {'SciPy RK45':<16}{so['scipy_s']:>10.3f}{so['scipy_nfe']:>11d}{so['scipy_us_per_eval']:>9.1f}{1.0:>9.2f}{'':>10}"
+              f"{so['scipy_s']:>15.3f}{1.0:>9.2f}"]
     for name, v in so["variants"].items():
         lines.append(f"    {name:<16}{v['solve_s']:>10.3f}{v['nfe']:>11d}{v['us_per_eval']:>9.1f}"
-                     f"{v['ratio_to_scipy']:>9.2f}{_sci(v['max_abs_e1_minus_scipy']):>10}")
+                     f"{v['ratio_to_scipy']:>9.2f}{_sci(v['max_abs_e1_minus_scipy']):>10}"
+                     f"{v['integrate_s']:>15.3f}{v['integrate_ratio_to_scipy']:>9.2f}")
+    lines.append("    (integrate: without evaluating the recorded signals at the 0.01 s outputs; SciPy's time has none)")
     lines += ["", "(b) batches, one solve each (fast solver, " + ("compiled" if s.get("batch_compile") else "eager")
               + f"; x SciPy loop: SciPy's solo time / per-run time, one process)",
-              f"    {'B':>6}{'total [s]':>11}{'per run [ms]':>14}{'us/plant/eval':>15}{'x SciPy loop':>14}{'peak mem':>11}  path"]
+              f"    {'B':>6}{'total [s]':>11}{'per run [ms]':>14}{'us/plant/eval':>15}{'x SciPy loop':>14}{'peak mem':>11}"
+              f"{'integrate: us':>15}{'x loop':>8}  path"]
     for row in r["batch"]:
-        sp = row["speedup_vs_scipy_loop"]
+        sp, spi = row["speedup_vs_scipy_loop"], row.get("speedup_vs_scipy_loop_integrate")
         lines.append(f"    {row['B']:>6}{row['total_s']:>11.2f}{row['per_run_s'] * 1e3:>14.3f}{row['us_per_plant_eval']:>15.3f}"
-                     f"{(f'{sp:.1f}' if sp else '-'):>14}{_mb(row['peak_memory_bytes']):>11}  {row.get('path', '')}")
+                     f"{(f'{sp:.1f}' if sp else '-'):>14}{_mb(row['peak_memory_bytes']):>11}"
+                     f"{row.get('us_per_plant_eval_integrate', float('nan')):>15.3f}{(f'{spi:.1f}' if spi else '-'):>8}"
+                     f"  {row.get('path', '')}")
     sc = r["scaling"]
     lines += ["", "(c) cost per evaluation against state size (fast solver, eager, one plant)",
               f"    {'n':>3}{'N':>5}{'D':>10}{'rhs [us]':>11}{'stepper [us]':>14}{'us/eval':>10}"]

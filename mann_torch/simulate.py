@@ -310,9 +310,18 @@ def simulate(
     counter_total = 0
     start = time.perf_counter()
 
+    record_s = 0.0
+
+    def timed_record(t_rec, Y_rec, iv, fields):
+        nonlocal record_s
+        r0 = time.perf_counter()
+        out = _record(loop, t_rec, Y_rec, iv.scale, iv.offset, record, fields)
+        record_s += time.perf_counter() - r0
+        return out
+
     def fail(message, **kw):
         traj = _assemble(chunks, times, **meta, nfe=counter_total, solve_time_s=time.perf_counter() - start,
-                         complete=False, final_state=y) if chunks else None
+                         record_time_s=record_s, complete=False, final_state=y) if chunks else None
         raise SimulationError(message, trajectory=traj, **kw)
 
     bad = _first_bad(loop, t_all[:1], y.unsqueeze(0), max_abs_state)
@@ -372,7 +381,7 @@ def simulate(
                 i, comp, bidx, value = bad
                 keep = slice(0 if first else 1, i)
                 if i > (0 if first else 1):
-                    chunks.append(_record(loop, t_seg[keep], Y[keep], iv.scale, iv.offset, record, fields))
+                    chunks.append(timed_record(t_seg[keep], Y[keep], iv, fields))
                     times.append(t_seg[keep])
                     y = Y[i - 1].clone(memory_format=torch.contiguous_format)
                 counter_total += field.calls
@@ -382,11 +391,12 @@ def simulate(
                      f"max_abs_state={max_abs_state:g}) first at t = {float(t_seg[i]):g} s",
                      t_bad=float(t_seg[i]), component=name)
             keep = slice(0 if first else 1, None)
-            chunks.append(_record(loop, t_seg[keep], Y[keep], iv.scale, iv.offset, record, fields))
+            chunks.append(timed_record(t_seg[keep], Y[keep], iv, fields))
             times.append(t_seg[keep])
             first = False
             y = Y[-1].clone(memory_format=torch.contiguous_format)
             if progress is not None:
                 progress(float(t_seg[-1]), t1)
         counter_total += field.calls
-    return _assemble(chunks, times, **meta, nfe=counter_total, solve_time_s=time.perf_counter() - start, final_state=y)
+    return _assemble(chunks, times, **meta, nfe=counter_total, solve_time_s=time.perf_counter() - start,
+                     record_time_s=record_s, final_state=y)

@@ -38,6 +38,8 @@ class Trajectory:
     change_times: the abrupt-change times inside the horizon.
     nfe: right-hand-side evaluations (all segments, all batch elements at once).
     solve_time_s: wall time of the solve including output evaluation.
+    record_time_s: the part of ``solve_time_s`` spent evaluating the recorded signals at the
+        output times (the rest is integration).
     solver: method, rtol, atol, step size.
     complete: ``False`` for the partial trajectory attached to a :class:`SimulationError`.
     """
@@ -63,6 +65,7 @@ class Trajectory:
     change_times: list = field(default_factory=list)
     nfe: int = 0
     solve_time_s: float = 0.0
+    record_time_s: float = 0.0
     solver: dict = field(default_factory=dict)
     complete: bool = True
 

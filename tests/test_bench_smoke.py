@@ -18,8 +18,9 @@ def test_quick_json_has_the_documented_fields(capsys):
     assert solo["variants"]["fast"]["max_abs_e1_minus_scipy"] < 1e-6  # same weights, same answer
     assert [row["B"] for row in out["batch"]] == [1, 4]
     for row in out["batch"]:
-        for key in ("total_s", "per_run_s", "us_per_plant_eval", "peak_memory_bytes"):
+        for key in ("total_s", "per_run_s", "us_per_plant_eval", "peak_memory_bytes", "integrate_s"):
             assert row[key] >= 0, key
+        assert row["integrate_s"] <= row["total_s"]  # the recording's time taken out
     assert out["scaling"]["points"] and "exponent" in out["scaling"]
     assert out["compile"] == {"enabled": False}
     table = bench.format_table(out)

@@ -87,6 +87,8 @@ def test_simulate_fast_reproduces_torchdiffeq_scenario1():
     tight = mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, 30.0), record="minimal", solver="fast",
                         rtol=1e-12, atol=1e-14)
     assert fast.solver["rhs"] == "stacked" and ref.solver["rhs"] == "reference"
+    for tr in (ref, fast):  # the recording's share of the wall time is reported apart
+        assert 0.0 < tr.record_time_s < tr.solve_time_s
     assert abs(fast.nfe - ref.nfe) <= 0.02 * ref.nfe
     assert (fast.e[:, 0] - ref.e[:, 0]).abs().max() < SCENARIO_TOL
     err_ref, err_fast = (ref.x - tight.x).abs().max(), (fast.x - tight.x).abs().max()

@@ -398,5 +398,8 @@ def simulate(
             if progress is not None:
                 progress(float(t_seg[-1]), t1)
         counter_total += field.calls
-    return _assemble(chunks, times, **meta, nfe=counter_total, solve_time_s=time.perf_counter() - start,
-                     record_time_s=record_s, final_state=y)
+    r0 = time.perf_counter()
+    traj = _assemble(chunks, times, **meta, nfe=counter_total, final_state=y)  # joining the chunks is recording too
+    traj.record_time_s = record_s + (time.perf_counter() - r0)
+    traj.solve_time_s = time.perf_counter() - start
+    return traj

@@ -15,6 +15,9 @@ method="dopri5")`` step for step:
   times, the last two evaluated one ulp before the step's end.
 
 Results agree with torchdiffeq's to rounding (the two sum the stages in different orders).
+Big batches of a field that can evaluate the transposed state (``batch_last``, as
+:class:`~mann_torch.stacked.StackedField` can) are solved on ``(D, B)`` columns, plants
+innermost; the result has the usual shape either way.
 Two implementations of the step share the tableau: an eager one on a preallocated stage
 buffer (two kernels per stage besides the right-hand side), and a functional one that
 ``torch.compile`` turns into one fused graph per step (``compile=True``). Both run under
@@ -254,6 +257,8 @@ def dopri5(
     func:
         The right-hand side ``func(t, y) -> dy/dt``: ``t`` a 0-dim tensor of ``y``'s dtype,
         ``y`` and the result ``(*batch, D)``. It must be pure (it is called on rejected steps).
+        If it also has a method ``batch_last(t, y_T, out=None)`` on ``(D, B)`` columns, batches
+        of 32 and more are solved in that layout (:func:`uses_batch_last`).
     y0:
         Initial state ``(*batch, D)`` at ``t[0]``; dtype and device follow it.
     t:
@@ -269,7 +274,8 @@ def dopri5(
         Steps (accepted and rejected) allowed before giving up.
     out:
         Optional buffer ``(T, *batch, D)`` for the result (reused across calls by
-        :func:`~mann_torch.simulate`, so big batches do not page-fault fresh memory).
+        :func:`~mann_torch.simulate`, so big batches do not page-fault fresh memory), laid
+        out as :func:`output_buffer` ``(T, y0, uses_batch_last(func, y0.shape))`` makes it.
 
     Returns
     -------

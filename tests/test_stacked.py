@@ -158,3 +158,22 @@ def test_simulate_big_batch_in_the_batch_last_layout_matches_torchdiffeq():
     for k in range(2):
         assert (fast.q[k] - ref.q[k]).abs().max() < 1e-7
         assert (fast.M_r[k] - ref.M_r[k]).abs().max() < 1e-7
+
+
+def test_dopri5_batch_last_output_buffer():
+    """dopri5 on a batch-last field: the result has the usual shape; a batch-first out is refused by name."""
+    from mann_torch.solvers import dopri5, output_buffer, uses_batch_last
+
+    B = 40
+    loop = _loop(batch=(B,))
+    iv = loop.changes.intervals(0.0, 1.0, 2)[0]
+    field = StackedField(loop, iv.scale, iv.offset, (B,))
+    y0 = loop.initial_state(torch.zeros(2))
+    t = torch.linspace(0.0, 0.2, 5, dtype=y0.dtype)
+    assert uses_batch_last(field, y0.shape) and not uses_batch_last(IntervalField(loop, iv.scale, iv.offset), y0.shape)
+    sol = dopri5(field, y0, t, rtol=1e-8, atol=1e-10, out=output_buffer(len(t), y0, True))
+    ref = dopri5(IntervalField(loop, iv.scale, iv.offset), y0, t, rtol=1e-8, atol=1e-10)
+    assert sol.y.shape == ref.y.shape == (5, B, loop.state_size)
+    assert (sol.y - ref.y).abs().max() < 1e-9
+    with pytest.raises(ValueError, match="batch-last"):
+        dopri5(field, y0, t, out=torch.empty(5, B, loop.state_size, dtype=y0.dtype))

@@ -67,7 +67,7 @@ def output_times(t_start: float, t_end: float, dt_out: float, change_times, *, d
 
 
 _RECORD_POINTS = 8192  # (time, batch element) pairs evaluated at once when recording
-_RECORD_POINTS_BATCH_LAST = 8192  # the same for the batch-last recorder
+_RECORD_POINTS_BATCH_LAST = 4096  # the same for the batch-last recorder (fastest of 2048/4096/8192 at B = 1024)
 
 
 def _record(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str, fields: dict | None = None) -> dict:
@@ -75,36 +75,45 @@ def _record(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str, 
 
     Evaluated in chunks of output times (bounded temporaries for big batches); the result
     owns its memory except for ``record="full"``, which keeps ``Y`` itself. With ``fields``
-    (a cache), by :func:`~mann_torch.stacked.record_signals` in the batch-last layout (big
-    batches), else by :meth:`ClosedLoop.evaluate`.
+    (a cache), the controller's signals come from :func:`~mann_torch.stacked.record_signals`
+    in the batch-last layout, else from :meth:`ClosedLoop.evaluate`.
     """
     per_time = max(1, Y[0].numel() // max(Y.shape[-1], 1))
     step = max(1, (_RECORD_POINTS if fields is None else _RECORD_POINTS_BATCH_LAST) // per_time)
-    if fields is None:
-        chunk = lambda tc, Yc: _record_chunk(loop, tc, Yc, scale, offset, record)  # noqa: E731
-    else:
-        chunk = lambda tc, Yc: record_signals(loop, scale, offset, tc, Yc, record, fields)  # noqa: E731
     if len(t) > step:
-        out = _merge([chunk(t[i : i + step], Y[i : i + step]) for i in range(0, len(t), step)])
+        out = _merge([_record_chunk(loop, t[i : i + step], Y[i : i + step], scale, offset, record, fields)
+                      for i in range(0, len(t), step)])
         if record == "full":
             out["state"] = Y
         return out
-    return chunk(t, Y)
+    return _record_chunk(loop, t, Y, scale, offset, record, fields)
 
 
-def _record_chunk(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str) -> dict:
-    tt = t.view((-1,) + (1,) * (Y.dim() - 2))
-    ev = loop.evaluate(tt, Y, scale, offset, with_derivatives=False)
-    c = ev.control
+def _record_chunk(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str, fields: dict | None) -> dict:
+    if fields is None:
+        c = loop.evaluate(t.view((-1,) + (1,) * (Y.dim() - 2)), Y, scale, offset, with_derivatives=False).control
+        out = {"x_d": c.x_d, "e": c.e, "u": c.u, "K": c.K, "h_hat": c.h_hat}
+        for name in ("q", "M_r", "z"):
+            out[name] = [None if ev is None else getattr(ev, name) for ev in c.steps]
+    else:
+        out = record_signals(loop, scale, offset, t, Y, fields)
+    if record == "minimal":
+        for name in ("q", "M_r", "z"):
+            out[name] = [None] * len(out[name])
+    out.update(_state_signals(loop, Y, record, torch.zeros_like(out["u"])))
+    return out
+
+
+def _state_signals(loop: ClosedLoop, Y: Tensor, record: str, zeros: Tensor) -> dict:
+    """What is recorded straight from the states ``Y`` ``(T, *batch, D)``: ``x``, the weight and
+    memory norms, and (by ``record`` level) the weights, memories and the state itself."""
     ctrl = loop.controller
     x, Z, mu = loop.split(Y)
-    own = (lambda v: v) if record == "full" else (lambda v: v.clone())  # noqa: E731 - views of Y would keep it alive
-    out = {"x": own(x), "x_d": c.x_d, "e": c.e, "u": c.u, "K": c.K, "h_hat": c.h_hat}
-    zeros = torch.zeros_like(c.u)
+    own = (lambda v: v) if record == "full" else (lambda v: v.clone(memory_format=torch.contiguous_format))  # noqa: E731 - views of Y would keep it alive
+    out = {"x": own(x)}
     Wn, Vn, Mn = [], [], []
-    lists = {k: [] for k in ("q", "M_r", "z", "W_hat", "V_hat", "mu")}
+    lists = {k: [] for k in ("W_hat", "V_hat", "mu")}
     for k, st in enumerate(ctrl.steps, start=1):
-        sev = c.steps[k - 1]
         if not isinstance(st, MemoryAugmentedLayer):
             Wn.append(zeros), Vn.append(zeros), Mn.append(zeros)
             for v in lists.values():
@@ -114,11 +123,7 @@ def _record_chunk(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record:
         Wn.append(torch.linalg.vector_norm(W, dim=-1))
         Vn.append(torch.linalg.vector_norm(V, dim=(-2, -1)))
         Mn.append(zeros if M is None else torch.linalg.vector_norm(M, dim=(-2, -1)))
-        keep = record != "minimal"
-        lists["q"].append(sev.q if keep else None)
-        lists["M_r"].append(sev.M_r if keep else None)
-        lists["z"].append(sev.z if keep else None)
-        lists["W_hat"].append(own(W) if keep else None)
+        lists["W_hat"].append(own(W) if record != "minimal" else None)
         lists["V_hat"].append(V if record == "full" else None)
         lists["mu"].append(M if record == "full" else None)
     out.update(W_hat_norm=torch.stack(Wn, -1), V_hat_norm=torch.stack(Vn, -1), mu_norm=torch.stack(Mn, -1))

@@ -158,27 +158,24 @@ def _initial_step(func, t0: float, y0: Tensor, f0: Tensor, rtol: float, atol: fl
 
 # ----------------------------------------------------------------------- the steps
 def _step_eager(func, t0: float, dt: float, y0: Tensor, Kt: list, rows: list, tab: _Tables, time, shape,
-                into: list | None = None):
+                writes_out: bool = False):
     """One step on the stage buffer ``K`` ``(7, n)``: ``rows[i] = K[i]``, ``Kt[i] = K[:i].t()``.
 
     ``K[0]`` holds ``f(t0, y0)`` on entry. Stage ``i`` is ``y_i = y0 + dt K[:i]^T beta_i``
     (one ``addmv``) and ``K[i] = f(t_i, y_i)``. Returns ``y1 = y_6`` ``(n,)``, the 5th-order
-    solution; on return ``K[6] = f(t1, y1)`` (first same as last). With ``into`` (the rows
-    shaped as the state), ``func`` writes each stage there itself (``func(t, y, out=...)``).
+    solution; on return ``K[6] = f(t1, y1)`` (first same as last). ``rows`` are shaped as
+    the state; with ``writes_out``, ``func`` writes each stage there itself (``func(t, y, out=...)``).
     """
     t1 = t0 + dt
     y_i = y0
-    flat = len(shape) == 1
     for i in range(1, 7):
         a = _ALPHA[i - 1]
         t_i = time(t1, before=True) if a == 1.0 else time(t0 + a * dt)
         y_i = torch.addmv(y0, Kt[i], tab.beta[i - 1], alpha=dt)
-        if into is not None:
-            func(t_i, y_i.view(shape), out=into[i])
-        elif flat:
-            rows[i].copy_(func(t_i, y_i))
+        if writes_out:
+            func(t_i, y_i.view(shape), out=rows[i])
         else:
-            rows[i].copy_(func(t_i, y_i.view(shape)).reshape(-1))
+            rows[i].copy_(func(t_i, y_i.view(shape)))
     return y_i
 
 
@@ -390,9 +387,8 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
     if not compile:
         K = y0.new_empty((7, n))
         Kt = [None] + [K[:i].t() for i in range(1, 7)]
-        rows = list(K.unbind(0))
-        rows[0].copy_(f0)
-        into = [r.view(shape) for r in rows] if writes_out else None
+        rows = [r.view(shape) for r in K.unbind(0)]
+        K[0].copy_(f0)
         a0 = y.abs()
 
     j, accepted, rejected = 1, 0, 0
@@ -415,7 +411,7 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                     stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
                     guarded = True
             else:
-                y1 = _step_eager(func, t0, dt, y, Kt, rows, tab, time, shape, into)
+                y1 = _step_eager(func, t0, dt, y, Kt, rows, tab, time, shape, writes_out)
                 ratio, a1 = _error_ratio_eager(a0, y1, K, dt, rtol, atol, tab)
             nfe += 6
             if math.isnan(ratio):
@@ -438,7 +434,7 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                 if compile:
                     f0, f0_from_step = K[6], True
                 else:
-                    rows[0].copy_(rows[6])
+                    K[0].copy_(K[6])
                     a0 = a1
                 t0 = t1
             else:

@@ -101,12 +101,8 @@ class StackedField:
         self.solo = b == ()
         self.scale, self.offset = scale, offset
         self._g_bar, self._xdot, self._derivatives = plant.g_bar, plant.xdot, ref.derivatives
-        # the theta-integral of the gain: the plant's closed form if it has one, else the controller's quadrature
-        probe = torch.zeros((1, n), dtype=ctrl.K.dtype, device=ctrl.K.device)
-        if plant.g_bar_theta_integral(probe, 1, probe[..., 0], probe[..., 0]) is not None:
-            self._theta = plant.g_bar_theta_integral
-        else:
-            self._theta = lambda x, k, e_k, x_kd: ctrl.theta_integral(plant, x, k, e_k, x_kd)
+        # the theta-integral of the gain (the plant's closed form or the controller's quadrature)
+        self._theta = lambda x, k, e_k, x_kd: ctrl.theta_integral(plant, x, k, e_k, x_kd)
         dtype, device = ctrl.K.dtype, ctrl.K.device
         self._build_indices(ctrl, steps, D, device)
 
@@ -158,8 +154,9 @@ class StackedField:
             V += [z0 + bV + r * N + c if r <= st.m else zero for r in range(P) for c in range(N)]
             if dynamic:
                 m0 = mu0 + ctrl._mu_slices[k - 1][0]
-                M += [m0 + i * n_s + j for i in range(N) for j in range(n_s)]
                 MT += [m0 + i * n_s + j for j in range(n_s) for i in range(N)]
+                if n_s > 1:  # one slot: mu (N, 1) and its transpose are the same entries, gathered once (MT)
+                    M += [m0 + i * n_s + j for i in range(N) for j in range(n_s)]
             # x_tilde_k = [x_1..x_k, y_d..y_d^(k), Z_1..Z_{k-1}] (eq. xk1d), then the bias input
             xe = list(range(k)) + [D + j for j in range(k + 1)] + [z0 + j for j in range(a)] + [one]
             if len(xe) != st.m + 1:
@@ -197,11 +194,6 @@ class StackedField:
         if self.solo:
             return torch.cat([y_d, self._pad]), y_d[..., 0]
         return torch.cat([y_d.reshape(self.B, -1), self._pad.expand(self.B, 2)], dim=1), y_d[..., 0]
-
-    def _reference_tail_T(self, y_d: Tensor) -> Tensor:
-        """``[y_d, .., y_d^(n), 1, 0]`` as rows ``(n+3, B)``."""
-        y_d = y_d.expand(self.b + (self.n + 1,)).reshape(self.B, -1).t()
-        return torch.cat([y_d, self._pad.unsqueeze(-1).expand(2, self.B)], dim=0).contiguous()
 
     def _reference_tail_T(self, y_d: Tensor) -> Tensor:
         """``[y_d, .., y_d^(n), 1, 0]`` as rows ``(n+3, B)``."""
@@ -307,7 +299,6 @@ class StackedField:
         out = torch.cat([p.view(self.B, -1) for p in parts], dim=1)
         return torch.index_select(out, 1, self._scatter).view(b + (self.D,))
 
-
     def batch_last(self, t: Tensor, state_T: Tensor, out: Tensor | None = None) -> Tensor:
         r"""The same derivative in the batch-last layout: ``state_T`` ``(D, B)`` -> ``(D, B)``.
 
@@ -373,10 +364,7 @@ class StackedField:
                 v = torch.addcmul(v, gs[k - 1], e_prev)
             if rec is not None:
                 for key, val in (("e", e_k), ("x_d", x_kd), ("K", K_k), ("h_hat", h), ("q", q), ("M_r", M_r),
-                                 ("z", z if self.memory == "dynamic" else None),
-                                 ("W_hat_norm", torch.sqrt((Wn * Wn).sum(0) + Wb * Wb).view(b)),
-                                 ("V_hat_norm", _frobenius(V).view(b)),
-                                 ("mu_norm", _frobenius(M).view(b) if self.memory == "dynamic" else torch.zeros_like(h))):
+                                 ("z", z if self.memory == "dynamic" else None)):
                     rec[key].append(val)
             x_kd = (v / gs[k]).neg()
             e_prev = e_k
@@ -403,12 +391,13 @@ class StackedField:
         return out
 
 
-_SIGNALS = ("e", "x_d", "K", "h_hat", "q", "M_r", "z", "W_hat_norm", "V_hat_norm", "mu_norm")
+_SIGNALS = ("e", "x_d", "K", "h_hat", "q", "M_r", "z")
 
 
-def record_signals(loop, scale: Tensor, offset: Tensor, t: Tensor, Y: Tensor, record: str, cache: dict) -> dict:
-    """The recorded signals at output times ``t`` ``(T,)`` of states ``Y`` ``(T, *batch, D)``, in the
-    batch-last layout (what :func:`~mann_torch.simulate` records, computed by :class:`StackedField`).
+def record_signals(loop, scale: Tensor, offset: Tensor, t: Tensor, Y: Tensor, cache: dict) -> dict:
+    """The controller's signals at output times ``t`` ``(T,)`` of states ``Y`` ``(T, *batch, D)``, in
+    the batch-last layout: ``x_d, e, K, h_hat`` ``(T, *batch, n)``, ``u`` ``(T, *batch)`` and the
+    per-step lists ``q, M_r, z`` -- what :func:`~mann_torch.simulate` records besides the states.
 
     ``cache`` keeps the fields built for each chunk shape (one solve's worth).
     """
@@ -420,27 +409,14 @@ def record_signals(loop, scale: Tensor, offset: Tensor, t: Tensor, Y: Tensor, re
     S = Y.movedim(-1, 0).reshape(D, -1)  # (D, T B): a streaming copy from the solver's batch-last rows
     tt = t.view((T,) + (1,) * len(b))
     rec = field._columns(tt, S, None, {name: [] for name in _SIGNALS})
-    steps = field.n
     shaped = lambda v: v.t().reshape(key + (-1,))  # (r, T B) -> (T, *b, r)  # noqa: E731
-    stack = lambda vals: torch.stack([v.expand(key) for v in vals], dim=-1)  # noqa: E731
-    own = (lambda v: v) if record == "full" else (lambda v: v.clone(memory_format=torch.contiguous_format))  # noqa: E731
-    x, Z, mu = loop.split(Y)
-    ctrl = loop.controller
-    out = {"x": own(x), "u": rec["u"].expand(key).clone()}
-    for name in ("e", "x_d", "K", "h_hat", "W_hat_norm", "V_hat_norm", "mu_norm"):
-        out[name] = stack(rec[name])
-    keep = record != "minimal"
+    out = {"u": rec["u"].expand(key).clone()}
+    for name in ("e", "x_d", "K", "h_hat"):
+        out[name] = torch.stack([v.expand(key) for v in rec[name]], dim=-1)
     for name in ("q", "M_r", "z"):
-        out[name] = [shaped(v) if keep and v is not None else None for v in rec[name]]
-    out["W_hat"], out["V_hat"], out["mu"] = [], [], []
-    for k in range(1, steps + 1):
-        W, V, M = ctrl.unflatten(Z, mu, k)
-        out["W_hat"].append(own(W) if keep else None)
-        out["V_hat"].append(V if record == "full" else None)
-        out["mu"].append(M if record == "full" else None)
-    if record == "full":
-        out["state"] = Y
+        out[name] = [None if v is None else shaped(v) for v in rec[name]]
     return out
+
 
 class _StepT(NamedTuple):
     """One step in the batch-last layout: state row ranges and constants."""

@@ -7,7 +7,7 @@ import mann_torch as mt
 from mann_torch import ConfigError
 from mann_torch import network as net
 from mann_torch.closed_loop import IntervalField
-from mann_torch.stacked import StackedField, record_signals, stackable
+from mann_torch.stacked import StackedField, stackable
 from helpers import third_order_plant
 
 ROUNDING = 1e-12  # relative: the same equations summed in another order
@@ -124,8 +124,8 @@ def test_batch_last_recorder_matches_the_reference_recorder(memory, record):
     Y = y + 0.2 * torch.randn((4,) + tuple(y.shape), generator=gen, dtype=y.dtype)
     t = torch.tensor([0.0, 0.3, 0.6, 0.9], dtype=y.dtype)
     iv = loop.changes.intervals(0.0, 1.0, 2)[0]
-    ref = _record_chunk(loop, t, Y, iv.scale, iv.offset, record)
-    got = record_signals(loop, iv.scale, iv.offset, t, Y, record, {})
+    ref = _record_chunk(loop, t, Y, iv.scale, iv.offset, record, None)
+    got = _record_chunk(loop, t, Y, iv.scale, iv.offset, record, {})  # {}: record_signals, batch-last
     assert set(got) == set(ref)
     for name, want in ref.items():
         have = got[name]

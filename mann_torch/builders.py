@@ -109,7 +109,8 @@ def build_controller(cfg: ExperimentConfig, name: str, n: int, *, base_dir: Path
     try:
         return BacksteppingMANN(n, **kwargs)
     except MannError as exc:
-        raise ConfigError(f"{wkey if w.file else f'controllers.{name}'}: {exc}", key=wkey if w.file else f"controllers.{name}") from None
+        key = wkey if w.file else f"controllers.{name}"
+        raise ConfigError(f"{key}: {exc}", key=key) from None
 
 
 def build_loop(cfg: ExperimentConfig, name: str, *, base_dir: Path | None = None) -> tuple[ClosedLoop, torch.Tensor]:

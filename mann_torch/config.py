@@ -111,6 +111,10 @@ class ScenarioSpec(_Strict):
     scenario: Literal[1, 2, 3]
 
 
+HiddenUnits = Annotated[int, Field(ge=1, le=4096)]  # bounds shared by Constants and its per-controller overrides
+MemorySlots = Annotated[int, Field(ge=1, le=1024)]
+
+
 class Constants(_Strict):
     """Design constants with the paper's names (Sec. 5 defaults)."""
 
@@ -120,8 +124,8 @@ class Constants(_Strict):
     kappa: NonNegFloat = 0.0
     k_z: NonNegFloat = 0.0
     c_w: NonNegFloat = 0.75
-    N: Annotated[int, Field(ge=1, le=4096)] = 6
-    n_s: Annotated[int, Field(ge=1, le=1024)] = 1
+    N: HiddenUnits = 6
+    n_s: MemorySlots = 1
 
 
 class WeightsSpec(_Strict):
@@ -145,8 +149,8 @@ class ControllerSpec(_Strict):
     kappa: NonNegFloat | None = None
     k_z: NonNegFloat | None = None
     c_w: NonNegFloat | None = None
-    N: Annotated[int, Field(ge=1, le=4096)] | None = None
-    n_s: Annotated[int, Field(ge=1, le=1024)] | None = None
+    N: HiddenUnits | None = None
+    n_s: MemorySlots | None = None
     initial_weights: WeightsSpec | None = None
     label: str | None = None
 
@@ -311,8 +315,6 @@ def parse_config(data: Any) -> ExperimentConfig:
         return ExperimentConfig.model_validate(data)
     except ValidationError as exc:
         raise _format_error(exc) from None
-    except ConfigError:
-        raise
 
 
 def read_config_file(path: str | Path) -> dict:

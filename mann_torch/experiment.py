@@ -167,8 +167,9 @@ def run_experiment(cfg: ExperimentConfig, *, out_dir: str | Path | None = None, 
     if cfg.output.tensorboard and ok:
         from .tensorboard import write_tensorboard
 
-        c_w = {k: cfg.constants_for(k)["c_w"] for k in ok}
-        hparams = {k: {"memory": cfg.controllers[k].memory, **cfg.constants_for(k)} for k in ok}
+        consts = {k: cfg.constants_for(k) for k in ok}
+        c_w = {k: consts[k]["c_w"] for k in ok}
+        hparams = {k: {"memory": cfg.controllers[k].memory, **consts[k]} for k in ok}
         final = {k: _scalar_metrics(ctrl_metrics[k]) for k in ok}
         write_tensorboard(run_dir / "tensorboard", ok, c_w=c_w, hparams=hparams, metrics=final, max_points=cfg.output.max_points)
     if cfg.output.figures and ok:
@@ -176,11 +177,10 @@ def run_experiment(cfg: ExperimentConfig, *, out_dir: str | Path | None = None, 
     return RunResult(run_dir, metrics, trajs)
 
 
-def _scalar_metrics(m: dict) -> dict[str, float]:
+def _scalar_metrics(m: dict) -> dict[str, float | None]:
     out = {"final_abs_error": m["final_abs_error"], "peak_abs_error": m["peak_abs_error"]}
-    for c in m["changes"]:
-        st = c["settling_time"]
-        out[f"settling_time_{c['index']}"] = float("nan") if st is None else st
+    for c in m["changes"]:  # None (not settled) is written as NaN by write_tensorboard
+        out[f"settling_time_{c['index']}"] = c["settling_time"]
     return out
 
 
@@ -192,11 +192,12 @@ def _figures(cfg: ExperimentConfig, trajs: dict[str, Trajectory], fig_dir: Path,
     plot_error_log(trajs, change_times, fig_dir / "error_log.png", band=band)
     if change_times:
         t_mem = change_times[2] if len(change_times) >= 3 else change_times[-1]
+        c_ws = {k: cfg.constants_for(k)["c_w"] for k in trajs}
         for name, traj in trajs.items():
             if traj.M_r and traj.M_r[0] is not None and cfg.controllers[name].memory == "dynamic":
-                c_w = cfg.constants_for(name)["c_w"]
+                c_w = c_ws[name]
                 if c_w > 0:
                     # the paper's bottom rows: q of the controllers without a written memory (c_w = 0, NN)
                     compare = {k: v for k, v in trajs.items() if k != name and (cfg.controllers[k].memory == "off"
-                               or cfg.constants_for(k)["c_w"] == 0) and v.q and v.q[0] is not None}
+                               or c_ws[k] == 0) and v.q and v.q[0] is not None}
                     plot_memory(traj, t_mem, fig_dir / f"memory_{name}.png", c_w=c_w, compare=compare or None, label=name)

@@ -25,7 +25,7 @@ from matplotlib.figure import Figure
 
 from ._util import check_int as _check_int
 from .errors import ConfigError
-from .trajectory import Trajectory
+from .trajectory import Trajectory, check_unbatched, to_numpy
 
 __all__ = ["plot_response", "plot_memory", "plot_error_log"]
 
@@ -92,16 +92,16 @@ def plot_response(trajectories: Mapping[str, Trajectory], change_times, path, *,
     t_lo, t_hi = _horizon(trajs)
     wins = _default_windows(changes, t_lo, t_hi) if windows is None else _check_windows(windows, t_lo, t_hi)
 
+    curves = {name: (to_numpy(traj.t), to_numpy(traj.y)) for name, traj in trajs.items()}
+    t_ref, yd = to_numpy(first.t), to_numpy(first.y_d)
     fig = Figure(figsize=(6.0 * len(wins), 4.0), layout="constrained")
     axes = fig.subplots(1, len(wins), squeeze=False)[0]
     for ax, (a, b) in zip(axes, wins):
-        for k, (name, traj) in enumerate(trajs.items()):
-            t, y = _np(traj.t), _np(traj.y)
+        for k, (name, (t, y)) in enumerate(curves.items()):
             m = _window_mask(t, a, b)
             ax.plot(t[m], y[m], label=name, linewidth=1.3, linestyle=_STYLES[k % len(_STYLES)])
-        t, yd = _np(first.t), _np(first.y_d)
-        m = _window_mask(t, a, b)
-        ax.plot(t[m], yd[m], label=r"$y_d$", **_REF_LINE)
+        m = _window_mask(t_ref, a, b)
+        ax.plot(t_ref[m], yd[m], label=r"$y_d$", **_REF_LINE)
         inside = [c for c in changes if a <= c <= b]
         for k, c in enumerate(inside):
             ax.axvline(c, label="change" if k == 0 else None, **_CHANGE_LINE)
@@ -168,7 +168,7 @@ def plot_memory(trajectory: Trajectory, t_change: float, path, *, c_w: float, st
     ConfigError
         (a ``ValueError``) for a bad argument; the message names it.
     """
-    traj = _check_trajectory(trajectory, "trajectory")
+    traj = check_unbatched(trajectory, "trajectory")
     cmp = {} if compare is None else _check_trajectories(compare, "compare")
     path = _check_path(path)
     dpi = _check_int(dpi, "dpi", minimum=1)
@@ -183,7 +183,7 @@ def plot_memory(trajectory: Trajectory, t_change: float, path, *, c_w: float, st
     N = q.shape[-1]
     units = _check_units(units, N)
     t_change = _check_real(t_change, "t_change")
-    t = _np(traj.t)
+    t = to_numpy(traj.t)
     if not t[0] <= t_change <= t[-1]:
         raise ConfigError(f"t_change: expected a time inside the trajectory's horizon [{t[0]:g}, {t[-1]:g}] s, "
                           f"got {t_change:g}", key="t_change")
@@ -202,7 +202,7 @@ def plot_memory(trajectory: Trajectory, t_change: float, path, *, c_w: float, st
     def m_label(j: int) -> str:
         return rf"$M_{{{i},r}}({j})/c_w$" if c_w > 0 else rf"$M_{{{i},r}}({j})$ (raw, $c_w = 0$)"
 
-    qn, Mn = _np(q), _np(M)
+    qn, Mn = to_numpy(q), to_numpy(M)
     if c_w > 0:
         Mn = Mn / c_w
     mask = _window_mask(t, a, b)
@@ -212,7 +212,7 @@ def plot_memory(trajectory: Trajectory, t_change: float, path, *, c_w: float, st
         ax.plot(t[mask], Mn[mask, j - 1], label=m_label(j), linestyle="--", linewidth=1.4)
         ax.set_title(rf"{label}: $q_{{{i}}}({j})$ and " + m_label(j))
     for row, (name, tr) in enumerate(cmp.items(), start=1):
-        tc, qc = _np(tr.t), _np(cmp_q[name])
+        tc, qc = to_numpy(tr.t), to_numpy(cmp_q[name])
         mc = _window_mask(tc, a, b)
         for col, j in enumerate(units):
             ax = axes[row, col]
@@ -272,13 +272,13 @@ def plot_error_log(trajectories: Mapping[str, Trajectory], change_times, path, *
     fig = Figure(figsize=(10.0, 4.2), layout="constrained")
     ax = fig.subplots()
     for k, (name, traj) in enumerate(trajs.items()):
-        ax.plot(_np(traj.t), np.abs(_np(traj.e)[:, 0]), label=name, linewidth=1.2,
+        ax.plot(to_numpy(traj.t), np.abs(to_numpy(traj.e)[:, 0]), label=name, linewidth=1.2,
                 linestyle=_STYLES[k % len(_STYLES)])
     ax.set_yscale("log", nonpositive="mask")
     if band is not None:
         ax.axhline(band, color="tab:red", linestyle="--", linewidth=1.0, label=f"band {band:.3g}")
     else:
-        t, yd = _np(first.t), np.abs(_np(first.y_d))
+        t, yd = to_numpy(first.t), np.abs(to_numpy(first.y_d))
         finite = yd[np.isfinite(yd)]
         if finite.size and finite.max() > 0:
             if np.allclose(finite, finite[0]):
@@ -300,10 +300,6 @@ def plot_error_log(trajectories: Mapping[str, Trajectory], change_times, path, *
 
 
 # -- helpers -------------------------------------------------------------------------------------
-def _np(x) -> np.ndarray:
-    return x.detach().cpu().numpy().astype(np.float64, copy=False)
-
-
 def _window_mask(t: np.ndarray, a: float, b: float) -> np.ndarray:
     """Points in ``[a, b]`` plus one neighbour on each side, so curves reach the panel edges."""
     inside = (t >= a) & (t <= b)
@@ -370,17 +366,6 @@ def _save(fig: Figure, path: Path, dpi: int) -> Path:
     return path
 
 
-def _check_trajectory(traj, arg: str) -> Trajectory:
-    if not isinstance(traj, Trajectory):
-        raise ConfigError(f"{arg}: expected a mann_torch.Trajectory, got {type(traj).__name__}", key=arg)
-    if tuple(traj.batch_shape) != ():
-        raise ConfigError(f"{arg}: expected an unbatched trajectory (batch shape ()), got batch shape "
-                          f"{tuple(traj.batch_shape)}; pass traj.select(b) for one element", key=arg)
-    if len(traj.t) == 0:
-        raise ConfigError(f"{arg}: the trajectory has no time points", key=arg)
-    return traj
-
-
 def _check_trajectories(trajectories, arg: str) -> dict[str, Trajectory]:
     if not isinstance(trajectories, Mapping) or not trajectories:
         raise ConfigError(f"{arg}: expected a non-empty mapping name -> Trajectory, got "
@@ -389,7 +374,7 @@ def _check_trajectories(trajectories, arg: str) -> dict[str, Trajectory]:
     for name, traj in trajectories.items():
         if not isinstance(name, str) or not name:
             raise ConfigError(f"{arg}: expected non-empty string names, got {name!r}", key=arg)
-        out[name] = _check_trajectory(traj, f"{arg}[{name!r}]")
+        out[name] = check_unbatched(traj, f"{arg}[{name!r}]")
     return out
 
 

@@ -35,7 +35,7 @@ from torch.utils.tensorboard.summary import hparams as _hparams_summaries
 
 from ._util import check_int as _check_int
 from .errors import ConfigError
-from .trajectory import Trajectory
+from .trajectory import Trajectory, check_unbatched, to_numpy
 
 __all__ = ["write_tensorboard"]
 
@@ -237,18 +237,14 @@ def _layout(trajs: Mapping[str, Trajectory], cw: Mapping[str, float]) -> dict:
 
 
 # -- writing -------------------------------------------------------------------------------------
-def _np(x) -> np.ndarray:
-    return x.detach().cpu().numpy().astype(np.float64, copy=False)
-
-
 def _write_run(writer: SummaryWriter, traj: Trajectory, c_w: float, *, max_points: int,
                histogram_every: int | None) -> None:
-    t = _np(traj.t)
+    t = to_numpy(traj.t)
     idx = _subsample(t, traj.change_times, max_points)
     n = traj.x.shape[-1]
-    series: list[tuple[str, np.ndarray]] = [("t", t), ("y", _np(traj.y)), ("y_d", _np(traj.y_d)), ("u", _np(traj.u))]
-    e, K = _np(traj.e), _np(traj.K)
-    Wn, Vn, mun = _np(traj.W_hat_norm), _np(traj.V_hat_norm), _np(traj.mu_norm)
+    series: list[tuple[str, np.ndarray]] = [("t", t), ("y", to_numpy(traj.y)), ("y_d", to_numpy(traj.y_d)), ("u", to_numpy(traj.u))]
+    e, K = to_numpy(traj.e), to_numpy(traj.K)
+    Wn, Vn, mun = to_numpy(traj.W_hat_norm), to_numpy(traj.V_hat_norm), to_numpy(traj.mu_norm)
     series += [(f"e/e_{i + 1}", e[:, i]) for i in range(n)]
     series += [(f"K/K_{i + 1}", K[:, i]) for i in range(n)]
     series += [(f"norms/W_hat_{i + 1}", Wn[:, i]) for i in range(n)]
@@ -257,9 +253,9 @@ def _write_run(writer: SummaryWriter, traj: Trajectory, c_w: float, *, max_point
     series += [(f"norms/mu_{i + 1}", mun[:, i]) for i in range(n) if has_memory[i]]
     hist: list[tuple[str, np.ndarray]] = []
     for i, q, M in _memory_steps(traj):
-        qn = _np(q)
+        qn = to_numpy(q)
         hist.append((f"hidden/q_{i}", qn))
-        Mn = None if M is None else (_np(M) / c_w if c_w > 0 else _np(M))
+        Mn = None if M is None else (to_numpy(M) / c_w if c_w > 0 else to_numpy(M))
         for j in range(qn.shape[-1]):
             series.append((_q_tag(i, j + 1), qn[:, j]))
             if Mn is not None:
@@ -327,16 +323,7 @@ def _check_trajectories(trajectories) -> dict[str, Trajectory]:
         if not isinstance(name, str) or not _RUN_NAME.match(name) or name in (".", ".."):
             raise ConfigError(f"trajectories: controller name {name!r} is not usable as a run directory name "
                               "(letters, digits and _ . + = - only)", key="trajectories")
-        if not isinstance(traj, Trajectory):
-            raise ConfigError(f"trajectories[{name!r}]: expected a mann_torch.Trajectory, got {type(traj).__name__}",
-                              key="trajectories")
-        if tuple(traj.batch_shape) != ():
-            raise ConfigError(f"trajectories[{name!r}]: expected an unbatched trajectory (batch shape ()), got batch "
-                              f"shape {tuple(traj.batch_shape)}; pass traj.select(b) for one element",
-                              key="trajectories")
-        if len(traj.t) == 0:
-            raise ConfigError(f"trajectories[{name!r}]: the trajectory has no time points", key="trajectories")
-        out[name] = traj
+        out[name] = check_unbatched(traj, f"trajectories[{name!r}]", key="trajectories")
     return out
 
 

@@ -12,6 +12,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .errors import ConfigError
+
 __all__ = ["Trajectory", "RECORD_LEVELS"]
 
 RECORD_LEVELS = ("minimal", "default", "full")
@@ -115,3 +117,22 @@ class Trajectory:
     def __repr__(self) -> str:
         return (f"Trajectory(T={len(self.t)}, batch={tuple(self.batch_shape)}, n={self.x.shape[-1]}, "
                 f"t=[{float(self.t[0]):g}, {float(self.t[-1]):g}], nfe={self.nfe}, complete={self.complete})")
+
+
+def to_numpy(x: Tensor) -> np.ndarray:
+    """A recorded series as a float64 NumPy array (no copy when it already is one)."""
+    return x.detach().cpu().numpy().astype(np.float64, copy=False)
+
+
+def check_unbatched(traj, arg: str, key: str | None = None) -> Trajectory:
+    """``traj`` if it is a non-empty unbatched :class:`Trajectory`, else a :class:`ConfigError`
+    naming ``arg`` (and carrying ``key``, default ``arg``)."""
+    key = arg if key is None else key
+    if not isinstance(traj, Trajectory):
+        raise ConfigError(f"{arg}: expected a mann_torch.Trajectory, got {type(traj).__name__}", key=key)
+    if tuple(traj.batch_shape) != ():
+        raise ConfigError(f"{arg}: expected an unbatched trajectory (batch shape ()), got batch shape "
+                          f"{tuple(traj.batch_shape)}; pass traj.select(b) for one element", key=key)
+    if len(traj.t) == 0:
+        raise ConfigError(f"{arg}: the trajectory has no time points", key=key)
+    return traj

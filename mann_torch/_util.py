@@ -32,12 +32,13 @@ def as_tensor(value: Any, name: str, *, dtype=None, device=None, positive=False,
     return t
 
 
-def col(c: Tensor) -> Tensor:
-    """A constant of shape ``()`` or ``(*batch,)`` made to broadcast against ``(*batch, k)``.
+def col(c: Tensor, dims: int = 1) -> Tensor:
+    """A constant of shape ``()`` or ``(*batch,)`` made to broadcast against ``(*batch, k)``
+    (``dims`` trailing axes: ``(*batch, k, l)`` for 2).
 
     0-dim constants (the common case) are returned as they are: no extra kernel in the hot path.
     """
-    return c if c.dim() == 0 else c.unsqueeze(-1)
+    return c if c.dim() == 0 else c.reshape(c.shape + (1,) * dims)
 
 
 def check_int(value: Any, name: str, *, minimum: int) -> int:

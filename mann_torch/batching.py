@@ -18,7 +18,7 @@ from .errors import ConfigError
 __all__ = ["stack_loops"]
 
 
-def _stack_changes(schedules: list[ChangeSchedule]) -> ChangeSchedule:
+def _stack_changes(schedules: list[ChangeSchedule], dtype: torch.dtype) -> ChangeSchedule:
     first = schedules[0].changes
     for s in schedules[1:]:
         if [(c.t, c.kind, c.components) for c in s.changes] != [(c.t, c.kind, c.components) for c in first]:
@@ -26,7 +26,7 @@ def _stack_changes(schedules: list[ChangeSchedule]) -> ChangeSchedule:
                               key="changes")
     out = []
     for j, c in enumerate(first):
-        values = [torch.as_tensor(s.changes[j].value, dtype=torch.float64) for s in schedules]
+        values = [torch.as_tensor(s.changes[j].value, dtype=dtype) for s in schedules]
         same = all(torch.equal(v, values[0]) for v in values)
         out.append(Change(c.t, c.kind, values[0] if same else torch.stack(values), c.components))
     return ChangeSchedule(out)
@@ -68,5 +68,6 @@ def stack_loops(loops: list[ClosedLoop], x0s: list[torch.Tensor]) -> tuple[Close
         module_path, _, leaf = name.rpartition(".")
         module = batched.get_submodule(module_path) if module_path else batched
         setattr(module, leaf, torch.stack(vals))
-    batched.changes = _stack_changes([lp.changes for lp in loops])
-    return batched, torch.stack([torch.as_tensor(x, dtype=torch.float64) for x in x0s])
+    dtype = base.controller.K.dtype  # the loops' own dtype
+    batched.changes = _stack_changes([lp.changes for lp in loops], dtype)
+    return batched, torch.stack([torch.as_tensor(x, dtype=dtype) for x in x0s])

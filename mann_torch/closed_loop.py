@@ -124,7 +124,7 @@ class ClosedLoop(nn.Module):
         x, Z, mu = self.split(state)
         y_d, g_bar = self._reference_and_bounds(t, x)
         ctrl = self.controller.evaluate(t, x, y_d, Z, mu, self.plant, g_bar, with_derivatives)
-        x_dot = self.plant.xdot(x, ctrl.u, f_scale, f_offset)
+        x_dot = self.plant.xdot(x, ctrl.u, f_scale, f_offset, g_bar=g_bar)
         if not with_derivatives:
             return LoopEval(ctrl, x_dot, None)
         return LoopEval(ctrl, x_dot, self._assemble(x_dot, ctrl.steps))
@@ -137,7 +137,7 @@ class ClosedLoop(nn.Module):
         x, Z, mu = self.split(state)
         y_d, g_bar = self._reference_and_bounds(t, x)
         *_, u, steps = self.controller.signals(t, x, y_d, Z, mu, self.plant, g_bar, True)
-        return self._assemble(self.plant.xdot(x, u, f_scale, f_offset), steps)
+        return self._assemble(self.plant.xdot(x, u, f_scale, f_offset, g_bar=g_bar), steps)
 
     def _reference_and_bounds(self, t, x):
         y_d = self.reference.derivatives(t, self.n)

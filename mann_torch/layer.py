@@ -16,7 +16,7 @@ from torch import Tensor, nn
 
 from . import memory as _memory
 from . import network as _net
-from ._util import DEFAULT_DTYPE, as_tensor, check_int, check_shape
+from ._util import DEFAULT_DTYPE, as_tensor, check_int, check_shape, col
 from .errors import ConfigError, ShapeError
 
 __all__ = ["MemoryAugmentedLayer", "KnownFunction", "StepEval", "MEMORY_MODES", "INIT_SCHEMES"]
@@ -191,15 +191,16 @@ class MemoryAugmentedLayer(nn.Module):
         if self.memory == "dynamic":
             z, M_r = _memory.memory_read(mu, q)
         elif self.memory == "static":
-            M_r = self.c_w.unsqueeze(-1) * q
+            M_r = col(self.c_w) * q
         else:
             M_r = None
         h_hat = _net.nn_output(W_hat, q, M_r)
-        gain = _net.gain_norms(x_e, W_hat, d, s)
+        Wd, ds = W_hat[..., :-1] * d, d * s  # shared by the gain and the laws
+        gain = _net.gain_norms(x_e, W_hat, d, s, Wd=Wd, ds=ds)
         W_dot = V_dot = mu_dot = None
         if e is not None:
-            W_dot = _net.W_hat_dot(W_hat, q, d, s, e, self.C_w, self.kappa)
-            V_dot = _net.V_hat_dot(V_hat, x_e, W_hat, d, e, self.C_v, self.kappa)
+            W_dot = _net.W_hat_dot(W_hat, q, d, s, e, self.C_w, self.kappa, ds=ds)
+            V_dot = _net.V_hat_dot(V_hat, x_e, W_hat, d, e, self.C_v, self.kappa, Wd=Wd)
             if self.memory == "dynamic":
                 mu_dot = _memory.memory_write(mu, z, q, W_hat, e, self.c_w)
         return StepEval(x_e, s, q, d, z, M_r, h_hat, gain, W_dot, V_dot, mu_dot)

@@ -125,7 +125,8 @@ def nn_output(W_hat: Tensor, q: Tensor, M_r: Tensor | None = None) -> Tensor:
     return torch.linalg.vecdot(W_hat[..., :-1], hidden) + W_hat[..., -1]
 
 
-def W_hat_dot(W_hat: Tensor, q: Tensor, d: Tensor, s: Tensor, e: Tensor, C_w: Tensor, kappa: Tensor) -> Tensor:
+def W_hat_dot(W_hat: Tensor, q: Tensor, d: Tensor, s: Tensor, e: Tensor, C_w: Tensor, kappa: Tensor,
+              ds: Tensor | None = None) -> Tensor:
     r"""Output-layer update law (eq. nnupdate).
 
     .. math:: \dot{\hat W} = C_w\left((\hat\sigma - \hat\sigma' \hat V^T x_e) e - \kappa \hat W\right)
@@ -136,17 +137,18 @@ def W_hat_dot(W_hat: Tensor, q: Tensor, d: Tensor, s: Tensor, e: Tensor, C_w: Te
     Parameters
     ----------
     W_hat: ``(*b, N+1)``;  q, d, s: ``(*b, N)``;  e: ``(*b,)``;
-    C_w, kappa: scalars or ``(*b,)`` tensors.
+    C_w, kappa: scalars or ``(*b,)`` tensors;  ds: ``d * s`` if the caller has it.
 
     Returns
     -------
     ``(*b, N+1)``
     """
-    drive = torch.nn.functional.pad(q - d * s, (0, 1), value=1.0) * col(C_w * e)
+    drive = torch.nn.functional.pad(q - (d * s if ds is None else ds), (0, 1), value=1.0) * col(C_w * e)
     return torch.addcmul(drive, W_hat, col(C_w * kappa), value=-1.0)
 
 
-def V_hat_dot(V_hat: Tensor, x_e: Tensor, W_hat: Tensor, d: Tensor, e: Tensor, C_v: Tensor, kappa: Tensor) -> Tensor:
+def V_hat_dot(V_hat: Tensor, x_e: Tensor, W_hat: Tensor, d: Tensor, e: Tensor, C_v: Tensor, kappa: Tensor,
+              Wd: Tensor | None = None) -> Tensor:
     r"""Hidden-layer update law (eq. nnupdate).
 
     .. math:: \dot{\hat V} = C_v\left(x_e\, e\, \hat W^T \hat\sigma' - \kappa \hat V\right)
@@ -157,22 +159,22 @@ def V_hat_dot(V_hat: Tensor, x_e: Tensor, W_hat: Tensor, d: Tensor, e: Tensor, C
     Parameters
     ----------
     V_hat: ``(*b, m+1, N)``;  x_e: ``(*b, m+1)``;  W_hat: ``(*b, N+1)``;  d: ``(*b, N)``;
-    e: ``(*b,)``;  C_v, kappa: scalars or ``(*b,)`` tensors.
+    e: ``(*b,)``;  C_v, kappa: scalars or ``(*b,)`` tensors;  Wd: ``W_hat[..., :N] * d`` if the caller has it.
 
     Returns
     -------
     ``(*b, m+1, N)``
     """
-    row = W_hat[..., :-1] * d * col(C_v * e)
+    row = (W_hat[..., :-1] * d if Wd is None else Wd) * col(C_v * e)
     if x_e.dim() == 1 and row.dim() == 1:
         drive = torch.outer(x_e, row)
     else:
         drive = x_e.unsqueeze(-1) * row.unsqueeze(-2)
-    Ck = C_v * kappa
-    return torch.addcmul(drive, V_hat, Ck if Ck.dim() == 0 else Ck[..., None, None], value=-1.0)
+    return torch.addcmul(drive, V_hat, col(C_v * kappa, 2), value=-1.0)
 
 
-def gain_norms(x_e: Tensor, W_hat: Tensor, d: Tensor, s: Tensor) -> Tensor:
+def gain_norms(x_e: Tensor, W_hat: Tensor, d: Tensor, s: Tensor, Wd: Tensor | None = None,
+               ds: Tensor | None = None) -> Tensor:
     r"""The two squared norms in the gain ``K_k`` (eqs. x2d, xk1d).
 
     .. math:: \|x_e \hat W^T \hat\sigma'\|_F^2 + \|\hat\sigma' \hat V^T x_e\|_2^2
@@ -180,11 +182,13 @@ def gain_norms(x_e: Tensor, W_hat: Tensor, d: Tensor, s: Tensor) -> Tensor:
 
     (the first is the Frobenius norm of a rank-one matrix).
 
+    ``Wd = W_hat[..., :N] * d`` and ``ds = d * s`` may be passed in if the caller has them.
+
     Returns
     -------
     ``(*b,)``
     """
-    Wd = W_hat[..., :-1] * d
-    ds = d * s
+    Wd = W_hat[..., :-1] * d if Wd is None else Wd
+    ds = d * s if ds is None else ds
     vd = torch.linalg.vecdot
     return vd(x_e, x_e) * vd(Wd, Wd) + vd(ds, ds)

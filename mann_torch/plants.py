@@ -84,12 +84,15 @@ class StrictFeedbackPlant(nn.Module):
         """
         return None
 
-    def xdot(self, x: Tensor, u: Tensor, f_scale: Tensor | None = None, f_offset: Tensor | None = None) -> Tensor:
+    def xdot(self, x: Tensor, u: Tensor, f_scale: Tensor | None = None, f_offset: Tensor | None = None,
+             g_bar: Tensor | None = None) -> Tensor:
         r"""Plant right-hand side with the abrupt-change affine map ``f -> f_scale * f + f_offset``.
 
         Parameters
         ----------
         x: ``(*b, n)``;  u: ``(*b,)``;  f_scale, f_offset: ``(*b, n)`` or broadcastable.
+        g_bar: ``g_bar(x)`` if the caller has it already; a plant whose ``g`` is its
+            ``g_bar`` (the paper's) uses it instead of evaluating ``g`` again. Ignored here.
         """
         return self._xdot(x, u, self.f(x), self.g(x), f_scale, f_offset)
 
@@ -171,21 +174,27 @@ class PaperPlant(StrictFeedbackPlant):
         self._g = [lambda x, i=i: 1.0 + self.b * x[..., i] ** 2 for i in idx]
         self._g_bar = self._g
 
+    def _f_of(self, x: Tensor, xx: Tensor) -> Tensor:
+        return torch.sub(xx, x, alpha=0.5) * col(self.a)
+
+    def _g_of(self, xx: Tensor) -> Tensor:
+        return torch.addcmul(self._one, xx, col(self.b))
+
     def f(self, x: Tensor) -> Tensor:
-        return torch.sub(x * x, x, alpha=0.5) * col(self.a)
+        return self._f_of(x, x * x)
 
     def g(self, x: Tensor) -> Tensor:
-        return torch.addcmul(self._one, x * x, col(self.b))
+        return self._g_of(x * x)
 
     def g_bar(self, x: Tensor) -> Tensor:
         return self.g(x)
 
-    def xdot(self, x: Tensor, u: Tensor, f_scale: Tensor | None = None, f_offset: Tensor | None = None) -> Tensor:
-        """As :meth:`StrictFeedbackPlant.xdot`, sharing ``x * x`` between ``f`` and ``g``."""
+    def xdot(self, x: Tensor, u: Tensor, f_scale: Tensor | None = None, f_offset: Tensor | None = None,
+             g_bar: Tensor | None = None) -> Tensor:
+        """As :meth:`StrictFeedbackPlant.xdot`; ``g = g_bar`` here, so a given ``g_bar`` is used as ``g``."""
         xx = x * x
-        f = torch.sub(xx, x, alpha=0.5) * col(self.a)
-        g = torch.addcmul(self._one, xx, col(self.b))
-        return self._xdot(x, u, f, g, f_scale, f_offset)
+        g = self._g_of(xx) if g_bar is None else g_bar
+        return self._xdot(x, u, self._f_of(x, xx), g, f_scale, f_offset)
 
     def g_bar_theta_integral(self, x, k, e_k, x_kd):
         r""":math:`\int_0^1\theta(1 + b(\theta e + x_d)^2)d\theta = \tfrac12 + b(e^2/4 + 2 e x_d/3 + x_d^2/2)`."""

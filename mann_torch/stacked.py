@@ -277,7 +277,7 @@ class StackedField:
                 v = torch.addcmul(v, gs[k - 1], es[-1])
             es.append(e_k)
             x_kd = v / neg_gs[k]  # = -(v / g_bar_k), exactly
-        x_dot = self._xdot(x, x_kd, self.scale, self.offset)
+        x_dot = self._xdot(x, x_kd, self.scale, self.offset, g_bar=g_bar)
         e = torch.stack(es, dim=-1).view(L, 1, 1)
 
         # the laws of all steps (eqs. nnupdate, memorywrite)
@@ -387,7 +387,7 @@ class StackedField:
         if rec is not None:
             rec["u"] = x_kd
             return rec
-        out[:n] = self._xdot(x, x_kd, self.scale, self.offset).expand(b + (n,)).reshape(B, n).t()
+        out[:n] = self._xdot(x, x_kd, self.scale, self.offset, g_bar=g_bar).expand(b + (n,)).reshape(B, n).t()
         return out
 
 

@@ -397,7 +397,7 @@ def format_table(r: dict) -> str:
                      f"{v['integrate_s']:>15.3f}{v['integrate_ratio_to_scipy']:>9.2f}")
     lines.append("    (integrate: without evaluating the recorded signals at the 0.01 s outputs; SciPy's time has none)")
     lines += ["", "(b) batches, one solve each (fast solver, " + ("compiled" if s.get("batch_compile") else "eager")
-              + f"; x SciPy loop: SciPy's solo time / per-run time, one process)",
+              + "; x SciPy loop: SciPy's solo time / per-run time, one process)",
               f"    {'B':>6}{'total [s]':>11}{'per run [ms]':>14}{'us/plant/eval':>15}{'x SciPy loop':>14}{'peak mem':>11}"
               f"{'integrate: us':>15}{'x loop':>8}  path"]
     for row in r["batch"]:

@@ -96,7 +96,7 @@ class StackedField:
         B = math.prod(b)
         self.n, self.N, self.n_s, self.b, self.B, self.L = n, N, n_s, b, B, B * n
         self.memory = steps[0].memory
-        self.P = P = ctrl.m[-1] + 1
+        self.P = ctrl.m[-1] + 1
         self.D = D = loop.state_size
         self.solo = b == ()
         self.scale, self.offset = scale, offset

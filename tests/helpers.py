@@ -1,9 +1,12 @@
 """Shared builders for the tests."""
 
+from pathlib import Path
+
 import torch
 
 import mann_torch as mt
 
+ROOT = Path(__file__).resolve().parents[1]  # the repository
 PAPER = dict(N=6, n_s=1, K=20.0, C_w=10.0, C_v=10.0, kappa=0.0, k_z=0.0, c_w=0.75)
 CONTROLLERS = {"nn": dict(memory="off"), "mann": dict(memory="dynamic"), "mann_cw0": dict(memory="dynamic", c_w=0.0)}
 

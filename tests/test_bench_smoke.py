@@ -1,6 +1,7 @@
 """Smoke test of ``mann-torch bench --quick``: it runs and reports the documented fields (no timing asserts)."""
 
 import json
+import math
 
 import pytest
 
@@ -18,10 +19,11 @@ def test_quick_json_has_the_documented_fields(capsys):
     assert solo["variants"]["fast"]["max_abs_e1_minus_scipy"] < 1e-6  # same weights, same answer
     assert [row["B"] for row in out["batch"]] == [1, 4]
     for row in out["batch"]:
-        for key in ("total_s", "per_run_s", "us_per_plant_eval", "peak_memory_bytes", "integrate_s"):
-            assert row[key] >= 0, key
+        for key in ("total_s", "per_run_s", "us_per_plant_eval", "integrate_s"):
+            assert row[key] > 0, key
+        assert row["peak_memory_bytes"] >= 0
         assert row["integrate_s"] <= row["total_s"]  # the recording's time taken out
-    assert out["scaling"]["points"] and "exponent" in out["scaling"]
+    assert out["scaling"]["points"] and math.isfinite(out["scaling"]["exponent"])
     assert out["compile"] == {"enabled": False}
     table = bench.format_table(out)
     assert "(a) one 0.5 s scenario-1 MANN run" in table and "(c) cost per evaluation" in table

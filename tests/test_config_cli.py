@@ -1,7 +1,6 @@
 """Config schema, overrides and the CLI: bad input exits 2 with a one-line message naming the key."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,8 +8,8 @@ import yaml
 
 from mann_torch.cli import main
 from mann_torch.config import apply_overrides, dump_config, load_config, parse_config, yaml_load
+from helpers import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 SCEN1 = ROOT / "configs" / "scenario1.yaml"
 FAST = ["--set", "horizon=0.3", "--set", "output.tensorboard=false", "--set", "output.figures=false",
         "--set", "solver.rtol=1e-5", "--set", "solver.atol=1e-7", "--set", "changes=[]", "--no-progress"]

@@ -1,15 +1,14 @@
 """End to end: the paper's claim, a smoke run of every config, metrics.json layout, reproduce."""
 
 import json
-from pathlib import Path
 
 import pytest
 
 from mann_torch.cli import main
 from mann_torch.config import load_config
 from mann_torch.experiment import run_experiment
+from helpers import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = sorted((ROOT / "configs").glob("*.yaml"))
 
 
@@ -36,8 +35,10 @@ def test_every_config_runs_shortened(path, tmp_path):
     assert res.ok, res.metrics
     d = res.run_dir
     m = json.loads((d / "metrics.json").read_text())
+    assert m["controllers"] and set(m["controllers"]) == set(cfg.controllers)
     for name, cm in m["controllers"].items():
         assert cm["status"] == "ok"
+        assert len(cm["changes"]) == len(m["change_times"])  # one entry per change inside the horizon
         for ch in cm["changes"]:
             assert {"t", "settling_time", "peak_abs_error"} <= set(ch)
     assert (d / "table.md").read_text().startswith("# ")

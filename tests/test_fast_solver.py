@@ -177,8 +177,11 @@ def test_allocator_tuning_runs_in_a_fresh_process():
     code = ("from mann_torch.allocator import retain_freed_memory as r; import torch; ok = r(); "
             "x = torch.ones(8_000_000); del x; print(ok, float(torch.ones(3).sum()))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    import platform
+
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() in (["True", "3.0"], ["False", "3.0"])
+    accepted = "True" if platform.libc_ver()[0] == "glibc" else "False"  # mallopt exists on glibc only
+    assert out.stdout.split() == [accepted, "3.0"]
 
 
 @pytest.mark.slow

@@ -11,12 +11,11 @@ import torch
 
 import mann_torch as mt
 from mann_torch.oracle.scipy_loop import PaperClosedLoop, settling_times, simulate_scipy, uniform_weights
-from helpers import PAPER
+from helpers import CONTROLLERS, PAPER, paper_loop
 
 E1_TOL = 1e-7
 SETTLING_TOL = 1e-3  # seconds
 RTOL, ATOL = 1e-8, 1e-10
-CONTROLLERS = {"nn": dict(memory="off"), "mann": dict(memory="dynamic"), "mann_cw0": dict(memory="dynamic", c_w=0.0)}
 
 
 def _compare(scenario: int, controller: str, solver: str, seed: int = 0):
@@ -27,8 +26,7 @@ def _compare(scenario: int, controller: str, solver: str, seed: int = 0):
                              c_w=consts["c_w"], y_d=0.1)
     ref = simulate_scipy(oracle, scenario, t_end=30.0, rtol=RTOL, atol=ATOL)
 
-    ctrl = mt.BacksteppingMANN(2, weights={k: torch.as_tensor(v) for k, v in weights.items()}, **consts)
-    loop = mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Constant(0.1), mt.paper_scenario(scenario))
+    loop = paper_loop(scenario, controller, weights={k: torch.as_tensor(v) for k, v in weights.items()})
     tr = mt.simulate(loop, torch.zeros(2), (0.0, 30.0), rtol=RTOL, atol=ATOL, record="minimal", solver=solver)
 
     t = tr.t.numpy()

@@ -63,18 +63,24 @@ def test_stacked_matches_the_reference_general_plant_sinusoid_and_constants():
 
 def test_stacked_matches_per_step_constants():
     """Constants that differ between steps (set on one layer) are honoured."""
+    base, _ = _compare(_loop(batch=(2,), kappa=0.2, k_z=1.0))
     loop = _loop(batch=(2,), kappa=0.2, k_z=1.0)
     loop.controller.steps[1].C_w = torch.tensor(3.0, dtype=torch.float64)
     loop.controller.steps[0].c_w = torch.tensor([0.1, 0.9], dtype=torch.float64)
-    _compare(loop)
+    ref, _ = _compare(loop)
+    assert (ref - base).abs().max() > 1e-3  # the per-step values change the derivative
 
 
 def test_stacked_zero_terms_are_dropped_not_wrong():
-    """kappa = 0 and k_z = 0 drop their terms; a non-zero value changes the result."""
-    base = _loop()
-    ref0, got0 = _compare(base)
-    ref1, _ = _compare(_loop(kappa=0.5, k_z=2.0))
+    """kappa = 0 and k_z = 0 drop their terms; a non-zero value keeps them and changes the result."""
+    zero, nonzero = _loop(), _loop(kappa=0.5, k_z=2.0)
+    ref0, _ = _compare(zero)
+    ref1, _ = _compare(nonzero)
     assert (ref1 - ref0).abs().max() > 1e-3
+    ones, no_change = torch.ones(2), torch.zeros(2)
+    f0, f1 = StackedField(zero, ones, no_change), StackedField(nonzero, ones, no_change)
+    assert f0.kappa_W is None and f0.k_z is None and f0._steps_T[0].kappa_W is None
+    assert f1.kappa_W is not None and f1.k_z is not None and f1._steps_T[0].kappa_W is not None
 
 
 def test_stacked_uses_the_checked_sigma_prime(monkeypatch):
@@ -140,18 +146,22 @@ def test_batch_last_recorder_matches_the_reference_recorder(memory, record):
             assert (have - want).abs().max() < 1e-12 * max(1.0, float(want.abs().max())), name
 
 
-def test_simulate_big_batch_in_the_batch_last_layout_matches_torchdiffeq():
+def test_simulate_big_batch_in_the_batch_last_layout_matches_torchdiffeq(monkeypatch):
     """40 plants (above the batch-last threshold), constants per plant, through a change."""
-    from mann_torch.solvers import _BATCH_LAST_MIN
+    import importlib
 
+    sim = importlib.import_module("mann_torch.simulate")
+    chosen = []
+    real = sim.uses_batch_last
+    monkeypatch.setattr(sim, "uses_batch_last", lambda f, shape: chosen.append(real(f, shape)) or chosen[-1])
     B = 40
-    assert B >= _BATCH_LAST_MIN
     loop = _loop(batch=(B,), c_w=torch.linspace(0.0, 1.5, B, dtype=torch.float64),
                  changes=mt.ChangeSchedule([mt.Change(1.0, "scale", 20.0), mt.Change(1.0, "shift", 0.05)]))
     kw = dict(record="default", dt_out=0.05)
     ref = mt.simulate(loop, torch.zeros(2), (0.0, 2.5), **kw)
     fast = mt.simulate(loop, torch.zeros(2), (0.0, 2.5), solver="fast", **kw)
     assert fast.solver["rhs"] == "stacked" and fast.batch_shape == (B,)
+    assert chosen and all(chosen)  # simulate solved (and recorded) in the batch-last layout
     for name in ("x", "e", "u", "K", "h_hat", "W_hat_norm", "V_hat_norm", "mu_norm", "final_state"):
         a, b = getattr(fast, name), getattr(ref, name)
         assert (a - b).abs().max() < 1e-7 * max(1.0, float(b.abs().max())), name

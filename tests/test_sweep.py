@@ -9,8 +9,8 @@ from mann_torch.cli import main
 from mann_torch.experiment import controller_metrics, solve_controller
 from mann_torch.builders import build_loop
 from mann_torch.sweep import load_sweep, run_sweep
+from helpers import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _write(tmp_path, data) -> Path:
@@ -41,8 +41,11 @@ def test_sweep_batches_by_structure_and_matches_solo_runs(tmp_path):
         cfg = points[row["point"]].cfg
         traj, status = solve_controller(cfg, row["controller"], *build_loop(cfg, row["controller"]))
         solo = controller_metrics(cfg, traj, status)
-        st_b, st_s = row["changes"][0]["settling_time"], solo["changes"][0]["settling_time"]
-        assert st_b is not None and abs(st_b - st_s) < 1e-3, (row["point"], row["controller"], st_b, st_s)
+        assert len(row["changes"]) == len(solo["changes"]) > 0
+        for ch_b, ch_s in zip(row["changes"], solo["changes"]):
+            st_b, st_s = ch_b["settling_time"], ch_s["settling_time"]
+            assert st_b is not None and abs(st_b - st_s) < 1e-3, (row["point"], row["controller"], st_b, st_s)
+            assert abs(ch_b["peak_abs_error"] - ch_s["peak_abs_error"]) < 1e-6
     csv = (run_dir / "points.csv").read_text().splitlines()
     assert len(csv) == 1 + 8 and "constants.c_w" in csv[0]
     assert (run_dir / "points.md").is_file() and (run_dir / "summary.png").stat().st_size > 1000

@@ -104,9 +104,9 @@ def test_points_subsampled_with_first_last_and_change_brackets(written, trajs):
     assert T > MAX_POINTS
     i_change = int(torch.searchsorted(trajs["mann"].t, torch.tensor(T_CHANGE)))
     for run in ea.values():
-        for tag in run.Tags()["scalars"]:
-            if tag.startswith("metrics/"):
-                continue
+        tags = [tag for tag in run.Tags()["scalars"] if not tag.startswith("metrics/")]
+        assert tags
+        for tag in tags:
             steps = [e.step for e in run.Scalars(tag)]
             assert len(steps) <= MAX_POINTS, tag
             assert steps == sorted(set(steps)), tag

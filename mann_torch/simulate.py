@@ -100,13 +100,14 @@ def _record_chunk(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record:
     if record == "minimal":
         for name in ("q", "M_r", "z"):
             out[name] = [None] * len(out[name])
-    out.update(_state_signals(loop, Y, record, torch.zeros_like(out["u"])))
+    out.update(_state_signals(loop, Y, record, torch.zeros_like(out["u"]), norms="W_hat_norm" not in out))
     return out
 
 
-def _state_signals(loop: ClosedLoop, Y: Tensor, record: str, zeros: Tensor) -> dict:
+def _state_signals(loop: ClosedLoop, Y: Tensor, record: str, zeros: Tensor, norms: bool = True) -> dict:
     """What is recorded straight from the states ``Y`` ``(T, *batch, D)``: ``x``, the weight and
-    memory norms, and (by ``record`` level) the weights, memories and the state itself."""
+    memory norms (unless ``norms`` is false: the recorder had them), and (by ``record`` level)
+    the weights, memories and the state itself."""
     ctrl = loop.controller
     x, Z, mu = loop.split(Y)
     own = (lambda v: v) if record == "full" else (lambda v: v.clone(memory_format=torch.contiguous_format))  # noqa: E731 - views of Y would keep it alive
@@ -120,13 +121,15 @@ def _state_signals(loop: ClosedLoop, Y: Tensor, record: str, zeros: Tensor) -> d
                 v.append(None)
             continue
         W, V, M = ctrl.unflatten(Z, mu, k)
-        Wn.append(torch.linalg.vector_norm(W, dim=-1))
-        Vn.append(torch.linalg.vector_norm(V, dim=(-2, -1)))
-        Mn.append(zeros if M is None else torch.linalg.vector_norm(M, dim=(-2, -1)))
+        if norms:
+            Wn.append(torch.linalg.vector_norm(W, dim=-1))
+            Vn.append(torch.linalg.vector_norm(V, dim=(-2, -1)))
+            Mn.append(zeros if M is None else torch.linalg.vector_norm(M, dim=(-2, -1)))
         lists["W_hat"].append(own(W) if record != "minimal" else None)
         lists["V_hat"].append(V if record == "full" else None)
         lists["mu"].append(M if record == "full" else None)
-    out.update(W_hat_norm=torch.stack(Wn, -1), V_hat_norm=torch.stack(Vn, -1), mu_norm=torch.stack(Mn, -1))
+    if norms:
+        out.update(W_hat_norm=torch.stack(Wn, -1), V_hat_norm=torch.stack(Vn, -1), mu_norm=torch.stack(Mn, -1))
     out.update(lists)
     if record == "full":
         out["state"] = Y

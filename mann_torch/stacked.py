@@ -364,7 +364,10 @@ class StackedField:
                 v = torch.addcmul(v, gs[k - 1], e_prev)
             if rec is not None:
                 for key, val in (("e", e_k), ("x_d", x_kd), ("K", K_k), ("h_hat", h), ("q", q), ("M_r", M_r),
-                                 ("z", z if self.memory == "dynamic" else None)):
+                                 ("z", z if self.memory == "dynamic" else None),
+                                 ("W_hat_norm", torch.sqrt((Wn * Wn).sum(0) + Wb * Wb).view(b)),
+                                 ("V_hat_norm", _frobenius(V).view(b)),
+                                 ("mu_norm", _frobenius(M).view(b) if self.memory == "dynamic" else torch.zeros_like(h))):
                     rec[key].append(val)
             x_kd = (v / gs[k]).neg()
             e_prev = e_k
@@ -391,13 +394,14 @@ class StackedField:
         return out
 
 
-_SIGNALS = ("e", "x_d", "K", "h_hat", "q", "M_r", "z")
+_SIGNALS = ("e", "x_d", "K", "h_hat", "q", "M_r", "z", "W_hat_norm", "V_hat_norm", "mu_norm")
 
 
 def record_signals(loop, scale: Tensor, offset: Tensor, t: Tensor, Y: Tensor, cache: dict) -> dict:
     """The controller's signals at output times ``t`` ``(T,)`` of states ``Y`` ``(T, *batch, D)``, in
-    the batch-last layout: ``x_d, e, K, h_hat`` ``(T, *batch, n)``, ``u`` ``(T, *batch)`` and the
-    per-step lists ``q, M_r, z`` -- what :func:`~mann_torch.simulate` records besides the states.
+    the batch-last layout: ``x_d, e, K, h_hat`` ``(T, *batch, n)``, ``u`` ``(T, *batch)``, the
+    per-step lists ``q, M_r, z``, and the weight and memory norms ``(T, *batch, n)`` (cheaper here,
+    on contiguous rows, than from the solver's batch-last states).
 
     ``cache`` keeps the fields built for each chunk shape (one solve's worth).
     """
@@ -411,7 +415,7 @@ def record_signals(loop, scale: Tensor, offset: Tensor, t: Tensor, Y: Tensor, ca
     rec = field._columns(tt, S, None, {name: [] for name in _SIGNALS})
     shaped = lambda v: v.t().reshape(key + (-1,))  # (r, T B) -> (T, *b, r)  # noqa: E731
     out = {"u": rec["u"].expand(key).clone()}
-    for name in ("e", "x_d", "K", "h_hat"):
+    for name in ("e", "x_d", "K", "h_hat", "W_hat_norm", "V_hat_norm", "mu_norm"):
         out[name] = torch.stack([v.expand(key) for v in rec[name]], dim=-1)
     for name in ("q", "M_r", "z"):
         out[name] = [None if v is None else shaped(v) for v in rec[name]]

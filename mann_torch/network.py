@@ -82,7 +82,7 @@ def sigma_prime_diag(q: Tensor) -> Tensor:
     ----------
     q: ``(*b, N)`` -- the sigmoid values ``sigma(s)``.
     """
-    return q * (1.0 - q)
+    return torch.addcmul(q, q, q, value=-1.0)  # q - q^2: one kernel
 
 
 def sigma_hat(q: Tensor) -> Tensor:

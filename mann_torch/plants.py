@@ -198,9 +198,9 @@ class PaperPlant(StrictFeedbackPlant):
 
     def g_bar_theta_integral(self, x, k, e_k, x_kd):
         r""":math:`\int_0^1\theta(1 + b(\theta e + x_d)^2)d\theta = \tfrac12 + b(e^2/4 + 2 e x_d/3 + x_d^2/2)`."""
-        inner = torch.add(x_kd * (2.0 / 3.0), e_k, alpha=0.25)
-        quad = torch.addcmul(e_k * inner, x_kd, x_kd, value=0.5)
-        return torch.addcmul(self._half, quad, self.b)
+        # 2 (e^2/4 + 2 e x_d/3 + x_d^2/2) = x_d^2 + e (e + 8 x_d/3) / 2: four kernels, no scalar wrapping
+        twice = torch.addcmul(x_kd * x_kd, torch.add(e_k, x_kd, alpha=8.0 / 3.0), e_k, value=0.5)
+        return torch.addcmul(self._half, twice, self.b, value=0.5)
 
     def batch_shape(self) -> torch.Size:
         return torch.broadcast_shapes(self.a.shape, self.b.shape)

@@ -26,6 +26,7 @@ buffer (two kernels per stage besides the right-hand side), and a functional one
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import math
 from dataclasses import dataclass
@@ -128,6 +129,13 @@ class _Tables:
         self.beta = [torch.tensor(row, **kw) for row in _BETA]
         self.error = torch.tensor(_ERROR, **kw)
         self.Q = torch.tensor(_Q, **kw)
+        self._kw, self._scalars = kw, {}
+
+    def scalar(self, v: float) -> Tensor:
+        """``v`` as a cached 0-dim tensor (a Python float would be wrapped anew by each kernel)."""
+        if v not in self._scalars:
+            self._scalars[v] = torch.scalar_tensor(v, **self._kw)
+        return self._scalars[v]
 
     @classmethod
     def get(cls, dtype, device) -> "_Tables":
@@ -183,7 +191,8 @@ def _error_ratio_eager(a0: Tensor, y1: Tensor, K: Tensor, dt: float, rtol: float
                        tab: _Tables) -> tuple[float, Tensor]:
     """The step's error ratio and ``|y1|`` (the next step's ``a0 = |y0|``)."""
     a1 = y1.abs()
-    tol = torch.maximum(a0, a1).mul_(rtol).add_(atol)
+    tol = torch.maximum(a0, a1)
+    tol = torch.add(tab.scalar(atol), tol, alpha=rtol, out=tol)  # atol + rtol max(|y0|, |y1|), one kernel
     err = torch.mv(K.t(), tab.error).div_(tol)
     return abs(dt) * _rms(err), a1
 
@@ -255,7 +264,10 @@ def dopri5(
         The right-hand side ``func(t, y) -> dy/dt``: ``t`` a 0-dim tensor of ``y``'s dtype,
         ``y`` and the result ``(*batch, D)``. It must be pure (it is called on rejected steps).
         If it also has a method ``batch_last(t, y_T, out=None)`` on ``(D, B)`` columns, batches
-        of 32 and more are solved in that layout (:func:`uses_batch_last`).
+        of 32 and more are solved in that layout (:func:`uses_batch_last`). A ``func`` with
+        ``accepts_out = True`` is called as ``func(t, y, out=stage_row)`` and writes the
+        derivative there; one with ``time_invariant = True`` (its derivative does not depend
+        on ``t``) gets the step's start time for all six stages of a step.
     y0:
         Initial state ``(*batch, D)`` at ``t[0]``; dtype and device follow it.
     t:
@@ -347,6 +359,7 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
     ``(nfe, accepted, rejected, next_step)``."""
     dtype, device, shape = y0.dtype, y0.device, y0.shape
     n, T = y0.numel(), len(ts)
+    t_list = ts.tolist()
     tab = _Tables.get(dtype, device)
     Q = np.asarray(_Q)
 
@@ -359,9 +372,12 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
 
     # big batches: the state as (D, B) columns, plants innermost (uses_batch_last)
     D = shape[-1] if len(shape) else 1
-    writes_out = False  # the field writes each stage into the stage buffer itself (batch_last(t, y, out=...))
+    # the field writes each stage into the stage buffer itself (func(t, y, out=...))
+    writes_out = not compile and (batch_last or getattr(func, "accepts_out", False))
+    # a field whose derivative does not depend on t gets one time tensor for all stages
+    fixed_time = bool(getattr(func, "time_invariant", False))
     if batch_last:
-        func, shape, writes_out = func.batch_last, (D, n // D), not compile
+        func, shape = func.batch_last, (D, n // D)
         y = y0.reshape(-1, D).t().contiguous().view(-1)
     else:
         y = y0.reshape(-1).clone()
@@ -411,7 +427,9 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                     stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
                     guarded = True
             else:
-                y1 = _step_eager(func, t0, dt, y, Kt, rows, tab, time, shape, writes_out)
+                t_fixed = time(t0) if fixed_time else None
+                stage_time = time if t_fixed is None else (lambda v, before=False: t_fixed)  # noqa: E731
+                y1 = _step_eager(func, t0, dt, y, Kt, rows, tab, stage_time, shape, writes_out)
                 ratio, a1 = _error_ratio_eager(a0, y1, K, dt, rtol, atol, tab)
             nfe += 6
             if math.isnan(ratio):
@@ -419,13 +437,11 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
             t1 = t0 + dt
             if ratio <= 1.0:
                 accepted += 1
-                j1 = j
-                while j1 < T and ts[j1] <= t1:
-                    j1 += 1
+                j1 = bisect.bisect_right(t_list, t1, j, T)  # the output times in (t0, t1]
                 if j1 > j:
-                    x = (ts[j:j1] - t0) / (t1 - t0)  # torchdiffeq's normalisation (t1 - t0 may differ from dt by an ulp)
-                    P = torch.from_numpy(np.stack([x, x * x, x * x * x, x * x * x * x], axis=-1) @ Q)
-                    P = P.to(dtype=dtype, device=device)
+                    h = t1 - t0  # torchdiffeq's normalisation (t1 - t0 may differ from dt by an ulp)
+                    X = [(x, x * x, x * x * x, x * x * x * x) for x in ((tv - t0) / h for tv in t_list[j:j1])]
+                    P = torch.from_numpy(np.array(X) @ Q).to(dtype=dtype, device=device)
                     torch.addmm(y, P, K, alpha=dt, out=out[j:j1])
                     if rowwise:
                         _peaks(out[j:j1], peak[j:j1])

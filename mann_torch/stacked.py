@@ -112,14 +112,17 @@ class StackedField:
         if ref.time_invariant:
             self._tail, self._y_d0 = self._reference_tail(ref.derivatives(torch.zeros((), dtype=dtype, device=device), n))
 
-        # constants: a float where every (plant, step) shares one number, else (L, 1, 1) rows
+        # constants: a 0-dim tensor where every (plant, step) shares one number (a Python float
+        # would be wrapped into a tensor by every kernel that takes it), else (L, 1, 1) rows
+        self.time_invariant = ref.time_invariant  # the derivative does not depend on t (the solver may reuse t)
         self.K = self._plant_constant(ctrl.K)
-        self.K_rows = self._rows([ctrl.K] * n)
-        self.k_z = None if self.memory != "dynamic" or _is_zero(ctrl.k_z) else self._rows([ctrl.k_z] * n)
+        self._neg_K_rows = -self._rows([ctrl.K] * n, True)
+        self.k_z = None if self.memory != "dynamic" or _is_zero(ctrl.k_z) else self._rows([ctrl.k_z] * n, True)
         self._k_z_plant = self._plant_constant(ctrl.k_z)
-        self.C_w = self._rows([st.C_w for st in steps])
-        self.C_v = self._rows([st.C_v for st in steps])
-        self.c_w = self._rows([st.c_w for st in steps])
+        self.C_w = self._rows([st.C_w for st in steps], True)
+        self.C_v = self._rows([st.C_v for st in steps], True)
+        self.c_w = self._rows([st.c_w for st in steps], True)
+        self._one_plus_c_w = 1.0 + self.c_w
         kappa = [st.kappa for st in steps]
         self.kappa_W = None if all(_is_zero(k) for k in kappa) else self._rows([st.C_w * st.kappa for st in steps], True)
         self.kappa_V = None if self.kappa_W is None else self._rows([st.C_v * st.kappa for st in steps], True)
@@ -168,24 +171,24 @@ class StackedField:
         self._gather_all = torch.tensor([i for p in pieces for i in p], **kw)
         self._gather = [torch.tensor(p, **kw) for p in pieces]
 
-        # scatter: where each state entry sits in [x_dot | Wn_dot | Wb_dot | V_dot | muT_dot]
-        base_Wn, base_Wb = n, n + n * N
-        base_V = base_Wb + n
-        base_M = base_V + n * P * N
+        # scatter: where each state entry sits in [x_dot | laws of (plant, step) pairs], each pair's
+        # laws a row [Wn_dot (N) | Wb_dot | V_dot (P N) | muT_dot (n_s N, dynamic memory)]
+        R = N + 1 + P * N + (n_s * N if dynamic else 0)
         where = list(range(n)) + [0] * (D - n)
         for k, st in enumerate(steps, start=1):
             a, bV, _ = ctrl._z_slices[k - 1]
+            base = n + (k - 1) * R
             for i in range(N):
-                where[z0 + a + i] = base_Wn + (k - 1) * N + i
-            where[z0 + a + N] = base_Wb + k - 1
+                where[z0 + a + i] = base + i
+            where[z0 + a + N] = base + N
             for r in range(st.m + 1):
                 for c in range(N):
-                    where[z0 + bV + r * N + c] = base_V + ((k - 1) * P + r) * N + c
+                    where[z0 + bV + r * N + c] = base + N + 1 + r * N + c
             if dynamic:
                 m0 = mu0 + ctrl._mu_slices[k - 1][0]
                 for i in range(N):
                     for j in range(n_s):
-                        where[m0 + i * n_s + j] = base_M + ((k - 1) * n_s + j) * N + i
+                        where[m0 + i * n_s + j] = base + N + 1 + P * N + j * N + i
         self._scatter = torch.tensor(where, **kw)
 
     def _reference_tail(self, y_d: Tensor):
@@ -218,14 +221,17 @@ class StackedField:
         return stacked.expand(self.b + (self.n,)).reshape(self.L, 1, 1).clone()
 
     # -- the right-hand side -----------------------------------------------------------
-    def __call__(self, t: Tensor, state: Tensor) -> Tensor:
+    accepts_out = True  # __call__(t, state, out=...) writes the derivative into ``out`` (dopri5's stage rows)
+
+    def __call__(self, t: Tensor, state: Tensor, out: Tensor | None = None) -> Tensor:
+        """``d state / dt`` ``(*batch, D)``; ``out``: a tensor of that shape to write it into."""
         n, N, P, L, b = self.n, self.N, self.P, self.L, self.b
         if self._tail is not None:
             tail, y_d0 = self._tail, self._y_d0
         else:
             tail, y_d0 = self._reference_tail(self._derivatives(t, n))
         if self.solo:
-            Wn, Wb, V, M, MT, xe = torch.index_select(torch.cat([state, tail]), 0, self._gather_all).split(self.sizes)
+            Wn, Wb, V, M, MT, xe = torch.index_select(torch.cat([state, tail]), 0, self._gather_all).split_with_sizes(self.sizes)
         else:
             src = torch.cat([state.reshape(self.B, self.D), tail], dim=1)
             Wn, Wb, V, M, MT, xe = (torch.index_select(src, 1, idx) for idx in self._gather)
@@ -247,57 +253,66 @@ class StackedField:
             z = torch.softmax(torch.bmm(q, M), dim=-1)  # (L, 1, n_s)
             hidden = torch.baddbmm(q, z, MT)  # q + M_r
         elif self.memory == "static":
-            hidden = q + q * self.c_w  # q + M_r with M_r = c_w q
+            hidden = q * self._one_plus_c_w  # q + M_r with M_r = c_w q
         else:
             hidden = q
-        h = torch.baddbmm(Wb, hidden, W_col)  # W^T (sigma_hat + [M_r; 0]), (L, 1, 1)
+        # the recursion below runs on negated h and K, so that x_{k+1,d} = -v / g_bar is one division
+        neg_h = torch.baddbmm(Wb, hidden, W_col, beta=-1.0, alpha=-1.0)  # -(W^T (sigma_hat + [M_r; 0])), (L, 1, 1)
         Wd = W_row * d
         ds = d * s
-        # ||x_e W^T sigma'||_F^2 + ||sigma' V^T x_e||^2 = |x_e|^2 |W d|^2 + |d s|^2
-        gain = torch.addcmul(torch.bmm(ds, ds.mT), torch.bmm(x_row, x_col), torch.bmm(Wd, Wd.mT))
-        Kg = (gain + 1.0) * self.K_rows  # K (1 + norms)
+        # x_e (W d)^T, (L, 1, P N): the V law's direction, and the first gain norm
+        XW = torch.bmm(x_col, Wd).view(L, 1, P * N)
+        # ||x_e W^T sigma'||_F^2 + ||sigma' V^T x_e||^2 (eqs. x2d, xk1d), (L, 1, 1)
+        gain = torch.baddbmm(torch.bmm(XW, XW.mT), ds, ds.mT)
+        neg_Kg = torch.addcmul(self._neg_K_rows, gain, self._neg_K_rows)  # -K (1 + norms)
         if self.k_z is not None:
             W_norm = torch.sqrt(torch.baddbmm(Wb * Wb, W_row, W_col))
-            Kg = Kg + self.k_z * W_norm * torch.linalg.vector_norm(M, dim=(-2, -1), keepdim=True)
+            neg_Kg = neg_Kg - self.k_z * W_norm * torch.linalg.vector_norm(M, dim=(-2, -1), keepdim=True)
 
         # the backstepping recursion (eqs. x2d, xk1d, u), on (*b,) tensors
         x = state[..., :n]
         g_bar = self._g_bar(x)
-        gs, neg_gs = g_bar.unbind(-1), g_bar.neg().unbind(-1)
-        xs = x.unbind(-1)
-        hs = h.view(b + (n,)).unbind(-1)
-        Kgs = Kg.view(b + (n,)).unbind(-1)
+        gs, xs = g_bar.unbind(-1), x.unbind(-1)
+        if self.solo:
+            hK = torch.cat([neg_h, neg_Kg]).view(-1).unbind(0)
+            hs, Kgs = hK[:n], hK[n:]
+        else:
+            hs, Kgs = neg_h.view(b + (n,)).unbind(-1), neg_Kg.view(b + (n,)).unbind(-1)
         x_kd, es = y_d0, []
         for k in range(n):
             e_k = xs[k] - x_kd
             I_k = self._theta(x, k + 1, e_k, x_kd)
-            K_k = torch.add(Kgs[k], I_k, alpha=self.K) if isinstance(self.K, float) else torch.addcmul(Kgs[k], I_k, self.K)
-            v = torch.addcmul(hs[k], K_k, e_k)
+            neg_K_k = (torch.add(Kgs[k], I_k, alpha=-self.K) if isinstance(self.K, float)
+                       else torch.addcmul(Kgs[k], I_k, self.K, value=-1.0))
+            neg_v = torch.addcmul(hs[k], neg_K_k, e_k)  # -(h_k + K_k e_k ..)
             if k:
-                v = torch.addcmul(v, gs[k - 1], es[-1])
+                neg_v = torch.addcmul(neg_v, gs[k - 1], es[-1], value=-1.0)  # .. + g_bar_{k-1} e_{k-1})
             es.append(e_k)
-            x_kd = v / neg_gs[k]  # = -(v / g_bar_k), exactly
+            x_kd = neg_v / gs[k]
         x_dot = self._xdot(x, x_kd, self.scale, self.offset, g_bar=g_bar)
         e = torch.stack(es, dim=-1).view(L, 1, 1)
 
-        # the laws of all steps (eqs. nnupdate, memorywrite)
+        # the laws of all steps (eqs. nnupdate, memorywrite), rows (L, 1, .)
         Ce = e * self.C_w
         Wn_dot = (q - ds) * Ce
         Wb_dot = Ce
-        V_dot = torch.bmm(x_col, Wd * (e * self.C_v))
+        V_dot = XW * (e * self.C_v)
         if self.kappa_W is not None:
             Wn_dot = torch.addcmul(Wn_dot, W_row, self.kappa_W, value=-1.0)
             Wb_dot = torch.addcmul(Wb_dot, Wb, self.kappa_W, value=-1.0)
-            V_dot = torch.addcmul(V_dot, V, self.kappa_V, value=-1.0)
-        parts = [x_dot, Wn_dot, Wb_dot, V_dot]
+            V_dot = torch.addcmul(V_dot, V.view(L, 1, P * N), self.kappa_V, value=-1.0)
+        parts = [Wn_dot, Wb_dot, V_dot]
         if self.memory == "dynamic":
             target = torch.addcmul(q * self.c_w, W_row, e)  # c_w a + W_hat_{1:N} e
-            parts.append(target - MT if z is None else (target - MT) * z.mT)  # mu_j' = z_j (target - mu_j), (L, n_s, N)
+            # mu_j' = z_j (target - mu_j), (L, n_s, N)
+            parts.append(target - MT if z is None else ((target - MT) * z.mT).view(L, 1, self.n_s * N))
+        laws = torch.cat(parts, dim=-1)  # (L, 1, R)
         if self.solo:
-            return torch.index_select(torch.cat([p.view(-1) for p in parts]), 0, self._scatter)
-        parts[0] = x_dot.expand(b + (n,)).reshape(self.B, n)
-        out = torch.cat([p.view(self.B, -1) for p in parts], dim=1)
-        return torch.index_select(out, 1, self._scatter).view(b + (self.D,))
+            return torch.index_select(torch.cat([x_dot, laws.view(-1)]), 0, self._scatter, out=out)
+        src = torch.cat([x_dot.expand(b + (n,)).reshape(self.B, n), laws.view(self.B, -1)], dim=1)
+        if out is not None:
+            return torch.index_select(src, 1, self._scatter, out=out.view(self.B, self.D)).view(b + (self.D,))
+        return torch.index_select(src, 1, self._scatter).view(b + (self.D,))
 
     def batch_last(self, t: Tensor, state_T: Tensor, out: Tensor | None = None) -> Tensor:
         r"""The same derivative in the batch-last layout: ``state_T`` ``(D, B)`` -> ``(D, B)``.

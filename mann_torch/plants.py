@@ -9,7 +9,7 @@ with known bounds ``g_bar_i >= |g_i| > g_{i,0} > 0`` (Assumption 1).
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -20,6 +20,14 @@ from .errors import ConfigError, ShapeError
 __all__ = ["StrictFeedbackPlant", "PaperPlant", "paper_plant"]
 
 PlantFn = Callable[[Tensor], Tensor]
+
+
+class PlantFunctions(NamedTuple):
+    """A plant's functions for one solve (:meth:`StrictFeedbackPlant.functions`)."""
+
+    g_bar: Callable  # x (*b, n) -> (*b, n)
+    xdot: Callable  # (x, u, f_scale=None, f_offset=None, g_bar=None) -> (*b, n)
+    theta_integral: Callable | None  # (x, k, e_k, x_kd) -> (*b,), or None: no closed form
 
 
 class StrictFeedbackPlant(nn.Module):
@@ -84,6 +92,16 @@ class StrictFeedbackPlant(nn.Module):
         """
         return None
 
+    def functions(self) -> "PlantFunctions":
+        """``g_bar``, ``xdot`` and the closed-form theta-integral (``None`` if there is none) as plain
+        callables, for the fast right-hand side (:class:`~mann_torch.stacked.StackedField`), which
+        asks once per solve. These are the bound methods; a plant may return closures over its
+        current parameters instead (no module attribute lookups per call; valid until the
+        parameters are replaced, as :class:`PaperPlant` does).
+        """
+        own = type(self).g_bar_theta_integral is not StrictFeedbackPlant.g_bar_theta_integral
+        return PlantFunctions(self.g_bar, self.xdot, self.g_bar_theta_integral if own else None)
+
     def xdot(self, x: Tensor, u: Tensor, f_scale: Tensor | None = None, f_offset: Tensor | None = None,
              g_bar: Tensor | None = None) -> Tensor:
         r"""Plant right-hand side with the abrupt-change affine map ``f -> f_scale * f + f_offset``.
@@ -104,7 +122,7 @@ class StrictFeedbackPlant(nn.Module):
             f = f * f_scale
         elif f_offset is not None:
             f = f + f_offset
-        drive = torch.cat([x[..., 1:], u.unsqueeze(-1)], dim=-1)
+        drive = torch.stack(x.unbind(-1)[1:] + (u,), dim=-1)  # [x_2, .., x_n, u]
         return torch.addcmul(f, g, drive)
 
     def batch_shape(self) -> torch.Size:
@@ -174,17 +192,11 @@ class PaperPlant(StrictFeedbackPlant):
         self._g = [lambda x, i=i: 1.0 + self.b * x[..., i] ** 2 for i in idx]
         self._g_bar = self._g
 
-    def _f_of(self, x: Tensor, xx: Tensor) -> Tensor:
-        return torch.sub(xx, x, alpha=0.5) * col(self.a)
-
-    def _g_of(self, xx: Tensor) -> Tensor:
-        return torch.addcmul(self._one, xx, col(self.b))
-
     def f(self, x: Tensor) -> Tensor:
-        return self._f_of(x, x * x)
+        return _paper_f(x, x * x, col(self.a))
 
     def g(self, x: Tensor) -> Tensor:
-        return self._g_of(x * x)
+        return _paper_g(x * x, col(self.b), self._one)
 
     def g_bar(self, x: Tensor) -> Tensor:
         return self.g(x)
@@ -192,21 +204,55 @@ class PaperPlant(StrictFeedbackPlant):
     def xdot(self, x: Tensor, u: Tensor, f_scale: Tensor | None = None, f_offset: Tensor | None = None,
              g_bar: Tensor | None = None) -> Tensor:
         """As :meth:`StrictFeedbackPlant.xdot`; ``g = g_bar`` here, so a given ``g_bar`` is used as ``g``."""
-        xx = x * x
-        g = self._g_of(xx) if g_bar is None else g_bar
-        return self._xdot(x, u, self._f_of(x, xx), g, f_scale, f_offset)
+        return _paper_xdot(x, u, f_scale, f_offset, g_bar, col(self.a), col(self.b), self._one)
 
     def g_bar_theta_integral(self, x, k, e_k, x_kd):
         r""":math:`\int_0^1\theta(1 + b(\theta e + x_d)^2)d\theta = \tfrac12 + b(e^2/4 + 2 e x_d/3 + x_d^2/2)`."""
-        # 2 (e^2/4 + 2 e x_d/3 + x_d^2/2) = x_d^2 + e (e + 8 x_d/3) / 2: four kernels, no scalar wrapping
-        twice = torch.addcmul(x_kd * x_kd, torch.add(e_k, x_kd, alpha=8.0 / 3.0), e_k, value=0.5)
-        return torch.addcmul(self._half, twice, self.b, value=0.5)
+        return _paper_theta(e_k, x_kd, self.b, self._half)
+
+    def functions(self) -> PlantFunctions:
+        """Closures over the current ``a``, ``b`` (see :meth:`StrictFeedbackPlant.functions`)."""
+        a, b, b_plain, one, half = col(self.a), col(self.b), self.b, self._one, self._half
+
+        def g_bar(x):
+            return _paper_g(x * x, b, one)
+
+        def xdot(x, u, f_scale=None, f_offset=None, g_bar=None):
+            return _paper_xdot(x, u, f_scale, f_offset, g_bar, a, b, one)
+
+        def theta_integral(x, k, e_k, x_kd):
+            return _paper_theta(e_k, x_kd, b_plain, half)
+
+        return PlantFunctions(g_bar, xdot, theta_integral)
 
     def batch_shape(self) -> torch.Size:
         return torch.broadcast_shapes(self.a.shape, self.b.shape)
 
     def extra_repr(self) -> str:
         return f"n={self.n}"
+
+
+def _paper_f(x: Tensor, xx: Tensor, a: Tensor) -> Tensor:
+    """``a (x^2 - x/2)`` from ``x`` and ``xx = x^2``."""
+    return torch.sub(xx, x, alpha=0.5) * a
+
+
+def _paper_g(xx: Tensor, b: Tensor, one: Tensor) -> Tensor:
+    """``1 + b x^2`` from ``xx = x^2``."""
+    return torch.addcmul(one, xx, b)
+
+
+def _paper_xdot(x, u, f_scale, f_offset, g_bar, a, b, one) -> Tensor:
+    """The plant's ``xdot`` with ``g = g_bar`` (computed unless given)."""
+    xx = x * x
+    return StrictFeedbackPlant._xdot(x, u, _paper_f(x, xx, a), _paper_g(xx, b, one) if g_bar is None else g_bar,
+                                     f_scale, f_offset)
+
+
+def _paper_theta(e_k: Tensor, x_kd: Tensor, b: Tensor, half: Tensor) -> Tensor:
+    """``1/2 + b (e^2/4 + 2 e x_d/3 + x_d^2/2)``, with ``2 (..) = x_d^2 + e (e + 8 x_d/3) / 2``: four kernels."""
+    twice = torch.addcmul(x_kd * x_kd, torch.add(e_k, x_kd, alpha=8.0 / 3.0), e_k, value=0.5)
+    return torch.addcmul(half, twice, b, value=0.5)
 
 
 def paper_plant(n: int = 2, **kwargs) -> PaperPlant:

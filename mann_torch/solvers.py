@@ -172,7 +172,8 @@ def _step_eager(func, t0: float, dt: float, y0: Tensor, Kt: list, rows: list, ta
     ``K[0]`` holds ``f(t0, y0)`` on entry. Stage ``i`` is ``y_i = y0 + dt K[:i]^T beta_i``
     (one ``addmv``) and ``K[i] = f(t_i, y_i)``. Returns ``y1 = y_6`` ``(n,)``, the 5th-order
     solution; on return ``K[6] = f(t1, y1)`` (first same as last). ``rows`` are shaped as
-    the state; with ``writes_out``, ``func`` writes each stage there itself (``func(t, y, out=...)``).
+    the state (``shape``; ``None``: flat already); with ``writes_out``, ``func`` writes each stage
+    there itself (``func(t, y, out=...)``).
     """
     t1 = t0 + dt
     y_i = y0
@@ -180,20 +181,21 @@ def _step_eager(func, t0: float, dt: float, y0: Tensor, Kt: list, rows: list, ta
         a = _ALPHA[i - 1]
         t_i = time(t1, before=True) if a == 1.0 else time(t0 + a * dt)
         y_i = torch.addmv(y0, Kt[i], tab.beta[i - 1], alpha=dt)
+        y_s = y_i if shape is None else y_i.view(shape)
         if writes_out:
-            func(t_i, y_i.view(shape), out=rows[i])
+            func(t_i, y_s, out=rows[i])
         else:
-            rows[i].copy_(func(t_i, y_i.view(shape)))
+            rows[i].copy_(func(t_i, y_s))
     return y_i
 
 
-def _error_ratio_eager(a0: Tensor, y1: Tensor, K: Tensor, dt: float, rtol: float, atol: float,
+def _error_ratio_eager(a0: Tensor, y1: Tensor, KT: Tensor, dt: float, rtol: float, atol: float,
                        tab: _Tables) -> tuple[float, Tensor]:
-    """The step's error ratio and ``|y1|`` (the next step's ``a0 = |y0|``)."""
+    """The step's error ratio and ``|y1|`` (the next step's ``a0 = |y0|``); ``KT = K.t()`` ``(n, 7)``."""
     a1 = y1.abs()
     tol = torch.maximum(a0, a1)
     tol = torch.add(tab.scalar(atol), tol, alpha=rtol, out=tol)  # atol + rtol max(|y0|, |y1|), one kernel
-    err = torch.mv(K.t(), tab.error).div_(tol)
+    err = torch.mv(KT, tab.error).div_(tol)
     return abs(dt) * _rms(err), a1
 
 
@@ -402,7 +404,8 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
         return nfe, 0, 0, dt
     if not compile:
         K = y0.new_empty((7, n))
-        Kt = [None] + [K[:i].t() for i in range(1, 7)]
+        Kt = [None] + [K[:i].t() for i in range(1, 8)]
+        stage_shape = None if tuple(shape) == (n,) else shape
         rows = [r.view(shape) for r in K.unbind(0)]
         K[0].copy_(f0)
         a0 = y.abs()
@@ -429,8 +432,8 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
             else:
                 t_fixed = time(t0) if fixed_time else None
                 stage_time = time if t_fixed is None else (lambda v, before=False: t_fixed)  # noqa: E731
-                y1 = _step_eager(func, t0, dt, y, Kt, rows, tab, stage_time, shape, writes_out)
-                ratio, a1 = _error_ratio_eager(a0, y1, K, dt, rtol, atol, tab)
+                y1 = _step_eager(func, t0, dt, y, Kt, rows, tab, stage_time, stage_shape, writes_out)
+                ratio, a1 = _error_ratio_eager(a0, y1, Kt[7], dt, rtol, atol, tab)
             nfe += 6
             if math.isnan(ratio):
                 raise RuntimeError(f"dopri5: non-finite error estimate in the step from t = {t0:g} (dt = {dt:g})")

@@ -100,9 +100,10 @@ class StackedField:
         self.D = D = loop.state_size
         self.solo = b == ()
         self.scale, self.offset = scale, offset
-        self._g_bar, self._xdot, self._derivatives = plant.g_bar, plant.xdot, ref.derivatives
-        # the theta-integral of the gain (the plant's closed form or the controller's quadrature)
-        self._theta = lambda x, k, e_k, x_kd: ctrl.theta_integral(plant, x, k, e_k, x_kd)
+        fns = plant.functions()
+        self._g_bar, self._xdot, self._derivatives = fns.g_bar, fns.xdot, ref.derivatives
+        # the theta-integral of the gain: the plant's closed form, else the controller's choice (quadrature)
+        self._theta = fns.theta_integral or (lambda x, k, e_k, x_kd: ctrl.theta_integral(plant, x, k, e_k, x_kd))
         dtype, device = ctrl.K.dtype, ctrl.K.device
         self._build_indices(ctrl, steps, D, device)
 
@@ -123,9 +124,13 @@ class StackedField:
         self.C_v = self._rows([st.C_v for st in steps], True)
         self.c_w = self._rows([st.c_w for st in steps], True)
         self._one_plus_c_w = 1.0 + self.c_w
+        # per law entry of a (plant, step) row [W_hat_{1:N} | w_b | V_hat]: C_w (N + 1 times), then C_v
+        self._C_WV = self._law_row(self.C_w, self.C_v)
+        self._ones_L = torch.ones((self.L, 1, 1), dtype=dtype, device=device)
         kappa = [st.kappa for st in steps]
         self.kappa_W = None if all(_is_zero(k) for k in kappa) else self._rows([st.C_w * st.kappa for st in steps], True)
         self.kappa_V = None if self.kappa_W is None else self._rows([st.C_v * st.kappa for st in steps], True)
+        self._kappa_WV = None if self.kappa_W is None else self._law_row(self.kappa_W, self.kappa_V)
 
         # the batch-last layout: each step's slices of the state rows, and per-step constants
         # (floats, or (1, B) rows)
@@ -149,27 +154,27 @@ class StackedField:
         one, zero = D + n + 1, D + n + 2  # positions in the gather source [state | y_d | 1 | 0]
         z0, mu0 = n, n + ctrl.n_Z
         dynamic = self.memory == "dynamic"
-        Wn, Wb, V, M, MT, X = [], [], [], [], [], []
+        # gather: one row per (plant, step) pair, [Wn (N) | Wb | V (P N) | M (N n_s) | MT (n_s N) | x_e (P)]
+        rows = []
         for k, st in enumerate(steps, start=1):
             a, bV, _ = ctrl._z_slices[k - 1]
-            Wn += [z0 + a + i for i in range(N)]
-            Wb.append(z0 + a + N)
-            V += [z0 + bV + r * N + c if r <= st.m else zero for r in range(P) for c in range(N)]
+            Wn = [z0 + a + i for i in range(N)]
+            V = [z0 + bV + r * N + c if r <= st.m else zero for r in range(P) for c in range(N)]
+            M, MT = [], []
             if dynamic:
                 m0 = mu0 + ctrl._mu_slices[k - 1][0]
-                MT += [m0 + i * n_s + j for j in range(n_s) for i in range(N)]
+                MT = [m0 + i * n_s + j for j in range(n_s) for i in range(N)]
                 if n_s > 1:  # one slot: mu (N, 1) and its transpose are the same entries, gathered once (MT)
-                    M += [m0 + i * n_s + j for i in range(N) for j in range(n_s)]
+                    M = [m0 + i * n_s + j for i in range(N) for j in range(n_s)]
             # x_tilde_k = [x_1..x_k, y_d..y_d^(k), Z_1..Z_{k-1}] (eq. xk1d), then the bias input
             xe = list(range(k)) + [D + j for j in range(k + 1)] + [z0 + j for j in range(a)] + [one]
             if len(xe) != st.m + 1:
                 raise AssertionError(f"StackedField: step {k} input of size {len(xe) - 1}, expected m_{k} = {st.m}")
-            X += xe + [zero] * (P - len(xe))
-        pieces = [Wn, Wb, V, M, MT, X]
+            pieces = [Wn, [z0 + a + N], V, M, MT, xe + [zero] * (P - len(xe))]
+            rows += [i for p in pieces for i in p]
         self.sizes = [len(p) for p in pieces]
         kw = dict(dtype=torch.long, device=device)
-        self._gather_all = torch.tensor([i for p in pieces for i in p], **kw)
-        self._gather = [torch.tensor(p, **kw) for p in pieces]
+        self._gather = torch.tensor(rows, **kw)
 
         # scatter: where each state entry sits in [x_dot | laws of (plant, step) pairs], each pair's
         # laws a row [Wn_dot (N) | Wb_dot | V_dot (P N) | muT_dot (n_s N, dynamic memory)]
@@ -209,6 +214,14 @@ class StackedField:
             return c.clone() if tensor else float(c)
         return c.expand(self.b).reshape(1, self.B).clone()
 
+    def _law_row(self, c_W: Tensor, c_V: Tensor) -> Tensor:
+        """``[c_W] * (N + 1) + [c_V] * (P N)`` per (plant, step): ``(N + 1 + P N,)`` or ``(L, 1, N + 1 + P N)``."""
+        W, V = self.N + 1, self.P * self.N
+        if c_W.dim() == 0 and c_V.dim() == 0:
+            return torch.cat([c_W.expand(W), c_V.expand(V)])
+        c_W, c_V = (c.expand(self.L, 1, 1) for c in (c_W, c_V))
+        return torch.cat([c_W.expand(self.L, 1, W), c_V.expand(self.L, 1, V)], dim=-1)
+
     def _plant_constant(self, c: Tensor):
         return float(c) if c.dim() == 0 else c
 
@@ -230,14 +243,10 @@ class StackedField:
             tail, y_d0 = self._tail, self._y_d0
         else:
             tail, y_d0 = self._reference_tail(self._derivatives(t, n))
-        if self.solo:
-            Wn, Wb, V, M, MT, xe = torch.index_select(torch.cat([state, tail]), 0, self._gather_all).split_with_sizes(self.sizes)
-        else:
-            src = torch.cat([state.reshape(self.B, self.D), tail], dim=1)
-            Wn, Wb, V, M, MT, xe = (torch.index_select(src, 1, idx) for idx in self._gather)
-        W_row, W_col, Wb = Wn.view(L, 1, N), Wn.view(L, N, 1), Wb.view(L, 1, 1)
+        src = torch.cat([state, tail]) if self.solo else torch.cat([state.reshape(self.B, self.D), tail], dim=1)
+        W_row, Wb, V, M, MT, x_row = torch.index_select(src, -1, self._gather).view(L, 1, -1).split_with_sizes(self.sizes, -1)
+        W_col, x_col = W_row.mT, x_row.mT
         V = V.view(L, P, N)
-        x_row, x_col = xe.view(L, 1, P), xe.view(L, P, 1)
 
         # networks of all steps (eqs. nnoutput, memoryread), rows (L, 1, .)
         s = torch.bmm(x_row, V)
@@ -245,7 +254,7 @@ class StackedField:
         d = _net.sigma_prime_diag(q)
         if self.memory == "dynamic" and self.n_s == 1:
             # one slot: z = softmax of a single logit = 1 exactly, M_r = mu (eq. memoryread)
-            M = MT = MT.view(L, 1, N)
+            M = MT
             z = None
             hidden = q + MT
         elif self.memory == "dynamic":
@@ -272,11 +281,11 @@ class StackedField:
         # the backstepping recursion (eqs. x2d, xk1d, u), on (*b,) tensors
         x = state[..., :n]
         g_bar = self._g_bar(x)
-        gs, xs = g_bar.unbind(-1), x.unbind(-1)
         if self.solo:
-            hK = torch.cat([neg_h, neg_Kg]).view(-1).unbind(0)
-            hs, Kgs = hK[:n], hK[n:]
+            xs, gs, hs, Kgs = (lambda *r: (r[:n], r[n : 2 * n], r[2 * n : 3 * n], r[3 * n :]))(
+                *torch.cat([x, g_bar, neg_h.view(-1), neg_Kg.view(-1)]).unbind(0))
         else:
+            gs, xs = g_bar.unbind(-1), x.unbind(-1)
             hs, Kgs = neg_h.view(b + (n,)).unbind(-1), neg_Kg.view(b + (n,)).unbind(-1)
         x_kd, es = y_d0, []
         for k in range(n):
@@ -292,16 +301,12 @@ class StackedField:
         x_dot = self._xdot(x, x_kd, self.scale, self.offset, g_bar=g_bar)
         e = torch.stack(es, dim=-1).view(L, 1, 1)
 
-        # the laws of all steps (eqs. nnupdate, memorywrite), rows (L, 1, .)
-        Ce = e * self.C_w
-        Wn_dot = (q - ds) * Ce
-        Wb_dot = Ce
-        V_dot = XW * (e * self.C_v)
+        # the laws of all steps (eqs. nnupdate, memorywrite), rows (L, 1, .):
+        # [W_dot | V_dot] = e [C_w (sigma_hat - sigma' s) | C_w | C_v x_e (W d)^T] (- kappa C [W | V])
+        WV_dot = torch.cat([q - ds, self._ones_L, XW], dim=-1) * (e * self._C_WV)
         if self.kappa_W is not None:
-            Wn_dot = torch.addcmul(Wn_dot, W_row, self.kappa_W, value=-1.0)
-            Wb_dot = torch.addcmul(Wb_dot, Wb, self.kappa_W, value=-1.0)
-            V_dot = torch.addcmul(V_dot, V.view(L, 1, P * N), self.kappa_V, value=-1.0)
-        parts = [Wn_dot, Wb_dot, V_dot]
+            WV_dot = torch.addcmul(WV_dot, torch.cat([W_row, Wb, V.view(L, 1, P * N)], dim=-1), self._kappa_WV, value=-1.0)
+        parts = [WV_dot]
         if self.memory == "dynamic":
             target = torch.addcmul(q * self.c_w, W_row, e)  # c_w a + W_hat_{1:N} e
             # mu_j' = z_j (target - mu_j), (L, n_s, N)

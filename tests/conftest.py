@@ -11,11 +11,12 @@ if str(ROOT) not in sys.path:
 
 @pytest.fixture(autouse=True)
 def float64_default():
-    """Every test runs with float64 as the default dtype, restored afterwards."""
-    old = torch.get_default_dtype()
+    """Every test runs with float64 as the default dtype, restored afterwards (and torch's thread count)."""
+    old, threads = torch.get_default_dtype(), torch.get_num_threads()
     torch.set_default_dtype(torch.float64)
     yield
     torch.set_default_dtype(old)
+    torch.set_num_threads(threads)  # a test may pin the intra-op threads
 
 
 # named tolerances

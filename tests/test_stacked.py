@@ -187,3 +187,31 @@ def test_dopri5_batch_last_output_buffer():
     assert (sol.y - ref.y).abs().max() < 1e-9
     with pytest.raises(ValueError, match="batch-last"):
         dopri5(field, y0, t, out=torch.empty(5, B, loop.state_size, dtype=y0.dtype))
+
+
+@pytest.mark.parametrize("memory, n_s", [("dynamic", 1), ("dynamic", 2), ("static", 1)])
+def test_batch_last_sums_accumulated_row_by_row_match_the_reference(memory, n_s):
+    """400 plants: N B = 2400 columns, above _ACCUMULATE_MIN, so V^T x_e and the norms are accumulated."""
+    from mann_torch import stacked
+
+    torch.set_num_threads(1)  # the row-by-row accumulation is the one-thread path (restored by conftest)
+    field = StackedField(_loop(batch=(400,)), torch.ones(2), torch.zeros(2), (400,))
+    V = torch.zeros((37, 6, 400), dtype=torch.float64)
+    assert field.B == 400 and stacked._accumulates(V[:, :1], V)
+    _compare(_loop(batch=(400,), memory=memory, n_s=n_s, c_w=torch.linspace(0.2, 1.0, 400, dtype=torch.float64)))
+
+
+def test_sum_of_products_both_ways_agree():
+    from mann_torch.stacked import _ACCUMULATE_MIN, _accumulate_rows, _accumulates, _sum_of_products
+
+    torch.set_num_threads(1)
+    gen = torch.Generator().manual_seed(0)
+    a = torch.randn(7, 1, _ACCUMULATE_MIN, generator=gen, dtype=torch.float64)
+    b = torch.randn(7, 4, _ACCUMULATE_MIN, generator=gen, dtype=torch.float64)
+    assert _accumulates(a, b) and not _accumulates(a[:, :, :3], b[:, :, :3])
+    want = (a * b).sum(0)
+    for got in (_accumulate_rows(a, b), _sum_of_products(a, b)):
+        assert got.shape == (4, _ACCUMULATE_MIN)
+        assert (got - want).abs().max() < 1e-13
+    torch.set_num_threads(2)
+    assert not _accumulates(a, b)  # more threads: the temporary's kernels run in parallel

@@ -67,7 +67,7 @@ def output_times(t_start: float, t_end: float, dt_out: float, change_times, *, d
 
 
 _RECORD_POINTS = 8192  # (time, batch element) pairs evaluated at once when recording
-_RECORD_POINTS_BATCH_LAST = 4096  # the same for the batch-last recorder (fastest of 2048/4096/8192 at B = 1024)
+_RECORD_POINTS_BATCH_LAST = 8192  # the same for the batch-last recorder (fastest of 2048..16384 at B = 1024 and 4096, 1 and 2 threads)
 
 
 def _record(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str, fields: dict | None = None) -> dict:

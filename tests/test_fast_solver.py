@@ -211,3 +211,58 @@ def test_compiled_batch_last_step_reproduces_eager():
     assert abs(comp.nfe - eager.nfe) <= 12
     assert (comp.x - eager.x).abs().max() < 1e-9
     assert (comp.final_state - eager.final_state).abs().max() < 1e-8
+
+
+def test_dopri5_field_protocol_out_and_time_invariant():
+    """``accepts_out``: each stage is written into the stage row; ``time_invariant``: one time per step."""
+    A = torch.tensor([[0.0, 1.0], [-4.0, -0.2]])
+
+    class Field:
+        accepts_out = True
+        time_invariant = False
+
+        def __init__(self):
+            self.outs, self.times = 0, []
+
+        def __call__(self, t, y, out=None):
+            self.times.append(float(t))
+            if out is None:
+                return y @ A.T
+            self.outs += 1
+            return torch.matmul(y, A.T, out=out)
+
+    t = torch.linspace(0.0, 2.0, 11)
+    y0 = torch.tensor([1.0, 0.0])
+    plain = dopri5(lambda tt, y: y @ A.T, y0, t, rtol=1e-9, atol=1e-11)
+    for invariant in (False, True):
+        f = Field()
+        f.time_invariant = invariant
+        sol = dopri5(f, y0, t, rtol=1e-9, atol=1e-11)
+        assert f.outs == 6 * (sol.n_accepted + sol.n_rejected)  # every stage written in place
+        assert (sol.y - plain.y).abs().max() < 1e-14  # a time-invariant field gives the same solution
+        stage_times = f.times[2:]  # after f(t0) and the initial-step probe: six per step
+        distinct = [len(set(stage_times[i : i + 6])) for i in range(0, len(stage_times), 6)]
+        assert all(d == 1 for d in distinct) if invariant else all(d > 1 for d in distinct)
+
+
+def test_plant_functions_match_the_methods():
+    """PlantFunctions: PaperPlant's closures compute what its methods compute; a plain plant has no closed form."""
+    from helpers import third_order_plant
+
+    plant = mt.paper_plant(3, a=torch.tensor([0.1, 0.2]), b=torch.tensor([0.1, 0.3]))
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 3, generator=gen)
+    u, e, xd = (torch.randn(2, generator=gen) for _ in range(3))
+    scale, offset = torch.tensor([2.0, 1.0, 0.5]), torch.tensor([0.1, 0.0, -0.2])
+    fns = plant.functions()
+    assert torch.equal(fns.g_bar(x), plant.g_bar(x))
+    assert torch.equal(fns.xdot(x, u, scale, offset), plant.xdot(x, u, scale, offset))
+    assert torch.equal(fns.xdot(x, u, scale, offset, g_bar=plant.g_bar(x)), plant.xdot(x, u, scale, offset))
+    assert torch.equal(fns.theta_integral(x, 2, e, xd), plant.g_bar_theta_integral(x, 2, e, xd))
+    # the closed form against quadrature of theta g_bar(theta e + x_d) on [0, 1]
+    theta = torch.linspace(0.0, 1.0, 20001)
+    quad = torch.trapezoid(theta[:, None] * (1 + plant.b * (theta[:, None] * e + xd) ** 2), theta, dim=0)
+    assert (fns.theta_integral(x, 2, e, xd) - quad).abs().max() < 1e-8
+    general = third_order_plant()
+    g = general.functions()
+    assert g.theta_integral is None and g.g_bar == general.g_bar and g.xdot == general.xdot

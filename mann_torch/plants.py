@@ -17,7 +17,7 @@ from torch import Tensor, nn
 from ._util import DEFAULT_DTYPE, as_tensor, col
 from .errors import ConfigError, ShapeError
 
-__all__ = ["StrictFeedbackPlant", "PaperPlant", "paper_plant"]
+__all__ = ["StrictFeedbackPlant", "PaperPlant", "PlantFunctions", "paper_plant"]
 
 PlantFn = Callable[[Tensor], Tensor]
 
@@ -27,7 +27,7 @@ class PlantFunctions(NamedTuple):
 
     g_bar: Callable  # x (*b, n) -> (*b, n)
     xdot: Callable  # (x, u, f_scale=None, f_offset=None, g_bar=None) -> (*b, n)
-    theta_integral: Callable | None  # (x, k, e_k, x_kd) -> (*b,), or None: no closed form
+    theta_integral: Callable | None  # (x, k, e_k, x_kd) -> (*b,), or None: the controller decides (quadrature)
 
 
 class StrictFeedbackPlant(nn.Module):
@@ -93,14 +93,16 @@ class StrictFeedbackPlant(nn.Module):
         return None
 
     def functions(self) -> "PlantFunctions":
-        """``g_bar``, ``xdot`` and the closed-form theta-integral (``None`` if there is none) as plain
-        callables, for the fast right-hand side (:class:`~mann_torch.stacked.StackedField`), which
-        asks once per solve. These are the bound methods; a plant may return closures over its
-        current parameters instead (no module attribute lookups per call; valid until the
-        parameters are replaced, as :class:`PaperPlant` does).
+        """``g_bar``, ``xdot`` and a closed-form theta-integral as plain callables, for the fast
+        right-hand side (:class:`~mann_torch.stacked.StackedField`), which asks once per interval.
+
+        Here: the bound methods, and ``theta_integral=None`` (the controller's
+        :meth:`~mann_torch.BacksteppingMANN.theta_integral` then decides: this plant's
+        :meth:`g_bar_theta_integral` if it returns a value, else quadrature). A plant may return
+        closures over its current parameters instead (no module attribute lookups per call;
+        valid until the parameters are replaced), as :class:`PaperPlant` does.
         """
-        own = type(self).g_bar_theta_integral is not StrictFeedbackPlant.g_bar_theta_integral
-        return PlantFunctions(self.g_bar, self.xdot, self.g_bar_theta_integral if own else None)
+        return PlantFunctions(self.g_bar, self.xdot, None)
 
     def xdot(self, x: Tensor, u: Tensor, f_scale: Tensor | None = None, f_offset: Tensor | None = None,
              g_bar: Tensor | None = None) -> Tensor:

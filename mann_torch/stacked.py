@@ -6,9 +6,9 @@ example. At small batches each kernel costs a fixed 1--2 microseconds of dispatc
 count is the cost. This module computes the same derivative with the work that does not
 depend on the recursion done once for all n steps:
 
-1. **gather** -- ``index_select`` copies every step's ``W_hat_k``, ``V_hat_k`` (zero-padded
+1. **gather** -- one ``index_select`` copies every step's ``W_hat_k``, ``V_hat_k`` (zero-padded
    to ``(P, N)``, ``P = m_n + 1``), ``mu_k`` and input ``x_e,k = [x_tilde_k; 1]``
-   (zero-padded to ``P``) out of ``[state | y_d | 1 | 0]``. The inputs ``x_tilde_k``
+   (zero-padded to ``P``) out of ``[state | y_d | 1 | 0]``, one row per (plant, step) pair. The inputs ``x_tilde_k``
    (eq. xk1d) hold only the state and the reference, never an earlier step's output, so
    the n networks can all be evaluated before the recursion. The L = (batch size) x n
    (plant, step) pairs are the batch of ``bmm``\ s: ``(L, 1, P) @ (L, P, N)`` and so on;
@@ -16,13 +16,15 @@ depend on the recursion done once for all n steps:
    steps at once; the zero padding adds exact zeros to every sum;
 3. **recursion** -- the backstepping recursion (eqs. x2d, xk1d, u), the only sequential
    part: a few operations on ``(*batch,)`` tensors per step;
-4. **laws** -- eqs. nnupdate and memorywrite for all steps at once;
-5. **scatter** -- one ``index_select`` puts ``[x_dot | W_dot | V_dot | mu_dot]`` back in the
-   state layout of :class:`~mann_torch.ClosedLoop`.
+4. **laws** -- eqs. nnupdate and memorywrite for all steps at once, one row per pair;
+5. **scatter** -- one ``index_select`` puts ``[x_dot | laws]`` back in the state layout of
+   :class:`~mann_torch.ClosedLoop` (into the solver's stage row, with ``out``).
 
 With one memory slot (``n_s = 1``, the paper's) the read needs no softmax: the softmax
-of a single logit is exactly 1, so ``z = 1`` and ``M_r = mu``. About 80 kernels for the
-paper's example, against ~170 (113 against ~320 microseconds at B = 1).
+of a single logit is exactly 1, so ``z = 1`` and ``M_r = mu``. Constants are 0-dim tensors (a
+Python float is wrapped anew by every kernel) and the plant's functions are closures for the
+solve (:meth:`~mann_torch.StrictFeedbackPlant.functions`). 65 kernels for the paper's example,
+against ~170 (88 against ~300 microseconds at B = 1 on the benchmark machine).
 
 Big batches are a different regime: each kernel then works on long vectors and the cost is
 memory traffic, and the stacked form's zero padding (step 1's ``V_hat`` is padded from

@@ -272,9 +272,10 @@ def simulate(
         raise ConfigError("compile: only solver='fast' can be compiled (torchdiffeq runs eagerly)", key="compile")
     if rhs not in RHS_CHOICES:
         raise ConfigError(f"rhs: expected one of {RHS_CHOICES}, got {rhs!r}", key="rhs")
-    if rhs == "stacked" and stackable(loop) is not None:
-        raise ConfigError(f"rhs: 'stacked' cannot evaluate this controller: {stackable(loop)}", key="rhs")
-    stacked = rhs == "stacked" or (rhs == "auto" and solver == "fast" and not compile and stackable(loop) is None)
+    why_not_stacked = stackable(loop)
+    if rhs == "stacked" and why_not_stacked is not None:
+        raise ConfigError(f"rhs: 'stacked' cannot evaluate this controller: {why_not_stacked}", key="rhs")
+    stacked = rhs == "stacked" or (rhs == "auto" and solver == "fast" and not compile and why_not_stacked is None)
     try:
         t0, t1 = (float(v) for v in t_span)
     except (TypeError, ValueError):
@@ -305,7 +306,8 @@ def simulate(
     change_times = loop.changes.change_times(t0, t1)
     t_all = output_times(t0, t1, dt_out, change_times, dtype=dtype, device=device)
     meta = dict(change_times=change_times, solver=dict(method=method, rtol=rtol, atol=atol, step_size=step_size,
-                                                       solver=solver, compile=compile, rhs="stacked" if stacked else "reference"))
+                                                       solver=solver, compile=compile, rhs="stacked" if stacked else "reference",
+                                                       layout="batch-first"))
 
     # one check of the vector field up front (torchcde style), none in the hot path
     probe = loop.evaluate(t_all[0], y, intervals[0].scale, intervals[0].offset).state_dot
@@ -346,6 +348,8 @@ def simulate(
             fail(f"the solve needed more than max_nfe={max_nfe} right-hand-side evaluations before t = {iv.t_start:g} s",
                  t_interval=(iv.t_start, iv.t_end))
         impl = StackedField(loop, iv.scale, iv.offset, y.shape[:-1]) if stacked else IntervalField(loop, iv.scale, iv.offset)
+        if solver == "fast" and uses_batch_last(impl, y.shape):
+            meta["solver"]["layout"] = "batch-last"
         fields = {} if stacked else None  # record with the stacked field too (batch-last over (time, batch) columns)
         field = _CountingField(impl, None if max_nfe is None else max_nfe - counter_total)
         # segment boundaries at output times, at most max_segment apart

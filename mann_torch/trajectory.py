@@ -42,7 +42,8 @@ class Trajectory:
     solve_time_s: wall time of the solve including output evaluation.
     record_time_s: the part of ``solve_time_s`` spent evaluating the recorded signals at the
         output times (the rest is integration).
-    solver: method, rtol, atol, step size.
+    solver: ``method, rtol, atol, step_size``, ``solver`` (torchdiffeq or fast), ``compile``, ``rhs``
+        (stacked or reference) and ``layout`` (``batch-last``: the fast solver's (D, B) columns; else ``batch-first``).
     complete: ``False`` for the partial trajectory attached to a :class:`SimulationError`.
     """
 

@@ -38,7 +38,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from .allocator import retain_freed_memory
+from . import allocator
 from .changes import paper_scenario
 from .closed_loop import ClosedLoop
 from .controller import BacksteppingMANN, input_sizes
@@ -46,7 +46,7 @@ from .oracle import scipy_loop
 from .plants import paper_plant
 from .references import Constant
 from .simulate import simulate
-from .solvers import _BATCH_LAST_MIN, dopri5
+from .solvers import dopri5
 from .stacked import StackedField
 
 __all__ = ["main", "run_benchmark", "format_table"]
@@ -74,6 +74,19 @@ def _median_time(fn: Callable[[], object], repeats: int, device: torch.device) -
         _sync(device)
         times.append(time.perf_counter() - t0)
     return statistics.median(times), times, out
+
+
+def _first_call(fn: Callable[[], object], device: torch.device) -> tuple[float, object]:
+    """The first call of ``fn``: its wall time (device synchronised before and after) and its result.
+
+    For a compiled path this is the compilation (or the load from inductor's cache) of the
+    shape plus the run itself -- it is timed apart from the medians, which exclude it.
+    """
+    _sync(device)
+    t0 = time.perf_counter()
+    out = fn()
+    _sync(device)
+    return time.perf_counter() - t0, out
 
 
 def _timed_runs(run: Callable[[], object], repeats: int, device: torch.device):
@@ -142,7 +155,7 @@ def _cpu_model() -> str:
                 if line.startswith("model name"):
                     return line.split(":", 1)[1].strip()
     except OSError:
-        return platform.processor() or platform.machine()
+        pass
     return platform.processor() or platform.machine()
 
 
@@ -178,8 +191,8 @@ def bench_solo(horizon: float, repeats: int, device, compile: bool) -> dict:
     loop = _paper_loop(device, weights=weights)
     for name, kw in variants:
         first = None
-        if kw.get("compile"):  # the first call compiles (or loads from inductor's cache): timed apart
-            first, _, _ = _median_time(lambda: _run(loop, horizon, device, **kw), 1, device)
+        if kw.get("compile"):  # the first call of the full run compiles (or loads from inductor's cache): timed apart
+            first, _ = _first_call(lambda: _run(loop, horizon, device, **kw), device)
         else:  # one-time lazy initialisation out of the timing
             _run(loop, min(horizon, 0.05), device, **kw)
         med, times, tr, integ = _timed_runs(lambda: _run(loop, horizon, device, **kw), repeats, device)
@@ -212,17 +225,17 @@ def bench_batch(batches: Sequence[int], horizon: float, repeats: int, device, co
     for B in batches:
         say(f"  B = {B}")
         loop = _paper_loop(device, batch=(B,), seed=1)
-        first = None
-        t0 = time.perf_counter()  # compile (or load from inductor's cache) this shape, apart from the timing
-        _run(loop, min(horizon, 0.05), device, **kw)
-        if compile:
-            first = time.perf_counter() - t0
+        # a short first call: compiles (or loads from inductor's cache) this shape, or lazy initialisation when
+        # eager; timed apart from the medians
+        first, _ = _first_call(lambda: _run(loop, min(horizon, 0.05), device, **kw), device)
+        if not compile:
+            first = None
         reps = repeats if B <= 256 else 1
         with _PeakRSS(device) as mem:
             med, times, tr, integ = _timed_runs(lambda: _run(loop, horizon, device, **kw), reps, device)
         rows.append({
             "B": B, "path": tr.solver["rhs"] + (", compiled" if compile else "")
-                            + (", batch-last" if B >= _BATCH_LAST_MIN and not compile else ""),
+                            + (", batch-last" if tr.solver["layout"] == "batch-last" else ""),
             "total_s": med, "per_run_s": med / B, "us_per_plant_eval": med / (tr.nfe * B) * 1e6,
             "nfe": int(tr.nfe), "repeats": reps, "times_s": times,
             "speedup_vs_scipy_loop": scipy_s / (med / B) if scipy_s else None,
@@ -265,6 +278,8 @@ def bench_scaling(orders: Sequence[int], hidden: Sequence[int], device, max_stat
     points, skipped = [], []
     for n in orders:
         for N in hidden:
+            # the state size before building anything (D reaches 1e9 at n = 4, N = 128): x, then per step
+            # W_hat (N + 1), V_hat ((m_k + 1) N) and mu (N n_s, n_s = 1); _scaling_point reports loop.state_size
             m = input_sizes(n, [N] * n)
             D = n + sum(N + 1 + (mk + 1) * N + N for mk in m)
             if D > max_state:
@@ -288,6 +303,8 @@ def bench_scaling(orders: Sequence[int], hidden: Sequence[int], device, max_stat
 
 def _scaling_point(n: int, N: int, D: int, device, budget_s: float) -> dict:
     loop = _scaling_loop(n, N, device)
+    if loop.state_size != D:
+        raise RuntimeError(f"state size {loop.state_size} of the built loop, expected {D} (n = {n}, N = {N})")
     iv = loop.changes.intervals(0.0, 1.0, n, dtype=torch.float64, device=device)[0]
     field = StackedField(loop, iv.scale, iv.offset)  # what the eager fast solver evaluates
     y0 = loop.initial_state(torch.full((n,), 0.05, dtype=torch.float64, device=device))
@@ -301,18 +318,22 @@ def _scaling_point(n: int, N: int, D: int, device, budget_s: float) -> dict:
         last["sol"] = dopri5(lambda tt, yy: -yy, y0, t, rtol=1e-6, atol=1e-8)
 
     step_s = _time_per_call(solve, device, budget_s) / last["sol"].nfe
-    return {"n": n, "N": N, "D": D, "rhs_us": rhs_s * 1e6, "stepper_us": step_s * 1e6,
+    return {"n": n, "N": N, "D": loop.state_size, "rhs_us": rhs_s * 1e6, "stepper_us": step_s * 1e6,
             "us_per_eval": (rhs_s + step_s) * 1e6}
 
 
 # -------------------------------------------------------------------- driver
 def run_benchmark(*, quick: bool = False, device: str = "cpu", compile: bool | None = None, repeats: int | None = None,
                   threads: int | None = 1, horizon: float | None = None, batches: Sequence[int] | None = None,
-                  batch_compile: bool = False, progress: Callable[[str], None] | None = None) -> dict:
+                  batch_compile: bool = False, retain_freed_memory: bool = False,
+                  progress: Callable[[str], None] | None = None) -> dict:
     """Run (a)--(d) and return the results as one dict (see the module docstring).
 
     ``compile`` times the compiled solo path; ``batch_compile`` solves the batches compiled
     too (by default they run eagerly, which is faster for them and needs no compilation).
+    ``retain_freed_memory`` first tunes glibc's ``malloc`` for this process
+    (:func:`mann_torch.allocator.retain_freed_memory`, irreversible);
+    ``machine["malloc_retains_freed_memory"]`` records whether that tuning was applied here.
     """
     cfg = dict(QUICK if quick else FULL)
     for key, val in (("compile", compile), ("repeats", repeats), ("horizon", horizon), ("batches", batches)):
@@ -326,11 +347,13 @@ def run_benchmark(*, quick: bool = False, device: str = "cpu", compile: bool | N
         raise ValueError(f"--device {device}: CUDA is not available here")
     if threads is not None:
         torch.set_num_threads(int(threads))
+    tuned = allocator.retain_freed_memory() if retain_freed_memory else False
     say = progress or (lambda s: None)
     result = {
         "machine": {"platform": platform.platform(), "processor": _cpu_model(),
                     "cpu_count": os.cpu_count(), "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
-                    "device": str(dev), "glibc_tunables": os.environ.get("GLIBC_TUNABLES")},
+                    "device": str(dev), "glibc_tunables": os.environ.get("GLIBC_TUNABLES"),
+                    "malloc_retains_freed_memory": tuned},
         "settings": {"quick": quick, "rtol": RTOL, "atol": ATOL, "dt_out": 0.01, "record": "minimal", **cfg},
     }
     say("solo run: SciPy, torchdiffeq, fast" + (", fast compiled" if cfg["compile"] else ""))
@@ -412,7 +435,8 @@ def format_table(r: dict) -> str:
     for p in sc["points"]:
         lines.append(f"    {p['n']:>3}{p['N']:>5}{p['D']:>10d}{p['rhs_us']:>11.1f}{p['stepper_us']:>14.1f}{p['us_per_eval']:>10.1f}")
     for p in sc["skipped"]:
-        lines.append(f"    {p['n']:>3}{p['N']:>5}{p['D']:>10d}  skipped (state above {s['max_state']:,})")
+        why = p["error"] if "error" in p else f"state above {s['max_state']:,}"
+        lines.append(f"    {p['n']:>3}{p['N']:>5}{p['D']:>10d}  skipped ({why})")
     if "exponent" in sc:
         lines.append(f"    fitted exponent of cost vs D: {sc['exponent']:.2f}"
                      + (f" (D >= 5000: {sc['exponent_large_D']:.2f})" if "exponent_large_D" in sc else ""))
@@ -457,12 +481,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.horizon is not None and not (args.horizon > 0 and math.isfinite(args.horizon)):
         _parser().error("--horizon: expected a positive number of seconds")
     progress = lambda s: print(f"... {s}", file=sys.stderr, flush=True)  # noqa: E731
-    tuned = retain_freed_memory() if args.retain_freed_memory else False
     try:
         result = run_benchmark(quick=args.quick, device=args.device, compile=args.compile, repeats=args.repeats,
                                threads=None if args.threads == 0 else args.threads, horizon=args.horizon,
-                               batches=args.batches, batch_compile=args.batch_compile, progress=progress)
-        result["machine"]["malloc_retains_freed_memory"] = tuned
+                               batches=args.batches, batch_compile=args.batch_compile,
+                               retain_freed_memory=args.retain_freed_memory, progress=progress)
     except ValueError as exc:
         print(f"mann-torch bench: {exc}", file=sys.stderr, flush=True)
         return 2

@@ -189,6 +189,12 @@ class SolverSpec(_Strict):
             raise ConfigError(f"method {self.method!r} is fixed-step and needs step_size > 0, got None", key="step_size")
         return self
 
+    def simulate_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of :func:`~mann_torch.simulate` that this section sets (every field)."""
+        return dict(dt_out=self.dt_out, method=self.method, rtol=self.rtol, atol=self.atol, step_size=self.step_size,
+                    max_segment=self.max_segment, max_abs_state=self.max_abs_state, max_nfe=self.max_nfe,
+                    solver=self.solver, compile=self.compile, rhs=self.rhs)
+
 
 class SettlingSpec(_Strict):
     """Settling band: ``|e_1| <= band * max|y_d|`` if ``relative`` else ``|e_1| <= band``."""

@@ -99,12 +99,9 @@ class _Progress:
 
 def solve_controller(cfg: ExperimentConfig, name: str, loop, x0, *, progress: bool = False):
     """Solve one controller's closed loop; returns ``(trajectory or None, status dict)``."""
-    s = cfg.solver
     bar = _Progress(progress, cfg.horizon, name)
     try:
-        traj = simulate(loop, x0, (0.0, cfg.horizon), dt_out=s.dt_out, method=s.method, rtol=s.rtol, atol=s.atol,
-                        step_size=s.step_size, max_segment=s.max_segment, max_abs_state=s.max_abs_state,
-                        max_nfe=s.max_nfe, solver=s.solver, compile=s.compile, rhs=s.rhs, progress=bar)
+        traj = simulate(loop, x0, (0.0, cfg.horizon), progress=bar, **cfg.solver.simulate_kwargs())
         return traj, {"status": "ok"}
     except SimulationError as exc:
         return exc.trajectory, {"status": "failed", "message": str(exc), "t_bad": exc.t_bad, "component": exc.component}

@@ -4,7 +4,7 @@ torchdiffeq is the integrator of record and the default; ``solver="fast"`` takes
 dopri5 steps with :func:`mann_torch.solvers.dopri5` (optionally compiled).
 
 The horizon is split at every abrupt-change time; each interval is integrated by its own
-``odeint`` call with that interval's ``f`` map, so an adaptive solver never steps across a
+solver call (``odeint``, or ``dopri5`` for ``solver="fast"``) with that interval's ``f`` map, so an adaptive solver never steps across a
 change unaware. Intervals are further cut into segments of at most ``max_segment`` seconds
 at output times (for progress reports and to keep what was solved when a segment fails).
 Recorded signals are recomputed from the solution at the output times; nothing is logged
@@ -21,11 +21,11 @@ import torch
 from torch import Tensor, nn
 from torchdiffeq import odeint
 
-from ._util import reject_unknown
+from ._util import check_int, reject_unknown
 from .closed_loop import ClosedLoop, IntervalField
 from .errors import ConfigError, SimulationError
 from .layer import MemoryAugmentedLayer
-from .solvers import dopri5, output_buffer, uses_batch_last
+from .solvers import _peaks, dopri5, output_buffer, uses_batch_last
 from .stacked import StackedField, record_signals, stackable
 from .trajectory import RECORD_LEVELS, Trajectory
 
@@ -66,8 +66,9 @@ def output_times(t_start: float, t_end: float, dt_out: float, change_times, *, d
     return torch.tensor(pts, dtype=dtype, device=device)
 
 
-_RECORD_POINTS = 8192  # (time, batch element) pairs evaluated at once when recording
-_RECORD_POINTS_BATCH_LAST = 8192  # the same for the batch-last recorder (fastest of 2048..16384 at B = 1024 and 4096, 1 and 2 threads)
+# (time, batch element) pairs evaluated at once when recording (bounded temporaries; for the
+# batch-last recorder the fastest of 2048..16384 at B = 1024 and 4096, 1 and 2 threads)
+_RECORD_POINTS = 8192
 
 
 def _record(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str, fields: dict | None = None) -> dict:
@@ -79,27 +80,26 @@ def _record(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str, 
     in the batch-last layout, else from :meth:`ClosedLoop.evaluate`.
     """
     per_time = max(1, Y[0].numel() // max(Y.shape[-1], 1))
-    step = max(1, (_RECORD_POINTS if fields is None else _RECORD_POINTS_BATCH_LAST) // per_time)
+    step = max(1, _RECORD_POINTS // per_time)
     if len(t) > step:
         out = _merge([_record_chunk(loop, t[i : i + step], Y[i : i + step], scale, offset, record, fields)
                       for i in range(0, len(t), step)])
-        if record == "full":
-            out["state"] = Y
-        return out
-    return _record_chunk(loop, t, Y, scale, offset, record, fields)
+    else:
+        out = _record_chunk(loop, t, Y, scale, offset, record, fields)
+    if record == "full":
+        out["state"] = Y  # the whole chunk's states, not a concatenated copy
+    return out
 
 
 def _record_chunk(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str, fields: dict | None) -> dict:
+    per_step = record != "minimal"  # q, M_r, z per step
     if fields is None:
         c = loop.evaluate(t.view((-1,) + (1,) * (Y.dim() - 2)), Y, scale, offset, with_derivatives=False).control
         out = {"x_d": c.x_d, "e": c.e, "u": c.u, "K": c.K, "h_hat": c.h_hat}
         for name in ("q", "M_r", "z"):
-            out[name] = [None if ev is None else getattr(ev, name) for ev in c.steps]
+            out[name] = [None if ev is None or not per_step else getattr(ev, name) for ev in c.steps]
     else:
-        out = record_signals(loop, scale, offset, t, Y, fields)
-    if record == "minimal":
-        for name in ("q", "M_r", "z"):
-            out[name] = [None] * len(out[name])
+        out = record_signals(loop, scale, offset, t, Y, fields, per_step)
     out.update(_state_signals(loop, Y, record, torch.zeros_like(out["u"]), norms="W_hat_norm" not in out))
     return out
 
@@ -107,7 +107,7 @@ def _record_chunk(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record:
 def _state_signals(loop: ClosedLoop, Y: Tensor, record: str, zeros: Tensor, norms: bool = True) -> dict:
     """What is recorded straight from the states ``Y`` ``(T, *batch, D)``: ``x``, the weight and
     memory norms (unless ``norms`` is false: the recorder had them), and (by ``record`` level)
-    the weights, memories and the state itself."""
+    the weights and memories (:func:`_record` adds the state itself for ``record="full"``)."""
     ctrl = loop.controller
     x, Z, mu = loop.split(Y)
     own = (lambda v: v) if record == "full" else (lambda v: v.clone(memory_format=torch.contiguous_format))  # noqa: E731 - views of Y would keep it alive
@@ -131,8 +131,6 @@ def _state_signals(loop: ClosedLoop, Y: Tensor, record: str, zeros: Tensor, norm
     if norms:
         out.update(W_hat_norm=torch.stack(Wn, -1), V_hat_norm=torch.stack(Vn, -1), mu_norm=torch.stack(Mn, -1))
     out.update(lists)
-    if record == "full":
-        out["state"] = Y
     return out
 
 
@@ -157,14 +155,13 @@ def _assemble(chunks: list[dict], times: list[Tensor], **meta) -> Trajectory:
     return Trajectory(t=torch.cat(times), **_merge(chunks), **meta)
 
 
-def _first_bad(loop: ClosedLoop, t: Tensor, Y: Tensor, max_abs: float, peak: Tensor | None = None):
+def _first_bad(Y: Tensor, max_abs: float, peak: Tensor | None = None):
     """Index of the first output time with a bad state, the flat component and the batch index, or None.
 
     ``peak`` ``(T,)``: ``max |Y[i]|`` if the solver already has it (NaN where ``Y[i]`` has one).
     """
-    if peak is None:  # two reductions without temporaries; NaN propagates, so "not <=" catches it
-        flat = Y.reshape(Y.shape[0], -1)
-        peak = torch.maximum(flat.amax(1), flat.amin(1).neg())
+    if peak is None:  # NaN propagates, so "not <=" catches it
+        peak = _peaks(Y.reshape(Y.shape[0], -1))
     per_time = ~(peak <= max_abs)
     if not per_time.any():
         return None
@@ -214,7 +211,7 @@ def simulate(
         torchdiffeq solver and tolerances; ``step_size`` is required for fixed-step methods
         (``"rk4"``, ``"euler"``, ...) and optional (a first step) for adaptive ones.
     max_segment:
-        Longest stretch (s) handed to one ``odeint`` call; ``None``: one call per interval
+        Longest stretch (s) handed to one solver call; ``None``: one call per interval
         between changes. torchdiffeq's adaptive solvers restart their step size at each
         segment; the fast solver continues with the step size it reached (it restarts at
         changes only).
@@ -295,8 +292,8 @@ def simulate(
         if not step_size > 0:
             raise ConfigError(f"step_size: expected a value > 0, got {step_size!r}", key="step_size")
         options["first_step"] = float(step_size)
-    if max_nfe is not None and (isinstance(max_nfe, bool) or not isinstance(max_nfe, int) or max_nfe < 1):
-        raise ConfigError(f"max_nfe: expected a positive integer or None, got {max_nfe!r}", key="max_nfe")
+    if max_nfe is not None:
+        max_nfe = check_int(max_nfe, "max_nfe", minimum=1)
     if not (rtol > 0 and atol > 0):
         raise ConfigError(f"rtol, atol: expected values > 0, got rtol={rtol!r}, atol={atol!r}", key="rtol")
 
@@ -334,7 +331,7 @@ def simulate(
                          record_time_s=record_s, complete=False, final_state=y) if chunks else None
         raise SimulationError(message, trajectory=traj, **kw)
 
-    bad = _first_bad(loop, t_all[:1], y.unsqueeze(0), max_abs_state)
+    bad = _first_bad(y.unsqueeze(0), max_abs_state)
     if bad is not None:
         fail(f"the initial state is not finite or exceeds max_abs_state={max_abs_state:g} at {loop.component_name(bad[1])}",
              t_bad=t0, component=loop.component_name(bad[1]))
@@ -388,7 +385,7 @@ def simulate(
                          t_interval=(float(t_seg[0]), float(t_seg[-1])))
                 fail(f"the solver failed in [{float(t_seg[0]):g}, {float(t_seg[-1]):g}] s ({type(exc).__name__}: {exc}); "
                      f"the state was finite at t = {float(t_seg[0]):g}", t_interval=(float(t_seg[0]), float(t_seg[-1])))
-            bad = _first_bad(loop, t_seg, Y, max_abs_state, peak)
+            bad = _first_bad(Y, max_abs_state, peak)
             if bad is not None:
                 i, comp, bidx, value = bad
                 keep = slice(0 if first else 1, i)

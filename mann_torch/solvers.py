@@ -128,7 +128,6 @@ class _Tables:
         kw = dict(dtype=dtype, device=device)
         self.beta = [torch.tensor(row, **kw) for row in _BETA]
         self.error = torch.tensor(_ERROR, **kw)
-        self.Q = torch.tensor(_Q, **kw)
         self._kw, self._scalars = kw, {}
 
     def scalar(self, v: float) -> Tensor:
@@ -166,20 +165,28 @@ def _initial_step(func, t0: float, y0: Tensor, f0: Tensor, rtol: float, atol: fl
 
 # ----------------------------------------------------------------------- the steps
 def _step_eager(func, t0: float, dt: float, y0: Tensor, Kt: list, rows: list, tab: _Tables, time, shape,
-                writes_out: bool = False):
+                writes_out: bool = False, fixed_time: bool = False):
     """One step on the stage buffer ``K`` ``(7, n)``: ``rows[i] = K[i]``, ``Kt[i] = K[:i].t()``.
 
     ``K[0]`` holds ``f(t0, y0)`` on entry. Stage ``i`` is ``y_i = y0 + dt K[:i]^T beta_i``
     (one ``addmv``) and ``K[i] = f(t_i, y_i)``. Returns ``y1 = y_6`` ``(n,)``, the 5th-order
     solution; on return ``K[6] = f(t1, y1)`` (first same as last). ``rows`` are shaped as
     the state (``shape``; ``None``: flat already); with ``writes_out``, ``func`` writes each stage
-    there itself (``func(t, y, out=...)``).
+    there itself (``func(t, y, out=...)``); with ``fixed_time`` (a time-invariant ``func``) every
+    stage gets the time ``t0``.
     """
     t1 = t0 + dt
+    t_fixed = time(t0) if fixed_time else None
+    t_end = None  # the last two stages' time, one ulp before t1
     y_i = y0
     for i in range(1, 7):
         a = _ALPHA[i - 1]
-        t_i = time(t1, before=True) if a == 1.0 else time(t0 + a * dt)
+        if t_fixed is not None:
+            t_i = t_fixed
+        elif a == 1.0:
+            t_i = t_end = time(t1, before=True) if t_end is None else t_end
+        else:
+            t_i = time(t0 + a * dt)
         y_i = torch.addmv(y0, Kt[i], tab.beta[i - 1], alpha=dt)
         y_s = y_i if shape is None else y_i.view(shape)
         if writes_out:
@@ -204,7 +211,6 @@ def _step_functional(func, t0: Tensor, dt: Tensor, y0: Tensor, f0: Tensor, rtol:
 
     ``t0`` and ``dt`` are 0-dim tensors, so one compiled graph serves every step.
     """
-    shape = y0.shape
     t1 = t0 + dt
     ks = [f0]
     y_i = y0
@@ -223,7 +229,7 @@ def _step_functional(func, t0: Tensor, dt: Tensor, y0: Tensor, f0: Tensor, rtol:
             err = k * c if err is None else err + k * c
     tol = torch.maximum(y0.abs(), y_i.abs()) * rtol + atol
     ratio = (err * dt / tol).pow(2).mean().sqrt()
-    return y_i.reshape(shape), torch.stack(ks), ratio
+    return y_i, torch.stack(ks), ratio
 
 
 def _call(func, t: Tensor, y: Tensor) -> Tensor:
@@ -296,7 +302,8 @@ def dopri5(
     Raises
     ------
     ValueError
-        If ``t`` is not increasing or ``y0`` requires grad.
+        If ``t`` is not increasing, ``y0`` requires grad or ``out`` has the wrong shape, dtype,
+        device or layout.
     RuntimeError
         If the error ratio becomes non-finite, the step size underflows or ``max_steps`` is exceeded.
     """
@@ -350,9 +357,9 @@ _ROWWISE_PEAKS = 4096  # state entries from which the output peaks are taken ste
 _BATCH_LAST_MIN = 32  # batch size from which a field with a batch_last method is solved in that layout (the crossover measured on the 2-core benchmark machine)
 
 
-def _peaks(rows: Tensor, into: Tensor) -> None:
-    """``into[i] = max |rows[i]|`` (NaN-propagating) without an ``abs`` temporary."""
-    torch.maximum(rows.amax(1), rows.amin(1).neg_(), out=into)
+def _peaks(rows: Tensor, into: Tensor | None = None) -> Tensor:
+    """``max |rows[i]|`` per row ``(T,)`` (NaN-propagating) without an ``abs`` temporary, into ``into`` if given."""
+    return torch.maximum(rows.amax(1), rows.amin(1).neg_(), out=into)
 
 
 def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_step, compile: bool, max_steps: int,
@@ -430,9 +437,7 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                     stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
                     guarded = True
             else:
-                t_fixed = time(t0) if fixed_time else None
-                stage_time = time if t_fixed is None else (lambda v, before=False: t_fixed)  # noqa: E731
-                y1 = _step_eager(func, t0, dt, y, Kt, rows, tab, stage_time, stage_shape, writes_out)
+                y1 = _step_eager(func, t0, dt, y, Kt, rows, tab, time, stage_shape, writes_out, fixed_time)
                 ratio, a1 = _error_ratio_eager(a0, y1, Kt[7], dt, rtol, atol, tab)
             nfe += 6
             if math.isnan(ratio):

@@ -109,46 +109,46 @@ class StackedField:
         dtype, device = ctrl.K.dtype, ctrl.K.device
         self._build_indices(ctrl, steps, D, device)
 
-        # the reference: once per solve if it does not depend on t
+        # the reference: once per solve if it does not depend on t (both layouts)
         self._pad = torch.tensor([1.0, 0.0], dtype=dtype, device=device)
-        self._tail = self._y_d0 = None
+        self._tail = self._y_d0 = self._tail_T = None
         if ref.time_invariant:
-            self._tail, self._y_d0 = self._reference_tail(ref.derivatives(torch.zeros((), dtype=dtype, device=device), n))
+            y_d = ref.derivatives(torch.zeros((), dtype=dtype, device=device), n)
+            self._tail, self._y_d0 = self._reference_tail(y_d)
+            self._tail_T = self._reference_tail_T(y_d)
 
         # constants: a 0-dim tensor where every (plant, step) shares one number (a Python float
         # would be wrapped into a tensor by every kernel that takes it), else (L, 1, 1) rows
         self.time_invariant = ref.time_invariant  # the derivative does not depend on t (the solver may reuse t)
         self.K = self._plant_constant(ctrl.K)
-        self._neg_K_rows = -self._rows([ctrl.K] * n, True)
-        self.k_z = None if self.memory != "dynamic" or _is_zero(ctrl.k_z) else self._rows([ctrl.k_z] * n, True)
+        self._neg_K_rows = -self._rows([ctrl.K] * n)
+        self.k_z = None if self.memory != "dynamic" or _is_zero(ctrl.k_z) else self._rows([ctrl.k_z] * n)
         self._k_z_plant = self._plant_constant(ctrl.k_z)
-        self.C_w = self._rows([st.C_w for st in steps], True)
-        self.C_v = self._rows([st.C_v for st in steps], True)
-        self.c_w = self._rows([st.c_w for st in steps], True)
+        self.c_w = self._rows([st.c_w for st in steps])
         self._one_plus_c_w = 1.0 + self.c_w
         # per law entry of a (plant, step) row [W_hat_{1:N} | w_b | V_hat]: C_w (N + 1 times), then C_v
-        self._C_WV = self._law_row(self.C_w, self.C_v)
+        self._C_WV = self._law_row(self._rows([st.C_w for st in steps]), self._rows([st.C_v for st in steps]))
         self._ones_L = torch.ones((self.L, 1, 1), dtype=dtype, device=device)
-        kappa = [st.kappa for st in steps]
-        self.kappa_W = None if all(_is_zero(k) for k in kappa) else self._rows([st.C_w * st.kappa for st in steps], True)
-        self.kappa_V = None if self.kappa_W is None else self._rows([st.C_v * st.kappa for st in steps], True)
-        self._kappa_WV = None if self.kappa_W is None else self._law_row(self.kappa_W, self.kappa_V)
+        # the same for the weight decay kappa C (None: kappa = 0 for every step, the terms are dropped)
+        self._kappa_WV = None
+        if not all(_is_zero(st.kappa) for st in steps):
+            self._kappa_WV = self._law_row(self._rows([st.C_w * st.kappa for st in steps]),
+                                           self._rows([st.C_v * st.kappa for st in steps]))
 
         # the batch-last layout: each step's slices of the state rows, and per-step constants
-        # (floats, or (1, B) rows)
+        # (floats, or (1, B) rows: its kernels run over whole rows of plants, so the wrapping of a
+        # Python float is negligible there)
         z0, mu0 = n, n + ctrl.n_Z
         self._steps_T = []
         for k, st in enumerate(steps, start=1):
             a, bV, c = ctrl._z_slices[k - 1]
             m0, m1 = ctrl._mu_slices[k - 1]
+            decay = not _is_zero(st.kappa)
             self._steps_T.append(_StepT(
                 W=(z0 + a, z0 + bV), V=(z0 + bV, z0 + c), mu=(mu0 + m0, mu0 + m1), m=st.m, z_end=a,
                 C_w=self._row_T(st.C_w), C_v=self._row_T(st.C_v), c_w=self._row_T(st.c_w),
-                kappa_W=None if _is_zero(st.kappa) else self._row_T(st.C_w * st.kappa, True),
-                kappa_V=None if _is_zero(st.kappa) else self._row_T(st.C_v * st.kappa, True)))
-        self._tail_T = None
-        if ref.time_invariant:
-            self._tail_T = self._reference_tail_T(ref.derivatives(torch.zeros((), dtype=dtype, device=device), n))
+                kappa_W=self._row_T(st.C_w * st.kappa, True) if decay else None,
+                kappa_V=self._row_T(st.C_v * st.kappa, True) if decay else None))
 
     # -- construction helpers ----------------------------------------------------------
     def _build_indices(self, ctrl, steps, D: int, device) -> None:
@@ -206,9 +206,8 @@ class StackedField:
         return torch.cat([y_d.reshape(self.B, -1), self._pad.expand(self.B, 2)], dim=1), y_d[..., 0]
 
     def _reference_tail_T(self, y_d: Tensor) -> Tensor:
-        """``[y_d, .., y_d^(n), 1, 0]`` as rows ``(n+3, B)``."""
-        y_d = y_d.expand(self.b + (self.n + 1,)).reshape(self.B, -1).t()
-        return torch.cat([y_d, self._pad.unsqueeze(-1).expand(2, self.B)], dim=0).contiguous()
+        """``[y_d, .., y_d^(n), 1, 0]`` as rows ``(n+3, B)``: the transpose of :meth:`_reference_tail`'s."""
+        return self._reference_tail(y_d)[0].reshape(self.B, -1).t().contiguous()
 
     def _row_T(self, c: Tensor, tensor: bool = False):
         """One step's constant ``(*cb,)`` as a float (0-dim; a tensor if ``tensor``) or a ``(1, B)`` row."""
@@ -227,11 +226,10 @@ class StackedField:
     def _plant_constant(self, c: Tensor):
         return float(c) if c.dim() == 0 else c
 
-    def _rows(self, values: list[Tensor], tensor: bool = False):
-        """Per-step constants ``(*cb,)`` each as a float (all one number; a 0-dim tensor if
-        ``tensor``) or ``(L, 1, 1)``."""
+    def _rows(self, values: list[Tensor]) -> Tensor:
+        """Per-step constants ``(*cb,)`` as one 0-dim tensor (all one number) or ``(L, 1, 1)`` rows."""
         if all(v.dim() == 0 for v in values) and len({float(v) for v in values}) == 1:
-            return values[0].clone() if tensor else float(values[0])
+            return values[0].clone()
         stacked = torch.stack(torch.broadcast_tensors(*values), dim=-1)  # (*cb, n)
         return stacked.expand(self.b + (self.n,)).reshape(self.L, 1, 1).clone()
 
@@ -284,8 +282,8 @@ class StackedField:
         x = state[..., :n]
         g_bar = self._g_bar(x)
         if self.solo:
-            xs, gs, hs, Kgs = (lambda *r: (r[:n], r[n : 2 * n], r[2 * n : 3 * n], r[3 * n :]))(
-                *torch.cat([x, g_bar, neg_h.view(-1), neg_Kg.view(-1)]).unbind(0))
+            r = torch.cat([x, g_bar, neg_h.view(-1), neg_Kg.view(-1)]).unbind(0)  # one unbind for all four
+            xs, gs, hs, Kgs = r[:n], r[n : 2 * n], r[2 * n : 3 * n], r[3 * n :]
         else:
             gs, xs = g_bar.unbind(-1), x.unbind(-1)
             hs, Kgs = neg_h.view(b + (n,)).unbind(-1), neg_Kg.view(b + (n,)).unbind(-1)
@@ -306,7 +304,7 @@ class StackedField:
         # the laws of all steps (eqs. nnupdate, memorywrite), rows (L, 1, .):
         # [W_dot | V_dot] = e [C_w (sigma_hat - sigma' s) | C_w | C_v x_e (W d)^T] (- kappa C [W | V])
         WV_dot = torch.cat([q - ds, self._ones_L, XW], dim=-1) * (e * self._C_WV)
-        if self.kappa_W is not None:
+        if self._kappa_WV is not None:
             WV_dot = torch.addcmul(WV_dot, torch.cat([W_row, Wb, V.view(L, 1, P * N)], dim=-1), self._kappa_WV, value=-1.0)
         parts = [WV_dot]
         if self.memory == "dynamic":
@@ -317,9 +315,7 @@ class StackedField:
         if self.solo:
             return torch.index_select(torch.cat([x_dot, laws.view(-1)]), 0, self._scatter, out=out)
         src = torch.cat([x_dot.expand(b + (n,)).reshape(self.B, n), laws.view(self.B, -1)], dim=1)
-        if out is not None:
-            return torch.index_select(src, 1, self._scatter, out=out.view(self.B, self.D)).view(b + (self.D,))
-        return torch.index_select(src, 1, self._scatter).view(b + (self.D,))
+        return torch.index_select(src, 1, self._scatter, out=None if out is None else out.view(self.B, self.D)).view(b + (self.D,))
 
     def batch_last(self, t: Tensor, state_T: Tensor, out: Tensor | None = None) -> Tensor:
         r"""The same derivative in the batch-last layout: ``state_T`` ``(D, B)`` -> ``(D, B)``.
@@ -390,9 +386,11 @@ class StackedField:
             # this step of the recursion (eqs. x2d, xk1d, u), on (*b,) tensors
             e_k = xs[k] - x_kd
             K_k = (self._theta(x, k + 1, e_k, x_kd) + gain + 1.0) * self.K
-            if self.memory == "dynamic" and self.k_z is not None:
-                norms = torch.sqrt((Wn * Wn).sum(0) + Wb * Wb) * _frobenius(M, 1 if one_slot else 2)
-                K_k = K_k + self._k_z_plant * norms.view(b)
+            if self.k_z is not None or rec is not None:  # the weight and memory norms, for the k_z term or the record
+                W_norm = torch.sqrt((Wn * Wn).sum(0) + Wb * Wb).view(b)
+                mu_norm = _frobenius(M, 1 if one_slot else 2).view(b) if self.memory == "dynamic" else torch.zeros_like(h)
+            if self.k_z is not None:
+                K_k = K_k + self._k_z_plant * (W_norm * mu_norm)
             v = torch.addcmul(h, K_k, e_k)
             if e_prev is not None:
                 v = torch.addcmul(v, gs[k - 1], e_prev)
@@ -400,9 +398,7 @@ class StackedField:
                 if one_slot:
                     z = torch.ones_like(h).unsqueeze(0)
                 for key, val in (("e", e_k), ("x_d", x_kd), ("K", K_k), ("h_hat", h), ("q", q), ("M_r", M_r), ("z", z),
-                                 ("W_hat_norm", torch.sqrt((Wn * Wn).sum(0) + Wb * Wb).view(b)),
-                                 ("V_hat_norm", _frobenius(V).view(b)),
-                                 ("mu_norm", _frobenius(M, 1 if one_slot else 2).view(b) if self.memory == "dynamic" else torch.zeros_like(h))):
+                                 ("W_hat_norm", W_norm), ("V_hat_norm", _frobenius(V).view(b)), ("mu_norm", mu_norm)):
                     rec[key].append(val)
             x_kd = (v / gs[k]).neg()
             e_prev = e_k
@@ -435,15 +431,15 @@ class StackedField:
 _SIGNALS = ("e", "x_d", "K", "h_hat", "q", "M_r", "z", "W_hat_norm", "V_hat_norm", "mu_norm")
 
 
-def record_signals(loop, scale: Tensor, offset: Tensor, t: Tensor, Y: Tensor, cache: dict) -> dict:
+def record_signals(loop, scale: Tensor, offset: Tensor, t: Tensor, Y: Tensor, cache: dict, per_step: bool = True) -> dict:
     """The controller's signals at output times ``t`` ``(T,)`` of states ``Y`` ``(T, *batch, D)``, in
     the batch-last layout: ``x_d, e, K, h_hat`` ``(T, *batch, n)``, ``u`` ``(T, *batch)``, the
-    per-step lists ``q, M_r, z``, and the weight and memory norms ``(T, *batch, n)`` (cheaper here,
-    on contiguous rows, than from the solver's batch-last states).
+    per-step lists ``q, M_r, z`` (entries ``None`` unless ``per_step``), and the weight and memory
+    norms ``(T, *batch, n)`` (computed here, on rows of plants, rather than from batch-first states).
 
     ``cache`` keeps the fields built for each chunk shape (one solve's worth).
     """
-    T, b, D = Y.shape[0], tuple(Y.shape[1:-1]), Y.shape[-1]
+    T, b = Y.shape[0], tuple(Y.shape[1:-1])
     key = (T,) + b
     if key not in cache:
         cache[key] = StackedField(loop, scale, offset, key)
@@ -458,7 +454,7 @@ def record_signals(loop, scale: Tensor, offset: Tensor, t: Tensor, Y: Tensor, ca
     for name in ("e", "x_d", "K", "h_hat", "W_hat_norm", "V_hat_norm", "mu_norm"):
         out[name] = torch.stack([v.expand(key) for v in rec[name]], dim=-1)
     for name in ("q", "M_r", "z"):
-        out[name] = [None if v is None else shaped(v) for v in rec[name]]
+        out[name] = [None if v is None or not per_step else shaped(v) for v in rec[name]]
     return out
 
 

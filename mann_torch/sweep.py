@@ -15,9 +15,10 @@ A sweep config names a base experiment and the values to sweep, by dotted key:
 
 Every (point, controller) becomes one closed loop; loops of the same structure (same
 memory mode, N, n_s, plant form, change times, solver) are stacked and solved together
-as one batched solve. Groups larger than ``max_batch`` (default 4096)
-are split. A group whose batched solve fails is re-solved point by point, so a diverging
-point is reported as failed without losing the others.
+as one batched solve. Points whose solves are identical (they differ only in constants
+their memory mode leaves unused) are solved once; groups with more than ``max_batch``
+(default 4096) distinct solves are split. A group whose batched solve fails is re-solved
+point by point, so a diverging point is reported as failed without losing the others.
 """
 
 from __future__ import annotations
@@ -191,29 +192,48 @@ def run_sweep(sw: SweepConfig, points: list[SweepPoint], *, out_dir: str | Path 
     Returns the directory and one row per (point, controller) with the swept values,
     status and metrics.
     """
+    run_dir, rows, _ = _run_sweep(sw, points, out_dir=out_dir, base_dir=base_dir, progress=progress, raw_text=raw_text)
+    return run_dir, rows
+
+
+def _groups(jobs: list, max_batch: int) -> list[tuple[list, list, list[int]]]:
+    """The batched solves: ``(members, distinct solves, for each member the index of its solve)`` each.
+
+    Jobs of one structure are deduplicated first (points that differ only in unused
+    constants are one solve), then their distinct solves are split into chunks of at most
+    ``max_batch``: per-plant cost grows past ~8k plants (allocator page faults). A chunk's
+    members are the jobs whose solve is in it, in their original order.
+    """
+    by_key: dict[tuple, list] = {}
+    for job in jobs:
+        by_key.setdefault(_structure_key(job[2], job[0].cfg), []).append(job)
+    groups = []
+    for members in by_key.values():
+        unique, where = _unique(members)
+        for lo in range(0, len(unique), max_batch):
+            hi = min(lo + max_batch, len(unique))
+            mine = [(m, w - lo) for m, w in zip(members, where) if lo <= w < hi]
+            groups.append(([m for m, _ in mine], unique[lo:hi], [w for _, w in mine]))
+    return groups
+
+
+def _run_sweep(sw: SweepConfig, points: list[SweepPoint], *, out_dir, base_dir, progress, raw_text
+               ) -> tuple[Path, list[dict], list[dict]]:
+    """:func:`run_sweep`, also returning the per-group timing records (as written to metrics.json)."""
     jobs = []  # (point, controller name, loop, x0)
     for p in points:
         for name in p.cfg.controllers:
             loop, x0 = build_loop(p.cfg, name, base_dir=base_dir)
             jobs.append((p, name, loop, x0))
-    by_key: dict[tuple, list] = {}
-    for job in jobs:
-        by_key.setdefault(_structure_key(job[2], job[0].cfg), []).append(job)
-    # batches above max_batch are split: per-plant cost grows past ~8k plants (allocator page faults)
-    groups = {(key, i): members[i : i + sw.max_batch] for key, members in by_key.items()
-              for i in range(0, len(members), sw.max_batch)}
+    groups = _groups(jobs, sw.max_batch)
     run_dir = new_run_dir(out_dir if out_dir is not None else sw.out, sw.name)
     if raw_text is not None:
         atomic_write_text(run_dir / "sweep.yaml", raw_text)
     rows: list[dict] = []
     timing = []
-    for gi, (key, members) in enumerate(groups.items()):
+    for gi, (members, unique, where) in enumerate(groups):
         cfg = members[0][0].cfg
-        s = cfg.solver
-        kw = dict(dt_out=s.dt_out, method=s.method, rtol=s.rtol, atol=s.atol, step_size=s.step_size,
-                  max_segment=s.max_segment, max_abs_state=s.max_abs_state, record="minimal",
-                  max_nfe=s.max_nfe, solver=s.solver, compile=s.compile, rhs=s.rhs)
-        unique, where = _unique(members)  # points that differ only in unused constants are solved once
+        kw = dict(cfg.solver.simulate_kwargs(), record="minimal")
         bar = _Progress(progress, cfg.horizon, f"group {gi + 1}/{len(groups)} (B={len(unique)})")
         t0 = time.perf_counter()
         try:
@@ -239,7 +259,7 @@ def run_sweep(sw: SweepConfig, points: list[SweepPoint], *, out_dir: str | Path 
                          "group": gi + 1, **m})
     rows.sort(key=lambda r: (r["point"], list(points[r["point"]].cfg.controllers).index(r["controller"])))
     _write_outputs(run_dir, sw, points, rows, timing)
-    return run_dir, rows
+    return run_dir, rows, timing
 
 
 def _flat_row(row: dict, keys: list[str], n_changes: int) -> dict:
@@ -319,11 +339,11 @@ def run_sweep_cli(args) -> int:
     path = Path(args.config)
     sw, points = load_sweep(path, args.overrides)
     retain_freed_memory()  # an application entry point: keep freed memory for the big batched steps
-    run_dir, rows = run_sweep(sw, points, out_dir=args.out, base_dir=path.resolve().parent,
-                              progress=not args.no_progress, raw_text=path.read_text())
+    run_dir, rows, timing = _run_sweep(sw, points, out_dir=args.out, base_dir=path.resolve().parent,
+                                       progress=not args.no_progress, raw_text=path.read_text())
     sys.stdout.write((run_dir / "points.md").read_text())
     failed = [r for r in rows if r["status"] != "ok"]
-    solved = sum(g["solved"] for g in json.loads((run_dir / "metrics.json").read_text())["groups"])
+    solved = sum(g["solved"] for g in timing)
     print(f"sweep directory: {run_dir} ({len(points)} points, {len(rows)} results from {solved} distinct solves, "
           f"{len(failed)} failed)")
     return 0

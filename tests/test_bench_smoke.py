@@ -9,7 +9,7 @@ from mann_torch import bench
 
 
 def test_quick_json_has_the_documented_fields(capsys):
-    status = bench.main(["--quick", "--json", "--horizon", "0.5", "--batches", "1,4"])
+    status = bench.main(["--quick", "--json", "--horizon", "0.5", "--batches", "1,4,32"])
     assert status == 0
     out = json.loads(capsys.readouterr().out)
     solo = out["solo"]
@@ -17,12 +17,19 @@ def test_quick_json_has_the_documented_fields(capsys):
         assert isinstance(solo[key], (int, float)) and solo[key] > 0, key
     assert set(solo["variants"]) == {"torchdiffeq", "fast"}  # --quick does not compile
     assert solo["variants"]["fast"]["max_abs_e1_minus_scipy"] < 1e-6  # same weights, same answer
-    assert [row["B"] for row in out["batch"]] == [1, 4]
+    for name, v in solo["variants"].items():  # every run records signals, so its recording time is > 0
+        assert 0 < v["integrate_s"] < v["solve_s"], name
+    assert [row["B"] for row in out["batch"]] == [1, 4, 32]
+    # the layout simulate used (eager fast solver: batch-last from B = 32)
+    assert [row["path"] for row in out["batch"]] == ["stacked", "stacked", "stacked, batch-last"]
     for row in out["batch"]:
         for key in ("total_s", "per_run_s", "us_per_plant_eval", "integrate_s"):
             assert row[key] > 0, key
-        assert row["peak_memory_bytes"] >= 0
-        assert row["integrate_s"] <= row["total_s"]  # the recording's time taken out
+        assert row["peak_memory_bytes"] > 0  # on CPU: the process's resident memory
+        assert 0 <= row["memory_increase_bytes"] <= row["peak_memory_bytes"]
+        assert row["integrate_s"] < row["total_s"]  # the recording's (positive) time taken out
+        assert "compile_or_load_s" not in row  # eager: no first call reported
+    assert out["machine"]["malloc_retains_freed_memory"] is False  # not asked for
     assert out["scaling"]["points"] and math.isfinite(out["scaling"]["exponent"])
     assert out["compile"] == {"enabled": False}
     table = bench.format_table(out)

@@ -5,11 +5,21 @@ import json
 import pytest
 
 from mann_torch.cli import main
-from mann_torch.config import load_config
+from mann_torch.changes import paper_scenario
+from mann_torch.config import ScenarioSpec, load_config
 from mann_torch.experiment import run_experiment
 from helpers import ROOT
 
 CONFIGS = sorted((ROOT / "configs").glob("*.yaml"))
+
+
+def _config_change_times(cfg) -> list[float]:
+    """The distinct change times the config defines strictly inside (0, horizon)."""
+    if isinstance(cfg.changes, ScenarioSpec):
+        ts = [c.t for c in paper_scenario(cfg.changes.scenario).changes]
+    else:
+        ts = [c.t for c in cfg.changes]
+    return sorted({float(t) for t in ts if 0 < t < cfg.horizon})
 
 
 def test_paper_claim_scenario1(tmp_path):
@@ -36,9 +46,13 @@ def test_every_config_runs_shortened(path, tmp_path):
     d = res.run_dir
     m = json.loads((d / "metrics.json").read_text())
     assert m["controllers"] and set(m["controllers"]) == set(cfg.controllers)
+    expected = _config_change_times(cfg)
+    assert expected, "every config has a change inside the shortened horizon"
+    assert m["change_times"] == pytest.approx(expected)
     for name, cm in m["controllers"].items():
         assert cm["status"] == "ok"
-        assert len(cm["changes"]) == len(m["change_times"])  # one entry per change inside the horizon
+        assert len(cm["changes"]) == len(expected)  # one entry per change inside the horizon
+        assert [ch["t"] for ch in cm["changes"]] == pytest.approx(expected)
         for ch in cm["changes"]:
             assert {"t", "settling_time", "peak_abs_error"} <= set(ch)
     assert (d / "table.md").read_text().startswith("# ")

@@ -135,13 +135,21 @@ def test_fast_solver_divergence_keeps_the_partial_trajectory():
 
 
 def test_hot_path_uses_the_checked_sigma_prime(monkeypatch):
-    """A wrong sigma' in network.py changes the right-hand side that the solvers integrate."""
-    loop, field = _paper_field()
+    """A wrong sigma' in network.py changes the batch-last right-hand side that the fast solver
+    integrates from B = 32 (the reference and the batch-first stacked field: test_network_autograd,
+    test_stacked)."""
+    from mann_torch.solvers import uses_batch_last
+    from mann_torch.stacked import StackedField
+
+    loop, _ = _paper_field((32,))
+    iv = loop.changes.intervals(0.0, 30.0, 2)[0]
     y = loop.initial_state(torch.zeros(2)) + 0.01
-    t = torch.tensor(0.0)
-    ref = field(t, y)
+    field = StackedField(loop, iv.scale, iv.offset, y.shape[:-1])
+    assert uses_batch_last(field, y.shape)
+    y_T, t = y.reshape(32, -1).t().contiguous(), torch.tensor(0.0)
+    ref = field.batch_last(t, y_T)
     monkeypatch.setattr(net, "sigma_prime_diag", lambda q: q + q**2)
-    assert (field(t, y) - ref).abs().max() > 1e-6
+    assert (field.batch_last(t, y_T) - ref).abs().max() > 1e-6
 
 
 @pytest.mark.parametrize("kwargs, key", [

@@ -79,8 +79,8 @@ def test_stacked_zero_terms_are_dropped_not_wrong():
     assert (ref1 - ref0).abs().max() > 1e-3
     ones, no_change = torch.ones(2), torch.zeros(2)
     f0, f1 = StackedField(zero, ones, no_change), StackedField(nonzero, ones, no_change)
-    assert f0.kappa_W is None and f0.k_z is None and f0._steps_T[0].kappa_W is None
-    assert f1.kappa_W is not None and f1.k_z is not None and f1._steps_T[0].kappa_W is not None
+    assert f0._kappa_WV is None and f0.k_z is None and f0._steps_T[0].kappa_W is None
+    assert f1._kappa_WV is not None and f1.k_z is not None and f1._steps_T[0].kappa_W is not None
 
 
 def test_stacked_uses_the_checked_sigma_prime(monkeypatch):
@@ -190,15 +190,16 @@ def test_dopri5_batch_last_output_buffer():
 
 
 @pytest.mark.parametrize("memory, n_s", [("dynamic", 1), ("dynamic", 2), ("static", 1)])
-def test_batch_last_sums_accumulated_row_by_row_match_the_reference(memory, n_s):
-    """400 plants: N B = 2400 columns, above _ACCUMULATE_MIN, so V^T x_e and the norms are accumulated."""
+def test_batch_last_sums_accumulated_row_by_row_match_the_reference(memory, n_s, monkeypatch):
+    """400 plants: N B = 2400 columns, above _ACCUMULATE_MIN, so V^T x_e of both steps is accumulated
+    row by row (spied), under each memory read; the other sums are below the threshold."""
     from mann_torch import stacked
 
     torch.set_num_threads(1)  # the row-by-row accumulation is the one-thread path (restored by conftest)
-    field = StackedField(_loop(batch=(400,)), torch.ones(2), torch.zeros(2), (400,))
-    V = torch.zeros((37, 6, 400), dtype=torch.float64)
-    assert field.B == 400 and stacked._accumulates(V[:, :1], V)
+    seen, real = [], stacked._accumulate_rows
+    monkeypatch.setattr(stacked, "_accumulate_rows", lambda a, b: seen.append(tuple(b.shape)) or real(a, b))
     _compare(_loop(batch=(400,), memory=memory, n_s=n_s, c_w=torch.linspace(0.2, 1.0, 400, dtype=torch.float64)))
+    assert seen == [(4, 6, 400), (37, 6, 400)]  # V_1^T x_e,1 and V_2^T x_e,2 in the batch-last call
 
 
 def test_sum_of_products_both_ways_agree():
@@ -210,8 +211,8 @@ def test_sum_of_products_both_ways_agree():
     b = torch.randn(7, 4, _ACCUMULATE_MIN, generator=gen, dtype=torch.float64)
     assert _accumulates(a, b) and not _accumulates(a[:, :, :3], b[:, :, :3])
     want = (a * b).sum(0)
-    for got in (_accumulate_rows(a, b), _sum_of_products(a, b)):
-        assert got.shape == (4, _ACCUMULATE_MIN)
-        assert (got - want).abs().max() < 1e-13
+    got = _accumulate_rows(a, b)
+    assert got.shape == (4, _ACCUMULATE_MIN) and (got - want).abs().max() < 1e-13
     torch.set_num_threads(2)
     assert not _accumulates(a, b)  # more threads: the temporary's kernels run in parallel
+    assert torch.equal(_sum_of_products(a, b), want)

@@ -96,3 +96,22 @@ def test_sweep_cli_and_bad_sweep_config(tmp_path, capsys):
     assert main(["sweep", str(p), "--out", str(tmp_path)]) == 2
     assert "grod" in capsys.readouterr().err
     assert not list(tmp_path.glob("x-*"))
+
+
+def test_duplicate_solves_are_merged_before_the_split(tmp_path):
+    """NN ignores c_w: its points are one solve even when max_batch would put them in different chunks."""
+    p = _write(tmp_path, {
+        "name": "dedup", "max_batch": 1, "set": {
+            "controllers": {"nn": {"memory": "off"}}, "horizon": 0.2, "changes": [],
+            "solver": {"rtol": 1e-5, "atol": 1e-7}, "output": {"tensorboard": False, "figures": False}},
+        "grid": {"constants.c_w": [0.25, 0.5, 0.75], "initial_weights.seed": [0, 1]},
+    })
+    sw, points = load_sweep(p)
+    run_dir, rows = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False)
+    meta = json.loads((run_dir / "metrics.json").read_text())
+    assert [(g["size"], g["solved"]) for g in meta["groups"]] == [(3, 1), (3, 1)]  # one chunk per seed
+    assert [r["status"] for r in rows] == ["ok"] * 6
+    by_seed = {}
+    for r in rows:
+        by_seed.setdefault(r["initial_weights.seed"], set()).add((r["group"], r["final_abs_error"]))
+    assert all(len(v) == 1 for v in by_seed.values()) and len(by_seed) == 2

@@ -25,7 +25,7 @@ from ._util import check_int, reject_unknown
 from .closed_loop import ClosedLoop, IntervalField
 from .errors import ConfigError, SimulationError
 from .layer import MemoryAugmentedLayer
-from .solvers import _peaks, dopri5, output_buffer, uses_batch_last
+from .solvers import BudgetExceeded, _peaks, dopri5, output_buffer, uses_batch_last
 from .stacked import StackedField, record_signals, stackable
 from .trajectory import RECORD_LEVELS, Trajectory
 
@@ -35,10 +35,6 @@ SOLVERS = ("torchdiffeq", "fast")
 RHS_CHOICES = ("auto", "reference", "stacked")
 ADAPTIVE_METHODS = ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun")
 FIXED_METHODS = ("euler", "midpoint", "heun3", "rk4", "explicit_adams", "implicit_adams")
-
-
-class BudgetExceeded(RuntimeError):
-    """More right-hand-side evaluations than ``max_nfe`` (a stiff or runaway solve)."""
 
 
 class _CountingField(nn.Module):
@@ -53,7 +49,7 @@ class _CountingField(nn.Module):
 
     def forward(self, t, y):
         if self.budget is not None and self.calls >= self.budget:
-            raise BudgetExceeded(f"more than max_nfe right-hand-side evaluations (stopped at t = {float(t):g} s)")
+            raise BudgetExceeded(f"more than max_nfe right-hand-side evaluations (stopped at t = {float(t):g} s)", self.calls)
         self.calls += 1
         return self.field(t, y)
 
@@ -368,9 +364,9 @@ def simulate(
                         if buffer is None or buffer.shape[0] < len(t_seg):
                             buffer = output_buffer(len(t_seg), y, uses_batch_last(field.field, y.shape))
                         buf = buffer[: len(t_seg)]
-                    steps = {} if field.budget is None else {"max_steps": max(1, (field.budget - field.calls) // 6)}
+                    budget = None if field.budget is None else field.budget - field.calls
                     sol = dopri5(field.field, y, t_seg, rtol=rtol, atol=atol, first_step=carry or options.get("first_step"),
-                                 compile=compile, out=buf, **steps)
+                                 compile=compile, out=buf, max_nfe=budget)
                     Y, peak = sol.y, sol.peak
                     field.calls += sol.nfe
                     carry = sol.next_step if math.isfinite(sol.next_step) else None
@@ -378,8 +374,10 @@ def simulate(
                     Y = odeint(field, y, t_seg, method=method, rtol=rtol, atol=atol, options=dict(options))
                     peak = None
             except Exception as exc:  # noqa: BLE001 - reported as a SimulationError with the partial result
+                if solver == "fast" and isinstance(exc, BudgetExceeded):
+                    field.calls += exc.nfe  # the evaluations of the interrupted fast solve
                 counter_total += field.calls
-                if isinstance(exc, BudgetExceeded) or (solver == "fast" and "max_steps" in str(exc)):
+                if isinstance(exc, BudgetExceeded):
                     fail(f"the solve needed more than max_nfe={max_nfe} right-hand-side evaluations; it stopped in "
                          f"[{float(t_seg[0]):g}, {float(t_seg[-1]):g}] s (stiff or runaway?)",
                          t_interval=(float(t_seg[0]), float(t_seg[-1])))

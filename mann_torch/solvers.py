@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["Solution", "dopri5", "DOPRI5_TABLEAU", "uses_batch_last", "output_buffer"]
+__all__ = ["Solution", "dopri5", "DOPRI5_TABLEAU", "uses_batch_last", "output_buffer", "BudgetExceeded"]
 
 # ---------------------------------------------------------------------------- tableau
 _ALPHA = (1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0, 1.0)
@@ -92,6 +92,17 @@ def _next_step(dt: float, ratio: float) -> float:
         return dt * _IFACTOR
     dfactor = 1.0 if ratio < 1.0 else _DFACTOR
     return dt * min(_IFACTOR, max(_SAFETY / ratio ** (1.0 / _ORDER), dfactor))
+
+
+class BudgetExceeded(RuntimeError):
+    """More right-hand-side evaluations than allowed (``max_nfe``: a stiff or runaway solve).
+
+    ``nfe``: the evaluations made before stopping (never more than the budget).
+    """
+
+    def __init__(self, message: str, nfe: int = 0):
+        super().__init__(message)
+        self.nfe = nfe
 
 
 # --------------------------------------------------------------------------- result
@@ -262,6 +273,7 @@ def dopri5(
     first_step: float | None = None,
     compile: bool = False,
     max_steps: int = 2**31 - 1,
+    max_nfe: int | None = None,
     out: Tensor | None = None,
 ) -> Solution:
     r"""Solve :math:`y' = f(t, y)` with Dormand--Prince 5(4) and return ``y`` at the times ``t``.
@@ -289,6 +301,9 @@ def dopri5(
         pays off for long or batched solves).
     max_steps:
         Steps (accepted and rejected) allowed before giving up.
+    max_nfe:
+        Right-hand-side evaluations allowed, the first ones included; a step that would
+        exceed it is not started (:class:`BudgetExceeded`). ``None``: no limit.
     out:
         Optional buffer ``(T, *batch, D)`` for the result (reused across calls by
         :func:`~mann_torch.simulate`, so big batches do not page-fault fresh memory), laid
@@ -306,6 +321,8 @@ def dopri5(
         device or layout.
     RuntimeError
         If the error ratio becomes non-finite, the step size underflows or ``max_steps`` is exceeded.
+    BudgetExceeded
+        If ``max_nfe`` evaluations would be exceeded (its ``nfe``: the evaluations made).
     """
     if torch.is_grad_enabled() and y0.requires_grad:
         raise ValueError("dopri5: the fast solver is not differentiable; y0 requires grad (use torchdiffeq)")
@@ -325,7 +342,7 @@ def dopri5(
     peak = y0.new_empty(len(ts))
     with torch.inference_mode():
         sol = _solve(func, y0, ts, float(rtol), float(atol), first_step, bool(compile), int(max_steps), rows, peak,
-                     batch_last)
+                     batch_last, math.inf if max_nfe is None else int(max_nfe))
     nfe, n_acc, n_rej, next_step = sol
     return Solution(out, nfe, n_acc, n_rej, peak, next_step)
 
@@ -363,9 +380,16 @@ def _peaks(rows: Tensor, into: Tensor | None = None) -> Tensor:
 
 
 def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_step, compile: bool, max_steps: int,
-           out: Tensor, peak: Tensor, batch_last: bool):
+           out: Tensor, peak: Tensor, batch_last: bool, max_nfe: float):
     """Fill ``out`` ``(T, n)`` (rows in the solver's layout) and ``peak`` ``(T,)``; return
     ``(nfe, accepted, rejected, next_step)``."""
+
+    def spend(k: int, t_at: float) -> None:
+        """Raise :class:`BudgetExceeded` unless ``k`` more evaluations fit in ``max_nfe``."""
+        if nfe + k > max_nfe:
+            raise BudgetExceeded(f"dopri5: more than max_nfe={max_nfe:g} right-hand-side evaluations needed "
+                                 f"(stopped at t = {t_at:g})", nfe)
+
     dtype, device, shape = y0.dtype, y0.device, y0.shape
     n, T = y0.numel(), len(ts)
     t_list = ts.tolist()
@@ -400,9 +424,12 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
     rowwise = n >= _ROWWISE_PEAKS
     _peaks(out[:1], peak[:1])
     t0 = float(ts[0])
+    nfe = 0
+    spend(1, t0)
     f0 = rhs(time(t0), y)
     nfe = 1
     if first_step is None:
+        spend(1, t0)
         dt = _initial_step(rhs, t0, y, f0, rtol, atol, time)
         nfe += 1
     else:
@@ -425,6 +452,7 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                 raise RuntimeError(f"dopri5: max_steps={max_steps} exceeded at t = {t0:g}")
             if not (t0 + dt > t0):
                 raise RuntimeError(f"dopri5: step size underflow (dt = {dt:g}) at t = {t0:g}")
+            spend(6, t0)
             if compile:
                 y1, K, ratio_t = step(func, time(t0), time(dt), y.view(shape), f0.view(shape), rtol, atol)
                 y1, K = y1.view(-1), K.view(7, -1)

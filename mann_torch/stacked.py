@@ -1,7 +1,7 @@
 r"""``StackedField``: the closed loop's right-hand side with the n steps' networks stacked.
 
 The reference right-hand side (:meth:`ClosedLoop.state_dot`) goes step by step in the
-order of the paper's equations and costs ~170 small kernels for the paper's 2nd-order
+order of the paper's equations and costs ~150 small kernels for the paper's 2nd-order
 example. At small batches each kernel costs a fixed 1--2 microseconds of dispatch, so the
 count is the cost. This module computes the same derivative with the work that does not
 depend on the recursion done once for all n steps:
@@ -24,7 +24,7 @@ With one memory slot (``n_s = 1``, the paper's) the read needs no softmax: the s
 of a single logit is exactly 1, so ``z = 1`` and ``M_r = mu``. Constants are 0-dim tensors (a
 Python float is wrapped anew by every kernel) and the plant's functions are closures for the
 solve (:meth:`~mann_torch.StrictFeedbackPlant.functions`). 65 kernels for the paper's example,
-against ~170 (88 against ~300 microseconds at B = 1 on the benchmark machine).
+against 149 (88 against ~300 microseconds at B = 1 on the benchmark machine).
 
 Big batches are a different regime: each kernel then works on long vectors and the cost is
 memory traffic, and the stacked form's zero padding (step 1's ``V_hat`` is padded from
@@ -327,7 +327,7 @@ class StackedField:
         go one after another, as in the reference, but every tensor is ``(., B)`` with the
         plants innermost: each step's weights are row slices (views) of the state, each
         kernel runs over long contiguous rows (vectorised over plants), there is no padding,
-        and each law writes straight into its rows of the (fresh) result. The plant and the
+        and each law writes straight into its rows of the result (``out`` or a new tensor). The plant and the
         recursion see batch-first *views* ``(*batch, n)``. The layout for big batches.
         """
         return self._columns(t, state_T, out, None)

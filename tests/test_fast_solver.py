@@ -274,3 +274,20 @@ def test_plant_functions_match_the_methods():
     general = third_order_plant()
     g = general.functions()
     assert g.theta_integral is None and g.g_bar == general.g_bar and g.xdot == general.xdot
+
+
+def test_dopri5_evaluation_budget():
+    """max_nfe counts every evaluation (the first ones too) and stops before a step that would exceed it."""
+    from mann_torch.solvers import BudgetExceeded
+
+    calls = []
+    f = lambda t, y: calls.append(1) or -y  # noqa: E731
+    y0, t = torch.ones(3), torch.linspace(0.0, 10.0, 11)
+    full = dopri5(f, y0, t, rtol=1e-10, atol=1e-12)
+    assert full.nfe == len(calls) > 40
+    for budget in (1, 7, 40):
+        calls.clear()
+        with pytest.raises(BudgetExceeded) as info:
+            dopri5(f, y0, t, rtol=1e-10, atol=1e-12, max_nfe=budget)
+        assert info.value.nfe == len(calls) <= budget and budget - 6 <= info.value.nfe
+    assert dopri5(f, y0, t, rtol=1e-10, atol=1e-12, max_nfe=full.nfe).nfe == full.nfe

@@ -358,9 +358,16 @@ class StackedField:
             (w0, w1), (v0, v1), (u0, u1) = st.W, st.V, st.mu
             Wn, Wb = state_T[w0 : w1 - 1], state_T[w1 - 1]
             V = state_T[v0:v1].view((st.m + 1, N) + cols)
-            # x_e = [x_1..x_k, y_d..y_d^(k), Z_1..Z_{k-1}, 1] (eq. xk1d), (m+1, *cols)
-            x_e = torch.cat([state_T[: k + 1], tail[: k + 2], state_T[n : n + st.z_end], ones])
-            s = _sum_of_products(x_e.unsqueeze(1), V)  # V^T x_e, (N, *cols)
+            # x_e = [x_1..x_k, y_d..y_d^(k), Z_1..Z_{k-1}, 1] (eq. xk1d), (m+1, *cols), as its pieces (views)
+            parts = [p for p in (state_T[: k + 1], tail[: k + 2], state_T[n : n + st.z_end], ones) if p.shape[0]]
+            x_e = V_sq = None
+            if rec is not None or _accumulates(V):
+                # V^T x_e (N, *cols) and x_e^T x_e row by row, without x_e itself; the recorder also
+                # sums V's squares for its norm while each row of V is in cache
+                s, xx, V_sq = _input_sums([r for p in parts for r in p.unbind(0)], V.unbind(0), rec is not None)
+            else:  # several threads: one product kernel each, which run in parallel
+                x_e = torch.cat(parts)
+                s, xx = (x_e.unsqueeze(1) * V).sum(0), (x_e * x_e).sum(0)
             q = torch.sigmoid(s)
             d = _net.sigma_prime_diag(q)
             z = None
@@ -381,7 +388,7 @@ class StackedField:
             h = ((Wn * hidden).sum(0) + Wb).view(b)  # (eq. nnoutput)
             Wd = Wn * d
             ds = d * s
-            gain = ((x_e * x_e).sum(0) * (Wd * Wd).sum(0) + (ds * ds).sum(0)).view(b)
+            gain = (xx * (Wd * Wd).sum(0) + (ds * ds).sum(0)).view(b)
 
             # this step of the recursion (eqs. x2d, xk1d, u), on (*b,) tensors
             e_k = xs[k] - x_kd
@@ -398,7 +405,7 @@ class StackedField:
                 if one_slot:
                     z = torch.ones_like(h).unsqueeze(0)
                 for key, val in (("e", e_k), ("x_d", x_kd), ("K", K_k), ("h_hat", h), ("q", q), ("M_r", M_r), ("z", z),
-                                 ("W_hat_norm", W_norm), ("V_hat_norm", _frobenius(V).view(b)), ("mu_norm", mu_norm)):
+                                 ("W_hat_norm", W_norm), ("V_hat_norm", torch.sqrt(V_sq.sum(0)).view(b)), ("mu_norm", mu_norm)):
                     rec[key].append(val)
             x_kd = (v / gs[k]).neg()
             e_prev = e_k
@@ -411,7 +418,14 @@ class StackedField:
             torch.mul(q - ds, Ce, out=out[w0 : w1 - 1])
             out[w1 - 1] = Ce[0]
             V_dot = out[v0:v1].view(st.m + 1, N, B)
-            torch.mul(x_e.unsqueeze(1), (Wd * (e * st.C_v)).unsqueeze(0), out=V_dot)
+            w = (Wd * (e * st.C_v)).unsqueeze(0)
+            if x_e is not None:
+                torch.mul(x_e.unsqueeze(1), w, out=V_dot)
+            else:  # x_e w^T piece by piece into V_dot's rows
+                r0 = 0
+                for p in parts:
+                    torch.mul(p.unsqueeze(1), w, out=V_dot[r0 : r0 + p.shape[0]])
+                    r0 += p.shape[0]
             if st.kappa_W is not None:
                 out[w0:w1].sub_(state_T[w0:w1] * st.kappa_W)
                 V_dot.sub_(V * st.kappa_V)
@@ -483,20 +497,23 @@ _ACCUMULATE_MIN = 2048  # entries per row from which one thread accumulates the 
 
 
 def _sum_of_products(a: Tensor, b: Tensor) -> Tensor:
-    """``(a * b).sum(0)`` for ``(r, .., *cols)`` operands (broadcasting the middle dims).
+    """``(a * b).sum(0)`` for ``(r, .., *cols)`` operands (broadcasting the middle dims), row by
+    row where :func:`_accumulates` says so (the norms of the memories)."""
+    return _accumulate_rows(a, b) if _accumulates(b) else (a * b).sum(0)
 
-    With one intra-op thread and long rows it is accumulated one row at a time into a single
-    ``(.., *cols)`` accumulator, instead of through an ``(r, .., *cols)`` temporary that does
-    not stay in cache: on the benchmark machine 147 against 168 us for V^T x_e at B = 1024 and
-    424 against 839 us at B = 4096. With more threads the temporary's kernels run in parallel
-    and the row-by-row kernels (too short to be split) do not, so it is not used there.
+
+def _accumulates(b: Tensor) -> bool:
+    """Whether sums over the rows of ``b`` ``(r, .., *cols)`` are accumulated one row at a time.
+
+    With one intra-op thread and long rows, one ``(.., *cols)`` accumulator beats an
+    ``(r, .., *cols)`` temporary that does not stay in cache: on the benchmark machine 147
+    against 168 us for V^T x_e at B = 1024 and 424 against 839 us at B = 4096. With more
+    threads the temporary's kernels run in parallel and the row-by-row kernels (too short to
+    be split) do not, so it is not used there; a compiled graph fuses the products itself.
     """
-    return _accumulate_rows(a, b) if _accumulates(a, b) else (a * b).sum(0)
-
-
-def _accumulates(a: Tensor, b: Tensor) -> bool:
-    """Whether :func:`_sum_of_products` accumulates row by row (one thread, long rows)."""
-    return a.shape[0] >= 2 and b[0].numel() >= _ACCUMULATE_MIN and torch.get_num_threads() == 1
+    if torch.compiler.is_compiling():
+        return False
+    return b.shape[0] >= 2 and b[0].numel() >= _ACCUMULATE_MIN and torch.get_num_threads() == 1
 
 
 def _accumulate_rows(a: Tensor, b: Tensor) -> Tensor:
@@ -506,6 +523,24 @@ def _accumulate_rows(a: Tensor, b: Tensor) -> Tensor:
     for ra, rb in zip(rows_a[1:], rows_b[1:]):
         acc.addcmul_(ra, rb)
     return acc
+
+
+def _input_sums(x_rows: list[Tensor], V_rows: tuple[Tensor, ...], squares: bool):
+    """``(V^T x_e, x_e^T x_e, sum_r V[r]^2 or None)`` from the rows of ``x_e`` ``(*cols)`` and of
+    ``V`` ``(N, *cols)``, one ``addcmul_`` per row and sum: ``x_e`` is never concatenated, and
+    with ``squares`` each row of ``V`` serves both of its sums while it is in cache (the
+    recorder's ``||V_hat||``; on the benchmark machine recording at B = 1024 and 2 threads went
+    from 0.70 to 0.50 us per plant and output time with the row-by-row sums).
+    """
+    x0, V0 = x_rows[0], V_rows[0]
+    acc, xx = x0 * V0, x0 * x0
+    sq = V0 * V0 if squares else None
+    for ra, rb in zip(x_rows[1:], V_rows[1:]):
+        acc.addcmul_(ra, rb)
+        xx.addcmul_(ra, ra)
+        if sq is not None:
+            sq.addcmul_(rb, rb)
+    return acc, xx, sq
 
 
 def _is_zero(c) -> bool:

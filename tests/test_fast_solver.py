@@ -237,7 +237,7 @@ def test_dopri5_field_protocol_out_and_time_invariant():
             if out is None:
                 return y @ A.T
             self.outs += 1
-            return torch.matmul(y, A.T, out=out)
+            return torch.mv(A, y, out=out)
 
     t = torch.linspace(0.0, 2.0, 11)
     y0 = torch.tensor([1.0, 0.0])

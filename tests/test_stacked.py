@@ -191,28 +191,41 @@ def test_dopri5_batch_last_output_buffer():
 
 @pytest.mark.parametrize("memory, n_s", [("dynamic", 1), ("dynamic", 2), ("static", 1)])
 def test_batch_last_sums_accumulated_row_by_row_match_the_reference(memory, n_s, monkeypatch):
-    """400 plants: N B = 2400 columns, above _ACCUMULATE_MIN, so V^T x_e of both steps is accumulated
-    row by row (spied), under each memory read; the other sums are below the threshold."""
+    """400 plants: N B = 2400 columns, above _ACCUMULATE_MIN, so V^T x_e and x_e^T x_e of both steps
+    are accumulated row by row from x_e's pieces (spied), under each memory read."""
     from mann_torch import stacked
 
     torch.set_num_threads(1)  # the row-by-row accumulation is the one-thread path (restored by conftest)
-    seen, real = [], stacked._accumulate_rows
-    monkeypatch.setattr(stacked, "_accumulate_rows", lambda a, b: seen.append(tuple(b.shape)) or real(a, b))
+    seen, real = [], stacked._input_sums
+    monkeypatch.setattr(stacked, "_input_sums", lambda x, V, sq: seen.append((len(x),) + tuple(V[0].shape) + (sq,))
+                        or real(x, V, sq))
     _compare(_loop(batch=(400,), memory=memory, n_s=n_s, c_w=torch.linspace(0.2, 1.0, 400, dtype=torch.float64)))
-    assert seen == [(4, 6, 400), (37, 6, 400)]  # V_1^T x_e,1 and V_2^T x_e,2 in the batch-last call
+    assert seen == [(4, 6, 400, False), (37, 6, 400, False)]  # steps 1 and 2 in the batch-last call
+    seen.clear()
+    torch.set_num_threads(2)  # more threads: x_e concatenated, one product kernel each
+    _compare(_loop(batch=(400,), memory=memory, n_s=n_s))
+    assert seen == []
 
 
-def test_sum_of_products_both_ways_agree():
-    from mann_torch.stacked import _ACCUMULATE_MIN, _accumulate_rows, _accumulates, _sum_of_products
+def test_input_sums_and_sum_of_products_agree_with_the_plain_sums():
+    from mann_torch.stacked import _ACCUMULATE_MIN, _accumulate_rows, _accumulates, _input_sums, _sum_of_products
 
     torch.set_num_threads(1)
     gen = torch.Generator().manual_seed(0)
     a = torch.randn(7, 1, _ACCUMULATE_MIN, generator=gen, dtype=torch.float64)
     b = torch.randn(7, 4, _ACCUMULATE_MIN, generator=gen, dtype=torch.float64)
-    assert _accumulates(a, b) and not _accumulates(a[:, :, :3], b[:, :, :3])
+    assert _accumulates(b) and not _accumulates(b[:, :, :3]) and not _accumulates(b[:1])
     want = (a * b).sum(0)
     got = _accumulate_rows(a, b)
     assert got.shape == (4, _ACCUMULATE_MIN) and (got - want).abs().max() < 1e-13
+    # x_e given as rows of its pieces (views of different tensors), V as rows
+    x = a[:, 0]
+    pieces = [x[:2], x[2:3], x[3:]]
+    s, xx, sq = _input_sums([r for p in pieces for r in p.unbind(0)], b.unbind(0), True)
+    assert (s - want).abs().max() < 1e-13
+    assert (xx - (x * x).sum(0)).abs().max() < 1e-13 and xx.shape == (_ACCUMULATE_MIN,)
+    assert (sq - (b * b).sum(0)).abs().max() < 1e-13 and sq.shape == (4, _ACCUMULATE_MIN)
+    assert _input_sums(list(x.unbind(0)), b.unbind(0), False)[2] is None
     torch.set_num_threads(2)
-    assert not _accumulates(a, b)  # more threads: the temporary's kernels run in parallel
+    assert not _accumulates(b)  # more threads: the temporary's kernels run in parallel
     assert torch.equal(_sum_of_products(a, b), want)

@@ -358,16 +358,14 @@ class StackedField:
             (w0, w1), (v0, v1), (u0, u1) = st.W, st.V, st.mu
             Wn, Wb = state_T[w0 : w1 - 1], state_T[w1 - 1]
             V = state_T[v0:v1].view((st.m + 1, N) + cols)
-            # x_e = [x_1..x_k, y_d..y_d^(k), Z_1..Z_{k-1}, 1] (eq. xk1d), (m+1, *cols), as its pieces (views)
-            parts = [p for p in (state_T[: k + 1], tail[: k + 2], state_T[n : n + st.z_end], ones) if p.shape[0]]
-            x_e = V_sq = None
-            if rec is not None or _accumulates(V):
-                # V^T x_e (N, *cols) and x_e^T x_e row by row, without x_e itself; the recorder also
-                # sums V's squares for its norm while each row of V is in cache
-                s, xx, V_sq = _input_sums([r for p in parts for r in p.unbind(0)], V.unbind(0), rec is not None)
-            else:  # several threads: one product kernel each, which run in parallel
+            # x_e = [x_1..x_k, y_d..y_d^(k), Z_1..Z_{k-1}, 1] (eq. xk1d), (m+1, *cols)
+            parts = [state_T[: k + 1], tail[: k + 2], state_T[n : n + st.z_end], ones]
+            if rec is None:  # V^T x_e (N, *cols) and x_e^T x_e, in blocks of rows
                 x_e = torch.cat(parts)
-                s, xx = (x_e.unsqueeze(1) * V).sum(0), (x_e * x_e).sum(0)
+                x_col = x_e.unsqueeze(1)
+                s, xx = _row_sums((x_col, V), (x_e, x_e))
+            else:  # the recorder: and the squares of V for its norm, in the same pass over V
+                s, xx, V_sq = _input_sums([r for p in parts for r in p.unbind(0)], V.unbind(0))
             q = torch.sigmoid(s)
             d = _net.sigma_prime_diag(q)
             z = None
@@ -419,13 +417,7 @@ class StackedField:
             out[w1 - 1] = Ce[0]
             V_dot = out[v0:v1].view(st.m + 1, N, B)
             w = (Wd * (e * st.C_v)).unsqueeze(0)
-            if x_e is not None:
-                torch.mul(x_e.unsqueeze(1), w, out=V_dot)
-            else:  # x_e w^T piece by piece into V_dot's rows
-                r0 = 0
-                for p in parts:
-                    torch.mul(p.unsqueeze(1), w, out=V_dot[r0 : r0 + p.shape[0]])
-                    r0 += p.shape[0]
+            torch.mul(x_col, w, out=V_dot)
             if st.kappa_W is not None:
                 out[w0:w1].sub_(state_T[w0:w1] * st.kappa_W)
                 V_dot.sub_(V * st.kappa_V)
@@ -489,57 +481,68 @@ class _StepT(NamedTuple):
 
 def _frobenius(A: Tensor, lead: int = 2) -> Tensor:
     """The norm over the ``lead`` leading dims of each column: ``(r, c, *cols)`` (2) or ``(r, *cols)`` (1) -> ``cols``."""
-    sq = _sum_of_products(A, A)
+    (sq,) = _row_sums((A, A))
     return torch.sqrt(sq.sum(0) if lead == 2 else sq)
 
 
-_ACCUMULATE_MIN = 2048  # entries per row from which one thread accumulates the sums over rows row by row
+_GRAIN = 32768  # entries from which an ATen elementwise kernel is split across threads (at::internal::GRAIN_SIZE)
+_BLOCK_BYTES = 400 * 1024  # bytes of accumulator per thread for the blocked row sums (kept in L2)
+_MAX_BLOCK = 8  # rows per block at most, when the size rules allow more
 
 
-def _sum_of_products(a: Tensor, b: Tensor) -> Tensor:
-    """``(a * b).sum(0)`` for ``(r, .., *cols)`` operands (broadcasting the middle dims), row by
-    row where :func:`_accumulates` says so (the norms of the memories)."""
-    return _accumulate_rows(a, b) if _accumulates(b) else (a * b).sum(0)
+def _block_rows(row_entries: int, itemsize: int, R: int) -> int:
+    """Rows per block for :func:`_row_sums` over rows of ``row_entries`` entries (``R`` rows).
 
-
-def _accumulates(b: Tensor) -> bool:
-    """Whether sums over the rows of ``b`` ``(r, .., *cols)`` are accumulated one row at a time.
-
-    With one intra-op thread and long rows, one ``(.., *cols)`` accumulator beats an
-    ``(r, .., *cols)`` temporary that does not stay in cache: on the benchmark machine 147
-    against 168 us for V^T x_e at B = 1024 and 424 against 839 us at B = 4096. With more
-    threads the temporary's kernels run in parallel and the row-by-row kernels (too short to
-    be split) do not, so it is not used there; a compiled graph fuses the products itself.
+    As many rows as keep the accumulator within ``_BLOCK_BYTES`` per thread (at most
+    ``_MAX_BLOCK``), and with several threads at least enough that each kernel has ``_GRAIN``
+    entries (else it runs on one thread). ``R`` (one plain product and sum) when compiling.
     """
-    if torch.compiler.is_compiling():
-        return False
-    return b.shape[0] >= 2 and b[0].numel() >= _ACCUMULATE_MIN and torch.get_num_threads() == 1
+    if torch.compiler.is_compiling():  # a compiled graph fuses the products into the sums itself
+        return R
+    threads = torch.get_num_threads()
+    g = min(_MAX_BLOCK, max(1, _BLOCK_BYTES * threads // max(row_entries * itemsize, 1)))
+    if threads > 1:
+        g = max(g, -(-_GRAIN // max(row_entries, 1)))
+    return min(g, R)
 
 
-def _accumulate_rows(a: Tensor, b: Tensor) -> Tensor:
-    """``sum_r a[r] b[r]`` into one accumulator, one ``addcmul_`` per row."""
-    rows_a, rows_b = a.unbind(0), b.unbind(0)
-    acc = rows_a[0] * rows_b[0]
-    for ra, rb in zip(rows_a[1:], rows_b[1:]):
-        acc.addcmul_(ra, rb)
-    return acc
+def _row_sums(*pairs: tuple[Tensor, Tensor]) -> list[Tensor]:
+    """``[(a * b).sum(0) for (a, b) in pairs]``, the operands ``(R, .., *cols)`` (broadcasting the
+    middle dims) sharing ``R``: accumulated a block of rows at a time, all pairs in one pass.
+
+    Each product's ``(R, .., *cols)`` temporary does not stay in cache at big batches; a
+    ``(g, .., *cols)`` accumulator does, and with ``g`` rows per kernel the kernels are long
+    enough to run on all threads (:func:`_block_rows`). On the benchmark machine (2 cores),
+    V^T x_e of the paper's 2nd step (37 x 6 rows) took 98 against 155 us at B = 1024 and
+    300 against 520 us at B = 4096 with 2 threads, 151 against 211 and 555 against 954 us with
+    one (the solve: 4--6% less per evaluation).
+    """
+    R = pairs[0][1].shape[0]
+    big = max(b[0].numel() for _, b in pairs)
+    g = _block_rows(big, pairs[0][1].element_size(), R)
+    accs = [a[:g] * b[:g] for a, b in pairs]
+    for r in range(g, R, g):
+        e = min(g, R - r)
+        for acc, (a, b) in zip(accs, pairs):
+            acc[:e].addcmul_(a[r : r + e], b[r : r + e])
+    return [acc.sum(0) for acc in accs]
 
 
-def _input_sums(x_rows: list[Tensor], V_rows: tuple[Tensor, ...], squares: bool):
-    """``(V^T x_e, x_e^T x_e, sum_r V[r]^2 or None)`` from the rows of ``x_e`` ``(*cols)`` and of
-    ``V`` ``(N, *cols)``, one ``addcmul_`` per row and sum: ``x_e`` is never concatenated, and
-    with ``squares`` each row of ``V`` serves both of its sums while it is in cache (the
-    recorder's ``||V_hat||``; on the benchmark machine recording at B = 1024 and 2 threads went
-    from 0.70 to 0.50 us per plant and output time with the row-by-row sums).
+def _input_sums(x_rows: list[Tensor], V_rows: tuple[Tensor, ...]) -> tuple[Tensor, Tensor, Tensor]:
+    """The recorder's ``(V^T x_e, x_e^T x_e, sum_r V[r]^2)`` from the rows of ``x_e`` ``(*cols)``
+    and of ``V`` ``(N, *cols)``, one row at a time: ``x_e`` is not concatenated, and each row of
+    ``V`` serves both of its sums while it is in cache. The recorder's rows (8192 plant-times)
+    are long enough for :func:`_row_sums` to take them one or two at a time, and there this
+    form is faster (0.44 against 0.67 us per plant and output time at B = 1024 and 2 threads
+    on the benchmark machine, 0.65 against 0.84 with one, against sums of products over
+    concatenated rows; blocks of rows over the concatenation measured 0.60 and 0.72).
     """
     x0, V0 = x_rows[0], V_rows[0]
-    acc, xx = x0 * V0, x0 * x0
-    sq = V0 * V0 if squares else None
+    acc, xx, sq = x0 * V0, x0 * x0, V0 * V0
     for ra, rb in zip(x_rows[1:], V_rows[1:]):
         acc.addcmul_(ra, rb)
         xx.addcmul_(ra, ra)
-        if sq is not None:
-            sq.addcmul_(rb, rb)
+        sq.addcmul_(rb, rb)
     return acc, xx, sq
 
 

@@ -190,42 +190,43 @@ def test_dopri5_batch_last_output_buffer():
 
 
 @pytest.mark.parametrize("memory, n_s", [("dynamic", 1), ("dynamic", 2), ("static", 1)])
-def test_batch_last_sums_accumulated_row_by_row_match_the_reference(memory, n_s, monkeypatch):
-    """400 plants: N B = 2400 columns, above _ACCUMULATE_MIN, so V^T x_e and x_e^T x_e of both steps
-    are accumulated row by row from x_e's pieces (spied), under each memory read."""
+def test_batch_last_sums_in_blocks_match_the_reference(memory, n_s, monkeypatch):
+    """400 plants (N B = 2400 entries per row of V): V^T x_e and x_e^T x_e of both steps are
+    accumulated in blocks of rows (spied), under each memory read and with 1 and 2 threads."""
     from mann_torch import stacked
 
-    torch.set_num_threads(1)  # the row-by-row accumulation is the one-thread path (restored by conftest)
-    seen, real = [], stacked._input_sums
-    monkeypatch.setattr(stacked, "_input_sums", lambda x, V, sq: seen.append((len(x),) + tuple(V[0].shape) + (sq,))
-                        or real(x, V, sq))
-    _compare(_loop(batch=(400,), memory=memory, n_s=n_s, c_w=torch.linspace(0.2, 1.0, 400, dtype=torch.float64)))
-    assert seen == [(4, 6, 400, False), (37, 6, 400, False)]  # steps 1 and 2 in the batch-last call
-    seen.clear()
-    torch.set_num_threads(2)  # more threads: x_e concatenated, one product kernel each
-    _compare(_loop(batch=(400,), memory=memory, n_s=n_s))
-    assert seen == []
+    seen, real = [], stacked._block_rows
+    monkeypatch.setattr(stacked, "_block_rows", lambda *a: seen.append(real(*a)) or seen[-1])
+    loop = _loop(batch=(400,), memory=memory, n_s=n_s, c_w=torch.linspace(0.2, 1.0, 400, dtype=torch.float64))
+    for threads, blocks in ((1, [4, 8]), (2, [4, 14])):  # restored by conftest
+        torch.set_num_threads(threads)
+        seen.clear()
+        _compare(loop)
+        # step 1: V_1 has 4 rows (one block); step 2: 37 rows, in blocks of 8 (the 400 KB accumulator cap),
+        # or with 2 threads of 14 (32768 entries per kernel, so that each one is split across the threads)
+        assert seen == blocks
 
 
-def test_input_sums_and_sum_of_products_agree_with_the_plain_sums():
-    from mann_torch.stacked import _ACCUMULATE_MIN, _accumulate_rows, _accumulates, _input_sums, _sum_of_products
+def test_row_sums_agree_with_the_plain_sums_for_any_block(monkeypatch):
+    from mann_torch import stacked
+    from mann_torch.stacked import _block_rows, _row_sums
 
-    torch.set_num_threads(1)
     gen = torch.Generator().manual_seed(0)
-    a = torch.randn(7, 1, _ACCUMULATE_MIN, generator=gen, dtype=torch.float64)
-    b = torch.randn(7, 4, _ACCUMULATE_MIN, generator=gen, dtype=torch.float64)
-    assert _accumulates(b) and not _accumulates(b[:, :, :3]) and not _accumulates(b[:1])
-    want = (a * b).sum(0)
-    got = _accumulate_rows(a, b)
-    assert got.shape == (4, _ACCUMULATE_MIN) and (got - want).abs().max() < 1e-13
-    # x_e given as rows of its pieces (views of different tensors), V as rows
+    a = torch.randn(7, 1, 50, generator=gen, dtype=torch.float64)
+    b = torch.randn(7, 4, 50, generator=gen, dtype=torch.float64)
     x = a[:, 0]
+    want = [(a * b).sum(0), (x * x).sum(0), (b * b).sum(0)]
+    for g in (1, 2, 3, 7):  # one row at a time, blocks with a remainder, one plain product
+        monkeypatch.setattr(stacked, "_block_rows", lambda *args, g=g: g)
+        got = _row_sums((a, b), (x, x), (b, b))
+        assert [v.shape for v in got] == [(4, 50), (50,), (4, 50)]
+        assert all((u - v).abs().max() < 1e-13 for u, v in zip(got, want)), g
+    # the recorder's row-by-row form, x_e given as rows of its pieces (views of different tensors)
     pieces = [x[:2], x[2:3], x[3:]]
-    s, xx, sq = _input_sums([r for p in pieces for r in p.unbind(0)], b.unbind(0), True)
-    assert (s - want).abs().max() < 1e-13
-    assert (xx - (x * x).sum(0)).abs().max() < 1e-13 and xx.shape == (_ACCUMULATE_MIN,)
-    assert (sq - (b * b).sum(0)).abs().max() < 1e-13 and sq.shape == (4, _ACCUMULATE_MIN)
-    assert _input_sums(list(x.unbind(0)), b.unbind(0), False)[2] is None
+    got = stacked._input_sums([r for p in pieces for r in p.unbind(0)], b.unbind(0))
+    assert all((u - v).abs().max() < 1e-13 for u, v in zip(got, want))
+    # the block rules: the accumulator cap, the grain with threads, never more than R
+    torch.set_num_threads(1)  # restored by conftest
+    assert _block_rows(2400, 8, 37) == 8 and _block_rows(98304, 8, 37) == 1 and _block_rows(2400, 8, 4) == 4
     torch.set_num_threads(2)
-    assert not _accumulates(b)  # more threads: the temporary's kernels run in parallel
-    assert torch.equal(_sum_of_products(a, b), want)
+    assert _block_rows(6144, 8, 37) == 8 and _block_rows(24576, 8, 37) == 4 and _block_rows(2400, 8, 37) == 14

@@ -487,7 +487,7 @@ def _frobenius(A: Tensor, lead: int = 2) -> Tensor:
 
 _GRAIN = 32768  # entries from which an ATen elementwise kernel is split across threads (at::internal::GRAIN_SIZE)
 _BLOCK_BYTES = 400 * 1024  # bytes of accumulator per thread for the blocked row sums (kept in L2)
-_MAX_BLOCK = 8  # rows per block at most, when the size rules allow more
+_MAX_BLOCK = 8  # the cache rule's cap on rows per block (with several threads the grain rule may ask for more)
 
 
 def _block_rows(row_entries: int, itemsize: int, R: int) -> int:
@@ -511,10 +511,14 @@ def _row_sums(*pairs: tuple[Tensor, Tensor]) -> list[Tensor]:
     middle dims) sharing ``R``: accumulated a block of rows at a time, all pairs in one pass.
 
     Each product's ``(R, .., *cols)`` temporary does not stay in cache at big batches; a
-    ``(g, .., *cols)`` accumulator does, and with ``g`` rows per kernel the kernels are long
-    enough to run on all threads (:func:`_block_rows`). On the benchmark machine (2 cores),
-    V^T x_e of the paper's 2nd step (37 x 6 rows) took 98 against 155 us at B = 1024 and
-    300 against 520 us at B = 4096 with 2 threads, 151 against 211 and 555 against 954 us with
+    ``(g, .., *cols)`` accumulator does, and with ``g`` rows per kernel the products with ``V``
+    have at least ``_GRAIN`` entries, so ATen splits them across threads (into at most
+    ``numel / _GRAIN`` pieces: both cores of the benchmark machine; the last, shorter block and
+    the small ``x_e`` sums may still run on one). ``b`` of the first pair sets ``R`` and the
+    block size (:func:`_block_rows`); the rows of every operand must number ``R``. On the
+    benchmark machine (2 cores),
+    V^T x_e of the paper's 2nd step (37 x 6 rows) took 112 against 155 us at B = 1024 and
+    310 against 520 us at B = 4096 with 2 threads, 151 against 211 and 555 against 954 us with
     one (the solve: 4--6% less per evaluation).
     """
     R = pairs[0][1].shape[0]

@@ -151,12 +151,10 @@ class _PeakRSS:
 def _cpu_model() -> str:
     try:
         with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+    except OSError:  # no /proc (not Linux): the platform's own description
+        names = []
+    return names[0] if names else (platform.processor() or platform.machine())
 
 
 def _paper_loop(device, *, weights=None, batch: tuple[int, ...] = (), seed: int = 0) -> ClosedLoop:

@@ -216,9 +216,22 @@ def test_row_sums_agree_with_the_plain_sums_for_any_block(monkeypatch):
     b = torch.randn(7, 4, 50, generator=gen, dtype=torch.float64)
     x = a[:, 0]
     want = [(a * b).sum(0), (x * x).sum(0), (b * b).sum(0)]
-    for g in (1, 2, 3, 7):  # one row at a time, blocks with a remainder, one plain product
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class CountAccumulations(TorchDispatchMode):
+        calls = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func is torch.ops.aten.addcmul_.default:
+                CountAccumulations.calls += 1
+            return func(*args, **(kwargs or {}))
+
+    for g, blocks_after_first in ((1, 6), (2, 3), (3, 2), (7, 0)):  # rows, blocks with a remainder, one product
         monkeypatch.setattr(stacked, "_block_rows", lambda *args, g=g: g)
-        got = _row_sums((a, b), (x, x), (b, b))
+        CountAccumulations.calls = 0
+        with CountAccumulations():
+            got = _row_sums((a, b), (x, x), (b, b))
+        assert CountAccumulations.calls == 3 * blocks_after_first, g  # the block size is the one used
         assert [v.shape for v in got] == [(4, 50), (50,), (4, 50)]
         assert all((u - v).abs().max() < 1e-13 for u, v in zip(got, want)), g
     # the recorder's row-by-row form, x_e given as rows of its pieces (views of different tensors)

@@ -19,7 +19,8 @@ Big batches of a field that can evaluate the transposed state (``batch_last``, a
 :class:`~mann_torch.stacked.StackedField` can) are solved on ``(D, B)`` columns, plants
 innermost; the result has the usual shape either way.
 Two implementations of the step share the tableau: an eager one on a preallocated stage
-buffer (two kernels per stage besides the right-hand side), and a functional one that
+buffer (two kernels per stage besides the right-hand side; the last stage's combination and
+the error estimate share one pass over the stages), and a functional one that
 ``torch.compile`` turns into one fused graph per step (``compile=True``). Both run under
 ``torch.inference_mode``; the fast path is not differentiable (use torchdiffeq for gradients).
 """
@@ -139,6 +140,7 @@ class _Tables:
         kw = dict(dtype=dtype, device=device)
         self.beta = [torch.tensor(row, **kw) for row in _BETA]
         self.error = torch.tensor(_ERROR, **kw)
+        self.last = torch.tensor([list(_BETA[5]), list(_ERROR[:6])], **kw)  # (2, 6): y_6's weights and e_{1:6}
         self._kw, self._scalars = kw, {}
 
     def scalar(self, v: float) -> Tensor:
@@ -175,21 +177,22 @@ def _initial_step(func, t0: float, y0: Tensor, f0: Tensor, rtol: float, atol: fl
 
 
 # ----------------------------------------------------------------------- the steps
-def _step_eager(func, t0: float, dt: float, y0: Tensor, Kt: list, rows: list, tab: _Tables, time, shape,
-                writes_out: bool = False, fixed_time: bool = False):
+def _step_eager(func, t0: float, dt: float, y0: Tensor, K: Tensor, Kt: list, rows: list, tab: _Tables, time, shape,
+                dest: Tensor, writes_out: bool = False, fixed_time: bool = False) -> Tensor:
     """One step on the stage buffer ``K`` ``(7, n)``: ``rows[i] = K[i]``, ``Kt[i] = K[:i].t()``.
 
     ``K[0]`` holds ``f(t0, y0)`` on entry. Stage ``i`` is ``y_i = y0 + dt K[:i]^T beta_i``
-    (one ``addmv``) and ``K[i] = f(t_i, y_i)``. Returns ``y1 = y_6`` ``(n,)``, the 5th-order
-    solution; on return ``K[6] = f(t1, y1)`` (first same as last). ``rows`` are shaped as
-    the state (``shape``; ``None``: flat already); with ``writes_out``, ``func`` writes each stage
-    there itself (``func(t, y, out=...)``); with ``fixed_time`` (a time-invariant ``func``) every
-    stage gets the time ``t0``.
+    (one ``addmv``) and ``K[i] = f(t_i, y_i)``. The last stage's combination and the error
+    estimate's first six terms share one pass over ``K[:6]`` (one ``mm`` into ``dest`` ``(2, n)``):
+    on return ``dest[0] = y1 = y_6``, the 5th-order solution, ``dest[1] = sum_j e_j K[j]`` (the
+    error estimate divided by ``dt``), and ``K[6] = f(t1, y1)`` (first same as last). ``rows`` are
+    shaped as the state (``shape``; ``None``: flat already); with ``writes_out``, ``func`` writes
+    each stage there itself (``func(t, y, out=...)``); with ``fixed_time`` (a time-invariant
+    ``func``) every stage gets the time ``t0``. Returns ``dest[1]``.
     """
     t1 = t0 + dt
     t_fixed = time(t0) if fixed_time else None
     t_end = None  # the last two stages' time, one ulp before t1
-    y_i = y0
     for i in range(1, 7):
         a = _ALPHA[i - 1]
         if t_fixed is not None:
@@ -198,23 +201,27 @@ def _step_eager(func, t0: float, dt: float, y0: Tensor, Kt: list, rows: list, ta
             t_i = t_end = time(t1, before=True) if t_end is None else t_end
         else:
             t_i = time(t0 + a * dt)
-        y_i = torch.addmv(y0, Kt[i], tab.beta[i - 1], alpha=dt)
+        if i < 6:
+            y_i = torch.addmv(y0, Kt[i], tab.beta[i - 1], alpha=dt)
+        else:  # [b; e] K[:6] in one pass, then y_6 = y0 + dt b K
+            torch.mm(tab.last, K[:6], out=dest)
+            y_i = torch.add(y0, dest[0], alpha=dt, out=dest[0])
         y_s = y_i if shape is None else y_i.view(shape)
         if writes_out:
             func(t_i, y_s, out=rows[i])
         else:
             rows[i].copy_(func(t_i, y_s))
-    return y_i
+    return dest[1].add_(K[6], alpha=_ERROR[6])
 
 
-def _error_ratio_eager(a0: Tensor, y1: Tensor, KT: Tensor, dt: float, rtol: float, atol: float,
-                       tab: _Tables) -> tuple[float, Tensor]:
-    """The step's error ratio and ``|y1|`` (the next step's ``a0 = |y0|``); ``KT = K.t()`` ``(n, 7)``."""
-    a1 = y1.abs()
+def _error_ratio_eager(a0: Tensor, y1: Tensor, err: Tensor, dt: float, rtol: float, atol: float,
+                       tab: _Tables, a1: Tensor) -> float:
+    """The step's error ratio from ``err = sum_j e_j K_j`` (overwritten); ``|y1|`` into ``a1``
+    (the next step's ``a0 = |y0|``)."""
+    torch.abs(y1, out=a1)
     tol = torch.maximum(a0, a1)
     tol = torch.add(tab.scalar(atol), tol, alpha=rtol, out=tol)  # atol + rtol max(|y0|, |y1|), one kernel
-    err = torch.mv(KT, tab.error).div_(tol)
-    return abs(dt) * _rms(err), a1
+    return abs(dt) * _rms(err.div_(tol))
 
 
 def _step_functional(func, t0: Tensor, dt: Tensor, y0: Tensor, f0: Tensor, rtol: float, atol: float):
@@ -438,11 +445,15 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
         return nfe, 0, 0, dt
     if not compile:
         K = y0.new_empty((7, n))
-        Kt = [None] + [K[:i].t() for i in range(1, 8)]
+        Kt = [None] + [K[:i].t() for i in range(1, 6)]
         stage_shape = None if tuple(shape) == (n,) else shape
         rows = [r.view(shape) for r in K.unbind(0)]
         K[0].copy_(f0)
-        a0 = y.abs()
+        # [y | err] pairs: the step reads y0 from one and writes [y1 | err] into the other (swapped on acceptance)
+        pairs = [y0.new_empty((2, n)), y0.new_empty((2, n))]
+        y = pairs[0][0].copy_(y)
+        cur = 0
+        a0, a1 = y.abs(), y0.new_empty(n)
 
     j, accepted, rejected = 1, 0, 0
     f0_from_step = guarded = False
@@ -465,8 +476,10 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                     stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
                     guarded = True
             else:
-                y1 = _step_eager(func, t0, dt, y, Kt, rows, tab, time, stage_shape, writes_out, fixed_time)
-                ratio, a1 = _error_ratio_eager(a0, y1, Kt[7], dt, rtol, atol, tab)
+                dest = pairs[1 - cur]
+                err = _step_eager(func, t0, dt, y, K, Kt, rows, tab, time, stage_shape, dest, writes_out, fixed_time)
+                y1 = dest[0]
+                ratio = _error_ratio_eager(a0, y1, err, dt, rtol, atol, tab, a1)
             nfe += 6
             if math.isnan(ratio):
                 raise RuntimeError(f"dopri5: non-finite error estimate in the step from t = {t0:g} (dt = {dt:g})")
@@ -487,7 +500,8 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                     f0, f0_from_step = K[6], True
                 else:
                     K[0].copy_(K[6])
-                    a0 = a1
+                    a0, a1 = a1, a0
+                    cur = 1 - cur
                 t0 = t1
             else:
                 rejected += 1

@@ -2,8 +2,10 @@
 
 import json
 import math
+import time
 
 import pytest
+import torch
 
 from mann_torch import bench
 
@@ -34,6 +36,18 @@ def test_quick_json_has_the_documented_fields(capsys):
     assert out["compile"] == {"enabled": False}
     table = bench.format_table(out)
     assert "(a) one 0.5 s scenario-1 MANN run" in table and "(c) cost per evaluation" in table
+
+
+def test_peak_memory_sees_a_block_freed_before_the_end():
+    # the kernel's high-water mark (or the sampler) catches 200 MB touched and freed inside the block
+    size = 200 * 2**20
+    with bench._PeakRSS(torch.device("cpu")) as mem:
+        big = torch.ones(size // 8, dtype=torch.float64)
+        if mem.method.startswith("sampled"):  # no /proc/self/clear_refs: give the sampler time to see it
+            time.sleep(0.2)
+        del big
+    assert mem.method in ("VmHWM", "sampled every 50 ms")
+    assert mem.peak - mem.base >= 0.9 * size
 
 
 def test_bad_arguments_exit_nonzero(capsys):

@@ -67,24 +67,22 @@ def output_times(t_start: float, t_end: float, dt_out: float, change_times, *, d
 _RECORD_POINTS = 8192
 
 
-def _record(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str, fields: dict | None = None) -> dict:
-    """Signals at output times ``t`` ``(T,)`` from states ``Y`` ``(T, *batch, D)``.
+def _record(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str, store: "_SignalStore",
+            fields: dict | None = None) -> None:
+    """Signals at output times ``t`` ``(T,)`` from states ``Y`` ``(T, *batch, D)``, appended to ``store``.
 
-    Evaluated in chunks of output times (bounded temporaries for big batches); the result
-    owns its memory except for ``record="full"``, which keeps ``Y`` itself. With ``fields``
-    (a cache), the controller's signals come from :func:`~mann_torch.stacked.record_signals`
-    in the batch-last layout, else from :meth:`ClosedLoop.evaluate`.
+    Evaluated in chunks of output times (bounded temporaries for big batches); each chunk is
+    copied into the store's arrays, so nothing keeps ``Y`` alive. With ``fields`` (a cache), the
+    controller's signals come from :func:`~mann_torch.stacked.record_signals` in the batch-last
+    layout, else from :meth:`ClosedLoop.evaluate`.
     """
     per_time = max(1, Y[0].numel() // max(Y.shape[-1], 1))
     step = max(1, _RECORD_POINTS // per_time)
-    if len(t) > step:
-        out = _merge([_record_chunk(loop, t[i : i + step], Y[i : i + step], scale, offset, record, fields)
-                      for i in range(0, len(t), step)])
-    else:
-        out = _record_chunk(loop, t, Y, scale, offset, record, fields)
-    if record == "full":
-        out["state"] = Y  # the whole chunk's states, not a concatenated copy
-    return out
+    for i in range(0, len(t), step):
+        out = _record_chunk(loop, t[i : i + step], Y[i : i + step], scale, offset, record, fields)
+        if record == "full":
+            out["state"] = Y[i : i + step]
+        store.add(out)
 
 
 def _record_chunk(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str, fields: dict | None) -> dict:
@@ -106,8 +104,7 @@ def _state_signals(loop: ClosedLoop, Y: Tensor, record: str, zeros: Tensor, norm
     the weights and memories (:func:`_record` adds the state itself for ``record="full"``)."""
     ctrl = loop.controller
     x, Z, mu = loop.split(Y)
-    own = (lambda v: v) if record == "full" else (lambda v: v.clone(memory_format=torch.contiguous_format))  # noqa: E731 - views of Y would keep it alive
-    out = {"x": own(x)}
+    out = {"x": x}  # views of Y: the store copies them
     Wn, Vn, Mn = [], [], []
     lists = {k: [] for k in ("W_hat", "V_hat", "mu")}
     for k, st in enumerate(ctrl.steps, start=1):
@@ -121,7 +118,7 @@ def _state_signals(loop: ClosedLoop, Y: Tensor, record: str, zeros: Tensor, norm
             Wn.append(torch.linalg.vector_norm(W, dim=-1))
             Vn.append(torch.linalg.vector_norm(V, dim=(-2, -1)))
             Mn.append(zeros if M is None else torch.linalg.vector_norm(M, dim=(-2, -1)))
-        lists["W_hat"].append(own(W) if record != "minimal" else None)
+        lists["W_hat"].append(W if record != "minimal" else None)
         lists["V_hat"].append(V if record == "full" else None)
         lists["mu"].append(M if record == "full" else None)
     if norms:
@@ -130,25 +127,50 @@ def _state_signals(loop: ClosedLoop, Y: Tensor, record: str, zeros: Tensor, norm
     return out
 
 
-def _merge(chunks: list[dict]) -> dict:
-    """Concatenate recorded signal dicts along time, emptying ``chunks`` signal by signal.
+class _SignalStore:
+    """The recorded signals of a solve, in arrays of their final length ``T``.
 
-    Each signal's pieces are dropped as soon as it is joined, so the peak memory is the
-    trajectory plus one signal, not twice the trajectory.
+    The arrays are allocated when the first chunk arrives (its shapes and dtypes) and
+    filled chunk by chunk, so the trajectory's memory is allocated once and never
+    concatenated (each concatenation touched fresh pages: 0.85 s of a 17 s solve at
+    B = 4096 on the benchmark machine). :meth:`signals` returns views of the rows filled.
     """
-    out = {}
-    for name in list(chunks[0]):
-        pieces = [c.pop(name) for c in chunks]
-        if isinstance(pieces[0], list):
-            out[name] = [None if pieces[0][i] is None else torch.cat([p[i] for p in pieces]) for i in range(len(pieces[0]))]
-        else:
-            out[name] = torch.cat(pieces)
-        del pieces
-    return out
+
+    def __init__(self, T: int):
+        self.T, self.n = T, 0
+        self.arrays: dict | None = None
+
+    def _empty(self, v: Tensor) -> Tensor:
+        return v.new_empty((self.T,) + tuple(v.shape[1:]))
+
+    def add(self, chunk: dict) -> None:
+        """Append ``chunk`` (signal name -> ``(k, ...)`` tensor or per-step list of them or ``None``)."""
+        k = len(chunk["u"])
+        if self.n + k > self.T:
+            raise AssertionError(f"_SignalStore: {self.n + k} rows recorded, {self.T} expected")
+        if self.arrays is None:
+            self.arrays = {name: [None if p is None else self._empty(p) for p in v] if isinstance(v, list) else self._empty(v)
+                           for name, v in chunk.items()}
+        rows = slice(self.n, self.n + k)
+        for name, v in chunk.items():
+            dest = self.arrays[name]
+            if isinstance(v, list):
+                for d, p in zip(dest, v):
+                    if p is not None:
+                        d[rows].copy_(p)
+            else:
+                dest[rows].copy_(v)
+        self.n += k
+
+    def signals(self) -> dict:
+        """The signals recorded so far: views ``[:n]`` of the arrays."""
+        keep = slice(0, self.n)
+        return {name: [None if d is None else d[keep] for d in v] if isinstance(v, list) else v[keep]
+                for name, v in (self.arrays or {}).items()}
 
 
-def _assemble(chunks: list[dict], times: list[Tensor], **meta) -> Trajectory:
-    return Trajectory(t=torch.cat(times), **_merge(chunks), **meta)
+def _assemble(store: _SignalStore, times: list[Tensor], **meta) -> Trajectory:
+    return Trajectory(t=torch.cat(times), **store.signals(), **meta)
 
 
 def _first_bad(Y: Tensor, max_abs: float, peak: Tensor | None = None):
@@ -308,7 +330,7 @@ def simulate(
         raise ConfigError(f"the closed loop's derivative has shape {tuple(probe.shape)}, but the state has shape "
                           f"{tuple(y.shape)}: a plant, reference or constant returned an unexpected batch shape", key="loop")
 
-    chunks: list[dict] = []
+    store = _SignalStore(len(t_all))
     times: list[Tensor] = []
     counter_total = 0
     start = time.perf_counter()
@@ -318,13 +340,12 @@ def simulate(
     def timed_record(t_rec, Y_rec, iv, fields):
         nonlocal record_s
         r0 = time.perf_counter()
-        out = _record(loop, t_rec, Y_rec, iv.scale, iv.offset, record, fields)
+        _record(loop, t_rec, Y_rec, iv.scale, iv.offset, record, store, fields)
         record_s += time.perf_counter() - r0
-        return out
 
     def fail(message, **kw):
-        traj = _assemble(chunks, times, **meta, nfe=counter_total, solve_time_s=time.perf_counter() - start,
-                         record_time_s=record_s, complete=False, final_state=y) if chunks else None
+        traj = _assemble(store, times, **meta, nfe=counter_total, solve_time_s=time.perf_counter() - start,
+                         record_time_s=record_s, complete=False, final_state=y) if store.n else None
         raise SimulationError(message, trajectory=traj, **kw)
 
     bad = _first_bad(y.unsqueeze(0), max_abs_state)
@@ -359,11 +380,10 @@ def simulate(
             t_seg = t_iv[a : b + 1]
             try:
                 if solver == "fast":
-                    buf = None
-                    if record != "full":  # one output buffer for all segments: _record copies what it keeps
-                        if buffer is None or buffer.shape[0] < len(t_seg):
-                            buffer = output_buffer(len(t_seg), y, uses_batch_last(field.field, y.shape))
-                        buf = buffer[: len(t_seg)]
+                    # one output buffer for all segments: _record copies what it keeps
+                    if buffer is None or buffer.shape[0] < len(t_seg):
+                        buffer = output_buffer(len(t_seg), y, uses_batch_last(field.field, y.shape))
+                    buf = buffer[: len(t_seg)]
                     budget = None if field.budget is None else field.budget - field.calls
                     sol = dopri5(field.field, y, t_seg, rtol=rtol, atol=atol, first_step=carry or options.get("first_step"),
                                  compile=compile, out=buf, max_nfe=budget)
@@ -388,7 +408,7 @@ def simulate(
                 i, comp, bidx, value = bad
                 keep = slice(0 if first else 1, i)
                 if i > (0 if first else 1):
-                    chunks.append(timed_record(t_seg[keep], Y[keep], iv, fields))
+                    timed_record(t_seg[keep], Y[keep], iv, fields)
                     times.append(t_seg[keep])
                     y = Y[i - 1].clone(memory_format=torch.contiguous_format)
                 counter_total += field.calls
@@ -398,7 +418,7 @@ def simulate(
                      f"max_abs_state={max_abs_state:g}) first at t = {float(t_seg[i]):g} s",
                      t_bad=float(t_seg[i]), component=name)
             keep = slice(0 if first else 1, None)
-            chunks.append(timed_record(t_seg[keep], Y[keep], iv, fields))
+            timed_record(t_seg[keep], Y[keep], iv, fields)
             times.append(t_seg[keep])
             first = False
             y = Y[-1].clone(memory_format=torch.contiguous_format)
@@ -406,7 +426,7 @@ def simulate(
                 progress(float(t_seg[-1]), t1)
         counter_total += field.calls
     r0 = time.perf_counter()
-    traj = _assemble(chunks, times, **meta, nfe=counter_total, final_state=y)  # joining the chunks is recording too
+    traj = _assemble(store, times, **meta, nfe=counter_total, final_state=y)
     traj.record_time_s = record_s + (time.perf_counter() - r0)
     traj.solve_time_s = time.perf_counter() - start
     return traj

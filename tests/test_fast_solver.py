@@ -132,6 +132,8 @@ def test_fast_solver_divergence_keeps_the_partial_trajectory():
     traj = info.value.trajectory
     assert traj is not None and not traj.complete
     assert float(traj.t[-1]) >= 0.3 - 1e-12 and torch.isfinite(traj.x).all()
+    # the signals are the rows recorded before the divergence, not the whole preallocated horizon
+    assert traj.x.shape[0] == traj.u.shape[0] == traj.e.shape[0] == len(traj.t) < 201
 
 
 def test_hot_path_uses_the_checked_sigma_prime(monkeypatch):

@@ -5,8 +5,11 @@ dopri5 steps with :func:`mann_torch.solvers.dopri5` (optionally compiled).
 
 The horizon is split at every abrupt-change time; each interval is integrated by its own
 solver call (``odeint``, or ``dopri5`` for ``solver="fast"``) with that interval's ``f`` map, so an adaptive solver never steps across a
-change unaware. Intervals are further cut into segments of at most ``max_segment`` seconds
-at output times (for progress reports and to keep what was solved when a segment fails).
+change unaware. torchdiffeq's intervals are further cut into segments of at most
+``max_segment`` seconds at output times (for progress reports and to keep what was solved
+when a segment fails); the fast solver solves each interval in one call and streams its
+output rows in chunks (at most ``max_segment`` seconds of them) to the recorder, so it needs
+no restarts and holds only a chunk of states at a time.
 Recorded signals are recomputed from the solution at the output times; nothing is logged
 inside the right-hand side.
 """
@@ -65,6 +68,19 @@ def output_times(t_start: float, t_end: float, dt_out: float, change_times, *, d
 # (time, batch element) pairs evaluated at once when recording (bounded temporaries; for the
 # batch-last recorder the fastest of 2048..16384 at B = 1024 and 4096, 1 and 2 threads)
 _RECORD_POINTS = 8192
+# bytes of output rows the fast solver holds at once (its chunk buffer; the recorder reads them while they are in cache)
+_CHUNK_BYTES = 64 * 2**20
+
+
+def _chunk_rows(y: Tensor, rows_per_segment: int | None) -> int:
+    """Output rows per chunk of the fast solver's stream for states like ``y`` ``(*batch, D)``: at
+    most ``_CHUNK_BYTES`` and ``rows_per_segment``, a multiple of the recorder's chunk where larger."""
+    row = max(1, y.numel() * y.element_size())
+    cap = max(1, _CHUNK_BYTES // row)
+    if rows_per_segment is not None:
+        cap = min(cap, rows_per_segment)
+    step = max(1, _RECORD_POINTS // max(1, y.numel() // max(y.shape[-1], 1)))
+    return cap if cap <= step else cap // step * step
 
 
 def _record(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str, store: "_SignalStore",
@@ -229,16 +245,17 @@ def simulate(
         torchdiffeq solver and tolerances; ``step_size`` is required for fixed-step methods
         (``"rk4"``, ``"euler"``, ...) and optional (a first step) for adaptive ones.
     max_segment:
-        Longest stretch (s) handed to one solver call; ``None``: one call per interval
-        between changes. torchdiffeq's adaptive solvers restart their step size at each
-        segment; the fast solver continues with the step size it reached (it restarts at
-        changes only).
+        Longest stretch (s) of output between progress reports; ``None``: one per interval
+        between changes. torchdiffeq solves each stretch in its own call (its adaptive
+        solvers restart their step size there); the fast solver solves each interval in one
+        call and hands its output rows to the recorder in chunks of at most this length (and
+        at most ``_CHUNK_BYTES`` of states), so its steps do not depend on it.
     record:
         ``"minimal"``, ``"default"`` or ``"full"`` (see :class:`Trajectory`).
     max_abs_state:
         A state entry above this magnitude counts as diverged.
     progress:
-        Called as ``progress(t_reached, t_end)`` after each segment.
+        Called as ``progress(t_reached, t_end)`` after each segment (torchdiffeq) or chunk (fast solver).
     max_nfe:
         Budget of right-hand-side evaluations for the whole solve (a 30 s paper scenario needs
         ~5,000); past it the solve stops with a :class:`SimulationError` instead of crawling
@@ -353,8 +370,39 @@ def simulate(
         fail(f"the initial state is not finite or exceeds max_abs_state={max_abs_state:g} at {loop.component_name(bad[1])}",
              t_bad=t0, component=loop.component_name(bad[1]))
 
+    def consume(t_rows: Tensor, Y: Tensor, peak, lo: int, iv, fields):
+        """Record the rows ``lo ..`` of ``Y`` (states at ``t_rows``) before the first bad one and
+        move ``y`` to the last good row; return the divergence (``_first_bad``) or ``None``."""
+        nonlocal y
+        bad = _first_bad(Y, max_abs_state, peak)
+        n_ok = len(t_rows) if bad is None else bad[0]
+        if n_ok > lo:
+            timed_record(t_rows[lo:n_ok], Y[lo:n_ok], iv, fields)
+            times.append(t_rows[lo:n_ok])
+        if n_ok > 0:
+            y = Y[n_ok - 1].clone(memory_format=torch.contiguous_format)
+        if bad is None and progress is not None:
+            progress(float(t_rows[-1]), t1)
+        return bad
+
+    def diverged(bad, t_rows: Tensor):
+        i, comp, bidx, value = bad
+        name = loop.component_name(comp)
+        where = f" of batch element {bidx}" if bidx else ""
+        fail(f"the state diverged: {name}{where} is {value:g} (non-finite or above "
+             f"max_abs_state={max_abs_state:g}) first at t = {float(t_rows[i]):g} s",
+             t_bad=float(t_rows[i]), component=name)
+
+    def solver_failed(exc: Exception, t_a: float, t_b: float):
+        if isinstance(exc, BudgetExceeded):
+            fail(f"the solve needed more than max_nfe={max_nfe} right-hand-side evaluations; it stopped in "
+                 f"[{t_a:g}, {t_b:g}] s (stiff or runaway?)", t_interval=(t_a, t_b))
+        fail(f"the solver failed in [{t_a:g}, {t_b:g}] s ({type(exc).__name__}: {exc}); "
+             f"the state was finite at t = {t_a:g}", t_interval=(t_a, t_b))
+
     first = True
     buffer = None
+    rows_per_segment = None if max_segment is None else max(1, int(math.floor(max_segment / dt_out + 1e-9)))
     for iv in intervals:
         mask = (t_all >= iv.t_start) & (t_all <= iv.t_end)
         t_iv = t_all[mask]
@@ -366,7 +414,38 @@ def simulate(
             meta["solver"]["layout"] = "batch-last"
         fields = {} if stacked else None  # record with the stacked field too (batch-last over (time, batch) columns)
         field = _CountingField(impl, None if max_nfe is None else max_nfe - counter_total)
-        # segment boundaries at output times, at most max_segment apart
+        lo0 = 0 if first else 1  # an interval's first row is the last one of the one before
+        first = False
+        if solver == "fast":
+            # one solve per interval, its output streamed in chunks of rows into one reused buffer
+            C = min(_chunk_rows(y, rows_per_segment), len(t_iv))
+            if buffer is None or buffer.shape[0] < C:
+                buffer = output_buffer(C, y, uses_batch_last(field.field, y.shape))
+            stop = []
+
+            def emit(j: int, rows: Tensor, peak: Tensor) -> bool:
+                t_rows = t_iv[j : j + len(rows)]
+                bad = consume(t_rows, rows, peak, lo0 if j == 0 else 0, iv, fields)
+                if bad is not None:
+                    stop.append((bad, t_rows))
+                return bad is not None
+
+            t_done = float(t_iv[0])
+            try:
+                sol = dopri5(field.field, y, t_iv, rtol=rtol, atol=atol, first_step=options.get("first_step"),
+                             compile=compile, out=buffer[:C], max_nfe=field.budget, emit=emit, chunk=C)
+            except Exception as exc:  # noqa: BLE001 - reported as a SimulationError with the partial result
+                field.calls += exc.nfe if isinstance(exc, BudgetExceeded) else 0  # the evaluations of the interrupted solve
+                counter_total += field.calls
+                t_done = float(times[-1][-1]) if times else t_done
+                solver_failed(exc, t_done, float(t_iv[-1]))
+            field.calls += sol.nfe
+            if stop:
+                counter_total += field.calls
+                diverged(*stop[0])
+            counter_total += field.calls
+            continue
+        # torchdiffeq: segment boundaries at output times, at most max_segment apart
         bounds = [0]
         if max_segment is not None:
             tv = t_iv.tolist()
@@ -375,55 +454,17 @@ def simulate(
                     bounds.append(j - 1 if j - 1 > bounds[-1] else j)
         if bounds[-1] != len(t_iv) - 1:
             bounds.append(len(t_iv) - 1)
-        carry = None  # the fast solver continues with its step size from one segment to the next
         for a, b in zip(bounds[:-1], bounds[1:]):
             t_seg = t_iv[a : b + 1]
             try:
-                if solver == "fast":
-                    # one output buffer for all segments: _record copies what it keeps
-                    if buffer is None or buffer.shape[0] < len(t_seg):
-                        buffer = output_buffer(len(t_seg), y, uses_batch_last(field.field, y.shape))
-                    buf = buffer[: len(t_seg)]
-                    budget = None if field.budget is None else field.budget - field.calls
-                    sol = dopri5(field.field, y, t_seg, rtol=rtol, atol=atol, first_step=carry or options.get("first_step"),
-                                 compile=compile, out=buf, max_nfe=budget)
-                    Y, peak = sol.y, sol.peak
-                    field.calls += sol.nfe
-                    carry = sol.next_step if math.isfinite(sol.next_step) else None
-                else:
-                    Y = odeint(field, y, t_seg, method=method, rtol=rtol, atol=atol, options=dict(options))
-                    peak = None
+                Y = odeint(field, y, t_seg, method=method, rtol=rtol, atol=atol, options=dict(options))
             except Exception as exc:  # noqa: BLE001 - reported as a SimulationError with the partial result
-                if solver == "fast" and isinstance(exc, BudgetExceeded):
-                    field.calls += exc.nfe  # the evaluations of the interrupted fast solve
                 counter_total += field.calls
-                if isinstance(exc, BudgetExceeded):
-                    fail(f"the solve needed more than max_nfe={max_nfe} right-hand-side evaluations; it stopped in "
-                         f"[{float(t_seg[0]):g}, {float(t_seg[-1]):g}] s (stiff or runaway?)",
-                         t_interval=(float(t_seg[0]), float(t_seg[-1])))
-                fail(f"the solver failed in [{float(t_seg[0]):g}, {float(t_seg[-1]):g}] s ({type(exc).__name__}: {exc}); "
-                     f"the state was finite at t = {float(t_seg[0]):g}", t_interval=(float(t_seg[0]), float(t_seg[-1])))
-            bad = _first_bad(Y, max_abs_state, peak)
+                solver_failed(exc, float(t_seg[0]), float(t_seg[-1]))
+            bad = consume(t_seg, Y, None, lo0 if a == 0 else 1, iv, fields)
             if bad is not None:
-                i, comp, bidx, value = bad
-                keep = slice(0 if first else 1, i)
-                if i > (0 if first else 1):
-                    timed_record(t_seg[keep], Y[keep], iv, fields)
-                    times.append(t_seg[keep])
-                    y = Y[i - 1].clone(memory_format=torch.contiguous_format)
                 counter_total += field.calls
-                name = loop.component_name(comp)
-                where = f" of batch element {bidx}" if bidx else ""
-                fail(f"the state diverged: {name}{where} is {value:g} (non-finite or above "
-                     f"max_abs_state={max_abs_state:g}) first at t = {float(t_seg[i]):g} s",
-                     t_bad=float(t_seg[i]), component=name)
-            keep = slice(0 if first else 1, None)
-            timed_record(t_seg[keep], Y[keep], iv, fields)
-            times.append(t_seg[keep])
-            first = False
-            y = Y[-1].clone(memory_format=torch.contiguous_format)
-            if progress is not None:
-                progress(float(t_seg[-1]), t1)
+                diverged(bad, t_seg)
         counter_total += field.calls
     r0 = time.perf_counter()
     traj = _assemble(store, times, **meta, nfe=counter_total, final_state=y)

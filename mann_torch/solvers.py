@@ -121,6 +121,10 @@ class Solution:
         without another pass over ``y``.
     next_step: the step size the controller proposed after the last step (a solve that
         continues from ``y[-1]`` may start with it as ``first_step``).
+    stopped: ``True`` if ``emit`` asked the solve to stop (:func:`dopri5`).
+
+    With ``emit``, ``y`` and ``peak`` are those of the last chunk handed to it (``y[-1]``: the
+    state at the last output time reached), views of the chunk buffer.
     """
 
     y: Tensor
@@ -129,6 +133,7 @@ class Solution:
     n_rejected: int
     peak: Tensor
     next_step: float = math.nan
+    stopped: bool = False
 
 
 class _Tables:
@@ -282,6 +287,8 @@ def dopri5(
     max_steps: int = 2**31 - 1,
     max_nfe: int | None = None,
     out: Tensor | None = None,
+    emit: Callable[[int, Tensor, Tensor], bool | None] | None = None,
+    chunk: int = 16,
 ) -> Solution:
     r"""Solve :math:`y' = f(t, y)` with Dormand--Prince 5(4) and return ``y`` at the times ``t``.
 
@@ -315,6 +322,16 @@ def dopri5(
         Optional buffer ``(T, *batch, D)`` for the result (reused across calls by
         :func:`~mann_torch.simulate`, so big batches do not page-fault fresh memory), laid
         out as :func:`output_buffer` ``(T, y0, uses_batch_last(func, y0.shape))`` makes it.
+        With ``emit``: ``(chunk, *batch, D)``, laid out the same way.
+    emit:
+        Stream the output instead of keeping it: the rows go into a buffer of ``chunk``
+        output times, and each time it is full (and at the end) the solver calls
+        ``emit(j, rows, peak)`` -- ``rows`` ``(k, *batch, D)`` the states at ``t[j : j + k]``,
+        ``peak`` ``(k,)`` their peaks, both valid only during the call (the buffer is reused).
+        A true return value stops the solve (``Solution.stopped``). The steps are those of
+        a solve that keeps every row: memory is bounded by ``chunk`` rows, not by ``T``.
+    chunk:
+        Output times per chunk with ``emit`` (at least 1).
 
     Returns
     -------
@@ -336,22 +353,35 @@ def dopri5(
     ts = np.asarray(t.detach().reshape(-1).cpu().numpy(), dtype=np.float64)
     if ts.size < 1 or np.any(np.diff(ts) <= 0):
         raise ValueError(f"dopri5: expected strictly increasing output times, got {ts[:5]}...")
-    want = (len(ts),) + tuple(y0.shape)
+    if emit is not None and not (isinstance(chunk, int) and chunk >= 1):
+        raise ValueError(f"dopri5: chunk must be an int >= 1, got {chunk!r}")
+    C = len(ts) if emit is None else min(chunk, len(ts))  # output rows held at once
+    want = (C,) + tuple(y0.shape)
     batch_last = uses_batch_last(func, y0.shape)
     layout = "batch-last (see output_buffer)" if batch_last else "contiguous"
     if out is None:
-        out = output_buffer(len(ts), y0, batch_last)
+        out = output_buffer(C, y0, batch_last)
     elif (tuple(out.shape) != want or out.dtype != y0.dtype or out.device != y0.device
           or not (out.movedim(-1, 1) if batch_last else out).is_contiguous()):
         raise ValueError(f"dopri5: out must be a {layout} {y0.dtype} tensor of shape {want} on {y0.device}, "
                          f"got {out.dtype} {tuple(out.shape)} on {out.device}")
-    rows = (out.movedim(-1, 1) if batch_last else out).reshape(len(ts), -1)  # a view: row i is y(t_i) in the solver's layout
-    peak = y0.new_empty(len(ts))
+    rows = (out.movedim(-1, 1) if batch_last else out).reshape(C, -1)  # a view: row i is y(t_i) in the solver's layout
+    peak = y0.new_empty(C)
+    sink = None
+    if emit is not None:
+        last = [C]
+
+        def sink(j: int, k: int) -> bool:
+            last[0] = k
+            return bool(emit(j, out[:k], peak[:k]))
+
     with torch.inference_mode():
         sol = _solve(func, y0, ts, float(rtol), float(atol), first_step, bool(compile), int(max_steps), rows, peak,
-                     batch_last, math.inf if max_nfe is None else int(max_nfe))
-    nfe, n_acc, n_rej, next_step = sol
-    return Solution(out, nfe, n_acc, n_rej, peak, next_step)
+                     batch_last, math.inf if max_nfe is None else int(max_nfe), sink)
+    nfe, n_acc, n_rej, next_step, stopped = sol
+    if emit is not None:
+        out, peak = out[: last[0]], peak[: last[0]]
+    return Solution(out, nfe, n_acc, n_rej, peak, next_step, stopped)
 
 
 def uses_batch_last(func, shape) -> bool:
@@ -387,9 +417,14 @@ def _peaks(rows: Tensor, into: Tensor | None = None) -> Tensor:
 
 
 def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_step, compile: bool, max_steps: int,
-           out: Tensor, peak: Tensor, batch_last: bool, max_nfe: float):
-    """Fill ``out`` ``(T, n)`` (rows in the solver's layout) and ``peak`` ``(T,)``; return
-    ``(nfe, accepted, rejected, next_step)``."""
+           out: Tensor, peak: Tensor, batch_last: bool, max_nfe: float, sink=None):
+    """Fill ``out`` ``(C, n)`` (rows in the solver's layout) and ``peak`` ``(C,)``; return
+    ``(nfe, accepted, rejected, next_step, stopped)``.
+
+    Without ``sink``, ``C = T``: row ``i`` is output time ``i``. With it, ``out`` holds ``C``
+    consecutive output times at a time, from ``base``; when it is full (and at the end)
+    ``sink(base, k)`` is called with the ``k`` rows filled, and a true result stops the solve.
+    """
 
     def spend(k: int, t_at: float) -> None:
         """Raise :class:`BudgetExceeded` unless ``k`` more evaluations fit in ``max_nfe``."""
@@ -422,6 +457,23 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
     else:
         y = y0.reshape(-1).clone()
     out[0] = y
+    C = out.shape[0]
+    base = 0  # the output time of row 0 of out
+
+    in_sink = False
+
+    def flush(upto: int) -> bool:
+        """Hand rows ``base .. upto - 1`` to the sink; ``True``: stop."""
+        nonlocal base, in_sink
+        k = upto - base
+        if not rowwise:
+            _peaks(out[:k], peak[:k])
+        in_sink = True
+        stop = sink(base, k)
+        in_sink = False
+        base = upto
+        return stop
+
     if compile:
         step, crhs = _compiled("step"), _compiled("rhs")
         rhs = lambda tt, yy: crhs(func, tt, yy.view(shape)).reshape(-1)  # noqa: E731
@@ -441,8 +493,12 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
         nfe += 1
     else:
         dt = float(first_step)
+    if sink is not None and C == 1 and flush(1):  # a one-row chunk is full with y0
+        return nfe, 0, 0, dt, T > 1
     if T == 1:
-        return nfe, 0, 0, dt
+        if sink is not None and base == 0:
+            flush(1)
+        return nfe, 0, 0, dt, False
     if not compile:
         K = y0.new_empty((7, n))
         Kt = [None] + [K[:i].t() for i in range(1, 6)]
@@ -458,54 +514,68 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
     j, accepted, rejected = 1, 0, 0
     f0_from_step = guarded = False
     with contextlib.ExitStack() as stack:
-        while j < T:
-            if accepted + rejected >= max_steps:
-                raise RuntimeError(f"dopri5: max_steps={max_steps} exceeded at t = {t0:g}")
-            if not (t0 + dt > t0):
-                raise RuntimeError(f"dopri5: step size underflow (dt = {dt:g}) at t = {t0:g}")
-            spend(6, t0)
-            if compile:
-                y1, K, ratio_t = step(func, time(t0), time(dt), y.view(shape), f0.view(shape), rtol, atol)
-                y1, K = y1.view(-1), K.view(7, -1)
-                ratio = float(ratio_t)
-                if f0_from_step and not guarded:
-                    # The calls so far ran the compiled graph's full guards, with f0 both from the
-                    # right-hand side and from the last step's K (their strides may differ); the
-                    # rest of this loop calls it with the same function, shapes, strides, dtypes and
-                    # tolerances, so only the guards that tell cache entries apart are needed.
-                    stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
-                    guarded = True
-            else:
-                dest = pairs[1 - cur]
-                err = _step_eager(func, t0, dt, y, K, Kt, rows, tab, time, stage_shape, dest, writes_out, fixed_time)
-                y1 = dest[0]
-                ratio = _error_ratio_eager(a0, y1, err, dt, rtol, atol, tab, a1)
-            nfe += 6
-            if math.isnan(ratio):
-                raise RuntimeError(f"dopri5: non-finite error estimate in the step from t = {t0:g} (dt = {dt:g})")
-            t1 = t0 + dt
-            if ratio <= 1.0:
-                accepted += 1
-                j1 = bisect.bisect_right(t_list, t1, j, T)  # the output times in (t0, t1]
-                if j1 > j:
-                    h = t1 - t0  # torchdiffeq's normalisation (t1 - t0 may differ from dt by an ulp)
-                    X = [(x, x * x, x * x * x, x * x * x * x) for x in ((tv - t0) / h for tv in t_list[j:j1])]
-                    P = torch.from_numpy(np.array(X) @ Q).to(dtype=dtype, device=device)
-                    torch.addmm(y, P, K, alpha=dt, out=out[j:j1])
-                    if rowwise:
-                        _peaks(out[j:j1], peak[j:j1])
-                    j = j1
-                y = y1
+        try:
+            while j < T:
+                if accepted + rejected >= max_steps:
+                    raise RuntimeError(f"dopri5: max_steps={max_steps} exceeded at t = {t0:g}")
+                if not (t0 + dt > t0):
+                    raise RuntimeError(f"dopri5: step size underflow (dt = {dt:g}) at t = {t0:g}")
+                spend(6, t0)
                 if compile:
-                    f0, f0_from_step = K[6], True
+                    y1, K, ratio_t = step(func, time(t0), time(dt), y.view(shape), f0.view(shape), rtol, atol)
+                    y1, K = y1.view(-1), K.view(7, -1)
+                    ratio = float(ratio_t)
+                    if f0_from_step and not guarded:
+                        # The calls so far ran the compiled graph's full guards, with f0 both from the
+                        # right-hand side and from the last step's K (their strides may differ); the
+                        # rest of this loop calls it with the same function, shapes, strides, dtypes and
+                        # tolerances, so only the guards that tell cache entries apart are needed.
+                        stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
+                        guarded = True
                 else:
-                    K[0].copy_(K[6])
-                    a0, a1 = a1, a0
-                    cur = 1 - cur
-                t0 = t1
-            else:
-                rejected += 1
-            dt = _next_step(dt, ratio)
-    if not rowwise:
-        _peaks(out, peak)
-    return nfe, accepted, rejected, dt
+                    dest = pairs[1 - cur]
+                    err = _step_eager(func, t0, dt, y, K, Kt, rows, tab, time, stage_shape, dest, writes_out, fixed_time)
+                    y1 = dest[0]
+                    ratio = _error_ratio_eager(a0, y1, err, dt, rtol, atol, tab, a1)
+                nfe += 6
+                if math.isnan(ratio):
+                    raise RuntimeError(f"dopri5: non-finite error estimate in the step from t = {t0:g} (dt = {dt:g})")
+                t1 = t0 + dt
+                if ratio <= 1.0:
+                    accepted += 1
+                    j1 = bisect.bisect_right(t_list, t1, j, T)  # the output times in (t0, t1]
+                    if j1 > j:
+                        h = t1 - t0  # torchdiffeq's normalisation (t1 - t0 may differ from dt by an ulp)
+                        X = [(x, x * x, x * x * x, x * x * x * x) for x in ((tv - t0) / h for tv in t_list[j:j1])]
+                        P = torch.from_numpy(np.array(X) @ Q).to(dtype=dtype, device=device)
+                        done = 0
+                        while j < j1:  # in pieces that fit the rows left in out
+                            pos = j - base
+                            take = min(j1 - j, C - pos)
+                            torch.addmm(y, P[done : done + take], K, alpha=dt, out=out[pos : pos + take])
+                            if rowwise:
+                                _peaks(out[pos : pos + take], peak[pos : pos + take])
+                            j, done = j + take, done + take
+                            if sink is not None and j - base == C and flush(j):
+                                return nfe, accepted + 1, rejected, _next_step(dt, ratio), True
+                    y = y1
+                    if compile:
+                        f0, f0_from_step = K[6], True
+                    else:
+                        K[0].copy_(K[6])
+                        a0, a1 = a1, a0
+                        cur = 1 - cur
+                    t0 = t1
+                else:
+                    rejected += 1
+                dt = _next_step(dt, ratio)
+        except RuntimeError:  # BudgetExceeded included: the rows solved so far still reach the sink
+            if sink is not None and not in_sink and j > base:
+                flush(j)
+            raise
+    if sink is None:
+        if not rowwise:
+            _peaks(out, peak)
+    elif j > base:
+        flush(j)
+    return nfe, accepted, rejected, dt, False

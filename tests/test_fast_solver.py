@@ -75,14 +75,15 @@ def test_dopri5_linear_system_closed_form():
 
 
 def test_simulate_fast_reproduces_torchdiffeq_scenario1():
-    """The whole 30 s paper scenario 1 (segments, three changes): fast solver vs torchdiffeq.
+    """The whole 30 s paper scenario 1 (three changes): fast solver vs torchdiffeq.
 
     Over 30 s with three abrupt changes, rounding differences (stages summed in another
     order, the stacked right-hand side) change the step sequence, and the two solutions
     differ by about their own global error. So: e_1 agrees to SCENARIO_TOL, and both paths
     are as close to a tight-tolerance solve (rtol 1e-12) as each other, within X_TOL.
     """
-    ref = mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, 30.0), record="minimal")
+    # the fast solver streams each interval without restarts; torchdiffeq does the same with max_segment=None
+    ref = mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, 30.0), record="minimal", max_segment=None)
     fast = mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, 30.0), record="minimal", solver="fast")
     tight = mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, 30.0), record="minimal", solver="fast",
                         rtol=1e-12, atol=1e-14)
@@ -293,3 +294,54 @@ def test_dopri5_evaluation_budget():
             dopri5(f, y0, t, rtol=1e-10, atol=1e-12, max_nfe=budget)
         assert info.value.nfe == len(calls) <= budget and budget - 6 <= info.value.nfe
     assert dopri5(f, y0, t, rtol=1e-10, atol=1e-12, max_nfe=full.nfe).nfe == full.nfe
+
+
+@pytest.mark.parametrize("batch, chunk", [((), 1), ((), 4), ((40,), 3), ((40,), 64)])
+def test_dopri5_streams_the_rows_of_a_full_solve(batch, chunk):
+    """With emit, the chunks are the rows of the solve that keeps them all (same steps), in order,
+    with their peaks; the batch-last layout (B = 40 with a batch_last field) included."""
+    A = torch.tensor([[0.0, 1.0, 0.0], [-4.0, -0.3, 0.5], [0.1, 0.0, -1.0]])
+
+    class Field:
+        def __call__(self, t, y):
+            return y @ A.T + torch.sin(t)
+
+        def batch_last(self, t, yT, out=None):  # (D, B) columns
+            return torch.add(A @ yT, torch.sin(t), out=out)
+
+    y0 = torch.randn(batch + (3,), generator=torch.Generator().manual_seed(0))
+    t = torch.linspace(0.0, 3.0, 23)
+    full = dopri5(Field(), y0, t, rtol=1e-9, atol=1e-11)
+    got, starts = [], []
+
+    def emit(j, rows, peak):
+        assert rows.shape[1:] == y0.shape and len(rows) == len(peak) <= chunk
+        starts.append(j)
+        got.append(rows.clone())
+        assert torch.equal(peak, rows.reshape(len(rows), -1).abs().amax(1))
+
+    sol = dopri5(Field(), y0, t, rtol=1e-9, atol=1e-11, emit=emit, chunk=chunk)
+    Y = torch.cat(got)
+    assert starts == list(range(0, len(t), chunk)) and len(Y) == len(t)
+    assert (sol.nfe, sol.n_accepted, sol.n_rejected) == (full.nfe, full.n_accepted, full.n_rejected)
+    assert (Y - full.y).abs().max() <= 1e-13 * full.y.abs().max()
+    assert torch.equal(sol.y[-1], got[-1][-1]) and not sol.stopped
+
+
+def test_dopri5_emit_stops_and_flushes_before_a_failure():
+    from mann_torch.solvers import BudgetExceeded
+
+    f = lambda t, y: -y  # noqa: E731
+    y0, t = torch.ones(2), torch.linspace(0.0, 10.0, 101)
+    seen = []
+    sol = dopri5(f, y0, t, emit=lambda j, rows, peak: seen.append(j) or j >= 20, chunk=10)
+    assert sol.stopped and seen == [0, 10, 20] and sol.nfe < dopri5(f, y0, t).nfe
+    # a budget that runs out mid-solve: the rows solved before it still reach emit
+    seen.clear()
+    with pytest.raises(BudgetExceeded):
+        dopri5(f, y0, t, max_nfe=30, emit=lambda j, rows, peak: seen.append((j, len(rows))), chunk=10)
+    assert seen == [(0, 5)]  # half a chunk: handed over when the budget ran out, not lost
+    with pytest.raises(ValueError, match="chunk"):
+        dopri5(f, y0, t, emit=lambda *a: None, chunk=0)
+    with pytest.raises(ValueError, match="out must be"):  # with emit, out holds chunk rows
+        dopri5(f, y0, t, emit=lambda *a: None, chunk=10, out=torch.empty(101, 2))

@@ -30,8 +30,9 @@ Big batches are a different regime: each kernel then works on long vectors and t
 memory traffic, and the stacked form's zero padding (step 1's ``V_hat`` is padded from
 4 x 6 to 37 x 6 for the paper's example) and batch-first rows of length N = 6 waste it.
 :meth:`StackedField.batch_last` evaluates the ``(D, B)`` transpose of the state instead --
-plants innermost, each step's weights as row slices, the steps one after another as in the
-reference -- and :func:`~mann_torch.solvers.dopri5` solves batches of 32 and more in that
+plants innermost, each step's weights as row slices, no padding: per step only ``x_e`` and
+``V^T x_e`` (their sizes differ), the rest of the networks and the laws on ``(n, N, B)`` tensors
+for all steps at once, the recursion step by step -- and :func:`~mann_torch.solvers.dopri5` solves batches of 32 and more in that
 layout (measured crossover on the benchmark machine); :func:`record_signals` records in it.
 
 The formulas are those of :mod:`mann_torch.network` and :mod:`mann_torch.memory` (``sigma'``
@@ -139,18 +140,44 @@ class StackedField:
         # (floats, or (1, B) rows: its kernels run over whole rows of plants, so the wrapping of a
         # Python float is negligible there)
         z0, mu0 = n, n + ctrl.n_Z
+        self._init_batch_last(ctrl, steps, z0, mu0)
         self._steps_T = []
         for k, st in enumerate(steps, start=1):
             a, bV, c = ctrl._z_slices[k - 1]
-            m0, m1 = ctrl._mu_slices[k - 1]
             decay = not _is_zero(st.kappa)
             self._steps_T.append(_StepT(
-                W=(z0 + a, z0 + bV), V=(z0 + bV, z0 + c), mu=(mu0 + m0, mu0 + m1), m=st.m, z_end=a,
-                C_w=self._row_T(st.C_w), C_v=self._row_T(st.C_v), c_w=self._row_T(st.c_w),
+                W=(z0 + a, z0 + bV), V=(z0 + bV, z0 + c), m=st.m, z_end=a,
                 kappa_W=self._row_T(st.C_w * st.kappa, True) if decay else None,
                 kappa_V=self._row_T(st.C_v * st.kappa, True) if decay else None))
 
     # -- construction helpers ----------------------------------------------------------
+    def _init_batch_last(self, ctrl, steps, z0: int, mu0: int) -> None:
+        """Row maps and stacked constants of the batch-last layout, whose networks run on
+        ``(n, N, *cols)`` tensors for all steps at once."""
+        n, N, n_s = self.n, self.N, self.n_s
+        w_starts = [z0 + ctrl._z_slices[k][0] for k in range(n)]
+        gaps = {b - a for a, b in zip(w_starts, w_starts[1:])}
+        # the steps' W_hat rows evenly spaced (always for n <= 2): strided views, else gathered copies
+        self._W_gap = (gaps.pop() if gaps else 0) if len(gaps) <= 1 else None
+        self._W_start = w_starts[0]
+        kw = dict(dtype=torch.long, device=self._gather.device)
+        self._W_index = torch.tensor([w + i for w in w_starts for i in range(N)], **kw)
+        self._Wb_index = torch.tensor([w + N for w in w_starts], **kw)
+        if self.memory == "dynamic":
+            starts = [mu0 + ctrl._mu_slices[k][0] for k in range(n)]
+            if starts != [mu0 + k * N * n_s for k in range(n)]:
+                raise AssertionError(f"StackedField: memories at {starts}, expected consecutive blocks of {N * n_s}")
+        self._mu0 = mu0
+        self._C_w_T = self._stack_T([st.C_w for st in steps])
+        self._C_v_T = self._stack_T([st.C_v for st in steps])
+        self._c_w_T = self._stack_T([st.c_w for st in steps])
+
+    def _stack_T(self, values: list[Tensor]):
+        """Per-step constants ``(*cb,)`` as one float (all steps, all plants one number) or ``(n, 1, B)`` rows."""
+        if all(v.dim() == 0 for v in values) and len({float(v) for v in values}) == 1:
+            return float(values[0])
+        return torch.stack([v.expand(self.b).reshape(1, self.B) for v in values]).clone()
+
     def _build_indices(self, ctrl, steps, D: int, device) -> None:
         n, N, n_s, P = self.n, self.N, self.n_s, self.P
         one, zero = D + n + 1, D + n + 2  # positions in the gather source [state | y_d | 1 | 0]
@@ -323,12 +350,14 @@ class StackedField:
         ``out``: a ``(D, B)`` tensor to write the result into (not aliasing ``state_T``);
         default a new one.
 
-        ``state_T[:, i]`` is batch element ``i`` (row-major over the batch shape). The steps
-        go one after another, as in the reference, but every tensor is ``(., B)`` with the
-        plants innermost: each step's weights are row slices (views) of the state, each
-        kernel runs over long contiguous rows (vectorised over plants), there is no padding,
-        and each law writes straight into its rows of the result (``out`` or a new tensor). The plant and the
-        recursion see batch-first *views* ``(*batch, n)``. The layout for big batches.
+        ``state_T[:, i]`` is batch element ``i`` (row-major over the batch shape). Every tensor
+        is ``(., B)`` with the plants innermost: each step's weights are row slices (views) of
+        the state, each kernel runs over long contiguous rows (vectorised over plants), there
+        is no padding, the steps' networks and laws run together on ``(n, N, B)`` tensors
+        (strided views of the state and of the result where the steps' rows are evenly
+        spaced, as for n <= 2; gathered copies otherwise), and each law writes straight into its
+        rows of the result (``out`` or a new tensor). The plant and the recursion see
+        batch-first *views* ``(*batch, n)``. The layout for big batches.
         """
         return self._columns(t, state_T, out, None)
 
@@ -336,7 +365,10 @@ class StackedField:
         """:meth:`batch_last`; with ``rec`` (a dict of lists) the recorded signals instead of the laws.
 
         ``state_T`` is ``(D, *cols)`` with ``prod(cols) = B`` (the solver's ``(D, B)``, or the
-        recorder's ``(D, T, *batch)`` view of the output rows).
+        recorder's ``(D, T, *batch)`` view of the output rows). Three passes: the networks of
+        all steps (per step only ``x_e`` and ``V^T x_e``, the rest on ``(n, N, *cols)`` tensors
+        for all steps at once: fewer, longer kernels), the recursion step by step, and the laws
+        (again for all steps at once, except ``V``'s, whose sizes differ).
         """
         n, N, n_s, B, b = self.n, self.N, self.n_s, self.B, self.b
         cols = tuple(state_T.shape[1:])
@@ -353,85 +385,131 @@ class StackedField:
         if rec is None:
             out = torch.empty_like(state_T) if out is None else out
         one_slot = self.memory == "dynamic" and n_s == 1
-        e_prev = None
+        bc = (n, 1) + cols  # a stacked constant's or e's shape against (n, N, *cols)
+
+        # 1. networks (eqs. nnoutput, memoryread): V^T x_e and x_e^T x_e step by step, into (n, ...)
+        s, xx = state_T.new_empty((n, N) + cols), state_T.new_empty((n,) + cols)
+        x_cols, V_sq = [], []
         for k, st in enumerate(self._steps_T):
-            (w0, w1), (v0, v1), (u0, u1) = st.W, st.V, st.mu
-            Wn, Wb = state_T[w0 : w1 - 1], state_T[w1 - 1]
+            v0, v1 = st.V
             V = state_T[v0:v1].view((st.m + 1, N) + cols)
             # x_e = [x_1..x_k, y_d..y_d^(k), Z_1..Z_{k-1}, 1] (eq. xk1d), (m+1, *cols)
             parts = [state_T[: k + 1], tail[: k + 2], state_T[n : n + st.z_end], ones]
-            if rec is None:  # V^T x_e (N, *cols) and x_e^T x_e, in blocks of rows
+            if rec is None:  # in blocks of rows
                 x_e = torch.cat(parts)
-                x_col = x_e.unsqueeze(1)
-                s, xx = _row_sums((x_col, V), (x_e, x_e))
+                x_cols.append(x_e.unsqueeze(1))
+                _row_sums((x_cols[-1], V), (x_e, x_e), out=(s[k], xx[k]))
             else:  # the recorder: and the squares of V for its norm, in the same pass over V
-                s, xx, V_sq = _input_sums([r for p in parts for r in p.unbind(0)], V.unbind(0))
-            q = torch.sigmoid(s)
-            d = _net.sigma_prime_diag(q)
-            z = None
-            if one_slot:
-                # one slot: z = softmax of a single logit = 1 exactly, M_r = mu (eq. memoryread)
-                M = M_r = state_T[u0:u1]
-                hidden = q + M_r
-            elif self.memory == "dynamic":
-                M = state_T[u0:u1].view((N, n_s) + cols)
-                z = torch.softmax((q.unsqueeze(1) * M).sum(0), dim=0)  # (n_s, *cols)
-                M_r = (M * z).sum(1)
-                hidden = q + M_r
-            elif self.memory == "static":
-                M_r = q * (st.c_w if isinstance(st.c_w, float) else st.c_w.view((1,) + cols))  # a (1, B) row: (1, *cols)
-                hidden = q + M_r
-            else:
-                M_r, hidden = None, q
-            h = ((Wn * hidden).sum(0) + Wb).view(b)  # (eq. nnoutput)
-            Wd = Wn * d
-            ds = d * s
-            gain = (xx * (Wd * Wd).sum(0) + (ds * ds).sum(0)).view(b)
+                V_sq.append(_input_sums([r for p in parts for r in p.unbind(0)], V.unbind(0), out=(s[k], xx[k])))
+        q = torch.sigmoid(s)
+        d = _net.sigma_prime_diag(q)
+        W, Wb = self._W_rows(state_T, cols)
+        z = None
+        if one_slot:
+            # one slot: z = softmax of a single logit = 1 exactly, M_r = mu (eq. memoryread)
+            M = M_r = state_T[self._mu0 : self._mu0 + n * N].view((n, N) + cols)
+            hidden = q + M_r
+        elif self.memory == "dynamic":
+            M = state_T[self._mu0 : self._mu0 + n * N * n_s].view((n, N, n_s) + cols)
+            z = torch.softmax((q.unsqueeze(2) * M).sum(1), dim=1)  # (n, n_s, *cols)
+            M_r = (M * z.unsqueeze(1)).sum(2)
+            hidden = q + M_r
+        elif self.memory == "static":
+            M_r = q * self._const(self._c_w_T, bc)
+            hidden = q + M_r
+        else:
+            M_r, hidden = None, q
+        h = (W * hidden).sum(1) + Wb  # (n, *cols) (eq. nnoutput)
+        Wd = W * d
+        ds = d * s
+        gain = xx * (Wd * Wd).sum(1) + (ds * ds).sum(1)  # ||x_e W^T sigma'||_F^2 + ||sigma' V^T x_e||^2
+        norms = self.k_z is not None or rec is not None
+        if norms:  # the weight and memory norms, for the k_z term or the record
+            W_norm = torch.sqrt((W * W).sum(1) + Wb * Wb)
+            mu_norm = None
+            if self.memory == "dynamic":
+                mu_norm = torch.sqrt((M * M).sum(1) if one_slot else (M * M).sum((1, 2)))
 
-            # this step of the recursion (eqs. x2d, xk1d, u), on (*b,) tensors
+        # 2. the backstepping recursion (eqs. x2d, xk1d, u), on (*b,) tensors
+        es, e_prev = [], None
+        for k in range(n):
             e_k = xs[k] - x_kd
-            K_k = (self._theta(x, k + 1, e_k, x_kd) + gain + 1.0) * self.K
-            if self.k_z is not None or rec is not None:  # the weight and memory norms, for the k_z term or the record
-                W_norm = torch.sqrt((Wn * Wn).sum(0) + Wb * Wb).view(b)
-                mu_norm = _frobenius(M, 1 if one_slot else 2).view(b) if self.memory == "dynamic" else torch.zeros_like(h)
+            h_k = h[k].view(b)
+            K_k = (self._theta(x, k + 1, e_k, x_kd) + gain[k].view(b) + 1.0) * self.K
+            if norms:
+                W_norm_k = W_norm[k].view(b)
+                mu_norm_k = torch.zeros_like(h_k) if mu_norm is None else mu_norm[k].view(b)
             if self.k_z is not None:
-                K_k = K_k + self._k_z_plant * (W_norm * mu_norm)
-            v = torch.addcmul(h, K_k, e_k)
+                K_k = K_k + self._k_z_plant * (W_norm_k * mu_norm_k)
+            v = torch.addcmul(h_k, K_k, e_k)
             if e_prev is not None:
                 v = torch.addcmul(v, gs[k - 1], e_prev)
             if rec is not None:
-                if one_slot:
-                    z = torch.ones_like(h).unsqueeze(0)
-                for key, val in (("e", e_k), ("x_d", x_kd), ("K", K_k), ("h_hat", h), ("q", q), ("M_r", M_r), ("z", z),
-                                 ("W_hat_norm", W_norm), ("V_hat_norm", torch.sqrt(V_sq.sum(0)).view(b)), ("mu_norm", mu_norm)):
+                z_k = torch.ones_like(h_k).unsqueeze(0) if one_slot else (None if z is None else z[k])
+                for key, val in (("e", e_k), ("x_d", x_kd), ("K", K_k), ("h_hat", h_k), ("q", q[k]),
+                                 ("M_r", None if M_r is None else M_r[k]), ("z", z_k), ("W_hat_norm", W_norm_k),
+                                 ("V_hat_norm", torch.sqrt(V_sq[k].sum(0)).view(b)), ("mu_norm", mu_norm_k)):
                     rec[key].append(val)
             x_kd = (v / gs[k]).neg()
+            es.append(e_k)
             e_prev = e_k
-            if rec is not None:
-                continue
-
-            # this step's laws (eqs. nnupdate, memorywrite), written into their rows
-            e = e_k.reshape(1, B)
-            Ce = e * st.C_w
-            torch.mul(q - ds, Ce, out=out[w0 : w1 - 1])
-            out[w1 - 1] = Ce[0]
-            V_dot = out[v0:v1].view(st.m + 1, N, B)
-            w = (Wd * (e * st.C_v)).unsqueeze(0)
-            torch.mul(x_col, w, out=V_dot)
-            if st.kappa_W is not None:
-                out[w0:w1].sub_(state_T[w0:w1] * st.kappa_W)
-                V_dot.sub_(V * st.kappa_V)
-            if self.memory == "dynamic":
-                target = q * st.c_w + Wn * e  # c_w a + W_hat_{1:N} e
-                if one_slot:
-                    torch.sub(target, M, out=out[u0:u1])
-                else:
-                    torch.mul(target.unsqueeze(1) - M, z.unsqueeze(0), out=out[u0:u1].view(N, n_s, B))
         if rec is not None:
             rec["u"] = x_kd
             return rec
+
+        # 3. the laws (eqs. nnupdate, memorywrite), written into their rows of out
+        e = torch.stack(es).view(bc)
+        Ce = e * self._const(self._C_w_T, bc)
+        w = Wd * (e * self._const(self._C_v_T, bc))  # (n, N, *cols): x_e (W d)^T e C_v = x_e w^T
+        W_out = self._W_view(out, (n, N) + cols)
+        if W_out is not None:
+            torch.mul(q - ds, Ce, out=W_out)
+            self._W_view(out, (n,) + cols, bias=True).copy_(Ce.view((n,) + cols))
+        else:
+            W_dot = (q - ds) * Ce
+        for k, st in enumerate(self._steps_T):
+            (w0, w1), (v0, v1) = st.W, st.V
+            if W_out is None:
+                out[w0 : w1 - 1] = W_dot[k]
+                out[w1 - 1] = Ce[k, 0]
+            V_dot = out[v0:v1].view((st.m + 1, N) + cols)
+            torch.mul(x_cols[k], w[k].unsqueeze(0), out=V_dot)
+            if st.kappa_W is not None:
+                out[w0:w1].sub_(state_T[w0:w1] * st.kappa_W)
+                V_dot.sub_(state_T[v0:v1].view((st.m + 1, N) + cols) * st.kappa_V)
+        if self.memory == "dynamic":
+            target = torch.addcmul(q * self._const(self._c_w_T, bc), W, e)  # c_w a + W_hat_{1:N} e
+            if one_slot:
+                torch.sub(target, M, out=out[self._mu0 : self._mu0 + n * N].view((n, N) + cols))
+            else:
+                torch.mul(target.unsqueeze(2) - M, z.unsqueeze(1),
+                          out=out[self._mu0 : self._mu0 + n * N * n_s].view((n, N, n_s) + cols))
         out[:n] = self._xdot(x, x_kd, self.scale, self.offset, g_bar=g_bar).expand(b + (n,)).reshape(B, n).t()
         return out
+
+    @staticmethod
+    def _const(c, shape):
+        """A stacked constant (float, or ``(n, 1, B)`` rows) against ``(n, ., *cols)``."""
+        return c if isinstance(c, float) else c.view(shape)
+
+    def _W_view(self, X: Tensor, shape: tuple, bias: bool = False):
+        """The steps' ``W_hat_{1:N}`` rows (or, ``bias``, their ``w_b`` rows) of ``X`` ``(D, *cols)`` as one
+        strided view ``shape``, or ``None`` where the steps' rows are not evenly spaced."""
+        if self._W_gap is None:
+            return None
+        s0 = X.stride(0)
+        row_strides = (self._W_gap * s0,) if bias else (self._W_gap * s0, s0)
+        start = self._W_start + (self.N if bias else 0)
+        return X.as_strided(shape, row_strides + X.stride()[1:], X.storage_offset() + start * s0)
+
+    def _W_rows(self, state_T: Tensor, cols: tuple) -> tuple[Tensor, Tensor]:
+        """``W_hat_{1:N}`` ``(n, N, *cols)`` and ``w_b`` ``(n, *cols)`` of all steps (views where possible)."""
+        n, N = self.n, self.N
+        W = self._W_view(state_T, (n, N) + cols)
+        if W is not None:
+            return W, self._W_view(state_T, (n,) + cols, bias=True)
+        W = state_T.index_select(0, self._W_index).view((n, N) + cols)
+        return W, state_T.index_select(0, self._Wb_index).view((n,) + cols)
 
 
 _SIGNALS = ("e", "x_d", "K", "h_hat", "q", "M_r", "z", "W_hat_norm", "V_hat_norm", "mu_norm")
@@ -469,20 +547,10 @@ class _StepT(NamedTuple):
 
     W: tuple
     V: tuple
-    mu: tuple
     m: int
     z_end: int
-    C_w: object
-    C_v: object
-    c_w: object
     kappa_W: object
     kappa_V: object
-
-
-def _frobenius(A: Tensor, lead: int = 2) -> Tensor:
-    """The norm over the ``lead`` leading dims of each column: ``(r, c, *cols)`` (2) or ``(r, *cols)`` (1) -> ``cols``."""
-    (sq,) = _row_sums((A, A))
-    return torch.sqrt(sq.sum(0) if lead == 2 else sq)
 
 
 _GRAIN = 32768  # entries from which an ATen elementwise kernel is split across threads (at::internal::GRAIN_SIZE)
@@ -506,8 +574,8 @@ def _block_rows(row_entries: int, itemsize: int, R: int) -> int:
     return min(g, R)
 
 
-def _row_sums(*pairs: tuple[Tensor, Tensor]) -> list[Tensor]:
-    """``[(a * b).sum(0) for (a, b) in pairs]``, the operands ``(R, .., *cols)`` (broadcasting the
+def _row_sums(*pairs: tuple[Tensor, Tensor], out: tuple[Tensor, ...] | None = None) -> list[Tensor]:
+    """``[(a * b).sum(0) for (a, b) in pairs]`` (into ``out``'s tensors if given), the operands ``(R, .., *cols)`` (broadcasting the
     middle dims) sharing ``R``: accumulated a block of rows at a time, all pairs in one pass.
 
     Each product's ``(R, .., *cols)`` temporary does not stay in cache at big batches; a
@@ -529,12 +597,14 @@ def _row_sums(*pairs: tuple[Tensor, Tensor]) -> list[Tensor]:
         e = min(g, R - r)
         for acc, (a, b) in zip(accs, pairs):
             acc[:e].addcmul_(a[r : r + e], b[r : r + e])
-    return [acc.sum(0) for acc in accs]
+    if out is None:
+        return [acc.sum(0) for acc in accs]
+    return [torch.sum(acc, 0, out=o) for acc, o in zip(accs, out)]
 
 
-def _input_sums(x_rows: list[Tensor], V_rows: tuple[Tensor, ...]) -> tuple[Tensor, Tensor, Tensor]:
-    """The recorder's ``(V^T x_e, x_e^T x_e, sum_r V[r]^2)`` from the rows of ``x_e`` ``(*cols)``
-    and of ``V`` ``(N, *cols)``, one row at a time: ``x_e`` is not concatenated, and each row of
+def _input_sums(x_rows: list[Tensor], V_rows: tuple[Tensor, ...], out: tuple[Tensor, Tensor]) -> Tensor:
+    """The recorder's ``V^T x_e`` and ``x_e^T x_e`` (into ``out``) and ``sum_r V[r]^2`` (returned) from
+    the rows of ``x_e`` ``(*cols)`` and of ``V`` ``(N, *cols)``, one row at a time: ``x_e`` is not concatenated, and each row of
     ``V`` serves both of its sums while it is in cache. The recorder's rows (8192 plant-times)
     are long enough for :func:`_row_sums` to take them one or two at a time, and there this
     form is faster (0.44 against 0.67 us per plant and output time at B = 1024 and 2 threads
@@ -542,12 +612,13 @@ def _input_sums(x_rows: list[Tensor], V_rows: tuple[Tensor, ...]) -> tuple[Tenso
     concatenated rows; blocks of rows over the concatenation measured 0.60 and 0.72).
     """
     x0, V0 = x_rows[0], V_rows[0]
-    acc, xx, sq = x0 * V0, x0 * x0, V0 * V0
+    sq = V0 * V0
+    acc, xx = torch.mul(x0, V0, out=out[0]), torch.mul(x0, x0, out=out[1])
     for ra, rb in zip(x_rows[1:], V_rows[1:]):
         acc.addcmul_(ra, rb)
         xx.addcmul_(ra, ra)
         sq.addcmul_(rb, rb)
-    return acc, xx, sq
+    return sq
 
 
 def _is_zero(c) -> bool:

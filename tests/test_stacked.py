@@ -236,10 +236,26 @@ def test_row_sums_agree_with_the_plain_sums_for_any_block(monkeypatch):
         assert all((u - v).abs().max() < 1e-13 for u, v in zip(got, want)), g
     # the recorder's row-by-row form, x_e given as rows of its pieces (views of different tensors)
     pieces = [x[:2], x[2:3], x[3:]]
-    got = stacked._input_sums([r for p in pieces for r in p.unbind(0)], b.unbind(0))
-    assert all((u - v).abs().max() < 1e-13 for u, v in zip(got, want))
+    acc, xx = torch.empty(4, 50, dtype=x.dtype), torch.empty(50, dtype=x.dtype)
+    sq = stacked._input_sums([r for p in pieces for r in p.unbind(0)], b.unbind(0), out=(acc, xx))
+    assert all((u - v).abs().max() < 1e-13 for u, v in zip((acc, xx, sq), want))
     # the block rules: the accumulator cap, the grain with threads, never more than R
     torch.set_num_threads(1)  # restored by conftest
     assert _block_rows(2400, 8, 37) == 8 and _block_rows(98304, 8, 37) == 1 and _block_rows(2400, 8, 4) == 4
     torch.set_num_threads(2)
     assert _block_rows(6144, 8, 37) == 8 and _block_rows(24576, 8, 37) == 4 and _block_rows(2400, 8, 37) == 14
+
+
+def test_batch_last_steps_rows_as_views_or_gathered():
+    """n = 2: the steps' W_hat rows are one strided view of the state (no copy); n = 3: unevenly
+    spaced, gathered -- both layouts are the ones the reference comparisons above exercise."""
+    for n, viewed in ((1, True), (2, True), (3, False)):
+        loop = _loop(n=n, batch=(5,))
+        field = StackedField(loop, torch.ones(n), torch.zeros(n), (5,))
+        y_T = loop.initial_state(torch.zeros(n)).reshape(-1, loop.state_size).t().contiguous()
+        W, Wb = field._W_rows(y_T, (5,))
+        assert W.shape == (n, 6, 5) and Wb.shape == (n, 5)
+        assert (W.untyped_storage().data_ptr() == y_T.untyped_storage().data_ptr()) == viewed, n
+        for k in range(n):  # step k's rows, whichever way
+            w0, w1 = field._steps_T[k].W
+            assert torch.equal(W[k], y_T[w0 : w1 - 1]) and torch.equal(Wb[k], y_T[w1 - 1])

@@ -500,13 +500,18 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
             flush(1)
         return nfe, 0, 0, dt, False
     if not compile:
-        K = y0.new_empty((7, n))
+        # one buffer: the stages K (rows 0-6), then two [y | err] pairs (rows 7-8, 9-10); a step reads y0
+        # from one pair and writes [y1 | err] into the other (swapped on acceptance), so row 7 holds
+        # y0 or y1 and the output rows are one product with rows 0-7
+        G = y0.new_empty((11, n))
+        K, KY = G[:7], G[:8]
         Kt = [None] + [K[:i].t() for i in range(1, 6)]
         stage_shape = None if tuple(shape) == (n,) else shape
         rows = [r.view(shape) for r in K.unbind(0)]
         K[0].copy_(f0)
-        # [y | err] pairs: the step reads y0 from one and writes [y1 | err] into the other (swapped on acceptance)
-        pairs = [y0.new_empty((2, n)), y0.new_empty((2, n))]
+        pairs = [G[7:9], G[9:11]]
+        Q8 = np.concatenate([np.asarray(_Q), np.zeros((4, 1))], axis=1)  # the dense output's Q, and a column for row 7
+        b_row = np.array(list(_BETA[5]) + [0.0, 0.0])  # y1 = y0 + dt b K
         y = pairs[0][0].copy_(y)
         cur = 0
         a0, a1 = y.abs(), y0.new_empty(n)
@@ -547,12 +552,23 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                     if j1 > j:
                         h = t1 - t0  # torchdiffeq's normalisation (t1 - t0 may differ from dt by an ulp)
                         X = [(x, x * x, x * x * x, x * x * x * x) for x in ((tv - t0) / h for tv in t_list[j:j1])]
-                        P = torch.from_numpy(np.array(X) @ Q).to(dtype=dtype, device=device)
+                        if compile:
+                            P = torch.from_numpy(np.array(X) @ Q).to(dtype=dtype, device=device)
+                        else:  # y(t) = y0 + dt P K = y1 + dt (P - b) K: [dt (P or P - b) | 1] against [K; y0 or y1]
+                            P = np.array(X) @ Q8
+                            P *= dt
+                            if cur:
+                                P -= dt * b_row
+                            P[:, 7] = 1.0
+                            P = torch.from_numpy(P).to(dtype=dtype, device=device)
                         done = 0
                         while j < j1:  # in pieces that fit the rows left in out
                             pos = j - base
                             take = min(j1 - j, C - pos)
-                            torch.addmm(y, P[done : done + take], K, alpha=dt, out=out[pos : pos + take])
+                            if compile:
+                                torch.addmm(y, P[done : done + take], K, alpha=dt, out=out[pos : pos + take])
+                            else:
+                                torch.mm(P[done : done + take], KY, out=out[pos : pos + take])
                             if rowwise:
                                 _peaks(out[pos : pos + take], peak[pos : pos + take])
                             j, done = j + take, done + take

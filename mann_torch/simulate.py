@@ -360,7 +360,16 @@ def simulate(
         _record(loop, t_rec, Y_rec, iv.scale, iv.offset, record, store, fields)
         record_s += time.perf_counter() - r0
 
+    y_last = None  # the last row recorded (a view of the solver's chunk buffer until settle() copies it)
+
+    def settle():
+        """``y`` := the last row recorded (copied out of the chunk buffer before the solver reuses it)."""
+        nonlocal y, y_last
+        if y_last is not None:
+            y, y_last = y_last.clone(memory_format=torch.contiguous_format), None
+
     def fail(message, **kw):
+        settle()
         traj = _assemble(store, times, **meta, nfe=counter_total, solve_time_s=time.perf_counter() - start,
                          record_time_s=record_s, complete=False, final_state=y) if store.n else None
         raise SimulationError(message, trajectory=traj, **kw)
@@ -372,15 +381,15 @@ def simulate(
 
     def consume(t_rows: Tensor, Y: Tensor, peak, lo: int, iv, fields):
         """Record the rows ``lo ..`` of ``Y`` (states at ``t_rows``) before the first bad one and
-        move ``y`` to the last good row; return the divergence (``_first_bad``) or ``None``."""
-        nonlocal y
+        keep the last good row for :func:`settle`; return the divergence (``_first_bad``) or ``None``."""
+        nonlocal y_last
         bad = _first_bad(Y, max_abs_state, peak)
         n_ok = len(t_rows) if bad is None else bad[0]
         if n_ok > lo:
             timed_record(t_rows[lo:n_ok], Y[lo:n_ok], iv, fields)
             times.append(t_rows[lo:n_ok])
         if n_ok > 0:
-            y = Y[n_ok - 1].clone(memory_format=torch.contiguous_format)
+            y_last = Y[n_ok - 1]
         if bad is None and progress is not None:
             progress(float(t_rows[-1]), t1)
         return bad
@@ -443,6 +452,7 @@ def simulate(
             if stop:
                 counter_total += field.calls
                 diverged(*stop[0])
+            settle()
             counter_total += field.calls
             continue
         # torchdiffeq: segment boundaries at output times, at most max_segment apart
@@ -465,6 +475,7 @@ def simulate(
             if bad is not None:
                 counter_total += field.calls
                 diverged(bad, t_seg)
+            settle()
         counter_total += field.calls
     r0 = time.perf_counter()
     traj = _assemble(store, times, **meta, nfe=counter_total, final_state=y)

@@ -135,6 +135,7 @@ def test_fast_solver_divergence_keeps_the_partial_trajectory():
     assert float(traj.t[-1]) >= 0.3 - 1e-12 and torch.isfinite(traj.x).all()
     # the signals are the rows recorded before the divergence, not the whole preallocated horizon
     assert traj.x.shape[0] == traj.u.shape[0] == traj.e.shape[0] == len(traj.t) < 201
+    assert torch.equal(traj.final_state[..., :1], traj.x[-1])  # the state at the last time recorded
 
 
 def test_hot_path_uses_the_checked_sigma_prime(monkeypatch):

@@ -161,7 +161,8 @@ class _PeakRSS:
             self.method = "cuda.max_memory_allocated"
             return self
         self.base = self.peak = self._rss()
-        if self._reset_hwm() and self._hwm() is not None:
+        hwm = self._hwm() if self._reset_hwm() else None
+        if hwm is not None and hwm <= 1.1 * self.base + 2**26:  # the reset took effect (the mark is the current size)
             self.method = "VmHWM"
             return self
         self.method = f"sampled every {self._SAMPLE_S * 1e3:g} ms"

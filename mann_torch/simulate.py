@@ -360,7 +360,7 @@ def simulate(
         _record(loop, t_rec, Y_rec, iv.scale, iv.offset, record, store, fields)
         record_s += time.perf_counter() - r0
 
-    y_last = None  # the last row recorded (a view of the solver's chunk buffer until settle() copies it)
+    y_last = None  # a copy of the last row recorded, in the layout of the rows (settle() makes it the contiguous y)
 
     def settle():
         """``y`` := the last row recorded (copied out of the chunk buffer before the solver reuses it)."""
@@ -388,8 +388,11 @@ def simulate(
         if n_ok > lo:
             timed_record(t_rows[lo:n_ok], Y[lo:n_ok], iv, fields)
             times.append(t_rows[lo:n_ok])
-        if n_ok > 0:
-            y_last = Y[n_ok - 1]
+        if n_ok > 0:  # copied in the rows' own layout (no transpose): the chunk buffer is about to be reused
+            row = Y[n_ok - 1]
+            if y_last is None or y_last.shape != row.shape or y_last.stride() != row.stride():
+                y_last = torch.empty_like(row)
+            y_last.copy_(row)
         if bad is None and progress is not None:
             progress(float(t_rows[-1]), t1)
         return bad
@@ -430,11 +433,15 @@ def simulate(
             C = min(_chunk_rows(y, rows_per_segment), len(t_iv))
             if buffer is None or buffer.shape[0] < C:
                 buffer = output_buffer(C, y, uses_batch_last(field.field, y.shape))
-            stop = []
+            stop, raised = [], []
 
             def emit(j: int, rows: Tensor, peak: Tensor) -> bool:
                 t_rows = t_iv[j : j + len(rows)]
-                bad = consume(t_rows, rows, peak, lo0 if j == 0 else 0, iv, fields)
+                try:
+                    bad = consume(t_rows, rows, peak, lo0 if j == 0 else 0, iv, fields)
+                except Exception as exc:  # noqa: BLE001 - the recorder's or progress's own error: re-raised as it is
+                    raised.append(exc)
+                    return True
                 if bad is not None:
                     stop.append((bad, t_rows))
                 return bad is not None
@@ -444,11 +451,17 @@ def simulate(
                 sol = dopri5(field.field, y, t_iv, rtol=rtol, atol=atol, first_step=options.get("first_step"),
                              compile=compile, out=buffer[:C], max_nfe=field.budget, emit=emit, chunk=C)
             except Exception as exc:  # noqa: BLE001 - reported as a SimulationError with the partial result
-                field.calls += exc.nfe if isinstance(exc, BudgetExceeded) else 0  # the evaluations of the interrupted solve
+                field.calls += getattr(exc, "nfe", 0)  # the evaluations of the interrupted solve
                 counter_total += field.calls
+                if raised:
+                    raise raised[0] from None
+                if stop:  # the rows handed over before the failure diverged first
+                    diverged(*stop[0])
                 t_done = float(times[-1][-1]) if times else t_done
                 solver_failed(exc, t_done, float(t_iv[-1]))
             field.calls += sol.nfe
+            if raised:
+                raise raised[0]
             if stop:
                 counter_total += field.calls
                 diverged(*stop[0])

@@ -322,7 +322,7 @@ def dopri5(
         Optional buffer ``(T, *batch, D)`` for the result (reused across calls by
         :func:`~mann_torch.simulate`, so big batches do not page-fault fresh memory), laid
         out as :func:`output_buffer` ``(T, y0, uses_batch_last(func, y0.shape))`` makes it.
-        With ``emit``: ``(chunk, *batch, D)``, laid out the same way.
+        With ``emit``: ``(min(chunk, T), *batch, D)``, laid out the same way.
     emit:
         Stream the output instead of keeping it: the rows go into a buffer of ``chunk``
         output times, and each time it is full (and at the end) the solver calls
@@ -344,7 +344,8 @@ def dopri5(
         If ``t`` is not increasing, ``y0`` requires grad or ``out`` has the wrong shape, dtype,
         device or layout.
     RuntimeError
-        If the error ratio becomes non-finite, the step size underflows or ``max_steps`` is exceeded.
+        If the error ratio becomes non-finite, the step size underflows or ``max_steps`` is exceeded
+        (an exception raised during the solve carries the evaluations made so far as ``nfe``).
     BudgetExceeded
         If ``max_nfe`` evaluations would be exceeded (its ``nfe``: the evaluations made).
     """
@@ -353,7 +354,7 @@ def dopri5(
     ts = np.asarray(t.detach().reshape(-1).cpu().numpy(), dtype=np.float64)
     if ts.size < 1 or np.any(np.diff(ts) <= 0):
         raise ValueError(f"dopri5: expected strictly increasing output times, got {ts[:5]}...")
-    if emit is not None and not (isinstance(chunk, int) and chunk >= 1):
+    if emit is not None and not (isinstance(chunk, int) and not isinstance(chunk, bool) and chunk >= 1):
         raise ValueError(f"dopri5: chunk must be an int >= 1, got {chunk!r}")
     C = len(ts) if emit is None else min(chunk, len(ts))  # output rows held at once
     want = (C,) + tuple(y0.shape)
@@ -573,7 +574,7 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                                 _peaks(out[pos : pos + take], peak[pos : pos + take])
                             j, done = j + take, done + take
                             if sink is not None and j - base == C and flush(j):
-                                return nfe, accepted + 1, rejected, _next_step(dt, ratio), True
+                                return nfe, accepted, rejected, _next_step(dt, ratio), j < T
                     y = y1
                     if compile:
                         f0, f0_from_step = K[6], True
@@ -585,7 +586,9 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                 else:
                     rejected += 1
                 dt = _next_step(dt, ratio)
-        except RuntimeError:  # BudgetExceeded included: the rows solved so far still reach the sink
+        except Exception as exc:  # the rows solved so far still reach the sink; the evaluations made go with the error
+            if not hasattr(exc, "nfe"):
+                exc.nfe = nfe
             if sink is not None and not in_sink and j > base:
                 flush(j)
             raise

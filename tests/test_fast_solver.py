@@ -337,6 +337,9 @@ def test_dopri5_emit_stops_and_flushes_before_a_failure():
     seen = []
     sol = dopri5(f, y0, t, emit=lambda j, rows, peak: seen.append(j) or j >= 20, chunk=10)
     assert sol.stopped and seen == [0, 10, 20] and sol.nfe < dopri5(f, y0, t).nfe
+    assert sol.nfe == 2 + 6 * (sol.n_accepted + sol.n_rejected)  # the steps are counted once
+    # a stop asked for at the last chunk stops nothing
+    assert not dopri5(f, y0, t, emit=lambda j, rows, peak: j >= 100, chunk=10).stopped
     # a budget that runs out mid-solve: the rows solved before it still reach emit
     seen.clear()
     with pytest.raises(BudgetExceeded):
@@ -346,3 +349,43 @@ def test_dopri5_emit_stops_and_flushes_before_a_failure():
         dopri5(f, y0, t, emit=lambda *a: None, chunk=0)
     with pytest.raises(ValueError, match="out must be"):  # with emit, out holds chunk rows
         dopri5(f, y0, t, emit=lambda *a: None, chunk=10, out=torch.empty(101, 2))
+
+
+def _runaway_loop(nan_above=None):
+    """x' = 20 x + u: runs away from the controller's weak gain (an optional NaN above a level)."""
+    f = (lambda x: 20 * x[..., 0]) if nan_above is None else (
+        lambda x: torch.where(x[..., 0] > nan_above, torch.full_like(x[..., 0], float("nan")), 20 * x[..., 0]))
+    plant = mt.StrictFeedbackPlant([f], [lambda x: 1 + 0 * x[..., 0]], [lambda x: 1 + 0 * x[..., 0]])
+    return mt.ClosedLoop(plant, mt.BacksteppingMANN(1, K=0.1, memory="off"), mt.Constant(0.1))
+
+
+@pytest.mark.parametrize("max_segment", [1.0, 0.01])
+def test_fast_solver_divergence_final_state_is_the_last_good_row(max_segment):
+    # max_segment = dt_out: one-row chunks, so the bad row is the first of its chunk
+    with pytest.raises(SimulationError) as info:
+        mt.simulate(_runaway_loop(), torch.tensor([0.5]), (0.0, 2.0), max_abs_state=1e3, solver="fast",
+                    max_segment=max_segment)
+    traj = info.value.trajectory
+    assert float(traj.x[-1, 0]) <= 1e3 and torch.equal(traj.final_state[..., :1], traj.x[-1])
+
+
+def test_fast_solver_failure_keeps_the_evaluation_count_and_other_errors_their_type(monkeypatch):
+    with pytest.raises(SimulationError, match="solver failed") as info:  # a NaN derivative: non-finite error estimate
+        mt.simulate(_runaway_loop(nan_above=50.0), torch.tensor([0.5]), (0.0, 2.0), solver="fast")
+    assert info.value.trajectory.nfe > 50  # the failed interval's evaluations are counted
+    import importlib
+
+    sim = importlib.import_module("mann_torch.simulate")  # the module (mann_torch.simulate is also the function)
+
+    calls = []
+
+    def broken(*args, **kwargs):
+        calls.append(1)
+        if len(calls) > 1:
+            raise ValueError("recorder bug")
+        return real(*args, **kwargs)
+
+    real = sim._record_chunk
+    monkeypatch.setattr(sim, "_record_chunk", broken)
+    with pytest.raises(ValueError, match="recorder bug"):  # not turned into a solver failure
+        mt.simulate(_runaway_loop(), torch.tensor([0.0]), (0.0, 2.0), solver="fast", max_abs_state=1e12)

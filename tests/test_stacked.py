@@ -122,14 +122,33 @@ def test_simulate_rhs_choice_and_torchdiffeq_with_the_stacked_field():
 @pytest.mark.parametrize("record", ["minimal", "default", "full"])
 def test_batch_last_recorder_matches_the_reference_recorder(memory, record):
     """simulate's signals at output times: the batch-last recorder against ClosedLoop.evaluate."""
+    loop = _loop(batch=(5,), memory=memory, c_w=torch.linspace(0.2, 1.0, 5, dtype=torch.float64), reference=mt.Sinusoid(0.1, 2.0))
+    y = loop.initial_state(torch.zeros(2))
+    Y = y + 0.2 * torch.randn((4,) + tuple(y.shape), generator=torch.Generator().manual_seed(3), dtype=y.dtype)
+    _compare_recorders(loop, Y, record)
+
+
+@pytest.mark.parametrize("n, n_s", [(2, 1), (3, 2)])
+def test_batch_last_recorder_on_the_solvers_chunk_rows(n, n_s):
+    """The recorder on a batch-last chunk buffer (a permuted, non-contiguous (D, T, B) view): 40
+    plants, n = 3 (gathered weight rows) and n_s = 2, with kappa and k_z."""
+    from mann_torch.solvers import output_buffer
+
+    loop = _loop(n=n, N=4, n_s=n_s, batch=(40,), kappa=0.3, k_z=0.5)
+    y = loop.initial_state(torch.zeros(n))
+    rows = y + 0.05 * torch.randn((4,) + tuple(y.shape), generator=torch.Generator().manual_seed(5), dtype=y.dtype)
+    Y = output_buffer(4, y, True)  # the solver's layout: memory (T, D, B)
+    Y.copy_(rows)
+    assert not Y.is_contiguous() and Y.movedim(-1, 1).is_contiguous()
+    _compare_recorders(loop, Y, "default")
+
+
+def _compare_recorders(loop, Y, record):
+    """The batch-last recorder against ClosedLoop.evaluate on the states ``Y`` ``(4, *batch, D)``."""
     from mann_torch.simulate import _record_chunk
 
-    loop = _loop(batch=(5,), memory=memory, c_w=torch.linspace(0.2, 1.0, 5, dtype=torch.float64), reference=mt.Sinusoid(0.1, 2.0))
-    gen = torch.Generator().manual_seed(3)
-    y = loop.initial_state(torch.zeros(2))
-    Y = y + 0.2 * torch.randn((4,) + tuple(y.shape), generator=gen, dtype=y.dtype)
-    t = torch.tensor([0.0, 0.3, 0.6, 0.9], dtype=y.dtype)
-    iv = loop.changes.intervals(0.0, 1.0, 2)[0]
+    t = torch.tensor([0.0, 0.3, 0.6, 0.9], dtype=Y.dtype)
+    iv = loop.changes.intervals(0.0, 1.0, loop.n)[0]
     ref = _record_chunk(loop, t, Y, iv.scale, iv.offset, record, None)
     got = _record_chunk(loop, t, Y, iv.scale, iv.offset, record, {})  # {}: record_signals, batch-last
     assert set(got) == set(ref)

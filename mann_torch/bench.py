@@ -269,7 +269,7 @@ def bench_batch(batches: Sequence[int], horizon: float, repeats: int, device, co
         first, _ = _first_call(lambda: _run(loop, min(horizon, 0.05), device, **kw), device)
         if not compile:
             first = None
-        reps = repeats if B <= 256 else 1
+        reps = repeats
         with _PeakRSS(device) as mem:
             med, times, tr, integ = _timed_runs(lambda: _run(loop, horizon, device, **kw), reps, device)
         rows.append({

@@ -65,9 +65,14 @@ def _sync(device: torch.device) -> None:
 
 
 def _median_time(fn: Callable[[], object], repeats: int, device: torch.device) -> tuple[float, list[float], object]:
-    """Median wall time of ``fn()`` over ``repeats`` calls (and all times, and the last result)."""
+    """Median wall time of ``fn()`` over ``repeats`` calls (and all times, and the last result).
+
+    Each call's result is dropped before the next call, so a peak-memory reading sees one
+    result at a time.
+    """
     times, out = [], None
     for _ in range(max(1, repeats)):
+        out = None
         _sync(device)
         t0 = time.perf_counter()
         out = fn()

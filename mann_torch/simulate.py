@@ -178,6 +178,17 @@ class _SignalStore:
                 dest[rows].copy_(v)
         self.n += k
 
+    def truncate(self, n: int) -> None:
+        """Forget the rows from ``n`` on (they are overwritten by the next :meth:`add`)."""
+        self.n = min(self.n, n)
+
+    def bound(self, n0: int) -> Tensor:
+        """``(rows,)``: for the rows from ``n0`` on, the largest of ``|x|`` and the weight and memory
+        norms over batch and steps -- a bound on every state entry (NaN where one is NaN)."""
+        rows = slice(n0, self.n)
+        parts = [self.arrays["x"][rows].abs()] + [self.arrays[k][rows] for k in ("W_hat_norm", "V_hat_norm", "mu_norm")]
+        return torch.stack([p.reshape(p.shape[0], -1).amax(1) for p in parts]).amax(0)
+
     def signals(self) -> dict:
         """The signals recorded so far: views ``[:n]`` of the arrays."""
         keep = slice(0, self.n)
@@ -379,14 +390,25 @@ def simulate(
         fail(f"the initial state is not finite or exceeds max_abs_state={max_abs_state:g} at {loop.component_name(bad[1])}",
              t_bad=t0, component=loop.component_name(bad[1]))
 
-    def consume(t_rows: Tensor, Y: Tensor, peak, lo: int, iv, fields):
+    def consume(t_rows: Tensor, Y: Tensor, lo: int, iv, fields):
         """Record the rows ``lo ..`` of ``Y`` (states at ``t_rows``) before the first bad one and
-        keep the last good row for :func:`settle`; return the divergence (``_first_bad``) or ``None``."""
+        keep the last good row for :func:`settle`; return the divergence (``_first_bad``) or ``None``.
+
+        The rows are recorded first; the recorded ``|x|`` and weight and memory norms bound every
+        entry of the state (``|y_i| <= ||W_hat||, ||V_hat||, ||mu||``; NaN propagates), so ``Y``
+        itself is searched only where the bound exceeds ``max_abs_state``, and what was recorded
+        from the first bad row on is dropped again.
+        """
         nonlocal y_last
-        bad = _first_bad(Y, max_abs_state, peak)
-        n_ok = len(t_rows) if bad is None else bad[0]
+        n0, n_ok, bad = store.n, len(t_rows), None
+        if len(t_rows) > lo:
+            timed_record(t_rows[lo:], Y[lo:], iv, fields)
+            if not bool((store.bound(n0) <= max_abs_state).all()):
+                bad = _first_bad(Y, max_abs_state)
+                if bad is not None:
+                    n_ok = bad[0]
+                    store.truncate(n0 + max(0, n_ok - lo))
         if n_ok > lo:
-            timed_record(t_rows[lo:n_ok], Y[lo:n_ok], iv, fields)
             times.append(t_rows[lo:n_ok])
         if n_ok > 0:  # copied in the rows' own layout (no transpose): the chunk buffer is about to be reused
             row = Y[n_ok - 1]
@@ -438,7 +460,7 @@ def simulate(
             def emit(j: int, rows: Tensor, peak: Tensor) -> bool:
                 t_rows = t_iv[j : j + len(rows)]
                 try:
-                    bad = consume(t_rows, rows, peak, lo0 if j == 0 else 0, iv, fields)
+                    bad = consume(t_rows, rows, lo0 if j == 0 else 0, iv, fields)
                 except Exception as exc:  # noqa: BLE001 - the recorder's or progress's own error: re-raised as it is
                     raised.append(exc)
                     return True
@@ -449,7 +471,7 @@ def simulate(
             t_done = float(t_iv[0])
             try:
                 sol = dopri5(field.field, y, t_iv, rtol=rtol, atol=atol, first_step=options.get("first_step"),
-                             compile=compile, out=buffer[:C], max_nfe=field.budget, emit=emit, chunk=C)
+                             compile=compile, out=buffer[:C], max_nfe=field.budget, emit=emit, chunk=C, peaks=False)
             except Exception as exc:  # noqa: BLE001 - reported as a SimulationError with the partial result
                 field.calls += getattr(exc, "nfe", 0)  # the evaluations of the interrupted solve
                 counter_total += field.calls
@@ -484,7 +506,7 @@ def simulate(
             except Exception as exc:  # noqa: BLE001 - reported as a SimulationError with the partial result
                 counter_total += field.calls
                 solver_failed(exc, float(t_seg[0]), float(t_seg[-1]))
-            bad = consume(t_seg, Y, None, lo0 if a == 0 else 1, iv, fields)
+            bad = consume(t_seg, Y, lo0 if a == 0 else 1, iv, fields)
             if bad is not None:
                 counter_total += field.calls
                 diverged(bad, t_seg)

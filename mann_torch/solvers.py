@@ -118,7 +118,7 @@ class Solution:
     n_accepted, n_rejected: steps taken.
     peak: ``(T,)`` -- ``max |y[i]|`` over batch and state at each output time (NaN where ``y[i]``
         has a NaN), taken while the rows are in cache, so callers can check for divergence
-        without another pass over ``y``.
+        without another pass over ``y``; ``None`` with ``peaks=False``.
     next_step: the step size the controller proposed after the last step (a solve that
         continues from ``y[-1]`` may start with it as ``first_step``).
     stopped: ``True`` if ``emit`` asked the solve to stop (:func:`dopri5`).
@@ -131,7 +131,7 @@ class Solution:
     nfe: int
     n_accepted: int
     n_rejected: int
-    peak: Tensor
+    peak: Tensor | None
     next_step: float = math.nan
     stopped: bool = False
 
@@ -289,6 +289,7 @@ def dopri5(
     out: Tensor | None = None,
     emit: Callable[[int, Tensor, Tensor], bool | None] | None = None,
     chunk: int = 16,
+    peaks: bool = True,
 ) -> Solution:
     r"""Solve :math:`y' = f(t, y)` with Dormand--Prince 5(4) and return ``y`` at the times ``t``.
 
@@ -332,6 +333,9 @@ def dopri5(
         a solve that keeps every row: memory is bounded by ``chunk`` rows, not by ``T``.
     chunk:
         Output times per chunk with ``emit`` (at least 1).
+    peaks:
+        Take ``Solution.peak`` (two passes over every output row); ``False``: ``peak`` is
+        ``None`` (and ``emit`` gets ``None``), for a caller that checks the rows another way.
 
     Returns
     -------
@@ -367,21 +371,21 @@ def dopri5(
         raise ValueError(f"dopri5: out must be a {layout} {y0.dtype} tensor of shape {want} on {y0.device}, "
                          f"got {out.dtype} {tuple(out.shape)} on {out.device}")
     rows = (out.movedim(-1, 1) if batch_last else out).reshape(C, -1)  # a view: row i is y(t_i) in the solver's layout
-    peak = y0.new_empty(C)
+    peak = y0.new_empty(C) if peaks else None
     sink = None
     if emit is not None:
         last = [C]
 
         def sink(j: int, k: int) -> bool:
             last[0] = k
-            return bool(emit(j, out[:k], peak[:k]))
+            return bool(emit(j, out[:k], None if peak is None else peak[:k]))
 
     with torch.inference_mode():
         sol = _solve(func, y0, ts, float(rtol), float(atol), first_step, bool(compile), int(max_steps), rows, peak,
                      batch_last, math.inf if max_nfe is None else int(max_nfe), sink)
     nfe, n_acc, n_rej, next_step, stopped = sol
     if emit is not None:
-        out, peak = out[: last[0]], peak[: last[0]]
+        out, peak = out[: last[0]], None if peak is None else peak[: last[0]]
     return Solution(out, nfe, n_acc, n_rej, peak, next_step, stopped)
 
 
@@ -467,7 +471,7 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
         """Hand rows ``base .. upto - 1`` to the sink; ``True``: stop."""
         nonlocal base, in_sink
         k = upto - base
-        if not rowwise:
+        if peak is not None and not rowwise:
             _peaks(out[:k], peak[:k])
         in_sink = True
         stop = sink(base, k)
@@ -481,8 +485,9 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
     else:
         rhs = lambda tt, yy: func(tt, yy.view(shape)).reshape(-1)  # noqa: E731
     # peaks row by row while the rows are in cache (big states), or in one pass at the end (small ones)
-    rowwise = n >= _ROWWISE_PEAKS
-    _peaks(out[:1], peak[:1])
+    rowwise = peak is not None and n >= _ROWWISE_PEAKS
+    if peak is not None:
+        _peaks(out[:1], peak[:1])
     t0 = float(ts[0])
     nfe = 0
     spend(1, t0)
@@ -593,7 +598,7 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                 flush(j)
             raise
     if sink is None:
-        if not rowwise:
+        if peak is not None and not rowwise:
             _peaks(out, peak)
     elif j > base:
         flush(j)

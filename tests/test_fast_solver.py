@@ -389,3 +389,33 @@ def test_fast_solver_failure_keeps_the_evaluation_count_and_other_errors_their_t
     monkeypatch.setattr(sim, "_record_chunk", broken)
     with pytest.raises(ValueError, match="recorder bug"):  # not turned into a solver failure
         mt.simulate(_runaway_loop(), torch.tensor([0.0]), (0.0, 2.0), solver="fast", max_abs_state=1e12)
+
+
+def test_divergence_check_bound_is_exact_about_entries():
+    """The recorded norms only bound the entries: a max_abs_state between the largest entry (< 1)
+    and the largest norm (V_hat's, about 8) stops nothing; a runaway stops at the first row with
+    an entry above it, as the exact search finds it."""
+    kw = dict(solver="fast", record="full")
+    full = mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, 1.0), **kw)
+    assert full.state.abs().max() < 2.0 < float(full.V_hat_norm.max())
+    same = mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, 1.0), max_abs_state=2.0, **kw)
+    assert torch.equal(same.state, full.state)
+    free = mt.simulate(_runaway_loop(), torch.tensor([0.5]), (0.0, 1.0), max_abs_state=1e300, **kw)
+    first = int(torch.nonzero((free.state.abs() > 1e3).reshape(len(free.t), -1).any(1))[0])
+    assert 1 < first < len(free.t) - 1
+    with pytest.raises(SimulationError) as info:
+        mt.simulate(_runaway_loop(), torch.tensor([0.5]), (0.0, 1.0), max_abs_state=1e3, **kw)
+    part = info.value.trajectory
+    assert len(part.t) == first and info.value.t_bad == pytest.approx(float(free.t[first]))
+    assert torch.equal(part.state, free.state[:first])
+
+
+def test_dopri5_without_peaks():
+    f = lambda t, y: -y  # noqa: E731
+    y0, t = torch.ones(3), torch.linspace(0.0, 2.0, 11)
+    ref = dopri5(f, y0, t)
+    sol = dopri5(f, y0, t, peaks=False)
+    assert sol.peak is None and torch.equal(sol.y, ref.y)
+    seen = []
+    dopri5(f, y0, t, peaks=False, emit=lambda j, rows, peak: seen.append(peak), chunk=4)
+    assert seen == [None, None, None]

@@ -388,7 +388,11 @@ class StackedField:
         bc = (n, 1) + cols  # a stacked constant's or e's shape against (n, N, *cols)
 
         # 1. networks (eqs. nnoutput, memoryread): V^T x_e and x_e^T x_e step by step, into (n, ...)
-        s, xx = state_T.new_empty((n, N) + cols), state_T.new_empty((n,) + cols)
+        W, Wb = self._W_rows(state_T, cols)
+        if rec is None:  # the solver's (D, B) columns: W's dims lie in their own order
+            s, xx = state_T.new_empty((n, N) + cols), state_T.new_empty((n,) + cols)
+        else:  # the recorder's (D, T, *b) view has T outermost in memory: lay s out like W, so that
+            s, xx = _empty_like_layout(W), _empty_like_layout(Wb)  # the kernels below see one layout
         x_cols, V_sq = [], []
         for k, st in enumerate(self._steps_T):
             v0, v1 = st.V
@@ -403,7 +407,6 @@ class StackedField:
                 V_sq.append(_input_sums([r for p in parts for r in p.unbind(0)], V.unbind(0), out=(s[k], xx[k])))
         q = torch.sigmoid(s)
         d = _net.sigma_prime_diag(q)
-        W, Wb = self._W_rows(state_T, cols)
         z = None
         if one_slot:
             # one slot: z = softmax of a single logit = 1 exactly, M_r = mu (eq. memoryread)
@@ -619,6 +622,16 @@ def _input_sums(x_rows: list[Tensor], V_rows: tuple[Tensor, ...], out: tuple[Ten
         xx.addcmul_(ra, ra)
         sq.addcmul_(rb, rb)
     return sq
+
+
+def _empty_like_layout(ref: Tensor) -> Tensor:
+    """An uninitialised dense tensor of ``ref``'s shape whose dims lie in memory in the order of ``ref``'s strides."""
+    order = sorted(range(ref.dim()), key=lambda i: -ref.stride(i))
+    strides, step = [0] * ref.dim(), 1
+    for i in reversed(order):
+        strides[i] = step
+        step *= ref.shape[i]
+    return ref.new_empty_strided(tuple(ref.shape), tuple(strides))
 
 
 def _is_zero(c) -> bool:

@@ -143,12 +143,10 @@ class _PeakRSS:
         """``VmHWM`` in bytes, or ``None`` where there is no such line."""
         try:
             with open("/proc/self/status") as f:
-                for line in f:
-                    if line.startswith("VmHWM:"):
-                        return int(line.split()[1]) * 1024
+                lines = [line for line in f if line.startswith("VmHWM:")]
+            return int(lines[0].split()[1]) * 1024 if lines else None
         except (OSError, ValueError, IndexError):
-            pass
-        return None
+            return None
 
     @staticmethod
     def _reset_hwm() -> bool:

@@ -200,13 +200,9 @@ def _assemble(store: _SignalStore, times: list[Tensor], **meta) -> Trajectory:
     return Trajectory(t=torch.cat(times), **store.signals(), **meta)
 
 
-def _first_bad(Y: Tensor, max_abs: float, peak: Tensor | None = None):
-    """Index of the first output time with a bad state, the flat component and the batch index, or None.
-
-    ``peak`` ``(T,)``: ``max |Y[i]|`` if the solver already has it (NaN where ``Y[i]`` has one).
-    """
-    if peak is None:  # NaN propagates, so "not <=" catches it
-        peak = _peaks(Y.reshape(Y.shape[0], -1))
+def _first_bad(Y: Tensor, max_abs: float):
+    """Index of the first output time with a bad state, the flat component and the batch index, or None."""
+    peak = _peaks(Y.reshape(Y.shape[0], -1))  # NaN propagates, so "not <=" catches it
     per_time = ~(peak <= max_abs)
     if not per_time.any():
         return None

@@ -144,7 +144,6 @@ class _Tables:
     def __init__(self, dtype, device):
         kw = dict(dtype=dtype, device=device)
         self.beta = [torch.tensor(row, **kw) for row in _BETA]
-        self.error = torch.tensor(_ERROR, **kw)
         self.last = torch.tensor([list(_BETA[5]), list(_ERROR[:6])], **kw)  # (2, 6): y_6's weights and e_{1:6}
         self._kw, self._scalars = kw, {}
 

@@ -173,10 +173,10 @@ class StackedField:
         self._c_w_T = self._stack_T([st.c_w for st in steps])
 
     def _stack_T(self, values: list[Tensor]):
-        """Per-step constants ``(*cb,)`` as one float (all steps, all plants one number) or ``(n, 1, B)`` rows."""
-        if all(v.dim() == 0 for v in values) and len({float(v) for v in values}) == 1:
-            return float(values[0])
-        return torch.stack([v.expand(self.b).reshape(1, self.B) for v in values]).clone()
+        """Per-step constants ``(*cb,)`` as one float (all steps, all plants one number) or ``(n, 1, B)`` rows:
+        :meth:`_rows` transposed to the batch-last layout."""
+        r = self._rows(values)
+        return float(r) if r.dim() == 0 else r.view(self.B, self.n).t().reshape(self.n, 1, self.B).contiguous()
 
     def _build_indices(self, ctrl, steps, D: int, device) -> None:
         n, N, n_s, P = self.n, self.N, self.n_s, self.P

@@ -6,8 +6,9 @@ Four measurements, on the same machine, tolerances and initial weights:
     torchdiffeq (the default path of :func:`~mann_torch.simulate`, reference right-hand side),
     the fast solver eagerly (stacked right-hand side) and compiled, against :func:`mann_torch.oracle.scipy_loop.simulate_scipy` (RK45). Solve
     seconds, right-hand-side evaluations, microseconds per evaluation and the ratio to SciPy.
-    Torch times are end to end (``simulate``, output recording included); SciPy's are its
-    ``solve_ivp`` calls only, so the ratios are conservative for torch.
+    Both sides' times are end to end: torch's ``simulate`` (the recorded signals included),
+    SciPy's ``solve_ivp`` calls plus its evaluation of the signals at the same output times
+    (``ScipyResult.outputs_s``). The *integrate* figures leave the signals out on both sides.
 (b) **batch** -- B independent plants (seeded weights) in one solve, B in {1, 16, 256, 1024, 4096}:
     total and per-run seconds, microseconds per plant per evaluation, and the peak memory. The
     eager fast solver (batch-last layout from B = 32) unless ``--batch-compile``.
@@ -222,9 +223,12 @@ def bench_solo(horizon: float, repeats: int, device, compile: bool) -> dict:
     weights = scipy_loop.uniform_weights(0)
     oracle = scipy_loop.PaperClosedLoop(weights, memory="dynamic")
     scipy_runs = [scipy_loop.simulate_scipy(oracle, 1, t_end=horizon, rtol=RTOL, atol=ATOL) for _ in range(max(1, repeats))]
-    scipy_s = statistics.median(r.solve_s for r in scipy_runs)
+    # end to end (the solve and the signals at the output times), as torch's times are; and the solve alone
+    scipy_s = statistics.median(r.solve_s + r.outputs_s for r in scipy_runs)
+    scipy_solve_s = statistics.median(r.solve_s for r in scipy_runs)
     ref = scipy_runs[-1]
-    out = {"horizon_s": horizon, "scipy_s": scipy_s, "scipy_nfe": int(ref.nfev),
+    out = {"horizon_s": horizon, "scipy_s": scipy_s, "scipy_solve_s": scipy_solve_s,
+           "scipy_outputs_s": statistics.median(r.outputs_s for r in scipy_runs), "scipy_nfe": int(ref.nfev),
            "scipy_us_per_eval": scipy_s / ref.nfev * 1e6, "variants": {}}
 
     variants = [("torchdiffeq", {}), ("fast", {"solver": "fast"})]
@@ -242,7 +246,7 @@ def bench_solo(horizon: float, repeats: int, device, compile: bool) -> dict:
         de1 = float(np.max(np.abs(e1 - ref.e[:, 0]))) if e1.shape == ref.e[:, 0].shape else None
         out["variants"][name] = {
             "solve_s": med, "times_s": times, "nfe": int(tr.nfe), "us_per_eval": med / tr.nfe * 1e6,
-            "ratio_to_scipy": med / scipy_s, "integrate_s": integ, "integrate_ratio_to_scipy": integ / scipy_s,
+            "ratio_to_scipy": med / scipy_s, "integrate_s": integ, "integrate_ratio_to_scipy": integ / scipy_solve_s,
             "max_abs_e1_minus_scipy": de1,
             **({"first_call_s": first, "compile_s": max(first - med, 0.0)} if first is not None else {}),
         }
@@ -256,8 +260,11 @@ def bench_solo(horizon: float, repeats: int, device, compile: bool) -> dict:
 
 # ------------------------------------------------------------------- (b) batch
 def bench_batch(batches: Sequence[int], horizon: float, repeats: int, device, compile: bool, scipy_s: float,
-                say: Callable[[str], None] = lambda s: None) -> list[dict]:
+                say: Callable[[str], None] = lambda s: None, scipy_solve_s: float | None = None) -> list[dict]:
     """B plants with independent seeded weights in one solve of the fast path.
+
+    ``scipy_s``: SciPy's solo run end to end, against the per-run totals; ``scipy_solve_s``: its
+    solve alone (default ``scipy_s``), against the per-run integration times.
 
     Eager by default: the stacked right-hand side, in the batch-last layout from B = 32
     (:func:`~mann_torch.solvers.uses_batch_last`); ``compile``: the compiled step instead.
@@ -282,7 +289,7 @@ def bench_batch(batches: Sequence[int], horizon: float, repeats: int, device, co
             "nfe": int(tr.nfe), "repeats": reps, "times_s": times,
             "speedup_vs_scipy_loop": scipy_s / (med / B) if scipy_s else None,
             "integrate_s": integ, "us_per_plant_eval_integrate": integ / (tr.nfe * B) * 1e6,
-            "speedup_vs_scipy_loop_integrate": scipy_s / (integ / B) if scipy_s else None,
+            "speedup_vs_scipy_loop_integrate": (scipy_solve_s or scipy_s) / (integ / B) if scipy_s else None,
             "peak_memory_bytes": mem.peak, "memory_increase_bytes": max(mem.peak - mem.base, 0), "peak_memory_method": mem.method,
             **({"compile_or_load_s": first} if first is not None else {}),
         })
@@ -403,7 +410,7 @@ def run_benchmark(*, quick: bool = False, device: str = "cpu", compile: bool | N
     result["settings"]["batch_compile"] = bool(batch_compile)
     say(f"batches {list(cfg['batches'])} (fast solver, {'compiled' if batch_compile else 'eager'})")
     result["batch"] = bench_batch(cfg["batches"], cfg["horizon"], cfg["repeats"], dev, bool(batch_compile),
-                                  result["solo"]["scipy_s"], say)
+                                  result["solo"]["scipy_s"], say, result["solo"]["scipy_solve_s"])
     say("scaling with n and N")
     result["scaling"] = bench_scaling(cfg["orders"], cfg["hidden"], dev, cfg["max_state"])
     comp = {"enabled": cfg["compile"]}
@@ -424,7 +431,7 @@ def _targets(r: dict) -> dict:
     by_B = {row["B"]: row for row in r["batch"]}
     if 1024 in by_B:
         out["B1024_per_run<=scipy/30"] = by_B[1024]["per_run_s"] <= solo["scipy_s"] / 30
-        out["B1024_integrate_per_run<=scipy/30"] = by_B[1024]["integrate_s"] / 1024 <= solo["scipy_s"] / 30
+        out["B1024_integrate_per_run<=scipy/30"] = by_B[1024]["integrate_s"] / 1024 <= solo["scipy_solve_s"] / 30
     if 4096 in by_B:
         out["B4096_us_per_plant_eval<=2"] = by_B[4096]["us_per_plant_eval"] <= 2.0
         out["B4096_integrate_us<=2"] = by_B[4096]["us_per_plant_eval_integrate"] <= 2.0
@@ -455,14 +462,15 @@ def format_table(r: dict) -> str:
               f"    {'path':<16}{'solve [s]':>10}{'rhs evals':>11}{'us/eval':>9}{'x SciPy':>9}{'max|de1|':>10}"
               f"{'integrate [s]':>15}{'x SciPy':>9}",
               f"    {'SciPy RK45':<16}{so['scipy_s']:>10.3f}{so['scipy_nfe']:>11d}{so['scipy_us_per_eval']:>9.1f}{1.0:>9.2f}{'':>10}"
-              f"{so['scipy_s']:>15.3f}{1.0:>9.2f}"]
+              f"{so['scipy_solve_s']:>15.3f}{1.0:>9.2f}"]
     for name, v in so["variants"].items():
         lines.append(f"    {name:<16}{v['solve_s']:>10.3f}{v['nfe']:>11d}{v['us_per_eval']:>9.1f}"
                      f"{v['ratio_to_scipy']:>9.2f}{_sci(v['max_abs_e1_minus_scipy']):>10}"
                      f"{v['integrate_s']:>15.3f}{v['integrate_ratio_to_scipy']:>9.2f}")
-    lines.append("    (integrate: without evaluating the recorded signals at the 0.01 s outputs; SciPy's time has none)")
+    lines.append(f"    (solve: end to end, the signals at the 0.01 s outputs included (SciPy's: {so['scipy_outputs_s'] * 1e3:.1f} ms); "
+                 "integrate: without them, on both sides)")
     lines += ["", "(b) batches, one solve each (fast solver, " + ("compiled" if s.get("batch_compile") else "eager")
-              + "; x SciPy loop: SciPy's solo time / per-run time, one process)",
+              + "; x SciPy loop: SciPy's solo time / per-run time (end to end; integrate: solve alone), one process)",
               f"    {'B':>6}{'total [s]':>11}{'per run [ms]':>14}{'us/plant/eval':>15}{'x SciPy loop':>14}{'peak mem':>11}"
               f"{'integrate: us':>15}{'x loop':>8}  path"]
     for row in r["batch"]:

@@ -17,6 +17,12 @@ def test_quick_json_has_the_documented_fields(capsys):
     solo = out["solo"]
     for key in ("torch_s", "scipy_s", "ratio", "ratio_no_compile", "nfe", "us_per_eval", "scipy_nfe"):
         assert isinstance(solo[key], (int, float)) and solo[key] > 0, key
+    # SciPy end to end (its solve and its signals at the output times), as torch's totals are
+    assert 0 < solo["scipy_solve_s"] < solo["scipy_s"] and solo["scipy_outputs_s"] > 0
+    assert abs(solo["scipy_s"] - solo["scipy_solve_s"] - solo["scipy_outputs_s"]) < 1e-9  # one repeat in --quick
+    fast = solo["variants"]["fast"]
+    assert abs(fast["ratio_to_scipy"] - fast["solve_s"] / solo["scipy_s"]) < 1e-12
+    assert abs(fast["integrate_ratio_to_scipy"] - fast["integrate_s"] / solo["scipy_solve_s"]) < 1e-12
     assert set(solo["variants"]) == {"torchdiffeq", "fast"}  # --quick does not compile
     assert solo["variants"]["fast"]["max_abs_e1_minus_scipy"] < 1e-6  # same weights, same answer
     for name, v in solo["variants"].items():  # every run records signals, so its recording time is > 0
@@ -31,6 +37,8 @@ def test_quick_json_has_the_documented_fields(capsys):
         assert 0 <= row["memory_increase_bytes"] <= row["peak_memory_bytes"]
         assert row["integrate_s"] < row["total_s"]  # the recording's (positive) time taken out
         assert "compile_or_load_s" not in row  # eager: no first call reported
+        assert abs(row["speedup_vs_scipy_loop"] - solo["scipy_s"] / row["per_run_s"]) < 1e-9
+        assert abs(row["speedup_vs_scipy_loop_integrate"] - solo["scipy_solve_s"] / (row["integrate_s"] / row["B"])) < 1e-9
     assert out["machine"]["malloc_retains_freed_memory"] is False  # not asked for
     assert out["scaling"]["points"] and math.isfinite(out["scaling"]["exponent"])
     assert out["compile"] == {"enabled": False}

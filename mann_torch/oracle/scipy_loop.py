@@ -607,6 +607,7 @@ class ScipyResult:
     e : (T, 2); u : (T,); K : (T, 2); h_hat : (T, 2); q_1 : (T, N); M_r_1 : (T, N);
     nfev : total right-hand-side evaluations over all intervals;
     solve_s : wall time of the ``solve_ivp`` calls only (``time.perf_counter``);
+    outputs_s : wall time of evaluating the signals (``e`` .. ``M_r_1``) from the states at the sample times;
     change_times : change times inside ``(0, t_end)``.
     """
 
@@ -621,6 +622,7 @@ class ScipyResult:
     M_r_1: np.ndarray
     nfev: int
     solve_s: float
+    outputs_s: float
     change_times: list[float]
 
 
@@ -719,12 +721,14 @@ def simulate_scipy(closed_loop: PaperClosedLoop, scenario=1, t_end: float = 30.0
         ys.append(sol.y[:, : te_rec.size].T)
         y = sol.y[:, -1].copy()
 
+    t0 = time.perf_counter()
     t_all = np.concatenate(ts)
     Y = np.concatenate(ys, axis=0)
     o = closed_loop.outputs(t_all, Y)
+    outputs_s = time.perf_counter() - t0
     return ScipyResult(t=t_all, y=Y, x=Y[:, :_N_PLANT].copy(), e=o.e, u=o.u, K=o.K,
                        h_hat=o.h_hat, q_1=o.q_1, M_r_1=o.M_r_1, nfev=nfev, solve_s=solve_s,
-                       change_times=bounds[1:-1])
+                       outputs_s=outputs_s, change_times=bounds[1:-1])
 
 
 # -------------------------------------------------------------------------- metrics

@@ -122,6 +122,7 @@ class StackedField:
         # would be wrapped into a tensor by every kernel that takes it), else (L, 1, 1) rows
         self.time_invariant = ref.time_invariant  # the derivative does not depend on t (the solver may reuse t)
         self.K = self._plant_constant(ctrl.K)
+        self._K_t = ctrl.K.detach().clone() if isinstance(self.K, float) else None  # K as a 0-dim tensor (one kernel for K (1 + gain))
         self._neg_K_rows = -self._rows([ctrl.K] * n)
         self.k_z = None if self.memory != "dynamic" or _is_zero(ctrl.k_z) else self._rows([ctrl.k_z] * n)
         self._k_z_plant = self._plant_constant(ctrl.k_z)
@@ -399,10 +400,11 @@ class StackedField:
             V = state_T[v0:v1].view((st.m + 1, N) + cols)
             # x_e = [x_1..x_k, y_d..y_d^(k), Z_1..Z_{k-1}, 1] (eq. xk1d), (m+1, *cols)
             parts = [state_T[: k + 1], tail[: k + 2], state_T[n : n + st.z_end], ones]
-            if rec is None:  # in blocks of rows
+            if rec is None:  # V^T x_e in blocks of rows; x_e^T x_e in one product and sum
                 x_e = torch.cat(parts)
                 x_cols.append(x_e.unsqueeze(1))
-                _row_sums((x_cols[-1], V), (x_e, x_e), out=(s[k], xx[k]))
+                _row_sums((x_cols[-1], V), out=(s[k],))
+                torch.sum(x_e * x_e, 0, out=xx[k])
             else:  # the recorder: and the squares of V for its norm, in the same pass over V
                 V_sq.append(_input_sums([r for p in parts for r in p.unbind(0)], V.unbind(0), out=(s[k], xx[k])))
         q = torch.sigmoid(s)
@@ -425,7 +427,8 @@ class StackedField:
         h = (W * hidden).sum(1) + Wb  # (n, *cols) (eq. nnoutput)
         Wd = W * d
         ds = d * s
-        gain = xx * (Wd * Wd).sum(1) + (ds * ds).sum(1)  # ||x_e W^T sigma'||_F^2 + ||sigma' V^T x_e||^2
+        # ||x_e W^T sigma'||_F^2 + ||sigma' V^T x_e||^2 = sum_i (x_e^T x_e (W d)_i^2 + (d s)_i^2)
+        gain = torch.addcmul(ds * ds, Wd * Wd, xx.unsqueeze(1)).sum(1)
         norms = self.k_z is not None or rec is not None
         if norms:  # the weight and memory norms, for the k_z term or the record
             W_norm = torch.sqrt((W * W).sum(1) + Wb * Wb)
@@ -433,12 +436,17 @@ class StackedField:
             if self.memory == "dynamic":
                 mu_norm = torch.sqrt((M * M).sum(1) if one_slot else (M * M).sum((1, 2)))
 
-        # 2. the backstepping recursion (eqs. x2d, xk1d, u), on (*b,) tensors
+        # 2. the backstepping recursion (eqs. x2d, xk1d, u), on (*b,) tensors; K (1 + gain) and -g_bar
+        # for all steps at once (x_{k+1,d} = v / -g_bar_k: one kernel per step)
+        KG = None if self._K_t is None else torch.add(self._K_t, gain, alpha=self.K)
+        neg_gs = torch.neg(g_bar).unbind(-1)
         es, e_prev = [], None
         for k in range(n):
             e_k = xs[k] - x_kd
             h_k = h[k].view(b)
-            K_k = (self._theta(x, k + 1, e_k, x_kd) + gain[k].view(b) + 1.0) * self.K
+            theta = self._theta(x, k + 1, e_k, x_kd)
+            K_k = ((theta + gain[k].view(b) + 1.0) * self.K if KG is None
+                   else torch.add(KG[k].view(b), theta, alpha=self.K))
             if norms:
                 W_norm_k = W_norm[k].view(b)
                 mu_norm_k = torch.zeros_like(h_k) if mu_norm is None else mu_norm[k].view(b)
@@ -453,7 +461,7 @@ class StackedField:
                                  ("M_r", None if M_r is None else M_r[k]), ("z", z_k), ("W_hat_norm", W_norm_k),
                                  ("V_hat_norm", torch.sqrt(V_sq[k].sum(0)).view(b)), ("mu_norm", mu_norm_k)):
                     rec[key].append(val)
-            x_kd = (v / gs[k]).neg()
+            x_kd = v / neg_gs[k]
             es.append(e_k)
             e_prev = e_k
         if rec is not None:
@@ -463,7 +471,9 @@ class StackedField:
         # 3. the laws (eqs. nnupdate, memorywrite), written into their rows of out
         e = torch.stack(es).view(bc)
         Ce = e * self._const(self._C_w_T, bc)
-        w = Wd * (e * self._const(self._C_v_T, bc))  # (n, N, *cols): x_e (W d)^T e C_v = x_e w^T
+        same = isinstance(self._C_v_T, float) and isinstance(self._C_w_T, float) and self._C_v_T == self._C_w_T
+        Cv_e = Ce if same else e * self._const(self._C_v_T, bc)
+        w = Wd * Cv_e  # (n, N, *cols): x_e (W d)^T e C_v = x_e w^T
         W_out = self._W_view(out, (n, N) + cols)
         if W_out is not None:
             torch.mul(q - ds, Ce, out=W_out)

@@ -98,9 +98,10 @@ def _first_call(fn: Callable[[], object], device: torch.device) -> tuple[float, 
 def _timed_runs(run: Callable[[], object], repeats: int, device: torch.device):
     """:func:`_median_time` of a ``simulate`` call, plus the median time without the signal recording.
 
-    SciPy's time is its ``solve_ivp`` calls alone; ``simulate`` also evaluates the recorded
-    signals (``x_d, e, u, K, h_hat``, norms) at every output time, and reports that part as
-    ``record_time_s``: the wall time minus it is the like-for-like integration time.
+    ``simulate`` evaluates the recorded signals (``x_d, e, u, K, h_hat``, norms) at every output
+    time and reports that part as ``record_time_s``: the wall time minus it is the integration
+    time, compared with SciPy's ``solve_ivp`` calls alone (``scipy_solve_s``); the wall time is
+    compared with SciPy's solve plus its own evaluation of the signals (``scipy_s``).
     """
     recs = []
 
@@ -224,6 +225,7 @@ def bench_solo(horizon: float, repeats: int, device, compile: bool) -> dict:
     oracle = scipy_loop.PaperClosedLoop(weights, memory="dynamic")
     scipy_runs = [scipy_loop.simulate_scipy(oracle, 1, t_end=horizon, rtol=RTOL, atol=ATOL) for _ in range(max(1, repeats))]
     # end to end (the solve and the signals at the output times), as torch's times are; and the solve alone
+    # (each a median of its own, so scipy_s need not equal scipy_solve_s + scipy_outputs_s; us/eval: end to end, as torch's)
     scipy_s = statistics.median(r.solve_s + r.outputs_s for r in scipy_runs)
     scipy_solve_s = statistics.median(r.solve_s for r in scipy_runs)
     ref = scipy_runs[-1]

@@ -8,9 +8,8 @@ solver call (``odeint``, or ``dopri5`` for ``solver="fast"``) with that interval
 change unaware. torchdiffeq's intervals are further cut into segments of at most
 ``max_segment`` seconds at output times (for progress reports and to keep what was solved
 when a segment fails); the fast solver solves each interval in one call and streams its
-output rows in chunks to the recorder (at most ``_CHUNK_BYTES`` of states, and with a
-``progress`` callback at most ``max_segment`` seconds of them), so it needs no restarts and
-holds only a chunk of states at a time.
+output rows in chunks (at most ``max_segment`` seconds of them) to the recorder, so it needs
+no restarts and holds only a chunk of states at a time.
 Recorded signals are recomputed from the solution at the output times; nothing is logged
 inside the right-hand side.
 """
@@ -256,10 +255,8 @@ def simulate(
         Longest stretch (s) of output between progress reports; ``None``: one per interval
         between changes. torchdiffeq solves each stretch in its own call (its adaptive
         solvers restart their step size there); the fast solver solves each interval in one
-        call and hands its output rows to the recorder in chunks of at most ``_CHUNK_BYTES`` of
-        states and, with a ``progress`` callback, at most this length; its steps do not depend
-        on it. (Without ``progress`` there is nothing to report between chunks, and fewer,
-        longer chunks record faster: one plant's 30 s run records in 11 against 33 ms.)
+        call and hands its output rows to the recorder in chunks of at most this length (and
+        at most ``_CHUNK_BYTES`` of states), so its steps do not depend on it.
     record:
         ``"minimal"``, ``"default"`` or ``"full"`` (see :class:`Trajectory`).
     max_abs_state:
@@ -435,9 +432,7 @@ def simulate(
 
     first = True
     buffer = None
-    # the fast solver's chunks: max_segment only bounds the stretch between progress reports
-    rows_per_segment = (None if max_segment is None or progress is None
-                        else max(1, int(math.floor(max_segment / dt_out + 1e-9))))
+    rows_per_segment = None if max_segment is None else max(1, int(math.floor(max_segment / dt_out + 1e-9)))
     for iv in intervals:
         mask = (t_all >= iv.t_start) & (t_all <= iv.t_end)
         t_iv = t_all[mask]

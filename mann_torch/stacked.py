@@ -172,6 +172,8 @@ class StackedField:
         self._C_w_T = self._stack_T([st.C_w for st in steps])
         self._C_v_T = self._stack_T([st.C_v for st in steps])
         self._c_w_T = self._stack_T([st.c_w for st in steps])
+        # C_v e is C_w e when both are one number (the paper's C_w = C_v = 10)
+        self._C_v_is_C_w = isinstance(self._C_w_T, float) and isinstance(self._C_v_T, float) and self._C_v_T == self._C_w_T
 
     def _stack_T(self, values: list[Tensor]):
         """Per-step constants ``(*cb,)`` as one float (all steps, all plants one number) or ``(n, 1, B)`` rows:
@@ -471,8 +473,7 @@ class StackedField:
         # 3. the laws (eqs. nnupdate, memorywrite), written into their rows of out
         e = torch.stack(es).view(bc)
         Ce = e * self._const(self._C_w_T, bc)
-        same = isinstance(self._C_v_T, float) and isinstance(self._C_w_T, float) and self._C_v_T == self._C_w_T
-        Cv_e = Ce if same else e * self._const(self._C_v_T, bc)
+        Cv_e = Ce if self._C_v_is_C_w else e * self._const(self._C_v_T, bc)
         w = Wd * Cv_e  # (n, N, *cols): x_e (W d)^T e C_v = x_e w^T
         W_out = self._W_view(out, (n, N) + cols)
         if W_out is not None:
@@ -594,8 +595,8 @@ def _row_sums(*pairs: tuple[Tensor, Tensor], out: tuple[Tensor, ...] | None = No
     Each product's ``(R, .., *cols)`` temporary does not stay in cache at big batches; a
     ``(g, .., *cols)`` accumulator does, and with ``g`` rows per kernel the products with ``V``
     have at least ``_GRAIN`` entries, so ATen splits them across threads (into at most
-    ``numel / _GRAIN`` pieces: both cores of the benchmark machine; the last, shorter block and
-    the small ``x_e`` sums may still run on one). ``b`` of the first pair sets ``R`` and the
+    ``numel / _GRAIN`` pieces: both cores of the benchmark machine; the last, shorter block may
+    still run on one). ``b`` of the first pair sets ``R`` and the
     block size (:func:`_block_rows`); the rows of every operand must number ``R``. On the
     benchmark machine (2 cores),
     V^T x_e of the paper's 2nd step (37 x 6 rows) took 112 against 155 us at B = 1024 and

@@ -361,12 +361,26 @@ def _runaway_loop(nan_above=None):
 
 @pytest.mark.parametrize("max_segment", [1.0, 0.01])
 def test_fast_solver_divergence_final_state_is_the_last_good_row(max_segment):
-    # max_segment = dt_out with progress reports: one-row chunks, so the bad row is the first of its chunk
+    # max_segment = dt_out: one-row chunks, so the bad row is the first of its chunk
     with pytest.raises(SimulationError) as info:
         mt.simulate(_runaway_loop(), torch.tensor([0.5]), (0.0, 2.0), max_abs_state=1e3, solver="fast",
-                    max_segment=max_segment, progress=lambda t, t_end: None)
+                    max_segment=max_segment)
     traj = info.value.trajectory
     assert float(traj.x[-1, 0]) <= 1e3 and torch.equal(traj.final_state[..., :1], traj.x[-1])
+
+
+def test_fast_solver_stops_a_divergence_within_max_segment():
+    """The divergence check runs on each chunk of at most max_segment of output, with or without
+    progress reports: a runaway over a 10 s horizon stops about 1 s after it passes max_abs_state,
+    not at the horizon (7,622 evaluations when the whole interval was one chunk)."""
+    nfe = []
+    for progress in (None, lambda t, t_end: None):
+        with pytest.raises(SimulationError) as info:
+            mt.simulate(_runaway_loop(), torch.tensor([0.5]), (0.0, 10.0), max_abs_state=1e3, solver="fast",
+                        progress=progress)
+        nfe.append(info.value.trajectory.nfe)
+        assert info.value.t_bad < 1.0
+    assert nfe[0] == nfe[1] < 2000
 
 
 def test_fast_solver_failure_keeps_the_evaluation_count_and_other_errors_their_type(monkeypatch):
@@ -388,35 +402,7 @@ def test_fast_solver_failure_keeps_the_evaluation_count_and_other_errors_their_t
     real = sim._record_chunk
     monkeypatch.setattr(sim, "_record_chunk", broken)
     with pytest.raises(ValueError, match="recorder bug"):  # not turned into a solver failure
-        mt.simulate(_runaway_loop(), torch.tensor([0.0]), (0.0, 2.0), solver="fast", max_abs_state=1e12,
-                    progress=lambda t, t_end: None)  # progress: chunks of max_segment = 1 s, so a second recorder call
-
-
-def test_fast_solver_chunks_by_max_segment_only_between_progress_reports(monkeypatch):
-    """With a progress callback the recorder gets at most max_segment of rows at a time (one report
-    per chunk); without one, each interval's rows in one chunk (here: they fit _CHUNK_BYTES). The
-    steps and the recorded signals are the same either way."""
-    import importlib
-
-    sim = importlib.import_module("mann_torch.simulate")
-    chunks, real = [], sim._record
-
-    def counted(loop, t, Y, *args, **kwargs):
-        chunks.append(len(t))
-        return real(loop, t, Y, *args, **kwargs)
-
-    monkeypatch.setattr(sim, "_record", counted)
-    loop, reports = paper_loop(1, "mann"), []
-    kw = dict(solver="fast", max_segment=0.5, record="minimal")
-    a = mt.simulate(loop, torch.zeros(2), (0.0, 3.0), progress=lambda t, t_end: reports.append(t), **kw)
-    with_progress, chunks[:] = list(chunks), []
-    b = mt.simulate(loop, torch.zeros(2), (0.0, 3.0), **kw)
-    assert len(with_progress) == len(reports) == 7 and max(with_progress) == 50  # 0.5 s of 0.01 s rows
-    assert sum(with_progress) == 301
-    assert chunks == [301]  # one interval (no change before 3 s), one chunk
-    assert a.nfe == b.nfe and torch.equal(a.x, b.x)  # the same steps
-    # the signals recorded over other chunks of columns: the same to rounding
-    assert (a.e - b.e).abs().max() < 1e-13 and (a.u - b.u).abs().max() < 1e-10 * float(a.u.abs().max())
+        mt.simulate(_runaway_loop(), torch.tensor([0.0]), (0.0, 2.0), solver="fast", max_abs_state=1e12)
 
 
 def test_divergence_check_bound_is_exact_about_entries():

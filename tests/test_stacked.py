@@ -71,6 +71,20 @@ def test_stacked_matches_per_step_constants():
     assert (ref - base).abs().max() > 1e-3  # the per-step values change the derivative
 
 
+def test_stacked_C_v_apart_from_C_w_and_per_plant_gains():
+    """C_v e is shared with C_w e only when both are the same number: scalar C_v != C_w, a
+    per-plant C_v with a scalar C_w, and a per-plant K (the solver's and the recorder's paths)."""
+    same, _ = _compare(_loop(batch=(2,), C_w=10.0, C_v=10.0))
+    apart, _ = _compare(_loop(batch=(2,), C_w=10.0, C_v=7.0))
+    assert (apart - same).abs().max() > 1e-6  # the V law's rows follow C_v
+    _compare(_loop(batch=(2,), C_w=10.0, C_v=torch.tensor([7.0, 12.0], dtype=torch.float64)))
+    loop = _loop(batch=(3,), K=torch.tensor([5.0, 20.0, 40.0], dtype=torch.float64))
+    _compare(loop)
+    y = loop.initial_state(torch.zeros(2))
+    Y = y + 0.2 * torch.randn((4,) + tuple(y.shape), generator=torch.Generator().manual_seed(4), dtype=y.dtype)
+    _compare_recorders(loop, Y, "default")
+
+
 def test_stacked_zero_terms_are_dropped_not_wrong():
     """kappa = 0 and k_z = 0 drop their terms; a non-zero value keeps them and changes the result."""
     zero, nonzero = _loop(), _loop(kappa=0.5, k_z=2.0)
@@ -210,8 +224,8 @@ def test_dopri5_batch_last_output_buffer():
 
 @pytest.mark.parametrize("memory, n_s", [("dynamic", 1), ("dynamic", 2), ("static", 1)])
 def test_batch_last_sums_in_blocks_match_the_reference(memory, n_s, monkeypatch):
-    """400 plants (N B = 2400 entries per row of V): V^T x_e and x_e^T x_e of both steps are
-    accumulated in blocks of rows (spied), under each memory read and with 1 and 2 threads."""
+    """400 plants (N B = 2400 entries per row of V): V^T x_e of both steps is accumulated in
+    blocks of rows (spied), under each memory read and with 1 and 2 threads."""
     from mann_torch import stacked
 
     seen, real = [], stacked._block_rows

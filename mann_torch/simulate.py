@@ -8,8 +8,11 @@ solver call (``odeint``, or ``dopri5`` for ``solver="fast"``) with that interval
 change unaware. torchdiffeq's intervals are further cut into segments of at most
 ``max_segment`` seconds at output times (for progress reports and to keep what was solved
 when a segment fails); the fast solver solves each interval in one call and streams its
-output rows in chunks (at most ``max_segment`` seconds of them) to the recorder, so it needs
-no restarts and holds only a chunk of states at a time.
+output rows in chunks (at most ``max_segment`` seconds of them), each checked for divergence
+as it comes, so it needs no restarts and holds only a chunk of states at a time. Chunks of
+fewer than ``_RECORD_POINTS`` plant-times (small batches) are staged and recorded together, up
+to that many: the recorder's cost per call does not grow with its rows (one plant's 30 s run
+records in 11 against 33 ms).
 Recorded signals are recomputed from the solution at the output times; nothing is logged
 inside the right-hand side.
 """
@@ -255,8 +258,9 @@ def simulate(
         Longest stretch (s) of output between progress reports; ``None``: one per interval
         between changes. torchdiffeq solves each stretch in its own call (its adaptive
         solvers restart their step size there); the fast solver solves each interval in one
-        call and hands its output rows to the recorder in chunks of at most this length (and
-        at most ``_CHUNK_BYTES`` of states), so its steps do not depend on it.
+        call and checks its output rows for divergence (and reports progress) in chunks of at
+        most this length (and at most ``_CHUNK_BYTES`` of states), so its steps do not depend on
+        it, and a diverging solve stops within about this much output of the first bad row.
     record:
         ``"minimal"``, ``"default"`` or ``"full"`` (see :class:`Trajectory`).
     max_abs_state:
@@ -375,7 +379,21 @@ def simulate(
         if y_last is not None:
             y, y_last = y_last.clone(memory_format=torch.contiguous_format), None
 
+    # the fast solver's small chunks (fewer than _RECORD_POINTS plant-times) are checked as they come
+    # and staged, then recorded together: the recorder's cost per call does not grow with its rows
+    staged = {"buf": None, "t": [], "n": 0, "iv": None, "fields": None}
+
+    def drain():
+        """Record the staged rows (every entry checked already) in one pass."""
+        if staged["n"]:
+            t_block, Y_block = torch.cat(staged["t"]), staged["buf"][: staged["n"]]
+            staged["t"], staged["n"] = [], 0
+            with torch.inference_mode():  # as inside the solver's emit, where the store's arrays may have been made
+                timed_record(t_block, Y_block, staged["iv"], staged["fields"])
+            times.append(t_block)
+
     def fail(message, **kw):
+        drain()
         settle()
         traj = _assemble(store, times, **meta, nfe=counter_total, solve_time_s=time.perf_counter() - start,
                          record_time_s=record_s, complete=False, final_state=y) if store.n else None
@@ -393,10 +411,25 @@ def simulate(
         The rows are recorded first; the recorded ``|x|`` and weight and memory norms bound every
         entry of the state (``|y_i| <= ||W_hat||, ||V_hat||, ||mu||``; NaN propagates), so ``Y``
         itself is searched only where the bound exceeds ``max_abs_state``, and what was recorded
-        from the first bad row on is dropped again.
+        from the first bad row on is dropped again. With a staging buffer (the fast solver's small
+        chunks) the rows are searched right away instead and, if all are good, staged for
+        :func:`drain`; a chunk with a bad row first drains what was staged.
         """
         nonlocal y_last
-        n0, n_ok, bad = store.n, len(t_rows), None
+        n_ok, bad = len(t_rows), None
+        buf = staged["buf"]
+        if buf is not None and len(t_rows) > lo:
+            if _first_bad(Y, max_abs_state) is None:  # every entry within bounds: stage the rows
+                k = len(t_rows) - lo
+                if staged["n"] + k > buf.shape[0]:
+                    drain()
+                buf[staged["n"] : staged["n"] + k].copy_(Y[lo:])
+                staged["t"].append(t_rows[lo:])
+                staged["n"] += k
+                lo = len(t_rows)  # nothing left to record here
+            else:
+                drain()  # the staged rows come first; the rows below are recorded and searched
+        n0 = store.n
         if len(t_rows) > lo:
             timed_record(t_rows[lo:], Y[lo:], iv, fields)
             if not bool((store.bound(n0) <= max_abs_state).all()):
@@ -449,8 +482,17 @@ def simulate(
         if solver == "fast":
             # one solve per interval, its output streamed in chunks of rows into one reused buffer
             C = min(_chunk_rows(y, rows_per_segment), len(t_iv))
+            layout = uses_batch_last(field.field, y.shape)
             if buffer is None or buffer.shape[0] < C:
-                buffer = output_buffer(C, y, uses_batch_last(field.field, y.shape))
+                buffer = output_buffer(C, y, layout)
+            # chunks of fewer than _RECORD_POINTS plant-times are staged up to that many (or _CHUNK_BYTES)
+            plants = max(1, y.numel() // max(y.shape[-1], 1))
+            S = min(len(t_iv), -(-_RECORD_POINTS // plants), max(1, _CHUNK_BYTES // max(1, y.numel() * y.element_size())))
+            if S > C and (staged["buf"] is None or staged["buf"].shape[0] < S):
+                staged["buf"] = output_buffer(S, y, layout)
+            elif S <= C:
+                staged["buf"] = None
+            staged["iv"], staged["fields"] = iv, fields
             stop, raised = [], []
 
             def emit(j: int, rows: Tensor, peak: Tensor) -> bool:
@@ -475,6 +517,7 @@ def simulate(
                     raise raised[0] from None
                 if stop:  # the rows handed over before the failure diverged first
                     diverged(*stop[0])
+                drain()
                 t_done = float(times[-1][-1]) if times else t_done
                 solver_failed(exc, t_done, float(t_iv[-1]))
             field.calls += sol.nfe
@@ -483,6 +526,7 @@ def simulate(
             if stop:
                 counter_total += field.calls
                 diverged(*stop[0])
+            drain()
             settle()
             counter_total += field.calls
             continue

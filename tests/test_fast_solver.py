@@ -369,6 +369,44 @@ def test_fast_solver_divergence_final_state_is_the_last_good_row(max_segment):
     assert float(traj.x[-1, 0]) <= 1e3 and torch.equal(traj.final_state[..., :1], traj.x[-1])
 
 
+@pytest.mark.parametrize("batch", [(), (40,)])
+def test_fast_solver_stages_small_chunks_for_the_recorder(monkeypatch, batch):
+    """Chunks of fewer than _RECORD_POINTS plant-times are checked as they come (one progress report
+    each) and recorded together: one recorder call for the interval instead of one per chunk, with
+    the same steps and, to rounding, the same signals as recording chunk by chunk."""
+    import importlib
+
+    sim = importlib.import_module("mann_torch.simulate")
+    calls, real = [], sim._record
+
+    def counted(loop, t, Y, *args, **kwargs):
+        calls.append(len(t))
+        return real(loop, t, Y, *args, **kwargs)
+
+    monkeypatch.setattr(sim, "_record", counted)
+    loop = paper_loop(1, "mann", batch_shape=batch)  # 40 plants: the batch-last layout, 2,000-plant-time chunks
+    kw = dict(solver="fast", max_segment=0.5, record="default")
+
+    def run():
+        reports = []
+        traj = mt.simulate(loop, torch.zeros(2), (0.0, 3.0), progress=lambda t, t_end: reports.append(t), **kw)
+        return traj, reports
+
+    staged, reports = run()
+    # one interval: 301 rows in one call (40 plants: 204 rows hold 8,192 plant-times); 7 chunks of <= 50 rows
+    assert calls == ([301] if not batch else [200, 101]) and len(reports) == 7
+    calls[:] = []
+    monkeypatch.setattr(sim, "_RECORD_POINTS", 1)  # every chunk already holds that many: no staging
+    direct, reports = run()
+    assert calls == [50] * 6 + [1] and len(reports) == 7
+    assert staged.solver["layout"] == ("batch-last" if batch else "batch-first")
+    assert staged.nfe == direct.nfe and torch.equal(staged.x, direct.x) and torch.equal(staged.t, direct.t)
+    for name in ("e", "u", "K", "h_hat", "V_hat_norm"):
+        a, b = getattr(staged, name), getattr(direct, name)
+        assert (a - b).abs().max() <= 1e-12 * max(1.0, float(b.abs().max())), name
+    assert all((a - b).abs().max() < 1e-12 for a, b in zip(staged.q, direct.q))
+
+
 def test_fast_solver_stops_a_divergence_within_max_segment():
     """The divergence check runs on each chunk of at most max_segment of output, with or without
     progress reports: a runaway over a 10 s horizon stops about 1 s after it passes max_abs_state,

@@ -9,10 +9,10 @@ change unaware. torchdiffeq's intervals are further cut into segments of at most
 ``max_segment`` seconds at output times (for progress reports and to keep what was solved
 when a segment fails); the fast solver solves each interval in one call and streams its
 output rows in chunks (at most ``max_segment`` seconds of them), each checked for divergence
-as it comes, so it needs no restarts and holds only a chunk of states at a time. Chunks of
-fewer than ``_RECORD_POINTS`` plant-times (small batches) are staged and recorded together, up
-to that many: the recorder's cost per call does not grow with its rows (one plant's 30 s run
-records in 11 against 33 ms).
+as it comes, so it needs no restarts and holds only a chunk of states at a time (at most
+``_CHUNK_BYTES``). Chunks of fewer than ``_RECORD_POINTS`` plant-times (small batches) are
+staged, up to that many and at most ``_STAGE_BYTES``, and recorded together: the recorder's
+cost per call hardly grows with its rows (one plant's 30 s run records in 10 against 32 ms).
 Recorded signals are recomputed from the solution at the output times; nothing is logged
 inside the right-hand side.
 """
@@ -73,6 +73,8 @@ def output_times(t_start: float, t_end: float, dt_out: float, change_times, *, d
 _RECORD_POINTS = 8192
 # bytes of output rows the fast solver holds at once (its chunk buffer; the recorder reads them while they are in cache)
 _CHUNK_BYTES = 64 * 2**20
+# bytes of checked rows staged for the recorder when chunks are small (fewer than _RECORD_POINTS plant-times)
+_STAGE_BYTES = 32 * 2**20
 
 
 def _chunk_rows(y: Tensor, rows_per_segment: int | None) -> int:
@@ -205,7 +207,8 @@ def _assemble(store: _SignalStore, times: list[Tensor], **meta) -> Trajectory:
 
 def _first_bad(Y: Tensor, max_abs: float):
     """Index of the first output time with a bad state, the flat component and the batch index, or None."""
-    peak = _peaks(Y.reshape(Y.shape[0], -1))  # NaN propagates, so "not <=" catches it
+    rows = Y.movedim(-1, 1) if Y.dim() > 2 and Y.movedim(-1, 1).is_contiguous() else Y  # batch-last rows: a view
+    peak = _peaks(rows.reshape(Y.shape[0], -1))  # NaN propagates, so "not <=" catches it
     per_time = ~(peak <= max_abs)
     if not per_time.any():
         return None
@@ -485,13 +488,14 @@ def simulate(
             layout = uses_batch_last(field.field, y.shape)
             if buffer is None or buffer.shape[0] < C:
                 buffer = output_buffer(C, y, layout)
-            # chunks of fewer than _RECORD_POINTS plant-times are staged up to that many (or _CHUNK_BYTES)
+            # chunks of fewer than _RECORD_POINTS plant-times are staged up to that many (at most _STAGE_BYTES),
+            # where that merges at least two of them
             plants = max(1, y.numel() // max(y.shape[-1], 1))
-            S = min(len(t_iv), -(-_RECORD_POINTS // plants), max(1, _CHUNK_BYTES // max(1, y.numel() * y.element_size())))
-            if S > C and (staged["buf"] is None or staged["buf"].shape[0] < S):
-                staged["buf"] = output_buffer(S, y, layout)
-            elif S <= C:
+            S = min(len(t_iv), max(1, _RECORD_POINTS // plants), max(1, _STAGE_BYTES // max(1, y.numel() * y.element_size())))
+            if S < 2 * C:
                 staged["buf"] = None
+            elif staged["buf"] is None or staged["buf"].shape[0] < S:
+                staged["buf"] = output_buffer(S, y, layout)
             staged["iv"], staged["fields"] = iv, fields
             stop, raised = [], []
 

@@ -443,10 +443,16 @@ def test_fast_solver_failure_keeps_the_evaluation_count_and_other_errors_their_t
         mt.simulate(_runaway_loop(), torch.tensor([0.0]), (0.0, 2.0), solver="fast", max_abs_state=1e12)
 
 
-def test_divergence_check_bound_is_exact_about_entries():
+@pytest.mark.parametrize("staged", [True, False])
+def test_divergence_check_bound_is_exact_about_entries(staged, monkeypatch):
     """The recorded norms only bound the entries: a max_abs_state between the largest entry (< 1)
     and the largest norm (V_hat's, about 8) stops nothing; a runaway stops at the first row with
-    an entry above it, as the exact search finds it."""
+    an entry above it, as the exact search finds it -- for staged chunks (checked as they come) and
+    for chunks recorded at once (checked by the recorded bound, then searched)."""
+    if not staged:
+        import importlib
+
+        monkeypatch.setattr(importlib.import_module("mann_torch.simulate"), "_RECORD_POINTS", 1)
     kw = dict(solver="fast", record="full")
     full = mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, 1.0), **kw)
     assert full.state.abs().max() < 2.0 < float(full.V_hat_norm.max())

@@ -186,6 +186,7 @@ def test_evaluation_budget_stops_a_crawling_solve(solver):
         mt.simulate(loop, torch.zeros(2), (0.0, 5.0), max_nfe=400, solver=solver, max_segment=0.1)
     traj = info.value.trajectory
     assert traj is not None and not traj.complete and float(traj.t[-1]) > 0
+    assert info.value.t_interval[0] == float(traj.t[-1])  # the failure is placed after the last row kept
     assert 400 - 6 <= traj.nfe <= 400  # every evaluation counted, the budget never exceeded
     # many short segments (each starts with its own f0): the budget still holds
     with pytest.raises(SimulationError, match="max_nfe") as info:

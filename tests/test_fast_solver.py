@@ -407,6 +407,33 @@ def test_fast_solver_stages_small_chunks_for_the_recorder(monkeypatch, batch):
     assert all((a - b).abs().max() < 1e-12 for a, b in zip(staged.q, direct.q))
 
 
+def test_fast_solver_staging_across_intervals_and_recorder_errors(monkeypatch):
+    """40 plants (batch-last) through a change: each interval's staged rows are recorded before the
+    next interval's, in time order, the row at the change once (the same times, states and signals
+    as chunk-by-chunk recording); a recorder error raised in the drain at an interval's end keeps
+    its type."""
+    import importlib
+
+    sim = importlib.import_module("mann_torch.simulate")
+    changes = mt.ChangeSchedule([mt.Change(1.0, "scale", 2.0), mt.Change(1.0, "shift", 0.05)])
+    loop = paper_loop(changes, "mann", batch_shape=(40,))
+    kw = dict(solver="fast", max_segment=0.25, record="minimal")
+    staged = mt.simulate(loop, torch.zeros(2), (0.0, 2.0), **kw)
+    with monkeypatch.context() as m:
+        m.setattr(sim, "_RECORD_POINTS", 1)
+        direct = mt.simulate(loop, torch.zeros(2), (0.0, 2.0), **kw)
+    assert staged.solver["layout"] == "batch-last" and staged.change_times == [1.0]
+    assert torch.equal(staged.t, direct.t) and torch.equal(staged.x, direct.x)
+    assert (staged.e - direct.e).abs().max() < 1e-12 and (staged.u - direct.u).abs().max() < 1e-9
+
+    def broken(*args, **kwargs):
+        raise ValueError("recorder bug")
+
+    monkeypatch.setattr(sim, "_record_chunk", broken)
+    with pytest.raises(ValueError, match="recorder bug"):  # the only recorder call: the first interval's drain
+        mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, 2.0), solver="fast")
+
+
 def test_fast_solver_stops_a_divergence_within_max_segment():
     """The divergence check runs on each chunk of at most max_segment of output, with or without
     progress reports: a runaway over a 10 s horizon stops about 1 s after it passes max_abs_state,

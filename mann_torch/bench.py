@@ -281,14 +281,13 @@ def bench_batch(batches: Sequence[int], horizon: float, repeats: int, device, co
         first, _ = _first_call(lambda: _run(loop, min(horizon, 0.05), device, **kw), device)
         if not compile:
             first = None
-        reps = repeats
         with _PeakRSS(device) as mem:
-            med, times, tr, integ = _timed_runs(lambda: _run(loop, horizon, device, **kw), reps, device)
+            med, times, tr, integ = _timed_runs(lambda: _run(loop, horizon, device, **kw), repeats, device)
         rows.append({
             "B": B, "path": tr.solver["rhs"] + (", compiled" if compile else "")
                             + (", batch-last" if tr.solver["layout"] == "batch-last" else ""),
             "total_s": med, "per_run_s": med / B, "us_per_plant_eval": med / (tr.nfe * B) * 1e6,
-            "nfe": int(tr.nfe), "repeats": reps, "times_s": times,
+            "nfe": int(tr.nfe), "repeats": repeats, "times_s": times,
             "speedup_vs_scipy_loop": scipy_s / (med / B) if scipy_s else None,
             "integrate_s": integ, "us_per_plant_eval_integrate": integ / (tr.nfe * B) * 1e6,
             "speedup_vs_scipy_loop_integrate": (scipy_solve_s or scipy_s) / (integ / B) if scipy_s else None,

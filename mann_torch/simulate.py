@@ -77,15 +77,32 @@ _CHUNK_BYTES = 64 * 2**20
 _STAGE_BYTES = 32 * 2**20
 
 
+def _plants(y: Tensor) -> int:
+    """Batch elements in a state (or a row of states) ``(*batch, D)``."""
+    return max(1, y.numel() // max(y.shape[-1], 1))
+
+
+def _record_rows(y: Tensor) -> int:
+    """Output times the recorder evaluates at once for states like ``y``: ``_RECORD_POINTS`` plant-times."""
+    return max(1, _RECORD_POINTS // _plants(y))
+
+
 def _chunk_rows(y: Tensor, rows_per_segment: int | None) -> int:
     """Output rows per chunk of the fast solver's stream for states like ``y`` ``(*batch, D)``: at
     most ``_CHUNK_BYTES`` and ``rows_per_segment``, a multiple of the recorder's chunk where larger."""
-    row = max(1, y.numel() * y.element_size())
-    cap = max(1, _CHUNK_BYTES // row)
+    cap = max(1, _CHUNK_BYTES // max(1, y.numel() * y.element_size()))
     if rows_per_segment is not None:
         cap = min(cap, rows_per_segment)
-    step = max(1, _RECORD_POINTS // max(1, y.numel() // max(y.shape[-1], 1)))
+    step = _record_rows(y)
     return cap if cap <= step else cap // step * step
+
+
+def _stage_rows(y: Tensor, C: int, T: int) -> int:
+    """Rows of checked chunks (``C`` rows each, ``T`` in the interval) staged for the recorder:
+    one recorder chunk (:func:`_record_rows`), at most ``_STAGE_BYTES``; 0 where that would not
+    merge two chunks (big batches, whose chunks already fill the recorder)."""
+    S = min(T, _record_rows(y), max(1, _STAGE_BYTES // max(1, y.numel() * y.element_size())))
+    return S if S >= 2 * C else 0
 
 
 def _record(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str, store: "_SignalStore",
@@ -97,8 +114,7 @@ def _record(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str, 
     controller's signals come from :func:`~mann_torch.stacked.record_signals` in the batch-last
     layout, else from :meth:`ClosedLoop.evaluate`.
     """
-    per_time = max(1, Y[0].numel() // max(Y.shape[-1], 1))
-    step = max(1, _RECORD_POINTS // per_time)
+    step = _record_rows(Y[0])
     for i in range(0, len(t), step):
         out = _record_chunk(loop, t[i : i + step], Y[i : i + step], scale, offset, record, fields)
         if record == "full":
@@ -416,13 +432,15 @@ def simulate(
         itself is searched only where the bound exceeds ``max_abs_state``, and what was recorded
         from the first bad row on is dropped again. With a staging buffer (the fast solver's small
         chunks) the rows are searched right away instead and, if all are good, staged for
-        :func:`drain`; a chunk with a bad row first drains what was staged.
+        :func:`drain`; a chunk with a bad row first drains what was staged, and that search's
+        result is the one used.
         """
         nonlocal y_last
-        n_ok, bad = len(t_rows), None
+        n_ok, bad, searched = len(t_rows), None, False
         buf = staged["buf"]
         if buf is not None and len(t_rows) > lo:
-            if _first_bad(Y, max_abs_state) is None:  # every entry within bounds: stage the rows
+            bad, searched = _first_bad(Y, max_abs_state), True
+            if bad is None:  # every entry within bounds: stage the rows
                 k = len(t_rows) - lo
                 if staged["n"] + k > buf.shape[0]:
                     drain()
@@ -435,11 +453,11 @@ def simulate(
         n0 = store.n
         if len(t_rows) > lo:
             timed_record(t_rows[lo:], Y[lo:], iv, fields)
-            if not bool((store.bound(n0) <= max_abs_state).all()):
+            if not searched and not bool((store.bound(n0) <= max_abs_state).all()):
                 bad = _first_bad(Y, max_abs_state)
-                if bad is not None:
-                    n_ok = bad[0]
-                    store.truncate(n0 + max(0, n_ok - lo))
+            if bad is not None:
+                n_ok = bad[0]
+                store.truncate(n0 + max(0, n_ok - lo))
         if n_ok > lo:
             times.append(t_rows[lo:n_ok])
         if n_ok > 0:  # copied in the rows' own layout (no transpose): the chunk buffer is about to be reused
@@ -488,11 +506,8 @@ def simulate(
             layout = uses_batch_last(field.field, y.shape)
             if buffer is None or buffer.shape[0] < C:
                 buffer = output_buffer(C, y, layout)
-            # chunks of fewer than _RECORD_POINTS plant-times are staged up to that many (at most _STAGE_BYTES),
-            # where that merges at least two of them
-            plants = max(1, y.numel() // max(y.shape[-1], 1))
-            S = min(len(t_iv), max(1, _RECORD_POINTS // plants), max(1, _STAGE_BYTES // max(1, y.numel() * y.element_size())))
-            if S < 2 * C:
+            S = _stage_rows(y, C, len(t_iv))
+            if not S:
                 staged["buf"] = None
             elif staged["buf"] is None or staged["buf"].shape[0] < S:
                 staged["buf"] = output_buffer(S, y, layout)

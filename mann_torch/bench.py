@@ -10,8 +10,10 @@ Four measurements, on the same machine, tolerances and initial weights:
     SciPy's ``solve_ivp`` calls plus its evaluation of the signals at the same output times
     (``ScipyResult.outputs_s``). The *integrate* figures leave the signals out on both sides.
 (b) **batch** -- B independent plants (seeded weights) in one solve, B in {1, 16, 256, 1024, 4096}:
-    total and per-run seconds, microseconds per plant per evaluation, and the peak memory. The
-    eager fast solver (batch-last layout from B = 32) unless ``--batch-compile``.
+    total and per-run seconds, microseconds per plant per evaluation, and the peak memory: the
+    eager fast solver (batch-last layout from B = 32), and where it compiles (the full benchmark,
+    or ``--batch-compile``) the compiled one too for B >= 32 (``batch_compiled``: eager steps
+    around the compiled stacked field and recorder).
 (c) **scaling** -- the fast solver's cost per evaluation for orders n in {1, 2, 3, 4} and hidden
     sizes N in {6, 32, 128}, with the fitted exponent of cost against state size D.
 (d) **compile** -- the first compiled call of each shape (compilation or cache load), apart.
@@ -47,7 +49,7 @@ from .oracle import scipy_loop
 from .plants import paper_plant
 from .references import Constant
 from .simulate import simulate
-from .solvers import dopri5
+from .solvers import _BATCH_LAST_MIN, dopri5
 from .stacked import StackedField
 
 __all__ = ["main", "run_benchmark", "format_table"]
@@ -269,16 +271,16 @@ def bench_batch(batches: Sequence[int], horizon: float, repeats: int, device, co
     solve alone (default ``scipy_s``), against the per-run integration times.
 
     Eager by default: the stacked right-hand side, in the batch-last layout from B = 32
-    (:func:`~mann_torch.solvers.uses_batch_last`); ``compile``: the compiled step instead.
+    (:func:`~mann_torch.solvers.uses_batch_last`); ``compile``: compiled (``simulate(compile=True)``).
     """
     rows = []
     kw = {"solver": "fast", "compile": compile}
     for B in batches:
-        say(f"  B = {B}")
+        say(f"  B = {B}" + (" (compiled)" if compile else ""))
         loop = _paper_loop(device, batch=(B,), seed=1)
-        # a short first call: compiles (or loads from inductor's cache) this shape, or lazy initialisation when
-        # eager; timed apart from the medians
-        first, _ = _first_call(lambda: _run(loop, min(horizon, 0.05), device, **kw), device)
+        # a first call timed apart from the medians: eager, a short one (lazy initialisation); compiled, the whole
+        # run, which compiles (or loads from inductor's cache) every shape the timed runs meet
+        first, _ = _first_call(lambda: _run(loop, horizon if compile else min(horizon, 0.05), device, **kw), device)
         if not compile:
             first = None
         with _PeakRSS(device) as mem:
@@ -292,7 +294,7 @@ def bench_batch(batches: Sequence[int], horizon: float, repeats: int, device, co
             "integrate_s": integ, "us_per_plant_eval_integrate": integ / (tr.nfe * B) * 1e6,
             "speedup_vs_scipy_loop_integrate": (scipy_solve_s or scipy_s) / (integ / B) if scipy_s else None,
             "peak_memory_bytes": mem.peak, "memory_increase_bytes": max(mem.peak - mem.base, 0), "peak_memory_method": mem.method,
-            **({"compile_or_load_s": first} if first is not None else {}),
+            **({"compile_or_load_s": max(first - med, 0.0), "first_call_s": first} if first is not None else {}),
         })
     return rows
 
@@ -375,12 +377,12 @@ def _scaling_point(n: int, N: int, D: int, device, budget_s: float) -> dict:
 # -------------------------------------------------------------------- driver
 def run_benchmark(*, quick: bool = False, device: str = "cpu", compile: bool | None = None, repeats: int | None = None,
                   threads: int | None = 1, horizon: float | None = None, batches: Sequence[int] | None = None,
-                  batch_compile: bool = False, retain_freed_memory: bool = False,
+                  batch_compile: bool | None = None, retain_freed_memory: bool = False,
                   progress: Callable[[str], None] | None = None) -> dict:
     """Run (a)--(d) and return the results as one dict (see the module docstring).
 
-    ``compile`` times the compiled solo path; ``batch_compile`` solves the batches compiled
-    too (by default they run eagerly, which is faster for them and needs no compilation).
+    ``compile`` times the compiled solo path; ``batch_compile`` (default: as ``compile``) also
+    solves the batches of 32 plants and more compiled (``result["batch_compiled"]``).
     ``retain_freed_memory`` first tunes glibc's ``malloc`` for this process
     (:func:`mann_torch.allocator.retain_freed_memory`, irreversible);
     ``machine["malloc_retains_freed_memory"]`` records whether that tuning was applied here.
@@ -408,16 +410,23 @@ def run_benchmark(*, quick: bool = False, device: str = "cpu", compile: bool | N
     }
     say("solo run: SciPy, torchdiffeq, fast" + (", fast compiled" if cfg["compile"] else ""))
     result["solo"] = bench_solo(cfg["horizon"], cfg["repeats"], dev, cfg["compile"])
-    result["settings"]["batch_compile"] = bool(batch_compile)
-    say(f"batches {list(cfg['batches'])} (fast solver, {'compiled' if batch_compile else 'eager'})")
-    result["batch"] = bench_batch(cfg["batches"], cfg["horizon"], cfg["repeats"], dev, bool(batch_compile),
-                                  result["solo"]["scipy_s"], say, result["solo"]["scipy_solve_s"])
+    batch_compile = cfg["compile"] if batch_compile is None else bool(batch_compile)
+    result["settings"]["batch_compile"] = batch_compile
+    scipy = (result["solo"]["scipy_s"], say, result["solo"]["scipy_solve_s"])
+    say(f"batches {list(cfg['batches'])} (fast solver, eager)")
+    result["batch"] = bench_batch(cfg["batches"], cfg["horizon"], cfg["repeats"], dev, False, *scipy)
+    big = [B for B in cfg["batches"] if B >= _BATCH_LAST_MIN]
+    if batch_compile and big:
+        say(f"batches {big} (fast solver, compiled)")
+        result["batch_compiled"] = bench_batch(big, cfg["horizon"], cfg["repeats"], dev, True, *scipy)
     say("scaling with n and N")
     result["scaling"] = bench_scaling(cfg["orders"], cfg["hidden"], dev, cfg["max_state"])
     comp = {"enabled": cfg["compile"]}
     if cfg["compile"]:
         comp["solo_first_call_s"] = result["solo"]["variants"]["fast_compiled"]["first_call_s"]
-        comp["batch_first_call_s"] = {r["B"]: r.get("compile_or_load_s") for r in result["batch"] if "compile_or_load_s" in r}
+    if batch_compile:
+        comp["batch_compile_or_load_s"] = {r["B"]: r["compile_or_load_s"] for r in result.get("batch_compiled", [])}
+    if cfg["compile"] or batch_compile:
         comp["cache_dir"] = os.environ.get("TORCHINDUCTOR_CACHE_DIR", "default (torch's temp dir)")
     result["compile"] = comp
     result["targets"] = _targets(result)
@@ -429,13 +438,14 @@ def _targets(r: dict) -> dict:
     out = {"solo_ratio<=1.0": solo["ratio"] <= 1.0 if solo["torch_path"] == "fast_compiled" else None,
            "solo_ratio_no_compile<=2.5": solo["ratio_no_compile"] <= 2.5}
     out["solo_integrate_no_compile<=2.5"] = solo["variants"]["fast"]["integrate_ratio_to_scipy"] <= 2.5
-    by_B = {row["B"]: row for row in r["batch"]}
-    if 1024 in by_B:
-        out["B1024_per_run<=scipy/30"] = by_B[1024]["per_run_s"] <= solo["scipy_s"] / 30
-        out["B1024_integrate_per_run<=scipy/30"] = by_B[1024]["integrate_s"] / 1024 <= solo["scipy_solve_s"] / 30
-    if 4096 in by_B:
-        out["B4096_us_per_plant_eval<=2"] = by_B[4096]["us_per_plant_eval"] <= 2.0
-        out["B4096_integrate_us<=2"] = by_B[4096]["us_per_plant_eval_integrate"] <= 2.0
+    for key, tag in (("batch", ""), ("batch_compiled", "compiled_")):
+        by_B = {row["B"]: row for row in r.get(key, [])}
+        if 1024 in by_B:
+            out[f"B1024_{tag}per_run<=scipy/30"] = by_B[1024]["per_run_s"] <= solo["scipy_s"] / 30
+            out[f"B1024_{tag}integrate_per_run<=scipy/30"] = by_B[1024]["integrate_s"] / 1024 <= solo["scipy_solve_s"] / 30
+        if 4096 in by_B:
+            out[f"B4096_{tag}us_per_plant_eval<=2"] = by_B[4096]["us_per_plant_eval"] <= 2.0
+            out[f"B4096_{tag}integrate_us<=2"] = by_B[4096]["us_per_plant_eval_integrate"] <= 2.0
     if "exponent" in r["scaling"]:
         out["scaling_exponent<=1"] = r["scaling"]["exponent"] <= 1.0
     return out
@@ -470,11 +480,11 @@ def format_table(r: dict) -> str:
                      f"{v['integrate_s']:>15.3f}{v['integrate_ratio_to_scipy']:>9.2f}")
     lines.append(f"    (solve: end to end, the signals at the 0.01 s outputs included (SciPy's: {so['scipy_outputs_s'] * 1e3:.1f} ms); "
                  "integrate: without them, on both sides)")
-    lines += ["", "(b) batches, one solve each (fast solver, " + ("compiled" if s.get("batch_compile") else "eager")
+    lines += ["", "(b) batches, one solve each (fast solver, eager" + (", then compiled" if r.get("batch_compiled") else "")
               + "; x SciPy loop: SciPy's solo time / per-run time (end to end; integrate: solve alone), one process)",
               f"    {'B':>6}{'total [s]':>11}{'per run [ms]':>14}{'us/plant/eval':>15}{'x SciPy loop':>14}{'peak mem':>11}"
               f"{'integrate: us':>15}{'x loop':>8}  path"]
-    for row in r["batch"]:
+    for row in r["batch"] + r.get("batch_compiled", []):
         sp, spi = row["speedup_vs_scipy_loop"], row.get("speedup_vs_scipy_loop_integrate")
         lines.append(f"    {row['B']:>6}{row['total_s']:>11.2f}{row['per_run_s'] * 1e3:>14.3f}{row['us_per_plant_eval']:>15.3f}"
                      f"{(f'{sp:.1f}' if sp else '-'):>14}{_mb(row['peak_memory_bytes']):>11}"
@@ -496,10 +506,10 @@ def format_table(r: dict) -> str:
     if c["enabled"]:
         v = so["variants"]["fast_compiled"]
         lines.append(f"    solo: first call {v['first_call_s']:.1f} s (compile or cache load {v['compile_s']:.1f} s)")
-        if c["batch_first_call_s"]:
-            lines.append("    batches, first call per shape: "
-                         + ", ".join(f"B={b}: {t:.1f} s" for b, t in c["batch_first_call_s"].items() if t is not None))
-    else:
+    if c.get("batch_compile_or_load_s"):
+        lines.append("    batches, compile or cache load (first whole run less the median): "
+                     + ", ".join(f"B={b}: {t:.1f} s" for b, t in c["batch_compile_or_load_s"].items()))
+    if not c["enabled"] and not c.get("batch_compile_or_load_s"):
         lines.append("    not compiled (use --compile)")
     lines += ["", "targets: " + ", ".join(f"{k}: {'-' if v is None else ('yes' if v else 'NO')}"
                                           for k, v in r["targets"].items())]
@@ -513,7 +523,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.add_argument("--compile", dest="compile", action="store_true", default=None, help="also time the compiled fast path")
     p.add_argument("--no-compile", dest="compile", action="store_false", help="do not compile")
-    p.add_argument("--batch-compile", action="store_true", help="solve the batches compiled too (default: eager)")
+    p.add_argument("--batch-compile", dest="batch_compile", action="store_true", default=None,
+                   help="also solve the batches of 32 plants and more compiled (default: where --compile)")
+    p.add_argument("--no-batch-compile", dest="batch_compile", action="store_false", help="batches eagerly only")
     p.add_argument("--repeats", type=int, default=None, help="repeats per measurement (median reported)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1; 0: leave torch's default)")
     p.add_argument("--horizon", type=float, default=None, help="simulated seconds per run (default 30, quick 2)")

@@ -31,7 +31,7 @@ from ._util import check_int, reject_unknown
 from .closed_loop import ClosedLoop, IntervalField
 from .errors import ConfigError, SimulationError
 from .layer import MemoryAugmentedLayer
-from .solvers import BudgetExceeded, _peaks, dopri5, output_buffer, uses_batch_last
+from .solvers import _BATCH_LAST_MIN, BudgetExceeded, _peaks, dopri5, output_buffer, uses_batch_last
 from .stacked import StackedField, record_signals, stackable
 from .trajectory import RECORD_LEVELS, Trajectory
 
@@ -106,23 +106,26 @@ def _stage_rows(y: Tensor, C: int, T: int) -> int:
 
 
 def _record(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str, store: "_SignalStore",
-            fields: dict | None = None) -> None:
+            fields: dict | None = None, compile: bool = False) -> None:
     """Signals at output times ``t`` ``(T,)`` from states ``Y`` ``(T, *batch, D)``, appended to ``store``.
 
     Evaluated in chunks of output times (bounded temporaries for big batches); each chunk is
     copied into the store's arrays, so nothing keeps ``Y`` alive. With ``fields`` (a cache), the
     controller's signals come from :func:`~mann_torch.stacked.record_signals` in the batch-last
-    layout, else from :meth:`ClosedLoop.evaluate`.
+    layout, else from :meth:`ClosedLoop.evaluate`. ``compile``: the chunks of full length from one
+    compiled graph (one shape; a shorter last chunk is evaluated eagerly, not compiled again).
     """
     step = _record_rows(Y[0])
     for i in range(0, len(t), step):
-        out = _record_chunk(loop, t[i : i + step], Y[i : i + step], scale, offset, record, fields)
+        full = i + step <= len(t)
+        out = _record_chunk(loop, t[i : i + step], Y[i : i + step], scale, offset, record, fields, compile and full)
         if record == "full":
             out["state"] = Y[i : i + step]
         store.add(out)
 
 
-def _record_chunk(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str, fields: dict | None) -> dict:
+def _record_chunk(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str, fields: dict | None,
+                  compile: bool = False) -> dict:
     per_step = record != "minimal"  # q, M_r, z per step
     if fields is None:
         c = loop.evaluate(t.view((-1,) + (1,) * (Y.dim() - 2)), Y, scale, offset, with_derivatives=False).control
@@ -130,7 +133,7 @@ def _record_chunk(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record:
         for name in ("q", "M_r", "z"):
             out[name] = [None if ev is None or not per_step else getattr(ev, name) for ev in c.steps]
     else:
-        out = record_signals(loop, scale, offset, t, Y, fields, per_step)
+        out = record_signals(loop, scale, offset, t, Y, fields, per_step, compile)
     out.update(_state_signals(loop, Y, record, torch.zeros_like(out["u"]), norms="W_hat_norm" not in out))
     return out
 
@@ -295,15 +298,18 @@ def simulate(
         Dormand--Prince solver (:func:`mann_torch.solvers.dopri5`), which takes torchdiffeq's
         dopri5 steps with less overhead (``method="dopri5"`` only; not differentiable).
     compile:
-        With ``solver="fast"``: run each step as one ``torch.compile``\ d graph. Compiling
-        costs seconds (cached on disk and per process); it pays for long or batched solves.
+        With ``solver="fast"``: compile with ``torch.compile``. Below ``_BATCH_LAST_MIN`` (32)
+        plants each step is one compiled graph (of the reference field unless ``rhs="stacked"``);
+        from 32 plants (the batch-last layout) the stacked field and the recorder are compiled
+        and the steps run eagerly around them. Compiling costs seconds (cached on disk and per
+        process); it pays for long or batched solves.
     rhs:
         Which implementation of the right-hand side the solver calls: ``"reference"``
         (:meth:`ClosedLoop.state_dot`, step by step as in the paper), ``"stacked"``
         (:class:`~mann_torch.stacked.StackedField`: the same equations with the steps'
         networks evaluated together, about half the kernels) or ``"auto"`` (default):
-        stacked for the uncompiled fast solver where the controller allows it (no
-        ``known_h`` step), else the reference. Both agree to rounding (tested).
+        stacked for the fast solver where the controller allows it (no ``known_h`` step),
+        except compiled below 32 plants; else the reference. Both agree to rounding (tested).
 
     Returns
     -------
@@ -337,7 +343,6 @@ def simulate(
     why_not_stacked = stackable(loop)
     if rhs == "stacked" and why_not_stacked is not None:
         raise ConfigError(f"rhs: 'stacked' cannot evaluate this controller: {why_not_stacked}", key="rhs")
-    stacked = rhs == "stacked" or (rhs == "auto" and solver == "fast" and not compile and why_not_stacked is None)
     try:
         t0, t1 = (float(v) for v in t_span)
     except (TypeError, ValueError):
@@ -364,6 +369,11 @@ def simulate(
 
     y = loop.initial_state(x0)
     dtype, device = y.dtype, y.device
+    # compiled, a batch solved in the batch-last layout is stacked (eager steps around a compiled field and
+    # recorder); a smaller one takes the reference field into one compiled graph per step
+    big = _plants(y) >= _BATCH_LAST_MIN
+    stacked = rhs == "stacked" or (rhs == "auto" and solver == "fast" and why_not_stacked is None and (big or not compile))
+    record_compiled = compile and stacked and big
     intervals = loop.changes.intervals(t0, t1, loop.n, dtype=dtype, device=device)
     change_times = loop.changes.change_times(t0, t1)
     t_all = output_times(t0, t1, dt_out, change_times, dtype=dtype, device=device)
@@ -387,7 +397,7 @@ def simulate(
     def timed_record(t_rec, Y_rec, iv, fields):
         nonlocal record_s
         r0 = time.perf_counter()
-        _record(loop, t_rec, Y_rec, iv.scale, iv.offset, record, store, fields)
+        _record(loop, t_rec, Y_rec, iv.scale, iv.offset, record, store, fields, record_compiled)
         record_s += time.perf_counter() - r0
 
     y_last = None  # a copy of the last row recorded, in the layout of the rows (settle() makes it the contiguous y)

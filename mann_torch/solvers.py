@@ -21,7 +21,8 @@ innermost; the result has the usual shape either way.
 Two implementations of the step share the tableau: an eager one on a preallocated stage
 buffer (two kernels per stage besides the right-hand side; the last stage's combination and
 the error estimate share one pass over the stages), and a functional one that
-``torch.compile`` turns into one fused graph per step (``compile=True``). Both run under
+``torch.compile`` turns into one fused graph per step (``compile=True``; in the batch-last
+layout the eager step calls the compiled field instead). Both run under
 ``torch.inference_mode``; the fast path is not differentiable (use torchdiffeq for gradients).
 """
 
@@ -258,19 +259,25 @@ def _call(func, t: Tensor, y: Tensor) -> Tensor:
     return func(t, y)
 
 
+def _call_out(func, t: Tensor, y: Tensor, out: Tensor) -> Tensor:
+    """``func(t, y)`` written into ``out`` (compiled, the result is computed into ``out``'s memory)."""
+    return out.copy_(func(t, y))
+
+
 _COMPILED: dict = {}
 
 
-def _compiled(name: str):
-    r"""``torch.compile``\ d step or right-hand side, built once per process.
+def compiled(fn: Callable, dynamic: bool | None = None) -> Callable:
+    r"""``torch.compile(fn)``, built once per process and function.
 
     The C++ wrapper keeps the per-call overhead to a few microseconds; inductor's on-disk
-    cache makes a later process compile in seconds instead of tens of seconds.
+    cache makes a later process compile in seconds instead of tens of seconds. ``dynamic``:
+    as ``torch.compile``'s (``False``: one graph per shape).
     """
-    if name not in _COMPILED:
-        fn = {"step": _step_functional, "rhs": _call}[name]
-        _COMPILED[name] = torch.compile(fn, dynamic=None, options={"cpp_wrapper": True})
-    return _COMPILED[name]
+    key = (fn, dynamic)
+    if key not in _COMPILED:
+        _COMPILED[key] = torch.compile(fn, dynamic=dynamic, options={"cpp_wrapper": True})
+    return _COMPILED[key]
 
 
 # ------------------------------------------------------------------------- solve
@@ -311,8 +318,10 @@ def dopri5(
     first_step:
         Initial step; default: torchdiffeq's selection (one extra evaluation).
     compile:
-        Run each step as one ``torch.compile``\ d graph (compiled on first use per shape;
-        pays off for long or batched solves).
+        Compile with ``torch.compile`` (on first use per shape; pays off for long or batched
+        solves): each step as one graph, or in the batch-last layout the field's ``batch_last``
+        alone, around which the steps run eagerly (the fused whole step measured 632 against
+        356 us per evaluation for the compiled field at B = 1024 on the benchmark machine).
     max_steps:
         Steps (accepted and rejected) allowed before giving up.
     max_nfe:
@@ -451,12 +460,17 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
 
     # big batches: the state as (D, B) columns, plants innermost (uses_batch_last)
     D = shape[-1] if len(shape) else 1
+    # compiled: one graph per step, or in the batch-last layout eager steps around a compiled right-hand side
+    whole_step = compile and not batch_last
     # the field writes each stage into the stage buffer itself (func(t, y, out=...))
-    writes_out = not compile and (batch_last or getattr(func, "accepts_out", False))
+    writes_out = batch_last or (not compile and getattr(func, "accepts_out", False))
     # a field whose derivative does not depend on t gets one time tensor for all stages
     fixed_time = bool(getattr(func, "time_invariant", False))
     if batch_last:
         func, shape = func.batch_last, (D, n // D)
+        if compile:  # the compiled field writes each stage into its row of the stage buffer
+            f_T, c_out = func, compiled(_call_out)
+            func = lambda tt, yy, out=None: c_out(f_T, tt, yy, torch.empty_like(yy) if out is None else out)  # noqa: E731
         y = y0.reshape(-1, D).t().contiguous().view(-1)
     else:
         y = y0.reshape(-1).clone()
@@ -473,13 +487,14 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
         if peak is not None and not rowwise:
             _peaks(out[:k], peak[:k])
         in_sink = True
-        stop = sink(base, k)
+        with torch.compiler.set_stance(skip_guard_eval_unsafe=False):  # the sink's own compiled code keeps its guards
+            stop = sink(base, k)
         in_sink = False
         base = upto
         return stop
 
-    if compile:
-        step, crhs = _compiled("step"), _compiled("rhs")
+    if whole_step:
+        step, crhs = compiled(_step_functional), compiled(_call)
         rhs = lambda tt, yy: crhs(func, tt, yy.view(shape)).reshape(-1)  # noqa: E731
     else:
         rhs = lambda tt, yy: func(tt, yy.view(shape)).reshape(-1)  # noqa: E731
@@ -504,7 +519,7 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
         if sink is not None and base == 0:
             flush(1)
         return nfe, 0, 0, dt, False
-    if not compile:
+    if not whole_step:
         # one buffer: the stages K (rows 0-6), then two [y | err] pairs (rows 7-8, 9-10); a step reads y0
         # from one pair and writes [y1 | err] into the other (swapped on acceptance), so row 7 holds
         # y0 or y1 and the output rows are one product with rows 0-7
@@ -531,7 +546,7 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                 if not (t0 + dt > t0):
                     raise RuntimeError(f"dopri5: step size underflow (dt = {dt:g}) at t = {t0:g}")
                 spend(6, t0)
-                if compile:
+                if whole_step:
                     y1, K, ratio_t = step(func, time(t0), time(dt), y.view(shape), f0.view(shape), rtol, atol)
                     y1, K = y1.view(-1), K.view(7, -1)
                     ratio = float(ratio_t)
@@ -557,7 +572,7 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                     if j1 > j:
                         h = t1 - t0  # torchdiffeq's normalisation (t1 - t0 may differ from dt by an ulp)
                         X = [(x, x * x, x * x * x, x * x * x * x) for x in ((tv - t0) / h for tv in t_list[j:j1])]
-                        if compile:
+                        if whole_step:
                             P = torch.from_numpy(np.array(X) @ Q).to(dtype=dtype, device=device)
                         else:  # y(t) = y0 + dt P K = y1 + dt (P - b) K: [dt (P or P - b) | 1] against [K; y0 or y1]
                             P = np.array(X) @ Q8
@@ -570,7 +585,7 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                         while j < j1:  # in pieces that fit the rows left in out
                             pos = j - base
                             take = min(j1 - j, C - pos)
-                            if compile:
+                            if whole_step:
                                 torch.addmm(y, P[done : done + take], K, alpha=dt, out=out[pos : pos + take])
                             else:
                                 torch.mm(P[done : done + take], KY, out=out[pos : pos + take])
@@ -580,7 +595,7 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                             if sink is not None and j - base == C and flush(j):
                                 return nfe, accepted, rejected, _next_step(dt, ratio), j < T
                     y = y1
-                    if compile:
+                    if whole_step:
                         f0, f0_from_step = K[6], True
                     else:
                         K[0].copy_(K[6])

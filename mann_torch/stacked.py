@@ -54,6 +54,7 @@ from torch import Tensor
 
 from . import network as _net
 from .layer import MemoryAugmentedLayer
+from .solvers import compiled
 
 __all__ = ["StackedField", "stackable", "record_signals"]
 
@@ -150,6 +151,9 @@ class StackedField:
                 W=(z0 + a, z0 + bV), V=(z0 + bV, z0 + c), m=st.m, z_end=a,
                 kappa_W=self._row_T(st.C_w * st.kappa, True) if decay else None,
                 kappa_V=self._row_T(st.C_v * st.kappa, True) if decay else None))
+        rows = [n] + [r for st in self._steps_T for r in (*st.W, *st.V)] + [mu0]
+        if rows[::2] != rows[1::2]:  # _laws_cat's order: x, then W_k and V_k step by step, then mu
+            raise AssertionError(f"StackedField: state rows {rows}, expected x, W_k, V_k, .., mu back to back")
 
     # -- construction helpers ----------------------------------------------------------
     def _init_batch_last(self, ctrl, steps, z0: int, mu0: int) -> None:
@@ -407,11 +411,16 @@ class StackedField:
                 x_cols.append(x_e.unsqueeze(1))
                 _row_sums((x_cols[-1], V), out=(s[k],))
                 torch.sum(x_e * x_e, 0, out=xx[k])
+            elif torch.compiler.is_compiling():  # the recorder, compiled: plain sums, fused by the compiler
+                x_e = torch.cat([p.expand((len(p),) + cols) for p in parts])
+                s[k] = (x_e.unsqueeze(1) * V).sum(0)
+                xx[k] = (x_e * x_e).sum(0)
+                V_sq.append((V * V).sum(0))
             else:  # the recorder: and the squares of V for its norm, in the same pass over V
                 V_sq.append(_input_sums([r for p in parts for r in p.unbind(0)], V.unbind(0), out=(s[k], xx[k])))
         q = torch.sigmoid(s)
         d = _net.sigma_prime_diag(q)
-        z = None
+        z = M = None
         if one_slot:
             # one slot: z = softmax of a single logit = 1 exactly, M_r = mu (eq. memoryread)
             M = M_r = state_T[self._mu0 : self._mu0 + n * N].view((n, N) + cols)
@@ -475,6 +484,8 @@ class StackedField:
         Ce = e * self._const(self._C_w_T, bc)
         Cv_e = Ce if self._C_v_is_C_w else e * self._const(self._C_v_T, bc)
         w = Wd * Cv_e  # (n, N, *cols): x_e (W d)^T e C_v = x_e w^T
+        if torch.compiler.is_compiling():
+            return self._laws_cat(x, x_kd, g_bar, q, ds, Ce, w, x_cols, e, W, M, z, one_slot, state_T, cols, bc)
         W_out = self._W_view(out, (n, N) + cols)
         if W_out is not None:
             torch.mul(q - ds, Ce, out=W_out)
@@ -501,6 +512,28 @@ class StackedField:
         out[:n] = self._xdot(x, x_kd, self.scale, self.offset, g_bar=g_bar).expand(b + (n,)).reshape(B, n).t()
         return out
 
+    def _laws_cat(self, x, x_kd, g_bar, q, ds, Ce, w, x_cols, e, W, M, z, one_slot, state_T, cols, bc) -> Tensor:
+        """The result of :meth:`batch_last` as one concatenation of its rows in state order
+        (``[x | W_1 | V_1 | .. | W_n | V_n | mu]``, checked in :meth:`_init_batch_last`), for ``torch.compile``:
+        inductor computes each piece straight into its rows of the result (the writes into rows
+        of ``out`` the eager path makes become one pointwise kernel evaluating every piece per
+        entry: 573 against 226 us at B = 1024 on the benchmark machine)."""
+        n, N, B, b = self.n, self.N, self.B, self.b
+        pieces = [self._xdot(x, x_kd, self.scale, self.offset, g_bar=g_bar).expand(b + (n,)).reshape(B, n).t()]
+        W_dot = (q - ds) * Ce
+        for k, st in enumerate(self._steps_T):
+            (w0, w1), (v0, v1) = st.W, st.V
+            Wk, V_dot = torch.cat([W_dot[k], Ce[k]]), x_cols[k] * w[k].unsqueeze(0)
+            if st.kappa_W is not None:
+                Wk = Wk - state_T[w0:w1] * st.kappa_W
+                V_dot = V_dot - state_T[v0:v1].view((st.m + 1, N) + cols) * st.kappa_V
+            pieces += [Wk, V_dot.reshape((v1 - v0,) + cols)]
+        if self.memory == "dynamic":
+            target = torch.addcmul(q * self._const(self._c_w_T, bc), W, e)  # c_w a + W_hat_{1:N} e
+            mu_dot = target - M if one_slot else (target.unsqueeze(2) - M) * z.unsqueeze(1)
+            pieces.append(mu_dot.reshape((-1,) + cols))
+        return torch.cat(pieces)
+
     @staticmethod
     def _const(c, shape):
         """A stacked constant (float, or ``(n, 1, B)`` rows) against ``(n, ., *cols)``."""
@@ -509,7 +542,7 @@ class StackedField:
     def _W_view(self, X: Tensor, shape: tuple, bias: bool = False):
         """The steps' ``W_hat_{1:N}`` rows (or, ``bias``, their ``w_b`` rows) of ``X`` ``(D, *cols)`` as one
         strided view ``shape``, or ``None`` where the steps' rows are not evenly spaced."""
-        if self._W_gap is None:
+        if self._W_gap is None or torch.compiler.is_compiling():
             return None
         s0 = X.stride(0)
         row_strides = (self._W_gap * s0,) if bias else (self._W_gap * s0, s0)
@@ -529,13 +562,15 @@ class StackedField:
 _SIGNALS = ("e", "x_d", "K", "h_hat", "q", "M_r", "z", "W_hat_norm", "V_hat_norm", "mu_norm")
 
 
-def record_signals(loop, scale: Tensor, offset: Tensor, t: Tensor, Y: Tensor, cache: dict, per_step: bool = True) -> dict:
+def record_signals(loop, scale: Tensor, offset: Tensor, t: Tensor, Y: Tensor, cache: dict, per_step: bool = True,
+                   compile: bool = False) -> dict:
     """The controller's signals at output times ``t`` ``(T,)`` of states ``Y`` ``(T, *batch, D)``, in
     the batch-last layout: ``x_d, e, K, h_hat`` ``(T, *batch, n)``, ``u`` ``(T, *batch)``, the
     per-step lists ``q, M_r, z`` (entries ``None`` unless ``per_step``), and the weight and memory
     norms ``(T, *batch, n)`` (computed here, on rows of plants, rather than from batch-first states).
 
-    ``cache`` keeps the fields built for each chunk shape (one solve's worth).
+    ``cache`` keeps the fields built for each chunk shape (one solve's worth). ``compile``: the
+    signals from one compiled graph (``torch.compile``) per chunk shape.
     """
     T, b = Y.shape[0], tuple(Y.shape[1:-1])
     key = (T,) + b
@@ -546,7 +581,7 @@ def record_signals(loop, scale: Tensor, offset: Tensor, t: Tensor, Y: Tensor, ca
     if S.stride(-1) != 1:
         S = S.contiguous()  # batch-first rows (small batches): plants innermost first
     tt = t.view((T,) + (1,) * len(b))
-    rec = field._columns(tt, S, None, {name: [] for name in _SIGNALS})
+    rec = (compiled(_record_columns, dynamic=False) if compile else _record_columns)(field, tt, S)
     shaped = lambda v: v.movedim(0, -1).contiguous()  # (r, T, *b) -> (T, *b, r)  # noqa: E731
     out = {"u": rec["u"].expand(key).clone()}
     for name in ("e", "x_d", "K", "h_hat", "W_hat_norm", "V_hat_norm", "mu_norm"):
@@ -554,6 +589,11 @@ def record_signals(loop, scale: Tensor, offset: Tensor, t: Tensor, Y: Tensor, ca
     for name in ("q", "M_r", "z"):
         out[name] = [None if v is None or not per_step else shaped(v) for v in rec[name]]
     return out
+
+
+def _record_columns(field: StackedField, t: Tensor, S: Tensor) -> dict:
+    """The recorded signals of ``field`` at times ``t`` of the columns ``S`` ``(D, T, *b)`` (lists per name)."""
+    return field._columns(t, S, None, {name: [] for name in _SIGNALS})
 
 
 class _StepT(NamedTuple):

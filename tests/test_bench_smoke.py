@@ -42,6 +42,7 @@ def test_quick_json_has_the_documented_fields(capsys):
     assert out["machine"]["malloc_retains_freed_memory"] is False  # not asked for
     assert out["scaling"]["points"] and math.isfinite(out["scaling"]["exponent"])
     assert out["compile"] == {"enabled": False}
+    assert "batch_compiled" not in out and out["settings"]["batch_compile"] is False  # --quick: nothing compiled
     table = bench.format_table(out)
     assert "(a) one 0.5 s scenario-1 MANN run" in table and "(c) cost per evaluation" in table
 

@@ -211,18 +211,25 @@ def test_compiled_step_reproduces_eager_and_torchdiffeq():
 
 @pytest.mark.slow
 def test_compiled_batch_last_step_reproduces_eager():
-    """compile=True with the stacked field on a batch in the batch-last layout (one compiled graph per step)."""
+    """compile=True on a batch in the batch-last layout: eager steps around the compiled stacked
+    field (taken by rhs="auto") and recorder, against the eager solve; below 32 plants the
+    reference field in one compiled graph per step."""
     from mann_torch.solvers import _BATCH_LAST_MIN
 
     B = _BATCH_LAST_MIN
     loop = mt.ClosedLoop(mt.paper_plant(), mt.BacksteppingMANN(2, seed=1, batch_shape=(B,)), mt.Constant(0.1),
                          mt.ChangeSchedule([mt.Change(0.5, "scale", 20.0)]))
-    comp = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), solver="fast", compile=True, rhs="stacked", record="minimal")
+    comp = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), solver="fast", compile=True, record="minimal")
     eager = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), solver="fast", rhs="stacked", record="minimal")
     assert comp.solver["rhs"] == eager.solver["rhs"] == "stacked"
+    assert comp.solver["layout"] == eager.solver["layout"] == "batch-last"
     assert abs(comp.nfe - eager.nfe) <= 12
     assert (comp.x - eager.x).abs().max() < 1e-9
     assert (comp.final_state - eager.final_state).abs().max() < 1e-8
+    for name in ("e", "u", "K", "h_hat", "W_hat_norm", "V_hat_norm", "mu_norm"):  # the compiled recorder
+        assert (getattr(comp, name) - getattr(eager, name)).abs().max() < 1e-7, name
+    small = mt.ClosedLoop(mt.paper_plant(), mt.BacksteppingMANN(2, seed=1, batch_shape=(2,)), mt.Constant(0.1))
+    assert mt.simulate(small, torch.zeros(2), (0.0, 0.1), solver="fast", compile=True).solver["rhs"] == "reference"
 
 
 def test_dopri5_field_protocol_out_and_time_invariant():

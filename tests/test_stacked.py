@@ -292,3 +292,27 @@ def test_batch_last_steps_rows_as_views_or_gathered():
         for k in range(n):  # step k's rows, whichever way
             w0, w1 = field._steps_T[k].W
             assert torch.equal(W[k], y_T[w0 : w1 - 1]) and torch.equal(Wb[k], y_T[w1 - 1])
+
+
+@pytest.mark.parametrize("n, N, n_s, memory, extra", [
+    (2, 6, 1, "dynamic", {}), (3, 4, 2, "dynamic", dict(kappa=0.3, k_z=0.5)), (1, 4, 1, "static", {}),
+    (2, 5, 1, "off", dict(kappa=0.2, C_v=3.0))])
+def test_compiled_forms_match_the_reference(n, N, n_s, memory, extra, monkeypatch):
+    """What ``torch.compile`` traces (``is_compiling()`` true: gathered weight rows, the result as
+    one concatenation in state order, the recorder's plain sums), run eagerly here, against the
+    reference field and recorder; 40 plants, batch-last chunk rows for the recorder."""
+    from mann_torch import stacked
+    from mann_torch.solvers import output_buffer
+
+    calls = []
+    real_cat = StackedField._laws_cat
+    monkeypatch.setattr(StackedField, "_laws_cat", lambda self, *a: calls.append(1) or real_cat(self, *a))
+    monkeypatch.setattr(stacked, "_input_sums", None)  # the eager recorder's row-by-row sums must not run
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+    loop = _loop(n=n, N=N, n_s=n_s, memory=memory, batch=(40,), **extra)
+    _compare(loop)
+    assert calls, "the concatenated result was not taken"
+    y = loop.initial_state(torch.zeros(n))
+    Y = output_buffer(4, y, True)
+    Y.copy_(y + 0.05 * torch.randn((4,) + tuple(y.shape), generator=torch.Generator().manual_seed(5), dtype=y.dtype))
+    _compare_recorders(loop, Y, "default")

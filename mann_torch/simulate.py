@@ -298,11 +298,13 @@ def simulate(
         Dormand--Prince solver (:func:`mann_torch.solvers.dopri5`), which takes torchdiffeq's
         dopri5 steps with less overhead (``method="dopri5"`` only; not differentiable).
     compile:
-        With ``solver="fast"``: compile with ``torch.compile``. Below ``_BATCH_LAST_MIN`` (32)
-        plants each step is one compiled graph (of the reference field unless ``rhs="stacked"``);
-        from 32 plants (the batch-last layout) the stacked field and the recorder are compiled
-        and the steps run eagerly around them. Compiling costs seconds (cached on disk and per
-        process); it pays for long or batched solves.
+        With ``solver="fast"``: compile with ``torch.compile``. From 32 plants with the stacked
+        field (the batch-last layout; ``rhs="auto"`` takes it) the field is compiled and the
+        steps run eagerly around it, and the recorder is compiled for its chunks of full length
+        (8192 plant-times: with outputs every 0.01 s and 1 s chunks, from about 82 plants; shorter
+        chunks are recorded eagerly). Otherwise (fewer plants, or ``rhs="reference"``) each step
+        is one compiled graph. Each shape compiles once (seconds; cached on disk and per process);
+        it pays for long or batched solves.
     rhs:
         Which implementation of the right-hand side the solver calls: ``"reference"``
         (:meth:`ClosedLoop.state_dot`, step by step as in the paper), ``"stacked"``

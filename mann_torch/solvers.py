@@ -469,7 +469,7 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
     if batch_last:
         func, shape = func.batch_last, (D, n // D)
         if compile:  # the compiled field writes each stage into its row of the stage buffer
-            f_T, c_out = func, compiled(_call_out)
+            f_T, c_out = func, compiled(_call_out, dynamic=False)
             func = lambda tt, yy, out=None: c_out(f_T, tt, yy, torch.empty_like(yy) if out is None else out)  # noqa: E731
         y = y0.reshape(-1, D).t().contiguous().view(-1)
     else:
@@ -479,6 +479,7 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
     base = 0  # the output time of row 0 of out
 
     in_sink = False
+    guarded = False  # the compiled whole step runs with skip_guard_eval_unsafe (below)
 
     def flush(upto: int) -> bool:
         """Hand rows ``base .. upto - 1`` to the sink; ``True``: stop."""
@@ -487,7 +488,10 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
         if peak is not None and not rowwise:
             _peaks(out[:k], peak[:k])
         in_sink = True
-        with torch.compiler.set_stance(skip_guard_eval_unsafe=False):  # the sink's own compiled code keeps its guards
+        if guarded:  # the sink's own compiled code (if any) keeps its guards
+            with torch.compiler.set_stance(skip_guard_eval_unsafe=False):
+                stop = sink(base, k)
+        else:
             stop = sink(base, k)
         in_sink = False
         base = upto
@@ -537,7 +541,7 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
         a0, a1 = y.abs(), y0.new_empty(n)
 
     j, accepted, rejected = 1, 0, 0
-    f0_from_step = guarded = False
+    f0_from_step = False
     with contextlib.ExitStack() as stack:
         try:
             while j < T:

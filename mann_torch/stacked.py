@@ -41,7 +41,9 @@ arrangement differs, so results agree with the reference to rounding (tested for
 memory mode, orders 1--4, batched and per-step constants). The constants (``K``, ``k_z``,
 ``C_w``, ``C_v``, ``kappa``, ``c_w``, a time-invariant reference) are read when the field
 is built, once per solve; a ``kappa`` or ``k_z`` that is zero drops its terms. The
-uncompiled ``solver="fast"`` path of :func:`~mann_torch.simulate` uses this field.
+``solver="fast"`` path of :func:`~mann_torch.simulate` uses this field (compiled, from 32
+plants: under ``torch.compile`` the weight rows are gathered, the result is one
+concatenation in state order and the recorder's sums are plain ones).
 """
 
 from __future__ import annotations
@@ -363,8 +365,9 @@ class StackedField:
         is no padding, the steps' networks and laws run together on ``(n, N, B)`` tensors
         (strided views of the state and of the result where the steps' rows are evenly
         spaced, as for n <= 2; gathered copies otherwise), and each law writes straight into its
-        rows of the result (``out`` or a new tensor). The plant and the recursion see
-        batch-first *views* ``(*batch, n)``. The layout for big batches.
+        rows of the result (``out`` or a new tensor; compiled, one concatenation copied into
+        ``out`` if given: :meth:`_laws_cat`). The plant and the recursion see batch-first
+        *views* ``(*batch, n)``. The layout for big batches.
         """
         return self._columns(t, state_T, out, None)
 
@@ -389,7 +392,7 @@ class StackedField:
         x = state_T[:n].movedim(0, -1).reshape(b + (n,))
         g_bar = self._g_bar(x)
         gs, xs = g_bar.unbind(-1), x.unbind(-1)
-        if rec is None:
+        if rec is None and not torch.compiler.is_compiling():
             out = torch.empty_like(state_T) if out is None else out
         one_slot = self.memory == "dynamic" and n_s == 1
         bc = (n, 1) + cols  # a stacked constant's or e's shape against (n, N, *cols)
@@ -412,7 +415,7 @@ class StackedField:
                 _row_sums((x_cols[-1], V), out=(s[k],))
                 torch.sum(x_e * x_e, 0, out=xx[k])
             elif torch.compiler.is_compiling():  # the recorder, compiled: plain sums, fused by the compiler
-                x_e = torch.cat([p.expand((len(p),) + cols) for p in parts])
+                x_e = torch.cat(parts)
                 s[k] = (x_e.unsqueeze(1) * V).sum(0)
                 xx[k] = (x_e * x_e).sum(0)
                 V_sq.append((V * V).sum(0))
@@ -485,7 +488,8 @@ class StackedField:
         Cv_e = Ce if self._C_v_is_C_w else e * self._const(self._C_v_T, bc)
         w = Wd * Cv_e  # (n, N, *cols): x_e (W d)^T e C_v = x_e w^T
         if torch.compiler.is_compiling():
-            return self._laws_cat(x, x_kd, g_bar, q, ds, Ce, w, x_cols, e, W, M, z, one_slot, state_T, cols, bc)
+            res = self._laws_cat(x, x_kd, g_bar, q, ds, Ce, w, x_cols, e, W, M, z, one_slot, state_T, cols, bc)
+            return res if out is None else out.copy_(res)
         W_out = self._W_view(out, (n, N) + cols)
         if W_out is not None:
             torch.mul(q - ds, Ce, out=W_out)
@@ -514,7 +518,7 @@ class StackedField:
 
     def _laws_cat(self, x, x_kd, g_bar, q, ds, Ce, w, x_cols, e, W, M, z, one_slot, state_T, cols, bc) -> Tensor:
         """The result of :meth:`batch_last` as one concatenation of its rows in state order
-        (``[x | W_1 | V_1 | .. | W_n | V_n | mu]``, checked in :meth:`_init_batch_last`), for ``torch.compile``:
+        (``[x | W_1 | V_1 | .. | W_n | V_n | mu]``, checked in ``__init__``), for ``torch.compile``:
         inductor computes each piece straight into its rows of the result (the writes into rows
         of ``out`` the eager path makes become one pointwise kernel evaluating every piece per
         entry: 573 against 226 us at B = 1024 on the benchmark machine)."""
@@ -541,7 +545,8 @@ class StackedField:
 
     def _W_view(self, X: Tensor, shape: tuple, bias: bool = False):
         """The steps' ``W_hat_{1:N}`` rows (or, ``bias``, their ``w_b`` rows) of ``X`` ``(D, *cols)`` as one
-        strided view ``shape``, or ``None`` where the steps' rows are not evenly spaced."""
+        strided view ``shape``, or ``None`` where the steps' rows are not evenly spaced or when
+        compiling (``storage_offset()`` breaks dynamo's graph: gathered rows instead)."""
         if self._W_gap is None or torch.compiler.is_compiling():
             return None
         s0 = X.stride(0)

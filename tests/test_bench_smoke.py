@@ -65,3 +65,39 @@ def test_bad_arguments_exit_nonzero(capsys):
     assert info.value.code == 2
     assert bench.main(["--quick", "--device", "no-such-device"]) == 2
     assert "no-such-device" in capsys.readouterr().err
+
+
+def test_batch_compile_flag_and_the_compiled_rows(monkeypatch, capsys):
+    """``--batch-compile`` adds ``batch_compiled`` (B >= 32 only) beside the eager rows; here with
+    torch.compile replaced by the function itself, so only the bench's plumbing is exercised."""
+    from mann_torch import solvers, stacked
+
+    p = bench._parser()
+    assert p.parse_args([]).batch_compile is None  # follows --compile
+    assert p.parse_args(["--batch-compile"]).batch_compile is True
+    assert p.parse_args(["--no-batch-compile"]).batch_compile is False
+    for mod in (solvers, stacked):
+        monkeypatch.setattr(mod, "compiled", lambda fn, dynamic=None: fn)
+    assert bench.main(["--quick", "--json", "--batch-compile", "--horizon", "0.3", "--batches", "1,32"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [row["B"] for row in out["batch"]] == [1, 32]
+    (row,) = out["batch_compiled"]
+    assert row["B"] == 32 and row["path"] == "stacked, compiled, batch-last"
+    assert row["first_call_s"] > 0 and row["compile_or_load_s"] >= 0
+    assert out["compile"]["batch_compile_or_load_s"] == {"32": row["compile_or_load_s"]}
+    assert out["settings"]["batch_compile"] is True
+    table = bench.format_table(out)
+    assert "eager, then compiled" in table and "stacked, compiled, batch-last" in table
+
+
+def test_targets_read_the_eager_and_the_compiled_batches():
+    row = lambda B, per_run, us: {"B": B, "per_run_s": per_run, "integrate_s": per_run * B * 0.8,  # noqa: E731
+                                  "us_per_plant_eval": us, "us_per_plant_eval_integrate": us * 0.8}
+    solo = {"ratio": 0.7, "torch_path": "fast_compiled", "ratio_no_compile": 2.0, "scipy_s": 0.3, "scipy_solve_s": 0.28,
+            "variants": {"fast": {"integrate_ratio_to_scipy": 2.1}}}
+    r = {"solo": solo, "scaling": {"exponent": 0.5},
+         "batch": [row(1024, 0.011, 2.2), row(4096, 0.01, 2.1)], "batch_compiled": [row(1024, 0.009, 1.8), row(4096, 0.009, 1.9)]}
+    t = bench._targets(r)
+    assert t["B1024_per_run<=scipy/30"] is False and t["B1024_compiled_per_run<=scipy/30"] is True  # 0.3 / 30 = 0.01
+    assert t["B4096_us_per_plant_eval<=2"] is False and t["B4096_compiled_us_per_plant_eval<=2"] is True
+    assert t["solo_ratio<=1.0"] is True and t["scaling_exponent<=1"] is True

@@ -1,5 +1,6 @@
 """The fast Dormand--Prince path (mann_torch.solvers, simulate(solver="fast")) against torchdiffeq."""
 
+import importlib
 import math
 
 import pytest
@@ -209,25 +210,68 @@ def test_compiled_step_reproduces_eager_and_torchdiffeq():
     assert (comp.x - ref.x).abs().max() < STEP_FOR_STEP_TOL
 
 
-@pytest.mark.slow
-def test_compiled_batch_last_step_reproduces_eager():
-    """compile=True on a batch in the batch-last layout: eager steps around the compiled stacked
-    field (taken by rhs="auto") and recorder, against the eager solve; below 32 plants the
-    reference field in one compiled graph per step."""
-    from mann_torch.solvers import _BATCH_LAST_MIN
-
-    B = _BATCH_LAST_MIN
-    loop = mt.ClosedLoop(mt.paper_plant(), mt.BacksteppingMANN(2, seed=1, batch_shape=(B,)), mt.Constant(0.1),
+def _compiled_batch_loop(B):
+    return mt.ClosedLoop(mt.paper_plant(), mt.BacksteppingMANN(2, seed=1, batch_shape=(B,)), mt.Constant(0.1),
                          mt.ChangeSchedule([mt.Change(0.5, "scale", 20.0)]))
-    comp = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), solver="fast", compile=True, record="minimal")
-    eager = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), solver="fast", rhs="stacked", record="minimal")
+
+
+def _assert_compiled_matches_eager(comp, eager):
     assert comp.solver["rhs"] == eager.solver["rhs"] == "stacked"
     assert comp.solver["layout"] == eager.solver["layout"] == "batch-last"
     assert abs(comp.nfe - eager.nfe) <= 12
     assert (comp.x - eager.x).abs().max() < 1e-9
     assert (comp.final_state - eager.final_state).abs().max() < 1e-8
-    for name in ("e", "u", "K", "h_hat", "W_hat_norm", "V_hat_norm", "mu_norm"):  # the compiled recorder
+    for name in ("e", "u", "K", "h_hat", "W_hat_norm", "V_hat_norm", "mu_norm"):
         assert (getattr(comp, name) - getattr(eager, name)).abs().max() < 1e-7, name
+    for a, b in zip(comp.q + comp.M_r, eager.q + eager.M_r):
+        assert (a - b).abs().max() < 1e-7
+
+
+def test_compiled_batch_last_plumbing_without_the_compiler(monkeypatch):
+    """simulate(compile=True) from 32 plants with torch.compile replaced by the function itself
+    (and is_compiling() true): the solver calls the "compiled" field for every stage (into the
+    stage rows; f0 and the initial step without out), the field takes its compile forms, and the
+    recorder's full chunks (8 output times here) go through the "compiled" recorder; against the
+    eager solve. The compiler itself runs in the slow test below."""
+    from mann_torch import solvers, stacked
+
+    sim = importlib.import_module("mann_torch.simulate")  # the module (mann_torch.simulate is the function)
+    B = 40
+    loop = _compiled_batch_loop(B)
+    eager = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), solver="fast", record="default")
+    seen = []
+
+    def fake_compiled(fn, dynamic=None):
+        seen.append(fn.__name__)
+        return fn
+
+    monkeypatch.setattr(solvers, "compiled", fake_compiled)
+    monkeypatch.setattr(stacked, "compiled", fake_compiled)
+    monkeypatch.setattr(sim, "_RECORD_POINTS", 8 * B)
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+    comp = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), solver="fast", compile=True, record="default")
+    assert "_call_out" in seen and "_record_columns" in seen and "_step_functional" not in seen
+    _assert_compiled_matches_eager(comp, eager)
+
+
+@pytest.mark.slow
+def test_compiled_batch_last_step_reproduces_eager(monkeypatch):
+    """compile=True on a batch in the batch-last layout: eager steps around the compiled stacked
+    field (taken by rhs="auto") and recorder (full chunks of 8 output times here), against the
+    eager solve; below 32 plants the reference field in one compiled graph per step."""
+    from mann_torch import stacked
+    from mann_torch.solvers import _BATCH_LAST_MIN
+
+    sim = importlib.import_module("mann_torch.simulate")
+    B = _BATCH_LAST_MIN
+    loop = _compiled_batch_loop(B)
+    eager = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), solver="fast", rhs="stacked", record="default")
+    seen, real = [], stacked.compiled
+    monkeypatch.setattr(stacked, "compiled", lambda fn, dynamic=None: seen.append(fn.__name__) or real(fn, dynamic))
+    monkeypatch.setattr(sim, "_RECORD_POINTS", 8 * B)
+    comp = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), solver="fast", compile=True, record="default")
+    assert "_record_columns" in seen  # the compiled recorder ran
+    _assert_compiled_matches_eager(comp, eager)
     small = mt.ClosedLoop(mt.paper_plant(), mt.BacksteppingMANN(2, seed=1, batch_shape=(2,)), mt.Constant(0.1))
     assert mt.simulate(small, torch.zeros(2), (0.0, 0.1), solver="fast", compile=True).solver["rhs"] == "reference"
 

@@ -296,23 +296,48 @@ def test_batch_last_steps_rows_as_views_or_gathered():
 
 @pytest.mark.parametrize("n, N, n_s, memory, extra", [
     (2, 6, 1, "dynamic", {}), (3, 4, 2, "dynamic", dict(kappa=0.3, k_z=0.5)), (1, 4, 1, "static", {}),
-    (2, 5, 1, "off", dict(kappa=0.2, C_v=3.0))])
+    (2, 5, 1, "off", dict(kappa=0.2, C_v=3.0)),
+    (2, 6, 1, "dynamic", dict(K=torch.linspace(5.0, 20.0, 40, dtype=torch.float64),
+                              c_w=torch.linspace(0.2, 1.0, 40, dtype=torch.float64), reference=mt.Sinusoid(0.1, 2.0)))])
 def test_compiled_forms_match_the_reference(n, N, n_s, memory, extra, monkeypatch):
     """What ``torch.compile`` traces (``is_compiling()`` true: gathered weight rows, the result as
     one concatenation in state order, the recorder's plain sums), run eagerly here, against the
-    reference field and recorder; 40 plants, batch-last chunk rows for the recorder."""
+    reference field and recorder evaluated before the patch; 40 plants, per-plant constants and a
+    time-varying reference in the last case, batch-last chunk rows for the recorder."""
     from mann_torch import stacked
+    from mann_torch.simulate import _record_chunk
     from mann_torch.solvers import output_buffer
+
+    loop = _loop(n=n, N=N, n_s=n_s, memory=memory, batch=(40,), **extra)
+    gen = torch.Generator().manual_seed(0)
+    y = loop.initial_state(torch.zeros(n))
+    y = y + 0.3 * torch.randn(y.shape, generator=gen, dtype=y.dtype)
+    y[..., :n] = 0.2 * torch.randn(y[..., :n].shape, generator=gen, dtype=y.dtype)
+    iv = loop.changes.intervals(0.0, 1.0, n)[0]
+    tt = torch.tensor(0.7, dtype=y.dtype)
+    ref = IntervalField(loop, iv.scale, iv.offset)(tt, y)  # the reference, eager
+    Y = output_buffer(4, y, True)
+    Y.copy_(y + 0.05 * torch.randn((4,) + tuple(y.shape), generator=gen, dtype=y.dtype))
+    t4 = torch.tensor([0.0, 0.3, 0.6, 0.9], dtype=y.dtype)
+    ref_rec = _record_chunk(loop, t4, Y, iv.scale, iv.offset, "default", None)
 
     calls = []
     real_cat = StackedField._laws_cat
     monkeypatch.setattr(StackedField, "_laws_cat", lambda self, *a: calls.append(1) or real_cat(self, *a))
     monkeypatch.setattr(stacked, "_input_sums", None)  # the eager recorder's row-by-row sums must not run
     monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
-    loop = _loop(n=n, N=N, n_s=n_s, memory=memory, batch=(40,), **extra)
-    _compare(loop)
-    assert calls, "the concatenated result was not taken"
-    y = loop.initial_state(torch.zeros(n))
-    Y = output_buffer(4, y, True)
-    Y.copy_(y + 0.05 * torch.randn((4,) + tuple(y.shape), generator=torch.Generator().manual_seed(5), dtype=y.dtype))
-    _compare_recorders(loop, Y, "default")
+    field = StackedField(loop, iv.scale, iv.offset, (40,))
+    y_T = y.t().contiguous()
+    scale = ref.abs().max().clamp_min(1.0)
+    got = field.batch_last(tt, y_T)
+    assert float((got.t() - ref).abs().max() / scale) < ROUNDING
+    into = torch.full_like(y_T, float("nan"))
+    assert field.batch_last(tt, y_T, out=into) is into and torch.equal(into, got)  # out is honoured
+    assert len(calls) == 2, "the concatenated result was not taken"
+    rec = _record_chunk(loop, t4, Y, iv.scale, iv.offset, "default", {})
+    assert set(rec) == set(ref_rec)
+    for name, want in ref_rec.items():
+        for a, w in zip(*((rec[name], want) if isinstance(want, list) else ([rec[name]], [want]))):
+            assert (a is None) == (w is None), name
+            if w is not None:
+                assert (a - w).abs().max() < 1e-12 * max(1.0, float(w.abs().max())), name

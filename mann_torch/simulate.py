@@ -31,7 +31,7 @@ from ._util import check_int, reject_unknown
 from .closed_loop import ClosedLoop, IntervalField
 from .errors import ConfigError, SimulationError
 from .layer import MemoryAugmentedLayer
-from .solvers import _BATCH_LAST_MIN, BudgetExceeded, _peaks, dopri5, output_buffer, uses_batch_last
+from .solvers import BudgetExceeded, _peaks, dopri5, output_buffer, uses_batch_last
 from .stacked import StackedField, record_signals, stackable
 from .trajectory import RECORD_LEVELS, Trajectory
 
@@ -373,7 +373,7 @@ def simulate(
     dtype, device = y.dtype, y.device
     # compiled, a batch solved in the batch-last layout is stacked (eager steps around a compiled field and
     # recorder); a smaller one takes the reference field into one compiled graph per step
-    big = _plants(y) >= _BATCH_LAST_MIN
+    big = uses_batch_last(StackedField, y.shape)  # a stacked field's rule: the class has its batch_last
     stacked = rhs == "stacked" or (rhs == "auto" and solver == "fast" and why_not_stacked is None and (big or not compile))
     record_compiled = compile and stacked and big
     intervals = loop.changes.intervals(t0, t1, loop.n, dtype=dtype, device=device)

@@ -260,7 +260,8 @@ def _call(func, t: Tensor, y: Tensor) -> Tensor:
 
 
 def _call_out(func, t: Tensor, y: Tensor, out: Tensor) -> Tensor:
-    """``func(t, y)`` written into ``out`` (compiled, the result is computed into ``out``'s memory)."""
+    """``func(t, y)`` written into ``out`` (compiled with it: 387 us at B = 1024 on the benchmark
+    machine, against 425 us for the compiled ``func`` and an eager copy)."""
     return out.copy_(func(t, y))
 
 
@@ -320,8 +321,8 @@ def dopri5(
     compile:
         Compile with ``torch.compile`` (on first use per shape; pays off for long or batched
         solves): each step as one graph, or in the batch-last layout the field's ``batch_last``
-        alone, around which the steps run eagerly (the fused whole step measured 632 against
-        356 us per evaluation for the compiled field at B = 1024 on the benchmark machine).
+        alone, around which the steps run eagerly (at B = 1024 on the benchmark machine the
+        whole step's fused kernel took 632 us per evaluation, a call of the compiled field 387 us).
     max_steps:
         Steps (accepted and rejected) allowed before giving up.
     max_nfe:
@@ -488,7 +489,7 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
         if peak is not None and not rowwise:
             _peaks(out[:k], peak[:k])
         in_sink = True
-        if guarded:  # the sink's own compiled code (if any) keeps its guards
+        if guarded:  # compiled code in the sink (a caller's emit) keeps its guards
             with torch.compiler.set_stance(skip_guard_eval_unsafe=False):
                 stop = sink(base, k)
         else:

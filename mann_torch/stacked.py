@@ -507,23 +507,31 @@ class StackedField:
                 out[w0:w1].sub_(state_T[w0:w1] * st.kappa_W)
                 V_dot.sub_(state_T[v0:v1].view((st.m + 1, N) + cols) * st.kappa_V)
         if self.memory == "dynamic":
-            target = torch.addcmul(q * self._const(self._c_w_T, bc), W, e)  # c_w a + W_hat_{1:N} e
+            target = self._write_target(q, W, e, bc)
             if one_slot:
                 torch.sub(target, M, out=out[self._mu0 : self._mu0 + n * N].view((n, N) + cols))
             else:
                 torch.mul(target.unsqueeze(2) - M, z.unsqueeze(1),
                           out=out[self._mu0 : self._mu0 + n * N * n_s].view((n, N, n_s) + cols))
-        out[:n] = self._xdot(x, x_kd, self.scale, self.offset, g_bar=g_bar).expand(b + (n,)).reshape(B, n).t()
+        out[:n] = self._x_dot_T(x, x_kd, g_bar)
         return out
+
+    def _x_dot_T(self, x: Tensor, u: Tensor, g_bar: Tensor) -> Tensor:
+        """The plant's rows of the result, ``(n, B)``, from the batch-first ``x`` and input ``u``."""
+        return self._xdot(x, u, self.scale, self.offset, g_bar=g_bar).expand(self.b + (self.n,)).reshape(self.B, self.n).t()
+
+    def _write_target(self, q: Tensor, W: Tensor, e: Tensor, bc: tuple) -> Tensor:
+        """What the memory write pulls ``mu`` towards: ``c_w q + W_hat_{1:N} e`` (eq. memorywrite), ``(n, N, *cols)``."""
+        return torch.addcmul(q * self._const(self._c_w_T, bc), W, e)
 
     def _laws_cat(self, x, x_kd, g_bar, q, ds, Ce, w, x_cols, e, W, M, z, one_slot, state_T, cols, bc) -> Tensor:
         """The result of :meth:`batch_last` as one concatenation of its rows in state order
         (``[x | W_1 | V_1 | .. | W_n | V_n | mu]``, checked in ``__init__``), for ``torch.compile``:
-        inductor computes each piece straight into its rows of the result (the writes into rows
-        of ``out`` the eager path makes become one pointwise kernel evaluating every piece per
-        entry: 573 against 226 us at B = 1024 on the benchmark machine)."""
-        n, N, B, b = self.n, self.N, self.B, self.b
-        pieces = [self._xdot(x, x_kd, self.scale, self.offset, g_bar=g_bar).expand(b + (n,)).reshape(B, n).t()]
+        compiled, the eager path's writes into rows of ``out`` became one pointwise kernel that
+        evaluated every piece per entry (573 us at B = 1024 on the benchmark machine; the
+        concatenation's kernel: 226 us)."""
+        N = self.N
+        pieces = [self._x_dot_T(x, x_kd, g_bar)]
         W_dot = (q - ds) * Ce
         for k, st in enumerate(self._steps_T):
             (w0, w1), (v0, v1) = st.W, st.V
@@ -533,7 +541,7 @@ class StackedField:
                 V_dot = V_dot - state_T[v0:v1].view((st.m + 1, N) + cols) * st.kappa_V
             pieces += [Wk, V_dot.reshape((v1 - v0,) + cols)]
         if self.memory == "dynamic":
-            target = torch.addcmul(q * self._const(self._c_w_T, bc), W, e)  # c_w a + W_hat_{1:N} e
+            target = self._write_target(q, W, e, bc)
             mu_dot = target - M if one_slot else (target.unsqueeze(2) - M) * z.unsqueeze(1)
             pieces.append(mu_dot.reshape((-1,) + cols))
         return torch.cat(pieces)

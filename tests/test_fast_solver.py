@@ -14,6 +14,8 @@ from mann_torch.closed_loop import IntervalField
 from mann_torch.solvers import dopri5
 from helpers import paper_loop, three_scenarios_batched
 
+SIM = importlib.import_module("mann_torch.simulate")  # the module (mann_torch.simulate is the function)
+
 STEP_FOR_STEP_TOL = 1e-12  # same steps, stages summed in another order: rounding only
 SCENARIO_TOL = 1e-7  # long runs with abrupt changes: differences grow to the solver-tolerance scale
 X_TOL = 5e-7  # x over 30 s at rtol 1e-8: each solve is 1e-7 to 2.2e-7 from an rtol 1e-12 one
@@ -235,7 +237,6 @@ def test_compiled_batch_last_plumbing_without_the_compiler(monkeypatch):
     eager solve. The compiler itself runs in the slow test below."""
     from mann_torch import solvers, stacked
 
-    sim = importlib.import_module("mann_torch.simulate")  # the module (mann_torch.simulate is the function)
     B = 40
     loop = _compiled_batch_loop(B)
     eager = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), solver="fast", record="default")
@@ -247,7 +248,7 @@ def test_compiled_batch_last_plumbing_without_the_compiler(monkeypatch):
 
     monkeypatch.setattr(solvers, "compiled", fake_compiled)
     monkeypatch.setattr(stacked, "compiled", fake_compiled)
-    monkeypatch.setattr(sim, "_RECORD_POINTS", 8 * B)
+    monkeypatch.setattr(SIM, "_RECORD_POINTS", 8 * B)
     monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
     comp = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), solver="fast", compile=True, record="default")
     assert "_call_out" in seen and "_record_columns" in seen and "_step_functional" not in seen
@@ -262,13 +263,12 @@ def test_compiled_batch_last_step_reproduces_eager(monkeypatch):
     from mann_torch import stacked
     from mann_torch.solvers import _BATCH_LAST_MIN
 
-    sim = importlib.import_module("mann_torch.simulate")
     B = _BATCH_LAST_MIN
     loop = _compiled_batch_loop(B)
     eager = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), solver="fast", rhs="stacked", record="default")
     seen, real = [], stacked.compiled
     monkeypatch.setattr(stacked, "compiled", lambda fn, dynamic=None: seen.append(fn.__name__) or real(fn, dynamic))
-    monkeypatch.setattr(sim, "_RECORD_POINTS", 8 * B)
+    monkeypatch.setattr(SIM, "_RECORD_POINTS", 8 * B)
     comp = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), solver="fast", compile=True, record="default")
     assert "_record_columns" in seen  # the compiled recorder ran
     _assert_compiled_matches_eager(comp, eager)
@@ -425,16 +425,13 @@ def test_fast_solver_stages_small_chunks_for_the_recorder(monkeypatch, batch):
     """Chunks of fewer than _RECORD_POINTS plant-times are checked as they come (one progress report
     each) and recorded together: one recorder call for the interval instead of one per chunk, with
     the same steps and, to rounding, the same signals as recording chunk by chunk."""
-    import importlib
-
-    sim = importlib.import_module("mann_torch.simulate")
-    calls, real = [], sim._record
+    calls, real = [], SIM._record
 
     def counted(loop, t, Y, *args, **kwargs):
         calls.append(len(t))
         return real(loop, t, Y, *args, **kwargs)
 
-    monkeypatch.setattr(sim, "_record", counted)
+    monkeypatch.setattr(SIM, "_record", counted)
     loop = paper_loop(1, "mann", batch_shape=batch)  # 40 plants: the batch-last layout, 2,000-plant-time chunks
     kw = dict(solver="fast", max_segment=0.5, record="default")
 
@@ -447,7 +444,7 @@ def test_fast_solver_stages_small_chunks_for_the_recorder(monkeypatch, batch):
     # one interval: 301 rows in one call (40 plants: 204 rows hold 8,192 plant-times); 7 chunks of <= 50 rows
     assert calls == ([301] if not batch else [200, 101]) and len(reports) == 7
     calls[:] = []
-    monkeypatch.setattr(sim, "_RECORD_POINTS", 1)  # every chunk already holds that many: no staging
+    monkeypatch.setattr(SIM, "_RECORD_POINTS", 1)  # every chunk already holds that many: no staging
     direct, reports = run()
     assert calls == [50] * 6 + [1] and len(reports) == 7
     assert staged.solver["layout"] == ("batch-last" if batch else "batch-first")
@@ -463,15 +460,12 @@ def test_fast_solver_staging_across_intervals_and_recorder_errors(monkeypatch):
     next interval's, in time order, the row at the change once (the same times, states and signals
     as chunk-by-chunk recording); a recorder error raised in the drain at an interval's end keeps
     its type."""
-    import importlib
-
-    sim = importlib.import_module("mann_torch.simulate")
     changes = mt.ChangeSchedule([mt.Change(1.0, "scale", 2.0), mt.Change(1.0, "shift", 0.05)])
     loop = paper_loop(changes, "mann", batch_shape=(40,))
     kw = dict(solver="fast", max_segment=0.25, record="minimal")
     staged = mt.simulate(loop, torch.zeros(2), (0.0, 2.0), **kw)
     with monkeypatch.context() as m:
-        m.setattr(sim, "_RECORD_POINTS", 1)
+        m.setattr(SIM, "_RECORD_POINTS", 1)
         direct = mt.simulate(loop, torch.zeros(2), (0.0, 2.0), **kw)
     assert staged.solver["layout"] == "batch-last" and staged.change_times == [1.0]
     assert torch.equal(staged.t, direct.t) and torch.equal(staged.x, direct.x)
@@ -480,7 +474,7 @@ def test_fast_solver_staging_across_intervals_and_recorder_errors(monkeypatch):
     def broken(*args, **kwargs):
         raise ValueError("recorder bug")
 
-    monkeypatch.setattr(sim, "_record_chunk", broken)
+    monkeypatch.setattr(SIM, "_record_chunk", broken)
     with pytest.raises(ValueError, match="recorder bug"):  # the only recorder call: the first interval's drain
         mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, 2.0), solver="fast")
 
@@ -503,9 +497,6 @@ def test_fast_solver_failure_keeps_the_evaluation_count_and_other_errors_their_t
     with pytest.raises(SimulationError, match="solver failed") as info:  # a NaN derivative: non-finite error estimate
         mt.simulate(_runaway_loop(nan_above=50.0), torch.tensor([0.5]), (0.0, 2.0), solver="fast")
     assert info.value.trajectory.nfe > 50  # the failed interval's evaluations are counted
-    import importlib
-
-    sim = importlib.import_module("mann_torch.simulate")  # the module (mann_torch.simulate is also the function)
 
     calls = []
 
@@ -515,8 +506,8 @@ def test_fast_solver_failure_keeps_the_evaluation_count_and_other_errors_their_t
             raise ValueError("recorder bug")
         return real(*args, **kwargs)
 
-    real = sim._record_chunk
-    monkeypatch.setattr(sim, "_record_chunk", broken)
+    real = SIM._record_chunk
+    monkeypatch.setattr(SIM, "_record_chunk", broken)
     with pytest.raises(ValueError, match="recorder bug"):  # not turned into a solver failure
         mt.simulate(_runaway_loop(), torch.tensor([0.0]), (0.0, 2.0), solver="fast", max_abs_state=1e12)
 
@@ -528,9 +519,7 @@ def test_divergence_check_bound_is_exact_about_entries(staged, monkeypatch):
     an entry above it, as the exact search finds it -- for staged chunks (checked as they come) and
     for chunks recorded at once (checked by the recorded bound, then searched)."""
     if not staged:
-        import importlib
-
-        monkeypatch.setattr(importlib.import_module("mann_torch.simulate"), "_RECORD_POINTS", 1)
+        monkeypatch.setattr(SIM, "_RECORD_POINTS", 1)
     kw = dict(solver="fast", record="full")
     full = mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, 1.0), **kw)
     assert full.state.abs().max() < 2.0 < float(full.V_hat_norm.max())

@@ -19,12 +19,18 @@ def _loop(n=2, batch=(), plant=None, reference=None, changes=None, **ctrl):
                          changes or mt.ChangeSchedule([mt.Change(0.0, "scale", 3.0), mt.Change(0.0, "shift", 0.02)]))
 
 
-def _compare(loop, t=0.7, seed=0, x_scale=0.2):
-    """Both fields at a random state of the loop's batch shape (weights perturbed, memories non-zero)."""
+def _random_state(loop, seed=0, x_scale=0.2):
+    """A random state of the loop's batch shape (weights perturbed, memories non-zero)."""
     gen = torch.Generator().manual_seed(seed)
     y = loop.initial_state(torch.zeros(loop.n))
     y = y + 0.3 * torch.randn(y.shape, generator=gen, dtype=y.dtype)
     y[..., : loop.n] = x_scale * torch.randn(y[..., : loop.n].shape, generator=gen, dtype=y.dtype)
+    return y
+
+
+def _compare(loop, t=0.7, seed=0, x_scale=0.2):
+    """Both fields at a random state of the loop's batch shape (:func:`_random_state`)."""
+    y = _random_state(loop, seed, x_scale)
     iv = loop.changes.intervals(0.0, 1.0, loop.n)[0]
     tt = torch.tensor(t, dtype=y.dtype)
     ref = IntervalField(loop, iv.scale, iv.offset)(tt, y)
@@ -157,14 +163,22 @@ def test_batch_last_recorder_on_the_solvers_chunk_rows(n, n_s):
     _compare_recorders(loop, Y, "default")
 
 
-def _compare_recorders(loop, Y, record):
-    """The batch-last recorder against ClosedLoop.evaluate on the states ``Y`` ``(4, *batch, D)``."""
+def _recorded(loop, Y, record, fields):
+    """The signals at 4 output times of the states ``Y`` ``(4, *batch, D)``: ``fields`` ``None``,
+    ClosedLoop.evaluate; ``{}``, record_signals in the batch-last layout."""
     from mann_torch.simulate import _record_chunk
 
     t = torch.tensor([0.0, 0.3, 0.6, 0.9], dtype=Y.dtype)
     iv = loop.changes.intervals(0.0, 1.0, loop.n)[0]
-    ref = _record_chunk(loop, t, Y, iv.scale, iv.offset, record, None)
-    got = _record_chunk(loop, t, Y, iv.scale, iv.offset, record, {})  # {}: record_signals, batch-last
+    return _record_chunk(loop, t, Y, iv.scale, iv.offset, record, fields)
+
+
+def _compare_recorders(loop, Y, record):
+    """The batch-last recorder against ClosedLoop.evaluate on the states ``Y`` ``(4, *batch, D)``."""
+    _assert_same_signals(_recorded(loop, Y, record, {}), _recorded(loop, Y, record, None))
+
+
+def _assert_same_signals(got, ref):
     assert set(got) == set(ref)
     for name, want in ref.items():
         have = got[name]
@@ -305,21 +319,16 @@ def test_compiled_forms_match_the_reference(n, N, n_s, memory, extra, monkeypatc
     reference field and recorder evaluated before the patch; 40 plants, per-plant constants and a
     time-varying reference in the last case, batch-last chunk rows for the recorder."""
     from mann_torch import stacked
-    from mann_torch.simulate import _record_chunk
     from mann_torch.solvers import output_buffer
 
     loop = _loop(n=n, N=N, n_s=n_s, memory=memory, batch=(40,), **extra)
-    gen = torch.Generator().manual_seed(0)
-    y = loop.initial_state(torch.zeros(n))
-    y = y + 0.3 * torch.randn(y.shape, generator=gen, dtype=y.dtype)
-    y[..., :n] = 0.2 * torch.randn(y[..., :n].shape, generator=gen, dtype=y.dtype)
+    y = _random_state(loop)
     iv = loop.changes.intervals(0.0, 1.0, n)[0]
     tt = torch.tensor(0.7, dtype=y.dtype)
     ref = IntervalField(loop, iv.scale, iv.offset)(tt, y)  # the reference, eager
     Y = output_buffer(4, y, True)
-    Y.copy_(y + 0.05 * torch.randn((4,) + tuple(y.shape), generator=gen, dtype=y.dtype))
-    t4 = torch.tensor([0.0, 0.3, 0.6, 0.9], dtype=y.dtype)
-    ref_rec = _record_chunk(loop, t4, Y, iv.scale, iv.offset, "default", None)
+    Y.copy_(y + 0.05 * torch.randn((4,) + tuple(y.shape), generator=torch.Generator().manual_seed(5), dtype=y.dtype))
+    ref_rec = _recorded(loop, Y, "default", None)
 
     calls = []
     real_cat = StackedField._laws_cat
@@ -334,10 +343,4 @@ def test_compiled_forms_match_the_reference(n, N, n_s, memory, extra, monkeypatc
     into = torch.full_like(y_T, float("nan"))
     assert field.batch_last(tt, y_T, out=into) is into and torch.equal(into, got)  # out is honoured
     assert len(calls) == 2, "the concatenated result was not taken"
-    rec = _record_chunk(loop, t4, Y, iv.scale, iv.offset, "default", {})
-    assert set(rec) == set(ref_rec)
-    for name, want in ref_rec.items():
-        for a, w in zip(*((rec[name], want) if isinstance(want, list) else ([rec[name]], [want]))):
-            assert (a is None) == (w is None), name
-            if w is not None:
-                assert (a - w).abs().max() < 1e-12 * max(1.0, float(w.abs().max())), name
+    _assert_same_signals(_recorded(loop, Y, "default", {}), ref_rec)

@@ -1,4 +1,7 @@
-"""Example plants beyond the paper, usable from a config as ``plant: {factory: "experiments.example_plants:third_order"}``."""
+"""Example plants beyond the paper.
+
+Usable from a config as ``plant: {factory: "experiments.example_plants:third_order"}``.
+"""
 
 import torch
 
@@ -12,12 +15,16 @@ def third_order(g_margin: float = 0.1) -> mt.StrictFeedbackPlant:
     g1 = 1 + 0.1 x1^2,  g2 = 1.2 + 0.1 sin(x1) + 0.1 x2^2,  g3 = 1 + 0.1 x3^2;
     g_bar_i = g_i + g_margin (a strict upper bound, Assumption 1).
     """
-    f = [lambda x: -0.2 * x[..., 0] + 0.1 * x[..., 0] ** 2,
-         lambda x: 0.1 * x[..., 0] * x[..., 1],
-         lambda x: -0.1 * x[..., 2] + 0.2 * torch.sin(x[..., 0] * x[..., 1])]
-    g = [lambda x: 1 + 0.1 * x[..., 0] ** 2,
-         lambda x: 1.2 + 0.1 * torch.sin(x[..., 0]) + 0.1 * x[..., 1] ** 2,
-         lambda x: 1 + 0.1 * x[..., 2] ** 2]
+    f = [
+        lambda x: -0.2 * x[..., 0] + 0.1 * x[..., 0] ** 2,
+        lambda x: 0.1 * x[..., 0] * x[..., 1],
+        lambda x: -0.1 * x[..., 2] + 0.2 * torch.sin(x[..., 0] * x[..., 1]),
+    ]
+    g = [
+        lambda x: 1 + 0.1 * x[..., 0] ** 2,
+        lambda x: 1.2 + 0.1 * torch.sin(x[..., 0]) + 0.1 * x[..., 1] ** 2,
+        lambda x: 1 + 0.1 * x[..., 2] ** 2,
+    ]
     g_bar = [lambda x, gi=gi: gi(x) + g_margin for gi in g]
     return mt.StrictFeedbackPlant(f, g, g_bar)
 

@@ -13,8 +13,8 @@ from .errors import ConfigError, MannError, ShapeError, SimulationError
 from .layer import KnownFunction, MemoryAugmentedLayer
 from .plants import PaperPlant, StrictFeedbackPlant, paper_plant
 from .references import Constant, Reference, Sinusoid, SmoothStep
-from .simulate import simulate
-from .trajectory import Trajectory
+from .solve.simulate import simulate
+from .solve.trajectory import Trajectory
 
 try:
     __version__ = version("mann_torch")

@@ -52,7 +52,7 @@ def check_int(value: Any, name: str, *, minimum: int) -> int:
 def check_shape(t: Tensor, expected_tail: tuple[int, ...], name: str) -> None:
     """Raise :class:`ShapeError` unless ``t.shape`` ends with ``expected_tail``."""
     k = len(expected_tail)
-    if t.dim() < k or tuple(t.shape[t.dim() - k:]) != tuple(expected_tail):
+    if t.dim() < k or tuple(t.shape[t.dim() - k :]) != tuple(expected_tail):
         want = "(*batch, " + ", ".join(str(s) for s in expected_tail) + ")" if k else "(*batch,)"
         raise ShapeError(f"{name}: expected shape {want}, got {tuple(t.shape)}")
 

@@ -9,8 +9,8 @@ map (scenario 2's ``+0.001`` from ``t = 0``) and is not counted as an abrupt cha
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import torch
 from torch import Tensor
@@ -62,7 +62,7 @@ class ChangeSchedule:
     changes: Sequence[Change] = field(default_factory=list)
 
     def __post_init__(self):
-        self.changes = sorted(list(self.changes), key=lambda c: c.t)
+        self.changes = sorted(self.changes, key=lambda c: c.t)
 
     def change_times(self, t_start: float, t_end: float) -> list[float]:
         """Distinct change times strictly inside ``(t_start, t_end)``: the abrupt changes."""
@@ -73,11 +73,16 @@ class ChangeSchedule:
         comps = range(1, n + 1) if c.components is None else c.components
         for i in comps:
             if isinstance(i, bool) or not isinstance(i, int) or not 1 <= i <= n:
-                raise ConfigError(f"change.components: expected 1-based indices in 1..{n}, got {list(c.components)}", key="components")
+                raise ConfigError(
+                    f"change.components: expected 1-based indices in 1..{n}, got {list(c.components)}",
+                    key="components",
+                )
             mask[i - 1] = 1.0
         return mask
 
-    def intervals(self, t_start: float, t_end: float, n: int, *, dtype=DEFAULT_DTYPE, device=None) -> list[Interval]:
+    def intervals(
+        self, t_start: float, t_end: float, n: int, *, dtype=DEFAULT_DTYPE, device=None
+    ) -> list[Interval]:
         """Split ``[t_start, t_end]`` at the change times and give each piece its ``(scale, offset)``.
 
         Changes after ``t_end`` are not reached (a shortened horizon); the experiment
@@ -129,13 +134,24 @@ def paper_scenario(k: int) -> ChangeSchedule:
     3. ``f_1`` only: x200 at t=5, x2 at t=10, x1/400 at t=20.
     """
     if k == 1:
-        return ChangeSchedule([Change(5.0, "scale", 20.0), Change(10.0, "scale", 2.0), Change(20.0, "scale", 1.0 / 40.0)])
+        return ChangeSchedule(
+            [Change(5.0, "scale", 20.0), Change(10.0, "scale", 2.0), Change(20.0, "scale", 1.0 / 40.0)]
+        )
     if k == 2:
         return ChangeSchedule(
-            [Change(0.0, "shift", 0.001), Change(5.0, "shift", 0.049), Change(10.0, "shift", 0.05), Change(20.0, "shift", -0.099)]
+            [
+                Change(0.0, "shift", 0.001),
+                Change(5.0, "shift", 0.049),
+                Change(10.0, "shift", 0.05),
+                Change(20.0, "shift", -0.099),
+            ]
         )
     if k == 3:
         return ChangeSchedule(
-            [Change(5.0, "scale", 200.0, (1,)), Change(10.0, "scale", 2.0, (1,)), Change(20.0, "scale", 1.0 / 400.0, (1,))]
+            [
+                Change(5.0, "scale", 200.0, (1,)),
+                Change(10.0, "scale", 2.0, (1,)),
+                Change(20.0, "scale", 1.0 / 400.0, (1,)),
+            ]
         )
     raise ConfigError(f"scenario: expected 1, 2 or 3, got {k!r}", key="scenario")

@@ -4,8 +4,9 @@ The state is one flat tensor ``(*batch, D)`` laid out as
 
 ``[x (n) | Z = W_hat_1, vec V_hat_1, ..., W_hat_n, vec V_hat_n (n_Z) | vec mu_1, ..., vec mu_n (n_mu)]``
 
-(``vec`` is row-major; memories only for ``memory="dynamic"``). ``forward(t, state)``
-returns ``d state / dt`` and mutates nothing; it is the only thing torchdiffeq sees.
+(``vec`` is row-major; memories only for ``memory="dynamic"``), described by
+:class:`~mann_torch.layout.StateLayout` (``loop.layout``). ``forward(t, state)`` returns
+``d state / dt`` and mutates nothing; it is the only thing torchdiffeq sees.
 """
 
 from __future__ import annotations
@@ -44,99 +45,111 @@ class ClosedLoop(nn.Module):
     changes: abrupt changes of ``f`` (default: none).
     """
 
-    def __init__(self, plant: StrictFeedbackPlant, controller: BacksteppingMANN, reference: Reference,
-                 changes: ChangeSchedule | None = None):
+    def __init__(
+        self,
+        plant: StrictFeedbackPlant,
+        controller: BacksteppingMANN,
+        reference: Reference,
+        changes: ChangeSchedule | None = None,
+    ):
         super().__init__()
         if not isinstance(plant, StrictFeedbackPlant):
-            raise ConfigError(f"plant: expected a StrictFeedbackPlant, got {type(plant).__name__}", key="plant")
+            raise ConfigError(
+                f"plant: expected a StrictFeedbackPlant, got {type(plant).__name__}", key="plant"
+            )
         if not isinstance(controller, BacksteppingMANN):
-            raise ConfigError(f"controller: expected a BacksteppingMANN, got {type(controller).__name__}", key="controller")
+            raise ConfigError(
+                f"controller: expected a BacksteppingMANN, got {type(controller).__name__}", key="controller"
+            )
         if not isinstance(reference, Reference):
-            raise ConfigError(f"reference: expected a Reference, got {type(reference).__name__}", key="reference")
+            raise ConfigError(
+                f"reference: expected a Reference, got {type(reference).__name__}", key="reference"
+            )
         if plant.n != controller.n:
-            raise ConfigError(f"controller: expected order n = {plant.n} (the plant's), got n = {controller.n}", key="controller")
+            raise ConfigError(
+                f"controller: expected order n = {plant.n} (the plant's), got n = {controller.n}",
+                key="controller",
+            )
         changes = ChangeSchedule() if changes is None else changes
         if not isinstance(changes, ChangeSchedule):
-            raise ConfigError(f"changes: expected a ChangeSchedule, got {type(changes).__name__}", key="changes")
+            raise ConfigError(
+                f"changes: expected a ChangeSchedule, got {type(changes).__name__}", key="changes"
+            )
         self.plant, self.controller, self.reference, self.changes = plant, controller, reference, changes
         self.n = plant.n
-        self.state_size = self.n + controller.n_Z + controller.n_mu
+        self.layout = controller.layout
+        self.state_size = self.layout.D
 
     # -- state -------------------------------------------------------------------------
     def batch_shape(self, x0: Tensor | None = None) -> torch.Size:
-        shapes = [self.plant.batch_shape(), self.controller.batch_shape(), self.reference.batch_shape(), self.changes.batch_shape()]
+        shapes = [
+            self.plant.batch_shape(),
+            self.controller.batch_shape(),
+            self.reference.batch_shape(),
+            self.changes.batch_shape(),
+        ]
         if x0 is not None:
             shapes.append(x0.shape[:-1])
         try:
             return torch.broadcast_shapes(*shapes)
         except RuntimeError as exc:
-            raise ShapeError(f"batch shapes do not broadcast: plant {tuple(shapes[0])}, controller {tuple(shapes[1])}, "
-                             f"reference {tuple(shapes[2])}, changes {tuple(shapes[3])}"
-                             + (f", x0 {tuple(shapes[4])}" if x0 is not None else "")) from exc
+            raise ShapeError(
+                f"batch shapes do not broadcast: plant {tuple(shapes[0])}, controller {tuple(shapes[1])}, "
+                f"reference {tuple(shapes[2])}, changes {tuple(shapes[3])}"
+                + (f", x0 {tuple(shapes[4])}" if x0 is not None else "")
+            ) from exc
 
     def initial_state(self, x0) -> Tensor:
         """The flat initial state ``(*batch, D)`` from ``x0`` ``(*batch, n)`` and the modules' buffers."""
         x0 = torch.as_tensor(x0, dtype=self.controller.K.dtype, device=self.controller.K.device)
         check_shape(x0, (self.n,), "x0")
         batch = self.batch_shape(x0)
-        Z, mu = self.controller.flat_weights(batch)
-        return torch.cat([x0.expand(*batch, self.n), Z, mu], dim=-1)
+        return torch.cat([x0.expand(*batch, self.n), self.controller.flat_weights(batch)], dim=-1)
 
     def split(self, state: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``(x, Z, mu)`` views of a flat state."""
-        n, nZ = self.n, self.controller.n_Z
-        return state[..., :n], state[..., n : n + nZ], state[..., n + nZ :]
+        """``(x, Z, mu)`` views of a flat state (:meth:`StateLayout.split`)."""
+        return self.layout.split(state)
 
     def load_state(self, state: Tensor) -> None:
         """Set the controller's buffers to the weights and memories in ``state`` ``(*batch, D)``."""
         check_shape(state, (self.state_size,), "state")
-        _, Z, mu = self.split(state)
-        self.controller.load_flat(Z, mu)
+        self.controller.load_state(state)
 
     def component_name(self, index: int) -> str:
-        """Human name of flat state entry ``index`` (e.g. ``"x[1]"``, ``"V_hat_2[3, 0]"``), 0-based indices."""
-        n = self.n
-        if index < n:
-            return f"x[{index}]"
-        j = index - n
-        ctrl = self.controller
-        if j < ctrl.n_Z:
-            for k, (a, b, c) in enumerate(ctrl._z_slices, start=1):
-                if a <= j < b:
-                    return f"W_hat_{k}[{j - a}]"
-                if b <= j < c:
-                    r, col = divmod(j - b, ctrl.steps[k - 1].N)
-                    return f"V_hat_{k}[{r}, {col}]"
-        j -= ctrl.n_Z
-        for k, (a, b) in enumerate(ctrl._mu_slices, start=1):
-            if a <= j < b:
-                r, col = divmod(j - a, ctrl.steps[k - 1].n_s)
-                return f"mu_{k}[{r}, {col}]"
-        return f"state[{index}]"
+        """Human name of flat state entry ``index`` (0-based), e.g. ``"x[1]"`` or ``"V_hat_2[3, 0]"``."""
+        return self.layout.component_name(index)
 
     # -- dynamics ----------------------------------------------------------------------
-    def evaluate(self, t: Tensor, state: Tensor, f_scale: Tensor | None = None, f_offset: Tensor | None = None,
-                 with_derivatives: bool = True) -> LoopEval:
+    def evaluate(
+        self,
+        t: Tensor,
+        state: Tensor,
+        f_scale: Tensor | None = None,
+        f_offset: Tensor | None = None,
+        with_derivatives: bool = True,
+    ) -> LoopEval:
         """Everything the closed loop computes at ``(t, state)`` for a given ``f`` map.
 
         ``t`` is 0-dim, or ``(T, 1, .., 1)`` with ``state`` ``(T, *batch, D)`` for output times.
         """
-        x, Z, mu = self.split(state)
+        x = state[..., : self.n]
         y_d, g_bar = self._reference_and_bounds(t, x)
-        ctrl = self.controller.evaluate(t, x, y_d, Z, mu, self.plant, g_bar, with_derivatives)
+        ctrl = self.controller.evaluate(t, state, y_d, self.plant, g_bar, with_derivatives)
         x_dot = self.plant.xdot(x, ctrl.u, f_scale, f_offset, g_bar=g_bar)
         if not with_derivatives:
             return LoopEval(ctrl, x_dot, None)
         return LoopEval(ctrl, x_dot, self._assemble(x_dot, ctrl.steps))
 
-    def state_dot(self, t: Tensor, state: Tensor, f_scale: Tensor | None = None, f_offset: Tensor | None = None) -> Tensor:
-        """``d state / dt`` ``(*batch, D)`` for a given ``f`` map: :meth:`evaluate` without the recorded signals.
+    def state_dot(
+        self, t: Tensor, state: Tensor, f_scale: Tensor | None = None, f_offset: Tensor | None = None
+    ) -> Tensor:
+        """``d state / dt`` ``(*batch, D)`` for a given ``f`` map: :meth:`evaluate` without the signals.
 
         This is the right-hand side the solvers call; it mutates nothing.
         """
-        x, Z, mu = self.split(state)
+        x = state[..., : self.n]
         y_d, g_bar = self._reference_and_bounds(t, x)
-        *_, u, steps = self.controller.signals(t, x, y_d, Z, mu, self.plant, g_bar, True)
+        *_, u, steps = self.controller.signals(t, state, y_d, self.plant, g_bar, True)
         return self._assemble(self.plant.xdot(x, u, f_scale, f_offset, g_bar=g_bar), steps)
 
     def _reference_and_bounds(self, t, x):

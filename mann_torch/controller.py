@@ -21,7 +21,8 @@ and ``c_w``), with identical gains.
 
 from __future__ import annotations
 
-from typing import Callable, Mapping, NamedTuple, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -30,6 +31,7 @@ from torch import Tensor, nn
 from ._util import DEFAULT_DTYPE, as_tensor, check_int
 from .errors import ConfigError
 from .layer import KnownFunction, MemoryAugmentedLayer
+from .layout import StateLayout
 
 __all__ = ["BacksteppingMANN", "ControlEval", "input_sizes"]
 
@@ -132,7 +134,11 @@ class BacksteppingMANN(nn.Module):
         allowed = {f"{a}_{k}" for k in range(1, n + 1) for a in ("W_hat", "V_hat", "mu")}
         unknown = set(weights) - allowed
         if unknown:
-            raise ConfigError(f"weights: unknown array name(s) {sorted(unknown)}; expected names like W_hat_1, V_hat_1, mu_1 for steps 1..{n}", key="weights")
+            raise ConfigError(
+                f"weights: unknown array name(s) {sorted(unknown)}; expected names like W_hat_1, V_hat_1, "
+                f"mu_1 for steps 1..{n}",
+                key="weights",
+            )
         self.memory = memory
         self.quadrature_order = check_int(quadrature_order, "quadrature_order", minimum=1)
         kw = dict(dtype=dtype, device=device)
@@ -152,27 +158,44 @@ class BacksteppingMANN(nn.Module):
                 continue
             explicit = {a: weights[f"{a}_{k}"] for a in ("W_hat", "V_hat", "mu") if f"{a}_{k}" in weights}
             if explicit and ("W_hat" not in explicit or "V_hat" not in explicit):
-                raise ConfigError(f"weights: step {k} needs both W_hat_{k} and V_hat_{k} (mu_{k} is optional)", key=f"weights.W_hat_{k}")
+                raise ConfigError(
+                    f"weights: step {k} needs both W_hat_{k} and V_hat_{k} (mu_{k} is optional)",
+                    key=f"weights.W_hat_{k}",
+                )
             steps.append(
                 MemoryAugmentedLayer(
-                    self.m[k - 1], N, n_s, memory=memory, C_w=C_w, C_v=C_v, kappa=kappa, c_w=c_w,
-                    init=explicit or init, init_scale=init_scale, mu_init=mu_init, generator=gen,
-                    batch_shape=batch_shape, **kw,
+                    self.m[k - 1],
+                    N,
+                    n_s,
+                    memory=memory,
+                    C_w=C_w,
+                    C_v=C_v,
+                    kappa=kappa,
+                    c_w=c_w,
+                    init=explicit or init,
+                    init_scale=init_scale,
+                    mu_init=mu_init,
+                    generator=gen,
+                    batch_shape=batch_shape,
+                    **kw,
                 )
             )
         self.steps = nn.ModuleList(steps)
-        # Z layout: [W_1, vec V_1, W_2, vec V_2, ...]; mu layout: [vec mu_1, vec mu_2, ...]
-        self._z_slices, self._mu_slices = [], []
-        z = mu = 0
-        for st in self.steps:
-            nW, nV, nmu = st.state_sizes
-            self._z_slices.append((z, z + nW, z + nW + nV))
-            self._mu_slices.append((mu, mu + nmu))
-            z += nW + nV
-            mu += nmu
-        self.n_Z, self.n_mu = z, mu
+        self.layout = StateLayout.build(
+            n, [(st.m, st.N, st.n_s if st.has_memory_state else 0) for st in self.steps]
+        )
 
     # -- state <-> buffers -------------------------------------------------------------
+    @property
+    def n_Z(self) -> int:
+        """Entries of ``Z = [Z_1, ..., Z_n]`` in the state."""
+        return self.layout.Z.stop - self.layout.Z.start
+
+    @property
+    def n_mu(self) -> int:
+        """Entries of the memories in the state."""
+        return self.layout.mu.stop - self.layout.mu.start
+
     def batch_shape(self) -> torch.Size:
         shapes = [self.K.shape, self.k_z.shape]
         for st in self.steps:
@@ -181,34 +204,30 @@ class BacksteppingMANN(nn.Module):
                 shapes += [st.C_w.shape, st.C_v.shape, st.kappa.shape, st.c_w.shape]
         return torch.broadcast_shapes(*shapes)
 
-    def flat_weights(self, batch_shape) -> tuple[Tensor, Tensor]:
-        """The buffers as flat ``Z`` ``(*batch, n_Z)`` and ``mu`` ``(*batch, n_mu)``."""
+    def flat_weights(self, batch_shape) -> Tensor:
+        """The buffers as the controller's part of the state, ``[Z | mu]`` ``(*batch, n_Z + n_mu)``."""
         zs, mus = [], []
         for st in self.steps:
             if isinstance(st, MemoryAugmentedLayer):
                 zs += [st.W_hat.expand(*batch_shape, -1), st.V_hat.expand(*batch_shape, -1, -1).flatten(-2)]
                 if st.has_memory_state:
                     mus.append(st.mu.expand(*batch_shape, -1, -1).flatten(-2))
-        ref = self.K
-        empty = ref.new_zeros(tuple(batch_shape) + (0,))
-        return (torch.cat(zs, -1) if zs else empty), (torch.cat(mus, -1) if mus else empty)
+        parts = zs + mus
+        return torch.cat(parts, -1) if parts else self.K.new_zeros(tuple(batch_shape) + (0,))
 
-    def unflatten(self, Z: Tensor, mu: Tensor, k: int):
-        """``(W_hat_k, V_hat_k, mu_k)`` views of flat ``Z``, ``mu`` for 1-based step k."""
-        st = self.steps[k - 1]
-        a, b, c = self._z_slices[k - 1]
-        W = Z[..., a:b]
-        V = Z[..., b:c].unflatten(-1, (st.m + 1, st.N)) if st.N else Z[..., b:c]
-        m0, m1 = self._mu_slices[k - 1]
-        M = mu[..., m0:m1].unflatten(-1, (st.N, st.n_s)) if m1 > m0 else None
-        return W, V, M
+    def unflatten(self, state: Tensor, k: int):
+        """``(W_hat_k, V_hat_k, mu_k)`` views of a flat closed-loop state ``(*b, D)`` (1-based step k;
+        ``mu_k`` is ``None`` without memory state)."""
+        lay = self.layout
+        return lay.W_hat(state, k), lay.V_hat(state, k), lay.mu_of(state, k)
 
     @torch.no_grad()
-    def load_flat(self, Z: Tensor, mu: Tensor) -> None:
-        """Set the buffers to a (final) state, so that learning continues in a later solve."""
+    def load_state(self, state: Tensor) -> None:
+        """Set the buffers to the weights and memories of a (final) closed-loop state ``(*b, D)``,
+        so that learning continues in a later solve."""
         for k, st in enumerate(self.steps, start=1):
             if isinstance(st, MemoryAugmentedLayer):
-                W, V, M = self.unflatten(Z, mu, k)
+                W, V, M = self.unflatten(state, k)
                 st.W_hat = W.clone()
                 st.V_hat = V.clone()
                 if M is not None:
@@ -238,24 +257,38 @@ class BacksteppingMANN(nn.Module):
         vals = plant.g_bar_k(xq, k)
         return (self._theta_w.view(shape) * theta * vals).sum(0)
 
-    def evaluate(self, t: Tensor, x: Tensor, y_d: Tensor, Z: Tensor, mu: Tensor, plant, g_bar: Tensor | None = None,
-                 with_derivatives: bool = True) -> ControlEval:
+    def evaluate(
+        self,
+        t: Tensor,
+        state: Tensor,
+        y_d: Tensor,
+        plant,
+        g_bar: Tensor | None = None,
+        with_derivatives: bool = True,
+    ) -> ControlEval:
         """All control signals (and each network's derivatives) at time ``t``.
 
         Parameters
         ----------
         t: time (0-dim, or broadcastable ``(T, 1, ..)`` for output evaluation);
-        x: ``(*b, n)``;  y_d: ``(*b, n+1)`` -- ``y_d`` and its derivatives;
-        Z: ``(*b, n_Z)``, mu: ``(*b, n_mu)`` -- flat weights and memories;
+        state: ``(*b, D)`` -- the closed loop's flat state (:attr:`layout`: ``x``, weights, memories);
+        y_d: ``(*b, n+1)`` -- ``y_d`` and its derivatives;
         plant: supplies ``g_bar`` (and its theta-integral);
         g_bar: ``(*b, n)`` precomputed ``plant.g_bar(x)`` (optional).
         """
-        es, xds, Ks, hs, u, evals = self.signals(t, x, y_d, Z, mu, plant, g_bar, with_derivatives)
+        es, xds, Ks, hs, u, evals = self.signals(t, state, y_d, plant, g_bar, with_derivatives)
         stack = lambda seq: torch.stack(torch.broadcast_tensors(*seq), dim=-1)  # noqa: E731
         return ControlEval(stack(es), stack(xds), stack(Ks), stack(hs), u, evals)
 
-    def signals(self, t: Tensor, x: Tensor, y_d: Tensor, Z: Tensor, mu: Tensor, plant, g_bar: Tensor | None = None,
-                with_derivatives: bool = True):
+    def signals(
+        self,
+        t: Tensor,
+        state: Tensor,
+        y_d: Tensor,
+        plant,
+        g_bar: Tensor | None = None,
+        with_derivatives: bool = True,
+    ):
         """The backstepping recursion of :meth:`evaluate`, unstacked (the right-hand side's hot path).
 
         Returns
@@ -263,6 +296,7 @@ class BacksteppingMANN(nn.Module):
         ``(e, x_d, K, h_hat, u, steps)``: lists of n tensors ``(*b,)`` each (``x_d[0] = y_d``),
         the input ``u`` ``(*b,)`` and one :class:`~mann_torch.layer.StepEval` (or ``None``) per step.
         """
+        x = state[..., self.layout.x]
         if g_bar is None:
             g_bar = plant.g_bar(x)
         xs = x.unbind(-1)
@@ -273,10 +307,10 @@ class BacksteppingMANN(nn.Module):
         es, xds, Ks, hs, evals = [], [], [], [], []
         for k, st in enumerate(self.steps, start=1):
             e_k = xs[k - 1] - x_kd
-            z_end = self._z_slices[k - 1][0]
+            Z_before = self.layout.steps[k - 1].Z_before
             parts = [x[..., :k], y_d[..., : k + 1]]
-            if z_end:
-                parts.append(Z[..., :z_end])
+            if Z_before.stop > Z_before.start:
+                parts.append(state[..., Z_before])
             x_tilde = torch.cat(parts, dim=-1)
             I_k = self.theta_integral(plant, x, k, e_k, x_kd)
             if isinstance(st, KnownFunction):
@@ -284,7 +318,7 @@ class BacksteppingMANN(nn.Module):
                 K_k = (I_k + 1.0) * K
                 ev = None
             else:
-                W, V, M = self.unflatten(Z, mu, k)
+                W, V, M = self.unflatten(state, k)
                 ev = st.evaluate(x_tilde, W, V, M, e_k if with_derivatives else None)
                 h_k = ev.h_hat
                 K_k = (I_k + ev.gain_norms + 1.0) * K

@@ -9,7 +9,8 @@ paper's Lyapunov laws (eqs. nnupdate, memorywrite). Integration is torchdiffeq's
 
 from __future__ import annotations
 
-from typing import Mapping, NamedTuple
+from collections.abc import Mapping
+from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -118,7 +119,9 @@ class MemoryAugmentedLayer(nn.Module):
         self.register_buffer("C_v", as_tensor(C_v, "C_v", positive=True, **kw))
         self.register_buffer("kappa", as_tensor(kappa, "kappa", nonnegative=True, **kw))
         self.register_buffer("c_w", as_tensor(c_w, "c_w", nonnegative=True, **kw))
-        W, V, mu = self._initial_weights(init, init_scale, mu_init, generator, tuple(batch_shape), dtype, device)
+        W, V, mu = self._initial_weights(
+            init, init_scale, mu_init, generator, tuple(batch_shape), dtype, device
+        )
         self.register_buffer("W_hat", W)
         self.register_buffer("V_hat", V)
         self.register_buffer("mu", mu)
@@ -145,7 +148,9 @@ class MemoryAugmentedLayer(nn.Module):
             return scale * torch.randn(shape, generator=generator, dtype=dtype, device=device)
         if scheme == "uniform":
             return scale * torch.rand(shape, generator=generator, dtype=dtype, device=device)
-        raise ConfigError(f"{name}: expected one of {INIT_SCHEMES} or explicit tensors, got {scheme!r}", key=name)
+        raise ConfigError(
+            f"{name}: expected one of {INIT_SCHEMES} or explicit tensors, got {scheme!r}", key=name
+        )
 
     def _initial_weights(self, init, scale, mu_init, generator, batch_shape, dtype, device):
         N, m, n_s = self.N, self.m, self.n_s
@@ -153,27 +158,41 @@ class MemoryAugmentedLayer(nn.Module):
         if isinstance(init, Mapping):
             unknown = set(init) - set(shapes)
             if unknown:
-                raise ConfigError(f"init: unknown array name(s) {sorted(unknown)}; expected W_hat, V_hat, mu", key="init")
+                raise ConfigError(
+                    f"init: unknown array name(s) {sorted(unknown)}; expected W_hat, V_hat, mu", key="init"
+                )
             out = []
             for name, tail in shapes.items():
                 if name not in init:
                     if name == "mu":
-                        out.append(self._draw(mu_init, batch_shape + tail, scale, generator, dtype, device, "mu_init"))
+                        out.append(
+                            self._draw(
+                                mu_init, batch_shape + tail, scale, generator, dtype, device, "mu_init"
+                            )
+                        )
                         continue
-                    raise ConfigError(f"init: missing array {name!r} of shape (*batch, {', '.join(map(str, tail))})", key="init")
+                    raise ConfigError(
+                        f"init: missing array {name!r} of shape (*batch, {', '.join(map(str, tail))})",
+                        key="init",
+                    )
                 t = torch.as_tensor(init[name], dtype=dtype, device=device)
                 check_shape(t, tail, f"init[{name!r}]")
                 out.append(t.clone())
             return tuple(out)
         if not isinstance(init, str):
-            raise ConfigError(f"init: expected one of {INIT_SCHEMES} or a mapping of tensors, got {type(init).__name__}", key="init")
+            raise ConfigError(
+                f"init: expected one of {INIT_SCHEMES} or a mapping of tensors, got {type(init).__name__}",
+                key="init",
+            )
         W = self._draw(init, batch_shape + shapes["W_hat"], scale, generator, dtype, device, "init")
         V = self._draw(init, batch_shape + shapes["V_hat"], scale, generator, dtype, device, "init")
         mu = self._draw(mu_init, batch_shape + shapes["mu"], scale, generator, dtype, device, "mu_init")
         return W, V, mu
 
     # -- the math ----------------------------------------------------------------------
-    def evaluate(self, x_tilde: Tensor, W_hat: Tensor, V_hat: Tensor, mu: Tensor | None, e: Tensor | None = None) -> StepEval:
+    def evaluate(
+        self, x_tilde: Tensor, W_hat: Tensor, V_hat: Tensor, mu: Tensor | None, e: Tensor | None = None
+    ) -> StepEval:
         """Outputs and (if ``e`` is given) time derivatives for explicit state tensors.
 
         Parameters
@@ -215,7 +234,13 @@ class MemoryAugmentedLayer(nn.Module):
         check_shape(mu, (self.N, self.n_s), "mu")
         return W_hat, V_hat, mu
 
-    def forward(self, x_tilde: Tensor, W_hat: Tensor | None = None, V_hat: Tensor | None = None, mu: Tensor | None = None) -> StepEval:
+    def forward(
+        self,
+        x_tilde: Tensor,
+        W_hat: Tensor | None = None,
+        V_hat: Tensor | None = None,
+        mu: Tensor | None = None,
+    ) -> StepEval:
         """Network outputs for a batch of inputs (eqs. nnoutput, memoryread).
 
         Uses the module's buffers for any state not given. Returns a :class:`StepEval`
@@ -230,7 +255,14 @@ class MemoryAugmentedLayer(nn.Module):
         W_hat, V_hat, mu = self._state_or_buffers(x_tilde, W_hat, V_hat, mu)
         return self.evaluate(x_tilde, W_hat, V_hat, mu)
 
-    def derivatives(self, x_tilde: Tensor, e: Tensor, W_hat: Tensor | None = None, V_hat: Tensor | None = None, mu: Tensor | None = None):
+    def derivatives(
+        self,
+        x_tilde: Tensor,
+        e: Tensor,
+        W_hat: Tensor | None = None,
+        V_hat: Tensor | None = None,
+        mu: Tensor | None = None,
+    ):
         """``(W_hat_dot, V_hat_dot, mu_dot)`` for error ``e`` ``(*b,)`` (eqs. nnupdate, memorywrite).
 
         ``mu_dot`` is ``None`` unless ``memory="dynamic"``.

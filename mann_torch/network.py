@@ -125,8 +125,16 @@ def nn_output(W_hat: Tensor, q: Tensor, M_r: Tensor | None = None) -> Tensor:
     return torch.linalg.vecdot(W_hat[..., :-1], hidden) + W_hat[..., -1]
 
 
-def W_hat_dot(W_hat: Tensor, q: Tensor, d: Tensor, s: Tensor, e: Tensor, C_w: Tensor, kappa: Tensor,
-              ds: Tensor | None = None) -> Tensor:
+def W_hat_dot(
+    W_hat: Tensor,
+    q: Tensor,
+    d: Tensor,
+    s: Tensor,
+    e: Tensor,
+    C_w: Tensor,
+    kappa: Tensor,
+    ds: Tensor | None = None,
+) -> Tensor:
     r"""Output-layer update law (eq. nnupdate).
 
     .. math:: \dot{\hat W} = C_w\left((\hat\sigma - \hat\sigma' \hat V^T x_e) e - \kappa \hat W\right)
@@ -147,8 +155,16 @@ def W_hat_dot(W_hat: Tensor, q: Tensor, d: Tensor, s: Tensor, e: Tensor, C_w: Te
     return torch.addcmul(drive, W_hat, col(C_w * kappa), value=-1.0)
 
 
-def V_hat_dot(V_hat: Tensor, x_e: Tensor, W_hat: Tensor, d: Tensor, e: Tensor, C_v: Tensor, kappa: Tensor,
-              Wd: Tensor | None = None) -> Tensor:
+def V_hat_dot(
+    V_hat: Tensor,
+    x_e: Tensor,
+    W_hat: Tensor,
+    d: Tensor,
+    e: Tensor,
+    C_v: Tensor,
+    kappa: Tensor,
+    Wd: Tensor | None = None,
+) -> Tensor:
     r"""Hidden-layer update law (eq. nnupdate).
 
     .. math:: \dot{\hat V} = C_v\left(x_e\, e\, \hat W^T \hat\sigma' - \kappa \hat V\right)
@@ -173,8 +189,9 @@ def V_hat_dot(V_hat: Tensor, x_e: Tensor, W_hat: Tensor, d: Tensor, e: Tensor, C
     return torch.addcmul(drive, V_hat, col(C_v * kappa, 2), value=-1.0)
 
 
-def gain_norms(x_e: Tensor, W_hat: Tensor, d: Tensor, s: Tensor, Wd: Tensor | None = None,
-               ds: Tensor | None = None) -> Tensor:
+def gain_norms(
+    x_e: Tensor, W_hat: Tensor, d: Tensor, s: Tensor, Wd: Tensor | None = None, ds: Tensor | None = None
+) -> Tensor:
     r"""The two squared norms in the gain ``K_k`` (eqs. x2d, xk1d).
 
     .. math:: \|x_e \hat W^T \hat\sigma'\|_F^2 + \|\hat\sigma' \hat V^T x_e\|_2^2

@@ -9,7 +9,8 @@ with known bounds ``g_bar_i >= |g_i| > g_{i,0} > 0`` (Assumption 1).
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple, Sequence
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -27,7 +28,9 @@ class PlantFunctions(NamedTuple):
 
     g_bar: Callable  # x (*b, n) -> (*b, n)
     xdot: Callable  # (x, u, f_scale=None, f_offset=None, g_bar=None) -> (*b, n)
-    theta_integral: Callable | None  # (x, k, e_k, x_kd) -> (*b,), or None: the controller decides (quadrature)
+    theta_integral: (
+        Callable | None
+    )  # (x, k, e_k, x_kd) -> (*b,), or None: the controller decides (quadrature)
 
 
 class StrictFeedbackPlant(nn.Module):
@@ -50,17 +53,24 @@ class StrictFeedbackPlant(nn.Module):
         If the sequences differ in length, an entry is not callable, or a probe fails.
     """
 
-    def __init__(self, f: Sequence[PlantFn], g: Sequence[PlantFn], g_bar: Sequence[PlantFn], *, check: bool = True):
+    def __init__(
+        self, f: Sequence[PlantFn], g: Sequence[PlantFn], g_bar: Sequence[PlantFn], *, check: bool = True
+    ):
         super().__init__()
         for name, seq in (("f", f), ("g", g), ("g_bar", g_bar)):
             if isinstance(seq, (str, bytes)) or not hasattr(seq, "__len__"):
-                raise ConfigError(f"{name}: expected a sequence of n callables, got {type(seq).__name__}", key=name)
+                raise ConfigError(
+                    f"{name}: expected a sequence of n callables, got {type(seq).__name__}", key=name
+                )
             for i, fn in enumerate(seq):
                 if not callable(fn):
-                    raise ConfigError(f"{name}[{i}]: expected a callable x -> (*batch,), got {type(fn).__name__}", key=name)
+                    raise ConfigError(
+                        f"{name}[{i}]: expected a callable x -> (*batch,), got {type(fn).__name__}", key=name
+                    )
         if not (len(f) == len(g) == len(g_bar)) or len(f) == 0:
             raise ConfigError(
-                f"f, g, g_bar: expected three sequences of the same length n >= 1, got lengths {len(f)}, {len(g)}, {len(g_bar)}",
+                "f, g, g_bar: expected three sequences of the same length n >= 1, got lengths "
+                f"{len(f)}, {len(g)}, {len(g_bar)}",
                 key="f",
             )
         self._f, self._g, self._g_bar = list(f), list(g), list(g_bar)
@@ -86,13 +96,13 @@ class StrictFeedbackPlant(nn.Module):
         return self._g_bar[k - 1](x)
 
     def g_bar_theta_integral(self, x: Tensor, k: int, e_k: Tensor, x_kd: Tensor) -> Tensor | None:
-        r"""Closed form of :math:`\int_0^1 \theta\, \bar g_k(x_{1..k-1}, \theta e_k + x_{k,d})\, d\theta`, if known.
+        r"""Closed form of :math:`\int_0^1 \theta \bar g_k(x_{1..k-1}, \theta e_k + x_{k,d}) d\theta`, if known.
 
         Returns ``None`` (the controller then uses Gauss--Legendre quadrature).
         """
         return None
 
-    def functions(self) -> "PlantFunctions":
+    def functions(self) -> PlantFunctions:
         """``g_bar``, ``xdot`` and a closed-form theta-integral as plain callables, for the fast
         right-hand side (:class:`~mann_torch.stacked.StackedField`), which asks once per interval.
 
@@ -104,8 +114,14 @@ class StrictFeedbackPlant(nn.Module):
         """
         return PlantFunctions(self.g_bar, self.xdot, None)
 
-    def xdot(self, x: Tensor, u: Tensor, f_scale: Tensor | None = None, f_offset: Tensor | None = None,
-             g_bar: Tensor | None = None) -> Tensor:
+    def xdot(
+        self,
+        x: Tensor,
+        u: Tensor,
+        f_scale: Tensor | None = None,
+        f_offset: Tensor | None = None,
+        g_bar: Tensor | None = None,
+    ) -> Tensor:
         r"""Plant right-hand side with the abrupt-change affine map ``f -> f_scale * f + f_offset``.
 
         Parameters
@@ -142,23 +158,29 @@ class StrictFeedbackPlant(nn.Module):
             for i, fn in enumerate(seq):
                 try:
                     out = fn(x)
-                except Exception as exc:  # noqa: BLE001 - reported with context
-                    raise ConfigError(f"{name}[{i}] failed on a state of shape {tuple(x.shape)}: {exc}", key=name) from exc
+                except Exception as exc:
+                    raise ConfigError(
+                        f"{name}[{i}] failed on a state of shape {tuple(x.shape)}: {exc}", key=name
+                    ) from exc
                 if not isinstance(out, Tensor):
                     out = torch.as_tensor(out, dtype=x.dtype)
                 # a constant function may return a 0-dim tensor: broadcast it
                 out = out.expand(n_probe) if out.dim() == 0 else out
                 if tuple(out.shape) != (n_probe,):
                     raise ShapeError(
-                        f"{name}[{i}]: expected output shape (*batch,) = ({n_probe},) for x of shape {tuple(x.shape)}, got {tuple(out.shape)}"
+                        f"{name}[{i}]: expected output shape (*batch,) = ({n_probe},) for x of shape "
+                        f"{tuple(x.shape)}, got {tuple(out.shape)}"
                     )
                 if not torch.isfinite(out).all():
                     raise ConfigError(f"{name}[{i}]: returned non-finite values on a probe state", key=name)
                 x2 = x.clone()
                 x2[:, i + 1 :] += 1.0 + torch.rand(n_probe, self.n - i - 1, generator=gen, dtype=x.dtype)
-                if i + 1 < self.n and not torch.allclose(torch.as_tensor(fn(x2), dtype=x.dtype).expand(n_probe), out):
+                if i + 1 < self.n and not torch.allclose(
+                    torch.as_tensor(fn(x2), dtype=x.dtype).expand(n_probe), out
+                ):
                     raise ConfigError(
-                        f"{name}[{i}] depends on x[..., {i + 1}:]: a strict-feedback plant's i-th function may use only x_1..x_{i + 1} (x[..., :{i + 1}])",
+                        f"{name}[{i}] depends on x[..., {i + 1}:]: a strict-feedback plant's i-th function "
+                        f"may use only x_1..x_{i + 1} (x[..., :{i + 1}])",
                         key=name,
                     )
                 outs.append(out)
@@ -166,7 +188,9 @@ class StrictFeedbackPlant(nn.Module):
         if not (values["g"].abs() > 0).all():
             raise ConfigError("g: expected |g_i| > 0 (Assumption 1), got a zero on a probe state", key="g")
         if not (values["g_bar"] >= values["g"].abs() * (1 - 1e-12)).all():
-            raise ConfigError("g_bar: expected g_bar_i >= |g_i| (Assumption 1), violated on a probe state", key="g_bar")
+            raise ConfigError(
+                "g_bar: expected g_bar_i >= |g_i| (Assumption 1), violated on a probe state", key="g_bar"
+            )
 
 
 class PaperPlant(StrictFeedbackPlant):
@@ -186,7 +210,7 @@ class PaperPlant(StrictFeedbackPlant):
         self.n = n
         self.register_buffer("a", as_tensor(a, "a", dtype=dtype, device=device))
         self.register_buffer("b", as_tensor(b, "b", nonnegative=True, dtype=dtype, device=device))
-        # the constants 1 and 1/2 as 0-dim tensors (addcmul's first operand), so the hot path needs no ones_like
+        # the constants 1 and 1/2 as 0-dim tensors (addcmul's first operand): no ones_like in the hot path
         self.register_buffer("_one", torch.ones((), dtype=dtype, device=device), persistent=False)
         self.register_buffer("_half", torch.full((), 0.5, dtype=dtype, device=device), persistent=False)
         idx = range(n)
@@ -203,13 +227,22 @@ class PaperPlant(StrictFeedbackPlant):
     def g_bar(self, x: Tensor) -> Tensor:
         return self.g(x)
 
-    def xdot(self, x: Tensor, u: Tensor, f_scale: Tensor | None = None, f_offset: Tensor | None = None,
-             g_bar: Tensor | None = None) -> Tensor:
+    def xdot(
+        self,
+        x: Tensor,
+        u: Tensor,
+        f_scale: Tensor | None = None,
+        f_offset: Tensor | None = None,
+        g_bar: Tensor | None = None,
+    ) -> Tensor:
         """As :meth:`StrictFeedbackPlant.xdot`; ``g = g_bar`` here, so a given ``g_bar`` is used as ``g``."""
         return _paper_xdot(x, u, f_scale, f_offset, g_bar, col(self.a), col(self.b), self._one)
 
     def g_bar_theta_integral(self, x, k, e_k, x_kd):
-        r""":math:`\int_0^1\theta(1 + b(\theta e + x_d)^2)d\theta = \tfrac12 + b(e^2/4 + 2 e x_d/3 + x_d^2/2)`."""
+        r"""The closed form of the gain's theta-integral for ``g_bar = 1 + b x^2``.
+
+        .. math:: \int_0^1\theta(1 + b(\theta e + x_d)^2)d\theta = \tfrac12 + b(e^2/4 + 2 e x_d/3 + x_d^2/2)
+        """
         return _paper_theta(e_k, x_kd, self.b, self._half)
 
     def functions(self) -> PlantFunctions:
@@ -247,12 +280,13 @@ def _paper_g(xx: Tensor, b: Tensor, one: Tensor) -> Tensor:
 def _paper_xdot(x, u, f_scale, f_offset, g_bar, a, b, one) -> Tensor:
     """The plant's ``xdot`` with ``g = g_bar`` (computed unless given)."""
     xx = x * x
-    return StrictFeedbackPlant._xdot(x, u, _paper_f(x, xx, a), _paper_g(xx, b, one) if g_bar is None else g_bar,
-                                     f_scale, f_offset)
+    return StrictFeedbackPlant._xdot(
+        x, u, _paper_f(x, xx, a), _paper_g(xx, b, one) if g_bar is None else g_bar, f_scale, f_offset
+    )
 
 
 def _paper_theta(e_k: Tensor, x_kd: Tensor, b: Tensor, half: Tensor) -> Tensor:
-    """``1/2 + b (e^2/4 + 2 e x_d/3 + x_d^2/2)``, with ``2 (..) = x_d^2 + e (e + 8 x_d/3) / 2``: four kernels."""
+    """``1/2 + b (e^2/4 + 2 e x_d/3 + x_d^2/2)``, as ``2 (..) = x_d^2 + e (e + 8 x_d/3) / 2`` (four kernels)."""
     twice = torch.addcmul(x_kd * x_kd, torch.add(e_k, x_kd, alpha=8.0 / 3.0), e_k, value=0.5)
     return torch.addcmul(half, twice, b, value=0.5)
 

@@ -49,7 +49,11 @@ class Reference(nn.Module, abc.ABC):
         return self.derivatives(t, 0)[..., 0]
 
     def batch_shape(self) -> torch.Size:
-        return torch.broadcast_shapes(*[b.shape for b in self.buffers()]) if list(self.buffers()) else torch.Size()
+        return (
+            torch.broadcast_shapes(*[b.shape for b in self.buffers()])
+            if list(self.buffers())
+            else torch.Size()
+        )
 
 
 class Constant(Reference):
@@ -74,7 +78,10 @@ class Constant(Reference):
 
 
 class Sinusoid(Reference):
-    r"""``y_d(t) = offset + amplitude * sin(omega t + phase)``; ``y_d^{(k)} = A omega^k sin(omega t + phase + k pi/2)``."""
+    r"""``y_d(t) = offset + amplitude * sin(omega t + phase)``.
+
+    Derivatives: ``y_d^{(k)} = A omega^k sin(omega t + phase + k pi/2)``.
+    """
 
     def __init__(self, amplitude=0.1, omega=1.0, phase=0.0, offset=0.0, *, dtype=DEFAULT_DTYPE, device=None):
         super().__init__()
@@ -139,4 +146,6 @@ class SmoothStep(Reference):
 
 def check_reference(ref) -> None:
     if not isinstance(ref, Reference):
-        raise ConfigError(f"reference: expected a mann_torch Reference, got {type(ref).__name__}", key="reference")
+        raise ConfigError(
+            f"reference: expected a mann_torch Reference, got {type(ref).__name__}", key="reference"
+        )

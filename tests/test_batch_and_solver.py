@@ -2,10 +2,10 @@
 
 import numpy as np
 import torch
-
-import mann_torch as mt
 from conftest import BATCH_FIXED_TOL
 from helpers import PAPER
+
+import mann_torch as mt
 
 B = 3
 
@@ -55,8 +55,15 @@ def _fitted_order(method, T, steps):
     from helpers import paper_loop
 
     def final(h):
-        return mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, T), method=method, step_size=h,
-                           dt_out=T, max_segment=None).final_state
+        return mt.simulate(
+            paper_loop(1, "mann"),
+            torch.zeros(2),
+            (0.0, T),
+            method=method,
+            step_size=h,
+            dt_out=T,
+            max_segment=None,
+        ).final_state
 
     hs = [T / k for k in steps]
     ys = [final(h) for h in hs] + [final(hs[-1] / 2)]
@@ -78,7 +85,9 @@ def test_continue_learning_from_final_state():
     """Two solves [0, 1] + [1, 2] with load_state in between equal one solve over [0, 2] (fixed step)."""
     from helpers import paper_loop
 
-    full = mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, 2.0), method="rk4", step_size=1e-3, dt_out=0.1)
+    full = mt.simulate(
+        paper_loop(1, "mann"), torch.zeros(2), (0.0, 2.0), method="rk4", step_size=1e-3, dt_out=0.1
+    )
     loop = paper_loop(1, "mann")
     first = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), method="rk4", step_size=1e-3, dt_out=0.1)
     loop.load_state(first.final_state)

@@ -7,7 +7,7 @@ import time
 import pytest
 import torch
 
-from mann_torch import bench
+from mann_torch.runner import bench
 
 
 def test_quick_json_has_the_documented_fields(capsys):
@@ -19,7 +19,9 @@ def test_quick_json_has_the_documented_fields(capsys):
         assert isinstance(solo[key], (int, float)) and solo[key] > 0, key
     # SciPy end to end (its solve and its signals at the output times), as torch's totals are
     assert 0 < solo["scipy_solve_s"] < solo["scipy_s"] and solo["scipy_outputs_s"] > 0
-    assert abs(solo["scipy_s"] - solo["scipy_solve_s"] - solo["scipy_outputs_s"]) < 1e-9  # one repeat in --quick
+    assert (
+        abs(solo["scipy_s"] - solo["scipy_solve_s"] - solo["scipy_outputs_s"]) < 1e-9
+    )  # one repeat in --quick
     fast = solo["variants"]["fast"]
     assert abs(fast["ratio_to_scipy"] - fast["solve_s"] / solo["scipy_s"]) < 1e-12
     assert abs(fast["integrate_ratio_to_scipy"] - fast["integrate_s"] / solo["scipy_solve_s"]) < 1e-12
@@ -38,11 +40,19 @@ def test_quick_json_has_the_documented_fields(capsys):
         assert row["integrate_s"] < row["total_s"]  # the recording's (positive) time taken out
         assert "compile_or_load_s" not in row  # eager: no first call reported
         assert abs(row["speedup_vs_scipy_loop"] - solo["scipy_s"] / row["per_run_s"]) < 1e-9
-        assert abs(row["speedup_vs_scipy_loop_integrate"] - solo["scipy_solve_s"] / (row["integrate_s"] / row["B"])) < 1e-9
+        assert (
+            abs(
+                row["speedup_vs_scipy_loop_integrate"]
+                - solo["scipy_solve_s"] / (row["integrate_s"] / row["B"])
+            )
+            < 1e-9
+        )
     assert out["machine"]["malloc_retains_freed_memory"] is False  # not asked for
     assert out["scaling"]["points"] and math.isfinite(out["scaling"]["exponent"])
     assert out["compile"] == {"enabled": False}
-    assert "batch_compiled" not in out and out["settings"]["batch_compile"] is False  # --quick: nothing compiled
+    assert (
+        "batch_compiled" not in out and out["settings"]["batch_compile"] is False
+    )  # --quick: nothing compiled
     table = bench.format_table(out)
     assert "(a) one 0.5 s scenario-1 MANN run" in table and "(c) cost per evaluation" in table
 
@@ -70,7 +80,8 @@ def test_bad_arguments_exit_nonzero(capsys):
 def test_batch_compile_flag_and_the_compiled_rows(monkeypatch, capsys):
     """``--batch-compile`` adds ``batch_compiled`` (B >= 32 only) beside the eager rows; here with
     torch.compile replaced by the function itself, so only the bench's plumbing is exercised."""
-    from mann_torch import solvers, stacked
+    from mann_torch.solve import dopri5 as solvers
+    from mann_torch.solve import stacked
 
     p = bench._parser()
     assert p.parse_args([]).batch_compile is None  # follows --compile
@@ -91,13 +102,30 @@ def test_batch_compile_flag_and_the_compiled_rows(monkeypatch, capsys):
 
 
 def test_targets_read_the_eager_and_the_compiled_batches():
-    row = lambda B, per_run, us: {"B": B, "per_run_s": per_run, "integrate_s": per_run * B * 0.8,  # noqa: E731
-                                  "us_per_plant_eval": us, "us_per_plant_eval_integrate": us * 0.8}
-    solo = {"ratio": 0.7, "torch_path": "fast_compiled", "ratio_no_compile": 2.0, "scipy_s": 0.3, "scipy_solve_s": 0.28,
-            "variants": {"fast": {"integrate_ratio_to_scipy": 2.1}}}
-    r = {"solo": solo, "scaling": {"exponent": 0.5},
-         "batch": [row(1024, 0.011, 2.2), row(4096, 0.01, 2.1)], "batch_compiled": [row(1024, 0.009, 1.8), row(4096, 0.009, 1.9)]}
+    row = lambda B, per_run, us: {
+        "B": B,
+        "per_run_s": per_run,
+        "integrate_s": per_run * B * 0.8,
+        "us_per_plant_eval": us,
+        "us_per_plant_eval_integrate": us * 0.8,
+    }
+    solo = {
+        "ratio": 0.7,
+        "torch_path": "fast_compiled",
+        "ratio_no_compile": 2.0,
+        "scipy_s": 0.3,
+        "scipy_solve_s": 0.28,
+        "variants": {"fast": {"integrate_ratio_to_scipy": 2.1}},
+    }
+    r = {
+        "solo": solo,
+        "scaling": {"exponent": 0.5},
+        "batch": [row(1024, 0.011, 2.2), row(4096, 0.01, 2.1)],
+        "batch_compiled": [row(1024, 0.009, 1.8), row(4096, 0.009, 1.9)],
+    }
     t = bench._targets(r)
-    assert t["B1024_per_run<=scipy/30"] is False and t["B1024_compiled_per_run<=scipy/30"] is True  # 0.3 / 30 = 0.01
+    assert (
+        t["B1024_per_run<=scipy/30"] is False and t["B1024_compiled_per_run<=scipy/30"] is True
+    )  # 0.3 / 30 = 0.01
     assert t["B4096_us_per_plant_eval<=2"] is False and t["B4096_compiled_us_per_plant_eval<=2"] is True
     assert t["solo_ratio<=1.0"] is True and t["scaling_exponent<=1"] is True

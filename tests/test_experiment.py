@@ -3,12 +3,12 @@
 import json
 
 import pytest
-
-from mann_torch.cli import main
-from mann_torch.changes import paper_scenario
-from mann_torch.config import ScenarioSpec, load_config
-from mann_torch.experiment import run_experiment
 from helpers import ROOT
+
+from mann_torch.changes import paper_scenario
+from mann_torch.runner.cli import main
+from mann_torch.runner.config import ScenarioSpec, load_config
+from mann_torch.runner.experiment import run_experiment
 
 CONFIGS = sorted((ROOT / "configs").glob("*.yaml"))
 
@@ -25,9 +25,16 @@ def _config_change_times(cfg) -> list[float]:
 def test_paper_claim_scenario1(tmp_path):
     """Paper constants, scenario 1: MANN settles >= 20% faster than NN after the 2nd and 3rd change;
     c_w = 0 is within 10% of NN."""
-    cfg = load_config(ROOT / "configs" / "scenario1.yaml", [
-        "controllers={nn: {memory: 'off'}, mann: {memory: dynamic}, mann_cw0: {memory: dynamic, c_w: 0}}",
-        "output.tensorboard=false", "output.figures=false", "output.save_trajectory=false", "output.progress=false"])
+    cfg = load_config(
+        ROOT / "configs" / "scenario1.yaml",
+        [
+            "controllers={nn: {memory: 'off'}, mann: {memory: dynamic}, mann_cw0: {memory: dynamic, c_w: 0}}",
+            "output.tensorboard=false",
+            "output.figures=false",
+            "output.save_trajectory=false",
+            "output.progress=false",
+        ],
+    )
     res = run_experiment(cfg, out_dir=tmp_path)
     m = res.metrics["controllers"]
     for i in (1, 2):  # 2nd and 3rd change
@@ -39,8 +46,16 @@ def test_paper_claim_scenario1(tmp_path):
 
 @pytest.mark.parametrize("path", CONFIGS, ids=[p.stem for p in CONFIGS])
 def test_every_config_runs_shortened(path, tmp_path):
-    cfg = load_config(path, ["horizon=6", "solver.rtol=1e-5", "solver.atol=1e-7", "output.progress=false",
-                             "output.max_points=200"])
+    cfg = load_config(
+        path,
+        [
+            "horizon=6",
+            "solver.rtol=1e-5",
+            "solver.atol=1e-7",
+            "output.progress=false",
+            "output.max_points=200",
+        ],
+    )
     res = run_experiment(cfg, out_dir=tmp_path, base_dir=path.parent)
     assert res.ok, res.metrics
     d = res.run_dir
@@ -61,10 +76,28 @@ def test_every_config_runs_shortened(path, tmp_path):
 
 
 def test_reproduce_command(tmp_path, capsys):
-    rc = main(["reproduce", "--configs", str(ROOT / "configs"), "--out", str(tmp_path), "--no-progress",
-               "--set", "horizon=6", "--set", "solver.rtol=1e-5", "--set", "solver.atol=1e-7",
-               "--set", "output.tensorboard=false", "--set", "output.figures=false",
-               "--set", "controllers={nn: {memory: 'off'}, mann: {memory: dynamic}}"])
+    rc = main(
+        [
+            "reproduce",
+            "--configs",
+            str(ROOT / "configs"),
+            "--out",
+            str(tmp_path),
+            "--no-progress",
+            "--set",
+            "horizon=6",
+            "--set",
+            "solver.rtol=1e-5",
+            "--set",
+            "solver.atol=1e-7",
+            "--set",
+            "output.tensorboard=false",
+            "--set",
+            "output.figures=false",
+            "--set",
+            "controllers={nn: {memory: 'off'}, mann: {memory: dynamic}}",
+        ]
+    )
     assert rc == 0
     [root] = list(tmp_path.iterdir())
     report = (root / "reproduction.md").read_text()

@@ -1,20 +1,20 @@
-"""The fast Dormand--Prince path (mann_torch.solvers, simulate(solver="fast")) against torchdiffeq."""
+"""The fast Dormand--Prince path (mann_torch.solve.dopri5, simulate(solver="fast")) against torchdiffeq."""
 
 import importlib
 import math
 
 import pytest
 import torch
+from helpers import paper_loop, three_scenarios_batched
 from torchdiffeq import odeint
 
 import mann_torch as mt
 from mann_torch import ConfigError, SimulationError
 from mann_torch import network as net
 from mann_torch.closed_loop import IntervalField
-from mann_torch.solvers import dopri5
-from helpers import paper_loop, three_scenarios_batched
+from mann_torch.solve.dopri5 import dopri5
 
-SIM = importlib.import_module("mann_torch.simulate")  # the module (mann_torch.simulate is the function)
+SIM = importlib.import_module("mann_torch.solve.simulate")  # the module (mann_torch.simulate is the function)
 
 STEP_FOR_STEP_TOL = 1e-12  # same steps, stages summed in another order: rounding only
 SCENARIO_TOL = 1e-7  # long runs with abrupt changes: differences grow to the solver-tolerance scale
@@ -34,8 +34,16 @@ class _Counted(torch.nn.Module):
 
 
 def _paper_field(batch=()):
-    loop = paper_loop(1, "mann") if not batch else mt.ClosedLoop(
-        mt.paper_plant(), mt.BacksteppingMANN(2, seed=3, batch_shape=batch), mt.Constant(0.1), mt.paper_scenario(1))
+    loop = (
+        paper_loop(1, "mann")
+        if not batch
+        else mt.ClosedLoop(
+            mt.paper_plant(),
+            mt.BacksteppingMANN(2, seed=3, batch_shape=batch),
+            mt.Constant(0.1),
+            mt.paper_scenario(1),
+        )
+    )
     iv = loop.changes.intervals(0.0, 30.0, 2)[0]
     return loop, IntervalField(loop, iv.scale, iv.offset)
 
@@ -88,8 +96,15 @@ def test_simulate_fast_reproduces_torchdiffeq_scenario1():
     # the fast solver streams each interval without restarts; torchdiffeq does the same with max_segment=None
     ref = mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, 30.0), record="minimal", max_segment=None)
     fast = mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, 30.0), record="minimal", solver="fast")
-    tight = mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, 30.0), record="minimal", solver="fast",
-                        rtol=1e-12, atol=1e-14)
+    tight = mt.simulate(
+        paper_loop(1, "mann"),
+        torch.zeros(2),
+        (0.0, 30.0),
+        record="minimal",
+        solver="fast",
+        rtol=1e-12,
+        atol=1e-14,
+    )
     assert fast.solver["rhs"] == "stacked" and ref.solver["rhs"] == "reference"
     for tr in (ref, fast):  # the recording's share of the wall time is reported apart
         assert 0.0 < tr.record_time_s < tr.solve_time_s
@@ -110,9 +125,18 @@ def test_simulate_fast_batched_through_changes(record):
     """
     kw = dict(record=record, dt_out=0.05)
     ref = mt.simulate(paper_loop(three_scenarios_batched(), "mann"), torch.zeros(2), (0.0, 12.0), **kw)
-    fast = mt.simulate(paper_loop(three_scenarios_batched(), "mann"), torch.zeros(2), (0.0, 12.0), solver="fast", **kw)
-    tight = mt.simulate(paper_loop(three_scenarios_batched(), "mann"), torch.zeros(2), (0.0, 12.0), solver="fast",
-                        rtol=1e-12, atol=1e-14, **kw)
+    fast = mt.simulate(
+        paper_loop(three_scenarios_batched(), "mann"), torch.zeros(2), (0.0, 12.0), solver="fast", **kw
+    )
+    tight = mt.simulate(
+        paper_loop(three_scenarios_batched(), "mann"),
+        torch.zeros(2),
+        (0.0, 12.0),
+        solver="fast",
+        rtol=1e-12,
+        atol=1e-14,
+        **kw,
+    )
     assert fast.batch_shape == (3,)
     # the two paths take different steps (the fast one carries its step size across segments):
     # each is within X_TOL of a tight solve, and so of the other
@@ -128,9 +152,15 @@ def test_simulate_fast_batched_through_changes(record):
 
 
 def test_fast_solver_divergence_keeps_the_partial_trajectory():
-    plant = mt.StrictFeedbackPlant([lambda x: x[..., 0] ** 3 + 1.0], [lambda x: 1 + 0 * x[..., 0]], [lambda x: 1 + 0 * x[..., 0]])
-    loop = mt.ClosedLoop(plant, mt.BacksteppingMANN(1, K=1.0, memory="off"), mt.Constant(0.1),
-                         mt.ChangeSchedule([mt.Change(0.3, "scale", 1e6)]))
+    plant = mt.StrictFeedbackPlant(
+        [lambda x: x[..., 0] ** 3 + 1.0], [lambda x: 1 + 0 * x[..., 0]], [lambda x: 1 + 0 * x[..., 0]]
+    )
+    loop = mt.ClosedLoop(
+        plant,
+        mt.BacksteppingMANN(1, K=1.0, memory="off"),
+        mt.Constant(0.1),
+        mt.ChangeSchedule([mt.Change(0.3, "scale", 1e6)]),
+    )
     with pytest.raises(SimulationError) as info:
         mt.simulate(loop, torch.tensor([0.5]), (0.0, 2.0), max_abs_state=1e6, solver="fast")
     traj = info.value.trajectory
@@ -145,8 +175,8 @@ def test_hot_path_uses_the_checked_sigma_prime(monkeypatch):
     """A wrong sigma' in network.py changes the batch-last right-hand side that the fast solver
     integrates from B = 32 (the reference and the batch-first stacked field: test_network_autograd,
     test_stacked)."""
-    from mann_torch.solvers import uses_batch_last
-    from mann_torch.stacked import StackedField
+    from mann_torch.solve.dopri5 import uses_batch_last
+    from mann_torch.solve.stacked import StackedField
 
     loop, _ = _paper_field((32,))
     iv = loop.changes.intervals(0.0, 30.0, 2)[0]
@@ -159,10 +189,15 @@ def test_hot_path_uses_the_checked_sigma_prime(monkeypatch):
     assert (field.batch_last(t, y_T) - ref).abs().max() > 1e-6
 
 
-@pytest.mark.parametrize("kwargs, key", [
-    (dict(solver="scipy"), "solver"), (dict(solver="fast", method="rk4", step_size=0.01), "method"),
-    (dict(compile=True), "compile"), (dict(solver="fast", compile="yes"), "compile"),
-])
+@pytest.mark.parametrize(
+    "kwargs, key",
+    [
+        (dict(solver="scipy"), "solver"),
+        (dict(solver="fast", method="rk4", step_size=0.01), "method"),
+        (dict(compile=True), "compile"),
+        (dict(solver="fast", compile="yes"), "compile"),
+    ],
+)
 def test_bad_solver_options(kwargs, key):
     loop = paper_loop(1, "mann")
     with pytest.raises(ConfigError) as info:
@@ -185,12 +220,14 @@ def test_dopri5_bad_inputs():
 
 
 def test_allocator_tuning_runs_in_a_fresh_process():
-    """mann_torch.allocator changes the whole process, so it is exercised in a child process."""
+    """mann_torch.runner.allocator changes the whole process, so it is exercised in a child process."""
     import subprocess
     import sys
 
-    code = ("from mann_torch.allocator import retain_freed_memory as r; import torch; ok = r(); "
-            "x = torch.ones(8_000_000); del x; print(ok, float(torch.ones(3).sum()))")
+    code = (
+        "from mann_torch.runner.allocator import retain_freed_memory as r; import torch; ok = r(); "
+        "x = torch.ones(8_000_000); del x; print(ok, float(torch.ones(3).sum()))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     import platform
 
@@ -202,8 +239,12 @@ def test_allocator_tuning_runs_in_a_fresh_process():
 @pytest.mark.slow
 def test_compiled_step_reproduces_eager_and_torchdiffeq():
     """compile=True (one torch.compile'd graph per step; compiling takes tens of seconds cold)."""
-    loop = mt.ClosedLoop(mt.paper_plant(1), mt.BacksteppingMANN(1, N=2, batch_shape=(2,)), mt.Constant(0.1),
-                         mt.ChangeSchedule([mt.Change(0.5, "scale", 20.0)]))
+    loop = mt.ClosedLoop(
+        mt.paper_plant(1),
+        mt.BacksteppingMANN(1, N=2, batch_shape=(2,)),
+        mt.Constant(0.1),
+        mt.ChangeSchedule([mt.Change(0.5, "scale", 20.0)]),
+    )
     comp = mt.simulate(loop, torch.zeros(1), (0.0, 1.0), solver="fast", compile=True)
     eager = mt.simulate(loop, torch.zeros(1), (0.0, 1.0), solver="fast")
     ref = mt.simulate(loop, torch.zeros(1), (0.0, 1.0))
@@ -213,8 +254,12 @@ def test_compiled_step_reproduces_eager_and_torchdiffeq():
 
 
 def _compiled_batch_loop(B):
-    return mt.ClosedLoop(mt.paper_plant(), mt.BacksteppingMANN(2, seed=1, batch_shape=(B,)), mt.Constant(0.1),
-                         mt.ChangeSchedule([mt.Change(0.5, "scale", 20.0)]))
+    return mt.ClosedLoop(
+        mt.paper_plant(),
+        mt.BacksteppingMANN(2, seed=1, batch_shape=(B,)),
+        mt.Constant(0.1),
+        mt.ChangeSchedule([mt.Change(0.5, "scale", 20.0)]),
+    )
 
 
 def _assert_compiled_matches_eager(comp, eager):
@@ -235,7 +280,8 @@ def test_compiled_batch_last_plumbing_without_the_compiler(monkeypatch):
     stage rows; f0 and the initial step without out), the field takes its compile forms, and the
     recorder's full chunks (8 output times here) go through the "compiled" recorder; against the
     eager solve. The compiler itself runs in the slow test below."""
-    from mann_torch import solvers, stacked
+    from mann_torch.solve import dopri5 as solvers
+    from mann_torch.solve import stacked
 
     B = 40
     loop = _compiled_batch_loop(B)
@@ -260,20 +306,27 @@ def test_compiled_batch_last_step_reproduces_eager(monkeypatch):
     """compile=True on a batch in the batch-last layout: eager steps around the compiled stacked
     field (taken by rhs="auto") and recorder (full chunks of 8 output times here), against the
     eager solve; below 32 plants the reference field in one compiled graph per step."""
-    from mann_torch import stacked
-    from mann_torch.solvers import _BATCH_LAST_MIN
+    from mann_torch.solve import stacked
+    from mann_torch.solve.dopri5 import _BATCH_LAST_MIN
 
     B = _BATCH_LAST_MIN
     loop = _compiled_batch_loop(B)
     eager = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), solver="fast", rhs="stacked", record="default")
     seen, real = [], stacked.compiled
-    monkeypatch.setattr(stacked, "compiled", lambda fn, dynamic=None: seen.append(fn.__name__) or real(fn, dynamic))
+    monkeypatch.setattr(
+        stacked, "compiled", lambda fn, dynamic=None: seen.append(fn.__name__) or real(fn, dynamic)
+    )
     monkeypatch.setattr(SIM, "_RECORD_POINTS", 8 * B)
     comp = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), solver="fast", compile=True, record="default")
     assert "_record_columns" in seen  # the compiled recorder ran
     _assert_compiled_matches_eager(comp, eager)
-    small = mt.ClosedLoop(mt.paper_plant(), mt.BacksteppingMANN(2, seed=1, batch_shape=(2,)), mt.Constant(0.1))
-    assert mt.simulate(small, torch.zeros(2), (0.0, 0.1), solver="fast", compile=True).solver["rhs"] == "reference"
+    small = mt.ClosedLoop(
+        mt.paper_plant(), mt.BacksteppingMANN(2, seed=1, batch_shape=(2,)), mt.Constant(0.1)
+    )
+    assert (
+        mt.simulate(small, torch.zeros(2), (0.0, 0.1), solver="fast", compile=True).solver["rhs"]
+        == "reference"
+    )
 
 
 def test_dopri5_field_protocol_out_and_time_invariant():
@@ -333,7 +386,7 @@ def test_plant_functions_match_the_methods():
 
 def test_dopri5_evaluation_budget():
     """max_nfe counts every evaluation (the first ones too) and stops before a step that would exceed it."""
-    from mann_torch.solvers import BudgetExceeded
+    from mann_torch.solve.dopri5 import BudgetExceeded
 
     calls = []
     f = lambda t, y: calls.append(1) or -y  # noqa: E731
@@ -381,7 +434,7 @@ def test_dopri5_streams_the_rows_of_a_full_solve(batch, chunk):
 
 
 def test_dopri5_emit_stops_and_flushes_before_a_failure():
-    from mann_torch.solvers import BudgetExceeded
+    from mann_torch.solve.dopri5 import BudgetExceeded
 
     f = lambda t, y: -y  # noqa: E731
     y0, t = torch.ones(2), torch.linspace(0.0, 10.0, 101)
@@ -404,8 +457,15 @@ def test_dopri5_emit_stops_and_flushes_before_a_failure():
 
 def _runaway_loop(nan_above=None):
     """x' = 20 x + u: runs away from the controller's weak gain (an optional NaN above a level)."""
-    f = (lambda x: 20 * x[..., 0]) if nan_above is None else (
-        lambda x: torch.where(x[..., 0] > nan_above, torch.full_like(x[..., 0], float("nan")), 20 * x[..., 0]))
+    f = (
+        (lambda x: 20 * x[..., 0])
+        if nan_above is None
+        else (
+            lambda x: torch.where(
+                x[..., 0] > nan_above, torch.full_like(x[..., 0], float("nan")), 20 * x[..., 0]
+            )
+        )
+    )
     plant = mt.StrictFeedbackPlant([f], [lambda x: 1 + 0 * x[..., 0]], [lambda x: 1 + 0 * x[..., 0]])
     return mt.ClosedLoop(plant, mt.BacksteppingMANN(1, K=0.1, memory="off"), mt.Constant(0.1))
 
@@ -414,8 +474,14 @@ def _runaway_loop(nan_above=None):
 def test_fast_solver_divergence_final_state_is_the_last_good_row(max_segment):
     # max_segment = dt_out: one-row chunks, so the bad row is the first of its chunk
     with pytest.raises(SimulationError) as info:
-        mt.simulate(_runaway_loop(), torch.tensor([0.5]), (0.0, 2.0), max_abs_state=1e3, solver="fast",
-                    max_segment=max_segment)
+        mt.simulate(
+            _runaway_loop(),
+            torch.tensor([0.5]),
+            (0.0, 2.0),
+            max_abs_state=1e3,
+            solver="fast",
+            max_segment=max_segment,
+        )
     traj = info.value.trajectory
     assert float(traj.x[-1, 0]) <= 1e3 and torch.equal(traj.final_state[..., :1], traj.x[-1])
 
@@ -432,12 +498,16 @@ def test_fast_solver_stages_small_chunks_for_the_recorder(monkeypatch, batch):
         return real(loop, t, Y, *args, **kwargs)
 
     monkeypatch.setattr(SIM, "_record", counted)
-    loop = paper_loop(1, "mann", batch_shape=batch)  # 40 plants: the batch-last layout, 2,000-plant-time chunks
+    loop = paper_loop(
+        1, "mann", batch_shape=batch
+    )  # 40 plants: the batch-last layout, 2,000-plant-time chunks
     kw = dict(solver="fast", max_segment=0.5, record="default")
 
     def run():
         reports = []
-        traj = mt.simulate(loop, torch.zeros(2), (0.0, 3.0), progress=lambda t, t_end: reports.append(t), **kw)
+        traj = mt.simulate(
+            loop, torch.zeros(2), (0.0, 3.0), progress=lambda t, t_end: reports.append(t), **kw
+        )
         return traj, reports
 
     staged, reports = run()
@@ -475,7 +545,9 @@ def test_fast_solver_staging_across_intervals_and_recorder_errors(monkeypatch):
         raise ValueError("recorder bug")
 
     monkeypatch.setattr(SIM, "_record_chunk", broken)
-    with pytest.raises(ValueError, match="recorder bug"):  # the only recorder call: the first interval's drain
+    with pytest.raises(
+        ValueError, match="recorder bug"
+    ):  # the only recorder call: the first interval's drain
         mt.simulate(paper_loop(1, "mann"), torch.zeros(2), (0.0, 2.0), solver="fast")
 
 
@@ -486,15 +558,23 @@ def test_fast_solver_stops_a_divergence_within_max_segment():
     nfe = []
     for progress in (None, lambda t, t_end: None):
         with pytest.raises(SimulationError) as info:
-            mt.simulate(_runaway_loop(), torch.tensor([0.5]), (0.0, 10.0), max_abs_state=1e3, solver="fast",
-                        progress=progress)
+            mt.simulate(
+                _runaway_loop(),
+                torch.tensor([0.5]),
+                (0.0, 10.0),
+                max_abs_state=1e3,
+                solver="fast",
+                progress=progress,
+            )
         nfe.append(info.value.trajectory.nfe)
         assert info.value.t_bad < 1.0
     assert nfe[0] == nfe[1] < 2000
 
 
 def test_fast_solver_failure_keeps_the_evaluation_count_and_other_errors_their_type(monkeypatch):
-    with pytest.raises(SimulationError, match="solver failed") as info:  # a NaN derivative: non-finite error estimate
+    with pytest.raises(
+        SimulationError, match="solver failed"
+    ) as info:  # a NaN derivative: non-finite error estimate
         mt.simulate(_runaway_loop(nan_above=50.0), torch.tensor([0.5]), (0.0, 2.0), solver="fast")
     assert info.value.trajectory.nfe > 50  # the failed interval's evaluations are counted
 

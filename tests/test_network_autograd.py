@@ -1,11 +1,11 @@
 """Every hand-coded derivative against autograd in float64, plus the mutation check."""
 
 import torch
+from conftest import AUTOGRAD_TOL
 from torch.func import jacrev, jvp
 
-from mann_torch import network as net
 from mann_torch import memory as mem
-from conftest import AUTOGRAD_TOL
+from mann_torch import network as net
 
 M, N = 5, 4
 
@@ -36,18 +36,24 @@ def law_errors() -> dict:
         d = net.sigma_prime_diag(q)
         # sigma_hat_prime = d sigma_hat / d s
         J = jacrev(_sigma_hat_of_s)(s)
-        errs["sigma_hat_prime"] = max(errs.get("sigma_hat_prime", 0), float((net.sigma_hat_prime(q) - J).abs().max()))
+        errs["sigma_hat_prime"] = max(
+            errs.get("sigma_hat_prime", 0), float((net.sigma_hat_prime(q) - J).abs().max())
+        )
         # sigma_hat_prime V^T x_e = directional derivative of sigma_hat(s) along s  (jvp)
         _, dir_der = jvp(lambda V_: _sigma_hat_of_s(net.pre_activation(V_, xe)), (Vb,), (Vb,))
         W_dot = net.W_hat_dot(Wb, q, d, s, eb, torch.tensor(1.0), torch.tensor(0.0))
-        errs["W_law"] = max(errs.get("W_law", 0), float((W_dot - (net.sigma_hat(q) - dir_der) * eb).abs().max()))
+        errs["W_law"] = max(
+            errs.get("W_law", 0), float((W_dot - (net.sigma_hat(q) - dir_der) * eb).abs().max())
+        )
         # V law = e * d(W^T sigma_hat)/dV (memory term held fixed)
         grad_V = jacrev(lambda V_: net.nn_output(Wb, torch.sigmoid(net.pre_activation(V_, xe))))(Vb)
         V_dot = net.V_hat_dot(Vb, xe, Wb, d, eb, torch.tensor(1.0), torch.tensor(0.0))
         errs["V_law"] = max(errs.get("V_law", 0), float((V_dot - eb * grad_V).abs().max()))
         # gain norms: ||x_e W^T sigma'||_F^2 = ||dh/dV||_F^2 and ||sigma' V^T x_e||^2 = ||jvp||^2
-        g_ref = (grad_V ** 2).sum() + (dir_der ** 2).sum()
-        errs["gain_norms"] = max(errs.get("gain_norms", 0), float((net.gain_norms(xe, Wb, d, s) - g_ref).abs()))
+        g_ref = (grad_V**2).sum() + (dir_der**2).sum()
+        errs["gain_norms"] = max(
+            errs.get("gain_norms", 0), float((net.gain_norms(xe, Wb, d, s) - g_ref).abs())
+        )
     return errs
 
 

@@ -52,8 +52,9 @@ def test_layout_sizes_and_initial_state():
     for name in ("W_hat_1", "V_hat_1", "W_hat_2", "V_hat_2", "mu_1", "mu_2"):
         np.testing.assert_array_equal(p[name], w[name])
     # order of the flat vector: x, W1, V1 row-major, W2, V2 row-major, mu1, mu2
-    flat = np.concatenate([np.zeros(2)] + [w[k].ravel() for k in
-                                           ("W_hat_1", "V_hat_1", "W_hat_2", "V_hat_2", "mu_1", "mu_2")])
+    flat = np.concatenate(
+        [np.zeros(2)] + [w[k].ravel() for k in ("W_hat_1", "V_hat_1", "W_hat_2", "V_hat_2", "mu_1", "mu_2")]
+    )
     np.testing.assert_array_equal(y0, flat)
     assert "mu_1" not in nn.unpack(nn.initial_state())
     # N and n_s other than the paper's
@@ -81,8 +82,10 @@ def test_load_weights_npz_roundtrip_and_optional_memory(tmp_path):
     "mutate, match",
     [
         (lambda w: w.pop("V_hat_2"), r"missing weight array 'V_hat_2'"),
-        (lambda w: w.__setitem__("V_hat_2", np.zeros((36, 6))),
-         r"'V_hat_2' has shape \(36, 6\), expected \(37, 6\)"),
+        (
+            lambda w: w.__setitem__("V_hat_2", np.zeros((36, 6))),
+            r"'V_hat_2' has shape \(36, 6\), expected \(37, 6\)",
+        ),
         (lambda w: w.__setitem__("mu_1", np.zeros((1, 6))), r"'mu_1' has shape \(1, 6\), expected \(6, 1\)"),
         (lambda w: w.__setitem__("W1", np.zeros(7)), r"unknown weight array name"),
         (lambda w: w["W_hat_1"].__setitem__(0, np.nan), r"'W_hat_1' contains non-finite"),
@@ -182,8 +185,18 @@ def test_rhs_and_outputs_match_matrix_form_of_the_paper(memory, n_s):
     """Recompute every law in the paper's matrix form (sigma_hat_prime as an (N+1, N) matrix,
     Frobenius norms, theta-integral by quadrature) and compare with rhs and outputs."""
     N, K, C_w, C_v, kappa, k_z, c_w, y_d = 6, 20.0, 10.0, 7.0, 0.3, 0.9, 0.75, 0.1
-    loop = PaperClosedLoop(uniform_weights(5, n_s=n_s), memory=memory, n_s=n_s, K=K, C_w=C_w,
-                           C_v=C_v, kappa=kappa, k_z=k_z, c_w=c_w, y_d=y_d)
+    loop = PaperClosedLoop(
+        uniform_weights(5, n_s=n_s),
+        memory=memory,
+        n_s=n_s,
+        K=K,
+        C_w=C_w,
+        C_v=C_v,
+        kappa=kappa,
+        k_z=k_z,
+        c_w=c_w,
+        y_d=y_d,
+    )
     y = _random_state(loop, seed=4)
     p = loop.unpack(y)
     x1, x2 = p["x"]
@@ -203,26 +216,41 @@ def test_rhs_and_outputs_match_matrix_form_of_the_paper(memory, n_s):
             M_r, mu_norm = mu @ z, np.linalg.norm(mu)
         h = W @ (sigma_hat + np.append(M_r, 0.0))
         integral = quad(lambda th: th * gbar(th * e + x_d), 0.0, 1.0, epsabs=1e-14)[0]
-        gain = (K * (1 + integral)
-                + K * (np.linalg.norm(np.outer(x_e, W @ sigma_prime)) ** 2
-                       + np.linalg.norm(sigma_prime @ V.T @ x_e) ** 2)
-                + k_z * np.linalg.norm(W) * mu_norm)
+        gain = (
+            K * (1 + integral)
+            + K
+            * (
+                np.linalg.norm(np.outer(x_e, W @ sigma_prime)) ** 2
+                + np.linalg.norm(sigma_prime @ V.T @ x_e) ** 2
+            )
+            + k_z * np.linalg.norm(W) * mu_norm
+        )
         W_dot = C_w * ((sigma_hat - sigma_prime @ V.T @ x_e) * e - kappa * W)
         V_dot = C_v * (np.outer(x_e, W @ sigma_prime) * e - kappa * V)
-        mu_dot = None if mu is None else np.stack(
-            [z[j] * (-mu[:, j] + c_w * sig + W[:N] * e) for j in range(mu.shape[1])], axis=1)
+        mu_dot = (
+            None
+            if mu is None
+            else np.stack([z[j] * (-mu[:, j] + c_w * sig + W[:N] * e) for j in range(mu.shape[1])], axis=1)
+        )
         return h, gain, W_dot, V_dot, mu_dot, sig, M_r
 
     mem = memory == "dynamic"
     e1 = x1 - y_d
     # gain depends on e only through the theta-integral: solve K_1 first with e known
-    h1, K1, W1d, V1d, mu1d, q1, Mr1 = layer([x1, y_d, 0.0], p["W_hat_1"], p["V_hat_1"],
-                                            p["mu_1"] if mem else None, e1, y_d)
+    h1, K1, W1d, V1d, mu1d, q1, Mr1 = layer(
+        [x1, y_d, 0.0], p["W_hat_1"], p["V_hat_1"], p["mu_1"] if mem else None, e1, y_d
+    )
     x2d = (-K1 * e1 - h1) / gbar(x1)
     e2 = x2 - x2d
     Z1 = np.concatenate([p["W_hat_1"], p["V_hat_1"].ravel()])
-    h2, K2, W2d, V2d, mu2d, _, _ = layer(np.concatenate([[x1, x2, y_d, 0.0, 0.0], Z1]), p["W_hat_2"],
-                                         p["V_hat_2"], p["mu_2"] if mem else None, e2, x2d)
+    h2, K2, W2d, V2d, mu2d, _, _ = layer(
+        np.concatenate([[x1, x2, y_d, 0.0, 0.0], Z1]),
+        p["W_hat_2"],
+        p["V_hat_2"],
+        p["mu_2"] if mem else None,
+        e2,
+        x2d,
+    )
     u = (-K2 * e2 - gbar(x1) * e1 - h2) / gbar(x2)
     f = lambda v: 0.1 * (-0.5 * v + v**2)  # noqa: E731
     xdot = [s_aff[0] * f(x1) + b_aff[0] + gbar(x1) * x2, s_aff[1] * f(x2) + b_aff[1] + gbar(x2) * u]
@@ -258,8 +286,9 @@ def test_outputs_consistent_with_rhs_along_a_trajectory():
         ydot = loop.rhs(res.t[k], res.y[k], sk, bk)
         d = loop.unpack(ydot)
         # the output-bias law is W_dot[N] = C_w e
-        np.testing.assert_allclose([d["W_hat_1"][-1], d["W_hat_2"][-1]], 10.0 * res.e[k],
-                                   rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(
+            [d["W_hat_1"][-1], d["W_hat_2"][-1]], 10.0 * res.e[k], rtol=1e-10, atol=1e-12
+        )
         x2 = res.x[k, 1]
         g2 = 1 + 0.1 * x2**2
         u_from_rhs = (d["x"][1] - sk[1] * 0.1 * (-0.5 * x2 + x2**2) - bk[1]) / g2

@@ -8,10 +8,10 @@ Each paper scenario to t = 30: e_1 agrees to 1e-7 and the settling times (oracle
 import numpy as np
 import pytest
 import torch
+from helpers import CONTROLLERS, PAPER, paper_loop
 
 import mann_torch as mt
 from mann_torch.oracle.scipy_loop import PaperClosedLoop, settling_times, simulate_scipy, uniform_weights
-from helpers import CONTROLLERS, PAPER, paper_loop
 
 E1_TOL = 1e-7
 SETTLING_TOL = 1e-3  # seconds
@@ -21,9 +21,19 @@ RTOL, ATOL = 1e-8, 1e-10
 def _compare(scenario: int, controller: str, solver: str, seed: int = 0):
     weights = uniform_weights(seed)
     consts = {**PAPER, **CONTROLLERS[controller]}
-    oracle = PaperClosedLoop(weights, memory=consts["memory"], N=consts["N"], n_s=consts["n_s"], K=consts["K"],
-                             C_w=consts["C_w"], C_v=consts["C_v"], kappa=consts["kappa"], k_z=consts["k_z"],
-                             c_w=consts["c_w"], y_d=0.1)
+    oracle = PaperClosedLoop(
+        weights,
+        memory=consts["memory"],
+        N=consts["N"],
+        n_s=consts["n_s"],
+        K=consts["K"],
+        C_w=consts["C_w"],
+        C_v=consts["C_v"],
+        kappa=consts["kappa"],
+        k_z=consts["k_z"],
+        c_w=consts["c_w"],
+        y_d=0.1,
+    )
     ref = simulate_scipy(oracle, scenario, t_end=30.0, rtol=RTOL, atol=ATOL)
 
     loop = paper_loop(scenario, controller, weights={k: torch.as_tensor(v) for k, v in weights.items()})
@@ -42,7 +52,9 @@ def _compare(scenario: int, controller: str, solver: str, seed: int = 0):
     for tc, a, b in zip(ref.change_times, st_torch, st_ref):
         assert (a is None) == (b is None), f"scenario {scenario} {controller}, change at {tc}: {a} vs {b}"
         if a is not None:
-            assert abs(a - b) < SETTLING_TOL, f"scenario {scenario} {controller}, change at {tc}: {a:.4f} vs {b:.4f} s"
+            assert abs(a - b) < SETTLING_TOL, (
+                f"scenario {scenario} {controller}, change at {tc}: {a:.4f} vs {b:.4f} s"
+            )
     return st_torch
 
 
@@ -56,8 +68,17 @@ def test_scenario1_nn_fast_solver_matches_oracle():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scenario, controller", [
-    (1, "mann_cw0"), (2, "nn"), (2, "mann"), (2, "mann_cw0"), (3, "nn"), (3, "mann"), (3, "mann_cw0"),
-])
+@pytest.mark.parametrize(
+    "scenario, controller",
+    [
+        (1, "mann_cw0"),
+        (2, "nn"),
+        (2, "mann"),
+        (2, "mann_cw0"),
+        (3, "nn"),
+        (3, "mann"),
+        (3, "mann_cw0"),
+    ],
+)
 def test_paper_scenarios_match_oracle(scenario, controller):
     _compare(scenario, controller, "torchdiffeq")

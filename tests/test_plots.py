@@ -5,10 +5,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import short_run
 from matplotlib.image import imread
 
-from helpers import short_run
-from mann_torch.plots import _default_windows, plot_error_log, plot_memory, plot_response
+from mann_torch.outputs.plots import _default_windows, plot_error_log, plot_memory, plot_response
 
 C_W = 0.75
 CHANGES = (0.5, 1.0, 1.5)
@@ -42,7 +42,9 @@ def test_plot_response_default_windows(trajs, tmp_path):
 
 
 def test_plot_response_explicit_windows_and_default_change_times(trajs, tmp_path):
-    out = plot_response({"mann": trajs["mann"]}, None, str(tmp_path / "r.png"), windows=[(0, 2), (0.4, 0.8), (1.4, 2)])
+    out = plot_response(
+        {"mann": trajs["mann"]}, None, str(tmp_path / "r.png"), windows=[(0, 2), (0.4, 0.8), (1.4, 2)]
+    )
     _check_png(out, 3 * 6.0, 4.0)
 
 
@@ -55,14 +57,28 @@ def test_default_windows_follow_the_paper():
 
 
 def test_plot_memory_with_comparison_rows(trajs, tmp_path):
-    out = plot_memory(trajs["mann"], CHANGES[2], tmp_path / "memory.png", c_w=C_W,
-                      compare={"c_w = 0": trajs["mann_cw0"], "NN": trajs["nn"]}, window=0.4)
+    out = plot_memory(
+        trajs["mann"],
+        CHANGES[2],
+        tmp_path / "memory.png",
+        c_w=C_W,
+        compare={"c_w = 0": trajs["mann_cw0"], "NN": trajs["nn"]},
+        window=0.4,
+    )
     _check_png(out, 2 * 5.5, 3 * 3.6)
 
 
 def test_plot_memory_options(trajs, tmp_path):
-    out = plot_memory(trajs["mann_cw0"], CHANGES[1], tmp_path / "m.png", c_w=0.0, step=2, units=(1, 4, 6),
-                      window=(0.2, 0.3), label="MANN-w")
+    out = plot_memory(
+        trajs["mann_cw0"],
+        CHANGES[1],
+        tmp_path / "m.png",
+        c_w=0.0,
+        step=2,
+        units=(1, 4, 6),
+        window=(0.2, 0.3),
+        label="MANN-w",
+    )
     _check_png(out, 3 * 5.5, 3.6)
 
 
@@ -76,19 +92,22 @@ def _batched(tr):
     return replace(tr, u=tr.u[:, None])
 
 
-@pytest.mark.parametrize("kw, arg", [
-    (dict(trajectories={}), "trajectories"),
-    (dict(trajectories={"mann": 1}), "trajectories"),
-    (dict(trajectories="batched"), "trajectories"),
-    (dict(change_times=[1.0, float("nan")]), "change_times"),
-    (dict(change_times=3.0), "change_times"),
-    (dict(path="response.unknownformat"), "path"),
-    (dict(path=3), "path"),
-    (dict(windows=[(2.0, 1.0)]), "windows"),
-    (dict(windows=[(5.0, 6.0)]), "windows"),
-    (dict(windows=[]), "windows"),
-    (dict(windows=[1.0]), "windows"),
-])
+@pytest.mark.parametrize(
+    "kw, arg",
+    [
+        (dict(trajectories={}), "trajectories"),
+        (dict(trajectories={"mann": 1}), "trajectories"),
+        (dict(trajectories="batched"), "trajectories"),
+        (dict(change_times=[1.0, float("nan")]), "change_times"),
+        (dict(change_times=3.0), "change_times"),
+        (dict(path="response.unknownformat"), "path"),
+        (dict(path=3), "path"),
+        (dict(windows=[(2.0, 1.0)]), "windows"),
+        (dict(windows=[(5.0, 6.0)]), "windows"),
+        (dict(windows=[]), "windows"),
+        (dict(windows=[1.0]), "windows"),
+    ],
+)
 def test_plot_response_bad_arguments(trajs, tmp_path, kw, arg):
     args = dict(trajectories={"mann": trajs["mann"]}, change_times=list(CHANGES), path=tmp_path / "x.png")
     args.update(kw)
@@ -101,23 +120,26 @@ def test_plot_response_bad_arguments(trajs, tmp_path, kw, arg):
     assert not (tmp_path / "x.png").exists()
 
 
-@pytest.mark.parametrize("kw, arg", [
-    (dict(trajectory="nn"), "trajectory"),  # no memory
-    (dict(trajectory="batched"), "trajectory"),
-    (dict(c_w=-0.1), "c_w"),
-    (dict(step=3), "step"),
-    (dict(step=0), "step"),
-    (dict(units=(0,)), "units"),
-    (dict(units=(7,)), "units"),
-    (dict(units=()), "units"),
-    (dict(units=(2.0,)), "units"),
-    (dict(t_change=5.0), "t_change"),
-    (dict(window=-1.0), "window"),
-    (dict(window=(0.0, 0.0)), "window"),
-    (dict(window=(1.0, 2.0, 3.0)), "window"),
-    (dict(compare={"x": "not a trajectory"}), "compare"),
-    (dict(compare=[1]), "compare"),
-])
+@pytest.mark.parametrize(
+    "kw, arg",
+    [
+        (dict(trajectory="nn"), "trajectory"),  # no memory
+        (dict(trajectory="batched"), "trajectory"),
+        (dict(c_w=-0.1), "c_w"),
+        (dict(step=3), "step"),
+        (dict(step=0), "step"),
+        (dict(units=(0,)), "units"),
+        (dict(units=(7,)), "units"),
+        (dict(units=()), "units"),
+        (dict(units=(2.0,)), "units"),
+        (dict(t_change=5.0), "t_change"),
+        (dict(window=-1.0), "window"),
+        (dict(window=(0.0, 0.0)), "window"),
+        (dict(window=(1.0, 2.0, 3.0)), "window"),
+        (dict(compare={"x": "not a trajectory"}), "compare"),
+        (dict(compare=[1]), "compare"),
+    ],
+)
 def test_plot_memory_bad_arguments(trajs, tmp_path, kw, arg):
     args = dict(trajectory=trajs["mann"], t_change=CHANGES[2], c_w=C_W)
     args.update(kw)

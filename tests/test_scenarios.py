@@ -2,9 +2,9 @@
 
 import pytest
 import torch
+from helpers import CONTROLLERS, PAPER, paper_loop, third_order_plant, three_scenarios_batched
 
 import mann_torch as mt
-from helpers import CONTROLLERS, PAPER, paper_loop, third_order_plant, three_scenarios_batched
 
 BOUND = 10.0  # |x| stays far below this in every scenario
 

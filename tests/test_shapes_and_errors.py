@@ -10,18 +10,27 @@ from mann_torch import ConfigError, ShapeError, SimulationError
 
 
 @settings(max_examples=25, deadline=None)
-@given(n=st.integers(1, 3), N=st.integers(1, 5), n_s=st.integers(1, 3),
-       batch=st.sampled_from([(), (2,), (2, 3)]), memory=st.sampled_from(["dynamic", "static", "off"]))
+@given(
+    n=st.integers(1, 3),
+    N=st.integers(1, 5),
+    n_s=st.integers(1, 3),
+    batch=st.sampled_from([(), (2,), (2, 3)]),
+    memory=st.sampled_from(["dynamic", "static", "off"]),
+)
 def test_shapes(n, N, n_s, batch, memory):
     plant = mt.paper_plant(n)
-    ctrl = mt.BacksteppingMANN(n, N=N, n_s=n_s, memory=memory, batch_shape=batch, init="normal", init_scale=0.1)
+    ctrl = mt.BacksteppingMANN(
+        n, N=N, n_s=n_s, memory=memory, batch_shape=batch, init="normal", init_scale=0.1
+    )
     loop = mt.ClosedLoop(plant, ctrl, mt.Sinusoid(0.1, 1.0))
     y0 = loop.initial_state(torch.zeros(n))
     m = mt.input_sizes(n, [N] * n)
     D = n + sum(N + 1 + (mk + 1) * N for mk in m) + (n * N * n_s if memory == "dynamic" else 0)
     assert y0.shape == batch + (D,) == batch + (loop.state_size,)
     assert loop(torch.tensor(0.0), y0).shape == y0.shape
-    tr = mt.simulate(loop, torch.zeros(n), (0.0, 0.02), method="euler", step_size=0.01, dt_out=0.01, record="full")
+    tr = mt.simulate(
+        loop, torch.zeros(n), (0.0, 0.02), method="euler", step_size=0.01, dt_out=0.01, record="full"
+    )
     T = 3
     assert tr.x.shape == tr.e.shape == tr.K.shape == tr.h_hat.shape == tr.x_d.shape == (T,) + batch + (n,)
     assert tr.u.shape == (T,) + batch
@@ -39,7 +48,9 @@ def test_shapes(n, N, n_s, batch, memory):
 
 
 @settings(max_examples=15, deadline=None)
-@given(m=st.integers(1, 6), N=st.integers(1, 6), n_s=st.integers(1, 4), batch=st.sampled_from([(), (3,), (2, 2)]))
+@given(
+    m=st.integers(1, 6), N=st.integers(1, 6), n_s=st.integers(1, 4), batch=st.sampled_from([(), (3,), (2, 2)])
+)
 def test_layer_shapes(m, N, n_s, batch):
     layer = mt.MemoryAugmentedLayer(m, N, n_s, batch_shape=batch)
     x = torch.randn(*batch, m)
@@ -47,7 +58,11 @@ def test_layer_shapes(m, N, n_s, batch):
     assert out.q.shape == out.M_r.shape == batch + (N,)
     assert out.z.shape == batch + (n_s,) and out.h_hat.shape == batch
     W_dot, V_dot, mu_dot = layer.derivatives(x, torch.randn(batch))
-    assert W_dot.shape == batch + (N + 1,) and V_dot.shape == batch + (m + 1, N) and mu_dot.shape == batch + (N, n_s)
+    assert (
+        W_dot.shape == batch + (N + 1,)
+        and V_dot.shape == batch + (m + 1, N)
+        and mu_dot.shape == batch + (N, n_s)
+    )
 
 
 def test_paper_input_sizes():
@@ -76,6 +91,7 @@ def test_state_dict_round_trip():
 
 # ---- bad arguments -------------------------------------------------------------------
 
+
 def test_layer_shape_errors_name_argument_and_shapes():
     layer = mt.MemoryAugmentedLayer(3, 6)
     with pytest.raises(ShapeError, match=r"x_tilde: expected shape \(\*batch, 3\), got \(2, 4\)"):
@@ -84,12 +100,22 @@ def test_layer_shape_errors_name_argument_and_shapes():
         layer(torch.zeros(3), W_hat=torch.zeros(6))
 
 
-@pytest.mark.parametrize("kwargs, key", [
-    (dict(N=0), "N"), (dict(N=2.5), "N"), (dict(n_s=0), "n_s"), (dict(memory="sometimes"), "memory"),
-    (dict(K=-1.0), "K"), (dict(C_w=0.0), "C_w"), (dict(kappa=-0.1), "kappa"), (dict(c_w=float("nan")), "c_w"),
-    (dict(init="gaussian"), "init"), (dict(known_h={3: lambda t, x: x[..., 0]}), "known_h"),
-    (dict(weights={"W_hat_9": torch.zeros(7)}), "weights"),
-])
+@pytest.mark.parametrize(
+    "kwargs, key",
+    [
+        (dict(N=0), "N"),
+        (dict(N=2.5), "N"),
+        (dict(n_s=0), "n_s"),
+        (dict(memory="sometimes"), "memory"),
+        (dict(K=-1.0), "K"),
+        (dict(C_w=0.0), "C_w"),
+        (dict(kappa=-0.1), "kappa"),
+        (dict(c_w=float("nan")), "c_w"),
+        (dict(init="gaussian"), "init"),
+        (dict(known_h={3: lambda t, x: x[..., 0]}), "known_h"),
+        (dict(weights={"W_hat_9": torch.zeros(7)}), "weights"),
+    ],
+)
 def test_controller_bad_arguments(kwargs, key):
     with pytest.raises(ConfigError, match=key) as info:
         mt.BacksteppingMANN(2, **kwargs)
@@ -147,7 +173,9 @@ def test_incompatible_batch_shapes():
 
 def test_divergence_raises_with_partial_trajectory():
     """f_1 = x^3 jumps by 1e6 at t = 0.3: the state blows up; what was solved before is kept."""
-    plant = mt.StrictFeedbackPlant([lambda x: x[..., 0] ** 3 + 1.0], [lambda x: 1 + 0 * x[..., 0]], [lambda x: 1 + 0 * x[..., 0]])
+    plant = mt.StrictFeedbackPlant(
+        [lambda x: x[..., 0] ** 3 + 1.0], [lambda x: 1 + 0 * x[..., 0]], [lambda x: 1 + 0 * x[..., 0]]
+    )
     ctrl = mt.BacksteppingMANN(1, K=1.0, memory="off")
     changes = mt.ChangeSchedule([mt.Change(0.3, "scale", 1e6)])
     loop = mt.ClosedLoop(plant, ctrl, mt.Constant(0.1), changes)

@@ -1,22 +1,26 @@
-"""StackedField (mann_torch.stacked) against the reference right-hand side, IntervalField."""
+"""StackedField (mann_torch.solve.stacked) against the reference right-hand side, IntervalField."""
 
 import pytest
 import torch
+from helpers import third_order_plant
 
 import mann_torch as mt
 from mann_torch import ConfigError
 from mann_torch import network as net
 from mann_torch.closed_loop import IntervalField
-from mann_torch.stacked import StackedField, stackable
-from helpers import third_order_plant
+from mann_torch.solve.stacked import StackedField, stackable
 
 ROUNDING = 1e-12  # relative: the same equations summed in another order
 
 
 def _loop(n=2, batch=(), plant=None, reference=None, changes=None, **ctrl):
     ctrl = {"N": 6, "n_s": 1, "seed": 1, "batch_shape": batch, **ctrl}
-    return mt.ClosedLoop(plant or mt.paper_plant(n), mt.BacksteppingMANN(n, **ctrl), reference or mt.Constant(0.1),
-                         changes or mt.ChangeSchedule([mt.Change(0.0, "scale", 3.0), mt.Change(0.0, "shift", 0.02)]))
+    return mt.ClosedLoop(
+        plant or mt.paper_plant(n),
+        mt.BacksteppingMANN(n, **ctrl),
+        reference or mt.Constant(0.1),
+        changes or mt.ChangeSchedule([mt.Change(0.0, "scale", 3.0), mt.Change(0.0, "shift", 0.02)]),
+    )
 
 
 def _random_state(loop, seed=0, x_scale=0.2):
@@ -60,9 +64,17 @@ def test_stacked_matches_the_reference_orders_and_sizes(n, N, n_s):
 
 def test_stacked_matches_the_reference_general_plant_sinusoid_and_constants():
     """Quadrature theta-integral, a time-varying reference, kappa and k_z terms, batched constants."""
-    loop = _loop(n=3, batch=(4,), plant=third_order_plant(), reference=mt.Sinusoid(0.1, 1.3),
-                 kappa=torch.tensor([0.0, 0.1, 0.5, 1.0]), k_z=torch.tensor([0.5, 0.0, 2.0, 1.0]),
-                 C_w=torch.tensor([1.0, 5.0, 10.0, 20.0]), c_w=0.3, K=torch.tensor([5.0, 10.0, 20.0, 40.0]))
+    loop = _loop(
+        n=3,
+        batch=(4,),
+        plant=third_order_plant(),
+        reference=mt.Sinusoid(0.1, 1.3),
+        kappa=torch.tensor([0.0, 0.1, 0.5, 1.0]),
+        k_z=torch.tensor([0.5, 0.0, 2.0, 1.0]),
+        C_w=torch.tensor([1.0, 5.0, 10.0, 20.0]),
+        c_w=0.3,
+        K=torch.tensor([5.0, 10.0, 20.0, 40.0]),
+    )
     for t in (0.0, 0.7, 2.9):
         _compare(loop, t=t, x_scale=0.05)
 
@@ -87,7 +99,9 @@ def test_stacked_C_v_apart_from_C_w_and_per_plant_gains():
     loop = _loop(batch=(3,), K=torch.tensor([5.0, 20.0, 40.0], dtype=torch.float64))
     _compare(loop)
     y = loop.initial_state(torch.zeros(2))
-    Y = y + 0.2 * torch.randn((4,) + tuple(y.shape), generator=torch.Generator().manual_seed(4), dtype=y.dtype)
+    Y = y + 0.2 * torch.randn(
+        (4,) + tuple(y.shape), generator=torch.Generator().manual_seed(4), dtype=y.dtype
+    )
     _compare_recorders(loop, Y, "default")
 
 
@@ -142,9 +156,16 @@ def test_simulate_rhs_choice_and_torchdiffeq_with_the_stacked_field():
 @pytest.mark.parametrize("record", ["minimal", "default", "full"])
 def test_batch_last_recorder_matches_the_reference_recorder(memory, record):
     """simulate's signals at output times: the batch-last recorder against ClosedLoop.evaluate."""
-    loop = _loop(batch=(5,), memory=memory, c_w=torch.linspace(0.2, 1.0, 5, dtype=torch.float64), reference=mt.Sinusoid(0.1, 2.0))
+    loop = _loop(
+        batch=(5,),
+        memory=memory,
+        c_w=torch.linspace(0.2, 1.0, 5, dtype=torch.float64),
+        reference=mt.Sinusoid(0.1, 2.0),
+    )
     y = loop.initial_state(torch.zeros(2))
-    Y = y + 0.2 * torch.randn((4,) + tuple(y.shape), generator=torch.Generator().manual_seed(3), dtype=y.dtype)
+    Y = y + 0.2 * torch.randn(
+        (4,) + tuple(y.shape), generator=torch.Generator().manual_seed(3), dtype=y.dtype
+    )
     _compare_recorders(loop, Y, record)
 
 
@@ -152,11 +173,13 @@ def test_batch_last_recorder_matches_the_reference_recorder(memory, record):
 def test_batch_last_recorder_on_the_solvers_chunk_rows(n, n_s):
     """The recorder on a batch-last chunk buffer (a permuted, non-contiguous (D, T, B) view): 40
     plants, n = 3 (gathered weight rows) and n_s = 2, with kappa and k_z."""
-    from mann_torch.solvers import output_buffer
+    from mann_torch.solve.dopri5 import output_buffer
 
     loop = _loop(n=n, N=4, n_s=n_s, batch=(40,), kappa=0.3, k_z=0.5)
     y = loop.initial_state(torch.zeros(n))
-    rows = y + 0.05 * torch.randn((4,) + tuple(y.shape), generator=torch.Generator().manual_seed(5), dtype=y.dtype)
+    rows = y + 0.05 * torch.randn(
+        (4,) + tuple(y.shape), generator=torch.Generator().manual_seed(5), dtype=y.dtype
+    )
     Y = output_buffer(4, y, True)  # the solver's layout: memory (T, D, B)
     Y.copy_(rows)
     assert not Y.is_contiguous() and Y.movedim(-1, 1).is_contiguous()
@@ -166,7 +189,7 @@ def test_batch_last_recorder_on_the_solvers_chunk_rows(n, n_s):
 def _recorded(loop, Y, record, fields):
     """The signals at 4 output times of the states ``Y`` ``(4, *batch, D)``: ``fields`` ``None``,
     ClosedLoop.evaluate; ``{}``, record_signals in the batch-last layout."""
-    from mann_torch.simulate import _record_chunk
+    from mann_torch.solve.simulate import _record_chunk
 
     t = torch.tensor([0.0, 0.3, 0.6, 0.9], dtype=Y.dtype)
     iv = loop.changes.intervals(0.0, 1.0, loop.n)[0]
@@ -187,7 +210,9 @@ def _assert_same_signals(got, ref):
             for a, w in zip(have, want):
                 assert (a is None) == (w is None), name
                 if w is not None:
-                    assert a.shape == w.shape and (a - w).abs().max() < 1e-12 * max(1.0, float(w.abs().max())), name
+                    assert a.shape == w.shape and (a - w).abs().max() < 1e-12 * max(
+                        1.0, float(w.abs().max())
+                    ), name
         else:
             assert have.shape == want.shape, name
             assert (have - want).abs().max() < 1e-12 * max(1.0, float(want.abs().max())), name
@@ -197,13 +222,16 @@ def test_simulate_big_batch_in_the_batch_last_layout_matches_torchdiffeq(monkeyp
     """40 plants (above the batch-last threshold), constants per plant, through a change."""
     import importlib
 
-    sim = importlib.import_module("mann_torch.simulate")
+    sim = importlib.import_module("mann_torch.solve.simulate")
     chosen = []
     real = sim.uses_batch_last
     monkeypatch.setattr(sim, "uses_batch_last", lambda f, shape: chosen.append(real(f, shape)) or chosen[-1])
     B = 40
-    loop = _loop(batch=(B,), c_w=torch.linspace(0.0, 1.5, B, dtype=torch.float64),
-                 changes=mt.ChangeSchedule([mt.Change(1.0, "scale", 20.0), mt.Change(1.0, "shift", 0.05)]))
+    loop = _loop(
+        batch=(B,),
+        c_w=torch.linspace(0.0, 1.5, B, dtype=torch.float64),
+        changes=mt.ChangeSchedule([mt.Change(1.0, "scale", 20.0), mt.Change(1.0, "shift", 0.05)]),
+    )
     kw = dict(record="default", dt_out=0.05)
     ref = mt.simulate(loop, torch.zeros(2), (0.0, 2.5), **kw)
     fast = mt.simulate(loop, torch.zeros(2), (0.0, 2.5), solver="fast", **kw)
@@ -219,7 +247,7 @@ def test_simulate_big_batch_in_the_batch_last_layout_matches_torchdiffeq(monkeyp
 
 def test_dopri5_batch_last_output_buffer():
     """dopri5 on a batch-last field: the result has the usual shape; a batch-first out is refused by name."""
-    from mann_torch.solvers import dopri5, output_buffer, uses_batch_last
+    from mann_torch.solve.dopri5 import dopri5, output_buffer, uses_batch_last
 
     B = 40
     loop = _loop(batch=(B,))
@@ -227,7 +255,9 @@ def test_dopri5_batch_last_output_buffer():
     field = StackedField(loop, iv.scale, iv.offset, (B,))
     y0 = loop.initial_state(torch.zeros(2))
     t = torch.linspace(0.0, 0.2, 5, dtype=y0.dtype)
-    assert uses_batch_last(field, y0.shape) and not uses_batch_last(IntervalField(loop, iv.scale, iv.offset), y0.shape)
+    assert uses_batch_last(field, y0.shape) and not uses_batch_last(
+        IntervalField(loop, iv.scale, iv.offset), y0.shape
+    )
     sol = dopri5(field, y0, t, rtol=1e-8, atol=1e-10, out=output_buffer(len(t), y0, True))
     ref = dopri5(IntervalField(loop, iv.scale, iv.offset), y0, t, rtol=1e-8, atol=1e-10)
     assert sol.y.shape == ref.y.shape == (5, B, loop.state_size)
@@ -240,7 +270,7 @@ def test_dopri5_batch_last_output_buffer():
 def test_batch_last_sums_in_blocks_match_the_reference(memory, n_s, monkeypatch):
     """400 plants (N B = 2400 entries per row of V): V^T x_e of both steps is accumulated in
     blocks of rows (spied), under each memory read and with 1 and 2 threads."""
-    from mann_torch import stacked
+    from mann_torch.solve import stacked
 
     seen, real = [], stacked._block_rows
     monkeypatch.setattr(stacked, "_block_rows", lambda *a: seen.append(real(*a)) or seen[-1])
@@ -255,8 +285,8 @@ def test_batch_last_sums_in_blocks_match_the_reference(memory, n_s, monkeypatch)
 
 
 def test_row_sums_agree_with_the_plain_sums_for_any_block(monkeypatch):
-    from mann_torch import stacked
-    from mann_torch.stacked import _block_rows, _row_sums
+    from mann_torch.solve import stacked
+    from mann_torch.solve.stacked import _block_rows, _row_sums
 
     gen = torch.Generator().manual_seed(0)
     a = torch.randn(7, 1, 50, generator=gen, dtype=torch.float64)
@@ -273,7 +303,12 @@ def test_row_sums_agree_with_the_plain_sums_for_any_block(monkeypatch):
                 CountAccumulations.calls += 1
             return func(*args, **(kwargs or {}))
 
-    for g, blocks_after_first in ((1, 6), (2, 3), (3, 2), (7, 0)):  # rows, blocks with a remainder, one product
+    for g, blocks_after_first in (
+        (1, 6),
+        (2, 3),
+        (3, 2),
+        (7, 0),
+    ):  # rows, blocks with a remainder, one product
         monkeypatch.setattr(stacked, "_block_rows", lambda *args, g=g: g)
         CountAccumulations.calls = 0
         with CountAccumulations():
@@ -308,18 +343,33 @@ def test_batch_last_steps_rows_as_views_or_gathered():
             assert torch.equal(W[k], y_T[w0 : w1 - 1]) and torch.equal(Wb[k], y_T[w1 - 1])
 
 
-@pytest.mark.parametrize("n, N, n_s, memory, extra", [
-    (2, 6, 1, "dynamic", {}), (3, 4, 2, "dynamic", dict(kappa=0.3, k_z=0.5)), (1, 4, 1, "static", {}),
-    (2, 5, 1, "off", dict(kappa=0.2, C_v=3.0)),
-    (2, 6, 1, "dynamic", dict(K=torch.linspace(5.0, 20.0, 40, dtype=torch.float64),
-                              c_w=torch.linspace(0.2, 1.0, 40, dtype=torch.float64), reference=mt.Sinusoid(0.1, 2.0)))])
+@pytest.mark.parametrize(
+    "n, N, n_s, memory, extra",
+    [
+        (2, 6, 1, "dynamic", {}),
+        (3, 4, 2, "dynamic", dict(kappa=0.3, k_z=0.5)),
+        (1, 4, 1, "static", {}),
+        (2, 5, 1, "off", dict(kappa=0.2, C_v=3.0)),
+        (
+            2,
+            6,
+            1,
+            "dynamic",
+            dict(
+                K=torch.linspace(5.0, 20.0, 40, dtype=torch.float64),
+                c_w=torch.linspace(0.2, 1.0, 40, dtype=torch.float64),
+                reference=mt.Sinusoid(0.1, 2.0),
+            ),
+        ),
+    ],
+)
 def test_compiled_forms_match_the_reference(n, N, n_s, memory, extra, monkeypatch):
     """What ``torch.compile`` traces (``is_compiling()`` true: gathered weight rows, the result as
     one concatenation in state order, the recorder's plain sums), run eagerly here, against the
     reference field and recorder evaluated before the patch; 40 plants, per-plant constants and a
     time-varying reference in the last case, batch-last chunk rows for the recorder."""
-    from mann_torch import stacked
-    from mann_torch.solvers import output_buffer
+    from mann_torch.solve import stacked
+    from mann_torch.solve.dopri5 import output_buffer
 
     loop = _loop(n=n, N=N, n_s=n_s, memory=memory, batch=(40,), **extra)
     y = _random_state(loop)
@@ -327,7 +377,10 @@ def test_compiled_forms_match_the_reference(n, N, n_s, memory, extra, monkeypatc
     tt = torch.tensor(0.7, dtype=y.dtype)
     ref = IntervalField(loop, iv.scale, iv.offset)(tt, y)  # the reference, eager
     Y = output_buffer(4, y, True)
-    Y.copy_(y + 0.05 * torch.randn((4,) + tuple(y.shape), generator=torch.Generator().manual_seed(5), dtype=y.dtype))
+    Y.copy_(
+        y
+        + 0.05 * torch.randn((4,) + tuple(y.shape), generator=torch.Generator().manual_seed(5), dtype=y.dtype)
+    )
     ref_rec = _recorded(loop, Y, "default", None)
 
     calls = []

@@ -4,13 +4,12 @@ import json
 from pathlib import Path
 
 import yaml
-
-from mann_torch.cli import main
-from mann_torch.experiment import controller_metrics, solve_controller
-from mann_torch.builders import build_loop
-from mann_torch.sweep import load_sweep, run_sweep
 from helpers import ROOT
 
+from mann_torch.runner.builders import build_loop
+from mann_torch.runner.cli import main
+from mann_torch.runner.experiment import controller_metrics, solve_controller
+from mann_torch.runner.sweep import load_sweep, run_sweep
 
 
 def _write(tmp_path, data) -> Path:
@@ -20,12 +19,20 @@ def _write(tmp_path, data) -> Path:
 
 
 def test_sweep_batches_by_structure_and_matches_solo_runs(tmp_path):
-    p = _write(tmp_path, {
-        "name": "t", "base": str(ROOT / "configs" / "scenario1.yaml"),
-        "set": {"horizon": 10.0, "controllers": {"nn": {"memory": "off"}, "mann": {"memory": "dynamic"}},
-                "solver": {"rtol": 1e-8, "atol": 1e-10}},
-        "grid": {"constants.c_w": [0.25, 0.75]}, "zip": {"initial_weights.seed": [0, 1]},
-    })
+    p = _write(
+        tmp_path,
+        {
+            "name": "t",
+            "base": str(ROOT / "configs" / "scenario1.yaml"),
+            "set": {
+                "horizon": 10.0,
+                "controllers": {"nn": {"memory": "off"}, "mann": {"memory": "dynamic"}},
+                "solver": {"rtol": 1e-8, "atol": 1e-10},
+            },
+            "grid": {"constants.c_w": [0.25, 0.75]},
+            "zip": {"initial_weights.seed": [0, 1]},
+        },
+    )
     sw, points = load_sweep(p)
     assert len(points) == 4  # 2 x 2 (grid x zip rows)
     run_dir, rows = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False)
@@ -34,7 +41,10 @@ def test_sweep_batches_by_structure_and_matches_solo_runs(tmp_path):
     # NN ignores c_w: its 4 points are 2 distinct solves (the seeds); MANN's are 4
     assert sorted(g["solved"] for g in meta["groups"]) == [2, 4]
     nn = {(r["constants.c_w"], r["initial_weights.seed"]): r for r in rows if r["controller"] == "nn"}
-    assert nn[(0.25, 0)]["changes"] == nn[(0.75, 0)]["changes"] and nn[(0.25, 1)]["changes"] == nn[(0.75, 1)]["changes"]
+    assert (
+        nn[(0.25, 0)]["changes"] == nn[(0.75, 0)]["changes"]
+        and nn[(0.25, 1)]["changes"] == nn[(0.75, 1)]["changes"]
+    )
     assert nn[(0.25, 0)]["changes"] != nn[(0.25, 1)]["changes"]
     assert all(g["mode"] == "batched" for g in meta["groups"])
     for row in rows:
@@ -52,15 +62,22 @@ def test_sweep_batches_by_structure_and_matches_solo_runs(tmp_path):
 
 
 def test_diverging_point_is_reported_without_losing_the_others(tmp_path):
-    p = _write(tmp_path, {
-        "name": "fail", "set": {
-            "plant": {"factory": "experiments.example_plants:cubic_first_order"},
-            "controllers": {"nn": {"memory": "off", "K": 1.0}}, "initial_state": [0.5], "horizon": 1.0,
-            "changes": [{"t": 0.3, "kind": "scale", "value": 1.0}],
-            "solver": {"rtol": 1e-6, "atol": 1e-8, "max_abs_state": 1e6},
-            "output": {"tensorboard": False, "figures": False}},
-        "grid": {"changes.0.value": [2.0, 1e6, 3.0]},
-    })
+    p = _write(
+        tmp_path,
+        {
+            "name": "fail",
+            "set": {
+                "plant": {"factory": "experiments.example_plants:cubic_first_order"},
+                "controllers": {"nn": {"memory": "off", "K": 1.0}},
+                "initial_state": [0.5],
+                "horizon": 1.0,
+                "changes": [{"t": 0.3, "kind": "scale", "value": 1.0}],
+                "solver": {"rtol": 1e-6, "atol": 1e-8, "max_abs_state": 1e6},
+                "output": {"tensorboard": False, "figures": False},
+            },
+            "grid": {"changes.0.value": [2.0, 1e6, 3.0]},
+        },
+    )
     sw, points = load_sweep(p)
     run_dir, rows = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False)
     status = [r["status"] for r in rows]
@@ -72,12 +89,21 @@ def test_diverging_point_is_reported_without_losing_the_others(tmp_path):
 
 
 def test_large_groups_are_split_at_max_batch(tmp_path):
-    p = _write(tmp_path, {
-        "name": "split", "max_batch": 2, "set": {
-            "controllers": {"mann": {"memory": "dynamic"}}, "horizon": 0.2, "changes": [],
-            "solver": {"rtol": 1e-5, "atol": 1e-7}, "output": {"tensorboard": False, "figures": False}},
-        "grid": {"constants.K": [10.0, 20.0, 30.0]},
-    })
+    p = _write(
+        tmp_path,
+        {
+            "name": "split",
+            "max_batch": 2,
+            "set": {
+                "controllers": {"mann": {"memory": "dynamic"}},
+                "horizon": 0.2,
+                "changes": [],
+                "solver": {"rtol": 1e-5, "atol": 1e-7},
+                "output": {"tensorboard": False, "figures": False},
+            },
+            "grid": {"constants.K": [10.0, 20.0, 30.0]},
+        },
+    )
     sw, points = load_sweep(p)
     run_dir, rows = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False)
     meta = json.loads((run_dir / "metrics.json").read_text())
@@ -100,12 +126,21 @@ def test_sweep_cli_and_bad_sweep_config(tmp_path, capsys):
 
 def test_duplicate_solves_are_merged_before_the_split(tmp_path):
     """NN ignores c_w: its points are one solve even when max_batch would put them in different chunks."""
-    p = _write(tmp_path, {
-        "name": "dedup", "max_batch": 1, "set": {
-            "controllers": {"nn": {"memory": "off"}}, "horizon": 0.2, "changes": [],
-            "solver": {"rtol": 1e-5, "atol": 1e-7}, "output": {"tensorboard": False, "figures": False}},
-        "grid": {"constants.c_w": [0.25, 0.5, 0.75], "initial_weights.seed": [0, 1]},
-    })
+    p = _write(
+        tmp_path,
+        {
+            "name": "dedup",
+            "max_batch": 1,
+            "set": {
+                "controllers": {"nn": {"memory": "off"}},
+                "horizon": 0.2,
+                "changes": [],
+                "solver": {"rtol": 1e-5, "atol": 1e-7},
+                "output": {"tensorboard": False, "figures": False},
+            },
+            "grid": {"constants.c_w": [0.25, 0.5, 0.75], "initial_weights.seed": [0, 1]},
+        },
+    )
     sw, points = load_sweep(p)
     run_dir, rows = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False)
     meta = json.loads((run_dir / "metrics.json").read_text())

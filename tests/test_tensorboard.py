@@ -9,14 +9,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+from helpers import short_run
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from tensorboard.plugins.custom_scalar import layout_pb2
 from tensorboard.plugins.custom_scalar import metadata as cs_metadata
 from tensorboard.plugins.hparams import plugin_data_pb2
 
 import mann_torch as mt
-from helpers import short_run
-from mann_torch.tensorboard import _subsample, write_tensorboard
+from mann_torch.outputs.tensorboard import _subsample, write_tensorboard
 
 C_W = 0.75
 MAX_POINTS = 50
@@ -40,9 +40,13 @@ def written(trajs, tmp_path_factory):
     log_dir = tmp_path_factory.mktemp("tb")
     two = {k: trajs[k] for k in ("nn", "mann")}
     runs = write_tensorboard(
-        log_dir, two, c_w={"nn": C_W, "mann": C_W},
-        hparams={"nn": {"memory": "off", "constants": {"K": 20.0, "N": 6}},
-                 "mann": {"memory": "dynamic", "constants": {"K": 20.0, "N": 6}, "init": [0, 1]}},
+        log_dir,
+        two,
+        c_w={"nn": C_W, "mann": C_W},
+        hparams={
+            "nn": {"memory": "off", "constants": {"K": 20.0, "N": 6}},
+            "mann": {"memory": "dynamic", "constants": {"K": 20.0, "N": 6}, "init": [0, 1]},
+        },
         metrics={"mann": {"settling_time_1": 0.42, "settling_time_2": None}},
         max_points=MAX_POINTS,
     )
@@ -87,8 +91,20 @@ def test_one_run_dir_per_controller(written):
 
 def test_scalar_tags(written):
     _, _, ea = written
-    base = {"t", "y", "y_d", "u", "e/e_1", "e/e_2", "K/K_1", "K/K_2", "norms/W_hat_1", "norms/W_hat_2",
-            "norms/V_hat_1", "norms/V_hat_2"}
+    base = {
+        "t",
+        "y",
+        "y_d",
+        "u",
+        "e/e_1",
+        "e/e_2",
+        "K/K_1",
+        "K/K_2",
+        "norms/W_hat_1",
+        "norms/W_hat_2",
+        "norms/V_hat_1",
+        "norms/V_hat_2",
+    }
     q_tags = {f"memory/q_{i}_{j}" for i in (1, 2) for j in range(1, N_HIDDEN + 1)}
     m_tags = {f"memory/M_r_{i}_{j}_over_c_w" for i in (1, 2) for j in range(1, N_HIDDEN + 1)}
     mann = set(ea["mann"].Tags()["scalars"])
@@ -128,8 +144,9 @@ def test_all_points_when_short(trajs, tmp_path):
     runs = write_tensorboard(tmp_path, {"mann": trajs["mann"]}, c_w={"mann": C_W}, max_points=10_000)
     ea = _load(runs["mann"])
     assert len(ea.Scalars("y")) == len(trajs["mann"].t)
-    np.testing.assert_allclose([e.value for e in ea.Scalars("y")], trajs["mann"].y.numpy(),
-                               rtol=FLOAT32_RTOL, atol=1e-9)
+    np.testing.assert_allclose(
+        [e.value for e in ea.Scalars("y")], trajs["mann"].y.numpy(), rtol=FLOAT32_RTOL, atol=1e-9
+    )
 
 
 def test_subsample_budget():
@@ -167,12 +184,15 @@ def test_layout_regexes_are_anchored():
     """Charts match tags by regex search: q_1_1 must not also pick up q_1_10."""
     tr = _traj(T=0.05)
     tr = replace(tr, q=[torch.rand(len(tr.t), 12), None], M_r=[torch.rand(len(tr.t), 12), None])
-    from mann_torch.tensorboard import _layout as layout_of
+    from mann_torch.outputs.tensorboard import _layout as layout_of
 
     charts = layout_of({"a": tr}, {"a": C_W})["memory: step 1"]
     regexes = charts["q_1(1) and M_1,r(1)/c_w"][1]
     tags = [f"memory/q_1_{j}" for j in range(1, 13)] + [f"memory/M_r_1_{j}_over_c_w" for j in range(1, 13)]
-    assert [t for t in tags if any(re.search(r, t) for r in regexes)] == ["memory/q_1_1", "memory/M_r_1_1_over_c_w"]
+    assert [t for t in tags if any(re.search(r, t) for r in regexes)] == [
+        "memory/q_1_1",
+        "memory/M_r_1_1_over_c_w",
+    ]
 
 
 def test_M_r_over_c_w_values(written, trajs):
@@ -196,8 +216,9 @@ def test_c_w_zero_logs_raw_M_r_and_says_so(trajs, tmp_path):
     assert "memory/M_r_1_2" in tags and "memory/M_r_1_2_over_c_w" not in tags
     got = _step_value(ea, "memory/M_r_1_2")
     steps = np.array(sorted(got))
-    np.testing.assert_allclose([got[s] for s in steps], trajs["mann_cw0"].M_r[0].numpy()[steps, 1],
-                               rtol=FLOAT32_RTOL, atol=1e-12)
+    np.testing.assert_allclose(
+        [got[s] for s in steps], trajs["mann_cw0"].M_r[0].numpy()[steps, 1], rtol=FLOAT32_RTOL, atol=1e-12
+    )
     layouts = [_layout(_load(d))[0] for d in runs.values()]
     assert all(lay == layouts[0] for lay in layouts)
     raw = _charts(layouts[0])["memory (raw M_r, c_w = 0): step 1"]
@@ -214,15 +235,23 @@ def test_histograms_of_hidden_layer(written, trajs, tmp_path):
     assert 2 <= len(hist) <= MAX_POINTS
     assert hist[-1].step == len(trajs["mann"].t) - 1
     assert hist[0].histogram_value.num == N_HIDDEN
-    runs = write_tensorboard(tmp_path, {"mann": trajs["mann"]}, c_w={"mann": C_W}, max_points=40, histogram_every=10)
+    runs = write_tensorboard(
+        tmp_path, {"mann": trajs["mann"]}, c_w={"mann": C_W}, max_points=40, histogram_every=10
+    )
     assert len(_load(runs["mann"]).Histograms("hidden/q_2")) == 5  # logged points 0, 10, 20, 30 and the last
 
 
 def test_hparams_and_metrics(written):
     _, _, ea = written
     content = ea["mann"].PluginTagToContent("hparams")
-    assert set(content) == {"_hparams_/experiment", "_hparams_/session_start_info", "_hparams_/session_end_info"}
-    start = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/session_start_info"]).session_start_info
+    assert set(content) == {
+        "_hparams_/experiment",
+        "_hparams_/session_start_info",
+        "_hparams_/session_end_info",
+    }
+    start = plugin_data_pb2.HParamsPluginData.FromString(
+        content["_hparams_/session_start_info"]
+    ).session_start_info
     hp = start.hparams
     assert hp["controller"].string_value == "mann"
     assert hp["memory"].string_value == "dynamic"
@@ -237,7 +266,8 @@ def test_hparams_and_metrics(written):
     (ev,) = ea["mann"].Scalars("metrics/settling_time_2")
     assert math.isnan(ev.value)  # None ("not settled") is logged as NaN
     nn_start = plugin_data_pb2.HParamsPluginData.FromString(
-        ea["nn"].PluginTagToContent("hparams")["_hparams_/session_start_info"]).session_start_info
+        ea["nn"].PluginTagToContent("hparams")["_hparams_/session_start_info"]
+    ).session_start_info
     assert nn_start.hparams["memory"].string_value == "off"
 
 
@@ -246,25 +276,28 @@ def _batched(tr):
     return replace(tr, u=tr.u[:, None])
 
 
-@pytest.mark.parametrize("change, arg", [
-    (dict(c_w={}), "c_w"),
-    (dict(c_w={"mann": C_W, "other": 1.0}), "c_w"),
-    (dict(c_w={"mann": -1.0}), "c_w"),
-    (dict(c_w={"mann": float("nan")}), "c_w"),
-    (dict(c_w=0.75), "c_w"),
-    (dict(max_points=1), "max_points"),
-    (dict(max_points=10.0), "max_points"),
-    (dict(histogram_every=0), "histogram_every"),
-    (dict(hparams={"other": {}}), "hparams"),
-    (dict(hparams={"mann": {"x": object()}}), "hparams"),
-    (dict(hparams={"mann": 3}), "hparams"),
-    (dict(metrics={"mann": {"x": "fast"}}), "metrics"),
-    (dict(trajectories={}), "trajectories"),
-    (dict(trajectories={"mann": "not a trajectory"}), "trajectories"),
-    (dict(trajectories={"a/b": None}), "trajectories"),
-    (dict(trajectories="batched"), "trajectories"),
-    (dict(log_dir=""), "log_dir"),
-])
+@pytest.mark.parametrize(
+    "change, arg",
+    [
+        (dict(c_w={}), "c_w"),
+        (dict(c_w={"mann": C_W, "other": 1.0}), "c_w"),
+        (dict(c_w={"mann": -1.0}), "c_w"),
+        (dict(c_w={"mann": float("nan")}), "c_w"),
+        (dict(c_w=0.75), "c_w"),
+        (dict(max_points=1), "max_points"),
+        (dict(max_points=10.0), "max_points"),
+        (dict(histogram_every=0), "histogram_every"),
+        (dict(hparams={"other": {}}), "hparams"),
+        (dict(hparams={"mann": {"x": object()}}), "hparams"),
+        (dict(hparams={"mann": 3}), "hparams"),
+        (dict(metrics={"mann": {"x": "fast"}}), "metrics"),
+        (dict(trajectories={}), "trajectories"),
+        (dict(trajectories={"mann": "not a trajectory"}), "trajectories"),
+        (dict(trajectories={"a/b": None}), "trajectories"),
+        (dict(trajectories="batched"), "trajectories"),
+        (dict(log_dir=""), "log_dir"),
+    ],
+)
 def test_bad_arguments_raise_value_error_naming_them(trajs, tmp_path, change, arg):
     kw = dict(log_dir=tmp_path, trajectories={"mann": trajs["mann"]}, c_w={"mann": C_W})
     kw.update(change)

@@ -42,9 +42,10 @@ from __future__ import annotations
 import argparse
 import math
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from os import PathLike
-from typing import Mapping, NamedTuple, Sequence
+from typing import NamedTuple
 
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -243,15 +244,24 @@ def scenario_changes(k: int) -> Scenario:
     if k == 0:
         changes: list[Change] = []
     elif k == 1:
-        changes = [Change(5.0, "mul", 20.0, both), Change(10.0, "mul", 2.0, both),
-                   Change(20.0, "mul", 1.0 / 40.0, both)]
+        changes = [
+            Change(5.0, "mul", 20.0, both),
+            Change(10.0, "mul", 2.0, both),
+            Change(20.0, "mul", 1.0 / 40.0, both),
+        ]
     elif k == 2:
         b0 = np.full(_N_PLANT, 0.001)
-        changes = [Change(5.0, "add", 0.049, both), Change(10.0, "add", 0.05, both),
-                   Change(20.0, "add", -0.099, both)]
+        changes = [
+            Change(5.0, "add", 0.049, both),
+            Change(10.0, "add", 0.05, both),
+            Change(20.0, "add", -0.099, both),
+        ]
     elif k == 3:
-        changes = [Change(5.0, "mul", 200.0, first), Change(10.0, "mul", 2.0, first),
-                   Change(20.0, "mul", 1.0 / 400.0, first)]
+        changes = [
+            Change(5.0, "mul", 200.0, first),
+            Change(10.0, "mul", 2.0, first),
+            Change(20.0, "mul", 1.0 / 400.0, first),
+        ]
     else:
         raise ValueError(f"scenario must be 0, 1, 2 or 3, got {k!r}")
     return Scenario(changes, s0, b0)
@@ -344,10 +354,22 @@ class PaperClosedLoop:
     ``u = (-K_2 e_2 - gbar_1 e_1 - h_hat_2)/gbar_2`` (eq:u).
     """
 
-    def __init__(self, weights, *, memory: str = "dynamic", N: int = 6, n_s: int = 1,
-                 K: float = 20.0, C_w: float = 10.0, C_v: float = 10.0, kappa: float = 0.0,
-                 k_z: float = 0.0, c_w: float = 0.75, y_d: float = 0.1,
-                 x0: Sequence[float] = (0.0, 0.0)):
+    def __init__(
+        self,
+        weights,
+        *,
+        memory: str = "dynamic",
+        N: int = 6,
+        n_s: int = 1,
+        K: float = 20.0,
+        C_w: float = 10.0,
+        C_v: float = 10.0,
+        kappa: float = 0.0,
+        k_z: float = 0.0,
+        c_w: float = 0.75,
+        y_d: float = 0.1,
+        x0: Sequence[float] = (0.0, 0.0),
+    ):
         if memory not in _MEMORY_MODES:
             raise ValueError(f"memory must be one of {_MEMORY_MODES}, got {memory!r}")
         self.memory = memory
@@ -528,8 +550,9 @@ class PaperClosedLoop:
         q = expit(s)
         d = q * (1.0 - q)
         Wn = W[:, :N]
-        gain_nn = self.K * (np.sum(x_e**2, axis=1) * np.sum((Wn * d) ** 2, axis=1)
-                            + np.sum((d * s) ** 2, axis=1))
+        gain_nn = self.K * (
+            np.sum(x_e**2, axis=1) * np.sum((Wn * d) ** 2, axis=1) + np.sum((d * s) ** 2, axis=1)
+        )
         if mu is None:
             M_r = np.zeros_like(q)
         else:
@@ -591,8 +614,12 @@ class PaperClosedLoop:
         gb2 = 1.0 + 0.1 * x2**2
         u = (-K2 * e2 - gb1 * e1 - h2) / gb2
         return ControllerOutputs(
-            e=np.stack([e1, e2], axis=1), u=u, K=np.stack([K1, K2], axis=1),
-            h_hat=np.stack([h1, h2], axis=1), q_1=q1, M_r_1=Mr1,
+            e=np.stack([e1, e2], axis=1),
+            u=u,
+            K=np.stack([K1, K2], axis=1),
+            h_hat=np.stack([h1, h2], axis=1),
+            q_1=q1,
+            M_r_1=Mr1,
         )
 
 
@@ -626,8 +653,15 @@ class ScipyResult:
     change_times: list[float]
 
 
-def simulate_scipy(closed_loop: PaperClosedLoop, scenario=1, t_end: float = 30.0, t_eval=None,
-                   method: str = "RK45", rtol: float = 1e-8, atol: float = 1e-10) -> ScipyResult:
+def simulate_scipy(
+    closed_loop: PaperClosedLoop,
+    scenario=1,
+    t_end: float = 30.0,
+    t_eval=None,
+    method: str = "RK45",
+    rtol: float = 1e-8,
+    atol: float = 1e-10,
+) -> ScipyResult:
     """Integrate the closed loop piecewise between the change times.
 
     Each interval between consecutive change times is integrated by its own
@@ -678,7 +712,7 @@ def simulate_scipy(closed_loop: PaperClosedLoop, scenario=1, t_end: float = 30.0
         raise ValueError("change times must be > 0 (put the t = 0 state into s0, b0)")
     changes = [c for c in changes if c.t < t_end]
     if t_eval is None:
-        t_eval = np.linspace(0.0, t_end, int(round(100 * t_end)) + 1)
+        t_eval = np.linspace(0.0, t_end, round(100 * t_end) + 1)
     t_eval = np.asarray(t_eval, dtype=np.float64)
     if t_eval.ndim != 1 or t_eval.size == 0:
         raise ValueError("t_eval must be a non-empty 1-D array")
@@ -709,8 +743,7 @@ def simulate_scipy(closed_loop: PaperClosedLoop, scenario=1, t_end: float = 30.0
         te_rec = t_eval[mask]
         te = te_rec if (te_rec.size and te_rec[-1] == tb) else np.append(te_rec, tb)
         t0 = time.perf_counter()
-        sol = solve_ivp(rhs, (ta, tb), y, method=method, t_eval=te, args=(s_i, b_i),
-                        rtol=rtol, atol=atol)
+        sol = solve_ivp(rhs, (ta, tb), y, method=method, t_eval=te, args=(s_i, b_i), rtol=rtol, atol=atol)
         solve_s += time.perf_counter() - t0
         nfev += int(sol.nfev)
         if sol.status != 0:
@@ -726,9 +759,21 @@ def simulate_scipy(closed_loop: PaperClosedLoop, scenario=1, t_end: float = 30.0
     Y = np.concatenate(ys, axis=0)
     o = closed_loop.outputs(t_all, Y)
     outputs_s = time.perf_counter() - t0
-    return ScipyResult(t=t_all, y=Y, x=Y[:, :_N_PLANT].copy(), e=o.e, u=o.u, K=o.K,
-                       h_hat=o.h_hat, q_1=o.q_1, M_r_1=o.M_r_1, nfev=nfev, solve_s=solve_s,
-                       outputs_s=outputs_s, change_times=bounds[1:-1])
+    return ScipyResult(
+        t=t_all,
+        y=Y,
+        x=Y[:, :_N_PLANT].copy(),
+        e=o.e,
+        u=o.u,
+        K=o.K,
+        h_hat=o.h_hat,
+        q_1=o.q_1,
+        M_r_1=o.M_r_1,
+        nfev=nfev,
+        solve_s=solve_s,
+        outputs_s=outputs_s,
+        change_times=bounds[1:-1],
+    )
 
 
 # -------------------------------------------------------------------------- metrics
@@ -736,8 +781,8 @@ def settling_times(t, e1, change_times, band: float = 1e-4, t_end=None) -> list[
     """Settling time of ``|e_1|`` into ``band`` after each change.
 
     For a change at ``t_c`` the window is ``[t_c, t_next)`` with ``t_next`` the next
-    change time; the last window is ``[t_c, t_end]`` (its end sample included).  The settling time is the last exit from the band
-    inside the window, i.e. the last time ``|e_1| > band``, minus ``t_c``; the crossing
+    change time; the last window is ``[t_c, t_end]`` (its end sample included). The settling
+    time is the last exit from the band inside the window, i.e. the last time ``|e_1| > band``, minus ``t_c``; the crossing
     between the last outside sample and the following (inside) sample is found by
     linear interpolation of ``e_1``.
 
@@ -801,16 +846,17 @@ def _fmt(v: float | None) -> str:
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Print NN vs MANN settling times, nfev and solve time for one scenario."""
-    parser = argparse.ArgumentParser(prog="python -m mann_torch.oracle.scipy_loop",
-                                     description=main.__doc__)
+    parser = argparse.ArgumentParser(prog="python -m mann_torch.oracle.scipy_loop", description=main.__doc__)
     parser.add_argument("--scenario", type=int, default=1, choices=(1, 2, 3))
     parser.add_argument("--seed", type=int, default=0, help="seed of the uniform [0, 1) initial weights")
     parser.add_argument("--rtol", type=float, default=1e-8)
     parser.add_argument("--atol", type=float, default=1e-10)
     args = parser.parse_args(argv)
     weights = uniform_weights(args.seed)
-    print(f"scenario {args.scenario}, uniform[0,1) weights seed {args.seed}, "
-          f"RK45 rtol={args.rtol:g} atol={args.atol:g}, band 1e-4")
+    print(
+        f"scenario {args.scenario}, uniform[0,1) weights seed {args.seed}, "
+        f"RK45 rtol={args.rtol:g} atol={args.atol:g}, band 1e-4"
+    )
     for label, memory in (("NN  ", "off"), ("MANN", "dynamic")):
         loop = PaperClosedLoop(weights, memory=memory)
         res = simulate_scipy(loop, scenario=args.scenario, rtol=args.rtol, atol=args.atol)

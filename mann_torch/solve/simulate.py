@@ -21,17 +21,17 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 from torch import Tensor, nn
 from torchdiffeq import odeint
 
-from ._util import check_int, reject_unknown
-from .closed_loop import ClosedLoop, IntervalField
-from .errors import ConfigError, SimulationError
-from .layer import MemoryAugmentedLayer
-from .solvers import BudgetExceeded, _peaks, dopri5, output_buffer, uses_batch_last
+from .._util import check_int, reject_unknown
+from ..closed_loop import ClosedLoop, IntervalField
+from ..errors import ConfigError, SimulationError
+from ..layer import MemoryAugmentedLayer
+from .dopri5 import BudgetExceeded, _peaks, dopri5, output_buffer, uses_batch_last
 from .stacked import StackedField, record_signals, stackable
 from .trajectory import RECORD_LEVELS, Trajectory
 
@@ -55,12 +55,16 @@ class _CountingField(nn.Module):
 
     def forward(self, t, y):
         if self.budget is not None and self.calls >= self.budget:
-            raise BudgetExceeded(f"more than max_nfe right-hand-side evaluations (stopped at t = {float(t):g} s)", self.calls)
+            raise BudgetExceeded(
+                f"more than max_nfe right-hand-side evaluations (stopped at t = {float(t):g} s)", self.calls
+            )
         self.calls += 1
         return self.field(t, y)
 
 
-def output_times(t_start: float, t_end: float, dt_out: float, change_times, *, dtype=torch.float64, device=None) -> Tensor:
+def output_times(
+    t_start: float, t_end: float, dt_out: float, change_times, *, dtype=torch.float64, device=None
+) -> Tensor:
     """A uniform grid of spacing ``dt_out`` on ``[t_start, t_end]`` with every change time and ``t_end`` added."""
     n = int(math.floor((t_end - t_start) / dt_out + 1e-9))
     grid = [t_start + i * dt_out for i in range(n + 1)]
@@ -105,8 +109,17 @@ def _stage_rows(y: Tensor, C: int, T: int) -> int:
     return S if S >= 2 * C else 0
 
 
-def _record(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str, store: "_SignalStore",
-            fields: dict | None = None, compile: bool = False) -> None:
+def _record(
+    loop: ClosedLoop,
+    t: Tensor,
+    Y: Tensor,
+    scale,
+    offset,
+    record: str,
+    store: _SignalStore,
+    fields: dict | None = None,
+    compile: bool = False,
+) -> None:
     """Signals at output times ``t`` ``(T,)`` from states ``Y`` ``(T, *batch, D)``, appended to ``store``.
 
     Evaluated in chunks of output times (bounded temporaries for big batches); each chunk is
@@ -118,17 +131,29 @@ def _record(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str, 
     step = _record_rows(Y[0])
     for i in range(0, len(t), step):
         full = i + step <= len(t)
-        out = _record_chunk(loop, t[i : i + step], Y[i : i + step], scale, offset, record, fields, compile and full)
+        out = _record_chunk(
+            loop, t[i : i + step], Y[i : i + step], scale, offset, record, fields, compile and full
+        )
         if record == "full":
             out["state"] = Y[i : i + step]
         store.add(out)
 
 
-def _record_chunk(loop: ClosedLoop, t: Tensor, Y: Tensor, scale, offset, record: str, fields: dict | None,
-                  compile: bool = False) -> dict:
+def _record_chunk(
+    loop: ClosedLoop,
+    t: Tensor,
+    Y: Tensor,
+    scale,
+    offset,
+    record: str,
+    fields: dict | None,
+    compile: bool = False,
+) -> dict:
     per_step = record != "minimal"  # q, M_r, z per step
     if fields is None:
-        c = loop.evaluate(t.view((-1,) + (1,) * (Y.dim() - 2)), Y, scale, offset, with_derivatives=False).control
+        c = loop.evaluate(
+            t.view((-1,) + (1,) * (Y.dim() - 2)), Y, scale, offset, with_derivatives=False
+        ).control
         out = {"x_d": c.x_d, "e": c.e, "u": c.u, "K": c.K, "h_hat": c.h_hat}
         for name in ("q", "M_r", "z"):
             out[name] = [None if ev is None or not per_step else getattr(ev, name) for ev in c.steps]
@@ -143,7 +168,7 @@ def _state_signals(loop: ClosedLoop, Y: Tensor, record: str, zeros: Tensor, norm
     memory norms (unless ``norms`` is false: the recorder had them), and (by ``record`` level)
     the weights and memories (:func:`_record` adds the state itself for ``record="full"``)."""
     ctrl = loop.controller
-    x, Z, mu = loop.split(Y)
+    x = Y[..., : loop.n]
     out = {"x": x}  # views of Y: the store copies them
     Wn, Vn, Mn = [], [], []
     lists = {k: [] for k in ("W_hat", "V_hat", "mu")}
@@ -153,7 +178,7 @@ def _state_signals(loop: ClosedLoop, Y: Tensor, record: str, zeros: Tensor, norm
             for v in lists.values():
                 v.append(None)
             continue
-        W, V, M = ctrl.unflatten(Z, mu, k)
+        W, V, M = ctrl.unflatten(Y, k)
         if norms:
             Wn.append(torch.linalg.vector_norm(W, dim=-1))
             Vn.append(torch.linalg.vector_norm(V, dim=(-2, -1)))
@@ -162,7 +187,9 @@ def _state_signals(loop: ClosedLoop, Y: Tensor, record: str, zeros: Tensor, norm
         lists["V_hat"].append(V if record == "full" else None)
         lists["mu"].append(M if record == "full" else None)
     if norms:
-        out.update(W_hat_norm=torch.stack(Wn, -1), V_hat_norm=torch.stack(Vn, -1), mu_norm=torch.stack(Mn, -1))
+        out.update(
+            W_hat_norm=torch.stack(Wn, -1), V_hat_norm=torch.stack(Vn, -1), mu_norm=torch.stack(Mn, -1)
+        )
     out.update(lists)
     return out
 
@@ -189,8 +216,12 @@ class _SignalStore:
         if self.n + k > self.T:
             raise AssertionError(f"_SignalStore: {self.n + k} rows recorded, {self.T} expected")
         if self.arrays is None:
-            self.arrays = {name: [None if p is None else self._empty(p) for p in v] if isinstance(v, list) else self._empty(v)
-                           for name, v in chunk.items()}
+            self.arrays = {
+                name: [None if p is None else self._empty(p) for p in v]
+                if isinstance(v, list)
+                else self._empty(v)
+                for name, v in chunk.items()
+            }
         rows = slice(self.n, self.n + k)
         for name, v in chunk.items():
             dest = self.arrays[name]
@@ -210,14 +241,18 @@ class _SignalStore:
         """``(rows,)``: for the rows from ``n0`` on, the largest of ``|x|`` and the weight and memory
         norms over batch and steps -- a bound on every state entry (NaN where one is NaN)."""
         rows = slice(n0, self.n)
-        parts = [self.arrays["x"][rows].abs()] + [self.arrays[k][rows] for k in ("W_hat_norm", "V_hat_norm", "mu_norm")]
+        parts = [self.arrays["x"][rows].abs()] + [
+            self.arrays[k][rows] for k in ("W_hat_norm", "V_hat_norm", "mu_norm")
+        ]
         return torch.stack([p.reshape(p.shape[0], -1).amax(1) for p in parts]).amax(0)
 
     def signals(self) -> dict:
         """The signals recorded so far: views ``[:n]`` of the arrays."""
         keep = slice(0, self.n)
-        return {name: [None if d is None else d[keep] for d in v] if isinstance(v, list) else v[keep]
-                for name, v in (self.arrays or {}).items()}
+        return {
+            name: [None if d is None else d[keep] for d in v] if isinstance(v, list) else v[keep]
+            for name, v in (self.arrays or {}).items()
+        }
 
 
 def _assemble(store: _SignalStore, times: list[Tensor], **meta) -> Trajectory:
@@ -226,7 +261,9 @@ def _assemble(store: _SignalStore, times: list[Tensor], **meta) -> Trajectory:
 
 def _first_bad(Y: Tensor, max_abs: float):
     """Index of the first output time with a bad state, the flat component and the batch index, or None."""
-    rows = Y.movedim(-1, 1) if Y.dim() > 2 and Y.movedim(-1, 1).is_contiguous() else Y  # batch-last rows: a view
+    rows = (
+        Y.movedim(-1, 1) if Y.dim() > 2 and Y.movedim(-1, 1).is_contiguous() else Y
+    )  # batch-last rows: a view
     peak = _peaks(rows.reshape(Y.shape[0], -1))  # NaN propagates, so "not <=" catches it
     per_time = ~(peak <= max_abs)
     if not per_time.any():
@@ -236,7 +273,9 @@ def _first_bad(Y: Tensor, max_abs: float):
     b = (~torch.isfinite(Yi) | (Yi.abs() > max_abs)).reshape(-1, Y.shape[-1])
     elem = int(torch.nonzero(b.any(-1))[0])
     comp = int(torch.nonzero(b[elem])[0])
-    batch_index = tuple(int(v) for v in torch.unravel_index(torch.tensor(elem), Y.shape[1:-1])) if Y.dim() > 2 else ()
+    batch_index = (
+        tuple(int(v) for v in torch.unravel_index(torch.tensor(elem), Y.shape[1:-1])) if Y.dim() > 2 else ()
+    )
     value = float(Y[i].reshape(-1, Y.shape[-1])[elem, comp])
     return i, comp, batch_index, value
 
@@ -331,7 +370,9 @@ def simulate(
     if record not in RECORD_LEVELS:
         raise ConfigError(f"record: expected one of {RECORD_LEVELS}, got {record!r}", key="record")
     if method not in ADAPTIVE_METHODS + FIXED_METHODS:
-        raise ConfigError(f"method: expected one of {ADAPTIVE_METHODS + FIXED_METHODS}, got {method!r}", key="method")
+        raise ConfigError(
+            f"method: expected one of {ADAPTIVE_METHODS + FIXED_METHODS}, got {method!r}", key="method"
+        )
     if solver not in SOLVERS:
         raise ConfigError(f"solver: expected one of {SOLVERS}, got {solver!r}", key="solver")
     if solver == "fast" and method != "dopri5":
@@ -339,7 +380,9 @@ def simulate(
     if not isinstance(compile, bool):
         raise ConfigError(f"compile: expected True or False, got {compile!r}", key="compile")
     if compile and solver != "fast":
-        raise ConfigError("compile: only solver='fast' can be compiled (torchdiffeq runs eagerly)", key="compile")
+        raise ConfigError(
+            "compile: only solver='fast' can be compiled (torchdiffeq runs eagerly)", key="compile"
+        )
     if rhs not in RHS_CHOICES:
         raise ConfigError(f"rhs: expected one of {RHS_CHOICES}, got {rhs!r}", key="rhs")
     why_not_stacked = stackable(loop)
@@ -354,11 +397,16 @@ def simulate(
     if not (dt_out > 0):
         raise ConfigError(f"dt_out: expected a value > 0, got {dt_out!r}", key="dt_out")
     if max_segment is not None and not max_segment > 0:
-        raise ConfigError(f"max_segment: expected a value > 0 or None, got {max_segment!r}", key="max_segment")
+        raise ConfigError(
+            f"max_segment: expected a value > 0 or None, got {max_segment!r}", key="max_segment"
+        )
     options = {}
     if method in FIXED_METHODS:
         if step_size is None or not step_size > 0:
-            raise ConfigError(f"step_size: method {method!r} is fixed-step and needs step_size > 0, got {step_size!r}", key="step_size")
+            raise ConfigError(
+                f"step_size: method {method!r} is fixed-step and needs step_size > 0, got {step_size!r}",
+                key="step_size",
+            )
         options["step_size"] = float(step_size)
     elif step_size is not None:
         if not step_size > 0:
@@ -374,20 +422,35 @@ def simulate(
     # compiled, a batch solved in the batch-last layout is stacked (eager steps around a compiled field and
     # recorder); a smaller one takes the reference field into one compiled graph per step
     big = uses_batch_last(StackedField, y.shape)  # a stacked field's rule: the class has its batch_last
-    stacked = rhs == "stacked" or (rhs == "auto" and solver == "fast" and why_not_stacked is None and (big or not compile))
+    stacked = rhs == "stacked" or (
+        rhs == "auto" and solver == "fast" and why_not_stacked is None and (big or not compile)
+    )
     record_compiled = compile and stacked and big
     intervals = loop.changes.intervals(t0, t1, loop.n, dtype=dtype, device=device)
     change_times = loop.changes.change_times(t0, t1)
     t_all = output_times(t0, t1, dt_out, change_times, dtype=dtype, device=device)
-    meta = dict(change_times=change_times, solver=dict(method=method, rtol=rtol, atol=atol, step_size=step_size,
-                                                       solver=solver, compile=compile, rhs="stacked" if stacked else "reference",
-                                                       layout="batch-first"))
+    meta = dict(
+        change_times=change_times,
+        solver=dict(
+            method=method,
+            rtol=rtol,
+            atol=atol,
+            step_size=step_size,
+            solver=solver,
+            compile=compile,
+            rhs="stacked" if stacked else "reference",
+            layout="batch-first",
+        ),
+    )
 
     # one check of the vector field up front (torchcde style), none in the hot path
     probe = loop.evaluate(t_all[0], y, intervals[0].scale, intervals[0].offset).state_dot
     if probe.shape != y.shape:
-        raise ConfigError(f"the closed loop's derivative has shape {tuple(probe.shape)}, but the state has shape "
-                          f"{tuple(y.shape)}: a plant, reference or constant returned an unexpected batch shape", key="loop")
+        raise ConfigError(
+            f"the closed loop's derivative has shape {tuple(probe.shape)}, but the state has shape "
+            f"{tuple(y.shape)}: a plant, reference or constant returned an unexpected batch shape",
+            key="loop",
+        )
 
     store = _SignalStore(len(t_all))
     times: list[Tensor] = []
@@ -419,21 +482,38 @@ def simulate(
         if staged["n"]:
             t_block, Y_block = torch.cat(staged["t"]), staged["buf"][: staged["n"]]
             staged["t"], staged["n"] = [], 0
-            with torch.inference_mode():  # as inside the solver's emit, where the store's arrays may have been made
+            with (
+                torch.inference_mode()
+            ):  # as inside the solver's emit, where the store's arrays may have been made
                 timed_record(t_block, Y_block, staged["iv"], staged["fields"])
             times.append(t_block)
 
     def fail(message, **kw):
         drain()
         settle()
-        traj = _assemble(store, times, **meta, nfe=counter_total, solve_time_s=time.perf_counter() - start,
-                         record_time_s=record_s, complete=False, final_state=y) if store.n else None
+        traj = (
+            _assemble(
+                store,
+                times,
+                **meta,
+                nfe=counter_total,
+                solve_time_s=time.perf_counter() - start,
+                record_time_s=record_s,
+                complete=False,
+                final_state=y,
+            )
+            if store.n
+            else None
+        )
         raise SimulationError(message, trajectory=traj, **kw)
 
     bad = _first_bad(y.unsqueeze(0), max_abs_state)
     if bad is not None:
-        fail(f"the initial state is not finite or exceeds max_abs_state={max_abs_state:g} at {loop.component_name(bad[1])}",
-             t_bad=t0, component=loop.component_name(bad[1]))
+        fail(
+            f"the initial state is not finite or exceeds max_abs_state={max_abs_state:g} at {loop.component_name(bad[1])}",
+            t_bad=t0,
+            component=loop.component_name(bad[1]),
+        )
 
     def consume(t_rows: Tensor, Y: Tensor, lo: int, iv, fields):
         """Record the rows ``lo ..`` of ``Y`` (states at ``t_rows``) before the first bad one and
@@ -485,16 +565,25 @@ def simulate(
         i, comp, bidx, value = bad
         name = loop.component_name(comp)
         where = f" of batch element {bidx}" if bidx else ""
-        fail(f"the state diverged: {name}{where} is {value:g} (non-finite or above "
-             f"max_abs_state={max_abs_state:g}) first at t = {float(t_rows[i]):g} s",
-             t_bad=float(t_rows[i]), component=name)
+        fail(
+            f"the state diverged: {name}{where} is {value:g} (non-finite or above "
+            f"max_abs_state={max_abs_state:g}) first at t = {float(t_rows[i]):g} s",
+            t_bad=float(t_rows[i]),
+            component=name,
+        )
 
     def solver_failed(exc: Exception, t_a: float, t_b: float):
         if isinstance(exc, BudgetExceeded):
-            fail(f"the solve needed more than max_nfe={max_nfe} right-hand-side evaluations; it stopped in "
-                 f"[{t_a:g}, {t_b:g}] s (stiff or runaway?)", t_interval=(t_a, t_b))
-        fail(f"the solver failed in [{t_a:g}, {t_b:g}] s ({type(exc).__name__}: {exc}); "
-             f"the state was finite at t = {t_a:g}", t_interval=(t_a, t_b))
+            fail(
+                f"the solve needed more than max_nfe={max_nfe} right-hand-side evaluations; it stopped in "
+                f"[{t_a:g}, {t_b:g}] s (stiff or runaway?)",
+                t_interval=(t_a, t_b),
+            )
+        fail(
+            f"the solver failed in [{t_a:g}, {t_b:g}] s ({type(exc).__name__}: {exc}); "
+            f"the state was finite at t = {t_a:g}",
+            t_interval=(t_a, t_b),
+        )
 
     first = True
     buffer = None
@@ -503,12 +592,20 @@ def simulate(
         mask = (t_all >= iv.t_start) & (t_all <= iv.t_end)
         t_iv = t_all[mask]
         if max_nfe is not None and max_nfe - counter_total <= 0:
-            fail(f"the solve needed more than max_nfe={max_nfe} right-hand-side evaluations before t = {iv.t_start:g} s",
-                 t_interval=(iv.t_start, iv.t_end))
-        impl = StackedField(loop, iv.scale, iv.offset, y.shape[:-1]) if stacked else IntervalField(loop, iv.scale, iv.offset)
+            fail(
+                f"the solve needed more than max_nfe={max_nfe} right-hand-side evaluations before t = {iv.t_start:g} s",
+                t_interval=(iv.t_start, iv.t_end),
+            )
+        impl = (
+            StackedField(loop, iv.scale, iv.offset, y.shape[:-1])
+            if stacked
+            else IntervalField(loop, iv.scale, iv.offset)
+        )
         if solver == "fast" and uses_batch_last(impl, y.shape):
             meta["solver"]["layout"] = "batch-last"
-        fields = {} if stacked else None  # record with the stacked field too (batch-last over (time, batch) columns)
+        fields = (
+            {} if stacked else None
+        )  # record with the stacked field too (batch-last over (time, batch) columns)
         field = _CountingField(impl, None if max_nfe is None else max_nfe - counter_total)
         lo0 = 0 if first else 1  # an interval's first row is the last one of the one before
         first = False
@@ -530,7 +627,7 @@ def simulate(
                 t_rows = t_iv[j : j + len(rows)]
                 try:
                     bad = consume(t_rows, rows, lo0 if j == 0 else 0, iv, fields)
-                except Exception as exc:  # noqa: BLE001 - the recorder's or progress's own error: re-raised as it is
+                except Exception as exc:
                     raised.append(exc)
                     return True
                 if bad is not None:
@@ -539,9 +636,21 @@ def simulate(
 
             t_done = float(t_iv[0])
             try:
-                sol = dopri5(field.field, y, t_iv, rtol=rtol, atol=atol, first_step=options.get("first_step"),
-                             compile=compile, out=buffer[:C], max_nfe=field.budget, emit=emit, chunk=C, peaks=False)
-            except Exception as exc:  # noqa: BLE001 - reported as a SimulationError with the partial result
+                sol = dopri5(
+                    field.field,
+                    y,
+                    t_iv,
+                    rtol=rtol,
+                    atol=atol,
+                    first_step=options.get("first_step"),
+                    compile=compile,
+                    out=buffer[:C],
+                    max_nfe=field.budget,
+                    emit=emit,
+                    chunk=C,
+                    peaks=False,
+                )
+            except Exception as exc:
                 field.calls += getattr(exc, "nfe", 0)  # the evaluations of the interrupted solve
                 counter_total += field.calls
                 if raised:
@@ -574,7 +683,7 @@ def simulate(
             t_seg = t_iv[a : b + 1]
             try:
                 Y = odeint(field, y, t_seg, method=method, rtol=rtol, atol=atol, options=dict(options))
-            except Exception as exc:  # noqa: BLE001 - reported as a SimulationError with the partial result
+            except Exception as exc:
                 counter_total += field.calls
                 solver_failed(exc, float(t_seg[0]), float(t_seg[-1]))
             bad = consume(t_seg, Y, lo0 if a == 0 else 1, iv, fields)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 from .metrics import reduction
 
@@ -29,12 +29,18 @@ def settling_table(metrics: Mapping, *, baseline: str = "nn", paper: Mapping[str
     ctrls = metrics["controllers"]
     times = metrics.get("change_times", [])
     paper = paper or {}
-    head = ["controller"] + [f"change {i + 1} (t = {t:g} s)" for i, t in enumerate(times)] + ["peak abs e_1", "final abs e_1"]
+    head = (
+        ["controller"]
+        + [f"change {i + 1} (t = {t:g} s)" for i, t in enumerate(times)]
+        + ["peak abs e_1", "final abs e_1"]
+    )
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     base = ctrls.get(baseline)
     for name, m in ctrls.items():
         if m.get("status") != "ok":
-            lines.append(f"| {name} | " + " | ".join(["failed"] * len(times)) + f" | – | {m.get('message', '')[:60]} |")
+            lines.append(
+                f"| {name} | " + " | ".join(["failed"] * len(times)) + f" | – | {m.get('message', '')[:60]} |"
+            )
             continue
         cells = [name + (f" ({m['label']})" if m.get("label") else "")]
         for i, ch in enumerate(m["changes"]):
@@ -50,6 +56,8 @@ def settling_table(metrics: Mapping, *, baseline: str = "nn", paper: Mapping[str
         cells.append(f"{m['final_abs_error']:.2g}")
         lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
-    lines.append(f"Settling times in seconds after each change (band |e_1| <= {metrics.get('band', float('nan')):.3g}); "
-                 f"in parentheses the reduction relative to `{baseline}`; in brackets the paper's value.")
+    lines.append(
+        f"Settling times in seconds after each change (band |e_1| <= {metrics.get('band', float('nan')):.3g}); "
+        f"in parentheses the reduction relative to `{baseline}`; in brackets the paper's value."
+    )
     return "\n".join(lines) + "\n"

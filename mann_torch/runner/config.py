@@ -13,12 +13,12 @@ from __future__ import annotations
 import copy
 import re
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .errors import ConfigError
+from ..errors import ConfigError
 
 __all__ = ["ExperimentConfig", "load_config", "parse_config", "apply_overrides", "dump_config", "yaml_load"]
 
@@ -28,19 +28,24 @@ class _Loader(yaml.SafeLoader):
     """SafeLoader with a float resolver that also matches ``1e-3`` (set up below)."""
 
 
-_FLOAT = re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+_FLOAT = re.compile(
+    r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
     |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
     |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
     |[-+]?\.(?:inf|Inf|INF)
-    |\.(?:nan|NaN|NAN))$""", re.X)
-_Loader.yaml_implicit_resolvers = {k: [r for r in v if r[0] != "tag:yaml.org,2002:float"]
-                                   for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+    |\.(?:nan|NaN|NAN))$""",
+    re.X,
+)
+_Loader.yaml_implicit_resolvers = {
+    k: [r for r in v if r[0] != "tag:yaml.org,2002:float"]
+    for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()
+}
 _Loader.add_implicit_resolver("tag:yaml.org,2002:float", _FLOAT, list("-+0123456789."))
 
 
 def yaml_load(text: str) -> Any:
     """Safe YAML load where ``1e-3`` is a float."""
-    return yaml.load(text, Loader=_Loader)  # noqa: S506 - _Loader derives from SafeLoader
+    return yaml.load(text, Loader=_Loader)
 
 
 # -- schema -----------------------------------------------------------------------------------
@@ -95,7 +100,7 @@ class SmoothStepRef(_Strict):
     tau: PositiveFloat = 0.5
 
 
-ReferenceSpec = Annotated[Union[ConstantRef, SinusoidRef, SmoothStepRef], Field(discriminator="kind")]
+ReferenceSpec = Annotated[ConstantRef | SinusoidRef | SmoothStepRef, Field(discriminator="kind")]
 
 
 class ChangeSpec(_Strict):
@@ -111,7 +116,9 @@ class ScenarioSpec(_Strict):
     scenario: Literal[1, 2, 3]
 
 
-HiddenUnits = Annotated[int, Field(ge=1, le=4096)]  # bounds shared by Constants and its per-controller overrides
+HiddenUnits = Annotated[
+    int, Field(ge=1, le=4096)
+]  # bounds shared by Constants and its per-controller overrides
 MemorySlots = Annotated[int, Field(ge=1, le=1024)]
 
 
@@ -162,12 +169,17 @@ class ControllerSpec(_Strict):
 
 
 def _default_controllers() -> dict[str, ControllerSpec]:
-    return {"nn": ControllerSpec(memory="off"), "mann": ControllerSpec(memory="dynamic"),
-            "mann_cw0": ControllerSpec(memory="dynamic", c_w=0.0)}
+    return {
+        "nn": ControllerSpec(memory="off"),
+        "mann": ControllerSpec(memory="dynamic"),
+        "mann_cw0": ControllerSpec(memory="dynamic", c_w=0.0),
+    }
 
 
 class SolverSpec(_Strict):
-    method: Literal["dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun", "euler", "midpoint", "heun3", "rk4"] = "dopri5"
+    method: Literal[
+        "dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun", "euler", "midpoint", "heun3", "rk4"
+    ] = "dopri5"
     rtol: PositiveFloat = 1e-8
     atol: PositiveFloat = 1e-10
     step_size: PositiveFloat | None = None
@@ -182,18 +194,32 @@ class SolverSpec(_Strict):
     @model_validator(mode="after")
     def _fixed_needs_step(self):
         if self.solver == "fast" and self.method != "dopri5":
-            raise ConfigError(f"solver 'fast' implements dopri5 only, got method {self.method!r}", key="method")
+            raise ConfigError(
+                f"solver 'fast' implements dopri5 only, got method {self.method!r}", key="method"
+            )
         if self.compile and self.solver != "fast":
             raise ConfigError("only solver 'fast' can be compiled; set solver: fast", key="compile")
         if self.method in ("euler", "midpoint", "heun3", "rk4") and self.step_size is None:
-            raise ConfigError(f"method {self.method!r} is fixed-step and needs step_size > 0, got None", key="step_size")
+            raise ConfigError(
+                f"method {self.method!r} is fixed-step and needs step_size > 0, got None", key="step_size"
+            )
         return self
 
     def simulate_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of :func:`~mann_torch.simulate` that this section sets (every field)."""
-        return dict(dt_out=self.dt_out, method=self.method, rtol=self.rtol, atol=self.atol, step_size=self.step_size,
-                    max_segment=self.max_segment, max_abs_state=self.max_abs_state, max_nfe=self.max_nfe,
-                    solver=self.solver, compile=self.compile, rhs=self.rhs)
+        return dict(
+            dt_out=self.dt_out,
+            method=self.method,
+            rtol=self.rtol,
+            atol=self.atol,
+            step_size=self.step_size,
+            max_segment=self.max_segment,
+            max_abs_state=self.max_abs_state,
+            max_nfe=self.max_nfe,
+            solver=self.solver,
+            compile=self.compile,
+            rhs=self.rhs,
+        )
 
 
 class SettlingSpec(_Strict):
@@ -225,7 +251,7 @@ class ExperimentConfig(_Strict):
     description: str = ""
     plant: PlantSpec = Field(default_factory=PlantSpec)
     reference: ReferenceSpec = Field(default_factory=ConstantRef)
-    changes: Union[ScenarioSpec, list[ChangeSpec]] = Field(default_factory=list)
+    changes: ScenarioSpec | list[ChangeSpec] = Field(default_factory=list)
     controllers: dict[str, ControllerSpec] = Field(default_factory=_default_controllers)
     constants: Constants = Field(default_factory=Constants)
     initial_state: list[FiniteFloat] | None = None
@@ -243,7 +269,9 @@ class ExperimentConfig(_Strict):
             raise ConfigError("expected at least one controller, got an empty mapping")
         for name in v:
             if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
-                raise ConfigError(f"expected a name of letters, digits, '_', '.', '-', got {name!r}", key=name)
+                raise ConfigError(
+                    f"expected a name of letters, digits, '_', '.', '-', got {name!r}", key=name
+                )
         return v
 
     @model_validator(mode="after")
@@ -251,17 +279,22 @@ class ExperimentConfig(_Strict):
         if isinstance(self.changes, list):
             for i, c in enumerate(self.changes):
                 if not c.t < self.horizon:
-                    raise ConfigError(f"expected a change time in [0, horizon = {self.horizon:g}), got {c.t:g}",
-                                      key=f"changes.{i}.t")
+                    raise ConfigError(
+                        f"expected a change time in [0, horizon = {self.horizon:g}), got {c.t:g}",
+                        key=f"changes.{i}.t",
+                    )
         n = self.plant.order()
         if n is not None and self.initial_state is not None and len(self.initial_state) != n:
-            raise ConfigError(f"expected {n} values (the plant's order), got {len(self.initial_state)}",
-                              key="initial_state")
+            raise ConfigError(
+                f"expected {n} values (the plant's order), got {len(self.initial_state)}", key="initial_state"
+            )
         if self.paper is not None:
             unknown = set(self.paper.settling_times) - set(self.controllers)
             if unknown:
-                raise ConfigError(f"expected controller names from {sorted(self.controllers)}, "
-                                  f"got {sorted(unknown)}", key="paper.settling_times")
+                raise ConfigError(
+                    f"expected controller names from {sorted(self.controllers)}, got {sorted(unknown)}",
+                    key="paper.settling_times",
+                )
         return self
 
     def constants_for(self, name: str) -> dict[str, Any]:
@@ -282,12 +315,18 @@ class ExperimentConfig(_Strict):
 def _format_error(exc: ValidationError) -> ConfigError:
     # the deepest error: inside a union (changes: scenario preset | list) it is the branch the input meant
     err = max(exc.errors(), key=lambda e: len(e["loc"]))
-    loc = [str(p) for p in err["loc"] if not (isinstance(p, str) and p in ("ScenarioSpec", "list[ChangeSpec]",
-                                                                          "constant", "sinusoid", "smooth_step"))]
+    loc = [
+        str(p)
+        for p in err["loc"]
+        if not (
+            isinstance(p, str)
+            and p in ("ScenarioSpec", "list[ChangeSpec]", "constant", "sinusoid", "smooth_step")
+        )
+    ]
     key = ".".join(loc) or "<root>"
     msg = err["msg"]
     if msg.startswith("Value error, "):
-        msg = msg[len("Value error, "):]
+        msg = msg[len("Value error, ") :]
     cause = (err.get("ctx") or {}).get("error")
     more = exc.error_count() - 1
     tail = f" (and {more} more problem{'s' if more > 1 else ''})" if more else ""
@@ -316,7 +355,9 @@ def parse_config(data: Any) -> ExperimentConfig:
     if data is None:
         data = {}
     if not isinstance(data, dict):
-        raise ConfigError(f"<root>: expected a mapping of config keys, got {type(data).__name__}", key="<root>")
+        raise ConfigError(
+            f"<root>: expected a mapping of config keys, got {type(data).__name__}", key="<root>"
+        )
     try:
         return ExperimentConfig.model_validate(data)
     except ValidationError as exc:
@@ -327,13 +368,17 @@ def read_config_file(path: str | Path) -> dict:
     """Read a YAML file into a raw mapping (errors name the file)."""
     p = Path(path)
     if not p.is_file():
-        raise ConfigError(f"config: expected an existing YAML file, got {str(path)!r} (not found)", key="config")
+        raise ConfigError(
+            f"config: expected an existing YAML file, got {str(path)!r} (not found)", key="config"
+        )
     try:
         data = yaml_load(p.read_text())
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        raise ConfigError(f"config: {p} is not valid YAML{where}: {getattr(exc, 'problem', exc)}", key="config") from None
+        raise ConfigError(
+            f"config: {p} is not valid YAML{where}: {getattr(exc, 'problem', exc)}", key="config"
+        ) from None
     return {} if data is None else data
 
 
@@ -360,8 +405,10 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
             last = i == len(keys) - 1
             if isinstance(node, list):
                 if not k.isdigit() or int(k) >= len(node):
-                    raise ConfigError(f"{'.'.join(keys[:i + 1])}: expected a list index < {len(node)}, got {k!r}",
-                                      key=".".join(keys[:i + 1]))
+                    raise ConfigError(
+                        f"{'.'.join(keys[: i + 1])}: expected a list index < {len(node)}, got {k!r}",
+                        key=".".join(keys[: i + 1]),
+                    )
                 k = int(k)
                 if last:
                     node[k] = value
@@ -369,8 +416,10 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
                     node = node[k]
                 continue
             if not isinstance(node, dict):
-                raise ConfigError(f"{'.'.join(keys[:i])}: expected a mapping to set {k!r} in, got {node!r}",
-                                  key=".".join(keys[:i]))
+                raise ConfigError(
+                    f"{'.'.join(keys[:i])}: expected a mapping to set {k!r} in, got {node!r}",
+                    key=".".join(keys[:i]),
+                )
             if last:
                 node[k] = value
             else:
@@ -388,5 +437,7 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> Experim
 def dump_config(cfg: ExperimentConfig) -> str:
     """The resolved config as YAML (every default spelled out); reloading it gives the same config."""
     data = cfg.model_dump(mode="json")
-    data["controllers"] = {k: {kk: vv for kk, vv in v.items() if vv is not None} for k, v in data["controllers"].items()}
+    data["controllers"] = {
+        k: {kk: vv for kk, vv in v.items() if vv is not None} for k, v in data["controllers"].items()
+    }
     return yaml.safe_dump(data, sort_keys=False)

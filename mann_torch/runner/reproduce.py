@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..errors import ConfigError
+from ..outputs.report import settling_table
 from .config import load_config
-from .errors import ConfigError
 from .experiment import atomic_write_text, new_run_dir, run_experiment
-from .report import settling_table
 
 __all__ = ["reproduce", "SCENARIO_FILES"]
 
@@ -23,15 +23,19 @@ def reproduce(configs: Path, out: Path, *, overrides: list[str] | None = None, p
     paths = [configs / f for f in SCENARIO_FILES]
     for p in paths:
         if not p.is_file():
-            raise ConfigError(f"--configs: expected {p} to exist (the paper's scenario configs)", key="configs")
+            raise ConfigError(
+                f"--configs: expected {p} to exist (the paper's scenario configs)", key="configs"
+            )
     cfgs = [load_config(p, overrides) for p in paths]  # validate all before solving any
     root = new_run_dir(out, "reproduction")
     parts = ["# Reproduction of the paper's Section 5\n"]
     for p, cfg in zip(paths, cfgs):
         res = run_experiment(cfg, out_dir=root, base_dir=p.parent, progress=progress)
         paper = cfg.paper.settling_times if cfg.paper else None
-        parts.append(f"## {cfg.name}\n\n{cfg.description}\n\nRun directory: `{res.run_dir.name}`\n\n"
-                     + settling_table(res.metrics, baseline="nn", paper=paper))
+        parts.append(
+            f"## {cfg.name}\n\n{cfg.description}\n\nRun directory: `{res.run_dir.name}`\n\n"
+            + settling_table(res.metrics, baseline="nn", paper=paper)
+        )
     report = root / "reproduction.md"
     atomic_write_text(report, "\n".join(parts))
     return report

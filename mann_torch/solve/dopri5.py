@@ -31,8 +31,8 @@ from __future__ import annotations
 import bisect
 import contextlib
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 import torch
@@ -51,12 +51,22 @@ _BETA = (
     (35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84),
 )
 _ERROR = (
-    35 / 384 - 1951 / 21600, 0.0, 500 / 1113 - 22642 / 50085, 125 / 192 - 451 / 720,
-    -2187 / 6784 - -12231 / 42400, 11 / 84 - 649 / 6300, -1.0 / 60.0,
+    35 / 384 - 1951 / 21600,
+    0.0,
+    500 / 1113 - 22642 / 50085,
+    125 / 192 - 451 / 720,
+    -2187 / 6784 - -12231 / 42400,
+    11 / 84 - 649 / 6300,
+    -1.0 / 60.0,
 )
 _MID = (
-    6025192743 / 30085553152 / 2, 0.0, 51252292925 / 65400821598 / 2, -2691868925 / 45128329728 / 2,
-    187940372067 / 1594534317056 / 2, -1776094331 / 19743644256 / 2, 11237099 / 235043384 / 2,
+    6025192743 / 30085553152 / 2,
+    0.0,
+    51252292925 / 65400821598 / 2,
+    -2691868925 / 45128329728 / 2,
+    187940372067 / 1594534317056 / 2,
+    -1776094331 / 19743644256 / 2,
+    11237099 / 235043384 / 2,
 )
 
 
@@ -145,7 +155,9 @@ class _Tables:
     def __init__(self, dtype, device):
         kw = dict(dtype=dtype, device=device)
         self.beta = [torch.tensor(row, **kw) for row in _BETA]
-        self.last = torch.tensor([list(_BETA[5]), list(_ERROR[:6])], **kw)  # (2, 6): y_6's weights and e_{1:6}
+        self.last = torch.tensor(
+            [list(_BETA[5]), list(_ERROR[:6])], **kw
+        )  # (2, 6): y_6's weights and e_{1:6}
         self._kw, self._scalars = kw, {}
 
     def scalar(self, v: float) -> Tensor:
@@ -155,7 +167,7 @@ class _Tables:
         return self._scalars[v]
 
     @classmethod
-    def get(cls, dtype, device) -> "_Tables":
+    def get(cls, dtype, device) -> _Tables:
         key = (dtype, str(device))
         if key not in cls._cache:
             cls._cache[key] = cls(dtype, device)
@@ -182,8 +194,21 @@ def _initial_step(func, t0: float, y0: Tensor, f0: Tensor, rtol: float, atol: fl
 
 
 # ----------------------------------------------------------------------- the steps
-def _step_eager(func, t0: float, dt: float, y0: Tensor, K: Tensor, Kt: list, rows: list, tab: _Tables, time, shape,
-                dest: Tensor, writes_out: bool = False, fixed_time: bool = False) -> Tensor:
+def _step_eager(
+    func,
+    t0: float,
+    dt: float,
+    y0: Tensor,
+    K: Tensor,
+    Kt: list,
+    rows: list,
+    tab: _Tables,
+    time,
+    shape,
+    dest: Tensor,
+    writes_out: bool = False,
+    fixed_time: bool = False,
+) -> Tensor:
     """One step on the stage buffer ``K`` ``(7, n)``: ``rows[i] = K[i]``, ``Kt[i] = K[:i].t()``.
 
     ``K[0]`` holds ``f(t0, y0)`` on entry. Stage ``i`` is ``y_i = y0 + dt K[:i]^T beta_i``
@@ -219,8 +244,9 @@ def _step_eager(func, t0: float, dt: float, y0: Tensor, K: Tensor, Kt: list, row
     return dest[1].add_(K[6], alpha=_ERROR[6])
 
 
-def _error_ratio_eager(a0: Tensor, y1: Tensor, err: Tensor, dt: float, rtol: float, atol: float,
-                       tab: _Tables, a1: Tensor) -> float:
+def _error_ratio_eager(
+    a0: Tensor, y1: Tensor, err: Tensor, dt: float, rtol: float, atol: float, tab: _Tables, a1: Tensor
+) -> float:
     """The step's error ratio from ``err = sum_j e_j K_j`` (overwritten); ``|y1|`` into ``a1``
     (the next step's ``a0 = |y0|``)."""
     torch.abs(y1, out=a1)
@@ -375,11 +401,19 @@ def dopri5(
     layout = "batch-last (see output_buffer)" if batch_last else "contiguous"
     if out is None:
         out = output_buffer(C, y0, batch_last)
-    elif (tuple(out.shape) != want or out.dtype != y0.dtype or out.device != y0.device
-          or not (out.movedim(-1, 1) if batch_last else out).is_contiguous()):
-        raise ValueError(f"dopri5: out must be a {layout} {y0.dtype} tensor of shape {want} on {y0.device}, "
-                         f"got {out.dtype} {tuple(out.shape)} on {out.device}")
-    rows = (out.movedim(-1, 1) if batch_last else out).reshape(C, -1)  # a view: row i is y(t_i) in the solver's layout
+    elif (
+        tuple(out.shape) != want
+        or out.dtype != y0.dtype
+        or out.device != y0.device
+        or not (out.movedim(-1, 1) if batch_last else out).is_contiguous()
+    ):
+        raise ValueError(
+            f"dopri5: out must be a {layout} {y0.dtype} tensor of shape {want} on {y0.device}, "
+            f"got {out.dtype} {tuple(out.shape)} on {out.device}"
+        )
+    rows = (out.movedim(-1, 1) if batch_last else out).reshape(
+        C, -1
+    )  # a view: row i is y(t_i) in the solver's layout
     peak = y0.new_empty(C) if peaks else None
     sink = None
     if emit is not None:
@@ -390,8 +424,21 @@ def dopri5(
             return bool(emit(j, out[:k], None if peak is None else peak[:k]))
 
     with torch.inference_mode():
-        sol = _solve(func, y0, ts, float(rtol), float(atol), first_step, bool(compile), int(max_steps), rows, peak,
-                     batch_last, math.inf if max_nfe is None else int(max_nfe), sink)
+        sol = _solve(
+            func,
+            y0,
+            ts,
+            float(rtol),
+            float(atol),
+            first_step,
+            bool(compile),
+            int(max_steps),
+            rows,
+            peak,
+            batch_last,
+            math.inf if max_nfe is None else int(max_nfe),
+            sink,
+        )
     nfe, n_acc, n_rej, next_step, stopped = sol
     if emit is not None:
         out, peak = out[: last[0]], None if peak is None else peak[: last[0]]
@@ -407,7 +454,11 @@ def uses_batch_last(func, shape) -> bool:
     of plants.
     """
     shape = tuple(shape)
-    return len(shape) >= 2 and math.prod(shape[:-1]) >= _BATCH_LAST_MIN and callable(getattr(func, "batch_last", None))
+    return (
+        len(shape) >= 2
+        and math.prod(shape[:-1]) >= _BATCH_LAST_MIN
+        and callable(getattr(func, "batch_last", None))
+    )
 
 
 def output_buffer(T: int, y0: Tensor, batch_last: bool) -> Tensor:
@@ -430,8 +481,21 @@ def _peaks(rows: Tensor, into: Tensor | None = None) -> Tensor:
     return torch.maximum(rows.amax(1), rows.amin(1).neg_(), out=into)
 
 
-def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_step, compile: bool, max_steps: int,
-           out: Tensor, peak: Tensor, batch_last: bool, max_nfe: float, sink=None):
+def _solve(
+    func,
+    y0: Tensor,
+    ts: np.ndarray,
+    rtol: float,
+    atol: float,
+    first_step,
+    compile: bool,
+    max_steps: int,
+    out: Tensor,
+    peak: Tensor,
+    batch_last: bool,
+    max_nfe: float,
+    sink=None,
+):
     """Fill ``out`` ``(C, n)`` (rows in the solver's layout) and ``peak`` ``(C,)``; return
     ``(nfe, accepted, rejected, next_step, stopped)``.
 
@@ -443,8 +507,11 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
     def spend(k: int, t_at: float) -> None:
         """Raise :class:`BudgetExceeded` unless ``k`` more evaluations fit in ``max_nfe``."""
         if nfe + k > max_nfe:
-            raise BudgetExceeded(f"dopri5: more than max_nfe={max_nfe:g} right-hand-side evaluations needed "
-                                 f"(stopped at t = {t_at:g})", nfe)
+            raise BudgetExceeded(
+                f"dopri5: more than max_nfe={max_nfe:g} right-hand-side evaluations needed "
+                f"(stopped at t = {t_at:g})",
+                nfe,
+            )
 
     dtype, device, shape = y0.dtype, y0.device, y0.shape
     n, T = y0.numel(), len(ts)
@@ -535,7 +602,9 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
         rows = [r.view(shape) for r in K.unbind(0)]
         K[0].copy_(f0)
         pairs = [G[7:9], G[9:11]]
-        Q8 = np.concatenate([np.asarray(_Q), np.zeros((4, 1))], axis=1)  # the dense output's Q, and a column for row 7
+        Q8 = np.concatenate(
+            [np.asarray(_Q), np.zeros((4, 1))], axis=1
+        )  # the dense output's Q, and a column for row 7
         b_row = np.array(list(_BETA[5]) + [0.0, 0.0])  # y1 = y0 + dt b K
         y = pairs[0][0].copy_(y)
         cur = 0
@@ -564,19 +633,26 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                         guarded = True
                 else:
                     dest = pairs[1 - cur]
-                    err = _step_eager(func, t0, dt, y, K, Kt, rows, tab, time, stage_shape, dest, writes_out, fixed_time)
+                    err = _step_eager(
+                        func, t0, dt, y, K, Kt, rows, tab, time, stage_shape, dest, writes_out, fixed_time
+                    )
                     y1 = dest[0]
                     ratio = _error_ratio_eager(a0, y1, err, dt, rtol, atol, tab, a1)
                 nfe += 6
                 if math.isnan(ratio):
-                    raise RuntimeError(f"dopri5: non-finite error estimate in the step from t = {t0:g} (dt = {dt:g})")
+                    raise RuntimeError(
+                        f"dopri5: non-finite error estimate in the step from t = {t0:g} (dt = {dt:g})"
+                    )
                 t1 = t0 + dt
                 if ratio <= 1.0:
                     accepted += 1
                     j1 = bisect.bisect_right(t_list, t1, j, T)  # the output times in (t0, t1]
                     if j1 > j:
                         h = t1 - t0  # torchdiffeq's normalisation (t1 - t0 may differ from dt by an ulp)
-                        X = [(x, x * x, x * x * x, x * x * x * x) for x in ((tv - t0) / h for tv in t_list[j:j1])]
+                        X = [
+                            (x, x * x, x * x * x, x * x * x * x)
+                            for x in ((tv - t0) / h for tv in t_list[j:j1])
+                        ]
                         if whole_step:
                             P = torch.from_numpy(np.array(X) @ Q).to(dtype=dtype, device=device)
                         else:  # y(t) = y0 + dt P K = y1 + dt (P - b) K: [dt (P or P - b) | 1] against [K; y0 or y1]
@@ -610,7 +686,9 @@ def _solve(func, y0: Tensor, ts: np.ndarray, rtol: float, atol: float, first_ste
                 else:
                     rejected += 1
                 dt = _next_step(dt, ratio)
-        except Exception as exc:  # the rows solved so far still reach the sink; the evaluations made go with the error
+        except (
+            Exception
+        ) as exc:  # the rows solved so far still reach the sink; the evaluations made go with the error
             if not hasattr(exc, "nfe"):
                 exc.nfe = nfe
             if sink is not None and not in_sink and j > base:

@@ -37,13 +37,13 @@ import numpy as np
 import torch
 from pydantic import Field, ValidationError, model_validator
 
+from ..errors import ConfigError, SimulationError
+from ..outputs.report import fmt_time
+from ..solve.simulate import simulate
 from .batching import stack_loops
 from .builders import build_loop
 from .config import ExperimentConfig, _format_error, _Strict, apply_overrides, parse_config, read_config_file
-from .errors import ConfigError, SimulationError
 from .experiment import _Progress, atomic_write_text, controller_metrics, new_run_dir
-from .report import fmt_time
-from .simulate import simulate
 
 __all__ = ["SweepConfig", "SweepPoint", "load_sweep", "run_sweep"]
 
@@ -122,7 +122,10 @@ def load_sweep(path: str | Path, overrides: list[str] | None = None) -> tuple[Sw
             if sw.controllers is not None:
                 missing = [c for c in sw.controllers if c not in cfg.controllers]
                 if missing:
-                    raise ConfigError(f"expected controller names from {sorted(cfg.controllers)}, got {missing}", key="controllers")
+                    raise ConfigError(
+                        f"expected controller names from {sorted(cfg.controllers)}, got {missing}",
+                        key="controllers",
+                    )
                 cfg = cfg.model_copy(update={"controllers": {c: cfg.controllers[c] for c in sw.controllers}})
             points.append(SweepPoint(len(points), values, cfg))
     return sw, points
@@ -132,10 +135,22 @@ def _structure_key(loop, cfg: ExperimentConfig) -> tuple:
     """Loops with equal keys can be stacked into one batch."""
     shapes = tuple((k, tuple(v.shape)) for k, v in loop.named_buffers())
     ch = tuple((c.t, c.kind, c.components) for c in loop.changes.changes)
-    plant = (type(loop.plant).__name__, cfg.plant.factory, json.dumps(cfg.plant.params, sort_keys=True) if cfg.plant.factory else "")
+    plant = (
+        type(loop.plant).__name__,
+        cfg.plant.factory,
+        json.dumps(cfg.plant.params, sort_keys=True) if cfg.plant.factory else "",
+    )
     modes = tuple(getattr(s, "memory", None) for s in loop.controller.steps)
-    return (plant, type(loop.reference).__name__, shapes, ch, modes, cfg.horizon, cfg.solver.model_dump_json(),
-            cfg.settling.model_dump_json())
+    return (
+        plant,
+        type(loop.reference).__name__,
+        shapes,
+        ch,
+        modes,
+        cfg.horizon,
+        cfg.solver.model_dump_json(),
+        cfg.settling.model_dump_json(),
+    )
 
 
 def _solve_fingerprint(loop, x0) -> bytes:
@@ -185,14 +200,23 @@ def _unique(members: list) -> tuple[list, list[int]]:
     return unique, where
 
 
-def run_sweep(sw: SweepConfig, points: list[SweepPoint], *, out_dir: str | Path | None = None, base_dir: Path | None = None,
-              progress: bool = True, raw_text: str | None = None) -> tuple[Path, list[dict]]:
+def run_sweep(
+    sw: SweepConfig,
+    points: list[SweepPoint],
+    *,
+    out_dir: str | Path | None = None,
+    base_dir: Path | None = None,
+    progress: bool = True,
+    raw_text: str | None = None,
+) -> tuple[Path, list[dict]]:
     """Solve all points (batched by structure) and write the sweep's run directory.
 
     Returns the directory and one row per (point, controller) with the swept values,
     status and metrics.
     """
-    run_dir, rows, _ = _run_sweep(sw, points, out_dir=out_dir, base_dir=base_dir, progress=progress, raw_text=raw_text)
+    run_dir, rows, _ = _run_sweep(
+        sw, points, out_dir=out_dir, base_dir=base_dir, progress=progress, raw_text=raw_text
+    )
     return run_dir, rows
 
 
@@ -217,8 +241,9 @@ def _groups(jobs: list, max_batch: int) -> list[tuple[list, list, list[int]]]:
     return groups
 
 
-def _run_sweep(sw: SweepConfig, points: list[SweepPoint], *, out_dir, base_dir, progress, raw_text
-               ) -> tuple[Path, list[dict], list[dict]]:
+def _run_sweep(
+    sw: SweepConfig, points: list[SweepPoint], *, out_dir, base_dir, progress, raw_text
+) -> tuple[Path, list[dict], list[dict]]:
     """:func:`run_sweep`, also returning the per-group timing records (as written to metrics.json)."""
     jobs = []  # (point, controller name, loop, x0)
     for p in points:
@@ -247,23 +272,36 @@ def _run_sweep(sw: SweepConfig, points: list[SweepPoint], *, out_dir, base_dir, 
                 try:
                     results.append((simulate(m[2], m[3], (0.0, cfg.horizon), **kw), {"status": "ok"}))
                 except SimulationError as exc:
-                    results.append((exc.trajectory, {"status": "failed", "message": str(exc), "t_bad": exc.t_bad}))
+                    results.append(
+                        (exc.trajectory, {"status": "failed", "message": str(exc), "t_bad": exc.t_bad})
+                    )
             mode = "one by one (batched solve failed)"
         finally:
             bar.close()
-        timing.append({"group": gi + 1, "size": len(members), "solved": len(unique), "mode": mode,
-                       "seconds": time.perf_counter() - t0})
+        timing.append(
+            {
+                "group": gi + 1,
+                "size": len(members),
+                "solved": len(unique),
+                "mode": mode,
+                "seconds": time.perf_counter() - t0,
+            }
+        )
         for (p, name, _, _), (tr, status) in zip(members, [results[i] for i in where]):
             m = controller_metrics(p.cfg, tr, status)
-            rows.append({"point": p.index, "controller": name, **p.values,
-                         "group": gi + 1, **m})
+            rows.append({"point": p.index, "controller": name, **p.values, "group": gi + 1, **m})
     rows.sort(key=lambda r: (r["point"], list(points[r["point"]].cfg.controllers).index(r["controller"])))
     _write_outputs(run_dir, sw, points, rows, timing)
     return run_dir, rows, timing
 
 
 def _flat_row(row: dict, keys: list[str], n_changes: int) -> dict:
-    out = {"point": row["point"], "controller": row["controller"], **{k: row.get(k) for k in keys}, "status": row["status"]}
+    out = {
+        "point": row["point"],
+        "controller": row["controller"],
+        **{k: row.get(k) for k in keys},
+        "status": row["status"],
+    }
     for i in range(n_changes):
         ch = row.get("changes", [])
         out[f"settling_time_{i + 1}"] = ch[i]["settling_time"] if i < len(ch) else None
@@ -296,8 +334,12 @@ def _write_outputs(run_dir: Path, sw: SweepConfig, points, rows, timing) -> None
                 cells.append(str(v))
         md.append("| " + " | ".join(cells) + " |")
     atomic_write_text(run_dir / "points.md", f"# {sw.name}\n\n" + "\n".join(md) + "\n")
-    atomic_write_text(run_dir / "metrics.json", json.dumps({"sweep": sw.name, "keys": keys, "groups": timing, "points": rows},
-                                                           indent=2, default=float))
+    atomic_write_text(
+        run_dir / "metrics.json",
+        json.dumps(
+            {"sweep": sw.name, "keys": keys, "groups": timing, "points": rows}, indent=2, default=float
+        ),
+    )
     _summary_figure(run_dir / "summary.png", sw, flat)
 
 
@@ -315,7 +357,12 @@ def _summary_figure(path: Path, sw: SweepConfig, flat: list[dict]) -> None:
     for ctrl in dict.fromkeys(r["controller"] for r in flat):
         pts = {}
         for r in flat:
-            if r["controller"] == ctrl and r["status"] == "ok" and r[col] is not None and isinstance(r.get(x), (int, float)):
+            if (
+                r["controller"] == ctrl
+                and r["status"] == "ok"
+                and r[col] is not None
+                and isinstance(r.get(x), (int, float))
+            ):
                 pts.setdefault(float(r[x]), []).append(r[col])
         if pts:
             xs = sorted(pts)
@@ -339,11 +386,19 @@ def run_sweep_cli(args) -> int:
     path = Path(args.config)
     sw, points = load_sweep(path, args.overrides)
     retain_freed_memory()  # an application entry point: keep freed memory for the big batched steps
-    run_dir, rows, timing = _run_sweep(sw, points, out_dir=args.out, base_dir=path.resolve().parent,
-                                       progress=not args.no_progress, raw_text=path.read_text())
+    run_dir, rows, timing = _run_sweep(
+        sw,
+        points,
+        out_dir=args.out,
+        base_dir=path.resolve().parent,
+        progress=not args.no_progress,
+        raw_text=path.read_text(),
+    )
     sys.stdout.write((run_dir / "points.md").read_text())
     failed = [r for r in rows if r["status"] != "ok"]
     solved = sum(g["solved"] for g in timing)
-    print(f"sweep directory: {run_dir} ({len(points)} points, {len(rows)} results from {solved} distinct solves, "
-          f"{len(failed)} failed)")
+    print(
+        f"sweep directory: {run_dir} ({len(points)} points, {len(rows)} results from {solved} distinct solves, "
+        f"{len(failed)} failed)"
+    )
     return 0

@@ -17,13 +17,13 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import SimulationError
+from ..outputs.metrics import change_metrics
+from ..outputs.report import settling_table
+from ..solve.simulate import simulate
+from ..solve.trajectory import Trajectory
 from .builders import build_loop
 from .config import ExperimentConfig, dump_config
-from .errors import SimulationError
-from .metrics import change_metrics
-from .report import settling_table
-from .simulate import simulate
-from .trajectory import Trajectory
 
 __all__ = ["RunResult", "run_experiment", "new_run_dir", "atomic_write_text", "band_of"]
 
@@ -83,8 +83,14 @@ class _Progress:
         if enabled:
             from tqdm.auto import tqdm
 
-            self.bar = tqdm(total=round(total, 6), desc=desc, unit="s sim", disable=None, leave=False,
-                            bar_format="{desc}: {percentage:3.0f}%|{bar}| t = {n:.2f}/{total:g} s [{elapsed}<{remaining}]")
+            self.bar = tqdm(
+                total=round(total, 6),
+                desc=desc,
+                unit="s sim",
+                disable=None,
+                leave=False,
+                bar_format="{desc}: {percentage:3.0f}%|{bar}| t = {n:.2f}/{total:g} s [{elapsed}<{remaining}]",
+            )
         self.last = 0.0
 
     def __call__(self, t: float, t_end: float) -> None:
@@ -104,7 +110,12 @@ def solve_controller(cfg: ExperimentConfig, name: str, loop, x0, *, progress: bo
         traj = simulate(loop, x0, (0.0, cfg.horizon), progress=bar, **cfg.solver.simulate_kwargs())
         return traj, {"status": "ok"}
     except SimulationError as exc:
-        return exc.trajectory, {"status": "failed", "message": str(exc), "t_bad": exc.t_bad, "component": exc.component}
+        return exc.trajectory, {
+            "status": "failed",
+            "message": str(exc),
+            "t_bad": exc.t_bad,
+            "component": exc.component,
+        }
     finally:
         bar.close()
 
@@ -125,8 +136,13 @@ def controller_metrics(cfg: ExperimentConfig, traj: Trajectory, status: dict) ->
     return m
 
 
-def run_experiment(cfg: ExperimentConfig, *, out_dir: str | Path | None = None, base_dir: Path | None = None,
-                   progress: bool | None = None) -> RunResult:
+def run_experiment(
+    cfg: ExperimentConfig,
+    *,
+    out_dir: str | Path | None = None,
+    base_dir: Path | None = None,
+    progress: bool | None = None,
+) -> RunResult:
     """Solve every controller of ``cfg`` and write a new run directory under ``out_dir`` (default ``cfg.output.dir``).
 
     Every controller is built before anything is written, so a bad weights file or plant
@@ -152,23 +168,38 @@ def run_experiment(cfg: ExperimentConfig, *, out_dir: str | Path | None = None, 
             band = m.get("band", band)
             if cfg.output.save_trajectory:
                 _atomic_savez(run_dir / f"trajectory_{name}.npz", traj.as_numpy())
-    metrics = {"experiment": cfg.name, "horizon": cfg.horizon, "change_times": change_times, "band": band,
-               "controllers": ctrl_metrics}
+    metrics = {
+        "experiment": cfg.name,
+        "horizon": cfg.horizon,
+        "change_times": change_times,
+        "band": band,
+        "controllers": ctrl_metrics,
+    }
     if cfg.paper is not None:
         metrics["paper"] = {"settling_times": cfg.paper.settling_times}
     atomic_write_text(run_dir / "metrics.json", json.dumps(metrics, indent=2))
     paper = cfg.paper.settling_times if cfg.paper else None
     baseline = "nn" if "nn" in ctrl_metrics else next(iter(ctrl_metrics))
-    atomic_write_text(run_dir / "table.md", f"# {cfg.name}\n\n{cfg.description}\n\n" + settling_table(metrics, baseline=baseline, paper=paper))
+    atomic_write_text(
+        run_dir / "table.md",
+        f"# {cfg.name}\n\n{cfg.description}\n\n" + settling_table(metrics, baseline=baseline, paper=paper),
+    )
     ok = {k: v for k, v in trajs.items() if ctrl_metrics[k]["status"] == "ok"}
     if cfg.output.tensorboard and ok:
-        from .tensorboard import write_tensorboard
+        from ..outputs.tensorboard import write_tensorboard
 
         consts = {k: cfg.constants_for(k) for k in ok}
         c_w = {k: consts[k]["c_w"] for k in ok}
         hparams = {k: {"memory": cfg.controllers[k].memory, **consts[k]} for k in ok}
         final = {k: _scalar_metrics(ctrl_metrics[k]) for k in ok}
-        write_tensorboard(run_dir / "tensorboard", ok, c_w=c_w, hparams=hparams, metrics=final, max_points=cfg.output.max_points)
+        write_tensorboard(
+            run_dir / "tensorboard",
+            ok,
+            c_w=c_w,
+            hparams=hparams,
+            metrics=final,
+            max_points=cfg.output.max_points,
+        )
     if cfg.output.figures and ok:
         _figures(cfg, ok, run_dir / "figures", change_times, band)
     return RunResult(run_dir, metrics, trajs)
@@ -182,7 +213,7 @@ def _scalar_metrics(m: dict) -> dict[str, float | None]:
 
 
 def _figures(cfg: ExperimentConfig, trajs: dict[str, Trajectory], fig_dir: Path, change_times, band) -> None:
-    from .plots import plot_error_log, plot_memory, plot_response
+    from ..outputs.plots import plot_error_log, plot_memory, plot_response
 
     fig_dir.mkdir(exist_ok=True)
     plot_response(trajs, change_times, fig_dir / "response.png")
@@ -195,6 +226,19 @@ def _figures(cfg: ExperimentConfig, trajs: dict[str, Trajectory], fig_dir: Path,
                 c_w = c_ws[name]
                 if c_w > 0:
                     # the paper's bottom rows: q of the controllers without a written memory (c_w = 0, NN)
-                    compare = {k: v for k, v in trajs.items() if k != name and (cfg.controllers[k].memory == "off"
-                               or c_ws[k] == 0) and v.q and v.q[0] is not None}
-                    plot_memory(traj, t_mem, fig_dir / f"memory_{name}.png", c_w=c_w, compare=compare or None, label=name)
+                    compare = {
+                        k: v
+                        for k, v in trajs.items()
+                        if k != name
+                        and (cfg.controllers[k].memory == "off" or c_ws[k] == 0)
+                        and v.q
+                        and v.q[0] is not None
+                    }
+                    plot_memory(
+                        traj,
+                        t_mem,
+                        fig_dir / f"memory_{name}.png",
+                        c_w=c_w,
+                        compare=compare or None,
+                        label=name,
+                    )

@@ -33,9 +33,9 @@ from tensorboard.compat.proto.summary_pb2 import Summary
 from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams as _hparams_summaries
 
-from ._util import check_int as _check_int
-from .errors import ConfigError
-from .trajectory import Trajectory, check_unbatched, to_numpy
+from .._util import check_int as _check_int
+from ..errors import ConfigError
+from ..solve.trajectory import Trajectory, check_unbatched, to_numpy
 
 __all__ = ["write_tensorboard"]
 
@@ -150,8 +150,11 @@ def write_tensorboard(
     run_dirs = {name: os.path.join(log_dir, name) for name in trajs}
     for name, d in run_dirs.items():
         if os.path.isdir(d) and any(f.startswith("events.out.tfevents") for f in os.listdir(d)):
-            raise ConfigError(f"log_dir: run directory {d!r} of controller {name!r} already holds TensorBoard "
-                              "event files; write to a fresh log_dir", key="log_dir")
+            raise ConfigError(
+                f"log_dir: run directory {d!r} of controller {name!r} already holds TensorBoard "
+                "event files; write to a fresh log_dir",
+                key="log_dir",
+            )
 
     layout = _layout(trajs, cw)
     exp = _experiment_summary(flat_hp, flat_mt)
@@ -167,7 +170,7 @@ def write_tensorboard(
 def _subsample(t: np.ndarray, change_times, max_points: int) -> np.ndarray:
     """Sorted output-grid indices to log (see :func:`write_tensorboard`), at most ``max_points``."""
     T = len(t)
-    if T <= max_points:
+    if max_points >= T:
         return np.arange(T)
     keep = {0, T - 1}
     for tc in change_times:
@@ -225,24 +228,37 @@ def _layout(trajs: Mapping[str, Trajectory], cw: Mapping[str, float]) -> dict:
     layout: dict[str, dict] = {"tracking": {"y and y_d": ["Multiline", [_exact("y"), _exact("y_d")]]}}
     for (i, j), has_scaled in sorted(scaled.items()):
         if has_scaled:
-            chart = {f"q_{i}({j}) and M_{i},r({j})/c_w": ["Multiline", [_exact(_q_tag(i, j)), _exact(_m_tag(i, j, 1.0))]]}
+            chart = {
+                f"q_{i}({j}) and M_{i},r({j})/c_w": [
+                    "Multiline",
+                    [_exact(_q_tag(i, j)), _exact(_m_tag(i, j, 1.0))],
+                ]
+            }
         else:
             chart = {f"q_{i}({j})": ["Multiline", [_exact(_q_tag(i, j))]]}
         layout.setdefault(f"memory: step {i}", {}).update(chart)
     for (i, j), names in sorted(raw.items()):
         title = f"raw M_{i},r({j}), not divided by c_w = 0 ({', '.join(names)}), and q_{i}({j})"
         layout.setdefault(f"memory (raw M_r, c_w = 0): step {i}", {})[title] = [
-            "Multiline", [_exact(_q_tag(i, j)), _exact(_m_tag(i, j, 0.0))]]
+            "Multiline",
+            [_exact(_q_tag(i, j)), _exact(_m_tag(i, j, 0.0))],
+        ]
     return layout
 
 
 # -- writing -------------------------------------------------------------------------------------
-def _write_run(writer: SummaryWriter, traj: Trajectory, c_w: float, *, max_points: int,
-               histogram_every: int | None) -> None:
+def _write_run(
+    writer: SummaryWriter, traj: Trajectory, c_w: float, *, max_points: int, histogram_every: int | None
+) -> None:
     t = to_numpy(traj.t)
     idx = _subsample(t, traj.change_times, max_points)
     n = traj.x.shape[-1]
-    series: list[tuple[str, np.ndarray]] = [("t", t), ("y", to_numpy(traj.y)), ("y_d", to_numpy(traj.y_d)), ("u", to_numpy(traj.u))]
+    series: list[tuple[str, np.ndarray]] = [
+        ("t", t),
+        ("y", to_numpy(traj.y)),
+        ("y_d", to_numpy(traj.y_d)),
+        ("u", to_numpy(traj.u)),
+    ]
     e, K = to_numpy(traj.e), to_numpy(traj.K)
     Wn, Vn, mun = to_numpy(traj.W_hat_norm), to_numpy(traj.V_hat_norm), to_numpy(traj.mu_norm)
     series += [(f"e/e_{i + 1}", e[:, i]) for i in range(n)]
@@ -307,7 +323,9 @@ def _write_hparams(writer: SummaryWriter, exp, hp: dict, mt: dict, *, step: int)
 # -- argument checking ---------------------------------------------------------------------------
 def _check_log_dir(log_dir) -> str:
     if isinstance(log_dir, bytes) or not isinstance(log_dir, (str, os.PathLike)) or not os.fspath(log_dir):
-        raise ConfigError(f"log_dir: expected a non-empty path (str or os.PathLike), got {log_dir!r}", key="log_dir")
+        raise ConfigError(
+            f"log_dir: expected a non-empty path (str or os.PathLike), got {log_dir!r}", key="log_dir"
+        )
     p = Path(log_dir)
     if p.exists() and not p.is_dir():
         raise ConfigError(f"log_dir: {str(p)!r} exists and is not a directory", key="log_dir")
@@ -316,13 +334,19 @@ def _check_log_dir(log_dir) -> str:
 
 def _check_trajectories(trajectories) -> dict[str, Trajectory]:
     if not isinstance(trajectories, Mapping) or not trajectories:
-        raise ConfigError("trajectories: expected a non-empty mapping controller name -> Trajectory, "
-                          f"got {type(trajectories).__name__}", key="trajectories")
+        raise ConfigError(
+            "trajectories: expected a non-empty mapping controller name -> Trajectory, "
+            f"got {type(trajectories).__name__}",
+            key="trajectories",
+        )
     out = {}
     for name, traj in trajectories.items():
         if not isinstance(name, str) or not _RUN_NAME.match(name) or name in (".", ".."):
-            raise ConfigError(f"trajectories: controller name {name!r} is not usable as a run directory name "
-                              "(letters, digits and _ . + = - only)", key="trajectories")
+            raise ConfigError(
+                f"trajectories: controller name {name!r} is not usable as a run directory name "
+                "(letters, digits and _ . + = - only)",
+                key="trajectories",
+            )
         out[name] = check_unbatched(traj, f"trajectories[{name!r}]", key="trajectories")
     return out
 
@@ -330,8 +354,10 @@ def _check_trajectories(trajectories) -> dict[str, Trajectory]:
 def _check_keys(mapping: Mapping, trajs: Mapping, arg: str, *, require_all: bool) -> None:
     extra = sorted(set(map(str, mapping)) - set(trajs))
     if extra:
-        raise ConfigError(f"{arg}: unknown controller name(s) {extra}; expected names from trajectories "
-                          f"{sorted(trajs)}", key=arg)
+        raise ConfigError(
+            f"{arg}: unknown controller name(s) {extra}; expected names from trajectories {sorted(trajs)}",
+            key=arg,
+        )
     missing = sorted(set(trajs) - set(mapping))
     if require_all and missing:
         raise ConfigError(f"{arg}: missing controller name(s) {missing}", key=arg)
@@ -339,7 +365,9 @@ def _check_keys(mapping: Mapping, trajs: Mapping, arg: str, *, require_all: bool
 
 def _check_c_w(c_w, trajs) -> dict[str, float]:
     if not isinstance(c_w, Mapping):
-        raise ConfigError(f"c_w: expected a mapping controller name -> c_w, got {type(c_w).__name__}", key="c_w")
+        raise ConfigError(
+            f"c_w: expected a mapping controller name -> c_w, got {type(c_w).__name__}", key="c_w"
+        )
     _check_keys(c_w, trajs, "c_w", require_all=True)
     out = {}
     for name in trajs:
@@ -354,13 +382,14 @@ def _check_per_controller(value, trajs, arg: str) -> dict[str, Mapping]:
     if value is None:
         return {}
     if not isinstance(value, Mapping):
-        raise ConfigError(f"{arg}: expected a mapping controller name -> mapping, got {type(value).__name__}", key=arg)
+        raise ConfigError(
+            f"{arg}: expected a mapping controller name -> mapping, got {type(value).__name__}", key=arg
+        )
     _check_keys(value, trajs, arg, require_all=False)
     for name, v in value.items():
         if not isinstance(v, Mapping):
             raise ConfigError(f"{arg}[{name!r}]: expected a mapping, got {type(v).__name__}", key=arg)
     return dict(value)
-
 
 
 def _scalar(v):
@@ -399,8 +428,11 @@ def _hparam_dict(name: str, c_w: float, given: Mapping | None) -> dict[str, Any]
         elif isinstance(v, (list, tuple)) and len(v) <= 16 and all(_is_plain(_scalar(a)) for a in v):
             v = str([_scalar(a) for a in v])
         if not _is_plain(v):
-            raise ConfigError(f"hparams[{name!r}][{k!r}]: expected bool, int, float, str, None or a short list of "
-                              f"them, got {type(v).__name__}", key="hparams")
+            raise ConfigError(
+                f"hparams[{name!r}][{k!r}]: expected bool, int, float, str, None or a short list of "
+                f"them, got {type(v).__name__}",
+                key="hparams",
+            )
         out[k] = v
     out.setdefault("controller", name)
     out.setdefault("c_w", c_w)
@@ -414,6 +446,8 @@ def _metric_dict(name: str, given: Mapping | None) -> dict[str, float]:
         if v is None:
             v = math.nan
         if isinstance(v, bool) or not isinstance(v, numbers.Real):
-            raise ConfigError(f"metrics[{name!r}][{k!r}]: expected a real number or None, got {v!r}", key="metrics")
+            raise ConfigError(
+                f"metrics[{name!r}][{k!r}]: expected a real number or None, got {v!r}", key="metrics"
+            )
         out[f"metrics/{k}"] = float(v)
     return out

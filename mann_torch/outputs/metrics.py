@@ -42,7 +42,9 @@ def settling_time(t: np.ndarray, abs_e: np.ndarray, band: float) -> float | None
     t = np.asarray(t, dtype=float)
     a = np.asarray(abs_e, dtype=float)
     if t.ndim != 1 or a.shape != t.shape or len(t) == 0:
-        raise ValueError(f"t, abs_e: expected two 1-D arrays of the same length, got shapes {t.shape}, {a.shape}")
+        raise ValueError(
+            f"t, abs_e: expected two 1-D arrays of the same length, got shapes {t.shape}, {a.shape}"
+        )
     if not band > 0:
         raise ValueError(f"band: expected a value > 0, got {band!r}")
     outside = ~(a <= band)  # NaN counts as outside
@@ -56,7 +58,9 @@ def settling_time(t: np.ndarray, abs_e: np.ndarray, band: float) -> float | None
     return float(t[last] + frac * (t[last + 1] - t[last]) - t[0])
 
 
-def change_metrics(t: np.ndarray, e1: np.ndarray, change_times, band: float, t_end: float | None = None) -> list[ChangeMetrics]:
+def change_metrics(
+    t: np.ndarray, e1: np.ndarray, change_times, band: float, t_end: float | None = None
+) -> list[ChangeMetrics]:
     """Per-change metrics of one trajectory.
 
     Parameters
@@ -76,8 +80,16 @@ def change_metrics(t: np.ndarray, e1: np.ndarray, change_times, band: float, t_e
         if not m.any():
             raise ValueError(f"change_times: no output samples in the window [{tc:g}, {tn:g})")
         tw, aw = t[m], a[m]
-        out.append(ChangeMetrics(i + 1, tc, tn, settling_time(tw, aw, band), float(np.nanmax(aw)) if np.isfinite(aw).any()
-                                 else float("nan"), float(aw[-1])))
+        out.append(
+            ChangeMetrics(
+                i + 1,
+                tc,
+                tn,
+                settling_time(tw, aw, band),
+                float(np.nanmax(aw)) if np.isfinite(aw).any() else float("nan"),
+                float(aw[-1]),
+            )
+        )
     return out
 
 

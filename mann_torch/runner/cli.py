@@ -11,25 +11,35 @@ import argparse
 import sys
 from pathlib import Path
 
-from .errors import ConfigError
+from ..errors import ConfigError
 
 __all__ = ["main"]
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="mann-torch", description="Backstepping MANN adaptive control experiments.")
+    p = argparse.ArgumentParser(
+        prog="mann-torch", description="Backstepping MANN adaptive control experiments."
+    )
     sub = p.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("run", help="run one YAML experiment config")
     r.add_argument("config", help="path to a YAML config (see configs/)")
-    r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY.PATH=VALUE",
-                   help="override a config value (repeatable), e.g. --set constants.K=30")
+    r.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY.PATH=VALUE",
+        help="override a config value (repeatable), e.g. --set constants.K=30",
+    )
     r.add_argument("--out", default=None, help="output folder for the run directory (default: output.dir)")
     r.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     rp = sub.add_parser("reproduce", help="run the paper's three scenarios and write the reproduction tables")
-    rp.add_argument("--configs", default="configs", help="folder with scenario1.yaml, scenario2.yaml, scenario3.yaml")
+    rp.add_argument(
+        "--configs", default="configs", help="folder with scenario1.yaml, scenario2.yaml, scenario3.yaml"
+    )
     rp.add_argument("--out", default="runs", help="output folder")
     rp.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY.PATH=VALUE")
     rp.add_argument("--no-progress", action="store_true")
@@ -53,8 +63,12 @@ def _cmd_run(args) -> int:
     if args.print_config:
         sys.stdout.write(dump_config(cfg))
         return 0
-    res = run_experiment(cfg, out_dir=args.out, base_dir=Path(args.config).resolve().parent,
-                         progress=False if args.no_progress else None)
+    res = run_experiment(
+        cfg,
+        out_dir=args.out,
+        base_dir=Path(args.config).resolve().parent,
+        progress=False if args.no_progress else None,
+    )
     sys.stdout.write((res.run_dir / "table.md").read_text())
     print(f"run directory: {res.run_dir}")
     for name, m in res.metrics["controllers"].items():
@@ -66,7 +80,9 @@ def _cmd_run(args) -> int:
 def _cmd_reproduce(args) -> int:
     from .reproduce import reproduce
 
-    out = reproduce(Path(args.configs), Path(args.out), overrides=args.overrides, progress=not args.no_progress)
+    out = reproduce(
+        Path(args.configs), Path(args.out), overrides=args.overrides, progress=not args.no_progress
+    )
     sys.stdout.write(out.read_text())
     print(f"reproduction report: {out}")
     return 0

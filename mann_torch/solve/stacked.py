@@ -54,9 +54,9 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from . import network as _net
-from .layer import MemoryAugmentedLayer
-from .solvers import compiled
+from .. import network as _net
+from ..layer import MemoryAugmentedLayer
+from .dopri5 import compiled
 
 __all__ = ["StackedField", "stackable", "record_signals"]
 
@@ -109,7 +109,9 @@ class StackedField:
         fns = plant.functions()
         self._g_bar, self._xdot, self._derivatives = fns.g_bar, fns.xdot, ref.derivatives
         # the theta-integral of the gain: the plant's closed form, else the controller's choice (quadrature)
-        self._theta = fns.theta_integral or (lambda x, k, e_k, x_kd: ctrl.theta_integral(plant, x, k, e_k, x_kd))
+        self._theta = fns.theta_integral or (
+            lambda x, k, e_k, x_kd: ctrl.theta_integral(plant, x, k, e_k, x_kd)
+        )
         dtype, device = ctrl.K.dtype, ctrl.K.device
         self._build_indices(ctrl, steps, D, device)
 
@@ -123,9 +125,13 @@ class StackedField:
 
         # constants: a 0-dim tensor where every (plant, step) shares one number (a Python float
         # would be wrapped into a tensor by every kernel that takes it), else (L, 1, 1) rows
-        self.time_invariant = ref.time_invariant  # the derivative does not depend on t (the solver may reuse t)
+        self.time_invariant = (
+            ref.time_invariant
+        )  # the derivative does not depend on t (the solver may reuse t)
         self.K = self._plant_constant(ctrl.K)
-        self._K_t = ctrl.K.detach().clone() if isinstance(self.K, float) else None  # K as a 0-dim tensor (one kernel for K (1 + gain))
+        self._K_t = (
+            ctrl.K.detach().clone() if isinstance(self.K, float) else None
+        )  # K as a 0-dim tensor (one kernel for K (1 + gain))
         self._neg_K_rows = -self._rows([ctrl.K] * n)
         self.k_z = None if self.memory != "dynamic" or _is_zero(ctrl.k_z) else self._rows([ctrl.k_z] * n)
         self._k_z_plant = self._plant_constant(ctrl.k_z)
@@ -137,8 +143,10 @@ class StackedField:
         # the same for the weight decay kappa C (None: kappa = 0 for every step, the terms are dropped)
         self._kappa_WV = None
         if not all(_is_zero(st.kappa) for st in steps):
-            self._kappa_WV = self._law_row(self._rows([st.C_w * st.kappa for st in steps]),
-                                           self._rows([st.C_v * st.kappa for st in steps]))
+            self._kappa_WV = self._law_row(
+                self._rows([st.C_w * st.kappa for st in steps]),
+                self._rows([st.C_v * st.kappa for st in steps]),
+            )
 
         # the batch-last layout: each step's slices of the state rows, and per-step constants
         # (floats, or (1, B) rows: its kernels run over whole rows of plants, so the wrapping of a
@@ -147,22 +155,30 @@ class StackedField:
         self._init_batch_last(ctrl, steps, z0, mu0)
         self._steps_T = []
         for k, st in enumerate(steps, start=1):
-            a, bV, c = ctrl._z_slices[k - 1]
+            a, bV, c = _z_slices(ctrl)[k - 1]
             decay = not _is_zero(st.kappa)
-            self._steps_T.append(_StepT(
-                W=(z0 + a, z0 + bV), V=(z0 + bV, z0 + c), m=st.m, z_end=a,
-                kappa_W=self._row_T(st.C_w * st.kappa, True) if decay else None,
-                kappa_V=self._row_T(st.C_v * st.kappa, True) if decay else None))
+            self._steps_T.append(
+                _StepT(
+                    W=(z0 + a, z0 + bV),
+                    V=(z0 + bV, z0 + c),
+                    m=st.m,
+                    z_end=a,
+                    kappa_W=self._row_T(st.C_w * st.kappa, True) if decay else None,
+                    kappa_V=self._row_T(st.C_v * st.kappa, True) if decay else None,
+                )
+            )
         rows = [n] + [r for st in self._steps_T for r in (*st.W, *st.V)] + [mu0]
         if rows[::2] != rows[1::2]:  # _laws_cat's order: x, then W_k and V_k step by step, then mu
-            raise AssertionError(f"StackedField: state rows {rows}, expected x, W_k, V_k, .., mu back to back")
+            raise AssertionError(
+                f"StackedField: state rows {rows}, expected x, W_k, V_k, .., mu back to back"
+            )
 
     # -- construction helpers ----------------------------------------------------------
     def _init_batch_last(self, ctrl, steps, z0: int, mu0: int) -> None:
         """Row maps and stacked constants of the batch-last layout, whose networks run on
         ``(n, N, *cols)`` tensors for all steps at once."""
         n, N, n_s = self.n, self.N, self.n_s
-        w_starts = [z0 + ctrl._z_slices[k][0] for k in range(n)]
+        w_starts = [z0 + _z_slices(ctrl)[k][0] for k in range(n)]
         gaps = {b - a for a, b in zip(w_starts, w_starts[1:])}
         # the steps' W_hat rows evenly spaced (always for n <= 2): strided views, else gathered copies
         self._W_gap = (gaps.pop() if gaps else 0) if len(gaps) <= 1 else None
@@ -171,21 +187,27 @@ class StackedField:
         self._W_index = torch.tensor([w + i for w in w_starts for i in range(N)], **kw)
         self._Wb_index = torch.tensor([w + N for w in w_starts], **kw)
         if self.memory == "dynamic":
-            starts = [mu0 + ctrl._mu_slices[k][0] for k in range(n)]
+            starts = [mu0 + _mu_starts(ctrl)[k] for k in range(n)]
             if starts != [mu0 + k * N * n_s for k in range(n)]:
-                raise AssertionError(f"StackedField: memories at {starts}, expected consecutive blocks of {N * n_s}")
+                raise AssertionError(
+                    f"StackedField: memories at {starts}, expected consecutive blocks of {N * n_s}"
+                )
         self._mu0 = mu0
         self._C_w_T = self._stack_T([st.C_w for st in steps])
         self._C_v_T = self._stack_T([st.C_v for st in steps])
         self._c_w_T = self._stack_T([st.c_w for st in steps])
         # C_v e is C_w e when both are one number (the paper's C_w = C_v = 10)
-        self._C_v_is_C_w = isinstance(self._C_w_T, float) and isinstance(self._C_v_T, float) and self._C_v_T == self._C_w_T
+        self._C_v_is_C_w = (
+            isinstance(self._C_w_T, float) and isinstance(self._C_v_T, float) and self._C_v_T == self._C_w_T
+        )
 
     def _stack_T(self, values: list[Tensor]):
         """Per-step constants ``(*cb,)`` as one float (all steps, all plants one number) or ``(n, 1, B)`` rows:
         :meth:`_rows` transposed to the batch-last layout."""
         r = self._rows(values)
-        return float(r) if r.dim() == 0 else r.view(self.B, self.n).t().reshape(self.n, 1, self.B).contiguous()
+        return (
+            float(r) if r.dim() == 0 else r.view(self.B, self.n).t().reshape(self.n, 1, self.B).contiguous()
+        )
 
     def _build_indices(self, ctrl, steps, D: int, device) -> None:
         n, N, n_s, P = self.n, self.N, self.n_s, self.P
@@ -195,19 +217,21 @@ class StackedField:
         # gather: one row per (plant, step) pair, [Wn (N) | Wb | V (P N) | M (N n_s) | MT (n_s N) | x_e (P)]
         rows = []
         for k, st in enumerate(steps, start=1):
-            a, bV, _ = ctrl._z_slices[k - 1]
+            a, bV, _ = _z_slices(ctrl)[k - 1]
             Wn = [z0 + a + i for i in range(N)]
             V = [z0 + bV + r * N + c if r <= st.m else zero for r in range(P) for c in range(N)]
             M, MT = [], []
             if dynamic:
-                m0 = mu0 + ctrl._mu_slices[k - 1][0]
+                m0 = mu0 + _mu_starts(ctrl)[k - 1]
                 MT = [m0 + i * n_s + j for j in range(n_s) for i in range(N)]
                 if n_s > 1:  # one slot: mu (N, 1) and its transpose are the same entries, gathered once (MT)
                     M = [m0 + i * n_s + j for i in range(N) for j in range(n_s)]
             # x_tilde_k = [x_1..x_k, y_d..y_d^(k), Z_1..Z_{k-1}] (eq. xk1d), then the bias input
             xe = list(range(k)) + [D + j for j in range(k + 1)] + [z0 + j for j in range(a)] + [one]
             if len(xe) != st.m + 1:
-                raise AssertionError(f"StackedField: step {k} input of size {len(xe) - 1}, expected m_{k} = {st.m}")
+                raise AssertionError(
+                    f"StackedField: step {k} input of size {len(xe) - 1}, expected m_{k} = {st.m}"
+                )
             pieces = [Wn, [z0 + a + N], V, M, MT, xe + [zero] * (P - len(xe))]
             rows += [i for p in pieces for i in p]
         self.sizes = [len(p) for p in pieces]
@@ -219,7 +243,7 @@ class StackedField:
         R = N + 1 + P * N + (n_s * N if dynamic else 0)
         where = list(range(n)) + [0] * (D - n)
         for k, st in enumerate(steps, start=1):
-            a, bV, _ = ctrl._z_slices[k - 1]
+            a, bV, _ = _z_slices(ctrl)[k - 1]
             base = n + (k - 1) * R
             for i in range(N):
                 where[z0 + a + i] = base + i
@@ -228,7 +252,7 @@ class StackedField:
                 for c in range(N):
                     where[z0 + bV + r * N + c] = base + N + 1 + r * N + c
             if dynamic:
-                m0 = mu0 + ctrl._mu_slices[k - 1][0]
+                m0 = mu0 + _mu_starts(ctrl)[k - 1]
                 for i in range(N):
                     for j in range(n_s):
                         where[m0 + i * n_s + j] = base + N + 1 + P * N + j * N + i
@@ -279,8 +303,12 @@ class StackedField:
             tail, y_d0 = self._tail, self._y_d0
         else:
             tail, y_d0 = self._reference_tail(self._derivatives(t, n))
-        src = torch.cat([state, tail]) if self.solo else torch.cat([state.reshape(self.B, self.D), tail], dim=1)
-        W_row, Wb, V, M, MT, x_row = torch.index_select(src, -1, self._gather).view(L, 1, -1).split_with_sizes(self.sizes, -1)
+        src = (
+            torch.cat([state, tail]) if self.solo else torch.cat([state.reshape(self.B, self.D), tail], dim=1)
+        )
+        W_row, Wb, V, M, MT, x_row = (
+            torch.index_select(src, -1, self._gather).view(L, 1, -1).split_with_sizes(self.sizes, -1)
+        )
         W_col, x_col = W_row.mT, x_row.mT
         V = V.view(L, P, N)
 
@@ -302,7 +330,9 @@ class StackedField:
         else:
             hidden = q
         # the recursion below runs on negated h and K, so that x_{k+1,d} = -v / g_bar is one division
-        neg_h = torch.baddbmm(Wb, hidden, W_col, beta=-1.0, alpha=-1.0)  # -(W^T (sigma_hat + [M_r; 0])), (L, 1, 1)
+        neg_h = torch.baddbmm(
+            Wb, hidden, W_col, beta=-1.0, alpha=-1.0
+        )  # -(W^T (sigma_hat + [M_r; 0])), (L, 1, 1)
         Wd = W_row * d
         ds = d * s
         # x_e (W d)^T, (L, 1, P N): the V law's direction, and the first gain norm
@@ -327,8 +357,11 @@ class StackedField:
         for k in range(n):
             e_k = xs[k] - x_kd
             I_k = self._theta(x, k + 1, e_k, x_kd)
-            neg_K_k = (torch.add(Kgs[k], I_k, alpha=-self.K) if isinstance(self.K, float)
-                       else torch.addcmul(Kgs[k], I_k, self.K, value=-1.0))
+            neg_K_k = (
+                torch.add(Kgs[k], I_k, alpha=-self.K)
+                if isinstance(self.K, float)
+                else torch.addcmul(Kgs[k], I_k, self.K, value=-1.0)
+            )
             neg_v = torch.addcmul(hs[k], neg_K_k, e_k)  # -(h_k + K_k e_k ..)
             if k:
                 neg_v = torch.addcmul(neg_v, gs[k - 1], es[-1], value=-1.0)  # .. + g_bar_{k-1} e_{k-1})
@@ -341,7 +374,9 @@ class StackedField:
         # [W_dot | V_dot] = e [C_w (sigma_hat - sigma' s) | C_w | C_v x_e (W d)^T] (- kappa C [W | V])
         WV_dot = torch.cat([q - ds, self._ones_L, XW], dim=-1) * (e * self._C_WV)
         if self._kappa_WV is not None:
-            WV_dot = torch.addcmul(WV_dot, torch.cat([W_row, Wb, V.view(L, 1, P * N)], dim=-1), self._kappa_WV, value=-1.0)
+            WV_dot = torch.addcmul(
+                WV_dot, torch.cat([W_row, Wb, V.view(L, 1, P * N)], dim=-1), self._kappa_WV, value=-1.0
+            )
         parts = [WV_dot]
         if self.memory == "dynamic":
             target = torch.addcmul(q * self.c_w, W_row, e)  # c_w a + W_hat_{1:N} e
@@ -351,7 +386,9 @@ class StackedField:
         if self.solo:
             return torch.index_select(torch.cat([x_dot, laws.view(-1)]), 0, self._scatter, out=out)
         src = torch.cat([x_dot.expand(b + (n,)).reshape(self.B, n), laws.view(self.B, -1)], dim=1)
-        return torch.index_select(src, 1, self._scatter, out=None if out is None else out.view(self.B, self.D)).view(b + (self.D,))
+        return torch.index_select(
+            src, 1, self._scatter, out=None if out is None else out.view(self.B, self.D)
+        ).view(b + (self.D,))
 
     def batch_last(self, t: Tensor, state_T: Tensor, out: Tensor | None = None) -> Tensor:
         r"""The same derivative in the batch-last layout: ``state_T`` ``(D, B)`` -> ``(D, B)``.
@@ -420,7 +457,9 @@ class StackedField:
                 xx[k] = (x_e * x_e).sum(0)
                 V_sq.append((V * V).sum(0))
             else:  # the recorder: and the squares of V for its norm, in the same pass over V
-                V_sq.append(_input_sums([r for p in parts for r in p.unbind(0)], V.unbind(0), out=(s[k], xx[k])))
+                V_sq.append(
+                    _input_sums([r for p in parts for r in p.unbind(0)], V.unbind(0), out=(s[k], xx[k]))
+                )
         q = torch.sigmoid(s)
         d = _net.sigma_prime_diag(q)
         z = M = None
@@ -459,8 +498,11 @@ class StackedField:
             e_k = xs[k] - x_kd
             h_k = h[k].view(b)
             theta = self._theta(x, k + 1, e_k, x_kd)
-            K_k = ((theta + gain[k].view(b) + 1.0) * self.K if KG is None
-                   else torch.add(KG[k].view(b), theta, alpha=self.K))
+            K_k = (
+                (theta + gain[k].view(b) + 1.0) * self.K
+                if KG is None
+                else torch.add(KG[k].view(b), theta, alpha=self.K)
+            )
             if norms:
                 W_norm_k = W_norm[k].view(b)
                 mu_norm_k = torch.zeros_like(h_k) if mu_norm is None else mu_norm[k].view(b)
@@ -471,9 +513,18 @@ class StackedField:
                 v = torch.addcmul(v, gs[k - 1], e_prev)
             if rec is not None:
                 z_k = torch.ones_like(h_k).unsqueeze(0) if one_slot else (None if z is None else z[k])
-                for key, val in (("e", e_k), ("x_d", x_kd), ("K", K_k), ("h_hat", h_k), ("q", q[k]),
-                                 ("M_r", None if M_r is None else M_r[k]), ("z", z_k), ("W_hat_norm", W_norm_k),
-                                 ("V_hat_norm", torch.sqrt(V_sq[k].sum(0)).view(b)), ("mu_norm", mu_norm_k)):
+                for key, val in (
+                    ("e", e_k),
+                    ("x_d", x_kd),
+                    ("K", K_k),
+                    ("h_hat", h_k),
+                    ("q", q[k]),
+                    ("M_r", None if M_r is None else M_r[k]),
+                    ("z", z_k),
+                    ("W_hat_norm", W_norm_k),
+                    ("V_hat_norm", torch.sqrt(V_sq[k].sum(0)).view(b)),
+                    ("mu_norm", mu_norm_k),
+                ):
                     rec[key].append(val)
             x_kd = v / neg_gs[k]
             es.append(e_k)
@@ -488,7 +539,9 @@ class StackedField:
         Cv_e = Ce if self._C_v_is_C_w else e * self._const(self._C_v_T, bc)
         w = Wd * Cv_e  # (n, N, *cols): x_e (W d)^T e C_v = x_e w^T
         if torch.compiler.is_compiling():
-            res = self._laws_cat(x, x_kd, g_bar, q, ds, Ce, w, x_cols, e, W, M, z, one_slot, state_T, cols, bc)
+            res = self._laws_cat(
+                x, x_kd, g_bar, q, ds, Ce, w, x_cols, e, W, M, z, one_slot, state_T, cols, bc
+            )
             return res if out is None else out.copy_(res)
         W_out = self._W_view(out, (n, N) + cols)
         if W_out is not None:
@@ -511,20 +564,30 @@ class StackedField:
             if one_slot:
                 torch.sub(target, M, out=out[self._mu0 : self._mu0 + n * N].view((n, N) + cols))
             else:
-                torch.mul(target.unsqueeze(2) - M, z.unsqueeze(1),
-                          out=out[self._mu0 : self._mu0 + n * N * n_s].view((n, N, n_s) + cols))
+                torch.mul(
+                    target.unsqueeze(2) - M,
+                    z.unsqueeze(1),
+                    out=out[self._mu0 : self._mu0 + n * N * n_s].view((n, N, n_s) + cols),
+                )
         out[:n] = self._x_dot_T(x, x_kd, g_bar)
         return out
 
     def _x_dot_T(self, x: Tensor, u: Tensor, g_bar: Tensor) -> Tensor:
         """The plant's rows of the result, ``(n, B)``, from the batch-first ``x`` and input ``u``."""
-        return self._xdot(x, u, self.scale, self.offset, g_bar=g_bar).expand(self.b + (self.n,)).reshape(self.B, self.n).t()
+        return (
+            self._xdot(x, u, self.scale, self.offset, g_bar=g_bar)
+            .expand(self.b + (self.n,))
+            .reshape(self.B, self.n)
+            .t()
+        )
 
     def _write_target(self, q: Tensor, W: Tensor, e: Tensor, bc: tuple) -> Tensor:
         """What the memory write pulls ``mu`` towards: ``c_w q + W_hat_{1:N} e`` (eq. memorywrite), ``(n, N, *cols)``."""
         return torch.addcmul(q * self._const(self._c_w_T, bc), W, e)
 
-    def _laws_cat(self, x, x_kd, g_bar, q, ds, Ce, w, x_cols, e, W, M, z, one_slot, state_T, cols, bc) -> Tensor:
+    def _laws_cat(
+        self, x, x_kd, g_bar, q, ds, Ce, w, x_cols, e, W, M, z, one_slot, state_T, cols, bc
+    ) -> Tensor:
         """The result of :meth:`batch_last` as one concatenation of its rows in state order
         (``[x | W_1 | V_1 | .. | W_n | V_n | mu]``, checked in ``__init__``), for ``torch.compile``:
         compiled, the eager path's writes into rows of ``out`` became one pointwise kernel that
@@ -575,8 +638,16 @@ class StackedField:
 _SIGNALS = ("e", "x_d", "K", "h_hat", "q", "M_r", "z", "W_hat_norm", "V_hat_norm", "mu_norm")
 
 
-def record_signals(loop, scale: Tensor, offset: Tensor, t: Tensor, Y: Tensor, cache: dict, per_step: bool = True,
-                   compile: bool = False) -> dict:
+def record_signals(
+    loop,
+    scale: Tensor,
+    offset: Tensor,
+    t: Tensor,
+    Y: Tensor,
+    cache: dict,
+    per_step: bool = True,
+    compile: bool = False,
+) -> dict:
     """The controller's signals at output times ``t`` ``(T,)`` of states ``Y`` ``(T, *batch, D)``, in
     the batch-last layout: ``x_d, e, K, h_hat`` ``(T, *batch, n)``, ``u`` ``(T, *batch)``, the
     per-step lists ``q, M_r, z`` (entries ``None`` unless ``per_step``), and the weight and memory
@@ -620,9 +691,13 @@ class _StepT(NamedTuple):
     kappa_V: object
 
 
-_GRAIN = 32768  # entries from which an ATen elementwise kernel is split across threads (at::internal::GRAIN_SIZE)
+_GRAIN = (
+    32768  # entries from which an ATen elementwise kernel is split across threads (at::internal::GRAIN_SIZE)
+)
 _BLOCK_BYTES = 400 * 1024  # bytes of accumulator per thread for the blocked row sums (kept in L2)
-_MAX_BLOCK = 8  # the cache rule's cap on rows per block (with several threads the grain rule may ask for more)
+_MAX_BLOCK = (
+    8  # the cache rule's cap on rows per block (with several threads the grain rule may ask for more)
+)
 
 
 def _block_rows(row_entries: int, itemsize: int, R: int) -> int:
@@ -700,3 +775,15 @@ def _empty_like_layout(ref: Tensor) -> Tensor:
 
 def _is_zero(c) -> bool:
     return bool((torch.as_tensor(c) == 0).all())
+
+
+def _z_slices(ctrl) -> list[tuple[int, int, int]]:
+    """Each step's ``(W_hat start, V_hat start, V_hat stop)`` relative to ``Z`` (from ``ctrl.layout``)."""
+    z0 = ctrl.layout.Z.start
+    return [(st.W_hat.start - z0, st.V_hat.start - z0, st.V_hat.stop - z0) for st in ctrl.layout.steps]
+
+
+def _mu_starts(ctrl) -> list[int]:
+    """Each step's memory start relative to the memory block."""
+    mu0 = ctrl.layout.mu.start
+    return [(st.mu.start - mu0) if st.mu is not None else 0 for st in ctrl.layout.steps]

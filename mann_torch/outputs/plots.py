@@ -23,9 +23,9 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from ._util import check_int as _check_int
-from .errors import ConfigError
-from .trajectory import Trajectory, check_unbatched, to_numpy
+from .._util import check_int as _check_int
+from ..errors import ConfigError
+from ..solve.trajectory import Trajectory, check_unbatched, to_numpy
 
 __all__ = ["plot_response", "plot_memory", "plot_error_log"]
 
@@ -42,8 +42,9 @@ _STYLES = ("-", (0, (6, 2)), "-.", (0, (1, 1.5)))
 
 
 # -- public functions ----------------------------------------------------------------------------
-def plot_response(trajectories: Mapping[str, Trajectory], change_times, path, *, windows=None,
-                  dpi: int = 120) -> Path:
+def plot_response(
+    trajectories: Mapping[str, Trajectory], change_times, path, *, windows=None, dpi: int = 120
+) -> Path:
     r"""Plant output ``y = x_1`` and reference ``y_d`` around the abrupt changes (Figs. 2, 4, 6).
 
     One panel per time window; in each panel every controller is one curve labelled by its
@@ -109,17 +110,30 @@ def plot_response(trajectories: Mapping[str, Trajectory], change_times, path, *,
         ax.set_xlabel("t (s)")
         ax.set_ylabel(r"$y$")
         where = ", ".join(f"{c:g}" for c in inside)
-        ax.set_title(f"around the change{'s' if len(inside) > 1 else ''} at t = {where} s" if inside
-                     else f"t in [{a:g}, {b:g}] s")
+        ax.set_title(
+            f"around the change{'s' if len(inside) > 1 else ''} at t = {where} s"
+            if inside
+            else f"t in [{a:g}, {b:g}] s"
+        )
         ax.grid(True, alpha=0.3)
     axes[0].legend(loc="best", fontsize="small")
     fig.suptitle(r"System response $y$ and reference $y_d$")
     return _save(fig, path, dpi)
 
 
-def plot_memory(trajectory: Trajectory, t_change: float, path, *, c_w: float, step: int = 1,
-                units: Sequence[int] = (2, 3), window=5.0, compare: Mapping[str, Trajectory] | None = None,
-                label: str = "MANN", dpi: int = 120) -> Path:
+def plot_memory(
+    trajectory: Trajectory,
+    t_change: float,
+    path,
+    *,
+    c_w: float,
+    step: int = 1,
+    units: Sequence[int] = (2, 3),
+    window=5.0,
+    compare: Mapping[str, Trajectory] | None = None,
+    label: str = "MANN",
+    dpi: int = 120,
+) -> Path:
     r"""Hidden-layer values and the scaled memory read around a change (Figs. 3, 7).
 
     Top row, one panel per hidden unit ``j`` in ``units``: ``q_i(j)`` (solid) and
@@ -178,21 +192,31 @@ def plot_memory(trajectory: Trajectory, t_change: float, path, *, c_w: float, st
     if step > n:
         raise ConfigError(f"step: expected 1 <= step <= n = {n}, got {step}", key="step")
     q = _step_signal(traj, "q", step, "trajectory")
-    M = _step_signal(traj, "M_r", step, "trajectory", hint=" (no memory at this step: a plain NN controller "
-                                                              "belongs in compare)")
+    M = _step_signal(
+        traj,
+        "M_r",
+        step,
+        "trajectory",
+        hint=" (no memory at this step: a plain NN controller belongs in compare)",
+    )
     N = q.shape[-1]
     units = _check_units(units, N)
     t_change = _check_real(t_change, "t_change")
     t = to_numpy(traj.t)
     if not t[0] <= t_change <= t[-1]:
-        raise ConfigError(f"t_change: expected a time inside the trajectory's horizon [{t[0]:g}, {t[-1]:g}] s, "
-                          f"got {t_change:g}", key="t_change")
+        raise ConfigError(
+            f"t_change: expected a time inside the trajectory's horizon [{t[0]:g}, {t[-1]:g}] s, "
+            f"got {t_change:g}",
+            key="t_change",
+        )
     a, b = _memory_window(window, t_change)
     cmp_q = {name: _step_signal(tr, "q", step, f"compare[{name!r}]") for name, tr in cmp.items()}
     for name, qc in cmp_q.items():
         if qc.shape[-1] < max(units):
-            raise ConfigError(f"compare[{name!r}]: q_{step} has N = {qc.shape[-1]} units, units asks for "
-                              f"{max(units)}", key="compare")
+            raise ConfigError(
+                f"compare[{name!r}]: q_{step} has N = {qc.shape[-1]} units, units asks for {max(units)}",
+                key="compare",
+            )
 
     rows = 1 + len(cmp)
     fig = Figure(figsize=(5.5 * len(units), 3.6 * rows), layout="constrained")
@@ -228,8 +252,9 @@ def plot_memory(trajectory: Trajectory, t_change: float, path, *, c_w: float, st
     return _save(fig, path, dpi)
 
 
-def plot_error_log(trajectories: Mapping[str, Trajectory], change_times, path, *, band=None,
-                   dpi: int = 120) -> Path:
+def plot_error_log(
+    trajectories: Mapping[str, Trajectory], change_times, path, *, band=None, dpi: int = 120
+) -> Path:
     r"""Tracking error ``|e_1| = |y - y_d|`` on a log scale with the settling band.
 
     The band is the horizontal line ``|e_1| = band``; by default the paper's "0.1 % error",
@@ -272,8 +297,13 @@ def plot_error_log(trajectories: Mapping[str, Trajectory], change_times, path, *
     fig = Figure(figsize=(10.0, 4.2), layout="constrained")
     ax = fig.subplots()
     for k, (name, traj) in enumerate(trajs.items()):
-        ax.plot(to_numpy(traj.t), np.abs(to_numpy(traj.e)[:, 0]), label=name, linewidth=1.2,
-                linestyle=_STYLES[k % len(_STYLES)])
+        ax.plot(
+            to_numpy(traj.t),
+            np.abs(to_numpy(traj.e)[:, 0]),
+            label=name,
+            linewidth=1.2,
+            linestyle=_STYLES[k % len(_STYLES)],
+        )
     ax.set_yscale("log", nonpositive="mask")
     if band is not None:
         ax.axhline(band, color="tab:red", linestyle="--", linewidth=1.0, label=f"band {band:.3g}")
@@ -282,11 +312,22 @@ def plot_error_log(trajectories: Mapping[str, Trajectory], change_times, path, *
         finite = yd[np.isfinite(yd)]
         if finite.size and finite.max() > 0:
             if np.allclose(finite, finite[0]):
-                ax.axhline(RELATIVE_BAND * finite[0], color="tab:red", linestyle="--", linewidth=1.0,
-                           label=rf"band $0.1\,\%\,|y_d|$ = {RELATIVE_BAND * finite[0]:.3g}")
+                ax.axhline(
+                    RELATIVE_BAND * finite[0],
+                    color="tab:red",
+                    linestyle="--",
+                    linewidth=1.0,
+                    label=rf"band $0.1\,\%\,|y_d|$ = {RELATIVE_BAND * finite[0]:.3g}",
+                )
             else:
-                ax.plot(t, RELATIVE_BAND * yd, color="tab:red", linestyle="--", linewidth=1.0,
-                        label=r"band $0.1\,\%\,|y_d(t)|$")
+                ax.plot(
+                    t,
+                    RELATIVE_BAND * yd,
+                    color="tab:red",
+                    linestyle="--",
+                    linewidth=1.0,
+                    label=r"band $0.1\,\%\,|y_d(t)|$",
+                )
     for k, c in enumerate(changes):
         ax.axvline(c, label="change" if k == 0 else None, **_CHANGE_LINE)
     t_lo, t_hi = _horizon(trajs)
@@ -334,11 +375,15 @@ def _default_windows(changes: list[float], t_lo: float, t_hi: float) -> list[tup
 def _memory_window(window, t_change: float) -> tuple[float, float]:
     if isinstance(window, (tuple, list)):
         if len(window) != 2:
-            raise ConfigError(f"window: expected a number or a pair (before, after), got {window!r}", key="window")
+            raise ConfigError(
+                f"window: expected a number or a pair (before, after), got {window!r}", key="window"
+            )
         before = _check_real(window[0], "window")
         after = _check_real(window[1], "window")
         if before < 0 or after < 0 or before + after <= 0:
-            raise ConfigError(f"window: expected (before, after) >= 0, not both 0, got {window!r}", key="window")
+            raise ConfigError(
+                f"window: expected (before, after) >= 0, not both 0, got {window!r}", key="window"
+            )
         return t_change - before, t_change + after
     w = _check_real(window, "window")
     if not w > 0:
@@ -348,13 +393,18 @@ def _memory_window(window, t_change: float) -> tuple[float, float]:
 
 def _check_path(path) -> Path:
     if isinstance(path, bytes) or not isinstance(path, (str, os.PathLike)) or not os.fspath(path):
-        raise ConfigError(f"path: expected a non-empty file path (str or os.PathLike), got {path!r}", key="path")
+        raise ConfigError(
+            f"path: expected a non-empty file path (str or os.PathLike), got {path!r}", key="path"
+        )
     p = Path(path)
     fmt = p.suffix.lower().lstrip(".")
     supported = Figure().canvas.get_supported_filetypes()
     if fmt not in supported:
-        raise ConfigError(f"path: expected a file name ending in an image suffix ({', '.join(sorted(supported))}), "
-                          f"got {str(p)!r}", key="path")
+        raise ConfigError(
+            f"path: expected a file name ending in an image suffix ({', '.join(sorted(supported))}), "
+            f"got {str(p)!r}",
+            key="path",
+        )
     if p.is_dir():
         raise ConfigError(f"path: {str(p)!r} is a directory", key="path")
     return p
@@ -368,8 +418,10 @@ def _save(fig: Figure, path: Path, dpi: int) -> Path:
 
 def _check_trajectories(trajectories, arg: str) -> dict[str, Trajectory]:
     if not isinstance(trajectories, Mapping) or not trajectories:
-        raise ConfigError(f"{arg}: expected a non-empty mapping name -> Trajectory, got "
-                          f"{type(trajectories).__name__}", key=arg)
+        raise ConfigError(
+            f"{arg}: expected a non-empty mapping name -> Trajectory, got {type(trajectories).__name__}",
+            key=arg,
+        )
     out = {}
     for name, traj in trajectories.items():
         if not isinstance(name, str) or not name:
@@ -385,16 +437,20 @@ def _check_change_times(change_times, first: Trajectory) -> list[float]:
         if hasattr(change_times, "tolist"):
             change_times = change_times.tolist()
         else:
-            raise ConfigError(f"change_times: expected a sequence of times (s), got {type(change_times).__name__}",
-                              key="change_times")
+            raise ConfigError(
+                f"change_times: expected a sequence of times (s), got {type(change_times).__name__}",
+                key="change_times",
+            )
     out = [_check_real(c, "change_times") for c in change_times]
     return sorted(out)
 
 
 def _check_windows(windows, t_lo: float, t_hi: float) -> list[tuple[float, float]]:
     if isinstance(windows, (str, bytes)) or not isinstance(windows, Sequence) or not windows:
-        raise ConfigError(f"windows: expected a non-empty sequence of (t_start, t_end) pairs, got {windows!r}",
-                          key="windows")
+        raise ConfigError(
+            f"windows: expected a non-empty sequence of (t_start, t_end) pairs, got {windows!r}",
+            key="windows",
+        )
     out = []
     for w in windows:
         if isinstance(w, (str, bytes)) or not isinstance(w, Sequence) or len(w) != 2:
@@ -403,20 +459,26 @@ def _check_windows(windows, t_lo: float, t_hi: float) -> list[tuple[float, float
         if not a < b:
             raise ConfigError(f"windows: expected t_start < t_end, got {w!r}", key="windows")
         if b < t_lo or a > t_hi:
-            raise ConfigError(f"windows: window {w!r} lies outside the trajectories' horizon [{t_lo:g}, {t_hi:g}] s",
-                              key="windows")
+            raise ConfigError(
+                f"windows: window {w!r} lies outside the trajectories' horizon [{t_lo:g}, {t_hi:g}] s",
+                key="windows",
+            )
         out.append((a, b))
     return out
 
 
 def _check_units(units, N: int) -> list[int]:
     if isinstance(units, (str, bytes)) or not isinstance(units, Sequence) or not units:
-        raise ConfigError(f"units: expected a non-empty sequence of 1-based hidden units, got {units!r}", key="units")
+        raise ConfigError(
+            f"units: expected a non-empty sequence of 1-based hidden units, got {units!r}", key="units"
+        )
     out = []
     for j in units:
         if isinstance(j, bool) or not isinstance(j, numbers.Integral) or not 1 <= j <= N:
-            raise ConfigError(f"units: expected integers 1 <= j <= N = {N} (1-based as in the paper), got {j!r}",
-                              key="units")
+            raise ConfigError(
+                f"units: expected integers 1 <= j <= N = {N} (1-based as in the paper), got {j!r}",
+                key="units",
+            )
         out.append(int(j))
     return out
 
@@ -437,4 +499,3 @@ def _check_real(v, arg: str, *, minimum: float | None = None) -> float:
     if minimum is not None and v < minimum:
         raise ConfigError(f"{arg}: expected a value >= {minimum:g}, got {v!r}", key=arg)
     return float(v)
-

@@ -36,29 +36,43 @@ import statistics
 import sys
 import threading
 import time
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
 
+from ..changes import paper_scenario
+from ..closed_loop import ClosedLoop
+from ..controller import BacksteppingMANN, input_sizes
+from ..oracle import scipy_loop
+from ..plants import paper_plant
+from ..references import Constant
+from ..solve.dopri5 import _BATCH_LAST_MIN, dopri5
+from ..solve.simulate import simulate
+from ..solve.stacked import StackedField
 from . import allocator
-from .changes import paper_scenario
-from .closed_loop import ClosedLoop
-from .controller import BacksteppingMANN, input_sizes
-from .oracle import scipy_loop
-from .plants import paper_plant
-from .references import Constant
-from .simulate import simulate
-from .solvers import _BATCH_LAST_MIN, dopri5
-from .stacked import StackedField
 
 __all__ = ["main", "run_benchmark", "format_table"]
 
 RTOL, ATOL = 1e-8, 1e-10
-FULL = dict(horizon=30.0, batches=(1, 16, 256, 1024, 4096), orders=(1, 2, 3, 4), hidden=(6, 32, 128), repeats=3,
-            compile=True, max_state=2_000_000)
-QUICK = dict(horizon=2.0, batches=(1, 16, 64), orders=(1, 2), hidden=(6, 32), repeats=1, compile=False,
-             max_state=20_000)
+FULL = dict(
+    horizon=30.0,
+    batches=(1, 16, 256, 1024, 4096),
+    orders=(1, 2, 3, 4),
+    hidden=(6, 32, 128),
+    repeats=3,
+    compile=True,
+    max_state=2_000_000,
+)
+QUICK = dict(
+    horizon=2.0,
+    batches=(1, 16, 64),
+    orders=(1, 2),
+    hidden=(6, 32),
+    repeats=1,
+    compile=False,
+    max_state=20_000,
+)
 
 
 # ------------------------------------------------------------------------ helpers
@@ -67,7 +81,9 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _median_time(fn: Callable[[], object], repeats: int, device: torch.device) -> tuple[float, list[float], object]:
+def _median_time(
+    fn: Callable[[], object], repeats: int, device: torch.device
+) -> tuple[float, list[float], object]:
     """Median wall time of ``fn()`` over ``repeats`` calls (and all times, and the last result).
 
     Each call's result is dropped before the next call, so a peak-memory reading sees one
@@ -169,7 +185,9 @@ class _PeakRSS:
             return self
         self.base = self.peak = self._rss()
         hwm = self._hwm() if self._reset_hwm() else None
-        if hwm is not None and hwm <= 1.1 * self.base + 2**26:  # the reset took effect (the mark is the current size)
+        if (
+            hwm is not None and hwm <= 1.1 * self.base + 2**26
+        ):  # the reset took effect (the mark is the current size)
             self.method = "VmHWM"
             return self
         self.method = f"sampled every {self._SAMPLE_S * 1e3:g} ms"
@@ -210,8 +228,22 @@ def _paper_loop(device, *, weights=None, batch: tuple[int, ...] = (), seed: int 
     kw = dict(dtype=torch.float64, device=device)
     if weights is not None:
         weights = {k: torch.as_tensor(v, **kw) for k, v in weights.items()}
-    ctrl = BacksteppingMANN(2, N=6, n_s=1, memory="dynamic", K=20.0, C_w=10.0, C_v=10.0, kappa=0.0, k_z=0.0,
-                            c_w=0.75, weights=weights, seed=seed, batch_shape=batch, **kw)
+    ctrl = BacksteppingMANN(
+        2,
+        N=6,
+        n_s=1,
+        memory="dynamic",
+        K=20.0,
+        C_w=10.0,
+        C_v=10.0,
+        kappa=0.0,
+        k_z=0.0,
+        c_w=0.75,
+        weights=weights,
+        seed=seed,
+        batch_shape=batch,
+        **kw,
+    )
     return ClosedLoop(paper_plant(2, **kw), ctrl, Constant(0.1, **kw), paper_scenario(1))
 
 
@@ -225,15 +257,24 @@ def bench_solo(horizon: float, repeats: int, device, compile: bool) -> dict:
     """Torch paths against the SciPy oracle on one run with identical initial weights."""
     weights = scipy_loop.uniform_weights(0)
     oracle = scipy_loop.PaperClosedLoop(weights, memory="dynamic")
-    scipy_runs = [scipy_loop.simulate_scipy(oracle, 1, t_end=horizon, rtol=RTOL, atol=ATOL) for _ in range(max(1, repeats))]
+    scipy_runs = [
+        scipy_loop.simulate_scipy(oracle, 1, t_end=horizon, rtol=RTOL, atol=ATOL)
+        for _ in range(max(1, repeats))
+    ]
     # end to end (the solve and the signals at the output times), as torch's times are; and the solve alone
     # (each a median of its own, so scipy_s need not equal scipy_solve_s + scipy_outputs_s; us/eval: end to end, as torch's)
     scipy_s = statistics.median(r.solve_s + r.outputs_s for r in scipy_runs)
     scipy_solve_s = statistics.median(r.solve_s for r in scipy_runs)
     ref = scipy_runs[-1]
-    out = {"horizon_s": horizon, "scipy_s": scipy_s, "scipy_solve_s": scipy_solve_s,
-           "scipy_outputs_s": statistics.median(r.outputs_s for r in scipy_runs), "scipy_nfe": int(ref.nfev),
-           "scipy_us_per_eval": scipy_s / ref.nfev * 1e6, "variants": {}}
+    out = {
+        "horizon_s": horizon,
+        "scipy_s": scipy_s,
+        "scipy_solve_s": scipy_solve_s,
+        "scipy_outputs_s": statistics.median(r.outputs_s for r in scipy_runs),
+        "scipy_nfe": int(ref.nfev),
+        "scipy_us_per_eval": scipy_s / ref.nfev * 1e6,
+        "variants": {},
+    }
 
     variants = [("torchdiffeq", {}), ("fast", {"solver": "fast"})]
     if compile:
@@ -241,7 +282,9 @@ def bench_solo(horizon: float, repeats: int, device, compile: bool) -> dict:
     loop = _paper_loop(device, weights=weights)
     for name, kw in variants:
         first = None
-        if kw.get("compile"):  # the first call of the full run compiles (or loads from inductor's cache): timed apart
+        if kw.get(
+            "compile"
+        ):  # the first call of the full run compiles (or loads from inductor's cache): timed apart
             first, _ = _first_call(lambda: _run(loop, horizon, device, **kw), device)
         else:  # one-time lazy initialisation out of the timing
             _run(loop, min(horizon, 0.05), device, **kw)
@@ -249,22 +292,41 @@ def bench_solo(horizon: float, repeats: int, device, compile: bool) -> dict:
         e1 = tr.e[:, 0].detach().cpu().numpy()
         de1 = float(np.max(np.abs(e1 - ref.e[:, 0]))) if e1.shape == ref.e[:, 0].shape else None
         out["variants"][name] = {
-            "solve_s": med, "times_s": times, "nfe": int(tr.nfe), "us_per_eval": med / tr.nfe * 1e6,
-            "ratio_to_scipy": med / scipy_s, "integrate_s": integ, "integrate_ratio_to_scipy": integ / scipy_solve_s,
+            "solve_s": med,
+            "times_s": times,
+            "nfe": int(tr.nfe),
+            "us_per_eval": med / tr.nfe * 1e6,
+            "ratio_to_scipy": med / scipy_s,
+            "integrate_s": integ,
+            "integrate_ratio_to_scipy": integ / scipy_solve_s,
             "max_abs_e1_minus_scipy": de1,
             **({"first_call_s": first, "compile_s": max(first - med, 0.0)} if first is not None else {}),
         }
     best = "fast_compiled" if compile else "fast"
     v = out["variants"]
-    out.update(torch_s=v[best]["solve_s"], torch_path=best, ratio=v[best]["solve_s"] / scipy_s,
-               ratio_no_compile=v["fast"]["solve_s"] / scipy_s, torchdiffeq_ratio=v["torchdiffeq"]["solve_s"] / scipy_s,
-               nfe=v[best]["nfe"], us_per_eval=v[best]["us_per_eval"])
+    out.update(
+        torch_s=v[best]["solve_s"],
+        torch_path=best,
+        ratio=v[best]["solve_s"] / scipy_s,
+        ratio_no_compile=v["fast"]["solve_s"] / scipy_s,
+        torchdiffeq_ratio=v["torchdiffeq"]["solve_s"] / scipy_s,
+        nfe=v[best]["nfe"],
+        us_per_eval=v[best]["us_per_eval"],
+    )
     return out
 
 
 # ------------------------------------------------------------------- (b) batch
-def bench_batch(batches: Sequence[int], horizon: float, repeats: int, device, compile: bool, scipy_s: float,
-                say: Callable[[str], None] = lambda s: None, scipy_solve_s: float | None = None) -> list[dict]:
+def bench_batch(
+    batches: Sequence[int],
+    horizon: float,
+    repeats: int,
+    device,
+    compile: bool,
+    scipy_s: float,
+    say: Callable[[str], None] = lambda s: None,
+    scipy_solve_s: float | None = None,
+) -> list[dict]:
     """B plants with independent seeded weights in one solve of the fast path.
 
     ``scipy_s``: SciPy's solo run end to end, against the per-run totals; ``scipy_solve_s``: its
@@ -280,22 +342,41 @@ def bench_batch(batches: Sequence[int], horizon: float, repeats: int, device, co
         loop = _paper_loop(device, batch=(B,), seed=1)
         # a first call timed apart from the medians: eager, a short one (lazy initialisation); compiled, the whole
         # run, which compiles (or loads from inductor's cache) every shape the timed runs meet
-        first, _ = _first_call(lambda: _run(loop, horizon if compile else min(horizon, 0.05), device, **kw), device)
+        first, _ = _first_call(
+            lambda: _run(loop, horizon if compile else min(horizon, 0.05), device, **kw), device
+        )
         if not compile:
             first = None
         with _PeakRSS(device) as mem:
             med, times, tr, integ = _timed_runs(lambda: _run(loop, horizon, device, **kw), repeats, device)
-        rows.append({
-            "B": B, "path": tr.solver["rhs"] + (", compiled" if compile else "")
-                            + (", batch-last" if tr.solver["layout"] == "batch-last" else ""),
-            "total_s": med, "per_run_s": med / B, "us_per_plant_eval": med / (tr.nfe * B) * 1e6,
-            "nfe": int(tr.nfe), "repeats": repeats, "times_s": times,
-            "speedup_vs_scipy_loop": scipy_s / (med / B) if scipy_s else None,
-            "integrate_s": integ, "us_per_plant_eval_integrate": integ / (tr.nfe * B) * 1e6,
-            "speedup_vs_scipy_loop_integrate": (scipy_solve_s or scipy_s) / (integ / B) if scipy_s else None,
-            "peak_memory_bytes": mem.peak, "memory_increase_bytes": max(mem.peak - mem.base, 0), "peak_memory_method": mem.method,
-            **({"compile_or_load_s": max(first - med, 0.0), "first_call_s": first} if first is not None else {}),
-        })
+        rows.append(
+            {
+                "B": B,
+                "path": tr.solver["rhs"]
+                + (", compiled" if compile else "")
+                + (", batch-last" if tr.solver["layout"] == "batch-last" else ""),
+                "total_s": med,
+                "per_run_s": med / B,
+                "us_per_plant_eval": med / (tr.nfe * B) * 1e6,
+                "nfe": int(tr.nfe),
+                "repeats": repeats,
+                "times_s": times,
+                "speedup_vs_scipy_loop": scipy_s / (med / B) if scipy_s else None,
+                "integrate_s": integ,
+                "us_per_plant_eval_integrate": integ / (tr.nfe * B) * 1e6,
+                "speedup_vs_scipy_loop_integrate": (scipy_solve_s or scipy_s) / (integ / B)
+                if scipy_s
+                else None,
+                "peak_memory_bytes": mem.peak,
+                "memory_increase_bytes": max(mem.peak - mem.base, 0),
+                "peak_memory_method": mem.method,
+                **(
+                    {"compile_or_load_s": max(first - med, 0.0), "first_call_s": first}
+                    if first is not None
+                    else {}
+                ),
+            }
+        )
     return rows
 
 
@@ -319,7 +400,9 @@ def _time_per_call(fn: Callable[[], object], device, budget_s: float) -> float:
             return spent / calls
 
 
-def bench_scaling(orders: Sequence[int], hidden: Sequence[int], device, max_state: int, budget_s: float = 0.3) -> dict:
+def bench_scaling(
+    orders: Sequence[int], hidden: Sequence[int], device, max_state: int, budget_s: float = 0.3
+) -> dict:
     """Cost per evaluation of the fast path for each (n, N), and its log-log slope against D.
 
     ``rhs``: one right-hand-side evaluation of the closed loop (eager) at its initial state;
@@ -334,12 +417,12 @@ def bench_scaling(orders: Sequence[int], hidden: Sequence[int], device, max_stat
             # W_hat (N + 1), V_hat ((m_k + 1) N) and mu (N n_s, n_s = 1); _scaling_point reports loop.state_size
             m = input_sizes(n, [N] * n)
             D = n + sum(N + 1 + (mk + 1) * N + N for mk in m)
-            if D > max_state:
+            if max_state < D:
                 skipped.append({"n": n, "N": N, "D": D})
                 continue
             try:
                 points.append(_scaling_point(n, N, D, device, budget_s))
-            except (RuntimeError, MemoryError) as exc:  # noqa: PERF203 - report and go on
+            except (RuntimeError, MemoryError) as exc:
                 skipped.append({"n": n, "N": N, "D": D, "error": f"{type(exc).__name__}: {exc}"})
     out = {"points": points, "skipped": skipped}
     if len(points) >= 2:
@@ -348,8 +431,9 @@ def bench_scaling(orders: Sequence[int], hidden: Sequence[int], device, max_stat
         out["exponent"] = float(np.polyfit(D, c, 1)[0])
         big = [p for p in points if p["D"] >= 5000]
         if len(big) >= 2:
-            out["exponent_large_D"] = float(np.polyfit(np.log([p["D"] for p in big]),
-                                                       np.log([p["us_per_eval"] for p in big]), 1)[0])
+            out["exponent_large_D"] = float(
+                np.polyfit(np.log([p["D"] for p in big]), np.log([p["us_per_eval"] for p in big]), 1)[0]
+            )
     return out
 
 
@@ -370,15 +454,30 @@ def _scaling_point(n: int, N: int, D: int, device, budget_s: float) -> dict:
         last["sol"] = dopri5(lambda tt, yy: -yy, y0, t, rtol=1e-6, atol=1e-8)
 
     step_s = _time_per_call(solve, device, budget_s) / last["sol"].nfe
-    return {"n": n, "N": N, "D": loop.state_size, "rhs_us": rhs_s * 1e6, "stepper_us": step_s * 1e6,
-            "us_per_eval": (rhs_s + step_s) * 1e6}
+    return {
+        "n": n,
+        "N": N,
+        "D": loop.state_size,
+        "rhs_us": rhs_s * 1e6,
+        "stepper_us": step_s * 1e6,
+        "us_per_eval": (rhs_s + step_s) * 1e6,
+    }
 
 
 # -------------------------------------------------------------------- driver
-def run_benchmark(*, quick: bool = False, device: str = "cpu", compile: bool | None = None, repeats: int | None = None,
-                  threads: int | None = 1, horizon: float | None = None, batches: Sequence[int] | None = None,
-                  batch_compile: bool | None = None, retain_freed_memory: bool = False,
-                  progress: Callable[[str], None] | None = None) -> dict:
+def run_benchmark(
+    *,
+    quick: bool = False,
+    device: str = "cpu",
+    compile: bool | None = None,
+    repeats: int | None = None,
+    threads: int | None = 1,
+    horizon: float | None = None,
+    batches: Sequence[int] | None = None,
+    batch_compile: bool | None = None,
+    retain_freed_memory: bool = False,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
     """Run (a)--(d) and return the results as one dict (see the module docstring).
 
     ``compile`` times the compiled solo path; ``batch_compile`` (default: as ``compile``) also
@@ -402,10 +501,16 @@ def run_benchmark(*, quick: bool = False, device: str = "cpu", compile: bool | N
     tuned = allocator.retain_freed_memory() if retain_freed_memory else False
     say = progress or (lambda s: None)
     result = {
-        "machine": {"platform": platform.platform(), "processor": _cpu_model(),
-                    "cpu_count": os.cpu_count(), "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
-                    "device": str(dev), "glibc_tunables": os.environ.get("GLIBC_TUNABLES"),
-                    "malloc_retains_freed_memory": tuned},
+        "machine": {
+            "platform": platform.platform(),
+            "processor": _cpu_model(),
+            "cpu_count": os.cpu_count(),
+            "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(),
+            "device": str(dev),
+            "glibc_tunables": os.environ.get("GLIBC_TUNABLES"),
+            "malloc_retains_freed_memory": tuned,
+        },
         "settings": {"quick": quick, "rtol": RTOL, "atol": ATOL, "dt_out": 0.01, "record": "minimal", **cfg},
     }
     say("solo run: SciPy, torchdiffeq, fast" + (", fast compiled" if cfg["compile"] else ""))
@@ -425,7 +530,9 @@ def run_benchmark(*, quick: bool = False, device: str = "cpu", compile: bool | N
     if cfg["compile"]:
         comp["solo_first_call_s"] = result["solo"]["variants"]["fast_compiled"]["first_call_s"]
     if batch_compile:
-        comp["batch_compile_or_load_s"] = {r["B"]: r["compile_or_load_s"] for r in result.get("batch_compiled", [])}
+        comp["batch_compile_or_load_s"] = {
+            r["B"]: r["compile_or_load_s"] for r in result.get("batch_compiled", [])
+        }
     if cfg["compile"] or batch_compile:
         comp["cache_dir"] = os.environ.get("TORCHINDUCTOR_CACHE_DIR", "default (torch's temp dir)")
     result["compile"] = comp
@@ -435,14 +542,18 @@ def run_benchmark(*, quick: bool = False, device: str = "cpu", compile: bool | N
 
 def _targets(r: dict) -> dict:
     solo = r["solo"]
-    out = {"solo_ratio<=1.0": solo["ratio"] <= 1.0 if solo["torch_path"] == "fast_compiled" else None,
-           "solo_ratio_no_compile<=2.5": solo["ratio_no_compile"] <= 2.5}
+    out = {
+        "solo_ratio<=1.0": solo["ratio"] <= 1.0 if solo["torch_path"] == "fast_compiled" else None,
+        "solo_ratio_no_compile<=2.5": solo["ratio_no_compile"] <= 2.5,
+    }
     out["solo_integrate_no_compile<=2.5"] = solo["variants"]["fast"]["integrate_ratio_to_scipy"] <= 2.5
     for key, tag in (("batch", ""), ("batch_compiled", "compiled_")):
         by_B = {row["B"]: row for row in r.get(key, [])}
         if 1024 in by_B:
             out[f"B1024_{tag}per_run<=scipy/30"] = by_B[1024]["per_run_s"] <= solo["scipy_s"] / 30
-            out[f"B1024_{tag}integrate_per_run<=scipy/30"] = by_B[1024]["integrate_s"] / 1024 <= solo["scipy_solve_s"] / 30
+            out[f"B1024_{tag}integrate_per_run<=scipy/30"] = (
+                by_B[1024]["integrate_s"] / 1024 <= solo["scipy_solve_s"] / 30
+            )
         if 4096 in by_B:
             out[f"B4096_{tag}us_per_plant_eval<=2"] = by_B[4096]["us_per_plant_eval"] <= 2.0
             out[f"B4096_{tag}integrate_us<=2"] = by_B[4096]["us_per_plant_eval_integrate"] <= 2.0
@@ -462,77 +573,139 @@ def _mb(b) -> str:
 def format_table(r: dict) -> str:
     """The results as a readable plain-text report."""
     m, s = r["machine"], r["settings"]
-    lines = [f"mann-torch bench  ({m['processor']}, {m['cpu_count']} CPUs, torch {m['torch']}, "
-             f"{m['torch_threads']} torch thread(s), device {m['device']})",
-             f"dopri5 rtol={s['rtol']:g} atol={s['atol']:g}, outputs every {s['dt_out']} s, "
-             f"median of {s['repeats']} repeat(s){', quick' if s['quick'] else ''}; malloc: "
-             + ("tuned (retain_freed_memory)" if m.get("malloc_retains_freed_memory")
-                else f"GLIBC_TUNABLES={m['glibc_tunables']}" if m.get("glibc_tunables") else "glibc defaults"), ""]
+    lines = [
+        f"mann-torch bench  ({m['processor']}, {m['cpu_count']} CPUs, torch {m['torch']}, "
+        f"{m['torch_threads']} torch thread(s), device {m['device']})",
+        f"dopri5 rtol={s['rtol']:g} atol={s['atol']:g}, outputs every {s['dt_out']} s, "
+        f"median of {s['repeats']} repeat(s){', quick' if s['quick'] else ''}; malloc: "
+        + (
+            "tuned (retain_freed_memory)"
+            if m.get("malloc_retains_freed_memory")
+            else f"GLIBC_TUNABLES={m['glibc_tunables']}"
+            if m.get("glibc_tunables")
+            else "glibc defaults"
+        ),
+        "",
+    ]
     so = r["solo"]
-    lines += [f"(a) one {so['horizon_s']:g} s scenario-1 MANN run, identical initial weights",
-              f"    {'path':<16}{'solve [s]':>10}{'rhs evals':>11}{'us/eval':>9}{'x SciPy':>9}{'max|de1|':>10}"
-              f"{'integrate [s]':>15}{'x SciPy':>9}",
-              f"    {'SciPy RK45':<16}{so['scipy_s']:>10.3f}{so['scipy_nfe']:>11d}{so['scipy_us_per_eval']:>9.1f}{1.0:>9.2f}{'':>10}"
-              f"{so['scipy_solve_s']:>15.3f}{1.0:>9.2f}"]
+    lines += [
+        f"(a) one {so['horizon_s']:g} s scenario-1 MANN run, identical initial weights",
+        f"    {'path':<16}{'solve [s]':>10}{'rhs evals':>11}{'us/eval':>9}{'x SciPy':>9}{'max|de1|':>10}"
+        f"{'integrate [s]':>15}{'x SciPy':>9}",
+        f"    {'SciPy RK45':<16}{so['scipy_s']:>10.3f}{so['scipy_nfe']:>11d}{so['scipy_us_per_eval']:>9.1f}{1.0:>9.2f}{'':>10}"
+        f"{so['scipy_solve_s']:>15.3f}{1.0:>9.2f}",
+    ]
     for name, v in so["variants"].items():
-        lines.append(f"    {name:<16}{v['solve_s']:>10.3f}{v['nfe']:>11d}{v['us_per_eval']:>9.1f}"
-                     f"{v['ratio_to_scipy']:>9.2f}{_sci(v['max_abs_e1_minus_scipy']):>10}"
-                     f"{v['integrate_s']:>15.3f}{v['integrate_ratio_to_scipy']:>9.2f}")
-    lines.append(f"    (solve: end to end, the signals at the 0.01 s outputs included (SciPy's: {so['scipy_outputs_s'] * 1e3:.1f} ms); "
-                 "integrate: without them, on both sides)")
-    lines += ["", "(b) batches, one solve each (fast solver, eager" + (", then compiled" if r.get("batch_compiled") else "")
-              + "; x SciPy loop: SciPy's solo time / per-run time (end to end; integrate: solve alone), one process)",
-              f"    {'B':>6}{'total [s]':>11}{'per run [ms]':>14}{'us/plant/eval':>15}{'x SciPy loop':>14}{'peak mem':>11}"
-              f"{'integrate: us':>15}{'x loop':>8}  path"]
+        lines.append(
+            f"    {name:<16}{v['solve_s']:>10.3f}{v['nfe']:>11d}{v['us_per_eval']:>9.1f}"
+            f"{v['ratio_to_scipy']:>9.2f}{_sci(v['max_abs_e1_minus_scipy']):>10}"
+            f"{v['integrate_s']:>15.3f}{v['integrate_ratio_to_scipy']:>9.2f}"
+        )
+    lines.append(
+        f"    (solve: end to end, the signals at the 0.01 s outputs included (SciPy's: {so['scipy_outputs_s'] * 1e3:.1f} ms); "
+        "integrate: without them, on both sides)"
+    )
+    lines += [
+        "",
+        "(b) batches, one solve each (fast solver, eager"
+        + (", then compiled" if r.get("batch_compiled") else "")
+        + "; x SciPy loop: SciPy's solo time / per-run time (end to end; integrate: solve alone), one process)",
+        f"    {'B':>6}{'total [s]':>11}{'per run [ms]':>14}{'us/plant/eval':>15}{'x SciPy loop':>14}{'peak mem':>11}"
+        f"{'integrate: us':>15}{'x loop':>8}  path",
+    ]
     for row in r["batch"] + r.get("batch_compiled", []):
         sp, spi = row["speedup_vs_scipy_loop"], row.get("speedup_vs_scipy_loop_integrate")
-        lines.append(f"    {row['B']:>6}{row['total_s']:>11.2f}{row['per_run_s'] * 1e3:>14.3f}{row['us_per_plant_eval']:>15.3f}"
-                     f"{(f'{sp:.1f}' if sp else '-'):>14}{_mb(row['peak_memory_bytes']):>11}"
-                     f"{row.get('us_per_plant_eval_integrate', float('nan')):>15.3f}{(f'{spi:.1f}' if spi else '-'):>8}"
-                     f"  {row.get('path', '')}")
+        lines.append(
+            f"    {row['B']:>6}{row['total_s']:>11.2f}{row['per_run_s'] * 1e3:>14.3f}{row['us_per_plant_eval']:>15.3f}"
+            f"{(f'{sp:.1f}' if sp else '-'):>14}{_mb(row['peak_memory_bytes']):>11}"
+            f"{row.get('us_per_plant_eval_integrate', float('nan')):>15.3f}{(f'{spi:.1f}' if spi else '-'):>8}"
+            f"  {row.get('path', '')}"
+        )
     sc = r["scaling"]
-    lines += ["", "(c) cost per evaluation against state size (fast solver, eager, one plant)",
-              f"    {'n':>3}{'N':>5}{'D':>10}{'rhs [us]':>11}{'stepper [us]':>14}{'us/eval':>10}"]
+    lines += [
+        "",
+        "(c) cost per evaluation against state size (fast solver, eager, one plant)",
+        f"    {'n':>3}{'N':>5}{'D':>10}{'rhs [us]':>11}{'stepper [us]':>14}{'us/eval':>10}",
+    ]
     for p in sc["points"]:
-        lines.append(f"    {p['n']:>3}{p['N']:>5}{p['D']:>10d}{p['rhs_us']:>11.1f}{p['stepper_us']:>14.1f}{p['us_per_eval']:>10.1f}")
+        lines.append(
+            f"    {p['n']:>3}{p['N']:>5}{p['D']:>10d}{p['rhs_us']:>11.1f}{p['stepper_us']:>14.1f}{p['us_per_eval']:>10.1f}"
+        )
     for p in sc["skipped"]:
         why = p["error"] if "error" in p else f"state above {s['max_state']:,}"
         lines.append(f"    {p['n']:>3}{p['N']:>5}{p['D']:>10d}  skipped ({why})")
     if "exponent" in sc:
-        lines.append(f"    fitted exponent of cost vs D: {sc['exponent']:.2f}"
-                     + (f" (D >= 5000: {sc['exponent_large_D']:.2f})" if "exponent_large_D" in sc else ""))
+        lines.append(
+            f"    fitted exponent of cost vs D: {sc['exponent']:.2f}"
+            + (f" (D >= 5000: {sc['exponent_large_D']:.2f})" if "exponent_large_D" in sc else "")
+        )
     c = r["compile"]
     lines += ["", "(d) compilation"]
     if c["enabled"]:
         v = so["variants"]["fast_compiled"]
-        lines.append(f"    solo: first call {v['first_call_s']:.1f} s (compile or cache load {v['compile_s']:.1f} s)")
+        lines.append(
+            f"    solo: first call {v['first_call_s']:.1f} s (compile or cache load {v['compile_s']:.1f} s)"
+        )
     if c.get("batch_compile_or_load_s"):
-        lines.append("    batches, compile or cache load (first whole run less the median): "
-                     + ", ".join(f"B={b}: {t:.1f} s" for b, t in c["batch_compile_or_load_s"].items()))
+        lines.append(
+            "    batches, compile or cache load (first whole run less the median): "
+            + ", ".join(f"B={b}: {t:.1f} s" for b, t in c["batch_compile_or_load_s"].items())
+        )
     if not c["enabled"] and not c.get("batch_compile_or_load_s"):
         lines.append("    not compiled (use --compile)")
-    lines += ["", "targets: " + ", ".join(f"{k}: {'-' if v is None else ('yes' if v else 'NO')}"
-                                          for k, v in r["targets"].items())]
+    lines += [
+        "",
+        "targets: "
+        + ", ".join(f"{k}: {'-' if v is None else ('yes' if v else 'NO')}" for k, v in r["targets"].items()),
+    ]
     return "\n".join(lines)
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="mann-torch bench", description="Benchmark torch against the SciPy implementation.")
-    p.add_argument("--quick", action="store_true", help="short horizon, small batches, no compilation (smoke test)")
+    p = argparse.ArgumentParser(
+        prog="mann-torch bench", description="Benchmark torch against the SciPy implementation."
+    )
+    p.add_argument(
+        "--quick", action="store_true", help="short horizon, small batches, no compilation (smoke test)"
+    )
     p.add_argument("--device", default="cpu", help="torch device for the torch runs (default: cpu)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
-    p.add_argument("--compile", dest="compile", action="store_true", default=None, help="also time the compiled fast path")
+    p.add_argument(
+        "--compile",
+        dest="compile",
+        action="store_true",
+        default=None,
+        help="also time the compiled fast path",
+    )
     p.add_argument("--no-compile", dest="compile", action="store_false", help="do not compile")
-    p.add_argument("--batch-compile", dest="batch_compile", action="store_true", default=None,
-                   help="also solve the batches of 32 plants and more compiled (default: where --compile)")
-    p.add_argument("--no-batch-compile", dest="batch_compile", action="store_false", help="batches eagerly only")
+    p.add_argument(
+        "--batch-compile",
+        dest="batch_compile",
+        action="store_true",
+        default=None,
+        help="also solve the batches of 32 plants and more compiled (default: where --compile)",
+    )
+    p.add_argument(
+        "--no-batch-compile", dest="batch_compile", action="store_false", help="batches eagerly only"
+    )
     p.add_argument("--repeats", type=int, default=None, help="repeats per measurement (median reported)")
-    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1; 0: leave torch's default)")
-    p.add_argument("--horizon", type=float, default=None, help="simulated seconds per run (default 30, quick 2)")
-    p.add_argument("--batches", type=lambda s: [int(v) for v in s.split(",")], default=None,
-                   help="comma-separated batch sizes, e.g. 1,16,256")
-    p.add_argument("--retain-freed-memory", action="store_true",
-                   help="tune glibc malloc first (mann_torch.allocator): no page faults for big temporaries")
+    p.add_argument(
+        "--threads", type=int, default=1, help="torch intra-op threads (default 1; 0: leave torch's default)"
+    )
+    p.add_argument(
+        "--horizon", type=float, default=None, help="simulated seconds per run (default 30, quick 2)"
+    )
+    p.add_argument(
+        "--batches",
+        type=lambda s: [int(v) for v in s.split(",")],
+        default=None,
+        help="comma-separated batch sizes, e.g. 1,16,256",
+    )
+    p.add_argument(
+        "--retain-freed-memory",
+        action="store_true",
+        help="tune glibc malloc first (mann_torch.allocator): no page faults for big temporaries",
+    )
     return p
 
 
@@ -545,10 +718,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         _parser().error("--horizon: expected a positive number of seconds")
     progress = lambda s: print(f"... {s}", file=sys.stderr, flush=True)  # noqa: E731
     try:
-        result = run_benchmark(quick=args.quick, device=args.device, compile=args.compile, repeats=args.repeats,
-                               threads=None if args.threads == 0 else args.threads, horizon=args.horizon,
-                               batches=args.batches, batch_compile=args.batch_compile,
-                               retain_freed_memory=args.retain_freed_memory, progress=progress)
+        result = run_benchmark(
+            quick=args.quick,
+            device=args.device,
+            compile=args.compile,
+            repeats=args.repeats,
+            threads=None if args.threads == 0 else args.threads,
+            horizon=args.horizon,
+            batches=args.batches,
+            batch_compile=args.batch_compile,
+            retain_freed_memory=args.retain_freed_memory,
+            progress=progress,
+        )
     except ValueError as exc:
         print(f"mann-torch bench: {exc}", file=sys.stderr, flush=True)
         return 2

@@ -11,9 +11,9 @@ import copy
 
 import torch
 
-from .changes import Change, ChangeSchedule
-from .closed_loop import ClosedLoop
-from .errors import ConfigError
+from ..changes import Change, ChangeSchedule
+from ..closed_loop import ClosedLoop
+from ..errors import ConfigError
 
 __all__ = ["stack_loops"]
 
@@ -22,8 +22,10 @@ def _stack_changes(schedules: list[ChangeSchedule], dtype: torch.dtype) -> Chang
     first = schedules[0].changes
     for s in schedules[1:]:
         if [(c.t, c.kind, c.components) for c in s.changes] != [(c.t, c.kind, c.components) for c in first]:
-            raise ConfigError("changes: loops with different change times, kinds or components cannot share a batch",
-                              key="changes")
+            raise ConfigError(
+                "changes: loops with different change times, kinds or components cannot share a batch",
+                key="changes",
+            )
     out = []
     for j, c in enumerate(first):
         values = [torch.as_tensor(s.changes[j].value, dtype=dtype) for s in schedules]

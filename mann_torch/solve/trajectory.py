@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .errors import ConfigError
+from ..errors import ConfigError
 
 __all__ = ["Trajectory", "RECORD_LEVELS"]
 
@@ -89,7 +89,7 @@ class Trajectory:
         """Reference ``y_d``, ``(T, *batch)``."""
         return self.x_d[..., 0]
 
-    def select(self, *index) -> "Trajectory":
+    def select(self, *index) -> Trajectory:
         """The trajectory of one batch element (or a sub-batch): ``traj.select(3)``, ``traj.select(0, slice(None))``."""
         idx = (slice(None),) + tuple(index)
         kw: dict[str, Any] = {}
@@ -116,8 +116,10 @@ class Trajectory:
         return out
 
     def __repr__(self) -> str:
-        return (f"Trajectory(T={len(self.t)}, batch={tuple(self.batch_shape)}, n={self.x.shape[-1]}, "
-                f"t=[{float(self.t[0]):g}, {float(self.t[-1]):g}], nfe={self.nfe}, complete={self.complete})")
+        return (
+            f"Trajectory(T={len(self.t)}, batch={tuple(self.batch_shape)}, n={self.x.shape[-1]}, "
+            f"t=[{float(self.t[0]):g}, {float(self.t[-1]):g}], nfe={self.nfe}, complete={self.complete})"
+        )
 
 
 def to_numpy(x: Tensor) -> np.ndarray:
@@ -132,8 +134,11 @@ def check_unbatched(traj, arg: str, key: str | None = None) -> Trajectory:
     if not isinstance(traj, Trajectory):
         raise ConfigError(f"{arg}: expected a mann_torch.Trajectory, got {type(traj).__name__}", key=key)
     if tuple(traj.batch_shape) != ():
-        raise ConfigError(f"{arg}: expected an unbatched trajectory (batch shape ()), got batch shape "
-                          f"{tuple(traj.batch_shape)}; pass traj.select(b) for one element", key=key)
+        raise ConfigError(
+            f"{arg}: expected an unbatched trajectory (batch shape ()), got batch shape "
+            f"{tuple(traj.batch_shape)}; pass traj.select(b) for one element",
+            key=key,
+        )
     if len(traj.t) == 0:
         raise ConfigError(f"{arg}: the trajectory has no time points", key=key)
     return traj

@@ -13,6 +13,7 @@ from .errors import ConfigError, MannError, ShapeError, SimulationError
 from .layer import KnownFunction, MemoryAugmentedLayer
 from .plants import PaperPlant, StrictFeedbackPlant, paper_plant
 from .references import Constant, Reference, Sinusoid, SmoothStep
+from .solve.options import Chunking
 from .solve.simulate import simulate
 from .solve.trajectory import Trajectory
 
@@ -25,6 +26,7 @@ __all__ = [
     "BacksteppingMANN",
     "Change",
     "ChangeSchedule",
+    "Chunking",
     "ClosedLoop",
     "ConfigError",
     "Constant",

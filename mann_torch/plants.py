@@ -104,7 +104,7 @@ class StrictFeedbackPlant(nn.Module):
 
     def functions(self) -> PlantFunctions:
         """``g_bar``, ``xdot`` and a closed-form theta-integral as plain callables, for the fast
-        right-hand side (:class:`~mann_torch.stacked.StackedField`), which asks once per interval.
+        right-hand side (:class:`~mann_torch.solve.stacked.StackedField`), which asks once per interval.
 
         Here: the bound methods, and ``theta_integral=None`` (the controller's
         :meth:`~mann_torch.BacksteppingMANN.theta_integral` then decides: this plant's

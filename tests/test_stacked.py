@@ -1,16 +1,30 @@
-"""StackedField (mann_torch.solve.stacked) against the reference right-hand side, IntervalField."""
+"""StackedField (mann_torch.solve.stacked): the one fast formulation, against the reference IntervalField.
+
+Every comparison runs both column strategies (gathered, few columns; row views, many columns),
+the traceable forms that torch.compile traces (run eagerly here), ``out=`` and the batch-last
+entry point.
+"""
 
 import pytest
 import torch
 from helpers import third_order_plant
+from torch.utils._python_dispatch import TorchDispatchMode
 
 import mann_torch as mt
 from mann_torch import ConfigError
 from mann_torch import network as net
 from mann_torch.closed_loop import IntervalField
-from mann_torch.solve.stacked import StackedField, stackable
+from mann_torch.solve.dopri5 import dopri5, output_buffer, uses_batch_last
+from mann_torch.solve.stacked import StackedField, block_rows, row_sums, stackable
 
 ROUNDING = 1e-12  # relative: the same equations summed in another order
+ALWAYS, NEVER = 10**9, 0  # gather_below: every column count gathered, none
+STRATEGIES = [
+    dict(gather_below=ALWAYS),
+    dict(gather_below=NEVER),
+    dict(gather_below=NEVER, traceable=True),
+    dict(gather_below=NEVER, block_rows=3),
+]
 
 
 def _loop(n=2, batch=(), plant=None, reference=None, changes=None, **ctrl):
@@ -32,23 +46,29 @@ def _random_state(loop, seed=0, x_scale=0.2):
     return y
 
 
+def _rel(a, b):
+    return float((a - b).abs().max() / b.abs().max().clamp_min(1.0))
+
+
 def _compare(loop, t=0.7, seed=0, x_scale=0.2):
-    """Both fields at a random state of the loop's batch shape (:func:`_random_state`)."""
+    """Every strategy and entry point at a random state of the loop's batch shape; returns the reference."""
     y = _random_state(loop, seed, x_scale)
     iv = loop.changes.intervals(0.0, 1.0, loop.n)[0]
     tt = torch.tensor(t, dtype=y.dtype)
     ref = IntervalField(loop, iv.scale, iv.offset)(tt, y)
-    field = StackedField(loop, iv.scale, iv.offset, y.shape[:-1])
-    got = field(tt, y)
-    assert got.shape == ref.shape == y.shape
-    scale = ref.abs().max().clamp_min(1.0)
-    err = float((got - ref).abs().max() / scale)
-    assert err < ROUNDING, f"stacked vs reference: relative difference {err:.2e}"
-    # the batch-last layout: (D, B) columns are the batch elements
-    got_T = field.batch_last(tt, y.reshape(-1, loop.state_size).t().contiguous())
-    err_T = float((got_T.t().reshape(y.shape) - ref).abs().max() / scale)
-    assert err_T < ROUNDING, f"stacked (batch last) vs reference: relative difference {err_T:.2e}"
-    return ref, got
+    for kw in STRATEGIES:
+        field = StackedField(loop, iv.scale, iv.offset, y.shape[:-1], **kw)
+        got = field(tt, y)
+        assert got.shape == ref.shape == y.shape
+        assert _rel(got, ref) < ROUNDING, kw
+        into = torch.full_like(y, float("nan"))
+        assert field(tt, y, out=into) is into and _rel(into, ref) < ROUNDING, kw
+        y_T = y.reshape(-1, loop.state_size).t().contiguous()  # the batch-last layout: (D, B) columns
+        got_T = field.batch_last(tt, y_T)
+        assert _rel(got_T.t().reshape(y.shape), ref) < ROUNDING, kw
+        into_T = torch.full_like(y_T, float("nan"))
+        assert field.batch_last(tt, y_T, out=into_T) is into_T and torch.equal(into_T, got_T), kw
+    return ref
 
 
 @pytest.mark.parametrize("memory", ["dynamic", "static", "off"])
@@ -81,48 +101,43 @@ def test_stacked_matches_the_reference_general_plant_sinusoid_and_constants():
 
 def test_stacked_matches_per_step_constants():
     """Constants that differ between steps (set on one layer) are honoured."""
-    base, _ = _compare(_loop(batch=(2,), kappa=0.2, k_z=1.0))
+    base = _compare(_loop(batch=(2,), kappa=0.2, k_z=1.0))
     loop = _loop(batch=(2,), kappa=0.2, k_z=1.0)
-    loop.controller.steps[1].C_w = torch.tensor(3.0, dtype=torch.float64)
-    loop.controller.steps[0].c_w = torch.tensor([0.1, 0.9], dtype=torch.float64)
-    ref, _ = _compare(loop)
+    loop.controller.steps[1].C_w = torch.tensor(3.0)
+    loop.controller.steps[0].c_w = torch.tensor([0.1, 0.9])
+    ref = _compare(loop)
     assert (ref - base).abs().max() > 1e-3  # the per-step values change the derivative
 
 
 def test_stacked_C_v_apart_from_C_w_and_per_plant_gains():
     """C_v e is shared with C_w e only when both are the same number: scalar C_v != C_w, a
-    per-plant C_v with a scalar C_w, and a per-plant K (the solver's and the recorder's paths)."""
-    same, _ = _compare(_loop(batch=(2,), C_w=10.0, C_v=10.0))
-    apart, _ = _compare(_loop(batch=(2,), C_w=10.0, C_v=7.0))
+    per-plant C_v with a scalar C_w, and a per-plant K."""
+    same = _compare(_loop(batch=(2,), C_w=10.0, C_v=10.0))
+    apart = _compare(_loop(batch=(2,), C_w=10.0, C_v=7.0))
     assert (apart - same).abs().max() > 1e-6  # the V law's rows follow C_v
-    _compare(_loop(batch=(2,), C_w=10.0, C_v=torch.tensor([7.0, 12.0], dtype=torch.float64)))
-    loop = _loop(batch=(3,), K=torch.tensor([5.0, 20.0, 40.0], dtype=torch.float64))
-    _compare(loop)
-    y = loop.initial_state(torch.zeros(2))
-    Y = y + 0.2 * torch.randn(
-        (4,) + tuple(y.shape), generator=torch.Generator().manual_seed(4), dtype=y.dtype
-    )
-    _compare_recorders(loop, Y, "default")
+    _compare(_loop(batch=(2,), C_w=10.0, C_v=torch.tensor([7.0, 12.0])))
+    _compare(_loop(batch=(3,), K=torch.tensor([5.0, 20.0, 40.0])))
 
 
 def test_stacked_zero_terms_are_dropped_not_wrong():
     """kappa = 0 and k_z = 0 drop their terms; a non-zero value keeps them and changes the result."""
     zero, nonzero = _loop(), _loop(kappa=0.5, k_z=2.0)
-    ref0, _ = _compare(zero)
-    ref1, _ = _compare(nonzero)
+    ref0, ref1 = _compare(zero), _compare(nonzero)
     assert (ref1 - ref0).abs().max() > 1e-3
     ones, no_change = torch.ones(2), torch.zeros(2)
     f0, f1 = StackedField(zero, ones, no_change), StackedField(nonzero, ones, no_change)
-    assert f0._kappa_WV is None and f0.k_z is None and f0._steps_T[0].kappa_W is None
-    assert f1._kappa_WV is not None and f1.k_z is not None and f1._steps_T[0].kappa_W is not None
+    assert f0.kappa_C_w is None and f0.kappa_C_v is None and f0.k_z is None
+    assert f1.kappa_C_w is not None and f1.kappa_C_v is not None and f1.k_z is not None
 
 
-def test_stacked_uses_the_checked_sigma_prime(monkeypatch):
-    loop = _loop()
+@pytest.mark.parametrize("kw", STRATEGIES[:3], ids=["gathered", "rows", "traceable"])
+def test_stacked_uses_the_checked_sigma_prime(kw, monkeypatch):
+    """A wrong sigma' in network.py changes the stacked field (every strategy), as it does the reference."""
+    loop = _loop(batch=(3,))
     iv = loop.changes.intervals(0.0, 1.0, 2)[0]
     y = loop.initial_state(torch.zeros(2)) + 0.01
     t = torch.tensor(0.0)
-    field = StackedField(loop, iv.scale, iv.offset)
+    field = StackedField(loop, iv.scale, iv.offset, (3,), **kw)
     ref = field(t, y)
     monkeypatch.setattr(net, "sigma_prime_diag", lambda q: q + q**2)
     assert (field(t, y) - ref).abs().max() > 1e-6
@@ -152,53 +167,28 @@ def test_simulate_rhs_choice_and_torchdiffeq_with_the_stacked_field():
     assert info.value.key == "rhs"
 
 
-@pytest.mark.parametrize("memory", ["dynamic", "static", "off"])
-@pytest.mark.parametrize("record", ["minimal", "default", "full"])
-def test_batch_last_recorder_matches_the_reference_recorder(memory, record):
-    """simulate's signals at output times: the batch-last recorder against ClosedLoop.evaluate."""
-    loop = _loop(
-        batch=(5,),
-        memory=memory,
-        c_w=torch.linspace(0.2, 1.0, 5, dtype=torch.float64),
-        reference=mt.Sinusoid(0.1, 2.0),
-    )
-    y = loop.initial_state(torch.zeros(2))
-    Y = y + 0.2 * torch.randn(
-        (4,) + tuple(y.shape), generator=torch.Generator().manual_seed(3), dtype=y.dtype
-    )
-    _compare_recorders(loop, Y, record)
-
-
-@pytest.mark.parametrize("n, n_s", [(2, 1), (3, 2)])
-def test_batch_last_recorder_on_the_solvers_chunk_rows(n, n_s):
-    """The recorder on a batch-last chunk buffer (a permuted, non-contiguous (D, T, B) view): 40
-    plants, n = 3 (gathered weight rows) and n_s = 2, with kappa and k_z."""
-    from mann_torch.solve.dopri5 import output_buffer
-
-    loop = _loop(n=n, N=4, n_s=n_s, batch=(40,), kappa=0.3, k_z=0.5)
-    y = loop.initial_state(torch.zeros(n))
-    rows = y + 0.05 * torch.randn(
-        (4,) + tuple(y.shape), generator=torch.Generator().manual_seed(5), dtype=y.dtype
-    )
-    Y = output_buffer(4, y, True)  # the solver's layout: memory (T, D, B)
-    Y.copy_(rows)
-    assert not Y.is_contiguous() and Y.movedim(-1, 1).is_contiguous()
-    _compare_recorders(loop, Y, "default")
-
-
-def _recorded(loop, Y, record, fields):
-    """The signals at 4 output times of the states ``Y`` ``(4, *batch, D)``: ``fields`` ``None``,
-    ClosedLoop.evaluate; ``{}``, record_signals in the batch-last layout."""
-    from mann_torch.solve.simulate import _record_chunk
-
-    t = torch.tensor([0.0, 0.3, 0.6, 0.9], dtype=Y.dtype)
+# -- the recorder's signals ------------------------------------------------------------------
+def _signals_reference(loop, t, Y, per_step=True):
+    """The controller's signals at times ``t`` of states ``Y`` ``(T, *batch, D)`` from ClosedLoop.evaluate."""
     iv = loop.changes.intervals(0.0, 1.0, loop.n)[0]
-    return _record_chunk(loop, t, Y, iv.scale, iv.offset, record, fields)
-
-
-def _compare_recorders(loop, Y, record):
-    """The batch-last recorder against ClosedLoop.evaluate on the states ``Y`` ``(4, *batch, D)``."""
-    _assert_same_signals(_recorded(loop, Y, record, {}), _recorded(loop, Y, record, None))
+    c = loop.evaluate(
+        t.view((-1,) + (1,) * (Y.dim() - 2)), Y, iv.scale, iv.offset, with_derivatives=False
+    ).control
+    out = {"x_d": c.x_d, "e": c.e, "u": c.u, "K": c.K, "h_hat": c.h_hat}
+    for name in ("q", "M_r", "z"):
+        out[name] = [None if ev is None or not per_step else getattr(ev, name) for ev in c.steps]
+    lay = loop.layout
+    norms = [
+        (
+            lay.W_hat(Y, k).norm(dim=-1),
+            lay.V_hat(Y, k).flatten(-2).norm(dim=-1),
+            torch.zeros_like(c.u) if lay.mu_of(Y, k) is None else lay.mu_of(Y, k).flatten(-2).norm(dim=-1),
+        )
+        for k in range(1, loop.n + 1)
+    ]
+    for i, name in enumerate(("W_hat_norm", "V_hat_norm", "mu_norm")):
+        out[name] = torch.stack([v[i] for v in norms], -1)
+    return out
 
 
 def _assert_same_signals(got, ref):
@@ -210,33 +200,68 @@ def _assert_same_signals(got, ref):
             for a, w in zip(have, want):
                 assert (a is None) == (w is None), name
                 if w is not None:
-                    assert a.shape == w.shape and (a - w).abs().max() < 1e-12 * max(
-                        1.0, float(w.abs().max())
-                    ), name
+                    assert a.shape == w.shape and _rel(a, w) < ROUNDING, name
         else:
             assert have.shape == want.shape, name
-            assert (have - want).abs().max() < 1e-12 * max(1.0, float(want.abs().max())), name
+            assert _rel(have, want) < ROUNDING, name
 
 
-def test_simulate_big_batch_in_the_batch_last_layout_matches_torchdiffeq(monkeypatch):
+def _compare_signals(loop, Y, traceable=False):
+    t = torch.tensor([0.0, 0.3, 0.6, 0.9], dtype=Y.dtype)
+    iv = loop.changes.intervals(0.0, 1.0, loop.n)[0]
+    field = StackedField(loop, iv.scale, iv.offset, Y.shape[1:-1], traceable=traceable)
+    for per_step in (True, False):
+        _assert_same_signals(field.signals(t, Y, per_step), _signals_reference(loop, t, Y, per_step))
+
+
+@pytest.mark.parametrize("memory", ["dynamic", "static", "off"])
+@pytest.mark.parametrize("traceable", [False, True])
+def test_signals_match_the_reference_recorder(memory, traceable):
+    """The recorder's signals at output times: the stacked field against ClosedLoop.evaluate, with
+    per-plant constants and a time-varying reference."""
+    loop = _loop(
+        batch=(5,),
+        memory=memory,
+        c_w=torch.linspace(0.2, 1.0, 5),
+        reference=mt.Sinusoid(0.1, 2.0),
+        K=torch.linspace(5.0, 20.0, 5),
+    )
+    y = loop.initial_state(torch.zeros(2))
+    Y = y + 0.2 * torch.randn((4, *y.shape), generator=torch.Generator().manual_seed(3), dtype=y.dtype)
+    _compare_signals(loop, Y, traceable)
+
+
+@pytest.mark.parametrize("n, n_s", [(2, 1), (3, 2)])
+def test_signals_on_the_solvers_chunk_rows(n, n_s):
+    """The recorder on a batch-last chunk buffer (a permuted, non-contiguous (D, T, B) view): 40
+    plants, n = 3 (gathered weight rows) and n_s = 2, with kappa and k_z; and a 2-D batch shape."""
+    loop = _loop(n=n, N=4, n_s=n_s, batch=(40,), kappa=0.3, k_z=0.5)
+    y = loop.initial_state(torch.zeros(n))
+    rows = y + 0.05 * torch.randn((4, *y.shape), generator=torch.Generator().manual_seed(5), dtype=y.dtype)
+    Y = output_buffer(4, y, True)  # the solver's layout: memory (T, D, B)
+    Y.copy_(rows)
+    assert not Y.is_contiguous() and Y.movedim(-1, 1).is_contiguous()
+    _compare_signals(loop, Y)
+    grid = _loop(n=n, N=4, n_s=n_s, batch=(2, 3))
+    y = grid.initial_state(torch.zeros(n))
+    _compare_signals(grid, y + 0.05 * torch.randn((4, *y.shape), generator=torch.Generator().manual_seed(6)))
+
+
+# -- the layout of big batches -----------------------------------------------------------------
+def test_simulate_big_batch_in_the_batch_last_layout_matches_torchdiffeq():
     """40 plants (above the batch-last threshold), constants per plant, through a change."""
-    import importlib
-
-    sim = importlib.import_module("mann_torch.solve.simulate")
-    chosen = []
-    real = sim.uses_batch_last
-    monkeypatch.setattr(sim, "uses_batch_last", lambda f, shape: chosen.append(real(f, shape)) or chosen[-1])
     B = 40
     loop = _loop(
         batch=(B,),
-        c_w=torch.linspace(0.0, 1.5, B, dtype=torch.float64),
+        c_w=torch.linspace(0.0, 1.5, B),
         changes=mt.ChangeSchedule([mt.Change(1.0, "scale", 20.0), mt.Change(1.0, "shift", 0.05)]),
     )
     kw = dict(record="default", dt_out=0.05)
     ref = mt.simulate(loop, torch.zeros(2), (0.0, 2.5), **kw)
     fast = mt.simulate(loop, torch.zeros(2), (0.0, 2.5), solver="fast", **kw)
-    assert fast.solver["rhs"] == "stacked" and fast.batch_shape == (B,)
-    assert chosen and all(chosen)  # simulate solved (and recorded) in the batch-last layout
+    assert (
+        fast.solver["rhs"] == "stacked" and fast.solver["layout"] == "batch-last" and fast.batch_shape == (B,)
+    )
     for name in ("x", "e", "u", "K", "h_hat", "W_hat_norm", "V_hat_norm", "mu_norm", "final_state"):
         a, b = getattr(fast, name), getattr(ref, name)
         assert (a - b).abs().max() < 1e-7 * max(1.0, float(b.abs().max())), name
@@ -247,17 +272,14 @@ def test_simulate_big_batch_in_the_batch_last_layout_matches_torchdiffeq(monkeyp
 
 def test_dopri5_batch_last_output_buffer():
     """dopri5 on a batch-last field: the result has the usual shape; a batch-first out is refused by name."""
-    from mann_torch.solve.dopri5 import dopri5, output_buffer, uses_batch_last
-
     B = 40
     loop = _loop(batch=(B,))
     iv = loop.changes.intervals(0.0, 1.0, 2)[0]
     field = StackedField(loop, iv.scale, iv.offset, (B,))
     y0 = loop.initial_state(torch.zeros(2))
     t = torch.linspace(0.0, 0.2, 5, dtype=y0.dtype)
-    assert uses_batch_last(field, y0.shape) and not uses_batch_last(
-        IntervalField(loop, iv.scale, iv.offset), y0.shape
-    )
+    assert uses_batch_last(field, y0.shape)
+    assert not uses_batch_last(IntervalField(loop, iv.scale, iv.offset), y0.shape)
     sol = dopri5(field, y0, t, rtol=1e-8, atol=1e-10, out=output_buffer(len(t), y0, True))
     ref = dopri5(IntervalField(loop, iv.scale, iv.offset), y0, t, rtol=1e-8, atol=1e-10)
     assert sol.y.shape == ref.y.shape == (5, B, loop.state_size)
@@ -266,134 +288,62 @@ def test_dopri5_batch_last_output_buffer():
         dopri5(field, y0, t, out=torch.empty(5, B, loop.state_size, dtype=y0.dtype))
 
 
-@pytest.mark.parametrize("memory, n_s", [("dynamic", 1), ("dynamic", 2), ("static", 1)])
-def test_batch_last_sums_in_blocks_match_the_reference(memory, n_s, monkeypatch):
-    """400 plants (N B = 2400 entries per row of V): V^T x_e of both steps is accumulated in
-    blocks of rows (spied), under each memory read and with 1 and 2 threads."""
-    from mann_torch.solve import stacked
-
-    seen, real = [], stacked._block_rows
-    monkeypatch.setattr(stacked, "_block_rows", lambda *a: seen.append(real(*a)) or seen[-1])
-    loop = _loop(batch=(400,), memory=memory, n_s=n_s, c_w=torch.linspace(0.2, 1.0, 400, dtype=torch.float64))
-    for threads, blocks in ((1, [4, 8]), (2, [4, 14])):  # restored by conftest
-        torch.set_num_threads(threads)
-        seen.clear()
-        _compare(loop)
-        # step 1: V_1 has 4 rows (one block); step 2: 37 rows, in blocks of 8 (the 400 KB accumulator cap),
-        # or with 2 threads of 14 (32768 entries per kernel, so that each one is split across the threads)
-        assert seen == blocks
-
-
-def test_row_sums_agree_with_the_plain_sums_for_any_block(monkeypatch):
-    from mann_torch.solve import stacked
-    from mann_torch.solve.stacked import _block_rows, _row_sums
-
-    gen = torch.Generator().manual_seed(0)
-    a = torch.randn(7, 1, 50, generator=gen, dtype=torch.float64)
-    b = torch.randn(7, 4, 50, generator=gen, dtype=torch.float64)
-    x = a[:, 0]
-    want = [(a * b).sum(0), (x * x).sum(0), (b * b).sum(0)]
-    from torch.utils._python_dispatch import TorchDispatchMode
-
-    class CountAccumulations(TorchDispatchMode):
-        calls = 0
-
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            if func is torch.ops.aten.addcmul_.default:
-                CountAccumulations.calls += 1
-            return func(*args, **(kwargs or {}))
-
-    for g, blocks_after_first in (
-        (1, 6),
-        (2, 3),
-        (3, 2),
-        (7, 0),
-    ):  # rows, blocks with a remainder, one product
-        monkeypatch.setattr(stacked, "_block_rows", lambda *args, g=g: g)
-        CountAccumulations.calls = 0
-        with CountAccumulations():
-            got = _row_sums((a, b), (x, x), (b, b))
-        assert CountAccumulations.calls == 3 * blocks_after_first, g  # the block size is the one used
-        assert [v.shape for v in got] == [(4, 50), (50,), (4, 50)]
-        assert all((u - v).abs().max() < 1e-13 for u, v in zip(got, want)), g
-    # the recorder's row-by-row form, x_e given as rows of its pieces (views of different tensors)
-    pieces = [x[:2], x[2:3], x[3:]]
-    acc, xx = torch.empty(4, 50, dtype=x.dtype), torch.empty(50, dtype=x.dtype)
-    sq = stacked._input_sums([r for p in pieces for r in p.unbind(0)], b.unbind(0), out=(acc, xx))
-    assert all((u - v).abs().max() < 1e-13 for u, v in zip((acc, xx, sq), want))
-    # the block rules: the accumulator cap, the grain with threads, never more than R
-    torch.set_num_threads(1)  # restored by conftest
-    assert _block_rows(2400, 8, 37) == 8 and _block_rows(98304, 8, 37) == 1 and _block_rows(2400, 8, 4) == 4
-    torch.set_num_threads(2)
-    assert _block_rows(6144, 8, 37) == 8 and _block_rows(24576, 8, 37) == 4 and _block_rows(2400, 8, 37) == 14
-
-
-def test_batch_last_steps_rows_as_views_or_gathered():
-    """n = 2: the steps' W_hat rows are one strided view of the state (no copy); n = 3: unevenly
-    spaced, gathered -- both layouts are the ones the reference comparisons above exercise."""
-    for n, viewed in ((1, True), (2, True), (3, False)):
+def test_weight_rows_as_views_or_gathered():
+    """n <= 2: the steps' W_hat rows are one strided view of the state (no copy); n = 3: unevenly
+    spaced, gathered; traceable: always gathered -- whichever way, each step's rows."""
+    for n, traceable, viewed in ((1, False, True), (2, False, True), (3, False, False), (2, True, False)):
         loop = _loop(n=n, batch=(5,))
-        field = StackedField(loop, torch.ones(n), torch.zeros(n), (5,))
+        field = StackedField(loop, torch.ones(n), torch.zeros(n), (5,), traceable=traceable)
         y_T = loop.initial_state(torch.zeros(n)).reshape(-1, loop.state_size).t().contiguous()
-        W, Wb = field._W_rows(y_T, (5,))
+        W, Wb = field._W_rows(y_T)
         assert W.shape == (n, 6, 5) and Wb.shape == (n, 5)
         assert (W.untyped_storage().data_ptr() == y_T.untyped_storage().data_ptr()) == viewed, n
-        for k in range(n):  # step k's rows, whichever way
-            w0, w1 = field._steps_T[k].W
-            assert torch.equal(W[k], y_T[w0 : w1 - 1]) and torch.equal(Wb[k], y_T[w1 - 1])
+        for k, st in enumerate(loop.layout.steps):
+            assert torch.equal(W[k], y_T[st.W_hat.start : st.W_hat.stop - 1])
+            assert torch.equal(Wb[k], y_T[st.W_hat.stop - 1])
 
 
-@pytest.mark.parametrize(
-    "n, N, n_s, memory, extra",
-    [
-        (2, 6, 1, "dynamic", {}),
-        (3, 4, 2, "dynamic", dict(kappa=0.3, k_z=0.5)),
-        (1, 4, 1, "static", {}),
-        (2, 5, 1, "off", dict(kappa=0.2, C_v=3.0)),
-        (
-            2,
-            6,
-            1,
-            "dynamic",
-            dict(
-                K=torch.linspace(5.0, 20.0, 40, dtype=torch.float64),
-                c_w=torch.linspace(0.2, 1.0, 40, dtype=torch.float64),
-                reference=mt.Sinusoid(0.1, 2.0),
-            ),
-        ),
-    ],
-)
-def test_compiled_forms_match_the_reference(n, N, n_s, memory, extra, monkeypatch):
-    """What ``torch.compile`` traces (``is_compiling()`` true: gathered weight rows, the result as
-    one concatenation in state order, the recorder's plain sums), run eagerly here, against the
-    reference field and recorder evaluated before the patch; 40 plants, per-plant constants and a
-    time-varying reference in the last case, batch-last chunk rows for the recorder."""
-    from mann_torch.solve import stacked
-    from mann_torch.solve.dopri5 import output_buffer
+# -- the blocked row sums -----------------------------------------------------------------------
+class _CountAccumulations(TorchDispatchMode):
+    calls = 0
 
-    loop = _loop(n=n, N=N, n_s=n_s, memory=memory, batch=(40,), **extra)
-    y = _random_state(loop)
-    iv = loop.changes.intervals(0.0, 1.0, n)[0]
-    tt = torch.tensor(0.7, dtype=y.dtype)
-    ref = IntervalField(loop, iv.scale, iv.offset)(tt, y)  # the reference, eager
-    Y = output_buffer(4, y, True)
-    Y.copy_(
-        y
-        + 0.05 * torch.randn((4,) + tuple(y.shape), generator=torch.Generator().manual_seed(5), dtype=y.dtype)
-    )
-    ref_rec = _recorded(loop, Y, "default", None)
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func is torch.ops.aten.addcmul_.default:
+            _CountAccumulations.calls += 1
+        return func(*args, **(kwargs or {}))
 
-    calls = []
-    real_cat = StackedField._laws_cat
-    monkeypatch.setattr(StackedField, "_laws_cat", lambda self, *a: calls.append(1) or real_cat(self, *a))
-    monkeypatch.setattr(stacked, "_input_sums", None)  # the eager recorder's row-by-row sums must not run
-    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
-    field = StackedField(loop, iv.scale, iv.offset, (40,))
-    y_T = y.t().contiguous()
-    scale = ref.abs().max().clamp_min(1.0)
-    got = field.batch_last(tt, y_T)
-    assert float((got.t() - ref).abs().max() / scale) < ROUNDING
-    into = torch.full_like(y_T, float("nan"))
-    assert field.batch_last(tt, y_T, out=into) is into and torch.equal(into, got)  # out is honoured
-    assert len(calls) == 2, "the concatenated result was not taken"
-    _assert_same_signals(_recorded(loop, Y, "default", {}), ref_rec)
+
+def test_row_sums_agree_with_the_plain_sums_for_any_block():
+    gen = torch.Generator().manual_seed(0)
+    a = torch.randn(7, 1, 50, generator=gen)
+    b = torch.randn(7, 4, 50, generator=gen)
+    x = a[:, 0]
+    want = [(a * b).sum(0), (x * x).sum(0), (b * b).sum(0)]
+    for g, blocks_after_first in ((1, 6), (2, 3), (3, 2), (7, 0), (9, 0)):  # rows, a remainder, one product
+        _CountAccumulations.calls = 0
+        with _CountAccumulations():
+            got = row_sums((a, b), (x, x), (b, b), block=g)
+        assert _CountAccumulations.calls == 3 * blocks_after_first, g  # the block size is the one used
+        assert [v.shape for v in got] == [(4, 50), (50,), (4, 50)]
+        assert all((u - v).abs().max() < 1e-13 for u, v in zip(got, want)), g
+
+
+def test_block_rules():
+    """All rows where the product fits the accumulator; else the cap, and with threads the grain."""
+    torch.set_num_threads(1)  # restored by conftest
+    assert block_rows(37, 6, 8) == 37  # a small batch: one product
+    assert block_rows(37, 2400, 8) == 8 and block_rows(37, 98304, 8) == 1 and block_rows(4, 24000, 8) == 2
+    torch.set_num_threads(2)
+    assert block_rows(37, 6144, 8) == 8 and block_rows(37, 24576, 8) == 4 and block_rows(37, 2400, 8) == 14
+    assert block_rows(37, 4800, 8) == 8 and block_rows(37, 12000, 8) == 8
+
+
+def test_big_batch_sums_in_blocks_match_the_reference():
+    """400 plants (N B = 2400 entries per row of V): the sums run in blocks of rows, with 1 and 2 threads."""
+    loop = _loop(batch=(400,), c_w=torch.linspace(0.2, 1.0, 400))
+    for threads in (1, 2):  # restored by conftest
+        torch.set_num_threads(threads)
+        _CountAccumulations.calls = 0
+        with _CountAccumulations():
+            _compare(loop)
+        assert _CountAccumulations.calls > 0  # the rows strategy accumulated blocks

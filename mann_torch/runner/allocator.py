@@ -1,12 +1,11 @@
 r"""Opt-in tuning of glibc's ``malloc`` for big batched solves (an application's choice, not the library's).
 
 PyTorch's CPU tensors come straight from ``malloc``. glibc serves a block above its mmap
-threshold (at most 32 MiB) with a fresh ``mmap``, and gives the top of the heap back to the
-system when more than the trim threshold is free -- so in a batched solve, where every step
-allocates and frees state-sized temporaries (the ``(7, B, D)`` stage stack alone is 63 MiB at
-B = 4096), every step page-faults its memory in anew. Measured on the 2-core benchmark
-machine: the compiled fast path at B = 4096 costs about 4.2 us per plant per evaluation with
-glibc's defaults and about 2.8 us with :func:`retain_freed_memory` (B = 16384: 6.3 -> 3.9).
+threshold with a fresh ``mmap``, and gives the top of the heap back to the system when more
+than the trim threshold is free -- so in a batched solve, where every step allocates and frees
+state-sized temporaries (the ``(7, B, D)`` stage stack among them), every step page-faults its
+memory in anew. :func:`retain_freed_memory` keeps that memory for reuse; the effect on big
+batches is measured in docs/performance.md.
 
 The same effect without code: start the process with
 ``GLIBC_TUNABLES=glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=4294967295``.

@@ -47,7 +47,7 @@ from ..controller import BacksteppingMANN, input_sizes
 from ..oracle import scipy_loop
 from ..plants import paper_plant
 from ..references import Constant
-from ..solve.dopri5 import _BATCH_LAST_MIN, dopri5
+from ..solve.dopri5 import BATCH_LAST_MIN, dopri5
 from ..solve.simulate import simulate
 from ..solve.stacked import StackedField
 from . import allocator
@@ -137,9 +137,8 @@ class _PeakRSS:
 
     On Linux the kernel's own high-water mark: ``/proc/self/clear_refs`` resets it on entry and
     ``VmHWM`` (``/proc/self/status``) is read on exit -- exact, and nothing runs beside the
-    timed code. Where that is not possible, a thread samples the resident size every 50 ms
-    (a sampler every 2 ms, with its GIL hand-offs, measured 10% slower solves at B = 1024 on
-    2 threads: 1.76 against 1.59 us per plant-eval).
+    timed code. Where that is not possible, a thread samples the resident size every
+    ``_SAMPLE_S`` seconds (a faster sampler slows the timed solves measurably: docs/performance.md).
     """
 
     _SAMPLE_S = 0.05
@@ -333,7 +332,7 @@ def bench_batch(
     solve alone (default ``scipy_s``), against the per-run integration times.
 
     Eager by default: the stacked right-hand side, in the batch-last layout from B = 32
-    (:func:`~mann_torch.solvers.uses_batch_last`); ``compile``: compiled (``simulate(compile=True)``).
+    (:func:`~mann_torch.solve.dopri5.uses_batch_last`); ``compile``: compiled (``simulate(compile=True)``).
     """
     rows = []
     kw = {"solver": "fast", "compile": compile}
@@ -520,7 +519,7 @@ def run_benchmark(
     scipy = (result["solo"]["scipy_s"], say, result["solo"]["scipy_solve_s"])
     say(f"batches {list(cfg['batches'])} (fast solver, eager)")
     result["batch"] = bench_batch(cfg["batches"], cfg["horizon"], cfg["repeats"], dev, False, *scipy)
-    big = [B for B in cfg["batches"] if B >= _BATCH_LAST_MIN]
+    big = [B for B in cfg["batches"] if B >= BATCH_LAST_MIN]
     if batch_compile and big:
         say(f"batches {big} (fast solver, compiled)")
         result["batch_compiled"] = bench_batch(big, cfg["horizon"], cfg["repeats"], dev, True, *scipy)

@@ -1,8 +1,8 @@
 r"""A Dormand--Prince 5(4) solver that takes torchdiffeq's ``dopri5`` steps with less overhead.
 
-torchdiffeq stays the integrator of record (the default of :func:`mann_torch.simulate`);
-this module is the ``solver="fast"`` path. It reproduces ``torchdiffeq.odeint(...,
-method="dopri5")`` step for step:
+torchdiffeq stays the integrator of record (the default of :func:`mann_torch.simulate`); this
+module is the ``solver="fast"`` path. It reproduces ``torchdiffeq.odeint(..., method="dopri5")``
+step for step:
 
 * the same Butcher tableau (Dormand & Prince 1980) and 4th-order dense output (Shampine's
   midpoint, torchdiffeq's ``DPS_C_MID``) at the output times -- steps are not cut at output
@@ -14,16 +14,15 @@ method="dopri5")`` step for step:
   rejected step; the same initial step (Hairer, Norsett & Wanner, Sec. II.4); the same stage
   times, the last two evaluated one ulp before the step's end.
 
-Results agree with torchdiffeq's to rounding (the two sum the stages in different orders).
-Big batches of a field that can evaluate the transposed state (``batch_last``, as
-:class:`~mann_torch.stacked.StackedField` can) are solved on ``(D, B)`` columns, plants
+Results agree with torchdiffeq's to rounding (the two sum the stages in different orders). Big
+batches of a field that can evaluate the transposed state (``batch_last``, as
+:class:`~mann_torch.solve.stacked.StackedField` can) are solved on ``(D, B)`` columns, plants
 innermost; the result has the usual shape either way.
-Two implementations of the step share the tableau: an eager one on a preallocated stage
-buffer (two kernels per stage besides the right-hand side; the last stage's combination and
-the error estimate share one pass over the stages), and a functional one that
-``torch.compile`` turns into one fused graph per step (``compile=True``; in the batch-last
-layout the eager step calls the compiled field instead). Both run under
-``torch.inference_mode``; the fast path is not differentiable (use torchdiffeq for gradients).
+
+Two implementations of the step share the tableau (:class:`_EagerSteps`, on a preallocated stage
+buffer, and :class:`_CompiledSteps`, a functional step that ``torch.compile`` turns into one graph);
+:class:`_Run` drives either. Both run under ``torch.inference_mode``: the fast path is not
+differentiable (use torchdiffeq for gradients).
 """
 
 from __future__ import annotations
@@ -31,6 +30,8 @@ from __future__ import annotations
 import bisect
 import contextlib
 import math
+import time
+import typing
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -38,7 +39,17 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["Solution", "dopri5", "DOPRI5_TABLEAU", "uses_batch_last", "output_buffer", "BudgetExceeded"]
+__all__ = [
+    "Solution",
+    "dopri5",
+    "DOPRI5_TABLEAU",
+    "uses_batch_last",
+    "output_buffer",
+    "BudgetExceeded",
+    "NonFiniteStep",
+    "compiled",
+    "BATCH_LAST_MIN",
+]
 
 # ---------------------------------------------------------------------------- tableau
 _ALPHA = (1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0, 1.0)
@@ -77,11 +88,14 @@ def _dense_output_matrix() -> list[list[float]]:
     (``_interp_fit``), written in the stages ``K`` ``(7, D)``: with ``y_1 = y_0 + h b K`` and
     ``y_mid = y_0 + h m K``, the ``y_0`` terms of the higher coefficients cancel.
     """
-    b = list(_BETA[5]) + [0.0]
+    b = [*_BETA[5], 0.0]
     m = list(_MID)
     e0 = [1.0] + [0.0] * 6
     e6 = [0.0] * 6 + [1.0]
-    comb = lambda *terms: [sum(c * v[j] for c, v in terms) for j in range(7)]  # noqa: E731
+
+    def comb(*terms):
+        return [sum(c * v[j] for c, v in terms) for j in range(7)]
+
     return [
         e0,
         comb((1, e6), (-4, e0), (-5, b), (16, m)),
@@ -90,12 +104,15 @@ def _dense_output_matrix() -> list[list[float]]:
     ]
 
 
-_Q = _dense_output_matrix()
+_Q = np.asarray(_dense_output_matrix())
 
-#: The Dormand--Prince tableau as plain floats: ``alpha`` (6,), ``beta`` (6 rows), ``error`` (7,), ``mid`` (7,).
+#: The Dormand--Prince tableau as floats: ``alpha`` (6,), ``beta`` (6 rows), ``error`` (7,), ``mid`` (7,).
 DOPRI5_TABLEAU = {"alpha": _ALPHA, "beta": _BETA, "error": _ERROR, "mid": _MID}
 
 _SAFETY, _IFACTOR, _DFACTOR, _ORDER = 0.9, 10.0, 0.2, 5
+
+#: Batch size from which a field with ``batch_last`` is solved in that layout (:func:`uses_batch_last`)
+BATCH_LAST_MIN = 32
 
 
 def _next_step(dt: float, ratio: float) -> float:
@@ -107,13 +124,48 @@ def _next_step(dt: float, ratio: float) -> float:
 
 
 class BudgetExceeded(RuntimeError):
-    """More right-hand-side evaluations than allowed (``max_nfe``: a stiff or runaway solve).
+    """More right-hand-side evaluations than allowed (``max_nfe``) or past the wall-clock deadline.
 
-    ``nfe``: the evaluations made before stopping (never more than the budget).
+    ``nfe``: the evaluations made before stopping (never more than the budget); ``t``: the time
+    reached; ``kind``: ``"nfe"`` or ``"wall"``.
     """
 
-    def __init__(self, message: str, nfe: int = 0):
+    def __init__(self, message: str, nfe: int = 0, t: float | None = None, kind: str = "nfe"):
         super().__init__(message)
+        self.nfe, self.t, self.kind = nfe, t, kind
+
+
+class NonFiniteStep(RuntimeError):
+    """A step's error estimate was not finite: a stage state or derivative was NaN or infinite.
+
+    Attributes
+    ----------
+    t: the time of the first stage with a non-finite entry.
+    t_step: the start of the step (the last accepted time).
+    what: ``"derivative"`` (the right-hand side returned it) or ``"state"`` (a stage state held it).
+    component, batch_index: the first non-finite entry, as a flat state index and a flat batch index.
+    nfe: the evaluations made.
+    """
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        t: float,
+        t_step: float,
+        what: str,
+        component: int,
+        batch_index: int,
+        nfe: int = 0,
+    ):
+        super().__init__(message)
+        self.t, self.t_step, self.what, self.component, self.batch_index = (
+            t,
+            t_step,
+            what,
+            component,
+            batch_index,
+        )
         self.nfe = nfe
 
 
@@ -124,25 +176,20 @@ class Solution:
 
     Attributes
     ----------
-    y: ``(T, *batch, D)`` -- the state at the output times (``y[0] = y0``).
+    y: ``(T, *batch, D)`` -- the state at the output times (``y[0] = y0``). With ``emit``, the
+        rows of the last chunk handed to it (``y[-1]``: the state at the last output time
+        reached), a view of the chunk buffer.
     nfe: right-hand-side evaluations (each one covers the whole batch).
     n_accepted, n_rejected: steps taken.
-    peak: ``(T,)`` -- ``max |y[i]|`` over batch and state at each output time (NaN where ``y[i]``
-        has a NaN), taken while the rows are in cache, so callers can check for divergence
-        without another pass over ``y``; ``None`` with ``peaks=False``.
     next_step: the step size the controller proposed after the last step (a solve that
         continues from ``y[-1]`` may start with it as ``first_step``).
-    stopped: ``True`` if ``emit`` asked the solve to stop (:func:`dopri5`).
-
-    With ``emit``, ``y`` and ``peak`` are those of the last chunk handed to it (``y[-1]``: the
-    state at the last output time reached), views of the chunk buffer.
+    stopped: ``True`` if ``emit`` asked the solve to stop.
     """
 
     y: Tensor
     nfe: int
     n_accepted: int
     n_rejected: int
-    peak: Tensor | None
     next_step: float = math.nan
     stopped: bool = False
 
@@ -150,7 +197,7 @@ class Solution:
 class _Tables:
     """The tableau as tensors of one dtype and device (cached)."""
 
-    _cache: dict = {}
+    _cache: typing.ClassVar[dict] = {}
 
     def __init__(self, dtype, device):
         kw = dict(dtype=dtype, device=device)
@@ -178,81 +225,119 @@ def _rms(v: Tensor) -> float:
     return float(torch.linalg.vector_norm(v)) / math.sqrt(max(v.numel(), 1))
 
 
-def _initial_step(func, t0: float, y0: Tensor, f0: Tensor, rtol: float, atol: float, time) -> float:
-    """torchdiffeq's ``_select_initial_step`` (order 4 for dopri5); calls ``func`` once."""
+class _Clock:
+    """Output and stage times as 0-dim tensors of the state's dtype and device."""
+
+    def __init__(self, dtype, device):
+        self.dtype, self.device = dtype, device
+
+    def __call__(self, v: float, before: bool = False) -> Tensor:
+        """``v`` as a tensor (``before``: one ulp below, as torchdiffeq's ``PREV``)."""
+        if before and self.dtype == torch.float64:
+            v = math.nextafter(v, -math.inf)
+        tv = torch.scalar_tensor(v, dtype=self.dtype, device=self.device)
+        return torch.nextafter(tv, tv - 1) if before and self.dtype != torch.float64 else tv
+
+
+def _initial_step(rhs, t0: float, y0: Tensor, f0: Tensor, rtol: float, atol: float, clock: _Clock) -> float:
+    """torchdiffeq's ``_select_initial_step`` (order 4 for dopri5); calls ``rhs`` once."""
     scale = y0.abs() * rtol + atol
     d0 = _rms(y0 / scale)
     d1 = _rms(f0 / scale)
     h0 = 1e-6 if d0 < 1e-5 or d1 < 1e-5 else 0.01 * d0 / d1
-    f1 = func(time(t0 + h0), y0 + f0 * h0)
+    f1 = rhs(clock(t0 + h0), y0 + f0 * h0)
     d2 = _rms((f1 - f0) / scale) / h0
-    if d1 <= 1e-15 and d2 <= 1e-15:
-        h1 = max(1e-6, h0 * 1e-3)
-    else:
-        h1 = (0.01 / max(d1, d2)) ** (1.0 / (_ORDER))
+    h1 = max(1e-6, h0 * 1e-3) if d1 <= 1e-15 and d2 <= 1e-15 else (0.01 / max(d1, d2)) ** (1.0 / _ORDER)
     return min(100 * h0, h1)
 
 
 # ----------------------------------------------------------------------- the steps
-def _step_eager(
-    func,
-    t0: float,
-    dt: float,
-    y0: Tensor,
-    K: Tensor,
-    Kt: list,
-    rows: list,
-    tab: _Tables,
-    time,
-    shape,
-    dest: Tensor,
-    writes_out: bool = False,
-    fixed_time: bool = False,
-) -> Tensor:
-    """One step on the stage buffer ``K`` ``(7, n)``: ``rows[i] = K[i]``, ``Kt[i] = K[:i].t()``.
+class _EagerSteps:
+    """Steps on one buffer: the stages ``K`` (rows 0--6), then two ``[y | err]`` pairs (rows 7--8, 9--10).
 
-    ``K[0]`` holds ``f(t0, y0)`` on entry. Stage ``i`` is ``y_i = y0 + dt K[:i]^T beta_i``
-    (one ``addmv``) and ``K[i] = f(t_i, y_i)``. The last stage's combination and the error
-    estimate's first six terms share one pass over ``K[:6]`` (one ``mm`` into ``dest`` ``(2, n)``):
-    on return ``dest[0] = y1 = y_6``, the 5th-order solution, ``dest[1] = sum_j e_j K[j]`` (the
-    error estimate divided by ``dt``), and ``K[6] = f(t1, y1)`` (first same as last). ``rows`` are
-    shaped as the state (``shape``; ``None``: flat already); with ``writes_out``, ``func`` writes
-    each stage there itself (``func(t, y, out=...)``); with ``fixed_time`` (a time-invariant
-    ``func``) every stage gets the time ``t0``. Returns ``dest[1]``.
+    A step reads ``y0`` from one pair and writes ``[y1 | err]`` into the other (swapped on
+    acceptance), so row 7 holds ``y0`` or ``y1`` and every output row is one matrix product with
+    rows 0--7. Stage ``i`` is ``y_i = y0 + dt K[:i]^T beta_i`` (one ``addmv``); the last stage's
+    combination and the error estimate share one pass over ``K[:6]``. ``func`` is called as
+    ``func(t, y, out=row)`` when it writes into the stage row itself (``writes_out``); a field
+    whose derivative does not depend on ``t`` (``fixed_time``) gets one time for all stages.
     """
-    t1 = t0 + dt
-    t_fixed = time(t0) if fixed_time else None
-    t_end = None  # the last two stages' time, one ulp before t1
-    for i in range(1, 7):
-        a = _ALPHA[i - 1]
-        if t_fixed is not None:
-            t_i = t_fixed
-        elif a == 1.0:
-            t_i = t_end = time(t1, before=True) if t_end is None else t_end
-        else:
-            t_i = time(t0 + a * dt)
-        if i < 6:
-            y_i = torch.addmv(y0, Kt[i], tab.beta[i - 1], alpha=dt)
-        else:  # [b; e] K[:6] in one pass, then y_6 = y0 + dt b K
-            torch.mm(tab.last, K[:6], out=dest)
-            y_i = torch.add(y0, dest[0], alpha=dt, out=dest[0])
-        y_s = y_i if shape is None else y_i.view(shape)
-        if writes_out:
-            func(t_i, y_s, out=rows[i])
-        else:
-            rows[i].copy_(func(t_i, y_s))
-    return dest[1].add_(K[6], alpha=_ERROR[6])
 
+    def __init__(self, func, y: Tensor, f0: Tensor, clock: _Clock, shape, writes_out: bool, fixed_time: bool):
+        n = y.numel()
+        self.func, self.clock, self.writes_out, self.fixed_time = func, clock, writes_out, fixed_time
+        self.tab = _Tables.get(y.dtype, y.device)
+        self.G = G = y.new_empty((11, n))
+        self.K, self.KY = G[:7], G[:8]
+        self.Kt = [None] + [self.K[:i].t() for i in range(1, 6)]
+        self.stage_shape = None if tuple(shape) == (n,) else shape
+        self.rows = [r.view(shape) for r in self.K.unbind(0)]
+        self.K[0].copy_(f0)
+        self.pairs = [G[7:9], G[9:11]]
+        self.cur = 0
+        self.y = self.pairs[0][0].copy_(y)
+        self.a0, self.a1 = self.y.abs(), y.new_empty(n)
+        # the dense output in the stage buffer: [Q | 0] against [K; y0 or y1], and y1 = y0 + dt b K
+        self.Q8 = np.concatenate([_Q, np.zeros((4, 1))], axis=1)
+        self.b_row = np.array([*_BETA[5], 0.0, 0.0])
 
-def _error_ratio_eager(
-    a0: Tensor, y1: Tensor, err: Tensor, dt: float, rtol: float, atol: float, tab: _Tables, a1: Tensor
-) -> float:
-    """The step's error ratio from ``err = sum_j e_j K_j`` (overwritten); ``|y1|`` into ``a1``
-    (the next step's ``a0 = |y0|``)."""
-    torch.abs(y1, out=a1)
-    tol = torch.maximum(a0, a1)
-    tol = torch.add(tab.scalar(atol), tol, alpha=rtol, out=tol)  # atol + rtol max(|y0|, |y1|), one kernel
-    return abs(dt) * _rms(err.div_(tol))
+    def attempt(self, t0: float, dt: float, rtol: float, atol: float) -> float:
+        """Step ``dt`` from ``(t0, self.y)``; return the error ratio (``y1`` kept for :meth:`accept`)."""
+        K, tab, clock = self.K, self.tab, self.clock
+        y0, dest = self.y, self.pairs[1 - self.cur]
+        t1 = t0 + dt
+        t_fixed = clock(t0) if self.fixed_time else None
+        t_end = None  # the last two stages' time, one ulp before t1
+        for i in range(1, 7):
+            a = _ALPHA[i - 1]
+            if t_fixed is not None:
+                t_i = t_fixed
+            elif a == 1.0:
+                t_i = t_end = clock(t1, before=True) if t_end is None else t_end
+            else:
+                t_i = clock(t0 + a * dt)
+            if i < 6:
+                y_i = torch.addmv(y0, self.Kt[i], tab.beta[i - 1], alpha=dt)
+            else:  # [b; e] K[:6] in one pass, then y_6 = y0 + dt b K
+                torch.mm(tab.last, K[:6], out=dest)
+                y_i = torch.add(y0, dest[0], alpha=dt, out=dest[0])
+            y_s = y_i if self.stage_shape is None else y_i.view(self.stage_shape)
+            if self.writes_out:
+                self.func(t_i, y_s, out=self.rows[i])
+            else:
+                self.rows[i].copy_(self.func(t_i, y_s))
+        err = dest[1].add_(K[6], alpha=_ERROR[6])  # sum_j e_j K_j
+        torch.abs(dest[0], out=self.a1)
+        tol = torch.maximum(self.a0, self.a1)
+        tol = torch.add(tab.scalar(atol), tol, alpha=rtol, out=tol)  # atol + rtol max(|y0|, |y1|)
+        return abs(dt) * _rms(err.div_(tol))
+
+    def dense(self, X: np.ndarray, dt: float, out: Tensor) -> None:
+        """Rows ``y(t0 + x h)`` for ``X = [x, x^2, x^3, x^4]`` ``(k, 4)`` after an accepted step, into ``out``
+        ``(k, n)``: ``y0 + dt P K = y1 + dt (P - b) K`` (row 7 holds ``y1`` once accepted)."""
+        P = X @ self.Q8
+        P *= dt
+        if self.cur:
+            P -= dt * self.b_row
+        P[:, 7] = 1.0
+        torch.mm(torch.from_numpy(P).to(dtype=out.dtype, device=out.device), self.KY, out=out)
+
+    def accept(self) -> None:
+        """Make the last attempt's ``y1`` the current state (``K[0] = K[6]``: first same as last)."""
+        self.K[0].copy_(self.K[6])
+        self.a0, self.a1 = self.a1, self.a0
+        self.cur = 1 - self.cur
+        self.y = self.pairs[self.cur][0]
+
+    def stages(self, dt: float) -> list[tuple[int, Tensor, Tensor]]:
+        """The last attempt's stages ``(i, y_i, K_i)``, for a failure report (``y_i`` recomputed)."""
+        y0 = self.y
+        ys = [y0] + [torch.addmv(y0, self.Kt[i], self.tab.beta[i - 1], alpha=dt) for i in range(1, 6)]
+        ys.append(self.pairs[1 - self.cur][0])
+        return [(i, ys[i], self.K[i]) for i in range(7)]
+
+    def unguarded(self):
+        return contextlib.nullcontext()
 
 
 def _step_functional(func, t0: Tensor, dt: Tensor, y0: Tensor, f0: Tensor, rtol: float, atol: float):
@@ -286,9 +371,58 @@ def _call(func, t: Tensor, y: Tensor) -> Tensor:
 
 
 def _call_out(func, t: Tensor, y: Tensor, out: Tensor) -> Tensor:
-    """``func(t, y)`` written into ``out`` (compiled with it: 387 us at B = 1024 on the benchmark
-    machine, against 425 us for the compiled ``func`` and an eager copy)."""
+    """``func(t, y)`` written into ``out``, compiled with it (one graph that writes the stage row)."""
     return out.copy_(func(t, y))
+
+
+class _CompiledSteps:
+    """Each step one compiled graph (:func:`_step_functional`); the interface of :class:`_EagerSteps`.
+
+    After the first steps have run the compiled graph's full guards (with ``f0`` from the
+    right-hand side and from a step's ``K``, whose strides may differ), the rest of the solve
+    calls it with the same function, shapes, strides, dtypes and tolerances: it then runs under
+    ``skip_guard_eval_unsafe``, checking only the guards that tell cache entries apart.
+    """
+
+    def __init__(self, func, y: Tensor, f0: Tensor, clock: _Clock, shape, stack: contextlib.ExitStack):
+        self.func, self.clock, self.shape, self.stack = func, clock, shape, stack
+        self.step = compiled(_step_functional)
+        self.y, self.f0, self.f0_from_step, self.guarded = y, f0, False, False
+
+    def attempt(self, t0: float, dt: float, rtol: float, atol: float) -> float:
+        y1, K, ratio = self.step(
+            self.func,
+            self.clock(t0),
+            self.clock(dt),
+            self.y.view(self.shape),
+            self.f0.view(self.shape),
+            rtol,
+            atol,
+        )
+        self.y1, self.Ks = y1.view(-1), K.view(7, -1)
+        if self.f0_from_step and not self.guarded:
+            self.stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
+            self.guarded = True
+        return float(ratio)
+
+    def dense(self, X: np.ndarray, dt: float, out: Tensor) -> None:
+        P = torch.from_numpy(X @ _Q).to(dtype=out.dtype, device=out.device)
+        torch.addmm(self.y, P, self.Ks, alpha=dt, out=out)
+
+    def accept(self) -> None:
+        self.y, self.f0, self.f0_from_step = self.y1, self.Ks[6], True
+
+    def stages(self, dt: float) -> list[tuple[int, Tensor, Tensor]]:
+        ys = [self.y] + [
+            self.y + dt * sum(c * self.Ks[j] for j, c in enumerate(_BETA[i - 1])) for i in range(1, 7)
+        ]
+        return [(i, ys[i], self.Ks[i]) for i in range(7)]
+
+    def unguarded(self):
+        """A context in which a caller's own compiled code keeps its guards."""
+        if self.guarded:
+            return torch.compiler.set_stance(skip_guard_eval_unsafe=False)
+        return contextlib.nullcontext()
 
 
 _COMPILED: dict = {}
@@ -297,9 +431,9 @@ _COMPILED: dict = {}
 def compiled(fn: Callable, dynamic: bool | None = None) -> Callable:
     r"""``torch.compile(fn)``, built once per process and function.
 
-    The C++ wrapper keeps the per-call overhead to a few microseconds; inductor's on-disk
-    cache makes a later process compile in seconds instead of tens of seconds. ``dynamic``:
-    as ``torch.compile``'s (``False``: one graph per shape).
+    The C++ wrapper keeps the per-call overhead small; inductor's on-disk cache makes a later
+    process compile in seconds instead of tens of seconds. ``dynamic``: as ``torch.compile``'s
+    (``False``: one graph per shape).
     """
     key = (fn, dynamic)
     if key not in _COMPILED:
@@ -319,10 +453,10 @@ def dopri5(
     compile: bool = False,
     max_steps: int = 2**31 - 1,
     max_nfe: int | None = None,
+    deadline: float | None = None,
     out: Tensor | None = None,
-    emit: Callable[[int, Tensor, Tensor], bool | None] | None = None,
+    emit: Callable[[int, Tensor], bool | None] | None = None,
     chunk: int = 16,
-    peaks: bool = True,
 ) -> Solution:
     r"""Solve :math:`y' = f(t, y)` with Dormand--Prince 5(4) and return ``y`` at the times ``t``.
 
@@ -332,9 +466,9 @@ def dopri5(
         The right-hand side ``func(t, y) -> dy/dt``: ``t`` a 0-dim tensor of ``y``'s dtype,
         ``y`` and the result ``(*batch, D)``. It must be pure (it is called on rejected steps).
         If it also has a method ``batch_last(t, y_T, out=None)`` on ``(D, B)`` columns, batches
-        of 32 and more are solved in that layout (:func:`uses_batch_last`). A ``func`` with
-        ``accepts_out = True`` is called as ``func(t, y, out=stage_row)`` and writes the
-        derivative there; one with ``time_invariant = True`` (its derivative does not depend
+        of ``BATCH_LAST_MIN`` and more are solved in that layout (:func:`uses_batch_last`). A
+        ``func`` with ``accepts_out = True`` is called as ``func(t, y, out=stage_row)`` and writes
+        the derivative there; one with ``time_invariant = True`` (its derivative does not depend
         on ``t``) gets the step's start time for all six stages of a step.
     y0:
         Initial state ``(*batch, D)`` at ``t[0]``; dtype and device follow it.
@@ -347,30 +481,28 @@ def dopri5(
     compile:
         Compile with ``torch.compile`` (on first use per shape; pays off for long or batched
         solves): each step as one graph, or in the batch-last layout the field's ``batch_last``
-        alone, around which the steps run eagerly (at B = 1024 on the benchmark machine the
-        whole step's fused kernel took 632 us per evaluation, a call of the compiled field 387 us).
+        alone, around which the steps run eagerly (docs/performance.md has the comparison).
     max_steps:
         Steps (accepted and rejected) allowed before giving up.
     max_nfe:
         Right-hand-side evaluations allowed, the first ones included; a step that would
         exceed it is not started (:class:`BudgetExceeded`). ``None``: no limit.
+    deadline:
+        A ``time.perf_counter()`` value after which no step is started (:class:`BudgetExceeded`).
     out:
-        Optional buffer ``(T, *batch, D)`` for the result (reused across calls by
-        :func:`~mann_torch.simulate`, so big batches do not page-fault fresh memory), laid
-        out as :func:`output_buffer` ``(T, y0, uses_batch_last(func, y0.shape))`` makes it.
-        With ``emit``: ``(min(chunk, T), *batch, D)``, laid out the same way.
+        Optional buffer ``(T, *batch, D)`` for the result (or ``(min(chunk, T), *batch, D)``
+        with ``emit``), laid out as :func:`output_buffer` ``(T, y0, uses_batch_last(func,
+        y0.shape))`` makes it; a caller reuses it across calls so that big batches do not
+        page-fault fresh memory.
     emit:
-        Stream the output instead of keeping it: the rows go into a buffer of ``chunk``
-        output times, and each time it is full (and at the end) the solver calls
-        ``emit(j, rows, peak)`` -- ``rows`` ``(k, *batch, D)`` the states at ``t[j : j + k]``,
-        ``peak`` ``(k,)`` their peaks, both valid only during the call (the buffer is reused).
-        A true return value stops the solve (``Solution.stopped``). The steps are those of
-        a solve that keeps every row: memory is bounded by ``chunk`` rows, not by ``T``.
+        Stream the output instead of keeping it: the rows go into a buffer of ``chunk`` output
+        times, and each time it is full (and at the end, and before an exception propagates)
+        the solver calls ``emit(j, rows)`` -- ``rows`` ``(k, *batch, D)`` the states at
+        ``t[j : j + k]``, valid only during the call (the buffer is reused). A true return value
+        stops the solve (``Solution.stopped``). The steps are those of a solve that keeps every
+        row: memory is bounded by ``chunk`` rows, not by ``T``.
     chunk:
         Output times per chunk with ``emit`` (at least 1).
-    peaks:
-        Take ``Solution.peak`` (two passes over every output row); ``False``: ``peak`` is
-        ``None`` (and ``emit`` gets ``None``), for a caller that checks the rows another way.
 
     Returns
     -------
@@ -382,11 +514,13 @@ def dopri5(
     ValueError
         If ``t`` is not increasing, ``y0`` requires grad or ``out`` has the wrong shape, dtype,
         device or layout.
-    RuntimeError
-        If the error ratio becomes non-finite, the step size underflows or ``max_steps`` is exceeded
-        (an exception raised during the solve carries the evaluations made so far as ``nfe``).
+    NonFiniteStep
+        If a step's error estimate is not finite (naming the first non-finite stage entry).
     BudgetExceeded
-        If ``max_nfe`` evaluations would be exceeded (its ``nfe``: the evaluations made).
+        If ``max_nfe`` evaluations would be exceeded or the ``deadline`` has passed.
+    RuntimeError
+        If the step size underflows or ``max_steps`` is exceeded. Every exception raised during
+        the solve carries the evaluations made so far as ``nfe``.
     """
     if torch.is_grad_enabled() and y0.requires_grad:
         raise ValueError("dopri5: the fast solver is not differentiable; y0 requires grad (use torchdiffeq)")
@@ -396,9 +530,8 @@ def dopri5(
     if emit is not None and not (isinstance(chunk, int) and not isinstance(chunk, bool) and chunk >= 1):
         raise ValueError(f"dopri5: chunk must be an int >= 1, got {chunk!r}")
     C = len(ts) if emit is None else min(chunk, len(ts))  # output rows held at once
-    want = (C,) + tuple(y0.shape)
+    want = (C, *y0.shape)
     batch_last = uses_batch_last(func, y0.shape)
-    layout = "batch-last (see output_buffer)" if batch_last else "contiguous"
     if out is None:
         out = output_buffer(C, y0, batch_last)
     elif (
@@ -407,56 +540,40 @@ def dopri5(
         or out.device != y0.device
         or not (out.movedim(-1, 1) if batch_last else out).is_contiguous()
     ):
+        layout = "batch-last (see output_buffer)" if batch_last else "contiguous"
         raise ValueError(
             f"dopri5: out must be a {layout} {y0.dtype} tensor of shape {want} on {y0.device}, "
             f"got {out.dtype} {tuple(out.shape)} on {out.device}"
         )
-    rows = (out.movedim(-1, 1) if batch_last else out).reshape(
-        C, -1
-    )  # a view: row i is y(t_i) in the solver's layout
-    peak = y0.new_empty(C) if peaks else None
-    sink = None
-    if emit is not None:
-        last = [C]
-
-        def sink(j: int, k: int) -> bool:
-            last[0] = k
-            return bool(emit(j, out[:k], None if peak is None else peak[:k]))
-
     with torch.inference_mode():
-        sol = _solve(
+        run = _Run(
             func,
             y0,
             ts,
+            out,
+            batch_last,
+            emit,
             float(rtol),
             float(atol),
-            first_step,
             bool(compile),
             int(max_steps),
-            rows,
-            peak,
-            batch_last,
             math.inf if max_nfe is None else int(max_nfe),
-            sink,
+            math.inf if deadline is None else float(deadline),
         )
-    nfe, n_acc, n_rej, next_step, stopped = sol
-    if emit is not None:
-        out, peak = out[: last[0]], None if peak is None else peak[: last[0]]
-    return Solution(out, nfe, n_acc, n_rej, peak, next_step, stopped)
+        stopped = run.solve(first_step)
+    rows = out if emit is None else out[: run.last_chunk]
+    return Solution(rows, run.nfe, run.accepted, run.rejected, run.dt, stopped)
 
 
 def uses_batch_last(func, shape) -> bool:
-    """Whether :func:`dopri5` solves ``func`` on states of ``shape`` in the batch-last layout.
-
-    It does for batches of at least ``_BATCH_LAST_MIN`` elements when ``func`` has a
-    ``batch_last(t, y_T, out=None)`` method evaluating ``(D, B)`` columns (as
-    :class:`~mann_torch.stacked.StackedField` does): every kernel then runs over long rows
-    of plants.
-    """
+    """Whether :func:`dopri5` solves ``func`` on states of ``shape`` in the batch-last layout: for
+    batches of at least ``BATCH_LAST_MIN`` elements when ``func`` has a ``batch_last(t, y_T,
+    out=None)`` method evaluating ``(D, B)`` columns (as :class:`~mann_torch.solve.stacked.StackedField`
+    does), so every kernel runs over long rows of plants."""
     shape = tuple(shape)
     return (
         len(shape) >= 2
-        and math.prod(shape[:-1]) >= _BATCH_LAST_MIN
+        and math.prod(shape[:-1]) >= BATCH_LAST_MIN
         and callable(getattr(func, "batch_last", None))
     )
 
@@ -468,235 +585,208 @@ def output_buffer(T: int, y0: Tensor, batch_last: bool) -> Tensor:
     solver writes each output row contiguously; the values are the same either way.
     """
     if not batch_last:
-        return y0.new_empty((T,) + tuple(y0.shape))
-    return y0.new_empty((T, y0.shape[-1]) + tuple(y0.shape[:-1])).movedim(1, -1)
+        return y0.new_empty((T, *y0.shape))
+    return y0.new_empty((T, y0.shape[-1], *y0.shape[:-1])).movedim(1, -1)
 
 
-_ROWWISE_PEAKS = 4096  # state entries from which the output peaks are taken step by step
-_BATCH_LAST_MIN = 32  # batch size from which a field with a batch_last method is solved in that layout (the crossover measured on the 2-core benchmark machine)
+class _Run:
+    """One :func:`dopri5` solve: the output stream, the budgets and the step loop.
 
-
-def _peaks(rows: Tensor, into: Tensor | None = None) -> Tensor:
-    """``max |rows[i]|`` per row ``(T,)`` (NaN-propagating) without an ``abs`` temporary, into ``into`` if given."""
-    return torch.maximum(rows.amax(1), rows.amin(1).neg_(), out=into)
-
-
-def _solve(
-    func,
-    y0: Tensor,
-    ts: np.ndarray,
-    rtol: float,
-    atol: float,
-    first_step,
-    compile: bool,
-    max_steps: int,
-    out: Tensor,
-    peak: Tensor,
-    batch_last: bool,
-    max_nfe: float,
-    sink=None,
-):
-    """Fill ``out`` ``(C, n)`` (rows in the solver's layout) and ``peak`` ``(C,)``; return
-    ``(nfe, accepted, rejected, next_step, stopped)``.
-
-    Without ``sink``, ``C = T``: row ``i`` is output time ``i``. With it, ``out`` holds ``C``
-    consecutive output times at a time, from ``base``; when it is full (and at the end)
-    ``sink(base, k)`` is called with the ``k`` rows filled, and a true result stops the solve.
+    ``out`` holds ``C`` consecutive output rows at a time (all ``T`` without ``emit``), from output
+    time ``base``; its rows are in the solver's layout (``rows``: ``(C, n)`` flat).
     """
 
-    def spend(k: int, t_at: float) -> None:
-        """Raise :class:`BudgetExceeded` unless ``k`` more evaluations fit in ``max_nfe``."""
-        if nfe + k > max_nfe:
+    def __init__(
+        self, func, y0, ts, out, batch_last, emit, rtol, atol, compile, max_steps, max_nfe, deadline
+    ):
+        self.ts, self.t_list, self.T = ts, ts.tolist(), len(ts)
+        self.out, self.emit, self.C = out, emit, out.shape[0]
+        self.rows = (out.movedim(-1, 1) if batch_last else out).reshape(self.C, -1)  # row i: y(t_i), flat
+        self.rtol, self.atol, self.max_steps, self.max_nfe, self.deadline = (
+            rtol,
+            atol,
+            max_steps,
+            max_nfe,
+            deadline,
+        )
+        self.clock = _Clock(y0.dtype, y0.device)
+        self.nfe = self.accepted = self.rejected = 0
+        self.base = 0  # the output time of row 0 of out
+        self.steps = None  # _EagerSteps or _CompiledSteps, made by solve()
+        self.in_emit = False
+        self.last_chunk = self.C
+        self.dt = math.nan
+        self.t0 = float(ts[0])
+        self.batch_last = batch_last
+        self.whole_step = compile and not batch_last  # compiled: one graph per step ...
+        # the field writes each stage into the stage buffer itself (func(t, y, out=...))
+        self.writes_out = batch_last or (not compile and getattr(func, "accepts_out", False))
+        self.fixed_time = bool(getattr(func, "time_invariant", False))
+        D = y0.shape[-1] if y0.dim() else 1
+        n = y0.numel()
+        if batch_last:  # big batches: the state as (D, B) columns, plants innermost
+            func, self.shape = func.batch_last, (D, n // D)
+            if compile:  # ... or eager steps around the compiled field, which writes into its stage row
+                f_T, c_out = func, compiled(_call_out, dynamic=False)
+
+                def func(tt, yy, out=None):
+                    return c_out(f_T, tt, yy, torch.empty_like(yy) if out is None else out)
+
+            self.y = y0.reshape(-1, D).t().contiguous().view(-1)
+        else:
+            self.shape = y0.shape
+            self.y = y0.reshape(-1).clone()
+        self.func = func
+        call = compiled(_call) if self.whole_step else _call
+        shape = self.shape
+        self.rhs = lambda tt, yy: call(func, tt, yy.view(shape)).reshape(-1)
+
+    # -- budgets and the stream ------------------------------------------------------------
+    def spend(self, k: int) -> None:
+        """Raise :class:`BudgetExceeded` unless ``k`` more evaluations fit and the deadline is not past."""
+        if self.nfe + k > self.max_nfe:
             raise BudgetExceeded(
-                f"dopri5: more than max_nfe={max_nfe:g} right-hand-side evaluations needed "
-                f"(stopped at t = {t_at:g})",
-                nfe,
+                f"dopri5: more than max_nfe={self.max_nfe:g} right-hand-side evaluations "
+                f"needed (stopped at t = {self.t0:g})",
+                self.nfe,
+                self.t0,
+            )
+        if self.deadline != math.inf and time.perf_counter() > self.deadline:
+            raise BudgetExceeded(
+                f"dopri5: past the wall-clock deadline at t = {self.t0:g}", self.nfe, self.t0, "wall"
             )
 
-    dtype, device, shape = y0.dtype, y0.device, y0.shape
-    n, T = y0.numel(), len(ts)
-    t_list = ts.tolist()
-    tab = _Tables.get(dtype, device)
-    Q = np.asarray(_Q)
-
-    def time(v: float, before: bool = False) -> Tensor:
-        """``v`` as a 0-dim tensor of the state's dtype (``before``: one ulp below, as torchdiffeq's PREV)."""
-        if before and dtype == torch.float64:
-            v = math.nextafter(v, -math.inf)
-        tv = torch.scalar_tensor(v, dtype=dtype, device=device)
-        return torch.nextafter(tv, tv - 1) if before and dtype != torch.float64 else tv
-
-    # big batches: the state as (D, B) columns, plants innermost (uses_batch_last)
-    D = shape[-1] if len(shape) else 1
-    # compiled: one graph per step, or in the batch-last layout eager steps around a compiled right-hand side
-    whole_step = compile and not batch_last
-    # the field writes each stage into the stage buffer itself (func(t, y, out=...))
-    writes_out = batch_last or (not compile and getattr(func, "accepts_out", False))
-    # a field whose derivative does not depend on t gets one time tensor for all stages
-    fixed_time = bool(getattr(func, "time_invariant", False))
-    if batch_last:
-        func, shape = func.batch_last, (D, n // D)
-        if compile:  # the compiled field writes each stage into its row of the stage buffer
-            f_T, c_out = func, compiled(_call_out, dynamic=False)
-            func = lambda tt, yy, out=None: c_out(f_T, tt, yy, torch.empty_like(yy) if out is None else out)  # noqa: E731
-        y = y0.reshape(-1, D).t().contiguous().view(-1)
-    else:
-        y = y0.reshape(-1).clone()
-    out[0] = y
-    C = out.shape[0]
-    base = 0  # the output time of row 0 of out
-
-    in_sink = False
-    guarded = False  # the compiled whole step runs with skip_guard_eval_unsafe (below)
-
-    def flush(upto: int) -> bool:
-        """Hand rows ``base .. upto - 1`` to the sink; ``True``: stop."""
-        nonlocal base, in_sink
-        k = upto - base
-        if peak is not None and not rowwise:
-            _peaks(out[:k], peak[:k])
-        in_sink = True
-        if guarded:  # compiled code in the sink (a caller's emit) keeps its guards
-            with torch.compiler.set_stance(skip_guard_eval_unsafe=False):
-                stop = sink(base, k)
-        else:
-            stop = sink(base, k)
-        in_sink = False
-        base = upto
+    def flush(self, upto: int) -> bool:
+        """Hand rows ``base .. upto - 1`` to ``emit``; ``True``: stop."""
+        k = upto - self.base
+        self.last_chunk = k
+        self.in_emit = True
+        with contextlib.nullcontext() if self.steps is None else self.steps.unguarded():
+            stop = bool(self.emit(self.base, self.out[:k]))
+        self.in_emit = False
+        self.base = upto
         return stop
 
-    if whole_step:
-        step, crhs = compiled(_step_functional), compiled(_call)
-        rhs = lambda tt, yy: crhs(func, tt, yy.view(shape)).reshape(-1)  # noqa: E731
-    else:
-        rhs = lambda tt, yy: func(tt, yy.view(shape)).reshape(-1)  # noqa: E731
-    # peaks row by row while the rows are in cache (big states), or in one pass at the end (small ones)
-    rowwise = peak is not None and n >= _ROWWISE_PEAKS
-    if peak is not None:
-        _peaks(out[:1], peak[:1])
-    t0 = float(ts[0])
-    nfe = 0
-    spend(1, t0)
-    f0 = rhs(time(t0), y)
-    nfe = 1
-    if first_step is None:
-        spend(1, t0)
-        dt = _initial_step(rhs, t0, y, f0, rtol, atol, time)
-        nfe += 1
-    else:
-        dt = float(first_step)
-    if sink is not None and C == 1 and flush(1):  # a one-row chunk is full with y0
-        return nfe, 0, 0, dt, T > 1
-    if T == 1:
-        if sink is not None and base == 0:
-            flush(1)
-        return nfe, 0, 0, dt, False
-    if not whole_step:
-        # one buffer: the stages K (rows 0-6), then two [y | err] pairs (rows 7-8, 9-10); a step reads y0
-        # from one pair and writes [y1 | err] into the other (swapped on acceptance), so row 7 holds
-        # y0 or y1 and the output rows are one product with rows 0-7
-        G = y0.new_empty((11, n))
-        K, KY = G[:7], G[:8]
-        Kt = [None] + [K[:i].t() for i in range(1, 6)]
-        stage_shape = None if tuple(shape) == (n,) else shape
-        rows = [r.view(shape) for r in K.unbind(0)]
-        K[0].copy_(f0)
-        pairs = [G[7:9], G[9:11]]
-        Q8 = np.concatenate(
-            [np.asarray(_Q), np.zeros((4, 1))], axis=1
-        )  # the dense output's Q, and a column for row 7
-        b_row = np.array(list(_BETA[5]) + [0.0, 0.0])  # y1 = y0 + dt b K
-        y = pairs[0][0].copy_(y)
-        cur = 0
-        a0, a1 = y.abs(), y0.new_empty(n)
+    def write_rows(self, j: int, j1: int, t1: float) -> bool:
+        """The dense output at output times ``j .. j1 - 1`` of the step ending at ``t1``; ``True``: stop."""
+        h = t1 - self.t0  # torchdiffeq's normalisation (t1 - t0 may differ from dt by an ulp)
+        X = np.array(
+            [(x, x * x, x * x * x, x * x * x * x) for x in ((tv - self.t0) / h for tv in self.t_list[j:j1])]
+        )
+        done = 0
+        while j < j1:  # in pieces that fit the rows left in out
+            pos = j - self.base
+            take = min(j1 - j, self.C - pos)
+            self.steps.dense(X[done : done + take], self.dt, self.rows[pos : pos + take])
+            j, done = j + take, done + take
+            if self.emit is not None and j - self.base == self.C and self.flush(j):
+                self.j = j
+                return True
+        self.j = j
+        return False
 
-    j, accepted, rejected = 1, 0, 0
-    f0_from_step = False
-    with contextlib.ExitStack() as stack:
-        try:
-            while j < T:
-                if accepted + rejected >= max_steps:
-                    raise RuntimeError(f"dopri5: max_steps={max_steps} exceeded at t = {t0:g}")
-                if not (t0 + dt > t0):
-                    raise RuntimeError(f"dopri5: step size underflow (dt = {dt:g}) at t = {t0:g}")
-                spend(6, t0)
-                if whole_step:
-                    y1, K, ratio_t = step(func, time(t0), time(dt), y.view(shape), f0.view(shape), rtol, atol)
-                    y1, K = y1.view(-1), K.view(7, -1)
-                    ratio = float(ratio_t)
-                    if f0_from_step and not guarded:
-                        # The calls so far ran the compiled graph's full guards, with f0 both from the
-                        # right-hand side and from the last step's K (their strides may differ); the
-                        # rest of this loop calls it with the same function, shapes, strides, dtypes and
-                        # tolerances, so only the guards that tell cache entries apart are needed.
-                        stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
-                        guarded = True
-                else:
-                    dest = pairs[1 - cur]
-                    err = _step_eager(
-                        func, t0, dt, y, K, Kt, rows, tab, time, stage_shape, dest, writes_out, fixed_time
+    # -- the loop ----------------------------------------------------------------------------
+    def solve(self, first_step: float | None) -> bool:
+        """Run to the last output time (or until ``emit`` stops it); return whether it stopped early."""
+        self.rows[0] = self.y
+        self.spend(1)
+        f0 = self.rhs(self.clock(self.t0), self.y)
+        self.nfe = 1
+        if first_step is None:
+            self.spend(1)
+            self.dt = _initial_step(self.rhs, self.t0, self.y, f0, self.rtol, self.atol, self.clock)
+            self.nfe += 1
+        else:
+            self.dt = float(first_step)
+        if self.T == 1 or (self.emit is not None and self.C == 1):
+            stop = self.emit is not None and self.flush(1)
+            if self.T == 1 or stop:
+                return self.T > 1
+        self.j = 1
+        with contextlib.ExitStack() as stack:
+            if self.whole_step:
+                self.steps = _CompiledSteps(self.func, self.y, f0, self.clock, self.shape, stack)
+            else:
+                self.steps = _EagerSteps(
+                    self.func, self.y, f0, self.clock, self.shape, self.writes_out, self.fixed_time
+                )
+            try:
+                while self.j < self.T:
+                    if self.step():
+                        return self.j < self.T
+            except (
+                Exception
+            ) as exc:  # the rows solved so far still reach emit; the evaluations go with the error
+                if not hasattr(exc, "nfe"):
+                    exc.nfe = self.nfe
+                if self.emit is not None and self.j > self.base and not self.in_emit:
+                    self.flush(self.j)
+                raise
+        if self.emit is not None and self.j > self.base:
+            self.flush(self.j)
+        return False
+
+    def step(self) -> bool:
+        """Attempt one step, accept or reject it, write the output rows it covers; ``True``: stop."""
+        t0, dt = self.t0, self.dt
+        if self.accepted + self.rejected >= self.max_steps:
+            raise RuntimeError(f"dopri5: max_steps={self.max_steps} exceeded at t = {t0:g}")
+        if not (t0 + dt > t0):
+            raise RuntimeError(f"dopri5: step size underflow (dt = {dt:g}) at t = {t0:g}")
+        self.spend(6)
+        ratio = self.steps.attempt(t0, dt, self.rtol, self.atol)
+        self.nfe += 6
+        if not math.isfinite(ratio):
+            raise self.non_finite(t0, dt)
+        t1 = t0 + dt
+        stop = False
+        if ratio <= 1.0:
+            self.accepted += 1
+            j1 = bisect.bisect_right(self.t_list, t1, self.j, self.T)  # the output times in (t0, t1]
+            if j1 > self.j:
+                stop = self.write_rows(self.j, j1, t1)
+            self.steps.accept()
+            self.t0 = t1
+        else:
+            self.rejected += 1
+        self.dt = _next_step(dt, ratio)
+        return stop
+
+    def non_finite(self, t0: float, dt: float) -> NonFiniteStep:
+        """The failure of a step whose error estimate is not finite, naming its first non-finite entry."""
+        for i, y_i, k_i in self.steps.stages(dt):
+            t_i = t0 + (_ALPHA[i - 1] * dt if i else 0.0)
+            for what, v in (("state", y_i), ("derivative", k_i)):
+                if v is None:
+                    continue
+                bad = ~torch.isfinite(v)
+                if bool(bad.any()):
+                    flat = int(torch.nonzero(bad.reshape(-1))[0])
+                    component, batch_index = self.unflat(flat)
+                    return NonFiniteStep(
+                        f"dopri5: non-finite {what} in the step from t = {t0:g} (dt = {dt:g}), "
+                        f"first at t = {t_i:g}",
+                        t=t_i,
+                        t_step=t0,
+                        what=what,
+                        component=component,
+                        batch_index=batch_index,
+                        nfe=self.nfe,
                     )
-                    y1 = dest[0]
-                    ratio = _error_ratio_eager(a0, y1, err, dt, rtol, atol, tab, a1)
-                nfe += 6
-                if math.isnan(ratio):
-                    raise RuntimeError(
-                        f"dopri5: non-finite error estimate in the step from t = {t0:g} (dt = {dt:g})"
-                    )
-                t1 = t0 + dt
-                if ratio <= 1.0:
-                    accepted += 1
-                    j1 = bisect.bisect_right(t_list, t1, j, T)  # the output times in (t0, t1]
-                    if j1 > j:
-                        h = t1 - t0  # torchdiffeq's normalisation (t1 - t0 may differ from dt by an ulp)
-                        X = [
-                            (x, x * x, x * x * x, x * x * x * x)
-                            for x in ((tv - t0) / h for tv in t_list[j:j1])
-                        ]
-                        if whole_step:
-                            P = torch.from_numpy(np.array(X) @ Q).to(dtype=dtype, device=device)
-                        else:  # y(t) = y0 + dt P K = y1 + dt (P - b) K: [dt (P or P - b) | 1] against [K; y0 or y1]
-                            P = np.array(X) @ Q8
-                            P *= dt
-                            if cur:
-                                P -= dt * b_row
-                            P[:, 7] = 1.0
-                            P = torch.from_numpy(P).to(dtype=dtype, device=device)
-                        done = 0
-                        while j < j1:  # in pieces that fit the rows left in out
-                            pos = j - base
-                            take = min(j1 - j, C - pos)
-                            if whole_step:
-                                torch.addmm(y, P[done : done + take], K, alpha=dt, out=out[pos : pos + take])
-                            else:
-                                torch.mm(P[done : done + take], KY, out=out[pos : pos + take])
-                            if rowwise:
-                                _peaks(out[pos : pos + take], peak[pos : pos + take])
-                            j, done = j + take, done + take
-                            if sink is not None and j - base == C and flush(j):
-                                return nfe, accepted, rejected, _next_step(dt, ratio), j < T
-                    y = y1
-                    if whole_step:
-                        f0, f0_from_step = K[6], True
-                    else:
-                        K[0].copy_(K[6])
-                        a0, a1 = a1, a0
-                        cur = 1 - cur
-                    t0 = t1
-                else:
-                    rejected += 1
-                dt = _next_step(dt, ratio)
-        except (
-            Exception
-        ) as exc:  # the rows solved so far still reach the sink; the evaluations made go with the error
-            if not hasattr(exc, "nfe"):
-                exc.nfe = nfe
-            if sink is not None and not in_sink and j > base:
-                flush(j)
-            raise
-    if sink is None:
-        if peak is not None and not rowwise:
-            _peaks(out, peak)
-    elif j > base:
-        flush(j)
-    return nfe, accepted, rejected, dt, False
+        return NonFiniteStep(
+            f"dopri5: non-finite error estimate in the step from t = {t0:g} (dt = {dt:g})",
+            t=t0,
+            t_step=t0,
+            what="state",
+            component=-1,
+            batch_index=-1,
+            nfe=self.nfe,
+        )
+
+    def unflat(self, flat: int) -> tuple[int, int]:
+        """``(component, flat batch index)`` of entry ``flat`` of a state in the solver's layout."""
+        if self.batch_last:  # (D, B) columns
+            B = self.shape[1]
+            return flat // B, flat % B
+        D = self.shape[-1] if len(self.shape) else 1
+        return flat % D, flat // D

@@ -43,7 +43,8 @@ class Trajectory:
     record_time_s: the part of ``solve_time_s`` spent evaluating the recorded signals at the
         output times (the rest is integration).
     solver: ``method, rtol, atol, step_size``, ``solver`` (torchdiffeq or fast), ``compile``, ``rhs``
-        (stacked or reference) and ``layout`` (``batch-last``: the fast solver's (D, B) columns; else ``batch-first``).
+        (stacked or reference) and ``layout`` (``batch-last``: the fast solver's (D, B) columns; else
+        ``batch-first``).
     complete: ``False`` for the partial trajectory attached to a :class:`SimulationError`.
     """
 
@@ -90,7 +91,7 @@ class Trajectory:
         return self.x_d[..., 0]
 
     def select(self, *index) -> Trajectory:
-        """The trajectory of one batch element (or a sub-batch): ``traj.select(3)``, ``traj.select(0, slice(None))``."""
+        """One batch element or a sub-batch: ``traj.select(3)``, ``traj.select(0, slice(None))``."""
         idx = (slice(None),) + tuple(index)
         kw: dict[str, Any] = {}
         for name in self._SERIES:

@@ -1,4 +1,4 @@
-"""Smoke test of ``mann-torch bench --quick``: it runs and reports the documented fields (no timing asserts)."""
+"""Smoke test of ``mann-torch bench --quick``: it runs and reports the documented fields (no timings)."""
 
 import json
 import math
@@ -80,15 +80,15 @@ def test_bad_arguments_exit_nonzero(capsys):
 def test_batch_compile_flag_and_the_compiled_rows(monkeypatch, capsys):
     """``--batch-compile`` adds ``batch_compiled`` (B >= 32 only) beside the eager rows; here with
     torch.compile replaced by the function itself, so only the bench's plumbing is exercised."""
-    from mann_torch.solve import dopri5 as solvers
-    from mann_torch.solve import stacked
+    from mann_torch.solve import dopri5
 
     p = bench._parser()
     assert p.parse_args([]).batch_compile is None  # follows --compile
     assert p.parse_args(["--batch-compile"]).batch_compile is True
     assert p.parse_args(["--no-batch-compile"]).batch_compile is False
-    for mod in (solvers, stacked):
-        monkeypatch.setattr(mod, "compiled", lambda fn, dynamic=None: fn)
+    monkeypatch.setattr(
+        dopri5, "compiled", lambda fn, dynamic=None: fn
+    )  # the public hook every compile goes through
     assert bench.main(["--quick", "--json", "--batch-compile", "--horizon", "0.3", "--batches", "1,32"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert [row["B"] for row in out["batch"]] == [1, 32]
@@ -102,13 +102,15 @@ def test_batch_compile_flag_and_the_compiled_rows(monkeypatch, capsys):
 
 
 def test_targets_read_the_eager_and_the_compiled_batches():
-    row = lambda B, per_run, us: {
-        "B": B,
-        "per_run_s": per_run,
-        "integrate_s": per_run * B * 0.8,
-        "us_per_plant_eval": us,
-        "us_per_plant_eval_integrate": us * 0.8,
-    }
+    def row(B, per_run, us):
+        return {
+            "B": B,
+            "per_run_s": per_run,
+            "integrate_s": per_run * B * 0.8,
+            "us_per_plant_eval": us,
+            "us_per_plant_eval_integrate": us * 0.8,
+        }
+
     solo = {
         "ratio": 0.7,
         "torch_path": "fast_compiled",

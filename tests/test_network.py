@@ -40,13 +40,15 @@ def law_errors() -> dict:
             errs.get("sigma_hat_prime", 0), float((net.sigma_hat_prime(q) - J).abs().max())
         )
         # sigma_hat_prime V^T x_e = directional derivative of sigma_hat(s) along s  (jvp)
-        _, dir_der = jvp(lambda V_: _sigma_hat_of_s(net.pre_activation(V_, xe)), (Vb,), (Vb,))
+        _, dir_der = jvp(lambda V_, xe=xe: _sigma_hat_of_s(net.pre_activation(V_, xe)), (Vb,), (Vb,))
         W_dot = net.W_hat_dot(Wb, q, d, s, eb, torch.tensor(1.0), torch.tensor(0.0))
         errs["W_law"] = max(
             errs.get("W_law", 0), float((W_dot - (net.sigma_hat(q) - dir_der) * eb).abs().max())
         )
         # V law = e * d(W^T sigma_hat)/dV (memory term held fixed)
-        grad_V = jacrev(lambda V_: net.nn_output(Wb, torch.sigmoid(net.pre_activation(V_, xe))))(Vb)
+        grad_V = jacrev(
+            lambda V_, Wb=Wb, xe=xe: net.nn_output(Wb, torch.sigmoid(net.pre_activation(V_, xe)))
+        )(Vb)
         V_dot = net.V_hat_dot(Vb, xe, Wb, d, eb, torch.tensor(1.0), torch.tensor(0.0))
         errs["V_law"] = max(errs.get("V_law", 0), float((V_dot - eb * grad_V).abs().max()))
         # gain norms: ||x_e W^T sigma'||_F^2 = ||dh/dV||_F^2 and ||sigma' V^T x_e||^2 = ||jvp||^2

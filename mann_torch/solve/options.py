@@ -1,0 +1,212 @@
+"""The options of :func:`~mann_torch.simulate`, checked once into a frozen :class:`SolveOptions`.
+
+Every option is validated here, before anything is built or solved (the way torchdiffeq's
+``_check_inputs`` does it), so the solve path itself carries no checks. :class:`Chunking` holds the
+memory knobs of the recorder and of the fast solver's output stream.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass
+
+from ..errors import ConfigError
+from .trajectory import RECORD_LEVELS
+
+__all__ = [
+    "SolveOptions",
+    "Chunking",
+    "check_options",
+    "SOLVERS",
+    "RHS_CHOICES",
+    "ADAPTIVE_METHODS",
+    "FIXED_METHODS",
+    "RECORD_LEVELS",
+]
+
+SOLVERS = ("torchdiffeq", "fast")
+RHS_CHOICES = ("auto", "reference", "stacked")
+ADAPTIVE_METHODS = ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun")
+FIXED_METHODS = ("euler", "midpoint", "heun3", "rk4", "explicit_adams", "implicit_adams")
+
+
+@dataclass(frozen=True)
+class Chunking:
+    """How much the solve holds in memory at once (throughput against memory).
+
+    Attributes
+    ----------
+    record_points:
+        (output time, batch element) pairs the recorder evaluates at once: bounded temporaries for
+        big batches, and long enough rows for its kernels.
+    chunk_bytes:
+        Bytes of output rows the fast solver holds at once (its stream's chunk buffer).
+    stage_bytes:
+        Bytes of checked rows staged for the recorder when the fast solver's chunks are small
+        (fewer than ``record_points`` pairs): they are recorded together, since the recorder's
+        cost per call hardly grows with its rows.
+    """
+
+    record_points: int = 8192
+    chunk_bytes: int = 64 * 2**20
+    stage_bytes: int = 32 * 2**20
+
+    def __post_init__(self):
+        for name in ("record_points", "chunk_bytes", "stage_bytes"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
+                raise ConfigError(
+                    f"chunking.{name}: expected an integer >= 1, got {v!r}", key=f"chunking.{name}"
+                )
+
+    @staticmethod
+    def plants(y) -> int:
+        """Batch elements in a state (or a row of states) ``(*batch, D)``."""
+        return max(1, y.numel() // max(y.shape[-1], 1))
+
+    def record_rows(self, y) -> int:
+        """Output times the recorder evaluates at once for states like ``y`` (``record_points`` pairs)."""
+        return max(1, self.record_points // self.plants(y))
+
+    def chunk_rows(self, y, rows_per_segment: int | None) -> int:
+        """Output rows per chunk of the fast solver's stream for states like ``y``: at most ``chunk_bytes``
+        and ``rows_per_segment``, a multiple of the recorder's chunk where larger."""
+        cap = max(1, self.chunk_bytes // max(1, y.numel() * y.element_size()))
+        if rows_per_segment is not None:
+            cap = min(cap, rows_per_segment)
+        step = self.record_rows(y)
+        return cap if cap <= step else cap // step * step
+
+    def stage_rows(self, y, C: int, T: int) -> int:
+        """Rows of checked chunks (``C`` rows each, ``T`` in the interval) staged for the recorder: one
+        recorder chunk, at most ``stage_bytes``; 0 where that would not merge two chunks."""
+        S = min(T, self.record_rows(y), max(1, self.stage_bytes // max(1, y.numel() * y.element_size())))
+        return S if S >= 2 * C else 0
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    """The checked options of one :func:`~mann_torch.simulate` call (see its docstring)."""
+
+    t0: float
+    t1: float
+    dt_out: float
+    method: str
+    rtol: float
+    atol: float
+    step_size: float | None
+    max_segment: float | None
+    record: str
+    max_abs_state: float
+    solver: str
+    compile: bool
+    max_nfe: int | None
+    max_wall_s: float | None
+    rhs: str
+    chunking: Chunking
+
+    @property
+    def fixed_step(self) -> bool:
+        return self.method in FIXED_METHODS
+
+    @property
+    def first_step(self) -> float | None:
+        """The first step of an adaptive method (``step_size``), or ``None``."""
+        return None if self.fixed_step else self.step_size
+
+    def torchdiffeq_options(self) -> dict:
+        """``options`` for ``torchdiffeq.odeint``."""
+        if self.step_size is None:
+            return {}
+        return {"step_size" if self.fixed_step else "first_step": self.step_size}
+
+
+def _positive(value, name: str, *, allow_none: bool = False, integer: bool = False):
+    if value is None and allow_none:
+        return None
+    kind = "an integer" if integer else "a number"
+    tail = " or None" if allow_none else ""
+    ok_type = isinstance(value, numbers.Integral if integer else numbers.Real) and not isinstance(value, bool)
+    if not ok_type or not math.isfinite(value) or not value > 0:
+        raise ConfigError(f"{name}: expected {kind} > 0{tail}, got {value!r}", key=name)
+    return int(value) if integer else float(value)
+
+
+def check_options(
+    t_span,
+    *,
+    dt_out,
+    method,
+    rtol,
+    atol,
+    step_size,
+    max_segment,
+    record,
+    max_abs_state,
+    solver,
+    compile,
+    max_nfe,
+    max_wall_s,
+    rhs,
+    chunking,
+) -> SolveOptions:
+    """Validate :func:`~mann_torch.simulate`'s options (one :class:`ConfigError` naming the first bad one)."""
+    try:
+        t0, t1 = (float(v) for v in t_span)
+    except (TypeError, ValueError):
+        raise ConfigError(f"t_span: expected (t_start, t_end), got {t_span!r}", key="t_span") from None
+    if not (math.isfinite(t0) and math.isfinite(t1) and t1 > t0):
+        raise ConfigError(f"t_span: expected finite t_end > t_start, got {t_span!r}", key="t_span")
+    if record not in RECORD_LEVELS:
+        raise ConfigError(f"record: expected one of {RECORD_LEVELS}, got {record!r}", key="record")
+    if method not in ADAPTIVE_METHODS + FIXED_METHODS:
+        raise ConfigError(
+            f"method: expected one of {ADAPTIVE_METHODS + FIXED_METHODS}, got {method!r}", key="method"
+        )
+    if solver not in SOLVERS:
+        raise ConfigError(f"solver: expected one of {SOLVERS}, got {solver!r}", key="solver")
+    if solver == "fast" and method != "dopri5":
+        raise ConfigError(f"method: solver='fast' implements 'dopri5' only, got {method!r}", key="method")
+    if not isinstance(compile, bool):
+        raise ConfigError(f"compile: expected True or False, got {compile!r}", key="compile")
+    if compile and solver != "fast":
+        raise ConfigError(
+            "compile: only solver='fast' can be compiled (torchdiffeq runs eagerly)", key="compile"
+        )
+    if rhs not in RHS_CHOICES:
+        raise ConfigError(f"rhs: expected one of {RHS_CHOICES}, got {rhs!r}", key="rhs")
+    dt_out = _positive(dt_out, "dt_out")
+    max_segment = _positive(max_segment, "max_segment", allow_none=True)
+    if method in FIXED_METHODS and step_size is None:
+        raise ConfigError(
+            f"step_size: method {method!r} is fixed-step and needs step_size > 0, got None", key="step_size"
+        )
+    step_size = _positive(step_size, "step_size", allow_none=True)
+    rtol, atol = _positive(rtol, "rtol"), _positive(atol, "atol")
+    max_abs_state = _positive(max_abs_state, "max_abs_state")
+    max_nfe = _positive(max_nfe, "max_nfe", allow_none=True, integer=True)
+    max_wall_s = _positive(max_wall_s, "max_wall_s", allow_none=True)
+    chunking = Chunking() if chunking is None else chunking
+    if not isinstance(chunking, Chunking):
+        raise ConfigError(
+            f"chunking: expected a mann_torch.Chunking, got {type(chunking).__name__}", key="chunking"
+        )
+    return SolveOptions(
+        t0,
+        t1,
+        dt_out,
+        method,
+        rtol,
+        atol,
+        step_size,
+        max_segment,
+        record,
+        max_abs_state,
+        solver,
+        compile,
+        max_nfe,
+        max_wall_s,
+        rhs,
+        chunking,
+    )

@@ -1,0 +1,267 @@
+"""The fast Dormand--Prince solver (mann_torch.solve.dopri5) against torchdiffeq and closed forms."""
+
+import math
+import time
+
+import pytest
+import torch
+from helpers import paper_loop
+from torchdiffeq import odeint
+
+import mann_torch as mt
+from mann_torch.closed_loop import IntervalField
+from mann_torch.solve.dopri5 import BATCH_LAST_MIN, BudgetExceeded, NonFiniteStep, dopri5, uses_batch_last
+
+STEP_FOR_STEP_TOL = 1e-12  # same steps, stages summed in another order: rounding only
+RTOL, ATOL = 1e-8, 1e-10
+
+
+class _Counted(torch.nn.Module):
+    def __init__(self, f):
+        super().__init__()
+        self.f, self.calls = f, 0
+
+    def forward(self, t, y):
+        self.calls += 1
+        return self.f(t, y)
+
+
+def _paper_field(batch=()):
+    loop = paper_loop(1, "mann") if not batch else paper_loop(1, "mann", seed=3, batch_shape=batch)
+    iv = loop.changes.intervals(0.0, 30.0, 2)[0]
+    return loop, IntervalField(loop, iv.scale, iv.offset)
+
+
+@pytest.mark.parametrize("batch", [(), (4,)])
+def test_dopri5_takes_torchdiffeqs_steps(batch):
+    loop, field = _paper_field(batch)
+    y0 = loop.initial_state(torch.zeros(2))
+    t = torch.linspace(0.0, 1.0, 41)
+    counted = _Counted(field)
+    ref = odeint(counted, y0, t, rtol=RTOL, atol=ATOL, method="dopri5")
+    sol = dopri5(field, y0, t, rtol=RTOL, atol=ATOL)
+    assert sol.nfe == counted.calls
+    assert sol.y.shape == ref.shape == (41, *batch, loop.state_size)
+    assert (sol.y - ref).abs().max() < STEP_FOR_STEP_TOL
+    assert sol.n_rejected > 0  # the start of the run exercises the rejection branch
+
+
+def test_dopri5_with_a_first_step_and_float32():
+    def f(t, y):
+        return torch.stack([y[..., 1], -y[..., 0] - 0.1 * y[..., 1] + torch.sin(t) + 0 * y[..., 0]], -1)
+
+    for dtype, tol in ((torch.float64, 1e-13), (torch.float32, 1e-5)):
+        y0 = torch.tensor([[1.0, 0.0], [0.5, -0.3]], dtype=dtype)
+        t = torch.linspace(0.0, 3.0, 7, dtype=dtype)
+        ref = odeint(f, y0, t, rtol=1e-6, atol=1e-8, method="dopri5", options={"first_step": 0.05})
+        sol = dopri5(f, y0, t, rtol=1e-6, atol=1e-8, first_step=0.05)
+        assert sol.y.dtype == dtype
+        assert (sol.y - ref).abs().max() < tol
+
+
+def test_dopri5_linear_system_closed_form():
+    """y' = A y for a batch of A: the global error stays at the tolerance scale."""
+    A = torch.tensor([[[0.0, 1.0], [-4.0, -0.2]], [[-1.0, 0.0], [0.0, -3.0]]])
+    y0 = torch.tensor([[1.0, 0.0], [2.0, -1.0]])
+    t = torch.linspace(0.0, 2.0, 21)
+    sol = dopri5(lambda t, y: (A @ y.unsqueeze(-1)).squeeze(-1), y0, t, rtol=1e-10, atol=1e-12)
+    exact = torch.stack([(torch.linalg.matrix_exp(A * tk) @ y0.unsqueeze(-1)).squeeze(-1) for tk in t])
+    assert (sol.y - exact).abs().max() < 1e-8
+
+
+def test_dopri5_error_follows_the_tolerance():
+    """A 5th-order method with error control: the global error of y' = -y + sin t falls with the
+    tolerance, by at least a factor of 30 over 3 decades (tolerance proportionality)."""
+
+    def f(t, y):
+        return -y + torch.sin(t)
+
+    t = torch.linspace(0.0, 5.0, 11)
+    exact = 0.5 * (torch.sin(t) - torch.cos(t)) + 1.5 * torch.exp(-t)
+    errs = [
+        float((dopri5(f, torch.ones(1), t, rtol=tol, atol=tol).y[:, 0] - exact).abs().max())
+        for tol in (1e-5, 1e-8)
+    ]
+    assert errs[1] < errs[0] / 30 and errs[1] < 1e-7
+
+
+def test_dopri5_bad_inputs():
+    f = lambda t, y: -y  # noqa: E731
+    with pytest.raises(ValueError, match="increasing"):
+        dopri5(f, torch.ones(2), torch.tensor([0.0, 1.0, 0.5]))
+    with pytest.raises(ValueError, match="differentiable"):
+        dopri5(f, torch.ones(2, requires_grad=True), torch.tensor([0.0, 1.0]))
+    with pytest.raises(ValueError, match="out must be"):
+        dopri5(f, torch.ones(2), torch.tensor([0.0, 1.0]), out=torch.empty(3, 2))
+    sol = dopri5(f, torch.ones(2), torch.tensor([0.0, 1.0]))
+    assert math.isclose(float(sol.y[-1, 0]), math.exp(-1.0), rel_tol=1e-6)
+
+
+@pytest.mark.parametrize("batch", [(), (3,), (40,)])
+def test_dopri5_names_the_first_non_finite_stage_entry(batch):
+    """A derivative that turns NaN in one component (of one batch element) past a time: the failure
+    names that component, that batch element and a stage time within the failing step -- in the
+    batch-first and the batch-last layouts."""
+
+    class Field:
+        def __call__(self, t, y):
+            out = -0.1 * y
+            if float(t) > 0.37:
+                out = out.clone()
+                out.view(-1, 4)[-1, 2] = float("nan")  # the last batch element's component 2
+            return out
+
+        def batch_last(self, t, yT, out=None):  # (D, B) columns
+            res = self(t, yT.t()).t()
+            return res if out is None else out.copy_(res)
+
+    y0 = torch.ones((*batch, 4))
+    with pytest.raises(NonFiniteStep) as info:
+        dopri5(Field(), y0, torch.linspace(0.0, 1.0, 11), first_step=0.05)
+    exc = info.value
+    B = math.prod(batch)
+    assert exc.what == "derivative" and exc.component == 2 and exc.batch_index == B - 1
+    assert exc.t_step <= 0.37 < exc.t < 1.0 and exc.nfe > 2
+    assert uses_batch_last(Field(), y0.shape) == (B >= BATCH_LAST_MIN)  # both layouts are exercised
+
+
+def test_dopri5_evaluation_budget():
+    """max_nfe counts every evaluation (the first ones too) and stops before a step that would exceed it."""
+    calls = []
+    f = lambda t, y: calls.append(1) or -y  # noqa: E731
+    y0, t = torch.ones(3), torch.linspace(0.0, 10.0, 11)
+    full = dopri5(f, y0, t, rtol=1e-10, atol=1e-12)
+    assert full.nfe == len(calls) > 40
+    for budget in (1, 7, 40):
+        calls.clear()
+        with pytest.raises(BudgetExceeded) as info:
+            dopri5(f, y0, t, rtol=1e-10, atol=1e-12, max_nfe=budget)
+        assert info.value.nfe == len(calls) <= budget and budget - 6 <= info.value.nfe
+        assert info.value.kind == "nfe"
+    assert dopri5(f, y0, t, rtol=1e-10, atol=1e-12, max_nfe=full.nfe).nfe == full.nfe
+
+
+def test_dopri5_wall_clock_deadline():
+    """A deadline stops the solve before the next step once it has passed; one in the future stops nothing."""
+
+    def slow(t, y):
+        time.sleep(0.002)
+        return -y
+
+    y0, t = torch.ones(2), torch.linspace(0.0, 50.0, 11)
+    start = time.perf_counter()
+    with pytest.raises(BudgetExceeded) as info:
+        dopri5(slow, y0, t, rtol=1e-10, atol=1e-12, deadline=start + 0.05)
+    assert info.value.kind == "wall" and 0.05 <= time.perf_counter() - start < 1.0
+    assert dopri5(lambda tt, y: -y, y0, t, deadline=time.perf_counter() + 60).y.shape == (11, 2)
+
+
+@pytest.mark.parametrize("batch, chunk", [((), 1), ((), 4), ((40,), 3), ((40,), 64)])
+def test_dopri5_streams_the_rows_of_a_full_solve(batch, chunk):
+    """With emit, the chunks are the rows of the solve that keeps them all (same steps), in order;
+    the batch-last layout (B = 40 with a batch_last field) included."""
+    A = torch.tensor([[0.0, 1.0, 0.0], [-4.0, -0.3, 0.5], [0.1, 0.0, -1.0]])
+
+    class Field:
+        def __call__(self, t, y):
+            return y @ A.T + torch.sin(t)
+
+        def batch_last(self, t, yT, out=None):  # (D, B) columns
+            return torch.add(A @ yT, torch.sin(t), out=out)
+
+    y0 = torch.randn((*batch, 3), generator=torch.Generator().manual_seed(0))
+    t = torch.linspace(0.0, 3.0, 23)
+    full = dopri5(Field(), y0, t, rtol=1e-9, atol=1e-11)
+    got, starts = [], []
+
+    def emit(j, rows):
+        assert rows.shape[1:] == y0.shape and len(rows) <= chunk
+        starts.append(j)
+        got.append(rows.clone())
+
+    sol = dopri5(Field(), y0, t, rtol=1e-9, atol=1e-11, emit=emit, chunk=chunk)
+    Y = torch.cat(got)
+    assert starts == list(range(0, len(t), chunk)) and len(Y) == len(t)
+    assert (sol.nfe, sol.n_accepted, sol.n_rejected) == (full.nfe, full.n_accepted, full.n_rejected)
+    assert (Y - full.y).abs().max() <= 1e-13 * full.y.abs().max()
+    assert torch.equal(sol.y[-1], got[-1][-1]) and not sol.stopped
+
+
+def test_dopri5_emit_stops_and_flushes_before_a_failure():
+    f = lambda t, y: -y  # noqa: E731
+    y0, t = torch.ones(2), torch.linspace(0.0, 10.0, 101)
+    seen = []
+    sol = dopri5(f, y0, t, emit=lambda j, rows: seen.append(j) or j >= 20, chunk=10)
+    assert sol.stopped and seen == [0, 10, 20] and sol.nfe < dopri5(f, y0, t).nfe
+    assert sol.nfe == 2 + 6 * (sol.n_accepted + sol.n_rejected)  # the steps are counted once
+    # a stop asked for at the last chunk stops nothing
+    assert not dopri5(f, y0, t, emit=lambda j, rows: j >= 100, chunk=10).stopped
+    # a budget that runs out mid-solve: the rows solved before it still reach emit
+    seen.clear()
+    with pytest.raises(BudgetExceeded):
+        dopri5(f, y0, t, max_nfe=30, emit=lambda j, rows: seen.append((j, len(rows))), chunk=10)
+    assert seen == [(0, 5)]  # half a chunk: handed over when the budget ran out, not lost
+    # an error raised inside emit is not followed by another call of emit
+    calls = []
+
+    def broken(j, rows):
+        calls.append(j)
+        raise ValueError("emit bug")
+
+    with pytest.raises(ValueError, match="emit bug"):
+        dopri5(f, y0, t, emit=broken, chunk=10)
+    assert calls == [0]
+    with pytest.raises(ValueError, match="chunk"):
+        dopri5(f, y0, t, emit=lambda *a: None, chunk=0)
+    with pytest.raises(ValueError, match="out must be"):  # with emit, out holds chunk rows
+        dopri5(f, y0, t, emit=lambda *a: None, chunk=10, out=torch.empty(101, 2))
+
+
+def test_dopri5_field_protocol_out_and_time_invariant():
+    """``accepts_out``: each stage is written into the stage row; ``time_invariant``: one time per step."""
+    A = torch.tensor([[0.0, 1.0], [-4.0, -0.2]])
+
+    class Field:
+        accepts_out = True
+        time_invariant = False
+
+        def __init__(self):
+            self.outs, self.times = 0, []
+
+        def __call__(self, t, y, out=None):
+            self.times.append(float(t))
+            if out is None:
+                return y @ A.T
+            self.outs += 1
+            return torch.mv(A, y, out=out)
+
+    t = torch.linspace(0.0, 2.0, 11)
+    y0 = torch.tensor([1.0, 0.0])
+    plain = dopri5(lambda tt, y: y @ A.T, y0, t, rtol=1e-9, atol=1e-11)
+    for invariant in (False, True):
+        f = Field()
+        f.time_invariant = invariant
+        sol = dopri5(f, y0, t, rtol=1e-9, atol=1e-11)
+        assert f.outs == 6 * (sol.n_accepted + sol.n_rejected)  # every stage written in place
+        assert (sol.y - plain.y).abs().max() < 1e-14  # a time-invariant field gives the same solution
+        stage_times = f.times[2:]  # after f(t0) and the initial-step probe: six per step
+        distinct = [len(set(stage_times[i : i + 6])) for i in range(0, len(stage_times), 6)]
+        assert all(d == 1 for d in distinct) if invariant else all(d > 1 for d in distinct)
+
+
+@pytest.mark.slow
+def test_compiled_step_reproduces_eager_and_torchdiffeq():
+    """compile=True below 32 plants: one torch.compile'd graph per step (tens of seconds to compile cold)."""
+    loop = mt.ClosedLoop(
+        mt.paper_plant(1),
+        mt.BacksteppingMANN(1, N=2, batch_shape=(2,)),
+        mt.Constant(0.1),
+        mt.ChangeSchedule([mt.Change(0.5, "scale", 20.0)]),
+    )
+    comp = mt.simulate(loop, torch.zeros(1), (0.0, 1.0), solver="fast", compile=True)
+    eager = mt.simulate(loop, torch.zeros(1), (0.0, 1.0), solver="fast")
+    ref = mt.simulate(loop, torch.zeros(1), (0.0, 1.0))
+    assert comp.solver["rhs"] == "stacked" and comp.solver["layout"] == "batch-first"
+    assert comp.nfe == eager.nfe == ref.nfe
+    assert (comp.x - eager.x).abs().max() < STEP_FOR_STEP_TOL
+    assert (comp.x - ref.x).abs().max() < STEP_FOR_STEP_TOL

@@ -1,4 +1,8 @@
-"""The paper's three scenarios to t = 30 for NN, MANN and c_w = 0; the theorem's settings; a 3rd-order plant."""
+"""The paper's three scenarios to t = 30 for NN, MANN and c_w = 0; the theorem's settings; a 3rd-order plant.
+
+Solved with the fast solver: these are properties of the closed loop, and the two solvers agree
+(test_simulate, test_oracle_vs_torch).
+"""
 
 import pytest
 import torch
@@ -22,7 +26,7 @@ def test_batched_schedule_is_the_three_paper_scenarios():
 @pytest.mark.parametrize("controller", list(CONTROLLERS))
 def test_paper_scenarios_run_bounded_and_settle(controller):
     loop = paper_loop(three_scenarios_batched(), controller)
-    tr = mt.simulate(loop, torch.zeros(2), (0.0, 30.0), record="minimal")
+    tr = mt.simulate(loop, torch.zeros(2), (0.0, 30.0), record="minimal", solver="fast")
     assert tr.batch_shape == (3,)
     assert torch.isfinite(tr.x).all() and tr.x.abs().max() < BOUND
     final = tr.e[-1, :, 0].abs()
@@ -33,7 +37,7 @@ def test_paper_scenarios_run_bounded_and_settle(controller):
 def test_theorem_settings_run_bounded():
     K = 20.0
     loop = paper_loop(1, "mann", kappa=K**-0.5, k_z=K)
-    tr = mt.simulate(loop, torch.zeros(2), (0.0, 30.0), record="minimal")
+    tr = mt.simulate(loop, torch.zeros(2), (0.0, 30.0), record="minimal", solver="fast")
     assert torch.isfinite(tr.x).all() and tr.x.abs().max() < BOUND
     assert tr.W_hat_norm.max() < 1e3 and tr.mu_norm.max() < 1e3
     # a steady error of order 1e-3 remains (DESIGN.md), but tracking holds
@@ -45,7 +49,7 @@ def test_third_order_plant_tracks_a_sinusoid():
     plant = third_order_plant()
     ctrl = mt.BacksteppingMANN(3, **PAPER, memory="dynamic", init="normal", init_scale=0.1)
     loop = mt.ClosedLoop(plant, ctrl, mt.Sinusoid(amplitude=0.1, omega=1.0))
-    tr = mt.simulate(loop, torch.zeros(3), (0.0, 10.0), rtol=1e-6, atol=1e-8, record="minimal")
+    tr = mt.simulate(loop, torch.zeros(3), (0.0, 10.0), rtol=1e-6, atol=1e-8, record="minimal", solver="fast")
     assert torch.isfinite(tr.x).all() and tr.x.abs().max() < BOUND
     late = tr.t > 7.0
     # tracks: the error stays below 10% of the reference amplitude (0.1) after the transient

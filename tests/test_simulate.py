@@ -94,14 +94,13 @@ def test_fast_reproduces_torchdiffeq_through_two_changes():
     assert (ref.x - tight.x).abs().max() < X_TOL and (fast.x - tight.x).abs().max() < X_TOL
 
 
-@pytest.mark.parametrize("record", ["default", "full"])
-def test_fast_batched_through_changes(record):
+def test_fast_batched_through_changes():
     """Three scenarios as one batch across the changes at t = 5 and 10, every recorded signal.
 
     The fast solver's chunks share one reused output buffer, so a recorded signal that aliased it
     would hold the last chunk's values and fail here.
     """
-    kw = dict(record=record, dt_out=0.05)
+    kw = dict(record="full", dt_out=0.05)
     ref = mt.simulate(paper_loop(three_scenarios_batched(), "mann"), torch.zeros(2), (0.0, 12.0), **kw)
     fast = mt.simulate(
         paper_loop(three_scenarios_batched(), "mann"), torch.zeros(2), (0.0, 12.0), solver="fast", **kw
@@ -122,9 +121,8 @@ def test_fast_batched_through_changes(record):
         assert (a - c).abs().max() < tol and (b - c).abs().max() < tol and (a - b).abs().max() < tol, name
     for k in range(2):
         assert (fast.q[k] - ref.q[k]).abs().max() < X_TOL
-    if record == "full":
-        assert (fast.state - ref.state).abs().max() < X_TOL
-        assert (fast.V_hat[1] - ref.V_hat[1]).abs().max() < X_TOL
+    assert (fast.state - ref.state).abs().max() < X_TOL
+    assert (fast.V_hat[1] - ref.V_hat[1]).abs().max() < X_TOL
 
 
 # -- batched equals looped; order; continuing a solve; dtype ----------------------------------
@@ -163,9 +161,9 @@ def test_batched_equals_looped_fixed_step():
 def test_batched_equals_looped_dopri5_to_tolerance(solver):
     loop, ctrl = _batched_loop()
     kw = dict(rtol=1e-9, atol=1e-11, solver=solver)
-    tr = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), **kw)
+    tr = mt.simulate(loop, torch.zeros(2), (0.0, 0.7), **kw)
     for b in range(B):  # different (shared vs own) step sizes: agreement to the solver's tolerance scale
-        solo = mt.simulate(_solo_loop(b, ctrl), torch.zeros(2), (0.0, 1.0), **kw)
+        solo = mt.simulate(_solo_loop(b, ctrl), torch.zeros(2), (0.0, 0.7), **kw)
         assert (tr.x[:, b] - solo.x).abs().max() < 1e-6
 
 

@@ -234,7 +234,7 @@ def test_signals_match_the_reference_recorder(memory, traceable):
 @pytest.mark.parametrize("n, n_s", [(2, 1), (3, 2)])
 def test_signals_on_the_solvers_chunk_rows(n, n_s):
     """The recorder on a batch-last chunk buffer (a permuted, non-contiguous (D, T, B) view): 40
-    plants, n = 3 (gathered weight rows) and n_s = 2, with kappa and k_z; and a 2-D batch shape."""
+    plants, n = 3 (gathered weight rows) and n_s = 2, with kappa and k_z; a 2-D batch shape; one plant."""
     loop = _loop(n=n, N=4, n_s=n_s, batch=(40,), kappa=0.3, k_z=0.5)
     y = loop.initial_state(torch.zeros(n))
     rows = y + 0.05 * torch.randn((4, *y.shape), generator=torch.Generator().manual_seed(5), dtype=y.dtype)
@@ -242,9 +242,12 @@ def test_signals_on_the_solvers_chunk_rows(n, n_s):
     Y.copy_(rows)
     assert not Y.is_contiguous() and Y.movedim(-1, 1).is_contiguous()
     _compare_signals(loop, Y)
-    grid = _loop(n=n, N=4, n_s=n_s, batch=(2, 3))
-    y = grid.initial_state(torch.zeros(n))
-    _compare_signals(grid, y + 0.05 * torch.randn((4, *y.shape), generator=torch.Generator().manual_seed(6)))
+    for batch in ((2, 3), ()):  # a 2-D batch shape, and one plant, with a time-varying reference
+        other = _loop(n=n, N=4, n_s=n_s, batch=batch, reference=mt.Sinusoid(0.1, 1.5))
+        y = other.initial_state(torch.zeros(n))
+        _compare_signals(
+            other, y + 0.05 * torch.randn((4, *y.shape), generator=torch.Generator().manual_seed(6))
+        )
 
 
 # -- the layout of big batches -----------------------------------------------------------------

@@ -508,11 +508,11 @@ class StackedField:
         return _Inputs(W, Wb, M, torch.stack(s), torch.stack(xx).unsqueeze(1), x_es, None, V_sq)
 
     def _reference(self, t: Tensor, lead: tuple) -> tuple[Tensor, Tensor]:
-        """``[y_d, .., y_d^(n), 1, 0]`` as rows ``(n + 3, *lead, B)`` and ``y_d`` ``(*lead, *batch)``."""
+        """``[y_d, .., y_d^(n), 1, 0]`` as rows ``(n + 3, *lead, B)`` and ``y_d`` in the plants' shape."""
         y = self._derivatives(t, self.n).expand(lead + self.b + (self.n + 1,))
         rows = y.reshape(lead + (self.B, self.n + 1)).movedim(-1, 0)
         pad = self._pad.view((2,) + (1,) * (len(lead) + 1)).expand((2,) + lead + (self.B,))
-        return torch.cat([rows, pad]), y[..., 0]
+        return torch.cat([rows, pad]), y.reshape(lead + self._plants + (self.n + 1,))[..., 0]
 
     def _block(self, V: Tensor) -> int:
         """Rows per block of the sums over ``V`` ``(R, N, *cols)``."""

@@ -11,6 +11,7 @@ from .closed_loop import ClosedLoop
 from .controller import BacksteppingMANN, input_sizes
 from .errors import ConfigError, MannError, ShapeError, SimulationError
 from .layer import KnownFunction, MemoryAugmentedLayer
+from .noise import BandLimitedNoise
 from .plants import PaperPlant, StrictFeedbackPlant, paper_plant
 from .references import Constant, Reference, Sinusoid, SmoothStep
 from .solve.options import Chunking
@@ -24,6 +25,7 @@ except PackageNotFoundError:  # running from a source tree that is not installed
 
 __all__ = [
     "BacksteppingMANN",
+    "BandLimitedNoise",
     "Change",
     "ChangeSchedule",
     "Chunking",

@@ -20,6 +20,7 @@ from ._util import check_shape
 from .changes import ChangeSchedule
 from .controller import BacksteppingMANN, ControlEval
 from .errors import ConfigError, ShapeError
+from .noise import BandLimitedNoise
 from .plants import StrictFeedbackPlant
 from .references import Reference
 
@@ -43,6 +44,9 @@ class ClosedLoop(nn.Module):
     controller: a :class:`BacksteppingMANN` of the same order.
     reference: ``y_d(t)`` with derivatives to order n.
     changes: abrupt changes of ``f`` (default: none).
+    noise: measurement noise ``n(t)`` (:class:`~mann_torch.noise.BandLimitedNoise`, default none):
+        the controller sees ``x + n(t)`` -- its network inputs, errors, gains and ``g_bar`` -- and
+        the plant evolves with the true ``x``.
     """
 
     def __init__(
@@ -51,6 +55,7 @@ class ClosedLoop(nn.Module):
         controller: BacksteppingMANN,
         reference: Reference,
         changes: ChangeSchedule | None = None,
+        noise: BandLimitedNoise | None = None,
     ):
         super().__init__()
         if not isinstance(plant, StrictFeedbackPlant):
@@ -75,29 +80,38 @@ class ClosedLoop(nn.Module):
             raise ConfigError(
                 f"changes: expected a ChangeSchedule, got {type(changes).__name__}", key="changes"
             )
+        if noise is not None and not isinstance(noise, BandLimitedNoise):
+            raise ConfigError(
+                f"noise: expected a BandLimitedNoise or None, got {type(noise).__name__}", key="noise"
+            )
+        if noise is not None and noise.n != plant.n:
+            raise ConfigError(
+                f"noise: expected n = {plant.n} components (the plant's order), got {noise.n}", key="noise"
+            )
         self.plant, self.controller, self.reference, self.changes = plant, controller, reference, changes
+        self.noise = noise
         self.n = plant.n
         self.layout = controller.layout
         self.state_size = self.layout.D
 
     # -- state -------------------------------------------------------------------------
     def batch_shape(self, x0: Tensor | None = None) -> torch.Size:
-        shapes = [
-            self.plant.batch_shape(),
-            self.controller.batch_shape(),
-            self.reference.batch_shape(),
-            self.changes.batch_shape(),
-        ]
+        """The broadcast batch shape of the modules' parameters (and of ``x0``)."""
+        shapes = {
+            "plant": self.plant.batch_shape(),
+            "controller": self.controller.batch_shape(),
+            "reference": self.reference.batch_shape(),
+            "changes": self.changes.batch_shape(),
+        }
+        if self.noise is not None:
+            shapes["noise"] = self.noise.batch_shape()
         if x0 is not None:
-            shapes.append(x0.shape[:-1])
+            shapes["x0"] = x0.shape[:-1]
         try:
-            return torch.broadcast_shapes(*shapes)
+            return torch.broadcast_shapes(*shapes.values())
         except RuntimeError as exc:
-            raise ShapeError(
-                f"batch shapes do not broadcast: plant {tuple(shapes[0])}, controller {tuple(shapes[1])}, "
-                f"reference {tuple(shapes[2])}, changes {tuple(shapes[3])}"
-                + (f", x0 {tuple(shapes[4])}" if x0 is not None else "")
-            ) from exc
+            listed = ", ".join(f"{k} {tuple(v)}" for k, v in shapes.items())
+            raise ShapeError(f"batch shapes do not broadcast: {listed}") from exc
 
     def initial_state(self, x0) -> Tensor:
         """The flat initial state ``(*batch, D)`` from ``x0`` ``(*batch, n)`` and the modules' buffers."""
@@ -133,9 +147,10 @@ class ClosedLoop(nn.Module):
         ``t`` is 0-dim, or ``(T, 1, .., 1)`` with ``state`` ``(T, *batch, D)`` for output times.
         """
         x = state[..., : self.n]
-        y_d, g_bar = self._reference_and_bounds(t, x)
-        ctrl = self.controller.evaluate(t, state, y_d, self.plant, g_bar, with_derivatives)
-        x_dot = self.plant.xdot(x, ctrl.u, f_scale, f_offset, g_bar=g_bar)
+        seen = self.measured(t, state)
+        y_d, g_bar = self._reference_and_bounds(t, seen[..., : self.n])
+        ctrl = self.controller.evaluate(t, seen, y_d, self.plant, g_bar, with_derivatives)
+        x_dot = self.plant.xdot(x, ctrl.u, f_scale, f_offset, g_bar=g_bar if self.noise is None else None)
         if not with_derivatives:
             return LoopEval(ctrl, x_dot, None)
         return LoopEval(ctrl, x_dot, self._assemble(x_dot, ctrl.steps))
@@ -148,9 +163,22 @@ class ClosedLoop(nn.Module):
         This is the right-hand side the solvers call; it mutates nothing.
         """
         x = state[..., : self.n]
-        y_d, g_bar = self._reference_and_bounds(t, x)
-        *_, u, steps = self.controller.signals(t, state, y_d, self.plant, g_bar, True)
-        return self._assemble(self.plant.xdot(x, u, f_scale, f_offset, g_bar=g_bar), steps)
+        seen = self.measured(t, state)
+        y_d, g_bar = self._reference_and_bounds(t, seen[..., : self.n])
+        *_, u, steps = self.controller.signals(t, seen, y_d, self.plant, g_bar, True)
+        x_dot = self.plant.xdot(x, u, f_scale, f_offset, g_bar=g_bar if self.noise is None else None)
+        return self._assemble(x_dot, steps)
+
+    def measured(self, t: Tensor, state: Tensor) -> Tensor:
+        """The state as the controller sees it: ``x + n(t)`` in place of ``x`` (without noise: ``state``).
+
+        ``t`` 0-dim with ``state`` ``(*batch, D)``, or ``(T, 1, .., 1)`` with ``(T, *batch, D)``.
+        """
+        if self.noise is None:
+            return state
+        x = state[..., : self.n]
+        x_seen = x + self.noise(t).expand(x.shape)
+        return torch.cat([x_seen, state[..., self.n :]], dim=-1)
 
     def _reference_and_bounds(self, t, x):
         y_d = self.reference.derivatives(t, self.n)

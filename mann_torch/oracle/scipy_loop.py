@@ -334,6 +334,9 @@ class PaperClosedLoop:
         Constant reference (all its derivatives are zero).
     x0 : sequence of 2 floats
         Initial plant state.
+    noise : callable, optional
+        Measurement noise: ``noise(t)`` returns ``(2,)`` for a float ``t`` and ``(T, 2)`` for an
+        array ``(T,)``; the controller sees ``x + noise(t)``, the plant evolves with ``x``.
 
     Attributes
     ----------
@@ -369,7 +372,11 @@ class PaperClosedLoop:
         c_w: float = 0.75,
         y_d: float = 0.1,
         x0: Sequence[float] = (0.0, 0.0),
+        noise=None,
     ):
+        if noise is not None and not callable(noise):
+            raise ValueError(f"noise must be a callable noise(t) or None, got {type(noise).__name__}")
+        self.noise = noise
         if memory not in _MEMORY_MODES:
             raise ValueError(f"memory must be one of {_MEMORY_MODES}, got {memory!r}")
         self.memory = memory
@@ -504,7 +511,11 @@ class PaperClosedLoop:
         if y.shape != (self.state_size,):
             raise ValueError(f"y must have shape ({self.state_size},), got {y.shape}")
         N, K, y_d = self.N, self.K, self.y_d
-        x1, x2 = float(y[0]), float(y[1])
+        x1_true, x2_true = float(y[0]), float(y[1])
+        x1, x2 = x1_true, x2_true  # what the controller sees
+        if self.noise is not None:
+            n_t = np.asarray(self.noise(float(t)), dtype=np.float64)
+            x1, x2 = x1_true + float(n_t[0]), x2_true + float(n_t[1])
         W1, W2 = y[self._sW[0]], y[self._sW[1]]
         V1 = y[self._sV[0]].reshape(self._Vshape[0])
         V2 = y[self._sV[1]].reshape(self._Vshape[1])
@@ -535,9 +546,11 @@ class PaperClosedLoop:
         u = (-K2 * e2 - gb1 * e1 - h2) / gb2
 
         out = np.empty(self.state_size)
-        # plant, with g_i = gbar_i
-        out[0] = s[0] * 0.1 * (-0.5 * x1 + x1 * x1) + b[0] + gb1 * x2
-        out[1] = s[1] * 0.1 * (-0.5 * x2 + x2 * x2) + b[1] + gb2 * u
+        # the plant, with g_i = gbar_i, on its true state
+        x1, x2 = x1_true, x2_true
+        g1, g2 = 1.0 + 0.1 * x1 * x1, 1.0 + 0.1 * x2 * x2
+        out[0] = s[0] * 0.1 * (-0.5 * x1 + x1 * x1) + b[0] + g1 * x2
+        out[1] = s[1] * 0.1 * (-0.5 * x2 + x2 * x2) + b[1] + g2 * u
         self._updates(out, 0, xe1, e1, W1, V1, mu1, q1, Wd1, ds1, z1)
         self._updates(out, 1, xe2, e2, W2, V2, mu2, q2, Wd2, ds2, z2)
         return out
@@ -578,8 +591,8 @@ class PaperClosedLoop:
         Returns
         -------
         ControllerOutputs
-            ``e`` (T, 2), ``u`` (T,), ``K`` (T, 2), ``h_hat`` (T, 2), ``q_1`` (T, N),
-            ``M_r_1`` (T, N), per eq:x2d, eq:u, eq:nnoutput, eq:memoryread
+            ``e`` (T, 2) (of the plant's state: ``x - x_d``), ``u`` (T,), ``K`` (T, 2), ``h_hat``
+            (T, 2), ``q_1`` (T, N), ``M_r_1`` (T, N), per eq:x2d, eq:u, eq:nnoutput, eq:memoryread
             (``x_{2,d} = x_2 - e_2``).
         """
         Y = np.asarray(Y, dtype=np.float64)
@@ -590,7 +603,10 @@ class PaperClosedLoop:
             raise ValueError(f"t has {t.shape[0]} entries but Y has {Y.shape[0]} rows")
         T, K, y_d = Y.shape[0], self.K, self.y_d
         p = self.unpack(Y)
-        x1, x2 = p["x"][:, 0], p["x"][:, 1]
+        n_t = np.zeros((T, 2))
+        if self.noise is not None:
+            n_t = np.asarray(self.noise(np.broadcast_to(t, (T,))), dtype=np.float64).reshape(T, 2)
+        x1, x2 = p["x"][:, 0] + n_t[:, 0], p["x"][:, 1] + n_t[:, 1]  # what the controller sees
         mu1, mu2 = (p["mu_1"], p["mu_2"]) if self._smu is not None else (None, None)
 
         xe1 = np.empty((T, self.m[0] + 1))
@@ -614,7 +630,7 @@ class PaperClosedLoop:
         gb2 = 1.0 + 0.1 * x2**2
         u = (-K2 * e2 - gb1 * e1 - h2) / gb2
         return ControllerOutputs(
-            e=np.stack([e1, e2], axis=1),
+            e=np.stack([e1, e2], axis=1) - n_t,  # the plant's own errors x - x_d
             u=u,
             K=np.stack([K1, K2], axis=1),
             h_hat=np.stack([h1, h2], axis=1),
@@ -782,8 +798,8 @@ def settling_times(t, e1, change_times, band: float = 1e-4, t_end=None) -> list[
 
     For a change at ``t_c`` the window is ``[t_c, t_next)`` with ``t_next`` the next
     change time; the last window is ``[t_c, t_end]`` (its end sample included). The settling
-    time is the last exit from the band inside the window, i.e. the last time ``|e_1| > band``, minus ``t_c``; the crossing
-    between the last outside sample and the following (inside) sample is found by
+    time is the last exit from the band inside the window, i.e. the last time ``|e_1| > band``,
+    minus ``t_c``; the crossing between the last outside sample and the following (inside) sample is found by
     linear interpolation of ``e_1``.
 
     Parameters

@@ -268,6 +268,8 @@ class Recorder:
             out = {"x_d": c.x_d, "e": c.e, "u": c.u, "K": c.K, "h_hat": c.h_hat}
             for name in ("q", "M_r", "z"):
                 out[name] = [None if ev is None or not per_step else getattr(ev, name) for ev in c.steps]
+        if loop.noise is not None:  # the controller's errors are of x + n(t): record the plant's own, x - x_d
+            out["e"] = out["e"] - loop.noise(t.view((-1,) + (1,) * (Y.dim() - 2))).expand(out["e"].shape)
         out.update(self._state_signals(Y, torch.zeros_like(out["u"]), norms="W_hat_norm" not in out))
         return out
 

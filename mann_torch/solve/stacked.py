@@ -141,6 +141,7 @@ class StackedField:
         self.traceable, self.block_rows, self.gather_below = bool(traceable), block_rows, int(gather_below)
         self.scale, self.offset = scale, offset
         self.one_slot = memory == "dynamic" and self.n_s == 1
+        self.noise = loop.noise  # the controller sees x + n(t); the plant the true x
         fns = plant.functions()
         self._g_bar, self._xdot, self._derivatives = fns.g_bar, fns.xdot, ref.derivatives
         # the gain's theta-integral: the plant's closed form, else the controller's choice (quadrature)
@@ -151,9 +152,8 @@ class StackedField:
         self._index(device)
 
         # the reference: once per solve if it does not depend on t
-        self.time_invariant = (
-            ref.time_invariant
-        )  # the derivative does not depend on t (the solver may reuse t)
+        # the derivative does not depend on t (the solver may reuse t): a constant reference, no noise
+        self.time_invariant = ref.time_invariant and loop.noise is None
         self._pad = torch.tensor([1.0, 0.0], dtype=dtype, device=device)
         self._tail = self._y_d = None
         if ref.time_invariant:
@@ -311,13 +311,17 @@ class StackedField:
             y_d = self._y_d
         else:
             tail, y_d = self._tail, self._y_d
-        x_pb = S[:n].movedim(0, -1) if flat else S[:n].movedim(0, -1).reshape(pb + (n,))
+        # the plant's x, and the x the controller sees (x + n(t) with measurement noise), (n, *cols)
+        x = x_seen = S[:n]
+        if self.noise is not None:
+            x_seen = x + self._noise_rows(t, cols[:-1])
+        x_pb = x_seen.movedim(0, -1) if flat else x_seen.movedim(0, -1).reshape(pb + (n,))
         g_bar = self._g_bar(x_pb)
 
         c = self._consts.get(len(cols)) or self._constants(len(cols))
 
         # 1. the networks of all steps (eqs. queryvec, memoryread, nnoutput), (n, N, *cols)
-        inp = self._gathered(S, tail) if gathered else self._rows(S, tail, record)
+        inp = self._gathered(S, x_seen, tail) if gathered else self._rows(S, x_seen, tail, record)
         W, Wb, M = inp.W, inp.Wb, inp.M
         q = torch.sigmoid(inp.s)
         d = _net.sigma_prime_diag(q)
@@ -347,7 +351,7 @@ class StackedField:
         if self.k_z is not None:  # + k_z ||W_hat||_F ||mu||_F
             Kg = Kg + (W_norm * mu_norm) * self.k_z
         # x, h and K (1 + norms) of every step as (*lead, *batch) tensors, from one concatenation
-        r = torch.cat([S[:n], h, Kg])
+        r = torch.cat([x_seen, h, Kg])
         r = (r if flat else r.view((3 * n,) + pb)).unbind(0)
         xs, hs, Kgs = r[:n], r[n : 2 * n], r[2 * n :]
         neg_gs = g_bar.neg().unbind(-1)
@@ -419,7 +423,11 @@ class StackedField:
                 mu_dot = _into(mu_rows, torch.sub, target, M)
             else:
                 mu_dot = _into(mu_rows, torch.mul, target.unsqueeze(2) - M, z.unsqueeze(1))
-        x_dot = self._xdot(x_pb, u, self.scale, self.offset, g_bar=g_bar)  # (*lead, *batch, n)
+        if self.noise is None:  # g = g_bar(x) computed once where the plant's g is its bound
+            x_dot = self._xdot(x_pb, u, self.scale, self.offset, g_bar=g_bar)  # (*lead, *batch, n)
+        else:  # the plant evolves with the true x
+            x_true = x.movedim(0, -1) if flat else x.movedim(0, -1).reshape(pb + (n,))
+            x_dot = self._xdot(x_true, u, self.scale, self.offset)
         x_dot = x_dot.movedim(-1, 0) if flat else x_dot.expand(pb + (n,)).reshape(cols + (n,)).movedim(-1, 0)
 
         # 4. the result in state order
@@ -465,11 +473,13 @@ class StackedField:
         return c
 
     # -- reading the columns ---------------------------------------------------------------
-    def _gathered(self, S: Tensor, tail: Tensor) -> _Inputs:
-        """Few columns: every step's weights, memory and zero-padded input in one gather."""
+    def _gathered(self, S: Tensor, x_seen: Tensor, tail: Tensor) -> _Inputs:
+        """Few columns: every step's weights, memory and zero-padded input in one gather (the inputs'
+        ``x`` from ``x_seen``, the rows ``(n, *cols)`` the controller sees)."""
         n, N, n_s, P = self.n, self.N, self.n_s, self.P
         cols = tuple(S.shape[1:])
-        G = torch.cat([S, tail]).index_select(0, self._gather)
+        src = torch.cat([S, tail]) if self.noise is None else torch.cat([x_seen, S[n:], tail])
+        G = src.index_select(0, self._gather)
         W, Wb, M, x_e, V_T = G.split_with_sizes(self._gather_sizes)
         x_e = x_e.view((n, P) + cols)
         M = None if not M.numel() else M.view(((n, N) if self.one_slot else (n, N, n_s)) + cols)
@@ -482,7 +492,7 @@ class StackedField:
         V = V_T.transpose(1, 2) if self.kappa_C_v is not None else None
         return _Inputs(W.view((n, N) + cols), Wb, M, s, xx, x_e, V, None)
 
-    def _rows(self, S: Tensor, tail: Tensor, record: bool) -> _Inputs:
+    def _rows(self, S: Tensor, x_seen: Tensor, tail: Tensor, record: bool) -> _Inputs:
         """Many columns: row views of the weights (or gathered rows, traceable); per step ``x_e`` and
         the sums ``V^T x_e``, ``x_e^T x_e`` (and for the recorder ``||V||^2``) in one pass over ``V``."""
         n, N, n_s = self.n, self.N, self.n_s
@@ -493,7 +503,7 @@ class StackedField:
         for k, st in enumerate(self.layout.steps):
             V = S[st.V_hat].view((st.m + 1, N) + cols)
             # x_e = [x_1..x_k, y_d..y_d^(k), Z_1..Z_{k-1}, 1] (eq. xk1d), (m + 1, *cols)
-            x_e = torch.cat([S[: k + 1], tail[: k + 2], S[st.Z_before], ones])
+            x_e = torch.cat([x_seen[: k + 1], tail[: k + 2], S[st.Z_before], ones])
             pairs = [(x_e.unsqueeze(1), V), (x_e, x_e)] + ([(V, V)] if record else [])
             sums = row_sums(*pairs, block=st.m + 1 if self.traceable else self._block(V))
             x_es.append(x_e)
@@ -506,6 +516,11 @@ class StackedField:
             M = S[self._mu0 : self._mu0 + n * N * n_s].view(((n, N) if self.one_slot else (n, N, n_s)) + cols)
         V_sq = torch.stack(V_sq) if record else None
         return _Inputs(W, Wb, M, torch.stack(s), torch.stack(xx).unsqueeze(1), x_es, None, V_sq)
+
+    def _noise_rows(self, t: Tensor, lead: tuple) -> Tensor:
+        """The measurement noise ``n(t)`` as rows ``(n, *lead, B)``."""
+        v = self.noise(t).expand(lead + self.b + (self.n,))
+        return v.reshape(lead + (self.B, self.n)).movedim(-1, 0)
 
     def _reference(self, t: Tensor, lead: tuple) -> tuple[Tensor, Tensor]:
         """``[y_d, .., y_d^(n), 1, 0]`` as rows ``(n + 3, *lead, B)`` and ``y_d`` in the plants' shape."""

@@ -27,7 +27,8 @@ class Trajectory:
     ----------
     t: ``(T,)`` output times.
     x, x_d, e, K, h_hat: ``(T, *batch, n)`` -- state, desired states (``x_d[..., 0] = y_d``),
-        errors ``e_k = x_k - x_{k,d}``, gains ``K_k`` and network outputs ``h_hat_k``.
+        errors ``e_k = x_k - x_{k,d}`` (of the plant's state, also under measurement noise, where the
+        controller works with ``x + n(t)``), gains ``K_k`` and network outputs ``h_hat_k``.
     u: ``(T, *batch)`` -- plant input.
     W_hat_norm, V_hat_norm, mu_norm: ``(T, *batch, n)`` -- Frobenius norms (0 for absent state).
     q, M_r, z, W_hat: per step lists of ``(T, *batch, N)``, ``(T, *batch, N)``,

@@ -1,0 +1,86 @@
+"""Recovery and effort metrics (mann_torch.outputs.metrics) on signals with known answers."""
+
+import math
+
+import numpy as np
+import pytest
+
+from mann_torch.outputs.metrics import change_metrics, drift, effort, reduction, run_metrics, settling_time
+
+BAND = 1e-4
+
+
+def test_settling_time_is_the_last_exit_interpolated_on_the_signed_error():
+    t = np.array([0.0, 1.0, 2.0, 3.0, 4.0])
+    e = np.array([5, 3, 0.5, 0.2, 0.1]) * BAND
+    # last outside sample at t = 1 (3 b), next inside (0.5 b): crossing of +b at 1 + (3 - 1) / (3 - 0.5)
+    assert settling_time(t, e, BAND) == pytest.approx(1.0 + 2.0 / 2.5)
+    # a sign change between two samples: +3 b then -0.5 b crosses +b at 1 + 2 / 3.5, not at the |e| crossing
+    e2 = np.array([5, 3, -0.5, 0.2, 0.1]) * BAND
+    assert settling_time(t, e2, BAND) == pytest.approx(1.0 + 2.0 / 3.5)
+    assert settling_time(t, -e2, BAND) == pytest.approx(1.0 + 2.0 / 3.5)  # the same from below
+    assert settling_time(t, np.abs(e2), BAND) == pytest.approx(1.0 + 2.0 / 2.5)  # |e| would place it later
+    # re-exits count: the last exit is the one
+    e3 = np.array([3, 0.5, 2, 0.5, 0.5]) * BAND
+    assert settling_time(t, e3, BAND) == pytest.approx(2.0 + 1.0 / 1.5)
+    assert settling_time(t, np.full(5, 0.5 * BAND), BAND) == 0.0  # never left the band
+    assert settling_time(t, np.array([3, 2, 0.5, 0.5, 2]) * BAND, BAND) is None  # outside at the end
+    assert settling_time(t, np.array([3, np.nan, 0.5, 0.5, 0.5]) * BAND, BAND) == pytest.approx(
+        1.0
+    )  # NaN: outside
+    with pytest.raises(ValueError, match="band"):
+        settling_time(t, e, 0.0)
+    with pytest.raises(ValueError, match="t, e"):
+        settling_time(t, e[:3], BAND)
+
+
+def test_effort_of_a_sine_and_of_a_step():
+    t = np.linspace(0.0, 1.0, 20001)
+    peak, rms, tv = effort(t, 3.0 * np.sin(2 * math.pi * t))
+    assert peak == pytest.approx(3.0, rel=1e-6)
+    assert rms == pytest.approx(3.0 / math.sqrt(2), rel=1e-6)  # sqrt(int u^2 dt / T)
+    assert tv == pytest.approx(12.0, rel=1e-6)  # up 3, down 6, up 3
+    step = np.where(t < 0.5, -1.0, 2.0)
+    assert effort(t, step)[2] == pytest.approx(3.0) and effort(t, step)[1] == pytest.approx(
+        math.sqrt(2.5), rel=1e-3
+    )
+    assert effort([0.0], [-2.0]) == (2.0, 2.0, 0.0)
+
+
+def test_drift_and_reduction():
+    norms = np.stack([np.linspace(1.0, 3.0, 11), np.linspace(5.0, 4.0, 11)], -1)
+    assert drift(norms) == pytest.approx([2.0, -1.0])
+    with pytest.raises(ValueError, match="norms"):
+        drift(np.ones(3))
+    assert reduction(2.0, 4.0) == 0.5 and reduction(None, 1.0) is None and reduction(1.0, 0.0) is None
+
+
+def test_change_windows_carry_every_metric():
+    """Two changes at 1 and 2 s over a 3 s run: the windows [1, 2) and [2, 3], e_1 decaying after each
+    (the first settles, the second never does), u and the norms linear."""
+    t = np.round(np.arange(0.0, 3.0 + 1e-9, 0.01), 12)
+    e = np.where(t < 1.0, 0.0, np.where(t < 2.0, 1e-2 * np.exp(-(t - 1.0) * 10), 1e-2))
+    u = t.copy()
+    W = np.stack([t, 2 * t], -1)
+    V = np.stack([-t, 0 * t], -1)
+    ms = change_metrics(t, e, [1.0, 2.0], BAND, 3.0, u=u, W_hat_norm=W, V_hat_norm=V)
+    first, second = ms
+    assert (first.index, first.t, first.t_next, second.t_next) == (1, 1.0, 2.0, 3.0)
+    assert first.settling_time == pytest.approx(np.log(100) / 10, abs=1e-3) and second.settling_time is None
+    assert first.peak_abs_error == pytest.approx(1e-2) and second.final_abs_error == pytest.approx(1e-2)
+    assert first.peak_abs_u == pytest.approx(1.99) and second.peak_abs_u == pytest.approx(3.0)
+    assert second.rms_u == pytest.approx(math.sqrt((27 - 8) / 3), rel=1e-4)  # sqrt(int_2^3 t^2 dt)
+    assert first.total_variation_u == pytest.approx(0.99)
+    assert first.W_hat_norm_drift == pytest.approx([0.99, 1.98]) and second.V_hat_norm_drift == pytest.approx(
+        [-1.0, 0.0]
+    )
+    run = run_metrics(t, e, [1.0, 2.0], u=u, W_hat_norm=W, V_hat_norm=V)
+    assert run["peak_abs_error_after_first_change"] == pytest.approx(1e-2) and run["final_abs_error"] == 1e-2
+    assert run["peak_abs_u"] == 3.0 and run["W_hat_norm_drift"] == pytest.approx([3.0, 6.0])
+    assert run_metrics(t, e, [])["peak_abs_error_after_first_change"] is None
+    assert (
+        "peak_abs_u" not in change_metrics(t, e, [1.0], BAND)[0].as_dict()
+        or change_metrics(t, e, [1.0], BAND)[0].peak_abs_u is None
+    )
+    with pytest.raises(ValueError, match="no output samples"):
+        change_metrics(t, e, [5.0], BAND, 6.0)

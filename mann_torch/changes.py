@@ -18,7 +18,7 @@ from torch import Tensor
 from ._util import DEFAULT_DTYPE, as_tensor
 from .errors import ConfigError
 
-__all__ = ["Change", "ChangeSchedule", "Interval", "paper_scenario"]
+__all__ = ["Change", "ChangeSchedule", "Interval", "paper_scenario", "regime_cycle", "regime_visits"]
 
 
 @dataclass(frozen=True)
@@ -155,3 +155,62 @@ def paper_scenario(k: int) -> ChangeSchedule:
             ]
         )
     raise ConfigError(f"scenario: expected 1, 2 or 3, got {k!r}", key="scenario")
+
+
+def regime_cycle(
+    levels: Sequence[float],
+    period: float,
+    t_end: float,
+    *,
+    kind: str = "scale",
+    components: tuple[int, ...] | None = None,
+) -> ChangeSchedule:
+    """A schedule that cycles through plant regimes, switching every ``period`` seconds.
+
+    The regime ``i`` is ``f_eff = levels[i] f`` (``kind="scale"``) or ``f_eff = f + levels[i]``
+    (``kind="shift"``) on ``components``; the regimes follow one another in the order of
+    ``levels`` and start over (``levels = [1, 20]``: ``f``, ``20 f``, ``f``, ``20 f``, ...). Changes
+    are cumulative (module docstring), so each switch is the ratio (or the difference) of two
+    levels; a first level other than 1 (or 0) is a change at ``t = 0``, folded into the initial map.
+    The change after window ``j`` of the run (0-based) enters regime ``(j + 1) % len(levels)``
+    (:func:`regime_visits`).
+
+    Raises
+    ------
+    ConfigError
+        For fewer than two levels, a zero scale level, or a period or horizon that is not positive.
+    """
+    levels = [float(v) for v in levels]
+    if len(levels) < 2:
+        raise ConfigError(f"levels: expected at least two regimes, got {levels}", key="levels")
+    if kind not in ("scale", "shift"):
+        raise ConfigError(f"kind: expected 'scale' or 'shift', got {kind!r}", key="kind")
+    if kind == "scale" and any(v == 0 for v in levels):
+        raise ConfigError(
+            f"levels: a scale level must not be 0 (f would vanish for good), got {levels}", key="levels"
+        )
+    if not (period > 0 and t_end > 0):
+        raise ConfigError(f"period, t_end: expected values > 0, got {period!r}, {t_end!r}", key="period")
+    neutral = 1.0 if kind == "scale" else 0.0
+    out = [] if levels[0] == neutral else [Change(0.0, kind, levels[0], components)]
+    k, t = 1, float(period)
+    while t < t_end - 1e-12:
+        new, old = levels[k % len(levels)], levels[(k - 1) % len(levels)]
+        out.append(Change(round(t, 12), kind, new / old if kind == "scale" else new - old, components))
+        k, t = k + 1, (k + 1) * float(period)
+    return ChangeSchedule(out)
+
+
+def regime_visits(n_changes: int, n_regimes: int) -> list[tuple[int, int]]:
+    """For each change of a :func:`regime_cycle` schedule, ``(regime, visit)``: the regime it enters
+    (0-based, the order of ``levels``) and how many times that regime has been entered before
+    (the first stay, from ``t = 0``, in regime 0 counts as visit 0; so the first change into regime 0
+    is its visit 1)."""
+    visits = [0] * n_regimes
+    visits[0] = 1  # the run starts in regime 0
+    out = []
+    for j in range(n_changes):
+        r = (j + 1) % n_regimes
+        out.append((r, visits[r]))
+        visits[r] += 1
+    return out

@@ -57,8 +57,9 @@ def test_zero_std_reproduces_the_noise_free_run_exactly(solver):
     kw = dict(solver=solver, record="default")
     clean = mt.simulate(paper_loop(1), torch.zeros(2), (0.0, 6.0), **kw)
     loop = paper_loop(1)
-    loop = mt.ClosedLoop(loop.plant, loop.controller, loop.reference, loop.changes,
-                         noise=mt.BandLimitedNoise([0.0, 0.0], 20.0))  # fmt: skip
+    loop = mt.ClosedLoop(
+        loop.plant, loop.controller, loop.reference, loop.changes, noise=mt.BandLimitedNoise([0.0, 0.0], 20.0)
+    )
     quiet = mt.simulate(loop, torch.zeros(2), (0.0, 6.0), **kw)
     assert quiet.nfe == clean.nfe
     for name in ("x", "e", "u", "K", "h_hat", "final_state"):
@@ -85,8 +86,13 @@ def test_the_oracle_with_the_same_noise_function_agrees(solver):
     tr = mt.simulate(loop, torch.zeros(2), (0.0, 7.0), rtol=1e-8, atol=1e-10, record="minimal", solver=solver)
     assert np.abs(tr.e[:, 0].numpy() - ref.e[:, 0]).max() < 1e-7
     np.testing.assert_allclose(tr.u.numpy(), ref.u, rtol=0, atol=1e-4)
-    clean = mt.simulate(paper_loop(1, weights={k: torch.as_tensor(v) for k, v in w.items()}), torch.zeros(2),
-                        (0.0, 7.0), record="minimal", solver=solver)  # fmt: skip
+    clean = mt.simulate(
+        paper_loop(1, weights={k: torch.as_tensor(v) for k, v in w.items()}),
+        torch.zeros(2),
+        (0.0, 7.0),
+        record="minimal",
+        solver=solver,
+    )
     assert (tr.e[:, 0] - clean.e[:, 0]).abs().max() > 1e-5  # and the noise does change the run
 
 

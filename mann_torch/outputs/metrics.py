@@ -84,7 +84,7 @@ def settling_time(t, e, band: float) -> float | None:
 
 
 def effort(t, u) -> tuple[float, float, float]:
-    """``(peak |u|, RMS u, total variation of u)`` of the samples ``u`` ``(T,)`` at times ``t`` (module docstring).
+    """``(peak |u|, RMS u, total variation of u)`` of samples ``u`` ``(T,)`` at times ``t`` (module doc).
 
     One sample: RMS is ``|u|`` and the total variation 0.
     """

@@ -22,3 +22,11 @@ def float64_default():
 # named tolerances
 AUTOGRAD_TOL = 1e-10
 BATCH_FIXED_TOL = 1e-12
+
+
+@pytest.fixture(params=["cpu", "cuda"])
+def device(request):
+    """The devices present: the CPU always, a CUDA device where there is one (else skipped, saying why)."""
+    if request.param == "cuda" and not torch.cuda.is_available():
+        pytest.skip("no CUDA device on this machine")
+    return torch.device(request.param)

@@ -128,7 +128,7 @@ class StateLayout:
 
     # -- names -------------------------------------------------------------------------
     def component_name(self, index: int) -> str:
-        """Human name of flat state entry ``index`` (0-based): ``"x[1]"``, ``"V_hat_2[3, 0]"``, ``"mu_1[4, 0]"``.
+        """The name of state entry ``index`` (0-based): ``"x[1]"``, ``"V_hat_2[3, 0]"``, ``"mu_1[4, 0]"``.
 
         Indices outside ``[0, D)`` are named ``"state[i]"``.
         """

@@ -96,7 +96,9 @@ class StrictFeedbackPlant(nn.Module):
         return self._g_bar[k - 1](x)
 
     def g_bar_theta_integral(self, x: Tensor, k: int, e_k: Tensor, x_kd: Tensor) -> Tensor | None:
-        r"""Closed form of :math:`\int_0^1 \theta \bar g_k(x_{1..k-1}, \theta e_k + x_{k,d}) d\theta`, if known.
+        r"""The closed form of :math:`\int_0^1 \theta \bar g_k(x_{1..k-1}, \theta e_k + x_{k,d}) d\theta`.
+
+        Known only for some plants.
 
         Returns ``None`` (the controller then uses Gauss--Legendre quadrature).
         """
@@ -286,7 +288,7 @@ def _paper_xdot(x, u, f_scale, f_offset, g_bar, a, b, one) -> Tensor:
 
 
 def _paper_theta(e_k: Tensor, x_kd: Tensor, b: Tensor, half: Tensor) -> Tensor:
-    """``1/2 + b (e^2/4 + 2 e x_d/3 + x_d^2/2)``, as ``2 (..) = x_d^2 + e (e + 8 x_d/3) / 2`` (four kernels)."""
+    """``1/2 + b (e^2/4 + 2 e x_d/3 + x_d^2/2)``, as ``2 (..) = x_d^2 + e (e + 8 x_d/3) / 2`` (four ops)."""
     twice = torch.addcmul(x_kd * x_kd, torch.add(e_k, x_kd, alpha=8.0 / 3.0), e_k, value=0.5)
     return torch.addcmul(half, twice, b, value=0.5)
 

@@ -1,11 +1,13 @@
-"""Lemma 1: with h_1 known exactly, L = int_0^{e_1} alpha beta_1(alpha + y_d) d alpha decreases as dL/dt = -K_1 e_1^2."""
+"""Lemma 1: with h_1 known exactly, L = int_0^{e_1} alpha beta_1(alpha + y_d) d alpha decreases.
+
+dL/dt = -K_1 e_1^2 along the closed loop."""
 
 import numpy as np
 import torch
 
 import mann_torch as mt
 
-# first-order plant: f = 0.3 x - 0.2 x^3, g = 1 + 0.1 x^2, g_bar = 1.5 + 0.2 x^2 (so beta = g_bar/g is not constant)
+# first-order plant: f = 0.3 x - 0.2 x^3, g = 1 + 0.1 x^2, g_bar = 1.5 + 0.2 x^2 (beta = g_bar/g not constant)
 f = lambda x: 0.3 * x[..., 0] - 0.2 * x[..., 0] ** 3  # noqa: E731
 g = lambda x: 1 + 0.1 * x[..., 0] ** 2  # noqa: E731
 g_bar = lambda x: 1.5 + 0.2 * x[..., 0] ** 2  # noqa: E731
@@ -16,7 +18,10 @@ theta, w = torch.tensor((theta + 1) / 2), torch.tensor(w / 2)
 
 
 def h_star(t, x_tilde):
-    """h_1 = beta f - y_d' int_0^1 beta(theta e + y_d) d theta, with x_tilde = [x_1, y_d, y_d'] (eq. continpfirstorder)."""
+    """h_1 = beta f - y_d' int_0^1 beta(theta e + y_d) d theta (eq. continpfirstorder).
+
+    x_tilde = [x_1, y_d, y_d'].
+    """
     x1, yd, yd1 = x_tilde[..., 0], x_tilde[..., 1], x_tilde[..., 2]
     e = x1 - yd
     integral = (w * beta(theta * e.unsqueeze(-1) + yd.unsqueeze(-1))).sum(-1)

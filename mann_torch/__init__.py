@@ -11,6 +11,7 @@ from .closed_loop import ClosedLoop
 from .controller import BacksteppingMANN, input_sizes
 from .errors import ConfigError, MannError, ShapeError, SimulationError
 from .layer import KnownFunction, MemoryAugmentedLayer
+from .online import OnlineController
 from .plants import PaperPlant, StrictFeedbackPlant, paper_plant
 from .references import Constant, Reference, Sinusoid, SmoothStep
 from .solve.simulate import simulate

@@ -1,0 +1,258 @@
+"""``OnlineController`` in a sampled-data loop: the paper plant simulated by SciPy.
+
+The plant is written in NumPy (``tests/sampled.py``, independent of ``mann_torch.plants``) and
+integrated by ``solve_ivp`` (DOP853, tight tolerances) between samples with ``u`` held; the
+controller sees the state only at the samples. As the sample period shrinks the loop converges, at first
+order (the zero-order hold), to the continuous-time closed loop solved by ``simulate()``.
+"""
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+import torch
+from helpers import CONTROLLERS, PAPER
+from sampled import sampled_loop
+
+import mann_torch as mt
+from mann_torch.oracle.scipy_loop import settling_times
+
+PERIODS = (0.01, 0.005, 0.002, 0.001)
+ORDER_TOL = 0.15  # fitted order within 1 +- this
+SETTLING_RTOL = 0.02  # the issue's 2 %
+EXACT_TOL = 1e-12
+
+
+def paper_controller(controller="mann", **overrides):
+    return mt.BacksteppingMANN(2, seed=0, **{**PAPER, **CONTROLLERS[controller], **overrides})
+
+
+def continuous(ctrl, schedule, t_end, dt_out):
+    loop = mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Constant(0.1), schedule)
+    return mt.simulate(loop, torch.zeros(2), (0.0, t_end), dt_out=dt_out, rtol=1e-11, atol=1e-13)
+
+
+def fitted_order(periods, errors):
+    return float(np.polyfit(np.log(periods), np.log(errors), 1)[0])
+
+
+def convergence(controller, schedule, t_end, periods=PERIODS):
+    """Max |x_sampled - x_continuous| on the common 10 ms grid, and the final weights' error, per period."""
+    ctrl = paper_controller(controller)
+    ref = continuous(ctrl, schedule, t_end, max(periods))
+    x_errors, w_errors, runs = [], [], {}
+    for dt in periods:
+        online = mt.OnlineController(ctrl, mt.paper_plant(), mt.Constant(0.1))
+        t, x = sampled_loop(online, schedule, np.zeros(2), t_end, dt)
+        every = round(max(periods) / dt)
+        x_errors.append(np.abs(x[::every, 0] - ref.x.numpy()).max())
+        w_errors.append((online.theta - ref.final_state[2:]).abs().max().item())
+        runs[dt] = (t, x[:, 0])
+    return x_errors, w_errors, runs, ref
+
+
+def test_sampled_loop_converges_to_continuous_loop_at_first_order():
+    """0.2 s with a x20 change of f at 0.1 s: the error falls as the period to the first power."""
+    schedule = mt.ChangeSchedule([mt.Change(0.1, "scale", 20.0)])
+    x_err, w_err, _, _ = convergence("mann", schedule, 0.2)
+    for errors in (x_err, w_err):
+        assert all(a > b for a, b in itertools.pairwise(errors)), errors
+        order = fitted_order(PERIODS, errors)
+        assert abs(order - 1.0) < ORDER_TOL, (order, errors)
+
+
+@pytest.mark.slow
+def test_scenario1_convergence_and_settling_times_at_1ms():
+    """The full 30 s scenario 1: order of convergence over 10..1 ms, and the settling times of the
+    1 ms loop within 2 % of the continuous-time loop's (MANN and NN)."""
+    schedule = mt.paper_scenario(1)
+    for controller in ("mann", "nn"):
+        periods = PERIODS if controller == "mann" else (0.001,)
+        x_err, _, runs, _ = convergence(controller, schedule, 30.0, periods)
+        if controller == "mann":
+            order = fitted_order(periods, x_err)
+            print(f"scenario 1, 30 s: max |x - x_cont| {x_err} at {periods} s: order {order:.3f}")
+            assert abs(order - 1.0) < ORDER_TOL, (order, x_err)
+        ref = continuous(paper_controller(controller), schedule, 30.0, 0.001)
+        t, x1 = runs[0.001]
+        st = settling_times(t, x1[:, 0] - 0.1, [5.0, 10.0, 20.0], t_end=30.0)
+        st_ref = settling_times(ref.t.numpy(), ref.e[:, 0].numpy(), [5.0, 10.0, 20.0], t_end=30.0)
+        print(f"{controller}: settling at 1 ms {st}, continuous {st_ref}")
+        for a, b in zip(st, st_ref):
+            assert a is not None and b is not None
+            assert abs(a - b) <= SETTLING_RTOL * b, (controller, st, st_ref)
+
+
+def test_first_control_is_the_closed_loop_input():
+    """``u`` at a sample is eq. u of the closed loop at the same time, state and weights (a sinusoid,
+    so ``y_d`` and its derivatives are read at ``t``)."""
+    ctrl = paper_controller()
+    ref = mt.Sinusoid(0.1, 2.0, 0.3)
+    loop = mt.ClosedLoop(mt.paper_plant(), ctrl, ref)
+    online = mt.OnlineController(ctrl, mt.paper_plant(), ref)
+    x = torch.tensor([0.05, -0.2])
+    u = online.step(x, 0.7, 0.001)
+    want = loop.evaluate(torch.tensor(0.7), loop.initial_state(x)).control.u
+    torch.testing.assert_close(u, want, rtol=0, atol=EXACT_TOL)
+
+
+def test_interval_integration_is_converged():
+    """RK4 with one step per 10 ms sample and tight dopri5 agree far below the zero-order-hold error."""
+    ctrl = paper_controller()
+    states = []
+    for kw in (
+        dict(method="rk4", substeps=1),
+        dict(method="rk4", substeps=8),
+        dict(method="dopri5", rtol=1e-12, atol=1e-14),
+    ):
+        online = mt.OnlineController(ctrl, mt.paper_plant(), mt.Constant(0.1), **kw)
+        x = torch.tensor([0.02, -0.1])
+        for k in range(5):
+            online.step(x + 0.01 * k, 0.01 * k, 0.01)
+        states.append(online.theta)
+    assert (states[0] - states[2]).abs().max() < 1e-8
+    assert (states[1] - states[2]).abs().max() < 1e-10
+    assert (states[0] - states[1]).abs().max() > 0  # the substeps are really taken
+
+
+def test_batches_equal_solo_runs():
+    """Any leading batch shape; element b of a batched controller is the solo run of element b."""
+    B = (2, 3)
+    K = torch.tensor([15.0, 20.0, 25.0])
+    ctrl = paper_controller(K=K, batch_shape=B)
+    online = mt.OnlineController(ctrl, mt.paper_plant(), mt.Constant(0.1))
+    gen = torch.Generator().manual_seed(1)
+    xs = [0.1 * torch.randn(*B, 2, generator=gen) for _ in range(3)]
+    us = torch.stack([online.step(x, 0.002 * k, 0.002) for k, x in enumerate(xs)])
+    assert us.shape == (3, *B)
+    assert online.theta.shape == (*B, ctrl.layout.D - 2)
+    w = ctrl.weights_dict()
+    for i, j in [(0, 0), (1, 2)]:
+        solo = paper_controller(K=K[j], weights={k: v[i, j] for k, v in w.items()})
+        solo_online = mt.OnlineController(solo, mt.paper_plant(), mt.Constant(0.1))
+        u_solo = torch.stack([solo_online.step(x[i, j], 0.002 * k, 0.002) for k, x in enumerate(xs)])
+        torch.testing.assert_close(us[:, i, j], u_solo, rtol=0, atol=EXACT_TOL)
+        torch.testing.assert_close(online.theta[i, j], solo_online.theta, rtol=0, atol=EXACT_TOL)
+
+
+def test_unbatched_controller_takes_the_measurements_batch():
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1))
+    assert online.batch_shape == ()
+    u = online.step(torch.zeros(4, 2), 0.0, 0.001)
+    assert u.shape == (4,) and online.batch_shape == (4,)
+    assert online.step(torch.zeros(2), 0.001, 0.001).shape == (4,)  # broadcasts to the batch
+    with pytest.raises(mt.ShapeError, match=r"x: expected shape \(\*batch, 2\).*\(4,\).*got \(3, 2\)"):
+        online.step(torch.zeros(3, 2), 0.002, 0.001)
+    online.reset()
+    assert online.step(torch.zeros(3, 2), 0.0, 0.001).shape == (3,)
+
+
+@pytest.mark.parametrize(
+    ("x", "error", "match"),
+    [
+        (torch.zeros(3), mt.ShapeError, r"x: expected shape \(\*batch, 2\), got \(3,\)"),
+        (torch.zeros(2, 1), mt.ShapeError, r"x: expected shape \(\*batch, 2\), got \(2, 1\)"),
+        (
+            torch.tensor([0.0, math.nan]),
+            mt.ConfigError,
+            r"x: expected a finite measurement, got nan at x\[1\]",
+        ),
+        (torch.tensor([[0.0, 0.0], [math.inf, 0.0]]), mt.ConfigError, r"got inf at x\[1, 0\]"),
+    ],
+)
+def test_bad_measurement_is_rejected_and_leaves_the_state(x, error, match):
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1))
+    online.step(torch.tensor([0.01, 0.0]), 0.0, 0.001)
+    before = {k: v.clone() for k, v in online.state_dict().items()}
+    with pytest.raises(error, match=match):
+        online.step(x, 0.001, 0.001)
+    after = online.state_dict()
+    assert before.keys() == after.keys()
+    for k in before:
+        torch.testing.assert_close(after[k], before[k], rtol=0, atol=0, equal_nan=True)
+
+
+@pytest.mark.parametrize(
+    ("t", "dt", "match"),
+    [
+        (0.001, 0.0, r"dt: expected a sample period > 0, got 0.0"),
+        (0.001, -1e-3, r"dt: expected a sample period > 0"),
+        (0.001, math.nan, r"dt: expected a finite number, got nan"),
+        (math.inf, 0.001, r"t: expected a finite number, got inf"),
+        (0.0, 0.001, r"t: expected t >= 0.001 \(the time the controller's state has reached"),
+        ("0.1", 0.001, r"t: expected a finite number, got '0.1'"),
+    ],
+)
+def test_bad_times_are_rejected(t, dt, match):
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1))
+    online.step(torch.zeros(2), 0.0, 0.001)
+    theta = online.theta.clone()
+    with pytest.raises(mt.ConfigError, match=match):
+        online.step(torch.zeros(2), t, dt)
+    assert torch.equal(online.theta, theta) and float(online.t) == 0.001
+
+
+def test_non_finite_state_is_an_error_and_leaves_the_state():
+    """A huge measurement drives the weights to overflow in one interval: SimulationError, state kept."""
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1))
+    theta = online.theta.clone()
+    with pytest.raises(mt.SimulationError, match=r"non-finite .*\(first: (W_hat|V_hat|mu)_"):
+        online.step(torch.tensor([1e150, 1e150]), 0.0, 1.0)
+    assert torch.equal(online.theta, theta) and not online.started
+
+
+def test_state_dict_round_trip_and_reset():
+    ctrl = paper_controller()
+    online = mt.OnlineController(ctrl, mt.paper_plant(), mt.Constant(0.1))
+    x = torch.tensor([[0.01, 0.0], [0.05, -0.1]])
+    first = online.step(x, 0.0, 0.002)
+    for k in range(1, 4):
+        online.step(x * k, 0.002 * k, 0.002)
+    saved = online.state_dict()
+
+    fresh = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1))
+    assert fresh.batch_shape == ()
+    fresh.load_state_dict(saved)
+    assert fresh.batch_shape == (2,) and float(fresh.t) == pytest.approx(0.008)
+    for k in range(4, 7):
+        torch.testing.assert_close(
+            fresh.step(x, 0.002 * k, 0.002), online.step(x, 0.002 * k, 0.002), rtol=0, atol=0
+        )
+    torch.testing.assert_close(fresh.theta, online.theta, rtol=0, atol=0)
+    assert set(fresh.weights()) == {"W_hat_1", "V_hat_1", "mu_1", "W_hat_2", "V_hat_2", "mu_2"}
+
+    online.reset()
+    assert not online.started and online.batch_shape == ()
+    torch.testing.assert_close(online.theta, ctrl.flat_weights(()), rtol=0, atol=0)
+    torch.testing.assert_close(online.step(x, 0.0, 0.002), first, rtol=0, atol=0)
+    for name, w in ctrl.weights_dict().items():  # the wrapped controller's buffers were never touched
+        torch.testing.assert_close(w, paper_controller().weights_dict()[name], rtol=0, atol=0)
+
+
+def test_load_state_dict_rejects_another_layout():
+    nn_online = mt.OnlineController(paper_controller("nn"), mt.paper_plant(), mt.Constant(0.1))
+    mann_online = mt.OnlineController(paper_controller("mann"), mt.paper_plant(), mt.Constant(0.1))
+    with pytest.raises(RuntimeError, match=r"theta: expected shape \(\*batch, 260\), got \(272,\)"):
+        nn_online.load_state_dict(mann_online.state_dict())
+
+
+def test_dtype_and_device_follow_the_module():
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1)).float()
+    u = online.step(np.zeros(2), 0.0, 0.001)  # an array-like measurement is converted
+    assert u.dtype == torch.float32 and u.device == online.theta.device
+    assert online.theta.dtype == torch.float32
+
+
+def test_options_are_checked():
+    args = (paper_controller(), mt.paper_plant(), mt.Constant(0.1))
+    with pytest.raises(mt.ConfigError, match=r"OnlineController: unknown keyword argument.*: step_size"):
+        mt.OnlineController(*args, step_size=0.1)
+    with pytest.raises(mt.ConfigError, match=r"method: expected one of \('rk4', 'dopri5'\), got 'euler'"):
+        mt.OnlineController(*args, method="euler")
+    with pytest.raises(mt.ConfigError, match="substeps: expected an integer >= 1, got 0"):
+        mt.OnlineController(*args, substeps=0)
+    with pytest.raises(mt.ConfigError, match="plant: expected order n = 2"):
+        mt.OnlineController(args[0], mt.paper_plant(3), args[2])
+    with pytest.raises(mt.ConfigError, match="reference: expected a Reference, got float"):
+        mt.OnlineController(args[0], args[1], 0.1)

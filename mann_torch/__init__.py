@@ -32,6 +32,7 @@ __all__ = [
     "KnownFunction",
     "MannError",
     "MemoryAugmentedLayer",
+    "OnlineController",
     "PaperPlant",
     "Reference",
     "ShapeError",

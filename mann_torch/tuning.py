@@ -1,0 +1,291 @@
+r"""Gradients of a closed-loop cost with respect to the design constants, through torchdiffeq.
+
+The weights ``W_hat``, ``V_hat`` and memories ``mu`` are *not* trained here: they evolve by the
+paper's Lyapunov laws inside the solve, as always. What this module differentiates is a cost of
+the whole closed-loop solve,
+
+.. math::
+    J(\vartheta) = \int_{t_a}^{t_b} \ell(t, x(t), \hat Z(t), \mu(t))\, dt, \qquad
+    \ell = e_1^2 \text{ by default},
+
+with respect to the design constants :math:`\vartheta` among ``K, k_z, C_w, C_v, kappa, c_w``
+(or the initial state, or a plant's or reference's tensor parameters), for *offline tuning* of
+those constants: the paper fixes them by hand (Sec. 5); here they can be chosen by
+``torch.optim`` on a simulated scenario, then fixed for the run. ``J`` is integrated as one
+more state of the closed loop, piecewise between abrupt changes and the window's ends (no
+solver step crosses a change), with either
+
+* ``adjoint=False``: ``torchdiffeq.odeint`` and backpropagation through the solver's steps
+  (memory grows with the number of steps), or
+* ``adjoint=True``: ``torchdiffeq.odeint_adjoint``, the continuous adjoint solved backwards
+  (memory independent of the steps; the gradient is accurate to the adjoint solve's tolerance).
+
+Make a constant differentiable by building the modules with a tensor that requires grad
+(``BacksteppingMANN(2, c_w=torch.tensor(0.75, requires_grad=True))``) or by assigning one with
+:func:`set_design_constants` (also for values computed from other tensors, e.g. ``exp`` of a
+log-parameter). See ``docs/gradients.md``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Callable
+
+import torch
+from torch import Tensor, nn
+from torchdiffeq import odeint, odeint_adjoint
+
+from ._util import as_tensor, reject_unknown
+from .closed_loop import ClosedLoop
+from .controller import BacksteppingMANN, ControlEval
+from .errors import ConfigError, SimulationError
+from .layer import MemoryAugmentedLayer
+
+__all__ = [
+    "DESIGN_CONSTANTS",
+    "design_constants",
+    "set_design_constants",
+    "squared_error",
+    "tracking_cost",
+]
+
+#: The tunable design constants and their sign constraints: ``K``, ``k_z`` live on the controller,
+#: the others on every network step (:class:`~mann_torch.MemoryAugmentedLayer`).
+DESIGN_CONSTANTS = {
+    "K": "positive",
+    "k_z": "nonnegative",
+    "C_w": "positive",
+    "C_v": "positive",
+    "kappa": "nonnegative",
+    "c_w": "nonnegative",
+}
+_CONTROLLER_LEVEL = ("K", "k_z")
+
+Integrand = Callable[[Tensor, ControlEval], Tensor]
+
+
+def _layers(controller: BacksteppingMANN) -> list[MemoryAugmentedLayer]:
+    return [st for st in controller.steps if isinstance(st, MemoryAugmentedLayer)]
+
+
+def design_constants(controller: BacksteppingMANN) -> dict[str, Tensor]:
+    """The controller's current design constants by name (the tensors themselves, not copies).
+
+    ``C_w, C_v, kappa, c_w`` are read from the first network step (:func:`set_design_constants`
+    gives every step the same value).
+    """
+    if not isinstance(controller, BacksteppingMANN):
+        raise ConfigError(
+            f"controller: expected a BacksteppingMANN, got {type(controller).__name__}", key="controller"
+        )
+    out = {"K": controller.K, "k_z": controller.k_z}
+    layers = _layers(controller)
+    if layers:
+        out.update({name: getattr(layers[0], name) for name in ("C_w", "C_v", "kappa", "c_w")})
+    return out
+
+
+def set_design_constants(controller: BacksteppingMANN, **values) -> None:
+    r"""Assign design constants to the controller's buffers, keeping their autograd graph.
+
+    ``K`` and ``k_z`` go to the controller, ``C_w``, ``C_v``, ``kappa``, ``c_w`` to every network
+    step. A value may be a number or a tensor broadcasting against ``(*batch,)``; a tensor that
+    requires grad (a leaf, or computed from one) stays connected, so a cost computed by
+    :func:`tracking_cost` afterwards differentiates through it. Converted to the controller's
+    dtype and device. This mutates the modules (outside any solve), like building them anew.
+
+    Raises
+    ------
+    ConfigError
+        For an unknown name, a non-finite value or one violating the constant's sign
+        (:data:`DESIGN_CONSTANTS`).
+    """
+    if not isinstance(controller, BacksteppingMANN):
+        raise ConfigError(
+            f"controller: expected a BacksteppingMANN, got {type(controller).__name__}", key="controller"
+        )
+    unknown = set(values) - set(DESIGN_CONSTANTS)
+    if unknown:
+        raise ConfigError(
+            f"set_design_constants: unknown constant(s) {sorted(unknown)}; expected some of "
+            f"{list(DESIGN_CONSTANTS)}",
+            key=sorted(unknown)[0],
+        )
+    kw = dict(dtype=controller.K.dtype, device=controller.K.device)
+    checked = {}
+    for name, value in values.items():
+        sign = DESIGN_CONSTANTS[name]
+        checked[name] = as_tensor(
+            value, name, positive=sign == "positive", nonnegative=sign == "nonnegative", **kw
+        )
+    for name, value in checked.items():
+        targets = [controller] if name in _CONTROLLER_LEVEL else _layers(controller)
+        for module in targets:
+            setattr(module, name, value)
+
+
+def squared_error(t: Tensor, control: ControlEval) -> Tensor:
+    """The default integrand ``e_1^2`` ``(*batch,)`` (``e_1 = x_1 - y_d``)."""
+    e_1 = control.e[..., 0]
+    return e_1 * e_1
+
+
+class _CostField(nn.Module):
+    """``d/dt [state, J] = [state_dot, l(t, control)]`` with one piece's ``f`` map (pure).
+
+    Outside the window (``integrand=None``) the cost's derivative is zero and only the closed
+    loop's ``state_dot`` is evaluated.
+    """
+
+    def __init__(self, loop: ClosedLoop, scale: Tensor, offset: Tensor, integrand: Integrand | None):
+        super().__init__()
+        self.loop, self.scale, self.offset, self.integrand = loop, scale, offset, integrand
+
+    def forward(self, t: Tensor, y: Tensor) -> Tensor:
+        state = y[..., :-1]
+        if self.integrand is None:
+            state_dot = self.loop.state_dot(t, state, self.scale, self.offset)
+            return torch.cat([state_dot, state_dot.new_zeros(state_dot.shape[:-1] + (1,))], -1)
+        ev = self.loop.evaluate(t, state, self.scale, self.offset)
+        cost_dot = self.integrand(t, ev.control).expand(state.shape[:-1])
+        return torch.cat([ev.state_dot, cost_dot.unsqueeze(-1)], -1)
+
+
+def _subdivide(cuts: list[float], longest: float) -> list[float]:
+    """``cuts`` with each gap split into equal parts of at most ``longest``."""
+    out = [cuts[0]]
+    for a, b in itertools.pairwise(cuts):
+        parts = max(1, math.ceil((b - a) / longest - 1e-9))
+        out += [a + (b - a) * i / parts for i in range(1, parts)] + [b]
+    return out
+
+
+def _differentiable_tensors(loop: ClosedLoop) -> tuple[Tensor, ...]:
+    """Every buffer or parameter of the loop's modules that requires grad (deduplicated)."""
+    seen, out = set(), []
+    for t in list(loop.buffers()) + list(loop.parameters()):
+        if t.requires_grad and id(t) not in seen:
+            seen.add(id(t))
+            out.append(t)
+    return tuple(out)
+
+
+def tracking_cost(
+    loop: ClosedLoop,
+    x0,
+    t_span: tuple[float, float],
+    *,
+    window: tuple[float, float] | None = None,
+    integrand: Integrand | None = None,
+    adjoint: bool = False,
+    method: str = "dopri5",
+    rtol: float = 1e-8,
+    atol: float = 1e-10,
+    options: dict | None = None,
+    adjoint_params: tuple[Tensor, ...] | None = None,
+    adjoint_segment: float | None = 0.05,
+    **kwargs,
+) -> Tensor:
+    r"""The cost :math:`J = \int_{t_a}^{t_b} \ell(t, \cdot)\,dt` of one closed-loop solve, differentiable.
+
+    Parameters
+    ----------
+    loop:
+        The :class:`~mann_torch.ClosedLoop`; its controller's buffers give the initial weights
+        and the (possibly grad-requiring) design constants.
+    x0:
+        Initial plant state ``(*batch, n)`` (a tensor requiring grad makes ``J`` differentiable in it).
+    t_span:
+        ``(t_start, t_end)`` of the solve (s).
+    window:
+        ``(t_a, t_b)`` inside ``t_span`` over which the integrand is integrated (default: all of it).
+    integrand:
+        ``l(t, control) -> (*batch,)`` from the :class:`~mann_torch.controller.ControlEval` at
+        ``t`` (``e``, ``x_d``, ``K``, ``h_hat``, ``u``, per-step signals); default
+        :func:`squared_error`, ``e_1^2``.
+    adjoint:
+        ``False``: backpropagate through ``torchdiffeq.odeint``; ``True``: ``odeint_adjoint``.
+    method, rtol, atol, options:
+        torchdiffeq's solver, tolerances and options (also used for the adjoint solve).
+    adjoint_params:
+        For ``adjoint=True``: the tensors to differentiate with respect to; default: every buffer
+        or parameter of the loop's modules that requires grad.
+
+    adjoint_segment:
+        For ``adjoint=True``: the longest stretch (s) solved by one ``odeint_adjoint`` call. The
+        adjoint solve reconstructs the state backwards in time from the end of each call; the
+        closed loop contracts fast (Jacobian eigenvalues of order -30 /s for the paper's study),
+        so backwards it expands and a long call loses the state (the solver underflows its step).
+        Short calls start each reconstruction from a stored state (checkpoints); ``None``: one
+        call per piece between changes and window ends.
+
+    Returns
+    -------
+    J: ``(*batch,)``
+
+    Raises
+    ------
+    ConfigError
+        For a bad option or window, or an unknown keyword.
+    SimulationError
+        If the solution becomes non-finite.
+    """
+    reject_unknown(kwargs, "tracking_cost")
+    if not isinstance(loop, ClosedLoop):
+        raise ConfigError(f"loop: expected a ClosedLoop, got {type(loop).__name__}", key="loop")
+    try:
+        t0, t1 = (float(v) for v in t_span)
+    except (TypeError, ValueError):
+        raise ConfigError(f"t_span: expected (t_start, t_end), got {t_span!r}", key="t_span") from None
+    if not t1 > t0:
+        raise ConfigError(f"t_span: expected t_end > t_start, got {t_span!r}", key="t_span")
+    if window is None:
+        ta, tb = t0, t1
+    else:
+        try:
+            ta, tb = (float(v) for v in window)
+        except (TypeError, ValueError):
+            raise ConfigError(f"window: expected (t_a, t_b), got {window!r}", key="window") from None
+        if not t0 <= ta < tb <= t1:
+            raise ConfigError(
+                f"window: expected t_start <= t_a < t_b <= t_end = ({t0:g}, {t1:g}), got {window!r}",
+                key="window",
+            )
+    if not isinstance(adjoint, bool):
+        raise ConfigError(f"adjoint: expected True or False, got {adjoint!r}", key="adjoint")
+    if adjoint_segment is not None and not (
+        isinstance(adjoint_segment, (int, float))
+        and not isinstance(adjoint_segment, bool)
+        and adjoint_segment > 0
+    ):
+        raise ConfigError(
+            f"adjoint_segment: expected a duration > 0 or None, got {adjoint_segment!r}",
+            key="adjoint_segment",
+        )
+    integrand = squared_error if integrand is None else integrand
+    if not callable(integrand):
+        raise ConfigError(f"integrand: expected a callable l(t, control), got {integrand!r}", key="integrand")
+
+    state = loop.initial_state(x0)
+    kw = dict(dtype=state.dtype, device=state.device)
+    y = torch.cat([state, state.new_zeros(state.shape[:-1] + (1,))], -1)
+    cuts = sorted({t0, t1, ta, tb, *loop.changes.change_times(t0, t1)})
+    if adjoint and adjoint_segment is not None:  # checkpoints: the backward state reconstruction stays short
+        cuts = _subdivide(cuts, adjoint_segment)
+    if adjoint:
+        params = _differentiable_tensors(loop) if adjoint_params is None else tuple(adjoint_params)
+    solver_kw = dict(method=method, rtol=rtol, atol=atol, options=options)
+    for a, b in itertools.pairwise(cuts):
+        scale, offset = loop.changes.affine_at(a, loop.n, **kw)
+        field = _CostField(loop, scale, offset, integrand if ta <= a and b <= tb else None)
+        ts = torch.tensor([a, b], **kw)
+        if adjoint:
+            y = odeint_adjoint(field, y, ts, adjoint_params=params, **solver_kw)[-1]
+        else:
+            y = odeint(field, y, ts, **solver_kw)[-1]
+        if not torch.isfinite(y).all():
+            raise SimulationError(
+                f"tracking_cost: the closed loop became non-finite in [{a:g}, {b:g}] s", t_interval=(a, b)
+            )
+    return y[..., -1]

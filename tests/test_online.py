@@ -24,6 +24,13 @@ SETTLING_RTOL = 0.02  # the issue's 2 %
 EXACT_TOL = 1e-12
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Small problems: one intra-op thread (a loaded machine makes torch's parallel regions on tiny
+    tensors, e.g. a batched softmax, take milliseconds); the conftest restores the count."""
+    torch.set_num_threads(1)
+
+
 def paper_controller(controller="mann", **overrides):
     return mt.BacksteppingMANN(2, seed=0, **{**PAPER, **CONTROLLERS[controller], **overrides})
 

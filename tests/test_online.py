@@ -118,8 +118,8 @@ def test_interval_integration_is_converged():
         for k in range(5):
             online.step(x + 0.01 * k, 0.01 * k, 0.01)
         states.append(online.theta)
-    assert (states[0] - states[2]).abs().max() < 1e-8
-    assert (states[1] - states[2]).abs().max() < 1e-10
+    assert (states[0] - states[2]).abs().max() < 1e-9  # measured 7e-11
+    assert (states[1] - states[2]).abs().max() < 1e-11  # measured 7e-13
     assert (states[0] - states[1]).abs().max() > 0  # the substeps are really taken
 
 

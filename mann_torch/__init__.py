@@ -12,6 +12,7 @@ from .controller import BacksteppingMANN, input_sizes
 from .errors import ConfigError, MannError, ShapeError, SimulationError
 from .layer import KnownFunction, MemoryAugmentedLayer
 from .noise import BandLimitedNoise
+from .online import OnlineController
 from .plants import PaperPlant, StrictFeedbackPlant, paper_plant
 from .references import Constant, Reference, Sinusoid, SmoothStep
 from .solve.options import Chunking
@@ -35,6 +36,7 @@ __all__ = [
     "KnownFunction",
     "MannError",
     "MemoryAugmentedLayer",
+    "OnlineController",
     "PaperPlant",
     "Reference",
     "ShapeError",

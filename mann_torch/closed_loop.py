@@ -153,7 +153,7 @@ class ClosedLoop(nn.Module):
         x_dot = self.plant.xdot(x, ctrl.u, f_scale, f_offset, g_bar=g_bar if self.noise is None else None)
         if not with_derivatives:
             return LoopEval(ctrl, x_dot, None)
-        return LoopEval(ctrl, x_dot, self._assemble(x_dot, ctrl.steps))
+        return LoopEval(ctrl, x_dot, torch.cat([x_dot, self.controller.weights_dot(ctrl.steps)], dim=-1))
 
     def state_dot(
         self, t: Tensor, state: Tensor, f_scale: Tensor | None = None, f_offset: Tensor | None = None
@@ -167,7 +167,7 @@ class ClosedLoop(nn.Module):
         y_d, g_bar = self._reference_and_bounds(t, seen[..., : self.n])
         *_, u, steps = self.controller.signals(t, seen, y_d, self.plant, g_bar, True)
         x_dot = self.plant.xdot(x, u, f_scale, f_offset, g_bar=g_bar if self.noise is None else None)
-        return self._assemble(x_dot, steps)
+        return torch.cat([x_dot, self.controller.weights_dot(steps)], dim=-1)
 
     def measured(self, t: Tensor, state: Tensor) -> Tensor:
         """The state as the controller sees it: ``x + n(t)`` in place of ``x`` (without noise: ``state``).
@@ -186,17 +186,6 @@ class ClosedLoop(nn.Module):
         if y_d.shape != want:
             y_d = y_d.expand(want)
         return y_d, self.plant.g_bar(x)
-
-    @staticmethod
-    def _assemble(x_dot: Tensor, steps) -> Tensor:
-        parts, mus = [x_dot], []
-        for ev in steps:
-            if ev is None:
-                continue
-            parts += [ev.W_hat_dot, ev.V_hat_dot.flatten(-2)]
-            if ev.mu_dot is not None:
-                mus.append(ev.mu_dot.flatten(-2))
-        return torch.cat(parts + mus, dim=-1)
 
     def forward(self, t: Tensor, state: Tensor) -> Tensor:
         """``d state / dt`` at ``(t, state)``, with the ``f`` map in force at ``t`` (right-continuous).

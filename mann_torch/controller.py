@@ -233,6 +233,19 @@ class BacksteppingMANN(nn.Module):
                 if M is not None:
                     st.mu = M.clone()
 
+    def weights_dot(self, steps) -> Tensor:
+        """The controller's part of ``d state / dt``, ``[Z_dot | mu_dot]`` ``(*b, n_Z + n_mu)``, in the
+        layout's order, from the steps' derivatives (:class:`~mann_torch.layer.StepEval` per step, ``None``
+        for a known ``h_k``) -- eqs. nnupdate and memorywrite."""
+        zs, mus = [], []
+        for ev in steps:
+            if ev is None:
+                continue
+            zs += [ev.W_hat_dot, ev.V_hat_dot.flatten(-2)]
+            if ev.mu_dot is not None:
+                mus.append(ev.mu_dot.flatten(-2))
+        return torch.cat(zs + mus, dim=-1)
+
     def weights_dict(self) -> dict[str, Tensor]:
         """Current buffers by interchange name (``W_hat_k``, ``V_hat_k``, ``mu_k``)."""
         out = {}

@@ -55,7 +55,9 @@ class _HeldField(nn.Module):
         self.online, self.x, self.g_bar = online, x, g_bar
 
     def forward(self, t: Tensor, theta: Tensor) -> Tensor:
-        return self.online._theta_dot(self.online._control(t, self.x, theta, self.g_bar, True).steps)
+        return self.online.controller.weights_dot(
+            self.online._control(t, self.x, theta, self.g_bar, True).steps
+        )
 
 
 class OnlineController(nn.Module):
@@ -235,17 +237,6 @@ class OnlineController(nn.Module):
         if y_d.shape != want:
             y_d = y_d.expand(want)
         return self.controller.evaluate(t, state, y_d, self.plant, g_bar, with_derivatives)
-
-    def _theta_dot(self, steps) -> Tensor:
-        """``[W_hat_dot_1, vec V_hat_dot_1, ..., vec mu_dot_1, ...]`` in the layout's order."""
-        zs, mus = [], []
-        for ev in steps:
-            if ev is None:
-                continue
-            zs += [ev.W_hat_dot, ev.V_hat_dot.flatten(-2)]
-            if ev.mu_dot is not None:
-                mus.append(ev.mu_dot.flatten(-2))
-        return torch.cat(zs + mus, -1)
 
     def evaluate(self, x, t) -> ControlEval:
         """The control signals for measurement ``x`` ``(*batch, n)`` at time ``t`` with the current

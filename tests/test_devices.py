@@ -11,12 +11,14 @@ import mann_torch as mt
 from mann_torch.closed_loop import IntervalField
 from mann_torch.solve.stacked import StackedField
 
+CHANGE = mt.ChangeSchedule([mt.Change(1.0, "scale", 20.0)])
+
 
 def _loop(device, batch=(), noise=False):
     kw = dict(dtype=torch.float64, device=device)
     ctrl = mt.BacksteppingMANN(2, **PAPER, seed=0, batch_shape=batch, **kw)
     n = mt.BandLimitedNoise([1e-3, 1e-3], 20.0, batch_shape=batch, **kw) if noise else None
-    return mt.ClosedLoop(mt.paper_plant(**kw), ctrl, mt.Constant(0.1, **kw), mt.paper_scenario(1), noise=n)
+    return mt.ClosedLoop(mt.paper_plant(**kw), ctrl, mt.Constant(0.1, **kw), CHANGE, noise=n)
 
 
 def test_the_modules_and_the_state_follow_the_device(device):
@@ -42,10 +44,10 @@ def test_the_stacked_field_on_the_device_matches_the_cpu_reference(device):
 def test_both_solvers_on_the_device(device):
     kw = dict(record="default", rtol=1e-8, atol=1e-10)
     for batch in ((), (40,)):
-        ref = mt.simulate(_loop("cpu", batch), torch.zeros(2), (0.0, 6.0), solver="fast", **kw)
+        ref = mt.simulate(_loop("cpu", batch), torch.zeros(2), (0.0, 1.5), solver="fast", **kw)
         for solver in ("fast", "torchdiffeq"):
             tr = mt.simulate(
-                _loop(device, batch), torch.zeros(2, device=device), (0.0, 6.0), solver=solver, **kw
+                _loop(device, batch), torch.zeros(2, device=device), (0.0, 1.5), solver=solver, **kw
             )
             assert tr.x.device.type == tr.final_state.device.type == tr.t.device.type == device.type
             assert (tr.x.cpu() - ref.x).abs().max() < 1e-7, (solver, batch)

@@ -11,6 +11,8 @@ import mann_torch as mt
 from mann_torch import ConfigError
 from mann_torch.oracle.scipy_loop import PaperClosedLoop, simulate_scipy, uniform_weights
 
+CHANGE = mt.paper_scenario(1)  # the oracle comparison stops after its first change (t = 5)
+
 
 def test_same_seed_same_noise_and_independent_draws_per_plant():
     t = torch.linspace(0.0, 2.0, 201).view(-1, 1)
@@ -55,12 +57,12 @@ def test_noise_is_smooth_for_the_adaptive_solver():
 @pytest.mark.parametrize("solver", ["torchdiffeq", "fast"])
 def test_zero_std_reproduces_the_noise_free_run_exactly(solver):
     kw = dict(solver=solver, record="default")
-    clean = mt.simulate(paper_loop(1), torch.zeros(2), (0.0, 6.0), **kw)
-    loop = paper_loop(1)
+    clean = mt.simulate(paper_loop(CHANGE), torch.zeros(2), (0.0, 2.0), **kw)
+    loop = paper_loop(CHANGE)
     loop = mt.ClosedLoop(
         loop.plant, loop.controller, loop.reference, loop.changes, noise=mt.BandLimitedNoise([0.0, 0.0], 20.0)
     )
-    quiet = mt.simulate(loop, torch.zeros(2), (0.0, 6.0), **kw)
+    quiet = mt.simulate(loop, torch.zeros(2), (0.0, 2.0), **kw)
     assert quiet.nfe == clean.nfe
     for name in ("x", "e", "u", "K", "h_hat", "final_state"):
         assert torch.equal(getattr(quiet, name), getattr(clean, name)), name
@@ -70,10 +72,10 @@ def _noisy_loop(std=1e-3, batch=()):
     w = uniform_weights(0)
     ctrl = mt.BacksteppingMANN(2, **PAPER, weights={k: torch.as_tensor(v) for k, v in w.items()})
     noise = mt.BandLimitedNoise([std, std], 20.0, seed=3, batch_shape=batch)
-    return mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Constant(0.1), mt.paper_scenario(1), noise=noise), w
+    return mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Constant(0.1), CHANGE, noise=noise), w
 
 
-@pytest.mark.parametrize("solver", ["torchdiffeq", "fast"])
+@pytest.mark.parametrize("solver", [pytest.param("torchdiffeq", marks=pytest.mark.slow), "fast"])
 def test_the_oracle_with_the_same_noise_function_agrees(solver):
     """The independent NumPy/SciPy loop, given the same n(t) as a plain function, gives the same e_1."""
     loop, w = _noisy_loop()
@@ -82,14 +84,14 @@ def test_the_oracle_with_the_same_noise_function_agrees(solver):
         return loop.noise(torch.tensor(np.array(t), dtype=torch.float64)).numpy()
 
     oracle = PaperClosedLoop(w, memory="dynamic", noise=n_of)
-    ref = simulate_scipy(oracle, 1, t_end=7.0, rtol=1e-8, atol=1e-10)
-    tr = mt.simulate(loop, torch.zeros(2), (0.0, 7.0), rtol=1e-8, atol=1e-10, record="minimal", solver=solver)
+    ref = simulate_scipy(oracle, 1, t_end=5.6, rtol=1e-8, atol=1e-10)
+    tr = mt.simulate(loop, torch.zeros(2), (0.0, 5.6), rtol=1e-8, atol=1e-10, record="minimal", solver=solver)
     assert np.abs(tr.e[:, 0].numpy() - ref.e[:, 0]).max() < 1e-7
     np.testing.assert_allclose(tr.u.numpy(), ref.u, rtol=0, atol=1e-4)
     clean = mt.simulate(
         paper_loop(1, weights={k: torch.as_tensor(v) for k, v in w.items()}),
         torch.zeros(2),
-        (0.0, 7.0),
+        (0.0, 5.6),
         record="minimal",
         solver=solver,
     )

@@ -1,28 +1,43 @@
-"""write_tensorboard: runs, tags, subsampling, the custom-scalars layout and hparams, read back
-with TensorBoard's own event reader."""
+"""write_tensorboard: runs, tags, the millisecond time axis, the custom-scalars layout, hparams and
+metrics, read back with TensorBoard's own event reader and, at the end, through a TensorBoard server."""
 
+import json
 import math
 import os
 import re
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from collections import namedtuple
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from helpers import short_run
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from tensorboard.backend.event_processing.plugin_event_accumulator import EventAccumulator
 from tensorboard.plugins.custom_scalar import layout_pb2
 from tensorboard.plugins.custom_scalar import metadata as cs_metadata
 from tensorboard.plugins.hparams import plugin_data_pb2
+from tensorboard.util.tensor_util import make_ndarray
 
 import mann_torch as mt
+from mann_torch.outputs.tensorboard import _layout as layout_of
 from mann_torch.outputs.tensorboard import _subsample, write_tensorboard
 
 C_W = 0.75
 MAX_POINTS = 50
 T_CHANGE = 1.0
-FLOAT32_RTOL = 1e-6  # scalars are stored as float32 simple values
+FLOAT32_RTOL = 1e-6  # scalars are stored as float32
 N_HIDDEN = 6
+SERVER_START_S = 60.0  # most seconds to wait for a TensorBoard server to answer with the data
+SETTLE = "settling_time_s/change_1_at_1s"
+PEAK = "peak_abs_e_1/change_1_at_1s"
 
 
 def _traj(memory="dynamic", c_w=C_W, T=2.0):
@@ -31,7 +46,16 @@ def _traj(memory="dynamic", c_w=C_W, T=2.0):
 
 @pytest.fixture(scope="module")
 def trajs():
-    return {"nn": _traj("off"), "mann": _traj(), "mann_cw0": _traj(c_w=0.0)}
+    return {
+        "nn": _traj("off"),
+        "mann": _traj(),
+        "mann_cw0": _traj(c_w=0.0),
+        "mann_static": _traj("static"),
+    }
+
+
+CW_ALL = {"nn": C_W, "mann": C_W, "mann_cw0": 0.0, "mann_static": C_W}
+MEMORY_ALL = {"nn": "off", "mann": "dynamic", "mann_cw0": "dynamic", "mann_static": "static"}
 
 
 @pytest.fixture(scope="module")
@@ -39,27 +63,60 @@ def written(trajs, tmp_path_factory):
     """Two controllers written once; returns (log_dir, run_dirs, accumulators)."""
     log_dir = tmp_path_factory.mktemp("tb")
     two = {k: trajs[k] for k in ("nn", "mann")}
+    consts = {"K": 20.0, "N": 6, "n_s": 1}
     runs = write_tensorboard(
         log_dir,
         two,
         c_w={"nn": C_W, "mann": C_W},
+        memory={"nn": "off", "mann": "dynamic"},
         hparams={
-            "nn": {"memory": "off", "constants": {"K": 20.0, "N": 6}},
-            "mann": {"memory": "dynamic", "constants": {"K": 20.0, "N": 6}, "init": [0, 1]},
+            "nn": {"memory": "off", **consts, "C_w": 17.5},
+            "mann": {"memory": "dynamic", **consts, "C_w": 10.0, "init": [0, 1]},
         },
-        metrics={"mann": {"settling_time_1": 0.42, "settling_time_2": None}},
+        metrics={"mann": {SETTLE: 0.42, PEAK: None}},
         max_points=MAX_POINTS,
     )
     return log_dir, runs, {name: _load(d) for name, d in runs.items()}
 
 
-def _load(run_dir) -> EventAccumulator:
-    ea = EventAccumulator(str(run_dir), size_guidance={"scalars": 0, "tensors": 0, "histograms": 0})
-    ea.Reload()
-    return ea
+class _Run:
+    """One run read back with the event reader of TensorBoard's server (scalars stored as tensors)."""
+
+    def __init__(self, run_dir):
+        self._ea = EventAccumulator(str(run_dir), size_guidance={"tensors": 0})
+        self._ea.Reload()
+
+    def Tags(self) -> dict:
+        return {"scalars": self._plugin_tags("scalars"), "histograms": self._plugin_tags("histograms")}
+
+    def _plugin_tags(self, plugin: str) -> list:
+        try:
+            return sorted(self._ea.PluginTagToContent(plugin))
+        except KeyError:  # no tag of that plugin
+            return []
+
+    def Scalars(self, tag) -> list:
+        return [
+            _Point(e.step, float(make_ndarray(e.tensor_proto)), e.wall_time) for e in self._ea.Tensors(tag)
+        ]
+
+    def Histograms(self, tag) -> list:
+        """``(step, num)``: the number of values in each histogram."""
+        return [_Histogram(e.step, make_ndarray(e.tensor_proto)[:, 2].sum()) for e in self._ea.Tensors(tag)]
+
+    def __getattr__(self, name):  # SummaryMetadata, PluginTagToContent, Tensors
+        return getattr(self._ea, name)
 
 
-def _layout(ea: EventAccumulator) -> list:
+_Point = namedtuple("_Point", "step value wall_time")
+_Histogram = namedtuple("_Histogram", "step num")
+
+
+def _load(run_dir) -> _Run:
+    return _Run(run_dir)
+
+
+def _layout(ea: _Run) -> list:
     events = ea.Tensors(cs_metadata.CONFIG_SUMMARY_TAG)
     layouts = []
     for ev in events:
@@ -78,6 +135,25 @@ def _step_value(ea, tag):
     return {e.step: e.value for e in ea.Scalars(tag)}
 
 
+def _ms(t) -> np.ndarray:
+    return np.round(1000 * np.asarray(t)).astype(int)
+
+
+def _memory_pair(name, i, j, raw=False):
+    """The two tags of one memory chart."""
+    return (f"memory/{name}/q_{i}_{j}", f"memory/{name}/M_r_{i}_{j}" + ("" if raw else "_over_c_w"))
+
+
+def _session_start(ea):
+    content = ea.PluginTagToContent("hparams")["_hparams_/session_start_info"]
+    return plugin_data_pb2.HParamsPluginData.FromString(content).session_start_info
+
+
+def _experiment(ea):
+    content = ea.PluginTagToContent("hparams")["_hparams_/experiment"]
+    return plugin_data_pb2.HParamsPluginData.FromString(content).experiment
+
+
 # -- runs and tags ---------------------------------------------------------------------------------
 def test_one_run_dir_per_controller(written):
     log_dir, runs, _ = written
@@ -89,55 +165,97 @@ def test_one_run_dir_per_controller(written):
         assert len(files) == 1 and files[0].startswith("events.out.tfevents"), files
 
 
+BASE_TAGS = {
+    "t",
+    "y",
+    "y_d",
+    "u",
+    "e/e_1",
+    "e/e_2",
+    "K/K_1",
+    "K/K_2",
+    "norms/W_hat_1",
+    "norms/W_hat_2",
+    "norms/V_hat_1",
+    "norms/V_hat_2",
+}
+HIDDEN_TAGS = {f"hidden/q_{i}_{j}" for i in (1, 2) for j in range(1, N_HIDDEN + 1)}
+
+
 def test_scalar_tags(written):
     _, _, ea = written
-    base = {
-        "t",
-        "y",
-        "y_d",
-        "u",
-        "e/e_1",
-        "e/e_2",
-        "K/K_1",
-        "K/K_2",
-        "norms/W_hat_1",
-        "norms/W_hat_2",
-        "norms/V_hat_1",
-        "norms/V_hat_2",
-    }
-    q_tags = {f"memory/q_{i}_{j}" for i in (1, 2) for j in range(1, N_HIDDEN + 1)}
-    m_tags = {f"memory/M_r_{i}_{j}_over_c_w" for i in (1, 2) for j in range(1, N_HIDDEN + 1)}
+    mem = {tag for i in (1, 2) for j in range(1, N_HIDDEN + 1) for tag in _memory_pair("mann", i, j)}
     mann = set(ea["mann"].Tags()["scalars"])
     nn = set(ea["nn"].Tags()["scalars"])
-    assert base | q_tags | m_tags | {"norms/mu_1", "norms/mu_2"} <= mann
-    assert base | q_tags <= nn
-    assert not {t for t in nn if t.startswith("memory/M_r") or t.startswith("norms/mu")}  # memory off
+    assert mann == BASE_TAGS | HIDDEN_TAGS | mem | {"norms/mu_1", "norms/mu_2", SETTLE, PEAK}
+    assert nn == BASE_TAGS | HIDDEN_TAGS  # memory off: no memory tags, no mu norm, no metrics given
+
+
+def test_static_memory_has_no_memory_tags_and_modes_are_inferred(trajs, tmp_path):
+    runs = write_tensorboard(tmp_path, trajs, c_w=CW_ALL, max_points=20)  # memory=None: inferred
+    ea = {name: _load(d) for name, d in runs.items()}
+    assert {
+        name: _session_start(run).hparams["memory"].string_value for name, run in ea.items()
+    } == MEMORY_ALL
+    static = set(ea["mann_static"].Tags()["scalars"])
+    assert static == BASE_TAGS | HIDDEN_TAGS  # M_r / c_w of a static memory is q: nothing to overlay
+    assert {t for t in ea["mann_cw0"].Tags()["scalars"] if t.startswith("memory/")} == {
+        tag
+        for i in (1, 2)
+        for j in range(1, N_HIDDEN + 1)
+        for tag in _memory_pair("mann_cw0", i, j, raw=True)
+    }
+
+
+def test_explicit_memory_mode_decides_the_charts(trajs, tmp_path):
+    runs = write_tensorboard(
+        tmp_path, {"mann": trajs["mann"]}, c_w={"mann": C_W}, memory={"mann": "static"}, max_points=20
+    )
+    ea = _load(runs["mann"])
+    assert not [t for t in ea.Tags()["scalars"] if t.startswith("memory/") or t.startswith("norms/mu")]
+    assert [c.title for c in _layout(ea)[0].category] == ["tracking"]
+
+
+# -- time axis -------------------------------------------------------------------------------------
+def test_step_is_simulated_milliseconds(written, trajs):
+    _, _, ea = written
+    t = trajs["mann"].t.numpy()
+    events = ea["mann"].Scalars("t")
+    steps = np.array([e.step for e in events])
+    t_logged = np.array([e.value for e in events])
+    np.testing.assert_allclose(t_logged, steps / 1000, atol=1e-9 + FLOAT32_RTOL * t.max())
+    assert set(steps) <= set(_ms(t))
+    wall = np.array([e.wall_time for e in events])
+    np.testing.assert_allclose(wall - wall[0], steps / 1000 - t[0], atol=1e-3)  # Relative axis = sim. time
 
 
 def test_points_subsampled_with_first_last_and_change_brackets(written, trajs):
     _, _, ea = written
-    T = len(trajs["mann"].t)
-    assert T > MAX_POINTS
-    i_change = int(torch.searchsorted(trajs["mann"].t, torch.tensor(T_CHANGE)))
+    t = trajs["mann"].t.numpy()
+    assert len(t) > MAX_POINTS
+    i_change = int(np.searchsorted(t, T_CHANGE))
     for run in ea.values():
-        tags = [tag for tag in run.Tags()["scalars"] if not tag.startswith("metrics/")]
+        tags = [tag for tag in run.Tags()["scalars"] if tag not in (SETTLE, PEAK)]
         assert tags
         for tag in tags:
             steps = [e.step for e in run.Scalars(tag)]
             assert len(steps) <= MAX_POINTS, tag
             assert steps == sorted(set(steps)), tag
-            assert steps[0] == 0 and steps[-1] == T - 1, tag
-            assert {i_change - 1, i_change} <= set(steps), tag
+            assert steps[0] == _ms(t[0]) and steps[-1] == _ms(t[-1]), tag
+            assert set(_ms(t[[i_change - 1, i_change]])) <= set(steps), tag
 
 
-def test_step_is_output_index_and_t_is_simulated_time(written, trajs):
-    _, _, ea = written
-    t = trajs["mann"].t.numpy()
-    events = ea["mann"].Scalars("t")
-    steps = np.array([e.step for e in events])
-    np.testing.assert_allclose([e.value for e in events], t[steps], rtol=FLOAT32_RTOL, atol=1e-7)
-    wall = np.array([e.wall_time for e in events])
-    np.testing.assert_allclose(wall - wall[0], t[steps] - t[0], atol=1e-3)  # Relative axis = sim. time
+def test_grid_finer_than_a_millisecond_is_thinned(trajs, tmp_path):
+    tr = trajs["mann"]
+    fine = replace(tr, t=tr.t / 40, change_times=[T_CHANGE / 40])  # 0.25 ms output spacing
+    runs = write_tensorboard(tmp_path, {"mann": fine}, c_w={"mann": C_W}, max_points=10_000)
+    events = _load(runs["mann"]).Scalars("y")
+    steps = [e.step for e in events]
+    first_of_each_ms = np.unique(_ms(fine.t.numpy()), return_index=True)[1]
+    assert steps == sorted(set(steps)) == list(_ms(fine.t.numpy())[first_of_each_ms])
+    np.testing.assert_allclose(
+        [e.value for e in events], tr.y.numpy()[first_of_each_ms], rtol=FLOAT32_RTOL, atol=1e-9
+    )
 
 
 def test_all_points_when_short(trajs, tmp_path):
@@ -159,116 +277,154 @@ def test_subsample_budget():
     assert len(_subsample(t, [], 7)) == 7
 
 
+def test_every_tag_describes_itself_and_the_time_axis(written):
+    _, _, ea = written
+    for run in ea.values():
+        for tag in run.Tags()["scalars"]:
+            desc = run.SummaryMetadata(tag).summary_description
+            assert "simulated time in ms" in desc, (tag, desc)
+    assert (
+        "`q_1(2)` of NN 1 (computes x_2,d)" in ea["mann"].SummaryMetadata("hidden/q_1_2").summary_description
+    )
+    assert (
+        "NN 2 (computes u)" in ea["mann"].SummaryMetadata("memory/mann/M_r_2_3_over_c_w").summary_description
+    )
+
+
 # -- custom scalars ----------------------------------------------------------------------------
-def test_custom_scalars_layout_once_per_writer_with_chart_per_unit(written):
+def test_layout_one_controller_per_memory_chart(written):
     _, _, ea = written
     layouts = {name: _layout(run) for name, run in ea.items()}
     for name, ls in layouts.items():
         assert len(ls) == 1, name
     assert layouts["nn"][0] == layouts["mann"][0]  # identical, so TensorBoard's merge keeps one copy
     charts = _charts(layouts["mann"][0])
-    mann_tags = ea["mann"].Tags()["scalars"]
-    for i in (1, 2):
-        cat = charts[f"memory: step {i}"]
-        assert len(cat) == N_HIDDEN
+    assert list(charts) == [
+        "tracking",
+        "memory of NN 1 (computes x_2,d), mann",
+        "memory of NN 2 (computes u), mann",
+    ]
+    assert not [c for c in charts if "step" in c.lower()]  # TensorBoard's axis is "Step"
+    assert all(title.endswith("vs t [ms]") for cat in charts.values() for title in cat)
+    assert charts["tracking"]["y and y_d vs t [ms]"] == ["^y$", "^y_d$"]
+    tags = {name: run.Tags()["scalars"] for name, run in ea.items()}
+    for i, cat in ((1, "memory of NN 1 (computes x_2,d), mann"), (2, "memory of NN 2 (computes u), mann")):
+        assert len(charts[cat]) == N_HIDDEN
         for j in range(1, N_HIDDEN + 1):
-            q_tag, m_tag = f"memory/q_{i}_{j}", f"memory/M_r_{i}_{j}_over_c_w"
-            title = f"q_{i}({j}) and M_{i},r({j})/c_w"
-            regexes = cat[title]
-            matched = [t for t in mann_tags if any(re.search(r, t) for r in regexes)]
-            assert sorted(matched) == sorted([q_tag, m_tag]), (title, matched)
-    assert charts["tracking"]["y and y_d"] == ["^y$", "^y_d$"]
+            regexes = charts[cat][f"mann: q_{i}({j}) and M_{i},r({j})/c_w vs t [ms]"]
+            matched = {
+                (run, t) for run, ts in tags.items() for t in ts if any(re.search(r, t) for r in regexes)
+            }
+            assert matched == {
+                ("mann", f"memory/mann/q_{i}_{j}"),
+                ("mann", f"memory/mann/M_r_{i}_{j}_over_c_w"),
+            }
 
 
 def test_layout_regexes_are_anchored():
-    """Charts match tags by regex search: q_1_1 must not also pick up q_1_10."""
+    """Charts match tags by regex search: q_1_1 must not also pick up q_1_10 (nor mann_x's tags)."""
     tr = _traj(T=0.05)
     tr = replace(tr, q=[torch.rand(len(tr.t), 12), None], M_r=[torch.rand(len(tr.t), 12), None])
-    from mann_torch.outputs.tensorboard import _layout as layout_of
-
-    charts = layout_of({"a": tr}, {"a": C_W})["memory: step 1"]
-    regexes = charts["q_1(1) and M_1,r(1)/c_w"][1]
-    tags = [f"memory/q_1_{j}" for j in range(1, 13)] + [f"memory/M_r_1_{j}_over_c_w" for j in range(1, 13)]
+    trs = {"mann": tr, "mann_x": tr}
+    layout = layout_of(trs, {"mann": "dynamic", "mann_x": "dynamic"}, {"mann": C_W, "mann_x": C_W})
+    regexes = _charts(layout)["memory of NN 1 (computes x_2,d), mann"][
+        "mann: q_1(1) and M_1,r(1)/c_w vs t [ms]"
+    ]
+    tags = [f"memory/{c}/q_1_{j}" for c in trs for j in range(1, 13)]
+    tags += [f"memory/{c}/M_r_1_{j}_over_c_w" for c in trs for j in range(1, 13)]
     assert [t for t in tags if any(re.search(r, t) for r in regexes)] == [
-        "memory/q_1_1",
-        "memory/M_r_1_1_over_c_w",
+        "memory/mann/q_1_1",
+        "memory/mann/M_r_1_1_over_c_w",
     ]
 
 
 def test_M_r_over_c_w_values(written, trajs):
     _, _, ea = written
     tr = trajs["mann"]
+    ms = _ms(tr.t.numpy())
     for i in (1, 2):
         M = tr.M_r[i - 1].numpy()
         q = tr.q[i - 1].numpy()
         for j in (1, 2, 3, 6):
-            got = _step_value(ea["mann"], f"memory/M_r_{i}_{j}_over_c_w")
-            steps = np.array(sorted(got))
-            np.testing.assert_allclose([got[s] for s in steps], M[steps, j - 1] / C_W, rtol=FLOAT32_RTOL)
-            got_q = _step_value(ea["mann"], f"memory/q_{i}_{j}")
-            np.testing.assert_allclose([got_q[s] for s in steps], q[steps, j - 1], rtol=FLOAT32_RTOL)
+            got = _step_value(ea["mann"], f"memory/mann/M_r_{i}_{j}_over_c_w")
+            k = np.searchsorted(ms, sorted(got))
+            np.testing.assert_allclose([got[s] for s in sorted(got)], M[k, j - 1] / C_W, rtol=FLOAT32_RTOL)
+            for tag in (f"memory/mann/q_{i}_{j}", f"hidden/q_{i}_{j}"):
+                got_q = _step_value(ea["mann"], tag)
+                np.testing.assert_allclose([got_q[s] for s in sorted(got)], q[k, j - 1], rtol=FLOAT32_RTOL)
 
 
-def test_c_w_zero_logs_raw_M_r_and_says_so(trajs, tmp_path):
-    runs = write_tensorboard(tmp_path, trajs, c_w={"nn": C_W, "mann": C_W, "mann_cw0": 0.0}, max_points=20)
+def test_c_w_zero_logs_raw_M_r_apart(trajs, tmp_path):
+    runs = write_tensorboard(tmp_path, trajs, c_w=CW_ALL, memory=MEMORY_ALL, max_points=20)
     ea = _load(runs["mann_cw0"])
-    tags = set(ea.Tags()["scalars"])
-    assert "memory/M_r_1_2" in tags and "memory/M_r_1_2_over_c_w" not in tags
-    got = _step_value(ea, "memory/M_r_1_2")
-    steps = np.array(sorted(got))
+    got = _step_value(ea, "memory/mann_cw0/M_r_1_2")
+    k = np.searchsorted(_ms(trajs["mann_cw0"].t.numpy()), sorted(got))
     np.testing.assert_allclose(
-        [got[s] for s in steps], trajs["mann_cw0"].M_r[0].numpy()[steps, 1], rtol=FLOAT32_RTOL, atol=1e-12
+        [got[s] for s in sorted(got)], trajs["mann_cw0"].M_r[0].numpy()[k, 1], rtol=FLOAT32_RTOL, atol=1e-12
     )
     layouts = [_layout(_load(d))[0] for d in runs.values()]
     assert all(lay == layouts[0] for lay in layouts)
-    raw = _charts(layouts[0])["memory (raw M_r, c_w = 0): step 1"]
+    charts = _charts(layouts[0])
+    assert list(charts) == [
+        "tracking",
+        "memory of NN 1 (computes x_2,d), mann",
+        "memory of NN 2 (computes u), mann",
+        "raw memory read of NN 1 (computes x_2,d), mann_cw0, c_w = 0",
+        "raw memory read of NN 2 (computes u), mann_cw0, c_w = 0",
+    ]
+    raw = charts["raw memory read of NN 1 (computes x_2,d), mann_cw0, c_w = 0"]
     (title,) = [k for k in raw if "M_1,r(2)" in k]
-    assert "raw" in title and "mann_cw0" in title
-    assert "^memory/M_r_1_2$" in raw[title]
+    assert title.startswith("mann_cw0: ") and "raw" in title and title.endswith("vs t [ms]")
+    assert raw[title] == ["^memory/mann_cw0/q_1_2$", "^memory/mann_cw0/M_r_1_2$"]
 
 
-# -- histograms and hparams --------------------------------------------------------------------
-def test_histograms_of_hidden_layer(written, trajs, tmp_path):
+# -- histograms, hparams and metrics ----------------------------------------------------------------
+def test_histograms_are_opt_in(written, trajs, tmp_path):
     _, _, ea = written
-    assert set(ea["mann"].Tags()["histograms"]) == {"hidden/q_1", "hidden/q_2"}
-    hist = ea["mann"].Histograms("hidden/q_1")
-    assert 2 <= len(hist) <= MAX_POINTS
-    assert hist[-1].step == len(trajs["mann"].t) - 1
-    assert hist[0].histogram_value.num == N_HIDDEN
+    assert ea["mann"].Tags()["histograms"] == []
     runs = write_tensorboard(
         tmp_path, {"mann": trajs["mann"]}, c_w={"mann": C_W}, max_points=40, histogram_every=10
     )
-    assert len(_load(runs["mann"]).Histograms("hidden/q_2")) == 5  # logged points 0, 10, 20, 30 and the last
+    run = _load(runs["mann"])
+    assert set(run.Tags()["histograms"]) == {"hidden/q_1", "hidden/q_2"}
+    hist = run.Histograms("hidden/q_2")
+    assert len(hist) == 5  # logged points 0, 10, 20, 30 and the last
+    assert hist[-1].step == _ms(trajs["mann"].t[-1]) and hist[0].num == N_HIDDEN
 
 
-def test_hparams_and_metrics(written):
+def test_hparams_only_those_that_differ_controller_memory_n_s_first(written):
     _, _, ea = written
-    content = ea["mann"].PluginTagToContent("hparams")
-    assert set(content) == {
-        "_hparams_/experiment",
-        "_hparams_/session_start_info",
-        "_hparams_/session_end_info",
-    }
-    start = plugin_data_pb2.HParamsPluginData.FromString(
-        content["_hparams_/session_start_info"]
-    ).session_start_info
-    hp = start.hparams
-    assert hp["controller"].string_value == "mann"
-    assert hp["memory"].string_value == "dynamic"
-    assert hp["c_w"].number_value == C_W
-    assert hp["constants.K"].number_value == 20.0 and hp["constants.N"].number_value == 6
-    assert hp["init"].string_value == "[0, 1]"
-    exp = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/experiment"]).experiment
-    assert {m.name.tag for m in exp.metric_infos} == {"metrics/settling_time_1", "metrics/settling_time_2"}
-    assert {h.name for h in exp.hparam_infos} >= {"controller", "memory", "c_w", "constants.K", "init"}
-    (ev,) = ea["mann"].Scalars("metrics/settling_time_1")
-    assert ev.value == pytest.approx(0.42, rel=FLOAT32_RTOL)
-    (ev,) = ea["mann"].Scalars("metrics/settling_time_2")
+    hp = _session_start(ea["mann"]).hparams
+    assert set(hp) == {"controller", "memory", "C_w", "init"}  # K, N, n_s and c_w are shared
+    assert hp["controller"].string_value == "mann" and hp["memory"].string_value == "dynamic"
+    assert hp["C_w"].number_value == 10.0 and hp["init"].string_value == "[0, 1]"
+    assert set(_session_start(ea["nn"]).hparams) == {"controller", "memory", "C_w"}
+    exp = _experiment(ea["mann"])
+    assert exp == _experiment(ea["nn"])
+    assert [(h.name, h.differs) for h in exp.hparam_infos] == [
+        ("controller", True),
+        ("memory", True),
+        ("C_w", False),
+        ("init", False),
+    ]
+    assert [m.name.tag for m in exp.metric_infos] == [SETTLE, PEAK]
+
+
+def test_n_s_listed_after_controller_and_memory(trajs, tmp_path):
+    hp = {name: {"n_s": 3 if name == "mann" else 1, "K": 20.0} for name in ("nn", "mann")}
+    runs = write_tensorboard(
+        tmp_path, {k: trajs[k] for k in hp}, c_w={"nn": C_W, "mann": C_W}, hparams=hp, max_points=10
+    )
+    names = [(h.name, h.differs) for h in _experiment(_load(runs["mann"])).hparam_infos]
+    assert names == [("controller", True), ("memory", True), ("n_s", True)]
+
+
+def test_metrics_logged_under_the_names_given(written, trajs):
+    _, _, ea = written
+    (ev,) = ea["mann"].Scalars(SETTLE)
+    assert ev.value == pytest.approx(0.42, rel=FLOAT32_RTOL) and ev.step == _ms(trajs["mann"].t[-1])
+    (ev,) = ea["mann"].Scalars(PEAK)
     assert math.isnan(ev.value)  # None ("not settled") is logged as NaN
-    nn_start = plugin_data_pb2.HParamsPluginData.FromString(
-        ea["nn"].PluginTagToContent("hparams")["_hparams_/session_start_info"]
-    ).session_start_info
-    assert nn_start.hparams["memory"].string_value == "off"
 
 
 # -- argument checking -------------------------------------------------------------------------
@@ -284,6 +440,10 @@ def _batched(tr):
         (dict(c_w={"mann": -1.0}), "c_w"),
         (dict(c_w={"mann": float("nan")}), "c_w"),
         (dict(c_w=0.75), "c_w"),
+        (dict(memory={"mann": "dynamc"}), "memory"),
+        (dict(memory={}), "memory"),
+        (dict(memory={"mann": "dynamic", "other": "off"}), "memory"),
+        (dict(memory="dynamic"), "memory"),
         (dict(max_points=1), "max_points"),
         (dict(max_points=10.0), "max_points"),
         (dict(histogram_every=0), "histogram_every"),
@@ -291,6 +451,9 @@ def _batched(tr):
         (dict(hparams={"mann": {"x": object()}}), "hparams"),
         (dict(hparams={"mann": 3}), "hparams"),
         (dict(metrics={"mann": {"x": "fast"}}), "metrics"),
+        (dict(metrics={"mann": {"x": {"nested": 1.0}}}), "metrics"),
+        (dict(metrics={"mann": {"y": 1.0}}), "metrics"),  # the run's output curve
+        (dict(metrics={"mann": {"": 1.0}}), "metrics"),
         (dict(trajectories={}), "trajectories"),
         (dict(trajectories={"mann": "not a trajectory"}), "trajectories"),
         (dict(trajectories={"a/b": None}), "trajectories"),
@@ -310,7 +473,7 @@ def test_bad_arguments_raise_value_error_naming_them(trajs, tmp_path, change, ar
 
 def test_existing_run_is_refused(trajs, tmp_path):
     write_tensorboard(tmp_path, {"mann": trajs["mann"]}, c_w={"mann": C_W}, max_points=5)
-    with pytest.raises(ValueError, match="log_dir.*already holds"):
+    with pytest.raises(ValueError, match=r"log_dir.*already holds"):
         write_tensorboard(tmp_path, {"mann": trajs["mann"]}, c_w={"mann": C_W}, max_points=5)
 
 
@@ -324,8 +487,110 @@ def test_partial_trajectory_with_nan_is_written(trajs, tmp_path):
     q = tr.q[0].clone()
     q[-5:] = float("nan")
     bad = replace(tr, q=[q, tr.q[1]], complete=False)
-    runs = write_tensorboard(tmp_path, {"mann": bad}, c_w={"mann": C_W}, max_points=30)
+    runs = write_tensorboard(tmp_path, {"mann": bad}, c_w={"mann": C_W}, max_points=30, histogram_every=1)
     ea = _load(runs["mann"])
-    assert math.isnan(ea.Scalars("memory/q_1_1")[-1].value)
-    assert ea.Histograms("hidden/q_1")[-1].step < len(tr.t) - 1  # no histogram of NaN
-    assert ea.Histograms("hidden/q_2")[-1].step == len(tr.t) - 1
+    assert math.isnan(ea.Scalars("memory/mann/q_1_1")[-1].value)
+    assert ea.Histograms("hidden/q_1")[-1].step < _ms(tr.t[-1])  # no histogram of NaN
+    assert ea.Histograms("hidden/q_2")[-1].step == _ms(tr.t[-1])
+
+
+# -- through a TensorBoard server ------------------------------------------------------------------
+def _tensorboard_binary() -> str | None:
+    beside = Path(sys.executable).with_name("tensorboard")  # the test environment's own script
+    return str(beside) if beside.exists() else shutil.which("tensorboard")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _get_json(url: str):
+    with urllib.request.urlopen(url, timeout=5) as response:
+        return json.load(response)
+
+
+@pytest.fixture(scope="module")
+def server(trajs, tmp_path_factory):
+    """A TensorBoard server on 127.0.0.1 over one call's runs; yields (base URL, run dirs)."""
+    binary = _tensorboard_binary()
+    if binary is None:
+        pytest.skip("the tensorboard command is not installed (it comes with the tensorboard package)")
+    log_dir = tmp_path_factory.mktemp("tb_server")
+    runs = write_tensorboard(
+        log_dir, trajs, c_w=CW_ALL, memory=MEMORY_ALL, metrics={"mann": {SETTLE: 0.5}}, max_points=30
+    )
+    port = _free_port()
+    out = open(log_dir / "server.log", "wb")  # noqa: SIM115 (closed after the server stops)
+    proc = subprocess.Popen(
+        [
+            binary,
+            "--logdir",
+            str(log_dir),
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--reload_interval",
+            "1",
+        ],
+        stdout=out,
+        stderr=subprocess.STDOUT,
+    )
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + SERVER_START_S
+        while True:
+            try:
+                tags = _get_json(f"{base}/data/plugin/scalars/tags")
+                if set(tags) == set(runs) and SETTLE in tags["mann"]:
+                    break
+            except (urllib.error.URLError, ConnectionError, json.JSONDecodeError):
+                pass
+            if proc.poll() is not None or time.monotonic() > deadline:
+                pytest.fail(
+                    f"TensorBoard did not serve the runs: {(log_dir / 'server.log').read_text()[-2000:]}"
+                )
+            time.sleep(0.2)
+        yield base, runs
+    finally:
+        proc.terminate()  # this server's own process id, nothing found by name
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        out.close()
+
+
+def test_server_custom_scalars_layout(server):
+    base, _ = server
+    layout = _get_json(f"{base}/data/plugin/custom_scalars/layout")
+    titles = [c["title"] for c in layout["category"]]
+    assert titles == [
+        "tracking",
+        "memory of NN 1 (computes x_2,d), mann",
+        "memory of NN 2 (computes u), mann",
+        "raw memory read of NN 1 (computes x_2,d), mann_cw0, c_w = 0",
+        "raw memory read of NN 2 (computes u), mann_cw0, c_w = 0",
+    ]  # one copy of the four runs' layouts; no chart of nn or mann_static
+    chart = layout["category"][1]["chart"][2]
+    assert chart["title"] == "mann: q_1(3) and M_1,r(3)/c_w vs t [ms]"
+    assert chart["multiline"]["tag"] == ["^memory/mann/q_1_3$", "^memory/mann/M_r_1_3_over_c_w$"]
+
+
+def test_server_scalar_tags_descriptions_and_steps(server, trajs):
+    base, _ = server
+    tags = _get_json(f"{base}/data/plugin/scalars/tags")  # {run: {tag: {displayName, description}}}
+    memory_tags = {name: {t for t in run_tags if t.startswith("memory/")} for name, run_tags in tags.items()}
+    assert memory_tags["nn"] == memory_tags["mann_static"] == set()
+    assert memory_tags["mann"] == {
+        tag for i in (1, 2) for j in range(1, N_HIDDEN + 1) for tag in _memory_pair("mann", i, j)
+    }
+    assert all(set(run_tags) >= HIDDEN_TAGS for run_tags in tags.values())
+    assert all(
+        "simulated time in ms" in d["description"] for run_tags in tags.values() for d in run_tags.values()
+    )
+    points = _get_json(f"{base}/data/plugin/scalars/scalars?run=mann&tag=memory/mann/M_r_1_1_over_c_w")
+    assert points[0][1] == 0 and points[-1][1] == _ms(trajs["mann"].t[-1])  # [wall time, step, value]

@@ -415,7 +415,7 @@ def _flatten(d: Mapping, prefix: str = "") -> dict[str, Any]:
 
 
 def _is_plain(v) -> bool:
-    return isinstance(v, (bool, str)) or isinstance(v, numbers.Real)
+    return isinstance(v, (bool, str, numbers.Real))
 
 
 def _hparam_dict(name: str, c_w: float, given: Mapping | None) -> dict[str, Any]:

@@ -4,8 +4,9 @@ Four measurements, on the same machine, tolerances and initial weights:
 
 (a) **solo** -- one scenario-1 MANN run (default 30 s) with dopri5 at rtol 1e-8, atol 1e-10:
     torchdiffeq (the default path of :func:`~mann_torch.simulate`, reference right-hand side),
-    the fast solver eagerly (stacked right-hand side) and compiled, against :func:`mann_torch.oracle.scipy_loop.simulate_scipy` (RK45). Solve
-    seconds, right-hand-side evaluations, microseconds per evaluation and the ratio to SciPy.
+    the fast solver eagerly (stacked right-hand side) and compiled, against
+    :func:`mann_torch.oracle.scipy_loop.simulate_scipy` (RK45). Solve seconds, right-hand-side
+    evaluations, microseconds per evaluation and the ratio to SciPy.
     Both sides' times are end to end: torch's ``simulate`` (the recorded signals included),
     SciPy's ``solve_ivp`` calls plus its evaluation of the signals at the same output times
     (``ScipyResult.outputs_s``). The *integrate* figures leave the signals out on both sides.
@@ -262,7 +263,8 @@ def bench_solo(horizon: float, repeats: int, device, compile: bool) -> dict:
         for _ in range(max(1, repeats))
     ]
     # end to end (the solve and the signals at the output times), as torch's times are; and the solve alone
-    # (each a median of its own, so scipy_s need not equal scipy_solve_s + scipy_outputs_s; us/eval: end to end, as torch's)
+    # (each a median of its own, so scipy_s need not equal scipy_solve_s + scipy_outputs_s; us/eval: end to
+    # end, as torch's)
     scipy_s = statistics.median(r.solve_s + r.outputs_s for r in scipy_runs)
     scipy_solve_s = statistics.median(r.solve_s for r in scipy_runs)
     ref = scipy_runs[-1]
@@ -285,10 +287,10 @@ def bench_solo(horizon: float, repeats: int, device, compile: bool) -> dict:
         if kw.get(
             "compile"
         ):  # the first call of the full run compiles (or loads from inductor's cache): timed apart
-            first, _ = _first_call(lambda: _run(loop, horizon, device, **kw), device)
+            first, _ = _first_call(lambda kw=kw: _run(loop, horizon, device, **kw), device)
         else:  # one-time lazy initialisation out of the timing
             _run(loop, min(horizon, 0.05), device, **kw)
-        med, times, tr, integ = _timed_runs(lambda: _run(loop, horizon, device, **kw), repeats, device)
+        med, times, tr, integ = _timed_runs(lambda kw=kw: _run(loop, horizon, device, **kw), repeats, device)
         e1 = tr.e[:, 0].detach().cpu().numpy()
         de1 = float(np.max(np.abs(e1 - ref.e[:, 0]))) if e1.shape == ref.e[:, 0].shape else None
         out["variants"][name] = {
@@ -340,15 +342,17 @@ def bench_batch(
     for B in batches:
         say(f"  B = {B}" + (" (compiled)" if compile else ""))
         loop = _paper_loop(device, batch=(B,), seed=1)
-        # a first call timed apart from the medians: eager, a short one (lazy initialisation); compiled, the whole
-        # run, which compiles (or loads from inductor's cache) every shape the timed runs meet
+        # a first call timed apart from the medians: eager, a short one (lazy initialisation); compiled, the
+        # whole run, which compiles (or loads from inductor's cache) every shape the timed runs meet
         first, _ = _first_call(
-            lambda: _run(loop, horizon if compile else min(horizon, 0.05), device, **kw), device
+            lambda loop=loop: _run(loop, horizon if compile else min(horizon, 0.05), device, **kw), device
         )
         if not compile:
             first = None
         with _PeakRSS(device) as mem:
-            med, times, tr, integ = _timed_runs(lambda: _run(loop, horizon, device, **kw), repeats, device)
+            med, times, tr, integ = _timed_runs(
+                lambda loop=loop: _run(loop, horizon, device, **kw), repeats, device
+            )
         rows.append(
             {
                 "B": B,
@@ -414,7 +418,8 @@ def bench_scaling(
     for n in orders:
         for N in hidden:
             # the state size before building anything (D reaches 1e9 at n = 4, N = 128): x, then per step
-            # W_hat (N + 1), V_hat ((m_k + 1) N) and mu (N n_s, n_s = 1); _scaling_point reports loop.state_size
+            # W_hat (N + 1), V_hat ((m_k + 1) N) and mu (N n_s, n_s = 1); _scaling_point reports
+            # loop.state_size
             m = input_sizes(n, [N] * n)
             D = n + sum(N + 1 + (mk + 1) * N + N for mk in m)
             if max_state < D:
@@ -487,9 +492,8 @@ def run_benchmark(
     ``machine["malloc_retains_freed_memory"]`` records whether that tuning was applied here.
     """
     cfg = dict(QUICK if quick else FULL)
-    for key, val in (("compile", compile), ("repeats", repeats), ("horizon", horizon), ("batches", batches)):
-        if val is not None:
-            cfg[key] = val
+    given = (("compile", compile), ("repeats", repeats), ("horizon", horizon), ("batches", batches))
+    cfg.update({key: val for key, val in given if val is not None})
     try:
         dev = torch.device(device)
     except RuntimeError as exc:
@@ -592,7 +596,8 @@ def format_table(r: dict) -> str:
         f"(a) one {so['horizon_s']:g} s scenario-1 MANN run, identical initial weights",
         f"    {'path':<16}{'solve [s]':>10}{'rhs evals':>11}{'us/eval':>9}{'x SciPy':>9}{'max|de1|':>10}"
         f"{'integrate [s]':>15}{'x SciPy':>9}",
-        f"    {'SciPy RK45':<16}{so['scipy_s']:>10.3f}{so['scipy_nfe']:>11d}{so['scipy_us_per_eval']:>9.1f}{1.0:>9.2f}{'':>10}"
+        f"    {'SciPy RK45':<16}{so['scipy_s']:>10.3f}{so['scipy_nfe']:>11d}{so['scipy_us_per_eval']:>9.1f}"
+        f"{1.0:>9.2f}{'':>10}"
         f"{so['scipy_solve_s']:>15.3f}{1.0:>9.2f}",
     ]
     for name, v in so["variants"].items():
@@ -602,23 +607,28 @@ def format_table(r: dict) -> str:
             f"{v['integrate_s']:>15.3f}{v['integrate_ratio_to_scipy']:>9.2f}"
         )
     lines.append(
-        f"    (solve: end to end, the signals at the 0.01 s outputs included (SciPy's: {so['scipy_outputs_s'] * 1e3:.1f} ms); "
+        "    (solve: end to end, the signals at the 0.01 s outputs included "
+        f"(SciPy's: {so['scipy_outputs_s'] * 1e3:.1f} ms); "
         "integrate: without them, on both sides)"
     )
     lines += [
         "",
         "(b) batches, one solve each (fast solver, eager"
         + (", then compiled" if r.get("batch_compiled") else "")
-        + "; x SciPy loop: SciPy's solo time / per-run time (end to end; integrate: solve alone), one process)",
-        f"    {'B':>6}{'total [s]':>11}{'per run [ms]':>14}{'us/plant/eval':>15}{'x SciPy loop':>14}{'peak mem':>11}"
+        + "; x SciPy loop: SciPy's solo time / per-run time (end to end; integrate: solve alone), "
+        "one process)",
+        f"    {'B':>6}{'total [s]':>11}{'per run [ms]':>14}{'us/plant/eval':>15}{'x SciPy loop':>14}"
+        f"{'peak mem':>11}"
         f"{'integrate: us':>15}{'x loop':>8}  path",
     ]
     for row in r["batch"] + r.get("batch_compiled", []):
         sp, spi = row["speedup_vs_scipy_loop"], row.get("speedup_vs_scipy_loop_integrate")
         lines.append(
-            f"    {row['B']:>6}{row['total_s']:>11.2f}{row['per_run_s'] * 1e3:>14.3f}{row['us_per_plant_eval']:>15.3f}"
+            f"    {row['B']:>6}{row['total_s']:>11.2f}{row['per_run_s'] * 1e3:>14.3f}"
+            f"{row['us_per_plant_eval']:>15.3f}"
             f"{(f'{sp:.1f}' if sp else '-'):>14}{_mb(row['peak_memory_bytes']):>11}"
-            f"{row.get('us_per_plant_eval_integrate', float('nan')):>15.3f}{(f'{spi:.1f}' if spi else '-'):>8}"
+            f"{row.get('us_per_plant_eval_integrate', float('nan')):>15.3f}"
+            f"{(f'{spi:.1f}' if spi else '-'):>8}"
             f"  {row.get('path', '')}"
         )
     sc = r["scaling"]
@@ -629,7 +639,8 @@ def format_table(r: dict) -> str:
     ]
     for p in sc["points"]:
         lines.append(
-            f"    {p['n']:>3}{p['N']:>5}{p['D']:>10d}{p['rhs_us']:>11.1f}{p['stepper_us']:>14.1f}{p['us_per_eval']:>10.1f}"
+            f"    {p['n']:>3}{p['N']:>5}{p['D']:>10d}{p['rhs_us']:>11.1f}{p['stepper_us']:>14.1f}"
+            f"{p['us_per_eval']:>10.1f}"
         )
     for p in sc["skipped"]:
         why = p["error"] if "error" in p else f"state above {s['max_state']:,}"

@@ -7,7 +7,7 @@ keeps working in user code.
 
 from __future__ import annotations
 
-__all__ = ["MannError", "ConfigError", "ShapeError", "SimulationError"]
+__all__ = ["MannError", "ConfigError", "ShapeError", "SimulationError", "PlantError", "OutputError"]
 
 
 class MannError(Exception):
@@ -56,3 +56,25 @@ class SimulationError(MannError, RuntimeError):
         self.component = component
         self.t_interval = t_interval
         self.trajectory = trajectory
+
+
+class PlantError(MannError, RuntimeError):
+    """A plant function (one of a :class:`~mann_torch.StrictFeedbackPlant`'s ``f``, ``g``,
+    ``g_bar``) raised or returned something unusable while the closed loop was evaluated.
+
+    Attributes
+    ----------
+    function:
+        The function's name in the plant, e.g. ``"g[1]"`` (0-based, as passed).
+    """
+
+    def __init__(self, message: str, *, function: str | None = None):
+        super().__init__(message)
+        self.function = function
+
+
+class OutputError(MannError, OSError):
+    """A run's output could not be written (disk full, a file size limit, permissions).
+
+    The message names the file; what was written before it is complete.
+    """

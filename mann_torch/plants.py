@@ -16,7 +16,7 @@ import torch
 from torch import Tensor, nn
 
 from ._util import DEFAULT_DTYPE, as_tensor, col
-from .errors import ConfigError, ShapeError
+from .errors import ConfigError, PlantError, ShapeError
 
 __all__ = ["StrictFeedbackPlant", "PaperPlant", "PlantFunctions", "paper_plant"]
 
@@ -79,24 +79,55 @@ class StrictFeedbackPlant(nn.Module):
             self.check()
 
     # -- evaluation --------------------------------------------------------------------
+    def _stack(self, name: str, fns: list, x: Tensor) -> Tensor:
+        """``[fn(x) for fn in fns]`` stacked on a last dim; a function that raises, or returns what
+        cannot be stacked, is named in a :class:`PlantError` (the solve reports it)."""
+        outs = []
+        try:
+            for fn in fns:
+                outs.append(fn(x))  # noqa: PERF401 - len(outs) names the function that raised
+        except Exception as exc:
+            i = len(outs)
+            raise PlantError(
+                f"plant function {name}[{i}] ({_describe(fns[i])}) raised {type(exc).__name__}: {exc}",
+                function=f"{name}[{i}]",
+            ) from exc
+        try:
+            return torch.stack(outs, dim=-1)
+        except (TypeError, RuntimeError) as exc:
+            shapes = [tuple(o.shape) if isinstance(o, Tensor) else type(o).__name__ for o in outs]
+            raise PlantError(
+                f"plant functions {name}: expected tensors of shape (*batch,) = {tuple(x.shape[:-1])} "
+                f"for x of shape {tuple(x.shape)}, got {shapes} ({exc})",
+                function=name,
+            ) from exc
+
     def f(self, x: Tensor) -> Tensor:
         """``[f_1(x), ..., f_n(x)]``: ``(*b, n) -> (*b, n)``."""
-        return torch.stack([fn(x) for fn in self._f], dim=-1)
+        return self._stack("f", self._f, x)
 
     def g(self, x: Tensor) -> Tensor:
         """``[g_1(x), ..., g_n(x)]``: ``(*b, n) -> (*b, n)``."""
-        return torch.stack([fn(x) for fn in self._g], dim=-1)
+        return self._stack("g", self._g, x)
 
     def g_bar(self, x: Tensor) -> Tensor:
         """``[g_bar_1(x), ..., g_bar_n(x)]``: ``(*b, n) -> (*b, n)``."""
-        return torch.stack([fn(x) for fn in self._g_bar], dim=-1)
+        return self._stack("g_bar", self._g_bar, x)
 
     def g_bar_k(self, x: Tensor, k: int) -> Tensor:
         """``g_bar_k(x)`` for one 1-based step ``k``: ``(*b, n) -> (*b,)``."""
-        return self._g_bar[k - 1](x)
+        fn = self._g_bar[k - 1]
+        try:
+            return fn(x)
+        except Exception as exc:
+            raise PlantError(
+                f"plant function g_bar[{k - 1}] ({_describe(fn)}) raised {type(exc).__name__}: {exc}",
+                function=f"g_bar[{k - 1}]",
+            ) from exc
 
     def g_bar_theta_integral(self, x: Tensor, k: int, e_k: Tensor, x_kd: Tensor) -> Tensor | None:
-        r"""Closed form of :math:`\int_0^1 \theta \bar g_k(x_{1..k-1}, \theta e_k + x_{k,d}) d\theta`, if known.
+        r"""Closed form of :math:`\int_0^1 \theta \bar g_k(x_{1..k-1}, \theta e_k + x_{k,d}) d\theta`,
+        if known.
 
         Returns ``None`` (the controller then uses Gauss--Legendre quadrature).
         """
@@ -148,49 +179,130 @@ class StrictFeedbackPlant(nn.Module):
         return torch.Size()
 
     # -- validation --------------------------------------------------------------------
-    def check(self, n_probe: int = 5, seed: int = 0) -> None:
-        """Probe the callables (see the class docstring); raises :class:`ConfigError`."""
+    def check(self, n_probe: int = 64, seed: int = 0, *, x: Tensor | None = None) -> None:
+        """Probe the callables once (see the class docstring); raises :class:`ConfigError`.
+
+        The probe batch holds ``n_probe`` random states (standard normal, a quarter of them
+        scaled by 3), the zero state and the rows of ``x`` ``(k, n)`` if given (the runner adds
+        the initial state). For every function: the output is a float tensor of the input's
+        dtype and of shape ``(*batch,)`` -- for a batch ``(B,)``, a batch ``(2, B/2)`` and each
+        single state ``(n,)`` alone, with equal values (a function that reduces over the batch, or
+        broadcasts a constant, fails here rather than in a batched solve); finite; the input is
+        left unchanged; the i-th uses only ``x_1..x_i``. Then ``g_i > 0`` (Assumption 1 with the
+        control direction the laws assume) and ``g_bar_i >= g_i`` on every probe state.
+        """
         gen = torch.Generator().manual_seed(seed)
-        x = torch.randn(n_probe, self.n, generator=gen, dtype=DEFAULT_DTYPE)
+        probe = torch.randn(n_probe, self.n, generator=gen, dtype=DEFAULT_DTYPE)
+        probe[: n_probe // 4] *= 3.0
+        rows = [probe, torch.zeros(1, self.n, dtype=DEFAULT_DTYPE)]
+        if x is not None:
+            rows.append(torch.as_tensor(x, dtype=DEFAULT_DTYPE).reshape(-1, self.n))
+        x = torch.cat(rows)
+        if x.shape[0] % 2:
+            x = torch.cat([x, x[:1]])
+        B = x.shape[0]
+        shifted = x.clone()
         values = {}
         for name, seq in (("f", self._f), ("g", self._g), ("g_bar", self._g_bar)):
             outs = []
             for i, fn in enumerate(seq):
-                try:
-                    out = fn(x)
-                except Exception as exc:
-                    raise ConfigError(
-                        f"{name}[{i}] failed on a state of shape {tuple(x.shape)}: {exc}", key=name
-                    ) from exc
-                if not isinstance(out, Tensor):
-                    out = torch.as_tensor(out, dtype=x.dtype)
-                # a constant function may return a 0-dim tensor: broadcast it
-                out = out.expand(n_probe) if out.dim() == 0 else out
-                if tuple(out.shape) != (n_probe,):
-                    raise ShapeError(
-                        f"{name}[{i}]: expected output shape (*batch,) = ({n_probe},) for x of shape "
-                        f"{tuple(x.shape)}, got {tuple(out.shape)}"
-                    )
+                label = f"{name}[{i}]"
+                out = self._probe(fn, label, x, (B,))
                 if not torch.isfinite(out).all():
-                    raise ConfigError(f"{name}[{i}]: returned non-finite values on a probe state", key=name)
-                x2 = x.clone()
-                x2[:, i + 1 :] += 1.0 + torch.rand(n_probe, self.n - i - 1, generator=gen, dtype=x.dtype)
-                if i + 1 < self.n and not torch.allclose(
-                    torch.as_tensor(fn(x2), dtype=x.dtype).expand(n_probe), out
-                ):
+                    j = int(torch.nonzero(~torch.isfinite(out))[0])
                     raise ConfigError(
-                        f"{name}[{i}] depends on x[..., {i + 1}:]: a strict-feedback plant's i-th function "
-                        f"may use only x_1..x_{i + 1} (x[..., :{i + 1}])",
+                        f"{label}: returned {float(out[j]):g} at the probe state x = {x[j].tolist()}",
                         key=name,
                     )
+                grid = self._probe(fn, label, x.reshape(2, B // 2, self.n), (2, B // 2))
+                if not torch.allclose(grid.reshape(B), out, rtol=1e-12, atol=1e-12, equal_nan=True):
+                    raise ConfigError(
+                        f"{label}: the value for a batch of shape (2, {B // 2}) differs from the batch "
+                        f"({B},) of the same states: each state's value must depend on that state alone",
+                        key=name,
+                    )
+                for j in range(min(B, 8)):
+                    solo = self._probe(fn, label, x[j].clone(), ())
+                    if not torch.allclose(solo, out[j], rtol=1e-12, atol=1e-12):
+                        raise ConfigError(
+                            f"{label}: the value for the state x = {x[j].tolist()} alone ({float(solo):g}) "
+                            f"differs from its value in a batch ({float(out[j]):g}): the function mixes "
+                            "the states of a batch (a reduction such as mean or sum over it?)",
+                            key=name,
+                        )
+                if i + 1 < self.n:
+                    shifted[:, i + 1 :] = (
+                        x[:, i + 1 :] + 1.0 + torch.rand(B, self.n - i - 1, generator=gen, dtype=x.dtype)
+                    )
+                    moved = self._probe(fn, label, shifted, (B,)).clone()  # may be a view of shifted
+                    shifted[:, i + 1 :] = x[:, i + 1 :]
+                    if not torch.allclose(moved, out):
+                        raise ConfigError(
+                            f"{name}[{i}] depends on x[..., {i + 1}:]: a strict-feedback plant's i-th "
+                            f"function may use only x_1..x_{i + 1} (x[..., :{i + 1}])",
+                            key=name,
+                        )
                 outs.append(out)
             values[name] = torch.stack(outs, -1)
-        if not (values["g"].abs() > 0).all():
-            raise ConfigError("g: expected |g_i| > 0 (Assumption 1), got a zero on a probe state", key="g")
-        if not (values["g_bar"] >= values["g"].abs() * (1 - 1e-12)).all():
+        g, g_bar = values["g"], values["g_bar"]
+        for name, v in (("g", g), ("g_bar", g_bar)):
+            if not (v > 0).all():
+                j, i = (int(k) for k in torch.nonzero(~(v > 0))[0])
+                raise ConfigError(
+                    f"{name}[{i}]: expected {name}_{i + 1} > 0 (Assumption 1: g_bar_i >= g_i > g_i0 > 0, the "
+                    f"control direction the laws assume), got {float(v[j, i]):g} at the probe state "
+                    f"x = {x[j].tolist()}",
+                    key=name,
+                )
+        if not (g_bar >= g * (1 - 1e-12)).all():
+            j, i = (int(k) for k in torch.nonzero(~(g_bar >= g * (1 - 1e-12)))[0])
             raise ConfigError(
-                "g_bar: expected g_bar_i >= |g_i| (Assumption 1), violated on a probe state", key="g_bar"
+                f"g_bar[{i}]: expected g_bar_i >= |g_i| (Assumption 1), violated on a probe state: "
+                f"g_bar = {float(g_bar[j, i]):g} < g = {float(g[j, i]):g} at x = {x[j].tolist()}",
+                key="g_bar",
             )
+
+    @staticmethod
+    def _probe(fn, label: str, x: Tensor, batch: tuple) -> Tensor:
+        """``fn(x)`` checked: it does not raise, leaves ``x`` unchanged and returns a tensor of
+        ``x``'s dtype and shape ``batch``."""
+        before = x.clone()
+        try:
+            out = fn(x)
+        except Exception as exc:
+            raise ConfigError(
+                f"{label} failed on a state of shape {tuple(x.shape)}: {type(exc).__name__}: {exc}",
+                key=label.split("[")[0],
+            ) from exc
+        if not torch.equal(x, before):
+            raise ConfigError(
+                f"{label}: modified its input x in place (it must return a new tensor and leave the "
+                "state alone)",
+                key=label.split("[")[0],
+            )
+        if not isinstance(out, Tensor):
+            raise ConfigError(
+                f"{label}: expected a torch.Tensor of shape (*batch,), got {type(out).__module__}."
+                f"{type(out).__name__} (compute with torch on x, e.g. 1.0 + 0 * x[..., 0] for a constant)",
+                key=label.split("[")[0],
+            )
+        if out.dtype != x.dtype:
+            raise ConfigError(
+                f"{label}: expected the dtype of x ({x.dtype}), got {out.dtype} (a tensor created inside "
+                "the function without dtype=x.dtype?)",
+                key=label.split("[")[0],
+            )
+        if tuple(out.shape) != batch:
+            raise ShapeError(
+                f"{label}: expected output shape (*batch,) = {batch} for x of shape "
+                f"{tuple(x.shape)}, got {tuple(out.shape)}"
+            )
+        return out
+
+
+def _describe(fn) -> str:
+    """``module:qualname`` of a callable, for messages."""
+    return f"{getattr(fn, '__module__', '?')}:{getattr(fn, '__qualname__', type(fn).__name__)}"
 
 
 class PaperPlant(StrictFeedbackPlant):
@@ -286,7 +398,8 @@ def _paper_xdot(x, u, f_scale, f_offset, g_bar, a, b, one) -> Tensor:
 
 
 def _paper_theta(e_k: Tensor, x_kd: Tensor, b: Tensor, half: Tensor) -> Tensor:
-    """``1/2 + b (e^2/4 + 2 e x_d/3 + x_d^2/2)``, as ``2 (..) = x_d^2 + e (e + 8 x_d/3) / 2`` (four kernels)."""
+    """``1/2 + b (e^2/4 + 2 e x_d/3 + x_d^2/2)``, as ``2 (..) = x_d^2 + e (e + 8 x_d/3) / 2``
+    (four kernels)."""
     twice = torch.addcmul(x_kd * x_kd, torch.add(e_k, x_kd, alpha=8.0 / 3.0), e_k, value=0.5)
     return torch.addcmul(half, twice, b, value=0.5)
 

@@ -85,7 +85,8 @@ BAD = [
     (["--set", "initial_weights.scheme=gaussian"], "initial_weights.scheme"),
     (["--set", "initial_weights.file=/nonexistent/w.npz"], "initial_weights.file"),  # missing file
     (["--set", "plant.factory=nocolon"], "plant.factory"),
-    (["--set", "plant.factory=no_such_module:f"], "plant.factory"),
+    (["--set", "plant={factory: 'no_such_module:f'}"], "plant.factory"),
+    (["--set", "plant.factory=no_such_module:f"], "plant.factory"),  # both name (paper) and factory
     (["--set", "plant.params.c=1"], "plant.params.c"),
     (["--set", "constants.K"], "constants.K"),  # malformed override
     (["--set", "=3"], "--set"),  # malformed override

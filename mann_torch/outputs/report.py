@@ -1,4 +1,9 @@
-"""Markdown tables of recovery metrics, with the reduction relative to a baseline and the paper's values."""
+"""Markdown tables of recovery metrics, with the reduction relative to a baseline and the paper's values.
+
+A controller whose solve failed keeps its row: the changes it solved through show their
+settling times, the change during which it failed says ``failed at t = ...``, later ones
+a dash; a list of the failures (one line each) follows the table.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +11,7 @@ from collections.abc import Mapping
 
 from .metrics import reduction
 
-__all__ = ["settling_table", "fmt_time"]
+__all__ = ["settling_table", "fmt_time", "failure_lines"]
 
 
 def fmt_time(v: float | None) -> str:
@@ -17,13 +22,61 @@ def _pct(v: float | None) -> str:
     return "–" if v is None else f"{100 * v:.0f}%"
 
 
+def _num(v, fmt: str) -> str:
+    return "–" if v is None else format(v, fmt)
+
+
+def failure_lines(metrics: Mapping) -> list[str]:
+    """One line per failed controller (``name: failed at t = ... (component): reason``) and per
+    failed output (``metrics["output_errors"]``)."""
+    lines = []
+    for name, m in metrics.get("controllers", {}).items():
+        if m.get("status") == "ok":
+            continue
+        where = _when(m)
+        if m.get("component"):
+            where += f" ({m['component']})"
+        stage = " in the metrics" if m.get("stage") == "metrics" else ""
+        lines.append(f"controller {name!r} failed{stage}{where}: {m.get('message', 'no message')}")
+    lines += [f"output failed: {e}" for e in metrics.get("output_errors", [])]
+    return lines
+
+
+def _when(m: Mapping) -> str:
+    """`` at t = ...`` or `` in [a, b] s`` for a failed controller's metrics, or ``""``."""
+    if m.get("t_bad") is not None:
+        return f" at t = {m['t_bad']:g} s"
+    if m.get("t_interval"):
+        return " in [{:g}, {:g}] s".format(*m["t_interval"])
+    return f" at t = {m['t_failed']:g} s" if m.get("t_failed") is not None else ""
+
+
+def _failed_cells(m: Mapping, n_changes: int) -> list[str]:
+    """The per-change cells of a failed controller's row."""
+    cells, marked = [], False
+    for ch in m.get("changes", [])[:n_changes]:
+        if not ch.get("incomplete"):
+            cells.append(fmt_time(ch["settling_time"]))
+        elif not marked:
+            cells.append("failed" + _when(m))
+            marked = True
+        else:
+            cells.append("–")
+    while len(cells) < n_changes:
+        cells.append("–" if marked else "failed")
+        marked = True
+    return cells
+
+
 def settling_table(metrics: Mapping, *, baseline: str = "nn", paper: Mapping[str, list] | None = None) -> str:
     """A Markdown table: one row per controller, per change the settling time (s), the reduction
-    relative to ``baseline`` and, where given, the paper's value beside it.
+    relative to ``baseline`` and, where given, the paper's value beside it; failed controllers
+    marked (module docstring) and listed below the table.
 
     Parameters
     ----------
-    metrics: the ``metrics.json`` mapping (``{"controllers": {name: {"changes": [...]}}, "change_times": [...]}``).
+    metrics: the ``metrics.json`` mapping (``{"controllers": {name: {"changes": [...]}},
+        "change_times": [...]}``; ``band`` may be missing or ``None`` when no controller was solved).
     paper: ``{controller: [settling time per change or None]}``.
     """
     ctrls = metrics["controllers"]
@@ -36,28 +89,38 @@ def settling_table(metrics: Mapping, *, baseline: str = "nn", paper: Mapping[str
     )
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     base = ctrls.get(baseline)
+    base_ok = base is not None and base.get("status") == "ok"
     for name, m in ctrls.items():
+        label = name + (f" ({m['label']})" if m.get("label") else "")
         if m.get("status") != "ok":
-            lines.append(
-                f"| {name} | " + " | ".join(["failed"] * len(times)) + f" | – | {m.get('message', '')[:60]} |"
-            )
+            tail = ["–", "–"] if times else ["failed", "–"]
+            lines.append(f"| {label} | " + " | ".join(_failed_cells(m, len(times)) + tail) + " |")
             continue
-        cells = [name + (f" ({m['label']})" if m.get("label") else "")]
+        cells = [label]
         for i, ch in enumerate(m["changes"]):
             s = fmt_time(ch["settling_time"])
-            if base is not None and name != baseline and base.get("status") == "ok":
+            if base_ok and name != baseline:
                 r = reduction(ch["settling_time"], base["changes"][i]["settling_time"])
                 s += f" ({_pct(r)})"
             pv = paper.get(name)
             if pv is not None and i < len(pv) and pv[i] is not None:
                 s += f" [paper {pv[i]:.2f}]"
             cells.append(s)
-        cells.append(f"{max(c['peak_abs_error'] for c in m['changes']):.3g}" if m["changes"] else "–")
-        cells.append(f"{m['final_abs_error']:.2g}")
+        peaks = [c["peak_abs_error"] for c in m["changes"] if c.get("peak_abs_error") is not None]
+        cells.append(_num(max(peaks), ".3g") if peaks else "–")
+        cells.append(_num(m.get("final_abs_error"), ".2g"))
         lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
+    band = metrics.get("band")
+    band_s = "not known" if band is None else f"{band:.3g}"
     lines.append(
-        f"Settling times in seconds after each change (band |e_1| <= {metrics.get('band', float('nan')):.3g}); "
+        f"Settling times in seconds after each change (band |e_1| <= {band_s}); "
         f"in parentheses the reduction relative to `{baseline}`; in brackets the paper's value."
     )
+    fails = failure_lines(metrics)
+    if fails:
+        lines += ["", "Failures:", ""] + [f"- {f}" for f in fails]
+    notes = metrics.get("notes") or []
+    if notes:
+        lines += ["", "Notes:", ""] + [f"- {n}" for n in notes]
     return "\n".join(lines) + "\n"

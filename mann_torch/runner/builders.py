@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import importlib
-import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -16,8 +15,11 @@ from ..errors import ConfigError, MannError
 from ..plants import PaperPlant, StrictFeedbackPlant
 from ..references import Constant, Reference, Sinusoid, SmoothStep
 from .config import ExperimentConfig, ScenarioSpec
+from .imports import call_factory, import_factory
 
 __all__ = [
+    "factory_folders",
+    "check_plant_at",
     "build_plant",
     "build_reference",
     "build_changes",
@@ -27,44 +29,34 @@ __all__ = [
 ]
 
 
-def _import_factory(factory: str, base_dir: Path | None):
-    """Import ``module:function``, looking also in the working directory and the config's folder."""
-    mod_name, fn_name = factory.split(":")
-    extra = [str(p) for p in (Path.cwd(), base_dir) if p is not None and str(p) not in sys.path]
-    sys.path[:0] = extra
-    try:
-        return getattr(importlib.import_module(mod_name), fn_name)
-    finally:
-        for p in extra:
-            sys.path.remove(p)
+def factory_folders(base_dir: Path | None) -> list[Path]:
+    """The folders whose modules a config may name as plant factories: the config's own folder
+    (``base_dir``) and the working directory (:mod:`mann_torch.runner.imports`)."""
+    return [p for p in (base_dir, Path.cwd()) if p is not None]
 
 
-def build_plant(cfg: ExperimentConfig, base_dir: Path | None = None) -> StrictFeedbackPlant:
+#: Highest plant order built: the network inputs x_tilde_k hold every earlier network's weights,
+#: so the state grows at least as 2^n; past this order it exceeds 2^64 entries.
+MAX_ORDER = 64
+
+
+def build_plant(
+    cfg: ExperimentConfig, base_dir: Path | None = None, *, allow_import: tuple[str, ...] = ()
+) -> StrictFeedbackPlant:
+    """The plant of ``cfg``: the paper's (``plant.name``) or a factory's (``plant.factory``).
+
+    A factory is imported and called under the rules of :mod:`mann_torch.runner.imports`
+    (modules from ``base_dir`` or the working directory, plus ``allow_import``).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``plant.factory`` or ``plant.params.<name>``.
+    """
     spec = cfg.plant
     if spec.factory is not None:
-        try:
-            fn = _import_factory(spec.factory, base_dir)
-        except (ImportError, AttributeError) as exc:
-            raise ConfigError(
-                f"plant.factory: could not import {spec.factory!r} ({exc})", key="plant.factory"
-            ) from None
-        try:
-            plant = fn(**spec.params)
-        except MannError as exc:
-            raise ConfigError(
-                f"plant.factory: {spec.factory}(**plant.params) failed: {exc}", key="plant.factory"
-            ) from None
-        except TypeError as exc:
-            raise ConfigError(
-                f"plant.params: {spec.factory} rejected the parameters {spec.params}: {exc}",
-                key="plant.params",
-            ) from None
-        if not isinstance(plant, StrictFeedbackPlant):
-            raise ConfigError(
-                f"plant.factory: expected {spec.factory} to return a StrictFeedbackPlant, got {type(plant).__name__}",
-                key="plant.factory",
-            )
-        return plant
+        fn = import_factory(spec.factory, factory_folders(base_dir), allow_import)
+        return call_factory(fn, spec.factory, spec.params)
     allowed = {"n", "a", "b"}
     unknown = set(spec.params) - allowed
     if unknown:
@@ -73,12 +65,34 @@ def build_plant(cfg: ExperimentConfig, base_dir: Path | None = None) -> StrictFe
             f"plant.params.{key}: unknown parameter of the paper plant (expected n, a, b)",
             key=f"plant.params.{key}",
         )
+    n = spec.params.get("n", 2)
+    if isinstance(n, int) and not isinstance(n, bool) and n > MAX_ORDER:
+        raise ConfigError(
+            f"plant.params.n: expected an order of at most {MAX_ORDER} (the controller's state grows at "
+            f"least as 2^n: x_tilde_k holds every earlier network's weights), got {n}",
+            key="plant.params.n",
+        )
+    for k in ("a", "b"):
+        v = spec.params.get(k)
+        if isinstance(v, bool) or (v is not None and not isinstance(v, (int, float))):
+            raise ConfigError(f"plant.params.{k}: expected a number, got {v!r}", key=f"plant.params.{k}")
     try:
         return PaperPlant(**spec.params)
     except MannError as exc:
         raise ConfigError(
             f"plant.params: {exc}", key=f"plant.params.{getattr(exc, 'key', '') or ''}".rstrip(".")
         ) from None
+
+
+def check_plant_at(cfg: ExperimentConfig, plant: StrictFeedbackPlant, x0: torch.Tensor) -> None:
+    """Probe a factory's plant again with the initial state ``x0`` ``(n,)`` among the probe states
+    (:meth:`~mann_torch.StrictFeedbackPlant.check`); a failure names ``plant.factory``."""
+    if cfg.plant.factory is None:
+        return
+    try:
+        plant.check(x=x0.unsqueeze(0))
+    except MannError as exc:
+        raise ConfigError(f"plant.factory: {cfg.plant.factory}: {exc}", key="plant.factory") from None
 
 
 def build_reference(cfg: ExperimentConfig) -> Reference:
@@ -100,27 +114,91 @@ def build_changes(cfg: ExperimentConfig, n: int) -> ChangeSchedule:
     for i, c in enumerate(sched.changes):
         if c.components and max(c.components) > n:
             raise ConfigError(
-                f"changes.{i}.components: expected indices in 1..{n} (the plant's order), got {list(c.components)}",
+                f"changes.{i}.components: expected indices in 1..{n} (the plant's order), got "
+                f"{list(c.components)}",
                 key=f"changes.{i}.components",
             )
     return sched
 
 
 def load_weights_file(path: str | Path, key: str) -> dict[str, torch.Tensor]:
-    """Arrays ``W_hat_k, V_hat_k, mu_k`` from an ``.npz`` file (shapes are checked by the controller)."""
+    """Arrays ``W_hat_k, V_hat_k, mu_k`` from an ``.npz`` file (shapes are checked by the controller).
+
+    The file is read without pickles (``allow_pickle=False``: an ``.npz`` never runs code). Each
+    array must be real-valued (integer or floating point) and finite.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``key`` for a missing, unreadable, truncated or non-``.npz`` file, an object,
+        string or complex array, or non-finite values (with the first bad index).
+    """
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"{key}: expected an existing .npz file, got {str(path)!r} (not found)", key=key)
+    if not zipfile.is_zipfile(p):
+        raise ConfigError(
+            f"{key}: {str(path)!r} is not an .npz archive (a zip of named arrays, as numpy.savez writes)",
+            key=key,
+        )
+    out = {}
     try:
-        with np.load(p) as data:
-            return {name: torch.as_tensor(data[name], dtype=torch.float64) for name in data.files}
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"{key}: could not read {str(path)!r} as .npz ({exc})", key=key) from None
+        with np.load(p, allow_pickle=False) as data:
+            if not hasattr(data, "files"):
+                raise ConfigError(
+                    f"{key}: expected an .npz archive of named arrays, got a single .npy array in "
+                    f"{str(path)!r}",
+                    key=key,
+                )
+            for name in data.files:
+                a = data[name]
+                if a.dtype == bool or not (
+                    np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)
+                ):
+                    raise ConfigError(
+                        f"{key}: array {name!r} in {str(path)!r} has dtype {a.dtype}; expected real numbers",
+                        key=key,
+                    )
+                bad = ~np.isfinite(a)
+                if bad.any():
+                    where = tuple(int(i) for i in np.argwhere(bad)[0])
+                    raise ConfigError(
+                        f"{key}: array {name!r} in {str(path)!r} holds non-finite values "
+                        f"({a[where]} at index {list(where)})",
+                        key=key,
+                    )
+                out[name] = torch.as_tensor(a, dtype=torch.float64)
+    except ConfigError:
+        raise
+    except Exception as exc:  # truncated zip, pickled object arrays, not an npz at all, I/O errors
+        raise ConfigError(
+            f"{key}: could not read {str(path)!r} as .npz ({type(exc).__name__}: {exc})", key=key
+        ) from None
+    return out
+
+
+def _required_weights(weights: dict, n: int, memory: str, key: str) -> list[str]:
+    """Check that ``weights`` gives ``W_hat_k`` and ``V_hat_k`` for every step (the controller
+    would draw the missing ones at random); return the notes on what was assumed."""
+    missing = [f"{a}_{k}" for k in range(1, n + 1) for a in ("W_hat", "V_hat") if f"{a}_{k}" not in weights]
+    if missing:
+        raise ConfigError(
+            f"{key}: the file lacks {missing} (it has {sorted(weights)}); a weights file gives W_hat_k "
+            f"and V_hat_k for every step k = 1..{n}",
+            key=key,
+        )
+    no_mu = [f"mu_{k}" for k in range(1, n + 1) if f"mu_{k}" not in weights]
+    if memory == "dynamic" and no_mu:
+        return [f"{key}: no {', '.join(no_mu)} in the file: those memories start from mu_scheme"]
+    return []
 
 
 def build_controller(
-    cfg: ExperimentConfig, name: str, n: int, *, base_dir: Path | None = None
+    cfg: ExperimentConfig, name: str, n: int, *, base_dir: Path | None = None, notes: list | None = None
 ) -> BacksteppingMANN:
+    """Controller ``name`` of ``cfg`` for a plant of order ``n``; what was assumed (a weights file
+    without memories) is appended to ``notes``."""
+    notes = [] if notes is None else notes
     c = cfg.constants_for(name)
     w = cfg.weights_for(name)
     wkey = (
@@ -148,6 +226,7 @@ def build_controller(
         if not path.is_absolute() and base_dir is not None and not path.exists():
             path = base_dir / path
         kwargs["weights"] = load_weights_file(path, wkey)
+        notes.extend(_required_weights(kwargs["weights"], n, cfg.controllers[name].memory, wkey))
     try:
         return BacksteppingMANN(n, **kwargs)
     except MannError as exc:
@@ -156,10 +235,21 @@ def build_controller(
 
 
 def build_loop(
-    cfg: ExperimentConfig, name: str, *, base_dir: Path | None = None
+    cfg: ExperimentConfig,
+    name: str,
+    *,
+    base_dir: Path | None = None,
+    allow_import: tuple[str, ...] = (),
+    notes: list | None = None,
 ) -> tuple[ClosedLoop, torch.Tensor]:
-    """The closed loop of controller ``name`` and the initial state ``x0`` ``(n,)``."""
-    plant = build_plant(cfg, base_dir)
+    """The closed loop of controller ``name`` and the initial state ``x0`` ``(n,)``.
+
+    The plant's functions are probed at the initial state too
+    (:meth:`~mann_torch.StrictFeedbackPlant.check`); what was assumed goes to ``notes``. The
+    memory a solve needs is not checked here (:func:`~mann_torch.runner.experiment.prepare_experiment`
+    and the sweep do).
+    """
+    plant = build_plant(cfg, base_dir, allow_import=allow_import)
     n = plant.n
     if cfg.initial_state is not None and len(cfg.initial_state) != n:
         raise ConfigError(
@@ -167,5 +257,6 @@ def build_loop(
             key="initial_state",
         )
     x0 = torch.tensor(cfg.initial_state if cfg.initial_state is not None else [0.0] * n, dtype=torch.float64)
-    ctrl = build_controller(cfg, name, n, base_dir=base_dir)
+    check_plant_at(cfg, plant, x0)
+    ctrl = build_controller(cfg, name, n, base_dir=base_dir, notes=notes)
     return ClosedLoop(plant, ctrl, build_reference(cfg), build_changes(cfg, n)), x0

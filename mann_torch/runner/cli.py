@@ -1,30 +1,33 @@
 """The ``mann-torch`` command: ``run``, ``reproduce``, ``sweep`` and ``bench``.
 
-A user's mistake (bad config, bad override, missing file) exits with status 2 and one
-line on stderr naming the key; a run in which a controller diverged exits with status 1
-after writing everything it solved.
+Exit status and messages (one line each on stderr, no traceback):
+
+* **2**, ``mann-torch: error: <key>: ...``: the input is wrong -- a bad config, override, file
+  or output folder, or a config too big for this machine. Nothing is solved or written.
+* **1**, one line per failure (``controller 'nn' failed at t = 1.2 s (x[0]): ...``): the run
+  ended but something failed; everything solved is written and the run directory's
+  ``status.json`` says ``failed``. Also an output that could not be written (disk full), and an
+  unexpected error (``--traceback`` shows where).
+* **130** (SIGINT, Ctrl-C) and **143** (SIGTERM): interrupted; the files written are complete and
+  ``status.json`` says ``interrupted`` with what was finished.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 from pathlib import Path
 
-from ..errors import ConfigError
+from ..errors import ConfigError, OutputError
+from .rundir import Interrupted
 
 __all__ = ["main"]
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="mann-torch", description="Backstepping MANN adaptive control experiments."
-    )
-    sub = p.add_subparsers(dest="command", required=True)
-
-    r = sub.add_parser("run", help="run one YAML experiment config")
-    r.add_argument("config", help="path to a YAML config (see configs/)")
-    r.add_argument(
+def _common(p: argparse.ArgumentParser, *, out_default: str | None) -> None:
+    p.add_argument(
         "--set",
         dest="overrides",
         action="append",
@@ -32,27 +35,77 @@ def _parser() -> argparse.ArgumentParser:
         metavar="KEY.PATH=VALUE",
         help="override a config value (repeatable), e.g. --set constants.K=30",
     )
-    r.add_argument("--out", default=None, help="output folder for the run directory (default: output.dir)")
+    p.add_argument(
+        "--out", default=out_default, help="output folder for the run directory (default: the config's)"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--allow-import",
+        dest="allow_import",
+        action="append",
+        default=[],
+        metavar="PACKAGE",
+        help="trust PACKAGE (and its submodules) as the module of a plant.factory, besides the config's "
+        "folder and the working directory (a factory runs code: see the README)",
+    )
+    p.add_argument(
+        "--max-memory",
+        default=None,
+        metavar="SIZE",
+        help="memory the solves may use, e.g. 8G (default: what the system reports available)",
+    )
+    p.add_argument("--traceback", action="store_true", help="show the traceback of an unexpected error")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (``mann-torch: error: ...``, status 2), like every other input error."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="mann-torch", description="Backstepping MANN adaptive control experiments.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="run one YAML experiment config")
+    r.add_argument("config", help="path to a YAML config (see configs/)")
+    _common(r, out_default=None)
     r.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
-    r.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     rp = sub.add_parser("reproduce", help="run the paper's three scenarios and write the reproduction tables")
     rp.add_argument(
         "--configs", default="configs", help="folder with scenario1.yaml, scenario2.yaml, scenario3.yaml"
     )
-    rp.add_argument("--out", default="runs", help="output folder")
-    rp.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY.PATH=VALUE")
-    rp.add_argument("--no-progress", action="store_true")
+    _common(rp, out_default="runs")
 
     s = sub.add_parser("sweep", help="run a parameter sweep as batched solves")
     s.add_argument("config")
-    s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY.PATH=VALUE")
-    s.add_argument("--out", default=None)
-    s.add_argument("--no-progress", action="store_true")
+    _common(s, out_default=None)
 
     b = sub.add_parser("bench", help="benchmark torch against the SciPy implementation", add_help=False)
     b.add_argument("bench_args", nargs=argparse.REMAINDER)
     return p
+
+
+def _options(args) -> dict:
+    from .budget import parse_size
+    from .experiment import AUTO
+
+    return dict(
+        allow_import=tuple(args.allow_import),
+        max_memory=AUTO if args.max_memory is None else parse_size(args.max_memory),
+    )
+
+
+def _note(lines) -> None:
+    for line in lines:
+        print(f"mann-torch: note: {line}", file=sys.stderr)
+
+
+def _fail(lines) -> None:
+    for line in lines:
+        print(f"mann-torch: {line}", file=sys.stderr)
 
 
 def _cmd_run(args) -> int:
@@ -68,30 +121,59 @@ def _cmd_run(args) -> int:
         out_dir=args.out,
         base_dir=Path(args.config).resolve().parent,
         progress=False if args.no_progress else None,
+        out_key="--out" if args.out is not None else "output.dir",
+        **_options(args),
     )
+    _note(res.metrics.get("notes", []))
     sys.stdout.write((res.run_dir / "table.md").read_text())
-    print(f"run directory: {res.run_dir}")
-    for name, m in res.metrics["controllers"].items():
-        if m["status"] != "ok":
-            print(f"mann-torch: controller {name!r} failed: {m['message']}", file=sys.stderr)
+    print(f"run directory: {res.run_dir} (status: {res.metrics['status']})")
+    _fail(res.failures)
     return 0 if res.ok else 1
 
 
 def _cmd_reproduce(args) -> int:
     from .reproduce import reproduce
 
-    out = reproduce(
-        Path(args.configs), Path(args.out), overrides=args.overrides, progress=not args.no_progress
+    out, ok, notes, failures = reproduce(
+        Path(args.configs),
+        Path(args.out),
+        overrides=args.overrides,
+        progress=not args.no_progress,
+        **_options(args),
     )
+    _note(notes)
     sys.stdout.write(out.read_text())
-    print(f"reproduction report: {out}")
-    return 0
+    print(f"reproduction report: {out} (status: {'complete' if ok else 'failed'})")
+    _fail(failures)
+    return 0 if ok else 1
 
 
 def _cmd_sweep(args) -> int:
     from .sweep import run_sweep_cli
 
-    return run_sweep_cli(args)
+    return run_sweep_cli(args, **_options(args))
+
+
+def _one_line(exc: BaseException, limit: int = 600) -> str:
+    """The message of ``exc`` on one line (YAML's errors span several), cut to ``limit`` characters."""
+    s = " ".join(str(exc).split())
+    return s if len(s) <= limit else s[: limit - 3] + "..."
+
+
+def _raise_interrupted(signum, frame):
+    raise Interrupted(signum)
+
+
+def _interrupted_line(exc: KeyboardInterrupt) -> tuple[str, int]:
+    signum = getattr(exc, "signum", signal.SIGINT)
+    name = signal.Signals(signum).name
+    run_dir = getattr(exc, "run_dir", None)
+    summary = getattr(exc, "summary", "")
+    if run_dir is None:
+        where = "nothing was written"
+    else:
+        where = f"{run_dir} has status 'interrupted'" + (f": {summary}" if summary else "")
+    return f"mann-torch: interrupted ({name}); {where}", 128 + int(signum)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -101,14 +183,42 @@ def main(argv: list[str] | None = None) -> int:
 
         return bench_main(argv[1:])
     args = _parser().parse_args(argv)
+    handlers = {}
+    if threading.current_thread() is threading.main_thread():  # signals can be caught there only
+        handlers = {sig: signal.signal(sig, _raise_interrupted) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         return {"run": _cmd_run, "reproduce": _cmd_reproduce, "sweep": _cmd_sweep}[args.command](args)
     except ConfigError as exc:
-        print(f"mann-torch: error: {exc}", file=sys.stderr)
+        print(f"mann-torch: error: {_one_line(exc)}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("mann-torch: interrupted; files already written are complete", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        line, code = _interrupted_line(exc)
+        print(line, file=sys.stderr)
+        return code
+    except OutputError as exc:
+        print(f"mann-torch: error: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    except MemoryError:
+        if args.traceback:
+            raise
+        print(
+            "mann-torch: error: out of memory; lower constants.N, the batch (max_batch) or the output "
+            "points (solver.dt_out), or set --max-memory",
+            file=sys.stderr,
+        )
+        return 1
+    except Exception as exc:
+        if args.traceback:
+            raise
+        print(
+            f"mann-torch: error: unexpected {type(exc).__name__}: {_one_line(exc, 300)} (a bug? rerun "
+            "with --traceback)",
+            file=sys.stderr,
+        )
+        return 1
+    finally:
+        for sig, h in handlers.items():
+            signal.signal(sig, h)
 
 
 if __name__ == "__main__":

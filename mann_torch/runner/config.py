@@ -16,16 +16,75 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from ..errors import ConfigError
 
-__all__ = ["ExperimentConfig", "load_config", "parse_config", "apply_overrides", "dump_config", "yaml_load"]
+__all__ = [
+    "ExperimentConfig",
+    "StrictModel",
+    "load_config",
+    "parse_config",
+    "read_config_file",
+    "apply_overrides",
+    "dump_config",
+    "yaml_load",
+    "format_validation_error",
+    "check_name",
+    "Name",
+    "Number",
+    "StrictBool",
+    "Text",
+]
 
 
 # -- YAML: a safe loader that reads 1e-3 as a float (YAML 1.1 needs a dot: "1.0e-3") ------------
+#: Largest config file read (bytes): a config is a page of keys, a sweep a few lists.
+MAX_CONFIG_BYTES = 4 * 2**20
+#: Most nodes a YAML document may expand to, every alias counted each time it is used
+#: (an alias "bomb" of nine nested lists of nine expands to 9^9 nodes from a few hundred bytes).
+MAX_YAML_NODES = 200_000
+#: Deepest nesting of mappings and lists in a YAML document or a ``--set`` key.
+MAX_YAML_DEPTH = 64
+
+
+class YAMLLimitError(yaml.YAMLError):
+    """A YAML document too large or too deep once its aliases are expanded (valid YAML, refused)."""
+
+
 class _Loader(yaml.SafeLoader):
-    """SafeLoader with a float resolver that also matches ``1e-3`` (set up below)."""
+    """SafeLoader with a float resolver that also matches ``1e-3`` (set up below) and that
+    refuses duplicate keys in a mapping (YAML would keep the last one silently)."""
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            seen: dict = {}
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    continue  # '<<' merges: explicit keys override merged ones by design
+                key = self.construct_object(key_node, deep=True)
+                try:
+                    first = seen.setdefault(key, key_node)
+                except TypeError:  # an unhashable key: the base class reports it
+                    continue
+                if first is not key_node:
+                    raise yaml.constructor.ConstructorError(
+                        None,
+                        None,
+                        f"duplicate key {key!r} (first at line {first.start_mark.line + 1}); "
+                        "YAML would keep only the last value",
+                        key_node.start_mark,
+                    )
+        return super().construct_mapping(node, deep=deep)
 
 
 _FLOAT = re.compile(
@@ -43,48 +102,172 @@ _Loader.yaml_implicit_resolvers = {
 _Loader.add_implicit_resolver("tag:yaml.org,2002:float", _FLOAT, list("-+0123456789."))
 
 
+def _check_expansion(root) -> None:
+    """Raise :class:`yaml.YAMLError` if the node graph under ``root`` expands to more than
+    ``MAX_YAML_NODES`` nodes, nests deeper than ``MAX_YAML_DEPTH`` or holds a recursive alias.
+
+    Aliases are shared nodes in the composed graph, so the expanded size is counted once per
+    distinct node (memoised) and never by building the expansion.
+    """
+    size: dict[int, int] = {}
+    depth: dict[int, int] = {}
+    on_path: set[int] = set()
+    stack = [(root, False)]
+    while stack:
+        node, done = stack.pop()
+        key = id(node)
+        kids = []
+        if isinstance(node, yaml.MappingNode):
+            kids = [n for kv in node.value for n in kv]
+        elif isinstance(node, yaml.SequenceNode):
+            kids = list(node.value)
+        if done:
+            on_path.discard(key)
+            size[key] = 1 + sum(size[id(k)] for k in kids)
+            depth[key] = 1 + max((depth[id(k)] for k in kids), default=0)
+            if size[key] > MAX_YAML_NODES:
+                raise YAMLLimitError(
+                    f"the document expands to more than {MAX_YAML_NODES:,} values (aliases counted "
+                    f"each time they are used); refusing to build it"
+                )
+            if depth[key] > MAX_YAML_DEPTH:
+                raise YAMLLimitError(f"mappings and lists nest deeper than {MAX_YAML_DEPTH} levels")
+            continue
+        if key in size:
+            continue
+        if key in on_path:
+            raise YAMLLimitError("a recursive alias (an anchor used inside itself) expands without end")
+        on_path.add(key)
+        stack.append((node, True))
+        stack.extend((k, False) for k in kids if id(k) not in size)
+
+
 def yaml_load(text: str) -> Any:
-    """Safe YAML load where ``1e-3`` is a float."""
-    return yaml.load(text, Loader=_Loader)
+    """Safe YAML load where ``1e-3`` is a float, duplicate keys are errors and the expansion of
+    aliases is bounded (``MAX_YAML_NODES``, ``MAX_YAML_DEPTH``).
+
+    Raises
+    ------
+    yaml.YAMLError
+        For invalid YAML, a duplicate key, or a document too large or too deep once expanded.
+    """
+    loader = _Loader(text)
+    try:
+        try:
+            node = loader.get_single_node()
+        except RecursionError:
+            raise YAMLLimitError(f"mappings and lists nest deeper than {MAX_YAML_DEPTH} levels") from None
+        if node is None:
+            return None
+        _check_expansion(node)
+        return loader.construct_document(node)
+    finally:
+        loader.dispose()
 
 
 # -- schema -----------------------------------------------------------------------------------
-class _Strict(BaseModel):
+class StrictModel(BaseModel):
+    """A config section: unknown keys are errors, assignments are validated."""
+
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
 
-PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+def _number(v: Any) -> Any:
+    # YAML reads `true` and `yes` as booleans and pydantic would take them as 1.0, and a quoted
+    # "20" as 20.0: a number in a config is written as a number
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ValueError("expected a number (not a boolean or a string)")
+    return v
 
 
-class PlantSpec(_Strict):
-    """``name`` of a built-in plant with ``params``, or ``factory: "module:function"`` returning a StrictFeedbackPlant."""
+def _boolean(v: Any) -> Any:
+    if not isinstance(v, bool):
+        raise ValueError("expected true or false")
+    return v
+
+
+def _text(v: Any) -> Any:
+    if not isinstance(v, str):
+        raise ValueError("expected a string")
+    return v
+
+
+def _seed(v: int) -> int:
+    if not 0 <= v < 2**64:
+        raise ValueError("expected an integer in [0, 2**64 - 1] (the range of torch.Generator's seeds)")
+    return v
+
+
+Number = BeforeValidator(_number)
+PositiveFloat = Annotated[float, Number, Field(gt=0, allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Number, Field(ge=0, allow_inf_nan=False)]
+FiniteFloat = Annotated[float, Number, Field(allow_inf_nan=False)]
+StrictBool = Annotated[bool, BeforeValidator(_boolean)]
+Text = Annotated[str, BeforeValidator(_text)]
+#: Names become parts of file and directory names (run directories, trajectory files, TensorBoard runs).
+NAME_PATTERN = r"^[A-Za-z0-9_.-]+$"
+MAX_NAME_LENGTH = 100
+
+
+def _name(v: Any) -> Any:
+    if not isinstance(v, str):
+        raise ValueError("expected a string")
+    if not re.fullmatch(NAME_PATTERN, v) or v in (".", ".."):
+        raise ValueError("expected a name of letters, digits, '_', '.', '-' (it becomes part of file names)")
+    if len(v) > MAX_NAME_LENGTH:
+        raise ValueError(f"expected a name of at most {MAX_NAME_LENGTH} characters, not {len(v)}")
+    return v
+
+
+Name = Annotated[str, BeforeValidator(_name)]
+
+
+def check_name(name: str, key: str) -> str:
+    """``name`` if it can be one part of a path (letters, digits, ``_ . -``, not ``.`` or ``..``, at
+    most ``MAX_NAME_LENGTH`` characters), else a :class:`ConfigError` naming ``key``."""
+    if not isinstance(name, str) or not re.fullmatch(NAME_PATTERN, name) or name in (".", ".."):
+        raise ConfigError(f"{key}: expected a name of letters, digits, '_', '.', '-', got {name!r}", key=key)
+    if len(name) > MAX_NAME_LENGTH:
+        raise ConfigError(f"{key}: expected at most {MAX_NAME_LENGTH} characters, got {len(name)}", key=key)
+    return name
+
+
+class PlantSpec(StrictModel):
+    """``name`` of a built-in plant with ``params``, or ``factory: "module:function"`` returning a
+    StrictFeedbackPlant (called under the rules of :mod:`mann_torch.runner.imports`)."""
 
     name: Literal["paper"] | None = "paper"
-    factory: str | None = None
+    factory: Text | None = None
     params: dict[str, Any] = Field(default_factory=dict)
 
     @model_validator(mode="after")
     def _one_source(self):
         if self.factory is not None:
-            if not re.fullmatch(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*", self.factory):
+            if not re.fullmatch(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*", self.factory):
                 raise ConfigError(f"expected 'module:function', got {self.factory!r}", key="factory")
+            if "name" in self.model_fields_set and self.name is not None:
+                raise ConfigError(
+                    f"expected either plant.name (a built-in plant) or plant.factory, got both: name "
+                    f"{self.name!r} and factory {self.factory!r} (set the whole plant section, or "
+                    "plant.name=null)",
+                    key="factory",
+                )
             object.__setattr__(self, "name", None)
         return self
 
     def order(self) -> int | None:
-        if self.name == "paper":
-            return int(self.params.get("n", 2))
-        return None
+        n = self.params.get("n", 2)
+        if self.name == "paper" and isinstance(n, int) and not isinstance(n, bool):
+            return n
+        return None  # a factory's plant, or a bad n that the plant itself reports
 
 
-class ConstantRef(_Strict):
+class ConstantRef(StrictModel):
     kind: Literal["constant"] = "constant"
     value: FiniteFloat = 0.1
 
 
-class SinusoidRef(_Strict):
+class SinusoidRef(StrictModel):
     kind: Literal["sinusoid"]
     amplitude: FiniteFloat = 0.1
     omega: PositiveFloat = 1.0
@@ -92,7 +275,7 @@ class SinusoidRef(_Strict):
     offset: FiniteFloat = 0.0
 
 
-class SmoothStepRef(_Strict):
+class SmoothStepRef(StrictModel):
     kind: Literal["smooth_step"]
     start: FiniteFloat = 0.0
     end: FiniteFloat = 0.1
@@ -103,26 +286,25 @@ class SmoothStepRef(_Strict):
 ReferenceSpec = Annotated[ConstantRef | SinusoidRef | SmoothStepRef, Field(discriminator="kind")]
 
 
-class ChangeSpec(_Strict):
+class ChangeSpec(StrictModel):
     t: NonNegFloat
     kind: Literal["scale", "shift"]
     value: FiniteFloat
-    components: list[Annotated[int, Field(ge=1)]] | None = None
+    components: list[Annotated[int, Number, Field(ge=1)]] | None = None
 
 
-class ScenarioSpec(_Strict):
+class ScenarioSpec(StrictModel):
     """One of the paper's scenarios (1, 2, 3) as a preset."""
 
-    scenario: Literal[1, 2, 3]
+    scenario: Annotated[Literal[1, 2, 3], Number]
 
 
-HiddenUnits = Annotated[
-    int, Field(ge=1, le=4096)
-]  # bounds shared by Constants and its per-controller overrides
-MemorySlots = Annotated[int, Field(ge=1, le=1024)]
+# bounds shared by Constants and its per-controller overrides
+HiddenUnits = Annotated[int, Number, Field(ge=1, le=4096)]
+MemorySlots = Annotated[int, Number, Field(ge=1, le=1024)]
 
 
-class Constants(_Strict):
+class Constants(StrictModel):
     """Design constants with the paper's names (Sec. 5 defaults)."""
 
     K: PositiveFloat = 20.0
@@ -135,18 +317,18 @@ class Constants(_Strict):
     n_s: MemorySlots = 1
 
 
-class WeightsSpec(_Strict):
+class WeightsSpec(StrictModel):
     """Initial weights: a ``scheme`` with ``seed`` and ``scale``, or an ``.npz`` ``file``
     holding ``W_hat_1, V_hat_1, mu_1, W_hat_2, ...`` in the layouts of DESIGN.md."""
 
     scheme: Literal["uniform", "normal", "zeros"] = "uniform"
-    seed: Annotated[int, Field(ge=0)] = 0
+    seed: Annotated[int, Number, AfterValidator(_seed)] = 0
     scale: PositiveFloat = 1.0
     mu_scheme: Literal["uniform", "normal", "zeros"] = "zeros"
-    file: str | None = None
+    file: Text | None = None
 
 
-class ControllerSpec(_Strict):
+class ControllerSpec(StrictModel):
     """One controller to compare: a memory mode plus any overrides of the shared constants."""
 
     memory: Literal["dynamic", "static", "off"] = "dynamic"
@@ -159,7 +341,7 @@ class ControllerSpec(_Strict):
     N: HiddenUnits | None = None
     n_s: MemorySlots | None = None
     initial_weights: WeightsSpec | None = None
-    label: str | None = None
+    label: Text | None = None
 
     @field_validator("memory", mode="before")
     @classmethod
@@ -176,19 +358,19 @@ def _default_controllers() -> dict[str, ControllerSpec]:
     }
 
 
-class SolverSpec(_Strict):
+class SolverSpec(StrictModel):
     method: Literal[
         "dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun", "euler", "midpoint", "heun3", "rk4"
     ] = "dopri5"
-    rtol: PositiveFloat = 1e-8
+    rtol: Annotated[float, Number, Field(gt=0, lt=1, allow_inf_nan=False)] = 1e-8
     atol: PositiveFloat = 1e-10
     step_size: PositiveFloat | None = None
     dt_out: PositiveFloat = 0.01
     max_segment: PositiveFloat | None = 1.0
     max_abs_state: PositiveFloat = 1e8
-    max_nfe: Annotated[int, Field(ge=1)] | None = 100_000
+    max_nfe: Annotated[int, Number, Field(ge=1)] | None = 100_000
     solver: Literal["torchdiffeq", "fast"] = "torchdiffeq"
-    compile: bool = False
+    compile: StrictBool = False
     rhs: Literal["auto", "reference", "stacked"] = "auto"
 
     @model_validator(mode="after")
@@ -202,6 +384,12 @@ class SolverSpec(_Strict):
         if self.method in ("euler", "midpoint", "heun3", "rk4") and self.step_size is None:
             raise ConfigError(
                 f"method {self.method!r} is fixed-step and needs step_size > 0, got None", key="step_size"
+            )
+        if not self.atol < self.max_abs_state:
+            raise ConfigError(
+                f"expected atol below max_abs_state = {self.max_abs_state:g} (an absolute tolerance as "
+                f"large as the divergence bound controls no error), got {self.atol:g}",
+                key="atol",
             )
         return self
 
@@ -222,33 +410,33 @@ class SolverSpec(_Strict):
         )
 
 
-class SettlingSpec(_Strict):
+class SettlingSpec(StrictModel):
     """Settling band: ``|e_1| <= band * max|y_d|`` if ``relative`` else ``|e_1| <= band``."""
 
     band: PositiveFloat = 1e-3
-    relative: bool = True
+    relative: StrictBool = True
 
 
-class OutputSpec(_Strict):
-    dir: str = "runs"
-    tensorboard: bool = True
-    figures: bool = True
-    save_trajectory: bool = True
-    max_points: Annotated[int, Field(ge=2)] = 1000
-    progress: bool = True
+class OutputSpec(StrictModel):
+    dir: Text = "runs"
+    tensorboard: StrictBool = True
+    figures: StrictBool = True
+    save_trajectory: StrictBool = True
+    max_points: Annotated[int, Number, Field(ge=2)] = 1000
+    progress: StrictBool = True
 
 
-class PaperValues(_Strict):
+class PaperValues(StrictModel):
     """Values the paper reports, for side-by-side tables: settling times per change (None where not given)."""
 
     settling_times: dict[str, list[PositiveFloat | None]] = Field(default_factory=dict)
 
 
-class ExperimentConfig(_Strict):
+class ExperimentConfig(StrictModel):
     """A whole experiment (see the module docstring)."""
 
-    name: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]+$")] = "experiment"
-    description: str = ""
+    name: Name = "experiment"
+    description: Text = ""
     plant: PlantSpec = Field(default_factory=PlantSpec)
     reference: ReferenceSpec = Field(default_factory=ConstantRef)
     changes: ScenarioSpec | list[ChangeSpec] = Field(default_factory=list)
@@ -267,15 +455,22 @@ class ExperimentConfig(_Strict):
     def _nonempty(cls, v):
         if not v:
             raise ConfigError("expected at least one controller, got an empty mapping")
-        for name in v:
-            if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
-                raise ConfigError(
-                    f"expected a name of letters, digits, '_', '.', '-', got {name!r}", key=name
-                )
+        name = None
+        try:
+            for name in v:
+                _name(name)
+        except ValueError as exc:
+            raise ConfigError(f"{exc}, got {_short(name)}") from None
         return v
 
     @model_validator(mode="after")
     def _consistent(self):
+        if not self.solver.dt_out <= self.horizon:
+            raise ConfigError(
+                f"expected an output spacing of at most the horizon ({self.horizon:g} s), got "
+                f"{self.solver.dt_out:g}",
+                key="solver.dt_out",
+            )
         if isinstance(self.changes, list):
             for i, c in enumerate(self.changes):
                 if not c.t < self.horizon:
@@ -312,7 +507,9 @@ class ExperimentConfig(_Strict):
 
 
 # -- loading ----------------------------------------------------------------------------------
-def _format_error(exc: ValidationError) -> ConfigError:
+def format_validation_error(exc: ValidationError) -> ConfigError:
+    """A pydantic :class:`~pydantic.ValidationError` as one :class:`ConfigError` line: the deepest
+    error's dotted key, what was expected and what came, and how many more problems there are."""
     # the deepest error: inside a union (changes: scenario preset | list) it is the branch the input meant
     err = max(exc.errors(), key=lambda e: len(e["loc"]))
     loc = [
@@ -361,54 +558,119 @@ def parse_config(data: Any) -> ExperimentConfig:
     try:
         return ExperimentConfig.model_validate(data)
     except ValidationError as exc:
-        raise _format_error(exc) from None
+        raise format_validation_error(exc) from None
 
 
-def read_config_file(path: str | Path) -> dict:
-    """Read a YAML file into a raw mapping (errors name the file)."""
+def read_config_file(path: str | Path, *, key: str = "config") -> dict:
+    """Read a YAML file into a raw mapping.
+
+    Refused, as a one-line :class:`ConfigError` naming the file: a missing or unreadable file,
+    one over ``MAX_CONFIG_BYTES``, text that is not UTF-8, invalid YAML (with line and column), a
+    duplicate key, a document whose aliases expand past ``MAX_YAML_NODES`` or that nests deeper
+    than ``MAX_YAML_DEPTH``, a top level that is not a mapping, and an empty file (which would
+    otherwise run the default experiment unasked: write ``{}`` for that).
+    """
     p = Path(path)
     if not p.is_file():
-        raise ConfigError(
-            f"config: expected an existing YAML file, got {str(path)!r} (not found)", key="config"
-        )
+        what = "a directory" if p.is_dir() else "not found"
+        raise ConfigError(f"{key}: expected an existing YAML file, got {str(path)!r} ({what})", key=key)
     try:
-        data = yaml_load(p.read_text())
+        size = p.stat().st_size
+        if size > MAX_CONFIG_BYTES:
+            raise ConfigError(
+                f"{key}: {p} has {size:,} bytes, more than a config may ({MAX_CONFIG_BYTES:,})", key=key
+            )
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"{key}: could not read {p} ({exc.strerror or exc})", key=key) from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"{key}: {p} is not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start}); "
+            "a config is a YAML text file",
+            key=key,
+        ) from None
+    try:
+        data = yaml_load(text)
     except yaml.YAMLError as exc:
+        if isinstance(exc, YAMLLimitError):
+            raise ConfigError(f"{key}: {p}: {exc}", key=key) from None
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise ConfigError(f"{key}: {p} is not valid YAML{where}: {problem}", key=key) from None
+    if data is None:
         raise ConfigError(
-            f"config: {p} is not valid YAML{where}: {getattr(exc, 'problem', exc)}", key="config"
-        ) from None
-    return {} if data is None else data
+            f"{key}: {p} is empty (no keys); write {{}} to run the defaults on purpose", key=key
+        )
+    if not isinstance(data, dict):
+        raise ConfigError(
+            f"{key}: expected {p} to hold a mapping of config keys, got a {type(data).__name__}", key=key
+        )
+    return data
 
 
-def apply_overrides(data: dict, overrides: list[str]) -> dict:
+#: Longest ``--set`` key (characters).
+MAX_KEY_LENGTH = 500
+#: Top-level keys whose values are mappings of user-chosen names: an override may not create an
+#: entry there by setting one field of it (a typo would create a new controller).
+NAMED_ENTRIES = {("controllers",): "controller"}
+
+
+def apply_overrides(
+    data: dict, overrides: list[str], *, named: dict[tuple[str, ...], str] | None = None
+) -> dict:
     """Apply ``key.path=value`` overrides to a raw mapping (values parsed as YAML scalars/lists; no eval).
 
     Intermediate mappings are created as needed; list entries are addressed by index
-    (``changes.0.value=10``).
+    (``changes.0.value=10``). A path through a controller that the config does not define is
+    refused (``controllers.man.K=30`` for ``mann``): a new controller is set whole,
+    ``controllers.extra={memory: dynamic, K: 30}``. A config without a ``controllers`` section
+    runs the default controllers, so an override of one of them keeps the others.
+
+    ``named``: the sections of user-named entries, by key path (default :data:`NAMED_ENTRIES`;
+    a sweep file's are under ``set``).
+
+    Raises
+    ------
+    ConfigError
+        For a malformed item, a key deeper than ``MAX_YAML_DEPTH`` levels or longer than
+        ``MAX_KEY_LENGTH``, a value that is not YAML, or a path that does not fit the data.
     """
+    named = NAMED_ENTRIES if named is None else named
     data = copy.deepcopy(data)
     for item in overrides:
         if "=" not in item:
-            raise ConfigError(f"--set: expected key.path=value, got {item!r}", key=item)
+            raise ConfigError(f"--set: expected key.path=value, got {_short(item)}", key="--set")
         path, raw = item.split("=", 1)
-        keys = path.strip().split(".")
-        if not path.strip() or any(not k for k in keys):
-            raise ConfigError(f"--set: expected a dotted key like constants.K, got {path!r}", key=path)
+        path = path.strip()
+        if len(path) > MAX_KEY_LENGTH:
+            raise ConfigError(
+                f"--set: expected a key of at most {MAX_KEY_LENGTH} characters, got {len(path):,}",
+                key="--set",
+            )
+        keys = path.split(".")
+        if not path or any(not k for k in keys):
+            raise ConfigError(f"--set: expected a dotted key like constants.K, got {path!r}", key="--set")
+        if len(keys) > MAX_YAML_DEPTH:
+            raise ConfigError(
+                f"--set: expected a key of at most {MAX_YAML_DEPTH} parts, got {len(keys)}", key="--set"
+            )
         try:
             value = yaml_load(raw) if raw.strip() else None
-        except yaml.YAMLError:
-            raise ConfigError(f"{path}: could not parse the value {raw!r} as YAML", key=path) from None
+        except yaml.YAMLError as exc:
+            problem = getattr(exc, "problem", None) or str(exc)
+            raise ConfigError(
+                f"{path}: could not parse the value {_short(raw)} as YAML ({problem})", key=path
+            ) from None
         node: Any = data
         for i, k in enumerate(keys):
             last = i == len(keys) - 1
+            here = ".".join(keys[: i + 1])
             if isinstance(node, list):
                 if not k.isdigit() or int(k) >= len(node):
-                    raise ConfigError(
-                        f"{'.'.join(keys[: i + 1])}: expected a list index < {len(node)}, got {k!r}",
-                        key=".".join(keys[: i + 1]),
-                    )
+                    raise ConfigError(f"{here}: expected a list index < {len(node)}, got {k!r}", key=here)
                 k = int(k)
                 if last:
                     node[k] = value
@@ -417,8 +679,19 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
                 continue
             if not isinstance(node, dict):
                 raise ConfigError(
-                    f"{'.'.join(keys[:i])}: expected a mapping to set {k!r} in, got {node!r}",
+                    f"{'.'.join(keys[:i])}: expected a mapping to set {k!r} in, got {_short(node)}",
                     key=".".join(keys[:i]),
+                )
+            section = tuple(keys[: i + 1])
+            if section == ("controllers",) and section in named and not last and node.get(k) is None:
+                node[k] = _default_entries(k)  # the defaults the config runs, made explicit
+            if tuple(keys[:i]) in named and not last and k not in node:
+                what = named[tuple(keys[:i])]
+                has = sorted(node) if node else "none"
+                raise ConfigError(
+                    f"{here}: no {what} named {k!r} (the config has {has}); to add one, set it whole: "
+                    f"--set {here}={{memory: dynamic, ...}}",
+                    key=here,
                 )
             if last:
                 node[k] = value
@@ -427,6 +700,18 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
                     node[k] = {}
                 node = node[k]
     return data
+
+
+def _default_entries(section: str) -> dict:
+    """The raw form of a named-entries section's default (the default controllers)."""
+    assert section == "controllers"
+    return {k: v.model_dump(exclude_none=True) for k, v in _default_controllers().items()}
+
+
+def _short(v: Any, limit: int = 80) -> str:
+    """``repr(v)``, cut to ``limit`` characters."""
+    r = repr(v)
+    return r if len(r) <= limit else r[: limit - 3] + "..."
 
 
 def load_config(path: str | Path, overrides: list[str] | None = None) -> ExperimentConfig:

@@ -1,36 +1,78 @@
-"""Run a validated config: solve every controller and write a run directory.
+"""Run a validated config: check it, solve every controller and write a run directory.
 
-The run directory (never an existing one) holds ``config.yaml`` (the resolved config),
-``metrics.json``, ``table.md``, ``trajectory_<controller>.npz``, ``tensorboard/`` (one run
-per controller) and ``figures/*.png``. JSON and arrays are written to a temporary file and
-renamed, so an interrupted run never leaves a half-written ``metrics.json``.
+Everything that can be checked before solving is checked before the run directory exists
+(:func:`prepare_experiment`): the plant factory and its functions on probe states, the weights
+files, the reference and its derivatives on the output grid, the settling band, the initial
+state against ``solver.max_abs_state``, and the memory and work the solves imply
+(:mod:`mann_torch.runner.budget`). A failure there is a :class:`~mann_torch.ConfigError` naming the
+key (the CLI's exit status 2) and nothing is written.
+
+The run directory (never an existing one) then holds ``status.json`` (:mod:`~.rundir`),
+``config.yaml`` (the resolved config), ``metrics.json``, ``table.md``,
+``trajectory_<controller>.npz`` (``trajectory_<controller>.partial.npz`` for a controller whose
+solve failed: what was solved before the failure), ``tensorboard/`` (one run per controller that
+finished) and ``figures/*.png``. ``metrics.json`` and ``table.md`` are rewritten after every
+controller, so an interrupted run keeps the controllers it finished; a failure after a solve
+(metrics, TensorBoard, figures) is recorded and never discards what was solved.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
-import os
-import time
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
-from ..errors import SimulationError
+from ..closed_loop import ClosedLoop
+from ..errors import ConfigError, OutputError, SimulationError
 from ..outputs.metrics import change_metrics
-from ..outputs.report import settling_table
-from ..solve.simulate import simulate
+from ..outputs.report import failure_lines, settling_table
+from ..solve.simulate import output_times, simulate
 from ..solve.trajectory import Trajectory
-from .builders import build_loop
-from .config import ExperimentConfig, dump_config
+from .budget import (
+    available_memory,
+    check_memory,
+    check_work,
+    dominant_key,
+    estimate_solve,
+    output_points,
+    state_layout,
+)
+from .builders import build_changes, build_controller, build_plant, build_reference, check_plant_at
+from .config import ExperimentConfig, ScenarioSpec, dump_config
+from .rundir import RunStatus, atomic_savez, atomic_write_text, new_run_dir, staged_dir
 
-__all__ = ["RunResult", "run_experiment", "new_run_dir", "atomic_write_text", "band_of"]
+__all__ = [
+    "RunResult",
+    "PreparedRun",
+    "ProgressBar",
+    "prepare_experiment",
+    "run_experiment",
+    "solve_controller",
+    "check_start",
+    "failure_status",
+    "controller_metrics",
+    "new_run_dir",
+    "atomic_write_text",
+    "band_of",
+    "settling_band",
+    "trajectory_file",
+    "one_line",
+]
+
+#: ``max_memory`` default: ask the operating system what is available.
+AUTO = "auto"
 
 
 @dataclass
 class RunResult:
-    """What a run produced: its directory, the metrics mapping and each controller's trajectory."""
+    """What a run produced: its directory, the metrics mapping and each controller's trajectory
+    (partial ones included, with ``complete=False``)."""
 
     run_dir: Path
     metrics: dict
@@ -38,44 +80,71 @@ class RunResult:
 
     @property
     def ok(self) -> bool:
-        return all(m["status"] == "ok" for m in self.metrics["controllers"].values())
+        return self.metrics.get("status") == "complete"
+
+    @property
+    def failures(self) -> list[str]:
+        """One line per failure (controller or output), as the CLI prints them."""
+        return failure_lines(self.metrics)
 
 
-def new_run_dir(root: str | Path, name: str) -> Path:
-    """Create and return a fresh directory ``root/name-YYYYmmdd-HHMMSS[-k]`` (never an existing one)."""
-    root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    for k in range(1, 10_000):
-        p = root / (f"{name}-{stamp}" + (f"-{k}" if k > 1 else ""))
-        try:
-            p.mkdir()
-            return p
-        except FileExistsError:
-            continue
-    raise RuntimeError(f"could not create a new run directory under {root}")
+def one_line(text: object, limit: int = 400) -> str:
+    """``text`` on one line (newlines folded), cut to ``limit`` characters."""
+    s = " ".join(str(text).split())
+    return s if len(s) <= limit else s[: limit - 3] + "..."
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def _atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
+def trajectory_file(name: str, complete: bool) -> str:
+    """``trajectory_<name>.npz``, or ``trajectory_<name>.partial.npz`` for the partial trajectory of a
+    failed solve."""
+    return f"trajectory_{name}.npz" if complete else f"trajectory_{name}.partial.npz"
 
 
 def band_of(cfg: ExperimentConfig, traj: Trajectory) -> float:
-    """The absolute settling band: ``band * max|y_d|`` over the horizon if relative, else ``band``."""
+    """The absolute settling band: ``band * max|y_d|`` over the trajectory if relative, else ``band``."""
     if cfg.settling.relative:
         return float(cfg.settling.band * traj.y_d.abs().max())
     return float(cfg.settling.band)
 
 
-class _Progress:
+def settling_band(cfg: ExperimentConfig, reference, n: int, change_times) -> float:
+    """The absolute settling band of ``cfg``, from the reference on the output grid (before solving).
+
+    Also checks that ``y_d`` and its derivatives up to order ``n`` (the networks' inputs) are
+    finite on the grid.
+
+    Raises
+    ------
+    ConfigError
+        ``reference`` for a non-finite ``y_d^(k)``; ``settling.relative`` for a relative band
+        that is 0 because ``y_d`` is 0 over the whole horizon.
+    """
+    t = output_times(0.0, cfg.horizon, cfg.solver.dt_out, change_times)
+    with torch.no_grad():
+        y = reference.derivatives(t, n)
+    bad = ~torch.isfinite(y)
+    if bad.any():
+        i, k = (int(v) for v in torch.nonzero(bad)[0][-2:])
+        what = "y_d" if k == 0 else f"y_d^({k})"
+        raise ConfigError(
+            f"reference: {what} is {float(y[i, k]):g} at t = {float(t[i]):g} s (the networks take y_d and "
+            f"its derivatives up to order n = {n}); change the reference's parameters",
+            key="reference",
+        )
+    if not cfg.settling.relative:
+        return float(cfg.settling.band)
+    peak = float(y[:, 0].abs().max())
+    if peak == 0.0:
+        raise ConfigError(
+            f"settling.relative: the band is relative to max|y_d| = 0 over the horizon, so it would be 0 "
+            f"and no error settles; set settling.relative: false with an absolute settling.band "
+            f"(now {cfg.settling.band:g}), or a nonzero reference",
+            key="settling.relative",
+        )
+    return float(cfg.settling.band * peak)
+
+
+class ProgressBar:
     """A tqdm bar over simulated time (off when not on a terminal, or when asked)."""
 
     def __init__(self, enabled: bool, total: float, desc: str):
@@ -89,7 +158,8 @@ class _Progress:
                 unit="s sim",
                 disable=None,
                 leave=False,
-                bar_format="{desc}: {percentage:3.0f}%|{bar}| t = {n:.2f}/{total:g} s [{elapsed}<{remaining}]",
+                bar_format="{desc}: {percentage:3.0f}%|{bar}| t = {n:.2f}/{total:g} s "
+                "[{elapsed}<{remaining}]",
             )
         self.last = 0.0
 
@@ -103,37 +173,294 @@ class _Progress:
             self.bar.close()
 
 
-def solve_controller(cfg: ExperimentConfig, name: str, loop, x0, *, progress: bool = False):
-    """Solve one controller's closed loop; returns ``(trajectory or None, status dict)``."""
-    bar = _Progress(progress, cfg.horizon, name)
+def failure_status(exc: BaseException, traj: Trajectory | None = None) -> dict:
+    """The status mapping of a failed solve: ``message`` (one line), ``t_bad``, ``component``,
+    ``t_interval`` and ``t_failed`` (the first of them known, else the last time reached)."""
+    t_bad = getattr(exc, "t_bad", None)
+    interval = getattr(exc, "t_interval", None)
+    if isinstance(exc, SimulationError):
+        message = str(exc)
+    elif isinstance(exc, MemoryError):
+        message = f"out of memory ({exc or 'MemoryError'}); see the estimate in the README, lower the sizes"
+    else:
+        message = f"{type(exc).__name__}: {exc}"
+    t_failed = t_bad if t_bad is not None else (interval[0] if interval else None)
+    if t_failed is None and traj is not None and len(traj.t):
+        t_failed = float(traj.t[-1])
+    return {
+        "status": "failed",
+        "stage": "solve",
+        "message": one_line(message),
+        "t_bad": t_bad,
+        "component": getattr(exc, "component", None),
+        "t_interval": list(interval) if interval else None,
+        "t_failed": t_failed,
+    }
+
+
+def solve_controller(cfg: ExperimentConfig, name: str, loop, x0, *, progress: bool = False, record="default"):
+    """Solve one controller's closed loop; returns ``(trajectory or None, status dict)``.
+
+    A :class:`~mann_torch.SimulationError` gives the partial trajectory it carries; any other
+    exception of the solve (a plant function raising, memory running out) fails this controller
+    alone, with the exception's type and message, so the others still run.
+    """
+    bar = ProgressBar(progress, cfg.horizon, name)
     try:
-        traj = simulate(loop, x0, (0.0, cfg.horizon), progress=bar, **cfg.solver.simulate_kwargs())
+        traj = simulate(
+            loop, x0, (0.0, cfg.horizon), progress=bar, record=record, **cfg.solver.simulate_kwargs()
+        )
         return traj, {"status": "ok"}
     except SimulationError as exc:
-        return exc.trajectory, {
-            "status": "failed",
-            "message": str(exc),
-            "t_bad": exc.t_bad,
-            "component": exc.component,
-        }
+        return exc.trajectory, failure_status(exc, exc.trajectory)
+    except Exception as exc:
+        return None, failure_status(exc)
     finally:
         bar.close()
 
 
-def controller_metrics(cfg: ExperimentConfig, traj: Trajectory, status: dict) -> dict:
+def _partial_changes(t: np.ndarray, e1: np.ndarray, change_times, band: float, horizon: float) -> list[dict]:
+    """Per-change metrics of a trajectory that stops at ``t[-1]`` before the horizon: windows
+    solved whole as for a complete run, the others ``incomplete`` (with the peak of what was solved)."""
+    times = sorted(float(c) for c in change_times)
+    ends = times[1:] + [float(horizon)]
+    t_reached = float(t[-1]) if len(t) else 0.0
+    k = sum(1 for e in ends if e <= t_reached + 1e-12)
+    out = []
+    if k:
+        keep = t < ends[k - 1] - 1e-12 if k < len(times) else np.ones(len(t), bool)
+        out = [c.as_dict() for c in change_metrics(t[keep], e1[keep], times[:k], band, ends[k - 1])]
+    for i in range(k, len(times)):
+        w = (t >= times[i] - 1e-12) & (t <= ends[i] + 1e-12)
+        a = np.abs(e1[w])
+        out.append(
+            {
+                "index": i + 1,
+                "t": times[i],
+                "t_next": ends[i],
+                "settling_time": None,
+                "peak_abs_error": float(np.nanmax(a)) if np.isfinite(a).any() else None,
+                "final_abs_error": None,
+                "incomplete": True,
+            }
+        )
+    return out
+
+
+def controller_metrics(
+    cfg: ExperimentConfig, traj: Trajectory | None, status: dict, band: float | None = None
+) -> dict:
+    """The metrics entry of one controller: its status and, from the (possibly partial)
+    trajectory, the per-change metrics (:func:`~mann_torch.outputs.metrics.change_metrics`).
+
+    ``band``: the absolute settling band (default: :func:`band_of` the trajectory). A failure
+    while computing the metrics marks the entry failed (``stage: metrics``); it never raises.
+    """
     m: dict[str, Any] = dict(status)
-    if traj is not None and status["status"] == "ok":
-        band = band_of(cfg, traj)
+    if traj is None or len(traj.t) == 0:
+        return m
+    m["nfe"] = int(traj.nfe)
+    m["solve_time_s"] = float(traj.solve_time_s)
+    try:
+        band = band_of(cfg, traj) if band is None else band
         t = traj.t.numpy()
         e1 = traj.e[:, 0].numpy()
-        m["changes"] = [c.as_dict() for c in change_metrics(t, e1, traj.change_times, band, cfg.horizon)]
-        m["final_abs_error"] = float(abs(e1[-1]))
-        m["peak_abs_error"] = float(np.nanmax(np.abs(e1)))
         m["band"] = band
-    if traj is not None:
-        m["nfe"] = int(traj.nfe)
-        m["solve_time_s"] = float(traj.solve_time_s)
+        if status["status"] == "ok":
+            m["changes"] = [c.as_dict() for c in change_metrics(t, e1, traj.change_times, band, cfg.horizon)]
+            m["final_abs_error"] = float(abs(e1[-1]))
+            m["peak_abs_error"] = float(np.nanmax(np.abs(e1)))
+        else:
+            m["t_reached"] = float(t[-1])
+            m["changes"] = _partial_changes(t, e1, traj.change_times, band, cfg.horizon)
+    except Exception as exc:  # the trajectory is saved already: record the failure, keep going
+        m.update(
+            status="failed",
+            stage="metrics",
+            message=one_line(f"metrics failed: {type(exc).__name__}: {exc}"),
+        )
+        m.pop("changes", None)
     return m
+
+
+# -- checks before solving ----------------------------------------------------------------------
+@dataclass
+class PreparedRun:
+    """A config checked and built: one closed loop per controller, with what was assumed."""
+
+    cfg: ExperimentConfig
+    loops: dict[str, tuple]
+    band: float
+    change_times: list[float]
+    notes: list[str]
+    memory_bytes: int
+
+
+def _change_notes(cfg: ExperimentConfig, sched) -> list[str]:
+    """Notes on a scenario preset's changes that lie past the horizon (an explicit list's are refused)."""
+    if not isinstance(cfg.changes, ScenarioSpec):
+        return []
+    past = sorted({c.t for c in sched.changes if c.t >= cfg.horizon})
+    if not past:
+        return []
+    ts = ", ".join(f"{t:g}" for t in past)
+    return [
+        f"changes: scenario {cfg.changes.scenario}'s changes at t = {ts} s lie at or past the horizon "
+        f"({cfg.horizon:g} s) and are not applied"
+    ]
+
+
+def _paper_notes(cfg: ExperimentConfig, n_changes: int) -> list[str]:
+    if cfg.paper is None:
+        return []
+    cut = sorted(k for k, v in cfg.paper.settling_times.items() if any(x is not None for x in v[n_changes:]))
+    if not cut:
+        return []
+    return [
+        f"paper.settling_times: values past the {n_changes} change(s) inside the horizon are not shown "
+        f"(controllers {cut})"
+    ]
+
+
+def prepare_experiment(
+    cfg: ExperimentConfig,
+    *,
+    base_dir: Path | None = None,
+    allow_import: tuple[str, ...] = (),
+    max_memory: int | str | None = AUTO,
+) -> PreparedRun:
+    """Check ``cfg`` as far as it can be checked without solving, and build its closed loops.
+
+    Parameters
+    ----------
+    base_dir:
+        The config's folder: relative weights files and plant-factory modules are found there
+        (factories also in the working directory; :mod:`~mann_torch.runner.imports`).
+    allow_import:
+        Packages trusted as factory modules besides those (``--allow-import``).
+    max_memory:
+        Bytes the solves may use: ``"auto"`` (what the operating system reports available),
+        a number, or ``None`` (no check).
+
+    Raises
+    ------
+    ConfigError
+        Naming the key, for anything that would fail or not fit (module docstring).
+    """
+    limit = available_memory() if max_memory == AUTO else max_memory
+    notes: list[str] = []
+    plant = build_plant(cfg, base_dir, allow_import=allow_import)
+    n = plant.n
+    if cfg.initial_state is not None and len(cfg.initial_state) != n:
+        raise ConfigError(
+            f"initial_state: expected {n} values (the plant's order), got {len(cfg.initial_state)}",
+            key="initial_state",
+        )
+    x0 = torch.tensor(cfg.initial_state if cfg.initial_state is not None else [0.0] * n, dtype=torch.float64)
+    check_plant_at(cfg, plant, x0)  # the functions at the initial state too
+    sched = build_changes(cfg, n)
+    notes += _change_notes(cfg, sched)
+    change_times = sched.change_times(0.0, cfg.horizon)
+    notes += _paper_notes(cfg, len(change_times))
+    T = output_points(cfg, len(change_times))
+    check_work(cfg, T)
+
+    # memory: every controller's recorded signals are kept; one solve's working set at a time
+    estimates = {}
+    for name in cfg.controllers:
+        layout = state_layout(cfg, name, n)
+        if layout is None:
+            raise ConfigError(
+                f"plant.params.n: a plant of order {n} gives controller {name!r} a state of more than 2^64 "
+                "entries (x_tilde_k holds every earlier network's weights); lower the order",
+                key="plant.params.n",
+            )
+        estimates[name] = (layout, estimate_solve(layout, cfg, T, 1, "default"))
+    kept = sum(est.signals for _, est in estimates.values())
+    worst = max(estimates, key=lambda k: estimates[k][1].solver + estimates[k][1].recorder)
+    need = kept + estimates[worst][1].solver + estimates[worst][1].recorder
+    biggest = max(estimates, key=lambda k: estimates[k][1].total)
+    key, hint = dominant_key(cfg, biggest, estimates[biggest][1])
+    check_memory(need, limit, f"solving {len(cfg.controllers)} controller(s)", key, hint=hint)
+
+    reference = build_reference(cfg)
+    band = settling_band(cfg, reference, n, change_times)
+    loops = {}
+    for name in cfg.controllers:  # the controllers share the plant, reference and changes (read-only)
+        ctrl_notes: list[str] = []
+        ctrl = build_controller(cfg, name, n, base_dir=base_dir, notes=ctrl_notes)
+        notes += ctrl_notes
+        loop = ClosedLoop(plant, ctrl, reference, sched)
+        assert loop.layout.D == estimates[name][0].D, (loop.layout.D, estimates[name][0].D)
+        check_start(cfg, name, loop, x0)
+        loops[name] = (loop, x0.clone())
+    return PreparedRun(cfg, loops, band, change_times, notes, need)
+
+
+def check_start(cfg: ExperimentConfig, name: str, loop, x0) -> None:
+    """Refuse a closed loop whose initial state (``x0``, weights, memories) already counts as
+    diverged: an entry not below ``solver.max_abs_state`` (naming ``initial_state`` or the
+    controller's ``initial_weights``)."""
+    if not float(x0.abs().max()) < cfg.solver.max_abs_state:
+        raise ConfigError(
+            f"initial_state: expected entries below solver.max_abs_state = {cfg.solver.max_abs_state:g} "
+            f"in magnitude (a larger state counts as diverged), got {cfg.initial_state}",
+            key="initial_state",
+        )
+    peak = float(loop.initial_state(x0).abs().max())
+    if not (peak < cfg.solver.max_abs_state and math.isfinite(peak)):
+        w = cfg.weights_for(name)
+        wkey = (
+            f"controllers.{name}.initial_weights"
+            if cfg.controllers[name].initial_weights
+            else "initial_weights"
+        )
+        wkey += ".file" if w.file else ".scale"
+        raise ConfigError(
+            f"{wkey}: controller {name!r} starts with a weight of magnitude {peak:g}, not below "
+            f"solver.max_abs_state = {cfg.solver.max_abs_state:g} (it would count as diverged at t = 0)",
+            key=wkey,
+        )
+
+
+# -- the run ------------------------------------------------------------------------------------
+def _metrics_doc(cfg, status: str, change_times, band, ctrl_metrics, notes, output_errors) -> dict:
+    doc = {
+        "experiment": cfg.name,
+        "status": status,
+        "horizon": cfg.horizon,
+        "change_times": change_times,
+        "band": band,
+        "controllers": ctrl_metrics,
+    }
+    if notes:
+        doc["notes"] = notes
+    if output_errors:
+        doc["output_errors"] = output_errors
+    if cfg.paper is not None:
+        doc["paper"] = {"settling_times": cfg.paper.settling_times}
+    return doc
+
+
+def _write_tables(run_dir: Path, cfg: ExperimentConfig, doc: dict) -> None:
+    atomic_write_text(run_dir / "metrics.json", json.dumps(doc, indent=2, default=_json_default))
+    paper = cfg.paper.settling_times if cfg.paper else None
+    ctrls = doc["controllers"]
+    baseline = "nn" if "nn" in ctrls else (next(iter(ctrls)) if ctrls else "nn")
+    head = f"# {cfg.name}\n\n{cfg.description}\n\n"
+    if doc["status"] != "complete":
+        failed = sum(1 for m in ctrls.values() if m.get("status") != "ok")
+        head += (
+            f"**Run status: {doc['status']}** ({len(ctrls)} of {len(cfg.controllers)} controllers ran, "
+            f"{failed} failed)\n\n"
+        )
+    atomic_write_text(run_dir / "table.md", head + settling_table(doc, baseline=baseline, paper=paper))
+
+
+def _json_default(v):
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
 
 
 def run_experiment(
@@ -142,67 +469,123 @@ def run_experiment(
     out_dir: str | Path | None = None,
     base_dir: Path | None = None,
     progress: bool | None = None,
+    allow_import: tuple[str, ...] = (),
+    max_memory: int | str | None = AUTO,
+    out_key: str | None = None,
 ) -> RunResult:
-    """Solve every controller of ``cfg`` and write a new run directory under ``out_dir`` (default ``cfg.output.dir``).
+    """Check ``cfg`` (:func:`prepare_experiment`), solve every controller and write a new run directory
+    under ``out_dir`` (default ``cfg.output.dir``).
 
-    Every controller is built before anything is written, so a bad weights file or plant
-    factory fails with a :class:`ConfigError` and no run directory.
+    Parameters
+    ----------
+    base_dir, allow_import, max_memory:
+        As for :func:`prepare_experiment`.
+    out_key:
+        The name of the output folder in error messages (default ``output.dir``, or ``out_dir``).
+
+    Returns
+    -------
+    RunResult
+        ``ok`` unless a controller or an output failed; ``metrics["status"]`` is ``"complete"``
+        or ``"failed"`` (the run directory's ``status.json`` says the same).
+
+    Raises
+    ------
+    ConfigError
+        Before anything is written (a bad config, an output folder that cannot hold directories).
+    OutputError
+        When a file cannot be written (disk full); ``status.json`` says ``failed`` if it can.
+    KeyboardInterrupt
+        Passed on after ``status.json`` and ``metrics.json`` say ``interrupted`` (with the
+        controllers finished so far); the exception's ``run_dir`` attribute names the directory.
     """
-    loops = {name: build_loop(cfg, name, base_dir=base_dir) for name in cfg.controllers}
-    run_dir = new_run_dir(out_dir if out_dir is not None else cfg.output.dir, cfg.name)
-    atomic_write_text(run_dir / "config.yaml", dump_config(cfg))
+    prep = prepare_experiment(cfg, base_dir=base_dir, allow_import=allow_import, max_memory=max_memory)
+    key = out_key or ("out_dir" if out_dir is not None else "output.dir")
+    run_dir = new_run_dir(out_dir if out_dir is not None else cfg.output.dir, cfg.name, key=key)
     progress = cfg.output.progress if progress is None else progress
+    status = RunStatus(run_dir, "run", len(cfg.controllers))
     trajs: dict[str, Trajectory] = {}
     ctrl_metrics: dict[str, dict] = {}
-    change_times: list[float] = []
-    band = None
-    for name, spec in cfg.controllers.items():
-        traj, status = solve_controller(cfg, name, *loops[name], progress=progress)
-        m = controller_metrics(cfg, traj, status)
-        if spec.label:
-            m["label"] = spec.label
-        ctrl_metrics[name] = m
-        if traj is not None:
-            trajs[name] = traj
-            change_times = traj.change_times
-            band = m.get("band", band)
-            if cfg.output.save_trajectory:
-                _atomic_savez(run_dir / f"trajectory_{name}.npz", traj.as_numpy())
-    metrics = {
-        "experiment": cfg.name,
-        "horizon": cfg.horizon,
-        "change_times": change_times,
-        "band": band,
-        "controllers": ctrl_metrics,
-    }
-    if cfg.paper is not None:
-        metrics["paper"] = {"settling_times": cfg.paper.settling_times}
-    atomic_write_text(run_dir / "metrics.json", json.dumps(metrics, indent=2))
-    paper = cfg.paper.settling_times if cfg.paper else None
-    baseline = "nn" if "nn" in ctrl_metrics else next(iter(ctrl_metrics))
-    atomic_write_text(
-        run_dir / "table.md",
-        f"# {cfg.name}\n\n{cfg.description}\n\n" + settling_table(metrics, baseline=baseline, paper=paper),
-    )
-    ok = {k: v for k, v in trajs.items() if ctrl_metrics[k]["status"] == "ok"}
-    if cfg.output.tensorboard and ok:
-        from ..outputs.tensorboard import write_tensorboard
-
-        consts = {k: cfg.constants_for(k) for k in ok}
-        c_w = {k: consts[k]["c_w"] for k in ok}
-        hparams = {k: {"memory": cfg.controllers[k].memory, **consts[k]} for k in ok}
-        final = {k: _scalar_metrics(ctrl_metrics[k]) for k in ok}
-        write_tensorboard(
-            run_dir / "tensorboard",
-            ok,
-            c_w=c_w,
-            hparams=hparams,
-            metrics=final,
-            max_points=cfg.output.max_points,
+    output_errors: list[str] = []
+    doc = _metrics_doc(cfg, "running", prep.change_times, prep.band, ctrl_metrics, prep.notes, output_errors)
+    try:
+        atomic_write_text(run_dir / "config.yaml", dump_config(cfg))
+        for name, spec in cfg.controllers.items():
+            loop, x0 = prep.loops[name]
+            traj, st = solve_controller(cfg, name, loop, x0, progress=progress)
+            if traj is not None:
+                trajs[name] = traj
+                if cfg.output.save_trajectory:
+                    arrays = traj.as_numpy()
+                    arrays["complete"] = np.asarray(traj.complete)
+                    if not traj.complete and st.get("t_failed") is not None:
+                        arrays["t_failed"] = np.asarray(st["t_failed"], dtype=float)
+                    atomic_savez(run_dir / trajectory_file(name, traj.complete), arrays)
+            m = controller_metrics(cfg, traj, st, band=prep.band)
+            if spec.label:
+                m["label"] = spec.label
+            if traj is not None and not traj.complete and cfg.output.save_trajectory:
+                m["trajectory_file"] = trajectory_file(name, False)
+            ctrl_metrics[name] = m
+            _write_tables(run_dir, cfg, doc)
+            status.update(done=len(ctrl_metrics))
+        ok = {k: v for k, v in trajs.items() if ctrl_metrics[k]["status"] == "ok"}
+        _write_extras(cfg, run_dir, ok, ctrl_metrics, prep, output_errors)
+        failed = [k for k, m in ctrl_metrics.items() if m["status"] != "ok"]
+        final = "failed" if failed or output_errors else "complete"
+        doc["status"] = final
+        _write_tables(run_dir, cfg, doc)
+        summary = (
+            ""
+            if final == "complete"
+            else f"{len(failed)} controller(s) failed"
+            + (f", {len(output_errors)} output(s) failed" if output_errors else "")
         )
+        status.update(final, message=summary)
+    except KeyboardInterrupt as exc:
+        doc["status"] = "interrupted"
+        done = list(ctrl_metrics)
+        summary = f"{len(done)} of {len(cfg.controllers)} controllers finished ({', '.join(done) or 'none'})"
+        with contextlib.suppress(OutputError):
+            _write_tables(run_dir, cfg, doc)
+        status.try_update("interrupted", message=summary)
+        exc.run_dir, exc.summary = run_dir, summary
+        raise
+    except OutputError as exc:
+        output_errors.append(one_line(exc))
+        doc["status"] = "failed"
+        with contextlib.suppress(OutputError):  # the disk may have room for the small files still
+            _write_tables(run_dir, cfg, doc)
+        status.try_update("failed", message=one_line(exc))
+        raise OutputError(f"{exc} (run directory {run_dir})") from None
+    return RunResult(run_dir, doc, trajs)
+
+
+def _write_extras(cfg, run_dir: Path, ok: dict, ctrl_metrics: dict, prep: PreparedRun, errors: list) -> None:
+    """TensorBoard events and figures of the controllers that finished; a failure is appended to
+    ``errors`` (one line) and leaves no partial folder behind."""
+    if cfg.output.tensorboard and ok:
+        try:
+            from ..outputs.tensorboard import write_tensorboard
+
+            consts = {k: cfg.constants_for(k) for k in ok}
+            with staged_dir(run_dir / "tensorboard") as tb:
+                write_tensorboard(
+                    tb,
+                    ok,
+                    c_w={k: consts[k]["c_w"] for k in ok},
+                    hparams={k: {"memory": cfg.controllers[k].memory, **consts[k]} for k in ok},
+                    metrics={k: _scalar_metrics(ctrl_metrics[k]) for k in ok},
+                    max_points=cfg.output.max_points,
+                )
+        except Exception as exc:
+            errors.append(one_line(f"tensorboard: {type(exc).__name__}: {exc}"))
     if cfg.output.figures and ok:
-        _figures(cfg, ok, run_dir / "figures", change_times, band)
-    return RunResult(run_dir, metrics, trajs)
+        try:
+            with staged_dir(run_dir / "figures") as fig_dir:
+                _figures(cfg, ok, fig_dir, prep.change_times, prep.band)
+        except Exception as exc:
+            errors.append(one_line(f"figures: {type(exc).__name__}: {exc}"))
 
 
 def _scalar_metrics(m: dict) -> dict[str, float | None]:
@@ -215,7 +598,6 @@ def _scalar_metrics(m: dict) -> dict[str, float | None]:
 def _figures(cfg: ExperimentConfig, trajs: dict[str, Trajectory], fig_dir: Path, change_times, band) -> None:
     from ..outputs.plots import plot_error_log, plot_memory, plot_response
 
-    fig_dir.mkdir(exist_ok=True)
     plot_response(trajs, change_times, fig_dir / "response.png")
     plot_error_log(trajs, change_times, fig_dir / "error_log.png", band=band)
     if change_times:

@@ -7,18 +7,34 @@ from pathlib import Path
 from ..errors import ConfigError
 from ..outputs.report import settling_table
 from .config import load_config
-from .experiment import atomic_write_text, new_run_dir, run_experiment
+from .experiment import AUTO, prepare_experiment, run_experiment
+from .rundir import RunStatus, atomic_write_text, new_run_dir
 
 __all__ = ["reproduce", "SCENARIO_FILES"]
 
 SCENARIO_FILES = ("scenario1.yaml", "scenario2.yaml", "scenario3.yaml")
 
 
-def reproduce(configs: Path, out: Path, *, overrides: list[str] | None = None, progress: bool = True) -> Path:
-    """Run ``configs/scenario{1,2,3}.yaml`` into ``out/reproduction-<stamp>/`` and return the report path.
+def reproduce(
+    configs: Path,
+    out: Path,
+    *,
+    overrides: list[str] | None = None,
+    progress: bool = True,
+    allow_import: tuple[str, ...] = (),
+    max_memory=AUTO,
+) -> tuple[Path, bool, list[str], list[str]]:
+    """Run ``configs/scenario{1,2,3}.yaml`` into ``out/reproduction-<stamp>/``.
 
     Each scenario gets its own run directory inside; ``reproduction.md`` collects their tables
-    (ours beside the paper's, with every ablation in the config).
+    (ours beside the paper's, with every ablation in the config) and is rewritten after each
+    scenario, so an interrupted reproduction keeps the scenarios it finished. All three configs
+    are checked (:func:`~mann_torch.runner.experiment.prepare_experiment`) before any is solved.
+
+    Returns
+    -------
+    ``(report path, ok, notes, failures)``: ``ok`` is false when a controller or output of any
+    scenario failed; ``failures`` has one line each, prefixed with the scenario's name.
     """
     paths = [configs / f for f in SCENARIO_FILES]
     for p in paths:
@@ -26,16 +42,45 @@ def reproduce(configs: Path, out: Path, *, overrides: list[str] | None = None, p
             raise ConfigError(
                 f"--configs: expected {p} to exist (the paper's scenario configs)", key="configs"
             )
-    cfgs = [load_config(p, overrides) for p in paths]  # validate all before solving any
-    root = new_run_dir(out, "reproduction")
-    parts = ["# Reproduction of the paper's Section 5\n"]
-    for p, cfg in zip(paths, cfgs):
-        res = run_experiment(cfg, out_dir=root, base_dir=p.parent, progress=progress)
-        paper = cfg.paper.settling_times if cfg.paper else None
-        parts.append(
-            f"## {cfg.name}\n\n{cfg.description}\n\nRun directory: `{res.run_dir.name}`\n\n"
-            + settling_table(res.metrics, baseline="nn", paper=paper)
-        )
+    cfgs = [load_config(p, overrides) for p in paths]
+    for p, cfg in zip(paths, cfgs):  # everything checkable, before solving any
+        prepare_experiment(cfg, base_dir=p.parent, allow_import=allow_import, max_memory=max_memory)
+    root = new_run_dir(out, "reproduction", key="--out")
+    status = RunStatus(root, "reproduce", len(cfgs))
     report = root / "reproduction.md"
-    atomic_write_text(report, "\n".join(parts))
-    return report
+    parts = ["# Reproduction of the paper's Section 5\n"]
+    notes: list[str] = []
+    failures: list[str] = []
+    try:
+        for p, cfg in zip(paths, cfgs):
+            res = run_experiment(
+                cfg,
+                out_dir=root,
+                base_dir=p.parent,
+                progress=progress,
+                allow_import=allow_import,
+                max_memory=max_memory,
+                out_key="--out",
+            )
+            notes += [f"{cfg.name}: {n}" for n in res.metrics.get("notes", [])]
+            failures += [f"{cfg.name}: {f}" for f in res.failures]
+            paper = cfg.paper.settling_times if cfg.paper else None
+            parts.append(
+                f"## {cfg.name}\n\n{cfg.description}\n\nRun directory: `{res.run_dir.name}` "
+                f"(status: {res.metrics['status']})\n\n"
+                + settling_table(res.metrics, baseline="nn", paper=paper)
+            )
+            atomic_write_text(report, "\n".join(parts))
+            status.update(done=len(parts) - 1)
+    except KeyboardInterrupt as exc:
+        done = len(parts) - 1
+        summary = f"{done} of {len(cfgs)} scenarios finished (in reproduction.md)"
+        inner = getattr(exc, "run_dir", None)
+        if inner is not None:
+            summary += f"; {inner.name}: {getattr(exc, 'summary', '')}"
+        status.try_update("interrupted", message=summary)
+        exc.run_dir, exc.summary = root, summary
+        raise
+    ok = not failures
+    status.update("complete" if ok else "failed", message="" if ok else f"{len(failures)} failure(s)")
+    return report, ok, notes, failures

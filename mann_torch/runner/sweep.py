@@ -19,52 +19,96 @@ as one batched solve. Points whose solves are identical (they differ only in con
 their memory mode leaves unused) are solved once; groups with more than ``max_batch``
 (default 4096) distinct solves are split. A group whose batched solve fails is re-solved
 point by point, so a diverging point is reported as failed without losing the others.
+
+Before anything is built the number of points is checked against ``max_points`` (default
+10,000); before anything is solved, every point's config, plant, weights and reference, and the
+memory of the loops and of the largest batched solve (:mod:`~mann_torch.runner.budget`). The
+run directory's ``points.csv``, ``points.md`` and ``metrics.json`` are rewritten after every
+group, and ``status.json`` says how many groups are done (:mod:`~mann_torch.runner.rundir`), so
+an interrupted sweep keeps the groups it finished. The command's exit status is 1 when any
+point failed.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import io
 import itertools
 import json
+import math
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
 from pydantic import Field, ValidationError, model_validator
 
-from ..errors import ConfigError, SimulationError
+from ..errors import ConfigError, OutputError
 from ..outputs.report import fmt_time
 from ..solve.simulate import simulate
 from .batching import stack_loops
-from .builders import build_loop
-from .config import ExperimentConfig, _format_error, _Strict, apply_overrides, parse_config, read_config_file
-from .experiment import _Progress, atomic_write_text, controller_metrics, new_run_dir
+from .budget import (
+    available_memory,
+    check_memory,
+    check_work,
+    dominant_key,
+    estimate_solve,
+    format_bytes,
+    output_points,
+    state_layout,
+)
+from .builders import MAX_ORDER, build_loop, build_plant
+from .config import (
+    ExperimentConfig,
+    Name,
+    Number,
+    StrictModel,
+    Text,
+    apply_overrides,
+    format_validation_error,
+    parse_config,
+    read_config_file,
+)
+from .experiment import (
+    AUTO,
+    ProgressBar,
+    check_start,
+    controller_metrics,
+    failure_status,
+    one_line,
+    settling_band,
+)
+from .rundir import RunStatus, atomic_write_text, new_run_dir
 
-__all__ = ["SweepConfig", "SweepPoint", "load_sweep", "run_sweep"]
+__all__ = ["SweepConfig", "SweepPoint", "load_sweep", "run_sweep", "run_sweep_cli"]
 
 
-class SummarySpec(_Strict):
-    x: str | None = None
-    change: int = Field(default=1, ge=1)
+#: A sweep file's sections of user-named entries (:func:`~mann_torch.runner.config.apply_overrides`).
+SWEEP_NAMED_ENTRIES = {("set", "controllers"): "controller in set.controllers"}
 
 
-class SweepConfig(_Strict):
+class SummarySpec(StrictModel):
+    x: Text | None = None
+    change: Annotated[int, Number, Field(ge=1)] = 1
+
+
+class SweepConfig(StrictModel):
     """The sweep section (see the module docstring)."""
 
-    name: str = "sweep"
-    base: str | None = None
+    name: Name = "sweep"
+    base: Text | None = None
     set: dict[str, Any] = Field(default_factory=dict)
     grid: dict[str, list[Any]] = Field(default_factory=dict)
     zip: dict[str, list[Any]] = Field(default_factory=dict)
-    controllers: list[str] | None = None
+    controllers: list[Text] | None = None
     summary: SummarySpec = Field(default_factory=SummarySpec)
-    out: str = "runs"
-    max_batch: int = Field(default=4096, ge=1)
+    out: Text = "runs"
+    max_batch: Annotated[int, Number, Field(ge=1)] = 4096
+    max_points: Annotated[int, Number, Field(ge=1)] = 10_000
 
     @model_validator(mode="after")
     def _check(self):
@@ -77,7 +121,22 @@ class SweepConfig(_Strict):
         both = set(self.grid) & set(self.zip)
         if both:
             raise ConfigError(f"a key may be in grid or zip, not both: {sorted(both)}", key=sorted(both)[0])
+        count = self.n_points()
+        if count > self.max_points:
+            sizes = " x ".join(str(len(v)) for v in self.grid.values())
+            raise ConfigError(
+                f"expected at most max_points = {self.max_points:,} points, got {count:,} "
+                f"(grid {sizes or '1'}"
+                f"{f' x zip {len(next(iter(self.zip.values())))}' if self.zip else ''}); shrink the grid or "
+                "raise max_points",
+                key="grid",
+            )
         return self
+
+    def n_points(self) -> int:
+        """Points of the sweep: the grid's product times the zip's length."""
+        count = math.prod(len(v) for v in self.grid.values())
+        return count * (len(next(iter(self.zip.values()))) if self.zip else 1)
 
 
 class SweepPoint:
@@ -94,17 +153,17 @@ def _fmt_override(key: str, value: Any) -> str:
 def load_sweep(path: str | Path, overrides: list[str] | None = None) -> tuple[SweepConfig, list[SweepPoint]]:
     """Read a sweep file and resolve every point's experiment config (all validated up front)."""
     path = Path(path)
-    raw = apply_overrides(read_config_file(path), overrides or [])
+    raw = apply_overrides(read_config_file(path), overrides or [], named=SWEEP_NAMED_ENTRIES)
     try:
         sw = SweepConfig.model_validate(raw)
     except ValidationError as exc:
-        raise _format_error(exc) from None
+        raise format_validation_error(exc) from None
     base: dict = {}
     if sw.base is not None:
         bp = Path(sw.base)
         if not bp.is_absolute():
             bp = path.parent / bp
-        base = read_config_file(bp)
+        base = read_config_file(bp, key="base")
     base.pop("paper", None)  # sweep tables do not show the paper's values
     base = apply_overrides(base, [_fmt_override(k, v) for k, v in sw.set.items()])
     keys = list(sw.grid)
@@ -208,14 +267,32 @@ def run_sweep(
     base_dir: Path | None = None,
     progress: bool = True,
     raw_text: str | None = None,
+    allow_import: tuple[str, ...] = (),
+    max_memory: int | str | None = AUTO,
 ) -> tuple[Path, list[dict]]:
     """Solve all points (batched by structure) and write the sweep's run directory.
 
     Returns the directory and one row per (point, controller) with the swept values,
-    status and metrics.
+    status and metrics. ``allow_import`` and ``max_memory`` as for
+    :func:`~mann_torch.runner.experiment.prepare_experiment`.
+
+    Raises
+    ------
+    ConfigError
+        Before anything is written, for a point that cannot run or a sweep that does not fit.
+    KeyboardInterrupt
+        After ``status.json`` says ``interrupted`` (the groups finished are written); its
+        ``run_dir`` attribute names the directory.
     """
     run_dir, rows, _ = _run_sweep(
-        sw, points, out_dir=out_dir, base_dir=base_dir, progress=progress, raw_text=raw_text
+        sw,
+        points,
+        out_dir=out_dir,
+        base_dir=base_dir,
+        progress=progress,
+        raw_text=raw_text,
+        allow_import=allow_import,
+        max_memory=max_memory,
     )
     return run_dir, rows
 
@@ -241,57 +318,186 @@ def _groups(jobs: list, max_batch: int) -> list[tuple[list, list, list[int]]]:
     return groups
 
 
+def _check_jobs_memory(points: list[SweepPoint], base_dir, allow_import, limit) -> None:
+    """Refuse, before building any, closed loops whose buffers (and their stacked copies) exceed
+    ``limit``: each loop's state size comes from its layout (:func:`~.budget.state_layout`); a
+    factory's plant is built once per distinct factory and parameters, for its order."""
+    orders: dict[tuple, int] = {}
+    held, count, largest = 0, 0, 0
+    for p in points:
+        cfg = p.cfg
+        n = cfg.plant.order()
+        if cfg.plant.factory is not None:
+            key = (cfg.plant.factory, json.dumps(cfg.plant.params, sort_keys=True, default=repr))
+            if key not in orders:
+                try:
+                    orders[key] = build_plant(cfg, base_dir, allow_import=allow_import).n
+                except ConfigError as exc:
+                    raise ConfigError(f"sweep point {p.values}: {exc}", key=exc.key) from None
+            n = orders[key]
+        if n is None or n > MAX_ORDER:
+            continue  # the point's build reports it
+        for name in cfg.controllers:
+            D = state_layout(cfg, name, n).D
+            held += 2 * 8 * D
+            count += 1
+            largest = max(largest, D)
+    check_memory(
+        held,
+        limit,
+        f"building the sweep's {count:,} closed loops",
+        "grid",
+        hint=f" (states of up to {largest:,} entries): shrink the grid or lower constants.N",
+    )
+
+
+def _build_jobs(points: list[SweepPoint], base_dir, allow_import, limit) -> tuple[list, dict]:
+    """Every (point, controller) as ``(point, name, loop, x0)``, checked as a run checks its
+    controllers (plant, weights, reference, band, initial state, work), and each point's band.
+
+    The loops' memory is checked against ``limit`` before any is built.
+    """
+    _check_jobs_memory(points, base_dir, allow_import, limit)
+    jobs, bands, band_cache = [], {}, {}
+    for p in points:
+        cfg = p.cfg
+        try:
+            for name in cfg.controllers:
+                loop, x0 = build_loop(cfg, name, base_dir=base_dir, allow_import=allow_import)
+                if p.index not in bands:
+                    change_times = loop.changes.change_times(0.0, cfg.horizon)
+                    check_work(cfg, output_points(cfg, len(change_times)))
+                    bkey = (
+                        cfg.reference.model_dump_json(),
+                        cfg.settling.model_dump_json(),
+                        cfg.horizon,
+                        cfg.solver.dt_out,
+                        tuple(change_times),
+                        loop.n,
+                    )
+                    if bkey not in band_cache:
+                        band_cache[bkey] = settling_band(cfg, loop.reference, loop.n, change_times)
+                    bands[p.index] = band_cache[bkey]
+                check_start(cfg, name, loop, x0)
+                jobs.append((p, name, loop, x0))
+        except ConfigError as exc:
+            raise ConfigError(f"sweep point {p.values}: {exc}", key=exc.key) from None
+    return jobs, bands
+
+
+def _check_group_memory(groups, jobs_bytes: int, limit, max_batch: int) -> None:
+    """Refuse when the loops plus the largest group's batched solve exceed ``limit``."""
+    worst = None
+    for members, unique, _ in groups:
+        cfg, name, loop = members[0][0].cfg, members[0][1], members[0][2]
+        layout = state_layout(cfg, name, loop.n)
+        T = output_points(cfg, len(loop.changes.change_times(0.0, cfg.horizon)))
+        est = estimate_solve(layout, cfg, T, len(unique), "minimal")
+        if worst is None or est.total > worst[0].total:
+            worst = (est, cfg, name)
+    if worst is None:
+        return
+    est, cfg, name = worst
+    key, hint = dominant_key(cfg, name, est, batch_key="max_batch")
+    if key == "max_batch":
+        hint += f" (now {max_batch:,})"
+    check_memory(
+        jobs_bytes + est.total,
+        limit,
+        f"the largest batched solve ({est.batch:,} plants) with the sweep's loops "
+        f"({format_bytes(jobs_bytes)})",
+        key,
+        hint=hint,
+    )
+
+
+def _solve_group(members, unique, where, cfg, bar, kw) -> tuple[list, str]:
+    """Solve one group: batched, or point by point when the batched solve fails (any exception)."""
+    try:
+        loop, x0 = stack_loops([m[2] for m in unique], [m[3] for m in unique])
+        traj = simulate(loop, x0, (0.0, cfg.horizon), progress=bar, **kw)
+        return [(traj.select(b), {"status": "ok"}) for b in range(len(unique))], "batched"
+    except Exception:
+        pass  # re-solve one by one: keep the points that do not fail
+    return [_solve_one(m[2], m[3], cfg, kw) for m in unique], "one by one (batched solve failed)"
+
+
+def _solve_one(loop, x0, cfg, kw) -> tuple:
+    """``(trajectory, status)`` of one point's solve; any exception fails this point alone."""
+    try:
+        return simulate(loop, x0, (0.0, cfg.horizon), **kw), {"status": "ok"}
+    except Exception as exc:
+        traj = getattr(exc, "trajectory", None)
+        return traj, failure_status(exc, traj)
+
+
 def _run_sweep(
-    sw: SweepConfig, points: list[SweepPoint], *, out_dir, base_dir, progress, raw_text
+    sw: SweepConfig,
+    points: list[SweepPoint],
+    *,
+    out_dir,
+    base_dir,
+    progress,
+    raw_text,
+    allow_import=(),
+    max_memory=AUTO,
 ) -> tuple[Path, list[dict], list[dict]]:
     """:func:`run_sweep`, also returning the per-group timing records (as written to metrics.json)."""
-    jobs = []  # (point, controller name, loop, x0)
-    for p in points:
-        for name in p.cfg.controllers:
-            loop, x0 = build_loop(p.cfg, name, base_dir=base_dir)
-            jobs.append((p, name, loop, x0))
+    limit = available_memory() if max_memory == AUTO else max_memory
+    jobs, bands = _build_jobs(points, base_dir, allow_import, limit)
     groups = _groups(jobs, sw.max_batch)
-    run_dir = new_run_dir(out_dir if out_dir is not None else sw.out, sw.name)
-    if raw_text is not None:
-        atomic_write_text(run_dir / "sweep.yaml", raw_text)
+    _check_group_memory(groups, sum(2 * 8 * j[2].layout.D for j in jobs), limit, sw.max_batch)
+    run_dir = new_run_dir(
+        out_dir if out_dir is not None else sw.out, sw.name, key="--out" if out_dir else "out"
+    )
+    status = RunStatus(run_dir, "sweep", len(groups))
     rows: list[dict] = []
-    timing = []
-    for gi, (members, unique, where) in enumerate(groups):
-        cfg = members[0][0].cfg
-        kw = dict(cfg.solver.simulate_kwargs(), record="minimal")
-        bar = _Progress(progress, cfg.horizon, f"group {gi + 1}/{len(groups)} (B={len(unique)})")
-        t0 = time.perf_counter()
-        try:
-            loop, x0 = stack_loops([m[2] for m in unique], [m[3] for m in unique])
-            traj = simulate(loop, x0, (0.0, cfg.horizon), progress=bar, **kw)
-            results = [(traj.select(b), {"status": "ok"}) for b in range(len(unique))]
-            mode = "batched"
-        except SimulationError:
-            results = []
-            for m in unique:  # re-solve one by one: keep the points that do not diverge
-                try:
-                    results.append((simulate(m[2], m[3], (0.0, cfg.horizon), **kw), {"status": "ok"}))
-                except SimulationError as exc:
-                    results.append(
-                        (exc.trajectory, {"status": "failed", "message": str(exc), "t_bad": exc.t_bad})
-                    )
-            mode = "one by one (batched solve failed)"
-        finally:
-            bar.close()
-        timing.append(
-            {
-                "group": gi + 1,
-                "size": len(members),
-                "solved": len(unique),
-                "mode": mode,
-                "seconds": time.perf_counter() - t0,
-            }
+    timing: list[dict] = []
+    order = {(p.index, c): i for p in points for i, c in enumerate(p.cfg.controllers)}
+    try:
+        if raw_text is not None:
+            atomic_write_text(run_dir / "sweep.yaml", raw_text)
+        for gi, (members, unique, where) in enumerate(groups):
+            cfg = members[0][0].cfg
+            kw = dict(cfg.solver.simulate_kwargs(), record="minimal")
+            bar = ProgressBar(progress, cfg.horizon, f"group {gi + 1}/{len(groups)} (B={len(unique)})")
+            t0 = time.perf_counter()
+            try:
+                results, mode = _solve_group(members, unique, where, cfg, bar, kw)
+            finally:
+                bar.close()
+            timing.append(
+                {
+                    "group": gi + 1,
+                    "size": len(members),
+                    "solved": len(unique),
+                    "mode": mode,
+                    "seconds": time.perf_counter() - t0,
+                }
+            )
+            for (p, name, _, _), (tr, st) in zip(members, [results[i] for i in where]):
+                m = controller_metrics(p.cfg, tr, st, band=bands.get(p.index))
+                rows.append({"point": p.index, "controller": name, **p.values, "group": gi + 1, **m})
+            rows.sort(key=lambda r: (r["point"], order[(r["point"], r["controller"])]))
+            _write_outputs(run_dir, sw, points, rows, timing, status="running")
+            status.update(done=gi + 1)
+        failed = [r for r in rows if r["status"] != "ok"]
+        final = "failed" if failed else "complete"
+        _write_outputs(run_dir, sw, points, rows, timing, status=final, figure=True)
+        status.update(final, message=f"{len(failed)} of {len(rows)} results failed" if failed else "")
+    except KeyboardInterrupt as exc:
+        summary = (
+            f"{len(timing)} of {len(groups)} groups finished ({len(rows)} of {len(jobs)} results in "
+            "points.csv)"
         )
-        for (p, name, _, _), (tr, status) in zip(members, [results[i] for i in where]):
-            m = controller_metrics(p.cfg, tr, status)
-            rows.append({"point": p.index, "controller": name, **p.values, "group": gi + 1, **m})
-    rows.sort(key=lambda r: (r["point"], list(points[r["point"]].cfg.controllers).index(r["controller"])))
-    _write_outputs(run_dir, sw, points, rows, timing)
+        with contextlib.suppress(OutputError):
+            _write_outputs(run_dir, sw, points, rows, timing, status="interrupted")
+        status.try_update("interrupted", message=summary)
+        exc.run_dir, exc.summary = run_dir, summary
+        raise
+    except OutputError as exc:
+        status.try_update("failed", message=one_line(exc))
+        raise OutputError(f"{exc} (run directory {run_dir})") from None
     return run_dir, rows, timing
 
 
@@ -310,7 +516,9 @@ def _flat_row(row: dict, keys: list[str], n_changes: int) -> dict:
     return out
 
 
-def _write_outputs(run_dir: Path, sw: SweepConfig, points, rows, timing) -> None:
+def _write_outputs(
+    run_dir: Path, sw: SweepConfig, points, rows, timing, *, status: str, figure=False
+) -> None:
     keys = list(sw.grid) + list(sw.zip)
     n_changes = max((len(r.get("changes", [])) for r in rows), default=0)
     flat = [_flat_row(r, keys, n_changes) for r in rows]
@@ -337,14 +545,18 @@ def _write_outputs(run_dir: Path, sw: SweepConfig, points, rows, timing) -> None
     atomic_write_text(
         run_dir / "metrics.json",
         json.dumps(
-            {"sweep": sw.name, "keys": keys, "groups": timing, "points": rows}, indent=2, default=float
+            {"sweep": sw.name, "status": status, "keys": keys, "groups": timing, "points": rows},
+            indent=2,
+            default=float,
         ),
     )
-    _summary_figure(run_dir / "summary.png", sw, flat)
+    if figure:
+        _summary_figure(run_dir / "summary.png", sw, flat)
 
 
 def _summary_figure(path: Path, sw: SweepConfig, flat: list[dict]) -> None:
-    """Settling time after change ``summary.change`` against ``summary.x`` (first swept key by default), per controller."""
+    """Settling time after change ``summary.change`` against ``summary.x`` (first swept key by default),
+    per controller."""
     keys = list(sw.grid) + list(sw.zip)
     x = sw.summary.x or (keys[0] if keys else None)
     col = f"settling_time_{sw.summary.change}"
@@ -380,7 +592,8 @@ def _summary_figure(path: Path, sw: SweepConfig, flat: list[dict]) -> None:
     fig.savefig(path, dpi=110)
 
 
-def run_sweep_cli(args) -> int:
+def run_sweep_cli(args, *, allow_import: tuple[str, ...] = (), max_memory=AUTO) -> int:
+    """The ``sweep`` command: 0 when every point finished, 1 when any failed (one line each)."""
     from .allocator import retain_freed_memory
 
     path = Path(args.config)
@@ -393,12 +606,24 @@ def run_sweep_cli(args) -> int:
         base_dir=path.resolve().parent,
         progress=not args.no_progress,
         raw_text=path.read_text(),
+        allow_import=allow_import,
+        max_memory=max_memory,
     )
     sys.stdout.write((run_dir / "points.md").read_text())
     failed = [r for r in rows if r["status"] != "ok"]
     solved = sum(g["solved"] for g in timing)
     print(
-        f"sweep directory: {run_dir} ({len(points)} points, {len(rows)} results from {solved} distinct solves, "
-        f"{len(failed)} failed)"
+        f"sweep directory: {run_dir} ({len(points)} points, {len(rows)} results from {solved} distinct "
+        "solves, "
+        f"{len(failed)} failed; status: {'failed' if failed else 'complete'})"
     )
-    return 0
+    for r in failed[:20]:
+        values = ", ".join(f"{k}={r[k]}" for k in list(sw.grid) + list(sw.zip))
+        print(
+            f"mann-torch: point {r['point']} ({values}) controller {r['controller']!r} failed: "
+            f"{r.get('message')}",
+            file=sys.stderr,
+        )
+    if len(failed) > 20:
+        print(f"mann-torch: ... and {len(failed) - 20} more failures (see points.csv)", file=sys.stderr)
+    return 1 if failed else 0

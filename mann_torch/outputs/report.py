@@ -63,7 +63,7 @@ def _failed_cells(m: Mapping, n_changes: int) -> list[str]:
         else:
             cells.append("–")
     while len(cells) < n_changes:
-        cells.append("–" if marked else "failed")
+        cells.append("–" if marked else "failed" + _when(m))
         marked = True
     return cells
 

@@ -433,10 +433,8 @@ def _metrics_doc(cfg, status: str, change_times, band, ctrl_metrics, notes, outp
         "band": band,
         "controllers": ctrl_metrics,
     }
-    if notes:
-        doc["notes"] = notes
-    if output_errors:
-        doc["output_errors"] = output_errors
+    doc["notes"] = notes
+    doc["output_errors"] = output_errors  # appended to as outputs fail
     if cfg.paper is not None:
         doc["paper"] = {"settling_times": cfg.paper.settling_times}
     return doc

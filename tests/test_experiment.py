@@ -2,13 +2,16 @@
 
 import json
 
+import numpy as np
 import pytest
 from helpers import ROOT
+from runner_helpers import QUIET, SCEN1, SHORT, write
 
 from mann_torch.changes import paper_scenario
+from mann_torch.errors import ConfigError
 from mann_torch.runner.cli import main
 from mann_torch.runner.config import ScenarioSpec, load_config
-from mann_torch.runner.experiment import run_experiment
+from mann_torch.runner.experiment import prepare_experiment, run_experiment
 
 CONFIGS = sorted((ROOT / "configs").glob("*.yaml"))
 
@@ -64,7 +67,7 @@ def test_every_config_runs_shortened(path, tmp_path):
     expected = _config_change_times(cfg)
     assert expected, "every config has a change inside the shortened horizon"
     assert m["change_times"] == pytest.approx(expected)
-    for name, cm in m["controllers"].items():
+    for cm in m["controllers"].values():
         assert cm["status"] == "ok"
         assert len(cm["changes"]) == len(expected)  # one entry per change inside the horizon
         assert [ch["t"] for ch in cm["changes"]] == pytest.approx(expected)
@@ -103,3 +106,169 @@ def test_reproduce_command(tmp_path, capsys):
     report = (root / "reproduction.md").read_text()
     assert report.count("## scenario") == 3
     assert len([p for p in root.iterdir() if p.is_dir()]) == 3
+
+
+# -- failure paths -------------------------------------------------------------------------------
+CUBIC = (
+    "name: cubic\nplant: {factory: 'experiments.example_plants:cubic_first_order'}\n"
+    "initial_state: [0.0]\nhorizon: 1.0\ncontrollers: {nn: {memory: 'off'}, mann: {memory: dynamic}}\n"
+    "solver: {rtol: 1.0e-6, atol: 1.0e-8, max_nfe: 600}\n"
+)
+
+
+def _cubic(tmp_path, changes="[{t: 0.3, kind: scale, value: 1000}]", extra=QUIET):
+    return load_config(write(tmp_path, "cubic.yaml", CUBIC + f"changes: {changes}\n" + extra))
+
+
+def test_a_run_whose_every_controller_fails_keeps_what_was_solved(tmp_path):
+    """The windows solved whole keep their metrics, the partial trajectories are written under their
+    own names with complete = False, the table marks the failures, the status says failed."""
+    cfg = _cubic(tmp_path, changes="[{t: 0.2, kind: scale, value: 1.0}, {t: 0.3, kind: scale, value: 1000}]")
+    res = run_experiment(cfg, out_dir=tmp_path / "out")
+    assert not res.ok and res.metrics["status"] == "failed"
+    d = res.run_dir
+    assert json.loads((d / "status.json").read_text())["status"] == "failed"
+    for name in ("nn", "mann"):
+        m = res.metrics["controllers"][name]
+        assert m["status"] == "failed" and m["t_reached"] >= 0.3 - 1e-12
+        first, second = m["changes"]
+        assert not first.get("incomplete") and first["t_next"] == 0.3  # [0.2, 0.3) solved whole
+        assert second["incomplete"] and second["settling_time"] is None
+        with np.load(d / f"trajectory_{name}.partial.npz") as npz:
+            assert not bool(npz["complete"]) and float(npz["t"][-1]) == m["t_reached"]
+        assert m["trajectory_file"] == f"trajectory_{name}.partial.npz"
+        assert not res.trajectories[name].complete
+    assert not list(d.glob(f"trajectory_{name}.npz"))
+    table = (d / "table.md").read_text()
+    assert "**Run status: failed** (2 of 2 controllers ran, 2 failed)" in table
+    assert "| nn | not settled | failed in [0.3, 1] s | – | – |" in table and len(res.failures) == 2
+
+
+def test_a_complete_run_says_so_everywhere(tmp_path):
+    cfg = load_config(SCEN1, SHORT + ["controllers={mann: {memory: dynamic}}"])
+    res = run_experiment(cfg, out_dir=tmp_path)
+    assert res.ok and res.metrics["status"] == "complete" and res.failures == []
+    assert json.loads((res.run_dir / "status.json").read_text())["status"] == "complete"
+    with np.load(res.run_dir / "trajectory_mann.npz") as npz:
+        assert bool(npz["complete"])
+
+
+@pytest.mark.parametrize(
+    "overrides, key",
+    [
+        (["reference.value=0"], "settling.relative"),
+        (["reference={kind: sinusoid, amplitude: 0, offset: 0}"], "settling.relative"),
+        (["reference={kind: sinusoid, omega: 1e200}"], "reference"),
+        (["initial_state=[1e9, 0]"], "initial_state"),
+        (["solver.max_abs_state=1e-3", "solver.atol=1e-9"], "initial_weights.scale"),
+    ],
+)
+def test_what_would_fail_after_solving_is_refused_before(overrides, key, tmp_path):
+    cfg = load_config(SCEN1, SHORT + overrides)
+    with pytest.raises(ConfigError) as info:
+        run_experiment(cfg, out_dir=tmp_path / "out")
+    assert info.value.key == key
+    assert not (tmp_path / "out").exists()
+    ok = load_config(SCEN1, SHORT + ["reference.value=0", "settling.relative=false", "settling.band=1e-4"])
+    assert prepare_experiment(ok).band == 1e-4  # an absolute band needs no reference
+
+
+def test_a_failure_after_the_solve_keeps_the_trajectory(tmp_path, monkeypatch):
+    import mann_torch.runner.experiment as experiment
+
+    def broken(*args, **kwargs):
+        raise ValueError("metrics went wrong")
+
+    monkeypatch.setattr(experiment, "change_metrics", broken)
+    cfg = load_config(
+        SCEN1, SHORT + ["controllers={mann: {memory: dynamic}}", "changes=[{t: 0.1, kind: scale, value: 2}]"]
+    )
+    res = run_experiment(cfg, out_dir=tmp_path)
+    m = res.metrics["controllers"]["mann"]
+    assert (m["status"], m["stage"]) == ("failed", "metrics") and "metrics went wrong" in m["message"]
+    assert (res.run_dir / "trajectory_mann.npz").is_file() and res.trajectories["mann"].complete
+
+
+def test_a_tensorboard_failure_is_recorded_and_leaves_no_partial_folder(tmp_path, monkeypatch):
+    import mann_torch.outputs.tensorboard as tensorboard
+
+    def half_written(log_dir, *args, **kwargs):
+        (log_dir / "events.out.tfevents.half").write_text("x")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(tensorboard, "write_tensorboard", half_written)
+    cfg = load_config(
+        SCEN1, SHORT + ["output.tensorboard=true", "output.figures=true", "controllers={mann: {}}"]
+    )
+    res = run_experiment(cfg, out_dir=tmp_path)
+    assert res.metrics["status"] == "failed" and "No space left" in res.metrics["output_errors"][0]
+    names = {p.name for p in res.run_dir.iterdir()}
+    assert "tensorboard" not in names and not [n for n in names if "partial" in n]
+    assert (res.run_dir / "figures" / "response.png").is_file()  # the figures still came
+
+
+def _interrupting_plant(folder, after):
+    """A local factory whose f raises KeyboardInterrupt (Ctrl-C) from its ``after``-th call on."""
+    return write(
+        folder,
+        "ctrl_c_plant.py",
+        f"""
+        import mann_torch as mt
+
+        def make(k=0):
+            calls = [0]
+
+            def f(x):
+                calls[0] += 1
+                if k >= 2 and calls[0] > {after}:
+                    raise KeyboardInterrupt
+                return -x[..., 0]
+
+            one = lambda x: 1.0 + 0 * x[..., 0]
+            return mt.StrictFeedbackPlant([f], [one], [one])
+        """,
+    )
+
+
+def test_an_interrupted_run_keeps_the_finished_controllers(tmp_path):
+    _interrupting_plant(tmp_path, after=100)
+    cfg = load_config(
+        write(
+            tmp_path,
+            "c.yaml",
+            "name: c\nplant: {factory: 'ctrl_c_plant:make', params: {k: 2}}\ninitial_state: [0.0]\n"
+            "horizon: 0.5\ncontrollers: {nn: {memory: 'off'}, mann: {memory: dynamic}}\n" + QUIET,
+        )
+    )
+    with pytest.raises(KeyboardInterrupt) as info:
+        run_experiment(cfg, out_dir=tmp_path / "out", base_dir=tmp_path)
+    run_dir = info.value.run_dir
+    assert info.value.summary == "0 of 2 controllers finished (none)"  # nn's solve was interrupted
+    assert json.loads((run_dir / "status.json").read_text())["status"] == "interrupted"
+    assert json.loads((run_dir / "metrics.json").read_text())["status"] == "interrupted"
+    assert not [p for p in run_dir.iterdir() if ".tmp" in p.name]
+
+
+def test_an_interrupt_while_tensorboard_writes_leaves_no_event_files(tmp_path, monkeypatch):
+    import mann_torch.outputs.tensorboard as tensorboard
+
+    def interrupted(log_dir, *args, **kwargs):
+        (log_dir / "mann").mkdir()
+        (log_dir / "mann" / "events.out.tfevents.truncated").write_text("x")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(tensorboard, "write_tensorboard", interrupted)
+    cfg = load_config(SCEN1, SHORT + ["output.tensorboard=true", "controllers={mann: {}}"])
+    with pytest.raises(KeyboardInterrupt) as info:
+        run_experiment(cfg, out_dir=tmp_path)
+    d = info.value.run_dir
+    assert json.loads((d / "metrics.json").read_text())["status"] == "interrupted"
+    assert not list(d.rglob("events.out.tfevents*")) and not [p for p in d.iterdir() if "partial" in p.name]
+
+
+def test_a_preset_past_the_horizon_is_noted(tmp_path):
+    cfg = load_config(SCEN1, SHORT + ["changes={scenario: 1}", "horizon=6", "controllers={mann: {}}"])
+    notes = prepare_experiment(cfg).notes
+    assert notes == [
+        "changes: scenario 1's changes at t = 10, 20 s lie at or past the horizon (6 s) and are not applied"
+    ]

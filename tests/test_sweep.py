@@ -3,9 +3,12 @@
 import json
 from pathlib import Path
 
+import pytest
 import yaml
 from helpers import ROOT
+from runner_helpers import SCEN1
 
+from mann_torch.errors import ConfigError
 from mann_torch.runner.builders import build_loop
 from mann_torch.runner.cli import main
 from mann_torch.runner.experiment import controller_metrics, solve_controller
@@ -150,3 +153,128 @@ def test_duplicate_solves_are_merged_before_the_split(tmp_path):
     for r in rows:
         by_seed.setdefault(r["initial_weights.seed"], set()).add((r["group"], r["final_abs_error"]))
     assert all(len(v) == 1 for v in by_seed.values()) and len(by_seed) == 2
+
+
+# -- failure paths -------------------------------------------------------------------------------
+def _short_sweep(tmp_path, name="s", **extra):
+    data = {
+        "name": name,
+        "base": str(SCEN1),
+        "set": {
+            "horizon": 0.3,
+            "changes": [],
+            "paper": None,
+            "controllers": {"mann": {"memory": "dynamic"}},
+            "solver": {"rtol": 1e-5, "atol": 1e-7},
+            "output": {"tensorboard": False, "figures": False},
+        },
+        "grid": {"constants.N": [4, 5, 6]},
+        **extra,
+    }
+    return _write(tmp_path, data)
+
+
+def test_a_sweep_whose_points_fail_exits_1(tmp_path, capsys):
+    p = _write(
+        tmp_path,
+        {
+            "name": "fails",
+            "set": {
+                "plant": {"factory": "experiments.example_plants:cubic_first_order"},
+                "controllers": {"nn": {"memory": "off", "K": 1.0}},
+                "initial_state": [0.5],
+                "horizon": 0.6,
+                "changes": [{"t": 0.3, "kind": "scale", "value": 1.0}],
+                "solver": {"rtol": 1e-6, "atol": 1e-8, "max_nfe": 400},
+                "output": {"tensorboard": False, "figures": False},
+            },
+            "grid": {"changes.0.value": [1e6, 2e6]},
+        },
+    )
+    assert main(["sweep", str(p), "--out", str(tmp_path / "out"), "--no-progress"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all("controller 'nn' failed" in ln for ln in err)
+    [run_dir] = (tmp_path / "out").iterdir()
+    assert json.loads((run_dir / "status.json").read_text())["status"] == "failed"
+    assert json.loads((run_dir / "metrics.json").read_text())["status"] == "failed"
+
+
+def test_an_interrupted_sweep_keeps_its_finished_groups(tmp_path):
+    """Ctrl-C in the third group (a factory parameter per group; its f raises KeyboardInterrupt once
+    solving): the two finished groups' points are in points.csv, the status says interrupted."""
+    _write_module(tmp_path)
+    p = _write(
+        tmp_path,
+        {
+            "name": "ctrlc",
+            "set": {
+                "plant": {"factory": "sweep_ctrl_c:make"},
+                "controllers": {"nn": {"memory": "off"}},
+                "initial_state": [0.0],
+                "horizon": 0.3,
+                "solver": {"rtol": 1e-5, "atol": 1e-7},
+                "output": {"tensorboard": False, "figures": False},
+            },
+            "grid": {"plant.params.k": [0, 1, 2]},
+        },
+    )
+    sw, points = load_sweep(p)
+    with pytest.raises(KeyboardInterrupt) as info:
+        run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False)
+    run_dir = info.value.run_dir
+    assert info.value.summary == "2 of 3 groups finished (2 of 3 results in points.csv)"
+    assert json.loads((run_dir / "status.json").read_text())["status"] == "interrupted"
+    assert len((run_dir / "points.csv").read_text().splitlines()) == 1 + 2
+    assert json.loads((run_dir / "metrics.json").read_text())["status"] == "interrupted"
+
+
+def _write_module(folder):
+    (folder / "sweep_ctrl_c.py").write_text(
+        "import mann_torch as mt\n\n\n"
+        "def make(k=0):\n"
+        "    calls = [0]\n\n"
+        "    def f(x):\n"
+        "        calls[0] += 1\n"
+        "        if k == 2 and calls[0] > 50:\n"
+        "            raise KeyboardInterrupt\n"
+        "        return -x[..., 0]\n\n"
+        "    one = lambda x: 1.0 + 0 * x[..., 0]\n"
+        "    return mt.StrictFeedbackPlant([f], [one], [one])\n"
+    )
+
+
+@pytest.mark.parametrize("name", ["../../escaped", "a/b", "/tmp/abs", ".."])
+def test_a_sweep_name_cannot_leave_the_output_folder(name, tmp_path, capsys):
+    p = _short_sweep(tmp_path, name=name)
+    assert main(["sweep", str(p), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
+    assert "name:" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists() and not (tmp_path.parent / "escaped").exists()
+
+
+def test_a_typo_in_a_sweeps_controller_is_refused(tmp_path, capsys):
+    p = _short_sweep(tmp_path)
+    assert main(["sweep", str(p), "--out", str(tmp_path), "--set", "set.controllers.man.K=3"]) == 2
+    assert "set.controllers.man: no controller in set.controllers named 'man'" in capsys.readouterr().err
+    p = _short_sweep(tmp_path, grid={"controllers.man.K": [1, 2]})
+    assert main(["sweep", str(p), "--out", str(tmp_path)]) == 2
+    assert "controllers.man: no controller named 'man'" in capsys.readouterr().err
+
+
+def test_too_many_points_are_refused_before_any_is_resolved(tmp_path, capsys):
+    grid = {
+        "constants.c_w": list(range(100)),
+        "constants.K": list(range(1, 101)),
+        "initial_weights.seed": [0, 1],
+    }
+    p = _short_sweep(tmp_path, grid=grid)
+    assert main(["sweep", str(p), "--out", str(tmp_path)]) == 2
+    assert "grid: expected at most max_points = 10,000 points, got 20,000" in capsys.readouterr().err
+
+
+def test_a_batch_too_big_for_memory_names_max_batch(tmp_path):
+    p = _short_sweep(tmp_path, grid={"initial_weights.seed": list(range(40))})
+    sw, points = load_sweep(p)
+    with pytest.raises(ConfigError, match="max_batch") as info:
+        run_sweep(sw, points, out_dir=tmp_path / "out", progress=False, max_memory=2_000_000)
+    assert info.value.key == "max_batch" and "40 plants" in str(info.value)
+    assert not (tmp_path / "out").exists()

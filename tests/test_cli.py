@@ -1,0 +1,259 @@
+"""The ``mann-torch`` command: exit status 2 and one line naming the key for bad input, 1 for failures
+during a run, 130/143 for SIGINT/SIGTERM; always one line per problem, never a traceback."""
+
+import json
+import os
+import resource
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import yaml
+from helpers import ROOT
+from runner_helpers import FAST, QUIET, SCEN1, error_lines, run_cli, write
+
+from mann_torch.runner.cli import main
+from mann_torch.runner.config import load_config
+
+BAD = [
+    (["--set", "constants.Q=1"], "constants.Q"),  # unknown key
+    (["--set", "foo=1"], "foo"),  # unknown top-level key
+    (["--set", "constants.N=-3"], "constants.N"),  # negative N
+    (["--set", "constants.N=2.5"], "constants.N"),  # wrong type
+    (["--set", "constants.K=abc"], "constants.K"),  # wrong type
+    (["--set", "constants.K=0"], "constants.K"),  # K must be > 0
+    (["--set", "constants.kappa=-1"], "constants.kappa"),  # negative kappa
+    (["--set", "controllers={}"], "controllers"),  # empty controller list
+    (["--set", "controllers.nn.memory=sometimes"], "controllers.nn.memory"),
+    (["--set", "changes=[{t: 40, kind: scale, value: 2}]"], "changes.0.t"),  # change outside the horizon
+    (["--set", "changes=[{t: 1, kind: multiply, value: 2}]"], "changes.0.kind"),
+    (["--set", "changes={scenario: 4}"], "changes"),
+    (["--set", "reference.kind=sawtooth"], "reference"),
+    (["--set", "solver.method=rk45"], "solver.method"),
+    (["--set", "solver.method=rk4"], "solver.step_size"),  # fixed step needs a step size
+    (["--set", "solver.rtol=-1"], "solver.rtol"),
+    (["--set", "horizon=0"], "horizon"),
+    (["--set", "initial_state=[0, 0, 0]"], "initial_state"),
+    (["--set", "initial_weights.scheme=gaussian"], "initial_weights.scheme"),
+    (["--set", "initial_weights.file=/nonexistent/w.npz"], "initial_weights.file"),  # missing file
+    (["--set", "plant.factory=nocolon"], "plant.factory"),
+    (["--set", "plant={factory: 'no_such_module:f'}"], "plant.factory"),
+    (["--set", "plant.factory=no_such_module:f"], "plant.factory"),  # both name (paper) and factory
+    (["--set", "plant.params.c=1"], "plant.params.c"),
+    (["--set", "constants.K"], "constants.K"),  # malformed override
+    (["--set", "=3"], "--set"),  # malformed override
+    (["--set", "paper.settling_times.mlp=[1.0]"], "paper.settling_times"),
+    (["--set", "name=has space"], "name"),
+]
+
+
+@pytest.mark.parametrize("args, key", BAD, ids=[b[1] + "-" + str(i) for i, b in enumerate(BAD)])
+def test_bad_config_exits_2_naming_the_key(args, key, tmp_path, capsys):
+    rc = main(["run", str(SCEN1), "--out", str(tmp_path)] + FAST + args)
+    err = capsys.readouterr().err
+    assert rc == 2
+    lines = [ln for ln in err.strip().splitlines() if ln]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert key in lines[0], lines[0]
+    assert not list(tmp_path.iterdir()), "a failed config must not create a run directory"
+
+
+def test_missing_config_file(tmp_path, capsys):
+    assert main(["run", str(tmp_path / "nope.yaml")]) == 2
+    assert "nope.yaml" in capsys.readouterr().err
+
+
+def test_invalid_yaml(tmp_path, capsys):
+    p = tmp_path / "bad.yaml"
+    p.write_text("constants: {K: [1, 2\n")
+    assert main(["run", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert "not valid YAML" in err and len(err.strip().splitlines()) == 1
+
+
+def test_weights_file_with_wrong_shape(tmp_path, capsys):
+    w = tmp_path / "w.npz"
+    np.savez(w, W_hat_1=np.zeros(7), V_hat_1=np.zeros((5, 6)), W_hat_2=np.zeros(7), V_hat_2=np.zeros((37, 6)))
+    rc = main(
+        ["run", str(SCEN1), "--out", str(tmp_path / "o")] + FAST + ["--set", f"initial_weights.file={w}"]
+    )
+    err = capsys.readouterr().err
+    assert rc == 2 and "initial_weights.file" in err and "(5, 6)" in err
+
+
+def test_print_config(capsys):
+    assert main(["run", str(SCEN1), "--print-config", "--set", "constants.K=25"]) == 0
+    out = yaml.safe_load(capsys.readouterr().out)
+    assert out["constants"]["K"] == 25 and out["controllers"]["mann_cw0"]["c_w"] == 0
+
+
+def test_run_writes_a_new_directory_every_time(tmp_path, capsys):
+    for _ in range(2):
+        assert main(["run", str(SCEN1), "--out", str(tmp_path)] + FAST) == 0
+    dirs = sorted(tmp_path.iterdir())
+    assert len(dirs) == 2 and dirs[0] != dirs[1]
+    for d in dirs:
+        m = json.loads((d / "metrics.json").read_text())
+        assert set(m["controllers"]) == set(load_config(SCEN1).controllers)
+        assert (d / "config.yaml").is_file() and (d / "table.md").is_file()
+        assert not list(d.glob("*.tmp*"))
+    # the resolved config reproduces the run's config
+    cfg = load_config(dirs[0] / "config.yaml")
+    assert cfg.horizon == 0.3
+
+
+# -- bad input of every kind: exit 2, one line, nothing written ---------------------------------
+def _files(folder):
+    return sorted(p.name for p in folder.rglob("*")) if folder.exists() else []
+
+
+BAD_FILES = [
+    ("empty.yaml", b"", "is empty"),
+    ("latin1.yaml", "name: caf\xe9\n".encode("latin-1"), "not UTF-8"),
+    ("nul.yaml", b"name: a\x00b\n", "special characters"),  # YAML's message spans lines: folded
+    ("deep.yaml", b"x: " + b"[" * 5000 + b"]" * 5000, "deeper than 64"),
+    ("dup.yaml", b"constants: {K: 20}\nconstants: {K: 30}\n", "duplicate key"),
+]
+
+
+@pytest.mark.parametrize("name, content, match", BAD_FILES, ids=[b[0] for b in BAD_FILES])
+def test_bad_config_files_exit_2_with_one_line(name, content, match, tmp_path, capsys):
+    p = tmp_path / name
+    p.write_bytes(content)
+    assert main(["run", str(p), "--out", str(tmp_path / "out")]) == 2
+    lines = error_lines(capsys.readouterr().err)
+    assert len(lines) == 1 and match in lines[0], lines
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "out, why",
+    [("afile", "File exists"), ("afile/sub", "Not a directory"), ("/dev/null", "File exists")],
+)
+def test_out_that_cannot_hold_a_run_directory(out, why, tmp_path, capsys):
+    (tmp_path / "afile").write_text("x")
+    target = out if out.startswith("/") else str(tmp_path / out)
+    assert main(["run", str(SCEN1), "--out", target] + FAST) == 2
+    lines = error_lines(capsys.readouterr().err)
+    assert len(lines) == 1 and lines[0].startswith("mann-torch: error: --out:") and why in lines[0], lines
+
+
+def test_argparse_errors_are_one_line(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["run", str(SCEN1), "--bogus"])
+    assert info.value.code == 2
+    lines = error_lines(capsys.readouterr().err)
+    assert len(lines) == 1 and "unrecognized arguments: --bogus" in lines[0]
+
+
+@pytest.mark.parametrize("size, ok", [("8G", True), ("512MB", True), ("2.5GiB", True), ("lots", False)])
+def test_max_memory_option(size, ok, tmp_path, capsys):
+    rc = main(["run", str(SCEN1), "--out", str(tmp_path), "--max-memory", size, "--print-config"] + FAST)
+    if ok:
+        assert rc == 0  # parsed; --print-config stops before solving
+    else:
+        # parsed only when the run starts: make it start
+        assert main(["run", str(SCEN1), "--out", str(tmp_path), "--max-memory", size] + FAST) == 2
+        assert "--max-memory: expected a size" in capsys.readouterr().err
+
+
+def test_too_big_for_the_memory_limit_exits_2_naming_the_key(tmp_path, capsys):
+    assert main(["run", str(SCEN1), "--out", str(tmp_path), "--max-memory", "100k"] + FAST) == 2
+    line = error_lines(capsys.readouterr().err)[-1]
+    assert "constants.N: solving 6 controller(s) needs about" in line and "more than the 100 kB" in line
+    assert not list(tmp_path.iterdir())
+
+
+# -- failures during a run: exit 1, one line each, everything written -----------------------------
+def test_all_controllers_failing_exit_1_with_one_line_each(tmp_path, capsys):
+    """The issue's case: no controller survives a x1000 change of a cubic plant: no traceback, a
+    table with the failures marked, the partial trajectories (up to the change) kept, status failed."""
+    cfg = write(
+        tmp_path,
+        "cubic.yaml",
+        "name: cubic\nplant: {factory: 'experiments.example_plants:cubic_first_order'}\n"
+        "changes: [{t: 0.3, kind: scale, value: 1000}]\ninitial_state: [0.0]\nhorizon: 1.0\n"
+        "controllers: {nn: {memory: 'off'}, mann: {memory: dynamic}}\n"
+        "solver: {rtol: 1.0e-6, atol: 1.0e-8, max_nfe: 600}\n" + QUIET,  # the budget stops the runaway
+    )
+    rc = main(
+        ["run", str(cfg), "--out", str(tmp_path / "out"), "--no-progress", "--allow-import", "experiments"]
+    )
+    captured = capsys.readouterr()
+    assert rc == 1
+    lines = error_lines(captured.err)
+    assert [ln.split("'")[1] for ln in lines] == ["nn", "mann"], lines
+    assert all(ln.startswith("mann-torch: controller '") and " failed " in ln for ln in lines)
+    [run_dir] = (tmp_path / "out").iterdir()
+    assert json.loads((run_dir / "status.json").read_text())["status"] == "failed"
+    table = (run_dir / "table.md").read_text()
+    assert "| nn | failed" in table and "| mann | failed" in table and "Failures:" in table
+    assert table in captured.out
+    assert sorted(p.name for p in run_dir.glob("trajectory_*")) == [
+        "trajectory_mann.partial.npz",
+        "trajectory_nn.partial.npz",
+    ]
+
+
+# -- the realistic tests: the command in a subprocess ------------------------------------------
+LONG = FAST + ["--set", "horizon=1.5"]  # six controllers of about a second each
+
+
+def _wait_for(predicate, proc, timeout=60.0):
+    end = time.time() + timeout
+    while time.time() < end and proc.poll() is None:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+@pytest.mark.parametrize(
+    "sig, code", [(signal.SIGTERM, 143), pytest.param(signal.SIGINT, 130, marks=pytest.mark.slow)]
+)
+def test_signal_during_a_run_keeps_the_finished_controllers(sig, code, tmp_path):
+    """SIGTERM is handled as SIGINT: the controllers finished are written, status.json says
+    interrupted, one line says what was finished, the exit status is 128 + the signal."""
+    out = tmp_path / "out"
+    args = ["run", SCEN1, "--out", out, *LONG]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    cmd = [sys.executable, "-m", "mann_torch.runner.cli", *map(str, args)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert _wait_for(lambda: any(out.rglob("trajectory_nn.npz")), proc), (
+            "the first controller never finished"
+        )
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == code
+    lines = error_lines(err)
+    assert len(lines) == 1 and "interrupted" in lines[0] and "controllers finished (nn" in lines[0], lines
+    [run_dir] = out.iterdir()
+    status = json.loads((run_dir / "status.json").read_text())
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert status["status"] == metrics["status"] == "interrupted"
+    assert metrics["controllers"]["nn"]["status"] == "ok" and "mann_ns3" not in metrics["controllers"]
+    assert not [p for p in run_dir.rglob("*") if ".tmp" in p.name or ".partial" in p.name]
+
+
+def test_a_full_disk_exits_1_with_one_line_and_no_temporaries(tmp_path):
+    """A file-size limit makes the first trajectory's write fail (EFBIG) as a full disk would (ENOSPC)."""
+
+    def small_files():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails instead of killing
+        resource.setrlimit(resource.RLIMIT_FSIZE, (8_000, 8_000))  # the small files fit, the trajectories not
+
+    out = tmp_path / "out"
+    res = run_cli(["run", SCEN1, "--out", out, *FAST], preexec_fn=small_files)
+    assert res.returncode == 1, res.stderr
+    lines = error_lines(res.stderr)
+    assert len(lines) == 1 and "could not write" in lines[0] and "trajectory_nn.npz" in lines[0], lines
+    [run_dir] = out.iterdir()
+    assert json.loads((run_dir / "status.json").read_text())["status"] == "failed"
+    assert not [p.name for p in run_dir.iterdir() if ".tmp" in p.name]
+    assert "could not write" in json.loads((run_dir / "metrics.json").read_text())["output_errors"][0]

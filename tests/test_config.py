@@ -1,0 +1,209 @@
+"""The config module: the YAML loader and its bounds, the schema's strict scalars, ``--set`` overrides."""
+
+import pytest
+from helpers import ROOT
+from runner_helpers import SCEN1, write
+
+from mann_torch.errors import ConfigError
+from mann_torch.runner import config as config_module
+from mann_torch.runner.config import (
+    apply_overrides,
+    dump_config,
+    load_config,
+    parse_config,
+    read_config_file,
+    yaml_load,
+)
+
+# an alias "bomb": 9 levels of 9 aliases of the level below, 9^9 values from a few hundred bytes
+BOMB = "a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
+    f"{c}: &{c} [{', '.join([f'*{p}'] * 9)}]\n" for p, c in zip("abcdefgh", "bcdefghi")
+)
+
+
+def test_yaml_scientific_floats():
+    assert yaml_load("a: 1e-3\nb: 2E+4\nc: 5\nd: 1.0e-2\ne: .5\nf: -3e2") == {
+        "a": 1e-3,
+        "b": 2e4,
+        "c": 5,
+        "d": 1e-2,
+        "e": 0.5,
+        "f": -300.0,
+    }
+    cfg = load_config(SCEN1)
+    assert isinstance(cfg.solver.rtol, float) and cfg.solver.rtol == 1e-8
+
+
+def test_resolved_config_round_trips():
+    cfg = load_config(SCEN1)
+    assert parse_config(yaml_load(dump_config(cfg))) == cfg
+    factory = load_config(ROOT / "configs" / "third_order_sinusoid.yaml")
+    assert parse_config(yaml_load(dump_config(factory))) == factory  # name: null beside the factory
+
+
+def test_overrides_set_nested_values():
+    data = apply_overrides(
+        {"constants": {"K": 20}},
+        ["constants.K=30", "solver.rtol=1e-6", "controllers.nn.memory=off", "initial_state=[0.1, 0.0]"],
+    )
+    assert data["constants"]["K"] == 30 and data["solver"]["rtol"] == 1e-6
+    assert data["initial_state"] == [0.1, 0.0]
+    cfg = parse_config(data)
+    assert cfg.controllers["nn"].memory == "off"  # unquoted YAML `off` (False) accepted as the mode
+
+
+def test_defaults_are_nn_mann_mann_cw0():
+    cfg = parse_config({})
+    assert list(cfg.controllers) == ["nn", "mann", "mann_cw0"]
+    assert cfg.constants_for("mann_cw0")["c_w"] == 0.0 and cfg.controllers["nn"].memory == "off"
+
+
+# -- the loader's bounds ---------------------------------------------------------------------
+def test_alias_bomb_is_refused_before_it_is_built():
+    with pytest.raises(config_module.YAMLLimitError, match="expands to more than 200,000"):
+        yaml_load(BOMB + "plant: {params: {junk: *i}}\n")
+    assert yaml_load("a: &a [1, 2]\nb: [*a, *a]\n") == {"a": [1, 2], "b": [[1, 2], [1, 2]]}  # aliases work
+
+
+def test_alias_bound_counts_every_use(monkeypatch):
+    """The bound is on the expanded size: each use of an alias counts its whole subtree."""
+    monkeypatch.setattr(config_module, "MAX_YAML_NODES", 18)
+    # the mapping, keys a and b, the list a (4 nodes) and the list b holding it twice: 1 + 1 + 4 + 1 + 9 = 16
+    yaml_load("a: &a [1, 2, 3]\nb: [*a, *a]\n")
+    with pytest.raises(config_module.YAMLLimitError):
+        yaml_load("a: &a [1, 2, 3]\nb: [*a, *a, *a]\n")  # 20: one more use of the 4 nodes
+
+
+def test_recursive_anchor_and_deep_nesting_are_refused(tmp_path):
+    with pytest.raises(config_module.YAMLLimitError, match="recursive alias"):
+        yaml_load("plant: {params: &p {n: 2, self: *p}}\n")
+    with pytest.raises(config_module.YAMLLimitError, match="deeper than 64"):
+        yaml_load("x: " + "[" * 100 + "]" * 100)
+    with pytest.raises(config_module.YAMLLimitError, match="deeper than 64"):
+        yaml_load("x: " + "[" * 5000 + "]" * 5000)  # the composer's own recursion, caught
+    assert yaml_load("x: " + "[" * 60 + "]" * 60)  # within the bound
+
+
+@pytest.mark.parametrize(
+    "text, line",
+    [("name: d\nconstants: {K: 20}\nconstants: {K: 30}\n", 3), ("constants:\n  K: 20\n  K: 30\n", 3)],
+)
+def test_duplicate_keys_are_refused(text, line, tmp_path):
+    p = write(tmp_path, "dup.yaml", text)
+    with pytest.raises(ConfigError, match=rf"at line {line}.*duplicate key .* YAML would keep only the last"):
+        read_config_file(p)
+
+
+def test_merge_keys_override_without_being_duplicates():
+    data = yaml_load("controllers: {a: &d {memory: dynamic, K: 10}, b: {<<: *d, K: 30}}\n")
+    assert data["controllers"]["b"] == {"memory": "dynamic", "K": 30}
+
+
+@pytest.mark.parametrize(
+    "content, match",
+    [
+        (b"", "is empty"),
+        (b"# only a comment\n", "is empty"),
+        (b"- a\n- b\n", "mapping of config keys, got a list"),
+        ("name: caf\xe9\n".encode("latin-1"), r"not UTF-8 text \(byte 0xe9 at offset 9\)"),
+        (b"\x89PNG\r\n\x1a\n\x00\x00", "not UTF-8 text"),
+        (b"name: a\x00b\n", "not valid YAML.*special characters"),
+        (b"name: !!python/object/apply:os.system ['true']\n", "not valid YAML.*constructor"),
+    ],
+)
+def test_unreadable_config_files(content, match, tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_bytes(content)
+    with pytest.raises(ConfigError, match=match) as info:
+        read_config_file(p)
+    assert info.value.key == "config"  # (multi-line YAML messages are folded by the CLI)
+
+
+def test_config_files_too_big_or_not_files(tmp_path, monkeypatch):
+    monkeypatch.setattr(config_module, "MAX_CONFIG_BYTES", 100)
+    p = write(tmp_path, "big.yaml", "description: '" + "x" * 200 + "'\n")
+    with pytest.raises(ConfigError, match="more than a config may"):
+        read_config_file(p)
+    with pytest.raises(ConfigError, match="a directory"):
+        read_config_file(tmp_path)
+    with pytest.raises(ConfigError, match=r"base: expected an existing YAML file.*not found"):
+        read_config_file(tmp_path / "nope.yaml", key="base")
+
+
+# -- strict scalars ----------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "override, key, match",
+    [
+        ("constants.K=true", "constants.K", "expected a number"),
+        ("constants.N=true", "constants.N", "expected a number"),
+        ("constants.K='20'", "constants.K", "expected a number"),
+        ("initial_weights.seed=yes", "initial_weights.seed", "expected a number"),
+        ("initial_state=[true, 0]", "initial_state.0", "expected a number"),
+        ("changes={scenario: true}", "changes.scenario", "expected a number"),
+        ("changes=[{t: 0.1, kind: scale, value: 2, components: [true]}]", "changes.0.components.0", "number"),
+        ("output.tensorboard='yes'", "output.tensorboard", "expected true or false"),
+        ("solver.compile=1", "solver.compile", "expected true or false"),
+        ("settling.relative='false'", "settling.relative", "expected true or false"),
+        ("initial_weights.seed=18446744073709551616", "initial_weights.seed", r"\[0, 2\*\*64 - 1\]"),
+        ("name=" + "n" * 101, "name", "at most 100 characters"),
+        ("name=../../x", "name", "letters, digits"),
+        ("controllers={'..': {memory: dynamic}}", "controllers", "letters, digits"),
+        ("solver.rtol=1e300", "solver.rtol", "less than 1"),
+        ("solver.atol=1e9", "solver.atol", "below max_abs_state"),
+        ("solver.dt_out=1", "solver.dt_out", "at most the horizon"),
+    ],
+)
+def test_scalars_of_the_wrong_kind_are_refused(override, key, match):
+    data = apply_overrides(read_config_file(SCEN1), ["horizon=0.5", override])
+    with pytest.raises(ConfigError, match=match) as info:
+        parse_config(data)
+    assert str(info.value).startswith(key + ":"), str(info.value)
+
+
+def test_numbers_and_booleans_of_the_right_kind_pass():
+    cfg = parse_config({"constants": {"K": 20, "N": 6.0}, "output": {"tensorboard": False}})
+    assert cfg.constants.K == 20.0 and cfg.constants.N == 6 and cfg.output.tensorboard is False
+    assert parse_config({"initial_weights": {"seed": 2**64 - 1}}).initial_weights.seed == 2**64 - 1
+
+
+def test_plant_name_and_factory_together_are_refused():
+    with pytest.raises(ConfigError, match="got both") as info:
+        parse_config({"plant": {"name": "paper", "factory": "m:f"}})
+    assert info.value.key == "plant.factory"
+    assert parse_config({"plant": {"name": None, "factory": "m:f"}}).plant.factory == "m:f"
+
+
+# -- overrides ---------------------------------------------------------------------------------
+def test_override_through_an_unknown_controller_is_refused():
+    data = read_config_file(SCEN1)
+    with pytest.raises(ConfigError, match=r"controllers\.man: no controller named 'man'") as info:
+        apply_overrides(data, ["controllers.man.K=30"])
+    assert info.value.key == "controllers.man"
+    new = apply_overrides(data, ["controllers.extra={memory: dynamic, K: 30}"])  # set whole: allowed
+    assert parse_config(new).controllers["extra"].K == 30
+
+
+def test_override_of_a_default_controller_keeps_the_others():
+    cfg = parse_config(apply_overrides({"horizon": 1.0}, ["controllers.mann.K=30"]))
+    assert list(cfg.controllers) == ["nn", "mann", "mann_cw0"]
+    assert cfg.constants_for("mann")["K"] == 30 and cfg.constants_for("mann_cw0")["c_w"] == 0.0
+
+
+@pytest.mark.parametrize(
+    "item, match",
+    [
+        ("constants.K", "expected key.path=value"),
+        ("=3", "expected a dotted key"),
+        ("a..b=1", "expected a dotted key"),
+        (".".join(["a"] * 300) + "=1", "at most 500 characters"),
+        (".".join(["a"] * 65) + "=1", "at most 64 parts"),
+        ("plant.params.x=" + "[" * 3000 + "]" * 3000, "deeper than 64"),
+        ("plant.params.x=" + BOMB.replace("\n", ", ").join("{}"), "expands to more than"),
+        ("constants.K=[1, 2", "could not parse"),
+        ("changes.5.t=1", "expected a list index < 0"),
+    ],
+)
+def test_malformed_overrides(item, match):
+    with pytest.raises(ConfigError, match=match) as info:
+        apply_overrides({"constants": {"K": 20}, "changes": []}, [item])
+    assert "\n" not in str(info.value)

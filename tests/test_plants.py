@@ -1,0 +1,113 @@
+"""StrictFeedbackPlant's probes: what a plant function must return, checked once up front, and the
+plant function named when one fails during a solve."""
+
+import numpy as np
+import pytest
+import torch
+
+import mann_torch as mt
+from mann_torch.errors import ConfigError, PlantError, ShapeError, SimulationError
+
+one = lambda x: 1.0 + 0 * x[..., 0]  # noqa: E731
+neg = lambda x: -x[..., 0]  # noqa: E731
+
+
+def plant(f=neg, g=one, g_bar=one, **kw):
+    return mt.StrictFeedbackPlant([f], [g], [g_bar], **kw)
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(f=lambda x: np.zeros(x.shape[:-1])), r"f\[0\]: expected a torch.Tensor .* got numpy.ndarray"),
+        (dict(f=lambda x: 0.5), r"f\[0\]: expected a torch.Tensor .* got builtins.float"),
+        (
+            dict(f=lambda x: x[..., 0].float()),
+            r"f\[0\]: expected the dtype of x \(torch.float64\), got torch.float32",
+        ),
+        (dict(g=lambda x: torch.ones(x.shape[:-1], dtype=torch.int64)), r"g\[0\]: expected the dtype"),
+        (dict(f=lambda x: torch.tensor(0.0, dtype=x.dtype)), r"f\[0\]: expected output shape .* got \(\)"),
+        (dict(f=lambda x: x[..., 0] - x[..., 0].mean()), r"f\[0\]: .* mixes the states of a batch"),
+        (dict(f=lambda x: x[..., 0] * x.reshape(-1, 1)[-1, 0]), r"f\[0\]: .* mixes the states of a batch"),
+        (dict(f=lambda x: x.add_(1.0)[..., 0]), r"f\[0\]: modified its input x in place"),
+        (dict(f=lambda x: x[..., 0] / 0 * 0), r"f\[0\]: returned nan at the probe state"),
+        (
+            dict(g=lambda x: 1 - 0.3 * x[..., 0] ** 2, g_bar=lambda x: 1 + 0 * x[..., 0]),
+            r"g\[0\]: expected g_1 > 0",
+        ),
+        (dict(g=lambda x: -1 + 0 * x[..., 0]), r"g\[0\]: expected g_1 > 0.* got -1"),
+        (dict(g_bar=lambda x: -1 + 0 * x[..., 0], g=lambda x: -2 + 0 * x[..., 0]), r"expected g_1 > 0"),
+        (dict(g=lambda x: 2 + 0 * x[..., 0]), r"g_bar\[0\]: expected g_bar_i >= \|g_i\|.* g_bar = 1 < g = 2"),
+    ],
+    ids=[
+        "numpy",
+        "python-float",
+        "float32",
+        "int64",
+        "0-dim-constant",
+        "mean-over-batch",
+        "last-row",
+        "in-place",
+        "nan",
+        "g-crosses-zero",
+        "g-negative",
+        "g-and-g_bar-negative",
+        "g_bar-below-g",
+    ],
+)
+def test_probes_refuse_what_would_fail_later(kw, match):
+    with pytest.raises((ConfigError, ShapeError), match=match):
+        plant(**kw)
+
+
+def test_probes_accept_a_good_plant_and_check_extra_states():
+    p = plant(g=lambda x: 1 - 0.01 * x[..., 0] ** 2, g_bar=one)  # positive on |x| < 10
+    p.check(x=torch.tensor([[5.0]]))
+    with pytest.raises(ConfigError, match=r"got -3 at the probe state x = \[20.0\]"):
+        p.check(x=torch.tensor([[20.0]]))
+
+
+def test_probes_of_a_higher_order_plant():
+    """The probes cover every function of an n-th order plant (the repository's 3rd-order one)."""
+    from experiments.example_plants import third_order
+
+    p = third_order()
+    p.check(x=torch.zeros(1, 3))
+    bad = mt.StrictFeedbackPlant(
+        [neg, lambda x: x[..., 1] * x[..., :2].sum(), neg],  # f_2 sums over the batch too
+        [one] * 3,
+        [one] * 3,
+        check=False,
+    )
+    with pytest.raises(ConfigError, match=r"f\[1\]"):
+        bad.check()
+
+
+def test_a_plant_function_that_raises_during_a_solve_is_named():
+    calls = [0]
+
+    def f(x):
+        calls[0] += 1
+        if calls[0] > 200:
+            raise ZeroDivisionError("f blew up")
+        return -x[..., 0]
+
+    p = plant(f=f)  # the probes call f a few times: fine
+    calls[0] = 1000
+    with pytest.raises(PlantError, match=r"plant function f\[0\] \(.*\bf\) raised ZeroDivisionError") as info:
+        p.f(torch.zeros(4, 1))
+    assert info.value.function == "f[0]"
+    calls[0] = 0
+    loop = mt.ClosedLoop(p, mt.BacksteppingMANN(1, memory="off"), mt.Constant(0.1))
+    with pytest.raises(SimulationError, match=r"PlantError: plant function f\[0\]") as info:
+        mt.simulate(loop, torch.zeros(1), (0.0, 2.0), rtol=1e-6, atol=1e-8)
+    assert info.value.trajectory is not None and not info.value.trajectory.complete
+
+
+def test_g_bar_k_names_the_function_too():
+    def bad(x):
+        raise RuntimeError("no bound here")
+
+    p = plant(check=False, g_bar=bad)
+    with pytest.raises(PlantError, match=r"g_bar\[0\]"):
+        p.g_bar_k(torch.zeros(1), 1)

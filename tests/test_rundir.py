@@ -1,0 +1,70 @@
+"""Run directories: fresh and inside the output folder, atomic writes that leave no temporaries,
+staged folders, the status file."""
+
+import json
+
+import numpy as np
+import pytest
+
+from mann_torch.errors import ConfigError, OutputError
+from mann_torch.runner.rundir import RunStatus, atomic_savez, atomic_write_text, new_run_dir, staged_dir
+
+
+def test_new_run_dir_is_fresh_and_directly_inside(tmp_path):
+    a, b = new_run_dir(tmp_path, "x"), new_run_dir(tmp_path, "x")
+    assert a != b and a.parent == b.parent == tmp_path
+
+
+@pytest.mark.parametrize("name", ["../../x", "a/b", "/tmp/abs", "..", ".", "n" * 101, ""])
+def test_a_name_can_never_leave_the_output_folder(name, tmp_path):
+    with pytest.raises(ConfigError, match="name"):
+        new_run_dir(tmp_path / "out", name)
+    assert not (tmp_path / "x").exists() and not list(tmp_path.rglob("*abs*"))
+
+
+def test_output_folders_that_cannot_hold_directories(tmp_path):
+    (tmp_path / "afile").write_text("x")
+    for root, why in ((tmp_path / "afile", "File exists"), (tmp_path / "afile" / "sub", "Not a directory")):
+        with pytest.raises(ConfigError, match=why) as info:
+            new_run_dir(root, "x", key="--out")
+        assert info.value.key == "--out"
+
+
+def test_a_failed_write_leaves_no_temporary_and_the_old_file(tmp_path):
+    target = tmp_path / "metrics.json"
+    atomic_write_text(target, "old")
+    with pytest.raises(TypeError):
+        atomic_write_text(target, 3)  # fails inside the write
+    assert target.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["metrics.json"]
+    with pytest.raises(OutputError, match="could not write"):
+        atomic_write_text(tmp_path / "missing" / "f.txt", "x")  # an OSError becomes OutputError
+    class Unreadable:
+        def __array__(self, *args, **kwargs):
+            raise RuntimeError("the array went away mid-write")
+
+    with pytest.raises(RuntimeError, match="mid-write"):
+        atomic_savez(tmp_path / "t.npz", {"a": np.zeros(3), "b": Unreadable()})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json"]
+
+
+def test_staged_dir_appears_whole_or_not_at_all(tmp_path):
+    with staged_dir(tmp_path / "tensorboard") as d:
+        (d / "events").write_text("x")
+        assert not (tmp_path / "tensorboard").exists()
+    assert (tmp_path / "tensorboard" / "events").read_text() == "x"
+    with pytest.raises(KeyboardInterrupt), staged_dir(tmp_path / "figures") as d:
+        (d / "half.png").write_text("x")
+        raise KeyboardInterrupt
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tensorboard"]
+
+
+def test_status_file(tmp_path):
+    st = RunStatus(tmp_path, "run", 3)
+    data = json.loads((tmp_path / "status.json").read_text())
+    assert data["status"] == "running" and data["total"] == 3 and data["done"] == 0
+    st.update(done=2)
+    st.update("interrupted", message="2 of 3")
+    data = json.loads((tmp_path / "status.json").read_text())
+    assert (data["status"], data["done"], data["message"]) == ("interrupted", 2, "2 of 3")
+    with pytest.raises(ValueError, match="status"):
+        st.update("finished")

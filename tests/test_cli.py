@@ -241,6 +241,19 @@ def test_signal_during_a_run_keeps_the_finished_controllers(sig, code, tmp_path)
     assert not [p for p in run_dir.rglob("*") if ".tmp" in p.name or ".partial" in p.name]
 
 
+def test_a_closed_stdout_is_no_error(tmp_path):
+    """``mann-torch run ... | head -1``: the reader is gone before the table is printed: exit 141
+    (128 + SIGPIPE) without a message; the run directory is complete."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    cmd = [sys.executable, "-m", "mann_torch.runner.cli", "run", str(SCEN1), "--out", str(tmp_path), *FAST]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc.stdout.close()
+    err = proc.stderr.read()
+    assert proc.wait(timeout=120) == 141 and error_lines(err) == []
+    [run_dir] = tmp_path.iterdir()
+    assert json.loads((run_dir / "status.json").read_text())["status"] == "complete"
+
+
 def test_a_full_disk_exits_1_with_one_line_and_no_temporaries(tmp_path):
     """A file-size limit makes the first trajectory's write fail (EFBIG) as a full disk would (ENOSPC)."""
 

@@ -151,6 +151,7 @@ def test_config_files_too_big_or_not_files(tmp_path, monkeypatch):
         ("solver.rtol=1e300", "solver.rtol", "less than 1"),
         ("solver.atol=1e9", "solver.atol", "below max_abs_state"),
         ("solver.dt_out=1", "solver.dt_out", "at most the horizon"),
+        ("changes=[{t: 0.1, kind: shift, value: 1, components: []}]", "changes.0.components", "at least 1"),
     ],
 )
 def test_scalars_of_the_wrong_kind_are_refused(override, key, match):
@@ -164,6 +165,24 @@ def test_numbers_and_booleans_of_the_right_kind_pass():
     cfg = parse_config({"constants": {"K": 20, "N": 6.0}, "output": {"tensorboard": False}})
     assert cfg.constants.K == 20.0 and cfg.constants.N == 6 and cfg.output.tensorboard is False
     assert parse_config({"initial_weights": {"seed": 2**64 - 1}}).initial_weights.seed == 2**64 - 1
+
+
+def test_a_controllers_initial_weights_refine_the_shared_ones():
+    """{seed: 3} for one controller keeps the shared scheme and scale (as constants do), and the
+    resolved config says so (it round-trips); a scheme of its own drops a shared weights file."""
+    cfg = parse_config(
+        {
+            "initial_weights": {"scheme": "normal", "scale": 0.1},
+            "controllers": {"a": {"initial_weights": {"seed": 3}}, "b": {}},
+        }
+    )
+    a, b = cfg.weights_for("a"), cfg.weights_for("b")
+    assert (a.scheme, a.scale, a.seed) == ("normal", 0.1, 3) and (b.scheme, b.seed) == ("normal", 0)
+    assert parse_config(yaml_load(dump_config(cfg))) == cfg
+    cfg = parse_config(
+        {"initial_weights": {"file": "w.npz"}, "controllers": {"a": {"initial_weights": {"scheme": "zeros"}}}}
+    )
+    assert cfg.weights_for("a").file is None and cfg.weights_for("a").scheme == "zeros"
 
 
 def test_plant_name_and_factory_together_are_refused():

@@ -42,6 +42,11 @@ def test_failures_are_marked_in_the_table_and_listed():
     assert table.rstrip().endswith("- controller 'mann_cw0' failed in [0, 1] s: RuntimeError: boom")
 
 
+def test_a_label_with_a_bar_stays_in_its_cell():
+    metrics = {"change_times": [1.0], "band": 1e-4, "controllers": {"nn": {**_ok(1.0), "label": "a | b"}}}
+    assert "| nn (a \\| b) | 1.00 |" in settling_table(metrics)
+
+
 def test_a_table_with_every_controller_failed_and_no_band():
     """The issue's crash: band None (nothing solved) formatted with :.3g."""
     metrics = {

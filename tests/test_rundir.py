@@ -38,6 +38,7 @@ def test_a_failed_write_leaves_no_temporary_and_the_old_file(tmp_path):
     assert target.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["metrics.json"]
     with pytest.raises(OutputError, match="could not write"):
         atomic_write_text(tmp_path / "missing" / "f.txt", "x")  # an OSError becomes OutputError
+
     class Unreadable:
         def __array__(self, *args, **kwargs):
             raise RuntimeError("the array went away mid-write")

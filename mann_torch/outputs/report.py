@@ -92,6 +92,7 @@ def settling_table(metrics: Mapping, *, baseline: str = "nn", paper: Mapping[str
     base_ok = base is not None and base.get("status") == "ok"
     for name, m in ctrls.items():
         label = name + (f" ({m['label']})" if m.get("label") else "")
+        label = label.replace("|", "\\|")  # a label's '|' would end the cell
         if m.get("status") != "ok":
             tail = ["–", "–"] if times else ["failed", "–"]
             lines.append(f"| {label} | " + " | ".join(_failed_cells(m, len(times)) + tail) + " |")

@@ -10,11 +10,13 @@ Exit status and messages (one line each on stderr, no traceback):
   unexpected error (``--traceback`` shows where).
 * **130** (SIGINT, Ctrl-C) and **143** (SIGTERM): interrupted; the files written are complete and
   ``status.json`` says ``interrupted`` with what was finished.
+* **141**: stdout was closed before the table was printed (``| head``); the run itself finished.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
@@ -198,6 +200,10 @@ def main(argv: list[str] | None = None) -> int:
     except OutputError as exc:
         print(f"mann-torch: error: {_one_line(exc)}", file=sys.stderr)
         return 1
+    except BrokenPipeError:  # stdout closed early (| head): the run's files are written; say nothing more
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
     except MemoryError:
         if args.traceback:
             raise

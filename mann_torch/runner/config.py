@@ -290,7 +290,8 @@ class ChangeSpec(StrictModel):
     t: NonNegFloat
     kind: Literal["scale", "shift"]
     value: FiniteFloat
-    components: list[Annotated[int, Number, Field(ge=1)]] | None = None
+    # null: every f_i; an empty list would read as "none" but was taken as "all": refused
+    components: Annotated[list[Annotated[int, Number, Field(ge=1)]], Field(min_length=1)] | None = None
 
 
 class ScenarioSpec(StrictModel):
@@ -483,6 +484,14 @@ class ExperimentConfig(StrictModel):
             raise ConfigError(
                 f"expected {n} values (the plant's order), got {len(self.initial_state)}", key="initial_state"
             )
+        for spec in self.controllers.values():  # a controller's initial_weights refine the shared ones
+            own = spec.initial_weights
+            if own is not None and own.model_fields_set != set(WeightsSpec.model_fields):
+                merged = self.initial_weights.model_dump()
+                if "file" not in own.model_fields_set and own.model_fields_set - {"file"}:
+                    merged["file"] = None  # a scheme of its own: not the shared file
+                merged.update({k: getattr(own, k) for k in own.model_fields_set})
+                object.__setattr__(spec, "initial_weights", WeightsSpec(**merged))
         if self.paper is not None:
             unknown = set(self.paper.settling_times) - set(self.controllers)
             if unknown:
@@ -503,6 +512,8 @@ class ExperimentConfig(StrictModel):
         return merged
 
     def weights_for(self, name: str) -> WeightsSpec:
+        """Controller ``name``'s initial weights: its own ``initial_weights`` (the keys it sets, over
+        the shared section's: merged when the config is validated), else the shared section."""
         return self.controllers[name].initial_weights or self.initial_weights
 
 

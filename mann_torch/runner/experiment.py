@@ -556,6 +556,9 @@ def run_experiment(
             _write_tables(run_dir, cfg, doc)
         status.try_update("failed", message=one_line(exc))
         raise OutputError(f"{exc} (run directory {run_dir})") from None
+    except Exception as exc:  # a defect: the directory must not stay "running"
+        status.try_update("failed", message=one_line(f"{type(exc).__name__}: {exc}"))
+        raise
     return RunResult(run_dir, doc, trajs)
 
 

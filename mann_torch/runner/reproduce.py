@@ -81,6 +81,9 @@ def reproduce(
         status.try_update("interrupted", message=summary)
         exc.run_dir, exc.summary = root, summary
         raise
+    except Exception as exc:  # an output error or a defect: the directory must not stay "running"
+        status.try_update("failed", message=f"{type(exc).__name__}: {exc}")
+        raise
     ok = not failures
     status.update("complete" if ok else "failed", message="" if ok else f"{len(failures)} failure(s)")
     return report, ok, notes, failures

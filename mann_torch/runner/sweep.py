@@ -498,6 +498,9 @@ def _run_sweep(
     except OutputError as exc:
         status.try_update("failed", message=one_line(exc))
         raise OutputError(f"{exc} (run directory {run_dir})") from None
+    except Exception as exc:  # a defect: the directory must not stay "running"
+        status.try_update("failed", message=one_line(f"{type(exc).__name__}: {exc}"))
+        raise
     return run_dir, rows, timing
 
 
@@ -551,7 +554,10 @@ def _write_outputs(
         ),
     )
     if figure:
-        _summary_figure(run_dir / "summary.png", sw, flat)
+        try:
+            _summary_figure(run_dir / "summary.png", sw, flat)
+        except Exception as exc:  # the points are written: a figure is not worth failing for
+            print(f"mann-torch: note: summary.png not written ({type(exc).__name__}: {exc})", file=sys.stderr)
 
 
 def _summary_figure(path: Path, sw: SweepConfig, flat: list[dict]) -> None:

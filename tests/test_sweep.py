@@ -278,3 +278,12 @@ def test_a_batch_too_big_for_memory_names_max_batch(tmp_path):
         run_sweep(sw, points, out_dir=tmp_path / "out", progress=False, max_memory=2_000_000)
     assert info.value.key == "max_batch" and "40 plants" in str(info.value)
     assert not (tmp_path / "out").exists()
+
+
+def test_a_summary_key_that_is_not_swept_is_refused(tmp_path, capsys):
+    p = _short_sweep(tmp_path, summary={"x": "constants.c_w"})
+    assert main(["sweep", str(p), "--out", str(tmp_path)]) == 2
+    assert (
+        "summary.x: expected one of the swept keys ['constants.N'], got 'constants.c_w'"
+        in capsys.readouterr().err
+    )

@@ -135,7 +135,8 @@ def load_weights_file(path: str | Path, key: str) -> dict[str, torch.Tensor]:
     """
     p = Path(path)
     if not p.is_file():
-        raise ConfigError(f"{key}: expected an existing .npz file, got {str(path)!r} (not found)", key=key)
+        what = "a directory" if p.is_dir() else "not found"
+        raise ConfigError(f"{key}: expected an existing .npz file, got {str(path)!r} ({what})", key=key)
     if not zipfile.is_zipfile(p):
         raise ConfigError(
             f"{key}: {str(path)!r} is not an .npz archive (a zip of named arrays, as numpy.savez writes)",

@@ -121,6 +121,12 @@ class SweepConfig(StrictModel):
         both = set(self.grid) & set(self.zip)
         if both:
             raise ConfigError(f"a key may be in grid or zip, not both: {sorted(both)}", key=sorted(both)[0])
+        keys = list(self.grid) + list(self.zip)
+        if self.summary.x is not None and self.summary.x not in keys:
+            raise ConfigError(
+                f"expected one of the swept keys {keys}, got {self.summary.x!r} (the figure would be empty)",
+                key="summary.x",
+            )
         count = self.n_points()
         if count > self.max_points:
             sizes = " x ".join(str(len(v)) for v in self.grid.values())

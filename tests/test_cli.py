@@ -241,6 +241,7 @@ def test_signal_during_a_run_keeps_the_finished_controllers(sig, code, tmp_path)
     assert not [p for p in run_dir.rglob("*") if ".tmp" in p.name or ".partial" in p.name]
 
 
+@pytest.mark.slow  # a third subprocess (a few seconds of start-up): the default suite keeps two
 def test_a_closed_stdout_is_no_error(tmp_path):
     """``mann-torch run ... | head -1``: the reader is gone before the table is printed: exit 141
     (128 + SIGPIPE) without a message; the run directory is complete."""

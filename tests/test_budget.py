@@ -99,6 +99,14 @@ def test_output_points_and_work_caps():
     ):
         check_work(rk4, output_points(rk4))
     check_work(parse_config({"solver": {"method": "rk4", "step_size": 1e-6, "max_nfe": None}}), 3001)
+    long = parse_config({"horizon": 1e6, "solver": {"dt_out": 1.0}})  # a million torchdiffeq segments
+    with pytest.raises(ConfigError, match=r"solver.max_nfe: .* 1,000,000 torchdiffeq calls") as info:
+        check_work(long, output_points(long))
+    assert info.value.key == "solver.max_nfe"
+    check_work(parse_config({"horizon": 1e6, "solver": {"dt_out": 1.0, "solver": "fast"}}), 10**6)
+    tiny_budget = parse_config({"solver": {"max_nfe": 5}})  # the reproduce --set solver.max_nfe=5
+    with pytest.raises(ConfigError, match="33 torchdiffeq calls"):
+        check_work(tiny_budget, output_points(tiny_budget, 3), 3)
 
 
 @pytest.mark.parametrize(

@@ -16,7 +16,9 @@ holds, in float64 (8 bytes per value):
 :func:`check_memory` compares the sum with the memory available (``MemAvailable`` on Linux, or an
 explicit limit: ``--max-memory``) and refuses with the bytes needed and the key to change. The
 number of output times is capped at ``MAX_OUTPUT_POINTS`` (a work bound: each is recorded), and a
-fixed-step method's evaluations (stages x steps) must fit ``solver.max_nfe``.
+fixed-step method's evaluations (stages x steps) must fit ``solver.max_nfe``, as must the
+evaluations torchdiffeq's segments need at the least (``SEGMENT_EVALUATIONS`` per ``odeint`` call:
+its initial step selection and one step).
 """
 
 from __future__ import annotations
@@ -56,6 +58,9 @@ SOLVER_COPIES = 24
 RECORD_POINTS = 8192
 RECORDER_COPIES = 2
 _FIXED_STAGES = {"euler": 1, "midpoint": 2, "heun3": 3, "rk4": 4}
+#: Right-hand-side evaluations an adaptive torchdiffeq call makes at the least: two to select the
+#: initial step, one stage of a step (dopri5 makes 2 + 6).
+SEGMENT_EVALUATIONS = 3
 _BYTES = 8  # float64
 
 
@@ -197,9 +202,11 @@ def estimate_solve(layout: StateLayout, cfg: ExperimentConfig, T: int, batch: in
     )
 
 
-def check_work(cfg: ExperimentConfig, T: int) -> None:
-    """Refuse a solve with more than ``MAX_OUTPUT_POINTS`` output times, or a fixed-step method
-    whose evaluations exceed ``solver.max_nfe`` (it would stop there anyway, after the work)."""
+def check_work(cfg: ExperimentConfig, T: int, n_changes: int = 0) -> None:
+    """Refuse a solve with more than ``MAX_OUTPUT_POINTS`` output times, or one whose evaluations
+    certainly exceed ``solver.max_nfe`` (it would stop there anyway, after the work): a fixed-step
+    method's stages x steps, or torchdiffeq's segments (``horizon / max_segment`` calls plus one
+    per change) x ``SEGMENT_EVALUATIONS``."""
     if T > MAX_OUTPUT_POINTS:
         raise ConfigError(
             f"solver.dt_out: horizon / dt_out = {cfg.horizon:g} / {cfg.solver.dt_out:g} gives {T:,} output "
@@ -217,6 +224,16 @@ def check_work(cfg: ExperimentConfig, T: int) -> None:
                 f"{nfe:,} right-hand-side evaluations, more than solver.max_nfe = {s.max_nfe:,}; raise "
                 f"solver.step_size (or solver.max_nfe)",
                 key="solver.step_size",
+            )
+    if stages is None and s.solver == "torchdiffeq" and s.max_segment is not None and s.max_nfe is not None:
+        calls = math.ceil(cfg.horizon / max(s.max_segment, s.dt_out)) + n_changes
+        if calls * SEGMENT_EVALUATIONS > s.max_nfe:
+            raise ConfigError(
+                f"solver.max_nfe: {cfg.horizon:g} s in segments of at most {s.max_segment:g} s are "
+                f"{calls:,} torchdiffeq calls of at least {SEGMENT_EVALUATIONS} right-hand-side evaluations "
+                f"each, more than solver.max_nfe = {s.max_nfe:,}; raise solver.max_nfe or "
+                "solver.max_segment, or use solver.solver: fast (one call per interval)",
+                key="solver.max_nfe",
             )
 
 

@@ -363,7 +363,7 @@ def prepare_experiment(
     change_times = sched.change_times(0.0, cfg.horizon)
     notes += _paper_notes(cfg, len(change_times))
     T = output_points(cfg, len(change_times))
-    check_work(cfg, T)
+    check_work(cfg, T, len(change_times))
 
     # memory: every controller's recorded signals are kept; one solve's working set at a time
     estimates = {}

@@ -372,7 +372,7 @@ def _build_jobs(points: list[SweepPoint], base_dir, allow_import, limit) -> tupl
                 loop, x0 = build_loop(cfg, name, base_dir=base_dir, allow_import=allow_import)
                 if p.index not in bands:
                     change_times = loop.changes.change_times(0.0, cfg.horizon)
-                    check_work(cfg, output_points(cfg, len(change_times)))
+                    check_work(cfg, output_points(cfg, len(change_times)), len(change_times))
                     bkey = (
                         cfg.reference.model_dump_json(),
                         cfg.settling.model_dump_json(),

@@ -153,7 +153,9 @@ class ClosedLoop(nn.Module):
         x_dot = self.plant.xdot(x, ctrl.u, f_scale, f_offset, g_bar=g_bar if self.noise is None else None)
         if not with_derivatives:
             return LoopEval(ctrl, x_dot, None)
-        return LoopEval(ctrl, x_dot, torch.cat([x_dot, self.controller.weights_dot(ctrl.steps)], dim=-1))
+        return LoopEval(
+            ctrl, x_dot, torch.cat([x_dot, self.controller.weights_dot(ctrl.steps, x_dot)], dim=-1)
+        )
 
     def state_dot(
         self, t: Tensor, state: Tensor, f_scale: Tensor | None = None, f_offset: Tensor | None = None
@@ -167,7 +169,7 @@ class ClosedLoop(nn.Module):
         y_d, g_bar = self._reference_and_bounds(t, seen[..., : self.n])
         *_, u, steps = self.controller.signals(t, seen, y_d, self.plant, g_bar, True)
         x_dot = self.plant.xdot(x, u, f_scale, f_offset, g_bar=g_bar if self.noise is None else None)
-        return torch.cat([x_dot, self.controller.weights_dot(steps)], dim=-1)
+        return torch.cat([x_dot, self.controller.weights_dot(steps, x_dot)], dim=-1)
 
     def measured(self, t: Tensor, state: Tensor) -> Tensor:
         """The state as the controller sees it: ``x + n(t)`` in place of ``x`` (without noise: ``state``).

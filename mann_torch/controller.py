@@ -233,10 +233,13 @@ class BacksteppingMANN(nn.Module):
                 if M is not None:
                     st.mu = M.clone()
 
-    def weights_dot(self, steps) -> Tensor:
+    def weights_dot(self, steps, like: Tensor) -> Tensor:
         """The controller's part of ``d state / dt``, ``[Z_dot | mu_dot]`` ``(*b, n_Z + n_mu)``, in the
         layout's order, from the steps' derivatives (:class:`~mann_torch.layer.StepEval` per step, ``None``
-        for a known ``h_k``) -- eqs. nnupdate and memorywrite."""
+        for a known ``h_k``) -- eqs. nnupdate and memorywrite.
+
+        ``like`` ``(*b, any)`` gives the batch shape, dtype and device of the empty result when every
+        ``h_k`` is known (no weights: ``(*b, 0)``)."""
         zs, mus = [], []
         for ev in steps:
             if ev is None:
@@ -244,6 +247,8 @@ class BacksteppingMANN(nn.Module):
             zs += [ev.W_hat_dot, ev.V_hat_dot.flatten(-2)]
             if ev.mu_dot is not None:
                 mus.append(ev.mu_dot.flatten(-2))
+        if not zs:
+            return like.new_zeros((*like.shape[:-1], 0))
         return torch.cat(zs + mus, dim=-1)
 
     def weights_dict(self) -> dict[str, Tensor]:

@@ -56,7 +56,7 @@ class _HeldField(nn.Module):
 
     def forward(self, t: Tensor, theta: Tensor) -> Tensor:
         return self.online.controller.weights_dot(
-            self.online._control(t, self.x, theta, self.g_bar, True).steps
+            self.online._control(t, self.x, theta, self.g_bar, True).steps, theta
         )
 
 

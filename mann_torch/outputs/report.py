@@ -11,7 +11,7 @@ from collections.abc import Mapping
 
 from .metrics import reduction
 
-__all__ = ["settling_table", "fmt_time", "failure_lines"]
+__all__ = ["settling_table", "effort_table", "fmt_time", "failure_lines"]
 
 
 def fmt_time(v: float | None) -> str:
@@ -124,4 +124,45 @@ def settling_table(metrics: Mapping, *, baseline: str = "nn", paper: Mapping[str
     notes = metrics.get("notes") or []
     if notes:
         lines += ["", "Notes:", ""] + [f"- {n}" for n in notes]
+    return "\n".join(lines) + "\n"
+
+
+def _drift_cell(v) -> str:
+    return "–" if not v else ", ".join(f"{d:+.3g}" for d in v)
+
+
+def effort_table(metrics: Mapping) -> str:
+    """A Markdown table of the whole run's control effort and weight drift, one row per controller
+    that finished: peak ``|u|``, RMS ``u``, total variation of ``u``, the peak ``|e_1|`` after the
+    first change and the change of ``||W_hat_k||_F``, ``||V_hat_k||_F`` (k = 1..n) over the run
+    (:func:`~mann_torch.outputs.metrics.run_metrics`); ``""`` if no controller finished."""
+    rows = [(n, m) for n, m in metrics["controllers"].items() if m.get("status") == "ok" and "rms_u" in m]
+    if not rows:
+        return ""
+    head = [
+        "controller",
+        "peak abs u",
+        "RMS u",
+        "total variation u",
+        "peak abs e_1 after change 1",
+        "drift of norm W_hat_k",
+        "drift of norm V_hat_k",
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, m in rows:
+        cells = [
+            name.replace("|", "\\|"),
+            _num(m["peak_abs_u"], ".4g"),
+            _num(m["rms_u"], ".4g"),
+            _num(m["total_variation_u"], ".4g"),
+            _num(m.get("peak_abs_error_after_first_change"), ".3g"),
+            _drift_cell(m.get("W_hat_norm_drift")),
+            _drift_cell(m.get("V_hat_norm_drift")),
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Over the whole run: RMS u is the square root of the mean of u^2 (trapezoidal rule); "
+        "the drifts are the last minus the first Frobenius norm, per backstepping step k = 1..n.",
+    ]
     return "\n".join(lines) + "\n"

@@ -114,9 +114,13 @@ def write_tensorboard(
         for "not settled", logged as NaN);
       - ``peak_abs_e_1/change_<k>_at_<t_k>s``: peak ``|e_1|`` between change ``k`` and the
         next (the peak of ``table.md``);
-      - ``peak_abs_e_1/whole_run``: peak ``|e_1|`` over the whole run, start transient
-        included (``|y_d(0)|`` for ``x(0) = 0``);
-      - ``final_abs_e_1/at_<T>s``: ``|e_1|`` at the horizon ``T``.
+      - ``peak_abs_e_1/after_first_change``: peak ``|e_1|`` from the first change to the end
+        (the start transient, ``|y_d(0)|`` for ``x(0) = 0``, left out);
+      - ``final_abs_e_1/at_<T>s``: ``|e_1|`` at the horizon ``T``;
+      - ``peak_abs_u/<where>``, ``rms_u/<where>`` (``<where>`` a change window or ``whole_run``),
+        ``total_variation_u/whole_run``: the control effort, in the units of ``u``;
+      - ``W_hat_norm_drift/step_<i>_whole_run``, ``V_hat_norm_drift/step_<i>_whole_run``: the change
+        of ``||W_hat_i||_F``, ``||V_hat_i||_F`` from ``t = 0`` to the end.
     * **Histograms** (opt-in): ``hidden/q_i``, the ``N`` hidden-layer values, at every
       ``histogram_every``-th logged point and the last one.
 

@@ -30,8 +30,8 @@ import torch
 
 from ..closed_loop import ClosedLoop
 from ..errors import ConfigError, OutputError, SimulationError
-from ..outputs.metrics import change_metrics
-from ..outputs.report import failure_lines, settling_table
+from ..outputs.metrics import change_metrics, run_metrics
+from ..outputs.report import effort_table, failure_lines, settling_table
 from ..solve.simulate import output_times, simulate
 from ..solve.trajectory import Trajectory
 from .budget import (
@@ -267,9 +267,15 @@ def controller_metrics(
         e1 = traj.e[:, 0].numpy()
         m["band"] = band
         if status["status"] == "ok":
-            m["changes"] = [c.as_dict() for c in change_metrics(t, e1, traj.change_times, band, cfg.horizon)]
-            m["final_abs_error"] = float(abs(e1[-1]))
-            m["peak_abs_error"] = float(np.nanmax(np.abs(e1)))
+            signals = {
+                "u": traj.u.numpy(),
+                "W_hat_norm": traj.W_hat_norm.numpy(),
+                "V_hat_norm": traj.V_hat_norm.numpy(),
+            }
+            m["changes"] = [
+                c.as_dict() for c in change_metrics(t, e1, traj.change_times, band, cfg.horizon, **signals)
+            ]
+            m.update(run_metrics(t, e1, traj.change_times, **signals))
         else:
             m["t_reached"] = float(t[-1])
             m["changes"] = _partial_changes(t, e1, traj.change_times, band, cfg.horizon)
@@ -452,7 +458,11 @@ def _write_tables(run_dir: Path, cfg: ExperimentConfig, doc: dict) -> None:
             f"**Run status: {doc['status']}** ({len(ctrls)} of {len(cfg.controllers)} controllers ran, "
             f"{failed} failed)\n\n"
         )
-    atomic_write_text(run_dir / "table.md", head + settling_table(doc, baseline=baseline, paper=paper))
+    effort = effort_table(doc)
+    body = settling_table(doc, baseline=baseline, paper=paper)
+    if effort:
+        body += "\n## Control effort and weight drift\n\n" + effort
+    atomic_write_text(run_dir / "table.md", head + body)
 
 
 def _json_default(v):
@@ -575,8 +585,9 @@ def _write_extras(cfg, run_dir: Path, ok: dict, ctrl_metrics: dict, prep: Prepar
                     tb,
                     ok,
                     c_w={k: consts[k]["c_w"] for k in ok},
+                    memory={k: cfg.controllers[k].memory for k in ok},
                     hparams={k: {"memory": cfg.controllers[k].memory, **consts[k]} for k in ok},
-                    metrics={k: _scalar_metrics(ctrl_metrics[k]) for k in ok},
+                    metrics={k: scalar_metrics(ctrl_metrics[k], cfg.horizon) for k in ok},
                     max_points=cfg.output.max_points,
                 )
         except Exception as exc:
@@ -589,10 +600,25 @@ def _write_extras(cfg, run_dir: Path, ok: dict, ctrl_metrics: dict, prep: Prepar
             errors.append(one_line(f"figures: {type(exc).__name__}: {exc}"))
 
 
-def _scalar_metrics(m: dict) -> dict[str, float | None]:
-    out = {"final_abs_error": m["final_abs_error"], "peak_abs_error": m["peak_abs_error"]}
+def scalar_metrics(m: dict, horizon: float) -> dict[str, float | None]:
+    """The TensorBoard metrics of one controller's metrics entry, named ``<quantity>_<unit>/<where>``
+    (:func:`~mann_torch.outputs.tensorboard.write_tensorboard`); ``u`` in the plant input's units."""
+    out: dict[str, float | None] = {}
     for c in m["changes"]:  # None (not settled) is written as NaN by write_tensorboard
-        out[f"settling_time_{c['index']}"] = c["settling_time"]
+        where = f"change_{c['index']}_at_{c['t']:g}s"
+        out[f"settling_time_s/{where}"] = c["settling_time"]
+        out[f"peak_abs_e_1/{where}"] = c["peak_abs_error"]
+        out[f"peak_abs_u/{where}"] = c.get("peak_abs_u")
+        out[f"rms_u/{where}"] = c.get("rms_u")
+    out[f"final_abs_e_1/at_{horizon:g}s"] = m["final_abs_error"]
+    if m.get("peak_abs_error_after_first_change") is not None:
+        out["peak_abs_e_1/after_first_change"] = m["peak_abs_error_after_first_change"]
+    for key in ("peak_abs_u", "rms_u", "total_variation_u"):
+        if m.get(key) is not None:
+            out[f"{key}/whole_run"] = m[key]
+    for key in ("W_hat_norm_drift", "V_hat_norm_drift"):
+        for k, v in enumerate(m.get(key) or [], start=1):
+            out[f"{key}/step_{k}_whole_run"] = v
     return out
 
 

@@ -510,18 +510,25 @@ def _run_sweep(
     return run_dir, rows, timing
 
 
-def _flat_row(row: dict, keys: list[str], n_changes: int) -> dict:
+def _flat_row(row: dict, keys: list[str], n_changes: int, n_steps: int) -> dict:
     out = {
         "point": row["point"],
         "controller": row["controller"],
         **{k: row.get(k) for k in keys},
         "status": row["status"],
     }
+    ch = row.get("changes", [])
     for i in range(n_changes):
-        ch = row.get("changes", [])
-        out[f"settling_time_{i + 1}"] = ch[i]["settling_time"] if i < len(ch) else None
-        out[f"peak_abs_error_{i + 1}"] = ch[i]["peak_abs_error"] if i < len(ch) else None
+        c = ch[i] if i < len(ch) else {}
+        for key in ("settling_time", "peak_abs_error", "peak_abs_u", "rms_u"):
+            out[f"{key}_{i + 1}"] = c.get(key)
     out["final_abs_error"] = row.get("final_abs_error")
+    for key in ("peak_abs_u", "rms_u", "total_variation_u"):
+        out[key] = row.get(key)
+    for key in ("W_hat_norm_drift", "V_hat_norm_drift"):
+        for k in range(n_steps):
+            v = row.get(key) or []
+            out[f"{key}_{k + 1}"] = v[k] if k < len(v) else None
     return out
 
 
@@ -530,7 +537,8 @@ def _write_outputs(
 ) -> None:
     keys = list(sw.grid) + list(sw.zip)
     n_changes = max((len(r.get("changes", [])) for r in rows), default=0)
-    flat = [_flat_row(r, keys, n_changes) for r in rows]
+    n_steps = max((len(r.get("W_hat_norm_drift") or []) for r in rows), default=0)
+    flat = [_flat_row(r, keys, n_changes, n_steps) for r in rows]
     buf = io.StringIO()
     if flat:
         w = csv.DictWriter(buf, fieldnames=list(flat[0]))

@@ -88,17 +88,18 @@ class BandLimitedNoise(nn.Module):
                 f"bandwidth: expected one number (Hz), got shape {tuple(bandwidth.shape)}", key="bandwidth"
             )
         self.n, self.n_terms = n, check_int(n_terms, "n_terms", minimum=1)
-        self.batch_shape_ = tuple(batch_shape)
         gen = torch.Generator(device="cpu").manual_seed(check_int(seed, "seed", minimum=0))
         # f_j ~ U(0, F]: 1 - U[0, 1) is in (0, 1]
         freq = (1.0 - torch.rand(self.n_terms, generator=gen, dtype=torch.float64)) * float(bandwidth)
         phase = (
             2
             * math.pi
-            * torch.rand((*self.batch_shape_, n, self.n_terms), generator=gen, dtype=torch.float64)
+            * torch.rand((*tuple(batch_shape), n, self.n_terms), generator=gen, dtype=torch.float64)
         )
-        self.register_buffer("std", std.expand(n).clone())
-        self.register_buffer("omega", (2 * math.pi * freq).to(**kw))  # (J,)
+        # every buffer carries the batch dims in front (omega and std broadcast over them), so that
+        # stacking the buffers of many unbatched noises (runner.batching) gives a batched noise
+        self.register_buffer("std", std.expand(n).clone())  # (n,) or (*batch, n)
+        self.register_buffer("omega", (2 * math.pi * freq).to(**kw).unsqueeze(0))  # (1, J) or (*batch, 1, J)
         self.register_buffer("phase", phase.to(**kw))  # (*batch, n, J)
         self.bandwidth = float(bandwidth)
 
@@ -109,7 +110,7 @@ class BandLimitedNoise(nn.Module):
         return torch.cos(arg).sum(-1) * (self.std * math.sqrt(2.0 / self.n_terms))
 
     def batch_shape(self) -> torch.Size:
-        return torch.Size(self.batch_shape_)
+        return self.phase.shape[:-2]
 
     def extra_repr(self) -> str:
         return f"n={self.n}, bandwidth={self.bandwidth:g} Hz, n_terms={self.n_terms}, std={self.std.tolist()}"

@@ -130,3 +130,28 @@ def test_bad_noise_arguments():
         mt.ClosedLoop(loop.plant, loop.controller, loop.reference, noise=mt.BandLimitedNoise([1e-3], 20.0))
     with pytest.raises(ConfigError, match="noise: expected a BandLimitedNoise"):
         mt.ClosedLoop(loop.plant, loop.controller, loop.reference, noise=lambda t: 0.0)
+
+
+def test_stacked_unbatched_noises_are_the_batched_draws():
+    """Stacking the buffers of unbatched noises with different seeds (as the sweep batches loops)
+    gives a noise whose element b is the b-th noise, for any batch size (B = n included)."""
+    from mann_torch.runner.batching import stack_loops
+
+    for B in (2, 3):
+        loops = [
+            mt.ClosedLoop(
+                mt.paper_plant(),
+                mt.BacksteppingMANN(2, N=3, seed=0),
+                mt.Constant(0.1),
+                noise=mt.BandLimitedNoise([1e-3, 2e-3], 20.0, seed=s),
+            )
+            for s in range(B)
+        ]
+        batched, _ = stack_loops(loops, [torch.zeros(2)] * B)
+        assert batched.noise.batch_shape() == (B,)
+        t = torch.linspace(0.0, 1.0, 7, dtype=torch.float64).view(-1, 1)
+        got = batched.noise(t)
+        assert got.shape == (7, B, 2)
+        for b, lp in enumerate(loops):
+            assert torch.equal(got[:, b], lp.noise(t.view(-1)))
+            assert torch.equal(batched.noise(torch.tensor(0.3))[b], lp.noise(torch.tensor(0.3)))

@@ -226,3 +226,41 @@ def test_malformed_overrides(item, match):
     with pytest.raises(ConfigError, match=match) as info:
         apply_overrides({"constants": {"K": 20}, "changes": []}, [item])
     assert "\n" not in str(info.value)
+
+
+# -- measurement noise, recurring regimes, device ------------------------------------------------
+@pytest.mark.parametrize(
+    "override, key, match",
+    [
+        ("changes={regimes: [1], period: 2}", "changes.regimes", "at least 2"),
+        ("changes={regimes: [1, 0], period: 2}", "changes.regimes", "other than 0"),
+        ("changes={regimes: [1, 20], period: 0}", "changes.period", "greater than 0"),
+        ("changes={regimes: [1, 20], period: 9}", "changes.period", "below the horizon"),
+        ("changes={regimes: [1, 20], period: 1, kind: offset}", "changes.kind", "scale"),
+        ("changes={regimes: [1, 20], period: 1, scenario: 1}", "changes.scenario", "unknown key"),
+        ("changes={regimes: [1, true], period: 1}", "changes.regimes.1", "expected a number"),
+        ("changes=5", "changes", r"\{regimes: \[...\], period: ...\}"),
+        ("noise={std: [1e-4, 1e-4]}", "noise.bandwidth", "missing"),
+        ("noise={std: [1e-4], bandwidth: 20}", "noise.std", "2 values"),
+        ("noise={std: -1, bandwidth: 20}", "noise.std", "greater than or equal to 0"),
+        ("noise={std: [1e-4, .nan], bandwidth: 20}", "noise.std.1", "got nan"),
+        ("noise={std: 1e-4, bandwidth: 20, seed: -1}", "noise.seed", r"\[0, 2\*\*64 - 1\]"),
+        ("noise={std: 1e-4, bandwidth: 20, n_terms: 0}", "noise.n_terms", "greater than or equal to 1"),
+        ("noise={std: 1e-4, bandwidth: 20, colour: pink}", "noise.colour", "unknown key"),
+        ("device=gpu", "device", "a torch device"),
+    ],
+)
+def test_noise_regimes_and_device_are_checked(override, key, match):
+    data = apply_overrides(read_config_file(SCEN1), ["horizon=5", override])
+    with pytest.raises(ConfigError, match=match) as info:
+        parse_config(data)
+    assert str(info.value).startswith(key + ":"), str(info.value)
+
+
+def test_noise_and_regimes_parse():
+    cfg = parse_config(
+        {"changes": {"regimes": [1, 20, 5], "period": 2}, "noise": {"std": 1e-4, "bandwidth": 20}}
+    )
+    assert cfg.changes.regimes == [1.0, 20.0, 5.0] and cfg.changes.kind == "scale"
+    assert cfg.noise.std == 1e-4 and cfg.noise.seed == 0 and cfg.noise.n_terms == 64
+    assert parse_config(yaml_load(dump_config(cfg))) == cfg

@@ -11,7 +11,7 @@ from mann_torch.changes import paper_scenario
 from mann_torch.errors import ConfigError
 from mann_torch.runner.cli import main
 from mann_torch.runner.config import ScenarioSpec, load_config
-from mann_torch.runner.experiment import prepare_experiment, run_experiment
+from mann_torch.runner.experiment import prepare_experiment, run_experiment, scalar_metrics
 
 CONFIGS = sorted((ROOT / "configs").glob("*.yaml"))
 
@@ -272,3 +272,55 @@ def test_a_preset_past_the_horizon_is_noted(tmp_path):
     assert notes == [
         "changes: scenario 1's changes at t = 10, 20 s lie at or past the horizon (6 s) and are not applied"
     ]
+
+
+def test_effort_noise_and_regimes_reach_the_outputs(tmp_path):
+    """A recurring-regime run with sensor noise: every change window is tagged with its regime and
+    visit, the effort and drift metrics are in metrics.json and table.md; std 0 is the noise-free run."""
+    base = [o for o in SHORT if not o.startswith(("horizon", "changes"))] + [
+        "horizon=1.2",
+        "changes={regimes: [1, 3, 2], period: 0.3}",
+        "controllers={nn: {memory: 'off'}, mann: {memory: dynamic}}",
+    ]
+    res = run_experiment(
+        load_config(SCEN1, base + ["noise={std: 1e-3, bandwidth: 20, seed: 3}"]), out_dir=tmp_path
+    )
+    m = res.metrics["controllers"]["mann"]
+    assert [(c["t"], c["regime"], c["level"], c["visit"]) for c in m["changes"]] == [
+        (0.3, 1, 3.0, 1),
+        (0.6, 2, 2.0, 1),
+        (0.9, 0, 1.0, 2),
+    ]
+    tr = res.trajectories["mann"]
+    u = tr.u.numpy()
+    assert m["peak_abs_u"] == pytest.approx(np.abs(u).max()) and 0 < m["rms_u"] <= m["peak_abs_u"]
+    assert m["total_variation_u"] == pytest.approx(np.abs(np.diff(u)).sum())
+    w = tr.W_hat_norm.numpy()
+    assert m["W_hat_norm_drift"] == pytest.approx(list(w[-1] - w[0]))
+    assert m["changes"][0]["peak_abs_u"] == pytest.approx(
+        np.abs(u[(tr.t.numpy() >= 0.3 - 1e-9) & (tr.t.numpy() < 0.6 - 1e-9)]).max()
+    )
+    tb = scalar_metrics(m, 1.2)
+    assert tb["settling_time_s/change_1_at_0.3s"] == m["changes"][0]["settling_time"]
+    assert tb["final_abs_e_1/at_1.2s"] == m["final_abs_error"] and tb["rms_u/whole_run"] == m["rms_u"]
+    assert tb["W_hat_norm_drift/step_2_whole_run"] == m["W_hat_norm_drift"][1]
+    table = (res.run_dir / "table.md").read_text()
+    assert "## Control effort and weight drift" in table and "## Recurring regimes" in table
+    assert "| mann | 0 (1) | – | " in table
+    quiet = run_experiment(
+        load_config(SCEN1, base + ["noise={std: 0, bandwidth: 20}"]), out_dir=tmp_path / "q"
+    )
+    clean = run_experiment(load_config(SCEN1, base), out_dir=tmp_path / "c")
+    assert np.array_equal(quiet.trajectories["mann"].x.numpy(), clean.trajectories["mann"].x.numpy())
+    assert not np.array_equal(tr.x.numpy(), clean.trajectories["mann"].x.numpy())
+
+
+def test_a_device_this_machine_lacks_is_refused_before_solving(tmp_path):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a CUDA device")
+    cfg = load_config(SCEN1, SHORT + ["device=cuda"])
+    with pytest.raises(ConfigError, match="no CUDA device") as info:
+        run_experiment(cfg, out_dir=tmp_path / "out")
+    assert info.value.key == "device" and not (tmp_path / "out").exists()

@@ -11,7 +11,7 @@ from collections.abc import Mapping
 
 from .metrics import reduction
 
-__all__ = ["settling_table", "effort_table", "fmt_time", "failure_lines"]
+__all__ = ["settling_table", "effort_table", "regime_table", "fmt_time", "failure_lines"]
 
 
 def fmt_time(v: float | None) -> str:
@@ -164,5 +164,35 @@ def effort_table(metrics: Mapping) -> str:
         "",
         "Over the whole run: RMS u is the square root of the mean of u^2 (trapezoidal rule); "
         "the drifts are the last minus the first Frobenius norm, per backstepping step k = 1..n.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def regime_table(metrics: Mapping) -> str:
+    """A Markdown table of a recurring-regime run: per controller that finished and regime, the
+    settling time after each entry into it (``visit`` 2, 3, ... for regime 0, whose first visit is
+    the start; 1, 2, ... for the others), from the change entries' ``regime``, ``level`` and
+    ``visit`` keys (:func:`~mann_torch.runner.experiment.tag_regimes`); ``""`` without them."""
+    rows = {}
+    for name, m in metrics["controllers"].items():
+        if m.get("status") != "ok":
+            continue
+        for c in m.get("changes", []):
+            if "visit" in c:
+                rows.setdefault((name, c["regime"], c["level"]), {})[c["visit"]] = c["settling_time"]
+    if not rows:
+        return ""
+    visits = sorted({v for r in rows.values() for v in r})
+    head = ["controller", "regime (level)"] + [f"visit {v}" for v in visits]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for (name, r, level), st in sorted(
+        rows.items(), key=lambda kv: (list(metrics["controllers"]).index(kv[0][0]), kv[0][1])
+    ):
+        cells = [name.replace("|", "\\|"), f"{r} ({level:g})"]
+        cells += [fmt_time(st[v]) if v in st else "–" for v in visits]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Settling time in seconds after entering the regime, by visit (the run starts in regime 0).",
     ]
     return "\n".join(lines) + "\n"

@@ -8,13 +8,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..changes import Change, ChangeSchedule, paper_scenario
+from ..changes import Change, ChangeSchedule, paper_scenario, regime_cycle
 from ..closed_loop import ClosedLoop
 from ..controller import BacksteppingMANN
 from ..errors import ConfigError, MannError
+from ..noise import BandLimitedNoise
 from ..plants import PaperPlant, StrictFeedbackPlant
 from ..references import Constant, Reference, Sinusoid, SmoothStep
-from .config import ExperimentConfig, ScenarioSpec
+from .config import ExperimentConfig, RegimeSpec, ScenarioSpec
 from .imports import call_factory, import_factory
 
 __all__ = [
@@ -24,6 +25,8 @@ __all__ = [
     "build_reference",
     "build_changes",
     "build_controller",
+    "build_noise",
+    "build_device",
     "build_loop",
     "load_weights_file",
 ]
@@ -105,8 +108,19 @@ def build_reference(cfg: ExperimentConfig) -> Reference:
 
 
 def build_changes(cfg: ExperimentConfig, n: int) -> ChangeSchedule:
+    """The change schedule of ``cfg.changes``: a paper scenario, recurring regimes
+    (:func:`~mann_torch.changes.regime_cycle` to the horizon) or the explicit list."""
     if isinstance(cfg.changes, ScenarioSpec):
         sched = paper_scenario(cfg.changes.scenario)
+    elif isinstance(cfg.changes, RegimeSpec):
+        r = cfg.changes
+        comps = tuple(r.components) if r.components else None
+        if comps and max(comps) > n:
+            raise ConfigError(
+                f"changes.components: expected indices in 1..{n} (the plant's order), got {list(comps)}",
+                key="changes.components",
+            )
+        return regime_cycle(r.regimes, r.period, cfg.horizon, kind=r.kind, components=comps)
     else:
         sched = ChangeSchedule(
             [Change(c.t, c.kind, c.value, tuple(c.components) if c.components else None) for c in cfg.changes]
@@ -260,4 +274,39 @@ def build_loop(
     x0 = torch.tensor(cfg.initial_state if cfg.initial_state is not None else [0.0] * n, dtype=torch.float64)
     check_plant_at(cfg, plant, x0)
     ctrl = build_controller(cfg, name, n, base_dir=base_dir, notes=notes)
-    return ClosedLoop(plant, ctrl, build_reference(cfg), build_changes(cfg, n)), x0
+    loop = ClosedLoop(plant, ctrl, build_reference(cfg), build_changes(cfg, n), noise=build_noise(cfg, n))
+    device = build_device(cfg)
+    if device.type != "cpu":
+        loop, x0 = loop.to(device), x0.to(device)
+    return loop, x0
+
+
+def build_noise(cfg: ExperimentConfig, n: int) -> BandLimitedNoise | None:
+    """The measurement noise of ``cfg.noise`` for a plant of order ``n`` (``None`` without)."""
+    spec = cfg.noise
+    if spec is None:
+        return None
+    if isinstance(spec.std, list) and len(spec.std) != n:
+        raise ConfigError(
+            f"noise.std: expected {n} values (the plant's order) or one number, got {len(spec.std)}",
+            key="noise.std",
+        )
+    return BandLimitedNoise(spec.std, spec.bandwidth, seed=spec.seed, n_terms=spec.n_terms, n=n)
+
+
+def build_device(cfg: ExperimentConfig) -> torch.device:
+    """``cfg.device`` as a :class:`torch.device`, refused if this machine does not have it."""
+    device = torch.device(cfg.device)
+    if device.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0 or (device.index or 0) >= count:
+            raise ConfigError(
+                f"device: expected a device this machine has (cpu, or cuda:0..cuda:{count - 1}), "
+                f"got {cfg.device!r} ({count} CUDA devices here)"
+                if count
+                else f"device: expected 'cpu' (this machine has no CUDA device), got {cfg.device!r}",
+                key="device",
+            )
+    elif device.type != "cpu" and not hasattr(torch, device.type):
+        raise ConfigError(f"device: expected 'cpu' or 'cuda[:i]', got {cfg.device!r}", key="device")
+    return device

@@ -21,7 +21,9 @@ from pydantic import (
     BaseModel,
     BeforeValidator,
     ConfigDict,
+    Discriminator,
     Field,
+    Tag,
     ValidationError,
     field_validator,
     model_validator,
@@ -300,6 +302,53 @@ class ScenarioSpec(StrictModel):
     scenario: Annotated[Literal[1, 2, 3], Number]
 
 
+class RegimeSpec(StrictModel):
+    """Recurring regimes (:func:`~mann_torch.changes.regime_cycle`): ``f_eff = level f`` (``scale``)
+    or ``f + level`` (``shift``), the levels in turn, switching every ``period`` seconds to the horizon."""
+
+    regimes: Annotated[list[FiniteFloat], Field(min_length=2, max_length=64)]
+    period: PositiveFloat
+    kind: Literal["scale", "shift"] = "scale"
+    components: Annotated[list[Annotated[int, Number, Field(ge=1)]], Field(min_length=1)] | None = None
+
+
+def _changes_form(v: Any) -> str | None:
+    if isinstance(v, (list, tuple)):
+        return "list[ChangeSpec]"
+    if isinstance(v, dict):
+        return "RegimeSpec" if "regimes" in v else "ScenarioSpec"
+    if isinstance(v, (ScenarioSpec, RegimeSpec)):
+        return type(v).__name__
+    return None
+
+
+#: ``changes``: a paper scenario preset, recurring regimes, or an explicit list of changes.
+ChangesSpec = Annotated[
+    Annotated[ScenarioSpec, Tag("ScenarioSpec")]
+    | Annotated[RegimeSpec, Tag("RegimeSpec")]
+    | Annotated[list[ChangeSpec], Tag("list[ChangeSpec]")],
+    Discriminator(
+        _changes_form,
+        custom_error_type="changes_form",
+        custom_error_message="expected a list of changes, {scenario: 1|2|3} or {regimes: [...], period: ...}",
+    ),
+]
+
+
+class NoiseSpec(StrictModel):
+    """Measurement noise on what the controller sees (:class:`~mann_torch.BandLimitedNoise`):
+    ``std`` per state component (one number: the same for all), ``bandwidth`` in Hz."""
+
+    std: Annotated[
+        Annotated[list[NonNegFloat], Field(min_length=1), Tag("list[NonNegFloat]")]
+        | Annotated[NonNegFloat, Tag("NonNegFloat")],
+        Discriminator(lambda v: "list[NonNegFloat]" if isinstance(v, (list, tuple)) else "NonNegFloat"),
+    ]
+    bandwidth: PositiveFloat
+    seed: Annotated[int, Number, AfterValidator(_seed)] = 0
+    n_terms: Annotated[int, Number, Field(ge=1, le=4096)] = 64
+
+
 # bounds shared by Constants and its per-controller overrides
 HiddenUnits = Annotated[int, Number, Field(ge=1, le=4096)]
 MemorySlots = Annotated[int, Number, Field(ge=1, le=1024)]
@@ -440,7 +489,9 @@ class ExperimentConfig(StrictModel):
     description: Text = ""
     plant: PlantSpec = Field(default_factory=PlantSpec)
     reference: ReferenceSpec = Field(default_factory=ConstantRef)
-    changes: ScenarioSpec | list[ChangeSpec] = Field(default_factory=list)
+    changes: ChangesSpec = Field(default_factory=list)
+    noise: NoiseSpec | None = None
+    device: Text = "cpu"
     controllers: dict[str, ControllerSpec] = Field(default_factory=_default_controllers)
     constants: Constants = Field(default_factory=Constants)
     initial_state: list[FiniteFloat] | None = None
@@ -479,7 +530,38 @@ class ExperimentConfig(StrictModel):
                         f"expected a change time in [0, horizon = {self.horizon:g}), got {c.t:g}",
                         key=f"changes.{i}.t",
                     )
+        if isinstance(self.changes, RegimeSpec):
+            if self.changes.kind == "scale" and 0.0 in self.changes.regimes:
+                raise ConfigError(
+                    "expected scale levels other than 0 (f would vanish for good), got "
+                    f"{self.changes.regimes}",
+                    key="changes.regimes",
+                )
+            if not self.changes.period < self.horizon:
+                raise ConfigError(
+                    f"expected a period below the horizon ({self.horizon:g} s), got {self.changes.period:g}",
+                    key="changes.period",
+                )
+        try:
+            import torch
+
+            torch.device(self.device)
+        except (RuntimeError, ValueError):
+            raise ConfigError(
+                f"expected a torch device such as 'cpu', 'cuda' or 'cuda:1', got {self.device!r}",
+                key="device",
+            ) from None
         n = self.plant.order()
+        if (
+            n is not None
+            and self.noise is not None
+            and isinstance(self.noise.std, list)
+            and len(self.noise.std) != n
+        ):
+            raise ConfigError(
+                f"expected {n} values (the plant's order) or one number, got {len(self.noise.std)}",
+                key="noise.std",
+            )
         if n is not None and self.initial_state is not None and len(self.initial_state) != n:
             raise ConfigError(
                 f"expected {n} values (the plant's order), got {len(self.initial_state)}", key="initial_state"
@@ -528,7 +610,17 @@ def format_validation_error(exc: ValidationError) -> ConfigError:
         for p in err["loc"]
         if not (
             isinstance(p, str)
-            and p in ("ScenarioSpec", "list[ChangeSpec]", "constant", "sinusoid", "smooth_step")
+            and p
+            in (
+                "ScenarioSpec",
+                "RegimeSpec",
+                "list[ChangeSpec]",
+                "list[NonNegFloat]",
+                "NonNegFloat",
+                "constant",
+                "sinusoid",
+                "smooth_step",
+            )
         )
     ]
     key = ".".join(loc) or "<root>"

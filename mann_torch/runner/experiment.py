@@ -28,12 +28,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..changes import regime_visits
 from ..closed_loop import ClosedLoop
 from ..errors import ConfigError, OutputError, SimulationError
 from ..outputs.metrics import change_metrics, run_metrics
-from ..outputs.report import effort_table, failure_lines, settling_table
+from ..outputs.report import effort_table, failure_lines, regime_table, settling_table
 from ..solve.simulate import output_times, simulate
-from ..solve.trajectory import Trajectory
+from ..solve.trajectory import Trajectory, to_numpy
 from .budget import (
     available_memory,
     check_memory,
@@ -43,8 +44,16 @@ from .budget import (
     output_points,
     state_layout,
 )
-from .builders import build_changes, build_controller, build_plant, build_reference, check_plant_at
-from .config import ExperimentConfig, ScenarioSpec, dump_config
+from .builders import (
+    build_changes,
+    build_controller,
+    build_device,
+    build_noise,
+    build_plant,
+    build_reference,
+    check_plant_at,
+)
+from .config import ExperimentConfig, RegimeSpec, ScenarioSpec, dump_config
 from .rundir import RunStatus, atomic_savez, atomic_write_text, new_run_dir, staged_dir
 
 __all__ = [
@@ -247,6 +256,19 @@ def _partial_changes(t: np.ndarray, e1: np.ndarray, change_times, band: float, h
     return out
 
 
+def tag_regimes(changes: list[dict], spec: RegimeSpec) -> None:
+    """Mark each change window of a recurring-regime schedule with the regime it enters (``regime``,
+    0-based in the order of ``spec.regimes``; ``level``) and its ``visit`` of that regime, 1-based
+    (:func:`~mann_torch.changes.regime_visits` plus one): the run's start is regime 0's first visit,
+    so the first change into regime 0 is its 2nd. A change at ``t = 0`` (a first level other than
+    the neutral one) opens regime 0's first visit."""
+    at_zero = 1 if changes and changes[0]["t"] <= 1e-12 else 0
+    visits = regime_visits(len(changes) - at_zero, len(spec.regimes))
+    for i, c in enumerate(changes):
+        r, v = (0, 0) if i < at_zero else visits[i - at_zero]
+        c["regime"], c["level"], c["visit"] = r, spec.regimes[r], v + 1
+
+
 def controller_metrics(
     cfg: ExperimentConfig, traj: Trajectory | None, status: dict, band: float | None = None
 ) -> dict:
@@ -263,14 +285,14 @@ def controller_metrics(
     m["solve_time_s"] = float(traj.solve_time_s)
     try:
         band = band_of(cfg, traj) if band is None else band
-        t = traj.t.numpy()
-        e1 = traj.e[:, 0].numpy()
+        t = to_numpy(traj.t)
+        e1 = to_numpy(traj.e[:, 0])
         m["band"] = band
         if status["status"] == "ok":
             signals = {
-                "u": traj.u.numpy(),
-                "W_hat_norm": traj.W_hat_norm.numpy(),
-                "V_hat_norm": traj.V_hat_norm.numpy(),
+                "u": to_numpy(traj.u),
+                "W_hat_norm": to_numpy(traj.W_hat_norm),
+                "V_hat_norm": to_numpy(traj.V_hat_norm),
             }
             m["changes"] = [
                 c.as_dict() for c in change_metrics(t, e1, traj.change_times, band, cfg.horizon, **signals)
@@ -279,6 +301,8 @@ def controller_metrics(
         else:
             m["t_reached"] = float(t[-1])
             m["changes"] = _partial_changes(t, e1, traj.change_times, band, cfg.horizon)
+        if isinstance(cfg.changes, RegimeSpec):
+            tag_regimes(m["changes"], cfg.changes)
     except Exception as exc:  # the trajectory is saved already: record the failure, keep going
         m.update(
             status="failed",
@@ -391,15 +415,16 @@ def prepare_experiment(
 
     reference = build_reference(cfg)
     band = settling_band(cfg, reference, n, change_times)
+    noise, device = build_noise(cfg, n), build_device(cfg)
     loops = {}
     for name in cfg.controllers:  # the controllers share the plant, reference and changes (read-only)
         ctrl_notes: list[str] = []
         ctrl = build_controller(cfg, name, n, base_dir=base_dir, notes=ctrl_notes)
         notes += ctrl_notes
-        loop = ClosedLoop(plant, ctrl, reference, sched)
+        loop = ClosedLoop(plant, ctrl, reference, sched, noise=noise)
         assert loop.layout.D == estimates[name][0].D, (loop.layout.D, estimates[name][0].D)
         check_start(cfg, name, loop, x0)
-        loops[name] = (loop, x0.clone())
+        loops[name] = (loop.to(device), x0.to(device)) if device.type != "cpu" else (loop, x0.clone())
     return PreparedRun(cfg, loops, band, change_times, notes, need)
 
 
@@ -462,6 +487,9 @@ def _write_tables(run_dir: Path, cfg: ExperimentConfig, doc: dict) -> None:
     body = settling_table(doc, baseline=baseline, paper=paper)
     if effort:
         body += "\n## Control effort and weight drift\n\n" + effort
+    regimes = regime_table(doc)
+    if regimes:
+        body += "\n## Recurring regimes\n\n" + regimes
     atomic_write_text(run_dir / "table.md", head + body)
 
 

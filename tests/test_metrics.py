@@ -78,6 +78,9 @@ def test_change_windows_carry_every_metric():
     assert run["peak_abs_error_after_first_change"] == pytest.approx(1e-2) and run["final_abs_error"] == 1e-2
     assert run["peak_abs_u"] == 3.0 and run["W_hat_norm_drift"] == pytest.approx([3.0, 6.0])
     assert run_metrics(t, e, [])["peak_abs_error_after_first_change"] is None
+    # steady state: the last quarter [2.25, 3] of e = sin(2 pi t) has an RMS of 1 / sqrt(2)
+    assert run_metrics(t, np.sin(2 * np.pi * t), [])["steady_rms_error"] == pytest.approx(2**-0.5, rel=1e-3)
+    assert run["steady_rms_error"] == pytest.approx(1e-2)
     assert (
         "peak_abs_u" not in change_metrics(t, e, [1.0], BAND)[0].as_dict()
         or change_metrics(t, e, [1.0], BAND)[0].peak_abs_u is None

@@ -155,7 +155,9 @@ def change_metrics(
 
 def run_metrics(t, e1, change_times, *, u=None, W_hat_norm=None, V_hat_norm=None) -> dict:
     """Whole-run metrics: final ``|e_1|``, the peak ``|e_1|`` from the first change on (``None``
-    without changes), and over the run the effort and the weight drift (module docstring)."""
+    without changes), ``steady_rms_error`` (the RMS of ``e_1`` over the run's last quarter, as
+    :func:`effort` takes it of ``u``: the steady-state error, for example under sensor noise), and
+    over the run the effort and the weight drift (module docstring)."""
     t, e = _pair(t, e1, "e1")
     a = np.abs(e)
     out: dict = {"final_abs_error": float(a[-1])}
@@ -164,6 +166,8 @@ def run_metrics(t, e1, change_times, *, u=None, W_hat_norm=None, V_hat_norm=None
     out["peak_abs_error_after_first_change"] = (
         float(np.nanmax(a[after])) if changes and np.isfinite(a[after]).any() else None
     )
+    last = t >= t[0] + 0.75 * (t[-1] - t[0]) - 1e-12
+    out["steady_rms_error"] = effort(t[last], e[last])[1]
     if u is not None:
         out["peak_abs_u"], out["rms_u"], out["total_variation_u"] = effort(t, u)
     if W_hat_norm is not None:

@@ -1,4 +1,4 @@
-"""The ``mann-torch`` command: ``run``, ``reproduce``, ``sweep`` and ``bench``.
+"""The ``mann-torch`` command: ``run``, ``reproduce``, ``sweep``, ``study`` and ``bench``.
 
 Exit status and messages (one line each on stderr, no traceback):
 
@@ -85,6 +85,12 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("config")
     _common(s, out_default=None)
 
+    st = sub.add_parser(
+        "study", help="run a study (configs/studies/): a batched sweep, its analysis and a cross-check"
+    )
+    st.add_argument("config")
+    _common(st, out_default=None)
+
     b = sub.add_parser("bench", help="benchmark torch against the SciPy implementation", add_help=False)
     b.add_argument("bench_args", nargs=argparse.REMAINDER)
     return p
@@ -156,6 +162,12 @@ def _cmd_sweep(args) -> int:
     return run_sweep_cli(args, **_options(args))
 
 
+def _cmd_study(args) -> int:
+    from .study import run_study_cli
+
+    return run_study_cli(args, **_options(args))
+
+
 def _one_line(exc: BaseException, limit: int = 600) -> str:
     """The message of ``exc`` on one line (YAML's errors span several), cut to ``limit`` characters."""
     s = " ".join(str(exc).split())
@@ -189,7 +201,12 @@ def main(argv: list[str] | None = None) -> int:
     if threading.current_thread() is threading.main_thread():  # signals can be caught there only
         handlers = {sig: signal.signal(sig, _raise_interrupted) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        return {"run": _cmd_run, "reproduce": _cmd_reproduce, "sweep": _cmd_sweep}[args.command](args)
+        return {
+            "run": _cmd_run,
+            "reproduce": _cmd_reproduce,
+            "sweep": _cmd_sweep,
+            "study": _cmd_study,
+        }[args.command](args)
     except ConfigError as exc:
         print(f"mann-torch: error: {_one_line(exc)}", file=sys.stderr)
         return 2

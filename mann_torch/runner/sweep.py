@@ -84,7 +84,7 @@ from .experiment import (
 )
 from .rundir import RunStatus, atomic_write_text, new_run_dir
 
-__all__ = ["SweepConfig", "SweepPoint", "load_sweep", "run_sweep", "run_sweep_cli"]
+__all__ = ["SweepConfig", "SweepPoint", "load_sweep", "sweep_from_mapping", "run_sweep", "run_sweep_cli"]
 
 
 #: A sweep file's sections of user-named entries (:func:`~mann_torch.runner.config.apply_overrides`).
@@ -160,6 +160,12 @@ def load_sweep(path: str | Path, overrides: list[str] | None = None) -> tuple[Sw
     """Read a sweep file and resolve every point's experiment config (all validated up front)."""
     path = Path(path)
     raw = apply_overrides(read_config_file(path), overrides or [], named=SWEEP_NAMED_ENTRIES)
+    return sweep_from_mapping(raw, path)
+
+
+def sweep_from_mapping(raw: dict, path: Path) -> tuple[SweepConfig, list[SweepPoint]]:
+    """:func:`load_sweep` of a mapping already read (and overridden) from the file ``path``, whose
+    folder a relative ``base`` is found in."""
     try:
         sw = SweepConfig.model_validate(raw)
     except ValidationError as exc:
@@ -523,7 +529,7 @@ def _flat_row(row: dict, keys: list[str], n_changes: int, n_steps: int) -> dict:
         for key in ("settling_time", "peak_abs_error", "peak_abs_u", "rms_u"):
             out[f"{key}_{i + 1}"] = c.get(key)
     out["final_abs_error"] = row.get("final_abs_error")
-    for key in ("peak_abs_u", "rms_u", "total_variation_u"):
+    for key in ("steady_rms_error", "peak_abs_u", "rms_u", "total_variation_u"):
         out[key] = row.get(key)
     for key in ("W_hat_norm_drift", "V_hat_norm_drift"):
         for k in range(n_steps):

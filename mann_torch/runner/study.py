@@ -1,0 +1,601 @@
+"""Studies: a batched sweep and its analysis, reproduced by one command from one file.
+
+A study file is a sweep file (:mod:`~mann_torch.runner.sweep`) with a ``study`` section:
+
+.. code-block:: yaml
+
+    study:
+      kind: pareto            # pareto | regimes | noise
+      change: 2               # pareto: the change window compared
+      seed_key: initial_weights.seed   # swept key of the repetitions (averaged over, or shown per seed)
+      oracle: {point: 0, controller: mann}   # the point cross-checked against an independent solve
+
+``mann-torch study FILE`` solves the sweep (the points of one structure as one batched solve,
+:func:`~mann_torch.runner.sweep.run_sweep`), then writes into the sweep's run directory, beside
+``points.csv``: ``study.md`` (the tables of the answer), ``study.csv`` (the rows those tables are
+made of) and the figures, and logs the solves per second.
+
+Analyses (``kind``), over the controllers of the sweep (each a *family*):
+
+* ``pareto``: per family the settling time after change ``change`` against the peak ``|u|`` and
+  against the RMS ``u`` of that change window, every point and the family's Pareto front
+  (:mod:`~mann_torch.outputs.pareto`); which families are on the front of all points together,
+  in all and per seed.
+* ``regimes``: a recurring-regime schedule (``changes: {regimes: ...}``): per family, regime and
+  visit, the mean settling time over the points (and how many settled); the ratio of the last
+  visit's to the first.
+* ``noise``: per family and value of the other swept keys (for example ``noise.std`` and
+  ``constants.kappa``), the means over the seeds of the steady-state RMS ``e_1``, the drift of
+  ``||W_hat_k||_F`` and ``||V_hat_k||_F`` and the RMS ``u``.
+
+**Cross-check.** The point ``oracle.point``, controller ``oracle.controller`` is solved again by
+the independent NumPy/SciPy closed loop (:mod:`mann_torch.oracle`) where that covers it (the
+paper's plant, a constant reference, a dynamic memory or none, scale or shift changes, with the
+point's initial weights, constants and noise function); otherwise by torchdiffeq on the reference
+right-hand side (the integrator of record; not independent of the model code, and said so). The
+settling times and the largest ``|e_1|`` difference are reported in ``study.md`` and the log.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+import torch
+from pydantic import Field, ValidationError
+
+from ..errors import ConfigError
+from ..outputs.metrics import change_metrics
+from ..outputs.pareto import front_table, plot_fronts
+from ..outputs.report import fmt_time
+from .builders import build_loop
+from .config import Number, StrictModel, Text, apply_overrides, format_validation_error, read_config_file
+from .experiment import AUTO, settling_band
+from .rundir import atomic_write_text
+from .sweep import SWEEP_NAMED_ENTRIES, SweepConfig, SweepPoint, run_sweep, sweep_from_mapping
+
+__all__ = ["StudySpec", "load_study", "run_study", "run_study_cli", "oracle_check"]
+
+#: Largest settling-time difference (s) and ``|e_1|`` difference the cross-check passes with.
+ORACLE_SETTLING_TOL = 1e-2
+ORACLE_E1_TOL = 1e-6
+
+
+class OracleSpec(StrictModel):
+    point: Annotated[int, Number, Field(ge=0)] = 0
+    controller: Text | None = None
+
+
+class StudySpec(StrictModel):
+    """The ``study`` section (module docstring)."""
+
+    kind: Literal["pareto", "regimes", "noise"]
+    change: Annotated[int, Number, Field(ge=1)] = 1
+    seed_key: Text = "initial_weights.seed"
+    description: Text = ""
+    oracle: OracleSpec = Field(default_factory=OracleSpec)
+
+
+def load_study(
+    path: str | Path, overrides: list[str] | None = None
+) -> tuple[StudySpec, SweepConfig, list[SweepPoint]]:
+    """Read a study file: its ``study`` section and its sweep, every point resolved and checked.
+
+    ``overrides`` (``--set``) reach both, for example ``study.change=3`` or ``grid.constants.K=[20]``.
+    """
+    path = Path(path)
+    raw = apply_overrides(read_config_file(path), overrides or [], named=SWEEP_NAMED_ENTRIES)
+    section = raw.pop("study", None)
+    if not isinstance(section, dict):
+        raise ConfigError(
+            f"study: expected a mapping (kind, change, oracle, ...), got {type(section).__name__}",
+            key="study",
+        )
+    try:
+        spec = StudySpec.model_validate(section)
+    except ValidationError as exc:
+        err = format_validation_error(exc)
+        raise ConfigError(f"study.{err}", key=f"study.{err.key}") from None
+    sw, points = sweep_from_mapping(raw, path)
+    keys = list(sw.grid) + list(sw.zip)
+    if spec.seed_key not in keys:
+        raise ConfigError(
+            f"expected one of the swept keys {keys}, got {spec.seed_key!r}", key="study.seed_key"
+        )
+    if spec.oracle.point >= len(points):
+        raise ConfigError(
+            f"expected a point index below {len(points)} (the sweep's points), got {spec.oracle.point}",
+            key="study.oracle.point",
+        )
+    ctrls = list(points[spec.oracle.point].cfg.controllers)
+    if spec.oracle.controller is not None and spec.oracle.controller not in ctrls:
+        raise ConfigError(
+            f"expected one of the point's controllers {ctrls}, got {spec.oracle.controller!r}",
+            key="study.oracle.controller",
+        )
+    if spec.kind == "pareto":
+        n = min(_n_changes(p.cfg) for p in points)
+        if spec.change > n:
+            raise ConfigError(f"expected a change index in 1..{n}, got {spec.change}", key="study.change")
+    if spec.kind == "regimes" and any(not hasattr(p.cfg.changes, "regimes") for p in points):
+        raise ConfigError(
+            "expected a recurring-regime schedule (changes: {regimes: [...], period: ...}) for kind regimes",
+            key="study.kind",
+        )
+    return spec, sw, points
+
+
+def _n_changes(cfg) -> int:
+    from .builders import build_changes
+
+    return len(build_changes(cfg, cfg.plant.order() or 2).change_times(0.0, cfg.horizon))
+
+
+# -- analyses ------------------------------------------------------------------------------------
+def _ok(rows):
+    return [r for r in rows if r.get("status") == "ok"]
+
+
+def _num(v, fmt=".3g") -> str:
+    return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
+
+
+def _mean(vals) -> float | None:
+    vals = [float(v) for v in vals if v is not None and math.isfinite(float(v))]
+    return float(np.mean(vals)) if vals else None
+
+
+def _md(head: Sequence[str], body: Sequence[Sequence[str]]) -> list[str]:
+    return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + [
+        "| " + " | ".join(str(c) for c in r) + " |" for r in body
+    ]
+
+
+def _pareto(
+    spec: StudySpec, sw: SweepConfig, rows: list[dict], run_dir: Path
+) -> tuple[list[str], list[dict]]:
+    k = spec.change
+    keys = list(sw.grid) + list(sw.zip)
+    flat = []
+    for r in _ok(rows):
+        c = r["changes"][k - 1]
+        flat.append(
+            {
+                "family": r["controller"],
+                **{key: r.get(key) for key in keys},
+                "settling_time": c["settling_time"],
+                "peak_abs_u": c.get("peak_abs_u"),
+                "rms_u": c.get("rms_u"),
+            }
+        )
+    t_k = rows[0]["changes"][k - 1]["t"] if rows and rows[0].get("changes") else float("nan")
+    lines = [f"Settling time after change {k} (t = {t_k:g} s) against the effort in its window.", ""]
+    families = list(dict.fromkeys(f["family"] for f in flat))
+    summary = []
+    for fam in families:
+        sub = [f for f in flat if f["family"] == fam]
+        settled = [f for f in sub if f["settling_time"] is not None]
+        summary.append(
+            [
+                fam,
+                len(sub),
+                len(settled),
+                _num(min((f["settling_time"] for f in settled), default=None)),
+                _num(_mean(f["settling_time"] for f in settled)),
+                _num(min((f["peak_abs_u"] for f in sub), default=None), ".4g"),
+                _num(min((f["rms_u"] for f in sub), default=None), ".4g"),
+            ]
+        )
+    for effort, label in (("peak_abs_u", "peak abs u"), ("rms_u", "RMS u")):
+        front = front_table(flat, "family", effort, "settling_time", keys)
+        on = {fam: sum(1 for f in front if f["family"] == fam and f["overall"]) for fam in families}
+        for row, fam in zip(summary, families):
+            row.append(on[fam])
+        plot_fronts(
+            flat,
+            "family",
+            effort,
+            "settling_time",
+            run_dir / f"pareto_{effort}.png",
+            title=f"{sw.name}: change {k} (t = {t_k:g} s)",
+            xlabel=f"{label} in the window of change {k}",
+            ylabel=f"settling time after change {k} (s)",
+        )
+        lines += [f"### Fronts: settling time against {label}", ""]
+        lines += _md(
+            ["family", *keys, label, "settling time (s)", "on the overall front"],
+            [
+                [
+                    f["family"],
+                    *[f.get(key) for key in keys],
+                    _num(f[effort], ".4g"),
+                    fmt_time(f["settling_time"]),
+                ]
+                + ["yes" if f["overall"] else "no"]
+                for f in front
+            ],
+        )
+        lines += ["", f"![{label}](pareto_{effort}.png)", ""]
+        # per seed: the overall front of that seed's points
+        seeds = list(dict.fromkeys(f.get(spec.seed_key) for f in flat))
+        per_seed = []
+        for s in seeds:
+            sub = [f for f in flat if f.get(spec.seed_key) == s]
+            fr = front_table(sub, "family", effort, "settling_time", keys)
+            per_seed.append(
+                [s] + [sum(1 for f in fr if f["family"] == fam and f["overall"]) for fam in families]
+            )
+        lines += [f"Points on the overall front ({label}) per {spec.seed_key}:", ""]
+        lines += _md([spec.seed_key, *families], per_seed) + [""]
+    head = ["family", "points", "settled", "best settling (s)", "mean settling (s)", "least peak abs u"]
+    head += ["least RMS u", "on the overall front (peak abs u)", "on the overall front (RMS u)"]
+    return ["### Summary", "", *_md(head, summary), "", *lines], flat
+
+
+def _others(sw: SweepConfig, spec: StudySpec) -> list[str]:
+    return [k for k in list(sw.grid) + list(sw.zip) if k != spec.seed_key]
+
+
+def _regimes(
+    spec: StudySpec, sw: SweepConfig, rows: list[dict], run_dir: Path
+) -> tuple[list[str], list[dict]]:
+    others = _others(sw, spec)
+    cells: dict[tuple, dict] = {}
+    for r in _ok(rows):
+        for c in r["changes"]:
+            key = (r["controller"], *[r.get(k) for k in others], c["regime"], c["level"])
+            cells.setdefault(key, {}).setdefault(c["visit"], []).append(c["settling_time"])
+    flat, body = [], []
+    visits = sorted({v for d in cells.values() for v in d})
+    for key, d in cells.items():
+        means = {v: _mean(d.get(v, [])) for v in visits}
+        first = next((means[v] for v in visits if means.get(v) is not None), None)
+        last = next((means[v] for v in reversed(visits) if means.get(v) is not None), None)
+        ratio = last / first if first and last is not None else None
+        body.append(
+            [*key[:-2], f"{key[-2]} ({key[-1]:g})"]
+            + [
+                "–" if v not in d else f"{_num(means[v])} ({sum(x is not None for x in d[v])}/{len(d[v])})"
+                for v in visits
+            ]
+            + [_num(ratio)]
+        )
+        flat.append(
+            {
+                "family": key[0],
+                **dict(zip(others, key[1:-2])),
+                "regime": key[-2],
+                "level": key[-1],
+                **{f"visit_{v}": means[v] for v in visits},
+                "last_over_first": ratio,
+            }
+        )
+    head = ["family", *others, "regime (level)", *[f"visit {v}" for v in visits], "last / first visit"]
+    lines = [
+        f"Mean settling time (s) over the {spec.seed_key} values after each entry into a regime, with "
+        "(settled/points); the run starts in regime 0, whose first visit has no change window.",
+        "",
+        *_md(head, body),
+        "",
+    ]
+    _plot_visits(flat, visits, run_dir / "regime_visits.png", sw.name)
+    lines += ["![visits](regime_visits.png)", ""]
+    return lines, flat
+
+
+def _plot_visits(flat: list[dict], visits: list[int], path: Path, title: str) -> None:
+    from matplotlib.figure import Figure
+
+    regimes = sorted({f["regime"] for f in flat})
+    fig = Figure(figsize=(4.2 * len(regimes), 3.8))
+    for j, reg in enumerate(regimes):
+        ax = fig.add_subplot(1, len(regimes), j + 1)
+        for f in (f for f in flat if f["regime"] == reg):
+            ys = [f[f"visit_{v}"] for v in visits]
+            xs = [v for v, y in zip(visits, ys) if y is not None]
+            label = f["family"] + "".join(f", {k}={f[k]}" for k in f if "." in k)
+            ax.plot(xs, [y for y in ys if y is not None], "o-", label=label)
+        ax.set_title(f"regime {reg} (level {flat[[f['regime'] for f in flat].index(reg)]['level']:g})")
+        ax.set_xlabel("visit")
+        ax.set_ylabel("mean settling time (s)")
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def _noise(spec: StudySpec, sw: SweepConfig, rows: list[dict], run_dir: Path) -> tuple[list[str], list[dict]]:
+    others = _others(sw, spec)
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["controller"], *[r.get(k) for k in others]), []).append(r)
+    flat, body = [], []
+    for key, rs in groups.items():
+        ok = _ok(rs)
+        n_steps = max((len(r.get("W_hat_norm_drift") or []) for r in ok), default=0)
+        f = {
+            "family": key[0],
+            **dict(zip(others, key[1:])),
+            "ok": len(ok),
+            "points": len(rs),
+            "steady_rms_error": _mean(r.get("steady_rms_error") for r in ok),
+            "rms_u": _mean(r.get("rms_u") for r in ok),
+        }
+        for which in ("W_hat", "V_hat"):
+            for i in range(n_steps):
+                f[f"{which}_{i + 1}_drift"] = _mean(r[f"{which}_norm_drift"][i] for r in ok)
+        flat.append(f)
+        drift = ", ".join(_num(f.get(f"W_hat_{i + 1}_drift")) for i in range(n_steps))
+        vdrift = ", ".join(_num(f.get(f"V_hat_{i + 1}_drift")) for i in range(n_steps))
+        body.append(
+            [
+                *key,
+                f"{len(ok)}/{len(rs)}",
+                _num(f["steady_rms_error"]),
+                drift,
+                vdrift,
+                _num(f["rms_u"], ".4g"),
+            ]
+        )
+    head = ["family", *others, "finished", "steady RMS e_1", "drift of norm W_hat_k", "drift of norm V_hat_k"]
+    head += ["RMS u"]
+    lines = [
+        f"Means over the {spec.seed_key} values. Steady RMS e_1: over the last quarter of the run; the "
+        "drifts: last minus first Frobenius norm over the run, per backstepping step k.",
+        "",
+        *_md(head, body),
+        "",
+    ]
+    x = next((k for k in others if k.startswith("noise.std")), None)
+    if x is not None:
+        _plot_noise(flat, x, [k for k in others if k != x], run_dir / "noise.png", sw.name)
+        lines += ["![noise](noise.png)", ""]
+    return lines, flat
+
+
+def _plot_noise(flat: list[dict], x: str, rest: list[str], path: Path, title: str) -> None:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 3.8))
+    axes = [fig.add_subplot(1, 2, j + 1) for j in range(2)]
+    curves: dict[tuple, list] = {}
+    for f in flat:
+        curves.setdefault((f["family"], *[f[k] for k in rest]), []).append(f)
+    for key, fs in curves.items():
+        fs = sorted(fs, key=lambda f: _std_of(f[x]))
+        label = key[0] + "".join(f", {k}={v}" for k, v in zip(rest, key[1:]))
+        xs = [_std_of(f[x]) for f in fs]
+        axes[0].plot(xs, [f["steady_rms_error"] for f in fs], "o-", label=label)
+        axes[1].plot(xs, [f.get("W_hat_1_drift") for f in fs], "o-", label=label)
+    axes[0].set_ylabel("steady RMS e_1")
+    axes[1].set_ylabel("drift of norm W_hat_1")
+    for ax in axes:
+        ax.set_xlabel(f"{x} (first component)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def _std_of(v) -> float:
+    return float(v[0] if isinstance(v, list) else v)
+
+
+ANALYSES = {"pareto": _pareto, "regimes": _regimes, "noise": _noise}
+
+
+# -- the cross-check -------------------------------------------------------------------------------
+def _oracle_covers(cfg, name: str) -> str | None:
+    """Why the SciPy oracle cannot solve controller ``name`` of ``cfg`` (``None`` if it can)."""
+    spec = cfg.controllers[name]
+    params = {"n": 2, "a": 0.1, "b": 0.1, **cfg.plant.params}
+    if cfg.plant.factory is not None or cfg.plant.name != "paper" or params != {"n": 2, "a": 0.1, "b": 0.1}:
+        return "the oracle implements the paper's 2nd-order plant (a = b = 0.1) only"
+    if cfg.reference.kind != "constant":
+        return "the oracle implements a constant reference only"
+    if spec.memory not in ("dynamic", "off"):
+        return f"the oracle has no {spec.memory!r} memory"
+    return None
+
+
+def oracle_check(point: SweepPoint, name: str, row: dict, base_dir: Path | None = None) -> dict:
+    """Solve ``point``'s controller ``name`` independently and compare with the sweep's ``row``.
+
+    Returns ``{"by", "settling_times", "reference", "max_settling_diff", "max_abs_e1_diff", "ok"}``;
+    ``by`` is ``"oracle"`` (NumPy/SciPy) or ``"torchdiffeq"`` (with ``why``, when the oracle does
+    not cover the point). The sweep's own ``e_1`` is re-solved in this process (the sweep keeps no
+    trajectories) on the point's own solver, so both differences are measured.
+    """
+    from ..solve.simulate import simulate
+
+    cfg = point.cfg.model_copy(update={"controllers": {name: point.cfg.controllers[name]}})
+    loop, x0 = build_loop(cfg, name, base_dir=base_dir)
+    kw = cfg.solver.simulate_kwargs()
+    mine = simulate(loop, x0, (0.0, cfg.horizon), record="minimal", **kw)
+    t, e1 = mine.t.numpy(), mine.e[:, 0].numpy()
+    why = _oracle_covers(cfg, name)
+    if why is None:
+        from ..oracle.scipy_loop import Change, PaperClosedLoop, Scenario, simulate_scipy
+
+        c = cfg.constants_for(name)
+        weights = {k: v.numpy() for k, v in loop.controller.weights_dict().items()}
+        noise = None
+        if loop.noise is not None:
+            nz = loop.noise
+
+            def noise(tt):
+                return nz(torch.as_tensor(np.asarray(tt), dtype=torch.float64)).numpy()
+
+        oracle = PaperClosedLoop(
+            weights,
+            memory=cfg.controllers[name].memory,
+            **{k: c[k] for k in ("N", "n_s", "K", "C_w", "C_v", "kappa", "k_z", "c_w")},
+            y_d=cfg.reference.value,
+            x0=x0.tolist(),
+            noise=noise,
+        )
+        s0, b0, changes = np.ones(2), np.zeros(2), []
+        for ch in loop.changes.changes:
+            comps = tuple(i - 1 for i in ch.components) if ch.components else (0, 1)
+            oc = Change(float(ch.t), "mul" if ch.kind == "scale" else "add", float(ch.value), comps)
+            if ch.t <= 0:
+                from ..oracle.scipy_loop import apply_change
+
+                s0, b0 = apply_change(s0, b0, oc)
+            else:
+                changes.append(oc)
+        ref = simulate_scipy(
+            oracle, Scenario(changes, s0, b0), t_end=cfg.horizon, t_eval=t, rtol=kw["rtol"], atol=kw["atol"]
+        )
+        e_ref, by = ref.e[:, 0], "oracle"
+    else:
+        kw_ref = dict(kw, solver="torchdiffeq", rhs="reference", compile=False)
+        ref = simulate(loop, x0, (0.0, cfg.horizon), record="minimal", **kw_ref)
+        e_ref, by = ref.e[:, 0].numpy(), "torchdiffeq"
+    band = settling_band(cfg, loop.reference, loop.plant.n, mine.change_times)
+    st = [c["settling_time"] for c in row.get("changes", [])]
+    st_ref = [c.settling_time for c in change_metrics(t, e_ref, mine.change_times, band, cfg.horizon)]
+    diffs = [abs(a - b) for a, b in zip(st, st_ref) if a is not None and b is not None]
+    same_settled = all((a is None) == (b is None) for a, b in zip(st, st_ref))
+    out = {
+        "by": by,
+        "point": point.index,
+        "controller": name,
+        "settling_times": st,
+        "reference": st_ref,
+        "max_settling_diff": max(diffs, default=0.0),
+        "max_abs_e1_diff": float(np.max(np.abs(e1 - e_ref))),
+    }
+    out["ok"] = bool(
+        same_settled
+        and out["max_settling_diff"] <= ORACLE_SETTLING_TOL
+        and out["max_abs_e1_diff"] <= ORACLE_E1_TOL
+    )
+    if why is not None:
+        out["why"] = why
+    return out
+
+
+def _oracle_lines(chk: dict) -> list[str]:
+    by = (
+        "the independent NumPy/SciPy oracle"
+        if chk["by"] == "oracle"
+        else f"torchdiffeq on the reference right-hand side ({chk['why']})"
+    )
+    return [
+        "### Cross-check",
+        "",
+        f"Point {chk['point']}, controller `{chk['controller']}`, solved again by {by}: settling times "
+        f"{[_num(v, '.4g') for v in chk['settling_times']]} s against "
+        f"{[_num(v, '.4g') for v in chk['reference']]} s "
+        f"(largest difference {chk['max_settling_diff']:.2g} s), largest |e_1| difference "
+        f"{chk['max_abs_e1_diff']:.2g}: {'agrees' if chk['ok'] else 'DISAGREES'} (tolerances "
+        f"{ORACLE_SETTLING_TOL:g} s, {ORACLE_E1_TOL:g}).",
+        "",
+    ]
+
+
+# -- the run ---------------------------------------------------------------------------------------
+def run_study(
+    spec: StudySpec,
+    sw: SweepConfig,
+    points: list[SweepPoint],
+    *,
+    out_dir=None,
+    base_dir: Path | None = None,
+    progress: bool = True,
+    raw_text: str | None = None,
+    allow_import: tuple[str, ...] = (),
+    max_memory=AUTO,
+) -> tuple[Path, dict]:
+    """Solve the study's sweep, analyse it, cross-check one point; returns the run directory and a
+    summary (``solves``, ``seconds``, ``solves_per_s``, ``oracle``)."""
+    run_dir, rows = run_sweep(
+        sw,
+        points,
+        out_dir=out_dir,
+        base_dir=base_dir,
+        progress=progress,
+        raw_text=raw_text,
+        allow_import=allow_import,
+        max_memory=max_memory,
+    )
+    groups = json.loads((run_dir / "metrics.json").read_text())["groups"]
+    solves, seconds = sum(g["solved"] for g in groups), sum(g["seconds"] for g in groups)
+    lines, flat = ANALYSES[spec.kind](spec, sw, rows, run_dir)
+    pt = points[spec.oracle.point]
+    name = spec.oracle.controller or next(iter(pt.cfg.controllers))
+    row = next(r for r in rows if r["point"] == pt.index and r["controller"] == name)
+    chk = oracle_check(pt, name, row, base_dir) if row.get("status") == "ok" else None
+    head = [f"# Study {sw.name} ({spec.kind})", ""]
+    if spec.description:
+        head += [spec.description.strip(), ""]
+    failed = sum(1 for r in rows if r.get("status") != "ok")
+    head += [
+        f"{len(points)} points, {len(rows)} results ({failed} failed) from {solves} distinct solves in "
+        f"{len(groups)} batched groups: {seconds:.1f} s, {solves / seconds if seconds else 0:.1f} solves/s "
+        f"(torch threads: {torch.get_num_threads()}). Every point's values are in `points.csv`.",
+        "",
+    ]
+    tail = _oracle_lines(chk) if chk else ["Cross-check: the point's solve failed; nothing to compare.", ""]
+    atomic_write_text(run_dir / "study.md", "\n".join(head + lines + tail) + "\n")
+    buf = io.StringIO()
+    if flat:
+        fields = list(dict.fromkeys(k for f in flat for k in f))
+        w = csv.DictWriter(buf, fieldnames=fields)
+        w.writeheader()
+        w.writerows([{k: json.dumps(v) if isinstance(v, list) else v for k, v in f.items()} for f in flat])
+    atomic_write_text(run_dir / "study.csv", buf.getvalue())
+    summary = {
+        "solves": solves,
+        "seconds": seconds,
+        "solves_per_s": solves / seconds if seconds else None,
+        "failed": failed,
+        "oracle": chk,
+    }
+    atomic_write_text(run_dir / "study.json", json.dumps(summary, indent=2, default=float))
+    return run_dir, summary
+
+
+def run_study_cli(args, *, allow_import: tuple[str, ...] = (), max_memory=AUTO) -> int:
+    """The ``study`` command: 0 when every point finished and the cross-check agrees, else 1."""
+    from .allocator import retain_freed_memory
+
+    path = Path(args.config)
+    spec, sw, points = load_study(path, args.overrides)
+    retain_freed_memory()
+    run_dir, summary = run_study(
+        spec,
+        sw,
+        points,
+        out_dir=args.out,
+        base_dir=path.resolve().parent,
+        progress=not args.no_progress,
+        raw_text=path.read_text(),
+        allow_import=allow_import,
+        max_memory=max_memory,
+    )
+    sys.stdout.write((run_dir / "study.md").read_text())
+    chk = summary["oracle"]
+    print(
+        f"study directory: {run_dir} ({summary['solves']} solves, "
+        f"{summary['solves_per_s'] or 0:.1f} solves/s; "
+        f"{summary['failed']} failed; cross-check {'agrees' if chk and chk['ok'] else 'failed'})"
+    )
+    if chk is not None and not chk["ok"]:
+        print(
+            f"mann-torch: the cross-check of point {chk['point']} ({chk['controller']}) disagrees: settling "
+            f"{chk['max_settling_diff']:.3g} s, |e_1| {chk['max_abs_e1_diff']:.3g}",
+            file=sys.stderr,
+        )
+    return 0 if summary["failed"] == 0 and chk is not None and chk["ok"] else 1

@@ -256,13 +256,14 @@ def _regimes(
     visits = sorted({v for d in cells.values() for v in d})
     for key, d in cells.items():
         means = {v: _mean(d.get(v, [])) for v in visits}
-        first = next((means[v] for v in visits if means.get(v) is not None), None)
-        last = next((means[v] for v in reversed(visits) if means.get(v) is not None), None)
-        ratio = last / first if first and last is not None else None
+        seen = [means[v] for v in visits if means.get(v) is not None]
+        ratio = seen[-1] / seen[0] if len(seen) >= 2 and seen[0] else None
         body.append(
             [*key[:-2], f"{key[-2]} ({key[-1]:g})"]
             + [
-                "–" if v not in d else f"{_num(means[v])} ({sum(x is not None for x in d[v])}/{len(d[v])})"
+                "–"
+                if v not in d
+                else f"{fmt_time(means[v])} ({sum(x is not None for x in d[v])}/{len(d[v])})"
                 for v in visits
             ]
             + [_num(ratio)]
@@ -279,8 +280,9 @@ def _regimes(
         )
     head = ["family", *others, "regime (level)", *[f"visit {v}" for v in visits], "last / first visit"]
     lines = [
-        f"Mean settling time (s) over the {spec.seed_key} values after each entry into a regime, with "
-        "(settled/points); the run starts in regime 0, whose first visit has no change window.",
+        f"Mean settling time (s) over the {spec.seed_key} values after each entry into a regime, of "
+        "the points that settled (settled/points); the run starts in regime 0, whose first visit has "
+        "no change window. Last / first: the mean of the last visit with a settled point over the first's.",
         "",
         *_md(head, body),
         "",

@@ -1,0 +1,29 @@
+# Is the memory worth it? Settling time against control effort on the paper's scenario 3 (f_1 only, x 200 at t = 5 s), per family.
+# Reproduce: mann-torch study configs/studies/pareto_scenario3.yaml
+name: pareto_scenario3
+base: ../scenario3.yaml
+study:
+  kind: pareto
+  change: 2                 # t = 10 s: f_1 x 2 after the x 200 of t = 5 s
+  seed_key: initial_weights.seed
+  oracle: {point: 37, controller: mann}   # K = 20, C_w = C_v = 10, c_w = 0.75, seed 0: the paper's constants
+  description: >
+    NN, MANN, the static memory (M_r = c_w q) and MANN with n_s = 2 (slots drawn uniform, so they
+    differ) over K, C_w = C_v, c_w and three weight seeds; the memory-less NN does not depend on c_w
+    (its points of one K, C_w and seed are one solve).
+set:
+  controllers:
+    nn: {memory: "off"}
+    mann: {memory: dynamic}
+    mann_static: {memory: static}
+    mann_ns2: {memory: dynamic, n_s: 2, initial_weights: {mu_scheme: uniform}}
+  output.tensorboard: false
+  output.figures: false
+  solver.solver: fast
+grid:
+  constants.K: [10, 20, 40]
+  constants.c_w: [0.25, 0.75, 1.5]
+  initial_weights.seed: [0, 1, 2]
+zip:
+  constants.C_w: [5, 10, 20]
+  constants.C_v: [5, 10, 20]

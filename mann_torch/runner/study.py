@@ -107,26 +107,32 @@ def load_study(
     keys = list(sw.grid) + list(sw.zip)
     if spec.seed_key not in keys:
         raise ConfigError(
-            f"expected one of the swept keys {keys}, got {spec.seed_key!r}", key="study.seed_key"
+            f"study.seed_key: expected one of the swept keys {keys}, got {spec.seed_key!r}",
+            key="study.seed_key",
         )
     if spec.oracle.point >= len(points):
         raise ConfigError(
-            f"expected a point index below {len(points)} (the sweep's points), got {spec.oracle.point}",
+            f"study.oracle.point: expected a point index below {len(points)} (the sweep's points), got "
+            f"{spec.oracle.point}",
             key="study.oracle.point",
         )
     ctrls = list(points[spec.oracle.point].cfg.controllers)
     if spec.oracle.controller is not None and spec.oracle.controller not in ctrls:
         raise ConfigError(
-            f"expected one of the point's controllers {ctrls}, got {spec.oracle.controller!r}",
+            f"study.oracle.controller: expected one of the point's controllers {ctrls}, got "
+            f"{spec.oracle.controller!r}",
             key="study.oracle.controller",
         )
     if spec.kind == "pareto":
         n = min(_n_changes(p.cfg) for p in points)
         if spec.change > n:
-            raise ConfigError(f"expected a change index in 1..{n}, got {spec.change}", key="study.change")
+            raise ConfigError(
+                f"study.change: expected a change index in 1..{n}, got {spec.change}", key="study.change"
+            )
     if spec.kind == "regimes" and any(not hasattr(p.cfg.changes, "regimes") for p in points):
         raise ConfigError(
-            "expected a recurring-regime schedule (changes: {regimes: [...], period: ...}) for kind regimes",
+            "study.kind: expected a recurring-regime schedule (changes: {regimes: [...], period: ...}) "
+            "for kind regimes",
             key="study.kind",
         )
     return spec, sw, points
@@ -436,7 +442,7 @@ def oracle_check(point: SweepPoint, name: str, row: dict, base_dir: Path | None 
             nz = loop.noise
 
             def noise(tt):
-                return nz(torch.as_tensor(np.asarray(tt), dtype=torch.float64)).numpy()
+                return nz(torch.tensor(np.array(tt, dtype=np.float64))).numpy()
 
         oracle = PaperClosedLoop(
             weights,

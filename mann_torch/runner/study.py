@@ -169,9 +169,15 @@ def _pareto(
 ) -> tuple[list[str], list[dict]]:
     k = spec.change
     keys = list(sw.grid) + list(sw.zip)
-    flat = []
+    flat, seen = [], set()
     for r in _ok(rows):
         c = r["changes"][k - 1]
+        # points that differ only in constants their controller does not use (the NN's c_w) are one
+        # solve, with identical metrics to the last bit: counted once
+        same = (r["controller"], json.dumps(r["changes"], default=float), r.get("final_abs_error"))
+        if same in seen:
+            continue
+        seen.add(same)
         flat.append(
             {
                 "family": r["controller"],

@@ -382,6 +382,7 @@ def _plot_noise(flat: list[dict], x: str, rest: list[str], path: Path, title: st
     fig = Figure(figsize=(10, 3.8))
     axes = [fig.add_subplot(1, 2, j + 1) for j in range(2)]
     curves: dict[tuple, list] = {}
+    n = max((int(k.split("_")[2]) for f in flat for k in f if k.startswith("W_hat_")), default=1)
     for f in flat:
         curves.setdefault((f["family"], *[f[k] for k in rest]), []).append(f)
     for key, fs in curves.items():
@@ -389,11 +390,14 @@ def _plot_noise(flat: list[dict], x: str, rest: list[str], path: Path, title: st
         label = key[0] + "".join(f", {k}={v}" for k, v in zip(rest, key[1:]))
         xs = [_std_of(f[x]) for f in fs]
         axes[0].plot(xs, [f["steady_rms_error"] for f in fs], "o-", label=label)
-        axes[1].plot(xs, [f.get("W_hat_1_drift") for f in fs], "o-", label=label)
+        axes[1].plot(xs, [f.get(f"W_hat_{n}_drift") for f in fs], "o-", label=label)
     axes[0].set_ylabel("steady RMS e_1")
-    axes[1].set_ylabel("drift of norm W_hat_1")
+    axes[1].set_ylabel(f"drift of norm W_hat_{n} (the last step)")
+    positive = [_std_of(f[x]) for f in flat if _std_of(f[x]) > 0]
     for ax in axes:
         ax.set_xlabel(f"{x} (first component)")
+        if positive:  # logarithmic above the smallest std, linear through 0
+            ax.set_xscale("symlog", linthresh=min(positive))
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
     fig.suptitle(title)

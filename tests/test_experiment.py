@@ -53,6 +53,7 @@ def test_every_config_runs_shortened(path, tmp_path):
         path,
         [
             "horizon=6",
+            "solver.solver=fast",  # end to end through the runner; torchdiffeq: test_paper_claim_scenario1
             "solver.rtol=1e-5",
             "solver.atol=1e-7",
             "output.progress=false",

@@ -30,7 +30,7 @@ def test_sweep_batches_by_structure_and_matches_solo_runs(tmp_path):
             "set": {
                 "horizon": 10.0,
                 "controllers": {"nn": {"memory": "off"}, "mann": {"memory": "dynamic"}},
-                "solver": {"rtol": 1e-8, "atol": 1e-10},
+                "solver": {"rtol": 1e-8, "atol": 1e-10, "solver": "fast"},
             },
             "grid": {"constants.c_w": [0.25, 0.75]},
             "zip": {"initial_weights.seed": [0, 1]},

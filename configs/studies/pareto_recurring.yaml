@@ -6,7 +6,7 @@ study:
   kind: pareto
   change: 7                 # t = 35 s: the 4th entry into f x 20
   seed_key: initial_weights.seed
-  oracle: {point: 61, controller: mann}   # K = 20, C_w = C_v = 10, c_w = 0.75, seed 0: the paper's constants
+  oracle: {point: 49, controller: mann}   # K = 20, C_w = C_v = 10, c_w = 0.75, seed 0: the paper's constants
   description: >
     NN, MANN, the static memory (M_r = c_w q) and MANN with n_s = 2 (slots drawn uniform, so they
     differ) over K, C_w = C_v, c_w and three weight seeds; the memory-less NN does not depend on c_w
@@ -28,5 +28,5 @@ grid:
   constants.c_w: [0.25, 0.75, 1.5]
   initial_weights.seed: [0, 1, 2]
 zip:
-  constants.C_w: [5, 10, 20, 40, 60]
-  constants.C_v: [5, 10, 20, 40, 60]
+  constants.C_w: [5, 10, 20, 40]
+  constants.C_v: [5, 10, 20, 40]

@@ -6,7 +6,7 @@ study:
   kind: pareto
   change: 2                 # t = 10 s: f x 2 after the x 20 of t = 5 s
   seed_key: initial_weights.seed
-  oracle: {point: 61, controller: mann}   # K = 20, C_w = C_v = 10, c_w = 0.75, seed 0: the paper's constants
+  oracle: {point: 49, controller: mann}   # K = 20, C_w = C_v = 10, c_w = 0.75, seed 0: the paper's constants
   description: >
     NN, MANN, the static memory (M_r = c_w q) and MANN with n_s = 2 (slots drawn uniform, so they
     differ) over K, C_w = C_v, c_w and three weight seeds; the memory-less NN does not depend on c_w
@@ -25,5 +25,5 @@ grid:
   constants.c_w: [0.25, 0.75, 1.5]
   initial_weights.seed: [0, 1, 2]
 zip:
-  constants.C_w: [5, 10, 20, 40, 60]
-  constants.C_v: [5, 10, 20, 40, 60]
+  constants.C_w: [5, 10, 20, 40]
+  constants.C_v: [5, 10, 20, 40]

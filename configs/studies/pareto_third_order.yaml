@@ -7,7 +7,7 @@ study:
   kind: pareto
   change: 1                 # t = 5 s: f x 2
   seed_key: initial_weights.seed
-  oracle: {point: 61, controller: mann}   # K = 20, C_w = C_v = 10, c_w = 0.75, seed 0
+  oracle: {point: 49, controller: mann}   # K = 20, C_w = C_v = 10, c_w = 0.75, seed 0
   description: >
     NN, MANN, the static memory and MANN with n_s = 2 (slots drawn uniform) over K, C_w = C_v, c_w
     and three weight seeds, on a plant of order 3 (three networks, the recursion of Sec. 3 in full).
@@ -26,5 +26,5 @@ grid:
   constants.c_w: [0.25, 0.75, 1.5]
   initial_weights.seed: [0, 1, 2]
 zip:
-  constants.C_w: [5, 10, 20, 40, 60]
-  constants.C_v: [5, 10, 20, 40, 60]
+  constants.C_w: [5, 10, 20, 40]
+  constants.C_v: [5, 10, 20, 40]

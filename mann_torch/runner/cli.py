@@ -3,7 +3,8 @@
 Exit status and messages (one line each on stderr, no traceback):
 
 * **2**, ``mann-torch: error: <key>: ...``: the input is wrong -- a bad config, override, file
-  or output folder, or a config too big for this machine. Nothing is solved or written.
+  or output folder, or a config too big for this machine; ``--backend ray`` without Ray installed
+  (the message gives the install command). Nothing is solved or written.
 * **1**, one line per failure (``controller 'nn' failed at t = 1.2 s (x[0]): ...``): the run
   ended but something failed; everything solved is written and the run directory's
   ``status.json`` says ``failed``. Also an output that could not be written (disk full), and an
@@ -59,6 +60,21 @@ def _common(p: argparse.ArgumentParser, *, out_default: str | None) -> None:
     p.add_argument("--traceback", action="store_true", help="show the traceback of an unexpected error")
 
 
+def _positive(kind, *, zero: bool = False):
+    """An argparse type: a number of ``kind`` above 0 (or at least 0 with ``zero``)."""
+
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a {kind.__name__}, got {text!r}") from None
+        if v < 0 or (v == 0 and not zero) or v != v:
+            raise argparse.ArgumentTypeError(f"expected a number {'>=' if zero else '>'} 0, got {text!r}")
+        return v
+
+    return parse
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors (``mann-torch: error: ...``, status 2), like every other input error."""
 
@@ -82,8 +98,40 @@ def _parser() -> argparse.ArgumentParser:
     _common(rp, out_default="runs")
 
     s = sub.add_parser("sweep", help="run a parameter sweep as batched solves")
-    s.add_argument("config")
+    s.add_argument("config", nargs="?", help="a sweep config (see configs/sweeps/); not with --resume")
     _common(s, out_default=None)
+    s.add_argument(
+        "--resume",
+        default=None,
+        metavar="RUN_DIR",
+        help="finish the interrupted sweep in RUN_DIR: solve the groups it has not finished",
+    )
+    s.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="where the groups are solved: in this process (default) or as Ray tasks (the [ray] extra)",
+    )
+    s.add_argument(
+        "--address",
+        default=None,
+        help="with --backend ray: the cluster to use (as `ray start --head` prints it; default: start a "
+        "Ray instance on this machine for the sweep)",
+    )
+    s.add_argument(
+        "--cpus-per-task",
+        type=_positive(float),
+        default=1.0,
+        metavar="N",
+        help="with --backend ray: CPUs each group's task asks for, and torch's threads in it (default 1)",
+    )
+    s.add_argument(
+        "--max-retries",
+        type=_positive(int, zero=True),
+        default=3,
+        metavar="N",
+        help="with --backend ray: how often a group whose worker died is run again (default 3)",
+    )
 
     b = sub.add_parser("bench", help="benchmark torch against the SciPy implementation", add_help=False)
     b.add_argument("bench_args", nargs=argparse.REMAINDER)
@@ -150,8 +198,41 @@ def _cmd_reproduce(args) -> int:
     return 0 if ok else 1
 
 
+def _check_sweep_args(args) -> None:
+    """The sweep's arguments that only make sense together (one line naming the argument, exit 2)."""
+    if args.resume is None and args.config is None:
+        raise ConfigError("config: expected a sweep config, or --resume RUN_DIR", key="config")
+    if args.resume is not None:
+        given = [
+            name
+            for name, v in (
+                ("config", args.config),
+                ("--set", args.overrides),
+                ("--out", args.out),
+                ("--allow-import", args.allow_import),
+            )
+            if v
+        ]
+        if given:
+            raise ConfigError(
+                f"--resume: finishes the sweep recorded in RUN_DIR as it was started; expected no "
+                f"{given[0]}, got {given[0]} too",
+                key="--resume",
+            )
+    if args.backend != "ray":
+        for name, given in (
+            ("--address", args.address is not None),
+            ("--cpus-per-task", args.cpus_per_task != 1.0),
+            ("--max-retries", args.max_retries != 3),
+        ):
+            if given:
+                raise ConfigError(f"{name}: needs --backend ray, got --backend {args.backend}", key=name)
+
+
 def _cmd_sweep(args) -> int:
     from .sweep import run_sweep_cli
+
+    _check_sweep_args(args)
 
     return run_sweep_cli(args, **_options(args))
 

@@ -40,12 +40,13 @@ import json
 import math
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
 import torch
-from pydantic import Field, ValidationError, model_validator
+from pydantic import Field, PrivateAttr, ValidationError, model_validator
 
 from ..errors import ConfigError, OutputError
 from ..outputs.report import fmt_time
@@ -84,7 +85,23 @@ from .experiment import (
 )
 from .rundir import RunStatus, atomic_write_text, new_run_dir
 
-__all__ = ["SweepConfig", "SweepPoint", "load_sweep", "run_sweep", "run_sweep_cli"]
+__all__ = [
+    "SweepConfig",
+    "SweepPoint",
+    "read_sweep_source",
+    "sweep_from_source",
+    "load_sweep",
+    "resolve_point",
+    "set_base",
+    "sweep_source",
+    "run_sweep",
+    "resume_sweep",
+    "LocalBackend",
+    "solve_and_measure",
+    "group_task",
+    "solve_group_task",
+    "run_sweep_cli",
+]
 
 
 #: A sweep file's sections of user-named entries (:func:`~mann_torch.runner.config.apply_overrides`).
@@ -109,6 +126,7 @@ class SweepConfig(StrictModel):
     out: Text = "runs"
     max_batch: Annotated[int, Number, Field(ge=1)] = 4096
     max_points: Annotated[int, Number, Field(ge=1)] = 10_000
+    _source: dict | None = PrivateAttr(default=None)
 
     @model_validator(mode="after")
     def _check(self):
@@ -156,14 +174,21 @@ def _fmt_override(key: str, value: Any) -> str:
     return f"{key}={json.dumps(value)}"
 
 
-def load_sweep(path: str | Path, overrides: list[str] | None = None) -> tuple[SweepConfig, list[SweepPoint]]:
-    """Read a sweep file and resolve every point's experiment config (all validated up front)."""
+def read_sweep_source(path: str | Path, overrides: list[str] | None = None) -> dict:
+    """The sweep file at ``path`` with ``overrides`` applied and its base config read in.
+
+    Returns ``{"sweep": <the sweep mapping>, "base": <the base mapping>}``: plain data (what a
+    run directory keeps in ``resume.json``) from which :func:`sweep_from_source` resolves the same
+    points without reading any file again.
+
+    Raises
+    ------
+    ConfigError
+        For a bad file, override or sweep section (naming the key).
+    """
     path = Path(path)
     raw = apply_overrides(read_config_file(path), overrides or [], named=SWEEP_NAMED_ENTRIES)
-    try:
-        sw = SweepConfig.model_validate(raw)
-    except ValidationError as exc:
-        raise format_validation_error(exc) from None
+    sw = _validate_sweep(raw)
     base: dict = {}
     if sw.base is not None:
         bp = Path(sw.base)
@@ -171,7 +196,46 @@ def load_sweep(path: str | Path, overrides: list[str] | None = None) -> tuple[Sw
             bp = path.parent / bp
         base = read_config_file(bp, key="base")
     base.pop("paper", None)  # sweep tables do not show the paper's values
-    base = apply_overrides(base, [_fmt_override(k, v) for k, v in sw.set.items()])
+    return {"sweep": raw, "base": base}
+
+
+def _validate_sweep(raw: dict) -> SweepConfig:
+    try:
+        return SweepConfig.model_validate(raw)
+    except ValidationError as exc:
+        raise format_validation_error(exc) from None
+
+
+def resolve_point(base: dict, values: dict[str, Any], controllers: list[str] | None) -> ExperimentConfig:
+    """The experiment config of one sweep point: ``base`` (the base with the sweep's ``set`` applied)
+    with the point's swept ``values``, restricted to ``controllers`` (all when ``None``).
+
+    Raises
+    ------
+    ConfigError
+        ``sweep point {values}: ...`` naming the key.
+    """
+    data = apply_overrides(base, [_fmt_override(k, v) for k, v in values.items()])
+    try:
+        cfg = parse_config(data)
+    except ConfigError as exc:
+        raise ConfigError(f"sweep point {values}: {exc}", key=exc.key) from None
+    if controllers is not None:
+        missing = [c for c in controllers if c not in cfg.controllers]
+        if missing:
+            raise ConfigError(
+                f"expected controller names from {sorted(cfg.controllers)}, got {missing}",
+                key="controllers",
+            )
+        cfg = cfg.model_copy(update={"controllers": {c: cfg.controllers[c] for c in controllers}})
+    return cfg
+
+
+def sweep_from_source(source: dict) -> tuple[SweepConfig, list[SweepPoint]]:
+    """The sweep section and every point's resolved config from :func:`read_sweep_source`'s data
+    (all validated up front). The source is kept on the sweep (:func:`sweep_source`)."""
+    sw = _validate_sweep(source["sweep"])
+    base = set_base(sw, source["base"])
     keys = list(sw.grid)
     combos = list(itertools.product(*[sw.grid[k] for k in keys])) or [()]
     zip_rows = [dict(zip(sw.zip, row)) for row in zip(*sw.zip.values())] if sw.zip else [{}]
@@ -179,21 +243,24 @@ def load_sweep(path: str | Path, overrides: list[str] | None = None) -> tuple[Sw
     for combo in combos:
         for zrow in zip_rows:
             values = {**dict(zip(keys, combo)), **zrow}
-            data = apply_overrides(base, [_fmt_override(k, v) for k, v in values.items()])
-            try:
-                cfg = parse_config(data)
-            except ConfigError as exc:
-                raise ConfigError(f"sweep point {values}: {exc}", key=exc.key) from None
-            if sw.controllers is not None:
-                missing = [c for c in sw.controllers if c not in cfg.controllers]
-                if missing:
-                    raise ConfigError(
-                        f"expected controller names from {sorted(cfg.controllers)}, got {missing}",
-                        key="controllers",
-                    )
-                cfg = cfg.model_copy(update={"controllers": {c: cfg.controllers[c] for c in sw.controllers}})
-            points.append(SweepPoint(len(points), values, cfg))
+            points.append(SweepPoint(len(points), values, resolve_point(base, values, sw.controllers)))
+    sw._source = source
     return sw, points
+
+
+def set_base(sw: SweepConfig, base: dict) -> dict:
+    """The base mapping with the sweep's fixed ``set`` overrides applied."""
+    return apply_overrides(base, [_fmt_override(k, v) for k, v in sw.set.items()])
+
+
+def sweep_source(sw: SweepConfig) -> dict | None:
+    """The source data a sweep was resolved from (``None`` for a sweep built otherwise)."""
+    return sw._source
+
+
+def load_sweep(path: str | Path, overrides: list[str] | None = None) -> tuple[SweepConfig, list[SweepPoint]]:
+    """Read a sweep file and resolve every point's experiment config (all validated up front)."""
+    return sweep_from_source(read_sweep_source(path, overrides))
 
 
 def _structure_key(loop, cfg: ExperimentConfig) -> tuple:
@@ -275,12 +342,17 @@ def run_sweep(
     raw_text: str | None = None,
     allow_import: tuple[str, ...] = (),
     max_memory: int | str | None = AUTO,
+    backend=None,
 ) -> tuple[Path, list[dict]]:
     """Solve all points (batched by structure) and write the sweep's run directory.
 
     Returns the directory and one row per (point, controller) with the swept values,
     status and metrics. ``allow_import`` and ``max_memory`` as for
-    :func:`~mann_torch.runner.experiment.prepare_experiment`.
+    :func:`~mann_torch.runner.experiment.prepare_experiment`. ``backend`` solves the groups:
+    :class:`LocalBackend` (the default, in this process) or
+    :class:`~mann_torch.runner.ray_backend.RayBackend`. Each finished group is written to
+    ``groups/<k>.json`` as it arrives; a sweep from :func:`load_sweep` also records in
+    ``resume.json`` what :func:`resume_sweep` needs to finish it.
 
     Raises
     ------
@@ -299,8 +371,54 @@ def run_sweep(
         raw_text=raw_text,
         allow_import=allow_import,
         max_memory=max_memory,
+        backend=backend,
     )
     return run_dir, rows
+
+
+def resume_sweep(
+    run_dir: str | Path, *, progress: bool = True, max_memory: int | str | None = AUTO, backend=None
+) -> tuple[SweepConfig, list[SweepPoint], Path, list[dict], list[dict]]:
+    """Finish an interrupted sweep: solve the groups without a ``groups/<k>.json`` and write the
+    final outputs, as an uninterrupted run of the sweep recorded in ``run_dir/resume.json`` would.
+
+    Returns the sweep, its points, the directory, the rows and the timing records.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``--resume`` when ``run_dir`` is no resumable sweep directory, another sweep is
+        writing it, or its points no longer make the groups recorded.
+    """
+    run_dir = Path(run_dir)
+    path = run_dir / "resume.json"
+    if not run_dir.is_dir():
+        raise ConfigError(f"--resume: expected a sweep's run directory, got {str(run_dir)!r}", key="--resume")
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(
+            f"--resume: expected a sweep directory with a readable resume.json, got {str(run_dir)!r} "
+            f"({getattr(exc, 'strerror', None) or exc})",
+            key="--resume",
+        ) from None
+    if not isinstance(record, dict) or record.get("format") != 1:
+        raise ConfigError(f"--resume: {path} is not a resume record of this version", key="--resume")
+    sw, points = sweep_from_source(record["source"])
+    base_dir = Path(record["base_dir"]) if record["base_dir"] is not None else None
+    run_dir, rows, timing = _run_sweep(
+        sw,
+        points,
+        out_dir=None,
+        base_dir=base_dir,
+        progress=progress,
+        raw_text=None,
+        allow_import=tuple(record["allow_import"]),
+        max_memory=max_memory,
+        backend=backend,
+        resume_dir=run_dir,
+    )
+    return sw, points, run_dir, rows, timing
 
 
 def _groups(jobs: list, max_batch: int) -> list[tuple[list, list, list[int]]]:
@@ -417,15 +535,15 @@ def _check_group_memory(groups, jobs_bytes: int, limit, max_batch: int) -> None:
     )
 
 
-def _solve_group(members, unique, where, cfg, bar, kw) -> tuple[list, str]:
+def _solve_group(loops, x0s, cfg, bar, kw) -> tuple[list, str]:
     """Solve one group: batched, or point by point when the batched solve fails (any exception)."""
     try:
-        loop, x0 = stack_loops([m[2] for m in unique], [m[3] for m in unique])
+        loop, x0 = stack_loops(loops, x0s)
         traj = simulate(loop, x0, (0.0, cfg.horizon), progress=bar, **kw)
-        return [(traj.select(b), {"status": "ok"}) for b in range(len(unique))], "batched"
+        return [(traj.select(b), {"status": "ok"}) for b in range(len(loops))], "batched"
     except Exception:
         pass  # re-solve one by one: keep the points that do not fail
-    return [_solve_one(m[2], m[3], cfg, kw) for m in unique], "one by one (batched solve failed)"
+    return [_solve_one(lp, x0, cfg, kw) for lp, x0 in zip(loops, x0s)], "one by one (batched solve failed)"
 
 
 def _solve_one(loop, x0, cfg, kw) -> tuple:
@@ -435,6 +553,169 @@ def _solve_one(loop, x0, cfg, kw) -> tuple:
     except Exception as exc:
         traj = getattr(exc, "trajectory", None)
         return traj, failure_status(exc, traj)
+
+
+def _plain(m: dict) -> dict:
+    """``m`` as JSON gives it back (NumPy scalars to floats): fresh and reloaded results are equal."""
+    return json.loads(json.dumps(m, default=float))
+
+
+def solve_and_measure(
+    cfgs: list[ExperimentConfig], loops: list, x0s: list, where: list[int], bands: list, bar=None
+) -> tuple[list[dict], str, float]:
+    """Solve one group's distinct loops and measure each member: what a backend runs per group.
+
+    Parameters
+    ----------
+    cfgs, loops, x0s: the config, closed loop and initial state ``(n,)`` of each distinct solve.
+    where: for each member of the group, the index of its solve.
+    bands: for each member, its absolute settling band (or ``None``).
+    bar: a progress callback for the batched solve, or ``None``.
+
+    Returns
+    -------
+    The metrics entry of each member (:func:`~mann_torch.runner.experiment.controller_metrics`,
+    as JSON data), the solve mode and the seconds the solve took. Members that share a solve and
+    a band share one measurement.
+    """
+    cfg = cfgs[0]
+    kw = dict(cfg.solver.simulate_kwargs(), record="minimal")
+    t0 = time.perf_counter()
+    results, mode = _solve_group(loops, x0s, cfg, bar, kw)
+    seconds = time.perf_counter() - t0
+    cache: dict[tuple, dict] = {}
+    metrics = []
+    for w, band in zip(where, bands):
+        if (w, band) not in cache:
+            tr, st = results[w]
+            cache[(w, band)] = _plain(controller_metrics(cfgs[w], tr, st, band=band))
+        metrics.append(dict(cache[(w, band)]))
+    return metrics, mode, seconds
+
+
+def group_task(sw: SweepConfig, members: list, unique: list, where: list[int], bands: dict, context) -> dict:
+    """What a worker needs to rebuild and solve one group (plain data, without loops).
+
+    ``context`` holds ``base_dir``, ``allow_import`` and ``cwd`` (folders a plant factory may come from).
+    """
+    return {
+        "unique": [(m[0].values, m[1]) for m in unique],
+        "where": list(where),
+        "bands": [bands.get(m[0].index) for m in members],
+        "controllers": sw.controllers,
+        **context,
+    }
+
+
+def solve_group_task(task: dict, base: dict) -> tuple[list[dict], str, float]:
+    """The worker side of :func:`group_task`: resolve the distinct points from ``base`` (the base
+    with the sweep's ``set``), build their loops and :func:`solve_and_measure` them."""
+    cfgs, loops, x0s = [], [], []
+    base_dir = Path(task["base_dir"]) if task["base_dir"] is not None else None
+    for values, name in task["unique"]:
+        cfg = resolve_point(base, values, task["controllers"])
+        loop, x0 = build_loop(cfg, name, base_dir=base_dir, allow_import=tuple(task["allow_import"]))
+        cfgs.append(cfg)
+        loops.append(loop)
+        x0s.append(x0)
+    return solve_and_measure(cfgs, loops, x0s, task["where"], task["bands"])
+
+
+class LocalBackend:
+    """Solve the groups one after the other in this process (the default backend)."""
+
+    name = "local"
+
+    def __init__(self, progress: bool = True):
+        self.progress = progress
+
+    def solve(self, todo: list[int], groups, sw, bands, context) -> Iterator[tuple[int, dict]]:
+        """Yield ``(group index, result)`` as each group is solved; ``result`` holds ``metrics``,
+        ``mode``, ``seconds`` (and ``error`` when the group could not be solved at all)."""
+        for gi in todo:
+            members, unique, where = groups[gi]
+            bar = ProgressBar(
+                self.progress, members[0][0].cfg.horizon, f"group {gi + 1}/{len(groups)} (B={len(unique)})"
+            )
+            try:
+                metrics, mode, seconds = solve_and_measure(
+                    [m[0].cfg for m in unique],
+                    [m[2] for m in unique],
+                    [m[3] for m in unique],
+                    where,
+                    [bands.get(m[0].index) for m in members],
+                    bar,
+                )
+            finally:
+                bar.close()
+            yield gi, {"metrics": metrics, "mode": mode, "seconds": seconds}
+
+    def close(self) -> None:
+        pass
+
+
+class _Outputs:
+    """Rewrites the sweep's aggregate files after a group, unless the last rewrite took more than
+    1/20 of the time since it (a sweep of many small groups would spend its time rewriting)."""
+
+    def __init__(self):
+        self.last_end, self.last_cost = -math.inf, 0.0
+
+    def maybe_write(self, *args, **kw) -> None:
+        if time.perf_counter() - self.last_end < 20 * self.last_cost:
+            return
+        t0 = time.perf_counter()
+        _write_outputs(*args, **kw)
+        self.last_end = time.perf_counter()
+        self.last_cost = self.last_end - t0
+
+
+def _plan(groups) -> list[list[list]]:
+    """The members ``[point, controller]`` of each group: what ``resume.json`` records."""
+    return [[[m[0].index, m[1]] for m in members] for members, _, _ in groups]
+
+
+def _group_path(run_dir: Path, gi: int) -> Path:
+    return run_dir / "groups" / f"{gi + 1:06d}.json"
+
+
+def _done_groups(run_dir: Path, plan: list) -> dict[int, dict]:
+    """The finished groups of an interrupted sweep: ``groups/<k>.json`` whose members are the plan's."""
+    done = {}
+    for gi, members in enumerate(plan):
+        path = _group_path(run_dir, gi)
+        if not path.is_file():
+            continue
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue  # unreadable: solve it again
+        if data.get("members") != members or len(data.get("metrics", [])) != len(members):
+            continue
+        done[gi] = data
+    return done
+
+
+def _lock(run_dir: Path, key: str):
+    """An exclusive lock on ``run_dir/.lock`` for the sweep's lifetime (released when the process ends).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``key`` when another sweep holds it.
+    """
+    import fcntl
+
+    fh = open(run_dir / ".lock", "a+")  # noqa: SIM115 - held until the sweep ends
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.close()
+        raise ConfigError(
+            f"{key}: {run_dir} is being written by another sweep (its .lock is held); wait for it to end",
+            key=key,
+        ) from None
+    return fh
 
 
 def _run_sweep(
@@ -447,46 +728,93 @@ def _run_sweep(
     raw_text,
     allow_import=(),
     max_memory=AUTO,
+    backend=None,
+    resume_dir: Path | None = None,
 ) -> tuple[Path, list[dict], list[dict]]:
     """:func:`run_sweep`, also returning the per-group timing records (as written to metrics.json)."""
     limit = available_memory() if max_memory == AUTO else max_memory
     jobs, bands = _build_jobs(points, base_dir, allow_import, limit)
     groups = _groups(jobs, sw.max_batch)
     _check_group_memory(groups, sum(2 * 8 * j[2].layout.D for j in jobs), limit, sw.max_batch)
-    run_dir = new_run_dir(
-        out_dir if out_dir is not None else sw.out, sw.name, key="--out" if out_dir else "out"
-    )
+    plan = _plan(groups)
+    context = {
+        "base_dir": str(base_dir) if base_dir is not None else None,
+        "allow_import": list(allow_import),
+        "cwd": str(Path.cwd()),
+    }
+    if resume_dir is None:
+        run_dir = new_run_dir(
+            out_dir if out_dir is not None else sw.out, sw.name, key="--out" if out_dir else "out"
+        )
+        lock = _lock(run_dir, "--out")
+        done: dict[int, dict] = {}
+    else:
+        run_dir = Path(resume_dir)
+        lock = _lock(run_dir, "--resume")
+        recorded = json.loads((run_dir / "resume.json").read_text())["plan"]
+        if recorded != plan:
+            lock.close()
+            raise ConfigError(
+                f"--resume: the groups of {run_dir}'s sweep are not those recorded in its resume.json "
+                f"({len(recorded)} recorded, {len(plan)} now): was mann_torch changed? Start it anew",
+                key="--resume",
+            )
+        done = _done_groups(run_dir, plan)
+    backend = backend if backend is not None else LocalBackend(progress)
     status = RunStatus(run_dir, "sweep", len(groups))
     rows: list[dict] = []
     timing: list[dict] = []
     order = {(p.index, c): i for p in points for i, c in enumerate(p.cfg.controllers)}
+    outputs = _Outputs()
+
+    def add(gi: int, metrics: list[dict], record: dict) -> None:
+        members = groups[gi][0]
+        timing.append(record)
+        for (p, name, _, _), m in zip(members, metrics):
+            rows.append({"point": p.index, "controller": name, **p.values, "group": gi + 1, **m})
+
     try:
-        if raw_text is not None:
-            atomic_write_text(run_dir / "sweep.yaml", raw_text)
-        for gi, (members, unique, where) in enumerate(groups):
-            cfg = members[0][0].cfg
-            kw = dict(cfg.solver.simulate_kwargs(), record="minimal")
-            bar = ProgressBar(progress, cfg.horizon, f"group {gi + 1}/{len(groups)} (B={len(unique)})")
-            t0 = time.perf_counter()
-            try:
-                results, mode = _solve_group(members, unique, where, cfg, bar, kw)
-            finally:
-                bar.close()
-            timing.append(
-                {
+        if resume_dir is None:
+            if raw_text is not None:
+                atomic_write_text(run_dir / "sweep.yaml", raw_text)
+            source = sweep_source(sw)
+            if source is not None:  # what --resume needs to finish this sweep
+                atomic_write_text(
+                    run_dir / "resume.json",
+                    json.dumps({"format": 1, "source": source, **context, "plan": plan}, default=float),
+                )
+        (run_dir / "groups").mkdir(exist_ok=True)
+        for gi in sorted(done):
+            add(gi, done[gi]["metrics"], done[gi]["timing"])
+        status.update(done=len(done), resumed=resume_dir is not None)
+        todo = [gi for gi in range(len(groups)) if gi not in done]
+        try:
+            for gi, res in backend.solve(todo, groups, sw, bands, context):
+                members, unique, _ = groups[gi]
+                record = {
                     "group": gi + 1,
                     "size": len(members),
                     "solved": len(unique),
-                    "mode": mode,
-                    "seconds": time.perf_counter() - t0,
+                    "mode": res["mode"],
+                    "seconds": res["seconds"],
                 }
-            )
-            for (p, name, _, _), (tr, st) in zip(members, [results[i] for i in where]):
-                m = controller_metrics(p.cfg, tr, st, band=bands.get(p.index))
-                rows.append({"point": p.index, "controller": name, **p.values, "group": gi + 1, **m})
-            rows.sort(key=lambda r: (r["point"], order[(r["point"], r["controller"])]))
-            _write_outputs(run_dir, sw, points, rows, timing, status="running")
-            status.update(done=gi + 1)
+                if "error" in res:  # not solved (a worker lost too often): failed here, solved on --resume
+                    failed = {"status": "failed", "stage": "backend", "message": res["error"]}
+                    add(gi, [dict(failed) for _ in members], record)
+                else:
+                    atomic_write_text(
+                        _group_path(run_dir, gi),
+                        json.dumps(
+                            {"members": plan[gi], "timing": record, "metrics": res["metrics"]}, default=float
+                        ),
+                    )
+                    add(gi, res["metrics"], record)
+                rows.sort(key=lambda r: (r["point"], order[(r["point"], r["controller"])]))
+                timing.sort(key=lambda r: r["group"])
+                outputs.maybe_write(run_dir, sw, points, rows, timing, status="running")
+                status.update(done=len(timing))
+        finally:
+            backend.close()
         failed = [r for r in rows if r["status"] != "ok"]
         final = "failed" if failed else "complete"
         _write_outputs(run_dir, sw, points, rows, timing, status=final, figure=True)
@@ -496,6 +824,8 @@ def _run_sweep(
             f"{len(timing)} of {len(groups)} groups finished ({len(rows)} of {len(jobs)} results in "
             "points.csv)"
         )
+        rows.sort(key=lambda r: (r["point"], order[(r["point"], r["controller"])]))
+        timing.sort(key=lambda r: r["group"])
         with contextlib.suppress(OutputError):
             _write_outputs(run_dir, sw, points, rows, timing, status="interrupted")
         status.try_update("interrupted", message=summary)
@@ -507,6 +837,8 @@ def _run_sweep(
     except Exception as exc:  # a defect: the directory must not stay "running"
         status.try_update("failed", message=one_line(f"{type(exc).__name__}: {exc}"))
         raise
+    finally:
+        lock.close()
     return run_dir, rows, timing
 
 
@@ -612,23 +944,43 @@ def _summary_figure(path: Path, sw: SweepConfig, flat: list[dict]) -> None:
     fig.savefig(path, dpi=110)
 
 
+def _backend(args):
+    """The backend that ``--backend`` names (``local`` by default)."""
+    if getattr(args, "backend", "local") == "ray":
+        from .ray_backend import RayBackend
+
+        return RayBackend(
+            address=args.address, cpus_per_task=args.cpus_per_task, max_retries=args.max_retries
+        )
+    return LocalBackend(progress=not args.no_progress)
+
+
 def run_sweep_cli(args, *, allow_import: tuple[str, ...] = (), max_memory=AUTO) -> int:
     """The ``sweep`` command: 0 when every point finished, 1 when any failed (one line each)."""
     from .allocator import retain_freed_memory
 
-    path = Path(args.config)
-    sw, points = load_sweep(path, args.overrides)
-    retain_freed_memory()  # an application entry point: keep freed memory for the big batched steps
-    run_dir, rows, timing = _run_sweep(
-        sw,
-        points,
-        out_dir=args.out,
-        base_dir=path.resolve().parent,
-        progress=not args.no_progress,
-        raw_text=path.read_text(),
-        allow_import=allow_import,
-        max_memory=max_memory,
-    )
+    if args.resume is not None:
+        backend = _backend(args)
+        retain_freed_memory()
+        sw, points, run_dir, rows, timing = resume_sweep(
+            args.resume, progress=not args.no_progress, max_memory=max_memory, backend=backend
+        )
+    else:
+        path = Path(args.config)
+        sw, points = load_sweep(path, args.overrides)
+        backend = _backend(args)
+        retain_freed_memory()  # an application entry point: keep freed memory for the big batched steps
+        run_dir, rows, timing = _run_sweep(
+            sw,
+            points,
+            out_dir=args.out,
+            base_dir=path.resolve().parent,
+            progress=not args.no_progress,
+            raw_text=path.read_text(),
+            allow_import=allow_import,
+            max_memory=max_memory,
+            backend=backend,
+        )
     sys.stdout.write((run_dir / "points.md").read_text())
     failed = [r for r in rows if r["status"] != "ok"]
     solved = sum(g["solved"] for g in timing)

@@ -1,0 +1,194 @@
+"""Resumable sweeps: groups written as they finish, --resume solves only the rest; the sweep's CLI options."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from helpers import ROOT
+from runner_helpers import SCEN1, error_lines, run_cli
+
+from mann_torch.errors import ConfigError
+from mann_torch.runner.sweep import load_sweep, resume_sweep, run_sweep
+
+#: Tolerance of the metrics of two runs of the same sweep (they are equal bit for bit when the
+#: groups are solved alike; the rounding allows for another thread count).
+RTOL = 1e-9
+
+
+def _sweep(folder: Path, *, groups: int = 6, horizon: float = 1.0) -> Path:
+    """A sweep of ``groups`` single-solve groups (one MANN loop per seed, max_batch 1)."""
+    p = folder / "resumable.yaml"
+    data = {
+        "name": "resumable",
+        "base": str(SCEN1),
+        "max_batch": 1,
+        "set": {
+            "horizon": horizon,
+            "changes": [{"t": horizon / 2, "kind": "scale", "value": 5.0}],
+            "controllers": {"mann": {"memory": "dynamic"}},
+            "solver": {"solver": "fast", "rtol": 1e-6, "atol": 1e-8},
+            "output": {"tensorboard": False, "figures": False},
+        },
+        "grid": {"initial_weights.seed": list(range(groups))},
+    }
+    p.write_text(yaml.safe_dump(data))
+    return p
+
+
+def read_points(run_dir: Path) -> dict[tuple, dict]:
+    """``points.csv`` as ``{(point, controller): row}`` (each key once: a duplicate fails)."""
+    with open(run_dir / "points.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    out = {(r["point"], r["controller"]): r for r in rows}
+    assert len(out) == len(rows), "a point is in points.csv twice"
+    return out
+
+
+def assert_same_points(a: Path, b: Path) -> None:
+    """The two runs' points.csv hold the same rows, numbers equal to :data:`RTOL`."""
+    pa, pb = read_points(a), read_points(b)
+    assert pa.keys() == pb.keys()
+    for key in pa:
+        for col, va in pa[key].items():
+            vb = pb[key][col]
+            try:
+                fa, fb = float(va), float(vb)
+            except ValueError:
+                assert va == vb, (key, col)
+            else:
+                assert fa == pytest.approx(fb, rel=RTOL, abs=1e-12), (key, col, va, vb)
+
+
+def _popen_sweep(args, **kw) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    return subprocess.Popen(
+        [sys.executable, "-m", "mann_torch.runner.cli", "sweep", *map(str, args)],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **kw,
+    )
+
+
+def _wait_for_groups(out: Path, count: int, proc: subprocess.Popen, timeout: float = 120) -> Path:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        dirs = list(out.glob("*/groups"))
+        if dirs and len(list(dirs[0].glob("*.json"))) >= count:
+            return dirs[0].parent
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.02)
+    raise AssertionError(f"no {count} groups written in {timeout} s")
+
+
+def test_sigint_then_resume_gives_the_uninterrupted_outputs(tmp_path):
+    cfg = _sweep(tmp_path)
+    sw, points = load_sweep(cfg)
+    whole, _ = run_sweep(sw, points, out_dir=tmp_path / "whole", base_dir=tmp_path, progress=False)
+
+    proc = _popen_sweep([cfg, "--out", tmp_path / "cut", "--no-progress"])
+    run_dir = _wait_for_groups(tmp_path / "cut", 2, proc)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    status = json.loads((run_dir / "status.json").read_text())
+    assert status["status"] == "interrupted" and status["done"] < 6, status
+    assert json.loads((run_dir / "metrics.json").read_text())["status"] == "interrupted"
+    assert not (run_dir / "summary.png").exists()
+    before = {p.name: (p.stat().st_mtime_ns, p.read_text()) for p in (run_dir / "groups").glob("*.json")}
+    assert 2 <= len(before) < 6
+
+    res = run_cli(["sweep", "--resume", run_dir, "--no-progress"], timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert json.loads((run_dir / "status.json").read_text())["status"] == "complete"
+    after = {p.name: (p.stat().st_mtime_ns, p.read_text()) for p in (run_dir / "groups").glob("*.json")}
+    assert len(after) == 6
+    assert all(after[name] == before[name] for name in before), "a finished group was solved again"
+    assert_same_points(whole, run_dir)
+    assert (run_dir / "points.md").read_text() == (whole / "points.md").read_text()
+    meta_w = json.loads((whole / "metrics.json").read_text())
+    meta_r = json.loads((run_dir / "metrics.json").read_text())
+    assert [g["group"] for g in meta_r["groups"]] == [g["group"] for g in meta_w["groups"]]
+    for a, b in zip(meta_w["points"], meta_r["points"]):
+        assert a["changes"] == b["changes"] and a["final_abs_error"] == b["final_abs_error"]
+
+
+def test_resume_of_a_finished_sweep_solves_nothing_and_rewrites_the_same(tmp_path):
+    sw, points = load_sweep(_sweep(tmp_path, groups=2, horizon=0.3))
+    run_dir, _ = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False)
+    csv_text = (run_dir / "points.csv").read_text()
+    (run_dir / "groups" / "000002.json").unlink()  # as if the sweep had stopped before the last group
+    _, _, again, rows2, timing = resume_sweep(run_dir, progress=False)
+    assert again == run_dir and (run_dir / "points.csv").read_text() == csv_text
+    assert [r["status"] for r in rows2] == ["ok", "ok"] and len(timing) == 2
+
+
+def test_resume_refuses_what_it_cannot_finish(tmp_path, capsys):
+    with pytest.raises(ConfigError, match="--resume: expected a sweep's run directory"):
+        resume_sweep(tmp_path / "nowhere")
+    with pytest.raises(ConfigError, match=r"resume\.json"):
+        resume_sweep(tmp_path)
+    sw, points = load_sweep(_sweep(tmp_path, groups=2, horizon=0.3))
+    run_dir, _ = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False)
+    record = json.loads((run_dir / "resume.json").read_text())
+    record["plan"] = record["plan"][:1]
+    (run_dir / "resume.json").write_text(json.dumps(record))
+    with pytest.raises(ConfigError, match="not those recorded") as info:
+        resume_sweep(run_dir, progress=False)
+    assert info.value.key == "--resume"
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["sweep"], "config: expected a sweep config, or --resume RUN_DIR"),
+        (["sweep", "c.yaml", "--resume", "d"], "--resume: finishes the sweep recorded in RUN_DIR"),
+        (["sweep", "--resume", "d", "--set", "horizon=1"], "expected no --set, got --set too"),
+        (["sweep", "c.yaml", "--address", "127.0.0.1:1"], "--address: needs --backend ray"),
+        (["sweep", "c.yaml", "--max-retries", "5"], "--max-retries: needs --backend ray"),
+        (["sweep", "c.yaml", "--backend", "dask"], "argument --backend: invalid choice"),
+        (["sweep", "c.yaml", "--cpus-per-task", "0"], "argument --cpus-per-task: expected a number > 0"),
+        (["sweep", "--resume", "/nonexistent/run"], "--resume: expected a sweep's run directory"),
+    ],
+)
+def test_bad_sweep_arguments_exit_2_naming_the_argument(args, message, capsys):
+    from mann_torch.runner.cli import main
+
+    try:
+        code = main(args)
+    except SystemExit as exc:  # argparse's own errors
+        code = exc.code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and message in err[0], err
+
+
+def test_backend_ray_without_ray_exits_2_with_the_install_command(tmp_path):
+    """A ``ray`` that cannot be imported (a package in front of the path that raises ImportError)."""
+    fake = tmp_path / "noray" / "ray"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text("raise ImportError(\"No module named 'ray'\")\n")
+    cfg = _sweep(tmp_path, groups=1, horizon=0.3)
+    env = dict(os.environ, PYTHONPATH=f"{fake.parent}{os.pathsep}{ROOT}")
+    res = subprocess.run(
+        [sys.executable, "-m", "mann_torch.runner.cli", "sweep", str(cfg), "--backend", "ray"]
+        + ["--out", str(tmp_path / "out")],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    lines = error_lines(res.stderr)
+    assert res.returncode == 2 and len(lines) == 1, res.stderr
+    assert lines[0].startswith("mann-torch: error: --backend: ray is not installed")
+    assert "pip install -e '.[ray]'" in lines[0]
+    assert not (tmp_path / "out").exists()

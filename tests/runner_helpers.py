@@ -1,11 +1,13 @@
 """Shared builders of the runner tests: short configs, files in a folder, the CLI in a subprocess."""
 
+import csv
 import os
 import subprocess
 import sys
 import textwrap
 from pathlib import Path
 
+import pytest
 from helpers import ROOT
 
 SCEN1 = ROOT / "configs" / "scenario1.yaml"
@@ -73,3 +75,32 @@ def run_cli(args, *, cwd=None, preexec_fn=None, timeout=120, **popen) -> subproc
 def error_lines(text: str) -> list[str]:
     """The non-empty lines of a stderr text, progress bars left out."""
     return [ln for ln in text.strip().splitlines() if ln.strip() and "%|" not in ln]
+
+
+#: Tolerance of the metrics of two runs of the same sweep (they are equal bit for bit when the
+#: groups are solved alike; the rounding allows for another thread count).
+SWEEP_RTOL = 1e-9
+
+
+def read_points(run_dir: Path) -> dict[tuple, dict]:
+    """``points.csv`` as ``{(point, controller): row}`` (each key once: a duplicate fails)."""
+    with open(run_dir / "points.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    out = {(r["point"], r["controller"]): r for r in rows}
+    assert len(out) == len(rows), "a point is in points.csv twice"
+    return out
+
+
+def assert_same_points(a: Path, b: Path) -> None:
+    """The two runs' points.csv hold the same rows, numbers equal to :data:`SWEEP_RTOL`."""
+    pa, pb = read_points(a), read_points(b)
+    assert pa.keys() == pb.keys()
+    for key in pa:
+        for col, va in pa[key].items():
+            vb = pb[key][col]
+            try:
+                fa, fb = float(va), float(vb)
+            except ValueError:
+                assert va == vb, (key, col)
+            else:
+                assert fa == pytest.approx(fb, rel=SWEEP_RTOL, abs=1e-12), (key, col, va, vb)

@@ -1,6 +1,5 @@
 """Resumable sweeps: groups written as they finish, --resume solves only the rest; the sweep's CLI options."""
 
-import csv
 import json
 import os
 import signal
@@ -12,14 +11,10 @@ from pathlib import Path
 import pytest
 import yaml
 from helpers import ROOT
-from runner_helpers import SCEN1, error_lines, run_cli
+from runner_helpers import SCEN1, assert_same_points, error_lines, run_cli
 
 from mann_torch.errors import ConfigError
 from mann_torch.runner.sweep import load_sweep, resume_sweep, run_sweep
-
-#: Tolerance of the metrics of two runs of the same sweep (they are equal bit for bit when the
-#: groups are solved alike; the rounding allows for another thread count).
-RTOL = 1e-9
 
 
 def _sweep(folder: Path, *, groups: int = 6, horizon: float = 1.0) -> Path:
@@ -40,30 +35,6 @@ def _sweep(folder: Path, *, groups: int = 6, horizon: float = 1.0) -> Path:
     }
     p.write_text(yaml.safe_dump(data))
     return p
-
-
-def read_points(run_dir: Path) -> dict[tuple, dict]:
-    """``points.csv`` as ``{(point, controller): row}`` (each key once: a duplicate fails)."""
-    with open(run_dir / "points.csv") as fh:
-        rows = list(csv.DictReader(fh))
-    out = {(r["point"], r["controller"]): r for r in rows}
-    assert len(out) == len(rows), "a point is in points.csv twice"
-    return out
-
-
-def assert_same_points(a: Path, b: Path) -> None:
-    """The two runs' points.csv hold the same rows, numbers equal to :data:`RTOL`."""
-    pa, pb = read_points(a), read_points(b)
-    assert pa.keys() == pb.keys()
-    for key in pa:
-        for col, va in pa[key].items():
-            vb = pb[key][col]
-            try:
-                fa, fb = float(va), float(vb)
-            except ValueError:
-                assert va == vb, (key, col)
-            else:
-                assert fa == pytest.approx(fb, rel=RTOL, abs=1e-12), (key, col, va, vb)
 
 
 def _popen_sweep(args, **kw) -> subprocess.Popen:

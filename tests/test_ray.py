@@ -1,0 +1,194 @@
+"""Sweeps on a local Ray cluster (127.0.0.1, 2 CPUs): the in-process outputs; a killed worker costs nothing.
+
+The cluster is started once for the module with ``ray start --head`` in its own temporary folder,
+and stopped by the process ids that folder names (never ``ray stop``, which stops every cluster of
+the machine).
+"""
+
+import contextlib
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from helpers import ROOT
+from runner_helpers import SCEN1, assert_same_points
+
+from mann_torch.runner.sweep import load_sweep, run_sweep
+
+pytest.importorskip("ray")
+
+#: The proctitle of a Ray worker while it runs a group.
+TASK_TITLE = b"ray::solve_sweep_group"
+
+
+def _processes() -> dict[int, tuple[int, bytes]]:
+    """``{pid: (parent pid, command line)}`` of this machine's processes (from /proc)."""
+    out = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes()
+            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+        out[int(d.name)] = (ppid, cmd)
+    return out
+
+
+def _cluster_pids(temp_dir: str) -> set[int]:
+    """The processes of the cluster whose temporary folder is ``temp_dir``, and their descendants."""
+    procs = _processes()
+    mine = {pid for pid, (_, cmd) in procs.items() if temp_dir.encode() in cmd}
+    grew = True
+    while grew:
+        more = {pid for pid, (ppid, _) in procs.items() if ppid in mine} - mine
+        mine |= more
+        grew = bool(more)
+    return mine
+
+
+def _signal(pids, sig) -> None:
+    for pid in pids:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, sig)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """The address of a 2-CPU Ray head on 127.0.0.1 (stopped, by its own pids, after the module)."""
+    if not Path("/proc").is_dir():
+        pytest.skip("finding the cluster's processes needs /proc")
+    temp_dir = tempfile.mkdtemp(prefix="mtray-", dir="/tmp")  # short: Ray's socket paths have a limit
+    port = _free_port()
+    ray_cli = Path(sys.executable).with_name("ray")
+    env = dict(os.environ, PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0")
+    cmd = [
+        str(ray_cli),
+        "start",
+        "--head",
+        "--node-ip-address=127.0.0.1",
+        f"--port={port}",
+        "--num-cpus=2",
+        "--include-dashboard=false",
+        f"--temp-dir={temp_dir}",
+        "--disable-usage-stats",
+    ]
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
+    try:
+        assert res.returncode == 0, res.stdout + res.stderr
+        yield f"127.0.0.1:{port}"
+    finally:
+        pids = _cluster_pids(temp_dir)
+        _signal(pids, signal.SIGTERM)
+        end = time.monotonic() + 5
+        while time.monotonic() < end and _cluster_pids(temp_dir) & pids:
+            time.sleep(0.2)
+        _signal(_cluster_pids(temp_dir) & pids, signal.SIGKILL)
+        shutil.rmtree(temp_dir, ignore_errors=True)
+
+
+def _sweep(folder: Path, *, horizon: float, seeds: int) -> Path:
+    """NN and MANN over ``seeds`` weight seeds, in groups of 2 solves."""
+    p = folder / f"ray_{horizon:g}.yaml"
+    data = {
+        "name": "on_ray",
+        "base": str(SCEN1),
+        "max_batch": 2,
+        "set": {
+            "horizon": horizon,
+            "changes": [{"t": horizon / 2, "kind": "scale", "value": 5.0}],
+            "controllers": {"nn": {"memory": "off"}, "mann": {"memory": "dynamic"}},
+            "solver": {"solver": "fast", "rtol": 1e-6, "atol": 1e-8},
+            "output": {"tensorboard": False, "figures": False},
+        },
+        "grid": {"initial_weights.seed": list(range(seeds))},
+    }
+    p.write_text(yaml.safe_dump(data))
+    return p
+
+
+def _in_process(cfg: Path, out: Path) -> Path:
+    sw, points = load_sweep(cfg)
+    run_dir, _ = run_sweep(sw, points, out_dir=out, base_dir=cfg.parent, progress=False)
+    return run_dir
+
+
+def _on_ray(cfg: Path, out: Path, address: str) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    args = ["sweep", cfg, "--out", out, "--no-progress", "--backend", "ray", "--address", address]
+    return subprocess.Popen(
+        [sys.executable, "-m", "mann_torch.runner.cli", *map(str, args)],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _run_dir(out: Path) -> Path:
+    [run_dir] = out.iterdir()
+    return run_dir
+
+
+def test_a_sweep_on_ray_writes_the_in_process_outputs(cluster, tmp_path):
+    cfg = _sweep(tmp_path, horizon=1.0, seeds=2)
+    local = _in_process(cfg, tmp_path / "local")
+    proc = _on_ray(cfg, tmp_path / "ray", cluster)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    remote = _run_dir(tmp_path / "ray")
+    assert json.loads((remote / "status.json").read_text())["status"] == "complete"
+    assert_same_points(local, remote)
+    assert (remote / "points.md").read_text() == (local / "points.md").read_text()
+    meta_l = json.loads((local / "metrics.json").read_text())
+    meta_r = json.loads((remote / "metrics.json").read_text())
+    assert [(g["group"], g["size"], g["solved"], g["mode"]) for g in meta_r["groups"]] == [
+        (g["group"], g["size"], g["solved"], g["mode"]) for g in meta_l["groups"]
+    ]
+    assert len(list((remote / "groups").glob("*.json"))) == len(meta_l["groups"]) == 2
+
+
+def test_a_worker_killed_in_a_task_loses_no_point_and_counts_none_twice(cluster, tmp_path):
+    """SIGKILL to the first worker seen running a group (after it has run for a while): Ray reruns
+    that task, and the sweep's rows are the in-process run's, each once."""
+    cfg = _sweep(tmp_path, horizon=6.0, seeds=4)
+    local = _in_process(cfg, tmp_path / "local")
+    proc = _on_ray(cfg, tmp_path / "ray", cluster)
+    killed, seen = None, {}
+    end = time.monotonic() + 240
+    while killed is None and time.monotonic() < end and proc.poll() is None:
+        now = time.monotonic()
+        for pid, (_, cmd) in _processes().items():
+            if cmd.startswith(TASK_TITLE):
+                seen.setdefault(pid, now)
+                if now - seen[pid] > 0.3:  # in the middle of its task, not at its start
+                    os.kill(pid, signal.SIGKILL)
+                    killed = pid
+                    break
+        time.sleep(0.05)
+    _, err = proc.communicate(timeout=300)
+    assert killed is not None, "no worker was seen running a group"
+    assert proc.returncode == 0, err
+    remote = _run_dir(tmp_path / "ray")
+    assert json.loads((remote / "status.json").read_text())["status"] == "complete"
+    assert_same_points(local, remote)
+    meta = json.loads((remote / "metrics.json").read_text())
+    assert sorted(g["group"] for g in meta["groups"]) == [1, 2, 3, 4]
+    assert len(meta["points"]) == 8

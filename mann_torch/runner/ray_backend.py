@@ -1,11 +1,16 @@
 r"""Sweeps on a Ray cluster: each group of a sweep is one Ray task (``mann-torch sweep --backend ray``).
 
 Ray is an optional extra (``pip install -e '.[ray]'``); nothing here imports it before a
-:class:`RayBackend` is made. What a task carries is plain data (:func:`~mann_torch.runner.sweep.group_task`):
-the swept values of the group's distinct points and the base config, put in the object store once
-per sweep. The worker resolves and builds the group's closed loops again, solves them as one batched
-solve and returns each member's metrics (:func:`~mann_torch.runner.sweep.solve_and_measure`), so what
-travels back is small and the metrics are computed by the same code as in the in-process sweep.
+:class:`RayBackend` is made.
+
+What a task carries (:func:`~mann_torch.runner.sweep.group_task`) is the group's distinct closed loops
+stacked into one batched loop, as the in-process sweep stacks them (one module whose buffers
+carry the batch: a few kB per plant, far cheaper to send than B loops and cheaper than building
+them again), the group's config and the swept values of its points. The worker solves the batch
+and returns each member's metrics (:func:`~mann_torch.runner.sweep.solve_and_measure`), so what
+travels back is small and the metrics come from the same code as in the in-process sweep. Should
+the batched solve fail, the worker builds the distinct loops from the base config (put in the
+object store once per sweep) and solves them one by one, as the in-process sweep does.
 
 Resources and faults:
 
@@ -31,6 +36,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 from collections.abc import Iterator
 
 from ..errors import ConfigError
@@ -142,6 +148,7 @@ class RayBackend:
                 "--backend: a sweep on Ray needs its source (load it with load_sweep)", key="--backend"
             )
         base_ref = ray.put(set_base(sw, source["base"]))
+        _pickle_factories_by_value(groups[gi][0][0][0].cfg for gi in todo)
         remote = ray.remote(solve_sweep_group)
         for gi in todo:
             members, unique, where = groups[gi]
@@ -184,6 +191,21 @@ class RayBackend:
         self.pending.clear()
         if ray.is_initialized():
             ray.shutdown()
+
+
+def _pickle_factories_by_value(cfgs) -> None:
+    """Send the code of the plant factories' own modules (from the config's folder or the working
+    directory) with the tasks, so that workers need not import them; this package's are imported."""
+    from ray import cloudpickle
+
+    for cfg in cfgs:
+        factory = cfg.plant.factory
+        if factory is None:
+            continue
+        module = factory.split(":", 1)[0]
+        if module.split(".")[0] != "mann_torch" and module in sys.modules:
+            with contextlib.suppress(ValueError):  # registered already
+                cloudpickle.register_pickle_by_value(sys.modules[module])
 
 
 def _short(exc: BaseException, limit: int = 300) -> str:

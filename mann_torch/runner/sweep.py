@@ -535,15 +535,22 @@ def _check_group_memory(groups, jobs_bytes: int, limit, max_batch: int) -> None:
     )
 
 
-def _solve_group(loops, x0s, cfg, bar, kw) -> tuple[list, str]:
-    """Solve one group: batched, or point by point when the batched solve fails (any exception)."""
+def _solve_group(batch, loops, cfg, bar, kw) -> tuple[list, str]:
+    """Solve one group: batched, or point by point when the batched solve fails (any exception).
+
+    ``batch`` is the stacked ``(loop, x0)``, a callable making it, or ``None`` when the loops could
+    not be stacked; ``loops`` a callable returning
+    the distinct ``(loop, x0)`` pairs, called only when the batched solve fails.
+    """
     try:
-        loop, x0 = stack_loops(loops, x0s)
+        if batch is None:
+            raise ValueError("no batch")
+        loop, x0 = batch() if callable(batch) else batch
         traj = simulate(loop, x0, (0.0, cfg.horizon), progress=bar, **kw)
-        return [(traj.select(b), {"status": "ok"}) for b in range(len(loops))], "batched"
+        return [(traj.select(b), {"status": "ok"}) for b in range(x0.shape[0])], "batched"
     except Exception:
         pass  # re-solve one by one: keep the points that do not fail
-    return [_solve_one(lp, x0, cfg, kw) for lp, x0 in zip(loops, x0s)], "one by one (batched solve failed)"
+    return [_solve_one(lp, x0, cfg, kw) for lp, x0 in loops()], "one by one (batched solve failed)"
 
 
 def _solve_one(loop, x0, cfg, kw) -> tuple:
@@ -561,13 +568,17 @@ def _plain(m: dict) -> dict:
 
 
 def solve_and_measure(
-    cfgs: list[ExperimentConfig], loops: list, x0s: list, where: list[int], bands: list, bar=None
+    cfg: ExperimentConfig, batch, loops, where: list[int], bands: list, bar=None
 ) -> tuple[list[dict], str, float]:
     """Solve one group's distinct loops and measure each member: what a backend runs per group.
 
     Parameters
     ----------
-    cfgs, loops, x0s: the config, closed loop and initial state ``(n,)`` of each distinct solve.
+    cfg: the config of the group's first point (horizon, solver and settling are the group's).
+    batch: the distinct loops stacked, ``(loop, x0 (B, n))``
+        (:func:`~mann_torch.runner.batching.stack_loops`), or a callable returning them.
+    loops: a callable returning the B distinct ``(loop, x0 (n,))`` pairs, called only when the
+        batched solve fails (they are then solved one by one).
     where: for each member of the group, the index of its solve.
     bands: for each member, its absolute settling band (or ``None``).
     bar: a progress callback for the batched solve, or ``None``.
@@ -578,27 +589,34 @@ def solve_and_measure(
     as JSON data), the solve mode and the seconds the solve took. Members that share a solve and
     a band share one measurement.
     """
-    cfg = cfgs[0]
     kw = dict(cfg.solver.simulate_kwargs(), record="minimal")
     t0 = time.perf_counter()
-    results, mode = _solve_group(loops, x0s, cfg, bar, kw)
+    results, mode = _solve_group(batch, loops, cfg, bar, kw)
     seconds = time.perf_counter() - t0
     cache: dict[tuple, dict] = {}
     metrics = []
     for w, band in zip(where, bands):
         if (w, band) not in cache:
             tr, st = results[w]
-            cache[(w, band)] = _plain(controller_metrics(cfgs[w], tr, st, band=band))
+            cache[(w, band)] = _plain(controller_metrics(cfg, tr, st, band=band))
         metrics.append(dict(cache[(w, band)]))
     return metrics, mode, seconds
 
 
 def group_task(sw: SweepConfig, members: list, unique: list, where: list[int], bands: dict, context) -> dict:
-    """What a worker needs to rebuild and solve one group (plain data, without loops).
+    """What a worker needs to solve one group: the distinct loops stacked (one module whose
+    buffers carry the batch: far cheaper to send than B loops), the group's config, and the swept
+    values of its distinct points to build them one by one should the batched solve fail.
 
     ``context`` holds ``base_dir``, ``allow_import`` and ``cwd`` (folders a plant factory may come from).
     """
+    try:
+        batch = stack_loops([m[2] for m in unique], [m[3] for m in unique])
+    except Exception:
+        batch = None  # the worker solves the points one by one, as the in-process sweep would
     return {
+        "batch": batch,
+        "cfg": members[0][0].cfg,
         "unique": [(m[0].values, m[1]) for m in unique],
         "where": list(where),
         "bands": [bands.get(m[0].index) for m in members],
@@ -608,17 +626,19 @@ def group_task(sw: SweepConfig, members: list, unique: list, where: list[int], b
 
 
 def solve_group_task(task: dict, base: dict) -> tuple[list[dict], str, float]:
-    """The worker side of :func:`group_task`: resolve the distinct points from ``base`` (the base
-    with the sweep's ``set``), build their loops and :func:`solve_and_measure` them."""
-    cfgs, loops, x0s = [], [], []
-    base_dir = Path(task["base_dir"]) if task["base_dir"] is not None else None
-    for values, name in task["unique"]:
-        cfg = resolve_point(base, values, task["controllers"])
-        loop, x0 = build_loop(cfg, name, base_dir=base_dir, allow_import=tuple(task["allow_import"]))
-        cfgs.append(cfg)
-        loops.append(loop)
-        x0s.append(x0)
-    return solve_and_measure(cfgs, loops, x0s, task["where"], task["bands"])
+    """The worker side of :func:`group_task`: :func:`solve_and_measure` its batch; should the
+    batched solve fail, resolve the distinct points from ``base`` (the base with the sweep's
+    ``set``) and build their loops to solve them one by one."""
+
+    def loops():
+        base_dir = Path(task["base_dir"]) if task["base_dir"] is not None else None
+        out = []
+        for values, name in task["unique"]:
+            cfg = resolve_point(base, values, task["controllers"])
+            out.append(build_loop(cfg, name, base_dir=base_dir, allow_import=tuple(task["allow_import"])))
+        return out
+
+    return solve_and_measure(task["cfg"], task["batch"], loops, task["where"], task["bands"])
 
 
 class LocalBackend:
@@ -639,9 +659,9 @@ class LocalBackend:
             )
             try:
                 metrics, mode, seconds = solve_and_measure(
-                    [m[0].cfg for m in unique],
-                    [m[2] for m in unique],
-                    [m[3] for m in unique],
+                    members[0][0].cfg,
+                    lambda unique=unique: stack_loops([m[2] for m in unique], [m[3] for m in unique]),
+                    lambda unique=unique: [(m[2], m[3]) for m in unique],
                     where,
                     [bands.get(m[0].index) for m in members],
                     bar,

@@ -222,7 +222,11 @@ def test_an_interrupted_sweep_keeps_its_finished_groups(tmp_path):
     with pytest.raises(KeyboardInterrupt) as info:
         run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False)
     run_dir = info.value.run_dir
-    assert info.value.summary == "2 of 3 groups finished (2 of 3 results in points.csv)"
+    assert info.value.summary == (
+        f"2 of 3 groups finished (2 of 3 results in points.csv); finish it with mann-torch sweep --resume "
+        f"{run_dir}"
+    )
+    assert sorted(p.name for p in (run_dir / "groups").iterdir()) == ["000001.json", "000002.json"]
     assert json.loads((run_dir / "status.json").read_text())["status"] == "interrupted"
     assert len((run_dir / "points.csv").read_text().splitlines()) == 1 + 2
     assert json.loads((run_dir / "metrics.json").read_text())["status"] == "interrupted"
@@ -287,3 +291,23 @@ def test_a_summary_key_that_is_not_swept_is_refused(tmp_path, capsys):
         "summary.x: expected one of the swept keys ['constants.N'], got 'constants.c_w'"
         in capsys.readouterr().err
     )
+
+
+def test_the_monte_carlo_study_is_a_million_loops_and_runs_reduced(tmp_path):
+    """configs/sweeps/monte_carlo.yaml: 10^6 points under its explicit max_points; the reduced grid of
+    its header runs (here with a short horizon)."""
+    from mann_torch.runner.sweep import SweepConfig, read_sweep_source
+
+    path = ROOT / "configs" / "sweeps" / "monte_carlo.yaml"
+    source = read_sweep_source(path)
+    assert SweepConfig.model_validate(source["sweep"]).n_points() == 10**6
+    with pytest.raises(ConfigError, match="max_points = 999,999"):
+        read_sweep_source(path, ["max_points=999999"])
+    reduced = (
+        "grid={initial_weights.seed: [0, 1, 2, 3], initial_state.0: [0.0, 0.05], initial_state.1: [0.0], "
+        "constants.K: [20, 30], constants.c_w: [0.75]}"
+    )
+    assert reduced.replace(" ", "") in "".join(path.read_text().replace("#", "").split())
+    sw, points = load_sweep(path, [reduced, "set.horizon=0.5", "set.changes=[]"])
+    _, rows = run_sweep(sw, points, out_dir=tmp_path, base_dir=path.parent, progress=False)
+    assert len(rows) == 16 and all(r["status"] == "ok" for r in rows)

@@ -91,7 +91,8 @@ class RayBackend:
     Parameters
     ----------
     address: a running cluster's address (``ray start --head`` prints it; ``"auto"`` finds one on
-        this machine), or ``None`` to start a Ray instance for this sweep alone.
+        this machine), or ``None`` to start a Ray instance for this sweep alone. Where the caller
+        has called ``ray.init`` already, that session is used (and left open).
     cpus_per_task: CPUs each task asks for (also torch's thread count in the task).
     max_retries: how often a task whose worker died is run again.
 
@@ -114,10 +115,11 @@ class RayBackend:
             raise ConfigError(f"--max-retries: expected 0 or more, got {max_retries!r}", key="--max-retries")
         self.address, self.cpus_per_task, self.max_retries = address, cpus_per_task, max_retries
         self.pending: dict = {}
+        self.connected_here = False
 
     def _connect(self) -> None:
         ray = self.ray
-        if ray.is_initialized():
+        if ray.is_initialized():  # the caller's Ray session: used as it is, and left open
             return
         import logging
 
@@ -132,6 +134,7 @@ class RayBackend:
             raise ConfigError(
                 f"--address: could not connect to a Ray cluster at {self.address!r} ({exc})", key="--address"
             ) from None
+        self.connected_here = True
 
     def solve(self, todo: list[int], groups, sw, bands, context) -> Iterator[tuple[int, dict]]:
         """Submit every group of ``todo`` and yield ``(group index, result)`` as each arrives (see
@@ -183,14 +186,15 @@ class RayBackend:
                     yield gi, {"metrics": metrics, "mode": mode, "seconds": seconds}
 
     def close(self) -> None:
-        """Cancel what is still running (after Ctrl-C) and disconnect."""
+        """Cancel what is still running (after Ctrl-C) and disconnect, if this backend connected."""
         ray = self.ray
         for ref in list(self.pending):
             with contextlib.suppress(Exception):
                 ray.cancel(ref, force=True)
         self.pending.clear()
-        if ray.is_initialized():
+        if self.connected_here and ray.is_initialized():
             ray.shutdown()
+            self.connected_here = False
 
 
 def _pickle_factories_by_value(cfgs) -> None:

@@ -844,6 +844,8 @@ def _run_sweep(
             f"{len(timing)} of {len(groups)} groups finished ({len(rows)} of {len(jobs)} results in "
             "points.csv)"
         )
+        if (run_dir / "resume.json").is_file():
+            summary += f"; finish it with mann-torch sweep --resume {run_dir}"
         rows.sort(key=lambda r: (r["point"], order[(r["point"], r["controller"])]))
         timing.sort(key=lambda r: r["group"])
         with contextlib.suppress(OutputError):

@@ -1,0 +1,239 @@
+"""Throughput of a sweep in-process and on a local Ray instance, and the per-task overhead of Ray.
+
+Prints the figures that ``docs/scaling.md`` quotes (run it at least twice: the machine may be shared)::
+
+    .venv/bin/python experiments/ray_scaling.py [--points 512] [--max-batch 64] [--horizon 10]
+
+1. The same sweep (scenario 1's MANN over weight seeds, ``--points`` points in groups of
+   ``--max-batch``) in-process with 1 and 2 torch threads, and as Ray tasks of 1 CPU on local Ray
+   instances of 1 and 2 CPUs (each Ray sweep twice: the first starts the worker processes).
+2. Per-task overhead: one group of B plants sent to a warm 1-CPU Ray worker, the round trip less
+   the task's time in the worker (stacking and pickling in the driver, scheduling, transfer,
+   unpickling), fitted as ``a + b B``, against the same group solved in-process; also the time
+   in the worker against in-process, a no-op task's round trip and the payload's size.
+3. The driver's serial work per point (resolving the config, building the loop, stacking and
+   pickling it), which bounds the throughput of any cluster.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _sweep_file(folder: Path, points: int, max_batch: int, horizon: float) -> Path:
+    p = folder / "scaling.yaml"
+    data = {
+        "name": "scaling",
+        "base": str(ROOT / "configs" / "scenario1.yaml"),
+        "max_batch": max_batch,
+        "set": {
+            "horizon": horizon,
+            "changes": {"scenario": 1},
+            "controllers": {"mann": {"memory": "dynamic"}},
+            "output": {"tensorboard": False, "figures": False},
+            "solver": {"solver": "fast"},
+        },
+        "grid": {"initial_weights.seed": list(range(points))},
+    }
+    p.write_text(yaml.safe_dump(data))
+    return p
+
+
+def _timed_sweep(path: Path, out: Path, backend=None) -> tuple[float, float, int]:
+    """Wall seconds of the whole sweep, the groups' summed solve seconds and the points solved."""
+    from mann_torch.runner.sweep import load_sweep, run_sweep
+
+    t0 = time.perf_counter()
+    sw, points = load_sweep(path)
+    _, rows = run_sweep(sw, points, out_dir=out, base_dir=path.parent, progress=False, backend=backend)
+    wall = time.perf_counter() - t0
+    [run_dir] = sorted(out.iterdir())[-1:]
+    groups = json.loads((run_dir / "metrics.json").read_text())["groups"]
+    return wall, sum(g["seconds"] for g in groups), len(rows)
+
+
+def throughput(path: Path, tmp: Path) -> None:
+    import ray
+
+    from mann_torch.runner.ray_backend import RayBackend
+
+    print("## Throughput (solves per second of the whole sweep, driver included)\n")
+    print("| run | wall s | solves/s | summed group solve s |")
+    print("|---|---|---|---|")
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        for r in range(2):
+            wall, solve, n = _timed_sweep(path, tmp / f"local{threads}-{r}")
+            what = f"in-process, {threads} thread(s), run {r + 1}"
+            print(f"| {what} | {wall:.2f} | {n / wall:.1f} | {solve:.2f} |")
+    torch.set_num_threads(1)
+    for cpus in (1, 2):
+        ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False, logging_level="warning")
+        try:
+            for r in range(3):
+                backend = RayBackend(cpus_per_task=1)
+                wall, solve, n = _timed_sweep(path, tmp / f"ray{cpus}-{r}", backend=backend)
+                what = "cold (workers start)" if r == 0 else f"warm, run {r}"
+                print(
+                    f"| Ray, {cpus} worker(s) of 1 CPU, {what} | {wall:.2f} | {n / wall:.1f} | {solve:.2f} |"
+                )
+        finally:
+            ray.shutdown()
+    print()
+
+
+def _timed_task(task: dict, base: dict) -> float:
+    """A group's task as a worker runs it, returning the seconds it took there."""
+    from mann_torch.runner.sweep import solve_group_task
+
+    t0 = time.perf_counter()
+    solve_group_task(task, base)
+    return time.perf_counter() - t0
+
+
+def overhead(path: Path, sizes: list[int], repeats: int) -> None:
+    import ray
+    from ray import cloudpickle
+
+    from mann_torch.runner.batching import stack_loops
+    from mann_torch.runner.builders import build_loop
+    from mann_torch.runner.sweep import load_sweep, solve_and_measure
+
+    torch.set_num_threads(1)
+    _, points = load_sweep(path)
+    cfg = points[0].cfg
+    loops = [build_loop(p.cfg, "mann") for p in points[: max(sizes)]]
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False, logging_level="warning")
+    try:
+        noop = ray.remote(lambda: None)
+        ray.get(noop.remote())
+        rtt = []
+        for _ in range(50):
+            t0 = time.perf_counter()
+            ray.get(noop.remote())
+            rtt.append(time.perf_counter() - t0)
+        print("## Per-task overhead (1 thread, a warm 1-CPU worker; minimum over repeats)\n")
+        print(f"no-op task round trip: median {1e3 * statistics.median(rtt):.2f} ms over 50\n")
+        remote = ray.remote(_timed_task)
+        ray.get(remote.remote(_task(loops[:1], cfg), {}))  # the worker's first solve (imports, caches)
+        print(
+            "| B | in-process s | in the worker s | round trip s | overhead ms | overhead % of the "
+            "in-process solve | payload kB | stack + pickle ms |"
+        )
+        print("|---|---|---|---|---|---|---|---|")
+        fits = []
+        for B in sizes:
+            group = loops[:B]
+            local, inside, trip, prep = [], [], [], []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                solve_and_measure(
+                    cfg, lambda g=group: stack_loops(*zip(*g)), lambda g=group: g, list(range(B)), [None] * B
+                )
+                local.append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                task = _task(group, cfg)
+                size = len(cloudpickle.dumps(task))
+                prep.append(time.perf_counter() - t0)
+                there = ray.get(remote.remote(task, {}))
+                trip.append(time.perf_counter() - t0)
+                inside.append(there)
+            over = min(t - i for t, i in zip(trip, inside))  # the round trip less the work in the worker
+            fits.append((B, over))
+            print(
+                f"| {B} | {min(local):.3f} | {min(inside):.3f} | {min(trip):.3f} | {1e3 * over:.1f} | "
+                f"{100 * over / min(local):.2f} | {size / 1e3:.0f} | {1e3 * min(prep):.1f} |"
+            )
+        n = len(fits)
+        mb = sum(b for b, _ in fits) / n
+        mo = sum(o for _, o in fits) / n
+        slope = sum((b - mb) * (o - mo) for b, o in fits) / sum((b - mb) ** 2 for b, _ in fits)
+        print(f"\nfit: overhead = {1e3 * (mo - slope * mb):.1f} ms + {1e3 * slope:.3f} ms x B\n")
+    finally:
+        ray.shutdown()
+
+
+def _task(group, cfg) -> dict:
+    from mann_torch.runner.batching import stack_loops
+
+    B = len(group)
+    return {
+        "batch": stack_loops([g[0] for g in group], [g[1] for g in group]),
+        "cfg": cfg,
+        "unique": [],
+        "where": list(range(B)),
+        "bands": [None] * B,
+        "controllers": None,
+        "base_dir": None,
+        "allow_import": [],
+        "cwd": str(ROOT),
+    }
+
+
+def driver(path: Path, count: int) -> None:
+    from ray import cloudpickle
+
+    from mann_torch.runner.batching import stack_loops
+    from mann_torch.runner.builders import build_loop
+    from mann_torch.runner.sweep import load_sweep
+
+    t0 = time.perf_counter()
+    _, points = load_sweep(path)
+    t_load = (time.perf_counter() - t0) / len(points)
+    t0 = time.perf_counter()
+    loops = [build_loop(p.cfg, "mann") for p in points[:count]]
+    t_build = (time.perf_counter() - t0) / count
+    cloudpickle.dumps(stack_loops([loops[0][0]], [loops[0][1]]))  # first calls: imports, caches
+    t0 = time.perf_counter()
+    cloudpickle.dumps(stack_loops([lp for lp, _ in loops], [x for _, x in loops]))
+    t_send = (time.perf_counter() - t0) / count
+    print("## Driver's serial work per point (1 thread)\n")
+    print(
+        f"resolve the config {1e3 * t_load:.2f} ms, build and check the loop {1e3 * t_build:.2f} ms, "
+        f"stack and pickle {1e3 * t_send:.3f} ms: {1e3 * (t_load + t_build + t_send):.2f} ms per point\n"
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--points", type=int, default=512)
+    ap.add_argument("--max-batch", type=int, default=64)
+    ap.add_argument("--horizon", type=float, default=10.0)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--sizes", default="1,4,16,64,256")
+    args = ap.parse_args()
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
+    ).stdout.strip()
+    print(
+        f"# ray_scaling: {time.strftime('%Y-%m-%d %H:%M %Z')}, {platform.node()}, {os.cpu_count()} CPUs, "
+        f"torch {torch.__version__}, commit {commit}\n"
+    )
+    print(
+        f"sweep: scenario 1, MANN, {args.points} seeds, horizon {args.horizon:g} s, "
+        f"max_batch {args.max_batch}\n"
+    )
+    with tempfile.TemporaryDirectory(prefix="ray_scaling-") as tmp:
+        tmp = Path(tmp)
+        path = _sweep_file(tmp, args.points, args.max_batch, args.horizon)
+        driver(path, min(args.points, 256))
+        overhead(path, [int(s) for s in args.sizes.split(",")], args.repeats)
+        throughput(path, tmp)
+
+
+if __name__ == "__main__":
+    main()

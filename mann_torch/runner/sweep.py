@@ -89,8 +89,10 @@ __all__ = [
     "SweepConfig",
     "SweepPoint",
     "read_sweep_source",
+    "source_from_mapping",
     "sweep_from_source",
     "load_sweep",
+    "sweep_from_mapping",
     "resolve_point",
     "set_base",
     "sweep_source",
@@ -188,6 +190,12 @@ def read_sweep_source(path: str | Path, overrides: list[str] | None = None) -> d
     """
     path = Path(path)
     raw = apply_overrides(read_config_file(path), overrides or [], named=SWEEP_NAMED_ENTRIES)
+    return source_from_mapping(raw, path)
+
+
+def source_from_mapping(raw: dict, path: Path) -> dict:
+    """:func:`read_sweep_source` of a mapping already read (and overridden) from the file ``path``,
+    whose folder a relative ``base`` is found in."""
     sw = _validate_sweep(raw)
     base: dict = {}
     if sw.base is not None:
@@ -261,6 +269,12 @@ def sweep_source(sw: SweepConfig) -> dict | None:
 def load_sweep(path: str | Path, overrides: list[str] | None = None) -> tuple[SweepConfig, list[SweepPoint]]:
     """Read a sweep file and resolve every point's experiment config (all validated up front)."""
     return sweep_from_source(read_sweep_source(path, overrides))
+
+
+def sweep_from_mapping(raw: dict, path: Path) -> tuple[SweepConfig, list[SweepPoint]]:
+    """:func:`load_sweep` of a mapping already read (and overridden) from the file ``path``, whose
+    folder a relative ``base`` is found in."""
+    return sweep_from_source(source_from_mapping(raw, Path(path)))
 
 
 def _structure_key(loop, cfg: ExperimentConfig) -> tuple:
@@ -877,7 +891,7 @@ def _flat_row(row: dict, keys: list[str], n_changes: int, n_steps: int) -> dict:
         for key in ("settling_time", "peak_abs_error", "peak_abs_u", "rms_u"):
             out[f"{key}_{i + 1}"] = c.get(key)
     out["final_abs_error"] = row.get("final_abs_error")
-    for key in ("peak_abs_u", "rms_u", "total_variation_u"):
+    for key in ("steady_rms_error", "peak_abs_u", "rms_u", "total_variation_u"):
         out[key] = row.get(key)
     for key in ("W_hat_norm_drift", "V_hat_norm_drift"):
         for k in range(n_steps):

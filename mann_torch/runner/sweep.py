@@ -22,11 +22,18 @@ point by point, so a diverging point is reported as failed without losing the ot
 
 Before anything is built the number of points is checked against ``max_points`` (default
 10,000); before anything is solved, every point's config, plant, weights and reference, and the
-memory of the loops and of the largest batched solve (:mod:`~mann_torch.runner.budget`). The
-run directory's ``points.csv``, ``points.md`` and ``metrics.json`` are rewritten after every
-group, and ``status.json`` says how many groups are done (:mod:`~mann_torch.runner.rundir`), so
-an interrupted sweep keeps the groups it finished. The command's exit status is 1 when any
-point failed.
+memory of the loops and of the largest batched solve (:mod:`~mann_torch.runner.budget`).
+
+Each finished group is written atomically to ``groups/<k>.json`` in the run directory as it
+arrives; ``points.csv``, ``points.md`` and ``metrics.json`` are rewritten after a group (unless
+the last rewrite took more than 1/20 of the time since it) and always at the end, and
+``status.json`` says how many groups are done (:mod:`~mann_torch.runner.rundir`), so an
+interrupted sweep keeps the groups it finished. ``resume.json`` records what the sweep was made
+from (:func:`read_sweep_source`) and its groups' members, and :func:`resume_sweep` (``mann-torch
+sweep --resume RUN_DIR``) solves only the groups without a file, writing the outputs of an
+uninterrupted run. The groups are solved by a backend: :class:`LocalBackend` in this process
+(the default) or :class:`~mann_torch.runner.ray_backend.RayBackend`, one Ray task per group
+(``docs/scaling.md``). The command's exit status is 1 when any point failed.
 """
 
 from __future__ import annotations

@@ -34,7 +34,9 @@ on a shared file system at the same paths.
 
 from __future__ import annotations
 
+import collections
 import contextlib
+import math
 import os
 import sys
 from collections.abc import Iterator
@@ -137,7 +139,8 @@ class RayBackend:
         self.connected_here = True
 
     def solve(self, todo: list[int], groups, sw, bands, context) -> Iterator[tuple[int, dict]]:
-        """Submit every group of ``todo`` and yield ``(group index, result)`` as each arrives (see
+        """Submit the groups of ``todo`` (at most two per CPU of the cluster in flight, the next
+        as one finishes) and yield ``(group index, result)`` as each arrives (see
         :meth:`~mann_torch.runner.sweep.LocalBackend.solve`)."""
         from .sweep import group_task, set_base, sweep_source
 
@@ -153,7 +156,10 @@ class RayBackend:
         base_ref = ray.put(set_base(sw, source["base"]))
         _pickle_factories_by_value(groups[gi][0][0][0].cfg for gi in todo)
         remote = ray.remote(solve_sweep_group)
-        for gi in todo:
+        queue = collections.deque(todo)
+
+        def submit() -> None:
+            gi = queue.popleft()
             members, unique, where = groups[gi]
             device = str(getattr(members[0][0].cfg, "device", "cpu"))
             opts = dict(
@@ -164,6 +170,13 @@ class RayBackend:
             )
             task = group_task(sw, members, unique, where, bands, context)
             self.pending[remote.options(**opts).remote(task, base_ref)] = gi
+
+        # keep every CPU of the cluster busy, with one task queued behind each, but no more: the
+        # stacked loops of a large sweep are made as the tasks go out, not all at once
+        cpus = ray.cluster_resources().get("CPU", 1.0)
+        window = max(2, 2 * math.ceil(cpus / self.cpus_per_task))
+        while queue and len(self.pending) < window:
+            submit()
         while self.pending:
             ready, _ = ray.wait(list(self.pending), num_returns=1, timeout=POLL_S)
             for ref in ready:
@@ -184,6 +197,8 @@ class RayBackend:
                     )
                 else:
                     yield gi, {"metrics": metrics, "mode": mode, "seconds": seconds}
+                if queue:
+                    submit()
 
     def close(self) -> None:
         """Cancel what is still running (after Ctrl-C) and disconnect, if this backend connected."""

@@ -192,3 +192,37 @@ def test_a_worker_killed_in_a_task_loses_no_point_and_counts_none_twice(cluster,
     meta = json.loads((remote / "metrics.json").read_text())
     assert sorted(g["group"] for g in meta["groups"]) == [1, 2, 3, 4]
     assert len(meta["points"]) == 8
+
+
+def test_a_diverging_point_on_ray_is_a_failed_row_as_in_process(cluster, tmp_path):
+    """A plant factory of the working directory (pickled by value), whose middle point diverges: the
+    batched solve fails in the worker, which builds the points again and solves them one by one; the
+    rows and their reasons are the in-process sweep's (the point's own failure is not retried)."""
+    p = tmp_path / "diverge.yaml"
+    data = {
+        "name": "diverge",
+        "set": {
+            "plant": {"factory": "experiments.example_plants:cubic_first_order"},
+            "controllers": {"nn": {"memory": "off", "K": 1.0}},
+            "initial_state": [0.5],
+            "horizon": 1.0,
+            "changes": [{"t": 0.3, "kind": "scale", "value": 1.0}],
+            "solver": {"rtol": 1e-6, "atol": 1e-8, "max_abs_state": 1e6},
+            "output": {"tensorboard": False, "figures": False},
+        },
+        "grid": {"changes.0.value": [2.0, 1e6, 3.0]},
+    }
+    p.write_text(yaml.safe_dump(data))
+    local = _in_process(p, tmp_path / "local")
+    proc = _on_ray(p, tmp_path / "ray", cluster)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 1, err  # a point failed
+    remote = _run_dir(tmp_path / "ray")
+    assert json.loads((remote / "status.json").read_text())["status"] == "failed"
+    assert_same_points(local, remote)
+    rows_l = json.loads((local / "metrics.json").read_text())["points"]
+    rows_r = json.loads((remote / "metrics.json").read_text())["points"]
+    assert [r["status"] for r in rows_r] == ["ok", "failed", "ok"]
+    assert [r.get("message") for r in rows_r] == [r.get("message") for r in rows_l]
+    meta = json.loads((remote / "metrics.json").read_text())
+    assert meta["groups"][0]["mode"].startswith("one by one")

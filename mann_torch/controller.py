@@ -21,6 +21,7 @@ and ``c_w``), with identical gains.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Mapping, Sequence
 from typing import NamedTuple
 
@@ -64,6 +65,13 @@ class ControlEval(NamedTuple):
     h_hat: Tensor
     u: Tensor
     steps: list
+
+
+@functools.lru_cache(maxsize=16)
+def _gauss_legendre_01(order: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Gauss-Legendre nodes and weights on [0, 1] (cached: every controller of a sweep asks)."""
+    theta, w = np.polynomial.legendre.leggauss(order)
+    return tuple((theta + 1) / 2), tuple(w / 2)
 
 
 class BacksteppingMANN(nn.Module):
@@ -144,9 +152,9 @@ class BacksteppingMANN(nn.Module):
         kw = dict(dtype=dtype, device=device)
         self.register_buffer("K", as_tensor(K, "K", positive=True, **kw))
         self.register_buffer("k_z", as_tensor(k_z, "k_z", nonnegative=True, **kw))
-        theta, w = np.polynomial.legendre.leggauss(self.quadrature_order)
-        self.register_buffer("_theta", torch.as_tensor((theta + 1) / 2, **kw), persistent=False)
-        self.register_buffer("_theta_w", torch.as_tensor(w / 2, **kw), persistent=False)
+        theta, w = _gauss_legendre_01(self.quadrature_order)
+        self.register_buffer("_theta", torch.tensor(theta, **kw), persistent=False)
+        self.register_buffer("_theta_w", torch.tensor(w, **kw), persistent=False)
 
         Ns = [0 if k in known_h else N for k in range(1, n + 1)]
         self.m = input_sizes(n, Ns)

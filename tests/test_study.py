@@ -63,6 +63,7 @@ def test_a_pareto_study_writes_its_tables_figures_and_cross_check(tmp_path, caps
     assert chk["point"] == 1 and chk["controller"] == "mann"
     md = (run / "study.md").read_text()
     assert "solves/s" in md and "independent NumPy/SciPy oracle" in md and "agrees" in md
+    assert "Best settling time (s) of each family" in md and "| peak abs u budget | nn | mann |" in md
     rows = list(csv.DictReader((run / "study.csv").open()))
     assert {r["family"] for r in rows} == {"nn", "mann"} and len(rows) == 8
     out = capsys.readouterr().out

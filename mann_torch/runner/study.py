@@ -246,9 +246,40 @@ def _pareto(
             )
         lines += [f"Points on the overall front ({label}) per {spec.seed_key}:", ""]
         lines += _md([spec.seed_key, *families], per_seed) + [""]
+    budget_lines = _budgets(flat, families, "peak_abs_u", "peak abs u")
     head = ["family", "points", "settled", "best settling (s)", "mean settling (s)", "least peak abs u"]
     head += ["least RMS u", "on the overall front (peak abs u)", "on the overall front (RMS u)"]
-    return ["### Summary", "", *_md(head, summary), "", *lines], flat
+    return ["### Summary", "", *_md(head, summary), "", *budget_lines, *lines], flat
+
+
+def _budgets(flat: list[dict], families: list, effort: str, label: str) -> list[str]:
+    """The best settling time of each family among its points whose ``effort`` is within a budget:
+    the quartiles of every point's effort (the same effort for every family: a matched comparison)."""
+    efforts = [f[effort] for f in flat if f[effort] is not None]
+    if not efforts:
+        return []
+    budgets = [float(np.quantile(efforts, q)) for q in (0.25, 0.5, 0.75, 1.0)]
+    body = []
+    for b in budgets:
+        row = [f"{b:.4g}"]
+        for fam in families:
+            ok = [
+                f["settling_time"]
+                for f in flat
+                if f["family"] == fam
+                and f[effort] is not None
+                and f[effort] <= b
+                and f["settling_time"] is not None
+            ]
+            row.append(_num(min(ok), ".3g") if ok else "–")
+        body.append(row)
+    return [
+        f"Best settling time (s) of each family among its points with {label} at most the budget (the "
+        f"quartiles of all points' {label}, the last the largest):",
+        "",
+        *_md([f"{label} budget", *families], body),
+        "",
+    ]
 
 
 def _others(sw: SweepConfig, spec: StudySpec) -> list[str]:

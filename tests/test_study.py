@@ -129,3 +129,18 @@ def test_every_shipped_study_config_loads():
     for path in sorted((ROOT / "configs" / "studies").glob("*.yaml")):
         spec, _, points = load_study(path)
         assert points and spec.oracle.point < len(points), path.name
+
+
+def test_gain_matched_ratio_interpolates_the_nn_at_the_effective_gain():
+    from mann_torch.runner.study import _gain_matched
+
+    def row(fam, C_w, c_w, st, K=20.0, seed=0):
+        keys = {"constants.K": K, "constants.C_w": C_w, "constants.c_w": c_w, "initial_weights.seed": seed}
+        return {"family": fam, **keys, "settling_time": st}
+
+    nn = [row("nn", c, 0.5, 10.0 / c) for c in (5.0, 10.0, 40.0)]  # settling = 10 / C_w: log-log linear
+    mem = [row("mann", 10.0, 1.0, 0.5), row("mann", 10.0, 1.0, 0.4), row("mann", 20.0, 2.0, 0.1)]  # 60 > 40
+    lines = _gain_matched(nn + mem + [row("mann", 10.0, 1.0, None)], "initial_weights.seed")
+    table = "\n".join(lines)
+    assert "| mann | 2 | 0.900 | 0.850 – 0.950 | 0.50 |" in table, table  # ratios 1.0 and 0.8
+    assert _gain_matched(mem, "initial_weights.seed") == []  # no NN to compare with

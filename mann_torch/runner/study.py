@@ -246,10 +246,59 @@ def _pareto(
             )
         lines += [f"Points on the overall front ({label}) per {spec.seed_key}:", ""]
         lines += _md([spec.seed_key, *families], per_seed) + [""]
-    budget_lines = _budgets(flat, families, "peak_abs_u", "peak abs u")
+    budget_lines = _budgets(flat, families, "peak_abs_u", "peak abs u") + _gain_matched(flat, spec.seed_key)
     head = ["family", "points", "settled", "best settling (s)", "mean settling (s)", "least peak abs u"]
     head += ["least RMS u", "on the overall front (peak abs u)", "on the overall front (RMS u)"]
     return ["### Summary", "", *_md(head, summary), "", *budget_lines, *lines], flat
+
+
+def _gain_matched(flat: list[dict], seed_key: str, baseline: str = "nn") -> list[str]:
+    r"""Each memory family's settling time over the plain NN's at the same *effective* learning gain.
+
+    The settled memory read is ``c_w q``, so a memory scales the W-law's gain by up to ``1 + c_w``
+    (README, ablations). For every settled point of a memory family (``c_w`` and ``C_w`` swept) the
+    NN's settling time at ``C_w = (1 + c_w) C_w`` with the same ``K`` and seed is interpolated
+    (piecewise linear in log-log over the NN's swept ``C_w``, which the grid ties to ``C_v``; points
+    outside the NN's range are left out). A ratio below 1: the memory settles faster than the gain
+    it amounts to; ``[]`` when the keys are not swept or there is no NN family.
+    """
+    keys = ("constants.K", "constants.C_w", "constants.c_w", seed_key)
+    if not flat or any(k not in flat[0] for k in keys) or baseline not in {f["family"] for f in flat}:
+        return []
+    curves: dict[tuple, list] = {}
+    for f in flat:
+        if f["family"] == baseline and f["settling_time"]:
+            curves.setdefault((f["constants.K"], f[seed_key]), []).append(
+                (f["constants.C_w"], f["settling_time"])
+            )
+    ratios: dict[str, list[float]] = {}
+    for f in flat:
+        pts = sorted(curves.get((f["constants.K"], f[seed_key]), []))
+        if f["family"] == baseline or not f["settling_time"] or len(pts) < 2:
+            continue
+        gain = math.log((1 + f["constants.c_w"]) * f["constants.C_w"])
+        xs, ys = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
+        if xs[0] <= gain <= xs[-1]:
+            ratios.setdefault(f["family"], []).append(f["settling_time"] / math.exp(np.interp(gain, xs, ys)))
+    if not ratios:
+        return []
+    body = [
+        [
+            fam,
+            len(v),
+            f"{np.median(v):.3f}",
+            f"{np.quantile(v, 0.25):.3f} – {np.quantile(v, 0.75):.3f}",
+            f"{np.mean(np.array(v) < 1 - 1e-9):.2f}",  # a tie is not a win
+        ]
+        for fam, v in ratios.items()
+    ]
+    return [
+        f"Settling time over the `{baseline}`'s at the same effective gain (1 + c_w) C_w, same K and seed "
+        f"(the `{baseline}`'s settling time interpolated in C_w = C_v):",
+        "",
+        *_md(["family", "points", "median ratio", "quartiles", "share below 1"], body),
+        "",
+    ]
 
 
 def _budgets(flat: list[dict], families: list, effort: str, label: str) -> list[str]:

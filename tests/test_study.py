@@ -71,7 +71,12 @@ def test_a_pareto_study_writes_its_tables_figures_and_cross_check(tmp_path, caps
 
 
 def test_regime_and_noise_studies(tmp_path):
-    reg = _study(tmp_path / "r", kind="regimes", changes="{regimes: [1, 20], period: 0.3}")
+    reg = _study(
+        tmp_path / "r",
+        kind="regimes",
+        changes="{regimes: [1, 20], period: 0.2}",
+        **{"horizon: 1.0": "horizon: 0.6"},
+    )
     spec, _, points = load_study(reg)
     assert spec.kind == "regimes" and len(points) == 4
     assert main(["study", str(reg), "--out", str(tmp_path / "r" / "out"), "--no-progress"]) == 0
@@ -80,7 +85,7 @@ def test_regime_and_noise_studies(tmp_path):
     noisy = _study(
         tmp_path / "n",
         kind="noise",
-        changes="[]\n  noise: {std: 1.0e-3, bandwidth: 20}",
+        changes="[]\n  noise: {std: 1.0e-3, bandwidth: 5}",
         **{
             "initial_weights.seed: [0, 1]": "noise.seed: [0, 1]",
             "seed_key: initial_weights.seed": "seed_key: noise.seed",

@@ -19,6 +19,7 @@ set:
     mann: {memory: dynamic}
     mann_static: {memory: static}
     mann_ns2: {memory: dynamic, n_s: 2, initial_weights: {mu_scheme: uniform}}
+  settling: {band: 1.5e-2, relative: true}   # |e_1| <= 1.5e-3: the config's 5e-3 is never left at most gains
   output.tensorboard: false
   output.figures: false
   solver.solver: fast

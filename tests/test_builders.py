@@ -203,3 +203,23 @@ def test_a_plant_failing_its_probe_at_the_initial_state(tmp_path):
         ConfigError, match=r"g\[0\]: expected g_1 > 0.*got -3 at the probe state x = \[20.0\]"
     ):
         build_loop(cfg, "mann", base_dir=tmp_path)
+
+
+@pytest.mark.parametrize("device", ["mps", "xpu"])
+def test_a_device_torch_names_but_this_build_lacks_is_a_config_error(device, monkeypatch):
+    """'mps' on a Linux build passed the check, then failed at the first tensor (exit 1, 'unexpected')."""
+    import torch
+
+    from mann_torch.runner.builders import build_device
+
+    if getattr(torch, device, None) is None:
+        pytest.skip(f"torch has no torch.{device}")
+    try:
+        torch.empty(1, device=device)
+        pytest.skip(f"this machine has {device}")
+    except Exception:
+        pass
+    cfg = parse_config({"device": device})
+    with pytest.raises(ConfigError, match="device: expected a device this machine's torch supports") as info:
+        build_device(cfg)
+    assert info.value.key == "device"

@@ -309,4 +309,13 @@ def build_device(cfg: ExperimentConfig) -> torch.device:
             )
     elif device.type != "cpu" and not hasattr(torch, device.type):
         raise ConfigError(f"device: expected 'cpu' or 'cuda[:i]', got {cfg.device!r}", key="device")
+    elif device.type != "cpu":  # mps, xpu, ...: torch names them, but this build may not support them
+        try:
+            torch.empty(1, device=device)
+        except (RuntimeError, AssertionError, AttributeError) as exc:
+            raise ConfigError(
+                f"device: expected a device this machine's torch supports ('cpu'), got {cfg.device!r} "
+                f"({' '.join(str(exc).split())[:120]})",
+                key="device",
+            ) from None
     return device

@@ -264,3 +264,13 @@ def test_noise_and_regimes_parse():
     assert cfg.changes.regimes == [1.0, 20.0, 5.0] and cfg.changes.kind == "scale"
     assert cfg.noise.std == 1e-4 and cfg.noise.seed == 0 and cfg.noise.n_terms == 64
     assert parse_config(yaml_load(dump_config(cfg))) == cfg
+
+
+def test_a_regime_period_far_below_the_horizon_is_refused_before_building_the_schedule():
+    """A period of 1 ns over 0.3 s is 3e8 switches: building the schedule alone ran for minutes."""
+    data = apply_overrides(
+        read_config_file(SCEN1), ["horizon=0.3", "changes={regimes: [1, 2], period: 1e-9}"]
+    )
+    with pytest.raises(ConfigError, match=r"at most 100,000 switches") as info:
+        parse_config(data)
+    assert info.value.key == "changes.period" and str(info.value).startswith("changes.period:")

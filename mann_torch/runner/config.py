@@ -57,6 +57,9 @@ MAX_CONFIG_BYTES = 4 * 2**20
 MAX_YAML_NODES = 200_000
 #: Deepest nesting of mappings and lists in a YAML document or a ``--set`` key.
 MAX_YAML_DEPTH = 64
+#: Most switches of a recurring-regime schedule (``horizon / changes.period``): each is a change
+#: (a restart of the solver and an output time); the paper's 60 s at 5 s is 12.
+MAX_REGIME_SWITCHES = 100_000
 
 
 class YAMLLimitError(yaml.YAMLError):
@@ -540,6 +543,13 @@ class ExperimentConfig(StrictModel):
             if not self.changes.period < self.horizon:
                 raise ConfigError(
                     f"expected a period below the horizon ({self.horizon:g} s), got {self.changes.period:g}",
+                    key="changes.period",
+                )
+            if self.horizon / self.changes.period > MAX_REGIME_SWITCHES:
+                raise ConfigError(
+                    f"expected at most {MAX_REGIME_SWITCHES:,} switches (horizon / period; each is a change "
+                    f"the solver restarts at), got {self.horizon:g} / {self.changes.period:g} = "
+                    f"{self.horizon / self.changes.period:.3g}; raise changes.period or shorten horizon",
                     key="changes.period",
                 )
         try:

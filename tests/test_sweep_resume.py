@@ -163,3 +163,72 @@ def test_backend_ray_without_ray_exits_2_with_the_install_command(tmp_path):
     assert lines[0].startswith("mann-torch: error: --backend: ray is not installed")
     assert "pip install -e '.[ray]'" in lines[0]
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    ("damage", "what"),
+    [
+        (lambda r: r.pop("source"), "source"),
+        (lambda r: r.pop("plan"), "plan"),
+        (lambda r: r.update(allow_import=None), "allow_import"),
+        (lambda r: r.update(base_dir=3), "base_dir"),
+    ],
+)
+def test_resume_of_a_damaged_resume_json_names_resume(tmp_path, damage, what):
+    """A resume.json of format 1 missing a key raised KeyError (exit 1, 'unexpected ... a bug?')."""
+    sw, points = load_sweep(_sweep(tmp_path, groups=1, horizon=0.3))
+    run_dir, _ = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False)
+    record = json.loads((run_dir / "resume.json").read_text())
+    damage(record)
+    (run_dir / "resume.json").write_text(json.dumps(record))
+    with pytest.raises(ConfigError, match=f"without a valid '{what}'") as info:
+        resume_sweep(run_dir, progress=False)
+    assert info.value.key == "--resume"
+
+
+@pytest.mark.parametrize("text", ["[1, 2]", '{"members": null, "metrics": 5}', "null", '"x"'])
+def test_resume_solves_again_a_group_file_of_another_shape(tmp_path, text):
+    """A groups/<k>.json holding valid JSON of another shape (a list, metrics not a list) raised
+    AttributeError/TypeError; it is damaged like an unreadable one, so its group is solved again."""
+    sw, points = load_sweep(_sweep(tmp_path, groups=2, horizon=0.3))
+    run_dir, _ = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False)
+    csv_text = (run_dir / "points.csv").read_text()
+    (run_dir / "groups" / "000001.json").write_text(text)
+    rows = resume_sweep(run_dir, progress=False)[3]
+    assert [r["status"] for r in rows] == ["ok", "ok"] and (run_dir / "points.csv").read_text() == csv_text
+    assert json.loads((run_dir / "groups" / "000001.json").read_text())["members"]
+
+
+def test_cpus_per_task_inf_is_refused(capsys):
+    from mann_torch.runner.cli import main
+
+    with pytest.raises(SystemExit) as info:
+        main(["sweep", "c.yaml", "--backend", "ray", "--cpus-per-task", "inf"])
+    assert info.value.code == 2
+    assert "argument --cpus-per-task: expected a number > 0, got 'inf'" in capsys.readouterr().err
+
+
+def test_failure_lines_one_per_failed_result_then_a_count():
+    """The lines ``sweep`` prints per failed result, shared with ``study`` (which printed none)."""
+    from types import SimpleNamespace
+
+    from mann_torch.runner.sweep import failure_lines
+
+    sw = SimpleNamespace(grid={"constants.K": [1, 2]}, zip={})
+    rows = [
+        {
+            "point": i,
+            "controller": "mann",
+            "constants.K": i,
+            "status": "ok" if i == 0 else "failed",
+            "message": f"boom {i}",
+        }
+        for i in range(4)
+    ]
+    lines = failure_lines(sw, rows, limit=2)
+    assert lines == [
+        "mann-torch: point 1 (constants.K=1) controller 'mann' failed: boom 1",
+        "mann-torch: point 2 (constants.K=2) controller 'mann' failed: boom 2",
+        "mann-torch: ... and 1 more failures (see points.csv)",
+    ]
+    assert failure_lines(sw, rows[:1]) == []

@@ -68,7 +68,7 @@ def _positive(kind, *, zero: bool = False):
             v = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected a {kind.__name__}, got {text!r}") from None
-        if v < 0 or (v == 0 and not zero) or v != v:
+        if v < 0 or (v == 0 and not zero) or v != v or v == float("inf"):
             raise argparse.ArgumentTypeError(f"expected a number {'>=' if zero else '>'} 0, got {text!r}")
         return v
 

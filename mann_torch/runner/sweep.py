@@ -105,6 +105,7 @@ __all__ = [
     "sweep_source",
     "run_sweep",
     "resume_sweep",
+    "failure_lines",
     "LocalBackend",
     "solve_and_measure",
     "group_task",
@@ -425,6 +426,22 @@ def resume_sweep(
         ) from None
     if not isinstance(record, dict) or record.get("format") != 1:
         raise ConfigError(f"--resume: {path} is not a resume record of this version", key="--resume")
+    missing = [
+        k
+        for k, ok in (
+            ("source", isinstance(record.get("source"), dict)),
+            ("base_dir", isinstance(record.get("base_dir", 0), (str, type(None)))),
+            ("allow_import", isinstance(record.get("allow_import"), list)),
+            ("plan", isinstance(record.get("plan"), list)),
+        )
+        if not ok
+    ]
+    if missing:
+        raise ConfigError(
+            f"--resume: expected a resume.json with source, base_dir, allow_import and plan, got {path} "
+            f"without a valid {missing[0]!r} (damaged? start the sweep anew)",
+            key="--resume",
+        )
     sw, points = sweep_from_source(record["source"])
     base_dir = Path(record["base_dir"]) if record["base_dir"] is not None else None
     run_dir, rows, timing = _run_sweep(
@@ -731,8 +748,13 @@ def _done_groups(run_dir: Path, plan: list) -> dict[int, dict]:
             data = json.loads(path.read_text())
         except (OSError, ValueError):
             continue  # unreadable: solve it again
-        if data.get("members") != members or len(data.get("metrics", [])) != len(members):
-            continue
+        if (
+            not isinstance(data, dict)
+            or data.get("members") != members
+            or not isinstance(data.get("metrics"), list)
+            or len(data["metrics"]) != len(members)
+        ):
+            continue  # damaged or another plan's: solve it again
         done[gi] = data
     return done
 
@@ -1032,13 +1054,22 @@ def run_sweep_cli(args, *, allow_import: tuple[str, ...] = (), max_memory=AUTO) 
         "solves, "
         f"{len(failed)} failed; status: {'failed' if failed else 'complete'})"
     )
-    for r in failed[:20]:
-        values = ", ".join(f"{k}={r[k]}" for k in list(sw.grid) + list(sw.zip))
-        print(
-            f"mann-torch: point {r['point']} ({values}) controller {r['controller']!r} failed: "
-            f"{r.get('message')}",
-            file=sys.stderr,
-        )
-    if len(failed) > 20:
-        print(f"mann-torch: ... and {len(failed) - 20} more failures (see points.csv)", file=sys.stderr)
+    for line in failure_lines(sw, rows):
+        print(line, file=sys.stderr)
     return 1 if failed else 0
+
+
+def failure_lines(sw: SweepConfig, rows: list[dict], limit: int = 20) -> list[str]:
+    """One ``mann-torch: point ... failed: ...`` line per failed result of ``rows`` (the first
+    ``limit``, then a count): what the ``sweep`` and ``study`` commands print on stderr."""
+    failed = [r for r in rows if r.get("status") != "ok"]
+    lines = []
+    for r in failed[:limit]:
+        values = ", ".join(f"{k}={r.get(k)}" for k in list(sw.grid) + list(sw.zip))
+        lines.append(
+            f"mann-torch: point {r['point']} ({values}) controller {r['controller']!r} failed: "
+            f"{r.get('message')}"
+        )
+    if len(failed) > limit:
+        lines.append(f"mann-torch: ... and {len(failed) - limit} more failures (see points.csv)")
+    return lines

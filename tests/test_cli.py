@@ -131,7 +131,7 @@ def test_bad_config_files_exit_2_with_one_line(name, content, match, tmp_path, c
 
 @pytest.mark.parametrize(
     "out, why",
-    [("afile", "File exists"), ("afile/sub", "Not a directory"), ("/dev/null", "File exists")],
+    [("afile", "which is a file"), ("afile/sub", "Not a directory"), ("/dev/null", "which is a file")],
 )
 def test_out_that_cannot_hold_a_run_directory(out, why, tmp_path, capsys):
     (tmp_path / "afile").write_text("x")

@@ -24,7 +24,10 @@ def test_a_name_can_never_leave_the_output_folder(name, tmp_path):
 
 def test_output_folders_that_cannot_hold_directories(tmp_path):
     (tmp_path / "afile").write_text("x")
-    for root, why in ((tmp_path / "afile", "File exists"), (tmp_path / "afile" / "sub", "Not a directory")):
+    for root, why in (
+        (tmp_path / "afile", "which is a file"),
+        (tmp_path / "afile" / "sub", "Not a directory"),
+    ):
         with pytest.raises(ConfigError, match=why) as info:
             new_run_dir(root, "x", key="--out")
         assert info.value.key == "--out"

@@ -81,6 +81,11 @@ def new_run_dir(root: str | Path, name: str, *, key: str = "output.dir") -> Path
     """
     check_name(name, "name")
     root = Path(root)
+    if root.exists() and not root.is_dir():  # mkdir says "File exists", which reads as a clash
+        raise ConfigError(
+            f"{key}: expected a folder to hold the run directory, got {str(root)!r}, which is a file",
+            key=key,
+        )
     try:
         root.mkdir(parents=True, exist_ok=True)
         if not root.is_dir():

@@ -132,3 +132,16 @@ def test_memory_refusal_says_how_much_and_the_limit():
     with pytest.raises(ConfigError, match=r"needs about [0-9.]+ [kM]B, more than the 100 kB available"):
         prepare_experiment(cfg, max_memory=10**5)
     prepare_experiment(cfg, max_memory=None)  # no limit
+
+
+def test_fast_solver_restarts_at_each_change_count_against_max_nfe():
+    """changes: {regimes: [1, 2], period: 1e-4} over 5 s is 50,000 changes, each a restart of at least
+    7 evaluations: the run crawled 80 s to max_nfe = 100,000 before failing; now refused up front."""
+    cfg = parse_config(
+        {"horizon": 5, "changes": {"regimes": [1, 2], "period": 1e-4}, "solver": {"solver": "fast"}}
+    )
+    with pytest.raises(ConfigError, match=r"solver.max_nfe: 49,999 plant changes .* at least 7") as info:
+        check_work(cfg, output_points(cfg, 49_999), 49_999)
+    assert info.value.key == "solver.max_nfe"
+    check_work(cfg.model_copy(update={"solver": cfg.solver.model_copy(update={"max_nfe": None})}), 10, 49_999)
+    check_work(cfg, output_points(cfg, 14_000), 14_000)  # 98,000 evaluations at the least: may fit

@@ -62,6 +62,9 @@ _FIXED_STAGES = {"euler": 1, "midpoint": 2, "heun3": 3, "rk4": 4}
 #: Right-hand-side evaluations an adaptive torchdiffeq call makes at the least: two to select the
 #: initial step, one stage of a step (dopri5 makes 2 + 6).
 SEGMENT_EVALUATIONS = 3
+#: Right-hand-side evaluations the fast dopri5 makes per interval between changes at the least:
+#: the derivative at its start and one step of six stages.
+FAST_INTERVAL_EVALUATIONS = 7
 _BYTES = 8  # float64
 
 
@@ -206,8 +209,9 @@ def estimate_solve(layout: StateLayout, cfg: ExperimentConfig, T: int, batch: in
 def check_work(cfg: ExperimentConfig, T: int, n_changes: int = 0) -> None:
     """Refuse a solve with more than ``MAX_OUTPUT_POINTS`` output times, or one whose evaluations
     certainly exceed ``solver.max_nfe`` (it would stop there anyway, after the work): a fixed-step
-    method's stages x steps, or torchdiffeq's segments (``horizon / max_segment`` calls plus one
-    per change) x ``SEGMENT_EVALUATIONS``."""
+    method's stages x steps, the fast solver's restarts at the changes (x
+    ``FAST_INTERVAL_EVALUATIONS``), or torchdiffeq's segments (``horizon / max_segment`` calls plus
+    one per change) x ``SEGMENT_EVALUATIONS``."""
     if T > MAX_OUTPUT_POINTS:
         raise ConfigError(
             f"solver.dt_out: horizon / dt_out = {cfg.horizon:g} / {cfg.solver.dt_out:g} gives {T:,} output "
@@ -226,6 +230,13 @@ def check_work(cfg: ExperimentConfig, T: int, n_changes: int = 0) -> None:
                 f"solver.step_size (or solver.max_nfe)",
                 key="solver.step_size",
             )
+    if s.solver == "fast" and s.max_nfe is not None and n_changes * FAST_INTERVAL_EVALUATIONS > s.max_nfe:
+        raise ConfigError(
+            f"solver.max_nfe: {n_changes:,} plant changes make as many solver restarts of at least "
+            f"{FAST_INTERVAL_EVALUATIONS} right-hand-side evaluations each, more than solver.max_nfe = "
+            f"{s.max_nfe:,}; fewer changes (a longer changes.period) or raise solver.max_nfe",
+            key="solver.max_nfe",
+        )
     if stages is None and s.solver == "torchdiffeq" and s.max_segment is not None and s.max_nfe is not None:
         calls = math.ceil(cfg.horizon / max(s.max_segment, s.dt_out)) + n_changes
         if calls * SEGMENT_EVALUATIONS > s.max_nfe:

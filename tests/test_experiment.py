@@ -1,6 +1,7 @@
 """End to end: the paper's claim, a smoke run of every config, metrics.json layout, reproduce."""
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -325,3 +326,29 @@ def test_a_device_this_machine_lacks_is_refused_before_solving(tmp_path):
     with pytest.raises(ConfigError, match="no CUDA device") as info:
         run_experiment(cfg, out_dir=tmp_path / "out")
     assert info.value.key == "device" and not (tmp_path / "out").exists()
+
+
+def test_solver_max_wall_s_stops_a_runaway_noise_solve_keeping_what_was_solved(tmp_path):
+    """Noise of bandwidth 1e6 Hz crawled ~50 s to max_nfe on a 0.3 s horizon, with no way to bound its
+    time from a config: solver.max_wall_s (the library's budget) is now a config key."""
+    cfg = load_config(
+        SCEN1,
+        [
+            "horizon=0.3",
+            "changes=[]",
+            "paper=null",
+            "output.tensorboard=false",
+            "output.figures=false",
+            "solver.solver=fast",
+            "solver.max_wall_s=0.5",
+            "controllers={mann: {memory: dynamic}}",
+            "noise={std: 1.0e-3, bandwidth: 1.0e6}",
+        ],
+    )
+    start = time.monotonic()
+    res = run_experiment(cfg, out_dir=tmp_path / "out", progress=False)
+    assert time.monotonic() - start < 30
+    assert not res.ok and res.metrics["status"] == "failed"
+    [line] = res.failures
+    assert "max_wall_s=0.5" in line, line
+    assert (res.run_dir / "trajectory_mann.partial.npz").is_file()

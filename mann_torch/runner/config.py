@@ -422,6 +422,9 @@ class SolverSpec(StrictModel):
     max_segment: PositiveFloat | None = 1.0
     max_abs_state: PositiveFloat = 1e8
     max_nfe: Annotated[int, Number, Field(ge=1)] | None = 100_000
+    #: wall-clock seconds a solve may take (None: no limit), beside max_nfe: a runaway (noise of a
+    #: huge bandwidth or std) stops with what was solved kept
+    max_wall_s: PositiveFloat | None = None
     solver: Literal["torchdiffeq", "fast"] = "torchdiffeq"
     compile: StrictBool = False
     rhs: Literal["auto", "reference", "stacked"] = "auto"
@@ -457,6 +460,7 @@ class SolverSpec(StrictModel):
             max_segment=self.max_segment,
             max_abs_state=self.max_abs_state,
             max_nfe=self.max_nfe,
+            max_wall_s=self.max_wall_s,
             solver=self.solver,
             compile=self.compile,
             rhs=self.rhs,

@@ -312,10 +312,10 @@ def build_device(cfg: ExperimentConfig) -> torch.device:
     elif device.type != "cpu":  # mps, xpu, ...: torch names them, but this build may not support them
         try:
             torch.empty(1, device=device)
-        except (RuntimeError, AssertionError, AttributeError) as exc:
+        except (RuntimeError, AssertionError, AttributeError):
             raise ConfigError(
                 f"device: expected a device this machine's torch supports ('cpu'), got {cfg.device!r} "
-                f"({' '.join(str(exc).split())[:120]})",
+                f"(this torch build cannot make a tensor on {device.type!r})",
                 key="device",
             ) from None
     return device

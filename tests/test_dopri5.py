@@ -5,7 +5,7 @@ import time
 
 import pytest
 import torch
-from helpers import paper_loop
+from helpers import ROOT, paper_loop
 from torchdiffeq import odeint
 
 import mann_torch as mt
@@ -265,3 +265,34 @@ def test_compiled_step_reproduces_eager_and_torchdiffeq():
     assert comp.nfe == eager.nfe == ref.nfe
     assert (comp.x - eager.x).abs().max() < STEP_FOR_STEP_TOL
     assert (comp.x - ref.x).abs().max() < STEP_FOR_STEP_TOL
+
+
+def test_dopri5_a_non_finite_or_overflowing_first_derivative_is_named():
+    """A first derivative of 1e300 (constants.c_w = 1e300) made the step-size selection divide by
+    zero: 'the solver failed (ZeroDivisionError: float division by zero)', no component. A non-finite
+    one is now a NonFiniteStep naming its entry; a finite one too large to step says so."""
+    t = torch.linspace(0.0, 1.0, 3)
+    y0 = torch.zeros(3)
+
+    def f(t, y):
+        out = torch.zeros_like(y)
+        out[1] = math.inf
+        return out
+
+    with pytest.raises(NonFiniteStep) as info:
+        dopri5(f, y0, t)
+    assert info.value.what == "derivative" and info.value.component == 1 and info.value.t == 0.0
+    with pytest.raises(RuntimeError, match="step size underflow at t = 0: the derivative is too large"):
+        dopri5(lambda t, y: torch.full_like(y, 1e300), torch.ones(3), t)
+
+
+def test_simulate_names_the_component_whose_first_derivative_overflows():
+    from mann_torch.runner.builders import build_loop
+    from mann_torch.runner.config import load_config
+
+    sets = ["horizon=0.3", "changes=[]", "paper=null", "controllers={mann: {memory: dynamic}}"]
+    cfg = load_config(ROOT / "configs" / "scenario1.yaml", [*sets, "constants.c_w=1e300"])
+    loop, x0 = build_loop(cfg, "mann")
+    with pytest.raises(mt.SimulationError) as info:
+        mt.simulate(loop, x0, (0.0, 0.3), solver="fast")
+    assert "ZeroDivisionError" not in str(info.value), str(info.value)

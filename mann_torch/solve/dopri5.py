@@ -245,6 +245,11 @@ def _initial_step(rhs, t0: float, y0: Tensor, f0: Tensor, rtol: float, atol: flo
     d0 = _rms(y0 / scale)
     d1 = _rms(f0 / scale)
     h0 = 1e-6 if d0 < 1e-5 or d1 < 1e-5 else 0.01 * d0 / d1
+    if not h0 > 0:  # |f0| / scale overflowed: no step is small enough (ZeroDivisionError below)
+        raise RuntimeError(
+            f"dopri5: step size underflow at t = {t0:g}: the derivative is too large to step "
+            f"(its scaled norm is {d1:g})"
+        )
     f1 = rhs(clock(t0 + h0), y0 + f0 * h0)
     d2 = _rms((f1 - f0) / scale) / h0
     h1 = max(1e-6, h0 * 1e-3) if d1 <= 1e-15 and d2 <= 1e-15 else (0.01 / max(d1, d2)) ** (1.0 / _ORDER)
@@ -692,6 +697,18 @@ class _Run:
         self.spend(1)
         f0 = self.rhs(self.clock(self.t0), self.y)
         self.nfe = 1
+        bad = ~torch.isfinite(f0)
+        if bool(bad.any()):  # the step-size selection would divide by it: name the entry instead
+            component, batch_index = self.unflat(int(torch.nonzero(bad.reshape(-1))[0]))
+            raise NonFiniteStep(
+                f"dopri5: non-finite derivative at t = {self.t0:g}",
+                t=self.t0,
+                t_step=self.t0,
+                what="derivative",
+                component=component,
+                batch_index=batch_index,
+                nfe=self.nfe,
+            )
         if first_step is None:
             self.spend(1)
             self.dt = _initial_step(self.rhs, self.t0, self.y, f0, self.rtol, self.atol, self.clock)

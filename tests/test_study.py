@@ -149,3 +149,50 @@ def test_gain_matched_ratio_interpolates_the_nn_at_the_effective_gain():
     table = "\n".join(lines)
     assert "| mann | 2 | 0.900 | 0.850 – 0.950 | 0.50 |" in table, table  # ratios 1.0 and 0.8
     assert _gain_matched(mem, "initial_weights.seed") == []  # no NN to compare with
+
+
+def test_study_kinds_that_cannot_answer_are_refused(tmp_path):
+    with pytest.raises(ConfigError, match="no change inside the horizon") as info:
+        load_study(_study(tmp_path / "p", changes="[]"))
+    assert info.value.key == "study.kind"
+    with pytest.raises(ConfigError, match="needs measurement noise") as info:
+        load_study(_study(tmp_path / "n", kind="noise"))
+    assert info.value.key == "study.kind"
+
+
+def test_a_study_with_failed_points_says_so_and_its_status_is_the_studys(tmp_path, capsys):
+    ok = _study(tmp_path / "ok")
+    assert main(["study", str(ok), "--out", str(tmp_path / "ok" / "out"), "--no-progress"]) == 0
+    status = json.loads(next((tmp_path / "ok" / "out").iterdir()).joinpath("status.json").read_text())
+    assert status["status"] == "complete" and status["command"] == "study"
+    capsys.readouterr()
+    bad = _study(tmp_path / "bad", **{"  horizon: 1.0": "  horizon: 1.0\n  constants.c_w: 1.0e300"})
+    assert main(["study", str(bad), "--out", str(tmp_path / "bad" / "out"), "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert "controller 'mann' failed" in err and "cross-check" in err
+    run = next((tmp_path / "bad" / "out").iterdir())
+    assert json.loads((run / "status.json").read_text())["status"] == "failed"
+    assert (run / "study.md").is_file()  # the NN's analysis is written all the same
+
+
+def test_an_interrupted_study_says_to_run_the_study_again(tmp_path, monkeypatch, capsys):
+    import mann_torch.runner.study as study
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "status.json").write_text(json.dumps({"status": "interrupted", "command": "sweep"}))
+
+    def interrupted(*args, **kwargs):
+        exc = KeyboardInterrupt()
+        exc.run_dir, exc.summary = (
+            run_dir,
+            f"1 of 2 groups finished; finish it with mann-torch sweep --resume {run_dir}",
+        )
+        raise exc
+
+    monkeypatch.setattr(study, "run_sweep", interrupted)
+    assert main(["study", str(_study(tmp_path)), "--no-progress"]) == 130
+    err = capsys.readouterr().err
+    assert "run mann-torch study again" in err and "sweep --resume" not in err
+    status = json.loads((run_dir / "status.json").read_text())
+    assert status["status"] == "interrupted" and status["command"] == "study"

@@ -59,7 +59,7 @@ from .builders import build_loop
 from .config import Number, StrictModel, Text, apply_overrides, format_validation_error, read_config_file
 from .experiment import AUTO, settling_band
 from .rundir import atomic_write_text
-from .sweep import SWEEP_NAMED_ENTRIES, SweepConfig, SweepPoint, run_sweep, sweep_from_mapping
+from .sweep import SWEEP_NAMED_ENTRIES, SweepConfig, SweepPoint, failure_lines, run_sweep, sweep_from_mapping
 
 __all__ = ["StudySpec", "load_study", "run_study", "run_study_cli", "oracle_check"]
 
@@ -125,6 +125,12 @@ def load_study(
         )
     if spec.kind == "pareto":
         n = min(_n_changes(p.cfg) for p in points)
+        if n == 0:
+            raise ConfigError(
+                "study.kind: kind pareto compares the settling after a change, and the sweep's points have "
+                "no change inside the horizon (set changes)",
+                key="study.kind",
+            )
         if spec.change > n:
             raise ConfigError(
                 f"study.change: expected a change index in 1..{n}, got {spec.change}", key="study.change"
@@ -133,6 +139,12 @@ def load_study(
         raise ConfigError(
             "study.kind: expected a recurring-regime schedule (changes: {regimes: [...], period: ...}) "
             "for kind regimes",
+            key="study.kind",
+        )
+    if spec.kind == "noise" and all(p.cfg.noise is None for p in points):
+        raise ConfigError(
+            "study.kind: kind noise needs measurement noise (noise: {std, bandwidth}) in set or grid, "
+            "and no point has any",
             key="study.kind",
         )
     return spec, sw, points
@@ -618,16 +630,47 @@ def run_study(
 ) -> tuple[Path, dict]:
     """Solve the study's sweep, analyse it, cross-check one point; returns the run directory and a
     summary (``solves``, ``seconds``, ``solves_per_s``, ``oracle``)."""
-    run_dir, rows = run_sweep(
-        sw,
-        points,
-        out_dir=out_dir,
-        base_dir=base_dir,
-        progress=progress,
-        raw_text=raw_text,
-        allow_import=allow_import,
-        max_memory=max_memory,
-    )
+    try:
+        run_dir, rows = run_sweep(
+            sw,
+            points,
+            out_dir=out_dir,
+            base_dir=base_dir,
+            progress=progress,
+            raw_text=raw_text,
+            allow_import=allow_import,
+            max_memory=max_memory,
+        )
+    except KeyboardInterrupt as exc:  # a resumed sweep would not write the analysis: say what to do
+        if getattr(exc, "summary", None):
+            exc.summary = exc.summary.split("; finish it with")[0] + (
+                "; the study's analysis is not written: run mann-torch study again"
+            )
+            _mark(exc.run_dir, "interrupted", exc.summary)
+        raise
+    _mark(run_dir, "running", "the sweep is solved; the study's analysis and cross-check are running")
+    try:
+        run_dir, summary = _analyse(spec, sw, points, rows, run_dir, base_dir)
+    except BaseException as exc:
+        _mark(run_dir, "failed", f"the study's analysis failed: {type(exc).__name__}: {exc}"[:400])
+        raise
+    failed = summary["failed"]
+    ok = failed == 0 and summary["oracle"] is not None and summary["oracle"]["ok"]
+    _mark(run_dir, "complete" if ok else "failed", "" if ok else f"{failed} failed; cross-check ok: {ok}")
+    summary["rows"] = rows
+    return run_dir, summary
+
+
+def _mark(run_dir: Path, status: str, message: str) -> None:
+    """Rewrite the run directory's ``status.json`` for the study (the sweep wrote it first)."""
+    path = run_dir / "status.json"
+    doc = json.loads(path.read_text()) if path.is_file() else {}
+    doc.update(status=status, command="study", message=message)
+    atomic_write_text(path, json.dumps(doc, indent=2))
+
+
+def _analyse(spec, sw, points, rows, run_dir: Path, base_dir) -> tuple[Path, dict]:
+    """The analysis, the cross-check and the study files of a solved sweep (:func:`run_study`)."""
     groups = json.loads((run_dir / "metrics.json").read_text())["groups"]
     solves, seconds = sum(g["solved"] for g in groups), sum(g["seconds"] for g in groups)
     lines, flat = ANALYSES[spec.kind](spec, sw, rows, run_dir)
@@ -684,13 +727,20 @@ def run_study_cli(args, *, allow_import: tuple[str, ...] = (), max_memory=AUTO) 
         max_memory=max_memory,
     )
     sys.stdout.write((run_dir / "study.md").read_text())
+    for line in failure_lines(sw, summary["rows"]):
+        print(line, file=sys.stderr)
     chk = summary["oracle"]
     print(
         f"study directory: {run_dir} ({summary['solves']} solves, "
         f"{summary['solves_per_s'] or 0:.1f} solves/s; "
         f"{summary['failed']} failed; cross-check {'agrees' if chk and chk['ok'] else 'failed'})"
     )
-    if chk is not None and not chk["ok"]:
+    if chk is None:
+        print(
+            f"mann-torch: the cross-check point {spec.oracle.point} failed in the sweep; nothing to compare",
+            file=sys.stderr,
+        )
+    elif not chk["ok"]:
         print(
             f"mann-torch: the cross-check of point {chk['point']} ({chk['controller']}) disagrees: settling "
             f"{chk['max_settling_diff']:.3g} s, |e_1| {chk['max_abs_e1_diff']:.3g}",

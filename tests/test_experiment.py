@@ -48,7 +48,12 @@ def test_paper_claim_scenario1(tmp_path):
         assert abs(cw0 - nn) <= 0.1 * nn, f"change {i + 1}: c_w = 0 {cw0:.2f} s vs NN {nn:.2f} s"
 
 
-@pytest.mark.parametrize("path", CONFIGS, ids=[p.stem for p in CONFIGS])
+# scenario 1 in the default suite; the others (the 3rd order also in test_scenarios) with -m slow
+@pytest.mark.parametrize(
+    "path",
+    [p if p.stem == "scenario1" else pytest.param(p, marks=pytest.mark.slow) for p in CONFIGS],
+    ids=[p.stem for p in CONFIGS],
+)
 def test_every_config_runs_shortened(path, tmp_path):
     cfg = load_config(
         path,

@@ -25,6 +25,7 @@ from runner_helpers import SCEN1, assert_same_points
 from mann_torch.runner.sweep import load_sweep, run_sweep
 
 pytest.importorskip("ray")
+pytestmark = pytest.mark.ray
 
 #: The proctitle of a Ray worker while it runs a group.
 TASK_TITLE = b"ray::solve_sweep_group"

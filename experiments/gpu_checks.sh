@@ -8,7 +8,7 @@ cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 "$PY" -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 'no CUDA device: nothing to check')"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader || true
-timeout 300 "$PY" -m pytest -q -k cuda tests/test_devices.py tests/test_online.py -rs
+timeout 300 "$PY" -m pytest -q -m "not ray" -k cuda tests/test_devices.py tests/test_online.py -rs
 mkdir -p docs/bench
 out="docs/bench/gpu-$(date +%F).json"
 timeout 420 "$PY" -m mann_torch.runner.bench --device cuda --json --no-compile --repeats 2 --horizon 10 \

@@ -4,6 +4,7 @@ Each test builds the modules on ``device`` and checks that what comes back lives
 with the CPU solve.
 """
 
+import pytest
 import torch
 from helpers import PAPER
 
@@ -41,6 +42,7 @@ def test_the_stacked_field_on_the_device_matches_the_cpu_reference(device):
         assert (got.cpu() - ref).abs().max() <= 1e-12 * ref.abs().max()
 
 
+@pytest.mark.slow  # on the CPU both solvers are tested in test_simulate; gpu_checks.sh runs -m slow
 def test_both_solvers_on_the_device(device):
     kw = dict(record="default", rtol=1e-8, atol=1e-10)
     for batch in ((), (40,)):

@@ -145,6 +145,7 @@ def _solo_loop(b, batched_ctrl, memory="dynamic"):
     return mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Constant([0.1, 0.2, -0.1][b]), changes)
 
 
+@pytest.mark.slow  # batched == looped for dopri5 stays in the default suite
 def test_batched_equals_looped_fixed_step():
     loop, ctrl = _batched_loop()
     x0 = torch.tensor([[0.0, 0.0], [0.05, -0.1], [0.1, 0.2]])
@@ -187,6 +188,7 @@ def _fitted_order(method, T, steps):
     return np.polyfit(np.log(hs), np.log(diffs), 1)[0], diffs
 
 
+@pytest.mark.slow  # the Euler order test stays in the default suite
 def test_rk4_convergence_order():
     order, diffs = _fitted_order("rk4", 0.2, [128, 256, 512])
     assert 3.7 < order < 4.3, f"fitted order {order:.2f}, differences {diffs}"

@@ -126,7 +126,7 @@ def write_tensorboard(
 
     **Time axis.** ``global_step = round(1000 t)``: the simulated time in milliseconds
     (``STEPS_PER_SECOND``), said in every chart title (``vs t [ms]``) and scalar description.
-    Output grids finer than 1 ms are thinned to the first point of each millisecond. Every
+    Output grids finer than one step are thinned to the first point of each step. Every
     event's ``walltime`` is the write time of the call plus the simulated time, so the
     *Relative* axis reads simulated time as well.
 

@@ -127,7 +127,7 @@ def available_memory() -> int | None:
         limit, usage = _read_int(limit_file), _read_int(usage_file)
         if limit is not None and limit < 2**60:
             candidates.append(max(0, limit - (usage or 0)))
-    try:
+    with contextlib.suppress(ImportError, OSError, ValueError):  # no limit we can read: none counted
         import resource
 
         soft = resource.getrlimit(resource.RLIMIT_AS)[0]
@@ -135,8 +135,6 @@ def available_memory() -> int | None:
             with open("/proc/self/statm") as fh:
                 size = int(fh.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
             candidates.append(max(0, soft - size))
-    except (ImportError, OSError, ValueError):
-        pass
     return min(candidates) if candidates else None
 
 

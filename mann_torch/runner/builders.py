@@ -26,6 +26,7 @@ __all__ = [
     "build_changes",
     "build_controller",
     "build_noise",
+    "build_initial_state",
     "build_device",
     "build_loop",
     "load_weights_file",
@@ -266,12 +267,7 @@ def build_loop(
     """
     plant = build_plant(cfg, base_dir, allow_import=allow_import)
     n = plant.n
-    if cfg.initial_state is not None and len(cfg.initial_state) != n:
-        raise ConfigError(
-            f"initial_state: expected {n} values (the plant's order), got {len(cfg.initial_state)}",
-            key="initial_state",
-        )
-    x0 = torch.tensor(cfg.initial_state if cfg.initial_state is not None else [0.0] * n, dtype=torch.float64)
+    x0 = build_initial_state(cfg, n)
     check_plant_at(cfg, plant, x0)
     ctrl = build_controller(cfg, name, n, base_dir=base_dir, notes=notes)
     loop = ClosedLoop(plant, ctrl, build_reference(cfg), build_changes(cfg, n), noise=build_noise(cfg, n))
@@ -279,6 +275,18 @@ def build_loop(
     if device.type != "cpu":
         loop, x0 = loop.to(device), x0.to(device)
     return loop, x0
+
+
+def build_initial_state(cfg: ExperimentConfig, n: int) -> torch.Tensor:
+    """``x0`` ``(n,)``: ``cfg.initial_state`` (checked against the plant's order ``n``) or zeros."""
+    if cfg.initial_state is not None and len(cfg.initial_state) != n:
+        raise ConfigError(
+            f"initial_state: expected {n} values (the plant's order), got {len(cfg.initial_state)}",
+            key="initial_state",
+        )
+    return torch.tensor(
+        cfg.initial_state if cfg.initial_state is not None else [0.0] * n, dtype=torch.float64
+    )
 
 
 def build_noise(cfg: ExperimentConfig, n: int) -> BandLimitedNoise | None:

@@ -48,6 +48,7 @@ from .builders import (
     build_changes,
     build_controller,
     build_device,
+    build_initial_state,
     build_noise,
     build_plant,
     build_reference,
@@ -381,12 +382,7 @@ def prepare_experiment(
     notes: list[str] = []
     plant = build_plant(cfg, base_dir, allow_import=allow_import)
     n = plant.n
-    if cfg.initial_state is not None and len(cfg.initial_state) != n:
-        raise ConfigError(
-            f"initial_state: expected {n} values (the plant's order), got {len(cfg.initial_state)}",
-            key="initial_state",
-        )
-    x0 = torch.tensor(cfg.initial_state if cfg.initial_state is not None else [0.0] * n, dtype=torch.float64)
+    x0 = build_initial_state(cfg, n)
     check_plant_at(cfg, plant, x0)  # the functions at the initial state too
     sched = build_changes(cfg, n)
     notes += _change_notes(cfg, sched)

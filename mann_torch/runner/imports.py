@@ -190,14 +190,17 @@ def call_factory(fn: Callable, factory: str, params: dict) -> StrictFeedbackPlan
         :class:`~mann_torch.StrictFeedbackPlant`.
     """
     try:
-        inspect.signature(fn).bind(**params)
+        signature = inspect.signature(fn)
+    except ValueError:  # no signature to check against: the call decides
+        signature = None
+    try:
+        if signature is not None:
+            signature.bind(**params)
     except TypeError as exc:
         raise ConfigError(
             f"plant.params: {factory} does not take the parameters {sorted(params)}: {exc}",
             key="plant.params",
         ) from None
-    except ValueError:  # no signature to check against: let the call decide
-        pass
     try:
         plant = fn(**params)
     except KeyboardInterrupt:

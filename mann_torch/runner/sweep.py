@@ -580,14 +580,11 @@ def _solve_group(batch, loops, cfg, bar, kw) -> tuple[list, str]:
     not be stacked; ``loops`` a callable returning
     the distinct ``(loop, x0)`` pairs, called only when the batched solve fails.
     """
-    try:
-        if batch is None:
-            raise ValueError("no batch")
-        loop, x0 = batch() if callable(batch) else batch
-        traj = simulate(loop, x0, (0.0, cfg.horizon), progress=bar, **kw)
-        return [(traj.select(b), {"status": "ok"}) for b in range(x0.shape[0])], "batched"
-    except Exception:
-        pass  # re-solve one by one: keep the points that do not fail
+    if batch is not None:
+        with contextlib.suppress(Exception):  # a failure is re-solved one by one: the others are kept
+            loop, x0 = batch() if callable(batch) else batch
+            traj = simulate(loop, x0, (0.0, cfg.horizon), progress=bar, **kw)
+            return [(traj.select(b), {"status": "ok"}) for b in range(x0.shape[0])], "batched"
     return [_solve_one(lp, x0, cfg, kw) for lp, x0 in loops()], "one by one (batched solve failed)"
 
 
@@ -709,7 +706,7 @@ class LocalBackend:
             yield gi, {"metrics": metrics, "mode": mode, "seconds": seconds}
 
     def close(self) -> None:
-        pass
+        """Nothing to release: the groups ran in this process."""
 
 
 class _Outputs:

@@ -22,6 +22,7 @@ import itertools
 import math
 import time
 from collections.abc import Callable
+from typing import Protocol
 
 import torch
 from torch import Tensor, nn
@@ -47,13 +48,15 @@ class Budget:
         return None if self.max_nfe is None else self.max_nfe - self.nfe
 
 
-class Driver:
+class Driver(Protocol):
     """The interface of the two drivers (module docstring)."""
 
     rows_per_segment: int | None
 
     def solve(self, field, y0: Tensor, t: Tensor, emit: Emit, budget: Budget) -> int:
-        raise NotImplementedError  # each driver implements it
+        """Integrate ``field`` from ``y0`` over ``t``, handing the output rows to ``emit``; returns
+        the evaluations made."""
+        ...
 
     def diagnose(self, exc: Exception):
         """``(t, what, component, batch_index)`` of the first non-finite entry behind ``exc``, or ``None``."""

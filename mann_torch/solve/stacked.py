@@ -21,10 +21,13 @@ The arrangement:
 
 How the columns are read and the result written depends only on their number:
 
-* *few columns* (small batches; dispatch-bound): one ``index_select`` gathers every step's
-  weights, memory and input ``x_e`` (zero-padded to the longest input, ``P = m_n + 1`` rows) from
-  ``[S; y_d, .., y_d^(n); 1; 0]``, ``V_hat^T x_e`` is one product and sum for all steps, and one
-  ``index_select`` puts the results back in state order;
+* *few columns* (small batches; dispatch-bound): one ``index_select`` gathers, step by step,
+  ``[W_hat | w_b | V_hat^T | mu | x_e]`` (the input zero-padded to the longest, ``P = m_n + 1``
+  rows) from ``[S; y_d, .., y_d^(n); 1; 0]``, so that one split gives every step's pieces and
+  ``V_hat^T x_e`` is one product for all steps; the laws of ``[W_hat | w_b | V_hat^T]`` are one
+  product of their directions ``[sigma_hat - sigma' V_hat^T x_e | 1 | (W d) x_e^T]`` with
+  ``C e``, whose squares also give the gain norms; one ``index_select`` puts the results back in
+  state order;
 * *many columns* (memory-bound): each step's weights are row views of ``S`` (no padding), the
   sums run in blocks of rows (:func:`row_sums`), and each law is written into its rows of the
   result; with ``traceable=True`` (for ``torch.compile``) the weight rows are gathered and the
@@ -74,9 +77,9 @@ class _Inputs(NamedTuple):
     Wb: Tensor  # w_b, the output bias, (n, *cols)
     M: Tensor | None  # mu, (n, N, n_s, *cols) or (n, N, *cols) for one slot
     s: Tensor  # V_hat^T x_e, (n, N, *cols)
-    xx: Tensor  # x_e^T x_e, (n, 1, *cols)
+    xx: Tensor | None  # x_e^T x_e, (n, 1, *cols) (gathered: None, the gain is summed from the law's terms)
     x_e: list | Tensor  # per step (m_k + 1, *cols); gathered: zero-padded (n, P, *cols)
-    V: Tensor | None  # gathered, for the kappa term: V_hat zero-padded, (n, P, N, *cols)
+    WV: Tensor | None  # gathered, for the kappa term: [W_hat | w_b | V_hat^T] per step, (n, R, *cols)
     V_sq: Tensor | None  # ||V_hat||_F^2, (n, *cols), for the recorder
 
 
@@ -183,6 +186,7 @@ class StackedField:
             isinstance(self.C_w, float) and isinstance(self.C_v, float) and self.C_v == self.C_w
         )  # then C_v e is C_w e
         self._consts: dict[int, _Consts] = {}
+        self._ones_cache: dict[tuple, Tensor] = {}
 
     def _index(self, device) -> None:
         """Row maps of the state (from the layout): strided views or gathers of the weight rows, and
@@ -207,17 +211,15 @@ class StackedField:
         self._W_index = torch.tensor([w + i for w in w_starts for i in range(N)], **kw)
         self._Wb_index = torch.tensor([w + N for w in w_starts], **kw)
 
-        # few columns: gather [W (n N) | w_b (n) | mu (n N n_s) | x_e (n P) | V^T (n N P)] from
-        # [S; y_d..y_d^(n); 1; 0], zero-padded to P = m_n + 1 input rows
+        # few columns: gather from [S; y_d..y_d^(n); 1; 0] each step's [W (N) | w_b | V^T (N P) |
+        # mu (N n_s) | x_e (P)], the inputs zero-padded to P = m_n + 1 rows; the laws come out as
+        # [W | w_b | V^T] per step
         D = lay.D
         one, zero = D + n + 1, D + n + 2
         self.P = P = lay.steps[-1].m + 1
-        M = (
-            [st.mu_index(i, j) for st in lay.steps for i in range(N) for j in range(n_s)]
-            if lay.mu.stop > lay.mu.start
-            else []
-        )
-        x_e, V = [], []
+        n_mu = N * n_s if self.memory == "dynamic" else 0
+        self._gather_sizes = [N, 1, N * P, n_mu, P]
+        gather = []
         for k, st in enumerate(lay.steps, start=1):
             # x_tilde_k = [x_1..x_k, y_d..y_d^(k), Z_1..Z_{k-1}] (eq. xk1d), then the bias input
             rows = (
@@ -229,38 +231,37 @@ class StackedField:
                 raise AssertionError(
                     f"StackedField: step {k} input of size {len(rows)}, expected m_{k} = {st.m}"
                 )
-            x_e += rows + [one] + [zero] * (P - st.m - 1)
-            V += [st.V_hat_index(r, c) if r <= st.m else zero for c in range(N) for r in range(P)]
-        gather = [w + i for w in w_starts for i in range(N)] + [w + N for w in w_starts] + M + x_e + V
+            gather += list(range(st.W_hat.start, st.W_hat.stop))  # W_hat_{1:N}, w_b
+            gather += [st.V_hat_index(r, c) if r <= st.m else zero for c in range(N) for r in range(P)]
+            gather += [st.mu_index(i, j) for i in range(N) for j in range(n_s)] if n_mu else []
+            gather += rows + [one] + [zero] * (P - st.m - 1)
         self._gather = torch.tensor(gather, **kw)
-        self._gather_sizes = [n * N, n, len(M), n * P, n * P * N]
-        # the results [x_dot (n) | W_dot (n N) | w_b_dot (n) | V_dot (n P N) | mu_dot (n N n_s)], state order
+        # the results [x_dot (n) | per step W_dot, w_b_dot, V_dot^T (n R) | mu_dot (n N n_s)] in state order
+        self.R = R = N + 1 + N * P
         where = list(range(n)) + [0] * (D - n)
         for k, st in enumerate(lay.steps):
-            for i in range(N):
-                where[st.W_hat.start + i] = n + k * N + i
-            where[st.W_hat.start + N] = n + n * N + k
+            for i in range(N + 1):
+                where[st.W_hat.start + i] = n + k * R + i
             for r in range(st.m + 1):
                 for c in range(N):
-                    where[st.V_hat_index(r, c)] = n + n * N + n + (k * P + r) * N + c
-            if st.mu is not None:
-                base = n + n * N + n + n * P * N
-                for i in range(N):
-                    for j in range(n_s):
-                        where[st.mu_index(i, j)] = base + (k * N + i) * n_s + j
+                    where[st.V_hat_index(r, c)] = n + k * R + N + 1 + c * P + r
+            for i in range(N if n_mu else 0):
+                for j in range(n_s):
+                    where[st.mu_index(i, j)] = n + n * R + (k * N + i) * n_s + j
         self._scatter = torch.tensor(where, **kw)
 
     # -- the three ways in --------------------------------------------------------------
     def __call__(self, t: Tensor, state: Tensor, out: Tensor | None = None) -> Tensor:
         """``d state / dt`` ``(*batch, D)`` of a batch-first state; ``out``: a tensor of that shape to
         write it into."""
+        if state.dim() == 1:  # one plant: its (D, 1) column
+            res = self._evaluate(t, state.unsqueeze(-1), None if out is None else out.unsqueeze(-1))
+            return res.view(self.D) if out is None else out
         res = self._evaluate(t, self._columns(state), None if out is None else self._columns(out))
         return res.t().reshape(state.shape) if out is None else out
 
     def _columns(self, state: Tensor) -> Tensor:
-        """The ``(D, B)`` columns of a batch-first state ``(*batch, D)``, a view."""
-        if state.dim() == 1:
-            return state.unsqueeze(-1)
+        """The ``(D, B)`` columns of a batch-first state ``(*batch, D)`` with a batch dim, a view."""
         return (state if state.dim() == 2 else state.reshape(self.B, self.D)).t()
 
     def batch_last(self, t: Tensor, state_T: Tensor, out: Tensor | None = None) -> Tensor:
@@ -303,6 +304,7 @@ class StackedField:
         cols = tuple(S.shape[1:])
         pb = cols[:-1] + self._plants  # the plants' (batch-first) shape: the plant and the recursion
         flat = pb == cols  # a batch of at most one dim: the (*cols) tensors are in the plants' shape
+        matrix = flat and len(cols) == 1  # and the rows (n, B) a matrix: plants first is its transpose
         gathered = not record and math.prod(cols) < self.gather_below
         if self._tail is None:
             tail, y_d = self._reference(t, cols[:-1])
@@ -315,7 +317,13 @@ class StackedField:
         x = x_seen = S[:n]
         if self.noise is not None:
             x_seen = x + self._noise_rows(t, cols[:-1])
-        x_pb = x_seen.movedim(0, -1) if flat else x_seen.movedim(0, -1).reshape(pb + (n,))
+        x_pb = (
+            x_seen.t()
+            if matrix
+            else x_seen.movedim(0, -1)
+            if flat
+            else x_seen.movedim(0, -1).reshape(pb + (n,))
+        )
         g_bar = self._g_bar(x_pb)
 
         c = self._consts.get(len(cols)) or self._constants(len(cols))
@@ -337,8 +345,16 @@ class StackedField:
             M_r = None
         h = torch.linalg.vecdot(W, q if M_r is None else q + M_r, dim=1) + Wb  # (n, *cols)
         Wd, ds = W * d, d * inp.s
-        # ||x_e W^T sigma'||_F^2 + ||sigma' V^T x_e||^2 = sum_i (x_e^T x_e (W d)_i^2 + (d s)_i^2)
-        gain = torch.addcmul(ds * ds, Wd * Wd, inp.xx).sum(1)
+        # the gain norms ||x_e W^T sigma'||_F^2 + ||sigma' V^T x_e||^2 (eqs. x2d, xk1d), (n, *cols)
+        XW = None
+        if gathered:  # from (W d) x_e^T, V's law's direction (transposed), (n, N P, *cols)
+            XW = (torch.bmm(Wd, inp.x_e.mT) if cols == (1,) else Wd.unsqueeze(2) * inp.x_e.unsqueeze(1)).view(
+                (n, N * self.P) + cols
+            )
+            terms = torch.cat([XW, ds], 1)
+            gain = (terms * terms).sum(1)
+        else:  # = sum_i (x_e^T x_e (W d)_i^2 + (d s)_i^2)
+            gain = torch.addcmul(ds * ds, Wd * Wd, inp.xx).sum(1)
         W_norm = mu_norm = None
         if self.k_z is not None or record:
             W_norm = torch.sqrt((W * W).sum(1) + Wb * Wb)
@@ -387,32 +403,34 @@ class StackedField:
                 "mu_norm": torch.zeros_like(h) if mu_norm is None else mu_norm,
             }
 
-        # 3. the laws of all steps (eqs. nnupdate, memorywrite); with many columns into their rows of out
-        dest = None if gathered or self.traceable else (torch.empty_like(S) if out is None else out)
+        # 3. the laws of all steps (eqs. nnupdate, memorywrite):
+        # [W_dot | w_b_dot | V_dot] = e [C_w (sigma_hat - sigma' V^T x_e) | C_w | C_v x_e (W d)^T]
+        #                             - kappa [C_w W_hat | C_w w_b | C_v V_hat]
         e = torch.stack(es).unsqueeze(1) if flat else torch.stack(es).view((n, 1) + cols)
-        Ce = e * c.C_w
-        W_dest = self._W_view(dest, cols)
-        W_dot = _into(W_dest, torch.mul, q - ds, Ce)  # C_w (sigma_hat - sigma' V^T x_e) e, then C_w e
-        Wb_dot = Ce.squeeze(1)
-        if dest is not None and W_dest is not None:  # the w_b rows, as a strided view
-            Wb_dot = self._W_view(dest, cols, bias=True).copy_(Wb_dot)
-        if self.kappa_C_w is not None:  # - kappa C_w W_hat
-            W_dot = W_dot.sub_(W * c.kappa_C_w)
-            Wb_dot = Wb_dot - Wb * c.kappa_C_w_b
-            if dest is not None and W_dest is not None:
-                self._W_view(dest, cols, bias=True).copy_(Wb_dot)
-        w = Wd * (Ce if self._C_v_is_C_w else e * c.C_v)  # C_v e (W d): x_e e W^T sigma' = x_e w^T
-        if gathered:  # x_e (n, P, *cols) zero-padded: one product for all steps, padding rows unused
-            one = cols == (1,)  # one plant: a batched matrix product, (n, P, N)
-            V_dot = torch.bmm(inp.x_e, w.mT) if one else inp.x_e.unsqueeze(2) * w.unsqueeze(1)
-            if self.kappa_C_v is not None:  # V's padding rows are zero
-                V_dot = V_dot.sub_(inp.V * c.kappa_C_v_pad)
-        else:
+        dest = W_dest = None
+        if gathered:  # per step [W | w_b | V^T] in one tensor (n, R, *cols), V's padding rows zero
+            WV_dot = torch.cat([q - ds, self._ones(cols), XW], 1) * (e * c.C_WV)
+            if self.kappa_C_w is not None:
+                WV_dot = WV_dot.sub_(inp.WV * c.kappa_C_WV)
+        else:  # law by law, with many columns written into their rows of out
+            dest = None if self.traceable else (torch.empty_like(S) if out is None else out)
+            Ce = e * c.C_w
+            W_dest = self._W_view(dest, cols)
+            W_dot = _into(W_dest, torch.mul, q - ds, Ce)
+            Wb_dot = Ce.squeeze(1)
+            if dest is not None and W_dest is not None:  # the w_b rows, as a strided view
+                Wb_dot = self._W_view(dest, cols, bias=True).copy_(Wb_dot)
+            if self.kappa_C_w is not None:
+                W_dot = W_dot.sub_(W * c.kappa_C_w)
+                Wb_dot = Wb_dot - Wb * c.kappa_C_w_b
+                if dest is not None and W_dest is not None:
+                    self._W_view(dest, cols, bias=True).copy_(Wb_dot)
+            w = Wd * (Ce if self._C_v_is_C_w else e * c.C_v)  # C_v e (W d): x_e e W^T sigma' = x_e w^T
             V_dot = []
             for k, st in enumerate(self.layout.steps):
                 V_rows = None if dest is None else dest[st.V_hat].view((st.m + 1, N) + cols)
                 V_k = _into(V_rows, torch.mul, inp.x_e[k].unsqueeze(1), w[k].unsqueeze(0))
-                if self.kappa_C_v is not None:  # - kappa C_v V_hat
+                if self.kappa_C_v is not None:
                     V_k = V_k.sub_(S[st.V_hat].view((st.m + 1, N) + cols) * c.kappa_C_v_step[k])
                 V_dot.append(V_k)
         mu_dot = None
@@ -428,7 +446,13 @@ class StackedField:
         else:  # the plant evolves with the true x
             x_true = x.movedim(0, -1) if flat else x.movedim(0, -1).reshape(pb + (n,))
             x_dot = self._xdot(x_true, u, self.scale, self.offset)
-        x_dot = x_dot.movedim(-1, 0) if flat else x_dot.expand(pb + (n,)).reshape(cols + (n,)).movedim(-1, 0)
+        x_dot = (
+            x_dot.t()
+            if matrix
+            else x_dot.movedim(-1, 0)
+            if flat
+            else x_dot.expand(pb + (n,)).reshape(cols + (n,)).movedim(-1, 0)
+        )
 
         # 4. the result in state order
         if dest is not None:  # the laws are in their rows already
@@ -439,8 +463,8 @@ class StackedField:
             dest[:n] = x_dot
             return dest
         flat = lambda v: v.reshape((-1,) + cols)  # noqa: E731
-        if gathered:  # [x_dot | W_dot | w_b_dot | V_dot | mu_dot] scattered into state order
-            parts = [x_dot, flat(W_dot), Wb_dot, flat(V_dot)] + ([] if mu_dot is None else [flat(mu_dot)])
+        if gathered:  # [x_dot | per step W_dot, w_b_dot, V_dot^T | mu_dot] scattered into state order
+            parts = [x_dot, WV_dot.view((-1,) + cols)] + ([] if mu_dot is None else [flat(mu_dot)])
             return torch.index_select(torch.cat(parts), 0, self._scatter, out=out)
         pieces = [x_dot]  # traceable: one concatenation in state order [x | W_1 | V_1 | .. | W_n | V_n | mu]
         for k in range(n):
@@ -463,34 +487,52 @@ class StackedField:
             c_w=at(self.c_w),
             kappa_C_w=None if kC_w is None else at(kC_w),
             kappa_C_w_b=None if kC_w is None else kC_w if isinstance(kC_w, float) else at(kC_w).squeeze(1),
-            kappa_C_v_pad=None
-            if kC_v is None
-            else kC_v
-            if isinstance(kC_v, float)
-            else at(kC_v).unsqueeze(1),
+            C_WV=self._per_entry(self.C_w, self.C_v, ncols),
+            kappa_C_WV=None if kC_w is None else self._per_entry(kC_w, kC_v, ncols),
             kappa_C_v_step=None if kC_v is None else [at(kC_v, k) for k in range(self.n)],
         )
         return c
+
+    def _per_entry(self, a, b, ncols: int):
+        """Per-step constants ``a`` (for ``W_hat``, ``w_b``) and ``b`` (for ``V_hat``), each a float or
+        ``(n, 1, B)``, as one constant against the gathered ``(n, R, *cols)``: a float if both are one."""
+        if isinstance(a, float) and isinstance(b, float) and a == b:
+            return a
+        a, b = (
+            torch.as_tensor(v, dtype=self._pad.dtype, device=self._pad.device).view(
+                -1, 1, 1 if isinstance(v, float) else self.B
+            )
+            for v in (a, b)
+        )
+        a, b = torch.broadcast_tensors(a, b)
+        return _at(torch.cat([a.expand(-1, self.N + 1, -1), b.expand(-1, self.R - self.N - 1, -1)], 1), ncols)
+
+    def _ones(self, cols: tuple) -> Tensor:
+        """The w_b law's direction, ones ``(n, 1, *cols)`` (cached per shape)."""
+        ones = self._ones_cache.get(cols)
+        if ones is None:
+            ones = self._ones_cache[cols] = self._pad[:1].expand((self.n, 1) + cols).clone()
+        return ones
 
     # -- reading the columns ---------------------------------------------------------------
     def _gathered(self, S: Tensor, x_seen: Tensor, tail: Tensor) -> _Inputs:
         """Few columns: every step's weights, memory and zero-padded input in one gather (the inputs'
         ``x`` from ``x_seen``, the rows ``(n, *cols)`` the controller sees)."""
-        n, N, n_s, P = self.n, self.N, self.n_s, self.P
+        n, N, P = self.n, self.N, self.P
         cols = tuple(S.shape[1:])
         src = torch.cat([S, tail]) if self.noise is None else torch.cat([x_seen, S[n:], tail])
-        G = src.index_select(0, self._gather)
-        W, Wb, M, x_e, V_T = G.split_with_sizes(self._gather_sizes)
-        x_e = x_e.view((n, P) + cols)
-        M = None if not M.numel() else M.view(((n, N) if self.one_slot else (n, N, n_s)) + cols)
-        if cols == (1,):  # one plant: batched matrix products, one kernel each
-            V_T = V_T.view(n, N, P)
-            s, xx = torch.bmm(V_T, x_e), torch.bmm(x_e.mT, x_e)  # (n, N, 1), (n, 1, 1)
+        G = src.index_select(0, self._gather).view((n, -1) + cols)
+        W, Wb, V_T, M, x_e = G.split_with_sizes(self._gather_sizes, 1)
+        if self.memory != "dynamic":
+            M = None
+        elif not self.one_slot:
+            M = M.view((n, N, self.n_s) + cols)
+        if cols == (1,):  # one plant: a batched matrix product, one kernel
+            s = torch.bmm(V_T.view(n, N, P), x_e)  # (n, N, 1)
         else:
-            V_T = V_T.view((n, N, P) + cols)
-            s, xx = (V_T * x_e.unsqueeze(1)).sum(2), (x_e * x_e).sum(1, keepdim=True)
-        V = V_T.transpose(1, 2) if self.kappa_C_v is not None else None
-        return _Inputs(W.view((n, N) + cols), Wb, M, s, xx, x_e, V, None)
+            s = (V_T.view((n, N, P) + cols) * x_e.unsqueeze(1)).sum(2)
+        WV = G[:, : self.R] if self.kappa_C_w is not None else None
+        return _Inputs(W, Wb.squeeze(1), M, s, None, x_e, WV, None)
 
     def _rows(self, S: Tensor, x_seen: Tensor, tail: Tensor, record: bool) -> _Inputs:
         """Many columns: row views of the weights (or gathered rows, traceable); per step ``x_e`` and
@@ -566,7 +608,8 @@ class _Consts(NamedTuple):
     c_w: object
     kappa_C_w: object  # against (n, N, *cols)
     kappa_C_w_b: object  # against (n, *cols)
-    kappa_C_v_pad: object  # against the gathered (n, P, N, *cols)
+    C_WV: object  # C_w on the W_hat and w_b entries, C_v on V_hat's: against the gathered (n, R, *cols)
+    kappa_C_WV: object  # kappa C_w and kappa C_v so
     kappa_C_v_step: list | None  # step k's against (m_k + 1, N, *cols)
 
 

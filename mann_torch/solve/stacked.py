@@ -74,7 +74,7 @@ class _Inputs(NamedTuple):
     """The networks' inputs of all steps, as read from the columns (``(n, ...)`` first)."""
 
     W: Tensor  # W_hat_{1:N}, (n, N, *cols)
-    Wb: Tensor  # w_b, the output bias, (n, *cols)
+    Wb: Tensor  # w_b, the output bias, (n, *cols) (one plant, gathered: (n, 1, 1), for a batched product)
     M: Tensor | None  # mu, (n, N, n_s, *cols) or (n, N, *cols) for one slot
     s: Tensor  # V_hat^T x_e, (n, N, *cols)
     xx: Tensor | None  # x_e^T x_e, (n, 1, *cols) (gathered: None, the gain is summed from the law's terms)
@@ -254,9 +254,9 @@ class StackedField:
     def __call__(self, t: Tensor, state: Tensor, out: Tensor | None = None) -> Tensor:
         """``d state / dt`` ``(*batch, D)`` of a batch-first state; ``out``: a tensor of that shape to
         write it into."""
-        if state.dim() == 1:  # one plant: its (D, 1) column
-            res = self._evaluate(t, state.unsqueeze(-1), None if out is None else out.unsqueeze(-1))
-            return res.view(self.D) if out is None else out
+        if state.dim() == 1:  # one plant: its (D, 1) column; a (D,) out is the same memory
+            res = self._evaluate(t, state.unsqueeze(-1), out)
+            return out if out is not None else res if res.dim() == 1 else res.view(self.D)
         res = self._evaluate(t, self._columns(state), None if out is None else self._columns(out))
         return res.t().reshape(state.shape) if out is None else out
 
@@ -268,7 +268,8 @@ class StackedField:
         r"""The derivative of ``state_T`` ``(D, B)`` (column ``i``: batch element ``i``, row-major over
         the batch shape), as ``(D, B)``; ``out``: a ``(D, B)`` tensor (not aliasing ``state_T``) to
         write it into. The fast solver's layout for big batches."""
-        return self._evaluate(t, state_T, out)
+        res = self._evaluate(t, state_T, out)
+        return out if out is not None else res if res.dim() == 2 else res.view(state_T.shape)
 
     def signals(self, t: Tensor, Y: Tensor, per_step: bool = True) -> dict:
         """The controller's signals at output times ``t`` ``(T,)`` of states ``Y`` ``(T, *batch, D)``.
@@ -343,7 +344,11 @@ class StackedField:
             M_r = q * c.c_w
         else:
             M_r = None
-        h = torch.linalg.vecdot(W, q if M_r is None else q + M_r, dim=1) + Wb  # (n, *cols)
+        hidden = q if M_r is None else q + M_r
+        if gathered and cols == (1,):  # one plant: W^T hidden + w_b as one batched product (w_b (n, 1, 1))
+            h = torch.baddbmm(Wb, W.mT, hidden).view(n, 1)
+        else:
+            h = torch.linalg.vecdot(W, hidden, dim=1) + Wb  # (n, *cols)
         Wd, ds = W * d, d * inp.s
         # the gain norms ||x_e W^T sigma'||_F^2 + ||sigma' V^T x_e||^2 (eqs. x2d, xk1d), (n, *cols)
         XW = None
@@ -352,12 +357,12 @@ class StackedField:
                 (n, N * self.P) + cols
             )
             terms = torch.cat([XW, ds], 1)
-            gain = (terms * terms).sum(1)
+            gain = torch.bmm(terms.mT, terms).view(n, 1) if cols == (1,) else (terms * terms).sum(1)
         else:  # = sum_i (x_e^T x_e (W d)_i^2 + (d s)_i^2)
             gain = torch.addcmul(ds * ds, Wd * Wd, inp.xx).sum(1)
         W_norm = mu_norm = None
         if self.k_z is not None or record:
-            W_norm = torch.sqrt((W * W).sum(1) + Wb * Wb)
+            W_norm = torch.sqrt((W * W).sum(1) + (Wb * Wb).view(h.shape))
             if self.memory == "dynamic":
                 mu_norm = torch.sqrt((M * M).sum(1) if self.one_slot else (M * M).sum((1, 2)))
 
@@ -413,7 +418,7 @@ class StackedField:
             if self.kappa_C_w is not None:
                 WV_dot = WV_dot.sub_(inp.WV * c.kappa_C_WV)
         else:  # law by law, with many columns written into their rows of out
-            dest = None if self.traceable else (torch.empty_like(S) if out is None else out)
+            dest = None if self.traceable else torch.empty_like(S) if out is None else out.view(S.shape)
             Ce = e * c.C_w
             W_dest = self._W_view(dest, cols)
             W_dot = _into(W_dest, torch.mul, q - ds, Ce)
@@ -446,8 +451,11 @@ class StackedField:
         else:  # the plant evolves with the true x
             x_true = x.movedim(0, -1) if flat else x.movedim(0, -1).reshape(pb + (n,))
             x_dot = self._xdot(x_true, u, self.scale, self.offset)
-        x_dot = (
-            x_dot.t()
+        one = gathered and cols == (1,)  # one plant: the result as a (D,) vector, which indexes faster
+        x_dot = (  # as rows (n, *cols), or (n,) for one plant
+            x_dot.reshape(n)
+            if one
+            else x_dot.t()
             if matrix
             else x_dot.movedim(-1, 0)
             if flat
@@ -464,7 +472,10 @@ class StackedField:
             return dest
         flat = lambda v: v.reshape((-1,) + cols)  # noqa: E731
         if gathered:  # [x_dot | per step W_dot, w_b_dot, V_dot^T | mu_dot] scattered into state order
-            parts = [x_dot, WV_dot.view((-1,) + cols)] + ([] if mu_dot is None else [flat(mu_dot)])
+            shape = (-1,) if one else (-1,) + cols
+            parts = [x_dot, WV_dot.view(shape)] + ([] if mu_dot is None else [mu_dot.reshape(shape)])
+            if out is not None and out.dim() != len(shape):
+                out = out.view(shape if one else S.shape)
             return torch.index_select(torch.cat(parts), 0, self._scatter, out=out)
         pieces = [x_dot]  # traceable: one concatenation in state order [x | W_1 | V_1 | .. | W_n | V_n | mu]
         for k in range(n):
@@ -472,7 +483,7 @@ class StackedField:
         if mu_dot is not None:
             pieces.append(flat(mu_dot))
         res = torch.cat(pieces)
-        return res if out is None else out.copy_(res)
+        return res if out is None else out.view(S.shape).copy_(res)
 
     def _constants(self, ncols: int) -> _Consts:
         """The constants shaped against ``(n, ., *cols)`` for ``ncols`` column dims (cached)."""
@@ -521,6 +532,8 @@ class StackedField:
         n, N, P = self.n, self.N, self.P
         cols = tuple(S.shape[1:])
         src = torch.cat([S, tail]) if self.noise is None else torch.cat([x_seen, S[n:], tail])
+        if cols == (1,):  # one plant: a vector indexes faster than a column
+            src = src.view(-1)
         G = src.index_select(0, self._gather).view((n, -1) + cols)
         W, Wb, V_T, M, x_e = G.split_with_sizes(self._gather_sizes, 1)
         if self.memory != "dynamic":
@@ -532,7 +545,7 @@ class StackedField:
         else:
             s = (V_T.view((n, N, P) + cols) * x_e.unsqueeze(1)).sum(2)
         WV = G[:, : self.R] if self.kappa_C_w is not None else None
-        return _Inputs(W, Wb.squeeze(1), M, s, None, x_e, WV, None)
+        return _Inputs(W, Wb if cols == (1,) else Wb.squeeze(1), M, s, None, x_e, WV, None)
 
     def _rows(self, S: Tensor, x_seen: Tensor, tail: Tensor, record: bool) -> _Inputs:
         """Many columns: row views of the weights (or gathered rows, traceable); per step ``x_e`` and

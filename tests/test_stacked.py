@@ -117,6 +117,9 @@ def test_stacked_C_v_apart_from_C_w_and_per_plant_gains():
     assert (apart - same).abs().max() > 1e-6  # the V law's rows follow C_v
     _compare(_loop(batch=(2,), C_w=10.0, C_v=torch.tensor([7.0, 12.0])))
     _compare(_loop(batch=(3,), K=torch.tensor([5.0, 20.0, 40.0])))
+    one = _loop(C_w=10.0, C_v=7.0, kappa=0.3)  # one plant: C_v and kappa C_v apart on V's entries
+    one.controller.steps[1].C_w = torch.tensor(3.0)
+    _compare(one)
 
 
 def test_stacked_zero_terms_are_dropped_not_wrong():

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import signal
 import statistics
 import subprocess
 import sys
@@ -106,6 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True, help="JSON file to write (its .md beside it)")
     args = p.parse_args(own)
     shas = {side: _git("rev-parse", getattr(args, side)) for side in ("old", "new")}
+    # a kill (SIGTERM) unwinds like Ctrl-C, so that the worktrees below are removed
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit("bench_ab: terminated; no result written"))
     with tempfile.TemporaryDirectory(prefix="bench_ab_") as tmp:
         trees = {}
         for side, sha in shas.items():

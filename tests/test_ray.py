@@ -8,6 +8,7 @@ the machine).
 import contextlib
 import json
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -78,6 +79,13 @@ def cluster():
     temp_dir = tempfile.mkdtemp(prefix="mtray-", dir="/tmp")  # short: Ray's socket paths have a limit
     port = _free_port()
     ray_cli = Path(sys.executable).with_name("ray")
+    # Ray >= 2.61 starts local clusters with token authentication: the head and every driver (they
+    # inherit os.environ) read this cluster's own token; older Rays ignore the variable
+    token = Path(temp_dir) / "auth_token"
+    token.write_text(secrets.token_hex(32))
+    token.chmod(0o600)
+    saved = os.environ.get("RAY_AUTH_TOKEN_PATH")
+    os.environ["RAY_AUTH_TOKEN_PATH"] = str(token)
     env = dict(os.environ, PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0")
     cmd = [
         str(ray_cli),
@@ -102,6 +110,10 @@ def cluster():
             time.sleep(0.2)
         _signal(_cluster_pids(temp_dir) & pids, signal.SIGKILL)
         shutil.rmtree(temp_dir, ignore_errors=True)
+        if saved is None:
+            os.environ.pop("RAY_AUTH_TOKEN_PATH", None)
+        else:
+            os.environ["RAY_AUTH_TOKEN_PATH"] = saved
 
 
 def _sweep(folder: Path, *, horizon: float, seeds: int) -> Path:

@@ -10,8 +10,9 @@ The arrangement:
 
 * **columns** -- the state is read as columns ``S`` ``(D, *cols)``: ``(D, B)`` for a batch of B
   plants (a transposed view of a batch-first ``(*batch, D)`` state, or the fast solver's own
-  batch-last rows), ``(D, T, B)`` for the recorder's output times. Every tensor keeps the plants
-  innermost, so each kernel runs over whole rows of plants.
+  batch-last rows), ``(D, T, B)`` for the recorder's output times, ``(D,)`` itself (``cols = ()``)
+  for an unbatched state. Every tensor keeps the plants innermost, so each kernel runs over whole
+  rows of plants.
 * **networks of all steps at once** -- the network inputs ``x_tilde_k`` (eq. xk1d) hold only the
   state and the reference, never an earlier step's output, so every step's network is evaluated
   before the recursion: ``V_hat^T x_e`` per step, then eqs. queryvec, memoryread, nnoutput and
@@ -28,6 +29,9 @@ How the columns are read and the result written depends only on their number:
   product of their directions ``[sigma_hat - sigma' V_hat^T x_e | 1 | (W d) x_e^T]`` with
   ``C e``, whose squares also give the gain norms; one ``index_select`` puts the results back in
   state order;
+  an unbatched state ``(D,)`` is read as it is (the plant and the recursion see its ``(n,)``
+  rows, the gathered networks are ``(n, ., 1)``), and one plant's gather and result are ``(D,)``
+  vectors, its sums batched matrix products;
 * *many columns* (memory-bound): each step's weights are row views of ``S`` (no padding), the
   sums run in blocks of rows (:func:`row_sums`), and each law is written into its rows of the
   result; with ``traceable=True`` (for ``torch.compile``) the weight rows are gathered and the
@@ -161,6 +165,8 @@ class StackedField:
         self._tail = self._y_d = None
         if ref.time_invariant:
             self._tail, self._y_d = self._reference(torch.zeros((), dtype=dtype, device=device), ())
+            if B == 1:  # as an unbatched state (D,) reads them: (n + 3,) and ()
+                self._tail_1, self._y_d_1 = self._tail.view(-1), self._y_d.view(())
 
         # constants: Python floats where every plant and step shares one number (no tensor per
         # kernel), else per plant (B,) or per step and plant (n, 1, B) tensors
@@ -174,7 +180,7 @@ class StackedField:
             return rows.view(n, 1, B).clone()
 
         self.K = per_plant(ctrl.K)
-        self._K_t = ctrl.K.detach().clone() if isinstance(self.K, float) else self.K  # a tensor for addcmul
+        self._neg_K_t = -(ctrl.K.detach() if isinstance(self.K, float) else self.K)  # -K, for addcmul
         self.k_z = None if memory != "dynamic" or bool((ctrl.k_z == 0).all()) else per_plant(ctrl.k_z)
         self.C_w = per_step([st.C_w for st in steps])
         self.C_v = per_step([st.C_v for st in steps])
@@ -254,9 +260,9 @@ class StackedField:
     def __call__(self, t: Tensor, state: Tensor, out: Tensor | None = None) -> Tensor:
         """``d state / dt`` ``(*batch, D)`` of a batch-first state; ``out``: a tensor of that shape to
         write it into."""
-        if state.dim() == 1:  # one plant: its (D, 1) column; a (D,) out is the same memory
-            res = self._evaluate(t, state.unsqueeze(-1), out)
-            return out if out is not None else res if res.dim() == 1 else res.view(self.D)
+        if state.dim() == 1:  # one unbatched plant: the state read as it is (module docstring)
+            res = self._evaluate(t, state, out)
+            return res if out is None else out
         res = self._evaluate(t, self._columns(state), None if out is None else self._columns(out))
         return res.t().reshape(state.shape) if out is None else out
 
@@ -302,24 +308,33 @@ class StackedField:
         """The derivative of the columns ``S`` ``(D, *lead, B)`` (into ``out`` if given), or with
         ``record`` the recorded signals (``t`` then broadcasts against ``(*lead, *batch)``)."""
         n, N, n_s = self.n, self.N, self.n_s
-        cols = tuple(S.shape[1:])
-        pb = cols[:-1] + self._plants  # the plants' (batch-first) shape: the plant and the recursion
+        cols = tuple(S.shape[1:])  # () for an unbatched state (D,)
+        pb = cols[:-1] + self._plants if cols else ()  # the plants' shape: the plant and the recursion
         flat = pb == cols  # a batch of at most one dim: the (*cols) tensors are in the plants' shape
         matrix = flat and len(cols) == 1  # and the rows (n, B) a matrix: plants first is its transpose
         gathered = not record and math.prod(cols) < self.gather_below
+        # the gathered networks of an unbatched state are (n, ., 1), one column
+        net_cols = (1,) if gathered and not cols else cols
+        one = gathered and net_cols == (1,)  # one plant: batched matrix products, the result a (D,) vector
         if self._tail is None:
             tail, y_d = self._reference(t, cols[:-1])
+            if not cols:
+                tail, y_d = tail.view(-1), y_d.view(())
         elif len(cols) > 1:
             tail = self._tail.view((n + 3,) + (1,) * (len(cols) - 1) + (self.B,)).expand((n + 3,) + cols)
             y_d = self._y_d
-        else:
+        elif cols:
             tail, y_d = self._tail, self._y_d
+        else:
+            tail, y_d = self._tail_1, self._y_d_1
         # the plant's x, and the x the controller sees (x + n(t) with measurement noise), (n, *cols)
         x = x_seen = S[:n]
         if self.noise is not None:
-            x_seen = x + self._noise_rows(t, cols[:-1])
+            x_seen = x + self._noise_rows(t, cols[:-1]).view((n,) + cols)
         x_pb = (
-            x_seen.t()
+            x_seen
+            if not cols
+            else x_seen.t()
             if matrix
             else x_seen.movedim(0, -1)
             if flat
@@ -327,10 +342,10 @@ class StackedField:
         )
         g_bar = self._g_bar(x_pb)
 
-        c = self._consts.get(len(cols)) or self._constants(len(cols))
+        c = self._consts.get(len(net_cols)) or self._constants(len(net_cols))
 
         # 1. the networks of all steps (eqs. queryvec, memoryread, nnoutput), (n, N, *cols)
-        inp = self._gathered(S, x_seen, tail) if gathered else self._rows(S, x_seen, tail, record)
+        inp = self._gathered(S, x_seen, tail, net_cols) if gathered else self._rows(S, x_seen, tail, record)
         W, Wb, M = inp.W, inp.Wb, inp.M
         q = torch.sigmoid(inp.s)
         d = _net.sigma_prime_diag(q)
@@ -345,76 +360,83 @@ class StackedField:
         else:
             M_r = None
         hidden = q if M_r is None else q + M_r
-        if gathered and cols == (1,):  # one plant: W^T hidden + w_b as one batched product (w_b (n, 1, 1))
-            h = torch.baddbmm(Wb, W.mT, hidden).view(n, 1)
+        # -h (the recursion below runs on -h and -K (1 + norms): x_{k+1,d} = -v / g_bar is one division)
+        if one:  # -(W^T hidden + w_b) as one batched product (w_b (n, 1, 1))
+            neg_h = torch.baddbmm(Wb, W.mT, hidden, beta=-1.0, alpha=-1.0).view((n,) + cols)
         else:
-            h = torch.linalg.vecdot(W, hidden, dim=1) + Wb  # (n, *cols)
+            neg_h = torch.linalg.vecdot(W, hidden, dim=1).add_(Wb).neg_()  # (n, *cols)
         Wd, ds = W * d, d * inp.s
         # the gain norms ||x_e W^T sigma'||_F^2 + ||sigma' V^T x_e||^2 (eqs. x2d, xk1d), (n, *cols)
         XW = None
         if gathered:  # from (W d) x_e^T, V's law's direction (transposed), (n, N P, *cols)
-            XW = (torch.bmm(Wd, inp.x_e.mT) if cols == (1,) else Wd.unsqueeze(2) * inp.x_e.unsqueeze(1)).view(
-                (n, N * self.P) + cols
+            XW = (torch.bmm(Wd, inp.x_e.mT) if one else Wd.unsqueeze(2) * inp.x_e.unsqueeze(1)).view(
+                (n, N * self.P) + net_cols
             )
             terms = torch.cat([XW, ds], 1)
-            gain = torch.bmm(terms.mT, terms).view(n, 1) if cols == (1,) else (terms * terms).sum(1)
+            gain = torch.bmm(terms.mT, terms).view((n,) + cols) if one else (terms * terms).sum(1)
         else:  # = sum_i (x_e^T x_e (W d)_i^2 + (d s)_i^2)
             gain = torch.addcmul(ds * ds, Wd * Wd, inp.xx).sum(1)
         W_norm = mu_norm = None
         if self.k_z is not None or record:
-            W_norm = torch.sqrt((W * W).sum(1) + (Wb * Wb).view(h.shape))
+            W_norm = torch.sqrt(((W * W).sum(1) + (Wb * Wb).view(-1, *net_cols)).view(neg_h.shape))
             if self.memory == "dynamic":
-                mu_norm = torch.sqrt((M * M).sum(1) if self.one_slot else (M * M).sum((1, 2)))
+                mu_norm = torch.sqrt(
+                    ((M * M).sum(1) if self.one_slot else (M * M).sum((1, 2))).view(neg_h.shape)
+                )
 
         # 2. the backstepping recursion (eqs. x2d, xk1d, u), on the plants' shape (*lead, *batch)
         K = c.K
-        Kg = torch.addcmul(self._K_t, gain, self._K_t)  # K (1 + norms), (n, *cols)
-        if self.k_z is not None:  # + k_z ||W_hat||_F ||mu||_F
-            Kg = Kg + (W_norm * mu_norm) * self.k_z
-        # x, h and K (1 + norms) of every step as (*lead, *batch) tensors, from one concatenation
-        r = torch.cat([x_seen, h, Kg])
+        neg_Kg = torch.addcmul(self._neg_K_t, gain, self._neg_K_t)  # -K (1 + norms), (n, *cols)
+        if self.k_z is not None:  # - k_z ||W_hat||_F ||mu||_F
+            neg_Kg = neg_Kg - (W_norm * mu_norm) * self.k_z
+        # x, -h and -K (1 + norms) of every step as (*lead, *batch) tensors, from one concatenation
+        r = torch.cat([x_seen, neg_h, neg_Kg])
         r = (r if flat else r.view((3 * n,) + pb)).unbind(0)
-        xs, hs, Kgs = r[:n], r[n : 2 * n], r[2 * n :]
-        neg_gs = g_bar.neg().unbind(-1)
-        x_kd, es, x_ds, Ks = y_d, [], [], []
+        xs, neg_hs, neg_Kgs = r[:n], r[n : 2 * n], r[2 * n :]
+        gs = g_bar.unbind(-1)
+        x_kd, es, x_ds, neg_Ks = y_d, [], [], []
         for k in range(n):
             e_k = xs[k] - x_kd
             theta = self._theta(x_pb, k + 1, e_k, x_kd)
-            K_k = torch.add(Kgs[k], theta, alpha=K) if c.K_float else torch.addcmul(Kgs[k], theta, K)
-            v = torch.addcmul(hs[k], K_k, e_k)  # K_k e_k + g_bar_{k-1} e_{k-1} + h_k
+            neg_K_k = (
+                torch.add(neg_Kgs[k], theta, alpha=-K)
+                if c.K_float
+                else torch.addcmul(neg_Kgs[k], theta, K, value=-1.0)
+            )
+            v = torch.addcmul(neg_hs[k], neg_K_k, e_k)  # -(K_k e_k + g_bar_{k-1} e_{k-1} + h_k)
             if k:
-                v = torch.addcmul(v, neg_gs[k - 1], es[-1], value=-1.0)
+                v = torch.addcmul(v, gs[k - 1], es[-1], value=-1.0)
             es.append(e_k)
             x_ds.append(x_kd)
-            Ks.append(K_k)
-            x_kd = v / neg_gs[k]  # x_{k+1,d}, and u after the last step
+            neg_Ks.append(neg_K_k)
+            x_kd = v / gs[k]  # x_{k+1,d}, and u after the last step
         u = x_kd
         if record:
             return {
                 "e": torch.stack(es).view((n,) + cols),
                 "x_d": torch.stack([v.expand(pb) for v in x_ds]).reshape((n,) + cols),
-                "K": torch.stack(Ks).view((n,) + cols),
-                "h_hat": h,
+                "K": torch.stack(neg_Ks).view((n,) + cols).neg(),
+                "h_hat": neg_h.neg(),
                 "u": u.expand(pb),
                 "q": list(q.unbind(0)),
                 "M_r": [None] * n if M_r is None else list(M_r.unbind(0)),
                 "z": [None] * n
                 if self.memory != "dynamic"
-                else [torch.ones_like(h[0]).unsqueeze(0)] * n
+                else [torch.ones_like(neg_h[0]).unsqueeze(0)] * n
                 if self.one_slot
                 else list(z.unbind(0)),
                 "W_hat_norm": W_norm,
                 "V_hat_norm": torch.sqrt(inp.V_sq),
-                "mu_norm": torch.zeros_like(h) if mu_norm is None else mu_norm,
+                "mu_norm": torch.zeros_like(neg_h) if mu_norm is None else mu_norm,
             }
 
         # 3. the laws of all steps (eqs. nnupdate, memorywrite):
         # [W_dot | w_b_dot | V_dot] = e [C_w (sigma_hat - sigma' V^T x_e) | C_w | C_v x_e (W d)^T]
         #                             - kappa [C_w W_hat | C_w w_b | C_v V_hat]
-        e = torch.stack(es).unsqueeze(1) if flat else torch.stack(es).view((n, 1) + cols)
+        e = torch.stack(es).view((n, 1) + net_cols)
         dest = W_dest = None
         if gathered:  # per step [W | w_b | V^T] in one tensor (n, R, *cols), V's padding rows zero
-            WV_dot = torch.cat([q - ds, self._ones(cols), XW], 1) * (e * c.C_WV)
+            WV_dot = torch.cat([q - ds, self._ones(net_cols), XW], 1) * (e * c.C_WV)
             if self.kappa_C_w is not None:
                 WV_dot = WV_dot.sub_(inp.WV * c.kappa_C_WV)
         else:  # law by law, with many columns written into their rows of out
@@ -451,9 +473,10 @@ class StackedField:
         else:  # the plant evolves with the true x
             x_true = x.movedim(0, -1) if flat else x.movedim(0, -1).reshape(pb + (n,))
             x_dot = self._xdot(x_true, u, self.scale, self.offset)
-        one = gathered and cols == (1,)  # one plant: the result as a (D,) vector, which indexes faster
         x_dot = (  # as rows (n, *cols), or (n,) for one plant
-            x_dot.reshape(n)
+            x_dot
+            if not cols
+            else x_dot.reshape(n)
             if one
             else x_dot.t()
             if matrix
@@ -526,13 +549,13 @@ class StackedField:
         return ones
 
     # -- reading the columns ---------------------------------------------------------------
-    def _gathered(self, S: Tensor, x_seen: Tensor, tail: Tensor) -> _Inputs:
+    def _gathered(self, S: Tensor, x_seen: Tensor, tail: Tensor, cols: tuple) -> _Inputs:
         """Few columns: every step's weights, memory and zero-padded input in one gather (the inputs'
-        ``x`` from ``x_seen``, the rows ``(n, *cols)`` the controller sees)."""
+        ``x`` from ``x_seen``, the rows ``(n, *cols)`` the controller sees), as ``(n, ., *cols)``
+        (``cols = (1,)`` for an unbatched state ``(D,)``)."""
         n, N, P = self.n, self.N, self.P
-        cols = tuple(S.shape[1:])
         src = torch.cat([S, tail]) if self.noise is None else torch.cat([x_seen, S[n:], tail])
-        if cols == (1,):  # one plant: a vector indexes faster than a column
+        if src.dim() == 2 and cols == (1,):  # one plant: a vector indexes faster than a column
             src = src.view(-1)
         G = src.index_select(0, self._gather).view((n, -1) + cols)
         W, Wb, V_T, M, x_e = G.split_with_sizes(self._gather_sizes, 1)
@@ -628,10 +651,10 @@ class _Consts(NamedTuple):
 
 def _at(c, ncols: int, k=None):
     """A per-step constant (float, or ``(n, 1, B)``) against ``(n, ., *lead, B)`` with ``ncols``
-    column dims; ``c[k]`` of that for an index ``k``."""
+    column dims (``0``: an unbatched state's ``(n, .)``, ``B = 1``); ``c[k]`` of that for an index ``k``."""
     if isinstance(c, float):
         return c
-    c = c.view(c.shape[:2] + (1,) * (ncols - 1) + c.shape[2:])
+    c = c.view(c.shape[:2] + (1,) * (ncols - 1) + c.shape[2:]) if ncols else c.view(c.shape[:2])
     return c if k is None else c[k]
 
 

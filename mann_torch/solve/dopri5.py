@@ -675,9 +675,8 @@ class _Run:
     def write_rows(self, j: int, j1: int, t1: float) -> bool:
         """The dense output at output times ``j .. j1 - 1`` of the step ending at ``t1``; ``True``: stop."""
         h = t1 - self.t0  # torchdiffeq's normalisation (t1 - t0 may differ from dt by an ulp)
-        X = np.array(
-            [(x, x * x, x * x * x, x * x * x * x) for x in ((tv - self.t0) / h for tv in self.t_list[j:j1])]
-        )
+        x = (self.ts[j:j1] - self.t0) / h
+        X = np.cumprod(np.repeat(x[:, None], 4, axis=1), axis=1)  # [x, x^2, x^3, x^4], one product each
         done = 0
         while j < j1:  # in pieces that fit the rows left in out
             pos = j - self.base

@@ -311,7 +311,6 @@ class StackedField:
         cols = tuple(S.shape[1:])  # () for an unbatched state (D,)
         pb = cols[:-1] + self._plants if cols else ()  # the plants' shape: the plant and the recursion
         flat = pb == cols  # a batch of at most one dim: the (*cols) tensors are in the plants' shape
-        matrix = flat and len(cols) == 1  # and the rows (n, B) a matrix: plants first is its transpose
         gathered = not record and math.prod(cols) < self.gather_below
         # the gathered networks of an unbatched state are (n, ., 1), one column
         net_cols = (1,) if gathered and not cols else cols
@@ -330,16 +329,9 @@ class StackedField:
         # the plant's x, and the x the controller sees (x + n(t) with measurement noise), (n, *cols)
         x = x_seen = S[:n]
         if self.noise is not None:
-            x_seen = x + self._noise_rows(t, cols[:-1]).view((n,) + cols)
-        x_pb = (
-            x_seen
-            if not cols
-            else x_seen.t()
-            if matrix
-            else x_seen.movedim(0, -1)
-            if flat
-            else x_seen.movedim(0, -1).reshape(pb + (n,))
-        )
+            noise = self._noise_rows(t, cols[:-1])
+            x_seen = x + (noise.view(n) if not cols else noise)
+        x_pb = _plants_first(x_seen, cols, pb)
         g_bar = self._g_bar(x_pb)
 
         c = self._consts.get(len(net_cols)) or self._constants(len(net_cols))
@@ -471,19 +463,10 @@ class StackedField:
         if self.noise is None:  # g = g_bar(x) computed once where the plant's g is its bound
             x_dot = self._xdot(x_pb, u, self.scale, self.offset, g_bar=g_bar)  # (*lead, *batch, n)
         else:  # the plant evolves with the true x
-            x_true = x.movedim(0, -1) if flat else x.movedim(0, -1).reshape(pb + (n,))
-            x_dot = self._xdot(x_true, u, self.scale, self.offset)
-        x_dot = (  # as rows (n, *cols), or (n,) for one plant
-            x_dot
-            if not cols
-            else x_dot.reshape(n)
-            if one
-            else x_dot.t()
-            if matrix
-            else x_dot.movedim(-1, 0)
-            if flat
-            else x_dot.expand(pb + (n,)).reshape(cols + (n,)).movedim(-1, 0)
-        )
+            x_dot = self._xdot(_plants_first(x, cols, pb), u, self.scale, self.offset)
+        x_dot = (
+            x_dot.reshape(n) if one and cols else _rows_first(x_dot, cols, pb)
+        )  # (n, *cols); one plant (n,)
 
         # 4. the result in state order
         if dest is not None:  # the laws are in their rows already
@@ -493,7 +476,7 @@ class StackedField:
                     dest[st.W_hat.stop - 1] = Wb_dot[k]
             dest[:n] = x_dot
             return dest
-        flat = lambda v: v.reshape((-1,) + cols)  # noqa: E731
+        as_rows = lambda v: v.reshape((-1,) + cols)  # noqa: E731
         if gathered:  # [x_dot | per step W_dot, w_b_dot, V_dot^T | mu_dot] scattered into state order
             shape = (-1,) if one else (-1,) + cols
             parts = [x_dot, WV_dot.view(shape)] + ([] if mu_dot is None else [mu_dot.reshape(shape)])
@@ -502,9 +485,9 @@ class StackedField:
             return torch.index_select(torch.cat(parts), 0, self._scatter, out=out)
         pieces = [x_dot]  # traceable: one concatenation in state order [x | W_1 | V_1 | .. | W_n | V_n | mu]
         for k in range(n):
-            pieces += [W_dot[k], Wb_dot[k : k + 1], flat(V_dot[k])]
+            pieces += [W_dot[k], Wb_dot[k : k + 1], as_rows(V_dot[k])]
         if mu_dot is not None:
-            pieces.append(flat(mu_dot))
+            pieces.append(as_rows(mu_dot))
         res = torch.cat(pieces)
         return res if out is None else out.view(S.shape).copy_(res)
 
@@ -656,6 +639,25 @@ def _at(c, ncols: int, k=None):
         return c
     c = c.view(c.shape[:2] + (1,) * (ncols - 1) + c.shape[2:]) if ncols else c.view(c.shape[:2])
     return c if k is None else c[k]
+
+
+def _plants_first(rows: Tensor, cols: tuple, pb: tuple) -> Tensor:
+    """Rows ``(n, *cols)`` in the plants' shape ``(*pb, n)``: a view where the batch is flat
+    (``pb == cols``), the rows themselves for an unbatched state (``cols = ()``)."""
+    if not cols:
+        return rows
+    if pb == cols:
+        return rows.t() if len(cols) == 1 else rows.movedim(0, -1)
+    return rows.movedim(0, -1).reshape(pb + rows.shape[:1])
+
+
+def _rows_first(v: Tensor, cols: tuple, pb: tuple) -> Tensor:
+    """``(*pb, n)`` (or broadcastable to it) as rows ``(n, *cols)``: :func:`_plants_first` undone."""
+    if not cols:
+        return v
+    if pb == cols:
+        return v.t() if len(cols) == 1 else v.movedim(-1, 0)
+    return v.expand(pb + v.shape[-1:]).reshape(cols + v.shape[-1:]).movedim(-1, 0)
 
 
 def _into(dest: Tensor | None, op, a, b) -> Tensor:

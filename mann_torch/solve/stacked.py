@@ -191,8 +191,10 @@ class StackedField:
         self._C_v_is_C_w = (
             isinstance(self.C_w, float) and isinstance(self.C_v, float) and self.C_v == self.C_w
         )  # then C_v e is C_w e
-        self._consts: dict[int, _Consts] = {}
         self._ones_cache: dict[tuple, Tensor] = {}
+        # the solver's column shape: (D,) for an unbatched state, else (D, B)
+        self._solver_shape = (self.D,) + ((B,) if self.b else ())
+        self._solver_plan = self._plan(self._solver_shape, record=False)
 
     def _index(self, device) -> None:
         """Row maps of the state (from the layout): strided views or gathers of the weight rows, and
@@ -308,24 +310,14 @@ class StackedField:
         """The derivative of the columns ``S`` ``(D, *lead, B)`` (into ``out`` if given), or with
         ``record`` the recorded signals (``t`` then broadcasts against ``(*lead, *batch)``)."""
         n, N, n_s = self.n, self.N, self.n_s
-        cols = tuple(S.shape[1:])  # () for an unbatched state (D,)
-        pb = cols[:-1] + self._plants if cols else ()  # the plants' shape: the plant and the recursion
-        flat = pb == cols  # a batch of at most one dim: the (*cols) tensors are in the plants' shape
-        gathered = not record and math.prod(cols) < self.gather_below
-        # the gathered networks of an unbatched state are (n, ., 1), one column
-        net_cols = (1,) if gathered and not cols else cols
-        one = gathered and net_cols == (1,)  # one plant: batched matrix products, the result a (D,) vector
-        if self._tail is None:
+        p = self._solver_plan if not record and S.shape == self._solver_shape else self._plan(S.shape, record)
+        cols, pb, gathered, net_cols, one, c = p.cols, p.pb, p.gathered, p.net_cols, p.one, p.c
+        if p.tail is None:
             tail, y_d = self._reference(t, cols[:-1])
             if not cols:
                 tail, y_d = tail.view(-1), y_d.view(())
-        elif len(cols) > 1:
-            tail = self._tail.view((n + 3,) + (1,) * (len(cols) - 1) + (self.B,)).expand((n + 3,) + cols)
-            y_d = self._y_d
-        elif cols:
-            tail, y_d = self._tail, self._y_d
         else:
-            tail, y_d = self._tail_1, self._y_d_1
+            tail, y_d = p.tail, p.y_d
         # the plant's x, and the x the controller sees (x + n(t) with measurement noise), (n, *cols)
         x = x_seen = S[:n]
         if self.noise is not None:
@@ -333,8 +325,6 @@ class StackedField:
             x_seen = x + (noise.view(n) if not cols else noise)
         x_pb = _plants_first(x_seen, cols, pb)
         g_bar = self._g_bar(x_pb)
-
-        c = self._consts.get(len(net_cols)) or self._constants(len(net_cols))
 
         # 1. the networks of all steps (eqs. queryvec, memoryread, nnoutput), (n, N, *cols)
         inp = self._gathered(S, x_seen, tail, net_cols) if gathered else self._rows(S, x_seen, tail, record)
@@ -354,18 +344,16 @@ class StackedField:
         hidden = q if M_r is None else q + M_r
         # -h (the recursion below runs on -h and -K (1 + norms): x_{k+1,d} = -v / g_bar is one division)
         if one:  # -(W^T hidden + w_b) as one batched product (w_b (n, 1, 1))
-            neg_h = torch.baddbmm(Wb, W.mT, hidden, beta=-1.0, alpha=-1.0).view((n,) + cols)
+            neg_h = torch.baddbmm(Wb, W.mT, hidden, beta=-1.0, alpha=-1.0).view(*p.rows)
         else:
             neg_h = torch.linalg.vecdot(W, hidden, dim=1).add_(Wb).neg_()  # (n, *cols)
         Wd, ds = W * d, d * inp.s
         # the gain norms ||x_e W^T sigma'||_F^2 + ||sigma' V^T x_e||^2 (eqs. x2d, xk1d), (n, *cols)
         XW = None
         if gathered:  # from (W d) x_e^T, V's law's direction (transposed), (n, N P, *cols)
-            XW = (torch.bmm(Wd, inp.x_e.mT) if one else Wd.unsqueeze(2) * inp.x_e.unsqueeze(1)).view(
-                (n, N * self.P) + net_cols
-            )
+            XW = (torch.bmm(Wd, inp.x_e.mT) if one else Wd.unsqueeze(2) * inp.x_e.unsqueeze(1)).view(*p.XW)
             terms = torch.cat([XW, ds], 1)
-            gain = torch.bmm(terms.mT, terms).view((n,) + cols) if one else (terms * terms).sum(1)
+            gain = torch.bmm(terms.mT, terms).view(*p.rows) if one else (terms * terms).sum(1)
         else:  # = sum_i (x_e^T x_e (W d)_i^2 + (d s)_i^2)
             gain = torch.addcmul(ds * ds, Wd * Wd, inp.xx).sum(1)
         W_norm = mu_norm = None
@@ -377,24 +365,19 @@ class StackedField:
                 )
 
         # 2. the backstepping recursion (eqs. x2d, xk1d, u), on the plants' shape (*lead, *batch)
-        K = c.K
         neg_Kg = torch.addcmul(self._neg_K_t, gain, self._neg_K_t)  # -K (1 + norms), (n, *cols)
         if self.k_z is not None:  # - k_z ||W_hat||_F ||mu||_F
             neg_Kg = neg_Kg - (W_norm * mu_norm) * self.k_z
         # x, -h and -K (1 + norms) of every step as (*lead, *batch) tensors, from one concatenation
         r = torch.cat([x_seen, neg_h, neg_Kg])
-        r = (r if flat else r.view((3 * n,) + pb)).unbind(0)
+        r = (r if p.flat else r.view((3 * n,) + pb)).unbind(0)
         xs, neg_hs, neg_Kgs = r[:n], r[n : 2 * n], r[2 * n :]
         gs = g_bar.unbind(-1)
         x_kd, es, x_ds, neg_Ks = y_d, [], [], []
         for k in range(n):
             e_k = xs[k] - x_kd
             theta = self._theta(x_pb, k + 1, e_k, x_kd)
-            neg_K_k = (
-                torch.add(neg_Kgs[k], theta, alpha=-K)
-                if c.K_float
-                else torch.addcmul(neg_Kgs[k], theta, K, value=-1.0)
-            )
+            neg_K_k = torch.addcmul(neg_Kgs[k], theta, c.neg_K)
             v = torch.addcmul(neg_hs[k], neg_K_k, e_k)  # -(K_k e_k + g_bar_{k-1} e_{k-1} + h_k)
             if k:
                 v = torch.addcmul(v, gs[k - 1], es[-1], value=-1.0)
@@ -425,7 +408,7 @@ class StackedField:
         # 3. the laws of all steps (eqs. nnupdate, memorywrite):
         # [W_dot | w_b_dot | V_dot] = e [C_w (sigma_hat - sigma' V^T x_e) | C_w | C_v x_e (W d)^T]
         #                             - kappa [C_w W_hat | C_w w_b | C_v V_hat]
-        e = torch.stack(es).view((n, 1) + net_cols)
+        e = torch.stack(es).view(*p.e)
         dest = W_dest = None
         if gathered:  # per step [W | w_b | V^T] in one tensor (n, R, *cols), V's padding rows zero
             WV_dot = torch.cat([q - ds, self._ones(net_cols), XW], 1) * (e * c.C_WV)
@@ -476,13 +459,12 @@ class StackedField:
                     dest[st.W_hat.stop - 1] = Wb_dot[k]
             dest[:n] = x_dot
             return dest
-        as_rows = lambda v: v.reshape((-1,) + cols)  # noqa: E731
         if gathered:  # [x_dot | per step W_dot, w_b_dot, V_dot^T | mu_dot] scattered into state order
-            shape = (-1,) if one else (-1,) + cols
-            parts = [x_dot, WV_dot.view(shape)] + ([] if mu_dot is None else [mu_dot.reshape(shape)])
-            if out is not None and out.dim() != len(shape):
-                out = out.view(shape if one else S.shape)
+            parts = [x_dot, WV_dot.view(*p.parts)] + ([] if mu_dot is None else [mu_dot.view(*p.parts)])
+            if out is not None and one and cols:  # one plant's (D, 1) out as the (D,) result
+                out = out.view(-1)
             return torch.index_select(torch.cat(parts), 0, self._scatter, out=out)
+        as_rows = lambda v: v.reshape((-1,) + cols)  # noqa: E731
         pieces = [x_dot]  # traceable: one concatenation in state order [x | W_1 | V_1 | .. | W_n | V_n | mu]
         for k in range(n):
             pieces += [W_dot[k], Wb_dot[k : k + 1], as_rows(V_dot[k])]
@@ -491,24 +473,72 @@ class StackedField:
         res = torch.cat(pieces)
         return res if out is None else out.view(S.shape).copy_(res)
 
-    def _constants(self, ncols: int) -> _Consts:
-        """The constants shaped against ``(n, ., *cols)`` for ``ncols`` column dims (cached)."""
+    def _plan(self, shape: torch.Size | tuple, record: bool) -> _Plan:
+        """How :meth:`_evaluate` reads columns of ``shape`` ``(D, *cols)`` (the solver's made once, at
+        construction; the recorder's per call)."""
+        n, cols = self.n, tuple(shape[1:])
+        pb = cols[:-1] + self._plants if cols else ()
+        gathered = not record and math.prod(cols) < self.gather_below
+        net_cols = (1,) if gathered and not cols else cols  # an unbatched state's networks: one column
+        tail = y_d = None
+        if self._tail is not None:  # a time-invariant reference, against the columns
+            if len(cols) > 1:
+                lead = (1,) * (len(cols) - 1)
+                tail, y_d = self._tail.view((n + 3,) + lead + (self.B,)).expand((n + 3,) + cols), self._y_d
+            elif cols:
+                tail, y_d = self._tail, self._y_d
+            else:
+                tail, y_d = self._tail.view(-1), self._y_d.view(())
+        return _Plan(
+            cols=cols,
+            pb=pb,
+            flat=pb == cols,
+            gathered=gathered,
+            net_cols=net_cols,
+            one=gathered and net_cols == (1,),
+            c=self._constants(len(net_cols), scalars=gathered),
+            tail=tail,
+            y_d=y_d,
+            rows=(n,) + cols,
+            XW=(n, self.N * self.P) + net_cols,
+            e=(n, 1) + net_cols,
+            parts=(-1,) if net_cols == (1,) else (-1,) + cols,
+        )
+
+    def _constants(self, ncols: int, scalars: bool = False) -> _Consts:
+        """The constants shaped against ``(n, ., *cols)`` for ``ncols`` column dims; ``scalars``: the
+        ones shared by every plant and step as 0-dim tensors (a kernel wraps a Python float anew on
+        each call, which the dispatch-bound few-columns strategy feels), else as floats."""
         at = lambda v, *k: _at(v, ncols, *k)  # noqa: E731
+        if scalars:
+            dtype, device = self._pad.dtype, self._pad.device
+            at = lambda v, *k: (  # noqa: E731
+                torch.scalar_tensor(v, dtype=dtype, device=device)
+                if isinstance(v, float)
+                else _at(v, ncols, *k)
+            )
         kC_w, kC_v = self.kappa_C_w, self.kappa_C_v
-        float_K = isinstance(self.K, float)
-        self._consts[ncols] = c = _Consts(
-            K=self.K if float_K else self.K.view(self.b),
-            K_float=float_K,
+        C_WV = self._per_entry(self.C_w, self.C_v, ncols)
+        kappa_C_WV = None if kC_w is None else self._per_entry(kC_w, kC_v, ncols)
+        return _Consts(
+            neg_K=self._neg_K_t if self._neg_K_t.dim() == 0 else self._neg_K_t.view(self.b),
             C_w=at(self.C_w),
             C_v=at(self.C_v),
             c_w=at(self.c_w),
             kappa_C_w=None if kC_w is None else at(kC_w),
-            kappa_C_w_b=None if kC_w is None else kC_w if isinstance(kC_w, float) else at(kC_w).squeeze(1),
-            C_WV=self._per_entry(self.C_w, self.C_v, ncols),
-            kappa_C_WV=None if kC_w is None else self._per_entry(kC_w, kC_v, ncols),
+            kappa_C_w_b=None
+            if kC_w is None
+            else kC_w
+            if isinstance(kC_w, float)
+            else _at(kC_w, ncols).squeeze(1),
+            C_WV=at(C_WV) if isinstance(C_WV, float) else C_WV,
+            kappa_C_WV=None
+            if kappa_C_WV is None
+            else at(kappa_C_WV)
+            if isinstance(kappa_C_WV, float)
+            else kappa_C_WV,
             kappa_C_v_step=None if kC_v is None else [at(kC_v, k) for k in range(self.n)],
         )
-        return c
 
     def _per_entry(self, a, b, ncols: int):
         """Per-step constants ``a`` (for ``W_hat``, ``w_b``) and ``b`` (for ``V_hat``), each a float or
@@ -540,7 +570,7 @@ class StackedField:
         src = torch.cat([S, tail]) if self.noise is None else torch.cat([x_seen, S[n:], tail])
         if src.dim() == 2 and cols == (1,):  # one plant: a vector indexes faster than a column
             src = src.view(-1)
-        G = src.index_select(0, self._gather).view((n, -1) + cols)
+        G = src.index_select(0, self._gather).view(n, -1, *cols)
         W, Wb, V_T, M, x_e = G.split_with_sizes(self._gather_sizes, 1)
         if self.memory != "dynamic":
             M = None
@@ -620,8 +650,7 @@ class StackedField:
 class _Consts(NamedTuple):
     """The constants of one field against ``(n, ., *cols)`` tensors of a given column rank."""
 
-    K: object  # float, or (*batch,) for the recursion
-    K_float: bool
+    neg_K: Tensor  # -K, 0-dim or (*batch,) for the recursion
     C_w: object
     C_v: object
     c_w: object
@@ -630,6 +659,28 @@ class _Consts(NamedTuple):
     C_WV: object  # C_w on the W_hat and w_b entries, C_v on V_hat's: against the gathered (n, R, *cols)
     kappa_C_WV: object  # kappa C_w and kappa C_v so
     kappa_C_v_step: list | None  # step k's against (m_k + 1, N, *cols)
+
+
+class _Plan(NamedTuple):
+    """How :meth:`StackedField._evaluate` reads columns of one shape ``(D, *cols)``.
+
+    The shapes of its views are passed to them unpacked (``view(*shape)``: the binding parses
+    separate ints faster than one tuple, which the dispatch-bound one-plant evaluation feels).
+    """
+
+    cols: tuple  # () for an unbatched state (D,)
+    pb: tuple  # the plants' shape (*lead, *batch): the plant and the recursion
+    flat: bool  # pb == cols: a batch of at most one dim, the (*cols) tensors in the plants' shape
+    gathered: bool  # the few-columns strategy
+    net_cols: tuple  # the networks' columns: (1,) for an unbatched state gathered
+    one: bool  # one plant gathered: batched matrix products, the result a (D,) vector
+    c: _Consts
+    tail: Tensor | None  # a time-invariant reference's [y_d, .., y_d^(n), 1, 0] against the columns
+    y_d: Tensor | None  # and its y_d in the plants' shape
+    rows: tuple  # (n, *cols)
+    XW: tuple  # (n, N P, *net_cols)
+    e: tuple  # (n, 1, *net_cols)
+    parts: tuple  # the results before the scatter: (-1,) for one plant, else (-1, *cols)
 
 
 def _at(c, ncols: int, k=None):

@@ -323,16 +323,17 @@ class PaperPlant(StrictFeedbackPlant):
         self.n = n
         self.register_buffer("a", as_tensor(a, "a", dtype=dtype, device=device))
         self.register_buffer("b", as_tensor(b, "b", nonnegative=True, dtype=dtype, device=device))
-        # the constants 1 and 1/2 as 0-dim tensors (addcmul's first operand): no ones_like in the hot path
-        self.register_buffer("_one", torch.ones((), dtype=dtype, device=device), persistent=False)
-        self.register_buffer("_half", torch.full((), 0.5, dtype=dtype, device=device), persistent=False)
+        # the constants of f, g and the theta-integral as 0-dim tensors: no ones_like in the hot path,
+        # and no Python float for a kernel to wrap on every call
+        for name, v in (("_one", 1.0), ("_half", 0.5), ("_neg_half", -0.5), ("_eight_thirds", 8.0 / 3.0)):
+            self.register_buffer(name, torch.full((), v, dtype=dtype, device=device), persistent=False)
         idx = range(n)
         self._f = [lambda x, i=i: self.a * (-0.5 * x[..., i] + x[..., i] ** 2) for i in idx]
         self._g = [lambda x, i=i: 1.0 + self.b * x[..., i] ** 2 for i in idx]
         self._g_bar = self._g
 
     def f(self, x: Tensor) -> Tensor:
-        return _paper_f(x, x * x, col(self.a))
+        return _paper_f(x, x * x, col(self.a), self._neg_half)
 
     def g(self, x: Tensor) -> Tensor:
         return _paper_g(x * x, col(self.b), self._one)
@@ -349,40 +350,53 @@ class PaperPlant(StrictFeedbackPlant):
         g_bar: Tensor | None = None,
     ) -> Tensor:
         """As :meth:`StrictFeedbackPlant.xdot`; ``g = g_bar`` here, so a given ``g_bar`` is used as ``g``."""
-        return _paper_xdot(x, u, f_scale, f_offset, g_bar, col(self.a), col(self.b), self._one)
+        return _paper_xdot(x, u, f_scale, f_offset, g_bar, col(self.a), col(self.b), self._consts())
 
     def g_bar_theta_integral(self, x, k, e_k, x_kd):
         r"""The closed form of the gain's theta-integral for ``g_bar = 1 + b x^2``.
 
         .. math:: \int_0^1\theta(1 + b(\theta e + x_d)^2)d\theta = \tfrac12 + b(e^2/4 + 2 e x_d/3 + x_d^2/2)
         """
-        return _paper_theta(e_k, x_kd, self.b, self._half)
+        return _paper_theta(e_k, x_kd, self.b * 0.5, self._consts())
 
     def functions(self) -> PlantFunctions:
         """Closures over the current ``a``, ``b`` (see :meth:`StrictFeedbackPlant.functions`)."""
-        a, b, b_plain, one, half = col(self.a), col(self.b), self.b, self._one, self._half
+        a, b, half_b, consts = col(self.a), col(self.b), self.b * 0.5, self._consts()
+        one = consts.one
 
         def g_bar(x):
             return _paper_g(x * x, b, one)
 
         def xdot(x, u, f_scale=None, f_offset=None, g_bar=None):
-            return _paper_xdot(x, u, f_scale, f_offset, g_bar, a, b, one)
+            return _paper_xdot(x, u, f_scale, f_offset, g_bar, a, b, consts)
 
         def theta_integral(x, k, e_k, x_kd):
-            return _paper_theta(e_k, x_kd, b_plain, half)
+            return _paper_theta(e_k, x_kd, half_b, consts)
 
         return PlantFunctions(g_bar, xdot, theta_integral)
 
     def batch_shape(self) -> torch.Size:
         return torch.broadcast_shapes(self.a.shape, self.b.shape)
 
+    def _consts(self) -> _PaperConstants:
+        return _PaperConstants(self._one, self._half, self._neg_half, self._eight_thirds)
+
     def extra_repr(self) -> str:
         return f"n={self.n}"
 
 
-def _paper_f(x: Tensor, xx: Tensor, a: Tensor) -> Tensor:
+class _PaperConstants(NamedTuple):
+    """The numbers in :class:`PaperPlant`'s functions, as 0-dim tensors of its dtype and device."""
+
+    one: Tensor
+    half: Tensor
+    neg_half: Tensor
+    eight_thirds: Tensor
+
+
+def _paper_f(x: Tensor, xx: Tensor, a: Tensor, neg_half: Tensor) -> Tensor:
     """``a (x^2 - x/2)`` from ``x`` and ``xx = x^2``."""
-    return torch.sub(xx, x, alpha=0.5) * a
+    return torch.addcmul(xx, x, neg_half) * a
 
 
 def _paper_g(xx: Tensor, b: Tensor, one: Tensor) -> Tensor:
@@ -390,18 +404,18 @@ def _paper_g(xx: Tensor, b: Tensor, one: Tensor) -> Tensor:
     return torch.addcmul(one, xx, b)
 
 
-def _paper_xdot(x, u, f_scale, f_offset, g_bar, a, b, one) -> Tensor:
+def _paper_xdot(x, u, f_scale, f_offset, g_bar, a, b, c: _PaperConstants) -> Tensor:
     """The plant's ``xdot`` with ``g = g_bar`` (computed unless given)."""
     xx = x * x
-    return StrictFeedbackPlant._xdot(
-        x, u, _paper_f(x, xx, a), _paper_g(xx, b, one) if g_bar is None else g_bar, f_scale, f_offset
-    )
+    g = _paper_g(xx, b, c.one) if g_bar is None else g_bar
+    return StrictFeedbackPlant._xdot(x, u, _paper_f(x, xx, a, c.neg_half), g, f_scale, f_offset)
 
 
-def _paper_theta(e_k: Tensor, x_kd: Tensor, b: Tensor, half: Tensor) -> Tensor:
-    """``1/2 + b (e^2/4 + 2 e x_d/3 + x_d^2/2)``, as ``2 (..) = x_d^2 + e (e + 8 x_d/3) / 2`` (four ops)."""
-    twice = torch.addcmul(x_kd * x_kd, torch.add(e_k, x_kd, alpha=8.0 / 3.0), e_k, value=0.5)
-    return torch.addcmul(half, twice, b, value=0.5)
+def _paper_theta(e_k: Tensor, x_kd: Tensor, half_b: Tensor, c: _PaperConstants) -> Tensor:
+    """``1/2 + b (e^2/4 + 2 e x_d/3 + x_d^2/2)``, as ``1/2 + (b/2) (x_d^2 + e (e + 8 x_d/3) / 2)`` from
+    ``half_b = b/2`` (four ops)."""
+    twice = torch.addcmul(x_kd * x_kd, torch.addcmul(e_k, x_kd, c.eight_thirds), e_k, value=0.5)
+    return torch.addcmul(c.half, twice, half_b)
 
 
 def paper_plant(n: int = 2, **kwargs) -> PaperPlant:

@@ -41,7 +41,10 @@ With one memory slot (``n_s = 1``, the paper's) the read needs no softmax: the s
 logit is exactly 1, so ``z = 1`` and ``M_r = mu``. The hand-coded :math:`\sigma'` is
 :func:`mann_torch.network.sigma_prime_diag`, the autograd-checked one. The constants (``K``,
 ``k_z``, ``C_w``, ``C_v``, ``kappa``, ``c_w``, a time-invariant reference) are read once, when the
-field is built; a ``kappa`` or ``k_z`` that is zero drops its terms. Results agree with the
+field is built; a ``kappa`` or ``k_z`` that is zero drops its terms. What one column shape needs
+(its strategy, the shapes of its views, the reference rows and the constants against its columns)
+is a :class:`_Plan`, made once for the solver's shape when the field is built and per call for the
+recorder's. Results agree with the
 reference to rounding (tested for every memory mode, orders 1--4, batched and per-step constants,
 both column strategies). Measurements: ``docs/performance.md``.
 """
@@ -191,7 +194,6 @@ class StackedField:
         self._C_v_is_C_w = (
             isinstance(self.C_w, float) and isinstance(self.C_v, float) and self.C_v == self.C_w
         )  # then C_v e is C_w e
-        self._ones_cache: dict[tuple, Tensor] = {}
         # the solver's column shape: (D,) for an unbatched state, else (D, B)
         self._solver_shape = (self.D,) + ((B,) if self.b else ())
         self._solver_plan = self._plan(self._solver_shape, record=False)
@@ -368,11 +370,10 @@ class StackedField:
         neg_Kg = torch.addcmul(self._neg_K_t, gain, self._neg_K_t)  # -K (1 + norms), (n, *cols)
         if self.k_z is not None:  # - k_z ||W_hat||_F ||mu||_F
             neg_Kg = neg_Kg - (W_norm * mu_norm) * self.k_z
-        # x, -h and -K (1 + norms) of every step as (*lead, *batch) tensors, from one concatenation
-        r = torch.cat([x_seen, neg_h, neg_Kg])
-        r = (r if p.flat else r.view((3 * n,) + pb)).unbind(0)
-        xs, neg_hs, neg_Kgs = r[:n], r[n : 2 * n], r[2 * n :]
-        gs = g_bar.unbind(-1)
+        # x, -h, -K (1 + norms) and g_bar of every step as (*lead, *batch) tensors, from one concatenation
+        r = torch.cat([x_seen, neg_h, neg_Kg, _rows_first(g_bar, cols, pb)])
+        r = (r if p.flat else r.view((4 * n,) + pb)).unbind(0)
+        xs, neg_hs, neg_Kgs, gs = r[:n], r[n : 2 * n], r[2 * n : 3 * n], r[3 * n :]
         x_kd, es, x_ds, neg_Ks = y_d, [], [], []
         for k in range(n):
             e_k = xs[k] - x_kd
@@ -411,7 +412,7 @@ class StackedField:
         e = torch.stack(es).view(*p.e)
         dest = W_dest = None
         if gathered:  # per step [W | w_b | V^T] in one tensor (n, R, *cols), V's padding rows zero
-            WV_dot = torch.cat([q - ds, self._ones(net_cols), XW], 1) * (e * c.C_WV)
+            WV_dot = torch.cat([q - ds, p.ones, XW], 1) * (e * c.C_WV)
             if self.kappa_C_w is not None:
                 WV_dot = WV_dot.sub_(inp.WV * c.kappa_C_WV)
         else:  # law by law, with many columns written into their rows of out
@@ -440,7 +441,7 @@ class StackedField:
             target = torch.addcmul(q * c.c_w, W, e)
             mu_rows = None if dest is None else dest[self._mu0 : self._mu0 + n * N * n_s].view(M.shape)
             if self.one_slot:
-                mu_dot = _into(mu_rows, torch.sub, target, M)
+                mu_dot = target - M if mu_rows is None else torch.sub(target, M, out=mu_rows)
             else:
                 mu_dot = _into(mu_rows, torch.mul, target.unsqueeze(2) - M, z.unsqueeze(1))
         if self.noise is None:  # g = g_bar(x) computed once where the plant's g is its bound
@@ -503,6 +504,7 @@ class StackedField:
             XW=(n, self.N * self.P) + net_cols,
             e=(n, 1) + net_cols,
             parts=(-1,) if net_cols == (1,) else (-1,) + cols,
+            ones=self._pad[:1].expand((n, 1) + net_cols).clone() if gathered else None,
         )
 
     def _constants(self, ncols: int, scalars: bool = False) -> _Consts:
@@ -553,13 +555,6 @@ class StackedField:
         )
         a, b = torch.broadcast_tensors(a, b)
         return _at(torch.cat([a.expand(-1, self.N + 1, -1), b.expand(-1, self.R - self.N - 1, -1)], 1), ncols)
-
-    def _ones(self, cols: tuple) -> Tensor:
-        """The w_b law's direction, ones ``(n, 1, *cols)`` (cached per shape)."""
-        ones = self._ones_cache.get(cols)
-        if ones is None:
-            ones = self._ones_cache[cols] = self._pad[:1].expand((self.n, 1) + cols).clone()
-        return ones
 
     # -- reading the columns ---------------------------------------------------------------
     def _gathered(self, S: Tensor, x_seen: Tensor, tail: Tensor, cols: tuple) -> _Inputs:
@@ -681,6 +676,7 @@ class _Plan(NamedTuple):
     XW: tuple  # (n, N P, *net_cols)
     e: tuple  # (n, 1, *net_cols)
     parts: tuple  # the results before the scatter: (-1,) for one plant, else (-1, *cols)
+    ones: Tensor | None  # gathered: the w_b law's direction, ones (n, 1, *net_cols)
 
 
 def _at(c, ncols: int, k=None):

@@ -511,35 +511,28 @@ class StackedField:
         """The constants shaped against ``(n, ., *cols)`` for ``ncols`` column dims; ``scalars``: the
         ones shared by every plant and step as 0-dim tensors (a kernel wraps a Python float anew on
         each call, which the dispatch-bound few-columns strategy feels), else as floats."""
-        at = lambda v, *k: _at(v, ncols, *k)  # noqa: E731
-        if scalars:
-            dtype, device = self._pad.dtype, self._pad.device
-            at = lambda v, *k: (  # noqa: E731
-                torch.scalar_tensor(v, dtype=dtype, device=device)
-                if isinstance(v, float)
-                else _at(v, ncols, *k)
-            )
+        kw = dict(dtype=self._pad.dtype, device=self._pad.device)
+
+        def scalar(v):  # a constant already against the columns: a float may become a 0-dim tensor
+            return torch.scalar_tensor(v, **kw) if scalars and isinstance(v, float) else v
+
+        def at(v, k=None):  # a per-step constant against the columns (step k's for an index k)
+            return scalar(v) if isinstance(v, float) else _at(v, ncols, k)
+
         kC_w, kC_v = self.kappa_C_w, self.kappa_C_v
-        C_WV = self._per_entry(self.C_w, self.C_v, ncols)
-        kappa_C_WV = None if kC_w is None else self._per_entry(kC_w, kC_v, ncols)
+        decay = kC_w is not None  # then kC_v is not None either
         return _Consts(
             neg_K=self._neg_K_t if self._neg_K_t.dim() == 0 else self._neg_K_t.view(self.b),
             C_w=at(self.C_w),
             C_v=at(self.C_v),
             c_w=at(self.c_w),
-            kappa_C_w=None if kC_w is None else at(kC_w),
-            kappa_C_w_b=None
-            if kC_w is None
-            else kC_w
-            if isinstance(kC_w, float)
-            else _at(kC_w, ncols).squeeze(1),
-            C_WV=at(C_WV) if isinstance(C_WV, float) else C_WV,
-            kappa_C_WV=None
-            if kappa_C_WV is None
-            else at(kappa_C_WV)
-            if isinstance(kappa_C_WV, float)
-            else kappa_C_WV,
-            kappa_C_v_step=None if kC_v is None else [at(kC_v, k) for k in range(self.n)],
+            kappa_C_w=at(kC_w) if decay else None,
+            kappa_C_w_b=scalar(kC_w if isinstance(kC_w, float) else _at(kC_w, ncols).squeeze(1))
+            if decay
+            else None,
+            C_WV=scalar(self._per_entry(self.C_w, self.C_v, ncols)),
+            kappa_C_WV=scalar(self._per_entry(kC_w, kC_v, ncols)) if decay else None,
+            kappa_C_v_step=[at(kC_v, k) for k in range(self.n)] if decay else None,
         )
 
     def _per_entry(self, a, b, ncols: int):

@@ -324,7 +324,7 @@ class PaperPlant(StrictFeedbackPlant):
         self.register_buffer("a", as_tensor(a, "a", dtype=dtype, device=device))
         self.register_buffer("b", as_tensor(b, "b", nonnegative=True, dtype=dtype, device=device))
         # the constants of f, g and the theta-integral as 0-dim tensors: no ones_like in the hot path,
-        # and no Python float for a kernel to wrap on every call
+        # and fewer scalar arguments (alpha=, value=) for the bindings to convert on every call
         for name, v in (("_one", 1.0), ("_half", 0.5), ("_neg_half", -0.5), ("_eight_thirds", 8.0 / 3.0)):
             self.register_buffer(name, torch.full((), v, dtype=dtype, device=device), persistent=False)
         idx = range(n)

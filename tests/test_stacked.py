@@ -72,9 +72,38 @@ def _compare(loop, t=0.7, seed=0, x_scale=0.2):
 
 
 @pytest.mark.parametrize("memory", ["dynamic", "static", "off"])
-@pytest.mark.parametrize("batch", [(), (3,), (2, 3)])
+@pytest.mark.parametrize("batch", [(), (1,), (3,), (2, 3)])
 def test_stacked_matches_the_reference_paper_plant(memory, batch):
     _compare(_loop(batch=batch, memory=memory))
+
+
+@pytest.mark.parametrize("batch", [(), (1,), (3,)])
+def test_stacked_with_measurement_noise(batch):
+    """The controller sees x + n(t), the plant the true x: few and many columns, one draw per plant."""
+    loop = _loop(batch=batch, reference=mt.Sinusoid(0.1, 1.3))
+    loop = mt.ClosedLoop(
+        loop.plant,
+        loop.controller,
+        loop.reference,
+        loop.changes,
+        noise=mt.BandLimitedNoise([0.02, 0.03], 20.0, seed=3, batch_shape=batch),
+    )
+    for t in (0.0, 0.7):
+        _compare(loop, t=t)
+
+
+def test_stacked_takes_a_g_bar_that_only_broadcasts():
+    """A plant whose g_bar does not depend on x (a constant per component, not checked) returns it
+    unbatched; the field broadcasts it against the plants as the reference does."""
+
+    def two(x):
+        return torch.tensor(2.0, dtype=x.dtype)
+
+    plant = mt.StrictFeedbackPlant(
+        [lambda x: 0.1 * x[..., 0] ** 2, lambda x: -0.1 * x[..., 1]], [two, two], [two, two], check=False
+    )
+    for batch in [(), (1,), (3,)]:
+        _compare(_loop(batch=batch, plant=plant))
 
 
 @pytest.mark.parametrize("n, N, n_s", [(1, 4, 1), (3, 5, 3), (4, 3, 2)])

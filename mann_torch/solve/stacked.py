@@ -94,7 +94,9 @@ class StackedField:
     r"""``d state / dt`` of a :class:`~mann_torch.ClosedLoop` on one interval, the steps stacked.
 
     Computes what :class:`~mann_torch.closed_loop.IntervalField` computes (module docstring).
-    A plain callable, pure like the reference.
+    A plain callable, pure like the reference. The loop's constants and the parameters below are
+    read when the field is built (a field is made per solve interval); later changes to them, or
+    to the field's attributes, are not seen.
 
     Parameters
     ----------
@@ -168,11 +170,9 @@ class StackedField:
         self._tail = self._y_d = None
         if ref.time_invariant:
             self._tail, self._y_d = self._reference(torch.zeros((), dtype=dtype, device=device), ())
-            if B == 1:  # as an unbatched state (D,) reads them: (n + 3,) and ()
-                self._tail_1, self._y_d_1 = self._tail.view(-1), self._y_d.view(())
 
-        # constants: Python floats where every plant and step shares one number (no tensor per
-        # kernel), else per plant (B,) or per step and plant (n, 1, B) tensors
+        # constants: Python floats where every plant and step shares one number, else per plant (B,)
+        # or per step and plant (n, 1, B) tensors (the plans shape them against their columns)
         def per_plant(c: Tensor):
             return float(c) if c.dim() == 0 else c.expand(self.b).reshape(B).clone()
 
@@ -371,7 +371,8 @@ class StackedField:
         if self.k_z is not None:  # - k_z ||W_hat||_F ||mu||_F
             neg_Kg = neg_Kg - (W_norm * mu_norm) * self.k_z
         # x, -h, -K (1 + norms) and g_bar of every step as (*lead, *batch) tensors, from one concatenation
-        r = torch.cat([x_seen, neg_h, neg_Kg, _rows_first(g_bar, cols, pb)])
+        g_rows = _rows_first(g_bar if g_bar.shape == x_pb.shape else g_bar.expand(x_pb.shape), cols, pb)
+        r = torch.cat([x_seen, neg_h, neg_Kg, g_rows])
         r = (r if p.flat else r.view((4 * n,) + pb)).unbind(0)
         xs, neg_hs, neg_Kgs, gs = r[:n], r[n : 2 * n], r[2 * n : 3 * n], r[3 * n :]
         x_kd, es, x_ds, neg_Ks = y_d, [], [], []
@@ -441,7 +442,7 @@ class StackedField:
             target = torch.addcmul(q * c.c_w, W, e)
             mu_rows = None if dest is None else dest[self._mu0 : self._mu0 + n * N * n_s].view(M.shape)
             if self.one_slot:
-                mu_dot = target - M if mu_rows is None else torch.sub(target, M, out=mu_rows)
+                mu_dot = _into(mu_rows, torch.sub, target, M)
             else:
                 mu_dot = _into(mu_rows, torch.mul, target.unsqueeze(2) - M, z.unsqueeze(1))
         if self.noise is None:  # g = g_bar(x) computed once where the plant's g is its bound
@@ -497,7 +498,7 @@ class StackedField:
             gathered=gathered,
             net_cols=net_cols,
             one=gathered and net_cols == (1,),
-            c=self._constants(len(net_cols), scalars=gathered),
+            c=self._constants(len(net_cols), gathered),
             tail=tail,
             y_d=y_d,
             rows=(n,) + cols,
@@ -507,14 +508,16 @@ class StackedField:
             ones=self._pad[:1].expand((n, 1) + net_cols).clone() if gathered else None,
         )
 
-    def _constants(self, ncols: int, scalars: bool = False) -> _Consts:
-        """The constants shaped against ``(n, ., *cols)`` for ``ncols`` column dims; ``scalars``: the
-        ones shared by every plant and step as 0-dim tensors (a kernel wraps a Python float anew on
-        each call, which the dispatch-bound few-columns strategy feels), else as floats."""
+    def _constants(self, ncols: int, gathered: bool) -> _Consts:
+        """The constants shaped against ``(n, ., *cols)`` for ``ncols`` column dims. ``gathered``: for
+        the few-columns strategy, with the ones shared by every plant and step as 0-dim tensors (a
+        Python float operand is converted on every call, which that dispatch-bound strategy feels)
+        and the per-entry constants of its ``[W_hat | w_b | V_hat^T]`` laws; else floats, and no
+        per-entry constants."""
         kw = dict(dtype=self._pad.dtype, device=self._pad.device)
 
         def scalar(v):  # a constant already against the columns: a float may become a 0-dim tensor
-            return torch.scalar_tensor(v, **kw) if scalars and isinstance(v, float) else v
+            return torch.scalar_tensor(v, **kw) if gathered and isinstance(v, float) else v
 
         def at(v, k=None):  # a per-step constant against the columns (step k's for an index k)
             return scalar(v) if isinstance(v, float) else _at(v, ncols, k)
@@ -530,8 +533,8 @@ class StackedField:
             kappa_C_w_b=scalar(kC_w if isinstance(kC_w, float) else _at(kC_w, ncols).squeeze(1))
             if decay
             else None,
-            C_WV=scalar(self._per_entry(self.C_w, self.C_v, ncols)),
-            kappa_C_WV=scalar(self._per_entry(kC_w, kC_v, ncols)) if decay else None,
+            C_WV=scalar(self._per_entry(self.C_w, self.C_v, ncols)) if gathered else None,
+            kappa_C_WV=scalar(self._per_entry(kC_w, kC_v, ncols)) if gathered and decay else None,
             kappa_C_v_step=[at(kC_v, k) for k in range(self.n)] if decay else None,
         )
 
@@ -636,16 +639,21 @@ class StackedField:
 
 
 class _Consts(NamedTuple):
-    """The constants of one field against ``(n, ., *cols)`` tensors of a given column rank."""
+    """The constants of one field against ``(n, ., *cols)`` tensors of a given column rank.
+
+    Each is a float or, for the gathered strategy, a 0-dim tensor where every plant and step
+    shares one number, else a per-step (and per-plant) tensor shaped against the columns; ``None``
+    where its term is dropped (no kappa) or the strategy does not use it.
+    """
 
     neg_K: Tensor  # -K, 0-dim or (*batch,) for the recursion
-    C_w: object
+    C_w: object  # against (n, N, *cols)
     C_v: object
     c_w: object
     kappa_C_w: object  # against (n, N, *cols)
     kappa_C_w_b: object  # against (n, *cols)
-    C_WV: object  # C_w on the W_hat and w_b entries, C_v on V_hat's: against the gathered (n, R, *cols)
-    kappa_C_WV: object  # kappa C_w and kappa C_v so
+    C_WV: object  # gathered: C_w on the W_hat and w_b entries, C_v on V_hat's, against (n, R, *cols)
+    kappa_C_WV: object  # gathered: kappa C_w and kappa C_v so
     kappa_C_v_step: list | None  # step k's against (m_k + 1, N, *cols)
 
 

@@ -167,9 +167,7 @@ class StackedField:
         # the derivative does not depend on t (the solver may reuse t): a constant reference, no noise
         self.time_invariant = ref.time_invariant and loop.noise is None
         self._pad = torch.tensor([1.0, 0.0], dtype=dtype, device=device)
-        self._tail = self._y_d = None
-        if ref.time_invariant:
-            self._tail, self._y_d = self._reference(torch.zeros((), dtype=dtype, device=device), ())
+        self._reference_constant = ref.time_invariant  # then the plans hold its rows
 
         # constants: Python floats where every plant and step shares one number, else per plant (B,)
         # or per step and plant (n, 1, B) tensors (the plans shape them against their columns)
@@ -314,12 +312,7 @@ class StackedField:
         n, N, n_s = self.n, self.N, self.n_s
         p = self._solver_plan if not record and S.shape == self._solver_shape else self._plan(S.shape, record)
         cols, pb, gathered, net_cols, one, c = p.cols, p.pb, p.gathered, p.net_cols, p.one, p.c
-        if p.tail is None:
-            tail, y_d = self._reference(t, cols[:-1])
-            if not cols:
-                tail, y_d = tail.view(-1), y_d.view(())
-        else:
-            tail, y_d = p.tail, p.y_d
+        tail, y_d = self._reference(t, cols) if p.tail is None else (p.tail, p.y_d)
         # the plant's x, and the x the controller sees (x + n(t) with measurement noise), (n, *cols)
         x = x_seen = S[:n]
         if self.noise is not None:
@@ -371,8 +364,7 @@ class StackedField:
         if self.k_z is not None:  # - k_z ||W_hat||_F ||mu||_F
             neg_Kg = neg_Kg - (W_norm * mu_norm) * self.k_z
         # x, -h, -K (1 + norms) and g_bar of every step as (*lead, *batch) tensors, from one concatenation
-        g_rows = _rows_first(g_bar if g_bar.shape == x_pb.shape else g_bar.expand(x_pb.shape), cols, pb)
-        r = torch.cat([x_seen, neg_h, neg_Kg, g_rows])
+        r = torch.cat([x_seen, neg_h, neg_Kg, _rows_first(g_bar, cols, pb)])
         r = (r if p.flat else r.view((4 * n,) + pb)).unbind(0)
         xs, neg_hs, neg_Kgs, gs = r[:n], r[n : 2 * n], r[2 * n : 3 * n], r[3 * n :]
         x_kd, es, x_ds, neg_Ks = y_d, [], [], []
@@ -483,14 +475,8 @@ class StackedField:
         gathered = not record and math.prod(cols) < self.gather_below
         net_cols = (1,) if gathered and not cols else cols  # an unbatched state's networks: one column
         tail = y_d = None
-        if self._tail is not None:  # a time-invariant reference, against the columns
-            if len(cols) > 1:
-                lead = (1,) * (len(cols) - 1)
-                tail, y_d = self._tail.view((n + 3,) + lead + (self.B,)).expand((n + 3,) + cols), self._y_d
-            elif cols:
-                tail, y_d = self._tail, self._y_d
-            else:
-                tail, y_d = self._tail.view(-1), self._y_d.view(())
+        if self._reference_constant:  # its rows once, at any time
+            tail, y_d = self._reference(self._pad.new_zeros(()), cols)
         return _Plan(
             cols=cols,
             pb=pb,
@@ -604,12 +590,15 @@ class StackedField:
         v = self.noise(t).expand(lead + self.b + (self.n,))
         return v.reshape(lead + (self.B, self.n)).movedim(-1, 0)
 
-    def _reference(self, t: Tensor, lead: tuple) -> tuple[Tensor, Tensor]:
-        """``[y_d, .., y_d^(n), 1, 0]`` as rows ``(n + 3, *lead, B)`` and ``y_d`` in the plants' shape."""
+    def _reference(self, t: Tensor, cols: tuple) -> tuple[Tensor, Tensor]:
+        """``[y_d, .., y_d^(n), 1, 0]`` as rows against the columns, ``(n + 3, *cols)``, and ``y_d`` in
+        the plants' shape (``(n + 3,)`` and ``()`` for an unbatched state, ``cols = ()``)."""
+        lead = cols[:-1]
         y = self._derivatives(t, self.n).expand(lead + self.b + (self.n + 1,))
         rows = y.reshape(lead + (self.B, self.n + 1)).movedim(-1, 0)
         pad = self._pad.view((2,) + (1,) * (len(lead) + 1)).expand((2,) + lead + (self.B,))
-        return torch.cat([rows, pad]), y.reshape(lead + self._plants + (self.n + 1,))[..., 0]
+        tail, y_d = torch.cat([rows, pad]), y.reshape(lead + self._plants + (self.n + 1,))[..., 0]
+        return (tail.view(-1), y_d.view(())) if not cols else (tail, y_d)
 
     def _block(self, V: Tensor) -> int:
         """Rows per block of the sums over ``V`` ``(R, N, *cols)``."""
@@ -700,12 +689,15 @@ def _plants_first(rows: Tensor, cols: tuple, pb: tuple) -> Tensor:
 
 
 def _rows_first(v: Tensor, cols: tuple, pb: tuple) -> Tensor:
-    """``(*pb, n)`` (or broadcastable to it) as rows ``(n, *cols)``: :func:`_plants_first` undone."""
+    """``(*pb, n)`` (or broadcastable to it, as a plant's function may return) as rows ``(n, *cols)``:
+    :func:`_plants_first` undone."""
     if not cols:
         return v
+    if v.shape[:-1] != pb:
+        v = v.expand(pb + v.shape[-1:])
     if pb == cols:
         return v.t() if len(cols) == 1 else v.movedim(-1, 0)
-    return v.expand(pb + v.shape[-1:]).reshape(cols + v.shape[-1:]).movedim(-1, 0)
+    return v.reshape(cols + v.shape[-1:]).movedim(-1, 0)
 
 
 def _into(dest: Tensor | None, op, a, b) -> Tensor:

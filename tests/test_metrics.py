@@ -5,7 +5,18 @@ import math
 import numpy as np
 import pytest
 
-from mann_torch.outputs.metrics import change_metrics, drift, effort, reduction, run_metrics, settling_time
+from mann_torch.outputs.metrics import (
+    change_metrics,
+    drift,
+    effort,
+    hidden_share,
+    holding_input,
+    reduction,
+    run_metrics,
+    settling_time,
+    startup_metrics,
+    transient_effort,
+)
 
 BAND = 1e-4
 
@@ -87,3 +98,53 @@ def test_change_windows_carry_every_metric():
     )
     with pytest.raises(ValueError, match="no output samples"):
         change_metrics(t, e, [5.0], BAND, 6.0)
+
+
+def test_holding_input_and_transient_effort_of_a_decaying_step():
+    """u = u_ss + A e^{-t/tau} on [0, 10] with tau = 0.5: the holding input is u_ss to e^{-18}, the peak
+    deviation A and the transient energy A^2 tau / 2 (1 - e^{-2 T / tau})."""
+    t = np.linspace(0.0, 10.0, 100001)
+    u_ss, A, tau = 1.5, -4.0, 0.5
+    u = u_ss + A * np.exp(-t / tau)
+    assert holding_input(t, u) == pytest.approx(u_ss, abs=1e-7)
+    got_ss, peak, energy = transient_effort(t, u)
+    assert got_ss == pytest.approx(u_ss, abs=1e-7) and peak == pytest.approx(abs(A), rel=1e-6)
+    assert energy == pytest.approx(A * A * tau / 2 * (1 - math.exp(-2 * 10 / tau)), rel=1e-6)
+    # a constant input costs nothing beyond holding; an explicit u_ss is used as given
+    assert transient_effort(t, np.full_like(t, 2.0))[1:] == (0.0, 0.0)
+    assert transient_effort(t, np.full_like(t, 2.0), u_ss=1.0)[2] == pytest.approx(10.0)
+    # the holding input is the mean over the last tenth: a ramp 0 -> 10 gives 9.5
+    assert holding_input(t, t) == pytest.approx(9.5, rel=1e-9)
+    assert holding_input([0.0, 1.0], [3.0, 5.0], fraction=0.1) == 5.0  # one sample in the last tenth
+    with pytest.raises(ValueError, match="fraction"):
+        holding_input(t, u, fraction=0.0)
+
+
+def test_hidden_share_is_the_hidden_part_of_the_squared_sigma_hat_norm():
+    q = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.5, 0.5]])
+    assert hidden_share(q) == pytest.approx([0.0, 0.5, 2 / 3, 0.5 / 1.5])
+    with pytest.raises(ValueError, match="q"):
+        hidden_share(np.ones(3))
+
+
+def test_windows_carry_the_transient_effort_the_activity_and_the_hidden_share():
+    """A start-up window [0, 1) and change windows [1, 2), [2, 3]: u steps from 0 to 1 at t = 1 and
+    decays back (exactly known integrals); q of step 1 is constant per window, step 2 has none."""
+    t = np.round(np.arange(0.0, 3.0 + 1e-9, 1e-3), 12)
+    e = np.zeros_like(t)
+    u = np.where(t < 1.0, 2.0, np.where(t < 2.0, 2.0 + np.exp(-(t - 1.0) * 20), 2.0 + np.sin(2 * np.pi * t)))
+    q1 = np.where((t < 1.0)[:, None], [[1.0, 0.0]], [[1.0, 1.0]])
+    first, second = change_metrics(t, e, [1.0, 2.0], BAND, 3.0, u=u, q=[q1, None])
+    assert first.u_ss == pytest.approx(2.0, abs=1e-8) and first.peak_abs_du == pytest.approx(1.0)
+    # the trapezoidal rule at 1 ms on a decay of rate 40/s: relative error (40 h)^2 / 12 ~ 1.3e-4
+    assert first.transient_energy_u == pytest.approx((1 - math.exp(-40)) / 40, rel=2e-4)
+    assert first.hidden_share == [pytest.approx(2 / 3), None]
+    # a sine over one period: total variation 4 in 1 s
+    assert second.total_variation_u_per_s == pytest.approx(4.0, rel=1e-4)
+    start = startup_metrics(t, e, [1.0, 2.0], BAND, u=u, q=[q1, None])
+    assert (start.index, start.t, start.t_next, start.settling_time) == (0, 0.0, 1.0, 0.0)
+    assert start.peak_abs_du == 0.0 and start.hidden_share == [pytest.approx(0.5), None]
+    assert start.total_variation_u_per_s == 0.0
+    # no change: the start-up is the whole run
+    whole = startup_metrics(t, np.exp(-t), [], 0.5)
+    assert whole.t_next == 3.0 and whole.settling_time == pytest.approx(math.log(2), abs=1e-3)

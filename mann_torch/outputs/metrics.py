@@ -11,13 +11,24 @@ horizon; the last window includes its end sample). Per window:
 * **peak and final** ``|e_1|``;
 * **control effort** (from the recorded ``u`` at the output times) -- peak ``|u|``; RMS ``u``,
   :math:`\sqrt{\int u^2 dt / (t_1 - t_0)}` with the trapezoidal rule; total variation
-  :math:`\sum_i |u_{i+1} - u_i|`;
+  :math:`\sum_i |u_{i+1} - u_i|`, also per second of the window (control activity, e.g. under noise);
+* **transient effort** -- what the recovery costs beyond holding the plant: with ``u_ss`` the
+  holding input the window settles to (the mean of ``u`` over the window's last tenth, trapezoidal),
+  the peak :math:`\max |u - u_{ss}|` and the energy :math:`\int (u - u_{ss})^2 dt` (trapezoidal).
+  RMS ``u`` and peak ``|u|`` are dominated by the holding input, which every controller must
+  supply alike; these two are not;
+* **hidden share** -- per backstepping step, the window's time-mean of
+  :math:`\rho_k = \|q_k\|^2 / \|\hat\sigma_k\|^2 = \|q_k\|^2 / (\|q_k\|^2 + 1)`, the share of
+  :math:`\|\hat\sigma_k\|^2` that the hidden outputs carry (the rest is the bias entry 1): the
+  memory's read ``c_w q`` scales the W-law's effect on :math:`\hat h_k` by :math:`1 + c_w \rho_k`
+  (docs/studies/equivalent_gain.md);
 * **weight drift** -- the change of the norms ``||W_hat_k||_F`` and ``||V_hat_k||_F`` over the window
   (last sample less first), per backstepping step.
 
-:func:`run_metrics` gives the same effort and drift figures for the whole run, and the peak
-``|e_1|`` *after the first change* (the whole run's peak is just ``|e_1(0)|`` in the paper's
-scenarios, so it tells nothing).
+:func:`startup_metrics` gives the same for the start-up window, from the first sample to the first
+change (index 0; its settling time is measured from ``t[0]``). :func:`run_metrics` gives the
+same effort and drift figures for the whole run, and the peak ``|e_1|`` *after the first change*
+(the whole run's peak is just ``|e_1(0)|`` in the paper's scenarios, so it tells nothing).
 """
 
 from __future__ import annotations
@@ -26,7 +37,19 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-__all__ = ["ChangeMetrics", "settling_time", "effort", "drift", "change_metrics", "run_metrics", "reduction"]
+__all__ = [
+    "ChangeMetrics",
+    "settling_time",
+    "effort",
+    "holding_input",
+    "transient_effort",
+    "hidden_share",
+    "drift",
+    "change_metrics",
+    "startup_metrics",
+    "run_metrics",
+    "reduction",
+]
 
 
 @dataclass
@@ -42,8 +65,13 @@ class ChangeMetrics:
     peak_abs_u: float | None = None
     rms_u: float | None = None
     total_variation_u: float | None = None
+    total_variation_u_per_s: float | None = None
+    u_ss: float | None = None
+    peak_abs_du: float | None = None
+    transient_energy_u: float | None = None
     W_hat_norm_drift: list = field(default_factory=list)
     V_hat_norm_drift: list = field(default_factory=list)
+    hidden_share: list = field(default_factory=list)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -97,6 +125,42 @@ def effort(t, u) -> tuple[float, float, float]:
     return peak, rms, float(np.sum(np.abs(np.diff(u))))
 
 
+def _trapezoid(t: np.ndarray, v: np.ndarray) -> float:
+    return float(np.sum((v[1:] + v[:-1]) * np.diff(t)) / 2)
+
+
+def holding_input(t, u, fraction: float = 0.1) -> float:
+    """``u_ss``: the mean of ``u`` ``(T,)`` over the last ``fraction`` of the window ``[t[0], t[-1]]``
+    (trapezoidal; the last sample alone where that stretch holds fewer than two samples)."""
+    t, u = _pair(t, u, "u")
+    if not 0 < fraction <= 1:
+        raise ValueError(f"fraction: expected a value in (0, 1], got {fraction!r}")
+    m = t >= t[-1] - fraction * (t[-1] - t[0]) - 1e-12
+    if m.sum() < 2:
+        return float(u[-1])
+    return _trapezoid(t[m], u[m]) / float(t[m][-1] - t[m][0])
+
+
+def transient_effort(t, u, u_ss: float | None = None) -> tuple[float, float, float]:
+    """``(u_ss, peak |u - u_ss|, integral of (u - u_ss)^2 dt)`` of one window (module docstring);
+    ``u_ss`` defaults to :func:`holding_input`."""
+    t, u = _pair(t, u, "u")
+    u_ss = holding_input(t, u) if u_ss is None else float(u_ss)
+    du = u - u_ss
+    energy = _trapezoid(t, du * du) if len(t) > 1 else 0.0
+    return u_ss, float(np.max(np.abs(du))), energy
+
+
+def hidden_share(q) -> np.ndarray:
+    """``rho = ||q||^2 / (||q||^2 + 1)`` ``(T,)`` of the hidden outputs ``q`` ``(T, N)``: the share of
+    ``||sigma_hat||^2 = ||q||^2 + 1`` they carry (module docstring)."""
+    q = np.asarray(q, dtype=float)
+    if q.ndim != 2:
+        raise ValueError(f"q: expected a (T, N) array, got shape {q.shape}")
+    s = np.sum(q * q, axis=-1)
+    return s / (s + 1.0)
+
+
 def drift(norms) -> list[float]:
     """The change of each column of ``norms`` ``(T, n)`` from its first sample to its last."""
     norms = np.asarray(norms, dtype=float)
@@ -117,8 +181,45 @@ def _windows(t: np.ndarray, change_times, t_end: float):
         yield i + 1, tc, tn, m
 
 
+def _window(index: int, tc: float, tn: float, t, e, m, band, u, W_hat_norm, V_hat_norm, q) -> ChangeMetrics:
+    """The metrics of the samples ``m`` of one window (module docstring)."""
+    aw = np.abs(e[m])
+    cm = ChangeMetrics(
+        index,
+        tc,
+        tn,
+        settling_time(t[m], e[m], band),
+        float(np.nanmax(aw)) if np.isfinite(aw).any() else float("nan"),
+        float(aw[-1]),
+    )
+    if u is not None:
+        tw, uw = t[m], np.asarray(u, dtype=float)[m]
+        cm.peak_abs_u, cm.rms_u, cm.total_variation_u = effort(tw, uw)
+        span = float(tw[-1] - tw[0])
+        cm.total_variation_u_per_s = cm.total_variation_u / span if span > 0 else None
+        cm.u_ss, cm.peak_abs_du, cm.transient_energy_u = transient_effort(tw, uw)
+    if W_hat_norm is not None:
+        cm.W_hat_norm_drift = drift(np.asarray(W_hat_norm)[m])
+    if V_hat_norm is not None:
+        cm.V_hat_norm_drift = drift(np.asarray(V_hat_norm)[m])
+    if q is not None:
+        cm.hidden_share = [
+            None if qk is None else float(np.mean(hidden_share(np.asarray(qk)[m]))) for qk in q
+        ]
+    return cm
+
+
 def change_metrics(
-    t, e1, change_times, band: float, t_end: float | None = None, *, u=None, W_hat_norm=None, V_hat_norm=None
+    t,
+    e1,
+    change_times,
+    band: float,
+    t_end: float | None = None,
+    *,
+    u=None,
+    W_hat_norm=None,
+    V_hat_norm=None,
+    q=None,
 ) -> list[ChangeMetrics]:
     """Per-change metrics of one trajectory.
 
@@ -127,30 +228,27 @@ def change_metrics(
     t: ``(T,)`` output times (containing each change time); e1: ``(T,)`` the tracking error;
     change_times: the abrupt changes; band: the absolute settling band; t_end: the end of the last
     window (default ``t[-1]``); u: ``(T,)`` the plant input (effort metrics); W_hat_norm, V_hat_norm:
-    ``(T, n)`` the weight norms (drift metrics).
+    ``(T, n)`` the weight norms (drift metrics); q: per backstepping step the hidden outputs
+    ``(T, N)``, or ``None`` for a step without a network (hidden share).
     """
     t, e = _pair(t, e1, "e1")
     t_end = float(t[-1]) if t_end is None else float(t_end)
-    a = np.abs(e)
-    out = []
-    for i, tc, tn, m in _windows(t, change_times, t_end):
-        aw = a[m]
-        cm = ChangeMetrics(
-            i,
-            tc,
-            tn,
-            settling_time(t[m], e[m], band),
-            float(np.nanmax(aw)) if np.isfinite(aw).any() else float("nan"),
-            float(aw[-1]),
-        )
-        if u is not None:
-            cm.peak_abs_u, cm.rms_u, cm.total_variation_u = effort(t[m], np.asarray(u, dtype=float)[m])
-        if W_hat_norm is not None:
-            cm.W_hat_norm_drift = drift(np.asarray(W_hat_norm)[m])
-        if V_hat_norm is not None:
-            cm.V_hat_norm_drift = drift(np.asarray(V_hat_norm)[m])
-        out.append(cm)
-    return out
+    return [
+        _window(i, tc, tn, t, e, m, band, u, W_hat_norm, V_hat_norm, q)
+        for i, tc, tn, m in _windows(t, change_times, t_end)
+    ]
+
+
+def startup_metrics(
+    t, e1, change_times, band: float, *, u=None, W_hat_norm=None, V_hat_norm=None, q=None
+) -> ChangeMetrics:
+    """The metrics of the start-up window, ``[t[0], first change)`` (the whole run without changes),
+    as :func:`change_metrics` gives them for a change window, with index 0 and ``t = t[0]``."""
+    t, e = _pair(t, e1, "e1")
+    times = sorted(float(c) for c in change_times if float(c) > t[0])
+    tn = times[0] if times else float(t[-1])
+    m = t < tn - 1e-12 if times else np.ones(len(t), dtype=bool)
+    return _window(0, float(t[0]), tn, t, e, m, band, u, W_hat_norm, V_hat_norm, q)
 
 
 def run_metrics(t, e1, change_times, *, u=None, W_hat_norm=None, V_hat_norm=None) -> dict:

@@ -31,7 +31,7 @@ import torch
 from ..changes import regime_visits
 from ..closed_loop import ClosedLoop
 from ..errors import ConfigError, OutputError, SimulationError
-from ..outputs.metrics import change_metrics, run_metrics
+from ..outputs.metrics import change_metrics, run_metrics, startup_metrics
 from ..outputs.report import effort_table, failure_lines, regime_table, settling_table
 from ..solve.simulate import output_times, simulate
 from ..solve.trajectory import Trajectory, to_numpy
@@ -295,9 +295,16 @@ def controller_metrics(
                 "W_hat_norm": to_numpy(traj.W_hat_norm),
                 "V_hat_norm": to_numpy(traj.V_hat_norm),
             }
+            hidden = (
+                {"q": [None if q is None else to_numpy(q) for q in traj.q]}
+                if any(q is not None for q in traj.q)
+                else {}
+            )
             m["changes"] = [
-                c.as_dict() for c in change_metrics(t, e1, traj.change_times, band, cfg.horizon, **signals)
+                c.as_dict()
+                for c in change_metrics(t, e1, traj.change_times, band, cfg.horizon, **signals, **hidden)
             ]
+            m["startup"] = startup_metrics(t, e1, traj.change_times, band, **signals, **hidden).as_dict()
             m.update(run_metrics(t, e1, traj.change_times, **signals))
         else:
             m["t_reached"] = float(t[-1])

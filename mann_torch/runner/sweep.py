@@ -12,6 +12,7 @@ A sweep config names a base experiment and the values to sweep, by dotted key:
     zip: {}                         # lists of equal length, varied together
     controllers: [nn, mann]         # which of the base's controllers (default: all)
     summary: {x: constants.c_w, change: 2}
+    record: minimal                 # or default: also the hidden layers (the metrics' hidden share)
 
 Every (point, controller) becomes one closed loop; loops of the same structure (same
 memory mode, N, n_s, plant form, change times, solver) are stacked and solved together
@@ -49,7 +50,7 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import torch
@@ -136,6 +137,9 @@ class SweepConfig(StrictModel):
     out: Text = "runs"
     max_batch: Annotated[int, Number, Field(ge=1)] = 4096
     max_points: Annotated[int, Number, Field(ge=1)] = 10_000
+    #: the record level of the batched solves: ``default`` adds the hidden layers ``q_k`` (the
+    #: metrics' hidden share, for the equivalent-gain study) at the memory of ``T B N`` more values
+    record: Literal["minimal", "default"] = "minimal"
     _source: dict | None = PrivateAttr(default=None)
 
     @model_validator(mode="after")
@@ -547,14 +551,14 @@ def _build_jobs(points: list[SweepPoint], base_dir, allow_import, limit) -> tupl
     return jobs, bands
 
 
-def _check_group_memory(groups, jobs_bytes: int, limit, max_batch: int) -> None:
+def _check_group_memory(groups, jobs_bytes: int, limit, max_batch: int, record: str = "minimal") -> None:
     """Refuse when the loops plus the largest group's batched solve exceed ``limit``."""
     worst = None
     for members, unique, _ in groups:
         cfg, name, loop = members[0][0].cfg, members[0][1], members[0][2]
         layout = state_layout(cfg, name, loop.n)
         T = output_points(cfg, len(loop.changes.change_times(0.0, cfg.horizon)))
-        est = estimate_solve(layout, cfg, T, len(unique), "minimal")
+        est = estimate_solve(layout, cfg, T, len(unique), record)
         if worst is None or est.total > worst[0].total:
             worst = (est, cfg, name)
     if worst is None:
@@ -603,7 +607,7 @@ def _plain(m: dict) -> dict:
 
 
 def solve_and_measure(
-    cfg: ExperimentConfig, batch, loops, where: list[int], bands: list, bar=None
+    cfg: ExperimentConfig, batch, loops, where: list[int], bands: list, bar=None, record: str = "minimal"
 ) -> tuple[list[dict], str, float]:
     """Solve one group's distinct loops and measure each member: what a backend runs per group.
 
@@ -617,6 +621,7 @@ def solve_and_measure(
     where: for each member of the group, the index of its solve.
     bands: for each member, its absolute settling band (or ``None``).
     bar: a progress callback for the batched solve, or ``None``.
+    record: the solve's record level (:attr:`SweepConfig.record`).
 
     Returns
     -------
@@ -624,7 +629,7 @@ def solve_and_measure(
     as JSON data), the solve mode and the seconds the solve took. Members that share a solve and
     a band share one measurement.
     """
-    kw = dict(cfg.solver.simulate_kwargs(), record="minimal")
+    kw = dict(cfg.solver.simulate_kwargs(), record=record)
     t0 = time.perf_counter()
     results, mode = _solve_group(batch, loops, cfg, bar, kw)
     seconds = time.perf_counter() - t0
@@ -656,6 +661,7 @@ def group_task(sw: SweepConfig, members: list, unique: list, where: list[int], b
         "where": list(where),
         "bands": [bands.get(m[0].index) for m in members],
         "controllers": sw.controllers,
+        "record": sw.record,
         **context,
     }
 
@@ -673,7 +679,9 @@ def solve_group_task(task: dict, base: dict) -> tuple[list[dict], str, float]:
             out.append(build_loop(cfg, name, base_dir=base_dir, allow_import=tuple(task["allow_import"])))
         return out
 
-    return solve_and_measure(task["cfg"], task["batch"], loops, task["where"], task["bands"])
+    return solve_and_measure(
+        task["cfg"], task["batch"], loops, task["where"], task["bands"], record=task.get("record", "minimal")
+    )
 
 
 class LocalBackend:
@@ -700,6 +708,7 @@ class LocalBackend:
                     where,
                     [bands.get(m[0].index) for m in members],
                     bar,
+                    record=sw.record,
                 )
             finally:
                 bar.close()
@@ -795,7 +804,7 @@ def _run_sweep(
     limit = available_memory() if max_memory == AUTO else max_memory
     jobs, bands = _build_jobs(points, base_dir, allow_import, limit)
     groups = _groups(jobs, sw.max_batch)
-    _check_group_memory(groups, sum(2 * 8 * j[2].layout.D for j in jobs), limit, sw.max_batch)
+    _check_group_memory(groups, sum(2 * 8 * j[2].layout.D for j in jobs), limit, sw.max_batch, sw.record)
     plan = _plan(groups)
     context = {
         "base_dir": str(base_dir) if base_dir is not None else None,

@@ -16,6 +16,7 @@ from mann_torch.outputs.metrics import (
     settling_time,
     startup_metrics,
     transient_effort,
+    w_path_gain,
 )
 
 BAND = 1e-4
@@ -148,3 +149,34 @@ def test_windows_carry_the_transient_effort_the_activity_and_the_hidden_share():
     # no change: the start-up is the whole run
     whole = startup_metrics(t, np.exp(-t), [], 0.5)
     assert whole.t_next == 3.0 and whole.settling_time == pytest.approx(math.log(2), abs=1e-3)
+
+
+@pytest.mark.parametrize("memory", ["static", "dynamic"])
+def test_w_path_gain_is_the_ratio_of_the_w_laws_rates_of_h_hat(memory):
+    """gamma = W_dot^T (sigma_hat + [M_r; 0]) / W_dot^T sigma_hat with the layer's own W-law (kappa = 0):
+    the rate at which Lyapunov's W-law moves h_hat with the memory's read over the rate without it,
+    from q and M_r alone; and the regressor's sigma_hat' V_hat^T x_e = q (1 - q) logit q by autograd."""
+    import torch
+
+    from mann_torch import MemoryAugmentedLayer
+
+    g = torch.Generator().manual_seed(3)
+    layer = MemoryAugmentedLayer(
+        4, 5, 2, memory=memory, c_w=0.8, init="normal", generator=g, batch_shape=(7,)
+    )
+    mu = torch.rand(7, 5, 2, generator=g)
+    x_tilde = torch.randn(7, 4, generator=g)
+    ev = layer.evaluate(x_tilde, layer.W_hat, layer.V_hat, mu, e=torch.full((7,), 0.3))
+    rate = lambda read: (ev.W_hat_dot * (torch.cat([ev.q, torch.ones(7, 1)], -1) + read)).sum(-1)  # noqa: E731
+    want = rate(torch.cat([ev.M_r, torch.zeros(7, 1)], -1)) / rate(0.0)
+    assert w_path_gain(ev.q.numpy(), ev.M_r.numpy()) == pytest.approx(want.numpy(), rel=1e-12)
+    # sigma'(s) s by autograd at the pre-activation s, against the formula in q alone
+    s = ev.s.clone().requires_grad_(True)
+    (ds,) = torch.autograd.grad(torch.sigmoid(s).sum(), s)
+    q = ev.q.numpy()
+    assert (ds * ev.s).numpy() == pytest.approx(q * (1 - q) * np.log(q / (1 - q)), rel=1e-10)
+    # no read: factor 1; saturated units (q = 0 or 1 exactly) are finite
+    assert w_path_gain(q, np.zeros_like(q)) == pytest.approx(np.ones(7))
+    assert np.isfinite(w_path_gain(np.array([[0.0, 1.0]]), np.array([[0.0, 0.75]]))).all()
+    with pytest.raises(ValueError, match="q, M_r"):
+        w_path_gain(q, q[:, :2])

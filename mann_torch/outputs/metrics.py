@@ -20,8 +20,14 @@ horizon; the last window includes its end sample). Per window:
 * **hidden share** -- per backstepping step, the window's time-mean of
   :math:`\rho_k = \|q_k\|^2 / \|\hat\sigma_k\|^2 = \|q_k\|^2 / (\|q_k\|^2 + 1)`, the share of
   :math:`\|\hat\sigma_k\|^2` that the hidden outputs carry (the rest is the bias entry 1): the
-  memory's read ``c_w q`` scales the W-law's effect on :math:`\hat h_k` by :math:`1 + c_w \rho_k`
-  (docs/studies/equivalent_gain.md);
+  memory's read ``c_w q`` scales the W-law's effect on :math:`\hat h_k` by about :math:`1 + c_w \rho_k`;
+* **W-path gain factor** -- per step, the window's time-mean of
+  :math:`\gamma_k = \phi_k^T(\hat\sigma_k + [M_{k,r}; 0]) / \phi_k^T\hat\sigma_k` with
+  :math:`\phi_k = \hat\sigma_k - \hat\sigma_k'\hat V_k^T x_{k,e}` the regressor of the W-law (eq.
+  nnupdate): the rate at which the W-law moves :math:`\hat h_k` per unit :math:`e_k`, over the same
+  rate without the memory's read. An NN whose ``C_w`` is scaled by :math:`\gamma_k` moves
+  :math:`\hat h_k` as fast (docs/studies/equivalent_gain.md). It is computed from ``q`` and
+  ``M_r`` alone: :math:`\hat\sigma'\hat V^T x_e = q(1-q)\,\mathrm{logit}\,q` per unit;
 * **weight drift** -- the change of the norms ``||W_hat_k||_F`` and ``||V_hat_k||_F`` over the window
   (last sample less first), per backstepping step.
 
@@ -36,6 +42,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+from scipy.special import xlogy
 
 __all__ = [
     "ChangeMetrics",
@@ -44,6 +51,7 @@ __all__ = [
     "holding_input",
     "transient_effort",
     "hidden_share",
+    "w_path_gain",
     "drift",
     "change_metrics",
     "startup_metrics",
@@ -72,6 +80,7 @@ class ChangeMetrics:
     W_hat_norm_drift: list = field(default_factory=list)
     V_hat_norm_drift: list = field(default_factory=list)
     hidden_share: list = field(default_factory=list)
+    gain_factor: list = field(default_factory=list)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -161,6 +170,18 @@ def hidden_share(q) -> np.ndarray:
     return s / (s + 1.0)
 
 
+def w_path_gain(q, M_r) -> np.ndarray:
+    """``gamma`` ``(T,)`` of the hidden outputs ``q`` ``(T, N)`` and the memory read ``M_r`` ``(T, N)``
+    (module docstring): ``1 + phi^T M_r / (phi^T q + 1)`` with ``phi = q - q (1 - q) logit(q)``."""
+    q = np.asarray(q, dtype=float)
+    M_r = np.asarray(M_r, dtype=float)
+    if q.ndim != 2 or M_r.shape != q.shape:
+        raise ValueError(f"q, M_r: expected two (T, N) arrays of one shape, got {q.shape}, {M_r.shape}")
+    # q (1 - q) logit q = (1 - q) q log q - q (1 - q) log(1 - q), each term 0 at q = 0 or 1
+    phi = q - ((1 - q) * xlogy(q, q) - q * xlogy(1 - q, 1 - q))
+    return 1.0 + np.sum(phi * M_r, -1) / (np.sum(phi * q, -1) + 1.0)
+
+
 def drift(norms) -> list[float]:
     """The change of each column of ``norms`` ``(T, n)`` from its first sample to its last."""
     norms = np.asarray(norms, dtype=float)
@@ -181,7 +202,9 @@ def _windows(t: np.ndarray, change_times, t_end: float):
         yield i + 1, tc, tn, m
 
 
-def _window(index: int, tc: float, tn: float, t, e, m, band, u, W_hat_norm, V_hat_norm, q) -> ChangeMetrics:
+def _window(
+    index: int, tc: float, tn: float, t, e, m, band, u, W_hat_norm, V_hat_norm, q, M_r
+) -> ChangeMetrics:
     """The metrics of the samples ``m`` of one window (module docstring)."""
     aw = np.abs(e[m])
     cm = ChangeMetrics(
@@ -203,9 +226,12 @@ def _window(index: int, tc: float, tn: float, t, e, m, band, u, W_hat_norm, V_ha
     if V_hat_norm is not None:
         cm.V_hat_norm_drift = drift(np.asarray(V_hat_norm)[m])
     if q is not None:
-        cm.hidden_share = [
-            None if qk is None else float(np.mean(hidden_share(np.asarray(qk)[m]))) for qk in q
-        ]
+        reads = [None] * len(q) if M_r is None else M_r
+        for qk, Mk in zip(q, reads):
+            qw = None if qk is None else np.asarray(qk)[m]
+            cm.hidden_share.append(None if qw is None else float(np.mean(hidden_share(qw))))
+            gain = None if qw is None else 1.0 if Mk is None else np.mean(w_path_gain(qw, np.asarray(Mk)[m]))
+            cm.gain_factor.append(None if gain is None else float(gain))
     return cm
 
 
@@ -220,6 +246,7 @@ def change_metrics(
     W_hat_norm=None,
     V_hat_norm=None,
     q=None,
+    M_r=None,
 ) -> list[ChangeMetrics]:
     """Per-change metrics of one trajectory.
 
@@ -228,19 +255,20 @@ def change_metrics(
     t: ``(T,)`` output times (containing each change time); e1: ``(T,)`` the tracking error;
     change_times: the abrupt changes; band: the absolute settling band; t_end: the end of the last
     window (default ``t[-1]``); u: ``(T,)`` the plant input (effort metrics); W_hat_norm, V_hat_norm:
-    ``(T, n)`` the weight norms (drift metrics); q: per backstepping step the hidden outputs
-    ``(T, N)``, or ``None`` for a step without a network (hidden share).
+    ``(T, n)`` the weight norms (drift metrics); q, M_r: per backstepping step the hidden outputs
+    and the memory read ``(T, N)``, or ``None`` for a step without a network (without a memory):
+    the hidden share and the W-path gain factor (1 without a memory read).
     """
     t, e = _pair(t, e1, "e1")
     t_end = float(t[-1]) if t_end is None else float(t_end)
     return [
-        _window(i, tc, tn, t, e, m, band, u, W_hat_norm, V_hat_norm, q)
+        _window(i, tc, tn, t, e, m, band, u, W_hat_norm, V_hat_norm, q, M_r)
         for i, tc, tn, m in _windows(t, change_times, t_end)
     ]
 
 
 def startup_metrics(
-    t, e1, change_times, band: float, *, u=None, W_hat_norm=None, V_hat_norm=None, q=None
+    t, e1, change_times, band: float, *, u=None, W_hat_norm=None, V_hat_norm=None, q=None, M_r=None
 ) -> ChangeMetrics:
     """The metrics of the start-up window, ``[t[0], first change)`` (the whole run without changes),
     as :func:`change_metrics` gives them for a change window, with index 0 and ``t = t[0]``."""
@@ -248,7 +276,7 @@ def startup_metrics(
     times = sorted(float(c) for c in change_times if float(c) > t[0])
     tn = times[0] if times else float(t[-1])
     m = t < tn - 1e-12 if times else np.ones(len(t), dtype=bool)
-    return _window(0, float(t[0]), tn, t, e, m, band, u, W_hat_norm, V_hat_norm, q)
+    return _window(0, float(t[0]), tn, t, e, m, band, u, W_hat_norm, V_hat_norm, q, M_r)
 
 
 def run_metrics(t, e1, change_times, *, u=None, W_hat_norm=None, V_hat_norm=None) -> dict:

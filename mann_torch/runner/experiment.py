@@ -295,11 +295,11 @@ def controller_metrics(
                 "W_hat_norm": to_numpy(traj.W_hat_norm),
                 "V_hat_norm": to_numpy(traj.V_hat_norm),
             }
-            hidden = (
-                {"q": [None if q is None else to_numpy(q) for q in traj.q]}
-                if any(q is not None for q in traj.q)
-                else {}
-            )
+            hidden = {}
+            if any(q is not None for q in traj.q):  # hidden share and W-path gain (record level default)
+                hidden = {
+                    k: [None if v is None else to_numpy(v) for v in getattr(traj, k)] for k in ("q", "M_r")
+                }
             m["changes"] = [
                 c.as_dict()
                 for c in change_metrics(t, e1, traj.change_times, band, cfg.horizon, **signals, **hidden)

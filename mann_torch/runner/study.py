@@ -55,13 +55,24 @@ from ..errors import ConfigError
 from ..outputs.metrics import change_metrics
 from ..outputs.pareto import front_table, plot_fronts
 from ..outputs.report import fmt_time
+from ..outputs.studies import ANALYSES as STUDY_ANALYSES
+from ..outputs.studies import figures as study_figures
 from .builders import build_loop
 from .config import Number, StrictModel, Text, apply_overrides, format_validation_error, read_config_file
 from .experiment import AUTO, settling_band
 from .rundir import atomic_write_text
 from .sweep import SWEEP_NAMED_ENTRIES, SweepConfig, SweepPoint, failure_lines, run_sweep, sweep_from_mapping
 
-__all__ = ["StudySpec", "load_study", "run_study", "run_study_cli", "oracle_check"]
+__all__ = [
+    "StudySpec",
+    "load_study",
+    "run_study",
+    "run_study_cli",
+    "oracle_check",
+    "render_study",
+    "render_study_dir",
+    "read_study_csv",
+]
 
 #: Largest settling-time difference (s) and ``|e_1|`` difference the cross-check passes with.
 ORACLE_SETTLING_TOL = 1e-2
@@ -76,11 +87,16 @@ class OracleSpec(StrictModel):
 class StudySpec(StrictModel):
     """The ``study`` section (module docstring)."""
 
-    kind: Literal["pareto", "regimes", "noise"]
+    kind: Literal["pareto", "regimes", "noise", "equivalent_gain"]
     change: Annotated[int, Number, Field(ge=1)] = 1
     seed_key: Text = "initial_weights.seed"
     description: Text = ""
     oracle: OracleSpec = Field(default_factory=OracleSpec)
+    #: the controllers the memory families are compared with (equivalent_gain: the NN curve over
+    #: its gain); default: every controller without a memory read
+    baseline: list[Text] | None = None
+    #: the equivalence margin of a ratio (0.05: within +-5% of 1)
+    margin: Annotated[float, Number, Field(gt=0, lt=1)] = 0.05
 
 
 def load_study(
@@ -123,12 +139,25 @@ def load_study(
             f"{spec.oracle.controller!r}",
             key="study.oracle.controller",
         )
-    if spec.kind == "pareto":
+    if spec.baseline is not None:
+        missing = [b for b in spec.baseline if b not in ctrls]
+        if missing:
+            raise ConfigError(
+                f"study.baseline: expected controllers of the sweep {ctrls}, got unknown {missing}",
+                key="study.baseline",
+            )
+    if spec.kind == "equivalent_gain" and sw.record != "default":
+        raise ConfigError(
+            "record: kind equivalent_gain measures the hidden share and the W-path gain from the hidden "
+            f"layers: set record: default in the sweep, got {sw.record!r}",
+            key="record",
+        )
+    if spec.kind in ("pareto", "equivalent_gain"):
         n = min(_n_changes(p.cfg) for p in points)
         if n == 0:
             raise ConfigError(
-                "study.kind: kind pareto compares the settling after a change, and the sweep's points have "
-                "no change inside the horizon (set changes)",
+                f"study.kind: kind {spec.kind} compares the settling after a change, and the sweep's points "
+                "have no change inside the horizon (set changes)",
                 key="study.kind",
             )
         if spec.change > n:
@@ -669,34 +698,47 @@ def _mark(run_dir: Path, status: str, message: str) -> None:
     atomic_write_text(path, json.dumps(doc, indent=2))
 
 
+def _annotate(rows: list[dict], points: list[SweepPoint]) -> None:
+    """Give each row its controller's memory mode and merged constants (what an analysis compares)."""
+    by_index = {p.index: p for p in points}
+    for r in rows:
+        cfg = by_index[r["point"]].cfg
+        r["memory"] = cfg.controllers[r["controller"]].memory
+        r["constants"] = cfg.constants_for(r["controller"])
+
+
 def _analyse(spec, sw, points, rows, run_dir: Path, base_dir) -> tuple[Path, dict]:
     """The analysis, the cross-check and the study files of a solved sweep (:func:`run_study`)."""
     groups = json.loads((run_dir / "metrics.json").read_text())["groups"]
     solves, seconds = sum(g["solved"] for g in groups), sum(g["seconds"] for g in groups)
-    lines, flat = ANALYSES[spec.kind](spec, sw, rows, run_dir)
+    keys = list(sw.grid) + list(sw.zip)
+    _annotate(rows, points)
     pt = points[spec.oracle.point]
     name = spec.oracle.controller or next(iter(pt.cfg.controllers))
     row = next(r for r in rows if r["point"] == pt.index and r["controller"] == name)
     chk = oracle_check(pt, name, row, base_dir) if row.get("status") == "ok" else None
-    head = [f"# Study {sw.name} ({spec.kind})", ""]
-    if spec.description:
-        head += [spec.description.strip(), ""]
     failed = sum(1 for r in rows if r.get("status") != "ok")
-    head += [
-        f"{len(points)} points, {len(rows)} results ({failed} failed) from {solves} distinct solves in "
-        f"{len(groups)} batched groups: {seconds:.1f} s, {solves / seconds if seconds else 0:.1f} solves/s "
-        f"(torch threads: {torch.get_num_threads()}). Every point's values are in `points.csv`.",
-        "",
-    ]
-    tail = _oracle_lines(chk) if chk else ["Cross-check: the point's solve failed; nothing to compare.", ""]
-    atomic_write_text(run_dir / "study.md", "\n".join(head + lines + tail) + "\n")
-    buf = io.StringIO()
-    if flat:
-        fields = list(dict.fromkeys(k for f in flat for k in f))
-        w = csv.DictWriter(buf, fieldnames=fields)
-        w.writeheader()
-        w.writerows([{k: json.dumps(v) if isinstance(v, list) else v for k, v in f.items()} for f in flat])
-    atomic_write_text(run_dir / "study.csv", buf.getvalue())
+    meta = {
+        "name": sw.name,
+        "points": len(points),
+        "results": len(rows),
+        "failed": failed,
+        "solves": solves,
+        "seconds": seconds,
+        "groups": len(groups),
+        "threads": torch.get_num_threads(),
+        "oracle": chk,
+    }
+    if spec.kind in STUDY_ANALYSES:
+        extract = STUDY_ANALYSES[spec.kind][0]
+        flat = extract(spec, keys, rows)
+        study_figures(spec, keys, flat, run_dir, sw.name)
+        text = render_study(spec, keys, flat, meta)
+    else:
+        lines, flat = ANALYSES[spec.kind](spec, sw, rows, run_dir)
+        text = "\n".join(_head(spec, meta) + lines + _tail(chk)) + "\n"
+    atomic_write_text(run_dir / "study.md", text)
+    atomic_write_text(run_dir / "study.csv", _csv(flat))
     summary = {
         "solves": solves,
         "seconds": seconds,
@@ -704,8 +746,75 @@ def _analyse(spec, sw, points, rows, run_dir: Path, base_dir) -> tuple[Path, dic
         "failed": failed,
         "oracle": chk,
     }
-    atomic_write_text(run_dir / "study.json", json.dumps(summary, indent=2, default=float))
+    record = {**summary, "spec": spec.model_dump(), "keys": keys, "meta": meta}
+    atomic_write_text(run_dir / "study.json", json.dumps(record, indent=2, default=float))
     return run_dir, summary
+
+
+def _head(spec: StudySpec, meta: dict) -> list[str]:
+    head = [f"# Study {meta['name']} ({spec.kind})", ""]
+    if spec.description:
+        head += [spec.description.strip(), ""]
+    rate = meta["solves"] / meta["seconds"] if meta["seconds"] else 0
+    return head + [
+        f"{meta['points']} points, {meta['results']} results ({meta['failed']} failed) from {meta['solves']} "
+        f"distinct solves in {meta['groups']} batched groups: {meta['seconds']:.1f} s, {rate:.1f} solves/s "
+        f"(torch threads: {meta['threads']}). Every point's values are in `points.csv`.",
+        "",
+    ]
+
+
+def _tail(chk: dict | None) -> list[str]:
+    return _oracle_lines(chk) if chk else ["Cross-check: the point's solve failed; nothing to compare.", ""]
+
+
+def render_study(spec: StudySpec, keys: list[str], flat: list[dict], meta: dict) -> str:
+    """``study.md`` of an analysis of :mod:`~mann_torch.outputs.studies` from its flat rows and the
+    run's ``meta`` (as ``study.json`` records them): the same text whether just solved or re-rendered
+    from committed outputs (:func:`render_study_dir`)."""
+    render = STUDY_ANALYSES[spec.kind][1]
+    return "\n".join(_head(spec, meta) + render(spec, keys, flat) + _tail(meta["oracle"])) + "\n"
+
+
+def render_study_dir(path: str | Path) -> str:
+    """``study.md`` rendered again from a study directory's ``study.json`` and ``study.csv``."""
+    path = Path(path)
+    record = json.loads((path / "study.json").read_text())
+    spec = StudySpec.model_validate(record["spec"])
+    return render_study(spec, record["keys"], read_study_csv(path / "study.csv"), record["meta"])
+
+
+def _csv(flat: list[dict]) -> str:
+    buf = io.StringIO()
+    if flat:
+        fields = list(dict.fromkeys(k for f in flat for k in f))
+        w = csv.DictWriter(buf, fieldnames=fields)
+        w.writeheader()
+        w.writerows([{k: json.dumps(v) if isinstance(v, list) else v for k, v in f.items()} for f in flat])
+    return buf.getvalue()
+
+
+def _cell(text: str):
+    if text == "":
+        return None
+    if text in ("True", "False"):
+        return text == "True"
+    if text.startswith("["):
+        return json.loads(text)
+    try:
+        return int(text)
+    except ValueError:
+        try:
+            return float(text)
+        except ValueError:
+            return text
+
+
+def read_study_csv(path: str | Path) -> list[dict]:
+    """The flat rows of a ``study.csv`` with their types back (numbers, ``None`` for empty cells,
+    booleans, lists); a missing column of a row is absent from its dict, as it was written."""
+    with open(path, newline="") as fh:
+        return [{k: _cell(v) for k, v in row.items() if v != ""} for row in csv.DictReader(fh)]
 
 
 def run_study_cli(args, *, allow_import: tuple[str, ...] = (), max_memory=AUTO) -> int:

@@ -1,0 +1,429 @@
+r"""Study analyses: the rows of a sweep in, flat rows (``study.csv``) and Markdown tables out.
+
+Each analysis is two functions, so that the tables can be rendered again from the committed flat
+rows (docs/studies/, checked by a test) without solving anything:
+
+* ``extract(spec, keys, rows) -> flat``: the sweep's rows (one per point and controller, with the
+  controller's ``memory`` mode and merged ``constants`` attached by the study runner) to the flat
+  rows the tables are made of;
+* ``render(spec, keys, flat) -> lines``: those flat rows to Markdown (deterministic: every interval
+  comes from a seeded bootstrap, :mod:`~mann_torch.outputs.stats`).
+
+``spec`` is the study section (``change``, ``seed_key``, ``baseline``, ``margin``, ...); ``keys``
+the swept keys. Figures are drawn by :func:`figures` from the same flat rows.
+
+**Equivalent gain** (``kind: equivalent_gain``, docs/studies/equivalent_gain.md). For every memory
+point (a controller with a memory read, nominal gain ``C_w = C_v``), the settling time after change
+``change`` is matched on the curve of the baseline NN's settling time against its gain
+``C_w = C_v = g`` (the ``baseline`` controllers, with the same values of every other swept key:
+``K``, ``N``, seed, initialisation): piecewise linear in ``log g`` and ``log T``. The gain where the
+two are equal, over the memory point's ``C_w``, is its **equivalent gain factor** ``gamma_eq``.
+It is compared with three predictions: ``1 + c_w`` (the memory read's steady state ``c_w q`` taken
+as a gain on the whole network), ``1 + c_w rho`` (``rho`` the hidden outputs' share of
+``||sigma_hat||^2``, mean over the steps) and the W-path factors ``gamma_k`` measured in the run
+(:func:`~mann_torch.outputs.metrics.w_path_gain`); and the memory's settling time with the NN's at
+each predicted gain, as an equivalence test within ``margin``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from .stats import cluster_bootstrap, equivalence, fmt_interval
+
+__all__ = ["ANALYSES", "figures", "md_table"]
+
+#: Swept keys in which a memory point and its baseline NN curve may differ: the gains (the curve's
+#: abscissa) and the constant the NN does not use.
+GAIN_MATCH_IGNORES = ("constants.C_w", "constants.C_v", "constants.c_w")
+
+
+def md_table(head: Sequence[str], body: Sequence[Sequence]) -> list[str]:
+    """A Markdown table."""
+    return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + [
+        "| " + " | ".join(str(c) for c in r) + " |" for r in body
+    ]
+
+
+def _finite(v) -> bool:
+    return v is not None and not isinstance(v, str) and math.isfinite(float(v))
+
+
+def _ok(rows):
+    return [r for r in rows if r.get("status") == "ok"]
+
+
+# -- equivalent gain ------------------------------------------------------------------------------
+def _interp_loglog(xs: np.ndarray, ys: np.ndarray, x: float) -> float | None:
+    """``y(x)`` piecewise linear in ``log x``, ``log y`` over sorted ``xs``; ``None`` outside."""
+    if not (xs[0] <= x <= xs[-1]):
+        return None
+    return float(np.exp(np.interp(math.log(x), np.log(xs), np.log(ys))))
+
+
+def _inverse_loglog(xs: np.ndarray, ys: np.ndarray, y: float) -> tuple[float | None, int | None, str]:
+    """The smallest ``x`` with ``y(x) = y`` on the piecewise log-log curve, the index ``j`` of its
+    bracket ``[xs[j], xs[j + 1]]`` and ``""``; or ``None, None`` and ``"below"`` (the curve is above
+    ``y`` everywhere: a larger gain than the grid's would be needed) or ``"above"`` (a smaller one)."""
+    ly, target = np.log(ys), math.log(y)
+    for j in range(len(xs) - 1):
+        a, b = ly[j], ly[j + 1]
+        if a == target:
+            return float(xs[j]), j, ""
+        if (a - target) * (b - target) < 0:
+            f = (a - target) / (a - b)
+            return float(math.exp(math.log(xs[j]) + f * (math.log(xs[j + 1]) - math.log(xs[j])))), j, ""
+    if ly[-1] == target:
+        return float(xs[-1]), len(xs) - 2, ""
+    return None, None, "below" if ly.min() > target else "above"
+
+
+def _curves(rows, keys, baseline, change: int, fields: Sequence[str]) -> dict[tuple, dict[str, np.ndarray]]:
+    """Per matching key, the baseline's ``gain`` and ``fields`` of change ``change`` (0: start-up),
+    sorted by gain, one entry per distinct gain, only gains where the settling time exists."""
+    match = [k for k in keys if k not in GAIN_MATCH_IGNORES]
+    pts: dict[tuple, dict[float, list]] = {}
+    for r in _ok(rows):
+        if r["controller"] not in baseline:
+            continue
+        w = r["startup"] if change == 0 else r["changes"][change - 1]
+        vals = [w.get(f) for f in fields]
+        if not all(_finite(v) and float(v) > 0 for v in vals):
+            continue
+        pts.setdefault(tuple(_key(r.get(k)) for k in match), {})[float(r["constants"]["C_w"])] = vals
+    out = {}
+    for key, by_gain in pts.items():
+        gains = np.array(sorted(by_gain))
+        out[key] = {
+            "gain": gains,
+            **{f: np.array([by_gain[g][i] for g in gains]) for i, f in enumerate(fields)},
+        }
+    return out
+
+
+def _key(v):
+    return tuple(v) if isinstance(v, list) else v
+
+
+def _baseline(spec, rows) -> set[str]:
+    if spec.baseline:
+        return set(spec.baseline)
+    return {r["controller"] for r in rows if r.get("memory") == "off"}
+
+
+EFFORTS = ("settling_time", "peak_abs_du", "transient_energy_u")
+
+
+def _gain_extract(spec, keys: Sequence[str], rows: list[dict]) -> list[dict]:
+    baseline = _baseline(spec, rows)
+    match = [k for k in keys if k not in GAIN_MATCH_IGNORES]
+    windows = {spec.change: "change", 0: "startup"}
+    curves = {w: _curves(rows, keys, baseline, w, EFFORTS) for w in windows}
+    flat = []
+    for r in rows:
+        if r["controller"] in baseline or r.get("memory") == "off":
+            continue
+        c = r["constants"]
+        base = {
+            "row": "memory",
+            "family": r["controller"],
+            "point": r["point"],
+            **{k: r.get(k) for k in keys},
+            "C_w": c["C_w"],
+            "C_v": c["C_v"],
+            "c_w": c["c_w"],
+            "K": c["K"],
+            "N": c["N"],
+            "status": r.get("status"),
+        }
+        if r.get("status") != "ok":
+            flat.append(base)
+            continue
+        key = tuple(_key(r.get(k)) for k in match)
+        for w, prefix in windows.items():
+            win = r["startup"] if w == 0 else r["changes"][w - 1]
+            T = win.get("settling_time")
+            share = [v for v in win.get("hidden_share") or [] if v is not None]
+            gains = [v for v in win.get("gain_factor") or [] if v is not None]
+            out = {
+                f"{prefix}_settling_time": T,
+                f"{prefix}_peak_abs_du": win.get("peak_abs_du"),
+                f"{prefix}_transient_energy_u": win.get("transient_energy_u"),
+                f"{prefix}_rho": float(np.mean(share)) if share else None,
+                **{f"{prefix}_gamma_w_{k + 1}": g for k, g in enumerate(gains)},
+                f"{prefix}_gamma_w_mean": float(np.mean(gains)) if gains else None,
+            }
+            base.update(out)
+            curve = curves[w].get(key)
+            if curve is None or len(curve["gain"]) < 2 or c["C_w"] != c["C_v"]:
+                base[f"{prefix}_gamma_eq_censored"] = "no baseline curve"
+                continue
+            if _finite(T) and T > 0:
+                g_eq, j, cens = _inverse_loglog(curve["gain"], curve["settling_time"], T)
+                base[f"{prefix}_gamma_eq"] = None if g_eq is None else g_eq / c["C_w"]
+                base[f"{prefix}_gamma_eq_censored"] = cens or None
+                if j is not None:  # the bracket, and whether the curve falls all the way to it
+                    base[f"{prefix}_bracket_low"] = float(curve["gain"][j])
+                    base[f"{prefix}_bracket_high"] = float(curve["gain"][j + 1])
+                    base[f"{prefix}_nn_monotone"] = bool(np.all(np.diff(curve["settling_time"][: j + 2]) < 0))
+            predictions = {
+                "naive": 1 + c["c_w"],
+                "rho": None if out[f"{prefix}_rho"] is None else 1 + c["c_w"] * out[f"{prefix}_rho"],
+                "w_1": out.get(f"{prefix}_gamma_w_1"),
+                "w_mean": out[f"{prefix}_gamma_w_mean"],
+            }
+            for name, gamma in predictions.items():
+                if gamma is None:
+                    continue
+                for f in EFFORTS:
+                    mine = win.get(f)
+                    theirs = _interp_loglog(curve["gain"], curve[f], gamma * c["C_w"])
+                    ok = _finite(mine) and mine > 0 and theirs is not None
+                    base[f"{prefix}_{f}_ratio_{name}"] = mine / theirs if ok else None
+        flat.append(base)
+    # the baseline curves themselves: each distinct gain once, with its settling time after the change
+    # and the error of predicting it from its two neighbours (the interpolation's error, at twice the span)
+    for key, curve in curves[spec.change].items():
+        g, T = curve["gain"], curve["settling_time"]
+        for j in range(len(g)):
+            loo = None
+            if 0 < j < len(g) - 1:
+                loo = _interp_loglog(g[[j - 1, j + 1]], T[[j - 1, j + 1]], float(g[j])) / T[j] - 1
+            flat.append(
+                {
+                    "row": "baseline",
+                    **dict(zip(match, key)),
+                    "C_w": float(g[j]),
+                    "change_settling_time": float(T[j]),
+                    "loo_error": loo,
+                }
+            )
+    return flat
+
+
+def _seed(spec, f) -> object:
+    return f.get(spec.seed_key)
+
+
+def _stat(spec, sub, field, *, level=0.95):
+    vals = [(f[field], _seed(spec, f)) for f in sub if _finite(f.get(field))]
+    if not vals:
+        return None
+    return cluster_bootstrap([v for v, _ in vals], [s for _, s in vals], np.median, level=level)
+
+
+def _gain_render(spec, keys: Sequence[str], flat: list[dict]) -> list[str]:
+    mem = [f for f in flat if f.get("row") == "memory"]
+    ok = [f for f in mem if f.get("status") == "ok"]
+    families = list(dict.fromkeys(f["family"] for f in mem))
+    k, m = spec.change, spec.margin
+    lines = [
+        f"Every memory point against the baseline NN's settling-time curve over its gain C_w = C_v "
+        f"(the same {', '.join(x for x in keys if x not in GAIN_MATCH_IGNORES)}), after change {k}. "
+        f"Medians over the points with 95% cluster-bootstrap intervals over `{spec.seed_key}`; "
+        f"equivalence: the 90% interval of the median ratio inside 1 ± {m:g} (two one-sided tests at 5%).",
+        "",
+        f"### The equivalent gain factor gamma_eq after change {k}",
+        "",
+        "gamma_eq: the NN's gain at which it settles as fast as the memory point, over the point's C_w. "
+        "Predictions: 1 + c_w; 1 + c_w rho (rho: hidden outputs' share of the squared sigma_hat norm, "
+        "mean over the steps); gamma_1 and the steps' mean of gamma_k (the W-law's rate of moving h_hat_k "
+        "with the memory's read over the rate without it, measured in the run).",
+        "",
+    ]
+    body = []
+    for fam in families:
+        sub = [f for f in ok if f["family"] == fam]
+        have = [f for f in sub if _finite(f.get("change_gamma_eq"))]
+        cens = {c: sum(1 for f in sub if f.get("change_gamma_eq_censored") == c) for c in ("below", "above")}
+        unsettled = sum(1 for f in sub if not _finite(f.get("change_settling_time")))
+        ratios = {}
+        for name in ("naive", "rho", "w_1", "w_mean"):
+            vals = []
+            for f in have:
+                pred = {
+                    "naive": 1 + f["c_w"],
+                    "rho": None if not _finite(f.get("change_rho")) else 1 + f["c_w"] * f["change_rho"],
+                    "w_1": f.get("change_gamma_w_1"),
+                    "w_mean": f.get("change_gamma_w_mean"),
+                }[name]
+                if _finite(pred):
+                    vals.append((f["change_gamma_eq"] / pred, _seed(spec, f)))
+            ratios[name] = (
+                cluster_bootstrap([v for v, _ in vals], [s for _, s in vals], np.median) if vals else None
+            )
+        body.append(
+            [
+                fam,
+                f"{len(have)} of {sum(1 for f in mem if f['family'] == fam)}",
+                f"{cens['below']} / {cens['above']} / {unsettled}",
+                fmt_interval(_stat(spec, have, "change_gamma_eq")),
+                *[fmt_interval(ratios[n]) for n in ("naive", "rho", "w_1", "w_mean")],
+            ]
+        )
+    lines += md_table(
+        [
+            "family",
+            "points matched",
+            "outside the NN's gains (faster / slower) / not settled",
+            "gamma_eq",
+            "gamma_eq / (1 + c_w)",
+            "gamma_eq / (1 + c_w rho)",
+            "gamma_eq / gamma_1",
+            "gamma_eq / mean gamma_k",
+        ],
+        body,
+    )
+    lines += ["", f"### Settling time at the matched gain, change {k}", ""]
+    lines += [
+        "The memory point's settling time over the NN's at C_w = C_v = gamma C_w (interpolated on its "
+        f"curve), for each predicted gamma: median ratio [90% interval], verdict at ± {m:g}.",
+        "",
+    ]
+    body = []
+    for fam in families:
+        sub = [f for f in ok if f["family"] == fam]
+        row = [fam]
+        for name in ("naive", "rho", "w_1", "w_mean"):
+            ci = _stat(spec, sub, f"change_settling_time_ratio_{name}", level=0.90)
+            n = sum(1 for f in sub if _finite(f.get(f"change_settling_time_ratio_{name}")))
+            row.append(f"{fmt_interval(ci)} (n = {n}): {equivalence(ci, m)}")
+        body.append(row)
+    lines += md_table(
+        ["family", "gamma = 1 + c_w", "gamma = 1 + c_w rho", "gamma = gamma_1", "gamma = mean gamma_k"], body
+    )
+    # the breakdown over the other swept keys, all memory families together
+    others = [x for x in keys if x not in GAIN_MATCH_IGNORES and x != spec.seed_key]
+    for key in [*others, "constants.c_w"]:
+        if key not in keys:
+            continue
+        lines += ["", f"### By `{key}` (all memory families), change {k}", ""]
+        body = []
+        for v in dict.fromkeys(_key(f.get(key)) for f in ok):
+            sub = [f for f in ok if _key(f.get(key)) == v]
+            have = [
+                f for f in sub if _finite(f.get("change_gamma_eq")) and _finite(f.get("change_gamma_w_1"))
+            ]
+            eq_over = [{**f, "eq_over_w1": f["change_gamma_eq"] / f["change_gamma_w_1"]} for f in have]
+            ci_t = _stat(spec, sub, "change_settling_time_ratio_w_1", level=0.90)
+            body.append(
+                [
+                    v,
+                    len(sub),
+                    fmt_interval(_stat(spec, have, "change_gamma_eq")),
+                    fmt_interval(_stat(spec, eq_over, "eq_over_w1")),
+                    f"{fmt_interval(ci_t)}: {equivalence(ci_t, m)}",
+                ]
+            )
+        lines += md_table(
+            [key, "points", "gamma_eq", "gamma_eq / gamma_1", "settling ratio at gamma_1 [90%]: verdict"],
+            body,
+        )
+    # effort at the matched gain, the change and the start-up
+    lines += ["", "### Transient effort at the matched gain gamma_1", ""]
+    lines += [
+        "Ratios to the NN at C_w = C_v = gamma_1 C_w of the same window (its own gamma_1): the peak "
+        "|u - u_ss| and the energy of u - u_ss (u_ss the holding input the window settles to), after "
+        f"change {k} and in the start-up [0, first change); the start-up's settling time too. Medians "
+        "[95% interval].",
+        "",
+    ]
+    body = []
+    for fam in families:
+        sub = [f for f in ok if f["family"] == fam]
+        body.append(
+            [
+                fam,
+                fmt_interval(_stat(spec, sub, "change_peak_abs_du_ratio_w_1")),
+                fmt_interval(_stat(spec, sub, "change_transient_energy_u_ratio_w_1")),
+                fmt_interval(_stat(spec, sub, "startup_settling_time_ratio_w_1")),
+                fmt_interval(_stat(spec, sub, "startup_peak_abs_du_ratio_w_1")),
+                fmt_interval(_stat(spec, sub, "startup_transient_energy_u_ratio_w_1")),
+            ]
+        )
+    lines += md_table(
+        [
+            "family",
+            f"peak abs(u - u_ss), change {k}",
+            f"energy of u - u_ss, change {k}",
+            "start-up settling time",
+            "start-up peak abs(u - u_ss)",
+            "start-up energy of u - u_ss",
+        ],
+        body,
+    )
+    lines += ["", *_interpolation_note(keys, flat, ok)]
+    return lines + [""]
+
+
+def _interpolation_note(keys, flat, ok) -> list[str]:
+    """How far the log-log interpolation on the NN's curves can be off where the matching used them:
+    the error of predicting each bracket end's settling time from its neighbours (twice the span of
+    a bracket, so an overestimate), and whether the curves fall monotonically up to the bracket."""
+    match = [k for k in keys if k not in GAIN_MATCH_IGNORES]
+    loo = {
+        (tuple(_key(f.get(k)) for k in match), f["C_w"]): f["loo_error"]
+        for f in flat
+        if f.get("row") == "baseline" and _finite(f.get("loo_error"))
+    }
+    used = set()
+    for f in ok:
+        if _finite(f.get("change_bracket_low")):
+            key = tuple(_key(f.get(k)) for k in match)
+            used |= {(key, f["change_bracket_low"]), (key, f["change_bracket_high"])}
+    errors = np.abs([loo[u] for u in used if u in loo])
+    mono = [f["change_nn_monotone"] for f in ok if f.get("change_nn_monotone") is not None]
+    if not len(errors):
+        return []
+    return [
+        "Interpolation on the NN's curves (log settling time linear in log gain): at the "
+        f"{len(errors)} curve points that bracket a match, the settling time predicted from the two "
+        f"neighbouring gains (a span twice a bracket's) is off by a median {np.median(errors):.2%} (95th "
+        f"percentile {np.quantile(errors, 0.95):.2%}); the matched curves fall monotonically up to the "
+        f"bracket for {sum(bool(v) for v in mono)} of {len(mono)} matched points."
+    ]
+
+
+# -- figures --------------------------------------------------------------------------------------
+def _gain_figures(spec, keys, flat: list[dict], out_dir: Path, title: str) -> list[str]:
+    from matplotlib.figure import Figure
+
+    ok = [f for f in flat if f.get("row") == "memory" and _finite(f.get("change_gamma_eq"))]
+    if not ok:
+        return []
+    fig = Figure(figsize=(10, 4.2))
+    panels = (("change_gamma_w_1", "gamma_1 measured in the run"), ("c_w", "1 + c_w"))
+    markers = "osd^v<>"
+    lim = [math.inf, -math.inf]
+    for j, (field, label) in enumerate(panels):
+        ax = fig.add_subplot(1, 2, j + 1)
+        for i, fam in enumerate(dict.fromkeys(f["family"] for f in ok)):
+            sub = [f for f in ok if f["family"] == fam and _finite(f.get(field))]
+            xs = [f[field] if field != "c_w" else 1 + f["c_w"] for f in sub]
+            ys = [f["change_gamma_eq"] for f in sub]
+            ax.scatter(xs, ys, s=9, marker=markers[i % len(markers)], alpha=0.6, label=fam)
+            if xs:
+                lim = [min(lim[0], *xs, *ys), max(lim[1], *xs, *ys)]
+        ax.set_xlabel(f"predicted factor: {label}")
+        ax.set_ylabel("equivalent gain factor gamma_eq (measured)")
+        ax.grid(alpha=0.3)
+    for ax in fig.axes:
+        ax.plot(lim, lim, "k--", lw=1, label="equal")
+        ax.legend(fontsize=7)
+    fig.suptitle(f"{title}: the NN gain that settles as fast as each memory point, change {spec.change}")
+    fig.tight_layout()
+    name = "equivalent_gain.png"
+    fig.savefig(out_dir / name, dpi=110)
+    return [name]
+
+
+ANALYSES: dict[str, tuple] = {"equivalent_gain": (_gain_extract, _gain_render, _gain_figures)}
+
+
+def figures(spec, keys, flat: list[dict], out_dir: Path, title: str) -> list[str]:
+    """Draw the analysis' figures into ``out_dir``; the file names."""
+    return ANALYSES[spec.kind][2](spec, keys, flat, Path(out_dir), title)

@@ -1,0 +1,109 @@
+"""Study analyses on rows with known answers (mann_torch.outputs.studies), and the round trip of
+study.csv that lets committed tables be rendered again (mann_torch.runner.study)."""
+
+import math
+
+import pytest
+
+from mann_torch.outputs.studies import ANALYSES
+from mann_torch.runner.study import StudySpec, read_study_csv, render_study
+
+extract, render, _ = ANALYSES["equivalent_gain"]
+KEYS = ["constants.K", "initial_weights.seed", "constants.c_w", "constants.C_w", "constants.C_v"]
+NN_GAINS = [4.0, 5.66, 8.0, 11.3, 16.0, 22.6, 32.0]
+A = 30.0  # the NN settles in A / g: a power law, which log-log interpolation reproduces exactly
+
+
+def _row(point, name, memory, K, seed, c_w, C, T, *, gamma=None, startup_T=1.0):
+    window = {
+        "settling_time": T,
+        "peak_abs_du": 0.5 * C,
+        "transient_energy_u": 0.1 * C,
+        "hidden_share": [0.6, 0.9],
+        "gain_factor": [gamma or 1.0, (gamma or 1.0) + 0.1],
+    }
+    return {
+        "point": point,
+        "controller": name,
+        "constants.K": K,
+        "initial_weights.seed": seed,
+        "constants.c_w": c_w,
+        "constants.C_w": C,
+        "constants.C_v": C,
+        "status": "ok",
+        "memory": memory,
+        "constants": {"K": K, "C_w": C if memory != "off" else None, "C_v": C, "c_w": c_w, "N": 6},
+        "changes": [dict(window), dict(window)],
+        "startup": dict(window, settling_time=startup_T),
+    }
+
+
+def _rows(gamma_true, gamma_measured, C_mem=(5.0, 10.0), seeds=(0, 1, 2, 3)):
+    """Per seed and K, an NN curve T = A / g and memory points that settle as the NN at gamma_true C."""
+    rows, point = [], 0
+    for seed in seeds:
+        for K in (10.0, 20.0):
+            for C in C_mem:
+                for g in NN_GAINS:
+                    r = _row(point, f"nn_{g:g}", "off", K, seed, 0.75, C, A / g)
+                    r["constants"]["C_w"] = r["constants"]["C_v"] = g
+                    r["changes"][1]["peak_abs_du"] = 0.5 * g
+                    rows.append(r)
+                rows.append(
+                    _row(
+                        point, "mann", "dynamic", K, seed, 0.75, C, A / (gamma_true * C), gamma=gamma_measured
+                    )
+                )
+                point += 1
+    return rows
+
+
+SPEC = StudySpec(kind="equivalent_gain", change=2, seed_key="initial_weights.seed")
+
+
+def test_the_equivalent_gain_is_found_on_the_nn_curve_and_checked_against_the_prediction():
+    flat = extract(SPEC, KEYS, _rows(1.5, 1.5))
+    mem = [f for f in flat if f["row"] == "memory"]
+    assert len(mem) == 16 and {f["family"] for f in mem} == {"mann"}
+    for f in mem:
+        assert f["change_gamma_eq"] == pytest.approx(1.5, rel=1e-12)
+        assert f["change_gamma_w_1"] == 1.5 and f["change_rho"] == pytest.approx(0.75)
+        assert f["change_settling_time_ratio_w_1"] == pytest.approx(1.0, rel=1e-12)
+        # 1 + c_w = 1.75: the NN there settles in A / (1.75 C), so the memory is 1.75 / 1.5 slower
+        assert f["change_settling_time_ratio_naive"] == pytest.approx(1.75 / 1.5, rel=1e-12)
+        assert f["change_peak_abs_du_ratio_w_1"] == pytest.approx(1 / 1.5, rel=1e-12)  # 0.5 C over 0.5 g
+        assert f["change_nn_monotone"] is True and f["change_gamma_eq_censored"] is None
+    text = "\n".join(render(SPEC, KEYS, flat))
+    assert "1.000 [1.000, 1.000] (n = 16): equivalent" in text  # at gamma_1
+    assert "1.167 [1.167, 1.167] (n = 16): different" in text  # at 1 + c_w
+    baseline = [f for f in flat if f["row"] == "baseline"]
+    assert len(baseline) == 4 * 2 * len(
+        NN_GAINS
+    )  # one per seed, K and gain: c_w and the memory's C do not count
+    assert all(f["loo_error"] is None or abs(f["loo_error"]) < 1e-12 for f in baseline)
+
+
+def test_a_wrong_prediction_is_not_equivalent_and_points_beyond_the_grid_are_censored():
+    flat = extract(SPEC, KEYS, _rows(1.5, 1.2))  # the run's factor under-predicts by 20%
+    text = "\n".join(render(SPEC, KEYS, flat))
+    assert "): different" in text.split("gamma = gamma_1")[1].splitlines()[2]
+    # a memory point faster than the NN's largest gain: censored "below", no gamma_eq
+    rows = _rows(1.5, 1.5, C_mem=(30.0,))
+    flat = extract(SPEC, KEYS, rows)
+    mem = [f for f in flat if f["row"] == "memory"]
+    assert all(f["change_gamma_eq"] is None and f["change_gamma_eq_censored"] == "below" for f in mem)
+    assert "0 of 8" in "\n".join(render(SPEC, KEYS, flat))
+
+
+def test_study_csv_round_trips_so_the_tables_render_again_identically(tmp_path):
+    from mann_torch.runner.study import _csv
+
+    flat = extract(SPEC, KEYS, _rows(1.5, 1.45))
+    meta = {"name": "t", "points": 16, "results": 128, "failed": 0, "solves": 64, "seconds": 2.0, "groups": 2}
+    meta.update(threads=1, oracle=None)
+    (tmp_path / "study.csv").write_text(_csv(flat))
+    back = read_study_csv(tmp_path / "study.csv")
+    for a, b in zip(flat, back):
+        assert {k: v for k, v in a.items() if v is not None} == b
+    assert render_study(SPEC, KEYS, back, meta) == render_study(SPEC, KEYS, flat, meta)
+    assert not math.isnan(back[0]["change_gamma_eq"])

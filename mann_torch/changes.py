@@ -158,46 +158,75 @@ def paper_scenario(k: int) -> ChangeSchedule:
 
 
 def regime_cycle(
-    levels: Sequence[float],
+    levels: Sequence[float | Sequence[float]],
     period: float,
     t_end: float,
     *,
     kind: str = "scale",
     components: tuple[int, ...] | None = None,
+    start: float | None = None,
 ) -> ChangeSchedule:
     """A schedule that cycles through plant regimes, switching every ``period`` seconds.
 
     The regime ``i`` is ``f_eff = levels[i] f`` (``kind="scale"``) or ``f_eff = f + levels[i]``
     (``kind="shift"``) on ``components``; the regimes follow one another in the order of
-    ``levels`` and start over (``levels = [1, 20]``: ``f``, ``20 f``, ``f``, ``20 f``, ...). Changes
-    are cumulative (module docstring), so each switch is the ratio (or the difference) of two
-    levels; a first level other than 1 (or 0) is a change at ``t = 0``, folded into the initial map.
-    The change after window ``j`` of the run (0-based) enters regime ``(j + 1) % len(levels)``
-    (:func:`regime_visits`).
+    ``levels`` and start over (``levels = [1, 20]``: ``f``, ``20 f``, ``f``, ``20 f``, ...). A level
+    may also be a sequence, one value per ``f_i`` from ``f_1`` (``[[20, 1], [1, 20]]``: ``f_1`` and
+    ``f_2`` scaled in turn; ``components`` must then be ``None``), so that regimes can conflict.
+    Changes are cumulative (module docstring), so each switch is the ratio (or the difference) of
+    two levels; a first level other than 1 (or 0) is a change at ``t = 0``, folded into the initial
+    map. The first switch is at ``start`` (default ``period``: a longer first stay lets the start-up
+    transient settle before the first switch), then every ``period``. The change after window
+    ``j`` of the run (0-based) enters regime ``(j + 1) % len(levels)`` (:func:`regime_visits`).
 
     Raises
     ------
     ConfigError
-        For fewer than two levels, a zero scale level, or a period or horizon that is not positive.
+        For fewer than two levels, a zero scale level, levels of different lengths, vector levels
+        with ``components``, or a period, start or horizon that is not positive.
     """
-    levels = [float(v) for v in levels]
     if len(levels) < 2:
-        raise ConfigError(f"levels: expected at least two regimes, got {levels}", key="levels")
+        raise ConfigError(f"levels: expected at least two regimes, got {list(levels)}", key="levels")
+    vector = [isinstance(v, Sequence) for v in levels]
+    if any(vector) and not all(vector):
+        raise ConfigError(
+            f"levels: expected all numbers or all sequences (one value per f_i), got {list(levels)}",
+            key="levels",
+        )
+    rows = [[float(x) for x in v] if isinstance(v, Sequence) else [float(v)] for v in levels]
+    if len({len(r) for r in rows}) > 1 or min(len(r) for r in rows) == 0:
+        raise ConfigError(
+            f"levels: expected sequences of one non-zero length, got {list(levels)}", key="levels"
+        )
+    if any(vector) and components is not None:
+        raise ConfigError(
+            "components: a level per f_i names its components itself (the i-th value is f_i's); got "
+            f"components {list(components)}",
+            key="components",
+        )
     if kind not in ("scale", "shift"):
         raise ConfigError(f"kind: expected 'scale' or 'shift', got {kind!r}", key="kind")
-    if kind == "scale" and any(v == 0 for v in levels):
+    if kind == "scale" and any(v == 0 for r in rows for v in r):
         raise ConfigError(
-            f"levels: a scale level must not be 0 (f would vanish for good), got {levels}", key="levels"
+            f"levels: a scale level must not be 0 (f would vanish for good), got {list(levels)}", key="levels"
         )
-    if not (period > 0 and t_end > 0):
-        raise ConfigError(f"period, t_end: expected values > 0, got {period!r}, {t_end!r}", key="period")
+    start = period if start is None else start
+    if not (period > 0 and t_end > 0 and start > 0):
+        raise ConfigError(
+            f"period, start, t_end: expected values > 0, got {period!r}, {start!r}, {t_end!r}", key="period"
+        )
     neutral = 1.0 if kind == "scale" else 0.0
-    out = [] if levels[0] == neutral else [Change(0.0, kind, levels[0], components)]
-    k, t = 1, float(period)
+    comps = [(i + 1,) for i in range(len(rows[0]))] if any(vector) else [components]
+
+    def switch(t: float, new: list[float], old: list[float]) -> list[Change]:
+        # every component at every switch (a factor 1 where it stays): one change window per switch
+        return [Change(t, kind, b / a if kind == "scale" else b - a, c) for a, b, c in zip(old, new, comps)]
+
+    out = [c for c in switch(0.0, rows[0], [neutral] * len(rows[0])) if c.value != neutral]
+    k, t = 1, float(start)
     while t < t_end - 1e-12:
-        new, old = levels[k % len(levels)], levels[(k - 1) % len(levels)]
-        out.append(Change(round(t, 12), kind, new / old if kind == "scale" else new - old, components))
-        k, t = k + 1, (k + 1) * float(period)
+        out += switch(round(t, 12), rows[k % len(rows)], rows[(k - 1) % len(rows)])
+        k, t = k + 1, float(start) + k * float(period)
     return ChangeSchedule(out)
 
 

@@ -80,6 +80,7 @@ def test_change_windows_carry_every_metric():
     assert (first.index, first.t, first.t_next, second.t_next) == (1, 1.0, 2.0, 3.0)
     assert first.settling_time == pytest.approx(np.log(100) / 10, abs=1e-3) and second.settling_time is None
     assert first.peak_abs_error == pytest.approx(1e-2) and second.final_abs_error == pytest.approx(1e-2)
+    assert first.initial_abs_error == pytest.approx(1e-2) and second.initial_abs_error == pytest.approx(1e-2)
     assert first.peak_abs_u == pytest.approx(1.99) and second.peak_abs_u == pytest.approx(3.0)
     assert second.rms_u == pytest.approx(math.sqrt((27 - 8) / 3), rel=1e-4)  # sqrt(int_2^3 t^2 dt)
     assert first.total_variation_u == pytest.approx(0.99)

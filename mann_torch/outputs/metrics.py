@@ -8,7 +8,8 @@ horizon; the last window includes its end sample). Per window:
   linear interpolation of the **signed** ``e_1``, so a sign change between two samples is placed
   where ``e_1`` crosses the band's edge on the side it left from. ``0`` if ``|e_1|`` never leaves
   the band, ``None`` ("not settled") if it is still outside at the end of the window;
-* **peak and final** ``|e_1|``;
+* **peak, initial and final** ``|e_1|`` (the initial one at the change: a window that opens with
+  ``|e_1|`` outside the band opens before the previous transient settled);
 * **control effort** (from the recorded ``u`` at the output times) -- peak ``|u|``; RMS ``u``,
   :math:`\sqrt{\int u^2 dt / (t_1 - t_0)}` with the trapezoidal rule; total variation
   :math:`\sum_i |u_{i+1} - u_i|`, also per second of the window (control activity, e.g. under noise);
@@ -70,6 +71,7 @@ class ChangeMetrics:
     settling_time: float | None
     peak_abs_error: float
     final_abs_error: float
+    initial_abs_error: float | None = None
     peak_abs_u: float | None = None
     rms_u: float | None = None
     total_variation_u: float | None = None
@@ -214,6 +216,7 @@ def _window(
         settling_time(t[m], e[m], band),
         float(np.nanmax(aw)) if np.isfinite(aw).any() else float("nan"),
         float(aw[-1]),
+        float(aw[0]),
     )
     if u is not None:
         tw, uw = t[m], np.asarray(u, dtype=float)[m]

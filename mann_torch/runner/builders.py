@@ -121,7 +121,13 @@ def build_changes(cfg: ExperimentConfig, n: int) -> ChangeSchedule:
                 f"changes.components: expected indices in 1..{n} (the plant's order), got {list(comps)}",
                 key="changes.components",
             )
-        return regime_cycle(r.regimes, r.period, cfg.horizon, kind=r.kind, components=comps)
+        width = max((len(lv) for lv in r.regimes if isinstance(lv, list)), default=0)
+        if width > n:
+            raise ConfigError(
+                f"changes.regimes: expected at most {n} values per level (the plant's order), got {width}",
+                key="changes.regimes",
+            )
+        return regime_cycle(r.regimes, r.period, cfg.horizon, kind=r.kind, components=comps, start=r.start)
     else:
         sched = ChangeSchedule(
             [Change(c.t, c.kind, c.value, tuple(c.components) if c.components else None) for c in cfg.changes]

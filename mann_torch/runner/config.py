@@ -307,10 +307,16 @@ class ScenarioSpec(StrictModel):
 
 class RegimeSpec(StrictModel):
     """Recurring regimes (:func:`~mann_torch.changes.regime_cycle`): ``f_eff = level f`` (``scale``)
-    or ``f + level`` (``shift``), the levels in turn, switching every ``period`` seconds to the horizon."""
+    or ``f + level`` (``shift``), the levels in turn, switching every ``period`` seconds to the horizon,
+    the first switch at ``start`` (default ``period``). A level is a number, or a list of one value
+    per ``f_i`` (``[[20, 1], [1, 20]]``: ``f_1`` and ``f_2`` in turn; then without ``components``)."""
 
-    regimes: Annotated[list[FiniteFloat], Field(min_length=2, max_length=64)]
+    regimes: Annotated[
+        list[Annotated[list[FiniteFloat], Field(min_length=1, max_length=64)] | FiniteFloat],
+        Field(min_length=2, max_length=64),
+    ]
     period: PositiveFloat
+    start: PositiveFloat | None = None
     kind: Literal["scale", "shift"] = "scale"
     components: Annotated[list[Annotated[int, Number, Field(ge=1)]], Field(min_length=1)] | None = None
 
@@ -538,11 +544,30 @@ class ExperimentConfig(StrictModel):
                         key=f"changes.{i}.t",
                     )
         if isinstance(self.changes, RegimeSpec):
-            if self.changes.kind == "scale" and 0.0 in self.changes.regimes:
+            levels = self.changes.regimes
+            flat = [v for lv in levels for v in (lv if isinstance(lv, list) else [lv])]
+            if self.changes.kind == "scale" and 0.0 in flat:
                 raise ConfigError(
-                    "expected scale levels other than 0 (f would vanish for good), got "
-                    f"{self.changes.regimes}",
+                    f"expected scale levels other than 0 (f would vanish for good), got {levels}",
                     key="changes.regimes",
+                )
+            lists = [isinstance(lv, list) for lv in levels]
+            if any(lists) and (not all(lists) or len({len(lv) for lv in levels}) > 1):
+                raise ConfigError(
+                    f"expected all numbers or all lists of one length (one value per f_i), got {levels}",
+                    key="changes.regimes",
+                )
+            if any(lists) and self.changes.components is not None:
+                raise ConfigError(
+                    "expected no components with a level per f_i (the i-th value is f_i's), got "
+                    f"{self.changes.components}",
+                    key="changes.components",
+                )
+            if self.changes.start is not None and not self.changes.start < self.horizon:
+                raise ConfigError(
+                    f"expected a first switch before the horizon ({self.horizon:g} s), got "
+                    f"{self.changes.start:g}",
+                    key="changes.start",
                 )
             if not self.changes.period < self.horizon:
                 raise ConfigError(

@@ -10,7 +10,10 @@ sum of sinusoids with frequencies in ``(0, bandwidth]`` and random phases, drawn
 
 Each term with a random phase has variance 1/2, so ``n_i`` has standard deviation ``sigma_i``
 (over the phases, and over time on a window much longer than ``1/F``); its spectrum is ``J``
-lines in ``(0, F]``, flat on average; by the central limit theorem its values are close to
+lines in ``(0, F]``, flat on average (``spectrum="flat"``). With ``spectrum="log"`` the frequencies
+are log-uniform over three decades, :math:`\log f_j \sim U(\log(F/1000), \log F]`: the same
+variance in every decade, a broadband (1/f) spectrum whose slow components act on the adaptation
+like a slowly drifting bias; by the central limit theorem its values are close to
 Gaussian for the default ``J = 64``. The frequencies are shared by every component and plant;
 the phases are independent per plant of a batch and per component, so a batched solve gets one
 independent draw per plant.
@@ -26,7 +29,12 @@ from torch import Tensor, nn
 from ._util import DEFAULT_DTYPE, as_tensor, check_int
 from .errors import ConfigError
 
-__all__ = ["BandLimitedNoise"]
+__all__ = ["BandLimitedNoise", "SPECTRA"]
+
+#: The spectra of :class:`BandLimitedNoise`.
+SPECTRA = ("flat", "log")
+#: The span of the log spectrum's frequencies: ``(F / LOG_DECADES, F]``.
+LOG_DECADES = 1000.0
 
 
 class BandLimitedNoise(nn.Module):
@@ -43,6 +51,8 @@ class BandLimitedNoise(nn.Module):
         Seed of the frequencies and phases.
     n_terms:
         ``J``, the sinusoids per component.
+    spectrum:
+        ``"flat"`` (frequencies uniform in ``(0, F]``) or ``"log"`` (log-uniform in ``(F/1000, F]``).
     n:
         Plant order (the length of ``std`` if it is a sequence).
     batch_shape:
@@ -61,6 +71,7 @@ class BandLimitedNoise(nn.Module):
         *,
         seed: int = 0,
         n_terms: int = 64,
+        spectrum: str = "flat",
         n: int | None = None,
         batch_shape: tuple[int, ...] = (),
         dtype: torch.dtype = DEFAULT_DTYPE,
@@ -89,8 +100,12 @@ class BandLimitedNoise(nn.Module):
             )
         self.n, self.n_terms = n, check_int(n_terms, "n_terms", minimum=1)
         gen = torch.Generator(device="cpu").manual_seed(check_int(seed, "seed", minimum=0))
-        # f_j ~ U(0, F]: 1 - U[0, 1) is in (0, 1]
-        freq = (1.0 - torch.rand(self.n_terms, generator=gen, dtype=torch.float64)) * float(bandwidth)
+        if spectrum not in SPECTRA:
+            raise ConfigError(f"spectrum: expected one of {SPECTRA}, got {spectrum!r}", key="spectrum")
+        self.spectrum = spectrum
+        # 1 - U[0, 1) is in (0, 1]: f_j ~ U(0, F], or log f_j ~ U(log(F / 1000), log F]
+        unit = 1.0 - torch.rand(self.n_terms, generator=gen, dtype=torch.float64)
+        freq = (unit if spectrum == "flat" else LOG_DECADES ** (unit - 1.0)) * float(bandwidth)
         phase = (
             2
             * math.pi
@@ -113,4 +128,7 @@ class BandLimitedNoise(nn.Module):
         return self.phase.shape[:-2]
 
     def extra_repr(self) -> str:
-        return f"n={self.n}, bandwidth={self.bandwidth:g} Hz, n_terms={self.n_terms}, std={self.std.tolist()}"
+        return (
+            f"n={self.n}, bandwidth={self.bandwidth:g} Hz, spectrum={self.spectrum!r}, "
+            f"n_terms={self.n_terms}, std={self.std.tolist()}"
+        )

@@ -14,6 +14,7 @@ from mann_torch.outputs.metrics import (
     reduction,
     run_metrics,
     settling_time,
+    slope,
     startup_metrics,
     transient_effort,
     w_path_gain,
@@ -181,3 +182,18 @@ def test_w_path_gain_is_the_ratio_of_the_w_laws_rates_of_h_hat(memory):
     assert np.isfinite(w_path_gain(np.array([[0.0, 1.0]]), np.array([[0.0, 0.75]]))).all()
     with pytest.raises(ValueError, match="q, M_r"):
         w_path_gain(q, q[:, :2])
+
+
+def test_late_slopes_of_the_weight_norms_and_the_late_activity():
+    """Norms that settle during the first half and then grow linearly (step 1, 0.2 per s) or stay put
+    (step 2): the slope over the last half is exact; u a sine of 2 Hz and amplitude 1 in the last half
+    moves 8 per second."""
+    t = np.linspace(0.0, 100.0, 100001)
+    W = np.stack([np.where(t < 50, 3.0 - np.exp(-t), 3.0 + 0.2 * (t - 50)), np.full_like(t, 2.0)], -1)
+    u = np.where(t < 50, 0.0, np.sin(2 * math.pi * 2.0 * t))
+    run = run_metrics(t, np.zeros_like(t), [], u=u, W_hat_norm=W, V_hat_norm=W)
+    assert run["W_hat_norm_late_slope"] == pytest.approx([0.2, 0.0], abs=1e-9)
+    assert run["late_total_variation_u_per_s"] == pytest.approx(8.0, rel=1e-4)
+    assert slope([0.0, 1.0, 2.0], [[1.0], [3.0], [5.0]]) == pytest.approx([2.0])
+    with pytest.raises(ValueError, match="T >= 2"):
+        slope([0.0], [[1.0]])

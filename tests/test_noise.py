@@ -155,3 +155,23 @@ def test_stacked_unbatched_noises_are_the_batched_draws():
         for b, lp in enumerate(loops):
             assert torch.equal(got[:, b], lp.noise(t.view(-1)))
             assert torch.equal(batched.noise(torch.tensor(0.3))[b], lp.noise(torch.tensor(0.3)))
+
+
+def test_the_log_spectrum_spreads_its_lines_evenly_over_three_decades():
+    """spectrum="log": the lines' frequencies are log-uniform over (F / 1000, F] (about a third of
+    them in each decade, none outside), the std is the requested one over the phases, and the
+    default (flat) draw is unchanged by the option's existence."""
+    F = 20.0
+    noise = mt.BandLimitedNoise(1e-3, F, seed=3, n=1, n_terms=3000, spectrum="log", batch_shape=(400,))
+    f = noise.omega.squeeze().numpy() / (2 * math.pi)
+    assert f.min() > F / 1000 and f.max() <= F
+    decades = np.histogram(np.log10(f / F), bins=[-3, -2, -1, 0])[0] / len(f)
+    assert np.abs(decades - 1 / 3).max() < 0.05, decades
+    v = noise(torch.tensor(7.0))  # one time, 400 independent draws of the phases
+    assert float(v.std()) == pytest.approx(1e-3, rel=0.1)
+    flat = mt.BandLimitedNoise(1e-3, F, seed=3, n=1, n_terms=64)
+    assert flat.spectrum == "flat" and float(flat.omega.max()) / (2 * math.pi) <= F
+    same = mt.BandLimitedNoise(1e-3, F, seed=3, n=1, n_terms=64, spectrum="flat")
+    assert torch.equal(flat.omega, same.omega) and torch.equal(flat.phase, same.phase)
+    with pytest.raises(ConfigError, match="spectrum"):
+        mt.BandLimitedNoise(1e-3, F, n=1, spectrum="pink")

@@ -1,28 +1,40 @@
-# Recurring regimes: does the k-th visit of a regime settle faster than the first?
+# Recurring regimes: is a regime recovered faster when it comes back, and does any family recall it?
 # Reproduce: mann-torch study configs/studies/regimes.yaml
 name: regimes
 base: ../scenario1.yaml
 study:
   kind: regimes
   seed_key: initial_weights.seed
-  oracle: {point: 0, controller: mann}
+  margin: 0.05
+  oracle: {point: 20, controller: mann}   # f x 1 and x 20, weight seed 0
   description: >
-    The paper's plant and constants; f x 1 and x 20, switching every 5 s for 60 s (the run starts in
-    regime 0, f x 1). MANN with n_s = 1, 2, 4 (slots drawn uniform for n_s > 1, so they differ), NN,
-    the static memory and the gain-scaled NN (C_w = C_v = 10 (1 + c_w)); five weight seeds.
+    The paper's plant and constants. The start-up settles for 20 s, then the plant switches between
+    two regimes every 6 s to t = 92 s (six entries into each): f x 1 and f x m for m in {2, 5, 20,
+    100} (the change's magnitude), f x 1 and x -1 (f's sign flips), an offset f + 0 and f + 0.05, and
+    f_1 x 20 against f_2 x 20 (the two regimes need different weights). NN at the paper's gain and
+    at C_w = C_v = 15 (the memory's equivalent gain at the paper's point, docs/studies/equivalent_gain.md),
+    the static memory, MANN with n_s = 1, 2, 4 (slots drawn uniform for n_s > 1, so they differ); ten
+    weight seeds.
 set:
   controllers:
     nn: {memory: "off"}
-    nn_scaled: {memory: "off", C_w: 17.5, C_v: 17.5}
+    nn_15: {memory: "off", C_w: 15, C_v: 15}
     mann_static: {memory: static}
     mann: {memory: dynamic}
     mann_ns2: {memory: dynamic, n_s: 2, initial_weights: {mu_scheme: uniform}}
     mann_ns4: {memory: dynamic, n_s: 4, initial_weights: {mu_scheme: uniform}}
-  changes: {regimes: [1, 20], period: 5}
-  horizon: 60
+  horizon: 92
   paper: null
   output.tensorboard: false
   output.figures: false
   solver.solver: fast
 grid:
-  initial_weights.seed: [0, 1, 2, 3, 4]
+  changes:
+    - {regimes: [1, 2], period: 6, start: 20}
+    - {regimes: [1, 5], period: 6, start: 20}
+    - {regimes: [1, 20], period: 6, start: 20}
+    - {regimes: [1, 100], period: 6, start: 20}
+    - {regimes: [1, -1], period: 6, start: 20}
+    - {regimes: [0, 0.05], period: 6, start: 20, kind: shift}
+    - {regimes: [[20, 1], [1, 20]], period: 6, start: 20}
+  initial_weights.seed: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]

@@ -35,7 +35,9 @@ horizon; the last window includes its end sample). Per window:
 :func:`startup_metrics` gives the same for the start-up window, from the first sample to the first
 change (index 0; its settling time is measured from ``t[0]``). :func:`run_metrics` gives the
 same effort and drift figures for the whole run, and the peak ``|e_1|`` *after the first change*
-(the whole run's peak is just ``|e_1(0)|`` in the paper's scenarios, so it tells nothing).
+(the whole run's peak is just ``|e_1(0)|`` in the paper's scenarios, so it tells nothing); over the
+run's last half, the least-squares **slope** of each weight norm (a drift that has not stopped, e.g.
+under noise without sigma-modification) and the control activity (total variation of ``u`` per second).
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ __all__ = [
     "transient_effort",
     "hidden_share",
     "w_path_gain",
+    "slope",
     "drift",
     "change_metrics",
     "startup_metrics",
@@ -184,6 +187,15 @@ def w_path_gain(q, M_r) -> np.ndarray:
     return 1.0 + np.sum(phi * M_r, -1) / (np.sum(phi * q, -1) + 1.0)
 
 
+def slope(t, values) -> list[float]:
+    """The least-squares slope of each column of ``values`` ``(T, n)`` against ``t`` ``(T,)`` (per second)."""
+    t, v = _pair(t, values, "values")
+    if v.ndim != 2 or len(t) < 2:
+        raise ValueError(f"t, values: expected (T,) and (T, n) with T >= 2, got {t.shape}, {v.shape}")
+    tc = t - t.mean()
+    return [float(x) for x in (tc @ (v - v.mean(0))) / (tc @ tc)]
+
+
 def drift(norms) -> list[float]:
     """The change of each column of ``norms`` ``(T, n)`` from its first sample to its last."""
     norms = np.asarray(norms, dtype=float)
@@ -297,12 +309,16 @@ def run_metrics(t, e1, change_times, *, u=None, W_hat_norm=None, V_hat_norm=None
     )
     last = t >= t[0] + 0.75 * (t[-1] - t[0]) - 1e-12
     out["steady_rms_error"] = effort(t[last], e[last])[1]
+    half = t >= t[0] + 0.5 * (t[-1] - t[0]) - 1e-12
     if u is not None:
         out["peak_abs_u"], out["rms_u"], out["total_variation_u"] = effort(t, u)
-    if W_hat_norm is not None:
-        out["W_hat_norm_drift"] = drift(W_hat_norm)
-    if V_hat_norm is not None:
-        out["V_hat_norm_drift"] = drift(V_hat_norm)
+        span = float(t[half][-1] - t[half][0])
+        tv_half = effort(t[half], np.asarray(u, dtype=float)[half])[2]
+        out["late_total_variation_u_per_s"] = tv_half / span if span > 0 else None
+    for name, norms in (("W_hat_norm", W_hat_norm), ("V_hat_norm", V_hat_norm)):
+        if norms is not None:
+            out[f"{name}_drift"] = drift(norms)
+            out[f"{name}_late_slope"] = slope(t[half], np.asarray(norms)[half]) if half.sum() >= 2 else None
     return out
 
 

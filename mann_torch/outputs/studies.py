@@ -27,6 +27,7 @@ each predicted gain, as an equivalence test within ``margin``.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -388,6 +389,112 @@ def _interpolation_note(keys, flat, ok) -> list[str]:
     ]
 
 
+# -- recurring regimes --------------------------------------------------------------------------
+def _label(v) -> object:
+    """A swept value as a hashable, readable label (lists and mappings as compact JSON)."""
+    if isinstance(v, (list, dict)):
+        return json.dumps(v, sort_keys=True, separators=(", ", ": "))
+    return v
+
+
+def _regimes_extract(spec, keys: Sequence[str], rows: list[dict]) -> list[dict]:
+    """One flat row per (point, controller, change window) of a recurring-regime sweep: the regime
+    and visit, whether the window opened with ``|e_1|`` inside the band (``clean``), its settling
+    time and transient effort."""
+    others = [k for k in keys if k != spec.seed_key]
+    flat = []
+    for r in _ok(rows):
+        band = r.get("band")
+        for c in r.get("changes", []):
+            start = c.get("initial_abs_error")
+            flat.append(
+                {
+                    "family": r["controller"],
+                    **{k: _label(r.get(k)) for k in others},
+                    spec.seed_key: r.get(spec.seed_key),
+                    "regime": c["regime"],
+                    "level": _label(c["level"]),
+                    "visit": c["visit"],
+                    "t": c["t"],
+                    "clean": bool(_finite(start) and _finite(band) and start <= band),
+                    "settling_time": c.get("settling_time"),
+                    "peak_abs_du": c.get("peak_abs_du"),
+                    "transient_energy_u": c.get("transient_energy_u"),
+                }
+            )
+    return flat
+
+
+def _recall(spec, sub: list[dict]) -> tuple[list[tuple[float, object]], int]:
+    """Per seed, the mean settling time of the clean visits after the first clean one over the
+    first clean one's (a ratio below 1: the regime is recovered faster when it comes back); and
+    how many seeds had fewer than two clean settled visits."""
+    by_seed: dict = {}
+    for f in sub:
+        by_seed.setdefault(f.get(spec.seed_key), []).append(f)
+    out, short = [], 0
+    for seed, fs in by_seed.items():
+        clean = sorted(
+            (f for f in fs if f["clean"] and _finite(f["settling_time"])), key=lambda f: f["visit"]
+        )
+        if len(clean) < 2 or clean[0]["settling_time"] <= 0:
+            short += 1
+            continue
+        later = np.mean([f["settling_time"] for f in clean[1:]])
+        out.append((float(later / clean[0]["settling_time"]), seed))
+    return out, short
+
+
+def _regimes_render(spec, keys: Sequence[str], flat: list[dict]) -> list[str]:
+    others = [k for k in keys if k != spec.seed_key]
+    cells: dict[tuple, list[dict]] = {}
+    for f in flat:
+        cells.setdefault((f["family"], *[f.get(k) for k in others], f["regime"], f["level"]), []).append(f)
+    visits = sorted({f["visit"] for f in flat})
+    m = spec.margin
+    n_clean = sum(f["clean"] for f in flat)
+    lines = [
+        f"Settling time after each entry into a regime. A visit counts only when it opens with |e_1| inside "
+        f"the band (the previous transient settled): {n_clean} of {len(flat)} windows did; the others are "
+        f"left out. Recall: per `{spec.seed_key}`, the mean settling time of the later clean visits over the "
+        f"first clean visit's; median over the seeds [90% cluster-bootstrap interval]; equivalent to 1 "
+        f"within ± {m:g} means nothing is recalled (two one-sided tests at 5%), below: recovered faster "
+        "when the regime comes back.",
+        "",
+    ]
+    body = []
+    for key, fs in cells.items():
+        row = [*key[:-2], f"{key[-2]} ({key[-1]})"]
+        for v in visits:
+            vs = [f for f in fs if f["visit"] == v]
+            ok = [f["settling_time"] for f in vs if f["clean"] and _finite(f["settling_time"])]
+            row.append(
+                f"{np.mean(ok):.2f} ({len(ok)}/{len(vs)})" if ok else ("–" if not vs else f"– (0/{len(vs)})")
+            )
+        ratios, short = _recall(spec, fs)
+        ci = (
+            cluster_bootstrap([r for r, _ in ratios], [s for _, s in ratios], np.median, level=0.90)
+            if ratios
+            else None
+        )
+        row.append(f"{fmt_interval(ci)}: {equivalence(ci, m)}" + (f" ({short} seeds short)" if short else ""))
+        body.append(row)
+    head = [
+        "family",
+        *others,
+        "regime (level)",
+        *[f"visit {v}" for v in visits],
+        "recall: later / first clean visit",
+    ]
+    lines += [
+        "Mean settling time (s) of the clean visits (clean/all) and the recall ratio:",
+        "",
+        *md_table(head, body),
+        "",
+    ]
+    return lines
+
+
 # -- figures --------------------------------------------------------------------------------------
 def _gain_figures(spec, keys, flat: list[dict], out_dir: Path, title: str) -> list[str]:
     from matplotlib.figure import Figure
@@ -421,7 +528,14 @@ def _gain_figures(spec, keys, flat: list[dict], out_dir: Path, title: str) -> li
     return [name]
 
 
-ANALYSES: dict[str, tuple] = {"equivalent_gain": (_gain_extract, _gain_render, _gain_figures)}
+def _no_figures(spec, keys, flat, out_dir, title) -> list[str]:
+    return []
+
+
+ANALYSES: dict[str, tuple] = {
+    "equivalent_gain": (_gain_extract, _gain_render, _gain_figures),
+    "regimes": (_regimes_extract, _regimes_render, _no_figures),
+}
 
 
 def figures(spec, keys, flat: list[dict], out_dir: Path, title: str) -> list[str]:

@@ -305,7 +305,9 @@ def build_noise(cfg: ExperimentConfig, n: int) -> BandLimitedNoise | None:
             f"noise.std: expected {n} values (the plant's order) or one number, got {len(spec.std)}",
             key="noise.std",
         )
-    return BandLimitedNoise(spec.std, spec.bandwidth, seed=spec.seed, n_terms=spec.n_terms, n=n)
+    return BandLimitedNoise(
+        spec.std, spec.bandwidth, seed=spec.seed, n_terms=spec.n_terms, spectrum=spec.spectrum, n=n
+    )
 
 
 def build_device(cfg: ExperimentConfig) -> torch.device:

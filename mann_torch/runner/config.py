@@ -356,6 +356,8 @@ class NoiseSpec(StrictModel):
     bandwidth: PositiveFloat
     seed: Annotated[int, Number, AfterValidator(_seed)] = 0
     n_terms: Annotated[int, Number, Field(ge=1, le=4096)] = 64
+    #: flat: frequencies uniform in (0, bandwidth]; log: log-uniform over three decades below it
+    spectrum: Literal["flat", "log"] = "flat"
 
 
 # bounds shared by Constants and its per-controller overrides

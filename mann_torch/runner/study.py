@@ -376,78 +376,6 @@ def _others(sw: SweepConfig, spec: StudySpec) -> list[str]:
     return [k for k in list(sw.grid) + list(sw.zip) if k != spec.seed_key]
 
 
-def _regimes(
-    spec: StudySpec, sw: SweepConfig, rows: list[dict], run_dir: Path
-) -> tuple[list[str], list[dict]]:
-    others = _others(sw, spec)
-    cells: dict[tuple, dict] = {}
-    for r in _ok(rows):
-        for c in r["changes"]:
-            key = (r["controller"], *[r.get(k) for k in others], c["regime"], c["level"])
-            cells.setdefault(key, {}).setdefault(c["visit"], []).append(c["settling_time"])
-    flat, body = [], []
-    visits = sorted({v for d in cells.values() for v in d})
-    for key, d in cells.items():
-        means = {v: _mean(d.get(v, [])) for v in visits}
-        seen = [means[v] for v in visits if means.get(v) is not None]
-        ratio = seen[-1] / seen[0] if len(seen) >= 2 and seen[0] else None
-        body.append(
-            [*key[:-2], f"{key[-2]} ({key[-1]:g})"]
-            + [
-                "–"
-                if v not in d
-                else f"{fmt_time(means[v])} ({sum(x is not None for x in d[v])}/{len(d[v])})"
-                for v in visits
-            ]
-            + [_num(ratio)]
-        )
-        flat.append(
-            {
-                "family": key[0],
-                **dict(zip(others, key[1:-2])),
-                "regime": key[-2],
-                "level": key[-1],
-                **{f"visit_{v}": means[v] for v in visits},
-                "last_over_first": ratio,
-            }
-        )
-    head = ["family", *others, "regime (level)", *[f"visit {v}" for v in visits], "last / first visit"]
-    lines = [
-        f"Mean settling time (s) over the {spec.seed_key} values after each entry into a regime, of "
-        "the points that settled (settled/points); the run starts in regime 0, whose first visit has "
-        "no change window. Last / first: the mean of the last visit with a settled point over the first's.",
-        "",
-        *_md(head, body),
-        "",
-    ]
-    _plot_visits(flat, visits, run_dir / "regime_visits.png", sw.name)
-    lines += ["![visits](regime_visits.png)", ""]
-    return lines, flat
-
-
-def _plot_visits(flat: list[dict], visits: list[int], path: Path, title: str) -> None:
-    from matplotlib.figure import Figure
-
-    regimes = sorted({f["regime"] for f in flat})
-    fig = Figure(figsize=(4.2 * len(regimes), 3.8))
-    for j, reg in enumerate(regimes):
-        ax = fig.add_subplot(1, len(regimes), j + 1)
-        for f in (f for f in flat if f["regime"] == reg):
-            ys = [f[f"visit_{v}"] for v in visits]
-            xs = [v for v, y in zip(visits, ys) if y is not None]
-            label = f["family"] + "".join(f", {k}={f[k]}" for k in f if "." in k)
-            ax.plot(xs, [y for y in ys if y is not None], "o-", label=label)
-        ax.set_title(f"regime {reg} (level {flat[[f['regime'] for f in flat].index(reg)]['level']:g})")
-        ax.set_xlabel("visit")
-        ax.set_ylabel("mean settling time (s)")
-        ax.grid(alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7)
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-
-
 def _noise(spec: StudySpec, sw: SweepConfig, rows: list[dict], run_dir: Path) -> tuple[list[str], list[dict]]:
     others = _others(sw, spec)
     groups: dict[tuple, list[dict]] = {}
@@ -530,7 +458,7 @@ def _std_of(v) -> float:
     return float(v[0] if isinstance(v, list) else v)
 
 
-ANALYSES = {"pareto": _pareto, "regimes": _regimes, "noise": _noise}
+ANALYSES = {"pareto": _pareto, "noise": _noise}
 
 
 # -- the cross-check -------------------------------------------------------------------------------

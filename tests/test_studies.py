@@ -104,6 +104,6 @@ def test_study_csv_round_trips_so_the_tables_render_again_identically(tmp_path):
     (tmp_path / "study.csv").write_text(_csv(flat))
     back = read_study_csv(tmp_path / "study.csv")
     for a, b in zip(flat, back):
-        assert {k: v for k, v in a.items() if v is not None} == b
+        assert {k: v for k, v in a.items() if v is not None} == {k: v for k, v in b.items() if v is not None}
     assert render_study(SPEC, KEYS, back, meta) == render_study(SPEC, KEYS, flat, meta)
     assert not math.isnan(back[0]["change_gamma_eq"])

@@ -9,7 +9,7 @@ from runner_helpers import write
 
 from mann_torch.errors import ConfigError
 from mann_torch.runner.cli import main
-from mann_torch.runner.study import load_study
+from mann_torch.runner.study import load_study, render_study_dir
 
 STUDY = """\
 name: tiny
@@ -52,8 +52,9 @@ def test_a_pareto_study_writes_its_tables_figures_and_cross_check(tmp_path, caps
         "study.md",
         "study.csv",
         "study.json",
-        "pareto_peak_abs_u.png",
-        "pareto_rms_u.png",
+        "pareto_peak_abs_du.png",
+        "pareto_transient_energy_u.png",
+        "pareto_startup_peak_abs_du.png",
     ):
         assert (run / f).is_file(), f
     summary = json.loads((run / "study.json").read_text())
@@ -63,9 +64,11 @@ def test_a_pareto_study_writes_its_tables_figures_and_cross_check(tmp_path, caps
     assert chk["point"] == 1 and chk["controller"] == "mann"
     md = (run / "study.md").read_text()
     assert "solves/s" in md and "independent NumPy/SciPy oracle" in md and "agrees" in md
-    assert "Best settling time (s) of each family" in md and "| peak abs u budget | nn | mann |" in md
+    assert "### Fronts: settling time against peak abs(u - u_ss), change 1" in md
+    assert "### Fronts: settling time against energy of u - u_ss, the start-up" in md
     rows = list(csv.DictReader((run / "study.csv").open()))
     assert {r["family"] for r in rows} == {"nn", "mann"} and len(rows) == 8
+    assert render_study_dir(run) == md  # the tables come from study.csv and study.json alone
     out = capsys.readouterr().out
     assert "cross-check agrees" in out
 
@@ -80,8 +83,10 @@ def test_regime_and_noise_studies(tmp_path):
     spec, _, points = load_study(reg)
     assert spec.kind == "regimes" and len(points) == 4
     assert main(["study", str(reg), "--out", str(tmp_path / "r" / "out"), "--no-progress"]) == 0
-    md = next((tmp_path / "r" / "out").iterdir()).joinpath("study.md").read_text()
-    assert "| mann | 10 | 1 (20) |" in md and "visit 2" in md
+    run = next((tmp_path / "r" / "out").iterdir())
+    md = run.joinpath("study.md").read_text()
+    assert "| mann | 10 | 1 (20.0) |" in md and "visit 2" in md and "recall" in md
+    assert render_study_dir(run) == md
     noisy = _study(
         tmp_path / "n",
         kind="noise",
@@ -94,7 +99,10 @@ def test_regime_and_noise_studies(tmp_path):
     assert main(["study", str(noisy), "--out", str(tmp_path / "n" / "out"), "--no-progress"]) == 0
     run = next((tmp_path / "n" / "out").iterdir())
     rows = list(csv.DictReader((run / "study.csv").open()))
-    assert len(rows) == 4 and all(float(r["steady_rms_error"]) > 0 for r in rows)  # 2 families x 2 K
+    assert len(rows) == 8 and all(
+        float(r["steady_rms_error"]) > 0 for r in rows
+    )  # 2 families x 2 K x 2 seeds
+    assert render_study_dir(run) == run.joinpath("study.md").read_text()
 
 
 @pytest.mark.parametrize(
@@ -134,21 +142,6 @@ def test_every_shipped_study_config_loads():
     for path in sorted((ROOT / "configs" / "studies").glob("*.yaml")):
         spec, _, points = load_study(path)
         assert points and spec.oracle.point < len(points), path.name
-
-
-def test_gain_matched_ratio_interpolates_the_nn_at_the_effective_gain():
-    from mann_torch.runner.study import _gain_matched
-
-    def row(fam, C_w, c_w, st, K=20.0, seed=0):
-        keys = {"constants.K": K, "constants.C_w": C_w, "constants.c_w": c_w, "initial_weights.seed": seed}
-        return {"family": fam, **keys, "settling_time": st}
-
-    nn = [row("nn", c, 0.5, 10.0 / c) for c in (5.0, 10.0, 40.0)]  # settling = 10 / C_w: log-log linear
-    mem = [row("mann", 10.0, 1.0, 0.5), row("mann", 10.0, 1.0, 0.4), row("mann", 20.0, 2.0, 0.1)]  # 60 > 40
-    lines = _gain_matched(nn + mem + [row("mann", 10.0, 1.0, None)], "initial_weights.seed")
-    table = "\n".join(lines)
-    assert "| mann | 2 | 0.900 | 0.850 – 0.950 | 0.50 |" in table, table  # ratios 1.0 and 0.8
-    assert _gain_matched(mem, "initial_weights.seed") == []  # no NN to compare with
 
 
 def test_study_kinds_that_cannot_answer_are_refused(tmp_path):

@@ -5,7 +5,7 @@ rows (docs/studies/, checked by a test) without solving anything:
 
 * ``extract(spec, keys, rows) -> flat``: the sweep's rows (one per point and controller, with the
   controller's ``memory`` mode and merged ``constants`` attached by the study runner) to the flat
-  rows the tables are made of;
+  rows the tables are made of (the swept values under ``swept``);
 * ``render(spec, keys, flat) -> lines``: those flat rows to Markdown (deterministic: every interval
   comes from a seeded bootstrap, :mod:`~mann_torch.outputs.stats`).
 
@@ -95,7 +95,7 @@ def _curves(rows, keys, baseline, change: int, fields: Sequence[str]) -> dict[tu
         vals = [w.get(f) for f in fields]
         if not all(_finite(v) and float(v) > 0 for v in vals):
             continue
-        pts.setdefault(tuple(_key(r.get(k)) for k in match), {})[float(r["constants"]["C_w"])] = vals
+        pts.setdefault(tuple(_key(_swept(r, k)) for k in match), {})[float(r["constants"]["C_w"])] = vals
     out = {}
     for key, by_gain in pts.items():
         gains = np.array(sorted(by_gain))
@@ -104,6 +104,12 @@ def _curves(rows, keys, baseline, change: int, fields: Sequence[str]) -> dict[tu
             **{f: np.array([by_gain[g][i] for g in gains]) for i, f in enumerate(fields)},
         }
     return out
+
+
+def _swept(r: dict, key: str):
+    """Row ``r``'s value of the swept ``key`` (from ``r["swept"]``, which the study runner attaches:
+    a swept key may share its name with a metric, as ``changes`` does)."""
+    return r["swept"][key] if "swept" in r else r.get(key)
 
 
 def _key(v):
@@ -133,7 +139,7 @@ def _gain_extract(spec, keys: Sequence[str], rows: list[dict]) -> list[dict]:
             "row": "memory",
             "family": r["controller"],
             "point": r["point"],
-            **{k: r.get(k) for k in keys},
+            **{k: _swept(r, k) for k in keys},
             "C_w": c["C_w"],
             "C_v": c["C_v"],
             "c_w": c["c_w"],
@@ -144,7 +150,7 @@ def _gain_extract(spec, keys: Sequence[str], rows: list[dict]) -> list[dict]:
         if r.get("status") != "ok":
             flat.append(base)
             continue
-        key = tuple(_key(r.get(k)) for k in match)
+        key = tuple(_key(_swept(r, k)) for k in match)
         for w, prefix in windows.items():
             win = r["startup"] if w == 0 else r["changes"][w - 1]
             T = win.get("settling_time")
@@ -389,9 +395,122 @@ def _interpolation_note(keys, flat, ok) -> list[str]:
     ]
 
 
+# -- settling against effort ------------------------------------------------------------------------
+#: The effort axes of the Pareto analysis: transient effort, which the holding input does not swamp.
+PARETO_EFFORTS = (("peak_abs_du", "peak abs(u - u_ss)"), ("transient_energy_u", "energy of u - u_ss"))
+
+
+def _pareto_extract(spec, keys: Sequence[str], rows: list[dict]) -> list[dict]:
+    """One flat row per distinct solve (the NN's points that differ only in ``c_w`` are one): the
+    settling time and transient effort after change ``change`` and in the start-up."""
+    flat, seen = [], set()
+    for r in _ok(rows):
+        # points that differ only in constants their controller does not use are one solve, with
+        # identical metrics to the last bit: counted once
+        same = (r["controller"], json.dumps(r["changes"], default=float), r.get("final_abs_error"))
+        if same in seen:
+            continue
+        seen.add(same)
+        c, st = r["changes"][spec.change - 1], r.get("startup", {})
+        flat.append(
+            {
+                "family": r["controller"],
+                **{k: _label(_swept(r, k)) for k in keys},
+                "t_change": c["t"],
+                "settling_time": c["settling_time"],
+                **{e: c.get(e) for e, _ in PARETO_EFFORTS},
+                "startup_settling_time": st.get("settling_time"),
+                **{f"startup_{e}": st.get(e) for e, _ in PARETO_EFFORTS},
+            }
+        )
+    return flat
+
+
+def _pareto_windows(spec) -> list[tuple[str, str]]:
+    return [("", f"change {spec.change}"), ("startup_", "the start-up")]
+
+
+def _pareto_render(spec, keys: Sequence[str], flat: list[dict]) -> list[str]:
+    from .pareto import front_table
+
+    families = list(dict.fromkeys(f["family"] for f in flat))
+    t_k = flat[0]["t_change"] if flat else float("nan")
+    lines = [
+        f"Settling time after change {spec.change} (t = {t_k:g} s), and in the start-up [0, first change), "
+        "against the transient effort of the same window (u_ss: the holding input the window settles to). "
+        "The counts of front points are descriptive: they carry no interval.",
+        "",
+    ]
+    summary = []
+    for fam in families:
+        sub = [f for f in flat if f["family"] == fam]
+        settled = [f["settling_time"] for f in sub if _finite(f["settling_time"])]
+        summary.append(
+            [
+                fam,
+                len(sub),
+                len(settled),
+                f"{min(settled):.3g}" if settled else "–",
+                fmt_interval(_stat(spec, sub, "settling_time"), ".3g"),
+            ]
+        )
+    for prefix, where in _pareto_windows(spec):
+        for effort, label in PARETO_EFFORTS:
+            front = front_table(flat, "family", prefix + effort, prefix + "settling_time", keys)
+            on = {fam: sum(1 for f in front if f["family"] == fam and f["overall"]) for fam in families}
+            for row, fam in zip(summary, families):
+                row.append(on[fam])
+            lines += [f"### Fronts: settling time against {label}, {where}", ""]
+            lines += md_table(
+                ["family", *keys, label, "settling time (s)", "on the overall front"],
+                [
+                    [
+                        f["family"],
+                        *[f.get(k) for k in keys],
+                        f"{f[prefix + effort]:.4g}",
+                        f"{f[prefix + 'settling_time']:.3g}",
+                        "yes" if f["overall"] else "no",
+                    ]
+                    for f in front
+                ],
+            )
+            lines += ["", f"![{label}, {where}](pareto_{prefix}{effort}.png)", ""]
+    head = ["family", "points", "settled", "best settling (s)", "median settling (s) [95%]"]
+    head += [
+        f"on the overall front ({label}, {where})"
+        for _, where in _pareto_windows(spec)
+        for _, label in PARETO_EFFORTS
+    ]
+    return ["### Summary", "", *md_table(head, summary), "", *lines]
+
+
+def _pareto_figures(spec, keys, flat: list[dict], out_dir: Path, title: str) -> list[str]:
+    from .pareto import plot_fronts
+
+    names = []
+    for prefix, where in _pareto_windows(spec):
+        for effort, label in PARETO_EFFORTS:
+            name = f"pareto_{prefix}{effort}.png"
+            plot_fronts(
+                flat,
+                "family",
+                prefix + effort,
+                prefix + "settling_time",
+                Path(out_dir) / name,
+                title=f"{title}: {where}",
+                xlabel=f"{label} in {where}",
+                ylabel=f"settling time in {where} (s)",
+            )
+            names.append(name)
+    return names
+
+
 # -- recurring regimes --------------------------------------------------------------------------
 def _label(v) -> object:
-    """A swept value as a hashable, readable label (lists and mappings as compact JSON)."""
+    """A swept value as a hashable, readable label: a regime schedule as its kind and levels
+    (``scale [1, 20]``), other lists and mappings as compact JSON."""
+    if isinstance(v, dict) and "regimes" in v:
+        return f"{v.get('kind', 'scale')} {json.dumps(v['regimes'], separators=(', ', ': '))}"
     if isinstance(v, (list, dict)):
         return json.dumps(v, sort_keys=True, separators=(", ", ": "))
     return v
@@ -410,8 +529,8 @@ def _regimes_extract(spec, keys: Sequence[str], rows: list[dict]) -> list[dict]:
             flat.append(
                 {
                     "family": r["controller"],
-                    **{k: _label(r.get(k)) for k in others},
-                    spec.seed_key: r.get(spec.seed_key),
+                    **{k: _label(_swept(r, k)) for k in others},
+                    spec.seed_key: _swept(r, spec.seed_key),
                     "regime": c["regime"],
                     "level": _label(c["level"]),
                     "visit": c["visit"],
@@ -495,6 +614,66 @@ def _regimes_render(spec, keys: Sequence[str], flat: list[dict]) -> list[str]:
     return lines
 
 
+# -- long-horizon noise ----------------------------------------------------------------------------
+def _noise_extract(spec, keys: Sequence[str], rows: list[dict]) -> list[dict]:
+    """One flat row per point and controller: the steady error, the weight norms' slopes over the
+    last half, the late control activity, and for a failed solve when and why it stopped."""
+    others = [k for k in keys if k != spec.seed_key]
+    flat = []
+    for r in rows:
+        f = {
+            "family": r["controller"],
+            **{k: _label(_swept(r, k)) for k in others},
+            spec.seed_key: _swept(r, spec.seed_key),
+            "status": r.get("status"),
+        }
+        if r.get("status") == "ok":
+            f["steady_rms_error"] = r.get("steady_rms_error")
+            f["late_total_variation_u_per_s"] = r.get("late_total_variation_u_per_s")
+            for which in ("W_hat", "V_hat"):
+                for k, v in enumerate(r.get(f"{which}_norm_late_slope") or []):
+                    f[f"{which}_{k + 1}_late_slope"] = v
+        else:
+            f["t_reached"] = r.get("t_reached")
+            f["message"] = r.get("message")
+        flat.append(f)
+    return flat
+
+
+def _noise_render(spec, keys: Sequence[str], flat: list[dict]) -> list[str]:
+    others = [k for k in keys if k != spec.seed_key]
+    groups: dict[tuple, list[dict]] = {}
+    for f in flat:
+        groups.setdefault((f["family"], *[f.get(k) for k in others]), []).append(f)
+    steps = sorted({int(k.split("_")[2]) for f in flat for k in f if k.startswith("W_hat_") and "slope" in k})
+    body = []
+    for key, fs in groups.items():
+        ok = [f for f in fs if f["status"] == "ok"]
+        failed = [f for f in fs if f["status"] != "ok"]
+        stopped = [f["t_reached"] for f in failed if _finite(f.get("t_reached"))]
+        body.append(
+            [
+                *key,
+                f"{len(ok)}/{len(fs)}",
+                f"{min(stopped):.4g} s" if stopped else ("–" if not failed else "failed"),
+                fmt_interval(_stat(spec, ok, "steady_rms_error"), ".3g"),
+                *[fmt_interval(_stat(spec, ok, f"W_hat_{k}_late_slope"), ".3g") for k in steps],
+                fmt_interval(_stat(spec, ok, "late_total_variation_u_per_s"), ".3g"),
+            ]
+        )
+    head = ["family", *others, "finished", "first stop (diverged)", "steady RMS e_1"]
+    head += [f"slope of norm W_hat_{k} (1/s)" for k in steps] + ["activity: TV of u per s"]
+    return [
+        f"Medians over `{spec.seed_key}` [95% cluster-bootstrap intervals]. Steady RMS e_1: over the last "
+        "quarter of the run; the slopes: least squares over the last half; the activity: total variation "
+        "of u per second over the last half. A point that diverged is counted out of the medians; the "
+        "first stop is the earliest time a diverging solve reached.",
+        "",
+        *md_table(head, body),
+        "",
+    ]
+
+
 # -- figures --------------------------------------------------------------------------------------
 def _gain_figures(spec, keys, flat: list[dict], out_dir: Path, title: str) -> list[str]:
     from matplotlib.figure import Figure
@@ -534,7 +713,9 @@ def _no_figures(spec, keys, flat, out_dir, title) -> list[str]:
 
 ANALYSES: dict[str, tuple] = {
     "equivalent_gain": (_gain_extract, _gain_render, _gain_figures),
+    "pareto": (_pareto_extract, _pareto_render, _pareto_figures),
     "regimes": (_regimes_extract, _regimes_render, _no_figures),
+    "noise": (_noise_extract, _noise_render, _no_figures),
 }
 
 

@@ -5,28 +5,31 @@ A study file is a sweep file (:mod:`~mann_torch.runner.sweep`) with a ``study`` 
 .. code-block:: yaml
 
     study:
-      kind: pareto            # pareto | regimes | noise
-      change: 2               # pareto: the change window compared
-      seed_key: initial_weights.seed   # swept key of the repetitions (averaged over, or shown per seed)
+      kind: equivalent_gain   # equivalent_gain | pareto | regimes | noise
+      change: 2               # the change window compared (equivalent_gain, pareto)
+      seed_key: initial_weights.seed   # swept key of the repetitions: the bootstrap's clusters
+      baseline: [nn_4, nn_8]  # equivalent_gain: the NN curve's controllers (default: those without memory)
+      margin: 0.05            # equivalence within +-5%
       oracle: {point: 0, controller: mann}   # the point cross-checked against an independent solve
 
 ``mann-torch study FILE`` solves the sweep (the points of one structure as one batched solve,
 :func:`~mann_torch.runner.sweep.run_sweep`), then writes into the sweep's run directory, beside
-``points.csv``: ``study.md`` (the tables of the answer), ``study.csv`` (the rows those tables are
-made of) and the figures, and logs the solves per second.
+``points.csv``: ``study.csv`` (the flat rows the tables are made of), ``study.md`` (the tables,
+rendered from those rows alone), ``study.json`` (the section, the swept keys, the timing and the
+cross-check: what :func:`render_study_dir` needs to render ``study.md`` again from the committed
+files) and the figures, and logs the solves per second.
 
-Analyses (``kind``), over the controllers of the sweep (each a *family*):
+The analyses (``kind``, :mod:`~mann_torch.outputs.studies`) compare the controllers of the sweep
+(each a *family*), with cluster-bootstrap intervals over ``seed_key`` and equivalence tests:
 
-* ``pareto``: per family the settling time after change ``change`` against the peak ``|u|`` and
-  against the RMS ``u`` of that change window, every point and the family's Pareto front
-  (:mod:`~mann_torch.outputs.pareto`); which families are on the front of all points together,
-  in all and per seed.
-* ``regimes``: a recurring-regime schedule (``changes: {regimes: ...}``): per family, regime and
-  visit, the mean settling time over the points (and how many settled); the ratio of the last
-  visit's to the first.
-* ``noise``: per family and value of the other swept keys (for example ``noise.std`` and
-  ``constants.kappa``), the means over the seeds of the steady-state RMS ``e_1``, the drift of
-  ``||W_hat_k||_F`` and ``||V_hat_k||_F`` and the RMS ``u``.
+* ``equivalent_gain``: the NN gain that settles as fast as each memory point, against predictions
+  from the loop; the settling time and transient effort at the predicted gain;
+* ``pareto``: settling time against transient effort after change ``change`` and in the start-up,
+  per family and together (:mod:`~mann_torch.outputs.pareto`);
+* ``regimes``: a recurring-regime schedule: per family, regime and visit the settling time of the
+  visits that open with a settled error, and whether a regime is recovered faster when it returns;
+* ``noise``: the steady error, the weight norms' late slopes and the control activity under
+  measurement noise, and when anything diverges.
 
 **Cross-check.** The point ``oracle.point``, controller ``oracle.controller`` is solved again by
 the independent NumPy/SciPy closed loop (:mod:`mann_torch.oracle`) where that covers it (the
@@ -43,7 +46,6 @@ import io
 import json
 import math
 import sys
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -53,8 +55,6 @@ from pydantic import Field, ValidationError
 
 from ..errors import ConfigError
 from ..outputs.metrics import change_metrics
-from ..outputs.pareto import front_table, plot_fronts
-from ..outputs.report import fmt_time
 from ..outputs.studies import ANALYSES as STUDY_ANALYSES
 from ..outputs.studies import figures as study_figures
 from .builders import build_loop
@@ -186,281 +186,6 @@ def _n_changes(cfg) -> int:
 
 
 # -- analyses ------------------------------------------------------------------------------------
-def _ok(rows):
-    return [r for r in rows if r.get("status") == "ok"]
-
-
-def _num(v, fmt=".3g") -> str:
-    return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
-
-
-def _mean(vals) -> float | None:
-    vals = [float(v) for v in vals if v is not None and math.isfinite(float(v))]
-    return float(np.mean(vals)) if vals else None
-
-
-def _md(head: Sequence[str], body: Sequence[Sequence[str]]) -> list[str]:
-    return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + [
-        "| " + " | ".join(str(c) for c in r) + " |" for r in body
-    ]
-
-
-def _pareto(
-    spec: StudySpec, sw: SweepConfig, rows: list[dict], run_dir: Path
-) -> tuple[list[str], list[dict]]:
-    k = spec.change
-    keys = list(sw.grid) + list(sw.zip)
-    flat, seen = [], set()
-    for r in _ok(rows):
-        c = r["changes"][k - 1]
-        # points that differ only in constants their controller does not use (the NN's c_w) are one
-        # solve, with identical metrics to the last bit: counted once
-        same = (r["controller"], json.dumps(r["changes"], default=float), r.get("final_abs_error"))
-        if same in seen:
-            continue
-        seen.add(same)
-        flat.append(
-            {
-                "family": r["controller"],
-                **{key: r.get(key) for key in keys},
-                "settling_time": c["settling_time"],
-                "peak_abs_u": c.get("peak_abs_u"),
-                "rms_u": c.get("rms_u"),
-            }
-        )
-    t_k = rows[0]["changes"][k - 1]["t"] if rows and rows[0].get("changes") else float("nan")
-    lines = [f"Settling time after change {k} (t = {t_k:g} s) against the effort in its window.", ""]
-    families = list(dict.fromkeys(f["family"] for f in flat))
-    summary = []
-    for fam in families:
-        sub = [f for f in flat if f["family"] == fam]
-        settled = [f for f in sub if f["settling_time"] is not None]
-        summary.append(
-            [
-                fam,
-                len(sub),
-                len(settled),
-                _num(min((f["settling_time"] for f in settled), default=None)),
-                _num(_mean(f["settling_time"] for f in settled)),
-                _num(min((f["peak_abs_u"] for f in sub), default=None), ".4g"),
-                _num(min((f["rms_u"] for f in sub), default=None), ".4g"),
-            ]
-        )
-    for effort, label in (("peak_abs_u", "peak abs u"), ("rms_u", "RMS u")):
-        front = front_table(flat, "family", effort, "settling_time", keys)
-        on = {fam: sum(1 for f in front if f["family"] == fam and f["overall"]) for fam in families}
-        for row, fam in zip(summary, families):
-            row.append(on[fam])
-        plot_fronts(
-            flat,
-            "family",
-            effort,
-            "settling_time",
-            run_dir / f"pareto_{effort}.png",
-            title=f"{sw.name}: change {k} (t = {t_k:g} s)",
-            xlabel=f"{label} in the window of change {k}",
-            ylabel=f"settling time after change {k} (s)",
-        )
-        lines += [f"### Fronts: settling time against {label}", ""]
-        lines += _md(
-            ["family", *keys, label, "settling time (s)", "on the overall front"],
-            [
-                [
-                    f["family"],
-                    *[f.get(key) for key in keys],
-                    _num(f[effort], ".4g"),
-                    fmt_time(f["settling_time"]),
-                ]
-                + ["yes" if f["overall"] else "no"]
-                for f in front
-            ],
-        )
-        lines += ["", f"![{label}](pareto_{effort}.png)", ""]
-        # per seed: the overall front of that seed's points
-        seeds = list(dict.fromkeys(f.get(spec.seed_key) for f in flat))
-        per_seed = []
-        for s in seeds:
-            sub = [f for f in flat if f.get(spec.seed_key) == s]
-            fr = front_table(sub, "family", effort, "settling_time", keys)
-            per_seed.append(
-                [s] + [sum(1 for f in fr if f["family"] == fam and f["overall"]) for fam in families]
-            )
-        lines += [f"Points on the overall front ({label}) per {spec.seed_key}:", ""]
-        lines += _md([spec.seed_key, *families], per_seed) + [""]
-    budget_lines = _budgets(flat, families, "peak_abs_u", "peak abs u") + _gain_matched(flat, spec.seed_key)
-    head = ["family", "points", "settled", "best settling (s)", "mean settling (s)", "least peak abs u"]
-    head += ["least RMS u", "on the overall front (peak abs u)", "on the overall front (RMS u)"]
-    return ["### Summary", "", *_md(head, summary), "", *budget_lines, *lines], flat
-
-
-def _gain_matched(flat: list[dict], seed_key: str, baseline: str = "nn") -> list[str]:
-    r"""Each memory family's settling time over the plain NN's at the same *effective* learning gain.
-
-    The settled memory read is ``c_w q``, so a memory scales the W-law's gain by up to ``1 + c_w``
-    (README, ablations). For every settled point of a memory family (``c_w`` and ``C_w`` swept) the
-    NN's settling time at ``C_w = (1 + c_w) C_w`` with the same ``K`` and seed is interpolated
-    (piecewise linear in log-log over the NN's swept ``C_w``, which the grid ties to ``C_v``; points
-    outside the NN's range are left out). A ratio below 1: the memory settles faster than the gain
-    it amounts to; ``[]`` when the keys are not swept or there is no NN family.
-    """
-    keys = ("constants.K", "constants.C_w", "constants.c_w", seed_key)
-    if not flat or any(k not in flat[0] for k in keys) or baseline not in {f["family"] for f in flat}:
-        return []
-    curves: dict[tuple, list] = {}
-    for f in flat:
-        if f["family"] == baseline and f["settling_time"]:
-            curves.setdefault((f["constants.K"], f[seed_key]), []).append(
-                (f["constants.C_w"], f["settling_time"])
-            )
-    ratios: dict[str, list[float]] = {}
-    for f in flat:
-        pts = sorted(curves.get((f["constants.K"], f[seed_key]), []))
-        if f["family"] == baseline or not f["settling_time"] or len(pts) < 2:
-            continue
-        gain = math.log((1 + f["constants.c_w"]) * f["constants.C_w"])
-        xs, ys = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
-        if xs[0] <= gain <= xs[-1]:
-            ratios.setdefault(f["family"], []).append(f["settling_time"] / math.exp(np.interp(gain, xs, ys)))
-    if not ratios:
-        return []
-    body = [
-        [
-            fam,
-            len(v),
-            f"{np.median(v):.3f}",
-            f"{np.quantile(v, 0.25):.3f} – {np.quantile(v, 0.75):.3f}",
-            f"{np.mean(np.array(v) < 1 - 1e-9):.2f}",  # a tie is not a win
-        ]
-        for fam, v in ratios.items()
-    ]
-    return [
-        f"Settling time over the `{baseline}`'s at the same effective gain (1 + c_w) C_w, same K and seed "
-        f"(the `{baseline}`'s settling time interpolated in C_w = C_v):",
-        "",
-        *_md(["family", "points", "median ratio", "quartiles", "share below 1"], body),
-        "",
-    ]
-
-
-def _budgets(flat: list[dict], families: list, effort: str, label: str) -> list[str]:
-    """The best settling time of each family among its points whose ``effort`` is within a budget:
-    the quartiles of every point's effort (the same effort for every family: a matched comparison)."""
-    efforts = [f[effort] for f in flat if f[effort] is not None]
-    if not efforts:
-        return []
-    budgets = [float(np.quantile(efforts, q)) for q in (0.25, 0.5, 0.75, 1.0)]
-    body = []
-    for b in budgets:
-        row = [f"{b:.4g}"]
-        for fam in families:
-            ok = [
-                f["settling_time"]
-                for f in flat
-                if f["family"] == fam
-                and f[effort] is not None
-                and f[effort] <= b
-                and f["settling_time"] is not None
-            ]
-            row.append(_num(min(ok), ".3g") if ok else "–")
-        body.append(row)
-    return [
-        f"Best settling time (s) of each family among its points with {label} at most the budget (the "
-        f"quartiles of all points' {label}, the last the largest):",
-        "",
-        *_md([f"{label} budget", *families], body),
-        "",
-    ]
-
-
-def _others(sw: SweepConfig, spec: StudySpec) -> list[str]:
-    return [k for k in list(sw.grid) + list(sw.zip) if k != spec.seed_key]
-
-
-def _noise(spec: StudySpec, sw: SweepConfig, rows: list[dict], run_dir: Path) -> tuple[list[str], list[dict]]:
-    others = _others(sw, spec)
-    groups: dict[tuple, list[dict]] = {}
-    for r in rows:
-        groups.setdefault((r["controller"], *[r.get(k) for k in others]), []).append(r)
-    flat, body = [], []
-    for key, rs in groups.items():
-        ok = _ok(rs)
-        n_steps = max((len(r.get("W_hat_norm_drift") or []) for r in ok), default=0)
-        f = {
-            "family": key[0],
-            **dict(zip(others, key[1:])),
-            "ok": len(ok),
-            "points": len(rs),
-            "steady_rms_error": _mean(r.get("steady_rms_error") for r in ok),
-            "rms_u": _mean(r.get("rms_u") for r in ok),
-        }
-        for which in ("W_hat", "V_hat"):
-            for i in range(n_steps):
-                f[f"{which}_{i + 1}_drift"] = _mean(r[f"{which}_norm_drift"][i] for r in ok)
-        flat.append(f)
-        drift = ", ".join(_num(f.get(f"W_hat_{i + 1}_drift")) for i in range(n_steps))
-        vdrift = ", ".join(_num(f.get(f"V_hat_{i + 1}_drift")) for i in range(n_steps))
-        body.append(
-            [
-                *key,
-                f"{len(ok)}/{len(rs)}",
-                _num(f["steady_rms_error"]),
-                drift,
-                vdrift,
-                _num(f["rms_u"], ".4g"),
-            ]
-        )
-    head = ["family", *others, "finished", "steady RMS e_1", "drift of norm W_hat_k", "drift of norm V_hat_k"]
-    head += ["RMS u"]
-    lines = [
-        f"Means over the {spec.seed_key} values. Steady RMS e_1: over the last quarter of the run; the "
-        "drifts: last minus first Frobenius norm over the run, per backstepping step k.",
-        "",
-        *_md(head, body),
-        "",
-    ]
-    x = next((k for k in others if k.startswith("noise.std")), None)
-    if x is not None:
-        _plot_noise(flat, x, [k for k in others if k != x], run_dir / "noise.png", sw.name)
-        lines += ["![noise](noise.png)", ""]
-    return lines, flat
-
-
-def _plot_noise(flat: list[dict], x: str, rest: list[str], path: Path, title: str) -> None:
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(10, 3.8))
-    axes = [fig.add_subplot(1, 2, j + 1) for j in range(2)]
-    curves: dict[tuple, list] = {}
-    n = max((int(k.split("_")[2]) for f in flat for k in f if k.startswith("W_hat_")), default=1)
-    for f in flat:
-        curves.setdefault((f["family"], *[f[k] for k in rest]), []).append(f)
-    for key, fs in curves.items():
-        fs = sorted(fs, key=lambda f: _std_of(f[x]))
-        label = key[0] + "".join(f", {k}={v}" for k, v in zip(rest, key[1:]))
-        xs = [_std_of(f[x]) for f in fs]
-        axes[0].plot(xs, [f["steady_rms_error"] for f in fs], "o-", label=label)
-        axes[1].plot(xs, [f.get(f"W_hat_{n}_drift") for f in fs], "o-", label=label)
-    axes[0].set_ylabel("steady RMS e_1")
-    axes[1].set_ylabel(f"drift of norm W_hat_{n} (the last step)")
-    positive = [_std_of(f[x]) for f in flat if _std_of(f[x]) > 0]
-    for ax in axes:
-        ax.set_xlabel(f"{x} (first component)")
-        if positive:  # logarithmic above the smallest std, linear through 0
-            ax.set_xscale("symlog", linthresh=min(positive))
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-
-
-def _std_of(v) -> float:
-    return float(v[0] if isinstance(v, list) else v)
-
-
-ANALYSES = {"pareto": _pareto, "noise": _noise}
-
-
 # -- the cross-check -------------------------------------------------------------------------------
 def _oracle_covers(cfg, name: str) -> str | None:
     """Why the SciPy oracle cannot solve controller ``name`` of ``cfg`` (``None`` if it can)."""
@@ -553,6 +278,10 @@ def oracle_check(point: SweepPoint, name: str, row: dict, base_dir: Path | None 
     return out
 
 
+def _num(v, fmt: str) -> str:
+    return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
+
+
 def _oracle_lines(chk: dict) -> list[str]:
     by = (
         "the independent NumPy/SciPy oracle"
@@ -627,9 +356,11 @@ def _mark(run_dir: Path, status: str, message: str) -> None:
 
 
 def _annotate(rows: list[dict], points: list[SweepPoint]) -> None:
-    """Give each row its controller's memory mode and merged constants (what an analysis compares)."""
+    """Give each row its point's swept values, its controller's memory mode and merged constants
+    (what an analysis compares)."""
     by_index = {p.index: p for p in points}
     for r in rows:
+        r["swept"] = dict(by_index[r["point"]].values)
         cfg = by_index[r["point"]].cfg
         r["memory"] = cfg.controllers[r["controller"]].memory
         r["constants"] = cfg.constants_for(r["controller"])
@@ -657,15 +388,9 @@ def _analyse(spec, sw, points, rows, run_dir: Path, base_dir) -> tuple[Path, dic
         "threads": torch.get_num_threads(),
         "oracle": chk,
     }
-    if spec.kind in STUDY_ANALYSES:
-        extract = STUDY_ANALYSES[spec.kind][0]
-        flat = extract(spec, keys, rows)
-        study_figures(spec, keys, flat, run_dir, sw.name)
-        text = render_study(spec, keys, flat, meta)
-    else:
-        lines, flat = ANALYSES[spec.kind](spec, sw, rows, run_dir)
-        text = "\n".join(_head(spec, meta) + lines + _tail(chk)) + "\n"
-    atomic_write_text(run_dir / "study.md", text)
+    flat = STUDY_ANALYSES[spec.kind][0](spec, keys, rows)
+    study_figures(spec, keys, flat, run_dir, sw.name)
+    atomic_write_text(run_dir / "study.md", render_study(spec, keys, flat, meta))
     atomic_write_text(run_dir / "study.csv", _csv(flat))
     summary = {
         "solves": solves,
@@ -739,10 +464,10 @@ def _cell(text: str):
 
 
 def read_study_csv(path: str | Path) -> list[dict]:
-    """The flat rows of a ``study.csv`` with their types back (numbers, ``None`` for empty cells,
-    booleans, lists); a missing column of a row is absent from its dict, as it was written."""
+    """The flat rows of a ``study.csv`` with their types back (numbers, booleans, lists, ``None`` for an
+    empty cell: a value that was ``None`` or a column the row did not have)."""
     with open(path, newline="") as fh:
-        return [{k: _cell(v) for k, v in row.items() if v != ""} for row in csv.DictReader(fh)]
+        return [{k: _cell(v) for k, v in row.items()} for row in csv.DictReader(fh)]
 
 
 def run_study_cli(args, *, allow_import: tuple[str, ...] = (), max_memory=AUTO) -> int:

@@ -9,6 +9,7 @@ with known bounds ``g_bar_i >= |g_i| > g_{i,0} > 0`` (Assumption 1).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
@@ -327,9 +328,10 @@ class PaperPlant(StrictFeedbackPlant):
         # and fewer scalar arguments (alpha=, value=) for the bindings to convert on every call
         for name, v in (("_one", 1.0), ("_half", 0.5), ("_neg_half", -0.5), ("_eight_thirds", 8.0 / 3.0)):
             self.register_buffer(name, torch.full((), v, dtype=dtype, device=device), persistent=False)
-        idx = range(n)
-        self._f = [lambda x, i=i: self.a * (-0.5 * x[..., i] + x[..., i] ** 2) for i in idx]
-        self._g = [lambda x, i=i: 1.0 + self.b * x[..., i] ** 2 for i in idx]
+        # the per-component callables (the base class's probe and g_bar_k use them) as partials of
+        # module-level functions, so that the plant pickles (vectorised and subprocess environments)
+        self._f = [functools.partial(_paper_f_i, self, i) for i in range(n)]
+        self._g = [functools.partial(_paper_g_i, self, i) for i in range(n)]
         self._g_bar = self._g
 
     def f(self, x: Tensor) -> Tensor:
@@ -392,6 +394,16 @@ class _PaperConstants(NamedTuple):
     half: Tensor
     neg_half: Tensor
     eight_thirds: Tensor
+
+
+def _paper_f_i(plant: PaperPlant, i: int, x: Tensor) -> Tensor:
+    """``f_{i+1}(x) = a (-x_{i+1}/2 + x_{i+1}^2)`` of one component (0-based ``i``)."""
+    return plant.a * (-0.5 * x[..., i] + x[..., i] ** 2)
+
+
+def _paper_g_i(plant: PaperPlant, i: int, x: Tensor) -> Tensor:
+    """``g_{i+1}(x) = 1 + b x_{i+1}^2`` of one component (0-based ``i``)."""
+    return 1.0 + plant.b * x[..., i] ** 2
 
 
 def _paper_f(x: Tensor, xx: Tensor, a: Tensor, neg_half: Tensor) -> Tensor:

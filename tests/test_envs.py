@@ -2,6 +2,8 @@
 seeding, episode ends, errors, and the core importing without gymnasium."""
 
 import itertools
+import math
+import pickle
 import subprocess
 import sys
 import warnings
@@ -147,7 +149,9 @@ def test_episode_ends():
         if terminated:
             break
     assert terminated and not truncated and info["diverged"]
+    assert info["termination"] == "state_bound" and "left |x_i| <= x_max = 0.5" in info["why"]
     assert obs in env.observation_space and np.isfinite(reward)
+    assert reward == -((2 * 0.5) ** 2) * (1.0 - (info["t"] - 0.01))  # the rest of the horizon at the worst
 
 
 @needs_gym
@@ -195,3 +199,211 @@ def test_core_imports_without_gymnasium():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
     assert "pip install -e '.[gym]'" in out.stdout, out.stdout + out.stderr
+
+
+# ---------------------------------------------------------------------------------------------
+# The attack on the environment, as a table that can be rerun: policies that must not gain by
+# driving the plant out of the bounds, and inputs that must be refused by name.
+
+
+def _fast_unstable_f(x):  # module level: the plant pickles (vector environments)
+    return 1e3 * x[..., 0]
+
+
+def _fast_unstable_f2(x):
+    return 1e3 * x[..., 1]
+
+
+def _one(x):
+    return 1.0 + 0.0 * x[..., 0]
+
+
+def fast_unstable_plant():
+    """``x_i' = 1e3 x_i + x_{i+1}`` (``x_3 = u``): a fast, unstable plant (zero input keeps it at 0)."""
+    return mt.StrictFeedbackPlant([_fast_unstable_f, _fast_unstable_f2], [_one, _one], [_one, _one])
+
+
+def hold(a):
+    return lambda k: a
+
+
+def late(a, k0):
+    return lambda k: 0.0 if k < k0 else a
+
+
+# id, environment keywords, policy (step index -> action)
+GAMING = [
+    ("hold+1", dict(dt=0.01, t_end=5.0), hold(1.0)),
+    ("hold-1", dict(dt=0.01, t_end=5.0), hold(-1.0)),
+    ("hold+1-u_max-1e6", dict(dt=0.01, t_end=5.0, u_max=1e6), hold(1.0)),
+    ("hold+1-u_max-1e300", dict(dt=0.01, t_end=5.0, u_max=1e300), hold(1.0)),
+    ("hold+2-clipped-x_max-0.5", dict(dt=0.01, t_end=1.0, x_max=0.5), hold(2.0)),
+    ("hold+1-fast-unstable-plant", dict(dt=0.01, t_end=1.0, plant="fast_unstable"), hold(1.0)),
+    ("late+1-after-4s", dict(dt=0.01, t_end=5.0), late(1.0, 400)),
+    ("late+1-last-step", dict(dt=0.01, t_end=1.0, x_max=0.11, u_max=1e3), late(1.0, 99)),
+]
+
+
+def episode_return(env, policy, seed=0):
+    env.reset(seed=seed)
+    ret, k = 0.0, 0
+    while True:
+        _, reward, terminated, truncated, info = env.step(np.array([policy(k)]))
+        ret += reward
+        k += 1
+        if terminated or truncated:
+            return ret, terminated, info
+
+
+@needs_gym
+@pytest.mark.parametrize(("kw", "policy"), [row[1:] for row in GAMING], ids=[row[0] for row in GAMING])
+def test_no_policy_gains_by_leaving_the_bounds(kw, policy):
+    """Each policy drives the plant out of the bounds: the episode terminates, says why, and returns
+    less than doing nothing -- at most the worst tracking over the rest of the horizon."""
+    kw = dict(kw)
+    if kw.get("plant") == "fast_unstable":
+        kw["plant"] = fast_unstable_plant()
+    env = make_env(**kw)
+    ret, terminated, info = episode_return(env, policy)
+    zero, zero_terminated, _ = episode_return(env, hold(0.0))
+    from mann_torch.envs.strict_feedback import TERMINATIONS
+
+    assert terminated and info["termination"] in TERMINATIONS and info["why"], info
+    assert not zero_terminated
+    assert ret < zero, (ret, zero)
+    t_k = info["t"] - env.dt  # the start of the terminating interval
+    assert ret <= -((2 * env.x_max) ** 2) * (env.t_end - t_k) * (1 - 1e-12)
+
+
+# id, environment keywords, error, message
+BAD_ENVS = [
+    ("x0_spread-1e308", dict(x0_spread=1e308), mt.ConfigError, r"x0_spread: expected at most x_max = 100"),
+    (
+        "x0+spread-beyond-x_max",
+        dict(x0=[99.0, 0.0], x0_spread=5.0),
+        mt.ConfigError,
+        r"x0: .*\|x_i\| \+ x0_spread <= x_max",
+    ),
+    ("x0-complex", dict(x0=[0.1 + 1j, 0.0]), mt.ConfigError, r"x0: expected real numbers, got complex"),
+    ("x0-None-entry", dict(x0=[None, 0.0]), mt.ConfigError, r"x0: expected real numbers, got object"),
+    (
+        "reference-beyond-x_max",
+        dict(reference=mt.Constant(200.0)),
+        mt.ConfigError,
+        r"reference: expected \|y_d\^\(j\)\(t\)\| <= x_max = 100 .* got y_d = 200 at t = 0 s",
+    ),
+    (
+        "reference-derivative-beyond-x_max",
+        dict(reference=mt.Sinusoid(1.0, 200.0), dt=0.01, t_end=1.0),
+        mt.ConfigError,
+        r"got y_d\^\(1\) = 200 at t = 0 s",
+    ),
+    (
+        "reference-leaves-later",
+        dict(reference=mt.SmoothStep(0.0, 150.0, t0=2.0, tau=1.0), dt=0.01, t_end=5.0),
+        mt.ConfigError,
+        r"reference: .* got y_d = 1\d\d.* at t = 2",
+    ),
+    ("x_max-1e300", dict(x_max=1e300), mt.ConfigError, r"x_max: expected a bound whose termination penalty"),
+    (
+        "steps-1e9",
+        dict(dt=1e-8, t_end=10.0),
+        mt.ConfigError,
+        r"t_end: expected at most 1e\+08 sample periods",
+    ),
+]
+
+
+@needs_gym
+@pytest.mark.parametrize(("kw", "error", "match"), [r[1:] for r in BAD_ENVS], ids=[r[0] for r in BAD_ENVS])
+def test_attack_bad_construction(kw, error, match):
+    with pytest.raises(error, match=match):
+        make_env(**kw)
+
+
+# id, action, error, message
+BAD_ACTIONS = [
+    ("None", None, mt.ConfigError, r"action: expected real numbers, got None"),
+    ("complex", np.array([0.5 + 0.5j]), mt.ConfigError, r"action: expected real numbers, got complex"),
+    (
+        "complex-tensor",
+        torch.tensor([0.5 + 0.5j]),
+        mt.ConfigError,
+        r"action: expected real numbers, got complex",
+    ),
+    ("string", "0.5", mt.ConfigError, r"action: expected real numbers, got <U3"),
+    ("bool", np.array([True]), mt.ConfigError, r"action: expected real numbers, got bool"),
+    ("two", np.zeros(2), mt.ShapeError, r"action: expected shape \(1,\), got \(2,\)"),
+    ("nan", np.array([np.nan]), mt.ConfigError, r"action: expected a finite number, got nan"),
+    ("inf", [math.inf], mt.ConfigError, r"action: expected a finite number, got inf"),
+]
+
+
+@needs_gym
+@pytest.mark.parametrize(
+    ("action", "error", "match"), [r[1:] for r in BAD_ACTIONS], ids=[r[0] for r in BAD_ACTIONS]
+)
+def test_attack_bad_actions_leave_the_episode(action, error, match):
+    env = make_env(dt=0.01, t_end=0.05)
+    env.reset(seed=0)
+    env.step(np.array([0.1]))
+    with pytest.raises(error, match=match):
+        env.step(action)
+    assert env.t == pytest.approx(0.01)  # nothing advanced
+    env.step(np.array([0.1]))  # and the episode goes on
+
+
+@needs_gym
+def test_reset_x0_beyond_the_box_is_refused():
+    env = make_env(x0_spread=0.5)
+    with pytest.raises(mt.ConfigError, match=r"options\['x0'\]: .*x0_spread <= x_max"):
+        env.reset(options={"x0": [99.8, 0.0]})
+
+
+@needs_gym
+def test_pickles_and_the_copy_steps_the_same():
+    env = make_env(changes=mt.paper_scenario(1), reference=mt.Sinusoid(0.1, 1.0), x0_spread=0.01, dt=0.01)
+    copy = pickle.loads(pickle.dumps(env))
+    a, _ = env.reset(seed=5)
+    b, _ = copy.reset(seed=5)
+    np.testing.assert_array_equal(a, b)
+    for _ in range(3):
+        np.testing.assert_array_equal(env.step(np.array([0.2]))[0], copy.step(np.array([0.2]))[0])
+
+
+@needs_gym
+def test_registered_with_gymnasium():
+    import gymnasium as gym
+
+    from mann_torch.envs import ENV_ID, MAX_EPISODE_STEPS
+
+    env = gym.make("mann_torch.envs:" + ENV_ID, dt=0.01, t_end=0.05)
+    assert env.spec.id == ENV_ID and env.spec.max_episode_steps == MAX_EPISODE_STEPS == 30_000
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (5,)
+
+
+@needs_gym
+@pytest.mark.parametrize("kind", ["sync", "async"])
+def test_under_gymnasium_vector(kind):
+    """Two copies under gymnasium's vector environments step as two single environments do."""
+    import gymnasium as gym
+
+    from mann_torch.envs import ENV_ID
+
+    kw = dict(dt=0.01, t_end=0.03, x0_spread=0.05)
+    fns = [lambda: gym.make(ENV_ID, **kw) for _ in range(2)]
+    vec = gym.vector.SyncVectorEnv(fns) if kind == "sync" else gym.vector.AsyncVectorEnv(fns)
+    try:
+        obs, _ = vec.reset(seed=[1, 2])
+        singles = [make_env(**kw) for _ in range(2)]
+        ref = [e.reset(seed=s)[0] for e, s in zip(singles, (1, 2))]
+        np.testing.assert_array_equal(obs, np.stack(ref))
+        actions = np.array([[0.3], [-0.2]])
+        for _ in range(2):
+            obs, reward, *_ = vec.step(actions)
+            steps = [e.step(a) for e, a in zip(singles, actions)]
+            np.testing.assert_array_equal(obs, np.stack([s[0] for s in steps]))
+            np.testing.assert_array_equal(reward, [s[1] for s in steps])
+    finally:
+        vec.close()

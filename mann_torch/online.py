@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import math
 import numbers
+import time
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 from torchdiffeq import odeint
@@ -44,17 +46,32 @@ __all__ = ["OnlineController", "ONLINE_METHODS"]
 ONLINE_METHODS = ("rk4", "dopri5")
 
 
+class _OverBudget(Exception):
+    """The integration of one interval ran past its budget (evaluations or wall-clock time)."""
+
+    def __init__(self, what: str):
+        super().__init__(what)
+        self.what = what
+
+
 class _HeldField(nn.Module):
     """``d theta / dt`` over one sample interval with the measurement ``x`` held (pure).
 
     ``theta = [Z | mu]`` ``(*batch, D - n)``; the closed loop's state is ``[x | theta]``.
     """
 
-    def __init__(self, online: OnlineController, x: Tensor, g_bar: Tensor):
+    def __init__(self, online: OnlineController, x: Tensor, g_bar: Tensor, max_nfe: int, deadline: float):
         super().__init__()
         self.online, self.x, self.g_bar = online, x, g_bar
+        # the budget, outside the math: the solver's evaluations and the wall clock
+        self.max_nfe, self.deadline, self.calls = max_nfe, deadline, 0
 
     def forward(self, t: Tensor, theta: Tensor) -> Tensor:
+        if self.calls >= self.max_nfe:
+            raise _OverBudget(f"more than max_nfe={self.max_nfe} right-hand-side evaluations")
+        if time.perf_counter() > self.deadline:
+            raise _OverBudget("more than max_wall_s of wall-clock time")
+        self.calls += 1
         return self.online.controller.weights_dot(
             self.online._control(t, self.x, theta, self.g_bar, True).steps, theta
         )
@@ -81,6 +98,18 @@ class OnlineController(nn.Module):
         RK4 steps per sample interval (``method="rk4"``).
     rtol, atol:
         Tolerances of ``method="dopri5"``.
+    max_nfe:
+        Right-hand-side evaluations allowed to one :meth:`step` (RK4 takes ``4 substeps``, checked
+        here; dopri5 as many as its tolerances need). dopri5 estimates a step's work up front from
+        the previous step's (evaluations per second of interval) and refuses an interval that
+        would need more; either way an interval past the budget raises :class:`SimulationError`.
+    max_wall_s:
+        Wall-clock seconds allowed to one :meth:`step` (``None``: no limit).
+    max_abs_state:
+        Bound on the measurement and on the controller's state: a measurement above it is refused,
+        and a step whose integrated weights or memories exceed it (or are not finite) raises
+        :class:`SimulationError` naming the time and the component, the state unchanged -- a
+        step too long for RK4's stability is caught here instead of leaving huge weights.
 
     Attributes
     ----------
@@ -108,6 +137,9 @@ class OnlineController(nn.Module):
         substeps: int = 1,
         rtol: float = 1e-9,
         atol: float = 1e-11,
+        max_nfe: int = 1_000,
+        max_wall_s: float | None = None,
+        max_abs_state: float = 1e8,
         **kwargs,
     ):
         super().__init__()
@@ -131,15 +163,28 @@ class OnlineController(nn.Module):
             )
         if method not in ONLINE_METHODS:
             raise ConfigError(f"method: expected one of {ONLINE_METHODS}, got {method!r}", key="method")
-        for name, tol in (("rtol", rtol), ("atol", atol)):
-            if isinstance(tol, bool) or not isinstance(tol, numbers.Real) or not tol > 0:
-                raise ConfigError(f"{name}: expected a number > 0, got {tol!r}", key=name)
+        for name, v in (("rtol", rtol), ("atol", atol), ("max_abs_state", max_abs_state)) + (
+            (("max_wall_s", max_wall_s),) if max_wall_s is not None else ()
+        ):
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not 0 < v < math.inf:
+                raise ConfigError(f"{name}: expected a finite number > 0, got {v!r}", key=name)
+        _check_same_dtype_and_device(controller, plant, reference)
         self.controller, self.plant, self.reference = controller, plant, reference
         self.n = controller.n
         self.layout = controller.layout
         self.method = method
         self.substeps = check_int(substeps, "substeps", minimum=1)
+        self.max_nfe = check_int(max_nfe, "max_nfe", minimum=1)
+        if method == "rk4" and 4 * self.substeps > self.max_nfe:
+            raise ConfigError(
+                f"substeps: {self.substeps} RK4 steps need {4 * self.substeps} evaluations per step, more "
+                f"than max_nfe={self.max_nfe}",
+                key="substeps",
+            )
+        self.max_wall_s = None if max_wall_s is None else float(max_wall_s)
+        self.max_abs_state = float(max_abs_state)
         self.rtol, self.atol = float(rtol), float(atol)
+        self._nfe_rate = None  # dopri5: evaluations per second of interval in the last step
         K = controller.K
         self.register_buffer("theta", controller.flat_weights(self._module_batch()).clone())
         self.register_buffer("t", torch.full((), math.nan, dtype=K.dtype, device=K.device))
@@ -205,13 +250,46 @@ class OnlineController(nn.Module):
 
     def _measurement(self, x) -> Tensor:
         """``x`` as a tensor ``(*batch, n)`` in the module's dtype and device, checked."""
-        x = torch.as_tensor(x, dtype=self.theta.dtype, device=self.theta.device)
+        dtype, device = self.theta.dtype, self.theta.device
+        if isinstance(x, Tensor):
+            if x.device.type == "meta":
+                raise ConfigError(
+                    f"x: expected a measurement with values, got a tensor on the meta device (the "
+                    f"controller is on {device})",
+                    key="x",
+                )
+            kind = "complex" if x.is_complex() else "bool" if x.dtype == torch.bool else None
+        else:
+            try:
+                arr = np.asarray(x)
+            except Exception as exc:
+                raise ConfigError(
+                    f"x: expected real numbers (*batch, {self.n}), got {x!r} ({exc})", key="x"
+                ) from exc
+            kind = (
+                None
+                if arr.dtype.kind in "iuf"
+                else "complex"
+                if arr.dtype.kind == "c"
+                else f"{type(x).__name__} {x!r:.60} ({arr.dtype})"
+            )
+            x = arr
+        if kind is not None:
+            what = "complex numbers (the imaginary part would be lost)" if kind == "complex" else kind
+            raise ConfigError(f"x: expected a real measurement (*batch, {self.n}), got {what}", key="x")
+        x = torch.as_tensor(x, dtype=dtype, device=device)
         check_shape(x, (self.n,), "x")
-        bad = ~torch.isfinite(x)
+        bad = ~(x.abs() <= self.max_abs_state)  # non-finite too
         if bad.any():
             first = tuple(int(i) for i in bad.nonzero()[0])
+            v = x[first].item()
+            want = (
+                "a finite measurement"
+                if not math.isfinite(v)
+                else f"|x_i| <= max_abs_state = {self.max_abs_state:g}"
+            )
             raise ConfigError(
-                f"x: expected a finite measurement, got {x[first].item()} at x[{', '.join(map(str, first))}]"
+                f"x: expected {want}, got {v} at x[{', '.join(map(str, first))}]"
                 f" (x of shape {tuple(x.shape)}); the controller's state is unchanged",
                 key="x",
             )
@@ -228,6 +306,41 @@ class OnlineController(nn.Module):
                 + f"), got {tuple(x.shape)}"
             )
         return x.expand(joint + (self.n,))
+
+    def _interval(self, t, dt) -> tuple[float, float, Tensor]:
+        """``(t0, h, grid)``: the checked sample time and period, and the integration grid ``(S + 1,)``
+        in the module's dtype (``[t0, t0 + h]`` for dopri5), strictly increasing."""
+        t0 = self._time(t, "t")
+        h = self._time(dt, "dt")
+        if not h > 0:
+            raise ConfigError(f"dt: expected a sample period > 0, got {dt!r}", key="dt")
+        if self.started and t0 < float(self.t) - 1e-9 * max(1.0, abs(t0)):
+            raise ConfigError(
+                f"t: expected t >= {float(self.t):.12g} (the time the controller's state has reached; "
+                f"reset() starts again), got {t0!r}",
+                key="t",
+            )
+        if not math.isfinite(t0 + h):
+            raise ConfigError(
+                f"dt: expected t + dt to be finite, got t + dt = {t0 + h} (t = {t0!r}, dt = {h!r})", key="dt"
+            )
+        dtype, device = self.theta.dtype, self.theta.device
+        S = self.substeps if self.method == "rk4" else 1
+        grid = torch.linspace(t0, t0 + h, S + 1, dtype=dtype, device=device)
+        if not bool((grid[1:] > grid[:-1]).all()) or not bool(torch.isfinite(grid).all()):
+            raise ConfigError(
+                f"dt: expected t < t + dt/{S} < ... < t + dt in {dtype} (the integration grid), "
+                f"got dt = {h!r} at t = {t0!r}: the period is below the resolution of t",
+                key="dt",
+            )
+        if self.method == "dopri5" and self._nfe_rate is not None and self._nfe_rate * h > self.max_nfe:
+            raise SimulationError(
+                f"OnlineController.step: dt = {h:g} s would need about {self._nfe_rate * h:.3g} "
+                f"right-hand-side evaluations at the last step's rate, more than max_nfe={self.max_nfe}; "
+                "the controller's state is unchanged",
+                t_interval=(t0, t0 + h),
+            )
+        return t0, h, grid
 
     # -- the control law and the laws ----------------------------------------------------
     def _control(self, t: Tensor, x: Tensor, theta: Tensor, g_bar: Tensor, with_derivatives: bool):
@@ -285,34 +398,43 @@ class OnlineController(nn.Module):
         for gradients through a closed loop see :mod:`mann_torch.tuning`.
         """
         x = self._measurement(x)
-        t0 = self._time(t, "t")
-        h = self._time(dt, "dt")
-        if not h > 0:
-            raise ConfigError(f"dt: expected a sample period > 0, got {dt!r}", key="dt")
-        if self.started and t0 < float(self.t) - 1e-9 * max(1.0, abs(t0)):
-            raise ConfigError(
-                f"t: expected t >= {float(self.t):.12g} (the time the controller's state has reached; "
-                f"reset() starts again), got {t0!r}",
-                key="t",
-            )
+        t0, h, grid = self._interval(t, dt)
         g_bar = self.plant.g_bar(x)
         theta0 = self.theta.expand(x.shape[:-1] + self.theta.shape[-1:])
-        ts = torch.tensor([t0, t0 + h], dtype=x.dtype, device=x.device)
+        ts = grid[[0, -1]]
         u = self._control(ts[0], x, theta0, g_bar, False).u
-        field = _HeldField(self, x, g_bar)
-        if self.method == "rk4":
-            grid = torch.linspace(t0, t0 + h, self.substeps + 1, dtype=x.dtype, device=x.device)
-            options = dict(grid_constructor=lambda f, y0, t: grid)
-            theta1 = odeint(field, theta0, ts, method="rk4", options=options)[-1]
-        else:
-            theta1 = odeint(field, theta0, ts, method="dopri5", rtol=self.rtol, atol=self.atol)[-1]
-        bad = ~torch.isfinite(theta1)
+        deadline = math.inf if self.max_wall_s is None else time.perf_counter() + self.max_wall_s
+        field = _HeldField(self, x, g_bar, self.max_nfe, deadline)
+        try:
+            if self.method == "rk4":
+                options = dict(grid_constructor=lambda f, y0, t: grid)
+                theta1 = odeint(field, theta0, ts, method="rk4", options=options)[-1]
+            else:
+                theta1 = odeint(field, theta0, ts, method="dopri5", rtol=self.rtol, atol=self.atol)[-1]
+        except _OverBudget as exc:
+            raise SimulationError(
+                f"OnlineController.step: the interval [{t0:g}, {t0 + h:g}] s (dt = {h:g}) needed {exc.what} "
+                "(stiff, runaway or too long an interval?); the controller's state is unchanged",
+                t_interval=(t0, t0 + h),
+            ) from None
+        except (AssertionError, RuntimeError, OverflowError) as exc:  # torchdiffeq's underflow in dt
+            raise SimulationError(
+                f"OnlineController.step: the solver failed over [{t0:g}, {t0 + h:g}] s "
+                f"({type(exc).__name__}: {exc}); the controller's state is unchanged",
+                t_interval=(t0, t0 + h),
+            ) from None
+        if self.method == "dopri5":
+            self._nfe_rate = field.calls / h
+        bad = ~(theta1.abs() <= self.max_abs_state)  # non-finite too
         if bad.any():
             idx = tuple(int(i) for i in bad.nonzero()[0])
             name = self.layout.component_name(self.n + idx[-1])
+            value = float(theta1[idx])
             raise SimulationError(
-                f"OnlineController.step: the controller's state became non-finite over "
-                f"[{t0:g}, {t0 + h:g}] s (first: {name} at batch index {idx[:-1]}); state unchanged",
+                f"OnlineController.step: the controller's state {name} at batch index {idx[:-1]} became "
+                f"{value:g} (non-finite or above max_abs_state={self.max_abs_state:g}) at t = {t0 + h:g} s, "
+                f"integrated over [{t0:g}, {t0 + h:g}] s (an interval too long for method={self.method!r}?); "
+                "the controller's state is unchanged",
                 t_bad=t0 + h,
                 component=name,
                 t_interval=(t0, t0 + h),
@@ -333,3 +455,18 @@ class OnlineController(nn.Module):
 
     def extra_repr(self) -> str:
         return f"n={self.n}, method={self.method!r}, substeps={self.substeps}"
+
+
+def _check_same_dtype_and_device(controller, plant, reference) -> None:
+    """Every buffer of the three modules in the controller's dtype and on its device (else the solve
+    would fail deep inside with a matmul message)."""
+    K = controller.K
+    for name, module in (("controller", controller), ("plant", plant), ("reference", reference)):
+        for bname, b in module.named_buffers():
+            if (b.is_floating_point() and b.dtype != K.dtype) or b.device != K.device:
+                raise ConfigError(
+                    f"{name}: expected {K.dtype} on {K.device} (the controller's K), got {bname} as "
+                    f"{b.dtype} on {b.device}; build them with the same dtype and device, or convert the "
+                    "OnlineController as a whole (.to(...), .float(), .double())",
+                    key=name,
+                )

@@ -202,9 +202,11 @@ def test_bad_times_are_rejected(t, dt, match):
 
 def test_non_finite_state_is_an_error_and_leaves_the_state():
     """A huge measurement drives the weights to overflow in one interval: SimulationError, state kept."""
-    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1))
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), max_abs_state=1e300)
     theta = online.theta.clone()
-    with pytest.raises(mt.SimulationError, match=r"non-finite .*\(first: (W_hat|V_hat|mu)_"):
+    with pytest.raises(
+        mt.SimulationError, match=r"state (W_hat|V_hat|mu)_.* became (nan|-?inf) \(non-finite"
+    ):
         online.step(torch.tensor([1e150, 1e150]), 0.0, 1.0)
     assert torch.equal(online.theta, theta) and not online.started
 
@@ -263,3 +265,197 @@ def test_options_are_checked():
         mt.OnlineController(args[0], mt.paper_plant(3), args[2])
     with pytest.raises(mt.ConfigError, match="reference: expected a Reference, got float"):
         mt.OnlineController(args[0], args[1], 0.1)
+
+
+# ---------------------------------------------------------------------------------------------
+# The attack on OnlineController, as a table that can be rerun: each row builds a controller,
+# takes one good step (so that there is a state to keep), then makes the bad call, which must
+# raise the package's error naming the argument and leave the state as it was.
+
+X = (0.01, 0.0)
+
+
+def _bad_dtype_plant():
+    return mt.OnlineController(paper_controller().float(), mt.paper_plant(), mt.Constant(0.1))
+
+
+# id, controller keywords, call (online -> None), error, message
+ATTACKS = [
+    (
+        "dopri5-dt-1e6",
+        dict(method="dopri5"),
+        lambda o: o.step(X, 0.002, 1e6),
+        mt.SimulationError,
+        r"dt = 1e\+06 s would need about .* evaluations at the last step's rate, more than max_nfe=1000",
+    ),
+    (
+        "dopri5-dt-1e6-first-step",
+        dict(method="dopri5", max_nfe=200),
+        None,
+        mt.SimulationError,
+        r"needed more than max_nfe=200 right-hand-side evaluations",
+    ),
+    (
+        "dopri5-wall-budget",
+        dict(method="dopri5", max_wall_s=1e-9),
+        None,
+        mt.SimulationError,
+        r"needed more than max_wall_s of wall-clock time",
+    ),
+    (
+        "rk4-dt-1e6",
+        {},
+        lambda o: o.step(X, 0.002, 1e6),
+        mt.SimulationError,
+        r"state (W_hat|V_hat|mu)_\d.* became .* above max_abs_state=1e\+08\) at t = 1e\+06 s",
+    ),
+    (
+        "t+dt-overflow",
+        {},
+        lambda o: o.step(X, 1e308, 1e308),
+        mt.ConfigError,
+        r"dt: expected t \+ dt to be finite, got t \+ dt = inf",
+    ),
+    (
+        "t+dt==t",
+        {},
+        lambda o: o.step(X, 1e20, 1e-3),
+        mt.ConfigError,
+        r"dt: expected t < t \+ dt/1 < \.\.\. < t \+ dt in torch.float64 .* below the resolution of t",
+    ),
+    (
+        "substep-below-resolution",
+        dict(substeps=4),
+        lambda o: o.step(X, 1.0, 1e-16),
+        mt.ConfigError,
+        r"dt: expected t < t \+ dt/4 <",
+    ),
+    (
+        "x-1e200",
+        {},
+        lambda o: o.step((1e200, 0.0), 0.002, 1e-3),
+        mt.ConfigError,
+        r"x: expected \|x_i\| <= max_abs_state = 1e\+08, got 1e\+200 at x\[0\]",
+    ),
+    (
+        "x-string",
+        {},
+        lambda o: o.step("0.1, 0.2", 0.002, 1e-3),
+        mt.ConfigError,
+        r"x: expected a real measurement \(\*batch, 2\), got str '0.1, 0.2'",
+    ),
+    (
+        "x-None",
+        {},
+        lambda o: o.step(None, 0.002, 1e-3),
+        mt.ConfigError,
+        r"x: expected a real measurement .*None",
+    ),
+    (
+        "x-meta",
+        {},
+        lambda o: o.step(torch.zeros(2, device="meta"), 0.002, 1e-3),
+        mt.ConfigError,
+        r"x: expected a measurement with values, got a tensor on the meta device",
+    ),
+    (
+        "x-complex",
+        {},
+        lambda o: o.step(torch.tensor([0.01 + 1j, 0.0]), 0.002, 1e-3),
+        mt.ConfigError,
+        r"x: expected a real measurement .* got complex numbers \(the imaginary part would be lost\)",
+    ),
+    (
+        "x-complex-array",
+        {},
+        lambda o: o.step(np.array([0.01 + 1j, 0.0]), 0.002, 1e-3),
+        mt.ConfigError,
+        r"got complex numbers",
+    ),
+    (
+        "x-bool",
+        {},
+        lambda o: o.step(torch.tensor([True, False]), 0.002, 1e-3),
+        mt.ConfigError,
+        r"x: expected a real measurement .* got bool",
+    ),
+    ("t-complex", {}, lambda o: o.step(X, 0.002 + 0j, 1e-3), mt.ConfigError, r"t: expected a finite number"),
+    (
+        "dt-tensor-of-two",
+        {},
+        lambda o: o.step(X, 0.002, torch.ones(2)),
+        mt.ConfigError,
+        r"dt: expected a number, got a tensor of shape \(2,\)",
+    ),
+]
+
+
+@pytest.mark.parametrize(
+    ("kw", "call", "error", "match"), [r[1:] for r in ATTACKS], ids=[r[0] for r in ATTACKS]
+)
+def test_attack_is_refused_by_name_and_leaves_the_state(kw, call, error, match):
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), **kw)
+    if call is None:  # the first step itself is the attack: nothing to estimate from
+        with pytest.raises(error, match=match):
+            online.step(X, 0.0, 1e6)
+        assert not online.started
+        return
+    online.step(X, 0.0, 0.002)
+    before = {k: v.clone() for k, v in online.state_dict().items()}
+    with pytest.raises(error, match=match):
+        call(online)
+    after = online.state_dict()
+    for k in before:
+        torch.testing.assert_close(after[k], before[k], rtol=0, atol=0, equal_nan=True)
+    online.step(X, 0.002, 0.002)  # and it goes on
+
+
+# id, build, error, message
+BAD_BUILDS = [
+    (
+        "float-controller-float64-plant",
+        _bad_dtype_plant,
+        mt.ConfigError,
+        r"plant: expected torch.float32 on cpu \(the controller's K\), got a as torch.float64",
+    ),
+    (
+        "float64-controller-float-reference",
+        lambda: mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1).float()),
+        mt.ConfigError,
+        r"reference: expected torch.float64 .* got value as torch.float32",
+    ),
+    (
+        "substeps-beyond-max_nfe",
+        lambda: mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), substeps=300),
+        mt.ConfigError,
+        r"substeps: 300 RK4 steps need 1200 evaluations per step, more than max_nfe=1000",
+    ),
+    (
+        "max_abs_state-inf",
+        lambda: mt.OnlineController(
+            paper_controller(), mt.paper_plant(), mt.Constant(0.1), max_abs_state=math.inf
+        ),
+        mt.ConfigError,
+        r"max_abs_state: expected a finite number > 0, got inf",
+    ),
+    (
+        "max_wall_s-0",
+        lambda: mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), max_wall_s=0),
+        mt.ConfigError,
+        r"max_wall_s: expected a finite number > 0, got 0",
+    ),
+]
+
+
+@pytest.mark.parametrize(
+    ("build", "error", "match"), [r[1:] for r in BAD_BUILDS], ids=[r[0] for r in BAD_BUILDS]
+)
+def test_attack_bad_builds_are_refused_up_front(build, error, match):
+    with pytest.raises(error, match=match):
+        build()
+
+
+def test_a_converted_controller_as_a_whole_still_works():
+    """``.float()`` of the OnlineController converts plant and reference with it: no error."""
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1)).float()
+    assert online.step(np.zeros(2), 0.0, 0.001).dtype == torch.float32

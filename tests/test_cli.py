@@ -255,19 +255,76 @@ def test_a_closed_stdout_is_no_error(tmp_path):
     assert json.loads((run_dir / "status.json").read_text())["status"] == "complete"
 
 
-def test_a_full_disk_exits_1_with_one_line_and_no_temporaries(tmp_path):
-    """A file-size limit makes the first trajectory's write fail (EFBIG) as a full disk would (ENOSPC)."""
+# -- the attack on output names and folders, one row per case (rerun it as it stands) -------------
+TWO = "controllers={{{a}: {{memory: 'off'}}, {b}: {{memory: 'off'}}}}"
+#: ``out``: the ``--out`` given (``TMP``: a fresh folder; ``None``: none, the config's output.dir)
+TMP = object()
+OUTPUT_ATTACK = [
+    # (case, out, extra run arguments, exit status, what the one line names)
+    ("a and a.partial", TMP, ["--set", TWO.format(a="a", b="a.partial")], 2, "controllers.a.partial"),
+    ("names equal but for case", TMP, ["--set", TWO.format(a="nn", b="NN")], 2, "controllers.NN"),
+    (
+        "a name that is another's temporary",
+        TMP,
+        ["--set", TWO.format(a="a", b="a.npz.tmp")],
+        2,
+        "controllers.a",
+    ),
+    ("a.partial alone is fine", TMP, ["--set", "controllers={a.partial: {memory: 'off'}}"], 0, None),
+    ("output.dir empty", None, ["--set", "output.dir=''"], 2, "output.dir: expected a folder"),
+    ("output.dir blank", None, ["--set", "output.dir='  '"], 2, "output.dir: expected a folder"),
+    ("--out empty", "", [], 2, "--out: expected a folder"),
+    ("an unset variable", "$MANN_TORCH_UNSET_X/x", [], 2, "$MANN_TORCH_UNSET_X, which is not set"),
+    ("a $ naming no variable", "runs/$/x", [], 2, "names no variable"),
+    ("${} naming no variable", "runs/${}/x", [], 2, "names no variable"),
+]
+
+
+@pytest.mark.parametrize("case, out, args, code, named", OUTPUT_ATTACK, ids=[c[0] for c in OUTPUT_ATTACK])
+def test_output_names_and_folders_attack(case, out, args, code, named, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # a case that wrote into the working directory would show here
+    monkeypatch.delenv("MANN_TORCH_UNSET_X", raising=False)
+    given = [] if out is None else ["--out", str(tmp_path / "out") if out is TMP else out]
+    rc = main(["run", str(SCEN1), *FAST, *given, *args])
+    err = error_lines(capsys.readouterr().err)
+    assert rc == code, err
+    if code == 2:
+        assert len(err) == 1 and named in err[0], err
+        assert sorted(os.listdir(tmp_path)) == [], "a refused run wrote something"
+
+
+@pytest.mark.parametrize("given", ["~/x", "$HOME/x", "${HOME}/x"])
+def test_home_and_variables_in_the_output_folder_are_expanded(given, tmp_path, monkeypatch, capsys):
+    """``~`` and ``$NAME`` mean what a shell would make of them, never a folder named ``~`` or ``$HOME``."""
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", str(SCEN1), *FAST, "--set", f"output.dir={given}"]) == 0
+    out = capsys.readouterr().out
+    [run_dir] = (tmp_path / "home" / "x").iterdir()
+    assert f"run directory: {run_dir}" in out
+    assert sorted(os.listdir(tmp_path)) == ["home"]
+
+
+def test_a_failed_write_solves_on_and_names_every_unwritten_file(tmp_path):
+    """Each trajectory is too big for the file-size limit: every controller is still solved and in
+    metrics.json, and each trajectory not written has its own line (exit 1, status failed)."""
 
     def small_files():
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails instead of killing
-        resource.setrlimit(resource.RLIMIT_FSIZE, (8_000, 8_000))  # the small files fit, the trajectories not
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (12_000, 12_000))
 
     out = tmp_path / "out"
     res = run_cli(["run", SCEN1, "--out", out, *FAST], preexec_fn=small_files)
+    names = list(load_config(SCEN1).controllers)
     assert res.returncode == 1, res.stderr
     lines = error_lines(res.stderr)
-    assert len(lines) == 1 and "could not write" in lines[0] and "trajectory_nn.npz" in lines[0], lines
+    assert len(lines) == len(names) and all("could not write" in ln for ln in lines), lines
+    assert [n for n in names if not any(f"trajectory_{n}.npz" in ln for ln in lines)] == []
     [run_dir] = out.iterdir()
-    assert json.loads((run_dir / "status.json").read_text())["status"] == "failed"
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert list(metrics["controllers"]) == names
+    assert all(m["status"] == "ok" for m in metrics["controllers"].values())
+    status = json.loads((run_dir / "status.json").read_text())
+    assert status["status"] == "failed" and f"{len(names)} output(s) not written" in status["message"]
+    assert "trajectory_nn.npz" in status["message"]
     assert not [p.name for p in run_dir.iterdir() if ".tmp" in p.name]
-    assert "could not write" in json.loads((run_dir / "metrics.json").read_text())["output_errors"][0]

@@ -311,3 +311,11 @@ def test_the_monte_carlo_study_is_a_million_loops_and_runs_reduced(tmp_path):
     sw, points = load_sweep(path, [reduced, "set.horizon=0.5", "set.changes=[]"])
     _, rows = run_sweep(sw, points, out_dir=tmp_path, base_dir=path.parent, progress=False)
     assert len(rows) == 16 and all(r["status"] == "ok" for r in rows)
+
+
+def test_a_sweeps_empty_out_is_refused(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    p = _short_sweep(tmp_path)
+    assert main(["sweep", str(p), "--out", "", "--no-progress"]) == 2
+    assert "--out: expected a folder" in capsys.readouterr().err
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["sweep.yaml"]

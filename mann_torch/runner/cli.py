@@ -181,7 +181,7 @@ def _cmd_run(args) -> int:
         **_options(args),
     )
     _note(res.metrics.get("notes", []))
-    sys.stdout.write((res.run_dir / "table.md").read_text())
+    sys.stdout.write(res.table)
     print(f"run directory: {res.run_dir} (status: {res.metrics['status']})")
     _fail(res.failures)
     return 0 if res.ok else 1

@@ -13,12 +13,14 @@ The run directory (never an existing one) then holds ``status.json`` (:mod:`~.ru
 solve failed: what was solved before the failure), ``tensorboard/`` (one run per controller that
 finished) and ``figures/*.png``. ``metrics.json`` and ``table.md`` are rewritten after every
 controller, so an interrupted run keeps the controllers it finished; a failure after a solve
-(metrics, TensorBoard, figures) is recorded and never discards what was solved.
+(metrics, TensorBoard, figures) is recorded and never discards what was solved. A file that
+cannot be written (a full disk) is recorded too and the run solves on: every unwritten file is
+named in the run's failures. Controller names whose files would collide (``a`` and ``a.partial``,
+names equal but for case) are refused before anything is written (:func:`check_output_names`).
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 from dataclasses import dataclass, field
@@ -87,6 +89,8 @@ class RunResult:
     run_dir: Path
     metrics: dict
     trajectories: dict[str, Trajectory] = field(default_factory=dict)
+    #: ``table.md``'s text (printed by the CLI, also when the file could not be written)
+    table: str = ""
 
     @property
     def ok(self) -> bool:
@@ -108,6 +112,36 @@ def trajectory_file(name: str, complete: bool) -> str:
     """``trajectory_<name>.npz``, or ``trajectory_<name>.partial.npz`` for the partial trajectory of a
     failed solve."""
     return f"trajectory_{name}.npz" if complete else f"trajectory_{name}.partial.npz"
+
+
+def controller_files(name: str) -> list[str]:
+    """Every path a run writes for controller ``name`` (relative to the run directory), temporaries
+    included: its trajectory (complete or partial, :func:`trajectory_file`, each through a
+    temporary sibling), its memory figure and its TensorBoard run."""
+    traj = [trajectory_file(name, True), trajectory_file(name, False)]
+    return [*traj, *(f + ".tmp.npz" for f in traj), f"figures/memory_{name}.png", f"tensorboard/{name}"]
+
+
+def check_output_names(cfg: ExperimentConfig) -> None:
+    """Refuse controller names whose files would collide (module docstring): ``a`` and ``a.partial``
+    would both write ``trajectory_a.partial.npz``, one overwriting the other's partial trajectory;
+    names equal but for case are one file on a case-insensitive file system.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``controllers.<name>`` of the second controller of a colliding pair.
+    """
+    owner: dict[str, str] = {}
+    for name in cfg.controllers:
+        for f in controller_files(name):
+            other = owner.setdefault(f.casefold(), name)
+            if other != name:
+                raise ConfigError(
+                    f"controllers.{name}: controllers {other!r} and {name!r} would both write {f!r} in the "
+                    "run directory (names are parts of file names, compared ignoring case); rename one",
+                    key=f"controllers.{name}",
+                )
 
 
 def band_of(cfg: ExperimentConfig, traj: Trajectory) -> float:
@@ -380,6 +414,7 @@ def prepare_experiment(
     """
     limit = available_memory() if max_memory == AUTO else max_memory
     notes: list[str] = []
+    check_output_names(cfg)
     plant = build_plant(cfg, base_dir, allow_import=allow_import)
     n = plant.n
     x0 = build_initial_state(cfg, n)
@@ -467,8 +502,8 @@ def _metrics_doc(cfg, status: str, change_times, band, ctrl_metrics, notes, outp
     return doc
 
 
-def _write_tables(run_dir: Path, cfg: ExperimentConfig, doc: dict) -> None:
-    atomic_write_text(run_dir / "metrics.json", json.dumps(doc, indent=2, default=_json_default))
+def table_text(cfg: ExperimentConfig, doc: dict) -> str:
+    """The run's ``table.md``: the settling table (and the effort and regime tables) of ``doc``."""
     paper = cfg.paper.settling_times if cfg.paper else None
     ctrls = doc["controllers"]
     baseline = "nn" if "nn" in ctrls else (next(iter(ctrls)) if ctrls else "nn")
@@ -486,7 +521,34 @@ def _write_tables(run_dir: Path, cfg: ExperimentConfig, doc: dict) -> None:
     regimes = regime_table(doc)
     if regimes:
         body += "\n## Recurring regimes\n\n" + regimes
-    atomic_write_text(run_dir / "table.md", head + body)
+    return head + body
+
+
+class _Writes:
+    """The run's file writes: each failure is recorded (one line per file, the latest) and the run
+    goes on, so a full disk costs the files that did not fit and never the solves after them; a
+    file written whole later (``metrics.json`` rewritten after each controller) is no failure."""
+
+    def __init__(self, run_dir: Path, errors: list[str]):
+        self.run_dir, self.errors, self.failed = run_dir, errors, {}
+
+    def __call__(self, write, name: str, *args) -> bool:
+        try:
+            write(self.run_dir / name, *args)
+        except OutputError as exc:
+            self.failed[name] = one_line(exc)
+        else:
+            self.failed.pop(name, None)
+        self.errors[:] = [e for e in self.errors if not e.startswith("could not write ")]
+        self.errors[:0] = list(self.failed.values())
+        return name not in self.failed
+
+    def tables(self, cfg: ExperimentConfig, doc: dict) -> str:
+        """Write ``metrics.json`` and ``table.md``; returns the table's text."""
+        self(atomic_write_text, "metrics.json", json.dumps(doc, indent=2, default=_json_default))
+        text = table_text(cfg, doc)
+        self(atomic_write_text, "table.md", text)
+        return text
 
 
 def _json_default(v):
@@ -519,14 +581,14 @@ def run_experiment(
     -------
     RunResult
         ``ok`` unless a controller or an output failed; ``metrics["status"]`` is ``"complete"``
-        or ``"failed"`` (the run directory's ``status.json`` says the same).
+        or ``"failed"`` (the run directory's ``status.json`` says the same). A file that cannot
+        be written (disk full) fails the run but not the solves: every controller is solved, and
+        ``metrics["output_errors"]`` (the CLI's stderr) names each file not written.
 
     Raises
     ------
     ConfigError
         Before anything is written (a bad config, an output folder that cannot hold directories).
-    OutputError
-        When a file cannot be written (disk full); ``status.json`` says ``failed`` if it can.
     KeyboardInterrupt
         Passed on after ``status.json`` and ``metrics.json`` say ``interrupted`` (with the
         controllers finished so far); the exception's ``run_dir`` attribute names the directory.
@@ -540,11 +602,14 @@ def run_experiment(
     ctrl_metrics: dict[str, dict] = {}
     output_errors: list[str] = []
     doc = _metrics_doc(cfg, "running", prep.change_times, prep.band, ctrl_metrics, prep.notes, output_errors)
+    writes = _Writes(run_dir, output_errors)
+    table = ""
     try:
-        atomic_write_text(run_dir / "config.yaml", dump_config(cfg))
+        writes(atomic_write_text, "config.yaml", dump_config(cfg))
         for name, spec in cfg.controllers.items():
             loop, x0 = prep.loops[name]
             traj, st = solve_controller(cfg, name, loop, x0, progress=progress)
+            written = False
             if traj is not None:
                 trajs[name] = traj
                 if cfg.output.save_trajectory:
@@ -552,48 +617,61 @@ def run_experiment(
                     arrays["complete"] = np.asarray(traj.complete)
                     if not traj.complete and st.get("t_failed") is not None:
                         arrays["t_failed"] = np.asarray(st["t_failed"], dtype=float)
-                    atomic_savez(run_dir / trajectory_file(name, traj.complete), arrays)
+                    written = writes(atomic_savez, trajectory_file(name, traj.complete), arrays)
             m = controller_metrics(cfg, traj, st, band=prep.band)
             if spec.label:
                 m["label"] = spec.label
-            if traj is not None and not traj.complete and cfg.output.save_trajectory:
+            if written and not traj.complete:
                 m["trajectory_file"] = trajectory_file(name, False)
             ctrl_metrics[name] = m
-            _write_tables(run_dir, cfg, doc)
-            status.update(done=len(ctrl_metrics))
+            table = writes.tables(cfg, doc)
+            status.try_update(done=len(ctrl_metrics))
         ok = {k: v for k, v in trajs.items() if ctrl_metrics[k]["status"] == "ok"}
         _write_extras(cfg, run_dir, ok, ctrl_metrics, prep, output_errors)
         failed = [k for k, m in ctrl_metrics.items() if m["status"] != "ok"]
-        final = "failed" if failed or output_errors else "complete"
-        doc["status"] = final
-        _write_tables(run_dir, cfg, doc)
-        summary = (
-            ""
-            if final == "complete"
-            else f"{len(failed)} controller(s) failed"
-            + (f", {len(output_errors)} output(s) failed" if output_errors else "")
+        doc["status"] = "failed" if failed or output_errors else "complete"
+        table = writes.tables(cfg, doc)
+        if output_errors and doc["status"] == "complete":  # a table that did not fit fails the run too
+            doc["status"] = "failed"
+            table = writes.tables(cfg, doc)
+        final = doc["status"]
+        summary = ", ".join(
+            part
+            for part in (
+                f"{len(failed)} controller(s) failed" if failed else "",
+                f"{len(output_errors)} output(s) not written: {', '.join(_unwritten(output_errors))}"
+                if output_errors
+                else "",
+            )
+            if part
         )
-        status.update(final, message=summary)
+        if not status.try_update(final, message=summary) and final == "complete":
+            doc["status"] = "failed"
+            output_errors.append(f"could not write {run_dir / 'status.json'}")
     except KeyboardInterrupt as exc:
         doc["status"] = "interrupted"
         done = list(ctrl_metrics)
         summary = f"{len(done)} of {len(cfg.controllers)} controllers finished ({', '.join(done) or 'none'})"
-        with contextlib.suppress(OutputError):
-            _write_tables(run_dir, cfg, doc)
+        writes.tables(cfg, doc)
         status.try_update("interrupted", message=summary)
         exc.run_dir, exc.summary = run_dir, summary
         raise
-    except OutputError as exc:
-        output_errors.append(one_line(exc))
-        doc["status"] = "failed"
-        with contextlib.suppress(OutputError):  # the disk may have room for the small files still
-            _write_tables(run_dir, cfg, doc)
-        status.try_update("failed", message=one_line(exc))
-        raise OutputError(f"{exc} (run directory {run_dir})") from None
     except Exception as exc:  # a defect: the directory must not stay "running"
         status.try_update("failed", message=one_line(f"{type(exc).__name__}: {exc}"))
         raise
-    return RunResult(run_dir, doc, trajs)
+    return RunResult(run_dir, doc, trajs, table)
+
+
+def _unwritten(errors: list[str]) -> list[str]:
+    """The file names of ``could not write PATH: reason`` lines (other output failures by their
+    first word: ``tensorboard``, ``figures``)."""
+    out = []
+    for e in errors:
+        if e.startswith("could not write "):
+            out.append(Path(e[len("could not write ") :].split(": ", 1)[0]).name)
+        else:
+            out.append(e.split(":", 1)[0])
+    return out
 
 
 def _write_extras(cfg, run_dir: Path, ok: dict, ctrl_metrics: dict, prep: PreparedRun, errors: list) -> None:

@@ -20,9 +20,9 @@ renamed when complete, or removed when the writing fails or is interrupted.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
+import re
 import shutil
 import signal
 import time
@@ -40,6 +40,7 @@ __all__ = [
     "STATUSES",
     "Interrupted",
     "RunStatus",
+    "output_folder",
     "new_run_dir",
     "atomic_write_text",
     "atomic_savez",
@@ -67,20 +68,64 @@ def _stamp() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%S%z")
 
 
-def new_run_dir(root: str | Path, name: str, *, key: str = "output.dir") -> Path:
-    """Create and return a fresh directory ``root/name-YYYYmmdd-HHMMSS[-k]`` (never an existing one).
+_VARIABLE = re.compile(r"\$(?:\{([^}]*)\}|([A-Za-z_][A-Za-z0-9_]*))")
 
-    ``name`` must be one path component (:func:`~mann_torch.runner.config.check_name`), so the
-    directory is always directly inside ``root``.
+
+def output_folder(root: str | Path, *, key: str = "output.dir") -> Path:
+    """The output folder ``root`` as the shell would read it: ``~`` and ``~user`` expanded, and
+    ``$NAME`` or ``${NAME}`` replaced by the environment variable.
+
+    A config file holds the path as text that no shell has seen, so ``output.dir: "~/runs"`` or
+    ``"$HOME/runs"`` would otherwise make a folder literally named ``~`` or ``$HOME`` in the
+    working directory, while the user reads it as their home. A variable that is not set is
+    refused rather than left in the path (it would make such a folder, or an empty part).
 
     Raises
     ------
     ConfigError
-        Naming ``key`` when ``root`` cannot hold directories (a file, ``/dev/null``, a read-only
-        or system folder), or ``name`` when it is not a plain name.
+        Naming ``key`` for an empty path (``--out ""`` would write into the working directory
+        unasked: give ``.`` for that), an unset variable or a ``$`` that names none.
+    """
+    text = os.fspath(root)
+    if not text.strip():
+        raise ConfigError(
+            f"{key}: expected a folder for the run directory, got an empty path {text!r} (write . for the "
+            "working directory)",
+            key=key,
+        )
+
+    def value(m: re.Match) -> str:
+        name = m.group(1) if m.group(1) is not None else m.group(2)
+        if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name or ""):
+            raise ConfigError(f"{key}: {text!r} has {m.group(0)!r}, which names no variable", key=key)
+        if name not in os.environ:
+            raise ConfigError(
+                f"{key}: {text!r} uses the environment variable ${name}, which is not set", key=key
+            )
+        return os.environ[name]
+
+    if "$" in _VARIABLE.sub("", text):
+        raise ConfigError(f"{key}: {text!r} has a '$' that names no variable", key=key)
+    text = _VARIABLE.sub(value, text)
+    return Path(os.path.expanduser(text))
+
+
+def new_run_dir(root: str | Path, name: str, *, key: str = "output.dir") -> Path:
+    """Create and return a fresh directory ``root/name-YYYYmmdd-HHMMSS[-k]`` (never an existing one).
+
+    ``root`` is read by :func:`output_folder` (``~`` and ``$NAME`` expanded, an empty path
+    refused). ``name`` must be one path component (:func:`~mann_torch.runner.config.check_name`),
+    so the directory is always directly inside ``root``.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``key`` when ``root`` is empty, names an unset variable or cannot hold
+        directories (a file, ``/dev/null``, a read-only or system folder), or ``name`` when it
+        is not a plain name.
     """
     check_name(name, "name")
-    root = Path(root)
+    root = output_folder(root, key=key)
     if root.exists() and not root.is_dir():  # mkdir says "File exists", which reads as a clash
         raise ConfigError(
             f"{key}: expected a folder to hold the run directory, got {str(root)!r}, which is a file",
@@ -204,7 +249,11 @@ class RunStatus:
     def write(self) -> None:
         atomic_write_text(self.path, json.dumps(self.data, indent=2) + "\n")
 
-    def try_update(self, status: str, **info: Any) -> None:
-        """:meth:`update`, ignoring a failure to write (used on the way out of a failing command)."""
-        with contextlib.suppress(OutputError):
+    def try_update(self, status: str | None = None, **info: Any) -> bool:
+        """:meth:`update`; a failure to write returns ``False`` instead of raising (the run goes on,
+        or is on its way out)."""
+        try:
             self.update(status, **info)
+        except OutputError:
+            return False
+        return True

@@ -804,7 +804,7 @@ def _run_sweep(
     }
     if resume_dir is None:
         run_dir = new_run_dir(
-            out_dir if out_dir is not None else sw.out, sw.name, key="--out" if out_dir else "out"
+            out_dir if out_dir is not None else sw.out, sw.name, key="--out" if out_dir is not None else "out"
         )
         lock = _lock(run_dir, "--out")
         done: dict[int, dict] = {}

@@ -313,6 +313,60 @@ def test_the_monte_carlo_study_is_a_million_loops_and_runs_reduced(tmp_path):
     assert len(rows) == 16 and all(r["status"] == "ok" for r in rows)
 
 
+# -- overrides of a sweep file's dotted-key sections, one row per case ---------------------------
+SWEEP_OVERRIDES = [
+    # (case, --set items, the sweep's grid, its set (the keys given), or the error's text)
+    ("grid entry by dotted key", ["grid.constants.K=[20]"], {"constants.N": [4, 5, 6], "constants.K": [20]}),
+    ("grid entry replaced", ["grid.constants.N=[4]"], {"constants.N": [4]}),
+    ("grid entry of a list index", ["grid.initial_state.0=[0.0, 0.01]"], None),
+    ("set entry by dotted key", ["set.constants.C_w=5"], {"set": {"constants.C_w": 5}}),
+    (
+        "set into its controllers",
+        ["set.controllers.mann.K=30"],
+        {"set": {"controllers": {"mann": {"K": 30}}}},
+    ),
+    ("set typo in its controllers", ["set.controllers.man.K=3"], "no controller in set.controllers named"),
+]
+
+
+@pytest.mark.parametrize("case, items, expect", SWEEP_OVERRIDES, ids=[c[0] for c in SWEEP_OVERRIDES])
+def test_overrides_of_a_sweeps_dotted_key_sections(case, items, expect, tmp_path):
+    from mann_torch.runner.sweep import read_sweep_source
+
+    p = _short_sweep(tmp_path)
+    if isinstance(expect, str):
+        with pytest.raises(ConfigError, match=expect):
+            read_sweep_source(p, items)
+        return
+    sweep = read_sweep_source(p, items)["sweep"]
+    if expect is None:
+        assert sweep["grid"]["initial_state.0"] == [0.0, 0.01]
+    elif "set" in expect:
+        for k, v in expect["set"].items():
+            assert sweep["set"][k] == v if not isinstance(v, dict) else sweep["set"][k]["mann"]["K"] == 30
+    else:
+        assert sweep["grid"] == expect
+
+
+def test_grid_override_by_dotted_key_runs_a_sweep_and_loads_a_study(tmp_path, capsys):
+    """``--set grid.constants.K=[20]`` (the study module's own example) for a sweep and a study."""
+    from mann_torch.runner.study import load_study
+
+    p = _short_sweep(tmp_path)
+    assert (
+        main(
+            ["sweep", str(p), "--out", str(tmp_path / "o"), "--no-progress", "--set", "grid.constants.K=[20]"]
+        )
+        == 0
+    )
+    assert "3 points" in capsys.readouterr().out
+    _, sw, points = load_study(
+        ROOT / "configs" / "studies" / "pareto_scenario1.yaml",
+        ["grid.constants.K=[20]", "study.oracle.point=0"],
+    )
+    assert sw.grid["constants.K"] == [20] and {p.cfg.constants.K for p in points} == {20.0}
+
+
 def test_a_sweeps_empty_out_is_refused(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     p = _short_sweep(tmp_path)

@@ -736,7 +736,11 @@ NAMED_ENTRIES = {("controllers",): "controller"}
 
 
 def apply_overrides(
-    data: dict, overrides: list[str], *, named: dict[tuple[str, ...], str] | None = None
+    data: dict,
+    overrides: list[str],
+    *,
+    named: dict[tuple[str, ...], str] | None = None,
+    flat: frozenset[tuple[str, ...]] = frozenset(),
 ) -> dict:
     """Apply ``key.path=value`` overrides to a raw mapping (values parsed as YAML scalars/lists; no eval).
 
@@ -748,6 +752,11 @@ def apply_overrides(
 
     ``named``: the sections of user-named entries, by key path (default :data:`NAMED_ENTRIES`;
     a sweep file's are under ``set``).
+
+    ``flat``: the sections whose keys are themselves dotted config keys (a sweep file's ``grid``,
+    ``zip`` and ``set``): there the rest of the path is one key, so ``grid.constants.K=[20]`` sets
+    the entry ``"constants.K"`` of ``grid``. Where the section already holds a mapping under the
+    path's next part (``set: {controllers: {...}}``), the path goes on into it as usual.
 
     Raises
     ------
@@ -799,6 +808,9 @@ def apply_overrides(
                     f"{'.'.join(keys[:i])}: expected a mapping to set {k!r} in, got {_short(node)}",
                     key=".".join(keys[:i]),
                 )
+            if tuple(keys[:i]) in flat and not last and not isinstance(node.get(k), dict):
+                node[".".join(keys[i:])] = value  # a dotted key of the section's own
+                break
             section = tuple(keys[: i + 1])
             if section == ("controllers",) and section in named and not last and node.get(k) is None:
                 node[k] = _default_entries(k)  # the defaults the config runs, made explicit

@@ -59,7 +59,15 @@ from .builders import build_loop
 from .config import Number, StrictModel, Text, apply_overrides, format_validation_error, read_config_file
 from .experiment import AUTO, settling_band
 from .rundir import atomic_write_text
-from .sweep import SWEEP_NAMED_ENTRIES, SweepConfig, SweepPoint, failure_lines, run_sweep, sweep_from_mapping
+from .sweep import (
+    SWEEP_FLAT_SECTIONS,
+    SWEEP_NAMED_ENTRIES,
+    SweepConfig,
+    SweepPoint,
+    failure_lines,
+    run_sweep,
+    sweep_from_mapping,
+)
 
 __all__ = ["StudySpec", "load_study", "run_study", "run_study_cli", "oracle_check"]
 
@@ -91,7 +99,9 @@ def load_study(
     ``overrides`` (``--set``) reach both, for example ``study.change=3`` or ``grid.constants.K=[20]``.
     """
     path = Path(path)
-    raw = apply_overrides(read_config_file(path), overrides or [], named=SWEEP_NAMED_ENTRIES)
+    raw = apply_overrides(
+        read_config_file(path), overrides or [], named=SWEEP_NAMED_ENTRIES, flat=SWEEP_FLAT_SECTIONS
+    )
     section = raw.pop("study", None)
     if not isinstance(section, dict):
         raise ConfigError(

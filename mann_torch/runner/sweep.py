@@ -116,6 +116,9 @@ __all__ = [
 
 #: A sweep file's sections of user-named entries (:func:`~mann_torch.runner.config.apply_overrides`).
 SWEEP_NAMED_ENTRIES = {("set", "controllers"): "controller in set.controllers"}
+#: A sweep file's sections keyed by dotted config keys: ``--set grid.constants.K=[20]`` sets the
+#: entry ``constants.K`` of ``grid`` (:func:`~mann_torch.runner.config.apply_overrides`).
+SWEEP_FLAT_SECTIONS = frozenset({("grid",), ("zip",), ("set",)})
 
 
 class SummarySpec(StrictModel):
@@ -197,7 +200,9 @@ def read_sweep_source(path: str | Path, overrides: list[str] | None = None) -> d
         For a bad file, override or sweep section (naming the key).
     """
     path = Path(path)
-    raw = apply_overrides(read_config_file(path), overrides or [], named=SWEEP_NAMED_ENTRIES)
+    raw = apply_overrides(
+        read_config_file(path), overrides or [], named=SWEEP_NAMED_ENTRIES, flat=SWEEP_FLAT_SECTIONS
+    )
     return source_from_mapping(raw, path)
 
 

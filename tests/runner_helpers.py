@@ -57,9 +57,12 @@ def plant_module(folder: Path, name: str, body: str, *, order: int = 1, x0=None,
     )
 
 
-def run_cli(args, *, cwd=None, preexec_fn=None, timeout=120, **popen) -> subprocess.CompletedProcess:
-    """``mann-torch ARGS`` in a subprocess (the realistic test of exit status and stderr)."""
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+def run_cli(
+    args, *, cwd=None, preexec_fn=None, timeout=120, env=None, **popen
+) -> subprocess.CompletedProcess:
+    """``mann-torch ARGS`` in a subprocess (the realistic test of exit status and stderr); ``env``:
+    variables set for it besides this process's."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT), **(env or {}))
     return subprocess.run(
         [sys.executable, "-m", "mann_torch.runner.cli", *map(str, args)],
         cwd=cwd or ROOT,

@@ -232,3 +232,105 @@ def test_failure_lines_one_per_failed_result_then_a_count():
         "mann-torch: ... and 1 more failures (see points.csv)",
     ]
     assert failure_lines(sw, rows[:1]) == []
+
+
+# -- the Ray connection: checked before anything is resolved or written, one row per case ---------
+ADDRESS_ATTACK = [
+    # (--address, what the one line says); "auto" is left out: it would find any cluster of this machine
+    ("127.0.0.1:1", "nothing listens at 127.0.0.1:1"),
+    ("ray://127.0.0.1:1", "nothing listens at 127.0.0.1:1"),
+    ("not a host", "expected HOST:PORT"),
+    ("", "expected HOST:PORT"),
+    (":6379", "expected HOST:PORT"),
+    ("127.0.0.1", "expected HOST:PORT"),
+    ("http://127.0.0.1:1", "expected HOST:PORT"),
+    ("127.0.0.1:99999", "expected a port in 1..65535"),
+    ("nohost.invalid:6379", "could not resolve the host 'nohost.invalid'"),
+]
+
+
+@pytest.mark.parametrize("address, says", ADDRESS_ATTACK, ids=[a or "empty" for a, _ in ADDRESS_ATTACK])
+def test_a_bad_ray_address_exits_2_with_one_line_and_writes_nothing(address, says, tmp_path, capsys):
+    pytest.importorskip("ray")
+    from mann_torch.runner.cli import main
+
+    cfg = _sweep(tmp_path, groups=1, horizon=0.3)
+    rc = main(["sweep", str(cfg), "--out", str(tmp_path / "out"), "--backend", "ray", "--address", address])
+    err = error_lines(capsys.readouterr().err)
+    assert rc == 2 and len(err) == 1 and err[0].startswith("mann-torch: error: --address: "), err
+    assert says in err[0] and "token" not in err[0], err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_bad_address_on_resume_leaves_the_interrupted_sweep_resumable(tmp_path, capsys):
+    pytest.importorskip("ray")
+    from mann_torch.runner.cli import main
+
+    cfg = _sweep(tmp_path, groups=2, horizon=0.3)
+    sw, points = load_sweep(cfg)
+    run_dir, _ = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=cfg.parent, progress=False)
+    status = json.loads((run_dir / "status.json").read_text())
+    status.update(status="interrupted", done=1)  # as an interrupt after the first group leaves it
+    (run_dir / "status.json").write_text(json.dumps(status))
+    (run_dir / "groups" / "000002.json").unlink()
+    before = (run_dir / "status.json").read_bytes()
+    argv = ["sweep", "--resume", str(run_dir), "--backend", "ray", "--address", "127.0.0.1:1"]
+    assert main(argv) == 2
+    assert "--address: nothing listens" in capsys.readouterr().err
+    assert (run_dir / "status.json").read_bytes() == before
+    assert main(["sweep", "--resume", str(run_dir), "--no-progress"]) == 0  # and it still resumes
+    assert json.loads((run_dir / "status.json").read_text())["status"] == "complete"
+
+
+def _not_ray(tmp_path):
+    """A port that accepts connections and never answers (no Ray cluster's)."""
+    import socket
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.listen(8)
+    return s
+
+
+@pytest.mark.ray
+def test_sigterm_while_ray_connects_is_an_interrupt_and_writes_nothing(tmp_path):
+    """With token authentication off, Ray waits for a control store that never answers; SIGTERM
+    then ends the command as an interrupt (143, one line), with no run directory."""
+    pytest.importorskip("ray")
+    cfg = _sweep(tmp_path, groups=1, horizon=0.3)
+    with _not_ray(tmp_path) as sock:
+        port = sock.getsockname()[1]
+        env = dict(os.environ, PYTHONPATH=str(ROOT), RAY_AUTH_MODE="disabled")
+        args = ["sweep", cfg, "--out", tmp_path / "out", "--backend", "ray", "--address", f"127.0.0.1:{port}"]
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "mann_torch.runner.cli", *map(str, args)],
+            cwd=ROOT,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            line = proc.stderr.readline()  # Ray's first complaint: it is connecting now
+            assert "GCS" in line or "pubsub" in line, line
+            proc.send_signal(signal.SIGTERM)
+            _, err = proc.communicate(timeout=60)
+        finally:
+            proc.kill()
+    ours = [ln for ln in error_lines(err) if ln.startswith("mann-torch")]
+    assert proc.returncode == 143 and ours == ["mann-torch: interrupted (SIGTERM); nothing was written"], err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.ray
+@pytest.mark.slow  # Ray's own connection attempt runs its course (about 35 s) before ours ends it
+def test_an_address_that_answers_but_is_no_ray_cluster_exits_2(tmp_path):
+    pytest.importorskip("ray")
+    cfg = _sweep(tmp_path, groups=1, horizon=0.3)
+    with _not_ray(tmp_path) as sock:
+        port = sock.getsockname()[1]
+        args = ["--out", tmp_path / "out", "--backend", "ray", "--address", f"127.0.0.1:{port}"]
+        res = run_cli(["sweep", cfg, *args], timeout=120, env={"RAY_AUTH_MODE": "disabled"})
+    ours = [ln for ln in error_lines(res.stderr) if ln.startswith("mann-torch")]
+    assert res.returncode == 2 and len(ours) == 1 and "did not connect to it within" in ours[0], res.stderr
+    assert not (tmp_path / "out").exists()

@@ -39,17 +39,119 @@ import contextlib
 import math
 import os
 import sys
+import time
 from collections.abc import Iterator
 
 from ..errors import ConfigError
 
-__all__ = ["INSTALL", "RayBackend", "import_ray", "solve_sweep_group"]
+__all__ = ["INSTALL", "CONNECT_TIMEOUT_S", "RayBackend", "check_address", "import_ray", "solve_sweep_group"]
 
 #: The command that installs the extra.
 INSTALL = "pip install -e '.[ray]'"
 
 #: How long the driver waits for a result before it looks at signals again (seconds).
 POLL_S = 0.5
+#: Seconds the connection check waits for the cluster's address to answer, and (rounded up) the
+#: seconds Ray itself may then take to reach the cluster's control store before giving up.
+CONNECT_TIMEOUT_S = 5.0
+#: Seconds Ray may take to connect to a cluster whose address answered (its own wait is a minute
+#: or more, and endless where a port answers that is no Ray cluster's).
+RAY_CONNECT_S = 30.0
+#: Seconds a Ray instance of this machine may take to start (``--address`` not given).
+RAY_START_S = 300.0
+#: Ray's client port, where ``ray://HOST`` gives none.
+CLIENT_PORT = 10001
+
+_FORMS = "HOST:PORT (as `ray start --head` prints it), ray://HOST[:PORT] or auto"
+
+
+def _host_port(address: str, text: str, default_port: int | None) -> tuple[str, int]:
+    """``(host, port)`` of ``address`` (``text``: the address as the user gave it, for messages)."""
+    host, sep, port = address.rpartition(":")
+    if not sep:
+        host, port = address, ""
+    if host.startswith("[") and host.endswith("]"):  # [IPv6]:port
+        host = host[1:-1]
+    if not port and default_port is not None:
+        port = str(default_port)
+    if not host or any(c.isspace() for c in host) or "/" in host or not port.isdigit():
+        raise ConfigError(f"--address: expected {_FORMS}, got {text!r}", key="--address")
+    if not 0 < int(port) < 65536:
+        raise ConfigError(f"--address: expected a port in 1..65535, got {port} in {text!r}", key="--address")
+    return host, int(port)
+
+
+def check_address(address: str | None, *, timeout: float = CONNECT_TIMEOUT_S) -> str | None:
+    """Check that a Ray cluster's address answers, before anything is started or written.
+
+    ``None`` (start a Ray instance for the sweep) is taken from ``RAY_ADDRESS`` when that is set,
+    as Ray does; ``auto`` is the cluster that ``ray start`` last started on this machine. The
+    address must be ``HOST:PORT`` or ``ray://HOST[:PORT]``; its host must resolve and its port
+    accept a TCP connection within ``timeout`` seconds.
+
+    Returns
+    -------
+    The address Ray is to be given (``None``: start a local instance).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``--address``, with one line saying what was tried and what answered (nothing
+        listening, no answer in time, a host that does not resolve, no running cluster for
+        ``auto``, a malformed address).
+    """
+    import socket
+
+    text = address
+    if address is None:
+        address = os.environ.get("RAY_ADDRESS") or None
+        if address is None:
+            return None
+        text = f"{address} (from RAY_ADDRESS)"
+    address = address.strip()
+    if address == "local":
+        return address
+    if address == "auto":
+        try:
+            from ray._private.services import canonicalize_bootstrap_address_or_die
+
+            address = canonicalize_bootstrap_address_or_die("auto")
+        except Exception as exc:  # ConnectionError, or a Ray whose private helper moved
+            raise ConfigError(
+                f"--address: 'auto' found no Ray cluster running on this machine ({_short(exc, 160)}); "
+                "start one with `ray start --head`, or give its HOST:PORT",
+                key="--address",
+            ) from None
+        text = f"auto ({address})"
+    scheme, sep, rest = address.partition("://")
+    if sep and scheme != "ray":
+        raise ConfigError(f"--address: expected {_FORMS}, got {text!r}", key="--address")
+    host, port = _host_port(rest if sep else address, text, CLIENT_PORT if sep else None)
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            pass
+    except socket.gaierror as exc:
+        raise ConfigError(
+            f"--address: could not resolve the host {host!r} of {text!r} ({exc.strerror or exc})",
+            key="--address",
+        ) from None
+    except ConnectionRefusedError:
+        raise ConfigError(
+            f"--address: nothing listens at {host}:{port} ({text!r}: connection refused); is the cluster "
+            "started (`ray start --head`) and is this its address?",
+            key="--address",
+        ) from None
+    except TimeoutError:
+        raise ConfigError(
+            f"--address: no answer from {host}:{port} ({text!r}) within {timeout:g} s (an unroutable host, "
+            "a firewall, or a cluster that is down)",
+            key="--address",
+        ) from None
+    except OSError as exc:
+        raise ConfigError(
+            f"--address: could not reach {host}:{port} ({text!r}: {exc.strerror or exc})", key="--address"
+        ) from None
+    return address
 
 
 def import_ray():
@@ -102,7 +204,7 @@ class RayBackend:
     ------
     ConfigError
         Naming ``--backend`` when Ray is not installed, ``--cpus-per-task`` or ``--max-retries``
-        when out of range.
+        when out of range, ``--address`` when the address does not answer (:func:`check_address`).
     """
 
     name = "ray"
@@ -116,26 +218,79 @@ class RayBackend:
         if max_retries < 0:
             raise ConfigError(f"--max-retries: expected 0 or more, got {max_retries!r}", key="--max-retries")
         self.address, self.cpus_per_task, self.max_retries = address, cpus_per_task, max_retries
+        self.target = check_address(address)  # fails fast, before the sweep is even resolved
         self.pending: dict = {}
         self.connected_here = False
 
-    def _connect(self) -> None:
-        ray = self.ray
-        if ray.is_initialized():  # the caller's Ray session: used as it is, and left open
-            return
-        import logging
+    def open(self) -> None:
+        """Connect to the cluster (or start a Ray instance), before the sweep writes anything.
 
-        try:
-            ray.init(
-                address=self.address,
-                include_dashboard=False,
-                logging_level=logging.WARNING,
-                log_to_driver=False,
-            )
-        except ConnectionError as exc:
-            raise ConfigError(
-                f"--address: could not connect to a Ray cluster at {self.address!r} ({exc})", key="--address"
-            ) from None
+        The address was checked when the backend was made (:func:`check_address`: a few
+        seconds at most); Ray's own wait for the cluster is bounded by ``RAY_CONNECT_S``
+        (``RAY_START_S`` to start an instance here). SIGINT and SIGTERM while connecting are the
+        command's interrupts, handled at once. Idempotent.
+
+        Raises
+        ------
+        ConfigError
+            Naming ``--address``: what was tried and what answered.
+        """
+        import logging
+        import threading
+
+        ray = self.ray
+        if self.connected_here or ray.is_initialized():  # the caller's Ray session: used, left open
+            return
+        address = self.target
+        # Ray connects in a thread of its own: this one waits in short steps, so SIGINT and SIGTERM
+        # are handled at once by the command's handlers (Ray installs none outside the main thread),
+        # and a connection that takes too long is given up on (Ray's own wait can be endless)
+        result: dict = {}
+
+        def connect() -> None:
+            try:
+                ray.init(
+                    address=address,
+                    include_dashboard=False,
+                    logging_level=logging.WARNING,
+                    log_to_driver=False,
+                )
+            except BaseException as exc:
+                result["error"] = exc
+
+        worker_log = logging.getLogger("ray._private.worker")
+        worker_log.addFilter(_no_sigterm_note)  # ours handles SIGTERM: Ray's note that it does not is noise
+        thread = threading.Thread(target=connect, name="mann-torch-ray-connect", daemon=True)
+        thread.start()
+        limit = RAY_CONNECT_S if address not in (None, "local") else RAY_START_S
+        deadline = time.monotonic() + limit
+        while thread.is_alive():
+            thread.join(POLL_S)
+            if thread.is_alive() and time.monotonic() > deadline:
+                what = (
+                    f"{address!r} answers, but Ray did not connect to it" if address else "Ray did not start"
+                )
+                raise ConfigError(
+                    f"--address: {what} within {limit:g} s (not a Ray cluster's address, or a cluster that "
+                    "does not answer Ray)"
+                    if address
+                    else f"--backend: {what} within {limit:g} s",
+                    key="--address" if address else "--backend",
+                )
+        exc = result.get("error")
+        if isinstance(exc, (ConnectionError, ValueError, RuntimeError)):
+            if type(exc).__name__ == "AuthenticationError":
+                why = (
+                    "Ray refused to connect for want of an authentication token: this driver has none for "
+                    "a cluster with token authentication (RAY_AUTH_TOKEN_PATH, ~/.ray/auth_token), or the "
+                    "cluster runs without (RAY_AUTH_MODE=disabled)"
+                )
+            else:
+                why = "Ray could not connect to it (not a Ray cluster, or one still starting?)"
+            where = f"{address!r} answers, but" if address is not None else "a Ray instance started here:"
+            raise ConfigError(f"--address: {where} {why} ({_short(exc, 200)})", key="--address")
+        if exc is not None:
+            raise exc
         self.connected_here = True
 
     def solve(self, todo: list[int], groups, sw, bands, context) -> Iterator[tuple[int, dict]]:
@@ -147,7 +302,7 @@ class RayBackend:
         if not todo:
             return
         ray = self.ray
-        self._connect()
+        self.open()
         source = sweep_source(sw)
         if source is None:
             raise ConfigError(
@@ -210,6 +365,11 @@ class RayBackend:
         if self.connected_here and ray.is_initialized():
             ray.shutdown()
             self.connected_here = False
+
+
+def _no_sigterm_note(record) -> bool:
+    """A logging filter: drops Ray's note that it set no SIGTERM handler outside the main thread."""
+    return not str(record.msg).startswith("SIGTERM handler is not set")
 
 
 def _pickle_factories_by_value(cfgs) -> None:

@@ -689,6 +689,9 @@ class LocalBackend:
     def __init__(self, progress: bool = True):
         self.progress = progress
 
+    def open(self) -> None:
+        """Nothing to connect to."""
+
     def solve(self, todo: list[int], groups, sw, bands, context) -> Iterator[tuple[int, dict]]:
         """Yield ``(group index, result)`` as each group is solved; ``result`` holds ``metrics``,
         ``mode``, ``seconds`` (and ``error`` when the group could not be solved at all)."""
@@ -807,13 +810,9 @@ def _run_sweep(
         "allow_import": list(allow_import),
         "cwd": str(Path.cwd()),
     }
-    if resume_dir is None:
-        run_dir = new_run_dir(
-            out_dir if out_dir is not None else sw.out, sw.name, key="--out" if out_dir is not None else "out"
-        )
-        lock = _lock(run_dir, "--out")
-        done: dict[int, dict] = {}
-    else:
+    lock = None
+    done: dict[int, dict] = {}
+    if resume_dir is not None:  # checked before anything is written or connected
         run_dir = Path(resume_dir)
         lock = _lock(run_dir, "--resume")
         recorded = json.loads((run_dir / "resume.json").read_text())["plan"]
@@ -826,6 +825,20 @@ def _run_sweep(
             )
         done = _done_groups(run_dir, plan)
     backend = backend if backend is not None else LocalBackend(progress)
+    try:  # connect (to a cluster) before anything is written: a bad address leaves no directory
+        backend.open()  # behind, and an interrupted sweep's status as it was
+        if resume_dir is None:
+            run_dir = new_run_dir(
+                out_dir if out_dir is not None else sw.out,
+                sw.name,
+                key="--out" if out_dir is not None else "out",
+            )
+            lock = _lock(run_dir, "--out")
+    except BaseException:
+        backend.close()
+        if lock is not None:
+            lock.close()
+        raise
     status = RunStatus(run_dir, "sweep", len(groups))
     rows: list[dict] = []
     timing: list[dict] = []
@@ -1026,8 +1039,8 @@ def run_sweep_cli(args, *, allow_import: tuple[str, ...] = (), max_memory=AUTO) 
     """The ``sweep`` command: 0 when every point finished, 1 when any failed (one line each)."""
     from .allocator import retain_freed_memory
 
+    backend = _backend(args)  # a cluster's address is checked first: it fails in a second or two
     if args.resume is not None:
-        backend = _backend(args)
         retain_freed_memory()
         sw, points, run_dir, rows, timing = resume_sweep(
             args.resume, progress=not args.no_progress, max_memory=max_memory, backend=backend
@@ -1035,7 +1048,6 @@ def run_sweep_cli(args, *, allow_import: tuple[str, ...] = (), max_memory=AUTO) 
     else:
         path = Path(args.config)
         sw, points = load_sweep(path, args.overrides)
-        backend = _backend(args)
         retain_freed_memory()  # an application entry point: keep freed memory for the big batched steps
         run_dir, rows, timing = _run_sweep(
             sw,

@@ -318,13 +318,17 @@ def test_a_failed_write_solves_on_and_names_every_unwritten_file(tmp_path):
     names = list(load_config(SCEN1).controllers)
     assert res.returncode == 1, res.stderr
     lines = error_lines(res.stderr)
-    assert len(lines) == len(names) and all("could not write" in ln for ln in lines), lines
+    assert all("could not write" in ln for ln in lines), lines
     assert [n for n in names if not any(f"trajectory_{n}.npz" in ln for ln in lines)] == []
+    others = [ln for ln in lines if "trajectory_" not in ln]  # metrics.json may not fit either
+    assert len(lines) == len(names) + len(others) and all("metrics.json" in ln for ln in others), lines
     [run_dir] = out.iterdir()
-    metrics = json.loads((run_dir / "metrics.json").read_text())
-    assert list(metrics["controllers"]) == names
-    assert all(m["status"] == "ok" for m in metrics["controllers"].values())
+    assert all(f"| {n} (" in res.stdout for n in names)  # every controller solved, in the printed table
+    if not others:
+        metrics = json.loads((run_dir / "metrics.json").read_text())
+        assert list(metrics["controllers"]) == names
+        assert all(m["status"] == "ok" for m in metrics["controllers"].values())
     status = json.loads((run_dir / "status.json").read_text())
-    assert status["status"] == "failed" and f"{len(names)} output(s) not written" in status["message"]
+    assert status["status"] == "failed" and f"{len(lines)} output(s) not written" in status["message"]
     assert "trajectory_nn.npz" in status["message"]
     assert not [p.name for p in run_dir.iterdir() if ".tmp" in p.name]

@@ -305,16 +305,21 @@ class ScenarioSpec(StrictModel):
     scenario: Annotated[Literal[1, 2, 3], Number]
 
 
+#: A regime's level: one number, or one per ``f_i`` (discriminated, so an error names the form meant).
+RegimeLevel = Annotated[
+    Annotated[list[FiniteFloat], Field(min_length=1, max_length=64), Tag("list[FiniteFloat]")]
+    | Annotated[FiniteFloat, Tag("FiniteFloat")],
+    Discriminator(lambda v: "list[FiniteFloat]" if isinstance(v, (list, tuple)) else "FiniteFloat"),
+]
+
+
 class RegimeSpec(StrictModel):
     """Recurring regimes (:func:`~mann_torch.changes.regime_cycle`): ``f_eff = level f`` (``scale``)
     or ``f + level`` (``shift``), the levels in turn, switching every ``period`` seconds to the horizon,
     the first switch at ``start`` (default ``period``). A level is a number, or a list of one value
     per ``f_i`` (``[[20, 1], [1, 20]]``: ``f_1`` and ``f_2`` in turn; then without ``components``)."""
 
-    regimes: Annotated[
-        list[Annotated[list[FiniteFloat], Field(min_length=1, max_length=64)] | FiniteFloat],
-        Field(min_length=2, max_length=64),
-    ]
+    regimes: Annotated[list[RegimeLevel], Field(min_length=2, max_length=64)]
     period: PositiveFloat
     start: PositiveFloat | None = None
     kind: Literal["scale", "shift"] = "scale"
@@ -658,6 +663,8 @@ def format_validation_error(exc: ValidationError) -> ConfigError:
                 "list[ChangeSpec]",
                 "list[NonNegFloat]",
                 "NonNegFloat",
+                "list[FiniteFloat]",
+                "FiniteFloat",
                 "constant",
                 "sinusoid",
                 "smooth_step",

@@ -305,16 +305,21 @@ class ScenarioSpec(StrictModel):
     scenario: Annotated[Literal[1, 2, 3], Number]
 
 
+#: A regime's level: one number, or one per ``f_i`` (discriminated, so an error names the form meant).
+RegimeLevel = Annotated[
+    Annotated[list[FiniteFloat], Field(min_length=1, max_length=64), Tag("list[FiniteFloat]")]
+    | Annotated[FiniteFloat, Tag("FiniteFloat")],
+    Discriminator(lambda v: "list[FiniteFloat]" if isinstance(v, (list, tuple)) else "FiniteFloat"),
+]
+
+
 class RegimeSpec(StrictModel):
     """Recurring regimes (:func:`~mann_torch.changes.regime_cycle`): ``f_eff = level f`` (``scale``)
     or ``f + level`` (``shift``), the levels in turn, switching every ``period`` seconds to the horizon,
     the first switch at ``start`` (default ``period``). A level is a number, or a list of one value
     per ``f_i`` (``[[20, 1], [1, 20]]``: ``f_1`` and ``f_2`` in turn; then without ``components``)."""
 
-    regimes: Annotated[
-        list[Annotated[list[FiniteFloat], Field(min_length=1, max_length=64)] | FiniteFloat],
-        Field(min_length=2, max_length=64),
-    ]
+    regimes: Annotated[list[RegimeLevel], Field(min_length=2, max_length=64)]
     period: PositiveFloat
     start: PositiveFloat | None = None
     kind: Literal["scale", "shift"] = "scale"
@@ -658,6 +663,8 @@ def format_validation_error(exc: ValidationError) -> ConfigError:
                 "list[ChangeSpec]",
                 "list[NonNegFloat]",
                 "NonNegFloat",
+                "list[FiniteFloat]",
+                "FiniteFloat",
                 "constant",
                 "sinusoid",
                 "smooth_step",
@@ -763,7 +770,11 @@ NAMED_ENTRIES = {("controllers",): "controller"}
 
 
 def apply_overrides(
-    data: dict, overrides: list[str], *, named: dict[tuple[str, ...], str] | None = None
+    data: dict,
+    overrides: list[str],
+    *,
+    named: dict[tuple[str, ...], str] | None = None,
+    flat: frozenset[tuple[str, ...]] = frozenset(),
 ) -> dict:
     """Apply ``key.path=value`` overrides to a raw mapping (values parsed as YAML scalars/lists; no eval).
 
@@ -775,6 +786,11 @@ def apply_overrides(
 
     ``named``: the sections of user-named entries, by key path (default :data:`NAMED_ENTRIES`;
     a sweep file's are under ``set``).
+
+    ``flat``: the sections whose keys are themselves dotted config keys (a sweep file's ``grid``,
+    ``zip`` and ``set``): there the rest of the path is one key, so ``grid.constants.K=[20]`` sets
+    the entry ``"constants.K"`` of ``grid``. Where the section already holds a mapping under the
+    path's next part (``set: {controllers: {...}}``), the path goes on into it as usual.
 
     Raises
     ------
@@ -826,6 +842,9 @@ def apply_overrides(
                     f"{'.'.join(keys[:i])}: expected a mapping to set {k!r} in, got {_short(node)}",
                     key=".".join(keys[:i]),
                 )
+            if tuple(keys[:i]) in flat and not last and not isinstance(node.get(k), dict):
+                node[".".join(keys[i:])] = value  # a dotted key of the section's own
+                break
             section = tuple(keys[: i + 1])
             if section == ("controllers",) and section in named and not last and node.get(k) is None:
                 node[k] = _default_entries(k)  # the defaults the config runs, made explicit

@@ -107,3 +107,35 @@ def test_study_csv_round_trips_so_the_tables_render_again_identically(tmp_path):
         assert {k: v for k, v in a.items() if v is not None} == {k: v for k, v in b.items() if v is not None}
     assert render_study(SPEC, KEYS, back, meta) == render_study(SPEC, KEYS, flat, meta)
     assert not math.isnan(back[0]["change_gamma_eq"])
+
+
+def test_a_sweep_over_regime_levels_tags_each_point_with_its_own_levels(tmp_path):
+    """Points whose schedules differ only in their levels share one batched group, which measures its
+    members with its first point's config: each row's levels must still be its own."""
+    from helpers import ROOT
+    from runner_helpers import write
+
+    from mann_torch.runner.sweep import load_sweep, run_sweep
+
+    path = write(
+        tmp_path,
+        "s.yaml",
+        f"""base: {ROOT / "configs" / "scenario1.yaml"}
+set:
+  controllers: {{mann: {{memory: dynamic}}}}
+  horizon: 0.5
+  paper: null
+  output.tensorboard: false
+  output.figures: false
+  solver.solver: fast
+grid:
+  changes:
+    - {{regimes: [1, 2], period: 0.2}}
+    - {{regimes: [1, 5], period: 0.2}}
+""",
+    )
+    sw, points = load_sweep(path)
+    _, rows = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False)
+    assert {r["group"] for r in rows} == {1}  # one batched group
+    levels = [[c["level"] for c in r["changes"]] for r in sorted(rows, key=lambda r: r["point"])]
+    assert levels == [[2.0, 1.0], [5.0, 1.0]]

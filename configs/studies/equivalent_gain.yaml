@@ -10,10 +10,10 @@ study:
   seed_key: initial_weights.seed
   baseline: [nn_4, nn_5p66, nn_8, nn_11p3, nn_16, nn_22p6, nn_32, nn_45p3, nn_64, nn_90p5]
   margin: 0.05
-  oracle: {point: 1281, controller: mann}   # K = 20, C_w = C_v = 10, c_w = 0.75, N = 6, U[0, 1), seed 0: the paper's point
+  oracle: {point: 321, controller: mann}   # K = 20, C_w = C_v = 10, c_w = 0.75, N = 6, U[0, 1), seed 0: the paper's point
   description: >
     The paper's plant and scenario 1 to t = 20 s. MANN (n_s = 1), the static memory M_r = c_w q and
-    MANN with n_s = 2 at K in {10, 20, 40}, C_w = C_v in {5, 10, 20, 40}, c_w in {0.25, 0.75, 1.5},
+    MANN with n_s = 2 at K in {20, 40}, C_w = C_v in {5, 10, 20, 40}, c_w in {0.25, 0.75, 1.5},
     N in {6, 12}, four initialisations (uniform on [0, s) and s N(0, 1), s in {1, 0.1}) and ten weight
     seeds; the NN at ten gains C_w = C_v from 4 to 90.5 (factors of sqrt 2) with the same K, N,
     initialisation and seed.
@@ -37,10 +37,11 @@ set:
   output.tensorboard: false
   output.figures: false
   solver.solver: fast
+  solver.max_nfe: 300000   # the NN at C_w = 90.5 needs 40,000 evaluations alone; a batch more
 record: default
 max_batch: 512
 grid:
-  constants.K: [10, 20, 40]
+  constants.K: [20, 40]
   constants.c_w: [0.25, 0.75, 1.5]
   constants.N: [6, 12]
   initial_weights.scheme: [uniform, normal]

@@ -27,6 +27,7 @@ each predicted gain, as an equivalence test within ``margin``.
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 from collections.abc import Sequence
@@ -36,11 +37,34 @@ import numpy as np
 
 from .stats import cluster_bootstrap, equivalence, fmt_interval
 
-__all__ = ["ANALYSES", "figures", "md_table"]
+__all__ = ["ANALYSES", "figures", "md_table", "read_study_csv"]
 
 #: Swept keys in which a memory point and its baseline NN curve may differ: the gains (the curve's
 #: abscissa) and the constant the NN does not use.
 GAIN_MATCH_IGNORES = ("constants.C_w", "constants.C_v", "constants.c_w")
+
+
+def _cell(text: str):
+    if text == "":
+        return None
+    if text in ("True", "False"):
+        return text == "True"
+    if text.startswith("["):
+        return json.loads(text)
+    try:
+        return int(text)
+    except ValueError:
+        try:
+            return float(text)
+        except ValueError:
+            return text
+
+
+def read_study_csv(path: str | Path) -> list[dict]:
+    """The flat rows of a ``study.csv`` with their types back (numbers, booleans, lists, ``None`` for an
+    empty cell: a value that was ``None`` or a column the row did not have)."""
+    with open(path, newline="") as fh:
+        return [{k: _cell(v) for k, v in row.items()} for row in csv.DictReader(fh)]
 
 
 def md_table(head: Sequence[str], body: Sequence[Sequence]) -> list[str]:

@@ -57,6 +57,7 @@ from ..errors import ConfigError
 from ..outputs.metrics import change_metrics
 from ..outputs.studies import ANALYSES as STUDY_ANALYSES
 from ..outputs.studies import figures as study_figures
+from ..outputs.studies import read_study_csv
 from .builders import build_loop
 from .config import Number, StrictModel, Text, apply_overrides, format_validation_error, read_config_file
 from .experiment import AUTO, settling_band
@@ -455,29 +456,6 @@ def _csv(flat: list[dict]) -> str:
         w.writeheader()
         w.writerows([{k: json.dumps(v) if isinstance(v, list) else v for k, v in f.items()} for f in flat])
     return buf.getvalue()
-
-
-def _cell(text: str):
-    if text == "":
-        return None
-    if text in ("True", "False"):
-        return text == "True"
-    if text.startswith("["):
-        return json.loads(text)
-    try:
-        return int(text)
-    except ValueError:
-        try:
-            return float(text)
-        except ValueError:
-            return text
-
-
-def read_study_csv(path: str | Path) -> list[dict]:
-    """The flat rows of a ``study.csv`` with their types back (numbers, booleans, lists, ``None`` for an
-    empty cell: a value that was ``None`` or a column the row did not have)."""
-    with open(path, newline="") as fh:
-        return [{k: _cell(v) for k, v in row.items()} for row in csv.DictReader(fh)]
 
 
 def run_study_cli(args, *, allow_import: tuple[str, ...] = (), max_memory=AUTO) -> int:

@@ -75,6 +75,7 @@ from .config import (
     ExperimentConfig,
     Name,
     Number,
+    RegimeSpec,
     StrictModel,
     Text,
     apply_overrides,
@@ -90,6 +91,7 @@ from .experiment import (
     failure_status,
     one_line,
     settling_band,
+    tag_regimes,
 )
 from .rundir import RunStatus, atomic_write_text, new_run_dir
 
@@ -858,6 +860,10 @@ def _run_sweep(
         members = groups[gi][0]
         timing.append(record)
         for (p, name, _, _), m in zip(members, metrics):
+            if isinstance(p.cfg.changes, RegimeSpec) and m.get("changes"):
+                # the group measured its members with its first point's config: the levels are each
+                # point's own (a grid over changes.regimes shares one group)
+                tag_regimes(m["changes"], p.cfg.changes)
             rows.append({"point": p.index, "controller": name, **p.values, "group": gi + 1, **m})
 
     try:

@@ -18,7 +18,6 @@ Prints the figures that ``docs/scaling.md`` quotes (run it at least twice: the m
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -58,11 +57,9 @@ def _timed_sweep(path: Path, out: Path, backend=None) -> tuple[float, float, int
 
     t0 = time.perf_counter()
     sw, points = load_sweep(path)
-    _, rows = run_sweep(sw, points, out_dir=out, base_dir=path.parent, progress=False, backend=backend)
+    res = run_sweep(sw, points, out_dir=out, base_dir=path.parent, progress=False, backend=backend)
     wall = time.perf_counter() - t0
-    [run_dir] = sorted(out.iterdir())[-1:]
-    groups = json.loads((run_dir / "metrics.json").read_text())["groups"]
-    return wall, sum(g["seconds"] for g in groups), len(rows)
+    return wall, sum(g["seconds"] for g in res.timing), len(res.rows)
 
 
 def throughput(path: Path, tmp: Path) -> None:

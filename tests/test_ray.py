@@ -138,7 +138,7 @@ def _sweep(folder: Path, *, horizon: float, seeds: int) -> Path:
 
 def _in_process(cfg: Path, out: Path) -> Path:
     sw, points = load_sweep(cfg)
-    run_dir, _ = run_sweep(sw, points, out_dir=out, base_dir=cfg.parent, progress=False)
+    run_dir = run_sweep(sw, points, out_dir=out, base_dir=cfg.parent, progress=False).run_dir
     return run_dir
 
 
@@ -239,3 +239,19 @@ def test_a_diverging_point_on_ray_is_a_failed_row_as_in_process(cluster, tmp_pat
     assert [r.get("message") for r in rows_r] == [r.get("message") for r in rows_l]
     meta = json.loads((remote / "metrics.json").read_text())
     assert meta["groups"][0]["mode"].startswith("one by one")
+
+
+def test_a_study_on_ray_writes_the_in_process_study(cluster, tmp_path):
+    from test_study import _study
+
+    from mann_torch.runner.ray_backend import RayBackend
+    from mann_torch.runner.study import load_study, run_study
+
+    cfg = _study(tmp_path)
+    spec, sw, points = load_study(cfg)
+    local = run_study(spec, sw, points, out_dir=tmp_path / "local", base_dir=cfg.parent, progress=False)
+    backend = RayBackend(address=cluster)
+    on_ray = run_study(spec, sw, points, out_dir=tmp_path / "ray", base_dir=cfg.parent, backend=backend)
+    assert on_ray.ok and local.ok
+    assert_same_points(local.run_dir, on_ray.run_dir)
+    assert (local.run_dir / "study.csv").read_text() == (on_ray.run_dir / "study.csv").read_text()

@@ -2,6 +2,8 @@
 staged folders, the status file."""
 
 import json
+import os
+import socket
 
 import numpy as np
 import pytest
@@ -72,3 +74,47 @@ def test_status_file(tmp_path):
     assert (data["status"], data["done"], data["message"]) == ("interrupted", 2, "2 of 3")
     with pytest.raises(ValueError, match="status"):
         st.update("finished")
+
+
+def test_the_status_records_its_process_and_a_heartbeat(tmp_path):
+    import time
+
+    st = RunStatus(tmp_path, "sweep", 2, heartbeat=0.05)
+    first = json.loads((tmp_path / "status.json").read_text())
+    assert first["pid"] == os.getpid() and first["host"] == socket.gethostname()
+    time.sleep(0.5)
+    beat = json.loads((tmp_path / "status.json").read_text())["heartbeat"]
+    assert beat > first["heartbeat"]  # rewritten while running
+    st.update("complete")
+    done = json.loads((tmp_path / "status.json").read_text())["heartbeat"]
+    time.sleep(0.3)
+    assert json.loads((tmp_path / "status.json").read_text())["heartbeat"] == done  # and no more
+
+
+@pytest.mark.parametrize(
+    "edit, says",
+    [
+        ({}, "sweep running"),
+        ({"pid": 2**22 + 12345}, "sweep killed"),  # no such process on this host
+        ({"status": "interrupted", "message": "1 of 2 groups finished"}, "sweep interrupted"),
+        ({"host": "elsewhere", "heartbeat": 0.0}, "sweep killed"),  # another host, heartbeat long stale
+        ({"host": "elsewhere"}, "sweep running"),  # another host, fresh heartbeat
+    ],
+)
+def test_status_tells_a_killed_run_from_a_running_one(edit, says, tmp_path, capsys):
+    from mann_torch.runner.cli import main
+    from mann_torch.runner.rundir import read_status
+
+    st = RunStatus(tmp_path, "sweep", 2, heartbeat=None)
+    data = dict(st.data, **edit)
+    (tmp_path / "status.json").write_text(json.dumps(data))
+    assert says in read_status(tmp_path).line()
+    assert main(["status", str(tmp_path)]) == 0
+    assert says in capsys.readouterr().out
+
+
+def test_status_of_a_folder_without_one_exits_2(tmp_path, capsys):
+    from mann_torch.runner.cli import main
+
+    assert main(["status", str(tmp_path)]) == 2
+    assert "RUN_DIR: expected a run directory with a readable status.json" in capsys.readouterr().err

@@ -175,24 +175,25 @@ def test_a_study_with_failed_points_says_so_and_its_status_is_the_studys(tmp_pat
     assert (run / "study.md").is_file()  # the NN's analysis is written all the same
 
 
-def test_an_interrupted_study_says_to_run_the_study_again(tmp_path, monkeypatch, capsys):
+def test_an_interrupted_study_says_how_to_resume_it(tmp_path, monkeypatch, capsys):
+    """The sweep's interrupt comes through typed: the line names the study's own resume command."""
+    import signal
+
     import mann_torch.runner.study as study
+    from mann_torch.runner.rundir import Interrupted
 
     run_dir = tmp_path / "run"
-    run_dir.mkdir()
-    (run_dir / "status.json").write_text(json.dumps({"status": "interrupted", "command": "sweep"}))
 
     def interrupted(*args, **kwargs):
-        exc = KeyboardInterrupt()
-        exc.run_dir, exc.summary = (
-            run_dir,
-            f"1 of 2 groups finished; finish it with mann-torch sweep --resume {run_dir}",
+        assert kwargs["command"] == "study"  # the sweep writes the study's status and resume command
+        raise Interrupted(
+            signal.SIGINT,
+            run_dir=run_dir,
+            summary="1 of 2 groups finished",
+            resume=f"mann-torch study --resume {run_dir}",
         )
-        raise exc
 
     monkeypatch.setattr(study, "run_sweep", interrupted)
     assert main(["study", str(_study(tmp_path)), "--no-progress"]) == 130
     err = capsys.readouterr().err
-    assert "run mann-torch study again" in err and "sweep --resume" not in err
-    status = json.loads((run_dir / "status.json").read_text())
-    assert status["status"] == "interrupted" and status["command"] == "study"
+    assert f"finish it with mann-torch study --resume {run_dir}" in err and "sweep --resume" not in err

@@ -38,7 +38,8 @@ def test_sweep_batches_by_structure_and_matches_solo_runs(tmp_path):
     )
     sw, points = load_sweep(p)
     assert len(points) == 4  # 2 x 2 (grid x zip rows)
-    run_dir, rows = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False)
+    res = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False)
+    run_dir, rows = res.run_dir, res.rows
     meta = json.loads((run_dir / "metrics.json").read_text())
     assert [g["size"] for g in meta["groups"]] == [4, 4]  # all NN points in one solve, all MANN in another
     # NN ignores c_w: its 4 points are 2 distinct solves (the seeds); MANN's are 4
@@ -82,7 +83,8 @@ def test_diverging_point_is_reported_without_losing_the_others(tmp_path):
         },
     )
     sw, points = load_sweep(p)
-    run_dir, rows = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False)
+    res = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False)
+    run_dir, rows = res.run_dir, res.rows
     status = [r["status"] for r in rows]
     assert status == ["ok", "failed", "ok"]
     assert "diverged" in rows[1]["message"] or "solver failed" in rows[1]["message"]
@@ -108,7 +110,8 @@ def test_large_groups_are_split_at_max_batch(tmp_path):
         },
     )
     sw, points = load_sweep(p)
-    run_dir, rows = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False)
+    res = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False)
+    run_dir, rows = res.run_dir, res.rows
     meta = json.loads((run_dir / "metrics.json").read_text())
     assert [g["size"] for g in meta["groups"]] == [2, 1]
     assert [r["status"] for r in rows] == ["ok"] * 3
@@ -145,7 +148,8 @@ def test_duplicate_solves_are_merged_before_the_split(tmp_path):
         },
     )
     sw, points = load_sweep(p)
-    run_dir, rows = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False)
+    res = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False)
+    run_dir, rows = res.run_dir, res.rows
     meta = json.loads((run_dir / "metrics.json").read_text())
     assert [(g["size"], g["solved"]) for g in meta["groups"]] == [(3, 1), (3, 1)]  # one chunk per seed
     assert [r["status"] for r in rows] == ["ok"] * 6
@@ -222,10 +226,9 @@ def test_an_interrupted_sweep_keeps_its_finished_groups(tmp_path):
     with pytest.raises(KeyboardInterrupt) as info:
         run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False)
     run_dir = info.value.run_dir
-    assert info.value.summary == (
-        f"2 of 3 groups finished (2 of 3 results in points.csv); finish it with mann-torch sweep --resume "
-        f"{run_dir}"
-    )
+    assert info.value.summary == "2 of 3 groups finished (2 of 3 results in points.csv)"
+    assert info.value.resume == f"mann-torch sweep --resume {run_dir}"
+    assert info.value.line().endswith(f"; finish it with mann-torch sweep --resume {run_dir}")
     assert sorted(p.name for p in (run_dir / "groups").iterdir()) == ["000001.json", "000002.json"]
     assert json.loads((run_dir / "status.json").read_text())["status"] == "interrupted"
     assert len((run_dir / "points.csv").read_text().splitlines()) == 1 + 2
@@ -309,7 +312,7 @@ def test_the_monte_carlo_study_is_a_million_loops_and_runs_reduced(tmp_path):
     )
     assert reduced.replace(" ", "") in "".join(path.read_text().replace("#", "").split())
     sw, points = load_sweep(path, [reduced, "set.horizon=0.5", "set.changes=[]"])
-    _, rows = run_sweep(sw, points, out_dir=tmp_path, base_dir=path.parent, progress=False)
+    rows = run_sweep(sw, points, out_dir=tmp_path, base_dir=path.parent, progress=False).rows
     assert len(rows) == 16 and all(r["status"] == "ok" for r in rows)
 
 

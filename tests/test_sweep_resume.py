@@ -64,7 +64,7 @@ def _wait_for_groups(out: Path, count: int, proc: subprocess.Popen, timeout: flo
 def test_sigint_then_resume_gives_the_uninterrupted_outputs(tmp_path):
     cfg = _sweep(tmp_path)
     sw, points = load_sweep(cfg)
-    whole, _ = run_sweep(sw, points, out_dir=tmp_path / "whole", base_dir=tmp_path, progress=False)
+    whole = run_sweep(sw, points, out_dir=tmp_path / "whole", base_dir=tmp_path, progress=False).run_dir
 
     proc = _popen_sweep([cfg, "--out", tmp_path / "cut", "--no-progress"])
     run_dir = _wait_for_groups(tmp_path / "cut", 2, proc)
@@ -95,10 +95,11 @@ def test_sigint_then_resume_gives_the_uninterrupted_outputs(tmp_path):
 
 def test_resume_of_a_finished_sweep_solves_nothing_and_rewrites_the_same(tmp_path):
     sw, points = load_sweep(_sweep(tmp_path, groups=2, horizon=0.3))
-    run_dir, _ = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False)
+    run_dir = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False).run_dir
     csv_text = (run_dir / "points.csv").read_text()
     (run_dir / "groups" / "000002.json").unlink()  # as if the sweep had stopped before the last group
-    _, _, again, rows2, timing = resume_sweep(run_dir, progress=False)
+    res2 = resume_sweep(run_dir, progress=False)
+    again, rows2, timing = res2.run_dir, res2.rows, res2.timing
     assert again == run_dir and (run_dir / "points.csv").read_text() == csv_text
     assert [r["status"] for r in rows2] == ["ok", "ok"] and len(timing) == 2
 
@@ -109,7 +110,7 @@ def test_resume_refuses_what_it_cannot_finish(tmp_path, capsys):
     with pytest.raises(ConfigError, match=r"resume\.json"):
         resume_sweep(tmp_path)
     sw, points = load_sweep(_sweep(tmp_path, groups=2, horizon=0.3))
-    run_dir, _ = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False)
+    run_dir = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False).run_dir
     record = json.loads((run_dir / "resume.json").read_text())
     record["plan"] = record["plan"][:1]
     (run_dir / "resume.json").write_text(json.dumps(record))
@@ -177,7 +178,7 @@ def test_backend_ray_without_ray_exits_2_with_the_install_command(tmp_path):
 def test_resume_of_a_damaged_resume_json_names_resume(tmp_path, damage, what):
     """A resume.json of format 1 missing a key raised KeyError (exit 1, 'unexpected ... a bug?')."""
     sw, points = load_sweep(_sweep(tmp_path, groups=1, horizon=0.3))
-    run_dir, _ = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False)
+    run_dir = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False).run_dir
     record = json.loads((run_dir / "resume.json").read_text())
     damage(record)
     (run_dir / "resume.json").write_text(json.dumps(record))
@@ -191,10 +192,10 @@ def test_resume_solves_again_a_group_file_of_another_shape(tmp_path, text):
     """A groups/<k>.json holding valid JSON of another shape (a list, metrics not a list) raised
     AttributeError/TypeError; it is damaged like an unreadable one, so its group is solved again."""
     sw, points = load_sweep(_sweep(tmp_path, groups=2, horizon=0.3))
-    run_dir, _ = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False)
+    run_dir = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False).run_dir
     csv_text = (run_dir / "points.csv").read_text()
     (run_dir / "groups" / "000001.json").write_text(text)
-    rows = resume_sweep(run_dir, progress=False)[3]
+    rows = resume_sweep(run_dir, progress=False).rows
     assert [r["status"] for r in rows] == ["ok", "ok"] and (run_dir / "points.csv").read_text() == csv_text
     assert json.loads((run_dir / "groups" / "000001.json").read_text())["members"]
 
@@ -268,7 +269,7 @@ def test_a_bad_address_on_resume_leaves_the_interrupted_sweep_resumable(tmp_path
 
     cfg = _sweep(tmp_path, groups=2, horizon=0.3)
     sw, points = load_sweep(cfg)
-    run_dir, _ = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=cfg.parent, progress=False)
+    run_dir = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=cfg.parent, progress=False).run_dir
     status = json.loads((run_dir / "status.json").read_text())
     status.update(status="interrupted", done=1)  # as an interrupt after the first group leaves it
     (run_dir / "status.json").write_text(json.dumps(status))

@@ -1,4 +1,9 @@
-"""The ``mann-torch`` command: ``run``, ``reproduce``, ``sweep``, ``study`` and ``bench``.
+"""The ``mann-torch`` command: ``run``, ``reproduce``, ``sweep``, ``study``, ``status`` and ``bench``.
+
+``sweep`` and ``study`` run a plan of batched groups, in this process or on Ray (``--backend ray``),
+and finish an interrupted one with ``--resume RUN_DIR``; ``status RUN_DIR`` says what a run
+directory's ``status.json`` records and whether the process that wrote it still runs (a run
+killed outright leaves ``running`` behind).
 
 Exit status and messages (one line each on stderr, no traceback):
 
@@ -9,8 +14,9 @@ Exit status and messages (one line each on stderr, no traceback):
   ended but something failed; everything solved is written and the run directory's
   ``status.json`` says ``failed``. Also an output that could not be written (disk full), and an
   unexpected error (``--traceback`` shows where).
-* **130** (SIGINT, Ctrl-C) and **143** (SIGTERM): interrupted; the files written are complete and
-  ``status.json`` says ``interrupted`` with what was finished.
+* **130** (SIGINT, Ctrl-C) and **143** (SIGTERM): interrupted; the files written are complete,
+  ``status.json`` says ``interrupted`` with what was finished, and the line gives the command that
+  finishes it (``mann-torch sweep --resume RUN_DIR``) where there is one.
 * **141**: stdout was closed before the table was printed (``| head``); the run itself finished.
 """
 
@@ -100,11 +106,30 @@ def _parser() -> argparse.ArgumentParser:
     s = sub.add_parser("sweep", help="run a parameter sweep as batched solves")
     s.add_argument("config", nargs="?", help="a sweep config (see configs/sweeps/); not with --resume")
     _common(s, out_default=None)
+    _plan_options(s, "sweep")
+
+    st = sub.add_parser(
+        "study", help="run a study (configs/studies/): a batched sweep, its analysis and a cross-check"
+    )
+    st.add_argument("config", nargs="?", help="a study config (see configs/studies/); not with --resume")
+    _common(st, out_default=None)
+    _plan_options(st, "study")
+
+    ss = sub.add_parser("status", help="say what a run directory's status is, and whether its process runs")
+    ss.add_argument("run_dir", metavar="RUN_DIR")
+
+    b = sub.add_parser("bench", help="benchmark torch against the SciPy implementation", add_help=False)
+    b.add_argument("bench_args", nargs=argparse.REMAINDER)
+    return p
+
+
+def _plan_options(s: argparse.ArgumentParser, what: str) -> None:
+    """The options of the commands that run a plan of groups (``sweep``, ``study``)."""
     s.add_argument(
         "--resume",
         default=None,
         metavar="RUN_DIR",
-        help="finish the interrupted sweep in RUN_DIR: solve the groups it has not finished",
+        help=f"finish the interrupted {what} in RUN_DIR: solve the groups it has not finished",
     )
     s.add_argument(
         "--backend",
@@ -116,7 +141,7 @@ def _parser() -> argparse.ArgumentParser:
         "--address",
         default=None,
         help="with --backend ray: the cluster to use (as `ray start --head` prints it; default: start a "
-        "Ray instance on this machine for the sweep)",
+        "Ray instance on this machine)",
     )
     s.add_argument(
         "--cpus-per-task",
@@ -132,16 +157,6 @@ def _parser() -> argparse.ArgumentParser:
         metavar="N",
         help="with --backend ray: how often a group whose worker died is run again (default 3)",
     )
-
-    st = sub.add_parser(
-        "study", help="run a study (configs/studies/): a batched sweep, its analysis and a cross-check"
-    )
-    st.add_argument("config")
-    _common(st, out_default=None)
-
-    b = sub.add_parser("bench", help="benchmark torch against the SciPy implementation", add_help=False)
-    b.add_argument("bench_args", nargs=argparse.REMAINDER)
-    return p
 
 
 def _options(args) -> dict:
@@ -207,7 +222,7 @@ def _cmd_reproduce(args) -> int:
 def _check_sweep_args(args) -> None:
     """The sweep's arguments that only make sense together (one line naming the argument, exit 2)."""
     if args.resume is None and args.config is None:
-        raise ConfigError("config: expected a sweep config, or --resume RUN_DIR", key="config")
+        raise ConfigError(f"config: expected a {args.command} config, or --resume RUN_DIR", key="config")
     if args.resume is not None:
         given = [
             name
@@ -221,7 +236,7 @@ def _check_sweep_args(args) -> None:
         ]
         if given:
             raise ConfigError(
-                f"--resume: finishes the sweep recorded in RUN_DIR as it was started; expected no "
+                f"--resume: finishes the {args.command} recorded in RUN_DIR as it was started; expected no "
                 f"{given[0]}, got {given[0]} too",
                 key="--resume",
             )
@@ -235,18 +250,96 @@ def _check_sweep_args(args) -> None:
                 raise ConfigError(f"{name}: needs --backend ray, got --backend {args.backend}", key=name)
 
 
+def _backend(args):
+    """The backend that ``--backend`` names (``local`` by default); a cluster's address is checked
+    as it is made (a second or two), before any config is resolved."""
+    if args.backend == "ray":
+        from .ray_backend import RayBackend
+
+        return RayBackend(
+            address=args.address, cpus_per_task=args.cpus_per_task, max_retries=args.max_retries
+        )
+    from .sweep import LocalBackend
+
+    return LocalBackend(progress=not args.no_progress)
+
+
 def _cmd_sweep(args) -> int:
-    from .sweep import run_sweep_cli
+    from .allocator import retain_freed_memory
+    from .sweep import failure_lines, load_sweep, resume_sweep, run_sweep
 
     _check_sweep_args(args)
-
-    return run_sweep_cli(args, **_options(args))
+    opts = _options(args)
+    backend = _backend(args)
+    if args.resume is not None:
+        retain_freed_memory()
+        res = resume_sweep(
+            args.resume, progress=not args.no_progress, max_memory=opts["max_memory"], backend=backend
+        )
+    else:
+        path = Path(args.config)
+        sw, points = load_sweep(path, args.overrides)
+        retain_freed_memory()  # an application entry point: keep freed memory for the big batched steps
+        res = run_sweep(
+            sw,
+            points,
+            out_dir=args.out,
+            base_dir=path.resolve().parent,
+            progress=not args.no_progress,
+            raw_text=path.read_text(),
+            backend=backend,
+            **opts,
+        )
+    sys.stdout.write((res.run_dir / "points.md").read_text())
+    failed = res.failed
+    print(
+        f"sweep directory: {res.run_dir} ({len(res.points)} points, {len(res.rows)} results from "
+        f"{res.solves} distinct solves, {len(failed)} failed; status: {'failed' if failed else 'complete'})"
+    )
+    for line in failure_lines(res.sw, res.rows):
+        print(line, file=sys.stderr)
+    return 1 if failed else 0
 
 
 def _cmd_study(args) -> int:
-    from .study import run_study_cli
+    from .allocator import retain_freed_memory
+    from .study import load_study, resume_study, run_study, study_lines
 
-    return run_study_cli(args, **_options(args))
+    _check_sweep_args(args)
+    opts = _options(args)
+    backend = _backend(args)
+    retain_freed_memory()
+    if args.resume is not None:
+        res = resume_study(
+            args.resume, progress=not args.no_progress, max_memory=opts["max_memory"], backend=backend
+        )
+    else:
+        path = Path(args.config)
+        spec, sw, points = load_study(path, args.overrides)
+        res = run_study(
+            spec,
+            sw,
+            points,
+            out_dir=args.out,
+            base_dir=path.resolve().parent,
+            progress=not args.no_progress,
+            raw_text=path.read_text(),
+            backend=backend,
+            **opts,
+        )
+    sys.stdout.write((res.run_dir / "study.md").read_text())
+    out, err = study_lines(res)
+    print(out)
+    for line in err:
+        print(line, file=sys.stderr)
+    return 0 if res.ok else 1
+
+
+def _cmd_status(args) -> int:
+    from .rundir import read_status
+
+    print(read_status(args.run_dir).line())
+    return 0
 
 
 def _one_line(exc: BaseException, limit: int = 600) -> str:
@@ -260,15 +353,9 @@ def _raise_interrupted(signum, frame):
 
 
 def _interrupted_line(exc: KeyboardInterrupt) -> tuple[str, int]:
-    signum = getattr(exc, "signum", signal.SIGINT)
-    name = signal.Signals(signum).name
-    run_dir = getattr(exc, "run_dir", None)
-    summary = getattr(exc, "summary", "")
-    if run_dir is None:
-        where = "nothing was written"
-    else:
-        where = f"{run_dir} has status 'interrupted'" + (f": {summary}" if summary else "")
-    return f"mann-torch: interrupted ({name}); {where}", 128 + int(signum)
+    if not isinstance(exc, Interrupted):  # a KeyboardInterrupt raised elsewhere (no signal of ours)
+        exc = Interrupted(signal.SIGINT)
+    return exc.line(), 128 + int(exc.signum)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -287,6 +374,7 @@ def main(argv: list[str] | None = None) -> int:
             "reproduce": _cmd_reproduce,
             "sweep": _cmd_sweep,
             "study": _cmd_study,
+            "status": _cmd_status,
         }[args.command](args)
     except ConfigError as exc:
         print(f"mann-torch: error: {_one_line(exc)}", file=sys.stderr)

@@ -57,7 +57,7 @@ from .builders import (
     check_plant_at,
 )
 from .config import ExperimentConfig, RegimeSpec, ScenarioSpec, dump_config
-from .rundir import RunStatus, atomic_savez, atomic_write_text, new_run_dir, staged_dir
+from .rundir import RunDir, atomic_savez, atomic_write_text, new_run_dir, staged_dir
 
 __all__ = [
     "RunResult",
@@ -596,15 +596,16 @@ def run_experiment(
     ------
     ConfigError
         Before anything is written (a bad config, an output folder that cannot hold directories).
-    KeyboardInterrupt
-        Passed on after ``status.json`` and ``metrics.json`` say ``interrupted`` (with the
-        controllers finished so far); the exception's ``run_dir`` attribute names the directory.
+    Interrupted
+        After ``status.json`` and ``metrics.json`` say ``interrupted`` (with the controllers
+        finished so far), naming the directory (:meth:`~mann_torch.runner.rundir.RunDir.interrupt`).
     """
     prep = prepare_experiment(cfg, base_dir=base_dir, allow_import=allow_import, max_memory=max_memory)
     key = out_key or ("out_dir" if out_dir is not None else "output.dir")
-    run_dir = new_run_dir(out_dir if out_dir is not None else cfg.output.dir, cfg.name, key=key)
+    root = out_dir if out_dir is not None else cfg.output.dir
+    rd = RunDir.create(root, cfg.name, "run", len(cfg.controllers), key=key)
+    run_dir, status = rd.path, rd.status
     progress = cfg.output.progress if progress is None else progress
-    status = RunStatus(run_dir, "run", len(cfg.controllers))
     trajs: dict[str, Trajectory] = {}
     ctrl_metrics: dict[str, dict] = {}
     output_errors: list[str] = []
@@ -660,11 +661,9 @@ def run_experiment(
         done = list(ctrl_metrics)
         summary = f"{len(done)} of {len(cfg.controllers)} controllers finished ({', '.join(done) or 'none'})"
         writes.tables(cfg, doc)
-        status.try_update("interrupted", message=summary)
-        exc.run_dir, exc.summary = run_dir, summary
-        raise
+        raise rd.interrupt(exc, summary) from None
     except Exception as exc:  # a defect: the directory must not stay "running"
-        status.try_update("failed", message=one_line(f"{type(exc).__name__}: {exc}"))
+        rd.defect(exc)
         raise
     return RunResult(run_dir, doc, trajs, table)
 

@@ -8,7 +8,7 @@ from ..errors import ConfigError
 from ..outputs.report import settling_table
 from .config import load_config
 from .experiment import AUTO, prepare_experiment, run_experiment
-from .rundir import RunStatus, atomic_write_text, new_run_dir
+from .rundir import Interrupted, RunDir, atomic_write_text
 
 __all__ = ["reproduce", "SCENARIO_FILES"]
 
@@ -45,8 +45,8 @@ def reproduce(
     cfgs = [load_config(p, overrides) for p in paths]
     for p, cfg in zip(paths, cfgs):  # everything checkable, before solving any
         prepare_experiment(cfg, base_dir=p.parent, allow_import=allow_import, max_memory=max_memory)
-    root = new_run_dir(out, "reproduction", key="--out")
-    status = RunStatus(root, "reproduce", len(cfgs))
+    rd = RunDir.create(out, "reproduction", "reproduce", len(cfgs), key="--out")
+    root, status = rd.path, rd.status
     report = root / "reproduction.md"
     parts = ["# Reproduction of the paper's Section 5\n"]
     notes: list[str] = []
@@ -75,14 +75,11 @@ def reproduce(
     except KeyboardInterrupt as exc:
         done = len(parts) - 1
         summary = f"{done} of {len(cfgs)} scenarios finished (in reproduction.md)"
-        inner = getattr(exc, "run_dir", None)
-        if inner is not None:
-            summary += f"; {inner.name}: {getattr(exc, 'summary', '')}"
-        status.try_update("interrupted", message=summary)
-        exc.run_dir, exc.summary = root, summary
-        raise
+        if isinstance(exc, Interrupted) and exc.run_dir is not None:
+            summary += f"; {exc.run_dir.name}: {exc.summary}"
+        raise rd.interrupt(exc, summary) from None
     except Exception as exc:  # an output error or a defect: the directory must not stay "running"
-        status.try_update("failed", message=f"{type(exc).__name__}: {exc}")
+        rd.defect(exc)
         raise
     ok = not failures
     status.update("complete" if ok else "failed", message="" if ok else f"{len(failures)} failure(s)")

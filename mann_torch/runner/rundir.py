@@ -20,14 +20,18 @@ renamed when complete, or removed when the writing fails or is interrupted.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
 import shutil
 import signal
+import socket
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -39,7 +43,11 @@ from .config import check_name
 __all__ = [
     "STATUSES",
     "Interrupted",
+    "RunDir",
     "RunStatus",
+    "StatusReport",
+    "read_status",
+    "HEARTBEAT_S",
     "output_folder",
     "new_run_dir",
     "atomic_write_text",
@@ -53,15 +61,31 @@ STATUSES = ("running", "complete", "interrupted", "failed")
 class Interrupted(KeyboardInterrupt):
     """SIGINT or SIGTERM during a command (the CLI raises it from its signal handlers).
 
-    A :class:`KeyboardInterrupt`, so code that handles Ctrl-C handles both. The runner sets
-    ``run_dir`` and ``summary`` (what was complete when it stopped) before letting it through.
+    A :class:`KeyboardInterrupt`, so code that handles Ctrl-C handles both. The run directory
+    that was being written re-raises it typed (:meth:`RunDir.interrupt`): ``run_dir``, ``summary``
+    (what was complete when it stopped) and ``resume`` (the command that finishes it, or ``None``).
     """
 
-    def __init__(self, signum: int = signal.SIGINT):
+    def __init__(
+        self,
+        signum: int = signal.SIGINT,
+        *,
+        run_dir: Path | None = None,
+        summary: str = "",
+        resume: str | None = None,
+    ):
         super().__init__(signal.Signals(signum).name)
         self.signum = signum
-        self.run_dir: Path | None = None
-        self.summary = ""
+        self.run_dir, self.summary, self.resume = run_dir, summary, resume
+
+    def line(self) -> str:
+        """The one line the CLI prints: the signal, the run directory's state and how to finish it."""
+        name = signal.Signals(self.signum).name
+        if self.run_dir is None:
+            return f"mann-torch: interrupted ({name}); nothing was written"
+        out = f"mann-torch: interrupted ({name}); {self.run_dir} has status 'interrupted'"
+        out += f": {self.summary}" if self.summary else ""
+        return out + (f"; finish it with {self.resume}" if self.resume else "")
 
 
 def _stamp() -> str:
@@ -210,17 +234,27 @@ def staged_dir(final: Path) -> Iterator[Path]:
         raise
 
 
+#: Seconds between the heartbeats a running command writes into its ``status.json``.
+HEARTBEAT_S = 10.0
+
+
 class RunStatus:
     """The ``status.json`` of a run directory (module docstring), rewritten atomically on every change.
+
+    Besides the status it records the process (``pid``, ``host``) and a ``heartbeat``, the time of
+    the last write; while the status is ``running`` a background thread rewrites it every
+    ``HEARTBEAT_S`` seconds, so that a run whose process was killed outright (its status left
+    ``running``) can be told from one still running (:func:`read_status`).
 
     Parameters
     ----------
     run_dir: the directory.
-    command: ``"run"``, ``"sweep"`` or ``"reproduce"``.
+    command: ``"run"``, ``"sweep"``, ``"study"`` or ``"reproduce"``.
     total: the units of work (controllers, groups, scenarios) the command has.
+    heartbeat: seconds between heartbeats (``None``: none).
     """
 
-    def __init__(self, run_dir: Path, command: str, total: int):
+    def __init__(self, run_dir: Path, command: str, total: int, *, heartbeat: float | None = HEARTBEAT_S):
         self.path = run_dir / "status.json"
         self.data: dict[str, Any] = {
             "status": "running",
@@ -230,12 +264,28 @@ class RunStatus:
             "done": 0,
             "total": total,
             "message": "",
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "heartbeat": time.time(),
         }
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
         self.write()
+        if heartbeat is not None:
+            threading.Thread(
+                target=self._beat, args=(heartbeat,), daemon=True, name="status-heartbeat"
+            ).start()
 
     @property
     def status(self) -> str:
         return self.data["status"]
+
+    def _beat(self, every: float) -> None:
+        while not self._stop.wait(every):
+            if self.data["status"] != "running":
+                return
+            with contextlib.suppress(OutputError):
+                self.write()
 
     def update(self, status: str | None = None, **info: Any) -> None:
         """Set ``status`` (one of :data:`STATUSES`) and any other fields, and rewrite the file."""
@@ -245,9 +295,13 @@ class RunStatus:
             self.data["status"] = status
         self.data.update(info, updated=_stamp())
         self.write()
+        if self.data["status"] != "running":
+            self._stop.set()
 
     def write(self) -> None:
-        atomic_write_text(self.path, json.dumps(self.data, indent=2) + "\n")
+        with self._lock:
+            self.data["heartbeat"] = time.time()
+            atomic_write_text(self.path, json.dumps(self.data, indent=2) + "\n")
 
     def try_update(self, status: str | None = None, **info: Any) -> bool:
         """:meth:`update`; a failure to write returns ``False`` instead of raising (the run goes on,
@@ -257,3 +311,148 @@ class RunStatus:
         except OutputError:
             return False
         return True
+
+    def close(self) -> None:
+        """Stop the heartbeat (the status is left as it is)."""
+        self._stop.set()
+
+
+class RunDir:
+    """A run directory and its lifecycle: the status file, atomic and staged writes, the typed interrupt.
+
+    One object for every command that writes results (``run``, ``sweep``, ``study``,
+    ``reproduce``): made with :meth:`create` (a new directory) or :meth:`reopen` (a resumed
+    one), it writes ``status.json`` (:class:`RunStatus`), files through :meth:`write_text` and
+    :meth:`savez` (atomic), folders through :meth:`staged`, records progress and the end
+    (:meth:`progress`, :meth:`finish`), and turns an interrupt into an :class:`Interrupted` that
+    carries the directory, what was complete and the command that finishes it (:meth:`interrupt`).
+
+    Parameters
+    ----------
+    path: the directory (existing).
+    command: the command writing it.
+    total: its units of work.
+    resume: the command that finishes it after an interrupt (``None``: it cannot be finished).
+    """
+
+    def __init__(self, path: Path, command: str, total: int, *, resume: str | None = None):
+        self.path = Path(path)
+        self.command, self.resume = command, resume
+        self.status = RunStatus(self.path, command, total)
+
+    @classmethod
+    def create(
+        cls, root: str | Path, name: str, command: str, total: int, *, key: str = "output.dir", resume=None
+    ) -> RunDir:
+        """A new directory under ``root`` (:func:`new_run_dir`); ``resume`` may name ``{run_dir}``."""
+        path = new_run_dir(root, name, key=key)
+        return cls(path, command, total, resume=resume.format(run_dir=path) if resume else None)
+
+    @classmethod
+    def reopen(cls, path: str | Path, command: str, total: int, *, resume: str | None = None) -> RunDir:
+        """An existing directory taken up again (``--resume``); its status says ``running`` again."""
+        path = Path(path)
+        return cls(path, command, total, resume=resume.format(run_dir=path) if resume else None)
+
+    def write_text(self, name: str, text: str) -> None:
+        """:func:`atomic_write_text` to ``name`` in the directory."""
+        atomic_write_text(self.path / name, text)
+
+    def savez(self, name: str, arrays: dict[str, np.ndarray]) -> None:
+        """:func:`atomic_savez` to ``name`` in the directory."""
+        atomic_savez(self.path / name, arrays)
+
+    def staged(self, name: str):
+        """:func:`staged_dir` for the folder ``name`` in the directory."""
+        return staged_dir(self.path / name)
+
+    def progress(self, **info: Any) -> bool:
+        """Record progress (``done=...``) in ``status.json``; ``False`` if it could not be written."""
+        return self.status.try_update(**info)
+
+    def finish(self, status: str, message: str = "") -> bool:
+        """The end: ``complete`` or ``failed``, with a one-line message; ``False`` if not written."""
+        return self.status.try_update(status, message=message)
+
+    def interrupt(self, exc: BaseException, summary: str) -> Interrupted:
+        """Record the interrupt ``exc`` (status ``interrupted`` with ``summary``) and return the typed
+        interrupt to raise in its place."""
+        self.status.try_update("interrupted", message=summary)
+        return Interrupted(
+            getattr(exc, "signum", signal.SIGINT), run_dir=self.path, summary=summary, resume=self.resume
+        )
+
+    def defect(self, exc: BaseException) -> None:
+        """Record an unexpected error (status ``failed``): the directory must not stay ``running``."""
+        self.status.try_update("failed", message=" ".join(f"{type(exc).__name__}: {exc}".split())[:400])
+
+
+@dataclass
+class StatusReport:
+    """What ``status.json`` says, and whether its process still runs (:func:`read_status`)."""
+
+    path: Path
+    data: dict
+    alive: bool | None  # None: not known (another host, or an old status without pid)
+    age_s: float | None  # seconds since the last heartbeat
+
+    @property
+    def status(self) -> str:
+        """The recorded status, or ``killed`` for a ``running`` one whose process is gone."""
+        s = self.data.get("status", "?")
+        return "killed" if s == "running" and self.alive is False else s
+
+    def line(self) -> str:
+        """One line for ``mann-torch status``."""
+        d = self.data
+        done = f"{d.get('done', '?')} of {d.get('total', '?')} done"
+        head = f"{self.path.parent}: {d.get('command', '?')} {self.status} ({done}"
+        if self.age_s is not None:
+            head += f", last heartbeat {self.age_s:.0f} s ago"
+        if d.get("pid") is not None:
+            head += f", pid {d['pid']} on {d.get('host', '?')}"
+        head += ")"
+        if self.status == "killed":
+            head += ": its process is gone without a word (killed outright?); what is written was complete"
+        msg = d.get("message")
+        return head + (f": {msg}" if msg else "")
+
+
+def read_status(run_dir: str | Path) -> StatusReport:
+    """Read ``run_dir/status.json`` and tell a run still running from one whose process was killed.
+
+    On the host that wrote it, a ``running`` status whose ``pid`` no longer exists is a killed
+    run; elsewhere, a heartbeat older than three heartbeats.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``RUN_DIR`` when there is no readable ``status.json``.
+    """
+    path = Path(run_dir) / "status.json"
+    try:
+        data = json.loads(path.read_text())
+        if not isinstance(data, dict):
+            raise ValueError("not a mapping")
+    except (OSError, ValueError) as exc:
+        raise ConfigError(
+            f"RUN_DIR: expected a run directory with a readable status.json, got {str(run_dir)!r} "
+            f"({getattr(exc, 'strerror', None) or exc})",
+            key="RUN_DIR",
+        ) from None
+    beat = data.get("heartbeat")
+    age = time.time() - beat if isinstance(beat, (int, float)) else None
+    alive = None
+    if data.get("status") == "running":
+        pid = data.get("pid")
+        if isinstance(pid, int) and data.get("host") == socket.gethostname():
+            try:
+                os.kill(pid, 0)
+                alive = True
+            except ProcessLookupError:
+                alive = False
+            except PermissionError:
+                alive = True
+        elif age is not None:
+            alive = age < 3 * HEARTBEAT_S
+    return StatusReport(path, data, alive, age)

@@ -11,7 +11,9 @@ A study file is a sweep file (:mod:`~mann_torch.runner.sweep`) with a ``study`` 
       oracle: {point: 0, controller: mann}   # the point cross-checked against an independent solve
 
 ``mann-torch study FILE`` solves the sweep (the points of one structure as one batched solve,
-:func:`~mann_torch.runner.sweep.run_sweep`), then writes into the sweep's run directory, beside
+:func:`~mann_torch.runner.sweep.run_sweep`; ``--backend ray`` as Ray tasks, and ``mann-torch
+study --resume RUN_DIR`` finishes an interrupted study: :func:`resume_study`), then writes into
+the sweep's run directory, beside
 ``points.csv``: ``study.md`` (the tables of the answer), ``study.csv`` (the rows those tables are
 made of) and the figures, and logs the solves per second.
 
@@ -42,8 +44,8 @@ import csv
 import io
 import json
 import math
-import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -66,16 +68,21 @@ from .sweep import (
     SWEEP_NAMED_ENTRIES,
     SweepConfig,
     SweepPoint,
+    SweepResult,
     failure_lines,
+    read_resume_record,
+    resume_sweep,
     run_sweep,
     sweep_from_mapping,
 )
 
 __all__ = [
     "StudySpec",
+    "StudyResult",
     "load_study",
     "run_study",
-    "run_study_cli",
+    "resume_study",
+    "study_lines",
     "oracle_check",
     "render_study",
     "render_study_dir",
@@ -583,6 +590,27 @@ def _oracle_lines(chk: dict) -> list[str]:
 
 
 # -- the run ---------------------------------------------------------------------------------------
+@dataclass
+class StudyResult:
+    """What a study produced: its sweep (:class:`~mann_torch.runner.sweep.SweepResult`), the
+    summary written to ``study.json`` (``solves``, ``seconds``, ``solves_per_s``, ``failed``,
+    ``oracle``) and the spec it answered."""
+
+    spec: StudySpec
+    sweep: SweepResult
+    summary: dict
+
+    @property
+    def run_dir(self) -> Path:
+        return self.sweep.run_dir
+
+    @property
+    def ok(self) -> bool:
+        """Every point finished and the cross-check agrees."""
+        chk = self.summary["oracle"]
+        return self.summary["failed"] == 0 and chk is not None and bool(chk["ok"])
+
+
 def run_study(
     spec: StudySpec,
     sw: SweepConfig,
@@ -594,46 +622,88 @@ def run_study(
     raw_text: str | None = None,
     allow_import: tuple[str, ...] = (),
     max_memory=AUTO,
-) -> tuple[Path, dict]:
-    """Solve the study's sweep, analyse it, cross-check one point; returns the run directory and a
-    summary (``solves``, ``seconds``, ``solves_per_s``, ``oracle``)."""
-    try:
-        run_dir, rows = run_sweep(
-            sw,
-            points,
-            out_dir=out_dir,
-            base_dir=base_dir,
-            progress=progress,
-            raw_text=raw_text,
-            allow_import=allow_import,
-            max_memory=max_memory,
+    backend=None,
+) -> StudyResult:
+    """Solve the study's sweep (on ``backend``, in this process by default), analyse it and
+    cross-check one point.
+
+    The study is its sweep's plan with an analysis on top: its run directory is the sweep's, whose
+    ``resume.json`` also holds the ``study`` section, so an interrupted study is finished by
+    :func:`resume_study` (``mann-torch study --resume RUN_DIR``), which solves only the groups
+    not yet written and then analyses the whole.
+
+    Raises
+    ------
+    ConfigError
+        Before anything is written (as :func:`~mann_torch.runner.sweep.run_sweep`).
+    Interrupted
+        With the directory and ``mann-torch study --resume RUN_DIR``.
+    """
+    res = run_sweep(
+        sw,
+        points,
+        out_dir=out_dir,
+        base_dir=base_dir,
+        progress=progress,
+        raw_text=raw_text,
+        allow_import=allow_import,
+        max_memory=max_memory,
+        backend=backend,
+        command="study",
+        resume_record={"study": spec.model_dump(mode="json")},
+        finish=False,
+    )
+    return _finish(spec, res, base_dir)
+
+
+def resume_study(run_dir: str | Path, *, progress: bool = True, max_memory=AUTO, backend=None) -> StudyResult:
+    """Finish an interrupted study (or analyse a finished one again): the groups its sweep has not
+    written are solved (:func:`~mann_torch.runner.sweep.resume_sweep`), then the analysis and the
+    cross-check of :func:`run_study` are written as an uninterrupted study would write them.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``--resume`` when ``run_dir`` is no study's run directory (a sweep's is refused:
+        ``mann-torch sweep --resume`` finishes it).
+    """
+    record = read_resume_record(run_dir)
+    section = record.get("study")
+    if not isinstance(section, dict):
+        raise ConfigError(
+            f"--resume: {run_dir} holds no study (its resume.json has no study section); a sweep's run "
+            "directory is finished by mann-torch sweep --resume",
+            key="--resume",
         )
-    except KeyboardInterrupt as exc:  # a resumed sweep would not write the analysis: say what to do
-        if getattr(exc, "summary", None):
-            exc.summary = exc.summary.split("; finish it with")[0] + (
-                "; the study's analysis is not written: run mann-torch study again"
-            )
-            _mark(exc.run_dir, "interrupted", exc.summary)
-        raise
-    _mark(run_dir, "running", "the sweep is solved; the study's analysis and cross-check are running")
     try:
-        run_dir, summary = _analyse(spec, sw, points, rows, run_dir, base_dir)
+        spec = StudySpec.model_validate(section)
+    except ValidationError as exc:
+        err = format_validation_error(exc)
+        raise ConfigError(f"--resume: {run_dir}/resume.json: study.{err}", key="--resume") from None
+    res = resume_sweep(
+        run_dir, progress=progress, max_memory=max_memory, backend=backend, command="study", finish=False
+    )
+    base_dir = Path(record["base_dir"]) if record.get("base_dir") is not None else None
+    return _finish(spec, res, base_dir)
+
+
+def _finish(spec: StudySpec, res: SweepResult, base_dir) -> StudyResult:
+    """The analysis, the cross-check and the study's status, after its sweep."""
+    rd = res.rundir
+    rd.progress(message="the sweep is solved; the study's analysis and cross-check are running")
+    try:
+        summary = _analyse(spec, res, base_dir)
+    except KeyboardInterrupt as exc:
+        raise rd.interrupt(exc, "the sweep is solved; the study's analysis was not written") from None
     except BaseException as exc:
-        _mark(run_dir, "failed", f"the study's analysis failed: {type(exc).__name__}: {exc}"[:400])
+        rd.finish("failed", f"the study's analysis failed: {type(exc).__name__}: {exc}"[:400])
         raise
+    out = StudyResult(spec, res, summary)
     failed = summary["failed"]
-    ok = failed == 0 and summary["oracle"] is not None and summary["oracle"]["ok"]
-    _mark(run_dir, "complete" if ok else "failed", "" if ok else f"{failed} failed; cross-check ok: {ok}")
-    summary["rows"] = rows
-    return run_dir, summary
-
-
-def _mark(run_dir: Path, status: str, message: str) -> None:
-    """Rewrite the run directory's ``status.json`` for the study (the sweep wrote it first)."""
-    path = run_dir / "status.json"
-    doc = json.loads(path.read_text()) if path.is_file() else {}
-    doc.update(status=status, command="study", message=message)
-    atomic_write_text(path, json.dumps(doc, indent=2))
+    rd.finish(
+        "complete" if out.ok else "failed", "" if out.ok else f"{failed} failed; cross-check ok: {out.ok}"
+    )
+    return out
 
 
 def _annotate(rows: list[dict], points: list[SweepPoint]) -> None:
@@ -645,10 +715,10 @@ def _annotate(rows: list[dict], points: list[SweepPoint]) -> None:
         r["constants"] = cfg.constants_for(r["controller"])
 
 
-def _analyse(spec, sw, points, rows, run_dir: Path, base_dir) -> tuple[Path, dict]:
+def _analyse(spec: StudySpec, res: SweepResult, base_dir) -> dict:
     """The analysis, the cross-check and the study files of a solved sweep (:func:`run_study`)."""
-    groups = json.loads((run_dir / "metrics.json").read_text())["groups"]
-    solves, seconds = sum(g["solved"] for g in groups), sum(g["seconds"] for g in groups)
+    sw, points, rows, run_dir, groups = res.sw, res.points, res.rows, res.run_dir, res.timing
+    solves, seconds = res.solves, sum(g["seconds"] for g in groups)
     keys = list(sw.grid) + list(sw.zip)
     _annotate(rows, points)
     pt = points[spec.oracle.point]
@@ -686,7 +756,7 @@ def _analyse(spec, sw, points, rows, run_dir: Path, base_dir) -> tuple[Path, dic
     }
     record = {**summary, "spec": spec.model_dump(), "keys": keys, "meta": meta}
     atomic_write_text(run_dir / "study.json", json.dumps(record, indent=2, default=float))
-    return run_dir, summary
+    return summary
 
 
 def _head(spec: StudySpec, meta: dict) -> list[str]:
@@ -755,42 +825,23 @@ def read_study_csv(path: str | Path) -> list[dict]:
         return [{k: _cell(v) for k, v in row.items() if v != ""} for row in csv.DictReader(fh)]
 
 
-def run_study_cli(args, *, allow_import: tuple[str, ...] = (), max_memory=AUTO) -> int:
-    """The ``study`` command: 0 when every point finished and the cross-check agrees, else 1."""
-    from .allocator import retain_freed_memory
-
-    path = Path(args.config)
-    spec, sw, points = load_study(path, args.overrides)
-    retain_freed_memory()
-    run_dir, summary = run_study(
-        spec,
-        sw,
-        points,
-        out_dir=args.out,
-        base_dir=path.resolve().parent,
-        progress=not args.no_progress,
-        raw_text=path.read_text(),
-        allow_import=allow_import,
-        max_memory=max_memory,
-    )
-    sys.stdout.write((run_dir / "study.md").read_text())
-    for line in failure_lines(sw, summary["rows"]):
-        print(line, file=sys.stderr)
+def study_lines(res: StudyResult) -> tuple[str, list[str]]:
+    """What the ``study`` command prints: its one line on stdout and its failure lines for stderr."""
+    summary, spec = res.summary, res.spec
     chk = summary["oracle"]
-    print(
-        f"study directory: {run_dir} ({summary['solves']} solves, "
+    out = (
+        f"study directory: {res.run_dir} ({summary['solves']} solves, "
         f"{summary['solves_per_s'] or 0:.1f} solves/s; "
         f"{summary['failed']} failed; cross-check {'agrees' if chk and chk['ok'] else 'failed'})"
     )
+    err = failure_lines(res.sweep.sw, res.sweep.rows)
     if chk is None:
-        print(
-            f"mann-torch: the cross-check point {spec.oracle.point} failed in the sweep; nothing to compare",
-            file=sys.stderr,
+        err.append(
+            f"mann-torch: the cross-check point {spec.oracle.point} failed in the sweep; nothing to compare"
         )
     elif not chk["ok"]:
-        print(
+        err.append(
             f"mann-torch: the cross-check of point {chk['point']} ({chk['controller']}) disagrees: settling "
-            f"{chk['max_settling_diff']:.3g} s, |e_1| {chk['max_abs_e1_diff']:.3g}",
-            file=sys.stderr,
+            f"{chk['max_settling_diff']:.3g} s, |e_1| {chk['max_abs_e1_diff']:.3g}"
         )
-    return 0 if summary["failed"] == 0 and chk is not None and chk["ok"] else 1
+    return out, err

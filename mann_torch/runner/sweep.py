@@ -49,6 +49,7 @@ import math
 import sys
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -91,7 +92,7 @@ from .experiment import (
     one_line,
     settling_band,
 )
-from .rundir import RunStatus, atomic_write_text, new_run_dir
+from .rundir import RunDir, atomic_write_text
 
 __all__ = [
     "SweepConfig",
@@ -104,14 +105,15 @@ __all__ = [
     "resolve_point",
     "set_base",
     "sweep_source",
+    "SweepResult",
     "run_sweep",
     "resume_sweep",
+    "read_resume_record",
     "failure_lines",
     "LocalBackend",
     "solve_and_measure",
     "group_task",
     "solve_group_task",
-    "run_sweep_cli",
 ]
 
 
@@ -178,6 +180,30 @@ class SweepConfig(StrictModel):
         """Points of the sweep: the grid's product times the zip's length."""
         count = math.prod(len(v) for v in self.grid.values())
         return count * (len(next(iter(self.zip.values()))) if self.zip else 1)
+
+
+@dataclass
+class SweepResult:
+    """What a sweep produced (:func:`run_sweep`, :func:`resume_sweep`): the sweep, its points, the
+    run directory, one row per (point, controller) and one timing record per group."""
+
+    sw: SweepConfig
+    points: list[SweepPoint]
+    run_dir: Path
+    rows: list[dict]
+    timing: list[dict]
+    #: the run directory's lifecycle, left running by ``finish=False`` for the caller to finish
+    rundir: RunDir | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def failed(self) -> list[dict]:
+        """The rows whose status is not ``ok``."""
+        return [r for r in self.rows if r.get("status") != "ok"]
+
+    @property
+    def solves(self) -> int:
+        """Distinct solves of the groups."""
+        return sum(g["solved"] for g in self.timing)
 
 
 class SweepPoint:
@@ -374,26 +400,39 @@ def run_sweep(
     allow_import: tuple[str, ...] = (),
     max_memory: int | str | None = AUTO,
     backend=None,
-) -> tuple[Path, list[dict]]:
+    command: str = "sweep",
+    resume_record: dict | None = None,
+    finish: bool = True,
+) -> SweepResult:
     """Solve all points (batched by structure) and write the sweep's run directory.
 
-    Returns the directory and one row per (point, controller) with the swept values,
-    status and metrics. ``allow_import`` and ``max_memory`` as for
+    ``allow_import`` and ``max_memory`` as for
     :func:`~mann_torch.runner.experiment.prepare_experiment`. ``backend`` solves the groups:
     :class:`LocalBackend` (the default, in this process) or
     :class:`~mann_torch.runner.ray_backend.RayBackend`. Each finished group is written to
     ``groups/<k>.json`` as it arrives; a sweep from :func:`load_sweep` also records in
     ``resume.json`` what :func:`resume_sweep` needs to finish it.
 
+    ``command`` names the command in ``status.json`` and in the resume command (``mann-torch
+    <command> --resume RUN_DIR``); ``resume_record`` adds entries to ``resume.json`` (a study's
+    section);
+    with ``finish=False`` the status is left ``running`` for the caller to finish (a study's
+    analysis comes after its sweep).
+
+    Returns
+    -------
+    SweepResult
+        One row per (point, controller) with the swept values, status and metrics.
+
     Raises
     ------
     ConfigError
         Before anything is written, for a point that cannot run or a sweep that does not fit.
-    KeyboardInterrupt
-        After ``status.json`` says ``interrupted`` (the groups finished are written); its
-        ``run_dir`` attribute names the directory.
+    Interrupted
+        After ``status.json`` says ``interrupted`` (the groups finished are written), naming the
+        directory and the command that finishes it.
     """
-    run_dir, rows, _ = _run_sweep(
+    return _run_sweep(
         sw,
         points,
         out_dir=out_dir,
@@ -403,17 +442,25 @@ def run_sweep(
         allow_import=allow_import,
         max_memory=max_memory,
         backend=backend,
+        command=command,
+        resume_record=resume_record,
+        finish=finish,
     )
-    return run_dir, rows
 
 
 def resume_sweep(
-    run_dir: str | Path, *, progress: bool = True, max_memory: int | str | None = AUTO, backend=None
-) -> tuple[SweepConfig, list[SweepPoint], Path, list[dict], list[dict]]:
+    run_dir: str | Path,
+    *,
+    progress: bool = True,
+    max_memory: int | str | None = AUTO,
+    backend=None,
+    command: str = "sweep",
+    finish: bool = True,
+) -> SweepResult:
     """Finish an interrupted sweep: solve the groups without a ``groups/<k>.json`` and write the
     final outputs, as an uninterrupted run of the sweep recorded in ``run_dir/resume.json`` would.
 
-    Returns the sweep, its points, the directory, the rows and the timing records.
+    ``command`` and ``finish`` as for :func:`run_sweep`.
 
     Raises
     ------
@@ -423,18 +470,7 @@ def resume_sweep(
     """
     run_dir = Path(run_dir)
     path = run_dir / "resume.json"
-    if not run_dir.is_dir():
-        raise ConfigError(f"--resume: expected a sweep's run directory, got {str(run_dir)!r}", key="--resume")
-    try:
-        record = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise ConfigError(
-            f"--resume: expected a sweep directory with a readable resume.json, got {str(run_dir)!r} "
-            f"({getattr(exc, 'strerror', None) or exc})",
-            key="--resume",
-        ) from None
-    if not isinstance(record, dict) or record.get("format") != 1:
-        raise ConfigError(f"--resume: {path} is not a resume record of this version", key="--resume")
+    record = read_resume_record(run_dir)
     missing = [
         k
         for k, ok in (
@@ -453,7 +489,7 @@ def resume_sweep(
         )
     sw, points = sweep_from_source(record["source"])
     base_dir = Path(record["base_dir"]) if record["base_dir"] is not None else None
-    run_dir, rows, timing = _run_sweep(
+    return _run_sweep(
         sw,
         points,
         out_dir=None,
@@ -464,8 +500,34 @@ def resume_sweep(
         max_memory=max_memory,
         backend=backend,
         resume_dir=run_dir,
+        command=command,
+        finish=finish,
     )
-    return sw, points, run_dir, rows, timing
+
+
+def read_resume_record(run_dir: str | Path) -> dict:
+    """The ``resume.json`` of a sweep's (or study's) run directory, checked as far as its form.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``--resume`` when ``run_dir`` is no resumable run directory.
+    """
+    run_dir = Path(run_dir)
+    path = run_dir / "resume.json"
+    if not run_dir.is_dir():
+        raise ConfigError(f"--resume: expected a sweep's run directory, got {str(run_dir)!r}", key="--resume")
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(
+            f"--resume: expected a sweep directory with a readable resume.json, got {str(run_dir)!r} "
+            f"({getattr(exc, 'strerror', None) or exc})",
+            key="--resume",
+        ) from None
+    if not isinstance(record, dict) or record.get("format") != 1:
+        raise ConfigError(f"--resume: {path} is not a resume record of this version", key="--resume")
+    return record
 
 
 def _groups(jobs: list, max_batch: int) -> list[tuple[list, list, list[int]]]:
@@ -807,8 +869,11 @@ def _run_sweep(
     max_memory=AUTO,
     backend=None,
     resume_dir: Path | None = None,
-) -> tuple[Path, list[dict], list[dict]]:
-    """:func:`run_sweep`, also returning the per-group timing records (as written to metrics.json)."""
+    command: str = "sweep",
+    resume_record: dict | None = None,
+    finish: bool = True,
+) -> SweepResult:
+    """:func:`run_sweep` and :func:`resume_sweep` (``resume_dir``): one code path."""
     limit = available_memory() if max_memory == AUTO else max_memory
     jobs, bands = _build_jobs(points, base_dir, allow_import, limit)
     groups = _groups(jobs, sw.max_batch)
@@ -836,19 +901,20 @@ def _run_sweep(
     backend = backend if backend is not None else LocalBackend(progress)
     try:  # connect (to a cluster) before anything is written: a bad address leaves no directory
         backend.open()  # behind, and an interrupted sweep's status as it was
+        resume = f"mann-torch {command} --resume {{run_dir}}" if sweep_source(sw) is not None else None
         if resume_dir is None:
-            run_dir = new_run_dir(
-                out_dir if out_dir is not None else sw.out,
-                sw.name,
-                key="--out" if out_dir is not None else "out",
-            )
+            root = out_dir if out_dir is not None else sw.out
+            key = "--out" if out_dir is not None else "out"
+            rd = RunDir.create(root, sw.name, command, len(groups), key=key, resume=resume)
+            run_dir = rd.path
             lock = _lock(run_dir, "--out")
+        else:
+            rd = RunDir.reopen(run_dir, command, len(groups), resume=resume)
     except BaseException:
         backend.close()
         if lock is not None:
             lock.close()
         raise
-    status = RunStatus(run_dir, "sweep", len(groups))
     rows: list[dict] = []
     timing: list[dict] = []
     order = {(p.index, c): i for p in points for i, c in enumerate(p.cfg.controllers)}
@@ -866,14 +932,12 @@ def _run_sweep(
                 atomic_write_text(run_dir / "sweep.yaml", raw_text)
             source = sweep_source(sw)
             if source is not None:  # what --resume needs to finish this sweep
-                atomic_write_text(
-                    run_dir / "resume.json",
-                    json.dumps({"format": 1, "source": source, **context, "plan": plan}, default=float),
-                )
+                doc = {"format": 1, "source": source, **context, "plan": plan, **(resume_record or {})}
+                atomic_write_text(run_dir / "resume.json", json.dumps(doc, default=float))
         (run_dir / "groups").mkdir(exist_ok=True)
         for gi in sorted(done):
             add(gi, done[gi]["metrics"], done[gi]["timing"])
-        status.update(done=len(done), resumed=resume_dir is not None)
+        rd.status.update(done=len(done), resumed=resume_dir is not None)
         todo = [gi for gi in range(len(groups)) if gi not in done]
         try:
             for gi, res in backend.solve(todo, groups, sw, bands, context):
@@ -892,43 +956,55 @@ def _run_sweep(
                     atomic_write_text(
                         _group_path(run_dir, gi),
                         json.dumps(
-                            {"members": plan[gi], "timing": record, "metrics": res["metrics"]}, default=float
+                            {
+                                "members": plan[gi],
+                                "timing": record,
+                                "metrics": res["metrics"],
+                            },
+                            default=float,
                         ),
                     )
                     add(gi, res["metrics"], record)
                 rows.sort(key=lambda r: (r["point"], order[(r["point"], r["controller"])]))
                 timing.sort(key=lambda r: r["group"])
                 outputs.maybe_write(run_dir, sw, points, rows, timing, status="running")
-                status.update(done=len(timing))
+                rd.status.update(done=len(timing))
         finally:
             backend.close()
         failed = [r for r in rows if r["status"] != "ok"]
         final = "failed" if failed else "complete"
         _write_outputs(run_dir, sw, points, rows, timing, status=final, figure=True)
-        status.update(final, message=f"{len(failed)} of {len(rows)} results failed" if failed else "")
+        message = f"{len(failed)} of {len(rows)} results failed" if failed else ""
+        if finish:
+            rd.status.update(final, message=message)
+        else:
+            rd.status.update(message="the sweep is solved" + (f" ({message})" if message else ""))
     except KeyboardInterrupt as exc:
         summary = (
             f"{len(timing)} of {len(groups)} groups finished ({len(rows)} of {len(jobs)} results in "
             "points.csv)"
         )
-        if (run_dir / "resume.json").is_file():
-            summary += f"; finish it with mann-torch sweep --resume {run_dir}"
         rows.sort(key=lambda r: (r["point"], order[(r["point"], r["controller"])]))
         timing.sort(key=lambda r: r["group"])
         with contextlib.suppress(OutputError):
             _write_outputs(run_dir, sw, points, rows, timing, status="interrupted")
-        status.try_update("interrupted", message=summary)
-        exc.run_dir, exc.summary = run_dir, summary
-        raise
+        raise rd.interrupt(exc, summary) from None
     except OutputError as exc:
-        status.try_update("failed", message=one_line(exc))
-        raise OutputError(f"{exc} (run directory {run_dir})") from None
+        written = sum(1 for gi in range(len(groups)) if _group_path(run_dir, gi).is_file())
+        rd.status.try_update("failed", message=one_line(exc))
+        tail = f"; finish it with {rd.resume}" if rd.resume else ""
+        raise OutputError(
+            f"{exc} (run directory {run_dir}: {written} of {len(groups)} groups written, the others not "
+            f"solved or not written{tail})"
+        ) from None
     except Exception as exc:  # a defect: the directory must not stay "running"
-        status.try_update("failed", message=one_line(f"{type(exc).__name__}: {exc}"))
+        rd.defect(exc)
         raise
     finally:
+        if finish:
+            rd.status.close()
         lock.close()
-    return run_dir, rows, timing
+    return SweepResult(sw, points, run_dir, rows, timing, rd)
 
 
 def _flat_row(row: dict, keys: list[str], n_changes: int, n_steps: int) -> dict:
@@ -1031,55 +1107,6 @@ def _summary_figure(path: Path, sw: SweepConfig, flat: list[dict]) -> None:
         ax.text(0.5, 0.5, "no settled points to show", transform=ax.transAxes, ha="center")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-
-
-def _backend(args):
-    """The backend that ``--backend`` names (``local`` by default)."""
-    if getattr(args, "backend", "local") == "ray":
-        from .ray_backend import RayBackend
-
-        return RayBackend(
-            address=args.address, cpus_per_task=args.cpus_per_task, max_retries=args.max_retries
-        )
-    return LocalBackend(progress=not args.no_progress)
-
-
-def run_sweep_cli(args, *, allow_import: tuple[str, ...] = (), max_memory=AUTO) -> int:
-    """The ``sweep`` command: 0 when every point finished, 1 when any failed (one line each)."""
-    from .allocator import retain_freed_memory
-
-    backend = _backend(args)  # a cluster's address is checked first: it fails in a second or two
-    if args.resume is not None:
-        retain_freed_memory()
-        sw, points, run_dir, rows, timing = resume_sweep(
-            args.resume, progress=not args.no_progress, max_memory=max_memory, backend=backend
-        )
-    else:
-        path = Path(args.config)
-        sw, points = load_sweep(path, args.overrides)
-        retain_freed_memory()  # an application entry point: keep freed memory for the big batched steps
-        run_dir, rows, timing = _run_sweep(
-            sw,
-            points,
-            out_dir=args.out,
-            base_dir=path.resolve().parent,
-            progress=not args.no_progress,
-            raw_text=path.read_text(),
-            allow_import=allow_import,
-            max_memory=max_memory,
-            backend=backend,
-        )
-    sys.stdout.write((run_dir / "points.md").read_text())
-    failed = [r for r in rows if r["status"] != "ok"]
-    solved = sum(g["solved"] for g in timing)
-    print(
-        f"sweep directory: {run_dir} ({len(points)} points, {len(rows)} results from {solved} distinct "
-        "solves, "
-        f"{len(failed)} failed; status: {'failed' if failed else 'complete'})"
-    )
-    for line in failure_lines(sw, rows):
-        print(line, file=sys.stderr)
-    return 1 if failed else 0
 
 
 def failure_lines(sw: SweepConfig, rows: list[dict], limit: int = 20) -> list[str]:

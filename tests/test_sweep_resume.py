@@ -335,3 +335,56 @@ def test_an_address_that_answers_but_is_no_ray_cluster_exits_2(tmp_path):
     ours = [ln for ln in error_lines(res.stderr) if ln.startswith("mann-torch")]
     assert res.returncode == 2 and len(ours) == 1 and "did not connect to it within" in ours[0], res.stderr
     assert not (tmp_path / "out").exists()
+
+
+def _cut(run_dir: Path, keep: int) -> None:
+    """Make ``run_dir`` an interrupted sweep with its first ``keep`` groups finished."""
+    status = json.loads((run_dir / "status.json").read_text())
+    status.update(status="interrupted", done=keep)
+    (run_dir / "status.json").write_text(json.dumps(status))
+    for p in sorted((run_dir / "groups").iterdir())[keep:]:
+        p.unlink()
+
+
+def test_resume_refuses_a_weights_file_changed_since_the_start(tmp_path):
+    import numpy as np
+
+    from mann_torch.runner.builders import build_controller
+    from mann_torch.runner.config import load_config
+
+    cfg = load_config(SCEN1)
+    weights = {k: v.numpy() for k, v in build_controller(cfg, "mann", 2).weights_dict().items()}
+    np.savez(tmp_path / "w.npz", **weights)
+    p = _sweep(tmp_path, groups=2, horizon=0.3)
+    data = yaml.safe_load(p.read_text())
+    data["set"]["initial_weights"] = {"file": "w.npz"}
+    data["grid"] = {"constants.K": [10.0, 20.0]}
+    p.write_text(yaml.safe_dump(data))
+    sw, points = load_sweep(p)
+    run_dir = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False).run_dir
+    assert "initial_weights.file w.npz" in json.loads((run_dir / "resume.json").read_text())["inputs"]
+    _cut(run_dir, 1)
+    before = (run_dir / "status.json").read_bytes()
+    np.savez(tmp_path / "w.npz", **{k: 0.5 * v for k, v in weights.items()})
+    with pytest.raises(ConfigError, match=r"--resume: initial_weights.file w.npz differs from the one"):
+        resume_sweep(run_dir, progress=False)
+    assert (run_dir / "status.json").read_bytes() == before  # still the interrupted sweep it was
+    np.savez(tmp_path / "w.npz", **weights)  # restored: it resumes
+    assert not resume_sweep(run_dir, progress=False).failed
+
+
+def test_a_finished_groups_rows_carry_their_values_and_an_edited_grid_is_solved_again(tmp_path):
+    p = _sweep(tmp_path, groups=2, horizon=0.3)
+    sw, points = load_sweep(p)
+    run_dir = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False).run_dir
+    group = json.loads((run_dir / "groups" / "000001.json").read_text())
+    assert group["values"] == [{"initial_weights.seed": 0}]
+    record = json.loads((run_dir / "resume.json").read_text())
+    record["source"]["sweep"]["grid"]["initial_weights.seed"] = [5, 1]  # same plan, another seed first
+    (run_dir / "resume.json").write_text(json.dumps(record))
+    res = resume_sweep(run_dir, progress=False)
+    assert [r["initial_weights.seed"] for r in res.rows] == [5, 1]
+    assert [g["group"] for g in res.timing] == [1, 2]
+    regrouped = json.loads((run_dir / "groups" / "000001.json").read_text())
+    assert regrouped["values"] == [{"initial_weights.seed": 5}]
+    assert regrouped["metrics"] != group["metrics"]  # solved again, not relabelled

@@ -30,6 +30,7 @@ __all__ = [
     "build_device",
     "build_loop",
     "load_weights_file",
+    "weights_path",
 ]
 
 
@@ -142,6 +143,15 @@ def build_changes(cfg: ExperimentConfig, n: int) -> ChangeSchedule:
     return sched
 
 
+def weights_path(file: str, base_dir: Path | None) -> Path:
+    """Where a config's ``initial_weights.file`` is read from: as given (absolute, or relative to the
+    working directory where it exists there), else relative to the config's folder ``base_dir``."""
+    path = Path(file)
+    if not path.is_absolute() and base_dir is not None and not path.exists():
+        path = base_dir / path
+    return path
+
+
 def load_weights_file(path: str | Path, key: str) -> dict[str, torch.Tensor]:
     """Arrays ``W_hat_k, V_hat_k, mu_k`` from an ``.npz`` file (shapes are checked by the controller).
 
@@ -244,10 +254,7 @@ def build_controller(
         seed=w.seed,
     )
     if w.file is not None:
-        path = Path(w.file)
-        if not path.is_absolute() and base_dir is not None and not path.exists():
-            path = base_dir / path
-        kwargs["weights"] = load_weights_file(path, wkey)
+        kwargs["weights"] = load_weights_file(weights_path(w.file, base_dir), wkey)
         notes.extend(_required_weights(kwargs["weights"], n, cfg.controllers[name].memory, wkey))
     try:
         return BacksteppingMANN(n, **kwargs)

@@ -71,7 +71,7 @@ from .budget import (
     output_points,
     state_layout,
 )
-from .builders import MAX_ORDER, build_loop, build_plant
+from .builders import MAX_ORDER, build_loop, build_plant, weights_path
 from .config import (
     ExperimentConfig,
     Name,
@@ -804,6 +804,58 @@ class _Outputs:
         self.last_cost = self.last_end - t0
 
 
+def input_digests(points: list[SweepPoint], base_dir: Path | None) -> dict[str, str]:
+    """The SHA-256 of every file the points read besides their config: weights files
+    (``initial_weights.file``) and the modules of plant factories (after they were imported).
+
+    ``resume.json`` records them, and ``--resume`` refuses to finish a sweep whose inputs changed:
+    its finished groups were solved from the old ones.
+    """
+    out: dict[str, str] = {}
+    seen: set = set()
+    for p in points:
+        cfg = p.cfg
+        for name in cfg.controllers:
+            file = cfg.weights_for(name).file
+            if file is not None and ("w", file) not in seen:
+                seen.add(("w", file))
+                out[f"initial_weights.file {file}"] = _digest(weights_path(file, base_dir))
+        factory = cfg.plant.factory
+        if factory is not None and ("f", factory) not in seen:
+            seen.add(("f", factory))
+            module = sys.modules.get(factory.split(":", 1)[0])
+            path = getattr(module, "__file__", None)
+            if path is not None:
+                out[f"plant.factory module {factory.split(':', 1)[0]} ({path})"] = _digest(Path(path))
+    return out
+
+
+def _digest(path: Path) -> str:
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(2**20), b""):
+                h.update(block)
+    except OSError as exc:
+        return f"unreadable ({exc.strerror or exc})"
+    return h.hexdigest()
+
+
+def _check_inputs(run_dir: Path, recorded: dict | None, now: dict[str, str]) -> None:
+    """Refuse to resume when an input file differs from the one the sweep started with."""
+    if recorded is None:  # a record from before inputs were recorded
+        return
+    for what in sorted(set(recorded) | set(now)):
+        if recorded.get(what) != now.get(what):
+            was, is_ = recorded.get(what, "absent"), now.get(what, "absent")
+            raise ConfigError(
+                f"--resume: {what} differs from the one {run_dir}'s sweep started with (sha256 "
+                f"{was[:12]} then, {is_[:12]} now): its finished groups were solved from the old one; "
+                "restore it, or start the sweep anew",
+                key="--resume",
+            )
+
+
 def _plan(groups) -> list[list[list]]:
     """The members ``[point, controller]`` of each group: what ``resume.json`` records."""
     return [[[m[0].index, m[1]] for m in members] for members, _, _ in groups]
@@ -813,8 +865,9 @@ def _group_path(run_dir: Path, gi: int) -> Path:
     return run_dir / "groups" / f"{gi + 1:06d}.json"
 
 
-def _done_groups(run_dir: Path, plan: list) -> dict[int, dict]:
-    """The finished groups of an interrupted sweep: ``groups/<k>.json`` whose members are the plan's."""
+def _done_groups(run_dir: Path, plan: list, values: list) -> dict[int, dict]:
+    """The finished groups of an interrupted sweep: ``groups/<k>.json`` whose members are the plan's,
+    with the swept values the points have now (a file of other values is solved again)."""
     done = {}
     for gi, members in enumerate(plan):
         path = _group_path(run_dir, gi)
@@ -827,6 +880,7 @@ def _done_groups(run_dir: Path, plan: list) -> dict[int, dict]:
         if (
             not isinstance(data, dict)
             or data.get("members") != members
+            or data.get("values") != values[gi]
             or not isinstance(data.get("metrics"), list)
             or len(data["metrics"]) != len(members)
         ):
@@ -879,6 +933,8 @@ def _run_sweep(
     groups = _groups(jobs, sw.max_batch)
     _check_group_memory(groups, sum(2 * 8 * j[2].layout.D for j in jobs), limit, sw.max_batch, sw.record)
     plan = _plan(groups)
+    values = [[_plain(m[0].values) for m in members] for members, _, _ in groups]
+    inputs = input_digests(points, base_dir)
     context = {
         "base_dir": str(base_dir) if base_dir is not None else None,
         "allow_import": list(allow_import),
@@ -889,7 +945,8 @@ def _run_sweep(
     if resume_dir is not None:  # checked before anything is written or connected
         run_dir = Path(resume_dir)
         lock = _lock(run_dir, "--resume")
-        recorded = json.loads((run_dir / "resume.json").read_text())["plan"]
+        saved = json.loads((run_dir / "resume.json").read_text())
+        recorded = saved["plan"]
         if recorded != plan:
             lock.close()
             raise ConfigError(
@@ -897,7 +954,12 @@ def _run_sweep(
                 f"({len(recorded)} recorded, {len(plan)} now): was mann_torch changed? Start it anew",
                 key="--resume",
             )
-        done = _done_groups(run_dir, plan)
+        try:
+            _check_inputs(run_dir, saved.get("inputs"), inputs)
+        except ConfigError:
+            lock.close()
+            raise
+        done = _done_groups(run_dir, plan, values)
     backend = backend if backend is not None else LocalBackend(progress)
     try:  # connect (to a cluster) before anything is written: a bad address leaves no directory
         backend.open()  # behind, and an interrupted sweep's status as it was
@@ -932,7 +994,8 @@ def _run_sweep(
                 atomic_write_text(run_dir / "sweep.yaml", raw_text)
             source = sweep_source(sw)
             if source is not None:  # what --resume needs to finish this sweep
-                doc = {"format": 1, "source": source, **context, "plan": plan, **(resume_record or {})}
+                doc = {"format": 1, "source": source, **context, "plan": plan, "inputs": inputs}
+                doc.update(resume_record or {})
                 atomic_write_text(run_dir / "resume.json", json.dumps(doc, default=float))
         (run_dir / "groups").mkdir(exist_ok=True)
         for gi in sorted(done):
@@ -958,6 +1021,7 @@ def _run_sweep(
                         json.dumps(
                             {
                                 "members": plan[gi],
+                                "values": values[gi],
                                 "timing": record,
                                 "metrics": res["metrics"],
                             },

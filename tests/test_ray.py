@@ -241,6 +241,41 @@ def test_a_diverging_point_on_ray_is_a_failed_row_as_in_process(cluster, tmp_pat
     assert meta["groups"][0]["mode"].startswith("one by one")
 
 
+def test_sigterm_during_a_ray_sweep_is_an_interrupt_that_resumes(cluster, tmp_path):
+    """The batch scheduler's signal: exit 143 with one line naming the resume command, status
+    interrupted (not Ray's stack dump); --resume on Ray then gives the in-process outputs."""
+    cfg = _sweep(tmp_path, horizon=2.0, seeds=8)
+    whole = _in_process(cfg, tmp_path / "whole")
+    out = tmp_path / "ray"
+    proc = _on_ray(cfg, out, cluster)
+    try:
+        end = time.monotonic() + 240
+        while time.monotonic() < end and not list(out.glob("*/groups/*.json")):
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    run_dir = _run_dir(out)
+    ours = [ln for ln in err.splitlines() if ln.startswith("mann-torch")]
+    assert proc.returncode == 143, err
+    assert len(ours) == 1 and f"finish it with mann-torch sweep --resume {run_dir}" in ours[0], err
+    assert json.loads((run_dir / "status.json").read_text())["status"] == "interrupted"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    args = ["sweep", "--resume", run_dir, "--no-progress", "--backend", "ray", "--address", cluster]
+    res = subprocess.run(
+        [sys.executable, "-m", "mann_torch.runner.cli", *map(str, args)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert res.returncode == 0, res.stderr
+    assert_same_points(whole, run_dir)
+
+
 def test_a_study_on_ray_writes_the_in_process_study(cluster, tmp_path):
     from test_study import _study
 
@@ -254,4 +289,12 @@ def test_a_study_on_ray_writes_the_in_process_study(cluster, tmp_path):
     on_ray = run_study(spec, sw, points, out_dir=tmp_path / "ray", base_dir=cfg.parent, backend=backend)
     assert on_ray.ok and local.ok
     assert_same_points(local.run_dir, on_ray.run_dir)
-    assert (local.run_dir / "study.csv").read_text() == (on_ray.run_dir / "study.csv").read_text()
+    from runner_helpers import SWEEP_RTOL
+
+    from mann_torch.runner.study import read_study_csv
+
+    a, b = read_study_csv(local.run_dir / "study.csv"), read_study_csv(on_ray.run_dir / "study.csv")
+    assert len(a) == len(b) and [r.keys() for r in a] == [r.keys() for r in b]
+    for ra, rb in zip(a, b):  # equal to rounding: the tasks run 1 torch thread, this process may not
+        for k, v in ra.items():
+            assert v == (pytest.approx(rb[k], rel=SWEEP_RTOL) if isinstance(v, float) else rb[k]), k

@@ -236,6 +236,7 @@ class RayBackend:
             Naming ``--address``: what was tried and what answered.
         """
         import logging
+        import signal
         import threading
 
         ray = self.ray
@@ -260,6 +261,8 @@ class RayBackend:
 
         worker_log = logging.getLogger("ray._private.worker")
         worker_log.addFilter(_no_sigterm_note)  # ours handles SIGTERM: Ray's note that it does not is noise
+        main = threading.current_thread() is threading.main_thread()
+        handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)} if main else {}
         thread = threading.Thread(target=connect, name="mann-torch-ray-connect", daemon=True)
         thread.start()
         limit = RAY_CONNECT_S if address not in (None, "local") else RAY_START_S
@@ -277,6 +280,11 @@ class RayBackend:
                     else f"--backend: {what} within {limit:g} s",
                     key="--address" if address else "--backend",
                 )
+        # Ray's core worker installs its own SIGTERM handler as it connects (a stack dump and an abort):
+        # the command's handlers come back, so that SIGTERM stays an interrupt that can be resumed
+        for sig, handler in handlers.items():
+            if callable(handler) or handler in (signal.SIG_DFL, signal.SIG_IGN):
+                signal.signal(sig, handler)
         exc = result.get("error")
         if isinstance(exc, (ConnectionError, ValueError, RuntimeError)):
             if type(exc).__name__ == "AuthenticationError":

@@ -788,6 +788,31 @@ class LocalBackend:
         """Nothing to release: the groups ran in this process."""
 
 
+class SweepProgress:
+    """The sweep's progress on stderr, the same whatever the backend: groups done of all, the points
+    per second since this process started solving, and an estimate of the time left (a tqdm bar,
+    off when stderr is not a terminal or when asked)."""
+
+    def __init__(self, enabled: bool, total: int, done: int, name: str):
+        self.bar, self.points, self.t0 = None, 0, time.perf_counter()
+        if enabled:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=total, initial=done, desc=name, unit="group", disable=None, leave=False)
+
+    def group(self, points: int) -> None:
+        """One group of ``points`` points done."""
+        self.points += points
+        if self.bar is not None:
+            rate = self.points / max(time.perf_counter() - self.t0, 1e-9)
+            self.bar.set_postfix_str(f"{rate:.3g} points/s", refresh=False)
+            self.bar.update(1)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
 class _Outputs:
     """Rewrites the sweep's aggregate files after a group, unless the last rewrite took more than
     1/20 of the time since it (a sweep of many small groups would spend its time rewriting)."""
@@ -1002,9 +1027,11 @@ def _run_sweep(
             add(gi, done[gi]["metrics"], done[gi]["timing"])
         rd.status.update(done=len(done), resumed=resume_dir is not None)
         todo = [gi for gi in range(len(groups)) if gi not in done]
+        bar = SweepProgress(progress, len(groups), len(done), sw.name)
         try:
             for gi, res in backend.solve(todo, groups, sw, bands, context):
                 members, unique, _ = groups[gi]
+                bar.group(len(members))
                 record = {
                     "group": gi + 1,
                     "size": len(members),
@@ -1034,6 +1061,7 @@ def _run_sweep(
                 outputs.maybe_write(run_dir, sw, points, rows, timing, status="running")
                 rd.status.update(done=len(timing))
         finally:
+            bar.close()
             backend.close()
         failed = [r for r in rows if r["status"] != "ok"]
         final = "failed" if failed else "complete"

@@ -274,3 +274,19 @@ def test_a_regime_period_far_below_the_horizon_is_refused_before_building_the_sc
     with pytest.raises(ConfigError, match=r"at most 100,000 switches") as info:
         parse_config(data)
     assert info.value.key == "changes.period" and str(info.value).startswith("changes.period:")
+
+
+def test_the_tables_baseline_is_configuration_not_a_name():
+    from mann_torch.runner.config import parse_config
+
+    ctrls = {"mann": {"memory": "dynamic"}, "plain": {"memory": "off"}, "other": {"memory": "off"}}
+    cfg = parse_config({"controllers": ctrls})
+    assert cfg.baseline() == "plain"  # the first without memory, whatever it is called
+    assert cfg.baseline(["mann", "other"]) == "other"  # among the controllers that ran
+    assert parse_config({"controllers": ctrls, "output": {"baseline": "mann"}}).baseline() == "mann"
+    assert parse_config({"controllers": {"m": {"memory": "dynamic"}}}).baseline() == "m"
+    with pytest.raises(ConfigError, match=r"output\.baseline: expected one of the controllers") as info:
+        parse_config({"controllers": ctrls, "output": {"baseline": "nn"}})
+    assert info.value.key == "output.baseline"
+    with pytest.raises(ConfigError, match=r"output\.memory_figure_change"):
+        parse_config({"output": {"memory_figure_change": 0}})

@@ -488,12 +488,20 @@ class SettlingSpec(StrictModel):
 
 
 class OutputSpec(StrictModel):
+    """What a run writes: the folder, TensorBoard (at most ``max_points`` points per curve), the
+    figures, the trajectories; the table's ``baseline`` (the controller the others' reductions are
+    relative to; ``null``: the first controller without memory, else the first) and the change
+    whose window the memory figure shows (``memory_figure_change``, 1-based: the paper's Fig. 3
+    shows the third; the last change where there are fewer)."""
+
     dir: Text = "runs"
     tensorboard: StrictBool = True
     figures: StrictBool = True
     save_trajectory: StrictBool = True
     max_points: Annotated[int, Number, Field(ge=2)] = 1000
     progress: StrictBool = True
+    baseline: Name | None = None
+    memory_figure_change: Annotated[int, Number, Field(ge=1)] = 3
 
 
 class PaperValues(StrictModel):
@@ -620,6 +628,11 @@ class ExperimentConfig(StrictModel):
                     merged["file"] = None  # a scheme of its own: not the shared file
                 merged.update({k: getattr(own, k) for k in own.model_fields_set})
                 object.__setattr__(spec, "initial_weights", WeightsSpec(**merged))
+        if self.output.baseline is not None and self.output.baseline not in self.controllers:
+            raise ConfigError(
+                f"expected one of the controllers {sorted(self.controllers)}, got {self.output.baseline!r}",
+                key="output.baseline",
+            )
         if self.paper is not None:
             unknown = set(self.paper.settling_times) - set(self.controllers)
             if unknown:
@@ -628,6 +641,15 @@ class ExperimentConfig(StrictModel):
                     key="paper.settling_times",
                 )
         return self
+
+    def baseline(self, ran=None) -> str | None:
+        """The controller the tables compare the others with (``output.baseline``; by default the
+        first without memory, else the first), among ``ran`` (default: every controller)."""
+        names = list(self.controllers) if ran is None else [k for k in self.controllers if k in ran]
+        if self.output.baseline in names:
+            return self.output.baseline
+        plain = [k for k in names if self.controllers[k].memory == "off"]
+        return (plain or names or [None])[0]
 
     def constants_for(self, name: str) -> dict[str, Any]:
         """The merged constants of controller ``name`` (shared constants, then its overrides)."""

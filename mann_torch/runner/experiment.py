@@ -513,7 +513,7 @@ def table_text(cfg: ExperimentConfig, doc: dict) -> str:
     """The run's ``table.md``: the settling table (and the effort and regime tables) of ``doc``."""
     paper = cfg.paper.settling_times if cfg.paper else None
     ctrls = doc["controllers"]
-    baseline = "nn" if "nn" in ctrls else (next(iter(ctrls)) if ctrls else "nn")
+    baseline = cfg.baseline(ctrls) or "nn"
     head = f"# {cfg.name}\n\n{cfg.description}\n\n"
     if doc["status"] != "complete":
         failed = sum(1 for m in ctrls.values() if m.get("status") != "ok")
@@ -736,7 +736,7 @@ def _figures(cfg: ExperimentConfig, trajs: dict[str, Trajectory], fig_dir: Path,
     plot_response(trajs, change_times, fig_dir / "response.png")
     plot_error_log(trajs, change_times, fig_dir / "error_log.png", band=band)
     if change_times:
-        t_mem = change_times[2] if len(change_times) >= 3 else change_times[-1]
+        t_mem = change_times[min(cfg.output.memory_figure_change, len(change_times)) - 1]
         c_ws = {k: cfg.constants_for(k)["c_w"] for k in trajs}
         for name, traj in trajs.items():
             if traj.M_r and traj.M_r[0] is not None and cfg.controllers[name].memory == "dynamic":

@@ -68,7 +68,9 @@ def reproduce(
             parts.append(
                 f"## {cfg.name}\n\n{cfg.description}\n\nRun directory: `{res.run_dir.name}` "
                 f"(status: {res.metrics['status']})\n\n"
-                + settling_table(res.metrics, baseline="nn", paper=paper)
+                + settling_table(
+                    res.metrics, baseline=cfg.baseline(res.metrics["controllers"]) or "nn", paper=paper
+                )
             )
             atomic_write_text(report, "\n".join(parts))
             status.update(done=len(parts) - 1)

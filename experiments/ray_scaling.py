@@ -13,6 +13,13 @@ Prints the figures that ``docs/scaling.md`` quotes (run it at least twice: the m
    in the worker against in-process, a no-op task's round trip and the payload's size.
 3. The driver's serial work per point (resolving the config, building the loop, stacking and
    pickling it), which bounds the throughput of any cluster.
+
+With ``--store ROWS`` it measures the result store alone instead (``docs/scaling.md``): writing
+ROWS rows of a real point's metrics in groups of ``--store-group`` rows, each group one file
+(:class:`~mann_torch.runner.store.GroupStore`), and reading them all back as ``--resume`` does, for
+the JSON store and (with pyarrow) the Parquet store::
+
+    .venv/bin/python experiments/ray_scaling.py --store 100000 [--store-group 1000]
 """
 
 from __future__ import annotations
@@ -204,6 +211,48 @@ def driver(path: Path, count: int) -> None:
     )
 
 
+def store(rows: int, group: int, tmp: Path) -> None:
+    """Write ``rows`` rows in groups of ``group`` and read them back, per store format."""
+    import importlib.util
+
+    from mann_torch.runner.store import GroupStore
+    from mann_torch.runner.sweep import load_sweep, run_sweep
+
+    path = _sweep_file(tmp, 1, 1, 0.3)
+    sw, points = load_sweep(path)
+    res = run_sweep(sw, points, out_dir=tmp / "one", base_dir=path.parent, progress=False)
+    keys = list(sw.grid)
+    metrics = {k: v for k, v in res.rows[0].items() if k not in ("point", "controller", "group", *keys)}
+    formats = ["json"] + (["parquet"] if importlib.util.find_spec("pyarrow") else [])
+    n_groups = -(-rows // group)
+    print(f"## Result store: {rows:,} rows in {n_groups:,} groups of {group:,}\n")
+    print("| store | write s | write us/row | read s | read us/row | MB on disk |")
+    print("|---|---|---|---|---|---|")
+    for fmt in formats:
+        st = GroupStore(tmp / fmt, keys, fmt)
+        (tmp / fmt).mkdir()
+        plan, values = [], []
+        t0 = time.perf_counter()
+        for g in range(n_groups):
+            lo, hi = g * group, min(rows, (g + 1) * group)
+            members = [[i, "mann"] for i in range(lo, hi)]
+            vals = [{keys[0]: i} for i in range(lo, hi)]
+            st.write(g, members, vals, {"group": g + 1, "seconds": 0.0}, [metrics] * (hi - lo))
+            plan.append(members)
+            values.append(vals)
+        t_write = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        done = st.done(plan, values)
+        t_read = time.perf_counter() - t0
+        assert len(done) == n_groups
+        size = sum(f.stat().st_size for f in (tmp / fmt / "groups").iterdir()) / 1e6
+        print(
+            f"| {fmt} | {t_write:.2f} | {1e6 * t_write / rows:.1f} | {t_read:.2f} "
+            f"| {1e6 * t_read / rows:.1f} | {size:.1f} |"
+        )
+    print()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, default=512)
@@ -211,6 +260,8 @@ def main() -> None:
     ap.add_argument("--horizon", type=float, default=10.0)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--sizes", default="1,4,16,64,256")
+    ap.add_argument("--store", type=int, default=None, metavar="ROWS", help="measure the result store only")
+    ap.add_argument("--store-group", type=int, default=1000, metavar="B")
     args = ap.parse_args()
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     commit = subprocess.run(
@@ -224,6 +275,10 @@ def main() -> None:
         f"sweep: scenario 1, MANN, {args.points} seeds, horizon {args.horizon:g} s, "
         f"max_batch {args.max_batch}\n"
     )
+    if args.store is not None:
+        with tempfile.TemporaryDirectory(prefix="store-") as tmp:
+            store(args.store, args.store_group, Path(tmp))
+        return
     with tempfile.TemporaryDirectory(prefix="ray_scaling-") as tmp:
         tmp = Path(tmp)
         path = _sweep_file(tmp, args.points, args.max_batch, args.horizon)

@@ -388,3 +388,43 @@ def test_a_finished_groups_rows_carry_their_values_and_an_edited_grid_is_solved_
     regrouped = json.loads((run_dir / "groups" / "000001.json").read_text())
     assert regrouped["values"] == [{"initial_weights.seed": 5}]
     assert regrouped["metrics"] != group["metrics"]  # solved again, not relabelled
+
+
+@pytest.mark.parametrize("store", ["json", "parquet"])
+def test_the_store_holds_each_group_once_and_resume_reads_it(store, tmp_path):
+    """Each finished group is one file of rows (its swept values and metrics), readable as one
+    dataset; an interrupted sweep resumes from it to the uninterrupted outputs, in either format."""
+    if store == "parquet":
+        pytest.importorskip("pyarrow", reason="the parquet store is the [store] extra")
+    p = _sweep(tmp_path, groups=3, horizon=0.3)
+    data = yaml.safe_load(p.read_text())
+    data["store"] = store
+    p.write_text(yaml.safe_dump(data))
+    sw, points = load_sweep(p)
+    whole = run_sweep(sw, points, out_dir=tmp_path / "whole", base_dir=tmp_path, progress=False).run_dir
+    cut = run_sweep(sw, points, out_dir=tmp_path / "cut", base_dir=tmp_path, progress=False).run_dir
+    files = sorted((cut / "groups").iterdir())
+    assert [f.name for f in files] == [f"00000{k}.{store}" for k in (1, 2, 3)]
+    if store == "parquet":
+        import pyarrow.parquet as pq
+
+        table = pq.read_table(cut / "groups").to_pydict()  # the groups as one dataset
+        assert sorted(table["point"]) == [0, 1, 2] and set(table["status"]) == {"ok"}
+        seeds = dict(zip(table["point"], table["initial_weights.seed"]))
+        assert [json.loads(seeds[k]) for k in range(3)] == [0, 1, 2]
+    _cut(cut, 1)
+    assert not resume_sweep(cut, progress=False).failed
+    assert_same_points(whole, cut)
+
+
+def test_a_parquet_store_without_pyarrow_is_refused_before_anything_is_written(tmp_path, capsys):
+    import importlib.util
+
+    if importlib.util.find_spec("pyarrow") is not None:
+        pytest.skip("pyarrow is installed: the refusal cannot happen here")
+    from mann_torch.runner.cli import main
+
+    p = _sweep(tmp_path, groups=1, horizon=0.3)
+    assert main(["sweep", str(p), "--out", str(tmp_path / "out"), "--set", "store=parquet"]) == 2
+    assert "store: parquet needs pyarrow" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

@@ -25,7 +25,8 @@ Before anything is built the number of points is checked against ``max_points`` 
 10,000); before anything is solved, every point's config, plant, weights and reference, and the
 memory of the loops and of the largest batched solve (:mod:`~mann_torch.runner.budget`).
 
-Each finished group is written atomically to ``groups/<k>.json`` in the run directory as it
+Each finished group is written once, atomically, to ``groups/<k>.json`` (or ``groups/<k>.parquet``
+with ``store: parquet``: :mod:`~mann_torch.runner.store`) in the run directory as it
 arrives; ``points.csv``, ``points.md`` and ``metrics.json`` are rewritten after a group (unless
 the last rewrite took more than 1/20 of the time since it) and always at the end, and
 ``status.json`` says how many groups are done (:mod:`~mann_torch.runner.rundir`), so an
@@ -93,6 +94,7 @@ from .experiment import (
     settling_band,
 )
 from .rundir import RunDir, atomic_write_text
+from .store import GroupStore, check_format
 
 __all__ = [
     "SweepConfig",
@@ -142,6 +144,7 @@ class SweepConfig(StrictModel):
     out: Text = "runs"
     max_batch: Annotated[int, Number, Field(ge=1)] = 4096
     max_points: Annotated[int, Number, Field(ge=1)] = 10_000
+    store: Literal["json", "parquet"] = "json"
     #: the record level of the batched solves: ``default`` adds the hidden layers ``q_k`` (the
     #: metrics' hidden share, for the equivalent-gain study) at the memory of ``T B N`` more values
     record: Literal["minimal", "default"] = "minimal"
@@ -409,9 +412,9 @@ def run_sweep(
     ``allow_import`` and ``max_memory`` as for
     :func:`~mann_torch.runner.experiment.prepare_experiment`. ``backend`` solves the groups:
     :class:`LocalBackend` (the default, in this process) or
-    :class:`~mann_torch.runner.ray_backend.RayBackend`. Each finished group is written to
-    ``groups/<k>.json`` as it arrives; a sweep from :func:`load_sweep` also records in
-    ``resume.json`` what :func:`resume_sweep` needs to finish it.
+    :class:`~mann_torch.runner.ray_backend.RayBackend`. Each finished group is written to the
+    store (``groups/<k>.json`` or ``.parquet``) as it arrives; a sweep from :func:`load_sweep`
+    also records in ``resume.json`` what :func:`resume_sweep` needs to finish it.
 
     ``command`` names the command in ``status.json`` and in the resume command (``mann-torch
     <command> --resume RUN_DIR``); ``resume_record`` adds entries to ``resume.json`` (a study's
@@ -457,7 +460,7 @@ def resume_sweep(
     command: str = "sweep",
     finish: bool = True,
 ) -> SweepResult:
-    """Finish an interrupted sweep: solve the groups without a ``groups/<k>.json`` and write the
+    """Finish an interrupted sweep: solve the groups without a file in ``groups/`` and write the
     final outputs, as an uninterrupted run of the sweep recorded in ``run_dir/resume.json`` would.
 
     ``command`` and ``finish`` as for :func:`run_sweep`.
@@ -886,34 +889,6 @@ def _plan(groups) -> list[list[list]]:
     return [[[m[0].index, m[1]] for m in members] for members, _, _ in groups]
 
 
-def _group_path(run_dir: Path, gi: int) -> Path:
-    return run_dir / "groups" / f"{gi + 1:06d}.json"
-
-
-def _done_groups(run_dir: Path, plan: list, values: list) -> dict[int, dict]:
-    """The finished groups of an interrupted sweep: ``groups/<k>.json`` whose members are the plan's,
-    with the swept values the points have now (a file of other values is solved again)."""
-    done = {}
-    for gi, members in enumerate(plan):
-        path = _group_path(run_dir, gi)
-        if not path.is_file():
-            continue
-        try:
-            data = json.loads(path.read_text())
-        except (OSError, ValueError):
-            continue  # unreadable: solve it again
-        if (
-            not isinstance(data, dict)
-            or data.get("members") != members
-            or data.get("values") != values[gi]
-            or not isinstance(data.get("metrics"), list)
-            or len(data["metrics"]) != len(members)
-        ):
-            continue  # damaged or another plan's: solve it again
-        done[gi] = data
-    return done
-
-
 def _lock(run_dir: Path, key: str):
     """An exclusive lock on ``run_dir/.lock`` for the sweep's lifetime (released when the process ends).
 
@@ -959,6 +934,7 @@ def _run_sweep(
     _check_group_memory(groups, sum(2 * 8 * j[2].layout.D for j in jobs), limit, sw.max_batch, sw.record)
     plan = _plan(groups)
     values = [[_plain(m[0].values) for m in members] for members, _, _ in groups]
+    keys = list(sw.grid) + list(sw.zip)
     inputs = input_digests(points, base_dir)
     context = {
         "base_dir": str(base_dir) if base_dir is not None else None,
@@ -984,7 +960,8 @@ def _run_sweep(
         except ConfigError:
             lock.close()
             raise
-        done = _done_groups(run_dir, plan, values)
+        store = GroupStore(run_dir, keys, saved.get("store", "json"))  # older sweeps wrote JSON
+        done = store.done(plan, values)
     backend = backend if backend is not None else LocalBackend(progress)
     try:  # connect (to a cluster) before anything is written: a bad address leaves no directory
         backend.open()  # behind, and an interrupted sweep's status as it was
@@ -992,8 +969,10 @@ def _run_sweep(
         if resume_dir is None:
             root = out_dir if out_dir is not None else sw.out
             key = "--out" if out_dir is not None else "out"
+            check_format(sw.store)  # before anything is written
             rd = RunDir.create(root, sw.name, command, len(groups), key=key, resume=resume)
             run_dir = rd.path
+            store = GroupStore(run_dir, keys, sw.store)
             lock = _lock(run_dir, "--out")
         else:
             rd = RunDir.reopen(run_dir, command, len(groups), resume=resume)
@@ -1020,6 +999,7 @@ def _run_sweep(
             source = sweep_source(sw)
             if source is not None:  # what --resume needs to finish this sweep
                 doc = {"format": 1, "source": source, **context, "plan": plan, "inputs": inputs}
+                doc["store"] = store.format
                 doc.update(resume_record or {})
                 atomic_write_text(run_dir / "resume.json", json.dumps(doc, default=float))
         (run_dir / "groups").mkdir(exist_ok=True)
@@ -1043,18 +1023,7 @@ def _run_sweep(
                     failed = {"status": "failed", "stage": "backend", "message": res["error"]}
                     add(gi, [dict(failed) for _ in members], record)
                 else:
-                    atomic_write_text(
-                        _group_path(run_dir, gi),
-                        json.dumps(
-                            {
-                                "members": plan[gi],
-                                "values": values[gi],
-                                "timing": record,
-                                "metrics": res["metrics"],
-                            },
-                            default=float,
-                        ),
-                    )
+                    store.write(gi, plan[gi], values[gi], record, res["metrics"])
                     add(gi, res["metrics"], record)
                 rows.sort(key=lambda r: (r["point"], order[(r["point"], r["controller"])]))
                 timing.sort(key=lambda r: r["group"])
@@ -1082,7 +1051,7 @@ def _run_sweep(
             _write_outputs(run_dir, sw, points, rows, timing, status="interrupted")
         raise rd.interrupt(exc, summary) from None
     except OutputError as exc:
-        written = sum(1 for gi in range(len(groups)) if _group_path(run_dir, gi).is_file())
+        written = sum(1 for gi in range(len(groups)) if store.written(gi))
         rd.status.try_update("failed", message=one_line(exc))
         tail = f"; finish it with {rd.resume}" if rd.resume else ""
         raise OutputError(

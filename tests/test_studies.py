@@ -135,7 +135,7 @@ grid:
 """,
     )
     sw, points = load_sweep(path)
-    _, rows = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False)
+    rows = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False).rows
     assert {r["group"] for r in rows} == {1}  # one batched group
     levels = [[c["level"] for c in r["changes"]] for r in sorted(rows, key=lambda r: r["point"])]
     assert levels == [[2.0, 1.0], [5.0, 1.0]]

@@ -64,7 +64,7 @@ def _wait_for_groups(out: Path, count: int, proc: subprocess.Popen, timeout: flo
 def test_sigint_then_resume_gives_the_uninterrupted_outputs(tmp_path):
     cfg = _sweep(tmp_path)
     sw, points = load_sweep(cfg)
-    whole, _ = run_sweep(sw, points, out_dir=tmp_path / "whole", base_dir=tmp_path, progress=False)
+    whole = run_sweep(sw, points, out_dir=tmp_path / "whole", base_dir=tmp_path, progress=False).run_dir
 
     proc = _popen_sweep([cfg, "--out", tmp_path / "cut", "--no-progress"])
     run_dir = _wait_for_groups(tmp_path / "cut", 2, proc)
@@ -95,10 +95,11 @@ def test_sigint_then_resume_gives_the_uninterrupted_outputs(tmp_path):
 
 def test_resume_of_a_finished_sweep_solves_nothing_and_rewrites_the_same(tmp_path):
     sw, points = load_sweep(_sweep(tmp_path, groups=2, horizon=0.3))
-    run_dir, _ = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False)
+    run_dir = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False).run_dir
     csv_text = (run_dir / "points.csv").read_text()
     (run_dir / "groups" / "000002.json").unlink()  # as if the sweep had stopped before the last group
-    _, _, again, rows2, timing = resume_sweep(run_dir, progress=False)
+    res2 = resume_sweep(run_dir, progress=False)
+    again, rows2, timing = res2.run_dir, res2.rows, res2.timing
     assert again == run_dir and (run_dir / "points.csv").read_text() == csv_text
     assert [r["status"] for r in rows2] == ["ok", "ok"] and len(timing) == 2
 
@@ -109,7 +110,7 @@ def test_resume_refuses_what_it_cannot_finish(tmp_path, capsys):
     with pytest.raises(ConfigError, match=r"resume\.json"):
         resume_sweep(tmp_path)
     sw, points = load_sweep(_sweep(tmp_path, groups=2, horizon=0.3))
-    run_dir, _ = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False)
+    run_dir = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False).run_dir
     record = json.loads((run_dir / "resume.json").read_text())
     record["plan"] = record["plan"][:1]
     (run_dir / "resume.json").write_text(json.dumps(record))
@@ -177,7 +178,7 @@ def test_backend_ray_without_ray_exits_2_with_the_install_command(tmp_path):
 def test_resume_of_a_damaged_resume_json_names_resume(tmp_path, damage, what):
     """A resume.json of format 1 missing a key raised KeyError (exit 1, 'unexpected ... a bug?')."""
     sw, points = load_sweep(_sweep(tmp_path, groups=1, horizon=0.3))
-    run_dir, _ = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False)
+    run_dir = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False).run_dir
     record = json.loads((run_dir / "resume.json").read_text())
     damage(record)
     (run_dir / "resume.json").write_text(json.dumps(record))
@@ -191,10 +192,10 @@ def test_resume_solves_again_a_group_file_of_another_shape(tmp_path, text):
     """A groups/<k>.json holding valid JSON of another shape (a list, metrics not a list) raised
     AttributeError/TypeError; it is damaged like an unreadable one, so its group is solved again."""
     sw, points = load_sweep(_sweep(tmp_path, groups=2, horizon=0.3))
-    run_dir, _ = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False)
+    run_dir = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False).run_dir
     csv_text = (run_dir / "points.csv").read_text()
     (run_dir / "groups" / "000001.json").write_text(text)
-    rows = resume_sweep(run_dir, progress=False)[3]
+    rows = resume_sweep(run_dir, progress=False).rows
     assert [r["status"] for r in rows] == ["ok", "ok"] and (run_dir / "points.csv").read_text() == csv_text
     assert json.loads((run_dir / "groups" / "000001.json").read_text())["members"]
 
@@ -268,7 +269,7 @@ def test_a_bad_address_on_resume_leaves_the_interrupted_sweep_resumable(tmp_path
 
     cfg = _sweep(tmp_path, groups=2, horizon=0.3)
     sw, points = load_sweep(cfg)
-    run_dir, _ = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=cfg.parent, progress=False)
+    run_dir = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=cfg.parent, progress=False).run_dir
     status = json.loads((run_dir / "status.json").read_text())
     status.update(status="interrupted", done=1)  # as an interrupt after the first group leaves it
     (run_dir / "status.json").write_text(json.dumps(status))
@@ -333,4 +334,97 @@ def test_an_address_that_answers_but_is_no_ray_cluster_exits_2(tmp_path):
         res = run_cli(["sweep", cfg, *args], timeout=120, env={"RAY_AUTH_MODE": "disabled"})
     ours = [ln for ln in error_lines(res.stderr) if ln.startswith("mann-torch")]
     assert res.returncode == 2 and len(ours) == 1 and "did not connect to it within" in ours[0], res.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def _cut(run_dir: Path, keep: int) -> None:
+    """Make ``run_dir`` an interrupted sweep with its first ``keep`` groups finished."""
+    status = json.loads((run_dir / "status.json").read_text())
+    status.update(status="interrupted", done=keep)
+    (run_dir / "status.json").write_text(json.dumps(status))
+    for p in sorted((run_dir / "groups").iterdir())[keep:]:
+        p.unlink()
+
+
+def test_resume_refuses_a_weights_file_changed_since_the_start(tmp_path):
+    import numpy as np
+
+    from mann_torch.runner.builders import build_controller
+    from mann_torch.runner.config import load_config
+
+    cfg = load_config(SCEN1)
+    weights = {k: v.numpy() for k, v in build_controller(cfg, "mann", 2).weights_dict().items()}
+    np.savez(tmp_path / "w.npz", **weights)
+    p = _sweep(tmp_path, groups=2, horizon=0.3)
+    data = yaml.safe_load(p.read_text())
+    data["set"]["initial_weights"] = {"file": "w.npz"}
+    data["grid"] = {"constants.K": [10.0, 20.0]}
+    p.write_text(yaml.safe_dump(data))
+    sw, points = load_sweep(p)
+    run_dir = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False).run_dir
+    assert "initial_weights.file w.npz" in json.loads((run_dir / "resume.json").read_text())["inputs"]
+    _cut(run_dir, 1)
+    before = (run_dir / "status.json").read_bytes()
+    np.savez(tmp_path / "w.npz", **{k: 0.5 * v for k, v in weights.items()})
+    with pytest.raises(ConfigError, match=r"--resume: initial_weights.file w.npz differs from the one"):
+        resume_sweep(run_dir, progress=False)
+    assert (run_dir / "status.json").read_bytes() == before  # still the interrupted sweep it was
+    np.savez(tmp_path / "w.npz", **weights)  # restored: it resumes
+    assert not resume_sweep(run_dir, progress=False).failed
+
+
+def test_a_finished_groups_rows_carry_their_values_and_an_edited_grid_is_solved_again(tmp_path):
+    p = _sweep(tmp_path, groups=2, horizon=0.3)
+    sw, points = load_sweep(p)
+    run_dir = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False).run_dir
+    group = json.loads((run_dir / "groups" / "000001.json").read_text())
+    assert group["values"] == [{"initial_weights.seed": 0}]
+    record = json.loads((run_dir / "resume.json").read_text())
+    record["source"]["sweep"]["grid"]["initial_weights.seed"] = [5, 1]  # same plan, another seed first
+    (run_dir / "resume.json").write_text(json.dumps(record))
+    res = resume_sweep(run_dir, progress=False)
+    assert [r["initial_weights.seed"] for r in res.rows] == [5, 1]
+    assert [g["group"] for g in res.timing] == [1, 2]
+    regrouped = json.loads((run_dir / "groups" / "000001.json").read_text())
+    assert regrouped["values"] == [{"initial_weights.seed": 5}]
+    assert regrouped["metrics"] != group["metrics"]  # solved again, not relabelled
+
+
+@pytest.mark.parametrize("store", ["json", "parquet"])
+def test_the_store_holds_each_group_once_and_resume_reads_it(store, tmp_path):
+    """Each finished group is one file of rows (its swept values and metrics), readable as one
+    dataset; an interrupted sweep resumes from it to the uninterrupted outputs, in either format."""
+    if store == "parquet":
+        pytest.importorskip("pyarrow", reason="the parquet store is the [store] extra")
+    p = _sweep(tmp_path, groups=3, horizon=0.3)
+    data = yaml.safe_load(p.read_text())
+    data["store"] = store
+    p.write_text(yaml.safe_dump(data))
+    sw, points = load_sweep(p)
+    whole = run_sweep(sw, points, out_dir=tmp_path / "whole", base_dir=tmp_path, progress=False).run_dir
+    cut = run_sweep(sw, points, out_dir=tmp_path / "cut", base_dir=tmp_path, progress=False).run_dir
+    files = sorted((cut / "groups").iterdir())
+    assert [f.name for f in files] == [f"00000{k}.{store}" for k in (1, 2, 3)]
+    if store == "parquet":
+        import pyarrow.parquet as pq
+
+        table = pq.read_table(cut / "groups").to_pydict()  # the groups as one dataset
+        assert sorted(table["point"]) == [0, 1, 2] and set(table["status"]) == {"ok"}
+        seeds = dict(zip(table["point"], table["initial_weights.seed"]))
+        assert [json.loads(seeds[k]) for k in range(3)] == [0, 1, 2]
+    _cut(cut, 1)
+    assert not resume_sweep(cut, progress=False).failed
+    assert_same_points(whole, cut)
+
+
+def test_a_parquet_store_without_pyarrow_is_refused_before_anything_is_written(tmp_path, capsys):
+    import importlib.util
+
+    if importlib.util.find_spec("pyarrow") is not None:
+        pytest.skip("pyarrow is installed: the refusal cannot happen here")
+    from mann_torch.runner.cli import main
+
+    p = _sweep(tmp_path, groups=1, horizon=0.3)
+    assert main(["sweep", str(p), "--out", str(tmp_path / "out"), "--set", "store=parquet"]) == 2
+    assert "store: parquet needs pyarrow" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()

@@ -57,7 +57,7 @@ from .builders import (
     check_plant_at,
 )
 from .config import ExperimentConfig, RegimeSpec, ScenarioSpec, dump_config
-from .rundir import RunStatus, atomic_savez, atomic_write_text, new_run_dir, staged_dir
+from .rundir import RunDir, atomic_savez, atomic_write_text, new_run_dir, staged_dir
 
 __all__ = [
     "RunResult",
@@ -513,7 +513,7 @@ def table_text(cfg: ExperimentConfig, doc: dict) -> str:
     """The run's ``table.md``: the settling table (and the effort and regime tables) of ``doc``."""
     paper = cfg.paper.settling_times if cfg.paper else None
     ctrls = doc["controllers"]
-    baseline = "nn" if "nn" in ctrls else (next(iter(ctrls)) if ctrls else "nn")
+    baseline = cfg.baseline(ctrls) or "nn"
     head = f"# {cfg.name}\n\n{cfg.description}\n\n"
     if doc["status"] != "complete":
         failed = sum(1 for m in ctrls.values() if m.get("status") != "ok")
@@ -596,15 +596,16 @@ def run_experiment(
     ------
     ConfigError
         Before anything is written (a bad config, an output folder that cannot hold directories).
-    KeyboardInterrupt
-        Passed on after ``status.json`` and ``metrics.json`` say ``interrupted`` (with the
-        controllers finished so far); the exception's ``run_dir`` attribute names the directory.
+    Interrupted
+        After ``status.json`` and ``metrics.json`` say ``interrupted`` (with the controllers
+        finished so far), naming the directory (:meth:`~mann_torch.runner.rundir.RunDir.interrupt`).
     """
     prep = prepare_experiment(cfg, base_dir=base_dir, allow_import=allow_import, max_memory=max_memory)
     key = out_key or ("out_dir" if out_dir is not None else "output.dir")
-    run_dir = new_run_dir(out_dir if out_dir is not None else cfg.output.dir, cfg.name, key=key)
+    root = out_dir if out_dir is not None else cfg.output.dir
+    rd = RunDir.create(root, cfg.name, "run", len(cfg.controllers), key=key)
+    run_dir, status = rd.path, rd.status
     progress = cfg.output.progress if progress is None else progress
-    status = RunStatus(run_dir, "run", len(cfg.controllers))
     trajs: dict[str, Trajectory] = {}
     ctrl_metrics: dict[str, dict] = {}
     output_errors: list[str] = []
@@ -660,11 +661,9 @@ def run_experiment(
         done = list(ctrl_metrics)
         summary = f"{len(done)} of {len(cfg.controllers)} controllers finished ({', '.join(done) or 'none'})"
         writes.tables(cfg, doc)
-        status.try_update("interrupted", message=summary)
-        exc.run_dir, exc.summary = run_dir, summary
-        raise
+        raise rd.interrupt(exc, summary) from None
     except Exception as exc:  # a defect: the directory must not stay "running"
-        status.try_update("failed", message=one_line(f"{type(exc).__name__}: {exc}"))
+        rd.defect(exc)
         raise
     return RunResult(run_dir, doc, trajs, table)
 
@@ -737,7 +736,7 @@ def _figures(cfg: ExperimentConfig, trajs: dict[str, Trajectory], fig_dir: Path,
     plot_response(trajs, change_times, fig_dir / "response.png")
     plot_error_log(trajs, change_times, fig_dir / "error_log.png", band=band)
     if change_times:
-        t_mem = change_times[2] if len(change_times) >= 3 else change_times[-1]
+        t_mem = change_times[min(cfg.output.memory_figure_change, len(change_times)) - 1]
         c_ws = {k: cfg.constants_for(k)["c_w"] for k in trajs}
         for name, traj in trajs.items():
             if traj.M_r and traj.M_r[0] is not None and cfg.controllers[name].memory == "dynamic":

@@ -25,7 +25,8 @@ Before anything is built the number of points is checked against ``max_points`` 
 10,000); before anything is solved, every point's config, plant, weights and reference, and the
 memory of the loops and of the largest batched solve (:mod:`~mann_torch.runner.budget`).
 
-Each finished group is written atomically to ``groups/<k>.json`` in the run directory as it
+Each finished group is written once, atomically, to ``groups/<k>.json`` (or ``groups/<k>.parquet``
+with ``store: parquet``: :mod:`~mann_torch.runner.store`) in the run directory as it
 arrives; ``points.csv``, ``points.md`` and ``metrics.json`` are rewritten after a group (unless
 the last rewrite took more than 1/20 of the time since it) and always at the end, and
 ``status.json`` says how many groups are done (:mod:`~mann_torch.runner.rundir`), so an
@@ -49,6 +50,7 @@ import math
 import sys
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -70,7 +72,7 @@ from .budget import (
     output_points,
     state_layout,
 )
-from .builders import MAX_ORDER, build_loop, build_plant
+from .builders import MAX_ORDER, build_loop, build_plant, weights_path
 from .config import (
     ExperimentConfig,
     Name,
@@ -93,7 +95,8 @@ from .experiment import (
     settling_band,
     tag_regimes,
 )
-from .rundir import RunStatus, atomic_write_text, new_run_dir
+from .rundir import RunDir, atomic_write_text
+from .store import GroupStore, check_format
 
 __all__ = [
     "SweepConfig",
@@ -106,14 +109,15 @@ __all__ = [
     "resolve_point",
     "set_base",
     "sweep_source",
+    "SweepResult",
     "run_sweep",
     "resume_sweep",
+    "read_resume_record",
     "failure_lines",
     "LocalBackend",
     "solve_and_measure",
     "group_task",
     "solve_group_task",
-    "run_sweep_cli",
 ]
 
 
@@ -142,6 +146,7 @@ class SweepConfig(StrictModel):
     out: Text = "runs"
     max_batch: Annotated[int, Number, Field(ge=1)] = 4096
     max_points: Annotated[int, Number, Field(ge=1)] = 10_000
+    store: Literal["json", "parquet"] = "json"
     #: the record level of the batched solves: ``default`` adds the hidden layers ``q_k`` (the
     #: metrics' hidden share, for the equivalent-gain study) at the memory of ``T B N`` more values
     record: Literal["minimal", "default"] = "minimal"
@@ -180,6 +185,30 @@ class SweepConfig(StrictModel):
         """Points of the sweep: the grid's product times the zip's length."""
         count = math.prod(len(v) for v in self.grid.values())
         return count * (len(next(iter(self.zip.values()))) if self.zip else 1)
+
+
+@dataclass
+class SweepResult:
+    """What a sweep produced (:func:`run_sweep`, :func:`resume_sweep`): the sweep, its points, the
+    run directory, one row per (point, controller) and one timing record per group."""
+
+    sw: SweepConfig
+    points: list[SweepPoint]
+    run_dir: Path
+    rows: list[dict]
+    timing: list[dict]
+    #: the run directory's lifecycle, left running by ``finish=False`` for the caller to finish
+    rundir: RunDir | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def failed(self) -> list[dict]:
+        """The rows whose status is not ``ok``."""
+        return [r for r in self.rows if r.get("status") != "ok"]
+
+    @property
+    def solves(self) -> int:
+        """Distinct solves of the groups."""
+        return sum(g["solved"] for g in self.timing)
 
 
 class SweepPoint:
@@ -376,26 +405,39 @@ def run_sweep(
     allow_import: tuple[str, ...] = (),
     max_memory: int | str | None = AUTO,
     backend=None,
-) -> tuple[Path, list[dict]]:
+    command: str = "sweep",
+    resume_record: dict | None = None,
+    finish: bool = True,
+) -> SweepResult:
     """Solve all points (batched by structure) and write the sweep's run directory.
 
-    Returns the directory and one row per (point, controller) with the swept values,
-    status and metrics. ``allow_import`` and ``max_memory`` as for
+    ``allow_import`` and ``max_memory`` as for
     :func:`~mann_torch.runner.experiment.prepare_experiment`. ``backend`` solves the groups:
     :class:`LocalBackend` (the default, in this process) or
-    :class:`~mann_torch.runner.ray_backend.RayBackend`. Each finished group is written to
-    ``groups/<k>.json`` as it arrives; a sweep from :func:`load_sweep` also records in
-    ``resume.json`` what :func:`resume_sweep` needs to finish it.
+    :class:`~mann_torch.runner.ray_backend.RayBackend`. Each finished group is written to the
+    store (``groups/<k>.json`` or ``.parquet``) as it arrives; a sweep from :func:`load_sweep`
+    also records in ``resume.json`` what :func:`resume_sweep` needs to finish it.
+
+    ``command`` names the command in ``status.json`` and in the resume command (``mann-torch
+    <command> --resume RUN_DIR``); ``resume_record`` adds entries to ``resume.json`` (a study's
+    section);
+    with ``finish=False`` the status is left ``running`` for the caller to finish (a study's
+    analysis comes after its sweep).
+
+    Returns
+    -------
+    SweepResult
+        One row per (point, controller) with the swept values, status and metrics.
 
     Raises
     ------
     ConfigError
         Before anything is written, for a point that cannot run or a sweep that does not fit.
-    KeyboardInterrupt
-        After ``status.json`` says ``interrupted`` (the groups finished are written); its
-        ``run_dir`` attribute names the directory.
+    Interrupted
+        After ``status.json`` says ``interrupted`` (the groups finished are written), naming the
+        directory and the command that finishes it.
     """
-    run_dir, rows, _ = _run_sweep(
+    return _run_sweep(
         sw,
         points,
         out_dir=out_dir,
@@ -405,17 +447,25 @@ def run_sweep(
         allow_import=allow_import,
         max_memory=max_memory,
         backend=backend,
+        command=command,
+        resume_record=resume_record,
+        finish=finish,
     )
-    return run_dir, rows
 
 
 def resume_sweep(
-    run_dir: str | Path, *, progress: bool = True, max_memory: int | str | None = AUTO, backend=None
-) -> tuple[SweepConfig, list[SweepPoint], Path, list[dict], list[dict]]:
-    """Finish an interrupted sweep: solve the groups without a ``groups/<k>.json`` and write the
+    run_dir: str | Path,
+    *,
+    progress: bool = True,
+    max_memory: int | str | None = AUTO,
+    backend=None,
+    command: str = "sweep",
+    finish: bool = True,
+) -> SweepResult:
+    """Finish an interrupted sweep: solve the groups without a file in ``groups/`` and write the
     final outputs, as an uninterrupted run of the sweep recorded in ``run_dir/resume.json`` would.
 
-    Returns the sweep, its points, the directory, the rows and the timing records.
+    ``command`` and ``finish`` as for :func:`run_sweep`.
 
     Raises
     ------
@@ -425,18 +475,7 @@ def resume_sweep(
     """
     run_dir = Path(run_dir)
     path = run_dir / "resume.json"
-    if not run_dir.is_dir():
-        raise ConfigError(f"--resume: expected a sweep's run directory, got {str(run_dir)!r}", key="--resume")
-    try:
-        record = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise ConfigError(
-            f"--resume: expected a sweep directory with a readable resume.json, got {str(run_dir)!r} "
-            f"({getattr(exc, 'strerror', None) or exc})",
-            key="--resume",
-        ) from None
-    if not isinstance(record, dict) or record.get("format") != 1:
-        raise ConfigError(f"--resume: {path} is not a resume record of this version", key="--resume")
+    record = read_resume_record(run_dir)
     missing = [
         k
         for k, ok in (
@@ -455,7 +494,7 @@ def resume_sweep(
         )
     sw, points = sweep_from_source(record["source"])
     base_dir = Path(record["base_dir"]) if record["base_dir"] is not None else None
-    run_dir, rows, timing = _run_sweep(
+    return _run_sweep(
         sw,
         points,
         out_dir=None,
@@ -466,8 +505,34 @@ def resume_sweep(
         max_memory=max_memory,
         backend=backend,
         resume_dir=run_dir,
+        command=command,
+        finish=finish,
     )
-    return sw, points, run_dir, rows, timing
+
+
+def read_resume_record(run_dir: str | Path) -> dict:
+    """The ``resume.json`` of a sweep's (or study's) run directory, checked as far as its form.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``--resume`` when ``run_dir`` is no resumable run directory.
+    """
+    run_dir = Path(run_dir)
+    path = run_dir / "resume.json"
+    if not run_dir.is_dir():
+        raise ConfigError(f"--resume: expected a sweep's run directory, got {str(run_dir)!r}", key="--resume")
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(
+            f"--resume: expected a sweep directory with a readable resume.json, got {str(run_dir)!r} "
+            f"({getattr(exc, 'strerror', None) or exc})",
+            key="--resume",
+        ) from None
+    if not isinstance(record, dict) or record.get("format") != 1:
+        raise ConfigError(f"--resume: {path} is not a resume record of this version", key="--resume")
+    return record
 
 
 def _groups(jobs: list, max_batch: int) -> list[tuple[list, list, list[int]]]:
@@ -728,6 +793,31 @@ class LocalBackend:
         """Nothing to release: the groups ran in this process."""
 
 
+class SweepProgress:
+    """The sweep's progress on stderr, the same whatever the backend: groups done of all, the points
+    per second since this process started solving, and an estimate of the time left (a tqdm bar,
+    off when stderr is not a terminal or when asked)."""
+
+    def __init__(self, enabled: bool, total: int, done: int, name: str):
+        self.bar, self.points, self.t0 = None, 0, time.perf_counter()
+        if enabled:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=total, initial=done, desc=name, unit="group", disable=None, leave=False)
+
+    def group(self, points: int) -> None:
+        """One group of ``points`` points done."""
+        self.points += points
+        if self.bar is not None:
+            rate = self.points / max(time.perf_counter() - self.t0, 1e-9)
+            self.bar.set_postfix_str(f"{rate:.3g} points/s", refresh=False)
+            self.bar.update(1)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
 class _Outputs:
     """Rewrites the sweep's aggregate files after a group, unless the last rewrite took more than
     1/20 of the time since it (a sweep of many small groups would spend its time rewriting)."""
@@ -744,35 +834,61 @@ class _Outputs:
         self.last_cost = self.last_end - t0
 
 
+def input_digests(points: list[SweepPoint], base_dir: Path | None) -> dict[str, str]:
+    """The SHA-256 of every file the points read besides their config: weights files
+    (``initial_weights.file``) and the modules of plant factories (after they were imported).
+
+    ``resume.json`` records them, and ``--resume`` refuses to finish a sweep whose inputs changed:
+    its finished groups were solved from the old ones.
+    """
+    out: dict[str, str] = {}
+    seen: set = set()
+    for p in points:
+        cfg = p.cfg
+        for name in cfg.controllers:
+            file = cfg.weights_for(name).file
+            if file is not None and ("w", file) not in seen:
+                seen.add(("w", file))
+                out[f"initial_weights.file {file}"] = _digest(weights_path(file, base_dir))
+        factory = cfg.plant.factory
+        if factory is not None and ("f", factory) not in seen:
+            seen.add(("f", factory))
+            module = sys.modules.get(factory.split(":", 1)[0])
+            path = getattr(module, "__file__", None)
+            if path is not None:
+                out[f"plant.factory module {factory.split(':', 1)[0]} ({path})"] = _digest(Path(path))
+    return out
+
+
+def _digest(path: Path) -> str:
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(2**20), b""):
+                h.update(block)
+    except OSError as exc:
+        return f"unreadable ({exc.strerror or exc})"
+    return h.hexdigest()
+
+
+def _check_inputs(run_dir: Path, recorded: dict | None, now: dict[str, str]) -> None:
+    """Refuse to resume when an input file differs from the one the sweep started with."""
+    if recorded is None:  # a record from before inputs were recorded
+        return
+    for what in sorted(set(recorded) | set(now)):
+        if recorded.get(what) != now.get(what):
+            was, is_ = recorded.get(what, "absent"), now.get(what, "absent")
+            raise ConfigError(
+                f"--resume: {what} differs from the one {run_dir}'s sweep started with (sha256 "
+                f"{was[:12]} then, {is_[:12]} now): its finished groups were solved from the old one; "
+                "restore it, or start the sweep anew",
+                key="--resume",
+            )
+
+
 def _plan(groups) -> list[list[list]]:
     """The members ``[point, controller]`` of each group: what ``resume.json`` records."""
     return [[[m[0].index, m[1]] for m in members] for members, _, _ in groups]
-
-
-def _group_path(run_dir: Path, gi: int) -> Path:
-    return run_dir / "groups" / f"{gi + 1:06d}.json"
-
-
-def _done_groups(run_dir: Path, plan: list) -> dict[int, dict]:
-    """The finished groups of an interrupted sweep: ``groups/<k>.json`` whose members are the plan's."""
-    done = {}
-    for gi, members in enumerate(plan):
-        path = _group_path(run_dir, gi)
-        if not path.is_file():
-            continue
-        try:
-            data = json.loads(path.read_text())
-        except (OSError, ValueError):
-            continue  # unreadable: solve it again
-        if (
-            not isinstance(data, dict)
-            or data.get("members") != members
-            or not isinstance(data.get("metrics"), list)
-            or len(data["metrics"]) != len(members)
-        ):
-            continue  # damaged or another plan's: solve it again
-        done[gi] = data
-    return done
 
 
 def _lock(run_dir: Path, key: str):
@@ -809,13 +925,19 @@ def _run_sweep(
     max_memory=AUTO,
     backend=None,
     resume_dir: Path | None = None,
-) -> tuple[Path, list[dict], list[dict]]:
-    """:func:`run_sweep`, also returning the per-group timing records (as written to metrics.json)."""
+    command: str = "sweep",
+    resume_record: dict | None = None,
+    finish: bool = True,
+) -> SweepResult:
+    """:func:`run_sweep` and :func:`resume_sweep` (``resume_dir``): one code path."""
     limit = available_memory() if max_memory == AUTO else max_memory
     jobs, bands = _build_jobs(points, base_dir, allow_import, limit)
     groups = _groups(jobs, sw.max_batch)
     _check_group_memory(groups, sum(2 * 8 * j[2].layout.D for j in jobs), limit, sw.max_batch, sw.record)
     plan = _plan(groups)
+    values = [[_plain(m[0].values) for m in members] for members, _, _ in groups]
+    keys = list(sw.grid) + list(sw.zip)
+    inputs = input_digests(points, base_dir)
     context = {
         "base_dir": str(base_dir) if base_dir is not None else None,
         "allow_import": list(allow_import),
@@ -826,7 +948,8 @@ def _run_sweep(
     if resume_dir is not None:  # checked before anything is written or connected
         run_dir = Path(resume_dir)
         lock = _lock(run_dir, "--resume")
-        recorded = json.loads((run_dir / "resume.json").read_text())["plan"]
+        saved = json.loads((run_dir / "resume.json").read_text())
+        recorded = saved["plan"]
         if recorded != plan:
             lock.close()
             raise ConfigError(
@@ -834,23 +957,32 @@ def _run_sweep(
                 f"({len(recorded)} recorded, {len(plan)} now): was mann_torch changed? Start it anew",
                 key="--resume",
             )
-        done = _done_groups(run_dir, plan)
+        try:
+            _check_inputs(run_dir, saved.get("inputs"), inputs)
+        except ConfigError:
+            lock.close()
+            raise
+        store = GroupStore(run_dir, keys, saved.get("store", "json"))  # older sweeps wrote JSON
+        done = store.done(plan, values)
     backend = backend if backend is not None else LocalBackend(progress)
     try:  # connect (to a cluster) before anything is written: a bad address leaves no directory
         backend.open()  # behind, and an interrupted sweep's status as it was
+        resume = f"mann-torch {command} --resume {{run_dir}}" if sweep_source(sw) is not None else None
         if resume_dir is None:
-            run_dir = new_run_dir(
-                out_dir if out_dir is not None else sw.out,
-                sw.name,
-                key="--out" if out_dir is not None else "out",
-            )
+            root = out_dir if out_dir is not None else sw.out
+            key = "--out" if out_dir is not None else "out"
+            check_format(sw.store)  # before anything is written
+            rd = RunDir.create(root, sw.name, command, len(groups), key=key, resume=resume)
+            run_dir = rd.path
+            store = GroupStore(run_dir, keys, sw.store)
             lock = _lock(run_dir, "--out")
+        else:
+            rd = RunDir.reopen(run_dir, command, len(groups), resume=resume)
     except BaseException:
         backend.close()
         if lock is not None:
             lock.close()
         raise
-    status = RunStatus(run_dir, "sweep", len(groups))
     rows: list[dict] = []
     timing: list[dict] = []
     order = {(p.index, c): i for p in points for i, c in enumerate(p.cfg.controllers)}
@@ -872,18 +1004,20 @@ def _run_sweep(
                 atomic_write_text(run_dir / "sweep.yaml", raw_text)
             source = sweep_source(sw)
             if source is not None:  # what --resume needs to finish this sweep
-                atomic_write_text(
-                    run_dir / "resume.json",
-                    json.dumps({"format": 1, "source": source, **context, "plan": plan}, default=float),
-                )
+                doc = {"format": 1, "source": source, **context, "plan": plan, "inputs": inputs}
+                doc["store"] = store.format
+                doc.update(resume_record or {})
+                atomic_write_text(run_dir / "resume.json", json.dumps(doc, default=float))
         (run_dir / "groups").mkdir(exist_ok=True)
         for gi in sorted(done):
             add(gi, done[gi]["metrics"], done[gi]["timing"])
-        status.update(done=len(done), resumed=resume_dir is not None)
+        rd.status.update(done=len(done), resumed=resume_dir is not None)
         todo = [gi for gi in range(len(groups)) if gi not in done]
+        bar = SweepProgress(progress, len(groups), len(done), sw.name)
         try:
             for gi, res in backend.solve(todo, groups, sw, bands, context):
                 members, unique, _ = groups[gi]
+                bar.group(len(members))
                 record = {
                     "group": gi + 1,
                     "size": len(members),
@@ -895,46 +1029,49 @@ def _run_sweep(
                     failed = {"status": "failed", "stage": "backend", "message": res["error"]}
                     add(gi, [dict(failed) for _ in members], record)
                 else:
-                    atomic_write_text(
-                        _group_path(run_dir, gi),
-                        json.dumps(
-                            {"members": plan[gi], "timing": record, "metrics": res["metrics"]}, default=float
-                        ),
-                    )
+                    store.write(gi, plan[gi], values[gi], record, res["metrics"])
                     add(gi, res["metrics"], record)
                 rows.sort(key=lambda r: (r["point"], order[(r["point"], r["controller"])]))
                 timing.sort(key=lambda r: r["group"])
                 outputs.maybe_write(run_dir, sw, points, rows, timing, status="running")
-                status.update(done=len(timing))
+                rd.status.update(done=len(timing))
         finally:
+            bar.close()
             backend.close()
         failed = [r for r in rows if r["status"] != "ok"]
         final = "failed" if failed else "complete"
         _write_outputs(run_dir, sw, points, rows, timing, status=final, figure=True)
-        status.update(final, message=f"{len(failed)} of {len(rows)} results failed" if failed else "")
+        message = f"{len(failed)} of {len(rows)} results failed" if failed else ""
+        if finish:
+            rd.status.update(final, message=message)
+        else:
+            rd.status.update(message="the sweep is solved" + (f" ({message})" if message else ""))
     except KeyboardInterrupt as exc:
         summary = (
             f"{len(timing)} of {len(groups)} groups finished ({len(rows)} of {len(jobs)} results in "
             "points.csv)"
         )
-        if (run_dir / "resume.json").is_file():
-            summary += f"; finish it with mann-torch sweep --resume {run_dir}"
         rows.sort(key=lambda r: (r["point"], order[(r["point"], r["controller"])]))
         timing.sort(key=lambda r: r["group"])
         with contextlib.suppress(OutputError):
             _write_outputs(run_dir, sw, points, rows, timing, status="interrupted")
-        status.try_update("interrupted", message=summary)
-        exc.run_dir, exc.summary = run_dir, summary
-        raise
+        raise rd.interrupt(exc, summary) from None
     except OutputError as exc:
-        status.try_update("failed", message=one_line(exc))
-        raise OutputError(f"{exc} (run directory {run_dir})") from None
+        written = sum(1 for gi in range(len(groups)) if store.written(gi))
+        rd.status.try_update("failed", message=one_line(exc))
+        tail = f"; finish it with {rd.resume}" if rd.resume else ""
+        raise OutputError(
+            f"{exc} (run directory {run_dir}: {written} of {len(groups)} groups written, the others not "
+            f"solved or not written{tail})"
+        ) from None
     except Exception as exc:  # a defect: the directory must not stay "running"
-        status.try_update("failed", message=one_line(f"{type(exc).__name__}: {exc}"))
+        rd.defect(exc)
         raise
     finally:
+        if finish:
+            rd.status.close()
         lock.close()
-    return run_dir, rows, timing
+    return SweepResult(sw, points, run_dir, rows, timing, rd)
 
 
 def _flat_row(row: dict, keys: list[str], n_changes: int, n_steps: int) -> dict:
@@ -1037,55 +1174,6 @@ def _summary_figure(path: Path, sw: SweepConfig, flat: list[dict]) -> None:
         ax.text(0.5, 0.5, "no settled points to show", transform=ax.transAxes, ha="center")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-
-
-def _backend(args):
-    """The backend that ``--backend`` names (``local`` by default)."""
-    if getattr(args, "backend", "local") == "ray":
-        from .ray_backend import RayBackend
-
-        return RayBackend(
-            address=args.address, cpus_per_task=args.cpus_per_task, max_retries=args.max_retries
-        )
-    return LocalBackend(progress=not args.no_progress)
-
-
-def run_sweep_cli(args, *, allow_import: tuple[str, ...] = (), max_memory=AUTO) -> int:
-    """The ``sweep`` command: 0 when every point finished, 1 when any failed (one line each)."""
-    from .allocator import retain_freed_memory
-
-    backend = _backend(args)  # a cluster's address is checked first: it fails in a second or two
-    if args.resume is not None:
-        retain_freed_memory()
-        sw, points, run_dir, rows, timing = resume_sweep(
-            args.resume, progress=not args.no_progress, max_memory=max_memory, backend=backend
-        )
-    else:
-        path = Path(args.config)
-        sw, points = load_sweep(path, args.overrides)
-        retain_freed_memory()  # an application entry point: keep freed memory for the big batched steps
-        run_dir, rows, timing = _run_sweep(
-            sw,
-            points,
-            out_dir=args.out,
-            base_dir=path.resolve().parent,
-            progress=not args.no_progress,
-            raw_text=path.read_text(),
-            allow_import=allow_import,
-            max_memory=max_memory,
-            backend=backend,
-        )
-    sys.stdout.write((run_dir / "points.md").read_text())
-    failed = [r for r in rows if r["status"] != "ok"]
-    solved = sum(g["solved"] for g in timing)
-    print(
-        f"sweep directory: {run_dir} ({len(points)} points, {len(rows)} results from {solved} distinct "
-        "solves, "
-        f"{len(failed)} failed; status: {'failed' if failed else 'complete'})"
-    )
-    for line in failure_lines(sw, rows):
-        print(line, file=sys.stderr)
-    return 1 if failed else 0
 
 
 def failure_lines(sw: SweepConfig, rows: list[dict], limit: int = 20) -> list[str]:

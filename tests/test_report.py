@@ -1,6 +1,10 @@
 """The Markdown tables: failed controllers keep their rows, marked, and are listed one line each."""
 
-from mann_torch.outputs.report import failure_lines, settling_table
+import json
+
+import pytest
+
+from mann_torch.outputs.report import criteria_table, failure_lines, settling_table
 
 
 def _ok(*settling):
@@ -64,3 +68,77 @@ def test_a_table_with_every_controller_failed_and_no_band():
     assert "| nn | failed | – |" in table and "| mann | failed | – |" in table
     assert "- output failed: tensorboard: OutputError: could not write" in table
     assert "Notes:" in table and "past the horizon" in table
+
+
+def test_criteria_table_one_row_per_controller_and_change():
+    change = {
+        "index": 1,
+        "t": 5.0,
+        "settling_time": 2.0,
+        "peak_abs_error": 0.01,
+        "final_abs_error": 1e-5,
+        "iae": 1.234e-3,
+        "ise": 5.6e-7,
+        "itae": 7.0e-4,
+        "step_info_rise_time": 0.0,
+        "step_info_settling_time": None,
+        "step_info_overshoot": 3.25,
+        "step_info_undershoot": 0.0,
+    }
+    second = {**change, "index": 2, "t": 10.0, "step_info_rise_time": None, "step_info_overshoot": None}
+    metrics = {
+        "controllers": {
+            "mann": {"status": "ok", "changes": [change, second]},
+            "nn": {"status": "failed", "changes": [change]},  # not finished: no row
+            "old": {"status": "ok", "changes": [{"index": 1, "t": 5.0, "settling_time": 1.0}]},  # none
+        }
+    }
+    table = criteria_table(metrics)
+    assert "| mann | 1 (t = 5 s) | 0.00123 | 5.6e-07 | 0.0007 | 0.00 | not settled | 3.25 | 0 |" in table
+    assert "| mann | 2 (t = 10 s) | 0.00123 | 5.6e-07 | 0.0007 | – | – | – | 0 |" in table  # no rise: no step
+    assert "| nn |" not in table and "| old |" not in table
+    assert "2 % of |y_d|" in table
+    assert criteria_table({"controllers": {"old": metrics["controllers"]["old"]}}) == ""
+
+
+def test_criteria_reach_metrics_json_the_table_and_tensorboard(tmp_path):
+    """Through the runner: a short run with two changes writes IAE, ISE, ITAE and the step_info
+    metrics per change to metrics.json, table.md and the TensorBoard run metrics; the settling
+    times are the project's own."""
+    from runner_helpers import SCEN1, SHORT
+    from tensorboard.backend.event_processing.plugin_event_accumulator import EventAccumulator
+
+    from mann_torch.outputs.metrics import integral_criteria, step_info
+    from mann_torch.runner.config import load_config
+    from mann_torch.runner.experiment import run_experiment
+
+    over = [o for o in SHORT if not o.startswith(("horizon", "changes", "output.tensorboard"))]
+    over += [
+        "horizon=0.9",
+        "changes=[{t: 0.3, kind: scale, value: 20}, {t: 0.6, kind: scale, value: 0.05}]",
+        "controllers={nn: {memory: 'off'}, mann: {memory: dynamic}}",
+        "output.progress=false",
+    ]
+    res = run_experiment(load_config(SCEN1, over), out_dir=tmp_path)
+    doc = json.loads((res.run_dir / "metrics.json").read_text())
+    tr = res.trajectories["mann"]
+    t, e = tr.t.numpy(), tr.e[:, 0].numpy()
+    w = (t >= 0.6 - 1e-9) & (t <= 0.9 + 1e-9)
+    second = doc["controllers"]["mann"]["changes"][1]
+    assert second["iae"] == pytest.approx(integral_criteria(t[w], e[w]).iae, rel=1e-12)
+    for key in ("ise", "itae", "step_info_rise_time", "step_info_settling_time", "step_info_overshoot"):
+        assert key in second
+    by_hand = step_info(t[w], tr.y.numpy()[w], y_final=float(tr.y_d[w][-1]))
+    assert (second["step_info_rise_time"], second["step_info_overshoot"]) == (
+        by_hand.rise_time,
+        by_hand.overshoot,
+    )
+    assert "start_step_info" in doc["controllers"]["mann"]
+    table = (res.run_dir / "table.md").read_text()
+    assert "## Integral criteria and step response per change" in table
+    assert "| mann | 2 (t = 0.6 s) | " in table
+    ea = EventAccumulator(str(res.run_dir / "tensorboard" / "mann"), size_guidance={"tensors": 0})
+    ea.Reload()
+    tags = set(ea.Tags()["tensors"])
+    assert {"iae_e_1/change_2_at_0.6s", "step_info_settling_time_s/change_1_at_0.3s"} <= tags
+    assert "step_info_overshoot_percent/change_1_at_0.3s" in tags

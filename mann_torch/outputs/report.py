@@ -11,7 +11,7 @@ from collections.abc import Mapping
 
 from .metrics import reduction
 
-__all__ = ["settling_table", "effort_table", "regime_table", "fmt_time", "failure_lines"]
+__all__ = ["settling_table", "effort_table", "criteria_table", "regime_table", "fmt_time", "failure_lines"]
 
 
 def fmt_time(v: float | None) -> str:
@@ -164,6 +164,58 @@ def effort_table(metrics: Mapping) -> str:
         "",
         "Over the whole run: RMS u is the square root of the mean of u^2 (trapezoidal rule); "
         "the drifts are the last minus the first Frobenius norm, per backstepping step k = 1..n.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def criteria_table(metrics: Mapping) -> str:
+    """A Markdown table of the integral criteria and step-response characteristics of every change
+    window, one row per controller that finished and change: IAE, ISE, ITAE of ``e_1``, and the
+    ``step_info_*`` rise time, settling time (2 % band), overshoot and undershoot of ``y``
+    (:func:`~mann_torch.outputs.metrics.change_metrics`); ``""`` if no window carries them."""
+    rows = [
+        (name, c)
+        for name, m in metrics["controllers"].items()
+        if m.get("status") == "ok"
+        for c in m.get("changes", [])
+        if "iae" in c
+    ]
+    if not rows:
+        return ""
+    head = [
+        "controller",
+        "change",
+        "IAE",
+        "ISE",
+        "ITAE",
+        "rise time (s)",
+        "settling time, 2 % (s)",
+        "overshoot (%)",
+        "undershoot (%)",
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, c in rows:
+        st = c.get("step_info_settling_time")
+        settle = "–" if c.get("step_info_rise_time") is None and st is None else fmt_time(st)
+        cells = [
+            name.replace("|", "\\|"),
+            f"{c['index']} (t = {c['t']:g} s)",
+            _num(c["iae"], ".3g"),
+            _num(c.get("ise"), ".3g"),
+            _num(c.get("itae"), ".3g"),
+            _num(c.get("step_info_rise_time"), ".2f"),
+            settle,
+            _num(c.get("step_info_overshoot"), ".3g"),
+            _num(c.get("step_info_undershoot"), ".3g"),
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "IAE, ISE and ITAE: the integrals of |e_1|, e_1^2 and (t - t_change) |e_1| over each change window "
+        "(trapezoidal rule). Rise time, settling time, overshoot and undershoot: python-control's "
+        "step_info of y over the window, from 0 to the reference at the window's end; its settling band "
+        "is 2 % of |y_d|, not the band of the settling table, and the rise time is 0 where y is already "
+        "past 90 % of y_d at the change.",
     ]
     return "\n".join(lines) + "\n"
 

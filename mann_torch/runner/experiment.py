@@ -31,8 +31,8 @@ import torch
 from ..changes import regime_visits
 from ..closed_loop import ClosedLoop
 from ..errors import ConfigError, OutputError, SimulationError
-from ..outputs.metrics import change_metrics, run_metrics
-from ..outputs.report import effort_table, failure_lines, regime_table, settling_table
+from ..outputs.metrics import WINDOW_SCALARS, change_metrics, run_metrics
+from ..outputs.report import criteria_table, effort_table, failure_lines, regime_table, settling_table
 from ..solve.simulate import output_times, simulate
 from ..solve.trajectory import Trajectory, to_numpy
 from .budget import (
@@ -294,6 +294,7 @@ def controller_metrics(
                 "u": to_numpy(traj.u),
                 "W_hat_norm": to_numpy(traj.W_hat_norm),
                 "V_hat_norm": to_numpy(traj.V_hat_norm),
+                "y_d": to_numpy(traj.y_d),
             }
             m["changes"] = [
                 c.as_dict() for c in change_metrics(t, e1, traj.change_times, band, cfg.horizon, **signals)
@@ -483,6 +484,9 @@ def _write_tables(run_dir: Path, cfg: ExperimentConfig, doc: dict) -> None:
     body = settling_table(doc, baseline=baseline, paper=paper)
     if effort:
         body += "\n## Control effort and weight drift\n\n" + effort
+    criteria = criteria_table(doc)
+    if criteria:
+        body += "\n## Integral criteria and step response per change\n\n" + criteria
     regimes = regime_table(doc)
     if regimes:
         body += "\n## Recurring regimes\n\n" + regimes
@@ -634,6 +638,7 @@ def scalar_metrics(m: dict, horizon: float) -> dict[str, float | None]:
         out[f"peak_abs_e_1/{where}"] = c["peak_abs_error"]
         out[f"peak_abs_u/{where}"] = c.get("peak_abs_u")
         out[f"rms_u/{where}"] = c.get("rms_u")
+        out.update({f"{name}/{where}": c[key] for key, name in WINDOW_SCALARS.items() if key in c})
     out[f"final_abs_e_1/at_{horizon:g}s"] = m["final_abs_error"]
     if m.get("peak_abs_error_after_first_change") is not None:
         out["peak_abs_e_1/after_first_change"] = m["peak_abs_error_after_first_change"]

@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers import short_run
+from matplotlib import rc_context
 from matplotlib.image import imread
 
 from mann_torch.outputs.plots import _default_windows, plot_error_log, plot_memory, plot_response
@@ -38,14 +39,14 @@ def _check_png(path, width_in, height_in):
 def test_plot_response_default_windows(trajs, tmp_path):
     out = plot_response(trajs, trajs["mann"].change_times, tmp_path / "sub" / "response.png")
     assert out == tmp_path / "sub" / "response.png"
-    _check_png(out, 2 * 6.0, 4.0)  # two panels: around the first two changes, around the last
+    _check_png(out, 2 * 6.0, 4.6)  # two panels: around the first two changes, around the last
 
 
 def test_plot_response_explicit_windows_and_default_change_times(trajs, tmp_path):
     out = plot_response(
         {"mann": trajs["mann"]}, None, str(tmp_path / "r.png"), windows=[(0, 2), (0.4, 0.8), (1.4, 2)]
     )
-    _check_png(out, 3 * 6.0, 4.0)
+    _check_png(out, 3 * 6.0, 4.6)
 
 
 def test_default_windows_follow_the_paper():
@@ -65,7 +66,7 @@ def test_plot_memory_with_comparison_rows(trajs, tmp_path):
         compare={"c_w = 0": trajs["mann_cw0"], "NN": trajs["nn"]},
         window=0.4,
     )
-    _check_png(out, 2 * 5.5, 3 * 3.6)
+    _check_png(out, 2 * 5.5, 2 * 3.6)  # one row holds every compared controller's q
 
 
 def test_plot_memory_options(trajs, tmp_path):
@@ -83,8 +84,8 @@ def test_plot_memory_options(trajs, tmp_path):
 
 
 def test_plot_error_log(trajs, tmp_path):
-    _check_png(plot_error_log(trajs, trajs["mann"].change_times, tmp_path / "e.png"), 10.0, 4.2)
-    _check_png(plot_error_log(trajs, [], tmp_path / "e2.png", band=1e-4), 10.0, 4.2)
+    _check_png(plot_error_log(trajs, trajs["mann"].change_times, tmp_path / "e.png"), 10.0, 4.8)
+    _check_png(plot_error_log(trajs, [], tmp_path / "e2.png", band=1e-4), 10.0, 4.8)
 
 
 # -- argument checking -------------------------------------------------------------------------
@@ -106,6 +107,11 @@ def _batched(tr):
         (dict(windows=[(5.0, 6.0)]), "windows"),
         (dict(windows=[]), "windows"),
         (dict(windows=[1.0]), "windows"),
+        (dict(labels={"other": "x"}), "labels"),
+        (dict(labels={"mann": ""}), "labels"),
+        (dict(labels=["MANN"]), "labels"),
+        (dict(extra_formats="pdf"), "extra_formats"),
+        (dict(extra_formats=["docx"]), "extra_formats"),
     ],
 )
 def test_plot_response_bad_arguments(trajs, tmp_path, kw, arg):
@@ -162,3 +168,61 @@ def test_unknown_keywords_rejected(trajs, tmp_path):
         plot_memory(trajs["mann"], 1.0, tmp_path / "b.png", c_w=C_W, unit=(2,))
     with pytest.raises(TypeError):
         plot_error_log(trajs, [], tmp_path / "c.png", bands=1e-4)
+
+
+# -- labels, formats and the runner's figures ----------------------------------------------------------
+def _svg_text(path) -> str:
+    return Path(path).read_text()
+
+
+def test_labels_not_keys_in_the_legends(trajs, tmp_path):
+    """With text kept as text in SVG, the legend holds the labels given, not the keys."""
+    labels = {"nn": "NN", "mann": "MANN", "mann_cw0": "MANN-w (c_w = 0)"}
+    with rc_context({"svg.fonttype": "none"}):
+        svg = _svg_text(plot_response(trajs, list(CHANGES), tmp_path / "r.svg", labels=labels))
+        err = _svg_text(plot_error_log(trajs, list(CHANGES), tmp_path / "e.svg", labels={"mann": "MANN"}))
+        mem = _svg_text(
+            plot_memory(trajs["mann"], CHANGES[2], tmp_path / "m.svg", c_w=C_W, compare={"NN": trajs["nn"]})
+        )
+    assert "MANN-w (c_w = 0)" in svg and ">mann_cw0<" not in svg
+    assert "MANN" in err and ">nn<" in err  # a controller without a label keeps its key
+    assert "without a written memory" in mem
+
+
+def test_inset_zooms_on_the_first_change_of_each_panel(trajs, tmp_path):
+    with rc_context({"svg.fonttype": "none"}):
+        with_inset = _svg_text(plot_response(trajs, list(CHANGES), tmp_path / "a.svg"))
+        without = _svg_text(plot_response(trajs, list(CHANGES), tmp_path / "b.svg", inset=False))
+    # the inset's axes are an extra axes group per panel with a change (two panels here)
+    assert with_inset.count('id="axes_') == without.count('id="axes_') + 2
+
+
+def test_extra_formats_are_saved_beside(trajs, tmp_path):
+    out = plot_error_log(trajs, list(CHANGES), tmp_path / "e.png", extra_formats=("pdf", "svg"))
+    assert out == tmp_path / "e.png" and out.read_bytes()[:8] == PNG_MAGIC
+    assert (tmp_path / "e.pdf").read_bytes()[:5] == b"%PDF-"
+    assert "<svg" in (tmp_path / "e.svg").read_text()[:2000]
+    plot_memory(trajs["mann"], CHANGES[2], tmp_path / "m.pdf", c_w=C_W, extra_formats=["svg"])
+    assert (tmp_path / "m.pdf").is_file() and (tmp_path / "m.svg").is_file()
+
+
+def test_the_runner_writes_figures_in_the_formats_asked(tmp_path):
+    from runner_helpers import SCEN1, SHORT
+
+    from mann_torch.errors import ConfigError
+    from mann_torch.runner.config import load_config
+    from mann_torch.runner.experiment import run_experiment
+
+    over = [o for o in SHORT if not o.startswith(("horizon", "changes", "output.figures"))] + [
+        "horizon=0.6",
+        "changes=[{t: 0.3, kind: scale, value: 20}]",
+        "controllers={nn: {memory: 'off', label: NN}, mann: {memory: dynamic, label: MANN}}",
+        "output.figure_formats=[pdf, svg]",
+        "output.progress=false",
+    ]
+    res = run_experiment(load_config(SCEN1, over), out_dir=tmp_path)
+    names = sorted(p.name for p in (res.run_dir / "figures").iterdir())
+    assert names == [f"{f}.{x}" for f in ("error_log", "memory_mann", "response") for x in ("pdf", "svg")]
+    assert load_config(SCEN1).output.figure_formats == ["png"]
+    with pytest.raises(ConfigError, match=r"output\.figure_formats"):
+        load_config(SCEN1, ["output.figure_formats=[jpeg]"])

@@ -27,8 +27,15 @@ from tensorboard.plugins.hparams import plugin_data_pb2
 from tensorboard.util.tensor_util import make_ndarray
 
 import mann_torch as mt
+from mann_torch.outputs.tensorboard import (
+    GROUPS,
+    ZOOM_AFTER_S,
+    ZOOM_BEFORE_S,
+    _subsample,
+    change_windows,
+    write_tensorboard,
+)
 from mann_torch.outputs.tensorboard import _layout as layout_of
-from mann_torch.outputs.tensorboard import _subsample, write_tensorboard
 
 C_W = 0.75
 MAX_POINTS = 50
@@ -56,6 +63,7 @@ def trajs():
 
 CW_ALL = {"nn": C_W, "mann": C_W, "mann_cw0": 0.0, "mann_static": C_W}
 MEMORY_ALL = {"nn": "off", "mann": "dynamic", "mann_cw0": "dynamic", "mann_static": "static"}
+MEMORY_ALL_3 = {k: MEMORY_ALL[k] for k in ("nn", "mann", "mann_cw0")}
 
 
 @pytest.fixture(scope="module")
@@ -139,9 +147,17 @@ def _ms(t) -> np.ndarray:
     return np.round(1000 * np.asarray(t)).astype(int)
 
 
-def _memory_pair(name, i, j, raw=False):
-    """The two tags of one memory chart."""
-    return (f"memory/{name}/q_{i}_{j}", f"memory/{name}/M_r_{i}_{j}" + ("" if raw else "_over_c_w"))
+def _memory_tag(name, i, j, window=None):
+    """The tag of one memory chart, the same in the controller's two memory sub-runs."""
+    if window is None:
+        return f"2_memory/{name}/step_{i}_unit_{j}"
+    return f"3_memory_at_changes/{name}/{window}/step_{i}_unit_{j}"
+
+
+def _memory_tags(name, windows=("change_1_at_1s",)):
+    return {
+        _memory_tag(name, i, j, w) for i in (1, 2) for j in range(1, N_HIDDEN + 1) for w in (None, *windows)
+    }
 
 
 def _session_start(ea):
@@ -155,40 +171,71 @@ def _experiment(ea):
 
 
 # -- runs and tags ---------------------------------------------------------------------------------
-def test_one_run_dir_per_controller(written):
+def test_one_run_per_controller_and_two_memory_sub_runs(written):
+    """The controller's own run, and for a dynamic memory the sub-runs q and M_r_over_c_w, which
+    TensorBoard colours apart: the run list is the memory charts' legend."""
     log_dir, runs, _ = written
     assert set(runs) == {"nn", "mann"}
     assert sorted(os.listdir(log_dir)) == ["mann", "nn"]  # no extra hparams run
     for name, d in runs.items():
         assert os.path.dirname(d) == str(log_dir) and os.path.basename(d) == name
-        files = os.listdir(d)
+        files = sorted(f for f in os.listdir(d) if os.path.isfile(os.path.join(d, f)))
         assert len(files) == 1 and files[0].startswith("events.out.tfevents"), files
+    assert sorted(f for f in os.listdir(runs["mann"]) if os.path.isdir(os.path.join(runs["mann"], f))) == [
+        "M_r_over_c_w",
+        "q",
+    ]
+    assert [f for f in os.listdir(runs["nn"]) if os.path.isdir(os.path.join(runs["nn"], f))] == []
 
 
-BASE_TAGS = {
-    "t",
-    "y",
-    "y_d",
-    "u",
-    "e/e_1",
-    "e/e_2",
-    "K/K_1",
-    "K/K_2",
-    "norms/W_hat_1",
-    "norms/W_hat_2",
-    "norms/V_hat_1",
-    "norms/V_hat_2",
-}
-HIDDEN_TAGS = {f"hidden/q_{i}_{j}" for i in (1, 2) for j in range(1, N_HIDDEN + 1)}
+TRACKING = {"1_tracking/y", "1_tracking/y_d", "1_tracking/e_1", "1_tracking/e_2"}
+ZOOMED = {t.replace("1_tracking/", "4_tracking_at_changes/change_1_at_1s/") for t in TRACKING}
+BASE_TAGS = (
+    TRACKING
+    | ZOOMED
+    | {
+        "9_time/t",
+        "5_input/u",
+        "6_gains/K_1",
+        "6_gains/K_2",
+        "6_gains/K_1_minus_final",
+        "6_gains/K_2_minus_final",
+        "7_norms/W_hat_1",
+        "7_norms/W_hat_2",
+        "7_norms/V_hat_1",
+        "7_norms/V_hat_2",
+    }
+)
+HIDDEN_TAGS = {f"8_hidden_layer/q_{i}_{j}" for i in (1, 2) for j in range(1, N_HIDDEN + 1)}
 
 
 def test_scalar_tags(written):
-    _, _, ea = written
-    mem = {tag for i in (1, 2) for j in range(1, N_HIDDEN + 1) for tag in _memory_pair("mann", i, j)}
+    _, runs, ea = written
     mann = set(ea["mann"].Tags()["scalars"])
     nn = set(ea["nn"].Tags()["scalars"])
-    assert mann == BASE_TAGS | HIDDEN_TAGS | mem | {"norms/mu_1", "norms/mu_2", SETTLE, PEAK}
-    assert nn == BASE_TAGS | HIDDEN_TAGS  # memory off: no memory tags, no mu norm, no metrics given
+    assert mann == BASE_TAGS | HIDDEN_TAGS | {"7_norms/mu_1", "7_norms/mu_2", SETTLE, PEAK}
+    assert nn == BASE_TAGS | HIDDEN_TAGS  # memory off: no memory, no mu norm, no metrics given
+    for sub in ("q", "M_r_over_c_w"):  # the memory charts' two curves: the same tags in two runs
+        assert set(_load(os.path.join(runs["mann"], sub)).Tags()["scalars"]) == _memory_tags("mann")
+
+
+def test_groups_sort_in_reading_order():
+    """TensorBoard sorts groups by name (upper case first) and opens the Scalars dashboard's first
+    three: tracking, memory and its zoomed views, then the input, gains, norms, hidden layer."""
+    names = list(GROUPS.values())
+    assert names == sorted(names) and names[:3] == ["1_tracking", "2_memory", "3_memory_at_changes"]
+    assert all(n[0].isdigit() for n in names)  # digits sort before the metrics' group names
+
+
+def test_gain_minus_its_final_value(written, trajs):
+    _, _, ea = written
+    K = trajs["mann"].K.numpy()[:, 1]
+    got = _step_value(ea["mann"], "6_gains/K_2_minus_final")
+    k = np.searchsorted(_ms(trajs["mann"].t.numpy()), sorted(got))
+    np.testing.assert_allclose([got[s] for s in sorted(got)], K[k] - K[-1], rtol=FLOAT32_RTOL, atol=1e-9)
+    assert (
+        f"K_2(T) = {K[-1]:.6g}" in ea["mann"].SummaryMetadata("6_gains/K_2_minus_final").summary_description
+    )
 
 
 def test_static_memory_has_no_memory_tags_and_modes_are_inferred(trajs, tmp_path):
@@ -199,12 +246,12 @@ def test_static_memory_has_no_memory_tags_and_modes_are_inferred(trajs, tmp_path
     } == MEMORY_ALL
     static = set(ea["mann_static"].Tags()["scalars"])
     assert static == BASE_TAGS | HIDDEN_TAGS  # M_r / c_w of a static memory is q: nothing to overlay
-    assert {t for t in ea["mann_cw0"].Tags()["scalars"] if t.startswith("memory/")} == {
-        tag
-        for i in (1, 2)
-        for j in range(1, N_HIDDEN + 1)
-        for tag in _memory_pair("mann_cw0", i, j, raw=True)
-    }
+    subs = sorted(d for d in os.listdir(runs["mann_cw0"]) if os.path.isdir(os.path.join(runs["mann_cw0"], d)))
+    assert subs == ["M_r_raw", "q"]  # c_w = 0: the raw read
+    assert set(_load(os.path.join(runs["mann_cw0"], "M_r_raw")).Tags()["scalars"]) == _memory_tags("mann_cw0")
+    assert not [
+        d for d in os.listdir(runs["mann_static"]) if os.path.isdir(os.path.join(runs["mann_static"], d))
+    ]
 
 
 def test_explicit_memory_mode_decides_the_charts(trajs, tmp_path):
@@ -212,15 +259,16 @@ def test_explicit_memory_mode_decides_the_charts(trajs, tmp_path):
         tmp_path, {"mann": trajs["mann"]}, c_w={"mann": C_W}, memory={"mann": "static"}, max_points=20
     )
     ea = _load(runs["mann"])
-    assert not [t for t in ea.Tags()["scalars"] if t.startswith("memory/") or t.startswith("norms/mu")]
-    assert [c.title for c in _layout(ea)[0].category] == ["tracking"]
+    assert not [t for t in ea.Tags()["scalars"] if "memory" in t or t.startswith("7_norms/mu")]
+    assert [c.title for c in _layout(ea)[0].category] == ["tracking", "tracking, zoomed on each change"]
+    assert not os.path.isdir(os.path.join(runs["mann"], "q"))
 
 
 # -- time axis -------------------------------------------------------------------------------------
 def test_step_is_simulated_milliseconds(written, trajs):
     _, _, ea = written
     t = trajs["mann"].t.numpy()
-    events = ea["mann"].Scalars("t")
+    events = ea["mann"].Scalars("9_time/t")
     steps = np.array([e.step for e in events])
     t_logged = np.array([e.value for e in events])
     np.testing.assert_allclose(t_logged, steps / 1000, atol=1e-9 + FLOAT32_RTOL * t.max())
@@ -235,7 +283,7 @@ def test_points_subsampled_with_first_last_and_change_brackets(written, trajs):
     assert len(t) > MAX_POINTS
     i_change = int(np.searchsorted(t, T_CHANGE))
     for run in ea.values():
-        tags = [tag for tag in run.Tags()["scalars"] if tag not in (SETTLE, PEAK)]
+        tags = [tag for tag in run.Tags()["scalars"] if tag not in (SETTLE, PEAK) and "at_changes" not in tag]
         assert tags
         for tag in tags:
             steps = [e.step for e in run.Scalars(tag)]
@@ -249,7 +297,7 @@ def test_grid_finer_than_a_millisecond_is_thinned(trajs, tmp_path):
     tr = trajs["mann"]
     fine = replace(tr, t=tr.t / 40, change_times=[T_CHANGE / 40])  # 0.25 ms output spacing
     runs = write_tensorboard(tmp_path, {"mann": fine}, c_w={"mann": C_W}, max_points=10_000)
-    events = _load(runs["mann"]).Scalars("y")
+    events = _load(runs["mann"]).Scalars("1_tracking/y")
     steps = [e.step for e in events]
     first_of_each_ms = np.unique(_ms(fine.t.numpy()), return_index=True)[1]
     assert steps == sorted(set(steps)) == list(_ms(fine.t.numpy())[first_of_each_ms])
@@ -261,9 +309,9 @@ def test_grid_finer_than_a_millisecond_is_thinned(trajs, tmp_path):
 def test_all_points_when_short(trajs, tmp_path):
     runs = write_tensorboard(tmp_path, {"mann": trajs["mann"]}, c_w={"mann": C_W}, max_points=10_000)
     ea = _load(runs["mann"])
-    assert len(ea.Scalars("y")) == len(trajs["mann"].t)
+    assert len(ea.Scalars("1_tracking/y")) == len(trajs["mann"].t)
     np.testing.assert_allclose(
-        [e.value for e in ea.Scalars("y")], trajs["mann"].y.numpy(), rtol=FLOAT32_RTOL, atol=1e-9
+        [e.value for e in ea.Scalars("1_tracking/y")], trajs["mann"].y.numpy(), rtol=FLOAT32_RTOL, atol=1e-9
     )
 
 
@@ -278,86 +326,171 @@ def test_subsample_budget():
 
 
 def test_every_tag_describes_itself_and_the_time_axis(written):
-    _, _, ea = written
-    for run in ea.values():
+    _, runs, ea = written
+    subs = [_load(os.path.join(runs["mann"], sub)) for sub in ("q", "M_r_over_c_w")]
+    for run in [*ea.values(), *subs]:
         for tag in run.Tags()["scalars"]:
             desc = run.SummaryMetadata(tag).summary_description
             assert "simulated time in ms" in desc, (tag, desc)
     assert (
-        "`q_1(2)` of NN 1 (computes x_2,d)" in ea["mann"].SummaryMetadata("hidden/q_1_2").summary_description
+        "`q_1(2)` of NN 1 (computes x_2,d)"
+        in ea["mann"].SummaryMetadata("8_hidden_layer/q_1_2").summary_description
     )
-    assert (
-        "NN 2 (computes u)" in ea["mann"].SummaryMetadata("memory/mann/M_r_2_3_over_c_w").summary_description
-    )
+    desc = subs[1].SummaryMetadata(_memory_tag("mann", 2, 3)).summary_description
+    assert "Memory read `M_2,r(3) / c_w` of NN 2 (computes u)" in desc
+    desc = subs[0].SummaryMetadata(_memory_tag("mann", 2, 3, "change_1_at_1s")).summary_description
+    assert "`q_2(3)`" in desc and "zoomed on change 1 at t = 1 s" in desc
 
 
 # -- custom scalars ----------------------------------------------------------------------------
-def test_layout_one_controller_per_memory_chart(written):
-    _, _, ea = written
+MEMORY_1 = "memory of NN 1 (computes x_2,d), mann (runs mann/q and mann/M_r_over_c_w)"
+MEMORY_2 = "memory of NN 2 (computes u), mann (runs mann/q and mann/M_r_over_c_w)"
+WINDOW_1 = "change 1 at t = 1 s, t in [0.5, 2] s"
+
+
+def test_change_windows():
+    ws = change_windows([5.0, 10.0, 20.0, 0.0, 40.0], 0.0, 30.0)  # changes at the ends: no window
+    assert [(w.index, w.t, w.start, w.end) for w in ws] == [
+        (1, 5.0, 5.0 - ZOOM_BEFORE_S, min(5.0 + ZOOM_AFTER_S, 10.0)),  # cut at the next change
+        (2, 10.0, 10.0 - ZOOM_BEFORE_S, min(10.0 + ZOOM_AFTER_S, 20.0)),
+        (3, 20.0, 20.0 - ZOOM_BEFORE_S, 20.0 + ZOOM_AFTER_S),
+    ]
+    assert change_windows([1.0, 3.0], 0.0, 2.0)[0].end == 2.0  # cut at the horizon
+    assert change_windows([1.0, 1.5], 0.0, 9.0)[0].end == 1.5  # and at the next change
+    assert ws[1].name == "change_2_at_10s"  # as the run metrics name a change
+
+
+def test_layout_memory_charts_beside_their_zoomed_views(written):
+    """Categories: tracking, tracking zoomed on each change, then per step the whole run's memory
+    charts and one zoomed category per change; each memory chart selects one tag, written in the two
+    memory sub-runs of one controller (so: two curves of two colours)."""
+    _, runs, ea = written
     layouts = {name: _layout(run) for name, run in ea.items()}
     for name, ls in layouts.items():
         assert len(ls) == 1, name
     assert layouts["nn"][0] == layouts["mann"][0]  # identical, so TensorBoard's merge keeps one copy
-    charts = _charts(layouts["mann"][0])
+    lay = layouts["mann"][0]
+    charts = _charts(lay)
+    zoomed_1 = f"memory of NN 1 (computes x_2,d), mann, zoomed on {WINDOW_1}"
     assert list(charts) == [
         "tracking",
-        "memory of NN 1 (computes x_2,d), mann",
-        "memory of NN 2 (computes u), mann",
+        "tracking, zoomed on each change",
+        MEMORY_1,
+        zoomed_1,
+        MEMORY_2,
+        f"memory of NN 2 (computes u), mann, zoomed on {WINDOW_1}",
     ]
+    assert [c.closed for c in lay.category] == [False] * 6  # the first MANN's zoomed views start open
     assert not [c for c in charts if "step" in c.lower()]  # TensorBoard's axis is "Step"
     assert all(title.endswith("vs t [ms]") for cat in charts.values() for title in cat)
-    assert charts["tracking"]["y and y_d vs t [ms]"] == ["^y$", "^y_d$"]
+    assert charts["tracking"]["y and y_d vs t [ms]"] == ["^1_tracking/y$", "^1_tracking/y_d$"]
+    assert charts["tracking, zoomed on each change"][f"e_1 = y - y_d, {WINDOW_1} vs t [ms]"] == [
+        "^4_tracking_at_changes/change_1_at_1s/e_1$"
+    ]
     tags = {name: run.Tags()["scalars"] for name, run in ea.items()}
-    for i, cat in ((1, "memory of NN 1 (computes x_2,d), mann"), (2, "memory of NN 2 (computes u), mann")):
+    for sub in ("q", "M_r_over_c_w"):
+        tags[f"mann/{sub}"] = _load(os.path.join(runs["mann"], sub)).Tags()["scalars"]
+    for i, cat, w in ((1, MEMORY_1, None), (2, MEMORY_2, None), (1, zoomed_1, "change_1_at_1s")):
         assert len(charts[cat]) == N_HIDDEN
         for j in range(1, N_HIDDEN + 1):
-            regexes = charts[cat][f"mann: q_{i}({j}) and M_{i},r({j})/c_w vs t [ms]"]
+            less = "" if w is None else f" less q_{i}({j}) at 0.5 s, {WINDOW_1}"
+            regexes = charts[cat][f"mann: q_{i}({j}) and M_{i},r({j})/c_w{less} vs t [ms]"]
             matched = {
                 (run, t) for run, ts in tags.items() for t in ts if any(re.search(r, t) for r in regexes)
             }
-            assert matched == {
-                ("mann", f"memory/mann/q_{i}_{j}"),
-                ("mann", f"memory/mann/M_r_{i}_{j}_over_c_w"),
-            }
+            tag = _memory_tag("mann", i, j, w)
+            assert matched == {("mann/q", tag), ("mann/M_r_over_c_w", tag)}
 
 
 def test_layout_regexes_are_anchored():
-    """Charts match tags by regex search: q_1_1 must not also pick up q_1_10 (nor mann_x's tags)."""
+    """Charts match tags by regex search: unit 1 must not also pick up unit 10 (nor mann_x's tags)."""
     tr = _traj(T=0.05)
     tr = replace(tr, q=[torch.rand(len(tr.t), 12), None], M_r=[torch.rand(len(tr.t), 12), None])
     trs = {"mann": tr, "mann_x": tr}
     layout = layout_of(trs, {"mann": "dynamic", "mann_x": "dynamic"}, {"mann": C_W, "mann_x": C_W})
-    regexes = _charts(layout)["memory of NN 1 (computes x_2,d), mann"][
+    cats = _charts(layout)
+    assert [c.title for c in layout.category if c.closed] == []  # no change: no zoomed views
+    regexes = cats["memory of NN 1 (computes x_2,d), mann (runs mann/q and mann/M_r_over_c_w)"][
         "mann: q_1(1) and M_1,r(1)/c_w vs t [ms]"
     ]
-    tags = [f"memory/{c}/q_1_{j}" for c in trs for j in range(1, 13)]
-    tags += [f"memory/{c}/M_r_1_{j}_over_c_w" for c in trs for j in range(1, 13)]
-    assert [t for t in tags if any(re.search(r, t) for r in regexes)] == [
-        "memory/mann/q_1_1",
-        "memory/mann/M_r_1_1_over_c_w",
-    ]
+    tags = [_memory_tag(c, 1, j) for c in trs for j in range(1, 13)]
+    assert [t for t in tags if any(re.search(r, t) for r in regexes)] == ["2_memory/mann/step_1_unit_1"]
+
+
+def test_zoomed_views_of_later_controllers_start_closed(trajs):
+    modes = {"mann": "dynamic", "mann_b": "dynamic"}
+    lay = layout_of(
+        {"mann": trajs["mann"], "mann_b": trajs["mann"]},
+        modes,
+        {"mann": C_W, "mann_b": C_W},
+        change_windows([T_CHANGE], 0.0, 2.0),
+    )
+    closed = {c.title: c.closed for c in lay.category}
+    assert closed[f"memory of NN 1 (computes x_2,d), mann, zoomed on {WINDOW_1}"] is False
+    assert closed[f"memory of NN 1 (computes x_2,d), mann_b, zoomed on {WINDOW_1}"] is True
+    assert closed["memory of NN 1 (computes x_2,d), mann_b (runs mann_b/q and mann_b/M_r_over_c_w)"] is False
 
 
 def test_M_r_over_c_w_values(written, trajs):
-    _, _, ea = written
+    _, runs, ea = written
     tr = trajs["mann"]
     ms = _ms(tr.t.numpy())
+    sub_q, sub_m = (_load(os.path.join(runs["mann"], sub)) for sub in ("q", "M_r_over_c_w"))
     for i in (1, 2):
         M = tr.M_r[i - 1].numpy()
         q = tr.q[i - 1].numpy()
         for j in (1, 2, 3, 6):
-            got = _step_value(ea["mann"], f"memory/mann/M_r_{i}_{j}_over_c_w")
+            got = _step_value(sub_m, _memory_tag("mann", i, j))
             k = np.searchsorted(ms, sorted(got))
             np.testing.assert_allclose([got[s] for s in sorted(got)], M[k, j - 1] / C_W, rtol=FLOAT32_RTOL)
-            for tag in (f"memory/mann/q_{i}_{j}", f"hidden/q_{i}_{j}"):
-                got_q = _step_value(ea["mann"], tag)
+            for run, tag in ((sub_q, _memory_tag("mann", i, j)), (ea["mann"], f"8_hidden_layer/q_{i}_{j}")):
+                got_q = _step_value(run, tag)
                 np.testing.assert_allclose([got_q[s] for s in sorted(got)], q[k, j - 1], rtol=FLOAT32_RTOL)
+
+
+def test_zoomed_memory_curves_less_q_at_the_window_start(written, trajs):
+    """Both curves of a zoomed memory chart less the same value, q at the window's start: their
+    distance stays, and the axis gets distinct ticks (TensorBoard prints three digits)."""
+    _, runs, _ = written
+    tr = trajs["mann"]
+    t = tr.t.numpy()
+    k0 = int(np.searchsorted(t, T_CHANGE - ZOOM_BEFORE_S - 1e-9))
+    q, M = tr.q[0].numpy()[:, 1], tr.M_r[0].numpy()[:, 1] / C_W
+    tag = _memory_tag("mann", 1, 2, "change_1_at_1s")
+    for sub, v in (("q", q), ("M_r_over_c_w", M)):
+        got = _step_value(_load(os.path.join(runs["mann"], sub)), tag)
+        k = np.searchsorted(_ms(t), sorted(got))
+        np.testing.assert_allclose([got[s] for s in sorted(got)], v[k] - q[k0], rtol=1e-5, atol=1e-7)
+    desc = _load(os.path.join(runs["mann"], "q")).SummaryMetadata(tag).summary_description
+    assert f"less {q[k0]:.6g} (`q_1(2)` at t = 0.5 s)" in desc
+
+
+def test_zoomed_tags_hold_the_window_only(written, trajs):
+    """A zoomed view's points are those of its window, all of them (the budget is per window)."""
+    _, runs, ea = written
+    t = trajs["mann"].t.numpy()
+    inside = _ms(t[(t >= T_CHANGE - ZOOM_BEFORE_S - 1e-9) & (t <= 2.0 + 1e-9)])
+    for run, tag in (
+        (ea["mann"], "4_tracking_at_changes/change_1_at_1s/y"),
+        (_load(os.path.join(runs["mann"], "M_r_over_c_w")), _memory_tag("mann", 1, 2, "change_1_at_1s")),
+    ):
+        steps = [e.step for e in run.Scalars(tag)]
+        assert steps[0] == inside[0] and steps[-1] == inside[-1] and len(steps) <= MAX_POINTS
+        assert set(steps) <= set(inside)
+    assert write_tensorboard.__kwdefaults__["zoom"] is True
+
+
+def test_no_zoomed_views_when_asked(trajs, tmp_path):
+    runs = write_tensorboard(tmp_path, {"mann": trajs["mann"]}, c_w={"mann": C_W}, max_points=20, zoom=False)
+    ea = _load(runs["mann"])
+    assert not [t for t in ea.Tags()["scalars"] if "at_changes" in t]
+    assert "zoomed" not in " ".join(c.title for c in _layout(ea)[0].category)
 
 
 def test_c_w_zero_logs_raw_M_r_apart(trajs, tmp_path):
     runs = write_tensorboard(tmp_path, trajs, c_w=CW_ALL, memory=MEMORY_ALL, max_points=20)
-    ea = _load(runs["mann_cw0"])
-    got = _step_value(ea, "memory/mann_cw0/M_r_1_2")
+    raw = _load(os.path.join(runs["mann_cw0"], "M_r_raw"))
+    got = _step_value(raw, _memory_tag("mann_cw0", 1, 2))
     k = np.searchsorted(_ms(trajs["mann_cw0"].t.numpy()), sorted(got))
     np.testing.assert_allclose(
         [got[s] for s in sorted(got)], trajs["mann_cw0"].M_r[0].numpy()[k, 1], rtol=FLOAT32_RTOL, atol=1e-12
@@ -365,17 +498,19 @@ def test_c_w_zero_logs_raw_M_r_apart(trajs, tmp_path):
     layouts = [_layout(_load(d))[0] for d in runs.values()]
     assert all(lay == layouts[0] for lay in layouts)
     charts = _charts(layouts[0])
-    assert list(charts) == [
+    assert [c for c in charts if "zoomed" not in c] == [
         "tracking",
-        "memory of NN 1 (computes x_2,d), mann",
-        "memory of NN 2 (computes u), mann",
-        "raw memory read of NN 1 (computes x_2,d), mann_cw0, c_w = 0",
-        "raw memory read of NN 2 (computes u), mann_cw0, c_w = 0",
+        MEMORY_1,
+        MEMORY_2,
+        "raw memory read of NN 1 (computes x_2,d), mann_cw0, c_w = 0 (runs mann_cw0/q and mann_cw0/M_r_raw)",
+        "raw memory read of NN 2 (computes u), mann_cw0, c_w = 0 (runs mann_cw0/q and mann_cw0/M_r_raw)",
     ]
-    raw = charts["raw memory read of NN 1 (computes x_2,d), mann_cw0, c_w = 0"]
-    (title,) = [k for k in raw if "M_1,r(2)" in k]
+    cat = charts[
+        "raw memory read of NN 1 (computes x_2,d), mann_cw0, c_w = 0 (runs mann_cw0/q and mann_cw0/M_r_raw)"
+    ]
+    (title,) = [k for k in cat if "M_1,r(2)" in k]
     assert title.startswith("mann_cw0: ") and "raw" in title and title.endswith("vs t [ms]")
-    assert raw[title] == ["^memory/mann_cw0/q_1_2$", "^memory/mann_cw0/M_r_1_2$"]
+    assert cat[title] == ["^2_memory/mann_cw0/step_1_unit_2$"]
 
 
 # -- histograms, hparams and metrics ----------------------------------------------------------------
@@ -386,13 +521,13 @@ def test_histograms_are_opt_in(written, trajs, tmp_path):
         tmp_path, {"mann": trajs["mann"]}, c_w={"mann": C_W}, max_points=40, histogram_every=10
     )
     run = _load(runs["mann"])
-    assert set(run.Tags()["histograms"]) == {"hidden/q_1", "hidden/q_2"}
-    hist = run.Histograms("hidden/q_2")
+    assert set(run.Tags()["histograms"]) == {"8_hidden_layer/q_1", "8_hidden_layer/q_2"}
+    hist = run.Histograms("8_hidden_layer/q_2")
     assert len(hist) == 5  # logged points 0, 10, 20, 30 and the last
     assert hist[-1].step == _ms(trajs["mann"].t[-1]) and hist[0].num == N_HIDDEN
 
 
-def test_hparams_only_those_that_differ_controller_memory_n_s_first(written):
+def test_hparams_only_those_that_differ_and_the_first_five_ticked(written):
     _, _, ea = written
     hp = _session_start(ea["mann"]).hparams
     assert set(hp) == {"controller", "memory", "C_w", "init"}  # K, N, n_s and c_w are shared
@@ -401,22 +536,33 @@ def test_hparams_only_those_that_differ_controller_memory_n_s_first(written):
     assert set(_session_start(ea["nn"]).hparams) == {"controller", "memory", "C_w"}
     exp = _experiment(ea["mann"])
     assert exp == _experiment(ea["nn"])
-    assert [(h.name, h.differs) for h in exp.hparam_infos] == [
-        ("controller", True),
+    # the dashboard names the runs in its first column: controller need not be ticked
+    assert {(h.name, h.differs) for h in exp.hparam_infos} == {
+        ("controller", False),
         ("memory", True),
-        ("C_w", False),
-        ("init", False),
-    ]
+        ("C_w", True),
+        ("init", True),
+    }
     assert [m.name.tag for m in exp.metric_infos] == [SETTLE, PEAK]
 
 
-def test_n_s_listed_after_controller_and_memory(trajs, tmp_path):
-    hp = {name: {"n_s": 3 if name == "mann" else 1, "K": 20.0} for name in ("nn", "mann")}
+def test_c_w_is_ticked_before_the_others(trajs, tmp_path):
+    """Six differing hyperparameters, TensorBoard ticks five: memory, c_w and n_s are among them."""
+    names = ("nn", "mann", "mann_cw0")
+    hp = {
+        name: {"n_s": 3 if name == "mann" else 1, "K": 20.0 + k, "C_v": k, "C_w": -k, "a": k, "b": k}
+        for k, name in enumerate(names)
+    }
     runs = write_tensorboard(
-        tmp_path, {k: trajs[k] for k in hp}, c_w={"nn": C_W, "mann": C_W}, hparams=hp, max_points=10
+        tmp_path,
+        {k: trajs[k] for k in names},
+        c_w={k: CW_ALL[k] for k in names},
+        memory=MEMORY_ALL_3,
+        hparams=hp,
+        max_points=10,
     )
-    names = [(h.name, h.differs) for h in _experiment(_load(runs["mann"])).hparam_infos]
-    assert names == [("controller", True), ("memory", True), ("n_s", True)]
+    ticked = {h.name for h in _experiment(_load(runs["mann"])).hparam_infos if h.differs}
+    assert ticked == {"memory", "c_w", "n_s", "C_v", "C_w"}  # then by name; K, a, b and controller not
 
 
 def test_metrics_logged_under_the_names_given(written, trajs):
@@ -452,7 +598,7 @@ def _batched(tr):
         (dict(hparams={"mann": 3}), "hparams"),
         (dict(metrics={"mann": {"x": "fast"}}), "metrics"),
         (dict(metrics={"mann": {"x": {"nested": 1.0}}}), "metrics"),
-        (dict(metrics={"mann": {"y": 1.0}}), "metrics"),  # the run's output curve
+        (dict(metrics={"mann": {"1_tracking/y": 1.0}}), "metrics"),  # the run's output curve
         (dict(metrics={"mann": {"": 1.0}}), "metrics"),
         (dict(trajectories={}), "trajectories"),
         (dict(trajectories={"mann": "not a trajectory"}), "trajectories"),
@@ -489,9 +635,9 @@ def test_partial_trajectory_with_nan_is_written(trajs, tmp_path):
     bad = replace(tr, q=[q, tr.q[1]], complete=False)
     runs = write_tensorboard(tmp_path, {"mann": bad}, c_w={"mann": C_W}, max_points=30, histogram_every=1)
     ea = _load(runs["mann"])
-    assert math.isnan(ea.Scalars("memory/mann/q_1_1")[-1].value)
-    assert ea.Histograms("hidden/q_1")[-1].step < _ms(tr.t[-1])  # no histogram of NaN
-    assert ea.Histograms("hidden/q_2")[-1].step == _ms(tr.t[-1])
+    assert math.isnan(_load(os.path.join(runs["mann"], "q")).Scalars(_memory_tag("mann", 1, 1))[-1].value)
+    assert ea.Histograms("8_hidden_layer/q_1")[-1].step < _ms(tr.t[-1])  # no histogram of NaN
+    assert ea.Histograms("8_hidden_layer/q_2")[-1].step == _ms(tr.t[-1])
 
 
 # -- through a TensorBoard server ------------------------------------------------------------------
@@ -544,7 +690,7 @@ def server(trajs, tmp_path_factory):
         while True:
             try:
                 tags = _get_json(f"{base}/data/plugin/scalars/tags")
-                if set(tags) == set(runs) and SETTLE in tags["mann"]:
+                if set(runs) <= set(tags) and "mann_cw0/M_r_raw" in tags and SETTLE in tags["mann"]:
                     break
             except (urllib.error.URLError, ConnectionError, json.JSONDecodeError):
                 pass
@@ -567,30 +713,30 @@ def server(trajs, tmp_path_factory):
 def test_server_custom_scalars_layout(server):
     base, _ = server
     layout = _get_json(f"{base}/data/plugin/custom_scalars/layout")
-    titles = [c["title"] for c in layout["category"]]
+    titles = [c["title"] for c in layout["category"] if "zoomed" not in c["title"]]
     assert titles == [
         "tracking",
-        "memory of NN 1 (computes x_2,d), mann",
-        "memory of NN 2 (computes u), mann",
-        "raw memory read of NN 1 (computes x_2,d), mann_cw0, c_w = 0",
-        "raw memory read of NN 2 (computes u), mann_cw0, c_w = 0",
+        MEMORY_1,
+        MEMORY_2,
+        "raw memory read of NN 1 (computes x_2,d), mann_cw0, c_w = 0 (runs mann_cw0/q and mann_cw0/M_r_raw)",
+        "raw memory read of NN 2 (computes u), mann_cw0, c_w = 0 (runs mann_cw0/q and mann_cw0/M_r_raw)",
     ]  # one copy of the four runs' layouts; no chart of nn or mann_static
-    chart = layout["category"][1]["chart"][2]
+    chart = layout["category"][2]["chart"][2]
     assert chart["title"] == "mann: q_1(3) and M_1,r(3)/c_w vs t [ms]"
-    assert chart["multiline"]["tag"] == ["^memory/mann/q_1_3$", "^memory/mann/M_r_1_3_over_c_w$"]
+    assert chart["multiline"]["tag"] == ["^2_memory/mann/step_1_unit_3$"]
 
 
-def test_server_scalar_tags_descriptions_and_steps(server, trajs):
+def test_server_runs_tags_descriptions_and_steps(server, trajs):
+    """The memory sub-runs are runs of their own (TensorBoard colours them apart)."""
     base, _ = server
     tags = _get_json(f"{base}/data/plugin/scalars/tags")  # {run: {tag: {displayName, description}}}
-    memory_tags = {name: {t for t in run_tags if t.startswith("memory/")} for name, run_tags in tags.items()}
-    assert memory_tags["nn"] == memory_tags["mann_static"] == set()
-    assert memory_tags["mann"] == {
-        tag for i in (1, 2) for j in range(1, N_HIDDEN + 1) for tag in _memory_pair("mann", i, j)
-    }
-    assert all(set(run_tags) >= HIDDEN_TAGS for run_tags in tags.values())
+    assert set(tags) == {*MEMORY_ALL, "mann/q", "mann/M_r_over_c_w", "mann_cw0/q", "mann_cw0/M_r_raw"}
+    assert set(tags["mann/q"]) == set(tags["mann/M_r_over_c_w"]) == _memory_tags("mann")
+    assert not [t for name in MEMORY_ALL for t in tags[name] if "memory" in t]
+    assert all(set(tags[name]) >= HIDDEN_TAGS for name in MEMORY_ALL)
     assert all(
         "simulated time in ms" in d["description"] for run_tags in tags.values() for d in run_tags.values()
     )
-    points = _get_json(f"{base}/data/plugin/scalars/scalars?run=mann&tag=memory/mann/M_r_1_1_over_c_w")
+    tag = _memory_tag("mann", 1, 1)
+    points = _get_json(f"{base}/data/plugin/scalars/scalars?run=mann/M_r_over_c_w&tag={tag}")
     assert points[0][1] == 0 and points[-1][1] == _ms(trajs["mann"].t[-1])  # [wall time, step, value]

@@ -8,8 +8,11 @@ r"""Matplotlib figures of the paper's kind (Sec. 5, Figs. 2--7).
 
 The figures are built with the object-oriented API (:class:`matplotlib.figure.Figure`, no
 ``pyplot``): no GUI backend and no global state, so they are safe on headless machines and
-in threads. Each function saves one image (PNG by default, any format matplotlib writes is
-taken from the suffix) and returns its path.
+in threads. Each function saves one image (its format, PNG, PDF, SVG or any other matplotlib
+writes, taken from the suffix), and the same figure in each of ``extra_formats`` beside it, and
+returns its path. Curves are labelled by ``labels`` (names for a reader, e.g. ``"MANN"``; the
+trajectories' keys by default) and told apart by colour, line style and sparse markers, so that
+curves lying on each other stay visible; the legend sits below the panels.
 """
 
 from __future__ import annotations
@@ -35,21 +38,62 @@ POST_CHANGE_S = 8.0
 #: Relative settling band of the paper ("within 0.1 % error"): ``|e_1| <= 0.001 |y_d|``.
 RELATIVE_BAND = 1e-3
 
+#: Seconds after a change shown by the inset of :func:`plot_response` (and 10 % of that before).
+INSET_S = 1.0
+
 _CHANGE_LINE = dict(color="0.45", linestyle=":", linewidth=1.0)
 _REF_LINE = dict(color="black", linestyle="--", linewidth=1.0)
-#: Line styles cycled over the controllers (with the colours), so coinciding curves stay visible.
+#: Line styles and markers cycled over the controllers (with the colours), so coinciding curves
+#: stay visible: the k-th curve gets colour ``C<k>``, ``_STYLES[k % 4]`` and ``_MARKERS[k % 6]``.
 _STYLES = ("-", (0, (6, 2)), "-.", (0, (1, 1.5)))
+_MARKERS = ("o", "s", "^", "D", "v", "x")
+
+
+#: Markers per curve and panel (evenly spaced in time).
+N_MARKERS = 10
+
+
+def _curve(ax, t: np.ndarray, v: np.ndarray, k: int, label: str | None, a: float, b: float) -> None:
+    """Plot the ``k``-th curve (0-based) over ``[a, b]``: colour, line style and ``N_MARKERS``
+    markers evenly spaced in time, those of successive curves offset so that they do not hide
+    each other."""
+    m = _window_mask(t, a, b)
+    tm, vm = t[m], v[m]
+    step = (b - a) / N_MARKERS
+    marks = np.unique(np.searchsorted(tm, a + step * (np.arange(N_MARKERS) + 0.5 + (k % 6) / 6 - 0.5)))
+    ax.plot(
+        tm,
+        vm,
+        label=label,
+        color=f"C{k % 10}",
+        linestyle=_STYLES[k % len(_STYLES)],
+        marker=_MARKERS[k % len(_MARKERS)],
+        markevery=[int(i) for i in marks if i < len(tm)],
+        markersize=4.5,
+        markerfacecolor="none",
+        linewidth=1.3,
+    )
 
 
 # -- public functions ----------------------------------------------------------------------------
 def plot_response(
-    trajectories: Mapping[str, Trajectory], change_times, path, *, windows=None, dpi: int = 120
+    trajectories: Mapping[str, Trajectory],
+    change_times,
+    path,
+    *,
+    windows=None,
+    labels: Mapping[str, str] | None = None,
+    inset: bool = True,
+    extra_formats: Sequence[str] = (),
+    dpi: int = 120,
 ) -> Path:
     r"""Plant output ``y = x_1`` and reference ``y_d`` around the abrupt changes (Figs. 2, 4, 6).
 
-    One panel per time window; in each panel every controller is one curve labelled by its
-    name (e.g. ``nn``, ``mann``, ``mann_cw0``), ``y_d`` is dashed and the change times are
-    dotted vertical lines.
+    One panel per time window; in each panel every controller is one curve labelled by
+    ``labels`` (module docstring), ``y_d`` is dashed and the change times are dotted vertical
+    lines. With ``inset``, each panel holding a change gets an inset zoomed on the first
+    ``INSET_S`` seconds after its first change (where the curves lie closest), placed where the
+    curves are not: below them after a dip, above after a rise.
 
     Default windows (``windows=None``), with the changes ``c_1 < c_2 < ...`` strictly inside
     the horizon ``[t_0, t_end]``:
@@ -72,8 +116,14 @@ def plot_response(
         created.
     windows : Sequence[tuple[float, float]], optional
         ``(t_start, t_end)`` of each panel, in seconds, ``t_start < t_end``.
+    labels : Mapping[str, str], optional
+        Legend label of each controller (default: its key); keys among those of ``trajectories``.
+    inset : bool, default True
+        Draw the zoomed insets.
+    extra_formats : Sequence[str], default ()
+        Further formats (``"pdf"``, ``"svg"``, ...) to save the figure in, beside ``path``.
     dpi : int, default 120
-        Resolution of the saved image.
+        Resolution of the saved image (of raster formats).
 
     Returns
     -------
@@ -89,18 +139,19 @@ def plot_response(
     first = next(iter(trajs.values()))
     changes = _check_change_times(change_times, first)
     path = _check_path(path)
+    extra = _check_formats(extra_formats)
+    names = _check_labels(labels, trajs)
     dpi = _check_int(dpi, "dpi", minimum=1)
     t_lo, t_hi = _horizon(trajs)
     wins = _default_windows(changes, t_lo, t_hi) if windows is None else _check_windows(windows, t_lo, t_hi)
 
     curves = {name: (to_numpy(traj.t), to_numpy(traj.y)) for name, traj in trajs.items()}
     t_ref, yd = to_numpy(first.t), to_numpy(first.y_d)
-    fig = Figure(figsize=(6.0 * len(wins), 4.0), layout="constrained")
+    fig = Figure(figsize=(6.0 * len(wins), 4.6), layout="constrained")
     axes = fig.subplots(1, len(wins), squeeze=False)[0]
     for ax, (a, b) in zip(axes, wins):
         for k, (name, (t, y)) in enumerate(curves.items()):
-            m = _window_mask(t, a, b)
-            ax.plot(t[m], y[m], label=name, linewidth=1.3, linestyle=_STYLES[k % len(_STYLES)])
+            _curve(ax, t, y, k, names[name], a, b)
         m = _window_mask(t_ref, a, b)
         ax.plot(t_ref[m], yd[m], label=r"$y_d$", **_REF_LINE)
         inside = [c for c in changes if a <= c <= b]
@@ -116,9 +167,47 @@ def plot_response(
             else f"t in [{a:g}, {b:g}] s"
         )
         ax.grid(True, alpha=0.3)
-    axes[0].legend(loc="best", fontsize="small")
+        if inset and inside:
+            _inset(ax, curves, (t_ref, yd), inside[0], b)
+    _legend_below(fig, axes[0])
     fig.suptitle(r"System response $y$ and reference $y_d$")
-    return _save(fig, path, dpi)
+    return _save(fig, path, dpi, extra)
+
+
+def _inset(ax, curves: Mapping[str, tuple], ref: tuple, c: float, b: float) -> None:
+    """An inset of ``ax`` zoomed on ``[c - INSET_S / 10, min(c + INSET_S, b)]``, away from the curves."""
+    a1, b1 = c - INSET_S / 10, min(c + INSET_S, b)
+    lo, hi, below = math.inf, -math.inf, 0.0
+    for t, y in curves.values():
+        m = (t >= a1) & (t <= b1) & np.isfinite(y)
+        if m.any():
+            lo, hi = min(lo, float(y[m].min())), max(hi, float(y[m].max()))
+    t_ref, yd = ref
+    m = (t_ref >= a1) & (t_ref <= b1)
+    if not (math.isfinite(lo) and hi > lo) or not m.any():
+        return
+    for t, y in curves.values():  # a dip (curves below y_d) puts the inset below, a rise above
+        w = (t >= a1) & (t <= b1) & np.isfinite(y)
+        below += float(np.sum(y[w] - np.interp(t[w], t_ref, yd)))
+    pad = 0.06 * (hi - lo)
+    box = [0.5, 0.08, 0.46, 0.42] if below < 0 else [0.5, 0.5, 0.46, 0.42]
+    axins = ax.inset_axes(box)
+    for k, (t, y) in enumerate(curves.values()):
+        _curve(axins, t, y, k, None, a1, b1)
+    w = _window_mask(t_ref, a1, b1)
+    axins.plot(t_ref[w], yd[w], **_REF_LINE)
+    axins.axvline(c, **_CHANGE_LINE)
+    axins.set_xlim(a1, b1)
+    axins.set_ylim(lo - pad, hi + pad)
+    axins.tick_params(labelsize="x-small")
+    axins.grid(True, alpha=0.3)
+    ax.indicate_inset_zoom(axins, edgecolor="0.4")
+
+
+def _legend_below(fig: Figure, ax) -> None:
+    """One legend for the figure, below the panels (it never hides a curve)."""
+    handles, names = ax.get_legend_handles_labels()
+    fig.legend(handles, names, loc="outside lower center", ncol=min(len(names), 4), fontsize="small")
 
 
 def plot_memory(
@@ -132,6 +221,7 @@ def plot_memory(
     window=5.0,
     compare: Mapping[str, Trajectory] | None = None,
     label: str = "MANN",
+    extra_formats: Sequence[str] = (),
     dpi: int = 120,
 ) -> Path:
     r"""Hidden-layer values and the scaled memory read around a change (Figs. 3, 7).
@@ -144,8 +234,10 @@ def plot_memory(
         q_i = \sigma(\hat V_i^\top x_{i,e}), \qquad M_{i,r} = \mu_i z_i
 
     (eqs. queryvec, memoryread). With ``c_w = 0`` the raw ``M_{i,r}(j)`` is drawn and labelled
-    so. Each entry of ``compare`` adds a row with its ``q_i(j)`` alone (the paper's bottom row:
-    the ``c_w = 0`` controller; the plain NN fits as well). Units are 1-based as in the paper.
+    so. With ``compare``, a second row overlays their ``q_i(j)``, one curve each (the paper's
+    bottom row: the ``c_w = 0`` controller; the plain NN fits as well), told apart by colour,
+    line style and markers: controllers without a written memory have nearly the same hidden
+    layer, and one row holds them all. Units are 1-based as in the paper.
 
     Parameters
     ----------
@@ -166,11 +258,13 @@ def plot_memory(
         A number ``w > 0`` shows ``[t_change - w/4, t_change + w]``; a pair ``(before, after)``
         of non-negative seconds shows ``[t_change - before, t_change + after]``.
     compare : Mapping[str, Trajectory], optional
-        Row label (e.g. ``"c_w = 0"``) to an unbatched trajectory with ``q[step-1]``.
+        Curve label (e.g. ``"MANN-w (c_w = 0)"``) to an unbatched trajectory with ``q[step-1]``.
     label : str, default "MANN"
         Name of ``trajectory`` in the panel titles.
+    extra_formats : Sequence[str], default ()
+        Further formats (``"pdf"``, ``"svg"``, ...) to save the figure in, beside ``path``.
     dpi : int, default 120
-        Resolution of the saved image.
+        Resolution of the saved image (of raster formats).
 
     Returns
     -------
@@ -185,6 +279,7 @@ def plot_memory(
     traj = check_unbatched(trajectory, "trajectory")
     cmp = {} if compare is None else _check_trajectories(compare, "compare")
     path = _check_path(path)
+    extra = _check_formats(extra_formats)
     dpi = _check_int(dpi, "dpi", minimum=1)
     c_w = _check_real(c_w, "c_w", minimum=0.0)
     n = traj.x.shape[-1]
@@ -218,7 +313,7 @@ def plot_memory(
                 key="compare",
             )
 
-    rows = 1 + len(cmp)
+    rows = 2 if cmp else 1
     fig = Figure(figsize=(5.5 * len(units), 3.6 * rows), layout="constrained")
     axes = fig.subplots(rows, len(units), squeeze=False)
     i = step
@@ -235,25 +330,34 @@ def plot_memory(
         ax.plot(t[mask], qn[mask, j - 1], label=rf"$q_{{{i}}}({j})$", linewidth=1.4)
         ax.plot(t[mask], Mn[mask, j - 1], label=m_label(j), linestyle="--", linewidth=1.4)
         ax.set_title(rf"{label}: $q_{{{i}}}({j})$ and " + m_label(j))
-    for row, (name, tr) in enumerate(cmp.items(), start=1):
+    for k, (name, tr) in enumerate(cmp.items()):
         tc, qc = to_numpy(tr.t), to_numpy(cmp_q[name])
-        mc = _window_mask(tc, a, b)
         for col, j in enumerate(units):
-            ax = axes[row, col]
-            ax.plot(tc[mc], qc[mc, j - 1], label=rf"$q_{{{i}}}({j})$", linewidth=1.4)
-            ax.set_title(rf"{name}: $q_{{{i}}}({j})$")
+            _curve(axes[1, col], tc, qc[:, j - 1], k, name, a, b)
+    for col, j in enumerate(units[: len(units) if cmp else 0]):
+        axes[1, col].set_title(rf"$q_{{{i}}}({j})$ without a written memory")
     for ax in axes.flat:
         ax.axvline(t_change, label="change", **_CHANGE_LINE)
         ax.set_xlim(a, b)
         ax.set_xlabel("t (s)")
         ax.grid(True, alpha=0.3)
+    for ax in axes[0]:
         ax.legend(loc="best", fontsize="small")
+    if cmp:
+        _legend_below(fig, axes[1, 0])
     fig.suptitle(f"Hidden layer and memory read of step {i} around the change at t = {t_change:g} s")
-    return _save(fig, path, dpi)
+    return _save(fig, path, dpi, extra)
 
 
 def plot_error_log(
-    trajectories: Mapping[str, Trajectory], change_times, path, *, band=None, dpi: int = 120
+    trajectories: Mapping[str, Trajectory],
+    change_times,
+    path,
+    *,
+    band=None,
+    labels: Mapping[str, str] | None = None,
+    extra_formats: Sequence[str] = (),
+    dpi: int = 120,
 ) -> Path:
     r"""Tracking error ``|e_1| = |y - y_d|`` on a log scale with the settling band.
 
@@ -271,8 +375,12 @@ def plot_error_log(
         Output file (``.png``); missing parent directories are created.
     band : float, optional
         Absolute settling band, ``> 0``.
+    labels : Mapping[str, str], optional
+        Legend label of each controller (default: its key).
+    extra_formats : Sequence[str], default ()
+        Further formats (``"pdf"``, ``"svg"``, ...) to save the figure in, beside ``path``.
     dpi : int, default 120
-        Resolution of the saved image.
+        Resolution of the saved image (of raster formats).
 
     Returns
     -------
@@ -288,22 +396,19 @@ def plot_error_log(
     first = next(iter(trajs.values()))
     changes = _check_change_times(change_times, first)
     path = _check_path(path)
+    extra = _check_formats(extra_formats)
+    names = _check_labels(labels, trajs)
     dpi = _check_int(dpi, "dpi", minimum=1)
     if band is not None:
         band = _check_real(band, "band")
         if not band > 0:
             raise ConfigError(f"band: expected a value > 0, got {band:g}", key="band")
 
-    fig = Figure(figsize=(10.0, 4.2), layout="constrained")
+    fig = Figure(figsize=(10.0, 4.8), layout="constrained")
     ax = fig.subplots()
+    t_lo, t_hi = _horizon(trajs)
     for k, (name, traj) in enumerate(trajs.items()):
-        ax.plot(
-            to_numpy(traj.t),
-            np.abs(to_numpy(traj.e)[:, 0]),
-            label=name,
-            linewidth=1.2,
-            linestyle=_STYLES[k % len(_STYLES)],
-        )
+        _curve(ax, to_numpy(traj.t), np.abs(to_numpy(traj.e)[:, 0]), k, names[name], t_lo, t_hi)
     ax.set_yscale("log", nonpositive="mask")
     if band is not None:
         ax.axhline(band, color="tab:red", linestyle="--", linewidth=1.0, label=f"band {band:.3g}")
@@ -330,14 +435,13 @@ def plot_error_log(
                 )
     for k, c in enumerate(changes):
         ax.axvline(c, label="change" if k == 0 else None, **_CHANGE_LINE)
-    t_lo, t_hi = _horizon(trajs)
     ax.set_xlim(t_lo, t_hi)
     ax.set_xlabel("t (s)")
     ax.set_ylabel(r"$|e_1|$")
     ax.set_title(r"Tracking error $|e_1| = |y - y_d|$")
     ax.grid(True, which="both", alpha=0.25)
-    ax.legend(loc="best", fontsize="small")
-    return _save(fig, path, dpi)
+    _legend_below(fig, ax)
+    return _save(fig, path, dpi, extra)
 
 
 # -- helpers -------------------------------------------------------------------------------------
@@ -410,10 +514,56 @@ def _check_path(path) -> Path:
     return p
 
 
-def _save(fig: Figure, path: Path, dpi: int) -> Path:
+def _save(fig: Figure, path: Path, dpi: int, extra: Sequence[str] = ()) -> Path:
+    """Save ``fig`` as ``path`` and once more per extra format, as ``path`` with that suffix."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=dpi)
+    for fmt in extra:
+        other = path.with_suffix("." + fmt)
+        if other != path:
+            fig.savefig(other, dpi=dpi)
     return path
+
+
+def _check_formats(formats) -> list[str]:
+    """``extra_formats``: a sequence of image formats matplotlib writes (``"pdf"``, ``"svg"``, ...)."""
+    supported = Figure().canvas.get_supported_filetypes()
+    if isinstance(formats, (str, bytes)) or not isinstance(formats, Sequence):
+        raise ConfigError(
+            f"extra_formats: expected a sequence of formats such as ('pdf', 'svg'), got {formats!r}",
+            key="extra_formats",
+        )
+    out = []
+    for f in formats:
+        if not isinstance(f, str) or f.lower().lstrip(".") not in supported:
+            raise ConfigError(
+                f"extra_formats: expected formats among {', '.join(sorted(supported))}, got {f!r}",
+                key="extra_formats",
+            )
+        out.append(f.lower().lstrip("."))
+    return out
+
+
+def _check_labels(labels, trajs: Mapping[str, Trajectory]) -> dict[str, str]:
+    """Each controller's legend label: ``labels[name]``, or ``name`` where not given."""
+    if labels is None:
+        return {name: name for name in trajs}
+    if not isinstance(labels, Mapping):
+        raise ConfigError(
+            f"labels: expected a mapping name -> label, got {type(labels).__name__}", key="labels"
+        )
+    extra = sorted(set(labels) - set(trajs), key=str)
+    if extra:
+        raise ConfigError(
+            f"labels: unknown name(s) {extra}; expected names from trajectories {sorted(trajs)}", key="labels"
+        )
+    out = {}
+    for name in trajs:
+        v = labels.get(name, name)
+        if not isinstance(v, str) or not v:
+            raise ConfigError(f"labels[{name!r}]: expected a non-empty str, got {v!r}", key="labels")
+        out[name] = v
+    return out
 
 
 def _check_trajectories(trajectories, arg: str) -> dict[str, Trajectory]:

@@ -481,6 +481,7 @@ class OutputSpec(StrictModel):
     save_trajectory: StrictBool = True
     max_points: Annotated[int, Number, Field(ge=2)] = 1000
     progress: StrictBool = True
+    figure_formats: Annotated[list[Literal["png", "pdf", "svg"]], Field(min_length=1)] = ["png"]
 
 
 class PaperValues(StrictModel):

@@ -654,8 +654,12 @@ def scalar_metrics(m: dict, horizon: float) -> dict[str, float | None]:
 def _figures(cfg: ExperimentConfig, trajs: dict[str, Trajectory], fig_dir: Path, change_times, band) -> None:
     from ..outputs.plots import plot_error_log, plot_memory, plot_response
 
-    plot_response(trajs, change_times, fig_dir / "response.png")
-    plot_error_log(trajs, change_times, fig_dir / "error_log.png", band=band)
+    fmt, *extra = cfg.output.figure_formats
+    labels = {k: cfg.controllers[k].label or k for k in trajs}
+    plot_response(trajs, change_times, fig_dir / f"response.{fmt}", labels=labels, extra_formats=extra)
+    plot_error_log(
+        trajs, change_times, fig_dir / f"error_log.{fmt}", band=band, labels=labels, extra_formats=extra
+    )
     if change_times:
         t_mem = change_times[2] if len(change_times) >= 3 else change_times[-1]
         c_ws = {k: cfg.constants_for(k)["c_w"] for k in trajs}
@@ -665,7 +669,7 @@ def _figures(cfg: ExperimentConfig, trajs: dict[str, Trajectory], fig_dir: Path,
                 if c_w > 0:
                     # the paper's bottom rows: q of the controllers without a written memory (c_w = 0, NN)
                     compare = {
-                        k: v
+                        labels[k]: v
                         for k, v in trajs.items()
                         if k != name
                         and (cfg.controllers[k].memory == "off" or c_ws[k] == 0)
@@ -675,8 +679,9 @@ def _figures(cfg: ExperimentConfig, trajs: dict[str, Trajectory], fig_dir: Path,
                     plot_memory(
                         traj,
                         t_mem,
-                        fig_dir / f"memory_{name}.png",
+                        fig_dir / f"memory_{name}.{fmt}",
                         c_w=c_w,
                         compare=compare or None,
-                        label=name,
+                        label=labels[name],
+                        extra_formats=extra,
                     )

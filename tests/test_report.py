@@ -133,7 +133,8 @@ def test_criteria_reach_metrics_json_the_table_and_tensorboard(tmp_path):
         by_hand.rise_time,
         by_hand.overshoot,
     )
-    assert "start_step_info" in doc["controllers"]["mann"]
+    startup = doc["controllers"]["mann"]["startup"]  # the start-up window: the step from y(0) = 0 to y_d
+    assert "step_info_rise_time" in startup and startup["iae"] > 0
     table = (res.run_dir / "table.md").read_text()
     assert "## Integral criteria and step response per change" in table
     assert "| mann | 2 (t = 0.6 s) | " in table

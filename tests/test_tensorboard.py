@@ -740,3 +740,45 @@ def test_server_runs_tags_descriptions_and_steps(server, trajs):
     tag = _memory_tag("mann", 1, 1)
     points = _get_json(f"{base}/data/plugin/scalars/scalars?run=mann/M_r_over_c_w&tag={tag}")
     assert points[0][1] == 0 and points[-1][1] == _ms(trajs["mann"].t[-1])  # [wall time, step, value]
+
+
+@pytest.mark.slow
+def test_browser_draws_the_custom_scalars_dashboard(server, tmp_path):
+    """Headless Chromium renders the dashboard over the server's runs: an image of the size asked
+    for, with the colours of several runs in it (not a blank or an error page)."""
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        pytest.skip("chromium is not installed (Debian: apt-get install chromium)")
+    from matplotlib.image import imread
+
+    base, _ = server
+    shot = tmp_path / "custom_scalars.png"
+    flags = [
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+    ]
+    subprocess.run(
+        [
+            chromium,
+            *flags,
+            f"--user-data-dir={tmp_path / 'profile'}",
+            "--window-size=1400,1600",
+            "--virtual-time-budget=30000",
+            f"--screenshot={shot}",
+            f"{base}/#custom_scalars&_smoothingWeight=0",
+        ],
+        check=True,
+        capture_output=True,
+        timeout=180,
+    )
+    img = imread(shot)
+    assert img.shape[:2] == (1600, 1400)
+    rgb = np.round(img[..., :3] * 255).astype(np.uint8).reshape(-1, 3)
+    saturated = rgb[(rgb.max(axis=1).astype(int) - rgb.min(axis=1)) > 80]  # coloured pixels, not grey
+    assert len(np.unique(saturated // 32, axis=0)) >= 6  # the orange bar and several run colours

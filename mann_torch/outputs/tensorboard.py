@@ -113,8 +113,8 @@ def write_tensorboard(
       (``GROUPS``; the Scalars dashboard opens the first three): ``1_tracking/`` ``y``, ``y_d``,
       ``e_1..e_n``; ``4_tracking_at_changes/change_<k>_at_<t_k>s/`` the same, zoomed on each change
       (below); ``5_input/u``; ``6_gains/K_i`` and ``6_gains/K_i_minus_final``, ``K_i(t) - K_i(T)``
-      (TensorBoard prints four significant digits, so the ticks of a gain of 30.1 that varies by
-      0.1 all read "30.1"; the difference has distinct ones); ``7_norms/W_hat_i``, ``V_hat_i``,
+      (TensorBoard prints three significant digits on an axis, so the ticks of a gain of 30.1 that
+      varies by 0.1 all read "30.1"; the difference has distinct ones); ``7_norms/W_hat_i``, ``V_hat_i``,
       ``mu_i`` (dynamic memory only); ``8_hidden_layer/q_i_j`` for every controller whose step
       records ``q``; ``9_time/t`` (seconds). Each tag's first event carries a description
       (``SummaryMetadata.summary_description``) naming the quantity and the time axis. Values are
@@ -149,9 +149,9 @@ def write_tensorboard(
       hyperparameters whose values *differ* between the runs of this call are logged
       (``controller`` always); constants shared by every run are left to the run's config. The
       dashboard ticks (shows as columns) five of them: ``memory``, ``c_w``, ``n_s``
-      (``HPARAMS_FIRST``), then the others by name, never ``controller`` (the dashboard's first
-      column names the run). The experiment summary (the dashboard's columns) is the same in every
-      run.
+      (``HPARAMS_FIRST``), then the others by name, ``controller`` last (the dashboard's first
+      column names the run already). The experiment summary (the dashboard's columns) is the same
+      in every run.
     * **Metrics**: each ``metrics[name][tag]`` is a scalar logged under ``tag`` *unchanged*,
       once, at the run's last step, and listed as a metric of the hparams dashboard. Name
       them ``<quantity>_<unit>/<where>`` so that the dashboards read without a legend, for
@@ -220,7 +220,7 @@ def write_tensorboard(
     max_points : int, default 1000
         Most points logged per curve, ``>= 2``.
     histogram_every : int, optional
-        Write ``hidden/q_i`` histograms at every ``histogram_every``-th logged point (``>= 1``)
+        Write ``8_hidden_layer/q_i`` histograms at every ``histogram_every``-th logged point (``>= 1``)
         and at the last one. ``None`` (the default) writes none: histograms of a few hidden
         units say less than the curves.
     zoom : bool, default True
@@ -639,9 +639,9 @@ def _experiment_summary(flat_hp: Mapping[str, dict], flat_mt: Mapping[str, dict]
     """The hparams plugin's experiment summary over the union of all runs' keys.
 
     TensorBoard orders the hyperparameters by ``(not differs, name)`` and ticks the first five
-    (``HPARAMS_TICKED``). All logged ones but ``controller`` differ (the dashboard names each run in
-    its first column already); ``differs`` is set on the first five of them in the order
-    ``HPARAMS_FIRST``, then by name, so that these are the ones ticked.
+    (``HPARAMS_TICKED``). All logged ones differ; ``differs`` is set on the first five in the order
+    ``HPARAMS_FIRST``, then by name, leaving out ``controller`` (the dashboard names each run in its
+    first column already), so that these are the ones ticked and ``controller`` comes last.
     """
     union_hp: dict[str, Any] = {}
     for d in flat_hp.values():

@@ -112,6 +112,7 @@ def _batched(tr):
         (dict(labels=["MANN"]), "labels"),
         (dict(extra_formats="pdf"), "extra_formats"),
         (dict(extra_formats=["docx"]), "extra_formats"),
+        (dict(inset="yes"), "inset"),
     ],
 )
 def test_plot_response_bad_arguments(trajs, tmp_path, kw, arg):

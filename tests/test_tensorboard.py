@@ -593,6 +593,7 @@ def _batched(tr):
         (dict(max_points=1), "max_points"),
         (dict(max_points=10.0), "max_points"),
         (dict(histogram_every=0), "histogram_every"),
+        (dict(zoom="yes"), "zoom"),
         (dict(hparams={"other": {}}), "hparams"),
         (dict(hparams={"mann": {"x": object()}}), "hparams"),
         (dict(hparams={"mann": 3}), "hparams"),

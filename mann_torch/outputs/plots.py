@@ -142,6 +142,8 @@ def plot_response(
     extra = _check_formats(extra_formats)
     names = _check_labels(labels, trajs)
     dpi = _check_int(dpi, "dpi", minimum=1)
+    if not isinstance(inset, bool):
+        raise ConfigError(f"inset: expected True or False, got {inset!r}", key="inset")
     t_lo, t_hi = _horizon(trajs)
     wins = _default_windows(changes, t_lo, t_hi) if windows is None else _check_windows(windows, t_lo, t_hi)
 

@@ -245,6 +245,8 @@ def write_tensorboard(
     max_points = _check_int(max_points, "max_points", minimum=2)
     if histogram_every is not None:
         histogram_every = _check_int(histogram_every, "histogram_every", minimum=1)
+    if not isinstance(zoom, bool):
+        raise ConfigError(f"zoom: expected True or False, got {zoom!r}", key="zoom")
 
     t_lo = min(float(tr.t[0]) for tr in trajs.values())
     t_hi = max(float(tr.t[-1]) for tr in trajs.values())

@@ -502,6 +502,7 @@ class OutputSpec(StrictModel):
     progress: StrictBool = True
     baseline: Name | None = None
     memory_figure_change: Annotated[int, Number, Field(ge=1)] = 3
+    figure_formats: Annotated[list[Literal["png", "pdf", "svg"]], Field(min_length=1)] = ["png"]
 
 
 class PaperValues(StrictModel):

@@ -33,8 +33,8 @@ import torch
 from ..changes import regime_visits
 from ..closed_loop import ClosedLoop
 from ..errors import ConfigError, OutputError, SimulationError
-from ..outputs.metrics import change_metrics, run_metrics, startup_metrics
-from ..outputs.report import effort_table, failure_lines, regime_table, settling_table
+from ..outputs.metrics import WINDOW_SCALARS, change_metrics, run_metrics, startup_metrics
+from ..outputs.report import criteria_table, effort_table, failure_lines, regime_table, settling_table
 from ..solve.simulate import output_times, simulate
 from ..solve.trajectory import Trajectory, to_numpy
 from .budget import (
@@ -334,6 +334,7 @@ def controller_metrics(
                 hidden = {
                     k: [None if v is None else to_numpy(v) for v in getattr(traj, k)] for k in ("q", "M_r")
                 }
+            hidden["y_d"] = to_numpy(traj.y_d)  # the step_info metrics of each window
             m["changes"] = [
                 c.as_dict()
                 for c in change_metrics(t, e1, traj.change_times, band, cfg.horizon, **signals, **hidden)
@@ -525,6 +526,9 @@ def table_text(cfg: ExperimentConfig, doc: dict) -> str:
     body = settling_table(doc, baseline=baseline, paper=paper)
     if effort:
         body += "\n## Control effort and weight drift\n\n" + effort
+    criteria = criteria_table(doc)
+    if criteria:
+        body += "\n## Integral criteria and step response per change\n\n" + criteria
     regimes = regime_table(doc)
     if regimes:
         body += "\n## Recurring regimes\n\n" + regimes
@@ -718,6 +722,7 @@ def scalar_metrics(m: dict, horizon: float) -> dict[str, float | None]:
         out[f"peak_abs_e_1/{where}"] = c["peak_abs_error"]
         out[f"peak_abs_u/{where}"] = c.get("peak_abs_u")
         out[f"rms_u/{where}"] = c.get("rms_u")
+        out.update({f"{name}/{where}": c[key] for key, name in WINDOW_SCALARS.items() if key in c})
     out[f"final_abs_e_1/at_{horizon:g}s"] = m["final_abs_error"]
     if m.get("peak_abs_error_after_first_change") is not None:
         out["peak_abs_e_1/after_first_change"] = m["peak_abs_error_after_first_change"]
@@ -733,8 +738,12 @@ def scalar_metrics(m: dict, horizon: float) -> dict[str, float | None]:
 def _figures(cfg: ExperimentConfig, trajs: dict[str, Trajectory], fig_dir: Path, change_times, band) -> None:
     from ..outputs.plots import plot_error_log, plot_memory, plot_response
 
-    plot_response(trajs, change_times, fig_dir / "response.png")
-    plot_error_log(trajs, change_times, fig_dir / "error_log.png", band=band)
+    fmt, *extra = cfg.output.figure_formats
+    labels = {k: cfg.controllers[k].label or k for k in trajs}
+    plot_response(trajs, change_times, fig_dir / f"response.{fmt}", labels=labels, extra_formats=extra)
+    plot_error_log(
+        trajs, change_times, fig_dir / f"error_log.{fmt}", band=band, labels=labels, extra_formats=extra
+    )
     if change_times:
         t_mem = change_times[min(cfg.output.memory_figure_change, len(change_times)) - 1]
         c_ws = {k: cfg.constants_for(k)["c_w"] for k in trajs}
@@ -744,7 +753,7 @@ def _figures(cfg: ExperimentConfig, trajs: dict[str, Trajectory], fig_dir: Path,
                 if c_w > 0:
                     # the paper's bottom rows: q of the controllers without a written memory (c_w = 0, NN)
                     compare = {
-                        k: v
+                        labels[k]: v
                         for k, v in trajs.items()
                         if k != name
                         and (cfg.controllers[k].memory == "off" or c_ws[k] == 0)
@@ -754,8 +763,9 @@ def _figures(cfg: ExperimentConfig, trajs: dict[str, Trajectory], fig_dir: Path,
                     plot_memory(
                         traj,
                         t_mem,
-                        fig_dir / f"memory_{name}.png",
+                        fig_dir / f"memory_{name}.{fmt}",
                         c_w=c_w,
                         compare=compare or None,
-                        label=name,
+                        label=labels[name],
+                        extra_formats=extra,
                     )

@@ -296,3 +296,152 @@ def test_simulate_names_the_component_whose_first_derivative_overflows():
     with pytest.raises(mt.SimulationError) as info:
         mt.simulate(loop, x0, (0.0, 0.3), solver="fast")
     assert "ZeroDivisionError" not in str(info.value), str(info.value)
+
+
+# ------------------------------------------------------------------ a step per plant
+def _gain_loops(B, *, N=2, reference=None, noise=False, changes=None):
+    """B unbatched closed loops whose gains differ (so their solo solves take different steps)."""
+    from mann_torch.noise import BandLimitedNoise
+
+    loops = []
+    for b in range(B):
+        ctrl = mt.BacksteppingMANN(
+            2, N=N, n_s=1, K=5.0 + 3.0 * (b % 16), C_w=(5.0, 10.0, 20.0, 40.0)[b % 4], seed=b
+        )
+        noise_b = BandLimitedNoise(1e-4, 5.0, seed=b, n=2, n_terms=4) if noise else None
+        loops.append(
+            mt.ClosedLoop(
+                mt.paper_plant(2),
+                ctrl,
+                reference or mt.Constant(0.1),
+                changes or mt.paper_scenario(1),
+                noise=noise_b,
+            )
+        )
+    return loops
+
+
+def _solo_and_batch(loops, t, solo_every=1, **kw):
+    """The per-plant solve of the loops stacked, and every ``solo_every``-th loop's solo dopri5 solve
+    (shared step), as ``(index, solution)``."""
+    from mann_torch.runner.batching import stack_loops
+    from mann_torch.solve.stacked import StackedField
+
+    torch.set_num_threads(1)  # small products: no threads to wait for on a busy machine (restored after)
+
+    def field(loop, batch):
+        iv = loop.changes.intervals(0.0, float(t[-1]), 2)[0]
+        return StackedField(loop, iv.scale, iv.offset, batch)
+
+    x0 = torch.zeros(2)
+    batched, bx = stack_loops(loops, [x0] * len(loops))
+    y0 = batched.initial_state(bx)
+    f = field(batched, y0.shape[:-1])
+    sol = dopri5(f, y0, t, rtol=RTOL, atol=ATOL, step_control="per_plant", **kw)
+    solos = [
+        (b, dopri5(field(lp, ()), lp.initial_state(x0), t, rtol=RTOL, atol=ATOL))
+        for b, lp in enumerate(loops)
+        if b % solo_every == 0
+    ]
+    return f, sol, solos
+
+
+@pytest.mark.parametrize("B, chunk", [(3, None), (40, 5), (70, 3)])
+def test_per_plant_steps_give_each_plant_its_solo_solve(B, chunk):
+    """step_control="per_plant": each plant's rows and its own step counts are those of its solve
+    alone (the shared step's depend on the batch mates) -- batch-first (3), batch-last (40) and
+    batch-last with the waiting plants left out (70), the output streamed in small chunks."""
+    t = torch.linspace(0.0, 0.15, 16)
+    rows = []
+    kw = {} if chunk is None else dict(emit=lambda j, r: rows.append(r.clone()), chunk=chunk)
+    f, sol, solos = _solo_and_batch(_gain_loops(B), t, solo_every=max(1, B // 6), **kw)
+    Y = sol.y if chunk is None else torch.cat(rows)
+    assert Y.shape == (len(t), B, f.D)
+    own = 2 + 6 * (sol.plant_accepted + sol.plant_rejected)
+    assert sol.nfe == int(own.max()) or chunk is not None  # a chunk may wait for its slowest plant
+    for b, solo in solos:
+        assert int(own[b]) == solo.nfe, b
+        assert (Y[:, b] - solo.y).abs().max() <= STEP_FOR_STEP_TOL * solo.y.abs().max(), b
+    shared = dopri5(f, sol.y[0] if chunk is None else rows[0][0], t, rtol=RTOL, atol=ATOL)
+    assert any((shared.y[:, b] - solo.y).abs().max() > 1e-12 for b, solo in solos)
+    if B >= 64:  # the plants that waited were left out of some evaluations
+        assert sol.plant_evaluations < sol.nfe * B
+
+
+def test_per_plant_steps_with_a_time_varying_reference_and_noise():
+    """Per-plant times reach the reference and the noise: a sinusoidal reference and each plant's own
+    noise draw (noise differs per plant: every plant is evaluated, the waiting ones with a zero step)."""
+    loops = _gain_loops(34, reference=mt.Sinusoid(0.1, 2.0), noise=True)[::11]  # 4 plants, batch-first
+    t = torch.linspace(0.0, 0.1, 11)
+    f, sol, solos = _solo_and_batch(loops, t)
+    assert not f.selectable and not f.time_invariant
+    for b, solo in solos:
+        assert (sol.y[:, b] - solo.y).abs().max() <= STEP_FOR_STEP_TOL * solo.y.abs().max(), b
+
+
+def test_per_plant_steps_of_an_unbatched_state_and_a_two_dim_batch():
+    A = torch.tensor([[[0.0, 1.0], [-4.0, -0.2]], [[-1.0, 0.0], [0.0, -3.0]], [[0.0, 2.0], [-9.0, -1.0]]])
+    A = torch.stack([A, 2 * A])  # (2, 3, 2, 2): six linear systems
+    y0 = torch.tensor([1.0, -0.5]).expand(2, 3, 2)
+    t = torch.linspace(0.0, 2.0, 21)
+    f = lambda t, y: (A @ y.unsqueeze(-1)).squeeze(-1)  # noqa: E731
+    sol = dopri5(f, y0, t, rtol=1e-10, atol=1e-12, step_control="per_plant")
+    exact = torch.stack([(torch.linalg.matrix_exp(A * tk) @ y0.unsqueeze(-1)).squeeze(-1) for tk in t])
+    assert sol.y.shape == (21, 2, 3, 2) and (sol.y - exact).abs().max() < 1e-8
+    assert sol.plant_accepted.shape == (2, 3)
+    for i in range(2):
+        for k in range(3):
+            alone = dopri5(lambda t, y, M=A[i, k]: M @ y, y0[i, k], t, rtol=1e-10, atol=1e-12)
+            assert (sol.y[:, i, k] - alone.y).abs().max() < STEP_FOR_STEP_TOL
+            assert int(2 + 6 * (sol.plant_accepted[i, k] + sol.plant_rejected[i, k])) == alone.nfe
+    one = dopri5(lambda t, y: A[0, 0] @ y, y0[0, 0], t, step_control="per_plant")  # unbatched: as shared
+    plain = dopri5(lambda t, y: A[0, 0] @ y, y0[0, 0], t)
+    assert torch.equal(one.y, plain.y) and one.plant_accepted is None
+
+
+def test_per_plant_failures_name_the_plant_and_bad_options_are_refused():
+    class Field:
+        def __call__(self, t, y):
+            out = -0.1 * y
+            if float(t.max()) > 0.37:
+                out = out.clone()
+                out[2, 1] = float("nan")  # plant 2, component 1
+            return out
+
+    with pytest.raises(NonFiniteStep) as info:
+        dopri5(
+            Field(), torch.ones(4, 3), torch.linspace(0.0, 1.0, 11), first_step=0.05, step_control="per_plant"
+        )
+    assert info.value.batch_index == 2 and info.value.component == 1 and info.value.what == "derivative"
+    assert "plant 2" in str(info.value)
+    with pytest.raises(ValueError, match="step_control"):
+        dopri5(lambda t, y: -y, torch.ones(2, 2), torch.tensor([0.0, 1.0]), step_control="each")
+    loop = paper_loop(1, "mann", seed=0)
+    with pytest.raises(mt.ConfigError, match="step_control"):
+        mt.simulate(loop, torch.zeros(2), (0.0, 0.1), step_control="each")
+    with pytest.raises(mt.ConfigError, match="solver='fast'"):
+        mt.simulate(loop, torch.zeros(2), (0.0, 0.1), step_control="per_plant")
+    with pytest.raises(BudgetExceeded):
+        dopri5(
+            lambda t, y: -y,
+            torch.ones(3, 2),
+            torch.linspace(0.0, 5.0, 6),
+            max_nfe=20,
+            step_control="per_plant",
+        )
+
+
+def test_simulate_per_plant_equals_each_plants_solo_run():
+    """simulate(step_control="per_plant") over change times: each point of a heterogeneous batch is its
+    solo run, to rounding (the recorded signals too)."""
+    from mann_torch.runner.batching import stack_loops
+
+    torch.set_num_threads(1)
+    loops = _gain_loops(40, changes=mt.ChangeSchedule([mt.Change(0.1, "scale", 20.0)]))[::13]  # 4 plants
+    kw = dict(solver="fast", record="minimal", max_segment=0.05)
+    batched, x0 = stack_loops(loops, [torch.zeros(2)] * len(loops))
+    tr = mt.simulate(batched, x0, (0.0, 0.2), step_control="per_plant", **kw)
+    assert tr.solver["step_control"] == "per_plant"
+    for b, lp in enumerate(loops):
+        solo = mt.simulate(lp, torch.zeros(2), (0.0, 0.2), **kw)
+        assert (tr.e[:, b] - solo.e).abs().max() <= 1e-11 * solo.e.abs().max().clamp_min(1e-3), b

@@ -49,6 +49,7 @@ __all__ = [
     "NonFiniteStep",
     "compiled",
     "BATCH_LAST_MIN",
+    "STEP_CONTROLS",
 ]
 
 # ---------------------------------------------------------------------------- tableau
@@ -113,6 +114,9 @@ _SAFETY, _IFACTOR, _DFACTOR, _ORDER = 0.9, 10.0, 0.2, 5
 
 #: Batch size from which a field with ``batch_last`` is solved in that layout (:func:`uses_batch_last`)
 BATCH_LAST_MIN = 32
+
+#: The step-size controls of :func:`dopri5` (its docstring)
+STEP_CONTROLS = ("shared", "per_plant")
 
 
 def _next_step(dt: float, ratio: float) -> float:
@@ -182,8 +186,13 @@ class Solution:
     nfe: right-hand-side evaluations (each one covers the whole batch).
     n_accepted, n_rejected: steps taken.
     next_step: the step size the controller proposed after the last step (a solve that
-        continues from ``y[-1]`` may start with it as ``first_step``).
+        continues from ``y[-1]`` may start with it as ``first_step``; with a step per plant, the
+        smallest of the plants').
     stopped: ``True`` if ``emit`` asked the solve to stop.
+    plant_accepted, plant_rejected: ``(*batch,)`` -- with a step per plant, each plant's own steps
+        (its own evaluations: ``2 + 6 (accepted + rejected)``); ``None`` with the shared step.
+    plant_evaluations: plants evaluated, summed over the evaluations (``nfe`` times the batch
+        size with the shared step; less where a step per plant leaves the finished plants out).
     """
 
     y: Tensor
@@ -192,6 +201,9 @@ class Solution:
     n_rejected: int
     next_step: float = math.nan
     stopped: bool = False
+    plant_accepted: Tensor | None = None
+    plant_rejected: Tensor | None = None
+    plant_evaluations: int = 0
 
 
 class _Tables:
@@ -258,7 +270,8 @@ def _initial_step(rhs, t0: float, y0: Tensor, f0: Tensor, rtol: float, atol: flo
 
 # ----------------------------------------------------------------------- the steps
 class _EagerSteps:
-    """Steps on one buffer: the stages ``K`` (rows 0--6), then two ``[y | err]`` pairs (rows 7--8, 9--10).
+    """Steps on one buffer: the stages ``K`` (rows 0--6), two ``[y | err]`` pairs (rows 7--8, 9--10),
+    a stage state and the tolerance (11, 12): a step allocates nothing of the state's size.
 
     A step reads ``y0`` from one pair and writes ``[y1 | err]`` into the other (swapped on
     acceptance), so row 7 holds ``y0`` or ``y1`` and every output row is one matrix product with
@@ -272,8 +285,9 @@ class _EagerSteps:
         n = y.numel()
         self.func, self.clock, self.writes_out, self.fixed_time = func, clock, writes_out, fixed_time
         self.tab = _Tables.get(y.dtype, y.device)
-        self.G = G = y.new_empty((11, n))
+        self.G = G = y.new_empty((13, n))
         self.K, self.KY = G[:7], G[:8]
+        self.ys, self.tol = G[11], G[12]
         self.Kt = [None] + [self.K[:i].t() for i in range(1, 6)]
         self.stage_shape = None if tuple(shape) == (n,) else shape
         self.rows = [r.view(shape) for r in self.K.unbind(0)]
@@ -302,7 +316,7 @@ class _EagerSteps:
             else:
                 t_i = clock(t0 + a * dt)
             if i < 6:
-                y_i = torch.addmv(y0, self.Kt[i], tab.beta[i - 1], alpha=dt)
+                y_i = torch.addmv(y0, self.Kt[i], tab.beta[i - 1], alpha=dt, out=self.ys)
             else:  # [b; e] K[:6] in one pass, then y_6 = y0 + dt b K
                 torch.mm(tab.last, K[:6], out=dest)
                 y_i = torch.add(y0, dest[0], alpha=dt, out=dest[0])
@@ -313,7 +327,7 @@ class _EagerSteps:
                 self.rows[i].copy_(self.func(t_i, y_s))
         err = dest[1].add_(K[6], alpha=_ERROR[6])  # sum_j e_j K_j
         torch.abs(dest[0], out=self.a1)
-        tol = torch.maximum(self.a0, self.a1)
+        tol = torch.maximum(self.a0, self.a1, out=self.tol)
         tol = torch.add(tab.scalar(atol), tol, alpha=rtol, out=tol)  # atol + rtol max(|y0|, |y1|)
         return abs(dt) * _rms(err.div_(tol))
 
@@ -462,6 +476,7 @@ def dopri5(
     out: Tensor | None = None,
     emit: Callable[[int, Tensor], bool | None] | None = None,
     chunk: int = 16,
+    step_control: str = "shared",
 ) -> Solution:
     r"""Solve :math:`y' = f(t, y)` with Dormand--Prince 5(4) and return ``y`` at the times ``t``.
 
@@ -508,6 +523,15 @@ def dopri5(
         row: memory is bounded by ``chunk`` rows, not by ``T``.
     chunk:
         Output times per chunk with ``emit`` (at least 1).
+    step_control:
+        ``"shared"`` (torchdiffeq's): one step size for the whole batch, from the RMS error over
+        every entry of the state, so the solve is torchdiffeq's step for step. ``"per_plant"``:
+        each batch element (plant) its own time, step size, error norm (the RMS over its own
+        entries) and accept/reject -- its solution is the one it gets solved alone, whatever its
+        batch mates; a plant that has finished waits (with a zero step) or, for a field with
+        ``select(index)`` (and ``selectable`` true, as a :class:`~mann_torch.solve.stacked.StackedField`
+        whose plant, reference and noise the batch shares), is left out of the evaluations. An
+        unbatched ``y0`` is solved the same either way.
 
     Returns
     -------
@@ -550,8 +574,11 @@ def dopri5(
             f"dopri5: out must be a {layout} {y0.dtype} tensor of shape {want} on {y0.device}, "
             f"got {out.dtype} {tuple(out.shape)} on {out.device}"
         )
+    if step_control not in STEP_CONTROLS:
+        raise ValueError(f"dopri5: step_control must be one of {STEP_CONTROLS}, got {step_control!r}")
+    per_plant = step_control == "per_plant" and y0.dim() >= 2
     with torch.inference_mode():
-        run = _Run(
+        run = (_PlantRun if per_plant else _Run)(
             func,
             y0,
             ts,
@@ -567,7 +594,23 @@ def dopri5(
         )
         stopped = run.solve(first_step)
     rows = out if emit is None else out[: run.last_chunk]
-    return Solution(rows, run.nfe, run.accepted, run.rejected, run.dt, stopped)
+    if not per_plant:
+        B = math.prod(y0.shape[:-1]) if y0.dim() else 1
+        return Solution(
+            rows, run.nfe, run.accepted, run.rejected, run.dt, stopped, plant_evaluations=run.nfe * B
+        )
+    shape = y0.shape[:-1]
+    return Solution(
+        rows,
+        run.nfe,
+        int(run.accepted.sum()),
+        int(run.rejected.sum()),
+        float(run.dt.min()),
+        stopped,
+        torch.from_numpy(run.accepted).view(shape),
+        torch.from_numpy(run.rejected).view(shape),
+        run.plant_evals,
+    )
 
 
 def uses_batch_last(func, shape) -> bool:
@@ -806,3 +849,523 @@ class _Run:
             return flat // B, flat % B
         D = self.shape[-1] if len(self.shape) else 1
         return flat % D, flat // D
+
+
+# ------------------------------------------------------------------ a step per plant
+#: Entries of the temporaries of one batch of dense-output rows (bounds the memory of big batches)
+_PAIR_ENTRIES = 2**21
+#: Work sets from which the plants that wait are left out of the evaluations (below, a batch-last
+#: evaluation costs about the same for any number of plants)
+_COMPACT_MIN = 2 * BATCH_LAST_MIN
+
+
+def _dense_output_matrix_8() -> np.ndarray:
+    """``Q5`` ``(5, 8)``: ``[C_0; .. ; C_4] = Q5 [K; y0]`` -- the dense output's coefficients without
+    the step's factor ``h`` (``C_0 = y0``; ``C_q = (Q K)_q``, the ``h`` applied to the powers)."""
+    Q5 = np.zeros((5, 8))
+    Q5[0, 7] = 1.0
+    Q5[1:, :7] = _Q
+    return Q5
+
+
+class _Columns:
+    """The plants' axis of a flat state of ``W`` plants in the solver's layout: batch-last ``(D, W)``
+    (plants innermost) or batch-first ``(W, D)``."""
+
+    def __init__(self, batch_last: bool, D: int):
+        self.batch_last, self.D = batch_last, D
+        self.pdim = 1 if batch_last else 0  # the plants' dim of a state matrix
+
+    def mat(self, v: Tensor, W: int) -> Tensor:
+        """A flat ``(D W)`` row as the state matrix ``(D, W)`` or ``(W, D)``; rows ``(r, D W)`` as
+        ``(r, D, W)`` or ``(r, W, D)``."""
+        lead = v.shape[:-1]
+        return v.view(lead + ((self.D, W) if self.batch_last else (W, self.D)))
+
+    def per_plant(self, h: Tensor, W: int) -> Tensor:
+        """A ``(W,)`` vector against the state matrix."""
+        return h.view(1, W) if self.batch_last else h.view(W, 1)
+
+    def take(self, M: Tensor, idx: Tensor) -> Tensor:
+        """The plants ``idx`` of a state matrix, or of rows of them (``(r, D, W)`` or ``(r, W, D)``)."""
+        return M.index_select(self.pdim + M.dim() - 2, idx)
+
+    def norms(self, M: Tensor) -> Tensor:
+        """The RMS over ``D`` of each plant's entries of a state matrix, ``(W,)``."""
+        return torch.linalg.vector_norm(M, dim=1 - self.pdim) / math.sqrt(self.D)
+
+
+class _PlantSteps:
+    """The stages of one attempt on the work set's ``W`` plants, on one buffer: the stages ``K``
+    (rows 0--6), ``y0`` (7), ``y1`` and the error (8, 9), a stage increment and state (10, 11) and
+    ``|y0|``, ``|y1|`` (12, 13).
+
+    The step of plant ``w`` is ``h[w]`` (0 for a plant that does not step: its stages stay at
+    ``y0``). Stage ``i`` is ``y_i = y0 + h (K[:i]^T beta_i)``; each plant's error ratio is the RMS
+    over its own entries. ``call(t, y, out)`` evaluates the work set (``t`` per plant, or one 0-dim
+    time for a time-invariant field).
+    """
+
+    def __init__(self, cols: _Columns, W: int, y0: Tensor, f0: Tensor, call, shape, fixed_time: bool):
+        n = cols.D * W
+        self.cols, self.W, self.call, self.shape, self.fixed_time = cols, W, call, shape, fixed_time
+        self.tab = _Tables.get(y0.dtype, y0.device)
+        self.G = G = y0.new_empty((14, n))
+        self.K, self.KY = G[:7], G[:8]
+        self.Kt = [None] + [self.K[:i].t() for i in range(1, 6)]
+        self.rows = [r.view(shape) for r in self.K.unbind(0)]
+        self.K[0].copy_(f0)
+        self.y, self.dest = G[7].copy_(y0), G[8:10]
+        self.incr, self.ys, self.a0, self.a1 = G[10], G[11], G[12], G[13]
+        torch.abs(self.y, out=self.a0)
+        self.Q5 = torch.tensor(_dense_output_matrix_8(), dtype=y0.dtype, device=y0.device)  # (5, 8)
+        self.coef = y0.new_empty((5, n))
+
+    def attempt(self, t0: np.ndarray, h: np.ndarray, rtol: float, atol: float, times) -> np.ndarray:
+        """Step each plant by ``h`` from ``(t0, self.y)``; return the error ratios ``(W,)``."""
+        K, tab, cols, W, dest = self.K, self.tab, self.cols, self.W, self.dest
+        hv = cols.per_plant(torch.from_numpy(h).to(dtype=self.y.dtype, device=self.y.device), W)
+        y0m = cols.mat(self.y, W)
+        t_fixed = times(t0[:1].reshape(())) if self.fixed_time else None
+        t_end = None
+        for i in range(1, 7):
+            a = _ALPHA[i - 1]
+            if t_fixed is not None:
+                t_i = t_fixed
+            elif a == 1.0:  # the last two stages one ulp before t0 + h
+                t_i = t_end = times(t0 + h, before=True) if t_end is None else t_end
+            else:
+                t_i = times(t0 + a * h)
+            if i < 6:
+                torch.mv(self.Kt[i], tab.beta[i - 1], out=self.incr)
+                y_i = torch.addcmul(y0m, cols.mat(self.incr, W), hv, out=cols.mat(self.ys, W))
+            else:  # [b; e] K[:6] in one pass, then y_6 = y0 + h b K
+                torch.mm(tab.last, K[:6], out=dest)
+                y_i = torch.addcmul(y0m, cols.mat(dest[0], W), hv, out=cols.mat(dest[0], W))
+            self.call(t_i, y_i.view(self.shape), self.rows[i])
+        err = dest[1].add_(K[6], alpha=_ERROR[6])  # sum_j e_j K_j
+        torch.abs(dest[0], out=self.a1)
+        tol = torch.maximum(self.a0, self.a1, out=self.incr)
+        tol = torch.add(tab.scalar(atol), tol, alpha=rtol, out=tol)  # atol + rtol max(|y0|, |y1|)
+        norms = cols.norms(cols.mat(err.div_(tol), W))
+        return h * norms.cpu().numpy()
+
+    def coefficients(self) -> Tensor:
+        """The last attempt's dense output: ``C`` ``(5, D, W)`` or ``(5, W, D)`` with ``y(t0 + x h) =
+        C_0 + h (x C_1 + .. + x^4 C_4)`` (torchdiffeq's quartic)."""
+        return self.cols.mat(torch.mm(self.Q5, self.KY, out=self.coef), self.W)
+
+    def accept(self, acc: np.ndarray, every: bool) -> None:
+        """Keep ``y1`` (and ``K[0] = K[6]``, first same as last) for the plants ``acc`` ``(W,)``
+        (``every``: all of them)."""
+        if every:
+            self.y.copy_(self.dest[0])
+            self.K[0].copy_(self.K[6])
+            self.a0.copy_(self.a1)
+            return
+        cols, W = self.cols, self.W
+        m = cols.per_plant(torch.from_numpy(acc).to(self.y.device), W)
+        for new, old in ((self.dest[0], self.y), (self.K[6], self.K[0]), (self.a1, self.a0)):
+            torch.where(m, cols.mat(new, W), cols.mat(old, W), out=cols.mat(old, W))
+
+    def stages(self, h: np.ndarray) -> list[tuple[int, Tensor, Tensor]]:
+        """The last attempt's stage states and derivatives as state matrices (for a failure report)."""
+        cols, W = self.cols, self.W
+        hv = cols.per_plant(torch.from_numpy(h).to(dtype=self.y.dtype, device=self.y.device), W)
+        y0 = cols.mat(self.y, W)
+        ys = [y0] + [y0 + hv * cols.mat(torch.mv(self.Kt[i], self.tab.beta[i - 1]), W) for i in range(1, 6)]
+        ys.append(cols.mat(self.dest[0], W))
+        return [(i, ys[i], cols.mat(self.K[i], W)) for i in range(7)]
+
+
+class _PlantRun:
+    """One :func:`dopri5` solve with a step per plant (``step_control="per_plant"``).
+
+    Each plant ``p`` (flat batch index) has its own time ``t[p]``, proposed step ``dt[p]``, error
+    ratio and next output row ``j[p]``. The output is written in chunks of ``C`` rows (all ``T``
+    without ``emit``): a plant steps while it has rows of the current chunk to write (``j[p] <
+    cend``); a step past the chunk's end keeps its dense output (``pend``) for the rows of the next
+    chunks. When no plant has rows left in the chunk, the chunk goes to ``emit``.
+
+    The *work set* is the plants whose columns are in the stage buffer. In the batch-last layout, a
+    field that can be cut to some of its plants (``select``; eager) evaluates only the plants still
+    stepping: when half the work set waits, the work set is cut to the others; each chunk starts
+    with every plant that has rows in it. Else (and below ``_COMPACT_MIN`` plants) the work set is
+    the whole batch, and a plant that does not step is carried with a zero step.
+    """
+
+    def __init__(
+        self, func, y0, ts, out, batch_last, emit, rtol, atol, compile, max_steps, max_nfe, deadline
+    ):
+        self.ts, self.T = ts, len(ts)
+        self.out, self.emit, self.C = out, emit, out.shape[0]
+        self.batch = tuple(y0.shape[:-1])
+        self.B = B = math.prod(self.batch)
+        self.D = D = y0.shape[-1]
+        self.cols = _Columns(batch_last, D)
+        self.rows = (out.movedim(-1, 1) if batch_last else out).reshape(self.C, -1)  # row i: y(t_i), flat
+        # rows as (C, D, B) or (C, B, D): the dense output writes plants' columns of them
+        self.rows3 = self.rows.view(self.C, D, B) if batch_last else self.rows.view(self.C, B, D)
+        self.rtol, self.atol, self.max_steps, self.max_nfe, self.deadline = (
+            rtol,
+            atol,
+            max_steps,
+            max_nfe,
+            deadline,
+        )
+        self.dtype, self.device = y0.dtype, y0.device
+        self.nfe = self.attempts = 0
+        self.plant_evals = 0  # plants evaluated, summed over the evaluations
+        self.base, self.in_emit, self.last_chunk = 0, False, self.C
+        self.fixed_time = bool(getattr(func, "time_invariant", False))
+        self.func, self.batch_last = func, batch_last
+        self.compact = batch_last and not compile and bool(getattr(func, "selectable", False))
+        if compile:  # the field compiled (one graph per shape), the steps eager around it
+            f, c_out = (func.batch_last if batch_last else func), compiled(_call_out, dynamic=False)
+            self.whole = lambda tt, yy, out: c_out(f, tt, yy, out)
+        elif batch_last:
+            self.whole = func.batch_last
+        elif getattr(func, "accepts_out", False):
+            self.whole = func
+        else:
+            self.whole = lambda tt, yy, out: out.copy_(func(tt, yy))
+        self.y0 = (y0.reshape(-1, D).t().contiguous() if batch_last else y0.reshape(-1, D).clone()).view(-1)
+        # per plant, over the batch (numpy: the bookkeeping is per-plant scalars)
+        self.t = np.full(B, float(ts[0]))
+        self.dt = np.zeros(B)
+        self.j = np.ones(B, dtype=np.int64)
+        self.accepted = np.zeros(B, dtype=np.int64)
+        self.rejected = np.zeros(B, dtype=np.int64)
+        self.pend = None  # (D B, 5): the dense output of a step past the chunk's end, as coefficients
+        self.pend_t = np.zeros((B, 3))  # its (t0, t1, h)
+        self.pend_j1 = np.zeros(B, dtype=np.int64)  # its last row + 1
+        self.master = None  # (2, D B): y0 and f0 of the plants outside the work set
+        self.steps = None
+        self.ids = None  # the work set's plants (numpy), None: every plant in batch order
+
+    # -- the field on a set of plants ---------------------------------------------------------
+    def times(self, v: np.ndarray, before: bool = False) -> Tensor:
+        """Per-plant times as a tensor of the state's dtype (``before``: one ulp below each)."""
+        tv = torch.from_numpy(np.ascontiguousarray(v)).to(dtype=self.dtype, device=self.device)
+        if before:
+            tv = torch.nextafter(tv, tv - 1)
+        return tv if v.ndim == 0 else tv.view(self.tshape)
+
+    def evaluator(self, ids):
+        """``(call, shape, tshape)`` evaluating the plants ``ids`` (``None``: the whole batch)."""
+        if ids is None:
+            shape = (self.D, self.B) if self.batch_last else self.batch + (self.D,)
+            return self.whole, shape, self.batch
+        sub = self.func.select(torch.from_numpy(ids).to(self.device))
+        return sub.batch_last, (self.D, len(ids)), (len(ids),)
+
+    # -- budgets and the stream (as _Run's) ----------------------------------------------------
+    def spend(self, k: int) -> None:
+        t = float(self.t.min())
+        if self.nfe + k > self.max_nfe:
+            raise BudgetExceeded(
+                f"dopri5: more than max_nfe={self.max_nfe:g} right-hand-side evaluations "
+                f"needed (stopped at t = {t:g})",
+                self.nfe,
+                t,
+            )
+        if self.deadline != math.inf and time.perf_counter() > self.deadline:
+            raise BudgetExceeded(f"dopri5: past the wall-clock deadline at t = {t:g}", self.nfe, t, "wall")
+
+    def flush(self, upto: int) -> bool:
+        k = upto - self.base
+        self.last_chunk = k
+        self.in_emit = True
+        stop = bool(self.emit(self.base, self.out[:k]))
+        self.in_emit = False
+        self.base = upto
+        return stop
+
+    # -- the loop ------------------------------------------------------------------------------
+    def solve(self, first_step: float | None) -> bool:
+        """Run to the last output time (or until ``emit`` stops it); return whether it stopped early."""
+        B = self.B
+        self.rows[0] = self.y0
+        call, shape, self.tshape = self.evaluator(None)
+        f0 = torch.empty_like(self.y0)
+        self.spend(1)
+        call(self.times(self.t[:1].reshape(())), self.y0.view(shape), f0.view(shape))
+        self.nfe, self.plant_evals = 1, B
+        bad = ~torch.isfinite(f0)
+        if bool(bad.any()):
+            raise self.named(bad, "non-finite derivative at t = {t:g}")
+        if first_step is None:
+            self.spend(1)
+            self.dt = self.initial_steps(call, shape, f0)
+            self.nfe, self.plant_evals = 2, 2 * B
+        else:
+            self.dt = np.full(B, float(first_step))
+        self.cend = min(self.C, self.T)
+        self.steps = _PlantSteps(self.cols, B, self.y0, f0, call, shape, self.fixed_time)
+        try:
+            while True:
+                act = self.j_w() < self.cend
+                if not act.any():  # every plant has written its rows of this chunk
+                    if self.next_chunk():
+                        return self.base < self.T
+                    if self.base >= self.T:
+                        return False
+                    continue
+                if self.compact and len(act) >= _COMPACT_MIN and 2 * int((~act).sum()) >= len(act):
+                    self.reform(act)  # half the work set waits: leave it out
+                    act = self.j_w() < self.cend
+                self.step(act)
+        except Exception as exc:  # the rows every plant has solved still reach emit
+            if not hasattr(exc, "nfe"):
+                exc.nfe = self.nfe
+            done = int(self.j.min())
+            if self.emit is not None and not self.in_emit and done > self.base:
+                self.flush(done)
+            raise
+
+    def j_w(self) -> np.ndarray:
+        return self.j if self.ids is None else self.j[self.ids]
+
+    def initial_steps(self, call, shape, f0: Tensor) -> np.ndarray:
+        """torchdiffeq's ``_select_initial_step`` for each plant (one evaluation of the batch)."""
+        cols, B, y0 = self.cols, self.B, self.y0
+        scale = y0.abs() * self.rtol + self.atol
+        d0 = cols.norms(cols.mat(y0 / scale, B)).cpu().numpy()
+        d1 = cols.norms(cols.mat(f0 / scale, B)).cpu().numpy()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            h0 = np.where((d0 < 1e-5) | (d1 < 1e-5), 1e-6, 0.01 * d0 / d1)
+        if not (h0 > 0).all():  # |f0| / scale overflowed: no step is small enough
+            p = int(np.nonzero(~(h0 > 0))[0][0])
+            raise RuntimeError(
+                f"dopri5: step size underflow at t = {self.t[p]:g}: the derivative is too large to step "
+                f"(its scaled norm is {d1[p]:g}, plant {p})"
+            )
+        hv = cols.per_plant(torch.from_numpy(h0).to(dtype=y0.dtype, device=y0.device), B)
+        y1 = torch.addcmul(cols.mat(y0, B), cols.mat(f0, B), hv)
+        f1 = torch.empty_like(y0)
+        t1 = self.t[:1].reshape(()) if self.fixed_time else self.t + h0
+        call(self.times(t1), y1.view(shape), f1.view(shape))
+        d2 = cols.norms(cols.mat((f1 - f0) / scale, B)).cpu().numpy() / h0
+        with np.errstate(divide="ignore"):
+            h1 = np.where(
+                (d1 <= 1e-15) & (d2 <= 1e-15),
+                np.maximum(1e-6, h0 * 1e-3),
+                (0.01 / np.maximum(d1, d2)) ** (1.0 / _ORDER),
+            )
+        return np.minimum(100 * h0, h1)
+
+    def step(self, act: np.ndarray) -> None:
+        """One attempt of the work set: each plant that steps accepts or rejects its own step."""
+        sl = slice(None) if self.ids is None else self.ids
+        t0, dt = self.t[sl], self.dt[sl]
+        if self.attempts >= self.max_steps:
+            raise RuntimeError(f"dopri5: max_steps={self.max_steps} exceeded at t = {float(t0.min()):g}")
+        h = np.where(act, dt, 0.0)
+        under = act & ~(t0 + h > t0)
+        if under.any():
+            w = int(np.nonzero(under)[0][0])
+            raise RuntimeError(
+                f"dopri5: step size underflow (dt = {dt[w]:g}) at t = {t0[w]:g} (plant {self.plant(w)})"
+            )
+        self.spend(6)
+        ratio = self.steps.attempt(t0, h, self.rtol, self.atol, self.times)
+        self.nfe += 6
+        self.attempts += 1
+        self.plant_evals += 6 * len(act)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            bad = act & ~np.isfinite(ratio)
+            if bad.any():
+                raise self.non_finite(t0, h, bad)
+            acc = act & (ratio <= 1.0)
+            # torchdiffeq's controller, per plant (ratio 0: the largest factor)
+            dfactor = np.where(ratio < 1.0, 1.0, _DFACTOR)
+            factor = np.minimum(_IFACTOR, np.maximum(_SAFETY / ratio ** (1.0 / _ORDER), dfactor))
+        self.dt[sl] = np.where(act, dt * factor, dt)
+        self.rejected[sl] += act & ~acc
+        if not acc.any():
+            return
+        self.accepted[sl] += acc
+        t1 = t0 + h
+        j0 = self.j_w()
+        hi = np.where(acc, np.searchsorted(self.ts, t1, side="right"), j0)  # rows in (t0, t1]
+        if (hi > j0).any():
+            C = self.steps.coefficients()
+            over = np.nonzero(hi > self.cend)[0]
+            if len(over):  # steps past the chunk's end: their dense output kept for the next chunks
+                self.keep(C, over, t0[over], t1[over], h[over], hi[over])
+            self.write(C, j0, hi, t0, t1, h, self.ids)
+        self.steps.accept(acc, bool(acc.all()))
+        self.t[sl] = np.where(acc, t1, t0)
+        self.j[sl] = np.minimum(hi, self.cend)
+
+    # -- the dense output ----------------------------------------------------------------------
+    def keep(self, C: Tensor, over: np.ndarray, t0, t1, h, hi) -> None:
+        """Keep the coefficients ``C`` of the work columns ``over`` for their rows past the chunk's
+        end (their steps end at output row ``hi``)."""
+        cols = self.cols
+        if self.pend is None:
+            self.pend = C.new_empty((5, self.D * self.B))
+        plants = self.plants_of(over)
+        kept = cols.take(C, torch.from_numpy(over).to(self.device))
+        cols.mat(self.pend, self.B).index_copy_(cols.pdim + 1, torch.from_numpy(plants).to(self.device), kept)
+        self.pend_t[plants] = np.stack([t0, t1, h], 1)
+        self.pend_j1[plants] = hi
+
+    def write(self, C: Tensor, lo: np.ndarray, hi: np.ndarray, t0, t1, h, plants) -> None:
+        """The dense output of ``Wc`` columns (coefficients ``C`` ``(5, D, Wc)`` or ``(5, Wc, D)``,
+        steps ``(t0, t1]`` of length ``h``) at their output rows ``lo .. hi - 1`` within the chunk;
+        ``plants``: each column's plant (``None``: the batch in order).
+
+        A row that many columns write is evaluated over every column and written with a mask; the
+        (row, column) pairs of the other rows are evaluated together, over their columns gathered,
+        and written row by row: no scatter of single entries (slow on CPUs)."""
+        cols, dev = self.cols, self.device
+        Wc = len(lo)
+        counts = np.maximum(np.minimum(hi, self.cend) - lo, 0)
+        if not counts.any():
+            return
+        col = np.repeat(np.arange(Wc), counts)  # the (row, column) pairs
+        row = lo[col] + (np.arange(len(col)) - (np.cumsum(counts) - counts)[col])
+        r0 = int(row.min())
+        per_row = np.bincount(row - r0)
+        dense = np.nonzero(20 * per_row >= Wc)[0] + r0  # rows written over every column (a pass each)
+        plants_t = None if plants is None else torch.from_numpy(plants).to(dev)
+        span = t1 - t0  # torchdiffeq's normalisation (t1 - t0 may differ from the step by an ulp)
+
+        def rows_of(C: Tensor, x: np.ndarray, hh: np.ndarray) -> Tensor:
+            """``C_0 + sum_q (h x^q) C_q`` over the columns of ``C`` (``x``, ``hh`` per column)."""
+            X = np.cumprod(np.repeat(x[None], 4, axis=0), axis=0) * hh  # h [x, x^2, x^3, x^4], (4, k)
+            Xt = torch.from_numpy(X).to(dtype=self.dtype, device=dev)
+            k = len(x)
+            vals = torch.addcmul(C[0], C[1], cols.per_plant(Xt[0], k))
+            for q in range(1, 4):
+                vals.addcmul_(C[q + 1], cols.per_plant(Xt[q], k))
+            return vals
+
+        for j in dense:
+            m = (lo <= j) & (j < lo + counts)
+            x = np.zeros(Wc)
+            x[m] = (self.ts[j] - t0[m]) / span[m]
+            vals = rows_of(C, x, h)
+            dest = self.rows3[j - self.base]  # (D, B) or (B, D)
+            if plants_t is None:
+                torch.where(cols.per_plant(torch.from_numpy(m).to(dev), Wc), vals, dest, out=dest)
+            else:
+                sel = torch.from_numpy(np.nonzero(m)[0]).to(dev)
+                dest.index_copy_(cols.pdim, plants_t[sel], cols.take(vals, sel))
+        sparse = ~np.isin(row, dense)
+        if not sparse.any():
+            return
+        order = np.argsort(row[sparse], kind="stable")
+        row, col = row[sparse][order], col[sparse][order]
+        per = max(1, _PAIR_ENTRIES // (5 * self.D))
+        for a in range(0, len(row), per):  # in batches of pairs (bounded temporaries)
+            r, c = row[a : a + per], col[a : a + per]
+            k = len(c)
+            ct = torch.from_numpy(c).to(dev)
+            vals = rows_of(cols.take(C, ct), (self.ts[r] - t0[c]) / span[c], h[c])
+            dest_plants = ct if plants_t is None else plants_t[ct]
+            starts = np.flatnonzero(np.r_[True, r[1:] != r[:-1]])
+            for s0, s1 in zip(starts, [*starts[1:], k]):  # each row's pairs: a range of the columns
+                part = vals[:, s0:s1] if cols.batch_last else vals[s0:s1]
+                self.rows3[int(r[s0]) - self.base].index_copy_(cols.pdim, dest_plants[s0:s1], part)
+
+    def plants_of(self, w: np.ndarray) -> np.ndarray:
+        return w if self.ids is None else self.ids[w]
+
+    def plant(self, w: int) -> int:
+        return int(w if self.ids is None else self.ids[w])
+
+    def next_chunk(self) -> bool:
+        """Hand the full chunk to ``emit`` and start the next: the pending rows first; ``True``: stop."""
+        if self.emit is not None:
+            if self.flush(self.cend):
+                return True
+        else:
+            self.base = self.cend
+        if self.base >= self.T:
+            return False
+        self.cend = min(self.base + self.C, self.T)
+        waiting = self.pend_j1 > self.j  # plants with rows of a step past the old chunk
+        if waiting.any():
+            lo = np.where(waiting, self.j, 0)
+            hi = np.where(waiting, self.pend_j1, 0)
+            pt = self.pend_t
+            self.write(self.cols.mat(self.pend, self.B), lo, hi, pt[:, 0], pt[:, 1], pt[:, 2], None)
+            self.j = np.where(waiting, np.minimum(self.pend_j1, self.cend), self.j)
+        if self.compact:
+            self.reform(None)
+        return False
+
+    # -- the work set -------------------------------------------------------------------------
+    def reform(self, act: np.ndarray | None) -> None:
+        """The work set anew: the plants of the work set that still step (``act``), or every plant
+        with rows of the current chunk (``None``)."""
+        if act is None:
+            new = np.nonzero(self.j < self.cend)[0]
+        else:
+            new = np.nonzero(act)[0] if self.ids is None else self.ids[act]
+        if len(new) == 0 or (len(new) == self.B and self.ids is None):
+            return  # nothing steps, or the work set is the whole batch already
+        B, cols, st, dev = self.B, self.cols, self.steps, self.device
+        if self.master is None:
+            self.master = self.y0.new_empty((2, self.D * B))
+        master = [cols.mat(v, B) for v in self.master.unbind(0)]
+        for m, v in zip(master, (st.y, st.K[0])):  # the work set's y0, f0 into the master store
+            if self.ids is None:
+                m.copy_(cols.mat(v, B))
+            else:
+                m.index_copy_(cols.pdim, torch.from_numpy(self.ids).to(dev), cols.mat(v, st.W))
+        self.ids = None if len(new) == B else new
+        idx = torch.from_numpy(new).to(dev)
+        y0, f0 = (cols.take(m, idx).reshape(-1) for m in master)
+        call, shape, self.tshape = self.evaluator(self.ids)
+        self.steps = _PlantSteps(cols, len(new), y0, f0, call, shape, self.fixed_time)
+
+    # -- failures ------------------------------------------------------------------------------
+    def non_finite(self, t0: np.ndarray, h: np.ndarray, bad: np.ndarray) -> NonFiniteStep:
+        """The failure of a step whose error ratio is not finite, naming its first non-finite entry
+        among the plants ``bad``."""
+        w = int(np.nonzero(bad)[0][0])
+        p = self.plant(w)
+        for i, y_i, k_i in self.steps.stages(h):
+            t_i = float(t0[w] + (_ALPHA[i - 1] * h[w] if i else 0.0))
+            for what, v in (("state", y_i), ("derivative", k_i)):
+                nonfinite = ~torch.isfinite(v[:, w] if self.cols.batch_last else v[w])
+                if bool(nonfinite.any()):
+                    return NonFiniteStep(
+                        f"dopri5: non-finite {what} in the step of plant {p} from t = {t0[w]:g} "
+                        f"(dt = {h[w]:g}), first at t = {t_i:g}",
+                        t=t_i,
+                        t_step=float(t0[w]),
+                        what=what,
+                        component=int(torch.nonzero(nonfinite)[0]),
+                        batch_index=p,
+                        nfe=self.nfe,
+                    )
+        return NonFiniteStep(
+            f"dopri5: non-finite error estimate in the step of plant {p} from t = {t0[w]:g}",
+            t=float(t0[w]),
+            t_step=float(t0[w]),
+            what="state",
+            component=-1,
+            batch_index=p,
+            nfe=self.nfe,
+        )
+
+    def named(self, bad: Tensor, message: str) -> NonFiniteStep:
+        """The first non-finite entry of a whole-batch row (``bad``, a mask) as a :class:`NonFiniteStep`."""
+        flat = int(torch.nonzero(bad.reshape(-1))[0])
+        if self.cols.batch_last:
+            component, p = flat // self.B, flat % self.B
+        else:
+            component, p = flat % self.D, flat // self.D
+        return NonFiniteStep(
+            message.format(t=self.t[p]),
+            t=float(self.t[p]),
+            t_step=float(self.t[p]),
+            what="derivative",
+            component=component,
+            batch_index=p,
+            nfe=self.nfe,
+        )

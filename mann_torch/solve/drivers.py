@@ -174,6 +174,7 @@ class Fast(Driver):
             deadline=budget.deadline,
             emit=emit,
             chunk=C,
+            step_control=self.opts.step_control,
         )
         return sol.nfe
 

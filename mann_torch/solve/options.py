@@ -20,6 +20,7 @@ __all__ = [
     "check_options",
     "SOLVERS",
     "RHS_CHOICES",
+    "STEP_CONTROLS",
     "ADAPTIVE_METHODS",
     "FIXED_METHODS",
     "RECORD_LEVELS",
@@ -27,6 +28,8 @@ __all__ = [
 
 SOLVERS = ("torchdiffeq", "fast")
 RHS_CHOICES = ("auto", "reference", "stacked")
+#: The fast solver's step-size control of a batch (:func:`~mann_torch.solve.dopri5.dopri5`)
+STEP_CONTROLS = ("shared", "per_plant")
 ADAPTIVE_METHODS = ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun")
 FIXED_METHODS = ("euler", "midpoint", "heun3", "rk4", "explicit_adams", "implicit_adams")
 
@@ -105,6 +108,7 @@ class SolveOptions:
     max_wall_s: float | None
     rhs: str
     chunking: Chunking
+    step_control: str = "shared"
 
     @property
     def fixed_step(self) -> bool:
@@ -150,6 +154,7 @@ def check_options(
     max_wall_s,
     rhs,
     chunking,
+    step_control="shared",
 ) -> SolveOptions:
     """Validate :func:`~mann_torch.simulate`'s options (one :class:`ConfigError` naming the first bad one)."""
     try:
@@ -176,6 +181,15 @@ def check_options(
         )
     if rhs not in RHS_CHOICES:
         raise ConfigError(f"rhs: expected one of {RHS_CHOICES}, got {rhs!r}", key="rhs")
+    if step_control not in STEP_CONTROLS:
+        raise ConfigError(
+            f"step_control: expected one of {STEP_CONTROLS}, got {step_control!r}", key="step_control"
+        )
+    if step_control != "shared" and solver != "fast":
+        raise ConfigError(
+            f"step_control: {step_control!r} needs solver='fast' (torchdiffeq steps the batch together)",
+            key="step_control",
+        )
     dt_out = _positive(dt_out, "dt_out")
     max_segment = _positive(max_segment, "max_segment", allow_none=True)
     if method in FIXED_METHODS and step_size is None:
@@ -209,4 +223,5 @@ def check_options(
         max_wall_s,
         rhs,
         chunking,
+        step_control,
     )

@@ -61,6 +61,7 @@ def simulate(
     max_wall_s: float | None = None,
     rhs: str = "auto",
     chunking: Chunking | None = None,
+    step_control: str = "shared",
     **kwargs,
 ) -> Trajectory:
     r"""Integrate the closed loop from ``x0`` and the modules' current weights over ``t_span``.
@@ -114,6 +115,12 @@ def simulate(
     chunking:
         Memory knobs of the recorder and the fast solver's stream (:class:`Chunking`; the
         defaults hold at most 64 MiB of states).
+    step_control:
+        With ``solver="fast"`` and a batch: ``"shared"`` (default; torchdiffeq's) -- one step size
+        for the batch, from the RMS error over all its plants; ``"per_plant"`` -- each plant its own
+        time, step size, error norm and accept/reject, so that its solution equals its solve alone
+        whatever its batch mates (a sweep point then does not change with the grid around it).
+        docs/performance.md compares their cost.
 
     Returns
     -------
@@ -148,6 +155,7 @@ def simulate(
         max_wall_s=max_wall_s,
         rhs=rhs,
         chunking=chunking,
+        step_control=step_control,
     )
     why_not_stacked = stackable(loop)
     if opts.rhs == "stacked" and why_not_stacked is not None:
@@ -175,6 +183,7 @@ def simulate(
             compile=opts.compile,
             rhs="stacked" if stacked else "reference",
             layout=layout,
+            step_control=opts.step_control,
         ),
     )
 

@@ -51,6 +51,7 @@ both column strategies). Measurements: ``docs/performance.md``.
 
 from __future__ import annotations
 
+import copy
 import itertools
 import math
 from typing import NamedTuple
@@ -192,9 +193,56 @@ class StackedField:
         self._C_v_is_C_w = (
             isinstance(self.C_w, float) and isinstance(self.C_v, float) and self.C_v == self.C_w
         )  # then C_v e is C_w e
-        # the solver's column shape: (D,) for an unbatched state, else (D, B)
+        # the batch can be cut to some of its plants (select) where only the controller's constants and
+        # the f map differ between them: the plant, reference and noise are shared by the batch
+        self._shared_modules = bool(self.b) and ref.batch_shape() == () and loop.noise is None
+        self._fns, self._selectable = fns, None
+        # the plants differ only in their initial state and weights: no constant, no f map differs
+        self.uniform = _uniform(
+            [self.K, self.k_z, self.C_w, self.C_v, self.c_w, self.kappa_C_w, self.kappa_C_v]
+        ) and all(_same_rows(v, self.b, n) for v in (scale, offset))
+        self._solver_plan = self._solver(B)
+
+    def _solver(self, B: int) -> _Plan:
+        """The solver's plan for ``B`` plants: columns ``(D,)`` for an unbatched state, else ``(D, B)``."""
         self._solver_shape = (self.D,) + ((B,) if self.b else ())
-        self._solver_plan = self._plan(self._solver_shape, record=False)
+        return self._plan(self._solver_shape, record=False)
+
+    @property
+    def selectable(self) -> bool:
+        """Whether :meth:`select` can cut the batch: the plant's functions, the reference and the noise
+        are shared by the plants (probed once, on first use)."""
+        if self._selectable is None:
+            self._selectable = self._shared_modules and _follows_x(
+                self._fns, self.n, self.B + 1, self._pad.dtype, self._pad.device
+            )
+        return self._selectable
+
+    def select(self, index: Tensor) -> StackedField:
+        """The field of some plants of the batch alone: batch shape ``(W,)`` for flat batch indices
+        ``index`` ``(W,)`` (the fast solver's per-plant steps evaluate only the plants still
+        stepping). Only where :attr:`selectable` (the plant, reference and noise are shared by the
+        batch); the same values as the whole batch's field in those columns."""
+        if not self.selectable:
+            raise ValueError("StackedField.select: the plant, reference or noise differ between plants")
+        index = index.to(self._pad.device)
+        W = int(index.numel())
+        new = copy.copy(self)
+        new.b, new.B, new._plants = (W,), W, (W,)
+
+        def take(c):  # a per-plant (B,) or per-step (n, 1, B) constant, or a float / None
+            return c if c is None or isinstance(c, float) else c.index_select(-1, index)
+
+        for name in ("K", "k_z", "C_w", "C_v", "c_w", "kappa_C_w", "kappa_C_v"):
+            setattr(new, name, take(getattr(self, name)))
+        new._neg_K_t = self._neg_K_t if self._neg_K_t.dim() == 0 else take(self._neg_K_t)
+        for name in ("scale", "offset"):
+            v = getattr(self, name)
+            if v.dim() > 1:  # (*batch, n) or broadcastable: the rows of the plants taken
+                v = v.expand(self.b + (self.n,)).reshape(self.B, self.n).index_select(0, index)
+            setattr(new, name, v)
+        new._solver_plan = new._solver(W)
+        return new
 
     def _index(self, device) -> None:
         """Row maps of the state (from the layout): strided views or gathers of the weight rows, and
@@ -703,6 +751,34 @@ def _rows_first(v: Tensor, cols: tuple, pb: tuple) -> Tensor:
 def _into(dest: Tensor | None, op, a, b) -> Tensor:
     """``op(a, b)``, written into ``dest`` if given (a view of the result's rows)."""
     return op(a, b) if dest is None else op(a, b, out=dest)
+
+
+def _follows_x(fns, n: int, P: int, dtype, device) -> bool:
+    """Whether the plant's functions return one row per row of ``x`` (``P`` plants, not the batch's
+    own number): then they hold no per-plant parameters, and a field of some plants can call them."""
+    x = torch.zeros((P, n), dtype=dtype, device=device)
+    try:
+        g = fns.g_bar(x)
+        f = fns.xdot(x, x[:, 0], None, None)
+    except Exception:  # a shape mismatch with the batch's own parameters, or a plant that refuses zeros
+        return False
+    return tuple(g.shape) == (P, n) and tuple(f.shape) == (P, n)
+
+
+def _uniform(constants) -> bool:
+    """Whether every constant (a float, ``None`` or a per-plant tensor, plants last) has one value."""
+    for c in constants:
+        if isinstance(c, Tensor) and c.numel() and not bool((c == c[..., :1]).all()):
+            return False
+    return True
+
+
+def _same_rows(v: Tensor, b: tuple, n: int) -> bool:
+    """Whether an f map ``(*batch, n)`` (or broadcastable) is the same row for every plant."""
+    if v.dim() <= 1 or not b:
+        return True
+    rows = v.expand(b + (n,)).reshape(-1, n)
+    return bool((rows == rows[:1]).all())
 
 
 # -------------------------------------------------------------------- blocked row sums

@@ -151,6 +151,46 @@ def test_stacked_C_v_apart_from_C_w_and_per_plant_gains():
     _compare(one)
 
 
+@pytest.mark.parametrize("strategy", [dict(gather_below=ALWAYS), dict(gather_below=NEVER)])
+def test_select_is_the_batch_field_at_those_plants(strategy):
+    """StackedField.select: the field of some plants alone gives the batch field's columns of those
+    plants -- per-plant gains, per-step C_w, kappa, k_z and a per-plant f map taken along."""
+    B = 7
+    loop = _loop(batch=(B,), K=torch.linspace(5.0, 40.0, B), kappa=0.2, k_z=3.0)
+    loop.controller.steps[1].C_w = torch.linspace(2.0, 9.0, B)
+    scale = torch.linspace(1.0, 3.0, B).unsqueeze(-1).expand(B, 2)
+    field = StackedField(loop, scale, torch.zeros(2), (B,), **strategy)
+    assert field.selectable and not field.uniform
+    y_T = _random_state(loop).t().contiguous()
+    tt = torch.tensor(0.4)
+    full = field.batch_last(tt, y_T)
+    for idx in ([0], [1, 4, 6], [6, 0, 3]):
+        index = torch.tensor(idx)
+        sub = field.select(index)
+        got = sub.batch_last(tt, y_T[:, index].contiguous())
+        assert got.shape == (loop.state_size, len(idx))
+        assert _rel(got, full[:, index]) < ROUNDING, idx
+
+
+def test_selectable_only_where_the_batch_shares_its_plant_reference_and_noise():
+    """A field can be cut to some plants only where the plant, reference and noise hold no per-plant
+    parameters; uniform: the plants differ in no constant and no f map."""
+    iv = lambda lp: lp.changes.intervals(0.0, 1.0, 2)[0]  # noqa: E731
+    seeds = _loop(batch=(4,))
+    f = StackedField(seeds, iv(seeds).scale, iv(seeds).offset, (4,))
+    assert f.selectable and f.uniform
+    assert not StackedField(seeds, torch.rand(4, 2), torch.zeros(2), (4,)).uniform  # a per-plant f map
+    plants = _loop(batch=(4,), plant=mt.paper_plant(2, a=torch.linspace(0.1, 0.4, 4)))
+    assert not StackedField(plants, torch.ones(2), torch.zeros(2), (4,)).selectable
+    refs = _loop(batch=(4,), reference=mt.Constant(torch.linspace(0.1, 0.2, 4)))
+    assert not StackedField(refs, torch.ones(2), torch.zeros(2), (4,)).selectable
+    noisy = _loop(batch=(4,))
+    noisy.noise = mt.BandLimitedNoise(1e-3, 5.0, n=2, batch_shape=(4,))
+    assert not StackedField(noisy, torch.ones(2), torch.zeros(2), (4,)).selectable
+    with pytest.raises(ValueError, match="select"):
+        StackedField(plants, torch.ones(2), torch.zeros(2), (4,)).select(torch.tensor([0, 1]))
+
+
 def test_stacked_zero_terms_are_dropped_not_wrong():
     """kappa = 0 and k_z = 0 drop their terms; a non-zero value keeps them and changes the result."""
     zero, nonzero = _loop(), _loop(kappa=0.5, k_z=2.0)
@@ -328,9 +368,11 @@ def test_weight_rows_as_views_or_gathered():
     spaced, gathered; traceable: always gathered -- whichever way, each step's rows."""
     for n, traceable, viewed in ((1, False, True), (2, False, True), (3, False, False), (2, True, False)):
         loop = _loop(n=n, batch=(5,))
-        field = StackedField(loop, torch.ones(n), torch.zeros(n), (5,), traceable=traceable)
+        field = StackedField(
+            loop, torch.ones(n), torch.zeros(n), (5,), traceable=traceable, gather_below=NEVER
+        )
         y_T = loop.initial_state(torch.zeros(n)).reshape(-1, loop.state_size).t().contiguous()
-        W, Wb = field._W_rows(y_T)
+        W, Wb = field._solver_plan.how.weights(y_T)  # the many-columns strategy's weight rows
         assert W.shape == (n, 6, 5) and Wb.shape == (n, 5)
         assert (W.untyped_storage().data_ptr() == y_T.untyped_storage().data_ptr()) == viewed, n
         for k, st in enumerate(loop.layout.steps):

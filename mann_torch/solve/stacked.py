@@ -20,33 +20,40 @@ The arrangement:
 * **the recursion** (eqs. x2d, xk1d, u) -- the only sequential part, a few kernels per step.
 * **the laws** (eqs. nnupdate, memorywrite) -- for all steps at once, except ``V_hat``'s.
 
-How the columns are read and the result written depends only on their number:
+How the columns are read and the result written is a *strategy*, a small object chosen once per
+column shape (the solver's when the field is built), around the one set of equations in
+:meth:`StackedField._evaluate` -- it reads the inputs (``inputs``), sums ``h`` and the gain norms
+(``neg_h``, ``gain``) and writes the result (``finish``):
 
-* *few columns* (small batches; dispatch-bound): one ``index_select`` gathers, step by step,
-  ``[W_hat | w_b | V_hat^T | mu | x_e]`` (the input zero-padded to the longest, ``P = m_n + 1``
-  rows) from ``[S; y_d, .., y_d^(n); 1; 0]``, so that one split gives every step's pieces and
-  ``V_hat^T x_e`` is one product for all steps; the laws of ``[W_hat | w_b | V_hat^T]`` are one
-  product of their directions ``[sigma_hat - sigma' V_hat^T x_e | 1 | (W d) x_e^T]`` with
-  ``C e``, whose squares also give the gain norms; one ``index_select`` puts the results back in
-  state order;
-  an unbatched state ``(D,)`` is read as it is (the plant and the recursion see its ``(n,)``
-  rows, the gathered networks are ``(n, ., 1)``), and one plant's gather and result are ``(D,)``
-  vectors, its sums batched matrix products;
-* *many columns* (memory-bound): each step's weights are row views of ``S`` (no padding), the
-  sums run in blocks of rows (:func:`row_sums`), and each law is written into its rows of the
-  result; with ``traceable=True`` (for ``torch.compile``) the weight rows are gathered and the
-  results concatenated in state order instead.
+* :class:`_Gathered` -- *few columns* (small batches; dispatch-bound): one ``index_select``
+  gathers, step by step, ``[W_hat | w_b | V_hat^T | mu | x_e]`` (the input zero-padded to the
+  longest, ``P = m_n + 1`` rows) from ``[S; y_d, .., y_d^(n); 1; 0]``, so that one split gives
+  every step's pieces and ``V_hat^T x_e`` is one product for all steps; the laws of ``[W_hat |
+  w_b | V_hat^T]`` are one product of their directions ``[sigma_hat - sigma' V_hat^T x_e | 1 |
+  (W d) x_e^T]`` with ``C e``, whose squares also give the gain norms; one ``index_select`` puts
+  the results back in state order. :class:`_OnePlant`, the same for one plant: an unbatched state
+  ``(D,)`` is read as it is (the plant and the recursion see its ``(n,)`` rows, the gathered
+  networks are ``(n, ., 1)``), its gather and result are ``(D,)`` vectors, its sums batched
+  matrix products;
+* :class:`_RowViews` -- *many columns* (memory-bound): each step's weights are row views of ``S``
+  (no padding), the sums run in blocks of rows (:func:`row_sums`), and each law is written into
+  its rows of the result; :class:`_Traceable` (``traceable=True``, for ``torch.compile``) gathers
+  the weight rows and concatenates the results in state order instead;
+* :class:`_Recorded` (and :class:`_TracedRecorded`) -- the recorder's: the row sums with
+  ``||V_hat||_F^2``, and the controller's signals as the result.
 
-With one memory slot (``n_s = 1``, the paper's) the read needs no softmax: the softmax of a single
-logit is exactly 1, so ``z = 1`` and ``M_r = mu``. The hand-coded :math:`\sigma'` is
-:func:`mann_torch.network.sigma_prime_diag`, the autograd-checked one. The constants (``K``,
-``k_z``, ``C_w``, ``C_v``, ``kappa``, ``c_w``, a time-invariant reference) are read once, when the
-field is built; a ``kappa`` or ``k_z`` that is zero drops its terms. What one column shape needs
-(its strategy, the shapes of its views, the reference rows and the constants against its columns)
-is a :class:`_Plan`, made once for the solver's shape when the field is built and per call for the
-recorder's. Results agree with the
-reference to rounding (tested for every memory mode, orders 1--4, batched and per-step constants,
-both column strategies). Measurements: ``docs/performance.md``.
+The memory mode is another such object (:class:`_OneSlot`, :class:`_Slots`, :class:`_Static`,
+:class:`_NoMemory`): with one slot (``n_s = 1``, the paper's) the read needs no softmax: the
+softmax of a single logit is exactly 1, so ``z = 1`` and ``M_r = mu``. The hand-coded
+:math:`\sigma'` is :func:`mann_torch.network.sigma_prime_diag`, the autograd-checked one. The
+constants (``K``, ``k_z``, ``C_w``, ``C_v``, ``kappa``, ``c_w``, a time-invariant reference) are
+read once, when the field is built; a ``kappa`` or ``k_z`` that is zero drops its terms. What one
+column shape needs (its strategy, the shapes of its views, the reference rows and the constants
+against its columns) is a :class:`_Plan`, made once for the solver's shape when the field is built
+and per call for the recorder's. :meth:`StackedField.select` makes the field of some of the
+batch's plants (the fast solver's per-plant steps leave the plants that wait out). Results agree
+with the reference to rounding (tested for every memory mode, orders 1--4, batched and per-step
+constants, every strategy). Measurements: ``docs/performance.md``.
 """
 
 from __future__ import annotations
@@ -154,6 +161,14 @@ class StackedField:
         self.traceable, self.block_rows, self.gather_below = bool(traceable), block_rows, int(gather_below)
         self.scale, self.offset = scale, offset
         self.one_slot = memory == "dynamic" and self.n_s == 1
+        # the memory mode's read and write (eqs. memoryread, memorywrite), chosen once
+        self._memory = (
+            (_OneSlot if self.one_slot else _Slots)
+            if memory == "dynamic"
+            else _Static
+            if memory == "static"
+            else _NoMemory
+        )
         self.noise = loop.noise  # the controller sees x + n(t); the plant the true x
         fns = plant.functions()
         self._g_bar, self._xdot, self._derivatives = fns.g_bar, fns.xdot, ref.derivatives
@@ -356,10 +371,13 @@ class StackedField:
     # -- the formulation ----------------------------------------------------------------
     def _evaluate(self, t: Tensor, S: Tensor, out: Tensor | None, record: bool = False):
         """The derivative of the columns ``S`` ``(D, *lead, B)`` (into ``out`` if given), or with
-        ``record`` the recorded signals (``t`` then broadcasts against ``(*lead, *batch)``)."""
-        n, N, n_s = self.n, self.N, self.n_s
+        ``record`` the recorded signals (``t`` then broadcasts against ``(*lead, *batch)``).
+
+        The equations, in the paper's order; how the columns are read and the result written is the
+        plan's strategy (``p.how``), and the memory mode's read and write are ``self._memory``'s."""
+        n = self.n
         p = self._solver_plan if not record and S.shape == self._solver_shape else self._plan(S.shape, record)
-        cols, pb, gathered, net_cols, one, c = p.cols, p.pb, p.gathered, p.net_cols, p.one, p.c
+        how, cols, pb, c = p.how, p.cols, p.pb, p.c
         tail, y_d = self._reference(t, cols) if p.tail is None else (p.tail, p.y_d)
         # the plant's x, and the x the controller sees (x + n(t) with measurement noise), (n, *cols)
         x = x_seen = S[:n]
@@ -370,42 +388,21 @@ class StackedField:
         g_bar = self._g_bar(x_pb)
 
         # 1. the networks of all steps (eqs. queryvec, memoryread, nnoutput), (n, N, *cols)
-        inp = self._gathered(S, x_seen, tail, net_cols) if gathered else self._rows(S, x_seen, tail, record)
-        W, Wb, M = inp.W, inp.Wb, inp.M
+        inp = how.inputs(S, x_seen, tail)
         q = torch.sigmoid(inp.s)
         d = _net.sigma_prime_diag(q)
-        z = None
-        if self.one_slot:  # z = softmax of one logit = 1 exactly, M_r = mu
-            M_r = M
-        elif self.memory == "dynamic":
-            z = torch.softmax((q.unsqueeze(2) * M).sum(1), dim=1)  # (n, n_s, *cols)
-            M_r = (M * z.unsqueeze(1)).sum(2)
-        elif self.memory == "static":  # the ablation M_r = c_w q
-            M_r = q * c.c_w
-        else:
-            M_r = None
+        z, M_r = self._memory.read(q, inp.M, c)
         hidden = q if M_r is None else q + M_r
         # -h (the recursion below runs on -h and -K (1 + norms): x_{k+1,d} = -v / g_bar is one division)
-        if one:  # -(W^T hidden + w_b) as one batched product (w_b (n, 1, 1))
-            neg_h = torch.baddbmm(Wb, W.mT, hidden, beta=-1.0, alpha=-1.0).view(*p.rows)
-        else:
-            neg_h = torch.linalg.vecdot(W, hidden, dim=1).add_(Wb).neg_()  # (n, *cols)
-        Wd, ds = W * d, d * inp.s
+        neg_h = how.neg_h(inp, hidden)  # (n, *cols)
+        Wd, ds = inp.W * d, d * inp.s
         # the gain norms ||x_e W^T sigma'||_F^2 + ||sigma' V^T x_e||^2 (eqs. x2d, xk1d), (n, *cols)
-        XW = None
-        if gathered:  # from (W d) x_e^T, V's law's direction (transposed), (n, N P, *cols)
-            XW = (torch.bmm(Wd, inp.x_e.mT) if one else Wd.unsqueeze(2) * inp.x_e.unsqueeze(1)).view(*p.XW)
-            terms = torch.cat([XW, ds], 1)
-            gain = torch.bmm(terms.mT, terms).view(*p.rows) if one else (terms * terms).sum(1)
-        else:  # = sum_i (x_e^T x_e (W d)_i^2 + (d s)_i^2)
-            gain = torch.addcmul(ds * ds, Wd * Wd, inp.xx).sum(1)
+        gain, XW = how.gain(inp, Wd, ds)
         W_norm = mu_norm = None
         if self.k_z is not None or record:
-            W_norm = torch.sqrt(((W * W).sum(1) + (Wb * Wb).view(-1, *net_cols)).view(neg_h.shape))
-            if self.memory == "dynamic":
-                mu_norm = torch.sqrt(
-                    ((M * M).sum(1) if self.one_slot else (M * M).sum((1, 2))).view(neg_h.shape)
-                )
+            W, Wb = inp.W, inp.Wb
+            W_norm = torch.sqrt(((W * W).sum(1) + (Wb * Wb).view(-1, *p.net_cols)).view(neg_h.shape))
+            mu_norm = self._memory.norm(inp.M, neg_h.shape)
 
         # 2. the backstepping recursion (eqs. x2d, xk1d, u), on the plants' shape (*lead, *batch)
         neg_Kg = torch.addcmul(self._neg_K_t, gain, self._neg_K_t)  # -K (1 + norms), (n, *cols)
@@ -428,110 +425,37 @@ class StackedField:
             neg_Ks.append(neg_K_k)
             x_kd = v / gs[k]  # x_{k+1,d}, and u after the last step
         u = x_kd
-        if record:
-            return {
-                "e": torch.stack(es).view((n,) + cols),
-                "x_d": torch.stack([v.expand(pb) for v in x_ds]).reshape((n,) + cols),
-                "K": torch.stack(neg_Ks).view((n,) + cols).neg(),
-                "h_hat": neg_h.neg(),
-                "u": u.expand(pb),
-                "q": list(q.unbind(0)),
-                "M_r": [None] * n if M_r is None else list(M_r.unbind(0)),
-                "z": [None] * n
-                if self.memory != "dynamic"
-                else [torch.ones_like(neg_h[0]).unsqueeze(0)] * n
-                if self.one_slot
-                else list(z.unbind(0)),
-                "W_hat_norm": W_norm,
-                "V_hat_norm": torch.sqrt(inp.V_sq),
-                "mu_norm": torch.zeros_like(neg_h) if mu_norm is None else mu_norm,
-            }
 
-        # 3. the laws of all steps (eqs. nnupdate, memorywrite):
-        # [W_dot | w_b_dot | V_dot] = e [C_w (sigma_hat - sigma' V^T x_e) | C_w | C_v x_e (W d)^T]
-        #                             - kappa [C_w W_hat | C_w w_b | C_v V_hat]
-        e = torch.stack(es).view(*p.e)
-        dest = W_dest = None
-        if gathered:  # per step [W | w_b | V^T] in one tensor (n, R, *cols), V's padding rows zero
-            WV_dot = torch.cat([q - ds, p.ones, XW], 1) * (e * c.C_WV)
-            if self.kappa_C_w is not None:
-                WV_dot = WV_dot.sub_(inp.WV * c.kappa_C_WV)
-        else:  # law by law, with many columns written into their rows of out
-            dest = None if self.traceable else torch.empty_like(S) if out is None else out.view(S.shape)
-            Ce = e * c.C_w
-            W_dest = self._W_view(dest, cols)
-            W_dot = _into(W_dest, torch.mul, q - ds, Ce)
-            Wb_dot = Ce.squeeze(1)
-            if dest is not None and W_dest is not None:  # the w_b rows, as a strided view
-                Wb_dot = self._W_view(dest, cols, bias=True).copy_(Wb_dot)
-            if self.kappa_C_w is not None:
-                W_dot = W_dot.sub_(W * c.kappa_C_w)
-                Wb_dot = Wb_dot - Wb * c.kappa_C_w_b
-                if dest is not None and W_dest is not None:
-                    self._W_view(dest, cols, bias=True).copy_(Wb_dot)
-            w = Wd * (Ce if self._C_v_is_C_w else e * c.C_v)  # C_v e (W d): x_e e W^T sigma' = x_e w^T
-            V_dot = []
-            for k, st in enumerate(self.layout.steps):
-                V_rows = None if dest is None else dest[st.V_hat].view((st.m + 1, N) + cols)
-                V_k = _into(V_rows, torch.mul, inp.x_e[k].unsqueeze(1), w[k].unsqueeze(0))
-                if self.kappa_C_v is not None:
-                    V_k = V_k.sub_(S[st.V_hat].view((st.m + 1, N) + cols) * c.kappa_C_v_step[k])
-                V_dot.append(V_k)
-        mu_dot = None
-        if self.memory == "dynamic":  # mu_j' = z_j (c_w a + W_hat_{1:N} e - mu_j), a = q
-            target = torch.addcmul(q * c.c_w, W, e)
-            mu_rows = None if dest is None else dest[self._mu0 : self._mu0 + n * N * n_s].view(M.shape)
-            if self.one_slot:
-                mu_dot = _into(mu_rows, torch.sub, target, M)
-            else:
-                mu_dot = _into(mu_rows, torch.mul, target.unsqueeze(2) - M, z.unsqueeze(1))
+        # 3. the laws of all steps (eqs. nnupdate, memorywrite) and the plant, in state order -- or,
+        # recording, the signals
+        v = _Step(inp, q, ds, Wd, XW, z, M_r, neg_h, W_norm, mu_norm, es, x_ds, neg_Ks, u, x, x_pb, g_bar)
+        return how.finish(v, S, out)
+
+    def _x_dot(self, v: _Step, p: _Plan) -> Tensor:
+        """The plant's ``x_dot`` (eq. of the strict-feedback plant) as rows ``(n, *cols)``."""
         if self.noise is None:  # g = g_bar(x) computed once where the plant's g is its bound
-            x_dot = self._xdot(x_pb, u, self.scale, self.offset, g_bar=g_bar)  # (*lead, *batch, n)
+            x_dot = self._xdot(v.x_pb, v.u, self.scale, self.offset, g_bar=v.g_bar)  # (*lead, *batch, n)
         else:  # the plant evolves with the true x
-            x_dot = self._xdot(_plants_first(x, cols, pb), u, self.scale, self.offset)
-        x_dot = (
-            x_dot.reshape(n) if one and cols else _rows_first(x_dot, cols, pb)
-        )  # (n, *cols); one plant (n,)
-
-        # 4. the result in state order
-        if dest is not None:  # the laws are in their rows already
-            if W_dest is None:  # the steps' W_hat rows not evenly spaced: step by step
-                for k, st in enumerate(self.layout.steps):
-                    dest[st.W_hat.start : st.W_hat.stop - 1] = W_dot[k]
-                    dest[st.W_hat.stop - 1] = Wb_dot[k]
-            dest[:n] = x_dot
-            return dest
-        if gathered:  # [x_dot | per step W_dot, w_b_dot, V_dot^T | mu_dot] scattered into state order
-            parts = [x_dot, WV_dot.view(*p.parts)] + ([] if mu_dot is None else [mu_dot.view(*p.parts)])
-            if out is not None and one and cols:  # one plant's (D, 1) out as the (D,) result
-                out = out.view(-1)
-            return torch.index_select(torch.cat(parts), 0, self._scatter, out=out)
-        as_rows = lambda v: v.reshape((-1,) + cols)  # noqa: E731
-        pieces = [x_dot]  # traceable: one concatenation in state order [x | W_1 | V_1 | .. | W_n | V_n | mu]
-        for k in range(n):
-            pieces += [W_dot[k], Wb_dot[k : k + 1], as_rows(V_dot[k])]
-        if mu_dot is not None:
-            pieces.append(as_rows(mu_dot))
-        res = torch.cat(pieces)
-        return res if out is None else out.view(S.shape).copy_(res)
+            x_dot = self._xdot(_plants_first(v.x, p.cols, p.pb), v.u, self.scale, self.offset)
+        return _rows_first(x_dot, p.cols, p.pb)
 
     def _plan(self, shape: torch.Size | tuple, record: bool) -> _Plan:
         """How :meth:`_evaluate` reads columns of ``shape`` ``(D, *cols)`` (the solver's made once, at
-        construction; the recorder's per call)."""
+        construction; the recorder's per call): the shapes, the constants, the reference rows and
+        the strategy (chosen here, once per plan)."""
         n, cols = self.n, tuple(shape[1:])
         pb = cols[:-1] + self._plants if cols else ()
         gathered = not record and math.prod(cols) < self.gather_below
         net_cols = (1,) if gathered and not cols else cols  # an unbatched state's networks: one column
+        one = gathered and net_cols == (1,)
         tail = y_d = None
         if self._reference_constant:  # its rows once, at any time
             tail, y_d = self._reference(self._pad.new_zeros(()), cols)
-        return _Plan(
+        p = _Plan(
             cols=cols,
             pb=pb,
             flat=pb == cols,
-            gathered=gathered,
             net_cols=net_cols,
-            one=gathered and net_cols == (1,),
             c=self._constants(len(net_cols), gathered),
             tail=tail,
             y_d=y_d,
@@ -540,7 +464,15 @@ class StackedField:
             e=(n, 1) + net_cols,
             parts=(-1,) if net_cols == (1,) else (-1,) + cols,
             ones=self._pad[:1].expand((n, 1) + net_cols).clone() if gathered else None,
+            how=None,
         )
+        if record:
+            how = _TracedRecorded if self.traceable else _Recorded
+        elif gathered:
+            how = _OnePlant if one else _Gathered
+        else:
+            how = _Traceable if self.traceable else _RowViews
+        return p._replace(how=how(self, p))
 
     def _constants(self, ncols: int, gathered: bool) -> _Consts:
         """The constants shaped against ``(n, ., *cols)`` for ``ncols`` column dims. ``gathered``: for
@@ -586,53 +518,7 @@ class StackedField:
         a, b = torch.broadcast_tensors(a, b)
         return _at(torch.cat([a.expand(-1, self.N + 1, -1), b.expand(-1, self.R - self.N - 1, -1)], 1), ncols)
 
-    # -- reading the columns ---------------------------------------------------------------
-    def _gathered(self, S: Tensor, x_seen: Tensor, tail: Tensor, cols: tuple) -> _Inputs:
-        """Few columns: every step's weights, memory and zero-padded input in one gather (the inputs'
-        ``x`` from ``x_seen``, the rows ``(n, *cols)`` the controller sees), as ``(n, ., *cols)``
-        (``cols = (1,)`` for an unbatched state ``(D,)``)."""
-        n, N, P = self.n, self.N, self.P
-        src = torch.cat([S, tail]) if self.noise is None else torch.cat([x_seen, S[n:], tail])
-        if src.dim() == 2 and cols == (1,):  # one plant: a vector indexes faster than a column
-            src = src.view(-1)
-        G = src.index_select(0, self._gather).view(n, -1, *cols)
-        W, Wb, V_T, M, x_e = G.split_with_sizes(self._gather_sizes, 1)
-        if self.memory != "dynamic":
-            M = None
-        elif not self.one_slot:
-            M = M.view((n, N, self.n_s) + cols)
-        if cols == (1,):  # one plant: a batched matrix product, one kernel
-            s = torch.bmm(V_T.view(n, N, P), x_e)  # (n, N, 1)
-        else:
-            s = (V_T.view((n, N, P) + cols) * x_e.unsqueeze(1)).sum(2)
-        WV = G[:, : self.R] if self.kappa_C_w is not None else None
-        return _Inputs(W, Wb if cols == (1,) else Wb.squeeze(1), M, s, None, x_e, WV, None)
-
-    def _rows(self, S: Tensor, x_seen: Tensor, tail: Tensor, record: bool) -> _Inputs:
-        """Many columns: row views of the weights (or gathered rows, traceable); per step ``x_e`` and
-        the sums ``V^T x_e``, ``x_e^T x_e`` (and for the recorder ``||V||^2``) in one pass over ``V``."""
-        n, N, n_s = self.n, self.N, self.n_s
-        cols = tuple(S.shape[1:])
-        W, Wb = self._W_rows(S)
-        ones = tail[n + 1 : n + 2]
-        s, xx, V_sq, x_es = [], [], [], []
-        for k, st in enumerate(self.layout.steps):
-            V = S[st.V_hat].view((st.m + 1, N) + cols)
-            # x_e = [x_1..x_k, y_d..y_d^(k), Z_1..Z_{k-1}, 1] (eq. xk1d), (m + 1, *cols)
-            x_e = torch.cat([x_seen[: k + 1], tail[: k + 2], S[st.Z_before], ones])
-            pairs = [(x_e.unsqueeze(1), V), (x_e, x_e)] + ([(V, V)] if record else [])
-            sums = row_sums(*pairs, block=st.m + 1 if self.traceable else self._block(V))
-            x_es.append(x_e)
-            s.append(sums[0])
-            xx.append(sums[1])
-            if record:
-                V_sq.append(sums[2].sum(0))
-        M = None
-        if self.memory == "dynamic":
-            M = S[self._mu0 : self._mu0 + n * N * n_s].view(((n, N) if self.one_slot else (n, N, n_s)) + cols)
-        V_sq = torch.stack(V_sq) if record else None
-        return _Inputs(W, Wb, M, torch.stack(s), torch.stack(xx).unsqueeze(1), x_es, None, V_sq)
-
+    # -- the reference and the noise as rows ------------------------------------------------
     def _noise_rows(self, t: Tensor, lead: tuple) -> Tensor:
         """The measurement noise ``n(t)`` as rows ``(n, *lead, B)``."""
         v = self.noise(t).expand(lead + self.b + (self.n,))
@@ -647,32 +533,6 @@ class StackedField:
         pad = self._pad.view((2,) + (1,) * (len(lead) + 1)).expand((2,) + lead + (self.B,))
         tail, y_d = torch.cat([rows, pad]), y.reshape(lead + self._plants + (self.n + 1,))[..., 0]
         return (tail.view(-1), y_d.view(())) if not cols else (tail, y_d)
-
-    def _block(self, V: Tensor) -> int:
-        """Rows per block of the sums over ``V`` ``(R, N, *cols)``."""
-        R = V.shape[0]
-        return min(R, self.block_rows or block_rows(R, V[0].numel(), V.element_size()))
-
-    def _W_view(self, X: Tensor | None, cols: tuple, bias: bool = False) -> Tensor | None:
-        """The steps' ``W_hat_{1:N}`` rows (``bias``: their ``w_b`` rows) of ``X`` ``(D, *cols)`` as one
-        strided view ``(n, N, *cols)`` (``(n, *cols)``); ``None`` for no ``X``, rows not evenly spaced, or a
-        traceable field (``as_strided`` of an offset view splits a traced graph)."""
-        if X is None or self._W_gap is None or self.traceable:
-            return None
-        s0 = X.stride(0)
-        shape = ((self.n,) if bias else (self.n, self.N)) + cols
-        strides = ((self._W_gap * s0,) if bias else (self._W_gap * s0, s0)) + X.stride()[1:]
-        start = self._W_start + (self.N if bias else 0)
-        return X.as_strided(shape, strides, X.storage_offset() + start * s0)
-
-    def _W_rows(self, S: Tensor) -> tuple[Tensor, Tensor]:
-        """``W_hat_{1:N}`` ``(n, N, *cols)`` and ``w_b`` ``(n, *cols)`` of all steps (views if possible)."""
-        cols = tuple(S.shape[1:])
-        W = self._W_view(S, cols)
-        if W is not None:
-            return W, self._W_view(S, cols, bias=True)
-        W = S.index_select(0, self._W_index).view((self.n, self.N) + cols)
-        return W, S.index_select(0, self._Wb_index).view((self.n,) + cols)
 
 
 class _Consts(NamedTuple):
@@ -704,9 +564,7 @@ class _Plan(NamedTuple):
     cols: tuple  # () for an unbatched state (D,)
     pb: tuple  # the plants' shape (*lead, *batch): the plant and the recursion
     flat: bool  # pb == cols: a batch of at most one dim, the (*cols) tensors in the plants' shape
-    gathered: bool  # the few-columns strategy
     net_cols: tuple  # the networks' columns: (1,) for an unbatched state gathered
-    one: bool  # one plant gathered: batched matrix products, the result a (D,) vector
     c: _Consts
     tail: Tensor | None  # a time-invariant reference's [y_d, .., y_d^(n), 1, 0] against the columns
     y_d: Tensor | None  # and its y_d in the plants' shape
@@ -715,6 +573,365 @@ class _Plan(NamedTuple):
     e: tuple  # (n, 1, *net_cols)
     parts: tuple  # the results before the scatter: (-1,) for one plant, else (-1, *cols)
     ones: Tensor | None  # gathered: the w_b law's direction, ones (n, 1, *net_cols)
+    how: _Strategy | None  # how the columns are read and the result written
+
+
+class _Step(NamedTuple):
+    """One evaluation's quantities that the laws (or the recorded signals) are made of."""
+
+    inp: _Inputs
+    q: Tensor  # (n, N, *cols): sigma(V^T x_e), the query and write vector
+    ds: Tensor  # sigma' V^T x_e
+    Wd: Tensor  # W_hat_{1:N} sigma'
+    XW: Tensor | None  # gathered: (W d) x_e^T, (n, N P, *net_cols)
+    z: Tensor | None  # the memory's read weights (several slots)
+    M_r: Tensor | None  # the memory read
+    neg_h: Tensor  # -h_hat, (n, *cols)
+    W_norm: Tensor | None  # ||W_hat||_F (k_z, or recording)
+    mu_norm: Tensor | None  # ||mu||_F
+    es: list  # e_k per step, each (*lead, *batch)
+    x_ds: list  # x_{k,d}
+    neg_Ks: list  # -K_k
+    u: Tensor  # the plant input, (*lead, *batch)
+    x: Tensor  # the plant's x, (n, *cols)
+    x_pb: Tensor  # the x the controller sees, in the plants' shape
+    g_bar: Tensor  # g_bar(x_pb)
+
+
+# ------------------------------------------------------------- the memory modes
+class _OneSlot:
+    """``n_s = 1`` (the paper's): the softmax of one logit is exactly 1, so ``z = 1`` and ``M_r = mu``
+    (eq. memoryread); ``mu' = c_w a + W_hat_{1:N} e - mu`` (eq. memorywrite)."""
+
+    @staticmethod
+    def read(q, M, c):
+        return None, M
+
+    @staticmethod
+    def write(q, W, e, M, z, c, dest):
+        return _into(dest, torch.sub, torch.addcmul(q * c.c_w, W, e), M)
+
+    @staticmethod
+    def norm(M, shape):
+        return torch.sqrt((M * M).sum(1).view(shape))
+
+    @staticmethod
+    def weights(z, like, n):
+        return [torch.ones_like(like[0]).unsqueeze(0)] * n
+
+
+class _Slots(_OneSlot):
+    """``n_s`` slots: ``z = softmax(mu^T q)``, ``M_r = mu z`` (eq. memoryread); ``mu_j' = z_j (c_w a +
+    W_hat_{1:N} e - mu_j)`` (eq. memorywrite)."""
+
+    @staticmethod
+    def read(q, M, c):
+        z = torch.softmax((q.unsqueeze(2) * M).sum(1), dim=1)  # (n, n_s, *cols)
+        return z, (M * z.unsqueeze(1)).sum(2)
+
+    @staticmethod
+    def write(q, W, e, M, z, c, dest):
+        target = torch.addcmul(q * c.c_w, W, e)
+        return _into(dest, torch.mul, target.unsqueeze(2) - M, z.unsqueeze(1))
+
+    @staticmethod
+    def norm(M, shape):
+        return torch.sqrt((M * M).sum((1, 2)).view(shape))
+
+    @staticmethod
+    def weights(z, like, n):
+        return list(z.unbind(0))
+
+
+class _Static:
+    """The ablation ``M_r = c_w q`` (no memory state)."""
+
+    @staticmethod
+    def read(q, M, c):
+        return None, q * c.c_w
+
+    @staticmethod
+    def write(q, W, e, M, z, c, dest):
+        return None
+
+    @staticmethod
+    def norm(M, shape):
+        return None
+
+    @staticmethod
+    def weights(z, like, n):
+        return [None] * n
+
+
+class _NoMemory(_Static):
+    """The plain network: no memory read."""
+
+    @staticmethod
+    def read(q, M, c):
+        return None, None
+
+
+# ----------------------------------------------------------------- the strategies
+class _Strategy:
+    """How one plan's columns are read (``inputs``), ``h`` and the gain norms summed, and the result
+    written (``finish``), around the one set of equations in :meth:`StackedField._evaluate`."""
+
+    def __init__(self, f: StackedField, p: _Plan):
+        self.f, self.p = f, p
+
+    def neg_h(self, inp: _Inputs, hidden: Tensor) -> Tensor:
+        """``-h_hat = -(W_hat_{1:N}^T hidden + w_b)`` (eq. nnoutput), ``(n, *cols)``."""
+        return torch.linalg.vecdot(inp.W, hidden, dim=1).add_(inp.Wb).neg_()
+
+
+class _Gathered(_Strategy):
+    """Few columns (small batches; dispatch-bound): one ``index_select`` gathers, step by step,
+    ``[W_hat | w_b | V_hat^T | mu | x_e]`` (the input zero-padded to ``P`` rows), so that one split
+    gives every step's pieces and ``V_hat^T x_e`` is one product for all steps; the laws of
+    ``[W_hat | w_b | V_hat^T]`` are one product of their directions with ``C e``, whose squares
+    also give the gain norms; one ``index_select`` puts the results in state order."""
+
+    def source(self, S: Tensor, x_seen: Tensor, tail: Tensor) -> Tensor:
+        """``[S; y_d, .., y_d^(n); 1; 0]`` (the ``x`` rows the controller's) to gather from."""
+        f = self.f
+        return torch.cat([S, tail]) if f.noise is None else torch.cat([x_seen, S[f.n :], tail])
+
+    def split(self, G: Tensor, cols: tuple):
+        f = self.f
+        W, Wb, V_T, M, x_e = G.split_with_sizes(f._gather_sizes, 1)
+        if f.memory != "dynamic":
+            M = None
+        elif not f.one_slot:
+            M = M.view((f.n, f.N, f.n_s) + cols)
+        return W, Wb, V_T, M, x_e
+
+    def inputs(self, S: Tensor, x_seen: Tensor, tail: Tensor) -> _Inputs:
+        f, cols = self.f, self.p.net_cols
+        G = self.source(S, x_seen, tail).index_select(0, f._gather).view(f.n, -1, *cols)
+        W, Wb, V_T, M, x_e = self.split(G, cols)
+        s = (V_T.view((f.n, f.N, f.P) + cols) * x_e.unsqueeze(1)).sum(2)
+        WV = G[:, : f.R] if f.kappa_C_w is not None else None
+        return _Inputs(W, Wb.squeeze(1), M, s, None, x_e, WV, None)
+
+    def gain(self, inp: _Inputs, Wd: Tensor, ds: Tensor):
+        """From ``(W d) x_e^T``, ``V_hat``'s law's direction (transposed) ``(n, N P, *cols)``."""
+        XW = (Wd.unsqueeze(2) * inp.x_e.unsqueeze(1)).view(*self.p.XW)
+        terms = torch.cat([XW, ds], 1)
+        return (terms * terms).sum(1), XW
+
+    def finish(self, v: _Step, S: Tensor, out: Tensor | None) -> Tensor:
+        """``[W_dot | w_b_dot | V_dot] = e [C_w (sigma_hat - sigma' V^T x_e) | C_w | C_v x_e (W d)^T]
+        - kappa [C_w W_hat | C_w w_b | C_v V_hat]`` (eq. nnupdate) per step in one tensor ``(n, R,
+        *cols)`` (``V_hat``'s padding rows zero), then ``[x_dot | per step W_dot, w_b_dot, V_dot^T |
+        mu_dot]`` scattered into state order."""
+        f, p = self.f, self.p
+        c = p.c
+        e = torch.stack(v.es).view(*p.e)
+        WV_dot = torch.cat([v.q - v.ds, p.ones, v.XW], 1) * (e * c.C_WV)
+        if f.kappa_C_w is not None:
+            WV_dot = WV_dot.sub_(v.inp.WV * c.kappa_C_WV)
+        mu_dot = f._memory.write(v.q, v.inp.W, e, v.inp.M, v.z, c, None)
+        parts = [self.x_dot(v), WV_dot.view(*p.parts)] + ([] if mu_dot is None else [mu_dot.view(*p.parts)])
+        return torch.index_select(torch.cat(parts), 0, f._scatter, out=self.result(out))
+
+    def x_dot(self, v: _Step) -> Tensor:
+        return self.f._x_dot(v, self.p)
+
+    def result(self, out: Tensor | None) -> Tensor | None:
+        return out
+
+
+class _OnePlant(_Gathered):
+    """One plant (an unbatched state ``(D,)``, or a batch of one): the gather indexes a ``(D,)``
+    vector and the networks' sums are batched matrix products (one kernel each); its networks'
+    tensors are ``(n, ., 1)``, its result a ``(D,)`` vector."""
+
+    def source(self, S: Tensor, x_seen: Tensor, tail: Tensor) -> Tensor:
+        src = super().source(S, x_seen, tail)
+        return src.view(-1) if src.dim() == 2 else src  # a vector indexes faster than a column
+
+    def inputs(self, S: Tensor, x_seen: Tensor, tail: Tensor) -> _Inputs:
+        f = self.f
+        G = self.source(S, x_seen, tail).index_select(0, f._gather).view(f.n, -1, 1)
+        W, Wb, V_T, M, x_e = self.split(G, (1,))
+        s = torch.bmm(V_T.view(f.n, f.N, f.P), x_e)  # (n, N, 1)
+        WV = G[:, : f.R] if f.kappa_C_w is not None else None
+        return _Inputs(W, Wb, M, s, None, x_e, WV, None)
+
+    def neg_h(self, inp: _Inputs, hidden: Tensor) -> Tensor:
+        """As one batched product (``w_b`` ``(n, 1, 1)``)."""
+        return torch.baddbmm(inp.Wb, inp.W.mT, hidden, beta=-1.0, alpha=-1.0).view(*self.p.rows)
+
+    def gain(self, inp: _Inputs, Wd: Tensor, ds: Tensor):
+        XW = torch.bmm(Wd, inp.x_e.mT).view(*self.p.XW)
+        terms = torch.cat([XW, ds], 1)
+        return torch.bmm(terms.mT, terms).view(*self.p.rows), XW
+
+    def x_dot(self, v: _Step) -> Tensor:
+        x_dot = super().x_dot(v)
+        return x_dot.reshape(self.f.n) if self.p.cols else x_dot  # (n,)
+
+    def result(self, out: Tensor | None) -> Tensor | None:
+        return out.view(-1) if out is not None and self.p.cols else out  # (D, 1) out as the (D,) result
+
+
+class _RowViews(_Strategy):
+    """Many columns (memory-bound): each step's weights are row views of the columns (no padding),
+    the sums over ``V_hat`` run in blocks of rows (:func:`row_sums`), and each law is written into
+    its rows of the result."""
+
+    records = False  # the recorder's sums (||V_hat||_F^2) too
+
+    def weights(self, S: Tensor) -> tuple[Tensor, Tensor]:
+        """``W_hat_{1:N}`` ``(n, N, *cols)`` and ``w_b`` ``(n, *cols)`` of all steps (views if possible)."""
+        f, cols = self.f, self.p.cols
+        W = self.W_view(S)
+        if W is not None:
+            return W, self.W_view(S, bias=True)
+        W = S.index_select(0, f._W_index).view((f.n, f.N) + cols)
+        return W, S.index_select(0, f._Wb_index).view((f.n,) + cols)
+
+    def W_view(self, X: Tensor | None, bias: bool = False) -> Tensor | None:
+        """The steps' ``W_hat_{1:N}`` rows (``bias``: their ``w_b`` rows) of ``X`` ``(D, *cols)`` as one
+        strided view ``(n, N, *cols)`` (``(n, *cols)``); ``None`` for no ``X`` or rows not evenly spaced."""
+        f = self.f
+        if X is None or f._W_gap is None:
+            return None
+        s0 = X.stride(0)
+        shape = ((f.n,) if bias else (f.n, f.N)) + self.p.cols
+        strides = ((f._W_gap * s0,) if bias else (f._W_gap * s0, s0)) + X.stride()[1:]
+        start = f._W_start + (f.N if bias else 0)
+        return X.as_strided(shape, strides, X.storage_offset() + start * s0)
+
+    def block(self, V: Tensor) -> int:
+        """Rows per block of the sums over ``V`` ``(R, N, *cols)``."""
+        R = V.shape[0]
+        return min(R, self.f.block_rows or block_rows(R, V[0].numel(), V.element_size()))
+
+    def inputs(self, S: Tensor, x_seen: Tensor, tail: Tensor) -> _Inputs:
+        """Per step ``x_e`` and the sums ``V^T x_e``, ``x_e^T x_e`` (and for the recorder ``||V||^2``)
+        in one pass over ``V``."""
+        f, cols, record = self.f, self.p.cols, self.records
+        n, N = f.n, f.N
+        W, Wb = self.weights(S)
+        ones = tail[n + 1 : n + 2]
+        s, xx, V_sq, x_es = [], [], [], []
+        for k, st in enumerate(f.layout.steps):
+            V = S[st.V_hat].view((st.m + 1, N) + cols)
+            # x_e = [x_1..x_k, y_d..y_d^(k), Z_1..Z_{k-1}, 1] (eq. xk1d), (m + 1, *cols)
+            x_e = torch.cat([x_seen[: k + 1], tail[: k + 2], S[st.Z_before], ones])
+            pairs = [(x_e.unsqueeze(1), V), (x_e, x_e)] + ([(V, V)] if record else [])
+            sums = row_sums(*pairs, block=self.block(V))
+            x_es.append(x_e)
+            s.append(sums[0])
+            xx.append(sums[1])
+            if record:
+                V_sq.append(sums[2].sum(0))
+        M = None
+        if f.memory == "dynamic":
+            M = S[f._mu0 : f._mu0 + n * N * f.n_s].view(((n, N) if f.one_slot else (n, N, f.n_s)) + cols)
+        V_sq = torch.stack(V_sq) if record else None
+        return _Inputs(W, Wb, M, torch.stack(s), torch.stack(xx).unsqueeze(1), x_es, None, V_sq)
+
+    def gain(self, inp: _Inputs, Wd: Tensor, ds: Tensor):
+        """``= sum_i (x_e^T x_e (W d)_i^2 + (d s)_i^2)``."""
+        return torch.addcmul(ds * ds, Wd * Wd, inp.xx).sum(1), None
+
+    def laws(self, v: _Step, S: Tensor, dest: Tensor | None):
+        """The laws (eq. nnupdate, memorywrite) law by law: into their rows of ``dest`` where given.
+        Returns ``(W_dot, Wb_dot, V_dot, mu_dot, W_dest)``."""
+        f, p = self.f, self.p
+        c, cols, N = p.c, p.cols, f.N
+        e = torch.stack(v.es).view(*p.e)
+        Ce = e * c.C_w
+        W_dest = self.W_view(dest)
+        W_dot = _into(W_dest, torch.mul, v.q - v.ds, Ce)
+        Wb_dot = Ce.squeeze(1)
+        if W_dest is not None:  # the w_b rows, as a strided view
+            Wb_dot = self.W_view(dest, bias=True).copy_(Wb_dot)
+        if f.kappa_C_w is not None:
+            W_dot = W_dot.sub_(v.inp.W * c.kappa_C_w)
+            Wb_dot = Wb_dot - v.inp.Wb * c.kappa_C_w_b
+            if W_dest is not None:
+                self.W_view(dest, bias=True).copy_(Wb_dot)
+        w = v.Wd * (Ce if f._C_v_is_C_w else e * c.C_v)  # C_v e (W d): x_e e W^T sigma' = x_e w^T
+        V_dot = []
+        for k, st in enumerate(f.layout.steps):
+            V_rows = None if dest is None else dest[st.V_hat].view((st.m + 1, N) + cols)
+            V_k = _into(V_rows, torch.mul, v.inp.x_e[k].unsqueeze(1), w[k].unsqueeze(0))
+            if f.kappa_C_v is not None:
+                V_k = V_k.sub_(S[st.V_hat].view((st.m + 1, N) + cols) * c.kappa_C_v_step[k])
+            V_dot.append(V_k)
+        mu_rows = None
+        if dest is not None and f.memory == "dynamic":
+            mu_rows = dest[f._mu0 : f._mu0 + f.n * N * f.n_s].view(v.inp.M.shape)
+        mu_dot = f._memory.write(v.q, v.inp.W, e, v.inp.M, v.z, c, mu_rows)
+        return W_dot, Wb_dot, V_dot, mu_dot, W_dest
+
+    def finish(self, v: _Step, S: Tensor, out: Tensor | None) -> Tensor:
+        dest = torch.empty_like(S) if out is None else out.view(S.shape)
+        W_dot, Wb_dot, _, _, W_dest = self.laws(v, S, dest)  # V_hat's and mu's in their rows already
+        if W_dest is None:  # the steps' W_hat rows not evenly spaced: step by step
+            for k, st in enumerate(self.f.layout.steps):
+                dest[st.W_hat.start : st.W_hat.stop - 1] = W_dot[k]
+                dest[st.W_hat.stop - 1] = Wb_dot[k]
+        dest[: self.f.n] = self.f._x_dot(v, self.p)
+        return dest
+
+
+class _Traceable(_RowViews):
+    """Many columns in the forms ``torch.compile`` traces into one graph: gathered weight rows
+    (``as_strided`` of an offset view splits a traced graph), plain sums, and the results
+    concatenated in state order."""
+
+    def W_view(self, X: Tensor | None, bias: bool = False) -> Tensor | None:
+        return None
+
+    def block(self, V: Tensor) -> int:
+        return V.shape[0]
+
+    def finish(self, v: _Step, S: Tensor, out: Tensor | None) -> Tensor:
+        W_dot, Wb_dot, V_dot, mu_dot, _ = self.laws(v, S, None)
+        f, cols = self.f, self.p.cols
+        pieces = [f._x_dot(v, self.p)]  # one concatenation in state order [x | W_1 | V_1 | .. | mu]
+        for k in range(f.n):
+            pieces += [W_dot[k], Wb_dot[k : k + 1], V_dot[k].reshape((-1,) + cols)]
+        if mu_dot is not None:
+            pieces.append(mu_dot.reshape((-1,) + cols))
+        res = torch.cat(pieces)
+        return res if out is None else out.view(S.shape).copy_(res)
+
+
+class _Signals:
+    """The recorder's strategy: the sums of :class:`_RowViews` with ``||V_hat||_F^2``, and as result
+    the controller's signals instead of the laws."""
+
+    records = True
+
+    def finish(self, v: _Step, S: Tensor, out: Tensor | None) -> dict:
+        f, p = self.f, self.p
+        n, cols, pb = f.n, p.cols, p.pb
+        return {
+            "e": torch.stack(v.es).view((n,) + cols),
+            "x_d": torch.stack([x.expand(pb) for x in v.x_ds]).reshape((n,) + cols),
+            "K": torch.stack(v.neg_Ks).view((n,) + cols).neg(),
+            "h_hat": v.neg_h.neg(),
+            "u": v.u.expand(pb),
+            "q": list(v.q.unbind(0)),
+            "M_r": [None] * n if v.M_r is None else list(v.M_r.unbind(0)),
+            "z": f._memory.weights(v.z, v.neg_h, n),
+            "W_hat_norm": v.W_norm,
+            "V_hat_norm": torch.sqrt(v.inp.V_sq),
+            "mu_norm": torch.zeros_like(v.neg_h) if v.mu_norm is None else v.mu_norm,
+        }
+
+
+class _Recorded(_Signals, _RowViews):
+    """The recorder, on row views."""
+
+
+class _TracedRecorded(_Signals, _Traceable):
+    """The recorder of a traceable field (compiled)."""
 
 
 def _at(c, ncols: int, k=None):

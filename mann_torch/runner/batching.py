@@ -15,7 +15,7 @@ from ..changes import Change, ChangeSchedule
 from ..closed_loop import ClosedLoop
 from ..errors import ConfigError
 
-__all__ = ["stack_loops"]
+__all__ = ["stack_loops", "pilot_costs", "cost_groups"]
 
 
 def _stack_changes(schedules: list[ChangeSchedule], dtype: torch.dtype) -> ChangeSchedule:
@@ -73,3 +73,91 @@ def stack_loops(loops: list[ClosedLoop], x0s: list[torch.Tensor]) -> tuple[Close
     dtype = base.controller.K.dtype  # the loops' own dtype
     batched.changes = _stack_changes([lp.changes for lp in loops], dtype)
     return batched, torch.stack([torch.as_tensor(x, dtype=dtype) for x in x0s])
+
+
+# ---------------------------------------------------------------- groups of similar cost
+def pilot_costs(
+    loop: ClosedLoop, x0: torch.Tensor, pilot_s: float, *, rtol: float = 1e-8, atol: float = 1e-10
+) -> torch.Tensor:
+    """A cheap estimate of each plant's cost: its right-hand-side evaluations over the first
+    ``pilot_s`` seconds, solved with a step per plant (its own steps, whatever its batch mates).
+
+    ``loop`` is a batched loop (:func:`stack_loops`) and ``x0`` its ``(B, n)`` initial states; the
+    pilot runs the fast solver on the stacked right-hand side of the first interval between changes
+    (up to ``pilot_s``). Returns ``(B,)`` evaluation counts.
+
+    How well it predicts a whole run is measured in docs/performance.md: the early transient is
+    costly and its cost ranks the points only roughly (a pilot of a fifteenth of a 30 s run ranked
+    16 points of different gains with a rank correlation of about 0.9, a thirtieth about 0.7).
+    """
+    from ..solve.dopri5 import dopri5
+    from ..solve.stacked import StackedField
+
+    y0 = loop.initial_state(x0)
+    iv = loop.changes.intervals(0.0, float(pilot_s), loop.n, dtype=y0.dtype, device=y0.device)[0]
+    field = StackedField(loop, iv.scale, iv.offset, y0.shape[:-1])
+    t = torch.tensor([iv.t_start, min(iv.t_end, float(pilot_s))], dtype=y0.dtype, device=y0.device)
+    sol = dopri5(field, y0, t, rtol=rtol, atol=atol, step_control="per_plant")
+    return 2 + 6 * (sol.plant_accepted + sol.plant_rejected).reshape(-1)
+
+
+def cost_groups(
+    costs,
+    max_batch: int,
+    *,
+    fixed: float = 150.0,
+    min_saving: float = 0.1,
+) -> list[list[int]]:
+    """Split points into batches of similar cost where that saves time, else chunks in their order.
+
+    A batch solved with one step (the fast solver's shared step, or its per-plant step with the
+    plants that wait carried) costs about its most expensive member's evaluations times the cost of
+    an evaluation of the batch, which is ``fixed + n`` plant-evaluations for ``n`` plants (``fixed``:
+    the cost of an evaluation that does not grow with the batch -- dispatch -- in plant-evaluations).
+    The points sorted by ``costs`` are cut into consecutive batches of at most ``max_batch`` that
+    minimise the sum of those costs (dynamic programming over the cut points); the cut is used when
+    it saves at least ``min_saving`` of the cost of the plain chunks of ``max_batch`` in the given
+    order, else the plain chunks are returned.
+
+    Parameters
+    ----------
+    costs: ``(P,)`` estimated evaluations per point (e.g. :func:`pilot_costs`).
+    max_batch: the largest batch.
+
+    Returns
+    -------
+    The batches as lists of point indices (sorted by cost within and across batches when cut).
+    """
+    import numpy as np
+
+    c = np.asarray(costs, dtype=float).reshape(-1)
+    P = len(c)
+    if P == 0:
+        return []
+    if isinstance(max_batch, bool) or not isinstance(max_batch, int) or max_batch < 1:
+        raise ConfigError(f"max_batch: expected an integer >= 1, got {max_batch!r}", key="max_batch")
+
+    def cost(group_costs) -> float:
+        return float(np.max(group_costs)) * (fixed + len(group_costs))
+
+    plain = [list(range(lo, min(lo + max_batch, P))) for lo in range(0, P, max_batch)]
+    plain_cost = sum(cost(c[g]) for g in plain)
+    order = np.argsort(c, kind="stable")
+    s = c[order]
+    # best[i]: the least cost of the first i sorted points; the last batch of a cut ends at a point
+    # whose cost is its maximum (sorted), so a batch (j, i] costs s[i - 1] (fixed + i - j)
+    best = np.full(P + 1, np.inf)
+    best[0] = 0.0
+    cut = np.zeros(P + 1, dtype=int)
+    for i in range(1, P + 1):
+        j = np.arange(max(0, i - max_batch), i)
+        total = best[j] + s[i - 1] * (fixed + i - j)
+        k = int(np.argmin(total))
+        best[i], cut[i] = total[k], j[k]
+    if best[P] > (1.0 - min_saving) * plain_cost:
+        return plain
+    groups, i = [], P
+    while i > 0:
+        groups.append([int(v) for v in order[cut[i] : i]])
+        i = cut[i]
+    return groups[::-1]

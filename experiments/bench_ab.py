@@ -6,10 +6,12 @@ thread count by thread count, so a slow spell of the machine hits both. The resu
 file with every run's bench output and a Markdown before/after table of the figures that
 docs/performance.md quotes (medians over the rounds)::
 
-    python experiments/bench_ab.py --old dd3c524 --new HEAD --threads 1,2 --rounds 2 \\
-        --out docs/bench/ab.json -- --compile --batch-compile --batches 1024,4096 --horizon 10
+    python experiments/bench_ab.py --old <commit> --new HEAD --threads 1,2 --rounds 2 \\
+        --out /tmp/ab.json -- --compile --batch-compile --batches 1024,4096 --horizon 10
 
-Arguments after ``--`` go to both benches unchanged (``--json`` is added).
+Arguments after ``--`` go to both benches (``--json`` is added); an option a side's bench does
+not know (a newer one) is left out of that side's command, with its value. The result is a
+measurement to quote in a commit message, not a file for the repository.
 """
 
 from __future__ import annotations
@@ -46,7 +48,24 @@ def _bench_module(src: Path) -> str:
     )
 
 
+def _known(src: Path, extra: list[str]) -> list[str]:
+    """``extra`` without the options the bench of ``src`` does not define (and their values)."""
+    text = (src / (_bench_module(src).replace(".", "/") + ".py")).read_text()
+    out, skip = [], False
+    for a in extra:
+        if skip and not a.startswith("--"):
+            skip = False
+            continue
+        skip = False
+        if a.startswith("--") and f'"{a}"' not in text:
+            skip = True
+            continue
+        out.append(a)
+    return out
+
+
 def _run(src: Path, threads: int, extra: list[str]) -> dict:
+    extra = _known(src, extra)
     cmd = [
         sys.executable,
         "-c",

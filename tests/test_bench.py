@@ -7,11 +7,14 @@ import time
 import pytest
 import torch
 
+from experiments import render_bench
 from mann_torch.runner import bench
+
+QUICK = ["--quick", "--json", "--no-retain-freed-memory"]  # the test process's malloc left as it is
 
 
 def test_quick_json_has_the_documented_fields(capsys):
-    status = bench.main(["--quick", "--json", "--horizon", "0.5", "--batches", "1,4,32"])
+    status = bench.main([*QUICK, "--horizon", "0.5", "--batches", "1,4,32", "--peer-batches", "3"])
     assert status == 0
     out = json.loads(capsys.readouterr().out)
     solo = out["solo"]
@@ -47,14 +50,23 @@ def test_quick_json_has_the_documented_fields(capsys):
             )
             < 1e-9
         )
-    assert out["machine"]["malloc_retains_freed_memory"] is False  # not asked for
+    assert out["machine"]["malloc_retains_freed_memory"] is False  # --no-retain-freed-memory
     assert out["scaling"]["points"] and math.isfinite(out["scaling"]["exponent"])
     assert out["compile"] == {"enabled": False}
+    assert out["meta"]["command"].startswith("mann-torch bench --quick") and out["meta"]["date"]
+    assert "targets" not in out  # the targets live with the benchmark's documentation
+    peers = out["peers"]
+    assert set(peers["kinds"]) == {"homogeneous", "heterogeneous"}
+    for kind in peers["kinds"].values():
+        assert [row["peer"] for row in kind["rows"]] == peers["peers"] and kind["scipy_per_plant_s"] > 0
     assert (
         "batch_compiled" not in out and out["settings"]["batch_compile"] is False
     )  # --quick: nothing compiled
     table = bench.format_table(out)
     assert "(a) one 0.5 s scenario-1 MANN run" in table and "(c) cost per evaluation" in table
+    assert "(e) peers on the same stacked right-hand side" in table
+    page = render_bench.render(out, "quick")
+    assert "mann-torch bench --quick" in page and "| target | measured | limit | met |" in page
 
 
 def test_peak_memory_sees_a_block_freed_before_the_end():
@@ -73,8 +85,17 @@ def test_bad_arguments_exit_nonzero(capsys):
     with pytest.raises(SystemExit) as info:
         bench.main(["--quick", "--no-such-option"])
     assert info.value.code == 2
-    assert bench.main(["--quick", "--device", "no-such-device"]) == 2
+    assert bench.main([*QUICK, "--device", "no-such-device"]) == 2
     assert "no-such-device" in capsys.readouterr().err
+    for bad in (["--peers", "scipy,fast"], ["--peer-batches", "0"], ["--batches", "a"]):
+        with pytest.raises(SystemExit) as info:
+            bench.main([*QUICK, *bad])
+        assert info.value.code == 2, bad
+    assert "unknown peer(s) ['scipy']" in capsys.readouterr().err
+    p = bench._parser()
+    assert p.parse_args([]).retain_freed_memory is True  # as mann-torch sweep and study do
+    assert p.parse_args(["--no-retain-freed-memory"]).retain_freed_memory is False
+    assert p.parse_args(["--peers", "none"]).peers == []
 
 
 def test_batch_compile_flag_and_the_compiled_rows(monkeypatch, capsys):
@@ -89,7 +110,8 @@ def test_batch_compile_flag_and_the_compiled_rows(monkeypatch, capsys):
     monkeypatch.setattr(
         dopri5, "compiled", lambda fn, dynamic=None: fn
     )  # the public hook every compile goes through
-    assert bench.main(["--quick", "--json", "--batch-compile", "--horizon", "0.3", "--batches", "1,32"]) == 0
+    args = [*QUICK, "--batch-compile", "--horizon", "0.3", "--batches", "1,32", "--peers", "none"]
+    assert bench.main(args) == 0
     out = json.loads(capsys.readouterr().out)
     assert [row["B"] for row in out["batch"]] == [1, 32]
     (row,) = out["batch_compiled"]
@@ -101,33 +123,80 @@ def test_batch_compile_flag_and_the_compiled_rows(monkeypatch, capsys):
     assert "eager, then compiled" in table and "stacked, compiled, batch-last" in table
 
 
-def test_targets_read_the_eager_and_the_compiled_batches():
-    def row(B, per_run, us):
+def test_targets_read_the_eager_and_the_compiled_batches_and_the_peers():
+    """The targets (experiments/render_bench.py, not the package) as measured ratios against limits."""
+
+    def row(B, per_run, us, speedup):
         return {
             "B": B,
             "per_run_s": per_run,
             "integrate_s": per_run * B * 0.8,
             "us_per_plant_eval": us,
             "us_per_plant_eval_integrate": us * 0.8,
+            "speedup_vs_scipy_loop": speedup,
+            "speedup_vs_scipy_loop_integrate": speedup * 1.25,
         }
+
+    def peer(B, name, per_plant):
+        return {"B": B, "peer": name, "per_plant_s": per_plant}
 
     solo = {
         "ratio": 0.7,
         "torch_path": "fast_compiled",
         "ratio_no_compile": 2.0,
-        "scipy_s": 0.3,
-        "scipy_solve_s": 0.28,
         "variants": {"fast": {"integrate_ratio_to_scipy": 2.1}},
     }
     r = {
         "solo": solo,
         "scaling": {"exponent": 0.5},
-        "batch": [row(1024, 0.011, 2.2), row(4096, 0.01, 2.1)],
-        "batch_compiled": [row(1024, 0.009, 1.8), row(4096, 0.009, 1.9)],
+        "batch": [row(1024, 0.011, 2.2, 50.0), row(4096, 0.01, 2.1, 55.0)],
+        "batch_compiled": [row(1024, 0.009, 1.8, 70.0), row(4096, 0.009, 1.4, 75.0)],
+        "peers": {
+            "kinds": {
+                "homogeneous": {"rows": [peer(16, "fast", 1.0), peer(16, "fast_per_plant", 1.5)]},
+                "heterogeneous": {
+                    "rows": [
+                        peer(16, "fast", 1.5),
+                        peer(16, "fast_per_plant", 1.1),
+                        peer(16, "torchode", 1.2),
+                    ]
+                },
+            }
+        },
     }
-    t = bench._targets(r)
-    assert (
-        t["B1024_per_run<=scipy/30"] is False and t["B1024_compiled_per_run<=scipy/30"] is True
-    )  # 0.3 / 30 = 0.01
-    assert t["B4096_us_per_plant_eval<=2"] is False and t["B4096_compiled_us_per_plant_eval<=2"] is True
-    assert t["solo_ratio<=1.0"] is True and t["scaling_exponent<=1"] is True
+    got = {what: (value, met) for what, value, _, _, met in render_bench.targets(r)}
+    assert got["B = 1024 eager, speed-up over the SciPy loop (end to end)"] == (50.0, False)
+    assert got["B = 1024 compiled, speed-up over the SciPy loop (end to end)"] == (70.0, True)
+    assert got["B = 4096 eager, µs per plant-evaluation (end to end)"][1] is False
+    assert got["B = 4096 compiled, µs per plant-evaluation (end to end)"] == (1.4, True)
+    # ours: the faster of the shared and the per-plant step on each batch
+    assert got["B = 16: heterogeneous / homogeneous, s per plant (ours)"] == pytest.approx((1.1, True))
+    assert got["B = 16: heterogeneous, ours / torchode, s per plant"] == pytest.approx((1.1 / 1.2, True))
+    assert got["solo compiled, x SciPy (end to end)"] == (0.7, True)
+    assert got["cost against state size, fitted exponent"] == (0.5, True)
+
+
+def test_peers_agree_and_torchode_is_optional():
+    """Section (e): every peer integrates the same batch to the tolerance; torchode where installed
+    (else left out, saying why)."""
+    torch.set_num_threads(1)
+    out = bench.bench_peers([3], 0.2, 1, torch.device("cpu"), solo_solve_s=0.1)
+    have = bench.torchode_available() is None
+    assert out["peers"] == [p for p in bench.PEERS if have or p != "torchode"]
+    assert out["torchode"] == ("installed" if have else bench.torchode_available())
+    for kind in out["kinds"].values():
+        for row in kind["rows"]:
+            assert row["max_abs_diff_vs_first"] < 1e-6, row  # to the tolerance of one another
+            assert row["nfe"] > 0 and row["plant_evaluations"] >= row["nfe"]
+
+
+def test_torchode_peer_runs_the_stacked_field():
+    pytest.importorskip(
+        "torchode", reason="torchode is the optional [bench] extra: pip install 'mann_torch[bench]'"
+    )
+    torch.set_num_threads(1)
+    loop = bench._peer_loop("heterogeneous", 4, torch.device("cpu"))
+    y_ode, nfe, pe = bench._integrate("torchode", loop, 0.2, torch.device("cpu"))
+    y_ours, *_ = bench._integrate("fast_per_plant", loop, 0.2, torch.device("cpu"))
+    assert y_ode.shape == (4, loop.state_size) and pe == 4 * nfe
+    assert (y_ode - y_ours).abs().max() < 1e-6

@@ -445,3 +445,19 @@ def test_simulate_per_plant_equals_each_plants_solo_run():
     for b, lp in enumerate(loops):
         solo = mt.simulate(lp, torch.zeros(2), (0.0, 0.2), **kw)
         assert (tr.e[:, b] - solo.e).abs().max() <= 1e-11 * solo.e.abs().max().clamp_min(1e-3), b
+
+
+@pytest.mark.parametrize("B", [3, 40])
+def test_per_plant_steps_around_the_compiled_field(B, monkeypatch):
+    """compile=True with a step per plant: the field compiled (here: torch.compile replaced by the
+    function itself, the public hook every compile goes through), the steps eager and the whole
+    batch evaluated -- the same solution as eagerly."""
+    from mann_torch.solve import dopri5 as d5
+
+    monkeypatch.setattr(d5, "compiled", lambda fn, dynamic=None: fn)
+    t = torch.linspace(0.0, 0.1, 11)
+    f, eager, _ = _solo_and_batch(_gain_loops(B), t, solo_every=B)
+    comp = dopri5(f, eager.y[0], t, rtol=RTOL, atol=ATOL, step_control="per_plant", compile=True)
+    assert (comp.y - eager.y).abs().max() <= STEP_FOR_STEP_TOL * eager.y.abs().max()
+    assert torch.equal(comp.plant_accepted, eager.plant_accepted)
+    assert comp.plant_evaluations == comp.nfe * B  # nobody left out: the compiled graph has one shape

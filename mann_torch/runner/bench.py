@@ -1,6 +1,6 @@
-r"""``mann-torch bench``: the torch solvers against the NumPy/SciPy oracle, in one process.
+r"""``mann-torch bench``: the torch solvers against the NumPy/SciPy oracle and their peers, in one process.
 
-Four measurements, on the same machine, tolerances and initial weights:
+Five measurements, on the same machine, tolerances and initial weights:
 
 (a) **solo** -- one scenario-1 MANN run (default 30 s) with dopri5 at rtol 1e-8, atol 1e-10:
     torchdiffeq (the default path of :func:`~mann_torch.simulate`, reference right-hand side),
@@ -17,18 +17,35 @@ Four measurements, on the same machine, tolerances and initial weights:
     around the compiled stacked field and recorder).
 (c) **scaling** -- the fast solver's cost per evaluation for orders n in {1, 2, 3, 4} and hidden
     sizes N in {6, 32, 128}, with the fitted exponent of cost against state size D.
-(d) **compile** -- the first compiled call of each shape (compilation or cache load), apart.
+(d) **compile** -- the first compiled call of each shape (compilation or cache load), apart; and
+    (full benchmark, or ``--compile-cache``) the compiled solo path's first call in fresh processes:
+    with an empty inductor cache (*cold*), with that cache on disk (*warm*), and with an empty
+    cache after loading the first process's cache artifacts (:func:`~mann_torch.solve.dopri5.compile_cache`,
+    what a fresh node or worker is sent).
+(e) **peers** -- the integrators on the same stacked right-hand side
+    (:class:`~mann_torch.solve.stacked.StackedField`), each interval between changes solved with
+    output at its ends only: ours with the shared step and with a step per plant, torchdiffeq's
+    ``odeint`` (shared step) and torchode's ``Dopri5`` with its per-sample ``IntegralController``
+    (where the optional ``torchode`` is installed; eager: torchode compiles with TorchScript, which
+    needs a scriptable right-hand side), against the SciPy loop (one ``solve_ivp`` run per plant);
+    on a *homogeneous* batch (the paper's gains, seeded weights) and a *heterogeneous* one (16
+    gain points tiled: ``K = 5, 8, .., 50``, ``C_w = C_v`` cycling through 5, 10, 20, 40), B in
+    {16, 256, 1024, 4096}: seconds per plant and the speed-up over the SciPy loop.
 
-Every time is the median of ``--repeats`` runs. ``--json`` prints one JSON object instead of
-the table. ``--quick`` shortens the horizon, shrinks the batches and does not compile (a
-smoke test); ``--compile``/``--no-compile`` override. ``--retain-freed-memory`` first tunes glibc's
-``malloc`` (:mod:`mann_torch.allocator`), which removes most of the page-fault cost of big
-batches. ``python -m mann_torch.bench`` works too.
+Every time is the median of ``--repeats`` runs (the peers: ``--peer-repeats``). ``--json`` prints
+one JSON object instead of the table. ``--quick`` shortens the horizon, shrinks the batches and
+does not compile (a smoke test); ``--compile``/``--no-compile`` override. The command first tunes
+glibc's ``malloc`` to keep freed memory (:mod:`mann_torch.runner.allocator`, as ``mann-torch
+sweep`` and ``study`` do), which removes most of the page-fault cost of big batches;
+``--no-retain-freed-memory`` measures glibc's defaults, what a library user's own process gets.
+The targets the figures are read against live with the benchmark's documentation
+(``experiments/render_bench.py --targets``), not here. ``python -m mann_torch.runner.bench`` works too.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import math
 import os
@@ -64,6 +81,8 @@ FULL = dict(
     repeats=3,
     compile=True,
     max_state=2_000_000,
+    peer_batches=(16, 256, 1024, 4096),
+    peer_repeats=1,
 )
 QUICK = dict(
     horizon=2.0,
@@ -73,6 +92,8 @@ QUICK = dict(
     repeats=1,
     compile=False,
     max_state=20_000,
+    peer_batches=(4, 32),
+    peer_repeats=1,
 )
 
 
@@ -469,6 +490,221 @@ def _scaling_point(n: int, N: int, D: int, device, budget_s: float) -> dict:
     }
 
 
+# ------------------------------------------------------------------- (e) peers
+#: The heterogeneous batch: 16 gain points (K, C_w = C_v), tiled over the batch
+HETEROGENEOUS = tuple((5.0 + 3.0 * i, (5.0, 10.0, 20.0, 40.0)[i % 4]) for i in range(16))
+PEERS = ("fast", "fast_per_plant", "torchdiffeq", "torchode")
+
+
+def _peer_loop(kind: str, B: int, device) -> ClosedLoop:
+    """Scenario 1 with B seeded plants: the paper's gains (``homogeneous``) or :data:`HETEROGENEOUS`."""
+    if kind == "homogeneous":
+        return _paper_loop(device, batch=(B,), seed=1)
+    kw = dict(dtype=torch.float64, device=device)
+    K = torch.tensor([HETEROGENEOUS[b % 16][0] for b in range(B)], **kw)
+    C = torch.tensor([HETEROGENEOUS[b % 16][1] for b in range(B)], **kw)
+    ctrl = BacksteppingMANN(
+        2,
+        N=6,
+        n_s=1,
+        memory="dynamic",
+        K=K,
+        C_w=C,
+        C_v=C,
+        kappa=0.0,
+        k_z=0.0,
+        c_w=0.75,
+        seed=1,
+        batch_shape=(B,),
+        **kw,
+    )
+    return ClosedLoop(paper_plant(2, **kw), ctrl, Constant(0.1, **kw), paper_scenario(1))
+
+
+def torchode_available() -> str | None:
+    """``None`` if torchode imports, else why not (the optional ``bench`` extra)."""
+    try:
+        import torchode  # noqa: F401
+    except ImportError as exc:
+        return f"torchode is not installed ({exc}); pip install 'mann_torch[bench]'"
+    return None
+
+
+def _integrate(peer: str, loop: ClosedLoop, horizon: float, device) -> tuple[torch.Tensor, int, int]:
+    """``peer`` over each interval between changes of ``loop`` (output at the interval's ends):
+    the final state ``(B, D)``, the evaluations of the batch and the plant-evaluations."""
+    from torchdiffeq import odeint
+
+    y = loop.initial_state(torch.zeros(loop.n, dtype=torch.float64, device=device))
+    batch = y.shape[:-1]
+    B = math.prod(batch)
+    nfe = plant_evals = 0
+    with torch.inference_mode():
+        for iv in loop.changes.intervals(0.0, horizon, loop.n, dtype=y.dtype, device=device):
+            field = StackedField(loop, iv.scale, iv.offset, batch)
+            t = torch.tensor([iv.t_start, iv.t_end], dtype=y.dtype, device=device)
+            if peer in ("fast", "fast_per_plant"):
+                sol = dopri5(
+                    field,
+                    y,
+                    t,
+                    rtol=RTOL,
+                    atol=ATOL,
+                    step_control="shared" if peer == "fast" else "per_plant",
+                )
+                y, nfe, plant_evals = sol.y[-1], nfe + sol.nfe, plant_evals + sol.plant_evaluations
+            elif peer == "torchdiffeq":
+                calls = [0]
+
+                def counted(tt, yy, field=field, calls=calls):
+                    calls[0] += 1
+                    return field(tt, yy)
+
+                y = odeint(counted, y, t, rtol=RTOL, atol=ATOL, method="dopri5")[-1]
+                nfe, plant_evals = nfe + calls[0], plant_evals + calls[0] * B
+            elif peer == "torchode":
+                import torchode as to
+
+                term = to.ODETerm(field)
+                solver = to.AutoDiffAdjoint(
+                    to.Dopri5(term=term), to.IntegralController(atol=ATOL, rtol=RTOL, term=term)
+                )
+                problem = to.InitialValueProblem(
+                    y0=y, t_start=t[0].expand(B).contiguous(), t_end=t[1].expand(B).contiguous()
+                )
+                sol = solver.solve(problem)
+                if not bool((sol.status == 0).all()):
+                    raise RuntimeError(
+                        f"torchode: status {sol.status.unique().tolist()} in [{iv.t_start:g}, {iv.t_end:g}]"
+                    )
+                y = sol.ys[:, -1]
+                calls = int(sol.stats["n_f_evals"].max())
+                nfe, plant_evals = nfe + calls, plant_evals + calls * B
+            else:
+                raise ValueError(f"peer {peer!r}: expected one of {PEERS}")
+    return y, nfe, plant_evals
+
+
+def _scipy_per_plant(kind: str, horizon: float, repeats: int, solo_solve_s: float) -> float:
+    """SciPy's solve seconds per plant: the solo run's (homogeneous), or the mean over the
+    heterogeneous gain points (each solved ``repeats`` times, the median taken)."""
+    if kind == "homogeneous":
+        return solo_solve_s
+    times = []
+    for i, (K, C) in enumerate(HETEROGENEOUS):
+        oracle = scipy_loop.PaperClosedLoop(
+            scipy_loop.uniform_weights(i), memory="dynamic", K=K, C_w=C, C_v=C
+        )
+        runs = [
+            scipy_loop.simulate_scipy(oracle, 1, t_end=horizon, rtol=RTOL, atol=ATOL).solve_s
+            for _ in range(max(1, repeats))
+        ]
+        times.append(statistics.median(runs))
+    return statistics.fmean(times)
+
+
+def bench_peers(
+    batches: Sequence[int],
+    horizon: float,
+    repeats: int,
+    device,
+    solo_solve_s: float,
+    peers: Sequence[str] = PEERS,
+    say: Callable[[str], None] = lambda s: None,
+) -> dict:
+    """(e): every peer on the homogeneous and the heterogeneous batch at each B (module docstring).
+
+    Per row: the peer's median seconds for the batch, seconds per plant, evaluations of the batch,
+    plant-evaluations, microseconds per plant-evaluation, the speed-up over the SciPy loop
+    (SciPy's seconds per plant over the peer's) and the largest difference of its final states
+    from ours (shared step)."""
+    missing = torchode_available()
+    peers = [p for p in peers if p != "torchode" or missing is None]
+    out = {"peers": list(peers), "torchode": missing or "installed", "kinds": {}}
+    for kind in ("homogeneous", "heterogeneous"):
+        say(f"  peers, {kind}: SciPy loop")
+        scipy_pp = _scipy_per_plant(kind, horizon, repeats, solo_solve_s)
+        rows = []
+        for B in batches:
+            loop = _peer_loop(kind, B, device)
+            ref = None
+            for peer in peers:
+                say(f"  peers, {kind}, B = {B}: {peer}")
+                _integrate(peer, loop, min(horizon, 0.05), device)  # one-time lazy initialisation
+                med, times, (y, nfe, pe) = _median_time(
+                    lambda p=peer, lp=loop: _integrate(p, lp, horizon, device), repeats, device
+                )
+                if ref is None:
+                    ref = y
+                rows.append(
+                    {
+                        "B": B,
+                        "peer": peer,
+                        "total_s": med,
+                        "times_s": times,
+                        "per_plant_s": med / B,
+                        "nfe": int(nfe),
+                        "plant_evaluations": int(pe),
+                        "us_per_plant_eval": med / pe * 1e6,
+                        "speedup_vs_scipy_loop": scipy_pp / (med / B),
+                        "max_abs_diff_vs_first": float((y - ref).abs().max()),
+                    }
+                )
+        out["kinds"][kind] = {"scipy_per_plant_s": scipy_pp, "rows": rows}
+    return out
+
+
+# ------------------------------------------------------------ (d) cold and warm compilation
+def bench_compile_cache(horizon: float) -> dict:
+    """The compiled solo path's first call (compile, or load, plus the run) in fresh processes, one
+    thread each: with an empty inductor cache (``cold_s``), with the cache the first left on disk
+    (``warm_disk_s``), and with another empty cache after loading the first's cache artifacts
+    (``warm_artifacts_s``: what a fresh node gets when it is sent them)."""
+    import subprocess
+    import tempfile
+
+    script = (
+        "import json, os, sys, time, torch\n"
+        "from mann_torch.runner import bench\n"
+        "from mann_torch.solve import dopri5\n"
+        "torch.set_num_threads(1)\n"
+        "blob_in, blob_out = sys.argv[2], sys.argv[3]\n"
+        "if blob_in != '-':\n"
+        "    dopri5.load_compile_cache(open(blob_in, 'rb').read())\n"
+        "loop = bench._paper_loop(torch.device('cpu'), weights=bench.scipy_loop.uniform_weights(0))\n"
+        "t0 = time.perf_counter()\n"
+        "bench._run(loop, float(sys.argv[1]), torch.device('cpu'), solver='fast', compile=True)\n"
+        "first = time.perf_counter() - t0\n"
+        "if blob_out != '-':\n"
+        "    open(blob_out, 'wb').write(dopri5.compile_cache() or b'')\n"
+        "print(json.dumps({'first_call_s': first}))\n"
+    )
+    out = {}
+    with tempfile.TemporaryDirectory(prefix="mann_torch_bench_cache_") as tmp:
+        blob = os.path.join(tmp, "artifacts.bin")
+
+        def first_call(cache_dir: str, blob_in: str, blob_out: str) -> float:
+            env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": os.path.join(tmp, cache_dir)}
+            env.pop("TORCHINDUCTOR_FX_GRAPH_REMOTE_CACHE", None)
+            res = subprocess.run(
+                [sys.executable, "-c", script, repr(horizon), blob_in, blob_out],
+                capture_output=True,
+                text=True,
+                env=env,
+                check=False,
+            )
+            if res.returncode != 0:
+                raise RuntimeError(f"the compiled first call failed ({res.returncode}): {res.stderr[-1000:]}")
+            return json.loads(res.stdout.strip().splitlines()[-1])["first_call_s"]
+
+        out["cold_s"] = first_call("a", "-", blob)
+        out["warm_disk_s"] = first_call("a", "-", "-")
+        out["warm_artifacts_s"] = first_call("b", blob, "-")
+        out["artifacts_bytes"] = os.path.getsize(blob)
+    out["horizon_s"] = horizon
+    return out
+
+
 # -------------------------------------------------------------------- driver
 def run_benchmark(
     *,
@@ -482,16 +718,31 @@ def run_benchmark(
     batch_compile: bool | None = None,
     retain_freed_memory: bool = False,
     progress: Callable[[str], None] | None = None,
+    peers: Sequence[str] | None = None,
+    peer_batches: Sequence[int] | None = None,
+    peer_repeats: int | None = None,
+    compile_cache: bool | None = None,
+    command: str | None = None,
 ) -> dict:
-    """Run (a)--(d) and return the results as one dict (see the module docstring).
+    """Run (a)--(e) and return the results as one dict (see the module docstring).
 
     ``compile`` times the compiled solo path; ``batch_compile`` (default: as ``compile``) also
-    solves the batches of 32 plants and more compiled (``result["batch_compiled"]``).
-    ``retain_freed_memory`` first tunes glibc's ``malloc`` for this process
-    (:func:`mann_torch.allocator.retain_freed_memory`, irreversible);
+    solves the batches of 32 plants and more compiled (``result["batch_compiled"]``);
+    ``compile_cache`` (default: as ``compile``) times the cold and warm first calls in fresh
+    processes. ``retain_freed_memory`` first tunes glibc's ``malloc`` for this process
+    (:func:`mann_torch.runner.allocator.retain_freed_memory`, irreversible);
     ``machine["malloc_retains_freed_memory"]`` records whether that tuning was applied here.
+    ``peers`` (default :data:`PEERS`; empty: no section (e)) at ``peer_batches``. ``command``: how
+    it was run, kept with the date in ``result["meta"]``.
     """
-    given = {"compile": compile, "repeats": repeats, "horizon": horizon, "batches": batches}
+    given = {
+        "compile": compile,
+        "repeats": repeats,
+        "horizon": horizon,
+        "batches": batches,
+        "peer_batches": peer_batches,
+        "peer_repeats": peer_repeats,
+    }
     cfg = {**(QUICK if quick else FULL), **{k: v for k, v in given.items() if v is not None}}
     try:
         dev = torch.device(device)
@@ -504,6 +755,7 @@ def run_benchmark(
     tuned = allocator.retain_freed_memory() if retain_freed_memory else False
     say = progress or (lambda s: None)
     result = {
+        "meta": {"command": command or "run_benchmark()", "date": datetime.date.today().isoformat()},
         "machine": {
             "platform": platform.platform(),
             "processor": _cpu_model(),
@@ -529,6 +781,19 @@ def run_benchmark(
         result["batch_compiled"] = bench_batch(big, cfg["horizon"], cfg["repeats"], dev, True, *scipy)
     say("scaling with n and N")
     result["scaling"] = bench_scaling(cfg["orders"], cfg["hidden"], dev, cfg["max_state"])
+    peers = PEERS if peers is None else tuple(peers)
+    result["settings"]["peers"] = list(peers)
+    if peers and cfg["peer_batches"]:
+        say(f"peers at B = {list(cfg['peer_batches'])}")
+        result["peers"] = bench_peers(
+            cfg["peer_batches"],
+            cfg["horizon"],
+            cfg["peer_repeats"],
+            dev,
+            result["solo"]["scipy_solve_s"],
+            peers,
+            say,
+        )
     comp = {"enabled": cfg["compile"]}
     if cfg["compile"]:
         comp["solo_first_call_s"] = result["solo"]["variants"]["fast_compiled"]["first_call_s"]
@@ -538,31 +803,13 @@ def run_benchmark(
         }
     if cfg["compile"] or batch_compile:
         comp["cache_dir"] = os.environ.get("TORCHINDUCTOR_CACHE_DIR", "default (torch's temp dir)")
+    compile_cache = cfg["compile"] if compile_cache is None else bool(compile_cache)
+    result["settings"]["compile_cache"] = compile_cache
+    if compile_cache and dev.type == "cpu":
+        say("the compiled solo path's first call: cold, warm on disk, warm from artifacts (fresh processes)")
+        comp["first_call"] = bench_compile_cache(cfg["horizon"])
     result["compile"] = comp
-    result["targets"] = _targets(result)
     return result
-
-
-def _targets(r: dict) -> dict:
-    solo = r["solo"]
-    out = {
-        "solo_ratio<=1.0": solo["ratio"] <= 1.0 if solo["torch_path"] == "fast_compiled" else None,
-        "solo_ratio_no_compile<=2.5": solo["ratio_no_compile"] <= 2.5,
-    }
-    out["solo_integrate_no_compile<=2.5"] = solo["variants"]["fast"]["integrate_ratio_to_scipy"] <= 2.5
-    for key, tag in (("batch", ""), ("batch_compiled", "compiled_")):
-        by_B = {row["B"]: row for row in r.get(key, [])}
-        if 1024 in by_B:
-            out[f"B1024_{tag}per_run<=scipy/30"] = by_B[1024]["per_run_s"] <= solo["scipy_s"] / 30
-            out[f"B1024_{tag}integrate_per_run<=scipy/30"] = (
-                by_B[1024]["integrate_s"] / 1024 <= solo["scipy_solve_s"] / 30
-            )
-        if 4096 in by_B:
-            out[f"B4096_{tag}us_per_plant_eval<=2"] = by_B[4096]["us_per_plant_eval"] <= 2.0
-            out[f"B4096_{tag}integrate_us<=2"] = by_B[4096]["us_per_plant_eval_integrate"] <= 2.0
-    if "exponent" in r["scaling"]:
-        out["scaling_exponent<=1"] = r["scaling"]["exponent"] <= 1.0
-    return out
 
 
 def _sci(v) -> str:
@@ -658,13 +905,36 @@ def format_table(r: dict) -> str:
             "    batches, compile or cache load (first whole run less the median): "
             + ", ".join(f"B={b}: {t:.1f} s" for b, t in c["batch_compile_or_load_s"].items())
         )
+    fc = c.get("first_call")
+    if fc:
+        lines.append(
+            f"    solo, first call in a fresh process ({fc['horizon_s']:g} s run): cold cache "
+            f"{fc['cold_s']:.1f} s, warm cache on disk {fc['warm_disk_s']:.1f} s, empty cache with the "
+            f"cold run's artifacts loaded ({fc['artifacts_bytes'] / 2**20:.1f} MiB) "
+            f"{fc['warm_artifacts_s']:.1f} s"
+        )
     if not c["enabled"] and not c.get("batch_compile_or_load_s"):
         lines.append("    not compiled (use --compile)")
-    lines += [
-        "",
-        "targets: "
-        + ", ".join(f"{k}: {'-' if v is None else ('yes' if v else 'NO')}" for k, v in r["targets"].items()),
-    ]
+    pe = r.get("peers")
+    if pe:
+        lines += [
+            "",
+            "(e) peers on the same stacked right-hand side, output at the change times only "
+            f"(torchode: {pe['torchode']}); s per plant, x SciPy loop",
+        ]
+        for kind, k in pe["kinds"].items():
+            lines.append(f"    {kind} (SciPy loop: {k['scipy_per_plant_s'] * 1e3:.1f} ms per plant)")
+            lines.append(
+                f"    {'B':>6}  {'peer':<16}{'total [s]':>11}{'per plant [ms]':>16}{'evals':>8}"
+                f"{'us/plant/eval':>15}{'x SciPy':>9}{'max|dy|':>10}"
+            )
+            for row in k["rows"]:
+                lines.append(
+                    f"    {row['B']:>6}  {row['peer']:<16}{row['total_s']:>11.2f}"
+                    f"{row['per_plant_s'] * 1e3:>16.3f}"
+                    f"{row['nfe']:>8d}{row['us_per_plant_eval']:>15.3f}{row['speedup_vs_scipy_loop']:>9.1f}"
+                    f"{_sci(row['max_abs_diff_vs_first']):>10}"
+                )
     return "\n".join(lines)
 
 
@@ -704,16 +974,65 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--batches",
-        type=lambda s: [int(v) for v in s.split(",")],
+        type=_int_list,
         default=None,
         help="comma-separated batch sizes, e.g. 1,16,256",
     )
     p.add_argument(
         "--retain-freed-memory",
+        dest="retain_freed_memory",
         action="store_true",
-        help="tune glibc malloc first (mann_torch.allocator): no page faults for big temporaries",
+        default=True,
+        help="tune glibc malloc first, as mann-torch sweep and study do (the default)",
     )
+    p.add_argument(
+        "--no-retain-freed-memory",
+        dest="retain_freed_memory",
+        action="store_false",
+        help="glibc's malloc defaults (what a library user's own process gets)",
+    )
+    p.add_argument(
+        "--peers",
+        type=_peer_list,
+        default=None,
+        help=f"comma-separated peers of section (e) from {','.join(PEERS)} (default all; none: skip it)",
+    )
+    p.add_argument(
+        "--peer-batches",
+        type=_int_list,
+        default=None,
+        help="batch sizes of section (e) (default 16,256,1024,4096; quick 4,32)",
+    )
+    p.add_argument("--peer-repeats", type=int, default=None, help="repeats per peer measurement (default 1)")
+    p.add_argument(
+        "--compile-cache",
+        dest="compile_cache",
+        action="store_true",
+        default=None,
+        help="time the compiled first call cold and warm in fresh processes (default: where --compile)",
+    )
+    p.add_argument("--no-compile-cache", dest="compile_cache", action="store_false", help="do not")
     return p
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if any(v < 1 for v in values):
+        raise argparse.ArgumentTypeError(f"expected integers >= 1, got {text!r}")
+    return values
+
+
+def _peer_list(text: str) -> list[str]:
+    if text == "none":
+        return []
+    peers = text.split(",")
+    unknown = [p for p in peers if p not in PEERS]
+    if unknown:
+        raise argparse.ArgumentTypeError(f"unknown peer(s) {unknown}; expected some of {list(PEERS)} or none")
+    return peers
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -721,6 +1040,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.repeats is not None and args.repeats < 1:
         _parser().error("--repeats: expected an integer >= 1")
+    if args.peer_repeats is not None and args.peer_repeats < 1:
+        _parser().error("--peer-repeats: expected an integer >= 1")
     if args.horizon is not None and not (args.horizon > 0 and math.isfinite(args.horizon)):
         _parser().error("--horizon: expected a positive number of seconds")
     progress = lambda s: print(f"... {s}", file=sys.stderr, flush=True)  # noqa: E731
@@ -736,6 +1057,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             batch_compile=args.batch_compile,
             retain_freed_memory=args.retain_freed_memory,
             progress=progress,
+            peers=args.peers,
+            peer_batches=args.peer_batches,
+            peer_repeats=args.peer_repeats,
+            compile_cache=args.compile_cache,
+            command=" ".join(["mann-torch bench", *(sys.argv[1:] if argv is None else argv)]),
         )
     except ValueError as exc:
         print(f"mann-torch bench: {exc}", file=sys.stderr, flush=True)

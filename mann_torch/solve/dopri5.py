@@ -50,6 +50,8 @@ __all__ = [
     "compiled",
     "BATCH_LAST_MIN",
     "STEP_CONTROLS",
+    "compile_cache",
+    "load_compile_cache",
 ]
 
 # ---------------------------------------------------------------------------- tableau
@@ -458,6 +460,28 @@ def compiled(fn: Callable, dynamic: bool | None = None) -> Callable:
     if key not in _COMPILED:
         _COMPILED[key] = torch.compile(fn, dynamic=dynamic, options={"cpp_wrapper": True})
     return _COMPILED[key]
+
+
+def compile_cache() -> bytes | None:
+    """This process's compiled code as portable bytes (``torch.compiler.save_cache_artifacts``), or
+    ``None`` where nothing was compiled (or torch cannot save it).
+
+    A process that compiled the fast solver's shapes (``compile=True``) hands these to the workers of
+    a sweep on fresh nodes, which call :func:`load_compile_cache` before their first solve: they then
+    load the compiled graphs instead of compiling them again (docs/performance.md has the figures)."""
+    save = getattr(torch.compiler, "save_cache_artifacts", None)
+    got = save() if save is not None else None
+    return None if got is None else got[0]
+
+
+def load_compile_cache(blob: bytes | None) -> bool:
+    """Load :func:`compile_cache`'s bytes into this process's inductor caches; ``False`` where there is
+    nothing to load (or torch cannot)."""
+    load = getattr(torch.compiler, "load_cache_artifacts", None)
+    if not blob or load is None:
+        return False
+    load(blob)
+    return True
 
 
 # ------------------------------------------------------------------------- solve

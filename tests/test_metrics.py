@@ -5,7 +5,20 @@ import math
 import numpy as np
 import pytest
 
-from mann_torch.outputs.metrics import change_metrics, drift, effort, reduction, run_metrics, settling_time
+from mann_torch.outputs.metrics import (
+    change_metrics,
+    drift,
+    effort,
+    hidden_share,
+    holding_input,
+    reduction,
+    run_metrics,
+    settling_time,
+    slope,
+    startup_metrics,
+    transient_effort,
+    w_path_gain,
+)
 
 BAND = 1e-4
 
@@ -68,6 +81,7 @@ def test_change_windows_carry_every_metric():
     assert (first.index, first.t, first.t_next, second.t_next) == (1, 1.0, 2.0, 3.0)
     assert first.settling_time == pytest.approx(np.log(100) / 10, abs=1e-3) and second.settling_time is None
     assert first.peak_abs_error == pytest.approx(1e-2) and second.final_abs_error == pytest.approx(1e-2)
+    assert first.initial_abs_error == pytest.approx(1e-2) and second.initial_abs_error == pytest.approx(1e-2)
     assert first.peak_abs_u == pytest.approx(1.99) and second.peak_abs_u == pytest.approx(3.0)
     assert second.rms_u == pytest.approx(math.sqrt((27 - 8) / 3), rel=1e-4)  # sqrt(int_2^3 t^2 dt)
     assert first.total_variation_u == pytest.approx(0.99)
@@ -87,3 +101,99 @@ def test_change_windows_carry_every_metric():
     )
     with pytest.raises(ValueError, match="no output samples"):
         change_metrics(t, e, [5.0], BAND, 6.0)
+
+
+def test_holding_input_and_transient_effort_of_a_decaying_step():
+    """u = u_ss + A e^{-t/tau} on [0, 10] with tau = 0.5: the holding input is u_ss to e^{-18}, the peak
+    deviation A and the transient energy A^2 tau / 2 (1 - e^{-2 T / tau})."""
+    t = np.linspace(0.0, 10.0, 100001)
+    u_ss, A, tau = 1.5, -4.0, 0.5
+    u = u_ss + A * np.exp(-t / tau)
+    assert holding_input(t, u) == pytest.approx(u_ss, abs=1e-7)
+    got_ss, peak, energy = transient_effort(t, u)
+    assert got_ss == pytest.approx(u_ss, abs=1e-7) and peak == pytest.approx(abs(A), rel=1e-6)
+    assert energy == pytest.approx(A * A * tau / 2 * (1 - math.exp(-2 * 10 / tau)), rel=1e-6)
+    # a constant input costs nothing beyond holding; an explicit u_ss is used as given
+    assert transient_effort(t, np.full_like(t, 2.0))[1:] == (0.0, 0.0)
+    assert transient_effort(t, np.full_like(t, 2.0), u_ss=1.0)[2] == pytest.approx(10.0)
+    # the holding input is the mean over the last tenth: a ramp 0 -> 10 gives 9.5
+    assert holding_input(t, t) == pytest.approx(9.5, rel=1e-9)
+    assert holding_input([0.0, 1.0], [3.0, 5.0], fraction=0.1) == 5.0  # one sample in the last tenth
+    with pytest.raises(ValueError, match="fraction"):
+        holding_input(t, u, fraction=0.0)
+
+
+def test_hidden_share_is_the_hidden_part_of_the_squared_sigma_hat_norm():
+    q = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.5, 0.5]])
+    assert hidden_share(q) == pytest.approx([0.0, 0.5, 2 / 3, 0.5 / 1.5])
+    with pytest.raises(ValueError, match="q"):
+        hidden_share(np.ones(3))
+
+
+def test_windows_carry_the_transient_effort_the_activity_and_the_hidden_share():
+    """A start-up window [0, 1) and change windows [1, 2), [2, 3]: u steps from 0 to 1 at t = 1 and
+    decays back (exactly known integrals); q of step 1 is constant per window, step 2 has none."""
+    t = np.round(np.arange(0.0, 3.0 + 1e-9, 1e-3), 12)
+    e = np.zeros_like(t)
+    u = np.where(t < 1.0, 2.0, np.where(t < 2.0, 2.0 + np.exp(-(t - 1.0) * 20), 2.0 + np.sin(2 * np.pi * t)))
+    q1 = np.where((t < 1.0)[:, None], [[1.0, 0.0]], [[1.0, 1.0]])
+    first, second = change_metrics(t, e, [1.0, 2.0], BAND, 3.0, u=u, q=[q1, None])
+    assert first.u_ss == pytest.approx(2.0, abs=1e-8) and first.peak_abs_du == pytest.approx(1.0)
+    # the trapezoidal rule at 1 ms on a decay of rate 40/s: relative error (40 h)^2 / 12 ~ 1.3e-4
+    assert first.transient_energy_u == pytest.approx((1 - math.exp(-40)) / 40, rel=2e-4)
+    assert first.hidden_share == [pytest.approx(2 / 3), None]
+    # a sine over one period: total variation 4 in 1 s
+    assert second.total_variation_u_per_s == pytest.approx(4.0, rel=1e-4)
+    start = startup_metrics(t, e, [1.0, 2.0], BAND, u=u, q=[q1, None])
+    assert (start.index, start.t, start.t_next, start.settling_time) == (0, 0.0, 1.0, 0.0)
+    assert start.peak_abs_du == 0.0 and start.hidden_share == [pytest.approx(0.5), None]
+    assert start.total_variation_u_per_s == 0.0
+    # no change: the start-up is the whole run
+    whole = startup_metrics(t, np.exp(-t), [], 0.5)
+    assert whole.t_next == 3.0 and whole.settling_time == pytest.approx(math.log(2), abs=1e-3)
+
+
+@pytest.mark.parametrize("memory", ["static", "dynamic"])
+def test_w_path_gain_is_the_ratio_of_the_w_laws_rates_of_h_hat(memory):
+    """gamma = W_dot^T (sigma_hat + [M_r; 0]) / W_dot^T sigma_hat with the layer's own W-law (kappa = 0):
+    the rate at which Lyapunov's W-law moves h_hat with the memory's read over the rate without it,
+    from q and M_r alone; and the regressor's sigma_hat' V_hat^T x_e = q (1 - q) logit q by autograd."""
+    import torch
+
+    from mann_torch import MemoryAugmentedLayer
+
+    g = torch.Generator().manual_seed(3)
+    layer = MemoryAugmentedLayer(
+        4, 5, 2, memory=memory, c_w=0.8, init="normal", generator=g, batch_shape=(7,)
+    )
+    mu = torch.rand(7, 5, 2, generator=g)
+    x_tilde = torch.randn(7, 4, generator=g)
+    ev = layer.evaluate(x_tilde, layer.W_hat, layer.V_hat, mu, e=torch.full((7,), 0.3))
+    rate = lambda read: (ev.W_hat_dot * (torch.cat([ev.q, torch.ones(7, 1)], -1) + read)).sum(-1)  # noqa: E731
+    want = rate(torch.cat([ev.M_r, torch.zeros(7, 1)], -1)) / rate(0.0)
+    assert w_path_gain(ev.q.numpy(), ev.M_r.numpy()) == pytest.approx(want.numpy(), rel=1e-12)
+    # sigma'(s) s by autograd at the pre-activation s, against the formula in q alone
+    s = ev.s.clone().requires_grad_(True)
+    (ds,) = torch.autograd.grad(torch.sigmoid(s).sum(), s)
+    q = ev.q.numpy()
+    assert (ds * ev.s).numpy() == pytest.approx(q * (1 - q) * np.log(q / (1 - q)), rel=1e-10)
+    # no read: factor 1; saturated units (q = 0 or 1 exactly) are finite
+    assert w_path_gain(q, np.zeros_like(q)) == pytest.approx(np.ones(7))
+    assert np.isfinite(w_path_gain(np.array([[0.0, 1.0]]), np.array([[0.0, 0.75]]))).all()
+    with pytest.raises(ValueError, match="q, M_r"):
+        w_path_gain(q, q[:, :2])
+
+
+def test_late_slopes_of_the_weight_norms_and_the_late_activity():
+    """Norms that settle during the first half and then grow linearly (step 1, 0.2 per s) or stay put
+    (step 2): the slope over the last half is exact; u a sine of 2 Hz and amplitude 1 in the last half
+    moves 8 per second."""
+    t = np.linspace(0.0, 100.0, 100001)
+    W = np.stack([np.where(t < 50, 3.0 - np.exp(-t), 3.0 + 0.2 * (t - 50)), np.full_like(t, 2.0)], -1)
+    u = np.where(t < 50, 0.0, np.sin(2 * math.pi * 2.0 * t))
+    run = run_metrics(t, np.zeros_like(t), [], u=u, W_hat_norm=W, V_hat_norm=W)
+    assert run["W_hat_norm_late_slope"] == pytest.approx([0.2, 0.0], abs=1e-9)
+    assert run["late_total_variation_u_per_s"] == pytest.approx(8.0, rel=1e-4)
+    assert slope([0.0, 1.0, 2.0], [[1.0], [3.0], [5.0]]) == pytest.approx([2.0])
+    with pytest.raises(ValueError, match="T >= 2"):
+        slope([0.0], [[1.0]])

@@ -8,16 +8,36 @@ horizon; the last window includes its end sample). Per window:
   linear interpolation of the **signed** ``e_1``, so a sign change between two samples is placed
   where ``e_1`` crosses the band's edge on the side it left from. ``0`` if ``|e_1|`` never leaves
   the band, ``None`` ("not settled") if it is still outside at the end of the window;
-* **peak and final** ``|e_1|``;
+* **peak, initial and final** ``|e_1|`` (the initial one at the change: a window that opens with
+  ``|e_1|`` outside the band opens before the previous transient settled);
 * **control effort** (from the recorded ``u`` at the output times) -- peak ``|u|``; RMS ``u``,
   :math:`\sqrt{\int u^2 dt / (t_1 - t_0)}` with the trapezoidal rule; total variation
-  :math:`\sum_i |u_{i+1} - u_i|`;
+  :math:`\sum_i |u_{i+1} - u_i|`, also per second of the window (control activity, e.g. under noise);
+* **transient effort** -- what the recovery costs beyond holding the plant: with ``u_ss`` the
+  holding input the window settles to (the mean of ``u`` over the window's last tenth, trapezoidal),
+  the peak :math:`\max |u - u_{ss}|` and the energy :math:`\int (u - u_{ss})^2 dt` (trapezoidal).
+  RMS ``u`` and peak ``|u|`` are dominated by the holding input, which every controller must
+  supply alike; these two are not;
+* **hidden share** -- per backstepping step, the window's time-mean of
+  :math:`\rho_k = \|q_k\|^2 / \|\hat\sigma_k\|^2 = \|q_k\|^2 / (\|q_k\|^2 + 1)`, the share of
+  :math:`\|\hat\sigma_k\|^2` that the hidden outputs carry (the rest is the bias entry 1): the
+  memory's read ``c_w q`` scales the W-law's effect on :math:`\hat h_k` by about :math:`1 + c_w \rho_k`;
+* **W-path gain factor** -- per step, the window's time-mean of
+  :math:`\gamma_k = \phi_k^T(\hat\sigma_k + [M_{k,r}; 0]) / \phi_k^T\hat\sigma_k` with
+  :math:`\phi_k = \hat\sigma_k - \hat\sigma_k'\hat V_k^T x_{k,e}` the regressor of the W-law (eq.
+  nnupdate): the rate at which the W-law moves :math:`\hat h_k` per unit :math:`e_k`, over the same
+  rate without the memory's read. An NN whose ``C_w`` is scaled by :math:`\gamma_k` moves
+  :math:`\hat h_k` as fast (docs/studies/equivalent_gain.md). It is computed from ``q`` and
+  ``M_r`` alone: :math:`\hat\sigma'\hat V^T x_e = q(1-q)\,\mathrm{logit}\,q` per unit;
 * **weight drift** -- the change of the norms ``||W_hat_k||_F`` and ``||V_hat_k||_F`` over the window
   (last sample less first), per backstepping step.
 
-:func:`run_metrics` gives the same effort and drift figures for the whole run, and the peak
-``|e_1|`` *after the first change* (the whole run's peak is just ``|e_1(0)|`` in the paper's
-scenarios, so it tells nothing).
+:func:`startup_metrics` gives the same for the start-up window, from the first sample to the first
+change (index 0; its settling time is measured from ``t[0]``). :func:`run_metrics` gives the
+same effort and drift figures for the whole run, and the peak ``|e_1|`` *after the first change*
+(the whole run's peak is just ``|e_1(0)|`` in the paper's scenarios, so it tells nothing); over the
+run's last half, the least-squares **slope** of each weight norm (a drift that has not stopped, e.g.
+under noise without sigma-modification) and the control activity (total variation of ``u`` per second).
 """
 
 from __future__ import annotations
@@ -25,8 +45,23 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+from scipy.special import xlogy
 
-__all__ = ["ChangeMetrics", "settling_time", "effort", "drift", "change_metrics", "run_metrics", "reduction"]
+__all__ = [
+    "ChangeMetrics",
+    "settling_time",
+    "effort",
+    "holding_input",
+    "transient_effort",
+    "hidden_share",
+    "w_path_gain",
+    "slope",
+    "drift",
+    "change_metrics",
+    "startup_metrics",
+    "run_metrics",
+    "reduction",
+]
 
 
 @dataclass
@@ -39,11 +74,18 @@ class ChangeMetrics:
     settling_time: float | None
     peak_abs_error: float
     final_abs_error: float
+    initial_abs_error: float | None = None
     peak_abs_u: float | None = None
     rms_u: float | None = None
     total_variation_u: float | None = None
+    total_variation_u_per_s: float | None = None
+    u_ss: float | None = None
+    peak_abs_du: float | None = None
+    transient_energy_u: float | None = None
     W_hat_norm_drift: list = field(default_factory=list)
     V_hat_norm_drift: list = field(default_factory=list)
+    hidden_share: list = field(default_factory=list)
+    gain_factor: list = field(default_factory=list)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -97,6 +139,63 @@ def effort(t, u) -> tuple[float, float, float]:
     return peak, rms, float(np.sum(np.abs(np.diff(u))))
 
 
+def _trapezoid(t: np.ndarray, v: np.ndarray) -> float:
+    return float(np.sum((v[1:] + v[:-1]) * np.diff(t)) / 2)
+
+
+def holding_input(t, u, fraction: float = 0.1) -> float:
+    """``u_ss``: the mean of ``u`` ``(T,)`` over the last ``fraction`` of the window ``[t[0], t[-1]]``
+    (trapezoidal; the last sample alone where that stretch holds fewer than two samples)."""
+    t, u = _pair(t, u, "u")
+    if not 0 < fraction <= 1:
+        raise ValueError(f"fraction: expected a value in (0, 1], got {fraction!r}")
+    m = t >= t[-1] - fraction * (t[-1] - t[0]) - 1e-12
+    if m.sum() < 2:
+        return float(u[-1])
+    return _trapezoid(t[m], u[m]) / float(t[m][-1] - t[m][0])
+
+
+def transient_effort(t, u, u_ss: float | None = None) -> tuple[float, float, float]:
+    """``(u_ss, peak |u - u_ss|, integral of (u - u_ss)^2 dt)`` of one window (module docstring);
+    ``u_ss`` defaults to :func:`holding_input`."""
+    t, u = _pair(t, u, "u")
+    u_ss = holding_input(t, u) if u_ss is None else float(u_ss)
+    du = u - u_ss
+    energy = _trapezoid(t, du * du) if len(t) > 1 else 0.0
+    return u_ss, float(np.max(np.abs(du))), energy
+
+
+def hidden_share(q) -> np.ndarray:
+    """``rho = ||q||^2 / (||q||^2 + 1)`` ``(T,)`` of the hidden outputs ``q`` ``(T, N)``: the share of
+    ``||sigma_hat||^2 = ||q||^2 + 1`` they carry (module docstring)."""
+    q = np.asarray(q, dtype=float)
+    if q.ndim != 2:
+        raise ValueError(f"q: expected a (T, N) array, got shape {q.shape}")
+    s = np.sum(q * q, axis=-1)
+    return s / (s + 1.0)
+
+
+def w_path_gain(q, M_r) -> np.ndarray:
+    """``gamma`` ``(T,)`` of the hidden outputs ``q`` ``(T, N)`` and the memory read ``M_r`` ``(T, N)``
+    (module docstring): ``1 + phi^T M_r / (phi^T q + 1)`` with ``phi = q - q (1 - q) logit(q)``."""
+    q = np.asarray(q, dtype=float)
+    M_r = np.asarray(M_r, dtype=float)
+    if q.ndim != 2 or M_r.shape != q.shape:
+        raise ValueError(f"q, M_r: expected two (T, N) arrays of one shape, got {q.shape}, {M_r.shape}")
+    # q (1 - q) logit q = (1 - q) q log q - q (1 - q) log(1 - q), each term 0 at q = 0 or 1
+    phi = q - ((1 - q) * xlogy(q, q) - q * xlogy(1 - q, 1 - q))
+    return 1.0 + np.sum(phi * M_r, -1) / (np.sum(phi * q, -1) + 1.0)
+
+
+def slope(t, values) -> list[float]:
+    """The least-squares slope of each column of ``values`` ``(T, n)`` against ``t`` ``(T,)`` (per second)."""
+    t, v = _pair(t, values, "values")
+    if v.ndim != 2 or len(t) < 2:
+        raise ValueError(f"t, values: expected (T,) and (T, n) with T >= 2, got {t.shape}, {v.shape}")
+    tc = t - t.mean()
+    return [float(x) for x in (tc @ (v - v.mean(0))) / (tc @ tc)]
+
+
 def drift(norms) -> list[float]:
     """The change of each column of ``norms`` ``(T, n)`` from its first sample to its last."""
     norms = np.asarray(norms, dtype=float)
@@ -117,8 +216,52 @@ def _windows(t: np.ndarray, change_times, t_end: float):
         yield i + 1, tc, tn, m
 
 
+def _window(
+    index: int, tc: float, tn: float, t, e, m, band, u, W_hat_norm, V_hat_norm, q, M_r
+) -> ChangeMetrics:
+    """The metrics of the samples ``m`` of one window (module docstring)."""
+    aw = np.abs(e[m])
+    cm = ChangeMetrics(
+        index,
+        tc,
+        tn,
+        settling_time(t[m], e[m], band),
+        float(np.nanmax(aw)) if np.isfinite(aw).any() else float("nan"),
+        float(aw[-1]),
+        float(aw[0]),
+    )
+    if u is not None:
+        tw, uw = t[m], np.asarray(u, dtype=float)[m]
+        cm.peak_abs_u, cm.rms_u, cm.total_variation_u = effort(tw, uw)
+        span = float(tw[-1] - tw[0])
+        cm.total_variation_u_per_s = cm.total_variation_u / span if span > 0 else None
+        cm.u_ss, cm.peak_abs_du, cm.transient_energy_u = transient_effort(tw, uw)
+    if W_hat_norm is not None:
+        cm.W_hat_norm_drift = drift(np.asarray(W_hat_norm)[m])
+    if V_hat_norm is not None:
+        cm.V_hat_norm_drift = drift(np.asarray(V_hat_norm)[m])
+    if q is not None:
+        reads = [None] * len(q) if M_r is None else M_r
+        for qk, Mk in zip(q, reads):
+            qw = None if qk is None else np.asarray(qk)[m]
+            cm.hidden_share.append(None if qw is None else float(np.mean(hidden_share(qw))))
+            gain = None if qw is None else 1.0 if Mk is None else np.mean(w_path_gain(qw, np.asarray(Mk)[m]))
+            cm.gain_factor.append(None if gain is None else float(gain))
+    return cm
+
+
 def change_metrics(
-    t, e1, change_times, band: float, t_end: float | None = None, *, u=None, W_hat_norm=None, V_hat_norm=None
+    t,
+    e1,
+    change_times,
+    band: float,
+    t_end: float | None = None,
+    *,
+    u=None,
+    W_hat_norm=None,
+    V_hat_norm=None,
+    q=None,
+    M_r=None,
 ) -> list[ChangeMetrics]:
     """Per-change metrics of one trajectory.
 
@@ -127,30 +270,28 @@ def change_metrics(
     t: ``(T,)`` output times (containing each change time); e1: ``(T,)`` the tracking error;
     change_times: the abrupt changes; band: the absolute settling band; t_end: the end of the last
     window (default ``t[-1]``); u: ``(T,)`` the plant input (effort metrics); W_hat_norm, V_hat_norm:
-    ``(T, n)`` the weight norms (drift metrics).
+    ``(T, n)`` the weight norms (drift metrics); q, M_r: per backstepping step the hidden outputs
+    and the memory read ``(T, N)``, or ``None`` for a step without a network (without a memory):
+    the hidden share and the W-path gain factor (1 without a memory read).
     """
     t, e = _pair(t, e1, "e1")
     t_end = float(t[-1]) if t_end is None else float(t_end)
-    a = np.abs(e)
-    out = []
-    for i, tc, tn, m in _windows(t, change_times, t_end):
-        aw = a[m]
-        cm = ChangeMetrics(
-            i,
-            tc,
-            tn,
-            settling_time(t[m], e[m], band),
-            float(np.nanmax(aw)) if np.isfinite(aw).any() else float("nan"),
-            float(aw[-1]),
-        )
-        if u is not None:
-            cm.peak_abs_u, cm.rms_u, cm.total_variation_u = effort(t[m], np.asarray(u, dtype=float)[m])
-        if W_hat_norm is not None:
-            cm.W_hat_norm_drift = drift(np.asarray(W_hat_norm)[m])
-        if V_hat_norm is not None:
-            cm.V_hat_norm_drift = drift(np.asarray(V_hat_norm)[m])
-        out.append(cm)
-    return out
+    return [
+        _window(i, tc, tn, t, e, m, band, u, W_hat_norm, V_hat_norm, q, M_r)
+        for i, tc, tn, m in _windows(t, change_times, t_end)
+    ]
+
+
+def startup_metrics(
+    t, e1, change_times, band: float, *, u=None, W_hat_norm=None, V_hat_norm=None, q=None, M_r=None
+) -> ChangeMetrics:
+    """The metrics of the start-up window, ``[t[0], first change)`` (the whole run without changes),
+    as :func:`change_metrics` gives them for a change window, with index 0 and ``t = t[0]``."""
+    t, e = _pair(t, e1, "e1")
+    times = sorted(float(c) for c in change_times if float(c) > t[0])
+    tn = times[0] if times else float(t[-1])
+    m = t < tn - 1e-12 if times else np.ones(len(t), dtype=bool)
+    return _window(0, float(t[0]), tn, t, e, m, band, u, W_hat_norm, V_hat_norm, q, M_r)
 
 
 def run_metrics(t, e1, change_times, *, u=None, W_hat_norm=None, V_hat_norm=None) -> dict:
@@ -168,12 +309,16 @@ def run_metrics(t, e1, change_times, *, u=None, W_hat_norm=None, V_hat_norm=None
     )
     last = t >= t[0] + 0.75 * (t[-1] - t[0]) - 1e-12
     out["steady_rms_error"] = effort(t[last], e[last])[1]
+    half = t >= t[0] + 0.5 * (t[-1] - t[0]) - 1e-12
     if u is not None:
         out["peak_abs_u"], out["rms_u"], out["total_variation_u"] = effort(t, u)
-    if W_hat_norm is not None:
-        out["W_hat_norm_drift"] = drift(W_hat_norm)
-    if V_hat_norm is not None:
-        out["V_hat_norm_drift"] = drift(V_hat_norm)
+        span = float(t[half][-1] - t[half][0])
+        tv_half = effort(t[half], np.asarray(u, dtype=float)[half])[2]
+        out["late_total_variation_u_per_s"] = tv_half / span if span > 0 else None
+    for name, norms in (("W_hat_norm", W_hat_norm), ("V_hat_norm", V_hat_norm)):
+        if norms is not None:
+            out[f"{name}_drift"] = drift(norms)
+            out[f"{name}_late_slope"] = slope(t[half], np.asarray(norms)[half]) if half.sum() >= 2 else None
     return out
 
 

@@ -5,28 +5,31 @@ A study file is a sweep file (:mod:`~mann_torch.runner.sweep`) with a ``study`` 
 .. code-block:: yaml
 
     study:
-      kind: pareto            # pareto | regimes | noise
-      change: 2               # pareto: the change window compared
-      seed_key: initial_weights.seed   # swept key of the repetitions (averaged over, or shown per seed)
+      kind: equivalent_gain   # equivalent_gain | pareto | regimes | noise
+      change: 2               # the change window compared (equivalent_gain, pareto)
+      seed_key: initial_weights.seed   # swept key of the repetitions: the bootstrap's clusters
+      baseline: [nn_4, nn_8]  # equivalent_gain: the NN curve's controllers (default: those without memory)
+      margin: 0.05            # equivalence within +-5%
       oracle: {point: 0, controller: mann}   # the point cross-checked against an independent solve
 
 ``mann-torch study FILE`` solves the sweep (the points of one structure as one batched solve,
 :func:`~mann_torch.runner.sweep.run_sweep`), then writes into the sweep's run directory, beside
-``points.csv``: ``study.md`` (the tables of the answer), ``study.csv`` (the rows those tables are
-made of) and the figures, and logs the solves per second.
+``points.csv``: ``study.csv`` (the flat rows the tables are made of), ``study.md`` (the tables,
+rendered from those rows alone), ``study.json`` (the section, the swept keys, the timing and the
+cross-check: what :func:`render_study_dir` needs to render ``study.md`` again from the committed
+files) and the figures, and logs the solves per second.
 
-Analyses (``kind``), over the controllers of the sweep (each a *family*):
+The analyses (``kind``, :mod:`~mann_torch.outputs.studies`) compare the controllers of the sweep
+(each a *family*), with cluster-bootstrap intervals over ``seed_key`` and equivalence tests:
 
-* ``pareto``: per family the settling time after change ``change`` against the peak ``|u|`` and
-  against the RMS ``u`` of that change window, every point and the family's Pareto front
-  (:mod:`~mann_torch.outputs.pareto`); which families are on the front of all points together,
-  in all and per seed.
-* ``regimes``: a recurring-regime schedule (``changes: {regimes: ...}``): per family, regime and
-  visit, the mean settling time over the points (and how many settled); the ratio of the last
-  visit's to the first.
-* ``noise``: per family and value of the other swept keys (for example ``noise.std`` and
-  ``constants.kappa``), the means over the seeds of the steady-state RMS ``e_1``, the drift of
-  ``||W_hat_k||_F`` and ``||V_hat_k||_F`` and the RMS ``u``.
+* ``equivalent_gain``: the NN gain that settles as fast as each memory point, against predictions
+  from the loop; the settling time and transient effort at the predicted gain;
+* ``pareto``: settling time against transient effort after change ``change`` and in the start-up,
+  per family and together (:mod:`~mann_torch.outputs.pareto`);
+* ``regimes``: a recurring-regime schedule: per family, regime and visit the settling time of the
+  visits that open with a settled error, and whether a regime is recovered faster when it returns;
+* ``noise``: the steady error, the weight norms' late slopes and the control activity under
+  measurement noise, and when anything diverges.
 
 **Cross-check.** The point ``oracle.point``, controller ``oracle.controller`` is solved again by
 the independent NumPy/SciPy closed loop (:mod:`mann_torch.oracle`) where that covers it (the
@@ -43,7 +46,6 @@ import io
 import json
 import math
 import sys
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -53,15 +55,32 @@ from pydantic import Field, ValidationError
 
 from ..errors import ConfigError
 from ..outputs.metrics import change_metrics
-from ..outputs.pareto import front_table, plot_fronts
-from ..outputs.report import fmt_time
+from ..outputs.studies import ANALYSES as STUDY_ANALYSES
+from ..outputs.studies import figures as study_figures
 from .builders import build_loop
 from .config import Number, StrictModel, Text, apply_overrides, format_validation_error, read_config_file
 from .experiment import AUTO, settling_band
 from .rundir import atomic_write_text
-from .sweep import SWEEP_NAMED_ENTRIES, SweepConfig, SweepPoint, failure_lines, run_sweep, sweep_from_mapping
+from .sweep import (
+    SWEEP_FLAT_SECTIONS,
+    SWEEP_NAMED_ENTRIES,
+    SweepConfig,
+    SweepPoint,
+    failure_lines,
+    run_sweep,
+    sweep_from_mapping,
+)
 
-__all__ = ["StudySpec", "load_study", "run_study", "run_study_cli", "oracle_check"]
+__all__ = [
+    "StudySpec",
+    "load_study",
+    "run_study",
+    "run_study_cli",
+    "oracle_check",
+    "render_study",
+    "render_study_dir",
+    "read_study_csv",
+]
 
 #: Largest settling-time difference (s) and ``|e_1|`` difference the cross-check passes with.
 ORACLE_SETTLING_TOL = 1e-2
@@ -76,11 +95,16 @@ class OracleSpec(StrictModel):
 class StudySpec(StrictModel):
     """The ``study`` section (module docstring)."""
 
-    kind: Literal["pareto", "regimes", "noise"]
+    kind: Literal["pareto", "regimes", "noise", "equivalent_gain"]
     change: Annotated[int, Number, Field(ge=1)] = 1
     seed_key: Text = "initial_weights.seed"
     description: Text = ""
     oracle: OracleSpec = Field(default_factory=OracleSpec)
+    #: the controllers the memory families are compared with (equivalent_gain: the NN curve over
+    #: its gain); default: every controller without a memory read
+    baseline: list[Text] | None = None
+    #: the equivalence margin of a ratio (0.05: within +-5% of 1)
+    margin: Annotated[float, Number, Field(gt=0, lt=1)] = 0.05
 
 
 def load_study(
@@ -91,7 +115,9 @@ def load_study(
     ``overrides`` (``--set``) reach both, for example ``study.change=3`` or ``grid.constants.K=[20]``.
     """
     path = Path(path)
-    raw = apply_overrides(read_config_file(path), overrides or [], named=SWEEP_NAMED_ENTRIES)
+    raw = apply_overrides(
+        read_config_file(path), overrides or [], named=SWEEP_NAMED_ENTRIES, flat=SWEEP_FLAT_SECTIONS
+    )
     section = raw.pop("study", None)
     if not isinstance(section, dict):
         raise ConfigError(
@@ -123,12 +149,25 @@ def load_study(
             f"{spec.oracle.controller!r}",
             key="study.oracle.controller",
         )
-    if spec.kind == "pareto":
+    if spec.baseline is not None:
+        missing = [b for b in spec.baseline if b not in ctrls]
+        if missing:
+            raise ConfigError(
+                f"study.baseline: expected controllers of the sweep {ctrls}, got unknown {missing}",
+                key="study.baseline",
+            )
+    if spec.kind == "equivalent_gain" and sw.record != "default":
+        raise ConfigError(
+            "record: kind equivalent_gain measures the hidden share and the W-path gain from the hidden "
+            f"layers: set record: default in the sweep, got {sw.record!r}",
+            key="record",
+        )
+    if spec.kind in ("pareto", "equivalent_gain"):
         n = min(_n_changes(p.cfg) for p in points)
         if n == 0:
             raise ConfigError(
-                "study.kind: kind pareto compares the settling after a change, and the sweep's points have "
-                "no change inside the horizon (set changes)",
+                f"study.kind: kind {spec.kind} compares the settling after a change, and the sweep's points "
+                "have no change inside the horizon (set changes)",
                 key="study.kind",
             )
         if spec.change > n:
@@ -157,353 +196,6 @@ def _n_changes(cfg) -> int:
 
 
 # -- analyses ------------------------------------------------------------------------------------
-def _ok(rows):
-    return [r for r in rows if r.get("status") == "ok"]
-
-
-def _num(v, fmt=".3g") -> str:
-    return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
-
-
-def _mean(vals) -> float | None:
-    vals = [float(v) for v in vals if v is not None and math.isfinite(float(v))]
-    return float(np.mean(vals)) if vals else None
-
-
-def _md(head: Sequence[str], body: Sequence[Sequence[str]]) -> list[str]:
-    return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + [
-        "| " + " | ".join(str(c) for c in r) + " |" for r in body
-    ]
-
-
-def _pareto(
-    spec: StudySpec, sw: SweepConfig, rows: list[dict], run_dir: Path
-) -> tuple[list[str], list[dict]]:
-    k = spec.change
-    keys = list(sw.grid) + list(sw.zip)
-    flat, seen = [], set()
-    for r in _ok(rows):
-        c = r["changes"][k - 1]
-        # points that differ only in constants their controller does not use (the NN's c_w) are one
-        # solve, with identical metrics to the last bit: counted once
-        same = (r["controller"], json.dumps(r["changes"], default=float), r.get("final_abs_error"))
-        if same in seen:
-            continue
-        seen.add(same)
-        flat.append(
-            {
-                "family": r["controller"],
-                **{key: r.get(key) for key in keys},
-                "settling_time": c["settling_time"],
-                "peak_abs_u": c.get("peak_abs_u"),
-                "rms_u": c.get("rms_u"),
-            }
-        )
-    t_k = rows[0]["changes"][k - 1]["t"] if rows and rows[0].get("changes") else float("nan")
-    lines = [f"Settling time after change {k} (t = {t_k:g} s) against the effort in its window.", ""]
-    families = list(dict.fromkeys(f["family"] for f in flat))
-    summary = []
-    for fam in families:
-        sub = [f for f in flat if f["family"] == fam]
-        settled = [f for f in sub if f["settling_time"] is not None]
-        summary.append(
-            [
-                fam,
-                len(sub),
-                len(settled),
-                _num(min((f["settling_time"] for f in settled), default=None)),
-                _num(_mean(f["settling_time"] for f in settled)),
-                _num(min((f["peak_abs_u"] for f in sub), default=None), ".4g"),
-                _num(min((f["rms_u"] for f in sub), default=None), ".4g"),
-            ]
-        )
-    for effort, label in (("peak_abs_u", "peak abs u"), ("rms_u", "RMS u")):
-        front = front_table(flat, "family", effort, "settling_time", keys)
-        on = {fam: sum(1 for f in front if f["family"] == fam and f["overall"]) for fam in families}
-        for row, fam in zip(summary, families):
-            row.append(on[fam])
-        plot_fronts(
-            flat,
-            "family",
-            effort,
-            "settling_time",
-            run_dir / f"pareto_{effort}.png",
-            title=f"{sw.name}: change {k} (t = {t_k:g} s)",
-            xlabel=f"{label} in the window of change {k}",
-            ylabel=f"settling time after change {k} (s)",
-        )
-        lines += [f"### Fronts: settling time against {label}", ""]
-        lines += _md(
-            ["family", *keys, label, "settling time (s)", "on the overall front"],
-            [
-                [
-                    f["family"],
-                    *[f.get(key) for key in keys],
-                    _num(f[effort], ".4g"),
-                    fmt_time(f["settling_time"]),
-                ]
-                + ["yes" if f["overall"] else "no"]
-                for f in front
-            ],
-        )
-        lines += ["", f"![{label}](pareto_{effort}.png)", ""]
-        # per seed: the overall front of that seed's points
-        seeds = list(dict.fromkeys(f.get(spec.seed_key) for f in flat))
-        per_seed = []
-        for s in seeds:
-            sub = [f for f in flat if f.get(spec.seed_key) == s]
-            fr = front_table(sub, "family", effort, "settling_time", keys)
-            per_seed.append(
-                [s] + [sum(1 for f in fr if f["family"] == fam and f["overall"]) for fam in families]
-            )
-        lines += [f"Points on the overall front ({label}) per {spec.seed_key}:", ""]
-        lines += _md([spec.seed_key, *families], per_seed) + [""]
-    budget_lines = _budgets(flat, families, "peak_abs_u", "peak abs u") + _gain_matched(flat, spec.seed_key)
-    head = ["family", "points", "settled", "best settling (s)", "mean settling (s)", "least peak abs u"]
-    head += ["least RMS u", "on the overall front (peak abs u)", "on the overall front (RMS u)"]
-    return ["### Summary", "", *_md(head, summary), "", *budget_lines, *lines], flat
-
-
-def _gain_matched(flat: list[dict], seed_key: str, baseline: str = "nn") -> list[str]:
-    r"""Each memory family's settling time over the plain NN's at the same *effective* learning gain.
-
-    The settled memory read is ``c_w q``, so a memory scales the W-law's gain by up to ``1 + c_w``
-    (README, ablations). For every settled point of a memory family (``c_w`` and ``C_w`` swept) the
-    NN's settling time at ``C_w = (1 + c_w) C_w`` with the same ``K`` and seed is interpolated
-    (piecewise linear in log-log over the NN's swept ``C_w``, which the grid ties to ``C_v``; points
-    outside the NN's range are left out). A ratio below 1: the memory settles faster than the gain
-    it amounts to; ``[]`` when the keys are not swept or there is no NN family.
-    """
-    keys = ("constants.K", "constants.C_w", "constants.c_w", seed_key)
-    if not flat or any(k not in flat[0] for k in keys) or baseline not in {f["family"] for f in flat}:
-        return []
-    curves: dict[tuple, list] = {}
-    for f in flat:
-        if f["family"] == baseline and f["settling_time"]:
-            curves.setdefault((f["constants.K"], f[seed_key]), []).append(
-                (f["constants.C_w"], f["settling_time"])
-            )
-    ratios: dict[str, list[float]] = {}
-    for f in flat:
-        pts = sorted(curves.get((f["constants.K"], f[seed_key]), []))
-        if f["family"] == baseline or not f["settling_time"] or len(pts) < 2:
-            continue
-        gain = math.log((1 + f["constants.c_w"]) * f["constants.C_w"])
-        xs, ys = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
-        if xs[0] <= gain <= xs[-1]:
-            ratios.setdefault(f["family"], []).append(f["settling_time"] / math.exp(np.interp(gain, xs, ys)))
-    if not ratios:
-        return []
-    body = [
-        [
-            fam,
-            len(v),
-            f"{np.median(v):.3f}",
-            f"{np.quantile(v, 0.25):.3f} – {np.quantile(v, 0.75):.3f}",
-            f"{np.mean(np.array(v) < 1 - 1e-9):.2f}",  # a tie is not a win
-        ]
-        for fam, v in ratios.items()
-    ]
-    return [
-        f"Settling time over the `{baseline}`'s at the same effective gain (1 + c_w) C_w, same K and seed "
-        f"(the `{baseline}`'s settling time interpolated in C_w = C_v):",
-        "",
-        *_md(["family", "points", "median ratio", "quartiles", "share below 1"], body),
-        "",
-    ]
-
-
-def _budgets(flat: list[dict], families: list, effort: str, label: str) -> list[str]:
-    """The best settling time of each family among its points whose ``effort`` is within a budget:
-    the quartiles of every point's effort (the same effort for every family: a matched comparison)."""
-    efforts = [f[effort] for f in flat if f[effort] is not None]
-    if not efforts:
-        return []
-    budgets = [float(np.quantile(efforts, q)) for q in (0.25, 0.5, 0.75, 1.0)]
-    body = []
-    for b in budgets:
-        row = [f"{b:.4g}"]
-        for fam in families:
-            ok = [
-                f["settling_time"]
-                for f in flat
-                if f["family"] == fam
-                and f[effort] is not None
-                and f[effort] <= b
-                and f["settling_time"] is not None
-            ]
-            row.append(_num(min(ok), ".3g") if ok else "–")
-        body.append(row)
-    return [
-        f"Best settling time (s) of each family among its points with {label} at most the budget (the "
-        f"quartiles of all points' {label}, the last the largest):",
-        "",
-        *_md([f"{label} budget", *families], body),
-        "",
-    ]
-
-
-def _others(sw: SweepConfig, spec: StudySpec) -> list[str]:
-    return [k for k in list(sw.grid) + list(sw.zip) if k != spec.seed_key]
-
-
-def _regimes(
-    spec: StudySpec, sw: SweepConfig, rows: list[dict], run_dir: Path
-) -> tuple[list[str], list[dict]]:
-    others = _others(sw, spec)
-    cells: dict[tuple, dict] = {}
-    for r in _ok(rows):
-        for c in r["changes"]:
-            key = (r["controller"], *[r.get(k) for k in others], c["regime"], c["level"])
-            cells.setdefault(key, {}).setdefault(c["visit"], []).append(c["settling_time"])
-    flat, body = [], []
-    visits = sorted({v for d in cells.values() for v in d})
-    for key, d in cells.items():
-        means = {v: _mean(d.get(v, [])) for v in visits}
-        seen = [means[v] for v in visits if means.get(v) is not None]
-        ratio = seen[-1] / seen[0] if len(seen) >= 2 and seen[0] else None
-        body.append(
-            [*key[:-2], f"{key[-2]} ({key[-1]:g})"]
-            + [
-                "–"
-                if v not in d
-                else f"{fmt_time(means[v])} ({sum(x is not None for x in d[v])}/{len(d[v])})"
-                for v in visits
-            ]
-            + [_num(ratio)]
-        )
-        flat.append(
-            {
-                "family": key[0],
-                **dict(zip(others, key[1:-2])),
-                "regime": key[-2],
-                "level": key[-1],
-                **{f"visit_{v}": means[v] for v in visits},
-                "last_over_first": ratio,
-            }
-        )
-    head = ["family", *others, "regime (level)", *[f"visit {v}" for v in visits], "last / first visit"]
-    lines = [
-        f"Mean settling time (s) over the {spec.seed_key} values after each entry into a regime, of "
-        "the points that settled (settled/points); the run starts in regime 0, whose first visit has "
-        "no change window. Last / first: the mean of the last visit with a settled point over the first's.",
-        "",
-        *_md(head, body),
-        "",
-    ]
-    _plot_visits(flat, visits, run_dir / "regime_visits.png", sw.name)
-    lines += ["![visits](regime_visits.png)", ""]
-    return lines, flat
-
-
-def _plot_visits(flat: list[dict], visits: list[int], path: Path, title: str) -> None:
-    from matplotlib.figure import Figure
-
-    regimes = sorted({f["regime"] for f in flat})
-    fig = Figure(figsize=(4.2 * len(regimes), 3.8))
-    for j, reg in enumerate(regimes):
-        ax = fig.add_subplot(1, len(regimes), j + 1)
-        for f in (f for f in flat if f["regime"] == reg):
-            ys = [f[f"visit_{v}"] for v in visits]
-            xs = [v for v, y in zip(visits, ys) if y is not None]
-            label = f["family"] + "".join(f", {k}={f[k]}" for k in f if "." in k)
-            ax.plot(xs, [y for y in ys if y is not None], "o-", label=label)
-        ax.set_title(f"regime {reg} (level {flat[[f['regime'] for f in flat].index(reg)]['level']:g})")
-        ax.set_xlabel("visit")
-        ax.set_ylabel("mean settling time (s)")
-        ax.grid(alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7)
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-
-
-def _noise(spec: StudySpec, sw: SweepConfig, rows: list[dict], run_dir: Path) -> tuple[list[str], list[dict]]:
-    others = _others(sw, spec)
-    groups: dict[tuple, list[dict]] = {}
-    for r in rows:
-        groups.setdefault((r["controller"], *[r.get(k) for k in others]), []).append(r)
-    flat, body = [], []
-    for key, rs in groups.items():
-        ok = _ok(rs)
-        n_steps = max((len(r.get("W_hat_norm_drift") or []) for r in ok), default=0)
-        f = {
-            "family": key[0],
-            **dict(zip(others, key[1:])),
-            "ok": len(ok),
-            "points": len(rs),
-            "steady_rms_error": _mean(r.get("steady_rms_error") for r in ok),
-            "rms_u": _mean(r.get("rms_u") for r in ok),
-        }
-        for which in ("W_hat", "V_hat"):
-            for i in range(n_steps):
-                f[f"{which}_{i + 1}_drift"] = _mean(r[f"{which}_norm_drift"][i] for r in ok)
-        flat.append(f)
-        drift = ", ".join(_num(f.get(f"W_hat_{i + 1}_drift")) for i in range(n_steps))
-        vdrift = ", ".join(_num(f.get(f"V_hat_{i + 1}_drift")) for i in range(n_steps))
-        body.append(
-            [
-                *key,
-                f"{len(ok)}/{len(rs)}",
-                _num(f["steady_rms_error"]),
-                drift,
-                vdrift,
-                _num(f["rms_u"], ".4g"),
-            ]
-        )
-    head = ["family", *others, "finished", "steady RMS e_1", "drift of norm W_hat_k", "drift of norm V_hat_k"]
-    head += ["RMS u"]
-    lines = [
-        f"Means over the {spec.seed_key} values. Steady RMS e_1: over the last quarter of the run; the "
-        "drifts: last minus first Frobenius norm over the run, per backstepping step k.",
-        "",
-        *_md(head, body),
-        "",
-    ]
-    x = next((k for k in others if k.startswith("noise.std")), None)
-    if x is not None:
-        _plot_noise(flat, x, [k for k in others if k != x], run_dir / "noise.png", sw.name)
-        lines += ["![noise](noise.png)", ""]
-    return lines, flat
-
-
-def _plot_noise(flat: list[dict], x: str, rest: list[str], path: Path, title: str) -> None:
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(10, 3.8))
-    axes = [fig.add_subplot(1, 2, j + 1) for j in range(2)]
-    curves: dict[tuple, list] = {}
-    n = max((int(k.split("_")[2]) for f in flat for k in f if k.startswith("W_hat_")), default=1)
-    for f in flat:
-        curves.setdefault((f["family"], *[f[k] for k in rest]), []).append(f)
-    for key, fs in curves.items():
-        fs = sorted(fs, key=lambda f: _std_of(f[x]))
-        label = key[0] + "".join(f", {k}={v}" for k, v in zip(rest, key[1:]))
-        xs = [_std_of(f[x]) for f in fs]
-        axes[0].plot(xs, [f["steady_rms_error"] for f in fs], "o-", label=label)
-        axes[1].plot(xs, [f.get(f"W_hat_{n}_drift") for f in fs], "o-", label=label)
-    axes[0].set_ylabel("steady RMS e_1")
-    axes[1].set_ylabel(f"drift of norm W_hat_{n} (the last step)")
-    positive = [_std_of(f[x]) for f in flat if _std_of(f[x]) > 0]
-    for ax in axes:
-        ax.set_xlabel(f"{x} (first component)")
-        if positive:  # logarithmic above the smallest std, linear through 0
-            ax.set_xscale("symlog", linthresh=min(positive))
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-
-
-def _std_of(v) -> float:
-    return float(v[0] if isinstance(v, list) else v)
-
-
-ANALYSES = {"pareto": _pareto, "regimes": _regimes, "noise": _noise}
-
-
 # -- the cross-check -------------------------------------------------------------------------------
 def _oracle_covers(cfg, name: str) -> str | None:
     """Why the SciPy oracle cannot solve controller ``name`` of ``cfg`` (``None`` if it can)."""
@@ -596,6 +288,10 @@ def oracle_check(point: SweepPoint, name: str, row: dict, base_dir: Path | None 
     return out
 
 
+def _num(v, fmt: str) -> str:
+    return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
+
+
 def _oracle_lines(chk: dict) -> list[str]:
     by = (
         "the independent NumPy/SciPy oracle"
@@ -669,34 +365,43 @@ def _mark(run_dir: Path, status: str, message: str) -> None:
     atomic_write_text(path, json.dumps(doc, indent=2))
 
 
+def _annotate(rows: list[dict], points: list[SweepPoint]) -> None:
+    """Give each row its point's swept values, its controller's memory mode and merged constants
+    (what an analysis compares)."""
+    by_index = {p.index: p for p in points}
+    for r in rows:
+        r["swept"] = dict(by_index[r["point"]].values)
+        cfg = by_index[r["point"]].cfg
+        r["memory"] = cfg.controllers[r["controller"]].memory
+        r["constants"] = cfg.constants_for(r["controller"])
+
+
 def _analyse(spec, sw, points, rows, run_dir: Path, base_dir) -> tuple[Path, dict]:
     """The analysis, the cross-check and the study files of a solved sweep (:func:`run_study`)."""
     groups = json.loads((run_dir / "metrics.json").read_text())["groups"]
     solves, seconds = sum(g["solved"] for g in groups), sum(g["seconds"] for g in groups)
-    lines, flat = ANALYSES[spec.kind](spec, sw, rows, run_dir)
+    keys = list(sw.grid) + list(sw.zip)
+    _annotate(rows, points)
     pt = points[spec.oracle.point]
     name = spec.oracle.controller or next(iter(pt.cfg.controllers))
     row = next(r for r in rows if r["point"] == pt.index and r["controller"] == name)
     chk = oracle_check(pt, name, row, base_dir) if row.get("status") == "ok" else None
-    head = [f"# Study {sw.name} ({spec.kind})", ""]
-    if spec.description:
-        head += [spec.description.strip(), ""]
     failed = sum(1 for r in rows if r.get("status") != "ok")
-    head += [
-        f"{len(points)} points, {len(rows)} results ({failed} failed) from {solves} distinct solves in "
-        f"{len(groups)} batched groups: {seconds:.1f} s, {solves / seconds if seconds else 0:.1f} solves/s "
-        f"(torch threads: {torch.get_num_threads()}). Every point's values are in `points.csv`.",
-        "",
-    ]
-    tail = _oracle_lines(chk) if chk else ["Cross-check: the point's solve failed; nothing to compare.", ""]
-    atomic_write_text(run_dir / "study.md", "\n".join(head + lines + tail) + "\n")
-    buf = io.StringIO()
-    if flat:
-        fields = list(dict.fromkeys(k for f in flat for k in f))
-        w = csv.DictWriter(buf, fieldnames=fields)
-        w.writeheader()
-        w.writerows([{k: json.dumps(v) if isinstance(v, list) else v for k, v in f.items()} for f in flat])
-    atomic_write_text(run_dir / "study.csv", buf.getvalue())
+    meta = {
+        "name": sw.name,
+        "points": len(points),
+        "results": len(rows),
+        "failed": failed,
+        "solves": solves,
+        "seconds": seconds,
+        "groups": len(groups),
+        "threads": torch.get_num_threads(),
+        "oracle": chk,
+    }
+    flat = STUDY_ANALYSES[spec.kind][0](spec, keys, rows)
+    study_figures(spec, keys, flat, run_dir, sw.name)
+    atomic_write_text(run_dir / "study.md", render_study(spec, keys, flat, meta))
+    atomic_write_text(run_dir / "study.csv", _csv(flat))
     summary = {
         "solves": solves,
         "seconds": seconds,
@@ -704,8 +409,75 @@ def _analyse(spec, sw, points, rows, run_dir: Path, base_dir) -> tuple[Path, dic
         "failed": failed,
         "oracle": chk,
     }
-    atomic_write_text(run_dir / "study.json", json.dumps(summary, indent=2, default=float))
+    record = {**summary, "spec": spec.model_dump(), "keys": keys, "meta": meta}
+    atomic_write_text(run_dir / "study.json", json.dumps(record, indent=2, default=float))
     return run_dir, summary
+
+
+def _head(spec: StudySpec, meta: dict) -> list[str]:
+    head = [f"# Study {meta['name']} ({spec.kind})", ""]
+    if spec.description:
+        head += [spec.description.strip(), ""]
+    rate = meta["solves"] / meta["seconds"] if meta["seconds"] else 0
+    return head + [
+        f"{meta['points']} points, {meta['results']} results ({meta['failed']} failed) from {meta['solves']} "
+        f"distinct solves in {meta['groups']} batched groups: {meta['seconds']:.1f} s, {rate:.1f} solves/s "
+        f"(torch threads: {meta['threads']}). Every point's values are in `points.csv`.",
+        "",
+    ]
+
+
+def _tail(chk: dict | None) -> list[str]:
+    return _oracle_lines(chk) if chk else ["Cross-check: the point's solve failed; nothing to compare.", ""]
+
+
+def render_study(spec: StudySpec, keys: list[str], flat: list[dict], meta: dict) -> str:
+    """``study.md`` of an analysis of :mod:`~mann_torch.outputs.studies` from its flat rows and the
+    run's ``meta`` (as ``study.json`` records them): the same text whether just solved or re-rendered
+    from committed outputs (:func:`render_study_dir`)."""
+    render = STUDY_ANALYSES[spec.kind][1]
+    return "\n".join(_head(spec, meta) + render(spec, keys, flat) + _tail(meta["oracle"])) + "\n"
+
+
+def render_study_dir(path: str | Path) -> str:
+    """``study.md`` rendered again from a study directory's ``study.json`` and ``study.csv``."""
+    path = Path(path)
+    record = json.loads((path / "study.json").read_text())
+    spec = StudySpec.model_validate(record["spec"])
+    return render_study(spec, record["keys"], read_study_csv(path / "study.csv"), record["meta"])
+
+
+def _csv(flat: list[dict]) -> str:
+    buf = io.StringIO()
+    if flat:
+        fields = list(dict.fromkeys(k for f in flat for k in f))
+        w = csv.DictWriter(buf, fieldnames=fields)
+        w.writeheader()
+        w.writerows([{k: json.dumps(v) if isinstance(v, list) else v for k, v in f.items()} for f in flat])
+    return buf.getvalue()
+
+
+def _cell(text: str):
+    if text == "":
+        return None
+    if text in ("True", "False"):
+        return text == "True"
+    if text.startswith("["):
+        return json.loads(text)
+    try:
+        return int(text)
+    except ValueError:
+        try:
+            return float(text)
+        except ValueError:
+            return text
+
+
+def read_study_csv(path: str | Path) -> list[dict]:
+    """The flat rows of a ``study.csv`` with their types back (numbers, booleans, lists, ``None`` for an
+    empty cell: a value that was ``None`` or a column the row did not have)."""
+    with open(path, newline="") as fh:
+        return [{k: _cell(v) for k, v in row.items()} for row in csv.DictReader(fh)]
 
 
 def run_study_cli(args, *, allow_import: tuple[str, ...] = (), max_memory=AUTO) -> int:

@@ -12,6 +12,7 @@ A sweep config names a base experiment and the values to sweep, by dotted key:
     zip: {}                         # lists of equal length, varied together
     controllers: [nn, mann]         # which of the base's controllers (default: all)
     summary: {x: constants.c_w, change: 2}
+    record: minimal                 # or default: also the hidden layers (the metrics' hidden share)
 
 Every (point, controller) becomes one closed loop; loops of the same structure (same
 memory mode, N, n_s, plant form, change times, solver) are stacked and solved together
@@ -49,7 +50,7 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import torch
@@ -116,6 +117,9 @@ __all__ = [
 
 #: A sweep file's sections of user-named entries (:func:`~mann_torch.runner.config.apply_overrides`).
 SWEEP_NAMED_ENTRIES = {("set", "controllers"): "controller in set.controllers"}
+#: A sweep file's sections keyed by dotted config keys: ``--set grid.constants.K=[20]`` sets the
+#: entry ``constants.K`` of ``grid`` (:func:`~mann_torch.runner.config.apply_overrides`).
+SWEEP_FLAT_SECTIONS = frozenset({("grid",), ("zip",), ("set",)})
 
 
 class SummarySpec(StrictModel):
@@ -136,6 +140,9 @@ class SweepConfig(StrictModel):
     out: Text = "runs"
     max_batch: Annotated[int, Number, Field(ge=1)] = 4096
     max_points: Annotated[int, Number, Field(ge=1)] = 10_000
+    #: the record level of the batched solves: ``default`` adds the hidden layers ``q_k`` (the
+    #: metrics' hidden share, for the equivalent-gain study) at the memory of ``T B N`` more values
+    record: Literal["minimal", "default"] = "minimal"
     _source: dict | None = PrivateAttr(default=None)
 
     @model_validator(mode="after")
@@ -197,7 +204,9 @@ def read_sweep_source(path: str | Path, overrides: list[str] | None = None) -> d
         For a bad file, override or sweep section (naming the key).
     """
     path = Path(path)
-    raw = apply_overrides(read_config_file(path), overrides or [], named=SWEEP_NAMED_ENTRIES)
+    raw = apply_overrides(
+        read_config_file(path), overrides or [], named=SWEEP_NAMED_ENTRIES, flat=SWEEP_FLAT_SECTIONS
+    )
     return source_from_mapping(raw, path)
 
 
@@ -547,14 +556,14 @@ def _build_jobs(points: list[SweepPoint], base_dir, allow_import, limit) -> tupl
     return jobs, bands
 
 
-def _check_group_memory(groups, jobs_bytes: int, limit, max_batch: int) -> None:
+def _check_group_memory(groups, jobs_bytes: int, limit, max_batch: int, record: str = "minimal") -> None:
     """Refuse when the loops plus the largest group's batched solve exceed ``limit``."""
     worst = None
     for members, unique, _ in groups:
         cfg, name, loop = members[0][0].cfg, members[0][1], members[0][2]
         layout = state_layout(cfg, name, loop.n)
         T = output_points(cfg, len(loop.changes.change_times(0.0, cfg.horizon)))
-        est = estimate_solve(layout, cfg, T, len(unique), "minimal")
+        est = estimate_solve(layout, cfg, T, len(unique), record)
         if worst is None or est.total > worst[0].total:
             worst = (est, cfg, name)
     if worst is None:
@@ -603,7 +612,7 @@ def _plain(m: dict) -> dict:
 
 
 def solve_and_measure(
-    cfg: ExperimentConfig, batch, loops, where: list[int], bands: list, bar=None
+    cfg: ExperimentConfig, batch, loops, where: list[int], bands: list, bar=None, record: str = "minimal"
 ) -> tuple[list[dict], str, float]:
     """Solve one group's distinct loops and measure each member: what a backend runs per group.
 
@@ -617,6 +626,7 @@ def solve_and_measure(
     where: for each member of the group, the index of its solve.
     bands: for each member, its absolute settling band (or ``None``).
     bar: a progress callback for the batched solve, or ``None``.
+    record: the solve's record level (:attr:`SweepConfig.record`).
 
     Returns
     -------
@@ -624,7 +634,7 @@ def solve_and_measure(
     as JSON data), the solve mode and the seconds the solve took. Members that share a solve and
     a band share one measurement.
     """
-    kw = dict(cfg.solver.simulate_kwargs(), record="minimal")
+    kw = dict(cfg.solver.simulate_kwargs(), record=record)
     t0 = time.perf_counter()
     results, mode = _solve_group(batch, loops, cfg, bar, kw)
     seconds = time.perf_counter() - t0
@@ -656,6 +666,7 @@ def group_task(sw: SweepConfig, members: list, unique: list, where: list[int], b
         "where": list(where),
         "bands": [bands.get(m[0].index) for m in members],
         "controllers": sw.controllers,
+        "record": sw.record,
         **context,
     }
 
@@ -673,7 +684,9 @@ def solve_group_task(task: dict, base: dict) -> tuple[list[dict], str, float]:
             out.append(build_loop(cfg, name, base_dir=base_dir, allow_import=tuple(task["allow_import"])))
         return out
 
-    return solve_and_measure(task["cfg"], task["batch"], loops, task["where"], task["bands"])
+    return solve_and_measure(
+        task["cfg"], task["batch"], loops, task["where"], task["bands"], record=task.get("record", "minimal")
+    )
 
 
 class LocalBackend:
@@ -683,6 +696,9 @@ class LocalBackend:
 
     def __init__(self, progress: bool = True):
         self.progress = progress
+
+    def open(self) -> None:
+        """Nothing to connect to."""
 
     def solve(self, todo: list[int], groups, sw, bands, context) -> Iterator[tuple[int, dict]]:
         """Yield ``(group index, result)`` as each group is solved; ``result`` holds ``metrics``,
@@ -700,6 +716,7 @@ class LocalBackend:
                     where,
                     [bands.get(m[0].index) for m in members],
                     bar,
+                    record=sw.record,
                 )
             finally:
                 bar.close()
@@ -795,20 +812,16 @@ def _run_sweep(
     limit = available_memory() if max_memory == AUTO else max_memory
     jobs, bands = _build_jobs(points, base_dir, allow_import, limit)
     groups = _groups(jobs, sw.max_batch)
-    _check_group_memory(groups, sum(2 * 8 * j[2].layout.D for j in jobs), limit, sw.max_batch)
+    _check_group_memory(groups, sum(2 * 8 * j[2].layout.D for j in jobs), limit, sw.max_batch, sw.record)
     plan = _plan(groups)
     context = {
         "base_dir": str(base_dir) if base_dir is not None else None,
         "allow_import": list(allow_import),
         "cwd": str(Path.cwd()),
     }
-    if resume_dir is None:
-        run_dir = new_run_dir(
-            out_dir if out_dir is not None else sw.out, sw.name, key="--out" if out_dir else "out"
-        )
-        lock = _lock(run_dir, "--out")
-        done: dict[int, dict] = {}
-    else:
+    lock = None
+    done: dict[int, dict] = {}
+    if resume_dir is not None:  # checked before anything is written or connected
         run_dir = Path(resume_dir)
         lock = _lock(run_dir, "--resume")
         recorded = json.loads((run_dir / "resume.json").read_text())["plan"]
@@ -821,6 +834,20 @@ def _run_sweep(
             )
         done = _done_groups(run_dir, plan)
     backend = backend if backend is not None else LocalBackend(progress)
+    try:  # connect (to a cluster) before anything is written: a bad address leaves no directory
+        backend.open()  # behind, and an interrupted sweep's status as it was
+        if resume_dir is None:
+            run_dir = new_run_dir(
+                out_dir if out_dir is not None else sw.out,
+                sw.name,
+                key="--out" if out_dir is not None else "out",
+            )
+            lock = _lock(run_dir, "--out")
+    except BaseException:
+        backend.close()
+        if lock is not None:
+            lock.close()
+        raise
     status = RunStatus(run_dir, "sweep", len(groups))
     rows: list[dict] = []
     timing: list[dict] = []
@@ -1021,8 +1048,8 @@ def run_sweep_cli(args, *, allow_import: tuple[str, ...] = (), max_memory=AUTO) 
     """The ``sweep`` command: 0 when every point finished, 1 when any failed (one line each)."""
     from .allocator import retain_freed_memory
 
+    backend = _backend(args)  # a cluster's address is checked first: it fails in a second or two
     if args.resume is not None:
-        backend = _backend(args)
         retain_freed_memory()
         sw, points, run_dir, rows, timing = resume_sweep(
             args.resume, progress=not args.no_progress, max_memory=max_memory, backend=backend
@@ -1030,7 +1057,6 @@ def run_sweep_cli(args, *, allow_import: tuple[str, ...] = (), max_memory=AUTO) 
     else:
         path = Path(args.config)
         sw, points = load_sweep(path, args.overrides)
-        backend = _backend(args)
         retain_freed_memory()  # an application entry point: keep freed memory for the big batched steps
         run_dir, rows, timing = _run_sweep(
             sw,

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import mann_torch as mt
-from mann_torch.runner.batching import cost_groups, pilot_costs, stack_loops
+from mann_torch.runner.batching import chunk_solves, cost_groups, pilot_costs, stack_loops
 
 
 def _cost(groups, c, fixed):
@@ -61,3 +61,29 @@ def test_pilot_costs_are_each_points_own_evaluations():
             atol=1e-10,
         )
         assert int(costs[b]) == solo.nfe
+
+
+def test_chunk_solves_is_the_sweeps_chunking_and_follows_the_cost_groups():
+    """Without costs: the sweep's consecutive chunks; with costs: the batches of similar cost, each
+    member with its solve's index in its batch."""
+    members = ["a", "b", "c", "d", "e", "f", "g"]
+    where = [0, 1, 1, 2, 3, 4, 0]  # b and c share a solve, as a and g do
+    unique = ["s0", "s1", "s2", "s3", "s4"]
+    plain = chunk_solves(members, unique, where, 2)
+    assert plain == [
+        (["a", "b", "c", "g"], ["s0", "s1"], [0, 1, 1, 0]),
+        (["d", "e"], ["s2", "s3"], [0, 1]),
+        (["f"], ["s4"], [0]),
+    ]
+    costs = [1.0, 5.0, 1.0, 5.0, 1.0]
+    one = chunk_solves(members, unique, where, 4096)
+    assert one == [(members, unique, where)]
+    assert chunk_solves(members, unique, where, 4096, costs) == one  # 5 points: no cut pays
+    cut = chunk_solves(members, unique, where, 2, costs)  # chunks of 2 anyway: the cheap ones together
+    assert cut[-1] == (["b", "c", "e"], ["s1", "s3"], [0, 0, 1])
+    assert sorted(u for _, us, _ in cut for u in us) == unique
+    many = [f"s{i}" for i in range(600)]
+    c = np.where(np.arange(600) % 2 == 0, 1000.0, 3000.0)
+    groups = chunk_solves(many, many, list(range(600)), 4096, c)
+    assert len(groups) == 2 and all(m == u for m, u, _ in groups)
+    assert all(w == list(range(len(u))) for _, u, w in groups)

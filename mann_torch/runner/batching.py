@@ -15,7 +15,7 @@ from ..changes import Change, ChangeSchedule
 from ..closed_loop import ClosedLoop
 from ..errors import ConfigError
 
-__all__ = ["stack_loops", "pilot_costs", "cost_groups"]
+__all__ = ["stack_loops", "pilot_costs", "cost_groups", "chunk_solves"]
 
 
 def _stack_changes(schedules: list[ChangeSchedule], dtype: torch.dtype) -> ChangeSchedule:
@@ -161,3 +161,25 @@ def cost_groups(
         groups.append([int(v) for v in order[cut[i] : i]])
         i = cut[i]
     return groups[::-1]
+
+
+def chunk_solves(members: list, unique: list, where: list[int], max_batch: int, costs=None) -> list[tuple]:
+    """A sweep's batched solves of one structure: ``(members, distinct solves, for each member the
+    index of its solve)`` per batch.
+
+    ``unique`` are the distinct solves and ``where[i]`` the index of member ``i``'s solve among them.
+    Without ``costs``: consecutive chunks of at most ``max_batch`` solves; with ``costs`` (one per
+    distinct solve): :func:`cost_groups`' batches of similar cost where they save time. A batch's
+    members are the members whose solve is in it, in their original order.
+    """
+    batches = (
+        [list(range(lo, min(lo + max_batch, len(unique)))) for lo in range(0, len(unique), max_batch)]
+        if costs is None
+        else cost_groups(costs, max_batch)
+    )
+    out = []
+    for idx in batches:
+        pos = {u: k for k, u in enumerate(idx)}
+        mine = [(m, pos[w]) for m, w in zip(members, where) if w in pos]
+        out.append(([m for m, _ in mine], [unique[u] for u in idx], [k for _, k in mine]))
+    return out

@@ -461,3 +461,35 @@ def test_per_plant_steps_around_the_compiled_field(B, monkeypatch):
     assert (comp.y - eager.y).abs().max() <= STEP_FOR_STEP_TOL * eager.y.abs().max()
     assert torch.equal(comp.plant_accepted, eager.plant_accepted)
     assert comp.plant_evaluations == comp.nfe * B  # nobody left out: the compiled graph has one shape
+
+
+def test_compile_cache_travels_to_another_cache_dir(tmp_path, monkeypatch):
+    """compile_cache / load_compile_cache: one node's inductor cache files, as bytes, unpacked into
+    another node's (empty) cache dir; files there already are kept; a path out of the dir is refused."""
+    import io
+    import tarfile
+
+    from mann_torch.solve import dopri5 as d5
+
+    src, dst = tmp_path / "a", tmp_path / "b"
+    (src / "fxgraph" / "x").mkdir(parents=True)
+    (src / "fxgraph" / "x" / "graph").write_bytes(b"compiled")
+    (src / "locks").mkdir()
+    (src / "locks" / "l").write_bytes(b"")
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(src))
+    blob = d5.compile_cache()
+    assert blob
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(dst))
+    assert d5.compile_cache() is None and not d5.load_compile_cache(None)
+    (dst / "fxgraph" / "x").mkdir(parents=True)
+    assert d5.load_compile_cache(blob)
+    assert (dst / "fxgraph" / "x" / "graph").read_bytes() == b"compiled" and not (dst / "locks").exists()
+    (dst / "fxgraph" / "x" / "graph").write_bytes(b"mine")
+    d5.load_compile_cache(blob)
+    assert (dst / "fxgraph" / "x" / "graph").read_bytes() == b"mine"  # kept
+    bad = io.BytesIO()
+    with tarfile.open(fileobj=bad, mode="w:gz") as tar:
+        info = tarfile.TarInfo("../escape")
+        tar.addfile(info, io.BytesIO(b""))
+    with pytest.raises(ValueError, match="not a cache file"):
+        d5.load_compile_cache(bad.getvalue())

@@ -23,17 +23,29 @@ Two implementations of the step share the tableau (:class:`_EagerSteps`, on a pr
 buffer, and :class:`_CompiledSteps`, a functional step that ``torch.compile`` turns into one graph);
 :class:`_Run` drives either. Both run under ``torch.inference_mode``: the fast path is not
 differentiable (use torchdiffeq for gradients).
+
+With ``step_control="per_plant"`` each batch element (plant) has its own time, step size, error
+norm (the RMS over its own entries) and accept/reject, over the same tableau and controller:
+:class:`_PlantSteps` (the stages of a set of plants, each with its own step) driven by
+:class:`_PlantRun` (the output written plant by plant, in chunks that every plant finishes before
+the chunk is handed on). A plant's solution is then the one it gets solved alone.
 """
 
 from __future__ import annotations
 
 import bisect
 import contextlib
+import getpass
+import io
 import math
+import os
+import tarfile
+import tempfile
 import time
 import typing
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -462,25 +474,61 @@ def compiled(fn: Callable, dynamic: bool | None = None) -> Callable:
     return _COMPILED[key]
 
 
-def compile_cache() -> bytes | None:
-    """This process's compiled code as portable bytes (``torch.compiler.save_cache_artifacts``), or
-    ``None`` where nothing was compiled (or torch cannot save it).
+def _inductor_cache_dir() -> Path:
+    """Where inductor keeps this process's compiled graphs (``TORCHINDUCTOR_CACHE_DIR``, else torch's
+    default under the temporary directory)."""
+    try:
+        from torch._inductor.runtime.cache_dir_utils import cache_dir
+    except ImportError:  # another torch's layout: its documented rule
+        env = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
+        return Path(env) if env else Path(tempfile.gettempdir()) / f"torchinductor_{getpass.getuser()}"
+    return Path(cache_dir())
 
-    A process that compiled the fast solver's shapes (``compile=True``) hands these to the workers of
-    a sweep on fresh nodes, which call :func:`load_compile_cache` before their first solve: they then
-    load the compiled graphs instead of compiling them again (docs/performance.md has the figures)."""
-    save = getattr(torch.compiler, "save_cache_artifacts", None)
-    got = save() if save is not None else None
-    return None if got is None else got[0]
+
+def compile_cache() -> bytes | None:
+    """This node's compiled code (inductor's on-disk cache) as a gzipped tar; ``None`` where it is empty.
+
+    A process that compiled the fast solver's shapes (``compile=True``) hands these bytes to the
+    workers of a sweep on fresh nodes, which call :func:`load_compile_cache` before their first
+    solve: they then load the compiled graphs from disk instead of compiling them again
+    (docs/performance.md: the first call cold, warm, and with these loaded). The cache holds every
+    graph this node compiled; a ``TORCHINDUCTOR_CACHE_DIR`` of the sweep's own keeps it small.
+    """
+    root = _inductor_cache_dir()
+    if not root.is_dir():
+        return None
+    files = [p for p in sorted(root.rglob("*")) if p.is_file() and p.relative_to(root).parts[0] != "locks"]
+    if not files:
+        return None
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:gz") as tar:
+        for path in files:
+            tar.add(path, arcname=path.relative_to(root).as_posix())
+    return buf.getvalue()
 
 
 def load_compile_cache(blob: bytes | None) -> bool:
-    """Load :func:`compile_cache`'s bytes into this process's inductor caches; ``False`` where there is
-    nothing to load (or torch cannot)."""
-    load = getattr(torch.compiler, "load_cache_artifacts", None)
-    if not blob or load is None:
+    """Unpack :func:`compile_cache`'s bytes into this process's inductor cache (files it has already
+    are kept); ``False`` where there is nothing to load."""
+    if not blob:
         return False
-    load(blob)
+    root = _inductor_cache_dir()
+    root.mkdir(parents=True, exist_ok=True)
+    with tarfile.open(fileobj=io.BytesIO(blob), mode="r:gz") as tar:
+        members = []
+        for m in tar.getmembers():
+            parts = Path(m.name).parts
+            if not m.isfile() or Path(m.name).is_absolute() or ".." in parts:
+                raise ValueError(f"load_compile_cache: {m.name!r} is not a cache file")
+            if not (root / m.name).exists():
+                members.append(m)
+        for m in members:  # each file written whole, then moved into place (another process may read)
+            target = root / m.name
+            target.parent.mkdir(parents=True, exist_ok=True)
+            tmp = target.with_name(target.name + f".{os.getpid()}.tmp")
+            tmp.write_bytes(tar.extractfile(m).read())
+            os.chmod(tmp, m.mode & 0o777 or 0o644)
+            os.replace(tmp, target)
     return True
 
 
@@ -525,7 +573,7 @@ def dopri5(
     compile:
         Compile with ``torch.compile`` (on first use per shape; pays off for long or batched
         solves): each step as one graph, or in the batch-last layout the field's ``batch_last``
-        alone, around which the steps run eagerly (docs/performance.md has the comparison).
+        alone, around which the steps run eagerly (docs/performance.md has the figures of both).
     max_steps:
         Steps (accepted and rejected) allowed before giving up.
     max_nfe:

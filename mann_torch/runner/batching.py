@@ -86,9 +86,9 @@ def pilot_costs(
     pilot runs the fast solver on the stacked right-hand side of the first interval between changes
     (up to ``pilot_s``). Returns ``(B,)`` evaluation counts.
 
-    How well it predicts a whole run is measured in docs/performance.md: the early transient is
-    costly and its cost ranks the points only roughly (a pilot of a fifteenth of a 30 s run ranked
-    16 points of different gains with a rank correlation of about 0.9, a thirtieth about 0.7).
+    The early transient is costly and ranks points only roughly by their cost over a whole run (the
+    later transients after the changes weigh differently): a pilot good enough to order points is
+    a noticeable part of the run, so it pays only for big mixed batches.
     """
     from ..solve.dopri5 import dopri5
     from ..solve.stacked import StackedField

@@ -3,12 +3,15 @@ against the benchmark's targets.
 
     python experiments/render_bench.py docs/bench/run.json [more.json ...] > section.md
     python experiments/render_bench.py --targets docs/bench/run.json
+    python experiments/render_bench.py --page docs/performance.md
 
 Each file becomes one section: the machine, the command and date it was run with (the bench's
 ``meta``), the settings, the solo table (seconds end to end, the
 ratio to SciPy, integration alone), the batch tables (µs per plant per right-hand-side evaluation,
 per-run time, speed-up over the SciPy loop), the compiled first calls, the peers and the targets.
-``--targets`` prints only the targets, each as the measured ratio against its limit.
+``--targets`` prints only the targets, each as the measured ratio against its limit. ``--page``
+rewrites, in place, every section of a page between ``<!-- rendered from FILE: do not edit by
+hand -->`` and ``<!-- end of FILE -->`` as FILE's rendering (FILE relative to the repository).
 
 The targets live here, not in the package: each is a ratio within one bench run (per core: one
 torch thread against one SciPy process).
@@ -17,6 +20,7 @@ torch thread against one SciPy process).
 from __future__ import annotations
 
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -177,8 +181,8 @@ def render(r: dict, name: str = "") -> str:
             out += [
                 f"| fresh process, empty cache (cold) | {fc['cold_s']:.1f} |",
                 f"| fresh process, the cold run's cache on disk | {fc['warm_disk_s']:.1f} |",
-                "| fresh process, empty cache, the cold run's artifacts loaded "
-                f"({fc['artifacts_bytes'] / 2**20:.1f} MiB) | {fc['warm_artifacts_s']:.1f} |",
+                "| fresh process, empty cache, the cold run's cache sent and loaded "
+                f"({fc['sent_bytes'] / 2**20:.1f} MiB) | {fc['warm_sent_s']:.1f} |",
             ]
     pe = r.get("peers")
     if pe:
@@ -216,8 +220,31 @@ def render(r: dict, name: str = "") -> str:
     return "\n".join(out) + "\n"
 
 
+_ROOT = Path(__file__).resolve().parents[1]
+_SECTION = re.compile(
+    r"(<!-- rendered from (?P<file>[\w./-]+\.json): do not edit by hand -->\n)"
+    r"(?P<body>.*?)(<!-- end of (?P=file) -->)",
+    re.S,
+)
+
+
+def render_page(text: str, root: Path = _ROOT) -> str:
+    """``text`` with each marked section replaced by its file's rendering (module docstring)."""
+
+    def section(m: re.Match) -> str:
+        path = m.group("file")
+        body = render(json.loads((root / path).read_text()), Path(path).stem)
+        return m.group(1) + body + m.group(4)
+
+    return _SECTION.sub(section, text)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
+    if args[:1] == ["--page"] and len(args) == 2:
+        page = Path(args[1])
+        page.write_text(render_page(page.read_text()))
+        return 0
     only_targets = "--targets" in args
     paths = [a for a in args if a != "--targets"]
     if not paths:

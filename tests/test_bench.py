@@ -200,3 +200,19 @@ def test_torchode_peer_runs_the_stacked_field():
     y_ours, *_ = bench._integrate("fast_per_plant", loop, 0.2, torch.device("cpu"))
     assert y_ode.shape == (4, loop.state_size) and pe == 4 * nfe
     assert (y_ode - y_ours).abs().max() < 1e-6
+
+
+def test_the_performance_page_is_its_bench_outputs_rendered():
+    """docs/performance.md: each figures section is experiments/render_bench.py's rendering of the
+    committed bench output it names (``--page`` leaves the page as it is), and the page carries no
+    issue numbers or commit hashes."""
+    import re
+
+    from helpers import ROOT
+
+    page = (ROOT / "docs" / "performance.md").read_text()
+    files = [m.group("file") for m in render_bench._SECTION.finditer(page)]
+    assert files == ["docs/bench/cpu.json", "docs/bench/cpu-glibc.json"]
+    assert render_bench.render_page(page, ROOT) == page
+    assert not re.search(r"\bissue\s*\d+", page, re.I)
+    assert not re.search(r"\b[0-9a-f]{7,40}\b", page)

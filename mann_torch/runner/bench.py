@@ -20,7 +20,7 @@ Five measurements, on the same machine, tolerances and initial weights:
 (d) **compile** -- the first compiled call of each shape (compilation or cache load), apart; and
     (full benchmark, or ``--compile-cache``) the compiled solo path's first call in fresh processes:
     with an empty inductor cache (*cold*), with that cache on disk (*warm*), and with an empty
-    cache after loading the first process's cache artifacts (:func:`~mann_torch.solve.dopri5.compile_cache`,
+    cache after loading the first process's cache as bytes (:func:`~mann_torch.solve.dopri5.compile_cache`,
     what a fresh node or worker is sent).
 (e) **peers** -- the integrators on the same stacked right-hand side
     (:class:`~mann_torch.solve.stacked.StackedField`), each interval between changes solved with
@@ -160,7 +160,7 @@ class _PeakRSS:
     On Linux the kernel's own high-water mark: ``/proc/self/clear_refs`` resets it on entry and
     ``VmHWM`` (``/proc/self/status``) is read on exit -- exact, and nothing runs beside the
     timed code. Where that is not possible, a thread samples the resident size every
-    ``_SAMPLE_S`` seconds (a faster sampler slows the timed solves measurably: docs/performance.md).
+    ``_SAMPLE_S`` seconds (a faster sampler would slow the timed solves it shares the cores with).
     """
 
     _SAMPLE_S = 0.05
@@ -658,8 +658,9 @@ def bench_peers(
 def bench_compile_cache(horizon: float) -> dict:
     """The compiled solo path's first call (compile, or load, plus the run) in fresh processes, one
     thread each: with an empty inductor cache (``cold_s``), with the cache the first left on disk
-    (``warm_disk_s``), and with another empty cache after loading the first's cache artifacts
-    (``warm_artifacts_s``: what a fresh node gets when it is sent them)."""
+    (``warm_disk_s``), and with another empty cache after loading the first's cache from
+    :func:`~mann_torch.solve.dopri5.compile_cache`'s bytes (``warm_sent_s``: what a fresh node gets
+    when it is sent them)."""
     import subprocess
     import tempfile
 
@@ -681,7 +682,7 @@ def bench_compile_cache(horizon: float) -> dict:
     )
     out = {}
     with tempfile.TemporaryDirectory(prefix="mann_torch_bench_cache_") as tmp:
-        blob = os.path.join(tmp, "artifacts.bin")
+        blob = os.path.join(tmp, "cache.tar.gz")
 
         def first_call(cache_dir: str, blob_in: str, blob_out: str) -> float:
             env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": os.path.join(tmp, cache_dir)}
@@ -699,8 +700,8 @@ def bench_compile_cache(horizon: float) -> dict:
 
         out["cold_s"] = first_call("a", "-", blob)
         out["warm_disk_s"] = first_call("a", "-", "-")
-        out["warm_artifacts_s"] = first_call("b", blob, "-")
-        out["artifacts_bytes"] = os.path.getsize(blob)
+        out["warm_sent_s"] = first_call("b", blob, "-")
+        out["sent_bytes"] = os.path.getsize(blob)
     out["horizon_s"] = horizon
     return out
 
@@ -806,7 +807,7 @@ def run_benchmark(
     compile_cache = cfg["compile"] if compile_cache is None else bool(compile_cache)
     result["settings"]["compile_cache"] = compile_cache
     if compile_cache and dev.type == "cpu":
-        say("the compiled solo path's first call: cold, warm on disk, warm from artifacts (fresh processes)")
+        say("the compiled solo path's first call, in fresh processes: cold, warm, from the cache sent")
         comp["first_call"] = bench_compile_cache(cfg["horizon"])
     result["compile"] = comp
     return result
@@ -910,8 +911,8 @@ def format_table(r: dict) -> str:
         lines.append(
             f"    solo, first call in a fresh process ({fc['horizon_s']:g} s run): cold cache "
             f"{fc['cold_s']:.1f} s, warm cache on disk {fc['warm_disk_s']:.1f} s, empty cache with the "
-            f"cold run's artifacts loaded ({fc['artifacts_bytes'] / 2**20:.1f} MiB) "
-            f"{fc['warm_artifacts_s']:.1f} s"
+            f"cold run's cache loaded ({fc['sent_bytes'] / 2**20:.1f} MiB) "
+            f"{fc['warm_sent_s']:.1f} s"
         )
     if not c["enabled"] and not c.get("batch_compile_or_load_s"):
         lines.append("    not compiled (use --compile)")

@@ -25,6 +25,7 @@ period shrinks the sampled loop converges to the continuous-time closed loop of
 
 from __future__ import annotations
 
+import itertools
 import math
 import numbers
 import time
@@ -35,12 +36,16 @@ from torch import Tensor, nn
 from torchdiffeq import odeint
 
 from ._util import check_int, check_shape, reject_unknown
+from .closed_loop import ClosedLoop
 from .controller import BacksteppingMANN, ControlEval
 from .errors import ConfigError, ShapeError, SimulationError
-from .plants import StrictFeedbackPlant
+from .plants import PlantFunctions, StrictFeedbackPlant
 from .references import Reference
+from .solve.dopri5 import BATCH_LAST_MIN, compiled
+from .solve.options import RHS_CHOICES
+from .solve.stacked import StackedField, stackable
 
-__all__ = ["OnlineController", "ONLINE_METHODS"]
+__all__ = ["OnlineController", "ONLINE_METHODS", "rk4_step"]
 
 #: torchdiffeq methods the controller's state may be advanced with (fixed-step RK4 or adaptive dopri5).
 ONLINE_METHODS = ("rk4", "dopri5")
@@ -77,6 +82,157 @@ class _HeldField(nn.Module):
         )
 
 
+_THIRD, _TWO_THIRDS = 1.0 / 3.0, 2.0 / 3.0
+
+
+def rk4_step(func, t0: Tensor, t1: Tensor, y: Tensor) -> Tensor:
+    r"""One step of torchdiffeq's ``"rk4"`` from ``t0`` to ``t1``: Kutta's 3/8 rule.
+
+    .. math::
+        k_1 = f(t_0, y), \; k_2 = f(t_0 + h/3, y + h k_1/3), \;
+        k_3 = f(t_0 + 2h/3, y + h (k_2 - k_1/3)), \; k_4 = f(t_1, y + h (k_1 - k_2 + k_3)),
+
+        y_1 = y + h (k_1 + 3 (k_2 + k_3) + k_4) / 8, \qquad h = t_1 - t_0
+
+    with torchdiffeq's order of operations (``rk4_alt_step_func``), so that a loop of these steps
+    reproduces ``odeint(func, y, t, method="rk4")`` on the same grid to rounding. ``t0``, ``t1``:
+    0-dim tensors; ``y`` any shape ``func`` takes.
+    """
+    h = t1 - t0
+    k1 = func(t0, y)
+    k2 = func(t0 + h * _THIRD, y + h * k1 * _THIRD)
+    k3 = func(t0 + h * _TWO_THIRDS, y + h * (k2 - k1 * _THIRD))
+    k4 = func(t1, y + h * (k1 - k2 + k3))
+    return y + (k1 + 3 * (k2 + k3) + k4) * h * 0.125
+
+
+def _held_xdot(x, u, f_scale=None, f_offset=None, g_bar=None):
+    """``x' = 0``: over a sample interval the controller holds the measurement (zero-order hold)."""
+    return torch.zeros_like(x)
+
+
+class _HeldPlant(StrictFeedbackPlant):
+    """The plant as the controller sees it over a sample interval: its known bounds ``g_bar`` (and
+    their theta-integral), the measurement held (``x' = 0``). Its ``f`` and ``g`` are never asked for."""
+
+    def __init__(self, plant: StrictFeedbackPlant):
+        nn.Module.__init__(self)
+        self.plant, self.n = plant, plant.n
+
+    def functions(self) -> PlantFunctions:
+        fns = self.plant.functions()
+        return PlantFunctions(fns.g_bar, _held_xdot, fns.theta_integral)
+
+    def g_bar(self, x: Tensor) -> Tensor:
+        return self.plant.g_bar(x)
+
+    def g_bar_k(self, x: Tensor, k: int) -> Tensor:
+        return self.plant.g_bar_k(x, k)
+
+    def g_bar_theta_integral(self, x, k, e_k, x_kd):
+        return self.plant.g_bar_theta_integral(x, k, e_k, x_kd)
+
+    def xdot(self, x, u, f_scale=None, f_offset=None, g_bar=None) -> Tensor:
+        return _held_xdot(x, u)
+
+    def batch_shape(self) -> torch.Size:
+        return self.plant.batch_shape()
+
+
+class _StackedSteps:
+    """The sample interval on the stacked right-hand side, for one batch shape (and dtype, device).
+
+    The closed loop's state ``S = [x | theta]`` is integrated whole with ``x' = 0`` (:class:`_HeldPlant`),
+    so :class:`~mann_torch.solve.stacked.StackedField` -- the one fast formulation -- gives the laws,
+    and its recorded signals give ``u`` at the sample. ``S`` is ``(D, B)`` columns (plants innermost)
+    for batches of ``BATCH_LAST_MIN`` and more, else batch-first ``(*batch, D)``. RK4 is
+    :func:`rk4_step` on it, fused into one graph with ``compile``; dopri5 is torchdiffeq's on the
+    ``theta`` rows (the same error norm as the reference path).
+    """
+
+    def __init__(self, online: OnlineController, batch: torch.Size, compile: bool):
+        self.n, self.batch = online.n, torch.Size(batch)
+        loop = ClosedLoop(_HeldPlant(online.plant), online.controller, online.reference)
+        self.D = loop.layout.D
+        self.B = math.prod(self.batch)
+        self.columns = len(self.batch) > 0 and self.B >= BATCH_LAST_MIN
+        K = online.controller.K
+        ones = torch.ones(self.n, dtype=K.dtype, device=K.device)
+        self.dtype, self.device = K.dtype, K.device
+        # compiled: the many-columns formulation, whose kernels the compiler fuses (gathering the
+        # columns suits the eager one-plant evaluation, which is dispatch-bound, not a fused graph)
+        self.field = StackedField(
+            loop, ones, ones * 0, self.batch, traceable=compile, **(dict(gather_below=0) if compile else {})
+        )
+        self.f = self.field.batch_last if self.columns else self.field
+        self.rk4 = compiled(self._rk4, dynamic=False) if compile else self._rk4
+        self.compile, self.calls = compile, 0
+
+    def state(self, x: Tensor, theta: Tensor) -> Tensor:
+        """``S`` from the measurement ``x`` ``(*batch, n)`` and ``theta`` ``(*batch, D - n)`` (new)."""
+        S = torch.cat([x, theta.expand(self.batch + theta.shape[-1:])], -1)
+        return S.reshape(self.B, self.D).t().contiguous() if self.columns else S
+
+    def theta(self, S: Tensor) -> Tensor:
+        """``theta`` ``(*batch, D - n)`` of ``S``, a view."""
+        return S[self.n :].t().view(self.batch + (self.D - self.n,)) if self.columns else S[..., self.n :]
+
+    def hold(self, S: Tensor, x: Tensor) -> None:
+        """Write the measurement ``x`` ``(*batch, n)`` into the ``x`` rows of ``S`` (not ``theta``'s)."""
+        if self.columns:
+            S[: self.n].copy_(x.reshape(self.B, self.n).t())
+        else:
+            S[..., : self.n] = x
+
+    def _u(self, t0: Tensor, S: Tensor) -> Tensor:
+        """eq. u at ``(t0, S)``, ``(*batch,)``, from the stacked field's recorded signals."""
+        Y = S.t().reshape((1,) + self.batch + (self.D,)) if self.columns else S.unsqueeze(0)
+        return self.field.signals(t0.view(1), Y, per_step=False)["u"][0]
+
+    def _rk4(self, grid: Tensor, S: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(u, S(t_end), max |entry|)`` over the grid ``(substeps + 1,)``: a pure function of its inputs."""
+        u = self._u(grid[0], S)
+        for j in range(grid.shape[0] - 1):
+            S = rk4_step(self.f, grid[j], grid[j + 1], S)
+        return u, S, torch.maximum(S.abs().amax(), u.abs().amax())
+
+    def step(self, grid: Tensor, S: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        if self.compile and self.calls:  # the first call compiled and checked the guards: skip them
+            with torch.compiler.set_stance(skip_guard_eval_unsafe=True):
+                return self.rk4(grid, S)
+        self.calls += 1
+        return self.rk4(grid, S)
+
+    def dopri5(self, grid: Tensor, S: Tensor, field: nn.Module, rtol: float, atol: float):
+        """``(u, S(t_end))`` by torchdiffeq's dopri5 on the ``theta`` rows of ``S``."""
+        n = self.n
+        u = self._u(grid[0], S)
+        x = S[:n] if self.columns else S[..., :n]
+        theta = S[n:] if self.columns else S[..., n:]
+        theta1 = odeint(field, theta, grid, method="dopri5", rtol=rtol, atol=atol)[-1]
+        return u, torch.cat([x, theta1], 0 if self.columns else -1)
+
+
+class _StackedTheta(nn.Module):
+    """``d theta / dt`` from the stacked field, ``x`` held (for torchdiffeq), with the step's budget."""
+
+    def __init__(self, steps: _StackedSteps, x: Tensor, max_nfe: int, deadline: float):
+        super().__init__()
+        self.steps, self.x = steps, x
+        self.max_nfe, self.deadline, self.calls = max_nfe, deadline, 0
+
+    def forward(self, t: Tensor, theta: Tensor) -> Tensor:
+        if self.calls >= self.max_nfe:
+            raise _OverBudget(f"more than max_nfe={self.max_nfe} right-hand-side evaluations")
+        if time.perf_counter() > self.deadline:
+            raise _OverBudget("more than max_wall_s of wall-clock time")
+        self.calls += 1
+        st = self.steps
+        cat = 0 if st.columns else -1
+        dS = st.f(t, torch.cat([self.x, theta], cat))
+        return dS[st.n :] if st.columns else dS[..., st.n :]
+
+
 class OnlineController(nn.Module):
     r"""A :class:`~mann_torch.BacksteppingMANN` for sampled-data use: ``u = online.step(x, t, dt)``.
 
@@ -105,6 +261,19 @@ class OnlineController(nn.Module):
         would need more; either way an interval past the budget raises :class:`SimulationError`.
     max_wall_s:
         Wall-clock seconds allowed to one :meth:`step` (``None``: no limit).
+    rhs:
+        The right-hand side: ``"stacked"`` -- :class:`~mann_torch.solve.stacked.StackedField`, the
+        one fast formulation, with RK4 as :func:`rk4_step` (torchdiffeq's tableau) fused over the
+        whole closed-loop state; ``"reference"`` -- the paper-order
+        :meth:`~mann_torch.BacksteppingMANN.evaluate` under ``torchdiffeq.odeint``; ``"auto"``
+        (default): stacked where the controller can be stacked (no known ``h_k``, one ``N``,
+        ``n_s`` and memory mode). Both give the same results to rounding (tested).
+    compile:
+        With ``rhs="stacked"`` and RK4: compile one sample interval (``u`` and the RK4 steps) with
+        ``torch.compile`` into one graph, on the first :meth:`step` of each batch shape (tens of
+        seconds, then cached on disk); the step a real-time loop wants (docs/online.md).
+        The controller's constants are read when that graph is built (the first step, and after
+        :meth:`reset`).
     max_abs_state:
         Bound on the measurement and on the controller's state: a measurement above it is refused,
         and a step whose integrated weights or memories exceed it (or are not finite) raises
@@ -140,6 +309,8 @@ class OnlineController(nn.Module):
         max_nfe: int = 1_000,
         max_wall_s: float | None = None,
         max_abs_state: float = 1e8,
+        rhs: str = "auto",
+        compile: bool = False,
         **kwargs,
     ):
         super().__init__()
@@ -185,6 +356,22 @@ class OnlineController(nn.Module):
         self.max_abs_state = float(max_abs_state)
         self.rtol, self.atol = float(rtol), float(atol)
         self._nfe_rate = None  # dopri5: evaluations per second of interval in the last step
+        if rhs not in RHS_CHOICES:
+            raise ConfigError(f"rhs: expected one of {RHS_CHOICES}, got {rhs!r}", key="rhs")
+        why = stackable(ClosedLoop(plant, controller, reference))
+        if rhs == "stacked" and why is not None:
+            raise ConfigError(f"rhs: 'stacked' cannot evaluate this controller: {why}", key="rhs")
+        self.rhs = "stacked" if rhs == "auto" and why is None else "reference" if rhs == "auto" else rhs
+        if not isinstance(compile, bool):
+            raise ConfigError(f"compile: expected True or False, got {compile!r}", key="compile")
+        if compile and (self.rhs != "stacked" or method != "rk4"):
+            raise ConfigError(
+                f"compile: needs rhs='stacked' and method='rk4', got rhs={self.rhs!r}, method={method!r}",
+                key="compile",
+            )
+        self.compile = compile
+        self._steps: _StackedSteps | None = None  # the stacked path of the current batch shape
+        self._S: Tensor | None = None  # the closed-loop state whose theta rows self.theta views
         K = controller.K
         self.register_buffer("theta", controller.flat_weights(self._module_batch()).clone())
         self.register_buffer("t", torch.full((), math.nan, dtype=K.dtype, device=K.device))
@@ -198,7 +385,7 @@ class OnlineController(nn.Module):
     @property
     def started(self) -> bool:
         """Whether :meth:`step` has run since construction or the last :meth:`reset`."""
-        return not bool(torch.isnan(self.t))
+        return not math.isnan(float(self.t))
 
     @property
     def batch_shape(self) -> torch.Size:
@@ -209,6 +396,7 @@ class OnlineController(nn.Module):
         """Return to the controller's initial weights and memories (its buffers) and forget the batch."""
         self.theta = self.controller.flat_weights(self._module_batch()).clone()
         self.t = torch.full_like(self.t, math.nan)
+        self._steps = self._S = None
 
     def weights(self) -> dict[str, Tensor]:
         """The current weights and memories by interchange name: ``W_hat_k`` ``(*batch, N + 1)``,
@@ -279,6 +467,23 @@ class OnlineController(nn.Module):
             raise ConfigError(f"x: expected a real measurement (*batch, {self.n}), got {what}", key="x")
         x = torch.as_tensor(x, dtype=dtype, device=device)
         check_shape(x, (self.n,), "x")
+        batch = x.shape[:-1]
+        try:
+            joint = torch.broadcast_shapes(batch, self.batch_shape)
+        except RuntimeError:
+            joint = None
+        if joint is None or (self.started and joint != self.batch_shape):
+            self._check_measurement(x)  # a bad value is named first, as it always was
+            raise ShapeError(
+                f"x: expected shape (*batch, {self.n}) with a batch that broadcasts to "
+                f"{tuple(self.batch_shape)} (the controller's batch"
+                + (" since its first step; reset() starts a new one" if self.started else "")
+                + f"), got {tuple(x.shape)}"
+            )
+        return x.expand(joint + (self.n,))
+
+    def _check_measurement(self, x: Tensor) -> None:
+        """A :class:`ConfigError` for an entry of ``x`` that is not finite or above ``max_abs_state``."""
         bad = ~(x.abs() <= self.max_abs_state)  # non-finite too
         if bad.any():
             first = tuple(int(i) for i in bad.nonzero()[0])
@@ -293,19 +498,6 @@ class OnlineController(nn.Module):
                 f" (x of shape {tuple(x.shape)}); the controller's state is unchanged",
                 key="x",
             )
-        batch = x.shape[:-1]
-        try:
-            joint = torch.broadcast_shapes(batch, self.batch_shape)
-        except RuntimeError:
-            joint = None
-        if joint is None or (self.started and joint != self.batch_shape):
-            raise ShapeError(
-                f"x: expected shape (*batch, {self.n}) with a batch that broadcasts to "
-                f"{tuple(self.batch_shape)} (the controller's batch"
-                + (" since its first step; reset() starts a new one" if self.started else "")
-                + f"), got {tuple(x.shape)}"
-            )
-        return x.expand(joint + (self.n,))
 
     def _interval(self, t, dt) -> tuple[float, float, Tensor]:
         """``(t0, h, grid)``: the checked sample time and period, and the integration grid ``(S + 1,)``
@@ -327,7 +519,8 @@ class OnlineController(nn.Module):
         dtype, device = self.theta.dtype, self.theta.device
         S = self.substeps if self.method == "rk4" else 1
         grid = torch.linspace(t0, t0 + h, S + 1, dtype=dtype, device=device)
-        if not bool((grid[1:] > grid[:-1]).all()) or not bool(torch.isfinite(grid).all()):
+        points = grid.tolist()
+        if not all(a < b for a, b in itertools.pairwise(points)) or not math.isfinite(points[-1]):
             raise ConfigError(
                 f"dt: expected t < t + dt/{S} < ... < t + dt in {dtype} (the integration grid), "
                 f"got dt = {h!r} at t = {t0!r}: the period is below the resolution of t",
@@ -399,18 +592,16 @@ class OnlineController(nn.Module):
         """
         x = self._measurement(x)
         t0, h, grid = self._interval(t, dt)
-        g_bar = self.plant.g_bar(x)
-        theta0 = self.theta.expand(x.shape[:-1] + self.theta.shape[-1:])
-        ts = grid[[0, -1]]
-        u = self._control(ts[0], x, theta0, g_bar, False).u
         deadline = math.inf if self.max_wall_s is None else time.perf_counter() + self.max_wall_s
-        field = _HeldField(self, x, g_bar, self.max_nfe, deadline)
+        field = None
+        if self.rhs != "stacked" or self.method != "rk4":
+            self._check_measurement(x)
         try:
-            if self.method == "rk4":
-                options = dict(grid_constructor=lambda f, y0, t: grid)
-                theta1 = odeint(field, theta0, ts, method="rk4", options=options)[-1]
+            if self.rhs == "stacked":
+                u, S1, theta1, peak, field = self._stacked(x, grid, deadline)
             else:
-                theta1 = odeint(field, theta0, ts, method="dopri5", rtol=self.rtol, atol=self.atol)[-1]
+                u, theta1, field = self._reference(x, grid, deadline)
+                peak = None
         except _OverBudget as exc:
             raise SimulationError(
                 f"OnlineController.step: the interval [{t0:g}, {t0 + h:g}] s (dt = {h:g}) needed {exc.what} "
@@ -425,6 +616,59 @@ class OnlineController(nn.Module):
             ) from None
         if self.method == "dopri5":
             self._nfe_rate = field.calls / h
+        # the fused step's one check: its peak covers the held x rows, theta and u
+        if peak is None or not float(peak) <= self.max_abs_state:
+            self._check_measurement(x)
+            self._check(theta1, u, t0, h)
+        if self.rhs == "stacked":
+            self._S = S1
+            self.theta = theta1
+        else:
+            self.theta = theta1.contiguous()
+        self.t.fill_(t0 + h)
+        return u
+
+    def _reference(self, x: Tensor, grid: Tensor, deadline: float):
+        """``(u, theta(t_end), field)`` on the paper-order right-hand side under torchdiffeq."""
+        g_bar = self.plant.g_bar(x)
+        theta0 = self.theta.expand(x.shape[:-1] + self.theta.shape[-1:])
+        ts = grid[[0, -1]]
+        u = self._control(ts[0], x, theta0, g_bar, False).u
+        field = _HeldField(self, x, g_bar, self.max_nfe, deadline)
+        if self.method == "rk4":
+            options = dict(grid_constructor=lambda f, y0, t: grid)
+            theta1 = odeint(field, theta0, ts, method="rk4", options=options)[-1]
+        else:
+            theta1 = odeint(field, theta0, ts, method="dopri5", rtol=self.rtol, atol=self.atol)[-1]
+        return u, theta1, field
+
+    def _stacked(self, x: Tensor, grid: Tensor, deadline: float):
+        """``(u, S(t_end), theta(t_end), peak, field)`` on the stacked right-hand side; ``self`` untouched.
+
+        ``S`` is carried from step to step (``self.theta`` views its rows); it is built anew when the
+        batch shape changes or ``theta`` was replaced (``reset``, ``load_state_dict``, assignment)."""
+        batch = x.shape[:-1]
+        st = self._steps
+        like = self.theta
+        if st is None or st.batch != batch or st.dtype != like.dtype or st.device != like.device:
+            st = self._steps = _StackedSteps(self, batch, self.compile)
+            self._S = None
+        S = self._S
+        if S is None or not _same_view(st.theta(S), self.theta):
+            S = st.state(x, self.theta)
+        else:
+            st.hold(S, x)  # the x rows only: theta (a view of the other rows) is untouched
+        if self.method == "rk4":
+            u, S1, peak = st.step(grid, S)
+            return u, S1, st.theta(S1), peak, None
+        x_rows = S[: self.n] if st.columns else S[..., : self.n]
+        field = _StackedTheta(st, x_rows, self.max_nfe, deadline)
+        u, S1 = st.dopri5(grid[[0, -1]], S, field, self.rtol, self.atol)
+        return u, S1, st.theta(S1), None, field
+
+    def _check(self, theta1: Tensor, u: Tensor, t0: float, h: float) -> None:
+        """A :class:`SimulationError` for a state above ``max_abs_state`` or not finite, or a non-finite
+        ``u``."""
         bad = ~(theta1.abs() <= self.max_abs_state)  # non-finite too
         if bad.any():
             idx = tuple(int(i) for i in bad.nonzero()[0])
@@ -445,16 +689,18 @@ class OnlineController(nn.Module):
                 t_bad=t0,
                 component="u",
             )
-        self.theta = theta1.contiguous()
-        self.t = torch.tensor(t0 + h, dtype=self.t.dtype, device=self.t.device)
-        return u
 
     def forward(self, x, t, dt) -> Tensor:
         """:meth:`step`."""
         return self.step(x, t, dt)
 
     def extra_repr(self) -> str:
-        return f"n={self.n}, method={self.method!r}, substeps={self.substeps}"
+        return f"n={self.n}, method={self.method!r}, substeps={self.substeps}, rhs={self.rhs!r}"
+
+
+def _same_view(a: Tensor, b: Tensor) -> bool:
+    """Whether ``a`` and ``b`` are the same view of the same memory."""
+    return a.data_ptr() == b.data_ptr() and a.shape == b.shape and a.stride() == b.stride()
 
 
 def _check_same_dtype_and_device(controller, plant, reference) -> None:

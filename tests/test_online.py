@@ -459,3 +459,93 @@ def test_a_converted_controller_as_a_whole_still_works():
     """``.float()`` of the OnlineController converts plant and reference with it: no error."""
     online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1)).float()
     assert online.step(np.zeros(2), 0.0, 0.001).dtype == torch.float32
+
+
+# ---------------------------------------------------------------------------------------------
+# The stacked path (the default where the controller can be stacked) against today's path, the
+# paper-order right-hand side under torchdiffeq: the same results to rounding.
+STACKED_TOL = 1e-12
+
+
+@pytest.mark.parametrize(
+    ("batch", "controller", "kw"),
+    [
+        ((), "mann", dict(method="rk4")),
+        ((), "mann", dict(method="rk4", substeps=3)),
+        ((3,), "nn", dict(method="rk4", substeps=2)),
+        ((40,), "mann", dict(method="rk4")),  # columns (plants innermost)
+        ((2, 20), "mann_cw0", dict(method="rk4")),
+        ((), "mann", dict(method="dopri5")),
+        ((40,), "nn", dict(method="dopri5")),
+    ],
+    ids=["solo", "solo-3-substeps", "B3-nn", "B40-columns", "B2x20-cw0", "solo-dopri5", "B40-dopri5"],
+)
+def test_stacked_step_is_todays_step_to_rounding(batch, controller, kw):
+    ref = mt.Sinusoid(0.1, 2.0, 0.3)
+    ctrl = paper_controller(controller)
+    today = mt.OnlineController(ctrl, mt.paper_plant(), ref, rhs="reference", **kw)
+    fast = mt.OnlineController(ctrl, mt.paper_plant(), ref, **kw)
+    assert fast.rhs == "stacked" and today.rhs == "reference"
+    gen = torch.Generator().manual_seed(2)
+    for k in range(6):
+        x = 0.1 * torch.randn(*batch, 2, generator=gen)
+        u_today, u_fast = today.step(x, 0.004 * k, 0.004), fast.step(x, 0.004 * k, 0.004)
+        torch.testing.assert_close(u_fast, u_today, rtol=STACKED_TOL, atol=STACKED_TOL)
+    torch.testing.assert_close(fast.theta, today.theta, rtol=STACKED_TOL, atol=STACKED_TOL)
+    assert fast.theta.shape == today.theta.shape == (*batch, ctrl.layout.D - 2)
+
+
+def test_stacked_state_follows_reset_load_and_the_batch():
+    """``theta`` views the carried closed-loop state: a reset, a loaded state or a new batch rebuilds it."""
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1))
+    today = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), rhs="reference")
+    x = torch.tensor([0.02, -0.01])
+    for k in range(3):
+        online.step(x, 0.002 * k, 0.002)
+    saved = {k: v.clone() for k, v in online.state_dict().items()}
+    today.load_state_dict(saved)
+    online.step(x, 0.006, 0.002)
+    online.load_state_dict(saved)  # back: the carried state must not be reused
+    torch.testing.assert_close(online.step(x, 0.006, 0.002), today.step(x, 0.006, 0.002), rtol=0, atol=1e-13)
+    online.reset()
+    today.reset()
+    xb = torch.zeros(50, 2) + x  # a batch of columns after the reset
+    torch.testing.assert_close(online.step(xb, 0.0, 0.002), today.step(xb, 0.0, 0.002), rtol=0, atol=1e-12)
+
+
+def test_rhs_and_compile_options_are_checked():
+    args = (paper_controller(), mt.paper_plant(), mt.Constant(0.1))
+    with pytest.raises(mt.ConfigError, match=r"rhs: expected one of \('auto', 'reference', 'stacked'\)"):
+        mt.OnlineController(*args, rhs="fast")
+    with pytest.raises(mt.ConfigError, match=r"compile: needs rhs='stacked' and method='rk4'"):
+        mt.OnlineController(*args, method="dopri5", compile=True)
+    with pytest.raises(mt.ConfigError, match=r"compile: expected True or False, got 1"):
+        mt.OnlineController(*args, compile=1)
+    known = mt.BacksteppingMANN(2, seed=0, known_h={1: lambda t, x: x[..., 0] * 0})
+    assert mt.OnlineController(known, mt.paper_plant(), mt.Constant(0.1)).rhs == "reference"
+    with pytest.raises(
+        mt.ConfigError, match=r"rhs: 'stacked' cannot evaluate this controller: a step has a known"
+    ):
+        mt.OnlineController(known, mt.paper_plant(), mt.Constant(0.1), rhs="stacked")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("batch", [(), (64,)], ids=["solo", "B64"])
+def test_compiled_step_is_todays_step_to_rounding(batch):
+    """``compile=True`` (torch.compile of one interval; tens of seconds to build) against today's path."""
+    ctrl = paper_controller()
+    today = mt.OnlineController(ctrl, mt.paper_plant(), mt.Constant(0.1), rhs="reference", substeps=2)
+    fast = mt.OnlineController(ctrl, mt.paper_plant(), mt.Constant(0.1), compile=True, substeps=2)
+    gen = torch.Generator().manual_seed(3)
+    for k in range(4):
+        x = 0.1 * torch.randn(*batch, 2, generator=gen)
+        torch.testing.assert_close(
+            fast.step(x, 0.002 * k, 0.002), today.step(x, 0.002 * k, 0.002), rtol=1e-12, atol=1e-12
+        )
+    torch.testing.assert_close(fast.theta, today.theta, rtol=1e-12, atol=1e-12)
+    with pytest.raises(mt.ConfigError, match=r"x: expected a finite measurement, got nan"):  # the same errors
+        fast.step(torch.full((*batch, 2), math.nan), 0.008, 0.002)
+    theta = fast.theta.clone()
+    with pytest.raises(mt.SimulationError, match=r"above max_abs_state"):
+        fast.step(torch.zeros(*batch, 2), 0.008, 1e6)
+    torch.testing.assert_close(fast.theta, theta, rtol=0, atol=0)

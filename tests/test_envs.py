@@ -73,7 +73,7 @@ def test_steps_match_scipy_across_a_change_inside_an_interval():
     """Random actions, 3 ms samples, a x20 change at 10 ms inside the interval [9, 12] ms: the state
     against the NumPy plant under SciPy, and the reward against the integral of e_1^2."""
     schedule = mt.ChangeSchedule([mt.Change(0.01, "scale", 20.0)])
-    env = make_env(changes=schedule, dt=0.003, t_end=0.03, u_max=50.0)
+    env = make_env(changes=schedule, dt=0.003, t_end=0.03, u_max=50.0, dtype=np.float64, integrator="dopri5")
     obs, info = env.reset(seed=0, options={"x0": [0.05, -0.1]})
     rng = np.random.default_rng(0)
     x = np.array([[0.05, -0.1]])
@@ -96,7 +96,7 @@ def test_with_the_online_controller_it_is_the_scipy_sampled_loop():
     """Env + OnlineController at 2 ms gives the trajectory of the SciPy-simulated sampled loop."""
     ctrl = mt.BacksteppingMANN(2, seed=0)
     schedule = mt.ChangeSchedule([mt.Change(0.05, "scale", 20.0)])
-    env = make_env(changes=schedule, dt=0.002, t_end=0.1)
+    env = make_env(changes=schedule, dt=0.002, t_end=0.1, dtype=np.float64, integrator="dopri5")
     online = mt.OnlineController(ctrl, mt.paper_plant(), mt.Constant(0.1))
     obs, info = env.reset(seed=0)
     xs = [obs[:2]]
@@ -123,7 +123,7 @@ def test_reset_seed_is_reproducible():
     env.step(np.array([0.3]))
     d, _ = env.reset(seed=3)
     np.testing.assert_array_equal(a, d)
-    e, _ = make_env().reset(seed=3, options={"x0": [0.2, -0.1]})
+    e, _ = make_env(dtype=np.float64).reset(seed=3, options={"x0": [0.2, -0.1]})
     np.testing.assert_array_equal(e[:2], [0.2, -0.1])
 
 
@@ -304,7 +304,38 @@ BAD_ENVS = [
         mt.ConfigError,
         r"reference: .* got y_d = 1\d\d.* at t = 2",
     ),
-    ("x_max-1e300", dict(x_max=1e300), mt.ConfigError, r"x_max: expected a bound whose termination penalty"),
+    (
+        "x_max-1e300",
+        dict(x_max=1e300, dtype=np.float64),
+        mt.ConfigError,
+        r"x_max: expected a bound whose termination penalty",
+    ),
+    (
+        "x_max-beyond-float32",
+        dict(x_max=1e39),
+        mt.ConfigError,
+        r"x_max: expected at most the largest float32",
+    ),
+    ("dtype-float16", dict(dtype=np.float16), mt.ConfigError, r"dtype: expected np.float32 or np.float64"),
+    (
+        "effort_weight-negative",
+        dict(effort_weight=-1.0),
+        mt.ConfigError,
+        r"effort_weight: expected a finite number >= 0",
+    ),
+    (
+        "tracking_weight-0",
+        dict(tracking_weight=0.0),
+        mt.ConfigError,
+        r"tracking_weight: expected a finite number > 0",
+    ),
+    (
+        "integrator-euler",
+        dict(integrator="euler"),
+        mt.ConfigError,
+        r"integrator: expected one of \('rk4', 'dopri5'\)",
+    ),
+    ("max_substep-0", dict(max_substep=0.0), mt.ConfigError, r"max_substep: expected a finite number > 0"),
     (
         "steps-1e9",
         dict(dt=1e-8, t_end=10.0),
@@ -407,3 +438,204 @@ def test_under_gymnasium_vector(kind):
             np.testing.assert_array_equal(reward, [s[1] for s in steps])
     finally:
         vec.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# The fixed-step integration, the reward options and the natively batched vector environment.
+RK4_TOL = 5e-8  # RK4 at max_substep 1 ms against dopri5 at rtol 1e-10 (measured 1.1e-9 and 1.4e-8)
+
+
+@needs_gym
+@pytest.mark.parametrize("dt", [0.003, 0.01])
+def test_rk4_integration_is_dopri5s_to_tolerance(dt):
+    """Random inputs up to u = 100 and a x20 change inside an interval: the default RK4 plant (1 ms
+    substeps) against torchdiffeq's dopri5 at rtol 1e-10, states and rewards."""
+    schedule = mt.ChangeSchedule([mt.Change(0.5 * dt + 0.01, "scale", 20.0)])
+    kw = dict(changes=schedule, dt=dt, t_end=10 * dt, dtype=np.float64, reference=mt.Sinusoid(0.1, 3.0))
+    rk4, ref = make_env(**kw), make_env(integrator="dopri5", **kw)
+    assert rk4.integrator == "rk4" and rk4._plants.substeps == math.ceil(dt / 1e-3)
+    rk4.reset(seed=0, options={"x0": [0.05, -0.1]})
+    ref.reset(seed=0, options={"x0": [0.05, -0.1]})
+    rng = np.random.default_rng(1)
+    for _ in range(10):
+        a = rng.uniform(-1, 1, 1)
+        o1, r1, *_ = rk4.step(a)
+        o2, r2, *_ = ref.step(a)
+        np.testing.assert_allclose(o1, o2, rtol=0, atol=RK4_TOL)
+        assert r1 == pytest.approx(r2, rel=1e-6, abs=1e-14)  # measured 1.2e-7
+
+
+@needs_gym
+def test_reward_options_and_float32_spaces():
+    """``-w_e int e_1^2 dt - w_u a^2 dt``, float32 spaces by default, and the penalty with both weights."""
+    base = make_env(dt=0.01, t_end=0.05)
+    assert base.observation_space.dtype == np.float32 and base.action_space.dtype == np.float32
+    obs, _ = base.reset(seed=0)
+    assert obs.dtype == np.float32
+    weighted = make_env(dt=0.01, t_end=0.05, tracking_weight=1e4, effort_weight=0.5)
+    weighted.reset(seed=0)
+    for a in (0.3, -2.0):  # the second is clipped to -1
+        o1, r1, *_ = base.step(np.array([a], dtype=np.float32))
+        o2, r2, *_ = weighted.step(np.array([a], dtype=np.float32))
+        assert o1.dtype == np.float32 and o1 in base.observation_space
+        np.testing.assert_array_equal(o1, o2)
+        a_c = min(abs(float(np.float32(a))), 1.0)
+        assert r2 == pytest.approx(1e4 * r1 - 0.5 * a_c**2 * 0.01, rel=1e-12)
+    env = make_env(dt=0.01, t_end=1.0, x_max=0.5, tracking_weight=3.0, effort_weight=2.0)
+    ret, terminated, info = episode_return(env, hold(2.0))
+    assert terminated and info["termination"] == "state_bound"
+    t_k = info["t"] - 0.01
+    assert ret <= -(3.0 * (2 * 0.5) ** 2 + 2.0) * (1.0 - t_k) * (1 - 1e-12)
+
+
+def make_vec(num=3, **kw):
+    from mann_torch.envs import StrictFeedbackVectorEnv
+
+    return StrictFeedbackVectorEnv(num, **kw)
+
+
+VEC_KW = dict(
+    dt=0.01,
+    t_end=0.05,
+    x0_spread=0.05,
+    changes=mt.ChangeSchedule([mt.Change(0.023, "scale", 20.0)]),
+    dtype=np.float64,
+)
+
+
+@needs_gym
+def test_vector_env_is_single_envs_stepped_together_with_next_step_autoreset():
+    """Copy i seeded with s_i steps exactly as a single environment seeded with s_i -- a change inside
+    an interval, truncation and the next-step autoreset (reset, reward 0, no flags) included."""
+    from gymnasium.vector import AutoresetMode
+
+    vec = make_vec(3, **VEC_KW)
+    assert vec.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+    singles = [make_env(**VEC_KW) for _ in range(3)]
+    obs, _ = vec.reset(seed=[1, 2, 3])
+    np.testing.assert_array_equal(obs, np.stack([e.reset(seed=s)[0] for e, s in zip(singles, (1, 2, 3))]))
+    rng = np.random.default_rng(0)
+    ended = np.zeros(3, dtype=bool)
+    for step in range(12):
+        a = rng.uniform(-1, 1, (3, 1))
+        obs, reward, terminated, truncated, info = vec.step(a)
+        want = [
+            (e.reset()[0], 0.0, False, False) if ended[j] else e.step(a[j])[:4] for j, e in enumerate(singles)
+        ]
+        np.testing.assert_array_equal(obs, np.stack([w[0] for w in want]))
+        np.testing.assert_array_equal(reward, [w[1] for w in want])
+        np.testing.assert_array_equal(truncated, [w[3] for w in want])
+        assert not terminated.any()
+        ended = truncated | terminated
+        assert ended.all() == (step in (4, 10)) and info["_t"].all()
+        np.testing.assert_allclose(info["t"], [0.0 if step in (5, 11) else 0.01 * ((step % 6) + 1)] * 3)
+
+
+@needs_gym
+def test_vector_env_spaces_dtypes_and_checks():
+    from gymnasium.utils.passive_env_checker import check_obs
+
+    vec = make_vec(4, dt=0.01, t_end=0.03)
+    assert vec.single_observation_space.shape == (5,) and vec.observation_space.shape == (4, 5)
+    assert vec.action_space.shape == (4, 1) and vec.action_space.dtype == np.float32
+    obs, info = vec.reset(seed=0)
+    assert obs.dtype == np.float32 and obs in vec.observation_space
+    for o in obs:
+        check_obs(o, vec.single_observation_space, "reset")
+    obs, reward, terminated, truncated, info = vec.step(vec.action_space.sample())
+    assert obs in vec.observation_space and reward.shape == (4,) and reward.dtype == np.float64
+    assert terminated.dtype == truncated.dtype == np.bool_
+    assert set(info) >= {"t", "_t", "u", "e_1", "saturated", "termination", "_termination", "why"}
+    with pytest.raises(mt.ShapeError, match=r"actions: expected shape \(4, 1\), got \(3, 1\)"):
+        vec.step(np.zeros((3, 1)))
+    with pytest.raises(mt.ConfigError, match=r"actions: expected real numbers, got complex"):
+        vec.step(np.zeros((4, 1), dtype=complex))
+    with pytest.raises(mt.ConfigError, match=r"actions: expected finite numbers, got nan for copy 2"):
+        vec.step(np.array([[0.0], [0.0], [np.nan], [0.0]]))
+    with pytest.raises(mt.ConfigError, match=r"seed: expected None, an int or 4 seeds"):
+        vec.reset(seed=[1, 2])
+    with pytest.raises(mt.ConfigError, match=r"StrictFeedbackVectorEnv: unknown keyword argument"):
+        make_vec(2, step_size=1)
+    with pytest.raises(mt.ConfigError, match=r"autoreset_mode: expected one of"):
+        make_vec(2, autoreset_mode="sometimes")
+
+
+@needs_gym
+def test_vector_env_seeding_is_deterministic_per_copy():
+    from gymnasium.utils.env_checker import data_equivalence
+
+    a, b = make_vec(4, **VEC_KW), make_vec(4, **VEC_KW)
+    runs = []
+    for env in (a, b, a):
+        obs, _ = env.reset(seed=7)
+        steps = [env.step(np.full((4, 1), 0.3)) for _ in range(7)]  # through one autoreset
+        runs.append((obs, steps))
+    assert data_equivalence(runs[0], runs[1], exact=True) and data_equivalence(runs[0], runs[2], exact=True)
+    obs, _ = a.reset(seed=7)
+    single = make_env(**VEC_KW)
+    np.testing.assert_array_equal(obs[2], single.reset(seed=9)[0])  # seed + i, as SyncVectorEnv does
+    other, _ = a.reset(seed=8)
+    assert not np.array_equal(other, obs)
+
+
+@needs_gym
+def test_vector_env_same_step_and_disabled_autoreset():
+    from gymnasium.error import ResetNeeded
+    from gymnasium.vector import AutoresetMode
+
+    kw = dict(VEC_KW, t_end=0.02)
+    same = make_vec(2, autoreset_mode=AutoresetMode.SAME_STEP, **kw)
+    nxt = make_vec(2, **kw)
+    same.reset(seed=0)
+    nxt.reset(seed=0)
+    a = np.full((2, 1), 0.2)
+    same.step(a)
+    nxt.step(a)
+    obs_s, _, _, trunc_s, info = same.step(a)
+    obs_n, _, _, trunc_n, _ = nxt.step(a)
+    assert trunc_s.all() and trunc_n.all()
+    np.testing.assert_array_equal(np.stack(info["final_obs"]), obs_n)  # the last observation
+    np.testing.assert_array_equal(obs_s, nxt.step(a)[0])  # the new episode's first, at once
+    off = make_vec(2, autoreset_mode=AutoresetMode.DISABLED, **kw)
+    off.reset(seed=0)
+    off.step(a)
+    off.step(a)
+    with pytest.raises(ResetNeeded, match=r"copy 0's episode has ended"):
+        off.step(a)
+    off.reset(options={"reset_mask": np.array([True, False])})
+    with pytest.raises(ResetNeeded, match=r"copy 1's episode has ended"):
+        off.step(a)
+    off.reset(options={"reset_mask": np.array([False, True])})
+    off.step(a)
+
+
+@needs_gym
+def test_vector_env_terminates_copies_apart_with_the_penalty():
+    """One copy driven out of the bounds terminates with the penalty; the others run on."""
+    vec = make_vec(3, dt=0.01, t_end=1.0, x_max=0.5)
+    vec.reset(seed=0)
+    for _ in range(100):
+        _, reward, terminated, _, info = vec.step(np.array([[0.0], [2.0], [0.0]]))
+        if terminated.any():
+            break
+    assert terminated.tolist() == [False, True, False] and info["termination"][1] == "state_bound"
+    t_k = info["t"][1] - 0.01
+    assert reward[1] == pytest.approx(-((2 * 0.5) ** 2) * (1.0 - t_k)) and reward[0] > -1e-3
+    _, reward, _, _, info = vec.step(np.zeros((3, 1)))
+    assert reward[1] == 0.0 and info["t"][1] == 0.0 and info["t"][0] > 0.0  # copy 1 restarted
+
+
+@needs_gym
+def test_make_vec_builds_the_batched_env():
+    import gymnasium as gym
+
+    from mann_torch.envs import ENV_ID, StrictFeedbackVectorEnv
+
+    vec = gym.make_vec(ENV_ID, num_envs=4, dt=0.01, t_end=0.05)
+    assert isinstance(vec.unwrapped, StrictFeedbackVectorEnv) and vec.num_envs == 4
+    obs, _ = vec.reset(seed=0)
+    assert obs.shape == (4, 5)
+    capped = gym.make_vec(ENV_ID, num_envs=2, dt=0.01, t_end=0.05, max_episode_steps=2)
+    capped.reset(seed=0)
+    capped.step(np.zeros((2, 1)))
+    assert capped.step(np.zeros((2, 1)))[3].all()  # the time limit, before t_end

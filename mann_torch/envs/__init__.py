@@ -1,17 +1,21 @@
 """Gymnasium environments (the optional ``[gym]`` extra: ``pip install -e '.[gym]'``).
 
-:class:`StrictFeedbackEnv` is loaded on first use, so ``import mann_torch`` (and this package)
+:class:`StrictFeedbackEnv` and its natively batched twin :class:`StrictFeedbackVectorEnv` are
+loaded on first use, so ``import mann_torch`` (and this package)
 work without gymnasium; using the environment without it raises an :class:`ImportError` that
 says how to install it.
 
 Importing this package registers the environment with gymnasium (where gymnasium is installed):
 ``gymnasium.make(ENV_ID, ...)`` after ``import mann_torch.envs``, or in one string
-``gymnasium.make("mann_torch.envs:" + ENV_ID, ...)``.
+``gymnasium.make("mann_torch.envs:" + ENV_ID, ...)``; ``gymnasium.make_vec(ENV_ID, num_envs=B, ...)``
+builds the batched one.
 """
 
 from importlib import import_module
 
-__all__ = ["StrictFeedbackEnv", "GYM_INSTALL_HINT", "ENV_ID", "register"]
+__all__ = ["StrictFeedbackEnv", "StrictFeedbackVectorEnv", "GYM_INSTALL_HINT", "ENV_ID", "register"]
+
+_LAZY = {"StrictFeedbackEnv": ".strict_feedback", "StrictFeedbackVectorEnv": ".vector"}
 
 #: The id under which the environment is registered with gymnasium:
 #: ``gymnasium.make(ENV_ID, plant=..., changes=..., dt=...)``.
@@ -27,15 +31,14 @@ GYM_INSTALL_HINT = "pip install -e '.[gym]' (from a source checkout) or pip inst
 
 
 def __getattr__(name):
-    if name == "StrictFeedbackEnv":
+    if name in _LAZY:
         try:
             import_module("gymnasium")
         except ImportError as exc:
             raise ImportError(
-                "mann_torch.envs.StrictFeedbackEnv needs gymnasium, which is not installed: "
-                + GYM_INSTALL_HINT
+                f"mann_torch.envs.{name} needs gymnasium, which is not installed: " + GYM_INSTALL_HINT
             ) from exc
-        return import_module(".strict_feedback", __name__).StrictFeedbackEnv
+        return getattr(import_module(_LAZY[name], __name__), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
@@ -49,6 +52,7 @@ def register() -> bool:
         gym.register(
             ENV_ID,
             entry_point=f"{__name__}.strict_feedback:StrictFeedbackEnv",
+            vector_entry_point=f"{__name__}.vector:StrictFeedbackVectorEnv",
             max_episode_steps=MAX_EPISODE_STEPS,
         )
     return True

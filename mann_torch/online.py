@@ -96,7 +96,8 @@ def rk4_step(func, t0: Tensor, t1: Tensor, y: Tensor) -> Tensor:
 
     with torchdiffeq's order of operations (``rk4_alt_step_func``), so that a loop of these steps
     reproduces ``odeint(func, y, t, method="rk4")`` on the same grid to rounding. ``t0``, ``t1``:
-    0-dim tensors; ``y`` any shape ``func`` takes.
+    0-dim tensors (or anything that broadcasts against ``y``, e.g. ``(B, 1)`` times, or floats);
+    ``y`` any shape ``func`` takes.
     """
     h = t1 - t0
     k1 = func(t0, y)

@@ -107,11 +107,11 @@ class SampledPlants:
         self._xdot = self.plant.functions().xdot
 
     # -- the reference ------------------------------------------------------------------
-    def y_d(self, t: Tensor) -> Tensor:
-        """``y_d`` at the times ``t`` ``(B,)``, ``(B,)``."""
+    def y_d(self, t) -> Tensor:
+        """``y_d`` at the times ``t`` ``(B,)`` (or one time, a float), broadcastable to ``(B,)``."""
         if self._y_d is not None:
-            return self._y_d.expand(t.shape)
-        return self.reference.derivatives(t, 0)[..., 0]
+            return self._y_d
+        return self.reference.derivatives(torch.as_tensor(t, **self._kw), 0)[..., 0]
 
     def observation_rows(self, t: Tensor) -> Tensor:
         """``[y_d, y_d', .., y_d^(n)]`` at the times ``t`` ``(B,)``, ``(B, n + 1)``."""
@@ -152,7 +152,7 @@ class SampledPlants:
         S = self.substeps
         for a, b in self._pieces(np.asarray(k, dtype=np.float64)):
             # the f map of the piece: that of the interval holding its start (pieces end at changes)
-            idx = np.searchsorted(self._starts, a, side="right") - 1
+            idx = np.searchsorted(self._starts, a, side="right") - 1 if len(self._starts) > 1 else np.zeros(1)
             idx = np.asarray(idx)
             if np.all(idx == idx.flat[0]):  # one piece for all copies (always with no change in it)
                 i0 = int(idx.flat[0])
@@ -160,11 +160,14 @@ class SampledPlants:
             else:
                 i = torch.from_numpy(np.asarray(idx, dtype=np.int64)).to(self._scale.device)
                 scale, offset = self._scale[i], self._offset[i]
-            ab = np.empty((2, self.B))
-            ab[0], ab[1] = a, b
-            ab = torch.from_numpy(ab).to(**self._kw).unsqueeze(-1)  # (2, B, 1)
-            t, h = ab[0], (ab[1] - ab[0]) / S
             field = _PlantCost(self, u, scale, offset)
+            if np.all(a == a.flat[0]) and np.all(b == b.flat[0]):  # the copies in step: one time
+                t, h = float(a.flat[0]), (float(b.flat[0]) - float(a.flat[0])) / S
+            else:  # each copy at its own time, (B, 1)
+                ab = np.empty((2, self.B))
+                ab[0], ab[1] = a, b
+                ab = torch.from_numpy(ab).to(**self._kw).unsqueeze(-1)
+                t, h = ab[0], (ab[1] - ab[0]) / S
             for _ in range(S):
                 t1 = t + h
                 y = rk4_step(field, t, t1, y)
@@ -179,8 +182,8 @@ class _PlantCost:
         self.plants, self.u, self.scale, self.offset = plants, u, scale, offset
         self.n = plants.n
 
-    def __call__(self, t: Tensor, y: Tensor) -> Tensor:
+    def __call__(self, t, y: Tensor) -> Tensor:
         x = y[:, : self.n]
-        e_1 = x[:, 0] - self.plants.y_d(t.view(-1))
+        e_1 = x[:, 0] - self.plants.y_d(t.view(-1) if isinstance(t, Tensor) else t)
         x_dot = self.plants._xdot(x, self.u, self.scale, self.offset)
         return torch.cat([x_dot, (e_1 * e_1).unsqueeze(-1)], -1)

@@ -309,7 +309,7 @@ class TrackingTask:
         B = xs.shape[0]
         t0, t1 = k * self.dt, (k + 1) * self.dt
         finite = np.isfinite(xs).all(-1) & np.isfinite(Js)
-        out = np.abs(np.nan_to_num(xs, nan=0.0)) > self.x_max
+        out = np.abs(xs) > self.x_max  # false for nan: the finiteness check names it
         over = Js > self.error_bound_rate * self.dt
         termination, why = [None] * B, [None] * B
         bad = ~finite | out.any(-1) | over | (np.array([f is not None for f in failed]) if failed else False)
@@ -338,8 +338,9 @@ class TrackingTask:
         """``[x, y_d, .., y_d^(n)]`` ``(B, 2 n + 1)`` in the spaces' dtype, clipped into the box (a
         state outside it ends the episode)."""
         obs = torch.cat([x, y_d_rows], -1).detach().cpu().numpy()
-        obs = np.clip(np.nan_to_num(obs, nan=self.x_max), -self.x_max, self.x_max)
-        return obs.astype(self.dtype)
+        if not np.isfinite(obs).all():
+            obs = np.nan_to_num(obs, nan=self.x_max)
+        return np.clip(obs, -self.x_max, self.x_max).astype(self.dtype)
 
 
 class StrictFeedbackEnv(gym.Env):

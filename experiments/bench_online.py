@@ -1,0 +1,201 @@
+"""Benchmark of the online controller and the gymnasium environments, per core.
+
+Times, with one torch thread (``torch.set_num_threads(1)``) and the paper's plant, controller and
+``y_d = 0.1``:
+
+* ``OnlineController.step`` at batch 1 and at a big batch (default 4096), 1 ms sample period, one
+  RK4 step per interval: today's path (``rhs="reference"``, torchdiffeq over the paper-order
+  right-hand side), the stacked path (``rhs="stacked"``, eager) and, with ``--compile``, the
+  compiled stacked path (``compile=True``; the first step's compile time is reported apart);
+* beside them the floors: one eager evaluation of the stacked right-hand side
+  (``StackedField``) at that batch -- an RK4 interval needs four and ``u`` one more -- and one copy
+  of the closed-loop state (the memory traffic a step cannot avoid);
+* ``StrictFeedbackEnv.step`` (RK4, the default, and torchdiffeq's dopri5) and
+  ``StrictFeedbackVectorEnv.step`` at B plants (default 1024), as plant-steps per second, beside
+  gymnasium's ``SyncVectorEnv`` of single environments.
+
+Each figure is the median over ``--rounds`` rounds of ``--reps`` calls (after a warm-up call).
+Prints a table, or one JSON object with ``--json``. Timings on a loaded machine are provisional:
+run it on a quiet one for figures of record (docs/online.md names the command)::
+
+    python experiments/bench_online.py [--compile] [--json] [--batches 1,4096] [--vector-batch 1024]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+
+import numpy as np
+import torch
+
+import mann_torch as mt
+from mann_torch.solve.dopri5 import BATCH_LAST_MIN
+from mann_torch.solve.stacked import StackedField
+
+DT = 1e-3
+
+
+def _timed(fn, reps: int, rounds: int) -> float:
+    """Median seconds per call over ``rounds`` rounds of ``reps`` calls (one warm-up call first)."""
+    fn()
+    times = []
+    for _ in range(rounds):
+        start = time.perf_counter()
+        for _ in range(reps):
+            fn()
+        times.append((time.perf_counter() - start) / reps)
+    return statistics.median(times)
+
+
+def _online(batch: tuple, **kw) -> tuple[mt.OnlineController, torch.Tensor]:
+    ctrl = mt.BacksteppingMANN(2, seed=0)
+    online = mt.OnlineController(ctrl, mt.paper_plant(), mt.Constant(0.1), **kw)
+    x = 0.01 + torch.zeros(*batch, 2)
+    return online, x
+
+
+def bench_online(B: int, reps: int, rounds: int, compile: bool) -> dict:
+    """Microseconds per step (and per plant-step) of the three paths at batch ``B``, and the floors."""
+    batch = () if B == 1 else (B,)
+    out = {}
+    paths = [("reference", dict(rhs="reference")), ("stacked", dict(rhs="stacked"))]
+    if compile:
+        paths.append(("compiled", dict(compile=True)))
+    for name, kw in paths:
+        online, x = _online(batch, **kw)
+        start = time.perf_counter()
+        online.step(x, 0.0, DT)  # builds (and compiles) the path
+        first = time.perf_counter() - start
+        clock = {"k": 1}
+
+        def step(online=online, x=x, clock=clock):
+            online.step(x, clock["k"] * DT, DT)
+            clock["k"] += 1
+
+        n = reps if name != "reference" or B == 1 else max(1, reps // 10)
+        s = _timed(step, n, rounds)
+        out[name] = {"us_per_step": s * 1e6, "us_per_plant_step": s * 1e6 / B}
+        if name == "compiled":
+            out[name]["first_step_s"] = first
+    # the floors: one eager evaluation of the stacked field of the closed loop (the layout the step
+    # uses: (D, B) columns from BATCH_LAST_MIN plants), and one copy of the state
+    loop = mt.ClosedLoop(mt.paper_plant(), mt.BacksteppingMANN(2, seed=0), mt.Constant(0.1))
+    ones = torch.ones(2)
+    f = StackedField(loop, ones, ones * 0, batch)
+    S = loop.initial_state(x)
+    t = torch.zeros(())
+    if B >= BATCH_LAST_MIN:
+        S = S.t().contiguous()
+        f = f.batch_last
+    with torch.inference_mode():
+        field = _timed(lambda: f(t, S), reps, rounds)
+        copy = _timed(lambda: S.clone(), reps, rounds)
+    out["floor"] = {
+        "field_eval_us": field * 1e6,
+        "field_eval_us_per_plant": field * 1e6 / B,
+        "state_copy_us": copy * 1e6,
+        "evals_per_step": 5,
+    }
+    return out
+
+
+def bench_envs(B: int, reps: int, rounds: int) -> dict:
+    """The single environment's step (RK4, dopri5) and the vector environment's at ``B`` plants."""
+    import gymnasium as gym
+
+    from mann_torch.envs import ENV_ID, StrictFeedbackEnv, StrictFeedbackVectorEnv
+
+    out = {}
+    for integrator in ("rk4", "dopri5"):
+        env = StrictFeedbackEnv(dt=DT, t_end=1e3, integrator=integrator)
+        env.reset(seed=0)
+        a = np.array([0.05], dtype=np.float32)
+        s = _timed(lambda env=env, a=a: env.step(a), reps, rounds)
+        out[f"env_{integrator}"] = {"us_per_step": s * 1e6, "plant_steps_per_s": 1 / s}
+    vec = StrictFeedbackVectorEnv(B, dt=DT, t_end=1e3)
+    vec.reset(seed=0)
+    a = np.full((B, 1), 0.05, dtype=np.float32)
+    s = _timed(lambda: vec.step(a), max(1, reps // 10), rounds)
+    out["vector"] = {"num_envs": B, "us_per_step": s * 1e6, "plant_steps_per_s": B / s}
+    n_sync = 8
+    sync = gym.vector.SyncVectorEnv([lambda: gym.make(ENV_ID, dt=DT, t_end=1e3) for _ in range(n_sync)])
+    sync.reset(seed=0)
+    a = np.full((n_sync, 1), 0.05, dtype=np.float32)
+    s = _timed(lambda: sync.step(a), max(1, reps // 10), rounds)
+    out["sync_vector_of_single_envs"] = {
+        "num_envs": n_sync,
+        "us_per_step": s * 1e6,
+        "plant_steps_per_s": n_sync / s,
+    }
+    sync.close()
+    return out
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batches", default="1,4096", help="online-controller batch sizes")
+    parser.add_argument("--vector-batch", type=int, default=1024, help="plants of the vector environment")
+    parser.add_argument("--reps", type=int, default=200, help="calls per round (fewer for big batches)")
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--compile", action="store_true", help="also the compiled online step")
+    parser.add_argument("--no-envs", action="store_true", help="skip the environments")
+    parser.add_argument("--retain-freed-memory", action="store_true", help="tune glibc malloc first")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)  # per core
+    torch.set_default_dtype(torch.float64)
+    tuned = False
+    if args.retain_freed_memory:
+        from mann_torch.runner.allocator import retain_freed_memory
+
+        tuned = retain_freed_memory()
+    result = {
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor(),
+            "torch": torch.__version__,
+        },
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "threads": torch.get_num_threads(),
+        "retain_freed_memory": tuned,
+        "online": {},
+    }
+    for B in (int(b) for b in args.batches.split(",")):
+        reps = args.reps if B < 64 else max(2, args.reps // 50)
+        result["online"][str(B)] = bench_online(B, reps, args.rounds, args.compile)
+    if not args.no_envs:
+        result["envs"] = bench_envs(args.vector_batch, args.reps, args.rounds)
+    if args.json:
+        print(json.dumps(result, indent=1))
+        return result
+    print(f"one torch thread; {result['machine']['platform']}; torch {torch.__version__}; {result['date']}")
+    print("\nOnlineController.step (1 ms, one RK4 step per interval):")
+    print("| B | path | us per step | us per plant-step |")
+    print("|---|---|---|---|")
+    for B, paths in result["online"].items():
+        for name, v in paths.items():
+            if name == "floor":
+                print(
+                    f"| {B} | floor: one stacked-field eval (a step needs 5) | {v['field_eval_us']:.1f} | "
+                    f"{v['field_eval_us_per_plant']:.3f} |"
+                )
+                print(f"| {B} | floor: one copy of the state | {v['state_copy_us']:.1f} | |")
+            else:
+                extra = f" (first step {v['first_step_s']:.0f} s)" if "first_step_s" in v else ""
+                print(f"| {B} | {name}{extra} | {v['us_per_step']:.1f} | {v['us_per_plant_step']:.3f} |")
+    if "envs" in result:
+        print("\nEnvironments (1 ms samples):")
+        print("| environment | us per step | plant-steps per s |")
+        print("|---|---|---|")
+        for name, v in result["envs"].items():
+            label = name + (f" (B = {v['num_envs']})" if "num_envs" in v else "")
+            print(f"| {label} | {v['us_per_step']:.1f} | {v['plant_steps_per_s']:.3g} |")
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -18,7 +18,8 @@ Each figure is the median over ``--rounds`` rounds of ``--reps`` calls (after a 
 Prints a table, or one JSON object with ``--json``. Timings on a loaded machine are provisional:
 run it on a quiet one for figures of record (docs/online.md names the command)::
 
-    python experiments/bench_online.py [--compile] [--json] [--batches 1,4096] [--vector-batch 1024]
+    python experiments/bench_online.py [--compile] [--json] [--out FILE] [--batches 1,4096] \\
+        [--vector-batch 1024] [--retain-freed-memory]
 """
 
 from __future__ import annotations
@@ -145,6 +146,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--no-envs", action="store_true", help="skip the environments")
     parser.add_argument("--retain-freed-memory", action="store_true", help="tune glibc malloc first")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--out", help="also write the JSON object to this file")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)  # per core
     torch.set_default_dtype(torch.float64)
@@ -169,6 +171,9 @@ def main(argv=None) -> dict:
         result["online"][str(B)] = bench_online(B, reps, args.rounds, args.compile)
     if not args.no_envs:
         result["envs"] = bench_envs(args.vector_batch, args.reps, args.rounds)
+    if args.out:
+        with open(args.out, "w") as fh:
+            json.dump(result, fh, indent=1)
     if args.json:
         print(json.dumps(result, indent=1))
         return result

@@ -29,7 +29,9 @@ CONTROLLERS = {"NN": dict(memory="off"), "MANN": dict(memory="dynamic")}
 
 def episode(memory: str, dt: float, t_end: float) -> tuple[np.ndarray, np.ndarray, float]:
     """One episode; returns the sample times ``(K+1,)``, ``e_1`` ``(K+1,)`` and the return."""
-    env = StrictFeedbackEnv(mt.paper_plant(), mt.Constant(0.1), mt.paper_scenario(1), dt=dt, t_end=t_end)
+    env = StrictFeedbackEnv(
+        mt.paper_plant(), mt.Constant(0.1), mt.paper_scenario(1), dt=dt, t_end=t_end, dtype=np.float64
+    )
     online = mt.OnlineController(
         mt.BacksteppingMANN(2, memory=memory, seed=0), mt.paper_plant(), mt.Constant(0.1)
     )

@@ -13,6 +13,9 @@ ALLOWED = {
     "outputs": {"model", "solve", "outputs"},
     "runner": {"model", "solve", "outputs", "runner", "oracle"},
     "oracle": {"oracle"},  # independent of the package it checks
+    # the controller in someone else's loop and the gymnasium environments: users of the solve layer
+    "online": {"model", "solve", "online"},
+    "envs": {"model", "solve", "online", "envs"},
 }
 
 
@@ -58,6 +61,7 @@ def test_the_check_sees_a_violation():
     """The rule above catches an import back up the path (so it can fail)."""
     assert _room("mann_torch.runner.config") == "runner" and _room("mann_torch.controller") == "model"
     assert "runner" not in ALLOWED["solve"] and "outputs" not in ALLOWED["solve"]
+    assert _room("mann_torch.online") == "online" and "online" not in ALLOWED["solve"]
     seen = set(
         _imports(PKG / "solve" / "simulate.py", "mann_torch.solve.simulate")
     )  # relative imports resolved

@@ -178,31 +178,32 @@ class _StackedSteps:
         """``theta`` ``(*batch, D - n)`` of ``S``, a view."""
         return S[self.n :].t().view(self.batch + (self.D - self.n,)) if self.columns else S[..., self.n :]
 
-    def hold(self, S: Tensor, x: Tensor) -> None:
-        """Write the measurement ``x`` ``(*batch, n)`` into the ``x`` rows of ``S`` (not ``theta``'s)."""
+    def hold(self, S: Tensor, x: Tensor) -> Tensor:
+        """``S`` with the measurement ``x`` ``(*batch, n)`` in its ``x`` rows (a new tensor)."""
         if self.columns:
-            S[: self.n].copy_(x.reshape(self.B, self.n).t())
-        else:
-            S[..., : self.n] = x
+            return torch.cat([x.reshape(self.B, self.n).t(), S[self.n :]])
+        return torch.cat([x, S[..., self.n :]], -1)
 
     def _u(self, t0: Tensor, S: Tensor) -> Tensor:
         """eq. u at ``(t0, S)``, ``(*batch,)``, from the stacked field's recorded signals."""
         Y = S.t().reshape((1,) + self.batch + (self.D,)) if self.columns else S.unsqueeze(0)
         return self.field.signals(t0.view(1), Y, per_step=False)["u"][0]
 
-    def _rk4(self, grid: Tensor, S: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``(u, S(t_end), max |entry|)`` over the grid ``(substeps + 1,)``: a pure function of its inputs."""
+    def _rk4(self, grid: Tensor, x: Tensor, S: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(u, S(t_end), max |entry|)`` over the grid ``(substeps + 1,)`` from ``S`` with the measurement
+        ``x`` in its rows: a pure function of its inputs."""
+        S = self.hold(S, x)
         u = self._u(grid[0], S)
         for j in range(grid.shape[0] - 1):
             S = rk4_step(self.f, grid[j], grid[j + 1], S)
         return u, S, torch.maximum(S.abs().amax(), u.abs().amax())
 
-    def step(self, grid: Tensor, S: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def step(self, grid: Tensor, x: Tensor, S: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         if self.compile and self.calls:  # the first call compiled and checked the guards: skip them
             with torch.compiler.set_stance(skip_guard_eval_unsafe=True):
-                return self.rk4(grid, S)
+                return self.rk4(grid, x, S)
         self.calls += 1
-        return self.rk4(grid, S)
+        return self.rk4(grid, x, S)
 
     def dopri5(self, grid: Tensor, S: Tensor, field: nn.Module, rtol: float, atol: float):
         """``(u, S(t_end))`` by torchdiffeq's dopri5 on the ``theta`` rows of ``S``."""
@@ -378,6 +379,13 @@ class OnlineController(nn.Module):
         self.register_buffer("t", torch.full((), math.nan, dtype=K.dtype, device=K.device))
 
     # -- state ---------------------------------------------------------------------------
+    def __getstate__(self) -> dict:
+        """For pickle and ``copy.deepcopy``: the stacked path (field closures, a compiled graph) is
+        built again on the next step; ``theta`` and ``t`` are kept."""
+        state = dict(self.__dict__)
+        state["_steps"] = state["_S"] = None
+        return state
+
     def _module_batch(self) -> torch.Size:
         return torch.broadcast_shapes(
             self.controller.batch_shape(), self.plant.batch_shape(), self.reference.batch_shape()
@@ -468,9 +476,11 @@ class OnlineController(nn.Module):
             raise ConfigError(f"x: expected a real measurement (*batch, {self.n}), got {what}", key="x")
         x = torch.as_tensor(x, dtype=dtype, device=device)
         check_shape(x, (self.n,), "x")
-        batch = x.shape[:-1]
+        batch, have = x.shape[:-1], self.theta.shape[:-1]
+        if batch == have:  # the common case in a loop: no broadcast to work out
+            return x
         try:
-            joint = torch.broadcast_shapes(batch, self.batch_shape)
+            joint = torch.broadcast_shapes(batch, have)
         except RuntimeError:
             joint = None
         if joint is None or (self.started and joint != self.batch_shape):
@@ -623,7 +633,7 @@ class OnlineController(nn.Module):
             self._check(theta1, u, t0, h)
         if self.rhs == "stacked":
             self._S = S1
-            self.theta = theta1
+            self._buffers["theta"] = theta1  # a view of S1's rows (set directly: the hot path)
         else:
             self.theta = theta1.contiguous()
         self.t.fill_(t0 + h)
@@ -657,11 +667,10 @@ class OnlineController(nn.Module):
         S = self._S
         if S is None or not _same_view(st.theta(S), self.theta):
             S = st.state(x, self.theta)
-        else:
-            st.hold(S, x)  # the x rows only: theta (a view of the other rows) is untouched
         if self.method == "rk4":
-            u, S1, peak = st.step(grid, S)
+            u, S1, peak = st.step(grid, x, S)
             return u, S1, st.theta(S1), peak, None
+        S = st.hold(S, x)
         x_rows = S[: self.n] if st.columns else S[..., : self.n]
         field = _StackedTheta(st, x_rows, self.max_nfe, deadline)
         u, S1 = st.dopri5(grid[[0, -1]], S, field, self.rtol, self.atol)

@@ -639,3 +639,12 @@ def test_make_vec_builds_the_batched_env():
     capped.reset(seed=0)
     capped.step(np.zeros((2, 1)))
     assert capped.step(np.zeros((2, 1)))[3].all()  # the time limit, before t_end
+
+
+def test_docs_training_table_is_the_committed_output():
+    """The PPO table in docs/online.md is the committed output of experiments/train_ppo.py."""
+    out = (ROOT / "docs" / "bench" / "train_ppo.txt").read_text().splitlines()
+    doc = (ROOT / "docs" / "online.md").read_text().splitlines()
+    rows = [line for line in out if line.startswith("|")]
+    assert len(rows) == 5 and all(row in doc for row in rows)
+    assert out[0].startswith("# python experiments/train_ppo.py")

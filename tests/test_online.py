@@ -549,3 +549,31 @@ def test_compiled_step_is_todays_step_to_rounding(batch):
     with pytest.raises(mt.SimulationError, match=r"above max_abs_state"):
         fast.step(torch.zeros(*batch, 2), 0.008, 1e6)
     torch.testing.assert_close(fast.theta, theta, rtol=0, atol=0)
+
+
+def test_docs_speed_tables_are_the_committed_bench_output():
+    """The speed tables in docs/online.md are the committed output of experiments/bench_online.py."""
+    from helpers import ROOT
+
+    out = (ROOT / "docs" / "bench" / "online-bench-provisional.txt").read_text().splitlines()
+    doc = (ROOT / "docs" / "online.md").read_text().splitlines()
+    rows = [line for line in out if line.startswith("|") and not line.startswith("|---")]
+    assert len(rows) >= 12 and [row for row in rows if row not in doc] == []
+    assert (ROOT / "docs" / "bench" / "online-bench-provisional.json").is_file()
+
+
+def test_pickles_and_deep_copies_mid_run():
+    import copy
+    import pickle
+
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1))
+    x = torch.tensor([0.02, -0.01])
+    for k in range(3):
+        online.step(x, 0.002 * k, 0.002)
+    for k, make in enumerate((lambda o: pickle.loads(pickle.dumps(o)), copy.deepcopy), start=3):
+        twin = make(online)
+        torch.testing.assert_close(twin.theta, online.theta, rtol=0, atol=0)
+        torch.testing.assert_close(
+            twin.step(x, 0.002 * k, 0.002), online.step(x, 0.002 * k, 0.002), rtol=0, atol=0
+        )
+        torch.testing.assert_close(twin.theta, online.theta, rtol=0, atol=0)

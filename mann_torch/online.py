@@ -85,7 +85,12 @@ class _HeldField(nn.Module):
 _THIRD, _TWO_THIRDS = 1.0 / 3.0, 2.0 / 3.0
 
 
-def rk4_step(func, t0: Tensor, t1: Tensor, y: Tensor) -> Tensor:
+def _axpy(y: Tensor, k: Tensor, c) -> Tensor:
+    """``y + c k`` in one kernel: ``c`` a float, or a tensor that broadcasts (0-dim, ``(B, 1)``)."""
+    return torch.addcmul(y, k, c) if isinstance(c, Tensor) else torch.add(y, k, alpha=c)
+
+
+def rk4_step(func, t0, t1, y: Tensor) -> Tensor:
     r"""One step of torchdiffeq's ``"rk4"`` from ``t0`` to ``t1``: Kutta's 3/8 rule.
 
     .. math::
@@ -94,17 +99,18 @@ def rk4_step(func, t0: Tensor, t1: Tensor, y: Tensor) -> Tensor:
 
         y_1 = y + h (k_1 + 3 (k_2 + k_3) + k_4) / 8, \qquad h = t_1 - t_0
 
-    with torchdiffeq's order of operations (``rk4_alt_step_func``), so that a loop of these steps
-    reproduces ``odeint(func, y, t, method="rk4")`` on the same grid to rounding. ``t0``, ``t1``:
-    0-dim tensors (or anything that broadcasts against ``y``, e.g. ``(B, 1)`` times, or floats);
-    ``y`` any shape ``func`` takes.
+    the tableau of torchdiffeq's ``rk4_alt_step_func``, its sums formed with multiply-adds (10
+    state-sized operations per step instead of 17; for big batches they are memory-bound), so that
+    a loop of these steps reproduces ``odeint(func, y, t, method="rk4")`` on the same grid to
+    rounding. ``t0``, ``t1``: 0-dim tensors, floats, or anything that broadcasts against ``y``
+    (e.g. ``(B, 1)`` times of ``B`` copies each at its own time); ``y`` any shape ``func`` takes.
     """
     h = t1 - t0
     k1 = func(t0, y)
-    k2 = func(t0 + h * _THIRD, y + h * k1 * _THIRD)
-    k3 = func(t0 + h * _TWO_THIRDS, y + h * (k2 - k1 * _THIRD))
-    k4 = func(t1, y + h * (k1 - k2 + k3))
-    return y + (k1 + 3 * (k2 + k3) + k4) * h * 0.125
+    k2 = func(t0 + h * _THIRD, _axpy(y, k1, h * _THIRD))
+    k3 = func(t0 + h * _TWO_THIRDS, _axpy(y, _axpy(k2, k1, -_THIRD), h))
+    k4 = func(t1, _axpy(y, k1 - k2 + k3, h))
+    return _axpy(y, _axpy(k1, k2 + k3, 3.0) + k4, h * 0.125)
 
 
 def _held_xdot(x, u, f_scale=None, f_offset=None, g_bar=None):

@@ -1,5 +1,5 @@
 # Paper Sec. 5, scenario 2 (additive): f_i + 0.001 from t = 0, + 0.05 from t = 5, + 0.1 from t = 10, + 0.001 from t = 20.
-# (The paper's table caption calls it "Scenario 3": a typo, DESIGN.md.)
+# (The paper's table caption calls it "Scenario 3": a typo, docs/paper.md.)
 name: scenario2
 description: "Paper scenario 2 (additive changes of f_1, f_2) with the paper's constants; NN vs MANN vs c_w = 0, plus ablations."
 plant: {name: paper, params: {n: 2, a: 0.1, b: 0.1}}

@@ -1,5 +1,5 @@
 # The theorem's settings (Theorem 2): kappa = 1/sqrt(K), k_z = K, on scenario 1.
-# With kappa > 0 a steady error remains (DESIGN.md): of order 1e-3 while f is scaled x20, x40 (5 <= t < 20), ~9e-5 after; so neither band settles early changes.
+# With kappa > 0 a steady error remains (docs/paper.md): of order 1e-3 while f is scaled x20, x40 (5 <= t < 20), ~9e-5 after; so neither band settles early changes.
 name: theorem
 description: "Scenario 1 with the theorem's constants kappa = 1/sqrt(K) = 0.2236, k_z = K = 20."
 plant: {name: paper, params: {n: 2}}

@@ -1,7 +1,7 @@
 r"""Abrupt changes of the unknown functions ``f_i``, as data.
 
 The plant uses ``f_eff_i = s_i f_i + b_i`` with ``(s, b)`` piecewise constant between
-change times. Changes are cumulative (DESIGN.md): a multiplicative change by ``a`` maps
+change times. Changes are cumulative (``docs/paper.md``): a multiplicative change by ``a`` maps
 ``(s, b) -> (a s, a b)`` (the whole current ``f_eff`` is scaled), an additive change by
 ``c`` maps ``b -> b + c``. A change at or before the start time is folded into the initial
 map (scenario 2's ``+0.001`` from ``t = 0``) and is not counted as an abrupt change.
@@ -127,7 +127,7 @@ class ChangeSchedule:
 
 
 def paper_scenario(k: int) -> ChangeSchedule:
-    """The paper's abrupt-change scenarios 1--3 (Sec. 5, with DESIGN.md's readings).
+    """The paper's abrupt-change scenarios 1--3 (Sec. 5, as read in ``docs/paper.md``).
 
     1. all ``f_i``: x20 at t=5, x2 at t=10, x1/40 at t=20 (cumulative: 20, 40, then 1).
     2. all ``f_i``, additive: offset 0.001 from t=0, 0.05 from t=5, 0.1 from t=10, 0.001 from t=20.

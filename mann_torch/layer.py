@@ -81,7 +81,8 @@ class MemoryAugmentedLayer(nn.Module):
         ``(*batch, N+1)``, ``V_hat`` ``(*batch, m+1, N)`` and optionally ``mu``
         ``(*batch, N, n_s)``.
     mu_init:
-        Initial memory: ``"zeros"`` (default, DESIGN.md) or any of the schemes above.
+        Initial memory: ``"zeros"`` (default; the paper gives none, ``docs/paper.md``) or any of the
+        schemes above.
     generator:
         A ``torch.Generator`` for the random schemes (reproducible draws).
     batch_shape:
@@ -195,12 +196,12 @@ class MemoryAugmentedLayer(nn.Module):
     ) -> StepEval:
         """Outputs and (if ``e`` is given) time derivatives for explicit state tensors.
 
+        This is the hot path: shapes are not checked here (see :meth:`forward`).
+
         Parameters
         ----------
         x_tilde: ``(*b, m)``;  W_hat: ``(*b, N+1)``;  V_hat: ``(*b, m+1, N)``;
         mu: ``(*b, N, n_s)`` (ignored unless ``memory="dynamic"``);  e: ``(*b,)`` -- this step's error.
-
-        This is the hot path: shapes are not checked here (see :meth:`forward`).
         """
         x_e = _net.augment(x_tilde)
         s = _net.pre_activation(V_hat, x_e)

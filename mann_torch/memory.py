@@ -2,7 +2,7 @@ r"""The working memory of one backstepping step: read (eq. memoryread) and write
 
 Shapes: ``mu`` is ``(*b, N, n_s)`` -- its columns ``mu[..., :, j]`` are the memory
 vectors ``mu_{i,j}`` in R^N (the paper writes ``n_s x N`` but uses N-vectors; see
-DESIGN.md). ``q`` and ``a`` are ``(*b, N)``, ``z`` is ``(*b, n_s)``.
+``docs/paper.md``). ``q`` and ``a`` are ``(*b, N)``, ``z`` is ``(*b, n_s)``.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ def memory_write(mu: Tensor, z: Tensor, a: Tensor, W_hat: Tensor, e: Tensor, c_w
     .. math:: \dot\mu_j = z_j\left(-\mu_j + c_w a + \hat W_{1:N}\, e\right)
 
     ``W_hat e`` has N+1 entries and ``mu_j`` N: the output-bias entry is dropped,
-    consistent with the ``[M_r; 0]`` padding of the read (DESIGN.md).
+    consistent with the ``[M_r; 0]`` padding of the read (``docs/paper.md``).
 
     Parameters
     ----------

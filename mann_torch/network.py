@@ -3,7 +3,7 @@ r"""The two-layer sigmoid network of one backstepping step and its Lyapunov laws
 Pure functions on batched tensors. Shapes use ``m`` for the network input size
 (``x_tilde``), ``N`` for the hidden units, and ``*b`` for any leading batch dims.
 
-Conventions (paper Sec. 4.1, DESIGN.md):
+Conventions (paper Sec. 4.1; ``docs/paper.md``):
 
 * ``x_e = [x_tilde; 1]``                                  ``(*b, m+1)``
 * ``V_hat`` holds the hidden bias as its last row           ``(*b, m+1, N)``

@@ -2,7 +2,7 @@ r"""Measurement noise on what the controller sees: ``x + n(t)``, a smooth functi
 
 An adaptive ODE solver needs a right-hand side that is a deterministic, smooth function of
 ``(t, state)``: white noise sampled inside it would make every step depend on the solver's own
-stage times and defeat its error control (DESIGN.md). :class:`BandLimitedNoise` is therefore a
+stage times and defeat its error control (``docs/paper.md``). :class:`BandLimitedNoise` is therefore a
 sum of sinusoids with frequencies in ``(0, bandwidth]`` and random phases, drawn once from a seed:
 
 .. math:: n_i(t) = \sigma_i \sqrt{2/J} \sum_{j=1}^{J} \cos(2\pi f_j t + \phi_{ij}),

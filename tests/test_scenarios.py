@@ -40,7 +40,7 @@ def test_theorem_settings_run_bounded():
     tr = mt.simulate(loop, torch.zeros(2), (0.0, 30.0), record="minimal", solver="fast")
     assert torch.isfinite(tr.x).all() and tr.x.abs().max() < BOUND
     assert tr.W_hat_norm.max() < 1e3 and tr.mu_norm.max() < 1e3
-    # a steady error of order 1e-3 remains (DESIGN.md), but tracking holds
+    # a steady error of order 1e-3 remains (docs/paper.md), but tracking holds
     assert tr.e[-1, 0].abs() < 1e-2
 
 

@@ -1,7 +1,8 @@
 r"""Recovery and effort metrics after abrupt changes, per change window and for the whole run.
 
-Windows (DESIGN.md): for a change at ``t_c`` the window runs to the next change (or the end of the
-horizon; the last window includes its end sample). Per window:
+Windows (the paper's settling time as read in ``docs/paper.md``): for a change at ``t_c`` the
+window runs to the next change (or the end of the horizon; the last window includes its end
+sample). Per window:
 
 * **settling time** -- the *last exit* from the band ``|e_1| <= band`` inside the window, measured
   from ``t_c``. The crossing between the last sample outside and the next one (inside) is found by
@@ -125,9 +126,9 @@ def change_metrics(
     Parameters
     ----------
     t: ``(T,)`` output times (containing each change time); e1: ``(T,)`` the tracking error;
-    change_times: the abrupt changes; band: the absolute settling band; t_end: the end of the last
-    window (default ``t[-1]``); u: ``(T,)`` the plant input (effort metrics); W_hat_norm, V_hat_norm:
-    ``(T, n)`` the weight norms (drift metrics).
+        change_times: the abrupt changes; band: the absolute settling band; t_end: the end of the last
+        window (default ``t[-1]``); u: ``(T,)`` the plant input (effort metrics); W_hat_norm, V_hat_norm:
+        ``(T, n)`` the weight norms (drift metrics).
     """
     t, e = _pair(t, e1, "e1")
     t_end = float(t[-1]) if t_end is None else float(t_end)

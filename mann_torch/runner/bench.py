@@ -22,7 +22,7 @@ Four measurements, on the same machine, tolerances and initial weights:
 Every time is the median of ``--repeats`` runs. ``--json`` prints one JSON object instead of
 the table. ``--quick`` shortens the horizon, shrinks the batches and does not compile (a
 smoke test); ``--compile``/``--no-compile`` override. ``--retain-freed-memory`` first tunes glibc's
-``malloc`` (:mod:`mann_torch.allocator`), which removes most of the page-fault cost of big
+``malloc`` (:mod:`mann_torch.runner.allocator`), which removes most of the page-fault cost of big
 batches. ``python -m mann_torch.bench`` works too.
 """
 
@@ -488,7 +488,7 @@ def run_benchmark(
     ``compile`` times the compiled solo path; ``batch_compile`` (default: as ``compile``) also
     solves the batches of 32 plants and more compiled (``result["batch_compiled"]``).
     ``retain_freed_memory`` first tunes glibc's ``malloc`` for this process
-    (:func:`mann_torch.allocator.retain_freed_memory`, irreversible);
+    (:func:`mann_torch.runner.allocator.retain_freed_memory`, irreversible);
     ``machine["malloc_retains_freed_memory"]`` records whether that tuning was applied here.
     """
     given = {"compile": compile, "repeats": repeats, "horizon": horizon, "batches": batches}

@@ -372,7 +372,7 @@ class Constants(StrictModel):
 
 class WeightsSpec(StrictModel):
     """Initial weights: a ``scheme`` with ``seed`` and ``scale``, or an ``.npz`` ``file``
-    holding ``W_hat_1, V_hat_1, mu_1, W_hat_2, ...`` in the layouts of DESIGN.md."""
+    holding ``W_hat_1, V_hat_1, mu_1, W_hat_2, ...`` in the layouts of ``docs/paper.md``."""
 
     scheme: Literal["uniform", "normal", "zeros"] = "uniform"
     seed: Annotated[int, Number, AfterValidator(_seed)] = 0

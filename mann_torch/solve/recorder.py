@@ -120,6 +120,14 @@ class SignalStore:
 class Recorder:
     """Records a solve's signals at its output times, checking each row for divergence.
 
+    Rows arrive with :meth:`consume`, interval by interval (:meth:`start_interval`). Rows are
+    recorded first and checked after: the recorded ``|x|`` and weight and memory norms bound every
+    entry of the state (``|y_i| <= ||W_hat||, ||V_hat||, ||mu||``; NaN propagates), so the states
+    themselves are searched only where that bound exceeds ``max_abs_state``, and what was recorded
+    from the first bad row on is dropped again. Small chunks are instead searched right away and
+    staged, then recorded together (:meth:`drain`): the recorder's cost per call hardly grows
+    with its rows.
+
     Parameters
     ----------
     loop: the :class:`~mann_torch.ClosedLoop` being solved.
@@ -129,14 +137,6 @@ class Recorder:
     stacked: evaluate the signals with the stacked field (:meth:`StackedField.signals`), else with
         the reference (:meth:`ClosedLoop.evaluate`); both give the same values.
     compile: record chunks of full length through one compiled graph (a traceable stacked field).
-
-    Rows arrive with :meth:`consume`, interval by interval (:meth:`start_interval`). Rows are
-    recorded first and checked after: the recorded ``|x|`` and weight and memory norms bound every
-    entry of the state (``|y_i| <= ||W_hat||, ||V_hat||, ||mu||``; NaN propagates), so the states
-    themselves are searched only where that bound exceeds ``max_abs_state``, and what was recorded
-    from the first bad row on is dropped again. Small chunks are instead searched right away and
-    staged, then recorded together (:meth:`drain`): the recorder's cost per call hardly grows
-    with its rows.
     """
 
     def __init__(self, loop, T: int, options: SolveOptions, *, stacked: bool, compile: bool):

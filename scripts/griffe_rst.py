@@ -136,6 +136,8 @@ def _indented_block(lines: list[str], start: int) -> tuple[list[str], int]:
     while end > start and not lines[end - 1].strip():
         end -= 1
     block = lines[start:end]
+    while block and not block[0].strip():
+        block = block[1:]
     indent = min((len(x) - len(x.lstrip()) for x in block if x.strip()), default=0)
     return [x[indent:] for x in block], end
 
@@ -151,8 +153,10 @@ def rewrite_blocks(text: str) -> str:
             block, end = _indented_block(lines, i + 1)
             tex = ([first] if first else []) + block
             groups = "\n".join(tex).strip("\n").split("\n\n")  # blank lines separate equations
-            for g in groups:
-                out += [f"{pad}$$", *(pad + x for x in g.split("\n") if x.strip()), f"{pad}$$", ""]
+            for k, g in enumerate(groups):
+                out += [f"{pad}$$", *(pad + x for x in g.split("\n") if x.strip()), f"{pad}$$"]
+                if k + 1 < len(groups) or (end < len(lines) and lines[end].strip()):
+                    out.append("")
             i = end
             continue
         m = re.match(r"\.\. code-block::\s*(\S*)", stripped)
@@ -186,19 +190,22 @@ def rewrite_parameters(text: str, obj) -> str:
             continue
         body_start = head.end() + 1
         body_end = heads[k + 1].start() if k + 1 < len(heads) else len(text)
-        body = text[body_start:body_end]
-        pieces += [text[last:body_start], _split_items(body, names)]
+        items, trailer = _split_items(text[body_start:body_end], names)
+        # prose after the items (a blank line, then unindented text) is no parameter: it goes
+        # before the section, where numpydoc keeps free text
+        pieces += [text[last : head.start()], trailer, text[head.start() : body_start], items]
         last = body_end
     return "".join(pieces) + text[last:]
 
 
-def _split_items(body: str, names: list[str]) -> str:
-    """One numpydoc item per parameter from a section written ``a: ...;  b, c: ...``."""
+def _split_items(body: str, names: list[str]) -> tuple[str, str]:
+    """One numpydoc item per parameter from a section written ``a: ...;  b, c: ...``, and the
+    paragraphs after the last item (``""`` if none)."""
     name = "|".join(re.escape(n) for n in sorted(names, key=len, reverse=True))
     item = re.compile(rf"(?:^|(?<=;)\s+|(?<=\n))(?P<names>(?:{name})(?:, (?:{name}))*)\s?:(?=\s|$)", re.M)
     starts = list(item.finditer(body))
     if not starts or starts[0].start() > len(body) - len(body.lstrip()):
-        return body  # prose before the first parameter: not this style
+        return body, ""  # prose before the first parameter: not this style
     trailer = ""
     out = []
     for j, m in enumerate(starts):
@@ -208,13 +215,13 @@ def _split_items(body: str, names: list[str]) -> str:
             desc, trailer = _split_trailer(desc)
         desc = " ".join(desc.split()).rstrip(";").strip()
         out += [f"{n}\n    {desc}" if desc else n for n in m.group("names").split(", ")]
-    return "\n".join(out) + "\n" + trailer
+    return "\n".join(out) + "\n", trailer
 
 
 def _split_trailer(desc: str) -> tuple[str, str]:
-    """A last description and the blank-line-separated text after it (kept as it was)."""
-    parts = re.split(r"\n\s*\n", desc, maxsplit=1)
-    return (parts[0], "\n" + parts[1]) if len(parts) == 2 else (desc, "")
+    """A last description and the unindented paragraphs after a blank line (kept as they were)."""
+    parts = re.split(r"\n\s*\n(?=\S)", desc, maxsplit=1)
+    return (parts[0], parts[1].rstrip("\n") + "\n\n") if len(parts) == 2 else (desc, "")
 
 
 # -- the extension -------------------------------------------------------------------------------

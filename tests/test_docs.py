@@ -419,18 +419,25 @@ def _public(module_name: str) -> list[str]:
     return list(importlib.import_module(module_name).__all__)
 
 
+def _submodules(package: str) -> list[str]:
+    import pkgutil
+
+    path = importlib.import_module(package).__path__
+    return [f"{package}.{m.name}" for m in pkgutil.iter_modules(path) if not m.name.startswith("_")]
+
+
+#: The public API: the package's names, and every module of the packages whose modules are all
+#: public (a module added there is undocumented until a page lists it).
 PUBLIC_MODULES = [
     "mann_torch",
     "mann_torch.tuning",
     "mann_torch.envs",
     "mann_torch.errors",
-    "mann_torch.outputs.metrics",
-    "mann_torch.outputs.report",
-    "mann_torch.outputs.tensorboard",
-    "mann_torch.outputs.plots",
-    "mann_torch.outputs.pareto",
-    "mann_torch.solve.simulate",
-    "mann_torch.solve.trajectory",
+    "mann_torch.network",
+    "mann_torch.memory",
+    "mann_torch.layout",
+    *_submodules("mann_torch.outputs"),
+    *_submodules("mann_torch.solve"),
 ]
 
 
@@ -575,3 +582,45 @@ def test_the_strict_build_is_configured_to_fail_on_broken_links():
     assert cfg["strict"] is True
     assert cfg["validation"]["links"]["not_found"] == "warn"
     assert cfg["validation"]["links"]["anchors"] == "warn"
+
+
+# -- the docstring reader (scripts/griffe_rst.py) -------------------------------------------------
+@pytest.fixture(scope="module")
+def griffe_rst():
+    pytest.importorskip("griffe", reason=f"the docstring reader needs griffe: {DOCS_INSTALL}")
+    return _load("griffe_rst", ROOT / "scripts" / "griffe_rst.py")
+
+
+def test_compact_parameters_become_one_item_each_and_prose_leaves_the_section(griffe_rst):
+    body = "x: ``(*b, m)``;  W_hat, V_hat: the weights,\ncontinued;  k: 3\n\nReturns ``None`` if empty.\n"
+    items, trailer = griffe_rst._split_items(body, ["x", "W_hat", "V_hat", "k"])
+    assert items == (
+        "x\n    ``(*b, m)``\nW_hat\n    the weights, continued\nV_hat\n    the weights, continued\nk\n    3\n"
+    )
+    assert trailer == "Returns ``None`` if empty.\n\n"
+    assert griffe_rst._split_items("Prose first: x is\nneeded.\n", ["x"]) == (
+        "Prose first: x is\nneeded.\n",
+        "",
+    )
+
+
+def test_math_and_code_blocks_become_markdown(griffe_rst):
+    text = "Intro.\n\n.. math:: a = b\n    + c\n\n.. code-block:: yaml\n\n    k: 1\n\nEnd :math:`x^2`."
+    assert (
+        griffe_rst.rewrite_blocks(text) == "Intro.\n\n$$\na = b\n+ c\n$$\n\n```yaml\nk: 1\n```\n\nEnd $x^2$."
+    )
+
+
+def test_roles_become_checked_references(griffe_rst, caplog):
+    import griffe
+
+    pkg = griffe.load("mann_torch")
+    obj = pkg["closed_loop"]
+    good = griffe_rst.rewrite_roles(":class:`~mann_torch.ClosedLoop` and :func:`torch.sigmoid`", obj, pkg)
+    assert good == (
+        '<autoref identifier="mann_torch.closed_loop.ClosedLoop" optional><code>ClosedLoop</code></autoref>'
+        " and `torch.sigmoid`"
+    )
+    with caplog.at_level("WARNING"):
+        griffe_rst.rewrite_roles(":func:`mann_torch.no_such_function`", obj, pkg)
+    assert "names nothing in mann_torch" in caplog.text

@@ -307,7 +307,9 @@ def _doc(cls) -> str:
         return ""
     import inspect
 
-    return markdown_of_rst(" ".join((inspect.getdoc(cls) or "").split()))
+    doc = " ".join((inspect.getdoc(cls) or "").split())
+    doc = re.sub(r"\s*\((see )?(the )?module docstring\)", "", doc)  # the module is not on this page
+    return markdown_of_rst(doc)
 
 
 def _models_in(tp) -> list:
@@ -378,11 +380,8 @@ def cmd_configs(args) -> str:
         for name, field in model.model_fields.items():
             key = f"{prefix}.{name}" if prefix else name
             desc = markdown_of_rst(field.description or notes.get(name, ""))
-            elsewhere = [
-                f"`{where[m]}`"
-                for m in _models_in(field.annotation)
-                if where[m] != key.removesuffix(".<name>")
-            ]
+            here = (key, f"{key}.<name>")
+            elsewhere = [f"`{where[m]}`" for m in _models_in(field.annotation) if where[m] not in here]
             if elsewhere:
                 desc = (desc + " " if desc else "") + f"(the keys of {', '.join(elsewhere)})"
             row = [

@@ -624,3 +624,13 @@ def test_roles_become_checked_references(griffe_rst, caplog):
     with caplog.at_level("WARNING"):
         griffe_rst.rewrite_roles(":func:`mann_torch.no_such_function`", obj, pkg)
     assert "names nothing in mann_torch" in caplog.text
+
+
+def test_the_readme_links_to_pages_that_exist():
+    """The README is not part of the site (whose build checks its own links): check its relative
+    links here, so that moving a page cannot leave a dead link on the front page."""
+    text = (ROOT / "README.md").read_text()
+    links = re.findall(r"\]\((?!https?://|#)([^)#\s]+)", text)
+    assert links, "the README links to no page"
+    missing = [link for link in links if not (ROOT / link).exists()]
+    assert not missing, f"README.md links to missing files: {missing}"

@@ -525,9 +525,8 @@ def test_nothing_cites_the_private_design_notes():
     assert not cited, f"the design notes are not part of the project; link docs/paper.md instead: {cited}"
 
 
-#: Pages whose owners have yet to take out the project's issue numbers and commit hashes (the
-#: README's long sections move into docs/ pages, which are clean).
-NOT_YET_CLEAN = {"docs/performance.md", "docs/scaling.md", "README.md"}
+#: Pages whose owners have yet to take out the project's issue numbers and commit hashes.
+NOT_YET_CLEAN = {"docs/performance.md", "docs/scaling.md"}
 ISSUE_OR_HASH = re.compile(
     r"\b[Ii]ssues? #?\d+"  # "issue 5", "issues 4 and 5"
     r"|(?<![\w/.-])#\d+\b"  # "#27"

@@ -81,7 +81,8 @@ class MemoryAugmentedLayer(nn.Module):
         ``(*batch, N+1)``, ``V_hat`` ``(*batch, m+1, N)`` and optionally ``mu``
         ``(*batch, N, n_s)``.
     mu_init:
-        Initial memory: ``"zeros"`` (default, DESIGN.md) or any of the schemes above.
+        Initial memory: ``"zeros"`` (default; the paper gives none, ``docs/paper.md``) or any of the
+        schemes above.
     generator:
         A ``torch.Generator`` for the random schemes (reproducible draws).
     batch_shape:

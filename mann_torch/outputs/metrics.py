@@ -1,7 +1,8 @@
 r"""Recovery and effort metrics after abrupt changes, per change window and for the whole run.
 
-Windows (DESIGN.md): for a change at ``t_c`` the window runs to the next change (or the end of the
-horizon; the last window includes its end sample). Per window:
+Windows (the paper's settling time as read in ``docs/paper.md``): for a change at ``t_c`` the
+window runs to the next change (or the end of the horizon; the last window includes its end
+sample). Per window:
 
 * **settling time** -- the *last exit* from the band ``|e_1| <= band`` inside the window, measured
   from ``t_c``. The crossing between the last sample outside and the next one (inside) is found by

@@ -139,3 +139,30 @@ grid:
     assert {r["group"] for r in rows} == {1}  # one batched group
     levels = [[c["level"] for c in r["changes"]] for r in sorted(rows, key=lambda r: r["point"])]
     assert levels == [[2.0, 1.0], [5.0, 1.0]]
+
+
+def test_the_noise_study_pairs_each_memory_drift_with_the_nn_of_the_same_draw():
+    n_extract, n_render, _ = ANALYSES["noise"]
+    spec = StudySpec(kind="noise", seed_key="noise.seed")
+    keys = ["constants.kappa", "noise.seed"]
+    rows = []
+    for kappa in (0.0, 1.0):
+        for seed in range(6):
+            nn_slope = 1e-3 * (seed + 1)  # spreads across draws: only the pairing sees the offset
+            for name, memory, offset in (("nn", "off", 0.0), ("mann", "dynamic", 2e-4 if kappa == 0 else 0)):
+                rows.append(
+                    {
+                        "point": seed,
+                        "controller": name,
+                        "memory": memory,
+                        "swept": {"constants.kappa": kappa, "noise.seed": seed},
+                        "status": "ok",
+                        "steady_rms_error": 1e-3,
+                        "late_total_variation_u_per_s": 1.0,
+                        "W_hat_norm_late_slope": [0.0, nn_slope + offset],
+                    }
+                )
+    text = "\n".join(n_render(spec, keys, n_extract(spec, keys, rows)))
+    paired = [line for line in text.splitlines() if line.startswith("| mann |")][-2:]
+    assert paired[0].startswith("| mann | 0.0 |") and "0.0002 [0.0002, 0.0002]" in paired[0]
+    assert paired[1].startswith("| mann | 1.0 |") and "| 0 [0, 0] |" in paired[1]

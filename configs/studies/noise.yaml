@@ -22,8 +22,8 @@ set:
   output.tensorboard: false
   output.figures: false
   solver.solver: fast
-  solver.rtol: 1.0e-6
-  solver.atol: 1.0e-8
+  solver.rtol: 1.0e-8   # the slopes at kappa > 0 are ~1e-7 per s: the solve must be finer than that
+  solver.atol: 1.0e-10
   solver.max_nfe: 20000000
 max_batch: 80
 grid:

@@ -643,10 +643,12 @@ def _noise_extract(spec, keys: Sequence[str], rows: list[dict]) -> list[dict]:
     """One flat row per point and controller: the steady error, the weight norms' slopes over the
     last half, the late control activity, and for a failed solve when and why it stopped."""
     others = [k for k in keys if k != spec.seed_key]
+    baseline = _baseline(spec, rows)
     flat = []
     for r in rows:
         f = {
             "family": r["controller"],
+            "baseline": r["controller"] in baseline,
             **{k: _label(_swept(r, k)) for k in others},
             spec.seed_key: _swept(r, spec.seed_key),
             "status": r.get("status"),
@@ -687,11 +689,49 @@ def _noise_render(spec, keys: Sequence[str], flat: list[dict]) -> list[str]:
         )
     head = ["family", *others, "finished", "first stop (diverged)", "steady RMS e_1"]
     head += [f"slope of norm W_hat_{k} (1/s)" for k in steps] + ["activity: TV of u per s"]
-    return [
+    lines = [
         f"Medians over `{spec.seed_key}` [95% cluster-bootstrap intervals]. Steady RMS e_1: over the last "
         "quarter of the run; the slopes: least squares over the last half; the activity: total variation "
         "of u per second over the last half. A point that diverged is counted out of the medians; the "
         "first stop is the earliest time a diverging solve reached.",
+        "",
+        *md_table(head, body),
+        "",
+    ]
+    return lines + _noise_paired(spec, others, steps, flat)
+
+
+def _noise_paired(spec, others, steps, flat) -> list[str]:
+    """Each memory family's slopes less the baseline NN's under the same noise draw (paired by
+    ``seed_key`` and every other swept value): median difference [95% interval]."""
+    base = [f for f in flat if f.get("baseline") and f["status"] == "ok"]
+    names = list(dict.fromkeys(f["family"] for f in base))
+    if len(names) != 1 or not steps:
+        return []
+    ref = {(*[f.get(k) for k in others], f.get(spec.seed_key)): f for f in base}
+    groups: dict[tuple, list[dict]] = {}
+    for f in flat:
+        if not f.get("baseline") and f["status"] == "ok":
+            groups.setdefault((f["family"], *[f.get(k) for k in others]), []).append(f)
+    fields = [f"W_hat_{k}_late_slope" for k in steps]
+    body = []
+    for key, fs in groups.items():
+        row = list(key)
+        for field in fields:
+            pairs = []
+            for f in fs:
+                b = ref.get((*key[1:], f.get(spec.seed_key)))
+                if b is not None and _finite(f.get(field)) and _finite(b.get(field)):
+                    pairs.append((f[field] - b[field], f.get(spec.seed_key)))
+            ci = cluster_bootstrap([d for d, _ in pairs], [c for _, c in pairs]) if pairs else None
+            row.append(fmt_interval(ci, ".3g"))
+        body.append(row)
+    if not body:
+        return []
+    head = ["family", *others, *[f"slope of norm W_hat_{k} less {names[0]}'s (1/s)" for k in steps]]
+    return [
+        f"Paired by noise draw: each family's slope less `{names[0]}`'s under the same draw and values "
+        "(median difference [95% cluster-bootstrap interval]; an interval that excludes 0 is a difference).",
         "",
         *md_table(head, body),
         "",

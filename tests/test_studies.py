@@ -2,11 +2,12 @@
 study.csv that lets committed tables be rendered again (mann_torch.runner.study)."""
 
 import math
+from pathlib import Path
 
 import pytest
 
 from mann_torch.outputs.studies import ANALYSES
-from mann_torch.runner.study import StudySpec, read_study_csv, render_study
+from mann_torch.runner.study import StudySpec, read_study_csv, render_study, render_study_dir
 
 extract, render, _ = ANALYSES["equivalent_gain"]
 KEYS = ["constants.K", "initial_weights.seed", "constants.c_w", "constants.C_w", "constants.C_v"]
@@ -166,3 +167,19 @@ def test_the_noise_study_pairs_each_memory_drift_with_the_nn_of_the_same_draw():
     paired = [line for line in text.splitlines() if line.startswith("| mann |")][-2:]
     assert paired[0].startswith("| mann | 0.0 |") and "0.0002 [0.0002, 0.0002]" in paired[0]
     assert paired[1].startswith("| mann | 1.0 |") and "| 0 [0, 0] |" in paired[1]
+
+
+COMMITTED = sorted(
+    p.parent for p in (Path(__file__).resolve().parent.parent / "docs" / "studies").glob("*/study.json")
+)
+
+
+@pytest.mark.parametrize("study_dir", COMMITTED, ids=[d.name for d in COMMITTED])
+def test_each_committed_study_page_is_what_its_committed_outputs_render(study_dir):
+    """docs/studies/<name>/study.md equals the tables rendered again from its study.json and
+    study.csv, so no table there can be edited by hand or drift from the rows it summarises."""
+    assert (study_dir / "study.md").read_text() == render_study_dir(study_dir)
+
+
+def test_the_committed_studies_include_the_three_the_answer_rests_on():
+    assert {d.name for d in COMMITTED} >= {"equivalent_gain", "regimes", "noise"}

@@ -592,7 +592,9 @@ def _regimes_render(spec, keys: Sequence[str], flat: list[dict]) -> list[str]:
     others = [k for k in keys if k != spec.seed_key]
     cells: dict[tuple, list[dict]] = {}
     for f in flat:
-        cells.setdefault((f["family"], *[f.get(k) for k in others], f["regime"], f["level"]), []).append(f)
+        # labels again: a list read back from study.csv is a list, not its label
+        key = (f["family"], *[_label(f.get(k)) for k in others], f["regime"], _label(f["level"]))
+        cells.setdefault(key, []).append(f)
     visits = sorted({f["visit"] for f in flat})
     m = spec.margin
     n_clean = sum(f["clean"] for f in flat)

@@ -143,6 +143,8 @@ def test_config_files_too_big_or_not_files(tmp_path, monkeypatch):
         ("changes=[{t: 0.1, kind: scale, value: 2, components: [true]}]", "changes.0.components.0", "number"),
         ("output.tensorboard='yes'", "output.tensorboard", "expected true or false"),
         ("solver.compile=1", "solver.compile", "expected true or false"),
+        ("solver.step_control=each", "solver.step_control", "per_plant"),
+        ("solver.step_control=per_plant", "solver.step_control", "needs solver 'fast'"),
         ("settling.relative='false'", "settling.relative", "expected true or false"),
         ("initial_weights.seed=18446744073709551616", "initial_weights.seed", r"\[0, 2\*\*64 - 1\]"),
         ("name=" + "n" * 101, "name", "at most 100 characters"),

@@ -14,6 +14,8 @@ from mann_torch.runner.cli import main
 from mann_torch.runner.experiment import controller_metrics, solve_controller
 from mann_torch.runner.sweep import load_sweep, run_sweep
 
+SOLO_ROUNDING = 1e-11  # same steps, the batch's stages summed in another order: rounding only
+
 
 def _write(tmp_path, data) -> Path:
     p = tmp_path / "sweep.yaml"
@@ -63,6 +65,71 @@ def test_sweep_batches_by_structure_and_matches_solo_runs(tmp_path):
     csv = (run_dir / "points.csv").read_text().splitlines()
     assert len(csv) == 1 + 8 and "constants.c_w" in csv[0]
     assert (run_dir / "points.md").is_file() and (run_dir / "summary.png").stat().st_size > 1000
+
+
+def _numbers(m, prefix=""):
+    """The numeric leaves of a metrics entry, by path (the solve's own counts and time left out)."""
+    if isinstance(m, dict):
+        out = {}
+        for k, v in m.items():
+            if k not in ("nfe", "solve_time_s"):
+                out.update(_numbers(v, f"{prefix}.{k}"))
+        return out
+    if isinstance(m, list):
+        return {k: v for i, x in enumerate(m) for k, v in _numbers(x, f"{prefix}[{i}]").items()}
+    return {prefix: float(m)} if isinstance(m, (int, float)) and not isinstance(m, bool) else {}
+
+
+def _distance_from_solo(tmp_path, step_control):
+    """The largest relative difference between the cheap point (K = 5) of a sweep over K = 5, 50 and
+    its solo run, over its metrics."""
+    data = {
+        "name": f"k_{step_control}",
+        "base": str(SCEN1),
+        "set": {
+            "horizon": 1.5,
+            "controllers": {"mann": {"memory": "dynamic"}},
+            "solver": {"rtol": 1e-8, "atol": 1e-10, "solver": "fast"},
+        },
+        "grid": {"constants.K": [5.0, 50.0]},
+    }
+    if step_control is not None:
+        data["set"]["solver"]["step_control"] = step_control
+    tmp_path.mkdir()
+    sw, points = load_sweep(_write(tmp_path, data))
+    res = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False)
+    assert [g["solved"] for g in json.loads((res.run_dir / "metrics.json").read_text())["groups"]] == [2]
+    row = next(r for r in res.rows if r["constants.K"] == 5.0)
+    cfg = points[row["point"]].cfg
+    solo = controller_metrics(cfg, *solve_controller(cfg, "mann", *build_loop(cfg, "mann"), record="minimal"))
+    mine, theirs = _numbers(row), _numbers(solo)
+    assert set(theirs) <= set(mine) and len(theirs) > 5
+    return max(abs(mine[k] - v) / max(abs(v), 1e-6) for k, v in theirs.items())
+
+
+def test_a_sweep_point_is_its_solo_run_whatever_its_batch_mates(tmp_path):
+    """By default (step_control: auto) a sweep's batched solve with the fast solver steps each plant
+    on its own: a point's metrics are its solo run's to rounding, though a stiff point (K = 50) shares
+    its batch; with the shared step they move with the batch mate (inside the tolerance)."""
+    assert _distance_from_solo(tmp_path / "auto", None) <= SOLO_ROUNDING
+    assert _distance_from_solo(tmp_path / "shared", "shared") > 100 * SOLO_ROUNDING
+
+
+def test_step_control_per_plant_needs_the_fast_solver():
+    from mann_torch.runner.config import SolverSpec, parse_config
+
+    with pytest.raises(ConfigError, match="needs solver 'fast'") as info:
+        parse_config({"solver": {"step_control": "per_plant"}})
+    assert str(info.value).startswith("solver.step_control:")
+    assert parse_config({"solver": {"solver": "fast", "step_control": "per_plant"}}).solver.step_control == (
+        "per_plant"
+    )
+    assert SolverSpec(solver="fast").simulate_kwargs()["step_control"] == "shared"  # a single run
+    assert SolverSpec(solver="fast").simulate_kwargs(batched=True)["step_control"] == "per_plant"
+    assert SolverSpec().simulate_kwargs(batched=True)["step_control"] == "shared"  # torchdiffeq
+    assert SolverSpec(solver="fast", step_control="shared").simulate_kwargs(batched=True)["step_control"] == (
+        "shared"
+    )
 
 
 def test_diverging_point_is_reported_without_losing_the_others(tmp_path):

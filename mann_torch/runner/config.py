@@ -441,9 +441,20 @@ class SolverSpec(StrictModel):
     solver: Literal["torchdiffeq", "fast"] = "torchdiffeq"
     compile: StrictBool = False
     rhs: Literal["auto", "reference", "stacked"] = "auto"
+    #: the fast solver's step control of a batch: ``per_plant`` (each plant its own steps, so a sweep
+    #: point's result is its solo run's whatever the grid around it), ``shared`` (one step for the
+    #: batch from the RMS error over its plants, cheaper per evaluation), ``auto``: per_plant in a
+    #: sweep's batched solves with the fast solver, shared elsewhere
+    step_control: Literal["auto", "shared", "per_plant"] = "auto"
 
     @model_validator(mode="after")
     def _fixed_needs_step(self):
+        if self.step_control == "per_plant" and self.solver != "fast":
+            raise ConfigError(
+                "step_control 'per_plant' needs solver 'fast' (torchdiffeq steps a batch together); "
+                "set solver: fast",
+                key="step_control",
+            )
         if self.solver == "fast" and self.method != "dopri5":
             raise ConfigError(
                 f"solver 'fast' implements dopri5 only, got method {self.method!r}", key="method"
@@ -462,8 +473,15 @@ class SolverSpec(StrictModel):
             )
         return self
 
-    def simulate_kwargs(self) -> dict[str, Any]:
-        """The keyword arguments of :func:`~mann_torch.simulate` that this section sets (every field)."""
+    def simulate_kwargs(self, *, batched: bool = False) -> dict[str, Any]:
+        """The keyword arguments of :func:`~mann_torch.simulate` that this section sets (every field).
+
+        ``batched``: for a sweep's batched solve of distinct points, where ``step_control: auto``
+        gives the fast solver a step per plant (else the shared step).
+        """
+        step_control = self.step_control
+        if step_control == "auto":
+            step_control = "per_plant" if batched and self.solver == "fast" else "shared"
         return dict(
             dt_out=self.dt_out,
             method=self.method,
@@ -477,6 +495,7 @@ class SolverSpec(StrictModel):
             solver=self.solver,
             compile=self.compile,
             rhs=self.rhs,
+            step_control=step_control,
         )
 
 

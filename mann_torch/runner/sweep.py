@@ -16,7 +16,9 @@ A sweep config names a base experiment and the values to sweep, by dotted key:
 
 Every (point, controller) becomes one closed loop; loops of the same structure (same
 memory mode, N, n_s, plant form, change times, solver) are stacked and solved together
-as one batched solve. Points whose solves are identical (they differ only in constants
+as one batched solve; with the fast solver each plant of it takes its own steps (``solver.step_control:
+auto``, :class:`~mann_torch.runner.config.SolverSpec`), so a point's result is its solo run's whatever the
+grid around it. Points whose solves are identical (they differ only in constants
 their memory mode leaves unused) are solved once; groups with more than ``max_batch``
 (default 4096) distinct solves are split. A group whose batched solve fails is re-solved
 point by point, so a diverging point is reported as failed without losing the others.
@@ -701,7 +703,7 @@ def solve_and_measure(
     as JSON data), the solve mode and the seconds the solve took. Members that share a solve and
     a band share one measurement.
     """
-    kw = dict(cfg.solver.simulate_kwargs(), record=record)
+    kw = dict(cfg.solver.simulate_kwargs(batched=True), record=record)
     t0 = time.perf_counter()
     results, mode = _solve_group(batch, loops, cfg, bar, kw)
     seconds = time.perf_counter() - t0

@@ -12,6 +12,13 @@ travels back is small and the metrics come from the same code as in the in-proce
 the batched solve fail, the worker builds the distinct loops from the base config (put in the
 object store once per sweep) and solves them one by one, as the in-process sweep does.
 
+Compiled sweeps (``solver: {solver: fast, compile: true}``): the first group goes out alone and its
+worker sends back its node's compiled code (:func:`~mann_torch.solve.dopri5.compile_cache`, the
+inductor cache as bytes, put in the object store once); every later task loads it
+(:func:`~mann_torch.solve.dopri5.load_compile_cache`) before its first solve, so workers on fresh
+nodes load the compiled graphs instead of each compiling them cold. The rest of the cluster waits
+for that first group.
+
 Resources and faults:
 
 * a task asks for ``cpus_per_task`` CPUs (and one GPU where the config's ``device`` is ``cuda``)
@@ -171,22 +178,30 @@ def import_ray():
     return ray
 
 
-def solve_sweep_group(task: dict, base: dict) -> tuple[list[dict], str, float]:
+def solve_sweep_group(
+    task: dict, base: dict, compiled_code: bytes | None = None, send_compiled: bool = False
+) -> tuple[list[dict], str, float, bytes | None]:
     """The Ray task of one group: :func:`~mann_torch.runner.sweep.solve_group_task` run in the
-    driver's working directory, with torch's threads set to the CPUs Ray assigned."""
+    driver's working directory, with torch's threads set to the CPUs Ray assigned.
+
+    ``compiled_code``: another node's compiled code, loaded into this node's inductor cache first;
+    ``send_compiled``: return this node's compiled code after the solve (else ``None``)."""
     import ray
     import torch
 
+    from ..solve.dopri5 import compile_cache, load_compile_cache
     from .sweep import solve_group_task
 
     cpus = ray.get_runtime_context().get_assigned_resources().get("CPU", 1.0)
     torch.set_num_threads(max(1, int(cpus)))
+    load_compile_cache(compiled_code)
     here = os.getcwd()
     with contextlib.ExitStack() as stack:
         if os.path.isdir(task["cwd"]):  # the folder a factory module may come from (as in the driver)
             os.chdir(task["cwd"])
             stack.callback(os.chdir, here)
-        return solve_group_task(task, base)
+        metrics, mode, seconds = solve_group_task(task, base)
+    return metrics, mode, seconds, compile_cache() if send_compiled else None
 
 
 class RayBackend:
@@ -320,6 +335,9 @@ class RayBackend:
         _pickle_factories_by_value(groups[gi][0][0][0].cfg for gi in todo)
         remote = ray.remote(solve_sweep_group)
         queue = collections.deque(todo)
+        # a compiled sweep: the first group alone, then its node's compiled code with every other
+        compiled = any(groups[gi][0][0][0].cfg.solver.compile for gi in todo)
+        code: dict = {"ref": None, "seeding": compiled}
 
         def submit() -> None:
             gi = queue.popleft()
@@ -332,20 +350,28 @@ class RayBackend:
                 retry_exceptions=False,
             )
             task = group_task(sw, members, unique, where, bands, context)
-            self.pending[remote.options(**opts).remote(task, base_ref)] = gi
+            self.pending[remote.options(**opts).remote(task, base_ref, code["ref"], code["seeding"])] = gi
 
         # keep every CPU of the cluster busy, with one task queued behind each, but no more: the
         # stacked loops of a large sweep are made as the tasks go out, not all at once
         cpus = ray.cluster_resources().get("CPU", 1.0)
         window = max(2, 2 * math.ceil(cpus / self.cpus_per_task))
-        while queue and len(self.pending) < window:
-            submit()
+
+        def fill() -> None:
+            while queue and len(self.pending) < (1 if code["seeding"] else window):
+                submit()
+
+        fill()
         while self.pending:
             ready, _ = ray.wait(list(self.pending), num_returns=1, timeout=POLL_S)
             for ref in ready:
                 gi = self.pending.pop(ref)
+                if code["seeding"]:  # the first group is back (solved or not): the others go out
+                    code["seeding"] = False
                 try:
-                    metrics, mode, seconds = ray.get(ref)
+                    metrics, mode, seconds, compiled_code = ray.get(ref)
+                    if compiled_code:
+                        code["ref"] = ray.put(compiled_code)
                 except ray.exceptions.RayTaskError as exc:
                     cause = exc.cause if exc.cause is not None else exc
                     yield gi, {"mode": "not solved", "seconds": 0.0, "error": _short(cause)}
@@ -360,8 +386,7 @@ class RayBackend:
                     )
                 else:
                     yield gi, {"metrics": metrics, "mode": mode, "seconds": seconds}
-                if queue:
-                    submit()
+                fill()
 
     def close(self) -> None:
         """Cancel what is still running (after Ctrl-C) and disconnect, if this backend connected."""

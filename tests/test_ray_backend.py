@@ -1,0 +1,152 @@
+"""The Ray backend's compiled-code hand-off, against a stand-in for Ray (no cluster: the default suite).
+
+A compiled sweep sends its first group alone; that worker's compiled code (the inductor cache as
+bytes) goes with every later task, which loads it before solving, so that workers on fresh nodes do
+not each compile cold. The sweeps on a real cluster are in ``test_ray.py`` (``-m ray``).
+"""
+
+import sys
+import types
+
+import pytest
+
+from mann_torch.runner import ray_backend, sweep
+
+
+class _Ref:
+    def __init__(self, value):
+        self.value = value
+
+
+class _FakeRay(types.ModuleType):
+    """Enough of Ray for RayBackend.solve: tasks run when submitted, refs resolve at the top level
+    (as Ray resolves a task's top-level arguments), one result at a time comes back."""
+
+    def __init__(self, worker):
+        super().__init__("ray")
+        self.worker, self.calls, self.in_flight = worker, [], []
+        self.exceptions = types.SimpleNamespace(RayTaskError=type("E1", (Exception,), {}), RayError=OSError)
+
+    def is_initialized(self):
+        return True
+
+    def put(self, value):
+        return _Ref(value)
+
+    def cluster_resources(self):
+        return {"CPU": 4.0}
+
+    def remote(self, fn):
+        fake = self
+
+        class Remote:
+            def options(self, **opts):
+                return self
+
+            def remote(self, *args):
+                args = [a.value if isinstance(a, _Ref) else a for a in args]
+                fake.calls.append({"args": args, "in_flight": len(fake.in_flight)})
+                ref = _Ref(fake.worker(*args))
+                fake.in_flight.append(ref)
+                return ref
+
+        return Remote()
+
+    def wait(self, refs, num_returns, timeout):
+        first = refs[0]
+        self.in_flight.remove(first)
+        return [first], refs[1:]
+
+    def get(self, ref):
+        if isinstance(ref.value, Exception):  # what the task raised
+            raise ref.value
+        return ref.value
+
+
+def _groups(n, compile):
+    cfg = types.SimpleNamespace(
+        solver=types.SimpleNamespace(compile=compile), plant=types.SimpleNamespace(factory=None)
+    )
+    point = types.SimpleNamespace(cfg=cfg)
+    return [([(point,)], [None], [0]) for _ in range(n)]
+
+
+def _backend(fake):
+    backend = object.__new__(ray_backend.RayBackend)
+    backend.ray, backend.cpus_per_task, backend.max_retries = fake, 1, 0
+    backend.pending, backend.connected_here = {}, True
+    return backend
+
+
+@pytest.fixture
+def fake_sweep(monkeypatch):
+    monkeypatch.setattr(sweep, "sweep_source", lambda sw: {"base": {}})
+    monkeypatch.setattr(sweep, "set_base", lambda sw, base: base)
+    monkeypatch.setattr(sweep, "group_task", lambda sw, members, unique, where, bands, context: {"group": 1})
+    monkeypatch.setattr(ray_backend, "_pickle_factories_by_value", lambda cfgs: None)
+
+
+@pytest.mark.parametrize("compile", [True, False])
+def test_a_compiled_sweeps_first_group_sends_its_compiled_code_to_the_others(compile, fake_sweep):
+    def worker(task, base, compiled_code, send_compiled):
+        return [], "batched", 0.0, (b"compiled graphs" if send_compiled else None)
+
+    fake = _FakeRay(worker)
+    out = list(_backend(fake).solve(list(range(5)), _groups(5, compile), None, {}, {}))
+    assert [gi for gi, _ in out] == list(range(5)) and all(r["mode"] == "batched" for _, r in out)
+    sent = [(c["args"][2], c["args"][3]) for c in fake.calls]
+    if compile:  # the first alone, asked for its code; every later one gets it and is asked for none
+        assert fake.calls[0]["in_flight"] == 0 and fake.calls[1]["in_flight"] == 0
+        assert sent == [(None, True)] + [(b"compiled graphs", False)] * 4
+        assert max(c["in_flight"] for c in fake.calls) > 1  # then the window fills again
+    else:
+        assert sent == [(None, False)] * 5 and max(c["in_flight"] for c in fake.calls) > 1
+
+
+def test_a_failed_first_group_lets_the_others_go_without_compiled_code(fake_sweep):
+    calls = []
+
+    def worker(task, base, compiled_code, send_compiled):
+        calls.append((compiled_code, send_compiled))
+        if len(calls) == 1:
+            error = fake.exceptions.RayTaskError("the worker's failure")
+            error.cause = None
+            return error
+        return [], "batched", 0.0, None
+
+    fake = _FakeRay(worker)
+    out = dict(_backend(fake).solve([0, 1, 2], _groups(3, True), None, {}, {}))
+    assert out[0]["mode"] == "not solved" and out[1]["mode"] == out[2]["mode"] == "batched"
+    assert calls == [(None, True), (None, False), (None, False)]
+
+
+def test_the_worker_loads_the_code_it_is_sent_and_sends_its_own(tmp_path, monkeypatch):
+    """solve_sweep_group: the compiled code it is given unpacked into this node's inductor cache
+    before the solve; its own cache returned where asked."""
+    from mann_torch.solve import dopri5
+
+    seen = {}
+    monkeypatch.setitem(
+        sys.modules,
+        "ray",
+        types.SimpleNamespace(
+            get_runtime_context=lambda: types.SimpleNamespace(get_assigned_resources=lambda: {"CPU": 1.0})
+        ),
+    )
+
+    def solve(task, base):
+        seen["files"] = sorted(p.name for p in (tmp_path / "node").rglob("*") if p.is_file())
+        return [{"m": 1}], "batched", 0.5
+
+    monkeypatch.setattr(sweep, "solve_group_task", solve)
+    src = tmp_path / "first"
+    (src / "fxgraph").mkdir(parents=True)
+    (src / "fxgraph" / "graph").write_bytes(b"compiled")
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(src))
+    blob = dopri5.compile_cache()
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "node"))
+    task = {"cwd": str(tmp_path)}
+    metrics, mode, seconds, back = ray_backend.solve_sweep_group(task, {}, blob, False)
+    assert seen["files"] == ["graph"] and (metrics, mode, seconds, back) == ([{"m": 1}], "batched", 0.5, None)
+    *_, back = ray_backend.solve_sweep_group(task, {}, None, True)
+    assert back and dopri5.load_compile_cache(back)

@@ -63,7 +63,7 @@ from pydantic import Field, PrivateAttr, ValidationError, model_validator
 from ..errors import ConfigError, OutputError
 from ..outputs.report import fmt_time
 from ..solve.simulate import simulate
-from .batching import stack_loops
+from .batching import chunk_solves, stack_loops
 from .budget import (
     available_memory,
     check_memory,
@@ -551,10 +551,7 @@ def _groups(jobs: list, max_batch: int) -> list[tuple[list, list, list[int]]]:
     groups = []
     for members in by_key.values():
         unique, where = _unique(members)
-        for lo in range(0, len(unique), max_batch):
-            hi = min(lo + max_batch, len(unique))
-            mine = [(m, w - lo) for m, w in zip(members, where) if lo <= w < hi]
-            groups.append(([m for m, _ in mine], unique[lo:hi], [w for _, w in mine]))
+        groups += chunk_solves(members, unique, where, max_batch)
     return groups
 
 

@@ -67,6 +67,7 @@ nav:
   - Results:
       - Reproduction: reproduction.md
       - Studies: studies/index.md
+      - "The memory as a gain": studies/equivalent_gain.md
       - Performance: performance.md
       - Scaling: scaling.md
   - API reference:
@@ -77,5 +78,6 @@ nav:
       - Outside the runner: api/online.md
       - Outputs: api/outputs.md
       - The runner: api/runner.md
+      - The SciPy oracle: api/oracle.md
       - Errors: api/errors.md
   - Writing the docs: contributing.md

@@ -5,10 +5,12 @@ parses a docstring this extension rewrites, in its text:
 
 * cross-reference roles (``:class:`~mann_torch.ClosedLoop```, ``:func:`simulate```,
   ``:meth:`forward```, ``:mod:`.rundir```) as links to the API reference: the target is resolved
-  in the loaded package (relative to the object, its class, its module, then ``mann_torch``); a
-  ``mann_torch`` target that does not exist is a warning, which fails the strict build (a renamed
-  object cannot leave a dead reference behind); a target outside the package (``torch``,
-  builtins) stays plain code;
+  in the loaded package (relative to the object, its class, its module, then ``mann_torch``; a
+  name that a module exports in ``__all__`` but loads on first use, as ``mann_torch.envs`` does,
+  is the one object of that name inside that module); a ``mann_torch`` target that does not exist
+  is a warning, which fails the strict build (a renamed object cannot leave a dead reference
+  behind); a target outside the package (``torch``, builtins) stays plain code;
+* ``#:`` comments above an attribute as its docstring, where it has none;
 * ``.. math::`` blocks and ``:math:`` roles as MathJax (``$$ ... $$``, ``$ ... $``);
 * ``.. code-block:: LANG`` blocks as fenced code;
 * the compact parameter lists of this project (``x_tilde: ``(*b, m)``;  W_hat: ``(*b, N+1)``;``,
@@ -60,7 +62,9 @@ def resolve(target: str, obj, package) -> str | None:
         return None if found is None else _path_of(found)
     if target.split(".")[0] == package.name:
         found = _member(package, target.split(".", 1)[1]) if "." in target else package
-        return None if found is None else _path_of(found)
+        if found is None and "." in target:
+            return _lazy_export(target, package)
+        return _path_of(found)
     scopes = []
     scope = obj
     while scope is not None:
@@ -79,6 +83,18 @@ def resolve(target: str, obj, package) -> str | None:
         if len(candidates) == 1:
             return candidates[0]
     return None
+
+
+def _lazy_export(target: str, package) -> str | None:
+    """The object behind ``module.Name`` when ``module`` lists ``Name`` in ``__all__`` but loads it
+    on first use (a module ``__getattr__``, as ``mann_torch.envs`` does for gymnasium): the one
+    object of that name defined inside ``module``'s package, or ``None``."""
+    parent, name = target.rsplit(".", 1)
+    module = _member(package, parent.split(".", 1)[1]) if "." in parent else package
+    if module is None or not module.is_module or name not in (module.exports or ()):
+        return None
+    inside = [p for p in _by_name(package).get(name, []) if p.startswith(module.path + ".")]
+    return inside[0] if len(inside) == 1 else None
 
 
 _INDEX: dict[str, dict[str, list[str]]] = {}
@@ -225,6 +241,20 @@ def _split_trailer(desc: str) -> tuple[str, str]:
 
 
 # -- the extension -------------------------------------------------------------------------------
+def comment_docstring(attr) -> griffe.Docstring | None:
+    """The ``#:`` comment lines right above an attribute's assignment (Sphinx's form, which
+    griffe does not read and ``scripts/docgen.py`` does) as its docstring, or ``None``."""
+    lines = attr.module.lines if attr.lineno else []
+    k = (attr.lineno or 1) - 2  # the line above the assignment, 0-based
+    found: list[str] = []
+    while 0 <= k < len(lines) and lines[k].strip().startswith("#:"):
+        found.insert(0, lines[k].strip()[2:].strip())
+        k -= 1
+    if not found:
+        return None
+    return griffe.Docstring("\n".join(found), lineno=k + 2, parent=attr)
+
+
 class RstDocstrings(griffe.Extension):
     """Rewrite every docstring of the loaded package (see the module docstring)."""
 
@@ -232,6 +262,8 @@ class RstDocstrings(griffe.Extension):
         def walk(obj) -> None:
             if obj.is_alias:
                 return
+            if obj.docstring is None and obj.is_attribute:
+                obj.docstring = comment_docstring(obj)
             if obj.docstring is not None:
                 text = rewrite_blocks(obj.docstring.value)
                 text = rewrite_parameters(text, obj)

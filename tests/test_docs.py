@@ -426,30 +426,61 @@ def _submodules(package: str) -> list[str]:
     return [f"{package}.{m.name}" for m in pkgutil.iter_modules(path) if not m.name.startswith("_")]
 
 
-#: The public API: the package's names, and every module of the packages whose modules are all
-#: public (a module added there is undocumented until a page lists it).
+#: The public API: the package's names, the model's modules, and every module of the packages
+#: whose modules are all public (a module added there is undocumented until a page lists it). Of
+#: the runner, its entry points (below), the sweep's store and its batching.
 PUBLIC_MODULES = [
     "mann_torch",
-    "mann_torch.tuning",
+    *(
+        f"mann_torch.{m}"
+        for m in ("network", "memory", "layer", "controller", "layout", "plants", "references")
+        + ("changes", "noise", "closed_loop", "online", "tuning", "errors")
+    ),
     "mann_torch.envs",
-    "mann_torch.errors",
-    "mann_torch.network",
-    "mann_torch.memory",
-    "mann_torch.layout",
+    *_submodules("mann_torch.envs"),
     *_submodules("mann_torch.outputs"),
     *_submodules("mann_torch.solve"),
+    "mann_torch.runner.store",
+    "mann_torch.runner.batching",
+    "mann_torch.oracle.scipy_loop",
 ]
+
+_MISSING = object()
+
+
+def _object_at(path: str):
+    """The object at a dotted path (its longest importable module, then attributes)."""
+    parts = path.split(".")
+    for k in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:k]))
+        except ImportError:
+            continue
+        for attr in parts[k:]:
+            obj = getattr(obj, attr, _MISSING)
+        return obj
+    return _MISSING
+
+
+def _documented(module_name: str, name: str, objects: set[str], modules: set[str]) -> bool:
+    """Whether a page renders ``module_name.name``: its module whole, that path, the object's own
+    definition, or another path that holds the same object (``mann_torch.X`` for ``mann_torch.x.X``)."""
+    if module_name in modules or f"{module_name}.{name}" in objects:
+        return True
+    obj = getattr(importlib.import_module(module_name), name)
+    home = getattr(obj, "__module__", None)
+    if isinstance(home, str) and (home in modules or f"{home}.{getattr(obj, '__qualname__', '')}" in objects):
+        return True
+    exported = {f"{m}.{name}" for m in modules if name in getattr(_object_at(m), "__all__", ())}
+    return any(_object_at(path) is obj for path in objects | exported)
 
 
 @pytest.mark.parametrize("module_name", PUBLIC_MODULES)
 def test_the_api_reference_documents_every_public_name(module_name):
+    if module_name.startswith("mann_torch.envs."):
+        pytest.importorskip("gymnasium", reason="the environments need the gym extra")
     objects, modules = _api_targets()
-    # a name is documented where a page renders it, or a module whose public names include it
-    short = {o.rsplit(".", 1)[-1] for o in objects}
-    for m in modules:
-        with contextlib.suppress(ImportError, AttributeError):
-            short |= set(_public(m))
-    missing = [n for n in _public(module_name) if module_name not in modules and n not in short]
+    missing = [n for n in _public(module_name) if not _documented(module_name, n, objects, modules)]
     assert not missing, f"docs/api/ does not document {module_name}: {missing} (add `::: {module_name}.NAME`)"
 
 
@@ -525,8 +556,6 @@ def test_nothing_cites_the_private_design_notes():
     assert not cited, f"the design notes are not part of the project; link docs/paper.md instead: {cited}"
 
 
-#: Pages whose owners have yet to take out the project's issue numbers and commit hashes.
-NOT_YET_CLEAN = {"docs/performance.md", "docs/scaling.md"}
 ISSUE_OR_HASH = re.compile(
     r"\b[Ii]ssues? #?\d+"  # "issue 5", "issues 4 and 5"
     r"|(?<![\w/.-])#\d+\b"  # "#27"
@@ -538,36 +567,69 @@ def test_user_facing_pages_cite_no_issue_numbers_or_commit_hashes():
     found = []
     for page in pages():
         rel = str(page.relative_to(ROOT))
-        if rel in NOT_YET_CLEAN or rel.startswith(("docs/bench/", "docs/results/")):
+        if rel.startswith(("docs/bench/", "docs/results/")):
             continue
         text = re.sub(r"!?\[[^\]]*\]\([^)]*\)", "", page.read_text())  # file names in links may hold anything
         found += [f"{rel}: {m.group(0)}" for m in ISSUE_OR_HASH.finditer(text)]
     assert not found, found
 
 
+def test_docstrings_messages_and_configs_cite_no_issue_numbers_or_commit_hashes():
+    """What a user reads beyond the pages: the package's docstrings and messages, the scripts and
+    experiments they run, the configs they copy."""
+    found = []
+    for folder in ("mann_torch", "scripts", "experiments", "configs"):
+        for path in sorted((ROOT / folder).rglob("*")):
+            if path.is_file() and path.suffix in (".py", ".sh", ".yaml", ".yml", ".md", ""):
+                rel = path.relative_to(ROOT)
+                found += [f"{rel}: {m.group(0)}" for m in ISSUE_OR_HASH.finditer(path.read_text())]
+    assert not found, found
+
+
 # -- the site ------------------------------------------------------------------------------------
-def test_the_docs_build_with_warnings_as_errors(tmp_path):
-    for module in ("mkdocs", "material", "mkdocstrings", "mkdocstrings_handlers.python"):
-        if importlib.util.find_spec(module.split(".")[0]) is None or importlib.util.find_spec(module) is None:
-            pytest.skip(f"building the docs needs {module.split('.')[0]}: {DOCS_INSTALL}")
-    site = tmp_path / "site"
-    proc = subprocess.run(
-        [sys.executable, "-m", "mkdocs", "build", "--strict", "--quiet", "--site-dir", str(site)],
-        cwd=ROOT,
+def _strict_build(project: Path, site: Path) -> subprocess.CompletedProcess:
+    """``mkdocs build --strict`` of ``project`` into ``site``. Not ``--quiet``: that hides the
+    warnings from the strict count, and a broken link would pass."""
+    return subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(site)],
+        cwd=project,
         capture_output=True,
         text=True,
         check=False,
         env={**os.environ, "NO_MKDOCS_2_WARNING": "1"},
         timeout=600,
     )
-    assert proc.returncode == 0, (
-        f"mkdocs build --strict failed:\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}"
-    )
+
+
+def test_the_docs_build_with_warnings_as_errors(tmp_path):
+    for module in ("mkdocs", "material", "mkdocstrings", "mkdocstrings_handlers.python"):
+        if importlib.util.find_spec(module.split(".")[0]) is None or importlib.util.find_spec(module) is None:
+            pytest.skip(f"building the docs needs {module.split('.')[0]}: {DOCS_INSTALL}")
+    site = tmp_path / "site"
+    proc = _strict_build(ROOT, site)
+    warnings = "\n".join(line for line in proc.stderr.splitlines() if not line.startswith("INFO"))
+    assert proc.returncode == 0, f"mkdocs build --strict failed:\n{warnings[-6000:]}"
     model = (site / "api" / "model" / "index.html").read_text()
     assert 'id="mann_torch.BacksteppingMANN"' in model
     assert "<code>(*b, m+1, N)</code>" in model  # a shape from a compact parameter list, rendered
     paper = (site / "paper" / "index.html").read_text()
     assert 'href="../api/model/#mann_torch.memory.memory_write"' in paper  # a checked cross-reference
+
+
+def test_the_strict_build_fails_on_a_broken_link(tmp_path):
+    """The build the test above runs, on a two-line site with this project's link validation and
+    a link to a page that does not exist: it must fail, naming the link."""
+    if importlib.util.find_spec("mkdocs") is None:
+        pytest.skip(f"building the docs needs mkdocs: {DOCS_INSTALL}")
+    import yaml
+
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "docs" / "index.md").write_text("# Home\n\nSee [the missing page](missing.md).\n")
+    cfg = {"site_name": "probe", "strict": True, "docs_dir": "docs", "nav": [{"Home": "index.md"}]}
+    cfg["validation"] = {"links": {"not_found": "warn", "anchors": "warn"}}
+    (tmp_path / "mkdocs.yml").write_text(yaml.safe_dump(cfg))
+    proc = _strict_build(tmp_path, tmp_path / "site")
+    assert proc.returncode != 0 and "missing.md" in proc.stderr
 
 
 def test_the_strict_build_is_configured_to_fail_on_broken_links():
@@ -623,6 +685,29 @@ def test_roles_become_checked_references(griffe_rst, caplog):
     with caplog.at_level("WARNING"):
         griffe_rst.rewrite_roles(":func:`mann_torch.no_such_function`", obj, pkg)
     assert "names nothing in mann_torch" in caplog.text
+
+
+def test_lazily_exported_names_resolve_to_their_definition(griffe_rst):
+    """``mann_torch.envs`` loads its environments on first use (gymnasium is optional): a reference
+    through the package is the class where it is defined, and a name it does not export is none."""
+    import griffe
+
+    pkg = griffe.load("mann_torch")
+    vector = pkg["envs.vector"]
+    assert griffe_rst.resolve("mann_torch.envs.StrictFeedbackEnv", vector, pkg) == (
+        "mann_torch.envs.strict_feedback.StrictFeedbackEnv"
+    )
+    assert griffe_rst.resolve("mann_torch.envs.SampledPlants", vector, pkg) is None  # not in __all__
+    assert griffe_rst.resolve("mann_torch.envs.NoSuchEnv", vector, pkg) is None
+
+
+def test_comments_above_an_attribute_become_its_docstring(griffe_rst):
+    import griffe
+
+    pkg = griffe.load("mann_torch")
+    doc = griffe_rst.comment_docstring(pkg["envs.ENV_ID"])
+    assert doc.value.startswith("The id under which the environment is registered with gymnasium:")
+    assert griffe_rst.comment_docstring(pkg["envs.register"]) is None  # no comment above it
 
 
 def test_the_readme_links_to_pages_that_exist():

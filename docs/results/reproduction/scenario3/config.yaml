@@ -86,4 +86,8 @@ output:
   save_trajectory: true
   max_points: 1000
   progress: true
+  baseline: null
+  memory_figure_change: 3
+  figure_formats:
+  - png
 paper: null

@@ -25,7 +25,7 @@ case "${1:-}" in
         exec .venv/bin/mann-torch run "$@"
         ;;
     test)
-        install test,gym,ray,docs
+        install test,gym,ray,docs,store,bench
         .venv/bin/ruff check .
         .venv/bin/ruff format --check .
         .venv/bin/python -m pytest -q

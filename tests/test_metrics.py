@@ -259,7 +259,7 @@ def test_step_info_undershoot_and_degenerate_steps():
 
 @pytest.mark.parametrize("case", ["second_order", "undershoot", "negative", "offset_grid"])
 def test_step_info_agrees_with_python_control(case):
-    control = pytest.importorskip("control", reason="python-control is not installed (pip install control)")
+    control = pytest.importorskip("control", reason="python-control, of the test extra, is not installed")
     t = np.linspace(0.0, 15.0, 1501)
     y = {
         "second_order": _second_order(t),

@@ -17,10 +17,11 @@ cannot drift from the committed file it is rendered from. Refresh every block wi
 Renderers of this script (any other script that prints Markdown works the same way, for example
 ``python experiments/render_bench.py docs/bench/run.json``):
 
-* ``include FILE [--section HEADING] [--demote K]``: a committed file, or one section of it (from
-  the heading line ``HEADING`` to the next heading of the same or a higher level, heading line
-  excluded), its headings moved ``K`` levels down. The way to show a command's own Markdown output
-  (``study.md``, ``reproduction.md``) on a page.
+* ``include FILE [--section HEADING] [--table K] [--demote K]``: a committed file, or one section
+  of it (from the heading line ``HEADING`` to the next heading of the same or a higher level,
+  heading line excluded), or its ``K``-th Markdown table (1 for the first, counted within the
+  section if one is named), its headings moved ``K`` levels down. The way to show a command's own
+  Markdown output (``study.md``, ``reproduction.md``, a benchmark's printed tables) on a page.
 * ``configs``: the reference of every key of an experiment config, from the pydantic schema of
   ``mann_torch.runner.config``.
 * ``reproduction DIR``: the tables of the reproduction page from the committed output of
@@ -166,10 +167,20 @@ def demote(text: str, k: int) -> str:
     return re.sub(r"^(#+) ", lambda m: "#" * (len(m.group(1)) + k) + " ", text, flags=re.M) if k else text
 
 
+def table_of(text: str, k: int) -> str:
+    """The ``k``-th Markdown table of ``text`` (1-based): a run of lines that start with ``|``."""
+    tables = re.findall(r"(?:^\|.*\n?)+", text, re.M)
+    if not 1 <= k <= len(tables):
+        raise SystemExit(f"include: --table {k}: expected 1 to {len(tables)}, the tables the text holds")
+    return tables[k - 1].rstrip("\n") + "\n"
+
+
 def cmd_include(args) -> str:
     text = (ROOT / args.file).read_text(encoding="utf-8")
     if args.section:
         text = section_of(text, args.section)
+    if args.table is not None:
+        text = table_of(text, args.table)
     return demote(text, args.demote)
 
 
@@ -516,6 +527,7 @@ def _parser() -> argparse.ArgumentParser:
     inc = sub.add_parser("include", help="print a committed file or one section of it")
     inc.add_argument("file")
     inc.add_argument("--section", help="the heading line whose section to print, e.g. '## Results'")
+    inc.add_argument("--table", type=int, help="print only the K-th Markdown table (from 1)")
     inc.add_argument("--demote", type=int, default=0, help="move headings this many levels down")
     cf = sub.add_parser("configs", help="print the reference of a config schema's keys")
     cf.add_argument("model", help="the root model, 'module:Model'")

@@ -37,6 +37,7 @@ set:
   output.tensorboard: false
   output.figures: false
   solver.solver: fast
+  solver.step_control: shared   # as the committed outputs were solved (a step per plant moves them ~1e-6)
   solver.max_nfe: 300000   # the NN at C_w = 90.5 needs 40,000 evaluations alone; a batch more
 record: default
 max_batch: 512

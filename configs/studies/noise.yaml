@@ -22,6 +22,7 @@ set:
   output.tensorboard: false
   output.figures: false
   solver.solver: fast
+  solver.step_control: shared   # as the committed outputs were solved (a step per plant moves them ~1e-6)
   solver.rtol: 1.0e-8   # the slopes at kappa > 0 are ~1e-7 per s: the solve must be finer than that
   solver.atol: 1.0e-10
   solver.max_nfe: 20000000

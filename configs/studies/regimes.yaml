@@ -28,6 +28,7 @@ set:
   output.tensorboard: false
   output.figures: false
   solver.solver: fast
+  solver.step_control: shared   # as the committed outputs were solved (a step per plant moves them ~1e-6)
 grid:
   changes:
     - {regimes: [1, 2], period: 6, start: 20}

@@ -143,6 +143,9 @@ def test_config_files_too_big_or_not_files(tmp_path, monkeypatch):
         ("changes=[{t: 0.1, kind: scale, value: 2, components: [true]}]", "changes.0.components.0", "number"),
         ("output.tensorboard='yes'", "output.tensorboard", "expected true or false"),
         ("solver.compile=1", "solver.compile", "expected true or false"),
+        ("solver.method=implicit_adams", "solver.step_size", "is fixed-step and needs step_size"),
+        ("solver.step_control=per_plant", "solver.step_control", "needs solver='fast'"),
+        ("solver.step_control=each", "solver.step_control", "per_plant"),
         ("settling.relative='false'", "settling.relative", "expected true or false"),
         ("initial_weights.seed=18446744073709551616", "initial_weights.seed", r"\[0, 2\*\*64 - 1\]"),
         ("name=" + "n" * 101, "name", "at most 100 characters"),
@@ -290,3 +293,30 @@ def test_the_tables_baseline_is_configuration_not_a_name():
     assert info.value.key == "output.baseline"
     with pytest.raises(ConfigError, match=r"output\.memory_figure_change"):
         parse_config({"output": {"memory_figure_change": 0}})
+
+
+#: simulate's parameters that the runner sets, not the config's solver section.
+SET_BY_THE_RUNNER = {"loop", "x0", "t_span", "record", "progress", "chunking", "kwargs"}
+
+
+def test_the_solver_section_takes_exactly_the_options_of_simulate():
+    """One source of the solver's options: the section's keys are simulate's (less what the runner
+    sets), and its methods, solvers, right-hand sides and step controls are the solve module's lists."""
+    import inspect
+    import typing
+
+    from mann_torch.runner.config import SolverSpec
+    from mann_torch.solve import options
+    from mann_torch.solve.simulate import simulate
+
+    assert set(SolverSpec.model_fields) == set(inspect.signature(simulate).parameters) - SET_BY_THE_RUNNER
+    keys = ("method", "solver", "rhs", "step_control")
+    choices = {k: set(typing.get_args(SolverSpec.model_fields[k].annotation)) for k in keys}
+    assert choices == {
+        "method": set(options.ADAPTIVE_METHODS + options.FIXED_METHODS),
+        "solver": set(options.SOLVERS),
+        "rhs": set(options.RHS_CHOICES),
+        "step_control": set(options.STEP_CONTROLS),
+    }
+    cfg = parse_config({"solver": {"method": "explicit_adams", "step_size": 0.01}, "horizon": 1.0})
+    assert cfg.solver.simulate_kwargs()["method"] == "explicit_adams"

@@ -58,7 +58,9 @@ SOLVER_COPIES = 24
 #: state-sized temporaries per plant-time (the concatenated network input and its products).
 RECORD_POINTS = Chunking().record_points
 RECORDER_COPIES = 2
-_FIXED_STAGES = {"euler": 1, "midpoint": 2, "heun3": 3, "rk4": 4}
+#: Right-hand-side evaluations per step of each fixed-step method, at the least: the Adams methods
+#: evaluate once per step (the implicit one at least once more to correct), after a few rk4 steps.
+_FIXED_STAGES = {"euler": 1, "midpoint": 2, "heun3": 3, "rk4": 4, "explicit_adams": 1, "implicit_adams": 2}
 #: Right-hand-side evaluations an adaptive torchdiffeq call makes at the least: two to select the
 #: initial step, one stage of a step (dopri5 makes 2 + 6).
 SEGMENT_EVALUATIONS = 3

@@ -30,6 +30,14 @@ from pydantic import (
 )
 
 from ..errors import ConfigError
+from ..solve.options import (
+    ADAPTIVE_METHODS,
+    FIXED_METHODS,
+    RHS_CHOICES,
+    SOLVERS,
+    STEP_CONTROLS,
+    check_options,
+)
 
 __all__ = [
     "ExperimentConfig",
@@ -425,9 +433,13 @@ def _default_controllers() -> dict[str, ControllerSpec]:
 
 
 class SolverSpec(StrictModel):
-    method: Literal[
-        "dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun", "euler", "midpoint", "heun3", "rk4"
-    ] = "dopri5"
+    """The options of :func:`~mann_torch.simulate` a config sets: the same names, the same choices
+    (taken from :mod:`mann_torch.solve.options`, the one registry of methods, solvers and step
+    controls) and the same checks (:func:`~mann_torch.solve.options.check_options` runs on them), so
+    a config accepts exactly the options ``simulate`` accepts. Only ``record`` (the runner's record
+    level), ``progress`` and ``chunking`` are set by the runner, not by the config."""
+
+    method: Literal[ADAPTIVE_METHODS + FIXED_METHODS] = "dopri5"
     rtol: Annotated[float, Number, Field(gt=0, lt=1, allow_inf_nan=False)] = 1e-8
     atol: PositiveFloat = 1e-10
     step_size: PositiveFloat | None = None
@@ -438,22 +450,18 @@ class SolverSpec(StrictModel):
     #: wall-clock seconds a solve may take (None: no limit), beside max_nfe: a runaway (noise of a
     #: huge bandwidth or std) stops with what was solved kept
     max_wall_s: PositiveFloat | None = None
-    solver: Literal["torchdiffeq", "fast"] = "torchdiffeq"
+    solver: Literal[SOLVERS] = "torchdiffeq"
     compile: StrictBool = False
-    rhs: Literal["auto", "reference", "stacked"] = "auto"
+    rhs: Literal[RHS_CHOICES] = "auto"
+    #: the fast solver's step-size control of a batch: one step for all plants, or one per plant
+    step_control: Literal[STEP_CONTROLS] = "shared"
 
     @model_validator(mode="after")
-    def _fixed_needs_step(self):
-        if self.solver == "fast" and self.method != "dopri5":
-            raise ConfigError(
-                f"solver 'fast' implements dopri5 only, got method {self.method!r}", key="method"
-            )
-        if self.compile and self.solver != "fast":
-            raise ConfigError("only solver 'fast' can be compiled; set solver: fast", key="compile")
-        if self.method in ("euler", "midpoint", "heun3", "rk4") and self.step_size is None:
-            raise ConfigError(
-                f"method {self.method!r} is fixed-step and needs step_size > 0, got None", key="step_size"
-            )
+    def _check(self):
+        try:
+            check_options((0.0, 1.0), record="minimal", chunking=None, **self.simulate_kwargs())
+        except ConfigError as exc:  # the key is added by the section's path (solver.<key>)
+            raise ConfigError(str(exc).removeprefix(f"{exc.key}: "), key=exc.key) from None
         if not self.atol < self.max_abs_state:
             raise ConfigError(
                 f"expected atol below max_abs_state = {self.max_abs_state:g} (an absolute tolerance as "
@@ -464,20 +472,7 @@ class SolverSpec(StrictModel):
 
     def simulate_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of :func:`~mann_torch.simulate` that this section sets (every field)."""
-        return dict(
-            dt_out=self.dt_out,
-            method=self.method,
-            rtol=self.rtol,
-            atol=self.atol,
-            step_size=self.step_size,
-            max_segment=self.max_segment,
-            max_abs_state=self.max_abs_state,
-            max_nfe=self.max_nfe,
-            max_wall_s=self.max_wall_s,
-            solver=self.solver,
-            compile=self.compile,
-            rhs=self.rhs,
-        )
+        return self.model_dump()
 
 
 class SettlingSpec(StrictModel):

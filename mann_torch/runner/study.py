@@ -268,7 +268,7 @@ def oracle_check(point: SweepPoint, name: str, row: dict, base_dir: Path | None 
         )
         e_ref, by = ref.e[:, 0], "oracle"
     else:
-        kw_ref = dict(kw, solver="torchdiffeq", rhs="reference", compile=False)
+        kw_ref = dict(kw, solver="torchdiffeq", rhs="reference", compile=False, step_control="shared")
         ref = simulate(loop, x0, (0.0, cfg.horizon), record="minimal", **kw_ref)
         e_ref, by = ref.e[:, 0].numpy(), "torchdiffeq"
     band = settling_band(cfg, loop.reference, loop.plant.n, mine.change_times)

@@ -11,6 +11,7 @@ from mann_torch.oracle.scipy_loop import (
     Change,
     PaperClosedLoop,
     apply_change,
+    covers,
     load_weights,
     scenario_changes,
     settling_times,
@@ -367,3 +368,31 @@ def test_settling_times_synthetic():
         settling_times(t, e[:-1], [5.0])
     with pytest.raises(ValueError):
         settling_times(t, e, [5.0], band=0.0)
+
+
+@pytest.mark.parametrize(
+    "plant, params, reference, memory, says",
+    [
+        ("paper", {}, "constant", "dynamic", None),
+        ("paper", {"n": 2, "a": 0.1, "b": 0.1}, "constant", "off", None),
+        ("paper", {"a": 0.2}, "constant", "dynamic", "2nd-order plant (a = b = 0.1) only"),
+        ("paper", {"n": 3}, "constant", "dynamic", "2nd-order plant"),
+        (None, {}, "constant", "dynamic", "2nd-order plant"),
+        ("paper", {}, "sinusoid", "dynamic", "a constant reference only"),
+        ("paper", {}, "constant", "static", "no 'static' memory"),
+    ],
+)
+def test_the_oracle_says_what_it_covers(plant, params, reference, memory, says):
+    """The runner asks the oracle (a study's cross-check) instead of knowing the oracle's plant."""
+    why = covers(plant, params, reference=reference, memory=memory)
+    assert why is None if says is None else says in why
+
+
+@pytest.mark.parametrize("memory", ["dynamic", "static", "off"])
+def test_the_memory_modes_it_covers_are_those_it_solves(memory):
+    weights = uniform_weights(0)
+    if covers("paper", {}, reference="constant", memory=memory) is None:
+        PaperClosedLoop(weights, memory=memory)
+    else:
+        with pytest.raises(ValueError, match="memory"):
+            PaperClosedLoop(weights, memory=memory)

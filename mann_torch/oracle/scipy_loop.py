@@ -65,6 +65,10 @@ __all__ = [
     "PaperClosedLoop",
     "simulate_scipy",
     "settling_times",
+    "PLANT_PARAMS",
+    "REFERENCES",
+    "MEMORY_MODES",
+    "covers",
 ]
 
 #: Names of the initial-weight arrays, in the order :func:`uniform_weights` draws them
@@ -73,6 +77,38 @@ WEIGHT_NAMES = ("W_hat_1", "V_hat_1", "W_hat_2", "V_hat_2", "mu_1", "mu_2")
 _OPTIONAL_WEIGHTS = ("mu_1", "mu_2")
 _MEMORY_MODES = ("off", "dynamic")
 _N_PLANT = 2  # order of the paper's plant
+
+#: What this oracle implements, asked by :func:`covers`: the paper's plant with these parameters
+#: (mann_torch's plant ``paper``: ``f_i(v) = a (-0.5 v + v**2)``, ``g_i(v) = 1 + b v**2``), the
+#: references and the memory modes.
+PLANT_PARAMS = {"n": _N_PLANT, "a": 0.1, "b": 0.1}
+REFERENCES = ("constant",)
+MEMORY_MODES = _MEMORY_MODES
+
+
+def covers(plant: str | None, params: Mapping, *, reference: str, memory: str) -> str | None:
+    """Why this oracle cannot solve a closed loop, or ``None`` when it can.
+
+    Parameters
+    ----------
+    plant:
+        The plant's name (``"paper"``), or ``None`` for a plant built otherwise (a factory).
+    params:
+        The plant's parameters; those not given take :data:`PLANT_PARAMS`' values.
+    reference:
+        The reference's kind (``"constant"``, ...).
+    memory:
+        The controller's memory mode.
+    """
+    if plant != "paper" or {**PLANT_PARAMS, **params} != PLANT_PARAMS:
+        a, b = PLANT_PARAMS["a"], PLANT_PARAMS["b"]
+        shown = f"a = b = {a:g}" if a == b else f"a = {a:g}, b = {b:g}"
+        return f"the oracle implements the paper's {_N_PLANT}nd-order plant ({shown}) only"
+    if reference not in REFERENCES:
+        return f"the oracle implements a {' or '.join(REFERENCES)} reference only"
+    if memory not in MEMORY_MODES:
+        return f"the oracle has no {memory!r} memory"
+    return None
 
 
 # --------------------------------------------------------------------------- layout

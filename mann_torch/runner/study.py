@@ -205,16 +205,12 @@ def _n_changes(cfg) -> int:
 # -- analyses ------------------------------------------------------------------------------------
 # -- the cross-check -------------------------------------------------------------------------------
 def _oracle_covers(cfg, name: str) -> str | None:
-    """Why the SciPy oracle cannot solve controller ``name`` of ``cfg`` (``None`` if it can)."""
-    spec = cfg.controllers[name]
-    params = {"n": 2, "a": 0.1, "b": 0.1, **cfg.plant.params}
-    if cfg.plant.factory is not None or cfg.plant.name != "paper" or params != {"n": 2, "a": 0.1, "b": 0.1}:
-        return "the oracle implements the paper's 2nd-order plant (a = b = 0.1) only"
-    if cfg.reference.kind != "constant":
-        return "the oracle implements a constant reference only"
-    if spec.memory not in ("dynamic", "off"):
-        return f"the oracle has no {spec.memory!r} memory"
-    return None
+    """Why the SciPy oracle cannot solve controller ``name`` of ``cfg`` (``None`` if it can): asked of
+    the oracle (:func:`~mann_torch.oracle.scipy_loop.covers`)."""
+    from ..oracle.scipy_loop import covers
+
+    plant = None if cfg.plant.factory is not None else cfg.plant.name
+    return covers(plant, cfg.plant.params, reference=cfg.reference.kind, memory=cfg.controllers[name].memory)
 
 
 def oracle_check(point: SweepPoint, name: str, row: dict, base_dir: Path | None = None) -> dict:

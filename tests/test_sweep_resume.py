@@ -14,7 +14,7 @@ from helpers import ROOT
 from runner_helpers import SCEN1, assert_same_points, error_lines, run_cli
 
 from mann_torch.errors import ConfigError
-from mann_torch.runner.sweep import load_sweep, resume_sweep, run_sweep
+from mann_torch.runner.sweep import LocalBackend, load_sweep, resume_sweep, run_sweep
 
 
 def _sweep(folder: Path, *, groups: int = 6, horizon: float = 1.0) -> Path:
@@ -428,3 +428,31 @@ def test_a_parquet_store_without_pyarrow_is_refused_before_anything_is_written(t
     assert main(["sweep", str(p), "--out", str(tmp_path / "out"), "--set", "store=parquet"]) == 2
     assert "store: parquet needs pyarrow" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+class _Watching(LocalBackend):
+    """The in-process backend, noting which of the sweep's summaries exist each time the driver has
+    taken a group from it."""
+
+    def __init__(self, out: Path):
+        super().__init__(progress=False)
+        self.out, self.seen = out, []
+
+    def solve(self, todo, *args):
+        for item in super().solve(todo, *args):
+            yield item
+            self.seen.append(sorted(p.name for p in self.out.glob("*/*") if p.name in SUMMARIES))
+
+
+SUMMARIES = ("points.csv", "points.md", "metrics.json")
+
+
+def test_no_summary_is_rewritten_per_group_they_are_derived_at_the_end(tmp_path):
+    """The store's group files are the only writes per group (with status.json): points.csv,
+    points.md and metrics.json are derived once from the groups when the sweep ends."""
+    sw, points = load_sweep(_sweep(tmp_path, groups=3, horizon=0.3))
+    backend = _Watching(tmp_path / "out")
+    res = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False, backend=backend)
+    assert backend.seen == [[], [], []]
+    assert all((res.run_dir / name).is_file() for name in SUMMARIES)
+    assert len(json.loads((res.run_dir / "metrics.json").read_text())["points"]) == 3

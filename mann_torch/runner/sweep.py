@@ -27,15 +27,16 @@ memory of the loops and of the largest batched solve (:mod:`~mann_torch.runner.b
 
 Each finished group is written once, atomically, to ``groups/<k>.json`` (or ``groups/<k>.parquet``
 with ``store: parquet``: :mod:`~mann_torch.runner.store`) in the run directory as it
-arrives; ``points.csv``, ``points.md`` and ``metrics.json`` are rewritten after a group (unless
-the last rewrite took more than 1/20 of the time since it) and always at the end, and
-``status.json`` says how many groups are done (:mod:`~mann_torch.runner.rundir`), so an
-interrupted sweep keeps the groups it finished. ``resume.json`` records what the sweep was made
-from (:func:`read_sweep_source`) and its groups' members, and :func:`resume_sweep` (``mann-torch
-sweep --resume RUN_DIR``) solves only the groups without a file, writing the outputs of an
-uninterrupted run. The groups are solved by a backend: :class:`LocalBackend` in this process
-(the default) or :class:`~mann_torch.runner.ray_backend.RayBackend`, one Ray task per group
-(``docs/scaling.md``). The command's exit status is 1 when any point failed.
+arrives, and ``status.json`` says how many groups are done (:mod:`~mann_torch.runner.rundir`),
+so an interrupted sweep keeps the groups it finished. ``points.csv``, ``points.md`` and
+``metrics.json`` are derived from the groups once, at the end or at an interrupt: no file is
+rewritten per group (``--resume`` derives them for a sweep whose process was killed outright).
+``resume.json`` records what the sweep was made from (:func:`read_sweep_source`) and its groups'
+members, and :func:`resume_sweep` (``mann-torch sweep --resume RUN_DIR``) solves only the groups
+without a file, writing the outputs of an uninterrupted run. The groups are solved by a backend:
+:class:`LocalBackend` in this process (the default) or
+:class:`~mann_torch.runner.ray_backend.RayBackend`, one Ray task per group (``docs/scaling.md``).
+The command's exit status is 1 when any point failed.
 """
 
 from __future__ import annotations
@@ -818,22 +819,6 @@ class SweepProgress:
             self.bar.close()
 
 
-class _Outputs:
-    """Rewrites the sweep's aggregate files after a group, unless the last rewrite took more than
-    1/20 of the time since it (a sweep of many small groups would spend its time rewriting)."""
-
-    def __init__(self):
-        self.last_end, self.last_cost = -math.inf, 0.0
-
-    def maybe_write(self, *args, **kw) -> None:
-        if time.perf_counter() - self.last_end < 20 * self.last_cost:
-            return
-        t0 = time.perf_counter()
-        _write_outputs(*args, **kw)
-        self.last_end = time.perf_counter()
-        self.last_cost = self.last_end - t0
-
-
 def input_digests(points: list[SweepPoint], base_dir: Path | None) -> dict[str, str]:
     """The SHA-256 of every file the points read besides their config: weights files
     (``initial_weights.file``) and the modules of plant factories (after they were imported).
@@ -986,7 +971,6 @@ def _run_sweep(
     rows: list[dict] = []
     timing: list[dict] = []
     order = {(p.index, c): i for p in points for i, c in enumerate(p.cfg.controllers)}
-    outputs = _Outputs()
 
     def add(gi: int, metrics: list[dict], record: dict) -> None:
         members = groups[gi][0]
@@ -1031,13 +1015,12 @@ def _run_sweep(
                 else:
                     store.write(gi, plan[gi], values[gi], record, res["metrics"])
                     add(gi, res["metrics"], record)
-                rows.sort(key=lambda r: (r["point"], order[(r["point"], r["controller"])]))
-                timing.sort(key=lambda r: r["group"])
-                outputs.maybe_write(run_dir, sw, points, rows, timing, status="running")
                 rd.status.update(done=len(timing))
         finally:
             bar.close()
             backend.close()
+        rows.sort(key=lambda r: (r["point"], order[(r["point"], r["controller"])]))
+        timing.sort(key=lambda r: r["group"])
         failed = [r for r in rows if r["status"] != "ok"]
         final = "failed" if failed else "complete"
         _write_outputs(run_dir, sw, points, rows, timing, status=final, figure=True)

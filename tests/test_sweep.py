@@ -1,6 +1,7 @@
 """Sweeps: points of one structure are one batched solve, equal to solo runs; failures are kept apart."""
 
 import json
+import sys
 from pathlib import Path
 
 import pytest
@@ -376,3 +377,36 @@ def test_a_sweeps_empty_out_is_refused(tmp_path, capsys, monkeypatch):
     assert main(["sweep", str(p), "--out", "", "--no-progress"]) == 2
     assert "--out: expected a folder" in capsys.readouterr().err
     assert sorted(q.name for q in tmp_path.iterdir()) == ["sweep.yaml"]
+
+
+def test_a_points_controllers_share_one_plant_built_once(tmp_path):
+    """run, sweep and study build loops with one function (builders.build_loops): a point's
+    controllers share its plant, so a factory is called once per point (and once before, for the
+    memory check to know the plant's order), not once per (point, controller)."""
+    sys.modules.pop("sweep_counted_plant", None)
+    (tmp_path / "sweep_counted_plant.py").write_text(
+        "import mann_torch as mt\n\nBUILT = []\n\n\n"
+        "def make():\n"
+        "    BUILT.append(1)\n"
+        "    one = lambda x: 1.0 + 0 * x[..., 0]\n"
+        "    return mt.StrictFeedbackPlant([lambda x: -x[..., 0]], [one], [one])\n"
+    )
+    p = _write(
+        tmp_path,
+        {
+            "name": "counted",
+            "set": {
+                "plant": {"factory": "sweep_counted_plant:make"},
+                "controllers": {"nn": {"memory": "off"}, "mann": {"memory": "dynamic"}},
+                "initial_state": [0.0],
+                "horizon": 0.2,
+                "solver": {"rtol": 1e-5, "atol": 1e-7},
+                "output": {"tensorboard": False, "figures": False},
+            },
+            "grid": {"initial_weights.seed": [0, 1, 2]},
+        },
+    )
+    sw, points = load_sweep(p)
+    res = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False)
+    assert not res.failed and len(res.rows) == 6
+    assert len(sys.modules["sweep_counted_plant"].BUILT) == 1 + len(points)

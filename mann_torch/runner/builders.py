@@ -29,6 +29,7 @@ __all__ = [
     "build_initial_state",
     "build_device",
     "build_loop",
+    "build_loops",
     "load_weights_file",
     "weights_path",
 ]
@@ -263,6 +264,39 @@ def build_controller(
         raise ConfigError(f"{key}: {exc}", key=key) from None
 
 
+def build_loops(
+    cfg: ExperimentConfig,
+    names: list[str] | None = None,
+    *,
+    base_dir: Path | None = None,
+    allow_import: tuple[str, ...] = (),
+    notes: list | None = None,
+    plant: StrictFeedbackPlant | None = None,
+) -> dict[str, tuple[ClosedLoop, torch.Tensor]]:
+    """The closed loops of controllers ``names`` of ``cfg`` (all by default), each with its initial
+    state ``x0`` ``(n,)``: the one way run, sweep and study build loops.
+
+    The controllers share one plant, reference, change schedule and noise (read-only modules), built
+    once: ``plant`` when given (already built and probed by the caller), else built here and its
+    functions probed at the initial state (:meth:`~mann_torch.StrictFeedbackPlant.check`). What
+    was assumed goes to ``notes``. The memory a solve needs is not checked here
+    (:func:`~mann_torch.runner.experiment.prepare_experiment` and the sweep do).
+    """
+    if plant is None:
+        plant = build_plant(cfg, base_dir, allow_import=allow_import)
+        check_plant_at(cfg, plant, build_initial_state(cfg, plant.n))
+    n = plant.n
+    x0 = build_initial_state(cfg, n)
+    reference, changes, noise = build_reference(cfg), build_changes(cfg, n), build_noise(cfg, n)
+    device = build_device(cfg)
+    loops = {}
+    for name in cfg.controllers if names is None else names:
+        ctrl = build_controller(cfg, name, n, base_dir=base_dir, notes=notes)
+        loop = ClosedLoop(plant, ctrl, reference, changes, noise=noise)
+        loops[name] = (loop.to(device), x0.to(device)) if device.type != "cpu" else (loop, x0.clone())
+    return loops
+
+
 def build_loop(
     cfg: ExperimentConfig,
     name: str,
@@ -271,23 +305,9 @@ def build_loop(
     allow_import: tuple[str, ...] = (),
     notes: list | None = None,
 ) -> tuple[ClosedLoop, torch.Tensor]:
-    """The closed loop of controller ``name`` and the initial state ``x0`` ``(n,)``.
-
-    The plant's functions are probed at the initial state too
-    (:meth:`~mann_torch.StrictFeedbackPlant.check`); what was assumed goes to ``notes``. The
-    memory a solve needs is not checked here (:func:`~mann_torch.runner.experiment.prepare_experiment`
-    and the sweep do).
-    """
-    plant = build_plant(cfg, base_dir, allow_import=allow_import)
-    n = plant.n
-    x0 = build_initial_state(cfg, n)
-    check_plant_at(cfg, plant, x0)
-    ctrl = build_controller(cfg, name, n, base_dir=base_dir, notes=notes)
-    loop = ClosedLoop(plant, ctrl, build_reference(cfg), build_changes(cfg, n), noise=build_noise(cfg, n))
-    device = build_device(cfg)
-    if device.type != "cpu":
-        loop, x0 = loop.to(device), x0.to(device)
-    return loop, x0
+    """The closed loop of controller ``name`` and the initial state ``x0`` ``(n,)``
+    (:func:`build_loops` of one controller)."""
+    return build_loops(cfg, [name], base_dir=base_dir, allow_import=allow_import, notes=notes)[name]
 
 
 def build_initial_state(cfg: ExperimentConfig, n: int) -> torch.Tensor:

@@ -31,7 +31,6 @@ import numpy as np
 import torch
 
 from ..changes import regime_visits
-from ..closed_loop import ClosedLoop
 from ..errors import ConfigError, OutputError, SimulationError
 from ..outputs.metrics import WINDOW_SCALARS, change_metrics, run_metrics, startup_metrics
 from ..outputs.report import criteria_table, effort_table, failure_lines, regime_table, settling_table
@@ -48,10 +47,8 @@ from .budget import (
 )
 from .builders import (
     build_changes,
-    build_controller,
-    build_device,
     build_initial_state,
-    build_noise,
+    build_loops,
     build_plant,
     build_reference,
     check_plant_at,
@@ -452,18 +449,11 @@ def prepare_experiment(
     key, hint = dominant_key(cfg, biggest, estimates[biggest][1])
     check_memory(need, limit, f"solving {len(cfg.controllers)} controller(s)", key, hint=hint)
 
-    reference = build_reference(cfg)
-    band = settling_band(cfg, reference, n, change_times)
-    noise, device = build_noise(cfg, n), build_device(cfg)
-    loops = {}
-    for name in cfg.controllers:  # the controllers share the plant, reference and changes (read-only)
-        ctrl_notes: list[str] = []
-        ctrl = build_controller(cfg, name, n, base_dir=base_dir, notes=ctrl_notes)
-        notes += ctrl_notes
-        loop = ClosedLoop(plant, ctrl, reference, sched, noise=noise)
+    band = settling_band(cfg, build_reference(cfg), n, change_times)
+    loops = build_loops(cfg, base_dir=base_dir, notes=notes, plant=plant)
+    for name, (loop, x0) in loops.items():
         assert loop.layout.D == estimates[name][0].D, (loop.layout.D, estimates[name][0].D)
         check_start(cfg, name, loop, x0)
-        loops[name] = (loop.to(device), x0.to(device)) if device.type != "cpu" else (loop, x0.clone())
     return PreparedRun(cfg, loops, band, change_times, notes, need)
 
 

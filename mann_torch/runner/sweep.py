@@ -73,7 +73,7 @@ from .budget import (
     output_points,
     state_layout,
 )
-from .builders import MAX_ORDER, build_loop, build_plant, weights_path
+from .builders import MAX_ORDER, build_loop, build_loops, build_plant, weights_path
 from .config import (
     ExperimentConfig,
     Name,
@@ -601,8 +601,8 @@ def _build_jobs(points: list[SweepPoint], base_dir, allow_import, limit) -> tupl
     for p in points:
         cfg = p.cfg
         try:
-            for name in cfg.controllers:
-                loop, x0 = build_loop(cfg, name, base_dir=base_dir, allow_import=allow_import)
+            loops = build_loops(cfg, base_dir=base_dir, allow_import=allow_import)
+            for name, (loop, x0) in loops.items():
                 if p.index not in bands:
                     change_times = loop.changes.change_times(0.0, cfg.horizon)
                     check_work(cfg, output_points(cfg, len(change_times)), len(change_times))

@@ -305,15 +305,17 @@ def test_home_and_variables_in_the_output_folder_are_expanded(given, tmp_path, m
     assert sorted(os.listdir(tmp_path)) == ["home"]
 
 
-def test_a_failed_write_solves_on_and_names_every_unwritten_file(tmp_path):
+@pytest.mark.parametrize("folder", ["out", "out: a colon"])
+def test_a_failed_write_solves_on_and_names_every_unwritten_file(folder, tmp_path):
     """Each trajectory is too big for the file-size limit: every controller is still solved and in
-    metrics.json, and each trajectory not written has its own line (exit 1, status failed)."""
+    metrics.json, and each trajectory not written has its own line (exit 1, status failed). The
+    files are named from what failed, not read back from the message (whose path may hold ': ')."""
 
     def small_files():
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         resource.setrlimit(resource.RLIMIT_FSIZE, (12_000, 12_000))
 
-    out = tmp_path / "out"
+    out = tmp_path / folder
     res = run_cli(["run", SCEN1, "--out", out, *FAST], preexec_fn=small_files)
     names = list(load_config(SCEN1).controllers)
     assert res.returncode == 1, res.stderr
@@ -330,5 +332,6 @@ def test_a_failed_write_solves_on_and_names_every_unwritten_file(tmp_path):
         assert all(m["status"] == "ok" for m in metrics["controllers"].values())
     status = json.loads((run_dir / "status.json").read_text())
     assert status["status"] == "failed" and f"{len(lines)} output(s) not written" in status["message"]
-    assert "trajectory_nn.npz" in status["message"]
+    named = status["message"].split(" output(s) not written: ", 1)[1].split(", ")
+    assert sorted(named) == sorted([f"trajectory_{n}.npz" for n in names] + ["metrics.json"] * len(others))
     assert not [p.name for p in run_dir.iterdir() if ".tmp" in p.name]

@@ -526,12 +526,16 @@ def table_text(cfg: ExperimentConfig, doc: dict) -> str:
 
 
 class _Writes:
-    """The run's file writes: each failure is recorded (one line per file, the latest) and the run
-    goes on, so a full disk costs the files that did not fit and never the solves after them; a
-    file written whole later (``metrics.json`` rewritten after each controller) is no failure."""
+    """The run's file writes and its other outputs' failures (TensorBoard, figures): each failure is
+    recorded, one line per output (the latest), and the run goes on, so a full disk costs the files
+    that did not fit and never the solves after them; a file written whole later (``metrics.json``
+    rewritten after each controller) is no failure. ``errors`` (the metrics' ``output_errors``) is
+    kept equal to the lines, failed files first."""
 
     def __init__(self, run_dir: Path, errors: list[str]):
-        self.run_dir, self.errors, self.failed = run_dir, errors, {}
+        self.run_dir, self.errors = run_dir, errors
+        self.failed: dict[str, str] = {}  # file name -> line
+        self.others: dict[str, str] = {}  # output (tensorboard, figures) -> line
 
     def __call__(self, write, name: str, *args) -> bool:
         try:
@@ -540,9 +544,20 @@ class _Writes:
             self.failed[name] = one_line(exc)
         else:
             self.failed.pop(name, None)
-        self.errors[:] = [e for e in self.errors if not e.startswith("could not write ")]
-        self.errors[:0] = list(self.failed.values())
+        self._sync()
         return name not in self.failed
+
+    def record(self, name: str, line: str, *, file: bool = True) -> None:
+        """A failure of the output ``name`` (a file of the run directory, or another output)."""
+        (self.failed if file else self.others)[name] = one_line(line)
+        self._sync()
+
+    def unwritten(self) -> list[str]:
+        """The outputs not written: file names, then ``tensorboard`` or ``figures``."""
+        return [*self.failed, *self.others]
+
+    def _sync(self) -> None:
+        self.errors[:] = [*self.failed.values(), *self.others.values()]
 
     def tables(self, cfg: ExperimentConfig, doc: dict) -> str:
         """Write ``metrics.json`` and ``table.md``; returns the table's text."""
@@ -629,7 +644,7 @@ def run_experiment(
             table = writes.tables(cfg, doc)
             status.try_update(done=len(ctrl_metrics))
         ok = {k: v for k, v in trajs.items() if ctrl_metrics[k]["status"] == "ok"}
-        _write_extras(cfg, run_dir, ok, ctrl_metrics, prep, output_errors)
+        _write_extras(cfg, run_dir, ok, ctrl_metrics, prep, writes)
         failed = [k for k, m in ctrl_metrics.items() if m["status"] != "ok"]
         doc["status"] = "failed" if failed or output_errors else "complete"
         table = writes.tables(cfg, doc)
@@ -641,7 +656,7 @@ def run_experiment(
             part
             for part in (
                 f"{len(failed)} controller(s) failed" if failed else "",
-                f"{len(output_errors)} output(s) not written: {', '.join(_unwritten(output_errors))}"
+                f"{len(output_errors)} output(s) not written: {', '.join(writes.unwritten())}"
                 if output_errors
                 else "",
             )
@@ -649,7 +664,7 @@ def run_experiment(
         )
         if not status.try_update(final, message=summary) and final == "complete":
             doc["status"] = "failed"
-            output_errors.append(f"could not write {run_dir / 'status.json'}")
+            writes.record("status.json", f"could not write {run_dir / 'status.json'}")
     except KeyboardInterrupt as exc:
         doc["status"] = "interrupted"
         done = list(ctrl_metrics)
@@ -662,21 +677,11 @@ def run_experiment(
     return RunResult(run_dir, doc, trajs, table)
 
 
-def _unwritten(errors: list[str]) -> list[str]:
-    """The file names of ``could not write PATH: reason`` lines (other output failures by their
-    first word: ``tensorboard``, ``figures``)."""
-    out = []
-    for e in errors:
-        if e.startswith("could not write "):
-            out.append(Path(e[len("could not write ") :].split(": ", 1)[0]).name)
-        else:
-            out.append(e.split(":", 1)[0])
-    return out
-
-
-def _write_extras(cfg, run_dir: Path, ok: dict, ctrl_metrics: dict, prep: PreparedRun, errors: list) -> None:
-    """TensorBoard events and figures of the controllers that finished; a failure is appended to
-    ``errors`` (one line) and leaves no partial folder behind."""
+def _write_extras(
+    cfg, run_dir: Path, ok: dict, ctrl_metrics: dict, prep: PreparedRun, writes: _Writes
+) -> None:
+    """TensorBoard events and figures of the controllers that finished; a failure is recorded in
+    ``writes`` (one line) and leaves no partial folder behind."""
     if cfg.output.tensorboard and ok:
         try:
             from ..outputs.tensorboard import write_tensorboard
@@ -693,13 +698,13 @@ def _write_extras(cfg, run_dir: Path, ok: dict, ctrl_metrics: dict, prep: Prepar
                     max_points=cfg.output.max_points,
                 )
         except Exception as exc:
-            errors.append(one_line(f"tensorboard: {type(exc).__name__}: {exc}"))
+            writes.record("tensorboard", f"tensorboard: {type(exc).__name__}: {exc}", file=False)
     if cfg.output.figures and ok:
         try:
             with staged_dir(run_dir / "figures") as fig_dir:
                 _figures(cfg, ok, fig_dir, prep.change_times, prep.band)
         except Exception as exc:
-            errors.append(one_line(f"figures: {type(exc).__name__}: {exc}"))
+            writes.record("figures", f"figures: {type(exc).__name__}: {exc}", file=False)
 
 
 def scalar_metrics(m: dict, horizon: float) -> dict[str, float | None]:

@@ -410,3 +410,35 @@ def test_a_points_controllers_share_one_plant_built_once(tmp_path):
     res = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False)
     assert not res.failed and len(res.rows) == 6
     assert len(sys.modules["sweep_counted_plant"].BUILT) == 1 + len(points)
+
+
+def test_a_backend_is_one_small_protocol_on_typed_groups(tmp_path):
+    """The backends share one Protocol (open, solve, close), and what they are given are typed groups
+    of typed jobs: each member's point (index, swept values, config), controller, loop and x0."""
+    import inspect
+
+    from mann_torch.runner.ray_backend import RayBackend
+    from mann_torch.runner.sweep import Backend, Group, Job, LocalBackend, SweepPoint
+
+    for cls in (LocalBackend, RayBackend):
+        for name in ("open", "solve", "close"):
+            assert inspect.signature(getattr(cls, name)).parameters.keys() == (
+                inspect.signature(getattr(Backend, name)).parameters.keys()
+            ), (cls, name)
+
+    seen = []
+
+    class Recording(LocalBackend):
+        def solve(self, todo, groups, *args):
+            seen.extend(groups[gi] for gi in todo)
+            yield from super().solve(todo, groups, *args)
+
+    sw, points = load_sweep(_short_sweep(tmp_path))
+    run_sweep(sw, points, out_dir=tmp_path / "out", progress=False, backend=Recording(progress=False))
+    assert seen and all(isinstance(g, Group) for g in seen)
+    jobs = [j for g in seen for j in g.members]
+    assert all(isinstance(j, Job) and isinstance(j.point, SweepPoint) for j in jobs)
+    assert sorted((j.point.index, j.controller) for j in jobs) == sorted(
+        (p.index, c) for p in points for c in p.cfg.controllers
+    )
+    assert all(len(g.where) == len(g.members) and max(g.where) < len(g.unique) for g in seen)

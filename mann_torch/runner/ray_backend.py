@@ -317,21 +317,20 @@ class RayBackend:
                 "--backend: a sweep on Ray needs its source (load it with load_sweep)", key="--backend"
             )
         base_ref = ray.put(set_base(sw, source["base"]))
-        _pickle_factories_by_value(groups[gi][0][0][0].cfg for gi in todo)
+        _pickle_factories_by_value(groups[gi].cfg for gi in todo)
         remote = ray.remote(solve_sweep_group)
         queue = collections.deque(todo)
 
         def submit() -> None:
             gi = queue.popleft()
-            members, unique, where = groups[gi]
-            device = str(getattr(members[0][0].cfg, "device", "cpu"))
+            device = str(getattr(groups[gi].cfg, "device", "cpu"))
             opts = dict(
                 num_cpus=self.cpus_per_task,
                 num_gpus=1 if device.startswith("cuda") else 0,
                 max_retries=self.max_retries,
                 retry_exceptions=False,
             )
-            task = group_task(sw, members, unique, where, bands, context)
+            task = group_task(sw, groups[gi], bands, context)
             self.pending[remote.options(**opts).remote(task, base_ref)] = gi
 
         # keep every CPU of the cluster busy, with one task queued behind each, but no more: the

@@ -53,12 +53,13 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Protocol
 
 import numpy as np
 import torch
 from pydantic import Field, PrivateAttr, ValidationError, model_validator
 
+from ..closed_loop import ClosedLoop
 from ..errors import ConfigError, OutputError
 from ..outputs.report import fmt_time
 from ..solve.simulate import simulate
@@ -102,6 +103,9 @@ from .store import GroupStore, check_format
 __all__ = [
     "SweepConfig",
     "SweepPoint",
+    "Job",
+    "Group",
+    "Backend",
     "read_sweep_source",
     "source_from_mapping",
     "sweep_from_source",
@@ -212,11 +216,57 @@ class SweepResult:
         return sum(g["solved"] for g in self.timing)
 
 
+@dataclass
 class SweepPoint:
     """One sweep point: its index, swept values and resolved experiment config."""
 
-    def __init__(self, index: int, values: dict[str, Any], cfg: ExperimentConfig):
-        self.index, self.values, self.cfg = index, values, cfg
+    index: int
+    values: dict[str, Any]
+    cfg: ExperimentConfig
+
+
+@dataclass
+class Job:
+    """One (point, controller) of a sweep: its closed loop and initial state ``x0`` ``(n,)``."""
+
+    point: SweepPoint
+    controller: str
+    loop: ClosedLoop
+    x0: torch.Tensor
+
+
+@dataclass
+class Group:
+    """One batched solve of a sweep: its members, the distinct solves among them (``unique``: points
+    that differ only in constants their memory mode leaves unused are one solve) and, for each
+    member, the index of its solve in ``unique``."""
+
+    members: list[Job]
+    unique: list[Job]
+    where: list[int]
+
+    @property
+    def cfg(self) -> ExperimentConfig:
+        """The config of the group's first point: its horizon, solver and settling are the group's."""
+        return self.members[0].point.cfg
+
+
+class Backend(Protocol):
+    """What solves a sweep's groups (:class:`LocalBackend`, :class:`~.ray_backend.RayBackend`)."""
+
+    name: str
+
+    def open(self) -> None:
+        """Connect (before the run directory is made: a bad address leaves nothing behind)."""
+
+    def solve(
+        self, todo: list[int], groups: list[Group], sw: SweepConfig, bands: dict, context: dict
+    ) -> Iterator[tuple[int, dict]]:
+        """Yield ``(group index, result)`` as each group of ``todo`` is solved
+        (:meth:`LocalBackend.solve`)."""
+
+    def close(self) -> None:
+        """Release what :meth:`open` took (after an interrupt too)."""
 
 
 def _fmt_override(key: str, value: Any) -> str:
@@ -387,7 +437,7 @@ def _unique(members: list) -> tuple[list, list[int]]:
     first: dict[bytes, int] = {}
     unique, where = [], []
     for m in members:
-        fp = _solve_fingerprint(m[2], m[3])
+        fp = _solve_fingerprint(m.loop, m.x0)
         if fp not in first:
             first[fp] = len(unique)
             unique.append(m)
@@ -405,7 +455,7 @@ def run_sweep(
     raw_text: str | None = None,
     allow_import: tuple[str, ...] = (),
     max_memory: int | str | None = AUTO,
-    backend=None,
+    backend: Backend | None = None,
     command: str = "sweep",
     resume_record: dict | None = None,
     finish: bool = True,
@@ -459,7 +509,7 @@ def resume_sweep(
     *,
     progress: bool = True,
     max_memory: int | str | None = AUTO,
-    backend=None,
+    backend: Backend | None = None,
     command: str = "sweep",
     finish: bool = True,
 ) -> SweepResult:
@@ -536,8 +586,8 @@ def read_resume_record(run_dir: str | Path) -> dict:
     return record
 
 
-def _groups(jobs: list, max_batch: int) -> list[tuple[list, list, list[int]]]:
-    """The batched solves: ``(members, distinct solves, for each member the index of its solve)`` each.
+def _groups(jobs: list[Job], max_batch: int) -> list[Group]:
+    """The batched solves.
 
     Jobs of one structure are deduplicated first (points that differ only in unused
     constants are one solve), then their distinct solves are split into chunks of at most
@@ -546,14 +596,14 @@ def _groups(jobs: list, max_batch: int) -> list[tuple[list, list, list[int]]]:
     """
     by_key: dict[tuple, list] = {}
     for job in jobs:
-        by_key.setdefault(_structure_key(job[2], job[0].cfg), []).append(job)
+        by_key.setdefault(_structure_key(job.loop, job.point.cfg), []).append(job)
     groups = []
     for members in by_key.values():
         unique, where = _unique(members)
         for lo in range(0, len(unique), max_batch):
             hi = min(lo + max_batch, len(unique))
             mine = [(m, w - lo) for m, w in zip(members, where) if lo <= w < hi]
-            groups.append(([m for m, _ in mine], unique[lo:hi], [w for _, w in mine]))
+            groups.append(Group([m for m, _ in mine], unique[lo:hi], [w for _, w in mine]))
     return groups
 
 
@@ -590,8 +640,8 @@ def _check_jobs_memory(points: list[SweepPoint], base_dir, allow_import, limit) 
     )
 
 
-def _build_jobs(points: list[SweepPoint], base_dir, allow_import, limit) -> tuple[list, dict]:
-    """Every (point, controller) as ``(point, name, loop, x0)``, checked as a run checks its
+def _build_jobs(points: list[SweepPoint], base_dir, allow_import, limit) -> tuple[list[Job], dict]:
+    """Every (point, controller) as a :class:`Job`, checked as a run checks its
     controllers (plant, weights, reference, band, initial state, work), and each point's band.
 
     The loops' memory is checked against ``limit`` before any is built.
@@ -618,7 +668,7 @@ def _build_jobs(points: list[SweepPoint], base_dir, allow_import, limit) -> tupl
                         band_cache[bkey] = settling_band(cfg, loop.reference, loop.n, change_times)
                     bands[p.index] = band_cache[bkey]
                 check_start(cfg, name, loop, x0)
-                jobs.append((p, name, loop, x0))
+                jobs.append(Job(p, name, loop, x0))
         except ConfigError as exc:
             raise ConfigError(f"sweep point {p.values}: {exc}", key=exc.key) from None
     return jobs, bands
@@ -627,8 +677,8 @@ def _build_jobs(points: list[SweepPoint], base_dir, allow_import, limit) -> tupl
 def _check_group_memory(groups, jobs_bytes: int, limit, max_batch: int, record: str = "minimal") -> None:
     """Refuse when the loops plus the largest group's batched solve exceed ``limit``."""
     worst = None
-    for members, unique, _ in groups:
-        cfg, name, loop = members[0][0].cfg, members[0][1], members[0][2]
+    for g in groups:
+        cfg, name, loop, unique = g.cfg, g.members[0].controller, g.members[0].loop, g.unique
         layout = state_layout(cfg, name, loop.n)
         T = output_points(cfg, len(loop.changes.change_times(0.0, cfg.horizon)))
         est = estimate_solve(layout, cfg, T, len(unique), record)
@@ -716,7 +766,7 @@ def solve_and_measure(
     return metrics, mode, seconds
 
 
-def group_task(sw: SweepConfig, members: list, unique: list, where: list[int], bands: dict, context) -> dict:
+def group_task(sw: SweepConfig, group: Group, bands: dict, context) -> dict:
     """What a worker needs to solve one group: the distinct loops stacked (one module whose
     buffers carry the batch: far cheaper to send than B loops), the group's config, and the swept
     values of its distinct points to build them one by one should the batched solve fail.
@@ -724,15 +774,15 @@ def group_task(sw: SweepConfig, members: list, unique: list, where: list[int], b
     ``context`` holds ``base_dir``, ``allow_import`` and ``cwd`` (folders a plant factory may come from).
     """
     try:
-        batch = stack_loops([m[2] for m in unique], [m[3] for m in unique])
+        batch = stack_loops([m.loop for m in group.unique], [m.x0 for m in group.unique])
     except Exception:
         batch = None  # the worker solves the points one by one, as the in-process sweep would
     return {
         "batch": batch,
-        "cfg": members[0][0].cfg,
-        "unique": [(m[0].values, m[1]) for m in unique],
-        "where": list(where),
-        "bands": [bands.get(m[0].index) for m in members],
+        "cfg": group.cfg,
+        "unique": [(m.point.values, m.controller) for m in group.unique],
+        "where": list(group.where),
+        "bands": [bands.get(m.point.index) for m in group.members],
         "controllers": sw.controllers,
         "record": sw.record,
         **context,
@@ -768,21 +818,23 @@ class LocalBackend:
     def open(self) -> None:
         """Nothing to connect to."""
 
-    def solve(self, todo: list[int], groups, sw, bands, context) -> Iterator[tuple[int, dict]]:
+    def solve(
+        self, todo: list[int], groups: list[Group], sw: SweepConfig, bands: dict, context: dict
+    ) -> Iterator[tuple[int, dict]]:
         """Yield ``(group index, result)`` as each group is solved; ``result`` holds ``metrics``,
         ``mode``, ``seconds`` (and ``error`` when the group could not be solved at all)."""
         for gi in todo:
-            members, unique, where = groups[gi]
+            g = groups[gi]
             bar = ProgressBar(
-                self.progress, members[0][0].cfg.horizon, f"group {gi + 1}/{len(groups)} (B={len(unique)})"
+                self.progress, g.cfg.horizon, f"group {gi + 1}/{len(groups)} (B={len(g.unique)})"
             )
             try:
                 metrics, mode, seconds = solve_and_measure(
-                    members[0][0].cfg,
-                    lambda unique=unique: stack_loops([m[2] for m in unique], [m[3] for m in unique]),
-                    lambda unique=unique: [(m[2], m[3]) for m in unique],
-                    where,
-                    [bands.get(m[0].index) for m in members],
+                    g.cfg,
+                    lambda g=g: stack_loops([m.loop for m in g.unique], [m.x0 for m in g.unique]),
+                    lambda g=g: [(m.loop, m.x0) for m in g.unique],
+                    g.where,
+                    [bands.get(m.point.index) for m in g.members],
                     bar,
                     record=sw.record,
                 )
@@ -873,7 +925,7 @@ def _check_inputs(run_dir: Path, recorded: dict | None, now: dict[str, str]) -> 
 
 def _plan(groups) -> list[list[list]]:
     """The members ``[point, controller]`` of each group: what ``resume.json`` records."""
-    return [[[m[0].index, m[1]] for m in members] for members, _, _ in groups]
+    return [[[m.point.index, m.controller] for m in g.members] for g in groups]
 
 
 def _lock(run_dir: Path, key: str):
@@ -908,7 +960,7 @@ def _run_sweep(
     raw_text,
     allow_import=(),
     max_memory=AUTO,
-    backend=None,
+    backend: Backend | None = None,
     resume_dir: Path | None = None,
     command: str = "sweep",
     resume_record: dict | None = None,
@@ -918,9 +970,9 @@ def _run_sweep(
     limit = available_memory() if max_memory == AUTO else max_memory
     jobs, bands = _build_jobs(points, base_dir, allow_import, limit)
     groups = _groups(jobs, sw.max_batch)
-    _check_group_memory(groups, sum(2 * 8 * j[2].layout.D for j in jobs), limit, sw.max_batch, sw.record)
+    _check_group_memory(groups, sum(2 * 8 * j.loop.layout.D for j in jobs), limit, sw.max_batch, sw.record)
     plan = _plan(groups)
-    values = [[_plain(m[0].values) for m in members] for members, _, _ in groups]
+    values = [[_plain(m.point.values) for m in g.members] for g in groups]
     keys = list(sw.grid) + list(sw.zip)
     inputs = input_digests(points, base_dir)
     context = {
@@ -973,14 +1025,14 @@ def _run_sweep(
     order = {(p.index, c): i for p in points for i, c in enumerate(p.cfg.controllers)}
 
     def add(gi: int, metrics: list[dict], record: dict) -> None:
-        members = groups[gi][0]
         timing.append(record)
-        for (p, name, _, _), m in zip(members, metrics):
+        for job, m in zip(groups[gi].members, metrics):
+            p = job.point
             if isinstance(p.cfg.changes, RegimeSpec) and m.get("changes"):
                 # the group measured its members with its first point's config: the levels are each
                 # point's own (a grid over changes.regimes shares one group)
                 tag_regimes(m["changes"], p.cfg.changes)
-            rows.append({"point": p.index, "controller": name, **p.values, "group": gi + 1, **m})
+            rows.append({"point": p.index, "controller": job.controller, **p.values, "group": gi + 1, **m})
 
     try:
         if resume_dir is None:
@@ -1000,18 +1052,18 @@ def _run_sweep(
         bar = SweepProgress(progress, len(groups), len(done), sw.name)
         try:
             for gi, res in backend.solve(todo, groups, sw, bands, context):
-                members, unique, _ = groups[gi]
-                bar.group(len(members))
+                g = groups[gi]
+                bar.group(len(g.members))
                 record = {
                     "group": gi + 1,
-                    "size": len(members),
-                    "solved": len(unique),
+                    "size": len(g.members),
+                    "solved": len(g.unique),
                     "mode": res["mode"],
                     "seconds": res["seconds"],
                 }
                 if "error" in res:  # not solved (a worker lost too often): failed here, solved on --resume
                     failed = {"status": "failed", "stage": "backend", "message": res["error"]}
-                    add(gi, [dict(failed) for _ in members], record)
+                    add(gi, [dict(failed) for _ in g.members], record)
                 else:
                     store.write(gi, plan[gi], values[gi], record, res["metrics"])
                     add(gi, res["metrics"], record)

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import yaml
 from helpers import ROOT
-from runner_helpers import SCEN1
+from runner_helpers import SCEN1, assert_same_points
 
 from mann_torch.errors import ConfigError
 from mann_torch.runner.builders import build_loop
@@ -442,3 +442,42 @@ def test_a_backend_is_one_small_protocol_on_typed_groups(tmp_path):
         (p.index, c) for p in points for c in p.cfg.controllers
     )
     assert all(len(g.where) == len(g.members) and max(g.where) < len(g.unique) for g in seen)
+
+
+def _batch_sweep(folder: Path, max_batch: int, step_control: str) -> Path:
+    """Three MANN points of one structure (weight seeds) on the fast solver, in groups of ``max_batch``."""
+    folder.mkdir()
+    p = _write(
+        folder,
+        {
+            "name": "batch",
+            "base": str(SCEN1),
+            "max_batch": max_batch,
+            "set": {
+                "horizon": 1.0,
+                "changes": [{"t": 0.5, "kind": "scale", "value": 5.0}],
+                "paper": None,
+                "controllers": {"mann": {"memory": "dynamic"}},
+                "solver": {"solver": "fast", "step_control": step_control, "rtol": 1e-6, "atol": 1e-8},
+                "output": {"tensorboard": False, "figures": False},
+            },
+            "grid": {"initial_weights.seed": [0, 1, 2]},
+        },
+    )
+    sw, points = load_sweep(p)
+    res = run_sweep(sw, points, out_dir=folder / "out", progress=False)
+    assert [g["size"] for g in res.timing] == ([3] if max_batch == 3 else [1, 1, 1])
+    return res.run_dir
+
+
+def test_with_a_step_per_plant_a_points_row_does_not_depend_on_its_batch(tmp_path):
+    """solver.step_control (simulate's option, a config key): with a step per plant, a sweep solved
+    in one batch of 3 gives the rows of the same sweep solved one point at a time (to SWEEP_RTOL);
+    with the shared step (the default) its rows depend on the batch (docs/scaling.md says so)."""
+    assert_same_points(
+        _batch_sweep(tmp_path / "p3", 3, "per_plant"), _batch_sweep(tmp_path / "p1", 1, "per_plant")
+    )
+    with pytest.raises(AssertionError):
+        assert_same_points(
+            _batch_sweep(tmp_path / "s3", 3, "shared"), _batch_sweep(tmp_path / "s1", 1, "shared")
+        )

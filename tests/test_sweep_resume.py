@@ -456,3 +456,23 @@ def test_no_summary_is_rewritten_per_group_they_are_derived_at_the_end(tmp_path)
     assert backend.seen == [[], [], []]
     assert all((res.run_dir / name).is_file() for name in SUMMARIES)
     assert len(json.loads((res.run_dir / "metrics.json").read_text())["points"]) == 3
+
+
+@pytest.mark.parametrize("age_s, refused", [(0, True), (3600, False)])
+def test_resume_refuses_a_sweep_still_beating_on_another_host(age_s, refused, tmp_path):
+    """A status 'running' whose heartbeat is fresh, written on another host (whose .lock this host
+    may not see), is refused naming --resume and left as it was; a stale one resumes."""
+    sw, points = load_sweep(_sweep(tmp_path, groups=2, horizon=0.3))
+    run_dir = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False).run_dir
+    _cut(run_dir, 1)
+    status = json.loads((run_dir / "status.json").read_text())
+    status.update(status="running", host="another-host.invalid", heartbeat=time.time() - age_s)
+    (run_dir / "status.json").write_text(json.dumps(status))
+    if refused:
+        with pytest.raises(ConfigError, match=r"--resume: .* may still be running on another host") as info:
+            resume_sweep(run_dir, progress=False)
+        assert "another-host.invalid" in str(info.value) and info.value.key == "--resume"
+        assert json.loads((run_dir / "status.json").read_text()) == status
+    else:
+        assert not resume_sweep(run_dir, progress=False).failed
+        assert json.loads((run_dir / "status.json").read_text())["status"] == "complete"

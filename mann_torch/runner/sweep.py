@@ -48,6 +48,7 @@ import io
 import itertools
 import json
 import math
+import socket
 import sys
 import time
 from collections.abc import Iterator
@@ -97,7 +98,7 @@ from .experiment import (
     settling_band,
     tag_regimes,
 )
-from .rundir import RunDir, atomic_write_text
+from .rundir import RunDir, atomic_write_text, read_status
 from .store import GroupStore, check_format
 
 __all__ = [
@@ -928,6 +929,22 @@ def _plan(groups) -> list[list[list]]:
     return [[[m.point.index, m.controller] for m in g.members] for g in groups]
 
 
+def _check_not_running(run_dir: Path) -> None:
+    """Refuse to resume a sweep whose ``status.json`` says ``running`` with a live heartbeat from
+    another host (:func:`~mann_torch.runner.rundir.read_status`): the ``.lock`` keeps out a sweep of
+    this host, but a lock may not reach across the hosts of a shared file system."""
+    try:
+        report = read_status(run_dir)
+    except ConfigError:  # no readable status: nothing says it runs
+        return
+    if report.status == "running" and report.alive and report.data.get("host") != socket.gethostname():
+        raise ConfigError(
+            f"--resume: {run_dir} may still be running on another host ({report.line()}); resume it once "
+            f"its heartbeat has stopped (mann-torch status {run_dir})",
+            key="--resume",
+        )
+
+
 def _lock(run_dir: Path, key: str):
     """An exclusive lock on ``run_dir/.lock`` for the sweep's lifetime (released when the process ends).
 
@@ -985,6 +1002,11 @@ def _run_sweep(
     if resume_dir is not None:  # checked before anything is written or connected
         run_dir = Path(resume_dir)
         lock = _lock(run_dir, "--resume")
+        try:
+            _check_not_running(run_dir)
+        except ConfigError:
+            lock.close()
+            raise
         saved = json.loads((run_dir / "resume.json").read_text())
         recorded = saved["plan"]
         if recorded != plan:

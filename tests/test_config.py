@@ -316,7 +316,7 @@ def test_the_solver_section_takes_exactly_the_options_of_simulate():
         "method": set(options.ADAPTIVE_METHODS + options.FIXED_METHODS),
         "solver": set(options.SOLVERS),
         "rhs": set(options.RHS_CHOICES),
-        "step_control": set(options.STEP_CONTROLS),
+        "step_control": {"auto", *options.STEP_CONTROLS},  # auto: resolved by simulate_kwargs
     }
     cfg = parse_config({"solver": {"method": "explicit_adams", "step_size": 0.01}, "horizon": 1.0})
     assert cfg.solver.simulate_kwargs()["method"] == "explicit_adams"

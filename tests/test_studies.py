@@ -2,11 +2,12 @@
 study.csv that lets committed tables be rendered again (mann_torch.runner.study)."""
 
 import math
+from pathlib import Path
 
 import pytest
 
 from mann_torch.outputs.studies import ANALYSES
-from mann_torch.runner.study import StudySpec, read_study_csv, render_study
+from mann_torch.runner.study import StudySpec, read_study_csv, render_study, render_study_dir
 
 extract, render, _ = ANALYSES["equivalent_gain"]
 KEYS = ["constants.K", "initial_weights.seed", "constants.c_w", "constants.C_w", "constants.C_v"]
@@ -139,3 +140,46 @@ grid:
     assert {r["group"] for r in rows} == {1}  # one batched group
     levels = [[c["level"] for c in r["changes"]] for r in sorted(rows, key=lambda r: r["point"])]
     assert levels == [[2.0, 1.0], [5.0, 1.0]]
+
+
+def test_the_noise_study_pairs_each_memory_drift_with_the_nn_of_the_same_draw():
+    n_extract, n_render, _ = ANALYSES["noise"]
+    spec = StudySpec(kind="noise", seed_key="noise.seed")
+    keys = ["constants.kappa", "noise.seed"]
+    rows = []
+    for kappa in (0.0, 1.0):
+        for seed in range(6):
+            nn_slope = 1e-3 * (seed + 1)  # spreads across draws: only the pairing sees the offset
+            for name, memory, offset in (("nn", "off", 0.0), ("mann", "dynamic", 2e-4 if kappa == 0 else 0)):
+                rows.append(
+                    {
+                        "point": seed,
+                        "controller": name,
+                        "memory": memory,
+                        "swept": {"constants.kappa": kappa, "noise.seed": seed},
+                        "status": "ok",
+                        "steady_rms_error": 1e-3,
+                        "late_total_variation_u_per_s": 1.0,
+                        "W_hat_norm_late_slope": [0.0, nn_slope + offset],
+                    }
+                )
+    text = "\n".join(n_render(spec, keys, n_extract(spec, keys, rows)))
+    paired = [line for line in text.splitlines() if line.startswith("| mann |")][-2:]
+    assert paired[0].startswith("| mann | 0.0 |") and "0.0002 [0.0002, 0.0002]" in paired[0]
+    assert paired[1].startswith("| mann | 1.0 |") and "| 0 [0, 0] |" in paired[1]
+
+
+COMMITTED = sorted(
+    p.parent for p in (Path(__file__).resolve().parent.parent / "docs" / "studies").glob("*/study.json")
+)
+
+
+@pytest.mark.parametrize("study_dir", COMMITTED, ids=[d.name for d in COMMITTED])
+def test_each_committed_study_page_is_what_its_committed_outputs_render(study_dir):
+    """docs/studies/<name>/study.md equals the tables rendered again from its study.json and
+    study.csv, so no table there can be edited by hand or drift from the rows it summarises."""
+    assert (study_dir / "study.md").read_text() == render_study_dir(study_dir)
+
+
+def test_the_committed_studies_include_the_three_the_answer_rests_on():
+    assert {d.name for d in COMMITTED} >= {"equivalent_gain", "regimes", "noise"}

@@ -453,13 +453,16 @@ class SolverSpec(StrictModel):
     solver: Literal[SOLVERS] = "torchdiffeq"
     compile: StrictBool = False
     rhs: Literal[RHS_CHOICES] = "auto"
-    #: the fast solver's step-size control of a batch: one step for all plants, or one per plant
-    step_control: Literal[STEP_CONTROLS] = "shared"
+    #: the fast solver's step control of a batch: ``per_plant`` (each plant its own steps, so a sweep
+    #: point's result is its solo run's whatever the grid around it), ``shared`` (one step for the
+    #: batch from the RMS error over its plants, cheaper per evaluation), ``auto``: per_plant in a
+    #: sweep's batched solves with the fast solver, shared elsewhere
+    step_control: Literal[("auto",) + STEP_CONTROLS] = "auto"
 
     @model_validator(mode="after")
     def _check(self):
-        try:
-            check_options((0.0, 1.0), record="minimal", chunking=None, **self.simulate_kwargs())
+        try:  # as a sweep's batched solve would call simulate (auto resolved as there)
+            check_options((0.0, 1.0), record="minimal", chunking=None, **self.simulate_kwargs(batched=True))
         except ConfigError as exc:  # the key is added by the section's path (solver.<key>)
             raise ConfigError(str(exc).removeprefix(f"{exc.key}: "), key=exc.key) from None
         if not self.atol < self.max_abs_state:
@@ -470,9 +473,16 @@ class SolverSpec(StrictModel):
             )
         return self
 
-    def simulate_kwargs(self) -> dict[str, Any]:
-        """The keyword arguments of :func:`~mann_torch.simulate` that this section sets (every field)."""
-        return self.model_dump()
+    def simulate_kwargs(self, *, batched: bool = False) -> dict[str, Any]:
+        """The keyword arguments of :func:`~mann_torch.simulate` that this section sets (every field).
+
+        ``batched``: for a sweep's batched solve of distinct points, where ``step_control: auto``
+        gives the fast solver a step per plant (else the shared step).
+        """
+        kw = self.model_dump()
+        if kw["step_control"] == "auto":
+            kw["step_control"] = "per_plant" if batched and self.solver == "fast" else "shared"
+        return kw
 
 
 class SettlingSpec(StrictModel):

@@ -67,8 +67,8 @@ def _groups(n, compile):
     cfg = types.SimpleNamespace(
         solver=types.SimpleNamespace(compile=compile), plant=types.SimpleNamespace(factory=None)
     )
-    point = types.SimpleNamespace(cfg=cfg)
-    return [([(point,)], [None], [0]) for _ in range(n)]
+    job = sweep.Job(sweep.SweepPoint(0, {}, cfg), "c", None, None)
+    return [sweep.Group([job], [job], [0]) for _ in range(n)]
 
 
 def _backend(fake):
@@ -82,7 +82,7 @@ def _backend(fake):
 def fake_sweep(monkeypatch):
     monkeypatch.setattr(sweep, "sweep_source", lambda sw: {"base": {}})
     monkeypatch.setattr(sweep, "set_base", lambda sw, base: base)
-    monkeypatch.setattr(sweep, "group_task", lambda sw, members, unique, where, bands, context: {"group": 1})
+    monkeypatch.setattr(sweep, "group_task", lambda sw, group, bands, context: {"group": 1})
     monkeypatch.setattr(ray_backend, "_pickle_factories_by_value", lambda cfgs: None)
 
 

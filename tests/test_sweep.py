@@ -1,6 +1,7 @@
 """Sweeps: points of one structure are one batched solve, equal to solo runs; failures are kept apart."""
 
 import json
+import sys
 from pathlib import Path
 
 import pytest
@@ -118,7 +119,7 @@ def test_a_sweep_point_is_its_solo_run_whatever_its_batch_mates(tmp_path):
 def test_step_control_per_plant_needs_the_fast_solver():
     from mann_torch.runner.config import SolverSpec, parse_config
 
-    with pytest.raises(ConfigError, match="needs solver 'fast'") as info:
+    with pytest.raises(ConfigError, match="needs solver='fast'") as info:
         parse_config({"solver": {"step_control": "per_plant"}})
     assert str(info.value).startswith("solver.step_control:")
     assert parse_config({"solver": {"solver": "fast", "step_control": "per_plant"}}).solver.step_control == (
@@ -443,3 +444,68 @@ def test_a_sweeps_empty_out_is_refused(tmp_path, capsys, monkeypatch):
     assert main(["sweep", str(p), "--out", "", "--no-progress"]) == 2
     assert "--out: expected a folder" in capsys.readouterr().err
     assert sorted(q.name for q in tmp_path.iterdir()) == ["sweep.yaml"]
+
+
+def test_a_points_controllers_share_one_plant_built_once(tmp_path):
+    """run, sweep and study build loops with one function (builders.build_loops): a point's
+    controllers share its plant, so a factory is called once per point (and once before, for the
+    memory check to know the plant's order), not once per (point, controller)."""
+    sys.modules.pop("sweep_counted_plant", None)
+    (tmp_path / "sweep_counted_plant.py").write_text(
+        "import mann_torch as mt\n\nBUILT = []\n\n\n"
+        "def make():\n"
+        "    BUILT.append(1)\n"
+        "    one = lambda x: 1.0 + 0 * x[..., 0]\n"
+        "    return mt.StrictFeedbackPlant([lambda x: -x[..., 0]], [one], [one])\n"
+    )
+    p = _write(
+        tmp_path,
+        {
+            "name": "counted",
+            "set": {
+                "plant": {"factory": "sweep_counted_plant:make"},
+                "controllers": {"nn": {"memory": "off"}, "mann": {"memory": "dynamic"}},
+                "initial_state": [0.0],
+                "horizon": 0.2,
+                "solver": {"rtol": 1e-5, "atol": 1e-7},
+                "output": {"tensorboard": False, "figures": False},
+            },
+            "grid": {"initial_weights.seed": [0, 1, 2]},
+        },
+    )
+    sw, points = load_sweep(p)
+    res = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False)
+    assert not res.failed and len(res.rows) == 6
+    assert len(sys.modules["sweep_counted_plant"].BUILT) == 1 + len(points)
+
+
+def test_a_backend_is_one_small_protocol_on_typed_groups(tmp_path):
+    """The backends share one Protocol (open, solve, close), and what they are given are typed groups
+    of typed jobs: each member's point (index, swept values, config), controller, loop and x0."""
+    import inspect
+
+    from mann_torch.runner.ray_backend import RayBackend
+    from mann_torch.runner.sweep import Backend, Group, Job, LocalBackend, SweepPoint
+
+    for cls in (LocalBackend, RayBackend):
+        for name in ("open", "solve", "close"):
+            assert inspect.signature(getattr(cls, name)).parameters.keys() == (
+                inspect.signature(getattr(Backend, name)).parameters.keys()
+            ), (cls, name)
+
+    seen = []
+
+    class Recording(LocalBackend):
+        def solve(self, todo, groups, *args):
+            seen.extend(groups[gi] for gi in todo)
+            yield from super().solve(todo, groups, *args)
+
+    sw, points = load_sweep(_short_sweep(tmp_path))
+    run_sweep(sw, points, out_dir=tmp_path / "out", progress=False, backend=Recording(progress=False))
+    assert seen and all(isinstance(g, Group) for g in seen)
+    jobs = [j for g in seen for j in g.members]
+    assert all(isinstance(j, Job) and isinstance(j.point, SweepPoint) for j in jobs)
+    assert sorted((j.point.index, j.controller) for j in jobs) == sorted(
+        (p.index, c) for p in points for c in p.cfg.controllers
+    )
+    assert all(len(g.where) == len(g.members) and max(g.where) < len(g.unique) for g in seen)

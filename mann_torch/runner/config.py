@@ -30,6 +30,14 @@ from pydantic import (
 )
 
 from ..errors import ConfigError
+from ..solve.options import (
+    ADAPTIVE_METHODS,
+    FIXED_METHODS,
+    RHS_CHOICES,
+    SOLVERS,
+    STEP_CONTROLS,
+    check_options,
+)
 
 __all__ = [
     "ExperimentConfig",
@@ -425,9 +433,13 @@ def _default_controllers() -> dict[str, ControllerSpec]:
 
 
 class SolverSpec(StrictModel):
-    method: Literal[
-        "dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun", "euler", "midpoint", "heun3", "rk4"
-    ] = "dopri5"
+    """The options of :func:`~mann_torch.simulate` a config sets: the same names, the same choices
+    (taken from :mod:`mann_torch.solve.options`, the one registry of methods, solvers and step
+    controls) and the same checks (:func:`~mann_torch.solve.options.check_options` runs on them), so
+    a config accepts exactly the options ``simulate`` accepts. Only ``record`` (the runner's record
+    level), ``progress`` and ``chunking`` are set by the runner, not by the config."""
+
+    method: Literal[ADAPTIVE_METHODS + FIXED_METHODS] = "dopri5"
     rtol: Annotated[float, Number, Field(gt=0, lt=1, allow_inf_nan=False)] = 1e-8
     atol: PositiveFloat = 1e-10
     step_size: PositiveFloat | None = None
@@ -438,33 +450,21 @@ class SolverSpec(StrictModel):
     #: wall-clock seconds a solve may take (None: no limit), beside max_nfe: a runaway (noise of a
     #: huge bandwidth or std) stops with what was solved kept
     max_wall_s: PositiveFloat | None = None
-    solver: Literal["torchdiffeq", "fast"] = "torchdiffeq"
+    solver: Literal[SOLVERS] = "torchdiffeq"
     compile: StrictBool = False
-    rhs: Literal["auto", "reference", "stacked"] = "auto"
+    rhs: Literal[RHS_CHOICES] = "auto"
     #: the fast solver's step control of a batch: ``per_plant`` (each plant its own steps, so a sweep
     #: point's result is its solo run's whatever the grid around it), ``shared`` (one step for the
     #: batch from the RMS error over its plants, cheaper per evaluation), ``auto``: per_plant in a
     #: sweep's batched solves with the fast solver, shared elsewhere
-    step_control: Literal["auto", "shared", "per_plant"] = "auto"
+    step_control: Literal[("auto",) + STEP_CONTROLS] = "auto"
 
     @model_validator(mode="after")
-    def _fixed_needs_step(self):
-        if self.step_control == "per_plant" and self.solver != "fast":
-            raise ConfigError(
-                "step_control 'per_plant' needs solver 'fast' (torchdiffeq steps a batch together); "
-                "set solver: fast",
-                key="step_control",
-            )
-        if self.solver == "fast" and self.method != "dopri5":
-            raise ConfigError(
-                f"solver 'fast' implements dopri5 only, got method {self.method!r}", key="method"
-            )
-        if self.compile and self.solver != "fast":
-            raise ConfigError("only solver 'fast' can be compiled; set solver: fast", key="compile")
-        if self.method in ("euler", "midpoint", "heun3", "rk4") and self.step_size is None:
-            raise ConfigError(
-                f"method {self.method!r} is fixed-step and needs step_size > 0, got None", key="step_size"
-            )
+    def _check(self):
+        try:  # as a sweep's batched solve would call simulate (auto resolved as there)
+            check_options((0.0, 1.0), record="minimal", chunking=None, **self.simulate_kwargs(batched=True))
+        except ConfigError as exc:  # the key is added by the section's path (solver.<key>)
+            raise ConfigError(str(exc).removeprefix(f"{exc.key}: "), key=exc.key) from None
         if not self.atol < self.max_abs_state:
             raise ConfigError(
                 f"expected atol below max_abs_state = {self.max_abs_state:g} (an absolute tolerance as "
@@ -479,24 +479,10 @@ class SolverSpec(StrictModel):
         ``batched``: for a sweep's batched solve of distinct points, where ``step_control: auto``
         gives the fast solver a step per plant (else the shared step).
         """
-        step_control = self.step_control
-        if step_control == "auto":
-            step_control = "per_plant" if batched and self.solver == "fast" else "shared"
-        return dict(
-            dt_out=self.dt_out,
-            method=self.method,
-            rtol=self.rtol,
-            atol=self.atol,
-            step_size=self.step_size,
-            max_segment=self.max_segment,
-            max_abs_state=self.max_abs_state,
-            max_nfe=self.max_nfe,
-            max_wall_s=self.max_wall_s,
-            solver=self.solver,
-            compile=self.compile,
-            rhs=self.rhs,
-            step_control=step_control,
-        )
+        kw = self.model_dump()
+        if kw["step_control"] == "auto":
+            kw["step_control"] = "per_plant" if batched and self.solver == "fast" else "shared"
+        return kw
 
 
 class SettlingSpec(StrictModel):

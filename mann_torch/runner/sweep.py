@@ -29,15 +29,16 @@ memory of the loops and of the largest batched solve (:mod:`~mann_torch.runner.b
 
 Each finished group is written once, atomically, to ``groups/<k>.json`` (or ``groups/<k>.parquet``
 with ``store: parquet``: :mod:`~mann_torch.runner.store`) in the run directory as it
-arrives; ``points.csv``, ``points.md`` and ``metrics.json`` are rewritten after a group (unless
-the last rewrite took more than 1/20 of the time since it) and always at the end, and
-``status.json`` says how many groups are done (:mod:`~mann_torch.runner.rundir`), so an
-interrupted sweep keeps the groups it finished. ``resume.json`` records what the sweep was made
-from (:func:`read_sweep_source`) and its groups' members, and :func:`resume_sweep` (``mann-torch
-sweep --resume RUN_DIR``) solves only the groups without a file, writing the outputs of an
-uninterrupted run. The groups are solved by a backend: :class:`LocalBackend` in this process
-(the default) or :class:`~mann_torch.runner.ray_backend.RayBackend`, one Ray task per group
-(``docs/scaling.md``). The command's exit status is 1 when any point failed.
+arrives, and ``status.json`` says how many groups are done (:mod:`~mann_torch.runner.rundir`),
+so an interrupted sweep keeps the groups it finished. ``points.csv``, ``points.md`` and
+``metrics.json`` are derived from the groups once, at the end or at an interrupt: no file is
+rewritten per group (``--resume`` derives them for a sweep whose process was killed outright).
+``resume.json`` records what the sweep was made from (:func:`read_sweep_source`) and its groups'
+members, and :func:`resume_sweep` (``mann-torch sweep --resume RUN_DIR``) solves only the groups
+without a file, writing the outputs of an uninterrupted run. The groups are solved by a backend:
+:class:`LocalBackend` in this process (the default) or
+:class:`~mann_torch.runner.ray_backend.RayBackend`, one Ray task per group (``docs/scaling.md``).
+The command's exit status is 1 when any point failed.
 """
 
 from __future__ import annotations
@@ -49,17 +50,19 @@ import io
 import itertools
 import json
 import math
+import socket
 import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Protocol
 
 import numpy as np
 import torch
 from pydantic import Field, PrivateAttr, ValidationError, model_validator
 
+from ..closed_loop import ClosedLoop
 from ..errors import ConfigError, OutputError
 from ..outputs.report import fmt_time
 from ..solve.simulate import simulate
@@ -74,7 +77,7 @@ from .budget import (
     output_points,
     state_layout,
 )
-from .builders import MAX_ORDER, build_loop, build_plant, weights_path
+from .builders import MAX_ORDER, build_loop, build_loops, build_plant, weights_path
 from .config import (
     ExperimentConfig,
     Name,
@@ -97,12 +100,15 @@ from .experiment import (
     settling_band,
     tag_regimes,
 )
-from .rundir import RunDir, atomic_write_text
+from .rundir import RunDir, atomic_write_text, read_status
 from .store import GroupStore, check_format
 
 __all__ = [
     "SweepConfig",
     "SweepPoint",
+    "Job",
+    "Group",
+    "Backend",
     "read_sweep_source",
     "source_from_mapping",
     "sweep_from_source",
@@ -213,11 +219,57 @@ class SweepResult:
         return sum(g["solved"] for g in self.timing)
 
 
+@dataclass
 class SweepPoint:
     """One sweep point: its index, swept values and resolved experiment config."""
 
-    def __init__(self, index: int, values: dict[str, Any], cfg: ExperimentConfig):
-        self.index, self.values, self.cfg = index, values, cfg
+    index: int
+    values: dict[str, Any]
+    cfg: ExperimentConfig
+
+
+@dataclass
+class Job:
+    """One (point, controller) of a sweep: its closed loop and initial state ``x0`` ``(n,)``."""
+
+    point: SweepPoint
+    controller: str
+    loop: ClosedLoop
+    x0: torch.Tensor
+
+
+@dataclass
+class Group:
+    """One batched solve of a sweep: its members, the distinct solves among them (``unique``: points
+    that differ only in constants their memory mode leaves unused are one solve) and, for each
+    member, the index of its solve in ``unique``."""
+
+    members: list[Job]
+    unique: list[Job]
+    where: list[int]
+
+    @property
+    def cfg(self) -> ExperimentConfig:
+        """The config of the group's first point: its horizon, solver and settling are the group's."""
+        return self.members[0].point.cfg
+
+
+class Backend(Protocol):
+    """What solves a sweep's groups (:class:`LocalBackend`, :class:`~.ray_backend.RayBackend`)."""
+
+    name: str
+
+    def open(self) -> None:
+        """Connect (before the run directory is made: a bad address leaves nothing behind)."""
+
+    def solve(
+        self, todo: list[int], groups: list[Group], sw: SweepConfig, bands: dict, context: dict
+    ) -> Iterator[tuple[int, dict]]:
+        """Yield ``(group index, result)`` as each group of ``todo`` is solved
+        (:meth:`LocalBackend.solve`)."""
+
+    def close(self) -> None:
+        """Release what :meth:`open` took (after an interrupt too)."""
 
 
 def _fmt_override(key: str, value: Any) -> str:
@@ -388,7 +440,7 @@ def _unique(members: list) -> tuple[list, list[int]]:
     first: dict[bytes, int] = {}
     unique, where = [], []
     for m in members:
-        fp = _solve_fingerprint(m[2], m[3])
+        fp = _solve_fingerprint(m.loop, m.x0)
         if fp not in first:
             first[fp] = len(unique)
             unique.append(m)
@@ -406,7 +458,7 @@ def run_sweep(
     raw_text: str | None = None,
     allow_import: tuple[str, ...] = (),
     max_memory: int | str | None = AUTO,
-    backend=None,
+    backend: Backend | None = None,
     command: str = "sweep",
     resume_record: dict | None = None,
     finish: bool = True,
@@ -460,7 +512,7 @@ def resume_sweep(
     *,
     progress: bool = True,
     max_memory: int | str | None = AUTO,
-    backend=None,
+    backend: Backend | None = None,
     command: str = "sweep",
     finish: bool = True,
 ) -> SweepResult:
@@ -537,8 +589,8 @@ def read_resume_record(run_dir: str | Path) -> dict:
     return record
 
 
-def _groups(jobs: list, max_batch: int) -> list[tuple[list, list, list[int]]]:
-    """The batched solves: ``(members, distinct solves, for each member the index of its solve)`` each.
+def _groups(jobs: list[Job], max_batch: int) -> list[Group]:
+    """The batched solves.
 
     Jobs of one structure are deduplicated first (points that differ only in unused
     constants are one solve), then their distinct solves are split into chunks of at most
@@ -547,11 +599,11 @@ def _groups(jobs: list, max_batch: int) -> list[tuple[list, list, list[int]]]:
     """
     by_key: dict[tuple, list] = {}
     for job in jobs:
-        by_key.setdefault(_structure_key(job[2], job[0].cfg), []).append(job)
+        by_key.setdefault(_structure_key(job.loop, job.point.cfg), []).append(job)
     groups = []
     for members in by_key.values():
         unique, where = _unique(members)
-        groups += chunk_solves(members, unique, where, max_batch)
+        groups += [Group(*g) for g in chunk_solves(members, unique, where, max_batch)]
     return groups
 
 
@@ -588,8 +640,8 @@ def _check_jobs_memory(points: list[SweepPoint], base_dir, allow_import, limit) 
     )
 
 
-def _build_jobs(points: list[SweepPoint], base_dir, allow_import, limit) -> tuple[list, dict]:
-    """Every (point, controller) as ``(point, name, loop, x0)``, checked as a run checks its
+def _build_jobs(points: list[SweepPoint], base_dir, allow_import, limit) -> tuple[list[Job], dict]:
+    """Every (point, controller) as a :class:`Job`, checked as a run checks its
     controllers (plant, weights, reference, band, initial state, work), and each point's band.
 
     The loops' memory is checked against ``limit`` before any is built.
@@ -599,8 +651,8 @@ def _build_jobs(points: list[SweepPoint], base_dir, allow_import, limit) -> tupl
     for p in points:
         cfg = p.cfg
         try:
-            for name in cfg.controllers:
-                loop, x0 = build_loop(cfg, name, base_dir=base_dir, allow_import=allow_import)
+            loops = build_loops(cfg, base_dir=base_dir, allow_import=allow_import)
+            for name, (loop, x0) in loops.items():
                 if p.index not in bands:
                     change_times = loop.changes.change_times(0.0, cfg.horizon)
                     check_work(cfg, output_points(cfg, len(change_times)), len(change_times))
@@ -616,7 +668,7 @@ def _build_jobs(points: list[SweepPoint], base_dir, allow_import, limit) -> tupl
                         band_cache[bkey] = settling_band(cfg, loop.reference, loop.n, change_times)
                     bands[p.index] = band_cache[bkey]
                 check_start(cfg, name, loop, x0)
-                jobs.append((p, name, loop, x0))
+                jobs.append(Job(p, name, loop, x0))
         except ConfigError as exc:
             raise ConfigError(f"sweep point {p.values}: {exc}", key=exc.key) from None
     return jobs, bands
@@ -625,8 +677,8 @@ def _build_jobs(points: list[SweepPoint], base_dir, allow_import, limit) -> tupl
 def _check_group_memory(groups, jobs_bytes: int, limit, max_batch: int, record: str = "minimal") -> None:
     """Refuse when the loops plus the largest group's batched solve exceed ``limit``."""
     worst = None
-    for members, unique, _ in groups:
-        cfg, name, loop = members[0][0].cfg, members[0][1], members[0][2]
+    for g in groups:
+        cfg, name, loop, unique = g.cfg, g.members[0].controller, g.members[0].loop, g.unique
         layout = state_layout(cfg, name, loop.n)
         T = output_points(cfg, len(loop.changes.change_times(0.0, cfg.horizon)))
         est = estimate_solve(layout, cfg, T, len(unique), record)
@@ -714,7 +766,7 @@ def solve_and_measure(
     return metrics, mode, seconds
 
 
-def group_task(sw: SweepConfig, members: list, unique: list, where: list[int], bands: dict, context) -> dict:
+def group_task(sw: SweepConfig, group: Group, bands: dict, context) -> dict:
     """What a worker needs to solve one group: the distinct loops stacked (one module whose
     buffers carry the batch: far cheaper to send than B loops), the group's config, and the swept
     values of its distinct points to build them one by one should the batched solve fail.
@@ -722,15 +774,15 @@ def group_task(sw: SweepConfig, members: list, unique: list, where: list[int], b
     ``context`` holds ``base_dir``, ``allow_import`` and ``cwd`` (folders a plant factory may come from).
     """
     try:
-        batch = stack_loops([m[2] for m in unique], [m[3] for m in unique])
+        batch = stack_loops([m.loop for m in group.unique], [m.x0 for m in group.unique])
     except Exception:
         batch = None  # the worker solves the points one by one, as the in-process sweep would
     return {
         "batch": batch,
-        "cfg": members[0][0].cfg,
-        "unique": [(m[0].values, m[1]) for m in unique],
-        "where": list(where),
-        "bands": [bands.get(m[0].index) for m in members],
+        "cfg": group.cfg,
+        "unique": [(m.point.values, m.controller) for m in group.unique],
+        "where": list(group.where),
+        "bands": [bands.get(m.point.index) for m in group.members],
         "controllers": sw.controllers,
         "record": sw.record,
         **context,
@@ -766,21 +818,23 @@ class LocalBackend:
     def open(self) -> None:
         """Nothing to connect to."""
 
-    def solve(self, todo: list[int], groups, sw, bands, context) -> Iterator[tuple[int, dict]]:
+    def solve(
+        self, todo: list[int], groups: list[Group], sw: SweepConfig, bands: dict, context: dict
+    ) -> Iterator[tuple[int, dict]]:
         """Yield ``(group index, result)`` as each group is solved; ``result`` holds ``metrics``,
         ``mode``, ``seconds`` (and ``error`` when the group could not be solved at all)."""
         for gi in todo:
-            members, unique, where = groups[gi]
+            g = groups[gi]
             bar = ProgressBar(
-                self.progress, members[0][0].cfg.horizon, f"group {gi + 1}/{len(groups)} (B={len(unique)})"
+                self.progress, g.cfg.horizon, f"group {gi + 1}/{len(groups)} (B={len(g.unique)})"
             )
             try:
                 metrics, mode, seconds = solve_and_measure(
-                    members[0][0].cfg,
-                    lambda unique=unique: stack_loops([m[2] for m in unique], [m[3] for m in unique]),
-                    lambda unique=unique: [(m[2], m[3]) for m in unique],
-                    where,
-                    [bands.get(m[0].index) for m in members],
+                    g.cfg,
+                    lambda g=g: stack_loops([m.loop for m in g.unique], [m.x0 for m in g.unique]),
+                    lambda g=g: [(m.loop, m.x0) for m in g.unique],
+                    g.where,
+                    [bands.get(m.point.index) for m in g.members],
                     bar,
                     record=sw.record,
                 )
@@ -815,22 +869,6 @@ class SweepProgress:
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
-
-
-class _Outputs:
-    """Rewrites the sweep's aggregate files after a group, unless the last rewrite took more than
-    1/20 of the time since it (a sweep of many small groups would spend its time rewriting)."""
-
-    def __init__(self):
-        self.last_end, self.last_cost = -math.inf, 0.0
-
-    def maybe_write(self, *args, **kw) -> None:
-        if time.perf_counter() - self.last_end < 20 * self.last_cost:
-            return
-        t0 = time.perf_counter()
-        _write_outputs(*args, **kw)
-        self.last_end = time.perf_counter()
-        self.last_cost = self.last_end - t0
 
 
 def input_digests(points: list[SweepPoint], base_dir: Path | None) -> dict[str, str]:
@@ -887,7 +925,23 @@ def _check_inputs(run_dir: Path, recorded: dict | None, now: dict[str, str]) -> 
 
 def _plan(groups) -> list[list[list]]:
     """The members ``[point, controller]`` of each group: what ``resume.json`` records."""
-    return [[[m[0].index, m[1]] for m in members] for members, _, _ in groups]
+    return [[[m.point.index, m.controller] for m in g.members] for g in groups]
+
+
+def _check_not_running(run_dir: Path) -> None:
+    """Refuse to resume a sweep whose ``status.json`` says ``running`` with a live heartbeat from
+    another host (:func:`~mann_torch.runner.rundir.read_status`): the ``.lock`` keeps out a sweep of
+    this host, but a lock may not reach across the hosts of a shared file system."""
+    try:
+        report = read_status(run_dir)
+    except ConfigError:  # no readable status: nothing says it runs
+        return
+    if report.status == "running" and report.alive and report.data.get("host") != socket.gethostname():
+        raise ConfigError(
+            f"--resume: {run_dir} may still be running on another host ({report.line()}); resume it once "
+            f"its heartbeat has stopped (mann-torch status {run_dir})",
+            key="--resume",
+        )
 
 
 def _lock(run_dir: Path, key: str):
@@ -922,7 +976,7 @@ def _run_sweep(
     raw_text,
     allow_import=(),
     max_memory=AUTO,
-    backend=None,
+    backend: Backend | None = None,
     resume_dir: Path | None = None,
     command: str = "sweep",
     resume_record: dict | None = None,
@@ -932,9 +986,9 @@ def _run_sweep(
     limit = available_memory() if max_memory == AUTO else max_memory
     jobs, bands = _build_jobs(points, base_dir, allow_import, limit)
     groups = _groups(jobs, sw.max_batch)
-    _check_group_memory(groups, sum(2 * 8 * j[2].layout.D for j in jobs), limit, sw.max_batch, sw.record)
+    _check_group_memory(groups, sum(2 * 8 * j.loop.layout.D for j in jobs), limit, sw.max_batch, sw.record)
     plan = _plan(groups)
-    values = [[_plain(m[0].values) for m in members] for members, _, _ in groups]
+    values = [[_plain(m.point.values) for m in g.members] for g in groups]
     keys = list(sw.grid) + list(sw.zip)
     inputs = input_digests(points, base_dir)
     context = {
@@ -947,6 +1001,11 @@ def _run_sweep(
     if resume_dir is not None:  # checked before anything is written or connected
         run_dir = Path(resume_dir)
         lock = _lock(run_dir, "--resume")
+        try:
+            _check_not_running(run_dir)
+        except ConfigError:
+            lock.close()
+            raise
         saved = json.loads((run_dir / "resume.json").read_text())
         recorded = saved["plan"]
         if recorded != plan:
@@ -985,17 +1044,16 @@ def _run_sweep(
     rows: list[dict] = []
     timing: list[dict] = []
     order = {(p.index, c): i for p in points for i, c in enumerate(p.cfg.controllers)}
-    outputs = _Outputs()
 
     def add(gi: int, metrics: list[dict], record: dict) -> None:
-        members = groups[gi][0]
         timing.append(record)
-        for (p, name, _, _), m in zip(members, metrics):
+        for job, m in zip(groups[gi].members, metrics):
+            p = job.point
             if isinstance(p.cfg.changes, RegimeSpec) and m.get("changes"):
                 # the group measured its members with its first point's config: the levels are each
                 # point's own (a grid over changes.regimes shares one group)
                 tag_regimes(m["changes"], p.cfg.changes)
-            rows.append({"point": p.index, "controller": name, **p.values, "group": gi + 1, **m})
+            rows.append({"point": p.index, "controller": job.controller, **p.values, "group": gi + 1, **m})
 
     try:
         if resume_dir is None:
@@ -1015,28 +1073,27 @@ def _run_sweep(
         bar = SweepProgress(progress, len(groups), len(done), sw.name)
         try:
             for gi, res in backend.solve(todo, groups, sw, bands, context):
-                members, unique, _ = groups[gi]
-                bar.group(len(members))
+                g = groups[gi]
+                bar.group(len(g.members))
                 record = {
                     "group": gi + 1,
-                    "size": len(members),
-                    "solved": len(unique),
+                    "size": len(g.members),
+                    "solved": len(g.unique),
                     "mode": res["mode"],
                     "seconds": res["seconds"],
                 }
                 if "error" in res:  # not solved (a worker lost too often): failed here, solved on --resume
                     failed = {"status": "failed", "stage": "backend", "message": res["error"]}
-                    add(gi, [dict(failed) for _ in members], record)
+                    add(gi, [dict(failed) for _ in g.members], record)
                 else:
                     store.write(gi, plan[gi], values[gi], record, res["metrics"])
                     add(gi, res["metrics"], record)
-                rows.sort(key=lambda r: (r["point"], order[(r["point"], r["controller"])]))
-                timing.sort(key=lambda r: r["group"])
-                outputs.maybe_write(run_dir, sw, points, rows, timing, status="running")
                 rd.status.update(done=len(timing))
         finally:
             bar.close()
             backend.close()
+        rows.sort(key=lambda r: (r["point"], order[(r["point"], r["controller"])]))
+        timing.sort(key=lambda r: r["group"])
         failed = [r for r in rows if r["status"] != "ok"]
         final = "failed" if failed else "complete"
         _write_outputs(run_dir, sw, points, rows, timing, status=final, figure=True)

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import numbers
+import os
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -30,6 +32,38 @@ def as_tensor(value: Any, name: str, *, dtype=None, device=None, positive=False,
     if nonnegative and not (t >= 0).all():
         raise ConfigError(f"{name}: expected a value >= 0, got {value!r}", key=name)
     return t
+
+
+def physical_memory() -> int | None:
+    """The machine's physical memory in bytes, or ``None`` when unknown: the bound above which an
+    up-front estimate refuses a request that certainly cannot fit."""
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, OSError, ValueError):  # pragma: no cover - not POSIX
+        return None
+
+
+def real_tensor(value: Any, name: str, *, dtype, device) -> Tensor:
+    """``value`` (a tensor or array-like) as a real tensor in ``dtype`` on ``device``; ``None``,
+    strings, objects, bool and complex values are refused by name (no silent cast: a complex
+    value would lose its imaginary part)."""
+    if isinstance(value, Tensor):
+        kind = "complex" if value.is_complex() else "bool" if value.dtype == torch.bool else None
+        if value.device.type == "meta":
+            raise ConfigError(f"{name}: expected values, got a tensor on the meta device", key=name)
+    else:
+        try:
+            arr = np.asarray(value)
+        except Exception as exc:  # e.g. a ragged list
+            raise ConfigError(f"{name}: expected real numbers, got {value!r:.80} ({exc})", key=name) from exc
+        kind = None if arr.dtype.kind in "iuf" else "complex" if arr.dtype.kind == "c" else str(arr.dtype)
+        if kind is not None and (value is None or isinstance(value, str)):
+            kind = "None" if value is None else f"a string {value!r:.40}"
+        value = arr
+    if kind is not None:
+        what = "complex numbers (the imaginary part would be lost)" if kind == "complex" else kind
+        raise ConfigError(f"{name}: expected real numbers, got {what}", key=name)
+    return torch.as_tensor(value, dtype=dtype, device=device)
 
 
 def col(c: Tensor, dims: int = 1) -> Tensor:

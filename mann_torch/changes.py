@@ -9,6 +9,7 @@ map (scenario 2's ``+0.001`` from ``t = 0``) and is not counted as an abrupt cha
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -43,6 +44,8 @@ class Change:
             raise ConfigError(f"change.kind: expected 'scale' or 'shift', got {self.kind!r}", key="kind")
         if isinstance(self.t, bool) or not isinstance(self.t, (int, float)):
             raise ConfigError(f"change.t: expected a number, got {self.t!r}", key="t")
+        if not math.isfinite(self.t):  # a change at nan or inf would silently never be applied
+            raise ConfigError(f"change.t: expected a finite time, got {self.t!r}", key="t")
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from ._util import check_shape
+from ._util import check_shape, real_tensor
 from .changes import ChangeSchedule
 from .controller import BacksteppingMANN, ControlEval
 from .errors import ConfigError, ShapeError
@@ -24,7 +24,7 @@ from .noise import BandLimitedNoise
 from .plants import StrictFeedbackPlant
 from .references import Reference
 
-__all__ = ["ClosedLoop", "LoopEval"]
+__all__ = ["ClosedLoop", "LoopEval", "check_same_dtype_and_device"]
 
 
 class LoopEval(NamedTuple):
@@ -88,6 +88,10 @@ class ClosedLoop(nn.Module):
             raise ConfigError(
                 f"noise: expected n = {plant.n} components (the plant's order), got {noise.n}", key="noise"
             )
+        modules = dict(controller=controller, plant=plant, reference=reference)
+        if noise is not None:
+            modules["noise"] = noise
+        check_same_dtype_and_device(modules, whole="ClosedLoop")
         self.plant, self.controller, self.reference, self.changes = plant, controller, reference, changes
         self.noise = noise
         self.n = plant.n
@@ -114,8 +118,16 @@ class ClosedLoop(nn.Module):
             raise ShapeError(f"batch shapes do not broadcast: {listed}") from exc
 
     def initial_state(self, x0) -> Tensor:
-        """The flat initial state ``(*batch, D)`` from ``x0`` ``(*batch, n)`` and the modules' buffers."""
-        x0 = torch.as_tensor(x0, dtype=self.controller.K.dtype, device=self.controller.K.device)
+        """The flat initial state ``(*batch, D)`` from ``x0`` ``(*batch, n)`` and the modules' buffers.
+
+        Raises
+        ------
+        ConfigError
+            For an ``x0`` that is not real numbers (``None``, a string, complex or bool values).
+        ShapeError
+            For an ``x0`` whose last dimension is not ``n``.
+        """
+        x0 = real_tensor(x0, "x0", dtype=self.controller.K.dtype, device=self.controller.K.device)
         check_shape(x0, (self.n,), "x0")
         batch = self.batch_shape(x0)
         return torch.cat([x0.expand(*batch, self.n), self.controller.flat_weights(batch)], dim=-1)
@@ -197,6 +209,26 @@ class ClosedLoop(nn.Module):
         """
         scale, offset = self.changes.affine_at(float(t), self.n, dtype=state.dtype, device=state.device)
         return self.state_dot(t, state, scale, offset)
+
+
+def check_same_dtype_and_device(modules: dict[str, nn.Module], *, whole: str) -> None:
+    """Every floating buffer of ``modules`` (the first is the controller) in the controller's dtype
+    and on its device, and not on the meta device: else a solve would fail deep inside with a
+    matmul message. ``whole`` names the module that converts them together."""
+    K = modules["controller"].K
+    if K.device.type == "meta":
+        raise ConfigError(
+            "controller: expected a controller with values, got one on the meta device", key="controller"
+        )
+    for name, module in modules.items():
+        for bname, b in module.named_buffers():
+            if (b.is_floating_point() and b.dtype != K.dtype) or b.device != K.device:
+                raise ConfigError(
+                    f"{name}: expected {K.dtype} on {K.device} (the controller's K), got {bname} as "
+                    f"{b.dtype} on {b.device}; build them with the same dtype and device, or convert the "
+                    f"{whole} as a whole (.to(...), .float(), .double())",
+                    key=name,
+                )
 
 
 class IntervalField(nn.Module):

@@ -22,6 +22,7 @@ and ``c_w``), with identical gains.
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import NamedTuple
 
@@ -29,7 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ._util import DEFAULT_DTYPE, as_tensor, check_int
+from ._util import DEFAULT_DTYPE, as_tensor, check_int, physical_memory
 from .errors import ConfigError
 from .layer import KnownFunction, MemoryAugmentedLayer
 from .layout import StateLayout
@@ -50,6 +51,27 @@ def input_sizes(n: int, N: Sequence[int]) -> list[int]:
         Nk = N[k - 1]
         z += (Nk + 1 + (m[-1] + 1) * Nk) if Nk else 0
     return m
+
+
+def _check_size(n: int, m: Sequence[int], N: Sequence[int], n_s: int, batch_shape, dtype) -> None:
+    """Refuse, before any buffer is allocated, weights and memories that cannot fit in memory (the
+    state grows with ``N`` and at least as ``2^n``: every network's input holds the earlier ones')."""
+    D = StateLayout.build(n, [(mk, Nk, n_s) for mk, Nk in zip(m, N)]).D
+    try:
+        plants = math.prod(int(b) for b in batch_shape)
+    except (TypeError, ValueError):  # a bad batch_shape is named by the layers' own check
+        return
+    itemsize = dtype.itemsize if isinstance(dtype, torch.dtype) else 8
+    need = 2 * (D - n) * max(plants, 1) * itemsize
+    limit = physical_memory()
+    if limit is not None and need > limit:
+        key = "batch_shape" if need // max(plants, 1) <= limit else "N"
+        raise ConfigError(
+            f"{key}: a controller of order n = {n} with N = {max(N)} hidden units per step and batch "
+            f"{tuple(batch_shape)} has {D - n:.3g} weights and memories per plant and needs about "
+            f"{need / 1e9:.3g} GB to build, more than the {limit / 1e9:.3g} GB of this machine's memory",
+            key=key,
+        )
 
 
 class ControlEval(NamedTuple):
@@ -158,6 +180,7 @@ class BacksteppingMANN(nn.Module):
 
         Ns = [0 if k in known_h else N for k in range(1, n + 1)]
         self.m = input_sizes(n, Ns)
+        _check_size(n, self.m, Ns, n_s if memory == "dynamic" else 0, batch_shape, dtype)
         gen = torch.Generator(device=device if device is not None else "cpu").manual_seed(int(seed))
         steps = []
         for k in range(1, n + 1):

@@ -36,7 +36,7 @@ from torch import Tensor, nn
 from torchdiffeq import odeint
 
 from ._util import check_int, check_shape, reject_unknown
-from .closed_loop import ClosedLoop
+from .closed_loop import ClosedLoop, check_same_dtype_and_device
 from .controller import BacksteppingMANN, ControlEval
 from .errors import ConfigError, ShapeError, SimulationError
 from .plants import PlantFunctions, StrictFeedbackPlant
@@ -347,7 +347,9 @@ class OnlineController(nn.Module):
         ):
             if isinstance(v, bool) or not isinstance(v, numbers.Real) or not 0 < v < math.inf:
                 raise ConfigError(f"{name}: expected a finite number > 0, got {v!r}", key=name)
-        _check_same_dtype_and_device(controller, plant, reference)
+        check_same_dtype_and_device(
+            dict(controller=controller, plant=plant, reference=reference), whole="OnlineController"
+        )
         self.controller, self.plant, self.reference = controller, plant, reference
         self.n = controller.n
         self.layout = controller.layout
@@ -717,18 +719,3 @@ class OnlineController(nn.Module):
 def _same_view(a: Tensor, b: Tensor) -> bool:
     """Whether ``a`` and ``b`` are the same view of the same memory."""
     return a.data_ptr() == b.data_ptr() and a.shape == b.shape and a.stride() == b.stride()
-
-
-def _check_same_dtype_and_device(controller, plant, reference) -> None:
-    """Every buffer of the three modules in the controller's dtype and on its device (else the solve
-    would fail deep inside with a matmul message)."""
-    K = controller.K
-    for name, module in (("controller", controller), ("plant", plant), ("reference", reference)):
-        for bname, b in module.named_buffers():
-            if (b.is_floating_point() and b.dtype != K.dtype) or b.device != K.device:
-                raise ConfigError(
-                    f"{name}: expected {K.dtype} on {K.device} (the controller's K), got {bname} as "
-                    f"{b.dtype} on {b.device}; build them with the same dtype and device, or convert the "
-                    "OnlineController as a whole (.to(...), .float(), .double())",
-                    key=name,
-                )

@@ -11,6 +11,7 @@ import math
 import numbers
 from dataclasses import dataclass
 
+from .._util import physical_memory
 from ..errors import ConfigError
 from .trajectory import RECORD_LEVELS
 
@@ -24,6 +25,9 @@ __all__ = [
     "ADAPTIVE_METHODS",
     "FIXED_METHODS",
     "RECORD_LEVELS",
+    "MAX_OUTPUT_TIMES",
+    "MAX_FIXED_STEPS",
+    "check_work",
 ]
 
 SOLVERS = ("torchdiffeq", "fast")
@@ -32,6 +36,16 @@ RHS_CHOICES = ("auto", "reference", "stacked")
 STEP_CONTROLS = ("shared", "per_plant")
 ADAPTIVE_METHODS = ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun")
 FIXED_METHODS = ("euler", "midpoint", "heun3", "rk4", "explicit_adams", "implicit_adams")
+#: Right-hand-side evaluations per step of the fixed-step methods (the Adams methods: one, at the least).
+FIXED_STAGES = {"euler": 1, "midpoint": 2, "heun3": 3, "rk4": 4, "explicit_adams": 1, "implicit_adams": 1}
+#: Most output times of one solve (each is recorded): 3,000 times the paper's 3,001, as the CLI's.
+MAX_OUTPUT_TIMES = 10_000_000
+#: Most steps of a fixed-step method in one solve without an evaluation budget (``max_nfe=None``):
+#: torchdiffeq builds the grid of a segment's steps in memory.
+MAX_FIXED_STEPS = 10**9
+#: State-sized arrays a solve holds besides its output rows (stages, error estimate, interpolation,
+#: the right-hand side's temporaries), for the memory estimate of :func:`check_work`.
+SOLVER_COPIES = 24
 
 
 @dataclass(frozen=True)
@@ -225,3 +239,54 @@ def check_options(
         chunking,
         step_control,
     )
+
+
+def check_work(opts: SolveOptions, *, n_changes: int, plants: int, D: int, n: int, itemsize: int) -> None:
+    """Refuse, before anything is allocated, a solve whose work or memory cannot be done.
+
+    * more than ``MAX_OUTPUT_TIMES`` output times (``dt_out``);
+    * a fixed-step method whose evaluations (stages x steps) exceed ``max_nfe`` -- it would stop
+      there anyway, after the work -- or, with no budget, more than ``MAX_FIXED_STEPS`` steps
+      (``step_size``);
+    * a solve of ``plants`` plants with ``D`` state entries whose recorded signals (at least the
+      ``8 n + 1`` values of the minimal level per plant and output time) and solver working set
+      (one segment's output rows and ``SOLVER_COPIES`` copies of the state) exceed the machine's
+      physical memory (``x0``: the batch).
+
+    Each is a :class:`ConfigError` naming the option, the figure and the limit.
+    """
+    span = opts.t1 - opts.t0
+    T = math.floor(span / opts.dt_out + 1e-9) + 2 + n_changes
+    if T > MAX_OUTPUT_TIMES:
+        raise ConfigError(
+            f"dt_out: (t_end - t_start) / dt_out = {span:g} / {opts.dt_out:g} gives {T:.3g} output times, "
+            f"more than {MAX_OUTPUT_TIMES:,} (each is recorded); raise dt_out or shorten t_span",
+            key="dt_out",
+        )
+    if opts.fixed_step:
+        steps = math.ceil(span / opts.step_size * (1 - 1e-12))
+        evals = FIXED_STAGES[opts.method] * steps
+        if opts.max_nfe is not None and evals > opts.max_nfe:
+            raise ConfigError(
+                f"step_size: {opts.method} with step {opts.step_size:g} over {span:g} s takes {evals:.3g} "
+                f"right-hand-side evaluations, more than max_nfe={opts.max_nfe:,}; raise step_size "
+                "(or max_nfe)",
+                key="step_size",
+            )
+        if steps > MAX_FIXED_STEPS:
+            raise ConfigError(
+                f"step_size: {opts.method} with step {opts.step_size:g} over {span:g} s takes {steps:.3g} "
+                f"steps, more than {MAX_FIXED_STEPS:.0e} (torchdiffeq holds a segment's grid in memory); "
+                "raise step_size",
+                key="step_size",
+            )
+    rows = T if opts.max_segment is None else min(T, int(opts.max_segment / opts.dt_out) + 2)
+    need = itemsize * plants * (T * (8 * n + 1) + (rows + SOLVER_COPIES) * D)
+    limit = physical_memory()
+    if limit is not None and need > limit:
+        raise ConfigError(
+            f"x0: a solve of {plants:,} plants with {D:,} state entries each over {T:,} output times needs "
+            f"at least {need / 1e9:.3g} GB, more than the {limit / 1e9:.3g} GB of this machine's memory; "
+            "solve fewer plants at a time (a smaller batch, or chunks of it) or fewer output times",
+            key="x0",
+        )

@@ -12,18 +12,27 @@ first bad time and component and carries everything recorded before it.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 
 import torch
 from torch import Tensor
 
-from .._util import reject_unknown
+from .._util import real_tensor, reject_unknown
 from ..closed_loop import ClosedLoop, IntervalField
 from ..errors import ConfigError, SimulationError
 from .dopri5 import BudgetExceeded, uses_batch_last
 from .drivers import Budget, Driver, Fast, Torchdiffeq
-from .options import ADAPTIVE_METHODS, FIXED_METHODS, SOLVERS, Chunking, SolveOptions, check_options
+from .options import (
+    ADAPTIVE_METHODS,
+    FIXED_METHODS,
+    SOLVERS,
+    Chunking,
+    SolveOptions,
+    check_options,
+    check_work,
+)
 from .recorder import Divergence, Recorder
 from .stacked import StackedField, stackable
 from .trajectory import Trajectory
@@ -160,6 +169,18 @@ def simulate(
     why_not_stacked = stackable(loop)
     if opts.rhs == "stacked" and why_not_stacked is not None:
         raise ConfigError(f"rhs: 'stacked' cannot evaluate this controller: {why_not_stacked}", key="rhs")
+
+    # the work and memory, estimated before anything is allocated
+    K = loop.controller.K
+    x0 = real_tensor(x0, "x0", dtype=K.dtype, device=K.device)
+    check_work(
+        opts,
+        n_changes=len(loop.changes.change_times(opts.t0, opts.t1)),
+        plants=math.prod(loop.batch_shape(x0 if x0.dim() else None)),
+        D=loop.state_size,
+        n=loop.n,
+        itemsize=K.element_size(),
+    )
 
     # -- 2. the state, the right-hand side and the driver
     y = loop.initial_state(x0)

@@ -1,0 +1,195 @@
+"""The attack on the library's own calls, as a table that can be rerun.
+
+Each row is a call a hostile or careless user might make to ``simulate``, ``ClosedLoop``, a
+``Change`` or a module's constructor. Each must be refused up front -- before any work or
+allocation -- with the package's error naming the argument: no hang, no failed multi-terabyte
+allocation, no matmul message from deep inside a solve, no silent cast. The attacks on the
+``OnlineController`` and on the environments are tables of their own (``tests/test_online.py``,
+``tests/test_envs.py``).
+"""
+
+import math
+import signal
+
+import pytest
+import torch
+
+import mann_torch as mt
+
+REFUSE_WITHIN_S = 10  # a refusal up front takes milliseconds; a hang is stopped here
+
+
+@pytest.fixture(autouse=True)
+def refuse_quickly():
+    """Stop a call that starts working instead of refusing (the failure the table guards against)."""
+
+    def stop(signum, frame):
+        raise TimeoutError(f"not refused within {REFUSE_WITHIN_S} s: the call started working")
+
+    old = signal.signal(signal.SIGALRM, stop)
+    signal.alarm(REFUSE_WITHIN_S)
+    yield
+    signal.alarm(0)
+    signal.signal(signal.SIGALRM, old)
+
+
+def loop(**kw):
+    return mt.ClosedLoop(mt.paper_plant(), mt.BacksteppingMANN(2, seed=0), mt.Constant(0.1), **kw)
+
+
+X0 = (0.0, 0.0)
+
+# id, call, error, message
+ATTACKS = [
+    # -- simulate: work that cannot be done, refused before it starts
+    (
+        "simulate-span-1e9",
+        lambda: mt.simulate(loop(), X0, (0.0, 1e9)),
+        mt.ConfigError,
+        r"dt_out: \(t_end - t_start\) / dt_out = 1e\+09 / 0.01 gives 1e\+11 output times, "
+        r"more than 10,000,000",
+    ),
+    (
+        "simulate-span-1e9-fast",
+        lambda: mt.simulate(loop(), X0, (0.0, 1e9), solver="fast"),
+        mt.ConfigError,
+        r"dt_out: .* output times, more than",
+    ),
+    (
+        "simulate-dt_out-1e-12",
+        lambda: mt.simulate(loop(), X0, (0.0, 1.0), dt_out=1e-12),
+        mt.ConfigError,
+        r"dt_out: .* gives 1e\+12 output times",
+    ),
+    (
+        "simulate-rk4-step-1e-12",
+        lambda: mt.simulate(loop(), X0, (0.0, 1.0), method="rk4", step_size=1e-12),
+        mt.ConfigError,
+        r"step_size: rk4 with step 1e-12 over 1 s takes 4e\+12 right-hand-side evaluations, more than "
+        r"max_nfe=100,000",
+    ),
+    (
+        "simulate-rk4-step-1e-12-no-budget",
+        lambda: mt.simulate(loop(), X0, (0.0, 1.0), method="rk4", step_size=1e-12, max_nfe=None),
+        mt.ConfigError,
+        r"step_size: rk4 with step 1e-12 over 1 s takes 1e\+12 steps, more than 1e\+09",
+    ),
+    (
+        "simulate-euler-over-budget",
+        lambda: mt.simulate(loop(), X0, (0.0, 1.0), method="euler", step_size=1e-6, max_nfe=1000),
+        mt.ConfigError,
+        r"step_size: euler .* 1e\+06 right-hand-side evaluations, more than max_nfe=1,000",
+    ),
+    (
+        "simulate-batch-beyond-memory",
+        lambda: mt.simulate(loop(), torch.zeros(1, 2).expand(10**12, 2), (0.0, 0.1)),
+        mt.ConfigError,
+        r"x0: a solve of 1,000,000,000,000 plants with 274 state entries each .* GB of this machine's memory",
+    ),
+    (
+        "simulate-x0-complex",
+        lambda: mt.simulate(loop(), (0.1 + 1j, 0.0), (0.0, 0.1)),
+        mt.ConfigError,
+        r"x0: expected real numbers, got complex numbers \(the imaginary part would be lost\)",
+    ),
+    (
+        "simulate-x0-complex-tensor",
+        lambda: mt.simulate(loop(), torch.tensor([0.1 + 1j, 0.0]), (0.0, 0.1)),
+        mt.ConfigError,
+        r"x0: expected real numbers, got complex",
+    ),
+    ("simulate-x0-None", lambda: mt.simulate(loop(), None, (0.0, 0.1)), mt.ConfigError, r"x0: .* got None"),
+    (
+        "simulate-x0-string",
+        lambda: mt.simulate(loop(), "0, 0", (0.0, 0.1)),
+        mt.ConfigError,
+        r"x0: expected real numbers, got a string '0, 0'",
+    ),
+    (
+        "simulate-x0-bool",
+        lambda: mt.simulate(loop(), torch.tensor([True, False]), (0.0, 0.1)),
+        mt.ConfigError,
+        r"x0: expected real numbers, got bool",
+    ),
+    (
+        "simulate-x0-meta",
+        lambda: mt.simulate(loop(), torch.zeros(2, device="meta"), (0.0, 0.1)),
+        mt.ConfigError,
+        r"x0: expected values, got a tensor on the meta device",
+    ),
+    # -- ClosedLoop: modules that do not agree, refused when it is built (not inside the solve)
+    (
+        "closed-loop-float-controller-float64-plant",
+        lambda: mt.ClosedLoop(mt.paper_plant(), mt.BacksteppingMANN(2, seed=0).float(), mt.Constant(0.1)),
+        mt.ConfigError,
+        r"plant: expected torch.float32 on cpu \(the controller's K\), got a as torch.float64 .* convert "
+        r"the ClosedLoop as a whole",
+    ),
+    (
+        "closed-loop-float-reference",
+        lambda: mt.ClosedLoop(mt.paper_plant(), mt.BacksteppingMANN(2, seed=0), mt.Constant(0.1).float()),
+        mt.ConfigError,
+        r"reference: expected torch.float64 on cpu \(the controller's K\), got value as torch.float32",
+    ),
+    (
+        "closed-loop-float-noise",
+        lambda: loop(noise=mt.BandLimitedNoise(1e-3, 50.0, n=2, seed=0).float()),
+        mt.ConfigError,
+        r"noise: expected torch.float64 on cpu \(the controller's K\), got std as torch.float32",
+    ),
+    (
+        "closed-loop-meta-controller",
+        lambda: mt.ClosedLoop(mt.paper_plant(), mt.BacksteppingMANN(2).to("meta"), mt.Constant(0.1)),
+        mt.ConfigError,
+        r"controller: expected a controller with values, got one on the meta device",
+    ),
+    # -- Change: a time that is never reached is not a change
+    (
+        "change-t-nan",
+        lambda: mt.Change(math.nan, "scale", 2.0),
+        mt.ConfigError,
+        r"change.t: expected a finite",
+    ),
+    (
+        "change-t-inf",
+        lambda: mt.Change(math.inf, "shift", 0.1),
+        mt.ConfigError,
+        r"change.t: expected a finite",
+    ),
+    ("change-t--inf", lambda: mt.Change(-math.inf, "scale", 2.0), mt.ConfigError, r"got -inf"),
+    # -- the modules' constructors: sizes that cannot be allocated
+    (
+        "controller-N-1e9",
+        lambda: mt.BacksteppingMANN(2, N=10**9),
+        mt.ConfigError,
+        r"N: a controller of order n = 2 with N = 1000000000 hidden units .* GB of this machine's memory",
+    ),
+    (
+        "controller-n-40",
+        lambda: mt.BacksteppingMANN(40),
+        mt.ConfigError,
+        r"N: a controller of order n = 40 .* weights and memories per plant",
+    ),
+    (
+        "controller-batch-1e12",
+        lambda: mt.BacksteppingMANN(2, batch_shape=(10**12,)),
+        mt.ConfigError,
+        r"batch_shape: a controller of order n = 2 .* batch \(1000000000000,\)",
+    ),
+]
+
+
+@pytest.mark.parametrize(("call", "error", "match"), [r[1:] for r in ATTACKS], ids=[r[0] for r in ATTACKS])
+def test_attack_is_refused_up_front_by_name(call, error, match):
+    with pytest.raises(error, match=match):
+        call()
+
+
+def test_what_the_checks_let_through_still_solves():
+    """The up-front checks refuse only what cannot be done: a float32 loop built as a whole, a
+    fixed-step solve within its budget and a change at a finite time still solve."""
+    loop32 = loop(changes=mt.ChangeSchedule([mt.Change(0.05, "scale", 2.0)])).float()
+    tr = mt.simulate(loop32, torch.zeros(2, dtype=torch.float32), (0.0, 0.1), rtol=1e-5, atol=1e-7)
+    assert tr.x.dtype == torch.float32 and tr.complete
+    tr = mt.simulate(loop(), X0, (0.0, 0.1), method="rk4", step_size=1e-3, max_nfe=400)
+    assert tr.complete and tr.nfe <= 400

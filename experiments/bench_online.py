@@ -15,17 +15,24 @@ Times, with one torch thread (``torch.set_num_threads(1)``) and the paper's plan
   gymnasium's ``SyncVectorEnv`` of single environments.
 
 Each figure is the median over ``--rounds`` rounds of ``--reps`` calls (after a warm-up call).
-Prints a table, or one JSON object with ``--json``. Timings on a loaded machine are provisional:
-run it on a quiet one for figures of record (docs/online.md names the command)::
+Prints the tables, then the speed goals (:data:`TARGETS`) as ratios -- the measured time over
+the goal's, so a ratio of at most 1 meets it -- each with the physical floor beside it where
+there is one; or one JSON object with ``--json`` (the goals under ``"targets"``). Timings on a
+loaded machine are provisional: run it on a quiet one for figures of record (docs/online.md
+names the command)::
 
     python experiments/bench_online.py [--compile] [--json] [--out FILE] [--batches 1,4096] \\
-        [--vector-batch 1024] [--retain-freed-memory]
+        [--vector-batch 1024] [--retain-freed-memory] [--quick]
+
+``--quick`` is a smoke run (small batches, few calls, a second or so before any compilation):
+it checks that every path and table runs, and its figures are not the goals' batches.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import platform
 import statistics
 import time
@@ -57,6 +64,85 @@ def _online(batch: tuple, **kw) -> tuple[mt.OnlineController, torch.Tensor]:
     online = mt.OnlineController(ctrl, mt.paper_plant(), mt.Constant(0.1), **kw)
     x = 0.01 + torch.zeros(*batch, 2)
     return online, x
+
+
+#: The speed goals: (key, what, batch the goal is stated at, the measured figure's place in the
+#: result, the goal in microseconds per plant-step, the floor's place or None). A throughput goal
+#: (plant-steps per second) is stated as its time per plant-step: 1e5 per s is 10 us.
+TARGETS = (
+    ("online_b1", "OnlineController.step at batch 1", 1, ("online", "1"), 100.0, ("online", "1", "floor")),
+    (
+        "online_b4096",
+        "OnlineController.step per plant-step at batch 4096",
+        4096,
+        ("online", "4096"),
+        1.0,
+        ("online", "4096", "floor"),
+    ),
+    ("vector_b1024", "vector env, >= 1e5 plant-steps/s at B = 1024", 1024, ("envs", "vector"), 10.0, None),
+    ("env_single", "single env step (RK4)", 1, ("envs", "env_rk4"), 200.0, None),
+)
+ONLINE_PATHS = ("reference", "stacked", "compiled")
+
+
+def _at(result: dict, where: tuple):
+    for key in where:
+        if not isinstance(result, dict) or key not in result:
+            return None
+        result = result[key]
+    return result
+
+
+def _floors_us(floor: dict | None, B: int) -> tuple[float | None, float | None]:
+    """Two floors of one online step, per plant-step: the memory floor -- one copy of the
+    closed-loop state, the traffic no step can avoid (the physical floor) -- and the eager floor:
+    the ``evals_per_step`` eager stacked-field evaluations a step makes, plus that copy (what an
+    uncompiled step cannot beat; a compiled, fused step can)."""
+    if floor is None:
+        return None, None
+    copy = floor["state_copy_us"] / B
+    return copy, copy + floor["evals_per_step"] * floor["field_eval_us"] / B
+
+
+def targets(result: dict) -> list[dict]:
+    """The goals of :data:`TARGETS` against ``result`` (what :func:`main` measured): per goal and
+    measured path, the figure in us per plant-step, ``ratio`` = figure / goal (at most 1 meets it),
+    the floors beside it (:func:`_floors_us`; online goals only), and the batch measured
+    (``at_goal_batch`` false in a ``--quick`` run)."""
+    rows = []
+    for key, what, B_goal, where, goal_us, floor_at in TARGETS:
+        found = None
+        if where[0] == "online":  # the batch measured closest to the goal's
+            batches = [int(b) for b in result.get("online", {})]
+            if batches:
+                B = min(batches, key=lambda b: (abs(math.log(b) - math.log(B_goal)), -b))
+                where = ("online", str(B))
+                floor_at = ("online", str(B), "floor")
+                found = [(p, _at(result, (*where, p))) for p in ONLINE_PATHS]
+                found = [(p, v["us_per_plant_step"], B) for p, v in found if v is not None]
+        else:
+            v = _at(result, where)
+            if v is not None:
+                B = v.get("num_envs", 1)
+                found = [(where[-1], 1e6 / v["plant_steps_per_s"], B)]
+        for path, us, B in found or []:
+            memory_floor, eager_floor = _floors_us(_at(result, floor_at) if floor_at else None, B)
+            rows.append(
+                dict(
+                    key=key,
+                    what=what,
+                    path=path,
+                    batch=B,
+                    at_goal_batch=B_goal == B,
+                    us_per_plant_step=us,
+                    goal_us_per_plant_step=goal_us,
+                    ratio=us / goal_us,
+                    meets=us <= goal_us,
+                    memory_floor_us_per_plant_step=memory_floor,
+                    eager_floor_us_per_plant_step=eager_floor,
+                )
+            )
+    return rows
 
 
 def bench_online(B: int, reps: int, rounds: int, compile: bool) -> dict:
@@ -104,7 +190,7 @@ def bench_online(B: int, reps: int, rounds: int, compile: bool) -> dict:
     return out
 
 
-def bench_envs(B: int, reps: int, rounds: int) -> dict:
+def bench_envs(B: int, reps: int, rounds: int, quick: bool = False) -> dict:
     """The single environment's step (RK4, dopri5) and the vector environment's at ``B`` plants."""
     import gymnasium as gym
 
@@ -122,7 +208,7 @@ def bench_envs(B: int, reps: int, rounds: int) -> dict:
     a = np.full((B, 1), 0.05, dtype=np.float32)
     s = _timed(lambda: vec.step(a), max(1, reps // 10), rounds)
     out["vector"] = {"num_envs": B, "us_per_step": s * 1e6, "plant_steps_per_s": B / s}
-    n_sync = 8
+    n_sync = 2 if quick else 8
     sync = gym.vector.SyncVectorEnv([lambda: gym.make(ENV_ID, dt=DT, t_end=1e3) for _ in range(n_sync)])
     sync.reset(seed=0)
     a = np.full((n_sync, 1), 0.05, dtype=np.float32)
@@ -145,9 +231,12 @@ def main(argv=None) -> dict:
     parser.add_argument("--compile", action="store_true", help="also the compiled online step")
     parser.add_argument("--no-envs", action="store_true", help="skip the environments")
     parser.add_argument("--retain-freed-memory", action="store_true", help="tune glibc malloc first")
+    parser.add_argument("--quick", action="store_true", help="a smoke run: batches 1,64, few calls")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--out", help="also write the JSON object to this file")
     args = parser.parse_args(argv)
+    if args.quick:
+        args.batches, args.vector_batch, args.reps, args.rounds = "1,64", 64, 3, 1
     torch.set_num_threads(1)  # per core
     torch.set_default_dtype(torch.float64)
     tuned = False
@@ -164,13 +253,15 @@ def main(argv=None) -> dict:
         "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
         "threads": torch.get_num_threads(),
         "retain_freed_memory": tuned,
+        "quick": args.quick,
         "online": {},
     }
     for B in (int(b) for b in args.batches.split(",")):
         reps = args.reps if B < 64 else max(2, args.reps // 50)
         result["online"][str(B)] = bench_online(B, reps, args.rounds, args.compile)
     if not args.no_envs:
-        result["envs"] = bench_envs(args.vector_batch, args.reps, args.rounds)
+        result["envs"] = bench_envs(args.vector_batch, args.reps, args.rounds, quick=args.quick)
+    result["targets"] = targets(result)
     if args.out:
         with open(args.out, "w") as fh:
             json.dump(result, fh, indent=1)
@@ -199,6 +290,18 @@ def main(argv=None) -> dict:
         for name, v in result["envs"].items():
             label = name + (f" (B = {v['num_envs']})" if "num_envs" in v else "")
             print(f"| {label} | {v['us_per_step']:.1f} | {v['plant_steps_per_s']:.3g} |")
+    print("\nSpeed goals (us per plant-step; ratio = measured / goal, at most 1 meets it):")
+    print("| goal | path | B | measured | goal | ratio | meets | memory floor | eager floor |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in result["targets"]:
+        B = f"{r['batch']}" + ("" if r["at_goal_batch"] else " (not the goal's)")
+        floors = [r["memory_floor_us_per_plant_step"], r["eager_floor_us_per_plant_step"]]
+        floors = " | ".join("" if f is None else f"{f:.3g}" for f in floors)
+        meets = "yes" if r["meets"] else "no"
+        print(
+            f"| {r['what']} | {r['path']} | {B} | {r['us_per_plant_step']:.3g} | "
+            f"{r['goal_us_per_plant_step']:g} | {r['ratio']:.3g} | {meets} | {floors} |"
+        )
     return result
 
 

@@ -35,7 +35,7 @@ import torch
 from torch import Tensor, nn
 from torchdiffeq import odeint
 
-from ._util import check_int, check_shape, reject_unknown
+from ._util import check_int, check_shape, physical_memory, reject_unknown
 from .closed_loop import ClosedLoop, check_same_dtype_and_device
 from .controller import BacksteppingMANN, ControlEval
 from .errors import ConfigError, ShapeError, SimulationError
@@ -49,6 +49,11 @@ __all__ = ["OnlineController", "ONLINE_METHODS", "rk4_step"]
 
 #: torchdiffeq methods the controller's state may be advanced with (fixed-step RK4 or adaptive dopri5).
 ONLINE_METHODS = ("rk4", "dopri5")
+
+
+#: State-sized arrays one step holds at the least (the RK4 stages, their sums, the field's
+#: temporaries): the up-front estimate that refuses a batch that cannot fit in memory.
+STEP_COPIES = 12
 
 
 class _OverBudget(Exception):
@@ -482,6 +487,7 @@ class OnlineController(nn.Module):
         if kind is not None:
             what = "complex numbers (the imaginary part would be lost)" if kind == "complex" else kind
             raise ConfigError(f"x: expected a real measurement (*batch, {self.n}), got {what}", key="x")
+        self._check_batch_fits(tuple(x.shape))
         x = torch.as_tensor(x, dtype=dtype, device=device)
         check_shape(x, (self.n,), "x")
         batch, have = x.shape[:-1], self.theta.shape[:-1]
@@ -500,6 +506,23 @@ class OnlineController(nn.Module):
                 + f"), got {tuple(x.shape)}"
             )
         return x.expand(joint + (self.n,))
+
+    def _check_batch_fits(self, shape: tuple) -> None:
+        """Refuse, before ``x`` is converted or anything allocated, a measurement of ``shape`` whose
+        batch's state and a step's temporaries cannot fit in memory."""
+        batch = tuple(shape[:-1])
+        if not batch or batch == tuple(self.theta.shape[:-1]):
+            return
+        plants = max(math.prod(batch), math.prod(self.theta.shape[:-1]))
+        D, limit = self.layout.D, physical_memory()
+        need = STEP_COPIES * plants * D * self.theta.element_size()
+        if limit is not None and need > limit:
+            raise ConfigError(
+                f"x: a step of {plants:,} plants with {D:,} state entries each needs about "
+                f"{need / 1e9:.3g} GB ({STEP_COPIES} copies of the state), more than the "
+                f"{limit / 1e9:.3g} GB of this machine's memory; the controller's state is unchanged",
+                key="x",
+            )
 
     def _check_measurement(self, x: Tensor) -> None:
         """A :class:`ConfigError` for an entry of ``x`` that is not finite or above ``max_abs_state``."""
@@ -601,7 +624,8 @@ class OnlineController(nn.Module):
         ShapeError
             If ``x`` is not ``(*batch, n)`` or its batch does not broadcast to the controller's.
         ConfigError
-            If ``x`` is not finite, or ``t`` / ``dt`` are not valid times.
+            If ``x`` is not finite, or ``t`` / ``dt`` are not valid times, or a new batch's state
+            and a step's temporaries (``STEP_COPIES`` copies) would exceed the machine's memory.
         SimulationError
             If the integrated state is not finite.
         In every case the controller's state is left as it was.

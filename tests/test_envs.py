@@ -342,14 +342,87 @@ BAD_ENVS = [
         mt.ConfigError,
         r"t_end: expected at most 1e\+08 sample periods",
     ),
+    # a second round of cases, on the environment as it now is
+    (
+        "max_substep-1e-12",
+        dict(dt=0.01, t_end=0.1, max_substep=1e-12),
+        mt.ConfigError,
+        r"max_substep: expected at most 25,000 RK4 steps per sample .* = 1e\+10",
+    ),
+    (
+        "dopri5-rtol-1e-300",
+        dict(dt=0.01, t_end=0.1, integrator="dopri5", rtol=1e-300),
+        mt.ConfigError,
+        r"rtol: expected at least 1e-14 \(a finer tolerance cannot be met in float64\), got 1e-300",
+    ),
+    (
+        "plant-on-meta",
+        dict(plant="meta", dt=0.01, t_end=0.1),
+        mt.ConfigError,
+        r"plant: expected every buffer on one device with values .* on meta",
+    ),
+    (
+        "reference-on-meta",
+        dict(reference="meta", dt=0.01, t_end=0.1),
+        mt.ConfigError,
+        r"reference: expected every buffer on one device with values \(the plant's, cpu\), got value on meta",
+    ),
 ]
 
 
 @needs_gym
 @pytest.mark.parametrize(("kw", "error", "match"), [r[1:] for r in BAD_ENVS], ids=[r[0] for r in BAD_ENVS])
 def test_attack_bad_construction(kw, error, match):
+    kw = dict(kw)
+    if kw.get("plant") == "meta":
+        kw["plant"] = mt.paper_plant().to("meta")
+    if kw.get("reference") == "meta":
+        kw["reference"] = mt.Constant(0.1).to("meta")
     with pytest.raises(error, match=match):
         make_env(**kw)
+
+
+# id, vector-environment keywords, error, message
+BAD_VECTOR_ENVS = [
+    (
+        "num_envs-1e9",
+        dict(num_envs=10**9),
+        mt.ConfigError,
+        r"num_envs: 1,000,000,000 copies need at least .* GB of this machine's memory",
+    ),
+    ("num_envs-0", dict(num_envs=0), mt.ConfigError, r"num_envs: expected an integer >= 1, got 0"),
+    ("num_envs-float", dict(num_envs=4.0), mt.ConfigError, r"num_envs: expected an integer >= 1, got 4.0"),
+    (
+        "max_substep-1e-12",
+        dict(num_envs=2, max_substep=1e-12),
+        mt.ConfigError,
+        r"max_substep: expected at most 25,000 RK4 steps per sample",
+    ),
+    (
+        "x0_spread-1e308",
+        dict(num_envs=2, x0_spread=1e308),
+        mt.ConfigError,
+        r"x0_spread: expected at most x_max = 100",
+    ),
+    (
+        "max_episode_steps-0",
+        dict(num_envs=2, max_episode_steps=0),
+        mt.ConfigError,
+        r"max_episode_steps: expected an integer >= 1, got 0",
+    ),
+]
+
+
+@needs_gym
+@pytest.mark.parametrize(
+    ("kw", "error", "match"), [r[1:] for r in BAD_VECTOR_ENVS], ids=[r[0] for r in BAD_VECTOR_ENVS]
+)
+def test_attack_bad_vector_construction(kw, error, match):
+    from mann_torch.envs import StrictFeedbackVectorEnv
+
+    kw = dict(kw)
+    with pytest.raises(error, match=match):
+        StrictFeedbackVectorEnv(kw.pop("num_envs"), dt=0.01, t_end=0.1, **kw)
 
 
 # id, action, error, message

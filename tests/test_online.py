@@ -387,6 +387,22 @@ ATTACKS = [
         mt.ConfigError,
         r"dt: expected a number, got a tensor of shape \(2,\)",
     ),
+    # a second round of cases, on the controller as it now is
+    (
+        "x-batch-beyond-memory",
+        {},
+        lambda o: o.step(torch.zeros(1, 2).expand(10**12, 2), 0.002, 1e-3),
+        mt.ConfigError,
+        r"x: a step of 1,000,000,000,000 plants with 274 state entries each needs about .* GB of this "
+        r"machine's memory; the controller's state is unchanged",
+    ),
+    (
+        "x-float32-huge-batch-not-converted",
+        {},
+        lambda o: o.step(torch.zeros(1, 2, dtype=torch.float32).expand(10**12, 2), 0.002, 1e-3),
+        mt.ConfigError,
+        r"x: a step of 1,000,000,000,000 plants",
+    ),
 ]
 
 
@@ -443,6 +459,19 @@ BAD_BUILDS = [
         lambda: mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), max_wall_s=0),
         mt.ConfigError,
         r"max_wall_s: expected a finite number > 0, got 0",
+    ),
+    (
+        "reference-on-meta",
+        lambda: mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1).to("meta")),
+        mt.ConfigError,
+        r"reference: expected torch.float64 on cpu \(the controller's K\), got value as torch.float64 "
+        r"on meta",
+    ),
+    (
+        "controller-on-meta",
+        lambda: mt.OnlineController(paper_controller().to("meta"), mt.paper_plant(), mt.Constant(0.1)),
+        mt.ConfigError,
+        r"controller: expected a controller with values, got one on the meta device",
     ),
 ]
 

@@ -37,7 +37,11 @@ from ..online import rk4_step
 from ..plants import StrictFeedbackPlant
 from ..references import Reference
 
-__all__ = ["SampledPlants"]
+__all__ = ["SampledPlants", "MAX_SUBSTEPS"]
+
+#: RK4 steps per sample interval at most (``ceil(dt / max_substep)``): 100,000 evaluations, the
+#: adaptive integrator's budget per interval. Past it each step would crawl (a hang, not an error).
+MAX_SUBSTEPS = 25_000
 
 
 class SampledPlants:
@@ -83,6 +87,12 @@ class SampledPlants:
                 f"max_substep: expected a finite number > 0, got {max_substep!r}", key="max_substep"
             )
         self.substeps = max(1, math.ceil(self.dt / float(max_substep) * (1 - 1e-12)))
+        if self.substeps > MAX_SUBSTEPS:
+            raise ConfigError(
+                f"max_substep: expected at most {MAX_SUBSTEPS:,} RK4 steps per sample (dt / max_substep), "
+                f"got dt / max_substep = {self.dt:g} / {float(max_substep):g} = {self.substeps:.3g}",
+                key="max_substep",
+            )
         self._kw = dict(dtype=torch.float64, device=device)
         self._xdot = plant.functions().xdot
         # the affine map of f on each piece between changes, and where the pieces start

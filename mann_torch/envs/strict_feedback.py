@@ -64,6 +64,10 @@ MAX_NFE_PER_STEP = 100_000
 #: Why an episode terminated (``info["termination"]``), or ``None`` while it runs.
 TERMINATIONS = ("state_bound", "error_bound", "non_finite", "solver_failed", "solver_budget")
 
+#: The finest ``rtol`` of ``integrator="dopri5"``: a finer one cannot be met in float64 (each
+#: interval would run to its evaluation budget).
+MIN_RTOL = 1e-14
+
 #: Observation and action dtypes the spaces may have.
 SPACE_DTYPES = (np.float32, np.float64)
 
@@ -246,6 +250,14 @@ class TrackingTask:
             )
         buffers = list(plant.buffers())
         self.device = buffers[0].device if buffers else torch.device("cpu")
+        for name, module in (("plant", plant), ("reference", reference)):
+            for bname, b in module.named_buffers():
+                if b.device != self.device or b.device.type == "meta":
+                    raise ConfigError(
+                        f"{name}: expected every buffer on one device with values (the plant's, "
+                        f"{self.device}), got {bname} on {b.device}",
+                        key=name,
+                    )
         self.kw = dict(dtype=torch.float64, device=self.device)
         self.x0 = self.initial_state(np.zeros(n) if x0 is None else x0, "x0")
         self._check_reference()
@@ -403,9 +415,11 @@ class StrictFeedbackEnv(gym.Env):
         (:class:`~mann_torch.envs.sampled.SampledPlants`, its accuracy documented there);
         ``"dopri5"``: torchdiffeq's adaptive dopri5 at ``rtol``, ``atol``.
     max_substep:
-        The longest RK4 step (s).
+        The longest RK4 step (s); at most ``MAX_SUBSTEPS`` steps per sample
+        (:mod:`~mann_torch.envs.sampled`).
     rtol, atol:
-        Tolerances of ``integrator="dopri5"``.
+        Tolerances of ``integrator="dopri5"`` (``rtol`` at least ``MIN_RTOL``: a finer one cannot
+        be met in float64).
     dtype:
         The spaces' dtype: ``np.float32`` (default; what most RL libraries expect) or ``np.float64``.
         The plant is integrated in float64 either way.
@@ -473,6 +487,12 @@ class StrictFeedbackEnv(gym.Env):
         self.x0, self.x0_spread, self.u_max, self.x_max = task.x0, task.x0_spread, task.u_max, task.x_max
         self.integrator = integrator
         self.rtol = _number(rtol, "rtol", positive=True)
+        if self.rtol < MIN_RTOL:
+            raise ConfigError(
+                f"rtol: expected at least {MIN_RTOL:g} (a finer tolerance cannot be met in float64), "
+                f"got {rtol!r}",
+                key="rtol",
+            )
         self.atol = _number(atol, "atol", positive=True)
         self._kw = task.kw
         self._plants = SampledPlants(

@@ -24,7 +24,7 @@ import torch
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from .._util import check_int, reject_unknown
+from .._util import check_int, physical_memory, reject_unknown
 from ..changes import ChangeSchedule
 from ..errors import ConfigError, ShapeError
 from ..plants import StrictFeedbackPlant
@@ -33,6 +33,10 @@ from .sampled import SampledPlants
 from .strict_feedback import RESET_OPTIONS, TrackingTask, real_array
 
 __all__ = ["StrictFeedbackVectorEnv"]
+
+#: Bytes each copy holds at the least (its generator, state, observation and info rows): the
+#: up-front estimate that refuses a ``num_envs`` that cannot fit in memory.
+BYTES_PER_COPY = 4096
 
 #: The autoreset modes supported (gymnasium 1.x's conventions).
 AUTORESET_MODES = (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP, AutoresetMode.DISABLED)
@@ -56,7 +60,8 @@ class StrictFeedbackVectorEnv(gym.vector.VectorEnv):
     Parameters
     ----------
     num_envs:
-        The number of copies B.
+        The number of copies B (refused up front where ``BYTES_PER_COPY`` per copy exceeds the
+        machine's memory).
     plant, reference, changes, dt, t_end, x0, x0_spread, u_max, x_max, tracking_weight,
     effort_weight, max_substep, dtype:
         As for :class:`~mann_torch.envs.StrictFeedbackEnv` (shared by the copies).
@@ -102,6 +107,13 @@ class StrictFeedbackVectorEnv(gym.vector.VectorEnv):
     ):
         reject_unknown(kwargs, "StrictFeedbackVectorEnv")
         self.num_envs = B = check_int(num_envs, "num_envs", minimum=1)
+        limit, need = physical_memory(), B * BYTES_PER_COPY
+        if limit is not None and need > limit:
+            raise ConfigError(
+                f"num_envs: {B:,} copies need at least {need / 1e9:.3g} GB ({BYTES_PER_COPY} "
+                f"bytes each), more than the {limit / 1e9:.3g} GB of this machine's memory",
+                key="num_envs",
+            )
         if render_mode is not None:
             raise ConfigError(
                 f"render_mode: expected None (nothing to render), got {render_mode!r}", key="render_mode"

@@ -406,11 +406,13 @@ ATTACKS = [
 ]
 
 
+@pytest.mark.parametrize("rhs", ["stacked", "reference"])
 @pytest.mark.parametrize(
     ("kw", "call", "error", "match"), [r[1:] for r in ATTACKS], ids=[r[0] for r in ATTACKS]
 )
-def test_attack_is_refused_by_name_and_leaves_the_state(kw, call, error, match):
-    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), **kw)
+def test_attack_is_refused_by_name_and_leaves_the_state(kw, call, error, match, rhs):
+    """Each attack on both right-hand sides: the same error, the state untouched."""
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), rhs=rhs, **kw)
     if call is None:  # the first step itself is the attack: nothing to estimate from
         with pytest.raises(error, match=match):
             online.step(X, 0.0, 1e6)

@@ -89,6 +89,11 @@ class ControlEval(NamedTuple):
     steps: list
 
 
+#: The most Gauss--Legendre nodes of the gain's theta-integral (the nodes are the eigenvalues of
+#: an order x order matrix).
+MAX_QUADRATURE_ORDER = 512
+
+
 @functools.lru_cache(maxsize=16)
 def _gauss_legendre_01(order: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """Gauss-Legendre nodes and weights on [0, 1] (cached: every controller of a sweep asks)."""
@@ -125,7 +130,8 @@ class BacksteppingMANN(nn.Module):
         ``h_k`` of Lemma 1). Such a step has no weights and contributes no ``Z_k``.
     quadrature_order:
         Gauss--Legendre nodes for the theta-integral of the gain, used when the plant has
-        no closed form (exact for ``g_bar`` polynomial of degree ``<= 2 order - 2`` in x_k).
+        no closed form (exact for ``g_bar`` polynomial of degree ``<= 2 order - 2`` in x_k); at
+        most ``MAX_QUADRATURE_ORDER``.
     """
 
     def __init__(
@@ -171,6 +177,12 @@ class BacksteppingMANN(nn.Module):
             )
         self.memory = memory
         self.quadrature_order = check_int(quadrature_order, "quadrature_order", minimum=1)
+        if self.quadrature_order > MAX_QUADRATURE_ORDER:
+            raise ConfigError(
+                f"quadrature_order: expected at most {MAX_QUADRATURE_ORDER} nodes (their computation grows "
+                f"as the cube of the order, and float64 gains nothing far below it), got {quadrature_order}",
+                key="quadrature_order",
+            )
         kw = dict(dtype=dtype, device=device)
         self.register_buffer("K", as_tensor(K, "K", positive=True, **kw))
         self.register_buffer("k_z", as_tensor(k_z, "k_z", nonnegative=True, **kw))

@@ -26,7 +26,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from ._util import DEFAULT_DTYPE, as_tensor, check_int
+from ._util import DEFAULT_DTYPE, as_tensor, check_int, physical_memory
 from .errors import ConfigError
 
 __all__ = ["BandLimitedNoise", "SPECTRA"]
@@ -99,6 +99,20 @@ class BandLimitedNoise(nn.Module):
                 f"bandwidth: expected one number (Hz), got shape {tuple(bandwidth.shape)}", key="bandwidth"
             )
         self.n, self.n_terms = n, check_int(n_terms, "n_terms", minimum=1)
+        try:
+            plants = math.prod(int(b) for b in batch_shape)
+        except (TypeError, ValueError):
+            raise ConfigError(
+                f"batch_shape: expected a tuple of integers, got {batch_shape!r}", key="batch_shape"
+            ) from None
+        need, limit = 2 * 8 * max(plants, 1) * n * self.n_terms, physical_memory()  # the phases, twice
+        if limit is not None and need > limit:
+            raise ConfigError(
+                f"{'n_terms' if 16 * n * self.n_terms > limit else 'batch_shape'}: {self.n_terms:,} terms "
+                f"for {n} components and batch {tuple(batch_shape)} need about {need / 1e9:.3g} GB, more "
+                f"than the {limit / 1e9:.3g} GB of this machine's memory",
+                key="n_terms" if 16 * n * self.n_terms > limit else "batch_shape",
+            )
         gen = torch.Generator(device="cpu").manual_seed(check_int(seed, "seed", minimum=0))
         if spectrum not in SPECTRA:
             raise ConfigError(f"spectrum: expected one of {SPECTRA}, got {spectrum!r}", key="spectrum")

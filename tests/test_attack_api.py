@@ -176,6 +176,24 @@ ATTACKS = [
         mt.ConfigError,
         r"batch_shape: a controller of order n = 2 .* batch \(1000000000000,\)",
     ),
+    (
+        "controller-quadrature_order-1e9",
+        lambda: mt.BacksteppingMANN(2, quadrature_order=10**9),
+        mt.ConfigError,
+        r"quadrature_order: expected at most 512 nodes",
+    ),
+    (
+        "noise-n_terms-1e12",
+        lambda: mt.BandLimitedNoise(1e-3, 50.0, n=2, n_terms=10**12),
+        mt.ConfigError,
+        r"n_terms: 1,000,000,000,000 terms for 2 components .* GB of this machine's memory",
+    ),
+    (
+        "noise-batch-1e12",
+        lambda: mt.BandLimitedNoise(1e-3, 50.0, n=2, batch_shape=(10**12,)),
+        mt.ConfigError,
+        r"batch_shape: 64 terms for 2 components and batch \(1000000000000,\) need about",
+    ),
 ]
 
 

@@ -10,6 +10,7 @@ map (scenario 2's ``+0.001`` from ``t = 0``) and is not counted as an abrupt cha
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -42,7 +43,7 @@ class Change:
     def __post_init__(self):
         if self.kind not in ("scale", "shift"):
             raise ConfigError(f"change.kind: expected 'scale' or 'shift', got {self.kind!r}", key="kind")
-        if isinstance(self.t, bool) or not isinstance(self.t, (int, float)):
+        if isinstance(self.t, bool) or not isinstance(self.t, numbers.Real):
             raise ConfigError(f"change.t: expected a number, got {self.t!r}", key="t")
         if not math.isfinite(self.t):  # a change at nan or inf would silently never be applied
             raise ConfigError(f"change.t: expected a finite time, got {self.t!r}", key="t")
@@ -65,7 +66,24 @@ class ChangeSchedule:
     changes: Sequence[Change] = field(default_factory=list)
 
     def __post_init__(self):
-        self.changes = sorted(self.changes, key=lambda c: c.t)
+        if isinstance(self.changes, Change):
+            raise ConfigError(
+                "changes: expected a list of Change, got one Change (write ChangeSchedule([change]))",
+                key="changes",
+            )
+        try:
+            changes = list(self.changes)
+        except TypeError:
+            raise ConfigError(
+                f"changes: expected a list of Change, got {type(self.changes).__name__}", key="changes"
+            ) from None
+        for c in changes:
+            if not isinstance(c, Change):
+                raise ConfigError(
+                    f"changes: expected a list of Change, got an entry {type(c).__name__} {c!r:.60}",
+                    key="changes",
+                )
+        self.changes = sorted(changes, key=lambda c: c.t)
 
     def change_times(self, t_start: float, t_end: float) -> list[float]:
         """Distinct change times strictly inside ``(t_start, t_end)``: the abrupt changes."""

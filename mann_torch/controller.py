@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import functools
 import math
+import numbers
 from collections.abc import Callable, Mapping, Sequence
 from typing import NamedTuple
 
@@ -88,6 +89,9 @@ class ControlEval(NamedTuple):
     u: Tensor
     steps: list
 
+
+#: The dtypes a controller may have (the paper's laws in half precision do not integrate).
+FLOAT_DTYPES = (torch.float32, torch.float64)
 
 #: The most Gauss--Legendre nodes of the gain's theta-integral (the nodes are the eigenvalues of
 #: an order x order matrix).
@@ -162,6 +166,18 @@ class BacksteppingMANN(nn.Module):
         self.n = check_int(n, "n", minimum=1)
         check_int(N, "N", minimum=1)
         check_int(n_s, "n_s", minimum=1)
+        if dtype not in FLOAT_DTYPES:
+            raise ConfigError(
+                f"dtype: expected one of {[str(d) for d in FLOAT_DTYPES]}, got {dtype!r}", key="dtype"
+            )
+        if check_int(seed, "seed", minimum=0) >= 2**64:
+            raise ConfigError(f"seed: expected an integer in [0, 2**64 - 1], got {seed}", key="seed")
+        if not isinstance(batch_shape, (tuple, list, torch.Size)) or not all(
+            isinstance(b, numbers.Integral) and not isinstance(b, bool) and b >= 0 for b in batch_shape
+        ):
+            raise ConfigError(
+                f"batch_shape: expected a tuple of integers >= 0, got {batch_shape!r}", key="batch_shape"
+            )
         known_h = dict(known_h or {})
         for k in known_h:
             if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= n:

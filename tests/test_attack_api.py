@@ -11,6 +11,7 @@ allocation, no matmul message from deep inside a solve, no silent cast. The atta
 import math
 import signal
 
+import numpy as np
 import pytest
 import torch
 
@@ -177,6 +178,73 @@ ATTACKS = [
         r"batch_shape: a controller of order n = 2 .* batch \(1000000000000,\)",
     ),
     (
+        "controller-seed-2**64",
+        lambda: mt.BacksteppingMANN(2, seed=2**64),
+        mt.ConfigError,
+        r"seed: expected an integer in \[0, 2\*\*64 - 1\]",
+    ),
+    (
+        "controller-seed-1.5",
+        lambda: mt.BacksteppingMANN(2, seed=1.5),
+        mt.ConfigError,
+        r"seed: expected an integer",
+    ),
+    ("controller-seed--1", lambda: mt.BacksteppingMANN(2, seed=-1), mt.ConfigError, r"seed: .* got -1"),
+    (
+        "controller-dtype-int64",
+        lambda: mt.BacksteppingMANN(2, dtype=torch.int64),
+        mt.ConfigError,
+        r"dtype: expected one of \['torch.float32', 'torch.float64'\], got torch.int64",
+    ),
+    (
+        "controller-dtype-float16",
+        lambda: mt.BacksteppingMANN(2, dtype=torch.float16),
+        mt.ConfigError,
+        r"dtype: .* got torch.float16",
+    ),
+    (
+        "controller-batch_shape-negative",
+        lambda: mt.BacksteppingMANN(2, batch_shape=(-1,)),
+        mt.ConfigError,
+        r"batch_shape: expected a tuple of integers >= 0, got \(-1,\)",
+    ),
+    (
+        "controller-batch_shape-int",
+        lambda: mt.BacksteppingMANN(2, batch_shape=5),
+        mt.ConfigError,
+        r"batch_shape: expected a tuple of integers >= 0, got 5",
+    ),
+    (
+        "schedule-of-one-change",
+        lambda: mt.ChangeSchedule(mt.Change(0.1, "scale", 2.0)),
+        mt.ConfigError,
+        r"changes: expected a list of Change, got one Change",
+    ),
+    (
+        "schedule-of-tuples",
+        lambda: mt.ChangeSchedule([(0.1, "scale", 2.0)]),
+        mt.ConfigError,
+        r"changes: expected a list of Change, got an entry tuple",
+    ),
+    (
+        "simulate-t_span-string",
+        lambda: mt.simulate(loop(), X0, "01"),
+        mt.ConfigError,
+        r"t_span: expected \(t_start, t_end\), two numbers, got '01'",
+    ),
+    (
+        "simulate-t_span-bool",
+        lambda: mt.simulate(loop(), X0, (0, True)),
+        mt.ConfigError,
+        r"t_span: expected .* got \(0, True\)",
+    ),
+    (
+        "simulate-progress-not-callable",
+        lambda: mt.simulate(loop(), X0, (0.0, 0.05), progress=5),
+        mt.ConfigError,
+        r"progress: expected None or a callable progress\(t_reached, t_end\), got 5",
+    ),
+    (
         "controller-quadrature_order-1e9",
         lambda: mt.BacksteppingMANN(2, quadrature_order=10**9),
         mt.ConfigError,
@@ -205,7 +273,11 @@ def test_attack_is_refused_up_front_by_name(call, error, match):
 
 def test_what_the_checks_let_through_still_solves():
     """The up-front checks refuse only what cannot be done: a float32 loop built as a whole, a
-    fixed-step solve within its budget and a change at a finite time still solve."""
+    fixed-step solve within its budget, a change at a finite time (a NumPy integer too), a
+    batch shape given as a ``torch.Size`` and ``t_span`` as an array still solve."""
+    assert mt.Change(np.int64(3), "scale", 2.0).t == 3
+    assert mt.BacksteppingMANN(2, batch_shape=torch.Size([3])).batch_shape() == (3,)
+    assert mt.simulate(loop(), X0, np.array([0.0, 0.05])).complete
     loop32 = loop(changes=mt.ChangeSchedule([mt.Change(0.05, "scale", 2.0)])).float()
     tr = mt.simulate(loop32, torch.zeros(2, dtype=torch.float32), (0.0, 0.1), rtol=1e-5, atol=1e-7)
     assert tr.x.dtype == torch.float32 and tr.complete

@@ -382,6 +382,22 @@ def test_attack_bad_construction(kw, error, match):
         make_env(**kw)
 
 
+@needs_gym
+def test_attack_float32_dt_is_named_with_its_digits():
+    with pytest.raises(mt.ConfigError, match=r"periods dt = 0.0099999997764825\d*, got 0.05"):
+        make_env(dt=np.float32(0.01), t_end=0.05)
+
+
+@needs_gym
+def test_attack_refused_vector_reset_changes_nothing():
+    """A reset whose x0 is refused for one copy leaves every copy's stored x0 as it was."""
+    vec = make_vec(2, dt=0.01, t_end=0.05)
+    vec.reset(seed=0)
+    with pytest.raises(mt.ConfigError, match=r"options\['x0'\]: .* got \[500.0, 0.0\]"):
+        vec.reset(options={"x0": np.array([[0.5, 0.0], [500.0, 0.0]])})
+    np.testing.assert_array_equal(vec._x0, np.zeros((2, 2)))
+
+
 # id, vector-environment keywords, error, message
 BAD_VECTOR_ENVS = [
     (
@@ -403,6 +419,12 @@ BAD_VECTOR_ENVS = [
         dict(num_envs=2, x0_spread=1e308),
         mt.ConfigError,
         r"x0_spread: expected at most x_max = 100",
+    ),
+    (
+        "autoreset_mode-lowercase",
+        dict(num_envs=2, autoreset_mode="next_step"),
+        mt.ConfigError,
+        r"autoreset_mode: expected one of \['NextStep', 'SameStep', 'Disabled'\], got 'next_step'",
     ),
     (
         "max_episode_steps-0",

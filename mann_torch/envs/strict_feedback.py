@@ -210,7 +210,7 @@ class TrackingTask:
             or abs(self.steps_per_episode * self.dt - self.t_end) > 1e-9 * self.t_end
         ):
             raise ConfigError(
-                f"t_end: expected a whole number of periods dt = {self.dt:g}, got {t_end!r}", key="t_end"
+                f"t_end: expected a whole number of periods dt = {self.dt!r}, got {t_end!r}", key="t_end"
             )
         if self.steps_per_episode > MAX_STEPS_PER_EPISODE:
             raise ConfigError(

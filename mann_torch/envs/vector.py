@@ -118,6 +118,7 @@ class StrictFeedbackVectorEnv(gym.vector.VectorEnv):
             raise ConfigError(
                 f"render_mode: expected None (nothing to render), got {render_mode!r}", key="render_mode"
             )
+        given = autoreset_mode
         if isinstance(autoreset_mode, str):
             try:
                 autoreset_mode = AutoresetMode(autoreset_mode)
@@ -125,8 +126,7 @@ class StrictFeedbackVectorEnv(gym.vector.VectorEnv):
                 autoreset_mode = None
         if autoreset_mode not in AUTORESET_MODES:
             raise ConfigError(
-                f"autoreset_mode: expected one of {[m.value for m in AUTORESET_MODES]}, "
-                f"got {autoreset_mode!r}",
+                f"autoreset_mode: expected one of {[m.value for m in AUTORESET_MODES]}, got {given!r}",
                 key="autoreset_mode",
             )
         self.task = task = TrackingTask(
@@ -251,8 +251,9 @@ class StrictFeedbackVectorEnv(gym.vector.VectorEnv):
                     f"options['x0']: expected shape ({self.n},) or ({B}, {self.n}), got {x0.shape}"
                 )
             x0 = np.broadcast_to(x0, (B, self.n))
-            for i in np.flatnonzero(mask):
-                self._x0[i] = self.task.initial_state(x0[i], "options['x0']")
+            checked = {i: self.task.initial_state(x0[i], "options['x0']") for i in np.flatnonzero(mask)}
+            for i, row in checked.items():  # every row checked first: a refusal changes nothing
+                self._x0[i] = row
         self._start(mask)
         self._started = True
         obs, e_1 = self._observe(self._x, self._k)

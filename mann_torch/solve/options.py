@@ -11,6 +11,8 @@ import math
 import numbers
 from dataclasses import dataclass
 
+import torch
+
 from .._util import physical_memory
 from ..errors import ConfigError
 from .trajectory import RECORD_LEVELS
@@ -172,9 +174,15 @@ def check_options(
 ) -> SolveOptions:
     """Validate :func:`~mann_torch.simulate`'s options (one :class:`ConfigError` naming the first bad one)."""
     try:
+        if isinstance(t_span, (str, bytes)) or len(t_span) != 2:
+            raise TypeError
+        if any(isinstance(v, bool) or getattr(v, "dtype", None) in (bool, torch.bool) for v in t_span):
+            raise TypeError
         t0, t1 = (float(v) for v in t_span)
-    except (TypeError, ValueError):
-        raise ConfigError(f"t_span: expected (t_start, t_end), got {t_span!r}", key="t_span") from None
+    except (TypeError, ValueError, RuntimeError):  # RuntimeError: a tensor of several values
+        raise ConfigError(
+            f"t_span: expected (t_start, t_end), two numbers, got {t_span!r}", key="t_span"
+        ) from None
     if not (math.isfinite(t0) and math.isfinite(t1) and t1 > t0):
         raise ConfigError(f"t_span: expected finite t_end > t_start, got {t_span!r}", key="t_span")
     if record not in RECORD_LEVELS:

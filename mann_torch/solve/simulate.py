@@ -148,6 +148,11 @@ def simulate(
     reject_unknown(kwargs, "simulate")
     if not isinstance(loop, ClosedLoop):
         raise ConfigError(f"loop: expected a ClosedLoop, got {type(loop).__name__}", key="loop")
+    if progress is not None and not callable(progress):
+        raise ConfigError(
+            f"progress: expected None or a callable progress(t_reached, t_end), got {progress!r}",
+            key="progress",
+        )
     opts = check_options(
         t_span,
         dt_out=dt_out,

@@ -443,6 +443,16 @@ class OnlineController(nn.Module):
                 want = self.theta.shape[-1]
                 errors.append(f"theta: expected shape (*batch, {want}), got {tuple(theta.shape)}")
                 return
+            if not bool((theta.abs() <= self.max_abs_state).all()):  # non-finite too
+                errors.append(
+                    f"theta: expected finite values with |theta| <= max_abs_state = {self.max_abs_state:g}"
+                )
+                return
+        t = state_dict.get(prefix + "t")
+        if isinstance(t, Tensor) and t.numel() == 1 and math.isinf(float(t)):
+            errors.append(f"t: expected a finite time (or nan: not started), got {float(t)}")
+            return
+        if isinstance(theta, Tensor):
             self.theta = self.theta.new_empty(theta.shape)
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing, unexpected, errors)
 

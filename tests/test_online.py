@@ -246,6 +246,27 @@ def test_load_state_dict_rejects_another_layout():
         nn_online.load_state_dict(mann_online.state_dict())
 
 
+@pytest.mark.parametrize(
+    ("key", "value", "match"),
+    [
+        ("theta", math.nan, r"theta: expected finite values with \|theta\| <= max_abs_state = 1e\+08"),
+        ("theta", 1e200, r"theta: expected finite values"),
+        ("t", math.inf, r"t: expected a finite time \(or nan: not started\), got inf"),
+    ],
+    ids=["theta-nan", "theta-1e200", "t-inf"],
+)
+def test_attack_load_state_dict_refuses_values_and_keeps_the_state(key, value, match):
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1))
+    online.step(X, 0.0, 0.002)
+    before = {k: v.clone() for k, v in online.state_dict().items()}
+    bad = {k: v.clone() for k, v in before.items()}
+    bad[key] = torch.full_like(bad[key], value) if key == "t" else bad[key].fill_(value)
+    with pytest.raises(RuntimeError, match=match):
+        online.load_state_dict(bad)
+    for k, v in online.state_dict().items():
+        torch.testing.assert_close(v, before[k], rtol=0, atol=0)
+
+
 def test_dtype_and_device_follow_the_module():
     online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1)).float()
     u = online.step(np.zeros(2), 0.0, 0.001)  # an array-like measurement is converted

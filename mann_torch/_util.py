@@ -15,12 +15,35 @@ from .errors import ConfigError, ShapeError
 DEFAULT_DTYPE = torch.float64
 
 
+def check_device(device: Any) -> torch.device:
+    """``device`` as a ``torch.device`` that exists here; else a :class:`ConfigError` naming
+    ``device`` (not torch's parse error, or its assertion that CUDA is not compiled in)."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ConfigError(
+            f"device: expected a torch device such as 'cpu' or 'cuda', got {device!r}", key="device"
+        ) from exc
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(
+            f"device: expected 'cpu' (this machine has no CUDA device), got {device!r}", key="device"
+        )
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ConfigError(
+            f"device: expected a CUDA device index below {torch.cuda.device_count()}, got {device!r}",
+            key="device",
+        )
+    return dev
+
+
 def as_tensor(value: Any, name: str, *, dtype=None, device=None, positive=False, nonnegative=False) -> Tensor:
     """Convert a scalar or array-like design constant to a tensor, checking its sign.
 
     A constant may be a Python number (a 0-dim tensor results) or a tensor whose shape
     broadcasts against the batch shape ``(*batch,)`` of the simulation.
     """
+    if device is not None:
+        device = check_device(device)
     array_like = isinstance(value, (numbers.Real, Tensor, list, tuple)) or hasattr(value, "__array__")
     if isinstance(value, bool) or not array_like:
         raise ConfigError(f"{name}: expected a real number or a tensor, got {value!r}", key=name)

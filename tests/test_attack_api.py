@@ -245,6 +245,12 @@ ATTACKS = [
         r"progress: expected None or a callable progress\(t_reached, t_end\), got 5",
     ),
     (
+        "controller-device-tpu",
+        lambda: mt.BacksteppingMANN(2, device="tpu"),
+        mt.ConfigError,
+        r"device: expected a torch device such as 'cpu' or 'cuda', got 'tpu'",
+    ),
+    (
         "controller-quadrature_order-1e9",
         lambda: mt.BacksteppingMANN(2, quadrature_order=10**9),
         mt.ConfigError,
@@ -263,6 +269,29 @@ ATTACKS = [
         r"batch_shape: 64 terms for 2 components and batch \(1000000000000,\) need about",
     ),
 ]
+
+
+# id, build: on a machine without CUDA each must say so by name (torch asserts "not compiled with
+# CUDA"); where CUDA is present, an index past the devices
+CUDA_BUILDS = [
+    ("controller", lambda d: mt.BacksteppingMANN(2, device=d)),
+    ("plant", lambda d: mt.paper_plant(2, device=d)),
+    ("reference", lambda d: mt.Constant(0.1, device=d)),
+    ("noise", lambda d: mt.BandLimitedNoise(1e-3, 50.0, n=2, device=d)),
+]
+
+
+@pytest.mark.parametrize("device", ["cuda", "cuda:7", "torch.device-cuda:99"])
+@pytest.mark.parametrize("build", [b for _, b in CUDA_BUILDS], ids=[i for i, _ in CUDA_BUILDS])
+def test_attack_a_cuda_device_that_is_not_here_is_refused_by_name(build, device):
+    if device.startswith("torch.device"):
+        device = torch.device(device.split("-")[1])
+    index = torch.device(device).index
+    if torch.cuda.is_available() and (index is None or index < torch.cuda.device_count()):
+        pytest.skip(f"{device} exists on this machine")
+    match = r"device: expected a CUDA device index below" if torch.cuda.is_available() else "no CUDA device"
+    with pytest.raises(mt.ConfigError, match=match):
+        build(device)
 
 
 @pytest.mark.parametrize(("call", "error", "match"), [r[1:] for r in ATTACKS], ids=[r[0] for r in ATTACKS])

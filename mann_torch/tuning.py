@@ -30,13 +30,14 @@ from __future__ import annotations
 
 import itertools
 import math
+import time
 from collections.abc import Callable
 
 import torch
 from torch import Tensor, nn
 from torchdiffeq import odeint, odeint_adjoint
 
-from ._util import as_tensor, reject_unknown
+from ._util import as_tensor, check_int, reject_unknown
 from .closed_loop import ClosedLoop
 from .controller import BacksteppingMANN, ControlEval
 from .errors import ConfigError, SimulationError
@@ -131,6 +132,39 @@ def squared_error(t: Tensor, control: ControlEval) -> Tensor:
     return e_1 * e_1
 
 
+#: Right-hand-side evaluations a torchdiffeq call makes at the least (its initial step selection
+#: and one stage), for the up-front check of ``max_nfe``.
+SEGMENT_EVALUATIONS = 3
+
+
+class _OverBudget(Exception):
+    """The forward solve ran past ``max_nfe`` evaluations or ``max_wall_s`` seconds."""
+
+
+class _Budget:
+    """The forward solve's evaluations and wall clock (outside the math)."""
+
+    def __init__(self, max_nfe: int | None, max_wall_s: float | None):
+        self.max_nfe, self.nfe, self.forward = max_nfe, 0, True
+        self.deadline = None if max_wall_s is None else time.perf_counter() + max_wall_s
+
+    def spend(self) -> None:
+        if not self.forward:
+            return
+        self.nfe += 1
+        if self.max_nfe is not None and self.nfe > self.max_nfe:
+            raise _OverBudget(f"more than max_nfe={self.max_nfe:,} right-hand-side evaluations")
+        if self.deadline is not None and time.perf_counter() > self.deadline:
+            raise _OverBudget("more than max_wall_s of wall-clock time")
+
+
+def _broadcasts(shape, to) -> bool:
+    try:
+        return torch.broadcast_shapes(shape, to) == torch.Size(to)
+    except RuntimeError:
+        return False
+
+
 class _CostField(nn.Module):
     """``d/dt [state, J] = [state_dot, l(t, control)]`` with one piece's ``f`` map (pure).
 
@@ -138,11 +172,15 @@ class _CostField(nn.Module):
     loop's ``state_dot`` is evaluated.
     """
 
-    def __init__(self, loop: ClosedLoop, scale: Tensor, offset: Tensor, integrand: Integrand | None):
+    def __init__(
+        self, loop: ClosedLoop, scale: Tensor, offset: Tensor, integrand: Integrand | None, budget: _Budget
+    ):
         super().__init__()
         self.loop, self.scale, self.offset, self.integrand = loop, scale, offset, integrand
+        self.budget = budget
 
     def forward(self, t: Tensor, y: Tensor) -> Tensor:
+        self.budget.spend()
         state = y[..., :-1]
         if self.integrand is None:
             state_dot = self.loop.state_dot(t, state, self.scale, self.offset)
@@ -185,6 +223,8 @@ def tracking_cost(
     options: dict | None = None,
     adjoint_params: tuple[Tensor, ...] | None = None,
     adjoint_segment: float | None = 0.05,
+    max_nfe: int | None = 100_000,
+    max_wall_s: float | None = None,
     **kwargs,
 ) -> Tensor:
     r"""The cost :math:`J = \int_{t_a}^{t_b} \ell(t, \cdot)\,dt` of one closed-loop solve, differentiable.
@@ -219,6 +259,14 @@ def tracking_cost(
         so backwards it expands and a long call loses the state (the solver underflows its step).
         Short calls start each reconstruction from a stored state (checkpoints); ``None``: one
         call per piece between changes and window ends.
+    max_nfe:
+        Budget of right-hand-side evaluations of the forward solve (as ``simulate``'s: a 30 s paper
+        scenario needs about 5,000; ``None``: no limit); past it
+        the solve stops with a :class:`SimulationError` instead of crawling through a stiff or
+        runaway transient. A solve whose pieces (at least ``SEGMENT_EVALUATIONS`` evaluations
+        each) cannot fit is refused before it starts.
+    max_wall_s:
+        Wall-clock budget (s) of the forward solve (``None``: no limit).
 
     Returns
     -------
@@ -266,26 +314,70 @@ def tracking_cost(
     integrand = squared_error if integrand is None else integrand
     if not callable(integrand):
         raise ConfigError(f"integrand: expected a callable l(t, control), got {integrand!r}", key="integrand")
+    for name, v in (("rtol", rtol), ("atol", atol)) + ((("max_wall_s", max_wall_s),) if max_wall_s else ()):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < math.inf:
+            raise ConfigError(f"{name}: expected a finite number > 0, got {v!r}", key=name)
+    if max_wall_s is not None and max_wall_s == 0:
+        raise ConfigError("max_wall_s: expected a finite number > 0, got 0", key="max_wall_s")
+    if max_nfe is not None:
+        check_int(max_nfe, "max_nfe", minimum=1)
+    if adjoint_params is not None and not all(isinstance(p, Tensor) for p in adjoint_params):
+        raise ConfigError(
+            f"adjoint_params: expected tensors, got {[type(p).__name__ for p in adjoint_params]}",
+            key="adjoint_params",
+        )
 
     state = loop.initial_state(x0)
     kw = dict(dtype=state.dtype, device=state.device)
     y = torch.cat([state, state.new_zeros(state.shape[:-1] + (1,))], -1)
     cuts = sorted({t0, t1, ta, tb, *loop.changes.change_times(t0, t1)})
+    calls = len(cuts) - 1
+    if adjoint and adjoint_segment is not None:  # counted before the checkpoints are listed
+        calls = sum(max(1, math.ceil((b - a) / adjoint_segment - 1e-9)) for a, b in itertools.pairwise(cuts))
+    if max_nfe is not None and calls * SEGMENT_EVALUATIONS > max_nfe:
+        raise ConfigError(
+            f"max_nfe: the solve is {calls:,} torchdiffeq calls (pieces between changes, window "
+            f"ends{' and adjoint segments' if adjoint else ''}) of at least {SEGMENT_EVALUATIONS} "
+            f"evaluations each, more than max_nfe={max_nfe:,}; shorten t_span or raise max_nfe",
+            key="max_nfe",
+        )
     if adjoint and adjoint_segment is not None:  # checkpoints: the backward state reconstruction stays short
         cuts = _subdivide(cuts, adjoint_segment)
+    # the integrand checked once up front (torchcde style), none in the hot path
+    ev = loop.evaluate(torch.tensor(t0, **kw), state, *loop.changes.affine_at(t0, loop.n, **kw))
+    cost0 = integrand(torch.tensor(t0, **kw), ev.control)
+    if not isinstance(cost0, Tensor) or not _broadcasts(cost0.shape, state.shape[:-1]):
+        got = tuple(cost0.shape) if isinstance(cost0, Tensor) else type(cost0).__name__
+        raise ConfigError(
+            f"integrand: expected a tensor of shape {tuple(state.shape[:-1])} (*batch,), got {got} at "
+            f"t = {t0:g} s",
+            key="integrand",
+        )
+    if not bool(torch.isfinite(cost0).all()):
+        raise ConfigError(
+            f"integrand: expected finite values, got {cost0.tolist()} at t = {t0:g} s", key="integrand"
+        )
     if adjoint:
         params = _differentiable_tensors(loop) if adjoint_params is None else tuple(adjoint_params)
     solver_kw = dict(method=method, rtol=rtol, atol=atol, options=options)
+    budget = _Budget(max_nfe, max_wall_s)
     for a, b in itertools.pairwise(cuts):
         scale, offset = loop.changes.affine_at(a, loop.n, **kw)
-        field = _CostField(loop, scale, offset, integrand if ta <= a and b <= tb else None)
+        field = _CostField(loop, scale, offset, integrand if ta <= a and b <= tb else None, budget)
         ts = torch.tensor([a, b], **kw)
-        if adjoint:
-            y = odeint_adjoint(field, y, ts, adjoint_params=params, **solver_kw)[-1]
-        else:
-            y = odeint(field, y, ts, **solver_kw)[-1]
+        try:
+            if adjoint:
+                y = odeint_adjoint(field, y, ts, adjoint_params=params, **solver_kw)[-1]
+            else:
+                y = odeint(field, y, ts, **solver_kw)[-1]
+        except _OverBudget as exc:
+            raise SimulationError(
+                f"tracking_cost: the solve needed {exc}; it stopped in [{a:g}, {b:g}] s (stiff or runaway?)",
+                t_interval=(a, b),
+            ) from None
         if not torch.isfinite(y).all():
             raise SimulationError(
                 f"tracking_cost: the closed loop became non-finite in [{a:g}, {b:g}] s", t_interval=(a, b)
             )
+    budget.forward = False  # the adjoint's backward solve (when J.backward() runs) is not counted
     return y[..., -1]

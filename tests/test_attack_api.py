@@ -271,6 +271,70 @@ ATTACKS = [
 ]
 
 
+def cost(**kw):
+    from mann_torch import tuning
+
+    kw = {"x0": X0, "t_span": (0.0, 0.05), **kw}
+    return tuning.tracking_cost(loop(), kw.pop("x0"), kw.pop("t_span"), **kw)
+
+
+# the gradient tuning's cost: id, call, error, message
+COST_ATTACKS = [
+    (
+        "adjoint-segments-of-1e9-s",
+        lambda: cost(t_span=(0.0, 1e9), adjoint=True),
+        mt.ConfigError,
+        r"max_nfe: the solve is 20,000,000,000 torchdiffeq calls",
+    ),
+    (
+        "forward-budget",
+        lambda: cost(t_span=(0.0, 1.0), max_nfe=50),
+        mt.SimulationError,
+        r"tracking_cost: the solve needed more than max_nfe=50 right-hand-side evaluations",
+    ),
+    (
+        "wall-budget",
+        lambda: cost(t_span=(0.0, 1.0), max_wall_s=1e-9),
+        mt.SimulationError,
+        r"needed more than max_wall_s of wall-clock time",
+    ),
+    (
+        "integrand-wrong-shape",
+        lambda: cost(integrand=lambda t, c: torch.zeros(5)),
+        mt.ConfigError,
+        r"integrand: expected a tensor of shape \(\) \(\*batch,\), got \(5,\) at t = 0 s",
+    ),
+    (
+        "integrand-nan",
+        lambda: cost(integrand=lambda t, c: torch.tensor(math.nan)),
+        mt.ConfigError,
+        r"integrand: expected finite values, got nan",
+    ),
+    (
+        "integrand-not-a-tensor",
+        lambda: cost(integrand=lambda t, c: 1.0),
+        mt.ConfigError,
+        r"integrand: expected a tensor .* got float",
+    ),
+    ("rtol-negative", lambda: cost(rtol=-1), mt.ConfigError, r"rtol: expected a finite number > 0, got -1"),
+    ("max_nfe-0", lambda: cost(max_nfe=0), mt.ConfigError, r"max_nfe: expected an integer >= 1, got 0"),
+    (
+        "adjoint_params-floats",
+        lambda: cost(adjoint=True, adjoint_params=(1.0,)),
+        mt.ConfigError,
+        r"adjoint_params: expected tensors, got \['float'\]",
+    ),
+]
+
+
+@pytest.mark.parametrize(
+    ("call", "error", "match"), [r[1:] for r in COST_ATTACKS], ids=[r[0] for r in COST_ATTACKS]
+)
+def test_attack_on_the_tuning_cost_is_refused_by_name(call, error, match):
+    with pytest.raises(error, match=match):
+        call()
+
+
 # id, build: on a machine without CUDA each must say so by name (torch asserts "not compiled with
 # CUDA"); where CUDA is present, an index past the devices
 CUDA_BUILDS = [

@@ -22,6 +22,8 @@ and ``c_w``), with identical gains.
 from __future__ import annotations
 
 import functools
+import math
+import numbers
 from collections.abc import Callable, Mapping, Sequence
 from typing import NamedTuple
 
@@ -29,7 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ._util import DEFAULT_DTYPE, as_tensor, check_int
+from ._util import DEFAULT_DTYPE, as_tensor, check_int, physical_memory
 from .errors import ConfigError
 from .layer import KnownFunction, MemoryAugmentedLayer
 from .layout import StateLayout
@@ -52,6 +54,27 @@ def input_sizes(n: int, N: Sequence[int]) -> list[int]:
     return m
 
 
+def _check_size(n: int, m: Sequence[int], N: Sequence[int], n_s: int, batch_shape, dtype) -> None:
+    """Refuse, before any buffer is allocated, weights and memories that cannot fit in memory (the
+    state grows with ``N`` and at least as ``2^n``: every network's input holds the earlier ones')."""
+    D = StateLayout.build(n, [(mk, Nk, n_s) for mk, Nk in zip(m, N)]).D
+    try:
+        plants = math.prod(int(b) for b in batch_shape)
+    except (TypeError, ValueError):  # a bad batch_shape is named by the layers' own check
+        return
+    itemsize = dtype.itemsize if isinstance(dtype, torch.dtype) else 8
+    need = 2 * (D - n) * max(plants, 1) * itemsize
+    limit = physical_memory()
+    if limit is not None and need > limit:
+        key = "batch_shape" if need // max(plants, 1) <= limit else "N"
+        raise ConfigError(
+            f"{key}: a controller of order n = {n} with N = {max(N)} hidden units per step and batch "
+            f"{tuple(batch_shape)} has {D - n:.3g} weights and memories per plant and needs about "
+            f"{need / 1e9:.3g} GB to build, more than the {limit / 1e9:.3g} GB of this machine's memory",
+            key=key,
+        )
+
+
 class ControlEval(NamedTuple):
     """The controller's signals at one time (all batched ``(*b, ...)``).
 
@@ -65,6 +88,14 @@ class ControlEval(NamedTuple):
     h_hat: Tensor
     u: Tensor
     steps: list
+
+
+#: The dtypes a controller may have (the paper's laws in half precision do not integrate).
+FLOAT_DTYPES = (torch.float32, torch.float64)
+
+#: The most Gauss--Legendre nodes of the gain's theta-integral (the nodes are the eigenvalues of
+#: an order x order matrix).
+MAX_QUADRATURE_ORDER = 512
 
 
 @functools.lru_cache(maxsize=16)
@@ -103,7 +134,8 @@ class BacksteppingMANN(nn.Module):
         ``h_k`` of Lemma 1). Such a step has no weights and contributes no ``Z_k``.
     quadrature_order:
         Gauss--Legendre nodes for the theta-integral of the gain, used when the plant has
-        no closed form (exact for ``g_bar`` polynomial of degree ``<= 2 order - 2`` in x_k).
+        no closed form (exact for ``g_bar`` polynomial of degree ``<= 2 order - 2`` in x_k); at
+        most ``MAX_QUADRATURE_ORDER``.
     """
 
     def __init__(
@@ -134,6 +166,18 @@ class BacksteppingMANN(nn.Module):
         self.n = check_int(n, "n", minimum=1)
         check_int(N, "N", minimum=1)
         check_int(n_s, "n_s", minimum=1)
+        if dtype not in FLOAT_DTYPES:
+            raise ConfigError(
+                f"dtype: expected one of {[str(d) for d in FLOAT_DTYPES]}, got {dtype!r}", key="dtype"
+            )
+        if check_int(seed, "seed", minimum=0) >= 2**64:
+            raise ConfigError(f"seed: expected an integer in [0, 2**64 - 1], got {seed}", key="seed")
+        if not isinstance(batch_shape, (tuple, list, torch.Size)) or not all(
+            isinstance(b, numbers.Integral) and not isinstance(b, bool) and b >= 0 for b in batch_shape
+        ):
+            raise ConfigError(
+                f"batch_shape: expected a tuple of integers >= 0, got {batch_shape!r}", key="batch_shape"
+            )
         known_h = dict(known_h or {})
         for k in known_h:
             if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= n:
@@ -149,6 +193,12 @@ class BacksteppingMANN(nn.Module):
             )
         self.memory = memory
         self.quadrature_order = check_int(quadrature_order, "quadrature_order", minimum=1)
+        if self.quadrature_order > MAX_QUADRATURE_ORDER:
+            raise ConfigError(
+                f"quadrature_order: expected at most {MAX_QUADRATURE_ORDER} nodes (their computation grows "
+                f"as the cube of the order, and float64 gains nothing far below it), got {quadrature_order}",
+                key="quadrature_order",
+            )
         kw = dict(dtype=dtype, device=device)
         self.register_buffer("K", as_tensor(K, "K", positive=True, **kw))
         self.register_buffer("k_z", as_tensor(k_z, "k_z", nonnegative=True, **kw))
@@ -158,6 +208,7 @@ class BacksteppingMANN(nn.Module):
 
         Ns = [0 if k in known_h else N for k in range(1, n + 1)]
         self.m = input_sizes(n, Ns)
+        _check_size(n, self.m, Ns, n_s if memory == "dynamic" else 0, batch_shape, dtype)
         gen = torch.Generator(device=device if device is not None else "cpu").manual_seed(int(seed))
         steps = []
         for k in range(1, n + 1):

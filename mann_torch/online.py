@@ -35,8 +35,8 @@ import torch
 from torch import Tensor, nn
 from torchdiffeq import odeint
 
-from ._util import check_int, check_shape, reject_unknown
-from .closed_loop import ClosedLoop
+from ._util import check_int, check_shape, physical_memory, reject_unknown
+from .closed_loop import ClosedLoop, check_same_dtype_and_device
 from .controller import BacksteppingMANN, ControlEval
 from .errors import ConfigError, ShapeError, SimulationError
 from .plants import PlantFunctions, StrictFeedbackPlant
@@ -49,6 +49,11 @@ __all__ = ["OnlineController", "ONLINE_METHODS", "rk4_step"]
 
 #: torchdiffeq methods the controller's state may be advanced with (fixed-step RK4 or adaptive dopri5).
 ONLINE_METHODS = ("rk4", "dopri5")
+
+
+#: State-sized arrays one step holds at the least (the RK4 stages, their sums, the field's
+#: temporaries): the up-front estimate that refuses a batch that cannot fit in memory.
+STEP_COPIES = 12
 
 
 class _OverBudget(Exception):
@@ -347,7 +352,9 @@ class OnlineController(nn.Module):
         ):
             if isinstance(v, bool) or not isinstance(v, numbers.Real) or not 0 < v < math.inf:
                 raise ConfigError(f"{name}: expected a finite number > 0, got {v!r}", key=name)
-        _check_same_dtype_and_device(controller, plant, reference)
+        check_same_dtype_and_device(
+            dict(controller=controller, plant=plant, reference=reference), whole="OnlineController"
+        )
         self.controller, self.plant, self.reference = controller, plant, reference
         self.n = controller.n
         self.layout = controller.layout
@@ -436,6 +443,16 @@ class OnlineController(nn.Module):
                 want = self.theta.shape[-1]
                 errors.append(f"theta: expected shape (*batch, {want}), got {tuple(theta.shape)}")
                 return
+            if not bool((theta.abs() <= self.max_abs_state).all()):  # non-finite too
+                errors.append(
+                    f"theta: expected finite values with |theta| <= max_abs_state = {self.max_abs_state:g}"
+                )
+                return
+        t = state_dict.get(prefix + "t")
+        if isinstance(t, Tensor) and t.numel() == 1 and math.isinf(float(t)):
+            errors.append(f"t: expected a finite time (or nan: not started), got {float(t)}")
+            return
+        if isinstance(theta, Tensor):
             self.theta = self.theta.new_empty(theta.shape)
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing, unexpected, errors)
 
@@ -480,6 +497,7 @@ class OnlineController(nn.Module):
         if kind is not None:
             what = "complex numbers (the imaginary part would be lost)" if kind == "complex" else kind
             raise ConfigError(f"x: expected a real measurement (*batch, {self.n}), got {what}", key="x")
+        self._check_batch_fits(tuple(x.shape))
         x = torch.as_tensor(x, dtype=dtype, device=device)
         check_shape(x, (self.n,), "x")
         batch, have = x.shape[:-1], self.theta.shape[:-1]
@@ -498,6 +516,23 @@ class OnlineController(nn.Module):
                 + f"), got {tuple(x.shape)}"
             )
         return x.expand(joint + (self.n,))
+
+    def _check_batch_fits(self, shape: tuple) -> None:
+        """Refuse, before ``x`` is converted or anything allocated, a measurement of ``shape`` whose
+        batch's state and a step's temporaries cannot fit in memory."""
+        batch = tuple(shape[:-1])
+        if not batch or batch == tuple(self.theta.shape[:-1]):
+            return
+        plants = max(math.prod(batch), math.prod(self.theta.shape[:-1]))
+        D, limit = self.layout.D, physical_memory()
+        need = STEP_COPIES * plants * D * self.theta.element_size()
+        if limit is not None and need > limit:
+            raise ConfigError(
+                f"x: a step of {plants:,} plants with {D:,} state entries each needs about "
+                f"{need / 1e9:.3g} GB ({STEP_COPIES} copies of the state), more than the "
+                f"{limit / 1e9:.3g} GB of this machine's memory; the controller's state is unchanged",
+                key="x",
+            )
 
     def _check_measurement(self, x: Tensor) -> None:
         """A :class:`ConfigError` for an entry of ``x`` that is not finite or above ``max_abs_state``."""
@@ -599,7 +634,8 @@ class OnlineController(nn.Module):
         ShapeError
             If ``x`` is not ``(*batch, n)`` or its batch does not broadcast to the controller's.
         ConfigError
-            If ``x`` is not finite, or ``t`` / ``dt`` are not valid times.
+            If ``x`` is not finite, or ``t`` / ``dt`` are not valid times, or a new batch's state
+            and a step's temporaries (``STEP_COPIES`` copies) would exceed the machine's memory.
         SimulationError
             If the integrated state is not finite.
         In every case the controller's state is left as it was.
@@ -717,18 +753,3 @@ class OnlineController(nn.Module):
 def _same_view(a: Tensor, b: Tensor) -> bool:
     """Whether ``a`` and ``b`` are the same view of the same memory."""
     return a.data_ptr() == b.data_ptr() and a.shape == b.shape and a.stride() == b.stride()
-
-
-def _check_same_dtype_and_device(controller, plant, reference) -> None:
-    """Every buffer of the three modules in the controller's dtype and on its device (else the solve
-    would fail deep inside with a matmul message)."""
-    K = controller.K
-    for name, module in (("controller", controller), ("plant", plant), ("reference", reference)):
-        for bname, b in module.named_buffers():
-            if (b.is_floating_point() and b.dtype != K.dtype) or b.device != K.device:
-                raise ConfigError(
-                    f"{name}: expected {K.dtype} on {K.device} (the controller's K), got {bname} as "
-                    f"{b.dtype} on {b.device}; build them with the same dtype and device, or convert the "
-                    "OnlineController as a whole (.to(...), .float(), .double())",
-                    key=name,
-                )

@@ -246,6 +246,27 @@ def test_load_state_dict_rejects_another_layout():
         nn_online.load_state_dict(mann_online.state_dict())
 
 
+@pytest.mark.parametrize(
+    ("key", "value", "match"),
+    [
+        ("theta", math.nan, r"theta: expected finite values with \|theta\| <= max_abs_state = 1e\+08"),
+        ("theta", 1e200, r"theta: expected finite values"),
+        ("t", math.inf, r"t: expected a finite time \(or nan: not started\), got inf"),
+    ],
+    ids=["theta-nan", "theta-1e200", "t-inf"],
+)
+def test_attack_load_state_dict_refuses_values_and_keeps_the_state(key, value, match):
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1))
+    online.step(X, 0.0, 0.002)
+    before = {k: v.clone() for k, v in online.state_dict().items()}
+    bad = {k: v.clone() for k, v in before.items()}
+    bad[key] = torch.full_like(bad[key], value) if key == "t" else bad[key].fill_(value)
+    with pytest.raises(RuntimeError, match=match):
+        online.load_state_dict(bad)
+    for k, v in online.state_dict().items():
+        torch.testing.assert_close(v, before[k], rtol=0, atol=0)
+
+
 def test_dtype_and_device_follow_the_module():
     online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1)).float()
     u = online.step(np.zeros(2), 0.0, 0.001)  # an array-like measurement is converted
@@ -387,14 +408,32 @@ ATTACKS = [
         mt.ConfigError,
         r"dt: expected a number, got a tensor of shape \(2,\)",
     ),
+    # a second round of cases, on the controller as it now is
+    (
+        "x-batch-beyond-memory",
+        {},
+        lambda o: o.step(torch.zeros(1, 2).expand(10**12, 2), 0.002, 1e-3),
+        mt.ConfigError,
+        r"x: a step of 1,000,000,000,000 plants with 274 state entries each needs about .* GB of this "
+        r"machine's memory; the controller's state is unchanged",
+    ),
+    (
+        "x-float32-huge-batch-not-converted",
+        {},
+        lambda o: o.step(torch.zeros(1, 2, dtype=torch.float32).expand(10**12, 2), 0.002, 1e-3),
+        mt.ConfigError,
+        r"x: a step of 1,000,000,000,000 plants",
+    ),
 ]
 
 
+@pytest.mark.parametrize("rhs", ["stacked", "reference"])
 @pytest.mark.parametrize(
     ("kw", "call", "error", "match"), [r[1:] for r in ATTACKS], ids=[r[0] for r in ATTACKS]
 )
-def test_attack_is_refused_by_name_and_leaves_the_state(kw, call, error, match):
-    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), **kw)
+def test_attack_is_refused_by_name_and_leaves_the_state(kw, call, error, match, rhs):
+    """Each attack on both right-hand sides: the same error, the state untouched."""
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), rhs=rhs, **kw)
     if call is None:  # the first step itself is the attack: nothing to estimate from
         with pytest.raises(error, match=match):
             online.step(X, 0.0, 1e6)
@@ -443,6 +482,19 @@ BAD_BUILDS = [
         lambda: mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), max_wall_s=0),
         mt.ConfigError,
         r"max_wall_s: expected a finite number > 0, got 0",
+    ),
+    (
+        "reference-on-meta",
+        lambda: mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1).to("meta")),
+        mt.ConfigError,
+        r"reference: expected torch.float64 on cpu \(the controller's K\), got value as torch.float64 "
+        r"on meta",
+    ),
+    (
+        "controller-on-meta",
+        lambda: mt.OnlineController(paper_controller().to("meta"), mt.paper_plant(), mt.Constant(0.1)),
+        mt.ConfigError,
+        r"controller: expected a controller with values, got one on the meta device",
     ),
 ]
 

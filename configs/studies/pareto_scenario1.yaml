@@ -6,10 +6,10 @@ study:
   kind: pareto
   change: 2                 # t = 10 s: f x 2 after the x 20 of t = 5 s
   seed_key: initial_weights.seed
-  oracle: {point: 49, controller: mann}   # K = 20, C_w = C_v = 10, c_w = 0.75, seed 0: the paper's constants
+  oracle: {point: 161, controller: mann}   # K = 20, C_w = C_v = 10, c_w = 0.75, seed 0: the paper's constants
   description: >
     NN, MANN, the static memory (M_r = c_w q) and MANN with n_s = 2 (slots drawn uniform, so they
-    differ) over K, C_w = C_v, c_w and three weight seeds; the memory-less NN does not depend on c_w
+    differ) over K, C_w = C_v, c_w and ten weight seeds; the memory-less NN does not depend on c_w
     (its points of one K, C_w and seed are one solve).
 set:
   controllers:
@@ -23,7 +23,7 @@ set:
 grid:
   constants.K: [10, 20, 40]
   constants.c_w: [0.25, 0.75, 1.5]
-  initial_weights.seed: [0, 1, 2]
+  initial_weights.seed: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
 zip:
   constants.C_w: [5, 10, 20, 40]
   constants.C_v: [5, 10, 20, 40]

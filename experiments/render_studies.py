@@ -81,13 +81,16 @@ def gain_sentence(spec, rows: list[dict], *, short: bool = False) -> str:
         if _finite(r.get("change_gamma_eq")) and _finite(r.get("change_gamma_w_1"))
     ]
     over_w1, over_naive = _median(spec, eq, "q"), _median(spec, eq, "q_naive")
+    once = [r for r in eq if r.get("change_crossings") == 1]
     within = _pct_share(_share(spec, eq, "q", spec.margin))
+    within_once = _pct_share(_share(spec, once, "q", spec.margin))
     seeds = len({r.get(spec.seed_key) for r in mem})
     if short:
         return (
             f"The memory acts as a gain: each memory point settles like the NN with C_w = C_v raised by a "
             f"factor γ_eq that is {fmt_interval(over_w1)} times the factor γ_1 the loop predicts, measured "
-            f"in the run ({within} of the {len(eq)} points within ±{spec.margin:.0%}), and "
+            f"in the run ({within} of the {len(eq)} points within ±{spec.margin:.0%}; {within_once} where "
+            "the NN's settling curve is crossed once), and "
             f"{fmt_interval(over_naive)} times the 1 + c_w assumed before."
         )
     return (
@@ -97,7 +100,9 @@ def gain_sentence(spec, rows: list[dict], *, short: bool = False) -> str:
         f"whose gains C_w = C_v are γ_eq times its own, and γ_eq is {fmt_interval(over_w1)} times the "
         "W-path factor γ_1 that the loop predicts and the run measures "
         f"([the derivation](equivalent_gain.md); {within} of the points individually within "
-        f"±{spec.margin:.0%}), but {fmt_interval(over_naive)} "
+        f"±{spec.margin:.0%}, {within_once} of the {len(once)} whose NN curve is crossed once: the others "
+        "are matched on a curve that rises again at high gains), but "
+        f"{fmt_interval(over_naive)} "
         "times the 1 + c_w that the earlier studies assumed (medians and shares with 95% cluster-bootstrap "
         "intervals over the weight seeds)."
     )

@@ -183,3 +183,13 @@ def test_each_committed_study_page_is_what_its_committed_outputs_render(study_di
 
 def test_the_committed_studies_include_the_three_the_answer_rests_on():
     assert {d.name for d in COMMITTED} >= {"equivalent_gain", "regimes", "noise"}
+
+
+def test_a_settling_curve_that_rises_again_is_crossed_twice():
+    from mann_torch.outputs.studies import _crossings
+
+    u_shaped = [6.0, 2.8, 1.0, 0.58, 0.70, 1.8]  # the NN's settling time over its gains
+    assert _crossings(u_shaped, 0.75) == 2  # on the falling branch and on the rising one
+    assert _crossings(u_shaped, 3.0) == 1
+    assert _crossings(u_shaped, 0.5) == 0
+    assert _crossings([3.0, 2.0, 1.0], 2.0) == 1  # a grid point itself counts once

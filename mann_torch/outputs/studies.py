@@ -107,6 +107,14 @@ def _inverse_loglog(xs: np.ndarray, ys: np.ndarray, y: float) -> tuple[float | N
     return None, None, "below" if ly.min() > target else "above"
 
 
+def _crossings(ys: np.ndarray, y: float) -> int:
+    """How many brackets of the curve ``ys`` reach ``y``: more than one where the NN's settling time
+    is not monotone in its gain (it falls, then rises again at high gains), so that the match
+    :func:`_inverse_loglog` takes, the smallest gain, is one of several."""
+    d = np.asarray(ys, dtype=float) - y
+    return int(np.sum((d[:-1] * d[1:] < 0) | (d[:-1] == 0)) + (d[-1] == 0))
+
+
 def _curves(rows, keys, baseline, change: int, fields: Sequence[str]) -> dict[tuple, dict[str, np.ndarray]]:
     """Per matching key, the baseline's ``gain`` and ``fields`` of change ``change`` (0: start-up),
     sorted by gain, one entry per distinct gain, only gains where the settling time exists."""
@@ -197,6 +205,7 @@ def _gain_extract(spec, keys: Sequence[str], rows: list[dict]) -> list[dict]:
                 g_eq, j, cens = _inverse_loglog(curve["gain"], curve["settling_time"], T)
                 base[f"{prefix}_gamma_eq"] = None if g_eq is None else g_eq / c["C_w"]
                 base[f"{prefix}_gamma_eq_censored"] = cens or None
+                base[f"{prefix}_crossings"] = _crossings(curve["settling_time"], T)
                 if j is not None:  # the bracket, and whether the curve falls all the way to it
                     base[f"{prefix}_bracket_low"] = float(curve["gain"][j])
                     base[f"{prefix}_bracket_high"] = float(curve["gain"][j + 1])
@@ -272,6 +281,11 @@ def _gain_render(spec, keys: Sequence[str], flat: list[dict]) -> list[str]:
         have = [f for f in sub if _finite(f.get("change_gamma_eq"))]
         cens = {c: sum(1 for f in sub if f.get("change_gamma_eq_censored") == c) for c in ("below", "above")}
         unsettled = sum(1 for f in sub if not _finite(f.get("change_settling_time")))
+        once = [
+            {**f, "eq_over_w1": f["change_gamma_eq"] / f["change_gamma_w_1"]}
+            for f in have
+            if f.get("change_crossings") == 1 and _finite(f.get("change_gamma_w_1"))
+        ]
         ratios = {}
         for name in ("naive", "rho", "w_1", "w_mean"):
             vals = []
@@ -294,6 +308,8 @@ def _gain_render(spec, keys: Sequence[str], flat: list[dict]) -> list[str]:
                 f"{cens['below']} / {cens['above']} / {unsettled}",
                 fmt_interval(_stat(spec, have, "change_gamma_eq")),
                 *[fmt_interval(ratios[n]) for n in ("naive", "rho", "w_1", "w_mean")],
+                sum(1 for f in have if (f.get("change_crossings") or 0) > 1),
+                fmt_interval(_stat(spec, once, "eq_over_w1")),
             ]
         )
     lines += md_table(
@@ -306,9 +322,17 @@ def _gain_render(spec, keys: Sequence[str], flat: list[dict]) -> list[str]:
             "gamma_eq / (1 + c_w rho)",
             "gamma_eq / gamma_1",
             "gamma_eq / mean gamma_k",
+            "matched on a curve it crosses more than once",
+            "gamma_eq / gamma_1, curve crossed once",
         ],
         body,
     )
+    lines += [
+        "",
+        "Where the NN's settling time is not monotone in its gain (it falls, then rises again at high "
+        "gains) a memory point's settling time can be met at more than one gain; gamma_eq is then the "
+        "smallest, and the last column leaves those points out.",
+    ]
     lines += ["", f"### Settling time at the matched gain, change {k}", ""]
     lines += [
         "The memory point's settling time over the NN's at C_w = C_v = gamma C_w (interpolated on its "
@@ -760,6 +784,8 @@ def _gain_figures(spec, keys, flat: list[dict], out_dir: Path, title: str) -> li
             ax.scatter(xs, ys, s=9, marker=markers[i % len(markers)], alpha=0.6, label=fam)
             if xs:
                 lim = [min(lim[0], *xs, *ys), max(lim[1], *xs, *ys)]
+        ax.set_xscale("log")  # factors: a ratio reads the same anywhere on the axis
+        ax.set_yscale("log")
         ax.set_xlabel(f"predicted factor: {label}")
         ax.set_ylabel("equivalent gain factor gamma_eq (measured)")
         ax.grid(alpha=0.3)

@@ -249,8 +249,11 @@ class PlantSpec(StrictModel):
     """``name`` of a built-in plant with ``params``, or ``factory: "module:function"`` returning a
     StrictFeedbackPlant (called under the rules of :mod:`mann_torch.runner.imports`)."""
 
+    #: built-in plant: ``paper``, Sec. 5: ``f_i`` = a(-``x_i``/2 + ``x_i``^2), ``g_i`` = 1 + b ``x_i``^2
     name: Literal["paper"] | None = "paper"
+    #: ``module:function`` returning a StrictFeedbackPlant, called with ``params``
     factory: Text | None = None
+    #: keyword arguments of the plant (paper plant: order ``n``, ``a``, ``b``)
     params: dict[str, Any] = Field(default_factory=dict)
 
     @model_validator(mode="after")
@@ -276,23 +279,35 @@ class PlantSpec(StrictModel):
 
 
 class ConstantRef(StrictModel):
+    #: a constant reference ``y_d``(t) = ``value``
     kind: Literal["constant"] = "constant"
+    #: ``y_d`` (the paper's 0.1)
     value: FiniteFloat = 0.1
 
 
 class SinusoidRef(StrictModel):
+    #: ``y_d``(t) = offset + amplitude sin(omega t + phase)
     kind: Literal["sinusoid"]
+    #: amplitude of ``y_d``
     amplitude: FiniteFloat = 0.1
+    #: angular frequency (rad/s)
     omega: PositiveFloat = 1.0
+    #: phase at t = 0 (rad)
     phase: FiniteFloat = 0.0
+    #: mean of ``y_d``
     offset: FiniteFloat = 0.0
 
 
 class SmoothStepRef(StrictModel):
+    #: a smooth step of ``y_d`` from ``start`` to ``end``, centred at ``t0``, width ``tau``
     kind: Literal["smooth_step"]
+    #: ``y_d`` before the step
     start: FiniteFloat = 0.0
+    #: ``y_d`` after the step
     end: FiniteFloat = 0.1
+    #: centre of the step (s)
     t0: FiniteFloat = 5.0
+    #: width of the step (s)
     tau: PositiveFloat = 0.5
 
 
@@ -300,16 +315,21 @@ ReferenceSpec = Annotated[ConstantRef | SinusoidRef | SmoothStepRef, Field(discr
 
 
 class ChangeSpec(StrictModel):
+    #: time of the abrupt change (s), in [0, horizon)
     t: NonNegFloat
+    #: ``scale``: ``f_i`` becomes ``value`` ``f_i``; ``shift``: ``f_i`` + ``value``
     kind: Literal["scale", "shift"]
+    #: factor (``scale``) or offset (``shift``) applied from ``t`` on
     value: FiniteFloat
     # null: every f_i; an empty list would read as "none" but was taken as "all": refused
+    #: the ``f_i`` changed, 1-based (null: every ``f_i``)
     components: Annotated[list[Annotated[int, Number, Field(ge=1)]], Field(min_length=1)] | None = None
 
 
 class ScenarioSpec(StrictModel):
     """One of the paper's scenarios (1, 2, 3) as a preset."""
 
+    #: the paper's scenario 1, 2 or 3 (Sec. 5): its changes of f
     scenario: Annotated[Literal[1, 2, 3], Number]
 
 
@@ -327,10 +347,15 @@ class RegimeSpec(StrictModel):
     the first switch at ``start`` (default ``period``). A level is a number, or a list of one value
     per ``f_i`` (``[[20, 1], [1, 20]]``: ``f_1`` and ``f_2`` in turn; then without ``components``)."""
 
+    #: the levels taken in turn: a number, or one value per ``f_i``
     regimes: Annotated[list[RegimeLevel], Field(min_length=2, max_length=64)]
+    #: time between switches (s)
     period: PositiveFloat
+    #: time of the first switch (s); null: ``period``
     start: PositiveFloat | None = None
+    #: ``scale``: ``f_eff`` = level f; ``shift``: ``f_eff`` = f + level
     kind: Literal["scale", "shift"] = "scale"
+    #: the ``f_i`` the levels apply to, 1-based (null: every ``f_i``)
     components: Annotated[list[Annotated[int, Number, Field(ge=1)]], Field(min_length=1)] | None = None
 
 
@@ -361,13 +386,17 @@ class NoiseSpec(StrictModel):
     """Measurement noise on what the controller sees (:class:`~mann_torch.BandLimitedNoise`):
     ``std`` per state component (one number: the same for all), ``bandwidth`` in Hz."""
 
+    #: standard deviation of the noise on each ``x_i`` (one number: the same for all)
     std: Annotated[
         Annotated[list[NonNegFloat], Field(min_length=1), Tag("list[NonNegFloat]")]
         | Annotated[NonNegFloat, Tag("NonNegFloat")],
         Discriminator(lambda v: "list[NonNegFloat]" if isinstance(v, (list, tuple)) else "NonNegFloat"),
     ]
+    #: highest frequency of the noise (Hz)
     bandwidth: PositiveFloat
+    #: seed of the noise's random frequencies and phases
     seed: Annotated[int, Number, AfterValidator(_seed)] = 0
+    #: number of sinusoids summed to form the noise
     n_terms: Annotated[int, Number, Field(ge=1, le=4096)] = 64
     #: flat: frequencies uniform in (0, bandwidth]; log: log-uniform over three decades below it
     spectrum: Literal["flat", "log"] = "flat"
@@ -381,13 +410,21 @@ MemorySlots = Annotated[int, Number, Field(ge=1, le=1024)]
 class Constants(StrictModel):
     """Design constants with the paper's names (Sec. 5 defaults)."""
 
+    #: gain constant K of the gains ``K_k`` (Sec. 4.2)
     K: PositiveFloat = 20.0
+    #: learning rate ``C_w`` of the output weights ``W_hat_i`` (eq. nnupdate)
     C_w: PositiveFloat = 10.0
+    #: learning rate ``C_v`` of the input weights ``V_hat_i`` (eq. nnupdate)
     C_v: PositiveFloat = 10.0
+    #: leakage kappa of the update laws (eq. nnupdate; the theorem's 1/sqrt(K))
     kappa: NonNegFloat = 0.0
+    #: gain ``k_z`` on ||``W_hat_k``|| ||``mu_k``|| in ``K_k`` (the theorem's K)
     k_z: NonNegFloat = 0.0
+    #: memory write constant ``c_w`` (eq. memorywrite; 0: memory never written with new input)
     c_w: NonNegFloat = 0.75
+    #: hidden units N of every step's network
     N: HiddenUnits = 6
+    #: memory slots ``n_s`` of every step's memory ``mu_i`` (N x ``n_s``)
     n_s: MemorySlots = 1
 
 
@@ -395,26 +432,42 @@ class WeightsSpec(StrictModel):
     """Initial weights: a ``scheme`` with ``seed`` and ``scale``, or an ``.npz`` ``file``
     holding ``W_hat_1, V_hat_1, mu_1, W_hat_2, ...`` in the layouts of ``docs/paper.md``."""
 
+    #: initial ``W_hat_i``, ``V_hat_i``: ``uniform`` (scale U[0, 1)), ``normal`` (scale N(0, 1)), ``zeros``
     scheme: Literal["uniform", "normal", "zeros"] = "uniform"
+    #: seed of the one generator that draws ``W_hat_1``, ``V_hat_1``, ``mu_1``, ``W_hat_2``, ... in order
     seed: Annotated[int, Number, AfterValidator(_seed)] = 0
+    #: factor of the drawn initial weights
     scale: PositiveFloat = 1.0
+    #: initial memories ``mu_i``: the same schemes as ``scheme``
     mu_scheme: Literal["uniform", "normal", "zeros"] = "zeros"
+    #: ``.npz`` of initial arrays by name (``W_hat_k``, ``V_hat_k``, ``mu_k``); overrides the scheme
     file: Text | None = None
 
 
 class ControllerSpec(StrictModel):
     """One controller to compare: a memory mode plus any overrides of the shared constants."""
 
+    #: ``dynamic`` (MANN), ``off`` (plain NN) or ``static`` (ablation ``M_r`` = ``c_w`` q)
     memory: Literal["dynamic", "static", "off"] = "dynamic"
+    #: this controller's K (null: ``constants.K``)
     K: PositiveFloat | None = None
+    #: this controller's ``C_w`` (null: ``constants.C_w``)
     C_w: PositiveFloat | None = None
+    #: this controller's ``C_v`` (null: ``constants.C_v``)
     C_v: PositiveFloat | None = None
+    #: this controller's kappa (null: ``constants.kappa``)
     kappa: NonNegFloat | None = None
+    #: this controller's ``k_z`` (null: ``constants.k_z``)
     k_z: NonNegFloat | None = None
+    #: this controller's ``c_w`` (null: ``constants.c_w``)
     c_w: NonNegFloat | None = None
+    #: this controller's N (null: ``constants.N``)
     N: HiddenUnits | None = None
+    #: this controller's ``n_s`` (null: ``constants.n_s``)
     n_s: MemorySlots | None = None
+    #: keys of ``initial_weights`` for this controller (over the shared ones)
     initial_weights: WeightsSpec | None = None
+    #: name in tables and figure legends (null: the controller's key)
     label: Text | None = None
 
     @field_validator("memory", mode="before")
@@ -439,19 +492,30 @@ class SolverSpec(StrictModel):
     a config accepts exactly the options ``simulate`` accepts. Only ``record`` (the runner's record
     level), ``progress`` and ``chunking`` are set by the runner, not by the config."""
 
+    #: torchdiffeq method (adaptive or fixed-step)
     method: Literal[ADAPTIVE_METHODS + FIXED_METHODS] = "dopri5"
+    #: relative tolerance of the adaptive solver
     rtol: Annotated[float, Number, Field(gt=0, lt=1, allow_inf_nan=False)] = 1e-8
+    #: absolute tolerance of the adaptive solver
     atol: PositiveFloat = 1e-10
+    #: step (s) of a fixed-step method (required there); a first step for adaptive ones
     step_size: PositiveFloat | None = None
+    #: spacing of the recorded output times (s); change times are always added
     dt_out: PositiveFloat = 0.01
+    #: longest stretch of output (s) between progress reports and divergence checks
     max_segment: PositiveFloat | None = 1.0
+    #: a state entry of larger magnitude counts as diverged
     max_abs_state: PositiveFloat = 1e8
+    #: budget of right-hand-side evaluations for one solve (null: no limit)
     max_nfe: Annotated[int, Number, Field(ge=1)] | None = 100_000
     #: wall-clock seconds a solve may take (None: no limit), beside max_nfe: a runaway (noise of a
     #: huge bandwidth or std) stops with what was solved kept
     max_wall_s: PositiveFloat | None = None
+    #: ``torchdiffeq`` (the integrator of record) or ``fast`` (the package's dopri5)
     solver: Literal[SOLVERS] = "torchdiffeq"
+    #: with ``solver: fast``: compile the solve with torch.compile
     compile: StrictBool = False
+    #: right-hand side: ``reference`` (step by step), ``stacked`` or ``auto``
     rhs: Literal[RHS_CHOICES] = "auto"
     #: the fast solver's step control of a batch: ``per_plant`` (each plant its own steps, so a sweep
     #: point's result is its solo run's whatever the grid around it), ``shared`` (one step for the
@@ -488,7 +552,9 @@ class SolverSpec(StrictModel):
 class SettlingSpec(StrictModel):
     """Settling band: ``|e_1| <= band * max|y_d|`` if ``relative`` else ``|e_1| <= band``."""
 
+    #: settling band on |``e_1``| (the paper's 1e-3 of ``y_d``: 0.1 %)
     band: PositiveFloat = 1e-3
+    #: true: the band is relative to max |``y_d``|; false: absolute
     relative: StrictBool = True
 
 
@@ -499,41 +565,67 @@ class OutputSpec(StrictModel):
     whose window the memory figure shows (``memory_figure_change``, 1-based: the paper's Fig. 3
     shows the third; the last change where there are fewer)."""
 
+    #: folder the run directory is made in
     dir: Text = "runs"
+    #: write TensorBoard event files
     tensorboard: StrictBool = True
+    #: draw the figures
     figures: StrictBool = True
+    #: save each controller's trajectory
     save_trajectory: StrictBool = True
+    #: most points per TensorBoard curve
     max_points: Annotated[int, Number, Field(ge=2)] = 1000
+    #: show progress while solving
     progress: StrictBool = True
+    #: controller the others' reductions are relative to (null: first without memory)
     baseline: Name | None = None
+    #: the change (1-based) whose window the memory figure shows
     memory_figure_change: Annotated[int, Number, Field(ge=1)] = 3
+    #: file formats of the figures
     figure_formats: Annotated[list[Literal["png", "pdf", "svg"]], Field(min_length=1)] = ["png"]
 
 
 class PaperValues(StrictModel):
     """Values the paper reports, for side-by-side tables: settling times per change (None where not given)."""
 
+    #: per controller, the paper's settling times (s) after each change (null: not given)
     settling_times: dict[str, list[PositiveFloat | None]] = Field(default_factory=dict)
 
 
 class ExperimentConfig(StrictModel):
     """A whole experiment (see the module docstring)."""
 
+    #: name of the experiment (part of the run directory's name)
     name: Name = "experiment"
+    #: one line on what the experiment shows
     description: Text = ""
+    #: the strict-feedback plant
     plant: PlantSpec = Field(default_factory=PlantSpec)
+    #: the reference ``y_d``(t) (``kind`` picks the form)
     reference: ReferenceSpec = Field(default_factory=ConstantRef)
+    #: abrupt changes of f: a scenario preset, recurring regimes or a list
     changes: ChangesSpec = Field(default_factory=list)
+    #: measurement noise on what the controllers see (null: none)
     noise: NoiseSpec | None = None
+    #: torch device of the solves (``cpu``, ``cuda``, ``cuda:1``)
     device: Text = "cpu"
+    #: the controllers compared, by name
     controllers: dict[str, ControllerSpec] = Field(default_factory=_default_controllers)
+    #: design constants shared by every controller
     constants: Constants = Field(default_factory=Constants)
+    #: x(0), one value per state (null: zeros)
     initial_state: list[FiniteFloat] | None = None
+    #: initial weights and memories shared by every controller
     initial_weights: WeightsSpec = Field(default_factory=WeightsSpec)
+    #: options of the closed-loop solve
     solver: SolverSpec = Field(default_factory=SolverSpec)
+    #: end time of the solve (s), from t = 0
     horizon: PositiveFloat = 30.0
+    #: settling band of the settling times
     settling: SettlingSpec = Field(default_factory=SettlingSpec)
+    #: what the run writes
     output: OutputSpec = Field(default_factory=OutputSpec)
+    #: values the paper reports, shown beside the run's (null: none)
     paper: PaperValues | None = None
 
     @field_validator("controllers")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import numbers
 import os
 from typing import Any
@@ -118,3 +119,50 @@ def reject_unknown(kwargs: dict, where: str) -> None:
     if kwargs:
         names = ", ".join(sorted(kwargs))
         raise ConfigError(f"{where}: unknown keyword argument(s): {names}", key=sorted(kwargs)[0])
+
+
+#: torchdiffeq's methods that simulate and tracking_cost accept (the solve layer re-exports them).
+ADAPTIVE_METHODS = ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun")
+FIXED_METHODS = ("euler", "midpoint", "heun3", "rk4", "explicit_adams", "implicit_adams")
+
+
+def check_t_span(t_span: Any) -> tuple[float, float]:
+    """``(t_start, t_end)`` as floats: two finite numbers with ``t_end > t_start`` (a string would
+    unpack as digits, a bool as 0 or 1: both refused). One check for simulate and tracking_cost."""
+    try:
+        if isinstance(t_span, (str, bytes)) or len(t_span) != 2:
+            raise TypeError
+        if any(isinstance(v, bool) or getattr(v, "dtype", None) in (bool, torch.bool) for v in t_span):
+            raise TypeError
+        t0, t1 = (float(v) for v in t_span)
+    except (TypeError, ValueError, RuntimeError):  # RuntimeError: a tensor of several values
+        raise ConfigError(
+            f"t_span: expected (t_start, t_end), two numbers, got {t_span!r}", key="t_span"
+        ) from None
+    if not (math.isfinite(t0) and math.isfinite(t1) and t1 > t0):
+        raise ConfigError(f"t_span: expected finite t_end > t_start, got {t_span!r}", key="t_span")
+    return t0, t1
+
+
+def check_seed(seed: Any, name: str = "seed") -> int:
+    """``seed`` if it is an integer ``torch.Generator`` takes: ``[0, 2**64 - 1]``, not a bool."""
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= seed < 2**64:
+        raise ConfigError(
+            f"{name}: expected an integer in [0, 2**64 - 1] (the range of torch.Generator's seeds), got "
+            f"{seed!r}",
+            key=name,
+        )
+    return int(seed)
+
+
+def check_broadcasts(t: Tensor, batch_shape: tuple, name: str) -> None:
+    """Refuse a constant whose shape does not broadcast against ``batch_shape`` (else the solve fails
+    with torch's broadcast message)."""
+    try:
+        torch.broadcast_shapes(t.shape, tuple(batch_shape))
+    except RuntimeError:
+        raise ConfigError(
+            f"{name}: expected a shape that broadcasts against batch_shape {tuple(batch_shape)}, got "
+            f"{tuple(t.shape)}",
+            key=name,
+        ) from None

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ._util import DEFAULT_DTYPE, as_tensor, check_int, physical_memory
+from ._util import DEFAULT_DTYPE, as_tensor, check_broadcasts, check_int, check_seed, physical_memory
 from .errors import ConfigError
 from .layer import KnownFunction, MemoryAugmentedLayer
 from .layout import StateLayout
@@ -170,8 +170,7 @@ class BacksteppingMANN(nn.Module):
             raise ConfigError(
                 f"dtype: expected one of {[str(d) for d in FLOAT_DTYPES]}, got {dtype!r}", key="dtype"
             )
-        if check_int(seed, "seed", minimum=0) >= 2**64:
-            raise ConfigError(f"seed: expected an integer in [0, 2**64 - 1], got {seed}", key="seed")
+        check_seed(seed)
         if not isinstance(batch_shape, (tuple, list, torch.Size)) or not all(
             isinstance(b, numbers.Integral) and not isinstance(b, bool) and b >= 0 for b in batch_shape
         ):
@@ -202,6 +201,8 @@ class BacksteppingMANN(nn.Module):
         kw = dict(dtype=dtype, device=device)
         self.register_buffer("K", as_tensor(K, "K", positive=True, **kw))
         self.register_buffer("k_z", as_tensor(k_z, "k_z", nonnegative=True, **kw))
+        check_broadcasts(self.K, batch_shape, "K")
+        check_broadcasts(self.k_z, batch_shape, "k_z")
         theta, w = _gauss_legendre_01(self.quadrature_order)
         self.register_buffer("_theta", torch.tensor(theta, **kw), persistent=False)
         self.register_buffer("_theta_w", torch.tensor(w, **kw), persistent=False)

@@ -17,7 +17,7 @@ from torch import Tensor, nn
 
 from . import memory as _memory
 from . import network as _net
-from ._util import DEFAULT_DTYPE, as_tensor, check_int, check_shape, col
+from ._util import DEFAULT_DTYPE, as_tensor, check_broadcasts, check_int, check_shape, col
 from .errors import ConfigError, ShapeError
 
 __all__ = ["MemoryAugmentedLayer", "KnownFunction", "StepEval", "MEMORY_MODES", "INIT_SCHEMES"]
@@ -120,6 +120,8 @@ class MemoryAugmentedLayer(nn.Module):
         self.register_buffer("C_v", as_tensor(C_v, "C_v", positive=True, **kw))
         self.register_buffer("kappa", as_tensor(kappa, "kappa", nonnegative=True, **kw))
         self.register_buffer("c_w", as_tensor(c_w, "c_w", nonnegative=True, **kw))
+        for name in ("C_w", "C_v", "kappa", "c_w"):
+            check_broadcasts(getattr(self, name), tuple(batch_shape), name)
         W, V, mu = self._initial_weights(
             init, init_scale, mu_init, generator, tuple(batch_shape), dtype, device
         )

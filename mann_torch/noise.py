@@ -26,7 +26,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from ._util import DEFAULT_DTYPE, as_tensor, check_int, physical_memory
+from ._util import DEFAULT_DTYPE, as_tensor, check_int, check_seed, physical_memory
 from .errors import ConfigError
 
 __all__ = ["BandLimitedNoise", "SPECTRA"]
@@ -113,7 +113,7 @@ class BandLimitedNoise(nn.Module):
                 f"than the {limit / 1e9:.3g} GB of this machine's memory",
                 key="n_terms" if 16 * n * self.n_terms > limit else "batch_shape",
             )
-        gen = torch.Generator(device="cpu").manual_seed(check_int(seed, "seed", minimum=0))
+        gen = torch.Generator(device="cpu").manual_seed(check_seed(seed))
         if spectrum not in SPECTRA:
             raise ConfigError(f"spectrum: expected one of {SPECTRA}, got {spectrum!r}", key="spectrum")
         self.spectrum = spectrum

@@ -37,7 +37,7 @@ import torch
 from torch import Tensor, nn
 from torchdiffeq import odeint, odeint_adjoint
 
-from ._util import as_tensor, check_int, reject_unknown
+from ._util import ADAPTIVE_METHODS, FIXED_METHODS, as_tensor, check_int, check_t_span, reject_unknown
 from .closed_loop import ClosedLoop
 from .controller import BacksteppingMANN, ControlEval
 from .errors import ConfigError, SimulationError
@@ -190,6 +190,36 @@ class _CostField(nn.Module):
         return torch.cat([ev.state_dot, cost_dot.unsqueeze(-1)], -1)
 
 
+#: The ``options`` keys torchdiffeq reads for each kind of method (it only warns about others).
+_ADAPTIVE_OPTIONS = (
+    "dfactor",
+    "first_step",
+    "ifactor",
+    "jump_t",
+    "max_num_steps",
+    "norm",
+    "safety",
+    "step_t",
+)
+_FIXED_OPTIONS = ("grid_constructor", "interp", "perturb", "step_size")
+
+
+def _check_solver_options(options, method: str) -> dict | None:
+    """torchdiffeq's ``options`` for ``method``: ``None`` or a dict of keys it reads."""
+    if options is None:
+        return None
+    if not isinstance(options, dict):
+        raise ConfigError(f"options: expected a dict or None, got {type(options).__name__}", key="options")
+    known = _FIXED_OPTIONS if method in FIXED_METHODS else _ADAPTIVE_OPTIONS
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise ConfigError(
+            f"options: unknown key(s) {unknown} for method {method!r}; expected some of {list(known)}",
+            key=f"options.{unknown[0]}",
+        )
+    return options
+
+
 def _subdivide(cuts: list[float], longest: float) -> list[float]:
     """``cuts`` with each gap split into equal parts of at most ``longest``."""
     out = [cuts[0]]
@@ -282,12 +312,7 @@ def tracking_cost(
     reject_unknown(kwargs, "tracking_cost")
     if not isinstance(loop, ClosedLoop):
         raise ConfigError(f"loop: expected a ClosedLoop, got {type(loop).__name__}", key="loop")
-    try:
-        t0, t1 = (float(v) for v in t_span)
-    except (TypeError, ValueError):
-        raise ConfigError(f"t_span: expected (t_start, t_end), got {t_span!r}", key="t_span") from None
-    if not t1 > t0:
-        raise ConfigError(f"t_span: expected t_end > t_start, got {t_span!r}", key="t_span")
+    t0, t1 = check_t_span(t_span)
     if window is None:
         ta, tb = t0, t1
     else:
@@ -321,6 +346,11 @@ def tracking_cost(
         raise ConfigError("max_wall_s: expected a finite number > 0, got 0", key="max_wall_s")
     if max_nfe is not None:
         check_int(max_nfe, "max_nfe", minimum=1)
+    if method not in ADAPTIVE_METHODS + FIXED_METHODS:
+        raise ConfigError(
+            f"method: expected one of {ADAPTIVE_METHODS + FIXED_METHODS}, got {method!r}", key="method"
+        )
+    options = _check_solver_options(options, method)
     if adjoint_params is not None and not all(isinstance(p, Tensor) for p in adjoint_params):
         raise ConfigError(
             f"adjoint_params: expected tensors, got {[type(p).__name__ for p in adjoint_params]}",

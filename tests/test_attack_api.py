@@ -268,6 +268,37 @@ ATTACKS = [
         mt.ConfigError,
         r"batch_shape: 64 terms for 2 components and batch \(1000000000000,\) need about",
     ),
+    # -- constants that cannot broadcast against batch_shape: refused at construction, not in the solve
+    (
+        "controller-K-not-broadcasting",
+        lambda: mt.BacksteppingMANN(2, K=torch.full((3,), 20.0), batch_shape=(2,)),
+        mt.ConfigError,
+        r"K: expected a shape that broadcasts against batch_shape \(2,\), got \(3,\)",
+    ),
+    (
+        "controller-k_z-not-broadcasting",
+        lambda: mt.BacksteppingMANN(2, k_z=torch.zeros(3), batch_shape=(2,)),
+        mt.ConfigError,
+        r"k_z: expected a shape that broadcasts against batch_shape \(2,\)",
+    ),
+    (
+        "controller-C_w-not-broadcasting",
+        lambda: mt.BacksteppingMANN(2, C_w=torch.full((3,), 10.0), batch_shape=(2,)),
+        mt.ConfigError,
+        r"C_w: expected a shape that broadcasts against batch_shape \(2,\), got \(3,\)",
+    ),
+    (
+        "noise-seed-2**64",
+        lambda: mt.BandLimitedNoise(1e-3, 50.0, n=2, seed=2**64),
+        mt.ConfigError,
+        r"seed: expected an integer in \[0, 2\*\*64 - 1\] \(the range of torch.Generator's seeds\)",
+    ),
+    (
+        "noise-seed-1.5",
+        lambda: mt.BandLimitedNoise(1e-3, 50.0, n=2, seed=1.5),
+        mt.ConfigError,
+        r"seed: expected an integer in \[0, 2\*\*64 - 1\] .* got 1.5",
+    ),
 ]
 
 
@@ -315,6 +346,37 @@ COST_ATTACKS = [
         lambda: cost(integrand=lambda t, c: 1.0),
         mt.ConfigError,
         r"integrand: expected a tensor .* got float",
+    ),
+    (
+        "t_span-string",
+        lambda: cost(t_span="01"),
+        mt.ConfigError,
+        r"t_span: expected \(t_start, t_end\), two numbers",
+    ),
+    (
+        "t_span-bool",
+        lambda: cost(t_span=(0, True)),
+        mt.ConfigError,
+        r"t_span: expected .* two numbers, got \(0, True\)",
+    ),
+    ("method-adams", lambda: cost(method="adams"), mt.ConfigError, r"method: expected one of .* got 'adams'"),
+    (
+        "options-unknown-key",
+        lambda: cost(options={"bogus": 1}),
+        mt.ConfigError,
+        r"options: unknown key\(s\) \['bogus'\] for method 'dopri5'",
+    ),
+    (
+        "options-fixed-key-for-adaptive",
+        lambda: cost(options={"step_size": 1e-3}),
+        mt.ConfigError,
+        r"options: unknown key\(s\) \['step_size'\] for method 'dopri5'",
+    ),
+    (
+        "options-not-a-dict",
+        lambda: cost(options=[1]),
+        mt.ConfigError,
+        r"options: expected a dict or None, got list",
     ),
     ("rtol-negative", lambda: cost(rtol=-1), mt.ConfigError, r"rtol: expected a finite number > 0, got -1"),
     ("max_nfe-0", lambda: cost(max_nfe=0), mt.ConfigError, r"max_nfe: expected an integer >= 1, got 0"),
@@ -376,3 +438,22 @@ def test_what_the_checks_let_through_still_solves():
     assert tr.x.dtype == torch.float32 and tr.complete
     tr = mt.simulate(loop(), X0, (0.0, 0.1), method="rk4", step_size=1e-3, max_nfe=400)
     assert tr.complete and tr.nfe <= 400
+
+
+def test_the_cli_and_simulate_share_one_output_time_cap():
+    """The runner's config check and simulate's are one cap, one count and one message."""
+    from mann_torch.runner import budget
+    from mann_torch.solve import options
+
+    assert budget.MAX_OUTPUT_POINTS is options.MAX_OUTPUT_TIMES
+    with pytest.raises(
+        mt.ConfigError, match=r"solver.dt_out: horizon / dt_out = 1e\+09 / 0.01 gives 1e\+11 output"
+    ):
+        options.check_output_count(
+            options.output_count(1e9, 0.01),
+            1e9,
+            0.01,
+            key="solver.dt_out",
+            span_name="horizon",
+            shorten="horizon",
+        )

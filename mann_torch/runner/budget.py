@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from ..controller import input_sizes
 from ..errors import ConfigError
 from ..layout import StateLayout
-from ..solve.options import Chunking
+from ..solve.options import MAX_OUTPUT_TIMES, Chunking, check_output_count, output_count
 from .config import ExperimentConfig
 
 __all__ = [
@@ -50,8 +50,8 @@ __all__ = [
     "MAX_OUTPUT_POINTS",
 ]
 
-#: Most output times of one solve (``horizon / dt_out``): 3,000 times the paper's 3,001.
-MAX_OUTPUT_POINTS = 10_000_000
+#: Most output times of one solve (``horizon / dt_out``): the library's cap, one for both.
+MAX_OUTPUT_POINTS = MAX_OUTPUT_TIMES
 #: State-sized arrays the solvers and the right-hand side hold besides the output rows.
 SOLVER_COPIES = 24
 #: Plant-times the recorder evaluates at once (the default :class:`~mann_torch.Chunking`), and the
@@ -142,7 +142,7 @@ def available_memory() -> int | None:
 
 def output_points(cfg: ExperimentConfig, n_changes: int = 0) -> int:
     """Output times of a solve: the grid ``0, dt_out, ..., horizon`` plus the change times."""
-    return math.floor(cfg.horizon / cfg.solver.dt_out + 1e-9) + 2 + n_changes
+    return output_count(cfg.horizon, cfg.solver.dt_out, n_changes)
 
 
 def state_layout(cfg: ExperimentConfig, name: str, n: int) -> StateLayout | None:
@@ -212,13 +212,9 @@ def check_work(cfg: ExperimentConfig, T: int, n_changes: int = 0) -> None:
     method's stages x steps, the fast solver's restarts at the changes (x
     ``FAST_INTERVAL_EVALUATIONS``), or torchdiffeq's segments (``horizon / max_segment`` calls plus
     one per change) x ``SEGMENT_EVALUATIONS``."""
-    if T > MAX_OUTPUT_POINTS:
-        raise ConfigError(
-            f"solver.dt_out: horizon / dt_out = {cfg.horizon:g} / {cfg.solver.dt_out:g} gives {T:,} output "
-            f"times, more than {MAX_OUTPUT_POINTS:,} (each is recorded); raise solver.dt_out or shorten "
-            f"horizon",
-            key="solver.dt_out",
-        )
+    check_output_count(
+        T, cfg.horizon, cfg.solver.dt_out, key="solver.dt_out", span_name="horizon", shorten="horizon"
+    )
     s = cfg.solver
     stages = _FIXED_STAGES.get(s.method)
     if stages is not None and s.step_size is not None and s.max_nfe is not None:

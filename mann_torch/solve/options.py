@@ -11,9 +11,7 @@ import math
 import numbers
 from dataclasses import dataclass
 
-import torch
-
-from .._util import physical_memory
+from .._util import ADAPTIVE_METHODS, FIXED_METHODS, check_t_span, physical_memory
 from ..errors import ConfigError
 from .trajectory import RECORD_LEVELS
 
@@ -29,6 +27,8 @@ __all__ = [
     "RECORD_LEVELS",
     "MAX_OUTPUT_TIMES",
     "MAX_FIXED_STEPS",
+    "output_count",
+    "check_output_count",
     "check_work",
 ]
 
@@ -36,8 +36,6 @@ SOLVERS = ("torchdiffeq", "fast")
 RHS_CHOICES = ("auto", "reference", "stacked")
 #: The fast solver's step-size control of a batch (:func:`~mann_torch.solve.dopri5.dopri5`)
 STEP_CONTROLS = ("shared", "per_plant")
-ADAPTIVE_METHODS = ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun")
-FIXED_METHODS = ("euler", "midpoint", "heun3", "rk4", "explicit_adams", "implicit_adams")
 #: Right-hand-side evaluations per step of the fixed-step methods (the Adams methods: one, at the least).
 FIXED_STAGES = {"euler": 1, "midpoint": 2, "heun3": 3, "rk4": 4, "explicit_adams": 1, "implicit_adams": 1}
 #: Most output times of one solve (each is recorded): 3,000 times the paper's 3,001, as the CLI's.
@@ -173,18 +171,7 @@ def check_options(
     step_control="shared",
 ) -> SolveOptions:
     """Validate :func:`~mann_torch.simulate`'s options (one :class:`ConfigError` naming the first bad one)."""
-    try:
-        if isinstance(t_span, (str, bytes)) or len(t_span) != 2:
-            raise TypeError
-        if any(isinstance(v, bool) or getattr(v, "dtype", None) in (bool, torch.bool) for v in t_span):
-            raise TypeError
-        t0, t1 = (float(v) for v in t_span)
-    except (TypeError, ValueError, RuntimeError):  # RuntimeError: a tensor of several values
-        raise ConfigError(
-            f"t_span: expected (t_start, t_end), two numbers, got {t_span!r}", key="t_span"
-        ) from None
-    if not (math.isfinite(t0) and math.isfinite(t1) and t1 > t0):
-        raise ConfigError(f"t_span: expected finite t_end > t_start, got {t_span!r}", key="t_span")
+    t0, t1 = check_t_span(t_span)
     if record not in RECORD_LEVELS:
         raise ConfigError(f"record: expected one of {RECORD_LEVELS}, got {record!r}", key="record")
     if method not in ADAPTIVE_METHODS + FIXED_METHODS:
@@ -249,6 +236,33 @@ def check_options(
     )
 
 
+def output_count(span: float, dt_out: float, n_changes: int = 0) -> int | float:
+    """Output times of a solve over ``span`` seconds: the grid ``0, dt_out, ..., span``, its end and
+    the ``n_changes`` change times (``inf`` where ``span / dt_out`` leaves a float's range)."""
+    ratio = span / dt_out
+    return math.floor(ratio + 1e-9) + 2 + n_changes if math.isfinite(ratio) else math.inf
+
+
+def check_output_count(
+    T,
+    span: float,
+    dt_out: float,
+    *,
+    key: str = "dt_out",
+    span_name: str = "(t_end - t_start)",
+    shorten="t_span",
+) -> None:
+    """Refuse more than :data:`MAX_OUTPUT_TIMES` output times, before the grid is built: the one cap of
+    :func:`~mann_torch.simulate` and of the runner's config checks (``key`` the option to raise,
+    ``span_name`` and ``shorten`` what the span is called where the check is made)."""
+    if T > MAX_OUTPUT_TIMES:
+        raise ConfigError(
+            f"{key}: {span_name} / dt_out = {span:g} / {dt_out:g} gives {T:.3g} output times, more than "
+            f"{MAX_OUTPUT_TIMES:,} (each is recorded); raise {key} or shorten {shorten}",
+            key=key,
+        )
+
+
 def check_work(opts: SolveOptions, *, n_changes: int, plants: int, D: int, n: int, itemsize: int) -> None:
     """Refuse, before anything is allocated, a solve whose work or memory cannot be done.
 
@@ -264,13 +278,8 @@ def check_work(opts: SolveOptions, *, n_changes: int, plants: int, D: int, n: in
     Each is a :class:`ConfigError` naming the option, the figure and the limit.
     """
     span = opts.t1 - opts.t0
-    T = math.floor(span / opts.dt_out + 1e-9) + 2 + n_changes
-    if T > MAX_OUTPUT_TIMES:
-        raise ConfigError(
-            f"dt_out: (t_end - t_start) / dt_out = {span:g} / {opts.dt_out:g} gives {T:.3g} output times, "
-            f"more than {MAX_OUTPUT_TIMES:,} (each is recorded); raise dt_out or shorten t_span",
-            key="dt_out",
-        )
+    T = output_count(span, opts.dt_out, n_changes)
+    check_output_count(T, span, opts.dt_out)
     if opts.fixed_step:
         steps = math.ceil(span / opts.step_size * (1 - 1e-12))
         evals = FIXED_STAGES[opts.method] * steps

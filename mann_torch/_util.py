@@ -166,3 +166,34 @@ def check_broadcasts(t: Tensor, batch_shape: tuple, name: str) -> None:
             f"{tuple(t.shape)}",
             key=name,
         ) from None
+
+
+#: Right-hand-side evaluations per step of the fixed-step methods (the Adams methods: one, at the least).
+FIXED_STAGES = {"euler": 1, "midpoint": 2, "heun3": 3, "rk4": 4, "explicit_adams": 1, "implicit_adams": 1}
+#: Most steps of a fixed-step method in one solve without an evaluation budget (``max_nfe=None``):
+#: torchdiffeq builds the grid of a segment's steps in memory.
+MAX_FIXED_STEPS = 10**9
+
+
+def check_fixed_steps(
+    method: str, step_size: float, span: float, max_nfe: int | None, name: str = "step_size"
+) -> None:
+    """Refuse a fixed-step solve over ``span`` seconds whose evaluations (stages x steps) exceed
+    ``max_nfe`` -- it would stop there anyway, after the work -- or, with no budget, of more than
+    ``MAX_FIXED_STEPS`` steps (``step_size``). One check for simulate and tracking_cost."""
+    steps = math.ceil(span / step_size * (1 - 1e-12))
+    evals = FIXED_STAGES[method] * steps
+    if max_nfe is not None and evals > max_nfe:
+        raise ConfigError(
+            f"{name}: {method} with step {step_size:g} over {span:g} s takes {evals:.3g} "
+            f"right-hand-side evaluations, more than max_nfe={max_nfe:,}; raise {name} "
+            "(or max_nfe)",
+            key=name,
+        )
+    if steps > MAX_FIXED_STEPS:
+        raise ConfigError(
+            f"{name}: {method} with step {step_size:g} over {span:g} s takes {steps:.3g} "
+            f"steps, more than {MAX_FIXED_STEPS:.0e} (torchdiffeq holds a segment's grid in memory); "
+            f"raise {name}",
+            key=name,
+        )

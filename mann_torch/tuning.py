@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import numbers
 import time
 from collections.abc import Callable
 
@@ -37,7 +38,15 @@ import torch
 from torch import Tensor, nn
 from torchdiffeq import odeint, odeint_adjoint
 
-from ._util import ADAPTIVE_METHODS, FIXED_METHODS, as_tensor, check_int, check_t_span, reject_unknown
+from ._util import (
+    ADAPTIVE_METHODS,
+    FIXED_METHODS,
+    as_tensor,
+    check_fixed_steps,
+    check_int,
+    check_t_span,
+    reject_unknown,
+)
 from .closed_loop import ClosedLoop
 from .controller import BacksteppingMANN, ControlEval
 from .errors import ConfigError, SimulationError
@@ -204,8 +213,9 @@ _ADAPTIVE_OPTIONS = (
 _FIXED_OPTIONS = ("grid_constructor", "interp", "perturb", "step_size")
 
 
-def _check_solver_options(options, method: str) -> dict | None:
-    """torchdiffeq's ``options`` for ``method``: ``None`` or a dict of keys it reads."""
+def _check_solver_options(options, method: str, span: float, max_nfe: int | None) -> dict | None:
+    """torchdiffeq's ``options`` for ``method``: ``None`` or a dict of keys it reads; a fixed step
+    checked for its work as simulate's is (:func:`~mann_torch._util.check_fixed_steps`)."""
     if options is None:
         return None
     if not isinstance(options, dict):
@@ -217,6 +227,13 @@ def _check_solver_options(options, method: str) -> dict | None:
             f"options: unknown key(s) {unknown} for method {method!r}; expected some of {list(known)}",
             key=f"options.{unknown[0]}",
         )
+    step = options.get("step_size")
+    if step is not None:
+        if isinstance(step, bool) or not isinstance(step, numbers.Real) or not 0 < step < math.inf:
+            raise ConfigError(
+                f"options.step_size: expected a finite number > 0, got {step!r}", key="options.step_size"
+            )
+        check_fixed_steps(method, float(step), span, max_nfe, name="options.step_size")
     return options
 
 
@@ -350,7 +367,7 @@ def tracking_cost(
         raise ConfigError(
             f"method: expected one of {ADAPTIVE_METHODS + FIXED_METHODS}, got {method!r}", key="method"
         )
-    options = _check_solver_options(options, method)
+    options = _check_solver_options(options, method, t1 - t0, max_nfe)
     if adjoint_params is not None and not all(isinstance(p, Tensor) for p in adjoint_params):
         raise ConfigError(
             f"adjoint_params: expected tensors, got {[type(p).__name__ for p in adjoint_params]}",

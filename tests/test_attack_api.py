@@ -378,6 +378,18 @@ COST_ATTACKS = [
         mt.ConfigError,
         r"options: expected a dict or None, got list",
     ),
+    (
+        "rk4-step-1e-12",
+        lambda: cost(method="rk4", options={"step_size": 1e-12}),
+        mt.ConfigError,
+        r"options.step_size: rk4 with step 1e-12 over 0.05 s takes 2e\+11 right-hand-side evaluations",
+    ),
+    (
+        "rk4-step-1e-12-no-budget",
+        lambda: cost(method="rk4", options={"step_size": 1e-12}, max_nfe=None),
+        mt.ConfigError,
+        r"options.step_size: rk4 .* takes 5e\+10 steps, more than 1e\+09",
+    ),
     ("rtol-negative", lambda: cost(rtol=-1), mt.ConfigError, r"rtol: expected a finite number > 0, got -1"),
     ("max_nfe-0", lambda: cost(max_nfe=0), mt.ConfigError, r"max_nfe: expected an integer >= 1, got 0"),
     (

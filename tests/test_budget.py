@@ -90,7 +90,7 @@ def test_output_points_and_work_caps():
     cfg = load_config(SCEN1)
     assert output_points(cfg, 3) == 3001 + 1 + 3  # the grid, t_end and the change times (an upper bound)
     tiny = parse_config({"solver": {"dt_out": 1e-6}})
-    with pytest.raises(ConfigError, match=r"solver.dt_out: .* 3e+07 output times, more than 10,000,000"):
+    with pytest.raises(ConfigError, match=r"solver.dt_out: .* 3e\+07 output times, more than 10,000,000"):
         check_work(tiny, output_points(tiny))
     assert output_points(tiny) > MAX_OUTPUT_POINTS
     rk4 = parse_config({"solver": {"method": "rk4", "step_size": 1e-6}})

@@ -151,7 +151,7 @@ def test_options_are_checked():
         tracking_cost(loop, torch.zeros(2), (0.0, 0.1), step=1)
     with pytest.raises(mt.ConfigError, match=r"window: expected t_start <= t_a < t_b <= t_end"):
         tracking_cost(loop, torch.zeros(2), (0.0, 0.1), window=(0.05, 0.2))
-    with pytest.raises(mt.ConfigError, match=r"t_span: expected t_end > t_start"):
+    with pytest.raises(mt.ConfigError, match=r"t_span: expected finite t_end > t_start"):
         tracking_cost(loop, torch.zeros(2), (0.1, 0.1))
     with pytest.raises(mt.ConfigError, match="adjoint_segment: expected a duration > 0 or None, got 0"):
         tracking_cost(loop, torch.zeros(2), (0.0, 0.1), adjoint=True, adjoint_segment=0)

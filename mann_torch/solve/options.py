@@ -11,7 +11,14 @@ import math
 import numbers
 from dataclasses import dataclass
 
-from .._util import ADAPTIVE_METHODS, FIXED_METHODS, check_t_span, physical_memory
+from .._util import (
+    ADAPTIVE_METHODS,
+    FIXED_METHODS,
+    MAX_FIXED_STEPS,
+    check_fixed_steps,
+    check_t_span,
+    physical_memory,
+)
 from ..errors import ConfigError
 from .trajectory import RECORD_LEVELS
 
@@ -36,13 +43,8 @@ SOLVERS = ("torchdiffeq", "fast")
 RHS_CHOICES = ("auto", "reference", "stacked")
 #: The fast solver's step-size control of a batch (:func:`~mann_torch.solve.dopri5.dopri5`)
 STEP_CONTROLS = ("shared", "per_plant")
-#: Right-hand-side evaluations per step of the fixed-step methods (the Adams methods: one, at the least).
-FIXED_STAGES = {"euler": 1, "midpoint": 2, "heun3": 3, "rk4": 4, "explicit_adams": 1, "implicit_adams": 1}
 #: Most output times of one solve (each is recorded): 3,000 times the paper's 3,001, as the CLI's.
 MAX_OUTPUT_TIMES = 10_000_000
-#: Most steps of a fixed-step method in one solve without an evaluation budget (``max_nfe=None``):
-#: torchdiffeq builds the grid of a segment's steps in memory.
-MAX_FIXED_STEPS = 10**9
 #: State-sized arrays a solve holds besides its output rows (stages, error estimate, interpolation,
 #: the right-hand side's temporaries), for the memory estimate of :func:`check_work`.
 SOLVER_COPIES = 24
@@ -281,22 +283,7 @@ def check_work(opts: SolveOptions, *, n_changes: int, plants: int, D: int, n: in
     T = output_count(span, opts.dt_out, n_changes)
     check_output_count(T, span, opts.dt_out)
     if opts.fixed_step:
-        steps = math.ceil(span / opts.step_size * (1 - 1e-12))
-        evals = FIXED_STAGES[opts.method] * steps
-        if opts.max_nfe is not None and evals > opts.max_nfe:
-            raise ConfigError(
-                f"step_size: {opts.method} with step {opts.step_size:g} over {span:g} s takes {evals:.3g} "
-                f"right-hand-side evaluations, more than max_nfe={opts.max_nfe:,}; raise step_size "
-                "(or max_nfe)",
-                key="step_size",
-            )
-        if steps > MAX_FIXED_STEPS:
-            raise ConfigError(
-                f"step_size: {opts.method} with step {opts.step_size:g} over {span:g} s takes {steps:.3g} "
-                f"steps, more than {MAX_FIXED_STEPS:.0e} (torchdiffeq holds a segment's grid in memory); "
-                "raise step_size",
-                key="step_size",
-            )
+        check_fixed_steps(opts.method, opts.step_size, span, opts.max_nfe)
     rows = T if opts.max_segment is None else min(T, int(opts.max_segment / opts.dt_out) + 2)
     need = itemsize * plants * (T * (8 * n + 1) + (rows + SOLVER_COPIES) * D)
     limit = physical_memory()

@@ -373,21 +373,31 @@ def test_resume_refuses_a_weights_file_changed_since_the_start(tmp_path):
     assert not resume_sweep(run_dir, progress=False).failed
 
 
-def test_a_finished_groups_rows_carry_their_values_and_an_edited_grid_is_solved_again(tmp_path):
+def test_a_finished_groups_rows_carry_their_values_and_an_edited_grid_is_refused(tmp_path):
+    """A finished group's file records the swept values it was solved at; a resume.json whose grid
+    gives its members other values now (edited by hand) is refused naming the key, the point and
+    both values, and the directory is left as it was (its rows are never relabelled)."""
     p = _sweep(tmp_path, groups=2, horizon=0.3)
     sw, points = load_sweep(p)
     run_dir = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False).run_dir
     group = json.loads((run_dir / "groups" / "000001.json").read_text())
     assert group["values"] == [{"initial_weights.seed": 0}]
+    _cut(run_dir, 1)
     record = json.loads((run_dir / "resume.json").read_text())
     record["source"]["sweep"]["grid"]["initial_weights.seed"] = [5, 1]  # same plan, another seed first
     (run_dir / "resume.json").write_text(json.dumps(record))
+    before = (run_dir / "status.json").read_bytes()
+    with pytest.raises(
+        ConfigError, match=r"--resume: initial_weights.seed of point 0 is 5 in .* solved at 0"
+    ) as info:
+        resume_sweep(run_dir, progress=False)
+    assert info.value.key == "--resume"
+    assert (run_dir / "status.json").read_bytes() == before
+    assert json.loads((run_dir / "groups" / "000001.json").read_text()) == group
+    record["source"]["sweep"]["grid"]["initial_weights.seed"] = [0, 5]  # only the unfinished group's
+    (run_dir / "resume.json").write_text(json.dumps(record))
     res = resume_sweep(run_dir, progress=False)
-    assert [r["initial_weights.seed"] for r in res.rows] == [5, 1]
-    assert [g["group"] for g in res.timing] == [1, 2]
-    regrouped = json.loads((run_dir / "groups" / "000001.json").read_text())
-    assert regrouped["values"] == [{"initial_weights.seed": 5}]
-    assert regrouped["metrics"] != group["metrics"]  # solved again, not relabelled
+    assert [r["initial_weights.seed"] for r in res.rows] == [0, 5]
 
 
 @pytest.mark.parametrize("store", ["json", "parquet"])

@@ -151,6 +151,11 @@ class GroupStore:
         except Exception:  # damaged, truncated, another version's: solve it again
             return None
 
+    @staticmethod
+    def plain(values: list[dict]) -> list[dict]:
+        """``values`` as a group's file holds them (JSON's numbers and lists)."""
+        return _plain(values)
+
     def done(self, plan: list, values: list) -> dict[int, dict]:
         """The groups of ``plan`` whose file holds the plan's members with the swept ``values`` the
         points have now (a file of other members or values is solved again)."""

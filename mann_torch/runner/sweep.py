@@ -923,6 +923,29 @@ def _check_inputs(run_dir: Path, recorded: dict | None, now: dict[str, str]) -> 
             )
 
 
+def _check_group_values(run_dir: Path, store: GroupStore, plan: list, values: list) -> None:
+    """Refuse to resume when a finished group's file records other swept values than the points of
+    ``resume.json`` give its members now (its grid or zip was edited since the group was solved):
+    the group's rows would carry values it was not solved under."""
+    for gi, members in enumerate(plan):
+        data = store.read(gi)
+        if data is None or data["members"] != members or not isinstance(data["values"], list):
+            continue  # no file, or a damaged one: solved again
+        now = store.plain(values[gi])
+        for (point, controller), was, is_ in zip(members, data["values"], now):
+            if not isinstance(was, dict):
+                continue
+            for key in sorted(set(was) | set(is_)):
+                if was.get(key, "absent") != is_.get(key, "absent"):
+                    raise ConfigError(
+                        f"--resume: {key} of point {point} is {is_.get(key, 'absent')!r} in "
+                        f"{run_dir}/resume.json, but its finished group {gi + 1} ({controller!r}) was "
+                        f"solved at {was.get(key, 'absent')!r}: resume.json was edited since; restore "
+                        "it, or start the sweep anew",
+                        key="--resume",
+                    )
+
+
 def _plan(groups) -> list[list[list]]:
     """The members ``[point, controller]`` of each group: what ``resume.json`` records."""
     return [[[m.point.index, m.controller] for m in g.members] for g in groups]
@@ -1022,6 +1045,11 @@ def _run_sweep(
             raise
         store = GroupStore(run_dir, keys, saved.get("store", "json"))  # older sweeps wrote JSON
         done = store.done(plan, values)
+        try:
+            _check_group_values(run_dir, store, plan, values)
+        except ConfigError:
+            lock.close()
+            raise
     backend = backend if backend is not None else LocalBackend(progress)
     try:  # connect (to a cluster) before anything is written: a bad address leaves no directory
         backend.open()  # behind, and an interrupted sweep's status as it was

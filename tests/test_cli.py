@@ -335,3 +335,42 @@ def test_a_failed_write_solves_on_and_names_every_unwritten_file(folder, tmp_pat
     named = status["message"].split(" output(s) not written: ", 1)[1].split(", ")
     assert sorted(named) == sorted([f"trajectory_{n}.npz" for n in names] + ["metrics.json"] * len(others))
     assert not [p.name for p in run_dir.iterdir() if ".tmp" in p.name]
+
+
+# -- the attack on ``mann-torch status``: a status.json edited by hand, one row per case ----------
+STATUS_ATTACK = [
+    # (case, fields replaced in a fresh status.json (None: the field removed), exit status, the line says)
+    ("status bogus", {"status": "bogus"}, 2, "status.json is damaged: status: expected one of"),
+    ("status missing", {"status": None}, 2, "status.json is damaged: it has no 'status'"),
+    ("pid a string", {"pid": "x"}, 2, "is damaged: pid: expected a process id (an integer > 0), got 'x'"),
+    ("pid a boolean", {"pid": True}, 2, "is damaged: pid: expected a process id"),
+    ("pid negative", {"pid": -1}, 2, "is damaged: pid: expected a process id"),
+    ("heartbeat far ahead", {"heartbeat": 1e20}, 2, "is damaged: heartbeat: expected a time"),
+    ("heartbeat NaN", {"heartbeat": float("nan")}, 2, "is damaged: heartbeat: expected a time in seconds"),
+    ("heartbeat a string", {"heartbeat": "now"}, 2, "is damaged: heartbeat: expected a time"),
+    ("done negative", {"done": -3}, 2, "is damaged: done: expected an integer >= 0, got -3"),
+    ("total a float", {"total": 2.5}, 2, "is damaged: total: expected an integer >= 0, got 2.5"),
+    ("message a list", {"message": [1]}, 2, "is damaged: message: expected a string"),
+    ("a clock a minute ahead", {"heartbeat": "AHEAD"}, 0, "last heartbeat 0 s ago"),
+    ("no pid (an older status)", {"pid": None}, 0, "sweep running (0 of 2 done"),
+]
+
+
+@pytest.mark.parametrize("case, edit, code, says", STATUS_ATTACK, ids=[c[0] for c in STATUS_ATTACK])
+def test_status_of_a_hand_edited_status_json(case, edit, code, says, tmp_path, capsys):
+    """A field that is not what a run writes is named (exit 2, one line), never printed as it is."""
+    from mann_torch.runner.rundir import RunStatus
+
+    data = dict(RunStatus(tmp_path, "sweep", 2, heartbeat=None).data)
+    for key, value in edit.items():
+        if value is None:
+            data.pop(key)
+        else:
+            data[key] = time.time() + 60 if value == "AHEAD" else value
+    (tmp_path / "status.json").write_text(json.dumps(data))
+    rc = main(["status", str(tmp_path)])
+    captured = capsys.readouterr()
+    lines = error_lines(captured.err if code else captured.out)
+    assert rc == code and len(lines) == 1 and says in lines[0], lines
+    if code:
+        assert lines[0].startswith("mann-torch: error: RUN_DIR: "), lines

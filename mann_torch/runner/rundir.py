@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import re
 import shutil
@@ -418,6 +419,46 @@ class StatusReport:
         return head + (f": {msg}" if msg else "")
 
 
+#: How far ahead of this host's clock a heartbeat may be (another host's clock) before it is damage.
+_CLOCK_SKEW_S = 86400.0
+
+
+def _check_status_fields(path: Path, data: dict) -> None:
+    """Refuse a ``status.json`` whose fields are not what :class:`RunStatus` writes (edited by hand,
+    or damaged): a bogus status, a pid that is no process id, a heartbeat that is no time."""
+
+    def whole(v) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+    def finite(v) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+    checks = [
+        ("status", lambda v: v in STATUSES, f"one of {STATUSES}", True),
+        ("command", lambda v: isinstance(v, str), "a string", False),
+        ("done", whole, "an integer >= 0", False),
+        ("total", whole, "an integer >= 0", False),
+        ("message", lambda v: isinstance(v, str), "a string", False),
+        ("pid", lambda v: whole(v) and v > 0, "a process id (an integer > 0)", False),
+        ("host", lambda v: isinstance(v, str), "a string", False),
+        (
+            "heartbeat",
+            lambda v: finite(v) and 0 <= v <= time.time() + _CLOCK_SKEW_S,
+            "a time in seconds since 1970, not after tomorrow",
+            False,
+        ),
+    ]
+    for key, ok, expected, required in checks:
+        if key not in data or (data[key] is None and not required):
+            if required:
+                raise ConfigError(f"RUN_DIR: {path} is damaged: it has no {key!r}", key="RUN_DIR")
+            continue
+        if not ok(data[key]):
+            raise ConfigError(
+                f"RUN_DIR: {path} is damaged: {key}: expected {expected}, got {data[key]!r}", key="RUN_DIR"
+            )
+
+
 def read_status(run_dir: str | Path) -> StatusReport:
     """Read ``run_dir/status.json`` and tell a run still running from one whose process was killed.
 
@@ -427,7 +468,8 @@ def read_status(run_dir: str | Path) -> StatusReport:
     Raises
     ------
     ConfigError
-        Naming ``RUN_DIR`` when there is no readable ``status.json``.
+        Naming ``RUN_DIR`` when there is no readable ``status.json``, or one whose fields are not
+        what a run writes (``... is damaged: <field>: expected ..., got ...``).
     """
     path = Path(run_dir) / "status.json"
     try:
@@ -440,8 +482,9 @@ def read_status(run_dir: str | Path) -> StatusReport:
             f"({getattr(exc, 'strerror', None) or exc})",
             key="RUN_DIR",
         ) from None
+    _check_status_fields(path, data)
     beat = data.get("heartbeat")
-    age = time.time() - beat if isinstance(beat, (int, float)) else None
+    age = max(0.0, time.time() - beat) if beat is not None else None  # a clock a little ahead: 0 s
     alive = None
     if data.get("status") == "running":
         pid = data.get("pid")

@@ -374,3 +374,28 @@ def test_status_of_a_hand_edited_status_json(case, edit, code, says, tmp_path, c
     assert rc == code and len(lines) == 1 and says in lines[0], lines
     if code:
         assert lines[0].startswith("mann-torch: error: RUN_DIR: "), lines
+
+
+def test_a_signal_once_the_outputs_are_written_keeps_the_exit_status(tmp_path, capsys, monkeypatch):
+    """SIGTERM landing as a finished run prints its table: the run directory is complete, so the
+    exit status stays 0 (as status.json says) and a note says the signal came late; before, it was
+    143 with 'interrupted ... nothing was written' (or, after the handlers were restored, no line)."""
+    import mann_torch.runner.cli as cli
+
+    note = cli._note
+
+    def note_then_signal(lines):
+        os.kill(os.getpid(), signal.SIGTERM)  # delivered at the next bytecode, in the printing
+        note(lines)
+
+    monkeypatch.setattr(cli, "_note", note_then_signal)
+    assert main(["run", str(SCEN1), "--out", str(tmp_path), *FAST]) == 0
+    captured = capsys.readouterr()
+    assert error_lines(captured.err) == [
+        "mann-torch: note: SIGTERM arrived after the outputs were written and the status made final; "
+        "the exit status is the command's"
+    ]
+    [run_dir] = tmp_path.iterdir()
+    assert json.loads((run_dir / "status.json").read_text())["status"] == "complete"
+    assert "run directory:" in captured.out
+    assert signal.getsignal(signal.SIGTERM) != cli._SIGNALS.handler  # restored in a test process

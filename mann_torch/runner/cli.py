@@ -16,7 +16,9 @@ Exit status and messages (one line each on stderr, no traceback):
   unexpected error (``--traceback`` shows where).
 * **130** (SIGINT, Ctrl-C) and **143** (SIGTERM): interrupted; the files written are complete,
   ``status.json`` says ``interrupted`` with what was finished, and the line gives the command that
-  finishes it (``mann-torch sweep --resume RUN_DIR``) where there is one.
+  finishes it (``mann-torch sweep --resume RUN_DIR``) where there is one. A signal that lands once
+  the outputs are written and the status is final (the table is being printed) changes nothing:
+  a note says so and the exit status stays the command's, as ``status.json`` says.
 * **141**: stdout was closed before the table was printed (``| head``); the run itself finished.
 """
 
@@ -195,6 +197,7 @@ def _cmd_run(args) -> int:
         out_key="--out" if args.out is not None else "output.dir",
         **_options(args),
     )
+    _SIGNALS.written()
     _note(res.metrics.get("notes", []))
     sys.stdout.write(res.table)
     print(f"run directory: {res.run_dir} (status: {res.metrics['status']})")
@@ -212,6 +215,7 @@ def _cmd_reproduce(args) -> int:
         progress=not args.no_progress,
         **_options(args),
     )
+    _SIGNALS.written()
     _note(notes)
     sys.stdout.write(out.read_text())
     print(f"reproduction report: {out} (status: {'complete' if ok else 'failed'})")
@@ -290,6 +294,7 @@ def _cmd_sweep(args) -> int:
             backend=backend,
             **opts,
         )
+    _SIGNALS.written()
     sys.stdout.write((res.run_dir / "points.md").read_text())
     failed = res.failed
     print(
@@ -327,6 +332,7 @@ def _cmd_study(args) -> int:
             backend=backend,
             **opts,
         )
+    _SIGNALS.written()
     sys.stdout.write((res.run_dir / "study.md").read_text())
     out, err = study_lines(res)
     print(out)
@@ -348,8 +354,25 @@ def _one_line(exc: BaseException, limit: int = 600) -> str:
     return s if len(s) <= limit else s[: limit - 3] + "..."
 
 
-def _raise_interrupted(signum, frame):
-    raise Interrupted(signum)
+class _Signals:
+    """SIGINT and SIGTERM while a command works raise :class:`Interrupted`; once its outputs are
+    written and its status is final (:meth:`written`), a signal only says so in a note, so that the
+    exit status agrees with ``status.json`` (only printing is left to do)."""
+
+    def __init__(self):
+        self.done, self.late = False, []
+
+    def handler(self, signum, frame):
+        if self.done:
+            self.late.append(signal.Signals(signum).name)
+            return
+        raise Interrupted(signum)
+
+    def written(self) -> None:
+        self.done = True
+
+
+_SIGNALS = _Signals()
 
 
 def _interrupted_line(exc: KeyboardInterrupt) -> tuple[str, int]:
@@ -359,23 +382,33 @@ def _interrupted_line(exc: KeyboardInterrupt) -> tuple[str, int]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    entry = argv is None  # the process's entry point: it exits when main returns
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] == "bench":
         from .bench import main as bench_main
 
         return bench_main(argv[1:])
     args = _parser().parse_args(argv)
+    global _SIGNALS
+    _SIGNALS = _Signals()
     handlers = {}
     if threading.current_thread() is threading.main_thread():  # signals can be caught there only
-        handlers = {sig: signal.signal(sig, _raise_interrupted) for sig in (signal.SIGINT, signal.SIGTERM)}
+        handlers = {sig: signal.signal(sig, _SIGNALS.handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        return {
+        code = {
             "run": _cmd_run,
             "reproduce": _cmd_reproduce,
             "sweep": _cmd_sweep,
             "study": _cmd_study,
             "status": _cmd_status,
         }[args.command](args)
+        for name in _SIGNALS.late:
+            print(
+                f"mann-torch: note: {name} arrived after the outputs were written and the status made final; "
+                "the exit status is the command's",
+                file=sys.stderr,
+            )
+        return code
     except ConfigError as exc:
         print(f"mann-torch: error: {_one_line(exc)}", file=sys.stderr)
         return 2
@@ -409,8 +442,10 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 1
     finally:
+        _SIGNALS.written()  # a signal from here on changes nothing: say so, keep the exit status
         for sig, h in handlers.items():
-            signal.signal(sig, h)
+            if not entry:  # called in a process that goes on (a test, a script): its handlers back
+                signal.signal(sig, h)
 
 
 if __name__ == "__main__":

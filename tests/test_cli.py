@@ -277,6 +277,8 @@ OUTPUT_ATTACK = [
     ("an unset variable", "$MANN_TORCH_UNSET_X/x", [], 2, "$MANN_TORCH_UNSET_X, which is not set"),
     ("a $ naming no variable", "runs/$/x", [], 2, "names no variable"),
     ("${} naming no variable", "runs/${}/x", [], 2, "names no variable"),
+    ("a 300-character name", "d" * 300, [], 2, "error: --out: could not create a run directory under 'ddd"),
+    ("a 300-character name below", "runs/" + "d" * 300 + "/x", [], 2, "d/x' (File name too long)"),
 ]
 
 

@@ -146,18 +146,26 @@ def new_run_dir(root: str | Path, name: str, *, key: str = "output.dir") -> Path
     ------
     ConfigError
         Naming ``key`` when ``root`` is empty, names an unset variable or cannot hold
-        directories (a file, ``/dev/null``, a read-only or system folder), or ``name`` when it
+        directories (a file, ``/dev/null``, a read-only or system folder, a name longer than the
+        file system allows), with the system's reason, or ``name`` when it
         is not a plain name.
     """
     check_name(name, "name")
     root = output_folder(root, key=key)
-    if root.exists() and not root.is_dir():  # mkdir says "File exists", which reads as a clash
-        raise ConfigError(
-            f"{key}: expected a folder to hold the run directory, got {str(root)!r}, which is a file",
-            key=key,
-        )
     try:
-        root.mkdir(parents=True, exist_ok=True)
+        if root.exists() and not root.is_dir():  # mkdir says "File exists", which reads as a clash
+            raise ConfigError(
+                f"{key}: expected a folder to hold the run directory, got {str(root)!r}, which is a file",
+                key=key,
+            )
+        missing = [a for a in [root, *root.parents] if not os.path.lexists(a)]
+        try:
+            root.mkdir(parents=True, exist_ok=True)
+        except OSError:  # a part further down refused (too long a name): take back the folders made
+            for folder in missing:
+                with contextlib.suppress(OSError):
+                    folder.rmdir()
+            raise
         if not root.is_dir():
             raise NotADirectoryError(20, "Not a directory", str(root))
         stamp = time.strftime("%Y%m%d-%H%M%S")

@@ -150,3 +150,64 @@ def test_the_worker_loads_the_code_it_is_sent_and_sends_its_own(tmp_path, monkey
     assert seen["files"] == ["graph"] and (metrics, mode, seconds, back) == ([{"m": 1}], "batched", 0.5, None)
     *_, back = ray_backend.solve_sweep_group(task, {}, None, True)
     assert back and dopri5.load_compile_cache(back)
+
+
+# -- the connection check's pieces that need no Ray: the gRPC greeting, Ray's stderr held ---------
+def _peer(answer):
+    """A local listener that answers each connection with ``answer`` (bytes; ``None``: never a
+    word; ``b""``: closes at once); returns ``(host, port)`` and the socket to close."""
+    import socket
+    import threading
+
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    sock.listen(4)
+
+    def serve():
+        while True:
+            try:
+                conn, _ = sock.accept()
+            except OSError:
+                return
+            if answer is None:
+                continue  # kept open, silent
+            conn.recv(64)
+            conn.sendall(answer)
+            conn.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    return sock.getsockname(), sock
+
+
+SETTINGS = b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"  # an empty HTTP/2 SETTINGS frame, as a gRPC server sends
+
+
+@pytest.mark.parametrize(
+    "answer, heard",
+    [
+        (SETTINGS, None),  # a gRPC server (Ray's control store, checked against a real one by hand)
+        (None, "it sent nothing back within 0.3 s"),  # a silent listener
+        (b"", "it closed the connection without a word"),
+        (b"HTTP/1.1 400 Bad Request\r\n\r\n", "it sent b'HTTP/1.1 400 Bad Request'"),
+        (b"-ERR unknown command\r\n", "it sent b'-ERR unknown command\\r\\n'"),  # a Redis
+    ],
+    ids=["grpc", "silent", "closes", "http1", "redis"],
+)
+def test_grpc_answer_tells_a_ray_cluster_from_another_listener(answer, heard):
+    """Without a token, Ray calls any peer an authentication problem; what the peer answers to a
+    gRPC greeting tells a Ray cluster (which speaks gRPC) from something else listening there."""
+    (host, port), sock = _peer(answer)
+    with sock:
+        assert ray_backend.grpc_answer(host, port, timeout=0.3) == heard
+
+
+def test_ray_stderr_is_held_while_connecting_and_replayed_on_success(capfd):
+    """Ray's C++ core writes to file descriptor 2, below Python's logging: held while Ray connects
+    (a failed connection is the command's one line), written out after one that succeeded."""
+    import os
+
+    with ray_backend._RayStderr() as held:
+        os.write(2, b"[W rpc_client.h:153] Failed to connect to GCS\n")
+    assert capfd.readouterr().err == ""
+    held.replay()
+    assert capfd.readouterr().err == "[W rpc_client.h:153] Failed to connect to GCS\n"

@@ -312,14 +312,15 @@ def test_sigterm_while_ray_connects_is_an_interrupt_and_writes_nothing(tmp_path)
             text=True,
         )
         try:
-            line = proc.stderr.readline()  # Ray's first complaint: it is connecting now
-            assert "GCS" in line or "pubsub" in line, line
+            time.sleep(6)  # Ray is connecting by now (its complaints are held: no line to wait for);
+            assert proc.poll() is None  # sooner, the signal is the same interrupt before connecting
             proc.send_signal(signal.SIGTERM)
             _, err = proc.communicate(timeout=60)
         finally:
             proc.kill()
-    ours = [ln for ln in error_lines(err) if ln.startswith("mann-torch")]
-    assert proc.returncode == 143 and ours == ["mann-torch: interrupted (SIGTERM); nothing was written"], err
+    assert proc.returncode == 143 and error_lines(err) == [
+        "mann-torch: interrupted (SIGTERM); nothing was written"
+    ], err
     assert not (tmp_path / "out").exists()
 
 
@@ -332,8 +333,28 @@ def test_an_address_that_answers_but_is_no_ray_cluster_exits_2(tmp_path):
         port = sock.getsockname()[1]
         args = ["--out", tmp_path / "out", "--backend", "ray", "--address", f"127.0.0.1:{port}"]
         res = run_cli(["sweep", cfg, *args], timeout=120, env={"RAY_AUTH_MODE": "disabled"})
-    ours = [ln for ln in error_lines(res.stderr) if ln.startswith("mann-torch")]
-    assert res.returncode == 2 and len(ours) == 1 and "did not connect to it within" in ours[0], res.stderr
+    lines = error_lines(res.stderr)  # one line: Ray's own "Failed to connect to GCS" lines are held
+    assert res.returncode == 2 and len(lines) == 1 and "did not connect to it within" in lines[0], res.stderr
+    assert "it is no Ray cluster: to a gRPC greeting" in lines[0] and "sent nothing back" in lines[0]
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.ray
+def test_a_listener_that_is_no_ray_cluster_is_not_called_an_authentication_problem(tmp_path):
+    """With token authentication on (Ray's default) and no token here, Ray reports an
+    authentication error for any peer; the line says what was tried and what answered instead."""
+    pytest.importorskip("ray")
+    cfg = _sweep(tmp_path, groups=1, horizon=0.3)
+    home = tmp_path / "home"  # no ~/.ray/auth_token of this machine's
+    with _not_ray(tmp_path) as sock:
+        port = sock.getsockname()[1]
+        args = ["--out", tmp_path / "out", "--backend", "ray", "--address", f"127.0.0.1:{port}"]
+        res = run_cli(["sweep", cfg, *args], timeout=120, env={"HOME": str(home), "RAY_AUTH_MODE": "token"})
+    lines = error_lines(res.stderr)
+    assert res.returncode == 2 and len(lines) == 1, res.stderr
+    assert f"'127.0.0.1:{port}' answers, but it is no Ray cluster: Ray could not connect" in lines[0]
+    assert "to a gRPC greeting (what Ray's control store speaks) it sent nothing back" in lines[0]
+    assert "token" not in lines[0]
     assert not (tmp_path / "out").exists()
 
 

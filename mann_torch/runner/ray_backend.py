@@ -161,6 +161,47 @@ def check_address(address: str | None, *, timeout: float = CONNECT_TIMEOUT_S) ->
     return address
 
 
+#: The HTTP/2 client preface and an empty SETTINGS frame: what a gRPC client (Ray's driver, talking
+#: to a cluster's control store or client server) sends first; a gRPC server answers with a
+#: SETTINGS frame of its own (frame type 4 in the fourth byte).
+_HTTP2_HELLO = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"
+#: Seconds :func:`grpc_answer` waits for the first bytes of an answer.
+PROBE_S = 2.0
+
+
+def grpc_answer(host: str, port: int, *, timeout: float = PROBE_S) -> str | None:
+    """What the peer at ``host:port`` answers to a gRPC (HTTP/2) greeting: ``None`` when it answers
+    as a gRPC server does (a SETTINGS frame), else a few words for a message: no answer within
+    ``timeout`` s, the connection closed, or the first bytes it sent.
+
+    Ray's clusters speak gRPC on the addresses ``--address`` takes (the control store, GCS, at
+    ``HOST:PORT``; the client server at ``ray://``), so a peer that does not is not a Ray cluster,
+    whatever Ray's own error says (without a token, Ray reports an authentication problem for any
+    peer)."""
+    import socket
+
+    try:
+        with socket.create_connection((host, port), timeout=timeout) as sock:
+            sock.settimeout(timeout)
+            sock.sendall(_HTTP2_HELLO)
+            first = sock.recv(64)
+    except TimeoutError:
+        return f"it sent nothing back within {timeout:g} s"
+    except OSError as exc:
+        return f"the connection failed ({exc.strerror or exc})"
+    if not first:
+        return "it closed the connection without a word"
+    if len(first) >= 4 and first[3] == 4:
+        return None
+    return f"it sent {first[:24]!r}"
+
+
+def _grpc_heard(address: str) -> str | None:
+    """:func:`grpc_answer` of a checked ``HOST:PORT`` or ``ray://HOST[:PORT]``."""
+    host, port = _host_port(address.partition("://")[2] or address, address, CLIENT_PORT)
+    return grpc_answer(host, port)
+
+
 def import_ray():
     """The ``ray`` module.
 
@@ -279,28 +320,43 @@ class RayBackend:
         main = threading.current_thread() is threading.main_thread()
         handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)} if main else {}
         thread = threading.Thread(target=connect, name="mann-torch-ray-connect", daemon=True)
-        thread.start()
         limit = RAY_CONNECT_S if address not in (None, "local") else RAY_START_S
         deadline = time.monotonic() + limit
-        while thread.is_alive():
-            thread.join(POLL_S)
-            if thread.is_alive() and time.monotonic() > deadline:
-                what = (
-                    f"{address!r} answers, but Ray did not connect to it" if address else "Ray did not start"
-                )
-                raise ConfigError(
-                    f"--address: {what} within {limit:g} s (not a Ray cluster's address, or a cluster that "
-                    "does not answer Ray)"
-                    if address
-                    else f"--backend: {what} within {limit:g} s",
-                    key="--address" if address else "--backend",
-                )
+        with _RayStderr() as ray_said:  # Ray's core logs each failed try ("Failed to connect to GCS")
+            thread.start()
+            while thread.is_alive():
+                thread.join(POLL_S)
+                if thread.is_alive() and time.monotonic() > deadline:
+                    if not address:
+                        raise ConfigError(f"--backend: Ray did not start within {limit:g} s", key="--backend")
+                    heard = _grpc_heard(address)
+                    raise ConfigError(
+                        f"--address: {address!r} answers, but Ray did not connect to it within {limit:g} s"
+                        + (
+                            " (not a Ray cluster's address, or a cluster that does not answer Ray)"
+                            if heard is None
+                            else f"; it is no Ray cluster: to a gRPC greeting (what Ray's control store "
+                            f"speaks) {heard}"
+                        ),
+                        key="--address",
+                    )
+        if "error" not in result:  # connected: what Ray said on the way is the user's to read
+            ray_said.replay()
         # Ray's core worker installs its own SIGTERM handler as it connects (a stack dump and an abort):
         # the command's handlers come back, so that SIGTERM stays an interrupt that can be resumed
         for sig, handler in handlers.items():
             if callable(handler) or handler in (signal.SIG_DFL, signal.SIG_IGN):
                 signal.signal(sig, handler)
         exc = result.get("error")
+        if isinstance(exc, (ConnectionError, ValueError, RuntimeError)) and address not in (None, "local"):
+            heard = _grpc_heard(address)
+            if heard is not None:  # whatever Ray's error says, the peer speaks no gRPC: no Ray cluster
+                raise ConfigError(
+                    f"--address: {address!r} answers, but it is no Ray cluster: Ray could not connect (it "
+                    f"reported {type(exc).__name__}), and to a gRPC greeting (what Ray's control store "
+                    f"speaks) {heard}; is this the address `ray start --head` printed?",
+                    key="--address",
+                )
         if isinstance(exc, (ConnectionError, ValueError, RuntimeError)):
             if type(exc).__name__ == "AuthenticationError":
                 why = (
@@ -397,6 +453,42 @@ class RayBackend:
         if self.connected_here and ray.is_initialized():
             ray.shutdown()
             self.connected_here = False
+
+
+class _RayStderr:
+    """Standard error (file descriptor 2, where Ray's C++ core logs, below Python's ``logging``)
+    held in a temporary file while Ray connects: a failed connection is the command's one line,
+    not Ray's complaints before it. :meth:`replay` writes what was held (after a connection that
+    succeeded, its warnings are the user's to read). Python's own ``sys.stderr`` is flushed first,
+    so nothing of the command's is held."""
+
+    def __enter__(self):
+        import tempfile
+
+        self.held = tempfile.TemporaryFile()
+        sys.stderr.flush()
+        try:
+            self.saved = os.dup(2)
+            os.dup2(self.held.fileno(), 2)
+        except OSError:  # no descriptor 2 to hold (a closed stderr): nothing to silence
+            self.saved = None
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.saved is not None:
+            with contextlib.suppress(ValueError, OSError):
+                sys.stderr.flush()
+            os.dup2(self.saved, 2)
+            os.close(self.saved)
+            self.saved = None
+
+    def replay(self) -> None:
+        self.held.seek(0)
+        text = self.held.read().decode(errors="replace")
+        self.held.close()
+        if text:
+            sys.stderr.write(text)
+            sys.stderr.flush()
 
 
 def _no_sigterm_note(record) -> bool:

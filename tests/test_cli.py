@@ -3,6 +3,7 @@ during a run, 130/143 for SIGINT/SIGTERM; always one line per problem, never a t
 
 import json
 import os
+import re
 import resource
 import signal
 import subprocess
@@ -47,6 +48,12 @@ BAD = [
     (["--set", "=3"], "--set"),  # malformed override
     (["--set", "paper.settling_times.mlp=[1.0]"], "paper.settling_times"),
     (["--set", "name=has space"], "name"),
+    (["--set", "solver.dt_out=1e-300"], "solver.dt_out: horizon / dt_out = 0.3 / 1e-300 gives 3e+299 output"),
+    (
+        ["--set", "solver.dt_out=1e-320"],
+        "solver.dt_out: horizon / dt_out = 0.3 / 9.99989e-321 gives more than",
+    ),
+    (["--set", "solver.method=rk4", "--set", "solver.step_size=1e-320"], "solver.step_size: rk4 with step"),
 ]
 
 
@@ -58,6 +65,7 @@ def test_bad_config_exits_2_naming_the_key(args, key, tmp_path, capsys):
     lines = [ln for ln in err.strip().splitlines() if ln]
     assert len(lines) == 1 and "Traceback" not in err, err
     assert key in lines[0], lines[0]
+    assert not re.search(r"\d[\d,]{24}", lines[0]), "a number too long to read"
     assert not list(tmp_path.iterdir()), "a failed config must not create a run directory"
 
 

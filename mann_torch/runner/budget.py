@@ -141,8 +141,39 @@ def available_memory() -> int | None:
 
 
 def output_points(cfg: ExperimentConfig, n_changes: int = 0) -> int:
-    """Output times of a solve: the grid ``0, dt_out, ..., horizon`` plus the change times."""
-    return math.floor(cfg.horizon / cfg.solver.dt_out + 1e-9) + 2 + n_changes
+    """Output times of a solve: the grid ``0, dt_out, ..., horizon`` plus the change times.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``solver.dt_out`` when ``horizon / dt_out`` is beyond floating point (a ``dt_out``
+        below about ``1e-308 * horizon``).
+    """
+    ratio = cfg.horizon / cfg.solver.dt_out
+    if not math.isfinite(ratio):
+        raise _too_many_outputs(cfg, "more than 1e+308")
+    return math.floor(ratio + 1e-9) + 2 + n_changes
+
+
+def _count(n: float) -> str:
+    """A count for a message: with thousands separators up to a trillion, then as ``3e+300``."""
+    if not math.isfinite(n):
+        return "more than 1e+308"
+    if n < 10**12:
+        return f"{n:,}"
+    try:
+        return f"{float(n):.3g}"
+    except OverflowError:  # an integer beyond floating point
+        return "more than 1e+308"
+
+
+def _too_many_outputs(cfg: ExperimentConfig, count: str) -> ConfigError:
+    return ConfigError(
+        f"solver.dt_out: horizon / dt_out = {cfg.horizon:g} / {cfg.solver.dt_out:g} gives {count} output "
+        f"times, more than {MAX_OUTPUT_POINTS:,} (each is recorded); raise solver.dt_out or shorten "
+        f"horizon",
+        key="solver.dt_out",
+    )
 
 
 def state_layout(cfg: ExperimentConfig, name: str, n: int) -> StateLayout | None:
@@ -213,21 +244,17 @@ def check_work(cfg: ExperimentConfig, T: int, n_changes: int = 0) -> None:
     ``FAST_INTERVAL_EVALUATIONS``), or torchdiffeq's segments (``horizon / max_segment`` calls plus
     one per change) x ``SEGMENT_EVALUATIONS``."""
     if T > MAX_OUTPUT_POINTS:
-        raise ConfigError(
-            f"solver.dt_out: horizon / dt_out = {cfg.horizon:g} / {cfg.solver.dt_out:g} gives {T:,} output "
-            f"times, more than {MAX_OUTPUT_POINTS:,} (each is recorded); raise solver.dt_out or shorten "
-            f"horizon",
-            key="solver.dt_out",
-        )
+        raise _too_many_outputs(cfg, _count(T))
     s = cfg.solver
     stages = _FIXED_STAGES.get(s.method)
     if stages is not None and s.step_size is not None and s.max_nfe is not None:
-        nfe = stages * math.ceil(cfg.horizon / s.step_size)
+        steps = cfg.horizon / s.step_size
+        nfe = stages * math.ceil(steps) if math.isfinite(steps) else math.inf
         if nfe > s.max_nfe:
             raise ConfigError(
                 f"solver.step_size: {s.method} with step {s.step_size:g} over {cfg.horizon:g} s takes "
-                f"{nfe:,} right-hand-side evaluations, more than solver.max_nfe = {s.max_nfe:,}; raise "
-                f"solver.step_size (or solver.max_nfe)",
+                f"{_count(nfe)} right-hand-side evaluations, more than solver.max_nfe = "
+                f"{_count(s.max_nfe)}; raise solver.step_size (or solver.max_nfe)",
                 key="solver.step_size",
             )
     if s.solver == "fast" and s.max_nfe is not None and n_changes * FAST_INTERVAL_EVALUATIONS > s.max_nfe:

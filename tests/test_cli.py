@@ -69,9 +69,16 @@ def test_bad_config_exits_2_naming_the_key(args, key, tmp_path, capsys):
     assert not list(tmp_path.iterdir()), "a failed config must not create a run directory"
 
 
-def test_missing_config_file(tmp_path, capsys):
-    assert main(["run", str(tmp_path / "nope.yaml")]) == 2
-    assert "nope.yaml" in capsys.readouterr().err
+@pytest.mark.parametrize(
+    "given, why",
+    [("nope.yaml", "(not found)"), (".", "(a directory)"), ("/dev/null", "(not a regular file)")],
+)
+def test_a_config_path_that_is_no_yaml_file(given, why, tmp_path, capsys):
+    """The reason says what the path is: /dev/null exists (it is no regular file), not 'not found'."""
+    path = given if given.startswith("/") else str(tmp_path / given)
+    assert main(["run", path]) == 2
+    lines = error_lines(capsys.readouterr().err)
+    assert lines == [f"mann-torch: error: config: expected an existing YAML file, got {path!r} {why}"], lines
 
 
 def test_invalid_yaml(tmp_path, capsys):

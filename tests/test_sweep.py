@@ -397,6 +397,10 @@ SWEEP_OVERRIDES = [
         {"set": {"controllers": {"mann": {"K": 30}}}},
     ),
     ("set typo in its controllers", ["set.controllers.man.K=3"], "no controller in set.controllers named"),
+    # a grid value JSON has no word for reaches the point as the float it is, not the string 'NaN'
+    ("grid value .nan", ["grid.constants.c_w=[.nan, 0.5]"], r"constants.c_w: Input should be .*, got nan$"),
+    ("grid value .inf", ["grid.constants.K=[.inf]"], r"constants.K: .*, got inf$"),
+    ("grid value -.inf in a list", ["grid.initial_state=[[-.inf, 0.0]]"], r"initial_state.0: .*, got -inf$"),
 ]
 
 
@@ -405,6 +409,11 @@ def test_overrides_of_a_sweeps_dotted_key_sections(case, items, expect, tmp_path
     from mann_torch.runner.sweep import read_sweep_source
 
     p = _short_sweep(tmp_path)
+    if isinstance(expect, str) and expect.endswith("$"):  # refused as each point is resolved
+        with pytest.raises(ConfigError, match=expect) as info:
+            load_sweep(p, items)
+        assert "'NaN'" not in str(info.value) and "'Infinity'" not in str(info.value)
+        return
     if isinstance(expect, str):
         with pytest.raises(ConfigError, match=expect):
             read_sweep_source(p, items)

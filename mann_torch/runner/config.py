@@ -751,7 +751,12 @@ def read_config_file(path: str | Path, *, key: str = "config") -> dict:
     """
     p = Path(path)
     if not p.is_file():
-        what = "a directory" if p.is_dir() else "not found"
+        if p.is_dir():
+            what = "a directory"
+        elif p.exists():
+            what = "not a regular file"  # a device, a pipe, a socket: /dev/null exists
+        else:
+            what = "not found"
         raise ConfigError(f"{key}: expected an existing YAML file, got {str(path)!r} ({what})", key=key)
     try:
         size = p.stat().st_size

@@ -272,8 +272,20 @@ class Backend(Protocol):
         """Release what :meth:`open` took (after an interrupt too)."""
 
 
+def _yaml_text(value: Any) -> str:
+    """``value`` as YAML flow text: JSON, but for the floats JSON has no word for (``.nan``,
+    ``.inf``, ``-.inf``: JSON's ``NaN`` would read back as a string)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return ".nan" if value != value else (".inf" if value > 0 else "-.inf")
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_yaml_text(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{json.dumps(str(k))}: {_yaml_text(v)}" for k, v in value.items()) + "}"
+    return json.dumps(value)
+
+
 def _fmt_override(key: str, value: Any) -> str:
-    return f"{key}={json.dumps(value)}"
+    return f"{key}={_yaml_text(value)}"
 
 
 def read_sweep_source(path: str | Path, overrides: list[str] | None = None) -> dict:

@@ -3,6 +3,7 @@ during a run, 130/143 for SIGINT/SIGTERM; always one line per problem, never a t
 
 import json
 import os
+import re
 import resource
 import signal
 import subprocess
@@ -47,6 +48,12 @@ BAD = [
     (["--set", "=3"], "--set"),  # malformed override
     (["--set", "paper.settling_times.mlp=[1.0]"], "paper.settling_times"),
     (["--set", "name=has space"], "name"),
+    (["--set", "solver.dt_out=1e-300"], "solver.dt_out: horizon / dt_out = 0.3 / 1e-300 gives 3e+299 output"),
+    (
+        ["--set", "solver.dt_out=1e-320"],
+        "solver.dt_out: horizon / dt_out = 0.3 / 9.99989e-321 gives more than",
+    ),
+    (["--set", "solver.method=rk4", "--set", "solver.step_size=1e-320"], "solver.step_size: rk4 with step"),
 ]
 
 
@@ -58,12 +65,20 @@ def test_bad_config_exits_2_naming_the_key(args, key, tmp_path, capsys):
     lines = [ln for ln in err.strip().splitlines() if ln]
     assert len(lines) == 1 and "Traceback" not in err, err
     assert key in lines[0], lines[0]
+    assert not re.search(r"\d[\d,]{24}", lines[0]), "a number too long to read"
     assert not list(tmp_path.iterdir()), "a failed config must not create a run directory"
 
 
-def test_missing_config_file(tmp_path, capsys):
-    assert main(["run", str(tmp_path / "nope.yaml")]) == 2
-    assert "nope.yaml" in capsys.readouterr().err
+@pytest.mark.parametrize(
+    "given, why",
+    [("nope.yaml", "(not found)"), (".", "(a directory)"), ("/dev/null", "(not a regular file)")],
+)
+def test_a_config_path_that_is_no_yaml_file(given, why, tmp_path, capsys):
+    """The reason says what the path is: /dev/null exists (it is no regular file), not 'not found'."""
+    path = given if given.startswith("/") else str(tmp_path / given)
+    assert main(["run", path]) == 2
+    lines = error_lines(capsys.readouterr().err)
+    assert lines == [f"mann-torch: error: config: expected an existing YAML file, got {path!r} {why}"], lines
 
 
 def test_invalid_yaml(tmp_path, capsys):
@@ -277,6 +292,8 @@ OUTPUT_ATTACK = [
     ("an unset variable", "$MANN_TORCH_UNSET_X/x", [], 2, "$MANN_TORCH_UNSET_X, which is not set"),
     ("a $ naming no variable", "runs/$/x", [], 2, "names no variable"),
     ("${} naming no variable", "runs/${}/x", [], 2, "names no variable"),
+    ("a 300-character name", "d" * 300, [], 2, "error: --out: could not create a run directory under 'ddd"),
+    ("a 300-character name below", "runs/" + "d" * 300 + "/x", [], 2, "d/x' (File name too long)"),
 ]
 
 
@@ -335,3 +352,67 @@ def test_a_failed_write_solves_on_and_names_every_unwritten_file(folder, tmp_pat
     named = status["message"].split(" output(s) not written: ", 1)[1].split(", ")
     assert sorted(named) == sorted([f"trajectory_{n}.npz" for n in names] + ["metrics.json"] * len(others))
     assert not [p.name for p in run_dir.iterdir() if ".tmp" in p.name]
+
+
+# -- the attack on ``mann-torch status``: a status.json edited by hand, one row per case ----------
+STATUS_ATTACK = [
+    # (case, fields replaced in a fresh status.json (None: the field removed), exit status, the line says)
+    ("status bogus", {"status": "bogus"}, 2, "status.json is damaged: status: expected one of"),
+    ("status missing", {"status": None}, 2, "status.json is damaged: it has no 'status'"),
+    ("pid a string", {"pid": "x"}, 2, "is damaged: pid: expected a process id (an integer > 0), got 'x'"),
+    ("pid a boolean", {"pid": True}, 2, "is damaged: pid: expected a process id"),
+    ("pid negative", {"pid": -1}, 2, "is damaged: pid: expected a process id"),
+    ("heartbeat far ahead", {"heartbeat": 1e20}, 2, "is damaged: heartbeat: expected a time"),
+    ("heartbeat NaN", {"heartbeat": float("nan")}, 2, "is damaged: heartbeat: expected a time in seconds"),
+    ("heartbeat a string", {"heartbeat": "now"}, 2, "is damaged: heartbeat: expected a time"),
+    ("done negative", {"done": -3}, 2, "is damaged: done: expected an integer >= 0, got -3"),
+    ("total a float", {"total": 2.5}, 2, "is damaged: total: expected an integer >= 0, got 2.5"),
+    ("message a list", {"message": [1]}, 2, "is damaged: message: expected a string"),
+    ("a clock a minute ahead", {"heartbeat": "AHEAD"}, 0, "last heartbeat 0 s ago"),
+    ("no pid (an older status)", {"pid": None}, 0, "sweep running (0 of 2 done"),
+]
+
+
+@pytest.mark.parametrize("case, edit, code, says", STATUS_ATTACK, ids=[c[0] for c in STATUS_ATTACK])
+def test_status_of_a_hand_edited_status_json(case, edit, code, says, tmp_path, capsys):
+    """A field that is not what a run writes is named (exit 2, one line), never printed as it is."""
+    from mann_torch.runner.rundir import RunStatus
+
+    data = dict(RunStatus(tmp_path, "sweep", 2, heartbeat=None).data)
+    for key, value in edit.items():
+        if value is None:
+            data.pop(key)
+        else:
+            data[key] = time.time() + 60 if value == "AHEAD" else value
+    (tmp_path / "status.json").write_text(json.dumps(data))
+    rc = main(["status", str(tmp_path)])
+    captured = capsys.readouterr()
+    lines = error_lines(captured.err if code else captured.out)
+    assert rc == code and len(lines) == 1 and says in lines[0], lines
+    if code:
+        assert lines[0].startswith("mann-torch: error: RUN_DIR: "), lines
+
+
+def test_a_signal_once_the_outputs_are_written_keeps_the_exit_status(tmp_path, capsys, monkeypatch):
+    """SIGTERM landing as a finished run prints its table: the run directory is complete, so the
+    exit status stays 0 (as status.json says) and a note says the signal came late; before, it was
+    143 with 'interrupted ... nothing was written' (or, after the handlers were restored, no line)."""
+    import mann_torch.runner.cli as cli
+
+    note = cli._note
+
+    def note_then_signal(lines):
+        os.kill(os.getpid(), signal.SIGTERM)  # delivered at the next bytecode, in the printing
+        note(lines)
+
+    monkeypatch.setattr(cli, "_note", note_then_signal)
+    assert main(["run", str(SCEN1), "--out", str(tmp_path), *FAST]) == 0
+    captured = capsys.readouterr()
+    assert error_lines(captured.err) == [
+        "mann-torch: note: SIGTERM arrived after the outputs were written and the status made final; "
+        "the exit status is the command's"
+    ]
+    [run_dir] = tmp_path.iterdir()
+    assert json.loads((run_dir / "status.json").read_text())["status"] == "complete"
+    assert "run directory:" in captured.out
+    assert signal.getsignal(signal.SIGTERM) != cli._SIGNALS.handler  # restored in a test process

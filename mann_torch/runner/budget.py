@@ -145,6 +145,18 @@ def output_points(cfg: ExperimentConfig, n_changes: int = 0) -> int:
     return output_count(cfg.horizon, cfg.solver.dt_out, n_changes)
 
 
+def _count(n: float) -> str:
+    """A count for a message: with thousands separators up to a trillion, then as ``3e+300``."""
+    if not math.isfinite(n):
+        return "more than 1e+308"
+    if n < 10**12:
+        return f"{n:,}"
+    try:
+        return f"{float(n):.3g}"
+    except OverflowError:  # an integer beyond floating point
+        return "more than 1e+308"
+
+
 def state_layout(cfg: ExperimentConfig, name: str, n: int) -> StateLayout | None:
     """The state layout controller ``name`` of ``cfg`` will have for a plant of order ``n``,
     without building it; ``None`` when the state would exceed ``2^64`` entries (``n > 64``)."""
@@ -218,12 +230,13 @@ def check_work(cfg: ExperimentConfig, T: int, n_changes: int = 0) -> None:
     s = cfg.solver
     stages = _FIXED_STAGES.get(s.method)
     if stages is not None and s.step_size is not None and s.max_nfe is not None:
-        nfe = stages * math.ceil(cfg.horizon / s.step_size)
+        steps = cfg.horizon / s.step_size
+        nfe = stages * math.ceil(steps) if math.isfinite(steps) else math.inf
         if nfe > s.max_nfe:
             raise ConfigError(
                 f"solver.step_size: {s.method} with step {s.step_size:g} over {cfg.horizon:g} s takes "
-                f"{nfe:,} right-hand-side evaluations, more than solver.max_nfe = {s.max_nfe:,}; raise "
-                f"solver.step_size (or solver.max_nfe)",
+                f"{_count(nfe)} right-hand-side evaluations, more than solver.max_nfe = "
+                f"{_count(s.max_nfe)}; raise solver.step_size (or solver.max_nfe)",
                 key="solver.step_size",
             )
     if s.solver == "fast" and s.max_nfe is not None and n_changes * FAST_INTERVAL_EVALUATIONS > s.max_nfe:

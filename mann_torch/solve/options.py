@@ -258,8 +258,9 @@ def check_output_count(
     :func:`~mann_torch.simulate` and of the runner's config checks (``key`` the option to raise,
     ``span_name`` and ``shorten`` what the span is called where the check is made)."""
     if T > MAX_OUTPUT_TIMES:
+        count = f"{T:.3g}" if math.isfinite(T) else "more than 1e+308"  # span / dt_out beyond a float
         raise ConfigError(
-            f"{key}: {span_name} / dt_out = {span:g} / {dt_out:g} gives {T:.3g} output times, more than "
+            f"{key}: {span_name} / dt_out = {span:g} / {dt_out:g} gives {count} output times, more than "
             f"{MAX_OUTPUT_TIMES:,} (each is recorded); raise {key} or shorten {shorten}",
             key=key,
         )

@@ -200,18 +200,23 @@ def bench_envs(B: int, reps: int, rounds: int, quick: bool = False) -> dict:
     for integrator in ("rk4", "dopri5"):
         env = StrictFeedbackEnv(dt=DT, t_end=1e3, integrator=integrator)
         env.reset(seed=0)
-        a = np.array([0.05], dtype=np.float32)
-        s = _timed(lambda env=env, a=a: env.step(a), reps, rounds)
+        a = np.array([0.0], dtype=np.float32)  # the zero action: the plant stays in its box
+
+        def step(env=env, a=a) -> None:  # an ended episode (not expected here) starts again
+            if any(env.step(a)[2:4]):
+                env.reset()
+
+        s = _timed(step, reps, rounds)
         out[f"env_{integrator}"] = {"us_per_step": s * 1e6, "plant_steps_per_s": 1 / s}
     vec = StrictFeedbackVectorEnv(B, dt=DT, t_end=1e3)
     vec.reset(seed=0)
-    a = np.full((B, 1), 0.05, dtype=np.float32)
+    a = np.zeros((B, 1), dtype=np.float32)
     s = _timed(lambda: vec.step(a), max(1, reps // 10), rounds)
     out["vector"] = {"num_envs": B, "us_per_step": s * 1e6, "plant_steps_per_s": B / s}
     n_sync = 2 if quick else 8
     sync = gym.vector.SyncVectorEnv([lambda: gym.make(ENV_ID, dt=DT, t_end=1e3) for _ in range(n_sync)])
     sync.reset(seed=0)
-    a = np.full((n_sync, 1), 0.05, dtype=np.float32)
+    a = np.zeros((n_sync, 1), dtype=np.float32)
     s = _timed(lambda: sync.step(a), max(1, reps // 10), rounds)
     out["sync_vector_of_single_envs"] = {
         "num_envs": n_sync,

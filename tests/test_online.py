@@ -607,11 +607,11 @@ def test_docs_speed_tables_are_the_committed_bench_output():
     """The speed tables in docs/online.md are the committed output of experiments/bench_online.py."""
     from helpers import ROOT
 
-    out = (ROOT / "docs" / "bench" / "online-bench-provisional.txt").read_text().splitlines()
+    out = (ROOT / "docs" / "bench" / "online-bench.txt").read_text().splitlines()
     doc = (ROOT / "docs" / "online.md").read_text().splitlines()
     rows = [line for line in out if line.startswith("|") and not line.startswith("|---")]
     assert len(rows) >= 12 and [row for row in rows if row not in doc] == []
-    assert (ROOT / "docs" / "bench" / "online-bench-provisional.json").is_file()
+    assert (ROOT / "docs" / "bench" / "online-bench.json").is_file()
 
 
 def test_pickles_and_deep_copies_mid_run():

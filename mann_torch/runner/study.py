@@ -95,17 +95,27 @@ ORACLE_E1_TOL = 1e-6
 
 
 class OracleSpec(StrictModel):
+    """The point the independent oracle solves again (``study.oracle``)."""
+
+    #: the grid index of the point (0-based, in the sweep's order: ``points.csv`` lists them)
     point: Annotated[int, Number, Field(ge=0)] = 0
+    #: its controller; default: the point's first
     controller: Text | None = None
 
 
 class StudySpec(StrictModel):
     """The ``study`` section (module docstring)."""
 
+    #: the analysis: settling against effort (pareto), revisits (regimes), long-horizon noise
+    #: (noise), or the NN gain that matches each memory point (equivalent_gain)
     kind: Literal["pareto", "regimes", "noise", "equivalent_gain"]
+    #: the change window compared (1-based; pareto and equivalent_gain)
     change: Annotated[int, Number, Field(ge=1)] = 1
+    #: the swept key whose values are the clusters of the bootstrap intervals (the seeds)
     seed_key: Text = "initial_weights.seed"
+    #: what the study runs, in words: the head of its study.md
     description: Text = ""
+    #: the point cross-checked against the independent NumPy/SciPy oracle
     oracle: OracleSpec = Field(default_factory=OracleSpec)
     #: the controllers the memory families are compared with (equivalent_gain: the NN curve over
     #: its gain); default: every controller without a memory read

@@ -518,3 +518,71 @@ def test_a_backend_is_one_small_protocol_on_typed_groups(tmp_path):
         (p.index, c) for p in points for c in p.cfg.controllers
     )
     assert all(len(g.where) == len(g.members) and max(g.where) < len(g.unique) for g in seen)
+
+
+def _groups_by_every_loop(jobs, max_batch):
+    """The grouping as it was before structure classes: the key read from every job's loop."""
+    from mann_torch.runner.batching import chunk_solves
+    from mann_torch.runner.sweep import Group, _structure_key, _unique
+
+    by_key = {}
+    for job in jobs:
+        by_key.setdefault(_structure_key(job.loop, job.point.cfg), []).append(job)
+    groups = []
+    for members in by_key.values():
+        unique, where = _unique(members)
+        groups += [Group(*g) for g in chunk_solves(members, unique, where, max_batch)]
+    return groups
+
+
+def _shrunk_committed(path):
+    """A committed sweep or study file as a sweep mapping, each grid key and the zip cut to their
+    first two values (every kind of value the file sweeps is kept, at a size a test can build)."""
+    raw = yaml.safe_load(path.read_text())
+    raw.pop("study", None)
+    raw["grid"] = {k: v[:2] for k, v in (raw.get("grid") or {}).items()}
+    raw["zip"] = {k: v[:2] for k, v in (raw.get("zip") or {}).items()}
+    raw["max_points"] = 10_000
+    return raw
+
+
+COMMITTED = sorted((ROOT / "configs" / "sweeps").glob("*.yaml")) + sorted(
+    (ROOT / "configs" / "studies").glob("*.yaml")
+)
+
+
+@pytest.mark.parametrize("path", COMMITTED, ids=lambda p: f"{p.parent.name}/{p.stem}")
+def test_structure_classes_group_the_committed_sweeps_as_every_loops_key_does(path):
+    from mann_torch.runner.sweep import _build_jobs, _groups, _plan, structure_class, sweep_from_mapping
+
+    sw, points = sweep_from_mapping(_shrunk_committed(path), path)
+    jobs, _ = _build_jobs(points, path.parent, (), None)
+    new, old = _groups(jobs, sw.max_batch), _groups_by_every_loop(jobs, sw.max_batch)
+    assert _plan(new) == _plan(old)
+    assert [g.where for g in new] == [g.where for g in old]
+    classes = {structure_class(j.point.cfg, j.controller) for j in jobs}
+    assert len(classes) < len(jobs)  # the classes do save builds: the swept values share them
+
+
+def test_a_structure_class_splits_what_changes_a_loops_shapes_and_only_that():
+    from mann_torch.runner.config import parse_config, read_config_file
+    from mann_torch.runner.sweep import structure_class
+
+    base = read_config_file(SCEN1)
+
+    def cls(**over):
+        data = json.loads(json.dumps(base))
+        for k, v in over.items():
+            section, field = k.split(".")
+            data.setdefault(section, {})[field] = v
+        return structure_class(parse_config(data), "mann")
+
+    same = [
+        cls(),
+        cls(**{"constants.K": 40}),
+        cls(**{"constants.c_w": 0.1}),
+        cls(**{"initial_weights.seed": 3}),
+    ]
+    assert len(set(same)) == 1
+    for over in ({"constants.N": 12}, {"constants.n_s": 2}, {"solver.rtol": 1e-6}, {"settling.band": 1e-2}):
+        assert cls(**over) != cls(), over

@@ -391,8 +391,49 @@ def sweep_from_mapping(raw: dict, path: Path) -> tuple[SweepConfig, list[SweepPo
     return sweep_from_source(source_from_mapping(raw, Path(path)))
 
 
+#: The constants whose values are only values of a closed loop (scalar buffers), never its structure.
+_VALUE_CONSTANTS = ("K", "C_w", "C_v", "kappa", "k_z", "c_w")
+#: The weight initialisation's fields that choose the weights' values, not their shapes.
+_VALUE_WEIGHTS = ("scheme", "seed", "scale", "mu_scheme")
+
+
+def structure_class(cfg: ExperimentConfig, controller: str) -> str:
+    """The resolved config of controller ``controller``'s loop less what only sets its values: a
+    text equal for two (point, controller) pairs whose loops have equal structure keys
+    (:func:`_structure_key`), computed from the config alone.
+
+    What is left out: the gains and memory constants but ``N`` and ``n_s`` (scalar buffers), the
+    weight initialisation but a weights file (``initial_weights.file``: its arrays' shapes), the
+    initial state (not a buffer), the noise's seed, the other controllers and what a solve never
+    reads (``name``, ``description``, ``output``, ``paper``, a controller's ``label``). The plant,
+    reference, changes, noise, memory mode, ``N``, ``n_s``, device, horizon, solver and settling stay.
+    Equal classes have equal structure keys, so a sweep builds one loop per class to read the key
+    from (:func:`_groups`); unequal classes may still share a key (two memory-less controllers at
+    other gains), and then share a group.
+    """
+    d = cfg.model_dump(mode="json")
+    for k in ("name", "description", "output", "paper", "initial_state"):
+        d.pop(k, None)
+    for k in _VALUE_CONSTANTS:
+        d["constants"].pop(k, None)
+    for k in _VALUE_WEIGHTS:
+        d["initial_weights"].pop(k, None)
+    ctrl = d.pop("controllers")[controller]
+    for k in (*_VALUE_CONSTANTS, "label"):
+        ctrl.pop(k, None)
+    if ctrl.get("initial_weights") is not None:
+        for k in _VALUE_WEIGHTS:
+            ctrl["initial_weights"].pop(k, None)
+    if d.get("noise") is not None:
+        d["noise"].pop("seed", None)
+    d["controller"] = ctrl
+    return json.dumps(d, sort_keys=True, default=repr)
+
+
 def _structure_key(loop, cfg: ExperimentConfig) -> tuple:
-    """Loops with equal keys can be stacked into one batch."""
+    """Loops with equal keys can be stacked into one batch: the plant, the reference's kind, the
+    shapes of every buffer, the changes' times, kinds and components, the memory modes, the
+    horizon, solver and settling."""
     shapes = tuple((k, tuple(v.shape)) for k, v in loop.named_buffers())
     ch = tuple((c.t, c.kind, c.components) for c in loop.changes.changes)
     plant = (
@@ -604,14 +645,20 @@ def read_resume_record(run_dir: str | Path) -> dict:
 def _groups(jobs: list[Job], max_batch: int) -> list[Group]:
     """The batched solves.
 
-    Jobs of one structure are deduplicated first (points that differ only in unused
-    constants are one solve), then their distinct solves are split into chunks of at most
-    ``max_batch``: per-plant cost grows past ~8k plants (allocator page faults). A chunk's
-    members are the jobs whose solve is in it, in their original order.
+    A job's structure key is read from the first loop of its structure class
+    (:func:`structure_class`: equal classes have equal keys). Jobs of one structure are
+    deduplicated first (points that differ only in unused constants are one solve), then their
+    distinct solves are split into chunks of at most ``max_batch``: per-plant cost grows past ~8k
+    plants (allocator page faults). A chunk's members are the jobs whose solve is in it, in their
+    original order.
     """
+    keys: dict[str, tuple] = {}  # structure class -> the key of its first loop
     by_key: dict[tuple, list] = {}
     for job in jobs:
-        by_key.setdefault(_structure_key(job.loop, job.point.cfg), []).append(job)
+        c = structure_class(job.point.cfg, job.controller)
+        if c not in keys:
+            keys[c] = _structure_key(job.loop, job.point.cfg)
+        by_key.setdefault(keys[c], []).append(job)
     groups = []
     for members in by_key.values():
         unique, where = _unique(members)

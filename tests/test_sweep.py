@@ -457,8 +457,10 @@ def test_a_sweeps_empty_out_is_refused(tmp_path, capsys, monkeypatch):
 
 def test_a_points_controllers_share_one_plant_built_once(tmp_path):
     """run, sweep and study build loops with one function (builders.build_loops): a point's
-    controllers share its plant, so a factory is called once per point (and once before, for the
-    memory check to know the plant's order), not once per (point, controller)."""
+    controllers of one group share its plant, so where the group is solved a factory is called once
+    per point, not once per (point, controller); the driver calls it once for the memory check to
+    know the plant's order and once for the one point it builds and checks (the points differ only
+    in their seeds: one structure class)."""
     sys.modules.pop("sweep_counted_plant", None)
     (tmp_path / "sweep_counted_plant.py").write_text(
         "import mann_torch as mt\n\nBUILT = []\n\n\n"
@@ -473,7 +475,7 @@ def test_a_points_controllers_share_one_plant_built_once(tmp_path):
             "name": "counted",
             "set": {
                 "plant": {"factory": "sweep_counted_plant:make"},
-                "controllers": {"nn": {"memory": "off"}, "mann": {"memory": "dynamic"}},
+                "controllers": {"nn": {"memory": "off"}, "nn_8": {"memory": "off", "C_w": 8, "C_v": 8}},
                 "initial_state": [0.0],
                 "horizon": 0.2,
                 "solver": {"rtol": 1e-5, "atol": 1e-7},
@@ -484,8 +486,8 @@ def test_a_points_controllers_share_one_plant_built_once(tmp_path):
     )
     sw, points = load_sweep(p)
     res = run_sweep(sw, points, out_dir=tmp_path / "out", base_dir=tmp_path, progress=False)
-    assert not res.failed and len(res.rows) == 6
-    assert len(sys.modules["sweep_counted_plant"].BUILT) == 1 + len(points)
+    assert not res.failed and len(res.rows) == 6 and len(res.timing) == 1  # one group of both
+    assert len(sys.modules["sweep_counted_plant"].BUILT) == 1 + 1 + len(points)
 
 
 def test_a_backend_is_one_small_protocol_on_typed_groups(tmp_path):
@@ -520,17 +522,61 @@ def test_a_backend_is_one_small_protocol_on_typed_groups(tmp_path):
     assert all(len(g.where) == len(g.members) and max(g.where) < len(g.unique) for g in seen)
 
 
-def _groups_by_every_loop(jobs, max_batch):
-    """The grouping as it was before structure classes: the key read from every job's loop."""
+def _solve_fingerprint(loop, x0) -> bytes:
+    """A digest of every buffer a solve of ``loop`` from ``x0`` reads (less the constants its memory
+    mode leaves unused), its changes and ``x0``: the sweep merged solves by this before it merged
+    them by their configs."""
+    import hashlib
+
+    import numpy as np
+    import torch
+
+    steps = list(loop.controller.steps)
+    skip = set()
+    for i, st in enumerate(steps):
+        if st.memory == "off":
+            skip |= {f"controller.steps.{i}.c_w", f"controller.steps.{i}.mu"}
+        elif st.memory == "static":
+            skip.add(f"controller.steps.{i}.mu")
+    if not any(st.memory == "dynamic" for st in steps):
+        skip.add("controller.k_z")
+    h = hashlib.sha256()
+
+    def add(tag, v):
+        a = np.ascontiguousarray(torch.as_tensor(v).detach().cpu().numpy())
+        h.update(f"{tag}|{a.dtype}|{a.shape}|".encode())
+        h.update(a.tobytes())
+
+    for name, buf in loop.named_buffers():
+        if name not in skip:
+            add(name, buf)
+    for c in loop.changes.changes:
+        add(f"change|{c.t!r}|{c.kind}|{c.components}", c.value)
+    add("x0", x0)
+    return h.digest()
+
+
+def _groups_by_every_loop(points, base_dir, max_batch):
+    """The grouping as it was when the driver built every loop: the structure key and the solve
+    fingerprint read from each job's loop."""
     from mann_torch.runner.batching import chunk_solves
-    from mann_torch.runner.sweep import Group, _structure_key, _unique
+    from mann_torch.runner.builders import build_loops
+    from mann_torch.runner.sweep import Group, Job, _structure_key
 
     by_key = {}
-    for job in jobs:
-        by_key.setdefault(_structure_key(job.loop, job.point.cfg), []).append(job)
+    for p in points:
+        for name, (loop, x0) in build_loops(p.cfg, base_dir=base_dir).items():
+            job = Job(p, name, loop, x0)
+            by_key.setdefault(_structure_key(loop, p.cfg), []).append(job)
     groups = []
     for members in by_key.values():
-        unique, where = _unique(members)
+        first, unique, where = {}, [], []
+        for m in members:
+            fp = _solve_fingerprint(m.loop, m.x0)
+            if fp not in first:
+                first[fp] = len(unique)
+                unique.append(m)
+            where.append(first[fp])
         groups += [Group(*g) for g in chunk_solves(members, unique, where, max_batch)]
     return groups
 
@@ -553,15 +599,17 @@ COMMITTED = sorted((ROOT / "configs" / "sweeps").glob("*.yaml")) + sorted(
 
 @pytest.mark.parametrize("path", COMMITTED, ids=lambda p: f"{p.parent.name}/{p.stem}")
 def test_structure_classes_group_the_committed_sweeps_as_every_loops_key_does(path):
-    from mann_torch.runner.sweep import _build_jobs, _groups, _plan, structure_class, sweep_from_mapping
+    from mann_torch.runner.sweep import _groups, _plan, _plan_jobs, structure_class, sweep_from_mapping
 
     sw, points = sweep_from_mapping(_shrunk_committed(path), path)
-    jobs, _ = _build_jobs(points, path.parent, (), None)
-    new, old = _groups(jobs, sw.max_batch), _groups_by_every_loop(jobs, sw.max_batch)
+    planned = _plan_jobs(points, path.parent, (), None)
+    new, old = _groups(planned, sw.max_batch), _groups_by_every_loop(points, path.parent, sw.max_batch)
     assert _plan(new) == _plan(old)
     assert [g.where for g in new] == [g.where for g in old]
+    jobs = planned.jobs
     classes = {structure_class(j.point.cfg, j.controller) for j in jobs}
     assert len(classes) < len(jobs)  # the classes do save builds: the swept values share them
+    assert all(j.loop is None for j in jobs)  # the driver keeps no loop
 
 
 def test_a_structure_class_splits_what_changes_a_loops_shapes_and_only_that():
@@ -586,3 +634,40 @@ def test_a_structure_class_splits_what_changes_a_loops_shapes_and_only_that():
     assert len(set(same)) == 1
     for over in ({"constants.N": 12}, {"constants.n_s": 2}, {"solver.rtol": 1e-6}, {"settling.band": 1e-2}):
         assert cls(**over) != cls(), over
+
+
+def test_a_group_carries_its_points_values_and_its_worker_builds_the_same_results(tmp_path):
+    """The driver keeps no loop and a group's task carries no loop: the worker resolves the points
+    from the base config and their swept values and builds their loops, and its metrics are the
+    in-process backend's."""
+    import pickle
+
+    from mann_torch.runner.sweep import (
+        LocalBackend,
+        _groups,
+        _plan_jobs,
+        group_task,
+        set_base,
+        solve_group_task,
+        sweep_source,
+    )
+
+    sw, points = load_sweep(
+        _short_sweep(tmp_path, grid={"initial_weights.seed": [0, 1, 2], "constants.c_w": [0.5]})
+    )
+    planned = _plan_jobs(points, tmp_path, (), None)
+    assert all(j.loop is None and j.x0 is None for j in planned.jobs)
+    groups = _groups(planned, 2)
+    assert [len(g.unique) for g in groups] == [2, 1]
+    context = {"base_dir": str(tmp_path), "allow_import": [], "cwd": str(tmp_path)}
+    local = dict(LocalBackend(progress=False).solve([0, 1], groups, sw, planned.bands, context))
+    base = set_base(sw, sweep_source(sw)["base"])
+    for gi, g in enumerate(groups):
+        task = group_task(sw, g, planned.bands, context)
+        assert b"mann_torch.closed_loop" not in pickle.dumps(task)
+        metrics, mode, _ = solve_group_task(task, base)
+        untimed = [
+            [{k: v for k, v in m.items() if k != "solve_time_s"} for m in ms]
+            for ms in (metrics, local[gi]["metrics"])
+        ]
+        assert mode == "batched" and untimed[0] == untimed[1]

@@ -3,14 +3,14 @@ r"""Sweeps on a Ray cluster: each group of a sweep is one Ray task (``mann-torch
 Ray is an optional extra (``pip install -e '.[ray]'``); nothing here imports it before a
 :class:`RayBackend` is made.
 
-What a task carries (:func:`~mann_torch.runner.sweep.group_task`) is the group's distinct closed loops
-stacked into one batched loop, as the in-process sweep stacks them (one module whose buffers
-carry the batch: a few kB per plant, far cheaper to send than B loops and cheaper than building
-them again), the group's config and the swept values of its points. The worker solves the batch
-and returns each member's metrics (:func:`~mann_torch.runner.sweep.solve_and_measure`), so what
-travels back is small and the metrics come from the same code as in the in-process sweep. Should
-the batched solve fail, the worker builds the distinct loops from the base config (put in the
-object store once per sweep) and solves them one by one, as the in-process sweep does.
+What a task carries (:func:`~mann_torch.runner.sweep.group_task`) is the group's config, the swept
+values of its distinct points, each member's solve and band: no loop. The worker resolves the
+points from the base config (put in the object store once per sweep) and their values, builds
+their loops and stacks them, as the in-process sweep does where it solves a group
+(:func:`~mann_torch.runner.sweep.solve_group_task`), solves the batch (one by one should the
+batched solve fail) and returns each member's metrics
+(:func:`~mann_torch.runner.sweep.solve_and_measure`), so what travels either way is small and
+the metrics come from the same code as in the in-process sweep.
 
 Compiled sweeps (``solver: {solver: fast, compile: true}``): the first group goes out alone and its
 worker sends back its node's compiled code (:func:`~mann_torch.solve.dopri5.compile_cache`, the
@@ -408,7 +408,7 @@ class RayBackend:
             self.pending[remote.options(**opts).remote(task, base_ref, code["ref"], code["seeding"])] = gi
 
         # keep every CPU of the cluster busy, with one task queued behind each, but no more: the
-        # stacked loops of a large sweep are made as the tasks go out, not all at once
+        # tasks of a large sweep are made as they go out, not all at once
         cpus = ray.cluster_resources().get("CPU", 1.0)
         window = max(2, 2 * math.ceil(cpus / self.cpus_per_task))
 

@@ -24,8 +24,12 @@ their memory mode leaves unused) are solved once; groups with more than ``max_ba
 point by point, so a diverging point is reported as failed without losing the others.
 
 Before anything is built the number of points is checked against ``max_points`` (default
-10,000); before anything is solved, every point's config, plant, weights and reference, and the
-memory of the loops and of the largest batched solve (:mod:`~mann_torch.runner.budget`).
+10,000); before anything is solved, every point's config and work, one loop of each structure
+class (plant, weights, reference and initial state: :func:`structure_class`), and the memory of
+the loops and of the largest batched solve (:mod:`~mann_torch.runner.budget`). The driver keeps
+no loop: the structure keys come from one loop per class, the distinct solves from the configs
+(:func:`solve_class`), and a group carries its points; the backend builds their loops where it
+solves them (:func:`build_members`).
 
 Each finished group is written once, atomically, to ``groups/<k>.json`` (or ``groups/<k>.parquet``
 with ``store: parquet``: :mod:`~mann_torch.runner.store`) in the run directory as it
@@ -77,7 +81,7 @@ from .budget import (
     output_points,
     state_layout,
 )
-from .builders import MAX_ORDER, build_loop, build_loops, build_plant, weights_path
+from .builders import MAX_ORDER, build_changes, build_loops, build_plant, weights_path
 from .config import (
     ExperimentConfig,
     Name,
@@ -126,6 +130,9 @@ __all__ = [
     "solve_and_measure",
     "group_task",
     "solve_group_task",
+    "structure_class",
+    "solve_class",
+    "build_members",
 ]
 
 
@@ -230,12 +237,14 @@ class SweepPoint:
 
 @dataclass
 class Job:
-    """One (point, controller) of a sweep: its closed loop and initial state ``x0`` ``(n,)``."""
+    """One (point, controller) of a sweep. The driver builds no loop for it (a group carries its
+    points, and the backend builds their loops where it solves them: :func:`build_members`);
+    ``loop`` and its initial state ``x0`` ``(n,)`` are set only where a caller built them."""
 
     point: SweepPoint
     controller: str
-    loop: ClosedLoop
-    x0: torch.Tensor
+    loop: ClosedLoop | None = None
+    x0: torch.Tensor | None = None
 
 
 @dataclass
@@ -399,8 +408,10 @@ _VALUE_WEIGHTS = ("scheme", "seed", "scale", "mu_scheme")
 
 def structure_class(cfg: ExperimentConfig, controller: str) -> str:
     """The resolved config of controller ``controller``'s loop less what only sets its values: a
-    text equal for two (point, controller) pairs whose loops have equal structure keys
-    (:func:`_structure_key`), computed from the config alone.
+    text equal for two (point, controller) pairs whose loops have equal structure keys (the plant,
+    the reference's kind, the shapes of every buffer, the changes' times, kinds and components,
+    the memory modes, the horizon, solver and settling: what decides whether loops can be
+    stacked into one batched solve), computed from the config alone.
 
     What is left out: the gains and memory constants but ``N`` and ``n_s`` (scalar buffers), the
     weight initialisation but a weights file (``initial_weights.file``: its arrays' shapes), the
@@ -408,8 +419,8 @@ def structure_class(cfg: ExperimentConfig, controller: str) -> str:
     reads (``name``, ``description``, ``output``, ``paper``, a controller's ``label``). The plant,
     reference, changes, noise, memory mode, ``N``, ``n_s``, device, horizon, solver and settling stay.
     Equal classes have equal structure keys, so a sweep builds one loop per class to read the key
-    from (:func:`_groups`); unequal classes may still share a key (two memory-less controllers at
-    other gains), and then share a group.
+    from; unequal classes may still share a key (two memory-less controllers at other gains), and
+    then share a group.
     """
     d = cfg.model_dump(mode="json")
     for k in ("name", "description", "output", "paper", "initial_state"):
@@ -454,46 +465,40 @@ def _structure_key(loop, cfg: ExperimentConfig) -> tuple:
     )
 
 
-def _solve_fingerprint(loop, x0) -> bytes:
-    """A digest of everything the solve of ``loop`` from ``x0`` depends on.
+def solve_class(cfg: ExperimentConfig, controller: str) -> bytes:
+    """A digest of everything the solve of controller ``controller``'s loop of ``cfg`` depends on,
+    from the config alone: two (point, controller) pairs of one structure with equal digests are
+    one solve.
 
-    Every buffer of the loop, the changes and ``x0`` -- except the constants that a step's
-    memory mode leaves unused (``c_w`` and ``mu`` without memory, ``mu`` for the static
-    ablation, the controller's ``k_z`` when no step has a memory state): so the NN points of
-    a ``c_w`` sweep, for example, are one solve.
+    The resolved config less what a solve never reads (``name``, ``description``, ``output``,
+    ``paper``, the controllers' names and labels), with the controller's merged constants and
+    initial weights, and without the constants its memory mode leaves unused (``c_w`` without
+    memory, ``k_z`` without a memory state) or the seed and scale of weights that are all zeros:
+    so the NN points of a ``c_w`` sweep, for example, are one solve.
     """
-    steps = list(loop.controller.steps)
-    skip = set()
-    for i, st in enumerate(steps):
-        mode = getattr(st, "memory", None)
-        if mode == "off":
-            skip |= {f"controller.steps.{i}.c_w", f"controller.steps.{i}.mu"}
-        elif mode == "static":
-            skip.add(f"controller.steps.{i}.mu")
-    if not any(getattr(st, "memory", None) == "dynamic" for st in steps):
-        skip.add("controller.k_z")
-    h = hashlib.sha256()
-
-    def add(tag: str, v) -> None:
-        a = np.ascontiguousarray(torch.as_tensor(v).detach().cpu().numpy())
-        h.update(f"{tag}|{a.dtype}|{a.shape}|".encode())
-        h.update(a.tobytes())
-
-    for name, buf in loop.named_buffers():
-        if name not in skip:
-            add(name, buf)
-    for c in loop.changes.changes:
-        add(f"change|{c.t!r}|{c.kind}|{c.components}", c.value)
-    add("x0", x0)
-    return h.digest()
+    d = cfg.model_dump(mode="json")
+    for k in ("name", "description", "output", "paper", "controllers", "constants", "initial_weights"):
+        d.pop(k, None)
+    memory = cfg.controllers[controller].memory
+    constants = dict(cfg.constants_for(controller))
+    if memory == "off":
+        constants.pop("c_w")
+    if memory != "dynamic":
+        constants.pop("k_z")
+    weights = cfg.weights_for(controller).model_dump(mode="json")
+    if weights["file"] is None and weights["scheme"] == weights["mu_scheme"] == "zeros":
+        weights.pop("seed")
+        weights.pop("scale")
+    d.update(memory=memory, constants=constants, weights=weights)
+    return hashlib.sha256(json.dumps(d, sort_keys=True, default=repr).encode()).digest()
 
 
-def _unique(members: list) -> tuple[list, list[int]]:
-    """The members with distinct solves, and for each member the index of its solve among them."""
+def _unique(members: list, digests: list[bytes]) -> tuple[list, list[int]]:
+    """The members with distinct solves (``digests``: :func:`solve_class`), and for each member the
+    index of its solve among them."""
     first: dict[bytes, int] = {}
     unique, where = [], []
-    for m in members:
-        fp = _solve_fingerprint(m.loop, m.x0)
+    for m, fp in zip(members, digests):
         if fp not in first:
             first[fp] = len(unique)
             unique.append(m)
@@ -642,26 +647,34 @@ def read_resume_record(run_dir: str | Path) -> dict:
     return record
 
 
-def _groups(jobs: list[Job], max_batch: int) -> list[Group]:
+@dataclass
+class _Planned:
+    """The driver's plan of a sweep's jobs (:func:`_plan_jobs`): for each job its structure key, solve
+    digest and plant order, each point's band, and the state sizes of the loops."""
+
+    jobs: list[Job]
+    keys: list[tuple]
+    digests: list[bytes]
+    orders: dict[int, int]
+    bands: dict
+    loops_bytes: int
+
+
+def _groups(plan: _Planned, max_batch: int) -> list[Group]:
     """The batched solves.
 
-    A job's structure key is read from the first loop of its structure class
-    (:func:`structure_class`: equal classes have equal keys). Jobs of one structure are
-    deduplicated first (points that differ only in unused constants are one solve), then their
-    distinct solves are split into chunks of at most ``max_batch``: per-plant cost grows past ~8k
-    plants (allocator page faults). A chunk's members are the jobs whose solve is in it, in their
-    original order.
+    Jobs of one structure key are deduplicated first (points that differ only in unused
+    constants are one solve: :func:`solve_class`), then their distinct solves are split into
+    chunks of at most ``max_batch``: per-plant cost grows past ~8k plants (allocator page faults).
+    A chunk's members are the jobs whose solve is in it, in their original order.
     """
-    keys: dict[str, tuple] = {}  # structure class -> the key of its first loop
-    by_key: dict[tuple, list] = {}
-    for job in jobs:
-        c = structure_class(job.point.cfg, job.controller)
-        if c not in keys:
-            keys[c] = _structure_key(job.loop, job.point.cfg)
-        by_key.setdefault(keys[c], []).append(job)
+    by_key: dict[tuple, list[int]] = {}
+    for i, key in enumerate(plan.keys):
+        by_key.setdefault(key, []).append(i)
     groups = []
-    for members in by_key.values():
-        unique, where = _unique(members)
+    for idx in by_key.values():
+        members = [plan.jobs[i] for i in idx]
+        unique, where = _unique(members, [plan.digests[i] for i in idx])
         groups += [Group(*g) for g in chunk_solves(members, unique, where, max_batch)]
     return groups
 
@@ -699,47 +712,82 @@ def _check_jobs_memory(points: list[SweepPoint], base_dir, allow_import, limit) 
     )
 
 
-def _build_jobs(points: list[SweepPoint], base_dir, allow_import, limit) -> tuple[list[Job], dict]:
-    """Every (point, controller) as a :class:`Job`, checked as a run checks its
-    controllers (plant, weights, reference, band, initial state, work), and each point's band.
+def _check_class(cfg: ExperimentConfig, controller: str, structure: str) -> str:
+    """What a build's checks read beyond the structure class (:func:`structure_class`): the initial
+    state (probed on the plant, bounded by ``solver.max_abs_state``) and the weights' scheme and
+    scale (the initial weights' magnitude). Points of one check class are checked once."""
+    w = cfg.weights_for(controller)
+    return json.dumps([structure, cfg.initial_state, w.scheme, w.mu_scheme, w.scale], default=repr)
+
+
+def _plan_jobs(points: list[SweepPoint], base_dir, allow_import, limit) -> _Planned:
+    """Every (point, controller) as a :class:`Job` with its structure key and solve digest, and
+    each point's band, building and checking ONE loop per check class (:func:`_check_class`) as a
+    run checks its controllers (plant, weights, reference, initial state), and checking each
+    point's work; no loop is kept.
 
     The loops' memory is checked against ``limit`` before any is built.
     """
     _check_jobs_memory(points, base_dir, allow_import, limit)
-    jobs, bands, band_cache = [], {}, {}
+    jobs, keys, digests, orders, bands, band_cache = [], [], [], {}, {}, {}
+    checked: dict[str, tuple] = {}  # check class -> (structure key, n, change times, reference, D)
+    loops_bytes = 0
     for p in points:
         cfg = p.cfg
         try:
-            loops = build_loops(cfg, base_dir=base_dir, allow_import=allow_import)
-            for name, (loop, x0) in loops.items():
-                if p.index not in bands:
-                    change_times = loop.changes.change_times(0.0, cfg.horizon)
+            classes = {}
+            for name in cfg.controllers:
+                structure = structure_class(cfg, name)
+                classes[name] = _check_class(cfg, name, structure)
+            new = [name for name in cfg.controllers if classes[name] not in checked]
+            loops = build_loops(cfg, new, base_dir=base_dir, allow_import=allow_import) if new else {}
+            for name, (loop, _) in loops.items():
+                change_times = tuple(loop.changes.change_times(0.0, cfg.horizon))
+                checked[classes[name]] = (
+                    _structure_key(loop, cfg),
+                    loop.n,
+                    change_times,
+                    loop.reference,
+                    loop.layout.D,
+                )
+            for i, name in enumerate(cfg.controllers):
+                key, n, change_times, reference, D = checked[classes[name]]
+                if i == 0:
                     check_work(cfg, output_points(cfg, len(change_times)), len(change_times))
                     bkey = (
                         cfg.reference.model_dump_json(),
                         cfg.settling.model_dump_json(),
                         cfg.horizon,
                         cfg.solver.dt_out,
-                        tuple(change_times),
-                        loop.n,
+                        change_times,
+                        n,
                     )
                     if bkey not in band_cache:
-                        band_cache[bkey] = settling_band(cfg, loop.reference, loop.n, change_times)
+                        band_cache[bkey] = settling_band(cfg, reference, n, list(change_times))
                     bands[p.index] = band_cache[bkey]
-                check_start(cfg, name, loop, x0)
-                jobs.append(Job(p, name, loop, x0))
+                    orders[p.index] = n
+                if name in loops:
+                    check_start(cfg, name, *loops[name])
+                jobs.append(Job(p, name))
+                keys.append(key)
+                digests.append(solve_class(cfg, name))
+                loops_bytes += 2 * 8 * D
         except ConfigError as exc:
             raise ConfigError(f"sweep point {p.values}: {exc}", key=exc.key) from None
-    return jobs, bands
+    return _Planned(jobs, keys, digests, orders, bands, loops_bytes)
 
 
-def _check_group_memory(groups, jobs_bytes: int, limit, max_batch: int, record: str = "minimal") -> None:
-    """Refuse when the loops plus the largest group's batched solve exceed ``limit``."""
+def _check_group_memory(
+    groups, orders: dict[int, int], jobs_bytes: int, limit, max_batch: int, record: str = "minimal"
+) -> None:
+    """Refuse when the loops plus the largest group's batched solve exceed ``limit`` (``orders``: each
+    point's plant order)."""
     worst = None
     for g in groups:
-        cfg, name, loop, unique = g.cfg, g.members[0].controller, g.members[0].loop, g.unique
-        layout = state_layout(cfg, name, loop.n)
-        T = output_points(cfg, len(loop.changes.change_times(0.0, cfg.horizon)))
+        cfg, name, unique = g.cfg, g.members[0].controller, g.unique
+        n = orders[g.members[0].point.index]
+        layout = state_layout(cfg, name, n)
+        T = output_points(cfg, len(build_changes(cfg, n).change_times(0.0, cfg.horizon)))
         est = estimate_solve(layout, cfg, T, len(unique), record)
         if worst is None or est.total > worst[0].total:
             worst = (est, cfg, name)
@@ -757,6 +805,23 @@ def _check_group_memory(groups, jobs_bytes: int, limit, max_batch: int, record: 
         key,
         hint=hint,
     )
+
+
+def build_members(entries: list[tuple[Any, ExperimentConfig, str]], base_dir, allow_import) -> list[tuple]:
+    """The ``(loop, x0)`` of each ``(point key, config, controller)`` of ``entries``, in order: what a
+    backend builds for a group's distinct solves where it solves them (the driver sends points, not
+    loops). A point's controllers share its plant (built once per point key,
+    :func:`~mann_torch.runner.builders.build_loops`)."""
+    names: dict[Any, list[str]] = {}
+    cfgs: dict[Any, ExperimentConfig] = {}
+    for key, cfg, name in entries:
+        cfgs.setdefault(key, cfg)
+        names.setdefault(key, []).append(name)
+    built = {
+        key: build_loops(cfgs[key], names[key], base_dir=base_dir, allow_import=tuple(allow_import))
+        for key in names
+    }
+    return [built[key][name] for key, _, name in entries]
 
 
 def _solve_group(batch, loops, cfg, bar, kw) -> tuple[list, str]:
@@ -826,19 +891,15 @@ def solve_and_measure(
 
 
 def group_task(sw: SweepConfig, group: Group, bands: dict, context) -> dict:
-    """What a worker needs to solve one group: the distinct loops stacked (one module whose
-    buffers carry the batch: far cheaper to send than B loops), the group's config, and the swept
-    values of its distinct points to build them one by one should the batched solve fail.
+    """What a worker needs to solve one group: the group's config and the swept values of its
+    distinct points (from which, with the base config, it resolves them and builds their loops:
+    :func:`solve_group_task`), each member's solve and band.
 
     ``context`` holds ``base_dir``, ``allow_import`` and ``cwd`` (folders a plant factory may come from).
     """
-    try:
-        batch = stack_loops([m.loop for m in group.unique], [m.x0 for m in group.unique])
-    except Exception:
-        batch = None  # the worker solves the points one by one, as the in-process sweep would
     return {
-        "batch": batch,
         "cfg": group.cfg,
+        "points": [m.point.index for m in group.unique],
         "unique": [(m.point.values, m.controller) for m in group.unique],
         "where": list(group.where),
         "bands": [bands.get(m.point.index) for m in group.members],
@@ -849,20 +910,30 @@ def group_task(sw: SweepConfig, group: Group, bands: dict, context) -> dict:
 
 
 def solve_group_task(task: dict, base: dict) -> tuple[list[dict], str, float]:
-    """The worker side of :func:`group_task`: :func:`solve_and_measure` its batch; should the
-    batched solve fail, resolve the distinct points from ``base`` (the base with the sweep's
-    ``set``) and build their loops to solve them one by one."""
+    """The worker side of :func:`group_task`: resolve the distinct points from ``base`` (the base with
+    the sweep's ``set``) and their swept values, build their loops (:func:`build_members`), and
+    :func:`solve_and_measure` them stacked (one by one should the batched solve fail).
 
-    def loops():
-        base_dir = Path(task["base_dir"]) if task["base_dir"] is not None else None
-        out = []
-        for values, name in task["unique"]:
-            cfg = resolve_point(base, values, task["controllers"])
-            out.append(build_loop(cfg, name, base_dir=base_dir, allow_import=tuple(task["allow_import"])))
-        return out
-
+    Raises
+    ------
+    ConfigError
+        For a point whose loop cannot be built (the driver checked one point of its class).
+    """
+    base_dir = Path(task["base_dir"]) if task["base_dir"] is not None else None
+    cfgs: dict[int, ExperimentConfig] = {}
+    entries = []
+    for index, (values, name) in zip(task["points"], task["unique"]):
+        if index not in cfgs:
+            cfgs[index] = resolve_point(base, values, task["controllers"])
+        entries.append((index, cfgs[index], name))
+    loops = build_members(entries, base_dir, task["allow_import"])
     return solve_and_measure(
-        task["cfg"], task["batch"], loops, task["where"], task["bands"], record=task.get("record", "minimal")
+        task["cfg"],
+        lambda: stack_loops([lp for lp, _ in loops], [x0 for _, x0 in loops]),
+        lambda: loops,
+        task["where"],
+        task["bands"],
+        record=task.get("record", "minimal"),
     )
 
 
@@ -888,15 +959,25 @@ class LocalBackend:
                 self.progress, g.cfg.horizon, f"group {gi + 1}/{len(groups)} (B={len(g.unique)})"
             )
             try:
+                try:  # the group's distinct loops, built here from their points
+                    loops = build_members(
+                        [(m.point.index, m.point.cfg, m.controller) for m in g.unique],
+                        context["base_dir"] and Path(context["base_dir"]),
+                        context["allow_import"],
+                    )
+                except ConfigError as exc:  # the driver checked one point of each class, not this one
+                    yield gi, {"mode": "not solved", "seconds": 0.0, "error": one_line(exc)}
+                    continue
                 metrics, mode, seconds = solve_and_measure(
                     g.cfg,
-                    lambda g=g: stack_loops([m.loop for m in g.unique], [m.x0 for m in g.unique]),
-                    lambda g=g: [(m.loop, m.x0) for m in g.unique],
+                    lambda loops=loops: stack_loops([lp for lp, _ in loops], [x0 for _, x0 in loops]),
+                    lambda loops=loops: loops,
                     g.where,
                     [bands.get(m.point.index) for m in g.members],
                     bar,
                     record=sw.record,
                 )
+                del loops
             finally:
                 bar.close()
             yield gi, {"metrics": metrics, "mode": mode, "seconds": seconds}
@@ -1066,9 +1147,11 @@ def _run_sweep(
 ) -> SweepResult:
     """:func:`run_sweep` and :func:`resume_sweep` (``resume_dir``): one code path."""
     limit = available_memory() if max_memory == AUTO else max_memory
-    jobs, bands = _build_jobs(points, base_dir, allow_import, limit)
-    groups = _groups(jobs, sw.max_batch)
-    _check_group_memory(groups, sum(2 * 8 * j.loop.layout.D for j in jobs), limit, sw.max_batch, sw.record)
+    planned = _plan_jobs(points, base_dir, allow_import, limit)
+    jobs, bands = planned.jobs, planned.bands
+    groups = _groups(planned, sw.max_batch)
+    _check_group_memory(groups, planned.orders, planned.loops_bytes, limit, sw.max_batch, sw.record)
+    del planned
     plan = _plan(groups)
     values = [[_plain(m.point.values) for m in g.members] for g in groups]
     keys = list(sw.grid) + list(sw.zip)

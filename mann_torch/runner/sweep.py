@@ -722,7 +722,7 @@ def _check_class(cfg: ExperimentConfig, controller: str, structure: str) -> str:
 
 def _plan_jobs(points: list[SweepPoint], base_dir, allow_import, limit) -> _Planned:
     """Every (point, controller) as a :class:`Job` with its structure key and solve digest, and
-    each point's band, building and checking ONE loop per check class (:func:`_check_class`) as a
+    each point's band, building and checking one loop per check class (:func:`_check_class`) as a
     run checks its controllers (plant, weights, reference, initial state), and checking each
     point's work; no loop is kept.
 

@@ -114,12 +114,13 @@ def overhead(path: Path, sizes: list[int], repeats: int) -> None:
 
     from mann_torch.runner.batching import stack_loops
     from mann_torch.runner.builders import build_loop
-    from mann_torch.runner.sweep import load_sweep, solve_and_measure
+    from mann_torch.runner.sweep import load_sweep, set_base, solve_and_measure, sweep_source
 
     torch.set_num_threads(1)
-    _, points = load_sweep(path)
+    sw, points = load_sweep(path)
     cfg = points[0].cfg
-    loops = [build_loop(p.cfg, "mann") for p in points[: max(sizes)]]
+    loops = [build_loop(p.cfg, "mann") for p in points[: max(sizes)]]  # the in-process solve's
+    base = set_base(sw, sweep_source(sw)["base"])  # what a worker resolves its points from
     ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False, logging_level="warning")
     try:
         noop = ray.remote(lambda: None)
@@ -132,10 +133,11 @@ def overhead(path: Path, sizes: list[int], repeats: int) -> None:
         print("## Per-task overhead (1 thread, a warm 1-CPU worker; minimum over repeats)\n")
         print(f"no-op task round trip: median {1e3 * statistics.median(rtt):.2f} ms over 50\n")
         remote = ray.remote(_timed_task)
-        ray.get(remote.remote(_task(loops[:1], cfg), {}))  # the worker's first solve (imports, caches)
+        base_ref = ray.put(base)
+        ray.get(remote.remote(_task(points[:1], cfg), base_ref))  # the worker's first solve (imports, caches)
         print(
             "| B | in-process s | in the worker s | round trip s | overhead ms | overhead % of the "
-            "in-process solve | payload kB | stack + pickle ms |"
+            "in-process solve | payload kB | task + pickle ms |"
         )
         print("|---|---|---|---|---|---|---|---|")
         fits = []
@@ -149,10 +151,10 @@ def overhead(path: Path, sizes: list[int], repeats: int) -> None:
                 )
                 local.append(time.perf_counter() - t0)
                 t0 = time.perf_counter()
-                task = _task(group, cfg)
+                task = _task(points[:B], cfg)
                 size = len(cloudpickle.dumps(task))
                 prep.append(time.perf_counter() - t0)
-                there = ray.get(remote.remote(task, {}))
+                there = ray.get(remote.remote(task, base_ref))
                 trip.append(time.perf_counter() - t0)
                 inside.append(there)
             over = min(t - i for t, i in zip(trip, inside))  # the round trip less the work in the worker
@@ -170,17 +172,18 @@ def overhead(path: Path, sizes: list[int], repeats: int) -> None:
         ray.shutdown()
 
 
-def _task(group, cfg) -> dict:
-    from mann_torch.runner.batching import stack_loops
-
-    B = len(group)
+def _task(points, cfg) -> dict:
+    """A group's task as the sweep sends it (:func:`~mann_torch.runner.sweep.group_task`): the
+    points' swept values, from which the worker resolves and builds their loops."""
+    B = len(points)
     return {
-        "batch": stack_loops([g[0] for g in group], [g[1] for g in group]),
         "cfg": cfg,
-        "unique": [],
+        "points": [p.index for p in points],
+        "unique": [(p.values, "mann") for p in points],
         "where": list(range(B)),
         "bands": [None] * B,
         "controllers": None,
+        "record": "minimal",
         "base_dir": None,
         "allow_import": [],
         "cwd": str(ROOT),
@@ -188,26 +191,24 @@ def _task(group, cfg) -> dict:
 
 
 def driver(path: Path, count: int) -> None:
-    from ray import cloudpickle
-
-    from mann_torch.runner.batching import stack_loops
-    from mann_torch.runner.builders import build_loop
-    from mann_torch.runner.sweep import load_sweep
+    """The driver's serial work per point before the groups go out: resolving the configs, and
+    planning the jobs and groups (one loop built and checked per structure class; workers build
+    the groups' loops)."""
+    from mann_torch.runner.budget import available_memory
+    from mann_torch.runner.sweep import _groups, _plan_jobs, load_sweep
 
     t0 = time.perf_counter()
-    _, points = load_sweep(path)
+    sw, points = load_sweep(path)
     t_load = (time.perf_counter() - t0) / len(points)
+    points = points[:count]
     t0 = time.perf_counter()
-    loops = [build_loop(p.cfg, "mann") for p in points[:count]]
-    t_build = (time.perf_counter() - t0) / count
-    cloudpickle.dumps(stack_loops([loops[0][0]], [loops[0][1]]))  # first calls: imports, caches
-    t0 = time.perf_counter()
-    cloudpickle.dumps(stack_loops([lp for lp, _ in loops], [x for _, x in loops]))
-    t_send = (time.perf_counter() - t0) / count
+    planned = _plan_jobs(points, path.parent, (), available_memory())
+    groups = _groups(planned, sw.max_batch)
+    t_plan = (time.perf_counter() - t0) / len(points)
     print("## Driver's serial work per point (1 thread)\n")
     print(
-        f"resolve the config {1e3 * t_load:.2f} ms, build and check the loop {1e3 * t_build:.2f} ms, "
-        f"stack and pickle {1e3 * t_send:.3f} ms: {1e3 * (t_load + t_build + t_send):.2f} ms per point\n"
+        f"resolve the config {1e3 * t_load:.2f} ms, plan the jobs and {len(groups)} groups "
+        f"{1e3 * t_plan:.3f} ms: {1e3 * (t_load + t_plan):.2f} ms per point\n"
     )
 
 

@@ -144,23 +144,38 @@ SWEEP_FLAT_SECTIONS = frozenset({("grid",), ("zip",), ("set",)})
 
 
 class SummarySpec(StrictModel):
+    """The sweep's summary figure (``summary.png``)."""
+
+    #: the swept key on the figure's x axis; default: the first swept key
     x: Text | None = None
+    #: the change whose settling time the figure shows (1-based)
     change: Annotated[int, Number, Field(ge=1)] = 1
 
 
 class SweepConfig(StrictModel):
     """The sweep section (see the module docstring)."""
 
+    #: the run directory's name stem (``<out>/<name>-<timestamp>``)
     name: Name = "sweep"
+    #: the experiment config every point starts from (a path relative to the sweep file)
     base: Text | None = None
+    #: fixed overrides of the base, dotted keys to values, applied to every point
     set: dict[str, Any] = Field(default_factory=dict)
+    #: dotted keys to lists of values: every combination is a point (the product)
     grid: dict[str, list[Any]] = Field(default_factory=dict)
+    #: dotted keys to lists of one length, stepped together (crossed with the grid)
     zip: dict[str, list[Any]] = Field(default_factory=dict)
+    #: the base's controllers to solve at every point; default: all of them
     controllers: list[Text] | None = None
+    #: the summary figure
     summary: SummarySpec = Field(default_factory=SummarySpec)
+    #: the folder the run directory is made in (``--out`` overrides it)
     out: Text = "runs"
+    #: the most plants one batched solve stacks
     max_batch: Annotated[int, Number, Field(ge=1)] = 4096
+    #: the most points the grid may expand to (a guard against a grid made too big by mistake)
     max_points: Annotated[int, Number, Field(ge=1)] = 10_000
+    #: the format of the finished groups in ``groups/``: JSON, or Parquet (the ``store`` extra)
     store: Literal["json", "parquet"] = "json"
     #: the record level of the batched solves: ``default`` adds the hidden layers ``q_k`` (the
     #: metrics' hidden share, for the equivalent-gain study) at the memory of ``T B N`` more values

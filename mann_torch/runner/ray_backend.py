@@ -322,8 +322,16 @@ class RayBackend:
         thread = threading.Thread(target=connect, name="mann-torch-ray-connect", daemon=True)
         limit = RAY_CONNECT_S if address not in (None, "local") else RAY_START_S
         deadline = time.monotonic() + limit
-        with _RayStderr() as ray_said:  # Ray's core logs each failed try ("Failed to connect to GCS")
-            thread.start()
+        with _RayStderr(thread) as ray_said:  # Ray's core logs each failed try ("Failed to connect to GCS")
+            # a signal that lands while the thread starts is taken once it runs (is_alive), so that
+            # the held stderr knows Ray is still trying; the thread inherits the mask: ours take them
+            blocked = {signal.SIGINT, signal.SIGTERM}
+            mask = signal.pthread_sigmask(signal.SIG_BLOCK, blocked) if main else None
+            try:
+                thread.start()
+            finally:
+                if mask is not None:
+                    signal.pthread_sigmask(signal.SIG_SETMASK, mask)
             while thread.is_alive():
                 thread.join(POLL_S)
                 if thread.is_alive() and time.monotonic() > deadline:
@@ -444,15 +452,24 @@ class RayBackend:
                 fill()
 
     def close(self) -> None:
-        """Cancel what is still running (after Ctrl-C) and disconnect, if this backend connected."""
+        """Stop what is still running (after Ctrl-C or SIGTERM) and disconnect, if this backend
+        connected.
+
+        A connection of ours ends by ``ray.shutdown()``, which ends the driver's job and with it every
+        task the job still owns; the tasks are not cancelled one by one first, because a forced
+        cancel that meets the task's own reply aborts the driver inside Ray's core (a failed check
+        in its task manager, seen under SIGTERM). A connection the caller made stays up, and its
+        pending tasks are cancelled without force."""
         ray = self.ray
-        for ref in list(self.pending):
-            with contextlib.suppress(Exception):
-                ray.cancel(ref, force=True)
-        self.pending.clear()
         if self.connected_here and ray.is_initialized():
+            self.pending.clear()
             ray.shutdown()
             self.connected_here = False
+            return
+        for ref in list(self.pending):
+            with contextlib.suppress(Exception):
+                ray.cancel(ref)
+        self.pending.clear()
 
 
 class _RayStderr:
@@ -460,7 +477,15 @@ class _RayStderr:
     held in a temporary file while Ray connects: a failed connection is the command's one line,
     not Ray's complaints before it. :meth:`replay` writes what was held (after a connection that
     succeeded, its warnings are the user's to read). Python's own ``sys.stderr`` is flushed first,
-    so nothing of the command's is held."""
+    so nothing of the command's is held.
+
+    Should the wait end by an exception (SIGINT, SIGTERM, a timeout) once Ray began to connect in
+    ``thread``, descriptor 2 stays held, since Ray's core threads (not ``thread``: they outlive it)
+    go on logging into it until the process ends, and Python's ``sys.stderr`` moves to the
+    terminal's descriptor instead, so the command's one line still reaches the user."""
+
+    def __init__(self, thread=None):
+        self.thread = thread
 
     def __enter__(self):
         import tempfile
@@ -474,13 +499,17 @@ class _RayStderr:
             self.saved = None
         return self
 
-    def __exit__(self, *exc) -> None:
-        if self.saved is not None:
-            with contextlib.suppress(ValueError, OSError):
-                sys.stderr.flush()
+    def __exit__(self, exc_type, *exc) -> None:
+        if self.saved is None:
+            return
+        with contextlib.suppress(ValueError, OSError):
+            sys.stderr.flush()
+        if exc_type is not None and self.thread is not None and self.thread.ident is not None:
+            sys.stderr = os.fdopen(self.saved, "w", buffering=1, errors="backslashreplace")
+        else:
             os.dup2(self.saved, 2)
             os.close(self.saved)
-            self.saved = None
+        self.saved = None
 
     def replay(self) -> None:
         self.held.seek(0)

@@ -64,24 +64,35 @@ class _OverBudget(Exception):
         self.what = what
 
 
-class _HeldField(nn.Module):
+class _Budgeted(nn.Module):
+    """A right-hand side of one interval with its budget, outside the math: the solver's
+    evaluations (``max_nfe``) and the wall clock (``deadline``, ``time.perf_counter`` seconds)."""
+
+    def __init__(self, max_nfe: int, deadline: float):
+        super().__init__()
+        self.max_nfe, self.deadline, self.calls = max_nfe, deadline, 0
+
+    def _count(self) -> None:
+        """One more evaluation, or :class:`_OverBudget` past either limit."""
+        if self.calls >= self.max_nfe:
+            raise _OverBudget(f"more than max_nfe={self.max_nfe} right-hand-side evaluations")
+        if time.perf_counter() > self.deadline:
+            raise _OverBudget("more than max_wall_s of wall-clock time")
+        self.calls += 1
+
+
+class _HeldField(_Budgeted):
     """``d theta / dt`` over one sample interval with the measurement ``x`` held (pure).
 
     ``theta = [Z | mu]`` ``(*batch, D - n)``; the closed loop's state is ``[x | theta]``.
     """
 
     def __init__(self, online: OnlineController, x: Tensor, g_bar: Tensor, max_nfe: int, deadline: float):
-        super().__init__()
+        super().__init__(max_nfe, deadline)
         self.online, self.x, self.g_bar = online, x, g_bar
-        # the budget, outside the math: the solver's evaluations and the wall clock
-        self.max_nfe, self.deadline, self.calls = max_nfe, deadline, 0
 
     def forward(self, t: Tensor, theta: Tensor) -> Tensor:
-        if self.calls >= self.max_nfe:
-            raise _OverBudget(f"more than max_nfe={self.max_nfe} right-hand-side evaluations")
-        if time.perf_counter() > self.deadline:
-            raise _OverBudget("more than max_wall_s of wall-clock time")
-        self.calls += 1
+        self._count()
         return self.online.controller.weights_dot(
             self.online._control(t, self.x, theta, self.g_bar, True).steps, theta
         )
@@ -226,20 +237,15 @@ class _StackedSteps:
         return u, torch.cat([x, theta1], 0 if self.columns else -1)
 
 
-class _StackedTheta(nn.Module):
+class _StackedTheta(_Budgeted):
     """``d theta / dt`` from the stacked field, ``x`` held (for torchdiffeq), with the step's budget."""
 
     def __init__(self, steps: _StackedSteps, x: Tensor, max_nfe: int, deadline: float):
-        super().__init__()
+        super().__init__(max_nfe, deadline)
         self.steps, self.x = steps, x
-        self.max_nfe, self.deadline, self.calls = max_nfe, deadline, 0
 
     def forward(self, t: Tensor, theta: Tensor) -> Tensor:
-        if self.calls >= self.max_nfe:
-            raise _OverBudget(f"more than max_nfe={self.max_nfe} right-hand-side evaluations")
-        if time.perf_counter() > self.deadline:
-            raise _OverBudget("more than max_wall_s of wall-clock time")
-        self.calls += 1
+        self._count()
         st = self.steps
         cat = 0 if st.columns else -1
         dS = st.f(t, torch.cat([self.x, theta], cat))

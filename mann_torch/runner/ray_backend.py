@@ -135,8 +135,7 @@ def check_address(address: str | None, *, timeout: float = CONNECT_TIMEOUT_S) ->
         raise ConfigError(f"--address: expected {_FORMS}, got {text!r}", key="--address")
     host, port = _host_port(rest if sep else address, text, CLIENT_PORT if sep else None)
     try:
-        with socket.create_connection((host, port), timeout=timeout):
-            pass
+        socket.create_connection((host, port), timeout=timeout).close()  # the probe: a connection at all
     except socket.gaierror as exc:
         raise ConfigError(
             f"--address: could not resolve the host {host!r} of {text!r} ({exc.strerror or exc})",

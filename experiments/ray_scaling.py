@@ -190,25 +190,26 @@ def _task(points, cfg) -> dict:
     }
 
 
-def driver(path: Path, count: int) -> None:
+def driver(path: Path) -> None:
     """The driver's serial work per point before the groups go out: resolving the configs, and
     planning the jobs and groups (one loop built and checked per structure class; workers build
     the groups' loops)."""
     from mann_torch.runner.budget import available_memory
-    from mann_torch.runner.sweep import _groups, _plan_jobs, load_sweep
+    from mann_torch.runner.plan import make_plan
+    from mann_torch.runner.sweep import load_sweep
 
-    t0 = time.perf_counter()
     sw, points = load_sweep(path)
-    t_load = (time.perf_counter() - t0) / len(points)
-    points = points[:count]
     t0 = time.perf_counter()
-    planned = _plan_jobs(points, path.parent, (), available_memory())
-    groups = _groups(planned, sw.max_batch)
+    for i in range(len(points)):
+        points.resolve(i)
+    t_load = (time.perf_counter() - t0) / len(points)
+    t0 = time.perf_counter()
+    plan = make_plan(sw, points, base_dir=path.parent, limit=available_memory())
     t_plan = (time.perf_counter() - t0) / len(points)
     print("## Driver's serial work per point (1 thread)\n")
     print(
-        f"resolve the config {1e3 * t_load:.2f} ms, plan the jobs and {len(groups)} groups "
-        f"{1e3 * t_plan:.3f} ms: {1e3 * (t_load + t_plan):.2f} ms per point\n"
+        f"resolve the config {1e3 * t_load:.2f} ms; plan the points into {len(plan.groups)} groups "
+        f"(resolving each once) {1e3 * t_plan:.3f} ms per point\n"
     )
 
 
@@ -232,20 +233,17 @@ def store(rows: int, group: int, tmp: Path) -> None:
     for fmt in formats:
         st = GroupStore(tmp / fmt, keys, fmt)
         (tmp / fmt).mkdir()
-        plan, values = [], []
         t0 = time.perf_counter()
         for g in range(n_groups):
             lo, hi = g * group, min(rows, (g + 1) * group)
             members = [[i, "mann"] for i in range(lo, hi)]
             vals = [{keys[0]: i} for i in range(lo, hi)]
             st.write(g, members, vals, {"group": g + 1, "seconds": 0.0}, [metrics] * (hi - lo))
-            plan.append(members)
-            values.append(vals)
         t_write = time.perf_counter() - t0
         t0 = time.perf_counter()
-        done = st.done(plan, values)
+        read = sum(len(st.read(g)["metrics"]) for g in range(n_groups))
         t_read = time.perf_counter() - t0
-        assert len(done) == n_groups
+        assert read == rows
         size = sum(f.stat().st_size for f in (tmp / fmt / "groups").iterdir()) / 1e6
         print(
             f"| {fmt} | {t_write:.2f} | {1e6 * t_write / rows:.1f} | {t_read:.2f} "
@@ -283,7 +281,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="ray_scaling-") as tmp:
         tmp = Path(tmp)
         path = _sweep_file(tmp, args.points, args.max_batch, args.horizon)
-        driver(path, min(args.points, 256))
+        driver(path)
         overhead(path, [int(s) for s in args.sizes.split(",")], args.repeats)
         throughput(path, tmp)
 

@@ -8,6 +8,7 @@ the machine).
 import contextlib
 import json
 import os
+import re
 import secrets
 import shutil
 import signal
@@ -71,9 +72,10 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def cluster():
-    """The address of a 2-CPU Ray head on 127.0.0.1 (stopped, by its own pids, after the module)."""
+@contextlib.contextmanager
+def _started_cluster():
+    """A 2-CPU Ray head on 127.0.0.1 with its own temporary folder and token: yields its address
+    and the folder (whose process ids stop it, never ``ray stop``)."""
     if not Path("/proc").is_dir():
         pytest.skip("finding the cluster's processes needs /proc")
     temp_dir = tempfile.mkdtemp(prefix="mtray-", dir="/tmp")  # short: Ray's socket paths have a limit
@@ -101,19 +103,31 @@ def cluster():
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
     try:
         assert res.returncode == 0, res.stdout + res.stderr
-        yield f"127.0.0.1:{port}"
+        yield f"127.0.0.1:{port}", temp_dir
     finally:
-        pids = _cluster_pids(temp_dir)
-        _signal(pids, signal.SIGTERM)
-        end = time.monotonic() + 5
-        while time.monotonic() < end and _cluster_pids(temp_dir) & pids:
-            time.sleep(0.2)
-        _signal(_cluster_pids(temp_dir) & pids, signal.SIGKILL)
+        _stop(temp_dir, signal.SIGTERM)
         shutil.rmtree(temp_dir, ignore_errors=True)
         if saved is None:
             os.environ.pop("RAY_AUTH_TOKEN_PATH", None)
         else:
             os.environ["RAY_AUTH_TOKEN_PATH"] = saved
+
+
+def _stop(temp_dir: str, sig) -> None:
+    """Stop the cluster of ``temp_dir`` by its process ids: ``sig``, then SIGKILL after 5 s."""
+    pids = _cluster_pids(temp_dir)
+    _signal(pids, sig)
+    end = time.monotonic() + 5
+    while time.monotonic() < end and _cluster_pids(temp_dir) & pids:
+        time.sleep(0.2)
+    _signal(_cluster_pids(temp_dir) & pids, signal.SIGKILL)
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """The address of a 2-CPU Ray head on 127.0.0.1 (stopped, by its own pids, after the module)."""
+    with _started_cluster() as (address, _):
+        yield address
 
 
 def _sweep(folder: Path, *, horizon: float, seeds: int) -> Path:
@@ -205,6 +219,8 @@ def test_a_worker_killed_in_a_task_loses_no_point_and_counts_none_twice(cluster,
     meta = json.loads((remote / "metrics.json").read_text())
     assert sorted(g["group"] for g in meta["groups"]) == [1, 2, 3, 4]
     assert len(meta["points"]) == 8
+    # the retry is recorded: the killed group ran twice, the others once
+    assert sorted(g["attempts"] for g in meta["groups"]) == [1, 1, 1, 2], meta["groups"]
 
 
 def test_a_diverging_point_on_ray_is_a_failed_row_as_in_process(cluster, tmp_path):
@@ -298,3 +314,48 @@ def test_a_study_on_ray_writes_the_in_process_study(cluster, tmp_path):
     for ra, rb in zip(a, b):  # equal to rounding: the tasks run 1 torch thread, this process may not
         for k, v in ra.items():
             assert v == (pytest.approx(rb[k], rel=SWEEP_RTOL) if isinstance(v, float) else rb[k]), k
+
+
+def test_a_lost_head_node_is_an_interrupt_that_resumes(tmp_path):
+    """The head node killed outright mid-sweep (its own cluster): exit 75 within LOST_S and a few
+    polls, one line naming the lost cluster and the resume command, status interrupted with the
+    finished groups kept; --resume in this process then gives the in-process outputs."""
+    from mann_torch.runner.ray_backend import LOST_S
+
+    cfg = _sweep(tmp_path, horizon=2.0, seeds=8)
+    whole = _in_process(cfg, tmp_path / "whole")
+    out = tmp_path / "ray"
+    with _started_cluster() as (address, temp_dir):
+        proc = _on_ray(cfg, out, address)
+        try:
+            end = time.monotonic() + 240
+            while time.monotonic() < end and not list(out.glob("*/groups/*.json")):
+                assert proc.poll() is None, proc.communicate()
+                time.sleep(0.05)
+            _stop(temp_dir, signal.SIGKILL)
+            t0 = time.monotonic()
+            _, err = proc.communicate(timeout=LOST_S + 45)
+            waited = time.monotonic() - t0
+        finally:
+            proc.kill()
+    run_dir = _run_dir(out)
+    ours = [ln for ln in err.splitlines() if ln.startswith("mann-torch")]
+    assert proc.returncode == 75, err
+    port = address.rsplit(":", 1)[1]  # the control store's host is the node's address Ray chose
+    assert len(ours) == 1 and re.search(rf"the Ray cluster at \S+:{port} stopped answering", ours[0]), err
+    assert f"finish it with mann-torch sweep --resume {run_dir}" in ours[0], err
+    assert waited < LOST_S + 30, waited
+    status = json.loads((run_dir / "status.json").read_text())
+    assert status["status"] == "interrupted" and "stopped answering" in status["message"]
+    assert list((run_dir / "groups").glob("*.json"))
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    res = subprocess.run(
+        [sys.executable, "-m", "mann_torch.runner.cli", "sweep", "--resume", str(run_dir), "--no-progress"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert res.returncode == 0, res.stderr
+    assert_same_points(whole, run_dir)

@@ -6,6 +6,7 @@ not each compile cold. The sweeps on a real cluster are in ``test_ray.py`` (``-m
 """
 
 import sys
+import time
 import types
 
 import pytest
@@ -63,26 +64,30 @@ class _FakeRay(types.ModuleType):
         return ref.value
 
 
-def _groups(n, compile):
+def _plan(n, compile):
+    """A plan of ``n`` one-member groups whose tasks are stand-ins (the worker here ignores them)."""
     cfg = types.SimpleNamespace(
         solver=types.SimpleNamespace(compile=compile), plant=types.SimpleNamespace(factory=None)
     )
-    job = sweep.Job(sweep.SweepPoint(0, {}, cfg), "c", None, None)
-    return [sweep.Group([job], [job], [0]) for _ in range(n)]
+    group = types.SimpleNamespace(cfg=cfg)
+    return types.SimpleNamespace(
+        groups=[group] * n,
+        points=types.SimpleNamespace(base={}),
+        task=lambda gi: {"group": gi + 1},
+        context={},
+    )
 
 
 def _backend(fake):
     backend = object.__new__(ray_backend.RayBackend)
     backend.ray, backend.cpus_per_task, backend.max_retries = fake, 1, 0
     backend.pending, backend.connected_here = {}, True
+    backend.gcs_address, backend.lost = None, False
     return backend
 
 
 @pytest.fixture
 def fake_sweep(monkeypatch):
-    monkeypatch.setattr(sweep, "sweep_source", lambda sw: {"base": {}})
-    monkeypatch.setattr(sweep, "set_base", lambda sw, base: base)
-    monkeypatch.setattr(sweep, "group_task", lambda sw, group, bands, context: {"group": 1})
     monkeypatch.setattr(ray_backend, "_pickle_factories_by_value", lambda cfgs: None)
 
 
@@ -92,7 +97,7 @@ def test_a_compiled_sweeps_first_group_sends_its_compiled_code_to_the_others(com
         return [], "batched", 0.0, (b"compiled graphs" if send_compiled else None)
 
     fake = _FakeRay(worker)
-    out = list(_backend(fake).solve(list(range(5)), _groups(5, compile), None, {}, {}))
+    out = list(_backend(fake).solve(_plan(5, compile), list(range(5))))
     assert [gi for gi, _ in out] == list(range(5)) and all(r["mode"] == "batched" for _, r in out)
     sent = [(c["args"][2], c["args"][3]) for c in fake.calls]
     if compile:  # the first alone, asked for its code; every later one gets it and is asked for none
@@ -115,7 +120,7 @@ def test_a_failed_first_group_lets_the_others_go_without_compiled_code(fake_swee
         return [], "batched", 0.0, None
 
     fake = _FakeRay(worker)
-    out = dict(_backend(fake).solve([0, 1, 2], _groups(3, True), None, {}, {}))
+    out = dict(_backend(fake).solve(_plan(3, True), [0, 1, 2]))
     assert out[0]["mode"] == "not solved" and out[1]["mode"] == out[2]["mode"] == "batched"
     assert calls == [(None, True), (None, False), (None, False)]
 
@@ -134,7 +139,7 @@ def test_the_worker_loads_the_code_it_is_sent_and_sends_its_own(tmp_path, monkey
         ),
     )
 
-    def solve(task, base):
+    def solve(task, resolve):
         seen["files"] = sorted(p.name for p in (tmp_path / "node").rglob("*") if p.is_file())
         return [{"m": 1}], "batched", 0.5
 
@@ -211,3 +216,77 @@ def test_ray_stderr_is_held_while_connecting_and_replayed_on_success(capfd):
     assert capfd.readouterr().err == ""
     held.replay()
     assert capfd.readouterr().err == "[W rpc_client.h:153] Failed to connect to GCS\n"
+
+
+# -- a lost cluster and the retries, against the stand-in --------------------------------------
+def test_a_cluster_that_stops_answering_interrupts_the_sweep_with_its_reason(monkeypatch, fake_sweep):
+    """No result for longer than LOST_S while the control store's port refuses connections: the
+    backend raises the command's interrupt (resumable), naming the address, instead of waiting on
+    until Ray ends the process with no word of ours."""
+    from mann_torch.runner.rundir import EXIT_TEMPFAIL, Interrupted
+
+    monkeypatch.setattr(ray_backend, "WATCH_S", 0.0)
+    monkeypatch.setattr(ray_backend, "LOST_S", 0.2)
+    fake = _FakeRay(lambda *args: ([], "batched", 0.0, None))
+    fake.wait = lambda refs, num_returns, timeout: (time.sleep(0.02), ([], refs))[1]  # nothing comes back
+    backend = _backend(fake)
+    backend.gcs_address = f"127.0.0.1:{_closed_port()}"
+    with pytest.raises(Interrupted) as info:
+        list(backend.solve(_plan(2, False), [0, 1]))
+    exc = info.value
+    assert exc.reason.startswith(f"the Ray cluster at {backend.gcs_address} stopped answering for 0.2 s")
+    assert exc.exit_code == EXIT_TEMPFAIL and backend.lost
+    assert exc.line().startswith(f"mann-torch: interrupted ({exc.reason}); nothing was written")
+
+
+def test_an_answering_cluster_is_waited_on(monkeypatch, fake_sweep):
+    """The watch counts only a silence: while the port answers, a slow group is waited for."""
+    import socket
+
+    monkeypatch.setattr(ray_backend, "WATCH_S", 0.0)
+    monkeypatch.setattr(ray_backend, "LOST_S", 0.05)
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen(16)
+        waits = []
+
+        def wait(refs, num_returns, timeout):
+            waits.append(1)
+            if len(waits) < 10:
+                time.sleep(0.02)
+                return [], refs
+            return _FakeRay.wait(fake, refs, num_returns, timeout)
+
+        fake = _FakeRay(lambda *args: ([], "batched", 0.0, None))
+        fake.wait = wait
+        backend = _backend(fake)
+        backend.gcs_address = f"127.0.0.1:{server.getsockname()[1]}"
+        out = list(backend.solve(_plan(1, False), [0]))
+    assert [gi for gi, _ in out] == [0] and len(waits) >= 10
+
+
+def test_each_run_of_a_task_is_counted_as_an_attempt(tmp_path, monkeypatch, fake_sweep):
+    """A worker marks each run of a task in the run directory; the driver reports the count with
+    the group's result (2: one retry) and removes the marks."""
+
+    def worker(task, base, compiled_code, send_compiled):
+        for _ in range(2 if task["group"] == 1 else 1):  # group 1: its first worker died, Ray ran it again
+            ray_backend._mark_attempt(task)
+        return [], "batched", 0.0, None
+
+    plan = _plan(2, False)
+    plan.context = {"run_dir": str(tmp_path)}
+    plan.task = lambda gi: {"group": gi + 1, "run_dir": str(tmp_path)}
+    (tmp_path / ".attempts").mkdir()
+    (tmp_path / ".attempts" / "2-old-1-1").write_text("")  # left by an earlier, interrupted run
+    out = dict(_backend(_FakeRay(worker)).solve(plan, [0, 1]))
+    assert out[0]["attempts"] == 2 and out[1]["attempts"] == 1
+    assert list((tmp_path / ".attempts").iterdir()) == []
+
+
+def _closed_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

@@ -410,8 +410,9 @@ def test_overrides_of_a_sweeps_dotted_key_sections(case, items, expect, tmp_path
 
     p = _short_sweep(tmp_path)
     if isinstance(expect, str) and expect.endswith("$"):  # refused as each point is resolved
+        _, points = load_sweep(p, items)
         with pytest.raises(ConfigError, match=expect) as info:
-            load_sweep(p, items)
+            list(points)
         assert "'NaN'" not in str(info.value) and "'Infinity'" not in str(info.value)
         return
     if isinstance(expect, str):
@@ -491,12 +492,13 @@ def test_a_points_controllers_share_one_plant_built_once(tmp_path):
 
 
 def test_a_backend_is_one_small_protocol_on_typed_groups(tmp_path):
-    """The backends share one Protocol (open, solve, close), and what they are given are typed groups
-    of typed jobs: each member's point (index, swept values, config), controller, loop and x0."""
+    """The backends share one Protocol (open, solve, close), and what they are given is the plan:
+    typed groups of arrays (each member's point index, controller and rank, the distinct solves,
+    where each member's solve is) over the points."""
     import inspect
 
     from mann_torch.runner.ray_backend import RayBackend
-    from mann_torch.runner.sweep import Backend, Group, Job, LocalBackend, SweepPoint
+    from mann_torch.runner.sweep import Backend, Group, LocalBackend, Plan
 
     for cls in (LocalBackend, RayBackend):
         for name in ("open", "solve", "close"):
@@ -507,19 +509,20 @@ def test_a_backend_is_one_small_protocol_on_typed_groups(tmp_path):
     seen = []
 
     class Recording(LocalBackend):
-        def solve(self, todo, groups, *args):
-            seen.extend(groups[gi] for gi in todo)
-            yield from super().solve(todo, groups, *args)
+        def solve(self, plan, todo):
+            assert isinstance(plan, Plan)
+            seen.extend(plan.groups[gi] for gi in todo)
+            yield from super().solve(plan, todo)
 
     sw, points = load_sweep(_short_sweep(tmp_path))
     run_sweep(sw, points, out_dir=tmp_path / "out", progress=False, backend=Recording(progress=False))
     assert seen and all(isinstance(g, Group) for g in seen)
-    jobs = [j for g in seen for j in g.members]
-    assert all(isinstance(j, Job) and isinstance(j.point, SweepPoint) for j in jobs)
-    assert sorted((j.point.index, j.controller) for j in jobs) == sorted(
-        (p.index, c) for p in points for c in p.cfg.controllers
-    )
-    assert all(len(g.where) == len(g.members) and max(g.where) < len(g.unique) for g in seen)
+    members = [m for g in seen for m in g.members]
+    assert sorted(members) == sorted((p.index, c) for p in points for c in p.cfg.controllers)
+    assert all(len(g.where) == len(g) and max(g.where) < len(g.unique) for g in seen)
+    for g in seen:  # a member's rank is its controller's place among its point's
+        for p, c, r in zip(g.points, g.controllers, g.ranks):
+            assert list(points[p].cfg.controllers)[r] == c
 
 
 def _solve_fingerprint(loop, x0) -> bytes:
@@ -558,26 +561,29 @@ def _solve_fingerprint(loop, x0) -> bytes:
 
 def _groups_by_every_loop(points, base_dir, max_batch):
     """The grouping as it was when the driver built every loop: the structure key and the solve
-    fingerprint read from each job's loop."""
+    fingerprint read from each (point, controller)'s loop; each group as its members
+    ``[point, controller]`` and ``where``."""
     from mann_torch.runner.batching import chunk_solves
     from mann_torch.runner.builders import build_loops
-    from mann_torch.runner.sweep import Group, Job, _structure_key
+    from mann_torch.runner.plan import structure_key
 
     by_key = {}
     for p in points:
         for name, (loop, x0) in build_loops(p.cfg, base_dir=base_dir).items():
-            job = Job(p, name, loop, x0)
-            by_key.setdefault(_structure_key(loop, p.cfg), []).append(job)
+            by_key.setdefault(structure_key(loop, p.cfg), []).append(
+                ([p.index, name], _solve_fingerprint(loop, x0))
+            )
     groups = []
     for members in by_key.values():
         first, unique, where = {}, [], []
-        for m in members:
-            fp = _solve_fingerprint(m.loop, m.x0)
+        for m, fp in members:
             if fp not in first:
                 first[fp] = len(unique)
                 unique.append(m)
             where.append(first[fp])
-        groups += [Group(*g) for g in chunk_solves(members, unique, where, max_batch)]
+        groups += [
+            (mine, list(w)) for mine, _, w in chunk_solves([m for m, _ in members], unique, where, max_batch)
+        ]
     return groups
 
 
@@ -599,17 +605,16 @@ COMMITTED = sorted((ROOT / "configs" / "sweeps").glob("*.yaml")) + sorted(
 
 @pytest.mark.parametrize("path", COMMITTED, ids=lambda p: f"{p.parent.name}/{p.stem}")
 def test_structure_classes_group_the_committed_sweeps_as_every_loops_key_does(path):
-    from mann_torch.runner.sweep import _groups, _plan, _plan_jobs, structure_class, sweep_from_mapping
+    from mann_torch.runner.plan import make_plan, structure_class
+    from mann_torch.runner.sweep import sweep_from_mapping
 
     sw, points = sweep_from_mapping(_shrunk_committed(path), path)
-    planned = _plan_jobs(points, path.parent, (), None)
-    new, old = _groups(planned, sw.max_batch), _groups_by_every_loop(points, path.parent, sw.max_batch)
-    assert _plan(new) == _plan(old)
-    assert [g.where for g in new] == [g.where for g in old]
-    jobs = planned.jobs
-    classes = {structure_class(j.point.cfg, j.controller) for j in jobs}
-    assert len(classes) < len(jobs)  # the classes do save builds: the swept values share them
-    assert all(j.loop is None for j in jobs)  # the driver keeps no loop
+    plan = make_plan(sw, points, base_dir=path.parent)
+    old = _groups_by_every_loop(points, path.parent, sw.max_batch)
+    assert [plan.members(gi) for gi in range(len(plan.groups))] == [m for m, _ in old]
+    assert [list(g.where) for g in plan.groups] == [w for _, w in old]
+    classes = {structure_class(p.cfg, c) for p in points for c in p.cfg.controllers}
+    assert len(classes) < plan.jobs  # the classes do save builds: the swept values share them
 
 
 def test_a_structure_class_splits_what_changes_a_loops_shapes_and_only_that():
@@ -642,30 +647,23 @@ def test_a_group_carries_its_points_values_and_its_worker_builds_the_same_result
     in-process backend's."""
     import pickle
 
-    from mann_torch.runner.sweep import (
-        LocalBackend,
-        _groups,
-        _plan_jobs,
-        group_task,
-        set_base,
-        solve_group_task,
-        sweep_source,
-    )
+    from mann_torch.runner.plan import make_plan, resolve_point
+    from mann_torch.runner.sweep import LocalBackend, set_base, solve_group_task, sweep_source
 
     sw, points = load_sweep(
-        _short_sweep(tmp_path, grid={"initial_weights.seed": [0, 1, 2], "constants.c_w": [0.5]})
+        _short_sweep(tmp_path, grid={"initial_weights.seed": [0, 1, 2], "constants.c_w": [0.5]}, max_batch=2)
     )
-    planned = _plan_jobs(points, tmp_path, (), None)
-    assert all(j.loop is None and j.x0 is None for j in planned.jobs)
-    groups = _groups(planned, 2)
-    assert [len(g.unique) for g in groups] == [2, 1]
-    context = {"base_dir": str(tmp_path), "allow_import": [], "cwd": str(tmp_path)}
-    local = dict(LocalBackend(progress=False).solve([0, 1], groups, sw, planned.bands, context))
+    plan = make_plan(sw, points, base_dir=tmp_path)
+    assert b"mann_torch.closed_loop" not in pickle.dumps(plan.groups)  # the driver keeps no loop
+    assert [len(g.unique) for g in plan.groups] == [2, 1]
+    local = dict(LocalBackend(progress=False).solve(plan, [0, 1]))
     base = set_base(sw, sweep_source(sw)["base"])
-    for gi, g in enumerate(groups):
-        task = group_task(sw, g, planned.bands, context)
+    for gi in range(len(plan.groups)):
+        task = plan.task(gi)
         assert b"mann_torch.closed_loop" not in pickle.dumps(task)
-        metrics, mode, _ = solve_group_task(task, base)
+        metrics, mode, _ = solve_group_task(
+            task, lambda _, values: resolve_point(base, values, sw.controllers)
+        )
         untimed = [
             [{k: v for k, v in m.items() if k != "solve_time_s"} for m in ms]
             for ms in (metrics, local[gi]["metrics"])

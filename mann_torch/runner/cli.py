@@ -19,6 +19,8 @@ Exit status and messages (one line each on stderr, no traceback):
   finishes it (``mann-torch sweep --resume RUN_DIR``) where there is one. A signal that lands once
   the outputs are written and the status is final (the table is being printed) changes nothing:
   a note says so and the exit status stays the command's, as ``status.json`` says.
+* **75** (EX_TEMPFAIL): a sweep on Ray whose cluster stopped answering (its head node lost):
+  interrupted as by a signal, with the same line, status and resume command.
 * **141**: stdout was closed before the table was printed (``| head``); the run itself finished.
 """
 
@@ -26,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import signal
 import sys
 import threading
@@ -295,13 +298,14 @@ def _cmd_sweep(args) -> int:
             **opts,
         )
     _SIGNALS.written()
-    sys.stdout.write((res.run_dir / "points.md").read_text())
+    with open(res.run_dir / "points.md") as fh:
+        shutil.copyfileobj(fh, sys.stdout)
     failed = res.failed
     print(
-        f"sweep directory: {res.run_dir} ({len(res.points)} points, {len(res.rows)} results from "
+        f"sweep directory: {res.run_dir} ({len(res.points)} points, {res.results} results from "
         f"{res.solves} distinct solves, {len(failed)} failed; status: {'failed' if failed else 'complete'})"
     )
-    for line in failure_lines(res.sw, res.rows):
+    for line in failure_lines(res.sw, failed):
         print(line, file=sys.stderr)
     return 1 if failed else 0
 
@@ -378,7 +382,7 @@ _SIGNALS = _Signals()
 def _interrupted_line(exc: KeyboardInterrupt) -> tuple[str, int]:
     if not isinstance(exc, Interrupted):  # a KeyboardInterrupt raised elsewhere (no signal of ours)
         exc = Interrupted(signal.SIGINT)
-    return exc.line(), 128 + int(exc.signum)
+    return exc.line(), exc.exit_code
 
 
 def main(argv: list[str] | None = None) -> int:

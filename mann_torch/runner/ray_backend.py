@@ -3,7 +3,7 @@ r"""Sweeps on a Ray cluster: each group of a sweep is one Ray task (``mann-torch
 Ray is an optional extra (``pip install -e '.[ray]'``); nothing here imports it before a
 :class:`RayBackend` is made.
 
-What a task carries (:func:`~mann_torch.runner.sweep.group_task`) is the group's config, the swept
+What a task carries (:meth:`~mann_torch.runner.plan.Plan.task`) is the group's config, the swept
 values of its distinct points, each member's solve and band: no loop. The worker resolves the
 points from the base config (put in the object store once per sweep) and their values, builds
 their loops and stacks them, as the in-process sweep does where it solves a group
@@ -45,6 +45,7 @@ import collections
 import contextlib
 import math
 import os
+import socket
 import sys
 import time
 from collections.abc import Iterator
@@ -58,6 +59,11 @@ INSTALL = "pip install -e '.[ray]'"
 
 #: How long the driver waits for a result before it looks at signals again (seconds).
 POLL_S = 0.5
+#: How often the driver probes the cluster's control store (GCS) while tasks are out (seconds).
+WATCH_S = 2.0
+#: How long the control store may not answer before the sweep stops as interrupted (seconds):
+#: well before Ray's own driver gives up (60 s, then it ends the process with no word of ours).
+LOST_S = 15.0
 #: Seconds the connection check waits for the cluster's address to answer, and (rounded up) the
 #: seconds Ray itself may then take to reach the cluster's control store before giving up.
 CONNECT_TIMEOUT_S = 5.0
@@ -230,8 +236,10 @@ def solve_sweep_group(
     import torch
 
     from ..solve.dopri5 import compile_cache, load_compile_cache
+    from .plan import resolve_point
     from .sweep import solve_group_task
 
+    _mark_attempt(task)
     cpus = ray.get_runtime_context().get_assigned_resources().get("CPU", 1.0)
     torch.set_num_threads(max(1, int(cpus)))
     load_compile_cache(compiled_code)
@@ -240,8 +248,72 @@ def solve_sweep_group(
         if os.path.isdir(task["cwd"]):  # the folder a factory module may come from (as in the driver)
             os.chdir(task["cwd"])
             stack.callback(os.chdir, here)
-        metrics, mode, seconds = solve_group_task(task, base)
+        metrics, mode, seconds = solve_group_task(
+            task, lambda _, values: resolve_point(base, values, task["controllers"])
+        )
     return metrics, mode, seconds, compile_cache() if send_compiled else None
+
+
+def _attempts_dir(task_or_context: dict) -> str | None:
+    run_dir = task_or_context.get("run_dir")
+    return os.path.join(run_dir, ".attempts") if run_dir else None
+
+
+def _mark_attempt(task: dict) -> None:
+    """Leave a marker file for this run of the task in the run directory's ``.attempts`` folder
+    (where the worker can reach it: a shared file system), from which the driver counts how often
+    Ray ran each group (:meth:`RayBackend.solve`); nothing when the folder cannot be written."""
+    folder = _attempts_dir(task)
+    if folder is None or "group" not in task:
+        return
+    with contextlib.suppress(OSError):
+        os.makedirs(folder, exist_ok=True)
+        name = f"{task['group']}-{socket.gethostname()}-{os.getpid()}-{time.time_ns()}"
+        with open(os.path.join(folder, name), "x"):
+            pass
+
+
+def _count_attempts(folder: str | None, group: int) -> int:
+    """The markers of group ``group`` (removed as they are counted): how often a worker started it."""
+    if folder is None:
+        return 0
+    try:
+        names = [n for n in os.listdir(folder) if n.split("-", 1)[0] == str(group)]
+    except OSError:
+        return 0
+    for n in names:
+        with contextlib.suppress(OSError):
+            os.remove(os.path.join(folder, n))
+    return len(names)
+
+
+class _Watch:
+    """The cluster's control store probed every :data:`WATCH_S` while tasks are out; raises
+    :class:`~mann_torch.runner.rundir.Interrupted` once it has not answered for :data:`LOST_S`."""
+
+    def __init__(self, address: str | None):
+        self.address, self.next, self.lost_since = address, time.monotonic() + WATCH_S, None
+
+    def check(self) -> None:
+        if self.address is None or time.monotonic() < self.next:
+            return
+        self.next = time.monotonic() + WATCH_S
+        host, _, port = self.address.rpartition(":")
+        try:
+            with socket.create_connection((host, int(port)), timeout=1.0):
+                self.lost_since = None
+                return
+        except (OSError, ValueError):
+            pass
+        now = time.monotonic()
+        self.lost_since = self.lost_since if self.lost_since is not None else now
+        if now - self.lost_since >= LOST_S:
+            from .rundir import Interrupted
+
+            raise Interrupted(
+                reason=f"the Ray cluster at {self.address} stopped answering for {LOST_S:g} s "
+                "(its head node lost?)"
+            )
 
 
 class RayBackend:
@@ -276,6 +348,8 @@ class RayBackend:
         self.target = check_address(address)  # fails fast, before the sweep is even resolved
         self.pending: dict = {}
         self.connected_here = False
+        self.gcs_address: str | None = None
+        self.lost = False
 
     def open(self) -> None:
         """Connect to the cluster (or start a Ray instance), before the sweep writes anything.
@@ -296,6 +370,7 @@ class RayBackend:
 
         ray = self.ray
         if self.connected_here or ray.is_initialized():  # the caller's Ray session: used, left open
+            self.gcs_address = self.gcs_address or _gcs_address(ray)
             return
         address = self.target
         # Ray connects in a thread of its own: this one waits in short steps, so SIGINT and SIGTERM
@@ -378,23 +453,27 @@ class RayBackend:
         if exc is not None:
             raise exc
         self.connected_here = True
+        self.gcs_address = _gcs_address(ray)
 
-    def solve(self, todo: list[int], groups, sw, bands, context) -> Iterator[tuple[int, dict]]:
+    def solve(self, plan, todo: list[int]) -> Iterator[tuple[int, dict]]:
         """Submit the groups of ``todo`` (at most two per CPU of the cluster in flight, the next
         as one finishes) and yield ``(group index, result)`` as each arrives (see
-        :meth:`~mann_torch.runner.sweep.LocalBackend.solve`)."""
-        from .sweep import group_task, set_base, sweep_source
-
+        :meth:`~mann_torch.runner.sweep.Backend.solve`)."""
         if not todo:
             return
         ray = self.ray
         self.open()
-        source = sweep_source(sw)
-        if source is None:
+        base = getattr(plan.points, "base", None)
+        if base is None:
             raise ConfigError(
                 "--backend: a sweep on Ray needs its source (load it with load_sweep)", key="--backend"
             )
-        base_ref = ray.put(set_base(sw, source["base"]))
+        groups = plan.groups
+        attempts = _attempts_dir(plan.context)
+        for gi in todo:  # markers an earlier, interrupted run of these groups left
+            _count_attempts(attempts, gi + 1)
+        watch = _Watch(self.gcs_address)
+        base_ref = ray.put(base)
         _pickle_factories_by_value(groups[gi].cfg for gi in todo)
         remote = ray.remote(solve_sweep_group)
         queue = collections.deque(todo)
@@ -411,7 +490,7 @@ class RayBackend:
                 max_retries=self.max_retries,
                 retry_exceptions=False,
             )
-            task = group_task(sw, groups[gi], bands, context)
+            task = plan.task(gi)
             self.pending[remote.options(**opts).remote(task, base_ref, code["ref"], code["seeding"])] = gi
 
         # keep every CPU of the cluster busy, with one task queued behind each, but no more: the
@@ -426,8 +505,16 @@ class RayBackend:
         fill()
         while self.pending:
             ready, _ = ray.wait(list(self.pending), num_returns=1, timeout=POLL_S)
+            if not ready:
+                try:
+                    watch.check()
+                except KeyboardInterrupt:
+                    self.lost = True
+                    raise
             for ref in ready:
                 gi = self.pending.pop(ref)
+                tries = _count_attempts(attempts, gi + 1)
+                extra = {"attempts": tries} if tries else {}
                 if code["seeding"]:  # the first group is back (solved or not): the others go out
                     code["seeding"] = False
                 try:
@@ -436,7 +523,7 @@ class RayBackend:
                         code["ref"] = ray.put(compiled_code)
                 except ray.exceptions.RayTaskError as exc:
                     cause = exc.cause if exc.cause is not None else exc
-                    yield gi, {"mode": "not solved", "seconds": 0.0, "error": _short(cause)}
+                    yield gi, {"mode": "not solved", "seconds": 0.0, "error": _short(cause), **extra}
                 except ray.exceptions.RayError as exc:  # the worker died more than max_retries times
                     yield (
                         gi,
@@ -444,10 +531,11 @@ class RayBackend:
                             "mode": "not solved",
                             "seconds": 0.0,
                             "error": f"{type(exc).__name__} after {self.max_retries} retries: {_short(exc)}",
+                            **extra,
                         },
                     )
                 else:
-                    yield gi, {"metrics": metrics, "mode": mode, "seconds": seconds}
+                    yield gi, {"metrics": metrics, "mode": mode, "seconds": seconds, **extra}
                 fill()
 
     def close(self) -> None:
@@ -517,6 +605,15 @@ class _RayStderr:
         if text:
             sys.stderr.write(text)
             sys.stderr.flush()
+
+
+def _gcs_address(ray) -> str | None:
+    """The ``HOST:PORT`` of the connected cluster's control store, or ``None`` where Ray does not say."""
+    try:
+        address = ray.get_runtime_context().gcs_address
+    except Exception:
+        return None
+    return address if isinstance(address, str) and ":" in address else None
 
 
 def _no_sigterm_note(record) -> bool:

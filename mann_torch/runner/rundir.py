@@ -34,7 +34,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 
@@ -51,6 +51,7 @@ __all__ = [
     "HEARTBEAT_S",
     "output_folder",
     "new_run_dir",
+    "atomic_open",
     "atomic_write_text",
     "atomic_savez",
     "staged_dir",
@@ -59,29 +60,42 @@ __all__ = [
 STATUSES = ("running", "complete", "interrupted", "failed")
 
 
-class Interrupted(KeyboardInterrupt):
-    """SIGINT or SIGTERM during a command (the CLI raises it from its signal handlers).
+#: The exit status of a command interrupted by something other than a signal (a lost Ray cluster):
+#: EX_TEMPFAIL, "try again later", which ``--resume`` does.
+EXIT_TEMPFAIL = 75
 
-    A :class:`KeyboardInterrupt`, so code that handles Ctrl-C handles both. The run directory
-    that was being written re-raises it typed (:meth:`RunDir.interrupt`): ``run_dir``, ``summary``
-    (what was complete when it stopped) and ``resume`` (the command that finishes it, or ``None``).
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM during a command (the CLI raises it from its signal handlers), or a
+    ``reason`` that stops it alike (a Ray cluster that stopped answering).
+
+    A :class:`KeyboardInterrupt`, so code that handles Ctrl-C handles all of them. The run
+    directory that was being written re-raises it typed (:meth:`RunDir.interrupt`): ``run_dir``,
+    ``summary`` (what was complete when it stopped) and ``resume`` (the command that finishes it,
+    or ``None``).
     """
 
     def __init__(
         self,
         signum: int = signal.SIGINT,
         *,
+        reason: str | None = None,
         run_dir: Path | None = None,
         summary: str = "",
         resume: str | None = None,
     ):
-        super().__init__(signal.Signals(signum).name)
-        self.signum = signum
+        super().__init__(reason or signal.Signals(signum).name)
+        self.signum, self.reason = signum, reason
         self.run_dir, self.summary, self.resume = run_dir, summary, resume
+
+    @property
+    def exit_code(self) -> int:
+        """128 + the signal's number, or :data:`EXIT_TEMPFAIL` for an interrupt with a ``reason``."""
+        return EXIT_TEMPFAIL if self.reason else 128 + int(self.signum)
 
     def line(self) -> str:
         """The one line the CLI prints: the signal, the run directory's state and how to finish it."""
-        name = signal.Signals(self.signum).name
+        name = self.reason or signal.Signals(self.signum).name
         if self.run_dir is None:
             return f"mann-torch: interrupted ({name}); nothing was written"
         out = f"mann-torch: interrupted ({name}); {self.run_dir} has status 'interrupted'"
@@ -189,8 +203,11 @@ def _write_error(path: Path, exc: OSError) -> OutputError:
     return OutputError(f"could not write {path}: {exc.strerror or exc}")
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary sibling and a rename.
+@contextmanager
+def atomic_open(path: Path) -> Iterator[TextIO]:
+    """A text file to write ``path`` through: a temporary sibling, renamed to ``path`` when the
+    block ends normally, removed when it raises (what is written in parts, a sweep's tables row by
+    row, is seen whole or not at all).
 
     Raises
     ------
@@ -200,7 +217,8 @@ def atomic_write_text(path: Path, text: str) -> None:
     """
     tmp = path.with_name(path.name + ".tmp")
     try:
-        tmp.write_text(text)
+        with open(tmp, "w") as fh:
+            yield fh
         os.replace(tmp, path)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
@@ -208,6 +226,18 @@ def atomic_write_text(path: Path, text: str) -> None:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary sibling and a rename (:func:`atomic_open`).
+
+    Raises
+    ------
+    OutputError
+        When the write fails; ``path`` keeps its previous content, if any.
+    """
+    with atomic_open(path) as fh:
+        fh.write(text)
 
 
 def atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
@@ -386,9 +416,14 @@ class RunDir:
     def interrupt(self, exc: BaseException, summary: str) -> Interrupted:
         """Record the interrupt ``exc`` (status ``interrupted`` with ``summary``) and return the typed
         interrupt to raise in its place."""
-        self.status.try_update("interrupted", message=summary)
+        reason = getattr(exc, "reason", None)
+        self.status.try_update("interrupted", message=f"{reason}; {summary}" if reason else summary)
         return Interrupted(
-            getattr(exc, "signum", signal.SIGINT), run_dir=self.path, summary=summary, resume=self.resume
+            getattr(exc, "signum", signal.SIGINT),
+            reason=reason,
+            run_dir=self.path,
+            summary=summary,
+            resume=self.resume,
         )
 
     def defect(self, exc: BaseException) -> None:

@@ -65,10 +65,6 @@ def check_format(fmt: str) -> str:
     return fmt
 
 
-def _plain(v):
-    return json.loads(json.dumps(v, default=float))
-
-
 class GroupStore:
     """The finished groups of one sweep in ``run_dir/groups`` (module docstring).
 
@@ -150,21 +146,3 @@ class GroupStore:
             }
         except Exception:  # damaged, truncated, another version's: solve it again
             return None
-
-    @staticmethod
-    def plain(values: list[dict]) -> list[dict]:
-        """``values`` as a group's file holds them (JSON's numbers and lists)."""
-        return _plain(values)
-
-    def done(self, plan: list, values: list) -> dict[int, dict]:
-        """The groups of ``plan`` whose file holds the plan's members with the swept ``values`` the
-        points have now (a file of other members or values is solved again)."""
-        out = {}
-        for gi, members in enumerate(plan):
-            data = self.read(gi)
-            if data is None or data["members"] != members or data["values"] != _plain(values[gi]):
-                continue
-            if len(data["metrics"]) != len(members):
-                continue
-            out[gi] = data
-        return out

@@ -68,6 +68,7 @@ from .sweep import (
     SWEEP_NAMED_ENTRIES,
     SweepConfig,
     SweepPoint,
+    SweepPoints,
     SweepResult,
     failure_lines,
     read_resume_record,
@@ -126,7 +127,7 @@ class StudySpec(StrictModel):
 
 def load_study(
     path: str | Path, overrides: list[str] | None = None
-) -> tuple[StudySpec, SweepConfig, list[SweepPoint]]:
+) -> tuple[StudySpec, SweepConfig, SweepPoints]:
     """Read a study file: its ``study`` section and its sweep, every point resolved and checked.
 
     ``overrides`` (``--set``) reach both, for example ``study.change=3`` or ``grid.constants.K=[20]``.
@@ -441,13 +442,14 @@ def _finish(spec: StudySpec, res: SweepResult, base_dir) -> StudyResult:
     return out
 
 
-def _annotate(rows: list[dict], points: list[SweepPoint]) -> None:
+def _annotate(rows: list[dict], points: SweepPoints) -> None:
     """Give each row its point's swept values, its controller's memory mode and merged constants
-    (what an analysis compares)."""
-    by_index = {p.index: p for p in points}
+    (what an analysis compares); each point resolved once (its rows are consecutive)."""
+    cfg, at = None, None
     for r in rows:
-        r["swept"] = dict(by_index[r["point"]].values)
-        cfg = by_index[r["point"]].cfg
+        r["swept"] = dict(points.values(r["point"]))
+        if r["point"] != at:
+            cfg, at = points.resolve(r["point"]), r["point"]
         r["memory"] = cfg.controllers[r["controller"]].memory
         r["constants"] = cfg.constants_for(r["controller"])
 
@@ -542,7 +544,7 @@ def study_lines(res: StudyResult) -> tuple[str, list[str]]:
         f"{summary['solves_per_s'] or 0:.1f} solves/s; "
         f"{summary['failed']} failed; cross-check {'agrees' if chk and chk['ok'] else 'failed'})"
     )
-    err = failure_lines(res.sweep.sw, res.sweep.rows)
+    err = failure_lines(res.sweep.sw, res.sweep.failed)
     if chk is None:
         err.append(
             f"mann-torch: the cross-check point {spec.oracle.point} failed in the sweep; nothing to compare"

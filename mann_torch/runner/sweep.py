@@ -23,20 +23,22 @@ their memory mode leaves unused) are solved once; groups with more than ``max_ba
 (default 4096) distinct solves are split. A group whose batched solve fails is re-solved
 point by point, so a diverging point is reported as failed without losing the others.
 
-Before anything is built the number of points is checked against ``max_points`` (default
-10,000); before anything is solved, every point's config and work, one loop of each structure
-class (plant, weights, reference and initial state: :func:`structure_class`), and the memory of
-the loops and of the largest batched solve (:mod:`~mann_torch.runner.budget`). The driver keeps
-no loop: the structure keys come from one loop per class, the distinct solves from the configs
-(:func:`solve_class`), and a group carries its points; the backend builds their loops where it
-solves them (:func:`build_members`).
+Before any point is resolved the number of points is checked against ``max_points`` (default
+10,000) and the driver's bookkeeping against the memory available; before anything is solved,
+every point's config and work, one loop of each structure class (plant, weights, reference and
+initial state: :func:`structure_class`), and the memory of the largest group's loops and batched
+solve (:mod:`~mann_torch.runner.plan`, :mod:`~mann_torch.runner.budget`). The driver keeps no
+loop and no point's config: the structure keys come from one loop per class, the distinct solves
+from the configs (:func:`solve_class`), and a group is a few arrays of point indices; the backend
+resolves its points and builds their loops where it solves them (:func:`solve_group_task`).
 
 Each finished group is written once, atomically, to ``groups/<k>.json`` (or ``groups/<k>.parquet``
 with ``store: parquet``: :mod:`~mann_torch.runner.store`) in the run directory as it
 arrives, and ``status.json`` says how many groups are done (:mod:`~mann_torch.runner.rundir`),
 so an interrupted sweep keeps the groups it finished. ``points.csv``, ``points.md`` and
-``metrics.json`` are derived from the groups once, at the end or at an interrupt: no file is
-rewritten per group (``--resume`` derives them for a sweep whose process was killed outright).
+``metrics.json`` are derived from the groups once, at the end or at an interrupt, row by row (the
+group files merged by point, each read when the merge reaches it): no file is rewritten per group
+and no result is held by the driver (``--resume`` derives them for a sweep whose process was killed outright).
 ``resume.json`` records what the sweep was made from (:func:`read_sweep_source`) and its groups'
 members, and :func:`resume_sweep` (``mann-torch sweep --resume RUN_DIR``) solves only the groups
 without a file, writing the outputs of an uninterrupted run. The groups are solved by a backend:
@@ -49,39 +51,26 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import hashlib
-import io
-import itertools
+import heapq
 import json
 import math
 import socket
 import sys
+import textwrap
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal, Protocol
 
-import numpy as np
-import torch
 from pydantic import Field, PrivateAttr, ValidationError, model_validator
 
-from ..closed_loop import ClosedLoop
 from ..errors import ConfigError, OutputError
 from ..outputs.report import fmt_time
 from ..solve.simulate import simulate
-from .batching import chunk_solves, stack_loops
-from .budget import (
-    available_memory,
-    check_memory,
-    check_work,
-    dominant_key,
-    estimate_solve,
-    format_bytes,
-    output_points,
-    state_layout,
-)
-from .builders import MAX_ORDER, build_changes, build_loops, build_plant, weights_path
+from .batching import stack_loops
+from .budget import available_memory
+from .builders import build_loops
 from .config import (
     ExperimentConfig,
     Name,
@@ -91,27 +80,36 @@ from .config import (
     Text,
     apply_overrides,
     format_validation_error,
-    parse_config,
     read_config_file,
 )
 from .experiment import (
     AUTO,
     ProgressBar,
-    check_start,
     controller_metrics,
     failure_status,
     one_line,
-    settling_band,
     tag_regimes,
 )
-from .rundir import RunDir, atomic_write_text, read_status
+from .plan import (
+    Group,
+    Plan,
+    SweepPoint,
+    SweepPoints,
+    fmt_override,
+    make_plan,
+    resolve_point,
+    solve_class,
+    structure_class,
+)
+from .rundir import RunDir, atomic_open, atomic_write_text, read_status
 from .store import GroupStore, check_format
 
 __all__ = [
     "SweepConfig",
     "SweepPoint",
-    "Job",
+    "SweepPoints",
     "Group",
+    "Plan",
     "Backend",
     "read_sweep_source",
     "source_from_mapping",
@@ -128,7 +126,6 @@ __all__ = [
     "failure_lines",
     "LocalBackend",
     "solve_and_measure",
-    "group_task",
     "solve_group_task",
     "structure_class",
     "solve_class",
@@ -220,62 +217,35 @@ class SweepConfig(StrictModel):
 @dataclass
 class SweepResult:
     """What a sweep produced (:func:`run_sweep`, :func:`resume_sweep`): the sweep, its points, the
-    run directory, one row per (point, controller) and one timing record per group."""
+    run directory and one timing record per group.
+
+    ``rows`` (one per (point, controller), with the swept values, status and metrics) is read from
+    the run directory's store when first asked for: the driver does not hold the results while it
+    solves. ``results`` counts them and ``failed`` holds those whose status is not ``ok``.
+    """
 
     sw: SweepConfig
-    points: list[SweepPoint]
+    points: Sequence
     run_dir: Path
-    rows: list[dict]
     timing: list[dict]
+    results: int = 0
+    failed: list[dict] = field(default_factory=list)
     #: the run directory's lifecycle, left running by ``finish=False`` for the caller to finish
     rundir: RunDir | None = field(default=None, repr=False, compare=False)
+    _read: Any = field(default=None, repr=False, compare=False)
+    _rows: list | None = field(default=None, repr=False, compare=False)
 
     @property
-    def failed(self) -> list[dict]:
-        """The rows whose status is not ``ok``."""
-        return [r for r in self.rows if r.get("status") != "ok"]
+    def rows(self) -> list[dict]:
+        """Every result, by point and then in the order of the point's controllers."""
+        if self._rows is None:
+            self._rows = list(self._read()) if self._read is not None else []
+        return self._rows
 
     @property
     def solves(self) -> int:
         """Distinct solves of the groups."""
         return sum(g["solved"] for g in self.timing)
-
-
-@dataclass
-class SweepPoint:
-    """One sweep point: its index, swept values and resolved experiment config."""
-
-    index: int
-    values: dict[str, Any]
-    cfg: ExperimentConfig
-
-
-@dataclass
-class Job:
-    """One (point, controller) of a sweep. The driver builds no loop for it (a group carries its
-    points, and the backend builds their loops where it solves them: :func:`build_members`);
-    ``loop`` and its initial state ``x0`` ``(n,)`` are set only where a caller built them."""
-
-    point: SweepPoint
-    controller: str
-    loop: ClosedLoop | None = None
-    x0: torch.Tensor | None = None
-
-
-@dataclass
-class Group:
-    """One batched solve of a sweep: its members, the distinct solves among them (``unique``: points
-    that differ only in constants their memory mode leaves unused are one solve) and, for each
-    member, the index of its solve in ``unique``."""
-
-    members: list[Job]
-    unique: list[Job]
-    where: list[int]
-
-    @property
-    def cfg(self) -> ExperimentConfig:
-        """The config of the group's first point: its horizon, solver and settling are the group's."""
-        return self.members[0].point.cfg
 
 
 class Backend(Protocol):
@@ -286,30 +256,14 @@ class Backend(Protocol):
     def open(self) -> None:
         """Connect (before the run directory is made: a bad address leaves nothing behind)."""
 
-    def solve(
-        self, todo: list[int], groups: list[Group], sw: SweepConfig, bands: dict, context: dict
-    ) -> Iterator[tuple[int, dict]]:
-        """Yield ``(group index, result)`` as each group of ``todo`` is solved
-        (:meth:`LocalBackend.solve`)."""
+    def solve(self, plan: Plan, todo: list[int]) -> Iterator[tuple[int, dict]]:
+        """Yield ``(group index, result)`` as each group of ``todo`` (indices into ``plan.groups``)
+        is solved; ``result`` holds ``metrics`` (one entry per member), ``mode`` and ``seconds``,
+        or ``mode``, ``seconds`` and ``error`` for a group that could not be solved at all, and
+        ``attempts`` where the backend counts them (:meth:`LocalBackend.solve`)."""
 
     def close(self) -> None:
         """Release what :meth:`open` took (after an interrupt too)."""
-
-
-def _yaml_text(value: Any) -> str:
-    """``value`` as YAML flow text: JSON, but for the floats JSON has no word for (``.nan``,
-    ``.inf``, ``-.inf``: JSON's ``NaN`` would read back as a string)."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return ".nan" if value != value else (".inf" if value > 0 else "-.inf")
-    if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(_yaml_text(v) for v in value) + "]"
-    if isinstance(value, dict):
-        return "{" + ", ".join(f"{json.dumps(str(k))}: {_yaml_text(v)}" for k, v in value.items()) + "}"
-    return json.dumps(value)
-
-
-def _fmt_override(key: str, value: Any) -> str:
-    return f"{key}={_yaml_text(value)}"
 
 
 def read_sweep_source(path: str | Path, overrides: list[str] | None = None) -> dict:
@@ -352,51 +306,18 @@ def _validate_sweep(raw: dict) -> SweepConfig:
         raise format_validation_error(exc) from None
 
 
-def resolve_point(base: dict, values: dict[str, Any], controllers: list[str] | None) -> ExperimentConfig:
-    """The experiment config of one sweep point: ``base`` (the base with the sweep's ``set`` applied)
-    with the point's swept ``values``, restricted to ``controllers`` (all when ``None``).
-
-    Raises
-    ------
-    ConfigError
-        ``sweep point {values}: ...`` naming the key.
-    """
-    data = apply_overrides(base, [_fmt_override(k, v) for k, v in values.items()])
-    try:
-        cfg = parse_config(data)
-    except ConfigError as exc:
-        raise ConfigError(f"sweep point {values}: {exc}", key=exc.key) from None
-    if controllers is not None:
-        missing = [c for c in controllers if c not in cfg.controllers]
-        if missing:
-            raise ConfigError(
-                f"expected controller names from {sorted(cfg.controllers)}, got {missing}",
-                key="controllers",
-            )
-        cfg = cfg.model_copy(update={"controllers": {c: cfg.controllers[c] for c in controllers}})
-    return cfg
-
-
-def sweep_from_source(source: dict) -> tuple[SweepConfig, list[SweepPoint]]:
-    """The sweep section and every point's resolved config from :func:`read_sweep_source`'s data
-    (all validated up front). The source is kept on the sweep (:func:`sweep_source`)."""
+def sweep_from_source(source: dict) -> tuple[SweepConfig, SweepPoints]:
+    """The sweep section and its points (:class:`~mann_torch.runner.plan.SweepPoints`, resolved
+    when asked for: :func:`run_sweep` resolves and checks every one before anything is written)
+    from :func:`read_sweep_source`'s data. The source is kept on the sweep (:func:`sweep_source`)."""
     sw = _validate_sweep(source["sweep"])
-    base = set_base(sw, source["base"])
-    keys = list(sw.grid)
-    combos = list(itertools.product(*[sw.grid[k] for k in keys])) or [()]
-    zip_rows = [dict(zip(sw.zip, row)) for row in zip(*sw.zip.values())] if sw.zip else [{}]
-    points = []
-    for combo in combos:
-        for zrow in zip_rows:
-            values = {**dict(zip(keys, combo)), **zrow}
-            points.append(SweepPoint(len(points), values, resolve_point(base, values, sw.controllers)))
     sw._source = source
-    return sw, points
+    return sw, SweepPoints(sw, set_base(sw, source["base"]))
 
 
 def set_base(sw: SweepConfig, base: dict) -> dict:
     """The base mapping with the sweep's fixed ``set`` overrides applied."""
-    return apply_overrides(base, [_fmt_override(k, v) for k, v in sw.set.items()])
+    return apply_overrides(base, [fmt_override(k, v) for k, v in sw.set.items()])
 
 
 def sweep_source(sw: SweepConfig) -> dict | None:
@@ -404,126 +325,20 @@ def sweep_source(sw: SweepConfig) -> dict | None:
     return sw._source
 
 
-def load_sweep(path: str | Path, overrides: list[str] | None = None) -> tuple[SweepConfig, list[SweepPoint]]:
-    """Read a sweep file and resolve every point's experiment config (all validated up front)."""
+def load_sweep(path: str | Path, overrides: list[str] | None = None) -> tuple[SweepConfig, SweepPoints]:
+    """Read a sweep file: its sweep section and its points (:func:`sweep_from_source`)."""
     return sweep_from_source(read_sweep_source(path, overrides))
 
 
-def sweep_from_mapping(raw: dict, path: Path) -> tuple[SweepConfig, list[SweepPoint]]:
+def sweep_from_mapping(raw: dict, path: Path) -> tuple[SweepConfig, SweepPoints]:
     """:func:`load_sweep` of a mapping already read (and overridden) from the file ``path``, whose
     folder a relative ``base`` is found in."""
     return sweep_from_source(source_from_mapping(raw, Path(path)))
 
 
-#: The constants whose values are only values of a closed loop (scalar buffers), never its structure.
-_VALUE_CONSTANTS = ("K", "C_w", "C_v", "kappa", "k_z", "c_w")
-#: The weight initialisation's fields that choose the weights' values, not their shapes.
-_VALUE_WEIGHTS = ("scheme", "seed", "scale", "mu_scheme")
-
-
-def structure_class(cfg: ExperimentConfig, controller: str) -> str:
-    """The resolved config of controller ``controller``'s loop less what only sets its values: a
-    text equal for two (point, controller) pairs whose loops have equal structure keys (the plant,
-    the reference's kind, the shapes of every buffer, the changes' times, kinds and components,
-    the memory modes, the horizon, solver and settling: what decides whether loops can be
-    stacked into one batched solve), computed from the config alone.
-
-    What is left out: the gains and memory constants but ``N`` and ``n_s`` (scalar buffers), the
-    weight initialisation but a weights file (``initial_weights.file``: its arrays' shapes), the
-    initial state (not a buffer), the noise's seed, the other controllers and what a solve never
-    reads (``name``, ``description``, ``output``, ``paper``, a controller's ``label``). The plant,
-    reference, changes, noise, memory mode, ``N``, ``n_s``, device, horizon, solver and settling stay.
-    Equal classes have equal structure keys, so a sweep builds one loop per class to read the key
-    from; unequal classes may still share a key (two memory-less controllers at other gains), and
-    then share a group.
-    """
-    d = cfg.model_dump(mode="json")
-    for k in ("name", "description", "output", "paper", "initial_state"):
-        d.pop(k, None)
-    for k in _VALUE_CONSTANTS:
-        d["constants"].pop(k, None)
-    for k in _VALUE_WEIGHTS:
-        d["initial_weights"].pop(k, None)
-    ctrl = d.pop("controllers")[controller]
-    for k in (*_VALUE_CONSTANTS, "label"):
-        ctrl.pop(k, None)
-    if ctrl.get("initial_weights") is not None:
-        for k in _VALUE_WEIGHTS:
-            ctrl["initial_weights"].pop(k, None)
-    if d.get("noise") is not None:
-        d["noise"].pop("seed", None)
-    d["controller"] = ctrl
-    return json.dumps(d, sort_keys=True, default=repr)
-
-
-def _structure_key(loop, cfg: ExperimentConfig) -> tuple:
-    """Loops with equal keys can be stacked into one batch: the plant, the reference's kind, the
-    shapes of every buffer, the changes' times, kinds and components, the memory modes, the
-    horizon, solver and settling."""
-    shapes = tuple((k, tuple(v.shape)) for k, v in loop.named_buffers())
-    ch = tuple((c.t, c.kind, c.components) for c in loop.changes.changes)
-    plant = (
-        type(loop.plant).__name__,
-        cfg.plant.factory,
-        json.dumps(cfg.plant.params, sort_keys=True) if cfg.plant.factory else "",
-    )
-    modes = tuple(getattr(s, "memory", None) for s in loop.controller.steps)
-    return (
-        plant,
-        type(loop.reference).__name__,
-        shapes,
-        ch,
-        modes,
-        cfg.horizon,
-        cfg.solver.model_dump_json(),
-        cfg.settling.model_dump_json(),
-    )
-
-
-def solve_class(cfg: ExperimentConfig, controller: str) -> bytes:
-    """A digest of everything the solve of controller ``controller``'s loop of ``cfg`` depends on,
-    from the config alone: two (point, controller) pairs of one structure with equal digests are
-    one solve.
-
-    The resolved config less what a solve never reads (``name``, ``description``, ``output``,
-    ``paper``, the controllers' names and labels), with the controller's merged constants and
-    initial weights, and without the constants its memory mode leaves unused (``c_w`` without
-    memory, ``k_z`` without a memory state) or the seed and scale of weights that are all zeros:
-    so the NN points of a ``c_w`` sweep, for example, are one solve.
-    """
-    d = cfg.model_dump(mode="json")
-    for k in ("name", "description", "output", "paper", "controllers", "constants", "initial_weights"):
-        d.pop(k, None)
-    memory = cfg.controllers[controller].memory
-    constants = dict(cfg.constants_for(controller))
-    if memory == "off":
-        constants.pop("c_w")
-    if memory != "dynamic":
-        constants.pop("k_z")
-    weights = cfg.weights_for(controller).model_dump(mode="json")
-    if weights["file"] is None and weights["scheme"] == weights["mu_scheme"] == "zeros":
-        weights.pop("seed")
-        weights.pop("scale")
-    d.update(memory=memory, constants=constants, weights=weights)
-    return hashlib.sha256(json.dumps(d, sort_keys=True, default=repr).encode()).digest()
-
-
-def _unique(members: list, digests: list[bytes]) -> tuple[list, list[int]]:
-    """The members with distinct solves (``digests``: :func:`solve_class`), and for each member the
-    index of its solve among them."""
-    first: dict[bytes, int] = {}
-    unique, where = [], []
-    for m, fp in zip(members, digests):
-        if fp not in first:
-            first[fp] = len(unique)
-            unique.append(m)
-        where.append(first[fp])
-    return unique, where
-
-
 def run_sweep(
     sw: SweepConfig,
-    points: list[SweepPoint],
+    points: SweepPoints | list[SweepPoint],
     *,
     out_dir: str | Path | None = None,
     base_dir: Path | None = None,
@@ -662,164 +477,82 @@ def read_resume_record(run_dir: str | Path) -> dict:
     return record
 
 
-@dataclass
-class _Planned:
-    """The driver's plan of a sweep's jobs (:func:`_plan_jobs`): for each job its structure key, solve
-    digest and plant order, each point's band, and the state sizes of the loops."""
+def _solve_group(batch, loops, cfg, bar, kw) -> tuple[list, str]:
+    """Solve one group: batched, or point by point when the batched solve fails (any exception).
 
-    jobs: list[Job]
-    keys: list[tuple]
-    digests: list[bytes]
-    orders: dict[int, int]
-    bands: dict
-    loops_bytes: int
-
-
-def _groups(plan: _Planned, max_batch: int) -> list[Group]:
-    """The batched solves.
-
-    Jobs of one structure key are deduplicated first (points that differ only in unused
-    constants are one solve: :func:`solve_class`), then their distinct solves are split into
-    chunks of at most ``max_batch``: per-plant cost grows past ~8k plants (allocator page faults).
-    A chunk's members are the jobs whose solve is in it, in their original order.
+    ``batch`` is a callable making the stacked ``(loop, x0)``; ``loops`` a callable returning the
+    distinct ``(loop, x0)`` pairs, called only when the batched solve fails.
     """
-    by_key: dict[tuple, list[int]] = {}
-    for i, key in enumerate(plan.keys):
-        by_key.setdefault(key, []).append(i)
-    groups = []
-    for idx in by_key.values():
-        members = [plan.jobs[i] for i in idx]
-        unique, where = _unique(members, [plan.digests[i] for i in idx])
-        groups += [Group(*g) for g in chunk_solves(members, unique, where, max_batch)]
-    return groups
+    with contextlib.suppress(Exception):  # a failure is re-solved one by one: the others are kept
+        loop, x0 = batch()
+        traj = simulate(loop, x0, (0.0, cfg.horizon), progress=bar, **kw)
+        return [(traj.select(b), {"status": "ok"}) for b in range(x0.shape[0])], "batched"
+    return [_solve_one(lp, x0, cfg, kw) for lp, x0 in loops()], "one by one (batched solve failed)"
 
 
-def _check_jobs_memory(points: list[SweepPoint], base_dir, allow_import, limit) -> None:
-    """Refuse, before building any, closed loops whose buffers (and their stacked copies) exceed
-    ``limit``: each loop's state size comes from its layout (:func:`~.budget.state_layout`); a
-    factory's plant is built once per distinct factory and parameters, for its order."""
-    orders: dict[tuple, int] = {}
-    held, count, largest = 0, 0, 0
-    for p in points:
-        cfg = p.cfg
-        n = cfg.plant.order()
-        if cfg.plant.factory is not None:
-            key = (cfg.plant.factory, json.dumps(cfg.plant.params, sort_keys=True, default=repr))
-            if key not in orders:
-                try:
-                    orders[key] = build_plant(cfg, base_dir, allow_import=allow_import).n
-                except ConfigError as exc:
-                    raise ConfigError(f"sweep point {p.values}: {exc}", key=exc.key) from None
-            n = orders[key]
-        if n is None or n > MAX_ORDER:
-            continue  # the point's build reports it
-        for name in cfg.controllers:
-            D = state_layout(cfg, name, n).D
-            held += 2 * 8 * D
-            count += 1
-            largest = max(largest, D)
-    check_memory(
-        held,
-        limit,
-        f"building the sweep's {count:,} closed loops",
-        "grid",
-        hint=f" (states of up to {largest:,} entries): shrink the grid or lower constants.N",
-    )
+def _solve_one(loop, x0, cfg, kw) -> tuple:
+    """``(trajectory, status)`` of one point's solve; any exception fails this point alone."""
+    try:
+        return simulate(loop, x0, (0.0, cfg.horizon), **kw), {"status": "ok"}
+    except Exception as exc:
+        traj = getattr(exc, "trajectory", None)
+        return traj, failure_status(exc, traj)
 
 
-def _check_class(cfg: ExperimentConfig, controller: str, structure: str) -> str:
-    """What a build's checks read beyond the structure class (:func:`structure_class`): the initial
-    state (probed on the plant, bounded by ``solver.max_abs_state``) and the weights' scheme and
-    scale (the initial weights' magnitude). Points of one check class are checked once."""
-    w = cfg.weights_for(controller)
-    return json.dumps([structure, cfg.initial_state, w.scheme, w.mu_scheme, w.scale], default=repr)
+def _plain(m: dict) -> dict:
+    """``m`` as JSON gives it back (NumPy scalars to floats): fresh and reloaded results are equal."""
+    return json.loads(json.dumps(m, default=float))
 
 
-def _plan_jobs(points: list[SweepPoint], base_dir, allow_import, limit) -> _Planned:
-    """Every (point, controller) as a :class:`Job` with its structure key and solve digest, and
-    each point's band, building and checking one loop per check class (:func:`_check_class`) as a
-    run checks its controllers (plant, weights, reference, initial state), and checking each
-    point's work; no loop is kept.
+def solve_and_measure(
+    cfg: ExperimentConfig,
+    batch,
+    loops,
+    where: list[int],
+    bands: list,
+    bar=None,
+    record: str = "minimal",
+    cfgs: list[ExperimentConfig] | None = None,
+) -> tuple[list[dict], str, float]:
+    """Solve one group's distinct loops and measure each member: what a backend runs per group.
 
-    The loops' memory is checked against ``limit`` before any is built.
+    Parameters
+    ----------
+    cfg: the config of the group's first point (horizon, solver and settling are the group's).
+    batch: a callable returning the distinct loops stacked, ``(loop, x0 (B, n))``
+        (:func:`~mann_torch.runner.batching.stack_loops`).
+    loops: a callable returning the B distinct ``(loop, x0 (n,))`` pairs, called only when the
+        batched solve fails (they are then solved one by one).
+    where: for each member of the group, the index of its solve.
+    bands: for each member, its absolute settling band (or ``None``).
+    bar: a progress callback for the batched solve, or ``None``.
+    record: the solve's record level (:attr:`SweepConfig.record`).
+    cfgs: the config of each distinct solve, whose recurring-regime schedule (if any) tags its
+        change windows (:func:`~mann_torch.runner.experiment.tag_regimes`: a grid over the
+        regimes' levels shares one group).
+
+    Returns
+    -------
+    The metrics entry of each member (:func:`~mann_torch.runner.experiment.controller_metrics`,
+    as JSON data), the solve mode and the seconds the solve took. Members that share a solve and
+    a band share one measurement.
     """
-    _check_jobs_memory(points, base_dir, allow_import, limit)
-    jobs, keys, digests, orders, bands, band_cache = [], [], [], {}, {}, {}
-    checked: dict[str, tuple] = {}  # check class -> (structure key, n, change times, reference, D)
-    loops_bytes = 0
-    for p in points:
-        cfg = p.cfg
-        try:
-            classes = {}
-            for name in cfg.controllers:
-                structure = structure_class(cfg, name)
-                classes[name] = _check_class(cfg, name, structure)
-            new = [name for name in cfg.controllers if classes[name] not in checked]
-            loops = build_loops(cfg, new, base_dir=base_dir, allow_import=allow_import) if new else {}
-            for name, (loop, _) in loops.items():
-                change_times = tuple(loop.changes.change_times(0.0, cfg.horizon))
-                checked[classes[name]] = (
-                    _structure_key(loop, cfg),
-                    loop.n,
-                    change_times,
-                    loop.reference,
-                    loop.layout.D,
-                )
-            for i, name in enumerate(cfg.controllers):
-                key, n, change_times, reference, D = checked[classes[name]]
-                if i == 0:
-                    check_work(cfg, output_points(cfg, len(change_times)), len(change_times))
-                    bkey = (
-                        cfg.reference.model_dump_json(),
-                        cfg.settling.model_dump_json(),
-                        cfg.horizon,
-                        cfg.solver.dt_out,
-                        change_times,
-                        n,
-                    )
-                    if bkey not in band_cache:
-                        band_cache[bkey] = settling_band(cfg, reference, n, list(change_times))
-                    bands[p.index] = band_cache[bkey]
-                    orders[p.index] = n
-                if name in loops:
-                    check_start(cfg, name, *loops[name])
-                jobs.append(Job(p, name))
-                keys.append(key)
-                digests.append(solve_class(cfg, name))
-                loops_bytes += 2 * 8 * D
-        except ConfigError as exc:
-            raise ConfigError(f"sweep point {p.values}: {exc}", key=exc.key) from None
-    return _Planned(jobs, keys, digests, orders, bands, loops_bytes)
-
-
-def _check_group_memory(
-    groups, orders: dict[int, int], jobs_bytes: int, limit, max_batch: int, record: str = "minimal"
-) -> None:
-    """Refuse when the loops plus the largest group's batched solve exceed ``limit`` (``orders``: each
-    point's plant order)."""
-    worst = None
-    for g in groups:
-        cfg, name, unique = g.cfg, g.members[0].controller, g.unique
-        n = orders[g.members[0].point.index]
-        layout = state_layout(cfg, name, n)
-        T = output_points(cfg, len(build_changes(cfg, n).change_times(0.0, cfg.horizon)))
-        est = estimate_solve(layout, cfg, T, len(unique), record)
-        if worst is None or est.total > worst[0].total:
-            worst = (est, cfg, name)
-    if worst is None:
-        return
-    est, cfg, name = worst
-    key, hint = dominant_key(cfg, name, est, batch_key="max_batch")
-    if key == "max_batch":
-        hint += f" (now {max_batch:,})"
-    check_memory(
-        jobs_bytes + est.total,
-        limit,
-        f"the largest batched solve ({est.batch:,} plants) with the sweep's loops "
-        f"({format_bytes(jobs_bytes)})",
-        key,
-        hint=hint,
-    )
+    kw = dict(cfg.solver.simulate_kwargs(batched=True), record=record)
+    t0 = time.perf_counter()
+    results, mode = _solve_group(batch, loops, cfg, bar, kw)
+    seconds = time.perf_counter() - t0
+    cache: dict[tuple, dict] = {}
+    metrics = []
+    for w, band in zip(where, bands):
+        if (w, band) not in cache:
+            tr, st = results[w]
+            m = controller_metrics(cfg, tr, st, band=band)
+            own = cfgs[w] if cfgs is not None else cfg
+            if isinstance(own.changes, RegimeSpec) and m.get("changes"):
+                tag_regimes(m["changes"], own.changes)
+            cache[(w, band)] = _plain(m)
+        metrics.append(dict(cache[(w, band)]))
+    return metrics, mode, seconds
 
 
 def build_members(entries: list[tuple[Any, ExperimentConfig, str]], base_dir, allow_import) -> list[tuple]:
@@ -839,95 +572,12 @@ def build_members(entries: list[tuple[Any, ExperimentConfig, str]], base_dir, al
     return [built[key][name] for key, _, name in entries]
 
 
-def _solve_group(batch, loops, cfg, bar, kw) -> tuple[list, str]:
-    """Solve one group: batched, or point by point when the batched solve fails (any exception).
-
-    ``batch`` is the stacked ``(loop, x0)``, a callable making it, or ``None`` when the loops could
-    not be stacked; ``loops`` a callable returning
-    the distinct ``(loop, x0)`` pairs, called only when the batched solve fails.
-    """
-    if batch is not None:
-        with contextlib.suppress(Exception):  # a failure is re-solved one by one: the others are kept
-            loop, x0 = batch() if callable(batch) else batch
-            traj = simulate(loop, x0, (0.0, cfg.horizon), progress=bar, **kw)
-            return [(traj.select(b), {"status": "ok"}) for b in range(x0.shape[0])], "batched"
-    return [_solve_one(lp, x0, cfg, kw) for lp, x0 in loops()], "one by one (batched solve failed)"
-
-
-def _solve_one(loop, x0, cfg, kw) -> tuple:
-    """``(trajectory, status)`` of one point's solve; any exception fails this point alone."""
-    try:
-        return simulate(loop, x0, (0.0, cfg.horizon), **kw), {"status": "ok"}
-    except Exception as exc:
-        traj = getattr(exc, "trajectory", None)
-        return traj, failure_status(exc, traj)
-
-
-def _plain(m: dict) -> dict:
-    """``m`` as JSON gives it back (NumPy scalars to floats): fresh and reloaded results are equal."""
-    return json.loads(json.dumps(m, default=float))
-
-
-def solve_and_measure(
-    cfg: ExperimentConfig, batch, loops, where: list[int], bands: list, bar=None, record: str = "minimal"
-) -> tuple[list[dict], str, float]:
-    """Solve one group's distinct loops and measure each member: what a backend runs per group.
-
-    Parameters
-    ----------
-    cfg: the config of the group's first point (horizon, solver and settling are the group's).
-    batch: the distinct loops stacked, ``(loop, x0 (B, n))``
-        (:func:`~mann_torch.runner.batching.stack_loops`), or a callable returning them.
-    loops: a callable returning the B distinct ``(loop, x0 (n,))`` pairs, called only when the
-        batched solve fails (they are then solved one by one).
-    where: for each member of the group, the index of its solve.
-    bands: for each member, its absolute settling band (or ``None``).
-    bar: a progress callback for the batched solve, or ``None``.
-    record: the solve's record level (:attr:`SweepConfig.record`).
-
-    Returns
-    -------
-    The metrics entry of each member (:func:`~mann_torch.runner.experiment.controller_metrics`,
-    as JSON data), the solve mode and the seconds the solve took. Members that share a solve and
-    a band share one measurement.
-    """
-    kw = dict(cfg.solver.simulate_kwargs(batched=True), record=record)
-    t0 = time.perf_counter()
-    results, mode = _solve_group(batch, loops, cfg, bar, kw)
-    seconds = time.perf_counter() - t0
-    cache: dict[tuple, dict] = {}
-    metrics = []
-    for w, band in zip(where, bands):
-        if (w, band) not in cache:
-            tr, st = results[w]
-            cache[(w, band)] = _plain(controller_metrics(cfg, tr, st, band=band))
-        metrics.append(dict(cache[(w, band)]))
-    return metrics, mode, seconds
-
-
-def group_task(sw: SweepConfig, group: Group, bands: dict, context) -> dict:
-    """What a worker needs to solve one group: the group's config and the swept values of its
-    distinct points (from which, with the base config, it resolves them and builds their loops:
-    :func:`solve_group_task`), each member's solve and band.
-
-    ``context`` holds ``base_dir``, ``allow_import`` and ``cwd`` (folders a plant factory may come from).
-    """
-    return {
-        "cfg": group.cfg,
-        "points": [m.point.index for m in group.unique],
-        "unique": [(m.point.values, m.controller) for m in group.unique],
-        "where": list(group.where),
-        "bands": [bands.get(m.point.index) for m in group.members],
-        "controllers": sw.controllers,
-        "record": sw.record,
-        **context,
-    }
-
-
-def solve_group_task(task: dict, base: dict) -> tuple[list[dict], str, float]:
-    """The worker side of :func:`group_task`: resolve the distinct points from ``base`` (the base with
-    the sweep's ``set``) and their swept values, build their loops (:func:`build_members`), and
-    :func:`solve_and_measure` them stacked (one by one should the batched solve fail).
+def solve_group_task(task: dict, resolve, bar=None) -> tuple[list[dict], str, float]:
+    """Solve one group from its task (:meth:`~mann_torch.runner.plan.Plan.task`): resolve its
+    distinct points (``resolve(index, values)`` gives a point's config), build their loops
+    (:func:`build_members`) and :func:`solve_and_measure` them stacked (one by one should the
+    batched solve fail). What every backend runs per group: in this process, or in a Ray task
+    that resolves the points from the base config.
 
     Raises
     ------
@@ -939,7 +589,7 @@ def solve_group_task(task: dict, base: dict) -> tuple[list[dict], str, float]:
     entries = []
     for index, (values, name) in zip(task["points"], task["unique"]):
         if index not in cfgs:
-            cfgs[index] = resolve_point(base, values, task["controllers"])
+            cfgs[index] = resolve(index, values)
         entries.append((index, cfgs[index], name))
     loops = build_members(entries, base_dir, task["allow_import"])
     return solve_and_measure(
@@ -948,7 +598,9 @@ def solve_group_task(task: dict, base: dict) -> tuple[list[dict], str, float]:
         lambda: loops,
         task["where"],
         task["bands"],
+        bar,
         record=task.get("record", "minimal"),
+        cfgs=[cfg for _, cfg, _ in entries],
     )
 
 
@@ -963,36 +615,21 @@ class LocalBackend:
     def open(self) -> None:
         """Nothing to connect to."""
 
-    def solve(
-        self, todo: list[int], groups: list[Group], sw: SweepConfig, bands: dict, context: dict
-    ) -> Iterator[tuple[int, dict]]:
-        """Yield ``(group index, result)`` as each group is solved; ``result`` holds ``metrics``,
-        ``mode``, ``seconds`` (and ``error`` when the group could not be solved at all)."""
+    def solve(self, plan: Plan, todo: list[int]) -> Iterator[tuple[int, dict]]:
+        """Yield ``(group index, result)`` as each group is solved (:meth:`Backend.solve`); a group
+        whose loops cannot be built is ``not solved`` (solved again on ``--resume``)."""
         for gi in todo:
-            g = groups[gi]
+            g = plan.groups[gi]
             bar = ProgressBar(
-                self.progress, g.cfg.horizon, f"group {gi + 1}/{len(groups)} (B={len(g.unique)})"
+                self.progress, g.cfg.horizon, f"group {gi + 1}/{len(plan.groups)} (B={len(g.unique)})"
             )
             try:
-                try:  # the group's distinct loops, built here from their points
-                    loops = build_members(
-                        [(m.point.index, m.point.cfg, m.controller) for m in g.unique],
-                        context["base_dir"] and Path(context["base_dir"]),
-                        context["allow_import"],
-                    )
-                except ConfigError as exc:  # the driver checked one point of each class, not this one
-                    yield gi, {"mode": "not solved", "seconds": 0.0, "error": one_line(exc)}
-                    continue
-                metrics, mode, seconds = solve_and_measure(
-                    g.cfg,
-                    lambda loops=loops: stack_loops([lp for lp, _ in loops], [x0 for _, x0 in loops]),
-                    lambda loops=loops: loops,
-                    g.where,
-                    [bands.get(m.point.index) for m in g.members],
-                    bar,
-                    record=sw.record,
+                metrics, mode, seconds = solve_group_task(
+                    plan.task(gi), lambda index, _: plan.points.resolve(index), bar
                 )
-                del loops
+            except ConfigError as exc:  # the driver checked one point of each class, not this one
+                yield gi, {"mode": "not solved", "seconds": 0.0, "error": one_line(exc)}
+                continue
             finally:
                 bar.close()
             yield gi, {"metrics": metrics, "mode": mode, "seconds": seconds}
@@ -1026,43 +663,6 @@ class SweepProgress:
             self.bar.close()
 
 
-def input_digests(points: list[SweepPoint], base_dir: Path | None) -> dict[str, str]:
-    """The SHA-256 of every file the points read besides their config: weights files
-    (``initial_weights.file``) and the modules of plant factories (after they were imported).
-
-    ``resume.json`` records them, and ``--resume`` refuses to finish a sweep whose inputs changed:
-    its finished groups were solved from the old ones.
-    """
-    out: dict[str, str] = {}
-    seen: set = set()
-    for p in points:
-        cfg = p.cfg
-        for name in cfg.controllers:
-            file = cfg.weights_for(name).file
-            if file is not None and ("w", file) not in seen:
-                seen.add(("w", file))
-                out[f"initial_weights.file {file}"] = _digest(weights_path(file, base_dir))
-        factory = cfg.plant.factory
-        if factory is not None and ("f", factory) not in seen:
-            seen.add(("f", factory))
-            module = sys.modules.get(factory.split(":", 1)[0])
-            path = getattr(module, "__file__", None)
-            if path is not None:
-                out[f"plant.factory module {factory.split(':', 1)[0]} ({path})"] = _digest(Path(path))
-    return out
-
-
-def _digest(path: Path) -> str:
-    h = hashlib.sha256()
-    try:
-        with open(path, "rb") as fh:
-            for block in iter(lambda: fh.read(2**20), b""):
-                h.update(block)
-    except OSError as exc:
-        return f"unreadable ({exc.strerror or exc})"
-    return h.hexdigest()
-
-
 def _check_inputs(run_dir: Path, recorded: dict | None, now: dict[str, str]) -> None:
     """Refuse to resume when an input file differs from the one the sweep started with."""
     if recorded is None:  # a record from before inputs were recorded
@@ -1076,34 +676,6 @@ def _check_inputs(run_dir: Path, recorded: dict | None, now: dict[str, str]) -> 
                 "restore it, or start the sweep anew",
                 key="--resume",
             )
-
-
-def _check_group_values(run_dir: Path, store: GroupStore, plan: list, values: list) -> None:
-    """Refuse to resume when a finished group's file records other swept values than the points of
-    ``resume.json`` give its members now (its grid or zip was edited since the group was solved):
-    the group's rows would carry values it was not solved under."""
-    for gi, members in enumerate(plan):
-        data = store.read(gi)
-        if data is None or data["members"] != members or not isinstance(data["values"], list):
-            continue  # no file, or a damaged one: solved again
-        now = store.plain(values[gi])
-        for (point, controller), was, is_ in zip(members, data["values"], now):
-            if not isinstance(was, dict):
-                continue
-            for key in sorted(set(was) | set(is_)):
-                if was.get(key, "absent") != is_.get(key, "absent"):
-                    raise ConfigError(
-                        f"--resume: {key} of point {point} is {is_.get(key, 'absent')!r} in "
-                        f"{run_dir}/resume.json, but its finished group {gi + 1} ({controller!r}) was "
-                        f"solved at {was.get(key, 'absent')!r}: resume.json was edited since; restore "
-                        "it, or start the sweep anew",
-                        key="--resume",
-                    )
-
-
-def _plan(groups) -> list[list[list]]:
-    """The members ``[point, controller]`` of each group: what ``resume.json`` records."""
-    return [[[m.point.index, m.controller] for m in g.members] for g in groups]
 
 
 def _check_not_running(run_dir: Path) -> None:
@@ -1144,9 +716,122 @@ def _lock(run_dir: Path, key: str):
     return fh
 
 
+def _check_plan(run_dir: Path, recorded: list, plan: Plan) -> None:
+    """Refuse to resume when the points no longer make the groups ``resume.json`` recorded."""
+    if len(recorded) != len(plan.groups) or any(
+        recorded[gi] != plan.members(gi) for gi in range(len(recorded))
+    ):
+        raise ConfigError(
+            f"--resume: the groups of {run_dir}'s sweep are not those recorded in its resume.json "
+            f"({len(recorded)} recorded, {len(plan.groups)} now): was mann_torch changed? Start it anew",
+            key="--resume",
+        )
+
+
+def _shape(metrics: list[dict]) -> dict:
+    """What the tables need to know of a group's metrics before they are written: the most change
+    windows and weight steps of a member, and how many members failed."""
+    return {
+        "changes": max((len(m.get("changes", [])) for m in metrics), default=0),
+        "steps": max((len(m.get("W_hat_norm_drift") or []) for m in metrics), default=0),
+        "failed": sum(1 for m in metrics if m.get("status") != "ok"),
+    }
+
+
+def _finished_groups(run_dir: Path, store: GroupStore, plan: Plan) -> dict[int, dict]:
+    """The groups of ``plan`` whose file in the store holds their members with the swept values the
+    points have now, each as its timing record and :func:`_shape` (one file read at a time). A file
+    of other members, or damaged, is solved again.
+
+    Raises
+    ------
+    ConfigError
+        When a group's file records other swept values than the points of ``resume.json`` give its
+        members now (its grid or zip was edited since the group was solved): the group's rows would
+        carry values it was not solved under.
+    """
+    done = {}
+    for gi in range(len(plan.groups)):
+        data = store.read(gi)
+        members = plan.members(gi)
+        if data is None or data["members"] != members or not isinstance(data["values"], list):
+            continue
+        now = plan.values(gi)
+        for (point, controller), was, is_ in zip(members, data["values"], now):
+            if not isinstance(was, dict):
+                continue
+            for key in sorted(set(was) | set(is_)):
+                if was.get(key, "absent") != is_.get(key, "absent"):
+                    raise ConfigError(
+                        f"--resume: {key} of point {point} is {is_.get(key, 'absent')!r} in "
+                        f"{run_dir}/resume.json, but its finished group {gi + 1} ({controller!r}) was "
+                        f"solved at {was.get(key, 'absent')!r}: resume.json was edited since; restore "
+                        "it, or start the sweep anew",
+                        key="--resume",
+                    )
+        if data["values"] != now or len(data["metrics"]) != len(members):
+            continue
+        done[gi] = {"timing": data["timing"], **_shape(data["metrics"])}
+    return done
+
+
+def _iter_rows(plan: Plan, store: GroupStore, held: dict[int, list[dict]]) -> Iterator[dict]:
+    """Every finished member's row, by point and then in the order of the point's controllers: the
+    groups' files (and ``held``, the failed rows of groups not solved, which have none) merged,
+    each file read when the merge reaches its first member and dropped when it is used up, so only
+    the groups whose points overlap are held at once."""
+    pending = sorted(
+        ((g.points[0], g.ranks[0]), gi) for gi, g in enumerate(plan.groups) if gi in held or store.written(gi)
+    )
+    pending.reverse()  # popped from the end, smallest first
+    heap: list = []
+    while pending or heap:
+        if pending and (not heap or pending[-1][0] <= heap[0][0]):
+            _, gi = pending.pop()
+            metrics = held.get(gi)
+            if metrics is None:
+                data = store.read(gi)
+                if data is None:  # removed or damaged since it was written: not a result any more
+                    continue
+                metrics = data["metrics"]
+            g = plan.groups[gi]
+            heapq.heappush(heap, ((g.points[0], g.ranks[0]), gi, 0, metrics))
+            continue
+        _, gi, j, metrics = heapq.heappop(heap)
+        g = plan.groups[gi]
+        p = g.points[j]
+        yield {
+            "point": p,
+            "controller": g.controllers[j],
+            **plan.points.values(p),
+            "group": gi + 1,
+            **metrics[j],
+        }
+        if j + 1 < len(g):
+            heapq.heappush(heap, ((g.points[j + 1], g.ranks[j + 1]), gi, j + 1, metrics))
+
+
+def _write_json_streamed(fh, doc: dict, key: str, items, indent: int | None = None) -> None:
+    """Write ``doc`` as JSON to ``fh`` with its last entry ``key`` a list of ``items`` written one by
+    one (a sweep's plan or rows, never held whole)."""
+    assert list(doc)[-1] == key and doc[key] == []
+    text = json.dumps(doc, indent=indent, default=float)
+    before, after = text.rsplit(f'"{key}": []', 1)
+    fh.write(before + f'"{key}": [')
+    sep = ", " if indent is None else ","
+    first = True
+    for item in items:
+        body = json.dumps(item, indent=indent, default=float)
+        if indent is not None:
+            body = "\n" + textwrap.indent(body, " " * 2 * indent)
+        fh.write(body if first else sep + body)
+        first = False
+    fh.write(("" if indent is None or first else "\n" + " " * indent) + "]" + after)
+
+
 def _run_sweep(
     sw: SweepConfig,
-    points: list[SweepPoint],
+    points,
     *,
     out_dir,
     base_dir,
@@ -1162,20 +847,9 @@ def _run_sweep(
 ) -> SweepResult:
     """:func:`run_sweep` and :func:`resume_sweep` (``resume_dir``): one code path."""
     limit = available_memory() if max_memory == AUTO else max_memory
-    planned = _plan_jobs(points, base_dir, allow_import, limit)
-    jobs, bands = planned.jobs, planned.bands
-    groups = _groups(planned, sw.max_batch)
-    _check_group_memory(groups, planned.orders, planned.loops_bytes, limit, sw.max_batch, sw.record)
-    del planned
-    plan = _plan(groups)
-    values = [[_plain(m.point.values) for m in g.members] for g in groups]
+    plan = make_plan(sw, points, base_dir=base_dir, allow_import=tuple(allow_import), limit=limit)
+    groups = plan.groups
     keys = list(sw.grid) + list(sw.zip)
-    inputs = input_digests(points, base_dir)
-    context = {
-        "base_dir": str(base_dir) if base_dir is not None else None,
-        "allow_import": list(allow_import),
-        "cwd": str(Path.cwd()),
-    }
     lock = None
     done: dict[int, dict] = {}
     if resume_dir is not None:  # checked before anything is written or connected
@@ -1183,27 +857,11 @@ def _run_sweep(
         lock = _lock(run_dir, "--resume")
         try:
             _check_not_running(run_dir)
-        except ConfigError:
-            lock.close()
-            raise
-        saved = json.loads((run_dir / "resume.json").read_text())
-        recorded = saved["plan"]
-        if recorded != plan:
-            lock.close()
-            raise ConfigError(
-                f"--resume: the groups of {run_dir}'s sweep are not those recorded in its resume.json "
-                f"({len(recorded)} recorded, {len(plan)} now): was mann_torch changed? Start it anew",
-                key="--resume",
-            )
-        try:
-            _check_inputs(run_dir, saved.get("inputs"), inputs)
-        except ConfigError:
-            lock.close()
-            raise
-        store = GroupStore(run_dir, keys, saved.get("store", "json"))  # older sweeps wrote JSON
-        done = store.done(plan, values)
-        try:
-            _check_group_values(run_dir, store, plan, values)
+            saved = json.loads((run_dir / "resume.json").read_text())
+            _check_plan(run_dir, saved["plan"], plan)
+            _check_inputs(run_dir, saved.get("inputs"), plan.inputs)
+            store = GroupStore(run_dir, keys, saved.get("store", "json"))  # older sweeps wrote JSON
+            done = _finished_groups(run_dir, store, plan)
         except ConfigError:
             lock.close()
             raise
@@ -1221,24 +879,29 @@ def _run_sweep(
             lock = _lock(run_dir, "--out")
         else:
             rd = RunDir.reopen(run_dir, command, len(groups), resume=resume)
+        plan.context["run_dir"] = str(run_dir)
     except BaseException:
         backend.close()
         if lock is not None:
             lock.close()
         raise
-    rows: list[dict] = []
     timing: list[dict] = []
-    order = {(p.index, c): i for p in points for i, c in enumerate(p.cfg.controllers)}
+    held: dict[int, list[dict]] = {}  # the failed rows of groups not solved (not in the store)
+    shape = {"changes": 0, "steps": 0, "failed": 0}
 
-    def add(gi: int, metrics: list[dict], record: dict) -> None:
+    def add(record: dict, seen: dict) -> None:
         timing.append(record)
-        for job, m in zip(groups[gi].members, metrics):
-            p = job.point
-            if isinstance(p.cfg.changes, RegimeSpec) and m.get("changes"):
-                # the group measured its members with its first point's config: the levels are each
-                # point's own (a grid over changes.regimes shares one group)
-                tag_regimes(m["changes"], p.cfg.changes)
-            rows.append({"point": p.index, "controller": job.controller, **p.values, "group": gi + 1, **m})
+        shape.update(
+            changes=max(shape["changes"], seen["changes"]),
+            steps=max(shape["steps"], seen["steps"]),
+            failed=shape["failed"] + seen["failed"],
+        )
+
+    def outputs(status: str, figure: bool = False) -> tuple[int, list[dict]]:
+        timing.sort(key=lambda r: r["group"])
+        return _write_outputs(
+            run_dir, plan, _iter_rows(plan, store, held), timing, shape, status=status, figure=figure
+        )
 
     try:
         if resume_dir is None:
@@ -1246,56 +909,58 @@ def _run_sweep(
                 atomic_write_text(run_dir / "sweep.yaml", raw_text)
             source = sweep_source(sw)
             if source is not None:  # what --resume needs to finish this sweep
-                doc = {"format": 1, "source": source, **context, "plan": plan, "inputs": inputs}
+                context = {k: v for k, v in plan.context.items() if k != "run_dir"}
+                doc = {"format": 1, "source": source, **context, "inputs": plan.inputs}
                 doc["store"] = store.format
                 doc.update(resume_record or {})
-                atomic_write_text(run_dir / "resume.json", json.dumps(doc, default=float))
+                doc["plan"] = []
+                with atomic_open(run_dir / "resume.json") as fh:
+                    _write_json_streamed(fh, doc, "plan", (plan.members(gi) for gi in range(len(groups))))
         (run_dir / "groups").mkdir(exist_ok=True)
         for gi in sorted(done):
-            add(gi, done[gi]["metrics"], done[gi]["timing"])
+            add(done[gi]["timing"], done[gi])
         rd.status.update(done=len(done), resumed=resume_dir is not None)
         todo = [gi for gi in range(len(groups)) if gi not in done]
         bar = SweepProgress(progress, len(groups), len(done), sw.name)
         try:
-            for gi, res in backend.solve(todo, groups, sw, bands, context):
+            for gi, res in backend.solve(plan, todo):
                 g = groups[gi]
-                bar.group(len(g.members))
+                bar.group(len(g))
                 record = {
                     "group": gi + 1,
-                    "size": len(g.members),
+                    "size": len(g),
                     "solved": len(g.unique),
                     "mode": res["mode"],
                     "seconds": res["seconds"],
                 }
+                if "attempts" in res:
+                    record["attempts"] = res["attempts"]
                 if "error" in res:  # not solved (a worker lost too often): failed here, solved on --resume
                     failed = {"status": "failed", "stage": "backend", "message": res["error"]}
-                    add(gi, [dict(failed) for _ in g.members], record)
+                    held[gi] = [dict(failed) for _ in range(len(g))]
+                    add(record, _shape(held[gi]))
                 else:
-                    store.write(gi, plan[gi], values[gi], record, res["metrics"])
-                    add(gi, res["metrics"], record)
+                    store.write(gi, plan.members(gi), plan.values(gi), record, res["metrics"])
+                    add(record, _shape(res["metrics"]))
                 rd.status.update(done=len(timing))
         finally:
             bar.close()
             backend.close()
-        rows.sort(key=lambda r: (r["point"], order[(r["point"], r["controller"])]))
-        timing.sort(key=lambda r: r["group"])
-        failed = [r for r in rows if r["status"] != "ok"]
-        final = "failed" if failed else "complete"
-        _write_outputs(run_dir, sw, points, rows, timing, status=final, figure=True)
-        message = f"{len(failed)} of {len(rows)} results failed" if failed else ""
+        final = "failed" if shape["failed"] else "complete"
+        results, failed = outputs(final, figure=True)
+        message = f"{len(failed)} of {results} results failed" if failed else ""
         if finish:
             rd.status.update(final, message=message)
         else:
             rd.status.update(message="the sweep is solved" + (f" ({message})" if message else ""))
     except KeyboardInterrupt as exc:
+        finished = sum(r["size"] for r in timing)
         summary = (
-            f"{len(timing)} of {len(groups)} groups finished ({len(rows)} of {len(jobs)} results in "
+            f"{len(timing)} of {len(groups)} groups finished ({finished} of {plan.jobs} results in "
             "points.csv)"
         )
-        rows.sort(key=lambda r: (r["point"], order[(r["point"], r["controller"])]))
-        timing.sort(key=lambda r: r["group"])
         with contextlib.suppress(OutputError):
-            _write_outputs(run_dir, sw, points, rows, timing, status="interrupted")
+            outputs("interrupted")
         raise rd.interrupt(exc, summary) from None
     except OutputError as exc:
         written = sum(1 for gi in range(len(groups)) if store.written(gi))
@@ -1312,7 +977,9 @@ def _run_sweep(
         if finish:
             rd.status.close()
         lock.close()
-    return SweepResult(sw, points, run_dir, rows, timing, rd)
+    return SweepResult(
+        sw, plan.points, run_dir, timing, results, failed, rd, _read=lambda: _iter_rows(plan, store, held)
+    )
 
 
 def _flat_row(row: dict, keys: list[str], n_changes: int, n_steps: int) -> dict:
@@ -1337,74 +1004,76 @@ def _flat_row(row: dict, keys: list[str], n_changes: int, n_steps: int) -> dict:
     return out
 
 
+def _md_cell(key: str, value, status: str) -> str:
+    if key.startswith("settling_time"):
+        return fmt_time(value) if status == "ok" else "–"
+    if isinstance(value, float):
+        return f"{value:.3g}"
+    return str(value)
+
+
 def _write_outputs(
-    run_dir: Path, sw: SweepConfig, points, rows, timing, *, status: str, figure=False
-) -> None:
+    run_dir: Path, plan: Plan, rows, timing: list[dict], shape: dict, *, status: str, figure: bool = False
+) -> tuple[int, list[dict]]:
+    """Write ``points.csv``, ``points.md`` and ``metrics.json`` (and ``summary.png`` with ``figure``)
+    from ``rows`` (:func:`_iter_rows`), row by row: each file through a temporary, none held
+    whole. ``shape`` gives the tables' columns (:func:`_shape` over every group). Returns the
+    number of rows and the failed ones."""
+    sw = plan.sw
     keys = list(sw.grid) + list(sw.zip)
-    n_changes = max((len(r.get("changes", [])) for r in rows), default=0)
-    n_steps = max((len(r.get("W_hat_norm_drift") or []) for r in rows), default=0)
-    flat = [_flat_row(r, keys, n_changes, n_steps) for r in rows]
-    buf = io.StringIO()
-    if flat:
-        w = csv.DictWriter(buf, fieldnames=list(flat[0]))
-        w.writeheader()
-        w.writerows(flat)
-    atomic_write_text(run_dir / "points.csv", buf.getvalue())
-    head = list(flat[0]) if flat else []
-    md = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in flat:
-        cells = []
-        for k in head:
-            v = r[k]
-            if k.startswith("settling_time"):
-                cells.append(fmt_time(v) if r["status"] == "ok" else "–")
-            elif isinstance(v, float):
-                cells.append(f"{v:.3g}")
-            else:
-                cells.append(str(v))
-        md.append("| " + " | ".join(cells) + " |")
-    atomic_write_text(run_dir / "points.md", f"# {sw.name}\n\n" + "\n".join(md) + "\n")
-    atomic_write_text(
-        run_dir / "metrics.json",
-        json.dumps(
-            {"sweep": sw.name, "status": status, "keys": keys, "groups": timing, "points": rows},
-            indent=2,
-            default=float,
-        ),
-    )
-    if figure:
-        try:
-            _summary_figure(run_dir / "summary.png", sw, flat)
-        except Exception as exc:  # the points are written: a figure is not worth failing for
-            print(f"mann-torch: note: summary.png not written ({type(exc).__name__}: {exc})", file=sys.stderr)
-
-
-def _summary_figure(path: Path, sw: SweepConfig, flat: list[dict]) -> None:
-    """Settling time after change ``summary.change`` against ``summary.x`` (first swept key by default),
-    per controller."""
-    keys = list(sw.grid) + list(sw.zip)
+    curves: dict[str, dict[float, list]] = {}  # the summary figure: controller -> x -> [sum, count]
     x = sw.summary.x or (keys[0] if keys else None)
     col = f"settling_time_{sw.summary.change}"
-    if x is None or not flat or col not in flat[0]:
-        return
+    count, failed = 0, []
+    doc = {"sweep": sw.name, "status": status, "keys": keys, "groups": timing, "points": []}
+    with (
+        atomic_open(run_dir / "points.csv") as fc,
+        atomic_open(run_dir / "points.md") as fm,
+        atomic_open(run_dir / "metrics.json") as fj,
+    ):
+        fm.write(f"# {sw.name}\n\n")
+        writer = None
+
+        def stream():
+            nonlocal writer, count
+            for r in rows:
+                flat = _flat_row(r, keys, shape["changes"], shape["steps"])
+                if writer is None:
+                    writer = csv.DictWriter(fc, fieldnames=list(flat))
+                    writer.writeheader()
+                    fm.write("| " + " | ".join(flat) + " |\n|" + "---|" * len(flat) + "\n")
+                writer.writerow(flat)
+                fm.write("| " + " | ".join(_md_cell(k, v, flat["status"]) for k, v in flat.items()) + " |\n")
+                if r["status"] != "ok":
+                    failed.append(r)
+                elif x is not None and flat.get(col) is not None and isinstance(flat.get(x), (int, float)):
+                    acc = curves.setdefault(r["controller"], {}).setdefault(float(flat[x]), [0.0, 0])
+                    acc[0] += flat[col]
+                    acc[1] += 1
+                count += 1
+                yield r
+
+        _write_json_streamed(fj, doc, "points", stream(), indent=2)
+        if writer is None:
+            fm.write("|  |\n|\n")
+    if figure and x is not None and count and sw.summary.change <= shape["changes"]:
+        try:
+            _summary_figure(run_dir / "summary.png", sw, x, curves)
+        except Exception as exc:  # the points are written: a figure is not worth failing for
+            print(f"mann-torch: note: summary.png not written ({type(exc).__name__}: {exc})", file=sys.stderr)
+    return count, failed
+
+
+def _summary_figure(path: Path, sw: SweepConfig, x: str, curves: dict) -> None:
+    """Settling time after change ``summary.change`` against ``summary.x`` (first swept key by default),
+    per controller, the mean over the other swept keys (``curves``: controller -> x -> [sum, count])."""
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(6, 4))
     ax = fig.add_subplot()
-    for ctrl in dict.fromkeys(r["controller"] for r in flat):
-        pts = {}
-        for r in flat:
-            if (
-                r["controller"] == ctrl
-                and r["status"] == "ok"
-                and r[col] is not None
-                and isinstance(r.get(x), (int, float))
-            ):
-                pts.setdefault(float(r[x]), []).append(r[col])
-        if pts:
-            xs = sorted(pts)
-            ys = [float(np.mean(pts[v])) for v in xs]
-            ax.plot(xs, ys, "o-", label=ctrl)
+    for ctrl, pts in curves.items():
+        xs = sorted(pts)
+        ax.plot(xs, [pts[v][0] / pts[v][1] for v in xs], "o-", label=ctrl)
     ax.set_xlabel(x)
     ax.set_ylabel(f"settling time after change {sw.summary.change} (s)")
     ax.set_title(f"{sw.name}: mean over the other swept keys")

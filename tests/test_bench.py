@@ -8,13 +8,13 @@ import pytest
 import torch
 
 from experiments import render_bench
-from mann_torch.runner import bench
+from mann_torch.runner import bench, cli
 
 QUICK = ["--quick", "--json", "--no-retain-freed-memory"]  # the test process's malloc left as it is
 
 
 def test_quick_json_has_the_documented_fields(capsys):
-    status = bench.main([*QUICK, "--horizon", "0.5", "--batches", "1,4,32", "--peer-batches", "3"])
+    status = _bench([*QUICK, "--horizon", "0.5", "--batches", "1,4,32", "--peer-batches", "3"])
     assert status == 0
     out = json.loads(capsys.readouterr().out)
     solo = out["solo"]
@@ -81,21 +81,29 @@ def test_peak_memory_sees_a_block_freed_before_the_end():
     assert mem.peak - mem.base >= 0.9 * size
 
 
+def _bench(argv):
+    """``mann-torch bench ARGV`` (its arguments are parsed in cli.py, as every command's are)."""
+    return cli.main(["bench", *argv])
+
+
+def _bench_args(argv):
+    return cli._parser().parse_args(["bench", *argv])
+
+
 def test_bad_arguments_exit_nonzero(capsys):
     with pytest.raises(SystemExit) as info:
-        bench.main(["--quick", "--no-such-option"])
+        _bench(["--quick", "--no-such-option"])
     assert info.value.code == 2
-    assert bench.main([*QUICK, "--device", "no-such-device"]) == 2
+    assert _bench([*QUICK, "--device", "no-such-device"]) == 2
     assert "no-such-device" in capsys.readouterr().err
     for bad in (["--peers", "scipy,fast"], ["--peer-batches", "0"], ["--batches", "a"]):
         with pytest.raises(SystemExit) as info:
-            bench.main([*QUICK, *bad])
+            _bench([*QUICK, *bad])
         assert info.value.code == 2, bad
     assert "unknown peer(s) ['scipy']" in capsys.readouterr().err
-    p = bench._parser()
-    assert p.parse_args([]).retain_freed_memory is True  # as mann-torch sweep and study do
-    assert p.parse_args(["--no-retain-freed-memory"]).retain_freed_memory is False
-    assert p.parse_args(["--peers", "none"]).peers == []
+    assert _bench_args([]).retain_freed_memory is True  # as mann-torch sweep and study do
+    assert _bench_args(["--no-retain-freed-memory"]).retain_freed_memory is False
+    assert _bench_args(["--peers", "none"]).peers == []
 
 
 def test_batch_compile_flag_and_the_compiled_rows(monkeypatch, capsys):
@@ -103,15 +111,14 @@ def test_batch_compile_flag_and_the_compiled_rows(monkeypatch, capsys):
     torch.compile replaced by the function itself, so only the bench's plumbing is exercised."""
     from mann_torch.solve import dopri5
 
-    p = bench._parser()
-    assert p.parse_args([]).batch_compile is None  # follows --compile
-    assert p.parse_args(["--batch-compile"]).batch_compile is True
-    assert p.parse_args(["--no-batch-compile"]).batch_compile is False
+    assert _bench_args([]).batch_compile is None  # follows --compile
+    assert _bench_args(["--batch-compile"]).batch_compile is True
+    assert _bench_args(["--no-batch-compile"]).batch_compile is False
     monkeypatch.setattr(
         dopri5, "compiled", lambda fn, dynamic=None: fn
     )  # the public hook every compile goes through
     args = [*QUICK, "--batch-compile", "--horizon", "0.3", "--batches", "1,32", "--peers", "none"]
-    assert bench.main(args) == 0
+    assert _bench(args) == 0
     out = json.loads(capsys.readouterr().out)
     assert [row["B"] for row in out["batch"]] == [1, 32]
     (row,) = out["batch_compiled"]

@@ -320,3 +320,15 @@ def test_the_solver_section_takes_exactly_the_options_of_simulate():
     }
     cfg = parse_config({"solver": {"method": "explicit_adams", "step_size": 0.01}, "horizon": 1.0})
     assert cfg.solver.simulate_kwargs()["method"] == "explicit_adams"
+
+
+def test_one_meaning_per_key_name_the_tensorboard_points_are_not_max_points():
+    """``max_points`` is a sweep's limit on its grid; the TensorBoard budget is
+    ``output.tensorboard_points``, and the old name says where it went."""
+    cfg = load_config(SCEN1, ["output.tensorboard_points=200"])
+    assert cfg.output.tensorboard_points == 200 and not hasattr(cfg.output, "max_points")
+    with pytest.raises(
+        ConfigError, match=r"^output\.max_points: renamed: write output\.tensorboard_points"
+    ) as info:
+        load_config(SCEN1, ["output.max_points=200"])
+    assert info.value.key == "output.max_points"

@@ -63,7 +63,7 @@ def test_every_config_runs_shortened(path, tmp_path):
             "solver.rtol=1e-5",
             "solver.atol=1e-7",
             "output.progress=false",
-            "output.max_points=200",
+            "output.tensorboard_points=200",
         ],
     )
     res = run_experiment(cfg, out_dir=tmp_path, base_dir=path.parent)

@@ -359,3 +359,26 @@ def test_a_lost_head_node_is_an_interrupt_that_resumes(tmp_path):
     )
     assert res.returncode == 0, res.stderr
     assert_same_points(whole, run_dir)
+
+
+def test_a_sweep_on_a_ray_instance_it_starts_itself_completes(tmp_path):
+    """``--backend ray`` without ``--address`` starts a Ray instance for the sweep: its processes
+    live through the sweep (they are started from the command's own thread, not a connect thread
+    whose end would take them down) and the outputs are the in-process ones."""
+    cfg = _sweep(tmp_path, horizon=0.5, seeds=2)
+    local = _in_process(cfg, tmp_path / "local")
+    env = {k: v for k, v in os.environ.items() if k != "RAY_AUTH_TOKEN_PATH"}
+    env.update(PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0")
+    args = ["sweep", cfg, "--out", tmp_path / "ray", "--no-progress", "--backend", "ray"]
+    res = subprocess.run(
+        [sys.executable, "-m", "mann_torch.runner.cli", *map(str, args)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    remote = _run_dir(tmp_path / "ray")
+    assert json.loads((remote / "status.json").read_text())["status"] == "complete"
+    assert_same_points(local, remote)

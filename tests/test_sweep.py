@@ -669,3 +669,40 @@ def test_a_group_carries_its_points_values_and_its_worker_builds_the_same_result
             for ms in (metrics, local[gi]["metrics"])
         ]
         assert mode == "batched" and untimed[0] == untimed[1]
+
+
+def test_a_point_whose_own_seed_may_not_start_is_a_failed_row_and_the_others_solve(tmp_path):
+    """The driver checks one point of each class (seed 0 here, whose largest weight is 3.05); seed
+    3's normal weights reach 3.34, past solver.max_abs_state = 3.1, so its row fails at the start,
+    naming the key, and its group mates are solved as if it were not there."""
+    extra = {
+        "initial_weights": {"scheme": "normal", "scale": 1.0},
+        "solver": {"rtol": 1e-5, "atol": 1e-7, "max_abs_state": 3.1},
+    }
+    p = _short_sweep(tmp_path, grid={"initial_weights.seed": [0, 1, 3]})
+    data = yaml.safe_load(p.read_text())
+    data["set"].update(extra)
+    p.write_text(yaml.safe_dump(data))
+    sw, points = load_sweep(p)
+    res = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False)
+    by_seed = {r["initial_weights.seed"]: r for r in res.rows}
+    assert by_seed[0]["status"] == by_seed[1]["status"] == "ok"
+    bad = by_seed[3]
+    assert bad["status"] == "failed" and bad["stage"] == "start"
+    assert bad["message"].startswith(
+        "initial_weights.scale: controller 'mann' starts with a weight of magnitude 3.3"
+    )
+    assert res.failed == [bad] and res.timing[0]["solved"] == 3
+    alone = run_sweep(
+        *load_sweep(_seeds_only(p, [0, 1], tmp_path)), out_dir=tmp_path / "alone", progress=False
+    )
+    for r, s in zip(alone.rows, [by_seed[0], by_seed[1]]):
+        assert r["changes"] == s["changes"] and r["final_abs_error"] == s["final_abs_error"]
+
+
+def _seeds_only(p, seeds, tmp_path):
+    data = yaml.safe_load(p.read_text())
+    data["grid"] = {"initial_weights.seed": seeds}
+    q = tmp_path / "alone.yaml"
+    q.write_text(yaml.safe_dump(data))
+    return q

@@ -33,14 +33,14 @@ with ``m_1 = 3`` and ``m_2 = 5 + (N+1) + 4N`` (36 for N = 6).  Because
 ``[W_hat_1; V_hat_1]`` is stored contiguously, ``Zhat_1`` (the NN-2 input block)
 is the slice ``y[2 : 2 + (N+1) + 4N]``.
 
-Run ``python -m mann_torch.oracle.scipy_loop`` for a scenario-1 NN vs MANN
+Run ``mann-torch oracle`` (or ``python -m mann_torch.oracle.scipy_loop``) for a scenario-1 NN vs MANN
 comparison.
 """
 
 from __future__ import annotations
 
-import argparse
 import math
+import sys
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -896,26 +896,21 @@ def _fmt(v: float | None) -> str:
     return "not settled" if v is None else f"{v:.2f}"
 
 
-def main(argv: Sequence[str] | None = None) -> None:
-    """Print NN vs MANN settling times, nfev and solve time for one scenario."""
-    parser = argparse.ArgumentParser(prog="python -m mann_torch.oracle.scipy_loop", description=main.__doc__)
-    parser.add_argument("--scenario", type=int, default=1, choices=(1, 2, 3))
-    parser.add_argument("--seed", type=int, default=0, help="seed of the uniform [0, 1) initial weights")
-    parser.add_argument("--rtol", type=float, default=1e-8)
-    parser.add_argument("--atol", type=float, default=1e-10)
-    args = parser.parse_args(argv)
-    weights = uniform_weights(args.seed)
+def print_comparison(scenario: int = 1, *, seed: int = 0, rtol: float = 1e-8, atol: float = 1e-10) -> None:
+    """Print NN vs MANN settling times, nfev and solve time for one scenario (``mann-torch oracle``)."""
+    weights = uniform_weights(seed)
     print(
-        f"scenario {args.scenario}, uniform[0,1) weights seed {args.seed}, "
-        f"RK45 rtol={args.rtol:g} atol={args.atol:g}, band 1e-4"
+        f"scenario {scenario}, uniform[0,1) weights seed {seed}, RK45 rtol={rtol:g} atol={atol:g}, band 1e-4"
     )
     for label, memory in (("NN  ", "off"), ("MANN", "dynamic")):
         loop = PaperClosedLoop(weights, memory=memory)
-        res = simulate_scipy(loop, scenario=args.scenario, rtol=args.rtol, atol=args.atol)
+        res = simulate_scipy(loop, scenario=scenario, rtol=rtol, atol=atol)
         st = settling_times(res.t, res.e[:, 0], res.change_times, t_end=res.t[-1])
         changes = ", ".join(f"t={tc:g}: {_fmt(v)}" for tc, v in zip(res.change_times, st))
         print(f"{label} settling [s]  {changes}   nfev={res.nfev}  solve={res.solve_s:.3f} s")
 
 
-if __name__ == "__main__":
-    main()
+if __name__ == "__main__":  # python -m mann_torch.oracle.scipy_loop: mann-torch oracle's arguments (cli.py)
+    from mann_torch.runner.cli import main
+
+    raise SystemExit(main(["oracle", *sys.argv[1:]]))

@@ -39,10 +39,6 @@ from .stats import cluster_bootstrap, equivalence, fmt_interval
 
 __all__ = ["ANALYSES", "figures", "md_table", "read_study_csv"]
 
-#: Swept keys in which a memory point and its baseline NN curve may differ: the gains (the curve's
-#: abscissa) and the constant the NN does not use.
-GAIN_MATCH_IGNORES = ("constants.C_w", "constants.C_v", "constants.c_w")
-
 
 def _cell(text: str):
     if text == "":
@@ -115,10 +111,18 @@ def _crossings(ys: np.ndarray, y: float) -> int:
     return int(np.sum((d[:-1] * d[1:] < 0) | (d[:-1] == 0)) + (d[-1] == 0))
 
 
-def _curves(rows, keys, baseline, change: int, fields: Sequence[str]) -> dict[tuple, dict[str, np.ndarray]]:
+def _matched(spec, keys: Sequence[str]) -> list[str]:
+    """The swept keys a memory point and its baseline curve share (all but the study's
+    ``gain_keys``: the gains, the curve's abscissa, and constants the baseline does not use)."""
+    return [k for k in keys if k not in spec.gain_keys]
+
+
+def _curves(
+    spec, rows, keys, baseline, change: int, fields: Sequence[str]
+) -> dict[tuple, dict[str, np.ndarray]]:
     """Per matching key, the baseline's ``gain`` and ``fields`` of change ``change`` (0: start-up),
     sorted by gain, one entry per distinct gain, only gains where the settling time exists."""
-    match = [k for k in keys if k not in GAIN_MATCH_IGNORES]
+    match = _matched(spec, keys)
     pts: dict[tuple, dict[float, list]] = {}
     for r in _ok(rows):
         if r["controller"] not in baseline:
@@ -159,9 +163,9 @@ EFFORTS = ("settling_time", "peak_abs_du", "transient_energy_u")
 
 def _gain_extract(spec, keys: Sequence[str], rows: list[dict]) -> list[dict]:
     baseline = _baseline(spec, rows)
-    match = [k for k in keys if k not in GAIN_MATCH_IGNORES]
+    match = _matched(spec, keys)
     windows = {spec.change: "change", 0: "startup"}
-    curves = {w: _curves(rows, keys, baseline, w, EFFORTS) for w in windows}
+    curves = {w: _curves(spec, rows, keys, baseline, w, EFFORTS) for w in windows}
     flat = []
     for r in rows:
         if r["controller"] in baseline or r.get("memory") == "off":
@@ -263,7 +267,7 @@ def _gain_render(spec, keys: Sequence[str], flat: list[dict]) -> list[str]:
     k, m = spec.change, spec.margin
     lines = [
         f"Every memory point against the baseline NN's settling-time curve over its gain C_w = C_v "
-        f"(the same {', '.join(x for x in keys if x not in GAIN_MATCH_IGNORES)}), after change {k}. "
+        f"(the same {', '.join(_matched(spec, keys))}), after change {k}. "
         f"Medians over the points with 95% cluster-bootstrap intervals over `{spec.seed_key}`; "
         f"equivalence: the 90% interval of the median ratio inside 1 ± {m:g} (two one-sided tests at 5%).",
         "",
@@ -352,7 +356,7 @@ def _gain_render(spec, keys: Sequence[str], flat: list[dict]) -> list[str]:
         ["family", "gamma = 1 + c_w", "gamma = 1 + c_w rho", "gamma = gamma_1", "gamma = mean gamma_k"], body
     )
     # the breakdown over the other swept keys, all memory families together
-    others = [x for x in keys if x not in GAIN_MATCH_IGNORES and x != spec.seed_key]
+    others = [x for x in _matched(spec, keys) if x != spec.seed_key]
     for key in [*others, "constants.c_w"]:
         if key not in keys:
             continue
@@ -411,15 +415,15 @@ def _gain_render(spec, keys: Sequence[str], flat: list[dict]) -> list[str]:
         ],
         body,
     )
-    lines += ["", *_interpolation_note(keys, flat, ok)]
+    lines += ["", *_interpolation_note(spec, keys, flat, ok)]
     return lines + [""]
 
 
-def _interpolation_note(keys, flat, ok) -> list[str]:
+def _interpolation_note(spec, keys, flat, ok) -> list[str]:
     """How far the log-log interpolation on the NN's curves can be off where the matching used them:
     the error of predicting each bracket end's settling time from its neighbours (twice the span of
     a bracket, so an overestimate), and whether the curves fall monotonically up to the bracket."""
-    match = [k for k in keys if k not in GAIN_MATCH_IGNORES]
+    match = _matched(spec, keys)
     loo = {
         (tuple(_key(f.get(k)) for k in match), f["C_w"]): f["loo_error"]
         for f in flat

@@ -44,7 +44,6 @@ The targets the figures are read against live with the benchmark's documentation
 
 from __future__ import annotations
 
-import argparse
 import datetime
 import json
 import math
@@ -939,137 +938,24 @@ def format_table(r: dict) -> str:
     return "\n".join(lines)
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="mann-torch bench", description="Benchmark torch against the SciPy implementation."
-    )
-    p.add_argument(
-        "--quick", action="store_true", help="short horizon, small batches, no compilation (smoke test)"
-    )
-    p.add_argument("--device", default="cpu", help="torch device for the torch runs (default: cpu)")
-    p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
-    p.add_argument(
-        "--compile",
-        dest="compile",
-        action="store_true",
-        default=None,
-        help="also time the compiled fast path",
-    )
-    p.add_argument("--no-compile", dest="compile", action="store_false", help="do not compile")
-    p.add_argument(
-        "--batch-compile",
-        dest="batch_compile",
-        action="store_true",
-        default=None,
-        help="also solve the batches of 32 plants and more compiled (default: where --compile)",
-    )
-    p.add_argument(
-        "--no-batch-compile", dest="batch_compile", action="store_false", help="batches eagerly only"
-    )
-    p.add_argument("--repeats", type=int, default=None, help="repeats per measurement (median reported)")
-    p.add_argument(
-        "--threads", type=int, default=1, help="torch intra-op threads (default 1; 0: leave torch's default)"
-    )
-    p.add_argument(
-        "--horizon", type=float, default=None, help="simulated seconds per run (default 30, quick 2)"
-    )
-    p.add_argument(
-        "--batches",
-        type=_int_list,
-        default=None,
-        help="comma-separated batch sizes, e.g. 1,16,256",
-    )
-    p.add_argument(
-        "--retain-freed-memory",
-        dest="retain_freed_memory",
-        action="store_true",
-        default=True,
-        help="tune glibc malloc first, as mann-torch sweep and study do (the default)",
-    )
-    p.add_argument(
-        "--no-retain-freed-memory",
-        dest="retain_freed_memory",
-        action="store_false",
-        help="glibc's malloc defaults (what a library user's own process gets)",
-    )
-    p.add_argument(
-        "--peers",
-        type=_peer_list,
-        default=None,
-        help=f"comma-separated peers of section (e) from {','.join(PEERS)} (default all; none: skip it)",
-    )
-    p.add_argument(
-        "--peer-batches",
-        type=_int_list,
-        default=None,
-        help="batch sizes of section (e) (default 16,256,1024,4096; quick 4,32)",
-    )
-    p.add_argument("--peer-repeats", type=int, default=None, help="repeats per peer measurement (default 1)")
-    p.add_argument(
-        "--compile-cache",
-        dest="compile_cache",
-        action="store_true",
-        default=None,
-        help="time the compiled first call cold and warm in fresh processes (default: where --compile)",
-    )
-    p.add_argument("--no-compile-cache", dest="compile_cache", action="store_false", help="do not")
-    return p
+def peer_list(text: str) -> list[str]:
+    """The peers named in ``text`` (comma-separated from :data:`PEERS`, or ``none``).
 
-
-def _int_list(text: str) -> list[int]:
-    try:
-        values = [int(v) for v in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
-    if any(v < 1 for v in values):
-        raise argparse.ArgumentTypeError(f"expected integers >= 1, got {text!r}")
-    return values
-
-
-def _peer_list(text: str) -> list[str]:
+    Raises
+    ------
+    ValueError
+        Naming the unknown peers.
+    """
     if text == "none":
         return []
     peers = text.split(",")
     unknown = [p for p in peers if p not in PEERS]
     if unknown:
-        raise argparse.ArgumentTypeError(f"unknown peer(s) {unknown}; expected some of {list(PEERS)} or none")
+        raise ValueError(f"unknown peer(s) {unknown}; expected some of {list(PEERS)} or none")
     return peers
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``mann-torch bench``; returns the exit status."""
-    args = _parser().parse_args(argv)
-    if args.repeats is not None and args.repeats < 1:
-        _parser().error("--repeats: expected an integer >= 1")
-    if args.peer_repeats is not None and args.peer_repeats < 1:
-        _parser().error("--peer-repeats: expected an integer >= 1")
-    if args.horizon is not None and not (args.horizon > 0 and math.isfinite(args.horizon)):
-        _parser().error("--horizon: expected a positive number of seconds")
-    progress = lambda s: print(f"... {s}", file=sys.stderr, flush=True)  # noqa: E731
-    try:
-        result = run_benchmark(
-            quick=args.quick,
-            device=args.device,
-            compile=args.compile,
-            repeats=args.repeats,
-            threads=None if args.threads == 0 else args.threads,
-            horizon=args.horizon,
-            batches=args.batches,
-            batch_compile=args.batch_compile,
-            retain_freed_memory=args.retain_freed_memory,
-            progress=progress,
-            peers=args.peers,
-            peer_batches=args.peer_batches,
-            peer_repeats=args.peer_repeats,
-            compile_cache=args.compile_cache,
-            command=" ".join(["mann-torch bench", *(sys.argv[1:] if argv is None else argv)]),
-        )
-    except ValueError as exc:
-        print(f"mann-torch bench: {exc}", file=sys.stderr, flush=True)
-        return 2
-    print(json.dumps(result, indent=2) if args.json else format_table(result))
-    return 0
+if __name__ == "__main__":  # python -m mann_torch.runner.bench: the command's arguments (cli.py)
+    from .cli import main
 
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(main(["bench", *sys.argv[1:]]))

@@ -1,4 +1,4 @@
-"""The ``mann-torch`` command: ``run``, ``reproduce``, ``sweep``, ``study``, ``status`` and ``bench``.
+"""The ``mann-torch`` command and its subcommands (run, reproduce, sweep, study, status, bench, oracle).
 
 ``sweep`` and ``study`` run a plan of batched groups, in this process or on Ray (``--backend ray``),
 and finish an interrupted one with ``--resume RUN_DIR``; ``status RUN_DIR`` says what a run
@@ -27,6 +27,7 @@ Exit status and messages (one line each on stderr, no traceback):
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import shutil
 import signal
@@ -123,9 +124,169 @@ def _parser() -> argparse.ArgumentParser:
     ss = sub.add_parser("status", help="say what a run directory's status is, and whether its process runs")
     ss.add_argument("run_dir", metavar="RUN_DIR")
 
-    b = sub.add_parser("bench", help="benchmark torch against the SciPy implementation", add_help=False)
-    b.add_argument("bench_args", nargs=argparse.REMAINDER)
+    _bench_options(sub.add_parser("bench", help="benchmark torch against the SciPy implementation"))
+
+    o = sub.add_parser("oracle", help="the SciPy oracle alone: NN vs MANN settling times of one scenario")
+    o.add_argument("--scenario", type=int, default=1, choices=(1, 2, 3))
+    o.add_argument("--seed", type=int, default=0, help="seed of the uniform [0, 1) initial weights")
+    o.add_argument("--rtol", type=float, default=1e-8)
+    o.add_argument("--atol", type=float, default=1e-10)
     return p
+
+
+def _bench_options(p: argparse.ArgumentParser) -> None:
+    """The options of ``mann-torch bench`` (:func:`~mann_torch.runner.bench.run_benchmark`)."""
+    p.add_argument(
+        "--quick", action="store_true", help="short horizon, small batches, no compilation (smoke test)"
+    )
+    p.add_argument("--device", default="cpu", help="torch device for the torch runs (default: cpu)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.add_argument(
+        "--compile",
+        dest="compile",
+        action="store_true",
+        default=None,
+        help="also time the compiled fast path",
+    )
+    p.add_argument("--no-compile", dest="compile", action="store_false", help="do not compile")
+    p.add_argument(
+        "--batch-compile",
+        dest="batch_compile",
+        action="store_true",
+        default=None,
+        help="also solve the batches of 32 plants and more compiled (default: where --compile)",
+    )
+    p.add_argument(
+        "--no-batch-compile", dest="batch_compile", action="store_false", help="batches eagerly only"
+    )
+    p.add_argument(
+        "--repeats", type=_positive_int, default=None, help="repeats per measurement (median reported)"
+    )
+    p.add_argument(
+        "--threads", type=int, default=1, help="torch intra-op threads (default 1; 0: leave torch's default)"
+    )
+    p.add_argument(
+        "--horizon",
+        type=_positive_seconds,
+        default=None,
+        help="simulated seconds per run (default 30, quick 2)",
+    )
+    p.add_argument(
+        "--batches", type=_int_list, default=None, help="comma-separated batch sizes, e.g. 1,16,256"
+    )
+    p.add_argument(
+        "--retain-freed-memory",
+        dest="retain_freed_memory",
+        action="store_true",
+        default=True,
+        help="tune glibc malloc first, as mann-torch sweep and study do (the default)",
+    )
+    p.add_argument(
+        "--no-retain-freed-memory",
+        dest="retain_freed_memory",
+        action="store_false",
+        help="glibc's malloc defaults (what a library user's own process gets)",
+    )
+    p.add_argument(
+        "--peers",
+        type=_peers,
+        default=None,
+        help="comma-separated peers of section (e) (default all; none: skip it)",
+    )
+    p.add_argument(
+        "--peer-batches",
+        type=_int_list,
+        default=None,
+        help="batch sizes of section (e) (default 16,256,1024,4096; quick 4,32)",
+    )
+    p.add_argument(
+        "--peer-repeats", type=_positive_int, default=None, help="repeats per peer measurement (default 1)"
+    )
+    p.add_argument(
+        "--compile-cache",
+        dest="compile_cache",
+        action="store_true",
+        default=None,
+        help="time the compiled first call cold and warm in fresh processes (default: where --compile)",
+    )
+    p.add_argument("--no-compile-cache", dest="compile_cache", action="store_false", help="do not")
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if any(v < 1 for v in values):
+        raise argparse.ArgumentTypeError(f"expected integers >= 1, got {text!r}")
+    return values
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
+def _positive_seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
+    return value
+
+
+def _peers(text: str) -> list[str]:
+    from .bench import peer_list
+
+    try:
+        return peer_list(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _cmd_bench(args, argv: list[str]) -> int:
+    import json
+
+    from .bench import format_table, run_benchmark
+
+    progress = lambda s: print(f"... {s}", file=sys.stderr, flush=True)  # noqa: E731
+    try:
+        result = run_benchmark(
+            quick=args.quick,
+            device=args.device,
+            compile=args.compile,
+            repeats=args.repeats,
+            threads=None if args.threads == 0 else args.threads,
+            horizon=args.horizon,
+            batches=args.batches,
+            batch_compile=args.batch_compile,
+            retain_freed_memory=args.retain_freed_memory,
+            progress=progress,
+            peers=args.peers,
+            peer_batches=args.peer_batches,
+            peer_repeats=args.peer_repeats,
+            compile_cache=args.compile_cache,
+            command=" ".join(["mann-torch", *argv]),
+        )
+    except ValueError as exc:
+        print(f"mann-torch bench: {exc}", file=sys.stderr, flush=True)
+        return 2
+    print(json.dumps(result, indent=2) if args.json else format_table(result))
+    return 0
+
+
+def _cmd_oracle(args, argv: list[str]) -> int:
+    from ..oracle.scipy_loop import print_comparison
+
+    print_comparison(args.scenario, seed=args.seed, rtol=args.rtol, atol=args.atol)
+    return 0
 
 
 def _plan_options(s: argparse.ArgumentParser, what: str) -> None:
@@ -388,11 +549,9 @@ def _interrupted_line(exc: KeyboardInterrupt) -> tuple[str, int]:
 def main(argv: list[str] | None = None) -> int:
     entry = argv is None  # the process's entry point: it exits when main returns
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv and argv[0] == "bench":
-        from .bench import main as bench_main
-
-        return bench_main(argv[1:])
     args = _parser().parse_args(argv)
+    if args.command in ("bench", "oracle"):  # measurements: no run directory, no signal handlers of ours
+        return {"bench": _cmd_bench, "oracle": _cmd_oracle}[args.command](args, argv)
     global _SIGNALS
     _SIGNALS = _Signals()
     handlers = {}

@@ -559,7 +559,7 @@ class SettlingSpec(StrictModel):
 
 
 class OutputSpec(StrictModel):
-    """What a run writes: the folder, TensorBoard (at most ``max_points`` points per curve), the
+    """What a run writes: the folder, TensorBoard (at most ``tensorboard_points`` points per curve), the
     figures, the trajectories; the table's ``baseline`` (the controller the others' reductions are
     relative to; ``null``: the first controller without memory, else the first) and the change
     whose window the memory figure shows (``memory_figure_change``, 1-based: the paper's Fig. 3
@@ -574,7 +574,7 @@ class OutputSpec(StrictModel):
     #: save each controller's trajectory
     save_trajectory: StrictBool = True
     #: most points per TensorBoard curve
-    max_points: Annotated[int, Number, Field(ge=2)] = 1000
+    tensorboard_points: Annotated[int, Number, Field(ge=2)] = 1000
     #: show progress while solving
     progress: StrictBool = True
     #: controller the others' reductions are relative to (null: first without memory)
@@ -583,6 +583,17 @@ class OutputSpec(StrictModel):
     memory_figure_change: Annotated[int, Number, Field(ge=1)] = 3
     #: file formats of the figures
     figure_formats: Annotated[list[Literal["png", "pdf", "svg"]], Field(min_length=1)] = ["png"]
+
+    @model_validator(mode="before")
+    @classmethod
+    def _renamed(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "max_points" in data:
+            raise ConfigError(
+                "renamed: write output.tensorboard_points (the most points per TensorBoard curve; a "
+                "sweep's max_points is the most points its grid may expand to)",
+                key="max_points",
+            )
+        return data
 
 
 class PaperValues(StrictModel):

@@ -695,7 +695,7 @@ def _write_extras(
                     memory={k: cfg.controllers[k].memory for k in ok},
                     hparams={k: {"memory": cfg.controllers[k].memory, **consts[k]} for k in ok},
                     metrics={k: scalar_metrics(ctrl_metrics[k], cfg.horizon) for k in ok},
-                    max_points=cfg.output.max_points,
+                    max_points=cfg.output.tensorboard_points,
                 )
         except Exception as exc:
             writes.record("tensorboard", f"tensorboard: {type(exc).__name__}: {exc}", file=False)

@@ -70,8 +70,6 @@ CONNECT_TIMEOUT_S = 5.0
 #: Seconds Ray may take to connect to a cluster whose address answered (its own wait is a minute
 #: or more, and endless where a port answers that is no Ray cluster's).
 RAY_CONNECT_S = 30.0
-#: Seconds a Ray instance of this machine may take to start (``--address`` not given).
-RAY_START_S = 300.0
 #: Ray's client port, where ``ray://HOST`` gives none.
 CLIENT_PORT = 10001
 
@@ -355,9 +353,10 @@ class RayBackend:
         """Connect to the cluster (or start a Ray instance), before the sweep writes anything.
 
         The address was checked when the backend was made (:func:`check_address`: a few
-        seconds at most); Ray's own wait for the cluster is bounded by ``RAY_CONNECT_S``
-        (``RAY_START_S`` to start an instance here). SIGINT and SIGTERM while connecting are the
-        command's interrupts, handled at once. Idempotent.
+        seconds at most); Ray's own wait for the cluster is bounded by ``RAY_CONNECT_S``, and
+        SIGINT and SIGTERM while connecting are the command's interrupts, handled at once. A Ray
+        instance of this machine (no ``--address``) is started from the calling thread (its
+        processes die with the thread that started them), within Ray's own time limits. Idempotent.
 
         Raises
         ------
@@ -373,9 +372,9 @@ class RayBackend:
             self.gcs_address = self.gcs_address or _gcs_address(ray)
             return
         address = self.target
-        # Ray connects in a thread of its own: this one waits in short steps, so SIGINT and SIGTERM
-        # are handled at once by the command's handlers (Ray installs none outside the main thread),
-        # and a connection that takes too long is given up on (Ray's own wait can be endless)
+        # Ray connects to a cluster in a thread of its own: this one waits in short steps, so SIGINT
+        # and SIGTERM are handled at once by the command's handlers (Ray installs none outside the
+        # main thread), and a connection that takes too long is given up on (Ray's wait can be endless)
         result: dict = {}
 
         def connect() -> None:
@@ -393,35 +392,13 @@ class RayBackend:
         worker_log.addFilter(_no_sigterm_note)  # ours handles SIGTERM: Ray's note that it does not is noise
         main = threading.current_thread() is threading.main_thread()
         handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)} if main else {}
-        thread = threading.Thread(target=connect, name="mann-torch-ray-connect", daemon=True)
-        limit = RAY_CONNECT_S if address not in (None, "local") else RAY_START_S
-        deadline = time.monotonic() + limit
-        with _RayStderr(thread) as ray_said:  # Ray's core logs each failed try ("Failed to connect to GCS")
-            # a signal that lands while the thread starts is taken once it runs (is_alive), so that
-            # the held stderr knows Ray is still trying; the thread inherits the mask: ours take them
-            blocked = {signal.SIGINT, signal.SIGTERM}
-            mask = signal.pthread_sigmask(signal.SIG_BLOCK, blocked) if main else None
-            try:
-                thread.start()
-            finally:
-                if mask is not None:
-                    signal.pthread_sigmask(signal.SIG_SETMASK, mask)
-            while thread.is_alive():
-                thread.join(POLL_S)
-                if thread.is_alive() and time.monotonic() > deadline:
-                    if not address:
-                        raise ConfigError(f"--backend: Ray did not start within {limit:g} s", key="--backend")
-                    heard = _grpc_heard(address)
-                    raise ConfigError(
-                        f"--address: {address!r} answers, but Ray did not connect to it within {limit:g} s"
-                        + (
-                            " (not a Ray cluster's address, or a cluster that does not answer Ray)"
-                            if heard is None
-                            else f"; it is no Ray cluster: to a gRPC greeting (what Ray's control store "
-                            f"speaks) {heard}"
-                        ),
-                        key="--address",
-                    )
+        if address in (None, "local"):
+            # a Ray instance started here: started from this thread, since Ray ties its processes to
+            # the thread that starts them (a parent-death signal): they would die with a connect thread
+            with _RayStderr() as ray_said:
+                connect()
+        else:
+            ray_said = self._connect_in_thread(connect, address, main)
         if "error" not in result:  # connected: what Ray said on the way is the user's to read
             ray_said.replay()
         # Ray's core worker installs its own SIGTERM handler as it connects (a stack dump and an abort):
@@ -454,6 +431,43 @@ class RayBackend:
             raise exc
         self.connected_here = True
         self.gcs_address = _gcs_address(ray)
+
+    @staticmethod
+    def _connect_in_thread(connect, address: str, main: bool):
+        """Run ``connect`` in a thread of its own and wait in short steps, so that SIGINT and SIGTERM
+        are handled at once and a connection that takes longer than ``RAY_CONNECT_S`` is given up
+        on; returns Ray's held stderr (:class:`_RayStderr`)."""
+        import signal
+        import threading
+
+        thread = threading.Thread(target=connect, name="mann-torch-ray-connect", daemon=True)
+        deadline = time.monotonic() + RAY_CONNECT_S
+        with _RayStderr(thread) as ray_said:  # Ray's core logs each failed try ("Failed to connect to GCS")
+            # a signal that lands while the thread starts is taken once it runs (is_alive), so that
+            # the held stderr knows Ray is still trying; the thread inherits the mask: ours take them
+            blocked = {signal.SIGINT, signal.SIGTERM}
+            mask = signal.pthread_sigmask(signal.SIG_BLOCK, blocked) if main else None
+            try:
+                thread.start()
+            finally:
+                if mask is not None:
+                    signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+            while thread.is_alive():
+                thread.join(POLL_S)
+                if thread.is_alive() and time.monotonic() > deadline:
+                    heard = _grpc_heard(address)
+                    raise ConfigError(
+                        f"--address: {address!r} answers, but Ray did not connect to it within "
+                        f"{RAY_CONNECT_S:g} s"
+                        + (
+                            " (not a Ray cluster's address, or a cluster that does not answer Ray)"
+                            if heard is None
+                            else f"; it is no Ray cluster: to a gRPC greeting (what Ray's control store "
+                            f"speaks) {heard}"
+                        ),
+                        key="--address",
+                    )
+        return ray_said
 
     def solve(self, plan, todo: list[int]) -> Iterator[tuple[int, dict]]:
         """Submit the groups of ``todo`` (at most two per CPU of the cluster in flight, the next

@@ -123,6 +123,10 @@ class StudySpec(StrictModel):
     baseline: list[Text] | None = None
     #: the equivalence margin of a ratio (0.05: within +-5% of 1)
     margin: Annotated[float, Number, Field(gt=0, lt=1)] = 0.05
+    #: equivalent_gain: the swept keys in which a memory point and the baseline curve it is matched
+    #: on may differ (the gains, the curve's abscissa, and the constants the baseline does not use);
+    #: the other swept keys must be equal
+    gain_keys: list[Text] = Field(default_factory=lambda: ["constants.C_w", "constants.C_v", "constants.c_w"])
 
 
 def load_study(

@@ -85,6 +85,7 @@ from .config import (
 from .experiment import (
     AUTO,
     ProgressBar,
+    check_start,
     controller_metrics,
     failure_status,
     one_line,
@@ -513,6 +514,7 @@ def solve_and_measure(
     bar=None,
     record: str = "minimal",
     cfgs: list[ExperimentConfig] | None = None,
+    refused: dict[int, dict] | None = None,
 ) -> tuple[list[dict], str, float]:
     """Solve one group's distinct loops and measure each member: what a backend runs per group.
 
@@ -530,6 +532,8 @@ def solve_and_measure(
     cfgs: the config of each distinct solve, whose recurring-regime schedule (if any) tags its
         change windows (:func:`~mann_torch.runner.experiment.tag_regimes`: a grid over the
         regimes' levels shares one group).
+    refused: the distinct solves that may not start (index to failed status): not solved, their
+        members failed rows with that status; the others are solved stacked.
 
     Returns
     -------
@@ -539,7 +543,26 @@ def solve_and_measure(
     """
     kw = dict(cfg.solver.simulate_kwargs(batched=True), record=record)
     t0 = time.perf_counter()
-    results, mode = _solve_group(batch, loops, cfg, bar, kw)
+    if not refused:
+        results, mode = _solve_group(batch, loops, cfg, bar, kw)
+    else:  # some distinct solves may not start: the others are solved, stacked
+        every = loops()
+        keep = [w for w in range(len(every)) if w not in refused]
+        kept = [every[w] for w in keep]
+        solved, mode = (
+            _solve_group(
+                lambda: stack_loops([lp for lp, _ in kept], [x0 for _, x0 in kept]),
+                lambda: kept,
+                cfg,
+                bar,
+                kw,
+            )
+            if kept
+            else ([], "not solved (no point could start)")
+        )
+        results = [(None, refused.get(w)) for w in range(len(every))]
+        for w, res in zip(keep, solved):
+            results[w] = res
     seconds = time.perf_counter() - t0
     cache: dict[tuple, dict] = {}
     metrics = []
@@ -572,6 +595,15 @@ def build_members(entries: list[tuple[Any, ExperimentConfig, str]], base_dir, al
     return [built[key][name] for key, _, name in entries]
 
 
+def _start_status(cfg: ExperimentConfig, name: str, loop, x0) -> dict | None:
+    """The failed status of a loop that may not start (:func:`~.experiment.check_start`), else ``None``."""
+    try:
+        check_start(cfg, name, loop, x0)
+    except ConfigError as exc:
+        return {"status": "failed", "stage": "start", "message": one_line(exc)}
+    return None
+
+
 def solve_group_task(task: dict, resolve, bar=None) -> tuple[list[dict], str, float]:
     """Solve one group from its task (:meth:`~mann_torch.runner.plan.Plan.task`): resolve its
     distinct points (``resolve(index, values)`` gives a point's config), build their loops
@@ -592,6 +624,9 @@ def solve_group_task(task: dict, resolve, bar=None) -> tuple[list[dict], str, fl
             cfgs[index] = resolve(index, values)
         entries.append((index, cfgs[index], name))
     loops = build_members(entries, base_dir, task["allow_import"])
+    # the driver checked one point of each class; a point's own seed may still not start
+    starts = [_start_status(cfg, name, loop, x0) for (loop, x0), (_, cfg, name) in zip(loops, entries)]
+    refused = {w: st for w, st in enumerate(starts) if st is not None}
     return solve_and_measure(
         task["cfg"],
         lambda: stack_loops([lp for lp, _ in loops], [x0 for _, x0 in loops]),
@@ -601,6 +636,7 @@ def solve_group_task(task: dict, resolve, bar=None) -> tuple[list[dict], str, fl
         bar,
         record=task.get("record", "minimal"),
         cfgs=[cfg for _, cfg, _ in entries],
+        refused=refused,
     )
 
 

@@ -84,7 +84,7 @@ output:
   tensorboard: true
   figures: true
   save_trajectory: true
-  max_points: 1000
+  tensorboard_points: 1000
   progress: true
   baseline: null
   memory_figure_change: 3

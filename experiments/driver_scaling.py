@@ -14,7 +14,10 @@ resident memory (``ru_maxrss``) is that run's alone:
 * ``in-process``: the whole sweep solved in the process (``mann-torch sweep``'s default backend),
   run directory and tables included;
 * ``Ray``: the same sweep on a local Ray instance with two 1-CPU workers; the driver solves
-  nothing, so its peak is the driver's own.
+  nothing, so its peak is the driver's own;
+* with ``--fixed-mmap``, ``in-process`` again with glibc's mmap threshold fixed
+  (``MALLOC_MMAP_THRESHOLD_=131072``): what of the in-process growth is the allocator keeping
+  the memory of earlier groups' solves (glibc raises its threshold as large blocks are freed).
 
 ``base MB`` is the process's resident memory once torch and the package are imported; ``per point``
 divides the growth above it by P.
@@ -95,6 +98,9 @@ def main() -> None:
     ap.add_argument("--points", type=int, nargs="+", default=[1000, 10_000, 100_000])
     ap.add_argument("--horizon", type=float, default=0.05)
     ap.add_argument("--ray", action="store_true", help="also on a local Ray instance with two workers")
+    ap.add_argument(
+        "--fixed-mmap", action="store_true", help="also in-process with glibc's mmap threshold fixed"
+    )
     ap.add_argument("--out", type=Path, default=None, help="also write the report here")
     ap.add_argument("--child", nargs=3, metavar=("MODE", "SWEEP", "OUT"), help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -107,19 +113,27 @@ def main() -> None:
     import mann_torch
 
     lines = [
-        f"# OMP_NUM_THREADS=1 python experiments/driver_scaling.py --points {' '.join(map(str, args.points))} "
-        f"--horizon {args.horizon:g}{' --ray' if args.ray else ''}",
+        "# OMP_NUM_THREADS=1 python experiments/driver_scaling.py "
+        f"--points {' '.join(map(str, args.points))} --horizon {args.horizon:g}"
+        + (" --ray" if args.ray else "")
+        + (" --fixed-mmap" if args.fixed_mmap else ""),
         f"# driver_scaling: {time.strftime('%Y-%m-%d %H:%M %Z')}, {platform.node()}, {os.cpu_count()} CPUs, "
         f"torch {torch.__version__}, mann_torch {mann_torch.__version__}, commit {_commit()}",
         "",
-        f"sweep: scenario 1, MANN, P weight seeds, horizon {args.horizon:g} s, max_batch 4096, one torch thread",
+        f"sweep: scenario 1, MANN, P weight seeds, horizon {args.horizon:g} s, max_batch 4096, "
+        "one torch thread",
         "",
         "| run | P | groups | wall s | ms per point | base MB | peak MB | peak - base, bytes per point |",
         "|---|---|---|---|---|---|---|---|",
     ]
     print("\n".join(lines), flush=True)
-    modes = ["plan", "local"] + (["ray"] if args.ray else [])
-    names = {"plan": "plan only", "local": "in-process", "ray": "Ray, 2 workers of 1 CPU"}
+    modes = ["plan", "local"] + (["ray"] if args.ray else []) + (["fixed"] if args.fixed_mmap else [])
+    names = {
+        "plan": "plan only",
+        "local": "in-process",
+        "ray": "Ray, 2 workers of 1 CPU",
+        "fixed": "in-process, glibc mmap threshold fixed",
+    }
     with tempfile.TemporaryDirectory(prefix="driver_scaling-") as tmp:
         for mode in modes:
             for P in args.points:
@@ -153,15 +167,23 @@ def main() -> None:
 
 
 def _commit() -> str:
+    """The checkout's commit, marked where tracked files differ from it."""
     try:
-        return subprocess.run(
+        head = subprocess.run(
             ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
             capture_output=True,
             text=True,
             check=True,
         ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+    return head + (" with uncommitted changes" if dirty else "")
 
 
 if __name__ == "__main__":

@@ -15,11 +15,12 @@ Prints the figures that ``docs/scaling.md`` quotes (run it at least twice: the m
    pickling it), which bounds the throughput of any cluster.
 
 With ``--store ROWS`` it measures the result store alone instead (``docs/scaling.md``): writing
-ROWS rows of a real point's metrics in groups of ``--store-group`` rows, each group one file
-(:class:`~mann_torch.runner.store.GroupStore`), and reading them all back as ``--resume`` does, for
-the JSON store and (with pyarrow) the Parquet store::
+ROWS rows of a real point's metrics in the groups the plan of a ROWS-point sweep makes (up to
+``--store-group`` rows, each group one file: :class:`~mann_torch.runner.store.GroupStore`),
+reading them all back as ``--resume`` does, and deriving the summaries from them as the sweep does
+at its end, for the JSON store and (with pyarrow) the Parquet store::
 
-    .venv/bin/python experiments/ray_scaling.py --store 100000 [--store-group 1000]
+    .venv/bin/python experiments/ray_scaling.py --store 100000 [--store-group 4096]
 """
 
 from __future__ import annotations
@@ -214,40 +215,68 @@ def driver(path: Path) -> None:
 
 
 def store(rows: int, group: int, tmp: Path) -> None:
-    """Write ``rows`` rows in groups of ``group`` and read them back, per store format."""
+    """Write a sweep of ``rows`` points (groups of ``group``, as the plan makes them) into the store
+    and read it back, per store format, and derive the summaries from it (``points.csv``,
+    ``points.md``, ``metrics.json``, ``summary.png``: the group files merged by point, as the
+    sweep does at its end)."""
     import importlib.util
 
+    from mann_torch.runner.plan import make_plan
     from mann_torch.runner.store import GroupStore
-    from mann_torch.runner.sweep import load_sweep, run_sweep
+    from mann_torch.runner.sweep import _iter_rows, _shape, _write_outputs, load_sweep, run_sweep
 
-    path = _sweep_file(tmp, 1, 1, 0.3)
-    sw, points = load_sweep(path)
-    res = run_sweep(sw, points, out_dir=tmp / "one", base_dir=path.parent, progress=False)
-    keys = list(sw.grid)
+    one = _sweep_file(tmp, 1, 1, 0.3)
+    sw1, points1 = load_sweep(one)
+    res = run_sweep(sw1, points1, out_dir=tmp / "one", base_dir=one.parent, progress=False)
+    keys = list(sw1.grid)
     metrics = {k: v for k, v in res.rows[0].items() if k not in ("point", "controller", "group", *keys)}
+    path = _sweep_file(tmp, rows, group, 0.3)
+    sw, points = load_sweep(path)
+    sw = sw.model_copy(update={"max_points": rows})
+    t0 = time.perf_counter()
+    plan = make_plan(sw, points, base_dir=path.parent)
+    t_plan = time.perf_counter() - t0
     formats = ["json"] + (["parquet"] if importlib.util.find_spec("pyarrow") else [])
-    n_groups = -(-rows // group)
-    print(f"## Result store: {rows:,} rows in {n_groups:,} groups of {group:,}\n")
-    print("| store | write s | write us/row | read s | read us/row | MB on disk |")
-    print("|---|---|---|---|---|---|")
+    n_groups = len(plan.groups)
+    print(f"## Result store: {rows:,} rows in {n_groups:,} groups of up to {group:,}\n")
+    print(f"planning the {rows:,} points (not timed below): {t_plan:.1f} s\n")
+    print(
+        "| store | write s | write us/row | read s | read us/row | summaries s | summaries us/row "
+        "| MB on disk |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
     for fmt in formats:
-        st = GroupStore(tmp / fmt, keys, fmt)
-        (tmp / fmt).mkdir()
+        run_dir = tmp / fmt
+        (run_dir / "groups").mkdir(parents=True)
+        st = GroupStore(run_dir, keys, fmt)
+        timing = []
         t0 = time.perf_counter()
-        for g in range(n_groups):
-            lo, hi = g * group, min(rows, (g + 1) * group)
-            members = [[i, "mann"] for i in range(lo, hi)]
-            vals = [{keys[0]: i} for i in range(lo, hi)]
-            st.write(g, members, vals, {"group": g + 1, "seconds": 0.0}, [metrics] * (hi - lo))
+        for gi, g in enumerate(plan.groups):
+            record = {
+                "group": gi + 1,
+                "size": len(g),
+                "solved": len(g.unique),
+                "mode": "batched",
+                "seconds": 0.0,
+            }
+            st.write(gi, plan.members(gi), plan.values(gi), record, [metrics] * len(g))
+            timing.append(record)
         t_write = time.perf_counter() - t0
         t0 = time.perf_counter()
-        read = sum(len(st.read(g)["metrics"]) for g in range(n_groups))
+        read = sum(len(st.read(gi)["metrics"]) for gi in range(n_groups))
         t_read = time.perf_counter() - t0
         assert read == rows
-        size = sum(f.stat().st_size for f in (tmp / fmt / "groups").iterdir()) / 1e6
+        shape = _shape([metrics])
+        t0 = time.perf_counter()
+        count, failed = _write_outputs(
+            run_dir, plan, _iter_rows(plan, st, {}), timing, shape, status="complete", figure=True
+        )
+        t_out = time.perf_counter() - t0
+        assert count == rows and not failed
+        size = sum(f.stat().st_size for f in (run_dir / "groups").iterdir()) / 1e6
         print(
             f"| {fmt} | {t_write:.2f} | {1e6 * t_write / rows:.1f} | {t_read:.2f} "
-            f"| {1e6 * t_read / rows:.1f} | {size:.1f} |"
+            f"| {1e6 * t_read / rows:.1f} | {t_out:.2f} | {1e6 * t_out / rows:.1f} | {size:.1f} |"
         )
     print()
 
@@ -260,7 +289,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--sizes", default="1,4,16,64,256")
     ap.add_argument("--store", type=int, default=None, metavar="ROWS", help="measure the result store only")
-    ap.add_argument("--store-group", type=int, default=1000, metavar="B")
+    ap.add_argument("--store-group", type=int, default=4096, metavar="B")
     args = ap.parse_args()
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     commit = subprocess.run(

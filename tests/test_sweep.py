@@ -706,3 +706,34 @@ def _seeds_only(p, seeds, tmp_path):
     q = tmp_path / "alone.yaml"
     q.write_text(yaml.safe_dump(data))
     return q
+
+
+def test_a_grid_too_big_for_the_driver_is_refused_before_any_point_is_resolved(tmp_path):
+    """10^7 points with max_points raised: the driver's bookkeeping is estimated from the grid's
+    size and refused, naming grid, in well under a second (nothing resolved, nothing written)."""
+    import time
+
+    from mann_torch.runner.plan import DRIVER_BYTES_PER_JOB
+
+    p = _short_sweep(
+        tmp_path,
+        grid={"initial_weights.seed": list(range(10_000)), "constants.K": [float(k) for k in range(1, 1001)]},
+        max_points=10**8,
+    )
+    sw, points = load_sweep(p)
+    assert len(points) == 10**7
+    t0 = time.perf_counter()
+    with pytest.raises(
+        ConfigError, match=r"^grid: planning the sweep's 10,000,000 \(point, controller\) pairs needs about"
+    ) as info:
+        run_sweep(
+            sw, points, out_dir=tmp_path / "out", progress=False, max_memory=10**7 * DRIVER_BYTES_PER_JOB // 2
+        )
+    assert time.perf_counter() - t0 < 1.0 and info.value.key == "grid"
+    assert not (tmp_path / "out").exists()
+    # the points themselves are the grid's (in the file's key order, the last key fastest),
+    # resolved only when asked for
+    assert list(sw.grid) == ["constants.K", "initial_weights.seed"]
+    assert points.values(10**7 - 1) == {"constants.K": 1000.0, "initial_weights.seed": 9_999}
+    point = points[1_234_567]
+    assert point.cfg.constants.K == 124.0 and point.values["initial_weights.seed"] == 4_567

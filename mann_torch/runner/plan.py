@@ -70,10 +70,10 @@ __all__ = [
     "check_class",
 ]
 
-#: An upper bound of the driver's memory per (point, controller) once the points are planned: the
-#: group arrays, the band index and the merge of identical solves while a structure is grouped
-#: (``docs/scaling.md`` has the measured figure).
-DRIVER_BYTES_PER_JOB = 256
+#: A bound of the driver's memory per (point, controller) while the points are planned: the group
+#: arrays, the band index and the merge of identical solves while a structure is grouped, with
+#: room to spare (``docs/scaling.md`` has the measured figure).
+DRIVER_BYTES_PER_JOB = 1024
 
 
 def _yaml_text(value: Any) -> str:

@@ -139,12 +139,14 @@ def main() -> None:
             for P in args.points:
                 path = _sweep_file(Path(tmp), P, args.horizon)
                 env = {**os.environ, "OMP_NUM_THREADS": "1"}
+                if mode == "fixed":
+                    env["MALLOC_MMAP_THRESHOLD_"] = "131072"
                 proc = subprocess.run(
                     [
                         sys.executable,
                         __file__,
                         "--child",
-                        mode,
+                        "local" if mode == "fixed" else mode,
                         str(path),
                         str(Path(tmp) / f"out-{mode}-{P}"),
                     ],

@@ -54,6 +54,7 @@ def _sweep_file(folder: Path, points: int, max_batch: int, horizon: float) -> Pa
             "solver": {"solver": "fast"},
         },
         "grid": {"initial_weights.seed": list(range(points))},
+        "max_points": max(points, 10_000),
     }
     p.write_text(yaml.safe_dump(data))
     return p
@@ -232,7 +233,6 @@ def store(rows: int, group: int, tmp: Path) -> None:
     metrics = {k: v for k, v in res.rows[0].items() if k not in ("point", "controller", "group", *keys)}
     path = _sweep_file(tmp, rows, group, 0.3)
     sw, points = load_sweep(path)
-    sw = sw.model_copy(update={"max_points": rows})
     t0 = time.perf_counter()
     plan = make_plan(sw, points, base_dir=path.parent)
     t_plan = time.perf_counter() - t0

@@ -30,6 +30,7 @@ import os
 import platform
 import statistics
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -295,14 +296,16 @@ def main() -> None:
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
     ).stdout.strip()
+    print("# OMP_NUM_THREADS=" + os.environ.get("OMP_NUM_THREADS", "(unset)"), "python", *sys.argv)
     print(
         f"# ray_scaling: {time.strftime('%Y-%m-%d %H:%M %Z')}, {platform.node()}, {os.cpu_count()} CPUs, "
         f"torch {torch.__version__}, commit {commit}\n"
     )
-    print(
-        f"sweep: scenario 1, MANN, {args.points} seeds, horizon {args.horizon:g} s, "
-        f"max_batch {args.max_batch}\n"
-    )
+    if args.store is None:
+        print(
+            f"sweep: scenario 1, MANN, {args.points} seeds, horizon {args.horizon:g} s, "
+            f"max_batch {args.max_batch}\n"
+        )
     if args.store is not None:
         with tempfile.TemporaryDirectory(prefix="store-") as tmp:
             store(args.store, args.store_group, Path(tmp))

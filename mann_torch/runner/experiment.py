@@ -239,17 +239,33 @@ def failure_status(exc: BaseException, traj: Trajectory | None = None) -> dict:
     }
 
 
-def solve_controller(cfg: ExperimentConfig, name: str, loop, x0, *, progress: bool = False, record="default"):
-    """Solve one controller's closed loop; returns ``(trajectory or None, status dict)``.
+def solve_controller(
+    cfg: ExperimentConfig,
+    name: str,
+    loop,
+    x0,
+    *,
+    progress: bool = False,
+    record="default",
+    batched: bool = False,
+):
+    """Solve one controller's closed loop; returns ``(trajectory or None, status dict)``: what a run
+    does per controller and a sweep per point whose group's batched solve failed.
 
     A :class:`~mann_torch.SimulationError` gives the partial trajectory it carries; any other
     exception of the solve (a plant function raising, memory running out) fails this controller
-    alone, with the exception's type and message, so the others still run.
+    alone, with the exception's type and message, so the others still run. ``batched``: the
+    solver options a sweep's groups use (:meth:`~mann_torch.runner.config.SolverSpec.simulate_kwargs`).
     """
     bar = ProgressBar(progress, cfg.horizon, name)
     try:
         traj = simulate(
-            loop, x0, (0.0, cfg.horizon), progress=bar, record=record, **cfg.solver.simulate_kwargs()
+            loop,
+            x0,
+            (0.0, cfg.horizon),
+            progress=bar,
+            record=record,
+            **cfg.solver.simulate_kwargs(batched=batched),
         )
         return traj, {"status": "ok"}
     except SimulationError as exc:

@@ -87,8 +87,8 @@ from .experiment import (
     ProgressBar,
     check_start,
     controller_metrics,
-    failure_status,
     one_line,
+    solve_controller,
     tag_regimes,
 )
 from .plan import (
@@ -478,26 +478,21 @@ def read_resume_record(run_dir: str | Path) -> dict:
     return record
 
 
-def _solve_group(batch, loops, cfg, bar, kw) -> tuple[list, str]:
-    """Solve one group: batched, or point by point when the batched solve fails (any exception).
+def _solve_group(batch, loops, cfg, bar, record: str) -> tuple[list, str]:
+    """Solve one group: batched, or point by point when the batched solve fails (any exception),
+    each point then as a run solves a controller (:func:`~.experiment.solve_controller`).
 
     ``batch`` is a callable making the stacked ``(loop, x0)``; ``loops`` a callable returning the
     distinct ``(loop, x0)`` pairs, called only when the batched solve fails.
     """
+    kw = dict(cfg.solver.simulate_kwargs(batched=True), record=record)
     with contextlib.suppress(Exception):  # a failure is re-solved one by one: the others are kept
         loop, x0 = batch()
         traj = simulate(loop, x0, (0.0, cfg.horizon), progress=bar, **kw)
         return [(traj.select(b), {"status": "ok"}) for b in range(x0.shape[0])], "batched"
-    return [_solve_one(lp, x0, cfg, kw) for lp, x0 in loops()], "one by one (batched solve failed)"
-
-
-def _solve_one(loop, x0, cfg, kw) -> tuple:
-    """``(trajectory, status)`` of one point's solve; any exception fails this point alone."""
-    try:
-        return simulate(loop, x0, (0.0, cfg.horizon), **kw), {"status": "ok"}
-    except Exception as exc:
-        traj = getattr(exc, "trajectory", None)
-        return traj, failure_status(exc, traj)
+    return [
+        solve_controller(cfg, "", lp, x0, record=record, batched=True) for lp, x0 in loops()
+    ], "one by one (batched solve failed)"
 
 
 def _plain(m: dict) -> dict:
@@ -541,10 +536,9 @@ def solve_and_measure(
     as JSON data), the solve mode and the seconds the solve took. Members that share a solve and
     a band share one measurement.
     """
-    kw = dict(cfg.solver.simulate_kwargs(batched=True), record=record)
     t0 = time.perf_counter()
     if not refused:
-        results, mode = _solve_group(batch, loops, cfg, bar, kw)
+        results, mode = _solve_group(batch, loops, cfg, bar, record)
     else:  # some distinct solves may not start: the others are solved, stacked
         every = loops()
         keep = [w for w in range(len(every)) if w not in refused]
@@ -555,7 +549,7 @@ def solve_and_measure(
                 lambda: kept,
                 cfg,
                 bar,
-                kw,
+                record,
             )
             if kept
             else ([], "not solved (no point could start)")

@@ -270,7 +270,13 @@ def store(rows: int, group: int, tmp: Path) -> None:
         shape = _shape([metrics])
         t0 = time.perf_counter()
         count, failed = _write_outputs(
-            run_dir, plan, _iter_rows(plan, st, {}), timing, shape, status="complete", figure=True
+            run_dir,
+            plan,
+            _iter_rows(plan, st, {}, range(n_groups)),
+            timing,
+            shape,
+            status="complete",
+            figure=True,
         )
         t_out = time.perf_counter() - t0
         assert count == rows and not failed

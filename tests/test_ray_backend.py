@@ -290,3 +290,32 @@ def _closed_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def test_a_result_is_an_answer_and_an_ipv6_address_is_probed(monkeypatch):
+    """The watch's silence is reset by a result as by a probe that connects, and the control
+    store's address may be IPv6 (``[::1]:PORT``, as Ray writes it)."""
+    import socket
+
+    monkeypatch.setattr(ray_backend, "WATCH_S", 0.0)
+    monkeypatch.setattr(ray_backend, "LOST_S", 0.05)
+    watch = ray_backend._Watch(f"127.0.0.1:{_closed_port()}")
+    watch.check()  # silence starts
+    time.sleep(0.06)
+    watch.heard()  # a result came back: the cluster answers
+    watch.check()  # a new silence, not one of 0.06 s
+    assert watch.lost_since is not None
+    if not socket.has_ipv6:
+        return
+    try:
+        server = socket.socket(socket.AF_INET6)
+        server.bind(("::1", 0))
+    except OSError:
+        pytest.skip("no IPv6 loopback on this machine")
+    with server:
+        server.listen(4)
+        watch = ray_backend._Watch(f"[::1]:{server.getsockname()[1]}")
+        for _ in range(3):
+            watch.check()
+            time.sleep(0.03)
+        assert watch.lost_since is None

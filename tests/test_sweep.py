@@ -693,6 +693,12 @@ def test_a_point_whose_own_seed_may_not_start_is_a_failed_row_and_the_others_sol
         "initial_weights.scale: controller 'mann' starts with a weight of magnitude 3.3"
     )
     assert res.failed == [bad] and res.timing[0]["solved"] == 3
+    # the point that may not start is a failed row wherever it is in the grid, never a refusal of
+    # the sweep (the driver's check of a class leaves the seeded weights to each point)
+    first = run_sweep(
+        *load_sweep(_seeds_only(p, [3, 0, 1], tmp_path)), out_dir=tmp_path / "first", progress=False
+    )
+    assert [r["status"] for r in first.rows] == ["failed", "ok", "ok"] and first.rows[0]["stage"] == "start"
     alone = run_sweep(
         *load_sweep(_seeds_only(p, [0, 1], tmp_path)), out_dir=tmp_path / "alone", progress=False
     )
@@ -737,3 +743,53 @@ def test_a_grid_too_big_for_the_driver_is_refused_before_any_point_is_resolved(t
     assert points.values(10**7 - 1) == {"constants.K": 1000.0, "initial_weights.seed": 9_999}
     point = points[1_234_567]
     assert point.cfg.constants.K == 124.0 and point.values["initial_weights.seed"] == 4_567
+
+
+def test_an_interrupted_resume_derives_its_outputs_from_its_finished_groups_only(tmp_path):
+    """A group file --resume found damaged (to be solved again) is no result: interrupted before it
+    is solved again, the outputs hold the finished groups' rows alone, the status says
+    interrupted, and the typed interrupt comes out (not an error of the damaged file)."""
+    from mann_torch.runner.rundir import Interrupted
+    from mann_torch.runner.sweep import LocalBackend, resume_sweep
+
+    p = _short_sweep(tmp_path, grid={"initial_weights.seed": [0, 1, 2]}, max_batch=1)
+    sw, points = load_sweep(p)
+    run_dir = run_sweep(sw, points, out_dir=tmp_path / "out", progress=False).run_dir
+    damaged = run_dir / "groups" / "000003.json"
+    doc = json.loads(damaged.read_text())
+    doc["metrics"] = doc["metrics"][:0]  # a whole JSON file, but not the group's rows
+    damaged.write_text(json.dumps(doc))
+
+    class Stops(LocalBackend):
+        def solve(self, plan, todo):
+            assert todo == [2]
+            raise KeyboardInterrupt
+            yield
+
+    with pytest.raises(Interrupted) as info:
+        resume_sweep(run_dir, progress=False, backend=Stops(progress=False))
+    assert "2 of 3 groups finished" in info.value.line()
+    assert json.loads((run_dir / "status.json").read_text())["status"] == "interrupted"
+    rows = (run_dir / "points.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2 and all(not r.startswith("2,") for r in rows[1:])
+
+
+def test_the_run_directory_a_worker_is_told_is_absolute(tmp_path, monkeypatch):
+    """Workers may run in another folder (a Ray node): the run directory in a group's task, where
+    a Ray worker marks each run of the task, is absolute whatever --out was."""
+    from pathlib import Path
+
+    from mann_torch.runner.sweep import LocalBackend
+
+    seen = []
+
+    class Recording(LocalBackend):
+        def solve(self, plan, todo):
+            seen.append(plan.task(todo[0])["run_dir"])
+            yield from super().solve(plan, todo)
+
+    p = _short_sweep(tmp_path, grid={"constants.N": [4]})
+    monkeypatch.chdir(tmp_path)
+    sw, points = load_sweep(p)
+    res = run_sweep(sw, points, out_dir="relative-out", progress=False, backend=Recording(progress=False))
+    assert Path(seen[0]).is_absolute() and Path(seen[0]) == (tmp_path / res.run_dir).resolve()

@@ -33,8 +33,8 @@ with ``m_1 = 3`` and ``m_2 = 5 + (N+1) + 4N`` (36 for N = 6).  Because
 ``[W_hat_1; V_hat_1]`` is stored contiguously, ``Zhat_1`` (the NN-2 input block)
 is the slice ``y[2 : 2 + (N+1) + 4N]``.
 
-Run ``mann-torch oracle`` (or ``python -m mann_torch.oracle.scipy_loop``) for a scenario-1 NN vs MANN
-comparison.
+Run ``mann-torch oracle [--scenario K]`` (``python -m mann_torch.oracle.scipy_loop``: scenario 1) for
+an NN vs MANN comparison.
 """
 
 from __future__ import annotations
@@ -910,7 +910,7 @@ def print_comparison(scenario: int = 1, *, seed: int = 0, rtol: float = 1e-8, at
         print(f"{label} settling [s]  {changes}   nfev={res.nfev}  solve={res.solve_s:.3f} s")
 
 
-if __name__ == "__main__":  # python -m mann_torch.oracle.scipy_loop: mann-torch oracle's arguments (cli.py)
-    from mann_torch.runner.cli import main
-
-    raise SystemExit(main(["oracle", *sys.argv[1:]]))
+if __name__ == "__main__":  # scenario 1 with the defaults; the options are mann-torch oracle's (cli.py)
+    if sys.argv[1:]:
+        raise SystemExit("python -m mann_torch.oracle.scipy_loop takes no options; mann-torch oracle --help")
+    print_comparison()

@@ -473,16 +473,18 @@ def prepare_experiment(
     return PreparedRun(cfg, loops, band, change_times, notes, need)
 
 
-def check_start(cfg: ExperimentConfig, name: str, loop, x0) -> None:
+def check_start(cfg: ExperimentConfig, name: str, loop, x0, *, weights: bool = True) -> None:
     """Refuse a closed loop whose initial state (``x0``, weights, memories) already counts as
     diverged: an entry not below ``solver.max_abs_state`` (naming ``initial_state`` or the
-    controller's ``initial_weights``)."""
+    controller's ``initial_weights``). ``weights=False`` checks ``x0`` alone."""
     if not float(x0.abs().max()) < cfg.solver.max_abs_state:
         raise ConfigError(
             f"initial_state: expected entries below solver.max_abs_state = {cfg.solver.max_abs_state:g} "
             f"in magnitude (a larger state counts as diverged), got {cfg.initial_state}",
             key="initial_state",
         )
+    if not weights:
+        return
     peak = float(loop.initial_state(x0).abs().max())
     if not (peak < cfg.solver.max_abs_state and math.isfinite(peak)):
         w = cfg.weights_for(name)

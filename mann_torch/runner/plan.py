@@ -453,6 +453,13 @@ class _Structure:
         self.solve_ids.append(sid)
 
 
+def _seeded(cfg: ExperimentConfig, controller: str) -> bool:
+    """Whether controller ``controller``'s initial weights are drawn from its seed (not a file, not
+    all zeros): then points of one check class differ in them."""
+    w = cfg.weights_for(controller)
+    return w.file is None and not (w.scheme == w.mu_scheme == "zeros")
+
+
 def _loop_order(cfg: ExperimentConfig, orders: dict, base_dir, allow_import) -> int | None:
     """The plant's order, from the config or from its factory (built once per factory and params)."""
     if cfg.plant.factory is None:
@@ -512,7 +519,9 @@ def make_plan(
                         )
                 loops = build_loops(cfg, new, base_dir=base_dir, allow_import=allow_import)
                 for name, (loop, x0) in loops.items():
-                    check_start(cfg, name, loop, x0)
+                    # the initial weights' magnitude is the class's only where no seed draws them;
+                    # else each point's is checked where its group is solved (a failed row)
+                    check_start(cfg, name, loop, x0, weights=not _seeded(cfg, name))
                     checked[classes[name]] = (
                         structure_key(loop, cfg),
                         loop.n,

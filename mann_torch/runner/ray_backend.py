@@ -292,11 +292,16 @@ class _Watch:
     def __init__(self, address: str | None):
         self.address, self.next, self.lost_since = address, time.monotonic() + WATCH_S, None
 
+    def heard(self) -> None:
+        """A result arrived: the cluster answers."""
+        self.lost_since = None
+
     def check(self) -> None:
         if self.address is None or time.monotonic() < self.next:
             return
         self.next = time.monotonic() + WATCH_S
         host, _, port = self.address.rpartition(":")
+        host = host.strip("[]")  # an IPv6 address: [::1]:6379
         try:
             with socket.create_connection((host, int(port)), timeout=1.0):
                 self.lost_since = None
@@ -519,7 +524,9 @@ class RayBackend:
         fill()
         while self.pending:
             ready, _ = ray.wait(list(self.pending), num_returns=1, timeout=POLL_S)
-            if not ready:
+            if ready:
+                watch.heard()
+            else:
                 try:
                     watch.check()
                 except KeyboardInterrupt:
@@ -562,6 +569,9 @@ class RayBackend:
         in its task manager, seen under SIGTERM). A connection the caller made stays up, and its
         pending tasks are cancelled without force."""
         ray = self.ray
+        if self.lost:  # nothing to stop on a cluster that is gone, and its shutdown may hang
+            self.pending.clear()
+            return
         if self.connected_here and ray.is_initialized():
             self.pending.clear()
             ray.shutdown()

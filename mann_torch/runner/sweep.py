@@ -58,7 +58,7 @@ import socket
 import sys
 import textwrap
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal, Protocol
@@ -805,14 +805,16 @@ def _finished_groups(run_dir: Path, store: GroupStore, plan: Plan) -> dict[int, 
     return done
 
 
-def _iter_rows(plan: Plan, store: GroupStore, held: dict[int, list[dict]]) -> Iterator[dict]:
-    """Every finished member's row, by point and then in the order of the point's controllers: the
-    groups' files (and ``held``, the failed rows of groups not solved, which have none) merged,
-    each file read when the merge reaches its first member and dropped when it is used up, so only
-    the groups whose points overlap are held at once."""
-    pending = sorted(
-        ((g.points[0], g.ranks[0]), gi) for gi, g in enumerate(plan.groups) if gi in held or store.written(gi)
-    )
+def _iter_rows(
+    plan: Plan, store: GroupStore, held: dict[int, list[dict]], finished: Iterable[int]
+) -> Iterator[dict]:
+    """Every member's row of the ``finished`` groups, by point and then in the order of the point's
+    controllers: the groups' files (and ``held``, the failed rows of groups not solved, which have
+    none) merged, each file read when the merge reaches its first member and dropped when it is
+    used up, so only the groups whose points overlap are held at once. A file of another run (one
+    ``--resume`` has yet to solve again) is not read."""
+    groups = plan.groups
+    pending = sorted(((groups[gi].points[0], groups[gi].ranks[0]), gi) for gi in set(finished))
     pending.reverse()  # popped from the end, smallest first
     heap: list = []
     while pending or heap:
@@ -821,8 +823,8 @@ def _iter_rows(plan: Plan, store: GroupStore, held: dict[int, list[dict]]) -> It
             metrics = held.get(gi)
             if metrics is None:
                 data = store.read(gi)
-                if data is None:  # removed or damaged since it was written: not a result any more
-                    continue
+                if data is None or len(data["metrics"]) != len(groups[gi]):
+                    continue  # removed or damaged since it was written: not a result any more
                 metrics = data["metrics"]
             g = plan.groups[gi]
             heapq.heappush(heap, ((g.points[0], g.ranks[0]), gi, 0, metrics))
@@ -909,7 +911,7 @@ def _run_sweep(
             lock = _lock(run_dir, "--out")
         else:
             rd = RunDir.reopen(run_dir, command, len(groups), resume=resume)
-        plan.context["run_dir"] = str(run_dir)
+        plan.context["run_dir"] = str(Path(run_dir).resolve())  # workers may run elsewhere
     except BaseException:
         backend.close()
         if lock is not None:
@@ -927,11 +929,12 @@ def _run_sweep(
             failed=shape["failed"] + seen["failed"],
         )
 
+    def rows() -> Iterator[dict]:
+        return _iter_rows(plan, store, held, [r["group"] - 1 for r in timing])
+
     def outputs(status: str, figure: bool = False) -> tuple[int, list[dict]]:
         timing.sort(key=lambda r: r["group"])
-        return _write_outputs(
-            run_dir, plan, _iter_rows(plan, store, held), timing, shape, status=status, figure=figure
-        )
+        return _write_outputs(run_dir, plan, rows(), timing, shape, status=status, figure=figure)
 
     try:
         if resume_dir is None:
@@ -989,9 +992,10 @@ def _run_sweep(
             f"{len(timing)} of {len(groups)} groups finished ({finished} of {plan.jobs} results in "
             "points.csv)"
         )
-        with contextlib.suppress(OutputError):
+        interrupt = rd.interrupt(exc, summary)  # recorded first: the outputs may be cut short too
+        with contextlib.suppress(Exception, KeyboardInterrupt):
             outputs("interrupted")
-        raise rd.interrupt(exc, summary) from None
+        raise interrupt from None
     except OutputError as exc:
         written = sum(1 for gi in range(len(groups)) if store.written(gi))
         rd.status.try_update("failed", message=one_line(exc))
@@ -1007,9 +1011,7 @@ def _run_sweep(
         if finish:
             rd.status.close()
         lock.close()
-    return SweepResult(
-        sw, plan.points, run_dir, timing, results, failed, rd, _read=lambda: _iter_rows(plan, store, held)
-    )
+    return SweepResult(sw, plan.points, run_dir, timing, results, failed, rd, _read=rows)
 
 
 def _flat_row(row: dict, keys: list[str], n_changes: int, n_steps: int) -> dict:

@@ -793,3 +793,31 @@ def test_the_run_directory_a_worker_is_told_is_absolute(tmp_path, monkeypatch):
     sw, points = load_sweep(p)
     res = run_sweep(sw, points, out_dir="relative-out", progress=False, backend=Recording(progress=False))
     assert Path(seen[0]).is_absolute() and Path(seen[0]) == (tmp_path / res.run_dir).resolve()
+
+
+def test_a_sweep_whose_results_would_not_fit_the_disk_is_refused_before_any_point(tmp_path, monkeypatch):
+    """The store's size is estimated from the grid (STORE_BYTES_PER_ROW per result) against the
+    space free under the output folder, before any point is resolved or anything written."""
+    import shutil
+    from collections import namedtuple
+
+    from mann_torch.runner import plan as plan_module
+
+    p = _short_sweep(tmp_path, grid={"initial_weights.seed": list(range(100))})
+    sw, points = load_sweep(p)
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(
+        shutil, "disk_usage", lambda path: usage(10**9, 10**9, 50 * plan_module.STORE_BYTES_PER_ROW)
+    )
+    from mann_torch.runner import sweep as sweep_module
+
+    def planned(*args, **kwargs):
+        raise AssertionError("the points were planned before the disk was checked")
+
+    monkeypatch.setattr(sweep_module, "make_plan", planned)
+    with pytest.raises(
+        ConfigError, match=r"^grid: the sweep's 100 results need about .* on disk .* free under"
+    ) as info:
+        run_sweep(sw, points, out_dir=tmp_path / "out" / "deeper", progress=False)
+    assert info.value.key == "grid" and str(tmp_path) in str(info.value)
+    assert not (tmp_path / "out").exists()

@@ -57,11 +57,13 @@ if TYPE_CHECKING:
 
 __all__ = [
     "DRIVER_BYTES_PER_JOB",
+    "STORE_BYTES_PER_ROW",
     "SweepPoint",
     "SweepPoints",
     "Group",
     "Plan",
     "check_driver_memory",
+    "check_store_size",
     "make_plan",
     "resolve_point",
     "structure_class",
@@ -69,6 +71,11 @@ __all__ = [
     "solve_class",
     "check_class",
 ]
+
+#: An estimate, with room to spare, of the disk a result takes: its row in a JSON group file
+#: (about 1.6 kB measured: ``docs/scaling.md``) and its lines in ``points.csv``, ``points.md`` and
+#: ``metrics.json``.
+STORE_BYTES_PER_ROW = 4096
 
 #: A bound of the driver's memory per (point, controller) while the points are planned: the group
 #: arrays, the band index and the merge of identical solves while a structure is grouped, with
@@ -430,6 +437,36 @@ def check_driver_memory(points, limit: int | None) -> None:
         "grid",
         hint=" (the driver's bookkeeping): shrink the grid or split the sweep",
     )
+
+
+def check_store_size(points, folder: Path) -> None:
+    """Refuse, before any point is resolved, a sweep whose results would not fit the disk under
+    ``folder`` (the output folder, or the run directory it resumes): :data:`STORE_BYTES_PER_ROW`
+    per (point, controller) against the space free there.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``grid``, with the estimate and the space free.
+    """
+    import shutil
+
+    rows = len(points) * _base_controllers(points)
+    where = Path(folder).resolve()
+    while not where.exists() and where != where.parent:
+        where = where.parent
+    try:
+        free = shutil.disk_usage(where).free
+    except OSError:  # nothing to measure: the writes will say
+        return
+    need = rows * STORE_BYTES_PER_ROW
+    if need > free:
+        raise ConfigError(
+            f"grid: the sweep's {rows:,} results need about {format_bytes(need)} on disk (the group files "
+            f"and the tables), more than the {format_bytes(free)} free under {where}: shrink the grid, "
+            "split the sweep or write elsewhere (--out)",
+            key="grid",
+        )
 
 
 class _Structure:

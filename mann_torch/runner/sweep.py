@@ -96,6 +96,7 @@ from .plan import (
     Plan,
     SweepPoint,
     SweepPoints,
+    check_store_size,
     fmt_override,
     make_plan,
     resolve_point,
@@ -879,6 +880,9 @@ def _run_sweep(
 ) -> SweepResult:
     """:func:`run_sweep` and :func:`resume_sweep` (``resume_dir``): one code path."""
     limit = available_memory() if max_memory == AUTO else max_memory
+    check_store_size(
+        points, resume_dir if resume_dir is not None else (out_dir if out_dir is not None else sw.out)
+    )
     plan = make_plan(sw, points, base_dir=base_dir, allow_import=tuple(allow_import), limit=limit)
     groups = plan.groups
     keys = list(sw.grid) + list(sw.zip)

@@ -416,3 +416,37 @@ def test_a_signal_once_the_outputs_are_written_keeps_the_exit_status(tmp_path, c
     assert json.loads((run_dir / "status.json").read_text())["status"] == "complete"
     assert "run directory:" in captured.out
     assert signal.getsignal(signal.SIGTERM) != cli._SIGNALS.handler  # restored in a test process
+
+
+@pytest.mark.parametrize(
+    "argv, option",
+    [
+        (["oracle", "--rtol", "nan"], "--rtol"),  # SciPy would never return
+        (["oracle", "--rtol", "inf"], "--rtol"),
+        (["oracle", "--rtol", "0"], "--rtol"),  # SciPy would clamp it and the header lie
+        (["oracle", "--atol", "-1"], "--atol"),
+        (["oracle", "--seed", "-1"], "--seed"),
+        (["oracle", "--scenario", "4"], "--scenario"),
+        (["bench", "--threads", "-1"], "--threads"),
+        (["bench", "--threads", "100000"], "--threads"),
+        (["bench", "--threads", "99999999999999999999"], "--threads"),
+        (["bench", "--batches", "99999999999999999999"], "--batches"),
+    ],
+)
+def test_a_bad_option_of_oracle_or_bench_is_one_line_before_any_work(argv, option, capsys):
+    """Options are checked where they are parsed: exit 2, one line naming the option, no work."""
+    from mann_torch.runner.cli import main
+
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert info.value.code == 2 and len(err) == 1 and option in err[0] and "Traceback" not in err[0]
+
+
+@pytest.mark.parametrize("device", ["meta", "mps", "xla"])
+def test_bench_refuses_a_device_it_does_not_measure_before_it_runs(device, capsys):
+    from mann_torch.runner.cli import main
+
+    assert main(["bench", "--quick", "--device", device]) == 2
+    err = capsys.readouterr().err
+    assert f"--device {device}: expected cpu or cuda" in err and "..." not in err.split("--device")[0]

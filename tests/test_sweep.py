@@ -772,6 +772,8 @@ def test_an_interrupted_resume_derives_its_outputs_from_its_finished_groups_only
     assert json.loads((run_dir / "status.json").read_text())["status"] == "interrupted"
     rows = (run_dir / "points.csv").read_text().splitlines()
     assert len(rows) == 1 + 2 and all(not r.startswith("2,") for r in rows[1:])
+    # the table of an interrupted sweep says that it is one, above its rows
+    assert "**Interrupted: the rows of 2 of 3 groups only**" in (run_dir / "points.md").read_text()
 
 
 def test_the_run_directory_a_worker_is_told_is_absolute(tmp_path, monkeypatch):

@@ -409,7 +409,9 @@ def test_a_finished_groups_rows_carry_their_values_and_an_edited_grid_is_refused
     (run_dir / "resume.json").write_text(json.dumps(record))
     before = (run_dir / "status.json").read_bytes()
     with pytest.raises(
-        ConfigError, match=r"--resume: initial_weights.seed of point 0 is 5 in .* solved at 0"
+        ConfigError,
+        match=r"--resume: initial_weights.seed of point 0 is 5 in .*resume.json but 0 in groups/000001.json "
+        r"\(finished group 1, 'mann'\): one of them was edited since the group was solved",
     ) as info:
         resume_sweep(run_dir, progress=False)
     assert info.value.key == "--resume"

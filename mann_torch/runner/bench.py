@@ -748,6 +748,8 @@ def run_benchmark(
         dev = torch.device(device)
     except RuntimeError as exc:
         raise ValueError(f"--device {device!r}: not a torch device ({exc})") from None
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"--device {device}: expected cpu or cuda[:K], the devices the benchmark measures")
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"--device {device}: CUDA is not available here")
     if threads is not None:

@@ -128,9 +128,9 @@ def _parser() -> argparse.ArgumentParser:
 
     o = sub.add_parser("oracle", help="the SciPy oracle alone: NN vs MANN settling times of one scenario")
     o.add_argument("--scenario", type=int, default=1, choices=(1, 2, 3))
-    o.add_argument("--seed", type=int, default=0, help="seed of the uniform [0, 1) initial weights")
-    o.add_argument("--rtol", type=float, default=1e-8)
-    o.add_argument("--atol", type=float, default=1e-10)
+    o.add_argument("--seed", type=_seed, default=0, help="seed of the uniform [0, 1) initial weights")
+    o.add_argument("--rtol", type=_tolerance, default=1e-8, help="relative tolerance, in (0, 1)")
+    o.add_argument("--atol", type=_tolerance, default=1e-10, help="absolute tolerance, in (0, 1)")
     return p
 
 
@@ -163,7 +163,10 @@ def _bench_options(p: argparse.ArgumentParser) -> None:
         "--repeats", type=_positive_int, default=None, help="repeats per measurement (median reported)"
     )
     p.add_argument(
-        "--threads", type=int, default=1, help="torch intra-op threads (default 1; 0: leave torch's default)"
+        "--threads",
+        type=_threads,
+        default=1,
+        help="torch intra-op threads (default 1; 0: leave torch's default; at most this machine's CPUs)",
     )
     p.add_argument(
         "--horizon",
@@ -212,14 +215,51 @@ def _bench_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-compile-cache", dest="compile_cache", action="store_false", help="do not")
 
 
+#: The largest batch the benchmark takes (plants).
+MAX_BENCH_BATCH = 2**24
+
+
 def _int_list(text: str) -> list[int]:
     try:
         values = [int(v) for v in text.split(",")]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
-    if any(v < 1 for v in values):
-        raise argparse.ArgumentTypeError(f"expected integers >= 1, got {text!r}")
+    if any(not 1 <= v <= MAX_BENCH_BATCH for v in values):
+        raise argparse.ArgumentTypeError(f"expected integers from 1 to {MAX_BENCH_BATCH:,}, got {text!r}")
     return values
+
+
+def _threads(text: str) -> int:
+    cpus = os.cpu_count() or 1
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= cpus:
+        raise argparse.ArgumentTypeError(
+            f"expected 0 (torch's default) to {cpus} (this machine's CPUs), got {text!r}"
+        )
+    return value
+
+
+def _tolerance(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (0 < value < 1):
+        raise argparse.ArgumentTypeError(f"expected a tolerance between 0 and 1, got {text!r}")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value < 2**32:
+        raise argparse.ArgumentTypeError(f"expected an integer from 0 to 2**32 - 1, got {text!r}")
+    return value
 
 
 def _positive_int(text: str) -> int:

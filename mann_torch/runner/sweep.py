@@ -795,9 +795,10 @@ def _finished_groups(run_dir: Path, store: GroupStore, plan: Plan) -> dict[int, 
                 if was.get(key, "absent") != is_.get(key, "absent"):
                     raise ConfigError(
                         f"--resume: {key} of point {point} is {is_.get(key, 'absent')!r} in "
-                        f"{run_dir}/resume.json, but its finished group {gi + 1} ({controller!r}) was "
-                        f"solved at {was.get(key, 'absent')!r}: resume.json was edited since; restore "
-                        "it, or start the sweep anew",
+                        f"{run_dir}/resume.json but {was.get(key, 'absent')!r} in "
+                        f"{store.path(gi).relative_to(run_dir)} (finished group {gi + 1}, {controller!r}): "
+                        "one of them was edited since the group was solved; restore it, or start the "
+                        "sweep anew",
                         key="--resume",
                     )
         if data["values"] != now or len(data["metrics"]) != len(members):
@@ -1068,6 +1069,9 @@ def _write_outputs(
         atomic_open(run_dir / "metrics.json") as fj,
     ):
         fm.write(f"# {sw.name}\n\n")
+        if status == "interrupted":  # a table of the finished groups only must not look whole
+            done = f"{len(timing)} of {len(plan.groups)} groups"
+            fm.write(f"**Interrupted: the rows of {done} only** (status.json says how to finish it).\n\n")
         writer = None
 
         def stream():

@@ -96,7 +96,12 @@ def test_bad_arguments_exit_nonzero(capsys):
     assert info.value.code == 2
     assert _bench([*QUICK, "--device", "no-such-device"]) == 2
     assert "no-such-device" in capsys.readouterr().err
-    for bad in (["--peers", "scipy,fast"], ["--peer-batches", "0"], ["--batches", "a"]):
+    for bad in (
+        ["--peers", "scipy,fast"],
+        ["--peers", "fast,fast"],
+        ["--peer-batches", "0"],
+        ["--batches", "a"],
+    ):
         with pytest.raises(SystemExit) as info:
             _bench([*QUICK, *bad])
         assert info.value.code == 2, bad

@@ -127,8 +127,15 @@ def test_resume_refuses_what_it_cannot_finish(tmp_path, capsys):
         (["sweep", "--resume", "d", "--set", "horizon=1"], "expected no --set, got --set too"),
         (["sweep", "c.yaml", "--address", "127.0.0.1:1"], "--address: needs --backend ray"),
         (["sweep", "c.yaml", "--max-retries", "5"], "--max-retries: needs --backend ray"),
-        (["sweep", "c.yaml", "--backend", "dask"], "argument --backend: invalid choice"),
-        (["sweep", "c.yaml", "--cpus-per-task", "0"], "argument --cpus-per-task: expected a number > 0"),
+        (["sweep", "c.yaml", "--backend", "dask"], "mann-torch: error: --backend: invalid choice"),
+        (
+            ["sweep", "c.yaml", "--cpus-per-task", "0"],
+            "mann-torch: error: --cpus-per-task: expected a number > 0",
+        ),
+        (
+            ["sweep", "c.yaml", "--max-retries", "x"],
+            "mann-torch: error: --max-retries: expected an integer, got 'x'",
+        ),
         (["sweep", "--resume", "/nonexistent/run"], "--resume: expected a sweep's run directory"),
     ],
 )
@@ -206,7 +213,7 @@ def test_cpus_per_task_inf_is_refused(capsys):
     with pytest.raises(SystemExit) as info:
         main(["sweep", "c.yaml", "--backend", "ray", "--cpus-per-task", "inf"])
     assert info.value.code == 2
-    assert "argument --cpus-per-task: expected a number > 0, got 'inf'" in capsys.readouterr().err
+    assert "mann-torch: error: --cpus-per-task: expected a number > 0, got 'inf'" in capsys.readouterr().err
 
 
 def test_failure_lines_one_per_failed_result_then_a_count():

@@ -954,6 +954,8 @@ def peer_list(text: str) -> list[str]:
     unknown = [p for p in peers if p not in PEERS]
     if unknown:
         raise ValueError(f"unknown peer(s) {unknown}; expected some of {list(PEERS)} or none")
+    if len(set(peers)) < len(peers):
+        raise ValueError(f"expected each peer once, got {text!r}")
     return peers
 
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import re
 import shutil
 import signal
 import sys
@@ -79,7 +80,8 @@ def _positive(kind, *, zero: bool = False):
         try:
             v = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a {kind.__name__}, got {text!r}") from None
+            what = {"int": "an integer", "float": "a number"}.get(kind.__name__, f"a {kind.__name__}")
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
         if v < 0 or (v == 0 and not zero) or v != v or v == float("inf"):
             raise argparse.ArgumentTypeError(f"expected a number {'>=' if zero else '>'} 0, got {text!r}")
         return v
@@ -91,7 +93,9 @@ class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors (``mann-torch: error: ...``, status 2), like every other input error."""
 
     def error(self, message: str):
-        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        # "argument --X: ..." as every other input error names its culprit: "--X: ..."
+        message = re.sub(r"^argument ([^:]+): ", r"\1: ", message)
+        self.exit(2, f"mann-torch: error: {message} (see {self.prog} --help)\n")
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -590,6 +590,18 @@ def _interrupted_line(exc: KeyboardInterrupt) -> tuple[str, int]:
     return exc.line(), exc.exit_code
 
 
+def _leave(code: int, entry: bool) -> int:
+    """``code``; but a process whose Ray connection was given up on while Ray's core still pursues
+    it ends here and now (``os._exit``, its line said): Ray's teardown of that connection can abort
+    the interpreter's exit, which would replace the exit status with SIGABRT."""
+    backend = sys.modules.get("mann_torch.runner.ray_backend")
+    if entry and backend is not None and backend.connect_abandoned():
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
+
+
 def main(argv: list[str] | None = None) -> int:
     entry = argv is None  # the process's entry point: it exits when main returns
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -618,11 +630,11 @@ def main(argv: list[str] | None = None) -> int:
         return code
     except ConfigError as exc:
         print(f"mann-torch: error: {_one_line(exc)}", file=sys.stderr)
-        return 2
+        return _leave(2, entry)
     except KeyboardInterrupt as exc:
         line, code = _interrupted_line(exc)
         print(line, file=sys.stderr)
-        return code
+        return _leave(code, entry)
     except OutputError as exc:
         print(f"mann-torch: error: {_one_line(exc)}", file=sys.stderr)
         return 1

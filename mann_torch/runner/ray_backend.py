@@ -616,6 +616,8 @@ class _RayStderr:
         with contextlib.suppress(ValueError, OSError):
             sys.stderr.flush()
         if exc_type is not None and self.thread is not None and self.thread.ident is not None:
+            global _ABANDONED
+            _ABANDONED = True
             sys.stderr = os.fdopen(self.saved, "w", buffering=1, errors="backslashreplace")
         else:
             os.dup2(self.saved, 2)
@@ -629,6 +631,17 @@ class _RayStderr:
         if text:
             sys.stderr.write(text)
             sys.stderr.flush()
+
+
+#: Set once a connection was given up on while Ray's core still tries it in its threads.
+_ABANDONED = False
+
+
+def connect_abandoned() -> bool:
+    """Whether this process gave up on a connection that Ray's core still pursues: such a process
+    should end at once once it has said why (``os._exit``), since Ray's teardown of a connection
+    in flight can abort it (SIGABRT) after the command's one line."""
+    return _ABANDONED
 
 
 def _gcs_address(ray) -> str | None:

@@ -104,10 +104,11 @@ def throughput(path: Path, tmp: Path) -> None:
 
 def _timed_task(task: dict, base: dict) -> float:
     """A group's task as a worker runs it, returning the seconds it took there."""
+    from mann_torch.runner.plan import resolve_point
     from mann_torch.runner.sweep import solve_group_task
 
     t0 = time.perf_counter()
-    solve_group_task(task, base)
+    solve_group_task(task, lambda _, values: resolve_point(base, values, task["controllers"]))
     return time.perf_counter() - t0
 
 
@@ -115,7 +116,6 @@ def overhead(path: Path, sizes: list[int], repeats: int) -> None:
     import ray
     from ray import cloudpickle
 
-    from mann_torch.runner.batching import stack_loops
     from mann_torch.runner.builders import build_loop
     from mann_torch.runner.sweep import load_sweep, set_base, solve_and_measure, sweep_source
 
@@ -149,9 +149,7 @@ def overhead(path: Path, sizes: list[int], repeats: int) -> None:
             local, inside, trip, prep = [], [], [], []
             for _ in range(repeats):
                 t0 = time.perf_counter()
-                solve_and_measure(
-                    cfg, lambda g=group: stack_loops(*zip(*g)), lambda g=group: g, list(range(B)), [None] * B
-                )
+                solve_and_measure(cfg, group, list(range(B)), [None] * B)
                 local.append(time.perf_counter() - t0)
                 t0 = time.perf_counter()
                 task = _task(points[:B], cfg)

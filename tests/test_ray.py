@@ -169,6 +169,19 @@ def _on_ray(cfg: Path, out: Path, address: str) -> subprocess.Popen:
     )
 
 
+def _cli(*args, env: dict | None = None) -> subprocess.CompletedProcess:
+    """``mann-torch ARGS`` run to its end (within 300 s) from the repository, output captured."""
+    env = dict(os.environ if env is None else env, PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0")
+    return subprocess.run(
+        [sys.executable, "-m", "mann_torch.runner.cli", *map(str, args)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
 def _run_dir(out: Path) -> Path:
     [run_dir] = out.iterdir()
     return run_dir
@@ -278,16 +291,7 @@ def test_sigterm_during_a_ray_sweep_is_an_interrupt_that_resumes(cluster, tmp_pa
     assert proc.returncode == 143, err
     assert len(ours) == 1 and f"finish it with mann-torch sweep --resume {run_dir}" in ours[0], err
     assert json.loads((run_dir / "status.json").read_text())["status"] == "interrupted"
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    args = ["sweep", "--resume", run_dir, "--no-progress", "--backend", "ray", "--address", cluster]
-    res = subprocess.run(
-        [sys.executable, "-m", "mann_torch.runner.cli", *map(str, args)],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    res = _cli("sweep", "--resume", run_dir, "--no-progress", "--backend", "ray", "--address", cluster)
     assert res.returncode == 0, res.stderr
     assert_same_points(whole, run_dir)
 
@@ -348,15 +352,7 @@ def test_a_lost_head_node_is_an_interrupt_that_resumes(tmp_path):
     status = json.loads((run_dir / "status.json").read_text())
     assert status["status"] == "interrupted" and "stopped answering" in status["message"]
     assert list((run_dir / "groups").glob("*.json"))
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    res = subprocess.run(
-        [sys.executable, "-m", "mann_torch.runner.cli", "sweep", "--resume", str(run_dir), "--no-progress"],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    res = _cli("sweep", "--resume", run_dir, "--no-progress")
     assert res.returncode == 0, res.stderr
     assert_same_points(whole, run_dir)
 
@@ -367,17 +363,8 @@ def test_a_sweep_on_a_ray_instance_it_starts_itself_completes(tmp_path):
     whose end would take them down) and the outputs are the in-process ones."""
     cfg = _sweep(tmp_path, horizon=0.5, seeds=2)
     local = _in_process(cfg, tmp_path / "local")
-    env = {k: v for k, v in os.environ.items() if k != "RAY_AUTH_TOKEN_PATH"}
-    env.update(PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0")
-    args = ["sweep", cfg, "--out", tmp_path / "ray", "--no-progress", "--backend", "ray"]
-    res = subprocess.run(
-        [sys.executable, "-m", "mann_torch.runner.cli", *map(str, args)],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    env = {k: v for k, v in os.environ.items() if k != "RAY_AUTH_TOKEN_PATH"}  # its own instance
+    res = _cli("sweep", cfg, "--out", tmp_path / "ray", "--no-progress", "--backend", "ray", env=env)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
     remote = _run_dir(tmp_path / "ray")
     assert json.loads((remote / "status.json").read_text())["status"] == "complete"

@@ -132,7 +132,9 @@ def _parser() -> argparse.ArgumentParser:
 
     o = sub.add_parser("oracle", help="the SciPy oracle alone: NN vs MANN settling times of one scenario")
     o.add_argument("--scenario", type=int, default=1, choices=(1, 2, 3))
-    o.add_argument("--seed", type=_seed, default=0, help="seed of the uniform [0, 1) initial weights")
+    o.add_argument(
+        "--seed", type=_integer(0, 2**32 - 1), default=0, help="seed of the uniform [0, 1) initial weights"
+    )
     o.add_argument("--rtol", type=_tolerance, default=1e-8, help="relative tolerance, in (0, 1)")
     o.add_argument("--atol", type=_tolerance, default=1e-10, help="absolute tolerance, in (0, 1)")
     return p
@@ -145,30 +147,21 @@ def _bench_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--device", default="cpu", help="torch device for the torch runs (default: cpu)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
-    p.add_argument(
-        "--compile",
-        dest="compile",
-        action="store_true",
-        default=None,
-        help="also time the compiled fast path",
-    )
-    p.add_argument("--no-compile", dest="compile", action="store_false", help="do not compile")
+    flag = argparse.BooleanOptionalAction
+    p.add_argument("--compile", action=flag, default=None, help="also time the compiled fast path")
     p.add_argument(
         "--batch-compile",
-        dest="batch_compile",
-        action="store_true",
+        action=flag,
         default=None,
-        help="also solve the batches of 32 plants and more compiled (default: where --compile)",
+        help="also solve the batches of 32 plants and more compiled (default: where --compile; "
+        "--no-batch-compile: eagerly only)",
     )
     p.add_argument(
-        "--no-batch-compile", dest="batch_compile", action="store_false", help="batches eagerly only"
-    )
-    p.add_argument(
-        "--repeats", type=_positive_int, default=None, help="repeats per measurement (median reported)"
+        "--repeats", type=_integer(1), default=None, help="repeats per measurement (median reported)"
     )
     p.add_argument(
         "--threads",
-        type=_threads,
+        type=_integer(0, os.cpu_count() or 1, "0 (torch's default) to {hi} (this machine's CPUs)"),
         default=1,
         help="torch intra-op threads (default 1; 0: leave torch's default; at most this machine's CPUs)",
     )
@@ -183,16 +176,10 @@ def _bench_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--retain-freed-memory",
-        dest="retain_freed_memory",
-        action="store_true",
+        action=flag,
         default=True,
-        help="tune glibc malloc first, as mann-torch sweep and study do (the default)",
-    )
-    p.add_argument(
-        "--no-retain-freed-memory",
-        dest="retain_freed_memory",
-        action="store_false",
-        help="glibc's malloc defaults (what a library user's own process gets)",
+        help="tune glibc malloc first, as mann-torch sweep and study do (the default; no: glibc's "
+        "defaults, what a library user's own process gets)",
     )
     p.add_argument(
         "--peers",
@@ -207,16 +194,14 @@ def _bench_options(p: argparse.ArgumentParser) -> None:
         help="batch sizes of section (e) (default 16,256,1024,4096; quick 4,32)",
     )
     p.add_argument(
-        "--peer-repeats", type=_positive_int, default=None, help="repeats per peer measurement (default 1)"
+        "--peer-repeats", type=_integer(1), default=None, help="repeats per peer measurement (default 1)"
     )
     p.add_argument(
         "--compile-cache",
-        dest="compile_cache",
-        action="store_true",
+        action=flag,
         default=None,
         help="time the compiled first call cold and warm in fresh processes (default: where --compile)",
     )
-    p.add_argument("--no-compile-cache", dest="compile_cache", action="store_false", help="do not")
 
 
 #: The largest batch the benchmark takes (plants).
@@ -233,17 +218,21 @@ def _int_list(text: str) -> list[int]:
     return values
 
 
-def _threads(text: str) -> int:
-    cpus = os.cpu_count() or 1
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1
-    if not 0 <= value <= cpus:
-        raise argparse.ArgumentTypeError(
-            f"expected 0 (torch's default) to {cpus} (this machine's CPUs), got {text!r}"
-        )
-    return value
+def _integer(lo: int, hi: int | None = None, says: str | None = None):
+    """An argparse type: an integer from ``lo`` to ``hi`` (inclusive; ``None``: no bound), refused
+    in words (``says``, where ``{hi}`` is the bound) otherwise."""
+    says = says or (f"an integer >= {lo}" if hi is None else f"an integer from {lo} to {hi}")
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < lo or (hi is not None and value > hi):
+            raise argparse.ArgumentTypeError(f"expected {says.format(hi=hi)}, got {text!r}")
+        return value
+
+    return parse
 
 
 def _tolerance(text: str) -> float:
@@ -253,26 +242,6 @@ def _tolerance(text: str) -> float:
         value = math.nan
     if not (0 < value < 1):
         raise argparse.ArgumentTypeError(f"expected a tolerance between 0 and 1, got {text!r}")
-    return value
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1
-    if not 0 <= value < 2**32:
-        raise argparse.ArgumentTypeError(f"expected an integer from 0 to 2**32 - 1, got {text!r}")
-    return value
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
     return value
 
 

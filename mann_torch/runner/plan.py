@@ -353,11 +353,6 @@ class Group:
         """``(point index, controller)`` of each member."""
         return list(zip(self.points, self.controllers))
 
-    @property
-    def solves(self) -> list[tuple[int, str]]:
-        """``(point index, controller)`` of each distinct solve, in the order of ``unique``."""
-        return [(self.points[u], self.controllers[u]) for u in self.unique]
-
 
 @dataclass
 class Plan:

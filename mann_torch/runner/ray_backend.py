@@ -267,8 +267,7 @@ def _mark_attempt(task: dict) -> None:
     with contextlib.suppress(OSError):
         os.makedirs(folder, exist_ok=True)
         name = f"{task['group']}-{socket.gethostname()}-{os.getpid()}-{time.time_ns()}"
-        with open(os.path.join(folder, name), "x"):
-            pass
+        os.close(os.open(os.path.join(folder, name), os.O_CREAT | os.O_EXCL | os.O_WRONLY))
 
 
 def _count_attempts(folder: str | None, group: int) -> int:
@@ -283,6 +282,15 @@ def _count_attempts(folder: str | None, group: int) -> int:
         with contextlib.suppress(OSError):
             os.remove(os.path.join(folder, n))
     return len(names)
+
+
+def _answers(host: str, port: str) -> bool:
+    """Whether a TCP connection to ``host:port`` opens within a second."""
+    try:
+        socket.create_connection((host, int(port)), timeout=1.0).close()
+    except (OSError, ValueError):
+        return False
+    return True
 
 
 class _Watch:
@@ -302,12 +310,9 @@ class _Watch:
         self.next = time.monotonic() + WATCH_S
         host, _, port = self.address.rpartition(":")
         host = host.strip("[]")  # an IPv6 address: [::1]:6379
-        try:
-            with socket.create_connection((host, int(port)), timeout=1.0):
-                self.lost_since = None
-                return
-        except (OSError, ValueError):
-            pass
+        if _answers(host, port):
+            self.lost_since = None
+            return
         now = time.monotonic()
         self.lost_since = self.lost_since if self.lost_since is not None else now
         if now - self.lost_since >= LOST_S:

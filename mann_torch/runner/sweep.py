@@ -479,20 +479,17 @@ def read_resume_record(run_dir: str | Path) -> dict:
     return record
 
 
-def _solve_group(batch, loops, cfg, bar, record: str) -> tuple[list, str]:
-    """Solve one group: batched, or point by point when the batched solve fails (any exception),
-    each point then as a run solves a controller (:func:`~.experiment.solve_controller`).
-
-    ``batch`` is a callable making the stacked ``(loop, x0)``; ``loops`` a callable returning the
-    distinct ``(loop, x0)`` pairs, called only when the batched solve fails.
-    """
+def _solve_group(loops: list[tuple], cfg, bar, record: str) -> tuple[list, str]:
+    """Solve the distinct ``(loop, x0)`` pairs of one group: stacked, or point by point when the
+    batched solve fails (any exception), each point then as a run solves a controller
+    (:func:`~.experiment.solve_controller`)."""
     kw = dict(cfg.solver.simulate_kwargs(batched=True), record=record)
     with contextlib.suppress(Exception):  # a failure is re-solved one by one: the others are kept
-        loop, x0 = batch()
+        loop, x0 = stack_loops([lp for lp, _ in loops], [x0 for _, x0 in loops])
         traj = simulate(loop, x0, (0.0, cfg.horizon), progress=bar, **kw)
         return [(traj.select(b), {"status": "ok"}) for b in range(x0.shape[0])], "batched"
     return [
-        solve_controller(cfg, "", lp, x0, record=record, batched=True) for lp, x0 in loops()
+        solve_controller(cfg, "", lp, x0, record=record, batched=True) for lp, x0 in loops
     ], "one by one (batched solve failed)"
 
 
@@ -503,8 +500,7 @@ def _plain(m: dict) -> dict:
 
 def solve_and_measure(
     cfg: ExperimentConfig,
-    batch,
-    loops,
+    loops: list[tuple],
     where: list[int],
     bands: list,
     bar=None,
@@ -517,10 +513,8 @@ def solve_and_measure(
     Parameters
     ----------
     cfg: the config of the group's first point (horizon, solver and settling are the group's).
-    batch: a callable returning the distinct loops stacked, ``(loop, x0 (B, n))``
-        (:func:`~mann_torch.runner.batching.stack_loops`).
-    loops: a callable returning the B distinct ``(loop, x0 (n,))`` pairs, called only when the
-        batched solve fails (they are then solved one by one).
+    loops: the B distinct ``(loop, x0 (n,))`` pairs, solved stacked
+        (:func:`~mann_torch.runner.batching.stack_loops`), or one by one should that fail.
     where: for each member of the group, the index of its solve.
     bands: for each member, its absolute settling band (or ``None``).
     bar: a progress callback for the batched solve, or ``None``.
@@ -538,26 +532,13 @@ def solve_and_measure(
     a band share one measurement.
     """
     t0 = time.perf_counter()
-    if not refused:
-        results, mode = _solve_group(batch, loops, cfg, bar, record)
-    else:  # some distinct solves may not start: the others are solved, stacked
-        every = loops()
-        keep = [w for w in range(len(every)) if w not in refused]
-        kept = [every[w] for w in keep]
-        solved, mode = (
-            _solve_group(
-                lambda: stack_loops([lp for lp, _ in kept], [x0 for _, x0 in kept]),
-                lambda: kept,
-                cfg,
-                bar,
-                record,
-            )
-            if kept
-            else ([], "not solved (no point could start)")
-        )
-        results = [(None, refused.get(w)) for w in range(len(every))]
-        for w, res in zip(keep, solved):
-            results[w] = res
+    refused = refused or {}
+    keep = [w for w in range(len(loops)) if w not in refused]  # a solve that may not start is not solved
+    kept = [loops[w] for w in keep]
+    solved, mode = _solve_group(kept, cfg, bar, record) if kept else ([], "not solved (no point could start)")
+    results = [(None, refused.get(w)) for w in range(len(loops))]
+    for w, res in zip(keep, solved):
+        results[w] = res
     seconds = time.perf_counter() - t0
     cache: dict[tuple, dict] = {}
     metrics = []
@@ -624,8 +605,7 @@ def solve_group_task(task: dict, resolve, bar=None) -> tuple[list[dict], str, fl
     refused = {w: st for w, st in enumerate(starts) if st is not None}
     return solve_and_measure(
         task["cfg"],
-        lambda: stack_loops([lp for lp, _ in loops], [x0 for _, x0 in loops]),
-        lambda: loops,
+        loops,
         task["where"],
         task["bands"],
         bar,

@@ -51,6 +51,9 @@ __all__ = ["OnlineController", "ONLINE_METHODS", "rk4_step"]
 ONLINE_METHODS = ("rk4", "dopri5")
 
 
+#: Compiled, a batch of more plants than this is stepped in chunks of this many (:class:`_StackedSteps`).
+ONLINE_CHUNK = 512
+
 #: State-sized arrays one step holds at the least (the RK4 stages, their sums, the field's
 #: temporaries): the up-front estimate that refuses a batch that cannot fit in memory.
 STEP_COPIES = 12
@@ -171,25 +174,50 @@ class _StackedSteps:
     for batches of ``BATCH_LAST_MIN`` and more, else batch-first ``(*batch, D)``. RK4 is
     :func:`rk4_step` on it, fused into one graph with ``compile``; dopri5 is torchdiffeq's on the
     ``theta`` rows (the same error norm as the reference path).
+
+    Compiled, a batch of more than :data:`ONLINE_CHUNK` plants whose controller constants are the
+    same for every plant is stepped in chunks of that many columns, each chunk's whole step one
+    graph (one graph per chunk size): a chunk's stages stay in the cache, the whole batch's do not
+    (``docs/online.md``). Each column's arithmetic is the same as unchunked, so the results are too.
     """
 
-    def __init__(self, online: OnlineController, batch: torch.Size, compile: bool):
+    def __init__(
+        self, online: OnlineController, batch: torch.Size, compile: bool, field: StackedField | None = None
+    ):
         self.n, self.batch = online.n, torch.Size(batch)
-        loop = ClosedLoop(_HeldPlant(online.plant), online.controller, online.reference)
-        self.D = loop.layout.D
         self.B = math.prod(self.batch)
-        self.columns = len(self.batch) > 0 and self.B >= BATCH_LAST_MIN
+        # a chunk of a bigger batch (``field`` given) is columns whatever its size
+        self.columns = field is not None or (len(self.batch) > 0 and self.B >= BATCH_LAST_MIN)
         K = online.controller.K
-        ones = torch.ones(self.n, dtype=K.dtype, device=K.device)
         self.dtype, self.device = K.dtype, K.device
-        # compiled: the many-columns formulation, whose kernels the compiler fuses (gathering the
-        # columns suits the eager one-plant evaluation, which is dispatch-bound, not a fused graph)
-        self.field = StackedField(
-            loop, ones, ones * 0, self.batch, traceable=compile, **(dict(gather_below=0) if compile else {})
-        )
+        if field is None:
+            loop = ClosedLoop(_HeldPlant(online.plant), online.controller, online.reference)
+            ones = torch.ones(self.n, dtype=K.dtype, device=K.device)
+            # compiled: the many-columns formulation, whose kernels the compiler fuses (gathering the
+            # columns suits the eager one-plant evaluation, which is dispatch-bound, not a fused graph)
+            few = dict(gather_below=0) if compile else {}
+            field = StackedField(loop, ones, ones * 0, self.batch, traceable=compile, **few)
+        self.field, self.D = field, field.D
         self.f = self.field.batch_last if self.columns else self.field
         self.rk4 = compiled(self._rk4, dynamic=False) if compile else self._rk4
         self.compile, self.calls = compile, 0
+        self.chunks = self._chunks(online) if compile and self.columns and self.B > ONLINE_CHUNK else None
+
+    def _chunks(self, online: OnlineController) -> list[tuple[int, int, _StackedSteps]] | None:
+        """``(start, stop, steps)`` per chunk of at most :data:`ONLINE_CHUNK` columns, one
+        :class:`_StackedSteps` per chunk size; ``None`` where the plants' constants differ (a chunk's
+        constants would be graph inputs of their own) or the field cannot be cut."""
+        if not (self.field.uniform and self.field.selectable):
+            return None
+        sizes: dict[int, _StackedSteps] = {}
+        chunks = []
+        for a in range(0, self.B, ONLINE_CHUNK):
+            w = min(ONLINE_CHUNK, self.B - a)
+            if w not in sizes:
+                part = self.field.select(torch.arange(w, device=self.device))
+                sizes[w] = _StackedSteps(online, torch.Size((w,)), True, part)
+            chunks.append((a, a + w, sizes[w]))
+        return chunks
 
     def state(self, x: Tensor, theta: Tensor) -> Tensor:
         """``S`` from the measurement ``x`` ``(*batch, n)`` and ``theta`` ``(*batch, D - n)`` (new)."""
@@ -221,6 +249,12 @@ class _StackedSteps:
         return u, S, torch.maximum(S.abs().amax(), u.abs().amax())
 
     def step(self, grid: Tensor, x: Tensor, S: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(u, S(t_end), max |entry|)``: :meth:`_rk4` whole, or chunk by chunk (class docstring)."""
+        if self.chunks is not None:
+            xs = x.reshape(self.B, self.n).contiguous()
+            parts = [steps.step(grid, xs[a:b], S[:, a:b]) for a, b, steps in self.chunks]
+            u, S1, peak = zip(*parts, strict=True)
+            return torch.cat(u).view(self.batch), torch.cat(S1, 1), torch.stack(peak).amax()
         if self.compile and self.calls:  # the first call compiled and checked the guards: skip them
             with torch.compiler.set_stance(skip_guard_eval_unsafe=True):
                 return self.rk4(grid, x, S)

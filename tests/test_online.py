@@ -603,6 +603,41 @@ def test_compiled_step_is_todays_step_to_rounding(batch):
     torch.testing.assert_close(fast.theta, theta, rtol=0, atol=0)
 
 
+@pytest.mark.slow
+def test_compiled_chunks_are_the_whole_batch_step(monkeypatch):
+    """A compiled batch above ``ONLINE_CHUNK`` plants is stepped chunk by chunk (the last chunk
+    smaller): the same ``u`` and weights as the whole batch in one graph, bit for bit, and the same
+    errors. A batch whose plants' constants differ is not cut."""
+    import mann_torch.online as online_mod
+
+    gen = torch.Generator().manual_seed(5)
+    xs = [0.1 * torch.randn(10, 10, 2, generator=gen) for _ in range(3)]
+    runs = []
+    for chunk in (40, 10**9):
+        monkeypatch.setattr(online_mod, "ONLINE_CHUNK", chunk)
+        online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), compile=True)
+        us = [online.step(x, 0.002 * k, 0.002) for k, x in enumerate(xs)]
+        chunks = online._steps.chunks
+        runs.append((torch.stack(us), online.theta.clone(), chunks and [(a, b) for a, b, _ in chunks]))
+    (u_cut, theta_cut, cut), (u_whole, theta_whole, whole) = runs
+    assert cut == [(0, 40), (40, 80), (80, 100)] and whole is None
+    assert u_cut.shape == (3, 10, 10)
+    torch.testing.assert_close(u_cut, u_whole, rtol=0, atol=0)
+    torch.testing.assert_close(theta_cut, theta_whole, rtol=0, atol=0)
+    monkeypatch.setattr(online_mod, "ONLINE_CHUNK", 40)
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), compile=True)
+    online.step(xs[0], 0.0, 0.002)
+    theta = online.theta.clone()
+    with pytest.raises(mt.SimulationError, match=r"above max_abs_state"):
+        online.step(torch.zeros(10, 10, 2), 0.002, 1e6)
+    torch.testing.assert_close(online.theta, theta, rtol=0, atol=0)
+    K = torch.linspace(5.0, 50.0, 100, dtype=torch.float64)
+    per_plant = mt.BacksteppingMANN(2, seed=0, K=K, batch_shape=(100,))
+    online = mt.OnlineController(per_plant, mt.paper_plant(), mt.Constant(0.1), compile=True)
+    online.step(xs[0].reshape(100, 2), 0.0, 0.002)
+    assert online._steps.chunks is None
+
+
 def test_docs_speed_tables_are_the_committed_bench_output():
     """The speed tables in docs/online.md are the committed output of experiments/bench_online.py."""
     from helpers import ROOT

@@ -41,7 +41,7 @@ import numpy as np
 import torch
 
 import mann_torch as mt
-from mann_torch.solve.dopri5 import BATCH_LAST_MIN
+from mann_torch.solve.dopri5 import BATCH_LAST_MIN, compiled
 from mann_torch.solve.stacked import StackedField
 
 DT = 1e-3
@@ -93,15 +93,22 @@ def _at(result: dict, where: tuple):
     return result
 
 
-def _floors_us(floor: dict | None, B: int) -> tuple[float | None, float | None]:
-    """Two floors of one online step, per plant-step: the memory floor -- one copy of the
-    closed-loop state, the traffic no step can avoid (the physical floor) -- and the eager floor:
+def _floors_us(floor: dict | None, B: int) -> tuple[float | None, float | None, float | None]:
+    """Three floors of one online step, per plant-step: the memory floor -- one copy of the
+    closed-loop state, the traffic no step can avoid (the physical floor) --, the eager floor:
     the ``evals_per_step`` eager stacked-field evaluations a step makes, plus that copy (what an
-    uncompiled step cannot beat; a compiled, fused step can)."""
+    uncompiled step cannot beat), and the compiled floor: as many compiled evaluations of the whole
+    batch, each on a state already in the cache, plus the copy (``None`` without ``--compile``)."""
     if floor is None:
-        return None, None
+        return None, None, None
     copy = floor["state_copy_us"] / B
-    return copy, copy + floor["evals_per_step"] * floor["field_eval_us"] / B
+    compiled = floor.get("compiled_field_eval_us")
+    evals = floor["evals_per_step"]
+    return (
+        copy,
+        copy + evals * floor["field_eval_us"] / B,
+        None if compiled is None else copy + evals * compiled / B,
+    )
 
 
 def targets(result: dict) -> list[dict]:
@@ -126,7 +133,9 @@ def targets(result: dict) -> list[dict]:
                 B = v.get("num_envs", 1)
                 found = [(where[-1], 1e6 / v["plant_steps_per_s"], B)]
         for path, us, B in found or []:
-            memory_floor, eager_floor = _floors_us(_at(result, floor_at) if floor_at else None, B)
+            memory_floor, eager_floor, compiled_floor = _floors_us(
+                _at(result, floor_at) if floor_at else None, B
+            )
             rows.append(
                 dict(
                     key=key,
@@ -140,6 +149,7 @@ def targets(result: dict) -> list[dict]:
                     meets=us <= goal_us,
                     memory_floor_us_per_plant_step=memory_floor,
                     eager_floor_us_per_plant_step=eager_floor,
+                    compiled_floor_us_per_plant_step=compiled_floor,
                 )
             )
     return rows
@@ -187,6 +197,13 @@ def bench_online(B: int, reps: int, rounds: int, compile: bool) -> dict:
         "state_copy_us": copy * 1e6,
         "evals_per_step": 5,
     }
+    if compile:  # the formulation the compiled step uses: many columns, traceable
+        fc = StackedField(loop, ones, ones * 0, batch, traceable=True, gather_below=0)
+        fc = fc.batch_last if B >= BATCH_LAST_MIN else fc
+        g = compiled(lambda t, S: fc(t, S), dynamic=False)
+        with torch.inference_mode():
+            field_c = _timed(lambda: g(t, S), reps, rounds)
+        out["floor"]["compiled_field_eval_us"] = field_c * 1e6
     return out
 
 
@@ -284,6 +301,9 @@ def main(argv=None) -> dict:
                     f"| {B} | floor: one stacked-field eval (a step needs 5) | {v['field_eval_us']:.1f} | "
                     f"{v['field_eval_us_per_plant']:.3f} |"
                 )
+                if "compiled_field_eval_us" in v:
+                    us = v["compiled_field_eval_us"]
+                    print(f"| {B} | floor: one compiled stacked-field eval | {us:.1f} | {us / int(B):.3f} |")
                 print(f"| {B} | floor: one copy of the state | {v['state_copy_us']:.1f} | |")
             else:
                 extra = f" (first step {v['first_step_s']:.0f} s)" if "first_step_s" in v else ""
@@ -296,11 +316,13 @@ def main(argv=None) -> dict:
             label = name + (f" (B = {v['num_envs']})" if "num_envs" in v else "")
             print(f"| {label} | {v['us_per_step']:.1f} | {v['plant_steps_per_s']:.3g} |")
     print("\nSpeed goals (us per plant-step; ratio = measured / goal, at most 1 meets it):")
-    print("| goal | path | B | measured | goal | ratio | meets | memory floor | eager floor |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print(
+        "| goal | path | B | measured | goal | ratio | meets | memory floor | eager floor | compiled floor |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in result["targets"]:
         B = f"{r['batch']}" + ("" if r["at_goal_batch"] else " (not the goal's)")
-        floors = [r["memory_floor_us_per_plant_step"], r["eager_floor_us_per_plant_step"]]
+        floors = [r[f"{k}_floor_us_per_plant_step"] for k in ("memory", "eager", "compiled")]
         floors = " | ".join("" if f is None else f"{f:.3g}" for f in floors)
         meets = "yes" if r["meets"] else "no"
         print(

@@ -18,7 +18,10 @@ def made_up_result() -> dict:
                 "reference": {"us_per_plant_step": 400.0},
                 "floor": floor,
             },
-            "4096": {"compiled": {"us_per_plant_step": 2.0}, "floor": {**floor, "field_eval_us": 4096.0}},
+            "4096": {
+                "compiled": {"us_per_plant_step": 2.0},
+                "floor": {**floor, "field_eval_us": 4096.0, "compiled_field_eval_us": 1024.0},
+            },
         },
         "envs": {
             "env_rk4": {"us_per_step": 250.0, "plant_steps_per_s": 4000.0},
@@ -44,6 +47,8 @@ def test_goals_are_ratios_of_measured_over_goal_with_the_floors():
     big = rows["online_b4096", "compiled"]
     assert big["ratio"] == pytest.approx(2.0) and not big["meets"] and big["batch"] == 4096
     assert big["eager_floor_us_per_plant_step"] == pytest.approx((5 * 4096 + 2) / 4096)
+    assert big["compiled_floor_us_per_plant_step"] == pytest.approx((5 * 1024 + 2) / 4096)
+    assert b1["compiled_floor_us_per_plant_step"] is None  # measured only with --compile
     vec = rows["vector_b1024", "vector"]  # 2e5 plant-steps/s is 5 us each, the goal 1e5/s is 10 us
     assert vec["us_per_plant_step"] == pytest.approx(5.0) and vec["ratio"] == pytest.approx(0.5)
     assert vec["memory_floor_us_per_plant_step"] is None

@@ -98,7 +98,8 @@ def _floors_us(floor: dict | None, B: int) -> tuple[float | None, float | None, 
     closed-loop state, the traffic no step can avoid (the physical floor) --, the eager floor:
     the ``evals_per_step`` eager stacked-field evaluations a step makes, plus that copy (what an
     uncompiled step cannot beat), and the compiled floor: as many compiled evaluations of the whole
-    batch, each on a state already in the cache, plus the copy (``None`` without ``--compile``)."""
+    batch, each on a state already in the cache, plus the copy (``None`` without ``--compile`` and
+    below ``BATCH_LAST_MIN`` plants, where the whole step is one graph)."""
     if floor is None:
         return None, None, None
     copy = floor["state_copy_us"] / B
@@ -197,9 +198,9 @@ def bench_online(B: int, reps: int, rounds: int, compile: bool) -> dict:
         "state_copy_us": copy * 1e6,
         "evals_per_step": 5,
     }
-    if compile:  # the formulation the compiled step uses: many columns, traceable
-        fc = StackedField(loop, ones, ones * 0, batch, traceable=True, gather_below=0)
-        fc = fc.batch_last if B >= BATCH_LAST_MIN else fc
+    if compile and B >= BATCH_LAST_MIN:  # the formulation the compiled step uses: columns, traceable
+        # (below BATCH_LAST_MIN a step is one graph, cheaper than five separate calls: no floor)
+        fc = StackedField(loop, ones, ones * 0, batch, traceable=True, gather_below=0).batch_last
         g = compiled(lambda t, S: fc(t, S), dynamic=False)
         with torch.inference_mode():
             field_c = _timed(lambda: g(t, S), reps, rounds)

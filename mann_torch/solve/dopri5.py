@@ -929,6 +929,9 @@ _PAIR_ENTRIES = 2**21
 #: Work sets from which the plants that wait are left out of the evaluations (below, a batch-last
 #: evaluation costs about the same for any number of plants)
 _COMPACT_MIN = 2 * BATCH_LAST_MIN
+#: The per-plant work set is cut to the plants still stepping once this fraction of it waits (an
+#: eighth: a cut costs a copy of the work set's state, a field cut to it and a new stage buffer).
+_CUT_WAITING = 1 / 8
 
 
 def _dense_output_matrix_8() -> np.ndarray:
@@ -963,8 +966,9 @@ class _Columns:
         return M.index_select(self.pdim + M.dim() - 2, idx)
 
     def norms(self, M: Tensor) -> Tensor:
-        """The RMS over ``D`` of each plant's entries of a state matrix, ``(W,)``."""
-        return torch.linalg.vector_norm(M, dim=1 - self.pdim) / math.sqrt(self.D)
+        """The RMS over ``D`` of each plant's entries of a state matrix, ``(W,)`` (a dot product
+        along ``D``: ``vector_norm`` over a strided dim is several times slower)."""
+        return torch.linalg.vecdot(M, M, dim=1 - self.pdim).sqrt_().div_(math.sqrt(self.D))
 
 
 class _PlantSteps:
@@ -1022,10 +1026,14 @@ class _PlantSteps:
         norms = cols.norms(cols.mat(err.div_(tol), W))
         return h * norms.cpu().numpy()
 
-    def coefficients(self) -> Tensor:
+    def coefficients(self, idx: Tensor | None = None) -> Tensor:
         """The last attempt's dense output: ``C`` ``(5, D, W)`` or ``(5, W, D)`` with ``y(t0 + x h) =
-        C_0 + h (x C_1 + .. + x^4 C_4)`` (torchdiffeq's quartic)."""
-        return self.cols.mat(torch.mm(self.Q5, self.KY, out=self.coef), self.W)
+        C_0 + h (x C_1 + .. + x^4 C_4)`` (torchdiffeq's quartic); of the work columns ``idx`` ``(k,)``
+        alone where given (``(5, D, k)`` or ``(5, k, D)``)."""
+        if idx is None:
+            return self.cols.mat(torch.mm(self.Q5, self.KY, out=self.coef), self.W)
+        KY = self.cols.take(self.cols.mat(self.KY, self.W), idx).reshape(8, -1)
+        return self.cols.mat(torch.mm(self.Q5, KY), len(idx))
 
     def accept(self, acc: np.ndarray, every: bool) -> None:
         """Keep ``y1`` (and ``K[0] = K[6]``, first same as last) for the plants ``acc`` ``(W,)``
@@ -1061,7 +1069,7 @@ class _PlantRun:
 
     The *work set* is the plants whose columns are in the stage buffer. In the batch-last layout, a
     field that can be cut to some of its plants (``select``; eager) evaluates only the plants still
-    stepping: when half the work set waits, the work set is cut to the others; each chunk starts
+    stepping: when an eighth of the work set waits, the work set is cut to the others; each chunk starts
     with every plant that has rows in it. Else (and below ``_COMPACT_MIN`` plants) the work set is
     the whole batch, and a plant that does not step is carried with a zero step.
     """
@@ -1183,8 +1191,8 @@ class _PlantRun:
                     if self.base >= self.T:
                         return False
                     continue
-                if self.compact and len(act) >= _COMPACT_MIN and 2 * int((~act).sum()) >= len(act):
-                    self.reform(act)  # half the work set waits: leave it out
+                if self.compact and len(act) >= _COMPACT_MIN and int((~act).sum()) >= _CUT_WAITING * len(act):
+                    self.reform(act)  # an eighth of the work set waits: leave it out
                     act = self.j_w() < self.cend
                 self.step(act)
         except Exception as exc:  # the rows every plant has solved still reach emit
@@ -1260,24 +1268,32 @@ class _PlantRun:
         t1 = t0 + h
         j0 = self.j_w()
         hi = np.where(acc, np.searchsorted(self.ts, t1, side="right"), j0)  # rows in (t0, t1]
-        if (hi > j0).any():
-            C = self.steps.coefficients()
-            over = np.nonzero(hi > self.cend)[0]
+        need = np.nonzero(hi > j0)[0]  # the work columns with output rows in this step
+        if len(need):
+            cols = (j0, hi, t0, t1, h)
+            if 2 * len(need) < len(hi):  # a few plants: the coefficients of their columns alone
+                C = self.steps.coefficients(torch.from_numpy(need).to(self.device))
+                plants = self.plants_of(need)
+                cols = tuple(v[need] for v in cols)
+            else:
+                C, plants = self.steps.coefficients(), self.ids
+            lo_c, hi_c, t0_c, t1_c, h_c = cols
+            over = np.nonzero(hi_c > self.cend)[0]
             if len(over):  # steps past the chunk's end: their dense output kept for the next chunks
-                self.keep(C, over, t0[over], t1[over], h[over], hi[over])
-            self.write(C, j0, hi, t0, t1, h, self.ids)
+                owners = over if plants is None else plants[over]
+                self.keep(C, over, owners, t0_c[over], t1_c[over], h_c[over], hi_c[over])
+            self.write(C, lo_c, hi_c, t0_c, t1_c, h_c, plants)
         self.steps.accept(acc, bool(acc.all()))
         self.t[sl] = np.where(acc, t1, t0)
         self.j[sl] = np.minimum(hi, self.cend)
 
     # -- the dense output ----------------------------------------------------------------------
-    def keep(self, C: Tensor, over: np.ndarray, t0, t1, h, hi) -> None:
-        """Keep the coefficients ``C`` of the work columns ``over`` for their rows past the chunk's
-        end (their steps end at output row ``hi``)."""
+    def keep(self, C: Tensor, over: np.ndarray, plants: np.ndarray, t0, t1, h, hi) -> None:
+        """Keep the coefficients of the columns ``over`` of ``C`` (the plants ``plants``) for their rows
+        past the chunk's end (their steps end at output row ``hi``)."""
         cols = self.cols
         if self.pend is None:
             self.pend = C.new_empty((5, self.D * self.B))
-        plants = self.plants_of(over)
         kept = cols.take(C, torch.from_numpy(over).to(self.device))
         cols.mat(self.pend, self.B).index_copy_(cols.pdim + 1, torch.from_numpy(plants).to(self.device), kept)
         self.pend_t[plants] = np.stack([t0, t1, h], 1)

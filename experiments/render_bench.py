@@ -50,8 +50,10 @@ def targets(r: dict) -> list[tuple[str, float | None, str, float, bool | None]]:
     """``(what, measured, relation, limit, met)`` for each target this run has the figures for."""
     out = []
 
-    def add(what, value, rel, limit):
-        met = None if value is None else (value <= limit if rel == "<=" else value >= limit)
+    def add(what, value, rel, limit):  # limit None: a figure for reference, no target
+        met = None
+        if value is not None and limit is not None:
+            met = value <= limit if rel == "<=" else value >= limit
         out.append((what, value, rel, limit, met))
 
     solo = r["solo"]
@@ -106,6 +108,14 @@ def targets(r: dict) -> list[tuple[str, float | None, str, float, bool | None]]:
                 "<=",
                 1.0,
             )
+    kinds = (r.get("peers") or {}).get("kinds", {})
+    if all("scipy_per_plant_s" in kinds.get(k, {}) for k in ("heterogeneous", "homogeneous")):
+        add(  # the work the plants' own solves need: what a step per plant could reach at best
+            "heterogeneous / homogeneous, s per plant, the SciPy loop (reference)",
+            kinds["heterogeneous"]["scipy_per_plant_s"] / kinds["homogeneous"]["scipy_per_plant_s"],
+            "",
+            None,
+        )
     if "exponent" in r.get("scaling", {}):
         add("cost against state size, fitted exponent", r["scaling"]["exponent"], "<=", 1.0)
     return out
@@ -115,7 +125,8 @@ def render_targets(r: dict) -> str:
     lines = ["| target | measured | limit | met |", "|---|---|---|---|"]
     for what, value, rel, limit, met in targets(r):
         verdict = "–" if met is None else ("yes" if met else "no")
-        lines.append(f"| {what} | {_fmt(value)} | {rel} {limit:g} | {verdict} |")
+        bound = "–" if limit is None else f"{rel} {limit:g}"
+        lines.append(f"| {what} | {_fmt(value)} | {bound} | {verdict} |")
     return "\n".join(lines) + "\n"
 
 

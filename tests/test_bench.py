@@ -165,13 +165,17 @@ def test_targets_read_the_eager_and_the_compiled_batches_and_the_peers():
         "batch_compiled": [row(1024, 0.009, 1.8, 70.0), row(4096, 0.009, 1.4, 75.0)],
         "peers": {
             "kinds": {
-                "homogeneous": {"rows": [peer(16, "fast", 1.0), peer(16, "fast_per_plant", 1.5)]},
+                "homogeneous": {
+                    "scipy_per_plant_s": 2.0,
+                    "rows": [peer(16, "fast", 1.0), peer(16, "fast_per_plant", 1.5)],
+                },
                 "heterogeneous": {
+                    "scipy_per_plant_s": 2.8,
                     "rows": [
                         peer(16, "fast", 1.5),
                         peer(16, "fast_per_plant", 1.1),
                         peer(16, "torchode", 1.2),
-                    ]
+                    ],
                 },
             }
         },
@@ -184,6 +188,9 @@ def test_targets_read_the_eager_and_the_compiled_batches_and_the_peers():
     # ours: the faster of the shared and the per-plant step on each batch
     assert got["B = 16: heterogeneous / homogeneous, s per plant (ours)"] == pytest.approx((1.1, True))
     assert got["B = 16: heterogeneous, ours / torchode, s per plant"] == pytest.approx((1.1 / 1.2, True))
+    ref = "heterogeneous / homogeneous, s per plant, the SciPy loop (reference)"
+    assert got[ref] == pytest.approx((1.4, None))  # no target: the plants' own work
+    assert "| – | – |" in render_bench.render_targets(r)
     assert got["solo compiled, x SciPy (end to end)"] == (0.7, True)
     assert got["cost against state size, fitted exponent"] == (0.5, True)
 

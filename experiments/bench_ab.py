@@ -49,15 +49,19 @@ def _bench_module(src: Path) -> str:
 
 
 def _known(src: Path, extra: list[str]) -> list[str]:
-    """``extra`` without the options the bench of ``src`` does not define (and their values)."""
-    text = (src / (_bench_module(src).replace(".", "/") + ".py")).read_text()
+    """``extra`` without the options the bench of ``src`` does not define (and their values): those
+    its bench module or, from where ``mann-torch bench``'s options moved there, its CLI defines."""
+    paths = [src / (_bench_module(src).replace(".", "/") + ".py"), src / "mann_torch" / "runner" / "cli.py"]
+    text = "".join(p.read_text() for p in paths if p.exists())
     out, skip = [], False
     for a in extra:
         if skip and not a.startswith("--"):
             skip = False
             continue
         skip = False
-        if a.startswith("--") and f'"{a}"' not in text:
+        # ``--no-X``: argparse's negative of a ``--X`` flag (BooleanOptionalAction) is never spelt out
+        name = "--" + a[5:] if a.startswith("--no-") and f'"{a}"' not in text else a
+        if a.startswith("--") and f'"{name}"' not in text:
             skip = True
             continue
         out.append(a)

@@ -235,3 +235,18 @@ def test_the_performance_page_is_its_bench_outputs_rendered():
     assert render_bench.render_page(page, ROOT) == page
     assert not re.search(r"\bissue\s*\d+", page, re.I)
     assert not re.search(r"\b[0-9a-f]{7,40}\b", page)
+
+
+def test_bench_ab_passes_on_the_options_the_other_commit_defines(tmp_path):
+    """experiments/bench_ab.py drops the options a commit's bench does not define: those of its bench
+    module or CLI (where they moved), a ``--no-X`` counting as the flag ``--X``'s negative."""
+    from helpers import ROOT
+
+    from experiments.bench_ab import _known
+
+    extra = ["--no-compile", "--horizon", "2", "--peers", "none", "--no-compile-cache", "--bogus", "3"]
+    assert _known(ROOT, extra) == extra[:-2]
+    old = tmp_path / "mann_torch" / "runner"
+    old.mkdir(parents=True)
+    (old / "bench.py").write_text('p.add_argument("--horizon")\n')
+    assert _known(tmp_path, extra) == ["--horizon", "2"]

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import re
 import signal
 import statistics
 import subprocess
@@ -48,20 +49,28 @@ def _bench_module(src: Path) -> str:
     )
 
 
+def _options(src: Path) -> set[str]:
+    """The options the bench of ``src`` defines, as its own ``--help`` lists them (wherever it
+    parses them: its bench module, or the CLI they later moved to; ``--no-X`` where it has one)."""
+    cmd = [sys.executable, "-c", BOOT, str(src), _bench_module(src), "--help"]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if out.returncode != 0:
+        raise SystemExit(
+            f"bench_ab: the bench of {src} has no --help ({out.returncode}):\n{out.stderr[-2000:]}"
+        )
+    return set(re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", out.stdout))
+
+
 def _known(src: Path, extra: list[str]) -> list[str]:
-    """``extra`` without the options the bench of ``src`` does not define (and their values): those
-    its bench module or, from where ``mann-torch bench``'s options moved there, its CLI defines."""
-    paths = [src / (_bench_module(src).replace(".", "/") + ".py"), src / "mann_torch" / "runner" / "cli.py"]
-    text = "".join(p.read_text() for p in paths if p.exists())
+    """``extra`` without the options the bench of ``src`` does not define (and their values)."""
+    known = _options(src)
     out, skip = [], False
     for a in extra:
         if skip and not a.startswith("--"):
             skip = False
             continue
         skip = False
-        # ``--no-X``: argparse's negative of a ``--X`` flag (BooleanOptionalAction) is never spelt out
-        name = "--" + a[5:] if a.startswith("--no-") and f'"{a}"' not in text else a
-        if a.startswith("--") and f'"{name}"' not in text:
+        if a.startswith("--") and a.split("=", 1)[0] not in known:
             skip = True
             continue
         out.append(a)

@@ -98,8 +98,10 @@ def _floors_us(floor: dict | None, B: int) -> tuple[float | None, float | None, 
     closed-loop state, the traffic no step can avoid (the physical floor) --, the eager floor:
     the ``evals_per_step`` eager stacked-field evaluations a step makes, plus that copy (what an
     uncompiled step cannot beat), and the compiled floor: as many compiled evaluations of the whole
-    batch, each on a state already in the cache, plus the copy (``None`` without ``--compile`` and
-    below ``BATCH_LAST_MIN`` plants, where the whole step is one graph)."""
+    batch at once, each on a state already in the cache, plus the copy: a reference rather than a
+    bound, since the compiled step evaluates big batches in chunks (``None`` without ``--compile``
+    and below ``BATCH_LAST_MIN`` plants, where the batch-first step is one graph that beats five
+    separate calls)."""
     if floor is None:
         return None, None, None
     copy = floor["state_copy_us"] / B

@@ -175,10 +175,13 @@ class _StackedSteps:
     :func:`rk4_step` on it, fused into one graph with ``compile``; dopri5 is torchdiffeq's on the
     ``theta`` rows (the same error norm as the reference path).
 
-    Compiled, a batch of more than :data:`ONLINE_CHUNK` plants whose controller constants are the
-    same for every plant is stepped in chunks of that many columns, each chunk's whole step one
-    graph (one graph per chunk size): a chunk's stages stay in the cache, the whole batch's do not
-    (``docs/online.md``). Each column's arithmetic is the same as unchunked, so the results are too.
+    Compiled, a batch of more than :data:`ONLINE_CHUNK` plants is stepped in chunks of that many
+    columns, each chunk's whole step one graph (one graph per chunk size): a chunk's stages stay in
+    the cache, the whole batch's do not (``docs/online.md``). Each column's arithmetic is the same
+    as unchunked, so the results are too. Only where the field can be cut into chunks of one graph:
+    the controller's constants the same for every plant (else each chunk's would be inputs of a
+    graph of its own) and the plant's functions and the reference shared by the batch
+    (:attr:`~mann_torch.solve.stacked.StackedField.selectable`).
     """
 
     def __init__(
@@ -324,7 +327,10 @@ class OnlineController(nn.Module):
     compile:
         With ``rhs="stacked"`` and RK4: compile one sample interval (``u`` and the RK4 steps) with
         ``torch.compile`` into one graph, on the first :meth:`step` of each batch shape (tens of
-        seconds, then cached on disk); the step a real-time loop wants (docs/online.md).
+        seconds, then cached on disk); the step a real-time loop wants (docs/online.md). A batch
+        of more than :data:`ONLINE_CHUNK` plants that share the controller's constants, the
+        plant's functions and the reference is stepped in chunks of that many, one graph per
+        chunk size (the same results).
         The controller's constants are read when that graph is built (the first step, and after
         :meth:`reset`).
     max_abs_state:

@@ -238,8 +238,8 @@ def test_the_performance_page_is_its_bench_outputs_rendered():
 
 
 def test_bench_ab_passes_on_the_options_the_other_commit_defines(tmp_path):
-    """experiments/bench_ab.py drops the options a commit's bench does not define: those of its bench
-    module or CLI (where they moved), a ``--no-X`` counting as the flag ``--X``'s negative."""
+    """experiments/bench_ab.py drops the options a commit's bench does not define, as that bench's
+    own ``--help`` lists them: a ``--no-X`` only where its ``--X`` flag has one."""
     from helpers import ROOT
 
     from experiments.bench_ab import _known
@@ -248,5 +248,13 @@ def test_bench_ab_passes_on_the_options_the_other_commit_defines(tmp_path):
     assert _known(ROOT, extra) == extra[:-2]
     old = tmp_path / "mann_torch" / "runner"
     old.mkdir(parents=True)
-    (old / "bench.py").write_text('p.add_argument("--horizon")\n')
-    assert _known(tmp_path, extra) == ["--horizon", "2"]
+    (tmp_path / "mann_torch" / "__init__.py").write_text("")
+    (old / "__init__.py").write_text("")
+    (old / "bench.py").write_text(
+        "import argparse\n"
+        "p = argparse.ArgumentParser()\n"
+        'p.add_argument("--horizon")\n'
+        'p.add_argument("--compile", action="store_true")\n'
+        "p.parse_args()\n"
+    )
+    assert _known(tmp_path, extra + ["--compile"]) == ["--horizon", "2", "--compile"]

@@ -3,15 +3,17 @@
 # per process: one torch thread against one SciPy process, BLAS threads at 1.
 #
 #   experiments/quiet_bench.sh full      # the figures of record (hours: see docs/performance.md)
-#   experiments/quiet_bench.sh reduced   # 2 s runs, peers up to B = 1024 (tens of minutes)
+#   experiments/quiet_bench.sh reduced   # 2 s runs, peers at B = 4096 apart (tens of minutes)
 #   experiments/quiet_bench.sh smoke     # every command in its quickest mode, into a temp folder
 #
-# Steps, in order: (1) the whole bench, JSON into docs/bench/cpu.json; (2) the same with glibc's
-# malloc defaults (what a library user's own process gets) into docs/bench/cpu-glibc.json; (3) the
+# Steps, in order: (1) the whole bench, JSON into docs/bench/cpu.json (reduced: and (1b) the
+# peers at B = 4096 alone, beside the eager batch at 4096, into docs/bench/cpu-peers4096.json);
+# (2) the same with glibc's malloc defaults (what a library user's own process gets) into
+# docs/bench/cpu-glibc.json; (3) the
 # regression check, old commit against new in one command (bench_ab.py: whole benches in
 # alternating processes; ab_field.py: the fast solves of both commits in one process, thread CPU
 # time), written under $AB (quote their tables in the commit message; they are not for the
-# repository); (4) the page: docs/performance.md's figures sections rendered from (1) and (2),
+# repository); (4) the page: docs/performance.md's figures sections rendered from (1)--(2),
 # and the targets printed. In full and reduced mode, edit the paragraph above the figures of
 # docs/performance.md afterwards to say which mode gave them.
 #
@@ -36,6 +38,7 @@ full)
         --no-compile-cache)
     AB_ROUNDS=2
     FIELD=(--batches 1,16,1024,4096 --solve 5 --cpu-time --rounds 6)
+    PEERS_BIG=()
     ;;
 reduced)
     OUT=docs/bench
@@ -45,6 +48,8 @@ reduced)
         --no-compile-cache)
     AB_ROUNDS=2
     FIELD=(--batches 1,16,1024 --solve 2 --cpu-time --rounds 4)
+    PEERS_BIG=(--horizon 2 --repeats 1 --batches 4096 --no-compile --no-batch-compile --no-compile-cache
+        --peer-batches 4096)
     ;;
 smoke)
     OUT=$(mktemp -d /tmp/mann_torch_quiet_bench.XXXXXX)
@@ -54,6 +59,7 @@ smoke)
     AB_BENCH=(--quick --peers none)
     AB_ROUNDS=1
     FIELD=(--batches 1,16 --solve 0.05 --cpu-time --rounds 1)
+    PEERS_BIG=()
     ;;
 *)
     echo "quiet_bench.sh: expected full, reduced or smoke, got '$MODE'" >&2
@@ -66,6 +72,12 @@ say() { echo "=== $(date -u +%FT%TZ) $*" >&2; }
 say "(1) mann-torch bench --json ${BENCH[*]} > $OUT/cpu.json"
 $PIN "$PY" -m mann_torch.runner.bench --json "${BENCH[@]}" > "$OUT/cpu.json.tmp"
 mv "$OUT/cpu.json.tmp" "$OUT/cpu.json"
+
+if [ ${#PEERS_BIG[@]} -gt 0 ]; then  # reduced: the peers at B = 4096, which (1) leaves out
+    say "(1b) the peers at B = 4096 > $OUT/cpu-peers4096.json"
+    $PIN "$PY" -m mann_torch.runner.bench --json "${PEERS_BIG[@]}" > "$OUT/cpu-peers4096.json.tmp"
+    mv "$OUT/cpu-peers4096.json.tmp" "$OUT/cpu-peers4096.json"
+fi
 
 say "(2) glibc's malloc defaults > $OUT/cpu-glibc.json"
 $PIN "$PY" -m mann_torch.runner.bench --json --no-retain-freed-memory --no-compile --no-batch-compile \

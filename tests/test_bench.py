@@ -231,7 +231,7 @@ def test_the_performance_page_is_its_bench_outputs_rendered():
 
     page = (ROOT / "docs" / "performance.md").read_text()
     files = [m.group("file") for m in render_bench._SECTION.finditer(page)]
-    assert files == ["docs/bench/cpu.json", "docs/bench/cpu-glibc.json"]
+    assert files == ["docs/bench/cpu.json", "docs/bench/cpu-glibc.json", "docs/bench/cpu-peers4096.json"]
     assert render_bench.render_page(page, ROOT) == page
     assert not re.search(r"\bissue\s*\d+", page, re.I)
     assert not re.search(r"\b[0-9a-f]{7,40}\b", page)

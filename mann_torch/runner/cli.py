@@ -235,24 +235,24 @@ def _integer(lo: int, hi: int | None = None, says: str | None = None):
     return parse
 
 
-def _tolerance(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (0 < value < 1):
-        raise argparse.ArgumentTypeError(f"expected a tolerance between 0 and 1, got {text!r}")
-    return value
+def _real(ok, says: str):
+    """An argparse type: a number for which ``ok(value)`` holds (NaN fails every comparison),
+    refused as ``expected <says>`` otherwise."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not ok(value):
+            raise argparse.ArgumentTypeError(f"expected {says}, got {text!r}")
+        return value
+
+    return parse
 
 
-def _positive_seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (value > 0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
-    return value
+_tolerance = _real(lambda v: 0 < v < 1, "a tolerance between 0 and 1")
+_positive_seconds = _real(lambda v: v > 0 and math.isfinite(v), "a positive number of seconds")
 
 
 def _peers(text: str) -> list[str]:

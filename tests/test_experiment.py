@@ -256,6 +256,30 @@ def test_an_interrupted_run_keeps_the_finished_controllers(tmp_path):
     assert not [p for p in run_dir.iterdir() if ".tmp" in p.name]
 
 
+def test_an_interrupt_after_a_solve_keeps_that_controller(tmp_path, monkeypatch):
+    """An interrupt between a controller's solve and its metrics (its trajectory file written, say)
+    still records it: the one line, metrics.json and the trajectory agree that it finished."""
+    import mann_torch.runner.experiment as experiment
+
+    real, calls = experiment.controller_metrics, []
+
+    def interrupted_once(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(experiment, "controller_metrics", interrupted_once)
+    cfg = load_config(SCEN1, SHORT + ["controllers={nn: {memory: 'off'}, mann: {}}"])
+    with pytest.raises(KeyboardInterrupt) as info:
+        run_experiment(cfg, out_dir=tmp_path)
+    d = info.value.run_dir
+    assert info.value.summary == "1 of 2 controllers finished (nn)"
+    metrics = json.loads((d / "metrics.json").read_text())
+    assert metrics["status"] == "interrupted" and list(metrics["controllers"]) == ["nn"]
+    assert (d / "trajectory_nn.npz").is_file() and not (d / "trajectory_mann.npz").exists()
+
+
 def test_an_interrupt_while_tensorboard_writes_leaves_no_event_files(tmp_path, monkeypatch):
     import mann_torch.outputs.tensorboard as tensorboard
 

@@ -639,26 +639,33 @@ def run_experiment(
     doc = _metrics_doc(cfg, "running", prep.change_times, prep.band, ctrl_metrics, prep.notes, output_errors)
     writes = _Writes(run_dir, output_errors)
     table = ""
+    solved = None  # the controller solved and not yet recorded: (name, trajectory, its status)
+
+    def record(name: str, traj: Trajectory | None, st: dict) -> None:
+        """Write one solved controller's trajectory and add its metrics."""
+        written = False
+        if traj is not None:
+            trajs[name] = traj
+            if cfg.output.save_trajectory:
+                arrays = traj.as_numpy()
+                arrays["complete"] = np.asarray(traj.complete)
+                if not traj.complete and st.get("t_failed") is not None:
+                    arrays["t_failed"] = np.asarray(st["t_failed"], dtype=float)
+                written = writes(atomic_savez, trajectory_file(name, traj.complete), arrays)
+        m = controller_metrics(cfg, traj, st, band=prep.band)
+        if cfg.controllers[name].label:
+            m["label"] = cfg.controllers[name].label
+        if written and not traj.complete:
+            m["trajectory_file"] = trajectory_file(name, False)
+        ctrl_metrics[name] = m
+
     try:
         writes(atomic_write_text, "config.yaml", dump_config(cfg))
-        for name, spec in cfg.controllers.items():
+        for name in cfg.controllers:
             loop, x0 = prep.loops[name]
-            traj, st = solve_controller(cfg, name, loop, x0, progress=progress)
-            written = False
-            if traj is not None:
-                trajs[name] = traj
-                if cfg.output.save_trajectory:
-                    arrays = traj.as_numpy()
-                    arrays["complete"] = np.asarray(traj.complete)
-                    if not traj.complete and st.get("t_failed") is not None:
-                        arrays["t_failed"] = np.asarray(st["t_failed"], dtype=float)
-                    written = writes(atomic_savez, trajectory_file(name, traj.complete), arrays)
-            m = controller_metrics(cfg, traj, st, band=prep.band)
-            if spec.label:
-                m["label"] = spec.label
-            if written and not traj.complete:
-                m["trajectory_file"] = trajectory_file(name, False)
-            ctrl_metrics[name] = m
+            solved = (name, *solve_controller(cfg, name, loop, x0, progress=progress))
+            record(*solved)
+            solved = None
             table = writes.tables(cfg, doc)
             status.try_update(done=len(ctrl_metrics))
         ok = {k: v for k, v in trajs.items() if ctrl_metrics[k]["status"] == "ok"}
@@ -685,6 +692,8 @@ def run_experiment(
             writes.record("status.json", f"could not write {run_dir / 'status.json'}")
     except KeyboardInterrupt as exc:
         doc["status"] = "interrupted"
+        if solved is not None and solved[0] not in ctrl_metrics:  # a solved controller: keep it
+            record(*solved)
         done = list(ctrl_metrics)
         summary = f"{len(done)} of {len(cfg.controllers)} controllers finished ({', '.join(done) or 'none'})"
         writes.tables(cfg, doc)

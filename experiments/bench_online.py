@@ -8,8 +8,8 @@ Times, with one torch thread (``torch.set_num_threads(1)``) and the paper's plan
   right-hand side), the stacked path (``rhs="stacked"``, eager) and, with ``--compile``, the
   compiled stacked path (``compile=True``; the first step's compile time is reported apart);
 * beside them the floors: one eager evaluation of the stacked right-hand side
-  (``StackedField``) at that batch -- an RK4 interval needs four and ``u`` one more -- and one copy
-  of the closed-loop state (the memory traffic a step cannot avoid);
+  (``StackedField``) at that batch -- an RK4 interval needs four, the first of which also gives
+  ``u`` -- and one copy of the closed-loop state (the memory traffic a step cannot avoid);
 * ``StrictFeedbackEnv.step`` (RK4, the default, and torchdiffeq's dopri5) and
   ``StrictFeedbackVectorEnv.step`` at B plants (default 1024), as plant-steps per second, beside
   gymnasium's ``SyncVectorEnv`` of single environments.
@@ -100,7 +100,7 @@ def _floors_us(floor: dict | None, B: int) -> tuple[float | None, float | None, 
     uncompiled step cannot beat), and the compiled floor: as many compiled evaluations of the whole
     batch at once, each on a state already in the cache, plus the copy: a reference rather than a
     bound, since the compiled step evaluates big batches in chunks (``None`` without ``--compile``
-    and below ``BATCH_LAST_MIN`` plants, where the batch-first step is one graph that beats five
+    and below ``BATCH_LAST_MIN`` plants, where the batch-first step is one graph that beats four
     separate calls)."""
     if floor is None:
         return None, None, None
@@ -198,10 +198,10 @@ def bench_online(B: int, reps: int, rounds: int, compile: bool) -> dict:
         "field_eval_us": field * 1e6,
         "field_eval_us_per_plant": field * 1e6 / B,
         "state_copy_us": copy * 1e6,
-        "evals_per_step": 5,
+        "evals_per_step": 4,
     }
     if compile and B >= BATCH_LAST_MIN:  # the formulation the compiled step uses: columns, traceable
-        # (below BATCH_LAST_MIN a step is one graph, cheaper than five separate calls: no floor)
+        # (below BATCH_LAST_MIN a step is one graph, cheaper than four separate calls: no floor)
         fc = StackedField(loop, ones, ones * 0, batch, traceable=True, gather_below=0).batch_last
         g = compiled(lambda t, S: fc(t, S), dynamic=False)
         with torch.inference_mode():
@@ -300,9 +300,10 @@ def main(argv=None) -> dict:
     for B, paths in result["online"].items():
         for name, v in paths.items():
             if name == "floor":
+                needs = v["evals_per_step"]
                 print(
-                    f"| {B} | floor: one stacked-field eval (a step needs 5) | {v['field_eval_us']:.1f} | "
-                    f"{v['field_eval_us_per_plant']:.3f} |"
+                    f"| {B} | floor: one stacked-field eval (a step needs {needs}) | "
+                    f"{v['field_eval_us']:.1f} | {v['field_eval_us_per_plant']:.3f} |"
                 )
                 if "compiled_field_eval_us" in v:
                     us = v["compiled_field_eval_us"]

@@ -109,7 +109,7 @@ def _axpy(y: Tensor, k: Tensor, c) -> Tensor:
     return torch.addcmul(y, k, c) if isinstance(c, Tensor) else torch.add(y, k, alpha=c)
 
 
-def rk4_step(func, t0, t1, y: Tensor) -> Tensor:
+def rk4_step(func, t0, t1, y: Tensor, k1: Tensor | None = None) -> Tensor:
     r"""One step of torchdiffeq's ``"rk4"`` from ``t0`` to ``t1``: Kutta's 3/8 rule.
 
     .. math::
@@ -122,10 +122,11 @@ def rk4_step(func, t0, t1, y: Tensor) -> Tensor:
     state-sized operations per step instead of 17; for big batches they are memory-bound), so that
     a loop of these steps reproduces ``odeint(func, y, t, method="rk4")`` on the same grid to
     rounding. ``t0``, ``t1``: 0-dim tensors, floats, or anything that broadcasts against ``y``
-    (e.g. ``(B, 1)`` times of ``B`` copies each at its own time); ``y`` any shape ``func`` takes.
+    (e.g. ``(B, 1)`` times of ``B`` copies each at its own time); ``y`` any shape ``func`` takes;
+    ``k1``: ``func(t0, y)`` where the caller has it already.
     """
     h = t1 - t0
-    k1 = func(t0, y)
+    k1 = func(t0, y) if k1 is None else k1
     k2 = func(t0 + h * _THIRD, _axpy(y, k1, h * _THIRD))
     k3 = func(t0 + h * _TWO_THIRDS, _axpy(y, _axpy(k2, k1, -_THIRD), h))
     k4 = func(t1, _axpy(y, k1 - k2 + k3, h))
@@ -170,8 +171,8 @@ class _StackedSteps:
 
     The closed loop's state ``S = [x | theta]`` is integrated whole with ``x' = 0`` (:class:`_HeldPlant`),
     so :class:`~mann_torch.solve.stacked.StackedField` -- the one fast formulation -- gives the laws,
-    and its recorded signals give ``u`` at the sample. ``S`` is ``(D, B)`` columns (plants innermost)
-    for batches of ``BATCH_LAST_MIN`` and more, else batch-first ``(*batch, D)``. RK4 is
+    and the evaluation of the first RK4 stage gives ``u`` at the sample. ``S`` is ``(D, B)`` columns
+    (plants innermost) for batches of ``BATCH_LAST_MIN`` and more, else batch-first ``(*batch, D)``. RK4 is
     :func:`rk4_step` on it, fused into one graph with ``compile``; dopri5 is torchdiffeq's on the
     ``theta`` rows (the same error norm as the reference path).
 
@@ -237,18 +238,14 @@ class _StackedSteps:
             return torch.cat([x.reshape(self.B, self.n).t(), S[self.n :]])
         return torch.cat([x, S[..., self.n :]], -1)
 
-    def _u(self, t0: Tensor, S: Tensor) -> Tensor:
-        """eq. u at ``(t0, S)``, ``(*batch,)``, from the stacked field's recorded signals."""
-        Y = S.t().reshape((1,) + self.batch + (self.D,)) if self.columns else S.unsqueeze(0)
-        return self.field.signals(t0.view(1), Y, per_step=False)["u"][0]
-
     def _rk4(self, grid: Tensor, x: Tensor, S: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``(u, S(t_end), max |entry|)`` over the grid ``(substeps + 1,)`` from ``S`` with the measurement
-        ``x`` in its rows: a pure function of its inputs."""
+        ``x`` in its rows: a pure function of its inputs. ``u`` (eq. u at the sample) comes from the
+        first stage's evaluation of the field (:meth:`~mann_torch.solve.stacked.StackedField.with_u`)."""
         S = self.hold(S, x)
-        u = self._u(grid[0], S)
+        k1, u = self.field.with_u(grid[0], S, self.columns)
         for j in range(grid.shape[0] - 1):
-            S = rk4_step(self.f, grid[j], grid[j + 1], S)
+            S = rk4_step(self.f, grid[j], grid[j + 1], S, k1 if j == 0 else None)
         return u, S, torch.maximum(S.abs().amax(), u.abs().amax())
 
     def step(self, grid: Tensor, x: Tensor, S: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -267,7 +264,7 @@ class _StackedSteps:
     def dopri5(self, grid: Tensor, S: Tensor, field: nn.Module, rtol: float, atol: float):
         """``(u, S(t_end))`` by torchdiffeq's dopri5 on the ``theta`` rows of ``S``."""
         n = self.n
-        u = self._u(grid[0], S)
+        u = self.field.with_u(grid[0], S, self.columns)[1]
         x = S[:n] if self.columns else S[..., :n]
         theta = S[n:] if self.columns else S[..., n:]
         theta1 = odeint(field, theta, grid, method="dopri5", rtol=rtol, atol=atol)[-1]

@@ -56,16 +56,22 @@ def _compare(loop, t=0.7, seed=0, x_scale=0.2):
     iv = loop.changes.intervals(0.0, 1.0, loop.n)[0]
     tt = torch.tensor(t, dtype=y.dtype)
     ref = IntervalField(loop, iv.scale, iv.offset)(tt, y)
+    u_ref = loop.evaluate(tt, y, iv.scale, iv.offset, with_derivatives=False).control.u
     for kw in STRATEGIES:
         field = StackedField(loop, iv.scale, iv.offset, y.shape[:-1], **kw)
         got = field(tt, y)
         assert got.shape == ref.shape == y.shape
         assert _rel(got, ref) < ROUNDING, kw
+        # with_u: the same derivative from the same evaluation, and the control it formed (eq. u)
+        d, u = field.with_u(tt, y, columns=False)
+        assert torch.equal(d, got) and u.shape == y.shape[:-1] and _rel(u, u_ref) < ROUNDING, kw
         into = torch.full_like(y, float("nan"))
         assert field(tt, y, out=into) is into and _rel(into, ref) < ROUNDING, kw
         y_T = y.reshape(-1, loop.state_size).t().contiguous()  # the batch-last layout: (D, B) columns
         got_T = field.batch_last(tt, y_T)
         assert _rel(got_T.t().reshape(y.shape), ref) < ROUNDING, kw
+        d_T, u_T = field.with_u(tt, y_T, columns=True)
+        assert torch.equal(d_T, got_T) and _rel(u_T, u_ref) < ROUNDING, kw
         into_T = torch.full_like(y_T, float("nan"))
         assert field.batch_last(tt, y_T, out=into_T) is into_T and torch.equal(into_T, got_T), kw
     return ref

@@ -342,6 +342,16 @@ class StackedField:
         res = self._evaluate(t, state_T, out)
         return out if out is not None else res if res.dim() == 2 else res.view(state_T.shape)
 
+    def with_u(self, t: Tensor, state: Tensor, columns: bool) -> tuple[Tensor, Tensor]:
+        """``(d state / dt, u)`` from one evaluation: the derivative as :meth:`batch_last` gives it
+        (``columns``) or as :meth:`__call__` does, and the control ``u`` (eq. u) ``(*batch,)`` that
+        evaluation formed on the way (what :meth:`signals` records, without a second evaluation)."""
+        S = state if columns or state.dim() == 1 else self._columns(state)
+        res, u = self._evaluate(t, S, None, with_u=True)
+        if columns:
+            return (res if res.dim() == 2 else res.view(state.shape)), u.reshape(self.b)
+        return (res if state.dim() == 1 else res.t().reshape(state.shape)), u.reshape(self.b)
+
     def signals(self, t: Tensor, Y: Tensor, per_step: bool = True) -> dict:
         """The controller's signals at output times ``t`` ``(T,)`` of states ``Y`` ``(T, *batch, D)``.
 
@@ -369,9 +379,10 @@ class StackedField:
         return out
 
     # -- the formulation ----------------------------------------------------------------
-    def _evaluate(self, t: Tensor, S: Tensor, out: Tensor | None, record: bool = False):
-        """The derivative of the columns ``S`` ``(D, *lead, B)`` (into ``out`` if given), or with
-        ``record`` the recorded signals (``t`` then broadcasts against ``(*lead, *batch)``).
+    def _evaluate(self, t: Tensor, S: Tensor, out: Tensor | None, record: bool = False, with_u: bool = False):
+        """The derivative of the columns ``S`` ``(D, *lead, B)`` (into ``out`` if given), with
+        ``with_u`` paired with the control ``u`` ``(*lead, *batch)``, or with ``record`` the recorded
+        signals (``t`` then broadcasts against ``(*lead, *batch)``).
 
         The equations, in the paper's order; how the columns are read and the result written is the
         plan's strategy (``p.how``), and the memory mode's read and write are ``self._memory``'s."""
@@ -429,7 +440,7 @@ class StackedField:
         # 3. the laws of all steps (eqs. nnupdate, memorywrite) and the plant, in state order -- or,
         # recording, the signals
         v = _Step(inp, q, ds, Wd, XW, z, M_r, neg_h, W_norm, mu_norm, es, x_ds, neg_Ks, u, x, x_pb, g_bar)
-        return how.finish(v, S, out)
+        return (how.finish(v, S, out), u.expand(pb)) if with_u else how.finish(v, S, out)
 
     def _x_dot(self, v: _Step, p: _Plan) -> Tensor:
         """The plant's ``x_dot`` (eq. of the strict-feedback plant) as rows ``(n, *cols)``."""

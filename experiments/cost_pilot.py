@@ -73,24 +73,35 @@ def main() -> None:
     for (K, C), s, p in zip(H, solo, pilot):
         print(f"| ({K:g}, {C:g}) | {s:,} | {p:,.0f} |")
     print(f"\nrank correlation of the pilot with the whole solve: {rho:.2f}\n")
-    print("| B | whole s | pilot s | batches cut | split s (pilot included) | split / whole |")
+
+    def solve_split(idx, groups) -> float:
+        t0 = time.perf_counter()
+        for g in groups:
+            bench._integrate("fast_per_plant", loop_of([idx[i] for i in g]), args.horizon, "cpu")
+        return time.perf_counter() - t0
+
+    # the pilot's grouping, and the best any estimate could give: the true costs (each point's
+    # evaluations alone) to cost_groups, and the batch sorted by true cost cut into four
+    print("| B | grouping | estimate s | batches | split s (estimate included) | split / whole |")
     print("|---|---|---|---|---|---|")
     for B in args.batches:
         idx = list(range(B))
+        whole = solve_split(idx, [idx])
         t0 = time.perf_counter()
-        bench._integrate("fast_per_plant", loop_of(idx), args.horizon, "cpu")
-        whole = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        costs = pilot_costs(loop_of(idx), torch.zeros(B, 2, **kw), args.pilot)
+        costs = pilot_costs(loop_of(idx), torch.zeros(B, 2, **kw), args.pilot).tolist()
         t_pilot = time.perf_counter() - t0
-        groups = cost_groups(costs.tolist(), B)
-        for g in groups:
-            bench._integrate("fast_per_plant", loop_of([idx[i] for i in g]), args.horizon, "cpu")
-        split = time.perf_counter() - t0
-        sizes = "+".join(str(len(g)) for g in groups)
-        print(
-            f"| {B} | {whole:.2f} | {t_pilot:.2f} | {sizes} | {split:.2f} | {split / whole:.3f} |", flush=True
-        )
+        true = [solo[i % 16] for i in idx]
+        by_cost = [int(i) for i in np.argsort(true, kind="stable")]
+        quarters = [by_cost[q * B // 4 : (q + 1) * B // 4] for q in range(4)]
+        for name, t_est, groups in (
+            ("pilot estimate, cost_groups", t_pilot, cost_groups(costs, B)),
+            ("true costs, cost_groups", 0.0, cost_groups(true, B)),
+            ("true costs, sorted, 4 batches", 0.0, quarters),
+        ):
+            split = t_est + solve_split(idx, groups)
+            sizes = "+".join(str(len(g)) for g in groups)
+            print(f"| {B} | {name} | {t_est:.2f} | {sizes} | {split:.2f} | {split / whole:.3f} |", flush=True)
+        print(f"| {B} | none (whole: {whole:.2f} s) | | {B} | {whole:.2f} | 1.000 |", flush=True)
 
 
 if __name__ == "__main__":

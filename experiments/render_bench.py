@@ -100,6 +100,14 @@ def targets(r: dict) -> list[tuple[str, float | None, str, float, bool | None]]:
                 "<=",
                 1.2,
             )
+        own = [_peer(r, kind, B, "fast_per_plant") for kind in ("heterogeneous", "homogeneous")]
+        if all(x and x.get("own_plant_evaluations") for x in own):
+            add(  # each plant's evaluations on its own steps: the work ratio at equal cost per evaluation
+                f"B = {B}: heterogeneous / homogeneous, the plants' own evaluations (reference)",
+                own[0]["own_plant_evaluations"] / own[1]["own_plant_evaluations"],
+                "",
+                None,
+            )
         tode = _peer(r, "heterogeneous", B, "torchode")
         if het and tode:
             add(

@@ -149,8 +149,10 @@ def test_targets_read_the_eager_and_the_compiled_batches_and_the_peers():
             "speedup_vs_scipy_loop_integrate": speedup * 1.25,
         }
 
-    def peer(B, name, per_plant):
-        return {"B": B, "peer": name, "per_plant_s": per_plant}
+    def peer(B, name, per_plant, own=None):
+        return {"B": B, "peer": name, "per_plant_s": per_plant} | (
+            {} if own is None else {"own_plant_evaluations": own}
+        )
 
     solo = {
         "ratio": 0.7,
@@ -167,13 +169,13 @@ def test_targets_read_the_eager_and_the_compiled_batches_and_the_peers():
             "kinds": {
                 "homogeneous": {
                     "scipy_per_plant_s": 2.0,
-                    "rows": [peer(16, "fast", 1.0), peer(16, "fast_per_plant", 1.5)],
+                    "rows": [peer(16, "fast", 1.0), peer(16, "fast_per_plant", 1.5, 1000)],
                 },
                 "heterogeneous": {
                     "scipy_per_plant_s": 2.8,
                     "rows": [
                         peer(16, "fast", 1.5),
-                        peer(16, "fast_per_plant", 1.1),
+                        peer(16, "fast_per_plant", 1.1, 1450),
                         peer(16, "torchode", 1.2),
                     ],
                 },
@@ -190,6 +192,8 @@ def test_targets_read_the_eager_and_the_compiled_batches_and_the_peers():
     assert got["B = 16: heterogeneous, ours / torchode, s per plant"] == pytest.approx((1.1 / 1.2, True))
     ref = "heterogeneous / homogeneous, s per plant, the SciPy loop (reference)"
     assert got[ref] == pytest.approx((1.4, None))  # no target: the plants' own work
+    own = "B = 16: heterogeneous / homogeneous, the plants' own evaluations (reference)"
+    assert got[own] == pytest.approx((1.45, None))
     assert "| – | – |" in render_bench.render_targets(r)
     assert got["solo compiled, x SciPy (end to end)"] == (0.7, True)
     assert got["cost against state size, fitted exponent"] == (0.5, True)
@@ -207,6 +211,13 @@ def test_peers_agree_and_torchode_is_optional():
         for row in kind["rows"]:
             assert row["max_abs_diff_vs_first"] < 1e-6, row  # to the tolerance of one another
             assert row["nfe"] > 0 and row["plant_evaluations"] >= row["nfe"]
+            if row["peer"] == "fast_per_plant":  # the plants' own steps: no more than evaluated
+                assert 0 < row["own_plant_evaluations"] <= row["plant_evaluations"]
+            else:
+                assert "own_plant_evaluations" not in row
+    cpu = torch.device("cpu")  # one plant: its own evaluations are the solve's
+    _, nfe, pe, own = bench._integrate("fast_per_plant", bench._peer_loop("heterogeneous", 1, cpu), 0.2, cpu)
+    assert own == nfe == pe
 
 
 def test_torchode_peer_runs_the_stacked_field():
@@ -215,7 +226,7 @@ def test_torchode_peer_runs_the_stacked_field():
     )
     torch.set_num_threads(1)
     loop = bench._peer_loop("heterogeneous", 4, torch.device("cpu"))
-    y_ode, nfe, pe = bench._integrate("torchode", loop, 0.2, torch.device("cpu"))
+    y_ode, nfe, pe, _ = bench._integrate("torchode", loop, 0.2, torch.device("cpu"))
     y_ours, *_ = bench._integrate("fast_per_plant", loop, 0.2, torch.device("cpu"))
     assert y_ode.shape == (4, loop.state_size) and pe == 4 * nfe
     assert (y_ode - y_ours).abs().max() < 1e-6

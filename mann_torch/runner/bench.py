@@ -529,15 +529,21 @@ def torchode_available() -> str | None:
     return None
 
 
-def _integrate(peer: str, loop: ClosedLoop, horizon: float, device) -> tuple[torch.Tensor, int, int]:
+def _integrate(
+    peer: str, loop: ClosedLoop, horizon: float, device
+) -> tuple[torch.Tensor, int, int, int | None]:
     """``peer`` over each interval between changes of ``loop`` (output at the interval's ends):
-    the final state ``(B, D)``, the evaluations of the batch and the plant-evaluations."""
+    the final state ``(B, D)``, the evaluations of the batch, the plant-evaluations, and with a
+    step per plant the evaluations its plants make on their own steps (``2 + 6`` per step attempt
+    each: what each would make solved alone, the carried waiting plants not counted; else
+    ``None``)."""
     from torchdiffeq import odeint
 
     y = loop.initial_state(torch.zeros(loop.n, dtype=torch.float64, device=device))
     batch = y.shape[:-1]
     B = math.prod(batch)
     nfe = plant_evals = 0
+    own = 0 if peer == "fast_per_plant" else None
     with torch.inference_mode():
         for iv in loop.changes.intervals(0.0, horizon, loop.n, dtype=y.dtype, device=device):
             field = StackedField(loop, iv.scale, iv.offset, batch)
@@ -552,6 +558,8 @@ def _integrate(peer: str, loop: ClosedLoop, horizon: float, device) -> tuple[tor
                     step_control="shared" if peer == "fast" else "per_plant",
                 )
                 y, nfe, plant_evals = sol.y[-1], nfe + sol.nfe, plant_evals + sol.plant_evaluations
+                if own is not None:
+                    own += int((2 + 6 * (sol.plant_accepted + sol.plant_rejected)).sum())
             elif peer == "torchdiffeq":
                 calls = [0]
 
@@ -581,7 +589,7 @@ def _integrate(peer: str, loop: ClosedLoop, horizon: float, device) -> tuple[tor
                 nfe, plant_evals = nfe + calls, plant_evals + calls * B
             else:
                 raise ValueError(f"peer {peer!r}: expected one of {PEERS}")
-    return y, nfe, plant_evals
+    return y, nfe, plant_evals, own
 
 
 def _scipy_per_plant(kind: str, horizon: float, repeats: int, solo_solve_s: float) -> float:
@@ -614,7 +622,8 @@ def bench_peers(
     """(e): every peer on the homogeneous and the heterogeneous batch at each B (module docstring).
 
     Per row: the peer's median seconds for the batch, seconds per plant, evaluations of the batch,
-    plant-evaluations, microseconds per plant-evaluation, the speed-up over the SciPy loop
+    plant-evaluations (with a step per plant also the plants' own, :func:`_integrate`),
+    microseconds per plant-evaluation, the speed-up over the SciPy loop
     (SciPy's seconds per plant over the peer's) and the largest difference of its final states
     from ours (shared step)."""
     missing = torchode_available()
@@ -630,7 +639,7 @@ def bench_peers(
             for peer in peers:
                 say(f"  peers, {kind}, B = {B}: {peer}")
                 _integrate(peer, loop, min(horizon, 0.05), device)  # one-time lazy initialisation
-                med, times, (y, nfe, pe) = _median_time(
+                med, times, (y, nfe, pe, own) = _median_time(
                     lambda p=peer, lp=loop: _integrate(p, lp, horizon, device), repeats, device
                 )
                 if ref is None:
@@ -648,6 +657,7 @@ def bench_peers(
                         "speedup_vs_scipy_loop": scipy_pp / (med / B),
                         "max_abs_diff_vs_first": float((y - ref).abs().max()),
                     }
+                    | ({} if own is None else {"own_plant_evaluations": own})
                 )
         out["kinds"][kind] = {"scipy_per_plant_s": scipy_pp, "rows": rows}
     return out

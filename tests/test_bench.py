@@ -203,7 +203,7 @@ def test_peers_agree_and_torchode_is_optional():
     """Section (e): every peer integrates the same batch to the tolerance; torchode where installed
     (else left out, saying why)."""
     torch.set_num_threads(1)
-    out = bench.bench_peers([3], 0.2, 1, torch.device("cpu"), solo_solve_s=0.1)
+    out = bench.bench_peers([3], 0.2, 1, torch.device("cpu"))
     have = bench.torchode_available() is None
     assert out["peers"] == [p for p in bench.PEERS if have or p != "torchode"]
     assert out["torchode"] == ("installed" if have else bench.torchode_available())

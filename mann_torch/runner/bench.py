@@ -27,7 +27,8 @@ Five measurements, on the same machine, tolerances and initial weights:
     output at its ends only: ours with the shared step and with a step per plant, torchdiffeq's
     ``odeint`` (shared step) and torchode's ``Dopri5`` with its per-sample ``IntegralController``
     (where the optional ``torchode`` is installed; eager: torchode compiles with TorchScript, which
-    needs a scriptable right-hand side), against the SciPy loop (one ``solve_ivp`` run per plant);
+    needs a scriptable right-hand side), against the SciPy loop (one ``solve_ivp`` run per plant,
+    its seconds per plant the mean over 16 plants of each kind);
     on a *homogeneous* batch (the paper's gains, seeded weights) and a *heterogeneous* one (16
     gain points tiled: ``K = 5, 8, .., 50``, ``C_w = C_v`` cycling through 5, 10, 20, 40), B in
     {16, 256, 1024, 4096}: seconds per plant and the speed-up over the SciPy loop.
@@ -592,16 +593,15 @@ def _integrate(
     return y, nfe, plant_evals, own
 
 
-def _scipy_per_plant(kind: str, horizon: float, repeats: int, solo_solve_s: float) -> float:
-    """SciPy's solve seconds per plant: the solo run's (homogeneous), or the mean over the
-    heterogeneous gain points (each solved ``repeats`` times, the median taken)."""
-    if kind == "homogeneous":
-        return solo_solve_s
+def _scipy_per_plant(kind: str, horizon: float, repeats: int) -> float:
+    """SciPy's solve seconds per plant: the mean over 16 plants (initial weights
+    ``uniform_weights(i)``, ``i < 16``), each solved ``repeats`` times (the median taken), at the
+    paper's gains (``homogeneous``) or at the :data:`HETEROGENEOUS` gain points: both kinds the
+    same number of runs, so that their ratio does not rest on one run."""
     times = []
     for i, (K, C) in enumerate(HETEROGENEOUS):
-        oracle = scipy_loop.PaperClosedLoop(
-            scipy_loop.uniform_weights(i), memory="dynamic", K=K, C_w=C, C_v=C
-        )
+        gains = {} if kind == "homogeneous" else dict(K=K, C_w=C, C_v=C)
+        oracle = scipy_loop.PaperClosedLoop(scipy_loop.uniform_weights(i), memory="dynamic", **gains)
         runs = [
             scipy_loop.simulate_scipy(oracle, 1, t_end=horizon, rtol=RTOL, atol=ATOL).solve_s
             for _ in range(max(1, repeats))
@@ -615,7 +615,6 @@ def bench_peers(
     horizon: float,
     repeats: int,
     device,
-    solo_solve_s: float,
     peers: Sequence[str] = PEERS,
     say: Callable[[str], None] = lambda s: None,
 ) -> dict:
@@ -631,7 +630,7 @@ def bench_peers(
     out = {"peers": list(peers), "torchode": missing or "installed", "kinds": {}}
     for kind in ("homogeneous", "heterogeneous"):
         say(f"  peers, {kind}: SciPy loop")
-        scipy_pp = _scipy_per_plant(kind, horizon, repeats, solo_solve_s)
+        scipy_pp = _scipy_per_plant(kind, horizon, repeats)
         rows = []
         for B in batches:
             loop = _peer_loop(kind, B, device)
@@ -802,7 +801,6 @@ def run_benchmark(
             cfg["horizon"],
             cfg["peer_repeats"],
             dev,
-            result["solo"]["scipy_solve_s"],
             peers,
             say,
         )

@@ -1,16 +1,20 @@
-r"""Does a pilot solve rank a heterogeneous batch well enough to group it by cost? (issue of record:
-groups of similar cost, ``docs/performance.md``).
+r"""Does grouping a heterogeneous batch by cost pay, with a pilot's estimate or with the true costs?
+(issue of record: groups of similar cost, ``docs/performance.md``).
 
 Usage (a quiet machine, one torch thread)::
 
     OMP_NUM_THREADS=1 .venv/bin/python experiments/cost_pilot.py [--horizon 10] [--pilot 0.5]
 
 The bench's heterogeneous batch (:data:`~mann_torch.runner.bench.HETEROGENEOUS`: 16 gain points
-tiled) is solved with the fast solver's per-plant steps over the horizon: whole, and split into the
-batches :func:`~mann_torch.runner.batching.cost_groups` cuts from the costs
-:func:`~mann_torch.runner.batching.pilot_costs` estimates over the first ``--pilot`` seconds
-(pilot included in the split's time). Also each gain point solved alone (its true cost) beside
-its pilot estimate, and their rank correlation.
+tiled, seeded weights) is solved with the fast solver's per-plant steps over the horizon: whole,
+and split three ways, each part the same plants as in the whole batch (their seeded weights):
+the batches :func:`~mann_torch.runner.batching.cost_groups` cuts from the costs
+:func:`~mann_torch.runner.batching.pilot_costs` estimates over the first ``--pilot`` seconds (the
+pilot's time included in the split's), those it cuts from the true costs (each plant's
+evaluations on its own steps in the whole solve: what it makes solved alone, the best any
+estimate could give), and the plants sorted by true cost cut into four equal batches. First, for
+a batch of the 16 gain points, each plant's true cost beside its pilot estimate, and their rank
+correlation.
 """
 
 from __future__ import annotations
@@ -64,33 +68,34 @@ def main() -> None:
         f"commit {commit.stdout.strip()}\n"
     )
     print(f"heterogeneous batch, scenario 1, horizon {args.horizon:g} s, pilot {args.pilot:g} s\n")
-    solo = [bench._integrate("fast_per_plant", loop_of([i]), args.horizon, "cpu")[1] for i in range(16)]
-    pilot = pilot_costs(loop_of(list(range(16))), torch.zeros(16, 2, **kw), args.pilot).tolist()
+
+    def solve(loop, index=None) -> tuple[float, list[int]]:
+        """Seconds and each plant's own evaluations, the per-plant step on ``loop``'s plants ``index``
+        (after a short solve of the same shape: its one-time initialisation is not timed)."""
+        bench._integrate("fast_per_plant", loop, 0.05, "cpu", index)
+        t0 = time.perf_counter()
+        own = bench._integrate("fast_per_plant", loop, args.horizon, "cpu", index)[3]
+        return time.perf_counter() - t0, own.tolist()
+
+    loop16 = loop_of(list(range(16)))
+    true16 = solve(loop16)[1]
+    pilot = pilot_costs(loop16, torch.zeros(16, 2, **kw), args.pilot).tolist()
     ranks = lambda v: np.argsort(np.argsort(v))  # noqa: E731
-    rho = float(np.corrcoef(ranks(solo), ranks(pilot))[0, 1])
-    print("| gain point (K, C_w = C_v) | evaluations alone | pilot estimate |")
+    rho = float(np.corrcoef(ranks(true16), ranks(pilot))[0, 1])
+    print("| gain point (K, C_w = C_v) | evaluations, own steps | pilot estimate |")
     print("|---|---|---|")
-    for (K, C), s, p in zip(H, solo, pilot):
+    for (K, C), s, p in zip(H, true16, pilot):
         print(f"| ({K:g}, {C:g}) | {s:,} | {p:,.0f} |")
     print(f"\nrank correlation of the pilot with the whole solve: {rho:.2f}\n")
 
-    def solve_split(idx, groups) -> float:
-        t0 = time.perf_counter()
-        for g in groups:
-            bench._integrate("fast_per_plant", loop_of([idx[i] for i in g]), args.horizon, "cpu")
-        return time.perf_counter() - t0
-
-    # the pilot's grouping, and the best any estimate could give: the true costs (each point's
-    # evaluations alone) to cost_groups, and the batch sorted by true cost cut into four
     print("| B | grouping | estimate s | batches | split s (estimate included) | split / whole |")
     print("|---|---|---|---|---|---|")
     for B in args.batches:
-        idx = list(range(B))
-        whole = solve_split(idx, [idx])
+        loop = loop_of(list(range(B)))
+        whole, true = solve(loop)
         t0 = time.perf_counter()
-        costs = pilot_costs(loop_of(idx), torch.zeros(B, 2, **kw), args.pilot).tolist()
+        costs = pilot_costs(loop, torch.zeros(B, 2, **kw), args.pilot).tolist()
         t_pilot = time.perf_counter() - t0
-        true = [solo[i % 16] for i in idx]
         by_cost = [int(i) for i in np.argsort(true, kind="stable")]
         quarters = [by_cost[q * B // 4 : (q + 1) * B // 4] for q in range(4)]
         for name, t_est, groups in (
@@ -98,7 +103,7 @@ def main() -> None:
             ("true costs, cost_groups", 0.0, cost_groups(true, B)),
             ("true costs, sorted, 4 batches", 0.0, quarters),
         ):
-            split = t_est + solve_split(idx, groups)
+            split = t_est + sum(solve(loop, g)[0] for g in groups)
             sizes = "+".join(str(len(g)) for g in groups)
             print(f"| {B} | {name} | {t_est:.2f} | {sizes} | {split:.2f} | {split / whole:.3f} |", flush=True)
         print(f"| {B} | none (whole: {whole:.2f} s) | | {B} | {whole:.2f} | 1.000 |", flush=True)

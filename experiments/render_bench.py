@@ -209,7 +209,7 @@ def render(r: dict, name: str = "") -> str:
             "",
             "Peers on the same stacked right-hand side, each interval between changes solved with output at "
             f"its ends (torchode: {pe['torchode']}); seconds per plant and the speed-up over the SciPy loop "
-            "(one `solve_ivp` run per plant):",
+            "(one `solve_ivp` run per plant, its seconds per plant the mean over 16 plants):",
         ]
         for kind, k in pe["kinds"].items():
             peers = pe["peers"]

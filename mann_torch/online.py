@@ -171,10 +171,11 @@ class _StackedSteps:
 
     The closed loop's state ``S = [x | theta]`` is integrated whole with ``x' = 0`` (:class:`_HeldPlant`),
     so :class:`~mann_torch.solve.stacked.StackedField` -- the one fast formulation -- gives the laws,
-    and the evaluation of the first RK4 stage gives ``u`` at the sample. ``S`` is ``(D, B)`` columns
-    (plants innermost) for batches of ``BATCH_LAST_MIN`` and more, else batch-first ``(*batch, D)``. RK4 is
-    :func:`rk4_step` on it, fused into one graph with ``compile``; dopri5 is torchdiffeq's on the
-    ``theta`` rows (the same error norm as the reference path).
+    and the evaluation of the first RK4 stage gives ``u`` at the sample (dopri5: an evaluation of its
+    own). ``S`` is ``(D, B)`` columns (plants innermost) for batches of ``BATCH_LAST_MIN`` and more,
+    else batch-first ``(*batch, D)``. RK4 is :func:`rk4_step` on it, fused into one graph with
+    ``compile``; dopri5 is torchdiffeq's on the ``theta`` rows (the same error norm as the reference
+    path).
 
     Compiled, a batch of more than :data:`ONLINE_CHUNK` plants is stepped in chunks of that many
     columns, each chunk's whole step one graph (one graph per chunk size): a chunk's stages stay in

@@ -9,6 +9,8 @@ import torch
 
 from experiments import render_bench
 from mann_torch.runner import bench, cli
+from mann_torch.solve.dopri5 import dopri5
+from mann_torch.solve.stacked import StackedField
 
 QUICK = ["--quick", "--json", "--no-retain-freed-memory"]  # the test process's malloc left as it is
 
@@ -215,9 +217,25 @@ def test_peers_agree_and_torchode_is_optional():
                 assert 0 < row["own_plant_evaluations"] <= row["plant_evaluations"]
             else:
                 assert "own_plant_evaluations" not in row
-    cpu = torch.device("cpu")  # one plant: its own evaluations are the solve's
-    _, nfe, pe, own = bench._integrate("fast_per_plant", bench._peer_loop("heterogeneous", 1, cpu), 0.2, cpu)
-    assert own == nfe == pe
+    # each plant's own evaluations in the batch are those of its solve alone (one interval: exact)
+    cpu = torch.device("cpu")
+    loop = bench._peer_loop("heterogeneous", 3, cpu)
+    _, _, pe, own = bench._integrate("fast_per_plant", loop, 0.2, cpu)
+    assert own.shape == (3,) and int(own.sum()) <= pe
+    y = loop.initial_state(torch.zeros(2, dtype=torch.float64))
+    iv = loop.changes.intervals(0.0, 0.2, 2, dtype=y.dtype)[0]
+    field = StackedField(loop, iv.scale, iv.offset, (3,))
+    t = torch.tensor([iv.t_start, iv.t_end], dtype=y.dtype)
+    for i in range(3):
+        alone = dopri5(field.select(torch.tensor([i])), y[i : i + 1], t, rtol=bench.RTOL, atol=bench.ATOL)
+        assert int(own[i]) == alone.nfe
+    # index: those plants of the batch, the same plants
+    y_all, *_ = bench._integrate("fast_per_plant", loop, 0.2, cpu)
+    y_two, _, _, own_two = bench._integrate("fast_per_plant", loop, 0.2, cpu, index=[2, 0])
+    torch.testing.assert_close(y_two, y_all[[2, 0]], rtol=1e-10, atol=1e-12)
+    assert own_two.tolist() == own[[2, 0]].tolist()
+    with pytest.raises(ValueError, match="index: only for our peers"):
+        bench._integrate("torchdiffeq", loop, 0.2, cpu, index=[0])
 
 
 def test_torchode_peer_runs_the_stacked_field():

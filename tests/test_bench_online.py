@@ -10,7 +10,7 @@ from experiments.bench_online import TARGETS, main, targets
 
 
 def made_up_result() -> dict:
-    floor = dict(field_eval_us=10.0, state_copy_us=2.0, evals_per_step=5)
+    floor = dict(field_eval_us=10.0, state_copy_us=2.0, evals_per_step=4)
     return {
         "online": {
             "1": {
@@ -42,12 +42,12 @@ def test_goals_are_ratios_of_measured_over_goal_with_the_floors():
     b1 = rows["online_b1", "stacked"]
     assert b1["ratio"] == pytest.approx(0.5) and b1["meets"] and b1["at_goal_batch"]
     assert b1["memory_floor_us_per_plant_step"] == pytest.approx(2.0)
-    assert b1["eager_floor_us_per_plant_step"] == pytest.approx(52.0)  # 5 evaluations + the copy
+    assert b1["eager_floor_us_per_plant_step"] == pytest.approx(42.0)  # 4 evaluations + the copy
     assert not rows["online_b1", "reference"]["meets"]
     big = rows["online_b4096", "compiled"]
     assert big["ratio"] == pytest.approx(2.0) and not big["meets"] and big["batch"] == 4096
-    assert big["eager_floor_us_per_plant_step"] == pytest.approx((5 * 4096 + 2) / 4096)
-    assert big["compiled_floor_us_per_plant_step"] == pytest.approx((5 * 1024 + 2) / 4096)
+    assert big["eager_floor_us_per_plant_step"] == pytest.approx((4 * 4096 + 2) / 4096)
+    assert big["compiled_floor_us_per_plant_step"] == pytest.approx((4 * 1024 + 2) / 4096)
     assert b1["compiled_floor_us_per_plant_step"] is None  # measured only with --compile
     vec = rows["vector_b1024", "vector"]  # 2e5 plant-steps/s is 5 us each, the goal 1e5/s is 10 us
     assert vec["us_per_plant_step"] == pytest.approx(5.0) and vec["ratio"] == pytest.approx(0.5)

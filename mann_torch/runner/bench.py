@@ -531,23 +531,32 @@ def torchode_available() -> str | None:
 
 
 def _integrate(
-    peer: str, loop: ClosedLoop, horizon: float, device
-) -> tuple[torch.Tensor, int, int, int | None]:
+    peer: str, loop: ClosedLoop, horizon: float, device, index: Sequence[int] | None = None
+) -> tuple[torch.Tensor, int, int, torch.Tensor | None]:
     """``peer`` over each interval between changes of ``loop`` (output at the interval's ends):
     the final state ``(B, D)``, the evaluations of the batch, the plant-evaluations, and with a
-    step per plant the evaluations its plants make on their own steps (``2 + 6`` per step attempt
-    each: what each would make solved alone, the carried waiting plants not counted; else
-    ``None``)."""
+    step per plant each plant's evaluations on its own steps ``(B,)`` (``2 + 6`` per step attempt
+    and interval: what it makes solved alone, to the rounding of its step decisions; the carried
+    waiting plants not counted), else ``None``. ``index`` (ours only): solve only those plants of
+    the batch, the same plants (:meth:`~mann_torch.solve.stacked.StackedField.select`)."""
     from torchdiffeq import odeint
 
     y = loop.initial_state(torch.zeros(loop.n, dtype=torch.float64, device=device))
+    whole = y.shape[:-1]
+    if index is not None:
+        if peer not in ("fast", "fast_per_plant"):
+            raise ValueError(f"index: only for our peers, not {peer!r}")
+        index = torch.as_tensor(list(index), dtype=torch.int64, device=device)
+        y = y.reshape(-1, y.shape[-1])[index]
     batch = y.shape[:-1]
     B = math.prod(batch)
     nfe = plant_evals = 0
-    own = 0 if peer == "fast_per_plant" else None
+    own = torch.zeros(B, dtype=torch.int64) if peer == "fast_per_plant" else None
     with torch.inference_mode():
         for iv in loop.changes.intervals(0.0, horizon, loop.n, dtype=y.dtype, device=device):
-            field = StackedField(loop, iv.scale, iv.offset, batch)
+            field = StackedField(loop, iv.scale, iv.offset, whole)
+            if index is not None:
+                field = field.select(index)
             t = torch.tensor([iv.t_start, iv.t_end], dtype=y.dtype, device=device)
             if peer in ("fast", "fast_per_plant"):
                 sol = dopri5(
@@ -560,7 +569,7 @@ def _integrate(
                 )
                 y, nfe, plant_evals = sol.y[-1], nfe + sol.nfe, plant_evals + sol.plant_evaluations
                 if own is not None:
-                    own += int((2 + 6 * (sol.plant_accepted + sol.plant_rejected)).sum())
+                    own += 2 + 6 * (sol.plant_accepted + sol.plant_rejected).reshape(B).cpu()
             elif peer == "torchdiffeq":
                 calls = [0]
 
@@ -656,7 +665,7 @@ def bench_peers(
                         "speedup_vs_scipy_loop": scipy_pp / (med / B),
                         "max_abs_diff_vs_first": float((y - ref).abs().max()),
                     }
-                    | ({} if own is None else {"own_plant_evaluations": own})
+                    | ({} if own is None else {"own_plant_evaluations": int(own.sum())})
                 )
         out["kinds"][kind] = {"scipy_per_plant_s": scipy_pp, "rows": rows}
     return out

@@ -321,7 +321,7 @@ class StackedField:
                     where[st.mu_index(i, j)] = n + n * R + (k * N + i) * n_s + j
         self._scatter = torch.tensor(where, **kw)
 
-    # -- the three ways in --------------------------------------------------------------
+    # -- the four ways in ---------------------------------------------------------------
     def __call__(self, t: Tensor, state: Tensor, out: Tensor | None = None) -> Tensor:
         """``d state / dt`` ``(*batch, D)`` of a batch-first state; ``out``: a tensor of that shape to
         write it into."""

@@ -3,7 +3,7 @@
 # per process: one torch thread against one SciPy process, BLAS threads at 1.
 #
 #   experiments/quiet_bench.sh full      # the figures of record (hours: see docs/performance.md)
-#   experiments/quiet_bench.sh reduced   # 2 s runs, peers at B = 4096 apart (tens of minutes)
+#   experiments/quiet_bench.sh reduced   # 2 s runs, medians of 3, peers at B = 4096 apart (tens of minutes)
 #   experiments/quiet_bench.sh smoke     # every command in its quickest mode, into a temp folder
 #
 # Steps, in order: (1) the whole bench, JSON into docs/bench/cpu.json (reduced: and (1b) the
@@ -42,13 +42,13 @@ full)
     ;;
 reduced)
     OUT=docs/bench
-    BENCH=(--horizon 2 --repeats 1 --peer-batches 16,256,1024)
-    GLIBC=(--horizon 2 --repeats 1 --batches 1024,4096)
+    BENCH=(--horizon 2 --repeats 3 --peer-repeats 3 --peer-batches 16,256,1024)
+    GLIBC=(--horizon 2 --repeats 3 --batches 1024,4096)
     AB_BENCH=(--no-compile --no-batch-compile --batches 1,16,1024,4096 --horizon 2 --repeats 1 --peers none
         --no-compile-cache)
     AB_ROUNDS=2
     FIELD=(--batches 1,16,1024 --solve 2 --cpu-time --rounds 4)
-    PEERS_BIG=(--horizon 2 --repeats 1 --batches 4096 --no-compile --no-batch-compile --no-compile-cache
+    PEERS_BIG=(--horizon 2 --repeats 3 --peer-repeats 3 --batches 4096 --no-compile --no-batch-compile --no-compile-cache
         --peer-batches 4096)
     ;;
 smoke)

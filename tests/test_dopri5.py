@@ -357,7 +357,7 @@ def test_per_plant_steps_give_each_plant_its_solo_solve(B, chunk):
     f, sol, solos = _solo_and_batch(_gain_loops(B), t, solo_every=max(1, B // 6), **kw)
     Y = sol.y if chunk is None else torch.cat(rows)
     assert Y.shape == (len(t), B, f.D)
-    own = 2 + 6 * (sol.plant_accepted + sol.plant_rejected)
+    own = sol.plant_own_evaluations
     assert sol.nfe == int(own.max()) or chunk is not None  # a chunk may wait for its slowest plant
     for b, solo in solos:
         assert int(own[b]) == solo.nfe, b
@@ -393,10 +393,10 @@ def test_per_plant_steps_of_an_unbatched_state_and_a_two_dim_batch():
         for k in range(3):
             alone = dopri5(lambda t, y, M=A[i, k]: M @ y, y0[i, k], t, rtol=1e-10, atol=1e-12)
             assert (sol.y[:, i, k] - alone.y).abs().max() < STEP_FOR_STEP_TOL
-            assert int(2 + 6 * (sol.plant_accepted[i, k] + sol.plant_rejected[i, k])) == alone.nfe
+            assert int(sol.plant_own_evaluations[i, k]) == alone.nfe
     one = dopri5(lambda t, y: A[0, 0] @ y, y0[0, 0], t, step_control="per_plant")  # unbatched: as shared
     plain = dopri5(lambda t, y: A[0, 0] @ y, y0[0, 0], t)
-    assert torch.equal(one.y, plain.y) and one.plant_accepted is None
+    assert torch.equal(one.y, plain.y) and one.plant_accepted is None and one.plant_own_evaluations is None
 
 
 def test_per_plant_failures_name_the_plant_and_bad_options_are_refused():

@@ -98,7 +98,7 @@ def pilot_costs(
     field = StackedField(loop, iv.scale, iv.offset, y0.shape[:-1])
     t = torch.tensor([iv.t_start, min(iv.t_end, float(pilot_s))], dtype=y0.dtype, device=y0.device)
     sol = dopri5(field, y0, t, rtol=rtol, atol=atol, step_control="per_plant")
-    return 2 + 6 * (sol.plant_accepted + sol.plant_rejected).reshape(-1)
+    return sol.plant_own_evaluations.reshape(-1)
 
 
 def cost_groups(

@@ -535,9 +535,9 @@ def _integrate(
 ) -> tuple[torch.Tensor, int, int, torch.Tensor | None]:
     """``peer`` over each interval between changes of ``loop`` (output at the interval's ends):
     the final state ``(B, D)``, the evaluations of the batch, the plant-evaluations, and with a
-    step per plant each plant's evaluations on its own steps ``(B,)`` (``2 + 6`` per step attempt
-    and interval: what it makes solved alone, to the rounding of its step decisions; the carried
-    waiting plants not counted), else ``None``. ``index`` (ours only): solve only those plants of
+    step per plant each plant's evaluations on its own steps ``(B,)`` (summed over the intervals:
+    :attr:`~mann_torch.solve.dopri5.Solution.plant_own_evaluations`; the carried waiting plants
+    not counted), else ``None``. ``index`` (ours only): solve only those plants of
     the batch, the same plants (:meth:`~mann_torch.solve.stacked.StackedField.select`)."""
     from torchdiffeq import odeint
 
@@ -569,7 +569,7 @@ def _integrate(
                 )
                 y, nfe, plant_evals = sol.y[-1], nfe + sol.nfe, plant_evals + sol.plant_evaluations
                 if own is not None:
-                    own += 2 + 6 * (sol.plant_accepted + sol.plant_rejected).reshape(B).cpu()
+                    own += sol.plant_own_evaluations.reshape(B).cpu()
             elif peer == "torchdiffeq":
                 calls = [0]
 

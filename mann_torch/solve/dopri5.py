@@ -204,7 +204,7 @@ class Solution:
         smallest of the plants').
     stopped: ``True`` if ``emit`` asked the solve to stop.
     plant_accepted, plant_rejected: ``(*batch,)`` -- with a step per plant, each plant's own steps
-        (its own evaluations: ``2 + 6 (accepted + rejected)``); ``None`` with the shared step.
+        (its own evaluations: :attr:`plant_own_evaluations`); ``None`` with the shared step.
     plant_evaluations: plants evaluated, summed over the evaluations (``nfe`` times the batch
         size with the shared step; less where a step per plant leaves the finished plants out).
     """
@@ -218,6 +218,16 @@ class Solution:
     plant_accepted: Tensor | None = None
     plant_rejected: Tensor | None = None
     plant_evaluations: int = 0
+
+    @property
+    def plant_own_evaluations(self) -> Tensor | None:
+        """``(*batch,)`` -- with a step per plant, the evaluations each plant's own steps make,
+        ``2 + 6 (accepted + rejected)`` (``f(y0)``, the initial step's trial, six per attempt):
+        those of its solve alone, to the rounding of its step decisions; ``None`` with the shared
+        step."""
+        if self.plant_accepted is None:
+            return None
+        return 2 + 6 * (self.plant_accepted + self.plant_rejected)
 
 
 class _Tables:

@@ -325,32 +325,39 @@ class StackedField:
     def __call__(self, t: Tensor, state: Tensor, out: Tensor | None = None) -> Tensor:
         """``d state / dt`` ``(*batch, D)`` of a batch-first state; ``out``: a tensor of that shape to
         write it into."""
-        if state.dim() == 1:  # one unbatched plant: the state read as it is (module docstring)
-            res = self._evaluate(t, state, out)
-            return res if out is None else out
-        res = self._evaluate(t, self._columns(state), None if out is None else self._columns(out))
-        return res.t().reshape(state.shape) if out is None else out
+        if out is not None:
+            self._evaluate(t, self._read(state, False), self._read(out, False))
+            return out
+        return self._shaped(self._evaluate(t, self._read(state, False), None), state, False)
 
     def _columns(self, state: Tensor) -> Tensor:
         """The ``(D, B)`` columns of a batch-first state ``(*batch, D)`` with a batch dim, a view."""
         return (state if state.dim() == 2 else state.reshape(self.B, self.D)).t()
+
+    def _read(self, state: Tensor, columns: bool) -> Tensor:
+        """What :meth:`_evaluate` reads of ``state``: ``(D, B)`` columns as they are (``columns``),
+        one unbatched plant ``(D,)`` as it is (module docstring), else the batch-first state's columns."""
+        return state if columns or state.dim() == 1 else self._columns(state)
+
+    def _shaped(self, res: Tensor, state: Tensor, columns: bool) -> Tensor:
+        """:meth:`_evaluate`'s derivative in the layout of ``state``."""
+        if columns:
+            return res if res.dim() == 2 else res.view(state.shape)
+        return res if state.dim() == 1 else res.t().reshape(state.shape)
 
     def batch_last(self, t: Tensor, state_T: Tensor, out: Tensor | None = None) -> Tensor:
         r"""The derivative of ``state_T`` ``(D, B)`` (column ``i``: batch element ``i``, row-major over
         the batch shape), as ``(D, B)``; ``out``: a ``(D, B)`` tensor (not aliasing ``state_T``) to
         write it into. The fast solver's layout for big batches."""
         res = self._evaluate(t, state_T, out)
-        return out if out is not None else res if res.dim() == 2 else res.view(state_T.shape)
+        return out if out is not None else self._shaped(res, state_T, True)
 
     def with_u(self, t: Tensor, state: Tensor, columns: bool) -> tuple[Tensor, Tensor]:
         """``(d state / dt, u)`` from one evaluation: the derivative as :meth:`batch_last` gives it
         (``columns``) or as :meth:`__call__` does, and the control ``u`` (eq. u) ``(*batch,)`` that
         evaluation formed on the way (what :meth:`signals` records, without a second evaluation)."""
-        S = state if columns or state.dim() == 1 else self._columns(state)
-        res, u = self._evaluate(t, S, None, with_u=True)
-        if columns:
-            return (res if res.dim() == 2 else res.view(state.shape)), u.reshape(self.b)
-        return (res if state.dim() == 1 else res.t().reshape(state.shape)), u.reshape(self.b)
+        res, u = self._evaluate(t, self._read(state, columns), None, with_u=True)
+        return self._shaped(res, state, columns), u.reshape(self.b)
 
     def signals(self, t: Tensor, Y: Tensor, per_step: bool = True) -> dict:
         """The controller's signals at output times ``t`` ``(T,)`` of states ``Y`` ``(T, *batch, D)``.

@@ -10,6 +10,11 @@ Times, with one torch thread (``torch.set_num_threads(1)``) and the paper's plan
 * beside them the floors: one eager evaluation of the stacked right-hand side
   (``StackedField``) at that batch -- an RK4 interval needs four, the first of which also gives
   ``u`` -- and one copy of the closed-loop state (the memory traffic a step cannot avoid);
+* with ``--compile --chunk-sizes 64,128,...``, the compiled step of a controller of each of those
+  sizes alone (each one graph: the graph a chunk of that size in a bigger batch runs, there with its
+  state colder in the cache), and the fixed cost per call extrapolated from the two smallest
+  (:func:`by_size`): what the chunk size of a big batch trades, the calls' fixed cost against the
+  cache;
 * ``StrictFeedbackEnv.step`` (RK4, the default, and torchdiffeq's dopri5) and
   ``StrictFeedbackVectorEnv.step`` at B plants (default 1024), as plant-steps per second, beside
   gymnasium's ``SyncVectorEnv`` of single environments.
@@ -22,7 +27,7 @@ loaded machine are provisional: run it on a quiet one for figures of record (doc
 names the command)::
 
     python experiments/bench_online.py [--compile] [--json] [--out FILE] [--batches 1,4096] \\
-        [--vector-batch 1024] [--retain-freed-memory] [--quick]
+        [--vector-batch 1024] [--chunk-sizes 64,128,256,512] [--retain-freed-memory] [--quick]
 
 ``--quick`` is a smoke run (small batches, few calls, a second or so before any compilation):
 it checks that every path and table runs, and its figures are not the goals' batches.
@@ -41,6 +46,7 @@ import numpy as np
 import torch
 
 import mann_torch as mt
+from mann_torch.online import ONLINE_CHUNK
 from mann_torch.solve.dopri5 import BATCH_LAST_MIN, compiled
 from mann_torch.solve.stacked import StackedField
 
@@ -210,6 +216,45 @@ def bench_online(B: int, reps: int, rounds: int, compile: bool) -> dict:
     return out
 
 
+def by_size(us_per_step: dict[int, float]) -> dict:
+    """The compiled step at each batch size (``us_per_step``, at least two sizes): per size, us per
+    plant-step and the added us per added plant from the size before; the fixed cost per call (the
+    straight line through the two smallest sizes at ``B = 0``); and the cheapest size per plant-step."""
+    sizes = sorted(us_per_step)
+    if len(sizes) < 2:
+        raise ValueError(f"by_size: expected at least two batch sizes, got {sizes}")
+    rows, before = {}, None
+    for B in sizes:
+        us = us_per_step[B]
+        added = None if before is None else (us - us_per_step[before]) / (B - before)
+        rows[str(B)] = {"us_per_step": us, "us_per_plant_step": us / B, "added_us_per_added_plant": added}
+        before = B
+    a, b = sizes[:2]
+    slope = (us_per_step[b] - us_per_step[a]) / (b - a)
+    best = min(sizes, key=lambda B: us_per_step[B] / B)
+    return {
+        "sizes": rows,
+        "fixed_us_per_call": us_per_step[a] - slope * a,
+        "cheapest": {"batch": best, "us_per_plant_step": us_per_step[best] / best},
+    }
+
+
+def bench_sizes(sizes: list[int], reps: int, rounds: int) -> dict:
+    """:func:`by_size` of the compiled step of a controller of each size alone (one graph each)."""
+    us = {}
+    for B in sizes:
+        online, x = _online((B,), compile=True)
+        online.step(x, 0.0, DT)  # compiles
+        clock = {"k": 1}
+
+        def step(online=online, x=x, clock=clock):
+            online.step(x, clock["k"] * DT, DT)
+            clock["k"] += 1
+
+        us[B] = _timed(step, reps, rounds) * 1e6
+    return by_size(us)
+
+
 def bench_envs(B: int, reps: int, rounds: int, quick: bool = False) -> dict:
     """The single environment's step (RK4, dopri5) and the vector environment's at ``B`` plants."""
     import gymnasium as gym
@@ -254,12 +299,17 @@ def main(argv=None) -> dict:
     parser.add_argument("--reps", type=int, default=200, help="calls per round (fewer for big batches)")
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--compile", action="store_true", help="also the compiled online step")
+    parser.add_argument(
+        "--chunk-sizes",
+        help=f"with --compile: also a controller of each size alone ({BATCH_LAST_MIN} to {ONLINE_CHUNK})",
+    )
     parser.add_argument("--no-envs", action="store_true", help="skip the environments")
     parser.add_argument("--retain-freed-memory", action="store_true", help="tune glibc malloc first")
     parser.add_argument("--quick", action="store_true", help="a smoke run: batches 1,64, few calls")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--out", help="also write the JSON object to this file")
     args = parser.parse_args(argv)
+    sizes = _chunk_sizes(parser, args)
     if args.quick:
         args.batches, args.vector_batch, args.reps, args.rounds = "1,64", 64, 3, 1
     torch.set_num_threads(1)  # per core
@@ -284,6 +334,8 @@ def main(argv=None) -> dict:
     for B in (int(b) for b in args.batches.split(",")):
         reps = args.reps if B < 64 else max(2, args.reps // 50)
         result["online"][str(B)] = bench_online(B, reps, args.rounds, args.compile)
+    if sizes:
+        result["compiled_by_batch"] = bench_sizes(sizes, max(2, args.reps // 4), args.rounds)
     if not args.no_envs:
         result["envs"] = bench_envs(args.vector_batch, args.reps, args.rounds, quick=args.quick)
     result["targets"] = targets(result)
@@ -333,7 +385,43 @@ def main(argv=None) -> dict:
             f"| {r['what']} | {r['path']} | {B} | {r['us_per_plant_step']:.3g} | "
             f"{r['goal_us_per_plant_step']:g} | {r['ratio']:.3g} | {meets} | {floors} |"
         )
+    if "compiled_by_batch" in result:
+        by = result["compiled_by_batch"]
+        print(
+            "\nThe compiled step of a controller of each size alone (one graph each; a chunk of a"
+            "\nbigger batch runs the graph of its size, with its state colder in the cache):"
+        )
+        print("| B | us per step | us per plant-step | added us per added plant |")
+        print("|---|---|---|---|")
+        for B, v in by["sizes"].items():
+            added = v["added_us_per_added_plant"]
+            added = "" if added is None else f"{added:.3f}"
+            print(f"| {B} | {v['us_per_step']:.1f} | {v['us_per_plant_step']:.3f} | {added} |")
+        best = by["cheapest"]
+        print(
+            f"fixed cost per call (the two smallest sizes' line at B = 0): {by['fixed_us_per_call']:.1f} us; "
+            f"cheapest per plant-step: B = {best['batch']}, {best['us_per_plant_step']:.3f} us"
+        )
     return result
+
+
+def _chunk_sizes(parser: argparse.ArgumentParser, args) -> list[int]:
+    """``--chunk-sizes`` as sorted ints (``[]`` without it); a parser error for a bad one."""
+    if not args.chunk_sizes:
+        return []
+    if not args.compile:
+        parser.error("--chunk-sizes: needs --compile (the sizes' compiled steps)")
+    try:
+        sizes = sorted({int(b) for b in args.chunk_sizes.split(",")})
+    except ValueError:
+        parser.error(f"--chunk-sizes: expected comma-separated integers, got {args.chunk_sizes!r}")
+    bad = [b for b in sizes if not BATCH_LAST_MIN <= b <= ONLINE_CHUNK]
+    if bad or len(sizes) < 2:
+        parser.error(
+            f"--chunk-sizes: expected at least two sizes from {BATCH_LAST_MIN} to {ONLINE_CHUNK} "
+            f"(the chunk's layout, and no chunking within a size), got {args.chunk_sizes!r}"
+        )
+    return sizes
 
 
 if __name__ == "__main__":

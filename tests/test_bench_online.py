@@ -6,7 +6,7 @@ is checked on made-up figures, and ``--quick`` runs every path and table once.
 
 import pytest
 
-from experiments.bench_online import TARGETS, main, targets
+from experiments.bench_online import TARGETS, by_size, main, targets
 
 
 def made_up_result() -> dict:
@@ -70,3 +70,33 @@ def test_quick_run_prints_every_table_and_the_goals(capsys):
     assert "OnlineController.step" in out and "Environments" in out and "Speed goals" in out
     assert {r["key"] for r in result["targets"]} == {t[0] for t in TARGETS}
     assert result["quick"] and all(r["ratio"] > 0 for r in result["targets"])
+
+
+def test_by_size_reads_fixed_cost_slope_and_cheapest_size():
+    # 100 us per call and 0.5 us per plant up to 128, then 1 us per added plant
+    by = by_size({256: 100 + 64 + 128, 64: 100 + 32, 128: 100 + 64})
+    assert list(by["sizes"]) == ["64", "128", "256"]
+    assert by["fixed_us_per_call"] == pytest.approx(100.0)
+    assert by["sizes"]["64"]["added_us_per_added_plant"] is None
+    assert by["sizes"]["128"]["added_us_per_added_plant"] == pytest.approx(0.5)
+    assert by["sizes"]["256"]["added_us_per_added_plant"] == pytest.approx(1.0)
+    assert by["sizes"]["128"]["us_per_plant_step"] == pytest.approx(164 / 128)
+    assert by["cheapest"] == {"batch": 256, "us_per_plant_step": pytest.approx(292 / 256)}
+    with pytest.raises(ValueError, match="at least two"):
+        by_size({64: 1.0})
+
+
+@pytest.mark.parametrize(
+    "argv, says",
+    [
+        (["--chunk-sizes", "64,128"], "needs --compile"),
+        (["--compile", "--chunk-sizes", "64,x"], "comma-separated integers, got '64,x'"),
+        (["--compile", "--chunk-sizes", "64,1024"], "from 32 to 512"),
+        (["--compile", "--chunk-sizes", "16,64"], "from 32 to 512"),
+        (["--compile", "--chunk-sizes", "64"], "at least two sizes"),
+    ],
+)
+def test_bad_chunk_sizes_are_named_before_anything_runs(argv, says, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    assert exit_.value.code == 2 and says in capsys.readouterr().err

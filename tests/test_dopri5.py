@@ -493,3 +493,100 @@ def test_compile_cache_travels_to_another_cache_dir(tmp_path, monkeypatch):
         tar.addfile(info, io.BytesIO(b""))
     with pytest.raises(ValueError, match="not a cache file"):
         d5.load_compile_cache(bad.getvalue())
+
+
+class _CutField:
+    """``y' = A y + sin(t) b`` per plant (``D = 4``) on ``(D, W)`` columns, a field the compiled
+    batch-last step may cut into chunks (``uniform``, ``selectable``, ``select``); with ``bad``, a
+    plant whose component 2 is above 10 past ``t = 0.37`` gets a NaN there."""
+
+    uniform = selectable = True
+    A = torch.tensor(
+        [[-1.0, 0.5, 0, 0], [-0.5, -1.0, 0, 0], [0, 0.3, -2.0, 0], [0.1, 0, 0, -0.5]], dtype=torch.float64
+    )
+    b = torch.tensor([[0.0], [1.0], [0.0], [0.2]], dtype=torch.float64)
+
+    def __init__(self, bad: bool = False):
+        self.bad, self.selected = bad, []
+
+    def __call__(self, t, y):
+        return self.batch_last(t, y.reshape(-1, 4).t()).t().reshape(y.shape)
+
+    def batch_last(self, t, yT, out=None):
+        res = self.A @ yT + torch.sin(t) * self.b
+        if self.bad:
+            hit = (yT > 10.0) & (t > 0.37) & (torch.arange(4)[:, None] == 2)
+            res = torch.where(hit, float("nan"), res)
+        return res if out is None else out.copy_(res)
+
+    def select(self, index):
+        self.selected.append(len(index))
+        return _CutField(self.bad)
+
+
+def _chunked(monkeypatch, width):
+    """torch.compile replaced by the function itself (the public hook every compile goes through),
+    chunks of ``width`` columns, and a count of the chunk graphs' calls."""
+    from mann_torch.solve import dopri5 as d5
+
+    calls = []
+    step = d5._step_columns
+    monkeypatch.setattr(d5, "compiled", lambda fn, dynamic=None: fn)
+    monkeypatch.setattr(d5, "STEP_CHUNK", width)
+    monkeypatch.setattr(d5, "_step_columns", lambda *a: calls.append(a[3].shape[1]) or step(*a))
+    return calls
+
+
+@pytest.mark.parametrize("B", [40, 70])
+def test_compiled_batch_last_steps_in_chunks_give_the_eager_solution(B, monkeypatch):
+    """compile=True in the batch-last layout: each step one graph per chunk of columns, each writing
+    its y1, dense-output coefficients and K_7; the same steps, dense output and solution as eagerly."""
+    t = torch.linspace(0.0, 2.0, 41, dtype=torch.float64)  # output times inside most steps: dense output
+    y0 = torch.linspace(-1.0, 1.0, 4 * B, dtype=torch.float64).reshape(B, 4)
+    kw = dict(rtol=RTOL, atol=ATOL, first_step=0.5)  # too big a first step: rejected steps too
+    eager = dopri5(_CutField(), y0, t, **kw)
+    calls = _chunked(monkeypatch, 16)
+    field = _CutField()
+    comp = dopri5(field, y0, t, compile=True, **kw)
+    widths = [16] * (B // 16) + [B % 16]
+    steps = comp.n_accepted + comp.n_rejected
+    assert field.selected == [16, B % 16]  # one chunk field per width
+    assert calls == widths * steps and eager.n_rejected > 0  # every step, rejected ones too, in chunks
+    assert (comp.nfe, comp.n_accepted, comp.n_rejected) == (eager.nfe, eager.n_accepted, eager.n_rejected)
+    assert (comp.y - eager.y).abs().max() <= STEP_FOR_STEP_TOL * eager.y.abs().max()
+
+
+def test_compiled_chunks_name_a_non_finite_entry_and_leave_uncut_fields_whole(monkeypatch):
+    """A NaN in one plant's derivative, in the second chunk: the failure names its component and
+    plant, as eagerly. A field whose plants' constants differ (not ``uniform``) is not cut."""
+    B, t = 40, torch.linspace(0.0, 1.0, 11, dtype=torch.float64)
+    y0 = torch.ones(B, 4, dtype=torch.float64)
+    y0[21, 2] = 50.0
+    calls = _chunked(monkeypatch, 16)
+    with pytest.raises(NonFiniteStep) as info:
+        dopri5(_CutField(bad=True), y0, t, first_step=0.05, compile=True)
+    exc = info.value
+    assert calls and exc.what == "derivative" and exc.component == 2 and exc.batch_index == 21
+    assert exc.t_step <= 0.37 < exc.t < 1.0
+    calls.clear()
+    whole = _CutField()
+    whole.uniform = False
+    comp = dopri5(whole, y0, t, rtol=RTOL, atol=ATOL, compile=True)
+    eager = dopri5(_CutField(), y0, t, rtol=RTOL, atol=ATOL)
+    assert calls == [] and whole.selected == [] and (comp.y - eager.y).abs().max() <= STEP_FOR_STEP_TOL
+
+
+@pytest.mark.slow
+def test_compiled_batch_last_chunks_reproduce_eager(monkeypatch):
+    """compile=True at 40 plants in chunks of 32 and 8 (two graphs, tens of seconds to compile cold):
+    the paper's closed loop, the same steps and trajectory as eagerly."""
+    from mann_torch.solve import dopri5 as d5
+
+    monkeypatch.setattr(d5, "STEP_CHUNK", 32)
+    ctrl = mt.BacksteppingMANN(2, seed=0, batch_shape=(40,))
+    loop = mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Sinusoid(0.1, 1.0), mt.paper_scenario(1))
+    kw = dict(solver="fast", record="minimal")
+    comp = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), compile=True, **kw)
+    eager = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), **kw)
+    assert comp.solver["layout"] == "batch-last" and comp.nfe == eager.nfe
+    assert (comp.e - eager.e).abs().max() < STEP_FOR_STEP_TOL

@@ -19,9 +19,10 @@ batches of a field that can evaluate the transposed state (``batch_last``, as
 :class:`~mann_torch.solve.stacked.StackedField` can) are solved on ``(D, B)`` columns, plants
 innermost; the result has the usual shape either way.
 
-Two implementations of the step share the tableau (:class:`_EagerSteps`, on a preallocated stage
-buffer, and :class:`_CompiledSteps`, a functional step that ``torch.compile`` turns into one graph);
-:class:`_Run` drives either. Both run under ``torch.inference_mode``: the fast path is not
+Three implementations of the step share the tableau (:class:`_EagerSteps`, on a preallocated stage
+buffer; :class:`_CompiledSteps`, a functional step that ``torch.compile`` turns into one graph; and
+:class:`_ChunkedSteps`, the same functional step compiled per chunk of columns in the batch-last
+layout); :class:`_Run` drives each. Both run under ``torch.inference_mode``: the fast path is not
 differentiable (use torchdiffeq for gradients).
 
 With ``step_control="per_plant"`` each batch element (plant) has its own time, step size, error
@@ -120,6 +121,7 @@ def _dense_output_matrix() -> list[list[float]]:
 
 
 _Q = np.asarray(_dense_output_matrix())
+_Q_ROWS = tuple(tuple(row) for row in _Q.tolist())  # the same, as constants of a traced graph
 
 #: The Dormand--Prince tableau as floats: ``alpha`` (6,), ``beta`` (6 rows), ``error`` (7,), ``mid`` (7,).
 DOPRI5_TABLEAU = {"alpha": _ALPHA, "beta": _BETA, "error": _ERROR, "mid": _MID}
@@ -128,6 +130,10 @@ _SAFETY, _IFACTOR, _DFACTOR, _ORDER = 0.9, 10.0, 0.2, 5
 
 #: Batch size from which a field with ``batch_last`` is solved in that layout (:func:`uses_batch_last`)
 BATCH_LAST_MIN = 32
+
+#: Columns per compiled graph of a step in the batch-last layout (:class:`_ChunkedSteps`): small
+#: enough for a chunk's stages to stay in the cache, big enough to spread each call's fixed cost
+STEP_CHUNK = 256
 
 #: The step-size controls of :func:`dopri5` (its docstring)
 STEP_CONTROLS = ("shared", "per_plant")
@@ -383,8 +389,9 @@ class _EagerSteps:
         return contextlib.nullcontext()
 
 
-def _step_functional(func, t0: Tensor, dt: Tensor, y0: Tensor, f0: Tensor, rtol: float, atol: float):
-    """The same step without buffers, for ``torch.compile``: ``(y1, K (7, n), ratio (0-dim))``.
+def _attempt_functional(func, t0: Tensor, dt: Tensor, y0: Tensor, f0: Tensor, rtol: float, atol: float):
+    """The step without buffers, for ``torch.compile``: ``(y1, [K_1 .. K_7], q)`` with ``q`` the scaled
+    error ``dt e K / (atol + rtol max(|y0|, |y1|))`` entry by entry (its RMS is the error ratio).
 
     ``t0`` and ``dt`` are 0-dim tensors, so one compiled graph serves every step.
     """
@@ -394,19 +401,37 @@ def _step_functional(func, t0: Tensor, dt: Tensor, y0: Tensor, f0: Tensor, rtol:
     for i in range(1, 7):
         a = _ALPHA[i - 1]
         t_i = torch.nextafter(t1, t1 - 1.0) if a == 1.0 else t0 + dt * a
-        incr = None
-        for c, k in zip(_BETA[i - 1], ks):
-            if c != 0.0:
-                incr = k * c if incr is None else incr + k * c
-        y_i = y0 + incr * dt
+        y_i = y0 + _combination(_BETA[i - 1], ks) * dt
         ks.append(func(t_i, y_i))
-    err = None
-    for c, k in zip(_ERROR, ks):
-        if c != 0.0:
-            err = k * c if err is None else err + k * c
     tol = torch.maximum(y0.abs(), y_i.abs()) * rtol + atol
-    ratio = (err * dt / tol).pow(2).mean().sqrt()
-    return y_i, torch.stack(ks), ratio
+    return y_i, ks, _combination(_ERROR, ks) * dt / tol
+
+
+def _combination(coefficients, ks: list[Tensor]) -> Tensor:
+    """``sum_j c_j K_j`` over the nonzero ``c_j``, in order (the functional steps' sums)."""
+    out = None
+    for c, k in zip(coefficients, ks):
+        if c != 0.0:
+            out = k * c if out is None else out + k * c
+    return out
+
+
+def _step_functional(func, t0: Tensor, dt: Tensor, y0: Tensor, f0: Tensor, rtol: float, atol: float):
+    """:func:`_attempt_functional` as ``(y1, K (7, n), ratio (0-dim))``, one graph per step."""
+    y1, ks, q = _attempt_functional(func, t0, dt, y0, f0, rtol, atol)
+    return y1, torch.stack(ks), q.pow(2).mean().sqrt()
+
+
+def _step_columns(func, t0: Tensor, dt: Tensor, y0, f0, rtol: float, atol: float, c_out, k7_out) -> Tensor:
+    """:func:`_attempt_functional` on some columns of a ``(D, B)`` state, one graph per chunk. Writes
+    ``[y1; C_1 .. C_4]`` into ``c_out`` ``(5, D, W)``, with ``C = Q K`` the dense output's
+    coefficients (``y(t0 + x h) = y0 + h (x C_1 + .. + x^4 C_4)``, and so ``y1 = y0 + h sum_q C_q``),
+    and ``K_7`` (the next step's ``f0``) into ``k7_out`` ``(D, W)``: views of the step's buffers. Returns
+    the sum of ``q**2`` over the columns (0-dim)."""
+    y1, ks, q = _attempt_functional(func, t0, dt, y0, f0, rtol, atol)
+    c_out.copy_(torch.stack([y1, *(_combination(row, ks) for row in _Q_ROWS)]))
+    k7_out.copy_(ks[6])
+    return q.pow(2).sum()
 
 
 def _call(func, t: Tensor, y: Tensor) -> Tensor:
@@ -469,6 +494,91 @@ class _CompiledSteps:
 
 
 _COMPILED: dict = {}
+
+
+class _ChunkedSteps:
+    """Each step one compiled graph per chunk of columns (:func:`_step_columns`) in the batch-last
+    layout; the interface of :class:`_EagerSteps`.
+
+    For a field whose plants share its constants (``uniform`` and ``selectable``): the columns
+    ``a:b`` of ``(D, B)`` are stepped by one graph on the field of ``b - a`` plants
+    (:meth:`~mann_torch.solve.stacked.StackedField.select`), so that a chunk's stages stay in the
+    cache (docs/performance.md has the figures). A graph writes only what outlives the step: ``y1``,
+    the dense output's four coefficients and ``K_7``, not the seven stages. The error ratio is the
+    RMS over the whole batch, from the chunks' sums: one step size for all, as the eager steps'.
+    ``chunks``: ``(a, b, field)`` per chunk, one field (and one graph) per width; ``func``: the whole
+    batch's field, eager, for a failed step's report. Two sets of buffers take turns, so that a graph
+    never writes what it reads.
+    """
+
+    def __init__(
+        self, chunks, func, y: Tensor, f0: Tensor, clock: _Clock, shape, stack: contextlib.ExitStack
+    ):
+        D, B = shape
+        self.chunks, self.func, self.clock, self.stack, self.n = chunks, func, clock, stack, y.numel()
+        self.step = compiled(_step_columns, dynamic=False)
+        self.C = [y.new_empty((5, D, B)) for _ in range(2)]  # [y; C_1 .. C_4], in turn
+        self.F = [y.new_empty((D, B)) for _ in range(2)]  # f0 = K_7, in turn
+        self.C[0][0].copy_(y.view(D, B))
+        self.F[0].copy_(f0.view(D, B))
+        self.cur, self.guarded, self.t0 = 0, False, None
+
+    def attempt(self, t0: float, dt: float, rtol: float, atol: float) -> float:
+        y0, f0 = self.C[self.cur][0], self.F[self.cur]
+        C, F = self.C[1 - self.cur], self.F[1 - self.cur]
+        self.t0, t0_, dt_ = t0, self.clock(t0), self.clock(dt)
+        sq = [
+            self.step(f, t0_, dt_, y0[:, a:b], f0[:, a:b], rtol, atol, C[:, :, a:b], F[:, a:b])
+            for a, b, f in self.chunks
+        ]
+        if not self.guarded:  # every width has run its full guards: skip them from now on
+            self.stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
+            self.guarded = True
+        return math.sqrt(float(torch.stack(sq).sum()) / self.n)
+
+    def dense(self, X: np.ndarray, dt: float, out: Tensor) -> None:
+        """Rows ``y(t0 + x h) = y1 + h ((x - 1) C_1 + .. + (x^4 - 1) C_4)`` for ``X = [x, .., x^4]``
+        ``(k, 4)`` (the quartic through ``y1`` at ``x = 1``), into ``out`` ``(k, n)``: one product."""
+        P = np.concatenate([np.ones((len(X), 1)), dt * (X - 1.0)], axis=1)
+        torch.mm(
+            torch.from_numpy(P).to(dtype=out.dtype, device=out.device),
+            self.C[1 - self.cur].view(5, -1),
+            out=out,
+        )
+
+    def accept(self) -> None:
+        self.cur = 1 - self.cur
+
+    def stages(self, dt: float) -> list[tuple[int, Tensor, Tensor]]:
+        """The last attempt's stages ``(i, y_i, K_i)``, recomputed eagerly (the graphs keep none)."""
+        y0, f0 = self.C[self.cur][0].reshape(-1), self.F[self.cur].reshape(-1)
+        rhs = lambda tt, yy: self.func(tt, yy.view(self.C[0].shape[1:])).reshape(-1)  # noqa: E731
+        ks = _attempt_functional(rhs, self.clock(self.t0), self.clock(dt), y0, f0, 1.0, 1.0)[1]
+        ys = [y0] + [y0 + dt * _combination(_BETA[i - 1], ks) for i in range(1, 7)]
+        return [(i, ys[i], ks[i]) for i in range(7)]
+
+    def unguarded(self):
+        """A context in which a caller's own compiled code keeps its guards."""
+        if self.guarded:
+            return torch.compiler.set_stance(skip_guard_eval_unsafe=False)
+        return contextlib.nullcontext()
+
+
+def _column_chunks(field, B: int) -> list[tuple[int, int, Callable]] | None:
+    """``(a, b, chunk's batch_last)`` per chunk of at most :data:`STEP_CHUNK` of the ``B`` columns, one
+    chunk field per width (:meth:`~mann_torch.solve.stacked.StackedField.select`); ``None`` where
+    ``field`` cannot be cut or its plants' constants differ (each chunk's would be inputs of a graph
+    of its own)."""
+    if not (getattr(field, "uniform", False) and getattr(field, "selectable", False)):
+        return None
+    widths: dict[int, Callable] = {}
+    chunks = []
+    for a in range(0, B, STEP_CHUNK):
+        w = min(STEP_CHUNK, B - a)
+        if w not in widths:
+            widths[w] = field.select(torch.arange(w)).batch_last
+        chunks.append((a, a + w, widths[w]))
+    return chunks
 
 
 def compiled(fn: Callable, dynamic: bool | None = None) -> Callable:
@@ -582,8 +692,11 @@ def dopri5(
         Initial step; default: torchdiffeq's selection (one extra evaluation).
     compile:
         Compile with ``torch.compile`` (on first use per shape; pays off for long or batched
-        solves): each step as one graph, or in the batch-last layout the field's ``batch_last``
-        alone, around which the steps run eagerly (docs/performance.md has the figures of both).
+        solves): each step as one graph; in the batch-last layout, each step as one graph per
+        chunk of at most :data:`STEP_CHUNK` columns where ``func`` can be cut (``uniform`` and
+        ``selectable``, with ``select``, as a :class:`~mann_torch.solve.stacked.StackedField`
+        whose plants share its constants), else the field's ``batch_last`` alone, around which
+        the steps run eagerly (docs/performance.md has the figures).
     max_steps:
         Steps (accepted and rejected) allowed before giving up.
     max_nfe:
@@ -754,9 +867,11 @@ class _Run:
         self.fixed_time = bool(getattr(func, "time_invariant", False))
         D = y0.shape[-1] if y0.dim() else 1
         n = y0.numel()
+        self.chunks = None  # compiled in the batch-last layout: (a, b, field) per chunk of columns ...
         if batch_last:  # big batches: the state as (D, B) columns, plants innermost
+            self.chunks = _column_chunks(func, n // D) if compile else None
             func, self.shape = func.batch_last, (D, n // D)
-            if compile:  # ... or eager steps around the compiled field, which writes into its stage row
+            if compile and self.chunks is None:  # ... or eager steps around the compiled field
                 f_T, c_out = func, compiled(_call_out, dynamic=False)
 
                 def func(tt, yy, out=None):
@@ -847,6 +962,8 @@ class _Run:
         with contextlib.ExitStack() as stack:
             if self.whole_step:
                 self.steps = _CompiledSteps(self.func, self.y, f0, self.clock, self.shape, stack)
+            elif self.chunks is not None:
+                self.steps = _ChunkedSteps(self.chunks, self.func, self.y, f0, self.clock, self.shape, stack)
             else:
                 self.steps = _EagerSteps(
                     self.func, self.y, f0, self.clock, self.shape, self.writes_out, self.fixed_time

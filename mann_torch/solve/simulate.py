@@ -193,7 +193,7 @@ def simulate(
     big = uses_batch_last(StackedField, y.shape)  # the batch-last layout (the stacked field's rule)
     auto_stacked = opts.solver == "fast" and why_not_stacked is None
     stacked = opts.rhs == "stacked" or (opts.rhs == "auto" and auto_stacked)
-    traceable = opts.compile and stacked and big  # eager steps around the compiled field and recorder
+    traceable = opts.compile and stacked and big  # compiled steps in chunks of columns (or field), recorder
     intervals = loop.changes.intervals(opts.t0, opts.t1, loop.n, dtype=y.dtype, device=y.device)
     change_times = loop.changes.change_times(opts.t0, opts.t1)
     t_all = output_times(opts.t0, opts.t1, opts.dt_out, change_times, dtype=y.dtype, device=y.device)

@@ -211,18 +211,16 @@ class _StackedSteps:
     def _chunks(self, online: OnlineController) -> list[tuple[int, int, _StackedSteps]] | None:
         """``(start, stop, steps)`` per chunk of at most :data:`ONLINE_CHUNK` columns, one
         :class:`_StackedSteps` per chunk size; ``None`` where the plants' constants differ (a chunk's
-        constants would be graph inputs of their own) or the field cannot be cut."""
-        if not (self.field.uniform and self.field.selectable):
+        constants would be graph inputs of their own) or the field cannot be cut
+        (:meth:`~mann_torch.solve.stacked.StackedField.chunks`)."""
+        parts = self.field.chunks(ONLINE_CHUNK)
+        if parts is None:
             return None
-        sizes: dict[int, _StackedSteps] = {}
-        chunks = []
-        for a in range(0, self.B, ONLINE_CHUNK):
-            w = min(ONLINE_CHUNK, self.B - a)
-            if w not in sizes:
-                part = self.field.select(torch.arange(w, device=self.device))
-                sizes[w] = _StackedSteps(online, torch.Size((w,)), True, part)
-            chunks.append((a, a + w, sizes[w]))
-        return chunks
+        steps: dict[int, _StackedSteps] = {}
+        for a, b, part in parts:
+            if b - a not in steps:
+                steps[b - a] = _StackedSteps(online, torch.Size((b - a,)), True, part)
+        return [(a, b, steps[b - a]) for a, b, _ in parts]
 
     def state(self, x: Tensor, theta: Tensor) -> Tensor:
         """``S`` from the measurement ``x`` ``(*batch, n)`` and ``theta`` ``(*batch, D - n)`` (new)."""

@@ -96,7 +96,13 @@ def test_by_size_reads_fixed_cost_slope_and_cheapest_size():
         (["--compile", "--chunk-sizes", "64"], "at least two sizes"),
     ],
 )
-def test_bad_chunk_sizes_are_named_before_anything_runs(argv, says, capsys):
+def test_bad_chunk_sizes_are_named_before_anything_runs(argv, says, capsys, monkeypatch):
+    import experiments.bench_online as bench
+
+    def ran(*args, **kwargs):
+        raise AssertionError("a benchmark ran before the bad option was named")
+
+    monkeypatch.setattr(bench, "bench_online", ran)
     with pytest.raises(SystemExit) as exit_:
         main(argv)
     assert exit_.value.code == 2 and says in capsys.readouterr().err

@@ -497,17 +497,17 @@ def test_compile_cache_travels_to_another_cache_dir(tmp_path, monkeypatch):
 
 class _CutField:
     """``y' = A y + sin(t) b`` per plant (``D = 4``) on ``(D, W)`` columns, a field the compiled
-    batch-last step may cut into chunks (``uniform``, ``selectable``, ``select``); with ``bad``, a
+    batch-last step may cut into chunks (``chunks``, as ``StackedField.chunks``); with ``bad``, a
     plant whose component 2 is above 10 past ``t = 0.37`` gets a NaN there."""
 
-    uniform = selectable = True
+    cut = True
     A = torch.tensor(
         [[-1.0, 0.5, 0, 0], [-0.5, -1.0, 0, 0], [0, 0.3, -2.0, 0], [0.1, 0, 0, -0.5]], dtype=torch.float64
     )
     b = torch.tensor([[0.0], [1.0], [0.0], [0.2]], dtype=torch.float64)
 
-    def __init__(self, bad: bool = False):
-        self.bad, self.selected = bad, []
+    def __init__(self, bad: bool = False, B: int = 0):
+        self.bad, self.selected, self.B = bad, [], B
 
     def __call__(self, t, y):
         return self.batch_last(t, y.reshape(-1, 4).t()).t().reshape(y.shape)
@@ -519,9 +519,15 @@ class _CutField:
             res = torch.where(hit, float("nan"), res)
         return res if out is None else out.copy_(res)
 
-    def select(self, index):
-        self.selected.append(len(index))
-        return _CutField(self.bad)
+    def chunks(self, width):
+        if not self.cut:
+            return None
+        B, fields = self.B, {}
+        for w in [min(width, B - a) for a in range(0, B, width)]:
+            if w not in fields:
+                self.selected.append(w)
+                fields[w] = _CutField(self.bad)
+        return [(a, min(a + width, B), fields[min(width, B - a)]) for a in range(0, B, width)]
 
 
 def _chunked(monkeypatch, width):
@@ -544,9 +550,9 @@ def test_compiled_batch_last_steps_in_chunks_give_the_eager_solution(B, monkeypa
     t = torch.linspace(0.0, 2.0, 41, dtype=torch.float64)  # output times inside most steps: dense output
     y0 = torch.linspace(-1.0, 1.0, 4 * B, dtype=torch.float64).reshape(B, 4)
     kw = dict(rtol=RTOL, atol=ATOL, first_step=0.5)  # too big a first step: rejected steps too
-    eager = dopri5(_CutField(), y0, t, **kw)
+    eager = dopri5(_CutField(B=B), y0, t, **kw)
     calls = _chunked(monkeypatch, 16)
-    field = _CutField()
+    field = _CutField(B=B)
     comp = dopri5(field, y0, t, compile=True, **kw)
     widths = [16] * (B // 16) + [B % 16]
     steps = comp.n_accepted + comp.n_rejected
@@ -558,35 +564,61 @@ def test_compiled_batch_last_steps_in_chunks_give_the_eager_solution(B, monkeypa
 
 def test_compiled_chunks_name_a_non_finite_entry_and_leave_uncut_fields_whole(monkeypatch):
     """A NaN in one plant's derivative, in the second chunk: the failure names its component and
-    plant, as eagerly. A field whose plants' constants differ (not ``uniform``) is not cut."""
+    plant, as eagerly. A field that cannot be cut (``chunks`` gives None) is solved whole."""
     B, t = 40, torch.linspace(0.0, 1.0, 11, dtype=torch.float64)
     y0 = torch.ones(B, 4, dtype=torch.float64)
     y0[21, 2] = 50.0
     calls = _chunked(monkeypatch, 16)
     with pytest.raises(NonFiniteStep) as info:
-        dopri5(_CutField(bad=True), y0, t, first_step=0.05, compile=True)
+        dopri5(_CutField(bad=True, B=B), y0, t, first_step=0.05, compile=True)
     exc = info.value
     assert calls and exc.what == "derivative" and exc.component == 2 and exc.batch_index == 21
     assert exc.t_step <= 0.37 < exc.t < 1.0
     calls.clear()
-    whole = _CutField()
-    whole.uniform = False
+    whole = _CutField(B=B)
+    whole.cut = False
     comp = dopri5(whole, y0, t, rtol=RTOL, atol=ATOL, compile=True)
-    eager = dopri5(_CutField(), y0, t, rtol=RTOL, atol=ATOL)
+    eager = dopri5(_CutField(B=B), y0, t, rtol=RTOL, atol=ATOL)
     assert calls == [] and whole.selected == [] and (comp.y - eager.y).abs().max() <= STEP_FOR_STEP_TOL
 
 
 @pytest.mark.slow
 def test_compiled_batch_last_chunks_reproduce_eager(monkeypatch):
-    """compile=True at 40 plants in chunks of 32 and 8 (two graphs, tens of seconds to compile cold):
-    the paper's closed loop, the same steps and trajectory as eagerly."""
+    """compile=True at 40 plants in chunks of 32 and 8 (two graphs, compiled for real): the paper's
+    closed loop, the same steps and trajectory as eagerly."""
     from mann_torch.solve import dopri5 as d5
 
     monkeypatch.setattr(d5, "STEP_CHUNK", 32)
+    widths = []
+    chunks = d5._column_chunks
+    monkeypatch.setattr(d5, "_column_chunks", lambda f, y: widths.append(chunks(f, y)) or widths[-1])
     ctrl = mt.BacksteppingMANN(2, seed=0, batch_shape=(40,))
     loop = mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Sinusoid(0.1, 1.0), mt.paper_scenario(1))
     kw = dict(solver="fast", record="minimal")
     comp = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), compile=True, **kw)
     eager = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), **kw)
+    assert widths and all([b - a for a, b, _ in c] == [32, 8] for c in widths)  # each interval's solve
     assert comp.solver["layout"] == "batch-last" and comp.nfe == eager.nfe
     assert (comp.e - eager.e).abs().max() < STEP_FOR_STEP_TOL
+
+
+@pytest.mark.parametrize("B", [33, 41])
+def test_compiled_chunks_of_a_stacked_field_give_its_eager_solution(B, monkeypatch):
+    """The paper's closed loop as a StackedField, cut by StackedField.chunks into chunks of 16 and a
+    remainder of 1 or 9 plants (the one-plant and few-columns formulations, on strided columns):
+    the same steps and solution as the whole batch's eager solve."""
+    from mann_torch.solve.stacked import StackedField
+
+    ctrl = mt.BacksteppingMANN(2, seed=0, batch_shape=(B,))
+    loop = mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Sinusoid(0.1, 1.0))
+    y0 = loop.initial_state(torch.zeros(2))
+    ones = torch.ones(2, dtype=torch.float64)
+    t = torch.linspace(0.0, 0.2, 11, dtype=torch.float64)
+    eager = dopri5(StackedField(loop, ones, ones * 0, (B,)), y0, t, rtol=RTOL, atol=ATOL)
+    calls = _chunked(monkeypatch, 16)
+    field = StackedField(loop, ones, ones * 0, (B,), traceable=True)
+    assert [b - a for a, b, _ in field.chunks(16)] == [16, 16, B - 32]
+    comp = dopri5(field, y0, t, rtol=RTOL, atol=ATOL, compile=True)
+    assert calls and set(calls) == {16, B - 32}
+    assert (comp.nfe, comp.n_accepted, comp.n_rejected) == (eager.nfe, eager.n_accepted, eager.n_rejected)
+    assert (comp.y - eager.y).abs().max() <= STEP_FOR_STEP_TOL * eager.y.abs().max()

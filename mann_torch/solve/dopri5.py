@@ -22,7 +22,7 @@ innermost; the result has the usual shape either way.
 Three implementations of the step share the tableau (:class:`_EagerSteps`, on a preallocated stage
 buffer; :class:`_CompiledSteps`, a functional step that ``torch.compile`` turns into one graph; and
 :class:`_ChunkedSteps`, the same functional step compiled per chunk of columns in the batch-last
-layout); :class:`_Run` drives each. Both run under ``torch.inference_mode``: the fast path is not
+layout); :class:`_Run` drives each. All run under ``torch.inference_mode``: the fast path is not
 differentiable (use torchdiffeq for gradients).
 
 With ``step_control="per_plant"`` each batch element (plant) has its own time, step size, error
@@ -407,6 +407,12 @@ def _attempt_functional(func, t0: Tensor, dt: Tensor, y0: Tensor, f0: Tensor, rt
     return y_i, ks, _combination(_ERROR, ks) * dt / tol
 
 
+def _stage_states(y0: Tensor, ks, dt) -> list[Tensor]:
+    """The states ``y_0 .. y_6`` at which a step's stages ``K_1 .. K_7`` were evaluated,
+    ``y_i = y0 + dt sum_j beta_ij K_j`` (a failed step's report)."""
+    return [y0] + [y0 + dt * _combination(_BETA[i - 1], ks) for i in range(1, 7)]
+
+
 def _combination(coefficients, ks: list[Tensor]) -> Tensor:
     """``sum_j c_j K_j`` over the nonzero ``c_j``, in order (the functional steps' sums)."""
     out = None
@@ -481,9 +487,7 @@ class _CompiledSteps:
         self.y, self.f0, self.f0_from_step = self.y1, self.Ks[6], True
 
     def stages(self, dt: float) -> list[tuple[int, Tensor, Tensor]]:
-        ys = [self.y] + [
-            self.y + dt * sum(c * self.Ks[j] for j, c in enumerate(_BETA[i - 1])) for i in range(1, 7)
-        ]
+        ys = _stage_states(self.y, list(self.Ks), dt)
         return [(i, ys[i], self.Ks[i]) for i in range(7)]
 
     def unguarded(self):
@@ -500,28 +504,29 @@ class _ChunkedSteps:
     """Each step one compiled graph per chunk of columns (:func:`_step_columns`) in the batch-last
     layout; the interface of :class:`_EagerSteps`.
 
-    For a field whose plants share its constants (``uniform`` and ``selectable``): the columns
-    ``a:b`` of ``(D, B)`` are stepped by one graph on the field of ``b - a`` plants
-    (:meth:`~mann_torch.solve.stacked.StackedField.select`), so that a chunk's stages stay in the
-    cache (docs/performance.md has the figures). A graph writes only what outlives the step: ``y1``,
-    the dense output's four coefficients and ``K_7``, not the seven stages. The error ratio is the
-    RMS over the whole batch, from the chunks' sums: one step size for all, as the eager steps'.
-    ``chunks``: ``(a, b, field)`` per chunk, one field (and one graph) per width; ``func``: the whole
-    batch's field, eager, for a failed step's report. Two sets of buffers take turns, so that a graph
-    never writes what it reads.
+    For a field that can be cut (:meth:`~mann_torch.solve.stacked.StackedField.chunks`: its plants
+    share the controller's constants and f map, the plant's functions and the reference, with no
+    measurement noise), on the CPU: the columns ``a:b`` of ``(D, B)`` are stepped by one graph on
+    the field of ``b - a`` plants, so that a chunk's stages can stay in the core's cache while the
+    whole batch's cannot. A graph writes only what outlives the step: ``y1``, the dense output's four
+    coefficients and ``K_7``, not the seven stages. The error ratio is the RMS over the whole batch,
+    from the chunks' sums: one step size for all, as the eager steps'. ``chunks``: ``(a, b, field)``
+    per chunk, one field (and one graph) per width; ``func``: the whole batch's field, eager, for a
+    failed step's report. Two sets of buffers take turns, so that a graph never writes what it reads.
+
+    The graphs keep their guards (no ``skip_guard_eval_unsafe``): their cache holds an entry per
+    width, batch size and tolerances, and a guard skipped could pick another batch's entry.
     """
 
-    def __init__(
-        self, chunks, func, y: Tensor, f0: Tensor, clock: _Clock, shape, stack: contextlib.ExitStack
-    ):
+    def __init__(self, chunks, func, y: Tensor, f0: Tensor, clock: _Clock, shape):
         D, B = shape
-        self.chunks, self.func, self.clock, self.stack, self.n = chunks, func, clock, stack, y.numel()
+        self.chunks, self.func, self.clock, self.n = chunks, func, clock, y.numel()
         self.step = compiled(_step_columns, dynamic=False)
         self.C = [y.new_empty((5, D, B)) for _ in range(2)]  # [y; C_1 .. C_4], in turn
         self.F = [y.new_empty((D, B)) for _ in range(2)]  # f0 = K_7, in turn
         self.C[0][0].copy_(y.view(D, B))
         self.F[0].copy_(f0.view(D, B))
-        self.cur, self.guarded, self.t0 = 0, False, None
+        self.cur, self.t0 = 0, None
 
     def attempt(self, t0: float, dt: float, rtol: float, atol: float) -> float:
         y0, f0 = self.C[self.cur][0], self.F[self.cur]
@@ -531,9 +536,6 @@ class _ChunkedSteps:
             self.step(f, t0_, dt_, y0[:, a:b], f0[:, a:b], rtol, atol, C[:, :, a:b], F[:, a:b])
             for a, b, f in self.chunks
         ]
-        if not self.guarded:  # every width has run its full guards: skip them from now on
-            self.stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
-            self.guarded = True
         return math.sqrt(float(torch.stack(sq).sum()) / self.n)
 
     def dense(self, X: np.ndarray, dt: float, out: Tensor) -> None:
@@ -550,35 +552,31 @@ class _ChunkedSteps:
         self.cur = 1 - self.cur
 
     def stages(self, dt: float) -> list[tuple[int, Tensor, Tensor]]:
-        """The last attempt's stages ``(i, y_i, K_i)``, recomputed eagerly (the graphs keep none)."""
+        """The last attempt's stages ``(i, y_i, K_i)``, recomputed eagerly with ``func`` (the graphs
+        keep none; these six evaluations are not counted in ``nfe``)."""
         y0, f0 = self.C[self.cur][0].reshape(-1), self.F[self.cur].reshape(-1)
         rhs = lambda tt, yy: self.func(tt, yy.view(self.C[0].shape[1:])).reshape(-1)  # noqa: E731
         ks = _attempt_functional(rhs, self.clock(self.t0), self.clock(dt), y0, f0, 1.0, 1.0)[1]
-        ys = [y0] + [y0 + dt * _combination(_BETA[i - 1], ks) for i in range(1, 7)]
+        ys = _stage_states(y0, ks, dt)
         return [(i, ys[i], ks[i]) for i in range(7)]
 
     def unguarded(self):
-        """A context in which a caller's own compiled code keeps its guards."""
-        if self.guarded:
-            return torch.compiler.set_stance(skip_guard_eval_unsafe=False)
-        return contextlib.nullcontext()
+        return contextlib.nullcontext()  # the graphs keep their guards
 
 
-def _column_chunks(field, B: int) -> list[tuple[int, int, Callable]] | None:
-    """``(a, b, chunk's batch_last)`` per chunk of at most :data:`STEP_CHUNK` of the ``B`` columns, one
-    chunk field per width (:meth:`~mann_torch.solve.stacked.StackedField.select`); ``None`` where
-    ``field`` cannot be cut or its plants' constants differ (each chunk's would be inputs of a graph
-    of its own)."""
-    if not (getattr(field, "uniform", False) and getattr(field, "selectable", False)):
+def _column_chunks(func, y: Tensor) -> list[tuple[int, int, Callable]] | None:
+    """``(a, b, chunk's batch_last)`` per chunk of at most :data:`STEP_CHUNK` of the columns, one per
+    width, where ``func`` can be cut (``chunks``, as
+    :meth:`~mann_torch.solve.stacked.StackedField.chunks`: ``None`` where it cannot) and on the CPU
+    (the cache that the chunks are sized for); else ``None``."""
+    cut = getattr(func, "chunks", None)
+    parts = cut(STEP_CHUNK) if y.device.type == "cpu" and callable(cut) else None
+    if parts is None:
         return None
-    widths: dict[int, Callable] = {}
-    chunks = []
-    for a in range(0, B, STEP_CHUNK):
-        w = min(STEP_CHUNK, B - a)
-        if w not in widths:
-            widths[w] = field.select(torch.arange(w)).batch_last
-        chunks.append((a, a + w, widths[w]))
-    return chunks
+    fields: dict[int, Callable] = {}  # one bound method per chunk field: one graph per width
+    for _, _, f in parts:
+        fields.setdefault(id(f), f.batch_last)
+    return [(a, b, fields[id(f)]) for a, b, f in parts]
 
 
 def compiled(fn: Callable, dynamic: bool | None = None) -> Callable:
@@ -855,7 +853,7 @@ class _Run:
         self.clock = _Clock(y0.dtype, y0.device)
         self.nfe = self.accepted = self.rejected = 0
         self.base = 0  # the output time of row 0 of out
-        self.steps = None  # _EagerSteps or _CompiledSteps, made by solve()
+        self.steps = None  # _EagerSteps, _CompiledSteps or _ChunkedSteps, made by solve()
         self.in_emit = False
         self.last_chunk = self.C
         self.dt = math.nan
@@ -869,7 +867,7 @@ class _Run:
         n = y0.numel()
         self.chunks = None  # compiled in the batch-last layout: (a, b, field) per chunk of columns ...
         if batch_last:  # big batches: the state as (D, B) columns, plants innermost
-            self.chunks = _column_chunks(func, n // D) if compile else None
+            self.chunks = _column_chunks(func, y0) if compile else None
             func, self.shape = func.batch_last, (D, n // D)
             if compile and self.chunks is None:  # ... or eager steps around the compiled field
                 f_T, c_out = func, compiled(_call_out, dynamic=False)
@@ -963,7 +961,7 @@ class _Run:
             if self.whole_step:
                 self.steps = _CompiledSteps(self.func, self.y, f0, self.clock, self.shape, stack)
             elif self.chunks is not None:
-                self.steps = _ChunkedSteps(self.chunks, self.func, self.y, f0, self.clock, self.shape, stack)
+                self.steps = _ChunkedSteps(self.chunks, self.func, self.y, f0, self.clock, self.shape)
             else:
                 self.steps = _EagerSteps(
                     self.func, self.y, f0, self.clock, self.shape, self.writes_out, self.fixed_time

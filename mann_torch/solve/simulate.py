@@ -106,9 +106,13 @@ def simulate(
         dopri5 steps with less overhead (``method="dopri5"`` only; not differentiable).
     compile:
         With ``solver="fast"``: compile with ``torch.compile``. Below 32 plants each step is one
-        compiled graph; from 32 plants the stacked field is compiled and the steps run eagerly
-        around it, and the recorder is compiled for its chunks of full length (``record_points``
-        plant-times; shorter chunks are recorded eagerly). The first call of each shape compiles.
+        compiled graph; from 32 plants, with the shared step on the CPU and where the plants can
+        be cut into chunks (:meth:`~mann_torch.solve.stacked.StackedField.chunks`), each step is
+        one compiled graph per chunk of at most
+        :data:`~mann_torch.solve.dopri5.STEP_CHUNK` plants, else the stacked field is compiled and
+        the steps run eagerly around it; the recorder is compiled for its chunks of full length
+        (``record_points`` plant-times; shorter chunks are recorded eagerly). The first call of
+        each shape compiles.
     max_nfe:
         Budget of right-hand-side evaluations for the whole solve (a 30 s paper scenario needs
         about 5,000); past it the solve stops with a :class:`SimulationError` instead of crawling

@@ -233,17 +233,20 @@ class StackedField:
             )
         return self._selectable
 
-    def select(self, index: Tensor) -> StackedField:
+    def select(self, index: Tensor, gather_below: int | None = None) -> StackedField:
         """The field of some plants of the batch alone: batch shape ``(W,)`` for flat batch indices
         ``index`` ``(W,)`` (the fast solver's per-plant steps evaluate only the plants still
         stepping). Only where :attr:`selectable` (the plant, reference and noise are shared by the
-        batch); the same values as the whole batch's field in those columns."""
+        batch); the same values as the whole batch's field in those columns. ``gather_below``: the
+        new field's (default: this one's)."""
         if not self.selectable:
             raise ValueError("StackedField.select: the plant, reference or noise differ between plants")
         index = index.to(self._pad.device)
         W = int(index.numel())
         new = copy.copy(self)
         new.b, new.B, new._plants = (W,), W, (W,)
+        if gather_below is not None:
+            new.gather_below = int(gather_below)
 
         def take(c):  # a per-plant (B,) or per-step (n, 1, B) constant, or a float / None
             return c if c is None or isinstance(c, float) else c.index_select(-1, index)
@@ -258,6 +261,25 @@ class StackedField:
             setattr(new, name, v)
         new._solver_plan = new._solver(W)
         return new
+
+    def chunks(self, width: int) -> list[tuple[int, int, StackedField]] | None:
+        """The batch cut into chunks of at most ``width`` plants: ``(a, b, field)`` per chunk, ``field``
+        that of ``b - a`` plants (:meth:`select`), one per width, so that a compiled caller builds one
+        graph per width; traceable, in the many-columns formulation (gathering the columns suits the
+        eager evaluation of few plants, not a fused graph). ``None`` where the plants' constants or f
+        maps differ (:attr:`uniform`: a chunk's field would hold its own) or the batch cannot be cut
+        (:attr:`selectable`)."""
+        if not (self.uniform and self.selectable):
+            return None
+        fields: dict[int, StackedField] = {}
+        out = []
+        for a in range(0, self.B, width):
+            w = min(width, self.B - a)
+            if w not in fields:
+                index = torch.arange(w, device=self._pad.device)
+                fields[w] = self.select(index, gather_below=0 if self.traceable else None)
+            out.append((a, a + w, fields[w]))
+        return out
 
     def _index(self, device) -> None:
         """Row maps of the state (from the layout): strided views or gathers of the weight rows, and

@@ -122,7 +122,7 @@ def test_batch_compile_flag_and_the_compiled_rows(monkeypatch, capsys):
     assert _bench_args(["--batch-compile"]).batch_compile is True
     assert _bench_args(["--no-batch-compile"]).batch_compile is False
     monkeypatch.setattr(
-        dopri5, "compiled", lambda fn, dynamic=None: fn
+        dopri5, "compiled", lambda fn, dynamic=None, fullgraph=False: fn
     )  # the public hook every compile goes through
     args = [*QUICK, "--batch-compile", "--horizon", "0.3", "--batches", "1,32", "--peers", "none"]
     assert _bench(args) == 0

@@ -454,7 +454,7 @@ def test_per_plant_steps_around_the_compiled_field(B, monkeypatch):
     batch evaluated -- the same solution as eagerly."""
     from mann_torch.solve import dopri5 as d5
 
-    monkeypatch.setattr(d5, "compiled", lambda fn, dynamic=None: fn)
+    monkeypatch.setattr(d5, "compiled", lambda fn, dynamic=None, fullgraph=False: fn)
     t = torch.linspace(0.0, 0.1, 11)
     f, eager, _ = _solo_and_batch(_gain_loops(B), t, solo_every=B)
     comp = dopri5(f, eager.y[0], t, rtol=RTOL, atol=ATOL, step_control="per_plant", compile=True)
@@ -537,7 +537,7 @@ def _chunked(monkeypatch, width):
 
     calls = []
     step = d5._step_columns
-    monkeypatch.setattr(d5, "compiled", lambda fn, dynamic=None: fn)
+    monkeypatch.setattr(d5, "compiled", lambda fn, dynamic=None, fullgraph=False: fn)
     monkeypatch.setattr(d5, "STEP_CHUNK", width)
     monkeypatch.setattr(d5, "_step_columns", lambda *a: calls.append(a[3].shape[1]) or step(*a))
     return calls
@@ -622,3 +622,26 @@ def test_compiled_chunks_of_a_stacked_field_give_its_eager_solution(B, monkeypat
     assert calls and set(calls) == {16, B - 32}
     assert (comp.nfe, comp.n_accepted, comp.n_rejected) == (eager.nfe, eager.n_accepted, eager.n_rejected)
     assert (comp.y - eager.y).abs().max() <= STEP_FOR_STEP_TOL * eager.y.abs().max()
+
+
+@pytest.mark.slow
+def test_compiled_chunks_past_dynamos_recompile_limit_step_uncompiled(monkeypatch):
+    """Once dynamo's recompile limit is reached (here 1 entry), a chunked solve that needs a graph
+    of its own steps uncompiled, with its guards, instead of running another solve's graph: the
+    same steps and trajectory as eagerly, for each of two batch sizes."""
+    import torch._dynamo
+
+    from mann_torch.solve import dopri5 as d5
+
+    monkeypatch.setattr(torch._dynamo.config, "recompile_limit", 1)
+    hits = []
+    hit = d5._hit_recompile_limit
+    monkeypatch.setattr(d5, "_hit_recompile_limit", lambda exc: hits.append(hit(exc)) or hits[-1])
+    for B in (40, 48):
+        ctrl = mt.BacksteppingMANN(2, seed=0, batch_shape=(B,))
+        loop = mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Constant(0.1))
+        kw = dict(solver="fast", record="minimal")
+        comp = mt.simulate(loop, torch.zeros(2), (0.0, 0.5), compile=True, **kw)
+        eager = mt.simulate(loop, torch.zeros(2), (0.0, 0.5), **kw)
+        assert comp.nfe == eager.nfe and (comp.e - eager.e).abs().max() < STEP_FOR_STEP_TOL, B
+    assert True in hits

@@ -500,6 +500,13 @@ class _CompiledSteps:
 _COMPILED: dict = {}
 
 
+def _hit_recompile_limit(exc: BaseException) -> bool:
+    """Whether ``exc`` is what a ``fullgraph`` compiled function raises at dynamo's recompile limit."""
+    from torch._dynamo.exc import FailOnRecompileLimitHit
+
+    return isinstance(exc, FailOnRecompileLimitHit)
+
+
 class _ChunkedSteps:
     """Each step one compiled graph per chunk of columns (:func:`_step_columns`) in the batch-last
     layout; the interface of :class:`_EagerSteps`.
@@ -514,14 +521,20 @@ class _ChunkedSteps:
     per chunk, one field (and one graph) per width; ``func``: the whole batch's field, eager, for a
     failed step's report. Two sets of buffers take turns, so that a graph never writes what it reads.
 
-    The graphs keep their guards (no ``skip_guard_eval_unsafe``): their cache holds an entry per
-    width, batch size and tolerances, and a guard skipped could pick another batch's entry.
+    After the first attempt the graphs run under ``skip_guard_eval_unsafe`` (a solve's later calls
+    have its first call's shapes, strides, dtypes and tolerances), which is safe only if that call
+    ran a compiled graph, not eager code: the graphs are compiled with ``fullgraph``, so that dynamo's
+    recompile limit (one cache for every solve of the process) raises instead, and the solve then
+    steps with the same function uncompiled, its guards kept.
     """
 
-    def __init__(self, chunks, func, y: Tensor, f0: Tensor, clock: _Clock, shape):
+    def __init__(
+        self, chunks, func, y: Tensor, f0: Tensor, clock: _Clock, shape, stack: contextlib.ExitStack
+    ):
         D, B = shape
-        self.chunks, self.func, self.clock, self.n = chunks, func, clock, y.numel()
-        self.step = compiled(_step_columns, dynamic=False)
+        self.chunks, self.func, self.clock, self.stack, self.n = chunks, func, clock, stack, y.numel()
+        self.step = compiled(_step_columns, dynamic=False, fullgraph=True)
+        self.guarded = False
         self.C = [y.new_empty((5, D, B)) for _ in range(2)]  # [y; C_1 .. C_4], in turn
         self.F = [y.new_empty((D, B)) for _ in range(2)]  # f0 = K_7, in turn
         self.C[0][0].copy_(y.view(D, B))
@@ -532,10 +545,25 @@ class _ChunkedSteps:
         y0, f0 = self.C[self.cur][0], self.F[self.cur]
         C, F = self.C[1 - self.cur], self.F[1 - self.cur]
         self.t0, t0_, dt_ = t0, self.clock(t0), self.clock(dt)
-        sq = [
-            self.step(f, t0_, dt_, y0[:, a:b], f0[:, a:b], rtol, atol, C[:, :, a:b], F[:, a:b])
-            for a, b, f in self.chunks
-        ]
+
+        def run():
+            return [
+                self.step(f, t0_, dt_, y0[:, a:b], f0[:, a:b], rtol, atol, C[:, :, a:b], F[:, a:b])
+                for a, b, f in self.chunks
+            ]
+
+        if self.guarded:
+            sq = run()
+        else:
+            try:
+                sq = run()
+                self.stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
+            except Exception as exc:
+                if not _hit_recompile_limit(exc):
+                    raise
+                self.step = _step_columns  # the process's graphs fill dynamo's cache: this solve uncompiled
+                sq = run()
+            self.guarded = True
         return math.sqrt(float(torch.stack(sq).sum()) / self.n)
 
     def dense(self, X: np.ndarray, dt: float, out: Tensor) -> None:
@@ -561,7 +589,12 @@ class _ChunkedSteps:
         return [(i, ys[i], ks[i]) for i in range(7)]
 
     def unguarded(self):
-        return contextlib.nullcontext()  # the graphs keep their guards
+        """A context in which a caller's own compiled code keeps its guards."""
+        return (
+            torch.compiler.set_stance(skip_guard_eval_unsafe=False)
+            if self.guarded
+            else contextlib.nullcontext()
+        )
 
 
 def _column_chunks(func, y: Tensor) -> list[tuple[int, int, Callable]] | None:
@@ -579,16 +612,19 @@ def _column_chunks(func, y: Tensor) -> list[tuple[int, int, Callable]] | None:
     return [(a, b, fields[id(f)]) for a, b, f in parts]
 
 
-def compiled(fn: Callable, dynamic: bool | None = None) -> Callable:
+def compiled(fn: Callable, dynamic: bool | None = None, fullgraph: bool = False) -> Callable:
     r"""``torch.compile(fn)``, built once per process and function.
 
     The C++ wrapper keeps the per-call overhead small; inductor's on-disk cache makes a later
-    process compile in seconds instead of tens of seconds. ``dynamic``: as ``torch.compile``'s
-    (``False``: one graph per shape).
+    process compile in seconds instead of tens of seconds. ``dynamic``, ``fullgraph``: as
+    ``torch.compile``'s (``dynamic=False``: one graph per shape; ``fullgraph=True``: one graph or an
+    error, and an error instead of running eagerly once dynamo's recompile limit is reached).
     """
-    key = (fn, dynamic)
+    key = (fn, dynamic, fullgraph)
     if key not in _COMPILED:
-        _COMPILED[key] = torch.compile(fn, dynamic=dynamic, options={"cpp_wrapper": True})
+        _COMPILED[key] = torch.compile(
+            fn, dynamic=dynamic, fullgraph=fullgraph, options={"cpp_wrapper": True}
+        )
     return _COMPILED[key]
 
 
@@ -961,7 +997,7 @@ class _Run:
             if self.whole_step:
                 self.steps = _CompiledSteps(self.func, self.y, f0, self.clock, self.shape, stack)
             elif self.chunks is not None:
-                self.steps = _ChunkedSteps(self.chunks, self.func, self.y, f0, self.clock, self.shape)
+                self.steps = _ChunkedSteps(self.chunks, self.func, self.y, f0, self.clock, self.shape, stack)
             else:
                 self.steps = _EagerSteps(
                     self.func, self.y, f0, self.clock, self.shape, self.writes_out, self.fixed_time

@@ -251,7 +251,7 @@ def test_dopri5_field_protocol_out_and_time_invariant():
 
 @pytest.mark.slow
 def test_compiled_step_reproduces_eager_and_torchdiffeq():
-    """compile=True below 32 plants: one torch.compile'd graph per step (tens of seconds to compile cold)."""
+    """compile=True below 32 plants: one torch.compile'd graph per step, against eager and torchdiffeq."""
     loop = mt.ClosedLoop(
         mt.paper_plant(1),
         mt.BacksteppingMANN(1, N=2, batch_shape=(2,)),

@@ -449,7 +449,19 @@ def _call_out(func, t: Tensor, y: Tensor, out: Tensor) -> Tensor:
     return out.copy_(func(t, y))
 
 
-class _CompiledSteps:
+class _Guarded:
+    """Steps whose compiled graphs run under ``skip_guard_eval_unsafe`` once ``guarded`` is set."""
+
+    guarded = False
+
+    def unguarded(self):
+        """A context in which a caller's own compiled code keeps its guards."""
+        if self.guarded:
+            return torch.compiler.set_stance(skip_guard_eval_unsafe=False)
+        return contextlib.nullcontext()
+
+
+class _CompiledSteps(_Guarded):
     """Each step one compiled graph (:func:`_step_functional`); the interface of :class:`_EagerSteps`.
 
     After the first steps have run the compiled graph's full guards (with ``f0`` from the
@@ -490,12 +502,6 @@ class _CompiledSteps:
         ys = _stage_states(self.y, list(self.Ks), dt)
         return [(i, ys[i], self.Ks[i]) for i in range(7)]
 
-    def unguarded(self):
-        """A context in which a caller's own compiled code keeps its guards."""
-        if self.guarded:
-            return torch.compiler.set_stance(skip_guard_eval_unsafe=False)
-        return contextlib.nullcontext()
-
 
 _COMPILED: dict = {}
 
@@ -507,7 +513,7 @@ def _hit_recompile_limit(exc: BaseException) -> bool:
     return isinstance(exc, FailOnRecompileLimitHit)
 
 
-class _ChunkedSteps:
+class _ChunkedSteps(_Guarded):
     """Each step one compiled graph per chunk of columns (:func:`_step_columns`) in the batch-last
     layout; the interface of :class:`_EagerSteps`.
 
@@ -587,14 +593,6 @@ class _ChunkedSteps:
         ks = _attempt_functional(rhs, self.clock(self.t0), self.clock(dt), y0, f0, 1.0, 1.0)[1]
         ys = _stage_states(y0, ks, dt)
         return [(i, ys[i], ks[i]) for i in range(7)]
-
-    def unguarded(self):
-        """A context in which a caller's own compiled code keeps its guards."""
-        return (
-            torch.compiler.set_stance(skip_guard_eval_unsafe=False)
-            if self.guarded
-            else contextlib.nullcontext()
-        )
 
 
 def _column_chunks(func, y: Tensor) -> list[tuple[int, int, Callable]] | None:

@@ -724,11 +724,11 @@ def dopri5(
         Initial step; default: torchdiffeq's selection (one extra evaluation).
     compile:
         Compile with ``torch.compile`` (on first use per shape; pays off for long or batched
-        solves): each step as one graph; in the batch-last layout, each step as one graph per
-        chunk of at most :data:`STEP_CHUNK` columns where ``func`` can be cut (``uniform`` and
-        ``selectable``, with ``select``, as a :class:`~mann_torch.solve.stacked.StackedField`
-        whose plants share its constants), else the field's ``batch_last`` alone, around which
-        the steps run eagerly (docs/performance.md has the figures).
+        solves): each step as one graph; in the batch-last layout on the CPU, each step as one
+        graph per chunk of at most :data:`STEP_CHUNK` columns where ``func`` can be cut (a method
+        ``chunks(width)``, as :meth:`~mann_torch.solve.stacked.StackedField.chunks`), else the
+        field's ``batch_last`` alone, around which the steps run eagerly (docs/performance.md has
+        the figures).
     max_steps:
         Steps (accepted and rejected) allowed before giving up.
     max_nfe:

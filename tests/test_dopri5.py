@@ -622,6 +622,18 @@ def test_compiled_chunks_of_a_stacked_field_give_its_eager_solution(B, monkeypat
     assert calls and set(calls) == {16, B - 32}
     assert (comp.nfe, comp.n_accepted, comp.n_rejected) == (eager.nfe, eager.n_accepted, eager.n_rejected)
     assert (comp.y - eager.y).abs().max() <= STEP_FOR_STEP_TOL * eager.y.abs().max()
+    # not cut: gains that differ per plant, or measurement noise
+    K = torch.linspace(5.0, 50.0, B, dtype=torch.float64)
+    per_plant = mt.ClosedLoop(
+        mt.paper_plant(), mt.BacksteppingMANN(2, seed=0, K=K, batch_shape=(B,)), mt.Constant(0.1)
+    )
+    assert StackedField(per_plant, ones, ones * 0, (B,), traceable=True).chunks(16) is None
+    from mann_torch.noise import BandLimitedNoise
+
+    noisy = mt.ClosedLoop(
+        mt.paper_plant(), ctrl, mt.Constant(0.1), noise=BandLimitedNoise(1e-4, 5.0, seed=0, n=2)
+    )
+    assert StackedField(noisy, ones, ones * 0, (B,), traceable=True).chunks(16) is None
 
 
 @pytest.mark.slow

@@ -645,15 +645,15 @@ def test_compiled_chunks_past_dynamos_recompile_limit_step_uncompiled(monkeypatc
 
     from mann_torch.solve import dopri5 as d5
 
-    monkeypatch.setattr(torch._dynamo.config, "recompile_limit", 1)
     hits = []
     hit = d5._hit_recompile_limit
     monkeypatch.setattr(d5, "_hit_recompile_limit", lambda exc: hits.append(hit(exc)) or hits[-1])
-    for B in (40, 48):
-        ctrl = mt.BacksteppingMANN(2, seed=0, batch_shape=(B,))
-        loop = mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Constant(0.1))
-        kw = dict(solver="fast", record="minimal")
-        comp = mt.simulate(loop, torch.zeros(2), (0.0, 0.5), compile=True, **kw)
-        eager = mt.simulate(loop, torch.zeros(2), (0.0, 0.5), **kw)
-        assert comp.nfe == eager.nfe and (comp.e - eager.e).abs().max() < STEP_FOR_STEP_TOL, B
+    with torch._dynamo.config.patch(recompile_limit=1):  # (monkeypatch would delete it on undo)
+        for B in (40, 48):
+            ctrl = mt.BacksteppingMANN(2, seed=0, batch_shape=(B,))
+            loop = mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Constant(0.1))
+            kw = dict(solver="fast", record="minimal")
+            comp = mt.simulate(loop, torch.zeros(2), (0.0, 0.5), compile=True, **kw)
+            eager = mt.simulate(loop, torch.zeros(2), (0.0, 0.5), **kw)
+            assert comp.nfe == eager.nfe and (comp.e - eager.e).abs().max() < STEP_FOR_STEP_TOL, B
     assert True in hits

@@ -172,18 +172,9 @@ def bench_online(B: int, reps: int, rounds: int, compile: bool) -> dict:
     if compile:
         paths.append(("compiled", dict(compile=True)))
     for name, kw in paths:
-        online, x = _online(batch, **kw)
-        start = time.perf_counter()
-        online.step(x, 0.0, DT)  # builds (and compiles) the path
-        first = time.perf_counter() - start
-        clock = {"k": 1}
-
-        def step(online=online, x=x, clock=clock):
-            online.step(x, clock["k"] * DT, DT)
-            clock["k"] += 1
-
         n = reps if name != "reference" or B == 1 else max(1, reps // 10)
-        s = _timed(step, n, rounds)
+        online, x = _online(batch, **kw)
+        first, s = _steps_timed(online, x, n, rounds)
         out[name] = {"us_per_step": s * 1e6, "us_per_plant_step": s * 1e6 / B}
         if name == "compiled":
             out[name]["first_step_s"] = first
@@ -230,29 +221,32 @@ def by_size(us_per_step: dict[int, float]) -> dict:
         rows[str(B)] = {"us_per_step": us, "us_per_plant_step": us / B, "added_us_per_added_plant": added}
         before = B
     a, b = sizes[:2]
-    slope = (us_per_step[b] - us_per_step[a]) / (b - a)
     best = min(sizes, key=lambda B: us_per_step[B] / B)
     return {
         "sizes": rows,
-        "fixed_us_per_call": us_per_step[a] - slope * a,
+        "fixed_us_per_call": us_per_step[a] - rows[str(b)]["added_us_per_added_plant"] * a,
         "cheapest": {"batch": best, "us_per_plant_step": us_per_step[best] / best},
     }
 
 
 def bench_sizes(sizes: list[int], reps: int, rounds: int) -> dict:
     """:func:`by_size` of the compiled step of a controller of each size alone (one graph each)."""
-    us = {}
-    for B in sizes:
-        online, x = _online((B,), compile=True)
-        online.step(x, 0.0, DT)  # compiles
-        clock = {"k": 1}
+    return by_size({B: _steps_timed(*_online((B,), compile=True), reps, rounds)[1] * 1e6 for B in sizes})
 
-        def step(online=online, x=x, clock=clock):
-            online.step(x, clock["k"] * DT, DT)
-            clock["k"] += 1
 
-        us[B] = _timed(step, reps, rounds) * 1e6
-    return by_size(us)
+def _steps_timed(online: mt.OnlineController, x: torch.Tensor, reps: int, rounds: int) -> tuple[float, float]:
+    """``(first step s, median s per step)`` of ``online`` at ``x``, one sample period apart: the first
+    step builds (and compiles) the path, then :func:`_timed`."""
+    start = time.perf_counter()
+    online.step(x, 0.0, DT)
+    first = time.perf_counter() - start
+    clock = {"k": 1}
+
+    def step():
+        online.step(x, clock["k"] * DT, DT)
+        clock["k"] += 1
+
+    return first, _timed(step, reps, rounds)
 
 
 def bench_envs(B: int, reps: int, rounds: int, quick: bool = False) -> dict:

@@ -473,7 +473,7 @@ class _CompiledSteps(_Guarded):
     def __init__(self, func, y: Tensor, f0: Tensor, clock: _Clock, shape, stack: contextlib.ExitStack):
         self.func, self.clock, self.shape, self.stack = func, clock, shape, stack
         self.step = compiled(_step_functional)
-        self.y, self.f0, self.f0_from_step, self.guarded = y, f0, False, False
+        self.y, self.f0, self.f0_from_step = y, f0, False
 
     def attempt(self, t0: float, dt: float, rtol: float, atol: float) -> float:
         y1, K, ratio = self.step(
@@ -540,7 +540,6 @@ class _ChunkedSteps(_Guarded):
         D, B = shape
         self.chunks, self.func, self.clock, self.stack, self.n = chunks, func, clock, stack, y.numel()
         self.step = compiled(_step_columns, dynamic=False, fullgraph=True)
-        self.guarded = False
         self.C = [y.new_empty((5, D, B)) for _ in range(2)]  # [y; C_1 .. C_4], in turn
         self.F = [y.new_empty((D, B)) for _ in range(2)]  # f0 = K_7, in turn
         self.C[0][0].copy_(y.view(D, B))
@@ -604,10 +603,8 @@ def _column_chunks(func, y: Tensor) -> list[tuple[int, int, Callable]] | None:
     parts = cut(STEP_CHUNK) if y.device.type == "cpu" and callable(cut) else None
     if parts is None:
         return None
-    fields: dict[int, Callable] = {}  # one bound method per chunk field: one graph per width
-    for _, _, f in parts:
-        fields.setdefault(id(f), f.batch_last)
-    return [(a, b, fields[id(f)]) for a, b, f in parts]
+    methods = {id(f): f.batch_last for _, _, f in parts}  # one per chunk field: one graph per width
+    return [(a, b, methods[id(f)]) for a, b, f in parts]
 
 
 def compiled(fn: Callable, dynamic: bool | None = None, fullgraph: bool = False) -> Callable:

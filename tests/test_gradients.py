@@ -94,6 +94,27 @@ def test_adjoint_matches_backpropagation():
     torch.testing.assert_close(g_adjoint, g_direct, rtol=ADJOINT_RTOL, atol=0)
 
 
+def test_closed_loop_contracts_at_about_13_per_second():
+    """docs/gradients.md's reason for the adjoint's segments: along the paper's scenario 1 at these
+    constants the closed loop's Jacobian has eigenvalues with real parts down to about -13 /s (a
+    backwards solve expands at that rate), before and after its changes."""
+    loop = mt.ClosedLoop(
+        mt.paper_plant(), mt.BacksteppingMANN(2, seed=0, **PAPER), mt.Constant(0.1), mt.paper_scenario(1)
+    )
+    times = (1.0, 5.02, 5.9)
+    tr = mt.simulate(loop, torch.zeros(2), (0.0, 6.0), dt_out=0.01, record="full")
+    intervals = list(loop.changes.intervals(0.0, 6.0, loop.n, dtype=torch.float64))
+    lowest = []
+    for t in times:
+        i = int(torch.argmin((tr.t - t).abs()))
+        iv = next(v for v in intervals if v.t_start <= tr.t[i] < v.t_end)
+        J = torch.autograd.functional.jacobian(
+            lambda y, t_i=tr.t[i], iv=iv: loop.state_dot(t_i, y, iv.scale, iv.offset), tr.state[i]
+        )
+        lowest.append(float(torch.linalg.eigvals(J).real.min()))
+    assert all(-15.0 < v < -11.0 for v in lowest), lowest
+
+
 @pytest.mark.slow
 def test_gradients_over_half_a_second():
     case = dict(t_span=(0.0, 0.5), window=(0.25, 0.5), tol=dict(rtol=1e-10, atol=1e-12))

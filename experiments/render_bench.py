@@ -138,12 +138,27 @@ def render_targets(r: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _probe(meta: dict) -> str:
+    """The quietness probes of a record: one 9 MB state copy (µs) and the 1-minute load average."""
+    a, b = meta["probe_start"], meta["probe_end"]
+
+    def load(p):
+        return "–" if p["load_average_1min"] is None else f"{p['load_average_1min']:.2f}"
+
+    return (
+        f"one copy of a 4096-plant state {a['state_copy_us']:.0f} / {b['state_copy_us']:.0f} µs, "
+        f"load average {load(a)} / {load(b)}"
+    )
+
+
 def render(r: dict, name: str = "") -> str:
     m, s, so = r["machine"], r["settings"], r["solo"]
     meta = r.get("meta", {})
     out = [f"### {name or 'bench'}", ""]
     if meta:
         out.append(f"Command: `{meta['command']}`, {meta['date']}.")
+    if "probe_start" in meta and "probe_end" in meta:
+        out.append(f"Quietness (`mann_torch.runner.bench.quiet_probe`), start / end: {_probe(meta)}.")
     malloc = "tuned (keeps freed memory)" if m.get("malloc_retains_freed_memory") else "glibc defaults"
     out.append(
         f"{m['processor']}, {m['cpu_count']} CPUs, torch {m['torch']}, {m['torch_threads']} torch thread(s), "

@@ -56,6 +56,8 @@ def test_quick_json_has_the_documented_fields(capsys):
     assert out["scaling"]["points"] and math.isfinite(out["scaling"]["exponent"])
     assert out["compile"] == {"enabled": False}
     assert out["meta"]["command"].startswith("mann-torch bench --quick") and out["meta"]["date"]
+    for probe in ("probe_start", "probe_end"):  # the quietness evidence the record carries
+        assert out["meta"][probe]["state_copy_us"] > 0, probe
     assert "targets" not in out  # the targets live with the benchmark's documentation
     peers = out["peers"]
     assert set(peers["kinds"]) == {"homogeneous", "heterogeneous"}
@@ -67,8 +69,23 @@ def test_quick_json_has_the_documented_fields(capsys):
     table = bench.format_table(out)
     assert "(a) one 0.5 s scenario-1 MANN run" in table and "(c) cost per evaluation" in table
     assert "(e) peers on the same stacked right-hand side" in table
+    assert "quietness (quiet_probe), start / end: one 4096-plant state copy" in table
     page = render_bench.render(out, "quick")
     assert "mann-torch bench --quick" in page and "| target | measured | limit | met |" in page
+    start, end = (round(out["meta"][p]["state_copy_us"]) for p in ("probe_start", "probe_end"))
+    assert f"one copy of a 4096-plant state {start} / {end} µs" in page
+
+
+def test_the_probe_line_reads_both_probes():
+    """The quietness line: both copy times, and a dash where the OS has no load average."""
+    meta = {"command": "mann-torch bench", "date": "2026-12-24"}
+    assert render_bench._probe(
+        {
+            **meta,
+            "probe_start": {"state_copy_us": 150.4, "load_average_1min": None},
+            "probe_end": {"state_copy_us": 160.0, "load_average_1min": 1.0},
+        }
+    ) == ("one copy of a 4096-plant state 150 / 160 µs, load average – / 1.00")
 
 
 def test_peak_memory_sees_a_block_freed_before_the_end():

@@ -235,6 +235,30 @@ class _PeakRSS:
         return False
 
 
+#: The quietness probe's state: the paper loop's closed-loop state (D = 274) of 4096 plants, float64.
+PROBE_SHAPE = (274, 4096)
+
+
+def quiet_probe(reps: int = 50) -> dict:
+    """Evidence of how quiet the machine is, recorded with a benchmark (``meta.probe_start`` and
+    ``probe_end``): the median time of one copy of a 4096-plant closed-loop state (9 MB; memory
+    traffic that other processes and the host's other tenants slow down) over ``reps`` copies
+    after one, and the 1-minute load average (``None`` where the OS has none)."""
+    x = torch.zeros(PROBE_SHAPE, dtype=torch.float64)
+    y = torch.empty_like(x)
+    y.copy_(x)
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        y.copy_(x)
+        times.append(time.perf_counter() - t0)
+    try:
+        load = os.getloadavg()[0]
+    except (OSError, AttributeError):  # no load average on this OS
+        load = None
+    return {"state_copy_us": statistics.median(times) * 1e6, "load_average_1min": load}
+
+
 def _cpu_model() -> str:
     try:
         with open("/proc/cpuinfo") as f:
@@ -775,7 +799,11 @@ def run_benchmark(
     tuned = allocator.retain_freed_memory() if retain_freed_memory else False
     say = progress or (lambda s: None)
     result = {
-        "meta": {"command": command or "run_benchmark()", "date": datetime.date.today().isoformat()},
+        "meta": {
+            "command": command or "run_benchmark()",
+            "date": datetime.date.today().isoformat(),
+            "probe_start": quiet_probe(),
+        },
         "machine": {
             "platform": platform.platform(),
             "processor": _cpu_model(),
@@ -828,6 +856,7 @@ def run_benchmark(
         say("the compiled solo path's first call, in fresh processes: cold, warm, from the cache sent")
         comp["first_call"] = bench_compile_cache(cfg["horizon"])
     result["compile"] = comp
+    result["meta"]["probe_end"] = quiet_probe()
     return result
 
 
@@ -854,8 +883,15 @@ def format_table(r: dict) -> str:
             if m.get("glibc_tunables")
             else "glibc defaults"
         ),
-        "",
     ]
+    meta = r.get("meta", {})
+    if "probe_start" in meta and "probe_end" in meta:
+        a, b = meta["probe_start"], meta["probe_end"]
+        lines.append(
+            f"quietness (quiet_probe), start / end: one 4096-plant state copy {a['state_copy_us']:.0f} / "
+            f"{b['state_copy_us']:.0f} us"
+        )
+    lines.append("")
     so = r["solo"]
     lines += [
         f"(a) one {so['horizon_s']:g} s scenario-1 MANN run, identical initial weights",

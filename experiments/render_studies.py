@@ -80,28 +80,45 @@ def gain_sentence(spec, rows: list[dict], *, short: bool = False) -> str:
         for r in mem
         if _finite(r.get("change_gamma_eq")) and _finite(r.get("change_gamma_w_1"))
     ]
+    unmatched = [
+        r for r in mem if not (_finite(r.get("change_gamma_eq")) and _finite(r.get("change_gamma_w_1")))
+    ]
+    n_range = sum(1 for r in unmatched if r.get("change_gamma_eq_censored") in ("above", "below"))
+    n_unsettled = sum(
+        1
+        for r in unmatched
+        if r.get("change_gamma_eq_censored") not in ("above", "below")
+        and not _finite(r.get("change_settling_time"))
+    )
+    n_other = len(unmatched) - n_range - n_unsettled
+    why = f"{n_range} outside the NN's range of gains, {n_unsettled} not settled after the change" + (
+        f", {n_other} without a measured γ_1" if n_other else ""
+    )
     over_w1, over_naive = _median(spec, eq, "q"), _median(spec, eq, "q_naive")
     once = [r for r in eq if r.get("change_crossings") == 1]
     within = _pct_share(_share(spec, eq, "q", spec.margin))
     within_once = _pct_share(_share(spec, once, "q", spec.margin))
+    outside = [r for r in eq if not abs(r["q"] - 1) <= spec.margin]
+    outside_once = sum(1 for r in outside if r.get("change_crossings") == 1)
     seeds = len({r.get(spec.seed_key) for r in mem})
     if short:
         return (
-            f"The memory acts as a gain: each memory point settles like the NN with C_w = C_v raised by a "
+            f"The memory acts as a gain: a memory point settles like the NN with C_w = C_v raised by a "
             f"factor γ_eq that is {fmt_interval(over_w1)} times the factor γ_1 the loop predicts, measured "
-            f"in the run ({within} of the {len(eq)} points within ±{spec.margin:.0%}; {within_once} where "
-            "the NN's settling curve is crossed once), and "
+            f"in the run ({within} of the {len(eq)} matched points of {len(mem)} within ±{spec.margin:.0%}; "
+            f"{within_once} where the NN's settling curve is crossed once), and "
             f"{fmt_interval(over_naive)} times the 1 + c_w assumed before."
         )
     return (
-        f"**The memory acts as a gain.** Each memory point (MANN with one and two slots and the static "
+        f"**The memory acts as a gain.** A memory point (MANN with one and two slots and the static "
         f"memory M_r = c_w q, over K, N, C_w = C_v, c_w, four initialisations and {seeds} weight seeds; "
-        f"{len(eq)} of {len(mem)} inside the NN's range of gains) settles after the change like the NN "
+        f"{len(eq)} of {len(mem)} matched: {why}) settles after the change like the NN "
         f"whose gains C_w = C_v are γ_eq times its own, and γ_eq is {fmt_interval(over_w1)} times the "
         "W-path factor γ_1 that the loop predicts and the run measures "
-        f"([the derivation](equivalent_gain.md); {within} of the points individually within "
-        f"±{spec.margin:.0%}, {within_once} of the {len(once)} whose NN curve is crossed once: the others "
-        "are matched on a curve that rises again at high gains), but "
+        f"([the derivation](equivalent_gain.md); {within} of the matched points individually within "
+        f"±{spec.margin:.0%}, {within_once} of the {len(once)} whose NN curve is crossed once; of the "
+        f"{len(outside)} outside, {outside_once} are on a curve crossed once and "
+        f"{len(outside) - outside_once} on one that rises again at high gains), but "
         f"{fmt_interval(over_naive)} "
         "times the 1 + c_w that the earlier studies assumed (medians and shares with 95% cluster-bootstrap "
         "intervals over the weight seeds)."
@@ -122,6 +139,14 @@ def equivalence_sentence(spec, rows: list[dict], *, short: bool = False) -> str:
     peak = _median(spec, mem, "change_peak_abs_du_ratio_w_1")
     dynamic = [r for r in mem if r["family"] == families[0]]
     startup = _median(spec, dynamic, "startup_settling_time_ratio_w_1")
+    static = [r for r in mem if r["family"] == "mann_static"]
+    startup_static = _median(spec, static, "startup_settling_time_ratio_w_1") if static else None
+    beside = (
+        f"; the static memory, which has no memory state, {fmt_interval(startup_static)}"
+        if startup_static is not None
+        else ""
+    )
+    n_startup = 0 if startup is None else startup.n
     if all(v == "equivalent" for v in verdicts):
         verdict = f"equivalent within ±{spec.margin:.0%} for every family"
     else:
@@ -130,18 +155,19 @@ def equivalence_sentence(spec, rows: list[dict], *, short: bool = False) -> str:
     if short:
         return (
             f"Against the NN at γ_1 C_w, the memory's settling time is {verdict} "
-            f"({'; '.join(parts)}; 90% intervals), against the NN at (1 + c_w) C_w {_pct(naive)}; only the "
-            f"start-up, where the memory starts empty, tells them apart ({families[0]} "
-            f"{fmt_interval(startup)} times the NN's settling time)."
+            f"({'; '.join(parts)}; 90% intervals), against the NN at (1 + c_w) C_w {_pct(naive)} (90%); "
+            f"only the start-up tells them apart ({families[0]} {fmt_interval(startup)} times the NN's "
+            f"settling time, 95%, over its {n_startup} of {len(dynamic)} points that settle there{beside})."
         )
     return (
         f"**Matched at γ_1, the memory and the NN settle alike:** against the NN at C_w = C_v = γ_1 C_w "
         f"the memory's settling time after the change is {verdict} (median difference, 90% intervals: "
-        f"{'; '.join(parts)}), with a peak transient input |u − u_ss| {fmt_interval(peak)} times the NN's; "
-        f'against the NN at (1 + c_w) C_w it is {_pct(naive)}: the earlier headline (slower at "equal '
-        'effective gain") measured that mismatch, not the memory. Only the start-up, where the memory '
-        f"starts empty, tells them apart: {families[0]} settles there {fmt_interval(startup)} times as long "
-        "as the NN at its γ_1."
+        f"{'; '.join(parts)}), with a peak transient input |u − u_ss| {fmt_interval(peak)} times the NN's "
+        f"(95%); against the NN at (1 + c_w) C_w it is {_pct(naive)} (90%): the earlier headline (slower at "
+        '"equal effective gain") measured that mismatch, not the memory. Only the start-up tells them '
+        f"apart: {families[0]} settles there {fmt_interval(startup)} times as long as the NN at its γ_1 "
+        f"(95%, over the {n_startup} of its {len(dynamic)} points that settle in the start-up window"
+        f"{beside})."
     )
 
 
@@ -215,7 +241,7 @@ def recall_noise_sentence(reg, noise, *, short: bool = False) -> str:
     if short:
         return (
             "Nothing is recalled: with the start-up settled first, every regime that returns is recovered "
-            f"as fast as on its first visit ({n_eq} of {len(cis)} cells equivalent within "
+            f"as fast as on its first clean visit ({n_eq} of {len(cis)} cells equivalent within "
             f"±{spec.margin:.0%}, all 90% intervals in [{lo:.3f}, {hi:.3f}]); over 600 s of sensor noise "
             f"{diverged}, but without σ-modification ‖Ŵ_{last}‖_F keeps growing ({drift(k0)} per s; "
             f"{paired}), and κ = {k1:g} stops it."
@@ -258,8 +284,13 @@ def index(studies: str | Path) -> str:
             "–"
             if not chk
             else (
-                f"{chk['by']}: {'agrees' if chk['ok'] else 'DISAGREES'} ({chk['max_settling_diff']:.1g} s, "
-                f"e_1 {chk['max_abs_e1_diff']:.1g})"
+                f"{chk['by']}: {'agrees' if chk['ok'] else 'DISAGREES'} ("
+                + (
+                    f"{chk['max_settling_diff']:.1g} s, "
+                    if chk.get("settling_times", [None])
+                    else "no settling times to compare; "
+                )
+                + f"e_1 {chk['max_abs_e1_diff']:.1g})"
             )
         )
         body.append(

@@ -193,3 +193,28 @@ def test_a_settling_curve_that_rises_again_is_crossed_twice():
     assert _crossings(u_shaped, 3.0) == 1
     assert _crossings(u_shaped, 0.5) == 0
     assert _crossings([3.0, 2.0, 1.0], 2.0) == 1  # a grid point itself counts once
+
+
+def test_the_answer_accounts_for_every_memory_point_and_labels_its_levels():
+    """experiments/render_studies.py's answer (README, docs/index.md, docs/studies/index.md) from the
+    committed studies: the unmatched memory points split into outside the NN's gains and not settled,
+    summing to the whole; the points outside the margin split by their curve's crossings; the
+    start-up ratio names its subset; no interval of another level goes unmarked."""
+    import re
+    from pathlib import Path
+
+    from experiments import render_studies
+
+    studies = Path(__file__).resolve().parents[1] / "docs" / "studies"
+    text = render_studies.answer(studies)
+    m = re.search(r"(\d+) of (\d+) matched: (\d+) outside the NN's range of gains, (\d+) not settled", text)
+    assert m, text
+    matched, total, outside_range, unsettled = map(int, m.groups())
+    assert matched + outside_range + unsettled == total
+    m = re.search(r"of the (\d+) outside, (\d+) are on a curve crossed once and (\d+) on one", text)
+    assert m and int(m[1]) == int(m[2]) + int(m[3]) and int(m[3]) > 0, text
+    m = re.search(r"over the (\d+) of its (\d+) points that settle in the start-up window", text)
+    assert m and int(m[1]) < int(m[2]), text
+    # the naive ratio's 90% interval carries its level (the sentence's others are 95%)
+    assert re.search(r"against the NN at \(1 \+ c_w\) C_w it is [+-][\d.]+% \[[^\]]+\] \(90%\)", text), text
+    assert "no settling times to compare" in render_studies.index(studies)  # the noise study's check

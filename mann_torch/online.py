@@ -41,7 +41,7 @@ from .controller import BacksteppingMANN, ControlEval
 from .errors import ConfigError, ShapeError, SimulationError
 from .plants import PlantFunctions, StrictFeedbackPlant
 from .references import Reference
-from .solve.dopri5 import BATCH_LAST_MIN, compiled
+from .solve.dopri5 import BATCH_LAST_MIN, compiled, guarded_call
 from .solve.options import RHS_CHOICES
 from .solve.stacked import StackedField, stackable
 
@@ -204,8 +204,9 @@ class _StackedSteps:
             field = StackedField(loop, ones, ones * 0, self.batch, traceable=compile, **few)
         self.field, self.D = field, field.D
         self.f = self.field.batch_last if self.columns else self.field
-        self.rk4 = compiled(self._rk4, dynamic=False) if compile else self._rk4
-        self.compile, self.calls = compile, 0
+        # one compiled function for every controller (a bound method would be a table entry each)
+        self.rk4 = compiled(_interval, dynamic=False) if compile else _interval
+        self.compile, self.guarded = compile, False
         self.chunks = self._chunks(online) if compile and self.columns and self.B > ONLINE_CHUNK else None
 
     def _chunks(self, online: OnlineController) -> list[tuple[int, int, _StackedSteps]] | None:
@@ -254,11 +255,17 @@ class _StackedSteps:
             parts = [steps.step(grid, xs[a:b], S[:, a:b]) for a, b, steps in self.chunks]
             u, S1, peak = zip(*parts, strict=True)
             return torch.cat(u).view(self.batch), torch.cat(S1, 1), torch.stack(peak).amax()
-        if self.compile and self.calls:  # the first call compiled and checked the guards: skip them
+        if self.guarded:  # the first call ran the compiled graph, its guards checked: skip them
             with torch.compiler.set_stance(skip_guard_eval_unsafe=True):
-                return self.rk4(grid, x, S)
-        self.calls += 1
-        return self.rk4(grid, x, S)
+                return self.rk4(self, grid, x, S)
+        if self.rk4 is _interval:  # uncompiled
+            return _interval(self, grid, x, S)
+        out, ran_compiled = guarded_call(self.rk4, _interval, self, grid, x, S)
+        if ran_compiled:
+            self.guarded = True
+        else:  # dynamo's recompile limit: this batch shape steps uncompiled, its results the same
+            self.rk4 = _interval
+        return out
 
     def dopri5(self, grid: Tensor, S: Tensor, field: nn.Module, rtol: float, atol: float):
         """``(u, S(t_end))`` by torchdiffeq's dopri5 on the ``theta`` rows of ``S``."""
@@ -268,6 +275,11 @@ class _StackedSteps:
         theta = S[n:] if self.columns else S[..., n:]
         theta1 = odeint(field, theta, grid, method="dopri5", rtol=rtol, atol=atol)[-1]
         return u, torch.cat([x, theta1], 0 if self.columns else -1)
+
+
+def _interval(steps: _StackedSteps, grid: Tensor, x: Tensor, S: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """:meth:`_StackedSteps._rk4` of ``steps``: the function the compiled step compiles."""
+    return steps._rk4(grid, x, S)
 
 
 class _StackedTheta(_Budgeted):
@@ -328,7 +340,10 @@ class OnlineController(nn.Module):
         plant's functions and the reference is stepped in chunks of that many, one graph per
         chunk size (the same results).
         The controller's constants are read when that graph is built (the first step, and after
-        :meth:`reset`).
+        :meth:`reset`). Past dynamo's recompile limit (graphs of this function per process) a new
+        controller or batch shape steps uncompiled, with the same results. A compiled step skips
+        dynamo's guard checks after its first call (``torch.compiler.set_stance``, process-wide):
+        run no other compiled code in another thread during a step.
     max_abs_state:
         Bound on the measurement and on the controller's state: a measurement above it is refused,
         and a step whose integrated weights or memories exceed it (or are not finite) raises

@@ -657,3 +657,78 @@ def test_compiled_chunks_past_dynamos_recompile_limit_step_uncompiled(monkeypatc
             eager = mt.simulate(loop, torch.zeros(2), (0.0, 0.5), **kw)
             assert comp.nfe == eager.nfe and (comp.e - eager.e).abs().max() < STEP_FOR_STEP_TOL, B
     assert True in hits
+
+
+@pytest.mark.slow
+def test_compiled_whole_steps_past_dynamos_recompile_limit_are_the_solves_own():
+    """Below 32 plants each compiled step is one graph. At dynamo's recompile limit (here 1 graph)
+    a second solve of the same shape but another tolerance and other gains steps uncompiled, not
+    with the first solve's graph (its tolerance baked in, which ``skip_guard_eval_unsafe`` alone
+    cannot tell apart): the eager solve's steps and trajectory."""
+    import torch._dynamo
+
+    kw = dict(solver="fast", record="minimal")
+    with torch._dynamo.config.patch(recompile_limit=1):
+        for C_w, rtol in ((10.0, 1e-8), (40.0, 1e-6)):
+            ctrl = mt.BacksteppingMANN(2, seed=0, C_w=C_w, C_v=C_w)
+            loop = mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Constant(0.1))
+            comp = mt.simulate(loop, torch.zeros(2), (0.0, 0.3), compile=True, rtol=rtol, **kw)
+            eager = mt.simulate(loop, torch.zeros(2), (0.0, 0.3), rtol=rtol, **kw)
+            assert comp.nfe == eager.nfe, (C_w, rtol)
+            assert (comp.e - eager.e).abs().max() < STEP_FOR_STEP_TOL, (C_w, rtol)
+
+
+def test_guarded_call_falls_back_only_where_the_compiler_cannot():
+    """``guarded_call``: the compiled result where it ran; the eager one, without a word of ours, at
+    dynamo's recompile limit; for a whole-graph function also at a graph break, with a warning that
+    names it; a user's own error (and a graph break of a function not compiled whole) propagates."""
+    from torch._dynamo.exc import FailOnRecompileLimitHit, Unsupported
+
+    from mann_torch.solve.dopri5 import guarded_call
+
+    def raising(exc):
+        def fn(v):
+            raise exc
+
+        return fn
+
+    assert guarded_call(lambda v: v + 1, lambda v: -v, 1) == (2, True)
+    assert guarded_call(raising(FailOnRecompileLimitHit("limit")), lambda v: -v, 1) == (-1, False)
+    with pytest.warns(UserWarning, match=r"cannot be compiled as one graph \(Unsupported: data-dependent"):
+        assert guarded_call(
+            raising(Unsupported("data-dependent branch")), lambda v: -v, 1, whole_graph=True
+        ) == (
+            -1,
+            False,
+        )
+    with pytest.raises(Unsupported):
+        guarded_call(raising(Unsupported("data-dependent branch")), lambda v: -v, 1)
+    with pytest.raises(FloatingPointError):
+        guarded_call(raising(FloatingPointError("the user's")), lambda v: -v, 1, whole_graph=True)
+
+
+@pytest.mark.slow
+def test_compiled_chunks_of_a_plant_with_a_graph_break_step_uncompiled():
+    """A user's plant that branches on a tensor's value cannot be one graph: the chunked compiled
+    solve warns and steps uncompiled, with the eager solve's steps and trajectory (it used to fail
+    as a solver error)."""
+    from mann_torch.plants import PaperPlant, PlantFunctions
+
+    class CheckedPlant(PaperPlant):
+        def functions(self):
+            f = super().functions()
+
+            def xdot(x, u, f_scale=None, f_offset=None, g_bar=None):
+                if bool((x.abs() > 1e6).any()):  # a user's own check: a graph break
+                    raise FloatingPointError("the plant left its domain")
+                return f.xdot(x, u, f_scale, f_offset, g_bar)
+
+            return PlantFunctions(f.g_bar, xdot, f.theta_integral)
+
+    ctrl = mt.BacksteppingMANN(2, seed=0, batch_shape=(33,))
+    loop = mt.ClosedLoop(CheckedPlant(2), ctrl, mt.Constant(0.1))
+    kw = dict(solver="fast", record="minimal")
+    with pytest.warns(UserWarning, match=r"cannot be compiled as one graph"):
+        comp = mt.simulate(loop, torch.zeros(2), (0.0, 0.3), compile=True, **kw)
+    eager = mt.simulate(loop, torch.zeros(2), (0.0, 0.3), **kw)
+    assert comp.nfe == eager.nfe and (comp.e - eager.e).abs().max() < STEP_FOR_STEP_TOL

@@ -16,6 +16,7 @@ from helpers import CONTROLLERS, PAPER
 from sampled import sampled_loop
 
 import mann_torch as mt
+from mann_torch.online import _interval
 from mann_torch.oracle.scipy_loop import settling_times
 
 PERIODS = (0.01, 0.005, 0.002, 0.001)
@@ -664,3 +665,25 @@ def test_pickles_and_deep_copies_mid_run():
             twin.step(x, 0.002 * k, 0.002), online.step(x, 0.002 * k, 0.002), rtol=0, atol=0
         )
         torch.testing.assert_close(twin.theta, online.theta, rtol=0, atol=0)
+
+
+@pytest.mark.slow
+def test_compiled_step_past_dynamos_recompile_limit_is_the_controllers_own():
+    """At dynamo's recompile limit (here 1 graph) a second controller of the same batch shape but
+    other constants steps uncompiled, not with the first controller's graph (whose constants are
+    baked in, and which ``skip_guard_eval_unsafe`` alone cannot tell apart): its ``u`` and weights
+    are the uncompiled step's, step after step."""
+    import torch._dynamo
+
+    with torch._dynamo.config.patch(recompile_limit=1):
+        first = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), compile=True)
+        for k in range(3):
+            first.step(torch.zeros(2), 0.002 * k, 0.002)
+        other = paper_controller(C_w=40.0, C_v=40.0)
+        fast = mt.OnlineController(other, mt.paper_plant(), mt.Constant(0.1), compile=True)
+        eager = mt.OnlineController(other, mt.paper_plant(), mt.Constant(0.1), rhs="stacked")
+        for k in range(4):
+            x = torch.full((2,), 0.01 * (k + 1))
+            torch.testing.assert_close(fast.step(x, 0.002 * k, 0.002), eager.step(x, 0.002 * k, 0.002))
+        torch.testing.assert_close(fast.theta, eager.theta)
+        assert fast._steps.rk4 is _interval  # it fell back

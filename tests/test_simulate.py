@@ -299,9 +299,17 @@ def test_fast_stops_a_divergence_within_max_segment():
 
 
 def test_initial_state_out_of_bounds():
-    with pytest.raises(SimulationError, match=r"initial state .* at x\[1\]") as info:
+    with pytest.raises(SimulationError, match=r"initial state .* at x\[1\]$") as info:
         mt.simulate(paper_loop(1), torch.tensor([0.0, float("nan")]), (0.0, 1.0))
     assert info.value.t_bad == 0.0 and info.value.trajectory is None
+    # in a batch: the first bad entry's plant is named too
+    x0 = torch.zeros(2, 20, 2)
+    x0[1, 17, 0] = float("nan")
+    x0[1, 18, 1] = float("inf")
+    ctrl = mt.BacksteppingMANN(2, seed=0, batch_shape=(2, 20))
+    loop = mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Constant(0.1))
+    with pytest.raises(SimulationError, match=r"initial state .* at x\[0\] of batch element \(1, 17\)$"):
+        mt.simulate(loop, x0, (0.0, 1.0))
 
 
 @pytest.mark.parametrize("solver", SOLVERS)

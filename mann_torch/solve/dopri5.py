@@ -44,6 +44,7 @@ import tarfile
 import tempfile
 import time
 import typing
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -467,7 +468,9 @@ class _CompiledSteps(_Guarded):
     After the first steps have run the compiled graph's full guards (with ``f0`` from the
     right-hand side and from a step's ``K``, whose strides may differ), the rest of the solve
     calls it with the same function, shapes, strides, dtypes and tolerances: it then runs under
-    ``skip_guard_eval_unsafe``, checking only the guards that tell cache entries apart.
+    ``skip_guard_eval_unsafe``, checking only the guards that tell cache entries apart. Where a
+    guarded step reaches dynamo's recompile limit (:func:`guarded_call`), the solve steps with
+    :func:`_step_functional` uncompiled, its guards kept.
     """
 
     def __init__(self, func, y: Tensor, f0: Tensor, clock: _Clock, shape, stack: contextlib.ExitStack):
@@ -476,7 +479,7 @@ class _CompiledSteps(_Guarded):
         self.y, self.f0, self.f0_from_step = y, f0, False
 
     def attempt(self, t0: float, dt: float, rtol: float, atol: float) -> float:
-        y1, K, ratio = self.step(
+        args = (
             self.func,
             self.clock(t0),
             self.clock(dt),
@@ -485,10 +488,16 @@ class _CompiledSteps(_Guarded):
             rtol,
             atol,
         )
+        if self.guarded or self.step is _step_functional:
+            y1, K, ratio = self.step(*args)
+        else:  # the first steps check the guards (guarded_call: at the recompile limit, uncompiled)
+            (y1, K, ratio), ran_compiled = guarded_call(self.step, _step_functional, *args)
+            if not ran_compiled:
+                self.step = _step_functional
+            elif self.f0_from_step:
+                self.stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
+                self.guarded = True
         self.y1, self.Ks = y1.view(-1), K.view(7, -1)
-        if self.f0_from_step and not self.guarded:
-            self.stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
-            self.guarded = True
         return float(ratio)
 
     def dense(self, X: np.ndarray, dt: float, out: Tensor) -> None:
@@ -513,6 +522,38 @@ def _hit_recompile_limit(exc: BaseException) -> bool:
     return isinstance(exc, FailOnRecompileLimitHit)
 
 
+def guarded_call(fn: Callable, eager: Callable, *args, whole_graph: bool = False):
+    """``(fn(*args), True)`` for a compiled ``fn``, its guards checked, or ``(eager(*args), False)``
+    where dynamo's recompile limit (one cache per function for the whole process) is reached.
+
+    Without this, dynamo runs ``fn`` eagerly at the limit without a word, and a caller that then
+    enters ``skip_guard_eval_unsafe`` -- which checks only the guards that tell cache entries
+    apart -- would run another solve's graph, its constants baked in. So a caller enters that
+    stance only after a call that returned ``True``, and after ``False`` calls ``eager`` (the same
+    function uncompiled) from then on. ``fn`` must be pure in what it returns (``eager`` runs the
+    call again after a partial compiled attempt). ``whole_graph``: ``fn`` is compiled with
+    ``fullgraph``, and a field that cannot be one graph (a graph break: a user's function that
+    branches on a tensor's value, say) also runs ``eager``, with a warning that says why."""
+    from torch._dynamo.exc import TorchDynamoException
+
+    try:
+        with torch._dynamo.config.patch(fail_on_recompile_limit_hit=True):
+            return fn(*args), True
+    except Exception as exc:
+        if _hit_recompile_limit(exc):
+            pass
+        elif whole_graph and isinstance(exc, TorchDynamoException):
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            warnings.warn(
+                f"compile: the right-hand side cannot be compiled as one graph ({type(exc).__name__}: "
+                f"{first}); this solve steps uncompiled",
+                stacklevel=3,
+            )
+        else:
+            raise
+    return eager(*args), False
+
+
 class _ChunkedSteps(_Guarded):
     """Each step one compiled graph per chunk of columns (:func:`_step_columns`) in the batch-last
     layout; the interface of :class:`_EagerSteps`.
@@ -529,9 +570,9 @@ class _ChunkedSteps(_Guarded):
 
     After the first attempt the graphs run under ``skip_guard_eval_unsafe`` (a solve's later calls
     have its first call's shapes, strides, dtypes and tolerances), which is safe only if that call
-    ran a compiled graph, not eager code: the graphs are compiled with ``fullgraph``, so that dynamo's
-    recompile limit (one cache for every solve of the process) raises instead, and the solve then
-    steps with the same function uncompiled, its guards kept.
+    ran a compiled graph, not eager code (:func:`guarded_call`: at dynamo's recompile limit, one
+    cache for every solve of the process, the solve steps with the same function uncompiled, its
+    guards kept).
     """
 
     def __init__(
@@ -551,24 +592,23 @@ class _ChunkedSteps(_Guarded):
         C, F = self.C[1 - self.cur], self.F[1 - self.cur]
         self.t0, t0_, dt_ = t0, self.clock(t0), self.clock(dt)
 
-        def run():
+        def run(step):
             return [
-                self.step(f, t0_, dt_, y0[:, a:b], f0[:, a:b], rtol, atol, C[:, :, a:b], F[:, a:b])
+                step(f, t0_, dt_, y0[:, a:b], f0[:, a:b], rtol, atol, C[:, :, a:b], F[:, a:b])
                 for a, b, f in self.chunks
             ]
 
-        if self.guarded:
-            sq = run()
-        else:
-            try:
-                sq = run()
+        if self.guarded or self.step is _step_columns:
+            sq = run(self.step)
+        else:  # the first attempt checks the guards (guarded_call: at the recompile limit, uncompiled)
+            sq, ran_compiled = guarded_call(
+                lambda: run(self.step), lambda: run(_step_columns), whole_graph=True
+            )
+            if ran_compiled:
                 self.stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
-            except Exception as exc:
-                if not _hit_recompile_limit(exc):
-                    raise
-                self.step = _step_columns  # the process's graphs fill dynamo's cache: this solve uncompiled
-                sq = run()
-            self.guarded = True
+                self.guarded = True
+            else:
+                self.step = _step_columns
         return math.sqrt(float(torch.stack(sq).sum()) / self.n)
 
     def dense(self, X: np.ndarray, dt: float, out: Tensor) -> None:

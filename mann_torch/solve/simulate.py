@@ -16,6 +16,7 @@ import math
 import time
 from collections.abc import Callable
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -112,7 +113,11 @@ def simulate(
         :data:`~mann_torch.solve.dopri5.STEP_CHUNK` plants, else the stacked field is compiled and
         the steps run eagerly around it; the recorder is compiled for its chunks of full length
         (``record_points`` plant-times; shorter chunks are recorded eagerly). The first call of
-        each shape compiles.
+        each shape compiles; past dynamo's recompile limit (graphs per function and process), or
+        where the field cannot be one graph (a warning says so), a solve steps uncompiled, with
+        the same results. After its first steps a compiled solve skips dynamo's guard checks
+        (``torch.compiler.set_stance``, which is process-wide): run no other compiled code in
+        another thread meanwhile.
     max_nfe:
         Budget of right-hand-side evaluations for the whole solve (a 30 s paper scenario needs
         about 5,000); past it the solve stops with a :class:`SimulationError` instead of crawling
@@ -237,9 +242,11 @@ def simulate(
     failure = _Failure(loop, recorder, meta, budget, start, opts, tuple(batch))
     bad = _first_bad_state(y, opts.max_abs_state)
     if bad is not None:
-        name = loop.component_name(bad)
+        component, batch_index = bad
+        name = loop.component_name(component)
         raise failure.error(
-            f"the initial state is not finite or exceeds max_abs_state={opts.max_abs_state:g} at {name}",
+            f"the initial state is not finite or exceeds max_abs_state={opts.max_abs_state:g} at "
+            f"{name}{failure._where(batch_index)}",
             y,
             t_bad=opts.t0,
             component=name,
@@ -396,9 +403,13 @@ class _Failure:
         return tuple(int(v) for v in torch.unravel_index(torch.tensor(flat), self.batch))
 
 
-def _first_bad_state(y: Tensor, max_abs: float) -> int | None:
-    """The flat component of the first entry of ``y`` ``(*batch, D)`` not finite or above ``max_abs``."""
-    bad = (~torch.isfinite(y) | (y.abs() > max_abs)).reshape(-1, y.shape[-1])
+def _first_bad_state(y: Tensor, max_abs: float) -> tuple[int, tuple] | None:
+    """``(component, batch index)`` of the first entry of ``y`` ``(*batch, D)`` (in batch order) not
+    finite or above ``max_abs``."""
+    bad = (~torch.isfinite(y) | (y.abs() > max_abs)).reshape(-1)
     if not bool(bad.any()):
         return None
-    return int(torch.nonzero(bad.any(0))[0])
+    flat = int(torch.nonzero(bad)[0])
+    plant, component = divmod(flat, y.shape[-1])
+    batch = y.shape[:-1]
+    return component, tuple(int(i) for i in np.unravel_index(plant, batch)) if batch else ()

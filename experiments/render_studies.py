@@ -287,7 +287,10 @@ def index(studies: str | Path) -> str:
                 f"{chk['by']}: {'agrees' if chk['ok'] else 'DISAGREES'} ("
                 + (
                     f"{chk['max_settling_diff']:.1g} s, "
-                    if chk.get("settling_times", [None])
+                    if any(
+                        a is not None and b is not None
+                        for a, b in zip(chk.get("settling_times", []), chk.get("reference", []))
+                    )
                     else "no settling times to compare; "
                 )
                 + f"e_1 {chk['max_abs_e1_diff']:.1g})"

@@ -205,7 +205,8 @@ class _StackedSteps:
         self.field, self.D = field, field.D
         self.f = self.field.batch_last if self.columns else self.field
         # one compiled function for every controller (a bound method would be a table entry each)
-        self.rk4 = compiled(_interval, dynamic=False) if compile else _interval
+        # fullgraph: the guards of a graph break (a user's branch on a tensor's value) would be skipped
+        self.rk4 = compiled(_interval, dynamic=False, fullgraph=True) if compile else _interval
         self.compile, self.guarded = compile, False
         self.chunks = self._chunks(online) if compile and self.columns and self.B > ONLINE_CHUNK else None
 
@@ -255,12 +256,13 @@ class _StackedSteps:
             parts = [steps.step(grid, xs[a:b], S[:, a:b]) for a, b, steps in self.chunks]
             u, S1, peak = zip(*parts, strict=True)
             return torch.cat(u).view(self.batch), torch.cat(S1, 1), torch.stack(peak).amax()
+        x = x.contiguous()  # the strides the graph was built for, whatever view the caller passes
         if self.guarded:  # the first call ran the compiled graph, its guards checked: skip them
             with torch.compiler.set_stance(skip_guard_eval_unsafe=True):
                 return self.rk4(self, grid, x, S)
         if self.rk4 is _interval:  # uncompiled
             return _interval(self, grid, x, S)
-        out, ran_compiled = guarded_call(self.rk4, _interval, self, grid, x, S)
+        out, ran_compiled = guarded_call(self.rk4, _interval, self, grid, x, S, whole_graph=True)
         if ran_compiled:
             self.guarded = True
         else:  # dynamo's recompile limit: this batch shape steps uncompiled, its results the same

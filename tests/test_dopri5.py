@@ -660,13 +660,18 @@ def test_compiled_chunks_past_dynamos_recompile_limit_step_uncompiled(monkeypatc
 
 
 @pytest.mark.slow
-def test_compiled_whole_steps_past_dynamos_recompile_limit_are_the_solves_own():
+def test_compiled_whole_steps_past_dynamos_recompile_limit_are_the_solves_own(monkeypatch):
     """Below 32 plants each compiled step is one graph. At dynamo's recompile limit (here 1 graph)
     a second solve of the same shape but another tolerance and other gains steps uncompiled, not
     with the first solve's graph (its tolerance baked in, which ``skip_guard_eval_unsafe`` alone
     cannot tell apart): the eager solve's steps and trajectory."""
     import torch._dynamo
 
+    from mann_torch.solve import dopri5 as d5
+
+    hits = []
+    hit = d5._hit_recompile_limit
+    monkeypatch.setattr(d5, "_hit_recompile_limit", lambda exc: hits.append(hit(exc)) or hits[-1])
     kw = dict(solver="fast", record="minimal")
     with torch._dynamo.config.patch(recompile_limit=1):
         for C_w, rtol in ((10.0, 1e-8), (40.0, 1e-6)):
@@ -676,6 +681,7 @@ def test_compiled_whole_steps_past_dynamos_recompile_limit_are_the_solves_own():
             eager = mt.simulate(loop, torch.zeros(2), (0.0, 0.3), rtol=rtol, **kw)
             assert comp.nfe == eager.nfe, (C_w, rtol)
             assert (comp.e - eager.e).abs().max() < STEP_FOR_STEP_TOL, (C_w, rtol)
+    assert True in hits  # the second solve reached the limit
 
 
 def test_guarded_call_falls_back_only_where_the_compiler_cannot():
@@ -705,6 +711,8 @@ def test_guarded_call_falls_back_only_where_the_compiler_cannot():
         guarded_call(raising(Unsupported("data-dependent branch")), lambda v: -v, 1)
     with pytest.raises(FloatingPointError):
         guarded_call(raising(FloatingPointError("the user's")), lambda v: -v, 1, whole_graph=True)
+    with torch.compiler.set_stance("force_eager"):  # the caller's stance: no graph runs, none is claimed
+        assert guarded_call(lambda v: v + 1, lambda v: -v, 1) == (-1, False)
 
 
 @pytest.mark.slow
@@ -732,3 +740,30 @@ def test_compiled_chunks_of_a_plant_with_a_graph_break_step_uncompiled():
         comp = mt.simulate(loop, torch.zeros(2), (0.0, 0.3), compile=True, **kw)
     eager = mt.simulate(loop, torch.zeros(2), (0.0, 0.3), **kw)
     assert comp.nfe == eager.nfe and (comp.e - eager.e).abs().max() < STEP_FOR_STEP_TOL
+
+
+@pytest.mark.slow
+def test_compiled_whole_steps_of_a_plant_that_branches_step_uncompiled():
+    """Below 32 plants a compiled step is one graph or none: a plant whose derivative branches on a
+    tensor's value (halved once x_1 passes 0.02) warns and steps uncompiled, taking the branch the
+    eager solve takes, instead of a graph break whose skipped guards keep the first branch traced."""
+    from mann_torch.plants import PaperPlant, PlantFunctions
+
+    class BranchingPlant(PaperPlant):
+        def functions(self):
+            f = super().functions()
+
+            def xdot(x, u, f_scale=None, f_offset=None, g_bar=None):
+                out = f.xdot(x, u, f_scale, f_offset, g_bar)
+                return out * 0.5 if bool((x[..., 0] > 0.02).any()) else out
+
+            return PlantFunctions(f.g_bar, xdot, f.theta_integral)
+
+    loop = mt.ClosedLoop(BranchingPlant(2), mt.BacksteppingMANN(2, seed=0), mt.Constant(0.1))
+    kw = dict(solver="fast", record="minimal")
+    with pytest.warns(UserWarning, match=r"cannot be compiled as one graph"):
+        comp = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), compile=True, **kw)
+    eager = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), **kw)
+    # the uncompiled whole-step formula against the eager steps' over 800 evaluations: rounding
+    # (a kept first branch differs by 2.5e-2, with other steps)
+    assert comp.nfe == eager.nfe and (comp.e - eager.e).abs().max() < 1e-9

@@ -687,3 +687,35 @@ def test_compiled_step_past_dynamos_recompile_limit_is_the_controllers_own():
             torch.testing.assert_close(fast.step(x, 0.002 * k, 0.002), eager.step(x, 0.002 * k, 0.002))
         torch.testing.assert_close(fast.theta, eager.theta)
         assert fast._steps.rk4 is _interval  # it fell back
+
+
+@pytest.mark.slow
+def test_compiled_step_of_a_branching_reference_and_strided_measurements():
+    """A reference that branches on a tensor's value (y_d doubled from t = 5 ms) cannot be one
+    graph: the compiled controller warns and steps uncompiled, with the uncompiled step's ``u``
+    after the switch too (a graph break's skipped guards would keep the first branch). A
+    measurement passed as a strided view after the first step is taken as it is."""
+
+    class Switching(mt.Constant):
+        time_invariant = False
+
+        def derivatives(self, t, order):
+            out = super().derivatives(t, order)
+            return out * 2.0 if bool((torch.as_tensor(t) >= 0.005).all()) else out
+
+    ref = Switching(0.1)
+    with pytest.warns(UserWarning, match=r"cannot be compiled as one graph"):
+        fast = mt.OnlineController(paper_controller(), mt.paper_plant(), ref, compile=True)
+        fast.step(torch.zeros(2), 0.0, 0.001)
+    eager = mt.OnlineController(paper_controller(), mt.paper_plant(), ref, rhs="stacked")
+    eager.step(torch.zeros(2), 0.0, 0.001)
+    for k in range(1, 9):
+        x = torch.full((2,), 0.001 * k)
+        torch.testing.assert_close(fast.step(x, 0.001 * k, 0.001), eager.step(x, 0.001 * k, 0.001))
+    # strided measurements into a compiled controller that is one graph
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), compile=True)
+    plain = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), rhs="stacked")
+    X = 0.01 * torch.arange(12.0, dtype=torch.float64).view(2, 6)
+    for k in range(6):
+        x = X[:, k]  # a column: stride 6
+        torch.testing.assert_close(online.step(x, 0.001 * k, 0.001), plain.step(x, 0.001 * k, 0.001))

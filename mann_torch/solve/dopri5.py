@@ -468,14 +468,17 @@ class _CompiledSteps(_Guarded):
     After the first steps have run the compiled graph's full guards (with ``f0`` from the
     right-hand side and from a step's ``K``, whose strides may differ), the rest of the solve
     calls it with the same function, shapes, strides, dtypes and tolerances: it then runs under
-    ``skip_guard_eval_unsafe``, checking only the guards that tell cache entries apart. Where a
-    guarded step reaches dynamo's recompile limit (:func:`guarded_call`), the solve steps with
-    :func:`_step_functional` uncompiled, its guards kept.
+    ``skip_guard_eval_unsafe``, checking only the guards that tell cache entries apart. The graph
+    is whole (``fullgraph``: the guards of a graph break, such as a branch on a tensor's value,
+    would be skipped too). Where a guarded step reaches dynamo's recompile limit or the field
+    cannot be one graph (:func:`guarded_call`), the solve steps with :func:`_step_functional`
+    uncompiled, its guards kept.
     """
 
     def __init__(self, func, y: Tensor, f0: Tensor, clock: _Clock, shape, stack: contextlib.ExitStack):
         self.func, self.clock, self.shape, self.stack = func, clock, shape, stack
-        self.step = compiled(_step_functional)
+        # one graph or none: a graph break's guards (a branch on a tensor's value) would be skipped
+        self.step = compiled(_step_functional, fullgraph=True)
         self.y, self.f0, self.f0_from_step = y, f0, False
 
     def attempt(self, t0: float, dt: float, rtol: float, atol: float) -> float:
@@ -491,7 +494,7 @@ class _CompiledSteps(_Guarded):
         if self.guarded or self.step is _step_functional:
             y1, K, ratio = self.step(*args)
         else:  # the first steps check the guards (guarded_call: at the recompile limit, uncompiled)
-            (y1, K, ratio), ran_compiled = guarded_call(self.step, _step_functional, *args)
+            (y1, K, ratio), ran_compiled = guarded_call(self.step, _step_functional, *args, whole_graph=True)
             if not ran_compiled:
                 self.step = _step_functional
             elif self.f0_from_step:
@@ -530,12 +533,15 @@ def guarded_call(fn: Callable, eager: Callable, *args, whole_graph: bool = False
     enters ``skip_guard_eval_unsafe`` -- which checks only the guards that tell cache entries
     apart -- would run another solve's graph, its constants baked in. So a caller enters that
     stance only after a call that returned ``True``, and after ``False`` calls ``eager`` (the same
-    function uncompiled) from then on. ``fn`` must be pure in what it returns (``eager`` runs the
+    function uncompiled) from then on. Under a stance of the caller's own (``force_eager``, ...)
+    it calls ``eager`` and returns ``False``. ``fn`` must be pure in what it returns (``eager`` runs the
     call again after a partial compiled attempt). ``whole_graph``: ``fn`` is compiled with
     ``fullgraph``, and a field that cannot be one graph (a graph break: a user's function that
     branches on a tensor's value, say) also runs ``eager``, with a warning that says why."""
-    from torch._dynamo.exc import TorchDynamoException
+    from torch._dynamo.exc import TorchDynamoException, Unsupported, UserError
 
+    if _user_stance() != "default":  # the caller's own stance (force_eager, ...) holds: no graph ran
+        return eager(*args), False
     try:
         with torch._dynamo.config.patch(fail_on_recompile_limit_hit=True):
             return fn(*args), True
@@ -544,14 +550,26 @@ def guarded_call(fn: Callable, eager: Callable, *args, whole_graph: bool = False
             pass
         elif whole_graph and isinstance(exc, TorchDynamoException):
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            why = (
+                "the right-hand side cannot be compiled as one graph"
+                if isinstance(exc, (Unsupported, UserError))
+                else "compiling failed"
+            )
             warnings.warn(
-                f"compile: the right-hand side cannot be compiled as one graph ({type(exc).__name__}: "
-                f"{first}); this solve steps uncompiled",
-                stacklevel=3,
+                f"compile: {why} ({type(exc).__name__}: {first}); this solve steps uncompiled", stacklevel=3
             )
         else:
             raise
     return eager(*args), False
+
+
+def _user_stance() -> str:
+    """The compiler's stance set by ``torch.compiler.set_stance`` (``"default"`` unless a caller set
+    another, such as ``"force_eager"``, under which a compiled function runs no graph)."""
+    from torch._dynamo import eval_frame
+
+    stance = getattr(eval_frame, "_stance", None)
+    return getattr(stance, "stance", "default")
 
 
 class _ChunkedSteps(_Guarded):

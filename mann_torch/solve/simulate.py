@@ -114,8 +114,9 @@ def simulate(
         the steps run eagerly around it; the recorder is compiled for its chunks of full length
         (``record_points`` plant-times; shorter chunks are recorded eagerly). The first call of
         each shape compiles; past dynamo's recompile limit (graphs per function and process), or
-        where the field cannot be one graph (a warning says so), a solve steps uncompiled, with
-        the same results. After its first steps a compiled solve skips dynamo's guard checks
+        where a step cannot be one graph (the plant branching on a tensor's value, say: a warning
+        says so), a solve whose steps are compiled steps uncompiled, with the same results.
+        After its first steps such a solve skips dynamo's guard checks
         (``torch.compiler.set_stance``, which is process-wide): run no other compiled code in
         another thread meanwhile.
     max_nfe:

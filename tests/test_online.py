@@ -719,3 +719,17 @@ def test_compiled_step_of_a_branching_reference_and_strided_measurements():
     for k in range(6):
         x = X[:, k]  # a column: stride 6
         torch.testing.assert_close(online.step(x, 0.001 * k, 0.001), plain.step(x, 0.001 * k, 0.001))
+
+
+def test_compiled_steps_share_one_compiled_function():
+    """Every compiled controller, batch shape and ``reset`` steps through one compiled function
+    (a bound method per ``_StackedSteps`` kept each one, and its field, in ``compiled``'s table)."""
+    from mann_torch.online import _StackedSteps
+    from mann_torch.solve import dopri5 as d5
+
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), compile=True)
+    first = _StackedSteps(online, torch.Size(()), True)
+    entries = len(d5._COMPILED)
+    others = [_StackedSteps(online, torch.Size(b), True) for b in ((), (3,), (64,))]
+    assert len(d5._COMPILED) == entries
+    assert all(s.rk4 is first.rk4 for s in others)

@@ -118,7 +118,7 @@ def gain_sentence(spec, rows: list[dict], *, short: bool = False) -> str:
         f"([the derivation](equivalent_gain.md); {within} of the matched points individually within "
         f"±{spec.margin:.0%}, {within_once} of the {len(once)} whose NN curve is crossed once; of the "
         f"{len(outside)} outside, {outside_once} are on a curve crossed once and "
-        f"{len(outside) - outside_once} on one that rises again at high gains), but "
+        f"{len(outside) - outside_once} on one crossed more than once), but "
         f"{fmt_interval(over_naive)} "
         "times the 1 + c_w that the earlier studies assumed (medians and shares with 95% cluster-bootstrap "
         "intervals over the weight seeds)."

@@ -451,9 +451,25 @@ def _call_out(func, t: Tensor, y: Tensor, out: Tensor) -> Tensor:
 
 
 class _Guarded:
-    """Steps whose compiled graphs run under ``skip_guard_eval_unsafe`` once ``guarded`` is set."""
+    """Steps whose compiled graphs run under ``skip_guard_eval_unsafe`` once ``guarded`` is set
+    (``self.step``: the compiled function, or ``eager`` once it fell back; ``self.stack``: the
+    solve's exit stack, which holds the stance)."""
 
     guarded = False
+
+    def run_step(self, run: Callable, eager: Callable, settle: bool = True):
+        """``run(self.step)``; until the stance is entered, through :func:`guarded_call` (at the
+        recompile limit or a graph break, ``run(eager)`` from then on). ``settle``: this call's
+        inputs are the solve's from now on, so a compiled call enters the stance."""
+        if self.guarded or self.step is eager:
+            return run(self.step)
+        out, ran_compiled = guarded_call(lambda: run(self.step), lambda: run(eager), whole_graph=True)
+        if not ran_compiled:
+            self.step = eager
+        elif settle:
+            self.stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
+            self.guarded = True
+        return out
 
     def unguarded(self):
         """A context in which a caller's own compiled code keeps its guards."""
@@ -491,15 +507,8 @@ class _CompiledSteps(_Guarded):
             rtol,
             atol,
         )
-        if self.guarded or self.step is _step_functional:
-            y1, K, ratio = self.step(*args)
-        else:  # the first steps check the guards (guarded_call: at the recompile limit, uncompiled)
-            (y1, K, ratio), ran_compiled = guarded_call(self.step, _step_functional, *args, whole_graph=True)
-            if not ran_compiled:
-                self.step = _step_functional
-            elif self.f0_from_step:
-                self.stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
-                self.guarded = True
+        # the first steps check the guards, until f0 comes from a step's K (its strides from then on)
+        y1, K, ratio = self.run_step(lambda step: step(*args), _step_functional, settle=self.f0_from_step)
         self.y1, self.Ks = y1.view(-1), K.view(7, -1)
         return float(ratio)
 
@@ -546,9 +555,10 @@ def guarded_call(fn: Callable, eager: Callable, *args, whole_graph: bool = False
         with torch._dynamo.config.patch(fail_on_recompile_limit_hit=True):
             return fn(*args), True
     except Exception as exc:
-        if _hit_recompile_limit(exc):
-            pass
-        elif whole_graph and isinstance(exc, TorchDynamoException):
+        cannot_compile = whole_graph and isinstance(exc, TorchDynamoException)
+        if not (_hit_recompile_limit(exc) or cannot_compile):
+            raise
+        if cannot_compile:  # (dynamo itself warns at the recompile limit)
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
             why = (
                 "the right-hand side cannot be compiled as one graph"
@@ -558,8 +568,6 @@ def guarded_call(fn: Callable, eager: Callable, *args, whole_graph: bool = False
             warnings.warn(
                 f"compile: {why} ({type(exc).__name__}: {first}); this solve steps uncompiled", stacklevel=3
             )
-        else:
-            raise
     return eager(*args), False
 
 
@@ -616,17 +624,7 @@ class _ChunkedSteps(_Guarded):
                 for a, b, f in self.chunks
             ]
 
-        if self.guarded or self.step is _step_columns:
-            sq = run(self.step)
-        else:  # the first attempt checks the guards (guarded_call: at the recompile limit, uncompiled)
-            sq, ran_compiled = guarded_call(
-                lambda: run(self.step), lambda: run(_step_columns), whole_graph=True
-            )
-            if ran_compiled:
-                self.stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
-                self.guarded = True
-            else:
-                self.step = _step_columns
+        sq = self.run_step(run, _step_columns)  # the first attempt runs every width: it checks the guards
         return math.sqrt(float(torch.stack(sq).sum()) / self.n)
 
     def dense(self, X: np.ndarray, dt: float, out: Tensor) -> None:

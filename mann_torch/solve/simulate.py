@@ -16,7 +16,6 @@ import math
 import time
 from collections.abc import Callable
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -243,11 +242,11 @@ def simulate(
     failure = _Failure(loop, recorder, meta, budget, start, opts, tuple(batch))
     bad = _first_bad_state(y, opts.max_abs_state)
     if bad is not None:
-        component, batch_index = bad
+        component, plant = bad
         name = loop.component_name(component)
         raise failure.error(
             f"the initial state is not finite or exceeds max_abs_state={opts.max_abs_state:g} at "
-            f"{name}{failure._where(batch_index)}",
+            f"{name}{failure._where(failure.recorder_batch(plant))}",
             y,
             t_bad=opts.t0,
             component=name,
@@ -404,13 +403,11 @@ class _Failure:
         return tuple(int(v) for v in torch.unravel_index(torch.tensor(flat), self.batch))
 
 
-def _first_bad_state(y: Tensor, max_abs: float) -> tuple[int, tuple] | None:
-    """``(component, batch index)`` of the first entry of ``y`` ``(*batch, D)`` (in batch order) not
-    finite or above ``max_abs``."""
+def _first_bad_state(y: Tensor, max_abs: float) -> tuple[int, int] | None:
+    """``(component, flat plant index)`` of the first entry of ``y`` ``(*batch, D)`` (in batch order)
+    not finite or above ``max_abs``."""
     bad = (~torch.isfinite(y) | (y.abs() > max_abs)).reshape(-1)
     if not bool(bad.any()):
         return None
-    flat = int(torch.nonzero(bad)[0])
-    plant, component = divmod(flat, y.shape[-1])
-    batch = y.shape[:-1]
-    return component, tuple(int(i) for i in np.unravel_index(plant, batch)) if batch else ()
+    plant, component = divmod(int(torch.nonzero(bad)[0]), y.shape[-1])
+    return component, plant

@@ -104,7 +104,8 @@ def figures(r: dict) -> dict[str, float]:
         if name in solo["variants"]:
             out[f"solo {name} [s]"] = solo["variants"][name]["solve_s"]
     out["solo SciPy [s]"] = solo["scipy_s"]
-    for key, tag in (("batch", "eager"), ("batch_compiled", "compiled")):
+    sections = (("batch", "eager"), ("batch_compiled", "compiled"), ("batch_compiled_per_group", "per group"))
+    for key, tag in sections:
         for row in r.get(key, []):
             out[f"B = {row['B']} {tag} [us/plant-eval]"] = row["us_per_plant_eval"]
     return out

@@ -40,6 +40,15 @@ def _peer(r: dict, kind: str, B: int, peer: str) -> dict | None:
     return None
 
 
+#: The batch sections of a bench result and their labels: eager, compiled (shared step), compiled
+#: with a step per group of plants
+BATCHES = (
+    ("batch", "eager"),
+    ("batch_compiled", "compiled"),
+    ("batch_compiled_per_group", "compiled, per group"),
+)
+
+
 def _ours(r: dict, kind: str, B: int) -> dict | None:
     """Our faster step control on the peers' batch (shared or per plant)."""
     rows = [x for x in (_peer(r, kind, B, p) for p in ("fast", "fast_per_plant")) if x is not None]
@@ -61,7 +70,7 @@ def targets(r: dict) -> list[tuple[str, float | None, str, float, bool | None]]:
         add("solo compiled, x SciPy (end to end)", solo["ratio"], "<=", 1.0)
     add("solo eager, x SciPy (end to end)", solo["ratio_no_compile"], "<=", 2.5)
     add("solo eager, x SciPy (integration)", solo["variants"]["fast"]["integrate_ratio_to_scipy"], "<=", 2.5)
-    for key, tag in (("batch", "eager"), ("batch_compiled", "compiled")):
+    for key, tag in BATCHES:
         rows = _rows(r, key)
         if 1024 in rows:
             add(
@@ -181,7 +190,7 @@ def render(r: dict, name: str = "") -> str:
             f"| {v_name} | {v['solve_s']:.3f} | {v['ratio_to_scipy']:.2f} | {v['integrate_s']:.3f} | "
             f"{v['integrate_ratio_to_scipy']:.2f} | {v['nfe']} |"
         )
-    for key, label in (("batch", "eager"), ("batch_compiled", "compiled")):
+    for key, label in BATCHES:
         rows = r.get(key) or []
         if not rows:
             continue

@@ -141,6 +141,8 @@ def test_batch_compile_flag_and_the_compiled_rows(monkeypatch, capsys):
     monkeypatch.setattr(
         dopri5, "compiled", lambda fn, dynamic=None, fullgraph=False: fn
     )  # the public hook every compile goes through
+    monkeypatch.setattr(dopri5, "STEP_GROUP", 16)  # batches above it: also a step per group of plants
+    monkeypatch.setattr(bench, "STEP_GROUP", 16)
     args = [*QUICK, "--batch-compile", "--horizon", "0.3", "--batches", "1,32", "--peers", "none"]
     assert _bench(args) == 0
     out = json.loads(capsys.readouterr().out)
@@ -150,8 +152,10 @@ def test_batch_compile_flag_and_the_compiled_rows(monkeypatch, capsys):
     assert row["first_call_s"] > 0 and row["compile_or_load_s"] >= 0
     assert out["compile"]["batch_compile_or_load_s"] == {"32": row["compile_or_load_s"]}
     assert out["settings"]["batch_compile"] is True
+    (group,) = out["batch_compiled_per_group"]
+    assert group["B"] == 32 and group["path"] == "stacked, compiled, batch-last, per group"
     table = bench.format_table(out)
-    assert "eager, then compiled" in table and "stacked, compiled, batch-last" in table
+    assert "eager, then compiled, then compiled per group" in table and "batch-last, per group" in table
 
 
 def test_targets_read_the_eager_and_the_compiled_batches_and_the_peers():

@@ -1,5 +1,6 @@
 """The fast Dormand--Prince solver (mann_torch.solve.dopri5) against torchdiffeq and closed forms."""
 
+import itertools
 import math
 import time
 
@@ -519,15 +520,17 @@ class _CutField:
             res = torch.where(hit, float("nan"), res)
         return res if out is None else out.copy_(res)
 
-    def chunks(self, width):
+    def chunks(self, width, balanced=False):
         if not self.cut:
             return None
         B, fields = self.B, {}
-        for w in [min(width, B - a) for a in range(0, B, width)]:
-            if w not in fields:
-                self.selected.append(w)
-                fields[w] = _CutField(self.bad)
-        return [(a, min(a + width, B), fields[min(width, B - a)]) for a in range(0, B, width)]
+        count = -(-B // width)
+        bounds = [B * i // count for i in range(count + 1)] if balanced else [*range(0, B, width), B]
+        for a, b in itertools.pairwise(bounds):
+            if b - a not in fields:
+                self.selected.append(b - a)
+                fields[b - a] = _CutField(self.bad)
+        return [(a, b, fields[b - a]) for a, b in itertools.pairwise(bounds)]
 
 
 def _chunked(monkeypatch, width):
@@ -580,6 +583,117 @@ def test_compiled_chunks_name_a_non_finite_entry_and_leave_uncut_fields_whole(mo
     comp = dopri5(whole, y0, t, rtol=RTOL, atol=ATOL, compile=True)
     eager = dopri5(_CutField(B=B), y0, t, rtol=RTOL, atol=ATOL)
     assert calls == [] and whole.selected == [] and (comp.y - eager.y).abs().max() <= STEP_FOR_STEP_TOL
+
+
+def _paper_columns(B, K=20.0):
+    """The paper's closed loop (sinusoidal reference) at ``B`` plants with seeded weights, as a
+    ``StackedField`` and its initial state."""
+    from mann_torch.solve.stacked import StackedField
+
+    ctrl = mt.BacksteppingMANN(2, seed=0, K=K, batch_shape=(B,))
+    loop = mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Sinusoid(0.1, 1.0))
+    ones = torch.ones(2, dtype=torch.float64)
+    return StackedField(loop, ones, ones * 0, (B,)), loop.initial_state(torch.zeros(2))
+
+
+def _streamed(**kw):
+    """``dopri5`` with ``emit``: the blocks it handed on, ``[(j, rows)]``, and the solution."""
+    got = []
+    try:
+        sol = dopri5(emit=lambda j, rows: got.append((j, rows.clone())) and False, **kw)
+    except NonFiniteStep as exc:
+        return got, exc
+    return got, sol
+
+
+@pytest.mark.parametrize("chunk", [None, 1, 4, 64])
+def test_a_step_per_group_is_each_groups_solve_alone(chunk, monkeypatch):
+    """step_control='per_group' at 40 plants in groups of at most 16 (13, 13 and 14 plants): each
+    group's rows are its own shared-step solve alone, to rounding, whether kept whole or streamed
+    in blocks of any size (one row; steps that span several blocks), in time order; the counts are
+    the groups' own."""
+    from mann_torch.solve import dopri5 as d5
+
+    monkeypatch.setattr(d5, "STEP_GROUP", 16)
+    field, y0 = _paper_columns(40)
+    t = torch.linspace(0.0, 0.2, 41, dtype=torch.float64)
+    parts = field.chunks(16, balanced=True)
+    assert [(a, b) for a, b, _ in parts] == [(0, 13), (13, 26), (26, 40)]
+    alone = [dopri5(f, y0[a:b], t, rtol=RTOL, atol=ATOL) for a, b, f in parts]
+    ref = torch.cat([s.y for s in alone], 1)
+    kw = dict(func=field, y0=y0, t=t, rtol=RTOL, atol=ATOL, step_control="per_group")
+    if chunk is None:
+        sol = dopri5(**kw)
+        rows = sol.y
+    else:
+        got, sol = _streamed(chunk=chunk, **kw)
+        assert [j for j, _ in got] == list(itertools.accumulate([0] + [len(r) for _, r in got[:-1]]))
+        rows = torch.cat([r for _, r in got])
+        assert len(got) > (1 if chunk == 64 else 20)
+    assert rows.shape == ref.shape
+    assert (rows - ref).abs().max() <= 1e-13 * ref.abs().max()
+    assert (sol.y[-1] - ref[-1]).abs().max() <= 1e-13 * ref.abs().max()
+    assert sol.nfe == max(s.nfe for s in alone)
+    assert sol.plant_evaluations == sum(s.nfe * (b - a) for s, (a, b, _) in zip(alone, parts, strict=True))
+    own = torch.cat([torch.full((b - a,), s.n_accepted) for s, (a, b, _) in zip(alone, parts, strict=True)])
+    assert torch.equal(sol.plant_accepted, own)
+    # the shared step of the whole batch is another solve: its rows differ beyond rounding
+    shared = dopri5(field, y0, t, rtol=RTOL, atol=ATOL)
+    assert (shared.y - ref).abs().max() > 1e-12 * ref.abs().max()
+
+
+def test_a_step_per_group_compiled_steps_as_eagerly_and_a_small_batch_is_one_group(monkeypatch):
+    """Compiled (torch.compile replaced by the function itself), each group steps as one chunk of
+    its width, with the eager per-group solution; a batch of at most STEP_GROUP plants is one
+    group, the shared step's solve."""
+    from mann_torch.solve import dopri5 as d5
+
+    monkeypatch.setattr(d5, "STEP_GROUP", 16)
+    field, y0 = _paper_columns(40)
+    t = torch.linspace(0.0, 0.2, 21, dtype=torch.float64)
+    kw = dict(rtol=RTOL, atol=ATOL, step_control="per_group")
+    eager = dopri5(field, y0, t, **kw)
+    calls = _chunked(monkeypatch, 16)
+    comp = dopri5(field, y0, t, compile=True, **kw)
+    assert set(calls) == {13, 14}
+    assert (comp.y - eager.y).abs().max() <= STEP_FOR_STEP_TOL * eager.y.abs().max()
+    assert torch.equal(comp.plant_accepted, eager.plant_accepted)
+    small, y_small = _paper_columns(16)
+    one = dopri5(small, y_small, t, **kw)
+    assert torch.equal(one.y, dopri5(small, y_small, t, rtol=RTOL, atol=ATOL).y)
+
+
+def test_a_step_per_group_failure_keeps_every_plants_rows_and_names_the_plant(monkeypatch):
+    """A NaN in plant 21's derivative (the second of three groups): the error names plant 21 of the
+    whole batch, and ``emit`` got the rows up to the failure for every plant, the groups' own."""
+    from mann_torch.solve import dopri5 as d5
+
+    monkeypatch.setattr(d5, "STEP_GROUP", 16)
+    B, t = 40, torch.linspace(0.0, 1.0, 101, dtype=torch.float64)
+    y0 = torch.ones(B, 4, dtype=torch.float64)
+    y0[21, 2] = 50.0
+    field = _CutField(bad=True, B=B)
+    got, exc = _streamed(func=field, y0=y0, t=t, first_step=0.05, chunk=8, step_control="per_group")
+    assert isinstance(exc, NonFiniteStep)
+    assert exc.what == "derivative" and exc.component == 2 and exc.batch_index == 21
+    rows = torch.cat([r for _, r in got])
+    assert float(t[len(rows) - 1]) <= exc.t_step < float(t[len(rows)])  # every row to the failed step
+    assert len(rows) > 30
+    for a, b, f in field.chunks(16, balanced=True):
+        sub, out = _streamed(func=f, y0=y0[a:b], t=t, first_step=0.05, chunk=8)
+        mine = torch.cat([r for _, r in sub])
+        assert (isinstance(out, NonFiniteStep) and out.batch_index == 21 - a) == (a <= 21 < b)
+        assert len(mine) >= len(rows)
+        assert (rows[:, a:b] - mine[: len(rows)]).abs().max() <= 1e-13 * mine.abs().max()
+
+
+def test_a_step_per_group_needs_a_field_that_can_be_cut():
+    """Plants whose gains differ cannot be cut into groups of one graph: a clear error that points
+    to the step per plant."""
+    K = torch.linspace(5.0, 50.0, 300, dtype=torch.float64)
+    field, y0 = _paper_columns(300, K=K)
+    with pytest.raises(ValueError, match=r"per_group.*per_plant"):
+        dopri5(field, y0, torch.linspace(0.0, 0.1, 3, dtype=torch.float64), step_control="per_group")
 
 
 @pytest.mark.slow

@@ -410,3 +410,47 @@ def test_nonfinite_state_names_time_and_component():
     assert info.value.t_bad is not None and 0.5 < info.value.t_bad <= 1.0
     assert info.value.component == "x[0]"
     assert float(info.value.trajectory.t[-1]) < info.value.t_bad
+
+
+def _small_groups(monkeypatch, size=16):
+    """``STEP_GROUP`` at ``size`` plants, where the solver and ``simulate`` read it."""
+    from mann_torch.solve import dopri5, simulate
+
+    monkeypatch.setattr(dopri5, "STEP_GROUP", size)
+    monkeypatch.setattr(simulate, "STEP_GROUP", size)
+
+
+def test_a_step_per_group_through_simulate_and_its_config_error(monkeypatch):
+    """``step_control="per_group"`` at 40 plants in groups of at most 16: the recorded signals within
+    the tolerance of the shared step's, recorded as the step control used; plants whose gains differ
+    cannot be cut into groups: a ConfigError naming step_control before anything is solved."""
+    _small_groups(monkeypatch)
+    ctrl = mt.BacksteppingMANN(2, seed=0, batch_shape=(40,))
+    loop = mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Constant(0.1), mt.paper_scenario(1))
+    kw = dict(solver="fast", record="minimal", rtol=1e-8, atol=1e-10)
+    grouped = mt.simulate(loop, torch.zeros(2), (0.0, 6.0), step_control="per_group", **kw)
+    shared = mt.simulate(loop, torch.zeros(2), (0.0, 6.0), **kw)
+    assert grouped.solver["step_control"] == "per_group" and grouped.e.shape == shared.e.shape
+    gap = float((grouped.e - shared.e).abs().max())
+    assert 0.0 < gap < 1e-6  # other steps, the same solution to the tolerance
+    K = torch.linspace(5.0, 50.0, 40, dtype=torch.float64)
+    mixed = mt.ClosedLoop(
+        mt.paper_plant(), mt.BacksteppingMANN(2, seed=0, K=K, batch_shape=(40,)), mt.Constant(0.1)
+    )
+    with pytest.raises(ConfigError, match="per_plant") as info:
+        mt.simulate(mixed, torch.zeros(2), (0.0, 1.0), step_control="per_group", **kw)
+    assert info.value.key == "step_control"
+
+
+@pytest.mark.slow
+def test_a_step_per_group_compiled_for_real_gives_the_eager_solution(monkeypatch):
+    """compile=True with a step per group (groups of 13, 13 and 14 plants, each one graph of its
+    width, compiled for real): the eager per-group trajectory to rounding."""
+    _small_groups(monkeypatch)
+    ctrl = mt.BacksteppingMANN(2, seed=0, batch_shape=(40,))
+    loop = mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Sinusoid(0.1, 1.0), mt.paper_scenario(1))
+    kw = dict(solver="fast", record="minimal", step_control="per_group")
+    comp = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), compile=True, **kw)
+    eager = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), **kw)
+    assert comp.nfe == eager.nfe
+    assert float((comp.e - eager.e).abs().max()) <= 1e-12 * float(eager.e.abs().max())

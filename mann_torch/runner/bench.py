@@ -13,8 +13,10 @@ Five measurements, on the same machine, tolerances and initial weights:
 (b) **batch** -- B independent plants (seeded weights) in one solve, B in {1, 16, 256, 1024, 4096}:
     total and per-run seconds, microseconds per plant per evaluation, and the peak memory: the
     eager fast solver (batch-last layout from B = 32), and where it compiles (the full benchmark,
-    or ``--batch-compile``) the compiled one too for B >= 32 (``batch_compiled``: eager steps
-    around the compiled stacked field and recorder).
+    or ``--batch-compile``) the compiled one too for B >= 32 (``batch_compiled``: each step one
+    graph per chunk of columns, the recorder compiled), and for B above ``STEP_GROUP`` compiled with
+    a step per group of plants (``batch_compiled_per_group``: ``step_control="per_group"``, its
+    evaluations counted as the group's that made most).
 (c) **scaling** -- the fast solver's cost per evaluation for orders n in {1, 2, 3, 4} and hidden
     sizes N in {6, 32, 128}, with the fitted exponent of cost against state size D.
 (d) **compile** -- the first compiled call of each shape (compilation or cache load), apart; and
@@ -65,7 +67,7 @@ from ..controller import BacksteppingMANN, input_sizes
 from ..oracle import scipy_loop
 from ..plants import paper_plant
 from ..references import Constant
-from ..solve.dopri5 import BATCH_LAST_MIN, dopri5
+from ..solve.dopri5 import BATCH_LAST_MIN, STEP_GROUP, dopri5
 from ..solve.simulate import simulate
 from ..solve.stacked import StackedField
 from . import allocator
@@ -372,6 +374,7 @@ def bench_batch(
     scipy_s: float,
     say: Callable[[str], None] = lambda s: None,
     scipy_solve_s: float | None = None,
+    step_control: str = "shared",
 ) -> list[dict]:
     """B plants with independent seeded weights in one solve of the fast path.
 
@@ -382,9 +385,10 @@ def bench_batch(
     (:func:`~mann_torch.solve.dopri5.uses_batch_last`); ``compile``: compiled (``simulate(compile=True)``).
     """
     rows = []
-    kw = {"solver": "fast", "compile": compile}
+    kw = {"solver": "fast", "compile": compile, "step_control": step_control}
+    group = ", per group" if step_control == "per_group" else ""
     for B in batches:
-        say(f"  B = {B}" + (" (compiled)" if compile else ""))
+        say(f"  B = {B}" + (" (compiled" + group + ")" if compile else ""))
         loop = _paper_loop(device, batch=(B,), seed=1)
         # a first call timed apart from the medians: eager, a short one (lazy initialisation); compiled, the
         # whole
@@ -403,7 +407,8 @@ def bench_batch(
                 "B": B,
                 "path": tr.solver["rhs"]
                 + (", compiled" if compile else "")
-                + (", batch-last" if tr.solver["layout"] == "batch-last" else ""),
+                + (", batch-last" if tr.solver["layout"] == "batch-last" else "")
+                + group,
                 "total_s": med,
                 "per_run_s": med / B,
                 "us_per_plant_eval": med / (tr.nfe * B) * 1e6,
@@ -827,6 +832,12 @@ def run_benchmark(
     if batch_compile and big:
         say(f"batches {big} (fast solver, compiled)")
         result["batch_compiled"] = bench_batch(big, cfg["horizon"], cfg["repeats"], dev, True, *scipy)
+        grouped = [B for B in big if B > STEP_GROUP]
+        if grouped:
+            say(f"batches {grouped} (fast solver, compiled, a step per group of plants)")
+            result["batch_compiled_per_group"] = bench_batch(
+                grouped, cfg["horizon"], cfg["repeats"], dev, True, *scipy, step_control="per_group"
+            )
     say("scaling with n and N")
     result["scaling"] = bench_scaling(cfg["orders"], cfg["hidden"], dev, cfg["max_state"])
     peers = PEERS if peers is None else tuple(peers)
@@ -914,12 +925,13 @@ def format_table(r: dict) -> str:
         "",
         "(b) batches, one solve each (fast solver, eager"
         + (", then compiled" if r.get("batch_compiled") else "")
+        + (", then compiled per group" if r.get("batch_compiled_per_group") else "")
         + "; x SciPy loop: SciPy's solo time / per-run time (end to end; integrate: solve alone), "
         "one process)",
         f"    {'B':>6}{'total [s]':>11}{'per run [ms]':>14}{'us/plant/eval':>15}{'x SciPy loop':>14}"
         f"{'peak mem':>11}{'integrate: us':>15}{'x loop':>8}  path",
     ]
-    for row in r["batch"] + r.get("batch_compiled", []):
+    for row in r["batch"] + r.get("batch_compiled", []) + r.get("batch_compiled_per_group", []):
         sp, spi = row["speedup_vs_scipy_loop"], row.get("speedup_vs_scipy_loop_integrate")
         lines.append(
             f"    {row['B']:>6}{row['total_s']:>11.2f}{row['per_run_s'] * 1e3:>14.3f}"

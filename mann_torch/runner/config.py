@@ -519,8 +519,10 @@ class SolverSpec(StrictModel):
     rhs: Literal[RHS_CHOICES] = "auto"
     #: the fast solver's step control of a batch: ``per_plant`` (each plant its own steps, so a sweep
     #: point's result is its solo run's whatever the grid around it), ``shared`` (one step for the
-    #: batch from the RMS error over its plants, cheaper per evaluation), ``auto``: per_plant in a
-    #: sweep's batched solves with the fast solver, shared elsewhere
+    #: batch from the RMS error over its plants, cheaper per evaluation), ``per_group`` (the shared
+    #: step per group of 256 plants, each group in the cache: faster for big compiled batches of
+    #: plants that share the controller's constants), ``auto``: per_plant in a sweep's batched
+    #: solves with the fast solver, shared elsewhere
     step_control: Literal[("auto",) + STEP_CONTROLS] = "auto"
 
     @model_validator(mode="after")

@@ -136,8 +136,12 @@ BATCH_LAST_MIN = 32
 #: enough for a chunk's stages to stay in the cache, big enough to spread each call's fixed cost
 STEP_CHUNK = 256
 
+#: Plants per group of ``step_control="per_group"`` (:class:`_GroupRun`): a group's state and stages
+#: fit the cache over its block of steps, as one chunk of :data:`STEP_CHUNK` columns does over a step
+STEP_GROUP = STEP_CHUNK
+
 #: The step-size controls of :func:`dopri5` (its docstring)
-STEP_CONTROLS = ("shared", "per_plant")
+STEP_CONTROLS = ("shared", "per_plant", "per_group")
 
 
 def _next_step(dt: float, ratio: float) -> float:
@@ -450,32 +454,54 @@ def _call_out(func, t: Tensor, y: Tensor, out: Tensor) -> Tensor:
     return out.copy_(func(t, y))
 
 
+class _Stance:
+    """The solve's ``skip_guard_eval_unsafe`` stance, held by its exit stack ``stack``: entered once
+    each of ``needed`` step objects (a solve's one, or every group's of ``per_group``) has settled --
+    run its first calls with their guards checked, or fallen back to eager code -- and one of them
+    ran a compiled graph. Until then a settled object's calls keep their guards."""
+
+    def __init__(self, stack: contextlib.ExitStack, needed: int = 1):
+        self.stack, self.needed, self.settled, self.compiled, self.on = stack, needed, 0, False, False
+
+    def settle(self, compiled: bool) -> None:
+        self.settled += 1
+        self.compiled = self.compiled or compiled
+        if self.settled == self.needed and self.compiled:
+            self.stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
+            self.on = True
+
+    def unguarded(self):
+        """A context in which a caller's own compiled code keeps its guards."""
+        if self.on:
+            return torch.compiler.set_stance(skip_guard_eval_unsafe=False)
+        return contextlib.nullcontext()
+
+
 class _Guarded:
-    """Steps whose compiled graphs run under ``skip_guard_eval_unsafe`` once ``guarded`` is set
-    (``self.step``: the compiled function, or ``eager`` once it fell back; ``self.stack``: the
-    solve's exit stack, which holds the stance)."""
+    """Steps whose compiled graphs run under ``skip_guard_eval_unsafe`` once settled (``self.step``:
+    the compiled function, or ``eager`` once it fell back; ``self.stance``: the solve's
+    :class:`_Stance`)."""
 
     guarded = False
 
     def run_step(self, run: Callable, eager: Callable, settle: bool = True):
-        """``run(self.step)``; until the stance is entered, through :func:`guarded_call` (at the
-        recompile limit or a graph break, ``run(eager)`` from then on). ``settle``: this call's
-        inputs are the solve's from now on, so a compiled call enters the stance."""
+        """``run(self.step)``; until settled, through :func:`guarded_call` (at the recompile limit or a
+        graph break, ``run(eager)`` from then on). ``settle``: this call's inputs are the solve's
+        from now on, so a compiled call settles (:class:`_Stance`)."""
         if self.guarded or self.step is eager:
             return run(self.step)
         out, ran_compiled = guarded_call(lambda: run(self.step), lambda: run(eager), whole_graph=True)
         if not ran_compiled:
             self.step = eager
+            self.stance.settle(False)
         elif settle:
-            self.stack.enter_context(torch.compiler.set_stance(skip_guard_eval_unsafe=True))
             self.guarded = True
+            self.stance.settle(True)
         return out
 
     def unguarded(self):
         """A context in which a caller's own compiled code keeps its guards."""
-        if self.guarded:
-            return torch.compiler.set_stance(skip_guard_eval_unsafe=False)
-        return contextlib.nullcontext()
+        return self.stance.unguarded()
 
 
 class _CompiledSteps(_Guarded):
@@ -491,8 +517,8 @@ class _CompiledSteps(_Guarded):
     uncompiled, its guards kept.
     """
 
-    def __init__(self, func, y: Tensor, f0: Tensor, clock: _Clock, shape, stack: contextlib.ExitStack):
-        self.func, self.clock, self.shape, self.stack = func, clock, shape, stack
+    def __init__(self, func, y: Tensor, f0: Tensor, clock: _Clock, shape, stance: _Stance):
+        self.func, self.clock, self.shape, self.stance = func, clock, shape, stance
         # one graph or none: a graph break's guards (a branch on a tensor's value) would be skipped
         self.step = compiled(_step_functional, fullgraph=True)
         self.y, self.f0, self.f0_from_step = y, f0, False
@@ -601,11 +627,9 @@ class _ChunkedSteps(_Guarded):
     guards kept).
     """
 
-    def __init__(
-        self, chunks, func, y: Tensor, f0: Tensor, clock: _Clock, shape, stack: contextlib.ExitStack
-    ):
+    def __init__(self, chunks, func, y: Tensor, f0: Tensor, clock: _Clock, shape, stance: _Stance):
         D, B = shape
-        self.chunks, self.func, self.clock, self.stack, self.n = chunks, func, clock, stack, y.numel()
+        self.chunks, self.func, self.clock, self.stance, self.n = chunks, func, clock, stance, y.numel()
         self.step = compiled(_step_columns, dynamic=False, fullgraph=True)
         self.C = [y.new_empty((5, D, B)) for _ in range(2)]  # [y; C_1 .. C_4], in turn
         self.F = [y.new_empty((D, B)) for _ in range(2)]  # f0 = K_7, in turn
@@ -810,8 +834,16 @@ def dopri5(
         entries) and accept/reject -- its solution is the one it gets solved alone, whatever its
         batch mates; a plant that has finished waits (with a zero step) or, for a field with
         ``select(index)`` (and ``selectable`` true, as a :class:`~mann_torch.solve.stacked.StackedField`
-        whose plant, reference and noise the batch shares), is left out of the evaluations. An
-        unbatched ``y0`` is solved the same either way.
+        whose plant, reference and noise the batch shares), is left out of the evaluations.
+        ``"per_group"``: the batch cut into groups of at most :data:`STEP_GROUP` plants (in
+        batch order, sizes that differ by at most one), each group the shared step's solve of its
+        own -- a plant's solution is its group's solved alone -- stepped group after group over
+        each block of output rows, which keeps a group's state in the cache (faster than one
+        shared step for big compiled batches on the CPU: docs/performance.md); for a ``func``
+        that can be cut into groups (``chunks(width, balanced=True)``, as a
+        :class:`~mann_torch.solve.stacked.StackedField` whose plants share the controller's
+        constants), and the shared step's solve for a batch of at most :data:`STEP_GROUP`
+        plants. An unbatched ``y0`` is solved the same in every case.
 
     Returns
     -------
@@ -857,8 +889,10 @@ def dopri5(
     if step_control not in STEP_CONTROLS:
         raise ValueError(f"dopri5: step_control must be one of {STEP_CONTROLS}, got {step_control!r}")
     per_plant = step_control == "per_plant" and y0.dim() >= 2
+    B = math.prod(y0.shape[:-1]) if y0.dim() else 1
+    per_group = step_control == "per_group" and y0.dim() >= 2 and B > STEP_GROUP
     with torch.inference_mode():
-        run = (_PlantRun if per_plant else _Run)(
+        run = (_PlantRun if per_plant else _GroupRun if per_group else _Run)(
             func,
             y0,
             ts,
@@ -873,9 +907,10 @@ def dopri5(
             math.inf if deadline is None else float(deadline),
         )
         stopped = run.solve(first_step)
+    if per_group:
+        return run.solution(stopped)
     rows = out if emit is None else out[: run.last_chunk]
     if not per_plant:
-        B = math.prod(y0.shape[:-1]) if y0.dim() else 1
         return Solution(
             rows, run.nfe, run.accepted, run.rejected, run.dt, stopped, plant_evaluations=run.nfe * B
         )
@@ -929,7 +964,7 @@ class _Run:
     ):
         self.ts, self.t_list, self.T = ts, ts.tolist(), len(ts)
         self.out, self.emit, self.C = out, emit, out.shape[0]
-        self.rows = (out.movedim(-1, 1) if batch_last else out).reshape(self.C, -1)  # row i: y(t_i), flat
+        self.set_rows(out, batch_last)
         self.rtol, self.atol, self.max_steps, self.max_nfe, self.deadline = (
             rtol,
             atol,
@@ -972,6 +1007,27 @@ class _Run:
         self.rhs = lambda tt, yy: call(func, tt, yy.view(shape)).reshape(-1)
 
     # -- budgets and the stream ------------------------------------------------------------
+    def set_rows(self, out: Tensor, batch_last: bool) -> None:
+        """Write the output rows into ``out`` from now on: ``rows``, row ``i`` ``y(t_i)`` flat ``(C, n)``,
+        or ``(C, D, W)`` for a group's columns of a batch's rows (:class:`_GroupRun`: strided, so the
+        dense output goes through ``scratch``)."""
+        self.out = out
+        rows = out.movedim(-1, 1) if batch_last else out
+        self.rows = rows.reshape(self.C, -1) if rows.is_contiguous() else rows
+        self.scratch = None
+
+    def put_rows(self, pos: int, write: Callable[[Tensor], None], k: int) -> None:
+        """``write(dest)`` of rows ``pos .. pos + k - 1``, ``dest`` ``(k, n)`` (a scratch buffer copied
+        into strided rows)."""
+        dest = self.rows[pos : pos + k]
+        if dest.dim() == 2:
+            write(dest)
+            return
+        if self.scratch is None:
+            self.scratch = dest.new_empty((self.C, dest[0].numel()))
+        write(self.scratch[:k])
+        dest.copy_(self.scratch[:k].view(dest.shape))
+
     def spend(self, k: int) -> None:
         """Raise :class:`BudgetExceeded` unless ``k`` more evaluations fit and the deadline is not past."""
         if self.nfe + k > self.max_nfe:
@@ -1006,7 +1062,8 @@ class _Run:
         while j < j1:  # in pieces that fit the rows left in out
             pos = j - self.base
             take = min(j1 - j, self.C - pos)
-            self.steps.dense(X[done : done + take], self.dt, self.rows[pos : pos + take])
+            rows = X[done : done + take]
+            self.put_rows(pos, lambda dest, rows=rows: self.steps.dense(rows, self.dt, dest), take)
             j, done = j + take, done + take
             if self.emit is not None and j - self.base == self.C and self.flush(j):
                 self.j = j
@@ -1017,7 +1074,18 @@ class _Run:
     # -- the loop ----------------------------------------------------------------------------
     def solve(self, first_step: float | None) -> bool:
         """Run to the last output time (or until ``emit`` stops it); return whether it stopped early."""
-        self.rows[0] = self.y
+        with contextlib.ExitStack() as stack:
+            over = self.begin(first_step, _Stance(stack))
+            if over is not None:
+                return over
+            if self.advance(self.T):
+                return self.j < self.T
+        return self.finish()
+
+    def begin(self, first_step: float | None, stance: _Stance) -> bool | None:
+        """The first row, ``f(y0)``, the first step size and the step object (its graphs' guard stance
+        ``stance``); a bool where the solve is over already (:meth:`solve`'s result), else ``None``."""
+        self.put_rows(0, lambda dest: dest[0].copy_(self.y), 1)
         self.spend(1)
         f0 = self.rhs(self.clock(self.t0), self.y)
         self.nfe = 1
@@ -1039,32 +1107,38 @@ class _Run:
             self.nfe += 1
         else:
             self.dt = float(first_step)
+        self.j = 1
         if self.T == 1 or (self.emit is not None and self.C == 1):
             stop = self.emit is not None and self.flush(1)
             if self.T == 1 or stop:
                 return self.T > 1
-        self.j = 1
-        with contextlib.ExitStack() as stack:
-            if self.whole_step:
-                self.steps = _CompiledSteps(self.func, self.y, f0, self.clock, self.shape, stack)
-            elif self.chunks is not None:
-                self.steps = _ChunkedSteps(self.chunks, self.func, self.y, f0, self.clock, self.shape, stack)
-            else:
-                self.steps = _EagerSteps(
-                    self.func, self.y, f0, self.clock, self.shape, self.writes_out, self.fixed_time
-                )
-            try:
-                while self.j < self.T:
-                    if self.step():
-                        return self.j < self.T
-            except (
-                Exception
-            ) as exc:  # the rows solved so far still reach emit; the evaluations go with the error
-                if not hasattr(exc, "nfe"):
-                    exc.nfe = self.nfe
-                if self.emit is not None and self.j > self.base and not self.in_emit:
-                    self.flush(self.j)
-                raise
+        if self.whole_step:
+            self.steps = _CompiledSteps(self.func, self.y, f0, self.clock, self.shape, stance)
+        elif self.chunks is not None:
+            self.steps = _ChunkedSteps(self.chunks, self.func, self.y, f0, self.clock, self.shape, stance)
+        else:
+            self.steps = _EagerSteps(
+                self.func, self.y, f0, self.clock, self.shape, self.writes_out, self.fixed_time
+            )
+        return None
+
+    def advance(self, until: int, rows: bool = False) -> bool:
+        """Step until the rows before output time ``until`` have been handed to ``emit`` (``rows``:
+        written), or to the last output time; ``True``: ``emit`` stopped the solve."""
+        try:
+            while self.j < self.T and (self.j if rows else self.base) < until:
+                if self.step():
+                    return True
+        except Exception as exc:  # the rows solved so far still reach emit; the evaluations go with the error
+            if not hasattr(exc, "nfe"):
+                exc.nfe = self.nfe
+            if self.emit is not None and self.j > self.base and not self.in_emit:
+                self.flush(self.j)
+            raise
+        return False
+
+    def finish(self) -> bool:
+        """Hand the last rows to ``emit``; ``False`` (the solve ran to its end)."""
         if self.emit is not None and self.j > self.base:
             self.flush(self.j)
         return False
@@ -1133,6 +1207,176 @@ class _Run:
             return flat // B, flat % B
         D = self.shape[-1] if len(self.shape) else 1
         return flat % D, flat // D
+
+
+# ------------------------------------------------------------------ a step per group
+class _GroupRun:
+    """``step_control="per_group"``: the batch cut into groups of at most :data:`STEP_GROUP` plants
+    (sizes that differ by at most one), each a shared-step solve of its own (a :class:`_Run` on its
+    columns: its own time, step size, RMS error norm and accept/reject), so that a plant's solution is
+    that of its group solved alone. The groups take turns, block by block of output rows: each steps
+    until its rows of the block are written, so that its state and stages stay in the cache over
+    those steps, where one step of the whole batch would not (docs/performance.md).
+
+    Every group writes its columns of the same block buffer, the halves of ``out`` in turn (a
+    buffer more only for a step that spans more than a block); a block goes to ``emit`` once every
+    group has written it, so ``emit`` sees the rows of the whole batch in time order, as from
+    :class:`_Run`. Where a group fails, the others are stepped to the same output row first, so the
+    rows that reach ``emit`` are the solve's up to that row for every plant. Only for a field that
+    can be cut into groups of one graph each (:meth:`~mann_torch.solve.stacked.StackedField.chunks`).
+    """
+
+    def __init__(
+        self, func, y0, ts, out, batch_last, emit, rtol, atol, compile, max_steps, max_nfe, deadline
+    ):
+        cut = getattr(func, "chunks", None) if batch_last else None
+        parts = cut(STEP_GROUP, balanced=True) if callable(cut) else None
+        if parts is None:
+            raise ValueError(
+                "dopri5: step_control='per_group' needs a field that can be cut into groups of plants "
+                "(a StackedField whose plants share the controller's constants, the plant's functions "
+                "and the reference, with no measurement noise); use step_control='per_plant' for "
+                "plants that differ"
+            )
+        self.T, self.emit = len(ts), emit
+        self.D, self.batch = y0.shape[-1], y0.shape[:-1]
+        flat_y0 = y0.reshape(-1, self.D)
+        C = out.shape[0]
+        # blocks of K rows: the two halves of out in turn (all T rows at once without emit)
+        self.K = C if emit is None or C == 1 else C // 2
+        self.free = [out[: self.K], out[self.K : 2 * self.K]] if emit is not None and C > 1 else [out]
+        self.blocks: dict[int, Tensor] = {}  # block index -> its buffer (rows of the whole batch)
+        self.like = out[0]  # a row (*batch, D), for a buffer more
+        self.bounds = [(a, b) for a, b, _ in parts]
+        self.runs = []
+        for i, (a, b, field) in enumerate(parts):
+            group_emit = None if emit is None else (lambda j, rows, i=i: self.written(i, j, rows))
+            self.runs.append(
+                _Run(
+                    field,
+                    flat_y0[a:b],
+                    ts,
+                    self.columns(self.buffer(0), i),
+                    True,
+                    group_emit,
+                    rtol,
+                    atol,
+                    compile,
+                    max_steps,
+                    max_nfe,
+                    deadline,
+                )
+            )
+        self.block_of = [0] * len(self.runs)  # the block each group writes
+        self.last = out[:0]
+
+    # -- the blocks ---------------------------------------------------------------------------
+    def buffer(self, block: int) -> Tensor:
+        """Block ``block``'s rows ``(K, *batch, D)``: a free half of ``out`` (or a new buffer)."""
+        if block not in self.blocks:
+            self.blocks[block] = self.free.pop() if self.free else output_buffer(self.K, self.like, True)
+        return self.blocks[block]
+
+    def columns(self, rows: Tensor, i: int) -> Tensor:
+        """Group ``i``'s columns ``(K, W, D)`` of a block's rows (a strided view)."""
+        a, b = self.bounds[i]
+        return rows.reshape(rows.shape[0], -1, self.D)[:, a:b]
+
+    def written(self, i: int, j: int, rows: Tensor) -> bool:
+        """Group ``i`` handed its rows ``j .. j + k - 1``: at the end of its block, it writes the next."""
+        run = self.runs[i]
+        if (j + len(rows)) % self.K == 0:  # its block is full (else the rows up to its failure)
+            self.block_of[i] += 1
+            run.set_rows(self.columns(self.buffer(self.block_of[i]), i), True)
+        return False
+
+    def hand(self, block: int, k: int) -> bool:
+        """Block ``block``'s first ``k`` rows to ``emit``; its buffer is free again. ``True``: stop."""
+        rows = self.blocks.pop(block)
+        with self.stance.unguarded():
+            stop = bool(self.emit(block * self.K, rows[:k]))
+        self.last = rows[:k]
+        self.free.append(rows)
+        return stop
+
+    # -- the loop ----------------------------------------------------------------------------
+    def solve(self, first_step: float | None) -> bool:
+        with contextlib.ExitStack() as stack:
+            self.stance = _Stance(stack, len(self.runs))
+            for i, run in enumerate(self.runs):
+                self.guard(i, run.begin, first_step, self.stance)
+            if self.emit is None:  # every row at once: group after group
+                for i, run in enumerate(self.runs):
+                    self.guard(i, run.advance, self.T)
+                self.last = self.blocks[0]
+                return False
+            block = 0
+            while block * self.K < self.T:
+                end = min((block + 1) * self.K, self.T)
+                for i, run in enumerate(self.runs):
+                    self.guard(i, self.turn, run, end)
+                if self.hand(block, end - block * self.K):
+                    return end < self.T
+                block += 1
+        return False
+
+    def turn(self, run: _Run, end: int) -> None:
+        """A group's turn: its rows up to output row ``end`` (the block's end) written and handed on."""
+        run.advance(end)
+        if end == self.T:
+            run.finish()
+
+    def guard(self, i: int, call: Callable, *args) -> None:
+        """``call(*args)`` for group ``i``; where it fails, the rows every group has reached go to
+        ``emit`` and the error names the plant in the whole batch."""
+        try:
+            call(*args)
+        except Exception as exc:
+            run = self.runs[i]
+            if isinstance(exc, NonFiniteStep) and exc.batch_index >= 0:
+                exc.batch_index += self.bounds[i][0]
+            exc.nfe = self.nfe
+            if self.emit is not None and getattr(run, "j", 0) > 0:
+                self.keep(run.j)
+            raise
+
+    def keep(self, upto: int) -> None:
+        """Step every group to output row ``upto`` (as far as each gets) and hand the rows before the
+        first row some group did not reach to ``emit``."""
+        reached = upto
+        for other in self.runs:
+            if getattr(other, "steps", None) is None:
+                return  # a group has not begun: no row of the batch beyond row 0 is whole
+            with contextlib.suppress(Exception):  # its own failure: the rows before it are kept
+                other.advance(upto, rows=True)
+            reached = min(reached, other.j)
+        block = min(self.blocks)
+        lo = block * self.K
+        if reached > lo:
+            self.hand(block, reached - lo)
+
+    # -- the counts -----------------------------------------------------------------------------
+    @property
+    def nfe(self) -> int:
+        """The evaluations of the group that made most (each evaluation covers its group)."""
+        return max(run.nfe for run in self.runs)
+
+    def solution(self, stopped: bool) -> Solution:
+        """The :class:`Solution`: the counts of the group that made most, each plant's group's own."""
+        widths = [b - a for a, b in self.bounds]
+        acc = torch.tensor([run.accepted for run in self.runs]).repeat_interleave(torch.tensor(widths))
+        rej = torch.tensor([run.rejected for run in self.runs]).repeat_interleave(torch.tensor(widths))
+        return Solution(
+            self.last,
+            self.nfe,
+            max(run.accepted for run in self.runs),
+            max(run.rejected for run in self.runs),
+            min(run.dt for run in self.runs),
+            stopped,
+            acc.view(self.batch),
+            rej.view(self.batch),
+            sum(run.nfe * w for run, w in zip(self.runs, widths, strict=True)),
+        )
 
 
 # ------------------------------------------------------------------ a step per plant

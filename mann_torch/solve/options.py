@@ -42,7 +42,7 @@ __all__ = [
 SOLVERS = ("torchdiffeq", "fast")
 RHS_CHOICES = ("auto", "reference", "stacked")
 #: The fast solver's step-size control of a batch (:func:`~mann_torch.solve.dopri5.dopri5`)
-STEP_CONTROLS = ("shared", "per_plant")
+STEP_CONTROLS = ("shared", "per_plant", "per_group")
 #: Most output times of one solve (each is recorded): 3,000 times the paper's 3,001, as the CLI's.
 MAX_OUTPUT_TIMES = 10_000_000
 #: State-sized arrays a solve holds besides its output rows (stages, error estimate, interpolation,

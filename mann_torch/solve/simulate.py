@@ -22,7 +22,7 @@ from torch import Tensor
 from .._util import real_tensor, reject_unknown
 from ..closed_loop import ClosedLoop, IntervalField
 from ..errors import ConfigError, SimulationError
-from .dopri5 import BudgetExceeded, uses_batch_last
+from .dopri5 import STEP_GROUP, BudgetExceeded, uses_batch_last
 from .drivers import Budget, Driver, Fast, Torchdiffeq
 from .options import (
     ADAPTIVE_METHODS,
@@ -137,7 +137,11 @@ def simulate(
         With ``solver="fast"`` and a batch: ``"shared"`` (default; torchdiffeq's) -- one step size
         for the batch, from the RMS error over all its plants; ``"per_plant"`` -- each plant its own
         time, step size, error norm and accept/reject, so that its solution equals its solve alone
-        whatever its batch mates (a sweep point then does not change with the grid around it).
+        whatever its batch mates (a sweep point then does not change with the grid around it);
+        ``"per_group"`` -- the shared step per group of at most
+        :data:`~mann_torch.solve.dopri5.STEP_GROUP` plants (a plant's solution is its group's
+        solved alone), the groups stepped in turn so that each stays in the cache: faster for
+        big compiled batches on the CPU, for plants that share the controller's constants.
         docs/performance.md compares their cost.
 
     Returns
@@ -226,6 +230,16 @@ def simulate(
         if stacked:
             return StackedField(loop, iv.scale, iv.offset, batch, traceable=traceable)
         return IntervalField(loop, iv.scale, iv.offset)
+
+    if opts.step_control == "per_group" and math.prod(batch) > STEP_GROUP:
+        parts = field_of(intervals[0]).chunks(STEP_GROUP, balanced=True) if stacked and big else None
+        if parts is None:
+            raise ConfigError(
+                "step_control: 'per_group' needs the stacked right-hand side and plants that share the "
+                "controller's constants, the plant's functions and the reference, with no measurement "
+                "noise (this batch's cannot be cut into groups); use 'per_plant' for plants that differ",
+                key="step_control",
+            )
 
     # one check of the vector field up front (torchcde style), none in the hot path
     probe = loop.evaluate(t_all[0], y, intervals[0].scale, intervals[0].offset).state_dot

@@ -262,19 +262,26 @@ class StackedField:
         new._solver_plan = new._solver(W)
         return new
 
-    def chunks(self, width: int) -> list[tuple[int, int, StackedField]] | None:
+    def chunks(self, width: int, balanced: bool = False) -> list[tuple[int, int, StackedField]] | None:
         """The batch cut into chunks of at most ``width`` plants: ``(a, b, field)`` per chunk, ``field``
         that of ``b - a`` plants (:meth:`select`), one per width, so that a compiled caller builds one
         graph per width; traceable, in the many-columns formulation (gathering the columns suits the
-        eager evaluation of few plants, not a fused graph). ``None`` where the plants' constants or f
-        maps differ (:attr:`uniform`: a chunk's field would hold its own) or the batch cannot be cut
-        (:attr:`selectable`)."""
+        eager evaluation of few plants, not a fused graph). ``balanced``: as few chunks, of sizes
+        that differ by at most one plant (else ``width`` each and a remainder). ``None`` where the
+        plants' constants or f maps differ (:attr:`uniform`: a chunk's field would hold its own) or
+        the batch cannot be cut (:attr:`selectable`)."""
         if not (self.uniform and self.selectable):
             return None
+        count = -(-self.B // width)
+        bounds = (
+            [self.B * i // count for i in range(count + 1)]
+            if balanced
+            else [min(a, self.B) for a in range(0, self.B + width, width)][: count + 1]
+        )
         fields: dict[int, StackedField] = {}
         out = []
-        for a in range(0, self.B, width):
-            w = min(width, self.B - a)
+        for a, b in itertools.pairwise(bounds):
+            w = b - a
             if w not in fields:
                 index = torch.arange(w, device=self._pad.device)
                 fields[w] = self.select(index, gather_below=0 if self.traceable else None)

@@ -188,6 +188,7 @@ def test_targets_read_the_eager_and_the_compiled_batches_and_the_peers():
         "scaling": {"exponent": 0.5},
         "batch": [row(1024, 0.011, 2.2, 50.0), row(4096, 0.01, 2.1, 55.0)],
         "batch_compiled": [row(1024, 0.009, 1.8, 70.0), row(4096, 0.009, 1.4, 75.0)],
+        "batch_compiled_per_group": [row(1024, 0.008, 1.6, 80.0)],
         "peers": {
             "kinds": {
                 "homogeneous": {
@@ -210,6 +211,8 @@ def test_targets_read_the_eager_and_the_compiled_batches_and_the_peers():
     assert got["B = 1024 compiled, speed-up over the SciPy loop (end to end)"] == (70.0, True)
     assert got["B = 4096 eager, µs per plant-evaluation (end to end)"][1] is False
     assert got["B = 4096 compiled, µs per plant-evaluation (end to end)"] == (1.4, True)
+    assert got["B = 1024 compiled, per group, speed-up over the SciPy loop (end to end)"] == (80.0, True)
+    assert "B = 4096 compiled, per group, µs per plant-evaluation (end to end)" not in got
     # ours: the faster of the shared and the per-plant step on each batch
     assert got["B = 16: heterogeneous / homogeneous, s per plant (ours)"] == pytest.approx((1.1, True))
     assert got["B = 16: heterogeneous, ours / torchode, s per plant"] == pytest.approx((1.1 / 1.2, True))

@@ -964,6 +964,7 @@ class _Run:
     ):
         self.ts, self.t_list, self.T = ts, ts.tolist(), len(ts)
         self.out, self.emit, self.C = out, emit, out.shape[0]
+        self.scratch: Tensor | None = None  # put_rows' buffer for strided rows
         self.set_rows(out, batch_last)
         self.rtol, self.atol, self.max_steps, self.max_nfe, self.deadline = (
             rtol,
@@ -1010,11 +1011,10 @@ class _Run:
     def set_rows(self, out: Tensor, batch_last: bool) -> None:
         """Write the output rows into ``out`` from now on: ``rows``, row ``i`` ``y(t_i)`` flat ``(C, n)``,
         or ``(C, D, W)`` for a group's columns of a batch's rows (:class:`_GroupRun`: strided, so the
-        dense output goes through ``scratch``)."""
+        dense output goes through ``scratch``, a few rows)."""
         self.out = out
         rows = out.movedim(-1, 1) if batch_last else out
         self.rows = rows.reshape(self.C, -1) if rows.is_contiguous() else rows
-        self.scratch = None
 
     def put_rows(self, pos: int, write: Callable[[Tensor], None], k: int) -> None:
         """``write(dest)`` of rows ``pos .. pos + k - 1``, ``dest`` ``(k, n)`` (a scratch buffer copied
@@ -1023,8 +1023,8 @@ class _Run:
         if dest.dim() == 2:
             write(dest)
             return
-        if self.scratch is None:
-            self.scratch = dest.new_empty((self.C, dest[0].numel()))
+        if self.scratch is None or len(self.scratch) < k:  # the rows of one step: one or a few
+            self.scratch = dest.new_empty((k, dest[0].numel()))
         write(self.scratch[:k])
         dest.copy_(self.scratch[:k].view(dest.shape))
 

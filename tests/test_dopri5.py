@@ -687,6 +687,86 @@ def test_a_step_per_group_failure_keeps_every_plants_rows_and_names_the_plant(mo
         assert (rows[:, a:b] - mine[: len(rows)]).abs().max() <= 1e-13 * mine.abs().max()
 
 
+class _NaNAfter:
+    """``y' = A y + sin(t) b`` per plant (``D = 4``, as :class:`_CutField`) on ``(D, W)`` columns whose
+    plant ``p`` (of the whole batch) gets a NaN in component 2 past ``t = bad[p]``; cut into groups
+    of plants that keep their own times."""
+
+    def __init__(self, B, bad, first=0):
+        self.B, self.bad, self.first = B, bad, first
+
+    def __call__(self, t, y):
+        return self.batch_last(t, y.reshape(-1, 4).t()).t().reshape(y.shape)
+
+    def batch_last(self, t, yT, out=None):
+        res = _CutField.A @ yT + torch.sin(t) * _CutField.b
+        for plant, t_bad in self.bad.items():
+            col = plant - self.first
+            if 0 <= col < yT.shape[1] and float(t) > t_bad:
+                res = res.clone()
+                res[2, col] = float("nan")
+        return res if out is None else out.copy_(res)
+
+    def chunks(self, width, balanced=False):
+        count = -(-self.B // width)
+        bounds = [self.B * i // count for i in range(count + 1)]
+        return [(a, b, _NaNAfter(b - a, self.bad, self.first + a)) for a, b in itertools.pairwise(bounds)]
+
+
+@pytest.mark.parametrize("chunk", [None, 64])
+def test_a_step_per_group_reports_the_batchs_first_failure_in_time(chunk, monkeypatch):
+    """Plant 3 (first group) fails later than plant 21 (second group), which the groups' turns meet
+    first: the error is plant 21's, and the rows handed on end before its failed step, as the
+    shared step's solve reports its first failure; likewise plant 30's early failure in the last
+    group, solved whole without emit after the first group's late one."""
+    from mann_torch.solve import dopri5 as d5
+
+    monkeypatch.setattr(d5, "STEP_GROUP", 16)
+    B, t = 40, torch.linspace(0.0, 1.0, 101, dtype=torch.float64)
+    y0 = torch.linspace(-1.0, 1.0, 4 * B, dtype=torch.float64).reshape(B, 4)
+    bad = {3: 0.55, 21: 0.40} if chunk else {3: 0.9, 30: 0.05}
+    field = _NaNAfter(B, bad)
+    if chunk is None:
+        with pytest.raises(NonFiniteStep) as info:
+            dopri5(field, y0, t, step_control="per_group")
+        exc = info.value
+    else:
+        got, exc = _streamed(func=field, y0=y0, t=t, chunk=chunk, step_control="per_group")
+        rows = torch.cat([r for _, r in got])
+        assert float(t[len(rows) - 1]) <= exc.t_step < float(t[len(rows)])
+    assert isinstance(exc, NonFiniteStep) and exc.component == 2
+    early = min(bad, key=bad.get)
+    assert exc.batch_index == early and exc.t_step <= bad[early] < exc.t
+
+
+def test_a_step_per_group_enters_the_guard_stance_once_every_group_has_settled(monkeypatch):
+    """Compiled steps (a wrapper standing for torch.compile, so that the steps are not the eager
+    function): each group settles once, the stance is entered after the last, is off while emit
+    runs, and is the process's own again after the solve."""
+    from torch._dynamo import eval_frame
+
+    from mann_torch.solve import dopri5 as d5
+
+    monkeypatch.setattr(d5, "STEP_GROUP", 16)
+    monkeypatch.setattr(d5, "compiled", lambda fn, dynamic=None, fullgraph=False: lambda *a, **k: fn(*a, **k))
+    settled, inside = [], []
+    settle = d5._Stance.settle
+    monkeypatch.setattr(d5._Stance, "settle", lambda self, c: settled.append((c, self.on)) or settle(self, c))
+    field, y0 = _paper_columns(40)
+    before = eval_frame._stance
+    d5.dopri5(
+        field,
+        y0,
+        torch.linspace(0.0, 0.1, 11, dtype=torch.float64),
+        compile=True,
+        step_control="per_group",
+        chunk=4,
+        emit=lambda j, rows: inside.append(eval_frame._stance.skip_guard_eval_unsafe) and False,
+    )
+    assert settled == [(True, False)] * 3  # three groups, the stance off until the last settled
+    assert inside and not any(inside) and eval_frame._stance == before
+
+
 def test_a_step_per_group_needs_a_field_that_can_be_cut():
     """Plants whose gains differ cannot be cut into groups of one graph: a clear error that points
     to the step per plant."""

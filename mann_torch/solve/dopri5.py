@@ -208,14 +208,16 @@ class Solution:
     y: ``(T, *batch, D)`` -- the state at the output times (``y[0] = y0``). With ``emit``, the
         rows of the last chunk handed to it (``y[-1]``: the state at the last output time
         reached), a view of the chunk buffer.
-    nfe: right-hand-side evaluations (each one covers the whole batch).
-    n_accepted, n_rejected: steps taken.
+    nfe: right-hand-side evaluations (each one covers the whole batch; with a step per group, those
+        of the group that made most, each covering its group).
+    n_accepted, n_rejected: steps taken (with a step per group: that group's).
     next_step: the step size the controller proposed after the last step (a solve that
         continues from ``y[-1]`` may start with it as ``first_step``; with a step per plant, the
         smallest of the plants').
     stopped: ``True`` if ``emit`` asked the solve to stop.
     plant_accepted, plant_rejected: ``(*batch,)`` -- with a step per plant, each plant's own steps
-        (its own evaluations: :attr:`plant_own_evaluations`); ``None`` with the shared step.
+        (its own evaluations: :attr:`plant_own_evaluations`); with a step per group, its group's;
+        ``None`` with the shared step.
     plant_evaluations: plants evaluated, summed over the evaluations (``nfe`` times the batch
         size with the shared step; less where a step per plant leaves the finished plants out).
     """
@@ -824,7 +826,8 @@ def dopri5(
         the solver calls ``emit(j, rows)`` -- ``rows`` ``(k, *batch, D)`` the states at
         ``t[j : j + k]``, valid only during the call (the buffer is reused). A true return value
         stops the solve (``Solution.stopped``). The steps are those of a solve that keeps every
-        row: memory is bounded by ``chunk`` rows, not by ``T``.
+        row: memory is bounded by ``chunk`` rows, not by ``T`` (with ``step_control="per_group"``,
+        by ``chunk`` rows and those one step spans).
     chunk:
         Output times per chunk with ``emit`` (at least 1).
     step_control:
@@ -843,7 +846,12 @@ def dopri5(
         that can be cut into groups (``chunks(width, balanced=True)``, as a
         :class:`~mann_torch.solve.stacked.StackedField` whose plants share the controller's
         constants), and the shared step's solve for a batch of at most :data:`STEP_GROUP`
-        plants. An unbatched ``y0`` is solved the same in every case.
+        plants. With ``emit``, the groups take turns over blocks of ``chunk // 2`` rows (at least
+        one; the halves of the chunk buffer take turns, and a step that spans more rows than a
+        block holds its rows in a buffer more until every group has written them); ``max_nfe`` and
+        ``max_steps`` are each group's; a failure is the batch's first in time (its group's plant
+        named in the whole batch), with every plant's rows up to it handed to ``emit``. An
+        unbatched ``y0`` is solved the same in every case.
 
     Returns
     -------
@@ -1285,7 +1293,8 @@ class _GroupRun:
     def written(self, i: int, j: int, rows: Tensor) -> bool:
         """Group ``i`` handed its rows ``j .. j + k - 1``: at the end of its block, it writes the next."""
         run = self.runs[i]
-        if (j + len(rows)) % self.K == 0:  # its block is full (else the rows up to its failure)
+        end = j + len(rows)
+        if end % self.K == 0 and end < self.T:  # its block is full (else the rows up to its failure)
             self.block_of[i] += 1
             run.set_rows(self.columns(self.buffer(self.block_of[i]), i), True)
         return False
@@ -1296,7 +1305,8 @@ class _GroupRun:
         with self.stance.unguarded():
             stop = bool(self.emit(block * self.K, rows[:k]))
         self.last = rows[:k]
-        self.free.append(rows)
+        if len(self.free) < 2:  # a buffer more (a step that spanned blocks) goes
+            self.free.append(rows)
         return stop
 
     # -- the loop ----------------------------------------------------------------------------
@@ -1327,33 +1337,37 @@ class _GroupRun:
             run.finish()
 
     def guard(self, i: int, call: Callable, *args) -> None:
-        """``call(*args)`` for group ``i``; where it fails, the rows every group has reached go to
-        ``emit`` and the error names the plant in the whole batch."""
+        """``call(*args)`` for group ``i``; where it fails, the batch's failure (:meth:`first_failure`)
+        is raised, naming its plant in the whole batch."""
         try:
             call(*args)
         except Exception as exc:
-            run = self.runs[i]
-            if isinstance(exc, NonFiniteStep) and exc.batch_index >= 0:
-                exc.batch_index += self.bounds[i][0]
-            exc.nfe = self.nfe
-            if self.emit is not None and getattr(run, "j", 0) > 0:
-                self.keep(run.j)
-            raise
+            k, first = self.first_failure(i, exc)
+            if isinstance(first, NonFiniteStep) and first.batch_index >= 0:
+                first.batch_index += self.bounds[k][0]
+            first.nfe = self.nfe
+            raise first from None
 
-    def keep(self, upto: int) -> None:
-        """Step every group to output row ``upto`` (as far as each gets) and hand the rows before the
-        first row some group did not reach to ``emit``."""
-        reached = upto
-        for other in self.runs:
-            if getattr(other, "steps", None) is None:
-                return  # a group has not begun: no row of the batch beyond row 0 is whole
-            with contextlib.suppress(Exception):  # its own failure: the rows before it are kept
-                other.advance(upto, rows=True)
-            reached = min(reached, other.j)
-        block = min(self.blocks)
-        lo = block * self.K
-        if reached > lo:
-            self.hand(block, reached - lo)
+    def first_failure(self, i: int, exc: Exception) -> tuple[int, Exception]:
+        """``(group, error)`` of the batch's first failure in time, as the shared step's solve reports
+        its first: group ``i`` failed with ``exc`` after writing its rows before ``j``, so every other
+        group that has begun steps on to row ``j`` (as far as it gets: it may fail earlier), and of
+        the failures the one whose failed step started first is the batch's (the earliest group on
+        a tie). The rows every group reached then go to ``emit``."""
+        failures = [(i, exc)]
+        upto = getattr(self.runs[i], "j", 0)
+        if upto > 0 and all(run.steps is not None for run in self.runs):  # every group has begun
+            for k, run in enumerate(self.runs):
+                if k != i:
+                    try:
+                        run.advance(min(upto + 1, self.T), rows=True)  # past the failed step's start
+                    except Exception as other:
+                        failures.append((k, other))
+            reached = min(run.j for run in self.runs)
+            block = min(self.blocks)
+            if self.emit is not None and reached > block * self.K:
+                self.hand(block, reached - block * self.K)
+        return min(failures, key=lambda f: (self.runs[f[0]].t0, f[0]))
 
     # -- the counts -----------------------------------------------------------------------------
     @property
@@ -1362,15 +1376,17 @@ class _GroupRun:
         return max(run.nfe for run in self.runs)
 
     def solution(self, stopped: bool) -> Solution:
-        """The :class:`Solution`: the counts of the group that made most, each plant's group's own."""
+        """The :class:`Solution`: the counts of the group that made the most evaluations, and each
+        plant's its group's."""
         widths = [b - a for a, b in self.bounds]
         acc = torch.tensor([run.accepted for run in self.runs]).repeat_interleave(torch.tensor(widths))
         rej = torch.tensor([run.rejected for run in self.runs]).repeat_interleave(torch.tensor(widths))
+        top = max(self.runs, key=lambda run: run.nfe)
         return Solution(
             self.last,
-            self.nfe,
-            max(run.accepted for run in self.runs),
-            max(run.rejected for run in self.runs),
+            top.nfe,
+            top.accepted,
+            top.rejected,
             min(run.dt for run in self.runs),
             stopped,
             acc.view(self.batch),

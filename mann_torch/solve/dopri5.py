@@ -1229,9 +1229,10 @@ class _GroupRun:
     Every group writes its columns of the same block buffer, the halves of ``out`` in turn (a
     buffer more only for a step that spans more than a block); a block goes to ``emit`` once every
     group has written it, so ``emit`` sees the rows of the whole batch in time order, as from
-    :class:`_Run`. Where a group fails, the others are stepped to the same output row first, so the
-    rows that reach ``emit`` are the solve's up to that row for every plant. Only for a field that
-    can be cut into groups of one graph each (:meth:`~mann_torch.solve.stacked.StackedField.chunks`).
+    :class:`_Run`. Where a group fails, the others are stepped on past its failed step's start
+    (:meth:`first_failure`): the batch's failure is the first in time, and the rows that reach
+    ``emit`` are every plant's up to it. Only for a field that can be cut into groups of one graph
+    each (:meth:`~mann_torch.solve.stacked.StackedField.chunks`).
     """
 
     def __init__(

@@ -739,6 +739,36 @@ def test_a_step_per_group_reports_the_batchs_first_failure_in_time(chunk, monkey
     assert exc.batch_index == early and exc.t_step <= bad[early] < exc.t
 
 
+def test_a_step_per_group_emits_own_error_carries_nfe_and_the_batchs_failure(monkeypatch):
+    """An error of emit's own: with the evaluations made (``nfe``), as from the shared step; raised
+    while emit gets the rows before a failure, its context is the batch's first failure (plant 30,
+    not plant 20, which the groups' turns meet first), named in the whole batch."""
+    import sys
+
+    from mann_torch.solve import dopri5 as d5
+
+    monkeypatch.setattr(d5, "STEP_GROUP", 16)
+    B, t = 40, torch.linspace(0.0, 1.0, 101, dtype=torch.float64)
+    y0 = torch.linspace(-1.0, 1.0, 4 * B, dtype=torch.float64).reshape(B, 4)
+
+    def late(j, rows):
+        if j >= 16:
+            raise ValueError("emit failed")
+
+    with pytest.raises(ValueError) as info:
+        dopri5(_NaNAfter(B, {}), y0, t, emit=late, chunk=8, step_control="per_group")
+    assert info.value.nfe > 0
+
+    def in_failure(j, rows):
+        if sys.exc_info()[0] is not None:
+            raise ValueError("emit failed while handed the rows before a failure")
+
+    with pytest.raises(ValueError) as info:
+        dopri5(_NaNAfter(B, {20: 0.55, 30: 0.40}), y0, t, emit=in_failure, chunk=64, step_control="per_group")
+    cause = info.value.__context__
+    assert isinstance(cause, NonFiniteStep) and cause.batch_index == 30 and cause.t_step <= 0.40
+
+
 def test_a_step_per_group_enters_the_guard_stance_once_every_group_has_settled(monkeypatch):
     """Compiled steps (a wrapper standing for torch.compile, so that the steps are not the eager
     function): each group settles once, the stance is entered after the last, is off while emit

@@ -1301,13 +1301,18 @@ class _GroupRun:
         return False
 
     def hand(self, block: int, k: int) -> bool:
-        """Block ``block``'s first ``k`` rows to ``emit``; its buffer is free again. ``True``: stop."""
+        """Block ``block``'s first ``k`` rows to ``emit``; its buffer is free again. ``True``: stop. An
+        error of ``emit``'s own carries the evaluations made (``nfe``), as from :class:`_Run`."""
         rows = self.blocks.pop(block)
-        with self.stance.unguarded():
-            stop = bool(self.emit(block * self.K, rows[:k]))
+        try:
+            with self.stance.unguarded():
+                stop = bool(self.emit(block * self.K, rows[:k]))
+        except Exception as exc:
+            if not hasattr(exc, "nfe"):
+                exc.nfe = self.nfe
+            raise
         self.last = rows[:k]
-        if len(self.free) < 2:  # a buffer more (a step that spanned blocks) goes
-            self.free.append(rows)
+        self.free.append(rows)  # for a later block (buffers more: the blocks a long step spans)
         return stop
 
     # -- the loop ----------------------------------------------------------------------------
@@ -1342,19 +1347,24 @@ class _GroupRun:
         is raised, naming its plant in the whole batch."""
         try:
             call(*args)
+            return
         except Exception as exc:
             k, first = self.first_failure(i, exc)
             if isinstance(first, NonFiniteStep) and first.batch_index >= 0:
                 first.batch_index += self.bounds[k][0]
             first.nfe = self.nfe
+        try:  # the batch's failure is the one being handled while emit gets the rows before it
             raise first from None
+        except Exception:
+            self.keep_rows()
+            raise
 
     def first_failure(self, i: int, exc: Exception) -> tuple[int, Exception]:
         """``(group, error)`` of the batch's first failure in time, as the shared step's solve reports
         its first: group ``i`` failed with ``exc`` after writing its rows before ``j``, so every other
         group that has begun steps on to row ``j`` (as far as it gets: it may fail earlier), and of
         the failures the one whose failed step started first is the batch's (the earliest group on
-        a tie). The rows every group reached then go to ``emit``."""
+        a tie). :meth:`keep_rows` then hands the rows every group reached to ``emit``."""
         failures = [(i, exc)]
         upto = getattr(self.runs[i], "j", 0)
         if upto > 0 and all(run.steps is not None for run in self.runs):  # every group has begun
@@ -1364,11 +1374,16 @@ class _GroupRun:
                         run.advance(min(upto + 1, self.T), rows=True)  # past the failed step's start
                     except Exception as other:
                         failures.append((k, other))
-            reached = min(run.j for run in self.runs)
-            block = min(self.blocks)
-            if self.emit is not None and reached > block * self.K:
-                self.hand(block, reached - block * self.K)
         return min(failures, key=lambda f: (self.runs[f[0]].t0, f[0]))
+
+    def keep_rows(self) -> None:
+        """After a failure, the rows of the current block that every group has written to ``emit``."""
+        if self.emit is None or not self.blocks or not all(run.steps is not None for run in self.runs):
+            return
+        reached = min(run.j for run in self.runs)
+        block = min(self.blocks)
+        if reached > block * self.K:
+            self.hand(block, reached - block * self.K)
 
     # -- the counts -----------------------------------------------------------------------------
     @property

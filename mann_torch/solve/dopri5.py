@@ -1276,7 +1276,6 @@ class _GroupRun:
                     deadline,
                 )
             )
-        self.block_of = [0] * len(self.runs)  # the block each group writes
         self.last = out[:0]
 
     # -- the blocks ---------------------------------------------------------------------------
@@ -1293,11 +1292,9 @@ class _GroupRun:
 
     def written(self, i: int, j: int, rows: Tensor) -> bool:
         """Group ``i`` handed its rows ``j .. j + k - 1``: at the end of its block, it writes the next."""
-        run = self.runs[i]
         end = j + len(rows)
         if end % self.K == 0 and end < self.T:  # its block is full (else the rows up to its failure)
-            self.block_of[i] += 1
-            run.set_rows(self.columns(self.buffer(self.block_of[i]), i), True)
+            self.runs[i].set_rows(self.columns(self.buffer(end // self.K), i), True)
         return False
 
     def hand(self, block: int, k: int) -> bool:
@@ -1367,7 +1364,7 @@ class _GroupRun:
         a tie). :meth:`keep_rows` then hands the rows every group reached to ``emit``."""
         failures = [(i, exc)]
         upto = getattr(self.runs[i], "j", 0)
-        if upto > 0 and all(run.steps is not None for run in self.runs):  # every group has begun
+        if upto > 0 and self.begun:
             for k, run in enumerate(self.runs):
                 if k != i:
                     try:
@@ -1378,12 +1375,17 @@ class _GroupRun:
 
     def keep_rows(self) -> None:
         """After a failure, the rows of the current block that every group has written to ``emit``."""
-        if self.emit is None or not self.blocks or not all(run.steps is not None for run in self.runs):
+        if self.emit is None or not self.blocks or not self.begun:
             return
         reached = min(run.j for run in self.runs)
         block = min(self.blocks)
         if reached > block * self.K:
             self.hand(block, reached - block * self.K)
+
+    @property
+    def begun(self) -> bool:
+        """Whether every group has begun (its step object made: rows past the first can follow)."""
+        return all(run.steps is not None for run in self.runs)
 
     # -- the counts -----------------------------------------------------------------------------
     @property
@@ -1395,8 +1397,10 @@ class _GroupRun:
         """The :class:`Solution`: the counts of the group that made the most evaluations, and each
         plant's its group's."""
         widths = [b - a for a, b in self.bounds]
-        acc = torch.tensor([run.accepted for run in self.runs]).repeat_interleave(torch.tensor(widths))
-        rej = torch.tensor([run.rejected for run in self.runs]).repeat_interleave(torch.tensor(widths))
+
+        def per_plant(counts) -> Tensor:  # each plant its group's count, (*batch,)
+            return torch.tensor(counts).repeat_interleave(torch.tensor(widths)).view(self.batch)
+
         top = max(self.runs, key=lambda run: run.nfe)
         return Solution(
             self.last,
@@ -1405,8 +1409,8 @@ class _GroupRun:
             top.rejected,
             min(run.dt for run in self.runs),
             stopped,
-            acc.view(self.batch),
-            rej.view(self.batch),
+            per_plant([run.accepted for run in self.runs]),
+            per_plant([run.rejected for run in self.runs]),
             sum(run.nfe * w for run, w in zip(self.runs, widths, strict=True)),
         )
 

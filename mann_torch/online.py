@@ -178,8 +178,9 @@ class _StackedSteps:
     path).
 
     Compiled, a batch of more than :data:`ONLINE_CHUNK` plants is stepped in chunks of that many
-    columns, each chunk's whole step one graph (one graph per chunk size): a chunk's stages stay in
-    the cache, the whole batch's do not (``docs/online.md``). Each column's arithmetic is the same
+    columns, each chunk's whole step one graph (one graph per chunk size) that writes its columns of
+    the batch's ``u`` and new state in place: a chunk's stages stay in the cache, the whole batch's
+    do not (``docs/online.md``). Each column's arithmetic is the same
     as unchunked, so the results are too. Only where the field can be cut into chunks of one graph:
     the controller's constants the same for every plant (else each chunk's would be inputs of a
     graph of its own) and the plant's functions and the reference shared by the batch
@@ -192,7 +193,8 @@ class _StackedSteps:
         self.n, self.batch = online.n, torch.Size(batch)
         self.B = math.prod(self.batch)
         # a chunk of a bigger batch (``field`` given) is columns whatever its size
-        self.columns = field is not None or (len(self.batch) > 0 and self.B >= BATCH_LAST_MIN)
+        chunk = field is not None
+        self.columns = chunk or (len(self.batch) > 0 and self.B >= BATCH_LAST_MIN)
         K = online.controller.K
         self.dtype, self.device = K.dtype, K.device
         if field is None:
@@ -206,7 +208,8 @@ class _StackedSteps:
         self.f = self.field.batch_last if self.columns else self.field
         # one compiled function for every controller (a bound method would be a table entry each)
         # fullgraph: the guards of a graph break (a user's branch on a tensor's value) would be skipped
-        self.rk4 = compiled(_interval, dynamic=False, fullgraph=True) if compile else _interval
+        fn = _interval_into if chunk else _interval  # a chunk writes into the batch's results
+        self.rk4 = compiled(fn, dynamic=False, fullgraph=True) if compile else fn
         self.compile, self.guarded = compile, False
         self.chunks = self._chunks(online) if compile and self.columns and self.B > ONLINE_CHUNK else None
 
@@ -247,26 +250,39 @@ class _StackedSteps:
         k1, u = self.field.with_u(grid[0], S, self.columns)
         for j in range(grid.shape[0] - 1):
             S = rk4_step(self.f, grid[j], grid[j + 1], S, k1 if j == 0 else None)
-        return u, S, torch.maximum(S.abs().amax(), u.abs().amax())
+        return u, S, _peak(u, S)
 
     def step(self, grid: Tensor, x: Tensor, S: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``(u, S(t_end), max |entry|)``: :meth:`_rk4` whole, or chunk by chunk (class docstring)."""
         if self.chunks is not None:
             xs = x.reshape(self.B, self.n).contiguous()
-            parts = [steps.step(grid, xs[a:b], S[:, a:b]) for a, b, steps in self.chunks]
-            u, S1, peak = zip(*parts, strict=True)
-            return torch.cat(u).view(self.batch), torch.cat(S1, 1), torch.stack(peak).amax()
-        x = x.contiguous()  # the strides the graph was built for, whatever view the caller passes
+            u, S1 = S.new_empty(self.B), torch.empty_like(S)
+            # each chunk's graph writes its columns of u and S1 in place: no join of the parts
+            parts = [(st, xs[a:b], S[:, a:b], (u[a:b], S1[:, a:b])) for a, b, st in self.chunks]
+            if all(st.guarded for st, *_ in parts):  # each graph's guards checked: the stance once
+                with torch.compiler.set_stance(skip_guard_eval_unsafe=True):
+                    peaks = [st.rk4(st, grid, xc, Sc, *into) for st, xc, Sc, into in parts]
+            else:
+                peaks = [st.call(grid, xc, Sc, into) for st, xc, Sc, into in parts]
+            return u.view(self.batch), S1, torch.stack(peaks).amax()
+        return self.call(grid, x.contiguous(), S)  # contiguous: the strides the graph was built for
+
+    def call(self, grid: Tensor, x: Tensor, S: Tensor, into: tuple[Tensor, Tensor] | None = None):
+        """:func:`_interval` of this batch shape (compiled or not): ``(u, S(t_end), max |entry|)``, or
+        with ``into = (u, S1)`` (a chunk's columns of the whole batch's) only the peak, ``u`` and ``S(t_end)``
+        written into them."""
+        args = (self, grid, x, S) if into is None else (self, grid, x, S, *into)
+        fn = _interval if into is None else _interval_into
         if self.guarded:  # the first call ran the compiled graph, its guards checked: skip them
             with torch.compiler.set_stance(skip_guard_eval_unsafe=True):
-                return self.rk4(self, grid, x, S)
-        if self.rk4 is _interval:  # uncompiled
-            return _interval(self, grid, x, S)
-        out, ran_compiled = guarded_call(self.rk4, _interval, self, grid, x, S, whole_graph=True)
+                return self.rk4(*args)
+        if self.rk4 is fn:  # uncompiled
+            return fn(*args)
+        out, ran_compiled = guarded_call(self.rk4, fn, *args, whole_graph=True)
         if ran_compiled:
             self.guarded = True
         else:  # dynamo's recompile limit: this batch shape steps uncompiled, its results the same
-            self.rk4 = _interval
+            self.rk4 = fn
         return out
 
     def dopri5(self, grid: Tensor, S: Tensor, field: nn.Module, rtol: float, atol: float):
@@ -282,6 +298,26 @@ class _StackedSteps:
 def _interval(steps: _StackedSteps, grid: Tensor, x: Tensor, S: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """:meth:`_StackedSteps._rk4` of ``steps``: the function the compiled step compiles."""
     return steps._rk4(grid, x, S)
+
+
+def _interval_into(
+    steps: _StackedSteps, grid: Tensor, x: Tensor, S: Tensor, u_out: Tensor, S_out: Tensor
+) -> Tensor:
+    """:func:`_interval` with ``u`` and ``S(t_end)`` written into ``u_out`` and ``S_out`` (a chunk's
+    columns of the batch's results, so the compiled graph stores them in place); the peak returned.
+    Run again on the same inputs (:func:`~mann_torch.solve.dopri5.guarded_call`'s eager retry), it
+    writes the same values."""
+    u, S1, peak = steps._rk4(grid, x, S)
+    u_out.copy_(u)
+    S_out.copy_(S1)
+    return peak
+
+
+def _peak(u: Tensor, S: Tensor) -> Tensor:
+    """``max |entry|`` of ``u`` and ``S``: the step's one check (:meth:`OnlineController.step`). Row by
+    row first, so that the compiler folds it into the loop that writes ``S`` (a flat maximum would
+    read ``S`` again, from a contiguous copy the graph then has to keep)."""
+    return torch.maximum(S.abs().amax(-1).amax(), u.abs().amax())
 
 
 class _StackedTheta(_Budgeted):

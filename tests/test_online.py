@@ -712,6 +712,23 @@ def test_compiled_step_of_a_branching_reference_and_strided_measurements():
     for k in range(1, 9):
         x = torch.full((2,), 0.001 * k)
         torch.testing.assert_close(fast.step(x, 0.001 * k, 0.001), eager.step(x, 0.001 * k, 0.001))
+    # the same reference in a batch stepped chunk by chunk: each chunk steps uncompiled, its own
+    # columns of u and the state written in place
+    import mann_torch.online as online_mod
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(online_mod, "ONLINE_CHUNK", 40)
+        with pytest.warns(UserWarning, match=r"cannot be compiled as one graph"):
+            cut = mt.OnlineController(paper_controller(), mt.paper_plant(), ref, compile=True)
+            cut.step(torch.zeros(100, 2), 0.0, 0.001)
+    assert [(a, b) for a, b, _ in cut._steps.chunks] == [(0, 40), (40, 80), (80, 100)]
+    whole = mt.OnlineController(paper_controller(), mt.paper_plant(), ref, rhs="stacked")
+    whole.step(torch.zeros(100, 2), 0.0, 0.001)
+    gen = torch.Generator().manual_seed(2)
+    for k in range(1, 9):
+        x = 0.01 * torch.randn(100, 2, generator=gen, dtype=torch.float64)
+        torch.testing.assert_close(cut.step(x, 0.001 * k, 0.001), whole.step(x, 0.001 * k, 0.001))
+    torch.testing.assert_close(cut.theta, whole.theta)
     # strided measurements into a compiled controller that is one graph
     online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), compile=True)
     plain = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), rhs="stacked")

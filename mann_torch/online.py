@@ -244,16 +244,24 @@ class _StackedSteps:
 
     def _rk4(self, grid: Tensor, x: Tensor, S: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``(u, S(t_end), max |entry|)`` over the grid ``(substeps + 1,)`` from ``S`` with the measurement
-        ``x`` in its rows: a pure function of its inputs. ``u`` (eq. u at the sample) comes from the
-        first stage's evaluation of the field (:meth:`~mann_torch.solve.stacked.StackedField.with_u`)."""
-        S = self.hold(S, x)
+        ``x`` in its rows (columns: ``S`` holds it already, :meth:`step`): a pure function of its inputs.
+        ``u`` (eq. u at the sample) comes from the first stage's evaluation of the field
+        (:meth:`~mann_torch.solve.stacked.StackedField.with_u`)."""
+        if not self.columns:
+            S = self.hold(S, x)
         k1, u = self.field.with_u(grid[0], S, self.columns)
         for j in range(grid.shape[0] - 1):
             S = rk4_step(self.f, grid[j], grid[j + 1], S, k1 if j == 0 else None)
         return u, S, _peak(u, S)
 
     def step(self, grid: Tensor, x: Tensor, S: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``(u, S(t_end), max |entry|)``: :meth:`_rk4` whole, or chunk by chunk (class docstring)."""
+        """``(u, S(t_end), max |entry|)``: :meth:`_rk4` whole, or chunk by chunk (class docstring).
+
+        Columns: the measurement is first written into ``S``'s ``x`` rows, in place (a copy of the
+        whole state otherwise, in the graph; no view of the controller's ``theta`` shares those rows,
+        and the next step writes them again)."""
+        if self.columns:
+            S[: self.n].copy_(x.reshape(self.B, self.n).t())
         if self.chunks is not None:
             xs = x.reshape(self.B, self.n).contiguous()
             u, S1 = S.new_empty(self.B), torch.empty_like(S)

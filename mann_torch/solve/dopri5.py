@@ -437,12 +437,13 @@ def _step_functional(func, t0: Tensor, dt: Tensor, y0: Tensor, f0: Tensor, rtol:
 
 def _step_columns(func, t0: Tensor, dt: Tensor, y0, f0, rtol: float, atol: float, c_out, k7_out) -> Tensor:
     """:func:`_attempt_functional` on some columns of a ``(D, B)`` state, one graph per chunk. Writes
-    ``[y1; C_1 .. C_4]`` into ``c_out`` ``(5, D, W)``, with ``C = Q K`` the dense output's
+    ``[y1; C_1 .. C_4]`` into ``c_out``, five ``(D, W)`` views, with ``C = Q K`` the dense output's
     coefficients (``y(t0 + x h) = y0 + h (x C_1 + .. + x^4 C_4)``, and so ``y1 = y0 + h sum_q C_q``),
     and ``K_7`` (the next step's ``f0``) into ``k7_out`` ``(D, W)``: views of the step's buffers. Returns
     the sum of ``q**2`` over the columns (0-dim)."""
     y1, ks, q = _attempt_functional(func, t0, dt, y0, f0, rtol, atol)
-    c_out.copy_(torch.stack([y1, *(_combination(row, ks) for row in _Q_ROWS)]))
+    for c, value in zip(c_out, [y1, *(_combination(row, ks) for row in _Q_ROWS)], strict=True):
+        c.copy_(value)  # each an input of the graph: written in place (a stack would be copied)
     k7_out.copy_(ks[6])
     return q.pow(2).sum()
 
@@ -646,7 +647,7 @@ class _ChunkedSteps(_Guarded):
 
         def run(step):
             return [
-                step(f, t0_, dt_, y0[:, a:b], f0[:, a:b], rtol, atol, C[:, :, a:b], F[:, a:b])
+                step(f, t0_, dt_, y0[:, a:b], f0[:, a:b], rtol, atol, [c[:, a:b] for c in C], F[:, a:b])
                 for a, b, f in self.chunks
             ]
 

@@ -41,7 +41,7 @@ from .controller import BacksteppingMANN, ControlEval
 from .errors import ConfigError, ShapeError, SimulationError
 from .plants import PlantFunctions, StrictFeedbackPlant
 from .references import Reference
-from .solve.dopri5 import BATCH_LAST_MIN, compiled, guarded_call
+from .solve.dopri5 import BATCH_LAST_MIN, _user_stance, compiled, guarded_call
 from .solve.options import RHS_CHOICES
 from .solve.stacked import StackedField, stackable
 
@@ -267,7 +267,7 @@ class _StackedSteps:
             u, S1 = S.new_empty(self.B), torch.empty_like(S)
             # each chunk's graph writes its columns of u and S1 in place: no join of the parts
             parts = [(st, xs[a:b], S[:, a:b], (u[a:b], S1[:, a:b])) for a, b, st in self.chunks]
-            if all(st.guarded for st, *_ in parts):  # each graph's guards checked: the stance once
+            if _user_stance() == "default" and all(st.guarded for st, *_ in parts):  # the stance once
                 with torch.compiler.set_stance(skip_guard_eval_unsafe=True):
                     peaks = [st.rk4(st, grid, xc, Sc, *into) for st, xc, Sc, into in parts]
             else:
@@ -281,6 +281,8 @@ class _StackedSteps:
         written into them."""
         args = (self, grid, x, S) if into is None else (self, grid, x, S, *into)
         fn = _interval if into is None else _interval_into
+        if self.rk4 is not fn and _user_stance() != "default":  # the caller's own (force_eager, ...)
+            return fn(*args)  # this call uncompiled; the graph stays for later calls
         if self.guarded:  # the first call ran the compiled graph, its guards checked: skip them
             with torch.compiler.set_stance(skip_guard_eval_unsafe=True):
                 return self.rk4(*args)

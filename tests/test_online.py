@@ -750,3 +750,36 @@ def test_compiled_steps_share_one_compiled_function():
     others = [_StackedSteps(online, torch.Size(b), True) for b in ((), (3,), (64,))]
     assert len(d5._COMPILED) == entries
     assert all(s.rk4 is first.rk4 for s in others)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("B, chunk", [(None, None), (40, 16)], ids=["solo", "chunked"])
+def test_a_callers_force_eager_stance_steps_uncompiled_then_compiled_again(B, chunk, monkeypatch):
+    """A step under the caller's ``torch.compiler.set_stance("force_eager")`` runs uncompiled, after
+    compiled steps too (the step's own guard-skipping stance must not override the caller's), with
+    the uncompiled step's results; the steps after it run the compiled graphs again."""
+    import mann_torch.online as online_mod
+
+    if chunk is not None:
+        monkeypatch.setattr(online_mod, "ONLINE_CHUNK", chunk)
+    shape = () if B is None else (B,)
+    fast = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), compile=True)
+    plain = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), rhs="stacked")
+    gen = torch.Generator().manual_seed(4)
+    xs = [0.05 * torch.randn(*shape, 2, generator=gen, dtype=torch.float64) for _ in range(5)]
+    for k in range(2):
+        torch.testing.assert_close(fast.step(xs[k], 0.001 * k, 0.001), plain.step(xs[k], 0.001 * k, 0.001))
+    assert chunk is None or fast._steps.chunks is not None
+    calls = []  # the uncompiled functions' calls (the compiled ones are built from the originals)
+    for name in ("_interval", "_interval_into"):
+        eager = getattr(online_mod, name)
+        monkeypatch.setattr(online_mod, name, lambda *a, eager=eager: calls.append(1) or eager(*a))
+    with torch.compiler.set_stance("force_eager"):
+        u = fast.step(xs[2], 0.002, 0.001)
+    assert calls  # the uncompiled step ran
+    torch.testing.assert_close(u, plain.step(xs[2], 0.002, 0.001))
+    calls.clear()
+    for k in (3, 4):
+        torch.testing.assert_close(fast.step(xs[k], 0.001 * k, 0.001), plain.step(xs[k], 0.001 * k, 0.001))
+    assert not calls  # compiled again
+    torch.testing.assert_close(fast.theta, plain.theta)

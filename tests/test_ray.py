@@ -215,8 +215,11 @@ def test_a_worker_killed_in_a_task_loses_no_point_and_counts_none_twice(cluster,
     end = time.monotonic() + 240
     while killed is None and time.monotonic() < end and proc.poll() is None:
         now = time.monotonic()
+        # the workers whose task has begun: its attempt marker (group-host-pid-ns) is written, so the
+        # kill cannot land in the task's start-up, before the marker the driver counts retries by
+        begun = {m.name.rsplit("-", 2)[1] for m in (tmp_path / "ray").glob("**/.attempts/*")}
         for pid, (_, cmd) in _processes().items():
-            if cmd.startswith(TASK_TITLE):
+            if cmd.startswith(TASK_TITLE) and str(pid) in begun:
                 seen.setdefault(pid, now)
                 if now - seen[pid] > 0.3:  # in the middle of its task, not at its start
                     os.kill(pid, signal.SIGKILL)

@@ -208,8 +208,9 @@ class _StackedSteps:
         self.f = self.field.batch_last if self.columns else self.field
         # one compiled function for every controller (a bound method would be a table entry each)
         # fullgraph: the guards of a graph break (a user's branch on a tensor's value) would be skipped
-        fn = _interval_into if chunk else _interval  # a chunk writes into the batch's results
-        self.rk4 = compiled(fn, dynamic=False, fullgraph=True) if compile else fn
+        # a chunk writes into the batch's results; ``eager``: the function uncompiled, the fallback
+        self.eager = _interval_into if chunk else _interval
+        self.rk4 = compiled(self.eager, dynamic=False, fullgraph=True) if compile else self.eager
         self.compile, self.guarded = compile, False
         self.chunks = self._chunks(online) if compile and self.columns and self.B > ONLINE_CHUNK else None
 
@@ -280,7 +281,7 @@ class _StackedSteps:
         with ``into = (u, S1)`` (a chunk's columns of the whole batch's) only the peak, ``u`` and ``S(t_end)``
         written into them."""
         args = (self, grid, x, S) if into is None else (self, grid, x, S, *into)
-        fn = _interval if into is None else _interval_into
+        fn = self.eager
         if self.rk4 is not fn and _user_stance() != "default":  # the caller's own (force_eager, ...)
             return fn(*args)  # this call uncompiled; the graph stays for later calls
         if self.guarded:  # the first call ran the compiled graph, its guards checked: skip them

@@ -771,9 +771,10 @@ def test_a_callers_force_eager_stance_steps_uncompiled_then_compiled_again(B, ch
         torch.testing.assert_close(fast.step(xs[k], 0.001 * k, 0.001), plain.step(xs[k], 0.001 * k, 0.001))
     assert chunk is None or fast._steps.chunks is not None
     calls = []  # the uncompiled functions' calls (the compiled ones are built from the originals)
-    for name in ("_interval", "_interval_into"):
-        eager = getattr(online_mod, name)
-        monkeypatch.setattr(online_mod, name, lambda *a, eager=eager: calls.append(1) or eager(*a))
+    st = fast._steps
+    for steps in [st] + [c for _, _, c in st.chunks or ()]:
+        eager = steps.eager
+        monkeypatch.setattr(steps, "eager", lambda *a, eager=eager: calls.append(1) or eager(*a))
     with torch.compiler.set_stance("force_eager"):
         u = fast.step(xs[2], 0.002, 0.001)
     assert calls  # the uncompiled step ran

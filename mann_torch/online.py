@@ -561,6 +561,14 @@ class OnlineController(nn.Module):
         if isinstance(theta, Tensor):
             self.theta = self.theta.new_empty(theta.shape)
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing, unexpected, errors)
+        if self.t is t:  # load_state_dict(..., assign=True): t is filled in place by step, so own it
+            self.t = t.clone()
+
+    def _save_to_state_dict(self, destination, prefix, keep_vars):
+        # step fills t in place (the hot path allocates nothing for it): a state dict holds a copy,
+        # so a saved one keeps the time it was saved at
+        super()._save_to_state_dict(destination, prefix, keep_vars)
+        destination[prefix + "t"] = destination[prefix + "t"].clone()
 
     # -- inputs --------------------------------------------------------------------------
     def _time(self, value, name: str) -> float:
@@ -753,10 +761,15 @@ class OnlineController(nn.Module):
         t0, h, grid = self._interval(t, dt)
         deadline = math.inf if self.max_wall_s is None else time.perf_counter() + self.max_wall_s
         field = None
-        if self.rhs != "stacked" or self.method != "rk4":
+        if x.numel() == 0:  # a batch of no plants: nothing to integrate, only the time moves on
+            self.theta = self.theta.expand(x.shape[:-1] + self.theta.shape[-1:]).clone()
+            self.t.fill_(t0 + h)
+            return x.new_empty(x.shape[:-1])
+        stacked = self.rhs == "stacked"
+        if not stacked or self.method != "rk4":
             self._check_measurement(x)
         try:
-            if self.rhs == "stacked":
+            if stacked:
                 u, S1, theta1, peak, field = self._stacked(x, grid, deadline)
             else:
                 u, theta1, field = self._reference(x, grid, deadline)
@@ -779,7 +792,7 @@ class OnlineController(nn.Module):
         if peak is None or not float(peak) <= self.max_abs_state:
             self._check_measurement(x)
             self._check(theta1, u, t0, h)
-        if self.rhs == "stacked":
+        if stacked:
             self._S = S1
             self._buffers["theta"] = theta1  # a view of S1's rows (set directly: the hot path)
         else:

@@ -240,6 +240,51 @@ def test_state_dict_round_trip_and_reset():
         torch.testing.assert_close(w, paper_controller().weights_dict()[name], rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("compile", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_a_held_state_dict_keeps_the_state_it_was_saved_at(compile):
+    """step fills ``t`` in place: a state dict saved earlier still reads the saved time and weights,
+    and one dict loaded with ``assign=True`` into two controllers gives each its own time."""
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), compile=compile)
+    x = torch.tensor([[0.01, 0.0], [0.05, -0.1]])
+    online.step(x, 0.0, 0.002)
+    saved = online.state_dict()
+    copy = {k: v.clone() for k, v in saved.items()}
+    for k in range(1, 4):
+        online.step(x * k, 0.002 * k, 0.002)
+    assert float(online.t) == pytest.approx(0.008)
+    for k, v in saved.items():
+        torch.testing.assert_close(v, copy[k], rtol=0, atol=0, msg=k)
+
+    a, b = (mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1)) for _ in "ab")
+    for each in (a, b):
+        each.load_state_dict(saved, assign=True)
+    u_a = a.step(x, 0.002, 0.002)
+    assert float(a.t) == pytest.approx(0.004) and float(b.t) == pytest.approx(0.002)
+    torch.testing.assert_close(b.step(x, 0.002, 0.002), u_a, rtol=0, atol=0)  # b was not moved on
+    torch.testing.assert_close(saved["t"], copy["t"], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize(
+    "rhs, method, compile",
+    [
+        ("stacked", "rk4", False),
+        ("stacked", "dopri5", False),
+        ("reference", "rk4", False),
+        pytest.param("stacked", "rk4", True, marks=pytest.mark.slow),
+    ],
+)
+def test_a_batch_of_no_plants_steps_to_empty_results(rhs, method, compile):
+    online = mt.OnlineController(
+        paper_controller(), mt.paper_plant(), mt.Constant(0.1), rhs=rhs, method=method, compile=compile
+    )
+    D = online.theta.shape[-1]
+    u = online.step(torch.zeros(0, 2), 0.0, 0.002)
+    assert u.shape == (0,) and online.theta.shape == (0, D) and float(online.t) == pytest.approx(0.002)
+    assert online.step(torch.zeros(0, 2), 0.002, 0.002).shape == (0,)
+    with pytest.raises(mt.ShapeError, match=r"x: expected shape .* broadcasts to \(0,\)"):
+        online.step(torch.zeros(3, 2), 0.004, 0.002)
+
+
 def test_load_state_dict_rejects_another_layout():
     nn_online = mt.OnlineController(paper_controller("nn"), mt.paper_plant(), mt.Constant(0.1))
     mann_online = mt.OnlineController(paper_controller("mann"), mt.paper_plant(), mt.Constant(0.1))

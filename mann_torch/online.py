@@ -325,10 +325,13 @@ def _interval_into(
 
 
 def _peak(u: Tensor, S: Tensor) -> Tensor:
-    """``max |entry|`` of ``u`` and ``S``: the step's one check (:meth:`OnlineController.step`). Row by
-    row first, so that the compiler folds it into the loop that writes ``S`` (a flat maximum would
-    read ``S`` again, from a contiguous copy the graph then has to keep)."""
-    return torch.maximum(S.abs().amax(-1).amax(), u.abs().amax())
+    """``max |entry|`` of ``S``, ``nan`` where an entry of ``u`` is not finite: the step's one check
+    (:meth:`OnlineController.step`), what :meth:`OnlineController._check` asks of ``theta`` (bounded)
+    and ``u`` (finite; ``u - u`` is 0 for a finite entry and nan otherwise, and the maximum keeps
+    nan), so a big but finite ``u`` passes it as it passes ``_check``. Row by row first, so that the
+    compiler folds it into the loop that writes ``S`` (a flat maximum would read ``S`` again, from a
+    contiguous copy the graph then has to keep)."""
+    return torch.maximum(S.abs().amax(-1).amax(), (u - u).amax())
 
 
 class _StackedTheta(_Budgeted):
@@ -788,7 +791,7 @@ class OnlineController(nn.Module):
             ) from None
         if self.method == "dopri5":
             self._nfe_rate = field.calls / h
-        # the fused step's one check: its peak covers the held x rows, theta and u
+        # the fused step's one check: its peak bounds the held x rows and theta, and is nan for a non-finite u
         if peak is None or not float(peak) <= self.max_abs_state:
             self._check_measurement(x)
             self._check(theta1, u, t0, h)

@@ -285,6 +285,20 @@ def test_a_batch_of_no_plants_steps_to_empty_results(rhs, method, compile):
         online.step(torch.zeros(3, 2), 0.004, 0.002)
 
 
+@pytest.mark.parametrize("batch", [(), (64,)])
+def test_a_big_finite_u_passes_the_fused_check_without_the_slow_one(batch, monkeypatch):
+    """``max_abs_state`` bounds the state, not ``u``: a ``u`` above it (and finite) must not send
+    every step through the slow per-entry check (``_check``), nor raise."""
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), max_abs_state=5.0)
+    slow = []
+    monkeypatch.setattr(online, "_check", lambda *a: slow.append(a))
+    x = torch.tensor([0.5, -0.5]).expand(*batch, 2)
+    for k in range(5):
+        u = online.step(x, 0.001 * k, 0.001)
+    assert float(u.abs().max()) > 5.0 > float(online.theta.abs().max())  # measured 1504 and 1.79
+    assert slow == []
+
+
 def test_load_state_dict_rejects_another_layout():
     nn_online = mt.OnlineController(paper_controller("nn"), mt.paper_plant(), mt.Constant(0.1))
     mann_online = mt.OnlineController(paper_controller("mann"), mt.paper_plant(), mt.Constant(0.1))

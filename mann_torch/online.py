@@ -102,6 +102,9 @@ class _HeldField(_Budgeted):
 
 
 _THIRD, _TWO_THIRDS = 1.0 / 3.0, 2.0 / 3.0
+#: Evaluations of torchdiffeq's dopri5 over an interval it solves in one accepted step: two to
+#: choose the first step, six for the step (the first stage is the second of those two).
+_DOPRI5_ONE_STEP = 8
 
 
 def _axpy(y: Tensor, k: Tensor, c) -> Tensor:
@@ -376,7 +379,10 @@ class OnlineController(nn.Module):
         the previous step's (evaluations per second of interval) and refuses an interval that
         would need more; either way an interval past the budget raises :class:`SimulationError`.
     max_wall_s:
-        Wall-clock seconds allowed to one :meth:`step` (``None``: no limit).
+        Wall-clock seconds allowed to one :meth:`step` (``None``: no limit): checked at each
+        evaluation, and on the stacked RK4 path (a fixed count of evaluations in one call) when the
+        interval's integration ends; a step past it raises :class:`SimulationError`, its result
+        discarded.
     rhs:
         The right-hand side: ``"stacked"`` -- :class:`~mann_torch.solve.stacked.StackedField`, the
         one fast formulation, with RK4 as :func:`rk4_step` (torchdiffeq's tableau) fused over the
@@ -479,7 +485,11 @@ class OnlineController(nn.Module):
         self.max_wall_s = None if max_wall_s is None else float(max_wall_s)
         self.max_abs_state = float(max_abs_state)
         self.rtol, self.atol = float(rtol), float(atol)
-        self._nfe_rate = None  # dopri5: evaluations per second of interval in the last step
+        # dopri5: the last step's (evaluations, interval) for the estimate of the next (_interval)
+        self._nfe_last: tuple[int, float] | None = None
+        # the time reached as the float64 sum t + dt of the last step (self.t holds it in the
+        # module's dtype); None before a step, and after reset() or load_state_dict()
+        self._t_exact: float | None = None
         if rhs not in RHS_CHOICES:
             raise ConfigError(f"rhs: expected one of {RHS_CHOICES}, got {rhs!r}", key="rhs")
         why = stackable(ClosedLoop(plant, controller, reference))
@@ -528,6 +538,7 @@ class OnlineController(nn.Module):
         self.theta = self.controller.flat_weights(self._module_batch()).clone()
         self.t = torch.full_like(self.t, math.nan)
         self._steps = self._S = None
+        self._nfe_last = self._t_exact = None
 
     def weights(self) -> dict[str, Tensor]:
         """The current weights and memories by interchange name: ``W_hat_k`` ``(*batch, N + 1)``,
@@ -566,6 +577,24 @@ class OnlineController(nn.Module):
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing, unexpected, errors)
         if self.t is t:  # load_state_dict(..., assign=True): t is filled in place by step, so own it
             self.t = t.clone()
+        # the loaded constants (the wrapped modules' buffers) are read when the stacked path is
+        # built again; the last step's time and work are the old state's
+        self._steps = self._S = None
+        self._nfe_last = self._t_exact = None
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """:meth:`torch.nn.Module.load_state_dict`, all or nothing: a dict refused (a bad ``theta`` or
+        ``t``, or with ``strict`` a missing or unexpected key) leaves the controller, and the modules it
+        wraps, as they were. (Loaded as a submodule of a module of your own, a refused dict is
+        torch's partial load.)"""
+        kept = {k: v.clone() for k, v in self.state_dict().items()}
+        path = (self._steps, self._S, self._nfe_last, self._t_exact)
+        try:
+            return super().load_state_dict(state_dict, strict=strict, assign=assign)
+        except BaseException:
+            super().load_state_dict(kept)
+            self._steps, self._S, self._nfe_last, self._t_exact = path
+            raise
 
     def _save_to_state_dict(self, destination, prefix, keep_vars):
         # step fills t in place (the hot path allocates nothing for it): a state dict holds a copy,
@@ -575,15 +604,26 @@ class OnlineController(nn.Module):
 
     # -- inputs --------------------------------------------------------------------------
     def _time(self, value, name: str) -> float:
-        if isinstance(value, Tensor):
-            if value.numel() != 1:
+        if isinstance(value, (Tensor, np.ndarray)):
+            if value.size != 1 if isinstance(value, np.ndarray) else value.numel() != 1:
+                what = "a tensor" if isinstance(value, Tensor) else "an array"
                 raise ConfigError(
-                    f"{name}: expected a number, got a tensor of shape {tuple(value.shape)}", key=name
+                    f"{name}: expected a number, got {what} of shape {tuple(value.shape)}", key=name
                 )
+            if isinstance(value, Tensor) and value.device.type == "meta":
+                raise ConfigError(f"{name}: expected a number, got a tensor on the meta device", key=name)
             value = value.item()
-        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
             raise ConfigError(f"{name}: expected a finite number, got {value!r}", key=name)
-        return float(value)
+        try:
+            out = float(value)
+        except OverflowError:
+            raise ConfigError(
+                f"{name}: expected a finite number, got one too large for a float", key=name
+            ) from None
+        if not math.isfinite(out):
+            raise ConfigError(f"{name}: expected a finite number, got {value!r}", key=name)
+        return out
 
     def _measurement(self, x) -> Tensor:
         """``x`` as a tensor ``(*batch, n)`` in the module's dtype and device, checked."""
@@ -595,7 +635,15 @@ class OnlineController(nn.Module):
                     f"controller is on {device})",
                     key="x",
                 )
-            kind = "complex" if x.is_complex() else "bool" if x.dtype == torch.bool else None
+            kind = (
+                "complex"
+                if x.is_complex()
+                else "bool"
+                if x.dtype == torch.bool
+                else f"a {x.layout} tensor (expected a dense one)"
+                if x.layout != torch.strided
+                else None
+            )
         else:
             try:
                 arr = np.asarray(x)
@@ -610,7 +658,8 @@ class OnlineController(nn.Module):
                 if arr.dtype.kind == "c"
                 else f"{type(x).__name__} {x!r:.60} ({arr.dtype})"
             )
-            x = arr
+            # numbers of a type torch does not take (long double, ...): float64 first
+            x = arr.astype(np.float64) if kind is None and arr.dtype.itemsize > 8 else arr
         if kind is not None:
             what = "complex numbers (the imaginary part would be lost)" if kind == "complex" else kind
             raise ConfigError(f"x: expected a real measurement (*batch, {self.n}), got {what}", key="x")
@@ -668,6 +717,31 @@ class OnlineController(nn.Module):
                 key="x",
             )
 
+    def _time_tolerance(self, t, reached: float) -> float:
+        """How far below the time reached a sample time ``t`` may be and still count as that time:
+        two units of the coarser resolution of ``t``'s own type and of the time reached (float64 when
+        the last step set it, else the dtype of the buffer ``t`` it was loaded into), so that
+        ``k * dt`` against the sum ``(k - 1) * dt + dt``, or a float32 clock, is not refused, and a time
+        earlier by more than rounding is."""
+        dtype = getattr(t, "dtype", None)
+        eps = torch.finfo(torch.float64).eps
+        if isinstance(dtype, torch.dtype) and dtype.is_floating_point:
+            eps = max(eps, torch.finfo(dtype).eps)
+        elif isinstance(dtype, np.dtype) and dtype.kind == "f":
+            eps = max(eps, float(np.finfo(dtype).eps))
+        if self._t_exact is None:
+            eps = max(eps, torch.finfo(self.t.dtype).eps)
+        return 2 * eps * max(1.0, abs(reached))
+
+    def _nfe_estimate(self, h: float) -> float | None:
+        """dopri5: the evaluations an interval of ``h`` s would need, from the last step's: the
+        evaluations of an interval solved in one step (:data:`_DOPRI5_ONE_STEP`), plus the last step's
+        evaluations beyond those in proportion to the interval; ``None`` without a last step."""
+        if self.method != "dopri5" or self._nfe_last is None:
+            return None
+        calls, h_last = self._nfe_last
+        return _DOPRI5_ONE_STEP + max(0, calls - _DOPRI5_ONE_STEP) * h / h_last
+
     def _interval(self, t, dt) -> tuple[float, float, Tensor]:
         """``(t0, h, grid)``: the checked sample time and period, and the integration grid ``(S + 1,)``
         in the module's dtype (``[t0, t0 + h]`` for dopri5), strictly increasing."""
@@ -675,9 +749,10 @@ class OnlineController(nn.Module):
         h = self._time(dt, "dt")
         if not h > 0:
             raise ConfigError(f"dt: expected a sample period > 0, got {dt!r}", key="dt")
-        if self.started and t0 < float(self.t) - 1e-9 * max(1.0, abs(t0)):
+        reached = self._t_exact if self._t_exact is not None else float(self.t)
+        if self.started and t0 < reached - self._time_tolerance(t, reached):
             raise ConfigError(
-                f"t: expected t >= {float(self.t):.12g} (the time the controller's state has reached; "
+                f"t: expected t >= {reached:.12g} (the time the controller's state has reached; "
                 f"reset() starts again), got {t0!r}",
                 key="t",
             )
@@ -695,9 +770,10 @@ class OnlineController(nn.Module):
                 f"got dt = {h!r} at t = {t0!r}: the period is below the resolution of t",
                 key="dt",
             )
-        if self.method == "dopri5" and self._nfe_rate is not None and self._nfe_rate * h > self.max_nfe:
+        need = self._nfe_estimate(h)
+        if need is not None and need > self.max_nfe:
             raise SimulationError(
-                f"OnlineController.step: dt = {h:g} s would need about {self._nfe_rate * h:.3g} "
+                f"OnlineController.step: dt = {h:g} s would need about {need:.3g} "
                 f"right-hand-side evaluations at the last step's rate, more than max_nfe={self.max_nfe}; "
                 "the controller's state is unchanged",
                 t_interval=(t0, t0 + h),
@@ -723,6 +799,7 @@ class OnlineController(nn.Module):
             As :meth:`step`.
         """
         x = self._measurement(x)
+        self._check_measurement(x)
         t_ = torch.tensor(self._time(t, "t"), dtype=x.dtype, device=x.device)
         return self._control(t_, x, self.theta, self.plant.g_bar(x), False)
 
@@ -767,6 +844,7 @@ class OnlineController(nn.Module):
         if x.numel() == 0:  # a batch of no plants: nothing to integrate, only the time moves on
             self.theta = self.theta.expand(x.shape[:-1] + self.theta.shape[-1:]).clone()
             self.t.fill_(t0 + h)
+            self._t_exact = t0 + h
             return x.new_empty(x.shape[:-1])
         stacked = self.rhs == "stacked"
         if not stacked or self.method != "rk4":
@@ -774,6 +852,8 @@ class OnlineController(nn.Module):
         try:
             if stacked:
                 u, S1, theta1, peak, field = self._stacked(x, grid, deadline)
+                if field is None and time.perf_counter() > deadline:  # RK4: one call, timed at its end
+                    raise _OverBudget("more than max_wall_s of wall-clock time")
             else:
                 u, theta1, field = self._reference(x, grid, deadline)
                 peak = None
@@ -790,7 +870,7 @@ class OnlineController(nn.Module):
                 t_interval=(t0, t0 + h),
             ) from None
         if self.method == "dopri5":
-            self._nfe_rate = field.calls / h
+            self._nfe_last = (field.calls, h)
         # the fused step's one check: its peak bounds the held x rows and theta, and is nan for a non-finite u
         if peak is None or not float(peak) <= self.max_abs_state:
             self._check_measurement(x)
@@ -801,6 +881,7 @@ class OnlineController(nn.Module):
         else:
             self.theta = theta1.contiguous()
         self.t.fill_(t0 + h)
+        self._t_exact = t0 + h
         return u
 
     def _reference(self, x: Tensor, grid: Tensor, deadline: float):

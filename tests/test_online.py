@@ -299,6 +299,105 @@ def test_a_big_finite_u_passes_the_fused_check_without_the_slow_one(batch, monke
     assert slow == []
 
 
+def test_dopri5_after_a_short_interval_steps_normal_ones_and_reset_forgets_its_work():
+    """The work estimate of dopri5 scales only the evaluations beyond one step's with the interval:
+    a jittered 1e-7 s interval (8 evaluations) must not make a 1 ms one look like 80,000."""
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1), method="dopri5")
+    x = torch.tensor([0.01, 0.0])
+    online.step(x, 0.0, 1e-3)
+    online.step(x, 1e-3, 1e-7)
+    for _ in range(3):
+        online.step(x, float(online.t), 1e-3)
+    online.step(x, float(online.t), 0.02)  # 14 evaluations: 6 beyond one step's 8
+    theta = online.theta.clone()
+    with pytest.raises(
+        mt.SimulationError, match=r"dt = 1e\+06 s would need about 3e\+08 .* more than max_nfe"
+    ):
+        online.step(x, float(online.t), 1e6)  # refused before solving
+    assert torch.equal(online.theta, theta)
+    online.reset()
+    online.max_nfe = 35  # from the last step's work 0.1 s would look like 38; it needs 32
+    online.step(x, 0.0, 0.1)  # reset forgot that work: solved, not refused up front
+
+
+def test_sample_times_are_compared_to_rounding_not_to_a_fixed_slack():
+    """``k * dt`` against the time reached (the sum of the last ``t`` and ``dt``) is the same time in
+    float64 and in a float32 module (its ``t`` buffer rounds); a time earlier by more than rounding
+    is refused, also at ``t = 1e6`` s (0.9 ms back was accepted with a slack of 1e-9 relative)."""
+    x = torch.tensor([0.01, 0.0])
+    for online in (
+        mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1)),
+        mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1)).float(),
+    ):
+        for k in range(100):
+            online.step(x, k * 1e-3, 1e-3)
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1))
+    online.step(x, 1e6, 1e-3)
+    online.step(x, 1e6 + 1e-3, 1e-3)
+    with pytest.raises(mt.ConfigError, match=r"t: expected t >= 1000000\.002"):
+        online.step(x, 1e6 + 2e-3 - 0.9e-3, 1e-3)
+    online.step(x, np.float32(1e6 + 2e-3), 1e-3)  # a float32 clock: its own rounding is allowed
+
+
+def test_load_state_dict_rebuilds_the_step_with_the_loaded_constants_and_is_all_or_nothing():
+    x = torch.tensor([[0.01, 0.0], [0.05, -0.1]])
+
+    def make(K):
+        return mt.OnlineController(mt.BacksteppingMANN(2, seed=0, K=K), mt.paper_plant(), mt.Constant(0.1))
+
+    src = make(50.0)
+    src.step(x, 0.0, 1e-3)
+    started, fresh = make(20.0), make(20.0)
+    started.step(x, 0.0, 1e-3)  # its stacked step is built, with K = 20
+    started.load_state_dict(src.state_dict())
+    fresh.load_state_dict(src.state_dict())
+    torch.testing.assert_close(started.step(x, 1e-3, 1e-3), fresh.step(x, 1e-3, 1e-3), rtol=0, atol=0)
+
+    online = make(20.0)
+    online.step(x[0], 0.0, 1e-3)
+    before = {k: v.clone() for k, v in online.state_dict().items()}
+    bad = dict(src.state_dict())
+    del bad["controller.K"]
+    with pytest.raises(RuntimeError, match="Missing key"):
+        online.load_state_dict(bad)
+    after = online.state_dict()
+    assert after.keys() == before.keys()
+    for k, v in before.items():
+        torch.testing.assert_close(after[k], v, rtol=0, atol=0, msg=k)
+    assert online.step(x[0], 1e-3, 1e-3).shape == ()
+
+
+@pytest.mark.parametrize("rhs", ["stacked", "reference"])
+def test_max_wall_s_holds_on_every_path(rhs):
+    online = mt.OnlineController(
+        paper_controller(), mt.paper_plant(), mt.Constant(0.1), rhs=rhs, substeps=50, max_wall_s=1e-6
+    )
+    theta = online.theta.clone()
+    with pytest.raises(mt.SimulationError, match="more than max_wall_s"):
+        online.step(torch.tensor([0.01, 0.0]), 0.0, 1e-3)
+    assert torch.equal(online.theta, theta) and not online.started
+
+
+def test_evaluate_and_step_refuse_odd_inputs_by_name():
+    online = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1))
+    x = torch.tensor([0.01, 0.0])
+    with pytest.raises(mt.ConfigError, match=r"x: expected a finite measurement, got nan at x\[0\]"):
+        online.evaluate(torch.tensor([math.nan, 0.0]), 0.0)
+    for t, match in [
+        (10**400, "t: expected a finite number, got one too large for a float"),
+        (torch.tensor(0.0, device="meta"), "t: expected a number, got a tensor on the meta device"),
+        (np.zeros(2), r"t: expected a number, got an array of shape \(2,\)"),
+    ]:
+        with pytest.raises(mt.ConfigError, match=match):
+            online.step(x, t, 1e-3)
+    with pytest.raises(mt.ConfigError, match=r"x: .* got a torch\.sparse_coo tensor"):
+        online.step(x.to_sparse(), 0.0, 1e-3)
+    assert not online.started
+    u = online.step(np.array([0.01, 0.0], np.longdouble), np.array(0.0), 1e-3)  # a 0-dim array t
+    fresh = mt.OnlineController(paper_controller(), mt.paper_plant(), mt.Constant(0.1))
+    torch.testing.assert_close(u, fresh.step(x.double(), 0.0, 1e-3), rtol=0, atol=0)
+
+
 def test_load_state_dict_rejects_another_layout():
     nn_online = mt.OnlineController(paper_controller("nn"), mt.paper_plant(), mt.Constant(0.1))
     mann_online = mt.OnlineController(paper_controller("mann"), mt.paper_plant(), mt.Constant(0.1))
@@ -367,7 +466,8 @@ ATTACKS = [
         dict(method="dopri5"),
         lambda o: o.step(X, 0.002, 1e6),
         mt.SimulationError,
-        r"dt = 1e\+06 s would need about .* evaluations at the last step's rate, more than max_nfe=1000",
+        # after a 2 ms interval solved in one step the rate is not known: refused while solving
+        r"needed more than max_nfe=1000 right-hand-side evaluations",
     ),
     (
         "dopri5-dt-1e6-first-step",

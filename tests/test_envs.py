@@ -317,6 +317,25 @@ BAD_ENVS = [
         r"x_max: expected at most the largest float32",
     ),
     ("dtype-float16", dict(dtype=np.float16), mt.ConfigError, r"dtype: expected np.float32 or np.float64"),
+    # a weight that overflows the termination penalty is the one named, not x_max
+    (
+        "effort_weight-1e307",
+        dict(effort_weight=1e307),
+        mt.ConfigError,
+        r"effort_weight: expected a weight whose termination penalty .* got effort_weight = 1e\+307",
+    ),
+    (
+        "tracking_weight-1e305",
+        dict(tracking_weight=1e305),
+        mt.ConfigError,
+        r"tracking_weight: expected a weight whose termination penalty .* got tracking_weight = 1e\+305",
+    ),
+    (
+        "weights-each-finite-sum-overflows",
+        dict(tracking_weight=8e301, effort_weight=5e306),
+        mt.ConfigError,
+        r"effort_weight: expected a weight whose termination penalty",  # the larger term's
+    ),
     (
         "effort_weight-negative",
         dict(effort_weight=-1.0),
@@ -647,7 +666,7 @@ def test_vector_env_spaces_dtypes_and_checks():
         vec.step(np.zeros((4, 1), dtype=complex))
     with pytest.raises(mt.ConfigError, match=r"actions: expected finite numbers, got nan for copy 2"):
         vec.step(np.array([[0.0], [0.0], [np.nan], [0.0]]))
-    with pytest.raises(mt.ConfigError, match=r"seed: expected None, an int or 4 seeds"):
+    with pytest.raises(mt.ConfigError, match=r"seed: expected None, an int >= 0 or 4 seeds"):
         vec.reset(seed=[1, 2])
     with pytest.raises(mt.ConfigError, match=r"StrictFeedbackVectorEnv: unknown keyword argument"):
         make_vec(2, step_size=1)
@@ -702,6 +721,115 @@ def test_vector_env_same_step_and_disabled_autoreset():
         off.step(a)
     off.reset(options={"reset_mask": np.array([False, True])})
     off.step(a)
+
+
+@needs_gym
+def test_seeds_numpy_integers_and_refused_seeds_by_name():
+    """A numpy integer (or integer array) seeds as the Python int does; a negative, bool or
+    non-integer seed is a ConfigError naming ``seed``, not gymnasium's own error."""
+    kw = dict(dt=0.01, t_end=0.05, x0_spread=0.05)
+    vec = make_vec(3, **kw)
+    want, _ = vec.reset(seed=[5, 6, 7])
+    for seed in (5, np.int64(5), np.array([5, 6, 7]), [np.int64(5), 6, np.uint8(7)], (5, 6, 7)):
+        np.testing.assert_array_equal(vec.reset(seed=seed)[0], want)
+    env = make_env(**kw)
+    np.testing.assert_array_equal(env.reset(seed=np.int64(6))[0], want[1])
+    for seed in (-1, [0, -1, 2], True, [True, 0, 1], 1.0, np.array([0.0, 1.0, 2.0]), "5", [0, 1]):
+        with pytest.raises(mt.ConfigError, match=r"seed: expected None, an int >= 0 or 3 seeds") as caught:
+            vec.reset(seed=seed)
+        assert caught.value.key == "seed"
+    for seed in (-1, True, np.bool_(True), 1.5, np.float64(2.0)):
+        with pytest.raises(mt.ConfigError, match=r"seed: expected None or an integer >= 0") as caught:
+            env.reset(seed=seed)
+        assert caught.value.key == "seed"
+
+
+@needs_gym
+def test_vector_reset_seeds_only_the_copies_it_resets():
+    """``reset(seed=s, options={"reset_mask": m})`` seeds copy i with ``s + i`` for the copies of m
+    only (as SyncVectorEnv does): the others' generators go on as if no seed had been given."""
+    from gymnasium.vector import AutoresetMode
+
+    def next_draws(seed):
+        vec = make_vec(3, dt=0.01, t_end=0.05, x0_spread=0.05, autoreset_mode=AutoresetMode.DISABLED)
+        vec.reset(seed=0)
+        for _ in range(5):  # every copy truncated
+            vec.step(np.zeros((3, 1)))
+        first, _ = vec.reset(seed=seed, options={"reset_mask": np.array([True, False, False])})
+        return first[0], vec.reset(options={"reset_mask": np.array([False, True, True])})[0][1:]
+
+    copy_0, others = next_draws(100)
+    np.testing.assert_array_equal(others, next_draws(None)[1])
+    np.testing.assert_array_equal(copy_0, make_env(dt=0.01, t_end=0.05, x0_spread=0.05).reset(seed=100)[0])
+
+
+@needs_gym
+def test_refused_reset_seeds_nothing():
+    """A reset refused for its x0 leaves the generators (and a single env's running episode) as
+    they were: the next episodes draw what they would have drawn."""
+    kw = dict(dt=0.01, t_end=0.05, x0_spread=0.01)
+    bad = {"x0": np.array([500.0, 0.0])}
+    for make in (lambda: make_vec(2, **kw), lambda: make_env(**kw)):
+        plain, refused = make(), make()
+        plain.reset(seed=0)
+        refused.reset(seed=0)
+        with pytest.raises(mt.ConfigError, match=r"options\['x0'\]"):
+            refused.reset(seed=123, options=bad)
+        np.testing.assert_array_equal(refused.reset()[0], plain.reset()[0])
+    env = make_env(**kw)
+    env.reset(seed=0)
+    env.step(np.zeros(1))
+    with pytest.raises(mt.ConfigError, match=r"seed: expected None or an integer >= 0"):
+        env.reset(seed=-1, options={"x0": [0.0, 0.0]})
+    with pytest.raises(mt.ConfigError, match=r"options\['x0'\]"):
+        env.reset(seed=1, options=bad)
+    assert env.step(np.zeros(1))[4]["t"] == pytest.approx(0.02)  # the episode went on
+
+
+@needs_gym
+def test_vector_same_step_autoreset_is_sync_vector_envs():
+    """SAME_STEP: obs, rewards, flags, info, ``final_obs`` and ``final_info`` (values and masks) are
+    those of gymnasium's SyncVectorEnv of single environments in SAME_STEP mode, copies ending
+    apart (one terminates, two truncate); the main info of an ended copy is its reset's."""
+    import gymnasium as gym
+    from gymnasium.vector import AutoresetMode
+
+    kw = dict(dt=0.01, t_end=0.05, x_max=0.5, u_max=20.0, x0_spread=0.05, dtype=np.float64)
+    vec = make_vec(3, autoreset_mode=AutoresetMode.SAME_STEP, **kw)
+    sync = gym.vector.SyncVectorEnv([lambda: make_env(**kw)] * 3, autoreset_mode=AutoresetMode.SAME_STEP)
+
+    def same_info(got, want):
+        assert set(want) - set(got) <= {"diverged", "_diverged"}, set(want) - set(got)
+        assert set(got) <= set(want), set(got) - set(want)
+        for key, v in got.items():
+            if key == "final_info":
+                same_info(v, want[key])
+            elif key == "final_obs":
+                assert [o is None for o in v] == [o is None for o in want[key]]
+                for o, w in zip(v, want[key]):
+                    if o is not None:
+                        np.testing.assert_array_equal(o, w)
+            else:
+                assert v.tolist() == want[key].tolist(), key
+
+    try:
+        obs, _ = vec.reset(seed=[1, 2, 3])
+        np.testing.assert_array_equal(obs, sync.reset(seed=[1, 2, 3])[0])
+        seen = np.zeros(2, dtype=int)  # steps with a copy terminated, truncated
+        for _ in range(10):
+            a = np.array([[0.1], [1.0], [-0.3]])
+            got, want = vec.step(a), sync.step(a)
+            for g, w in zip(got[:4], want[:4]):
+                np.testing.assert_array_equal(g, w)
+            same_info(got[4], want[4])
+            ended = got[2] | got[3]
+            seen += [got[2].any(), got[3].any()]
+            if ended.any() and not ended.all():
+                np.testing.assert_array_equal(got[4]["_final_obs"], ended)
+                assert (got[4]["t"][ended] == 0.0).all() and (got[4]["t"][~ended] > 0.0).all()
+        assert seen.tolist() == [3, 2]  # copy 1 terminates at steps 3, 6, 9; the others truncate at 5, 10
+    finally:
+        sync.close()
 
 
 @needs_gym

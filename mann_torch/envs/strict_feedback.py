@@ -121,6 +121,24 @@ def real_array(value, name: str) -> np.ndarray:
     return arr.astype(np.float64)
 
 
+def is_seed(value) -> bool:
+    """Whether ``value`` is ``None`` or an integer ``>= 0`` (a numpy integer too; not a bool)."""
+    if value is None:
+        return True
+    return not isinstance(value, bool) and isinstance(value, numbers.Integral) and value >= 0
+
+
+def check_seed(seed, name: str = "seed") -> int | None:
+    """``seed`` as a Python int (a numpy integer too) for gymnasium's generator, or ``None``.
+
+    gymnasium's ``np_random`` takes only a Python int ``>= 0`` and refuses anything else with its
+    own ``gymnasium.error.Error``; a bool, a negative or a non-integer seed is refused here by name.
+    """
+    if not is_seed(seed):
+        raise ConfigError(f"{name}: expected None or an integer >= 0, got {seed!r}", key=name)
+    return None if seed is None else int(seed)
+
+
 def _action(action) -> float:
     """The action as one finite float; anything else raises, naming ``action``."""
     a = real_array(action, "action")
@@ -237,11 +255,7 @@ class TrackingTask:
         self.error_bound_rate = self.e_bar * self.e_bar  # inf, not OverflowError, for a huge x_max
         self.penalty_rate = self.tracking_weight * self.error_bound_rate + self.effort_weight
         if not math.isfinite(self.penalty_rate * self.t_end):
-            raise ConfigError(
-                f"x_max: expected a bound whose termination penalty (w_e (2 x_max)^2 + w_u) t_end is finite, "
-                f"got x_max = {self.x_max:g} with t_end = {self.t_end:g}",
-                key="x_max",
-            )
+            self._refuse_penalty()
         if not self.x0_spread <= self.x_max:
             raise ConfigError(
                 f"x0_spread: expected at most x_max = {self.x_max:g} (every initial state in the "
@@ -265,6 +279,30 @@ class TrackingTask:
         self.action_space = spaces.Box(-1.0, 1.0, (1,), self.dtype)
 
     # -- checks ----------------------------------------------------------------------------
+    def _refuse_penalty(self) -> None:
+        """Raise for a termination penalty ``(w_e (2 x_max)^2 + w_u) t_end`` that overflows, naming
+        what made it: ``x_max`` if its bound alone overflows over ``t_end``, else the weight whose
+        term overflows (of two finite terms whose sum does, the larger's)."""
+        bound = self.error_bound_rate * self.t_end
+        tracking = self.tracking_weight * bound
+        effort = self.effort_weight * self.t_end
+        if not math.isfinite(bound):
+            raise ConfigError(
+                f"x_max: expected a bound whose termination penalty (w_e (2 x_max)^2 + w_u) t_end is finite, "
+                f"got x_max = {self.x_max:g} with t_end = {self.t_end:g}",
+                key="x_max",
+            )
+        if math.isfinite(tracking) and (not math.isfinite(effort) or effort >= tracking):
+            name, value = "effort_weight", self.effort_weight
+        else:
+            name, value = "tracking_weight", self.tracking_weight
+        raise ConfigError(
+            f"{name}: expected a weight whose termination penalty (w_e (2 x_max)^2 + w_u) t_end is finite, "
+            f"got {name} = {value:g} (tracking_weight = {self.tracking_weight:g}, effort_weight = "
+            f"{self.effort_weight:g}, x_max = {self.x_max:g}, t_end = {self.t_end:g})",
+            key=name,
+        )
+
     def initial_state(self, x0, name: str) -> np.ndarray:
         """``x0`` ``(n,)`` checked: real, finite, and ``|x0_i| + x0_spread <= x_max``."""
         x0 = real_array(x0, name)
@@ -546,11 +584,15 @@ class StrictFeedbackEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Start an episode at ``t = 0``: ``x0`` (``options["x0"]`` if given) plus the seeded perturbation.
 
+        ``seed``: ``None`` (the generator goes on) or an integer ``>= 0`` (a numpy integer too).
+        The seed and options are checked before anything changes: a refused reset leaves the
+        generator and the running episode as they were.
+
         Returns
         -------
         ``(observation, info)``
         """
-        super().reset(seed=seed)
+        seed = check_seed(seed)
         options = dict(options or {})
         unknown = set(options) - set(RESET_OPTIONS)
         if unknown:
@@ -559,6 +601,7 @@ class StrictFeedbackEnv(gym.Env):
                 key="options",
             )
         x0 = self.task.initial_state(options["x0"], "options['x0']") if "x0" in options else self.x0
+        super().reset(seed=seed)  # after the checks: a refused reset re-seeds nothing
         self._x = torch.tensor(self.task.draw(x0, self.np_random), **self._kw).unsqueeze(0)
         self._k = 0
         self._done = False

@@ -9,9 +9,10 @@ are one ``(B, n)`` tensor: one RK4 step advances all of them.
 Autoreset follows gymnasium's ``AutoresetMode.NEXT_STEP`` (declared in ``metadata``): a copy that
 terminates or truncates returns its last observation; on the next :meth:`step` it is reset (its
 action ignored), returning the first observation of its new episode with reward 0 and neither
-flag set. ``AutoresetMode.SAME_STEP`` (the new episode's first observation at once, the last one
-in ``info["final_obs"]``) and ``AutoresetMode.DISABLED`` (``reset(options={"reset_mask": ...})``)
-are options.
+flag set. ``AutoresetMode.SAME_STEP`` (the new episode's first observation and reset info at
+once, the ended step's observation and info in ``info["final_obs"]`` and ``info["final_info"]``,
+as gymnasium's ``SyncVectorEnv`` fills them) and ``AutoresetMode.DISABLED``
+(``reset(options={"reset_mask": ...})``) are options.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from ..errors import ConfigError, ShapeError
 from ..plants import StrictFeedbackPlant
 from ..references import Reference
 from .sampled import SampledPlants
-from .strict_feedback import RESET_OPTIONS, TrackingTask, real_array
+from .strict_feedback import RESET_OPTIONS, TrackingTask, is_seed, real_array
 
 __all__ = ["StrictFeedbackVectorEnv"]
 
@@ -76,7 +77,10 @@ class StrictFeedbackVectorEnv(gym.vector.VectorEnv):
     Seeding
     -------
     ``reset(seed=s)`` seeds copy ``i`` with ``s + i`` (as gymnasium's ``SyncVectorEnv`` does);
-    ``reset(seed=[s_0, .., s_{B-1}])`` with one seed each. Each copy draws its initial
+    ``reset(seed=[s_0, .., s_{B-1}])`` (a list, tuple or integer array) with one seed each, a
+    ``None`` entry keeping that copy's generator. Seeds are integers ``>= 0`` (numpy integers
+    too); anything else is refused by name. Only the copies being reset are seeded (those of
+    ``options["reset_mask"]``), and a refused reset seeds none. Each copy draws its initial
     perturbation from its own generator, so copy ``i`` reproduces a single environment
     seeded alike, across autoresets too.
     """
@@ -178,19 +182,31 @@ class StrictFeedbackVectorEnv(gym.vector.VectorEnv):
         rows = self._plants.observation_rows(torch.from_numpy(k * self.dt).to(**self._kw))
         return self.task.observations(x, rows), (x[:, 0] - rows[:, 0]).cpu().numpy()
 
-    def _seed(self, seed) -> None:
+    def _seeds(self, seed) -> list:
+        """Each copy's seed, checked (nothing is seeded here): ``None`` for all, ``s + i`` for an
+        integer ``s``, or the ``num_envs`` entries of a list, tuple or 1-d array, each ``None`` or an
+        integer ``>= 0`` (numpy integers taken as Python ints, which gymnasium's generator needs)."""
         B = self.num_envs
-        if seed is None:
-            return
-        if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
-            seeds = [int(seed) + i for i in range(B)]
-        else:
-            seeds = list(seed) if isinstance(seed, (list, tuple, np.ndarray)) else None
-            if seeds is None or len(seeds) != B:
+        if isinstance(seed, np.ndarray) and seed.ndim == 0:
+            seed = seed[()]
+        if isinstance(seed, (list, tuple, np.ndarray)):
+            bad = [i for i, s in enumerate(seed) if not is_seed(s)]
+            if len(seed) != B or bad:
+                why = f" ({seed[bad[0]]!r} for copy {bad[0]})" if len(seed) == B else ""
                 raise ConfigError(
-                    f"seed: expected None, an int or {B} seeds (one per copy), got {seed!r}", key="seed"
+                    f"seed: expected None, an int >= 0 or {B} seeds (one per copy, each None or an int "
+                    f">= 0), got {seed!r}{why}",
+                    key="seed",
                 )
-        self._rngs = [gym.utils.seeding.np_random(s)[0] for s in seeds]
+            return [None if s is None else int(s) for s in seed]
+        if seed is None:
+            return [None] * B
+        if not is_seed(seed):
+            raise ConfigError(
+                f"seed: expected None, an int >= 0 or {B} seeds (one per copy), got {seed!r}", key="seed"
+            )
+        s = int(seed)
+        return [s + i for i in range(B)]
 
     def _start(self, mask: np.ndarray) -> None:
         """Start new episodes in the copies of ``mask``: ``k = 0``, ``x0`` plus each copy's draw."""
@@ -243,7 +259,8 @@ class StrictFeedbackVectorEnv(gym.vector.VectorEnv):
             raise ConfigError(
                 "options['reset_mask']: the first reset must start every copy", key="reset_mask"
             )
-        self._seed(seed)
+        seeds = self._seeds(seed)
+        checked = {}
         if "x0" in options:
             x0 = real_array(options["x0"], "options['x0']")
             if x0.shape not in ((self.n,), (B, self.n)):
@@ -252,8 +269,13 @@ class StrictFeedbackVectorEnv(gym.vector.VectorEnv):
                 )
             x0 = np.broadcast_to(x0, (B, self.n))
             checked = {i: self.task.initial_state(x0[i], "options['x0']") for i in np.flatnonzero(mask)}
-            for i, row in checked.items():  # every row checked first: a refusal changes nothing
-                self._x0[i] = row
+        # everything checked: a refused reset changes nothing. Only the copies reset are seeded
+        # (as SyncVectorEnv seeds only those of its reset_mask); a None seed keeps a generator.
+        for i in np.flatnonzero(mask):
+            if seeds[i] is not None:
+                self._rngs[i] = gym.utils.seeding.np_random(seeds[i])[0]
+        for i, row in checked.items():
+            self._x0[i] = row
         self._start(mask)
         self._started = True
         obs, e_1 = self._observe(self._x, self._k)
@@ -314,15 +336,43 @@ class StrictFeedbackVectorEnv(gym.vector.VectorEnv):
             termination=np.array(termination, dtype=object),
             why=np.array(why, dtype=object),
         )
-        info = self._masked(info)
         if mode == AutoresetMode.SAME_STEP and self._done.any():
-            ended = self._done.copy()
-            info["final_obs"] = np.array([o if d else None for o, d in zip(obs, ended)], dtype=object)
-            info["_final_obs"] = ended
-            info["final_info"] = {key: v for key, v in info.items() if key not in ("final_obs", "_final_obs")}
-            self._start(ended)
-            obs[ended] = self._observe(self._x, self._k)[0][ended]
+            obs, info = self._reset_same_step(obs, info)
+        else:
+            info = self._masked(info)
         return obs, reward.astype(np.float64), terminated, truncated, info
+
+    def _reset_same_step(self, obs: np.ndarray, info: dict) -> tuple[np.ndarray, dict]:
+        """SAME_STEP: start the copies that just ended at once, as gymnasium's ``SyncVectorEnv`` does.
+
+        Their ended step's observation goes to ``info["final_obs"]`` and its info to
+        ``info["final_info"]`` (entries of the other copies ``None``, zero or false; every ``_key``
+        mask and ``_final_obs``, ``_final_info`` true for the ended copies only). The returned
+        observation and the main info of an ended copy are its reset's: ``t = 0``, the new
+        ``e_1``, ``u = 0``, not saturated, ``termination`` and ``why`` ``None``.
+        """
+        ended = self._done.copy()
+        final_obs = np.full(self.num_envs, None, dtype=object)
+        for i in np.flatnonzero(ended):
+            final_obs[i] = obs[i].copy()  # not a view: obs[i] becomes the new episode's
+        final_info = {}
+        for key, v in info.items():
+            only = np.full_like(v, None) if v.dtype == object else np.zeros_like(v)
+            only[ended] = v[ended]
+            final_info[key], final_info["_" + key] = only, ended.copy()
+        self._start(ended)
+        new_obs, e_1 = self._observe(self._x, self._k)
+        obs[ended] = new_obs[ended]
+        info = {key: v.copy() for key, v in info.items()}
+        info["t"] = self._k * self.dt
+        info["e_1"][ended] = e_1[ended]
+        info["u"][ended] = 0.0
+        info["saturated"][ended] = False
+        info["termination"][ended] = None
+        info["why"][ended] = None
+        info = self._masked(info)
+        info.update(final_obs=final_obs, _final_obs=ended, final_info=final_info, _final_info=ended.copy())
+        return obs, info
 
     def close_extras(self, **kwargs):
         self._started = False

@@ -32,7 +32,7 @@ import torch
 from torch import Tensor, nn
 
 from ._util import DEFAULT_DTYPE, as_tensor, check_broadcasts, check_int, check_seed, physical_memory
-from .errors import ConfigError
+from .errors import ConfigError, ShapeError
 from .layer import KnownFunction, MemoryAugmentedLayer
 from .layout import StateLayout
 
@@ -244,6 +244,7 @@ class BacksteppingMANN(nn.Module):
         self.layout = StateLayout.build(
             n, [(st.m, st.N, st.n_s if st.has_memory_state else 0) for st in self.steps]
         )
+        self.batch_shape()  # gains and constants that do not broadcast together: refused here
 
     # -- state <-> buffers -------------------------------------------------------------
     @property
@@ -257,12 +258,29 @@ class BacksteppingMANN(nn.Module):
         return self.layout.mu.stop - self.layout.mu.start
 
     def batch_shape(self) -> torch.Size:
-        shapes = [self.K.shape, self.k_z.shape]
-        for st in self.steps:
+        """The joint batch shape of the gains, constants and weights; a :class:`ShapeError` naming
+        each one's shape where they do not broadcast together."""
+        shapes = {"K": self.K.shape, "k_z": self.k_z.shape}
+        for k, st in enumerate(self.steps, start=1):
             if isinstance(st, MemoryAugmentedLayer):
-                shapes += [st.W_hat.shape[:-1], st.V_hat.shape[:-2], st.mu.shape[:-2]]
-                shapes += [st.C_w.shape, st.C_v.shape, st.kappa.shape, st.c_w.shape]
-        return torch.broadcast_shapes(*shapes)
+                for name, shape in (
+                    ("W_hat", st.W_hat.shape[:-1]),
+                    ("V_hat", st.V_hat.shape[:-2]),
+                    ("mu", st.mu.shape[:-2]),
+                    ("C_w", st.C_w.shape),
+                    ("C_v", st.C_v.shape),
+                    ("kappa", st.kappa.shape),
+                    ("c_w", st.c_w.shape),
+                ):
+                    shapes[f"{name} of step {k}"] = shape
+        try:
+            return torch.broadcast_shapes(*shapes.values())
+        except RuntimeError:
+            listed = ", ".join(f"{name} {tuple(shape)}" for name, shape in shapes.items() if len(shape))
+            raise ShapeError(
+                f"BacksteppingMANN: expected gains, constants and weights whose batch shapes broadcast "
+                f"together, got {listed}"
+            ) from None
 
     def flat_weights(self, batch_shape) -> Tensor:
         """The buffers as the controller's part of the state, ``[Z | mu]`` ``(*batch, n_Z + n_mu)``."""

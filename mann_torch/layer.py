@@ -145,12 +145,15 @@ class MemoryAugmentedLayer(nn.Module):
 
     # -- initialisation ----------------------------------------------------------------
     def _draw(self, scheme, shape, scale, generator, dtype, device, name):
+        """``shape`` drawn by ``scheme``: in float64 on the generator's device, then cast, so that a
+        seed gives the same weights (to the target's rounding) in every dtype and on every device."""
         if scheme == "zeros":
             return torch.zeros(shape, dtype=dtype, device=device)
-        if scheme == "normal":
-            return scale * torch.randn(shape, generator=generator, dtype=dtype, device=device)
-        if scheme == "uniform":
-            return scale * torch.rand(shape, generator=generator, dtype=dtype, device=device)
+        if scheme in ("normal", "uniform"):
+            on = generator.device if generator is not None else torch.device("cpu")
+            draw = torch.randn if scheme == "normal" else torch.rand
+            w = draw(shape, generator=generator, dtype=torch.float64, device=on)
+            return (scale * w).to(dtype=dtype or torch.get_default_dtype(), device=device)
         raise ConfigError(
             f"{name}: expected one of {INIT_SCHEMES} or explicit tensors, got {scheme!r}", key=name
         )

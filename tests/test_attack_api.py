@@ -42,6 +42,24 @@ X0 = (0.0, 0.0)
 
 # id, call, error, message
 ATTACKS = [
+    # -- simulate: a batch of no plants (torchdiffeq's recorder and the fast solver failed inside)
+    (
+        "simulate-x0-of-no-plants",
+        lambda: mt.simulate(loop(), torch.zeros(0, 2), (0.0, 0.1)),
+        mt.ConfigError,
+        r"x0: expected a batch of at least one plant, got batch shape \(0,\)",
+    ),
+    (
+        "simulate-modules-of-no-plants-fast",
+        lambda: mt.simulate(
+            mt.ClosedLoop(mt.paper_plant(), mt.BacksteppingMANN(2, batch_shape=(0,)), mt.Constant(0.1)),
+            X0,
+            (0.0, 0.1),
+            solver="fast",
+        ),
+        mt.ConfigError,
+        r"batch_shape: expected a batch of at least one plant, got batch shape \(0,\)",
+    ),
     # -- simulate: work that cannot be done, refused before it starts
     (
         "simulate-span-1e9",

@@ -83,6 +83,26 @@ def test_seeded_initial_weights_are_reproducible():
     assert torch.count_nonzero(z.steps[0].W_hat) == 0
 
 
+@pytest.mark.parametrize("init", ["uniform", "normal"])
+def test_a_seed_draws_the_same_weights_in_every_dtype(init):
+    """The draw is made in float64 and cast: a float32 controller of a seed starts from the float64
+    one's weights rounded (they differed by up to 0.79 when the draw was made in float32)."""
+    f64 = mt.BacksteppingMANN(2, seed=0, init=init, mu_init=init)
+    f32 = mt.BacksteppingMANN(2, seed=0, init=init, mu_init=init, dtype=torch.float32)
+    for name, w in f64.weights_dict().items():
+        assert f32.weights_dict()[name].dtype == torch.float32
+        assert torch.equal(f32.weights_dict()[name], w.float()), name
+
+
+def test_gains_that_do_not_broadcast_together_are_refused_naming_their_shapes():
+    with pytest.raises(mt.ShapeError, match=r"broadcast together, got K \(3,\), C_w of step 1 \(4,\)"):
+        mt.BacksteppingMANN(2, K=torch.full((3,), 20.0), C_w=torch.full((4,), 10.0))
+    ctrl = mt.BacksteppingMANN(2, batch_shape=(2,))
+    ctrl.K = torch.full((3,), 20.0)  # a later change is named when the batch is asked for
+    with pytest.raises(mt.ShapeError, match=r"got K \(3,\), W_hat of step 1 \(2,\)"):
+        ctrl.batch_shape()
+
+
 def test_state_dict_round_trip():
     a = mt.BacksteppingMANN(2, seed=1)
     b = mt.BacksteppingMANN(2, seed=2)

@@ -324,6 +324,25 @@ def test_non_finite_derivative_names_time_and_component(solver):
     assert traj.nfe > 50 and float(traj.x[-1, 0]) <= 50.0  # the failed interval's evaluations are counted
 
 
+class _Sinc(mt.Reference):
+    """``y_d = 0.1 sin(t) / t``, written as a user would: 0/0 at t = 0."""
+
+    def derivatives(self, t, order):
+        t = torch.as_tensor(t, dtype=torch.float64)
+        y = 0.1 * torch.sin(t) / t
+        return torch.stack([y] + [0 * y] * order, -1)
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_a_derivative_nan_at_the_start_is_named_at_the_start(solver):
+    """torchdiffeq's later evaluations of a failed start are at t = nan: the report is the segment's
+    first evaluation (u, so x[1]'s derivative, at t = 0), as the fast solver's."""
+    loop = mt.ClosedLoop(mt.paper_plant(), mt.BacksteppingMANN(2), _Sinc())
+    with pytest.raises(SimulationError, match=r"derivative of x\[1\] became non-finite at t = 0 s") as info:
+        mt.simulate(loop, torch.zeros(2), (0.0, 0.5), solver=solver)
+    assert info.value.t_bad == 0.0 and info.value.component == "x[1]"
+
+
 @pytest.mark.parametrize("solver", SOLVERS)
 def test_evaluation_budget_stops_a_crawling_solve(solver):
     """max_nfe turns a solve that would crawl on into a SimulationError that keeps what was solved."""

@@ -64,14 +64,15 @@ class Driver(Protocol):
 
 
 class _Counting(nn.Module):
-    """Counts torchdiffeq's calls of the field, enforces the budget and keeps the last call's ``(t, y, f)``
-    (references, for a failure report); outside the model's math, which stays pure."""
+    """Counts torchdiffeq's calls of the field, enforces the budget and keeps the first call's of the
+    current segment and the last call's ``(t, y, f)`` (references, for a failure report); outside the
+    model's math, which stays pure."""
 
     def __init__(self, field, budget: Budget):
         super().__init__()
         self.field, self.budget, self.calls = field, budget, 0
         self.limit = math.inf if budget.left() is None else budget.left()
-        self.last = None
+        self.first = self.last = None
 
     def forward(self, t, y):
         if self.calls >= self.limit:
@@ -87,6 +88,8 @@ class _Counting(nn.Module):
         self.calls += 1
         f = self.field(t, y)
         self.last = (t, y, f)
+        if self.first is None:
+            self.first = self.last
         return f
 
 
@@ -120,6 +123,7 @@ class Torchdiffeq(Driver):
             y = y0
             bounds = self.segments(t)
             for a, b in itertools.pairwise(bounds):
+                counter.first = None  # the segment's first evaluation: at its (finite) start
                 Y = odeint(
                     counter,
                     y,
@@ -138,10 +142,15 @@ class Torchdiffeq(Driver):
         return counter.calls
 
     def diagnose(self, exc: Exception):
+        """The failing segment's first evaluation where it is not finite (a derivative that is nan at
+        the segment's start: torchdiffeq's later evaluations are at a nan time), else its last."""
         if self.counter is None or self.counter.last is None:
             return None
-        t, y, f = self.counter.last
-        return _first_non_finite(float(t), [("derivative", f), ("state", y)])
+        for t, y, f in (self.counter.first, self.counter.last):
+            found = _first_non_finite(float(t), [("derivative", f), ("state", y)])
+            if found is not None:
+                return found
+        return None
 
 
 class Fast(Driver):

@@ -191,10 +191,19 @@ def simulate(
     # the work and memory, estimated before anything is allocated
     K = loop.controller.K
     x0 = real_tensor(x0, "x0", dtype=K.dtype, device=K.device)
+    plants = loop.batch_shape(x0 if x0.dim() else None)
+    if math.prod(plants) == 0:
+        key = "x0" if x0.numel() == 0 else "batch_shape"
+        raise ConfigError(
+            f"{key}: expected a batch of at least one plant, got batch shape {tuple(plants)} (x0 of "
+            f"shape {tuple(x0.shape)}, the loop's modules of batch shape {tuple(loop.batch_shape())}): "
+            "nothing to simulate",
+            key=key,
+        )
     check_work(
         opts,
         n_changes=len(loop.changes.change_times(opts.t0, opts.t1)),
-        plants=math.prod(loop.batch_shape(x0 if x0.dim() else None)),
+        plants=math.prod(plants),
         D=loop.state_size,
         n=loop.n,
         itemsize=K.element_size(),

@@ -45,6 +45,12 @@ def as_tensor(value: Any, name: str, *, dtype=None, device=None, positive=False,
     """
     if device is not None:
         device = check_device(device)
+    if torch.device(device or "cpu").type == "meta" or (isinstance(value, Tensor) and value.is_meta):
+        raise ConfigError(
+            f"device: a constant on the meta device has no values to check ({name}); build the module on "
+            "a device with values and convert it (.to('meta'))",
+            key="device",
+        )
     array_like = isinstance(value, (numbers.Real, Tensor, list, tuple)) or hasattr(value, "__array__")
     if isinstance(value, bool) or not array_like:
         raise ConfigError(f"{name}: expected a real number or a tensor, got {value!r}", key=name)

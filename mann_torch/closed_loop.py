@@ -88,15 +88,21 @@ class ClosedLoop(nn.Module):
             raise ConfigError(
                 f"noise: expected n = {plant.n} components (the plant's order), got {noise.n}", key="noise"
             )
-        modules = dict(controller=controller, plant=plant, reference=reference)
-        if noise is not None:
-            modules["noise"] = noise
-        check_same_dtype_and_device(modules, whole="ClosedLoop")
         self.plant, self.controller, self.reference, self.changes = plant, controller, reference, changes
         self.noise = noise
+        self.check_dtype_and_device()
         self.n = plant.n
         self.layout = controller.layout
         self.state_size = self.layout.D
+
+    def check_dtype_and_device(self) -> None:
+        """A :class:`ConfigError` unless the plant, reference and noise are in the controller's dtype
+        and on its device (:func:`check_same_dtype_and_device`): checked when the loop is built and
+        again by each solve, since a part may be converted on its own later (``loop.controller.float()``)."""
+        modules = dict(controller=self.controller, plant=self.plant, reference=self.reference)
+        if self.noise is not None:
+            modules["noise"] = self.noise
+        check_same_dtype_and_device(modules, whole="ClosedLoop")
 
     # -- state -------------------------------------------------------------------------
     def batch_shape(self, x0: Tensor | None = None) -> torch.Size:

@@ -42,6 +42,19 @@ X0 = (0.0, 0.0)
 
 # id, call, error, message
 ATTACKS = [
+    # -- modules built on the meta device (their constants cannot be checked) or converted on their own
+    (
+        "controller-built-on-meta",
+        lambda: mt.BacksteppingMANN(2, device="meta"),
+        mt.ConfigError,
+        r"device: a constant on the meta device has no values to check \(K\)",
+    ),
+    (
+        "simulate-a-controller-converted-after-the-loop",
+        lambda: mt.simulate((lambda lp: (lp.controller.float(), lp)[1])(loop()), X0, (0.0, 0.1)),
+        mt.ConfigError,
+        r"plant: expected torch.float32 on cpu \(the controller's K\), got a as torch.float64",
+    ),
     # -- simulate: a batch of no plants (torchdiffeq's recorder and the fast solver failed inside)
     (
         "simulate-x0-of-no-plants",

@@ -161,6 +161,7 @@ def simulate(
     reject_unknown(kwargs, "simulate")
     if not isinstance(loop, ClosedLoop):
         raise ConfigError(f"loop: expected a ClosedLoop, got {type(loop).__name__}", key="loop")
+    loop.check_dtype_and_device()  # a part converted on its own since the loop was built
     if progress is not None and not callable(progress):
         raise ConfigError(
             f"progress: expected None or a callable progress(t_reached, t_end), got {progress!r}",

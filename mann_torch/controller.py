@@ -411,6 +411,12 @@ class BacksteppingMANN(nn.Module):
             I_k = self.theta_integral(plant, x, k, e_k, x_kd)
             if isinstance(st, KnownFunction):
                 h_k = st.h(t, x_tilde)
+                if not isinstance(h_k, Tensor) or h_k.shape != x_tilde.shape[:-1]:
+                    got = tuple(h_k.shape) if isinstance(h_k, Tensor) else type(h_k).__name__
+                    raise ShapeError(
+                        f"known_h[{k}]: expected h(t, x_tilde) of shape {tuple(x_tilde.shape[:-1])} (the "
+                        f"batch of x_tilde {tuple(x_tilde.shape)}), got {got}"
+                    )
                 K_k = (I_k + 1.0) * K
                 ev = None
             else:

@@ -189,3 +189,12 @@ def test_load_state_sets_the_buffers_from_a_state():
     assert torch.equal(loop.initial_state(torch.zeros(2))[2:], y2[2:])
     with pytest.raises(ShapeError, match="state"):
         loop.load_state(torch.zeros(5))
+
+
+def test_a_known_h_of_the_wrong_shape_is_named():
+    ctrl = mt.BacksteppingMANN(2, known_h={1: lambda t, x: x})  # (*b, m) instead of (*b,)
+    loop = mt.ClosedLoop(mt.paper_plant(), ctrl, mt.Constant(0.1))
+    with pytest.raises(
+        mt.ShapeError, match=r"known_h\[1\]: expected h\(t, x_tilde\) of shape \(\) .* got \(3,\)"
+    ):
+        mt.simulate(loop, torch.zeros(2), (0.0, 0.1))

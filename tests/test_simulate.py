@@ -473,3 +473,19 @@ def test_a_step_per_group_compiled_for_real_gives_the_eager_solution(monkeypatch
     eager = mt.simulate(loop, torch.zeros(2), (0.0, 1.0), **kw)
     assert comp.nfe == eager.nfe
     assert float((comp.e - eager.e).abs().max()) <= 1e-12 * float(eager.e.abs().max())
+
+
+def test_select_takes_batch_elements_and_names_the_batch_for_a_bad_index():
+    batched = mt.simulate(paper_loop(1), torch.zeros(3, 2), (0.0, 0.05))
+    one = batched.select(1)
+    assert one.batch_shape == () and torch.equal(one.x, batched.x[:, 1])
+    assert batched.select(-1).batch_shape == () and batched.select(slice(0, 2)).batch_shape == (2,)
+    with pytest.raises(
+        IndexError, match=r"select: index 3 of batch dimension 0 is out of range for the batch shape \(3,\)"
+    ):
+        batched.select(3)
+    solo = mt.simulate(paper_loop(1), torch.zeros(2), (0.0, 0.05))
+    with pytest.raises(
+        IndexError, match=r"select: expected at most 0 indices \(the batch shape \(\)\), got 1"
+    ):
+        solo.select(0)

@@ -92,7 +92,19 @@ class Trajectory:
         return self.x_d[..., 0]
 
     def select(self, *index) -> Trajectory:
-        """One batch element or a sub-batch: ``traj.select(3)``, ``traj.select(0, slice(None))``."""
+        """One batch element or a sub-batch: ``traj.select(3)``, ``traj.select(0, slice(None))``; an
+        :class:`IndexError` naming the batch shape for more indices than batch dimensions or an
+        integer index out of range."""
+        batch = tuple(self.batch_shape)
+        if len(index) > len(batch):
+            raise IndexError(
+                f"select: expected at most {len(batch)} indices (the batch shape {batch}), got {len(index)}"
+            )
+        for d, (i, size) in enumerate(zip(index, batch)):
+            if isinstance(i, (int, np.integer)) and not isinstance(i, bool) and not -size <= i < size:
+                raise IndexError(
+                    f"select: index {i} of batch dimension {d} is out of range for the batch shape {batch}"
+                )
         idx = (slice(None),) + tuple(index)
         kw: dict[str, Any] = {}
         for name in self._SERIES:

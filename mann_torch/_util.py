@@ -15,6 +15,21 @@ from .errors import ConfigError, ShapeError
 
 DEFAULT_DTYPE = torch.float64
 
+#: The dtypes of the modules' constants and state (the paper's laws in half precision do not
+#: integrate; an integer dtype would truncate the constants: ``Constant(0.1)`` to 0).
+FLOAT_DTYPES = (torch.float32, torch.float64)
+
+
+def check_float_dtype(dtype, name: str = "dtype") -> torch.dtype:
+    """``dtype`` if it is one of :data:`FLOAT_DTYPES`, else a :class:`ConfigError` naming ``name``: the
+    rule of every module (controller, plants, references, noise, changes), since a closed loop needs
+    them all in one of these dtypes."""
+    if dtype not in FLOAT_DTYPES:
+        raise ConfigError(
+            f"{name}: expected one of {[str(d) for d in FLOAT_DTYPES]}, got {dtype!r}", key=name
+        )
+    return dtype
+
 
 def check_device(device: Any) -> torch.device:
     """``device`` as a ``torch.device`` that exists here; else a :class:`ConfigError` naming

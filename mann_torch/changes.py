@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from ._util import DEFAULT_DTYPE, as_tensor
+from ._util import DEFAULT_DTYPE, as_tensor, check_float_dtype, real_tensor
 from .errors import ConfigError
 
 __all__ = ["Change", "ChangeSchedule", "Interval", "paper_scenario", "regime_cycle", "regime_visits"]
@@ -31,8 +31,17 @@ class Change:
     ----------
     t: change time (s).
     kind: ``"scale"`` (multiply ``f_eff``) or ``"shift"`` (add to ``f_eff``).
-    value: the factor or the offset; a number or a tensor broadcasting against ``(*batch,)``.
-    components: 1-based indices ``i`` of the affected ``f_i`` (``None``: all).
+    value: the factor or the offset; a real number, or a real tensor or array broadcasting
+        against ``(*batch,)``.
+    components: 1-based indices ``i`` of the affected ``f_i``: one integer or a sequence of them
+        (numpy integers too; stored as a tuple of ints), or ``None``: all. Each must be at most the
+        plant order ``n``, checked when the schedule meets a plant (:meth:`ChangeSchedule.intervals`).
+
+    Raises
+    ------
+    ConfigError
+        At construction, for a ``kind``, ``t``, ``value`` or ``components`` of the wrong kind (so
+        that a bad change is named where it is written, not in the middle of a solve).
     """
 
     t: float
@@ -47,6 +56,46 @@ class Change:
             raise ConfigError(f"change.t: expected a number, got {self.t!r}", key="t")
         if not math.isfinite(self.t):  # a change at nan or inf would silently never be applied
             raise ConfigError(f"change.t: expected a finite time, got {self.t!r}", key="t")
+        if isinstance(self.value, numbers.Real) and not isinstance(self.value, bool):
+            try:
+                finite = math.isfinite(float(self.value))
+            except OverflowError:  # an int beyond the floats
+                finite = False
+        else:
+            try:  # None, strings, bool and complex values: refused by name here, not deep in a solve
+                finite = bool(
+                    torch.isfinite(real_tensor(self.value, "change.value", dtype=None, device=None)).all()
+                )
+            except ConfigError as exc:
+                raise ConfigError(str(exc), key="value") from None
+        if not finite:
+            raise ConfigError(f"change.value: expected finite values, got {self.value!r:.80}", key="value")
+        object.__setattr__(self, "components", _components(self.components))
+
+
+def _components(components) -> tuple[int, ...] | None:
+    """``components`` of a :class:`Change` as a tuple of ints ``>= 1`` (or ``None``); a
+    :class:`ConfigError` naming ``components`` for anything else."""
+    if components is None:
+        return None
+    items = (components,) if isinstance(components, numbers.Integral) else components
+    try:
+        if isinstance(items, (str, bytes)):
+            raise TypeError
+        items = tuple(items)
+    except TypeError:
+        items = None
+    if (
+        not items
+        or any(isinstance(i, bool) or not isinstance(i, numbers.Integral) for i in items)
+        or any(i < 1 for i in items)
+    ):
+        raise ConfigError(
+            "change.components: expected a 1-based index of f_i (an integer >= 1), a non-empty sequence "
+            f"of them, or None (all), got {components!r}",
+            key="components",
+        )
+    return tuple(int(i) for i in items)
 
 
 @dataclass(frozen=True)
@@ -90,12 +139,15 @@ class ChangeSchedule:
         return sorted({float(c.t) for c in self.changes if t_start < c.t < t_end})
 
     def _mask(self, c: Change, n: int, dtype, device) -> Tensor:
+        """1 at the components ``c`` changes, 0 elsewhere (``(n,)``). Their type and lower bound were
+        checked when ``c`` was made; the upper bound needs the plant's order ``n``, known here."""
         mask = torch.zeros(n, dtype=dtype, device=device)
         comps = range(1, n + 1) if c.components is None else c.components
         for i in comps:
-            if isinstance(i, bool) or not isinstance(i, int) or not 1 <= i <= n:
+            if not 1 <= i <= n:
                 raise ConfigError(
-                    f"change.components: expected 1-based indices in 1..{n}, got {list(c.components)}",
+                    f"change.components: expected 1-based indices in 1..{n} (the plant has n = {n} "
+                    f"functions f_1..f_{n}), got {list(c.components)} at t = {c.t:g}",
                     key="components",
                 )
             mask[i - 1] = 1.0
@@ -109,6 +161,7 @@ class ChangeSchedule:
         Changes after ``t_end`` are not reached (a shortened horizon); the experiment
         config rejects change times outside its horizon.
         """
+        dtype = check_float_dtype(dtype)
         scale = torch.ones(n, dtype=dtype, device=device)
         offset = torch.zeros(n, dtype=dtype, device=device)
         pending = list(self.changes)
@@ -126,6 +179,7 @@ class ChangeSchedule:
 
     def affine_at(self, t: float, n: int, *, dtype=DEFAULT_DTYPE, device=None) -> tuple[Tensor, Tensor]:
         """``(scale, offset)`` in force at time ``t`` (changes with ``c.t <= t`` applied)."""
+        dtype = check_float_dtype(dtype)
         scale = torch.ones(n, dtype=dtype, device=device)
         offset = torch.zeros(n, dtype=dtype, device=device)
         for c in self.changes:

@@ -22,7 +22,7 @@ from .controller import BacksteppingMANN, ControlEval
 from .errors import ConfigError, ShapeError
 from .noise import BandLimitedNoise
 from .plants import StrictFeedbackPlant
-from .references import Reference
+from .references import Reference, check_derivatives
 
 __all__ = ["ClosedLoop", "LoopEval", "check_same_dtype_and_device"]
 
@@ -91,6 +91,13 @@ class ClosedLoop(nn.Module):
         self.plant, self.controller, self.reference, self.changes = plant, controller, reference, changes
         self.noise = noise
         self.check_dtype_and_device()
+        # a reference of the user's own is asked once for its shape: a wrong one is named here
+        K = controller.K
+        check_derivatives(
+            reference.derivatives(torch.zeros((), dtype=K.dtype, device=K.device), plant.n),
+            plant.n,
+            type(reference).__name__,
+        )
         self.n = plant.n
         self.layout = controller.layout
         self.state_size = self.layout.D

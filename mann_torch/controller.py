@@ -31,7 +31,15 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ._util import DEFAULT_DTYPE, as_tensor, check_broadcasts, check_int, check_seed, physical_memory
+from ._util import (
+    DEFAULT_DTYPE,
+    as_tensor,
+    check_broadcasts,
+    check_float_dtype,
+    check_int,
+    check_seed,
+    physical_memory,
+)
 from .errors import ConfigError, ShapeError
 from .layer import KnownFunction, MemoryAugmentedLayer
 from .layout import StateLayout
@@ -89,9 +97,6 @@ class ControlEval(NamedTuple):
     u: Tensor
     steps: list
 
-
-#: The dtypes a controller may have (the paper's laws in half precision do not integrate).
-FLOAT_DTYPES = (torch.float32, torch.float64)
 
 #: The most Gauss--Legendre nodes of the gain's theta-integral (the nodes are the eigenvalues of
 #: an order x order matrix).
@@ -166,10 +171,7 @@ class BacksteppingMANN(nn.Module):
         self.n = check_int(n, "n", minimum=1)
         check_int(N, "N", minimum=1)
         check_int(n_s, "n_s", minimum=1)
-        if dtype not in FLOAT_DTYPES:
-            raise ConfigError(
-                f"dtype: expected one of {[str(d) for d in FLOAT_DTYPES]}, got {dtype!r}", key="dtype"
-            )
+        check_float_dtype(dtype)
         check_seed(seed)
         if not isinstance(batch_shape, (tuple, list, torch.Size)) or not all(
             isinstance(b, numbers.Integral) and not isinstance(b, bool) and b >= 0 for b in batch_shape

@@ -26,7 +26,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from ._util import DEFAULT_DTYPE, as_tensor, check_int, check_seed, physical_memory
+from ._util import DEFAULT_DTYPE, as_tensor, check_float_dtype, check_int, check_seed, physical_memory
 from .errors import ConfigError
 
 __all__ = ["BandLimitedNoise", "SPECTRA"]
@@ -78,7 +78,7 @@ class BandLimitedNoise(nn.Module):
         device=None,
     ):
         super().__init__()
-        kw = dict(dtype=dtype, device=device)
+        kw = dict(dtype=check_float_dtype(dtype), device=device)
         std = as_tensor(std, "std", nonnegative=True, **kw)
         if std.dim() > 1:
             raise ConfigError(

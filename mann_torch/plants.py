@@ -16,7 +16,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from ._util import DEFAULT_DTYPE, as_tensor, col
+from ._util import DEFAULT_DTYPE, as_tensor, check_float_dtype, col
 from .errors import ConfigError, PlantError, ShapeError
 
 __all__ = ["StrictFeedbackPlant", "PaperPlant", "PlantFunctions", "paper_plant"]
@@ -192,6 +192,11 @@ class StrictFeedbackPlant(nn.Module):
         broadcasts a constant, fails here rather than in a batched solve); finite; the input is
         left unchanged; the i-th uses only ``x_1..x_i``. Then ``g_i > 0`` (Assumption 1 with the
         control direction the laws assume) and ``g_bar_i >= g_i`` on every probe state.
+
+        A plant with a batch shape of its own (:meth:`batch_shape`: a subclass with a batched
+        tensor parameter) could not take a probe batch ``(B,)``, which need not broadcast against
+        it; each probe state is then given to every plant of that batch: the batch above is
+        ``(B, *batch_shape)`` (``(2, B/2, *batch_shape)``, and ``batch_shape`` for one state).
         """
         gen = torch.Generator().manual_seed(seed)
         probe = torch.randn(n_probe, self.n, generator=gen, dtype=DEFAULT_DTYPE)
@@ -199,45 +204,50 @@ class StrictFeedbackPlant(nn.Module):
         rows = [probe, torch.zeros(1, self.n, dtype=DEFAULT_DTYPE)]
         if x is not None:
             rows.append(torch.as_tensor(x, dtype=DEFAULT_DTYPE).reshape(-1, self.n))
-        x = torch.cat(rows)
-        if x.shape[0] % 2:
-            x = torch.cat([x, x[:1]])
-        B = x.shape[0]
+        states = torch.cat(rows)
+        if states.shape[0] % 2:
+            states = torch.cat([states, states[:1]])
+        B, own = states.shape[0], tuple(self.batch_shape())
+        # (B, *own, n): every probe state for every plant of the plant's own batch (as is for own = ())
+        x = states.reshape((B,) + (1,) * len(own) + (self.n,)).expand((B, *own, self.n)).clone()
         shifted = x.clone()
         values = {}
         for name, seq in (("f", self._f), ("g", self._g), ("g_bar", self._g_bar)):
             outs = []
             for i, fn in enumerate(seq):
                 label = f"{name}[{i}]"
-                out = self._probe(fn, label, x, (B,))
+                out = self._probe(fn, label, x, (B, *own))
                 if not torch.isfinite(out).all():
-                    j = int(torch.nonzero(~torch.isfinite(out))[0])
+                    idx = tuple(int(k) for k in torch.nonzero(~torch.isfinite(out))[0])
                     raise ConfigError(
-                        f"{label}: returned {float(out[j]):g} at the probe state x = {x[j].tolist()}",
+                        f"{label}: returned {float(out[idx]):g} at the probe state x = "
+                        f"{states[idx[0]].tolist()}{_of_batch(idx[1:], own)}",
                         key=name,
                     )
-                grid = self._probe(fn, label, x.reshape(2, B // 2, self.n), (2, B // 2))
-                if not torch.allclose(grid.reshape(B), out, rtol=1e-12, atol=1e-12, equal_nan=True):
+                grid = self._probe(fn, label, x.reshape(2, B // 2, *own, self.n), (2, B // 2, *own))
+                if not torch.allclose(grid.reshape(out.shape), out, rtol=1e-12, atol=1e-12, equal_nan=True):
                     raise ConfigError(
-                        f"{label}: the value for a batch of shape (2, {B // 2}) differs from the batch "
-                        f"({B},) of the same states: each state's value must depend on that state alone",
+                        f"{label}: the value for a batch of shape {(2, B // 2, *own)} differs from the batch "
+                        f"{(B, *own)} of the same states: each state's value must depend on that state alone",
                         key=name,
                     )
                 for j in range(min(B, 8)):
-                    solo = self._probe(fn, label, x[j].clone(), ())
+                    solo = self._probe(fn, label, x[j].clone(), own)
                     if not torch.allclose(solo, out[j], rtol=1e-12, atol=1e-12):
                         raise ConfigError(
-                            f"{label}: the value for the state x = {x[j].tolist()} alone ({float(solo):g}) "
-                            f"differs from its value in a batch ({float(out[j]):g}): the function mixes "
-                            "the states of a batch (a reduction such as mean or sum over it?)",
+                            f"{label}: the value for the state x = {states[j].tolist()} alone "
+                            f"({_values(solo)}) differs from its value in a batch ({_values(out[j])}): the "
+                            "function mixes the states of a batch (a reduction such as mean or sum over it?)",
                             key=name,
                         )
                 if i + 1 < self.n:
-                    shifted[:, i + 1 :] = (
-                        x[:, i + 1 :] + 1.0 + torch.rand(B, self.n - i - 1, generator=gen, dtype=x.dtype)
+                    shifted[..., i + 1 :] = (
+                        x[..., i + 1 :]
+                        + 1.0
+                        + torch.rand((B, *own, self.n - i - 1), generator=gen, dtype=x.dtype)
                     )
-                    moved = self._probe(fn, label, shifted, (B,)).clone()  # may be a view of shifted
-                    shifted[:, i + 1 :] = x[:, i + 1 :]
+                    moved = self._probe(fn, label, shifted, (B, *own)).clone()  # may be a view of shifted
+                    shifted[..., i + 1 :] = x[..., i + 1 :]
                     if not torch.allclose(moved, out):
                         raise ConfigError(
                             f"{name}[{i}] depends on x[..., {i + 1}:]: a strict-feedback plant's i-th "
@@ -249,18 +259,21 @@ class StrictFeedbackPlant(nn.Module):
         g, g_bar = values["g"], values["g_bar"]
         for name, v in (("g", g), ("g_bar", g_bar)):
             if not (v > 0).all():
-                j, i = (int(k) for k in torch.nonzero(~(v > 0))[0])
+                idx = tuple(int(k) for k in torch.nonzero(~(v > 0))[0])
+                i = idx[-1]
                 raise ConfigError(
                     f"{name}[{i}]: expected {name}_{i + 1} > 0 (Assumption 1: g_bar_i >= g_i > g_i0 > 0, the "
-                    f"control direction the laws assume), got {float(v[j, i]):g} at the probe state "
-                    f"x = {x[j].tolist()}",
+                    f"control direction the laws assume), got {float(v[idx]):g} at the probe state "
+                    f"x = {states[idx[0]].tolist()}{_of_batch(idx[1:-1], own)}",
                     key=name,
                 )
         if not (g_bar >= g * (1 - 1e-12)).all():
-            j, i = (int(k) for k in torch.nonzero(~(g_bar >= g * (1 - 1e-12)))[0])
+            idx = tuple(int(k) for k in torch.nonzero(~(g_bar >= g * (1 - 1e-12)))[0])
+            i = idx[-1]
             raise ConfigError(
                 f"g_bar[{i}]: expected g_bar_i >= |g_i| (Assumption 1), violated on a probe state: "
-                f"g_bar = {float(g_bar[j, i]):g} < g = {float(g[j, i]):g} at x = {x[j].tolist()}",
+                f"g_bar = {float(g_bar[idx]):g} < g = {float(g[idx]):g} at x = {states[idx[0]].tolist()}"
+                f"{_of_batch(idx[1:-1], own)}",
                 key="g_bar",
             )
 
@@ -302,6 +315,17 @@ class StrictFeedbackPlant(nn.Module):
         return out
 
 
+def _of_batch(index: tuple, own: tuple) -> str:
+    """`` for the plant (i, ..) of its batch (*own)``, the plant of a batched plant a probe failed for
+    (nothing for an unbatched plant)."""
+    return f" for the plant {index} of its batch {own}" if own else ""
+
+
+def _values(v: Tensor) -> str:
+    """One value as a number, several (a batched plant's) as a list, for messages."""
+    return f"{float(v):g}" if v.numel() == 1 else str(v.tolist())
+
+
 def _describe(fn) -> str:
     """``module:qualname`` of a callable, for messages."""
     return f"{getattr(fn, '__module__', '?')}:{getattr(fn, '__qualname__', type(fn).__name__)}"
@@ -322,6 +346,7 @@ class PaperPlant(StrictFeedbackPlant):
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise ConfigError(f"n: expected an integer >= 1, got {n!r}", key="n")
         self.n = n
+        dtype = check_float_dtype(dtype)
         self.register_buffer("a", as_tensor(a, "a", dtype=dtype, device=device))
         self.register_buffer("b", as_tensor(b, "b", nonnegative=True, dtype=dtype, device=device))
         # the constants of f, g and the theta-integral as 0-dim tensors: no ones_like in the hot path,

@@ -14,10 +14,28 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ._util import DEFAULT_DTYPE, as_tensor, check_int
-from .errors import ConfigError
+from ._util import DEFAULT_DTYPE, as_tensor, check_float_dtype, check_int
+from .errors import ConfigError, ShapeError
 
 __all__ = ["Reference", "Constant", "Sinusoid", "SmoothStep"]
+
+
+def check_derivatives(out, order: int, name: str = "reference") -> Tensor:
+    """``out``, what a reference's :meth:`Reference.derivatives` returned for ``order``, if it is a
+    tensor with a last dimension of ``order + 1`` (the values ``y_d .. y_d^(order)``); else a
+    :class:`ShapeError` naming the reference, so that a subclass that returns ``order`` values (or a
+    number) is named here, not in a broadcast or an index error of the code that consumes it."""
+    if not isinstance(out, Tensor):
+        raise ShapeError(
+            f"{name}.derivatives(t, {order}): expected a tensor of shape (*batch, {order + 1}), got "
+            f"{type(out).__name__}"
+        )
+    if out.dim() == 0 or out.shape[-1] != order + 1:
+        raise ShapeError(
+            f"{name}.derivatives(t, {order}): expected shape (*batch, {order + 1}) (y_d and its "
+            f"derivatives up to order {order}), got {tuple(out.shape)}"
+        )
+    return out
 
 
 class Reference(nn.Module, abc.ABC):
@@ -45,8 +63,8 @@ class Reference(nn.Module, abc.ABC):
         """
 
     def forward(self, t: Tensor) -> Tensor:
-        """``y_d(t)``."""
-        return self.derivatives(t, 0)[..., 0]
+        """``y_d(t)``; a :class:`ShapeError` names the class if :meth:`derivatives` gives a wrong shape."""
+        return check_derivatives(self.derivatives(t, 0), 0, type(self).__name__)[..., 0]
 
     def batch_shape(self) -> torch.Size:
         return (
@@ -63,6 +81,7 @@ class Constant(Reference):
 
     def __init__(self, value=0.1, *, dtype=DEFAULT_DTYPE, device=None):
         super().__init__()
+        dtype = check_float_dtype(dtype)
         self.register_buffer("value", as_tensor(value, "value", dtype=dtype, device=device))
 
     def derivatives(self, t: Tensor, order: int) -> Tensor:
@@ -85,7 +104,7 @@ class Sinusoid(Reference):
 
     def __init__(self, amplitude=0.1, omega=1.0, phase=0.0, offset=0.0, *, dtype=DEFAULT_DTYPE, device=None):
         super().__init__()
-        kw = dict(dtype=dtype, device=device)
+        kw = dict(dtype=check_float_dtype(dtype), device=device)
         self.register_buffer("amplitude", as_tensor(amplitude, "amplitude", **kw))
         self.register_buffer("omega", as_tensor(omega, "omega", **kw))
         self.register_buffer("phase", as_tensor(phase, "phase", **kw))
@@ -124,7 +143,7 @@ class SmoothStep(Reference):
 
     def __init__(self, start=0.0, end=0.1, t0=5.0, tau=0.5, *, dtype=DEFAULT_DTYPE, device=None):
         super().__init__()
-        kw = dict(dtype=dtype, device=device)
+        kw = dict(dtype=check_float_dtype(dtype), device=device)
         self.register_buffer("start", as_tensor(start, "start", **kw))
         self.register_buffer("end", as_tensor(end, "end", **kw))
         self.register_buffer("t0", as_tensor(t0, "t0", **kw))

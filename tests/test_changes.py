@@ -97,3 +97,62 @@ def test_regime_configs_with_a_first_switch_and_levels_per_f_i():
     three = parse_config({"changes": {"regimes": [[2, 1, 1], [1, 2, 1]], "period": 5}})
     with pytest.raises(ConfigError, match="at most 2 values per level"):
         build_changes(three, 2)
+
+
+def test_components_are_normalised_at_construction():
+    """One int, numpy ints and arrays of them are 1-based indices, stored as a tuple of ints (an int
+    was 'not iterable' at simulate, a numpy int refused)."""
+    import numpy as np
+
+    for given, want in ((1, (1,)), (np.int64(2), (2,)), ((np.int64(1),), (1,)), (np.array([1, 2]), (1, 2))):
+        c = mt.Change(0.2, "scale", 2.0, given)
+        assert c.components == want and all(type(i) is int for i in c.components)
+    assert mt.Change(0.2, "scale", 2.0).components is None
+    loop = mt.ClosedLoop(
+        mt.paper_plant(),
+        mt.BacksteppingMANN(2),
+        mt.Constant(0.1),
+        mt.ChangeSchedule([mt.Change(0.1, "scale", 2.0, 1)]),
+    )
+    assert mt.simulate(loop, torch.zeros(2), (0.0, 0.3)).change_times == [0.1]
+
+
+@pytest.mark.parametrize(
+    "kw, key, match",
+    [
+        (dict(components=0), "components", r"an integer >= 1.* got 0"),
+        (dict(components=()), "components", r"a non-empty sequence"),
+        (dict(components="1"), "components", r"got '1'"),
+        (dict(components=True), "components", r"got True"),
+        (dict(components=(1.0,)), "components", r"got \(1.0,\)"),
+        (dict(components=torch.tensor([1])), "components", r"got tensor"),
+        (dict(value="2"), "value", r"expected real numbers, got a string '2'"),
+        (dict(value=None), "value", r"expected real numbers, got None"),
+        (dict(value=True), "value", r"expected real numbers, got bool"),
+        (dict(value=1 + 2j), "value", r"complex numbers"),
+        (dict(value=float("nan")), "value", r"expected finite values"),
+        (dict(value=torch.tensor([1.0, float("inf")])), "value", r"expected finite values"),
+        (dict(value=[1.0, [2.0]]), "value", r"expected real numbers"),
+    ],
+)
+def test_bad_change_arguments_are_refused_at_construction(kw, key, match):
+    """Before, these passed Change() and failed in simulate with a raw TypeError or RuntimeError."""
+    args = {"t": 0.2, "kind": "scale", "value": 2.0, **kw}
+    with pytest.raises(ConfigError, match=r"change\.\w+: .*" + match) as info:
+        mt.Change(**args)
+    assert info.value.key == key
+
+
+def test_a_component_beyond_the_plant_order_and_an_integer_dtype_are_named_where_n_is_known():
+    sched = mt.ChangeSchedule([mt.Change(0.5, "scale", 2.0, 3)])
+    with pytest.raises(
+        ConfigError, match=r"1\.\.2 \(the plant has n = 2 functions f_1\.\.f_2\), got \[3\] at t = 0.5"
+    ):
+        sched.intervals(0.0, 1.0, 2)
+    for call in (
+        lambda: sched.intervals(0.0, 1.0, 3, dtype=torch.int64),
+        lambda: sched.affine_at(0.0, 3, dtype=torch.int64),
+    ):
+        with pytest.raises(ConfigError, match=r"dtype: expected one of") as info:
+            call()
+        assert info.value.key == "dtype"

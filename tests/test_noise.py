@@ -175,3 +175,13 @@ def test_the_log_spectrum_spreads_its_lines_evenly_over_three_decades():
     assert torch.equal(flat.omega, same.omega) and torch.equal(flat.phase, same.phase)
     with pytest.raises(ConfigError, match="spectrum"):
         mt.BandLimitedNoise(1e-3, F, n=1, spectrum="pink")
+
+
+@pytest.mark.parametrize("dtype", [torch.int64, torch.bool, torch.float16])
+def test_a_dtype_that_would_truncate_std_is_refused_by_name(dtype):
+    """BandLimitedNoise(0.5, ..., dtype=torch.int64).std was [0, 0]: the controller's dtype rule."""
+    with pytest.raises(
+        ConfigError, match=r"dtype: expected one of \['torch.float32', 'torch.float64'\]"
+    ) as info:
+        mt.BandLimitedNoise(0.5, 3.0, n=2, dtype=dtype)
+    assert info.value.key == "dtype"

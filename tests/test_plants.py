@@ -148,3 +148,49 @@ def test_plant_functions_match_the_methods():
     general = third_order_plant()
     g = general.functions()
     assert g.theta_integral is None and g.g_bar == general.g_bar and g.xdot == general.xdot
+
+
+@pytest.mark.parametrize("dtype", [torch.int64, torch.bool, torch.float16])
+def test_paper_plant_refuses_a_dtype_that_would_truncate_its_constants(dtype):
+    """paper_plant(dtype=torch.int64).a was 0: the controller's dtype rule, by name."""
+    with pytest.raises(
+        ConfigError, match=r"dtype: expected one of \['torch.float32', 'torch.float64'\]"
+    ) as info:
+        mt.paper_plant(dtype=dtype)
+    assert info.value.key == "dtype"
+
+
+class _GainPlant(mt.StrictFeedbackPlant):
+    """x' = -k x + g u with tensor parameters ``k`` and ``g`` (a plant batch of their shapes)."""
+
+    def __init__(self, k, g=1.0):
+        super().__init__(
+            f=[lambda x: -self.k * x[..., 0]],
+            g=[lambda x: self.gain + 0 * x[..., 0]],
+            g_bar=[lambda x: 2 + 0 * x[..., 0]],
+            check=False,
+        )
+        self.register_buffer("k", torch.as_tensor(k, dtype=torch.float64))
+        self.register_buffer("gain", torch.as_tensor(g, dtype=torch.float64))
+        self.check()
+
+    def batch_shape(self):
+        return torch.broadcast_shapes(self.k.shape, self.gain.shape)
+
+
+def test_a_subclass_with_a_batched_parameter_passes_the_probe_and_is_named_per_plant():
+    """The probe batch (B,) did not broadcast against a parameter of shape (2,): each probe state now
+    goes to every plant of the plant's own batch, and a failure names the plant of that batch."""
+    p = _GainPlant(torch.tensor([1.0, 2.0]))
+    loop = mt.ClosedLoop(p, mt.BacksteppingMANN(1, memory="off"), mt.Constant(0.1))
+    tr = mt.simulate(loop, torch.zeros(1), (0.0, 0.2))
+    assert tr.x.shape[1:] == (2, 1)
+    mt.paper_plant(a=torch.tensor([0.1, 0.2, 0.3])).check()  # a batched PaperPlant probes too
+    with pytest.raises(
+        ConfigError, match=r"g_bar = 2 < g = 3 at x = .* for the plant \(1,\) of its batch \(2,\)"
+    ):
+        _GainPlant(torch.tensor([1.0, 2.0]), torch.tensor([1.0, 3.0]))
+    with pytest.raises(
+        ConfigError, match=r"got -1 at the probe state .* for the plant \(1, 0\) of its batch \(2, 2\)"
+    ):
+        _GainPlant(torch.tensor([1.0, 2.0]), torch.tensor([[1.0], [-1.0]]))

@@ -218,3 +218,16 @@ def check_fixed_steps(
             f"raise {name}",
             key=name,
         )
+
+
+def first_non_finite(t: float, candidates):
+    """``(t, what, component, flat batch index)`` of the first non-finite entry of ``(*batch, D)`` tensors."""
+    for what, v in candidates:
+        if v is None:
+            continue
+        bad = ~torch.isfinite(v.detach())
+        if bool(bad.any()):
+            D = v.shape[-1]
+            flat = int(torch.nonzero(bad.reshape(-1))[0])
+            return (t, what, flat % D, flat // D)
+    return None

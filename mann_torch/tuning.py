@@ -45,11 +45,12 @@ from ._util import (
     check_fixed_steps,
     check_int,
     check_t_span,
+    first_non_finite,
     reject_unknown,
 )
 from .closed_loop import ClosedLoop
 from .controller import BacksteppingMANN, ControlEval
-from .errors import ConfigError, SimulationError
+from .errors import ConfigError, MannError, SimulationError
 from .layer import MemoryAugmentedLayer
 
 __all__ = [
@@ -175,10 +176,11 @@ def _broadcasts(shape, to) -> bool:
 
 
 class _CostField(nn.Module):
-    """``d/dt [state, J] = [state_dot, l(t, control)]`` with one piece's ``f`` map (pure).
+    """``d/dt [state, J] = [state_dot, l(t, control)]`` with one piece's ``f`` map (pure math).
 
     Outside the window (``integrand=None``) the cost's derivative is zero and only the closed
-    loop's ``state_dot`` is evaluated.
+    loop's ``state_dot`` is evaluated. ``last`` keeps the last call's ``(t, y, dy/dt)`` (references,
+    outside the math) to name what went non-finite when the solver fails.
     """
 
     def __init__(
@@ -187,16 +189,20 @@ class _CostField(nn.Module):
         super().__init__()
         self.loop, self.scale, self.offset, self.integrand = loop, scale, offset, integrand
         self.budget = budget
+        self.last: tuple[Tensor, Tensor, Tensor] | None = None
 
     def forward(self, t: Tensor, y: Tensor) -> Tensor:
         self.budget.spend()
         state = y[..., :-1]
         if self.integrand is None:
             state_dot = self.loop.state_dot(t, state, self.scale, self.offset)
-            return torch.cat([state_dot, state_dot.new_zeros(state_dot.shape[:-1] + (1,))], -1)
-        ev = self.loop.evaluate(t, state, self.scale, self.offset)
-        cost_dot = self.integrand(t, ev.control).expand(state.shape[:-1])
-        return torch.cat([ev.state_dot, cost_dot.unsqueeze(-1)], -1)
+            out = torch.cat([state_dot, state_dot.new_zeros(state_dot.shape[:-1] + (1,))], -1)
+        else:
+            ev = self.loop.evaluate(t, state, self.scale, self.offset)
+            cost_dot = self.integrand(t, ev.control).expand(state.shape[:-1])
+            out = torch.cat([ev.state_dot, cost_dot.unsqueeze(-1)], -1)
+        self.last = (t, y, out)
+        return out
 
 
 #: The ``options`` keys torchdiffeq reads for each kind of method (it only warns about others).
@@ -215,11 +221,22 @@ _FIXED_OPTIONS = ("grid_constructor", "interp", "perturb", "step_size")
 
 def _check_solver_options(options, method: str, span: float, max_nfe: int | None) -> dict | None:
     """torchdiffeq's ``options`` for ``method``: ``None`` or a dict of keys it reads; a fixed step
-    checked for its work as simulate's is (:func:`~mann_torch._util.check_fixed_steps`)."""
+    checked for its work as simulate's is (:func:`~mann_torch._util.check_fixed_steps`).
+
+    A fixed-step method needs ``step_size`` (or its own ``grid_constructor``), as in simulate:
+    without either torchdiffeq quietly takes one step per piece between changes and window ends.
+    """
+    if options is not None and not isinstance(options, dict):
+        raise ConfigError(f"options: expected a dict or None, got {type(options).__name__}", key="options")
+    given = {k: v for k, v in (options or {}).items() if v is not None}
+    if method in FIXED_METHODS and not {"step_size", "grid_constructor"} & set(given):
+        raise ConfigError(
+            f"options.step_size: method {method!r} is fixed-step and needs options={{'step_size': h}} "
+            "with h > 0, got None",
+            key="options.step_size",
+        )
     if options is None:
         return None
-    if not isinstance(options, dict):
-        raise ConfigError(f"options: expected a dict or None, got {type(options).__name__}", key="options")
     known = _FIXED_OPTIONS if method in FIXED_METHODS else _ADAPTIVE_OPTIONS
     unknown = sorted(set(options) - set(known))
     if unknown:
@@ -234,6 +251,11 @@ def _check_solver_options(options, method: str, span: float, max_nfe: int | None
                 f"options.step_size: expected a finite number > 0, got {step!r}", key="options.step_size"
             )
         check_fixed_steps(method, float(step), span, max_nfe, name="options.step_size")
+        if options.get("grid_constructor") is not None:  # else torchdiffeq's ValueError mid-solve
+            raise ConfigError(
+                "options.grid_constructor: expected either step_size or grid_constructor, got both",
+                key="options.grid_constructor",
+            )
     return options
 
 
@@ -244,6 +266,46 @@ def _subdivide(cuts: list[float], longest: float) -> list[float]:
         parts = max(1, math.ceil((b - a) / longest - 1e-9))
         out += [a + (b - a) * i / parts for i in range(1, parts)] + [b]
     return out
+
+
+def _where_non_finite(loop: ClosedLoop, found, batch: tuple) -> tuple[str, str]:
+    """``(name, " of batch element (i, ...)")`` of a :func:`~mann_torch._util.first_non_finite`
+    finding in ``[state, J]`` rows (the last column is the cost ``J``, its derivative the integrand)."""
+    _, what, component, flat = found
+    if component == loop.state_size:
+        name = "J (the integrand)" if what == "derivative" else "J (the cost)"
+    else:
+        name = loop.component_name(component)
+    if not batch:
+        return name, ""
+    index = tuple(int(v) for v in torch.unravel_index(torch.tensor(flat), batch))
+    return name, f" of batch element {index}"
+
+
+def _solver_failed(
+    loop: ClosedLoop, field: _CostField, exc: Exception, a: float, b: float
+) -> SimulationError:
+    """The :class:`SimulationError` for torchdiffeq's failure in the piece ``[a, b]`` (its bare
+    ``AssertionError: underflow in dt`` when the solution goes non-finite), naming the first
+    non-finite entry of the last evaluation where there is one."""
+    what = f"{type(exc).__name__}: {exc}"
+    found = None
+    if field.last is not None:
+        t, y, f = field.last
+        found = first_non_finite(float(t), [("derivative", f), ("state", y)])
+    if found is None:
+        return SimulationError(
+            f"tracking_cost: the solver failed in [{a:g}, {b:g}] s ({what})", t_interval=(a, b)
+        )
+    name, where = _where_non_finite(loop, found, tuple(field.last[1].shape[:-1]))
+    kind = "the derivative of" if found[1] == "derivative" else "the state"
+    return SimulationError(
+        f"tracking_cost: {kind} {name}{where} became non-finite at t = {found[0]:g} s (in a solver "
+        f"stage) in [{a:g}, {b:g}] s, and the solver failed ({what})",
+        t_bad=found[0],
+        component=name,
+        t_interval=(a, b),
+    )
 
 
 def _differentiable_tensors(loop: ClosedLoop) -> tuple[Tensor, ...]:
@@ -294,7 +356,8 @@ def tracking_cost(
     adjoint:
         ``False``: backpropagate through ``torchdiffeq.odeint``; ``True``: ``odeint_adjoint``.
     method, rtol, atol, options:
-        torchdiffeq's solver, tolerances and options (also used for the adjoint solve).
+        torchdiffeq's solver, tolerances and options (also used for the adjoint solve); a fixed-step
+        method (``rk4``, ``euler``, ...) needs ``options={"step_size": h}`` (or a ``grid_constructor``).
     adjoint_params:
         For ``adjoint=True``: the tensors to differentiate with respect to; default: every buffer
         or parameter of the loop's modules that requires grad.
@@ -317,14 +380,24 @@ def tracking_cost(
 
     Returns
     -------
-    J: ``(*batch,)``
+    J: ``(*batch,)``. A batch of no plants (``x0`` of shape ``(0, n)``, say) is not solved: ``J`` is
+    empty, as :meth:`~mann_torch.OnlineController.step` returns an empty ``u``, and still connected
+    to the differentiable tensors (``J.sum().backward()`` leaves zero gradients).
 
     Raises
     ------
     ConfigError
-        For a bad option or window, or an unknown keyword.
+        For a bad option or window, or an unknown keyword; for a fixed-step ``method`` (``rk4``,
+        ``euler``, ...) without ``options={"step_size": h}``, as ``simulate`` refuses one without
+        ``step_size`` (torchdiffeq would take one step per piece).
     SimulationError
-        If the solution becomes non-finite.
+        If the initial state is not finite (``t_bad``, ``component``), if the solution becomes
+        non-finite, if the solver fails (torchdiffeq's ``AssertionError: underflow in dt``, its usual
+        symptom of a non-finite derivative) or if a budget is spent. The message and ``t_interval``
+        name the torchdiffeq call that failed (the piece between changes and window ends, or with
+        ``adjoint=True`` the ``adjoint_segment`` in it) and, where the last evaluation
+        shows one, the first non-finite state component (``"x[1]"``, ``"V_hat_2[3, 0]"``, or ``"J
+        (the integrand)"``) and the stage time (``t_bad``, ``component``).
     """
     reject_unknown(kwargs, "tracking_cost")
     if not isinstance(loop, ClosedLoop):
@@ -377,6 +450,19 @@ def tracking_cost(
     state = loop.initial_state(x0)
     kw = dict(dtype=state.dtype, device=state.device)
     y = torch.cat([state, state.new_zeros(state.shape[:-1] + (1,))], -1)
+    if y.numel() == 0:  # no plants: nothing to integrate; J stays in the graph (zero gradients)
+        J = y[..., -1]
+        for p in _differentiable_tensors(loop) + tuple(adjoint_params or ()):
+            J = J + 0 * p.sum()
+        return J
+    bad = first_non_finite(t0, [("state", state)])
+    if bad is not None:  # else blamed on the integrand below, or torchdiffeq's underflow
+        name, where = _where_non_finite(loop, bad, tuple(state.shape[:-1]))
+        raise SimulationError(
+            f"tracking_cost: the initial state is not finite at {name}{where} (t = {t0:g} s)",
+            t_bad=t0,
+            component=name,
+        )
     cuts = sorted({t0, t1, ta, tb, *loop.changes.change_times(t0, t1)})
     calls = len(cuts) - 1
     if adjoint and adjoint_segment is not None:  # counted before the checkpoints are listed
@@ -422,9 +508,19 @@ def tracking_cost(
                 f"tracking_cost: the solve needed {exc}; it stopped in [{a:g}, {b:g}] s (stiff or runaway?)",
                 t_interval=(a, b),
             ) from None
-        if not torch.isfinite(y).all():
+        except MannError:  # a plant's PlantError, say: already named
+            raise
+        except (AssertionError, RuntimeError, OverflowError) as exc:  # torchdiffeq's underflow in dt
+            raise _solver_failed(loop, field, exc, a, b) from None
+        bad = first_non_finite(b, [("state", y)])
+        if bad is not None:  # a fixed step does not notice: the state at the piece's end
+            name, where = _where_non_finite(loop, bad, tuple(y.shape[:-1]))
             raise SimulationError(
-                f"tracking_cost: the closed loop became non-finite in [{a:g}, {b:g}] s", t_interval=(a, b)
+                f"tracking_cost: the closed loop became non-finite in [{a:g}, {b:g}] s ({name}{where} at "
+                f"t = {b:g} s)",
+                t_bad=b,
+                component=name,
+                t_interval=(a, b),
             )
     budget.forward = False  # the adjoint's backward solve (when J.backward() runs) is not counted
     return y[..., -1]

@@ -181,3 +181,83 @@ def test_options_are_checked():
     assert squared_error(
         torch.tensor(0.0), loop.evaluate(torch.tensor(0.0), loop.initial_state(torch.zeros(2))).control
     ) == pytest.approx(0.01)
+
+
+def test_a_fixed_step_method_needs_a_step_size():
+    """As simulate refuses rk4 without step_size: torchdiffeq would quietly take one step per piece
+    (11-17 % off here). With options={"step_size": h} (or a grid_constructor) it agrees with dopri5."""
+    loop = loop_with(BASE)
+    for method in ("rk4", "euler"):
+        for options in (None, {}, {"step_size": None}):
+            with pytest.raises(
+                mt.ConfigError, match=rf"options.step_size: method '{method}' is fixed-step"
+            ) as info:
+                tracking_cost(loop, torch.zeros(2), (0.0, 0.1), method=method, options=options)
+            assert info.value.key == "options.step_size"
+    with pytest.raises(mt.ConfigError, match="either step_size or grid_constructor, got both"):
+        tracking_cost(
+            loop, torch.zeros(2), (0.0, 0.1), method="rk4", options={"step_size": 1e-3, "grid_constructor": 1}
+        )
+    J = tracking_cost(loop, torch.zeros(2), (0.0, 0.1), rtol=1e-10, atol=1e-12)
+    J_rk4 = tracking_cost(loop, torch.zeros(2), (0.0, 0.1), method="rk4", options={"step_size": 1e-4})
+    assert J_rk4.item() == pytest.approx(J.item(), rel=1e-6)
+
+
+def _nan_above(level):
+    """A plant function that is 0 below ``x_1 = level`` and NaN above it."""
+    return lambda x: torch.where(x[..., 0] > level, torch.full_like(x[..., 0], float("nan")), 0 * x[..., 0])
+
+
+@pytest.mark.parametrize("adjoint", [False, True])
+def test_a_non_finite_solution_is_a_simulation_error_naming_the_piece(adjoint):
+    """A derivative gone NaN mid-solve makes torchdiffeq fail with a bare 'AssertionError: underflow
+    in dt'; tracking_cost names the piece between changes (with adjoint=True, the adjoint segment),
+    the component and the stage time."""
+    one = lambda x: 1 + 0 * x[..., 0]  # noqa: E731
+    plant = mt.StrictFeedbackPlant(
+        f=[_nan_above(-0.05), lambda x: 0 * x[..., 0]], g=[one] * 2, g_bar=[one] * 2, check=False
+    )
+    changes = mt.ChangeSchedule([mt.Change(0.02, "scale", 1.0)])
+    loop = mt.ClosedLoop(plant, mt.BacksteppingMANN(2, seed=0), mt.Constant(0.1), changes)
+    with pytest.raises(
+        mt.SimulationError, match=r"tracking_cost: the derivative of x\[0\] became non-fin"
+    ) as info:
+        tracking_cost(loop, torch.tensor([-0.2, 0.0]), (0.0, 0.5), adjoint=adjoint)
+    err = info.value
+    a, b = err.t_interval  # the adjoint's calls are segments of at most adjoint_segment = 0.05 s
+    assert (a, b) == (0.02, 0.068 if adjoint else 0.5) and a < err.t_bad < b and err.component == "x[0]"
+    assert f"in [{a:g}, {b:g}] s" in str(err) and "AssertionError: underflow in dt" in str(err)
+
+
+def test_a_non_finite_integrand_or_initial_state_is_named():
+    loop = loop_with(BASE)
+    late_nan = lambda t, c: torch.where(t > 0.07, torch.nan, 1.0) + 0 * c.e[..., 0]  # noqa: E731
+    with pytest.raises(mt.SimulationError, match=r"the derivative of J \(the integrand\) became") as info:
+        tracking_cost(loop, torch.zeros(2), (0.0, 0.1), integrand=late_nan)
+    assert info.value.t_interval == (0.05, 0.1) and 0.07 < info.value.t_bad <= 0.1
+    # a fixed step notices nothing: the state at the piece's end is checked
+    with pytest.raises(
+        mt.SimulationError, match=r"non-finite in \[0.05, 0.1\] s \(J \(the cost\) at t = 0.1 s"
+    ):
+        tracking_cost(
+            loop, torch.zeros(2), (0.0, 0.1), integrand=late_nan, method="rk4", options={"step_size": 1e-3}
+        )
+    x0 = torch.zeros(3, 2)
+    x0[1, 1] = float("nan")
+    with pytest.raises(
+        mt.SimulationError, match=r"the initial state is not finite at x\[1\] of batch element \(1,\)"
+    ) as info:
+        tracking_cost(loop, x0, (0.0, 0.1))  # not blamed on the integrand
+    assert info.value.component == "x[1]" and info.value.t_bad == 0.0
+
+
+def test_an_empty_batch_costs_an_empty_tensor():
+    """No plants: nothing to integrate (as OnlineController.step returns an empty u), J of shape (0,)
+    still in the graph, so an optimisation step on it leaves zero gradients."""
+    K = torch.tensor(20.0, requires_grad=True)
+    J = tracking_cost(loop_with({**BASE, "K": K}), torch.zeros(0, 2), (0.0, 0.1), window=(0.05, 0.1))
+    assert J.shape == (0,)
+    J.sum().backward()
+    assert K.grad == 0.0
+    empty = mt.ClosedLoop(mt.paper_plant(), mt.BacksteppingMANN(2, batch_shape=(0,)), mt.Constant(0.1))
+    assert tracking_cost(empty, torch.zeros(2), (0.0, 0.1), adjoint=True).shape == (0,)

@@ -326,3 +326,95 @@ def test_change_windows_carry_the_step_info_and_integral_criteria():
     assert start.step_info_rise_time == pytest.approx(tau * math.log(9), abs=2e-3)
     assert start.iae == pytest.approx(first.iae, rel=1e-12)  # the same window here (a change at 0)
     assert startup_metrics(t, e, [0.0, 2.0], BAND).step_info_rise_time is None
+
+
+# -- the times: increasing, degenerate windows, the origin of the times -------------------------------
+def test_times_that_go_backwards_or_are_not_finite_are_refused_by_name():
+    import mann_torch as mt
+
+    for call in (
+        lambda t: integral_criteria(t, [1.0, 1.0, 1.0]),  # IAE 1.0 over [0, 2] before the check
+        lambda t: settling_time(t, [1.0, 1.0, 0.0], 0.1),
+        lambda t: effort(t, [1.0, 1.0, 1.0]),
+        lambda t: step_info(t, [0.0, 1.0, 1.0]),
+        lambda t: change_metrics(t, [1.0, 1.0, 1.0], [0.0], 0.1),
+        lambda t: run_metrics(t, [1.0, 1.0, 1.0], []),
+    ):
+        with pytest.raises(
+            mt.ConfigError, match=r"t: expected non-decreasing times, got t\[1\] = 2 > t\[2\] = 1"
+        ):
+            call([0.0, 2.0, 1.0])
+        with pytest.raises(mt.ConfigError, match=r"t: expected finite times, got t\[1\] = nan") as info:
+            call([0.0, math.nan, 1.0])
+        assert info.value.key == "t"
+    # a repeated time (both sides of a jump) is no interval: it adds nothing to an integral
+    assert integral_criteria([0.0, 1.0, 1.0, 2.0], [1.0, 1.0, 3.0, 3.0]).iae == pytest.approx(4.0)
+
+
+def test_a_change_1e_15_s_after_another_keeps_one_sample_each():
+    """simulate accepts changes 1e-15 s apart and puts both on its grid: the first window holds its one
+    sample at t_c (settled or not, integrals 0), the second opens at its own time; the start-up window
+    before a change at 1e-15 s likewise keeps t = 0."""
+    from mann_torch.solve.simulate import output_times
+
+    t = output_times(0.0, 0.5, 0.01, [0.25, 0.25 + 1e-15]).numpy()
+    e = np.where(t < 0.25, 0.0, np.where(t == 0.25, 5e-5, 1e-2 * np.exp(-(t - 0.25) * 50)))
+    first, second = change_metrics(t, e, [0.25, 0.25 + 1e-15], BAND, 0.5, u=t, y_d=0.1 + 0 * t)
+    assert (first.t, first.t_next, second.t) == (0.25, 0.25 + 1e-15, 0.25 + 1e-15)
+    assert first.initial_abs_error == first.peak_abs_error == 5e-5 and first.settling_time == 0.0
+    assert first.iae == first.ise == first.itae == 0.0 and first.total_variation_u_per_s is None
+    assert second.initial_abs_error == pytest.approx(1e-2)
+    assert second.settling_time == pytest.approx(np.log(100) / 50, abs=1e-2)
+    t0 = output_times(0.0, 0.1, 0.01, [1e-15]).numpy()
+    start = startup_metrics(t0, np.ones_like(t0), [1e-15], BAND)
+    assert (start.t, start.t_next, start.initial_abs_error, start.settling_time) == (0.0, 1e-15, 1.0, None)
+    assert change_metrics(t0, np.ones_like(t0), [1e-15], BAND)[0].iae == pytest.approx(0.1)
+
+
+def test_settling_time_and_itae_run_from_the_change_time():
+    """t from elsewhere need not hold t_c: the settling time and ITAE are measured from t_c itself
+    (the module docstring), not from the window's first sample; step_info's times from that sample."""
+    t = np.round(np.arange(0.0, 3.0 + 1e-9, 0.1), 12)
+    tc = 1.05  # between the samples 1.0 and 1.1
+    e = np.where(t < tc, 0.0, np.where(t < 1.45, 1e-2, 0.0))  # out of the band from 1.1 to 1.4
+    (window,) = change_metrics(t, e, [tc], BAND, 3.0)
+    assert window.settling_time == pytest.approx(1.4 + 0.1 * 0.99 - tc)  # the band's edge between 1.4 and 1.5
+    ts, es = t[t >= tc], e[t >= tc]
+    assert window.itae == pytest.approx(integral_criteria(ts, es, t_from=tc).itae)
+    assert window.itae > integral_criteria(ts, es).itae  # from 1.1 each weight would be 0.05 s less
+    assert settling_time(ts, es, BAND, t_from=tc) == pytest.approx(settling_time(ts, es, BAND) + 0.05)
+    import mann_torch as mt
+
+    with pytest.raises(mt.ConfigError, match="t_from: expected a finite time or None, got nan"):
+        integral_criteria(ts, es, t_from=math.nan)
+
+
+@pytest.mark.filterwarnings("ignore:.*encountered in divide:RuntimeWarning")  # python-control at A = 0
+def test_step_info_where_python_control_gives_nan_or_quietly_fails():
+    """The StepInfo docstring's facts: a NaN sample makes peak and settling_min/max None where
+    python-control gives NaN, and overshoot, undershoot, peak_time None where its comparisons with NaN
+    fail (0, 0, the NaN's time); NaN counts as outside the settling band. For A = 0 python-control
+    divides by zero, and it takes yfinal=0.0 for "not given"."""
+    control = pytest.importorskip("control", reason="python-control, of the test extra, is not installed")
+    t = np.linspace(0.0, 1.0, 11)
+    clean = 1 - np.exp(-5 * t)
+    for k_nan in (4, 10):  # before the 90 % rise (at t = 0.5) and at the last sample
+        y = clean.copy()
+        y[k_nan] = np.nan
+        theirs = control.step_info(y, T=t, yfinal=1.0)
+        ours = step_info(t, y, y_final=1.0)
+        assert math.isnan(theirs["Peak"]) and ours.peak is None
+        assert ours.rise_time == pytest.approx(theirs["RiseTime"])
+        assert (ours.settling_min is None) == math.isnan(theirs["SettlingMin"]) == (k_nan == 10)
+        assert (ours.settling_max is None) == math.isnan(theirs["SettlingMax"])
+        assert theirs["Overshoot"] == theirs["Undershoot"] == 0 and theirs["PeakTime"] == t[k_nan]
+        assert ours.overshoot is None and ours.undershoot is None and ours.peak_time is None
+    assert control.step_info(y, T=t, yfinal=1.0)["SettlingTime"] == pytest.approx(0.8)  # NaN: inside
+    assert step_info(t, y, y_final=1.0).settling_time is None  # NaN at the end: outside, not settled
+    # A = 0: python-control treats yfinal=0.0 as not given and uses the last sample
+    assert control.step_info(clean, T=t, yfinal=0.0)["SteadyStateValue"] == pytest.approx(clean[-1])
+    zero = step_info(t, clean, y_final=0.0)
+    assert zero.steady_state_value == 0.0 and zero.rise_time is None and zero.overshoot is None
+    ends_at_0 = np.append(clean[:-1], 0.0)
+    assert control.step_info(ends_at_0, T=t)["RiseTime"] == 0.0  # a figure without meaning, not NaN
+    assert step_info(t, ends_at_0).rise_time is None

@@ -2,13 +2,23 @@ r"""Recovery and effort metrics after abrupt changes, per change window and for 
 
 Windows (the paper's settling time as read in ``docs/paper.md``): for a change at ``t_c`` the
 window runs to the next change (or the end of the horizon; the last window includes its end
-sample). Per window:
+sample). A window's samples are those at times ``t_c <= t < t_next``, each boundary loosened by
+:data:`TIME_TOLERANCE` (times rounded elsewhere) but by at most half the gap to the previous change
+or the first sample: a change ``1e-15`` s after another (which :func:`~mann_torch.simulate` accepts,
+putting both times on its output grid) opens its own window and leaves the other one its sample at
+``t_c``, a window of one sample, measured as such (``0`` s to settle if that sample is inside the
+band, else not settled; integrals of 0). So a window of simulate's output always holds a sample;
+one that holds none (``t`` misses a change time, or two change times are equal) is refused by name,
+for there is nothing to measure. Times ``t`` must be finite and non-decreasing (a repeated time
+adds nothing to an integral); others are refused by name. Per window:
 
 * **settling time** -- the *last exit* from the band ``|e_1| <= band`` inside the window, measured
-  from ``t_c``. The crossing between the last sample outside and the next one (inside) is found by
-  linear interpolation of the **signed** ``e_1``, so a sign change between two samples is placed
-  where ``e_1`` crosses the band's edge on the side it left from. ``0`` if ``|e_1|`` never leaves
-  the band, ``None`` ("not settled") if it is still outside at the end of the window;
+  from ``t_c`` itself (not from the window's first sample, which is ``t_c`` on simulate's grid and
+  may lie after it in ``t`` from elsewhere). The crossing between the last sample outside and the
+  next one (inside) is found by linear interpolation of the **signed** ``e_1``, so a sign change
+  between two samples is placed where ``e_1`` crosses the band's edge on the side it left from.
+  ``0`` if ``|e_1|`` never leaves the band, ``None`` ("not settled") if it is still outside at the
+  end of the window;
 * **peak, initial and final** ``|e_1|`` (the initial one at the change: a window that opens with
   ``|e_1|`` outside the band opens before the previous transient settled);
 * **control effort** (from the recorded ``u`` at the output times) -- peak ``|u|``; RMS ``u``,
@@ -33,8 +43,8 @@ sample). Per window:
 * **weight drift** -- the change of the norms ``||W_hat_k||_F`` and ``||V_hat_k||_F`` over the window
   (last sample less first), per backstepping step;
 * **integral criteria** of ``e_1`` over the window's samples, with the trapezoidal rule and the time
-  measured from the change: :math:`\mathrm{IAE} = \int |e_1| dt`, :math:`\mathrm{ISE} = \int e_1^2 dt`,
-  :math:`\mathrm{ITAE} = \int (t - t_c) |e_1| dt`;
+  measured from the change ``t_c`` (as the settling time): :math:`\mathrm{IAE} = \int |e_1| dt`,
+  :math:`\mathrm{ISE} = \int e_1^2 dt`, :math:`\mathrm{ITAE} = \int (t - t_c) |e_1| dt`;
 * **step-response characteristics** (given ``y_d``) -- :func:`step_info` of the output
   ``y = e_1 + y_d`` over the window, as python-control's ``step_info`` takes response data: the
   step starts from 0 and its final value is the reference at the window's last sample,
@@ -43,7 +53,8 @@ sample). Per window:
   0.1 %), and counts whole samples; ``step_info_rise_time`` is the 10 % to 90 % rise, 0 when the
   output is already past 90 % of ``y_d`` at the change (after a change of the plant under a
   constant reference); ``step_info_overshoot`` and ``step_info_undershoot`` are percentages of
-  ``|y_final|``.
+  ``|y_final|``. Their times run from the window's first sample, as python-control's do from its
+  data's first time (``t_c`` on simulate's grid).
 
 :func:`startup_metrics` gives the same for the start-up window, from the first sample to the first
 change (index 0; its settling time is measured from ``t[0]``): given ``y_d`` its ``step_info_*`` are
@@ -58,12 +69,17 @@ stopped, e.g. under noise without sigma-modification) and the control activity (
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from scipy.special import xlogy
 
+from ..errors import ConfigError
+
 __all__ = [
+    "TIME_TOLERANCE",
     "ChangeMetrics",
     "WINDOW_SCALARS",
     "StepInfo",
@@ -94,6 +110,10 @@ WINDOW_SCALARS = {
     "step_info_settling_time": "step_info_settling_time_s",
     "step_info_overshoot": "step_info_overshoot_percent",
 }
+
+#: Sample times this close to a change time (s) count as the change's own (times rounded elsewhere);
+#: never more than half the gap between two changes (module docstring).
+TIME_TOLERANCE = 1e-12
 
 #: python-control's ``step_info`` defaults: the settling band (a fraction of the step) and the rise limits.
 STEP_INFO_SETTLING_THRESHOLD = 0.02
@@ -152,7 +172,19 @@ class StepInfo:
     * ``peak``, ``peak_time``: the greatest ``|s|`` and the time it is first reached;
     * ``steady_state_value``: ``y_final``.
 
-    All are ``None`` when ``A`` is 0 or not finite (python-control's NaN).
+    All but ``steady_state_value`` are ``None`` when ``A`` is 0 or not finite. python-control
+    0.10.2 returns NaN only for a non-finite ``A``: for ``A = 0`` (data ending at 0) it divides by
+    zero and returns figures without meaning (a rise time of 0, an overshoot of 0, ...), and it
+    takes ``yfinal=0.0`` for "not given" (using the last sample), where ``y_final=0`` here is the
+    value given.
+
+    A NaN sample of ``y`` (a response gone non-finite) makes ``peak`` ``None``, and
+    ``settling_min``, ``settling_max`` ``None`` when it lies from the 90 % rise on: python-control's
+    NaN. Where python-control's comparisons with NaN quietly fail, the figures here are ``None``
+    too (unknown): ``overshoot`` and ``undershoot`` (python-control: 0) and ``peak_time``
+    (python-control: the NaN's time). A NaN sample counts as outside the settling band (python-
+    control: inside), so a response that ends in NaN has not settled. ``rise_time`` skips NaN
+    samples, as python-control does.
     """
 
     rise_time: float | None
@@ -181,23 +213,46 @@ class IntegralCriteria:
 
 
 def _pair(t, v, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """``t`` and ``v`` as float arrays: ``t`` ``(T,)`` finite and non-decreasing (the docs' sample
+    times; backwards times would integrate with negative widths), ``v`` with ``T`` rows."""
     t = np.asarray(t, dtype=float)
     v = np.asarray(v, dtype=float)
     if t.ndim != 1 or v.shape[:1] != t.shape or len(t) == 0:
         raise ValueError(
             f"t, {what}: expected a 1-D t and {what} with as many rows, got shapes {t.shape}, {v.shape}"
         )
+    if not np.isfinite(t).all():
+        i = int(np.nonzero(~np.isfinite(t))[0][0])
+        raise ConfigError(f"t: expected finite times, got t[{i}] = {t[i]}", key="t")
+    back = np.nonzero(np.diff(t) < 0)[0]
+    if back.size:
+        i = int(back[0])
+        raise ConfigError(
+            f"t: expected non-decreasing times, got t[{i}] = {t[i]:g} > t[{i + 1}] = {t[i + 1]:g}", key="t"
+        )
     return t, v
 
 
-def settling_time(t, e, band: float) -> float | None:
-    """Last exit from ``|e| <= band`` measured from ``t[0]``, on the signed ``e`` (module docstring).
+def _origin(t_from, t: np.ndarray) -> float:
+    """The time origin ``t_from`` as a float (default ``t[0]``)."""
+    if t_from is None:
+        return float(t[0])
+    if isinstance(t_from, bool) or not isinstance(t_from, numbers.Real) or not math.isfinite(t_from):
+        raise ConfigError(f"t_from: expected a finite time or None, got {t_from!r}", key="t_from")
+    return float(t_from)
+
+
+def settling_time(t, e, band: float, *, t_from: float | None = None) -> float | None:
+    """Last exit from ``|e| <= band`` measured from ``t_from``, on the signed ``e`` (module docstring).
 
     Parameters
     ----------
-    t: ``(T,)`` increasing sample times of one window; e: ``(T,)`` the signed ``e_1``; band: > 0.
+    t: ``(T,)`` non-decreasing sample times of one window; e: ``(T,)`` the signed ``e_1``; band: > 0;
+    t_from: the time the settling time is measured from (default ``t[0]``; :func:`change_metrics`
+    passes the change time ``t_c``). ``0`` if ``|e|`` never leaves the band.
     """
     t, e = _pair(t, e, "e")
+    origin = _origin(t_from, t)
     if e.ndim != 1:
         raise ValueError(f"e: expected a 1-D array, got shape {e.shape}")
     if not band > 0:
@@ -211,21 +266,23 @@ def settling_time(t, e, band: float) -> float | None:
     e0, e1 = e[last], e[last + 1]
     edge = band if e0 > 0 else -band  # the band's edge on the side e_1 left from
     frac = (e0 - edge) / (e0 - e1) if np.isfinite(e0) and e0 != e1 else 0.0
-    return float(t[last] + min(max(frac, 0.0), 1.0) * (t[last + 1] - t[last]) - t[0])
+    return float(t[last] + min(max(frac, 0.0), 1.0) * (t[last + 1] - t[last]) - origin)
 
 
 def _trapezoid(t: np.ndarray, v: np.ndarray) -> float:
     return float(np.sum((v[1:] + v[:-1]) * np.diff(t)) / 2) if len(t) > 1 else 0.0
 
 
-def integral_criteria(t, e) -> IntegralCriteria:
-    """IAE, ISE and ITAE of ``e`` ``(T,)`` at increasing times ``t`` ``(T,)``, the time of ITAE from
-    ``t[0]`` (:class:`IntegralCriteria`); all 0 for one sample."""
+def integral_criteria(t, e, *, t_from: float | None = None) -> IntegralCriteria:
+    """IAE, ISE and ITAE of ``e`` ``(T,)`` at non-decreasing times ``t`` ``(T,)``, the time of ITAE
+    from ``t_from`` (default ``t[0]``; :func:`change_metrics` passes the change time ``t_c``)
+    (:class:`IntegralCriteria`); all 0 for one sample."""
     t, e = _pair(t, e, "e")
     if e.ndim != 1:
         raise ValueError(f"e: expected a 1-D array, got shape {e.shape}")
     a = np.abs(e)
-    return IntegralCriteria(_trapezoid(t, a), _trapezoid(t, e * e), _trapezoid(t, (t - t[0]) * a))
+    origin = _origin(t_from, t)
+    return IntegralCriteria(_trapezoid(t, a), _trapezoid(t, e * e), _trapezoid(t, (t - origin) * a))
 
 
 def step_info(
@@ -279,17 +336,25 @@ def step_info(
     settled = 0 if outside.size == 0 else int(outside[-1]) + 1
     settling = float(tau[settled]) if settled < len(t) else None
     after = y[i_high:] if i_high is not None else None
-    s_max, s_min = float(np.nanmax(sgn * s)), float(np.nanmin(sgn * s))
-    k_peak = int(np.nanargmax(np.abs(s)))
+    if after is not None and np.isnan(after).any():  # python-control's NaN
+        after = None
+    if np.isnan(s).any():  # the extremes of a response with unknown samples are unknown (class doc)
+        overshoot = undershoot = peak = peak_time = None
+    else:
+        s_max, s_min = float(np.max(sgn * s)), float(np.min(sgn * s))
+        k_peak = int(np.argmax(np.abs(s)))
+        overshoot = 100.0 * max(0.0, s_max - abs(A)) / abs(A)
+        undershoot = 100.0 * max(0.0, -s_min) / abs(A)
+        peak, peak_time = float(abs(s[k_peak])), float(tau[k_peak])
     return StepInfo(
         rise_time=rise,
         settling_time=settling,
-        settling_min=None if after is None else float(min(np.nanmin(after), y_final)),
-        settling_max=None if after is None else float(max(np.nanmax(after), y_final)),
-        overshoot=100.0 * max(0.0, s_max - abs(A)) / abs(A),
-        undershoot=100.0 * max(0.0, -s_min) / abs(A),
-        peak=float(abs(s[k_peak])),
-        peak_time=float(tau[k_peak]),
+        settling_min=None if after is None else float(min(np.min(after), y_final)),
+        settling_max=None if after is None else float(max(np.max(after), y_final)),
+        overshoot=overshoot,
+        undershoot=undershoot,
+        peak=peak,
+        peak_time=peak_time,
         steady_state_value=y_final,
     )
 
@@ -373,15 +438,33 @@ def drift(norms) -> list[float]:
     return [float(v) for v in norms[-1] - norms[0]]
 
 
+def _starts(t: np.ndarray, times: list[float]) -> list[int]:
+    """The index of the first sample at or after each of the sorted change ``times`` (module
+    docstring: within :data:`TIME_TOLERANCE`, at most half the gap to the change or sample before)."""
+    starts, before = [], float(t[0])
+    for tc in times:
+        tol = min(TIME_TOLERANCE, max(tc - before, 0.0) / 2)
+        starts.append(int(np.searchsorted(t, tc - tol, side="left")))
+        before = tc
+    return starts
+
+
 def _windows(t: np.ndarray, change_times, t_end: float):
-    """``(index, t_c, t_next, mask)`` of each change window."""
+    """``(index, t_c, t_next, mask)`` of each change window; a window without a sample is refused."""
     times = sorted(float(c) for c in change_times)
+    starts = _starts(t, times)
+    stop = int(np.searchsorted(t, t_end + TIME_TOLERANCE, side="right"))  # the last window's end sample
     for i, tc in enumerate(times):
         last = i + 1 == len(times)
         tn = t_end if last else times[i + 1]
-        m = (t >= tc - 1e-12) & ((t <= tn + 1e-12) if last else (t < tn - 1e-12))
+        m = np.zeros(len(t), dtype=bool)
+        m[starts[i] : stop if last else starts[i + 1]] = True
         if not m.any():
-            raise ValueError(f"change_times: no output samples in the window [{tc:g}, {tn:g})")
+            raise ConfigError(
+                f"change_times: no output samples in the window [{tc:g}, {tn:g}); expected t (from "
+                f"{t[0]:g} to {t[-1]:g} s) to hold each change time, and distinct change times",
+                key="change_times",
+            )
         yield i + 1, tc, tn, m
 
 
@@ -393,13 +476,13 @@ def _step_info_of_window(t: np.ndarray, e: np.ndarray, y_d: np.ndarray) -> StepI
 def _window(
     index: int, tc: float, tn: float, t, e, m, band, u, W_hat_norm, V_hat_norm, q, M_r, y_d
 ) -> ChangeMetrics:
-    """The metrics of the samples ``m`` of one window (module docstring)."""
+    """The metrics of the samples ``m`` of one window (module docstring), times from ``tc``."""
     aw = np.abs(e[m])
     cm = ChangeMetrics(
         index,
         tc,
         tn,
-        settling_time(t[m], e[m], band),
+        settling_time(t[m], e[m], band, t_from=tc),
         float(np.nanmax(aw)) if np.isfinite(aw).any() else float("nan"),
         float(aw[-1]),
         float(aw[0]),
@@ -421,7 +504,7 @@ def _window(
             cm.hidden_share.append(None if qw is None else float(np.mean(hidden_share(qw))))
             gain = None if qw is None else 1.0 if Mk is None else np.mean(w_path_gain(qw, np.asarray(Mk)[m]))
             cm.gain_factor.append(None if gain is None else float(gain))
-    crit = integral_criteria(t[m], e[m])
+    crit = integral_criteria(t[m], e[m], t_from=tc)
     cm.iae, cm.ise, cm.itae = crit.iae, crit.ise, crit.itae
     if y_d is not None:
         si = _step_info_of_window(t[m], e[m], y_d[m])
@@ -448,7 +531,8 @@ def change_metrics(
 
     Parameters
     ----------
-    t: ``(T,)`` output times (containing each change time); e1: ``(T,)`` the tracking error;
+    t: ``(T,)`` non-decreasing output times (containing each change time: a window without a sample
+    is refused, see the module docstring); e1: ``(T,)`` the tracking error;
     change_times: the abrupt changes; band: the absolute settling band; t_end: the end of the last
     window (default ``t[-1]``); u: ``(T,)`` the plant input (effort metrics); W_hat_norm, V_hat_norm:
     ``(T, n)`` the weight norms (drift metrics); q, M_r: per backstepping step the hidden outputs
@@ -476,7 +560,8 @@ def startup_metrics(
         y_d = _pair(t, y_d, "y_d")[1]
     times = sorted(float(c) for c in change_times if float(c) > t[0])
     tn = times[0] if times else float(t[-1])
-    m = t < tn - 1e-12 if times else np.ones(len(t), dtype=bool)
+    m = np.zeros(len(t), dtype=bool)
+    m[: _starts(t, times[:1])[0] if times else len(t)] = True  # the same boundary as the first window's
     return _window(0, float(t[0]), tn, t, e, m, band, u, W_hat_norm, V_hat_norm, q, M_r, y_d)
 
 

@@ -24,10 +24,10 @@ import time
 from collections.abc import Callable
 from typing import Protocol
 
-import torch
 from torch import Tensor, nn
 from torchdiffeq import odeint
 
+from .._util import first_non_finite
 from .dopri5 import BudgetExceeded, NonFiniteStep, dopri5, output_buffer, uses_batch_last
 from .options import SolveOptions
 
@@ -147,7 +147,7 @@ class Torchdiffeq(Driver):
         if self.counter is None or self.counter.last is None:
             return None
         for t, y, f in (self.counter.first, self.counter.last):
-            found = _first_non_finite(float(t), [("derivative", f), ("state", y)])
+            found = first_non_finite(float(t), [("derivative", f), ("state", y)])
             if found is not None:
                 return found
         return None
@@ -191,16 +191,3 @@ class Fast(Driver):
         if isinstance(exc, NonFiniteStep) and exc.component >= 0:
             return (exc.t, exc.what, exc.component, exc.batch_index)
         return None
-
-
-def _first_non_finite(t: float, candidates):
-    """``(t, what, component, flat batch index)`` of the first non-finite entry of ``(*batch, D)`` tensors."""
-    for what, v in candidates:
-        if v is None:
-            continue
-        bad = ~torch.isfinite(v.detach())
-        if bool(bad.any()):
-            D = v.shape[-1]
-            flat = int(torch.nonzero(bad.reshape(-1))[0])
-            return (t, what, flat % D, flat // D)
-    return None

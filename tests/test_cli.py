@@ -450,3 +450,12 @@ def test_bench_refuses_a_device_it_does_not_measure_before_it_runs(device, capsy
     assert main(["bench", "--quick", "--device", device]) == 2
     err = capsys.readouterr().err
     assert f"--device {device}: expected cpu or cuda" in err and "..." not in err.split("--device")[0]
+
+
+def test_bench_refuses_a_horizon_beyond_the_output_cap_before_it_runs(capsys):
+    """--horizon 1e9 allocated 745 GiB and died with numpy's traceback; 1e6 ran for minutes."""
+    from mann_torch.runner.cli import main
+
+    assert main(["bench", "--quick", "--horizon", "1e9"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--horizon 1e+09: expected at most 100000 s" in err[0]

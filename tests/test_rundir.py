@@ -4,6 +4,7 @@ staged folders, the status file."""
 import json
 import os
 import socket
+import time
 
 import numpy as np
 import pytest
@@ -99,6 +100,8 @@ def test_the_status_records_its_process_and_a_heartbeat(tmp_path):
         ({"status": "interrupted", "message": "1 of 2 groups finished"}, "sweep interrupted"),
         ({"host": "elsewhere", "heartbeat": 0.0}, "sweep killed"),  # another host, heartbeat long stale
         ({"host": "elsewhere"}, "sweep running"),  # another host, fresh heartbeat
+        # this host, a live pid (this test's), a heartbeat 40 h old: hung, or the pid reused
+        ({"pid": os.getpid(), "heartbeat": time.time() - 146_604}, "sweep stalled"),
     ],
 )
 def test_status_tells_a_killed_run_from_a_running_one(edit, says, tmp_path, capsys):

@@ -68,6 +68,7 @@ from ..oracle import scipy_loop
 from ..plants import paper_plant
 from ..references import Constant
 from ..solve.dopri5 import BATCH_LAST_MIN, STEP_GROUP, dopri5
+from ..solve.options import MAX_OUTPUT_TIMES
 from ..solve.simulate import simulate
 from ..solve.stacked import StackedField
 from . import allocator
@@ -75,6 +76,8 @@ from . import allocator
 __all__ = ["main", "run_benchmark", "format_table"]
 
 RTOL, ATOL = 1e-8, 1e-10
+#: The output interval of every run (simulate's and the SciPy loop's default).
+BENCH_DT_OUT = 0.01
 FULL = dict(
     horizon=30.0,
     batches=(1, 16, 256, 1024, 4096),
@@ -799,6 +802,12 @@ def run_benchmark(
         raise ValueError(f"--device {device}: expected cpu or cuda[:K], the devices the benchmark measures")
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"--device {device}: CUDA is not available here")
+    outputs = cfg["horizon"] / BENCH_DT_OUT + 1  # every run records its outputs (simulate's cap)
+    if not outputs <= MAX_OUTPUT_TIMES:
+        raise ValueError(
+            f"--horizon {cfg['horizon']:g}: expected at most {(MAX_OUTPUT_TIMES - 1) * BENCH_DT_OUT:g} s "
+            f"(the runs record every {BENCH_DT_OUT:g} s, at most {MAX_OUTPUT_TIMES:,} output times)"
+        )
     if threads is not None:
         torch.set_num_threads(int(threads))
     tuned = allocator.retain_freed_memory() if retain_freed_memory else False
@@ -819,7 +828,14 @@ def run_benchmark(
             "glibc_tunables": os.environ.get("GLIBC_TUNABLES"),
             "malloc_retains_freed_memory": tuned,
         },
-        "settings": {"quick": quick, "rtol": RTOL, "atol": ATOL, "dt_out": 0.01, "record": "minimal", **cfg},
+        "settings": {
+            "quick": quick,
+            "rtol": RTOL,
+            "atol": ATOL,
+            "dt_out": BENCH_DT_OUT,
+            "record": "minimal",
+            **cfg,
+        },
     }
     say("solo run: SciPy, torchdiffeq, fast" + (", fast compiled" if cfg["compile"] else ""))
     result["solo"] = bench_solo(cfg["horizon"], cfg["repeats"], dev, cfg["compile"])

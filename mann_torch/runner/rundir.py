@@ -439,12 +439,16 @@ class StatusReport:
     data: dict
     alive: bool | None  # None: not known (another host, or an old status without pid)
     age_s: float | None  # seconds since the last heartbeat
+    stale: bool = False  # its pid exists here, but its heartbeat stopped (hung, or the pid reused)
 
     @property
     def status(self) -> str:
-        """The recorded status, or ``killed`` for a ``running`` one whose process is gone."""
+        """The recorded status; ``killed`` for a ``running`` one whose process is gone, ``stalled``
+        for one whose process exists but whose heartbeat stopped."""
         s = self.data.get("status", "?")
-        return "killed" if s == "running" and self.alive is False else s
+        if s == "running" and self.alive is False:
+            return "killed"
+        return "stalled" if s == "running" and self.stale else s
 
     def line(self) -> str:
         """One line for ``mann-torch status``."""
@@ -457,7 +461,15 @@ class StatusReport:
             head += f", pid {d['pid']} on {d.get('host', '?')}"
         head += ")"
         if self.status == "killed":
-            head += ": its process is gone without a word (killed outright?); what is written was complete"
+            head += (
+                ": its process is gone without updating its status (killed outright, or its last write "
+                "failed: a full disk?); each file written is whole, the run is not complete"
+            )
+        elif self.status == "stalled":
+            head += (
+                f": pid {d.get('pid')} exists but has not written for more than {3 * HEARTBEAT_S:g} s "
+                "(hung, or the pid is another process's now); the run is not complete"
+            )
         msg = d.get("message")
         return head + (f": {msg}" if msg else "")
 
@@ -541,4 +553,5 @@ def read_status(run_dir: str | Path) -> StatusReport:
                 alive = True
         elif age is not None:
             alive = age < 3 * HEARTBEAT_S
-    return StatusReport(path, data, alive, age)
+    stale = bool(alive) and age is not None and age > 3 * HEARTBEAT_S
+    return StatusReport(path, data, alive, age, stale)

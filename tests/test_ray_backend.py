@@ -11,6 +11,7 @@ import types
 
 import pytest
 
+from mann_torch.errors import ConfigError
 from mann_torch.runner import ray_backend, sweep
 
 
@@ -36,6 +37,9 @@ class _FakeRay(types.ModuleType):
 
     def cluster_resources(self):
         return {"CPU": 4.0}
+
+    def nodes(self):
+        return [{"Alive": True, "Resources": {"CPU": 4.0}}, {"Alive": False, "Resources": {"CPU": 64.0}}]
 
     def remote(self, fn):
         fake = self
@@ -82,7 +86,7 @@ def _backend(fake):
     backend = object.__new__(ray_backend.RayBackend)
     backend.ray, backend.cpus_per_task, backend.max_retries = fake, 1, 0
     backend.pending, backend.connected_here = {}, True
-    backend.gcs_address, backend.lost = None, False
+    backend.gcs_address, backend.lost, backend.address = None, False, None
     return backend
 
 
@@ -319,3 +323,18 @@ def test_a_result_is_an_answer_and_an_ipv6_address_is_probed(monkeypatch):
             watch.check()
             time.sleep(0.03)
         assert watch.lost_since is None
+
+
+def test_a_task_no_node_can_hold_is_refused_before_any_is_sent(fake_sweep, capsys):
+    """--cpus-per-task 999 on a 2-CPU local instance waited for ever with no word: refused on a local
+    instance (a dead node's CPUs do not count), a warning on a cluster, before any task goes out."""
+    fake = _FakeRay(lambda task, base, code, seeding: {"group": task["group"]})
+    backend = _backend(fake)
+    backend.cpus_per_task = 8
+    with pytest.raises(ConfigError, match=r"--cpus-per-task: expected at most 4 \(the most CPUs of a node"):
+        backend._check_a_node_fits()
+    backend.address = "10.0.0.1:6379"
+    backend._check_a_node_fits()
+    assert "warning: --cpus-per-task: expected at most 4" in capsys.readouterr().err
+    backend.cpus_per_task = 4
+    backend._check_a_node_fits()

@@ -442,6 +442,24 @@ class RayBackend:
         self.connected_here = True
         self.gcs_address = _gcs_address(ray)
 
+    def _check_a_node_fits(self) -> None:
+        """A task that no node can hold would wait for ever: refused on a local instance (its CPUs
+        are all there is), a one-line warning on a cluster (an autoscaler may add a bigger node)."""
+        nodes = self.ray.nodes()
+        largest = max(
+            (nd.get("Resources", {}).get("CPU", 0.0) for nd in nodes if nd.get("Alive")), default=0.0
+        )
+        if largest >= self.cpus_per_task:
+            return
+        what = (
+            f"--cpus-per-task: expected at most {largest:g} (the most CPUs of a node of the Ray "
+            f"{'instance' if self.address is None else 'cluster'}), got {self.cpus_per_task:g}: no task "
+            "could start"
+        )
+        if self.address is None:
+            raise ConfigError(what, key="--cpus-per-task")
+        print(f"mann-torch sweep: warning: {what} until a node that big joins", file=sys.stderr, flush=True)
+
     @staticmethod
     def _connect_in_thread(connect, address: str, main: bool):
         """Run ``connect`` in a thread of its own and wait in short steps, so that SIGINT and SIGTERM
@@ -517,6 +535,7 @@ class RayBackend:
             task = plan.task(gi)
             self.pending[remote.options(**opts).remote(task, base_ref, code["ref"], code["seeding"])] = gi
 
+        self._check_a_node_fits()
         # keep every CPU of the cluster busy, with one task queued behind each, but no more: the
         # tasks of a large sweep are made as they go out, not all at once
         cpus = ray.cluster_resources().get("CPU", 1.0)

@@ -459,3 +459,21 @@ def test_bench_refuses_a_horizon_beyond_the_output_cap_before_it_runs(capsys):
     assert main(["bench", "--quick", "--horizon", "1e9"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--horizon 1e+09: expected at most 100000 s" in err[0]
+
+
+@pytest.mark.parametrize("command", ["bench", "oracle"])
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupted_measurement_says_so_in_one_line(command, signum, monkeypatch, capsys):
+    """bench and oracle under Ctrl-C printed KeyboardInterrupt's traceback, and under SIGTERM ended
+    143 without a word: one line each, 130 or 143."""
+    from mann_torch.runner import cli
+
+    def stopped(args, argv):
+        signal.raise_signal(signum)  # through the handler the command runs under
+
+    monkeypatch.setattr(cli, "_cmd_bench" if command == "bench" else "_cmd_oracle", stopped)
+    assert cli.main([command]) == 128 + signum
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        f"mann-torch {command}: interrupted ({signal.Signals(signum).name}); nothing is printed or kept"
+    ]

@@ -364,6 +364,57 @@ def test_a_summary_key_that_is_not_swept_is_refused(tmp_path, capsys):
     )
 
 
+@pytest.mark.parametrize(
+    "extra, parent, child",
+    [
+        ({"grid": {"constants.K": [10, 20], "constants": [{"K": 5}]}}, "constants", "constants.K"),
+        (
+            {"grid": {"initial_state": [[0.0, 0.0]]}, "zip": {"initial_state.0": [1.0, 2.0]}},
+            "initial_state",
+            "initial_state.0",
+        ),
+    ],
+)
+def test_a_swept_key_and_its_swept_parent_are_refused(extra, parent, child, tmp_path, capsys):
+    p = _short_sweep(tmp_path, **extra)
+    assert main(["sweep", str(p), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert (
+        f"{child}: a key and its parent may not both be swept (in grid or zip): {parent!r} and {child!r}"
+        in err
+    )
+    assert "Traceback" not in err and not (tmp_path / "out").exists()
+
+
+def test_an_empty_controller_list_is_refused(tmp_path, capsys):
+    p = _short_sweep(tmp_path)
+    assert main(["sweep", str(p), "--out", str(tmp_path / "out"), "--set", "controllers=[]"]) == 2
+    assert "controllers: expected at least one controller name, got an empty list" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_unknown_controller_in_the_sweeps_list_names_the_key(tmp_path, capsys):
+    p = _short_sweep(tmp_path)
+    assert main(["sweep", str(p), "--out", str(tmp_path / "out"), "--set", "controllers=[mann, bogus]"]) == 2
+    assert "controllers: expected controller names from ['mann'], got ['bogus']" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_summary_change_beyond_the_changes_is_refused(tmp_path, capsys):
+    changes = [{"t": 0.1, "kind": "scale", "value": 2.0}]  # one change within the horizon
+    p = _short_sweep(tmp_path, summary={"change": 2})
+    args = ["sweep", str(p), "--out", str(tmp_path / "out"), "--no-progress", "--set"]
+    assert main([*args, f"set.changes={json.dumps(changes)}"]) == 2
+    assert (
+        "summary.change: expected at most 1 (the changes within the horizon), got 2 "
+        "(the figure would be empty)" in capsys.readouterr().err
+    )
+    assert not (tmp_path / "out").exists()
+    assert main(args + ["summary.change=1"]) == 0  # no changes at all: no figure, and a note says so
+    assert "summary.png not written (no changes within the horizon)" in capsys.readouterr().err
+    assert not list((tmp_path / "out").glob("s-*/summary.png"))
+
+
 def test_the_monte_carlo_study_is_a_million_loops_and_runs_reduced(tmp_path):
     """configs/sweeps/monte_carlo.yaml: 10^6 points under its explicit max_points; the reduced grid of
     its header runs (here with a short horizon)."""

@@ -52,7 +52,15 @@ def _common(p: argparse.ArgumentParser, *, out_default: str | None) -> None:
         help="override a config value (repeatable), e.g. --set constants.K=30",
     )
     p.add_argument(
-        "--out", default=out_default, help="output folder for the run directory (default: the config's)"
+        "--out",
+        default=out_default,
+        help="output folder for the run directory (default: "
+        + (
+            f"{out_default}; the configs' output.dir is not used"
+            if out_default
+            else "the config's output.dir"
+        )
+        + ")",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
@@ -571,12 +579,32 @@ def _leave(code: int, entry: bool) -> int:
     return code
 
 
+def _measure(args, argv: list[str], entry: bool) -> int:
+    """``bench`` or ``oracle``: SIGINT and SIGTERM end it with one line and 130 or 143 (it writes no
+    files; its figures print at the end, so an interrupted one prints none)."""
+    handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        stop = _Signals()
+        handlers = {sig: signal.signal(sig, stop.handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        return {"bench": _cmd_bench, "oracle": _cmd_oracle}[args.command](args, argv)
+    except KeyboardInterrupt as exc:
+        signum = exc.signum if isinstance(exc, Interrupted) else signal.SIGINT
+        name = signal.Signals(signum).name
+        print(f"mann-torch {args.command}: interrupted ({name}); nothing is printed or kept", file=sys.stderr)
+        return _leave(128 + signum, entry)
+    finally:
+        for sig, h in handlers.items():
+            if not entry:
+                signal.signal(sig, h)
+
+
 def main(argv: list[str] | None = None) -> int:
     entry = argv is None  # the process's entry point: it exits when main returns
     argv = sys.argv[1:] if argv is None else list(argv)
     args = _parser().parse_args(argv)
-    if args.command in ("bench", "oracle"):  # measurements: no run directory, no signal handlers of ours
-        return {"bench": _cmd_bench, "oracle": _cmd_oracle}[args.command](args, argv)
+    if args.command in ("bench", "oracle"):  # measurements: no run directory, nothing kept when stopped
+        return _measure(args, argv, entry)
     global _SIGNALS
     _SIGNALS = _Signals()
     handlers = {}

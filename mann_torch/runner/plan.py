@@ -118,7 +118,7 @@ def resolve_point(base: dict, values: dict[str, Any], controllers: list[str] | N
         missing = [c for c in controllers if c not in cfg.controllers]
         if missing:
             raise ConfigError(
-                f"expected controller names from {sorted(cfg.controllers)}, got {missing}",
+                f"controllers: expected controller names from {sorted(cfg.controllers)}, got {missing}",
                 key="controllers",
             )
         cfg = cfg.model_copy(update={"controllers": {c: cfg.controllers[c] for c in controllers}})
@@ -532,6 +532,7 @@ def make_plan(
     weights_files: set[str] = set()
     factories: set[str] = set()
     jobs = 0
+    changes = 0  # the most changes within a point's horizon (the summary figure's)
     for i in range(len(points)):
         cfg = points.resolve(i)
         try:
@@ -565,6 +566,7 @@ def make_plan(
                 key, n, change_times, reference = checked[classes[name]]
                 if rank == 0:
                     check_work(cfg, output_points(cfg, len(change_times)), len(change_times))
+                    changes = max(changes, len(change_times))
                     bkey = (
                         cfg.reference.model_dump_json(),
                         cfg.settling.model_dump_json(),
@@ -589,6 +591,7 @@ def make_plan(
             raise ConfigError(f"sweep point {points.values(i)}: {exc}", key=exc.key) from None
         if cfg.plant.factory is not None:
             factories.add(cfg.plant.factory)
+    _check_summary_change(sw, changes)
     groups = []
     for structure in structures.values():
         structure.seen = None  # the digests are not needed once the solves are numbered
@@ -625,6 +628,19 @@ def make_plan(
     )
     check_group_memory(plan, limit)
     return plan
+
+
+def _check_summary_change(sw: SweepConfig, changes: int) -> None:
+    """Refuse a ``summary.change`` beyond the most changes within a point's horizon (``changes``):
+    the summary figure would be empty (a swept ``summary.x`` is checked by the sweep section).
+    Points without changes have no settling times to show whatever the change: their sweep writes
+    no figure and says so (a sweep file's change stays valid with ``set.changes=[]``)."""
+    if (sw.grid or sw.zip) and 0 < changes < sw.summary.change:
+        raise ConfigError(
+            f"summary.change: expected at most {changes} (the changes within the horizon), got "
+            f"{sw.summary.change} (the figure would be empty)",
+            key="summary.change",
+        )
 
 
 def check_group_memory(plan: Plan, limit: int | None) -> None:

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import signal
 from pathlib import Path
 
-from ..errors import ConfigError
+from ..errors import ConfigError, OutputError
 from ..outputs.report import settling_table
 from .config import load_config
 from .experiment import AUTO, prepare_experiment, run_experiment
@@ -26,10 +28,14 @@ def reproduce(
 ) -> tuple[Path, bool, list[str], list[str]]:
     """Run ``configs/scenario{1,2,3}.yaml`` into ``out/reproduction-<stamp>/``.
 
-    Each scenario gets its own run directory inside; ``reproduction.md`` collects their tables
-    (ours beside the paper's, with every ablation in the config) and is rewritten after each
-    scenario, so an interrupted reproduction keeps the scenarios it finished. All three configs
-    are checked (:func:`~mann_torch.runner.experiment.prepare_experiment`) before any is solved.
+    ``out`` is the folder for the reproduction's directory (the CLI's default is ``runs``); the
+    scenario configs' ``output.dir`` is not used. Each scenario gets its own run directory inside;
+    ``reproduction.md`` collects their tables (ours beside the paper's, with every ablation in the
+    config) and is rewritten after each scenario, so an interrupted reproduction keeps the
+    scenarios it finished. One that does not finish (interrupted, or stopped by an error) opens
+    with a banner saying so, naming the scenarios missing and why (:func:`_unfinished_banner`), so
+    it never reads as complete. All three configs are checked
+    (:func:`~mann_torch.runner.experiment.prepare_experiment`) before any is solved.
 
     Returns
     -------
@@ -79,10 +85,45 @@ def reproduce(
         summary = f"{done} of {len(cfgs)} scenarios finished (in reproduction.md)"
         if isinstance(exc, Interrupted) and exc.run_dir is not None:
             summary += f"; {exc.run_dir.name}: {exc.summary}"
+        name = getattr(exc, "reason", None) or signal.Signals(getattr(exc, "signum", signal.SIGINT)).name
+        _write_unfinished(report, parts, cfgs, "interrupted", f"interrupted ({name})", exc)
         raise rd.interrupt(exc, summary) from None
     except Exception as exc:  # an output error or a defect: the directory must not stay "running"
+        why = " ".join(f"{type(exc).__name__}: {exc}".split())[:400]
+        _write_unfinished(report, parts, cfgs, "failed", f"stopped by an error ({why})", exc)
         rd.defect(exc)
         raise
     ok = not failures
     status.update("complete" if ok else "failed", message="" if ok else f"{len(failures)} failure(s)")
     return report, ok, notes, failures
+
+
+def _unfinished_banner(status: str, cfgs: list, done: int, why: str, exc: BaseException) -> str:
+    """The banner of a ``reproduction.md`` that did not finish: its ``status``, how many scenarios
+    are in it, and each missing one with why (the one that was running when ``why`` happened,
+    with its run directory when known, then those not started)."""
+    missing = [cfg.name for cfg in cfgs[done:]]
+    head = f"{done} of {len(cfgs)} scenarios finished; " + (
+        f"missing: {', '.join(missing)}" if missing else f"{why} before the run's end"
+    )
+    lines = [f"**Run status: {status}** ({head})\n"]
+    if missing:
+        line = f"- {missing[0]}: {why} while it ran"
+        run_dir = getattr(exc, "run_dir", None)
+        if run_dir is not None:
+            line += f"; its run directory `{run_dir.name}`"
+            line += f": {exc.summary}" if getattr(exc, "summary", "") else ""
+        lines.append(line)
+        lines += [f"- {name}: not started" for name in missing[1:]]
+    return "\n".join(lines) + "\n\nstatus.json has the run's status.\n"
+
+
+def _write_unfinished(
+    report: Path, parts: list[str], cfgs: list, status: str, why: str, exc: BaseException
+) -> None:
+    """Rewrite ``report`` with the scenarios finished under :func:`_unfinished_banner`; a write that
+    fails (a full disk, which may be what stopped the run) leaves the report as it was, and
+    ``status.json`` still says the run did not finish."""
+    banner = _unfinished_banner(status, cfgs, len(parts) - 1, why, exc)
+    with contextlib.suppress(OutputError, OSError):
+        atomic_write_text(report, "\n".join([parts[0], banner, *parts[1:]]))

@@ -193,6 +193,15 @@ class SweepConfig(StrictModel):
         if both:
             raise ConfigError(f"a key may be in grid or zip, not both: {sorted(both)}", key=sorted(both)[0])
         keys = list(self.grid) + list(self.zip)
+        for parent in keys:  # a parent's value replaces its child's: the table would show values not run
+            child = next((k for k in keys if k.startswith(parent + ".")), None)
+            if child is not None:
+                raise ConfigError(
+                    f"a key and its parent may not both be swept (in grid or zip): {parent!r} and {child!r}",
+                    key=child,
+                )
+        if self.controllers is not None and not self.controllers:
+            raise ConfigError("expected at least one controller name, got an empty list", key="controllers")
         if self.summary.x is not None and self.summary.x not in keys:
             raise ConfigError(
                 f"expected one of the swept keys {keys}, got {self.summary.x!r} (the figure would be empty)",
@@ -1076,7 +1085,9 @@ def _write_outputs(
         _write_json_streamed(fj, doc, "points", stream(), indent=2)
         if writer is None:
             fm.write("|  |\n|\n")
-    if figure and x is not None and count and sw.summary.change <= shape["changes"]:
+    if figure and x is not None and count and not shape["changes"]:
+        print("mann-torch: note: summary.png not written (no changes within the horizon)", file=sys.stderr)
+    elif figure and x is not None and count and sw.summary.change <= shape["changes"]:
         try:
             _summary_figure(run_dir / "summary.png", sw, x, curves)
         except Exception as exc:  # the points are written: a figure is not worth failing for

@@ -44,6 +44,7 @@ BAD = [
     (["--set", "plant={factory: 'no_such_module:f'}"], "plant.factory"),
     (["--set", "plant.factory=no_such_module:f"], "plant.factory"),  # both name (paper) and factory
     (["--set", "plant.params.c=1"], "plant.params.c"),
+    (["--set", "plant.params.n=0"], "plant.params.n: expected an integer >= 1, got 0"),  # not initial_state
     (["--set", "constants.K"], "constants.K"),  # malformed override
     (["--set", "=3"], "--set"),  # malformed override
     (["--set", "paper.settling_times.mlp=[1.0]"], "paper.settling_times"),

@@ -381,3 +381,17 @@ def test_solver_max_wall_s_stops_a_runaway_noise_solve_keeping_what_was_solved(t
     [line] = res.failures
     assert "max_wall_s=0.5" in line, line
     assert (res.run_dir / "trajectory_mann.partial.npz").is_file()
+
+
+def test_reproduce_names_the_scenario_file_of_a_bad_key(tmp_path, capsys):
+    """Three files share the keys: the error says which one has the bad key."""
+    import shutil
+
+    configs = tmp_path / "configs"
+    shutil.copytree(ROOT / "configs", configs)
+    path = configs / "scenario3.yaml"
+    path.write_text(path.read_text() + "\nbogus: 1\n")
+    assert main(["reproduce", "--configs", str(configs), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "scenario3.yaml: bogus: unknown key" in err[0], err
+    assert not (tmp_path / "out").exists()

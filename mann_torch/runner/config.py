@@ -274,6 +274,8 @@ class PlantSpec(StrictModel):
     def order(self) -> int | None:
         n = self.params.get("n", 2)
         if self.name == "paper" and isinstance(n, int) and not isinstance(n, bool):
+            if n < 1:  # named here: the checks that use the order would blame their own keys
+                raise ConfigError(f"expected an integer >= 1, got {n}", key="plant.params.n")
             return n
         return None  # a factory's plant, or a bad n that the plant itself reports
 

@@ -48,7 +48,7 @@ def reproduce(
             raise ConfigError(
                 f"--configs: expected {p} to exist (the paper's scenario configs)", key="configs"
             )
-    cfgs = [load_config(p, overrides) for p in paths]
+    cfgs = [_load(p, overrides) for p in paths]
     for p, cfg in zip(paths, cfgs):  # everything checkable, before solving any
         prepare_experiment(cfg, base_dir=p.parent, allow_import=allow_import, max_memory=max_memory)
     rd = RunDir.create(out, "reproduction", "reproduce", len(cfgs), key="--out")
@@ -96,6 +96,14 @@ def reproduce(
     ok = not failures
     status.update("complete" if ok else "failed", message="" if ok else f"{len(failures)} failure(s)")
     return report, ok, notes, failures
+
+
+def _load(path: Path, overrides):
+    """:func:`load_config` of one scenario file; its error names the file (three files share keys)."""
+    try:
+        return load_config(path, overrides)
+    except ConfigError as exc:
+        raise ConfigError(f"{path.name}: {exc}", key=exc.key) from None
 
 
 def _unfinished_banner(status: str, cfgs: list, done: int, why: str, exc: BaseException) -> str:

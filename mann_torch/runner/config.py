@@ -897,7 +897,8 @@ def read_config_file(path: str | Path, *, key: str = "config") -> dict:
         )
     if not isinstance(data, dict):
         raise ConfigError(
-            f"{key}: expected {p} to hold a mapping of config keys, got a {type(data).__name__}", key=key
+            f"{key}: expected {p} to hold a mapping of config keys, got {type(data).__name__} {data!r:.60}",
+            key=key,
         )
     return data
 

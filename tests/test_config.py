@@ -104,7 +104,7 @@ def test_merge_keys_override_without_being_duplicates():
     [
         (b"", "is empty"),
         (b"# only a comment\n", "is empty"),
-        (b"- a\n- b\n", "mapping of config keys, got a list"),
+        (b"- a\n- b\n", "mapping of config keys, got list"),
         ("name: caf\xe9\n".encode("latin-1"), r"not UTF-8 text \(byte 0xe9 at offset 9\)"),
         (b"\x89PNG\r\n\x1a\n\x00\x00", "not UTF-8 text"),
         (b"name: a\x00b\n", "not valid YAML.*special characters"),

@@ -478,3 +478,21 @@ def test_an_interrupted_measurement_says_so_in_one_line(command, signum, monkeyp
     assert err == [
         f"mann-torch {command}: interrupted ({signal.Signals(signum).name}); nothing is printed or kept"
     ]
+
+
+def test_a_signal_re_raised_as_a_plain_keyboard_interrupt_keeps_its_name(monkeypatch, capsys):
+    """A library that catches the handler's interrupt and raises a plain KeyboardInterrupt (a Ray
+    sweep under SIGTERM read 'SIGINT', exit 130): the signal noted by the handler is reported."""
+    from mann_torch.runner import cli
+
+    def cmd(args):
+        try:
+            signal.raise_signal(signal.SIGTERM)
+        except KeyboardInterrupt:
+            raise KeyboardInterrupt from None  # as such a library does
+
+    monkeypatch.setattr(cli, "_cmd_status", cmd)
+    assert cli.main(["status", "."]) == 143
+    assert "interrupted (SIGTERM)" in capsys.readouterr().err
+    monkeypatch.setattr(cli, "_cmd_status", lambda args: (_ for _ in ()).throw(KeyboardInterrupt()))
+    assert cli.main(["status", "."]) == 130  # a new command forgets the last one's signal

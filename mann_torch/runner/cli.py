@@ -37,7 +37,7 @@ import threading
 from pathlib import Path
 
 from ..errors import ConfigError, OutputError
-from .rundir import Interrupted
+from .rundir import Interrupted, interrupt_signal, signal_received
 
 __all__ = ["main"]
 
@@ -547,11 +547,13 @@ class _Signals:
 
     def __init__(self):
         self.done, self.late = False, []
+        signal_received(None)  # a new command: no signal yet
 
     def handler(self, signum, frame):
         if self.done:
             self.late.append(signal.Signals(signum).name)
             return
+        signal_received(signum)  # kept: a library may re-raise it as a plain KeyboardInterrupt
         raise Interrupted(signum)
 
     def written(self) -> None:
@@ -562,8 +564,8 @@ _SIGNALS = _Signals()
 
 
 def _interrupted_line(exc: KeyboardInterrupt) -> tuple[str, int]:
-    if not isinstance(exc, Interrupted):  # a KeyboardInterrupt raised elsewhere (no signal of ours)
-        exc = Interrupted(signal.SIGINT)
+    if not isinstance(exc, Interrupted):  # a KeyboardInterrupt re-raised plain, or not of our signals
+        exc = Interrupted(interrupt_signal(exc))
     return exc.line(), exc.exit_code
 
 
@@ -589,7 +591,7 @@ def _measure(args, argv: list[str], entry: bool) -> int:
     try:
         return {"bench": _cmd_bench, "oracle": _cmd_oracle}[args.command](args, argv)
     except KeyboardInterrupt as exc:
-        signum = exc.signum if isinstance(exc, Interrupted) else signal.SIGINT
+        signum = interrupt_signal(exc)
         name = signal.Signals(signum).name
         print(f"mann-torch {args.command}: interrupted ({name}); nothing is printed or kept", file=sys.stderr)
         return _leave(128 + signum, entry)

@@ -65,6 +65,23 @@ STATUSES = ("running", "complete", "interrupted", "failed")
 EXIT_TEMPFAIL = 75
 
 
+#: The last SIGINT or SIGTERM the CLI turned into :class:`Interrupted` (:func:`signal_received`).
+_LAST_SIGNAL: list[int] = []
+
+
+def signal_received(signum: int | None) -> None:
+    """Note ``signum`` as the signal behind the interrupt now raised (``None``: forget it, as a new
+    command starts): a library may catch it and raise a plain :class:`KeyboardInterrupt` instead
+    (seen on the Ray backend: a SIGTERM read as SIGINT), whose signal :func:`interrupt_signal` then
+    gives."""
+    _LAST_SIGNAL[:] = [] if signum is None else [signum]
+
+
+def interrupt_signal(exc: BaseException) -> int:
+    """The signal behind the interrupt ``exc``: its own, else the last one noted, else SIGINT."""
+    return getattr(exc, "signum", None) or (_LAST_SIGNAL[0] if _LAST_SIGNAL else signal.SIGINT)
+
+
 class Interrupted(KeyboardInterrupt):
     """SIGINT or SIGTERM during a command (the CLI raises it from its signal handlers), or a
     ``reason`` that stops it alike (a Ray cluster that stopped answering).
@@ -419,7 +436,7 @@ class RunDir:
         reason = getattr(exc, "reason", None)
         self.status.try_update("interrupted", message=f"{reason}; {summary}" if reason else summary)
         return Interrupted(
-            getattr(exc, "signum", signal.SIGINT),
+            interrupt_signal(exc),
             reason=reason,
             run_dir=self.path,
             summary=summary,

@@ -376,7 +376,8 @@ class OnlineController(nn.Module):
     max_nfe:
         Right-hand-side evaluations allowed to one :meth:`step` (RK4 takes ``4 substeps``, checked
         here; dopri5 as many as its tolerances need). dopri5 estimates a step's work up front from
-        the previous step's (evaluations per second of interval) and refuses an interval that
+        the previous step's (the 8 evaluations of an interval solved in one step, plus the rest in
+        proportion to the interval) and refuses an interval that
         would need more; either way an interval past the budget raises :class:`SimulationError`.
     max_wall_s:
         Wall-clock seconds allowed to one :meth:`step` (``None``: no limit): checked at each
@@ -774,7 +775,7 @@ class OnlineController(nn.Module):
         if need is not None and need > self.max_nfe:
             raise SimulationError(
                 f"OnlineController.step: dt = {h:g} s would need about {need:.3g} "
-                f"right-hand-side evaluations at the last step's rate, more than max_nfe={self.max_nfe}; "
+                f"right-hand-side evaluations by the last step's work, more than max_nfe={self.max_nfe}; "
                 "the controller's state is unchanged",
                 t_interval=(t0, t0 + h),
             )
@@ -843,8 +844,7 @@ class OnlineController(nn.Module):
         field = None
         if x.numel() == 0:  # a batch of no plants: nothing to integrate, only the time moves on
             self.theta = self.theta.expand(x.shape[:-1] + self.theta.shape[-1:]).clone()
-            self.t.fill_(t0 + h)
-            self._t_exact = t0 + h
+            self._reach(t0 + h)
             return x.new_empty(x.shape[:-1])
         stacked = self.rhs == "stacked"
         if not stacked or self.method != "rk4":
@@ -852,7 +852,7 @@ class OnlineController(nn.Module):
         try:
             if stacked:
                 u, S1, theta1, peak, field = self._stacked(x, grid, deadline)
-                if field is None and time.perf_counter() > deadline:  # RK4: one call, timed at its end
+                if self.method == "rk4" and time.perf_counter() > deadline:  # one call, timed at its end
                     raise _OverBudget("more than max_wall_s of wall-clock time")
             else:
                 u, theta1, field = self._reference(x, grid, deadline)
@@ -880,9 +880,14 @@ class OnlineController(nn.Module):
             self._buffers["theta"] = theta1  # a view of S1's rows (set directly: the hot path)
         else:
             self.theta = theta1.contiguous()
-        self.t.fill_(t0 + h)
-        self._t_exact = t0 + h
+        self._reach(t0 + h)
         return u
+
+    def _reach(self, t1: float) -> None:
+        """The state has reached ``t1`` (s): the buffer ``t`` filled in place (the hot path allocates
+        nothing for it), and the float64 value kept beside it for the next step's time check."""
+        self.t.fill_(t1)
+        self._t_exact = t1
 
     def _reference(self, x: Tensor, grid: Tensor, deadline: float):
         """``(u, theta(t_end), field)`` on the paper-order right-hand side under torchdiffeq."""
